@@ -1,0 +1,170 @@
+"""Image I/O in the toolkit's colour convention (docs/conventions.md, "Colour").
+
+- Float data is linear Rec.709 RGB, ``float32``, shape ``(H, W, 3)`` (or ``(H, W)``
+  for single-channel data), row 0 at the top.
+- EXR holds linear data. 8/16-bit PNG holds sRGB-encoded colour (IEC 61966-2-1
+  through colour-science) or, for masks and other non-colour data, plain values.
+- Every write is atomic (``manifests.atomic_path``) and returns the file's sha256.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from manifests.files import atomic_path, sha256_file
+
+
+class ImageReadError(ValueError):
+    """An image file that cannot be read; the message names the file and the reason."""
+
+
+def srgb_encode(linear: np.ndarray) -> np.ndarray:
+    """Linear [0, 1] → sRGB-encoded [0, 1] (colour-science's sRGB inverse EOTF); clips first."""
+    from colour.models import eotf_inverse_sRGB
+
+    return np.asarray(eotf_inverse_sRGB(np.clip(linear, 0.0, 1.0)), dtype=np.float32)
+
+
+def srgb_decode(encoded: np.ndarray) -> np.ndarray:
+    """sRGB-encoded [0, 1] → linear [0, 1]."""
+    from colour.models import eotf_sRGB
+
+    return np.asarray(eotf_sRGB(np.clip(encoded, 0.0, 1.0)), dtype=np.float32)
+
+
+# --------------------------------------------------------------------------- EXR
+
+
+def read_exr(path: str | os.PathLike[str], channels: str | None = None) -> np.ndarray:
+    """Read an EXR as float32 ``(H, W, 3)`` RGB, or ``(H, W)`` for one channel.
+
+    ``channels`` picks named channels (e.g. ``"Y"``); by default RGB, falling back
+    to the only channel of a single-channel file.
+    """
+    import OpenEXR
+
+    p = Path(path)
+    if not p.is_file():
+        raise ImageReadError(f"{p}: no such file")
+    try:
+        with OpenEXR.File(str(p), separate_channels=True) as f:
+            chans = {name: np.asarray(ch.pixels) for name, ch in f.channels().items()}
+    except Exception as exc:  # OpenEXR raises plain exceptions for corrupt data
+        raise ImageReadError(f"{p}: not a readable EXR file ({exc}); re-export it as OpenEXR") from exc
+    if channels is not None:
+        missing = [c for c in channels if c not in chans]
+        if missing:
+            raise ImageReadError(f"{p}: missing channel(s) {missing}; has {sorted(chans)}")
+        arr = np.stack([chans[c] for c in channels], axis=-1)
+        return arr[..., 0].astype(np.float32) if len(channels) == 1 else arr.astype(np.float32)
+    if all(c in chans for c in "RGB"):
+        return np.stack([chans["R"], chans["G"], chans["B"]], axis=-1).astype(np.float32)
+    if len(chans) == 1:
+        return next(iter(chans.values())).astype(np.float32)
+    raise ImageReadError(f"{p}: expected R, G, B channels or a single channel, found {sorted(chans)}")
+
+
+def write_exr(path: str | os.PathLike[str], image: np.ndarray, *, half: bool = False) -> str:
+    """Write float data as EXR (RGB for ``(H,W,3)``, ``Y`` for ``(H,W)``); return sha256."""
+    import OpenEXR
+
+    arr = np.asarray(image, dtype=np.float16 if half else np.float32)
+    if arr.ndim == 2:
+        channels = {"Y": np.ascontiguousarray(arr)}
+    elif arr.ndim == 3 and arr.shape[2] in (3, 4):
+        names = "RGBA"[: arr.shape[2]]
+        channels = {n: np.ascontiguousarray(arr[..., i]) for i, n in enumerate(names)}
+    else:
+        raise ValueError(f"write_exr: expected (H,W), (H,W,3) or (H,W,4), got {arr.shape}")
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with atomic_path(path) as tmp:
+        with OpenEXR.File(header, channels) as f:
+            f.write(str(tmp))
+    return sha256_file(path)
+
+
+# --------------------------------------------------------------------------- HDR / PNG via OpenCV
+
+
+def read_hdr(path: str | os.PathLike[str]) -> np.ndarray:
+    """Read a Radiance ``.hdr`` (RGBE) file as float32 linear RGB ``(H, W, 3)``."""
+    import cv2
+
+    p = Path(path)
+    if not p.is_file():
+        raise ImageReadError(f"{p}: no such file")
+    with open(p, "rb") as fh:
+        magic = fh.read(10)
+    if not (magic.startswith(b"#?RADIANCE") or magic.startswith(b"#?RGBE")):
+        raise ImageReadError(f"{p}: not a Radiance HDR file (missing '#?RADIANCE' header)")
+    arr = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    if arr is None or arr.ndim != 3:
+        raise ImageReadError(f"{p}: truncated or corrupt Radiance HDR data")
+    return np.ascontiguousarray(arr[..., ::-1], dtype=np.float32)
+
+
+def write_hdr(path: str | os.PathLike[str], image: np.ndarray) -> str:
+    import cv2
+
+    arr = np.ascontiguousarray(np.asarray(image, dtype=np.float32)[..., ::-1])
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), arr):
+            raise OSError(f"could not write {path}")
+    return sha256_file(path)
+
+
+def read_image(path: str | os.PathLike[str]) -> np.ndarray:
+    """Read linear float RGB from ``.exr``/``.hdr``, or decode an sRGB ``.png``/``.jpg`` to linear."""
+    suffix = Path(path).suffix.lower()
+    if suffix == ".exr":
+        return read_exr(path)
+    if suffix == ".hdr":
+        return read_hdr(path)
+    return srgb_decode(read_png(path))
+
+
+def read_png(path: str | os.PathLike[str]) -> np.ndarray:
+    """Read an 8/16-bit PNG/JPEG as float32 in [0, 1] (no colour decoding), RGB or single channel."""
+    import cv2
+
+    p = Path(path)
+    if not p.is_file():
+        raise ImageReadError(f"{p}: no such file")
+    arr = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    if arr is None:
+        raise ImageReadError(f"{p}: not a readable PNG/JPEG image")
+    scale = 65535.0 if arr.dtype == np.uint16 else 255.0
+    out = arr.astype(np.float32) / scale
+    if out.ndim == 3:
+        out = out[..., 2::-1] if out.shape[2] >= 3 else out[..., 0]
+    return np.ascontiguousarray(out)
+
+
+def write_png(
+    path: str | os.PathLike[str], image: np.ndarray, *, srgb: bool, bits: int = 8
+) -> str:
+    """Write ``image`` in [0, 1] as PNG; ``srgb=True`` encodes linear colour to sRGB first.
+
+    Masks and other non-colour data pass ``srgb=False``. Returns the sha256.
+    """
+    import cv2
+
+    arr = np.asarray(image, dtype=np.float32)
+    if srgb:
+        arr = srgb_encode(arr)
+    arr = np.clip(arr, 0.0, 1.0)
+    if bits == 8:
+        q = np.round(arr * 255.0).astype(np.uint8)
+    elif bits == 16:
+        q = np.round(arr * 65535.0).astype(np.uint16)
+    else:
+        raise ValueError("bits must be 8 or 16")
+    if q.ndim == 3:
+        q = q[..., ::-1]
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), np.ascontiguousarray(q)):
+            raise OSError(f"could not write {path}")
+    return sha256_file(path)
