@@ -1,32 +1,39 @@
-"""Lighting-frequency score: how concentrated an environment's light is.
+"""Lighting-frequency score: how hard are the shadows an environment casts?
 
-No published recipe exists, so the score is designed to predict what a portrait
-dataset cares about, shadow hardness. A cast shadow is as deep as the share of the
-light that the occluder blocks; an occluder the size of a head seen from the cheek
-covers about 1% of the sphere. The score is therefore
+No published recipe exists, so the score is designed from the physics of a cast shadow.
+An occluder that covers a cone of directions removes exactly the irradiance arriving
+through that cone; the shadow is as deep as that share. We take the brightest compact
+light of the map, a cone ``C`` covering ``CONE_SOLID_ANGLE_FRACTION`` (1%) of the sphere
+(half-angle ≈ 11.5°, about a head seen from a shoulder), and ask how much of the
+irradiance on a surface facing it comes through the cone:
 
-    frequency_score = (power in the brightest 1% of solid angle) / (total power),
+    frequency_score = ∫_C L(ω) (c·ω) dω  /  ∫_{c·ω>0} L(ω) (c·ω) dω,
+    c = argmax_c ∫_{C(c)} L(ω) (c·ω) dω,
 
-with power ``∫ Y(ω) dω`` of Rec.709 luminance. It is 0.01 for a uniform sky and
-approaches 1 for a lone sun. It is computed on the map box-reduced to at most
-``ANALYSIS_HEIGHT`` rows, which makes it nearly resolution independent (a sun keeps
-its energy under solid-angle weighted box filtering).
+with ``L`` the Rec.709 luminance. It is the depth (1 − shadow/lit) of the darkest
+shadow a compact occluder can cast on a surface lit by the key light: about 0.02 for a
+uniform sky, 1 for a lone sun in a black sky. Candidate centres are a 32x64 grid of
+directions plus the 64 brightest pixels (so a small sun is never missed); the map is
+box-reduced to at most ``ANALYSIS_HEIGHT`` rows first (energy preserving, so the score is
+nearly resolution independent).
 
-Classes follow fixed thresholds (documented in the library card):
-``low < LOW_MED <= med < MED_HIGH <= high``. ``tests/test_frequency_shadows.py``
-validates the score by rendering cast shadows under every bundled map.
+Classes by fixed thresholds: ``low < LOW_MED <= med < MED_HIGH <= high``.
+``tests/test_frequency_shadows.py`` validates the score with a ray-traced cast shadow
+under every bundled map (a different occluder size and an independently chosen surface).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from hdri.sphere import downsample_equirect, luminance, pixel_solid_angles
+from hdri.sphere import downsample_equirect, luminance, pixel_directions, pixel_solid_angles
 
-TOP_SOLID_ANGLE_FRACTION = 0.01
-ANALYSIS_HEIGHT = 256
-LOW_MED_THRESHOLD = 0.25
-MED_HIGH_THRESHOLD = 0.5
+CONE_SOLID_ANGLE_FRACTION = 0.01
+ANALYSIS_HEIGHT = 128
+CENTRE_GRID_HW = (32, 64)
+BRIGHTEST_CENTRES = 64
+LOW_MED_THRESHOLD = 0.3
+MED_HIGH_THRESHOLD = 0.6
 CLASSES = ("low", "med", "high")
 
 
@@ -40,25 +47,33 @@ def analysis_map(image: np.ndarray, max_height: int = ANALYSIS_HEIGHT) -> np.nda
     return downsample_equirect(img, factor)
 
 
-def frequency_score(image: np.ndarray, top_fraction: float = TOP_SOLID_ANGLE_FRACTION) -> float:
-    """Share of luminous power in the brightest ``top_fraction`` of the sphere (see module doc)."""
+def key_light(image: np.ndarray, cone_fraction: float = CONE_SOLID_ANGLE_FRACTION) -> tuple[np.ndarray, float]:
+    """The key-light direction ``c`` (map frame, unit (3,)) and the score (see module doc)."""
     img = analysis_map(image)
     lum = luminance(img) if img.ndim == 3 else img
     h, w = lum.shape
-    omega = np.broadcast_to(pixel_solid_angles(h, w)[:, None], (h, w)).ravel()
-    flat = lum.ravel()
-    total = float((flat * omega).sum())
-    if total <= 0.0:
-        return 0.0
-    order = np.argsort(-flat, kind="stable")
-    cum_omega = np.cumsum(omega[order])
-    budget = top_fraction * cum_omega[-1]
-    n_full = int(np.searchsorted(cum_omega, budget, side="right"))
-    power = float((flat[order[:n_full]] * omega[order[:n_full]]).sum())
-    if n_full < flat.size:  # the partial pixel at the boundary
-        rest = budget - (cum_omega[n_full - 1] if n_full else 0.0)
-        power += float(flat[order[n_full]]) * rest
-    return power / total
+    dirs = pixel_directions(h, w).reshape(-1, 3)
+    power = (lum * pixel_solid_angles(h, w)[:, None]).reshape(-1)
+    if float(power.sum()) <= 0.0:
+        return np.array([0.0, 1.0, 0.0]), 0.0
+    brightest = dirs[np.argsort(-power, kind="stable")[:BRIGHTEST_CENTRES]]
+    centres = np.concatenate([pixel_directions(*CENTRE_GRID_HW).reshape(-1, 3), brightest])
+    cos_alpha = 1.0 - 2.0 * cone_fraction  # cap of solid angle 4π·fraction
+    best_cone, best_k, best_total = -1.0, 0, 1.0
+    for start in range(0, len(centres), 256):
+        cos = centres[start : start + 256] @ dirs.T
+        cone = np.where(cos >= cos_alpha, cos, 0.0) @ power
+        k = int(np.argmax(cone))
+        if cone[k] > best_cone:
+            best_cone = float(cone[k])
+            best_k = start + k
+            best_total = float(np.clip(cos[k], 0.0, None) @ power)
+    return centres[best_k], (best_cone / best_total if best_total > 0 else 0.0)
+
+
+def frequency_score(image: np.ndarray, cone_fraction: float = CONE_SOLID_ANGLE_FRACTION) -> float:
+    """Key-light shadow share in [0, 1] (see module doc)."""
+    return key_light(image, cone_fraction)[1]
 
 
 def frequency_class(score: float, low_med: float = LOW_MED_THRESHOLD, med_high: float = MED_HIGH_THRESHOLD) -> str:

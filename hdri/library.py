@@ -9,6 +9,7 @@ table never points outside its root) + ``DIR/library.png`` + ``DIR/README.md`` +
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import importlib.util
 import json
@@ -36,7 +37,7 @@ SCHEMA_VERSION = 1
 HDRI_SUFFIXES = (".exr", ".hdr")
 PRESORTED_FOLDERS = {"high": "high", "med": "med", "medium": "med", "mid": "med", "low": "low"}
 SPLIT_SALT = "opendelight-hdri-split-v1"
-IRRADIANCE_GRID_HW = (16, 32)
+IRRADIANCE_MAP_HEIGHT = 64  # rows of the reduced map used for exact irradiance queries
 NEGATIVE_TOLERANCE_REL = 0.05  # negatives above -5% of the mean radiance are codec ringing
 NEGATIVE_MAX_PIXEL_SHARE = 0.01
 BUILTIN_LICENCE = "CC0 1.0 (Poly Haven, via Blender's bundled studio lights)"
@@ -49,12 +50,12 @@ SCHEMA = pa.schema(
         ("width", pa.int32()),
         ("height", pa.int32()),
         ("frequency_score", pa.float64()),
+        ("key_light_dir", pa.list_(pa.float64(), 3)),
         ("frequency_class", pa.string()),
         ("auto_class", pa.string()),
         ("given_class", pa.string()),
         ("split", pa.string()),
         ("sh9", pa.list_(pa.float64(), 27)),
-        ("irradiance_grid", pa.list_(pa.float64(), IRRADIANCE_GRID_HW[0] * IRRADIANCE_GRID_HW[1] * 3)),
         ("mean_radiance", pa.float64()),
         ("source_name", pa.string()),
         ("licence", pa.string()),
@@ -97,13 +98,22 @@ class HdriEntry:
     frequency_class: str
     split: str
     sh9: np.ndarray  # (9, 3) radiance SH, map frame
-    irradiance_grid: np.ndarray  # (16, 32, 3) exact irradiance E(n), normals on the map's pixel grid
 
     def frontal_irradiance(self, env_to_world: np.ndarray, normal_world: Sequence[float] = (0.0, 0.0, 1.0)) -> np.ndarray:
-        """RGB irradiance on a surface facing ``normal_world`` with the map placed by ``env_to_world``."""
-        n_map = sphere.check_rotation(env_to_world).T @ np.asarray(normal_world, np.float64)
-        u, v = sphere.direction_to_uv(n_map)
-        return np.asarray(sphere.sample_bilinear(self.irradiance_grid, u, v), np.float64)
+        """RGB irradiance (3,) on a surface facing ``normal_world``, map placed by ``env_to_world``.
+
+        Integrated directly over the map reduced to 64 rows (energy preserving), cached per map:
+        exact up to a 2.8° smear of the light, unlike RH's order-2 approximation.
+        """
+        reduced = _irradiance_map(str(self.path), self.sha256)
+        normal = np.asarray(normal_world, np.float64)[None, :]
+        return sphere.irradiance_direct(reduced, normal, env_to_world)[0]
+
+
+@functools.lru_cache(maxsize=2048)
+def _irradiance_map(path: str, sha256: str) -> np.ndarray:
+    del sha256  # part of the cache key: a replaced file is re-read
+    return freq.analysis_map(load_map(Path(path), 1), IRRADIANCE_MAP_HEIGHT)
 
 
 @dataclass
@@ -224,16 +234,15 @@ def _safe_id(stem: str) -> str:
 
 
 def analyse_map(img: np.ndarray) -> dict:
-    """Score, SH9 and the exact irradiance grid of one validated map."""
+    """Score, key light, SH9 and mean radiance of one validated map."""
     work = freq.analysis_map(img)
     sh = sphere.project_sh9(work)  # (9, 3)
-    gh, gw = IRRADIANCE_GRID_HW
-    grid = sphere.irradiance_direct(work, sphere.pixel_directions(gh, gw))
     omega = sphere.pixel_solid_angles(*work.shape[:2])[:, None]
+    key_dir, score = freq.key_light(work)
     return {
-        "frequency_score": freq.frequency_score(work),
+        "frequency_score": score,
+        "key_light_dir": [float(x) for x in key_dir],
         "sh9": sh.T.reshape(-1).tolist(),  # nine R, nine G, nine B
-        "irradiance_grid": grid.reshape(-1).tolist(),
         "mean_radiance": float((sphere.luminance(work) * omega).sum() / (4.0 * np.pi)),
     }
 
@@ -370,8 +379,8 @@ def library_card(records: Sequence[dict], rejected: Sequence[dict], config: Inde
         "",
         "## Frequency score",
         "",
-        "`frequency_score` is the share of luminous power in the brightest 1% of solid angle "
-        "(see `hdri/frequency.py`): 0.01 for a uniform sky, near 1 for a lone sun.",
+        "`frequency_score` is the key-light shadow share: the fraction of the irradiance on a surface facing the brightest compact light (a cone of 1% of the sphere) that comes through that cone "
+        "(see `hdri/frequency.py`): about 0.02 for a uniform sky, 1 for a lone sun; it is the depth of the hardest shadow the map casts.",
         f"Classes: low < {config.low_med_threshold} <= med < {config.med_high_threshold} <= high. "
         "Maps in folders named high/med/low keep that class (`given_class`); `auto_class` is the score's.",
         "",
@@ -409,7 +418,6 @@ def load_library(lib_dir: str | os.PathLike[str]) -> list[HdriEntry]:
 
     root = Path(lib_dir)
     table = read_table(root / TABLE_NAME, kind=TABLE_KIND, max_schema_version=SCHEMA_VERSION)
-    gh, gw = IRRADIANCE_GRID_HW
     entries = []
     for row in table.to_pylist():
         entries.append(
@@ -423,7 +431,6 @@ def load_library(lib_dir: str | os.PathLike[str]) -> list[HdriEntry]:
                 frequency_class=row["frequency_class"],
                 split=row["split"],
                 sh9=np.asarray(row["sh9"], np.float64).reshape(3, 9).T,
-                irradiance_grid=np.asarray(row["irradiance_grid"], np.float64).reshape(gh, gw, 3),
             )
         )
     return entries

@@ -1,13 +1,13 @@
 """Versioned, hashed, relative-path Parquet manifests shared by every stage."""
 
-from manifests.files import atomic_write, atomic_path, sha256_file, sha256_bytes, canonical_json, config_hash
+from manifests.files import atomic_path, atomic_write, canonical_json, config_hash, sha256_bytes, sha256_file
 from manifests.tables import (
     ManifestError,
-    write_table,
     read_table,
     read_table_metadata,
-    resolve_inside,
     relative_to_root,
+    resolve_inside,
+    write_table,
 )
 
 __all__ = [
