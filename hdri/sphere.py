@@ -243,7 +243,8 @@ def irradiance_direct(
     out = np.empty((flat.shape[0], radiance.shape[1]))
     step = 4096
     for start in range(0, flat.shape[0], step):
-        cos = np.clip(flat[start : start + step] @ dirs.T, 0.0, None)
+        cos = flat[start : start + step] @ dirs.T
+        np.maximum(cos, 0.0, out=cos)  # in place: np.clip is several times slower here
         out[start : start + step] = cos @ radiance
     return out.reshape(n.shape[:-1] + (radiance.shape[1],))
 

@@ -16,6 +16,8 @@ from pathlib import Path
 from typing import Any, Iterator
 
 _CHUNK_BYTES = 1 << 20
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
 
 
 @contextlib.contextmanager
@@ -31,6 +33,7 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     os.close(fd)
     tmp = Path(tmp_name)
     try:
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp creates 0600; published files get the usual mode
         yield tmp
         with open(tmp, "rb") as fh:
             os.fsync(fh.fileno())
