@@ -1,0 +1,83 @@
+"""`datagen scan ...`: make procedural head scans and check scan folders (format: docs/scan_format.md)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+SYNTH_EPILOG = """\
+examples:
+  datagen scan synth --out scans --seed 0                 # scans/synth_head_0000/
+  datagen scan synth --out scans --seed 10 --count 5      # synth_head_0010 … synth_head_0014
+  datagen scan synth --out scans --seed 0 --texture-size 2048 --format exr
+
+Each head depends only on its own seed (seed, seed+1, …), so runs with overlapping ranges agree.
+The folder is a scan in the toolkit's format (mesh.obj, diffuse_albedo, specular_albedo, normal,
+skin_mask.png, scan.json with 68 iBUG landmarks) that `datagen render` reads directly.
+"""
+
+CHECK_EPILOG = """\
+examples:
+  datagen scan check scans/synth_head_0000
+  datagen scan check /data/paper_scans/*      # the paper's layout (final_hack_aligned.obj …) is detected
+
+Loads each folder exactly as the renderers do and prints one summary line per scan; exits 2 on the first
+malformed folder with a message naming the file and the fix.
+"""
+
+
+def _synth(args: argparse.Namespace) -> int:
+    from renderers.synth_scan import write_synth_heads
+
+    if args.count < 1:
+        raise ValueError("--count must be >= 1")
+    if args.texture_size < 16:
+        raise ValueError("--texture-size must be >= 16 pixels")
+    folders = write_synth_heads(args.out, seed=args.seed, count=args.count, texture_size_px=args.texture_size,
+                                resolution=args.resolution, texture_format=args.format)
+    for folder in folders:
+        print(folder)
+    return 0
+
+
+def _check(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from renderers.scan import detect_layout, load_scan
+
+    for folder in args.folders:
+        scan = load_scan(folder)
+        size = np.ptp(scan.vertices_m, axis=0)
+        print(f"{folder}: id={scan.scan_id} layout={detect_layout(folder)} vertices={scan.vertices_m.shape[0]} "
+              f"faces={scan.faces.shape[0]} size_m={size[0]:.3f}x{size[1]:.3f}x{size[2]:.3f} "
+              f"texture={scan.diffuse_albedo.shape[0]}px landmarks={'yes' if scan.landmarks68_m is not None else 'no'} "
+              f"licence={scan.licence}")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``scan synth`` and ``scan check`` to the ``datagen`` CLI."""
+    scan = subparsers.add_parser("scan", help="procedural head scans and scan-folder checks",
+                                 description="Scan folders: make procedural heads, check existing folders.")
+    sub = scan.add_subparsers(dest="scan_command", metavar="SUBCOMMAND")
+    scan.set_defaults(func=lambda _args: (scan.print_help(), 2)[1])
+
+    synth = sub.add_parser("synth", help="write procedural head scans (mesh, maps, landmarks)",
+                           description="Write procedural head scans in the toolkit's scan format.",
+                           epilog=SYNTH_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    synth.add_argument("--out", type=Path, required=True, help="output folder; one sub-folder per head")
+    synth.add_argument("--seed", type=int, required=True, help="seed of the first head")
+    synth.add_argument("--count", type=int, default=1, help="number of heads (seeds seed … seed+count−1)")
+    synth.add_argument("--texture-size", type=int, default=512, metavar="PX",
+                       help="square texture size in pixels (default 512)")
+    synth.add_argument("--resolution", type=int, default=96,
+                       help="mesh rows (columns = 1.5×; default 96 ≈ 27k triangles)")
+    synth.add_argument("--format", choices=("png", "exr"), default="png",
+                       help="texture files: png (sRGB diffuse, 8/16-bit data maps) or exr (linear float)")
+    synth.set_defaults(func=_synth)
+
+    check = sub.add_parser("check", help="load scan folders and print a summary (validates the format)",
+                           description="Validate scan folders by loading them like the renderers do.",
+                           epilog=CHECK_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    check.add_argument("folders", nargs="+", type=Path, help="scan folders")
+    check.set_defaults(func=_check)

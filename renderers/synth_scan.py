@@ -1,0 +1,485 @@
+"""Procedural synthetic head scans: the toolkit's own embedded scans for demos and tests.
+
+A head is one parametric surface ``P(s, t)`` (s ∈ [−1, 1] around the head, s = 0 facing +Z, the seam at the
+back; t ∈ [0, 1] from the crown to below the chin): a deformed ellipsoid (wider cranium, tapered jaw) plus
+forward displacements on the front for the nose, brow ridge, eye sockets with eyeballs, cheekbones, lips and
+chin. The same function is evaluated at mesh vertices and at every texel centre, so textures, the skin mask
+and the 68 landmarks all refer to the same designed anatomy. UVs are ``(u, v) = ((s + 1)/2, 1 − t)`` (the face
+in the middle of the texture; OBJ convention, v = 0 at the bottom row).
+
+Everything is deterministic from the seed (``SeedSequence([seed, SALT])``). Units: metres, +Y up, face +Z.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.ndimage import gaussian_filter
+
+from renderers.scan import MaterialParams, Scan, seam_continuous_normals, split_seams, write_scan
+
+log = logging.getLogger(__name__)
+
+SALT = 0x5C4A  # separates this generator's random stream from other users of the same seed
+LONGITUDE_WARP = 1.2  # > 0 concentrates vertices and texels on the face (s ≈ 0)
+LATITUDE_WARP = 0.45  # in [0, 1): concentrates rows around the equator (eyes to mouth)
+DEFAULT_RESOLUTION = 96  # rows of the latitude grid; columns = 1.5 × rows (≈ 27k triangles)
+LICENCE = "CC0-1.0"
+
+
+@dataclass(frozen=True)
+class HeadParams:
+    """Shape and appearance parameters of one synthetic head (metres, linear RGB)."""
+
+    half_width_m: float
+    half_height_top_m: float
+    half_height_bottom_m: float
+    depth_front_m: float
+    depth_back_m: float
+    jaw_taper: float
+    eye_x_m: float
+    eye_y_m: float
+    eye_half_width_m: float
+    eye_half_height_m: float
+    brow_y_m: float
+    brow_height_m: float
+    nose_top_y_m: float
+    nose_tip_y_m: float
+    nose_protrusion_m: float
+    nose_half_width_m: float
+    mouth_y_m: float
+    mouth_half_width_m: float
+    lip_height_m: float
+    chin_y_m: float
+    chin_forward_m: float
+    skin_rgb: tuple[float, float, float]
+    lip_rgb: tuple[float, float, float]
+    brow_rgb: tuple[float, float, float]
+    iris_rgb: tuple[float, float, float]
+    redness: float
+
+
+SKIN_TONES_LINEAR = np.array(  # light → dark, linear Rec.709 diffuse albedo
+    [[0.50, 0.33, 0.26], [0.40, 0.25, 0.18], [0.28, 0.16, 0.10], [0.15, 0.08, 0.05], [0.08, 0.045, 0.03]]
+)
+IRIS_COLOURS = np.array([[0.09, 0.045, 0.02], [0.05, 0.03, 0.015], [0.07, 0.11, 0.16], [0.08, 0.10, 0.05]])
+
+
+def head_params(seed: int) -> HeadParams:
+    """Draw the head's parameters from ``SeedSequence([seed, SALT])``."""
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), SALT]))
+
+    def u(lo: float, hi: float) -> float:
+        return float(rng.uniform(lo, hi))
+
+    tone = u(0.0, 1.0) * (len(SKIN_TONES_LINEAR) - 1)
+    k = min(int(tone), len(SKIN_TONES_LINEAR) - 2)
+    f = tone - k
+    skin = np.exp((1 - f) * np.log(SKIN_TONES_LINEAR[k]) + f * np.log(SKIN_TONES_LINEAR[k + 1]))
+    skin = skin * np.array([1.0, u(0.95, 1.05), u(0.92, 1.08)])
+    lip = skin * np.array([1.05, 0.62, 0.68]) * u(0.8, 0.95)
+    brow = np.array([0.030, 0.020, 0.014]) * u(0.5, 1.6)
+    iris = IRIS_COLOURS[int(rng.integers(len(IRIS_COLOURS)))] * u(0.8, 1.2)
+    nose = u(0.85, 1.2)
+    eye_scale = u(0.93, 1.07)
+    return HeadParams(
+        half_width_m=0.078 * u(0.95, 1.05),
+        half_height_top_m=0.118 * u(0.96, 1.04),
+        half_height_bottom_m=0.118 * u(0.96, 1.04),
+        depth_front_m=0.098 * u(0.96, 1.04),
+        depth_back_m=0.106 * u(0.95, 1.05),
+        jaw_taper=u(0.12, 0.24),
+        eye_x_m=0.032 * eye_scale,
+        eye_y_m=0.008 * u(0.8, 1.2),
+        eye_half_width_m=0.0125 * u(0.92, 1.08),
+        eye_half_height_m=0.0052 * u(0.85, 1.15),
+        brow_y_m=0.027 * u(0.92, 1.08),
+        brow_height_m=0.006 * u(0.6, 1.4),
+        nose_top_y_m=0.006,
+        nose_tip_y_m=-0.032 * nose,
+        nose_protrusion_m=0.026 * u(0.8, 1.2),
+        nose_half_width_m=0.0165 * u(0.85, 1.2),
+        mouth_y_m=-0.066 * u(0.95, 1.05),
+        mouth_half_width_m=0.024 * u(0.9, 1.1),
+        lip_height_m=0.0105 * u(0.8, 1.25),
+        chin_y_m=-0.103 * u(0.97, 1.03),
+        chin_forward_m=0.010 * u(0.7, 1.3),
+        skin_rgb=tuple(float(x) for x in skin),
+        lip_rgb=tuple(float(x) for x in lip),
+        brow_rgb=tuple(float(x) for x in brow),
+        iris_rgb=tuple(float(x) for x in iris),
+        redness=u(0.0, 1.0),
+    )
+
+
+# --------------------------------------------------------------------------- geometry (pure)
+
+
+def _smoothstep(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def _gauss(x: np.ndarray, y: np.ndarray, cx: float, cy: float, sx: float, sy: float) -> np.ndarray:
+    return np.exp(-0.5 * (((x - cx) / sx) ** 2 + ((y - cy) / sy) ** 2))
+
+
+def param_angles(s: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(s, t) → (longitude φ, polar angle θ) with the face-concentrating warps; φ = 0 faces +Z."""
+    k = LONGITUDE_WARP
+    phi = math.pi * (s + k * s**3) / (1.0 + k)
+    theta = math.pi * (t + LATITUDE_WARP * np.sin(2.0 * math.pi * t) / (2.0 * math.pi))
+    return phi, theta
+
+
+def base_surface(s: np.ndarray, t: np.ndarray, p: HeadParams) -> tuple[np.ndarray, np.ndarray]:
+    """Ellipsoidal head before facial features: returns (points (..., 3), frontness weight (...))."""
+    phi, theta = param_angles(s, t)
+    dx, dy, dz = np.sin(theta) * np.sin(phi), np.cos(theta), np.sin(theta) * np.cos(phi)
+    a_y = np.where(dy > 0, p.half_height_top_m, p.half_height_bottom_m)
+    y = a_y * dy
+    jaw = 1.0 - p.jaw_taper * _smoothstep((-y - 0.01) / 0.10)
+    x = p.half_width_m * dx * jaw
+    a_z = p.depth_back_m + (p.depth_front_m - p.depth_back_m) * _smoothstep((dz + 0.3) / 0.6)
+    z = a_z * dz * (1.0 - 0.25 * p.jaw_taper * _smoothstep((-y - 0.03) / 0.08) * (dz < 0))
+    front = _smoothstep((dz - 0.15) / 0.5)
+    return np.stack([x, y, z], axis=-1), front
+
+
+def face_relief(x: np.ndarray, y: np.ndarray, p: HeadParams) -> np.ndarray:
+    """Forward (+Z) displacement in metres of the facial features at frontal position (x, y)."""
+    ax = np.abs(x)
+    d = np.zeros_like(x)
+    # lower face and chin filled forward (an ellipsoid recedes too fast below the nose)
+    d += 0.024 * _gauss(x, y, 0.0, -0.075, 0.040, 0.030)
+    d += p.chin_forward_m * _gauss(x, y, 0.0, p.chin_y_m + 0.006, 0.016, 0.011)
+    # cheekbones and a slightly flatter forehead centre
+    d += 0.006 * _gauss(ax, y, 0.046, -0.012, 0.016, 0.016)
+    # brow ridge: a band above the eyes over both sides
+    d += p.brow_height_m * _gauss(ax, y, 0.028, p.brow_y_m + 0.002, 0.026, 0.008)
+    # eye sockets (hollow) with eyeballs (bulge) inside
+    d -= 0.011 * _gauss(ax, y, p.eye_x_m, p.eye_y_m, 0.017, 0.011)
+    d += 0.0075 * _gauss(ax, y, p.eye_x_m, p.eye_y_m, 0.0085, 0.0075)
+    # nose: ridge growing from the bridge to the tip, dropping under the tip; alae beside the base
+    span = p.nose_top_y_m - p.nose_tip_y_m
+    along = np.clip((p.nose_top_y_m - y) / span, 0.0, None)
+    height = p.nose_protrusion_m * (0.18 + 0.82 * np.clip(along, 0, 1) ** 1.4)
+    below = np.maximum(p.nose_tip_y_m - y, 0.0)
+    height = height * np.exp(-0.5 * (below / 0.0055) ** 2) * _smoothstep((p.nose_top_y_m + 0.02 - y) / 0.02)
+    width = 0.0055 + (p.nose_half_width_m * 0.55 - 0.0055) * np.clip(along, 0, 1)
+    d += height * np.exp(-0.5 * (x / width) ** 2)
+    d += 0.0075 * _gauss(ax, y, p.nose_half_width_m * 0.78, p.nose_tip_y_m - 0.005, 0.0055, 0.006)
+    # lips: upper and lower bulges with the mouth line between them
+    d += 0.0055 * _gauss(x, y, 0.0, p.mouth_y_m + 0.45 * p.lip_height_m, p.mouth_half_width_m * 0.75, 0.0045)
+    d += 0.0060 * _gauss(x, y, 0.0, p.mouth_y_m - 0.5 * p.lip_height_m, p.mouth_half_width_m * 0.7, 0.005)
+    window = np.clip(1.0 - (x / (1.05 * p.mouth_half_width_m)) ** 2, 0.0, 1.0)  # the mouth line ends at the corners
+    d -= 0.0025 * window * np.exp(-0.5 * ((y - p.mouth_y_m) / 0.0012) ** 2)
+    return d
+
+
+def surface(s: np.ndarray, t: np.ndarray, p: HeadParams) -> np.ndarray:
+    """The head surface P(s, t) in metres, shape (..., 3)."""
+    pts, front = base_surface(s, t, p)
+    pts[..., 2] += front * face_relief(pts[..., 0], pts[..., 1], p)
+    return pts
+
+
+def grid_mesh(resolution: int, p: HeadParams) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """OBJ-level arrays (positions, texcoords, face_v, face_vt): a latitude/longitude grid with single pole
+    vertices and the seam (s = ±1) shared in positions but split in texcoords. Faces wind outward."""
+    n_lat = int(resolution)
+    n_lon = 2 * int(round(0.75 * resolution))  # even, so the grid is mirror-symmetric about x = 0
+    s = 2.0 * np.arange(n_lon + 1) / n_lon - 1.0
+    t = np.arange(n_lat + 1) / n_lat
+    ss, tt = np.meshgrid(s, t)
+    grid = surface(ss, tt, p)  # (n_lat+1, n_lon+1, 3)
+    ring = grid[1:-1, :-1].reshape(-1, 3)
+    positions = np.concatenate([grid[0, :1], ring, grid[-1, :1]])
+    texcoords = np.stack([(ss + 1.0) / 2.0, 1.0 - tt], axis=-1).reshape(-1, 2)
+    i, j = np.meshgrid(np.arange(n_lat), np.arange(n_lon), indexing="ij")
+
+    def vid(ii: np.ndarray, jj: np.ndarray) -> np.ndarray:
+        inner = 1 + (ii - 1) * n_lon + (jj % n_lon)
+        return np.where(ii == 0, 0, np.where(ii == n_lat, positions.shape[0] - 1, inner))
+
+    def tid(ii: np.ndarray, jj: np.ndarray) -> np.ndarray:
+        return ii * (n_lon + 1) + jj
+
+    # quad corners (i, j), (i+1, j), (i+1, j+1), (i, j+1): counter-clockwise seen from outside
+    a, b, c, d = (i, j), (i + 1, j), (i + 1, j + 1), (i, j + 1)
+    fv, ft = [], []
+    for tri, keep in (((a, b, c), i < n_lat - 1), ((a, c, d), i > 0)):  # drop triangles collapsed at the poles
+        fv.append(np.stack([vid(*x)[keep] for x in tri], axis=-1))
+        ft.append(np.stack([tid(*x)[keep] for x in tri], axis=-1))
+    return positions, texcoords, np.concatenate(fv), np.concatenate(ft)
+
+
+def landmark_targets(p: HeadParams) -> np.ndarray:
+    """68 designed frontal (x, y) positions in metres, iBUG order (point 0 on the subject's right = −x)."""
+    pts = np.zeros((68, 2))
+    # jaw 0–16: from the right temple-level cheek, around the chin, to the left
+    y_top = p.eye_y_m - 0.004
+    for k in range(17):
+        a = math.pi * k / 16
+        jaw_half = p.half_width_m * (0.86 - 0.12 * p.jaw_taper)
+        pts[k] = (-jaw_half * math.cos(a), y_top - (y_top - (p.chin_y_m - 0.001)) * math.sin(a) ** 1.15)
+        pts[k, 0] *= 1.0 - 0.35 * p.jaw_taper * math.sin(a) ** 2
+    # brows 17–21 (right, outer → inner), 22–26 (left, inner → outer)
+    for k in range(5):
+        xb = 0.056 - 0.0105 * k
+        yb = p.brow_y_m + 0.0055 * (1.0 - ((xb - 0.032) / 0.026) ** 2)
+        pts[17 + k] = (-xb, yb)
+        pts[26 - k] = (xb, yb)
+    # nose bridge 27–30 (top → tip), base 31–35 (right → left)
+    for k in range(4):
+        pts[27 + k] = (0.0, p.eye_y_m - (p.eye_y_m - p.nose_tip_y_m) * k / 3)
+    base_y = p.nose_tip_y_m - 0.008
+    for k in range(5):
+        pts[31 + k] = ((k - 2) * p.nose_half_width_m * 0.42, base_y + (0.0015 if abs(k - 2) == 2 else 0.0))
+    # eyes: 36–41 right (outer corner, upper lid ×2, inner corner, lower lid ×2), 42–47 left (inner first)
+    ew, eh = p.eye_half_width_m, p.eye_half_height_m
+    ring = [(-ew, 0.0), (-ew / 3, eh), (ew / 3, eh), (ew, 0.0), (ew / 3, -eh), (-ew / 3, -eh)]
+    for k, (dx, dy) in enumerate(ring):
+        pts[36 + k] = (-p.eye_x_m + dx, p.eye_y_m + dy)
+        pts[42 + k] = (p.eye_x_m + dx, p.eye_y_m + dy)
+    # lips: outer 48–59 clockwise from the right corner, inner 60–67
+    mw, lh, my = p.mouth_half_width_m, p.lip_height_m, p.mouth_y_m
+    outer = [(-mw, 0.0), (-0.6 * mw, 0.75 * lh), (-0.22 * mw, lh), (0.0, 0.88 * lh), (0.22 * mw, lh),
+             (0.6 * mw, 0.75 * lh), (mw, 0.0), (0.6 * mw, -0.9 * lh), (0.25 * mw, -1.1 * lh), (0.0, -1.12 * lh),
+             (-0.25 * mw, -1.1 * lh), (-0.6 * mw, -0.9 * lh)]
+    inner = [(-0.8 * mw, 0.0), (-0.3 * mw, 0.12 * lh), (0.0, 0.12 * lh), (0.3 * mw, 0.12 * lh), (0.8 * mw, 0.0),
+             (0.3 * mw, -0.12 * lh), (0.0, -0.12 * lh), (-0.3 * mw, -0.12 * lh)]
+    for k, (dx, dy) in enumerate(outer + inner):
+        pts[48 + k] = (dx, my + dy)
+    return pts
+
+
+def pick_landmarks(positions: np.ndarray, normals: np.ndarray, used: np.ndarray, p: HeadParams) -> np.ndarray:
+    """Vertex ids (into ``positions``) nearest in frontal (x, y) to the designed landmarks, among used vertices
+    on the front whose normal faces the camera; iBUG 30 (nose tip) is the most forward vertex."""
+    ok = used & (positions[:, 2] > 0.02) & (normals[:, 2] > 0.3)
+    cand = np.flatnonzero(ok)
+    targets = landmark_targets(p)
+    d2 = ((positions[cand, None, :2] - targets[None]) ** 2).sum(-1)
+    ids = cand[np.argmin(d2, axis=0)]
+    front = np.flatnonzero(used)
+    ids[30] = front[np.argmax(positions[front, 2])]
+    return ids.astype(np.int64)
+
+
+# --------------------------------------------------------------------------- textures (pure)
+
+
+def _noise(rng: np.random.Generator, shape: tuple[int, int], sigma_px: float) -> np.ndarray:
+    """Gaussian-filtered white noise, unit standard deviation, wrapping around in u."""
+    n = gaussian_filter(rng.standard_normal(shape), sigma_px, mode=("nearest", "wrap"))
+    return (n - n.mean()) / max(float(n.std()), 1e-12)
+
+
+def _ellipse_inside(x: np.ndarray, y: np.ndarray, cx: float, cy: float, ax: float, ay: float, soft_m: float,
+                    ) -> np.ndarray:
+    """Soft indicator of the ellipse, 1 inside, 0 outside, with an edge ``soft_m`` metres wide."""
+    r = np.sqrt(((x - cx) / ax) ** 2 + ((y - cy) / ay) ** 2)
+    return _smoothstep((1.0 - r) * min(ax, ay) / soft_m + 0.5)
+
+
+@dataclass(frozen=True)
+class Regions:
+    """Soft region masks on the texel grid (H, W) in [0, 1]."""
+
+    lips: np.ndarray
+    brows: np.ndarray
+    eyes: np.ndarray
+    iris: np.ndarray
+    pupil: np.ndarray
+    nostrils: np.ndarray
+    tzone: np.ndarray
+    cheeks: np.ndarray
+    front: np.ndarray
+
+
+def lip_region(x: np.ndarray, y: np.ndarray, p: HeadParams, soft_m: float = 0.0008) -> np.ndarray:
+    """Soft lip indicator: between an upper contour with a cupid's bow and a fuller lower contour."""
+    mw, lh, my = p.mouth_half_width_m, p.lip_height_m, p.mouth_y_m
+    q = np.sqrt(np.clip(1.0 - (x / mw) ** 2, 0.0, 1.0))
+    bow = 1.0 - 0.12 * np.exp(-0.5 * (x / 0.003) ** 2) + 0.06 * np.exp(-0.5 * ((np.abs(x) - 0.22 * mw) / 0.004) ** 2)
+    y_up = my + lh * q**0.7 * bow
+    y_lo = my - 1.12 * lh * q**0.8
+    return _smoothstep((y_up - y) / soft_m + 0.5) * _smoothstep((y - y_lo) / soft_m + 0.5) * (q > 0)
+
+
+def regions(points: np.ndarray, front: np.ndarray, p: HeadParams) -> Regions:
+    """Facial regions from surface points (H, W, 3) of the texel centres."""
+    x, y = points[..., 0], points[..., 1]
+    on_face = (front > 0.5).astype(np.float64)
+    ax = np.abs(x)
+    lips = lip_region(x, y, p) * on_face
+    brow_y = p.brow_y_m + 0.0055 * (1.0 - ((ax - 0.032) / 0.026) ** 2)
+    brows = (_smoothstep((0.0042 - np.abs(y - brow_y)) / 0.0018 + 0.5)
+             * _smoothstep((ax - 0.010) / 0.006) * _smoothstep((0.060 - ax) / 0.006)) * on_face
+    eyes = _ellipse_inside(ax, y, p.eye_x_m, p.eye_y_m, p.eye_half_width_m, p.eye_half_height_m, 0.0008) * on_face
+    r_eye = np.hypot(ax - p.eye_x_m, y - p.eye_y_m)
+    iris = _smoothstep((0.0058 - r_eye) / 0.0006 + 0.5) * eyes
+    pupil = _smoothstep((0.0023 - r_eye) / 0.0004 + 0.5) * eyes
+    nostrils = _ellipse_inside(ax, y, 0.35 * p.nose_half_width_m, p.nose_tip_y_m - 0.0078, 0.0028, 0.0017,
+                               0.0006) * on_face
+    tzone = np.clip(_gauss(x, y, 0.0, p.brow_y_m + 0.03, 0.028, 0.03) + _gauss(x, y, 0.0, -0.012, 0.010, 0.03)
+                    + 0.6 * _gauss(x, y, 0.0, p.chin_y_m + 0.01, 0.015, 0.01), 0, 1) * front
+    cheeks = _gauss(ax, y, 0.043, -0.03, 0.016, 0.014) * front
+    return Regions(lips, brows, eyes, iris, pupil, nostrils, tzone, cheeks, front)
+
+
+def skin_mask_from_regions(r: Regions, points: np.ndarray, p: HeadParams) -> np.ndarray:
+    """1 = skin; 0 on eyes, brows, lips and nostrils, each excluded with a margin of a few millimetres so that
+    the landmarks on their contours fall outside the skin."""
+    x, y = points[..., 0], points[..., 1]
+    ax = np.abs(x)
+    on_face = (r.front > 0.5).astype(np.float64)
+    eye_out = _ellipse_inside(ax, y, p.eye_x_m, p.eye_y_m, p.eye_half_width_m + 0.004,
+                              p.eye_half_height_m + 0.004, 0.001) * on_face
+    lip_out = _ellipse_inside(x, y, 0.0, p.mouth_y_m - 0.08 * p.lip_height_m, p.mouth_half_width_m + 0.004,
+                              1.07 * p.lip_height_m + 0.004, 0.001) * on_face
+    nos_out = _ellipse_inside(ax, y, 0.35 * p.nose_half_width_m, p.nose_tip_y_m - 0.0075, 0.0055, 0.004,
+                              0.001) * on_face
+    brow_y = p.brow_y_m + 0.0055 * (1.0 - ((ax - 0.032) / 0.026) ** 2)
+    brow_out = (_smoothstep((0.0075 - np.abs(y - brow_y)) / 0.001 + 0.5)
+                * _smoothstep((ax - 0.006) / 0.002) * _smoothstep((0.066 - ax) / 0.002)) * on_face
+    non_skin = np.maximum.reduce([eye_out, lip_out, nos_out, brow_out])
+    return np.clip(1.0 - non_skin, 0.0, 1.0).astype(np.float32)
+
+
+def texture_maps(p: HeadParams, size_px: int, rng: np.random.Generator,
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(diffuse (N,N,3) linear, specular scale (N,N,3), tangent-space normals (N,N,3), skin mask (N,N))."""
+    n = int(size_px)
+    u = (np.arange(n) + 0.5) / n
+    v = 1.0 - (np.arange(n) + 0.5) / n  # row 0 at the top = v near 1
+    uu, vv = np.meshgrid(u, v)
+    s, t = 2.0 * uu - 1.0, 1.0 - vv
+    base, front = base_surface(s, t, p)
+    points = base.copy()
+    points[..., 2] += front * face_relief(base[..., 0], base[..., 1], p)
+    r = regions(points, front, p)
+    scale = n / 512.0  # noise scales in texels follow the texture size
+    blotch = _noise(rng, (n, n), 24 * scale)
+    mottle = _noise(rng, (n, n), 5 * scale)
+    fine = _noise(rng, (n, n), 0.7 * scale)
+    pores = np.clip(_noise(rng, (n, n), 0.8 * scale) - 1.6, 0.0, None)  # sparse dips
+
+    skin = np.asarray(p.skin_rgb)[None, None, :] * np.ones((n, n, 1))
+    red_tint = np.array([1.0, 0.88, 0.90])
+    redness = np.clip(0.35 * p.redness * (r.cheeks + 0.5 * _gauss(points[..., 0], points[..., 1], 0.0, -0.03, 0.01,
+                                                                      0.012)) + 0.06 * blotch, 0.0, 1.0)
+    skin = skin * (1.0 + redness[..., None] * (red_tint - 1.0))
+    skin = skin * (1.0 + 0.07 * blotch + 0.035 * mottle + 0.025 * fine - 0.10 * pores)[..., None]
+    mouth_line = np.exp(-0.5 * ((points[..., 1] - p.mouth_y_m) / 0.0006) ** 2)
+    lips = np.asarray(p.lip_rgb) * (1.0 + 0.06 * mottle + 0.03 * fine - 0.55 * mouth_line)[..., None]
+    hair_strands = _noise(rng, (n, n), 0.6 * scale)
+    brows = np.asarray(p.brow_rgb) * np.clip(1.0 + 0.5 * hair_strands, 0.3, 2.0)[..., None]
+    sclera = np.array([0.62, 0.56, 0.52])  # near-white, slightly warm
+    eye = sclera + r.iris[..., None] * (np.asarray(p.iris_rgb) - sclera)
+    eye = eye + r.pupil[..., None] * (np.array([0.01, 0.01, 0.01]) - eye)
+    nostril = np.asarray(p.skin_rgb) * 0.12
+    diffuse = skin
+    for weight, colour in ((r.lips, lips), (np.clip(r.brows * (0.7 + 0.3 * hair_strands), 0, 1), brows),
+                           (r.eyes, eye), (r.nostrils, nostril)):
+        diffuse = diffuse + weight[..., None] * (colour - diffuse)
+    diffuse = np.clip(diffuse, 0.0, 1.0).astype(np.float32)
+
+    spec = 0.72 + 0.28 * r.tzone - 0.10 * r.cheeks + 0.04 * mottle - 0.15 * pores
+    for weight, value in ((r.lips, 0.5), (r.brows, 0.25), (r.nostrils, 0.2), (r.eyes, 1.0)):
+        spec = spec + weight * (value - spec)
+    spec = np.clip(spec, 0.0, 1.0)
+    specular = np.repeat(spec[..., None], 3, axis=2).astype(np.float32)
+
+    normal = normal_map_from_height(points, pore_height_m(r, fine, pores, rng, scale))
+    mask = skin_mask_from_regions(r, points, p)
+    return diffuse, specular, normal, mask
+
+
+def pore_height_m(r: Regions, fine: np.ndarray, pores: np.ndarray, rng: np.random.Generator, scale: float,
+                  ) -> np.ndarray:
+    """Micro-relief height (N, N) in metres: fine bumps and pore dips on skin, smooth eyes, lip lines."""
+    skin_w = np.clip(1.0 - r.eyes - r.lips, 0.0, 1.0)
+    vertical = gaussian_filter(rng.standard_normal(fine.shape), (0.4 * scale, 1.5 * scale), mode=("nearest", "wrap"))
+    vertical /= max(float(vertical.std()), 1e-12)
+    return (skin_w * (1.6e-5 * fine - 3.5e-5 * pores) + r.lips * 1.5e-5 * vertical).astype(np.float64)
+
+
+def normal_map_from_height(points: np.ndarray, height_m: np.ndarray) -> np.ndarray:
+    """Tangent-space unit normals (N, N, 3) of a height field on the surface (OpenGL: +x = +u, +y = +v).
+
+    n = normalize(−∂h/∂x_t, −∂h/∂y_t, 1) with derivatives per metre along the surface: the metric per texel is
+    |∂P/∂column| and |∂P/∂row| measured on the surface points (clamped near the poles).
+    """
+    du_m = np.linalg.norm(np.gradient(points, axis=1), axis=-1)
+    dv_m = np.linalg.norm(np.gradient(points, axis=0), axis=-1)
+    floor = 0.25 * float(np.median(du_m))
+    du_m = np.maximum(du_m, floor)
+    dv_m = np.maximum(dv_m, floor)
+    h_col = (np.roll(height_m, -1, axis=1) - np.roll(height_m, 1, axis=1)) / 2.0  # wraps in u
+    h_row = np.gradient(height_m, axis=0)
+    gx = h_col / du_m
+    gy = -h_row / dv_m  # +v runs toward row 0
+    n = np.stack([-gx, -gy, np.ones_like(gx)], axis=-1)
+    return (n / np.linalg.norm(n, axis=-1, keepdims=True)).astype(np.float32)
+
+
+# --------------------------------------------------------------------------- assembly and I/O
+
+
+def synth_head(seed: int, texture_size_px: int = 512, resolution: int = DEFAULT_RESOLUTION) -> Scan:
+    """A procedural head scan for ``seed``: mesh (~27k triangles at the default resolution), maps of
+    ``texture_size_px``² texels and 68 landmarks. Pure (no I/O), deterministic from the seed."""
+    if texture_size_px < 16 or resolution < 24:
+        raise ValueError("texture_size_px must be >= 16 and resolution >= 24")
+    p = head_params(seed)
+    positions, texcoords, face_v, face_vt = grid_mesh(resolution, p)
+    vertices, uvs, faces, src = split_seams(positions, texcoords, face_v, face_vt)
+    normals = seam_continuous_normals(vertices, faces, src)
+    src_normals = np.zeros_like(positions)
+    src_normals[src] = normals
+    used = np.zeros(positions.shape[0], bool)
+    used[src] = True
+    lm = pick_landmarks(positions, src_normals, used, p)
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), SALT, 1]))
+    diffuse, specular, normal_map, mask = texture_maps(p, texture_size_px, rng)
+    return Scan(
+        scan_id=f"synth_head_{int(seed):04d}",
+        root=Path("."),
+        vertices_m=vertices,
+        faces=faces,
+        uvs=uvs,
+        vertex_normals=normals,
+        diffuse_albedo=diffuse,
+        specular_albedo=specular,
+        normal_map=normal_map,
+        skin_mask=mask,
+        landmarks68_m=positions[lm].copy(),
+        landmarks68_vertex_ids=lm,
+        material=MaterialParams(),
+        licence=LICENCE,
+        source=f"opendelight-datagen renderers.synth_scan (seed {int(seed)}, resolution {resolution})",
+        source_vertex_ids=src,
+    )
+
+
+def write_synth_heads(out_dir: str | Path, seed: int, count: int = 1, texture_size_px: int = 512,
+                      resolution: int = DEFAULT_RESOLUTION, texture_format: str = "png") -> list[Path]:
+    """Write heads for seeds ``seed … seed + count − 1`` to ``out_dir/synth_head_SSSS``; returns the folders.
+
+    A head depends only on its own seed, so ``--seed 3 --count 2`` and ``--seed 4`` share ``synth_head_0004``.
+    """
+    from tqdm import tqdm
+
+    out = Path(out_dir)
+    folders = []
+    for k in tqdm(range(int(count)), desc="synth heads", unit="head", disable=count < 2):
+        scan = synth_head(int(seed) + k, texture_size_px=texture_size_px, resolution=resolution)
+        folders.append(write_scan(scan, out / scan.scan_id, texture_format=texture_format))
+        log.info("wrote %s", folders[-1])
+    return folders

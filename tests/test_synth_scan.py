@@ -1,0 +1,172 @@
+"""Procedural synthetic heads: determinism, head shape, anatomy of the landmarks, maps and the skin mask."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from renderers.scan import landmark_vertex_ids, load_scan, sample_texture, vertex_tangents
+from renderers.synth_scan import synth_head, write_synth_heads
+
+TEX = 128  # small textures keep the tests fast; geometry is independent of the texture size
+
+
+@pytest.fixture(scope="module")
+def head():
+    return synth_head(0, texture_size_px=TEX)
+
+
+@pytest.fixture(scope="module")
+def heads():
+    return [synth_head(s, texture_size_px=TEX) for s in (1, 2, 3)]
+
+
+def test_deterministic_per_seed_and_different_across_seeds(head, heads) -> None:
+    again = synth_head(0, texture_size_px=TEX)
+    np.testing.assert_array_equal(again.vertices_m, head.vertices_m)
+    np.testing.assert_array_equal(again.diffuse_albedo, head.diffuse_albedo)
+    np.testing.assert_array_equal(again.normal_map, head.normal_map)
+    np.testing.assert_array_equal(again.landmarks68_vertex_ids, head.landmarks68_vertex_ids)
+    for other in heads:
+        assert other.vertices_m.shape == head.vertices_m.shape  # same topology ...
+        assert np.max(np.abs(other.vertices_m - head.vertices_m)) > 1e-3  # ... different shape (> 1 mm)
+        assert np.max(np.abs(other.diffuse_albedo.mean((0, 1)) - head.diffuse_albedo.mean((0, 1)))) > 1e-3
+
+
+def test_head_shaped_not_a_sphere(head, heads) -> None:
+    for s in [head, *heads]:
+        v = s.vertices_m
+        size = v.max(0) - v.min(0)
+        assert 0.13 < size[0] < 0.19 and 0.20 < size[1] < 0.27  # ~16 cm wide, ~23 cm tall
+        assert size[1] / size[0] > 1.25  # taller than wide
+        assert np.linalg.norm(v.mean(0)) < 0.03  # centred near the origin
+        r = np.linalg.norm(v - v.mean(0), axis=1)
+        assert r.std() / r.mean() > 0.08  # far from constant radius
+        assert v[:, 2].max() > -v[:, 2].min() + 0.01  # the nose makes the front stick out further than the back
+        assert 10_000 <= s.faces.shape[0] <= 40_000
+
+
+def test_watertight_and_outward_normals(head) -> None:
+    # every edge of the source-vertex mesh is shared by exactly two faces (closed surface)
+    f = head.source_vertex_ids[head.faces]
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    assert np.all(counts == 2)
+    v = head.vertices_m
+    c = v.mean(0)
+    assert np.mean(np.sum(head.vertex_normals * (v - c), axis=1)) > 0
+    # geometric face normals agree with the winding: signed volume is positive (divergence theorem)
+    p0, p1, p2 = v[head.faces[:, 0]], v[head.faces[:, 1]], v[head.faces[:, 2]]
+    volume = np.sum(np.einsum("ij,ij->i", p0, np.cross(p1, p2))) / 6.0
+    box = np.prod(v.max(0) - v.min(0))
+    assert 0.3 * box < volume < 0.7 * box  # an ellipsoid fills π/6 ≈ 0.52 of its box
+
+
+def test_landmark_anatomy(head, heads) -> None:
+    for s in [head, *heads]:
+        lm = s.landmarks68_m
+        assert lm.shape == (68, 3)
+        assert int(np.argmax(lm[:, 2])) == 30  # nose tip is the most forward landmark
+        assert lm[30, 2] == pytest.approx(s.vertices_m[:, 2].max())  # ... and the most +Z point of the mesh
+        eyes_y = lm[36:48, 1].mean()
+        assert eyes_y > lm[30, 1] > lm[48:68, 1].mean() > lm[8, 1]  # eyes above nose above mouth above chin
+        assert lm[17:27, 1].mean() > eyes_y  # brows above eyes
+        # iBUG 0-16 and 36 are on the subject's right (−x), mirrored by 16 and 45
+        assert lm[36, 0] < 0 < lm[45, 0] and lm[0, 0] < 0 < lm[16, 0]
+        for a, b in ((36, 45), (39, 42), (0, 16), (48, 54), (17, 26), (31, 35)):
+            np.testing.assert_allclose(lm[a] * [-1, 1, 1], lm[b], atol=1e-9)
+        assert abs(lm[8, 0]) < 1e-9 and abs(lm[27, 0]) < 1e-9  # chin and bridge on the midline
+        assert np.all(np.diff(lm[27:31, 1]) < 0)  # nose bridge runs down to the tip
+        ids = landmark_vertex_ids(s)
+        assert np.all(s.vertex_normals[ids, 2] > 0.0)  # all face a frontal camera
+        # distinct vertices, except that a closed mouth's inner lips meet (61/67, 62/66, 63/65 may coincide)
+        assert len(set(ids[:65].tolist())) == 65
+        assert set(ids[65:].tolist()) - set(ids[61:64].tolist()) <= set(ids[65:].tolist()) - set(ids[:65].tolist())
+
+
+def test_skin_mask_excludes_lips_eyes_and_brows(head, heads) -> None:
+    for s in [head, *heads]:
+        ids = landmark_vertex_ids(s)
+        m = sample_texture(s.skin_mask, s.uvs[ids])
+        assert np.all(m[36:48] < 0.05), m[36:48]  # eyes
+        assert np.all(m[48:68] < 0.05), m[48:68]  # lips
+        assert np.all(m[17:27] < 0.05), m[17:27]  # brows
+        assert np.all(m[0:17] > 0.95), m[0:17]  # jaw line is skin
+        cheek = 0.5 * (s.landmarks68_m[2] + s.landmarks68_m[31])  # between jaw and nose base
+        near = np.argmin(np.linalg.norm(s.vertices_m - cheek, axis=1) + 1.0 * (s.vertices_m[:, 2] < 0))
+        assert sample_texture(s.skin_mask, s.uvs[near : near + 1])[0] > 0.95
+
+
+def test_maps_are_plausible(head) -> None:
+    d, sp, n = head.diffuse_albedo, head.specular_albedo, head.normal_map
+    ids = landmark_vertex_ids(head)
+    skin = sample_texture(d, head.uvs[ids[0:17]]).mean(0)
+    lips = sample_texture(d, head.uvs[ids[[50, 52, 57]]]).mean(0)
+    brow = sample_texture(d, head.uvs[ids[[19, 24]]]).mean(0)
+    assert skin[0] > skin[1] > skin[2] > 0.02 and skin[0] < 0.7  # skin-like: red > green > blue, not white
+    assert lips[0] / lips[1] > 1.15 * skin[0] / skin[1]  # lips are redder than skin
+    assert brow.mean() < 0.6 * skin.mean()  # brows are dark
+    assert np.all(d >= 0) and np.all(d <= 1) and np.all(sp >= 0) and np.all(sp <= 1)
+    assert sample_texture(sp, head.uvs[ids[[50, 57]]]).mean() < sample_texture(sp, head.uvs[ids[[29]]]).mean()
+    # normal map: unit length, mostly up, with pore-scale detail (non-zero tilt on the skin)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=2), 1.0, atol=1e-5)
+    assert n[..., 2].min() > 0.5
+    tilt = np.degrees(np.arccos(np.clip(n[..., 2], -1, 1)))
+    assert tilt.mean() > 0.3
+    # the spatial detail is high-frequency: neighbouring texels differ more than a blurred map would
+    assert np.std(np.diff(n[..., 0], axis=1)) > 1e-3
+    # albedo has low-frequency variation over the face as well
+    face = d[TEX // 4 : 3 * TEX // 4, 3 * TEX // 8 : 5 * TEX // 8, 1]
+    assert face.std() / face.mean() > 0.02
+
+
+def test_normal_map_is_consistent_with_tangent_frame(head) -> None:
+    # the tangent frame the backends use (T along +u, B = N × T along +v) is right-handed and outward
+    t = vertex_tangents(head.vertices_m, head.faces, head.uvs, head.vertex_normals)
+    ids = landmark_vertex_ids(head)
+    b = np.cross(head.vertex_normals[ids], t[ids])
+    assert np.all(t[ids, 0] > 0.3)  # +u runs toward +x on the face
+    assert np.all(b[:, 1] > 0.3)  # +v runs up (less so where the jaw and nose base face down)
+    assert np.all(np.einsum("ij,ij->i", np.cross(t[ids], b), head.vertex_normals[ids]) > 0.99)  # right-handed
+
+
+def test_written_head_loads_back(tmp_path: Path, head) -> None:
+    (folder,) = write_synth_heads(tmp_path, seed=0, count=1, texture_size_px=TEX)
+    s = load_scan(folder)
+    np.testing.assert_allclose(s.vertices_m, head.vertices_m, atol=1e-8)
+    np.testing.assert_array_equal(s.faces, head.faces)
+    np.testing.assert_array_equal(s.landmarks68_vertex_ids, head.landmarks68_vertex_ids)
+    np.testing.assert_allclose(s.vertex_normals, head.vertex_normals, atol=1e-6)
+    np.testing.assert_allclose(s.skin_mask, head.skin_mask, atol=0.51 / 255)
+    assert s.scan_id == "synth_head_0000" and s.licence == "CC0-1.0"
+
+
+def test_paper_layout_of_a_head_loads_upright(tmp_path: Path, head) -> None:
+    from renderers.scan import read_obj, write_paper_layout
+
+    write_paper_layout(head, tmp_path / "paper", units_per_metre=1000.0)  # millimetres, rotated 180° about x
+    stored = read_obj(tmp_path / "paper" / "final_hack_aligned.obj").positions
+    assert stored[:, 2].min() < -100.0 and stored[:, 1].max() < -stored[:, 1].min() + 20  # stored face-down, mm
+    s = load_scan(tmp_path / "paper")
+    np.testing.assert_allclose(s.vertices_m, head.vertices_m, atol=1e-8)
+    assert int(np.argmax(s.vertices_m[:, 2])) in set(np.flatnonzero(s.source_vertex_ids == s.landmarks68_vertex_ids[30]))
+    assert s.landmarks68_m[36:48, 1].mean() > s.landmarks68_m[48:68, 1].mean()  # eyes above mouth: +Y is up
+
+
+def test_cli_writes_consecutive_seeds(tmp_path: Path, heads) -> None:
+    import argparse
+
+    from renderers import scan_cli
+
+    parser = argparse.ArgumentParser(prog="datagen")
+    scan_cli.register(parser.add_subparsers())
+    args = parser.parse_args(["scan", "synth", "--out", str(tmp_path), "--seed", "1", "--count", "2",
+                              "--texture-size", str(TEX)])
+    assert args.func(args) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["synth_head_0001", "synth_head_0002"]
+    second = load_scan(tmp_path / "synth_head_0002")
+    np.testing.assert_allclose(second.vertices_m, heads[1].vertices_m, atol=1e-8)  # = synth_head(2)
+    args = parser.parse_args(["scan", "check", str(tmp_path / "synth_head_0001")])
+    assert args.func(args) == 0
