@@ -1,0 +1,179 @@
+"""`datagen pairs ...` and `datagen manifest ...`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+PAIRS_EPILOG = """\
+examples:
+  datagen pairs analytic --hdri lib --out pairs_test --subjects 4 --workers 2
+  datagen pairs analytic --hdri lib --out big --shard 0/8        # one job of a job array
+  datagen manifest merge big && datagen manifest verify big
+
+Rerunning the same command resumes a killed run: published samples are kept, the rest is redone.
+"""
+
+
+def add_run_arguments(p: argparse.ArgumentParser) -> None:
+    """Options shared by every `datagen pairs` source."""
+    p.add_argument("--hdri", required=True, type=Path, help="HDRI library folder (datagen hdri index)")
+    p.add_argument("--out", required=True, type=Path, help="output dataset folder")
+    p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+    p.add_argument("--resolution", type=int, default=512, help="output size in px (default 512)")
+    p.add_argument("--eval-subject-fraction", type=float, default=0.2, help="share of subjects held out (default 0.2)")
+    p.add_argument("--eval-subjects", nargs="*", default=None, help="explicit eval subjects (overrides the fraction)")
+    p.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
+    p.add_argument("--executor", choices=["local", "ray"], default="local", help="local process pool or Ray")
+    p.add_argument("--ray-address", default=None, help="Ray cluster address (default: start a local Ray)")
+    p.add_argument("--shard", default="0/1", help="I/N: produce only items with index %% N == I (default 0/1)")
+    p.add_argument("--max-failures", type=int, default=10, help="stop after more failed items than this")
+    p.add_argument("--layout", choices=["opendelight"], default=None, help="also export the paper's training layout")
+    p.add_argument("--linear", action="store_true", help="also write linear EXR image and albedo")
+    p.add_argument("--dry-run", action="store_true", help="print the plan's statistics and exit")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run_config_from(args: argparse.Namespace):
+    from datagen.pairs.engine import RunConfig
+
+    try:
+        i, n = (int(x) for x in args.shard.split("/"))
+    except ValueError as exc:
+        raise ValueError(f"--shard must be I/N (e.g. 0/4), got {args.shard!r}") from exc
+    return RunConfig(
+        workers=args.workers,
+        executor=args.executor,
+        ray_address=args.ray_address,
+        shard_index=i,
+        shard_count=n,
+        max_failures=args.max_failures,
+        progress=not args.no_progress,
+    )
+
+
+def execute(args: argparse.Namespace, subjects, plan_config, context: dict, licences=(), seconds_per_item: float | None = None) -> int:
+    """Dry-run or run a planned source; prints a summary; exit status 1 when items failed."""
+    from datagen.pairs.plan import build_plan, plan_statistics
+    from datagen.pairs.run import generate
+
+    if args.dry_run:
+        items = build_plan(subjects, plan_config)
+        print(json.dumps(plan_statistics(items, seconds_per_item), indent=2))
+        return 0
+    outcome = generate(subjects, plan_config, context, args.out, run_config_from(args), args.layout, licences)
+    r = outcome.result
+    rate = r.produced / r.seconds if r.seconds > 0 else 0.0
+    print(
+        f"{r.produced} produced, {r.skipped} already done, {len(r.failed)} failed of {r.planned} "
+        f"in {r.seconds:.1f} s ({rate:.2f} items/s)"
+    )
+    print(f"manifest {outcome.manifest}")
+    if r.failed:
+        print(f"failed items are recorded in {args.out / 'failures'}; rerun the same command to retry them")
+    return 1 if r.failed else 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("pairs", help="generate aligned training pairs", description="Generate training pairs.")
+    psub = p.add_subparsers(dest="pairs_source", metavar="SOURCE", required=True)
+    ana = psub.add_parser(
+        "analytic",
+        help="engine self-test: textured Lambertian spheres rendered in closed form",
+        epilog=PAIRS_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_run_arguments(ana)
+    ana.add_argument("--subjects", type=int, default=4, help="number of sphere subjects")
+    ana.add_argument("--per-view", type=int, default=2, help="HDRI samples per view")
+    ana.set_defaults(func=_cmd_analytic)
+    for name in ("scans", "olat"):
+        register_source = _source_registrars().get(name)
+        if register_source:
+            register_source(psub)
+
+    m = sub.add_parser("manifest", help="verify, merge and summarise pair manifests")
+    msub = m.add_subparsers(dest="manifest_command", metavar="ACTION", required=True)
+    v = msub.add_parser("verify", help="re-hash every file and check the schema (exit 1 on any problem)")
+    v.add_argument("dir", type=Path)
+    v.set_defaults(func=_cmd_verify)
+    mg = msub.add_parser("merge", help="join the shard manifests in DIR into DIR/manifest.parquet")
+    mg.add_argument("dir", type=Path)
+    mg.set_defaults(func=_cmd_merge)
+    st = msub.add_parser("stats", help="print a summary of a manifest")
+    st.add_argument("dir", type=Path)
+    st.set_defaults(func=_cmd_stats)
+
+
+def _source_registrars() -> dict:
+    """Source CLIs that exist (scans and OLAT land with their modules)."""
+    out = {}
+    try:
+        from datagen.pairs.sources import scan_cli
+
+        out["scans"] = scan_cli.register
+    except ImportError:
+        pass
+    try:
+        from datagen.pairs.sources import olat_cli
+
+        out["olat"] = olat_cli.register
+    except ImportError:
+        pass
+    return out
+
+
+def _cmd_analytic(args: argparse.Namespace) -> int:
+    from datagen.pairs.plan import PlanConfig, Subject, scan_view_name
+
+    views = tuple((scan_view_name(p, y), float(p), float(y)) for p in (-20, 20) for y in (-40, 0, 40))
+    subjects = [Subject(f"sphere{k:03d}", views) for k in range(args.subjects)]
+    cfg = PlanConfig(
+        source="analytic",
+        hdri_library=str(args.hdri),
+        seed=args.seed,
+        per_view=args.per_view,
+        renderer="closed-form",
+        spp=0,
+        resolution_px=args.resolution,
+        eval_subject_fraction=args.eval_subject_fraction,
+        eval_subjects=tuple(args.eval_subjects) if args.eval_subjects is not None else None,
+    )
+    context = {"hdri_library": str(args.hdri), "linear": bool(args.linear)}
+    return execute(args, subjects, cfg, context, licences=_library_licences(args.hdri), seconds_per_item=0.1)
+
+
+def _library_licences(lib: Path) -> list[str]:
+    from manifests import read_table
+
+    return sorted(set(read_table(lib / "hdri.parquet").column("licence").to_pylist()))
+
+
+def _cmd_verify(args: argparse.Namespace) -> int:
+    from datagen.pairs.manifest import verify
+
+    problems = verify(args.dir)
+    for p in problems:
+        print(p)
+    print("ok" if not problems else f"{len(problems)} problem(s)")
+    return 1 if problems else 0
+
+
+def _cmd_merge(args: argparse.Namespace) -> int:
+    from datagen.pairs.manifest import merge
+
+    shards = sorted(p.name for p in args.dir.glob("manifest.shard-*.parquet"))
+    path = merge(args.dir, shards)
+    print(f"merged {len(shards)} shards into {path}")
+    return 0
+
+
+def _cmd_stats(args: argparse.Namespace) -> int:
+    from datagen.pairs.manifest import stats
+
+    print(json.dumps(stats(args.dir), indent=2))
+    return 0

@@ -1,0 +1,195 @@
+"""The pair engine on the closed-form source: determinism, splits, kill-and-resume, Ray,
+shards, failures, verify and the paper's layout."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from datagen.imageio import read_png, srgb_decode
+from datagen.pairs.engine import RunConfig
+from datagen.pairs.manifest import merge, verify
+from datagen.pairs.plan import PlanConfig, Subject, build_plan, scan_view_name
+from datagen.pairs.run import generate
+from hdri import sphere
+from hdri.library import load_library, load_map
+from manifests import read_table
+
+VIEWS = tuple((scan_view_name(p, y), float(p), float(y)) for p in (-20, 20) for y in (-40, 0, 40))
+
+
+def _subjects(n: int) -> list[Subject]:
+    return [Subject(f"sphere{k:03d}", VIEWS) for k in range(n)]
+
+
+def _cfg(lib: Path, **kw) -> PlanConfig:
+    base = dict(source="analytic", hdri_library=str(lib), per_view=1, renderer="closed-form", spp=0, resolution_px=32)
+    base.update(kw)
+    return PlanConfig(**base)
+
+
+def _run(lib: Path, out: Path, n_subjects: int = 3, run: RunConfig = RunConfig(progress=False), **kw):
+    return generate(_subjects(n_subjects), _cfg(lib, **kw), {"hdri_library": str(lib)}, out, run, layout="opendelight")
+
+
+def test_same_seed_gives_identical_manifest_and_plan_differs_with_seed(builtin_library, tmp_path):
+    a = _run(builtin_library, tmp_path / "a")
+    _run(builtin_library, tmp_path / "b")
+    assert (tmp_path / "a" / "manifest.parquet").read_bytes() == (tmp_path / "b" / "manifest.parquet").read_bytes()
+    c = build_plan(_subjects(3), _cfg(builtin_library, seed=1))
+    assert [i.hdri for i in c] != [i.hdri for i in a.items]
+    assert verify(tmp_path / "a") == []
+
+
+def test_no_split_leakage(builtin_library, tmp_path):
+    items = build_plan(_subjects(12), _cfg(builtin_library, per_view=2))
+    hdri_split = {e.hdri_id: e.split for e in load_library(builtin_library)}
+    subject_splits: dict[str, set[str]] = {}
+    for it in items:
+        subject_splits.setdefault(it.subject, set()).add(it.split)
+        assert hdri_split[it.hdri["hdri_id"]] == it.split  # an eval HDRI never lights a train sample
+    assert all(len(s) == 1 for s in subject_splits.values())
+    assert {"train", "eval"} <= {it.split for it in items}
+
+
+def test_closed_form_pixels_match_the_irradiance_integral(builtin_library, tmp_path):
+    out = _run(builtin_library, tmp_path / "o", n_subjects=1, resolution_px=48)
+    item = out.items[0]
+    rec = json.loads((tmp_path / "o" / "samples" / item.sample_id / "record.json").read_text())
+    img = srgb_decode(read_png(tmp_path / "o" / rec["files"]["image"]["path"]))
+    alb = srgb_decode(read_png(tmp_path / "o" / rec["files"]["albedo"]["path"]))
+    # the centre pixel of a frontal view: normal = view direction
+    c = 24
+    n = 48
+    x = (c + 0.5) / n * 2.2 - 1.1
+    y = -x
+    nz = math.sqrt(1 - x * x - y * y)
+    view_rot = sphere.rotation_y(math.radians(item.yaw_deg)) @ sphere.rotation_x(-math.radians(item.pitch_deg))
+    normal = view_rot @ np.array([x, y, nz])
+    e2w = np.asarray(item.hdri["env_to_world"]).reshape(3, 3)
+    path = {e.hdri_id: e.path for e in load_library(builtin_library)}[item.hdri["hdri_id"]]
+    irr = sphere.irradiance_direct(load_map(path), normal[None], e2w)[0]
+    expected = alb[c, c] / math.pi * irr * item.hdri["exposure"]
+    np.testing.assert_allclose(img[c, c], np.clip(expected, 0, 1), rtol=0.04, atol=0.01)
+
+
+def test_shards_merge_to_the_single_run(builtin_library, tmp_path):
+    _run(builtin_library, tmp_path / "single")
+    for i in range(3):
+        _run(builtin_library, tmp_path / "sharded", run=RunConfig(shard_index=i, shard_count=3, progress=False))
+    shards = sorted(p.name for p in (tmp_path / "sharded").glob("manifest.shard-*.parquet"))
+    assert len(shards) == 3
+    merge(tmp_path / "sharded", shards)
+    a = read_table(tmp_path / "single" / "manifest.parquet").to_pylist()
+    b = read_table(tmp_path / "sharded" / "manifest.parquet").to_pylist()
+    assert a == b
+
+
+def test_failures_are_recorded_and_do_not_stop_the_run(builtin_library, tmp_path, monkeypatch):
+    from datagen.pairs.sources import analytic
+
+    original = analytic.produce
+
+    def flaky(item, context, stage):
+        if item.view == VIEWS[1][0]:
+            raise RuntimeError("synthetic failure")
+        return original(item, context, stage)
+
+    monkeypatch.setattr(analytic, "produce", flaky)
+    out = _run(builtin_library, tmp_path / "f", n_subjects=2)
+    assert len(out.result.failed) == 2 and out.result.produced == len(out.items) - 2
+    failure = json.loads((tmp_path / "f" / "failures" / f"{out.result.failed[0]}.json").read_text())
+    assert "synthetic failure" in failure["error"]
+    monkeypatch.setattr(analytic, "produce", original)
+    again = _run(builtin_library, tmp_path / "f", n_subjects=2)  # the rerun retries only the failed ones
+    assert again.result.produced == 2 and not again.result.failed
+    assert not list((tmp_path / "f" / "failures").glob("*.json"))
+
+
+def test_max_failures_stops_early(builtin_library, tmp_path, monkeypatch):
+    from datagen.pairs.sources import analytic
+
+    monkeypatch.setattr(analytic, "produce", lambda *a: (_ for _ in ()).throw(RuntimeError("always")))
+    out = _run(builtin_library, tmp_path / "m", run=RunConfig(max_failures=2, progress=False))
+    assert out.result.stopped_early and len(out.result.failed) == 3
+
+
+def test_verify_catches_a_modified_file(builtin_library, tmp_path):
+    _run(builtin_library, tmp_path / "v", n_subjects=1)
+    rows = read_table(tmp_path / "v" / "manifest.parquet").to_pylist()
+    victim = tmp_path / "v" / rows[2]["albedo_path"]
+    data = bytearray(victim.read_bytes())
+    data[-20] ^= 0xFF
+    victim.write_bytes(bytes(data))
+    problems = verify(tmp_path / "v")
+    assert len(problems) == 1 and rows[2]["albedo_path"] in problems[0]
+
+
+def test_opendelight_layout(builtin_library, tmp_path):
+    out = _run(builtin_library, tmp_path / "l", n_subjects=3)
+    layout = tmp_path / "l" / "opendelight"
+    for it in out.items:
+        split = "val" if it.split == "eval" else "train"
+        assert (layout / split / it.subject / "align_image").is_dir()
+    per_subject = {}
+    for it in out.items:
+        per_subject[it.subject] = per_subject.get(it.subject, 0) + 1
+    for subject, count in per_subject.items():
+        split = "val" if out.items[[i.subject for i in out.items].index(subject)].split == "eval" else "train"
+        names = sorted(p.name for p in (layout / split / subject / "align_image").iterdir())
+        assert names == [f"{k:05d}.png" for k in range(count)]
+        # the layout's files are the manifest's files
+        first = next(i for i in out.items if i.subject == subject)
+        src = tmp_path / "l" / "samples" / first.sample_id / "albedo.png"
+        assert (layout / split / subject / "align_diffuse" / "00000.png").read_bytes() == src.read_bytes()
+
+
+@pytest.mark.slow
+def test_ray_on_a_local_instance_gives_the_same_manifest(builtin_library, tmp_path):
+    pytest.importorskip("ray")
+    _run(builtin_library, tmp_path / "local", n_subjects=2)
+    _run(builtin_library, tmp_path / "ray", n_subjects=2, run=RunConfig(executor="ray", workers=2, progress=False))
+    assert (tmp_path / "local" / "manifest.parquet").read_bytes() == (tmp_path / "ray" / "manifest.parquet").read_bytes()
+
+
+@pytest.mark.slow
+def test_sigkill_then_resume_finishes_with_nothing_lost_or_duplicated(builtin_library, tmp_path):
+    out = tmp_path / "killed"
+    cmd = [
+        sys.executable, "-m", "datagen.cli", "-q", "pairs", "analytic", "--hdri", str(builtin_library),
+        "--out", str(out), "--subjects", "4", "--per-view", "2", "--resolution", "48", "--workers", "2", "--no-progress",
+    ]  # fmt: skip
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        done = list((out / "samples").glob("*/record.json")) if (out / "samples").is_dir() else []
+        if len(done) >= 5:
+            break
+        if proc.poll() is not None:
+            pytest.fail("the run finished before it could be killed; make it longer")
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    planned = 4 * len(VIEWS) * 2
+    partial = list((out / "samples").iterdir())
+    assert 0 < len(partial) < planned
+    assert all((d / "record.json").is_file() for d in partial)  # no half-written sample is visible
+    assert subprocess.run(cmd, capture_output=True).returncode == 0
+    rows = read_table(out / "manifest.parquet").to_pylist()
+    assert len(rows) == planned and len({r["sample_id"] for r in rows}) == planned
+    assert sorted(p.name for p in (out / "samples").iterdir()) == sorted(r["sample_id"] for r in rows)
+    assert verify(out) == []
+    # and it equals an uninterrupted run
+    clean = tmp_path / "clean"
+    cmd_clean = [c if c != str(out) else str(clean) for c in cmd]
+    assert subprocess.run(cmd_clean, capture_output=True).returncode == 0
+    assert (clean / "manifest.parquet").read_bytes() == (out / "manifest.parquet").read_bytes()
