@@ -1,0 +1,247 @@
+"""Blender Cycles backend (bpy 5.0 as a module): translates a :class:`~renderers.scene.Scene`.
+
+Passes are separate Cycles renders of the same scene and camera, each read back from the Combined
+pass (bpy 5.0 as a module saves no AOVs, see renderers/blender_adapter.py):
+
+1. ``image``: the shared material (renderers/material.py) ``Add(Diffuse(rho), Glossy GGX(r, k_s))`` with
+   an optional tangent-space Normal Map node, under the environment (visible as background).
+2. ``albedo`` + ``alpha``: Emission(albedo texture), black world, transparent film, 0 bounces: the
+   box-filtered texture lookups and the coverage (alpha), like Mitsuba's aov/emitter pass.
+3. ``mask``: Emission(skin-mask texture), likewise.
+4. ``normal``: Emission(0.5 n + 0.5) of the interpolated vertex normal, decoded as 2 c - alpha.
+
+Frames: Blender is Z-up; world→Blender is x_b = x, y_b = −z, z_b = y (``WORLD_TO_BLENDER``).
+Blender's equirect lookup is u = 0.5 − atan2(y_b, x_b)/2π, v from z_b (tested against the
+convention); the world shader feeds the Environment Texture with ``env_lookup_matrix(R)`` applied to
+the ray direction (three dot products, no Euler angles), which reproduces the toolkit's mapping with
+``env_to_world = R``. Version quirks live in renderers/blender_adapter.py.
+
+Memory: every render starts and ends by removing all datablocks and purging orphans, so one process
+can render many scenes (bench/bench_render.py measures the growth).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from renderers import blender_adapter as ba
+from renderers.material import material_textures
+from renderers.outputs import RenderPasses, normalise_normals
+from renderers.scan import Scan
+from renderers.scene import CameraSpec, Scene
+
+log = logging.getLogger(__name__)
+
+WORLD_TO_BLENDER = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+# Maps a direction in the Blender frame of the *map* to the vector whose Blender equirect lookup equals
+# the toolkit's lookup of the same map direction: Rz(+90 deg).
+BLENDER_ENV_LOOKUP = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+OPENCV_TO_BLENDER_CAMERA = np.diag([1.0, -1.0, -1.0, 1.0])
+SENSOR_MM = 36.0
+
+_initialised = False
+
+
+_device = "CPU"
+
+
+def _ensure_init() -> None:
+    global _initialised, _device
+    if not _initialised:
+        ba.reset_factory()
+        _device = ba.cycles_device()
+        _initialised = True
+
+
+def env_lookup_matrix(env_to_world: np.ndarray) -> np.ndarray:
+    """3x3 matrix applied to the Blender-frame ray direction before Blender's equirect lookup."""
+    c = WORLD_TO_BLENDER
+    return BLENDER_ENV_LOOKUP @ c @ np.asarray(env_to_world, np.float64).T @ c.T
+
+
+def camera_params(camera: CameraSpec) -> dict:
+    """Blender camera data and object matrix for an OpenCV camera (square pixels only)."""
+    k = camera.K_array
+    w, h = int(camera.width), int(camera.height)
+    if not math.isclose(k[0, 0], k[1, 1], rel_tol=1e-6):
+        raise ValueError(f"Blender backend needs square pixels (fx == fy), got fx={k[0, 0]}, fy={k[1, 1]}")
+    big = max(w, h)
+    if w >= h:
+        fit, lens = "HORIZONTAL", k[0, 0] * SENSOR_MM / w
+    else:
+        fit, lens = "VERTICAL", k[1, 1] * SENSOR_MM / h
+    c4 = np.eye(4)
+    c4[:3, :3] = WORLD_TO_BLENDER
+    return {
+        "sensor_fit": fit,
+        "sensor_width": SENSOR_MM,
+        "sensor_height": SENSOR_MM,
+        "lens": float(lens),
+        "shift_x": float((0.5 * w - k[0, 2]) / big),
+        "shift_y": float((k[1, 2] - 0.5 * h) / big),
+        "matrix_world": c4 @ camera.camera_to_world_array @ OPENCV_TO_BLENDER_CAMERA,
+    }
+
+
+SSS_RADIUS_RATIOS = (1.0, 0.2, 0.1)  # skin-like R, G, B mean free paths relative to render.subsurface_mm
+
+
+def _beauty_material(tree, tex, images, subsurface_mm: float = 0.0) -> None:
+    out = ba.material_output(tree)
+    t_diffuse = ba.image_texture(tree, images["diffuse"])
+    t_spec = ba.image_texture(tree, images["specular"])
+    if subsurface_mm > 0:  # production option, not part of the shared model (Mitsuba has no equivalent)
+        diffuse = ba.subsurface_node(tree, subsurface_mm * 1e-3, SSS_RADIUS_RATIOS)
+    else:
+        diffuse = ba.new_node(tree, "ShaderNodeBsdfDiffuse")
+        diffuse.inputs["Roughness"].default_value = 0.0  # pure Lambert (Oren-Nayar off)
+    glossy = ba.glossy_node(tree, tex.roughness)
+    ba.link(tree, t_diffuse.outputs["Color"], diffuse.inputs[ba.DIFFUSE_COLOR])
+    ba.link(tree, t_spec.outputs["Color"], glossy.inputs[ba.GLOSSY_COLOR])
+    if "normal" in images:
+        t_nmap = ba.image_texture(tree, images["normal"])
+        nmap = ba.new_node(tree, "ShaderNodeNormalMap", space="TANGENT", uv_map="UVMap")
+        nmap.inputs[ba.NORMALMAP_STRENGTH].default_value = 1.0  # strength is baked into the texture
+        ba.link(tree, t_nmap.outputs["Color"], nmap.inputs[ba.NORMALMAP_COLOR])
+        ba.link(tree, nmap.outputs["Normal"], diffuse.inputs[ba.DIFFUSE_NORMAL])
+        ba.link(tree, nmap.outputs["Normal"], glossy.inputs[ba.GLOSSY_NORMAL])
+    add = ba.new_node(tree, "ShaderNodeAddShader")
+    ba.link(tree, diffuse.outputs[0], add.inputs[0])  # "BSDF" (Diffuse) or "BSSRDF" (Subsurface)
+    ba.link(tree, glossy.outputs["BSDF"], add.inputs[1])
+    ba.link(tree, add.outputs["Shader"], out.inputs["Surface"])
+
+
+def _emission_material(tree, image=None, normal: bool = False) -> None:
+    """Emission of a texture (or of the encoded shading normal) with strength 1."""
+    out = ba.material_output(tree)
+    emit = ba.new_node(tree, "ShaderNodeEmission")
+    emit.inputs["Strength"].default_value = 1.0
+    if normal:
+        geo = ba.new_node(tree, "ShaderNodeNewGeometry")
+        enc = ba.new_node(tree, "ShaderNodeVectorMath", operation="MULTIPLY_ADD")
+        ba.link(tree, geo.outputs["Normal"], enc.inputs[0])
+        enc.inputs[1].default_value = (0.5, 0.5, 0.5)
+        enc.inputs[2].default_value = (0.5, 0.5, 0.5)
+        ba.link(tree, enc.outputs["Vector"], emit.inputs["Color"])
+    else:
+        tex = ba.image_texture(tree, image)
+        ba.link(tree, tex.outputs["Color"], emit.inputs["Color"])
+    ba.link(tree, emit.outputs["Emission"], out.inputs["Surface"])
+
+
+def _build_world(tree, env_image, lookup: np.ndarray) -> None:
+    out = ba.world_output(tree)
+    coord = ba.new_node(tree, "ShaderNodeTexCoord")
+    comb = ba.new_node(tree, "ShaderNodeCombineXYZ")
+    for row, axis in zip(lookup, ("X", "Y", "Z"), strict=True):
+        dot = ba.new_node(tree, "ShaderNodeVectorMath", operation="DOT_PRODUCT")
+        ba.link(tree, coord.outputs["Generated"], dot.inputs[0])
+        dot.inputs[1].default_value = tuple(float(x) for x in row)
+        ba.link(tree, dot.outputs["Value"], comb.inputs[axis])
+    env = ba.environment_texture(tree, env_image)
+    ba.link(tree, comb.outputs["Vector"], env.inputs["Vector"])
+    bg = ba.new_node(tree, "ShaderNodeBackground")
+    bg.inputs["Strength"].default_value = 1.0
+    ba.link(tree, env.outputs["Color"], bg.inputs["Color"])
+    ba.link(tree, bg.outputs["Background"], out.inputs["Surface"])
+
+
+def _black_world(tree) -> None:
+    out = ba.world_output(tree)
+    bg = ba.new_node(tree, "ShaderNodeBackground")
+    bg.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
+    bg.inputs["Strength"].default_value = 0.0
+    ba.link(tree, bg.outputs["Background"], out.inputs["Surface"])
+
+
+def build_scene(scene: Scene, scan: Scan, env: np.ndarray) -> dict:
+    """Create the Blender data for one scene in the (emptied) current scene; returns the pass materials."""
+    import bpy
+
+    ba.purge_all()
+    bl_scene = bpy.context.scene
+    tex = material_textures(scan)
+    images = {"diffuse": ba.float_image("diffuse", tex.diffuse), "specular": ba.float_image("specular", tex.specular),
+              "mask": ba.float_image("mask", tex.skin_mask)}
+    if tex.normal_encoded is not None:
+        images["normal"] = ba.float_image("normal", tex.normal_encoded)
+
+    materials = {name: ba.new_material(name) for name in ("image", "albedo", "mask", "normal")}
+    _beauty_material(materials["image"].node_tree, tex, images, scene.render.subsurface_mm)
+    _emission_material(materials["albedo"].node_tree, images["diffuse"])
+    _emission_material(materials["mask"].node_tree, images["mask"])
+    _emission_material(materials["normal"].node_tree, normal=True)
+    for name in ("albedo", "mask", "normal"):
+        ba.disable_emission_sampling(materials[name])
+
+    mesh = bpy.data.meshes.new("scan")
+    c = WORLD_TO_BLENDER
+    ba.set_mesh(mesh, np.asarray(scan.vertices_m) @ c.T, scan.faces, scan.uvs, np.asarray(scan.vertex_normals) @ c.T)
+    mesh.materials.append(materials["image"])
+    obj = bpy.data.objects.new("scan", mesh)
+    bl_scene.collection.objects.link(obj)
+
+    cam_data = bpy.data.cameras.new("camera")
+    params = camera_params(scene.camera)
+    for key in ("sensor_fit", "sensor_width", "sensor_height", "lens", "shift_x", "shift_y"):
+        setattr(cam_data, key, params[key])
+    cam_data.clip_start = 1e-3
+    cam_data.clip_end = 1e4
+    cam = bpy.data.objects.new("camera", cam_data)
+    cam.matrix_world = _to_matrix(params["matrix_world"])
+    bl_scene.collection.objects.link(cam)
+    bl_scene.camera = cam
+
+    env_world = ba.new_world("env")
+    _build_world(env_world.node_tree, ba.float_image("environment", env), env_lookup_matrix(scene.environment.env_to_world))
+    black = ba.new_world("black")
+    _black_world(black.node_tree)
+    return {"mesh": mesh, "materials": materials, "env_world": env_world, "black_world": black}
+
+
+def _to_matrix(m: np.ndarray):
+    from mathutils import Matrix
+
+    return Matrix([[float(x) for x in row] for row in m])
+
+
+def render(scene: Scene, scan: Scan, env: np.ndarray) -> RenderPasses:
+    """Render all passes (radiance without exposure; the caller applies it)."""
+    import bpy
+
+    _ensure_init()
+    data = build_scene(scene, scan, env)
+    bl_scene = bpy.context.scene
+    r = scene.render
+    out: dict[str, np.ndarray] = {}
+    try:
+        with tempfile.TemporaryDirectory(prefix="datagen_cycles_") as tmp:
+            for name in ("image", "albedo", "mask", "normal"):
+                beauty = name == "image"
+                ba.configure_cycles(bl_scene, scene.camera.width, scene.camera.height, r.spp, r.seed,
+                                    r.max_bounces if beauty else 1, device=_device)
+                ba.set_transparent_film(bl_scene, not beauty)
+                bl_scene.world = data["env_world"] if beauty else data["black_world"]
+                data["mesh"].materials[0] = data["materials"][name]
+                path = Path(tmp) / f"{name}.exr"
+                ba.configure_exr_output(bl_scene, path)
+                ba.render_still()
+                out[name] = ba.read_rgba_exr(path)
+    finally:
+        ba.purge_all()
+    alpha = np.clip(out["albedo"][..., 3], 0.0, 1.0)
+    normal_b = 2.0 * out["normal"][..., :3] - out["normal"][..., 3:4]  # premultiplied decode of 0.5 n + 0.5
+    return RenderPasses(
+        image=out["image"][..., :3].astype(np.float32),
+        albedo=out["albedo"][..., :3].astype(np.float32),
+        mask=out["mask"][..., 0].astype(np.float32),
+        alpha=alpha.astype(np.float32),
+        normal=normalise_normals(normal_b @ WORLD_TO_BLENDER, alpha),  # n = C^T n_b for row vectors
+        renderer="blender",
+        renderer_version=f"{ba.version_string()} (Cycles {bl_scene.cycles.device})",
+    )

@@ -1,0 +1,179 @@
+"""Mitsuba 3 backend: translates a :class:`~renderers.scene.Scene` into two Mitsuba renders.
+
+1. Beauty: ``path`` integrator (``max_depth = max_bounces + 1``), ``envmap`` with
+   ``to_world = env_to_world`` (Mitsuba's equirect with identity ``to_world`` *is* the toolkit's
+   convention), the shared material (renderers/material.py) as
+   ``twosided(normalmap(blendbsdf(0.5, diffuse(2 rho), roughconductor(none, ggx, r^2, 2 k_s))))``.
+2. Auxiliary: no lights; the mesh is an area emitter whose radiance is the skin-mask texture, seen by
+   ``path`` with ``max_depth = 1`` (emission at the first hit only), wrapped in an ``aov`` integrator
+   that adds the albedo (``diffuse`` BSDF with the albedo texture) and the shading normal. Same film,
+   box filter and sampler, so albedo/mask/alpha are box-filtered texture lookups like Cycles' AOVs.
+
+The world stays +Y up; cameras are OpenCV (Mitsuba's camera frame is x left, y up, z forward, hence
+the diag(-1, -1, 1) flip). Textures are bound as raw float bitmaps (no colour conversion), bilinear,
+clamped at the border; mesh texcoords are (u, 1 - v) because Mitsuba's bitmap row 0 is at v = 0.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from renderers.material import MaterialTextures, material_textures
+from renderers.mitsuba_variant import mitsuba
+from renderers.outputs import RenderPasses, normalise_normals
+from renderers.scan import Scan
+from renderers.scene import CameraSpec, Scene
+
+log = logging.getLogger(__name__)
+
+OPENCV_TO_MITSUBA_CAMERA = np.diag([-1.0, -1.0, 1.0, 1.0])
+
+
+def sampler_dict(spp: int) -> dict:
+    """A low-discrepancy sampler that keeps exactly ``spp`` samples (like Cycles' Sobol-Burley).
+
+    ``ldsampler`` for powers of four (it rounds anything else up to one), ``multijitter`` for other
+    perfect squares (both ~6 dB less noise than ``independent`` at 64 spp on a head); ``independent``
+    otherwise, since the stratified samplers would round the count up and break equal-spp comparisons.
+    Prefer spp = 16, 64, 256, 1024.
+    """
+    n = int(spp)
+    root = math.isqrt(n)
+    if root * root == n and n & (n - 1) == 0:
+        return {"type": "ldsampler", "sample_count": n}
+    if root * root == n:
+        return {"type": "multijitter", "sample_count": n}
+    log.warning("spp=%d is not a perfect square: Mitsuba uses its independent sampler (noisier than Cycles' "
+                "Sobol-Burley at equal spp); prefer 16, 64, 256", n)
+    return {"type": "independent", "sample_count": n}
+
+
+def sensor_dict(camera: CameraSpec, spp: int) -> dict:
+    """Mitsuba ``perspective`` sensor for an OpenCV camera (square pixels only)."""
+    mi = mitsuba()
+    k = camera.K_array
+    w, h = int(camera.width), int(camera.height)
+    if not math.isclose(k[0, 0], k[1, 1], rel_tol=1e-6):
+        raise ValueError(f"Mitsuba backend needs square pixels (fx == fy), got fx={k[0, 0]}, fy={k[1, 1]}")
+    fov_x = math.degrees(2.0 * math.atan(0.5 * w / k[0, 0]))
+    to_world = camera.camera_to_world_array @ OPENCV_TO_MITSUBA_CAMERA
+    return {
+        "type": "perspective",
+        "fov": fov_x,
+        "fov_axis": "x",
+        # Measured: a positive offset moves the principal point toward -x / -y (left / up).
+        "principal_point_offset_x": (0.5 * w - k[0, 2]) / w,
+        "principal_point_offset_y": (0.5 * h - k[1, 2]) / h,
+        "near_clip": 1e-3,
+        "far_clip": 1e4,
+        "to_world": mi.ScalarTransform4f(to_world.tolist()),
+        "film": {"type": "hdrfilm", "width": w, "height": h, "rfilter": {"type": "box"}, "pixel_format": "rgba",
+                 "component_format": "float32"},
+        "sampler": sampler_dict(spp),
+    }
+
+
+def _bitmap(mi, data: np.ndarray) -> dict:
+    arr = np.ascontiguousarray(np.asarray(data, np.float32))
+    if arr.ndim == 2:
+        arr = np.repeat(arr[..., None], 3, axis=2)
+    return {"type": "bitmap", "data": mi.TensorXf(arr), "raw": True, "filter_type": "bilinear", "wrap_mode": "clamp"}
+
+
+def shared_bsdf(mi, tex: MaterialTextures) -> dict:
+    """The material of renderers/material.py as a Mitsuba BSDF dict."""
+    inner = {
+        "type": "blendbsdf",
+        "weight": 0.5,
+        "diffuse": {"type": "diffuse", "reflectance": _bitmap(mi, 2.0 * tex.diffuse)},
+        "specular": {"type": "roughconductor", "material": "none", "distribution": "ggx", "alpha": tex.alpha,
+                     "specular_reflectance": _bitmap(mi, 2.0 * tex.specular)},
+    }
+    if tex.normal_encoded is not None:
+        inner = {"type": "normalmap", "normalmap": _bitmap(mi, tex.normal_encoded), "bsdf": inner}
+    return {"type": "twosided", "bsdf": inner}
+
+
+def build_mesh(mi, scan: Scan, bsdf: dict, emitter: dict | None = None):
+    """A Mitsuba mesh from the scan's arrays (world frame as is)."""
+    import drjit as dr
+
+    props = mi.Properties()
+    props["bsdf"] = mi.load_dict(bsdf)
+    if emitter is not None:
+        props["emitter"] = mi.load_dict(emitter)
+    v = np.asarray(scan.vertices_m, np.float32)
+    f = np.asarray(scan.faces, np.uint32)
+    mesh = mi.Mesh(scan.scan_id or "scan", len(v), len(f), props=props, has_vertex_normals=True,
+                   has_vertex_texcoords=True)
+    params = mi.traverse(mesh)
+    uv = np.asarray(scan.uvs, np.float32).copy()
+    uv[:, 1] = 1.0 - uv[:, 1]
+    params["vertex_positions"] = dr.ravel(mi.TensorXf(v))
+    params["faces"] = dr.ravel(mi.TensorXu(f))
+    params["vertex_normals"] = dr.ravel(mi.TensorXf(np.asarray(scan.vertex_normals, np.float32)))
+    params["vertex_texcoords"] = dr.ravel(mi.TensorXf(uv))
+    params.update()
+    return mesh
+
+
+def _channels(film) -> dict[str, np.ndarray]:
+    bmp = film.bitmap()
+    names = [f.name for f in bmp.struct_()]
+    arr = np.array(bmp, copy=True)
+    return {n: arr[..., i] for i, n in enumerate(names)}
+
+
+def _stack(ch: dict[str, np.ndarray], names: tuple[str, ...]) -> np.ndarray:
+    return np.stack([ch[n] for n in names], axis=-1).astype(np.float32)
+
+
+def render(scene: Scene, scan: Scan, env: np.ndarray) -> RenderPasses:
+    """Render all passes (radiance without exposure; the caller applies it)."""
+    r = scene.render
+    if r.subsurface_mm > 0:
+        raise ValueError("render.subsurface_mm > 0 is a Blender-only option; set it to 0 for Mitsuba")
+    mi = mitsuba()
+    tex = material_textures(scan)
+    e2w = np.eye(4)
+    e2w[:3, :3] = scene.environment.env_to_world_array
+    sensor = sensor_dict(scene.camera, r.spp)
+
+    beauty = mi.load_dict({
+        "type": "scene",
+        "integrator": {"type": "path", "max_depth": int(r.max_bounces) + 1, "hide_emitters": False},
+        "sensor": sensor,
+        "env": {"type": "envmap", "bitmap": mi.Bitmap(np.ascontiguousarray(env, np.float32)),
+                "to_world": mi.ScalarTransform4f(e2w.tolist())},
+        "scan": build_mesh(mi, scan, shared_bsdf(mi, tex)),
+    })
+    mi.render(beauty, seed=int(r.seed), spp=int(r.spp))
+    ch = _channels(beauty.sensors()[0].film())
+    image = _stack(ch, ("R", "G", "B"))
+    del beauty
+
+    aux = mi.load_dict({
+        "type": "scene",
+        "integrator": {"type": "aov", "aovs": "albedo:albedo,nn:sh_normal",
+                       "integrator": {"type": "path", "max_depth": 1, "hide_emitters": False}},
+        "sensor": sensor_dict(scene.camera, r.spp),
+        "scan": build_mesh(mi, scan, {"type": "twosided", "bsdf": {"type": "diffuse",
+                                                                    "reflectance": _bitmap(mi, tex.diffuse)}},
+                           emitter={"type": "area", "radiance": _bitmap(mi, tex.skin_mask)}),
+    })
+    mi.render(aux, seed=int(r.seed) + 1, spp=int(r.spp))
+    ch = _channels(aux.sensors()[0].film())
+    del aux
+    alpha = ch["A"].astype(np.float32)
+    return RenderPasses(
+        image=image,
+        albedo=_stack(ch, ("albedo.R", "albedo.G", "albedo.B")),
+        mask=ch["R"].astype(np.float32),
+        alpha=np.clip(alpha, 0.0, 1.0),
+        normal=normalise_normals(_stack(ch, ("nn.X", "nn.Y", "nn.Z")), alpha),
+        renderer="mitsuba",
+        renderer_version=f"{mi.__version__} ({mi.variant()})",
+    )
