@@ -1,0 +1,101 @@
+"""`datagen pairs scans`: render scans under sampled HDRIs into aligned pairs."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+EPILOG = """\
+examples:
+  datagen scan synth --out scans --count 4 --seed 0
+  datagen hdri index --builtin --out lib
+  datagen pairs scans --scans scans --hdri lib --out pairs --per-scan 12 --renderer mitsuba --spp 64
+  datagen pairs scans --scans scans --hdri lib --out pairs --per-scan 12 --dry-run   # plan statistics only
+
+Views come from the paper's grid (7 pitches in [-35, 35] deg x 12 yaws in [-60, 60] deg), in a seeded
+order; each (view, HDRI sample) is one sample. Eval scans only meet eval HDRIs.
+"""
+
+
+def register(psub: argparse._SubParsersAction) -> None:
+    from datagen.pairs.cli import add_run_arguments
+
+    p = psub.add_parser(
+        "scans", help="render scans (Mitsuba or Cycles) into aligned pairs", epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--scans", required=True, type=Path, help="folder of scan folders (datagen scan synth, or bought scans)")
+    add_run_arguments(p)
+    p.add_argument("--per-scan", type=int, default=12, help="views per scan, at most 84 (default 12)")
+    p.add_argument("--per-view", type=int, default=1, help="HDRI samples per view (default 1)")
+    p.add_argument("--renderer", choices=["mitsuba", "blender"], default="mitsuba")
+    p.add_argument("--spp", type=int, default=64, help="samples per pixel (default 64)")
+    p.add_argument("--raw-resolution", type=int, default=None, help="raw render size before alignment (default --resolution)")
+    p.add_argument("--keep-raw", action="store_true", help="also keep the unaligned raw passes")
+    p.set_defaults(func=_cmd_scans)
+
+
+def find_scans(folder: Path) -> dict[str, str]:
+    """scan_id → absolute folder, for every sub-folder holding a scan (either layout)."""
+    from renderers.scan import detect_layout
+
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder}: no such folder of scans")
+    found = {}
+    for sub in sorted(p for p in folder.iterdir() if p.is_dir()):
+        try:
+            detect_layout(sub)
+        except ValueError:
+            continue
+        found[sub.name] = str(sub.resolve())
+    if not found:
+        raise FileNotFoundError(f"{folder}: no scan folders inside (each needs mesh.obj or final_hack_aligned.obj)")
+    return found
+
+
+def scan_subjects(scan_ids, per_scan: int, seed: int):
+    from datagen.pairs.plan import Subject, scan_view_name
+    from renderers.camera import view_grid
+
+    grid = view_grid()
+    if not 1 <= per_scan <= len(grid):
+        raise ValueError(f"--per-scan must be in 1..{len(grid)} (use --per-view for more samples)")
+    subjects = []
+    for sid in scan_ids:
+        rng = np.random.default_rng(np.random.SeedSequence([seed, int.from_bytes(sid.encode()[:8].ljust(8, b"\0"), "little")]))
+        order = rng.permutation(len(grid))[:per_scan]
+        views = tuple((scan_view_name(*grid[k]), *grid[k]) for k in sorted(order))
+        subjects.append(Subject(sid, views))
+    return subjects
+
+
+def _cmd_scans(args: argparse.Namespace) -> int:
+    from datagen.pairs.cli import _library_licences, execute
+    from datagen.pairs.plan import PlanConfig
+    from renderers.scan import load_scan
+
+    scans = find_scans(args.scans)
+    subjects = scan_subjects(sorted(scans), args.per_scan, args.seed)
+    cfg = PlanConfig(
+        source="scan",
+        hdri_library=str(args.hdri),
+        seed=args.seed,
+        per_view=args.per_view,
+        renderer=args.renderer,
+        spp=args.spp,
+        resolution_px=args.resolution,
+        eval_subject_fraction=args.eval_subject_fraction,
+        eval_subjects=tuple(args.eval_subjects) if args.eval_subjects is not None else None,
+    )
+    context = {
+        "hdri_library": str(args.hdri),
+        "scans": scans,
+        "raw_resolution": args.raw_resolution,
+        "linear": bool(args.linear),
+        "keep_raw": bool(args.keep_raw),
+    }
+    licences = _library_licences(args.hdri) + sorted({f"scan {k}: {load_scan(v).licence}" for k, v in scans.items()})
+    per_item = (args.resolution / 512) ** 2 * args.spp / 64 * (2.0 if args.renderer == "mitsuba" else 10.0)
+    return execute(args, subjects, cfg, context, licences=licences, seconds_per_item=per_item)
