@@ -12,7 +12,15 @@ import logging
 import sys
 
 # Modules that contribute subcommands, in --help order.
-COMMAND_MODULES = ("hdri.cli", "renderers.scan_cli", "renderers.cli", "datagen.align_cli", "datagen.pairs.cli", "datagen.eval_cli")
+COMMAND_MODULES = (
+    "hdri.cli",
+    "renderers.scan_cli",
+    "renderers.cli",
+    "datagen.olat.cli",
+    "datagen.align_cli",
+    "datagen.pairs.cli",
+    "datagen.eval_cli",
+)
 
 EPILOG = """\
 Start with `datagen hdri index --builtin --out lib` to build the bundled CC0 HDRI library.

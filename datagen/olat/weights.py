@@ -1,0 +1,439 @@
+"""HDRI → per-light RGB weights (pure math, no I/O).
+
+Definition (physical units, no hidden scale): for light ``i`` with world direction ``l_i``,
+
+    w_i = ∫_{cell i} L(ω) dω  ≈  Σ_{map pixels p in cell i} L(p) · Ω(p)
+
+with ``Ω(p) = sin θ · (π/H) · (2π/W)`` the exact pixel solid angle of docs/conventions.md and the cell of
+a map pixel decided by its *world* direction ``R · d_p`` (``R = env_to_world``). Units: radiance · sr, i.e.
+each light stands for a directional light delivering irradiance ``w_i`` (W/m² if L is W/m²/sr) on a surface
+facing it. Exposure is not part of the weights; it is a separate recorded factor.
+
+Bases:
+- ``nearest``: cells are the spherical Voronoi cells of the light directions (exact nearest direction per
+  map pixel). Computed through a cached world-frame look-up table plus an exact re-test of every pixel whose
+  look-up cell is within a provable margin of a cell boundary, so the result equals the brute-force argmax.
+- ``smooth``: each map pixel's energy is split over the three lights of the spherical triangle (convex hull of
+  the light directions) that contains it, by barycentric coordinates (a piecewise-linear "hat" basis). Weights
+  vary continuously as the map rotates; energy is conserved exactly as with ``nearest``.
+- a given cell map (e.g. the official 1024x512 ``voronoi_indices.exr``): cell indices per map pixel, read in
+  our equirect convention; used as is for an identical map size and identity rotation (exact parity with the
+  official script), else looked up at the world direction's nearest cell-map pixel.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import math
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+
+from hdri.sphere import check_rotation, direction_to_uv, pixel_directions, pixel_solid_angles, rotation_y
+
+BASES = ("nearest", "smooth")
+LUT_CANDIDATES = 8
+LUT_HEIGHT = 512  # world-frame look-up table rows (x2 columns); ~1.5 s to build for 331 lights
+_CACHE_SIZE = 16
+
+
+def _key(*arrays: np.ndarray) -> str:
+    h = hashlib.sha256()
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+class _Lru(OrderedDict):
+    def get_or(self, key, make):
+        if key in self:
+            self.move_to_end(key)
+            return self[key]
+        value = make()
+        self[key] = value
+        while len(self) > _CACHE_SIZE:
+            self.popitem(last=False)
+        return value
+
+
+_LUTS = _Lru()
+_CELLS = _Lru()
+_BARY = _Lru()
+
+
+def _unit(d: np.ndarray) -> np.ndarray:
+    d = np.asarray(d, dtype=np.float64)
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def nearest_light_bruteforce(directions: np.ndarray, light_dirs: np.ndarray, chunk: int = 65536) -> np.ndarray:
+    """Exact nearest light (max dot product) for ``directions`` ``(P, 3)`` → ``(P,)`` int64 (float64 math)."""
+    d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+    lt = np.ascontiguousarray(_unit(light_dirs).T)
+    out = np.empty(d.shape[0], dtype=np.int64)
+    for s in range(0, d.shape[0], chunk):
+        out[s : s + chunk] = np.argmax(d[s : s + chunk] @ lt, axis=1)
+    return out
+
+
+@dataclass(frozen=True)
+class _CellLut:
+    """World-frame equirect table: nearest light at each cell centre, and whether it holds for the whole cell."""
+
+    best: np.ndarray  # (Hl, Wl) int16
+    safe: np.ndarray  # (Hl, Wl) bool
+    candidates: np.ndarray  # (Hl, Wl, LUT_CANDIDATES) int16: every light that can win somewhere in the cell
+    complete: np.ndarray  # (Hl, Wl) bool: False where more lights than LUT_CANDIDATES can win (brute force)
+
+    @functools.cached_property
+    def code(self) -> np.ndarray:
+        """The winner where it holds for the whole cell, else -1 (one gather per pixel)."""
+        return np.where(self.safe, self.best, -1).astype(np.int16)
+
+
+def _build_lut(light_dirs: np.ndarray, height: int) -> _CellLut:
+    import torch
+
+    width = 2 * height
+    # Angular radius bound of each LUT cell around its centre: dθ/2 + max sinθ over the row · dφ/2.
+    dtheta, dphi = math.pi / height, 2.0 * math.pi / width
+    th0 = np.arange(height) * dtheta
+    th1 = th0 + dtheta
+    smax = np.where((th0 <= math.pi / 2) & (th1 >= math.pi / 2), 1.0, np.maximum(np.sin(th0), np.sin(th1)))
+    rho_row = dtheta / 2 + smax * dphi / 2  # (Hl,)
+    lt = torch.from_numpy(np.ascontiguousarray(light_dirs.T, dtype=np.float32))
+    gram = light_dirs @ light_dirs.T
+    dist = torch.from_numpy(np.sqrt(np.clip(2.0 - 2.0 * gram, 0.0, None)).astype(np.float32))  # |l_a - l_b|
+    best = np.empty((height, width), dtype=np.int16)
+    safe = np.empty((height, width), dtype=bool)
+    cand = np.empty((height, width, LUT_CANDIDATES), dtype=np.int16)
+    complete = np.empty((height, width), dtype=bool)
+    rows = max(1, 65536 // width)
+    all_dirs = pixel_directions(height, width).astype(np.float32)
+    for r0 in range(0, height, rows):
+        r1 = min(height, r0 + rows)
+        d = torch.from_numpy(np.ascontiguousarray(all_dirs[r0:r1].reshape(-1, 3)))
+        dots = d @ lt
+        s1, b = dots.max(dim=1)
+        rho = torch.from_numpy(np.repeat(rho_row[r0:r1], width).astype(np.float32))
+        # For any d in the cell: d·(l_b - l_j) >= c·(l_b - l_j) - rho |l_b - l_j|; the winner b holds
+        # if that stays positive for every j != b (float32 slack 1e-5 >> its rounding error).
+        gap = s1[:, None] - dots - rho[:, None] * dist[b]
+        gap.scatter_(1, b[:, None], -1.0)  # the winner itself is always a candidate
+        contenders = (gap <= 1e-5).sum(dim=1)
+        top = torch.topk(-gap, LUT_CANDIDATES, dim=1).indices
+        shape = (r1 - r0, width)
+        best[r0:r1] = b.numpy().reshape(shape)
+        safe[r0:r1] = (contenders == 1).numpy().reshape(shape)
+        complete[r0:r1] = (contenders <= LUT_CANDIDATES).numpy().reshape(shape)
+        cand[r0:r1] = top.numpy().astype(np.int16).reshape(shape + (LUT_CANDIDATES,))
+    return _CellLut(best, safe, cand, complete)
+
+
+def _lut_for(light_dirs: np.ndarray) -> _CellLut:
+    # Keyed on rounded directions: re-normalising a unit vector may flip its last bit.
+    return _LUTS.get_or((_key(np.round(light_dirs, 9)), LUT_HEIGHT), lambda: _build_lut(light_dirs, LUT_HEIGHT))
+
+
+def _lut_lookup(lut: _CellLut, flat: np.ndarray, world_dirs, ld: np.ndarray) -> np.ndarray:
+    """Winners for LUT cells ``flat`` (P,); ``world_dirs(idx)`` gives the exact (float64) directions of a subset."""
+    code = lut.code.ravel()[flat]
+    out = code.astype(np.int64)
+    unsafe = np.flatnonzero(code < 0)
+    if unsafe.size:
+        fu = flat[unsafe]
+        d = world_dirs(unsafe)
+        cand = lut.candidates.reshape(-1, LUT_CANDIDATES)[fu].astype(np.int64)  # (U, K)
+        dots = np.einsum("uj,ukj->uk", d, ld[cand])
+        out[unsafe] = np.take_along_axis(cand, np.argmax(dots, axis=1)[:, None], axis=1)[:, 0]
+        incomplete = ~lut.complete.ravel()[fu]
+        if incomplete.any():
+            out[unsafe[incomplete]] = nearest_light_bruteforce(d[incomplete], ld)
+    return out
+
+
+def nearest_light(directions: np.ndarray, light_dirs: np.ndarray) -> np.ndarray:
+    """Exact nearest light for unit ``directions`` ``(..., 3)`` → int64 ``(...)`` (fast: cached LUT + re-test)."""
+    ld = _unit(light_dirs)
+    d = np.asarray(directions, dtype=np.float64)
+    shape = d.shape[:-1]
+    d = d.reshape(-1, 3)
+    lut = _lut_for(ld)
+    hl, wl = lut.best.shape
+    # float32 is enough to find the LUT cell: the safety margin (1e-5) covers its ~1e-7 rad error.
+    d32 = d.astype(np.float32)
+    theta = np.arccos(np.clip(d32[:, 1], -1.0, 1.0))
+    phi = np.arctan2(d32[:, 0], -d32[:, 2])
+    col = np.floor(phi * np.float32(wl / (2 * math.pi))).astype(np.int64) % wl
+    row = np.minimum((theta * np.float32(hl / math.pi)).astype(np.int64), hl - 1)
+    return _lut_lookup(lut, row * wl + col, lambda idx: d[idx], ld).reshape(shape)
+
+
+def _yaw_angle(r: np.ndarray) -> float | None:
+    """``alpha`` if ``r`` is ``rotation_y(alpha)`` (a spin about +Y, the map's pole), else None."""
+    if abs(r[1, 1] - 1.0) > 1e-12 or np.abs(r[1, [0, 2]]).max() > 1e-12 or np.abs(r[[0, 2], 1]).max() > 1e-12:
+        return None
+    return math.atan2(r[0, 2], r[0, 0])
+
+
+def _nearest_light_yaw(height: int, width: int, ld: np.ndarray, alpha: float) -> np.ndarray:
+    """Cells of a map spun by ``alpha`` about +Y: the world direction of pixel (j, i) is (θ_j, φ_i - α),
+    so the LUT cell follows from two 1-D index vectors (no per-pixel trigonometry)."""
+    lut = _lut_for(ld)
+    hl, wl = lut.best.shape
+    theta = (np.arange(height) + 0.5) * (math.pi / height)
+    phi = (np.arange(width) + 0.5) * (2 * math.pi / width) - alpha
+    row = np.minimum(np.floor(theta * (hl / math.pi)).astype(np.int64), hl - 1)
+    col = np.floor(phi * (wl / (2 * math.pi))).astype(np.int64) % wl
+    flat = (row[:, None] * wl + col[None, :]).ravel()
+    r = rotation_y(alpha)
+    base = _pixel_dirs(height, width).reshape(-1, 3)
+    return _lut_lookup(lut, flat, lambda idx: base[idx] @ r.T, ld).reshape(height, width)
+
+
+@functools.lru_cache(maxsize=8)
+def _pixel_dirs(height: int, width: int) -> np.ndarray:
+    d = pixel_directions(height, width)
+    d.flags.writeable = False
+    return d
+
+
+def _world_pixel_dirs(height: int, width: int, env_to_world: np.ndarray | None) -> np.ndarray:
+    d = _pixel_dirs(height, width)
+    if env_to_world is not None:
+        d = d @ check_rotation(env_to_world).T
+    return d
+
+
+def _remap_invalid(light_dirs: np.ndarray, valid: np.ndarray | None) -> np.ndarray | None:
+    """Index map light → nearest valid light (identity on valid ones), or None when all are valid."""
+    if valid is None or bool(np.all(valid)):
+        return None
+    valid = np.asarray(valid, dtype=bool)
+    if not valid.any():
+        raise ValueError("no valid light left (all frames are bad)")
+    ld = _unit(light_dirs)
+    vidx = np.flatnonzero(valid)
+    return vidx[nearest_light_bruteforce(ld, ld[vidx])]
+
+
+def cell_index(
+    height: int,
+    width: int,
+    light_dirs: np.ndarray,
+    env_to_world: np.ndarray | None = None,
+    valid: np.ndarray | None = None,
+) -> np.ndarray:
+    """Nearest-light cell of every map pixel, ``(H, W)`` int32; cached per (lights, size, rotation, valid)."""
+    ld = _unit(light_dirs)
+    r = np.eye(3) if env_to_world is None else check_rotation(env_to_world)
+    vmask = np.ones(ld.shape[0], dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
+    key = (_key(ld, r, vmask), height, width)
+
+    def make() -> np.ndarray:
+        vidx = np.flatnonzero(vmask)
+        alpha = _yaw_angle(r)
+        if alpha is not None:
+            cells = _nearest_light_yaw(height, width, ld[vidx], alpha)
+        else:
+            cells = nearest_light(_world_pixel_dirs(height, width, r), ld[vidx])
+        return vidx[cells].astype(np.int32)
+
+    return _CELLS.get_or(key, make)
+
+
+def cell_map_index(
+    cell_map: np.ndarray,
+    height: int,
+    width: int,
+    env_to_world: np.ndarray | None = None,
+    light_dirs: np.ndarray | None = None,
+    valid: np.ndarray | None = None,
+) -> np.ndarray:
+    """Cells from a given cell map (``(Hc, Wc)`` light indices over world directions, our equirect convention).
+
+    Same size and identity rotation: returned unchanged (exact parity). Otherwise each map pixel takes the
+    cell-map pixel its world direction falls in. Cells of invalid lights move to the nearest valid light
+    (needs ``light_dirs``).
+    """
+    cm = np.asarray(cell_map)
+    if cm.ndim != 2:
+        raise ValueError(f"cell map must be a single-channel (H, W) image, got shape {cm.shape}")
+    idx = np.rint(cm).astype(np.int64)
+    if np.any(np.abs(cm - idx) > 1e-3) or idx.min() < 0:
+        raise ValueError("cell map must hold non-negative integer light indices")
+    identity = env_to_world is None or np.allclose(check_rotation(env_to_world), np.eye(3), atol=1e-12)
+    if not (identity and cm.shape == (height, width)):
+        u, v = direction_to_uv(_world_pixel_dirs(height, width, env_to_world))
+        hc, wc = cm.shape
+        idx = idx[np.minimum((v * hc).astype(np.int64), hc - 1), np.minimum((u * wc).astype(np.int64), wc - 1)]
+    if valid is not None and not np.all(valid):
+        if light_dirs is None:
+            raise ValueError("light_dirs are needed to reassign the cells of invalid lights")
+        remap = _remap_invalid(light_dirs, valid)
+        idx = remap[idx]
+    return idx.astype(np.int32)
+
+
+def _hull(light_dirs: np.ndarray):
+    from scipy.spatial import ConvexHull
+
+    hull = ConvexHull(light_dirs)
+    tri = hull.simplices  # (F, 3)
+    normals = hull.equations[:, :3]
+    offsets = -hull.equations[:, 3]  # n·x = offset > 0 when the centre is inside
+    if offsets.min() <= 1e-6:
+        raise ValueError(
+            "the smooth basis needs lights all around the centre (the light directions' convex hull must contain "
+            "it); use --basis nearest for this rig"
+        )
+    inv = np.linalg.inv(np.transpose(light_dirs[tri], (0, 2, 1)))  # columns = triangle corners
+    return tri, normals / offsets[:, None], inv
+
+
+def barycentric_cells(
+    height: int,
+    width: int,
+    light_dirs: np.ndarray,
+    env_to_world: np.ndarray | None = None,
+    valid: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Smooth basis: per map pixel the three lights ``(H, W, 3)`` int32 and barycentric weights ``(H, W, 3)``."""
+    ld = _unit(light_dirs)
+    r = np.eye(3) if env_to_world is None else check_rotation(env_to_world)
+    vmask = np.ones(ld.shape[0], dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
+
+    def make():
+        vidx = np.flatnonzero(vmask)
+        tri, scaled_normals, inv = _hull(ld[vidx])
+        d = _world_pixel_dirs(height, width, r).reshape(-1, 3)
+        face = np.empty(d.shape[0], dtype=np.int64)
+        for s in range(0, d.shape[0], 65536):
+            face[s : s + 65536] = np.argmax(d[s : s + 65536] @ scaled_normals.T, axis=1)
+        coef = np.einsum("pij,pj->pi", inv[face], d)
+        coef = np.clip(coef, 0.0, None)
+        coef /= coef.sum(axis=1, keepdims=True)
+        lights = vidx[tri[face]].astype(np.int32)
+        return lights.reshape(height, width, 3), coef.reshape(height, width, 3)
+
+    return _BARY.get_or((_key(ld, r, vmask), height, width), make)
+
+
+def _radiance(env: np.ndarray) -> np.ndarray:
+    """``L · Ω`` per map pixel, channel-major ``(C, H*W)`` float64 (contiguous rows for bincount)."""
+    img = np.asarray(env, dtype=np.float64)
+    if img.ndim == 2:
+        img = img[..., None]
+    h, w, c = img.shape
+    return np.ascontiguousarray((img * pixel_solid_angles(h, w)[:, None, None]).reshape(-1, c).T)
+
+
+def _weights(
+    radiance: np.ndarray,
+    height: int,
+    width: int,
+    light_dirs: np.ndarray,
+    env_to_world: np.ndarray | None,
+    basis: str,
+    cell_map: np.ndarray | None,
+    valid: np.ndarray | None,
+) -> np.ndarray:
+    n = int(np.asarray(light_dirs).shape[0])
+    c = radiance.shape[0]
+    out = np.empty((n, c), dtype=np.float64)
+    if cell_map is not None or basis == "nearest":
+        if cell_map is not None:
+            cells = cell_map_index(cell_map, height, width, env_to_world, light_dirs, valid).ravel()
+            if cells.max() >= n:
+                raise ValueError(f"cell map holds light index {int(cells.max())} but the rig has {n} lights")
+        else:
+            cells = cell_index(height, width, light_dirs, env_to_world, valid).ravel()
+        for k in range(c):
+            out[:, k] = np.bincount(cells, weights=radiance[k], minlength=n)
+    elif basis == "smooth":
+        lights, bary = barycentric_cells(height, width, light_dirs, env_to_world, valid)
+        li = lights.reshape(-1)
+        bw = bary.reshape(-1, 3)
+        for k in range(c):
+            out[:, k] = np.bincount(li, weights=(bw * radiance[k][:, None]).reshape(-1), minlength=n)
+    else:
+        raise ValueError(f"unknown basis {basis!r}; choose one of {BASES}")
+    return out
+
+
+def light_weights(
+    env: np.ndarray,
+    light_dirs: np.ndarray,
+    env_to_world: np.ndarray | None = None,
+    *,
+    basis: str = "nearest",
+    cell_map: np.ndarray | None = None,
+    valid: np.ndarray | None = None,
+) -> np.ndarray:
+    """Per-light weights ``(N, C)`` float64 (radiance·sr) of ``env`` ``(H, W, C)`` placed by ``env_to_world``.
+
+    ``valid`` ``(N,)`` marks usable lights (bad frames): invalid lights get weight 0 and their cells go to
+    the nearest valid light, so energy is kept.
+    """
+    h, w = np.asarray(env).shape[:2]
+    return _weights(_radiance(env), h, w, light_dirs, env_to_world, basis, cell_map, valid)
+
+
+def light_weights_batch(
+    env: np.ndarray,
+    light_dirs: np.ndarray,
+    rotations: np.ndarray,
+    *,
+    basis: str = "nearest",
+    cell_map: np.ndarray | None = None,
+    valid: np.ndarray | None = None,
+) -> np.ndarray:
+    """Weights for many ``env_to_world`` rotations ``(K, 3, 3)`` → ``(K, N, C)`` float64."""
+    h, w = np.asarray(env).shape[:2]
+    rad = _radiance(env)
+    return np.stack([_weights(rad, h, w, light_dirs, r, basis, cell_map, valid) for r in np.asarray(rotations)])
+
+
+def cell_solid_angles(height: int, width: int, light_dirs: np.ndarray, basis: str = "nearest", valid=None) -> np.ndarray:
+    """Weights of a constant unit environment (L = 1): each light's cell solid angle (sr), ``(N,)``."""
+    ones = np.ones((height, width, 1))
+    return light_weights(ones, light_dirs, None, basis=basis, valid=valid)[:, 0]
+
+
+def cell_agreement(cells_a: np.ndarray, cells_b: np.ndarray) -> float:
+    """Fraction of the sphere's solid angle whose pixels get the same light in both ``(H, W)`` cell maps."""
+    a, b = np.asarray(cells_a), np.asarray(cells_b)
+    if a.shape != b.shape:
+        raise ValueError(f"cell maps differ in size: {a.shape} vs {b.shape}")
+    omega = pixel_solid_angles(*a.shape)[:, None]
+    return float(((a == b) * omega).sum() / (omega.sum() * a.shape[1]))
+
+
+def cell_centroid_directions(cell_map: np.ndarray, n_lights: int) -> np.ndarray:
+    """Solid-angle-weighted mean direction of every cell of a ``(H, W)`` cell map, unit ``(N, 3)``."""
+    cm = np.rint(np.asarray(cell_map)).astype(np.int64)
+    h, w = cm.shape
+    d = pixel_directions(h, w).reshape(-1, 3) * np.repeat(pixel_solid_angles(h, w), w)[:, None]
+    acc = np.stack([np.bincount(cm.ravel(), d[:, k], n_lights) for k in range(3)], axis=1)
+    return _unit(acc)
+
+
+def fit_centre_to_cells(positions_mm: np.ndarray, cell_map: np.ndarray, rig_to_world: np.ndarray) -> np.ndarray:
+    """Rig centre (mm) whose light directions best point at the cell-map cells' centroids (linear least squares).
+
+    Solves ``(p_i - c) × m_i = 0`` for all lights, with ``m_i`` the centroid direction of cell ``i``
+    taken back to the rig frame. Used to explain a given cell map (e.g. the official one).
+    """
+    p = np.asarray(positions_mm, dtype=np.float64)
+    m = cell_centroid_directions(cell_map, p.shape[0]) @ np.linalg.inv(np.asarray(rig_to_world)).T
+
+    def skew(a: np.ndarray) -> np.ndarray:
+        return np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+
+    a = np.concatenate([skew(mi) for mi in m])
+    b = np.concatenate([skew(mi) @ pi for mi, pi in zip(m, p, strict=True)])
+    return np.linalg.lstsq(a, b, rcond=None)[0]

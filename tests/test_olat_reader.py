@@ -1,0 +1,180 @@
+"""FaceOLAT reader: real light files, synthetic stacks, calibration."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from datagen.imageio import write_exr
+from datagen.olat.calibration import CalibrationError, load_metashape_xml, parse_metashape_xml, write_metashape_xml
+from datagen.olat.reader import (
+    METADATA_NAME,
+    PER_FRAME_NAME,
+    OlatLayoutError,
+    default_frame_schedule,
+    frame_file_name,
+    light_files_json,
+    load_light_files,
+    load_stack,
+    open_capture,
+    parse_light_files,
+    write_light_files,
+)
+from datagen.olat.rig import fibonacci_dome
+
+FIXTURES = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures" / "faceolat"
+
+
+def _real():
+    if not (FIXTURES / PER_FRAME_NAME).is_file():
+        pytest.skip(f"real FaceOLAT light files not found in {FIXTURES}")
+    return json.loads((FIXTURES / PER_FRAME_NAME).read_text()), json.loads((FIXTURES / METADATA_NAME).read_text())
+
+
+def test_real_light_files_parse_and_structure_roundtrip():
+    per_frame, metadata = _real()
+    lf = load_light_files(None, FIXTURES)
+    assert lf.positions_mm.shape == (331, 3)
+    assert lf.n_frames == len(per_frame) == 349
+    full = lf.full_lit_frames()
+    assert full[0] == 0 and full[-1] == lf.n_frames - 1 and len(full) + 331 == lf.n_frames
+    fol = lf.frame_of_light()
+    # frame -> light -> frame is the identity on OLAT frames
+    for frame, lid in per_frame:
+        if lid:
+            assert fol[lid - 1] == frame
+    # Our writer reproduces the released files' structure (light_patterns included) from positions + order.
+    gen_per_frame, gen_meta = light_files_json(lf.positions_mm, lf.frame_light)
+    assert gen_per_frame == per_frame
+    assert gen_meta["light_patterns"] == metadata["light_patterns"]
+
+
+def test_light_file_errors():
+    per_frame, metadata = _real()
+    with pytest.raises(OlatLayoutError, match=r"light id\(s\) \[\d+\] have no frame"):
+        parse_light_files([[f, 0 if lid == 77 else lid] for f, lid in per_frame], metadata)
+    with pytest.raises(OlatLayoutError, match="unknown keys"):
+        parse_light_files(per_frame, {**metadata, "extra": 1})
+    with pytest.raises(OlatLayoutError, match="more than one frame"):
+        bad = [list(p) for p in per_frame]
+        bad[0][1] = bad[1][1]
+        parse_light_files(bad, metadata)
+    with pytest.raises(OlatLayoutError, match="light ids must be in"):
+        parse_light_files(per_frame + [[349, 400]], metadata)
+    with pytest.raises(FileNotFoundError, match="--lights"):
+        load_light_files(FIXTURES.parent)
+
+
+N_SMALL = 12
+
+
+def _write_layout(root: Path, cameras=("Cam00",), capture_id="S001", size=(6, 8), lights_sub=None):
+    """A tiny synthetic capture: OLAT frame of light id k is the constant (k, 10k, 100k); full-lit is -1."""
+    pos = fibonacci_dome(N_SMALL)
+    sched = default_frame_schedule(N_SMALL, full_every=5, seed=3)
+    write_light_files(root if lights_sub is None else root / lights_sub, pos, sched)
+    h, w = size
+    for cam in cameras:
+        for f, lid in enumerate(sched):
+            val = np.array([lid, 10 * lid, 100 * lid], dtype=np.float32) if lid else np.full(3, -1.0, np.float32)
+            write_exr(root / cam / capture_id / frame_file_name(capture_id, f), np.broadcast_to(val, (h, w, 3)))
+    return sched
+
+
+def test_stack_mapping_numbering_and_bad_frames(tmp_path):
+    sched = _write_layout(tmp_path, lights_sub="lights")
+    cap = open_capture(tmp_path, "Cam00", "S0")  # unique prefix; light files found in ROOT/lights
+    assert cap.capture_id == "S001"
+    # file number = frame + 1: .000001 holds frame 0, the full-lit tracking frame
+    assert cap.frame_path(0).name == "S001.000001.exr" and sched[0] == 0
+    stack = load_stack(cap, progress=False)
+    assert stack.planes.shape == (3, N_SMALL, 48)
+    ids = np.arange(1, N_SMALL + 1, dtype=np.float32)
+    np.testing.assert_array_equal(stack.planes[0, :, 0], ids)
+    np.testing.assert_array_equal(stack.planes[2, :, 7], 100 * ids)
+    np.testing.assert_array_equal(stack.image(3)[2, 5], [4, 40, 400])
+    assert np.all(cap.full_lit()[0] == -1)
+    # bad frames: skipped (even if the file is missing), the light is marked invalid and zero
+    bad_frame = int(np.flatnonzero(sched == 5)[0])
+    cap.frame_path(bad_frame).unlink()
+    with pytest.raises(OlatLayoutError, match=rf"wrong frame count.*{bad_frame + 1}.*light ids \[5\]"):
+        load_stack(cap, progress=False)
+    s2 = load_stack(cap, bad_frames=[bad_frame], progress=False)
+    assert not s2.valid[4] and s2.valid.sum() == N_SMALL - 1 and np.all(s2.planes[:, 4] == 0)
+
+
+def test_stack_errors_size_count_downsample(tmp_path):
+    sched = _write_layout(tmp_path, size=(6, 8))
+    cap = open_capture(tmp_path, "Cam00", "S001")
+    ds = load_stack(cap, downsample=2, progress=False)
+    assert (ds.height, ds.width) == (3, 4)
+    f = int(np.flatnonzero(sched == 7)[0])
+    write_exr(cap.frame_path(f), np.zeros((6, 9, 3), np.float32))
+    with pytest.raises(OlatLayoutError, match=rf"{cap.frame_path(f).name}: mismatched image size 9x6"):
+        load_stack(cap, progress=False)
+    write_exr(cap.frame_path(f), np.zeros((6, 8, 3), np.float32))
+    write_exr(cap.frame_path(len(sched)), np.zeros((6, 8, 3), np.float32))  # one file too many
+    with pytest.raises(OlatLayoutError, match="light pattern has"):
+        load_stack(cap, progress=False)
+    with pytest.raises(FileNotFoundError, match="cameras here"):
+        open_capture(tmp_path, "Cam09", "S001")
+
+
+def _look_at_w2c(pos, target=(0, 0, 0)):
+    pos = np.asarray(pos, float)
+    fwd = np.asarray(target, float) - pos
+    fwd /= np.linalg.norm(fwd)
+    right = np.cross(fwd, [0, 1, 0])
+    right /= np.linalg.norm(right)
+    down = np.cross(fwd, right)
+    r = np.stack([right, down, fwd])
+    m = np.eye(4)
+    m[:3, :3] = r
+    m[:3, 3] = -r @ pos
+    return m
+
+
+def test_metashape_roundtrip_and_conventions(tmp_path):
+    from types import SimpleNamespace
+
+    import cv2
+
+    K = np.array([[500.0, 0.5, 330.0], [0, 498.0, 236.0], [0, 0, 1]])
+    cam = SimpleNamespace(name="Cam03", K=K, world_to_camera=_look_at_w2c([0.3, 0.1, 1.2]), width_px=640, height_px=480)
+    write_metashape_xml(tmp_path / "c.xml", [cam])
+    got = load_metashape_xml(tmp_path / "c.xml")["Cam03"]
+    np.testing.assert_allclose(got.K, K, atol=1e-12)
+    np.testing.assert_allclose(got.world_to_camera, cam.world_to_camera, atol=1e-12)
+    # Hand-written export: offsets from the centre, P1/P2 swap, chunk scale folded into the translation.
+    t = np.eye(4)
+    t[:3, 3] = [0.0, 0.0, 2.0]  # camera at z=2 (chunk units), looking along +z
+    xml = f"""<document version="1.4.0"><chunk><sensors><sensor id="0" type="frame">
+      <resolution width="100" height="80"/><calibration type="frame" class="adjusted">
+      <resolution width="100" height="80"/><f>200</f><cx>1.5</cx><cy>-2</cy><k1>0.1</k1><k2>0.01</k2>
+      <k3>0.001</k3><p1>0.002</p1><p2>0.003</p2><b1>4</b1></calibration></sensor></sensors>
+      <cameras><camera id="0" sensor_id="0" label="Cam00"><transform>{' '.join(map(str, t.ravel()))}</transform></camera>
+      <camera id="1" sensor_id="0" label="unaligned"/></cameras>
+      <transform><rotation>1 0 0 0 1 0 0 0 1</rotation><translation>0 0 0</translation><scale>0.5</scale></transform>
+      </chunk></document>"""
+    c = parse_metashape_xml(xml)["Cam00"]
+    np.testing.assert_allclose(c.K, [[204, 0, 51.5], [0, 200, 38], [0, 0, 1]])
+    np.testing.assert_allclose(c.dist, [0.1, 0.01, 0.003, 0.002, 0.001])
+    np.testing.assert_allclose(c.world_to_camera[:3, 3], [0, 0, -1.0])  # 2 chunk units * 0.5 scale
+    # a world point 1 m in front of the camera projects with OpenCV exactly where the model says
+    x = np.array([[0.05, -0.02, 2.0]])
+    rvec = cv2.Rodrigues(c.world_to_camera[:3, :3])[0]
+    uv = cv2.projectPoints(x, rvec, c.world_to_camera[:3, 3], c.K, c.dist)[0].ravel()
+    xn, yn = 0.05, -0.02
+    r2 = xn * xn + yn * yn
+    radial = 1 + 0.1 * r2 + 0.01 * r2**2 + 0.001 * r2**3
+    # Metashape model: x' = x·radial + P1(r²+2x²) + 2 P2 x y (P1=0.002, P2=0.003)
+    xd = xn * radial + 0.002 * (r2 + 2 * xn * xn) + 2 * 0.003 * xn * yn
+    yd = yn * radial + 0.003 * (r2 + 2 * yn * yn) + 2 * 0.002 * xn * yn
+    np.testing.assert_allclose(uv, [51.5 + 204 * xd, 38 + 200 * yd], atol=1e-9)
+    assert math.isfinite(uv[0])
+    with pytest.raises(CalibrationError, match="no <chunk>"):
+        parse_metashape_xml("<foo/>")

@@ -1,0 +1,141 @@
+"""Batched relighting: analytic Lambertian sphere, albedo proxy, the relight command end to end."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+
+import numpy as np
+import pytest
+
+from datagen.imageio import read_exr, read_png, srgb_decode, write_exr
+from datagen.olat import cli
+from datagen.olat.reader import OlatStack, default_frame_schedule, frame_file_name, write_light_files
+from datagen.olat.relight import Relighter, albedo_proxy, relight_images, to_images
+from datagen.olat.rig import LightRig, fibonacci_dome
+from datagen.olat.synth import analytic_sphere_olat
+from datagen.olat.weights import light_weights
+from hdri.library import builtin_hdri_dir, load_map
+from hdri.sphere import irradiance_direct, rotation_y, yaw_tilt_rotation
+
+
+@pytest.fixture(scope="module")
+def rig() -> LightRig:
+    return LightRig.from_positions(fibonacci_dome())
+
+
+@pytest.fixture(scope="module")
+def sphere(rig):
+    return analytic_sphere_olat(rig.directions_world, 32)
+
+
+def _map(name: str) -> np.ndarray:
+    return load_map(builtin_hdri_dir() / f"{name}.exr").astype(np.float64)
+
+
+def test_analytic_sphere_relit_matches_closed_form(rig, sphere):
+    """relit = albedo/π · Σ_i w_i max(0, n·l_i), batched over rotations with per-image exposure (float precision)."""
+    env = _map("courtyard")
+    rots = np.stack([yaw_tilt_rotation(0.9 * k, 0.1 * k) for k in range(4)])
+    exposure = np.array([1.0, 0.5, 2.0, 0.25])
+    w = np.stack([light_weights(env, rig.directions_world, r) for r in rots])  # (K, N, 3)
+    stack = OlatStack.from_images(sphere.images)
+    relit = to_images(Relighter(stack).relight(w, exposure), 32, 32)
+    cos = np.clip(sphere.normals.reshape(-1, 3) @ rig.directions_world.T, 0, None)  # (P, N)
+    for k in range(4):
+        closed = (sphere.albedo.reshape(-1, 3) / math.pi) * (cos @ w[k]) * exposure[k]
+        np.testing.assert_allclose(relit[k].reshape(-1, 3), closed, rtol=2e-5, atol=1e-7 * closed.max())
+    # and the physics: close to the true irradiance of the continuous map (low-frequency map)
+    m = sphere.mask.ravel()
+    truth = sphere.albedo.reshape(-1, 3)[m] / math.pi * irradiance_direct(env, sphere.normals.reshape(-1, 3)[m], rots[0])
+    err = np.abs(relit[0].reshape(-1, 3)[m] - truth).mean() / truth.mean()
+    assert err < 0.03, err
+
+
+def test_pixel_chunks_and_out_buffer(rig, sphere):
+    stack = OlatStack.from_images(sphere.images)
+    w = np.random.default_rng(np.random.SeedSequence([7])).random((3, rig.n_lights, 3))
+    out = np.full((3, 3, 32 * 32), np.nan, dtype=np.float32)  # (channel, image, pixel)
+    r = Relighter(stack, pixel_chunk=100)
+    got = r.relight(w, out=out)
+    assert got is out and np.isfinite(out).all()
+    ref = np.einsum("knc,nhwc->khwc", w, sphere.images.astype(np.float64))
+    np.testing.assert_allclose(to_images(out, 32, 32), ref, rtol=1e-4, atol=1e-6)
+    with pytest.raises(ValueError, match="weights must be"):
+        r.relight(w[:, :5])
+
+
+@pytest.mark.skipif(not __import__("torch").cuda.is_available(), reason="no CUDA device")
+def test_cuda_matches_cpu(rig, sphere):
+    stack = OlatStack.from_images(sphere.images)
+    w = np.random.default_rng(np.random.SeedSequence([8])).random((5, rig.n_lights, 3))
+    a = Relighter(stack).relight(w)
+    b = Relighter(stack, device="cuda", pixel_chunk=200).relight(w)
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_albedo_proxy_is_an_albedo(rig, sphere):
+    stack = OlatStack.from_images(sphere.images)
+    m = sphere.mask
+    exact = albedo_proxy(stack, rig.directions_world, normals=sphere.normals, map_height=128)
+    np.testing.assert_allclose(exact[m], sphere.albedo[m], rtol=1e-5, atol=1e-6)
+    # With only a reference normal (+Z) the proxy is exact where the surface faces +Z, biased elsewhere.
+    ref = albedo_proxy(stack, rig.directions_world, map_height=128)
+    centre = np.unravel_index(np.argmax(sphere.normals[..., 2]), m.shape)
+    np.testing.assert_allclose(ref[centre], sphere.albedo[centre], rtol=2e-3)
+    # Exposure-free: the unit environment is a fixed reference, not the HDRI.
+    scaled = albedo_proxy(OlatStack.from_images(sphere.images * 3.0), rig.directions_world, normals=sphere.normals,
+                          map_height=128)
+    np.testing.assert_allclose(scaled[m], 3.0 * sphere.albedo[m], rtol=1e-5, atol=1e-6)
+
+
+def _parser():
+    p = argparse.ArgumentParser()
+    sub = p.add_subparsers()
+    cli.register(sub)
+    return p
+
+
+def test_relight_command_end_to_end(tmp_path, rig, sphere):
+    """Analytic stack written in the FaceOLAT layout → `datagen olat relight` → the same as relighting in memory."""
+    root = tmp_path / "olat"
+    sched = default_frame_schedule(rig.n_lights, seed=1)
+    write_light_files(root, rig.positions_mm, sched)
+    full = sphere.images.sum(axis=0)
+    for f, lid in enumerate(sched):
+        write_exr(root / "Cam00" / "S7" / frame_file_name("S7", f), full if lid == 0 else sphere.images[lid - 1])
+    hdri = builtin_hdri_dir() / "sunset.exr"
+    bad = int(np.flatnonzero(sched == 100)[0])
+    args = _parser().parse_args(["olat", "relight", "--olat", str(root), "--subject", "S7", "--camera", "Cam00",
+                                 "--hdri", str(hdri), "--rotations", "2", "--exposure", "0.7",
+                                 "--bad-frames", str(bad), "--out", str(tmp_path / "out")])
+    assert args.func(args) == 0
+    doc = json.loads((tmp_path / "out" / "weights.json").read_text())
+    assert len(doc["images"]) == 2 and not doc["rig"]["valid_lights"][99]
+    env = _map("sunset")
+    valid = np.ones(rig.n_lights, bool)
+    valid[99] = False
+    for k, r in enumerate([np.eye(3), rotation_y(math.pi)]):
+        entry = doc["images"][k]
+        np.testing.assert_allclose(entry["env_to_world"], r, atol=1e-12)
+        w = np.asarray(entry["weights"])
+        np.testing.assert_allclose(w, light_weights(env, rig.directions_world, r, valid=valid), rtol=1e-12)
+        assert entry["exposure"] == 0.7 and w.shape == (rig.n_lights, 3) and np.all(w[99] == 0)
+        img = read_exr(tmp_path / "out" / entry["exr_path"])
+        stack = OlatStack.from_images(sphere.images, valid)
+        np.testing.assert_allclose(img, relight_images(stack, w, 0.7)[0], rtol=1e-6, atol=1e-7)
+        png = srgb_decode(read_png(tmp_path / "out" / entry["png_path"]))
+        assert np.abs(png - np.clip(img, 0, 1)).max() < 0.02
+    albedo = read_exr(tmp_path / "out" / "albedo.exr")
+    centre = np.unravel_index(np.argmax(sphere.normals[..., 2]), sphere.mask.shape)
+    np.testing.assert_allclose(albedo[centre], sphere.albedo[centre], rtol=5e-3)
+
+
+def test_rotation_arguments():
+    rots = cli.parse_rotations(4, None)
+    np.testing.assert_allclose(rots[1], rotation_y(math.pi / 2))
+    one = cli.parse_rotations(None, "[[1,0,0],[0,1,0],[0,0,1]]")
+    assert one.shape == (1, 3, 3)
+    with pytest.raises(ValueError, match="proper rotation"):
+        cli.parse_rotations(None, "[[2,0,0],[0,1,0],[0,0,1]]")
