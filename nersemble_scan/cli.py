@@ -1,0 +1,180 @@
+"""``nersemble-scan``: convert NeRSemble captures into a relightable scan release (docs/nersemble_scan.md)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from dataclasses import asdict
+
+EPILOG = """\
+examples:
+  nersemble-scan synth --out fixture --subjects 2                 # synthetic capture + geometry + ground truth
+  nersemble-scan select --nersemble fixture --out sel.parquet      # subjects, sequence, neutral frame, reasons
+  nersemble-scan build --nersemble fixture --geometry fixture/geometry --out RELEASE \\
+      --sequence SYN-HDRI --texture-size 256                      # fuse, fit SH light, write scans + manifest
+  nersemble-scan build ... --shard 0/4                             # one of 4 shards; then: nersemble-scan package RELEASE
+  nersemble-scan verify RELEASE                                    # hashes, manifest, every scan loads
+"""
+
+
+def _ids(text: str | None) -> tuple[int, ...]:
+    return tuple(int(x) for x in text.split(",") if x.strip()) if text else ()
+
+
+def _shard(text: str) -> tuple[int, int]:
+    try:
+        i, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError("--shard takes I/N, e.g. 0/4") from None
+    if not 0 <= i < n:
+        raise argparse.ArgumentTypeError("--shard I/N needs 0 <= I < N")
+    return i, n
+
+
+def _selection_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--nersemble", required=True, help="NeRSemble root (NNN/calibration, NNN/sequences, metadata csv)")
+    p.add_argument("--subjects", help="comma-separated participant ids to include (overrides metadata exclusion)")
+    p.add_argument("--exclude", help="comma-separated participant ids to exclude")
+    p.add_argument("--sequence", help="sequence name (default: first of EXP-1-head, EXP-2-eyes, FREE, else first)")
+    p.add_argument("--frame", type=int, help="frame index for every subject (default: neutral-frame criterion)")
+    p.add_argument("--frames-json", help='JSON file {"pid": frame} with per-subject frames')
+    p.add_argument("--detector", default="mediapipe",
+                   help="landmark detector for the neutral-frame criterion (datagen.landmarks name, or none)")
+
+
+def _selection_config(args):
+    from nersemble_scan.select import SelectionConfig
+
+    frames = {}
+    if args.frames_json:
+        with open(args.frames_json, encoding="utf-8") as fh:
+            frames = {int(k): int(v) for k, v in json.load(fh).items()}
+    return SelectionConfig(sequence=args.sequence, frame=args.frame, frames=frames, include=_ids(args.subjects),
+                           exclude=_ids(args.exclude))
+
+
+def _detector(args):
+    from nersemble_scan.select import LazyLandmarks
+
+    return None if args.detector in ("none", "") else LazyLandmarks(args.detector)
+
+
+def cmd_synth(args) -> int:
+    from nersemble_scan.synth import SynthConfig, write_fixture
+
+    pids = write_fixture(args.out, SynthConfig(subjects=args.subjects, seed=args.seed, image_height_px=args.height,
+                                               texture_size_px=args.texture_size, spp=args.spp, hdri=args.hdri))
+    print(f"wrote {len(pids)} synthetic subjects to {args.out}")
+    return 0
+
+
+def cmd_select(args) -> int:
+    from nersemble_scan.select import select_subjects, write_selection
+
+    cfg = _selection_config(args)
+    rows = select_subjects(args.nersemble, cfg, _detector(args))
+    write_selection(args.out, rows, cfg)
+    for r in rows:
+        print(f"{r.pid:03d} {'yes' if r.selected else 'no '} {r.reason}; {r.sequence} {r.frame} {r.frame_reason}")
+    return 0
+
+
+def cmd_build(args) -> int:
+    from nersemble_scan.fusion import FusionConfig
+    from nersemble_scan.release import BuildConfig, build_release
+
+    cfg = BuildConfig(texture_size_px=args.texture_size, output_size_px=args.map_size, delighter=args.delighter,
+                      delighter_path=args.delighter_path, light_fit=args.light_fit, white_level=args.white_level,
+                      clean=args.clean, fusion=FusionConfig(texture_size_px=args.texture_size),
+                      landmark_detector=None if args.detector in ("none", "") else args.detector)
+    i, n = args.shard
+    res = build_release(args.nersemble, args.geometry, args.out, cfg, _selection_config(args), workers=args.workers,
+                        executor=args.executor, shard_index=i, shard_count=n, progress=not args.quiet,
+                        detector=_detector(args))
+    print(json.dumps(asdict(res)))
+    return 1 if res.failed else 0
+
+
+def cmd_package(args) -> int:
+    from nersemble_scan.release import package_release
+
+    package_release(args.release, args.nersemble)
+    print(f"packaged {args.release}")
+    return 0
+
+
+def cmd_verify(args) -> int:
+    from nersemble_scan.release import verify_release
+
+    problems = verify_release(args.release)
+    for p in problems:
+        print(p)
+    print("OK" if not problems else f"{len(problems)} problem(s)")
+    return 1 if problems else 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="nersemble-scan", description=__doc__, epilog=EPILOG,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("-v", "--verbose", action="count", default=0)
+    parser.add_argument("-q", "--quiet", action="store_true")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    p = sub.add_parser("synth", help="write a synthetic NeRSemble capture (16 cameras) with ground truth")
+    p.add_argument("--out", required=True)
+    p.add_argument("--subjects", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--height", type=int, default=192, help="image height in px (width = height*2200/3208)")
+    p.add_argument("--texture-size", type=int, default=256, help="ground-truth texture size")
+    p.add_argument("--spp", type=int, default=32)
+    p.add_argument("--hdri", default="courtyard", help="bundled HDRI for the SYN-HDRI sequence")
+    p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("select", help="write the selection table (subjects, sequence, frame, reasons)")
+    _selection_args(p)
+    p.add_argument("--out", required=True, help="output .parquet")
+    p.set_defaults(func=cmd_select)
+
+    p = sub.add_parser("build", help="convert subjects into RELEASE/<scan_id>/ scans and package the release",
+                       epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    _selection_args(p)
+    p.add_argument("--geometry", required=True, help="folder with <pid:03d>.obj/.ply meshes (NeRSemble world frame)")
+    p.add_argument("--out", required=True, help="release folder")
+    p.add_argument("--texture-size", type=int, default=1024, help="fused UV texture size (default 1024)")
+    p.add_argument("--map-size", type=int, help="written map size (upsampled with a plain resampler), e.g. 4096")
+    p.add_argument("--delighter", default="none", choices=("none", "folder", "torchscript"))
+    p.add_argument("--delighter-path", help="predictions folder (folder) or model file (torchscript; trusted only)")
+    p.add_argument("--light-fit", default="sh", choices=("sh", "none"))
+    p.add_argument("--white-level", type=float, default=1.0, help="image value of a white frontal surface")
+    p.add_argument("--clean", default="auto", choices=("auto", "always", "never"))
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--executor", default="local", choices=("local", "ray"))
+    p.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N")
+    p.set_defaults(func=cmd_build)
+
+    p = sub.add_parser("package", help="write manifest, README card and checksums (after sharded builds)")
+    p.add_argument("release")
+    p.add_argument("--nersemble", help="NeRSemble root, for demographic columns from the metadata")
+    p.set_defaults(func=cmd_package)
+
+    p = sub.add_parser("verify", help="check a release: manifest, checksums, every scan loads")
+    p.add_argument("release")
+    p.set_defaults(func=cmd_verify)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    level = logging.WARNING if args.quiet else (logging.DEBUG if args.verbose > 1 else logging.INFO)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args))
+    except (ValueError, FileNotFoundError, OSError) as exc:
+        print(f"nersemble-scan: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

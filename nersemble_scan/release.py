@@ -1,0 +1,452 @@
+"""Per-subject conversion and release packaging/verification (docs/nersemble_scan.md).
+
+``build_release`` converts every selected subject into ``RELEASE/<scan_id>/`` (the toolkit's scan format via
+``renderers.scan.write_scan``, plus ``coverage.png`` and ``nersemble_scan.json``) exactly like the pair engine
+publishes samples: the folder is produced in ``RELEASE/.staging/<scan_id>.<pid>/`` and renamed into place once
+complete (``nersemble_scan.json`` written last), so reruns skip finished subjects, shards split the subjects by
+index, and a failure is recorded in ``RELEASE/failures/<scan_id>.json`` while the run goes on.
+``package_release`` then writes ``manifest.parquet``, ``README.md`` and ``checksums.sha256``; ``verify_release``
+checks all of it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import os
+import shutil
+import traceback
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field, replace
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from datagen.face_masks import skin_mask as landmark_skin_mask
+from datagen.imageio import write_png
+from manifests import ManifestError, atomic_write, canonical_json, read_table, sha256_file, write_table
+from nersemble_scan import reader
+from nersemble_scan.delight import ViewContext, make_delighter
+from nersemble_scan.fusion import FusionConfig, View, dilate_fill, fuse
+from nersemble_scan.geometry import find_geometry, load_subject_mesh, rig_frame
+from nersemble_scan.maps import ResizeUpsampler, default_specular, geometry_normal_map
+from nersemble_scan.raycast import Raycaster
+from nersemble_scan.select import (
+    LazyLandmarks,
+    Selection,
+    SelectionConfig,
+    frontal_serial,
+    select_subjects,
+    write_selection,
+)
+from nersemble_scan.shfit import fit_sh_albedo
+from renderers.camera import project_points
+from renderers.scan import MaterialParams, Scan, load_scan, write_scan
+
+log = logging.getLogger(__name__)
+
+RECORD_NAME = "nersemble_scan.json"
+COVERAGE_NAME = "coverage.png"
+MANIFEST_NAME = "manifest.parquet"
+README_NAME = "README.md"
+CHECKSUMS_NAME = "checksums.sha256"
+SELECTION_NAME = "selection.parquet"
+MANIFEST_KIND = "nersemble_scan_release"
+SCHEMA_VERSION = 1
+STAGING_DIR = ".staging"
+FAILURES_DIR = "failures"
+DEMOGRAPHIC_COLUMNS = ("gender", "sex", "age", "age_group", "ethnicity", "skin_type", "skin_tone")
+SOURCE_LICENCE = ("NeRSemble terms of use (non-commercial research only; redistribution of derived data subject to "
+                  "the NeRSemble licence agreement)")
+
+
+@dataclass(frozen=True)
+class BuildConfig:
+    texture_size_px: int = 1024
+    output_size_px: int | None = None  # None: the texture size (no upsampling); 4096 for the paper's 4K
+    delighter: str = "none"
+    delighter_path: str | None = None
+    light_fit: str = "sh"  # "sh" or "none"
+    white_level: float = 1.0
+    clean: str = "auto"
+    landmark_detector: str | None = "mediapipe"  # for meshes without <pid>.landmarks.json; None = no landmarks
+    texture_format: str = "png"
+    licence: str = SOURCE_LICENCE
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+
+
+def scan_id_for(pid: int) -> str:
+    return f"nersemble_{int(pid):03d}"
+
+
+# --------------------------------------------------------------------------- one subject
+
+
+def convert_subject(root: Path, geometry_dir: Path, sel: Selection, cfg: BuildConfig, out: Path) -> dict[str, Any]:
+    """Convert one selected subject into the scan folder ``out`` (written in place); returns its record."""
+    fcfg = replace(cfg.fusion, texture_size_px=cfg.texture_size_px)
+    cams = reader.read_cameras(root, sel.pid)
+    src = reader.open_sequence(root, sel.pid, sel.sequence)
+    mesh_path = find_geometry(geometry_dir, sel.pid)
+    mesh = load_subject_mesh(mesh_path, clean=cfg.clean)
+    n_src = int(mesh.source_vertex_ids.max()) + 1
+    src_pos = np.zeros((n_src, 3))
+    src_pos[mesh.source_vertex_ids] = mesh.vertices_m
+    rc = Raycaster(mesh.vertices_m, mesh.faces)
+    landmark_ids, landmark_note = mesh.landmarks68, "from the geometry's landmarks.json"
+    if landmark_ids is None and cfg.landmark_detector:
+        serial = frontal_serial(cams)
+        image = reader.read_frame(src, sel.frame, cams[serial])
+        lm2d = LazyLandmarks(cfg.landmark_detector)(image)
+        cam = cams[serial]
+        landmark_ids = None if lm2d is None else lift_landmarks(rc, mesh, cam.K_for(image.shape[1], image.shape[0]),
+                                                                cam.world_to_camera, lm2d)
+        landmark_note = (f"detected ({cfg.landmark_detector}) in camera {serial} and lifted to the mesh by ray casting"
+                         if landmark_ids is not None else f"none ({cfg.landmark_detector} found no face in {serial})")
+        if landmark_ids is None:
+            log.warning("participant %03d: no landmarks (%s)", sel.pid, landmark_note)
+    elif landmark_ids is None:
+        landmark_note = "none (no landmarks.json, no detector)"
+    lm3d = None if landmark_ids is None else src_pos[landmark_ids]
+    delighter = make_delighter(cfg.delighter, cfg.delighter_path)
+    centre = 0.5 * (mesh.vertices_m.min(0) + mesh.vertices_m.max(0))
+    to_scan = rig_frame(np.stack([c.centre_m for c in cams.values()]),
+                        np.stack([-c.world_to_camera[1, :3] for c in cams.values()]), centre)
+    views = []
+    for serial, cam in cams.items():
+        image = reader.read_frame(src, sel.frame, cam)
+        h, w = image.shape[:2]
+        k = cam.K_for(w, h)
+        lm2d = None if lm3d is None else project_points(k, cam.world_to_camera, lm3d)[0]
+        pred, mask = delighter(image, ViewContext(sel.pid, serial, lm2d))
+        skin = None if lm2d is None else landmark_skin_mask(lm2d, (h, w))
+        views.append(View(serial, pred, k, cam.world_to_camera, mask, skin))
+    fused = fuse(mesh.vertices_m, mesh.faces, mesh.uvs, mesh.normals, views, fcfg, rc)
+    s = fused.surface
+    n = cfg.texture_size_px
+    skin_uv = np.nan_to_num(fused.aux, nan=0.0) if lm3d is not None else np.ones((n, n), np.float32)
+    skin_m = skin_uv[s.rows, s.cols]
+    normals_scan = s.normals @ to_scan[:3, :3].T
+    light: dict[str, Any] = {"model": cfg.light_fit}
+    if cfg.light_fit == "sh":
+        fit_w = fused.weight_sum[s.rows, s.cols] * (skin_m > 0.5)
+        if fit_w.sum() <= 0:
+            fit_w = fused.weight_sum[s.rows, s.cols]
+        fit = fit_sh_albedo(fused.texture[s.rows, s.cols], normals_scan, fit_w, fused.samples.values,
+                            fused.inlier_weights, white_level=cfg.white_level)
+        albedo = s.to_image(fit.albedo.astype(np.float32))
+        light.update(fit.to_json())
+    elif cfg.light_fit == "none":
+        albedo = fused.texture / np.float32(cfg.white_level)
+        light["note"] = "no light fit: albedo = fused image / white_level (uniform white light assumed)"
+    else:
+        raise ValueError(f"unknown light fit {cfg.light_fit!r}; use sh or none")
+    albedo = np.clip(dilate_fill(albedo, fused.covered), 0.0, 1.0).astype(np.float32)
+    up = ResizeUpsampler()
+    size = int(cfg.output_size_px or n)
+    skin_full = np.clip(dilate_fill(skin_uv, fused.geometry), 0.0, 1.0)
+    vertices = mesh.vertices_m @ to_scan[:3, :3].T + to_scan[:3, 3]
+    normals = mesh.normals @ to_scan[:3, :3].T
+    sid = scan_id_for(sel.pid)
+    scan = Scan(
+        scan_id=sid, root=out, vertices_m=vertices, faces=mesh.faces, uvs=mesh.uvs, vertex_normals=normals,
+        diffuse_albedo=up(albedo, size), specular_albedo=default_specular(size), normal_map=geometry_normal_map(size),
+        skin_mask=up(skin_full, size, is_mask=True), landmarks68_m=None if lm3d is None else lm3d @ to_scan[:3, :3].T
+        + to_scan[:3, 3], landmarks68_vertex_ids=landmark_ids, material=MaterialParams(), licence=cfg.licence,
+        source=(f"NeRSemble participant {sel.pid:03d}, {sel.sequence} frame {sel.frame}; diffuse estimated (fusion of "
+                f"{len(fused.views_used())} views, delighter {delighter.name}, light fit {cfg.light_fit}); "
+                "specular default; normal from geometry; see nersemble_scan.json"),
+        source_vertex_ids=mesh.source_vertex_ids,
+    )
+    write_scan(scan, out, texture_format=cfg.texture_format)
+    n_views = max(len(views), 1)
+    write_png(out / COVERAGE_NAME, up(np.clip(fused.inlier_views / n_views, 0, 1), size, is_mask=True), srgb=False,
+              bits=8)
+    layout = fused.geometry
+    skin_layout = layout & (skin_uv > 0.5)
+    record = {
+        "scan_id": sid, "subject": int(sel.pid), "sequence": sel.sequence, "frame": int(sel.frame),
+        "selection_reason": sel.reason, "frame_reason": sel.frame_reason,
+        "views_used": fused.views_used(), "views_total": len(views),
+        "coverage_layout": float(fused.covered[layout].mean()) if layout.any() else 0.0,
+        "coverage_skin": float(fused.covered[skin_layout].mean()) if skin_layout.any() else 0.0,
+        "light": light, "delighter": delighter.name, "upsampler": up.name if size != n else "none",
+        "texture_size_px": n, "map_size_px": size,
+        "maps": {"diffuse_albedo": "estimated (multi-view fusion, per-view delighting, global SH light fit)"
+                 if cfg.light_fit == "sh" else "estimated (multi-view fusion, per-view delighting)",
+                 "specular_albedo": "default (1.0 x material.specular_f0 = 0.028)",
+                 "normal": "geometry (flat tangent-space map; shading normals are the mesh's)",
+                 "skin_mask": "fused from per-view landmark skin masks (datagen.face_masks)" if lm3d is not None
+                 else "all ones (no landmarks)",
+                 "upsampling": f"{up.name} (plain resampler) {n} -> {size}" if size != n else "none"},
+        "geometry": {"file": mesh_path.name, "notes": list(mesh.notes), "world_to_scan": to_scan.tolist(),
+                     "landmarks": landmark_note},
+        "config": {"fusion": asdict(fcfg), "white_level": cfg.white_level, "clean": cfg.clean},
+    }
+    record["files"] = {p.name: sha256_file(p) for p in sorted(out.iterdir()) if p.is_file() and p.name != RECORD_NAME}
+    atomic_write(out / RECORD_NAME, json.dumps(record, indent=1, sort_keys=True) + "\n")
+    return record
+
+
+def lift_landmarks(rc: Raycaster, mesh, K: np.ndarray, world_to_camera: np.ndarray, lm2d: np.ndarray,
+                   ) -> np.ndarray | None:
+    """68 source-vertex ids under 2D landmarks (continuous pixels): the ray through each landmark hits a triangle,
+    whose vertex nearest to the hit point is taken; a ray that misses (a contour point just outside the silhouette)
+    takes the vertex closest to the ray. None when more than 10 rays miss (the landmarks do not fit the mesh)."""
+    r = world_to_camera[:3, :3]
+    centre = -r.T @ world_to_camera[:3, 3]
+    lm = np.asarray(lm2d, np.float64)
+    best_t, best_prim, dirs = np.full(len(lm), np.inf), np.full(len(lm), -1), None
+    # five rays per landmark (centre and +-0.3 px): a ray through a vertex or edge can slip between triangles
+    for dx, dy in ((0.0, 0.0), (0.3, 0.0), (-0.3, 0.0), (0.0, 0.3), (0.0, -0.3)):
+        pix = np.c_[lm + [dx, dy], np.ones(len(lm))]
+        d = (pix @ np.linalg.inv(K).T) @ r
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        if dirs is None:
+            dirs = d
+        _, t_i, prim_i = rc.first_hit(np.broadcast_to(centre, d.shape), d)
+        closer = t_i < best_t
+        best_t[closer], best_prim[closer] = t_i[closer], prim_i[closer]
+    hit, t, prim = np.isfinite(best_t), best_t, best_prim
+    if (~hit).sum() > 10:
+        return None
+    out = np.empty(len(dirs), np.int64)
+    if hit.any():
+        p = centre + dirs[hit] * t[hit, None]
+        tri = mesh.faces[prim[hit]]
+        d = np.linalg.norm(mesh.vertices_m[tri] - p[:, None, :], axis=2)
+        out[hit] = tri[np.arange(len(tri)), np.argmin(d, axis=1)]
+    for i in np.flatnonzero(~hit):
+        rel = mesh.vertices_m - centre
+        along = rel @ dirs[i]
+        perp = np.linalg.norm(rel - along[:, None] * dirs[i], axis=1)
+        out[i] = int(np.argmin(np.where(along > 0, perp, np.inf)))
+    return mesh.source_vertex_ids[out].astype(np.int64)
+
+
+def _produce(root: str, geometry_dir: str, sel_json: dict, cfg: BuildConfig, release: str) -> tuple[str, str, str]:
+    sel = Selection(**sel_json)
+    rel = Path(release)
+    sid = scan_id_for(sel.pid)
+    final = rel / sid
+    if (final / RECORD_NAME).is_file():
+        return sid, "skipped", ""
+    stage = rel / STAGING_DIR / f"{sid}.{os.getpid()}"
+    shutil.rmtree(stage, ignore_errors=True)
+    stage.mkdir(parents=True)
+    try:
+        convert_subject(Path(root), Path(geometry_dir), sel, cfg, stage)
+        if final.exists():
+            shutil.rmtree(final)  # an incomplete folder without its record
+        os.rename(stage, final)
+        with contextlib.suppress(FileNotFoundError):
+            (rel / FAILURES_DIR / f"{sid}.json").unlink()
+        return sid, "produced", ""
+    except Exception as exc:  # noqa: BLE001 - a failing subject is recorded, the run goes on
+        shutil.rmtree(stage, ignore_errors=True)
+        msg = f"{type(exc).__name__}: {exc}"
+        atomic_write(rel / FAILURES_DIR / f"{sid}.json",
+                     json.dumps({"scan_id": sid, "error": msg, "traceback": traceback.format_exc()}, indent=1))
+        return sid, "failed", msg
+
+
+@dataclass
+class BuildResult:
+    selected: int
+    produced: int = 0
+    skipped: int = 0
+    failed: list[str] = field(default_factory=list)
+
+
+def build_release(nersemble: str | Path, geometry: str | Path, release: str | Path, cfg: BuildConfig | None = None,
+                  selection: SelectionConfig | None = None, *, workers: int = 1, executor: str = "local",
+                  shard_index: int = 0, shard_count: int = 1, package: bool | None = None,
+                  progress: bool = True, detector=None) -> BuildResult:
+    """Select, convert (resumable, sharded), and — unsharded, or when ``package`` — package the release.
+
+    ``detector``: landmark function for the neutral-frame criterion (e.g. ``select.LazyLandmarks()``), or None.
+    """
+    from tqdm import tqdm
+
+    cfg = cfg or BuildConfig()
+    scfg = selection or SelectionConfig()
+    rel = Path(release)
+    rel.mkdir(parents=True, exist_ok=True)
+    shutil.rmtree(rel / STAGING_DIR, ignore_errors=True)
+    rows = select_subjects(nersemble, scfg, detector)
+    write_selection(rel / SELECTION_NAME, rows, scfg)
+    chosen = [r for i, r in enumerate(x for x in rows if x.selected) if i % shard_count == shard_index]
+    result = BuildResult(selected=len(chosen))
+    args = [(str(nersemble), str(geometry), asdict(r), cfg, str(rel)) for r in chosen]
+    bar = tqdm(total=len(args), desc="subjects", unit="scan", disable=not progress)
+
+    def account(status: tuple[str, str, str]) -> None:
+        sid, state, msg = status
+        if state == "produced":
+            result.produced += 1
+        elif state == "skipped":
+            result.skipped += 1
+        else:
+            result.failed.append(sid)
+            log.warning("subject %s failed: %s", sid, msg)
+        bar.update(1)
+
+    try:
+        if executor == "ray":
+            import ray
+
+            started = not ray.is_initialized()
+            if started:
+                ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+            try:
+                remote = ray.remote(num_cpus=1)(_produce)
+                for st in ray.get([remote.remote(*a) for a in args]):
+                    account(st)
+            finally:
+                if started:
+                    ray.shutdown()
+        elif executor == "local" and workers > 1:
+            with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+                for st in pool.map(_produce, *zip(*args, strict=True)) if args else []:
+                    account(st)
+        elif executor == "local":
+            for a in args:
+                account(_produce(*a))
+        else:
+            raise ValueError(f"unknown executor {executor!r}; use local or ray")
+    finally:
+        bar.close()
+    if package if package is not None else shard_count == 1:
+        package_release(rel, nersemble)
+    return result
+
+
+# --------------------------------------------------------------------------- packaging
+
+
+def _scan_dirs(rel: Path) -> list[Path]:
+    return sorted(d for d in rel.iterdir() if d.is_dir() and (d / RECORD_NAME).is_file())
+
+
+def _card(records: list[dict], meta_rows: dict[int, dict[str, str]], excluded: list[dict]) -> str:
+    lines = [
+        "# NeRSemble-Scan release", "",
+        "Relightable head scans converted from multi-view NeRSemble captures by `nersemble-scan build` "
+        "(opendelight-datagen). Each folder is a scan in the toolkit's format (docs/scan_format.md): "
+        "`datagen pairs scans --scans RELEASE` reads it unchanged.", "",
+        "## What is estimated and how", "",
+        "- **Diffuse albedo**: estimated. Per view the frame is delighted by a plug-in (recorded per scan), fused into "
+        "UV (visibility by ray casting, weights from view angle, silhouette distance and skin mask, weighted-median "
+        "outlier rejection, seam dilation), then a global order-2 spherical-harmonics light is fitted jointly with "
+        "the albedo (constant-albedo prior; no learned prior). Per-scan fit residuals are in `manifest.parquet`.",
+        "- **Specular albedo**: a documented default (1.0 × F0 0.028), not measured.",
+        "- **Normal map**: flat; shading normals come from the input geometry, which is the user's reconstruction.",
+        "- **Upsampling**: a plain resampler when the map size exceeds the fused texture (no detail is invented).",
+        "- **Coverage**: `coverage.png` per scan (fraction of views whose sample was used per texel).", "",
+        "## Selection", "",
+        "Subjects with glasses or other accessories in `metadata_sequences.csv` are excluded, plus explicit "
+        "include/exclude lists; one neutral frame per subject (mouth closed, eyes at their usual opening, from "
+        "landmarks; or given). The full table with reasons is `selection.parquet`.", "",
+        "## Counts", "",
+        f"- scans: {len(records)}",
+        f"- subjects not converted: {len(excluded)}",
+    ]
+    for col in DEMOGRAPHIC_COLUMNS:
+        vals = [meta_rows.get(r["subject"], {}).get(col) for r in records]
+        vals = [v for v in vals if v]
+        if vals:
+            counts = {v: vals.count(v) for v in sorted(set(vals))}
+            lines.append(f"- {col}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+    lines += ["", "## Licence", "",
+              f"Derived from NeRSemble. {SOURCE_LICENCE}. Obtain access to NeRSemble and accept its terms before "
+              "using or sharing this release; the toolkit's own code is Apache-2.0.", "",
+              "## Files", "", "`manifest.parquet` (one row per scan, sha256 of every file), `checksums.sha256` "
+              "(`sha256sum -c checksums.sha256`), `selection.parquet`. Check with `nersemble-scan verify RELEASE`.", ""]
+    return "\n".join(lines)
+
+
+def package_release(release: str | Path, nersemble: str | Path | None = None) -> Path:
+    """Write ``manifest.parquet``, ``README.md`` and ``checksums.sha256`` from the published scan folders."""
+    rel = Path(release)
+    records = [json.loads((d / RECORD_NAME).read_text()) for d in _scan_dirs(rel)]
+    meta = reader.read_metadata(nersemble) if nersemble is not None else {}
+    rows = []
+    for r in records:
+        d = rel / r["scan_id"]
+        files = {f"{r['scan_id']}/{p.name}": sha256_file(p) for p in sorted(d.iterdir()) if p.is_file()}
+        row = {
+            "scan_id": r["scan_id"], "scan_path": r["scan_id"], "subject": r["subject"], "sequence": r["sequence"],
+            "frame": r["frame"], "views_used": ",".join(r["views_used"]), "n_views": len(r["views_used"]),
+            "coverage_layout": r["coverage_layout"], "coverage_skin": r["coverage_skin"],
+            "light_fit": r["light"]["model"], "data_residual_rel": r["light"].get("data_residual_rel", math.nan),
+            "light_residual_rel": r["light"].get("light_residual_rel", math.nan), "delighter": r["delighter"],
+            "upsampler": r["upsampler"], "texture_size_px": r["texture_size_px"], "diffuse_px": r["map_size_px"],
+            "specular_px": r["map_size_px"], "normal_px": r["map_size_px"], "files_json": canonical_json(files),
+        }
+        for col in DEMOGRAPHIC_COLUMNS:
+            row[f"meta_{col}"] = meta.get(r["subject"], {}).get(col, "")
+        rows.append(row)
+    write_table(rel / MANIFEST_NAME, rows, kind=MANIFEST_KIND, schema_version=SCHEMA_VERSION,
+                config={"scans": len(rows)})
+    excluded = []
+    if (rel / SELECTION_NAME).is_file():
+        excluded = [r for r in read_table(rel / SELECTION_NAME).to_pylist() if not r["selected"]]
+    atomic_write(rel / README_NAME, _card(records, meta, excluded))
+    lines = []
+    for p in sorted(rel.rglob("*")):
+        if p.is_file() and p.name != CHECKSUMS_NAME and not _ignored(p, rel):
+            lines.append(f"{sha256_file(p)}  {p.relative_to(rel).as_posix()}")
+    atomic_write(rel / CHECKSUMS_NAME, "\n".join(lines) + "\n")
+    return rel
+
+
+def _ignored(p: Path, rel: Path) -> bool:
+    top = p.relative_to(rel).parts[0]
+    return top in (STAGING_DIR, FAILURES_DIR)
+
+
+def verify_release(release: str | Path) -> list[str]:
+    """Problems found (empty = valid): manifest readable and of the right kind, every scan loads with
+    ``renderers.scan.load_scan``, every file's sha256 matches manifest and checksums, no unlisted files."""
+    rel = Path(release)
+    problems: list[str] = []
+    try:
+        table = read_table(rel / MANIFEST_NAME, kind=MANIFEST_KIND, max_schema_version=SCHEMA_VERSION)
+    except (OSError, ManifestError) as exc:
+        return [f"{rel / MANIFEST_NAME}: {exc}"]
+    except Exception as exc:  # noqa: BLE001 - a corrupt parquet raises arrow errors
+        return [f"{rel / MANIFEST_NAME}: unreadable ({exc})"]
+    listed: dict[str, str] = {}
+    for row in table.to_pylist():
+        listed.update(json.loads(row["files_json"]))
+        try:
+            load_scan(rel / row["scan_path"])
+        except Exception as exc:  # noqa: BLE001 - report any load failure
+            problems.append(f"{row['scan_path']}: does not load as a scan ({exc})")
+    sums: dict[str, str] = {}
+    if not (rel / CHECKSUMS_NAME).is_file():
+        problems.append(f"{CHECKSUMS_NAME}: missing")
+    else:
+        for line in (rel / CHECKSUMS_NAME).read_text().splitlines():
+            if line.strip():
+                digest, name = line.split("  ", 1)
+                sums[name] = digest
+    for name in sorted({**sums, **listed}):
+        p = rel / name
+        if not p.is_file():
+            problems.append(f"{name}: listed but missing")
+            continue
+        actual = sha256_file(p)
+        if name in sums and sums[name] != actual:
+            problems.append(f"{name}: sha256 differs from {CHECKSUMS_NAME}")
+        if name in listed and listed[name] != actual:
+            problems.append(f"{name}: sha256 differs from {MANIFEST_NAME}")
+    for p in sorted(rel.rglob("*")):
+        if p.is_file() and p.name != CHECKSUMS_NAME and not _ignored(p, rel):
+            if p.relative_to(rel).as_posix() not in sums:
+                problems.append(f"{p.relative_to(rel).as_posix()}: not listed in {CHECKSUMS_NAME}")
+    return problems

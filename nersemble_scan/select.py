@@ -1,0 +1,192 @@
+"""Subject, sequence and neutral-frame selection, written as a table with a reason per subject.
+
+Subjects: every participant folder with calibration; excluded when the metadata flags glasses or other
+accessories (``wears_*``, ``has_accessor*``, ``accessories`` columns truthy), when listed in ``exclude``, or —
+when ``include`` is given — when not listed (``include`` overrides the metadata: a subject you list is taken).
+Sequence: ``sequence`` if given, else the first of ``SEQUENCE_PREFERENCE`` present, else the first by name.
+Neutral frame: ``frames[pid]`` if given, else ``frame`` if given, else, among candidate frames (every
+``stride``-th), the one minimising ``mouth openness + |eye openness − median eye openness|`` from 68 landmarks in
+the most frontal camera: the mouth closed and the eyes at their usual opening (neither wide nor blinking).
+Mouth openness = mean inner-lip gap (62–66, 61–67, 63–65) / mouth width (48–54); eye openness = mean eye aspect
+ratio ((|37−41| + |38−40|) / (2 |36−39|), both eyes). Without a detector (or with a single frame) the first
+frame is taken and the reason says so.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from manifests import write_table
+from nersemble_scan import reader
+
+log = logging.getLogger(__name__)
+
+SEQUENCE_PREFERENCE = ("EXP-1-head", "EXP-2-eyes", "FREE")
+SELECTION_KIND = "nersemble_selection"
+SELECTION_SCHEMA_VERSION = 1
+
+
+@dataclass(frozen=True)
+class SelectionConfig:
+    sequence: str | None = None
+    frame: int | None = None
+    frames: dict[int, int] = field(default_factory=dict)
+    include: tuple[int, ...] = ()
+    exclude: tuple[int, ...] = ()
+    stride: int = 10
+    max_candidates: int = 30
+
+
+@dataclass(frozen=True)
+class Selection:
+    pid: int
+    selected: bool
+    reason: str
+    sequence: str = ""
+    frame: int = -1
+    frame_reason: str = ""
+
+
+def mouth_openness(lm: np.ndarray) -> float:
+    lm = np.asarray(lm, np.float64)
+    width = np.linalg.norm(lm[54] - lm[48])
+    gap = np.mean([np.linalg.norm(lm[a] - lm[b]) for a, b in ((62, 66), (61, 67), (63, 65))])
+    return float(gap / max(width, 1e-9))
+
+
+def eye_openness(lm: np.ndarray) -> float:
+    lm = np.asarray(lm, np.float64)
+
+    def ear(o: int) -> float:
+        return (np.linalg.norm(lm[o + 1] - lm[o + 5]) + np.linalg.norm(lm[o + 2] - lm[o + 4])) / (
+            2.0 * max(np.linalg.norm(lm[o] - lm[o + 3]), 1e-9))
+
+    return float(0.5 * (ear(36) + ear(42)))
+
+
+def neutral_frame(landmarks: Sequence[np.ndarray | None]) -> tuple[int, float]:
+    """Index of the most neutral frame among per-frame landmarks (None = no face) and its score (lower = better)."""
+    ok = [i for i, lm in enumerate(landmarks) if lm is not None]
+    if not ok:
+        raise ValueError("no frame has landmarks")
+    eyes = np.array([eye_openness(landmarks[i]) for i in ok])
+    med = float(np.median(eyes))
+    scores = [mouth_openness(landmarks[i]) + abs(e - med) for i, e in zip(ok, eyes, strict=True)]
+    k = int(np.argmin(scores))
+    return ok[k], float(scores[k])
+
+
+def frontal_serial(cameras: dict[str, reader.Camera]) -> str:
+    """The camera whose centre is closest in direction to the rig's mean camera direction (seen from the rig centre)."""
+    centres = np.stack([c.centre_m for c in cameras.values()])
+    target = centres.mean(0) - _rig_focus(cameras)
+    dirs = centres - _rig_focus(cameras)
+    cos = dirs @ target / (np.linalg.norm(dirs, axis=1) * np.linalg.norm(target) + 1e-12)
+    return list(cameras)[int(np.argmax(cos))]
+
+
+def _rig_focus(cameras: dict[str, reader.Camera]) -> np.ndarray:
+    """Least-squares point closest to all optical axes (where the rig looks)."""
+    a = np.zeros((3, 3))
+    b = np.zeros(3)
+    for c in cameras.values():
+        d = c.forward / np.linalg.norm(c.forward)
+        p = np.eye(3) - np.outer(d, d)
+        a += p
+        b += p @ c.centre_m
+    return np.linalg.lstsq(a, b, rcond=None)[0]
+
+
+def choose_sequence(root: Path, pid: int, wanted: str | None) -> str:
+    seqs = reader.list_sequences(root, pid)
+    if not seqs:
+        raise reader.NersembleError(f"{reader.participant_dir(root, pid)}/sequences: no sequences")
+    if wanted is not None:
+        if wanted not in seqs:
+            raise reader.NersembleError(f"participant {pid:03d}: no sequence {wanted!r}; has {seqs}")
+        return wanted
+    return next((s for s in SEQUENCE_PREFERENCE if s in seqs), seqs[0])
+
+
+def choose_frame(root: Path, pid: int, sequence: str, config: SelectionConfig,
+                 detector: Callable[[np.ndarray], np.ndarray | None] | None) -> tuple[int, str]:
+    if pid in config.frames:
+        return int(config.frames[pid]), "given per subject"
+    if config.frame is not None:
+        return int(config.frame), "given for all subjects"
+    src = reader.open_sequence(root, pid, sequence)
+    if src.layout == "frames":
+        cands = list(src.frames)[:: config.stride][: config.max_candidates]
+    else:
+        n = reader.count_video_frames(reader.frame_path(src, 0, src.serials()[0]))
+        cands = list(range(0, n, config.stride))[: config.max_candidates]
+    if len(cands) == 1 or detector is None:
+        return cands[0], "first frame (single candidate)" if len(cands) == 1 else "first frame (no landmark detector)"
+    cams = reader.read_cameras(root, pid)
+    cam = cams[frontal_serial(cams)]
+    lms = [detector(reader.read_frame(src, t, cam)) for t in cands]
+    try:
+        k, score = neutral_frame(lms)
+    except ValueError:
+        return cands[0], "first frame (no face detected in any candidate)"
+    return cands[k], f"neutral criterion (score {score:.3f}, camera {cam.serial}, {len(cands)} candidates)"
+
+
+class LazyLandmarks:
+    """Landmark function for :func:`choose_frame` from a registered ``datagen.landmarks`` detector, built on first
+    use (so runs with a single candidate frame never load it). Input: linear (H, W, 3); output (68, 2) or None."""
+
+    def __init__(self, name: str = "mediapipe") -> None:
+        self.name = name
+        self._det = None
+
+    def __call__(self, image: np.ndarray) -> np.ndarray | None:
+        from datagen.imageio import srgb_encode
+        from datagen.landmarks import get_detector, to_uint8_rgb
+
+        if self._det is None:
+            self._det = get_detector(self.name)
+        faces = self._det.detect(to_uint8_rgb(np.clip(srgb_encode(np.clip(image, 0.0, 1.0)), 0.0, 1.0)))
+        return faces[0] if faces else None
+
+
+def select_subjects(root: str | Path, config: SelectionConfig | None = None,
+                    detector: Callable[[np.ndarray], np.ndarray | None] | None = None) -> list[Selection]:
+    """One :class:`Selection` per participant folder (module docstring)."""
+    cfg = config or SelectionConfig()
+    r = Path(root)
+    meta = reader.read_metadata(r)
+    out = []
+    for pid in reader.list_participants(r):
+        flags = reader.accessory_flags(meta.get(pid, {}))
+        if pid in cfg.exclude:
+            out.append(Selection(pid, False, "excluded by list"))
+            continue
+        if cfg.include and pid not in cfg.include:
+            out.append(Selection(pid, False, "not in the include list"))
+            continue
+        if flags and pid not in cfg.include:
+            out.append(Selection(pid, False, "accessories in metadata: " + ", ".join(flags)))
+            continue
+        try:
+            seq = choose_sequence(r, pid, cfg.sequence)
+            frame, why = choose_frame(r, pid, seq, cfg, detector)
+        except reader.NersembleError as exc:
+            out.append(Selection(pid, False, f"unreadable: {exc}"))
+            continue
+        reason = "included by list" if pid in cfg.include else ("no accessories in metadata" if pid in meta
+                                                                  else "no metadata row")
+        out.append(Selection(pid, True, reason, seq, frame, why))
+    return out
+
+
+def write_selection(path: str | Path, rows: list[Selection], config: SelectionConfig) -> None:
+    cfg = asdict(config)
+    cfg["frames"] = {str(k): v for k, v in config.frames.items()}
+    write_table(path, [asdict(r) for r in rows], kind=SELECTION_KIND, schema_version=SELECTION_SCHEMA_VERSION,
+                config=cfg)

@@ -1,0 +1,96 @@
+"""Texture fusion (visibility, robust combination) and the global SH light + albedo fit."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from hdri.library import builtin_hdri_dir, load_map
+from hdri.sphere import project_sh9, sh9_irradiance
+from nersemble_scan.fusion import FusionConfig, View, fuse, weighted_median
+from nersemble_scan.shfit import fit_sh_albedo, normalise_light
+from renderers.camera import orbit_camera
+from renderers.synth_scan import synth_head
+
+pytestmark = pytest.mark.mitsuba
+
+
+@pytest.fixture(scope="module")
+def head():
+    return synth_head(3, texture_size_px=32, resolution=40)
+
+
+def _view(serial, yaw, colour, size=64, pitch=0.0):
+    k = np.array([[size / 0.36, 0, size / 2], [0, size / 0.36, size / 2], [0, 0, 1.0]])
+    img = np.empty((size, size, 3), np.float32)
+    img[:] = colour
+    return View(serial, img, k, orbit_camera((0, 0, 0), 1.0, pitch, yaw))
+
+
+def test_back_view_contributes_nothing_to_the_face(head):
+    a, b = (0.6, 0.3, 0.2), (0.1, 0.9, 0.1)
+    views = [_view("front", 0.0, a), _view("back", 180.0, b)]
+    # min_cos = -1 disables the front-facing test: only the Mitsuba ray cast can reject the back view on the face
+    cfg = FusionConfig(texture_size_px=64, min_cos=-1.0, silhouette_ramp_frac=1e-6)
+    res = fuse(head.vertices_m, head.faces, head.uvs, head.vertex_normals, views, cfg)
+    s = res.surface
+    face = (s.normals[:, 2] > 0.5) & (s.points_m[:, 2] > 0.03)
+    assert face.sum() > 200
+    assert np.all(res.samples.weights[1, face] == 0.0)  # occluded by the head itself
+    back = (s.normals[:, 2] < -0.5) & (s.points_m[:, 2] < -0.03)
+    assert np.all(res.samples.weights[0, back] == 0.0) and np.mean(res.samples.weights[1, back] > 0) > 0.9
+    tex = res.texture[s.rows, s.cols]
+    seen = face & (res.samples.weights[0] > 0)
+    assert np.allclose(tex[seen], a, atol=1e-5)
+    assert np.allclose(tex[back & (res.samples.weights[1] > 0)], b, atol=1e-5)
+
+
+def test_robust_combination_suppresses_a_disagreeing_view(head):
+    a, c = np.array([0.5, 0.35, 0.25]), np.array([0.05, 0.05, 0.9])
+    views = [_view("l", -12.0, a), _view("m", 0.0, a, pitch=5.0), _view("r", 12.0, c)]
+    res = fuse(head.vertices_m, head.faces, head.uvs, head.vertex_normals, views, FusionConfig(texture_size_px=64))
+    w = res.samples.weights
+    all3 = np.all(w > 0, axis=0) & (w[2] < w[0] + w[1])  # seen by all three, the odd view outweighed
+    assert all3.sum() > 100
+    tex = res.texture[res.surface.rows, res.surface.cols][all3]
+    assert np.allclose(tex, a, atol=1e-5)  # a weighted mean would be pulled toward c
+    assert np.all(res.inlier_weights[2, all3] == 0.0)
+    assert res.covered[res.surface.rows, res.surface.cols][all3].all()
+
+
+def test_weighted_median_matches_a_direct_computation():
+    rng = np.random.default_rng(1)
+    v, w = rng.normal(size=(7, 50)), rng.uniform(0, 1, size=(7, 50))
+    got = weighted_median(v, w)
+    for j in range(50):
+        order = np.argsort(v[:, j])
+        cw = np.cumsum(w[order, j])
+        assert got[j] == v[order, j][np.searchsorted(cw, 0.5 * cw[-1])]
+
+
+def test_sh_fit_recovers_a_known_light():
+    rng = np.random.default_rng(2)
+    n = rng.normal(size=(4000, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    n = n[n[:, 2] > -0.3]  # mostly the front, like a face seen by a frontal rig
+    env = load_map(builtin_hdri_dir() / "sunset.exr")
+    true = project_sh9(env) * 0.7
+    albedo = np.array([0.45, 0.3, 0.2]) * (1.0 + 0.05 * rng.standard_normal((len(n), 1)))
+    e = sh9_irradiance(true, n)
+    assert e.min() > 0
+    obs = albedo * e / math.pi
+    views = np.stack([obs * (1 + 0.01 * rng.standard_normal(obs.shape)) for _ in range(3)])
+    weights = np.ones((3, len(n)))
+    fit = fit_sh_albedo(views.mean(0), n, np.ones(len(n)), views, weights, ridge=0.0)  # plain least squares
+    want = normalise_light(true)
+    assert np.abs(fit.sh9 - want).max() < 0.03 * np.abs(want).max()
+    damped = fit_sh_albedo(views.mean(0), n, np.ones(len(n)), views, weights)  # default ridge: a small bias only
+    assert np.abs(damped.sh9 - want).max() < 0.08 * np.abs(want).max()
+    # the albedo is recovered up to the normalisation's per-channel scale
+    ratio = fit.albedo / albedo
+    assert np.all(ratio.std(0) / ratio.mean(0) < 0.02)
+    assert fit.data_rel < 0.02 and fit.light_rel == pytest.approx(0.05, rel=0.3)  # 5 % albedo texture left over
+    # frontal irradiance of the normalised light is neutral with luminance pi (white_level 1)
+    assert np.allclose(sh9_irradiance(fit.sh9, np.array([0, 0, 1.0])), math.pi)

@@ -1,0 +1,34 @@
+"""A NeRSemble-Scan release is a scan library: `datagen pairs scans` renders pairs from it unchanged."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from datagen.cli import main as datagen_main
+from datagen.imageio import read_png, srgb_decode
+from datagen.pairs.manifest import verify
+from manifests import read_table
+from nersemble_scan.cli import main as nersemble_main
+
+pytestmark = [pytest.mark.mitsuba, pytest.mark.slow]
+
+
+def test_pairs_render_from_a_built_release(builtin_library, tmp_path):
+    assert nersemble_main(["-q", "synth", "--out", str(tmp_path / "capture"), "--subjects", "1"]) == 0
+    assert nersemble_main(
+        ["-q", "build", "--nersemble", str(tmp_path / "capture"), "--geometry", str(tmp_path / "capture" / "geometry"),
+         "--out", str(tmp_path / "release")]
+    ) == 0
+    assert nersemble_main(["-q", "verify", str(tmp_path / "release")]) == 0
+    args = ["-q", "pairs", "scans", "--scans", str(tmp_path / "release"), "--hdri", str(builtin_library),
+            "--out", str(tmp_path / "pairs"), "--per-scan", "2", "--resolution", "64", "--spp", "4", "--no-progress",
+            "--eval-subject-fraction", "0"]
+    assert datagen_main(args) == 0
+    rows = read_table(tmp_path / "pairs" / "manifest.parquet").to_pylist()
+    assert len(rows) == 2 and verify(tmp_path / "pairs") == []
+    for r in rows:
+        mask = read_png(tmp_path / "pairs" / r["mask_path"]) > 0.5
+        albedo = srgb_decode(read_png(tmp_path / "pairs" / r["albedo_path"]))
+        assert mask.mean() > 0.1  # the release's skin mask reaches the aligned frame
+        assert 0.05 < float(np.median(albedo[mask])) < 0.95  # a plausible recovered skin albedo
