@@ -68,6 +68,12 @@ class RunResult:
     seconds: float = 0.0
 
 
+def shared_dir(stage: Path) -> Path:
+    """``OUT/shared/``: deterministic per-subject precomputations of a run (e.g. an OLAT
+    subject-camera's alignment), written atomically; safe to delete, recomputed on demand."""
+    return Path(stage).parent.parent / "shared"
+
+
 def shard_items(items: Sequence[WorkItem], shard_index: int, shard_count: int) -> list[WorkItem]:
     return [i for i in items if i.index % shard_count == shard_index]
 

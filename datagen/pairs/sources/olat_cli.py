@@ -1,0 +1,89 @@
+"""`datagen pairs olat`: relight OLAT subjects under sampled HDRIs into aligned pairs."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+EPILOG = """\
+examples:
+  datagen olat synth --out olat --cameras 2 --resolution 256 --scan scans/synth_head_0000
+  datagen pairs olat --olat olat --hdri lib --out pairs_olat --per-view 12 --layout opendelight
+  datagen pairs olat --olat /data/FaceOLAT --hdri lib --out fo --cameras Cam06 Cam07 --downsample 2 --workers 2
+
+Each subject-camera gets --per-view relit images (the paper: 12) sharing one alignment, one albedo
+(the uniform-light proxy) and one landmark skin mask. Eval subjects only meet eval HDRIs.
+"""
+
+
+def register(psub: argparse._SubParsersAction) -> None:
+    from datagen.pairs.cli import add_run_arguments
+
+    p = psub.add_parser(
+        "olat", help="relight OLAT captures into aligned pairs", epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--olat", required=True, type=Path, help="FaceOLAT-layout root (ROOT/CamXX/<capture id>/...)")
+    add_run_arguments(p)
+    p.add_argument("--per-view", type=int, default=12, help="relit images per subject-camera (default 12)")
+    p.add_argument("--cameras", nargs="*", default=None, help="camera folders to use (default: all CamXX)")
+    p.add_argument("--subjects", nargs="*", default=None, help="capture ids to use (default: all)")
+    p.add_argument("--lights", type=Path, default=None, help="folder of the two light JSON files (default: ROOT)")
+    p.add_argument("--bad-frames", default="", help="comma-separated pattern frames to skip")
+    p.add_argument("--downsample", type=int, default=1, help="box-downsample frames on read by this factor")
+    p.add_argument("--basis", choices=["nearest", "smooth"], default="nearest", help="HDRI-to-light weights")
+    p.add_argument("--detector", default="mediapipe", help="landmark detector (datagen.landmarks registry)")
+    p.add_argument("--keep-raw", action="store_true", help="also keep the unaligned relit EXR")
+    p.set_defaults(func=_cmd_olat)
+
+
+def find_subject_cameras(root: Path, cameras, subjects) -> dict[str, list[str]]:
+    """capture id → sorted camera names that hold it."""
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: no such OLAT root")
+    cams = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith("Cam"))
+    if cameras:
+        missing = sorted(set(cameras) - set(cams))
+        if missing:
+            raise FileNotFoundError(f"{root}: camera folder(s) {missing} not found; have {cams}")
+        cams = sorted(cameras)
+    found: dict[str, list[str]] = {}
+    for cam in cams:
+        for sub in sorted(p.name for p in (root / cam).iterdir() if p.is_dir()):
+            if subjects is None or sub in subjects:
+                found.setdefault(sub, []).append(cam)
+    if not found:
+        raise FileNotFoundError(f"{root}: no capture folders under {cams} (expected ROOT/CamXX/<capture id>/)")
+    return found
+
+
+def _cmd_olat(args: argparse.Namespace) -> int:
+    from datagen.pairs.cli import _library_licences, execute
+    from datagen.pairs.plan import PlanConfig, Subject
+
+    found = find_subject_cameras(args.olat, args.cameras, args.subjects)
+    subjects = [Subject(sub, tuple((cam, 0.0, 0.0) for cam in cams)) for sub, cams in sorted(found.items())]
+    cfg = PlanConfig(
+        source="olat",
+        hdri_library=str(args.hdri),
+        seed=args.seed,
+        per_view=args.per_view,
+        renderer="olat-linear-combination",
+        spp=0,
+        resolution_px=args.resolution,
+        eval_subject_fraction=args.eval_subject_fraction,
+        eval_subjects=tuple(args.eval_subjects) if args.eval_subjects is not None else None,
+    )
+    context = {
+        "hdri_library": str(args.hdri),
+        "olat_root": str(args.olat.resolve()),
+        "lights": None if args.lights is None else str(args.lights.resolve()),
+        "bad_frames": [int(x) for x in args.bad_frames.split(",") if x.strip()],
+        "downsample": args.downsample,
+        "basis": args.basis,
+        "detector": args.detector,
+        "linear": bool(args.linear),
+        "keep_raw": bool(args.keep_raw),
+    }
+    licences = _library_licences(args.hdri) + [f"OLAT captures in {args.olat.name}: see their licence"]
+    return execute(args, subjects, cfg, context, licences=licences, seconds_per_item=0.5)

@@ -1,0 +1,94 @@
+"""The OLAT pair source: relit = exposure · Σ w_i · OLAT_i read straight from the frame files,
+energy-conserving weights, one alignment and albedo per subject-camera, the paper's layout."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from datagen.cli import main as datagen_main
+from datagen.imageio import read_exr, read_png
+from datagen.pairs.manifest import verify
+from hdri import sphere
+from hdri.library import load_library, load_map
+from manifests import read_table
+
+pytestmark = [pytest.mark.mitsuba, pytest.mark.slow]
+
+
+@pytest.fixture(scope="module")
+def olat_pairs(builtin_library, tmp_path_factory):
+    root = tmp_path_factory.mktemp("olat_pairs")
+    assert datagen_main(["-q", "scan", "synth", "--out", str(root / "scans"), "--count", "1", "--seed", "2", "--texture-size", "256"]) == 0
+    scan = next((root / "scans").iterdir())
+    assert datagen_main(["-q", "olat", "synth", "--out", str(root / "olat"), "--cameras", "1", "--resolution", "160",
+                         "--spp", "4", "--scan", str(scan)]) == 0  # fmt: skip
+    args = ["-q", "pairs", "olat", "--olat", str(root / "olat"), "--hdri", str(builtin_library), "--out", str(root / "out"),
+            "--per-view", "3", "--resolution", "128", "--keep-raw", "--layout", "opendelight", "--no-progress",
+            "--eval-subject-fraction", "0"]  # fmt: skip
+    assert datagen_main(args) == 0
+    return root
+
+
+def test_relit_image_is_the_weighted_sum_of_the_frame_files(olat_pairs):
+    out = olat_pairs / "out"
+    per_frame = json.loads((olat_pairs / "olat" / "light_pattern_per_frame.json").read_text())
+    rows = read_table(out / "manifest.parquet").to_pylist()
+    assert len(rows) == 3
+    r = rows[0]
+    rec = json.loads((out / "samples" / r["sample_id"] / "record.json").read_text())
+    w = np.asarray(rec["light_weights"])
+    cam_dir = next((olat_pairs / "olat").glob("Cam*"))
+    capture = next(cam_dir.iterdir())
+    expected = None
+    for frame, light in per_frame:
+        if light == 0:
+            continue
+        img = read_exr(capture / f"{capture.name}.{frame + 1:06d}.exr").astype(np.float64)
+        term = img * w[light - 1]
+        expected = term if expected is None else expected + term
+    expected *= r["exposure"]
+    raw = read_exr(out / rec["files"]["raw_image"]["path"])
+    np.testing.assert_allclose(raw, expected, rtol=1e-4, atol=1e-6 * float(expected.max()))
+
+
+def test_weights_conserve_the_maps_energy(olat_pairs, builtin_library):
+    out = olat_pairs / "out"
+    paths = {e.hdri_id: e.path for e in load_library(builtin_library)}
+    for r in read_table(out / "manifest.parquet").to_pylist():
+        rec = json.loads((out / "samples" / r["sample_id"] / "record.json").read_text())
+        env = load_map(paths[r["hdri_id"]]).astype(np.float64)
+        h, w = env.shape[:2]
+        power = (env * sphere.pixel_solid_angles(h, w)[:, None, None]).sum(axis=(0, 1))
+        np.testing.assert_allclose(np.asarray(rec["light_weights"]).sum(axis=0), power, rtol=1e-6)
+
+
+def test_one_alignment_and_albedo_per_subject_camera(olat_pairs):
+    out = olat_pairs / "out"
+    rows = read_table(out / "manifest.parquet").to_pylist()
+    assert len({tuple(r["alignment"]) for r in rows}) == 1
+    assert len({r["albedo_sha256"] for r in rows}) == 1 and len({r["mask_sha256"] for r in rows}) == 1
+    assert len({r["image_sha256"] for r in rows}) == 3
+    lm = np.asarray(rows[0]["landmarks"]).reshape(68, 2)
+    eyes = np.stack([lm[36:42].mean(0), lm[42:48].mean(0)])
+    mouth = lm[[48, 54]].mean(0)
+    assert eyes[:, 1].max() < mouth[1] and eyes[0, 0] < eyes[1, 0]  # an upright face after alignment
+    mask = read_png(out / rows[0]["mask_path"])
+    assert 0.05 < mask.mean() < 0.8
+    # the mask excludes the eyes: sample at the aligned eye centres
+    for x, y in eyes:
+        assert mask[int(y), int(x)] == 0.0
+    assert verify(out) == []
+
+
+def test_faceolat_training_layout(olat_pairs):
+    layout = olat_pairs / "out" / "opendelight" / "train"
+    rows = read_table(olat_pairs / "out" / "manifest.parquet").to_pylist()
+    sub, cam = rows[0]["subject"], rows[0]["view"]
+    assert sorted(p.name for p in (layout / "align_image" / sub / cam).iterdir()) == ["000.png", "001.png", "002.png"]
+    assert (layout / "align_diffuse" / f"{sub}_{cam}.png").read_bytes() == (olat_pairs / "out" / rows[0]["albedo_path"]).read_bytes()
+    assert (layout / "align_mask_face" / f"{sub}_{cam}.png").is_file()
+    assert math.isfinite(rows[0]["exposure"])
