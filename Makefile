@@ -35,7 +35,7 @@ $(STAMP): pyproject.toml | $(BIN)/python
 install: system-deps $(STAMP)
 
 demo: install
-	$(BIN)/datagen hdri index --builtin --out $(OUT)/hdri
+	$(BIN)/datagen demo --out $(OUT)
 
 test: install
 	$(BIN)/ruff check .

@@ -20,10 +20,11 @@ COMMAND_MODULES = (
     "datagen.align_cli",
     "datagen.pairs.cli",
     "datagen.eval_cli",
+    "datagen.demo",
 )
 
 EPILOG = """\
-Start with `datagen hdri index --builtin --out lib` to build the bundled CC0 HDRI library.
+Start with `datagen demo --out demo_out`: the whole engine on embedded data in a few minutes.
 Conventions (coordinates, equirect mapping, cameras, colour): docs/conventions.md.
 """
 
