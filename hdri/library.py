@@ -16,7 +16,6 @@ import json
 import logging
 import os
 import re
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -27,7 +26,7 @@ import pyarrow as pa
 from datagen.imageio import ImageReadError, read_exr, read_hdr
 from hdri import frequency as freq
 from hdri import sphere
-from manifests import atomic_path, atomic_write, read_table, sha256_file, write_table
+from manifests import atomic_write, link_or_copy, read_table, sha256_file, write_table
 
 log = logging.getLogger(__name__)
 
@@ -247,18 +246,6 @@ def analyse_map(img: np.ndarray) -> dict:
     }
 
 
-def _place_map(src: Path, dst: Path, sha: str) -> None:
-    """Hard-link or copy ``src`` to ``dst`` atomically; skip when ``dst`` already has the content."""
-    if dst.is_file() and sha256_file(dst) == sha:
-        return
-    with atomic_path(dst) as tmp:
-        tmp.unlink()
-        try:
-            os.link(src, tmp)
-        except OSError:
-            shutil.copyfile(src, tmp)
-
-
 def index_library(
     sources: Sequence[str | os.PathLike[str]],
     out_dir: str | os.PathLike[str],
@@ -301,7 +288,7 @@ def index_library(
         used_ids.add(hdri_id)
         seen_sha[sha] = hdri_id
         rel = f"maps/{hdri_id}{path.suffix.lower()}"
-        _place_map(path, out / rel, sha)
+        link_or_copy(path, out / rel, sha)
         stats = analyse_map(img)
         auto = freq.frequency_class(stats["frequency_score"], config.low_med_threshold, config.med_high_threshold)
         given = given_class_of(path)

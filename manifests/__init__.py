@@ -1,6 +1,14 @@
 """Versioned, hashed, relative-path Parquet manifests shared by every stage."""
 
-from manifests.files import atomic_path, atomic_write, canonical_json, config_hash, sha256_bytes, sha256_file
+from manifests.files import (
+    atomic_path,
+    atomic_write,
+    canonical_json,
+    config_hash,
+    link_or_copy,
+    sha256_bytes,
+    sha256_file,
+)
 from manifests.tables import (
     ManifestError,
     read_table,
@@ -13,6 +21,7 @@ from manifests.tables import (
 __all__ = [
     "atomic_write",
     "atomic_path",
+    "link_or_copy",
     "sha256_file",
     "sha256_bytes",
     "canonical_json",

@@ -52,6 +52,24 @@ def atomic_write(path: str | os.PathLike[str], data: bytes | str) -> str:
     return sha256_bytes(payload)
 
 
+def link_or_copy(src: str | os.PathLike[str], dst: str | os.PathLike[str], sha256: str | None = None) -> None:
+    """Publish ``src`` at ``dst`` as a hard link (a copy across file systems), atomically.
+
+    Nothing is done when ``dst`` already is ``src`` or, given ``sha256``, already holds that content.
+    """
+    import shutil
+
+    source, target = Path(src), Path(dst)
+    if target.is_file() and (os.path.samefile(source, target) or (sha256 is not None and sha256_file(target) == sha256)):
+        return
+    with atomic_path(target) as tmp:
+        tmp.unlink()
+        try:
+            os.link(source, tmp)
+        except OSError:
+            shutil.copyfile(source, tmp)
+
+
 def sha256_bytes(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 

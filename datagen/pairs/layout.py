@@ -9,27 +9,14 @@ Files are hard links to the samples (copies across file systems).
 
 from __future__ import annotations
 
-import os
-import shutil
 from collections import defaultdict
 from pathlib import Path
 
-from manifests import atomic_path, read_table, resolve_inside
+from manifests import link_or_copy, read_table, resolve_inside
 
 LAYOUT_DIR = "opendelight"
 SPLIT_NAMES = {"train": "train", "eval": "val"}
 SCAN_FOLDERS = {"image": "align_image", "albedo": "align_diffuse", "mask": "mask", "normal": "align_normal", "shadow_mask": "align_shadow_mask"}
-
-
-def _link(src: Path, dst: Path) -> None:
-    if dst.exists() and os.path.samefile(src, dst):
-        return
-    with atomic_path(dst) as tmp:
-        tmp.unlink()
-        try:
-            os.link(src, tmp)
-        except OSError:
-            shutil.copyfile(src, tmp)
 
 
 def export_opendelight(out_dir: str | Path, manifest_name: str = "manifest.parquet") -> Path:
@@ -44,11 +31,11 @@ def export_opendelight(out_dir: str | Path, manifest_name: str = "manifest.parqu
             key = ("olat", r["subject"], r["view"])
             k = counters[key]
             counters[key] += 1
-            _link(resolve_inside(root, r["image_path"]), layout / split / "align_image" / r["subject"] / r["view"] / f"{k:03d}.png")
+            link_or_copy(resolve_inside(root, r["image_path"]), layout / split / "align_image" / r["subject"] / r["view"] / f"{k:03d}.png")
             if k == 0:
                 stem = f"{r['subject']}_{r['view']}.png"
-                _link(resolve_inside(root, r["albedo_path"]), layout / split / "align_diffuse" / stem)
-                _link(resolve_inside(root, r["mask_path"]), layout / split / "align_mask_face" / stem)
+                link_or_copy(resolve_inside(root, r["albedo_path"]), layout / split / "align_diffuse" / stem)
+                link_or_copy(resolve_inside(root, r["mask_path"]), layout / split / "align_mask_face" / stem)
         else:
             key = ("scan", r["subject"])
             k = counters[key]
@@ -56,5 +43,5 @@ def export_opendelight(out_dir: str | Path, manifest_name: str = "manifest.parqu
             for kind, folder in SCAN_FOLDERS.items():
                 rel = r.get(f"{kind}_path")
                 if rel:
-                    _link(resolve_inside(root, rel), layout / split / r["subject"] / folder / f"{k:05d}.png")
+                    link_or_copy(resolve_inside(root, rel), layout / split / r["subject"] / folder / f"{k:05d}.png")
     return layout
