@@ -278,6 +278,43 @@ def subsurface_node(tree, scale_m: float, radius_ratios):
     return node
 
 
+def sun_light(name: str, direction_b: np.ndarray, strength: float):
+    """A delta sun (angle 0) shining *from* ``direction_b`` (Blender frame, unit), casting shadows.
+
+    Cycles' sun strength is the irradiance (W/m²) on a surface facing it; a sun emits along its local -Z,
+    so the object's +Z axis is set to ``direction_b``. Not linked to any collection (the caller links it).
+    """
+    from mathutils import Matrix
+
+    bpy = bpy_module()
+    light = bpy.data.lights.new(name, type="SUN")
+    light.energy = float(strength)
+    light.angle = 0.0
+    light.color = (1.0, 1.0, 1.0)
+    with contextlib.suppress(AttributeError):
+        light.use_shadow = True  # 4.0+: Cycles' "cast shadow" (was light.cycles.cast_shadow)
+    with contextlib.suppress(AttributeError):
+        light.cycles.cast_shadow = True
+    z = np.asarray(direction_b, np.float64) / np.linalg.norm(direction_b)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    m = np.eye(4)
+    m[:3, 0], m[:3, 1], m[:3, 2] = x, y, z
+    obj = bpy.data.objects.new(name, light)
+    obj.matrix_world = Matrix([[float(v) for v in row] for row in m])
+    return obj
+
+
+def plain_shadow_rays(obj) -> None:
+    """Shadow rays start at the shading point itself: no shadow-terminator offsets (Mitsuba has none)."""
+    for attr in ("shadow_terminator_geometry_offset", "shadow_terminator_shading_offset",
+                 "shadow_terminator_normal_offset"):
+        with contextlib.suppress(AttributeError):
+            setattr(obj, attr, 0.0)
+
+
 def set_mesh(mesh, vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray, normals: np.ndarray) -> None:
     """Fill a mesh from arrays (Blender frame): positions, triangles, per-vertex UVs and custom normals."""
     v = np.asarray(vertices, np.float32)
@@ -303,7 +340,7 @@ def purge_all() -> None:
     """Remove every datablock this module created and purge orphans (bpy leaks otherwise)."""
     bpy = bpy_module()
     for collection in (bpy.data.objects, bpy.data.meshes, bpy.data.materials, bpy.data.images, bpy.data.cameras,
-                       bpy.data.worlds, bpy.data.node_groups, bpy.data.textures):
+                       bpy.data.lights, bpy.data.worlds, bpy.data.node_groups, bpy.data.textures):
         for block in list(collection):
             if block.name == "Render Result":
                 continue

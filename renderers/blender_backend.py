@@ -9,6 +9,12 @@ pass (bpy 5.0 as a module saves no AOVs, see renderers/blender_adapter.py):
    box-filtered texture lookups and the coverage (alpha), like Mitsuba's aov/emitter pass.
 3. ``mask``: Emission(skin-mask texture), likewise.
 4. ``normal``: Emission(0.5 n + 0.5) of the interpolated vertex normal, decoded as 2 c - alpha.
+5. ``shadow`` (only with ``render.shadow_pass``): black world, one delta sun along the key light ``l``
+   with strength π, direct light only, a Diffuse BSDF (shading normal N, no normal map) whose colour is
+   ``[Ng·l > 0]·[N·l > 0] / max(N·l, 1e-4)``: each camera sample then contributes exactly V(l) (shadow ray)
+   times the facing test instead of cos·V, so the box-filtered pixel is the lit fraction with no
+   division of renders and no terminator noise (docs/rendering.md, "Shadow mask"). Shadow-terminator
+   offsets are off for this pass, so shadow rays start at the surface as in Mitsuba.
 
 Frames: Blender is Z-up; world→Blender is x_b = x, y_b = −z, z_b = y (``WORLD_TO_BLENDER``).
 Blender's equirect lookup is u = 0.5 − atan2(y_b, x_b)/2π, v from z_b (tested against the
@@ -134,6 +140,41 @@ def _emission_material(tree, image=None, normal: bool = False) -> None:
     ba.link(tree, emit.outputs["Emission"], out.inputs["Surface"])
 
 
+SHADOW_COS_FLOOR = 1e-4  # 1/cos is capped here; a sample with N·l below it contributes N·l / 1e-4 < 1
+
+
+def _shadow_material(tree, light_b: np.ndarray) -> None:
+    """Diffuse BSDF with colour [Ng·l > 0]·[N·l > 0] / max(N·l, floor): a sun of strength π then gives V·[facing]."""
+    out = ba.material_output(tree)
+    geo = ba.new_node(tree, "ShaderNodeNewGeometry")
+    l_vec = tuple(float(x) for x in light_b)
+    dots = {}
+    for socket in ("Normal", "True Normal"):
+        dot = ba.new_node(tree, "ShaderNodeVectorMath", operation="DOT_PRODUCT")
+        ba.link(tree, geo.outputs[socket], dot.inputs[0])
+        dot.inputs[1].default_value = l_vec
+        dots[socket] = dot.outputs["Value"]
+    gates = []
+    for socket in ("Normal", "True Normal"):
+        gt = ba.new_node(tree, "ShaderNodeMath", operation="GREATER_THAN")
+        ba.link(tree, dots[socket], gt.inputs[0])
+        gt.inputs[1].default_value = 0.0
+        gates.append(gt.outputs["Value"])
+    gate = ba.new_node(tree, "ShaderNodeMath", operation="MULTIPLY")
+    ba.link(tree, gates[0], gate.inputs[0])
+    ba.link(tree, gates[1], gate.inputs[1])
+    floor = ba.new_node(tree, "ShaderNodeMath", operation="MAXIMUM")
+    ba.link(tree, dots["Normal"], floor.inputs[0])
+    floor.inputs[1].default_value = SHADOW_COS_FLOOR
+    div = ba.new_node(tree, "ShaderNodeMath", operation="DIVIDE")
+    ba.link(tree, gate.outputs["Value"], div.inputs[0])
+    ba.link(tree, floor.outputs["Value"], div.inputs[1])
+    diffuse = ba.new_node(tree, "ShaderNodeBsdfDiffuse")
+    diffuse.inputs["Roughness"].default_value = 0.0
+    ba.link(tree, div.outputs["Value"], diffuse.inputs[ba.DIFFUSE_COLOR])
+    ba.link(tree, diffuse.outputs["BSDF"], out.inputs["Surface"])
+
+
 def _build_world(tree, env_image, lookup: np.ndarray) -> None:
     out = ba.world_output(tree)
     coord = ba.new_node(tree, "ShaderNodeTexCoord")
@@ -159,8 +200,11 @@ def _black_world(tree) -> None:
     ba.link(tree, bg.outputs["Background"], out.inputs["Surface"])
 
 
-def build_scene(scene: Scene, scan: Scan, env: np.ndarray) -> dict:
-    """Create the Blender data for one scene in the (emptied) current scene; returns the pass materials."""
+def build_scene(scene: Scene, scan: Scan, env: np.ndarray, shadow_light_dir: np.ndarray | None = None) -> dict:
+    """Create the Blender data for one scene in the (emptied) current scene; returns the pass materials.
+
+    With ``shadow_light_dir`` (world, unit) also the shadow-pass material and its sun (not yet linked).
+    """
     import bpy
 
     ba.purge_all()
@@ -178,6 +222,12 @@ def build_scene(scene: Scene, scan: Scan, env: np.ndarray) -> dict:
     _emission_material(materials["normal"].node_tree, normal=True)
     for name in ("albedo", "mask", "normal"):
         ba.disable_emission_sampling(materials[name])
+    sun = None
+    if shadow_light_dir is not None:
+        light_b = WORLD_TO_BLENDER @ np.asarray(shadow_light_dir, np.float64)
+        materials["shadow"] = ba.new_material("shadow")
+        _shadow_material(materials["shadow"].node_tree, light_b)
+        sun = ba.sun_light("key_light", light_b, math.pi)
 
     mesh = bpy.data.meshes.new("scan")
     c = WORLD_TO_BLENDER
@@ -201,7 +251,8 @@ def build_scene(scene: Scene, scan: Scan, env: np.ndarray) -> dict:
     _build_world(env_world.node_tree, ba.float_image("environment", env), env_lookup_matrix(scene.environment.env_to_world))
     black = ba.new_world("black")
     _black_world(black.node_tree)
-    return {"mesh": mesh, "materials": materials, "env_world": env_world, "black_world": black}
+    return {"mesh": mesh, "materials": materials, "env_world": env_world, "black_world": black, "object": obj,
+            "sun": sun}
 
 
 def _to_matrix(m: np.ndarray):
@@ -210,12 +261,22 @@ def _to_matrix(m: np.ndarray):
     return Matrix([[float(x) for x in row] for row in m])
 
 
-def render(scene: Scene, scan: Scan, env: np.ndarray) -> RenderPasses:
-    """Render all passes (radiance without exposure; the caller applies it)."""
+def render(scene: Scene, scan: Scan, env: np.ndarray, shadow_light_dir: np.ndarray | None = None) -> RenderPasses:
+    """Render all passes (radiance without exposure; the caller applies it).
+
+    With ``render.shadow_pass`` the shadow mask is rendered for ``shadow_light_dir`` (world, unit; computed
+    from the scene and map by :func:`renderers.outputs.shadow_light_world` when None).
+    """
     import bpy
 
     _ensure_init()
-    data = build_scene(scene, scan, env)
+    if scene.render.shadow_pass and shadow_light_dir is None:
+        from renderers.outputs import shadow_light_world
+
+        shadow_light_dir = shadow_light_world(scene, env)
+    if not scene.render.shadow_pass:
+        shadow_light_dir = None
+    data = build_scene(scene, scan, env, shadow_light_dir)
     bl_scene = bpy.context.scene
     r = scene.render
     out: dict[str, np.ndarray] = {}
@@ -232,6 +293,18 @@ def render(scene: Scene, scan: Scan, env: np.ndarray) -> RenderPasses:
                 ba.configure_exr_output(bl_scene, path)
                 ba.render_still()
                 out[name] = ba.read_rgba_exr(path)
+            if data["sun"] is not None:  # last, so that the sun never lights the other passes
+                ba.configure_cycles(bl_scene, scene.camera.width, scene.camera.height, r.spp, r.seed, 1,
+                                    device=_device)
+                ba.set_transparent_film(bl_scene, True)
+                bl_scene.world = data["black_world"]
+                data["mesh"].materials[0] = data["materials"]["shadow"]
+                ba.plain_shadow_rays(data["object"])
+                bl_scene.collection.objects.link(data["sun"])
+                path = Path(tmp) / "shadow.exr"
+                ba.configure_exr_output(bl_scene, path)
+                ba.render_still()
+                out["shadow"] = ba.read_rgba_exr(path)
     finally:
         ba.purge_all()
     alpha = np.clip(out["albedo"][..., 3], 0.0, 1.0)
@@ -244,4 +317,6 @@ def render(scene: Scene, scan: Scan, env: np.ndarray) -> RenderPasses:
         normal=normalise_normals(normal_b @ WORLD_TO_BLENDER, alpha),  # n = C^T n_b for row vectors
         renderer="blender",
         renderer_version=f"{ba.version_string()} (Cycles {bl_scene.cycles.device})",
+        shadow=np.clip(out["shadow"][..., 0], 0.0, 1.0).astype(np.float32) if "shadow" in out else None,
+        shadow_light_dir=None if "shadow" not in out else np.asarray(shadow_light_dir, np.float64),
     )

@@ -2,7 +2,8 @@
 
 ``datagen consistency`` writes ``DIR/report.json`` (per scene and pass: PSNR and mean relative
 difference inside the skin mask for ``image`` and ``albedo``, IoU for ``mask`` and ``alpha``, the largest
-landmark disagreement in pixels) and ``DIR/compare.png`` (Blender | Mitsuba | 8x difference per scene).
+landmark disagreement in pixels, the shadow-mask IoU when both renders have the shadow pass) and
+``DIR/compare.png`` (Blender | Mitsuba | 8x difference per scene).
 Subsurface scattering is off in these renders (it exists only in Blender).
 """
 
@@ -24,7 +25,7 @@ from renderers.scan import MaterialParams, Scan
 log = logging.getLogger(__name__)
 
 THRESHOLDS = {"albedo_psnr_db": 40.0, "image_psnr_db": 32.0, "mask_iou": 0.99, "alpha_iou": 0.99,
-              "landmark_px": 0.5}
+              "landmark_px": 0.5, "shadow_iou": 0.98}
 BUILTIN_HDRIS = ("sunset", "studio")  # one low-frequency, one high-frequency bundled map
 BUILTIN_SIZE_PX = 256
 BUILTIN_SPP = 256
@@ -123,6 +124,11 @@ def compare_renders(blender, mitsuba, lm_blender: dict | None = None, lm_mitsuba
                      "mean_rel_diff": mean_relative_difference(blender.albedo, mitsuba.albedo, region)}
     out["mask"] = {"iou": soft_iou(blender.mask, mitsuba.mask)}
     out["alpha"] = {"iou": soft_iou(blender.alpha, mitsuba.alpha)}
+    if getattr(blender, "shadow", None) is not None and getattr(mitsuba, "shadow", None) is not None:
+        # iou: the lit fraction; shadowed_iou: the covered-but-not-lit part (stricter: the smaller region)
+        out["shadow"] = {"iou": soft_iou(blender.shadow, mitsuba.shadow),
+                         "shadowed_iou": soft_iou(np.clip(blender.alpha - blender.shadow, 0.0, 1.0),
+                                                  np.clip(mitsuba.alpha - mitsuba.shadow, 0.0, 1.0))}
     lm = landmark_disagreement_px(lm_blender, lm_mitsuba)
     if lm is not None:
         out["landmarks"] = lm
@@ -138,6 +144,8 @@ def failures(figures: dict[str, Any], thresholds: dict[str, float] = THRESHOLDS)
         value = figures[pass_name][key]
         if not (value >= thresholds[tkey]):
             bad.append(f"{pass_name} {key} {value:.3f} < {thresholds[tkey]}")
+    if "shadow" in figures and "shadow_iou" in thresholds and not (figures["shadow"]["iou"] >= thresholds["shadow_iou"]):
+        bad.append(f"shadow iou {figures['shadow']['iou']:.4f} < {thresholds['shadow_iou']}")
     lm = figures.get("landmarks")
     if lm is not None and not (lm["max_px"] <= thresholds["landmark_px"]):
         bad.append(f"landmarks max {lm['max_px']:.3f} px > {thresholds['landmark_px']}")
@@ -188,7 +196,8 @@ def write_builtin_scenes(out_dir: str | os.PathLike[str], config: BuiltinConfig 
         scene = Scene(scan=scan_dir, camera=camera,
                       environment=EnvironmentSpec(hdri=hdri, env_to_world=rot,
                                                   exposure=frontal_exposure(load_map(hdri), rot)),
-                      render=RenderSpec(spp=config.spp, seed=config.seed, max_bounces=config.max_bounces))
+                      render=RenderSpec(spp=config.spp, seed=config.seed, max_bounces=config.max_bounces,
+                                        shadow_pass=True))
         path = out / f"scene_{name}.json"
         write_scene(scene, path, relative=False)  # the bundled maps live in the bpy wheel, not beside the JSON
         paths.append(path)
@@ -207,6 +216,10 @@ def _compare_tiles(blender, mitsuba, label: str) -> tuple[list[np.ndarray], list
         a, b = getattr(blender, pass_name) * gain, getattr(mitsuba, pass_name) * gain
         tiles += [a, b, np.abs(a - b) * 8.0]
         labels += [[f"{label} {pass_name}", "Blender"], [f"{label} {pass_name}", "Mitsuba"], ["|difference| x8", ""]]
+    if getattr(blender, "shadow", None) is not None and getattr(mitsuba, "shadow", None) is not None:
+        a, b = (np.repeat(x.shadow[..., None], 3, axis=2) for x in (blender, mitsuba))
+        tiles += [a, b, np.abs(a - b)]
+        labels += [[f"{label} shadow", "Blender"], [f"{label} shadow", "Mitsuba"], ["|difference|", ""]]
     return tiles, labels
 
 
@@ -226,7 +239,8 @@ def run_consistency(scene_paths: Sequence[str | os.PathLike[str]], out_dir: str 
     report: dict[str, Any] = {"thresholds": thresholds, "subsurface": False,
                               "note": "subsurface scattering is off (Blender-only option); "
                                       "image PSNR peak = Mitsuba max in the region, albedo peak = 1; "
-                                      "region = skin mask > 0.5 in both renders; IoU of soft masks = sum(min)/sum(max)",
+                                      "region = skin mask > 0.5 in both renders; IoU of soft masks = sum(min)/sum(max); "
+                                      "shadow = lit fraction toward the key light (docs/rendering.md)",
                               "scenes": []}
     tiles: list[np.ndarray] = []
     labels: list[list[str]] = []

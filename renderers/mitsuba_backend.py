@@ -1,4 +1,4 @@
-"""Mitsuba 3 backend: translates a :class:`~renderers.scene.Scene` into two Mitsuba renders.
+"""Mitsuba 3 backend: translates a :class:`~renderers.scene.Scene` into Mitsuba renders (two, three with shadows).
 
 1. Beauty: ``path`` integrator (``max_depth = max_bounces + 1``), ``envmap`` with
    ``to_world = env_to_world`` (Mitsuba's equirect with identity ``to_world`` *is* the toolkit's
@@ -8,6 +8,12 @@
    ``path`` with ``max_depth = 1`` (emission at the first hit only), wrapped in an ``aov`` integrator
    that adds the albedo (``diffuse`` BSDF with the albedo texture) and the shading normal. Same film,
    box filter and sampler, so albedo/mask/alpha are box-filtered texture lookups like Cycles' AOVs.
+3. Shadow mask (only with ``render.shadow_pass``): no lights, a Python ``SamplingIntegrator``
+   (:class:`ShadowMaskIntegrator`) whose every camera sample returns exactly 1 when the first hit's
+   geometric and shading normals (flipped toward the camera on back faces) face the key light ``l`` and a
+   shadow ray toward ``l`` (origin lifted by only ``SHADOW_RAY_OFFSET_REL``) escapes the scene, else 0.
+   The box-filtered film average is the lit fraction of the pixel, with no division and so no noise at
+   the terminator (docs/rendering.md).
 
 The world stays +Y up; cameras are OpenCV (Mitsuba's camera frame is x left, y up, z forward, hence
 the diag(-1, -1, 1) flip). Textures are bound as raw float bitmaps (no colour conversion), bilinear,
@@ -131,8 +137,78 @@ def _stack(ch: dict[str, np.ndarray], names: tuple[str, ...]) -> np.ndarray:
     return np.stack([ch[n] for n in names], axis=-1).astype(np.float32)
 
 
-def render(scene: Scene, scan: Scan, env: np.ndarray) -> RenderPasses:
-    """Render all passes (radiance without exposure; the caller applies it)."""
+_shadow_integrator_class = None
+SHADOW_RAY_OFFSET_REL = 1e-6  # shadow-ray origin offset, relative to 1 + max|p| (Mitsuba's own: ~1e-4)
+
+
+def shadow_mask_integrator(mi, light_dir_world: np.ndarray):
+    """A :class:`mi.SamplingIntegrator` returning V(l)·[n_g·l > 0]·[n_s·l > 0] per camera sample (docs above)."""
+    global _shadow_integrator_class
+    import drjit as dr
+
+    if _shadow_integrator_class is None or _shadow_integrator_class.variant != mi.variant():
+
+        class ShadowMaskIntegrator(mi.SamplingIntegrator):
+            variant = mi.variant()
+
+            def __init__(self, props, light_dir):
+                super().__init__(props)
+                self.light = mi.ScalarVector3f([float(x) for x in light_dir])
+
+            def sample(self, scene, sampler, ray, medium=None, active=True):
+                si = scene.ray_intersect(mi.Ray3f(ray), active)
+                valid = si.is_valid()
+                light = mi.Vector3f(self.light)
+                if dr.is_jit_v(light):
+                    dr.make_opaque(light)  # a kernel parameter, not a literal: no recompilation per direction
+                back = dr.dot(si.n, ray.d) > 0.0  # seen from behind: the twosided surface's front is the other side
+                sign = dr.select(back, -1.0, 1.0)
+                facing = valid & (sign * dr.dot(si.n, light) > 0.0) & (sign * dr.dot(si.sh_frame.n, light) > 0.0)
+                # si.spawn_ray would lift the origin by ~1e-4 (1 + max|p|), i.e. 0.1 mm on a head: enough to see
+                # over an occluder in a contact crease (lips, eyelids) that Cycles, which starts shadow rays at
+                # the point and skips the own triangle, reports. A few float32 ulps along the geometric normal
+                # (toward the light, since n_g·l > 0) avoid self-hits on the own triangle.
+                p = si.p
+                scale = 1.0 + dr.maximum(dr.maximum(dr.abs(p.x), dr.abs(p.y)), dr.abs(p.z))
+                origin = p + (sign * si.n) * (SHADOW_RAY_OFFSET_REL * scale)
+                occluded = scene.ray_test(mi.Ray3f(origin, light), facing)
+                lit = facing & ~occluded
+                return mi.Spectrum(dr.select(lit, 1.0, 0.0)), valid, []
+
+            def aov_names(self):
+                return []
+
+            def to_string(self):
+                return f"ShadowMaskIntegrator[light={self.light}]"
+
+        _shadow_integrator_class = ShadowMaskIntegrator
+    return _shadow_integrator_class(mi.Properties(), np.asarray(light_dir_world, np.float64))
+
+
+def render_shadow_mask(scene: Scene, scan: Scan, light_dir_world: np.ndarray) -> np.ndarray:
+    """(H, W) float32 shadow mask: box-filtered lit fraction for the world direction ``light_dir_world``."""
+    mi = mitsuba()
+    r = scene.render
+    tex = material_textures(scan)
+    shadow_scene = mi.load_dict({
+        "type": "scene",
+        "sensor": sensor_dict(scene.camera, r.spp),
+        "scan": build_mesh(mi, scan, {"type": "twosided", "bsdf": {"type": "diffuse",
+                                                                    "reflectance": _bitmap(mi, tex.diffuse)}}),
+    })
+    integrator = shadow_mask_integrator(mi, light_dir_world)
+    mi.render(shadow_scene, integrator=integrator, seed=int(r.seed) + 1, spp=int(r.spp))  # aux samples
+    ch = _channels(shadow_scene.sensors()[0].film())
+    del shadow_scene
+    return np.clip(ch["R"], 0.0, 1.0).astype(np.float32)
+
+
+def render(scene: Scene, scan: Scan, env: np.ndarray, shadow_light_dir: np.ndarray | None = None) -> RenderPasses:
+    """Render all passes (radiance without exposure; the caller applies it).
+
+    With ``render.shadow_pass`` the shadow mask is rendered for ``shadow_light_dir`` (world, unit; computed
+    from the scene and map by :func:`renderers.outputs.shadow_light_world` when None).
+    """
     r = scene.render
     if r.subsurface_mm > 0:
         raise ValueError("render.subsurface_mm > 0 is a Blender-only option; set it to 0 for Mitsuba")
@@ -168,6 +244,13 @@ def render(scene: Scene, scan: Scan, env: np.ndarray) -> RenderPasses:
     ch = _channels(aux.sensors()[0].film())
     del aux
     alpha = ch["A"].astype(np.float32)
+    shadow = None
+    if r.shadow_pass:
+        from renderers.outputs import shadow_light_world
+
+        if shadow_light_dir is None:
+            shadow_light_dir = shadow_light_world(scene, env)
+        shadow = render_shadow_mask(scene, scan, shadow_light_dir)
     return RenderPasses(
         image=image,
         albedo=_stack(ch, ("albedo.R", "albedo.G", "albedo.B")),
@@ -176,4 +259,6 @@ def render(scene: Scene, scan: Scan, env: np.ndarray) -> RenderPasses:
         normal=normalise_normals(_stack(ch, ("nn.X", "nn.Y", "nn.Z")), alpha),
         renderer="mitsuba",
         renderer_version=f"{mi.__version__} ({mi.variant()})",
+        shadow=shadow,
+        shadow_light_dir=None if shadow is None else np.asarray(shadow_light_dir, np.float64),
     )

@@ -4,8 +4,18 @@
 the camera (texture lookups, box-filtered over the pixel, 0 where nothing is hit), ``DIR/mask.png`` skin
 mask x coverage, ``DIR/alpha.png`` coverage, ``DIR/normal.exr`` world-space shading normals (interpolated
 vertex normals before normal mapping, unit length where covered, 0 elsewhere; +Y up),
-``DIR/landmarks.json`` (when the scan has landmarks), ``DIR/image.png`` / ``DIR/albedo.png`` sRGB previews
-and ``DIR/render.json`` (renderer, scene, sha256 of every file).
+``DIR/landmarks.json`` (when the scan has landmarks), ``DIR/image.png`` / ``DIR/albedo.png`` sRGB previews,
+``DIR/shadow.png`` (only when the scene's ``render.shadow_pass`` is on: the fraction of each pixel whose
+surface faces the key light and sees it unoccluded, 16-bit plain values) and ``DIR/render.json``
+(renderer, scene, sha256 of every file, the key-light direction of the shadow pass).
+
+Shadow mask (docs/rendering.md, "Shadow mask"): the direct light of an HDRI scene is its key light,
+``l = env_to_world @ key_light(map)`` (hdri/frequency.py) unless the scene gives ``key_light_dir``.
+``shadow(pixel)`` = box-filtered fraction of the pixel's footprint whose visible surface point has both
+its geometric and its shading normal (interpolated vertex normal, no normal map; both flipped toward the
+camera on back faces) facing ``l`` and whose shadow ray toward ``l`` escapes the scan's geometry. Each
+backend makes every camera sample contribute exactly that 0/1 value (see the backends), so the pass has
+no terminator noise.
 
 Landmark positions are pure math from the camera (identical for both backends by construction);
 visibility is a ray test against the scan's triangles from the camera centre.
@@ -13,6 +23,7 @@ visibility is a ray test against the scan's triangles from the camera centre.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -36,7 +47,12 @@ OUTPUT_FILES = ("image.exr", "albedo.exr", "mask.png", "alpha.png", "normal.exr"
 
 @dataclass(frozen=True)
 class RenderPasses:
-    """One render: ``image``/``albedo``/``normal`` (H, W, 3) float32, ``mask``/``alpha`` (H, W) float32."""
+    """One render: ``image``/``albedo``/``normal`` (H, W, 3) float32, ``mask``/``alpha`` (H, W) float32.
+
+    ``shadow`` (H, W) float32 in [0, 1] and ``shadow_light_dir`` (3,) float64 (the world-space unit
+    direction toward the key light it was computed for) are present only when the scene asks for the
+    shadow pass (``render.shadow_pass``), else None.
+    """
 
     image: np.ndarray
     albedo: np.ndarray
@@ -45,6 +61,8 @@ class RenderPasses:
     normal: np.ndarray
     renderer: str
     renderer_version: str
+    shadow: np.ndarray | None = None
+    shadow_light_dir: np.ndarray | None = None
 
 
 def normalise_normals(normal_sum: np.ndarray, alpha: np.ndarray) -> np.ndarray:
@@ -53,6 +71,27 @@ def normalise_normals(normal_sum: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     length = np.linalg.norm(n, axis=-1, keepdims=True)
     ok = (np.asarray(alpha)[..., None] > 1e-6) & (length > 1e-6)
     return np.where(ok, n / np.maximum(length, 1e-12), 0.0).astype(np.float32)
+
+
+def shadow_light_world(scene: Scene, env: np.ndarray | None) -> np.ndarray:
+    """World-space unit direction (3,) toward the key light: ``env_to_world @ d_map``.
+
+    ``d_map`` is ``environment.key_light_dir`` when the scene gives it, else ``hdri.frequency.key_light(env)``
+    (the brightest compact light of the map, as in the HDRI library's ``key_light_dir`` column).
+    """
+    e = scene.environment
+    if e.key_light_dir is not None:
+        d_map = np.asarray(e.key_light_dir, np.float64)
+    else:
+        if env is None:
+            raise ValueError("the shadow pass needs the environment map (or environment.key_light_dir in the scene)")
+        from hdri.frequency import key_light
+
+        d_map, score = key_light(np.asarray(env, np.float32))
+        if score <= 0.0:
+            log.warning("%s: the map has no light; the shadow pass uses the map's +Y as key light", e.hdri)
+    d = e.env_to_world_array @ np.asarray(d_map, np.float64)
+    return d / np.linalg.norm(d)
 
 
 # --------------------------------------------------------------------------- landmarks
@@ -124,6 +163,11 @@ def write_outputs(out_dir: str | os.PathLike[str], passes: RenderPasses, scene: 
         "image.png": write_png(out / "image.png", passes.image, srgb=True),
         "albedo.png": write_png(out / "albedo.png", passes.albedo, srgb=True),
     }
+    shadow_record: dict[str, Any] = {}
+    if passes.shadow is not None:
+        hashes["shadow.png"] = write_png(out / "shadow.png", np.clip(passes.shadow, 0.0, 1.0), srgb=False, bits=16)
+        if passes.shadow_light_dir is not None:
+            shadow_record["shadow_light_dir_world"] = [float(x) for x in passes.shadow_light_dir]
     lms = landmarks_2d(scene.camera, scan)
     if lms is not None:
         hashes["landmarks.json"] = atomic_write(out / "landmarks.json", json.dumps(lms, indent=1) + "\n")
@@ -133,6 +177,7 @@ def write_outputs(out_dir: str | os.PathLike[str], passes: RenderPasses, scene: 
         "scene": scene_to_dict(scene),
         "scan_id": scan.scan_id,
         "files": hashes,
+        **shadow_record,
         **(extra or {}),
     }
     atomic_write(out / "render.json", json.dumps(record, indent=2, sort_keys=True) + "\n")
@@ -156,12 +201,11 @@ def render_passes(scene: Scene, renderer: str, scan: Scan | None = None, env: np
         from renderers import mitsuba_backend as backend
     else:
         from renderers import blender_backend as backend  # type: ignore[no-redef]
-    raw = backend.render(scene, scan, np.asarray(env, np.float32))
+    env = np.asarray(env, np.float32)
+    light = shadow_light_world(scene, env) if scene.render.shadow_pass else None
+    raw = backend.render(scene, scan, env, shadow_light_dir=light)
     exposure = np.float32(scene.environment.exposure)
-    return RenderPasses(
-        image=(raw.image * exposure).astype(np.float32), albedo=raw.albedo, mask=raw.mask, alpha=raw.alpha,
-        normal=raw.normal, renderer=raw.renderer, renderer_version=raw.renderer_version,
-    )
+    return dataclasses.replace(raw, image=(raw.image * exposure).astype(np.float32))
 
 
 def render_to_folder(scene: Scene, renderer: str, out_dir: str | os.PathLike[str], scan: Scan | None = None,

@@ -8,9 +8,12 @@ docs/conventions.md.
 ```
 {"scan": "<scan folder>",
  "camera": {"width": 128, "height": 128, "K": [[fx,0,cx],[0,fy,cy],[0,0,1]], "world_to_camera": <4x4>},
- "environment": {"hdri": "<.exr or .hdr>", "env_to_world": <3x3>, "exposure": 1.0},
- "render": {"spp": 64, "seed": 0, "max_bounces": 4, "pixel_filter": "box", "subsurface_mm": 0.0}}
+ "environment": {"hdri": "<.exr or .hdr>", "env_to_world": <3x3>, "exposure": 1.0,
+                 "key_light_dir": [x, y, z]},
+ "render": {"spp": 64, "seed": 0, "max_bounces": 4, "pixel_filter": "box", "subsurface_mm": 0.0,
+            "shadow_pass": false}}
 ```
+(``key_light_dir``, map frame, is optional: absent = computed from the map.)
 """
 
 from __future__ import annotations
@@ -42,6 +45,24 @@ def _matrix(value: Any, shape: tuple[int, int], what: str) -> Matrix:
     if arr.shape != shape or not np.all(np.isfinite(arr)):
         raise SceneError(f"{what}: expected a finite {shape[0]}x{shape[1]} matrix, got shape {arr.shape}")
     return tuple(tuple(float(x) for x in row) for row in arr)
+
+
+def _unit_vector(value: Any, what: str) -> tuple[float, float, float]:
+    """Three finite numbers with a non-zero length, normalised (left as given when already unit length)."""
+    if isinstance(value, (str, bytes)) or isinstance(value, bool):
+        raise SceneError(f"{what}: expected a list of 3 numbers, got {value!r}")
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise SceneError(f"{what}: expected a list of 3 numbers") from exc
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise SceneError(f"{what}: expected 3 finite numbers, got {value!r}")
+    norm = float(np.linalg.norm(arr))
+    if norm < 1e-9:
+        raise SceneError(f"{what}: the direction must not be the zero vector")
+    if abs(norm - 1.0) > 1e-9:  # keep unit input bit-exact so the JSON round trip is stable
+        arr = arr / norm
+    return (float(arr[0]), float(arr[1]), float(arr[2]))
 
 
 @dataclass(frozen=True)
@@ -93,11 +114,17 @@ class CameraSpec:
 
 @dataclass(frozen=True)
 class EnvironmentSpec:
-    """Equirect map (``.exr``/``.hdr``) placed by ``env_to_world``; ``exposure`` scales the rendered radiance."""
+    """Equirect map (``.exr``/``.hdr``) placed by ``env_to_world``; ``exposure`` scales the rendered radiance.
+
+    ``key_light_dir`` (unit 3-vector in the *map* frame, optional) is the direction toward the map's key
+    light used by the shadow-mask pass; ``None`` means "compute it from the map with
+    ``hdri.frequency.key_light``" (the HDRI library's ``key_light_dir`` column holds the same value).
+    """
 
     hdri: Path
     env_to_world: Matrix = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
     exposure: float = 1.0
+    key_light_dir: tuple[float, float, float] | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hdri", Path(self.hdri))
@@ -110,6 +137,8 @@ class EnvironmentSpec:
         if not (np.isfinite(self.exposure) and self.exposure > 0):
             raise SceneError(f"environment.exposure must be a positive number, got {self.exposure}")
         object.__setattr__(self, "exposure", float(self.exposure))
+        if self.key_light_dir is not None:
+            object.__setattr__(self, "key_light_dir", _unit_vector(self.key_light_dir, "environment.key_light_dir"))
 
     @property
     def env_to_world_array(self) -> np.ndarray:
@@ -131,8 +160,12 @@ class RenderSpec:
     max_bounces: int = 4
     pixel_filter: str = "box"
     subsurface_mm: float = 0.0
+    shadow_pass: bool = False
 
     def __post_init__(self) -> None:
+        if not isinstance(self.shadow_pass, (bool, np.bool_)):
+            raise SceneError(f"render.shadow_pass must be true or false, got {self.shadow_pass!r}")
+        object.__setattr__(self, "shadow_pass", bool(self.shadow_pass))
         for name in ("spp", "seed", "max_bounces"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
@@ -193,6 +226,8 @@ def scene_from_dict(data: Any, base_dir: str | os.PathLike[str] | None = None, s
         if not isinstance(env_d.get("hdri"), str):
             raise SceneError(f"{source}: environment.hdri must be a path string")
         env_d["hdri"] = _resolve(env_d["hdri"], base)
+        if env_d.get("key_light_dir", 0) is None:  # explicit null = computed from the map
+            del env_d["key_light_dir"]
         env = EnvironmentSpec(**env_d)
         rnd = RenderSpec(**_section(RenderSpec, top.get("render", {}), "render", source))
         if not isinstance(top["scan"], str):
@@ -220,14 +255,17 @@ def scene_to_dict(scene: Scene, base_dir: str | os.PathLike[str] | None = None) 
     """JSON-ready dict; with ``base_dir`` paths are written relative to it."""
     base = Path(base_dir) if base_dir is not None else None
     c, e, r = scene.camera, scene.environment, scene.render
+    env: dict[str, Any] = {"hdri": _path_str(e.hdri, base), "env_to_world": [list(row) for row in e.env_to_world],
+                           "exposure": e.exposure}
+    if e.key_light_dir is not None:  # absent = computed from the map
+        env["key_light_dir"] = list(e.key_light_dir)
     return {
         "scan": _path_str(scene.scan, base),
         "camera": {"width": int(c.width), "height": int(c.height), "K": [list(row) for row in c.K],
                    "world_to_camera": [list(row) for row in c.world_to_camera]},
-        "environment": {"hdri": _path_str(e.hdri, base), "env_to_world": [list(row) for row in e.env_to_world],
-                        "exposure": e.exposure},
+        "environment": env,
         "render": {"spp": int(r.spp), "seed": int(r.seed), "max_bounces": int(r.max_bounces),
-                   "pixel_filter": r.pixel_filter, "subsurface_mm": r.subsurface_mm},
+                   "pixel_filter": r.pixel_filter, "subsurface_mm": r.subsurface_mm, "shadow_pass": r.shadow_pass},
     }
 
 
