@@ -97,6 +97,7 @@ class HdriEntry:
     frequency_class: str
     split: str
     sh9: np.ndarray  # (9, 3) radiance SH, map frame
+    key_light_dir: np.ndarray  # (3,) map frame, the score's key light (hdri.frequency.key_light)
 
     def frontal_irradiance(self, env_to_world: np.ndarray, normal_world: Sequence[float] = (0.0, 0.0, 1.0)) -> np.ndarray:
         """RGB irradiance (3,) on a surface facing ``normal_world``, map placed by ``env_to_world``.
@@ -418,6 +419,7 @@ def load_library(lib_dir: str | os.PathLike[str]) -> list[HdriEntry]:
                 frequency_class=row["frequency_class"],
                 split=row["split"],
                 sh9=np.asarray(row["sh9"], np.float64).reshape(3, 9).T,
+                key_light_dir=np.asarray(row["key_light_dir"], np.float64),
             )
         )
     return entries

@@ -77,3 +77,29 @@ def test_manifest_layout_and_splits(scan_pairs):
     assert (n[inner][:, 2] < 0).mean() > 0.95
     img = srgb_decode(read_png(scan_pairs / rows[0]["image_path"]))
     assert img[inner].mean() > 0.05
+    assert (scan_pairs / "opendelight" / "val" / eval_subject / "align_shadow_mask" / "00000.png").is_file()
+
+
+def test_shadow_mask_is_dark_where_skin_faces_away_from_the_key_light(scan_pairs, builtin_library):
+    scan_pairs, _ = scan_pairs
+    from hdri.library import load_library
+
+    key = {e.hdri_id: e.key_light_dir for e in load_library(builtin_library)}
+    checked = 0
+    for r in read_table(scan_pairs / "manifest.parquet").to_pylist():
+        rec = json.loads((scan_pairs / "samples" / r["sample_id"] / "record.json").read_text())
+        light_world = np.asarray(r["env_to_world"]).reshape(3, 3) @ key[r["hdri_id"]]
+        light_cam = np.asarray(rec["camera"]["world_to_camera"])[:3, :3] @ light_world
+        n = read_png(scan_pairs / r["normal_path"]) * 2 - 1
+        shadow = read_png(scan_pairs / r["shadow_mask_path"])
+        inner = binary_erosion(read_png(scan_pairs / r["mask_path"]) > 0.99, iterations=2)
+        cos = n @ light_cam
+        away = inner & (cos < -0.2)
+        facing = inner & (cos > 0.2)
+        if away.any():  # a surface facing away is not lit (up to pixels straddling a crease)
+            assert shadow[away].mean() < 0.05 and (shadow[away] > 0).mean() < 0.1
+        if facing.sum() > 50:
+            assert shadow[facing].mean() > 0.5  # most surface facing the key light is lit (convex head)
+            checked += 1
+        assert np.all(shadow <= read_png(scan_pairs / r["mask_path"]) + 1.0)  # in [0, 1]
+    assert checked >= 1

@@ -150,8 +150,12 @@ def plan_digest(items: Sequence[WorkItem]) -> str:
     return hashlib.sha256(payload.encode()).hexdigest()
 
 
-def resolve_hdri_path(library_dir: str | Path, hdri_id: str) -> Path:
+def resolve_hdri(library_dir: str | Path, hdri_id: str) -> HdriEntry:
     for e in load_library(library_dir):
         if e.hdri_id == hdri_id:
-            return e.path
+            return e
     raise KeyError(f"HDRI {hdri_id!r} not in library {library_dir}")
+
+
+def resolve_hdri_path(library_dir: str | Path, hdri_id: str) -> Path:
+    return resolve_hdri(library_dir, hdri_id).path

@@ -7,7 +7,8 @@ raw view and resampling it, the crop is folded into the camera (:func:`aligned_c
 aligned image, albedo, mask and normals are rendered at the output size: no interpolation blur,
 no black borders where the crop leaves the raw frame, exact anti-aliased targets. The stored
 ``alignment`` is the raw → aligned matrix of the raw camera, as for photos.
-``normal`` is the camera-space shading normal encoded 0.5·n + 0.5.
+``normal`` is the camera-space shading normal encoded 0.5·n + 0.5; ``shadow_mask`` is the backends'
+shadow pass (1 where the HDRI's key light reaches the surface unoccluded; docs/rendering.md).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import numpy as np
 
 from datagen.align import compute_alignment
 from datagen.imageio import write_exr, write_png
-from datagen.pairs.plan import WorkItem, resolve_hdri_path
+from datagen.pairs.plan import WorkItem, resolve_hdri
 from hdri.library import load_map
 
 DEFAULT_BORDER_SCALE = 0.85
@@ -34,9 +35,9 @@ def _scan(path: str):
 
 
 @functools.lru_cache(maxsize=16)
-def _env(library: str, hdri_id: str) -> tuple[str, np.ndarray]:
-    path = resolve_hdri_path(library, hdri_id)
-    return str(path), load_map(path)
+def _env(library: str, hdri_id: str) -> tuple[str, np.ndarray, list[float]]:
+    entry = resolve_hdri(library, hdri_id)
+    return str(entry.path), load_map(entry.path), [float(x) for x in entry.key_light_dir]
 
 
 def raw_camera(scan, resolution_px: int, pitch_deg: float, yaw_deg: float):
@@ -81,7 +82,7 @@ def produce(item: WorkItem, context: dict, stage: Path) -> dict:
     scan = _scan(scan_path)
     if scan.landmarks68_m is None:
         raise ValueError(f"scan {scan_path} has no landmarks68 in scan.json; alignment needs them")
-    hdri_path, env = _env(context["hdri_library"], item.hdri["hdri_id"])
+    hdri_path, env, key_light_dir = _env(context["hdri_library"], item.hdri["hdri_id"])
     raw_px = int(context.get("raw_resolution") or item.resolution_px)
     camera = raw_camera(scan, raw_px, item.pitch_deg, item.yaw_deg)
     scene = Scene(
@@ -91,8 +92,11 @@ def produce(item: WorkItem, context: dict, stage: Path) -> dict:
             hdri=hdri_path,
             env_to_world=np.asarray(item.hdri["env_to_world"], float).reshape(3, 3).tolist(),
             exposure=float(item.hdri["exposure"]),
+            key_light_dir=key_light_dir,
         ),
-        render=RenderSpec(spp=item.spp, seed=item.seed % (2**31), max_bounces=int(context.get("max_bounces", 4))),
+        render=RenderSpec(
+            spp=item.spp, seed=item.seed % (2**31), max_bounces=int(context.get("max_bounces", 4)), shadow_pass=True
+        ),
     )
     raw_lm = np.asarray(landmarks_2d(camera, scan)["points_px"], np.float64)
     alignment = compute_alignment(
@@ -103,7 +107,9 @@ def produce(item: WorkItem, context: dict, stage: Path) -> dict:
     lms = landmarks_2d(aligned, scan)
     n_cam = camera_space_normals(passes.normal, aligned.world_to_camera_array)
     covered = np.linalg.norm(n_cam, axis=-1, keepdims=True) > 1e-6
-    files = {"image": "image.png", "albedo": "albedo.png", "mask": "mask.png", "normal": "normal.png"}
+    files = {"image": "image.png", "albedo": "albedo.png", "mask": "mask.png", "normal": "normal.png",
+             "shadow_mask": "shadow_mask.png"}
+    write_png(stage / "shadow_mask.png", passes.shadow, srgb=False)
     write_png(stage / "image.png", np.clip(passes.image, 0.0, None), srgb=True)
     write_png(stage / "albedo.png", np.clip(passes.albedo, 0.0, 1.0), srgb=True)
     write_png(stage / "mask.png", passes.mask, srgb=False)
@@ -113,7 +119,7 @@ def produce(item: WorkItem, context: dict, stage: Path) -> dict:
         write_exr(stage / "albedo.exr", passes.albedo)
         files.update(image_exr="image.exr", albedo_exr="albedo.exr")
     if context.get("keep_raw"):
-        raw = render_passes(scene, item.renderer, scan, env)
+        raw = render_passes(replace(scene, render=replace(scene.render, shadow_pass=False)), item.renderer, scan, env)
         write_exr(stage / "raw_image.exr", raw.image)
         write_exr(stage / "raw_albedo.exr", raw.albedo)
         write_png(stage / "raw_mask.png", raw.mask, srgb=False)
