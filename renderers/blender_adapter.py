@@ -58,6 +58,10 @@ def configure_cycles(scene, width: int, height: int, spp: int, seed: int, max_bo
     scene.render.resolution_x = int(width)
     scene.render.resolution_y = int(height)
     scene.render.resolution_percentage = 100
+    threads = worker_threads()
+    if threads:  # a pool worker gets its share of the cores (datagen.pairs.engine)
+        scene.render.threads_mode = "FIXED"
+        scene.render.threads = threads
     scene.render.pixel_aspect_x = 1.0
     scene.render.pixel_aspect_y = 1.0
     scene.render.film_transparent = False
@@ -348,3 +352,11 @@ def purge_all() -> None:
                 collection.remove(block, do_unlink=True)
     with contextlib.suppress(RuntimeError, TypeError):
         bpy.data.orphans_purge(do_local_ids=True, do_linked_ids=True, do_recursive=True)
+
+
+def worker_threads() -> int | None:
+    """Threads this process may use, when a worker pool set ``OPENDELIGHT_THREADS``; else None (all cores)."""
+    import os
+
+    value = os.environ.get("OPENDELIGHT_THREADS")
+    return int(value) if value else None

@@ -74,13 +74,17 @@ def uv_sphere_scan(radius_m: float = 0.1, segments: int = 64, rings: int = 32, a
 
 
 def psnr_db(a: np.ndarray, b: np.ndarray, region: np.ndarray, peak: float | None = None) -> float:
-    """PSNR of ``a`` against the reference ``b`` over ``region`` (H, W) bool; peak = max of ``b`` there unless given."""
-    x, y = np.asarray(a, np.float64)[region], np.asarray(b, np.float64)[region]
-    if x.size == 0:
+    """PSNR of ``a`` against the reference ``b`` over ``region`` (H, W) bool; peak = max of ``b`` there unless given.
+
+    The toolkit's one masked PSNR (``datagen.metrics.masked_psnr``) with this peak; NaN for an empty region.
+    """
+    from datagen.metrics import masked_psnr
+
+    inside = np.asarray(region, bool)
+    if not inside.any():
         return float("nan")
-    ref_peak = float(y.max()) if peak is None else float(peak)
-    mse = float(np.mean((x - y) ** 2))
-    return float("inf") if mse == 0 else 10.0 * math.log10(ref_peak**2 / mse)
+    ref_peak = float(np.asarray(b, np.float64)[inside].max()) if peak is None else float(peak)
+    return masked_psnr(a, b, inside.astype(np.float32), data_range=ref_peak)
 
 
 def mean_relative_difference(a: np.ndarray, b: np.ndarray, region: np.ndarray) -> float:

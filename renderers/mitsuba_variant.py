@@ -75,6 +75,11 @@ def mitsuba() -> ModuleType:
                 variant,
             )
         _chosen = variant
+        threads = os.environ.get("OPENDELIGHT_THREADS")
+        if threads:  # a pool worker gets its share of the cores (datagen.pairs.engine)
+            import drjit as dr
+
+            dr.set_thread_count(int(threads))
         return mi
     raise RuntimeError("no usable Mitsuba variant: " + "; ".join(errors))
 

@@ -103,3 +103,20 @@ def test_shadow_mask_is_dark_where_skin_faces_away_from_the_key_light(scan_pairs
             checked += 1
         assert np.all(shadow <= read_png(scan_pairs / r["mask_path"]) + 1.0)  # in [0, 1]
     assert checked >= 1
+
+
+@pytest.mark.blender
+@pytest.mark.slow
+def test_blender_pool_workers_start_after_the_parent_imported_bpy(builtin_library, tmp_path):
+    """Spawned workers inherit sys.path; bpy's script folders in it must not shadow bpy there."""
+    import sys
+
+    import bpy  # noqa: F401 - the parent has imported bpy, as after any in-process Blender render
+
+    assert any("scripts" in p and "bpy" in p for p in sys.path)
+    assert datagen_main(["-q", "scan", "synth", "--out", str(tmp_path / "scans"), "--count", "1", "--seed", "0", "--texture-size", "128"]) == 0
+    args = ["-q", "pairs", "scans", "--scans", str(tmp_path / "scans"), "--hdri", str(builtin_library), "--out",
+            str(tmp_path / "out"), "--per-scan", "2", "--resolution", "32", "--spp", "4", "--renderer", "blender",
+            "--workers", "2", "--no-progress", "--eval-subject-fraction", "0"]  # fmt: skip
+    assert datagen_main(args) == 0
+    assert len(read_table(tmp_path / "out" / "manifest.parquet")) == 2

@@ -184,9 +184,36 @@ def run_items(items: Sequence[WorkItem], out_dir: str | Path, context: dict[str,
     return result
 
 
+def _init_worker(threads: int) -> None:
+    """Give each pool worker its share of the cores: renderers and BLAS otherwise each start one
+    thread per core, and N workers on N cores oversubscribe them N-fold."""
+    for var in ("OPENDELIGHT_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = str(threads)
+
+
+@contextlib.contextmanager
+def _spawn_safe_sys_path():
+    """Spawned workers start with the parent's ``sys.path``. Once the parent has imported bpy, that
+    holds Blender's ``bpy/<version>/scripts/...`` folders, whose pure-Python ``bpy`` package shadows
+    the real module in a fresh process (``No module named '_bpy'``). Hide them while workers start;
+    bpy adds them again itself wherever it is imported."""
+    import sys
+
+    saved = list(sys.path)
+    marker = f"{os.sep}bpy{os.sep}"
+    sys.path[:] = [p for p in saved if not (marker in p and f"{os.sep}scripts" in p)]
+    try:
+        yield
+    finally:
+        sys.path[:] = saved
+
+
 def _run_pool(payloads, context, out, run: RunConfig, account) -> bool:
     # spawn: bpy and Mitsuba hold threads and global state that must not be forked.
-    with ProcessPoolExecutor(max_workers=run.workers, mp_context=get_context("spawn")) as pool:
+    threads = max(1, (os.cpu_count() or 1) // run.workers)
+    with _spawn_safe_sys_path(), ProcessPoolExecutor(
+        max_workers=run.workers, mp_context=get_context("spawn"), initializer=_init_worker, initargs=(threads,)
+    ) as pool:
         pending = set()
         queue = list(reversed(payloads))
         while queue or pending:
