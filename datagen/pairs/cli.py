@@ -91,10 +91,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     ana.add_argument("--subjects", type=int, default=4, help="number of sphere subjects")
     ana.add_argument("--per-view", type=int, default=2, help="HDRI samples per view")
     ana.set_defaults(func=_cmd_analytic)
-    for name in ("scans", "olat"):
-        register_source = _source_registrars().get(name)
-        if register_source:
-            register_source(psub)
+    from datagen.pairs.sources import olat_cli, scan_cli
+
+    scan_cli.register(psub)
+    olat_cli.register(psub)
 
     m = sub.add_parser("manifest", help="verify, merge and summarise pair manifests")
     msub = m.add_subparsers(dest="manifest_command", metavar="ACTION", required=True)
@@ -107,24 +107,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     st = msub.add_parser("stats", help="print a summary of a manifest")
     st.add_argument("dir", type=Path)
     st.set_defaults(func=_cmd_stats)
-
-
-def _source_registrars() -> dict:
-    """Source CLIs that exist (scans and OLAT land with their modules)."""
-    out = {}
-    try:
-        from datagen.pairs.sources import scan_cli
-
-        out["scans"] = scan_cli.register
-    except ImportError:
-        pass
-    try:
-        from datagen.pairs.sources import olat_cli
-
-        out["olat"] = olat_cli.register
-    except ImportError:
-        pass
-    return out
 
 
 def _cmd_analytic(args: argparse.Namespace) -> int:
