@@ -120,3 +120,14 @@ def test_blender_pool_workers_start_after_the_parent_imported_bpy(builtin_librar
             "--workers", "2", "--no-progress", "--eval-subject-fraction", "0"]  # fmt: skip
     assert datagen_main(args) == 0
     assert len(read_table(tmp_path / "out" / "manifest.parquet")) == 2
+
+
+def test_the_same_command_twice_gives_identical_manifests(builtin_library, tmp_path):
+    assert datagen_main(["-q", "scan", "synth", "--out", str(tmp_path / "scans"), "--count", "1", "--seed", "3", "--texture-size", "128"]) == 0
+    outs = []
+    for name in ("a", "b"):
+        args = ["-q", "pairs", "scans", "--scans", str(tmp_path / "scans"), "--hdri", str(builtin_library), "--out",
+                str(tmp_path / name), "--per-scan", "2", "--resolution", "32", "--spp", "4", "--no-progress"]  # fmt: skip
+        assert datagen_main(args) == 0
+        outs.append((tmp_path / name / "manifest.parquet").read_bytes())
+    assert outs[0] == outs[1]  # renders, hashes and all
