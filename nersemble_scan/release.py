@@ -18,9 +18,7 @@ import math
 import os
 import shutil
 import traceback
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +26,7 @@ import numpy as np
 
 from datagen.face_masks import skin_mask as landmark_skin_mask
 from datagen.imageio import write_png
+from datagen.pairs.engine import RunConfig, dispatch
 from manifests import ManifestError, atomic_write, canonical_json, read_table, sha256_file, write_table
 from nersemble_scan import reader
 from nersemble_scan.delight import ViewContext, make_delighter
@@ -284,7 +283,7 @@ def build_release(nersemble: str | Path, geometry: str | Path, release: str | Pa
     args = [(str(nersemble), str(geometry), asdict(r), cfg, str(rel)) for r in chosen]
     bar = tqdm(total=len(args), desc="subjects", unit="scan", disable=not progress)
 
-    def account(status: tuple[str, str, str]) -> None:
+    def account(status: tuple[str, str, str]) -> bool:
         sid, state, msg = status
         if state == "produced":
             result.produced += 1
@@ -294,30 +293,11 @@ def build_release(nersemble: str | Path, geometry: str | Path, release: str | Pa
             result.failed.append(sid)
             log.warning("subject %s failed: %s", sid, msg)
         bar.update(1)
+        return False  # a failing subject never stops the build
 
     try:
-        if executor == "ray":
-            import ray
-
-            started = not ray.is_initialized()
-            if started:
-                ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
-            try:
-                remote = ray.remote(num_cpus=1)(_produce)
-                for st in ray.get([remote.remote(*a) for a in args]):
-                    account(st)
-            finally:
-                if started:
-                    ray.shutdown()
-        elif executor == "local" and workers > 1:
-            with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-                for st in pool.map(_produce, *zip(*args, strict=True)) if args else []:
-                    account(st)
-        elif executor == "local":
-            for a in args:
-                account(_produce(*a))
-        else:
-            raise ValueError(f"unknown executor {executor!r}; use local or ray")
+        # The pair engine's execution mechanism: in-process, spawned pool (cores shared out) or Ray.
+        dispatch(_produce, args, RunConfig(workers=workers, executor=executor, max_failures=None), account)
     finally:
         bar.close()
     if package if package is not None else shard_count == 1:

@@ -15,10 +15,10 @@ pytestmark = [pytest.mark.mitsuba, pytest.mark.slow]
 
 
 def test_pairs_render_from_a_built_release(builtin_library, tmp_path):
-    assert nersemble_main(["-q", "synth", "--out", str(tmp_path / "capture"), "--subjects", "1"]) == 0
+    assert nersemble_main(["-q", "synth", "--out", str(tmp_path / "capture"), "--subjects", "2"]) == 0
     assert nersemble_main(
         ["-q", "build", "--nersemble", str(tmp_path / "capture"), "--geometry", str(tmp_path / "capture" / "geometry"),
-         "--out", str(tmp_path / "release")]
+         "--out", str(tmp_path / "release"), "--workers", "2"]  # the engine's spawned pool
     ) == 0
     assert nersemble_main(["-q", "verify", str(tmp_path / "release")]) == 0
     args = ["-q", "pairs", "scans", "--scans", str(tmp_path / "release"), "--hdri", str(builtin_library),
@@ -26,9 +26,9 @@ def test_pairs_render_from_a_built_release(builtin_library, tmp_path):
             "--eval-subject-fraction", "0"]
     assert datagen_main(args) == 0
     rows = read_table(tmp_path / "pairs" / "manifest.parquet").to_pylist()
-    assert len(rows) == 2 and verify(tmp_path / "pairs") == []
+    assert len(rows) == 4 and verify(tmp_path / "pairs") == []
     for r in rows:
         mask = read_png(tmp_path / "pairs" / r["mask_path"]) > 0.5
         albedo = srgb_decode(read_png(tmp_path / "pairs" / r["albedo_path"]))
         assert mask.mean() > 0.1  # the release's skin mask reaches the aligned frame
-        assert 0.05 < float(np.median(albedo[mask])) < 0.95  # a plausible recovered skin albedo
+        assert 0.01 < float(np.median(albedo[mask])) < 0.95  # a plausible recovered skin albedo (dark skin ~0.05)

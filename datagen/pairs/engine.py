@@ -165,17 +165,8 @@ def run_items(items: Sequence[WorkItem], out_dir: str | Path, context: dict[str,
         bar.set_postfix(failed=len(result.failed))
         return run.max_failures is not None and len(result.failed) > run.max_failures
 
-    payloads = [i.to_json() for i in todo]
     try:
-        if run.executor == "ray":
-            result.stopped_early = _run_ray(payloads, context, str(out), run, account)
-        elif run.workers == 1:
-            for p in payloads:
-                if account(produce_item(p, context, str(out))):
-                    result.stopped_early = True
-                    break
-        else:
-            result.stopped_early = _run_pool(payloads, context, str(out), run, account)
+        result.stopped_early = dispatch(produce_item, [(i.to_json(), context, str(out)) for i in todo], run, account)
     finally:
         bar.close()
     result.seconds = time.perf_counter() - start
@@ -208,17 +199,29 @@ def _spawn_safe_sys_path():
         sys.path[:] = saved
 
 
-def _run_pool(payloads, context, out, run: RunConfig, account) -> bool:
+def dispatch(func: Callable[..., Any], calls: Sequence[tuple], run: RunConfig, account: Callable[[Any], bool]) -> bool:
+    """Run ``func(*args)`` for every tuple of ``calls`` in-process (1 worker), in a spawned process pool,
+    or on Ray; ``account(result)`` sees each result as it arrives and returns True to stop early.
+    Returns whether it stopped early. ``func`` must be importable by name (pool and Ray pickle it).
+    The one execution mechanism of the pair engine and of ``nersemble-scan build``."""
+    if run.executor == "ray":
+        return _run_ray(func, calls, run, account)
+    if run.workers == 1:
+        return any(account(func(*args)) for args in calls)
+    return _run_pool(func, calls, run, account)
+
+
+def _run_pool(func, calls, run: RunConfig, account) -> bool:
     # spawn: bpy and Mitsuba hold threads and global state that must not be forked.
     threads = max(1, (os.cpu_count() or 1) // run.workers)
     with _spawn_safe_sys_path(), ProcessPoolExecutor(
         max_workers=run.workers, mp_context=get_context("spawn"), initializer=_init_worker, initargs=(threads,)
     ) as pool:
         pending = set()
-        queue = list(reversed(payloads))
+        queue = list(reversed(calls))
         while queue or pending:
             while queue and len(pending) < 2 * run.workers:
-                pending.add(pool.submit(produce_item, queue.pop(), context, out))
+                pending.add(pool.submit(func, *queue.pop()))
             done, pending = wait(pending, return_when=FIRST_COMPLETED)
             for fut in done:
                 if account(fut.result()):
@@ -228,7 +231,7 @@ def _run_pool(payloads, context, out, run: RunConfig, account) -> bool:
     return False
 
 
-def _run_ray(payloads, context, out, run: RunConfig, account) -> bool:
+def _run_ray(func, calls, run: RunConfig, account) -> bool:
     import ray
 
     started_here = not ray.is_initialized()
@@ -238,8 +241,8 @@ def _run_ray(payloads, context, out, run: RunConfig, account) -> bool:
         else:
             ray.init(num_cpus=run.workers, include_dashboard=False, log_to_driver=False)
     try:
-        remote = ray.remote(num_cpus=1, max_retries=2)(produce_item)
-        pending = [remote.remote(p, context, out) for p in payloads]
+        remote = ray.remote(num_cpus=1, max_retries=2)(func)
+        pending = [remote.remote(*args) for args in calls]
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
             for ref in done:
