@@ -50,13 +50,16 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _output_names(paths: list[Path]) -> list[str]:
     """Unique output stems: the file stem, suffixed _2, _3 ... on collisions (order of the arguments)."""
-    seen: dict[str, int] = {}
+    used: set[str] = set()
     names = []
     for p in paths:
         stem = p.stem or "image"
-        n = seen.get(stem, 0) + 1
-        seen[stem] = n
-        names.append(stem if n == 1 else f"{stem}_{n}")
+        name, n = stem, 1
+        while name in used:  # also skips a suffixed name that another input already has (a.png, x/a.png, a_2.png)
+            n += 1
+            name = f"{stem}_{n}"
+        used.add(name)
+        names.append(name)
     return names
 
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 EPILOG = """\
 example:
-  datagen demo --out demo_out          # about 5 minutes on 2 cores
+  datagen demo --out demo_out          # about 3 minutes on 2 cores
   datagen demo --out quick --resolution 128 --spp 16 --per-scan 2 --olat-per-view 3
 
 Rerunning resumes: finished samples are kept.
@@ -95,5 +95,6 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     lines.append("  next: datagen manifest verify DIR; datagen eval PRED_DIR --manifest DIR/manifest.parquet")
     text = "\n".join(lines)
     print(text)
-    atomic_write(out / "SUMMARY.txt", text + "\n")
+    # the file keeps what was made, not how long it took (outputs carry no run-dependent timings)
+    atomic_write(out / "SUMMARY.txt", "\n".join(line for line in lines if not line.startswith("  time:")) + "\n")
     return max(status.values())

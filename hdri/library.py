@@ -154,7 +154,14 @@ def find_hdri_files(sources: Iterable[str | os.PathLike[str]]) -> list[Path]:
 
 
 def load_map(path: Path, min_width_px: int = 64) -> np.ndarray:
-    """Read and validate one equirect map; raise :class:`HdriValidationError` with the reason."""
+    """Read and validate one equirect map; raise :class:`HdriValidationError` ``"<path>: <reason>"``."""
+    try:
+        return _load_map(Path(path), min_width_px)
+    except HdriValidationError as exc:
+        raise HdriValidationError(f"{path}: {exc}") from None
+
+
+def _load_map(path: Path, min_width_px: int) -> np.ndarray:
     suffix = path.suffix.lower()
     try:
         if suffix == ".exr":
@@ -274,8 +281,9 @@ def index_library(
         try:
             img = load_map(path, config.min_width_px)
         except HdriValidationError as exc:
-            log.warning("rejected %s: %s", path, exc)
-            rejected.append({"source": path.as_posix(), "reason": str(exc)})
+            reason = str(exc).removeprefix(f"{path}: ")
+            log.warning("rejected %s: %s", path, reason)
+            rejected.append({"source": path.as_posix(), "reason": reason})
             continue
         sha = sha256_file(path)
         if sha in seen_sha:

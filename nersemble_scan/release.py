@@ -27,7 +27,7 @@ import numpy as np
 from datagen.face_masks import skin_mask as landmark_skin_mask
 from datagen.imageio import write_png
 from datagen.pairs.engine import RunConfig, dispatch
-from manifests import ManifestError, atomic_write, canonical_json, read_table, sha256_file, write_table
+from manifests import ManifestError, atomic_write, canonical_json, read_table, resolve_inside, sha256_file, write_table
 from nersemble_scan import reader
 from nersemble_scan.delight import ViewContext, make_delighter
 from nersemble_scan.fusion import FusionConfig, View, dilate_fill, fuse
@@ -411,12 +411,19 @@ def verify_release(release: str | Path) -> list[str]:
     if not (rel / CHECKSUMS_NAME).is_file():
         problems.append(f"{CHECKSUMS_NAME}: missing")
     else:
-        for line in (rel / CHECKSUMS_NAME).read_text().splitlines():
+        for lineno, line in enumerate((rel / CHECKSUMS_NAME).read_text().splitlines(), 1):
             if line.strip():
-                digest, name = line.split("  ", 1)
+                digest, sep, name = line.partition("  ")
+                if not sep or len(digest) != 64:
+                    problems.append(f"{CHECKSUMS_NAME}:{lineno}: malformed line (want '<sha256>  <path>')")
+                    continue
                 sums[name] = digest
     for name in sorted({**sums, **listed}):
-        p = rel / name
+        try:
+            p = resolve_inside(rel, name)
+        except ManifestError as exc:
+            problems.append(f"{name}: {exc}")
+            continue
         if not p.is_file():
             problems.append(f"{name}: listed but missing")
             continue

@@ -133,7 +133,7 @@ def landmarks_2d(camera: CameraSpec, scan: Scan) -> dict[str, Any] | None:
     pts = np.asarray(scan.landmarks68_m, np.float64)
     xy, depth = project_points(camera.K_array, camera.world_to_camera_array, pts)
     in_front = depth > 1e-6
-    inside = in_front & (xy[:, 0] >= 0) & (xy[:, 0] <= camera.width) & (xy[:, 1] >= 0) & (xy[:, 1] <= camera.height)
+    inside = in_front & (xy[:, 0] >= 0) & (xy[:, 0] < camera.width) & (xy[:, 1] >= 0) & (xy[:, 1] < camera.height)
     occluded = rays_blocked(camera.position_m, pts, scan.vertices_m, scan.faces)
     visible = inside & ~occluded
     return {
@@ -195,8 +195,8 @@ def render_passes(scene: Scene, renderer: str, scan: Scan | None = None, env: np
     if env is None:
         try:
             env = load_map(scene.environment.hdri)
-        except ValueError as exc:  # HdriValidationError drops the path; put it back
-            raise SceneError(f"{scene.environment.hdri}: {exc} (environment.hdri of the scene)") from exc
+        except ValueError as exc:  # the message names the map; say where it came from
+            raise SceneError(f"{exc} (environment.hdri of the scene)") from exc
     if renderer == "mitsuba":
         from renderers import mitsuba_backend as backend
     else:

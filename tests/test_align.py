@@ -280,3 +280,12 @@ def test_cli_aligns_astronaut_and_skips_blank(tmp_path, capsys):
     # Nothing aligned at all -> exit status 1, still a report, no crash.
     assert main(["align", str(src / "blank.png"), "--out", str(tmp_path / "none")]) == 1
     assert json.loads((tmp_path / "none" / "alignment.json").read_text())["images"] == []
+
+
+def test_output_names_never_collide():
+    from pathlib import Path
+
+    from datagen.align_cli import _output_names
+
+    names = _output_names([Path("a.png"), Path("x/a.png"), Path("a_2.png"), Path("y/a.jpg")])
+    assert len(set(names)) == 4 and names[0] == "a"

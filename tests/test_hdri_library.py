@@ -165,3 +165,9 @@ def test_show_prints_every_map(builtin_library, capsys):
     out = capsys.readouterr().out
     for e in load_library(builtin_library):
         assert e.hdri_id in out
+
+
+def test_validation_errors_name_the_file(tmp_path):
+    write_exr(tmp_path / "square.exr", _sky()[:, :32])
+    with pytest.raises(HdriValidationError, match=r"square\.exr: not an equirect map"):
+        load_map(tmp_path / "square.exr")

@@ -193,3 +193,26 @@ def test_sigkill_then_resume_finishes_with_nothing_lost_or_duplicated(builtin_li
     cmd_clean = [c if c != str(out) else str(clean) for c in cmd]
     assert subprocess.run(cmd_clean, capture_output=True).returncode == 0
     assert (clean / "manifest.parquet").read_bytes() == (out / "manifest.parquet").read_bytes()
+
+
+def test_a_different_plan_is_refused_in_the_same_folder(builtin_library, tmp_path):
+    _run(builtin_library, tmp_path / "p", n_subjects=1)
+    with pytest.raises(ValueError, match="different plan"):
+        _run(builtin_library, tmp_path / "p", n_subjects=1, seed=1)
+    again = _run(builtin_library, tmp_path / "p", n_subjects=1)  # the same plan resumes (nothing to do)
+    assert again.result.produced == 0 and again.result.skipped == len(again.items)
+
+
+def test_merge_refuses_an_incomplete_set_of_shards(builtin_library, tmp_path):
+    from datagen.cli import main as datagen_main
+
+    _run(builtin_library, tmp_path / "s", run=RunConfig(shard_index=0, shard_count=3, progress=False))
+    assert datagen_main(["-q", "manifest", "merge", str(tmp_path / "s")]) == 2
+    assert not (tmp_path / "s" / "manifest.parquet").exists()
+
+
+def test_subject_draws_use_the_whole_id():
+    from datagen.pairs.sources.scan_cli import scan_subjects
+
+    a, b = scan_subjects(["synth_head_0000", "synth_head_0001"], 6, seed=0)
+    assert a.views != b.views  # ids sharing a long prefix still get their own views

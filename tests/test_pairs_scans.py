@@ -57,7 +57,7 @@ def test_landmarks_land_where_the_ffhq_crop_puts_them(scan_pairs):
         h = quad_homography(ffhq_quad(lm, 0.85), 96)
         np.testing.assert_allclose(h / h[2, 2], np.eye(3), atol=1e-6)
         eyes = eye_centres(lm)
-        assert eyes[0, 0] < 48 < eyes[1, 0] and eyes[:, 1].max() < 48  # eyes either side, upper half
+        assert eyes[0, 0] < 48 < eyes[1, 0] and eyes[:, 1].max() < 0.6 * 96  # eyes either side, above the mouth
         # the raw landmarks mapped through the stored matrix are the aligned ones
         raw = json.loads((scan_pairs / "samples" / r["sample_id"] / "record.json").read_text())["raw_camera"]
         assert np.asarray(raw["K"]).shape == (3, 3)

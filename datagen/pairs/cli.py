@@ -146,9 +146,20 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 
 
 def _cmd_merge(args: argparse.Namespace) -> int:
+    import re
+
     from datagen.pairs.manifest import merge
 
     shards = sorted(p.name for p in args.dir.glob("manifest.shard-*.parquet"))
+    found = [re.fullmatch(r"manifest\.shard-(\d+)-of-(\d+)\.parquet", s) for s in shards]
+    counts = {int(m.group(2)) for m in found if m}
+    if len(counts) != 1:
+        raise ValueError(f"{args.dir}: shard manifests of {len(counts)} different shard counts; merge one run at a time")
+    total = counts.pop()
+    have = {int(m.group(1)) for m in found if m}
+    missing = sorted(set(range(total)) - have)
+    if missing:
+        raise ValueError(f"{args.dir}: shards {missing} of {total} are missing; run them (--shard I/{total}) first")
     path = merge(args.dir, shards)
     print(f"merged {len(shards)} shards into {path}")
     return 0

@@ -68,6 +68,17 @@ class RunResult:
     seconds: float = 0.0
 
 
+def _clear_stale_staging(out: Path, sample_ids: set[str]) -> None:
+    """Remove staging folders that a killed run of *these* items left; other shards running into the
+    same OUT keep theirs."""
+    staging = out / STAGING_DIR
+    if not staging.is_dir():
+        return
+    for entry in staging.iterdir():
+        if entry.name.rsplit(".", 1)[0] in sample_ids:
+            shutil.rmtree(entry, ignore_errors=True)
+
+
 def shared_dir(stage: Path) -> Path:
     """``OUT/shared/``: deterministic per-subject precomputations of a run (e.g. an OLAT
     subject-camera's alignment), written atomically; safe to delete, recomputed on demand."""
@@ -144,8 +155,8 @@ def run_items(items: Sequence[WorkItem], out_dir: str | Path, context: dict[str,
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    shutil.rmtree(out / STAGING_DIR, ignore_errors=True)  # leftovers of a killed run
     mine = shard_items(items, run.shard_index, run.shard_count)
+    _clear_stale_staging(out, {i.sample_id for i in mine})
     result = RunResult(planned=len(mine))
     todo = [i for i in mine if not is_done(out, i.sample_id)]
     result.skipped = len(mine) - len(todo)

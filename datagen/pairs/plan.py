@@ -72,6 +72,12 @@ class PlanConfig:
         return d
 
 
+def stable_seed(*parts: object) -> int:
+    """A 64-bit seed from the full text of ``parts`` (e.g. a run seed and a subject id): every character
+    counts, unlike a prefix of the id, so subjects that share a prefix get independent draws."""
+    return int(hashlib.sha256(":".join(str(p) for p in parts).encode()).hexdigest()[:16], 16)
+
+
 def subject_split(subject_id: str, eval_fraction: float, eval_subjects: Sequence[str] | None) -> str:
     """``eval`` or ``train`` for a subject, by an explicit list or a salted hash of its id."""
     if eval_subjects is not None:

@@ -30,6 +30,20 @@ def manifest_name(run: RunConfig) -> str:
     return f"manifest.shard-{run.shard_index:03d}-of-{run.shard_count:03d}.parquet"
 
 
+def check_same_plan(out: Path, digest: str) -> None:
+    """Resuming is only sound for the same plan: published samples are found by id, and an id does not
+    carry the seed, resolution or HDRI draw. A folder made by another plan is refused, not mixed."""
+    previous = out / "plan.json"
+    if not previous.is_file():
+        return
+    old = json.loads(previous.read_text()).get("config", {}).get("plan_digest")
+    if old != digest:
+        raise ValueError(
+            f"{out} holds a run of a different plan (plan.json digest {str(old)[:12]}, this command "
+            f"{digest[:12]}); use a new --out, or delete {out} to start over"
+        )
+
+
 def generate(
     subjects: Sequence[Subject],
     plan_config: PlanConfig,
@@ -44,6 +58,7 @@ def generate(
     out.mkdir(parents=True, exist_ok=True)
     items = build_plan(subjects, plan_config)
     config = {"plan": plan_config.to_json(), "context": context, "plan_digest": plan_digest(items)}
+    check_same_plan(out, config["plan_digest"])
     atomic_write(out / "plan.json", json.dumps({"config": config, "items": [i.to_json() for i in items]}, indent=1, sort_keys=True))
     result = run_items(items, out, context, run)
     mine = [i for i in items if i.index % run.shard_count == run.shard_index]

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from datagen.imageio import write_exr, write_png
-from datagen.pairs.plan import WorkItem, resolve_hdri_path
+from datagen.pairs.plan import WorkItem, resolve_hdri_path, stable_seed
 from hdri import sphere
 from hdri.frequency import analysis_map
 from hdri.library import load_map
@@ -28,8 +28,7 @@ def _reduced_map(library: str, hdri_id: str) -> np.ndarray:
 
 def sphere_albedo(points: np.ndarray, subject: str) -> np.ndarray:
     """A smooth, subject-dependent albedo pattern on the unit sphere, (N,3) → (N,3) linear."""
-    seed = int.from_bytes(subject.encode()[:8].ljust(8, b"\0"), "little")
-    rng = np.random.default_rng(np.random.SeedSequence([seed]))
+    rng = np.random.default_rng(np.random.SeedSequence([stable_seed("albedo", subject)]))
     base = rng.uniform(0.25, 0.6, 3)
     freq = rng.uniform(2.0, 5.0, 3)
     pattern = 0.5 + 0.5 * np.sin(freq[None, :] * points + rng.uniform(0, 2 * math.pi, 3)[None, :])

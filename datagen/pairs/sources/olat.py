@@ -21,7 +21,7 @@ from datagen.imageio import read_exr, write_exr, write_png
 from datagen.pairs.engine import shared_dir
 from datagen.pairs.plan import WorkItem, resolve_hdri_path
 from hdri.library import load_map
-from manifests import atomic_write
+from manifests import atomic_write, config_hash
 
 DEFAULT_BORDER_SCALE = 0.85
 MATTE_FRACTION = 0.05
@@ -61,7 +61,11 @@ def foreground_matte(uniform_lit: np.ndarray, fraction: float = MATTE_FRACTION) 
 
 def subject_camera_alignment(item: WorkItem, context: dict, stage: Path) -> dict:
     """Alignment, landmarks, aligned albedo and mask of a subject-camera (computed once, cached)."""
-    folder = shared_dir(stage) / "olat" / f"{item.subject}_{item.view}"
+    key = config_hash(
+        [item.resolution_px, context.get("detector", "mediapipe"), context.get("border_scale", DEFAULT_BORDER_SCALE),
+         context.get("downsample", 1), context.get("bad_frames", []), context.get("lights"), context.get("albedo_normal")]
+    )[:12]  # fmt: skip
+    folder = shared_dir(stage) / "olat" / f"{item.subject}_{item.view}_{key}"
     record_path = folder / "alignment.json"
     if record_path.is_file():
         record = json.loads(record_path.read_text())

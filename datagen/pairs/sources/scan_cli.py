@@ -56,7 +56,7 @@ def find_scans(folder: Path) -> dict[str, str]:
 
 
 def scan_subjects(scan_ids, per_scan: int, seed: int):
-    from datagen.pairs.plan import Subject, scan_view_name
+    from datagen.pairs.plan import Subject, scan_view_name, stable_seed
     from renderers.camera import view_grid
 
     grid = view_grid()
@@ -64,7 +64,7 @@ def scan_subjects(scan_ids, per_scan: int, seed: int):
         raise ValueError(f"--per-scan must be in 1..{len(grid)} (use --per-view for more samples)")
     subjects = []
     for sid in scan_ids:
-        rng = np.random.default_rng(np.random.SeedSequence([seed, int.from_bytes(sid.encode()[:8].ljust(8, b"\0"), "little")]))
+        rng = np.random.default_rng(np.random.SeedSequence([stable_seed("views", seed, sid)]))
         order = rng.permutation(len(grid))[:per_scan]
         views = tuple((scan_view_name(*grid[k]), *grid[k]) for k in sorted(order))
         subjects.append(Subject(sid, views))
