@@ -22,6 +22,13 @@ DEFAULT_CLASS_WEIGHTS = {"high": 5.0, "med": 3.0, "low": 1.0}  # the paper's hig
 DEFAULT_TARGET_IRRADIANCE = 0.8 * math.pi
 
 
+def frontal_exposure(env: np.ndarray, env_to_world: np.ndarray, target: float = DEFAULT_TARGET_IRRADIANCE) -> float:
+    """Exposure that brings the luminance of the irradiance on a +Z-facing surface to ``target``
+    (docs/conventions.md, "Environment rotation and exposure"); the irradiance is integrated directly."""
+    e = sphere.irradiance_direct(env, np.array([[0.0, 0.0, 1.0]]), env_to_world)[0]
+    return float(target / max(float(sphere.luminance(e)), 1e-12))
+
+
 @dataclass(frozen=True)
 class SamplerConfig:
     """How HDRIs are drawn. Angles in degrees; exposure jitter is a multiplicative range."""

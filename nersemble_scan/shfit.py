@@ -30,12 +30,12 @@ from typing import Protocol
 
 import numpy as np
 
-from hdri.sphere import sh9_basis, sh9_irradiance
+from hdri.sphere import RH_BAND_FACTORS, SH_BAND_OF_COEFF, sh9_basis, sh9_irradiance
 
 log = logging.getLogger(__name__)
 
-RH_FACTORS = np.array([math.pi] + [2.0 * math.pi / 3.0] * 3 + [math.pi / 4.0] * 5)
-BAND_OF_COEFF = np.array([0, 1, 1, 1, 2, 2, 2, 2, 2])
+RH_FACTORS = RH_BAND_FACTORS[SH_BAND_OF_COEFF]  # the toolkit's Ramamoorthi–Hanrahan factors per coefficient
+BAND_OF_COEFF = SH_BAND_OF_COEFF
 DEFAULT_RIDGE = 3e-3
 MIN_IRRADIANCE_FRAC = 0.02  # irradiance below this fraction of the mean is clamped (grazing/back-lit normals)
 

@@ -32,7 +32,8 @@ import numpy as np
 
 from datagen.imageio import write_exr, write_png
 from hdri.library import builtin_hdri_dir, load_map
-from hdri.sphere import irradiance_direct, luminance, project_sh9, rotation_y
+from hdri.sampler import frontal_exposure
+from hdri.sphere import project_sh9, rotation_y
 from manifests import atomic_write
 from nersemble_scan.reader import FULL_HEIGHT_PX, FULL_WIDTH_PX, SERIALS
 from renderers.camera import orbit_camera
@@ -47,7 +48,6 @@ RIG_YAWS_DEG = tuple(float(y) for y in np.linspace(-84.0, 84.0, 16))
 RIG_PITCHES_DEG = tuple(-8.0 if i % 2 == 0 else 10.0 for i in range(16))
 VERTICAL_FIELD_M = 0.36
 UNIFORM_RADIANCE = 0.8  # white Lambertian under it: radiance 0.8 (the toolkit's exposure target)
-TARGET_FRONTAL_IRRADIANCE = 0.8 * math.pi
 SALT = 0x4E52
 
 
@@ -175,8 +175,7 @@ def write_fixture(out: str | Path, config: SynthConfig | None = None) -> list[in
                 lighting[SEQUENCES[kind]] = {"type": "uniform", "radiance": UNIFORM_RADIANCE, "sh9": sh.tolist()}
             elif kind == "hdri":
                 e2w = rotation_y(math.radians(float(rng.uniform(-60.0, 60.0))))
-                frontal = float(luminance(irradiance_direct(env, np.array([[0.0, 0.0, 1.0]]), e2w))[0])
-                exposure = TARGET_FRONTAL_IRRADIANCE / frontal
+                exposure = frontal_exposure(env, e2w)
                 images = render_rig(scan, cams, w, h, env, e2w, exposure, cfg.spp, pid + 1000)
                 lighting[SEQUENCES[kind]] = {"type": "hdri", "hdri": cfg.hdri, "env_to_world": e2w.tolist(),
                                              "exposure": exposure, "sh9": (project_sh9(env, e2w) * exposure).tolist()}

@@ -172,17 +172,10 @@ class BuiltinConfig:
     yaw_deg: float = 25.0
 
 
-def frontal_exposure(env: np.ndarray, env_to_world: np.ndarray, target: float = 0.8 * math.pi) -> float:
-    """Exposure that gives irradiance ``target`` (luminance) on a +Z-facing surface (conventions)."""
-    from hdri.sphere import irradiance_direct, luminance
-
-    e = irradiance_direct(env, np.array([[0.0, 0.0, 1.0]]), env_to_world)[0]
-    return float(target / max(float(luminance(e)), 1e-12))
-
-
 def write_builtin_scenes(out_dir: str | os.PathLike[str], config: BuiltinConfig = BuiltinConfig()) -> list[Path]:
     """A synthetic head scan (renderers.synth_scan) and one scene JSON per bundled HDRI; returns the JSON paths."""
     from hdri.library import builtin_hdri_dir, load_map
+    from hdri.sampler import frontal_exposure
     from hdri.sphere import yaw_tilt_rotation
     from renderers.camera import framed_camera
     from renderers.scan import write_scan

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from datagen.pairs import manifest as mf
-from datagen.pairs.engine import RunConfig, RunResult, run_items
+from datagen.pairs.engine import RunConfig, RunResult, run_items, shard_items
 from datagen.pairs.plan import PlanConfig, Subject, WorkItem, build_plan, plan_digest, plan_statistics
 from manifests import atomic_write, canonical_json
 
@@ -61,7 +61,7 @@ def generate(
     check_same_plan(out, config["plan_digest"])
     atomic_write(out / "plan.json", json.dumps({"config": config, "items": [i.to_json() for i in items]}, indent=1, sort_keys=True))
     result = run_items(items, out, context, run)
-    mine = [i for i in items if i.index % run.shard_count == run.shard_index]
+    mine = shard_items(items, run.shard_index, run.shard_count)
     name = manifest_name(run)
     # Shards share the plan's config (and hash) so that their manifests merge; the shard is in the name.
     manifest_path = mf.write_manifest(out, mine, config, name)

@@ -16,14 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.align import Alignment, align_image, transform_points
+from datagen.align import DEFAULT_BORDER_SCALE, Alignment, align_image, transform_points
 from datagen.imageio import read_exr, write_exr, write_png
 from datagen.pairs.engine import shared_dir
 from datagen.pairs.plan import WorkItem, resolve_hdri_path
 from hdri.library import load_map
 from manifests import atomic_write, config_hash
 
-DEFAULT_BORDER_SCALE = 0.85
 MATTE_FRACTION = 0.05
 
 
