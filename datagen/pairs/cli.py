@@ -38,6 +38,23 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+def plan_config_from(args: argparse.Namespace, source: str, renderer: str, spp: int):
+    """The plan of a `datagen pairs SOURCE` command from the options every source shares."""
+    from datagen.pairs.plan import PlanConfig
+
+    return PlanConfig(
+        source=source,
+        hdri_library=str(args.hdri),
+        seed=args.seed,
+        per_view=args.per_view,
+        renderer=renderer,
+        spp=spp,
+        resolution_px=args.resolution,
+        eval_subject_fraction=args.eval_subject_fraction,
+        eval_subjects=tuple(args.eval_subjects) if args.eval_subjects is not None else None,
+    )
+
+
 def run_config_from(args: argparse.Namespace):
     from datagen.pairs.engine import RunConfig
 
@@ -110,21 +127,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_analytic(args: argparse.Namespace) -> int:
-    from datagen.pairs.plan import PlanConfig, Subject, scan_view_name
+    from datagen.pairs.plan import Subject, scan_view_name
 
     views = tuple((scan_view_name(p, y), float(p), float(y)) for p in (-20, 20) for y in (-40, 0, 40))
     subjects = [Subject(f"sphere{k:03d}", views) for k in range(args.subjects)]
-    cfg = PlanConfig(
-        source="analytic",
-        hdri_library=str(args.hdri),
-        seed=args.seed,
-        per_view=args.per_view,
-        renderer="closed-form",
-        spp=0,
-        resolution_px=args.resolution,
-        eval_subject_fraction=args.eval_subject_fraction,
-        eval_subjects=tuple(args.eval_subjects) if args.eval_subjects is not None else None,
-    )
+    cfg = plan_config_from(args, "analytic", renderer="closed-form", spp=0)
     context = {"hdri_library": str(args.hdri), "linear": bool(args.linear)}
     return execute(args, subjects, cfg, context, licences=_library_licences(args.hdri), seconds_per_item=0.1)
 

@@ -58,22 +58,12 @@ def find_subject_cameras(root: Path, cameras, subjects) -> dict[str, list[str]]:
 
 
 def _cmd_olat(args: argparse.Namespace) -> int:
-    from datagen.pairs.cli import _library_licences, execute
-    from datagen.pairs.plan import PlanConfig, Subject
+    from datagen.pairs.cli import _library_licences, execute, plan_config_from
+    from datagen.pairs.plan import Subject
 
     found = find_subject_cameras(args.olat, args.cameras, args.subjects)
     subjects = [Subject(sub, tuple((cam, 0.0, 0.0) for cam in cams)) for sub, cams in sorted(found.items())]
-    cfg = PlanConfig(
-        source="olat",
-        hdri_library=str(args.hdri),
-        seed=args.seed,
-        per_view=args.per_view,
-        renderer="olat-linear-combination",
-        spp=0,
-        resolution_px=args.resolution,
-        eval_subject_fraction=args.eval_subject_fraction,
-        eval_subjects=tuple(args.eval_subjects) if args.eval_subjects is not None else None,
-    )
+    cfg = plan_config_from(args, "olat", renderer="olat-linear-combination", spp=0)
     context = {
         "hdri_library": str(args.hdri),
         "olat_root": str(args.olat.resolve()),

@@ -72,23 +72,12 @@ def scan_subjects(scan_ids, per_scan: int, seed: int):
 
 
 def _cmd_scans(args: argparse.Namespace) -> int:
-    from datagen.pairs.cli import _library_licences, execute
-    from datagen.pairs.plan import PlanConfig
+    from datagen.pairs.cli import _library_licences, execute, plan_config_from
     from renderers.scan import load_scan
 
     scans = find_scans(args.scans)
     subjects = scan_subjects(sorted(scans), args.per_scan, args.seed)
-    cfg = PlanConfig(
-        source="scan",
-        hdri_library=str(args.hdri),
-        seed=args.seed,
-        per_view=args.per_view,
-        renderer=args.renderer,
-        spp=args.spp,
-        resolution_px=args.resolution,
-        eval_subject_fraction=args.eval_subject_fraction,
-        eval_subjects=tuple(args.eval_subjects) if args.eval_subjects is not None else None,
-    )
+    cfg = plan_config_from(args, "scan", renderer=args.renderer, spp=args.spp)
     context = {
         "hdri_library": str(args.hdri),
         "scans": scans,
