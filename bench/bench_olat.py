@@ -122,7 +122,7 @@ def main() -> None:
     if args.no_decode:
         return
     with tempfile.TemporaryDirectory(prefix="bench_olat_") as tmp:
-        from datagen.imageio import write_exr
+        from manifests.imageio import write_exr
 
         root = Path(tmp)
         sched = default_frame_schedule(n, seed=0)

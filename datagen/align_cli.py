@@ -79,9 +79,9 @@ def align_files(
 
     from datagen import align as al
     from datagen.face_masks import skin_mask
-    from datagen.imageio import ImageReadError, read_png, write_png
     from datagen.landmarks import get_detector
     from manifests import atomic_write, sha256_file
+    from manifests.imageio import ImageReadError, read_png, write_png
 
     if not 0.1 <= border_scale <= 4.0:
         raise ValueError(f"--border-scale {border_scale} is outside [0.1, 4]")

@@ -16,6 +16,7 @@ COMMAND_MODULES = (
     "hdri.cli",
     "renderers.scan_cli",
     "renderers.cli",
+    "datagen.consistency_cli",
     "datagen.olat.cli",
     "datagen.align_cli",
     "datagen.pairs.cli",

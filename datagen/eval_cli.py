@@ -16,11 +16,12 @@ import argparse
 import dataclasses
 import json
 import logging
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from manifests.pairs import PairRecord, manifest_file, read_colour, read_mask, read_pair_records
 
 log = logging.getLogger(__name__)
 
@@ -45,58 +46,15 @@ mask (mask > 0.5) map the prediction onto the ground truth; then PSNR and SSIM i
 """
 
 
-@dataclass(frozen=True)
-class EvalSample:
-    """One manifest row to score: absolute paths of its ground truth."""
-
-    sample_id: str
-    source: str
-    albedo_png: Path
-    albedo_exr: Path | None
-    mask: Path
-
-
-def load_eval_samples(manifest: str | Path, split: str) -> tuple[Path, list[EvalSample]]:
+def load_eval_samples(manifest: str | Path, split: str) -> tuple[Path, list[PairRecord]]:
     """The rows of ``manifest`` (a file or its folder) in ``split`` (``train``/``eval``/``all``)."""
-    from datagen.pairs.manifest import MANIFEST_KIND, MANIFEST_NAME, SCHEMA_VERSION
-    from manifests import ManifestError, read_table, resolve_inside
-
-    mpath = Path(manifest)
-    if mpath.is_dir():
-        mpath = mpath / MANIFEST_NAME
-    table = read_table(mpath, kind=MANIFEST_KIND, max_schema_version=SCHEMA_VERSION)
-    root = mpath.parent
-    out = []
-    for row in table.to_pylist():
-        if split != "all" and row["split"] != split:
-            continue
-        if not row.get("mask_path") or not row.get("albedo_path"):
-            raise ManifestError(f"{mpath}: sample {row['sample_id']} has no albedo or mask; cannot evaluate it")
-        exr = row.get("albedo_exr_path")
-        out.append(
-            EvalSample(
-                sample_id=row["sample_id"],
-                source=row["source"],
-                albedo_png=resolve_inside(root, row["albedo_path"]),
-                albedo_exr=resolve_inside(root, exr) if exr else None,
-                mask=resolve_inside(root, row["mask_path"]),
-            )
-        )
-    return mpath, out
+    mpath = manifest_file(manifest)
+    return mpath, [r for r in read_pair_records(mpath) if split == "all" or r.split == split]
 
 
-def read_ground_truth(sample: EvalSample, space: str) -> tuple[np.ndarray, np.ndarray]:
+def read_ground_truth(sample: PairRecord, space: str) -> tuple[np.ndarray, np.ndarray]:
     """(albedo (H, W, 3) in ``space``, mask (H, W)) of one sample."""
-    from datagen.imageio import read_exr, read_png, srgb_decode
-
-    if space == "linear":
-        gt = read_exr(sample.albedo_exr) if sample.albedo_exr is not None else srgb_decode(read_png(sample.albedo_png))
-    else:
-        gt = read_png(sample.albedo_png)
-    mask = read_png(sample.mask)
-    if mask.ndim == 3:
-        mask = mask[..., 0]
-    return gt, mask
+    return read_colour(sample, "albedo", space), read_mask(sample)
 
 
 class PredictionError(ValueError):
@@ -105,7 +63,7 @@ class PredictionError(ValueError):
 
 def read_prediction(path: Path, space: str, expected_hw: tuple[int, int]) -> np.ndarray:
     """A prediction file in ``space`` as (H, W, 3) float; raises :class:`PredictionError` with the reason."""
-    from datagen.imageio import ImageReadError, read_exr, read_png, srgb_decode, srgb_encode
+    from manifests.imageio import ImageReadError, read_exr, read_png, srgb_decode, srgb_encode
 
     try:
         if path.suffix == ".exr":
@@ -214,7 +172,7 @@ def evaluate_predictions(
     return report
 
 
-def _counts_by_source(samples: list[EvalSample], missing: list[str], errors: list[dict[str, str]]) -> dict[str, dict]:
+def _counts_by_source(samples: list[PairRecord], missing: list[str], errors: list[dict[str, str]]) -> dict[str, dict]:
     """Per source (and ``all``): samples in the split, missing, errors."""
     source_of = {s.sample_id: s.source for s in samples}
     out: dict[str, dict] = {}

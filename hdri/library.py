@@ -23,10 +23,10 @@ from typing import Iterable, Sequence
 import numpy as np
 import pyarrow as pa
 
-from datagen.imageio import ImageReadError, read_exr, read_hdr
 from hdri import frequency as freq
 from hdri import sphere
 from manifests import atomic_write, link_or_copy, read_table, sha256_file, write_table
+from manifests.imageio import ImageReadError, read_exr, read_hdr
 
 log = logging.getLogger(__name__)
 
@@ -351,7 +351,7 @@ def class_agreement(records: Sequence[dict]) -> dict | None:
 
 
 def _write_contact_sheet(out: Path, records: Sequence[dict]) -> None:
-    from datagen.preview import write_contact_sheet
+    from manifests.preview import write_contact_sheet
 
     ordered = sorted(records, key=lambda r: (-r["frequency_score"], r["hdri_id"]))
     tiles, labels = [], []

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping, Sequence
 
@@ -29,101 +28,13 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from datagen.pairs.manifest import MANIFEST_KIND, MANIFEST_NAME, SCHEMA_VERSION, SOURCE_INDEX
 from manifests.files import sha256_file
-from manifests.tables import ManifestError, read_table, resolve_inside
+from manifests.pairs import COLOURS, ManifestSource, PairRecord, read_colour, read_mask, read_pair_records, record_path
+from manifests.tables import ManifestError
 
 log = logging.getLogger(__name__)
 
-COLOURS = ("linear", "srgb")
 SPLITS = ("train", "eval")
-
-
-@dataclass(frozen=True)
-class ManifestSource:
-    """One manifest to read, with optional overrides of the ``source``/``source_index`` of all its rows.
-
-    ``path`` is a ``manifest.parquet`` file or the dataset folder holding it. Overriding lets, e.g., a
-    second analytic set stand in for the OLAT source; ``source_index`` defaults to the index of ``source``.
-    """
-
-    path: str
-    source: str | None = None
-    source_index: int | None = None
-
-
-@dataclass(frozen=True)
-class PairRecord:
-    """What the dataset keeps of one manifest row: absolute file paths and their sha256 (plain data, picklable)."""
-
-    sample_id: str
-    source: str
-    source_index: int
-    split: str
-    subject: str
-    manifest: str
-    files: tuple[tuple[str, str, str | None], ...]  # (kind, absolute path, sha256) for image, albedo, mask, *_exr
-
-    def file(self, kind: str) -> tuple[str, str | None] | None:
-        for k, path, sha in self.files:
-            if k == kind:
-                return path, sha
-        return None
-
-
-def manifest_file(path: str | Path) -> Path:
-    """``path`` itself when it is a file, else ``path/manifest.parquet``."""
-    p = Path(path)
-    return p / MANIFEST_NAME if p.is_dir() else p
-
-
-def read_pair_records(spec: str | Path | ManifestSource) -> list[PairRecord]:
-    """The rows of one pairs manifest as :class:`PairRecord` (paths checked to stay inside its root)."""
-    if not isinstance(spec, ManifestSource):
-        spec = ManifestSource(str(spec))
-    mpath = manifest_file(spec.path)
-    table = read_table(mpath, kind=MANIFEST_KIND, max_schema_version=SCHEMA_VERSION)
-    root = mpath.parent
-    needed = ("sample_id", "source", "split", "image_path", "albedo_path", "mask_path")
-    missing = [c for c in needed if c not in table.column_names]
-    if missing:
-        raise ManifestError(f"{mpath}: missing column(s) {missing}; regenerate it with `datagen pairs`")
-    if spec.source_index is not None:
-        override_index: int | None = int(spec.source_index)
-    elif spec.source is not None:
-        if spec.source not in SOURCE_INDEX:
-            raise ManifestError(f"{mpath}: unknown source {spec.source!r}; give source_index explicitly")
-        override_index = SOURCE_INDEX[spec.source]
-    else:
-        override_index = None
-    records = []
-    for row in table.to_pylist():
-        files = []
-        for kind in ("image", "albedo", "mask", "image_exr", "albedo_exr"):
-            rel = row.get(f"{kind}_path")
-            if rel:
-                files.append((kind, str(resolve_inside(root, rel)), row.get(f"{kind}_sha256")))
-            elif kind in ("image", "albedo", "mask"):
-                raise ManifestError(f"{mpath}: sample {row['sample_id']} has no {kind} file; regenerate the sample")
-        source = spec.source if spec.source is not None else row["source"]
-        if override_index is not None:
-            index = override_index
-        elif row.get("source_index") is not None:
-            index = int(row["source_index"])
-        else:
-            index = SOURCE_INDEX[source]
-        records.append(
-            PairRecord(
-                sample_id=row["sample_id"],
-                source=source,
-                source_index=index,
-                split=row["split"],
-                subject=row.get("subject") or "",
-                manifest=str(mpath),
-                files=tuple(files),
-            )
-        )
-    return records
 
 
 def _as_list(value: str | int | Sequence[str | int] | None) -> list | None:
@@ -194,10 +105,9 @@ class PairDataset(Dataset):
         return np.array([r.source_index for r in self.records], dtype=np.int64)
 
     def _path(self, record: PairRecord, kind: str) -> Path:
-        entry = record.file(kind)
-        assert entry is not None
-        path, sha = Path(entry[0]), entry[1]
+        path = record_path(record, kind)
         if self.verify:
+            sha = record.file(kind)[1]  # type: ignore[index]
             if not path.is_file():
                 raise ManifestError(f"{path}: missing (sample {record.sample_id} of {record.manifest})")
             if sha is None or sha256_file(path) != sha:
@@ -208,29 +118,11 @@ class PairDataset(Dataset):
         return path
 
     def _colour(self, record: PairRecord, kind: str) -> np.ndarray:
-        from datagen.imageio import read_exr, read_png, srgb_decode
-
-        if self.colour == "linear" and self.prefer_exr and record.file(f"{kind}_exr") is not None:
-            img = read_exr(self._path(record, f"{kind}_exr"))
-        else:
-            path = self._path(record, kind)
-            img = read_png(path)
-            if img.ndim != 3:
-                raise ManifestError(f"{path}: expected an RGB image, got shape {img.shape}")
-            if self.colour == "linear":
-                img = srgb_decode(img)
+        img = read_colour(record, kind, self.colour, prefer_exr=self.prefer_exr, path_of=self._path)
         return np.ascontiguousarray(img.transpose(2, 0, 1), dtype=np.float32)
 
     def _mask(self, record: PairRecord) -> np.ndarray:
-        from datagen.imageio import read_png
-
-        path = self._path(record, "mask")
-        m = read_png(path)
-        if m.ndim == 3:
-            if not np.allclose(m, m[..., :1]):
-                raise ManifestError(f"{path}: a mask must be single-channel (or grey), got {m.shape[2]} differing channels")
-            m = m[..., 0]
-        return np.ascontiguousarray(m[None], dtype=np.float32)
+        return np.ascontiguousarray(read_mask(record, path_of=self._path)[None], dtype=np.float32)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         record = self.records[index]

@@ -25,7 +25,7 @@ from typing import Protocol
 import numpy as np
 
 from datagen.align import Alignment, align_image, compute_alignment, unalign_image
-from datagen.imageio import read_exr, read_png, srgb_decode, srgb_encode
+from manifests.imageio import read_exr, read_png, srgb_decode, srgb_encode
 
 log = logging.getLogger(__name__)
 

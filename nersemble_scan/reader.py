@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.imageio import ImageReadError, read_png, srgb_decode
+from manifests.imageio import ImageReadError, read_png, srgb_decode
 
 log = logging.getLogger(__name__)
 

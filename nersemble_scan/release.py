@@ -25,9 +25,9 @@ from typing import Any
 import numpy as np
 
 from datagen.face_masks import skin_mask as landmark_skin_mask
-from datagen.imageio import write_png
 from datagen.pairs.engine import RunConfig, dispatch
 from manifests import ManifestError, atomic_write, canonical_json, read_table, resolve_inside, sha256_file, write_table
+from manifests.imageio import write_png
 from nersemble_scan import reader
 from nersemble_scan.delight import ViewContext, make_delighter
 from nersemble_scan.fusion import FusionConfig, View, dilate_fill, fuse

@@ -146,8 +146,8 @@ class LazyLandmarks:
         self._det = None
 
     def __call__(self, image: np.ndarray) -> np.ndarray | None:
-        from datagen.imageio import srgb_encode
         from datagen.landmarks import get_detector, to_uint8_rgb
+        from manifests.imageio import srgb_encode
 
         if self._det is None:
             self._det = get_detector(self.name)

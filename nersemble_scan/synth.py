@@ -30,11 +30,11 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.imageio import write_exr, write_png
 from hdri.library import builtin_hdri_dir, load_map
 from hdri.sampler import frontal_exposure
 from hdri.sphere import project_sh9, rotation_y
 from manifests import atomic_write
+from manifests.imageio import write_exr, write_png
 from nersemble_scan.reader import FULL_HEIGHT_PX, FULL_WIDTH_PX, SERIALS
 from renderers.camera import orbit_camera
 from renderers.mitsuba_variant import mitsuba

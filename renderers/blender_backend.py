@@ -37,7 +37,7 @@ import numpy as np
 
 from renderers import blender_adapter as ba
 from renderers.material import material_textures
-from renderers.outputs import RenderPasses, normalise_normals
+from renderers.passes import RenderPasses, normalise_normals
 from renderers.scan import Scan
 from renderers.scene import CameraSpec, Scene
 
@@ -271,7 +271,7 @@ def render(scene: Scene, scan: Scan, env: np.ndarray, shadow_light_dir: np.ndarr
 
     _ensure_init()
     if scene.render.shadow_pass and shadow_light_dir is None:
-        from renderers.outputs import shadow_light_world
+        from renderers.passes import shadow_light_world
 
         shadow_light_dir = shadow_light_world(scene, env)
     if not scene.render.shadow_pass:

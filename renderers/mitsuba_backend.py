@@ -29,7 +29,7 @@ import numpy as np
 
 from renderers.material import MaterialTextures, material_textures
 from renderers.mitsuba_variant import mitsuba
-from renderers.outputs import RenderPasses, normalise_normals
+from renderers.passes import RenderPasses, normalise_normals
 from renderers.scan import Scan
 from renderers.scene import CameraSpec, Scene
 
@@ -246,7 +246,7 @@ def render(scene: Scene, scan: Scan, env: np.ndarray, shadow_light_dir: np.ndarr
     alpha = ch["A"].astype(np.float32)
     shadow = None
     if r.shadow_pass:
-        from renderers.outputs import shadow_light_world
+        from renderers.passes import shadow_light_world
 
         if shadow_light_dir is None:
             shadow_light_dir = shadow_light_world(scene, env)

@@ -29,8 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from datagen.imageio import ImageReadError, read_exr, read_png, srgb_decode, write_exr, write_png
 from manifests import atomic_write
+from manifests.imageio import ImageReadError, read_exr, read_png, srgb_decode, write_exr, write_png
 
 log = logging.getLogger(__name__)
 

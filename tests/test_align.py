@@ -219,7 +219,7 @@ def test_astronaut_alignment():
 
 def test_ffhq_fixtures_realign_close_to_identity():
     """FFHQ images are already FFHQ-aligned (dlib landmarks, border 1): our pipeline must nearly agree."""
-    from datagen.imageio import read_png
+    from manifests.imageio import read_png
 
     worst_corner, worst_scale, worst_rot = 0.0, 0.0, 0.0
     with _detector() as det:
@@ -245,8 +245,8 @@ def test_cli_aligns_astronaut_and_skips_blank(tmp_path, capsys):
     from skimage import data
 
     from datagen.cli import main
-    from datagen.imageio import read_png, write_png
     from manifests import sha256_file
+    from manifests.imageio import read_png, write_png
 
     src = tmp_path / "in"
     src.mkdir()

@@ -10,9 +10,7 @@ import numpy as np
 import pytest
 
 from datagen.cli import main
-from datagen.imageio import read_png
-from renderers.camera import intrinsics, look_at
-from renderers.consistency import (
+from datagen.consistency import (
     THRESHOLDS,
     compare_renders,
     failures,
@@ -21,7 +19,9 @@ from renderers.consistency import (
     soft_iou,
     uv_sphere_scan,
 )
-from renderers.outputs import RenderPasses
+from manifests.imageio import read_png
+from renderers.camera import intrinsics, look_at
+from renderers.passes import RenderPasses
 from renderers.scan import write_scan
 from renderers.scene import CameraSpec, EnvironmentSpec, RenderSpec, Scene, write_scene
 

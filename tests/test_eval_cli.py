@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 
 from datagen.cli import main
-from datagen.imageio import read_exr, write_exr, write_png
 from datagen.metrics import lpips_status
 from datagen.pairs.engine import RunConfig
 from datagen.pairs.plan import PlanConfig, Subject, scan_view_name
 from datagen.pairs.run import generate
 from manifests import read_table
+from manifests.imageio import read_exr, write_exr, write_png
 
 VIEWS = tuple((scan_view_name(p, y), float(p), float(y)) for p in (-20, 20) for y in (-40, 0, 40))
 SCALE = np.array([0.6, 0.8, 0.7])

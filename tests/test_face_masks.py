@@ -122,8 +122,8 @@ def test_rotated_face_mask_rotates():
 def test_faceolat_reference_mask_iou():
     """Compare with FaceOLAT's own align_mask_face (face region incl. eyes/lips): report IoU."""
     pytest.importorskip("mediapipe.python.solutions.face_mesh", reason="needs mediapipe 0.10.21 (legacy face mesh)")
-    from datagen.imageio import read_png
     from datagen.landmarks import get_detector
+    from manifests.imageio import read_png
 
     paths = sorted((FIXTURES / "faceolat_example").glob("*/align_diffuse/*.png"))
     if not paths:

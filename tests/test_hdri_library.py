@@ -11,7 +11,6 @@ import pyarrow.parquet as pq
 import pytest
 
 from datagen.cli import main as datagen_main
-from datagen.imageio import write_exr, write_hdr
 from hdri.library import (
     HdriValidationError,
     IndexConfig,
@@ -21,6 +20,7 @@ from hdri.library import (
     load_library,
     load_map,
 )
+from manifests.imageio import write_exr, write_hdr
 
 
 def _sky(h: int = 32, seed: int = 0) -> np.ndarray:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from datagen.align import align_image, compute_alignment
-from datagen.imageio import srgb_decode, srgb_encode, write_exr, write_png
+from manifests.imageio import srgb_decode, srgb_encode, write_exr, write_png
 from nersemble_scan import reader
 from nersemble_scan.delight import FolderDelighter, TorchScriptDelighter, ViewContext
 from nersemble_scan.geometry import load_subject_mesh

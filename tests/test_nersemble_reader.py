@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from datagen.imageio import srgb_decode, write_png
+from manifests.imageio import srgb_decode, write_png
 from nersemble_scan import reader
 from nersemble_scan.select import SelectionConfig, eye_openness, mouth_openness, neutral_frame, select_subjects
 from renderers.camera import orbit_camera, project_points

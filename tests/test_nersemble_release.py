@@ -8,9 +8,9 @@ import shutil
 import numpy as np
 import pytest
 
-from datagen.imageio import read_exr, read_png, srgb_encode
 from datagen.metrics import evaluate
 from manifests import read_table
+from manifests.imageio import read_exr, read_png, srgb_encode
 from nersemble_scan.cli import main
 from nersemble_scan.release import BuildConfig, build_release, verify_release
 from nersemble_scan.select import SelectionConfig

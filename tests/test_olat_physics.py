@@ -15,7 +15,6 @@ import math
 import numpy as np
 import pytest
 
-from datagen.imageio import read_exr
 from datagen.olat import cli
 from datagen.olat.calibration import load_metashape_xml
 from datagen.olat.reader import OlatStack, load_stack, open_capture
@@ -25,6 +24,7 @@ from datagen.olat.synth import SynthConfig, render_envmap, render_olat, render_r
 from datagen.olat.weights import light_weights
 from hdri.library import builtin_hdri_dir, load_map
 from hdri.sphere import yaw_tilt_rotation
+from manifests.imageio import read_exr
 
 pytestmark = [pytest.mark.mitsuba, pytest.mark.slow]
 

@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datagen.imageio import write_exr
 from datagen.olat.calibration import CalibrationError, load_metashape_xml, parse_metashape_xml, write_metashape_xml
 from datagen.olat.reader import (
     METADATA_NAME,
@@ -25,6 +24,7 @@ from datagen.olat.reader import (
     write_light_files,
 )
 from datagen.olat.rig import fibonacci_dome
+from manifests.imageio import write_exr
 
 FIXTURES = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures" / "faceolat"
 

@@ -9,7 +9,6 @@ import math
 import numpy as np
 import pytest
 
-from datagen.imageio import read_exr, read_png, srgb_decode, write_exr
 from datagen.olat import cli
 from datagen.olat.reader import OlatStack, default_frame_schedule, frame_file_name, write_light_files
 from datagen.olat.relight import Relighter, albedo_proxy, relight_images, to_images
@@ -18,6 +17,7 @@ from datagen.olat.synth import analytic_sphere_olat
 from datagen.olat.weights import light_weights
 from hdri.library import builtin_hdri_dir, load_map
 from hdri.sphere import irradiance_direct, rotation_y, yaw_tilt_rotation
+from manifests.imageio import read_exr, read_png, srgb_decode, write_exr
 
 
 @pytest.fixture(scope="module")

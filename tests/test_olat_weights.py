@@ -99,7 +99,7 @@ def test_bad_lights_keep_energy():
 
 
 def _official():
-    from datagen.imageio import read_exr
+    from manifests.imageio import read_exr
 
     f = FIXTURES / "voronoi_indices.exr"
     if not f.is_file():

@@ -15,7 +15,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datagen.imageio import read_png, srgb_decode
 from datagen.pairs.engine import RunConfig
 from datagen.pairs.manifest import merge, verify
 from datagen.pairs.plan import PlanConfig, Subject, build_plan, scan_view_name
@@ -23,6 +22,7 @@ from datagen.pairs.run import generate
 from hdri import sphere
 from hdri.library import load_library, load_map
 from manifests import read_table
+from manifests.imageio import read_png, srgb_decode
 
 VIEWS = tuple((scan_view_name(p, y), float(p), float(y)) for p in (-20, 20) for y in (-40, 0, 40))
 

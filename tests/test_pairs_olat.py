@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from datagen.cli import main as datagen_main
-from datagen.imageio import read_exr, read_png
 from datagen.pairs.manifest import verify
 from hdri import sphere
 from hdri.library import load_library, load_map
 from manifests import read_table
+from manifests.imageio import read_exr, read_png
 
 pytestmark = [pytest.mark.mitsuba, pytest.mark.slow]
 

@@ -11,10 +11,10 @@ from scipy.ndimage import binary_erosion
 
 from datagen.align import eye_centres, ffhq_quad, quad_homography, transform_points, warp_image
 from datagen.cli import main as datagen_main
-from datagen.imageio import read_exr, read_png, srgb_decode
 from datagen.metrics import masked_psnr
 from datagen.pairs.manifest import verify
 from manifests import read_table
+from manifests.imageio import read_exr, read_png, srgb_decode
 
 pytestmark = pytest.mark.mitsuba
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from datagen.cli import main as datagen_main
-from datagen.imageio import read_png, srgb_decode
 from datagen.pairs.manifest import verify
 from manifests import read_table
+from manifests.imageio import read_png, srgb_decode
 from nersemble_scan.cli import main as nersemble_main
 
 pytestmark = [pytest.mark.mitsuba, pytest.mark.slow]

@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datagen.imageio import read_exr, read_png
+from datagen.consistency import uv_sphere_scan
 from hdri import sphere
+from manifests.imageio import read_exr, read_png
 from renderers.camera import intrinsics, look_at, project_points
-from renderers.consistency import uv_sphere_scan
 from renderers.outputs import render_passes, render_to_folder
 from renderers.scan import MaterialParams, Scan
 from renderers.scene import CameraSpec, EnvironmentSpec, RenderSpec, Scene
@@ -201,7 +201,7 @@ def test_render_cli_reads_a_scene_json_with_relative_paths(tmp_path):
     """`datagen render` on a JSON whose scan and HDRI paths are relative to the JSON's folder gives the
     the same pixels as rendering that scene through the library with the scan loaded from its folder."""
     from datagen.cli import main
-    from datagen.imageio import write_exr
+    from manifests.imageio import write_exr
     from renderers.scan import load_scan, write_scan
     from renderers.scene import write_scene
 

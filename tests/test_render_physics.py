@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 from scipy.ndimage import binary_erosion
 
+from datagen.consistency import uv_sphere_scan
 from hdri import sphere
 from hdri.library import builtin_hdri_dir, load_map
 from renderers.camera import intrinsics, look_at
-from renderers.consistency import uv_sphere_scan
 from renderers.outputs import render_passes
 from renderers.scene import CameraSpec, EnvironmentSpec, RenderSpec, Scene
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datagen.imageio import srgb_encode, write_exr, write_png
+from manifests.imageio import srgb_encode, write_exr, write_png
 from renderers.scan import (
     MaterialParams,
     Scan,

@@ -14,12 +14,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datagen.imageio import read_png
+from datagen.consistency import THRESHOLDS, compare_renders, failures, soft_iou, uv_sphere_scan
 from hdri import sphere
 from hdri.frequency import key_light
+from manifests.imageio import read_png
 from renderers.camera import intrinsics, look_at
-from renderers.consistency import THRESHOLDS, compare_renders, failures, soft_iou, uv_sphere_scan
-from renderers.outputs import RenderPasses, render_passes
+from renderers.outputs import render_passes
+from renderers.passes import RenderPasses
 from renderers.scan import Scan
 from renderers.scene import (
     CameraSpec,
@@ -238,7 +239,7 @@ def test_render_cli_writes_the_shadow_mask_when_asked(tmp_path):
     """`datagen render` writes shadow.png (16-bit plain values) equal to the library's pass; an explicit
     key_light_dir overrides the map's key light (here the map's is straight up: no cast shadow on the floor)."""
     from datagen.cli import main
-    from datagen.imageio import write_exr
+    from manifests.imageio import write_exr
     from renderers.scan import load_scan, write_scan
 
     write_scan(sphere_on_floor(), tmp_path / "scan", texture_format="exr")

@@ -17,12 +17,12 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from datagen.imageio import write_png
 from datagen.pairs.engine import RunConfig
 from datagen.pairs.manifest import SCHEMA
 from datagen.pairs.plan import PlanConfig, Subject, scan_view_name
 from datagen.pairs.run import generate
 from manifests import ManifestError, read_table, write_table
+from manifests.imageio import write_png
 from manifests.torch import ManifestSource, PairDataset, SourceMixSampler
 
 VIEWS = tuple((scan_view_name(p, y), float(p), float(y)) for p in (-20, 20) for y in (-40, 0, 40))

@@ -121,13 +121,13 @@ def relight_to_dir(args: argparse.Namespace) -> dict:
     """The relight command as a function (also used by the tests); returns the weights.json document."""
     from tqdm import tqdm
 
-    from datagen.imageio import read_exr, write_exr, write_png
     from datagen.olat.reader import load_stack, open_capture
     from datagen.olat.relight import Relighter, albedo_proxy, to_images
     from datagen.olat.rig import LightRig
     from datagen.olat.weights import light_weights_batch
     from hdri.library import load_map
     from manifests import atomic_write, sha256_file
+    from manifests.imageio import read_exr, write_exr, write_png
 
     rotations = parse_rotations(args.rotations, args.env_to_world)
     capture = open_capture(args.olat, args.camera, args.subject, args.lights)

@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.imageio import ImageReadError, read_exr
 from manifests import atomic_write
+from manifests.imageio import ImageReadError, read_exr
 
 log = logging.getLogger(__name__)
 

@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.imageio import write_exr
 from datagen.olat.reader import default_frame_schedule, frame_file_name, write_light_files
 from datagen.olat.rig import LightRig, fibonacci_dome
 from manifests import atomic_write
+from manifests.imageio import write_exr
 
 log = logging.getLogger(__name__)
 

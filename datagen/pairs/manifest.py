@@ -28,52 +28,9 @@ from manifests import (
     sha256_file,
     write_table,
 )
+from manifests.pairs import FILE_NAMES, MANIFEST_KIND, MANIFEST_NAME, REQUIRED, SCHEMA, SCHEMA_VERSION, SOURCE_INDEX
 
 log = logging.getLogger(__name__)
-
-MANIFEST_NAME = "manifest.parquet"
-MANIFEST_KIND = "pairs"
-SCHEMA_VERSION = 1
-SOURCE_INDEX = {"scan": 0, "olat": 1, "analytic": 0}  # the paper's source-aware tokens: scan = 0, olat = 1
-FILE_NAMES = (
-    "image",
-    "albedo",
-    "mask",
-    "image_exr",
-    "albedo_exr",
-    "normal",
-    "shadow_mask",
-    "raw_image",
-    "raw_albedo",
-    "raw_mask",
-)
-
-_FIELDS: list[tuple[str, pa.DataType]] = [
-    ("sample_id", pa.string()),
-    ("plan_index", pa.int64()),
-    ("source", pa.string()),
-    ("source_index", pa.int8()),
-    ("subject", pa.string()),
-    ("view", pa.string()),
-    ("pitch_deg", pa.float64()),
-    ("yaw_deg", pa.float64()),
-    ("split", pa.string()),
-    ("hdri_id", pa.string()),
-    ("hdri_class", pa.string()),
-    ("env_to_world", pa.list_(pa.float64(), 9)),
-    ("exposure", pa.float64()),
-    ("renderer", pa.string()),
-    ("spp", pa.int32()),
-    ("seed", pa.int64()),
-    ("resolution_px", pa.int32()),
-    ("alignment", pa.list_(pa.float64(), 9)),
-    ("landmarks", pa.list_(pa.float64())),
-]
-for _name in FILE_NAMES:
-    _FIELDS += [(f"{_name}_path", pa.string()), (f"{_name}_sha256", pa.string())]
-SCHEMA = pa.schema(_FIELDS)
-REQUIRED = ("sample_id", "source", "subject", "split", "hdri_id", "env_to_world", "exposure", "image_path", "albedo_path")
-
 
 def row_of(record: dict[str, Any]) -> dict[str, Any]:
     item = record["item"]
@@ -156,8 +113,8 @@ def write_card(out_dir: Path, manifest_path: Path, config: dict[str, Any], licen
 
 def write_pairs_contact_sheet(out_dir: Path, manifest_path: Path, max_samples: int = 12) -> Path:
     """image | albedo | mask triplets of the first samples, labelled."""
-    from datagen.imageio import read_png, srgb_decode
-    from datagen.preview import write_contact_sheet
+    from manifests.imageio import read_png, srgb_decode
+    from manifests.preview import write_contact_sheet
 
     rows = read_table(manifest_path, kind=MANIFEST_KIND).to_pylist()
     step = max(1, len(rows) // max_samples)

@@ -14,11 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.imageio import write_exr, write_png
 from datagen.pairs.plan import WorkItem, resolve_hdri_path, stable_seed
 from hdri import sphere
 from hdri.frequency import analysis_map
 from hdri.library import load_map
+from manifests.imageio import write_exr, write_png
 
 
 @functools.lru_cache(maxsize=64)

@@ -17,11 +17,11 @@ from pathlib import Path
 import numpy as np
 
 from datagen.align import DEFAULT_BORDER_SCALE, Alignment, align_image, transform_points
-from datagen.imageio import read_exr, write_exr, write_png
 from datagen.pairs.engine import shared_dir
 from datagen.pairs.plan import WorkItem, resolve_hdri_path
 from hdri.library import load_map
 from manifests import atomic_write, config_hash
+from manifests.imageio import read_exr, write_exr, write_png
 
 MATTE_FRACTION = 0.05
 
@@ -73,10 +73,10 @@ def subject_camera_alignment(item: WorkItem, context: dict, stage: Path) -> dict
         return record
     from datagen.align import detect_and_align
     from datagen.face_masks import skin_mask
-    from datagen.imageio import srgb_encode
     from datagen.landmarks import get_detector
     from datagen.olat.relight import albedo_proxy
-    from datagen.preview import preview_exposure
+    from manifests.imageio import srgb_encode
+    from manifests.preview import preview_exposure
 
     stack, rig, _ = _stack_for(item, context)
     albedo_raw = albedo_proxy(stack, rig.directions_world, reference_normal=tuple(context.get("albedo_normal", (0, 0, 1))))

@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from datagen.align import DEFAULT_BORDER_SCALE, compute_alignment
-from datagen.imageio import write_exr, write_png
 from datagen.pairs.plan import WorkItem, resolve_hdri
 from hdri.library import load_map
+from manifests.imageio import write_exr, write_png
 
 
 @functools.lru_cache(maxsize=8)

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from renderers.registry import RENDERERS
+
 EPILOG = """\
 examples:
   datagen scan synth --out scans --count 4 --seed 0
@@ -30,7 +32,7 @@ def register(psub: argparse._SubParsersAction) -> None:
     add_run_arguments(p)
     p.add_argument("--per-scan", type=int, default=12, help="views per scan, at most 84 (default 12)")
     p.add_argument("--per-view", type=int, default=1, help="HDRI samples per view (default 1)")
-    p.add_argument("--renderer", choices=["mitsuba", "blender"], default="mitsuba")
+    p.add_argument("--renderer", choices=RENDERERS, default="mitsuba")
     p.add_argument("--spp", type=int, default=64, help="samples per pixel (default 64)")
     p.add_argument("--raw-resolution", type=int, default=None, help="raw render size before alignment (default --resolution)")
     p.add_argument("--keep-raw", action="store_true", help="also keep the unaligned raw passes")

@@ -66,7 +66,7 @@ def uv_sphere_scan(radius_m: float = 0.1, segments: int = 64, rings: int = 32, a
         diffuse_albedo=np.broadcast_to(np.asarray(albedo, np.float32), (t, t, 3)).copy(),
         specular_albedo=np.full((t, t, 3), specular, np.float32), normal_map=flat,
         skin_mask=np.ones((t, t), np.float32), material=MaterialParams(),
-        licence="CC0 (generated)", source="renderers.consistency.uv_sphere_scan",
+        licence="CC0 (generated)", source="datagen.consistency.uv_sphere_scan",
     )
 
 
@@ -205,7 +205,7 @@ def write_builtin_scenes(out_dir: str | os.PathLike[str], config: BuiltinConfig 
 
 
 def _compare_tiles(blender, mitsuba, label: str) -> tuple[list[np.ndarray], list[list[str]]]:
-    from datagen.preview import preview_exposure
+    from manifests.preview import preview_exposure
 
     scale = float(np.mean(preview_exposure(mitsuba.image)) / max(float(np.mean(mitsuba.image)), 1e-12))
     tiles, labels = [], []
@@ -225,8 +225,8 @@ def run_consistency(scene_paths: Sequence[str | os.PathLike[str]], out_dir: str 
     """Render every scene with both backends, write the outputs, ``report.json`` and ``compare.png``."""
     from tqdm import tqdm
 
-    from datagen.preview import write_contact_sheet
     from manifests import atomic_write
+    from manifests.preview import write_contact_sheet
     from renderers.outputs import landmarks_2d, render_passes, write_outputs
     from renderers.scan import load_scan
     from renderers.scene import load_scene

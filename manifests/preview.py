@@ -11,7 +11,7 @@ from typing import Sequence
 
 import numpy as np
 
-from datagen.imageio import srgb_encode, write_png
+from manifests.imageio import srgb_encode, write_png
 
 
 def preview_exposure(linear: np.ndarray, percentile: float = 90.0, level: float = 0.8) -> np.ndarray:

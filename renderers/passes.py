@@ -1,0 +1,67 @@
+"""The backend contract: what every renderer returns (:class:`RenderPasses`) and the helpers each uses to
+fill it the same way (normal normalisation, the shadow pass's key-light direction).
+
+A backend is a module with ``render(scene, scan, env, shadow_light_dir=None) -> RenderPasses`` (exposure not
+applied; ``renderers.outputs.render_passes`` applies it identically for all) and ``VERSION``-like metadata in
+the passes; it is named in :mod:`renderers.registry`.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from renderers.scene import Scene
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RenderPasses:
+    """One render: ``image``/``albedo``/``normal`` (H, W, 3) float32, ``mask``/``alpha`` (H, W) float32.
+
+    ``shadow`` (H, W) float32 in [0, 1] and ``shadow_light_dir`` (3,) float64 (the world-space unit
+    direction toward the key light it was computed for) are present only when the scene asks for the
+    shadow pass (``render.shadow_pass``), else None.
+    """
+
+    image: np.ndarray
+    albedo: np.ndarray
+    mask: np.ndarray
+    alpha: np.ndarray
+    normal: np.ndarray
+    renderer: str
+    renderer_version: str
+    shadow: np.ndarray | None = None
+    shadow_light_dir: np.ndarray | None = None
+
+
+def normalise_normals(normal_sum: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """Pixel-averaged normals → unit vectors where covered (alpha > 0), zero elsewhere."""
+    n = np.asarray(normal_sum, np.float32)
+    length = np.linalg.norm(n, axis=-1, keepdims=True)
+    ok = (np.asarray(alpha)[..., None] > 1e-6) & (length > 1e-6)
+    return np.where(ok, n / np.maximum(length, 1e-12), 0.0).astype(np.float32)
+
+
+def shadow_light_world(scene: Scene, env: np.ndarray | None) -> np.ndarray:
+    """World-space unit direction (3,) toward the key light: ``env_to_world @ d_map``.
+
+    ``d_map`` is ``environment.key_light_dir`` when the scene gives it, else ``hdri.frequency.key_light(env)``
+    (the brightest compact light of the map, as in the HDRI library's ``key_light_dir`` column).
+    """
+    e = scene.environment
+    if e.key_light_dir is not None:
+        d_map = np.asarray(e.key_light_dir, np.float64)
+    else:
+        if env is None:
+            raise ValueError("the shadow pass needs the environment map (or environment.key_light_dir in the scene)")
+        from hdri.frequency import key_light
+
+        d_map, score = key_light(np.asarray(env, np.float32))
+        if score <= 0.0:
+            log.warning("%s: the map has no light; the shadow pass uses the map's +Y as key light", e.hdri)
+    d = e.env_to_world_array @ np.asarray(d_map, np.float64)
+    return d / np.linalg.norm(d)
