@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
 import importlib.util
 import json
 import logging
@@ -27,6 +26,8 @@ from hdri import frequency as freq
 from hdri import sphere
 from manifests import atomic_write, link_or_copy, read_table, sha256_file, write_table
 from manifests.imageio import ImageReadError, read_exr, read_hdr
+from manifests.splits import eval_count as splits_eval_count
+from manifests.splits import hash_key, lowest_keys
 
 log = logging.getLogger(__name__)
 
@@ -213,24 +214,22 @@ def given_class_of(path: Path) -> str | None:
 
 def split_key(sha256: str) -> float:
     """Position in [0, 1) of a map in split order: a salted hash of its content only."""
-    digest = hashlib.sha256(f"{SPLIT_SALT}:{sha256}".encode()).digest()
-    return int.from_bytes(digest[:8], "big") / 2.0**64
+    return hash_key(SPLIT_SALT, sha256)
 
 
 def assign_splits(sha256s: Sequence[str], eval_fraction: float | None, eval_count: int | None) -> list[str]:
-    """``train``/``eval`` per map, by content hash.
+    """``train``/``eval`` per map, by content-hash rank (``manifests.splits``).
 
-    With a fraction, a map is eval iff its key < fraction: adding, removing or renaming
-    other files never moves it. With a count, the ``eval_count`` lowest keys are eval:
-    adding k files moves at most k maps out of eval.
+    The eval set is the ``eval_count`` maps with the lowest keys, or with a fraction exactly
+    ``manifests.splits.eval_count(N, fraction)`` of them (round(f·N), at least one when N >= 2, never all).
+    Renaming a file never moves it; adding k files moves at most k maps.
     """
-    keys = [split_key(s) for s in sha256s]
-    if eval_count is not None:
-        order = sorted(range(len(keys)), key=lambda i: (keys[i], sha256s[i]))
-        chosen = set(order[: min(eval_count, len(keys))])
-        return ["eval" if i in chosen else "train" for i in range(len(keys))]
-    assert eval_fraction is not None
-    return ["eval" if k < eval_fraction else "train" for k in keys]
+    if eval_count is None:
+        if eval_fraction is None:
+            raise ValueError("assign_splits needs eval_fraction or eval_count")
+        eval_count = splits_eval_count(len(set(sha256s)), eval_fraction)
+    chosen = lowest_keys({s: split_key(s) for s in set(sha256s)}, eval_count)
+    return ["eval" if s in chosen else "train" for s in sha256s]
 
 
 # --------------------------------------------------------------------------- records
@@ -391,7 +390,7 @@ def library_card(records: Sequence[dict], rejected: Sequence[dict], config: Inde
     split_rule = (
         f"the {config.eval_count} maps with the lowest content-hash key"
         if config.eval_count is not None
-        else f"maps whose content-hash key is below {config.eval_fraction}"
+        else f"the round({config.eval_fraction}·N) maps with the lowest content-hash key (at least one when N >= 2, never all)"
     )
     lines += ["## Split", "", f"Eval = {split_rule}; renaming a file never changes its split.", ""]
     lines += ["## Maps", "", "| id | class | score | split | size | licence |", "|---|---|---|---|---|---|"]

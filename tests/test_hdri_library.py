@@ -132,10 +132,15 @@ def test_split_is_stable_under_renames_and_additions(tmp_path):
     first = {r["sha256"]: r["split"] for r in index_library([src], tmp_path / "l1", cfg, progress=False).rows}
     assert 0 < sum(s == "eval" for s in first.values()) < 12
     (src / "map03.exr").rename(src / "renamed.exr")
+    renamed = {r["sha256"]: r["split"] for r in index_library([src], tmp_path / "l1b", cfg, progress=False).rows}
+    assert renamed == first  # a rename moves nothing
     for k in range(5):
         write_exr(src / f"extra{k}.exr", _sky(32, seed=200 + k))
     second = {r["sha256"]: r["split"] for r in index_library([src], tmp_path / "l2", cfg, progress=False).rows}
-    assert all(second[sha] == split for sha, split in first.items())
+    assert sum(s == "eval" for s in first.values()) == round(0.4 * 12)
+    assert sum(s == "eval" for s in second.values()) == round(0.4 * 17)
+    # the eval set is a prefix of one fixed order: adding 5 maps moves at most 5 of the old ones
+    assert sum(second[sha] != split for sha, split in first.items()) <= 5
 
 
 def test_eval_count_is_exact():

@@ -83,7 +83,14 @@ def toolkit_versions() -> dict[str, str]:
     return versions
 
 
-def write_card(out_dir: Path, manifest_path: Path, config: dict[str, Any], licences: Sequence[str], failures: Sequence[str]) -> Path:
+def write_card(
+    out_dir: Path,
+    manifest_path: Path,
+    config: dict[str, Any],
+    licences: Sequence[str],
+    failures: Sequence[str],
+    warnings: Sequence[str] = (),
+) -> Path:
     """A Markdown dataset card: counts, class ratios, configuration, versions, licences."""
     rows = read_table(manifest_path, kind=MANIFEST_KIND).to_pylist()
     lines = ["# Training pairs", "", f"{len(rows)} samples; manifest `{manifest_path.name}`.", ""]
@@ -94,6 +101,7 @@ def write_card(out_dir: Path, manifest_path: Path, config: dict[str, Any], licen
     classes = Counter(r["hdri_class"] for r in rows)
     total = max(1, sum(classes.values()))
     lines += ["", "HDRI classes: " + ", ".join(f"{c} {classes.get(c, 0)} ({classes.get(c, 0) / total:.0%})" for c in ("high", "med", "low")), ""]
+    lines += [f"**Warning:** {w}" for w in warnings] + ([""] if warnings else [])
     if failures:
         lines += [f"**{len(failures)} items failed** (see `failures/`): " + ", ".join(sorted(failures)[:20]), ""]
     lines += ["## Configuration", "", "```json", json.dumps(config, indent=2, sort_keys=True), "```", ""]

@@ -15,6 +15,7 @@ from typing import Any, Sequence
 
 from hdri.library import HdriEntry, load_library
 from hdri.sampler import HdriSampler, SamplerConfig
+from manifests.splits import missing_splits, rank_split
 
 SUBJECT_SPLIT_SALT = "opendelight-subject-split-v1"
 
@@ -78,12 +79,12 @@ def stable_seed(*parts: object) -> int:
     return int(hashlib.sha256(":".join(str(p) for p in parts).encode()).hexdigest()[:16], 16)
 
 
-def subject_split(subject_id: str, eval_fraction: float, eval_subjects: Sequence[str] | None) -> str:
-    """``eval`` or ``train`` for a subject, by an explicit list or a salted hash of its id."""
+def subject_splits(subject_ids: Sequence[str], eval_fraction: float, eval_subjects: Sequence[str] | None) -> dict[str, str]:
+    """``eval`` or ``train`` per subject: an explicit list, or the exact-count hash rank of
+    ``manifests.splits`` (round(f·N) subjects, at least one when N >= 2 and f > 0, never all, none when N = 1)."""
     if eval_subjects is not None:
-        return "eval" if subject_id in eval_subjects else "train"
-    digest = hashlib.sha256(f"{SUBJECT_SPLIT_SALT}:{subject_id}".encode()).digest()
-    return "eval" if int.from_bytes(digest[:8], "big") / 2.0**64 < eval_fraction else "train"
+        return {s: ("eval" if s in eval_subjects else "train") for s in subject_ids}
+    return rank_split(subject_ids, SUBJECT_SPLIT_SALT, fraction=eval_fraction)
 
 
 def scan_view_name(pitch_deg: float, yaw_deg: float) -> str:
@@ -102,8 +103,9 @@ def build_plan(subjects: Sequence[Subject], config: PlanConfig, entries: Sequenc
             pass  # no maps of that split: subjects of that split cannot be planned
     items: list[WorkItem] = []
     draw = 0
+    splits = subject_splits([s.subject_id for s in subjects], config.eval_subject_fraction, config.eval_subjects)
     for subject in sorted(subjects, key=lambda s: s.subject_id):
-        split = subject_split(subject.subject_id, config.eval_subject_fraction, config.eval_subjects)
+        split = splits[subject.subject_id]
         if split not in samplers:
             raise ValueError(
                 f"subject {subject.subject_id} is in split {split!r} but the HDRI library has no {split} maps; "
@@ -146,9 +148,23 @@ def plan_statistics(items: Sequence[WorkItem], seconds_per_item: float | None = 
         "subjects": {s: sorted({i.subject for i in items if i.split == s}) for s in ("train", "eval")},
         "hdris_per_split": {s: sorted({i.hdri["hdri_id"] for i in items if i.split == s}) for s in ("train", "eval")},
     }
+    stats["empty_splits"] = missing_splits(stats["per_split"])
     if seconds_per_item is not None:
         stats["estimated_seconds_one_worker"] = round(seconds_per_item * len(items), 1)
     return stats
+
+
+def empty_split_warning(items: Sequence[WorkItem]) -> str | None:
+    """A sentence naming the splits of the plan that hold no sample (a trainer that needs both, such as the
+    paper's MixDataset, fails on an empty one), or None."""
+    empty = plan_statistics(items)["empty_splits"]
+    if not empty:
+        return None
+    subjects = len({i.subject for i in items})
+    return (
+        f"split(s) {', '.join(empty)} will be empty ({subjects} subject(s); eval takes round(f·N) subjects, none when N = 1): "
+        "add subjects, or pass --eval-subjects / --eval-subject-fraction"
+    )
 
 
 def plan_digest(items: Sequence[WorkItem]) -> str:

@@ -10,7 +10,15 @@ from typing import Any, Sequence
 
 from datagen.pairs import manifest as mf
 from datagen.pairs.engine import RunConfig, RunResult, run_items, shard_items
-from datagen.pairs.plan import PlanConfig, Subject, WorkItem, build_plan, plan_digest, plan_statistics
+from datagen.pairs.plan import (
+    PlanConfig,
+    Subject,
+    WorkItem,
+    build_plan,
+    empty_split_warning,
+    plan_digest,
+    plan_statistics,
+)
 from manifests import atomic_write, canonical_json
 
 log = logging.getLogger(__name__)
@@ -59,6 +67,9 @@ def generate(
     items = build_plan(subjects, plan_config)
     config = {"plan": plan_config.to_json(), "context": context, "plan_digest": plan_digest(items)}
     check_same_plan(out, config["plan_digest"])
+    warning = empty_split_warning(items)
+    if warning:
+        log.warning("%s", warning)
     atomic_write(out / "plan.json", json.dumps({"config": config, "items": [i.to_json() for i in items]}, indent=1, sort_keys=True))
     result = run_items(items, out, context, run)
     mine = shard_items(items, run.shard_index, run.shard_count)
@@ -66,7 +77,7 @@ def generate(
     # Shards share the plan's config (and hash) so that their manifests merge; the shard is in the name.
     manifest_path = mf.write_manifest(out, mine, config, name)
     if run.shard_count == 1:
-        mf.write_card(out, manifest_path, config, licences, result.failed)
+        mf.write_card(out, manifest_path, config, licences, result.failed, warnings=[warning] if warning else [])
         if result.produced + result.skipped > 0:
             mf.write_pairs_contact_sheet(out, manifest_path)
         if layout == "opendelight":
