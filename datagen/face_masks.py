@@ -14,8 +14,10 @@ Polygons (landmark indices are iBUG 68, coordinates continuous pixels, docs/conv
 - lips (hole): the outer lip polygon 48-59 grown by ``margin * d``;
 - nostrils (hole): a band on the lower nose 31-35 from 0.16 d above to 0.04 d below it (alar wings and
   nostril openings).
-The result is optionally intersected (pixel-wise minimum) with a provided matte (H, W) in [0, 1].
-See docs/alignment.md.
+The result is optionally intersected (pixel-wise minimum) with a provided matte (H, W) in [0, 1]. As in the
+paper's FaceOLAT files, the face mask is hard where it borders hair or the holes and soft where it meets the
+silhouette, where the matte is soft: ``feather`` gives mattes the paper's edge (a Gaussian of 1.5 px at
+512 px, :data:`PAPER_FEATHER_PX_AT_512`; their edges read 0, 63, 124, 192, 236, 252, 255). See docs/alignment.md.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import numpy as np
 from datagen.align import check_landmarks
 
 _SHIFT = 4  # cv2.fillPoly sub-pixel bits
+PAPER_FEATHER_PX_AT_512 = 1.5  # silhouette edge of the paper's align_mask(_face) files
 
 
 @dataclass(frozen=True)
@@ -107,6 +110,19 @@ def face_region_mask(landmarks: np.ndarray, shape_px: tuple[int, int], params: M
     for poly in polys["face"]:
         _fill(mask, poly, 1)
     return mask.astype(np.float32)
+
+
+def feather(mask: np.ndarray, sigma_px: float) -> np.ndarray:
+    """A soft edge: ``mask`` (H, W) blurred by a Gaussian of standard deviation ``sigma_px`` (0: unchanged)."""
+    m = np.asarray(mask, np.float32)
+    if sigma_px <= 0:
+        return m
+    return np.clip(cv2.GaussianBlur(m, (0, 0), sigmaX=float(sigma_px), borderType=cv2.BORDER_REPLICATE), 0.0, 1.0)
+
+
+def paper_feather_px(size_px: int) -> float:
+    """The feather of the paper's face masks at an output size of ``size_px``."""
+    return PAPER_FEATHER_PX_AT_512 * size_px / 512.0
 
 
 def skin_mask(

@@ -4,7 +4,7 @@ consumer (``manifests.torch``, ``datagen eval``).
 A pair manifest is ``ROOT/manifest.parquet`` (kind ``pairs``) with one row per sample; every
 ``<kind>_path``/``<kind>_sha256`` column pair is relative to ROOT, the folder holding the manifest.
 Colour files: ``image``/``albedo`` are sRGB-encoded PNGs, ``image_exr``/``albedo_exr`` linear EXRs; ``mask``
-is a grey PNG in [0, 1].
+is a grey PNG in [0, 1] (the skin mask times coverage); ``head_mask`` the whole-head matte (OLAT).
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ FILE_NAMES = (
     "raw_image",
     "raw_albedo",
     "raw_mask",
+    "head_mask",  # whole-head matte (OLAT; the paper's align_mask)
 )
 READ_KINDS = ("image", "albedo", "mask", "image_exr", "albedo_exr")  # what a consumer reads of a row
 NEEDED_KINDS = ("image", "albedo", "mask")  # a row without one of these cannot be consumed

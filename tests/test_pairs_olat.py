@@ -90,5 +90,39 @@ def test_faceolat_training_layout(olat_pairs):
     sub, cam = rows[0]["subject"], rows[0]["view"]
     assert sorted(p.name for p in (layout / "align_image" / sub / cam).iterdir()) == ["000.png", "001.png", "002.png"]
     assert (layout / "align_diffuse" / f"{sub}_{cam}.png").read_bytes() == (olat_pairs / "out" / rows[0]["albedo_path"]).read_bytes()
-    assert (layout / "align_mask_face" / f"{sub}_{cam}.png").is_file()
     assert math.isfinite(rows[0]["exposure"])
+
+
+def _soft_widths(mask: np.ndarray) -> list[int]:
+    """Per row, for each crossing of 0.5: how many of the 9 pixels around it are strictly between 0 and 1."""
+    widths = []
+    for row in mask:
+        for i in np.nonzero(np.diff((row > 0.5).astype(int)))[0]:
+            window = row[max(i - 4, 0) : i + 5]
+            widths.append(int(((window > 0.01) & (window < 0.99)).sum()))
+    return widths
+
+
+def test_faceolat_masks_are_soft_rgb_files_like_the_papers(olat_pairs, shared_fixtures):
+    from test_paper_layout import png_header
+
+    layout = olat_pairs / "out" / "opendelight" / "train"
+    rows = read_table(olat_pairs / "out" / "manifest.parquet").to_pylist()
+    stem = f"{rows[0]['subject']}_{rows[0]['view']}.png"
+    real = shared_fixtures / "faceolat_example" / "train"
+    real_stem = sorted(p.name for p in (real / "align_mask").iterdir())[0]
+    for folder in ("align_diffuse", "align_mask", "align_mask_face"):
+        assert png_header(layout / folder / stem)[2:] == png_header(real / folder / real_stem)[2:] == (8, 2)
+    face = read_png(layout / "align_mask_face" / stem)
+    head = read_png(layout / "align_mask" / stem)
+    assert face.shape == head.shape == (128, 128, 3)
+    assert np.array_equal(face[..., 0], face[..., 2]) and np.array_equal(head[..., 0], head[..., 1])
+    face, head = face[..., 0], head[..., 0]
+    real_face, real_head = read_png(real / "align_mask_face" / real_stem)[..., 0], read_png(real / "align_mask" / real_stem)[..., 0]
+    # the paper's face mask lies inside its whole-head matte, and so does ours; the head matte covers more
+    assert (real_face <= real_head + 2 / 255).mean() > 0.999 and (face <= head + 1e-6).all()
+    assert head.mean() > face.mean() > 0.02 and real_head.mean() > real_face.mean()
+    # soft at the silhouette like the paper's: the widest soft crossings, scaled to 512 px, match within 2x
+    ours = np.percentile(_soft_widths(face), 90) * 512 / 128
+    theirs = np.percentile(_soft_widths(real_face), 90)
+    assert theirs >= 3 and 0.5 * theirs <= ours <= 2.0 * theirs, (ours, theirs)

@@ -1,10 +1,17 @@
 """Export a pair run in the paper's training layout so its public loaders read it unchanged.
 
-Synthetic scans: ``{root}/{train|val}/{scan_id}/align_image/%05d.png``, ``align_diffuse/%05d.png``,
-``mask/%05d.png`` (+ ``align_normal``, ``align_shadow_mask`` when produced).
-FaceOLAT: ``{root}/{train|val}/align_image/{sub}/{CamXX}/{000..}.png``, ``align_diffuse/{sub}_{CamXX}.png``,
-``align_mask_face/{sub}_{CamXX}.png`` (one albedo and mask per subject-camera: its warp is shared).
-Files are hard links to the samples (copies across file systems).
+Synthetic scans (the paper's ``SyntheticDataset``: ``{split}/*/align_image/*.png``, the other kinds by
+replacing ``align_image`` in the path): ``{root}/{train|val}/{scan_id}/align_image/%05d.png``,
+``align_diffuse/%05d.png``, ``mask/%05d.png`` (+ ``align_normal``, ``align_shadow_mask`` when produced).
+FaceOLAT (``FaceOLATDataset``: ``{split}/align_image/*/*/*.png``, sub and camera from the two parent folders):
+``{root}/{train|val}/align_image/{sub}/{CamXX}/{000..}.png``, ``align_diffuse/{sub}_{CamXX}.png``,
+``align_mask_face/{sub}_{CamXX}.png`` (soft skin mask), ``align_mask/{sub}_{CamXX}.png`` (whole-head matte);
+one albedo and mask per subject-camera: its warp is shared.
+
+Every file is an 8-bit PNG of mode RGB, as in the paper's files (its loaders multiply images by masks and
+batch them with ``default_collate``, so a 1-channel mask does not stack with a 3-channel one): colour files
+are hard links to the samples (copies across file systems); masks, stored grey in the samples, are written
+as RGB with three equal channels. Docs: docs/consumers.md.
 """
 
 from __future__ import annotations
@@ -12,11 +19,27 @@ from __future__ import annotations
 from collections import defaultdict
 from pathlib import Path
 
+import numpy as np
+
 from manifests import link_or_copy, read_table, resolve_inside
+from manifests.imageio import read_png, write_png
 
 LAYOUT_DIR = "opendelight"
 SPLIT_NAMES = {"train": "train", "eval": "val"}
 SCAN_FOLDERS = {"image": "align_image", "albedo": "align_diffuse", "mask": "mask", "normal": "align_normal", "shadow_mask": "align_shadow_mask"}
+OLAT_SHARED = {"albedo": "align_diffuse", "mask": "align_mask_face", "head_mask": "align_mask"}
+MASK_KINDS = frozenset({"mask", "shadow_mask", "head_mask"})
+
+
+def _publish(root: Path, rel: str, kind: str, target: Path) -> None:
+    source = resolve_inside(root, rel)
+    if kind not in MASK_KINDS:
+        link_or_copy(source, target)
+        return
+    grey = read_png(source)
+    if grey.ndim == 3:
+        grey = grey[..., 0]
+    write_png(target, np.repeat(grey[..., None], 3, axis=2), srgb=False)  # 8-bit, exact: same 8-bit values
 
 
 def export_opendelight(out_dir: str | Path, manifest_name: str = "manifest.parquet") -> Path:
@@ -31,11 +54,12 @@ def export_opendelight(out_dir: str | Path, manifest_name: str = "manifest.parqu
             key = ("olat", r["subject"], r["view"])
             k = counters[key]
             counters[key] += 1
-            link_or_copy(resolve_inside(root, r["image_path"]), layout / split / "align_image" / r["subject"] / r["view"] / f"{k:03d}.png")
+            _publish(root, r["image_path"], "image", layout / split / "align_image" / r["subject"] / r["view"] / f"{k:03d}.png")
             if k == 0:
                 stem = f"{r['subject']}_{r['view']}.png"
-                link_or_copy(resolve_inside(root, r["albedo_path"]), layout / split / "align_diffuse" / stem)
-                link_or_copy(resolve_inside(root, r["mask_path"]), layout / split / "align_mask_face" / stem)
+                for kind, folder in OLAT_SHARED.items():
+                    if r.get(f"{kind}_path"):
+                        _publish(root, r[f"{kind}_path"], kind, layout / split / folder / stem)
         else:
             key = ("scan", r["subject"])
             k = counters[key]
@@ -43,5 +67,5 @@ def export_opendelight(out_dir: str | Path, manifest_name: str = "manifest.parqu
             for kind, folder in SCAN_FOLDERS.items():
                 rel = r.get(f"{kind}_path")
                 if rel:
-                    link_or_copy(resolve_inside(root, rel), layout / split / r["subject"] / folder / f"{k:05d}.png")
+                    _publish(root, rel, kind, layout / split / r["subject"] / folder / f"{k:05d}.png")
     return layout

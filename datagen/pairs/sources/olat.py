@@ -5,7 +5,9 @@ detected once on its uniform-lit image (the stack relit under a constant environ
 albedo proxy up to the rig's irradiance), and that warp serves every relit image and the albedo.
 The result is cached under ``OUT/shared/olat/`` (deterministic, atomic), so parallel workers agree.
 The skin mask is the landmark mask of ``datagen.face_masks`` (face minus eyes, brows, lips, nostrils)
-intersected with a foreground matte of the uniform-lit image (light stages have dark backgrounds).
+intersected with a soft foreground matte of the uniform-lit image (light stages have dark backgrounds), so it
+is soft at the silhouette and hard inside, like the paper's ``align_mask_face`` files; that matte, feathered
+like the paper's, is the whole-head mask ``head_mask`` (the paper's ``align_mask``).
 """
 
 from __future__ import annotations
@@ -50,19 +52,25 @@ def _stack_for(item: WorkItem, context: dict):
     )  # fmt: skip
 
 
-def foreground_matte(uniform_lit: np.ndarray, fraction: float = MATTE_FRACTION) -> np.ndarray:
-    """Light-stage captures have a dark background: foreground = uniform-lit luminance above
-    ``fraction`` of its 95th percentile. Trims the landmark mask where it overhangs the silhouette."""
+def foreground_matte(uniform_lit: np.ndarray, fraction: float = MATTE_FRACTION, feather_px: float = 0.0) -> np.ndarray:
+    """Light-stage captures have a dark background: a soft foreground matte that ramps linearly from 0 at
+    ``fraction`` to 1 at ``2·fraction`` of the uniform-lit luminance's 95th percentile, then feathered by
+    ``feather_px``. The whole-head mask, and the trim of the landmark mask where it overhangs the silhouette."""
+    from datagen.face_masks import feather
+
     lum = np.asarray(uniform_lit, np.float32).mean(axis=-1)
     ref = float(np.percentile(lum, 95))
-    return (lum > fraction * ref).astype(np.float32) if ref > 0 else np.ones_like(lum)
+    if ref <= 0:
+        return np.ones_like(lum)
+    return feather(np.clip(lum / (fraction * ref) - 1.0, 0.0, 1.0), feather_px)
 
 
 def subject_camera_alignment(item: WorkItem, context: dict, stage: Path) -> dict:
     """Alignment, landmarks, aligned albedo and mask of a subject-camera (computed once, cached)."""
     key = config_hash(
         [item.resolution_px, context.get("detector", "mediapipe"), context.get("border_scale", DEFAULT_BORDER_SCALE),
-         context.get("downsample", 1), context.get("bad_frames", []), context.get("lights"), context.get("albedo_normal")]
+         context.get("downsample", 1), context.get("bad_frames", []), context.get("lights"), context.get("albedo_normal"),
+         "soft-masks-v2"]
     )[:12]  # fmt: skip
     folder = shared_dir(stage) / "olat" / f"{item.subject}_{item.view}_{key}"
     record_path = folder / "alignment.json"
@@ -70,9 +78,10 @@ def subject_camera_alignment(item: WorkItem, context: dict, stage: Path) -> dict
         record = json.loads(record_path.read_text())
         record["albedo"] = read_exr(folder / "albedo.exr")
         record["mask"] = read_exr(folder / "mask.exr")
+        record["head_mask"] = read_exr(folder / "head_mask.exr")
         return record
     from datagen.align import detect_and_align
-    from datagen.face_masks import skin_mask
+    from datagen.face_masks import paper_feather_px, skin_mask
     from datagen.landmarks import get_detector
     from datagen.olat.relight import albedo_proxy
     from manifests.imageio import srgb_encode
@@ -88,9 +97,11 @@ def subject_camera_alignment(item: WorkItem, context: dict, stage: Path) -> dict
     alignment, raw_lm = found
     aligned_lm = transform_points(alignment.raw_to_aligned, raw_lm)
     albedo = np.clip(align_image(albedo_raw, alignment), 0.0, None)
-    mask = skin_mask(aligned_lm, (item.resolution_px, item.resolution_px), matte=foreground_matte(albedo))
+    head = foreground_matte(albedo, feather_px=paper_feather_px(item.resolution_px))
+    mask = skin_mask(aligned_lm, (item.resolution_px, item.resolution_px), matte=head)
     write_exr(folder / "albedo.exr", albedo)
     write_exr(folder / "mask.exr", mask)
+    write_exr(folder / "head_mask.exr", head)
     record = {
         "alignment": alignment.to_json(),
         "landmarks_raw": raw_lm.tolist(),
@@ -98,7 +109,7 @@ def subject_camera_alignment(item: WorkItem, context: dict, stage: Path) -> dict
         "detector": detector_name,
     }
     atomic_write(record_path, json.dumps(record, indent=1, sort_keys=True))
-    return {**record, "albedo": albedo, "mask": mask}
+    return {**record, "albedo": albedo, "mask": mask, "head_mask": head}
 
 
 def produce(item: WorkItem, context: dict, stage: Path) -> dict:
@@ -115,10 +126,11 @@ def produce(item: WorkItem, context: dict, stage: Path) -> dict:
     )  # fmt: skip
     relit = to_images(relighter.relight(weights, float(item.hdri["exposure"])), stack.height, stack.width)[0]
     image = np.clip(align_image(relit, alignment), 0.0, None)
-    files = {"image": "image.png", "albedo": "albedo.png", "mask": "mask.png"}
+    files = {"image": "image.png", "albedo": "albedo.png", "mask": "mask.png", "head_mask": "head_mask.png"}
     write_png(stage / "image.png", image, srgb=True)
     write_png(stage / "albedo.png", np.clip(pre["albedo"], 0.0, 1.0), srgb=True)
     write_png(stage / "mask.png", pre["mask"], srgb=False)
+    write_png(stage / "head_mask.png", pre["head_mask"], srgb=False)
     if context.get("linear"):
         write_exr(stage / "image.exr", image)
         write_exr(stage / "albedo.exr", pre["albedo"])
