@@ -7,7 +7,7 @@ from pathlib import Path
 
 SYNTH_EPILOG = """\
 examples:
-  datagen scan synth --out scans --seed 0                 # scans/synth_head_0000/
+  datagen scan synth --out scans                          # scans/synth_head_0000/ (seed 0)
   datagen scan synth --out scans --seed 10 --count 5      # synth_head_0010 … synth_head_0014
   datagen scan synth --out scans --seed 0 --texture-size 2048 --format exr
 
@@ -66,7 +66,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                            description="Write procedural head scans in the toolkit's scan format.",
                            epilog=SYNTH_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     synth.add_argument("--out", type=Path, required=True, help="output folder; one sub-folder per head")
-    synth.add_argument("--seed", type=int, required=True, help="seed of the first head")
+    synth.add_argument("--seed", type=int, default=0, help="seed of the first head (default 0)")
     synth.add_argument("--count", type=int, default=1, help="number of heads (seeds seed … seed+count−1)")
     synth.add_argument("--texture-size", type=int, default=512, metavar="PX",
                        help="square texture size in pixels (default 512)")

@@ -83,6 +83,67 @@ def toolkit_versions() -> dict[str, str]:
     return versions
 
 
+def size_category(n: int) -> str:
+    """The Hugging Face dataset-card size category of ``n`` samples."""
+    for limit, label in ((1_000, "n<1K"), (10_000, "1K<n<10K"), (100_000, "10K<n<100K"), (1_000_000, "100K<n<1M"), (10_000_000, "1M<n<10M")):
+        if n < limit:
+            return label
+    return "n>10M"
+
+
+def card_licence(licences: Sequence[str]) -> str:
+    """``cc0-1.0`` when every input is CC0, else ``other`` (the card lists each input's licence)."""
+    return "cc0-1.0" if licences and all("cc0" in lic.lower() for lic in licences) else "other"
+
+
+def input_rows(sources: dict[str, Any]) -> list[dict[str, str]]:
+    """The inputs of ``datagen.pairs.portable.portable_config``'s names, flat: input, name, sha256."""
+    out = []
+    for key, value in sorted(sources.items()):
+        for sub, v in (value.items() if "sha256" not in value else [(None, value)]):
+            out.append({"input": key if sub is None else f"{key}/{sub}", "name": v["name"], "sha256": v["sha256"]})
+    return out
+
+
+def card_header(rows: Sequence[dict[str, Any]], licences: Sequence[str], sources: dict[str, Any]) -> list[str]:
+    """The dataset-card YAML header (Hugging Face keys; values written as JSON, which is YAML)."""
+    per_split = Counter(r["split"] for r in rows)
+    inputs = input_rows(sources)
+    fields: dict[str, Any] = {
+        "license": card_licence(licences),
+        "pretty_name": "OpenDelight training pairs",
+        "size_categories": [size_category(len(rows))],
+        "task_categories": ["image-to-image"],
+        "tags": ["portrait-delighting", "albedo-estimation", "inverse-rendering", "synthetic"],
+        "source_datasets": sorted({r["source"] for r in rows}),
+        "sources": inputs,
+        "dataset_info": {"splits": [{"name": s, "num_examples": per_split.get(s, 0)} for s in ("train", "eval")]},
+    }
+    return ["---"] + [f"{k}: {json.dumps(v, sort_keys=True)}" for k, v in fields.items()] + ["---", ""]
+
+
+def split_tables(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """One table per split: per source, samples, subjects, HDRIs and HDRI classes."""
+    lines: list[str] = []
+    for split in ("train", "eval"):
+        mine = [r for r in rows if r["split"] == split]
+        lines += [f"### {split}", ""]
+        if not mine:
+            lines += ["No samples.", ""]
+            continue
+        lines += ["| source | samples | subjects | HDRIs | high | med | low |", "|---|---|---|---|---|---|---|"]
+        for source in sorted({r["source"] for r in mine}):
+            rs = [r for r in mine if r["source"] == source]
+            classes = Counter(r["hdri_class"] for r in rs)
+            lines.append(
+                f"| {source} | {len(rs)} | {len({r['subject'] for r in rs})} | {len({r['hdri_id'] for r in rs})} | "
+                + " | ".join(f"{classes.get(c, 0) / len(rs):.0%}" for c in ("high", "med", "low"))
+                + " |"
+            )
+        lines.append("")
+    return lines
+
+
 def write_card(
     out_dir: Path,
     manifest_path: Path,
@@ -90,21 +151,20 @@ def write_card(
     licences: Sequence[str],
     failures: Sequence[str],
     warnings: Sequence[str] = (),
+    sources: dict[str, Any] | None = None,
 ) -> Path:
-    """A Markdown dataset card: counts, class ratios, configuration, versions, licences."""
+    """A Markdown dataset card: YAML header, per-split tables, inputs, configuration, versions, licences.
+    ``sources`` are the inputs' names and digests (``datagen.pairs.portable``); no absolute path is written."""
     rows = read_table(manifest_path, kind=MANIFEST_KIND).to_pylist()
-    lines = ["# Training pairs", "", f"{len(rows)} samples; manifest `{manifest_path.name}`.", ""]
-    lines += ["| source | split | samples | subjects |", "|---|---|---|---|"]
-    for (source, split), n in sorted(Counter((r["source"], r["split"]) for r in rows).items()):
-        subjects = len({r["subject"] for r in rows if r["source"] == source and r["split"] == split})
-        lines.append(f"| {source} | {split} | {n} | {subjects} |")
-    classes = Counter(r["hdri_class"] for r in rows)
-    total = max(1, sum(classes.values()))
-    lines += ["", "HDRI classes: " + ", ".join(f"{c} {classes.get(c, 0)} ({classes.get(c, 0) / total:.0%})" for c in ("high", "med", "low")), ""]
+    lines = card_header(rows, licences, sources or {})
+    lines += ["# Training pairs", "", f"{len(rows)} samples; manifest `{manifest_path.name}`.", ""]
     lines += [f"**Warning:** {w}" for w in warnings] + ([""] if warnings else [])
     if failures:
         lines += [f"**{len(failures)} items failed** (see `failures/`): " + ", ".join(sorted(failures)[:20]), ""]
-    lines += ["## Configuration", "", "```json", json.dumps(config, indent=2, sort_keys=True), "```", ""]
+    lines += ["## Splits", ""] + split_tables(rows)
+    lines += ["## Inputs", "", "| input | name | sha256 |", "|---|---|---|"]
+    lines += [f"| {i['input']} | `{i['name']}` | `{i['sha256'][:16]}` |" for i in input_rows(sources or {})]
+    lines += ["", "## Configuration", "", "```json", json.dumps(config, indent=2, sort_keys=True), "```", ""]
     lines += ["## Versions", ""] + [f"- {k}: {v}" for k, v in toolkit_versions().items()] + [""]
     lines += ["## Licences of the inputs", ""] + [f"- {lic}" for lic in sorted(set(licences))] + [""]
     lines += [

@@ -19,6 +19,7 @@ from datagen.pairs.plan import (
     plan_digest,
     plan_statistics,
 )
+from datagen.pairs.portable import portable_config
 from manifests import atomic_write, canonical_json
 
 log = logging.getLogger(__name__)
@@ -65,19 +66,21 @@ def generate(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     items = build_plan(subjects, plan_config)
-    config = {"plan": plan_config.to_json(), "context": context, "plan_digest": plan_digest(items)}
+    config, sources = portable_config(plan_config.to_json(), context, out)
+    config["plan_digest"] = plan_digest(items)
     check_same_plan(out, config["plan_digest"])
     warning = empty_split_warning(items)
     if warning:
         log.warning("%s", warning)
-    atomic_write(out / "plan.json", json.dumps({"config": config, "items": [i.to_json() for i in items]}, indent=1, sort_keys=True))
+    plan_record = {"config": config, "sources": sources, "items": [i.to_json() for i in items]}
+    atomic_write(out / "plan.json", json.dumps(plan_record, indent=1, sort_keys=True))
     result = run_items(items, out, context, run)
     mine = shard_items(items, run.shard_index, run.shard_count)
     name = manifest_name(run)
     # Shards share the plan's config (and hash) so that their manifests merge; the shard is in the name.
     manifest_path = mf.write_manifest(out, mine, config, name)
     if run.shard_count == 1:
-        mf.write_card(out, manifest_path, config, licences, result.failed, warnings=[warning] if warning else [])
+        mf.write_card(out, manifest_path, config, licences, result.failed, warnings=[warning] if warning else [], sources=sources)
         if result.produced + result.skipped > 0:
             mf.write_pairs_contact_sheet(out, manifest_path)
         if layout == "opendelight":
