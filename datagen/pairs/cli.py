@@ -121,6 +121,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     mg = msub.add_parser("merge", help="join the shard manifests in DIR into DIR/manifest.parquet")
     mg.add_argument("dir", type=Path)
     mg.set_defaults(func=_cmd_merge)
+    ex = msub.add_parser(
+        "export", help="write the manifest's samples as streaming shards (WebDataset tar files)",
+        epilog="example:\n  datagen manifest export pairs_s --format webdataset --shard-size 1000   # pairs_s/webdataset/train-000000.tar ...",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )  # fmt: skip
+    ex.add_argument("dir", type=Path)
+    ex.add_argument("--format", choices=["webdataset"], default="webdataset", help="shard format (default webdataset)")
+    ex.add_argument("--shard-size", type=int, default=1000, help="samples per tar (default 1000)")
+    ex.add_argument("--out", type=Path, default=None, help="folder of the shards (default DIR/webdataset)")
+    ex.set_defaults(func=_cmd_export)
     st = msub.add_parser("stats", help="print a summary of a manifest")
     st.add_argument("dir", type=Path)
     st.set_defaults(func=_cmd_stats)
@@ -169,6 +179,15 @@ def _cmd_merge(args: argparse.Namespace) -> int:
         raise ValueError(f"{args.dir}: shards {missing} of {total} are missing; run them (--shard I/{total}) first")
     path = merge(args.dir, shards)
     print(f"merged {len(shards)} shards into {path}")
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from manifests.webdataset import export_webdataset
+
+    out = args.out if args.out is not None else args.dir / "webdataset"
+    index = export_webdataset(args.dir, out, args.shard_size)
+    print(f"{index['samples']} samples in {len(index['shards'])} shards under {out} (index {out / 'shards.json'})")
     return 0
 
 
