@@ -24,13 +24,12 @@ def _ids(text: str | None) -> tuple[int, ...]:
 
 
 def _shard(text: str) -> tuple[int, int]:
+    from datagen.jobs import parse_shard
+
     try:
-        i, n = (int(x) for x in text.split("/"))
-    except ValueError:
-        raise argparse.ArgumentTypeError("--shard takes I/N, e.g. 0/4") from None
-    if not 0 <= i < n:
-        raise argparse.ArgumentTypeError("--shard I/N needs 0 <= I < N")
-    return i, n
+        return parse_shard(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _selection_args(p: argparse.ArgumentParser) -> None:

@@ -11,13 +11,9 @@ checks all of it.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import math
-import os
-import shutil
-import traceback
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -25,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from datagen.face_masks import skin_mask as landmark_skin_mask
-from datagen.pairs.engine import RunConfig, dispatch
+from datagen.jobs import FAILURES_DIR, STAGING_DIR, JobConfig, Status, publish_staged, run_jobs
 from manifests import ManifestError, atomic_write, canonical_json, read_table, resolve_inside, sha256_file, write_table
 from manifests.imageio import write_png
 from nersemble_scan import reader
@@ -56,8 +52,6 @@ CHECKSUMS_NAME = "checksums.sha256"
 SELECTION_NAME = "selection.parquet"
 MANIFEST_KIND = "nersemble_scan_release"
 SCHEMA_VERSION = 1
-STAGING_DIR = ".staging"
-FAILURES_DIR = "failures"
 DEMOGRAPHIC_COLUMNS = ("gender", "sex", "age", "age_group", "ethnicity", "skin_type", "skin_tone")
 SOURCE_LICENCE = ("NeRSemble terms of use (non-commercial research only; redistribution of derived data subject to "
                   "the NeRSemble licence agreement)")
@@ -227,30 +221,12 @@ def lift_landmarks(rc: Raycaster, mesh, K: np.ndarray, world_to_camera: np.ndarr
     return mesh.source_vertex_ids[out].astype(np.int64)
 
 
-def _produce(root: str, geometry_dir: str, sel_json: dict, cfg: BuildConfig, release: str) -> tuple[str, str, str]:
+def _produce(root: str, geometry_dir: str, sel_json: dict, cfg: BuildConfig, release: str) -> Status:
     sel = Selection(**sel_json)
     rel = Path(release)
     sid = scan_id_for(sel.pid)
-    final = rel / sid
-    if (final / RECORD_NAME).is_file():
-        return sid, "skipped", ""
-    stage = rel / STAGING_DIR / f"{sid}.{os.getpid()}"
-    shutil.rmtree(stage, ignore_errors=True)
-    stage.mkdir(parents=True)
-    try:
-        convert_subject(Path(root), Path(geometry_dir), sel, cfg, stage)
-        if final.exists():
-            shutil.rmtree(final)  # an incomplete folder without its record
-        os.rename(stage, final)
-        with contextlib.suppress(FileNotFoundError):
-            (rel / FAILURES_DIR / f"{sid}.json").unlink()
-        return sid, "produced", ""
-    except Exception as exc:  # noqa: BLE001 - a failing subject is recorded, the run goes on
-        shutil.rmtree(stage, ignore_errors=True)
-        msg = f"{type(exc).__name__}: {exc}"
-        atomic_write(rel / FAILURES_DIR / f"{sid}.json",
-                     json.dumps({"scan_id": sid, "error": msg, "traceback": traceback.format_exc()}, indent=1))
-        return sid, "failed", msg
+    return publish_staged(rel, sid, rel / sid, RECORD_NAME,
+                          lambda stage: convert_subject(Path(root), Path(geometry_dir), sel, cfg, stage), key_field="scan_id")
 
 
 @dataclass
@@ -269,37 +245,19 @@ def build_release(nersemble: str | Path, geometry: str | Path, release: str | Pa
 
     ``detector``: landmark function for the neutral-frame criterion (e.g. ``select.LazyLandmarks()``), or None.
     """
-    from tqdm import tqdm
-
     cfg = cfg or BuildConfig()
     scfg = selection or SelectionConfig()
     rel = Path(release)
     rel.mkdir(parents=True, exist_ok=True)
-    shutil.rmtree(rel / STAGING_DIR, ignore_errors=True)
     rows = select_subjects(nersemble, scfg, detector)
     write_selection(rel / SELECTION_NAME, rows, scfg)
-    chosen = [r for i, r in enumerate(x for x in rows if x.selected) if i % shard_count == shard_index]
-    result = BuildResult(selected=len(chosen))
-    args = [(str(nersemble), str(geometry), asdict(r), cfg, str(rel)) for r in chosen]
-    bar = tqdm(total=len(args), desc="subjects", unit="scan", disable=not progress)
-
-    def account(status: tuple[str, str, str]) -> bool:
-        sid, state, msg = status
-        if state == "produced":
-            result.produced += 1
-        elif state == "skipped":
-            result.skipped += 1
-        else:
-            result.failed.append(sid)
-            log.warning("subject %s failed: %s", sid, msg)
-        bar.update(1)
-        return False  # a failing subject never stops the build
-
-    try:
-        # The pair engine's execution mechanism: in-process, spawned pool (cores shared out) or Ray.
-        dispatch(_produce, args, RunConfig(workers=workers, executor=executor, max_failures=None), account)
-    finally:
-        bar.close()
+    job = JobConfig(workers=workers, executor=executor, shard_index=shard_index, shard_count=shard_count,
+                    max_failures=None, progress=progress)  # a failing subject never stops the build
+    chosen = job.mine([x for x in rows if x.selected])
+    jobs = [(scan_id_for(r.pid), (str(nersemble), str(geometry), asdict(r), cfg, str(rel))) for r in chosen]
+    done = run_jobs(_produce, jobs, rel, job, done=lambda sid: (rel / sid / RECORD_NAME).is_file(),
+                    desc="subjects", unit="scan")
+    result = BuildResult(selected=len(chosen), produced=done.produced, skipped=done.skipped, failed=done.failed)
     if package if package is not None else shard_count == 1:
         package_release(rel, nersemble)
     return result

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from datagen.cli import main
+from datagen.jobs import JobConfig
 from datagen.metrics import lpips_status
-from datagen.pairs.engine import RunConfig
 from datagen.pairs.plan import PlanConfig, Subject, scan_view_name
 from datagen.pairs.run import generate
 from manifests import read_table
@@ -31,7 +31,7 @@ def dataset(builtin_library, tmp_path_factory) -> Path:
     cfg = PlanConfig(source="analytic", hdri_library=str(builtin_library), per_view=1, renderer="closed-form", spp=0,
                      resolution_px=32, eval_subjects=("sphere001",))
     subjects = [Subject(s, VIEWS) for s in ("sphere000", "sphere001")]
-    generate(subjects, cfg, {"hdri_library": str(builtin_library), "linear": True}, out, RunConfig(progress=False))
+    generate(subjects, cfg, {"hdri_library": str(builtin_library), "linear": True}, out, JobConfig(progress=False))
     return out
 
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datagen.pairs.engine import RunConfig
+from datagen.jobs import JobConfig
 from datagen.pairs.manifest import merge, verify
 from datagen.pairs.plan import PlanConfig, Subject, build_plan, scan_view_name
 from datagen.pairs.run import generate
@@ -37,7 +37,7 @@ def _cfg(lib: Path, **kw) -> PlanConfig:
     return PlanConfig(**base)
 
 
-def _run(lib: Path, out: Path, n_subjects: int = 3, run: RunConfig = RunConfig(progress=False), **kw):
+def _run(lib: Path, out: Path, n_subjects: int = 3, run: JobConfig = JobConfig(progress=False), **kw):
     return generate(_subjects(n_subjects), _cfg(lib, **kw), {"hdri_library": str(lib)}, out, run, layout="opendelight")
 
 
@@ -85,7 +85,7 @@ def test_closed_form_pixels_match_the_irradiance_integral(builtin_library, tmp_p
 def test_shards_merge_to_the_single_run(builtin_library, tmp_path):
     _run(builtin_library, tmp_path / "single")
     for i in range(3):
-        _run(builtin_library, tmp_path / "sharded", run=RunConfig(shard_index=i, shard_count=3, progress=False))
+        _run(builtin_library, tmp_path / "sharded", run=JobConfig(shard_index=i, shard_count=3, progress=False))
     shards = sorted(p.name for p in (tmp_path / "sharded").glob("manifest.shard-*.parquet"))
     assert len(shards) == 3
     merge(tmp_path / "sharded", shards)
@@ -119,7 +119,7 @@ def test_max_failures_stops_early(builtin_library, tmp_path, monkeypatch):
     from datagen.pairs.sources import analytic
 
     monkeypatch.setattr(analytic, "produce", lambda *a: (_ for _ in ()).throw(RuntimeError("always")))
-    out = _run(builtin_library, tmp_path / "m", run=RunConfig(max_failures=2, progress=False))
+    out = _run(builtin_library, tmp_path / "m", run=JobConfig(max_failures=2, progress=False))
     assert out.result.stopped_early and len(out.result.failed) == 3
 
 
@@ -157,7 +157,7 @@ def test_opendelight_layout(builtin_library, tmp_path):
 def test_ray_on_a_local_instance_gives_the_same_manifest(builtin_library, tmp_path):
     pytest.importorskip("ray")
     _run(builtin_library, tmp_path / "local", n_subjects=2)
-    _run(builtin_library, tmp_path / "ray", n_subjects=2, run=RunConfig(executor="ray", workers=2, progress=False))
+    _run(builtin_library, tmp_path / "ray", n_subjects=2, run=JobConfig(executor="ray", workers=2, progress=False))
     assert (tmp_path / "local" / "manifest.parquet").read_bytes() == (tmp_path / "ray" / "manifest.parquet").read_bytes()
 
 
@@ -206,7 +206,7 @@ def test_a_different_plan_is_refused_in_the_same_folder(builtin_library, tmp_pat
 def test_merge_refuses_an_incomplete_set_of_shards(builtin_library, tmp_path):
     from datagen.cli import main as datagen_main
 
-    _run(builtin_library, tmp_path / "s", run=RunConfig(shard_index=0, shard_count=3, progress=False))
+    _run(builtin_library, tmp_path / "s", run=JobConfig(shard_index=0, shard_count=3, progress=False))
     assert datagen_main(["-q", "manifest", "merge", str(tmp_path / "s")]) == 2
     assert not (tmp_path / "s" / "manifest.parquet").exists()
 

@@ -17,7 +17,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from datagen.pairs.engine import RunConfig
+from datagen.jobs import JobConfig
 from datagen.pairs.manifest import SCHEMA
 from datagen.pairs.plan import PlanConfig, Subject, scan_view_name
 from datagen.pairs.run import generate
@@ -32,7 +32,7 @@ def _generate(lib: Path, out: Path, subjects: list[str], seed: int, linear: bool
     cfg = PlanConfig(source="analytic", hdri_library=str(lib), seed=seed, per_view=1, renderer="closed-form", spp=0,
                      resolution_px=32, eval_subjects=("sphere001",))
     generate([Subject(s, VIEWS) for s in subjects], cfg, {"hdri_library": str(lib), "linear": linear}, out,
-             RunConfig(progress=False))
+             JobConfig(progress=False))
     return out
 
 

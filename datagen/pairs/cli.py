@@ -56,13 +56,10 @@ def plan_config_from(args: argparse.Namespace, source: str, renderer: str, spp: 
 
 
 def run_config_from(args: argparse.Namespace):
-    from datagen.pairs.engine import RunConfig
+    from datagen.jobs import JobConfig, parse_shard
 
-    try:
-        i, n = (int(x) for x in args.shard.split("/"))
-    except ValueError as exc:
-        raise ValueError(f"--shard must be I/N (e.g. 0/4), got {args.shard!r}") from exc
-    return RunConfig(
+    i, n = parse_shard(args.shard)
+    return JobConfig(
         workers=args.workers,
         executor=args.executor,
         ray_address=args.ray_address,

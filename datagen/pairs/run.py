@@ -8,8 +8,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
+from datagen.jobs import JobConfig, JobResult
 from datagen.pairs import manifest as mf
-from datagen.pairs.engine import RunConfig, RunResult, run_items, shard_items
+from datagen.pairs.engine import run_items, shard_items
 from datagen.pairs.plan import PlanConfig, Subject, WorkItem, build_plan, plan_digest, plan_statistics
 from manifests import atomic_write, canonical_json
 
@@ -19,12 +20,12 @@ log = logging.getLogger(__name__)
 @dataclass
 class PairsOutcome:
     items: list[WorkItem]
-    result: RunResult
+    result: JobResult
     manifest: Path | None
     out_dir: Path
 
 
-def manifest_name(run: RunConfig) -> str:
+def manifest_name(run: JobConfig) -> str:
     if run.shard_count == 1:
         return mf.MANIFEST_NAME
     return f"manifest.shard-{run.shard_index:03d}-of-{run.shard_count:03d}.parquet"
@@ -49,7 +50,7 @@ def generate(
     plan_config: PlanConfig,
     context: dict[str, Any],
     out_dir: str | Path,
-    run: RunConfig = RunConfig(),
+    run: JobConfig = JobConfig(),
     layout: str | None = None,
     licences: Sequence[str] = (),
 ) -> PairsOutcome:
@@ -61,7 +62,7 @@ def generate(
     check_same_plan(out, config["plan_digest"])
     atomic_write(out / "plan.json", json.dumps({"config": config, "items": [i.to_json() for i in items]}, indent=1, sort_keys=True))
     result = run_items(items, out, context, run)
-    mine = shard_items(items, run.shard_index, run.shard_count)
+    mine = shard_items(items, run)
     name = manifest_name(run)
     # Shards share the plan's config (and hash) so that their manifests merge; the shard is in the name.
     manifest_path = mf.write_manifest(out, mine, config, name)

@@ -1,0 +1,265 @@
+"""The one job runner: staged publish, resume, failure records, progress and dispatch.
+
+Used by the pair engine (``datagen.pairs.engine``: one job = one sample) and by ``nersemble-scan build``
+(one job = one subject). A job has a key (its id) and a final folder. It is produced in
+``OUT/.staging/<key>.<pid>/`` and published by renaming the whole folder into place once its completion
+marker (a record file, written last) is there: a final folder either exists complete or not at all, whatever
+kills the run (SIGKILL included). Rerunning skips published jobs and redoes the rest; a failing job is
+recorded in ``OUT/failures/<key>.json`` (removed once it succeeds) and the run goes on.
+
+Staging folders are per process and per key, and a run clears only the stale staging of *its own* keys,
+so concurrent shards writing into one OUT never delete each other's work.
+
+Execution (:func:`dispatch`): in-process (1 worker), a spawned process pool (cores shared out), or Ray.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import shutil
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any, TypeVar
+
+from manifests import atomic_write
+
+log = logging.getLogger(__name__)
+
+STAGING_DIR = ".staging"
+FAILURES_DIR = "failures"
+EXECUTORS = ("local", "ray")
+
+T = TypeVar("T")
+Status = tuple[str, str, str]  # (key, "produced" | "skipped" | "failed", message)
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """``"I/N"`` → ``(I, N)`` with ``0 <= I < N`` (the ``--shard`` option of every command)."""
+    try:
+        i, n = (int(x) for x in str(text).split("/"))
+    except ValueError:
+        raise ValueError(f"--shard must be I/N (e.g. 0/4), got {text!r}") from None
+    if not 0 <= i < n:
+        raise ValueError(f"--shard {text}: need 0 <= I < N")
+    return i, n
+
+
+@dataclass(frozen=True)
+class JobConfig:
+    """How jobs run: workers, executor, the shard of the job list this process owns, failure budget."""
+
+    workers: int = 1
+    executor: str = "local"  # "local" (process pool; in-process when workers == 1) or "ray"
+    ray_address: str | None = None
+    shard_index: int = 0
+    shard_count: int = 1
+    max_failures: int | None = 10  # stop after more failures than this; None: never stop
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.executor not in EXECUTORS:
+            raise ValueError(f"unknown executor {self.executor!r}; use local or ray")
+        if not (0 <= self.shard_index < self.shard_count):
+            raise ValueError(f"--shard {self.shard_index}/{self.shard_count}: need 0 <= I < N")
+        if self.workers < 1:
+            raise ValueError("--workers must be >= 1")
+
+    def mine(self, jobs: Sequence[T], index: Callable[[int, T], int] = lambda k, _: k) -> list[T]:
+        """The jobs of this shard: those whose ``index(position, job) % shard_count == shard_index``."""
+        return [j for k, j in enumerate(jobs) if index(k, j) % self.shard_count == self.shard_index]
+
+
+@dataclass
+class JobResult:
+    planned: int
+    produced: int = 0
+    skipped: int = 0
+    failed: list[str] = field(default_factory=list)
+    stopped_early: bool = False
+    seconds: float = 0.0
+
+
+def clear_stale_staging(out: Path, keys: set[str]) -> None:
+    """Remove staging folders that a killed run of *these* keys left; other shards running into the same
+    OUT keep theirs."""
+    staging = Path(out) / STAGING_DIR
+    if not staging.is_dir():
+        return
+    for entry in staging.iterdir():
+        if entry.name.rsplit(".", 1)[0] in keys:
+            shutil.rmtree(entry, ignore_errors=True)
+
+
+def failure_path(out: Path, key: str) -> Path:
+    return Path(out) / FAILURES_DIR / f"{key}.json"
+
+
+def publish_staged(out: Path, key: str, final: Path, marker: str, produce: Callable[[Path], None],
+                   key_field: str = "key") -> Status:
+    """Produce one job in its staging folder and publish it by rename; never raises for the job's own errors.
+
+    ``produce(stage)`` writes every file of the job into ``stage`` with ``marker`` (the completion record)
+    last. A final folder without its marker (an older, interrupted layout) is replaced. Returns
+    ``(key, status, message)``; a failure is recorded in ``OUT/failures/<key>.json`` as
+    ``{key_field: key, "error": ..., "traceback": ...}``.
+    """
+    out, final = Path(out), Path(final)
+    if (final / marker).is_file():
+        return key, "skipped", ""
+    stage = out / STAGING_DIR / f"{key}.{os.getpid()}"
+    shutil.rmtree(stage, ignore_errors=True)
+    stage.mkdir(parents=True)
+    try:
+        produce(stage)
+        if not (stage / marker).is_file():
+            raise RuntimeError(f"job {key} wrote no {marker}")
+        final.parent.mkdir(parents=True, exist_ok=True)
+        if final.exists() and not (final / marker).is_file():
+            shutil.rmtree(final)  # an incomplete folder without its record
+        try:
+            os.rename(stage, final)  # atomic publish of the complete folder
+        except OSError:
+            if (final / marker).is_file():  # another worker published it first
+                shutil.rmtree(stage, ignore_errors=True)
+                return key, "skipped", ""
+            raise
+        with contextlib.suppress(FileNotFoundError):
+            failure_path(out, key).unlink()
+        return key, "produced", ""
+    except Exception as exc:  # noqa: BLE001 - any job failure is recorded, the run goes on
+        shutil.rmtree(stage, ignore_errors=True)
+        message = f"{type(exc).__name__}: {exc}"
+        atomic_write(failure_path(out, key),
+                     json.dumps({key_field: key, "error": message, "traceback": traceback.format_exc()}, indent=2))
+        return key, "failed", message
+
+
+def run_jobs(func: Callable[..., Status], jobs: Sequence[tuple[str, tuple]], out: Path, cfg: JobConfig, *,
+             done: Callable[[str], bool], desc: str, unit: str) -> JobResult:
+    """Run ``func(*args)`` for every ``(key, args)`` of ``jobs`` (already this shard's) not yet ``done(key)``.
+
+    ``func`` returns a :data:`Status` (normally through :func:`publish_staged`). Clears the stale staging of
+    these keys first, shows one progress bar, stops after more than ``cfg.max_failures`` failures.
+    """
+    from tqdm import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    clear_stale_staging(out, {key for key, _ in jobs})
+    todo = [(key, args) for key, args in jobs if not done(key)]
+    result = JobResult(planned=len(jobs), skipped=len(jobs) - len(todo))
+    start = time.perf_counter()
+    bar = tqdm(total=len(todo), desc=desc, unit=unit, disable=not cfg.progress, smoothing=0.1)
+
+    def account(status: Status) -> bool:
+        key, state, message = status
+        if state == "produced":
+            result.produced += 1
+        elif state == "skipped":
+            result.skipped += 1
+        else:
+            result.failed.append(key)
+            log.warning("%s %s failed: %s", unit, key, message)
+        bar.update(1)
+        bar.set_postfix(failed=len(result.failed))
+        return cfg.max_failures is not None and len(result.failed) > cfg.max_failures
+
+    try:
+        result.stopped_early = dispatch(func, [args for _, args in todo], cfg, account)
+    finally:
+        bar.close()
+    result.seconds = time.perf_counter() - start
+    if result.stopped_early:
+        log.error("stopped: %d failures exceed --max-failures %s", len(result.failed), cfg.max_failures)
+    return result
+
+
+# --------------------------------------------------------------------------- execution
+
+
+def _init_worker(threads: int) -> None:
+    """Give each pool worker its share of the cores: renderers and BLAS otherwise each start one
+    thread per core, and N workers on N cores oversubscribe them N-fold."""
+    for var in ("OPENDELIGHT_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = str(threads)
+
+
+@contextlib.contextmanager
+def _spawn_safe_sys_path():
+    """Spawned workers start with the parent's ``sys.path``. Once the parent has imported bpy, that
+    holds Blender's ``bpy/<version>/scripts/...`` folders, whose pure-Python ``bpy`` package shadows
+    the real module in a fresh process (``No module named '_bpy'``). Hide them while workers start;
+    bpy adds them again itself wherever it is imported."""
+    import sys
+
+    saved = list(sys.path)
+    marker = f"{os.sep}bpy{os.sep}"
+    sys.path[:] = [p for p in saved if not (marker in p and f"{os.sep}scripts" in p)]
+    try:
+        yield
+    finally:
+        sys.path[:] = saved
+
+
+def dispatch(func: Callable[..., Any], calls: Sequence[tuple], cfg: JobConfig, account: Callable[[Any], bool]) -> bool:
+    """Run ``func(*args)`` for every tuple of ``calls`` in-process (1 worker), in a spawned process pool,
+    or on Ray; ``account(result)`` sees each result as it arrives and returns True to stop early.
+    Returns whether it stopped early. ``func`` must be importable by name (pool and Ray pickle it)."""
+    if cfg.executor == "ray":
+        return _run_ray(func, calls, cfg, account)
+    if cfg.workers == 1:
+        return any(account(func(*args)) for args in calls)
+    return _run_pool(func, calls, cfg, account)
+
+
+def _run_pool(func, calls, cfg: JobConfig, account) -> bool:
+    # spawn: bpy and Mitsuba hold threads and global state that must not be forked.
+    threads = max(1, (os.cpu_count() or 1) // cfg.workers)
+    with _spawn_safe_sys_path(), ProcessPoolExecutor(
+        max_workers=cfg.workers, mp_context=get_context("spawn"), initializer=_init_worker, initargs=(threads,)
+    ) as pool:
+        pending = set()
+        queue = list(reversed(calls))
+        while queue or pending:
+            while queue and len(pending) < 2 * cfg.workers:
+                pending.add(pool.submit(func, *queue.pop()))
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in done:
+                if account(fut.result()):
+                    for f in pending:
+                        f.cancel()
+                    return True
+    return False
+
+
+def _run_ray(func, calls, cfg: JobConfig, account) -> bool:
+    import ray
+
+    started_here = not ray.is_initialized()
+    if started_here:
+        if cfg.ray_address:
+            ray.init(address=cfg.ray_address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=cfg.workers, include_dashboard=False, log_to_driver=False)
+    try:
+        remote = ray.remote(num_cpus=1, max_retries=2)(func)
+        pending = [remote.remote(*args) for args in calls]
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for ref in done:
+                if account(ray.get(ref)):
+                    for r in pending:
+                        ray.cancel(r)
+                    return True
+        return False
+    finally:
+        if started_here:
+            ray.shutdown()
