@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from hdri.sphere import downsample_equirect, luminance, pixel_directions, pixel_solid_angles
+from hdri.sphere import luminance, pixel_directions, pixel_solid_angles, reduce_equirect
 
 CONE_SOLID_ANGLE_FRACTION = 0.01
 ANALYSIS_HEIGHT = 128
@@ -39,12 +39,7 @@ CLASSES = ("low", "med", "high")
 
 def analysis_map(image: np.ndarray, max_height: int = ANALYSIS_HEIGHT) -> np.ndarray:
     """Box-reduce a map by powers of two until it has at most ``max_height`` rows."""
-    img = np.asarray(image, dtype=np.float64)
-    h, w = img.shape[:2]
-    factor = 1
-    while h // factor > max_height and h % (2 * factor) == 0 and w % (2 * factor) == 0:
-        factor *= 2
-    return downsample_equirect(img, factor)
+    return reduce_equirect(image, max_height)
 
 
 def key_light(image: np.ndarray, cone_fraction: float = CONE_SOLID_ANGLE_FRACTION) -> tuple[np.ndarray, float]:

@@ -16,6 +16,8 @@ import math
 
 import numpy as np
 
+from hdri.sampling import bilinear
+
 # Ramamoorthi & Hanrahan (2001): irradiance = sum_l A_l * c_lm * Y_lm(n).
 SH_BAND_OF_COEFF = np.array([0, 1, 1, 1, 2, 2, 2, 2, 2])
 RH_BAND_FACTORS = np.array([math.pi, 2.0 * math.pi / 3.0, math.pi / 4.0])
@@ -103,23 +105,8 @@ def check_rotation(matrix: np.ndarray, atol: float = 1e-6) -> np.ndarray:
 
 def sample_bilinear(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Bilinear lookup of an equirect ``image`` ``(H, W[, C])`` at ``(u, v)``; wraps in u, clamps in v."""
-    img = np.asarray(image)
-    h, w = img.shape[:2]
-    x = np.asarray(u) * w - 0.5
-    y = np.clip(np.asarray(v) * h - 0.5, 0.0, h - 1.0)
-    x0 = np.floor(x).astype(np.int64)
-    y0 = np.floor(y).astype(np.int64)
-    fx = x - x0
-    fy = y - y0
-    x0 %= w
-    x1 = (x0 + 1) % w
-    y1 = np.minimum(y0 + 1, h - 1)
-    if img.ndim == 3:
-        fx = fx[..., None]
-        fy = fy[..., None]
-    top = img[y0, x0] * (1 - fx) + img[y0, x1] * fx
-    bottom = img[y1, x0] * (1 - fx) + img[y1, x1] * fx
-    return top * (1 - fy) + bottom * fy
+    h, w = np.shape(image)[:2]
+    return bilinear(image, np.asarray(u) * w, np.asarray(v) * h, border_x="wrap", border_y="clamp")
 
 
 def sample_direction(image: np.ndarray, directions: np.ndarray, env_to_world: np.ndarray | None = None) -> np.ndarray:
@@ -147,6 +134,24 @@ def downsample_equirect(image: np.ndarray, factor: int) -> np.ndarray:
     return num / np.maximum(den, 1e-300)
 
 
+def halving_factor(height: int, width: int, rows: int, *, at_least: bool = False) -> int:
+    """The power-of-two box factor that brings a ``height x width`` map to ``rows`` rows, as far as the size
+    divides evenly: the smallest factor with at most ``rows`` rows, or (``at_least``) the largest factor that
+    still leaves at least ``rows`` rows."""
+    factor = 1
+    while height % (factor * 2) == 0 and width % (factor * 2) == 0:
+        if (height // (factor * 2) < rows) if at_least else (height // factor <= rows):
+            break
+        factor *= 2
+    return factor
+
+
+def reduce_equirect(image: np.ndarray, max_rows: int) -> np.ndarray:
+    """Box-reduce a map (solid-angle weighted) by powers of two until it has at most ``max_rows`` rows."""
+    img = np.asarray(image, dtype=np.float64)
+    return downsample_equirect(img, halving_factor(img.shape[0], img.shape[1], max_rows))
+
+
 def resample_equirect(
     image: np.ndarray, height: int, width: int, env_to_world: np.ndarray | None = None
 ) -> np.ndarray:
@@ -155,11 +160,7 @@ def resample_equirect(
     Large reductions are box-filtered first (integer factor) so that small suns keep their energy.
     """
     img = np.asarray(image, dtype=np.float64)
-    h, w = img.shape[:2]
-    factor = 1
-    while h % (factor * 2) == 0 and w % (factor * 2) == 0 and h // (factor * 2) >= height:
-        factor *= 2
-    img = downsample_equirect(img, factor)
+    img = downsample_equirect(img, halving_factor(img.shape[0], img.shape[1], height, at_least=True))
     if env_to_world is None and img.shape[:2] == (height, width):
         return img
     dirs = pixel_directions(height, width)
@@ -228,11 +229,7 @@ def irradiance_direct(
     img = np.asarray(image, dtype=np.float64)
     if img.ndim == 2:
         img = img[..., None]
-    h, w = img.shape[:2]
-    factor = 1
-    while h // factor > max_height and h % (factor * 2) == 0 and w % (factor * 2) == 0:
-        factor *= 2
-    img = downsample_equirect(img, factor)
+    img = reduce_equirect(img, max_height)
     h, w = img.shape[:2]
     dirs = pixel_directions(h, w).reshape(-1, 3)
     if env_to_world is not None:

@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 from scipy.ndimage import distance_transform_edt
 
+from hdri.sampling import bilinear
 from hdri.sphere import luminance
 from nersemble_scan.raycast import Raycaster, rasterize_uv
 
@@ -129,16 +130,9 @@ def _far_side_of_jump(depth: np.ndarray, jump_m: float) -> np.ndarray:
 
 
 def _bilinear(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Sample (H, W[, C]) at continuous pixel coordinates (M, 2) (pixel centres at +0.5)."""
-    n = len(xy)
-    cols = 1024  # remap wants maps below 32767 rows/columns: lay the points out as a (rows, 1024) grid
-    pad = (-n) % cols
-    m = np.concatenate([np.asarray(xy, np.float64) - 0.5, np.zeros((pad, 2))]).astype(np.float32)
-    mx = np.ascontiguousarray(m[:, 0].reshape(-1, cols))
-    my = np.ascontiguousarray(m[:, 1].reshape(-1, cols))
-    img = np.ascontiguousarray(image, dtype=np.float32)
-    out = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return out.reshape(-1, img.shape[2])[:n] if img.ndim == 3 else out.reshape(-1)[:n]
+    """Sample (H, W[, C]) at continuous pixel coordinates (M, 2) (pixel centres at +0.5), edges clamped."""
+    xy = np.asarray(xy, np.float64)
+    return bilinear(image, xy[:, 0], xy[:, 1]).astype(np.float32)
 
 
 def sample_views(surface: TexelSurface, views: list[View], raycaster: Raycaster, config: FusionConfig) -> ViewSamples:

@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from renderers.scan import read_obj, seam_continuous_normals, split_seams
+from renderers.exchange.obj import read_obj
+from renderers.mesh import seam_continuous_normals, split_seams
 
 log = logging.getLogger(__name__)
 

@@ -37,8 +37,9 @@ from manifests import atomic_write
 from manifests.imageio import write_exr, write_png
 from nersemble_scan.reader import FULL_HEIGHT_PX, FULL_WIDTH_PX, SERIALS
 from renderers.camera import orbit_camera
+from renderers.exchange.obj import write_obj
 from renderers.mitsuba_variant import mitsuba
-from renderers.scan import Scan, obj_arrays, write_obj
+from renderers.scan import Scan, obj_arrays
 from renderers.synth_scan import synth_head
 
 log = logging.getLogger(__name__)

@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
-from renderers.scan import MaterialParams, Scan, seam_continuous_normals, split_seams, write_scan
+from renderers.mesh import seam_continuous_normals, split_seams
+from renderers.scan import MaterialParams, Scan, write_scan
 
 log = logging.getLogger(__name__)
 

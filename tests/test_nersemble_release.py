@@ -15,7 +15,8 @@ from nersemble_scan.cli import main
 from nersemble_scan.release import BuildConfig, build_release, verify_release
 from nersemble_scan.select import SelectionConfig
 from nersemble_scan.synth import SynthConfig, write_fixture
-from renderers.scan import load_scan, read_obj
+from renderers.exchange.obj import read_obj
+from renderers.scan import load_scan
 
 pytestmark = [pytest.mark.mitsuba, pytest.mark.slow]
 

@@ -11,16 +11,14 @@ import numpy as np
 import pytest
 
 from manifests.imageio import srgb_encode, write_exr, write_png
+from renderers.exchange.obj import read_obj, write_obj
+from renderers.mesh import sample_texture, vertex_tangents
 from renderers.scan import (
     MaterialParams,
     Scan,
     ScanFormatError,
     landmark_vertex_ids,
     load_scan,
-    read_obj,
-    sample_texture,
-    vertex_tangents,
-    write_obj,
     write_paper_layout,
     write_scan,
 )
@@ -235,7 +233,7 @@ def test_missing_maps_get_defaults_and_are_logged(tmp_path: Path, caplog) -> Non
     make_folder(tmp_path / "d")
     for name in ("specular_albedo.png", "normal.png", "skin_mask.png", "scan.json"):
         (tmp_path / "d" / name).unlink()
-    with caplog.at_level(logging.INFO, logger="renderers.scan"):
+    with caplog.at_level(logging.INFO, logger="renderers"):
         s = load_scan(tmp_path / "d")
     assert np.all(s.specular_albedo == 1.0)
     assert np.all(s.normal_map == np.array([0, 0, 1], np.float32))

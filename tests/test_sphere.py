@@ -106,3 +106,22 @@ def test_check_rotation_rejects_reflections():
         sphere.check_rotation(np.diag([1.0, 1.0, -1.0]))
     with pytest.raises(ValueError):
         sphere.check_rotation(np.eye(4))
+
+
+def test_halving_factor_matches_its_definition():
+    from hdri.sphere import halving_factor
+
+    def powers(h, w):
+        f = 1
+        while h % f == 0 and w % f == 0:
+            yield f
+            f *= 2
+
+    for h in (1, 3, 8, 12, 64, 96, 512, 1000, 1024):
+        w = 2 * h
+        for rows in (1, 2, 5, 16, 64, 100, 2000):
+            ok = list(powers(h, w))
+            at_most = [f for f in ok if h // f <= rows]
+            assert halving_factor(h, w, rows) == (min(at_most) if at_most else max(ok))
+            at_least = [f for f in ok if h // f >= rows]
+            assert halving_factor(h, w, rows, at_least=True) == (max(at_least) if at_least else 1)

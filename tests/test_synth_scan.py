@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from renderers.scan import landmark_vertex_ids, load_scan, sample_texture, vertex_tangents
+from renderers.mesh import sample_texture, vertex_tangents
+from renderers.scan import landmark_vertex_ids, load_scan
 from renderers.synth_scan import synth_head, write_synth_heads
 
 TEX = 128  # small textures keep the tests fast; geometry is independent of the texture size
@@ -144,7 +145,8 @@ def test_written_head_loads_back(tmp_path: Path, head) -> None:
 
 
 def test_paper_layout_of_a_head_loads_upright(tmp_path: Path, head) -> None:
-    from renderers.scan import read_obj, write_paper_layout
+    from renderers.exchange.obj import read_obj
+    from renderers.scan import write_paper_layout
 
     write_paper_layout(head, tmp_path / "paper", units_per_metre=1000.0)  # millimetres, rotated 180° about x
     stored = read_obj(tmp_path / "paper" / "final_hack_aligned.obj").positions

@@ -17,7 +17,7 @@ Each subject-camera gets --per-view relit images (the paper: 12) sharing one ali
 
 
 def register(psub: argparse._SubParsersAction) -> None:
-    from datagen.pairs.cli import add_run_arguments
+    from datagen.pairs.options import add_run_arguments
 
     p = psub.add_parser(
         "olat", help="relight OLAT captures into aligned pairs", epilog=EPILOG,
@@ -58,7 +58,7 @@ def find_subject_cameras(root: Path, cameras, subjects) -> dict[str, list[str]]:
 
 
 def _cmd_olat(args: argparse.Namespace) -> int:
-    from datagen.pairs.cli import _library_licences, execute, plan_config_from
+    from datagen.pairs.options import execute, library_licences, plan_config_from
     from datagen.pairs.plan import Subject
 
     found = find_subject_cameras(args.olat, args.cameras, args.subjects)
@@ -75,5 +75,5 @@ def _cmd_olat(args: argparse.Namespace) -> int:
         "linear": bool(args.linear),
         "keep_raw": bool(args.keep_raw),
     }
-    licences = _library_licences(args.hdri) + [f"OLAT captures in {args.olat.name}: see their licence"]
+    licences = library_licences(args.hdri) + [f"OLAT captures in {args.olat.name}: see their licence"]
     return execute(args, subjects, cfg, context, licences=licences, seconds_per_item=0.5)

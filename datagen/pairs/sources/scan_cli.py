@@ -22,7 +22,7 @@ order; each (view, HDRI sample) is one sample. Eval scans only meet eval HDRIs.
 
 
 def register(psub: argparse._SubParsersAction) -> None:
-    from datagen.pairs.cli import add_run_arguments
+    from datagen.pairs.options import add_run_arguments
 
     p = psub.add_parser(
         "scans", help="render scans (Mitsuba or Cycles) into aligned pairs", epilog=EPILOG,
@@ -74,7 +74,7 @@ def scan_subjects(scan_ids, per_scan: int, seed: int):
 
 
 def _cmd_scans(args: argparse.Namespace) -> int:
-    from datagen.pairs.cli import _library_licences, execute, plan_config_from
+    from datagen.pairs.options import execute, library_licences, plan_config_from
     from renderers.scan import load_scan
 
     scans = find_scans(args.scans)
@@ -87,6 +87,6 @@ def _cmd_scans(args: argparse.Namespace) -> int:
         "linear": bool(args.linear),
         "keep_raw": bool(args.keep_raw),
     }
-    licences = _library_licences(args.hdri) + sorted({f"scan {k}: {load_scan(v).licence}" for k, v in scans.items()})
+    licences = library_licences(args.hdri) + sorted({f"scan {k}: {load_scan(v).licence}" for k, v in scans.items()})
     per_item = (args.resolution / 512) ** 2 * args.spp / 64 * (2.0 if args.renderer == "mitsuba" else 10.0)
     return execute(args, subjects, cfg, context, licences=licences, seconds_per_item=per_item)

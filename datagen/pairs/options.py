@@ -1,0 +1,86 @@
+"""The options every `datagen pairs SOURCE` command shares, and running a planned source from them."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def add_run_arguments(p: argparse.ArgumentParser) -> None:
+    """Options shared by every `datagen pairs` source."""
+    p.add_argument("--hdri", required=True, type=Path, help="HDRI library folder (datagen hdri index)")
+    p.add_argument("--out", required=True, type=Path, help="output dataset folder")
+    p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+    p.add_argument("--resolution", type=int, default=512, help="output size in px (default 512)")
+    p.add_argument("--eval-subject-fraction", type=float, default=0.2, help="share of subjects held out (default 0.2)")
+    p.add_argument("--eval-subjects", nargs="*", default=None, help="explicit eval subjects (overrides the fraction)")
+    p.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
+    p.add_argument("--executor", choices=["local", "ray"], default="local", help="local process pool or Ray")
+    p.add_argument("--ray-address", default=None, help="Ray cluster address (default: start a local Ray)")
+    p.add_argument("--shard", default="0/1", help="I/N: produce only items with index %% N == I (default 0/1)")
+    p.add_argument("--max-failures", type=int, default=10, help="stop after more failed items than this")
+    p.add_argument("--layout", choices=["opendelight"], default=None, help="also export the paper's training layout")
+    p.add_argument("--linear", action="store_true", help="also write linear EXR image and albedo")
+    p.add_argument("--dry-run", action="store_true", help="print the plan's statistics and exit")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def plan_config_from(args: argparse.Namespace, source: str, renderer: str, spp: int):
+    """The plan of a `datagen pairs SOURCE` command from the options every source shares."""
+    from datagen.pairs.plan import PlanConfig
+
+    return PlanConfig(
+        source=source,
+        hdri_library=str(args.hdri),
+        seed=args.seed,
+        per_view=args.per_view,
+        renderer=renderer,
+        spp=spp,
+        resolution_px=args.resolution,
+        eval_subject_fraction=args.eval_subject_fraction,
+        eval_subjects=tuple(args.eval_subjects) if args.eval_subjects is not None else None,
+    )
+
+
+def run_config_from(args: argparse.Namespace):
+    from datagen.jobs import JobConfig, parse_shard
+
+    i, n = parse_shard(args.shard)
+    return JobConfig(
+        workers=args.workers,
+        executor=args.executor,
+        ray_address=args.ray_address,
+        shard_index=i,
+        shard_count=n,
+        max_failures=args.max_failures,
+        progress=not args.no_progress,
+    )
+
+
+def execute(args: argparse.Namespace, subjects, plan_config, context: dict, licences=(), seconds_per_item: float | None = None) -> int:
+    """Dry-run or run a planned source; prints a summary; exit status 1 when items failed."""
+    from datagen.pairs.plan import build_plan, plan_statistics
+    from datagen.pairs.run import generate
+
+    if args.dry_run:
+        items = build_plan(subjects, plan_config)
+        print(json.dumps(plan_statistics(items, seconds_per_item), indent=2))
+        return 0
+    outcome = generate(subjects, plan_config, context, args.out, run_config_from(args), args.layout, licences)
+    r = outcome.result
+    rate = r.produced / r.seconds if r.seconds > 0 else 0.0
+    print(
+        f"{r.produced} produced, {r.skipped} already done, {len(r.failed)} failed of {r.planned} "
+        f"in {r.seconds:.1f} s ({rate:.2f} items/s)"
+    )
+    print(f"manifest {outcome.manifest}")
+    if r.failed:
+        print(f"failed items are recorded in {args.out / 'failures'}; rerun the same command to retry them")
+    return 1 if r.failed else 0
+
+
+def library_licences(lib: Path) -> list[str]:
+    from manifests import read_table
+
+    return sorted(set(read_table(lib / "hdri.parquet").column("licence").to_pylist()))

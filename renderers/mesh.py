@@ -1,0 +1,116 @@
+"""Pure mesh geometry over arrays (no I/O): seam splitting, vertex normals and tangents, UV ↔ pixel, texture
+lookups. Units: positions in the caller's units (metres for scans), UVs in the OBJ/OpenGL convention
+(v = 0 at the bottom row of a texture; docs/conventions.md).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hdri.sampling import bilinear
+
+
+def split_seams(
+    positions: np.ndarray, texcoords: np.ndarray, face_v: np.ndarray, face_vt: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One vertex per distinct (v, vt) corner pair: returns (vertices, uvs, faces, source_vertex_ids).
+
+    Output vertices are ordered by (v, vt), so the split is deterministic. Unreferenced ``v`` entries drop out.
+    """
+    n_t = max(int(texcoords.shape[0]), 1)
+    keys = face_v.astype(np.int64).ravel() * n_t + face_vt.astype(np.int64).ravel()
+    unique, inverse = np.unique(keys, return_inverse=True)
+    src = unique // n_t
+    vertices = positions[src]
+    uvs = texcoords[unique % n_t]
+    faces = inverse.reshape(-1, 3).astype(np.int64)
+    return vertices, uvs, faces, src.astype(np.int64)
+
+
+def area_weighted_normals(positions: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Unit vertex normals (N, 3) from face normals weighted by face area (counter-clockwise = outward).
+
+    A vertex whose neighbouring faces all have zero area gets the direction from the mesh centroid.
+    """
+    p = np.asarray(positions, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    cross = np.cross(p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]])  # |cross| = 2·area
+    acc = np.zeros_like(p)
+    for k in range(3):
+        for c in range(3):
+            acc[:, c] += np.bincount(f[:, k], weights=cross[:, c], minlength=p.shape[0])
+    length = np.linalg.norm(acc, axis=1)
+    bad = length < 1e-300
+    if np.any(bad):
+        fallback = p[bad] - p.mean(axis=0)
+        fallback /= np.maximum(np.linalg.norm(fallback, axis=1, keepdims=True), 1e-300)
+        acc[bad] = fallback
+        length[bad] = np.linalg.norm(fallback, axis=1)
+        length[length < 1e-300] = 1.0
+    return acc / length[:, None]
+
+
+def seam_continuous_normals(vertices: np.ndarray, faces: np.ndarray, source_ids: np.ndarray | None) -> np.ndarray:
+    """Area-weighted normals accumulated over seam duplicates (same source id), so they are continuous."""
+    if source_ids is None:
+        return area_weighted_normals(vertices, faces)
+    n_src = int(source_ids.max()) + 1 if source_ids.size else 0
+    merged = np.zeros((n_src, 3))
+    merged[source_ids] = vertices
+    return area_weighted_normals(merged, source_ids[faces])[source_ids]
+
+
+def vertex_tangents(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """Per-vertex unit tangents (V, 3) along +u, Gram-Schmidt against the normal (Lengyel's method).
+
+    The bitangent along +v (OpenGL green-up) is ``cross(normal, tangent)`` for a non-mirrored UV layout.
+    """
+    p = np.asarray(vertices, np.float64)
+    t = np.asarray(uvs, np.float64)
+    f = np.asarray(faces, np.int64)
+    e1, e2 = p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]]
+    d1, d2 = t[f[:, 1]] - t[f[:, 0]], t[f[:, 2]] - t[f[:, 0]]
+    det = d1[:, 0] * d2[:, 1] - d2[:, 0] * d1[:, 1]
+    r = np.where(np.abs(det) > 1e-20, 1.0 / np.where(det == 0, 1.0, det), 0.0)
+    tan_f = (e1 * d2[:, 1:2] - e2 * d1[:, 1:2]) * r[:, None]
+    acc = np.zeros_like(p)
+    for k in range(3):
+        for c in range(3):
+            acc[:, c] += np.bincount(f[:, k], weights=tan_f[:, c], minlength=p.shape[0])
+    n = np.asarray(normals, np.float64)
+    acc -= n * np.sum(acc * n, axis=1, keepdims=True)
+    length = np.linalg.norm(acc, axis=1)
+    bad = length < 1e-12
+    if np.any(bad):  # any direction orthogonal to n
+        helper = np.where(np.abs(n[bad, 0:1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+        alt = np.cross(n[bad], helper)
+        acc[bad] = alt
+        length[bad] = np.linalg.norm(alt, axis=1)
+    return acc / length[:, None]
+
+
+def uv_to_pixel(uvs: np.ndarray, height: int, width: int) -> np.ndarray:
+    """UVs (..., 2) → continuous pixel coordinates (..., 2) as (x = column, y = row), pixel centres at +0.5.
+
+    OBJ/OpenGL convention: v = 0 is the bottom edge of the image, so row = (1 − v)·H.
+    """
+    uv = np.asarray(uvs, dtype=np.float64)
+    return np.stack([uv[..., 0] * width, (1.0 - uv[..., 1]) * height], axis=-1)
+
+
+def sample_texture(image: np.ndarray, uvs: np.ndarray, *, wrap: bool = True) -> np.ndarray:
+    """Bilinear lookup of ``image`` (H, W[, C]) at ``uvs`` (N, 2) with the OBJ convention; (N[, C]) float32.
+
+    ``wrap`` repeats the texture like both renderers' default; otherwise coordinates clamp to the edge.
+    """
+    img = np.asarray(image, dtype=np.float32)
+    xy = uv_to_pixel(uvs, *img.shape[:2])
+    rule = "wrap" if wrap else "clamp"
+    return bilinear(img, xy[:, 0], xy[:, 1], border_x=rule, border_y=rule).astype(np.float32)
+
+
+def rotate_x_180(points: np.ndarray) -> np.ndarray:
+    """(x, y, z) → (x, −y, −z): the paper layout's storage rotation (its own inverse)."""
+    p = np.array(points, dtype=np.float64, copy=True)
+    p[..., 1:] *= -1.0
+    return p
