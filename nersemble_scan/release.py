@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from datagen.face_masks import skin_mask as landmark_skin_mask
-from datagen.jobs import FAILURES_DIR, STAGING_DIR, JobConfig, Status, publish_staged, run_jobs
+from datagen.jobs import FAILURES_DIR, STAGING_DIR, JobConfig, JobResult, Status, publish_staged, run_jobs
 from manifests import ManifestError, atomic_write, canonical_json, read_table, resolve_inside, sha256_file, write_table
 from manifests.imageio import write_png
 from nersemble_scan import reader
@@ -229,18 +229,10 @@ def _produce(root: str, geometry_dir: str, sel_json: dict, cfg: BuildConfig, rel
                           lambda stage: convert_subject(Path(root), Path(geometry_dir), sel, cfg, stage), key_field="scan_id")
 
 
-@dataclass
-class BuildResult:
-    selected: int
-    produced: int = 0
-    skipped: int = 0
-    failed: list[str] = field(default_factory=list)
-
-
 def build_release(nersemble: str | Path, geometry: str | Path, release: str | Path, cfg: BuildConfig | None = None,
                   selection: SelectionConfig | None = None, *, workers: int = 1, executor: str = "local",
                   shard_index: int = 0, shard_count: int = 1, package: bool | None = None,
-                  progress: bool = True, detector=None) -> BuildResult:
+                  progress: bool = True, detector=None) -> JobResult:
     """Select, convert (resumable, sharded), and — unsharded, or when ``package`` — package the release.
 
     ``detector``: landmark function for the neutral-frame criterion (e.g. ``select.LazyLandmarks()``), or None.
@@ -255,9 +247,8 @@ def build_release(nersemble: str | Path, geometry: str | Path, release: str | Pa
                     max_failures=None, progress=progress)  # a failing subject never stops the build
     chosen = job.mine([x for x in rows if x.selected])
     jobs = [(scan_id_for(r.pid), (str(nersemble), str(geometry), asdict(r), cfg, str(rel))) for r in chosen]
-    done = run_jobs(_produce, jobs, rel, job, done=lambda sid: (rel / sid / RECORD_NAME).is_file(),
-                    desc="subjects", unit="scan")
-    result = BuildResult(selected=len(chosen), produced=done.produced, skipped=done.skipped, failed=done.failed)
+    result = run_jobs(_produce, jobs, rel, job, done=lambda sid: (rel / sid / RECORD_NAME).is_file(),
+                      desc="subjects", unit="scan")
     if package if package is not None else shard_count == 1:
         package_release(rel, nersemble)
     return result
