@@ -8,7 +8,7 @@ import logging
 import numpy as np
 import pytest
 
-from datagen.pairs.engine import RunConfig
+from datagen.jobs import JobConfig as RunConfig
 from datagen.pairs.plan import PlanConfig, Subject, build_plan, scan_view_name, subject_splits
 from datagen.pairs.run import generate
 from manifests.splits import eval_count, hash_key, rank_split
