@@ -170,10 +170,14 @@ class BuiltinConfig:
     hdris: tuple[str, ...] = BUILTIN_HDRIS
     pitch_deg: float = 10.0
     yaw_deg: float = 25.0
+    open_head: bool = True  # also an open head (neck and mouth cut open) seen from below: back faces
+    open_pitch_deg: float = -35.0
+    open_hdri: str = "studio"
 
 
 def write_builtin_scenes(out_dir: str | os.PathLike[str], config: BuiltinConfig = BuiltinConfig()) -> list[Path]:
-    """A synthetic head scan (renderers.synth_scan) and one scene JSON per bundled HDRI; returns the JSON paths."""
+    """A synthetic head scan (renderers.synth_scan) and one scene JSON per bundled HDRI, plus an open head seen
+    from below (``config.open_head``); returns the JSON paths."""
     from hdri.library import builtin_hdri_dir, load_map
     from hdri.sampler import frontal_exposure
     from hdri.sphere import yaw_tilt_rotation
@@ -197,6 +201,19 @@ def write_builtin_scenes(out_dir: str | os.PathLike[str], config: BuiltinConfig 
                                         shadow_pass=True))
         path = out / f"scene_{name}.json"
         write_scene(scene, path, relative=False)  # the bundled maps live in the bpy wheel, not beside the JSON
+        paths.append(path)
+    if config.open_head:
+        # real scans are open at the neck and mouth: seen from below, camera rays hit back faces (docs/rendering.md)
+        open_scan = synth_head(config.head_seed, texture_size_px=config.texture_size_px, open_neck=True, open_mouth=True)
+        open_dir = write_scan(open_scan, out / "scan_open", texture_format="exr")
+        hdri = builtin_hdri_dir() / f"{config.open_hdri}.exr"
+        rot = yaw_tilt_rotation(math.radians(40.0))
+        scene = Scene(scan=open_dir,
+                      camera=framed_camera(open_scan.vertices_m, config.size_px, config.size_px, config.open_pitch_deg, config.yaw_deg),
+                      environment=EnvironmentSpec(hdri=hdri, env_to_world=rot, exposure=frontal_exposure(load_map(hdri), rot)),
+                      render=RenderSpec(spp=config.spp, seed=config.seed, max_bounces=config.max_bounces, shadow_pass=True))
+        path = out / f"scene_open_below_{config.open_hdri}.json"
+        write_scene(scene, path, relative=False)
         paths.append(path)
     return paths
 

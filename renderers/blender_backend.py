@@ -9,6 +9,8 @@ pass (bpy 5.0 as a module saves no AOVs, see renderers/blender_adapter.py):
    box-filtered texture lookups and the coverage (alpha), like Mitsuba's aov/emitter pass.
 3. ``mask``: Emission(skin-mask texture), likewise.
 4. ``normal``: Emission(0.5 n + 0.5) of the interpolated vertex normal, decoded as 2 c - alpha.
+   Back faces (docs/rendering.md): albedo, mask and shadow are gated by ``1 − Backfacing``; the normal
+   there is ``True Normal``, which Cycles flips toward the camera.
 5. ``shadow`` (only with ``render.shadow_pass``): black world, one delta sun along the key light ``l``
    with strength π, direct light only, a Diffuse BSDF (shading normal N, no normal map) whose colour is
    ``[Ng·l > 0]·[N·l > 0] / max(N·l, 1e-4)``: each camera sample then contributes exactly V(l) (shadow ray)
@@ -122,21 +124,41 @@ def _beauty_material(tree, tex, images, subsurface_mm: float = 0.0) -> None:
     ba.link(tree, add.outputs["Shader"], out.inputs["Surface"])
 
 
+def _front_only(tree, geo, value_socket):
+    """``value · (1 − Backfacing)``: the back-face convention's 0 for albedo, mask and shadow (Cycles' emission
+    is two-sided; docs/rendering.md, "Back faces")."""
+    front = ba.new_node(tree, "ShaderNodeMath", operation="SUBTRACT")
+    front.inputs[0].default_value = 1.0
+    ba.link(tree, geo.outputs["Backfacing"], front.inputs[1])
+    mul = ba.new_node(tree, "ShaderNodeVectorMath", operation="SCALE")
+    ba.link(tree, value_socket, mul.inputs[0])
+    ba.link(tree, front.outputs["Value"], mul.inputs["Scale"])
+    return mul.outputs["Vector"]
+
+
 def _emission_material(tree, image=None, normal: bool = False) -> None:
-    """Emission of a texture (or of the encoded shading normal) with strength 1."""
+    """Emission of a texture (or of the encoded normal) with strength 1, by the back-face convention: a
+    texture is 0 on back faces, the normal there is the geometric normal flipped toward the camera (Cycles
+    flips both ``Normal`` and ``True Normal`` of a back face toward the viewer)."""
     out = ba.material_output(tree)
     emit = ba.new_node(tree, "ShaderNodeEmission")
     emit.inputs["Strength"].default_value = 1.0
+    geo = ba.new_node(tree, "ShaderNodeNewGeometry")
     if normal:
-        geo = ba.new_node(tree, "ShaderNodeNewGeometry")
+        back = ba.new_node(tree, "ShaderNodeVectorMath", operation="SCALE")
+        ba.link(tree, geo.outputs["True Normal"], back.inputs[0])
+        ba.link(tree, geo.outputs["Backfacing"], back.inputs["Scale"])
+        pick = ba.new_node(tree, "ShaderNodeVectorMath", operation="ADD")  # Normal on front faces, True Normal on back
+        ba.link(tree, _front_only(tree, geo, geo.outputs["Normal"]), pick.inputs[0])
+        ba.link(tree, back.outputs["Vector"], pick.inputs[1])
         enc = ba.new_node(tree, "ShaderNodeVectorMath", operation="MULTIPLY_ADD")
-        ba.link(tree, geo.outputs["Normal"], enc.inputs[0])
+        ba.link(tree, pick.outputs["Vector"], enc.inputs[0])
         enc.inputs[1].default_value = (0.5, 0.5, 0.5)
         enc.inputs[2].default_value = (0.5, 0.5, 0.5)
         ba.link(tree, enc.outputs["Vector"], emit.inputs["Color"])
     else:
         tex = ba.image_texture(tree, image)
-        ba.link(tree, tex.outputs["Color"], emit.inputs["Color"])
+        ba.link(tree, _front_only(tree, geo, tex.outputs["Color"]), emit.inputs["Color"])
     ba.link(tree, emit.outputs["Emission"], out.inputs["Surface"])
 
 
@@ -160,9 +182,15 @@ def _shadow_material(tree, light_b: np.ndarray) -> None:
         ba.link(tree, dots[socket], gt.inputs[0])
         gt.inputs[1].default_value = 0.0
         gates.append(gt.outputs["Value"])
+    front = ba.new_node(tree, "ShaderNodeMath", operation="SUBTRACT")  # 0 on back faces (docs/rendering.md)
+    front.inputs[0].default_value = 1.0
+    ba.link(tree, geo.outputs["Backfacing"], front.inputs[1])
+    both = ba.new_node(tree, "ShaderNodeMath", operation="MULTIPLY")
+    ba.link(tree, gates[0], both.inputs[0])
+    ba.link(tree, gates[1], both.inputs[1])
     gate = ba.new_node(tree, "ShaderNodeMath", operation="MULTIPLY")
-    ba.link(tree, gates[0], gate.inputs[0])
-    ba.link(tree, gates[1], gate.inputs[1])
+    ba.link(tree, both.outputs["Value"], gate.inputs[0])
+    ba.link(tree, front.outputs["Value"], gate.inputs[1])
     floor = ba.new_node(tree, "ShaderNodeMath", operation="MAXIMUM")
     ba.link(tree, dots["Normal"], floor.inputs[0])
     floor.inputs[1].default_value = SHADOW_COS_FLOOR

@@ -4,14 +4,14 @@
    ``to_world = env_to_world`` (Mitsuba's equirect with identity ``to_world`` *is* the toolkit's
    convention), the shared material (renderers/material.py) as
    ``twosided(normalmap(blendbsdf(0.5, diffuse(2 rho), roughconductor(none, ggx, r^2, 2 k_s))))``.
-2. Auxiliary: no lights; the mesh is an area emitter whose radiance is the skin-mask texture, seen by
-   ``path`` with ``max_depth = 1`` (emission at the first hit only), wrapped in an ``aov`` integrator
-   that adds the albedo (``diffuse`` BSDF with the albedo texture) and the shading normal. Same film,
-   box filter and sampler, so albedo/mask/alpha are box-filtered texture lookups like Cycles' AOVs.
+2. Auxiliary: no lights; the mesh is a (one-sided) area emitter whose radiance is the skin-mask texture
+   with a ``diffuse`` BSDF of the albedo texture; a Python ``SamplingIntegrator`` (:func:`aux_integrator`)
+   returns per camera sample the mask, the albedo and the normal at the first hit, 0 / 0 / the flipped
+   geometric normal on back faces (docs/rendering.md, "Back faces"). Same film, box filter and sampler, so
+   albedo/mask/alpha are box-filtered texture lookups like Cycles' emission passes.
 3. Shadow mask (only with ``render.shadow_pass``): no lights, a Python ``SamplingIntegrator``
    (:class:`ShadowMaskIntegrator`) whose every camera sample returns exactly 1 when the first hit's
-   geometric and shading normals (flipped toward the camera on back faces) face the key light ``l`` and a
-   shadow ray toward ``l`` (origin lifted by only ``SHADOW_RAY_OFFSET_REL``) escapes the scene, else 0.
+   geometric and shading normals face the key light ``l`` (0 on back faces) and a shadow ray toward ``l`` (origin lifted by only ``SHADOW_RAY_OFFSET_REL``) escapes the scene, else 0.
    The box-filtered film average is the lit fraction of the pixel, with no division and so no noise at
    the terminator (docs/rendering.md).
 
@@ -161,16 +161,15 @@ def shadow_mask_integrator(mi, light_dir_world: np.ndarray):
                 light = mi.Vector3f(self.light)
                 if dr.is_jit_v(light):
                     dr.make_opaque(light)  # a kernel parameter, not a literal: no recompilation per direction
-                back = dr.dot(si.n, ray.d) > 0.0  # seen from behind: the twosided surface's front is the other side
-                sign = dr.select(back, -1.0, 1.0)
-                facing = valid & (sign * dr.dot(si.n, light) > 0.0) & (sign * dr.dot(si.sh_frame.n, light) > 0.0)
+                back = dr.dot(si.n, ray.d) > 0.0  # a back face: 0 by the back-face convention (docs/rendering.md)
+                facing = valid & ~back & (dr.dot(si.n, light) > 0.0) & (dr.dot(si.sh_frame.n, light) > 0.0)
                 # si.spawn_ray would lift the origin by ~1e-4 (1 + max|p|), i.e. 0.1 mm on a head: enough to see
                 # over an occluder in a contact crease (lips, eyelids) that Cycles, which starts shadow rays at
                 # the point and skips the own triangle, reports. A few float32 ulps along the geometric normal
                 # (toward the light, since n_g·l > 0) avoid self-hits on the own triangle.
                 p = si.p
                 scale = 1.0 + dr.maximum(dr.maximum(dr.abs(p.x), dr.abs(p.y)), dr.abs(p.z))
-                origin = p + (sign * si.n) * (SHADOW_RAY_OFFSET_REL * scale)
+                origin = p + si.n * (SHADOW_RAY_OFFSET_REL * scale)
                 occluded = scene.ray_test(mi.Ray3f(origin, light), facing)
                 lit = facing & ~occluded
                 return mi.Spectrum(dr.select(lit, 1.0, 0.0)), valid, []
@@ -183,6 +182,49 @@ def shadow_mask_integrator(mi, light_dir_world: np.ndarray):
 
         _shadow_integrator_class = ShadowMaskIntegrator
     return _shadow_integrator_class(mi.Properties(), np.asarray(light_dir_world, np.float64))
+
+
+_aux_integrator_class = None
+AUX_AOVS = ("albedo.R", "albedo.G", "albedo.B", "nn.X", "nn.Y", "nn.Z")
+
+
+def aux_integrator(mi):
+    """The auxiliary pass: per camera sample, the skin mask (the mesh's area emitter) as the colour and the
+    albedo (its diffuse BSDF's reflectance) and normal as AOVs, with the back-face convention of
+    docs/rendering.md: where the camera ray hits a back face the sample counts for coverage (alpha) but its
+    albedo and mask are 0 and its normal is the geometric normal flipped toward the camera."""
+    global _aux_integrator_class
+    import drjit as dr
+
+    if _aux_integrator_class is None or _aux_integrator_class.variant != mi.variant():
+
+        class AuxIntegrator(mi.SamplingIntegrator):
+            variant = mi.variant()
+
+            def sample(self, scene, sampler, ray, medium=None, active=True):
+                si = scene.ray_intersect(mi.Ray3f(ray), active)
+                valid = si.is_valid()
+                front = valid & (dr.dot(si.n, ray.d) < 0.0)
+                albedo = si.bsdf(ray).eval_diffuse_reflectance(si, front)
+                # the emitter's own one-sidedness tests the *shading* frame; the convention tests the geometric
+                # normal (as Cycles' Backfacing does): look the texture up as if seen head-on
+                lookup = mi.SurfaceInteraction3f(si)
+                lookup.wi = mi.Vector3f(0.0, 0.0, 1.0)
+                mask = si.emitter(scene).eval(lookup, front)
+                normal = dr.select(front, si.sh_frame.n, -si.n)
+                zero = mi.Float(0.0)
+                aovs = [dr.select(front, albedo.x, zero), dr.select(front, albedo.y, zero), dr.select(front, albedo.z, zero),
+                        dr.select(valid, normal.x, zero), dr.select(valid, normal.y, zero), dr.select(valid, normal.z, zero)]
+                return dr.select(front, mask, mi.Spectrum(0.0)), valid, aovs
+
+            def aov_names(self):
+                return list(AUX_AOVS)
+
+            def to_string(self):
+                return "AuxIntegrator[]"
+
+        _aux_integrator_class = AuxIntegrator
+    return _aux_integrator_class(mi.Properties())
 
 
 def render_shadow_mask(scene: Scene, scan: Scan, light_dir_world: np.ndarray) -> np.ndarray:
@@ -233,14 +275,12 @@ def render(scene: Scene, scan: Scan, env: np.ndarray, shadow_light_dir: np.ndarr
 
     aux = mi.load_dict({
         "type": "scene",
-        "integrator": {"type": "aov", "aovs": "albedo:albedo,nn:sh_normal",
-                       "integrator": {"type": "path", "max_depth": 1, "hide_emitters": False}},
         "sensor": sensor_dict(scene.camera, r.spp),
         "scan": build_mesh(mi, scan, {"type": "twosided", "bsdf": {"type": "diffuse",
                                                                     "reflectance": _bitmap(mi, tex.diffuse)}},
                            emitter={"type": "area", "radiance": _bitmap(mi, tex.skin_mask)}),
     })
-    mi.render(aux, seed=int(r.seed) + 1, spp=int(r.spp))
+    mi.render(aux, integrator=aux_integrator(mi), seed=int(r.seed) + 1, spp=int(r.spp))
     ch = _channels(aux.sensors()[0].film())
     del aux
     alpha = ch["A"].astype(np.float32)

@@ -10,6 +10,7 @@ examples:
   datagen scan synth --out scans                          # scans/synth_head_0000/ (seed 0)
   datagen scan synth --out scans --seed 10 --count 5      # synth_head_0010 … synth_head_0014
   datagen scan synth --out scans --seed 0 --texture-size 2048 --format exr
+  datagen scan synth --out open --open-neck --open-mouth  # open like real scans: scans/synth_head_0000_open/
 
 Each head depends only on its own seed (seed, seed+1, …), so runs with overlapping ranges agree.
 The folder is a scan in the toolkit's format (mesh.obj, diffuse_albedo, specular_albedo, normal,
@@ -34,7 +35,8 @@ def _synth(args: argparse.Namespace) -> int:
     if args.texture_size < 16:
         raise ValueError("--texture-size must be >= 16 pixels")
     folders = write_synth_heads(args.out, seed=args.seed, count=args.count, texture_size_px=args.texture_size,
-                                resolution=args.resolution, texture_format=args.format)
+                                resolution=args.resolution, texture_format=args.format,
+                                open_neck=args.open_neck, open_mouth=args.open_mouth)
     for folder in folders:
         print(folder)
     return 0
@@ -74,6 +76,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="mesh rows (columns = 1.5×; default 96 ≈ 27k triangles)")
     synth.add_argument("--format", choices=("png", "exr"), default="png",
                        help="texture files: png (sRGB diffuse, 8/16-bit data maps) or exr (linear float)")
+    synth.add_argument("--open-neck", action="store_true", help="cut the mesh open below the neck, like real scans")
+    synth.add_argument("--open-mouth", action="store_true", help="open a slit between the lips, like real scans")
     synth.set_defaults(func=_synth)
 
     check = sub.add_parser("check", help="load scan folders and print a summary (validates the format)",

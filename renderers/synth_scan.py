@@ -433,13 +433,39 @@ def normal_map_from_height(points: np.ndarray, height_m: np.ndarray) -> np.ndarr
 # --------------------------------------------------------------------------- assembly and I/O
 
 
-def synth_head(seed: int, texture_size_px: int = 512, resolution: int = DEFAULT_RESOLUTION) -> Scan:
+NECK_OPEN_FRACTION = 0.12  # of the grid rows, from the bottom pole: the neck cut of an open head
+MOUTH_OPEN_HALF_HEIGHT_M = 0.0016  # the slit between the lips of an open mouth
+
+
+def open_faces(positions: np.ndarray, face_v: np.ndarray, face_vt: np.ndarray, p: HeadParams, resolution: int,
+               neck: bool, mouth: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Remove the faces of the neck cut (the bottom ``NECK_OPEN_FRACTION`` of the grid rows) and/or of a slit
+    between the lips, as real scans are open there; returns the kept (face_v, face_vt)."""
+    keep = np.ones(len(face_v), bool)
+    if neck:
+        # texcoord ids are row * (n_lon + 1) + column (grid_mesh), rows from the crown
+        n_lat = int(resolution)
+        n_lon1 = 2 * int(round(0.75 * resolution)) + 1
+        row = (face_vt // n_lon1).min(axis=1)  # grid row of each face's upper edge
+        keep &= row < int(round((1.0 - NECK_OPEN_FRACTION) * n_lat))
+    if mouth:
+        c = positions[face_v].mean(axis=1)
+        slit = (c[:, 2] > 0) & (np.abs(c[:, 0]) < 0.85 * p.mouth_half_width_m) & (np.abs(c[:, 1] - p.mouth_y_m) < MOUTH_OPEN_HALF_HEIGHT_M)
+        keep &= ~slit
+    return face_v[keep], face_vt[keep]
+
+
+def synth_head(seed: int, texture_size_px: int = 512, resolution: int = DEFAULT_RESOLUTION,
+               open_neck: bool = False, open_mouth: bool = False) -> Scan:
     """A procedural head scan for ``seed``: mesh (~27k triangles at the default resolution), maps of
-    ``texture_size_px``² texels and 68 landmarks. Pure (no I/O), deterministic from the seed."""
+    ``texture_size_px``² texels and 68 landmarks. Pure (no I/O), deterministic from the seed.
+    ``open_neck`` / ``open_mouth`` cut the mesh open below the neck / between the lips like real scans
+    (id suffix ``_open``); what a camera sees through the holes is the inside: back faces (docs/rendering.md)."""
     if texture_size_px < 16 or resolution < 24:
         raise ValueError("texture_size_px must be >= 16 and resolution >= 24")
     p = head_params(seed)
     positions, texcoords, face_v, face_vt = grid_mesh(resolution, p)
+    face_v, face_vt = open_faces(positions, face_v, face_vt, p, resolution, open_neck, open_mouth)
     vertices, uvs, faces, src = split_seams(positions, texcoords, face_v, face_vt)
     normals = seam_continuous_normals(vertices, faces, src)
     src_normals = np.zeros_like(positions)
@@ -450,7 +476,7 @@ def synth_head(seed: int, texture_size_px: int = 512, resolution: int = DEFAULT_
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), SALT, 1]))
     diffuse, specular, normal_map, mask = texture_maps(p, texture_size_px, rng)
     return Scan(
-        scan_id=f"synth_head_{int(seed):04d}",
+        scan_id=f"synth_head_{int(seed):04d}" + ("_open" if open_neck or open_mouth else ""),
         root=Path("."),
         vertices_m=vertices,
         faces=faces,
@@ -464,13 +490,15 @@ def synth_head(seed: int, texture_size_px: int = 512, resolution: int = DEFAULT_
         landmarks68_vertex_ids=lm,
         material=MaterialParams(),
         licence=LICENCE,
-        source=f"opendelight-datagen renderers.synth_scan (seed {int(seed)}, resolution {resolution})",
+        source=f"opendelight-datagen renderers.synth_scan (seed {int(seed)}, resolution {resolution}"
+        + (", open neck" if open_neck else "") + (", open mouth" if open_mouth else "") + ")",
         source_vertex_ids=src,
     )
 
 
 def write_synth_heads(out_dir: str | Path, seed: int, count: int = 1, texture_size_px: int = 512,
-                      resolution: int = DEFAULT_RESOLUTION, texture_format: str = "png") -> list[Path]:
+                      resolution: int = DEFAULT_RESOLUTION, texture_format: str = "png",
+                      open_neck: bool = False, open_mouth: bool = False) -> list[Path]:
     """Write heads for seeds ``seed … seed + count − 1`` to ``out_dir/synth_head_SSSS``; returns the folders.
 
     A head depends only on its own seed, so ``--seed 3 --count 2`` and ``--seed 4`` share ``synth_head_0004``.
@@ -480,7 +508,8 @@ def write_synth_heads(out_dir: str | Path, seed: int, count: int = 1, texture_si
     out = Path(out_dir)
     folders = []
     for k in tqdm(range(int(count)), desc="synth heads", unit="head", disable=count < 2):
-        scan = synth_head(int(seed) + k, texture_size_px=texture_size_px, resolution=resolution)
+        scan = synth_head(int(seed) + k, texture_size_px=texture_size_px, resolution=resolution,
+                          open_neck=open_neck, open_mouth=open_mouth)
         folders.append(write_scan(scan, out / scan.scan_id, texture_format=texture_format))
         log.info("wrote %s", folders[-1])
     return folders
