@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from manifests.cli_types import float_range, int_range, out_dir
+
 log = logging.getLogger(__name__)
 
 ALIGNMENT_SCHEMA = "opendelight.alignment/1"
@@ -38,10 +40,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("images", nargs="+", type=Path, metavar="IMAGE", help="PNG/JPEG photos (sRGB)")
-    p.add_argument("--out", required=True, type=Path, help="output folder")
-    p.add_argument("--border-scale", type=float, default=DEFAULT_BORDER_SCALE,
-                   help=f"crop size factor; 1.0 is FFHQ, the paper uses {DEFAULT_BORDER_SCALE} (default)")
-    p.add_argument("--size", type=int, default=DEFAULT_SIZE_PX, help=f"output side in px (default {DEFAULT_SIZE_PX})")
+    p.add_argument("--out", required=True, type=out_dir, help="output folder")
+    p.add_argument("--border-scale", type=float_range(0.1, 4.0), default=DEFAULT_BORDER_SCALE,
+                   help=f"crop size factor in [0.1, 4]; 1.0 is FFHQ, the paper uses {DEFAULT_BORDER_SCALE} (default)")
+    p.add_argument("--size", type=int_range(8, 8192), default=DEFAULT_SIZE_PX,
+                   help=f"output side, 8-8192 px (default {DEFAULT_SIZE_PX})")
     p.add_argument("--detector", default="mediapipe", choices=available_detectors(), help="landmark detector")
     p.add_argument("--masks", action="store_true", help="also write the landmark skin mask of each aligned image")
     p.add_argument("--bits", type=int, choices=(8, 16), default=8, help="PNG bit depth of the aligned images")

@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import logging
 import sys
+
+from datagen.errors import EXIT_STATUSES, CliParser, configure_logging, run_cli
 
 # Modules that contribute subcommands, in --help order.
 COMMAND_MODULES = (
@@ -27,11 +28,12 @@ COMMAND_MODULES = (
 EPILOG = """\
 Start with `datagen demo --out demo_out`: the whole engine on embedded data in a few minutes.
 Conventions (coordinates, equirect mapping, cameras, colour): docs/conventions.md.
-"""
+
+""" + EXIT_STATUSES
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = CliParser(
         prog="datagen",
         description="opendelight-datagen: HDRI libraries, OLAT relighting, scan rendering and training pairs.",
         epilog=EPILOG,
@@ -46,18 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    level = logging.WARNING if args.quiet else (logging.DEBUG if args.verbose > 1 else logging.INFO)
-    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
-    if not getattr(args, "func", None):
-        parser.print_help()
-        return 2
-    try:
-        return int(args.func(args) or 0)
-    except (FileNotFoundError, ValueError) as exc:
-        logging.getLogger("datagen").error("%s", exc)
-        return 2
+    """The console script: every failure ends in one ``ERROR`` line and an exit status (datagen.errors)."""
+    return run_cli("datagen", build_parser, argv, configure_logging)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -6,6 +6,8 @@ import argparse
 import logging
 from pathlib import Path
 
+from manifests.cli_types import int_range, out_dir
+
 log = logging.getLogger(__name__)
 
 CONSISTENCY_EPILOG = """\
@@ -23,8 +25,11 @@ Examples:
 
 def cmd_consistency(args: argparse.Namespace) -> int:
     from datagen.consistency import BUILTIN_SIZE_PX, BUILTIN_SPP, BuiltinConfig, run_consistency, write_builtin_scenes
+    from renderers.scene import load_scene
 
     scenes = [Path(p) for p in args.scenes]
+    for p in scenes:  # every scene is checked before anything is rendered or written
+        load_scene(p)
     out = Path(args.out)
     if args.builtin:
         cfg = BuiltinConfig(size_px=args.size or BUILTIN_SIZE_PX, spp=args.spp or BUILTIN_SPP)
@@ -51,7 +56,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     c.add_argument("scenes", nargs="*", metavar="SCENE.json", help="scene descriptions to compare")
     c.add_argument("--builtin", action="store_true",
                    help="add the built-in scenes: a synthetic head under one low- and one high-frequency bundled HDRI")
-    c.add_argument("--spp", type=int, default=None, help="samples per pixel of the built-in scenes (default 256; use 16, 64, 256 or 1024)")
-    c.add_argument("--size", type=int, default=None, help="image size in px of the built-in scenes (default 256)")
-    c.add_argument("--out", required=True, metavar="DIR", help="output folder for renders, report.json, compare.png")
+    c.add_argument("--spp", type=int_range(1, 1 << 24), default=None,
+                   help="samples per pixel of the built-in scenes, >= 1 (default 256; use 16, 64, 256 or 1024)")
+    c.add_argument("--size", type=int_range(16, 4096), default=None,
+                   help="image size of the built-in scenes, 16-4096 px (default 256)")
+    c.add_argument("--out", required=True, type=out_dir, metavar="DIR",
+                   help="output folder for renders, report.json, compare.png")
     c.set_defaults(func=cmd_consistency)

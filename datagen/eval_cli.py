@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from manifests.cli_types import out_file
 from manifests.pairs import PairRecord, manifest_file, read_colour, read_mask, read_pair_records
 
 log = logging.getLogger(__name__)
@@ -266,7 +267,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--split", choices=["eval", "train", "all"], default="eval", help="rows to score (default eval)")
     p.add_argument("--space", choices=SPACES, default="srgb",
                    help="compare sRGB values (default, as the paper) or linear values")
-    p.add_argument("--out", type=Path, default=None, help="write the JSON report (per-sample values) here")
+    p.add_argument("--out", type=out_file, default=None, help="write the JSON report (per-sample values) to this file")
     p.add_argument("--strict", action="store_true", help="exit 1 when any prediction is missing")
     p.add_argument("--no-lpips", action="store_true", help="skip LPIPS even when its weights are available")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -7,6 +7,8 @@ import logging
 import time
 from pathlib import Path
 
+from manifests.cli_types import InputError, fraction, int_range, nonneg_int, out_dir
+
 log = logging.getLogger(__name__)
 
 INDEX_EPILOG = """\
@@ -31,12 +33,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     idx.add_argument("sources", nargs="*", metavar="SRC", help=".exr/.hdr files or folders (searched recursively)")
-    idx.add_argument("--out", required=True, type=Path, help="library folder to write")
+    idx.add_argument("--out", required=True, type=out_dir, help="library folder to write (new or existing folder)")
     idx.add_argument("--builtin", action="store_true", help="add the eight CC0 Poly Haven maps shipped with bpy")
     g = idx.add_mutually_exclusive_group()
-    g.add_argument("--eval-fraction", type=float, default=None, help="share of maps in eval (default 0.2)")
-    g.add_argument("--eval-count", type=int, default=None, help="exact number of eval maps (the paper: 100 of 473)")
-    idx.add_argument("--min-width", type=int, default=64, help="reject maps narrower than this (px)")
+    g.add_argument("--eval-fraction", type=fraction, default=None, help="share of maps in eval, in [0, 1] (default 0.2)")
+    g.add_argument("--eval-count", type=nonneg_int, default=None,
+                   help="exact number of eval maps, >= 0 (the paper: 100 of 473)")
+    idx.add_argument("--min-width", type=int_range(8, 1 << 16), default=64,
+                     help="reject maps narrower than this, 8-65536 px (default 64)")
     idx.add_argument("--licence", default=None, help="licence of the maps in SRC, written to the card")
     idx.add_argument("--strict", action="store_true", help="exit with status 2 if any file is rejected")
     idx.set_defaults(func=_cmd_index)
@@ -48,7 +52,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_index(args: argparse.Namespace) -> int:
-    from hdri.library import IndexConfig, index_library
+    from hdri.library import IndexConfig, find_hdri_files, index_library
 
     kwargs: dict = {"min_width_px": args.min_width}
     if args.eval_count is not None:
@@ -58,7 +62,13 @@ def _cmd_index(args: argparse.Namespace) -> int:
     if args.licence:
         kwargs["licence"] = args.licence
     if not args.sources and not args.builtin:
-        raise ValueError("give at least one SRC file/folder or --builtin")
+        raise InputError("SRC", "no maps given", "give at least one .exr/.hdr file or folder, or --builtin")
+    for src in args.sources:  # checked before --out is created
+        if not Path(src).exists():
+            raise FileNotFoundError(2, "no such file or folder", src)
+        if Path(src).is_dir() and not find_hdri_files([src]):
+            raise ValueError(f"{src}: no .exr or .hdr maps in this folder (searched recursively); "
+                             "point SRC at the maps, or pass --builtin")
     start = time.perf_counter()
     result = index_library(args.sources, args.out, IndexConfig(**kwargs), builtin=args.builtin)
     seconds = time.perf_counter() - start

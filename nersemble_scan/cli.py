@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 from dataclasses import asdict
+
+from datagen.errors import EXIT_STATUSES, CliParser, InputError, configure_logging, run_cli
+from manifests.cli_types import int_list, int_range, positive_float, positive_int, shard
 
 EPILOG = """\
 examples:
@@ -16,29 +18,21 @@ examples:
       --sequence SYN-HDRI --texture-size 256                      # fuse, fit SH light, write scans + manifest
   nersemble-scan build ... --shard 0/4                             # one of 4 shards; then: nersemble-scan package RELEASE
   nersemble-scan verify RELEASE                                    # hashes, manifest, every scan loads
-"""
+
+""" + EXIT_STATUSES
 
 
-def _ids(text: str | None) -> tuple[int, ...]:
-    return tuple(int(x) for x in text.split(",") if x.strip()) if text else ()
-
-
-def _shard(text: str) -> tuple[int, int]:
-    try:
-        i, n = (int(x) for x in text.split("/"))
-    except ValueError:
-        raise argparse.ArgumentTypeError("--shard takes I/N, e.g. 0/4") from None
-    if not 0 <= i < n:
-        raise argparse.ArgumentTypeError("--shard I/N needs 0 <= I < N")
-    return i, n
+def _ids(ids: tuple[int, ...] | None) -> tuple[int, ...]:
+    return tuple(ids or ())
 
 
 def _selection_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--nersemble", required=True, help="NeRSemble root (NNN/calibration, NNN/sequences, metadata csv)")
-    p.add_argument("--subjects", help="comma-separated participant ids to include (overrides metadata exclusion)")
-    p.add_argument("--exclude", help="comma-separated participant ids to exclude")
+    p.add_argument("--subjects", type=int_list,
+                   help="comma-separated participant ids to include (overrides metadata exclusion)")
+    p.add_argument("--exclude", type=int_list, help="comma-separated participant ids to exclude")
     p.add_argument("--sequence", help="sequence name (default: first of EXP-1-head, EXP-2-eyes, FREE, else first)")
-    p.add_argument("--frame", type=int, help="frame index for every subject (default: neutral-frame criterion)")
+    p.add_argument("--frame", type=int_range(0), help="frame index >= 0 for every subject (default: neutral-frame criterion)")
     p.add_argument("--frames-json", help='JSON file {"pid": frame} with per-subject frames')
     p.add_argument("--detector", default="mediapipe",
                    help="landmark detector for the neutral-frame criterion (datagen.landmarks name, or none)")
@@ -49,8 +43,15 @@ def _selection_config(args):
 
     frames = {}
     if args.frames_json:
-        with open(args.frames_json, encoding="utf-8") as fh:
-            frames = {int(k): int(v) for k, v in json.load(fh).items()}
+        try:
+            with open(args.frames_json, encoding="utf-8") as fh:
+                doc = json.load(fh)
+            frames = {int(k): int(v) for k, v in doc.items()}
+        except (ValueError, TypeError, AttributeError) as exc:
+            raise InputError(args.frames_json, f"not a JSON object of participant id -> frame ({exc})",
+                             'write e.g. {"17": 40}') from None
+        if any(v < 0 for v in frames.values()):
+            raise InputError(args.frames_json, "frame indices must be >= 0", "fix the file")
     return SelectionConfig(sequence=args.sequence, frame=args.frame, frames=frames, include=_ids(args.subjects),
                            exclude=_ids(args.exclude))
 
@@ -116,19 +117,21 @@ def cmd_verify(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="nersemble-scan", description=__doc__, epilog=EPILOG,
+    parser = CliParser(prog="nersemble-scan", description=__doc__, epilog=EPILOG,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("-v", "--verbose", action="count", default=0)
-    parser.add_argument("-q", "--quiet", action="store_true")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output; tracebacks of errors")
+    parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     p = sub.add_parser("synth", help="write a synthetic NeRSemble capture (16 cameras) with ground truth")
     p.add_argument("--out", required=True)
-    p.add_argument("--subjects", type=int, default=2)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--height", type=int, default=192, help="image height in px (width = height*2200/3208)")
-    p.add_argument("--texture-size", type=int, default=256, help="ground-truth texture size")
-    p.add_argument("--spp", type=int, default=32)
+    p.add_argument("--subjects", type=int_range(1, 999), default=2, help="subjects, 1-999 (default 2)")
+    p.add_argument("--seed", type=int_range(0), default=0, help="seed >= 0 (default 0)")
+    p.add_argument("--height", type=int_range(16, 4096), default=192,
+                   help="image height in px, 16-4096 (width = height*2200/3208; default 192)")
+    p.add_argument("--texture-size", type=int_range(16, 8192), default=256,
+                   help="ground-truth texture size in px, 16-8192 (default 256)")
+    p.add_argument("--spp", type=int_range(1, 2**24), default=32, help="samples per pixel, >= 1 (default 32)")
     p.add_argument("--hdri", default="courtyard", help="bundled HDRI for the SYN-HDRI sequence")
     p.set_defaults(func=cmd_synth)
 
@@ -142,16 +145,20 @@ def build_parser() -> argparse.ArgumentParser:
     _selection_args(p)
     p.add_argument("--geometry", required=True, help="folder with <pid:03d>.obj/.ply meshes (NeRSemble world frame)")
     p.add_argument("--out", required=True, help="release folder")
-    p.add_argument("--texture-size", type=int, default=1024, help="fused UV texture size (default 1024)")
-    p.add_argument("--map-size", type=int, help="written map size (upsampled with a plain resampler), e.g. 4096")
+    p.add_argument("--texture-size", type=int_range(16, 16384), default=1024,
+                   help="fused UV texture size in px, 16-16384 (default 1024)")
+    p.add_argument("--map-size", type=int_range(16, 16384),
+                   help="written map size in px, 16-16384 (upsampled with a plain resampler), e.g. 4096")
     p.add_argument("--delighter", default="none", choices=("none", "folder", "torchscript"))
     p.add_argument("--delighter-path", help="predictions folder (folder) or model file (torchscript; trusted only)")
     p.add_argument("--light-fit", default="sh", choices=("sh", "none"))
-    p.add_argument("--white-level", type=float, default=1.0, help="image value of a white frontal surface")
+    p.add_argument("--white-level", type=positive_float, default=1.0,
+                   help="image value of a white frontal surface, > 0 (default 1)")
     p.add_argument("--clean", default="auto", choices=("auto", "always", "never"))
-    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--workers", type=positive_int, default=1, help="worker processes, >= 1 (default 1)")
     p.add_argument("--executor", default="local", choices=("local", "ray"))
-    p.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N")
+    p.add_argument("--shard", type=shard, default=(0, 1), metavar="I/N",
+                   help="build only subjects with index %% N == I, 0 <= I < N (default 0/1)")
     p.set_defaults(func=cmd_build)
 
     p = sub.add_parser("package", help="write manifest, README card and checksums (after sharded builds)")
@@ -166,14 +173,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    level = logging.WARNING if args.quiet else (logging.DEBUG if args.verbose > 1 else logging.INFO)
-    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        return int(args.func(args))
-    except (ValueError, FileNotFoundError, OSError) as exc:
-        print(f"nersemble-scan: error: {exc}", file=sys.stderr)
-        return 2
+    """The console script: every failure ends in one ``ERROR`` line and an exit status (datagen.errors)."""
+    return run_cli("nersemble-scan", build_parser, argv, configure_logging)
 
 
 if __name__ == "__main__":

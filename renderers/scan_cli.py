@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from manifests.cli_types import int_range, out_dir, positive_int
+
 SYNTH_EPILOG = """\
 examples:
   datagen scan synth --out scans --seed 0                 # scans/synth_head_0000/
@@ -29,10 +31,6 @@ malformed folder with a message naming the file and the fix.
 def _synth(args: argparse.Namespace) -> int:
     from renderers.synth_scan import write_synth_heads
 
-    if args.count < 1:
-        raise ValueError("--count must be >= 1")
-    if args.texture_size < 16:
-        raise ValueError("--texture-size must be >= 16 pixels")
     folders = write_synth_heads(args.out, seed=args.seed, count=args.count, texture_size_px=args.texture_size,
                                 resolution=args.resolution, texture_format=args.format)
     for folder in folders:
@@ -65,13 +63,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     synth = sub.add_parser("synth", help="write procedural head scans (mesh, maps, landmarks)",
                            description="Write procedural head scans in the toolkit's scan format.",
                            epilog=SYNTH_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    synth.add_argument("--out", type=Path, required=True, help="output folder; one sub-folder per head")
-    synth.add_argument("--seed", type=int, required=True, help="seed of the first head")
-    synth.add_argument("--count", type=int, default=1, help="number of heads (seeds seed … seed+count−1)")
-    synth.add_argument("--texture-size", type=int, default=512, metavar="PX",
-                       help="square texture size in pixels (default 512)")
-    synth.add_argument("--resolution", type=int, default=96,
-                       help="mesh rows (columns = 1.5×; default 96 ≈ 27k triangles)")
+    synth.add_argument("--out", type=out_dir, required=True, help="output folder; one sub-folder per head")
+    synth.add_argument("--seed", type=int_range(0, 2**31 - 1), required=True, help="seed of the first head, >= 0")
+    synth.add_argument("--count", type=positive_int, default=1, help="number of heads, >= 1 (seeds seed … seed+count−1)")
+    synth.add_argument("--texture-size", type=int_range(16, 16384), default=512, metavar="PX",
+                       help="square texture size in pixels, 16-16384 (default 512)")
+    synth.add_argument("--resolution", type=int_range(8, 2048), default=96,
+                       help="mesh rows, 8-2048 (columns = 1.5×; default 96 ≈ 27k triangles)")
     synth.add_argument("--format", choices=("png", "exr"), default="png",
                        help="texture files: png (sRGB diffuse, 8/16-bit data maps) or exr (linear float)")
     synth.set_defaults(func=_synth)

@@ -31,13 +31,47 @@ from manifests import atomic_write
 
 Matrix = tuple[tuple[float, ...], ...]
 PIXEL_FILTERS = ("box",)
+# What both backends accept: Cycles' int seed and bounce limit (1024), Blender's largest sample count (2^24).
+MAX_SIZE_PX = 16384
+MAX_SPP = 1 << 24
+MAX_SEED = 2**31 - 1
+MAX_BOUNCES = 1024
 
 
 class SceneError(ValueError):
     """A scene description that cannot be used; the message names the file/key and the fix."""
 
 
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+
+
+def _all_numbers(value: Any) -> bool:
+    if isinstance(value, np.ndarray):
+        return value.dtype.kind in "iuf"
+    if isinstance(value, (list, tuple)):
+        return all(_all_numbers(v) for v in value)
+    return _is_number(value)
+
+
+def _integer(value: Any, what: str, lo: int, hi: int) -> int:
+    """An integer in [lo, hi]; 128.0, 128.5, true and "128" are refused (exact JSON types)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise SceneError(f"{what} must be an integer in [{lo}, {hi}], got {value!r} ({type(value).__name__})")
+    if not lo <= int(value) <= hi:
+        raise SceneError(f"{what} must be an integer in [{lo}, {hi}], got {value}")
+    return int(value)
+
+
+def _number(value: Any, what: str) -> float:
+    if not _is_number(value) or not np.isfinite(value):
+        raise SceneError(f"{what} must be a finite number, got {value!r}")
+    return float(value)
+
+
 def _matrix(value: Any, shape: tuple[int, int], what: str) -> Matrix:
+    if not _all_numbers(value):
+        raise SceneError(f"{what}: expected a {shape[0]}x{shape[1]} list of numbers, got {value!r}")
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -49,7 +83,7 @@ def _matrix(value: Any, shape: tuple[int, int], what: str) -> Matrix:
 
 def _unit_vector(value: Any, what: str) -> tuple[float, float, float]:
     """Three finite numbers with a non-zero length, normalised (left as given when already unit length)."""
-    if isinstance(value, (str, bytes)) or isinstance(value, bool):
+    if not isinstance(value, (list, tuple, np.ndarray)) or not _all_numbers(value):
         raise SceneError(f"{what}: expected a list of 3 numbers, got {value!r}")
     try:
         arr = np.asarray(value, dtype=np.float64)
@@ -75,8 +109,8 @@ class CameraSpec:
     world_to_camera: Matrix
 
     def __post_init__(self) -> None:
-        if int(self.width) < 1 or int(self.height) < 1:
-            raise SceneError(f"camera: width and height must be >= 1, got {self.width}x{self.height}")
+        object.__setattr__(self, "width", _integer(self.width, "camera.width", 1, MAX_SIZE_PX))
+        object.__setattr__(self, "height", _integer(self.height, "camera.height", 1, MAX_SIZE_PX))
         object.__setattr__(self, "K", _matrix(self.K, (3, 3), "camera.K"))
         object.__setattr__(self, "world_to_camera", _matrix(self.world_to_camera, (4, 4), "camera.world_to_camera"))
         k = self.K_array
@@ -134,9 +168,10 @@ class EnvironmentSpec:
         except ValueError as exc:
             raise SceneError(f"environment.env_to_world: {exc}") from exc
         object.__setattr__(self, "env_to_world", rot)
-        if not (np.isfinite(self.exposure) and self.exposure > 0):
+        exposure = _number(self.exposure, "environment.exposure")
+        if not exposure > 0:
             raise SceneError(f"environment.exposure must be a positive number, got {self.exposure}")
-        object.__setattr__(self, "exposure", float(self.exposure))
+        object.__setattr__(self, "exposure", exposure)
         if self.key_light_dir is not None:
             object.__setattr__(self, "key_light_dir", _unit_vector(self.key_light_dir, "environment.key_light_dir"))
 
@@ -166,20 +201,12 @@ class RenderSpec:
         if not isinstance(self.shadow_pass, (bool, np.bool_)):
             raise SceneError(f"render.shadow_pass must be true or false, got {self.shadow_pass!r}")
         object.__setattr__(self, "shadow_pass", bool(self.shadow_pass))
-        for name in ("spp", "seed", "max_bounces"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-                raise SceneError(f"render.{name} must be an integer, got {value!r}")
-        if self.spp < 1:
-            raise SceneError(f"render.spp must be >= 1, got {self.spp}")
-        if self.seed < 0:
-            raise SceneError(f"render.seed must be >= 0, got {self.seed}")
-        if self.max_bounces < 1:
-            raise SceneError(f"render.max_bounces must be >= 1, got {self.max_bounces}")
-        if isinstance(self.subsurface_mm, bool) or not (np.isfinite(self.subsurface_mm) and self.subsurface_mm >= 0):
+        for name, hi in (("spp", MAX_SPP), ("seed", MAX_SEED), ("max_bounces", MAX_BOUNCES)):
+            object.__setattr__(self, name, _integer(getattr(self, name), f"render.{name}", 0 if name == "seed" else 1, hi))
+        if not _is_number(self.subsurface_mm) or not (np.isfinite(self.subsurface_mm) and self.subsurface_mm >= 0):
             raise SceneError(f"render.subsurface_mm must be a number >= 0, got {self.subsurface_mm!r}")
         object.__setattr__(self, "subsurface_mm", float(self.subsurface_mm))
-        if self.pixel_filter not in PIXEL_FILTERS:
+        if not isinstance(self.pixel_filter, str) or self.pixel_filter not in PIXEL_FILTERS:
             raise SceneError(f"render.pixel_filter must be one of {PIXEL_FILTERS}, got {self.pixel_filter!r}")
 
 
@@ -276,6 +303,8 @@ def load_scene(path: str | os.PathLike[str]) -> Scene:
         raise SceneError(f"{p}: no such scene file")
     try:
         data = json.loads(p.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as exc:
+        raise SceneError(f"{p}: not UTF-8 text (byte {exc.start}); save the scene JSON as UTF-8") from None
     except json.JSONDecodeError as exc:
         raise SceneError(f"{p}: not valid JSON ({exc})") from exc
     return scene_from_dict(data, base_dir=p.parent, source=str(p))

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from manifests.cli_types import int_list, int_range, out_dir, positive_float, positive_int, torch_device
+
 log = logging.getLogger(__name__)
 
 SYNTH_EPILOG = """\
@@ -46,11 +48,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     s = osub.add_parser("synth", help="render a synthetic OLAT subject (FaceOLAT layout)", epilog=SYNTH_EPILOG,
                         formatter_class=argparse.RawDescriptionHelpFormatter)
-    s.add_argument("--out", required=True, type=Path, help="ROOT folder to write")
-    s.add_argument("--cameras", type=int, default=3, help="number of cameras on an arc around +Z (default 3)")
-    s.add_argument("--resolution", type=int, default=64, help="image width = height in px (default 64)")
-    s.add_argument("--seed", type=int, default=0, help="seed of the textures and the frame order")
-    s.add_argument("--spp", type=int, default=16, help="samples per pixel of each OLAT render (default 16)")
+    s.add_argument("--out", required=True, type=out_dir, help="ROOT folder to write")
+    s.add_argument("--cameras", type=int_range(1, 64), default=3, help="cameras on an arc around +Z, 1-64 (default 3)")
+    s.add_argument("--resolution", type=int_range(4, 4096), default=64, help="image width = height, 4-4096 px (default 64)")
+    s.add_argument("--seed", type=int_range(0, 2**31 - 1), default=0, help="seed (>= 0) of the textures and the frame order")
+    s.add_argument("--spp", type=int_range(1, 1 << 24), default=16, help="samples per pixel of each OLAT render, >= 1 (default 16)")
     s.add_argument("--scan", type=Path, default=None,
                    help="a scan folder (renderers.scan format; e.g. from `datagen scan synth`) rendered diffuse-only "
                         "instead of the built-in spheres")
@@ -63,22 +65,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--camera", required=True, help="camera folder, e.g. Cam07")
     r.add_argument("--hdri", required=True, type=Path, help="equirect .exr/.hdr map")
     g = r.add_mutually_exclusive_group()
-    g.add_argument("--rotations", type=int, default=None, help="N rotations about +Y, yaw = 360°·k/N (default 1)")
+    g.add_argument("--rotations", type=positive_int, default=None, help="N rotations about +Y, yaw = 360°·k/N (default 1)")
     g.add_argument("--env-to-world", default=None,
                    help="a 3x3 rotation or a list of them, as JSON text or a .json file")
-    r.add_argument("--exposure", type=float, default=1.0, help="radiance factor, recorded (default 1)")
-    r.add_argument("--out", required=True, type=Path, help="output folder")
+    r.add_argument("--exposure", type=positive_float, default=1.0, help="radiance factor > 0, recorded (default 1)")
+    r.add_argument("--out", required=True, type=out_dir, help="output folder")
     r.add_argument("--lights", type=Path, default=None, help="folder with the two light JSON files")
     r.add_argument("--cell-map", type=Path, default=None, help="given cell index map (e.g. voronoi_indices.exr)")
     r.add_argument("--basis", choices=["nearest", "smooth"], default="nearest",
                    help="nearest-direction cells (default) or the smooth barycentric basis")
-    r.add_argument("--bad-frames", default="", help="comma-separated pattern frames to skip, e.g. 17,203")
-    r.add_argument("--downsample", type=int, default=1, help="integer box downsampling on read")
+    r.add_argument("--bad-frames", type=int_list, default=(),
+                   help="comma-separated pattern frames (0-based, < frames of the pattern) to skip, e.g. 17,203")
+    r.add_argument("--downsample", type=int_range(1, 64), default=1, help="integer box downsampling on read, 1-64 (default 1)")
     r.add_argument("--center", default=None, help="rig centre x,y,z in mm (default: sphere fit)")
-    r.add_argument("--rig-to-world", default=None, help="3x3 rig→world matrix as JSON (default identity)")
-    r.add_argument("--albedo-normal", default="0,0,1", help="reference world normal of the albedo proxy")
-    r.add_argument("--batch", type=int, default=16, help="rotations relit per matrix product")
-    r.add_argument("--device", default="cpu", help="cpu (default), cuda or auto")
+    r.add_argument("--rig-to-world", default=None, help="3x3 rig→world rotation as JSON (default identity)")
+    r.add_argument("--albedo-normal", default="0,0,1", help="reference world normal (x,y,z, non-zero) of the albedo proxy")
+    r.add_argument("--batch", type=int_range(1, 4096), default=16, help="rotations relit per matrix product, 1-4096 (default 16)")
+    r.add_argument("--device", type=torch_device, default="cpu", help="cpu (default), cuda, cuda:N or auto")
     r.set_defaults(func=_cmd_relight)
 
 
@@ -87,30 +90,41 @@ def _floats(text: str, n: int, name: str) -> np.ndarray:
         vals = np.array([float(x) for x in text.split(",")])
     except ValueError as exc:
         raise ValueError(f"{name}: expected {n} comma-separated numbers, got {text!r}") from exc
-    if vals.shape != (n,):
+    if vals.shape != (n,) or not np.all(np.isfinite(vals)):
         raise ValueError(f"{name}: expected {n} comma-separated numbers, got {text!r}")
     return vals
 
 
-def _json_arg(text: str) -> object:
+def _json_arg(text: str, name: str = "option") -> object:
     p = Path(text)
-    if p.suffix == ".json" and p.is_file():
-        return json.loads(p.read_text())
     try:
+        if p.suffix == ".json" and p.is_file():
+            return json.loads(p.read_text(encoding="utf-8"))
         return json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"not JSON and not a .json file: {text!r} ({exc})") from exc
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{name}: not JSON and not a readable .json file: {text!r} ({exc})") from exc
+
+
+def _matrices(text: str, name: str) -> np.ndarray:
+    """A 3x3 matrix or a list of them from JSON text or a .json file, as (K, 3, 3) float64."""
+    try:
+        m = np.asarray(_json_arg(text, name), dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name}: expected numbers in a 3x3 matrix or a list of them ({exc})") from exc
+    return m[None] if m.ndim == 2 else m
 
 
 def parse_rotations(rotations: int | None, env_to_world: str | None) -> np.ndarray:
     from hdri.sphere import check_rotation, rotation_y
 
     if env_to_world is not None:
-        m = np.asarray(_json_arg(env_to_world), dtype=np.float64)
-        m = m[None] if m.ndim == 2 else m
-        if m.ndim != 3 or m.shape[1:] != (3, 3):
-            raise ValueError(f"--env-to-world must be a 3x3 matrix or a list of them, got shape {m.shape}")
-        return np.stack([check_rotation(x) for x in m])
+        m = _matrices(env_to_world, "--env-to-world")
+        if m.ndim != 3 or m.shape[1:] != (3, 3) or len(m) == 0:
+            raise ValueError(f"--env-to-world: must be a 3x3 matrix or a list of them, got shape {m.shape}")
+        try:
+            return np.stack([check_rotation(x) for x in m])
+        except ValueError as exc:
+            raise ValueError(f"--env-to-world: {exc}") from None
     n = 1 if rotations is None else int(rotations)
     if n < 1:
         raise ValueError("--rotations must be at least 1")
@@ -122,22 +136,40 @@ def relight_to_dir(args: argparse.Namespace) -> dict:
     from tqdm import tqdm
 
     from datagen.olat.reader import load_stack, open_capture
-    from datagen.olat.relight import Relighter, albedo_proxy, to_images
+    from datagen.olat.relight import Relighter, albedo_proxy, pick_device, to_images
     from datagen.olat.rig import LightRig
     from datagen.olat.weights import light_weights_batch
     from hdri.library import load_map
+    from hdri.sphere import check_rotation
     from manifests import atomic_write, sha256_file
     from manifests.imageio import read_exr, write_exr, write_png
 
+    # Everything is parsed and read before the first file is written.
     rotations = parse_rotations(args.rotations, args.env_to_world)
-    capture = open_capture(args.olat, args.camera, args.subject, args.lights)
+    normal = _floats(args.albedo_normal, 3, "--albedo-normal")
+    if np.linalg.norm(normal) < 1e-9:
+        raise ValueError("--albedo-normal: the reference normal must not be the zero vector; e.g. 0,0,1")
     centre = None if args.center is None else _floats(args.center, 3, "--center")
-    r2w = None if args.rig_to_world is None else np.asarray(_json_arg(args.rig_to_world), dtype=np.float64)
+    r2w = None
+    if args.rig_to_world is not None:
+        r2w = _matrices(args.rig_to_world, "--rig-to-world")
+        if r2w.shape != (1, 3, 3):
+            raise ValueError(f"--rig-to-world: expected one 3x3 matrix, got shape {r2w.shape[1:]}")
+        try:
+            r2w = check_rotation(r2w[0])
+        except ValueError as exc:
+            raise ValueError(f"--rig-to-world: {exc}") from None
+    pick_device(args.device)
+    capture = open_capture(args.olat, args.camera, args.subject, args.lights)
+    bad = [int(x) for x in args.bad_frames]
+    unknown = [b for b in bad if not 0 <= b < capture.lights.n_frames]
+    if unknown:
+        raise ValueError(f"--bad-frames: frame(s) {unknown} do not exist; the light pattern has frames "
+                         f"0-{capture.lights.n_frames - 1}")
     rig = LightRig.from_positions(capture.lights.positions_mm, centre, r2w)
-    bad = [int(x) for x in args.bad_frames.split(",") if x.strip()]
-    stack = load_stack(capture, bad, args.downsample)
     env = load_map(Path(args.hdri)).astype(np.float64)
     cell_map = None if args.cell_map is None else read_exr(args.cell_map)
+    stack = load_stack(capture, bad, args.downsample)
     dirs = rig.directions_world
     out = Path(args.out)
     relighter = Relighter(stack, args.device)
@@ -154,7 +186,6 @@ def relight_to_dir(args: argparse.Namespace) -> dict:
             images.append({"index": k, "exr_path": f"relit_{k:04d}.exr", "png_path": f"relit_{k:04d}.png",
                            "hdri": str(args.hdri), "hdri_sha256": hdri_sha, "env_to_world": r.tolist(),
                            "exposure": float(args.exposure), "weights": wk.tolist()})
-    normal = _floats(args.albedo_normal, 3, "--albedo-normal")
     albedo = albedo_proxy(stack, dirs, reference_normal=tuple(normal), basis=args.basis, cell_map=cell_map,
                           device=args.device)
     write_exr(out / "albedo.exr", albedo)
@@ -190,8 +221,6 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         except NotImplementedError as exc:
             raise ValueError(f"--scan needs renderers.scan.load_scan, which is not implemented yet ({exc})") from exc
         scan = str(Path(args.scan).resolve())
-    if args.cameras < 1 or args.resolution < 4:
-        raise ValueError("--cameras must be >= 1 and --resolution >= 4")
     cfg = SynthConfig(cameras=args.cameras, resolution_px=args.resolution, seed=args.seed, spp=args.spp, scan=scan)
     summary = write_synth_subject(args.out, cfg)
     print(f"wrote synthetic subject {summary['capture_id']} ({len(summary['cameras'])} cameras) to {args.out}")

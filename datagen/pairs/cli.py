@@ -7,6 +7,8 @@ import json
 import logging
 from pathlib import Path
 
+from manifests.cli_types import fraction, int_range, nonneg_int, out_dir, positive_int, shard
+
 log = logging.getLogger(__name__)
 
 PAIRS_EPILOG = """\
@@ -22,16 +24,18 @@ Rerunning the same command resumes a killed run: published samples are kept, the
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
     """Options shared by every `datagen pairs` source."""
     p.add_argument("--hdri", required=True, type=Path, help="HDRI library folder (datagen hdri index)")
-    p.add_argument("--out", required=True, type=Path, help="output dataset folder")
-    p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
-    p.add_argument("--resolution", type=int, default=512, help="output size in px (default 512)")
-    p.add_argument("--eval-subject-fraction", type=float, default=0.2, help="share of subjects held out (default 0.2)")
+    p.add_argument("--out", required=True, type=out_dir, help="output dataset folder (new, or a run to resume)")
+    p.add_argument("--seed", type=int_range(0, 2**63 - 1), default=0, help="seed (>= 0) of every random choice (default 0)")
+    p.add_argument("--resolution", type=int_range(16, 8192), default=512, help="output size, 16-8192 px (default 512)")
+    p.add_argument("--eval-subject-fraction", type=fraction, default=0.2,
+                   help="share of subjects held out, in [0, 1] (default 0.2)")
     p.add_argument("--eval-subjects", nargs="*", default=None, help="explicit eval subjects (overrides the fraction)")
-    p.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
+    p.add_argument("--workers", type=positive_int, default=1, help="parallel worker processes, >= 1 (default 1)")
     p.add_argument("--executor", choices=["local", "ray"], default="local", help="local process pool or Ray")
     p.add_argument("--ray-address", default=None, help="Ray cluster address (default: start a local Ray)")
-    p.add_argument("--shard", default="0/1", help="I/N: produce only items with index %% N == I (default 0/1)")
-    p.add_argument("--max-failures", type=int, default=10, help="stop after more failed items than this")
+    p.add_argument("--shard", type=shard, default=(0, 1), metavar="I/N",
+                   help="produce only items with index %% N == I, 0 <= I < N (default 0/1)")
+    p.add_argument("--max-failures", type=nonneg_int, default=10, help="stop after more failed items than this, >= 0 (default 10)")
     p.add_argument("--layout", choices=["opendelight"], default=None, help="also export the paper's training layout")
     p.add_argument("--linear", action="store_true", help="also write linear EXR image and albedo")
     p.add_argument("--dry-run", action="store_true", help="print the plan's statistics and exit")
@@ -58,10 +62,7 @@ def plan_config_from(args: argparse.Namespace, source: str, renderer: str, spp: 
 def run_config_from(args: argparse.Namespace):
     from datagen.pairs.engine import RunConfig
 
-    try:
-        i, n = (int(x) for x in args.shard.split("/"))
-    except ValueError as exc:
-        raise ValueError(f"--shard must be I/N (e.g. 0/4), got {args.shard!r}") from exc
+    i, n = args.shard
     return RunConfig(
         workers=args.workers,
         executor=args.executor,
@@ -105,8 +106,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_run_arguments(ana)
-    ana.add_argument("--subjects", type=int, default=4, help="number of sphere subjects")
-    ana.add_argument("--per-view", type=int, default=2, help="HDRI samples per view")
+    ana.add_argument("--subjects", type=int_range(1, 100000), default=4, help="number of sphere subjects, >= 1 (default 4)")
+    ana.add_argument("--per-view", type=int_range(1, 1000), default=2, help="HDRI samples per view, 1-1000 (default 2)")
     ana.set_defaults(func=_cmd_analytic)
     from datagen.pairs.sources import olat_cli, scan_cli
 

@@ -11,7 +11,7 @@ from typing import Any, Sequence
 from datagen.pairs import manifest as mf
 from datagen.pairs.engine import RunConfig, RunResult, run_items, shard_items
 from datagen.pairs.plan import PlanConfig, Subject, WorkItem, build_plan, plan_digest, plan_statistics
-from manifests import atomic_write, canonical_json
+from manifests import ManifestError, atomic_write, canonical_json, sha256_bytes
 
 log = logging.getLogger(__name__)
 
@@ -30,18 +30,75 @@ def manifest_name(run: RunConfig) -> str:
     return f"manifest.shard-{run.shard_index:03d}-of-{run.shard_count:03d}.parquet"
 
 
-def check_same_plan(out: Path, digest: str) -> None:
-    """Resuming is only sound for the same plan: published samples are found by id, and an id does not
-    carry the seed, resolution or HDRI draw. A folder made by another plan is refused, not mixed."""
+# Context keys that say where the inputs are, not what is made: moving a dataset's inputs to another mount
+# point does not change the plan. Every other context key is an option that changes the outputs.
+LOCATION_KEYS = frozenset({"hdri_library", "scans", "olat_root", "lights"})
+OPTION_NAMES = {"resolution_px": "--resolution", "hdri_library": "--hdri", "sampler": "the HDRI sampler settings"}
+
+
+def output_options(context: dict[str, Any]) -> dict[str, Any]:
+    """The options of ``context`` that change what is written (everything but input locations)."""
+    return {k: v for k, v in sorted(context.items()) if k not in LOCATION_KEYS}
+
+
+def run_digest(items: Sequence[WorkItem], context: dict[str, Any]) -> str:
+    """What a resume must match: every planned item and every output-changing option."""
+    return sha256_bytes(canonical_json({"items": plan_digest(items), "options": output_options(context)}).encode())
+
+
+def option_name(key: str) -> str:
+    return OPTION_NAMES.get(key, "--" + key.replace("_", "-"))
+
+
+def read_plan_file(out: Path) -> dict[str, Any] | None:
+    """``OUT/plan.json`` of an earlier run (None when there is none); a damaged one is an error naming it."""
     previous = out / "plan.json"
-    if not previous.is_file():
+    if not previous.exists():
+        return None
+    try:
+        doc = json.loads(previous.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ManifestError(f"{previous}: truncated or not JSON ({exc}); delete {out} (or the file) to start over") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("config"), dict) or not isinstance(doc.get("items"), list):
+        raise ManifestError(f"{previous}: not a plan (expected an object with 'config' and 'items'); "
+                            f"delete {out} to start over")
+    return doc
+
+
+def plan_differences(old: dict[str, Any], config: dict[str, Any], items: Sequence[WorkItem]) -> list[str]:
+    """What differs between an earlier run's plan.json and this command, named by option."""
+    diffs = []
+    old_plan, new_plan = old["config"].get("plan") or {}, config["plan"]
+    for key in sorted(set(old_plan) | set(new_plan)):
+        if key != "hdri_library" and old_plan.get(key) != new_plan.get(key):
+            diffs.append(f"{option_name(key)} {old_plan.get(key)!r} -> {new_plan.get(key)!r}")
+    old_opts = output_options(old["config"].get("context") or {})
+    new_opts = output_options(config["context"])
+    for key in sorted(set(old_opts) | set(new_opts)):
+        if old_opts.get(key) != new_opts.get(key):
+            diffs.append(f"{option_name(key)} {old_opts.get(key)!r} -> {new_opts.get(key)!r}")
+    if not diffs:
+        old_ids = [i.get("sample_id") for i in old["items"] if isinstance(i, dict)]
+        new_ids = [i.sample_id for i in items]
+        gone, added = sorted(set(old_ids) - set(new_ids)), sorted(set(new_ids) - set(old_ids))
+        if gone or added:
+            diffs.append(f"the inputs: {len(gone)} planned samples gone (e.g. {gone[:2]}), {len(added)} new (e.g. {added[:2]})")
+        else:
+            diffs.append("the planned samples (the inputs, e.g. the HDRI library's maps, changed)")
+    return diffs
+
+
+def check_same_plan(out: Path, config: dict[str, Any], items: Sequence[WorkItem]) -> None:
+    """Resuming is only sound for the same plan: published samples are found by id, and an id does not carry
+    the seed, resolution, HDRI draw or the output options. A folder made by another plan is refused, not
+    mixed, and the message names the options that differ."""
+    old = read_plan_file(out)
+    if old is None or old["config"].get("plan_digest") == config["plan_digest"]:
         return
-    old = json.loads(previous.read_text()).get("config", {}).get("plan_digest")
-    if old != digest:
-        raise ValueError(
-            f"{out} holds a run of a different plan (plan.json digest {str(old)[:12]}, this command "
-            f"{digest[:12]}); use a new --out, or delete {out} to start over"
-        )
+    raise ValueError(
+        f"{out}: holds a run of a different plan; it differs in {'; '.join(plan_differences(old, config, items))}; "
+        f"rerun with the earlier options, use a new --out, or delete {out} to start over"
+    )
 
 
 def generate(
@@ -55,11 +112,16 @@ def generate(
 ) -> PairsOutcome:
     """Plan and produce a pair set; rerunning the same call resumes and finishes it."""
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     items = build_plan(subjects, plan_config)
-    config = {"plan": plan_config.to_json(), "context": context, "plan_digest": plan_digest(items)}
-    check_same_plan(out, config["plan_digest"])
-    atomic_write(out / "plan.json", json.dumps({"config": config, "items": [i.to_json() for i in items]}, indent=1, sort_keys=True))
+    if not items:
+        raise ValueError("the plan is empty (no subjects or views); check the inputs and --per-view")
+    config = {"plan": plan_config.to_json(), "context": context, "plan_digest": run_digest(items, context)}
+    check_same_plan(out, config, items)
+    out.mkdir(parents=True, exist_ok=True)
+    plan_text = json.dumps({"config": config, "items": [i.to_json() for i in items]}, indent=1, sort_keys=True)
+    plan_file = out / "plan.json"
+    if not (plan_file.is_file() and plan_file.read_text(encoding="utf-8") == plan_text):  # a finished run is not rewritten
+        atomic_write(plan_file, plan_text)
     result = run_items(items, out, context, run)
     mine = shard_items(items, run.shard_index, run.shard_count)
     name = manifest_name(run)

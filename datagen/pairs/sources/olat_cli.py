@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from manifests.cli_types import int_list, int_range
+
 EPILOG = """\
 examples:
   datagen olat synth --out olat --cameras 2 --resolution 256 --scan scans/synth_head_0000
@@ -25,16 +27,22 @@ def register(psub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--olat", required=True, type=Path, help="FaceOLAT-layout root (ROOT/CamXX/<capture id>/...)")
     add_run_arguments(p)
-    p.add_argument("--per-view", type=int, default=12, help="relit images per subject-camera (default 12)")
+    p.add_argument("--per-view", type=int_range(1, 1000), default=12, help="relit images per subject-camera, 1-1000 (default 12)")
     p.add_argument("--cameras", nargs="*", default=None, help="camera folders to use (default: all CamXX)")
     p.add_argument("--subjects", nargs="*", default=None, help="capture ids to use (default: all)")
     p.add_argument("--lights", type=Path, default=None, help="folder of the two light JSON files (default: ROOT)")
-    p.add_argument("--bad-frames", default="", help="comma-separated pattern frames to skip")
-    p.add_argument("--downsample", type=int, default=1, help="box-downsample frames on read by this factor")
+    p.add_argument("--bad-frames", type=int_list, default=(), help="comma-separated pattern frames (0-based) to skip")
+    p.add_argument("--downsample", type=int_range(1, 64), default=1, help="box-downsample frames on read by this factor, 1-64")
     p.add_argument("--basis", choices=["nearest", "smooth"], default="nearest", help="HDRI-to-light weights")
-    p.add_argument("--detector", default="mediapipe", help="landmark detector (datagen.landmarks registry)")
+    p.add_argument("--detector", default="mediapipe", choices=_detectors(), help="landmark detector (datagen.landmarks registry)")
     p.add_argument("--keep-raw", action="store_true", help="also keep the unaligned relit EXR")
     p.set_defaults(func=_cmd_olat)
+
+
+def _detectors() -> list[str]:
+    from datagen.landmarks import available_detectors
+
+    return list(available_detectors())
 
 
 def find_subject_cameras(root: Path, cameras, subjects) -> dict[str, list[str]]:
@@ -68,7 +76,7 @@ def _cmd_olat(args: argparse.Namespace) -> int:
         "hdri_library": str(args.hdri),
         "olat_root": str(args.olat.resolve()),
         "lights": None if args.lights is None else str(args.lights.resolve()),
-        "bad_frames": [int(x) for x in args.bad_frames.split(",") if x.strip()],
+        "bad_frames": list(args.bad_frames),
         "downsample": args.downsample,
         "basis": args.basis,
         "detector": args.detector,

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from manifests.cli_types import int_range
 from renderers.registry import RENDERERS
 
 EPILOG = """\
@@ -30,11 +31,12 @@ def register(psub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--scans", required=True, type=Path, help="folder of scan folders (datagen scan synth, or bought scans)")
     add_run_arguments(p)
-    p.add_argument("--per-scan", type=int, default=12, help="views per scan, at most 84 (default 12)")
-    p.add_argument("--per-view", type=int, default=1, help="HDRI samples per view (default 1)")
+    p.add_argument("--per-scan", type=int_range(1, 84), default=12, help="views per scan, 1-84 (default 12)")
+    p.add_argument("--per-view", type=int_range(1, 1000), default=1, help="HDRI samples per view, 1-1000 (default 1)")
     p.add_argument("--renderer", choices=RENDERERS, default="mitsuba")
-    p.add_argument("--spp", type=int, default=64, help="samples per pixel (default 64)")
-    p.add_argument("--raw-resolution", type=int, default=None, help="raw render size before alignment (default --resolution)")
+    p.add_argument("--spp", type=int_range(1, 1 << 24), default=64, help="samples per pixel, >= 1 (default 64)")
+    p.add_argument("--raw-resolution", type=int_range(16, 8192), default=None,
+                   help="raw render size before alignment, 16-8192 px (default --resolution)")
     p.add_argument("--keep-raw", action="store_true", help="also keep the unaligned raw passes")
     p.set_defaults(func=_cmd_scans)
 
@@ -46,11 +48,12 @@ def find_scans(folder: Path) -> dict[str, str]:
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder}: no such folder of scans")
     found = {}
-    for sub in sorted(p for p in folder.iterdir() if p.is_dir()):
+    for sub in sorted(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith(".")):
         try:
             detect_layout(sub)
-        except ValueError:
-            continue
+        except ValueError:  # a folder that is not a scan is not silently left out of the plan
+            raise ValueError(f"{sub}: not a scan folder (no mesh.obj or final_hack_aligned.obj); "
+                             "add its mesh or move the folder out of --scans") from None
         found[sub.name] = str(sub.resolve())
     if not found:
         raise FileNotFoundError(f"{folder}: no scan folders inside (each needs mesh.obj or final_hack_aligned.obj)")
