@@ -116,14 +116,23 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     m = sub.add_parser("manifest", help="verify, merge and summarise pair manifests")
     msub = m.add_subparsers(dest="manifest_command", metavar="ACTION", required=True)
-    v = msub.add_parser("verify", help="re-hash every file and check the schema (exit 1 on any problem)")
-    v.add_argument("dir", type=Path)
+    v = msub.add_parser(
+        "verify", help="check a pair set against its plan, records and hashes (exit 1 on any problem)",
+        description="Checks DIR/manifest.parquet: schema, no nulls in required columns; every sample of "
+                    "plan.json exactly once; every file's sha256; each sample folder holds exactly the files of "
+                    "its record.json (stray files are problems); card, contact sheet and manifest against "
+                    "checksums.sha256. Prints one line per problem; exit 1 when there is any.")
+    v.add_argument("dir", type=Path, help="the dataset folder (holding manifest.parquet and plan.json)")
     v.set_defaults(func=_cmd_verify)
-    mg = msub.add_parser("merge", help="join the shard manifests in DIR into DIR/manifest.parquet")
-    mg.add_argument("dir", type=Path)
+    mg = msub.add_parser(
+        "merge", help="join the shard manifests in DIR into DIR/manifest.parquet",
+        description="Joins DIR/manifest.shard-*-of-N.parquet into DIR/manifest.parquet and writes the card, contact "
+                    "sheet and checksums.sha256. Refuses (exit 2) a missing shard, a shard of another plan, "
+                    "overlapping shards and a set that misses planned samples (rerun their shards first).")
+    mg.add_argument("dir", type=Path, help="the dataset folder the shards ran into")
     mg.set_defaults(func=_cmd_merge)
     st = msub.add_parser("stats", help="print a summary of a manifest")
-    st.add_argument("dir", type=Path)
+    st.add_argument("dir", type=Path, help="the dataset folder (holding manifest.parquet)")
     st.set_defaults(func=_cmd_stats)
 
 
@@ -154,22 +163,11 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 
 
 def _cmd_merge(args: argparse.Namespace) -> int:
-    import re
+    from datagen.pairs.manifest import merge, shard_manifests
 
-    from datagen.pairs.manifest import merge
-
-    shards = sorted(p.name for p in args.dir.glob("manifest.shard-*.parquet"))
-    found = [re.fullmatch(r"manifest\.shard-(\d+)-of-(\d+)\.parquet", s) for s in shards]
-    counts = {int(m.group(2)) for m in found if m}
-    if len(counts) != 1:
-        raise ValueError(f"{args.dir}: shard manifests of {len(counts)} different shard counts; merge one run at a time")
-    total = counts.pop()
-    have = {int(m.group(1)) for m in found if m}
-    missing = sorted(set(range(total)) - have)
-    if missing:
-        raise ValueError(f"{args.dir}: shards {missing} of {total} are missing; run them (--shard I/{total}) first")
+    shards = shard_manifests(args.dir)
     path = merge(args.dir, shards)
-    print(f"merged {len(shards)} shards into {path}")
+    print(f"merged {len(shards)} shards into {path} (card, contact sheet and checksums.sha256 beside it)")
     return 0
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib.metadata
 import json
 import logging
+import re
 from collections import Counter
 from pathlib import Path
 from typing import Any, Sequence
@@ -17,7 +18,7 @@ from typing import Any, Sequence
 import numpy as np
 import pyarrow as pa
 
-from datagen.pairs.engine import is_done, read_record
+from datagen.pairs.engine import RECORD_NAME, SAMPLES_DIR, is_done, read_record
 from datagen.pairs.plan import WorkItem
 from manifests import (
     ManifestError,
@@ -141,47 +142,237 @@ def _fit(img: np.ndarray, size: int) -> np.ndarray:
 # --------------------------------------------------------------------------- verify / merge / stats
 
 
+PLAN_NAME = "plan.json"
+CHECKSUMS_NAME = "checksums.sha256"  # sha256sum -c format: the manifest, its card and its contact sheet
+CARD_NAME = "README.md"
+SHEET_NAME = "contact_sheet.png"
+REQUIRED_PATHS = tuple(f"{k}_path" for k in ("image", "albedo", "mask"))
+_SHARD_RE = re.compile(r"manifest\.shard-(\d+)-of-(\d+)\.parquet")
+
+
+def read_plan_file(out_dir: str | Path) -> dict[str, Any] | None:
+    """``OUT/plan.json`` of a run (None when there is none); a damaged one is a :class:`ManifestError` naming it."""
+    out = Path(out_dir)
+    path = out / PLAN_NAME
+    if not path.exists():
+        return None
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ManifestError(f"{path}: truncated or not JSON ({exc}); delete {out} (or the file) to start over") from None
+    if (not isinstance(doc, dict) or not isinstance(doc.get("config"), dict) or not isinstance(doc.get("items"), list)
+            or not all(isinstance(i, dict) and isinstance(i.get("sample_id"), str) and isinstance(i.get("index"), int)
+                       for i in doc["items"])):
+        raise ManifestError(f"{path}: not a plan (expected an object with 'config' and a list of 'items'); "
+                            f"delete {out} to start over")
+    return doc
+
+
+def write_checksums(out_dir: Path, names: Sequence[str]) -> Path:
+    """``OUT/checksums.sha256`` over ``names`` (those that exist), in ``sha256sum -c`` format."""
+    lines = [f"{sha256_file(out_dir / n)}  {n}" for n in sorted(names) if (out_dir / n).is_file()]
+    path = out_dir / CHECKSUMS_NAME
+    atomic_write(path, "\n".join(lines) + "\n")
+    return path
+
+
+def read_checksums(out_dir: Path) -> dict[str, str]:
+    path = out_dir / CHECKSUMS_NAME
+    found = {}
+    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        sha, sep, name = line.partition("  ")
+        if not sep or len(sha) != 64:
+            raise ManifestError(f"{path}: line {n} is not '<sha256>  <file>'; rerun the same command to rewrite it")
+        found[name] = sha
+    return found
+
+
+def _planned_for(plan: dict[str, Any], name: str) -> list[dict[str, Any]]:
+    """The plan's items that manifest ``name`` should hold (a shard's share for a shard manifest)."""
+    m = _SHARD_RE.fullmatch(name)
+    if not m:
+        return list(plan["items"])
+    i, n = int(m.group(1)), int(m.group(2))
+    return [it for it in plan["items"] if it["index"] % n == i]
+
+
 def verify(out_dir: str | Path, name: str = MANIFEST_NAME) -> list[str]:
-    """Re-hash every referenced file and check the schema; returns the problems found."""
+    """Check a pair set; returns the problems found (empty: it is whole and untouched).
+
+    - the manifest's schema, and no nulls in the required columns and paths;
+    - against ``plan.json``: every planned sample has exactly one row, no row is unplanned, rows match the plan;
+    - every referenced file exists and matches its sha256; each sample folder holds exactly the files of its
+      ``record.json`` (stray files are reported) and agrees with its row; no sample folder lacks a row;
+    - the card, contact sheet and manifest match ``checksums.sha256`` (the complete, unsharded manifest).
+    """
     root = Path(out_dir)
     path = root / name
     table = read_table(path, kind=MANIFEST_KIND, max_schema_version=SCHEMA_VERSION)
-    problems = [f"missing column {c}" for c in REQUIRED if c not in table.column_names]
+    problems = [f"{name}: missing column {c}" for c in REQUIRED if c not in table.column_names]
     missing_schema = [f.name for f in SCHEMA if f.name not in table.column_names]
-    problems += [f"missing column {c}" for c in missing_schema if c not in REQUIRED]
+    problems += [f"{name}: missing column {c}" for c in missing_schema if c not in REQUIRED]
+    if problems:
+        return problems
     rows = table.to_pylist()
     ids = [r["sample_id"] for r in rows]
-    if len(set(ids)) != len(ids):
-        problems.append("duplicate sample ids")
+    for sid, n in sorted(Counter(ids).items()):
+        if n > 1:
+            problems.append(f"{sid}: {n} rows in {name} (a sample must appear exactly once)")
     for r in rows:
-        for kind in FILE_NAMES:
-            rel = r.get(f"{kind}_path")
-            if not rel:
-                continue
-            full = resolve_inside(root, rel)
-            if not full.is_file():
-                problems.append(f"{r['sample_id']}: {rel} is missing")
-            elif sha256_file(full) != r[f"{kind}_sha256"]:
-                problems.append(f"{r['sample_id']}: {rel} does not match its sha256 (modified or corrupt)")
+        for col in (*REQUIRED, *REQUIRED_PATHS):
+            if r.get(col) is None:
+                problems.append(f"{r.get('sample_id')}: {col} is null")
+    plan = read_plan_file(root)
+    if plan is None:
+        problems.append(f"{PLAN_NAME}: missing; the manifest cannot be checked against its plan")
+    else:
+        planned = {it["sample_id"]: it for it in _planned_for(plan, name)}
+        have = set(ids)
+        for sid in sorted(set(planned) - have):
+            problems.append(f"{sid}: planned in {PLAN_NAME} but has no row in {name}")
+        for sid in sorted(have - set(planned)):
+            problems.append(f"{sid}: has a row in {name} but is not in {PLAN_NAME}")
+        for r in rows:
+            it = planned.get(r["sample_id"])
+            if it is not None and (r.get("plan_index") != it["index"] or r.get("hdri_id") != it["hdri"]["hdri_id"]):
+                problems.append(f"{r['sample_id']}: row disagrees with {PLAN_NAME} (plan_index or hdri_id)")
+        if metadata_digest(path) != plan["config"].get("plan_digest"):
+            problems.append(f"{name}: made by another plan than {PLAN_NAME} (plan digests differ)")
+    for r in rows:
+        problems += _check_row_files(root, r)
+    problems += _check_sample_folders(root, set(ids), name)
+    if name == MANIFEST_NAME:
+        problems += _check_checksums(root)
     return problems
 
 
+def metadata_digest(manifest_path: Path) -> str | None:
+    config = read_table_metadata(manifest_path)["config"]
+    return config.get("plan_digest") if isinstance(config, dict) else None
+
+
+def _check_row_files(root: Path, r: dict[str, Any]) -> list[str]:
+    problems = []
+    sid = r["sample_id"]
+    for kind in FILE_NAMES:
+        rel = r.get(f"{kind}_path")
+        if not rel:
+            continue
+        full = resolve_inside(root, rel)
+        if not full.is_file():
+            problems.append(f"{sid}: {rel} is missing")
+        elif r.get(f"{kind}_sha256") is None:
+            problems.append(f"{sid}: {kind}_sha256 is null")
+        elif sha256_file(full) != r[f"{kind}_sha256"]:
+            problems.append(f"{sid}: {rel} does not match its sha256 (modified or corrupt)")
+    return problems
+
+
+def _check_sample_folders(root: Path, ids: set[str], name: str) -> list[str]:
+    """Each sample folder of the manifest holds exactly its record's files; no published folder lacks a row."""
+    problems = []
+    samples = root / SAMPLES_DIR
+    folders = {p.name for p in samples.iterdir() if p.is_dir()} if samples.is_dir() else set()
+    shard = _SHARD_RE.fullmatch(name)
+    if not shard:  # a shard manifest holds a share of the folders
+        for sid in sorted(folders - ids):
+            problems.append(f"{SAMPLES_DIR}/{sid}: a sample folder without a row in {name}")
+    for sid in sorted(ids & folders):
+        folder = samples / sid
+        try:
+            record = read_record(root, sid)
+            listed = {Path(f["path"]).name for f in record["files"].values()} | {RECORD_NAME}
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            problems.append(f"{SAMPLES_DIR}/{sid}/{RECORD_NAME}: unreadable ({exc})")
+            continue
+        for stray in sorted(p.name for p in folder.iterdir() if p.name not in listed):
+            problems.append(f"{SAMPLES_DIR}/{sid}/{stray}: a stray file (not in its {RECORD_NAME})")
+    for sid in sorted(ids - folders):
+        problems.append(f"{SAMPLES_DIR}/{sid}: the sample folder is missing")
+    return problems
+
+
+def _check_checksums(root: Path) -> list[str]:
+    if not (root / CHECKSUMS_NAME).is_file():
+        return [f"{CHECKSUMS_NAME}: missing; rerun the same command (or `datagen manifest merge`) to write it"]
+    problems = []
+    listed = read_checksums(root)
+    for fname in (MANIFEST_NAME, CARD_NAME, SHEET_NAME):
+        if fname not in listed:
+            if (root / fname).is_file():
+                problems.append(f"{fname}: not listed in {CHECKSUMS_NAME}")
+            continue
+        if not (root / fname).is_file():
+            problems.append(f"{fname}: missing (listed in {CHECKSUMS_NAME})")
+        elif sha256_file(root / fname) != listed[fname]:
+            problems.append(f"{fname}: does not match {CHECKSUMS_NAME} (modified or corrupt)")
+    return problems
+
+
+def shard_manifests(out_dir: str | Path) -> list[str]:
+    """The shard manifests in ``out_dir`` of one shard count, all present; refuses anything else."""
+    root = Path(out_dir)
+    names = sorted(p.name for p in root.glob("manifest.shard-*.parquet"))
+    found = {n: _SHARD_RE.fullmatch(n) for n in names}
+    odd = [n for n, m in found.items() if not m]
+    if odd:
+        raise ManifestError(f"{root / odd[0]}: not a shard manifest name (manifest.shard-III-of-NNN.parquet); remove it")
+    counts = sorted({int(m.group(2)) for m in found.values() if m})
+    if not counts:
+        raise ManifestError(f"{root}: no shard manifests (manifest.shard-*.parquet) to merge; run the shards first")
+    if len(counts) != 1:
+        raise ManifestError(f"{root}: shard manifests of {len(counts)} different shard counts {counts}; "
+                            "merge one run at a time (remove the others)")
+    total = counts[0]
+    have = {int(m.group(1)) for m in found.values() if m}
+    missing = sorted(set(range(total)) - have)
+    if missing:
+        raise ManifestError(f"{root}: shards {missing} of {total} are missing; run them (--shard I/{total}) first")
+    return names
+
+
 def merge(out_dir: str | Path, shard_names: Sequence[str], name: str = MANIFEST_NAME) -> Path:
-    """Join shard manifests of one plan (same config hash) into ``name``."""
+    """Join the shard manifests of one plan into ``name``; refuses foreign or overlapping shards and a set that
+    misses planned samples, naming the shard and the sample ids."""
     root = Path(out_dir)
     if not shard_names:
         raise ManifestError(f"{root}: no shard manifests to merge")
-    metas = [read_table_metadata(root / s) for s in shard_names]
-    hashes = {m["config_hash"] for m in metas}
-    if len(hashes) != 1:
-        raise ManifestError("shards come from different configurations (config hashes differ); merge refused")
-    tables = [read_table(root / s, kind=MANIFEST_KIND) for s in shard_names]
-    merged = pa.concat_tables(tables).sort_by("plan_index")
-    ids = merged.column("sample_id").to_pylist()
-    if len(set(ids)) != len(ids):
-        raise ManifestError("shards overlap: duplicate sample ids")
+    plan = read_plan_file(root)
+    if plan is None:
+        raise ManifestError(f"{root / PLAN_NAME}: missing; merge needs the plan the shards were made from")
+    digest = plan["config"].get("plan_digest")
+    metas = {s: read_table_metadata(root / s) for s in shard_names}
+    foreign = [s for s, m in metas.items() if not isinstance(m["config"], dict) or m["config"].get("plan_digest") != digest]
+    if foreign:
+        raise ManifestError(f"{root / foreign[0]}: made by another plan than {PLAN_NAME} (plan digests differ; "
+                            f"{len(foreign)} such shard(s)); remove it or rerun that shard with the same options")
+    tables = {s: read_table(root / s, kind=MANIFEST_KIND, max_schema_version=SCHEMA_VERSION) for s in shard_names}
+    owner: dict[str, str] = {}
+    for s, t in tables.items():
+        m = _SHARD_RE.fullmatch(s)
+        mine = {it["sample_id"] for it in _planned_for(plan, s)} if m else None
+        for sid in t.column("sample_id").to_pylist():
+            if sid in owner:
+                raise ManifestError(f"{root / s}: overlaps {owner[sid]} (sample {sid} is in both); "
+                                    "remove the shard that does not belong to this run")
+            if mine is not None and sid not in mine:
+                raise ManifestError(f"{root / s}: holds sample {sid}, which belongs to another shard; "
+                                    "rerun that shard with the same --shard I/N")
+            owner[sid] = s
+    planned = [it["sample_id"] for it in plan["items"]]
+    lacking = [sid for sid in planned if sid not in owner]
+    if lacking:
+        raise ManifestError(
+            f"{root}: the shards miss {len(lacking)} planned sample(s) (e.g. {lacking[:3]}); rerun their shards "
+            "(failed items are retried) before merging"
+        )
+    merged = pa.concat_tables(list(tables.values())).sort_by("plan_index")
     path = root / name
-    write_table(path, merged, kind=MANIFEST_KIND, schema_version=SCHEMA_VERSION, config=metas[0]["config"], schema=SCHEMA)
+    config = next(iter(metas.values()))["config"]
+    write_table(path, merged, kind=MANIFEST_KIND, schema_version=SCHEMA_VERSION, config=config, schema=SCHEMA)
+    write_card(root, path, config, plan.get("licences", []), [])
+    write_pairs_contact_sheet(root, path)
+    write_checksums(root, (MANIFEST_NAME, CARD_NAME, SHEET_NAME))
     return path
 
 

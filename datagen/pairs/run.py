@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -11,7 +12,7 @@ from typing import Any, Sequence
 from datagen.pairs import manifest as mf
 from datagen.pairs.engine import RunConfig, RunResult, run_items, shard_items
 from datagen.pairs.plan import PlanConfig, Subject, WorkItem, build_plan, plan_digest, plan_statistics
-from manifests import ManifestError, atomic_write, canonical_json, sha256_bytes
+from manifests import atomic_write, canonical_json, sha256_bytes
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +37,29 @@ LOCATION_KEYS = frozenset({"hdri_library", "scans", "olat_root", "lights"})
 OPTION_NAMES = {"resolution_px": "--resolution", "hdri_library": "--hdri", "sampler": "the HDRI sampler settings"}
 
 
+SINGLE_RUN_FILES = (mf.MANIFEST_NAME, mf.CARD_NAME, mf.SHEET_NAME, mf.CHECKSUMS_NAME)
+STALE_TEMP_AGE_S = 120.0  # a temporary untouched this long belongs to a killed run (live writers finish in seconds)
+
+
+def remove_stale_temps(out: Path, names: Sequence[str], min_age_s: float = STALE_TEMP_AGE_S) -> list[Path]:
+    """Remove the temporaries (``.<stem>.*.tmp<suffix>``, as ``manifests.atomic_path`` names them) of ``names``
+    in ``out`` that a killed run left; ones younger than ``min_age_s`` may belong to a concurrent live run."""
+    removed = []
+    now = time.time()
+    for n in names:
+        stem, suffix = Path(n).stem, Path(n).suffix
+        for tmp in out.glob(f".{stem}.*.tmp{suffix}"):
+            try:
+                if now - tmp.stat().st_mtime >= min_age_s:
+                    tmp.unlink()
+                    removed.append(tmp)
+            except FileNotFoundError:
+                pass
+    if removed:
+        log.info("removed %d temporary file(s) of a killed run in %s", len(removed), out)
+    return removed
+
+
 def output_options(context: dict[str, Any]) -> dict[str, Any]:
     """The options of ``context`` that change what is written (everything but input locations)."""
     return {k: v for k, v in sorted(context.items()) if k not in LOCATION_KEYS}
@@ -48,21 +72,6 @@ def run_digest(items: Sequence[WorkItem], context: dict[str, Any]) -> str:
 
 def option_name(key: str) -> str:
     return OPTION_NAMES.get(key, "--" + key.replace("_", "-"))
-
-
-def read_plan_file(out: Path) -> dict[str, Any] | None:
-    """``OUT/plan.json`` of an earlier run (None when there is none); a damaged one is an error naming it."""
-    previous = out / "plan.json"
-    if not previous.exists():
-        return None
-    try:
-        doc = json.loads(previous.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ManifestError(f"{previous}: truncated or not JSON ({exc}); delete {out} (or the file) to start over") from None
-    if not isinstance(doc, dict) or not isinstance(doc.get("config"), dict) or not isinstance(doc.get("items"), list):
-        raise ManifestError(f"{previous}: not a plan (expected an object with 'config' and 'items'); "
-                            f"delete {out} to start over")
-    return doc
 
 
 def plan_differences(old: dict[str, Any], config: dict[str, Any], items: Sequence[WorkItem]) -> list[str]:
@@ -92,7 +101,7 @@ def check_same_plan(out: Path, config: dict[str, Any], items: Sequence[WorkItem]
     """Resuming is only sound for the same plan: published samples are found by id, and an id does not carry
     the seed, resolution, HDRI draw or the output options. A folder made by another plan is refused, not
     mixed, and the message names the options that differ."""
-    old = read_plan_file(out)
+    old = mf.read_plan_file(out)
     if old is None or old["config"].get("plan_digest") == config["plan_digest"]:
         return
     raise ValueError(
@@ -118,7 +127,9 @@ def generate(
     config = {"plan": plan_config.to_json(), "context": context, "plan_digest": run_digest(items, context)}
     check_same_plan(out, config, items)
     out.mkdir(parents=True, exist_ok=True)
-    plan_text = json.dumps({"config": config, "items": [i.to_json() for i in items]}, indent=1, sort_keys=True)
+    remove_stale_temps(out, [mf.PLAN_NAME, manifest_name(run)] + (list(SINGLE_RUN_FILES) if run.shard_count == 1 else []))
+    plan_doc = {"config": config, "items": [i.to_json() for i in items], "licences": sorted(set(licences))}
+    plan_text = json.dumps(plan_doc, indent=1, sort_keys=True)
     plan_file = out / "plan.json"
     if not (plan_file.is_file() and plan_file.read_text(encoding="utf-8") == plan_text):  # a finished run is not rewritten
         atomic_write(plan_file, plan_text)
@@ -131,6 +142,9 @@ def generate(
         mf.write_card(out, manifest_path, config, licences, result.failed)
         if result.produced + result.skipped > 0:
             mf.write_pairs_contact_sheet(out, manifest_path)
+        else:  # no stale sheet of an earlier run
+            (out / mf.SHEET_NAME).unlink(missing_ok=True)
+        mf.write_checksums(out, SINGLE_RUN_FILES[:3])
         if layout == "opendelight":
             from datagen.pairs.layout import export_opendelight
 
