@@ -25,11 +25,11 @@ Examples:
 
 def cmd_consistency(args: argparse.Namespace) -> int:
     from datagen.consistency import BUILTIN_SIZE_PX, BUILTIN_SPP, BuiltinConfig, run_consistency, write_builtin_scenes
-    from renderers.scene import load_scene
+    from renderers.scene import check_scene_inputs, load_scene
 
     scenes = [Path(p) for p in args.scenes]
     for p in scenes:  # every scene is checked before anything is rendered or written
-        load_scene(p)
+        check_scene_inputs(load_scene(p), p)
     out = Path(args.out)
     if args.builtin:
         cfg = BuiltinConfig(size_px=args.size or BUILTIN_SIZE_PX, spp=args.spp or BUILTIN_SPP)

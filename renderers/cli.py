@@ -52,9 +52,10 @@ def publish_dir(stage: Path, out: Path) -> None:
 def cmd_render(args: argparse.Namespace) -> int:
     from renderers.outputs import render_passes, write_outputs
     from renderers.scan import load_scan
-    from renderers.scene import load_scene
+    from renderers.scene import check_scene_inputs, load_scene
 
     scene = load_scene(args.scene)
+    check_scene_inputs(scene, args.scene)
     out = Path(args.out)
     check_render_dir(out)
     scan = load_scan(scene.scan)

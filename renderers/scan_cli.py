@@ -68,8 +68,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     synth.add_argument("--count", type=positive_int, default=1, help="number of heads, >= 1 (seeds seed … seed+count−1)")
     synth.add_argument("--texture-size", type=int_range(16, 16384), default=512, metavar="PX",
                        help="square texture size in pixels, 16-16384 (default 512)")
-    synth.add_argument("--resolution", type=int_range(8, 2048), default=96,
-                       help="mesh rows, 8-2048 (columns = 1.5×; default 96 ≈ 27k triangles)")
+    synth.add_argument("--resolution", type=int_range(24, 2048), default=96,
+                       help="mesh rows, 24-2048 (columns = 1.5×; default 96 ≈ 27k triangles)")
     synth.add_argument("--format", choices=("png", "exr"), default="png",
                        help="texture files: png (sRGB diffuse, 8/16-bit data maps) or exr (linear float)")
     synth.set_defaults(func=_synth)

@@ -310,6 +310,15 @@ def load_scene(path: str | os.PathLike[str]) -> Scene:
     return scene_from_dict(data, base_dir=p.parent, source=str(p))
 
 
+def check_scene_inputs(scene: Scene, source: str | os.PathLike[str]) -> None:
+    """The scan folder and the HDRI that ``scene`` (read from ``source``) names exist (before any work)."""
+    if not scene.scan.is_dir():
+        raise SceneError(f"{source}: scan {scene.scan} is not a folder; fix 'scan' (relative paths start at the JSON's folder)")
+    if not scene.environment.hdri.is_file():
+        raise SceneError(f"{source}: environment.hdri {scene.environment.hdri} does not exist; "
+                         "fix the path (relative paths start at the JSON's folder)")
+
+
 def write_scene(scene: Scene, path: str | os.PathLike[str], relative: bool = True) -> str:
     """Write ``scene`` as JSON (paths relative to the file's folder when ``relative``); returns sha256."""
     p = Path(path)

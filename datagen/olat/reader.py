@@ -130,11 +130,13 @@ def parse_light_files(per_frame: object, metadata: object, source: str = "light 
 
 def load_light_files(root: str | os.PathLike[str] | None = None, lights_dir: str | os.PathLike[str] | None = None) -> LightFiles:
     d = find_light_dir(root, lights_dir)
-    try:
-        per_frame = json.loads((d / PER_FRAME_NAME).read_text())
-        metadata = json.loads((d / METADATA_NAME).read_text())
-    except json.JSONDecodeError as exc:
-        raise OlatLayoutError(f"{d}: light file is not valid JSON ({exc})") from exc
+    docs = {}
+    for name in (PER_FRAME_NAME, METADATA_NAME):  # the message names the file that is malformed
+        try:
+            docs[name] = json.loads((d / name).read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise OlatLayoutError(f"{d / name}: light file is not valid JSON ({exc})") from exc
+    per_frame, metadata = docs[PER_FRAME_NAME], docs[METADATA_NAME]
     lf = parse_light_files(per_frame, metadata, source=str(d))
     return LightFiles(lf.positions_mm, lf.frame_light, d)
 
