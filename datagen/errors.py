@@ -85,6 +85,9 @@ _DEFAULT_FIXES = (
     ("ScanFormatError", "check the scan folder, see docs/scan_format.md"),
     ("UnicodeDecodeError", "save the file as UTF-8 text"),
     ("JSONDecodeError", "fix the JSON text"),
+    ("HdriValidationError", "give an equirect .exr/.hdr map"),
+    ("NersembleError", "check the NeRSemble layout, see docs/nersemble_scan.md"),
+    ("OSError", "check the path"),
 )
 
 
@@ -100,7 +103,7 @@ def describe(exc: BaseException, command: str) -> tuple[str, str, str]:
     """``(where, what, fix)`` of an expected failure."""
     if isinstance(exc, InputError):
         return exc.where, exc.what, exc.fix or "see --help"
-    if isinstance(exc, OSError):
+    if isinstance(exc, OSError) and (exc.filename is not None or exc.strerror is not None):
         where = exc.filename if exc.filename is not None else command
         what = exc.strerror or str(exc) or type(exc).__name__
         if exc.filename2 is not None:
@@ -113,16 +116,11 @@ def describe(exc: BaseException, command: str) -> tuple[str, str, str]:
     head, sep, rest = message.partition(": ")
     if sep and _looks_like_where(head):
         where, what = head, rest
-    fix = ""
-    m = re.search(r"^(.*?);\s+([^;]+)$", what)
-    if m and not what.endswith(")"):
-        what, fix = m.group(1), m.group(2)
-    elif what.endswith(")") and " (" in what:
-        fix = ""  # the parenthesis already says how (most of our messages end in one)
-    if not fix and not what.endswith(")"):
-        names = [c.__name__ for c in type(exc).__mro__]
-        fix = next((f for n, f in _DEFAULT_FIXES if n in names), "see --help")
-    return where, what, fix
+    m = re.search(r"^(.*?);\s+([^;]+)$", what)  # our messages: "<file>: <what>; <how to fix>"
+    if m:
+        return where, m.group(1), m.group(2)
+    names = [c.__name__ for c in type(exc).__mro__]
+    return where, what, next((f for n, f in _DEFAULT_FIXES if n in names), "see --help")
 
 
 def error_line(where: str, what: str, fix: str) -> str:

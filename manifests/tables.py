@@ -104,7 +104,10 @@ def write_table(
 
 def read_table_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
     """The opendelight metadata of a table: kind, schema_version, config_hash, config."""
-    schema = pq.read_schema(path)
+    try:
+        schema = pq.read_schema(path)
+    except (pa.ArrowException, OSError) as exc:
+        raise ManifestError(f"{path}: not a readable Parquet table ({type(exc).__name__}); regenerate it") from None
     meta = {k.decode(): v.decode() for k, v in (schema.metadata or {}).items()}
     if f"{META_PREFIX}kind" not in meta:
         raise ManifestError(f"{path}: not an opendelight table (no {META_PREFIX}kind metadata)")
@@ -135,6 +138,9 @@ def read_table(
             f"{src}: schema version {meta['schema_version']} is newer than this toolkit reads "
             f"({max_schema_version}); upgrade opendelight-datagen"
         )
-    table = pq.read_table(src)
+    try:
+        table = pq.read_table(src)
+    except (pa.ArrowException, OSError) as exc:
+        raise ManifestError(f"{src}: not a readable Parquet table ({type(exc).__name__}); regenerate it") from None
     _check_paths(table, Path(root) if root is not None else src.parent, str(src))
     return table

@@ -8,7 +8,7 @@ import sys
 from dataclasses import asdict
 
 from datagen.errors import EXIT_STATUSES, CliParser, InputError, configure_logging, run_cli
-from manifests.cli_types import int_list, int_range, positive_float, positive_int, shard
+from manifests.cli_types import int_list, int_range, out_dir, out_file, positive_float, positive_int, shard
 
 EPILOG = """\
 examples:
@@ -124,7 +124,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     p = sub.add_parser("synth", help="write a synthetic NeRSemble capture (16 cameras) with ground truth")
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True, type=out_dir, help="fixture folder to write")
     p.add_argument("--subjects", type=int_range(1, 999), default=2, help="subjects, 1-999 (default 2)")
     p.add_argument("--seed", type=int_range(0), default=0, help="seed >= 0 (default 0)")
     p.add_argument("--height", type=int_range(16, 4096), default=192,
@@ -137,14 +137,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("select", help="write the selection table (subjects, sequence, frame, reasons)")
     _selection_args(p)
-    p.add_argument("--out", required=True, help="output .parquet")
+    p.add_argument("--out", required=True, type=out_file, help="output .parquet file")
     p.set_defaults(func=cmd_select)
 
     p = sub.add_parser("build", help="convert subjects into RELEASE/<scan_id>/ scans and package the release",
                        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     _selection_args(p)
     p.add_argument("--geometry", required=True, help="folder with <pid:03d>.obj/.ply meshes (NeRSemble world frame)")
-    p.add_argument("--out", required=True, help="release folder")
+    p.add_argument("--out", required=True, type=out_dir, help="release folder (new, or a build to resume)")
     p.add_argument("--texture-size", type=int_range(16, 16384), default=1024,
                    help="fused UV texture size in px, 16-16384 (default 1024)")
     p.add_argument("--map-size", type=int_range(16, 16384),

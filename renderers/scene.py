@@ -166,7 +166,8 @@ class EnvironmentSpec:
         try:
             check_rotation(rot, atol=1e-5)
         except ValueError as exc:
-            raise SceneError(f"environment.env_to_world: {exc}") from exc
+            raise SceneError("environment.env_to_world: not a proper rotation (orthonormal, det +1); "
+                             "give a 3x3 rotation") from exc
         object.__setattr__(self, "env_to_world", rot)
         exposure = _number(self.exposure, "environment.exposure")
         if not exposure > 0:

@@ -32,6 +32,7 @@ class Case:
     script: str = "datagen"
     setup: Callable[[World], None] | None = field(default=None, compare=False)
     strict: bool = True  # stderr holds nothing but the ERROR line
+    stdout_names: tuple[str, ...] = ()  # must appear on stdout (e.g. the problems `manifest verify` lists)
 
 
 def snapshot(path: Path) -> dict[str, str] | None:
@@ -140,6 +141,16 @@ class World:
                 "--per-view", "1", "--resolution", "16", "--no-progress", *extra]
 
     @property
+    def shards(self) -> Path:
+        """The same tiny analytic plan run as two shards into one folder (not merged)."""
+
+        def make(p: Path) -> None:
+            for i in range(2):
+                _ok(self.run(self.analytic_argv(p, "--shard", f"{i}/2")))
+
+        return self._once("shards", make)
+
+    @property
     def preds(self) -> Path:
         def make(p: Path) -> None:
             p.mkdir()
@@ -189,7 +200,7 @@ def run_case(world: World, case: Case, capsys) -> tuple[int, str, str]:
     errors = [ln for ln in lines if ln.startswith("ERROR ")]
     assert status == case.status, f"exit {status}, expected {case.status}; stderr: {stderr}"
     line = ""
-    if case.status == 2 or case.names and case.status != 1:
+    if case.status in (2, 3, 130):
         assert len(errors) == 1, f"expected one ERROR line, got: {stderr!r}"
         line = errors[0]
         if case.strict:
@@ -197,6 +208,8 @@ def run_case(world: World, case: Case, capsys) -> tuple[int, str, str]:
         assert line.count("(") >= 1 and line.rstrip().endswith(")"), f"no fix given: {line}"
         for name in case.names:
             assert world.fill_one(name) in line, f"{world.fill_one(name)!r} not named in {line!r}"
+    for name in case.stdout_names:
+        assert world.fill_one(name) in stdout, f"{world.fill_one(name)!r} not in stdout {stdout!r}"
     if case.out == "absent":
         assert not out.exists(), f"{out} was created"
     elif case.out == "unchanged":

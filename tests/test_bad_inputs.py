@@ -67,6 +67,8 @@ OUT_FOLDER_COMMANDS = [
     "pairs scans --scans {scans} --hdri {lib} --out {out}",
     "pairs olat --olat {tmp}/olat --hdri {lib} --out {out}",
     "align {photo} --out {out}",
+    "nersemble-scan:synth --out {out}",
+    "nersemble-scan:build --nersemble {tmp}/n --geometry {tmp}/g --out {out}",
 ]
 
 
@@ -81,8 +83,9 @@ def _option_cases() -> list[Case]:
         if "--out {out}" in base:
             cases.append(Case(f"{script}:{name}:no --out", base.replace(" --out {out}", ""), 2, ("--out",), script=script))
     for base in OUT_FOLDER_COMMANDS:
-        cases.append(Case(f"out-is-a-file:{base.split(' ')[0]}:{base.split(' ')[1]}", base, 2, ("--out",),
-                          out="unchanged", setup=lambda w: (w.tmp / "out").write_text("not a folder\n")))
+        script, _, base = base.rpartition(":") if base.startswith("nersemble-scan:") else ("datagen", "", base)
+        cases.append(Case(f"out-is-a-file:{script}:{base.split(' ')[0]}:{base.split(' ')[1]}", base, 2, ("--out",),
+                          out="unchanged", script=script, setup=lambda w: (w.tmp / "out").write_text("not a folder\n")))
     cases.append(Case("unknown option", "pairs analytic --hdri {lib} --out {out} --frobnicate", 2, ("--frobnicate",)))
     cases.append(Case("unknown command", "frobnicate --out {out}", 2, ("frobnicate",)))
     return cases

@@ -123,8 +123,9 @@ def parse_rotations(rotations: int | None, env_to_world: str | None) -> np.ndarr
             raise ValueError(f"--env-to-world: must be a 3x3 matrix or a list of them, got shape {m.shape}")
         try:
             return np.stack([check_rotation(x) for x in m])
-        except ValueError as exc:
-            raise ValueError(f"--env-to-world: {exc}") from None
+        except ValueError:
+            raise ValueError("--env-to-world: not a proper rotation (orthonormal, det +1); "
+                             "give 3x3 rotation matrices") from None
     n = 1 if rotations is None else int(rotations)
     if n < 1:
         raise ValueError("--rotations must be at least 1")
@@ -157,8 +158,9 @@ def relight_to_dir(args: argparse.Namespace) -> dict:
             raise ValueError(f"--rig-to-world: expected one 3x3 matrix, got shape {r2w.shape[1:]}")
         try:
             r2w = check_rotation(r2w[0])
-        except ValueError as exc:
-            raise ValueError(f"--rig-to-world: {exc}") from None
+        except ValueError:
+            raise ValueError("--rig-to-world: not a proper rotation (orthonormal, det +1); "
+                             "give the rig's 3x3 rotation") from None
     pick_device(args.device)
     capture = open_capture(args.olat, args.camera, args.subject, args.lights)
     bad = [int(x) for x in args.bad_frames]

@@ -66,9 +66,17 @@ def row_of(record: dict[str, Any]) -> dict[str, Any]:
     return row
 
 
+def _record(out_dir: Path, sample_id: str) -> dict[str, Any]:
+    try:
+        return read_record(out_dir, sample_id)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ManifestError(f"{out_dir / SAMPLES_DIR / sample_id / RECORD_NAME}: damaged ({exc}); delete the sample "
+                            "folder and rerun the same command to redo it") from None
+
+
 def write_manifest(out_dir: Path, items: Sequence[WorkItem], config: dict[str, Any], name: str = MANIFEST_NAME) -> Path:
     """Write the manifest of every published item of ``items`` (plan order)."""
-    rows = [row_of(read_record(out_dir, i.sample_id)) for i in items if is_done(out_dir, i.sample_id)]
+    rows = [row_of(_record(out_dir, i.sample_id)) for i in items if is_done(out_dir, i.sample_id)]
     path = out_dir / name
     write_table(path, rows, kind=MANIFEST_KIND, schema_version=SCHEMA_VERSION, config=config, schema=SCHEMA)
     return path

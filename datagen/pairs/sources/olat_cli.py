@@ -66,10 +66,15 @@ def find_subject_cameras(root: Path, cameras, subjects) -> dict[str, list[str]]:
 
 
 def _cmd_olat(args: argparse.Namespace) -> int:
+    from datagen.olat.reader import load_light_files
     from datagen.pairs.cli import _library_licences, execute, plan_config_from
     from datagen.pairs.plan import Subject
 
     found = find_subject_cameras(args.olat, args.cameras, args.subjects)
+    n_frames = load_light_files(args.olat, args.lights).n_frames
+    unknown = [b for b in args.bad_frames if b >= n_frames]
+    if unknown:
+        raise ValueError(f"--bad-frames: frame(s) {unknown} do not exist; the light pattern has frames 0-{n_frames - 1}")
     subjects = [Subject(sub, tuple((cam, 0.0, 0.0) for cam in cams)) for sub, cams in sorted(found.items())]
     cfg = plan_config_from(args, "olat", renderer="olat-linear-combination", spp=0)
     context = {
