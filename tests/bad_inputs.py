@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+import pytest
 
 W2C_FRONTAL = [[1, 0, 0, 0], [0, -1, 0, 0], [0, 0, -1, 1.2], [0, 0, 0, 1]]  # camera at +Z, looking toward -Z
 
@@ -175,6 +176,12 @@ class _Lazy(dict):
         if key == "tmp":
             return str(self.world.tmp)
         return str(getattr(self.world, key))
+
+
+@pytest.fixture(scope="session", name="world")
+def world_fixture(tmp_path_factory) -> World:
+    """One :class:`World` for the whole corpus (its inputs are made once, on first use); test modules import it."""
+    return World(tmp_path_factory.mktemp("world"))
 
 
 def _ok(status: int) -> None:

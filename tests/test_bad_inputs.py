@@ -10,7 +10,12 @@ import json
 from pathlib import Path
 
 import pytest
-from bad_inputs import Case, World, run_case
+from bad_inputs import (
+    Case,
+    World,
+    run_case,
+    world_fixture,  # noqa: F401 - the shared `world` fixture
+)
 
 # (script, command line that is valid except for the option under test) → option → bad values
 OPTION_TABLE: dict[tuple[str, str], dict[str, list[str]]] = {
@@ -182,11 +187,6 @@ def _scene_cases() -> list[Case]:
 
 
 CASES = _option_cases() + _scene_cases()
-
-
-@pytest.fixture(scope="module")
-def world(tmp_path_factory) -> World:
-    return World(tmp_path_factory.mktemp("world"))
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])

@@ -13,7 +13,13 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from bad_inputs import Case, World, run_case, snapshot
+from bad_inputs import (
+    Case,
+    World,
+    run_case,
+    snapshot,
+    world_fixture,  # noqa: F401 - the shared `world` fixture
+)
 
 RELIGHT = "olat relight --olat {olat} --subject synth0000 --camera Cam00 --hdri {hdri} --out {out}"
 ROT_SCALED = "[[2,0,0],[0,1,0],[0,0,1]]"
@@ -199,11 +205,6 @@ MERGE_CASES = [
 ]
 
 CASES = READ_CASES + RESUME_CASES + VERIFY_CASES + MERGE_CASES
-
-
-@pytest.fixture(scope="module")
-def world(tmp_path_factory) -> World:
-    return World(tmp_path_factory.mktemp("world"))
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
