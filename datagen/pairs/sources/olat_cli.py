@@ -66,12 +66,14 @@ def find_subject_cameras(root: Path, cameras, subjects) -> dict[str, list[str]]:
 
 
 def _cmd_olat(args: argparse.Namespace) -> int:
-    from datagen.olat.reader import load_light_files
+    from datagen.olat.reader import METADATA_NAME, PER_FRAME_NAME, load_light_files
     from datagen.pairs.cli import _library_licences, execute, plan_config_from
     from datagen.pairs.plan import Subject
+    from manifests import sha256_file
 
     found = find_subject_cameras(args.olat, args.cameras, args.subjects)
-    n_frames = load_light_files(args.olat, args.lights).n_frames
+    light_files = load_light_files(args.olat, args.lights)
+    n_frames = light_files.n_frames
     unknown = [b for b in args.bad_frames if b >= n_frames]
     if unknown:
         raise ValueError(f"--bad-frames: frame(s) {unknown} do not exist; the light pattern has frames 0-{n_frames - 1}")
@@ -81,6 +83,9 @@ def _cmd_olat(args: argparse.Namespace) -> int:
         "hdri_library": str(args.hdri),
         "olat_root": str(args.olat.resolve()),
         "lights": None if args.lights is None else str(args.lights.resolve()),
+        # what the light files say (not where they are) is part of the plan: other files, other images
+        "light_files_sha256": {p.name: sha256_file(p) for p in (light_files.source_dir / PER_FRAME_NAME,
+                                                                light_files.source_dir / METADATA_NAME)},
         "bad_frames": list(args.bad_frames),
         "downsample": args.downsample,
         "basis": args.basis,
