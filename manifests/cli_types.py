@@ -24,6 +24,7 @@ __all__ = [
     "fraction",
     "positive_float",
     "shard",
+    "parse_shard",
     "int_list",
     "torch_device",
     "out_dir",
@@ -111,15 +112,23 @@ def describe(parse: Callable[[str], object]) -> str:
     return getattr(parse, "range_text", "")
 
 
-def shard(text: str) -> tuple[int, int]:
-    """``I/N`` with 0 <= I < N."""
-    m = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", text or "")
+def parse_shard(text: str) -> tuple[int, int]:
+    """``"I/N"`` → ``(I, N)`` with ``0 <= I < N`` (the ``--shard`` option of every command); ValueError otherwise."""
+    m = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", str(text or ""))
     if not m:
-        raise argparse.ArgumentTypeError(f"expected I/N with 0 <= I < N (e.g. 0/4), got {text!r}")
+        raise ValueError(f"--shard: expected I/N with 0 <= I < N (e.g. 0/4), got {text!r}")
     i, n = int(m.group(1)), int(m.group(2))
     if not 0 <= i < n:
-        raise argparse.ArgumentTypeError(f"I/N needs 0 <= I < N, got {text!r}")
+        raise ValueError(f"--shard: I/N needs 0 <= I < N, got {text!r}")
     return i, n
+
+
+def shard(text: str) -> tuple[int, int]:
+    """:func:`parse_shard` as an argparse type."""
+    try:
+        return parse_shard(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--shard: ")) from None
 
 
 def int_list(text: str) -> tuple[int, ...]:

@@ -76,21 +76,28 @@ def _children(pid: int) -> list[int]:
     return found
 
 
+def _running(pid: int) -> bool:
+    """The process exists and is not a zombie."""
+    try:
+        return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs /proc")
-@pytest.mark.xfail(strict=True, reason="until the job runner (datagen/jobs.py, branch i12) ties workers to their parent")
 def test_pool_workers_exit_when_their_parent_is_killed(world: World, tmp_path: Path) -> None:
     out = tmp_path / "out"
     proc = subprocess.Popen(_analytic(world, out, "--workers", "2"), env=_env(), stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)
     _wait_for_samples(out, proc)
-    workers = [c for c in _children(proc.pid)]
+    workers = _children(proc.pid)
     assert workers, "no pool workers found"
     os.kill(proc.pid, signal.SIGKILL)  # the parent alone
     proc.wait()
     deadline = time.monotonic() + 30
     alive = workers
     while alive and time.monotonic() < deadline:
-        alive = [w for w in alive if Path(f"/proc/{w}").exists() and "Z" not in (Path(f"/proc/{w}/stat").read_text().split()[2:3] or ["Z"])]
+        alive = [w for w in alive if _running(w)]
         time.sleep(0.2)
     for w in alive:  # leave nothing behind even when the test fails
         os.kill(w, signal.SIGKILL)

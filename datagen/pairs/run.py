@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import json
 import logging
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
+from datagen.jobs import JobConfig, JobResult, remove_stale_temps
 from datagen.pairs import manifest as mf
-from datagen.pairs.engine import RunConfig, RunResult, run_items, shard_items
+from datagen.pairs.engine import run_items, shard_items
 from datagen.pairs.plan import PlanConfig, Subject, WorkItem, build_plan, plan_digest, plan_statistics
 from manifests import atomic_write, canonical_json, sha256_bytes
 
@@ -20,12 +20,12 @@ log = logging.getLogger(__name__)
 @dataclass
 class PairsOutcome:
     items: list[WorkItem]
-    result: RunResult
+    result: JobResult
     manifest: Path | None
     out_dir: Path
 
 
-def manifest_name(run: RunConfig) -> str:
+def manifest_name(run: JobConfig) -> str:
     if run.shard_count == 1:
         return mf.MANIFEST_NAME
     return f"manifest.shard-{run.shard_index:03d}-of-{run.shard_count:03d}.parquet"
@@ -38,28 +38,6 @@ OPTION_NAMES = {"resolution_px": "--resolution", "hdri_library": "--hdri", "samp
 
 
 SINGLE_RUN_FILES = (mf.MANIFEST_NAME, mf.CARD_NAME, mf.SHEET_NAME, mf.CHECKSUMS_NAME)
-STALE_TEMP_AGE_S = 120.0  # a temporary untouched this long belongs to a killed run (live writers finish in seconds)
-
-
-def remove_stale_temps(out: Path, names: Sequence[str], min_age_s: float = STALE_TEMP_AGE_S) -> list[Path]:
-    """Remove the temporaries (``.<stem>.*.tmp<suffix>``, as ``manifests.atomic_path`` names them) of ``names``
-    in ``out`` that a killed run left; ones younger than ``min_age_s`` may belong to a concurrent live run."""
-    removed = []
-    now = time.time()
-    for n in names:
-        stem, suffix = Path(n).stem, Path(n).suffix
-        for tmp in out.glob(f".{stem}.*.tmp{suffix}"):
-            try:
-                if now - tmp.stat().st_mtime >= min_age_s:
-                    tmp.unlink()
-                    removed.append(tmp)
-            except FileNotFoundError:
-                pass
-    if removed:
-        log.info("removed %d temporary file(s) of a killed run in %s", len(removed), out)
-    return removed
-
-
 def output_options(context: dict[str, Any]) -> dict[str, Any]:
     """The options of ``context`` that change what is written (everything but input locations)."""
     return {k: v for k, v in sorted(context.items()) if k not in LOCATION_KEYS}
@@ -115,7 +93,7 @@ def generate(
     plan_config: PlanConfig,
     context: dict[str, Any],
     out_dir: str | Path,
-    run: RunConfig = RunConfig(),
+    run: JobConfig = JobConfig(),
     layout: str | None = None,
     licences: Sequence[str] = (),
 ) -> PairsOutcome:
@@ -134,7 +112,7 @@ def generate(
     if not (plan_file.is_file() and plan_file.read_text(encoding="utf-8") == plan_text):  # a finished run is not rewritten
         atomic_write(plan_file, plan_text)
     result = run_items(items, out, context, run)
-    mine = shard_items(items, run.shard_index, run.shard_count)
+    mine = shard_items(items, run)
     name = manifest_name(run)
     # Shards share the plan's config (and hash) so that their manifests merge; the shard is in the name.
     manifest_path = mf.write_manifest(out, mine, config, name)

@@ -19,7 +19,7 @@ Each subject-camera gets --per-view relit images (the paper: 12) sharing one ali
 
 
 def register(psub: argparse._SubParsersAction) -> None:
-    from datagen.pairs.cli import add_run_arguments
+    from datagen.pairs.options import add_run_arguments
 
     p = psub.add_parser(
         "olat", help="relight OLAT captures into aligned pairs", epilog=EPILOG,
@@ -67,7 +67,7 @@ def find_subject_cameras(root: Path, cameras, subjects) -> dict[str, list[str]]:
 
 def _cmd_olat(args: argparse.Namespace) -> int:
     from datagen.olat.reader import METADATA_NAME, PER_FRAME_NAME, load_light_files
-    from datagen.pairs.cli import _library_licences, execute, plan_config_from
+    from datagen.pairs.options import execute, library_licences, plan_config_from
     from datagen.pairs.plan import Subject
     from manifests import sha256_file
 
@@ -93,5 +93,5 @@ def _cmd_olat(args: argparse.Namespace) -> int:
         "linear": bool(args.linear),
         "keep_raw": bool(args.keep_raw),
     }
-    licences = _library_licences(args.hdri) + [f"OLAT captures in {args.olat.name}: see their licence"]
+    licences = library_licences(args.hdri) + [f"OLAT captures in {args.olat.name}: see their licence"]
     return execute(args, subjects, cfg, context, licences=licences, seconds_per_item=0.5)
