@@ -344,3 +344,27 @@ def test_a_json_plan_of_the_wrong_shape_names_the_file(world: World, tmp_path: P
     (tmp_path / "plan.json").write_text(json.dumps({"config": {}, "items": [{"sample_id": 3}]}))
     with pytest.raises(ManifestError, match="plan.json"):
         read_plan_file(tmp_path)
+
+
+def test_a_full_disk_while_recording_failures_still_ends_cleanly(world: World, tmp_path: Path, capsys,
+                                                                  monkeypatch) -> None:
+    """Items fail, and the disk is too full for their failure records: the run reports them and exits 1."""
+    import datagen.jobs as jobs
+    import datagen.pairs.sources.analytic as analytic
+
+    argv = world.analytic_argv(tmp_path / "out", "--max-failures", "100")
+    real_write = jobs.atomic_write
+
+    def full_disk(path, data):
+        if jobs.FAILURES_DIR in Path(path).parts:
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return real_write(path, data)
+
+    monkeypatch.setattr(analytic, "produce", _raise(RuntimeError("render crashed")))
+    monkeypatch.setattr(jobs, "atomic_write", full_disk)
+    from datagen.cli import main
+
+    assert main(["-q", *argv]) == 1
+    captured = capsys.readouterr()
+    assert "Traceback" not in captured.err and "6 failed of 6" in captured.out
+    assert not (tmp_path / "out" / "samples").exists() and not list((tmp_path / "out" / ".staging").iterdir())
