@@ -88,19 +88,39 @@ def clear_stale_staging(out: Path, keys: set[str]) -> None:
             shutil.rmtree(entry, ignore_errors=True)
 
 
-STALE_TEMP_AGE_S = 120.0  # a temporary untouched this long belongs to a killed run (live writers finish in seconds)
+STALE_TEMP_AGE_S = 120.0  # a temporary without its writer's pid is stale once untouched this long
+
+
+def _writer_alive(tmp: Path, stem: str) -> bool | None:
+    """Whether the process that is writing ``tmp`` (``.<stem>.<pid>-<random>.tmp<suffix>``) still runs; None
+    when the name carries no pid."""
+    head = tmp.name[len(stem) + 2:].split("-", 1)[0]
+    if not head.isdigit():
+        return None
+    pid = int(head)
+    if pid == os.getpid():
+        return False  # not writing it now: this run calls us before it writes
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def remove_stale_temps(folder: Path, names: Sequence[str], min_age_s: float = STALE_TEMP_AGE_S) -> list[Path]:
-    """Remove the temporaries (``.<stem>.*.tmp<suffix>``, as ``manifests.atomic_path`` names them) of the files
-    ``names`` in ``folder`` that a killed run left; younger ones may belong to a concurrent live run."""
+    """Remove the temporaries (as ``manifests.atomic_path`` names them) of the files ``names`` in ``folder``
+    that a killed run left: their writer's pid no longer runs (names without a pid: untouched for
+    ``min_age_s``). A concurrent live run's temporaries are kept."""
     removed = []
     now = time.time()
     for n in names:
         stem, suffix = Path(n).stem, Path(n).suffix
         for tmp in Path(folder).glob(f".{stem}.*.tmp{suffix}"):
             try:
-                if now - tmp.stat().st_mtime >= min_age_s:
+                alive = _writer_alive(tmp, stem)
+                if alive is False or (alive is None and now - tmp.stat().st_mtime >= min_age_s):
                     tmp.unlink()
                     removed.append(tmp)
             except FileNotFoundError:

@@ -24,12 +24,15 @@ os.umask(_UMASK)
 def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` on success.
 
-    The temporary keeps the final suffix so writers that dispatch on it work.
+    The temporary (``.<stem>.<pid>-<random>.tmp<suffix>``) keeps the final suffix so writers that dispatch on
+    it work.
     On an exception the temporary is removed and ``path`` is left untouched.
     """
     final = Path(path)
     final.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{final.stem}.", suffix=f".tmp{final.suffix}", dir=final.parent)
+    # the writer's pid in the name lets a later run tell a killed writer's leftover from a live one's
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{final.stem}.{os.getpid()}-", suffix=f".tmp{final.suffix}",
+                                    dir=final.parent)
     os.close(fd)
     tmp = Path(tmp_name)
     try:

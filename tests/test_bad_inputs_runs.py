@@ -7,6 +7,8 @@ import errno
 import json
 import os
 import shutil
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -306,14 +308,17 @@ def test_stale_temporaries_of_a_killed_run_are_removed(world: World, tmp_path: P
 
     out = tmp_path / "out"
     shutil.copytree(world.pairs, out)
-    stale, young = out / ".manifest.k1ll3d.tmp.parquet", out / ".plan.l1v3.tmp.json"
-    stale.write_bytes(b"half a parquet")
-    young.write_bytes(b"a live writer's")
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    killed = out / f".manifest.{int(dead.stdout)}-k1ll3d.tmp.parquet"  # its writer is gone
+    live = out / f".plan.{os.getppid()}-l1v3.tmp.json"  # a concurrent writer that still runs
+    old_style, young = out / ".manifest.abc.tmp.parquet", out / ".README.abc.tmp.md"  # no pid in the name
+    for f in (killed, live, old_style, young):
+        f.write_bytes(b"half a file")
     hour_ago = time.time() - 3600
-    os.utime(stale, (hour_ago, hour_ago))
+    os.utime(old_style, (hour_ago, hour_ago))
     assert main(["-q", *world.analytic_argv(out)]) == 0
-    assert not stale.exists()
-    assert young.exists()  # may belong to a concurrent live run
+    assert not killed.exists() and not old_style.exists()
+    assert live.exists() and young.exists()
     assert main(["-q", "manifest", "verify", str(out)]) == 0
 
 
