@@ -373,3 +373,49 @@ def test_a_full_disk_while_recording_failures_still_ends_cleanly(world: World, t
     captured = capsys.readouterr()
     assert "Traceback" not in captured.err and "6 failed of 6" in captured.out
     assert not (tmp_path / "out" / "samples").exists() and not list((tmp_path / "out" / ".staging").iterdir())
+
+
+# Options of the scan and OLAT sources, as their commands put them in the run's context: changing one on a
+# resume must be refused by name (checked on a cheap analytic plan: the check is the same for every source).
+SOURCE_OPTIONS = [
+    ("keep_raw", False, True, "--keep-raw"),
+    ("raw_resolution", None, 768, "--raw-resolution"),
+    ("linear", False, True, "--linear"),
+    ("bad_frames", [], [17], "--bad-frames"),
+    ("downsample", 1, 2, "--downsample"),
+    ("basis", "nearest", "smooth", "--basis"),
+    ("detector", "mediapipe", "dlib", "--detector"),
+    ("light_files_sha256", {"a.json": "0" * 64}, {"a.json": "1" * 64}, "--lights"),
+]
+
+
+@pytest.fixture(scope="module")
+def analytic_with_options(world: World, tmp_path_factory):
+    from datagen.jobs import JobConfig
+    from datagen.pairs.plan import PlanConfig, Subject
+    from datagen.pairs.run import generate
+
+    out = tmp_path_factory.mktemp("options") / "run"
+    subject = [Subject("sphere000", (("front", 0.0, 0.0),))]
+    plan = PlanConfig(source="analytic", hdri_library=str(world.lib), resolution_px=16)
+    context = {"hdri_library": str(world.lib), **{k: old for k, old, _, _ in SOURCE_OPTIONS}}
+    generate(subject, plan, context, out, JobConfig(progress=False))
+    return out, subject, plan, context
+
+
+@pytest.mark.parametrize("key,old,new,option", SOURCE_OPTIONS, ids=[o[0] for o in SOURCE_OPTIONS])
+def test_a_resume_with_another_output_option_is_refused_by_name(analytic_with_options, tmp_path, key, old, new,
+                                                                 option) -> None:
+    from datagen.jobs import JobConfig
+    from datagen.pairs.run import generate
+
+    src, subject, plan, context = analytic_with_options
+    out = tmp_path / "run"
+    shutil.copytree(src, out)
+    before = snapshot(out)
+    with pytest.raises(ValueError, match="different plan") as info:
+        generate(subject, plan, {**context, key: new}, out, JobConfig(progress=False))
+    assert option in str(info.value) and str(out) in str(info.value)
+    assert snapshot(out) == before
+    moved = {**context, "hdri_library": str(src.parent / "elsewhere")}  # a location is not an option
+    assert generate(subject, plan, moved, out, JobConfig(progress=False)).result.produced == 0

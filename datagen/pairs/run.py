@@ -34,7 +34,8 @@ def manifest_name(run: JobConfig) -> str:
 # Context keys that say where the inputs are, not what is made: moving a dataset's inputs to another mount
 # point does not change the plan. Every other context key is an option that changes the outputs.
 LOCATION_KEYS = frozenset({"hdri_library", "scans", "olat_root", "lights"})
-OPTION_NAMES = {"resolution_px": "--resolution", "hdri_library": "--hdri", "sampler": "the HDRI sampler settings"}
+OPTION_NAMES = {"resolution_px": "--resolution", "hdri_library": "--hdri", "sampler": "the HDRI sampler settings",
+                "light_files_sha256": "the light files (--lights)"}
 
 
 SINGLE_RUN_FILES = (mf.MANIFEST_NAME, mf.CARD_NAME, mf.SHEET_NAME, mf.CHECKSUMS_NAME)
