@@ -107,8 +107,9 @@ def _json_arg(text: str, name: str = "option") -> object:
 
 def _matrices(text: str, name: str) -> np.ndarray:
     """A 3x3 matrix or a list of them from JSON text or a .json file, as (K, 3, 3) float64."""
+    doc = _json_arg(text, name)
     try:
-        m = np.asarray(_json_arg(text, name), dtype=np.float64)
+        m = np.asarray(doc, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{name}: expected numbers in a 3x3 matrix or a list of them ({exc})") from exc
     return m[None] if m.ndim == 2 else m
@@ -155,7 +156,7 @@ def relight_to_dir(args: argparse.Namespace) -> dict:
     if args.rig_to_world is not None:
         r2w = _matrices(args.rig_to_world, "--rig-to-world")
         if r2w.shape != (1, 3, 3):
-            raise ValueError(f"--rig-to-world: expected one 3x3 matrix, got shape {r2w.shape[1:]}")
+            raise ValueError(f"--rig-to-world: expected one 3x3 matrix, got shape {r2w.shape}")
         try:
             r2w = check_rotation(r2w[0])
         except ValueError:
