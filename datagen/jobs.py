@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from manifests import atomic_write
+from manifests.cli_types import parse_shard  # noqa: F401 - the one --shard parser, re-exported
 
 log = logging.getLogger(__name__)
 
@@ -39,17 +40,6 @@ EXECUTORS = ("local", "ray")
 
 T = TypeVar("T")
 Status = tuple[str, str, str]  # (key, "produced" | "skipped" | "failed", message)
-
-
-def parse_shard(text: str) -> tuple[int, int]:
-    """``"I/N"`` → ``(I, N)`` with ``0 <= I < N`` (the ``--shard`` option of every command)."""
-    try:
-        i, n = (int(x) for x in str(text).split("/"))
-    except ValueError:
-        raise ValueError(f"--shard must be I/N (e.g. 0/4), got {text!r}") from None
-    if not 0 <= i < n:
-        raise ValueError(f"--shard {text}: need 0 <= I < N")
-    return i, n
 
 
 @dataclass(frozen=True)
@@ -98,6 +88,48 @@ def clear_stale_staging(out: Path, keys: set[str]) -> None:
             shutil.rmtree(entry, ignore_errors=True)
 
 
+STALE_TEMP_AGE_S = 120.0  # a temporary without its writer's pid is stale once untouched this long
+
+
+def _writer_alive(tmp: Path, stem: str) -> bool | None:
+    """Whether the process that is writing ``tmp`` (``.<stem>.<pid>-<random>.tmp<suffix>``) still runs; None
+    when the name carries no pid."""
+    head = tmp.name[len(stem) + 2:].split("-", 1)[0]
+    if not head.isdigit():
+        return None
+    pid = int(head)
+    if pid == os.getpid():
+        return False  # not writing it now: this run calls us before it writes
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale_temps(folder: Path, names: Sequence[str], min_age_s: float = STALE_TEMP_AGE_S) -> list[Path]:
+    """Remove the temporaries (as ``manifests.atomic_path`` names them) of the files ``names`` in ``folder``
+    that a killed run left: their writer's pid no longer runs (names without a pid: untouched for
+    ``min_age_s``). A concurrent live run's temporaries are kept."""
+    removed = []
+    now = time.time()
+    for n in names:
+        stem, suffix = Path(n).stem, Path(n).suffix
+        for tmp in Path(folder).glob(f".{stem}.*.tmp{suffix}"):
+            try:
+                alive = _writer_alive(tmp, stem)
+                if alive is False or (alive is None and now - tmp.stat().st_mtime >= min_age_s):
+                    tmp.unlink()
+                    removed.append(tmp)
+            except FileNotFoundError:
+                pass
+    if removed:
+        log.info("removed %d temporary file(s) of a killed run in %s", len(removed), folder)
+    return removed
+
+
 def failure_path(out: Path, key: str) -> Path:
     return Path(out) / FAILURES_DIR / f"{key}.json"
 
@@ -137,9 +169,15 @@ def publish_staged(out: Path, key: str, final: Path, marker: str, produce: Calla
     except Exception as exc:  # noqa: BLE001 - any job failure is recorded, the run goes on
         shutil.rmtree(stage, ignore_errors=True)
         message = f"{type(exc).__name__}: {exc}"
-        atomic_write(failure_path(out, key),
-                     json.dumps({key_field: key, "error": message, "traceback": traceback.format_exc()}, indent=2))
+        try:
+            atomic_write(failure_path(out, key),
+                         json.dumps({key_field: key, "error": message, "traceback": traceback.format_exc()}, indent=2))
+        except OSError as record_exc:  # e.g. a full disk: the failure is still reported, the run still ends cleanly
+            message += f" (and its failure record could not be written: {record_exc})"
         return key, "failed", message
+    except BaseException:  # Ctrl-C, SystemExit: nothing half-made stays behind
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
 
 
 def run_jobs(func: Callable[..., Status], jobs: Sequence[tuple[str, tuple]], out: Path, cfg: JobConfig, *,
@@ -154,6 +192,8 @@ def run_jobs(func: Callable[..., Status], jobs: Sequence[tuple[str, tuple]], out
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     clear_stale_staging(out, {key for key, _ in jobs})
+    if (out / FAILURES_DIR).is_dir():
+        remove_stale_temps(out / FAILURES_DIR, [f"{key}.json" for key, _ in jobs])
     todo = [(key, args) for key, args in jobs if not done(key)]
     result = JobResult(planned=len(jobs), skipped=len(jobs) - len(todo))
     start = time.perf_counter()
@@ -185,11 +225,30 @@ def run_jobs(func: Callable[..., Status], jobs: Sequence[tuple[str, tuple]], out
 # --------------------------------------------------------------------------- execution
 
 
-def _init_worker(threads: int) -> None:
-    """Give each pool worker its share of the cores: renderers and BLAS otherwise each start one
-    thread per core, and N workers on N cores oversubscribe them N-fold."""
+PARENT_POLL_S = 0.25
+
+
+def _exit_with_parent(parent_pid: int, poll_s: float = PARENT_POLL_S) -> None:
+    """End this worker as soon as the process that started it is gone (SIGKILL of the parent alone leaves its
+    workers re-parented; they must not go on producing and publishing for a run that no longer exists)."""
+    import threading
+
+    def watch() -> None:
+        while True:
+            if os.getppid() != parent_pid:
+                os._exit(1)  # staging of the job in hand is cleared by the next run
+            time.sleep(poll_s)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def _init_worker(threads: int, parent_pid: int | None = None) -> None:
+    """Give each pool worker its share of the cores (renderers and BLAS otherwise each start one thread per
+    core, and N workers on N cores oversubscribe them N-fold) and tie its life to the parent's."""
     for var in ("OPENDELIGHT_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = str(threads)
+    if parent_pid is not None:
+        _exit_with_parent(parent_pid)
 
 
 @contextlib.contextmanager
@@ -224,19 +283,25 @@ def _run_pool(func, calls, cfg: JobConfig, account) -> bool:
     # spawn: bpy and Mitsuba hold threads and global state that must not be forked.
     threads = max(1, (os.cpu_count() or 1) // cfg.workers)
     with _spawn_safe_sys_path(), ProcessPoolExecutor(
-        max_workers=cfg.workers, mp_context=get_context("spawn"), initializer=_init_worker, initargs=(threads,)
+        max_workers=cfg.workers, mp_context=get_context("spawn"), initializer=_init_worker,
+        initargs=(threads, os.getpid()),
     ) as pool:
-        pending = set()
+        pending: set = set()
         queue = list(reversed(calls))
-        while queue or pending:
-            while queue and len(pending) < 2 * cfg.workers:
-                pending.add(pool.submit(func, *queue.pop()))
-            done, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in done:
-                if account(fut.result()):
-                    for f in pending:
-                        f.cancel()
-                    return True
+        try:
+            while queue or pending:
+                while queue and len(pending) < 2 * cfg.workers:
+                    pending.add(pool.submit(func, *queue.pop()))
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    if account(fut.result()):
+                        for f in pending:
+                            f.cancel()
+                        return True
+        except BaseException:  # Ctrl-C or an error: start nothing more, let the running jobs end
+            for f in pending:
+                f.cancel()
+            raise
     return False
 
 

@@ -6,20 +6,24 @@ import argparse
 import json
 from pathlib import Path
 
+from manifests.cli_types import fraction, int_range, nonneg_int, out_dir, positive_int, shard
+
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
     """Options shared by every `datagen pairs` source."""
     p.add_argument("--hdri", required=True, type=Path, help="HDRI library folder (datagen hdri index)")
-    p.add_argument("--out", required=True, type=Path, help="output dataset folder")
-    p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
-    p.add_argument("--resolution", type=int, default=512, help="output size in px (default 512)")
-    p.add_argument("--eval-subject-fraction", type=float, default=0.2, help="share of subjects held out (default 0.2)")
+    p.add_argument("--out", required=True, type=out_dir, help="output dataset folder (new, or a run to resume)")
+    p.add_argument("--seed", type=int_range(0, 2**63 - 1), default=0, help="seed (>= 0) of every random choice (default 0)")
+    p.add_argument("--resolution", type=int_range(16, 8192), default=512, help="output size, 16-8192 px (default 512)")
+    p.add_argument("--eval-subject-fraction", type=fraction, default=0.2,
+                   help="share of subjects held out, in [0, 1] (default 0.2)")
     p.add_argument("--eval-subjects", nargs="*", default=None, help="explicit eval subjects (overrides the fraction)")
-    p.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
+    p.add_argument("--workers", type=positive_int, default=1, help="parallel worker processes, >= 1 (default 1)")
     p.add_argument("--executor", choices=["local", "ray"], default="local", help="local process pool or Ray")
     p.add_argument("--ray-address", default=None, help="Ray cluster address (default: start a local Ray)")
-    p.add_argument("--shard", default="0/1", help="I/N: produce only items with index %% N == I (default 0/1)")
-    p.add_argument("--max-failures", type=int, default=10, help="stop after more failed items than this")
+    p.add_argument("--shard", type=shard, default=(0, 1), metavar="I/N",
+                   help="produce only items with index %% N == I, 0 <= I < N (default 0/1)")
+    p.add_argument("--max-failures", type=nonneg_int, default=10, help="stop after more failed items than this, >= 0 (default 10)")
     p.add_argument("--layout", choices=["opendelight"], default=None, help="also export the paper's training layout")
     p.add_argument("--linear", action="store_true", help="also write linear EXR image and albedo")
     p.add_argument("--dry-run", action="store_true", help="print the plan's statistics and exit")
@@ -44,9 +48,9 @@ def plan_config_from(args: argparse.Namespace, source: str, renderer: str, spp: 
 
 
 def run_config_from(args: argparse.Namespace):
-    from datagen.jobs import JobConfig, parse_shard
+    from datagen.jobs import JobConfig
 
-    i, n = parse_shard(args.shard)
+    i, n = args.shard
     return JobConfig(
         workers=args.workers,
         executor=args.executor,
