@@ -417,5 +417,6 @@ def test_a_resume_with_another_output_option_is_refused_by_name(analytic_with_op
         generate(subject, plan, {**context, key: new}, out, JobConfig(progress=False))
     assert option in str(info.value) and str(out) in str(info.value)
     assert snapshot(out) == before
+    shutil.copytree(context["hdri_library"], src.parent / "elsewhere", dirs_exist_ok=True)
     moved = {**context, "hdri_library": str(src.parent / "elsewhere")}  # a location is not an option
     assert generate(subject, plan, moved, out, JobConfig(progress=False)).result.produced == 0

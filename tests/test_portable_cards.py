@@ -68,8 +68,10 @@ def test_digests_follow_content_not_location(tmp_path):
     (tmp_path / "lib" / "hdri.parquet").write_bytes(b"table")
     cfg_a, names_a = portable_config(plan, ctx, tmp_path / "out")
     cfg_b, names_b = portable_config(plan, {**ctx, "scans": {"scan0": str(b)}}, tmp_path / "out")
-    assert cfg_a == cfg_b and names_a != names_b
-    assert names_a["scans"]["scan0"]["name"] == "../a/scan0"
+    assert cfg_a == cfg_b and names_a == names_b  # same content; names never hold the absolute location
+    assert names_a["scans"]["scan0"]["name"] == "scan0"
+    rel_names = portable_config(plan, {**ctx, "scans": {"scan0": "a/scan0"}}, tmp_path / "out")[1]
+    assert rel_names["scans"]["scan0"]["name"] == "a/scan0"  # a relative path is kept as given
     (b / "mesh.obj").write_text("v 0 0 1\n")  # one vertex moved: a different input
     folder_digest.cache_clear()
     cfg_c, _ = portable_config(plan, {**ctx, "scans": {"scan0": str(b)}}, tmp_path / "out")

@@ -3,7 +3,7 @@
 The configuration that a pair run hashes (manifest metadata ``opendelight.config_hash``, ``plan.json``)
 names its inputs by what they hold, so two shards run from different mount points, or from two copies of
 the inputs, share one hash and merge. Names (for the card and for people) are kept apart from it: relative
-paths as given, absolute ones relative to the output folder.
+paths as given, absolute ones by their last component (the digest beside says which input it was).
 
 Digests:
 - HDRI library: the sha256 of its ``hdri.parquet`` (which holds every map's sha256, split and class);
@@ -27,12 +27,12 @@ LIGHT_FILES = ("light_pattern_metadata.json", "light_pattern_per_frame.json")
 INPUT_KEYS = {"hdri_library": "library", "scans": "tree", "olat_root": "listing", "lights": "listing"}
 
 
-def display_name(path: str | os.PathLike[str], out_dir: str | os.PathLike[str]) -> str:
-    """A path as given when relative, else relative to the output folder (POSIX)."""
+def display_name(path: str | os.PathLike[str]) -> str:
+    """A path as given when relative, else its last component: never an absolute path, and independent of
+    where OUT lies, so a finished run that is copied or re-mounted keeps the same card (its digest, beside
+    the name, says which input it was)."""
     p = Path(path)
-    if not p.is_absolute():
-        return p.as_posix()
-    return Path(os.path.relpath(p.resolve(), Path(out_dir).resolve())).as_posix()
+    return p.as_posix() if not p.is_absolute() else p.name
 
 
 def _files(folder: Path) -> list[Path]:
@@ -66,10 +66,10 @@ def portable_config(plan_json: dict[str, Any], context: dict[str, Any], out_dir:
             continue
         if isinstance(value, dict):
             inputs[key] = {k: folder_digest(str(v), how) for k, v in sorted(value.items())}
-            names[key] = {k: {"name": display_name(v, out_dir), "sha256": inputs[key][k]} for k, v in sorted(value.items())}
+            names[key] = {k: {"name": display_name(v), "sha256": inputs[key][k]} for k, v in sorted(value.items())}
         else:
             inputs[key] = folder_digest(str(value), how)
-            names[key] = {"name": display_name(value, out_dir), "sha256": inputs[key]}
+            names[key] = {"name": display_name(value), "sha256": inputs[key]}
     plan = {**plan_json, "hdri_library": folder_digest(str(plan_json["hdri_library"]), "library")}
     rest = {k: v for k, v in sorted(context.items()) if k not in INPUT_KEYS}
     return {"plan": plan, "context": rest, "inputs": inputs}, names

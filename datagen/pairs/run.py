@@ -118,7 +118,7 @@ def generate(
         raise ValueError("the plan is empty (no subjects or views); check the inputs and --per-view")
     # Inputs by content digest and names relative to OUT (portable), output options in the resume digest.
     config, sources = portable_config(plan_config.to_json(), context, out)
-    config["plan_digest"] = run_digest(items, {**config["context"], "inputs": config["inputs"]})
+    config["plan_digest"] = run_digest(items, {**config["context"], "inputs": config["inputs"], "plan": config["plan"]})
     check_same_plan(out, config, items)
     warning = empty_split_warning(items)
     if warning:
