@@ -142,12 +142,17 @@ def publish_staged(out: Path, key: str, final: Path, marker: str, produce: Calla
         return key, "failed", message
 
 
-def run_jobs(func: Callable[..., Status], jobs: Sequence[tuple[str, tuple]], out: Path, cfg: JobConfig, *,
-             done: Callable[[str], bool], desc: str, unit: str) -> JobResult:
+def run_jobs(func: Callable[..., Status | list[Status]], jobs: Sequence[tuple[str, tuple]], out: Path,
+             cfg: JobConfig, *, done: Callable[[str], bool], desc: str, unit: str,
+             batch: Callable[[list[tuple[str, tuple]]], list[tuple]] | None = None) -> JobResult:
     """Run ``func(*args)`` for every ``(key, args)`` of ``jobs`` (already this shard's) not yet ``done(key)``.
 
     ``func`` returns a :data:`Status` (normally through :func:`publish_staged`). Clears the stale staging of
     these keys first, shows one progress bar, stops after more than ``cfg.max_failures`` failures.
+
+    ``batch`` (optional) groups the jobs still to do into calls that each produce several jobs (the pair
+    engine's items of one OLAT subject-camera share a decoded stack): ``batch(todo)`` returns the argument
+    tuples of those calls, and ``func(*args)`` then returns one :data:`Status` per job it produced.
     """
     from tqdm import tqdm
 
@@ -159,21 +164,22 @@ def run_jobs(func: Callable[..., Status], jobs: Sequence[tuple[str, tuple]], out
     start = time.perf_counter()
     bar = tqdm(total=len(todo), desc=desc, unit=unit, disable=not cfg.progress, smoothing=0.1)
 
-    def account(status: Status) -> bool:
-        key, state, message = status
-        if state == "produced":
-            result.produced += 1
-        elif state == "skipped":
-            result.skipped += 1
-        else:
-            result.failed.append(key)
-            log.warning("%s %s failed: %s", unit, key, message)
-        bar.update(1)
+    def account(statuses: Status | list[Status]) -> bool:
+        for key, state, message in statuses if isinstance(statuses, list) else [statuses]:
+            if state == "produced":
+                result.produced += 1
+            elif state == "skipped":
+                result.skipped += 1
+            else:
+                result.failed.append(key)
+                log.warning("%s %s failed: %s", unit, key, message)
+            bar.update(1)
         bar.set_postfix(failed=len(result.failed))
         return cfg.max_failures is not None and len(result.failed) > cfg.max_failures
 
+    calls = [args for _, args in todo] if batch is None else batch(todo)
     try:
-        result.stopped_early = dispatch(func, [args for _, args in todo], cfg, account)
+        result.stopped_early = dispatch(func, calls, cfg, account)
     finally:
         bar.close()
     result.seconds = time.perf_counter() - start

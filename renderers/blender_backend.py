@@ -16,6 +16,10 @@ pass (bpy 5.0 as a module saves no AOVs, see renderers/blender_adapter.py):
    division of renders and no terminator noise (docs/rendering.md, "Shadow mask"). Shadow-terminator
    offsets are off for this pass, so shadow rays start at the surface as in Mitsuba.
 
+Passes 2-5 are first-hit lookups and render at ``renderers.passes.aux_spp(spp)`` samples (the same count and
+seed as Mitsuba's auxiliary passes); only the beauty uses ``render.spp``. The material textures come from
+the per-scan cache of ``renderers.material.material_textures``.
+
 Frames: Blender is Z-up; world→Blender is x_b = x, y_b = −z, z_b = y (``WORLD_TO_BLENDER``).
 Blender's equirect lookup is u = 0.5 − atan2(y_b, x_b)/2π, v from z_b (tested against the
 convention); the world shader feeds the Environment Texture with ``env_lookup_matrix(R)`` applied to
@@ -31,13 +35,14 @@ from __future__ import annotations
 import logging
 import math
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from renderers import blender_adapter as ba
 from renderers.material import material_textures
-from renderers.passes import RenderPasses, normalise_normals
+from renderers.passes import RenderPasses, aux_spp, normalise_normals
 from renderers.scan import Scan
 from renderers.scene import CameraSpec, Scene
 
@@ -261,15 +266,28 @@ def _to_matrix(m: np.ndarray):
     return Matrix([[float(x) for x in row] for row in m])
 
 
-def render(scene: Scene, scan: Scan, env: np.ndarray, shadow_light_dir: np.ndarray | None = None) -> RenderPasses:
+PASS_NAMES = ("image", "albedo", "mask", "normal")
+
+
+def render_beauty(scene: Scene, scan: Scan, env: np.ndarray) -> np.ndarray:
+    """(H, W, 3) float32 radiance of the beauty pass alone (no exposure): the baseline of
+    ``bench/bench_pairs.py``."""
+    return render(scene, scan, env, passes=("image",)).image
+
+
+def render(scene: Scene, scan: Scan, env: np.ndarray, shadow_light_dir: np.ndarray | None = None,
+           passes: tuple[str, ...] = PASS_NAMES) -> RenderPasses:
     """Render all passes (radiance without exposure; the caller applies it).
 
     With ``render.shadow_pass`` the shadow mask is rendered for ``shadow_light_dir`` (world, unit; computed
-    from the scene and map by :func:`renderers.outputs.shadow_light_world` when None).
+    from the scene and map by :func:`renderers.outputs.shadow_light_world` when None). ``passes`` (a subset
+    of :data:`PASS_NAMES`, for :func:`render_beauty`) leaves the others out; their arrays are then zero.
     """
     import bpy
 
     _ensure_init()
+    if passes != PASS_NAMES:
+        scene = replace(scene, render=replace(scene.render, shadow_pass=False))
     if scene.render.shadow_pass and shadow_light_dir is None:
         from renderers.passes import shadow_light_world
 
@@ -282,10 +300,11 @@ def render(scene: Scene, scan: Scan, env: np.ndarray, shadow_light_dir: np.ndarr
     out: dict[str, np.ndarray] = {}
     try:
         with tempfile.TemporaryDirectory(prefix="datagen_cycles_") as tmp:
-            for name in ("image", "albedo", "mask", "normal"):
+            for name in passes:
                 beauty = name == "image"
-                ba.configure_cycles(bl_scene, scene.camera.width, scene.camera.height, r.spp, r.seed,
-                                    r.max_bounces if beauty else 1, device=_device)
+                ba.configure_cycles(bl_scene, scene.camera.width, scene.camera.height,
+                                    r.spp if beauty else aux_spp(r.spp), r.seed, r.max_bounces if beauty else 1,
+                                    device=_device)
                 ba.set_transparent_film(bl_scene, not beauty)
                 bl_scene.world = data["env_world"] if beauty else data["black_world"]
                 data["mesh"].materials[0] = data["materials"][name]
@@ -294,7 +313,7 @@ def render(scene: Scene, scan: Scan, env: np.ndarray, shadow_light_dir: np.ndarr
                 ba.render_still()
                 out[name] = ba.read_rgba_exr(path)
             if data["sun"] is not None:  # last, so that the sun never lights the other passes
-                ba.configure_cycles(bl_scene, scene.camera.width, scene.camera.height, r.spp, r.seed, 1,
+                ba.configure_cycles(bl_scene, scene.camera.width, scene.camera.height, aux_spp(r.spp), r.seed, 1,
                                     device=_device)
                 ba.set_transparent_film(bl_scene, True)
                 bl_scene.world = data["black_world"]
@@ -307,6 +326,9 @@ def render(scene: Scene, scan: Scan, env: np.ndarray, shadow_light_dir: np.ndarr
                 out["shadow"] = ba.read_rgba_exr(path)
     finally:
         ba.purge_all()
+    blank = np.zeros((scene.camera.height, scene.camera.width, 4), np.float32)
+    for name in PASS_NAMES:
+        out.setdefault(name, blank)
     alpha = np.clip(out["albedo"][..., 3], 0.0, 1.0)
     normal_b = 2.0 * out["normal"][..., :3] - out["normal"][..., 3:4]  # premultiplied decode of 0.5 n + 0.5
     return RenderPasses(

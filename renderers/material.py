@@ -29,13 +29,35 @@ BRDF at a surface point with shading normal n (after normal mapping)::
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
+from typing import Any, Callable, TypeVar
 
 import numpy as np
 
 from renderers.scan import MaterialParams, Scan
 
 SKIN_F0 = 0.028  # Fresnel reflectance of skin (n ~ 1.4) at normal incidence
+
+T = TypeVar("T")
+_PER_OBJECT: dict[tuple[int, str], tuple[weakref.ref, Any]] = {}
+
+
+def per_object(obj: object, tag: str, make: Callable[[], T]) -> T:
+    """``make()`` computed once per live ``obj`` and ``tag`` in this process (freed with ``obj``).
+
+    Scans are immutable (frozen dataclasses of arrays) but unhashable, so the cache is keyed by identity
+    and a weak reference: a new :class:`Scan` object, e.g. after its files changed (the pair sources key
+    their scan cache by path and file content), gets new entries. Used for the material textures and the
+    backends' renderer-side texture objects, so a worker derives them once per scan, not once per pass.
+    """
+    key = (id(obj), tag)
+    hit = _PER_OBJECT.get(key)
+    if hit is not None and hit[0]() is obj:
+        return hit[1]
+    value = make()
+    _PER_OBJECT[key] = (weakref.ref(obj, lambda _ref, k=key: _PER_OBJECT.pop(k, None)), value)
+    return value
 
 
 @dataclass(frozen=True)
@@ -83,7 +105,11 @@ def is_flat(normal_map: np.ndarray, tol: float = 1e-4) -> bool:
 
 
 def material_textures(scan: Scan) -> MaterialTextures:
-    """The textures both backends bind, derived once from the scan."""
+    """The textures both backends bind, derived once per scan object (:func:`per_object`)."""
+    return per_object(scan, "material_textures", lambda: _material_textures(scan))
+
+
+def _material_textures(scan: Scan) -> MaterialTextures:
     params = scan.material
     normals = bake_normal_strength(scan.normal_map, params.normal_strength)
     return MaterialTextures(

@@ -1,23 +1,28 @@
-"""Mitsuba 3 backend: translates a :class:`~renderers.scene.Scene` into Mitsuba renders (two, three with shadows).
+"""Mitsuba 3 backend: translates a :class:`~renderers.scene.Scene` into two Mitsuba renders.
 
 1. Beauty: ``path`` integrator (``max_depth = max_bounces + 1``), ``envmap`` with
    ``to_world = env_to_world`` (Mitsuba's equirect with identity ``to_world`` *is* the toolkit's
    convention), the shared material (renderers/material.py) as
    ``twosided(normalmap(blendbsdf(0.5, diffuse(2 rho), roughconductor(none, ggx, r^2, 2 k_s))))``.
-2. Auxiliary: no lights; the mesh is an area emitter whose radiance is the skin-mask texture, seen by
-   ``path`` with ``max_depth = 1`` (emission at the first hit only), wrapped in an ``aov`` integrator
-   that adds the albedo (``diffuse`` BSDF with the albedo texture) and the shading normal. Same film,
-   box filter and sampler, so albedo/mask/alpha are box-filtered texture lookups like Cycles' AOVs.
-3. Shadow mask (only with ``render.shadow_pass``): no lights, a Python ``SamplingIntegrator``
-   (:class:`ShadowMaskIntegrator`) whose every camera sample returns exactly 1 when the first hit's
-   geometric and shading normals (flipped toward the camera on back faces) face the key light ``l`` and a
-   shadow ray toward ``l`` (origin lifted by only ``SHADOW_RAY_OFFSET_REL``) escapes the scene, else 0.
-   The box-filtered film average is the lit fraction of the pixel, with no division and so no noise at
-   the terminator (docs/rendering.md).
+2. Auxiliary (first-hit) passes in one render: no lights, a Python ``SamplingIntegrator``
+   (:func:`first_hit_integrator`) that intersects each camera ray once and returns the skin-mask texture
+   (film RGB), the coverage (alpha), the albedo texture and the shading normal (AOVs) at the hit; same film
+   and box filter as the beauty, so albedo/mask/alpha are box-filtered texture lookups like Cycles' passes.
+   Rendered at ``renderers.passes.aux_spp(spp)`` samples: first-hit lookups need no path-tracing spp. (Until
+   issue 13 this was an ``aov`` integrator around ``path`` with ``max_depth = 1`` and the mesh as an area
+   emitter of the mask, plus a separate shadow render at the full spp: the same values, 1.8 s more per pair.)
+3. Shadow mask (only with ``render.shadow_pass``), in the same render as 2 (AOV ``shadow.Y``): each camera
+   sample contributes exactly 1 when the first hit's geometric and shading normals (flipped toward the
+   camera on back faces) face the key light ``l`` and a shadow ray toward ``l`` (origin lifted by only
+   ``SHADOW_RAY_OFFSET_REL``) escapes the scene, else 0. The box-filtered film average is the lit fraction
+   of the pixel, with no division and so no noise at the terminator (docs/rendering.md); its samples are
+   those of ``alpha``.
 
 The world stays +Y up; cameras are OpenCV (Mitsuba's camera frame is x left, y up, z forward, hence
 the diag(-1, -1, 1) flip). Textures are bound as raw float bitmaps (no colour conversion), bilinear,
 clamped at the border; mesh texcoords are (u, 1 - v) because Mitsuba's bitmap row 0 is at v = 0.
+The bitmap textures are loaded once per scan object and variant (:func:`scan_textures`) and shared by
+the beauty, auxiliary and shadow scenes of every render of that scan.
 """
 
 from __future__ import annotations
@@ -27,9 +32,9 @@ import math
 
 import numpy as np
 
-from renderers.material import MaterialTextures, material_textures
+from renderers.material import MaterialTextures, material_textures, per_object
 from renderers.mitsuba_variant import mitsuba
-from renderers.passes import RenderPasses, normalise_normals
+from renderers.passes import RenderPasses, aux_spp, normalise_normals
 from renderers.scan import Scan
 from renderers.scene import CameraSpec, Scene
 
@@ -89,17 +94,35 @@ def _bitmap(mi, data: np.ndarray) -> dict:
     return {"type": "bitmap", "data": mi.TensorXf(arr), "raw": True, "filter_type": "bilinear", "wrap_mode": "clamp"}
 
 
+def scan_textures(mi, tex: MaterialTextures) -> dict:
+    """The material's bitmaps as loaded Mitsuba textures, built once per :class:`MaterialTextures` (so once
+    per scan object) and variant: ``diffuse``, ``mask`` (aux and shadow passes), ``diffuse2``, ``specular2``
+    (the beauty's blendbsdf halves, doubled) and ``normal`` (None for a flat map)."""
+
+    def make() -> dict:
+        return {
+            "diffuse": mi.load_dict(_bitmap(mi, tex.diffuse)),
+            "mask": mi.load_dict(_bitmap(mi, tex.skin_mask)),
+            "diffuse2": mi.load_dict(_bitmap(mi, 2.0 * tex.diffuse)),
+            "specular2": mi.load_dict(_bitmap(mi, 2.0 * tex.specular)),
+            "normal": None if tex.normal_encoded is None else mi.load_dict(_bitmap(mi, tex.normal_encoded)),
+        }
+
+    return per_object(tex, f"mitsuba_textures:{mi.variant()}", make)
+
+
 def shared_bsdf(mi, tex: MaterialTextures) -> dict:
     """The material of renderers/material.py as a Mitsuba BSDF dict."""
+    t = scan_textures(mi, tex)
     inner = {
         "type": "blendbsdf",
         "weight": 0.5,
-        "diffuse": {"type": "diffuse", "reflectance": _bitmap(mi, 2.0 * tex.diffuse)},
+        "diffuse": {"type": "diffuse", "reflectance": t["diffuse2"]},
         "specular": {"type": "roughconductor", "material": "none", "distribution": "ggx", "alpha": tex.alpha,
-                     "specular_reflectance": _bitmap(mi, 2.0 * tex.specular)},
+                     "specular_reflectance": t["specular2"]},
     }
-    if tex.normal_encoded is not None:
-        inner = {"type": "normalmap", "normalmap": _bitmap(mi, tex.normal_encoded), "bsdf": inner}
+    if t["normal"] is not None:
+        inner = {"type": "normalmap", "normalmap": t["normal"], "bsdf": inner}
     return {"type": "twosided", "bsdf": inner}
 
 
@@ -137,70 +160,115 @@ def _stack(ch: dict[str, np.ndarray], names: tuple[str, ...]) -> np.ndarray:
     return np.stack([ch[n] for n in names], axis=-1).astype(np.float32)
 
 
-_shadow_integrator_class = None
 SHADOW_RAY_OFFSET_REL = 1e-6  # shadow-ray origin offset, relative to 1 + max|p| (Mitsuba's own: ~1e-4)
+AUX_AOVS = ("albedo.R", "albedo.G", "albedo.B", "nn.X", "nn.Y", "nn.Z", "shadow.Y")
+_first_hit_integrator_class = None
 
 
-def shadow_mask_integrator(mi, light_dir_world: np.ndarray):
-    """A :class:`mi.SamplingIntegrator` returning V(l)·[n_g·l > 0]·[n_s·l > 0] per camera sample (docs above)."""
-    global _shadow_integrator_class
+def first_hit_integrator(mi, albedo_texture, mask_texture, light_dir_world: np.ndarray | None):
+    """One :class:`mi.SamplingIntegrator` for every first-hit pass (issue 13: one intersection per camera
+    sample instead of an ``aov``/``path`` render plus a separate shadow render).
+
+    Per camera sample: RGB = the skin-mask texture at the hit (front side of the shading frame only, as the
+    area emitter it replaces), alpha = hit, AOVs ``albedo.*`` = the albedo texture at the hit (what the
+    ``aov`` integrator's ``albedo`` of a diffuse BSDF returns), ``nn.*`` = the shading normal, ``shadow.Y`` =
+    V(l)·[n_g·l > 0]·[n_s·l > 0] for the key light ``l`` (0 without ``light_dir_world``): both normals flipped
+    toward the camera on back faces, a shadow ray toward ``l`` from the point lifted by only
+    ``SHADOW_RAY_OFFSET_REL`` (docs above).
+    """
+    global _first_hit_integrator_class
     import drjit as dr
 
-    if _shadow_integrator_class is None or _shadow_integrator_class.variant != mi.variant():
+    if _first_hit_integrator_class is None or _first_hit_integrator_class.variant != mi.variant():
 
-        class ShadowMaskIntegrator(mi.SamplingIntegrator):
+        class FirstHitIntegrator(mi.SamplingIntegrator):
             variant = mi.variant()
 
-            def __init__(self, props, light_dir):
+            def __init__(self, props, albedo, mask, light_dir):
                 super().__init__(props)
-                self.light = mi.ScalarVector3f([float(x) for x in light_dir])
+                self.albedo, self.mask = albedo, mask
+                self.light = None if light_dir is None else mi.ScalarVector3f([float(x) for x in light_dir])
 
             def sample(self, scene, sampler, ray, medium=None, active=True):
                 si = scene.ray_intersect(mi.Ray3f(ray), active)
                 valid = si.is_valid()
-                light = mi.Vector3f(self.light)
-                if dr.is_jit_v(light):
-                    dr.make_opaque(light)  # a kernel parameter, not a literal: no recompilation per direction
-                back = dr.dot(si.n, ray.d) > 0.0  # seen from behind: the twosided surface's front is the other side
-                sign = dr.select(back, -1.0, 1.0)
-                facing = valid & (sign * dr.dot(si.n, light) > 0.0) & (sign * dr.dot(si.sh_frame.n, light) > 0.0)
-                # si.spawn_ray would lift the origin by ~1e-4 (1 + max|p|), i.e. 0.1 mm on a head: enough to see
-                # over an occluder in a contact crease (lips, eyelids) that Cycles, which starts shadow rays at
-                # the point and skips the own triangle, reports. A few float32 ulps along the geometric normal
-                # (toward the light, since n_g·l > 0) avoid self-hits on the own triangle.
-                p = si.p
-                scale = 1.0 + dr.maximum(dr.maximum(dr.abs(p.x), dr.abs(p.y)), dr.abs(p.z))
-                origin = p + (sign * si.n) * (SHADOW_RAY_OFFSET_REL * scale)
-                occluded = scene.ray_test(mi.Ray3f(origin, light), facing)
-                lit = facing & ~occluded
-                return mi.Spectrum(dr.select(lit, 1.0, 0.0)), valid, []
+                zero = mi.Float(0.0)
+                # the area emitter of the former pass emitted on the front of the shading frame only
+                front = valid & (dr.dot(si.sh_frame.n, ray.d) < 0.0)
+                mask = dr.select(front, self.mask.eval_1(si, front), zero)
+                albedo = dr.select(valid, self.albedo.eval(si, valid), mi.Color3f(0.0))
+                n = dr.select(valid, si.sh_frame.n, mi.Vector3f(0.0))
+                lit = zero
+                if self.light is not None:
+                    light = mi.Vector3f(self.light)
+                    if dr.is_jit_v(light):
+                        dr.make_opaque(light)  # a kernel parameter, not a literal: no recompilation per direction
+                    back = dr.dot(si.n, ray.d) > 0.0  # seen from behind: the twosided surface's front is the other side
+                    sign = dr.select(back, -1.0, 1.0)
+                    facing = valid & (sign * dr.dot(si.n, light) > 0.0) & (sign * dr.dot(si.sh_frame.n, light) > 0.0)
+                    # si.spawn_ray would lift the origin by ~1e-4 (1 + max|p|), i.e. 0.1 mm on a head: enough to see
+                    # over an occluder in a contact crease (lips, eyelids) that Cycles, which starts shadow rays at
+                    # the point and skips the own triangle, reports. A few float32 ulps along the geometric normal
+                    # (toward the light, since n_g·l > 0) avoid self-hits on the own triangle.
+                    p = si.p
+                    scale = 1.0 + dr.maximum(dr.maximum(dr.abs(p.x), dr.abs(p.y)), dr.abs(p.z))
+                    origin = p + (sign * si.n) * (SHADOW_RAY_OFFSET_REL * scale)
+                    occluded = scene.ray_test(mi.Ray3f(origin, light), facing)
+                    lit = dr.select(facing & ~occluded, 1.0, 0.0)
+                aovs = [albedo.x, albedo.y, albedo.z, n.x, n.y, n.z, lit]
+                return mi.Spectrum(mask), valid, aovs
 
             def aov_names(self):
-                return []
+                return list(AUX_AOVS)
 
             def to_string(self):
-                return f"ShadowMaskIntegrator[light={self.light}]"
+                return f"FirstHitIntegrator[light={self.light}]"
 
-        _shadow_integrator_class = ShadowMaskIntegrator
-    return _shadow_integrator_class(mi.Properties(), np.asarray(light_dir_world, np.float64))
+        _first_hit_integrator_class = FirstHitIntegrator
+    light = None if light_dir_world is None else np.asarray(light_dir_world, np.float64)
+    return _first_hit_integrator_class(mi.Properties(), albedo_texture, mask_texture, light)
 
 
-def render_shadow_mask(scene: Scene, scan: Scan, light_dir_world: np.ndarray) -> np.ndarray:
-    """(H, W) float32 shadow mask: box-filtered lit fraction for the world direction ``light_dir_world``."""
+def render_first_hit(scene: Scene, scan: Scan, light_dir_world: np.ndarray | None) -> dict[str, np.ndarray]:
+    """The auxiliary passes in one render at ``aux_spp`` samples and seed ``render.seed + 1``: film channels
+    ``R`` (mask), ``A`` (coverage) and :data:`AUX_AOVS` (the shadow channel only with ``light_dir_world``)."""
     mi = mitsuba()
     r = scene.render
-    tex = material_textures(scan)
-    shadow_scene = mi.load_dict({
+    spp = aux_spp(r.spp)
+    tex = scan_textures(mi, material_textures(scan))
+    aux_scene = mi.load_dict({
         "type": "scene",
-        "sensor": sensor_dict(scene.camera, r.spp),
-        "scan": build_mesh(mi, scan, {"type": "twosided", "bsdf": {"type": "diffuse",
-                                                                    "reflectance": _bitmap(mi, tex.diffuse)}}),
+        "sensor": sensor_dict(scene.camera, spp),
+        "scan": build_mesh(mi, scan, {"type": "diffuse"}),  # the integrator reads the textures itself
     })
-    integrator = shadow_mask_integrator(mi, light_dir_world)
-    mi.render(shadow_scene, integrator=integrator, seed=int(r.seed) + 1, spp=int(r.spp))  # aux samples
-    ch = _channels(shadow_scene.sensors()[0].film())
-    del shadow_scene
-    return np.clip(ch["R"], 0.0, 1.0).astype(np.float32)
+    integrator = first_hit_integrator(mi, tex["diffuse"], tex["mask"], light_dir_world)
+    mi.render(aux_scene, integrator=integrator, seed=int(r.seed) + 1, spp=spp)
+    ch = _channels(aux_scene.sensors()[0].film())
+    del aux_scene
+    return ch
+
+
+def render_beauty(scene: Scene, scan: Scan, env: np.ndarray) -> np.ndarray:
+    """(H, W, 3) float32 radiance of the beauty pass alone (no exposure): what every other pass is compared
+    with in ``bench/bench_pairs.py``."""
+    r = scene.render
+    if r.subsurface_mm > 0:
+        raise ValueError("render.subsurface_mm > 0 is a Blender-only option; set it to 0 for Mitsuba")
+    mi = mitsuba()
+    e2w = np.eye(4)
+    e2w[:3, :3] = scene.environment.env_to_world_array
+    beauty = mi.load_dict({
+        "type": "scene",
+        "integrator": {"type": "path", "max_depth": int(r.max_bounces) + 1, "hide_emitters": False},
+        "sensor": sensor_dict(scene.camera, r.spp),
+        "env": {"type": "envmap", "bitmap": mi.Bitmap(np.ascontiguousarray(env, np.float32)),
+                "to_world": mi.ScalarTransform4f(e2w.tolist())},
+        "scan": build_mesh(mi, scan, shared_bsdf(mi, material_textures(scan))),
+    })
+    mi.render(beauty, seed=int(r.seed), spp=int(r.spp))
+    image = _stack(_channels(beauty.sensors()[0].film()), ("R", "G", "B"))
+    del beauty
+    return image
 
 
 def render(scene: Scene, scan: Scan, env: np.ndarray, shadow_light_dir: np.ndarray | None = None) -> RenderPasses:
@@ -210,47 +278,17 @@ def render(scene: Scene, scan: Scan, env: np.ndarray, shadow_light_dir: np.ndarr
     from the scene and map by :func:`renderers.outputs.shadow_light_world` when None).
     """
     r = scene.render
-    if r.subsurface_mm > 0:
-        raise ValueError("render.subsurface_mm > 0 is a Blender-only option; set it to 0 for Mitsuba")
     mi = mitsuba()
-    tex = material_textures(scan)
-    e2w = np.eye(4)
-    e2w[:3, :3] = scene.environment.env_to_world_array
-    sensor = sensor_dict(scene.camera, r.spp)
-
-    beauty = mi.load_dict({
-        "type": "scene",
-        "integrator": {"type": "path", "max_depth": int(r.max_bounces) + 1, "hide_emitters": False},
-        "sensor": sensor,
-        "env": {"type": "envmap", "bitmap": mi.Bitmap(np.ascontiguousarray(env, np.float32)),
-                "to_world": mi.ScalarTransform4f(e2w.tolist())},
-        "scan": build_mesh(mi, scan, shared_bsdf(mi, tex)),
-    })
-    mi.render(beauty, seed=int(r.seed), spp=int(r.spp))
-    ch = _channels(beauty.sensors()[0].film())
-    image = _stack(ch, ("R", "G", "B"))
-    del beauty
-
-    aux = mi.load_dict({
-        "type": "scene",
-        "integrator": {"type": "aov", "aovs": "albedo:albedo,nn:sh_normal",
-                       "integrator": {"type": "path", "max_depth": 1, "hide_emitters": False}},
-        "sensor": sensor_dict(scene.camera, r.spp),
-        "scan": build_mesh(mi, scan, {"type": "twosided", "bsdf": {"type": "diffuse",
-                                                                    "reflectance": _bitmap(mi, tex.diffuse)}},
-                           emitter={"type": "area", "radiance": _bitmap(mi, tex.skin_mask)}),
-    })
-    mi.render(aux, seed=int(r.seed) + 1, spp=int(r.spp))
-    ch = _channels(aux.sensors()[0].film())
-    del aux
-    alpha = ch["A"].astype(np.float32)
+    image = render_beauty(scene, scan, env)
     shadow = None
-    if r.shadow_pass:
+    if r.shadow_pass and shadow_light_dir is None:
         from renderers.passes import shadow_light_world
 
-        if shadow_light_dir is None:
-            shadow_light_dir = shadow_light_world(scene, env)
-        shadow = render_shadow_mask(scene, scan, shadow_light_dir)
+        shadow_light_dir = shadow_light_world(scene, env)
+    ch = render_first_hit(scene, scan, shadow_light_dir if r.shadow_pass else None)
+    alpha = ch["A"].astype(np.float32)
+    if r.shadow_pass:
+        shadow = np.clip(ch["shadow.Y"], 0.0, 1.0).astype(np.float32)
     return RenderPasses(
         image=image,
         albedo=_stack(ch, ("albedo.R", "albedo.G", "albedo.B")),

@@ -17,6 +17,20 @@ from renderers.scene import Scene
 
 log = logging.getLogger(__name__)
 
+# Samples per pixel of the first-hit passes (albedo, mask, alpha, normal, shadow mask). They are box-filtered
+# averages of a bounded function of the first hit (a texture lookup, the coverage, a 0/1 visibility), so they
+# need no path-tracing spp: 16 stratified samples (Mitsuba ldsampler, Cycles Sobol-Burley) put each pixel's
+# coverage within a few percent at the silhouette and are exact inside. Measured with
+# `datagen consistency --builtin` (docs/rendering.md): every Blender <-> Mitsuba threshold is kept. The
+# beauty keeps its own spp; the aux passes never take more than the beauty (issue 13: at 64 spp they cost
+# 1.8 s of a 4.7 s pair).
+AUX_SPP = 16
+
+
+def aux_spp(spp: int) -> int:
+    """Samples per pixel of the auxiliary (first-hit) passes for a beauty rendered at ``spp``."""
+    return max(1, min(int(spp), AUX_SPP))
+
 
 @dataclass(frozen=True)
 class RenderPasses:

@@ -5,6 +5,13 @@ Every item is produced in ``OUT/.staging/<sample_id>.<pid>/`` and published by r
 sample folder either exists complete or not at all, whatever kills the run (SIGKILL included). Rerunning the
 same command skips published samples and redoes the rest; a failing item is recorded in
 ``OUT/failures/<sample_id>.json`` and the run goes on.
+
+Grouped sources (:data:`GROUPED_SOURCES`; OLAT: items of one subject-camera share a decoded stack, an
+alignment, an albedo and a mask) are dispatched as runs of consecutive items of one group
+(:func:`group_calls`); the source's ``produce_group`` computes them one after another and hands back one
+writer per item, and each item is published on a small thread pool (:data:`PUBLISH_THREADS`) while the next
+one is computed, so PNG encoding and hashing overlap compute. Every item is still published on its own (a
+kill loses only the items in flight) and its bytes do not depend on the grouping.
 """
 
 from __future__ import annotations
@@ -12,7 +19,9 @@ from __future__ import annotations
 import importlib
 import json
 import logging
+import math
 from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from pathlib import Path
 from typing import Any
 
@@ -27,14 +36,20 @@ SOURCE_FUNCTIONS = {
     "scan": "datagen.pairs.sources.scan:produce",
     "olat": "datagen.pairs.sources.olat:produce",
 }
+# Sources whose module also has ``group_key(item) -> str`` and ``produce_group(items, context, shared)``, an
+# iterator of ``(position, write)`` with ``write(stage) -> dict`` (what ``produce`` returns).
+GROUPED_SOURCES = {"olat": "datagen.pairs.sources.olat"}
+GROUP_MAX_ITEMS = 32  # items per grouped call (fewer when the workers would otherwise idle)
+PUBLISH_THREADS = 2  # per worker: encode, hash and publish finished items while the next is computed
 SAMPLES_DIR = "samples"
+SHARED_DIR = "shared"
 RECORD_NAME = "record.json"
 
 
 def shared_dir(stage: Path) -> Path:
     """``OUT/shared/``: deterministic per-subject precomputations of a run (e.g. an OLAT
     subject-camera's alignment), written atomically; safe to delete, recomputed on demand."""
-    return Path(stage).parent.parent / "shared"
+    return Path(stage).parent.parent / SHARED_DIR
 
 
 def shard_items(items: Sequence[WorkItem], run: JobConfig) -> list[WorkItem]:
@@ -62,13 +77,11 @@ def _source_function(source: str) -> Callable[[WorkItem, dict, Path], dict]:
     return getattr(importlib.import_module(module_name), func)
 
 
-def produce_item(item_json: dict[str, Any], context: dict[str, Any], out_dir: str) -> Status:
-    """Produce one sample (in any process). Returns ``(sample_id, status, message)``."""
-    item = WorkItem.from_json(item_json)
-    out = Path(out_dir)
+def _publish(item: WorkItem, out: Path, write: Callable[[Path], dict]) -> Status:
+    """Publish one sample whose files ``write(stage)`` puts into its staging folder."""
 
     def produce(stage: Path) -> None:
-        produced = _source_function(item.source)(item, context, stage)
+        produced = write(stage)
         files = {
             name: {"path": f"{SAMPLES_DIR}/{item.sample_id}/{fname}", "sha256": sha256_file(stage / fname)}
             for name, fname in sorted(produced.pop("files").items())
@@ -80,8 +93,78 @@ def produce_item(item_json: dict[str, Any], context: dict[str, Any], out_dir: st
                           key_field="sample_id")
 
 
+def produce_item(item_json: dict[str, Any], context: dict[str, Any], out_dir: str) -> Status:
+    """Produce one sample (in any process). Returns ``(sample_id, status, message)``."""
+    item = WorkItem.from_json(item_json)
+    return _publish(item, Path(out_dir), lambda stage: _source_function(item.source)(item, context, stage))
+
+
+def produce_group(items_json: list[dict[str, Any]], context: dict[str, Any], out_dir: str) -> list[Status]:
+    """Produce items of one group of a grouped source (in any process); one status per item, in order.
+
+    An error of the group as a whole (e.g. its stack cannot be read) is recorded as the failure of every item
+    it left unproduced."""
+    items = [WorkItem.from_json(j) for j in items_json]
+    out = Path(out_dir)
+    statuses: dict[int, Status] = {}
+    todo = []
+    for k, item in enumerate(items):
+        if is_done(out, item.sample_id):
+            statuses[k] = (item.sample_id, "skipped", "")
+        else:
+            todo.append(k)
+    module = importlib.import_module(GROUPED_SOURCES[items[0].source])
+    pending: dict[int, Future] = {}
+    error: Exception | None = None
+    with ThreadPoolExecutor(max_workers=PUBLISH_THREADS, thread_name_prefix="publish") as pool:
+        try:
+            for pos, write in module.produce_group([items[k] for k in todo], context, out / SHARED_DIR):
+                k = todo[pos]
+                pending[k] = pool.submit(_publish, items[k], out, write)
+                running = [f for f in pending.values() if not f.done()]
+                if len(running) > 2 * PUBLISH_THREADS:  # bound the finished-but-unwritten images held in memory
+                    wait(running, return_when=FIRST_COMPLETED)
+        except Exception as exc:  # noqa: BLE001 - recorded below as the failure of the items left
+            error = exc
+        statuses.update({k: f.result() for k, f in pending.items()})
+
+    def fail(_stage: Path) -> dict:
+        raise error  # publish_staged records it (with its traceback) as this item's failure
+
+    for k in todo:
+        if k not in statuses:
+            statuses[k] = _publish(items[k], out, fail)
+    return [statuses[k] for k in range(len(items))]
+
+
+def group_calls(todo: list[tuple[str, tuple]], workers: int) -> list[tuple]:
+    """Runs of consecutive items (plan order) of one group, at most :data:`GROUP_MAX_ITEMS` long and short
+    enough that every worker gets a share of a group: ``produce_group``'s argument tuples."""
+    runs: list[tuple[str, list[tuple[str, tuple]]]] = []
+    for job in todo:
+        item_json = job[1][0]
+        module = importlib.import_module(GROUPED_SOURCES[item_json["source"]])
+        key = module.group_key(WorkItem.from_json(item_json))
+        if runs and runs[-1][0] == key:
+            runs[-1][1].append(job)
+        else:
+            runs.append((key, [job]))
+    calls = []
+    for _, jobs in runs:
+        size = max(1, min(GROUP_MAX_ITEMS, math.ceil(len(jobs) / max(1, workers))))
+        for start in range(0, len(jobs), size):
+            chunk = jobs[start : start + size]
+            _, context, out = chunk[0][1]
+            calls.append(([args[0] for _, args in chunk], context, out))
+    return calls
+
+
 def run_items(items: Sequence[WorkItem], out_dir: str | Path, context: dict[str, Any], run: JobConfig) -> JobResult:
-    """Produce every item of this shard that is not yet published."""
+    """Produce every item of this shard that is not yet published (grouped sources in runs of one group)."""
     out = Path(out_dir)
     jobs = [(i.sample_id, (i.to_json(), context, str(out))) for i in shard_items(items, run)]
+    grouped = bool(items) and all(i.source in GROUPED_SOURCES for i in items)
+    if grouped:
+        return run_jobs(produce_group, jobs, out, run, done=lambda sid: is_done(out, sid), desc="pairs", unit="item",
+                        batch=lambda todo: group_calls(todo, run.workers))
     return run_jobs(produce_item, jobs, out, run, done=lambda sid: is_done(out, sid), desc="pairs", unit="item")

@@ -6,12 +6,23 @@ albedo proxy up to the rig's irradiance), and that warp serves every relit image
 The result is cached under ``OUT/shared/olat/`` (deterministic, atomic), so parallel workers agree.
 The skin mask is the landmark mask of ``datagen.face_masks`` (face minus eyes, brows, lips, nostrils)
 intersected with a foreground matte of the uniform-lit image (light stages have dark backgrounds).
+
+Items of one subject-camera are produced in groups (:func:`group_key`, :func:`produce_group`; the engine
+hands a worker runs of consecutive items of one group): one stack decode, the subject-camera's albedo and
+mask encoded once as PNGs in ``OUT/shared/olat/`` and hard-linked into each sample, the weights of all
+items of one HDRI in one ``light_weights_batch`` call, the relight of up to :data:`RELIGHT_BATCH` items in one
+matrix product; each item's PNG encoding runs on the engine's publishing threads while the next item is
+computed. The
+bytes of every output do not depend on the grouping (``tests/test_pairs_olat.py`` compares a grouped run
+with one item per call): a product with a single row goes through BLAS's matrix-vector kernel, whose sums
+are ordered differently, so single rows are padded to two.
 """
 
 from __future__ import annotations
 
 import functools
 import json
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -20,10 +31,11 @@ from datagen.align import DEFAULT_BORDER_SCALE, Alignment, align_image, transfor
 from datagen.pairs.engine import shared_dir
 from datagen.pairs.plan import WorkItem, resolve_hdri_path
 from hdri.library import load_map
-from manifests import atomic_write, config_hash
+from manifests import atomic_write, config_hash, link_or_copy
 from manifests.imageio import read_exr, write_exr, write_png
 
 MATTE_FRACTION = 0.05
+RELIGHT_BATCH = 8  # relit images per matrix product; memory 3·K·H·W float32 (100 MB at 1024², K = 8)
 
 
 @functools.lru_cache(maxsize=1)  # one stack per worker process at a time
@@ -58,19 +70,17 @@ def foreground_matte(uniform_lit: np.ndarray, fraction: float = MATTE_FRACTION) 
     return (lum > fraction * ref).astype(np.float32) if ref > 0 else np.ones_like(lum)
 
 
-def subject_camera_alignment(item: WorkItem, context: dict, stage: Path) -> dict:
-    """Alignment, landmarks, aligned albedo and mask of a subject-camera (computed once, cached)."""
+def subject_camera_alignment(item: WorkItem, context: dict, shared: Path) -> dict:
+    """Alignment, landmarks, aligned albedo and mask of a subject-camera (computed once, cached under the
+    run's ``shared`` folder and read once per process)."""
     key = config_hash(
         [item.resolution_px, context.get("detector", "mediapipe"), context.get("border_scale", DEFAULT_BORDER_SCALE),
          context.get("downsample", 1), context.get("bad_frames", []), context.get("lights"), context.get("albedo_normal")]
     )[:12]  # fmt: skip
-    folder = shared_dir(stage) / "olat" / f"{item.subject}_{item.view}_{key}"
+    folder = Path(shared) / "olat" / f"{item.subject}_{item.view}_{key}"
     record_path = folder / "alignment.json"
     if record_path.is_file():
-        record = json.loads(record_path.read_text())
-        record["albedo"] = read_exr(folder / "albedo.exr")
-        record["mask"] = read_exr(folder / "mask.exr")
-        return record
+        return _read_shared(str(folder), record_path.stat().st_mtime_ns)
     from datagen.align import detect_and_align
     from datagen.face_masks import skin_mask
     from datagen.landmarks import get_detector
@@ -97,39 +107,108 @@ def subject_camera_alignment(item: WorkItem, context: dict, stage: Path) -> dict
         "landmarks": aligned_lm.tolist(),
         "detector": detector_name,
     }
-    atomic_write(record_path, json.dumps(record, indent=1, sort_keys=True))
-    return {**record, "albedo": albedo, "mask": mask}
+    _write_shared_pngs(folder, albedo, mask)
+    atomic_write(record_path, json.dumps(record, indent=1, sort_keys=True))  # last: the folder is complete
+    return _read_shared(str(folder), record_path.stat().st_mtime_ns)
+
+
+SHARED_FILES = {"albedo": "albedo.png", "mask": "mask.png", "albedo_exr": "albedo.exr"}
+
+
+def _write_shared_pngs(folder: Path, albedo: np.ndarray, mask: np.ndarray) -> None:
+    """The per-sample albedo and mask files, encoded once per subject-camera (linked into every sample)."""
+    write_png(folder / SHARED_FILES["albedo"], np.clip(albedo, 0.0, 1.0), srgb=True)
+    write_png(folder / SHARED_FILES["mask"], mask, srgb=False)
+
+
+@functools.lru_cache(maxsize=4)
+def _read_shared(folder: str, stamp: int) -> dict:
+    """A subject-camera's shared record with its albedo and mask arrays, read once per process (``stamp``:
+    the record's modification time, so a recomputed folder is read again). Folders written before the
+    shared PNGs existed get them here."""
+    base = Path(folder)
+    record = json.loads((base / "alignment.json").read_text())
+    record["albedo"] = read_exr(base / "albedo.exr")
+    record["mask"] = read_exr(base / "mask.exr")
+    if not all((base / name).is_file() for name in SHARED_FILES.values()):
+        _write_shared_pngs(base, record["albedo"], record["mask"])
+    record["folder"] = folder
+    return record
+
+
+def group_key(item: WorkItem) -> str:
+    """Items with the same key share a stack, an alignment, an albedo and a mask: the subject-camera."""
+    return f"{item.subject}/{item.view}"
 
 
 def produce(item: WorkItem, context: dict, stage: Path) -> dict:
+    """One sample (a group of one: the same bytes as within any group)."""
+    _, write = next(produce_group([item], context, shared_dir(stage)))
+    return write(stage)
+
+
+def _relight_rows(relighter, weights: np.ndarray, exposures: np.ndarray) -> np.ndarray:
+    """``relighter.relight`` for K >= 1 rows, padded to at least two so that every row is summed by the same
+    BLAS matrix-matrix kernel whatever the batch (a single row would go through matrix-vector, whose float32
+    sums differ in the last bits)."""
+    k = len(weights)
+    if k == 1:
+        weights, exposures = np.concatenate([weights, weights]), np.concatenate([exposures, exposures])
+    return relighter.relight(weights, exposures)[:, :k]
+
+
+def produce_group(items: Sequence[WorkItem], context: dict, shared: Path) -> Iterator[tuple[int, Callable[[Path], dict]]]:
+    """Compute items of one subject-camera (:func:`group_key`) in order; yields ``(position, write)`` per item,
+    where ``write(stage)`` encodes its files into ``stage`` and returns what :func:`produce` returns (the engine
+    runs the writers on threads while the next items are computed)."""
     from datagen.olat.relight import to_images
     from datagen.olat.weights import light_weights_batch
 
-    stack, rig, relighter = _stack_for(item, context)
-    pre = subject_camera_alignment(item, context, stage)
+    keys = {group_key(i) for i in items}
+    if len(keys) != 1:
+        raise ValueError(f"produce_group needs items of one subject-camera, got {sorted(keys)}")
+    stack, rig, relighter = _stack_for(items[0], context)
+    pre = subject_camera_alignment(items[0], context, shared)
     alignment = Alignment.from_json(pre["alignment"])
-    env_to_world = np.asarray(item.hdri["env_to_world"], np.float64).reshape(1, 3, 3)
-    weights = light_weights_batch(
-        _env(context["hdri_library"], item.hdri["hdri_id"]), rig.directions_world, env_to_world,
-        basis=context.get("basis", "nearest"), valid=stack.valid,
-    )  # fmt: skip
-    relit = to_images(relighter.relight(weights, float(item.hdri["exposure"])), stack.height, stack.width)[0]
-    image = np.clip(align_image(relit, alignment), 0.0, None)
+    basis = context.get("basis", "nearest")
+    weights = np.empty((len(items), stack.n_lights, 3), np.float64)
+    by_hdri: dict[str, list[int]] = {}
+    for pos, item in enumerate(items):
+        by_hdri.setdefault(item.hdri["hdri_id"], []).append(pos)
+    for hdri_id, positions in by_hdri.items():  # one batched weight computation per map
+        rotations = np.stack([np.asarray(items[p].hdri["env_to_world"], np.float64).reshape(3, 3) for p in positions])
+        weights[positions] = light_weights_batch(
+            _env(context["hdri_library"], hdri_id), rig.directions_world, rotations, basis=basis, valid=stack.valid
+        )
+    exposures = np.array([float(i.hdri["exposure"]) for i in items], np.float64)
+    keep_raw = bool(context.get("keep_raw"))
+    for start in range(0, len(items), RELIGHT_BATCH):
+        stop = min(len(items), start + RELIGHT_BATCH)
+        relit = to_images(_relight_rows(relighter, weights[start:stop], exposures[start:stop]), stack.height, stack.width)
+        for j, pos in enumerate(range(start, stop)):
+            image = np.clip(align_image(relit[j], alignment), 0.0, None)
+            raw = relit[j] if keep_raw else None
+            yield pos, functools.partial(_write_item, image=image, raw=raw, weights=weights[pos], pre=pre, context=context)
+
+
+def _write_item(stage: Path, image: np.ndarray, raw: np.ndarray | None, weights: np.ndarray, pre: dict,
+                context: dict) -> dict:
+    shared = Path(pre["folder"])
     files = {"image": "image.png", "albedo": "albedo.png", "mask": "mask.png"}
     write_png(stage / "image.png", image, srgb=True)
-    write_png(stage / "albedo.png", np.clip(pre["albedo"], 0.0, 1.0), srgb=True)
-    write_png(stage / "mask.png", pre["mask"], srgb=False)
+    link_or_copy(shared / SHARED_FILES["albedo"], stage / "albedo.png")
+    link_or_copy(shared / SHARED_FILES["mask"], stage / "mask.png")
     if context.get("linear"):
         write_exr(stage / "image.exr", image)
-        write_exr(stage / "albedo.exr", pre["albedo"])
+        link_or_copy(shared / SHARED_FILES["albedo_exr"], stage / "albedo.exr")
         files.update(image_exr="image.exr", albedo_exr="albedo.exr")
-    if context.get("keep_raw"):
-        write_exr(stage / "raw_image.exr", relit)
+    if raw is not None:
+        write_exr(stage / "raw_image.exr", raw)
         files["raw_image"] = "raw_image.exr"
     return {
         "files": files,
         "alignment": np.asarray(pre["alignment"]["raw_to_aligned"]).reshape(-1).tolist(),
         "landmarks": pre["landmarks"],
         "detector": pre["detector"],
-        "light_weights": np.asarray(weights[0]).tolist(),  # (N lights, 3) radiance·sr, before exposure
+        "light_weights": np.asarray(weights).tolist(),  # (N lights, 3) radiance·sr, before exposure
     }

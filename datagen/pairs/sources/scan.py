@@ -25,8 +25,18 @@ from hdri.library import load_map
 from manifests.imageio import write_exr, write_png
 
 
-@functools.lru_cache(maxsize=8)
 def _scan(path: str):
+    """The scan at ``path``, loaded once per worker process while its files are unchanged: the cache key
+    is the path plus each file's name, size and modification time, so an edited scan is reloaded. One
+    :class:`Scan` object per content also keeps the backends' per-scan texture caches
+    (``renderers.material.per_object``) warm across the pairs of that scan."""
+    root = Path(path)
+    content = tuple(sorted((p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in root.iterdir() if p.is_file()))
+    return _load_scan(str(root.resolve()), content)
+
+
+@functools.lru_cache(maxsize=8)
+def _load_scan(path: str, content: tuple) -> object:
     from renderers.scan import load_scan
 
     return load_scan(path)
@@ -73,6 +83,7 @@ def camera_space_normals(normal_world: np.ndarray, world_to_camera: np.ndarray) 
 
 
 def produce(item: WorkItem, context: dict, stage: Path) -> dict:
+    from renderers.camera import project_points
     from renderers.outputs import landmarks_2d, render_passes
     from renderers.scene import EnvironmentSpec, RenderSpec, Scene
 
@@ -96,7 +107,9 @@ def produce(item: WorkItem, context: dict, stage: Path) -> dict:
             spp=item.spp, seed=item.seed % (2**31), max_bounces=int(context.get("max_bounces", 4)), shadow_pass=True
         ),
     )
-    raw_lm = np.asarray(landmarks_2d(camera, scan)["points_px"], np.float64)
+    # The raw landmarks only place the crop: a projection, no visibility test (that runs once, below, for the
+    # aligned camera, whose centre is the raw camera's).
+    raw_lm, _ = project_points(camera.K_array, camera.world_to_camera_array, np.asarray(scan.landmarks68_m, np.float64))
     alignment = compute_alignment(
         raw_lm, (raw_px, raw_px), item.resolution_px, float(context.get("border_scale", DEFAULT_BORDER_SCALE))
     )
