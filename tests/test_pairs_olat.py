@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 
 import numpy as np
 import pytest
@@ -92,3 +93,24 @@ def test_faceolat_training_layout(olat_pairs):
     assert (layout / "align_diffuse" / f"{sub}_{cam}.png").read_bytes() == (olat_pairs / "out" / rows[0]["albedo_path"]).read_bytes()
     assert (layout / "align_mask_face" / f"{sub}_{cam}.png").is_file()
     assert math.isfinite(rows[0]["exposure"])
+
+
+def test_grouping_does_not_change_the_bytes(olat_pairs, builtin_library, monkeypatch, tmp_path):
+    """The fixture ran its three items as one group (one stack decode, one relight of three rows); the same
+    command with one item per call (a one-row relight, padded) must give byte-identical files."""
+    import datagen.pairs.engine as engine
+
+    monkeypatch.setattr(engine, "GROUP_MAX_ITEMS", 1)
+    args = ["-q", "pairs", "olat", "--olat", str(olat_pairs / "olat"), "--hdri", str(builtin_library), "--out",
+            str(tmp_path / "single"), "--per-view", "3", "--resolution", "128", "--keep-raw", "--layout",
+            "opendelight", "--no-progress", "--eval-subject-fraction", "0"]  # fmt: skip
+    assert datagen_main(args) == 0
+    grouped = read_table(olat_pairs / "out" / "manifest.parquet").to_pylist()
+    single = read_table(tmp_path / "single" / "manifest.parquet").to_pylist()
+    keys = [k for k in grouped[0] if k.endswith("_sha256")]
+    assert {"image_sha256", "albedo_sha256", "mask_sha256", "raw_image_sha256"} <= set(keys)
+    assert [[r[k] for k in keys] for r in grouped] == [[r[k] for k in keys] for r in single]
+    # albedo and mask are encoded once per subject-camera and linked into every sample
+    out = olat_pairs / "out"
+    assert os.path.samefile(out / grouped[0]["albedo_path"], out / grouped[1]["albedo_path"])
+    assert os.path.samefile(out / grouped[0]["mask_path"], out / grouped[2]["mask_path"])
