@@ -10,10 +10,11 @@ from dataclasses import asdict
 
 EPILOG = """\
 examples:
-  nersemble-scan synth --out fixture --subjects 2                 # synthetic capture + geometry + ground truth
+  nersemble-scan synth --out fixture --subjects 2                 # official v2 layout (mp4) + geometry + ground truth
+  nersemble-scan synth --out fixture_v1 --layout v1 --lightings sunrise courtyard uniform
   nersemble-scan select --nersemble fixture --out sel.parquet      # subjects, sequence, neutral frame, reasons
   nersemble-scan build --nersemble fixture --geometry fixture/geometry --out RELEASE \\
-      --sequence SYN-HDRI --texture-size 256                      # fuse, fit SH light, write scans + manifest
+      --sequence EXP-2-eyes --texture-size 256                    # fuse, fit the light, write scans + manifest
   nersemble-scan build ... --shard 0/4                             # one of 4 shards; then: nersemble-scan package RELEASE
   nersemble-scan verify RELEASE                                    # hashes, manifest, every scan loads
 """
@@ -37,7 +38,11 @@ def _selection_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--nersemble", required=True, help="NeRSemble root (NNN/calibration, NNN/sequences, metadata csv)")
     p.add_argument("--subjects", help="comma-separated participant ids to include (overrides metadata exclusion)")
     p.add_argument("--exclude", help="comma-separated participant ids to exclude")
-    p.add_argument("--sequence", help="sequence name (default: first of EXP-1-head, EXP-2-eyes, FREE, else first)")
+    p.add_argument("--sequence", help="sequence name (default: among the face sequences the metadata marks available "
+                   "and that have --min-views cameras, the first of EXP-1-head, EXP-2-eyes, FREE, else the first by "
+                   "name; never BACKGROUND or GLASSES)")
+    p.add_argument("--min-views", type=int, default=8,
+                   help="skip a subject with fewer cameras' images (partial download); default 8")
     p.add_argument("--frame", type=int, help="frame index for every subject (default: neutral-frame criterion)")
     p.add_argument("--frames-json", help='JSON file {"pid": frame} with per-subject frames')
     p.add_argument("--detector", default="mediapipe",
@@ -52,7 +57,7 @@ def _selection_config(args):
         with open(args.frames_json, encoding="utf-8") as fh:
             frames = {int(k): int(v) for k, v in json.load(fh).items()}
     return SelectionConfig(sequence=args.sequence, frame=args.frame, frames=frames, include=_ids(args.subjects),
-                           exclude=_ids(args.exclude))
+                           exclude=_ids(args.exclude), min_views=args.min_views)
 
 
 def _detector(args):
@@ -62,11 +67,14 @@ def _detector(args):
 
 
 def cmd_synth(args) -> int:
-    from nersemble_scan.synth import SynthConfig, write_fixture
+    from nersemble_scan.synth import LIGHTING_SEQUENCES, SynthConfig, write_fixture
 
+    lightings = tuple(args.lightings)
     pids = write_fixture(args.out, SynthConfig(subjects=args.subjects, seed=args.seed, image_height_px=args.height,
-                                               texture_size_px=args.texture_size, spp=args.spp, hdri=args.hdri))
-    print(f"wrote {len(pids)} synthetic subjects to {args.out}")
+                                               texture_size_px=args.texture_size, spp=args.spp, layout=args.layout,
+                                               lightings=lightings))
+    seqs = ", ".join(f"{s} = {k}" for s, k in zip(LIGHTING_SEQUENCES, lightings, strict=False))
+    print(f"wrote {len(pids)} synthetic subjects ({args.layout} layout; {seqs}) to {args.out}")
     return 0
 
 
@@ -88,12 +96,17 @@ def cmd_build(args) -> int:
     cfg = BuildConfig(texture_size_px=args.texture_size, output_size_px=args.map_size, delighter=args.delighter,
                       delighter_path=args.delighter_path, light_fit=args.light_fit, white_level=args.white_level,
                       clean=args.clean, fusion=FusionConfig(texture_size_px=args.texture_size),
+                      min_views=args.min_views, texture_format=args.texture_format,
                       landmark_detector=None if args.detector in ("none", "") else args.detector)
     i, n = args.shard
     res = build_release(args.nersemble, args.geometry, args.out, cfg, _selection_config(args), workers=args.workers,
                         executor=args.executor, shard_index=i, shard_count=n, progress=not args.quiet,
                         detector=_detector(args))
     print(json.dumps(asdict(res)))
+    if res.produced + res.skipped == 0:
+        print(f"nersemble-scan: error: no subject was converted; see {args.out}/failures/ and "
+              f"{args.out}/selection.parquet", file=sys.stderr)
+        return 1
     return 1 if res.failed else 0
 
 
@@ -129,7 +142,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--height", type=int, default=192, help="image height in px (width = height*2200/3208)")
     p.add_argument("--texture-size", type=int, default=256, help="ground-truth texture size")
     p.add_argument("--spp", type=int, default=32)
-    p.add_argument("--hdri", default="courtyard", help="bundled HDRI for the SYN-HDRI sequence")
+    p.add_argument("--layout", default="v2", choices=("v2", "v1"),
+                   help="v2: calibration/ + mp4 videos (nersemble-data); v1: camera_params.json + PNG frames")
+    p.add_argument("--lightings", nargs="+", default=["uniform", "sunrise"], metavar="NAME",
+                   help="one sequence per lighting (EXP-1-head, EXP-2-eyes, ... in order): 'uniform' or a bundled "
+                   "HDRI (sunrise, courtyard, sunset, city, forest, interior, night, studio); default uniform sunrise")
     p.set_defaults(func=cmd_synth)
 
     p = sub.add_parser("select", help="write the selection table (subjects, sequence, frame, reasons)")
@@ -146,7 +163,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--map-size", type=int, help="written map size (upsampled with a plain resampler), e.g. 4096")
     p.add_argument("--delighter", default="none", choices=("none", "folder", "torchscript"))
     p.add_argument("--delighter-path", help="predictions folder (folder) or model file (torchscript; trusted only)")
-    p.add_argument("--light-fit", default="sh", choices=("sh", "none"))
+    p.add_argument("--light-fit", default="env", choices=("env", "sh", "none"),
+                   help="env: visibility-aware equirect light (default); sh: order-2 SH, no shadows; none")
+    p.add_argument("--texture-format", default="exr", choices=("exr", "png"),
+                   help="exr: unclipped linear albedo + clipped PNG preview (default); png: clipped")
     p.add_argument("--white-level", type=float, default=1.0, help="image value of a white frontal surface")
     p.add_argument("--clean", default="auto", choices=("auto", "always", "never"))
     p.add_argument("--workers", type=int, default=1)

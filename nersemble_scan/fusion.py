@@ -29,6 +29,7 @@ from scipy.ndimage import distance_transform_edt
 
 from hdri.sphere import luminance
 from nersemble_scan.raycast import Raycaster, rasterize_uv
+from renderers.camera import camera_centre
 
 log = logging.getLogger(__name__)
 
@@ -154,7 +155,7 @@ def sample_views(surface: TexelSurface, views: list[View], raycaster: Raycaster,
         r, t = view.world_to_camera[:3, :3], view.world_to_camera[:3, 3]
         cam = surface.points_m @ r.T + t
         z = cam[:, 2]
-        centre = -r.T @ t
+        centre = camera_centre(view.world_to_camera)
         to_cam = centre - surface.points_m
         dist = np.linalg.norm(to_cam, axis=1)
         cos = np.sum(surface.normals * to_cam, axis=1) / np.maximum(dist, 1e-12)

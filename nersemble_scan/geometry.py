@@ -3,8 +3,9 @@
 The mesh is an input (any reconstruction in the NeRSemble world frame, OBJ or PLY, metres). A mesh that already
 has UVs is kept as is (cleaning would invalidate its layout); one without UVs is cleaned (duplicate vertices and
 faces, unreferenced vertices, non-manifold edges/vertices, components below ``min_component_fraction`` of the
-faces) and unwrapped with xatlas. The scan frame (+Y up, face toward +Z, docs/conventions.md) is derived from
-the rig: up = mean of the cameras' image-up axes, forward = from the mesh centre toward the mean camera centre.
+faces) and unwrapped with xatlas. The scan frame (+Y up, face toward +Z, docs/conventions.md) comes from the
+landmarks (:func:`face_frame`: eye to eye, mouth to eyes); without landmarks from the rig (:func:`rig_frame`: mean
+camera up, toward the mean camera centre — tilted when the rig's rows look up or down unevenly).
 """
 
 from __future__ import annotations
@@ -147,4 +148,28 @@ def rig_frame(camera_centres: np.ndarray, camera_up: np.ndarray, mesh_centre: np
     out = np.eye(4)
     out[:3, :3] = rot
     out[:3, 3] = -rot @ mesh_centre
+    return out
+
+
+def face_frame(landmarks68_m: np.ndarray, vertices_m: np.ndarray) -> np.ndarray:
+    """4x4 world→scan transform from 68 iBUG landmarks (world metres): +X from the subject's right eye (36–41) to the
+    left eye (42–47), +Y from the mouth (48–59) toward the eyes (made orthogonal to X), +Z = X × Y (out of the face);
+    origin at the centre of the mesh's bounding box in those axes (the head, not the world origin)."""
+    lm = np.asarray(landmarks68_m, np.float64)
+    right, left, mouth = lm[36:42].mean(0), lm[42:48].mean(0), lm[48:60].mean(0)
+    x = left - right
+    if np.linalg.norm(x) < 1e-6:
+        raise ValueError("landmarks: the two eyes coincide; cannot build the face frame")
+    x /= np.linalg.norm(x)
+    y = 0.5 * (left + right) - mouth
+    y -= x * (y @ x)
+    if np.linalg.norm(y) < 1e-6:
+        raise ValueError("landmarks: the mouth lies on the eye line; cannot build the face frame")
+    y /= np.linalg.norm(y)
+    rot = np.stack([x, y, np.cross(x, y)])  # rows: scan axes in world coordinates
+    local = np.asarray(vertices_m, np.float64) @ rot.T
+    centre = rot.T @ (0.5 * (local.min(0) + local.max(0)))
+    out = np.eye(4)
+    out[:3, :3] = rot
+    out[:3, 3] = -rot @ centre
     return out

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from renderers.camera import pixel_rays
 from renderers.mitsuba_variant import mitsuba
 
 
@@ -65,13 +66,8 @@ class Raycaster:
     def depth(self, K: np.ndarray, world_to_camera: np.ndarray, width: int, height: int) -> np.ndarray:
         """(H, W) float64 distance along each pixel centre's ray to the first hit (inf where nothing is hit)."""
         xs, ys = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
-        pix = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)], axis=1)
-        rays_cam = pix @ np.linalg.inv(K).T
-        r = world_to_camera[:3, :3]
-        dirs = rays_cam @ r  # R^T applied to row vectors
-        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-        centre = -r.T @ world_to_camera[:3, 3]
-        _, t, _ = self.first_hit(np.broadcast_to(centre, dirs.shape), dirs)
+        origins, dirs = pixel_rays(K, world_to_camera, np.stack([xs.ravel(), ys.ravel()], axis=1))
+        _, t, _ = self.first_hit(origins, dirs)
         return t.reshape(height, width)
 
 

@@ -25,13 +25,15 @@ from typing import Any
 import numpy as np
 
 from datagen.face_masks import skin_mask as landmark_skin_mask
-from datagen.imageio import write_png
+from datagen.imageio import write_exr, write_png
 from datagen.pairs.engine import RunConfig, dispatch
+from hdri.sphere import luminance
 from manifests import ManifestError, atomic_write, canonical_json, read_table, resolve_inside, sha256_file, write_table
 from nersemble_scan import reader
 from nersemble_scan.delight import ViewContext, make_delighter
+from nersemble_scan.envfit import EnvFitConfig, fit_env_albedo, key_direction
 from nersemble_scan.fusion import FusionConfig, View, dilate_fill, fuse
-from nersemble_scan.geometry import find_geometry, load_subject_mesh, rig_frame
+from nersemble_scan.geometry import face_frame, find_geometry, load_subject_mesh, rig_frame
 from nersemble_scan.maps import ResizeUpsampler, default_specular, geometry_normal_map
 from nersemble_scan.raycast import Raycaster
 from nersemble_scan.select import (
@@ -43,19 +45,21 @@ from nersemble_scan.select import (
     write_selection,
 )
 from nersemble_scan.shfit import fit_sh_albedo
-from renderers.camera import project_points
+from renderers.camera import camera_centre, pixel_rays, project_points
 from renderers.scan import MaterialParams, Scan, load_scan, write_scan
 
 log = logging.getLogger(__name__)
 
 RECORD_NAME = "nersemble_scan.json"
 COVERAGE_NAME = "coverage.png"
+PREVIEW_NAME = "diffuse_albedo_preview.png"
+LIGHT_NAME = "light_env.exr"
 MANIFEST_NAME = "manifest.parquet"
 README_NAME = "README.md"
 CHECKSUMS_NAME = "checksums.sha256"
 SELECTION_NAME = "selection.parquet"
 MANIFEST_KIND = "nersemble_scan_release"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: views_missing, quality columns, light_fit env, diffuse albedo in EXR
 STAGING_DIR = ".staging"
 FAILURES_DIR = "failures"
 DEMOGRAPHIC_COLUMNS = ("gender", "sex", "age", "age_group", "ethnicity", "skin_type", "skin_tone")
@@ -69,27 +73,98 @@ class BuildConfig:
     output_size_px: int | None = None  # None: the texture size (no upsampling); 4096 for the paper's 4K
     delighter: str = "none"
     delighter_path: str | None = None
-    light_fit: str = "sh"  # "sh" or "none"
+    light_fit: str = "env"  # "env" (visibility-aware equirect), "sh" (order-2 SH, no visibility) or "none"
     white_level: float = 1.0
     clean: str = "auto"
     landmark_detector: str | None = "mediapipe"  # for meshes without <pid>.landmarks.json; None = no landmarks
-    texture_format: str = "png"
+    texture_format: str = "exr"  # the diffuse albedo unclipped in EXR (+ a clipped PNG preview); "png" clips it
     licence: str = SOURCE_LICENCE
+    min_views: int = 8
     fusion: FusionConfig = field(default_factory=FusionConfig)
+    env: EnvFitConfig = field(default_factory=EnvFitConfig)
+
+
+# Quality limits (docs/nersemble_scan.md, "Quality flags"): a subject beyond any of them is flagged in the manifest
+# and the card. Skin texels are covered texels inside the release's skin mask.
+QUALITY_LIMITS = {
+    "data_residual_rel": 0.10,  # the Lambertian model leaves more than 10 % of the observations unexplained
+    "skin_at_bounds_frac": 0.02,  # more than 2 % of the skin albedo at or beyond 0 or 1 in some channel
+    "skin_shadow_frac": 0.25,  # more than 25 % of the skin seen only in shadow (E < 0.25 x median skin E)
+}
 
 
 def scan_id_for(pid: int) -> str:
     return f"nersemble_{int(pid):03d}"
 
 
+def quality_record(data_residual_rel: float, albedo_skin: np.ndarray, irradiance_skin: np.ndarray | None,
+                   views_used: int, min_views: int, shadow_fraction: float) -> dict[str, Any]:
+    """Per-subject quality figures and the flag (``QUALITY_LIMITS``); ``albedo_skin``/``irradiance_skin`` (S, 3)
+    over the covered skin texels (before clamping)."""
+    n = max(len(albedo_skin), 1)
+    at_bounds = float(np.any((albedo_skin <= 0.0) | (albedo_skin >= 1.0), axis=1).sum() / n)
+    shadow = math.nan
+    if irradiance_skin is not None and len(irradiance_skin):
+        lum = luminance(irradiance_skin)
+        shadow = float((lum < shadow_fraction * np.median(lum)).mean())
+    q = {"data_residual_rel": float(data_residual_rel), "skin_at_bounds_frac": at_bounds, "skin_shadow_frac": shadow,
+         "views_used": int(views_used)}
+    reasons = [f"{k} {q[k]:.3f} > {lim}" for k, lim in QUALITY_LIMITS.items() if np.isfinite(q[k]) and q[k] > lim]
+    if views_used < min_views:
+        reasons.append(f"views_used {views_used} < {min_views}")
+    q["flagged"] = bool(reasons)
+    q["reasons"] = reasons
+    q["limits"] = dict(QUALITY_LIMITS, views_used_min=min_views)
+    return q
+
+
+def facing_serial(cams: dict[str, reader.Camera], centre_m: np.ndarray, forward: np.ndarray) -> str:
+    """The camera whose centre, seen from ``centre_m``, is closest in direction to ``forward`` (the face's +Z)."""
+    best, best_cos = "", -2.0
+    for s, c in cams.items():
+        d = c.centre_m - centre_m
+        cos = float(d @ forward / max(np.linalg.norm(d), 1e-12))
+        if cos > best_cos:
+            best, best_cos = s, cos
+    return best
+
+
 # --------------------------------------------------------------------------- one subject
+
+
+def _read_views(src, frame: int, cams: dict[str, reader.Camera]) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    images, failed = {}, {}
+    for serial, cam in cams.items():
+        try:
+            images[serial] = reader.read_frame(src, frame, cam)
+        except reader.NersembleError as exc:  # a truncated or missing download: leave the camera out
+            failed[serial] = str(exc)
+            log.warning("participant %03d: camera %s left out: %s", src.pid, serial, exc)
+    return images, failed
+
+
+def _landmarks(rc: Raycaster, mesh, cams: dict[str, reader.Camera], images: dict[str, np.ndarray], serial: str,
+               detector: str) -> np.ndarray | None:
+    lm2d = LazyLandmarks(detector)(images[serial])
+    if lm2d is None:
+        return None
+    cam, img = cams[serial], images[serial]
+    return lift_landmarks(rc, mesh, cam.K_for(img.shape[1], img.shape[0]), cam.world_to_camera, lm2d)
 
 
 def convert_subject(root: Path, geometry_dir: Path, sel: Selection, cfg: BuildConfig, out: Path) -> dict[str, Any]:
     """Convert one selected subject into the scan folder ``out`` (written in place); returns its record."""
     fcfg = replace(cfg.fusion, texture_size_px=cfg.texture_size_px)
-    cams = reader.read_cameras(root, sel.pid)
     src = reader.open_sequence(root, sel.pid, sel.sequence)
+    present = set(sel.available_serials() or src.serials(sel.frame))
+    all_cams = reader.read_cameras(root, sel.pid, sel.sequence)
+    missing = {s: "no images (partial download)" for s in all_cams if s not in present}
+    images, failed = _read_views(src, sel.frame, {s: c for s, c in all_cams.items() if s in present})
+    missing.update(failed)
+    cams = {s: all_cams[s] for s in images}
+    if len(cams) < cfg.min_views:
+        raise reader.NersembleError(f"participant {sel.pid:03d}: only {len(cams)} readable views in {sel.sequence} "
+                                    f"(< min views {cfg.min_views}); left out: {sorted(missing)}")
     mesh_path = find_geometry(geometry_dir, sel.pid)
     mesh = load_subject_mesh(mesh_path, clean=cfg.clean)
     n_src = int(mesh.source_vertex_ids.max()) + 1
@@ -99,11 +174,14 @@ def convert_subject(root: Path, geometry_dir: Path, sel: Selection, cfg: BuildCo
     landmark_ids, landmark_note = mesh.landmarks68, "from the geometry's landmarks.json"
     if landmark_ids is None and cfg.landmark_detector:
         serial = frontal_serial(cams)
-        image = reader.read_frame(src, sel.frame, cams[serial])
-        lm2d = LazyLandmarks(cfg.landmark_detector)(image)
-        cam = cams[serial]
-        landmark_ids = None if lm2d is None else lift_landmarks(rc, mesh, cam.K_for(image.shape[1], image.shape[0]),
-                                                                cam.world_to_camera, lm2d)
+        landmark_ids = _landmarks(rc, mesh, cams, images, serial, cfg.landmark_detector)
+        if landmark_ids is not None:  # detect again in the camera the face actually looks at
+            frame = face_frame(src_pos[landmark_ids], mesh.vertices_m)
+            facing = facing_serial(cams, -frame[:3, :3].T @ frame[:3, 3], frame[2, :3])
+            if facing != serial:
+                again = _landmarks(rc, mesh, cams, images, facing, cfg.landmark_detector)
+                if again is not None:
+                    landmark_ids, serial = again, facing
         landmark_note = (f"detected ({cfg.landmark_detector}) in camera {serial} and lifted to the mesh by ray casting"
                          if landmark_ids is not None else f"none ({cfg.landmark_detector} found no face in {serial})")
         if landmark_ids is None:
@@ -112,12 +190,16 @@ def convert_subject(root: Path, geometry_dir: Path, sel: Selection, cfg: BuildCo
         landmark_note = "none (no landmarks.json, no detector)"
     lm3d = None if landmark_ids is None else src_pos[landmark_ids]
     delighter = make_delighter(cfg.delighter, cfg.delighter_path)
-    centre = 0.5 * (mesh.vertices_m.min(0) + mesh.vertices_m.max(0))
-    to_scan = rig_frame(np.stack([c.centre_m for c in cams.values()]),
-                        np.stack([-c.world_to_camera[1, :3] for c in cams.values()]), centre)
+    if lm3d is not None:
+        to_scan, frame_note = face_frame(lm3d, mesh.vertices_m), "landmarks (eye to eye, mouth to eyes)"
+    else:
+        centre = 0.5 * (mesh.vertices_m.min(0) + mesh.vertices_m.max(0))
+        to_scan = rig_frame(np.stack([c.centre_m for c in cams.values()]),
+                            np.stack([-c.world_to_camera[1, :3] for c in cams.values()]), centre)
+        frame_note = "rig (mean camera up; no landmarks)"
     views = []
     for serial, cam in cams.items():
-        image = reader.read_frame(src, sel.frame, cam)
+        image = images[serial]
         h, w = image.shape[:2]
         k = cam.K_for(w, h)
         lm2d = None if lm3d is None else project_points(k, cam.world_to_camera, lm3d)[0]
@@ -131,29 +213,44 @@ def convert_subject(root: Path, geometry_dir: Path, sel: Selection, cfg: BuildCo
     skin_m = skin_uv[s.rows, s.cols]
     normals_scan = s.normals @ to_scan[:3, :3].T
     light: dict[str, Any] = {"model": cfg.light_fit}
-    if cfg.light_fit == "sh":
-        fit_w = fused.weight_sum[s.rows, s.cols] * (skin_m > 0.5)
-        if fit_w.sum() <= 0:
-            fit_w = fused.weight_sum[s.rows, s.cols]
+    fit_w = fused.weight_sum[s.rows, s.cols] * (skin_m > 0.5)
+    if fit_w.sum() <= 0:
+        fit_w = fused.weight_sum[s.rows, s.cols]
+    irradiance, residual, light_map = None, math.nan, None
+    if cfg.light_fit == "env":
+        env_cfg = replace(cfg.env, white_level=cfg.white_level)
+        efit = fit_env_albedo(rc, s.points_m, s.normals, to_scan[:3, :3], fused.texture[s.rows, s.cols], fit_w,
+                              fused.samples.values, fused.inlier_weights, env_cfg)
+        albedo_m, irradiance, residual, light_map = efit.albedo, efit.irradiance, efit.data_rel, efit.light
+        light.update(efit.to_json())
+        light["key_light_scan"] = key_direction(efit.light).tolist()
+        light["note"] = "visibility by ray tests; interreflection ignored"
+    elif cfg.light_fit == "sh":
         fit = fit_sh_albedo(fused.texture[s.rows, s.cols], normals_scan, fit_w, fused.samples.values,
                             fused.inlier_weights, white_level=cfg.white_level)
-        albedo = s.to_image(fit.albedo.astype(np.float32))
+        albedo_m, irradiance, residual = fit.albedo, fit.irradiance, fit.data_rel
         light.update(fit.to_json())
     elif cfg.light_fit == "none":
-        albedo = fused.texture / np.float32(cfg.white_level)
+        albedo_m = fused.texture[s.rows, s.cols] / np.float32(cfg.white_level)
         light["note"] = "no light fit: albedo = fused image / white_level (uniform white light assumed)"
     else:
-        raise ValueError(f"unknown light fit {cfg.light_fit!r}; use sh or none")
-    albedo = np.clip(dilate_fill(albedo, fused.covered), 0.0, 1.0).astype(np.float32)
+        raise ValueError(f"unknown light fit {cfg.light_fit!r}; use env, sh or none")
+    covered_m = fused.covered[s.rows, s.cols]
+    skin_cov = covered_m & (skin_m > 0.5)
+    quality = quality_record(residual, albedo_m[skin_cov], None if irradiance is None else irradiance[skin_cov],
+                             len(fused.views_used()), cfg.min_views, cfg.env.shadow_fraction)
+    albedo = s.to_image(np.maximum(albedo_m, 0.0).astype(np.float32))  # unclipped above (EXR); no negative albedo
+    albedo = dilate_fill(albedo, fused.covered).astype(np.float32)
     up = ResizeUpsampler()
     size = int(cfg.output_size_px or n)
     skin_full = np.clip(dilate_fill(skin_uv, fused.geometry), 0.0, 1.0)
     vertices = mesh.vertices_m @ to_scan[:3, :3].T + to_scan[:3, 3]
     normals = mesh.normals @ to_scan[:3, :3].T
     sid = scan_id_for(sel.pid)
+    diffuse = np.maximum(up(albedo, size), 0.0).astype(np.float32)
     scan = Scan(
         scan_id=sid, root=out, vertices_m=vertices, faces=mesh.faces, uvs=mesh.uvs, vertex_normals=normals,
-        diffuse_albedo=up(albedo, size), specular_albedo=default_specular(size), normal_map=geometry_normal_map(size),
+        diffuse_albedo=diffuse, specular_albedo=default_specular(size), normal_map=geometry_normal_map(size),
         skin_mask=up(skin_full, size, is_mask=True), landmarks68_m=None if lm3d is None else lm3d @ to_scan[:3, :3].T
         + to_scan[:3, 3], landmarks68_vertex_ids=landmark_ids, material=MaterialParams(), licence=cfg.licence,
         source=(f"NeRSemble participant {sel.pid:03d}, {sel.sequence} frame {sel.frame}; diffuse estimated (fusion of "
@@ -162,6 +259,10 @@ def convert_subject(root: Path, geometry_dir: Path, sel: Selection, cfg: BuildCo
         source_vertex_ids=mesh.source_vertex_ids,
     )
     write_scan(scan, out, texture_format=cfg.texture_format)
+    if cfg.texture_format == "exr":
+        write_png(out / PREVIEW_NAME, np.clip(diffuse, 0.0, 1.0), srgb=True)
+    if light_map is not None:
+        write_exr(out / LIGHT_NAME, light_map)
     n_views = max(len(views), 1)
     write_png(out / COVERAGE_NAME, up(np.clip(fused.inlier_views / n_views, 0, 1), size, is_mask=True), srgb=False,
               bits=8)
@@ -170,21 +271,26 @@ def convert_subject(root: Path, geometry_dir: Path, sel: Selection, cfg: BuildCo
     record = {
         "scan_id": sid, "subject": int(sel.pid), "sequence": sel.sequence, "frame": int(sel.frame),
         "selection_reason": sel.reason, "frame_reason": sel.frame_reason,
-        "views_used": fused.views_used(), "views_total": len(views),
+        "views_used": fused.views_used(), "views_total": len(all_cams), "views_missing": dict(sorted(missing.items())),
         "coverage_layout": float(fused.covered[layout].mean()) if layout.any() else 0.0,
         "coverage_skin": float(fused.covered[skin_layout].mean()) if skin_layout.any() else 0.0,
-        "light": light, "delighter": delighter.name, "upsampler": up.name if size != n else "none",
-        "texture_size_px": n, "map_size_px": size,
-        "maps": {"diffuse_albedo": "estimated (multi-view fusion, per-view delighting, global SH light fit)"
-                 if cfg.light_fit == "sh" else "estimated (multi-view fusion, per-view delighting)",
+        "light": light, "quality": quality, "delighter": delighter.name,
+        "upsampler": up.name if size != n else "none", "texture_size_px": n, "map_size_px": size,
+        "maps": {"diffuse_albedo": {"env": "estimated (multi-view fusion, per-view delighting, visibility-aware "
+                                           "environment light fit)",
+                                    "sh": "estimated (multi-view fusion, per-view delighting, global SH light fit)",
+                                    "none": "estimated (multi-view fusion, per-view delighting)"}[cfg.light_fit]
+                 + ("; unclipped EXR, clipped sRGB preview in " + PREVIEW_NAME if cfg.texture_format == "exr" else
+                    "; clipped to [0, 1] (PNG)"),
                  "specular_albedo": "default (1.0 x material.specular_f0 = 0.028)",
                  "normal": "geometry (flat tangent-space map; shading normals are the mesh's)",
                  "skin_mask": "fused from per-view landmark skin masks (datagen.face_masks)" if lm3d is not None
                  else "all ones (no landmarks)",
                  "upsampling": f"{up.name} (plain resampler) {n} -> {size}" if size != n else "none"},
         "geometry": {"file": mesh_path.name, "notes": list(mesh.notes), "world_to_scan": to_scan.tolist(),
-                     "landmarks": landmark_note},
-        "config": {"fusion": asdict(fcfg), "white_level": cfg.white_level, "clean": cfg.clean},
+                     "scan_frame": frame_note, "landmarks": landmark_note},
+        "config": {"fusion": asdict(fcfg), "env": asdict(cfg.env), "white_level": cfg.white_level,
+                   "clean": cfg.clean, "min_views": cfg.min_views},
     }
     record["files"] = {p.name: sha256_file(p) for p in sorted(out.iterdir()) if p.is_file() and p.name != RECORD_NAME}
     atomic_write(out / RECORD_NAME, json.dumps(record, indent=1, sort_keys=True) + "\n")
@@ -196,18 +302,15 @@ def lift_landmarks(rc: Raycaster, mesh, K: np.ndarray, world_to_camera: np.ndarr
     """68 source-vertex ids under 2D landmarks (continuous pixels): the ray through each landmark hits a triangle,
     whose vertex nearest to the hit point is taken; a ray that misses (a contour point just outside the silhouette)
     takes the vertex closest to the ray. None when more than 10 rays miss (the landmarks do not fit the mesh)."""
-    r = world_to_camera[:3, :3]
-    centre = -r.T @ world_to_camera[:3, 3]
+    centre = camera_centre(world_to_camera)
     lm = np.asarray(lm2d, np.float64)
     best_t, best_prim, dirs = np.full(len(lm), np.inf), np.full(len(lm), -1), None
     # five rays per landmark (centre and +-0.3 px): a ray through a vertex or edge can slip between triangles
     for dx, dy in ((0.0, 0.0), (0.3, 0.0), (-0.3, 0.0), (0.0, 0.3), (0.0, -0.3)):
-        pix = np.c_[lm + [dx, dy], np.ones(len(lm))]
-        d = (pix @ np.linalg.inv(K).T) @ r
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        origins, d = pixel_rays(K, world_to_camera, lm + [dx, dy])
         if dirs is None:
             dirs = d
-        _, t_i, prim_i = rc.first_hit(np.broadcast_to(centre, d.shape), d)
+        _, t_i, prim_i = rc.first_hit(origins, d)
         closer = t_i < best_t
         best_t[closer], best_prim[closer] = t_i[closer], prim_i[closer]
     hit, t, prim = np.isfinite(best_t), best_t, best_prim
@@ -278,6 +381,9 @@ def build_release(nersemble: str | Path, geometry: str | Path, release: str | Pa
     shutil.rmtree(rel / STAGING_DIR, ignore_errors=True)
     rows = select_subjects(nersemble, scfg, detector)
     write_selection(rel / SELECTION_NAME, rows, scfg)
+    if not any(r.selected for r in rows):
+        why = "; ".join(f"{r.pid:03d}: {r.reason}" for r in rows) or "no participant folders with camera_params.json"
+        raise reader.NersembleError(f"{nersemble}: no subject to convert ({why})")
     chosen = [r for i, r in enumerate(x for x in rows if x.selected) if i % shard_count == shard_index]
     result = BuildResult(selected=len(chosen))
     args = [(str(nersemble), str(geometry), asdict(r), cfg, str(rel)) for r in chosen]
@@ -312,7 +418,9 @@ def _scan_dirs(rel: Path) -> list[Path]:
     return sorted(d for d in rel.iterdir() if d.is_dir() and (d / RECORD_NAME).is_file())
 
 
-def _card(records: list[dict], meta_rows: dict[int, dict[str, str]], excluded: list[dict]) -> str:
+def _card(records: list[dict], meta_rows: dict[int, dict[str, str]], excluded: list[dict],
+          demographics: list[str]) -> str:
+    flagged = [r for r in records if r.get("quality", {}).get("flagged")]
     lines = [
         "# NeRSemble-Scan release", "",
         "Relightable head scans converted from multi-view NeRSemble captures by `nersemble-scan build` "
@@ -321,21 +429,34 @@ def _card(records: list[dict], meta_rows: dict[int, dict[str, str]], excluded: l
         "## What is estimated and how", "",
         "- **Diffuse albedo**: estimated. Per view the frame is delighted by a plug-in (recorded per scan), fused into "
         "UV (visibility by ray casting, weights from view angle, silhouette distance and skin mask, weighted-median "
-        "outlier rejection, seam dilation), then a global order-2 spherical-harmonics light is fitted jointly with "
-        "the albedo (constant-albedo prior; no learned prior). Per-scan fit residuals are in `manifest.parquet`.",
+        "outlier rejection, seam dilation), then a global light is fitted jointly with the albedo (recorded per scan: "
+        "`env` = a coarse equirect environment with cast shadows by ray tests, non-negative least squares with a "
+        "smoothness prior; `sh` = order-2 spherical harmonics without visibility), constant-albedo prior, no learned "
+        "prior; interreflection is ignored. The albedo is stored unclipped (`diffuse_albedo.exr`, linear); "
+        f"`{PREVIEW_NAME}` is a clipped sRGB preview. Per-scan fit residuals are in `manifest.parquet`.",
         "- **Specular albedo**: a documented default (1.0 × F0 0.028), not measured.",
         "- **Normal map**: flat; shading normals come from the input geometry, which is the user's reconstruction.",
         "- **Upsampling**: a plain resampler when the map size exceeds the fused texture (no detail is invented).",
         "- **Coverage**: `coverage.png` per scan (fraction of views whose sample was used per texel).", "",
-        "## Selection", "",
+        "## Quality", "",
+        "Per scan (`manifest.parquet`): `data_residual_rel`, `skin_at_bounds_frac` (skin albedo at or beyond 0 or 1), "
+        "`skin_shadow_frac` (skin seen only in shadow), `n_views`. Limits: "
+        + ", ".join(f"{k} ≤ {v}" for k, v in QUALITY_LIMITS.items()) + "; views used ≥ the build's min views. "
+        f"Flagged scans (`quality_flagged`): {len(flagged)}.",
+    ]
+    lines += [f"- {r['scan_id']}: " + "; ".join(r["quality"]["reasons"]) for r in flagged]
+    lines += [
+        "", "## Selection", "",
         "Subjects with glasses or other accessories in `metadata_sequences.csv` are excluded, plus explicit "
-        "include/exclude lists; one neutral frame per subject (mouth closed, eyes at their usual opening, from "
-        "landmarks; or given). The full table with reasons is `selection.parquet`.", "",
+        "include/exclude lists; the sequence comes from the metadata's availability marks (never BACKGROUND or "
+        "GLASSES); cameras without images (partial downloads) are left out and listed per scan (`views_missing`); "
+        "one neutral frame per subject (mouth closed, eyes at their usual opening, from landmarks; or given). The "
+        "full table with reasons is `selection.parquet`.", "",
         "## Counts", "",
         f"- scans: {len(records)}",
         f"- subjects not converted: {len(excluded)}",
     ]
-    for col in DEMOGRAPHIC_COLUMNS:
+    for col in demographics:
         vals = [meta_rows.get(r["subject"], {}).get(col) for r in records]
         vals = [v for v in vals if v]
         if vals:
@@ -349,33 +470,57 @@ def _card(records: list[dict], meta_rows: dict[int, dict[str, str]], excluded: l
     return "\n".join(lines)
 
 
+def _subject_metadata(nersemble: str | Path | None) -> tuple[dict[int, dict[str, str]], list[str]]:
+    """{pid: demographics} from ``metadata_participants.csv`` (every column, lower-cased names) over
+    ``metadata_sequences.csv``'s demographic columns, and the demographic column names."""
+    if nersemble is None:
+        return {}, list(DEMOGRAPHIC_COLUMNS)
+    seq_meta, people = reader.read_metadata(nersemble), reader.read_participants(nersemble)
+    out: dict[int, dict[str, str]] = {}
+    for pid in sorted(set(seq_meta) | set(people)):
+        row = {k.lower(): v for k, v in seq_meta.get(pid, {}).items() if k.lower() in DEMOGRAPHIC_COLUMNS}
+        row.update({k.lower(): v for k, v in people.get(pid, {}).items()})
+        out[pid] = row
+    extra = sorted({k for r in out.values() for k in r} - set(DEMOGRAPHIC_COLUMNS))
+    return out, list(DEMOGRAPHIC_COLUMNS) + extra
+
+
 def package_release(release: str | Path, nersemble: str | Path | None = None) -> Path:
     """Write ``manifest.parquet``, ``README.md`` and ``checksums.sha256`` from the published scan folders."""
     rel = Path(release)
     records = [json.loads((d / RECORD_NAME).read_text()) for d in _scan_dirs(rel)]
-    meta = reader.read_metadata(nersemble) if nersemble is not None else {}
+    if not records:
+        raise ValueError(f"{rel}: no published scan folders (<scan_id>/{RECORD_NAME}); nothing to package — see "
+                         f"{SELECTION_NAME} and {FAILURES_DIR}/ for why")
+    meta, demographics = _subject_metadata(nersemble)
     rows = []
     for r in records:
         d = rel / r["scan_id"]
         files = {f"{r['scan_id']}/{p.name}": sha256_file(p) for p in sorted(d.iterdir()) if p.is_file()}
+        q = r.get("quality", {})
         row = {
             "scan_id": r["scan_id"], "scan_path": r["scan_id"], "subject": r["subject"], "sequence": r["sequence"],
             "frame": r["frame"], "views_used": ",".join(r["views_used"]), "n_views": len(r["views_used"]),
+            "views_missing": ",".join(r.get("views_missing", {})),
             "coverage_layout": r["coverage_layout"], "coverage_skin": r["coverage_skin"],
             "light_fit": r["light"]["model"], "data_residual_rel": r["light"].get("data_residual_rel", math.nan),
-            "light_residual_rel": r["light"].get("light_residual_rel", math.nan), "delighter": r["delighter"],
+            "light_residual_rel": r["light"].get("light_residual_rel", math.nan),
+            "skin_at_bounds_frac": q.get("skin_at_bounds_frac", math.nan),
+            "skin_shadow_frac": q.get("skin_shadow_frac", math.nan),
+            "quality_flagged": bool(q.get("flagged", False)), "quality_reasons": "; ".join(q.get("reasons", [])),
+            "delighter": r["delighter"],
             "upsampler": r["upsampler"], "texture_size_px": r["texture_size_px"], "diffuse_px": r["map_size_px"],
             "specular_px": r["map_size_px"], "normal_px": r["map_size_px"], "files_json": canonical_json(files),
         }
-        for col in DEMOGRAPHIC_COLUMNS:
+        for col in demographics:
             row[f"meta_{col}"] = meta.get(r["subject"], {}).get(col, "")
         rows.append(row)
     write_table(rel / MANIFEST_NAME, rows, kind=MANIFEST_KIND, schema_version=SCHEMA_VERSION,
-                config={"scans": len(rows)})
+                config={"scans": len(rows), "quality_limits": QUALITY_LIMITS})
     excluded = []
     if (rel / SELECTION_NAME).is_file():
         excluded = [r for r in read_table(rel / SELECTION_NAME).to_pylist() if not r["selected"]]
-    atomic_write(rel / README_NAME, _card(records, meta, excluded))
+    atomic_write(rel / README_NAME, _card(records, meta, excluded, demographics))
     lines = []
     for p in sorted(rel.rglob("*")):
         if p.is_file() and p.name != CHECKSUMS_NAME and not _ignored(p, rel):
@@ -400,6 +545,8 @@ def verify_release(release: str | Path) -> list[str]:
         return [f"{rel / MANIFEST_NAME}: {exc}"]
     except Exception as exc:  # noqa: BLE001 - a corrupt parquet raises arrow errors
         return [f"{rel / MANIFEST_NAME}: unreadable ({exc})"]
+    if table.num_rows == 0:
+        return [f"{rel / MANIFEST_NAME}: the release holds no scans (an empty build is not a release)"]
     listed: dict[str, str] = {}
     for row in table.to_pylist():
         listed.update(json.loads(row["files_json"]))

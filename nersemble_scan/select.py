@@ -3,7 +3,10 @@
 Subjects: every participant folder with calibration; excluded when the metadata flags glasses or other
 accessories (``wears_*``, ``has_accessor*``, ``accessories`` columns truthy), when listed in ``exclude``, or —
 when ``include`` is given — when not listed (``include`` overrides the metadata: a subject you list is taken).
-Sequence: ``sequence`` if given, else the first of ``SEQUENCE_PREFERENCE`` present, else the first by name.
+Sequence: ``sequence`` if given, else among the face sequences on disk (never BACKGROUND*, GLASSES) that the
+metadata marks available (``x``/``m``; every one when the row marks none) and that hold at least ``min_views``
+cameras' images: the first of ``SEQUENCE_PREFERENCE``, else the first by name. Partial downloads: cameras without
+images are left out and listed (``views_missing``); fewer than ``min_views`` skips the subject with its reason.
 Neutral frame: ``frames[pid]`` if given, else ``frame`` if given, else, among candidate frames (every
 ``stride``-th), the one minimising ``mouth openness + |eye openness − median eye openness|`` from 68 landmarks in
 the most frontal camera: the mouth closed and the eyes at their usual opening (neither wide nor blinking).
@@ -28,7 +31,7 @@ log = logging.getLogger(__name__)
 
 SEQUENCE_PREFERENCE = ("EXP-1-head", "EXP-2-eyes", "FREE")
 SELECTION_KIND = "nersemble_selection"
-SELECTION_SCHEMA_VERSION = 1
+SELECTION_SCHEMA_VERSION = 2  # 2: views_available, views_missing
 
 
 @dataclass(frozen=True)
@@ -40,6 +43,7 @@ class SelectionConfig:
     exclude: tuple[int, ...] = ()
     stride: int = 10
     max_candidates: int = 30
+    min_views: int = 8
 
 
 @dataclass(frozen=True)
@@ -50,6 +54,11 @@ class Selection:
     sequence: str = ""
     frame: int = -1
     frame_reason: str = ""
+    views_available: str = ""  # comma-separated serials with images for the chosen frame
+    views_missing: str = ""  # calibrated serials without images (partial download)
+
+    def available_serials(self) -> list[str]:
+        return [s for s in self.views_available.split(",") if s]
 
 
 def mouth_openness(lm: np.ndarray) -> float:
@@ -102,7 +111,9 @@ def _rig_focus(cameras: dict[str, reader.Camera]) -> np.ndarray:
     return np.linalg.lstsq(a, b, rcond=None)[0]
 
 
-def choose_sequence(root: Path, pid: int, wanted: str | None) -> str:
+def choose_sequence(root: Path, pid: int, wanted: str | None, meta_row: dict[str, str] | None = None,
+                    min_views: int = 1) -> str:
+    """The sequence to convert (module docstring); a clear error listing what is there when none is usable."""
     seqs = reader.list_sequences(root, pid)
     if not seqs:
         raise reader.NersembleError(f"{reader.participant_dir(root, pid)}/sequences: no sequences")
@@ -110,7 +121,26 @@ def choose_sequence(root: Path, pid: int, wanted: str | None) -> str:
         if wanted not in seqs:
             raise reader.NersembleError(f"participant {pid:03d}: no sequence {wanted!r}; has {seqs}")
         return wanted
-    return next((s for s in SEQUENCE_PREFERENCE if s in seqs), seqs[0])
+    marked = reader.available_sequences(meta_row or {})
+    faces = [s for s in seqs if reader.is_face_sequence(s) and (marked is None or s in marked)]
+    ordered = [s for s in SEQUENCE_PREFERENCE if s in faces] + [s for s in faces if s not in SEQUENCE_PREFERENCE]
+    notes = []
+    for name in ordered:
+        try:
+            n = len(reader.open_sequence(root, pid, name).serials())
+        except reader.NersembleError as exc:
+            notes.append(f"{name}: {exc}")
+            continue
+        if n >= min_views:
+            return name
+        notes.append(f"{name}: {n} camera(s) with images")
+    skipped = [s for s in seqs if not reader.is_face_sequence(s)]
+    unmarked = [s for s in seqs if reader.is_face_sequence(s) and marked is not None and s not in marked]
+    raise reader.NersembleError(
+        f"participant {pid:03d}: no usable face sequence with >= {min_views} views; on disk: {seqs}"
+        + (f"; not a face sequence: {skipped}" if skipped else "")
+        + (f"; not marked available in {reader.METADATA_CSV}: {unmarked}" if unmarked else "")
+        + (f"; {'; '.join(notes)}" if notes else ""))
 
 
 def choose_frame(root: Path, pid: int, sequence: str, config: SelectionConfig,
@@ -123,11 +153,15 @@ def choose_frame(root: Path, pid: int, sequence: str, config: SelectionConfig,
     if src.layout == "frames":
         cands = list(src.frames)[:: config.stride][: config.max_candidates]
     else:
-        n = reader.count_video_frames(reader.frame_path(src, 0, src.serials()[0]))
+        serials = src.serials()
+        if not serials:
+            raise reader.NersembleError(f"{src.path}/images: no cam_<serial>.mp4")
+        n = reader.count_video_frames(reader.frame_path(src, 0, serials[0]))
         cands = list(range(0, n, config.stride))[: config.max_candidates]
     if len(cands) == 1 or detector is None:
         return cands[0], "first frame (single candidate)" if len(cands) == 1 else "first frame (no landmark detector)"
-    cams = reader.read_cameras(root, pid)
+    present = set(src.serials())
+    cams = {s: c for s, c in reader.read_cameras(root, pid, sequence).items() if s in present}
     cam = cams[frontal_serial(cams)]
     lms = [detector(reader.read_frame(src, t, cam)) for t in cands]
     try:
@@ -174,14 +208,25 @@ def select_subjects(root: str | Path, config: SelectionConfig | None = None,
             out.append(Selection(pid, False, "accessories in metadata: " + ", ".join(flags)))
             continue
         try:
-            seq = choose_sequence(r, pid, cfg.sequence)
+            seq = choose_sequence(r, pid, cfg.sequence, meta.get(pid), cfg.min_views)
             frame, why = choose_frame(r, pid, seq, cfg, detector)
+            calibrated = list(reader.read_cameras(r, pid, seq))
+            present = set(reader.open_sequence(r, pid, seq).serials(frame))
         except reader.NersembleError as exc:
-            out.append(Selection(pid, False, f"unreadable: {exc}"))
+            out.append(Selection(pid, False, f"not usable: {exc}"))
+            continue
+        have = [s for s in calibrated if s in present]
+        missing = [s for s in calibrated if s not in present]
+        if missing:
+            log.warning("participant %03d: %s: no images for %d camera(s): %s", pid, seq, len(missing), missing)
+        if len(have) < cfg.min_views:
+            out.append(Selection(pid, False, f"partial download: {len(have)} of {len(calibrated)} views in {seq} "
+                                 f"(< min views {cfg.min_views}); missing {','.join(missing)}", seq, frame, why,
+                                 ",".join(have), ",".join(missing)))
             continue
         reason = "included by list" if pid in cfg.include else ("no accessories in metadata" if pid in meta
                                                                   else "no metadata row")
-        out.append(Selection(pid, True, reason, seq, frame, why))
+        out.append(Selection(pid, True, reason, seq, frame, why, ",".join(have), ",".join(missing)))
     return out
 
 

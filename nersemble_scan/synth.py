@@ -1,21 +1,34 @@
-"""Synthetic NeRSemble fixture: procedural heads rendered from a 16-camera rig into the v2/v1 layout.
+"""Synthetic NeRSemble capture in the official v2 or v1 layout, with ground truth (docs/nersemble_scan.md).
 
-``write_fixture(ROOT, subjects=N)`` writes, for participants 001..N (head k = ``synth_head(seed + k)``):
+``write_fixture(ROOT, SynthConfig(...))`` writes participants 001..N (head k = ``synth_head(seed + k)``):
 
-- ``ROOT/<pid>/calibration/camera_params.json`` (v2: ``world_2_cam`` per serial, one shared full-frame
-  ``intrinsics``), ``ROOT/<pid>/calibration/color_calibration.json`` (identity matrices);
-- ``ROOT/<pid>/sequences/SYN-UNIFORM`` (uniform white environment) and ``SYN-HDRI`` (a bundled HDRI, low-frequency
-  ``courtyard`` by default, turned by a per-subject yaw, exposure normalised to a frontal irradiance of 0.8·π):
-  ``timesteps/frame_00000/images/cam_<serial>.png`` (8-bit sRGB);
-- ``ROOT/geometry/<pid>.obj`` (the head with its UVs, world frame = scan frame) and ``<pid>.landmarks.json``;
-- ``ROOT/ground_truth/<pid>/diffuse_albedo.exr``, ``skin_mask.png``, ``lighting.json`` (per sequence: the
-  radiance SH (9x3, exposure applied), ``env_to_world``, exposure);
-- ``ROOT/metadata_sequences.csv`` (``participant_id``, ``wears_glasses`` = 0, ``gender`` = synthetic).
+- v2 (``layout="v2"``): ``<pid>/calibration/camera_params.json`` (``world_2_cam`` per serial, one shared full-frame
+  ``intrinsics`` for 2200 x 3208), ``<pid>/calibration/color_calibration.json`` (per camera a Cheung 2004 CCM with
+  ``ccm_terms`` terms, fitted with colour-science to undo that camera's colour response), one sequence per lighting
+  ``<pid>/sequences/<SEQ>/images/cam_<serial>.mp4`` (H.264, yuv420p, written with PyAV) and
+  ``<pid>/sequences/BACKGROUND/image_<serial>.jpg``; ``metadata_sequences.csv`` (``ID``, ``wears_glasses``, one
+  column per official sequence, ``x`` where written) and ``metadata_participants.csv`` (``ID``, ``gender``, ``age``).
+- v1 (``layout="v1"``): ``<pid>/camera_params.json``, ``<pid>/sequences/<SEQ>/frame_00000/images-2x/cam_<serial>.png``
+  and ``<pid>/annotations/<SEQ>/color_correction/<serial>.npy`` (4x4 affine applied to sRGB values).
+- both: ``ROOT/geometry/<pid>.obj`` (world frame) + ``<pid>.landmarks.json``; ``ROOT/ground_truth/<pid>/``
+  ``diffuse_albedo.exr``, ``skin_mask.png``, ``lighting.json`` (per sequence: the lighting, ``env_to_world``
+  (world frame), exposure, the key-light direction in the world; ``head_to_world`` (4x4)).
+
+Lightings (``lightings``): ``"uniform"`` (constant white environment, radiance 0.8) or the name of a bundled HDRI
+(``sunrise``, ``courtyard``, ...); sequence i gets lighting i, in the order of :data:`LIGHTING_SEQUENCES`. An HDRI
+is turned about +Y so that its key light comes from 35–65° to one side of the face (side chosen per subject) and
+exposed for a frontal irradiance of 0.8·π.
+
+The rig is like the real one: two rows of 8 portrait cameras ``distance_m`` (1 m) from the head, the upper row
+near eye level (pitch +3°, yaw −75°…75°), the lower row about 30° below looking up (pitch −30°, yaw −65°…65°),
+one shared K (vertical field 0.36 m at 1 m), images H x W with the NeRSemble aspect 2200:3208 (even sizes).
+The head and rig sit in a world frame whose origin is away from the head and rotated (a per-subject rigid
+``head_to_world``: translation 0.3–0.6 m, rotation 20–40° about a random axis). Camera colour response: per camera
+a 3x3 matrix near identity (gains ±8 %, cross-talk ±3 %) applied to the linear render before encoding; the
+calibration undoes it. ``missing_views`` leaves cameras out of a subject (a partial download).
 
 Renders: Mitsuba ``path`` integrator (max depth 3: direct light and two bounces), Lambertian BSDF with the head's
-diffuse albedo (no specular, no normal map), box filter. The rig: 16 cameras at ``distance_m`` (1 m) on a
-frontal arc of yaw −84°…84° (≈ 170°), pitch alternating −8° / +10°, looking at the head centre; image size
-H x round(H·2200/3208) (the NeRSemble aspect), vertical field covering 0.36 m at 1 m.
+diffuse albedo (no specular, no normal map), box filter.
 """
 
 from __future__ import annotations
@@ -30,11 +43,12 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.imageio import write_exr, write_png
+from datagen.imageio import srgb_encode, write_exr, write_png
+from hdri.frequency import key_light
 from hdri.library import builtin_hdri_dir, load_map
 from hdri.sampler import frontal_exposure
-from hdri.sphere import project_sh9, rotation_y
-from manifests import atomic_write
+from hdri.sphere import rotation_y
+from manifests import atomic_path, atomic_write
 from nersemble_scan.reader import FULL_HEIGHT_PX, FULL_WIDTH_PX, SERIALS
 from renderers.camera import orbit_camera
 from renderers.mitsuba_variant import mitsuba
@@ -43,11 +57,17 @@ from renderers.synth_scan import synth_head
 
 log = logging.getLogger(__name__)
 
-SEQUENCES = {"uniform": "SYN-UNIFORM", "hdri": "SYN-HDRI"}
-RIG_YAWS_DEG = tuple(float(y) for y in np.linspace(-84.0, 84.0, 16))
-RIG_PITCHES_DEG = tuple(-8.0 if i % 2 == 0 else 10.0 for i in range(16))
+# official sequence names (nersemble-data constants), the order the fixture's lightings fill them
+LIGHTING_SEQUENCES = ("EXP-1-head", "EXP-2-eyes", "EXP-3-cheeks+nose", "EXP-4-lips", "EXP-5-mouth", "FREE")
+OFFICIAL_SEQUENCES = ("BACKGROUND", "GLASSES", "EXP-1-head", "EXP-2-eyes", "EXP-3-cheeks+nose", "EXP-4-lips",
+                      "EXP-5-mouth", "EXP-6-tongue-1", "EXP-7-tongue-2", "EXP-8-jaw-1", "EXP-9-jaw-2", "HAIR", "FREE",
+                      "EMO-1-shout+laugh", "EMO-2-surprise+fear", "EMO-3-angry+sad", "EMO-4-disgust+happy")
+UPPER_PITCH_DEG, LOWER_PITCH_DEG = 3.0, -30.0
+UPPER_YAWS_DEG = tuple(float(y) for y in np.linspace(-75.0, 75.0, 8))
+LOWER_YAWS_DEG = tuple(float(y) for y in np.linspace(-65.0, 65.0, 8))
 VERTICAL_FIELD_M = 0.36
 UNIFORM_RADIANCE = 0.8  # white Lambertian under it: radiance 0.8 (the toolkit's exposure target)
+KEY_AZIMUTH_DEG = (35.0, 65.0)
 SALT = 0x4E52
 
 
@@ -55,32 +75,77 @@ SALT = 0x4E52
 class SynthConfig:
     subjects: int = 2
     seed: int = 0
+    layout: str = "v2"  # "v2" (mp4 + calibration/) or "v1" (PNG frames, camera_params.json at the root)
     image_height_px: int = 192
     texture_size_px: int = 256
     mesh_resolution: int = 96
-    hdri: str = "courtyard"
+    lightings: tuple[str, ...] = ("uniform", "sunrise")
     spp: int = 32
     distance_m: float = 1.0
-    lightings: tuple[str, ...] = ("uniform", "hdri")
+    ccm_terms: int = 7
+    video_crf: int = 8
+    missing_views: tuple[int, ...] = ()  # per subject (index 0 = participant 001): cameras left out
 
 
 def image_size(height_px: int) -> tuple[int, int]:
-    """(W, H) with the NeRSemble aspect 2200:3208."""
-    return max(1, int(round(height_px * FULL_WIDTH_PX / FULL_HEIGHT_PX))), int(height_px)
+    """(W, H) with the NeRSemble aspect 2200:3208, both even (H.264 4:2:0 needs even sizes)."""
+    h = max(2, 2 * round(height_px / 2))
+    return max(2, 2 * round(h * FULL_WIDTH_PX / FULL_HEIGHT_PX / 2)), h
 
 
 def rig(height_px: int, distance_m: float = 1.0, centre_m=(0.0, 0.0, 0.0)) -> list[tuple[str, np.ndarray, np.ndarray]]:
-    """The 16 cameras: (serial, K for the W x H render, world_to_camera 4x4). Serials are ordered by yaw."""
+    """The 16 cameras in the head frame: (serial, K for the W x H render, world_to_camera 4x4); upper row first."""
     w, h = image_size(height_px)
     f = h * distance_m / VERTICAL_FIELD_M
     k = np.array([[f, 0.0, w / 2.0], [0.0, f, h / 2.0], [0.0, 0.0, 1.0]])
-    return [(s, k, orbit_camera(centre_m, distance_m, p, y))
-            for s, p, y in zip(SERIALS, RIG_PITCHES_DEG, RIG_YAWS_DEG, strict=True)]
+    views = [(UPPER_PITCH_DEG, y) for y in UPPER_YAWS_DEG] + [(LOWER_PITCH_DEG, y) for y in LOWER_YAWS_DEG]
+    return [(s, k, orbit_camera(centre_m, distance_m, p, y)) for s, (p, y) in zip(SERIALS, views, strict=True)]
 
 
 def full_frame_K(k: np.ndarray, width: int, height: int) -> np.ndarray:
     """The K of a W x H render expressed for the full 2200 x 3208 frame (what camera_params.json stores)."""
     return np.diag([FULL_WIDTH_PX / width, FULL_HEIGHT_PX / height, 1.0]) @ k
+
+
+def random_rotation(rng: np.random.Generator, min_deg: float, max_deg: float) -> np.ndarray:
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    a = math.radians(float(rng.uniform(min_deg, max_deg)))
+    kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + math.sin(a) * kx + (1 - math.cos(a)) * kx @ kx
+
+
+def head_to_world(rng: np.random.Generator) -> np.ndarray:
+    """A rigid 4x4: the world origin 0.3–0.6 m from the head, axes turned 20–40° (the head is not at the origin)."""
+    out = np.eye(4)
+    out[:3, :3] = random_rotation(rng, 20.0, 40.0)
+    t = rng.normal(size=3)
+    out[:3, 3] = t / np.linalg.norm(t) * rng.uniform(0.3, 0.6)
+    return out
+
+
+def camera_response(rng: np.random.Generator) -> np.ndarray:
+    """A camera's 3x3 linear colour response near identity (gains ±8 %, cross-talk ±3 %)."""
+    m = np.diag(rng.uniform(0.92, 1.08, 3))
+    m += (1 - np.eye(3)) * rng.uniform(-0.03, 0.03, (3, 3))
+    return m
+
+
+def fit_ccm(response: np.ndarray, terms: int, rng: np.random.Generator) -> np.ndarray:
+    """The Cheung 2004 CCM (3, terms) that maps this camera's linear RGB back to the truth, fitted by colour-science
+    on 96 random chart colours (exact up to rounding: the response is linear and every expansion holds R, G, B)."""
+    from colour.characterisation import matrix_colour_correction_Cheung2004
+
+    chart = rng.uniform(0.02, 0.9, (96, 3))
+    return np.asarray(matrix_colour_correction_Cheung2004(chart @ response.T, chart, terms), np.float64)
+
+
+def v1_affine(rng: np.random.Generator) -> np.ndarray:
+    """A v1 colour correction: 4x4 with ``img @ A[:3, :3] + A[:3, 3]`` on sRGB values near identity."""
+    a = np.eye(4)
+    a[:3, :3] = np.diag(rng.uniform(0.94, 1.06, 3)) + (1 - np.eye(3)) * rng.uniform(-0.02, 0.02, (3, 3))
+    a[:3, 3] = rng.uniform(-0.01, 0.01, 3)
+    return a
 
 
 def _sensor(mi, k: np.ndarray, w2c: np.ndarray, w: int, h: int, spp: int) -> dict:
@@ -137,6 +202,31 @@ def render_rig(scan: Scan, cameras: list[tuple[str, np.ndarray, np.ndarray]], wi
     return out
 
 
+def write_mp4(path: Path, frames: list[np.ndarray], crf: int = 8) -> None:
+    """uint8 RGB frames (H, W, 3) → H.264 yuv420p mp4 (PyAV), written to a temporary name and renamed."""
+    import av
+
+    with atomic_path(path) as tmp:
+        with av.open(str(tmp), "w", format="mp4") as out:
+            st = out.add_stream("libx264", rate=24)
+            st.width, st.height, st.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
+            st.options = {"crf": str(int(crf)), "preset": "medium"}
+            for f in frames:
+                for pkt in st.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")):
+                    out.mux(pkt)
+            for pkt in st.encode():
+                out.mux(pkt)
+
+
+def write_jpg(path: Path, rgb8: np.ndarray) -> None:
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb8[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, 92])
+    if not ok:
+        raise OSError(f"{path}: JPEG encoding failed")
+    atomic_write(path, buf.tobytes())
+
+
 def _csv(rows: list[dict[str, str]]) -> str:
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
@@ -145,53 +235,96 @@ def _csv(rows: list[dict[str, str]]) -> str:
     return buf.getvalue()
 
 
+def _env_rotation(env: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """env_to_head about +Y that puts the map's key light 35–65° to a random side of the face (+Z)."""
+    key = key_light(env)[0]
+    az_key = math.atan2(key[0], key[2])  # azimuth of the key light in the map frame (0 = +Z, +90° = +X)
+    side = 1.0 if rng.uniform() < 0.5 else -1.0
+    target = side * math.radians(float(rng.uniform(*KEY_AZIMUTH_DEG)))
+    return rotation_y(target - az_key)
+
+
+def _to8(linear: np.ndarray) -> np.ndarray:
+    return np.round(np.clip(srgb_encode(np.clip(linear, 0.0, 1.0)), 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
 def write_fixture(out: str | Path, config: SynthConfig | None = None) -> list[int]:
     """Write the synthetic capture (module docstring); returns the participant ids."""
     from tqdm import tqdm
 
     cfg = config or SynthConfig()
+    if cfg.layout not in ("v1", "v2"):
+        raise ValueError(f"layout must be v1 or v2, got {cfg.layout!r}")
+    if len(cfg.lightings) > len(LIGHTING_SEQUENCES) or not cfg.lightings:
+        raise ValueError(f"give 1..{len(LIGHTING_SEQUENCES)} lightings")
     root = Path(out)
     w, h = image_size(cfg.image_height_px)
-    env = load_map(builtin_hdri_dir() / f"{cfg.hdri}.exr") if "hdri" in cfg.lightings else None
+    envs = {n: load_map(builtin_hdri_dir() / f"{n}.exr") for n in cfg.lightings if n != "uniform"}
+    seqs = dict(zip(LIGHTING_SEQUENCES, cfg.lightings, strict=False))
     pids = list(range(1, cfg.subjects + 1))
-    meta_rows = []
+    meta_rows, people = [], []
     for pid in tqdm(pids, desc="synth subjects", unit="subject", disable=len(pids) < 2):
         rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, pid, SALT]))
         scan = synth_head(cfg.seed + pid - 1, cfg.texture_size_px, cfg.mesh_resolution)
         centre = 0.5 * (scan.vertices_m.min(0) + scan.vertices_m.max(0))
-        cams = rig(h, cfg.distance_m, centre)
+        cams = rig(h, cfg.distance_m, centre)  # head frame
+        h2w = head_to_world(rng)
+        w2h = np.linalg.inv(h2w)
+        n_missing = cfg.missing_views[pid - 1] if pid - 1 < len(cfg.missing_views) else 0
+        written = [s for s, _, _ in cams][: len(cams) - n_missing]
         pdir = root / f"{pid:03d}"
-        params = {"world_2_cam": {s: m.tolist() for s, _, m in cams},
+        params = {"world_2_cam": {s: (m @ w2h).tolist() for s, _, m in cams},
                   "intrinsics": full_frame_K(cams[0][1], w, h).tolist()}
-        atomic_write(pdir / "calibration" / "camera_params.json", json.dumps(params, indent=1) + "\n")
-        atomic_write(pdir / "calibration" / "color_calibration.json",
-                     json.dumps({s: np.eye(3).tolist() for s, _, _ in cams}) + "\n")
-        lighting = {}
-        for kind in cfg.lightings:
+        responses = {s: camera_response(rng) for s, _, _ in cams}  # both layouts draw the same numbers
+        affines = {s: v1_affine(rng) for s, _, _ in cams}
+        chart_rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, pid, SALT, 1]))
+        if cfg.layout == "v2":
+            atomic_write(pdir / "calibration" / "camera_params.json", json.dumps(params, indent=1) + "\n")
+            ccms = {s: fit_ccm(responses[s], cfg.ccm_terms, chart_rng).tolist() for s, _, _ in cams}
+            atomic_write(pdir / "calibration" / "color_calibration.json", json.dumps(ccms) + "\n")
+            for s in written:
+                write_jpg(pdir / "sequences" / "BACKGROUND" / f"image_{s}.jpg", np.full((h, w, 3), 40, np.uint8))
+        else:
+            atomic_write(pdir / "camera_params.json", json.dumps(params, indent=1) + "\n")
+        lighting: dict = {"head_to_world": h2w.tolist(), "layout": cfg.layout, "sequences": {}}
+        for k, (seq, kind) in enumerate(seqs.items()):
             if kind == "uniform":
-                images = render_rig(scan, cams, w, h, None, None, UNIFORM_RADIANCE, cfg.spp, pid)
-                sh = np.zeros((9, 3))
-                sh[0] = UNIFORM_RADIANCE * 4.0 * math.pi * 0.282095
-                lighting[SEQUENCES[kind]] = {"type": "uniform", "radiance": UNIFORM_RADIANCE, "sh9": sh.tolist()}
-            elif kind == "hdri":
-                e2w = rotation_y(math.radians(float(rng.uniform(-60.0, 60.0))))
-                exposure = frontal_exposure(env, e2w)
-                images = render_rig(scan, cams, w, h, env, e2w, exposure, cfg.spp, pid + 1000)
-                lighting[SEQUENCES[kind]] = {"type": "hdri", "hdri": cfg.hdri, "env_to_world": e2w.tolist(),
-                                             "exposure": exposure, "sh9": (project_sh9(env, e2w) * exposure).tolist()}
+                images = render_rig(scan, cams, w, h, None, None, UNIFORM_RADIANCE, cfg.spp, pid * 10 + k)
+                lighting["sequences"][seq] = {"type": "uniform", "radiance": UNIFORM_RADIANCE}
             else:
-                raise ValueError(f"unknown lighting {kind!r}; use uniform or hdri")
-            frame_dir = pdir / "sequences" / SEQUENCES[kind] / "timesteps" / "frame_00000" / "images"
+                e2h = _env_rotation(envs[kind], rng)
+                exposure = frontal_exposure(envs[kind], e2h)
+                images = render_rig(scan, cams, w, h, envs[kind], e2h, exposure, cfg.spp, pid * 10 + k)
+                lighting["sequences"][seq] = {
+                    "type": "hdri", "hdri": kind, "exposure": exposure, "env_to_world": (h2w[:3, :3] @ e2h).tolist(),
+                    "key_light_world": (h2w[:3, :3] @ e2h @ key_light(envs[kind])[0]).tolist()}
+            sdir = pdir / "sequences" / seq
             for (serial, _, _), img in zip(cams, images, strict=True):
-                write_png(frame_dir / f"cam_{serial}.png", np.clip(img, 0.0, 1.0), srgb=True)
+                if serial not in written:
+                    continue
+                if cfg.layout == "v2":
+                    write_mp4(sdir / "images" / f"cam_{serial}.mp4", [_to8(img @ responses[serial].T)], cfg.video_crf)
+                else:
+                    a = affines[serial]
+                    raw = (srgb_encode(np.clip(img, 0.0, 1.0)) - a[:3, 3]) @ np.linalg.inv(a[:3, :3])
+                    write_png(sdir / "frame_00000" / "images-2x" / f"cam_{serial}.png", np.clip(raw, 0.0, 1.0),
+                              srgb=False)
+                    buf = io.BytesIO()
+                    np.save(buf, a, allow_pickle=False)
+                    atomic_write(pdir / "annotations" / seq / "color_correction" / f"{serial}.npy", buf.getvalue())
         positions, texcoords, face_v, face_vt, lm = obj_arrays(scan)
-        write_obj(root / "geometry" / f"{pid:03d}.obj", positions, texcoords, face_v, face_vt,
-                  header=f"synthetic NeRSemble head {pid:03d}")
+        write_obj(root / "geometry" / f"{pid:03d}.obj", positions @ h2w[:3, :3].T + h2w[:3, 3], texcoords, face_v,
+                  face_vt, header=f"synthetic NeRSemble head {pid:03d} (world frame)")
         atomic_write(root / "geometry" / f"{pid:03d}.landmarks.json", json.dumps([int(i) for i in lm]) + "\n")
         gt = root / "ground_truth" / f"{pid:03d}"
         write_exr(gt / "diffuse_albedo.exr", scan.diffuse_albedo)
         write_png(gt / "skin_mask.png", scan.skin_mask, srgb=False)
         atomic_write(gt / "lighting.json", json.dumps(lighting, indent=1) + "\n")
-        meta_rows.append({"participant_id": str(pid), "wears_glasses": "0", "gender": "synthetic"})
+        row = {"ID": str(pid), "wears_glasses": ""}
+        row.update({s: ("x" if s in seqs or (s == "BACKGROUND" and cfg.layout == "v2") else "")
+                    for s in OFFICIAL_SEQUENCES})
+        meta_rows.append(row)
+        people.append({"ID": str(pid), "gender": "synthetic", "age": str(20 + 5 * (pid % 8))})
     atomic_write(root / "metadata_sequences.csv", _csv(meta_rows))
+    atomic_write(root / "metadata_participants.csv", _csv(people))
     return pids

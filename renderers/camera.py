@@ -96,6 +96,26 @@ def project_points(K: np.ndarray, world_to_camera: np.ndarray, points_m: np.ndar
     return xy, z
 
 
+def camera_centre(world_to_camera: np.ndarray) -> np.ndarray:
+    """World position ``(3,)`` float64 in metres of an OpenCV camera with ``world_to_camera`` (4x4): ``-Rᵀ t``."""
+    m = np.asarray(world_to_camera, np.float64)
+    return -m[:3, :3].T @ m[:3, 3]
+
+
+def pixel_rays(K: np.ndarray, world_to_camera: np.ndarray, px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rays through continuous pixel coordinates ``px`` ``(N, 2)`` (pixel (0, 0)'s centre at (0.5, 0.5)).
+
+    Returns ``(origins (N, 3), directions (N, 3))`` float64 in world coordinates: every origin is the camera
+    centre (metres), directions are unit vectors. The inverse of :func:`project_points` along the ray.
+    """
+    m = np.asarray(world_to_camera, np.float64)
+    p = np.asarray(px, np.float64).reshape(-1, 2)
+    cam = np.c_[p, np.ones(len(p))] @ np.linalg.inv(np.asarray(K, np.float64)).T
+    d = cam @ m[:3, :3]  # Rᵀ applied to row vectors
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return np.broadcast_to(camera_centre(m), d.shape).copy(), d
+
+
 def framing_distance(
     points_m: np.ndarray, center_m: Sequence[float], K: np.ndarray, width: int, height: int,
     pitch_deg: float, yaw_deg: float, fill: float = 0.9,

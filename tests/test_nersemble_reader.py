@@ -118,10 +118,129 @@ def test_selection_excludes_accessories_and_honours_lists(tmp_path):
                           np.zeros((8, 6, 3)), srgb=True)
     (tmp_path / "metadata_sequences.csv").write_text(
         "participant_id,wears_glasses,wears_hat,gender\n1,0,0,f\n2,1,0,m\n3,0,yes,f\n4,0,0,m\n")
-    rows = {r.pid: r for r in select_subjects(tmp_path, SelectionConfig(exclude=(4,)))}
+    rows = {r.pid: r for r in select_subjects(tmp_path, SelectionConfig(exclude=(4,), min_views=2))}
     assert [p for p, r in rows.items() if r.selected] == [1]
     assert "wears_glasses" in rows[2].reason and "wears_hat" in rows[3].reason and "list" in rows[4].reason
     assert rows[1].sequence == "EXP-1-head" and rows[1].frame == 0  # preferred sequence, single frame
-    rows = {r.pid: r for r in select_subjects(tmp_path, SelectionConfig(include=(2, 4), sequence="EMO-1"))}
+    rows = {r.pid: r for r in select_subjects(tmp_path, SelectionConfig(include=(2, 4), sequence="EMO-1",
+                                                                         min_views=2))}
     assert sorted(p for p, r in rows.items() if r.selected) == [2, 4]
     assert rows[2].sequence == "EMO-1" and rows[1].reason == "not in the include list"
+
+
+def test_v2_cheung_colour_calibration_any_term_count(tmp_path):
+    """A 7- and a 10-term Cheung 2004 CCM as colour-science fits them: the reader applies them in linear RGB exactly as
+    colour-science's own colour_correction_Cheung2004 does."""
+    from colour.characterisation import colour_correction_Cheung2004, matrix_colour_correction_Cheung2004
+
+    serials = list(reader.SERIALS[:2])
+    rng = np.random.default_rng(1)
+    chart_true = rng.uniform(0.02, 0.9, (60, 3))
+    chart_cam = np.clip(chart_true @ np.array([[1.05, 0.03, 0], [0.02, 0.93, 0.01], [0, 0.04, 1.1]]).T ** 1.05, 0, 1)
+    ccms = {s: matrix_colour_correction_Cheung2004(chart_cam, chart_true, t) for s, t in zip(serials, (7, 10))}
+    _calib(tmp_path / "021", serials)
+    (tmp_path / "021" / "calibration" / "color_calibration.json").write_text(
+        json.dumps({s: m.tolist() for s, m in ccms.items()}))
+    frame = rng.integers(0, 256, (16, 12, 3), dtype=np.uint8)
+    for s in serials:
+        _write_mp4(tmp_path / "021" / "sequences" / "EXP-1-head" / "images" / f"cam_{s}.mp4", [frame])
+    cams = reader.read_cameras(tmp_path, 21)
+    src = reader.open_sequence(tmp_path, 21, "EXP-1-head")
+    for s, t in zip(serials, (7, 10)):
+        got = reader.read_frame(src, 0, cams[s])
+        decoded = srgb_decode(reader.decode_video_frame(reader.frame_path(src, 0, s), 0).astype(np.float32) / 255.0)
+        want = colour_correction_Cheung2004(decoded.reshape(-1, 3), chart_cam, chart_true, t).reshape(decoded.shape)
+        assert cams[s].colour.matrix.shape == (3, t)
+        assert np.allclose(got, want, atol=1e-5)
+    (tmp_path / "021" / "calibration" / "color_calibration.json").write_text(json.dumps({serials[0]: np.eye(3, 6).tolist()}))
+    with pytest.raises(reader.NersembleError, match="Cheung 2004 matrix"):
+        reader.read_cameras(tmp_path, 21)  # 6 terms is no Cheung 2004 expansion
+
+
+def test_v1_official_layout_with_srgb_colour_correction(tmp_path):
+    """v1: camera_params.json at the participant root, frame_<t>/images-2x/, annotations/<SEQ>/color_correction/<serial>.npy
+    applied to sRGB values as img @ A[:3, :3] + A[:3, 3] (clipped), half-resolution K."""
+    serials = list(reader.SERIALS[:2])
+    pdir = tmp_path / "018"
+    k = np.array([[8000.0, 0, 1100], [0, 8000.0, 1604], [0, 0, 1]])
+    pdir.mkdir()
+    (pdir / "camera_params.json").write_text(json.dumps(
+        {"world_2_cam": {s: orbit_camera((0.1, 0, 0), 1.0, 0.0, 10.0 * i).tolist() for i, s in enumerate(serials)},
+         "intrinsics": k.tolist()}))
+    rng = np.random.default_rng(2)
+    img = rng.uniform(0, 1, (1604 // 20, 1100 // 20, 3))
+    a = np.eye(4)
+    a[:3, :3] = [[0.9, 0.05, 0], [0.02, 1.1, 0.0], [0, 0.03, 0.95]]
+    a[:3, 3] = [0.02, -0.01, 0.0]
+    for s in serials:
+        write_png(pdir / "sequences" / "EMO-1-shout+laugh" / "frame_00000" / "images-2x" / f"cam_{s}.png", img, srgb=False)
+    cc = pdir / "annotations" / "EMO-1-shout+laugh" / "color_correction"
+    cc.mkdir(parents=True)
+    np.save(cc / f"{serials[0]}.npy", a)
+    assert reader.list_participants(tmp_path) == [18] and reader.participant_layout(tmp_path, 18) == "v1"
+    cams = reader.read_cameras(tmp_path, 18, "EMO-1-shout+laugh")
+    assert cams[serials[1]].colour is None  # no file: no correction
+    src = reader.open_sequence(tmp_path, 18, "EMO-1-shout+laugh")
+    got = reader.read_frame(src, 0, cams[serials[0]])
+    q = np.round(img * 255) / 255
+    want = srgb_decode(np.clip(q @ a[:3, :3] + a[:3, 3], 0, 1))
+    assert np.allclose(got, want, atol=1e-5)
+    assert np.allclose(reader.read_frame(src, 0, cams[serials[1]]), srgb_decode(q), atol=1e-5)
+    kk = cams[serials[0]].K_for(img.shape[1], img.shape[0])
+    assert np.allclose(kk[0, 0], 8000.0 * img.shape[1] / 2200) and np.allclose(kk[1, 2], 1604.0 * img.shape[0] / 3208)
+    np.save(cc / f"{serials[1]}.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    with pytest.raises(reader.NersembleError, match="cannot read colour correction"):
+        reader.read_cameras(tmp_path, 18, "EMO-1-shout+laugh")  # never unpickled
+
+
+def _v2_participant(root, pid, sequences, serials, n_present=None):
+    _calib(root / f"{pid:03d}", serials)
+    frame = np.full((16, 12, 3), 128, np.uint8)
+    for seq in sequences:
+        d = root / f"{pid:03d}" / "sequences" / seq
+        if seq == "BACKGROUND":
+            for s in serials:
+                d.mkdir(parents=True, exist_ok=True)
+                (d / f"image_{s}.jpg").write_bytes(b"jpg")
+            continue
+        for s in serials[: n_present]:
+            _write_mp4(d / "images" / f"cam_{s}.mp4", [frame])
+
+
+def test_sequence_from_metadata_marks_never_background(tmp_path):
+    serials = list(reader.SERIALS[:2])
+    _v2_participant(tmp_path, 1, ["BACKGROUND", "EMO-1-shout+laugh"], serials)
+    _v2_participant(tmp_path, 2, ["BACKGROUND", "EXP-1-head", "SEN-01-cramp_small_danger"], serials)
+    _v2_participant(tmp_path, 3, ["BACKGROUND", "GLASSES"], serials)
+    (tmp_path / "metadata_sequences.csv").write_text(
+        "ID,wears_glasses,BACKGROUND,GLASSES,EXP-1-head,EMO-1-shout+laugh,SEN-01-cramp_small_danger\n"
+        "1,,x,,,x,\n2,,x,,,,m\n3,,x,x,,,\n")
+    (tmp_path / "metadata_participants.csv").write_text("ID,gender,age\n1,f,20-25\n2,m,30-35\n")
+    rows = {r.pid: r for r in select_subjects(tmp_path, SelectionConfig(min_views=2))}
+    assert rows[1].selected and rows[1].sequence == "EMO-1-shout+laugh"
+    assert rows[2].selected and rows[2].sequence == "SEN-01-cramp_small_danger"  # EXP-1-head on disk, not marked
+    assert not rows[3].selected
+    assert "BACKGROUND" in rows[3].reason and "GLASSES" in rows[3].reason and "no usable face sequence" in rows[3].reason
+    assert reader.read_participants(tmp_path)[2] == {"gender": "m", "age": "30-35"}
+
+
+def test_partial_download_keeps_the_subject_above_min_views(tmp_path):
+    serials = list(reader.SERIALS)
+    _v2_participant(tmp_path, 5, ["EXP-2-eyes"], serials, n_present=14)
+    row = select_subjects(tmp_path, SelectionConfig())[0]
+    assert row.selected and row.sequence == "EXP-2-eyes"
+    assert row.available_serials() == serials[:14] and row.views_missing.split(",") == serials[14:]
+    row = select_subjects(tmp_path, SelectionConfig(min_views=15))[0]
+    assert not row.selected and "14 camera(s)" in row.reason and "min views" not in row.frame_reason
+
+
+def test_empty_build_fails_and_empty_release_does_not_verify(tmp_path, capsys):
+    from nersemble_scan.cli import main
+
+    serials = list(reader.SERIALS[:4])
+    _v2_participant(tmp_path / "root", 7, ["EXP-1-head"], serials)  # 4 views < min 8
+    rc = main(["-q", "build", "--nersemble", str(tmp_path / "root"), "--geometry", str(tmp_path), "--out",
+               str(tmp_path / "rel"), "--detector", "none"])
+    err = capsys.readouterr().err
+    assert rc != 0 and "no subject to convert" in err and "007" in err
+    assert main(["verify", str(tmp_path / "rel")]) == 1

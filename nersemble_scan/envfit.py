@@ -1,0 +1,231 @@
+"""Visibility-aware inverse lighting: a coarse equirect environment fitted jointly with the albedo
+(docs/nersemble_scan.md, "Global light fit").
+
+With the geometry known, irradiance is linear in the environment radiance ``L`` (one value per channel and cell of
+a coarse H x 2H equirect in the scan frame, docs/conventions.md)::
+
+    E(x) = Σ_j L_j · V(x, ω_j) · max(0, n(x)·ω_j) · Δω_j
+
+``V`` is a Mitsuba ray test from the texel (offset along its normal) toward the cell centre ω_j: cast shadows of
+the head on itself (nose, brows, chin) are in the model. Interreflection is ignored (the head's own bounce light
+is then explained as a little extra environment light). Observed radiance is Lambertian: ``I_v(x) = ρ(x) E(x)/π``.
+
+Fit (alternating, robust):
+
+1. light | albedo prior ``P``: per channel, non-negative least squares
+   ``min_{L ≥ 0} Σ_x w(x) (P(x) (T L)(x)/π − F(x))² + λ ‖D L‖²`` over skin texels (F the fused texture, w the fusion
+   weights, T the transfer matrix above, D the differences between 4-neighbour cells, wrapping in longitude,
+   λ = ``smoothness`` · tr(AᵀWA) / J). The constant prior fits "albedo as uniform as possible", its scale with L;
+2. albedo | light: ``ρ = π Σ_v w_v I_v E / Σ_v w_v E²`` over all inlier observations of every texel;
+3. robust reweighting: texels whose albedo luminance is far from the median (brows, lips, moles) lose weight
+   (Cauchy, scale ``robust_scale``) and step 1 runs again; a learned :class:`shfit.AlbedoPrior` can replace the
+   constant prior.
+
+The scale ambiguity is fixed as for the SH fit: per channel, the unoccluded irradiance on a surface facing +Z (scan
+frame) is neutral with luminance π · ``white_level``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import cho_factor, solve_triangular
+from scipy.optimize import nnls
+
+from hdri.sphere import luminance, pixel_directions, pixel_solid_angles
+from nersemble_scan.raycast import Raycaster
+from nersemble_scan.shfit import AlbedoPrior, ConstantPrior, solve_albedo
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class EnvFitConfig:
+    height_px: int = 16  # the light map is height x 2·height cells
+    smoothness: float = 3e-3
+    normal_offset_m: float = 5e-4
+    max_fit_texels: int = 12000
+    iterations: int = 3
+    robust_scale: float = 0.25
+    white_level: float = 1.0
+    chunk_texels: int = 4096
+    shadow_fraction: float = 0.25  # a skin texel is "in shadow" when E < this × median skin E
+
+
+@dataclass(frozen=True)
+class EnvFit:
+    """``light`` (H, 2H, 3) radiance in the scan frame (normalised); ``albedo`` (M, 3) and ``irradiance`` (M, 3) of
+    every texel; residuals as in ``shfit``; ``iterations`` run; ``prior`` name."""
+
+    light: np.ndarray
+    albedo: np.ndarray
+    irradiance: np.ndarray
+    data_rel: float
+    light_rel: float
+    iterations: int
+    prior: str
+
+    def to_json(self) -> dict:
+        return {"light_map_hw": list(self.light.shape[:2]), "light_map_frame": "scan (docs/conventions.md equirect)",
+                "data_residual_rel": float(self.data_rel), "light_residual_rel": float(self.light_rel),
+                "iterations": int(self.iterations), "prior": self.prior}
+
+
+def light_grid(height_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """Cell directions (J, 3) and solid angles (J,) of the H x 2H light map, row-major."""
+    h, w = int(height_px), 2 * int(height_px)
+    dirs = pixel_directions(h, w).reshape(-1, 3)
+    omega = np.repeat(pixel_solid_angles(h, w), w)
+    return dirs, omega
+
+
+def transfer(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, dirs: np.ndarray, omega: np.ndarray,
+             offset_m: float = 5e-4) -> np.ndarray:
+    """(M, J) float32: ``V(x, ω_j) max(0, n·ω_j) Δω_j`` — points, normals and directions in the mesh's frame."""
+    cos = np.asarray(normals, np.float64) @ dirs.T
+    lit = cos > 0
+    out = np.where(lit, cos * omega[None, :], 0.0).astype(np.float32)
+    rows, cols = np.nonzero(lit)
+    if len(rows):
+        origins = points_m[rows] + offset_m * normals[rows]
+        far = origins + dirs[cols] * 10.0  # 10 m: beyond any head
+        blocked = rc.occluded(origins, far)
+        out[rows[blocked], cols[blocked]] = 0.0
+    return out
+
+
+def smoothness_operator(height_px: int) -> np.ndarray:
+    """(K, J) differences of 4-neighbour cells (longitude wraps)."""
+    h, w = int(height_px), 2 * int(height_px)
+    idx = np.arange(h * w).reshape(h, w)
+    pairs = [np.stack([idx.ravel(), np.roll(idx, -1, axis=1).ravel()], 1),
+             np.stack([idx[:-1].ravel(), idx[1:].ravel()], 1)]
+    p = np.concatenate(pairs)
+    d = np.zeros((len(p), h * w))
+    d[np.arange(len(p)), p[:, 0]] = 1.0
+    d[np.arange(len(p)), p[:, 1]] = -1.0
+    return d
+
+
+def nnls_quadratic(q: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """argmin_{x ≥ 0} xᵀQx − 2cᵀx for symmetric positive definite Q (via Cholesky: ‖Rx − R⁻ᵀc‖²)."""
+    jitter = 1e-10 * float(np.trace(q)) / len(q)
+    r, _ = cho_factor(q + jitter * np.eye(len(q)), lower=False)
+    r = np.triu(r)
+    b = solve_triangular(r, c, trans="T", lower=False)
+    x, _ = nnls(r, b, maxiter=50 * len(q))
+    return x
+
+
+def fit_light_env(a: np.ndarray, fused: np.ndarray, weights: np.ndarray, prior_albedo: np.ndarray,
+                  dmat: np.ndarray, smoothness: float) -> np.ndarray:
+    """Per channel NNLS with the smoothness prior: L (J, 3) ≥ 0 with ``P · (A L) ≈ F`` (A = T / π, (M, J))."""
+    out = np.zeros((a.shape[1], 3))
+    dtd = dmat.T @ dmat
+    for ch in range(3):
+        ap = a * (prior_albedo[:, ch] * np.sqrt(np.maximum(weights, 0.0)))[:, None]
+        q = ap.T @ ap
+        lam = smoothness * float(np.trace(q)) / len(q)
+        rhs = ap.T @ (fused[:, ch] * np.sqrt(np.maximum(weights, 0.0)))
+        out[:, ch] = nnls_quadratic(q + lam * dtd, rhs)
+    return out
+
+
+def frontal_irradiance(light: np.ndarray, dirs: np.ndarray, omega: np.ndarray) -> np.ndarray:
+    """(3,) unoccluded irradiance of a (J, 3) light on a surface facing +Z."""
+    return (np.maximum(dirs[:, 2], 0.0) * omega) @ light
+
+
+def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarray, to_scan_rot: np.ndarray,
+                   fused: np.ndarray, fit_weights: np.ndarray, values: np.ndarray, view_weights: np.ndarray,
+                   config: EnvFitConfig | None = None, prior: AlbedoPrior | None = None) -> EnvFit:
+    """The joint fit (module docstring). Texel arrays: ``points_m``/``normals_world`` (M, 3) in the mesh's (world)
+    frame, ``fused`` (M, 3), ``fit_weights`` (M,) (0 outside the skin), ``values``/``view_weights`` (V, M, 3) /
+    (V, M) the per-view observations; ``to_scan_rot`` (3, 3) world → scan rotation (the light map's frame)."""
+    from tqdm import tqdm
+
+    cfg = config or EnvFitConfig()
+    pri = prior or ConstantPrior()
+    dirs_scan, omega = light_grid(cfg.height_px)
+    dirs_world = dirs_scan @ np.asarray(to_scan_rot, np.float64)  # R^T d for row vectors
+    m = len(points_m)
+    fit_idx = np.flatnonzero(fit_weights > 0)
+    if len(fit_idx) == 0:
+        raise ValueError("light fit: no texel with weight > 0 (nothing covered on the skin)")
+    if len(fit_idx) > cfg.max_fit_texels:  # deterministic, evenly spread subset
+        fit_idx = fit_idx[np.linspace(0, len(fit_idx) - 1, cfg.max_fit_texels).astype(np.int64)]
+    t_fit = transfer(rc, points_m[fit_idx], normals_world[fit_idx], dirs_world, omega, cfg.normal_offset_m)
+    a = t_fit.astype(np.float64) / math.pi
+    dmat = smoothness_operator(cfg.height_px)
+    f_fit, w0 = fused[fit_idx].astype(np.float64), fit_weights[fit_idx].astype(np.float64)
+    w = w0.copy()
+    p = pri(None, normals_world[fit_idx], w0)
+    light = np.zeros((len(omega), 3))
+    done = 0
+    for it in range(max(1, cfg.iterations)):
+        done = it + 1
+        light = fit_light_env(a, f_fit, w, p, dmat, cfg.smoothness)
+        e_fit = np.maximum(t_fit @ light, 1e-12)
+        rho = math.pi * f_fit / e_fit
+        lum = luminance(rho)
+        med = float(np.median(lum[w0 > 0])) if np.any(w0 > 0) else 1.0
+        dev = lum / max(med, 1e-12) - 1.0
+        w = w0 / (1.0 + (dev / cfg.robust_scale) ** 2)
+        if not isinstance(pri, ConstantPrior):
+            p = pri(rho, normals_world[fit_idx], w0)
+    e0 = frontal_irradiance(light, dirs_scan, omega)
+    if np.any(e0 <= 0):
+        raise ValueError(f"fitted light gives non-positive frontal irradiance {e0}; is the face lit from the front?")
+    light = light * (math.pi * cfg.white_level / e0)[None, :]
+    irr = np.zeros((m, 3))
+    for start in tqdm(range(0, m, cfg.chunk_texels), desc="irradiance", unit="chunk", leave=False,
+                      disable=m < 8 * cfg.chunk_texels):
+        sl = slice(start, start + cfg.chunk_texels)
+        irr[sl] = transfer(rc, points_m[sl], normals_world[sl], dirs_world, omega, cfg.normal_offset_m) @ light
+    floor = 0.02 * np.mean(irr[fit_weights > 0], axis=0, keepdims=True) if np.any(fit_weights > 0) else 1e-6
+    e = np.maximum(irr, floor)
+    albedo = solve_albedo(values, view_weights, e)
+    pred = albedo[None] * e[None] / math.pi
+    vw = view_weights[..., None]
+    data_rel = math.sqrt(float((vw * (pred - values) ** 2).sum() / max(vw.sum() * 3, 1e-20))) / max(
+        float((vw * values).sum() / max(vw.sum() * 3, 1e-20)), 1e-20)
+    pe = p * (t_fit @ light) / math.pi
+    scale = (w0[:, None] * pe * f_fit).sum(0) / np.maximum((w0[:, None] * pe**2).sum(0), 1e-20)
+    lr = f_fit - pe * scale
+    light_rel = math.sqrt(float((w0[:, None] * lr**2).sum() / max(w0.sum() * 3, 1e-20))) / max(
+        float((w0[:, None] * f_fit).sum() / max(w0.sum() * 3, 1e-20)), 1e-20)
+    log.info("env fit (%dx%d, %s prior): data residual %.4f, light residual %.4f", cfg.height_px, 2 * cfg.height_px,
+             pri.name, data_rel, light_rel)
+    return EnvFit(light.reshape(cfg.height_px, 2 * cfg.height_px, 3).astype(np.float32), albedo, irr, data_rel,
+                  light_rel, done, pri.name)
+
+
+# --------------------------------------------------------------------------- light diagnostics (pure)
+
+
+def key_direction(light: np.ndarray, cone_deg: float = 25.0) -> np.ndarray:
+    """Unit (3,) direction of the brightest compact light of an (H, W, 3) map: the power-weighted mean direction of
+    the cells within ``cone_deg`` of the cell with the most power (luminance × solid angle)."""
+    h, w = light.shape[:2]
+    dirs = pixel_directions(h, w).reshape(-1, 3)
+    power = luminance(light).reshape(-1) * np.repeat(pixel_solid_angles(h, w), w)
+    top = dirs[int(np.argmax(power))]
+    near = dirs @ top >= math.cos(math.radians(cone_deg))
+    d = (power[near, None] * dirs[near]).sum(0)
+    return d / max(float(np.linalg.norm(d)), 1e-12)
+
+
+def sun_share(light: np.ndarray, sun_dir: np.ndarray, cone_deg: float = 20.0,
+              normal: tuple[float, float, float] = (0.0, 0.0, 1.0)) -> float:
+    """Share of the unoccluded irradiance on a surface facing ``normal`` that comes from within ``cone_deg`` of
+    ``sun_dir`` (the sun/sky split of a map, on the face's front)."""
+    h, w = light.shape[:2]
+    dirs = pixel_directions(h, w).reshape(-1, 3)
+    lum = luminance(light).reshape(-1)
+    contrib = lum * np.repeat(pixel_solid_angles(h, w), w) * np.maximum(dirs @ np.asarray(normal, np.float64), 0.0)
+    cone = dirs @ (np.asarray(sun_dir, np.float64) / np.linalg.norm(sun_dir)) >= math.cos(math.radians(cone_deg))
+    total = float(contrib.sum())
+    return float(contrib[cone].sum() / total) if total > 0 else 0.0

@@ -1,0 +1,99 @@
+"""`nersemble-scan synth` writes the official v1 and v2 layouts with a realistic rig; the readers take both back."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from nersemble_scan import reader
+from nersemble_scan.geometry import face_frame, load_subject_mesh
+from nersemble_scan.release import facing_serial
+from nersemble_scan.select import SelectionConfig, select_subjects
+from nersemble_scan.synth import SynthConfig, write_fixture
+from renderers.camera import project_points
+
+pytestmark = [pytest.mark.mitsuba]
+
+TINY = dict(subjects=1, image_height_px=64, texture_size_px=32, mesh_resolution=40, spp=4, lightings=("sunrise",),
+            missing_views=(2,))
+
+
+@pytest.fixture(scope="module")
+def fixtures(tmp_path_factory):
+    out = {}
+    for layout in ("v2", "v1"):
+        root = tmp_path_factory.mktemp(f"syn_{layout}")
+        write_fixture(root, SynthConfig(layout=layout, **TINY))
+        out[layout] = root
+    return out
+
+
+def test_official_files_and_partial_download(fixtures):
+    v2, v1 = fixtures["v2"], fixtures["v1"]
+    assert (v2 / "001" / "calibration" / "camera_params.json").is_file()
+    assert (v2 / "001" / "sequences" / "EXP-1-head" / "images" / "cam_222200036.mp4").is_file()
+    assert (v2 / "001" / "sequences" / "BACKGROUND" / "image_222200036.jpg").is_file()
+    assert (v1 / "001" / "camera_params.json").is_file()
+    assert (v1 / "001" / "sequences" / "EXP-1-head" / "frame_00000" / "images-2x" / "cam_222200036.png").is_file()
+    assert (v1 / "001" / "annotations" / "EXP-1-head" / "color_correction" / "222200036.npy").is_file()
+    ccm = json.loads((v2 / "001" / "calibration" / "color_calibration.json").read_text())
+    assert np.asarray(ccm["222200036"]).shape == (3, 7)
+    assert [reader.participant_layout(v2, 1), reader.participant_layout(v1, 1)] == ["v2", "v1"]
+    for root in (v2, v1):
+        row = select_subjects(root, SelectionConfig())[0]
+        assert row.selected and row.sequence == "EXP-1-head"  # BACKGROUND is never chosen
+        assert len(row.available_serials()) == 14 and len(row.views_missing.split(",")) == 2
+
+
+def test_v1_and_v2_read_back_the_same_linear_image(fixtures):
+    """Both layouts hold the same render under different camera colour responses and codecs (v2: response matrix,
+    H.264 4:2:0, Cheung CCM in linear RGB; v1: sRGB affine, PNG): after each official correction they agree."""
+    cams2 = reader.read_cameras(fixtures["v2"], 1, "EXP-1-head")
+    cams1 = reader.read_cameras(fixtures["v1"], 1, "EXP-1-head")
+    s2 = reader.open_sequence(fixtures["v2"], 1, "EXP-1-head")
+    s1 = reader.open_sequence(fixtures["v1"], 1, "EXP-1-head")
+    for serial in ("222200037", "222200046"):
+        a, b = reader.read_frame(s2, 0, cams2[serial]), reader.read_frame(s1, 0, cams1[serial])
+        assert np.allclose(cams2[serial].world_to_camera, cams1[serial].world_to_camera)
+        raw = reader.srgb_decode(reader.decode_video_frame(reader.frame_path(s2, 0, serial), 0) / 255.0)
+        lit = b.mean(-1) > 0.05
+        # channel means (codec noise averages out), relative to their mean: PyAV's RGB -> yuv420p -> RGB round trip
+        # darkens every channel by about 2 codes (~3 % linear), the same in all channels
+        ratio, ratio_raw = a[lit].mean(0) / b[lit].mean(0), raw[lit].mean(0) / b[lit].mean(0)
+        err, err_raw = np.abs(ratio / ratio.mean() - 1).max(), np.abs(ratio_raw / ratio_raw.mean() - 1).max()
+        assert err < 0.012 and err < 0.5 * err_raw  # the corrections undo the (different) camera responses
+        assert abs(ratio.mean() - 1) < 0.04
+        assert np.abs(a - b)[lit].mean() < 0.02  # per pixel: H.264 4:2:0 at 44 px wide vs 8-bit PNG
+
+
+def test_rig_geometry_and_landmark_face_frame(fixtures):
+    root = fixtures["v2"]
+    truth = json.loads((root / "ground_truth" / "001" / "lighting.json").read_text())
+    h2w = np.asarray(truth["head_to_world"])
+    mesh = load_subject_mesh(root / "geometry" / "001.obj")
+    lm = np.zeros((int(mesh.source_vertex_ids.max()) + 1, 3))
+    lm[mesh.source_vertex_ids] = mesh.vertices_m
+    lm = lm[mesh.landmarks68]
+    w2s = face_frame(lm, mesh.vertices_m)
+    centre = -w2s[:3, :3].T @ w2s[:3, 3]
+    assert np.linalg.norm(centre) > 0.25  # the world origin is away from the head
+    r = w2s[:3, :3] @ h2w[:3, :3]  # head frame -> scan frame: the face frame undoes the world's rotation
+    assert math.degrees(math.acos(np.clip(r[0, 0], -1, 1))) < 2.0  # eye to eye = the head's +X
+    tilt = math.degrees(math.acos(np.clip(r[2, 2], -1, 1)))
+    assert tilt < 10.0  # mouth-to-eyes up: tilted a little by the face's profile (mouth ahead of the eyes)
+    cams = reader.read_cameras(root, 1)
+    pitches = {}
+    for s, c in cams.items():
+        d = h2w[:3, :3].T @ (c.centre_m - centre)  # in the head's own frame
+        pitches[s] = math.degrees(math.asin(d[1] / np.linalg.norm(d)))
+        assert 0.9 < np.linalg.norm(d) < 1.1  # about 1 m away
+        xy, z = project_points(c.K_for(132, 192), c.world_to_camera, lm)
+        assert np.all(z > 0) and np.all((xy >= 0) & (xy < [132, 192]))  # every camera frames the face
+    upper = [p for s, p in pitches.items() if s in reader.SERIALS[:8]]
+    lower = [p for s, p in pitches.items() if s in reader.SERIALS[8:]]
+    assert max(abs(p - np.median(upper)) for p in upper) < 1.0 and np.median(upper) > np.median(lower) + 25.0
+    frontal = facing_serial(cams, centre, w2s[2, :3])
+    assert frontal in (reader.SERIALS[3], reader.SERIALS[4])  # the two middle cameras of the upper row
