@@ -137,7 +137,7 @@ def test_v2_cheung_colour_calibration_any_term_count(tmp_path):
     rng = np.random.default_rng(1)
     chart_true = rng.uniform(0.02, 0.9, (60, 3))
     chart_cam = np.clip(chart_true @ np.array([[1.05, 0.03, 0], [0.02, 0.93, 0.01], [0, 0.04, 1.1]]).T ** 1.05, 0, 1)
-    ccms = {s: matrix_colour_correction_Cheung2004(chart_cam, chart_true, t) for s, t in zip(serials, (7, 10))}
+    ccms = {s: matrix_colour_correction_Cheung2004(chart_cam, chart_true, t) for s, t in zip(serials, (7, 10), strict=True)}
     _calib(tmp_path / "021", serials)
     (tmp_path / "021" / "calibration" / "color_calibration.json").write_text(
         json.dumps({s: m.tolist() for s, m in ccms.items()}))
@@ -146,7 +146,7 @@ def test_v2_cheung_colour_calibration_any_term_count(tmp_path):
         _write_mp4(tmp_path / "021" / "sequences" / "EXP-1-head" / "images" / f"cam_{s}.mp4", [frame])
     cams = reader.read_cameras(tmp_path, 21)
     src = reader.open_sequence(tmp_path, 21, "EXP-1-head")
-    for s, t in zip(serials, (7, 10)):
+    for s, t in zip(serials, (7, 10), strict=True):
         got = reader.read_frame(src, 0, cams[s])
         decoded = srgb_decode(reader.decode_video_frame(reader.frame_path(src, 0, s), 0).astype(np.float32) / 255.0)
         want = colour_correction_Cheung2004(decoded.reshape(-1, 3), chart_cam, chart_true, t).reshape(decoded.shape)

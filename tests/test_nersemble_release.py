@@ -9,21 +9,25 @@ import numpy as np
 import pytest
 
 from datagen.imageio import read_exr, read_png, srgb_encode
-from datagen.metrics import evaluate
 from manifests import read_table
 from nersemble_scan.cli import main
 from nersemble_scan.release import BuildConfig, build_release, verify_release
 from nersemble_scan.select import SelectionConfig
 from nersemble_scan.synth import SynthConfig, write_fixture
+from nersemble_scan.truth import score_scan
 from renderers.scan import load_scan, read_obj
 
 pytestmark = [pytest.mark.mitsuba, pytest.mark.slow]
 
 
+UNIFORM, SUNRISE = "EXP-1-head", "EXP-2-eyes"  # the fixture's sequences, lit by its lightings in this order
+
+
 @pytest.fixture(scope="module")
 def fixture_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("nersemble")
-    write_fixture(root, SynthConfig(subjects=2, image_height_px=192, texture_size_px=256, spp=32))
+    write_fixture(root, SynthConfig(subjects=2, image_height_px=192, texture_size_px=256, spp=32,
+                                    lightings=("uniform", "sunrise")))
     return root
 
 
@@ -31,65 +35,64 @@ def fixture_root(tmp_path_factory):
 def uniform_release(fixture_root, tmp_path_factory):
     out = tmp_path_factory.mktemp("rel_uniform")
     rc = main(["-q", "build", "--nersemble", str(fixture_root), "--geometry", str(fixture_root / "geometry"),
-               "--out", str(out), "--sequence", "SYN-UNIFORM", "--texture-size", "256", "--light-fit", "none"])
+               "--out", str(out), "--sequence", UNIFORM, "--texture-size", "256", "--light-fit", "none"])
     assert rc == 0
     return out
-
-
-def _score(release, root, pid):
-    """PSNR (sRGB, 6-parameter colour fit) inside covered skin texels, and the relative spread of est/gt albedo."""
-    scan = load_scan(release / f"nersemble_{pid:03d}")
-    gt = read_exr(root / "ground_truth" / f"{pid:03d}" / "diffuse_albedo.exr")
-    skin = read_png(root / "ground_truth" / f"{pid:03d}" / "skin_mask.png")
-    cov = read_png(release / f"nersemble_{pid:03d}" / "coverage.png")
-    mask = (skin > 0.5) & (cov > 0) & (scan.skin_mask > 0.5)
-    res = evaluate(srgb_encode(scan.diffuse_albedo), srgb_encode(gt), mask, with_lpips=False)
-    ratio = scan.diffuse_albedo[mask] / np.maximum(gt[mask], 1e-4)
-    return res.psnr_db, float(np.max(ratio.std(0) / ratio.mean(0))), int(mask.sum())
 
 
 def test_uniform_light_without_delighting(uniform_release, fixture_root):
     assert verify_release(uniform_release) == []
     table = read_table(uniform_release / "manifest.parquet")
     assert table.column("subject").to_pylist() == [1, 2]
+    assert table.column("meta_gender").to_pylist() == ["synthetic"] * 2  # from metadata_participants.csv
     for pid in (1, 2):
         scan = load_scan(uniform_release / f"nersemble_{pid:03d}")
         assert scan.landmarks68_vertex_ids is not None and scan.diffuse_albedo.shape == (256, 256, 3)
-        psnr, spread, n = _score(uniform_release, fixture_root, pid)
-        print(f"uniform/none subject {pid}: PSNR {psnr:.2f} dB over {n} texels, albedo ratio spread {spread:.3f}")
-        assert n > 5000
-        assert psnr >= 30.0
-        assert spread < 0.08  # uniform light: the fused radiance is the albedo up to one scale
+        sc = score_scan(uniform_release / f"nersemble_{pid:03d}", fixture_root, pid)
+        print(f"uniform/none subject {pid}: {sc}")
+        assert sc["skin_texels"] > 5000
+        assert sc["psnr_skin_db"] >= 30.0
+        assert sc["ratio_spread"] < 0.08  # uniform light: the fused radiance is the albedo up to one scale
 
 
-def test_hdri_light_with_sh_fit(fixture_root, tmp_path):
-    sel = SelectionConfig(sequence="SYN-HDRI", include=(1,))
-    with_fit = build_release(fixture_root, fixture_root / "geometry", tmp_path / "sh",
-                             BuildConfig(texture_size_px=256, light_fit="sh"), sel, progress=False)
-    without = build_release(fixture_root, fixture_root / "geometry", tmp_path / "none",
-                            BuildConfig(texture_size_px=256, light_fit="none"), sel, progress=False)
-    assert with_fit.produced == 1 and without.produced == 1
-    psnr, spread, n = _score(tmp_path / "sh", fixture_root, 1)
-    psnr0, spread0, _ = _score(tmp_path / "none", fixture_root, 1)
-    print(f"hdri/sh: PSNR {psnr:.2f} dB (no fit {psnr0:.2f} dB), albedo ratio spread {spread:.3f} (no fit {spread0:.3f})")
-    assert psnr >= 30.0
-    assert psnr > psnr0
-    assert spread < 0.5 * spread0  # the SH fit removes most of the HDRI's shading
-    row = read_table(tmp_path / "sh" / "manifest.parquet").to_pylist()[0]
-    assert row["light_fit"] == "sh" and 0.0 < row["data_residual_rel"] < 0.2
-    assert verify_release(tmp_path / "sh") == []
+def test_directional_light_env_fit_beats_sh(fixture_root, tmp_path):
+    """A low sun from one side (sunrise): the visibility-aware fit recovers the albedo, the sun and its share of the
+    light; the SH fit (no visibility, order 2) and no fit do worse."""
+    sel = SelectionConfig(sequence=SUNRISE, include=(1,))
+    scores = {}
+    for fit in ("env", "sh", "none"):
+        res = build_release(fixture_root, fixture_root / "geometry", tmp_path / fit,
+                            BuildConfig(texture_size_px=256, light_fit=fit), sel, progress=False)
+        assert res.produced == 1
+        scores[fit] = score_scan(tmp_path / fit / "nersemble_001", fixture_root, 1)
+        print(f"sunrise/{fit}: {scores[fit]}")
+    env = scores["env"]
+    assert env["psnr_skin_db"] >= 33.0
+    assert env["psnr_skin_db"] > scores["sh"]["psnr_skin_db"]  # low-contrast skin: the spread is the sharper figure
+    assert env["ratio_spread"] < 0.12 and env["ratio_spread"] < 0.5 * scores["sh"]["ratio_spread"]
+    assert env["sun_error_deg"] < 10.0
+    assert env["sun_share_est"] == pytest.approx(env["sun_share_true"], rel=0.2)
+    row = read_table(tmp_path / "env" / "manifest.parquet").to_pylist()[0]
+    assert row["light_fit"] == "env" and 0.0 < row["data_residual_rel"] < 0.2
+    assert row["views_missing"] == "" and row["n_views"] == 16
+    for key in ("skin_at_bounds_frac", "skin_shadow_frac", "quality_flagged", "quality_reasons"):
+        assert key in row
+    preview = read_png(tmp_path / "env" / "nersemble_001" / "diffuse_albedo_preview.png")
+    exr = read_exr(tmp_path / "env" / "nersemble_001" / "diffuse_albedo.exr")  # unclipped; the PNG is a preview
+    assert np.allclose(preview, srgb_encode(np.clip(exr, 0, 1)), atol=1 / 255 + 1e-6)
+    assert verify_release(tmp_path / "env") == []
 
 
 def test_verify_catches_a_bad_file(uniform_release, tmp_path):
     rel = tmp_path / "rel"
     shutil.copytree(uniform_release, rel)
     assert main(["verify", str(rel)]) == 0
-    png = rel / "nersemble_002" / "diffuse_albedo.png"
+    png = rel / "nersemble_002" / "diffuse_albedo_preview.png"
     data = bytearray(png.read_bytes())
     data[-20] ^= 0xFF
     png.write_bytes(bytes(data))
     problems = verify_release(rel)
-    assert any("nersemble_002/diffuse_albedo.png: sha256 differs" in p for p in problems)
+    assert any("nersemble_002/diffuse_albedo_preview.png: sha256 differs" in p for p in problems)
     (rel / "nersemble_001" / "stray.txt").write_text("x")
     assert any("stray.txt: not listed" in p for p in verify_release(rel))
     (rel / "nersemble_001" / "mesh.obj").unlink()
@@ -101,7 +104,7 @@ def test_verify_catches_a_bad_file(uniform_release, tmp_path):
 def test_build_is_resumable(uniform_release, fixture_root):
     record = (uniform_release / "nersemble_001" / "nersemble_scan.json").read_bytes()
     res = build_release(fixture_root, fixture_root / "geometry", uniform_release,
-                        BuildConfig(texture_size_px=256, light_fit="none"), SelectionConfig(sequence="SYN-UNIFORM"),
+                        BuildConfig(texture_size_px=256, light_fit="none"), SelectionConfig(sequence=UNIFORM),
                         progress=False)
     assert res.skipped == 2 and res.produced == 0
     assert (uniform_release / "nersemble_001" / "nersemble_scan.json").read_bytes() == record
@@ -111,7 +114,7 @@ def test_build_is_resumable(uniform_release, fixture_root):
 def test_sharded_build_then_package_matches(uniform_release, fixture_root, tmp_path):
     rel = tmp_path / "sharded"
     args = ["-q", "build", "--nersemble", str(fixture_root), "--geometry", str(fixture_root / "geometry"), "--out",
-            str(rel), "--sequence", "SYN-UNIFORM", "--texture-size", "256", "--light-fit", "none", "--detector", "none"]
+            str(rel), "--sequence", UNIFORM, "--texture-size", "256", "--light-fit", "none", "--detector", "none"]
     assert main(args + ["--shard", "1/2"]) == 0
     assert sorted(p.name for p in rel.glob("nersemble_*")) == ["nersemble_002"]
     assert not (rel / "manifest.parquet").exists()  # a shard does not package
@@ -147,7 +150,7 @@ def test_landmarks_detected_and_lifted_when_the_mesh_has_none(fixture_root, tmp_
     register_detector("projected-truth", Projected)
     build_release(fixture_root, geom, tmp_path / "rel", BuildConfig(texture_size_px=64, light_fit="none",
                                                                     landmark_detector="projected-truth"),
-                  SelectionConfig(sequence="SYN-UNIFORM", include=(1,)), progress=False)
+                  SelectionConfig(sequence=UNIFORM, include=(1,)), progress=False)
     scan = load_scan(tmp_path / "rel" / "nersemble_001")
     same = scan.landmarks68_vertex_ids == gt_ids
     # inner landmarks (brows, nose, eyes, lips): the hit triangle's nearest vertex is the landmark itself; jaw points

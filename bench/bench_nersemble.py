@@ -1,0 +1,90 @@
+"""NeRSemble-Scan on its synthetic fixture: albedo and light accuracy per layout, lighting and light fit, and the time
+and peak memory of one subject's conversion.
+
+For each layout (v2: mp4 + Cheung CCM; v1: PNG frames + sRGB affine) a one-subject fixture is written with
+`nersemble-scan synth` (16 views, one sequence per lighting), then each (lighting, light fit) is built in a child
+process (`nersemble-scan build --sequence ... --light-fit ...`, landmarks from the geometry) and scored against the
+ground truth with `nersemble_scan.truth.score_scan`: sRGB PSNR after the 6-parameter colour fit on covered skin
+texels and on all covered texels, the spread of the estimated / true albedo luminance ratio on skin, the sun
+direction error and the sun share of the frontal irradiance (fitted vs true), the fraction of covered texels at or
+above 1, the quality flag; plus wall time and peak RSS of the build (the child's ru_maxrss).
+
+    python bench/bench_nersemble.py                                     # 192 px, texture 256 (~15 min on 2 cores)
+    python bench/bench_nersemble.py --layouts v2 --lightings sunrise --fits env --height 1604 --texture-size 1024 \\
+        --spp 8                                                         # 2200x3208 / 2 (~1100 x 1604 px)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+CHILD = ("import resource, sys; from nersemble_scan.cli import main; rc = main(sys.argv[1:]); "
+         "print('MAXRSS_KB', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); sys.exit(rc)")
+
+
+def _build(root: Path, out: Path, sequence: str, fit: str, texture: int) -> tuple[float, float]:
+    args = ["-q", "build", "--nersemble", str(root), "--geometry", str(root / "geometry"), "--out", str(out),
+            "--sequence", sequence, "--light-fit", fit, "--texture-size", str(texture), "--detector", "none"]
+    t = time.perf_counter()
+    res = subprocess.run([sys.executable, "-c", CHILD, *args], capture_output=True, text=True,
+                         env=dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path)))
+    wall = time.perf_counter() - t
+    if res.returncode != 0:
+        raise RuntimeError(f"build {sequence}/{fit} failed:\n{res.stderr[-2000:]}")
+    rss = next(int(line.split()[1]) for line in res.stdout.splitlines() if line.startswith("MAXRSS_KB"))
+    return wall, rss / 1024.0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--layouts", nargs="+", default=["v2", "v1"], choices=("v2", "v1"))
+    ap.add_argument("--lightings", nargs="+", default=["sunrise", "courtyard", "uniform"])
+    ap.add_argument("--fits", nargs="+", default=["env", "sh"], choices=("env", "sh", "none"))
+    ap.add_argument("--height", type=int, default=192, help="image height in px (3208 / 2 = 1604 for half res)")
+    ap.add_argument("--texture-size", type=int, default=256)
+    ap.add_argument("--spp", type=int, default=32)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", help="keep the fixtures and releases here (default: a temporary folder)")
+    args = ap.parse_args()
+
+    from nersemble_scan.synth import LIGHTING_SEQUENCES, SynthConfig, image_size, write_fixture
+    from nersemble_scan.truth import score_scan
+
+    base = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench_nersemble_"))
+    w, h = image_size(args.height)
+    print(f"images {w}x{h}, texture {args.texture_size}^2, {args.spp} spp, 16 views; fixtures under {base}")
+    header = (f"{'layout':6} {'lighting':10} {'fit':4} {'skin dB':>8} {'cov dB':>7} {'spread':>7} {'sun err':>8} "
+              f"{'sun share':>14} {'>=1':>6} {'flag':>5} {'time s':>7} {'peak MB':>8}")
+    print(header)
+    for layout in args.layouts:
+        root = base / f"fixture_{layout}"
+        t = time.perf_counter()
+        write_fixture(root, SynthConfig(subjects=1, seed=args.seed, layout=layout, image_height_px=args.height,
+                                        texture_size_px=max(256, args.texture_size), spp=args.spp,
+                                        lightings=tuple(args.lightings)))
+        print(f"# {layout} fixture written in {time.perf_counter() - t:.1f} s")
+        for seq, lighting in zip(LIGHTING_SEQUENCES, args.lightings, strict=False):
+            for fit in args.fits:
+                rel = base / f"release_{layout}_{lighting}_{fit}"
+                wall, mb = _build(root, rel, seq, fit, args.texture_size)
+                sc = score_scan(rel / "nersemble_001", root, 1)
+                q = json.loads((rel / "nersemble_001" / "nersemble_scan.json").read_text()).get("quality", {})
+                sun = f"{sc['sun_error_deg']:7.1f}°" if "sun_error_deg" in sc else f"{'-':>8}"
+                share = (f"{sc['sun_share_est']:.3f}/{sc['sun_share_true']:.3f}" if "sun_share_est" in sc
+                         else "-")
+                print(f"{layout:6} {lighting:10} {fit:4} {sc['psnr_skin_db']:8.2f} {sc['psnr_covered_db']:7.2f} "
+                      f"{sc['ratio_spread']:7.3f} {sun} {share:>14} {sc['clipped_frac']:6.3f} "
+                      f"{'yes' if q.get('flagged') else 'no':>5} {wall:7.1f} {mb:8.0f}", flush=True)
+                if q.get("flagged"):
+                    print(f"#   flagged: {'; '.join(q['reasons'])}")
+
+
+if __name__ == "__main__":
+    main()

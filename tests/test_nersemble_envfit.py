@@ -1,0 +1,96 @@
+"""The visibility-aware inverse-lighting fit: transfer against closed forms, light and albedo against truth."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from hdri.frequency import key_light
+from hdri.library import builtin_hdri_dir, load_map
+from hdri.sphere import irradiance_direct, luminance
+from nersemble_scan.envfit import (
+    EnvFitConfig,
+    fit_env_albedo,
+    key_direction,
+    light_grid,
+    nnls_quadratic,
+    sun_share,
+    transfer,
+)
+from nersemble_scan.raycast import Raycaster
+
+pytestmark = [pytest.mark.mitsuba]
+
+
+def _sphere(subdivisions: int = 4):
+    import trimesh
+
+    s = trimesh.creation.icosphere(subdivisions=subdivisions, radius=0.1)
+    return np.asarray(s.vertices, np.float64), np.asarray(s.faces, np.int64)
+
+
+def test_transfer_integrates_the_cosine_and_sees_the_blocker():
+    v, f = _sphere(3)
+    # a 10 cm square slab 5 cm above a point on the sphere's top blocks the sky right above it
+    slab = np.array([[-0.05, 0.15, -0.05], [0.05, 0.15, -0.05], [0.05, 0.15, 0.05], [-0.05, 0.15, 0.05]])
+    rc = Raycaster(np.vstack([v, slab]), np.vstack([f, [[len(v), len(v) + 1, len(v) + 2],
+                                                        [len(v), len(v) + 2, len(v) + 3]]]))
+    dirs, omega = light_grid(16)
+    pts = np.array([[0.0, 0.1, 0.0], [0.1, 0.0, 0.0], [0.0, 0.0, 0.1]])
+    t = transfer(rc, pts, pts / 0.1, dirs, omega)
+    # unblocked: sum_j max(0, n.w_j) dw_j = pi (quadrature on the 16 x 32 grid within 1 %)
+    assert t[1].sum() == pytest.approx(math.pi, rel=0.01) and t[2].sum() == pytest.approx(math.pi, rel=0.01)
+    # blocked: the slab spans atan(0.05 / 0.05) = 45 deg around the zenith -> cos-weighted loss 1 - cos^2(45) = 0.5
+    assert t[0].sum() == pytest.approx(0.5 * math.pi, rel=0.12)
+    assert np.all(t[0][dirs[:, 1] > 0.95] == 0)
+
+
+def test_nnls_quadratic_matches_an_active_set_solution():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(40, 6))
+    b = a @ np.array([1.0, 0.0, 2.0, 0.0, 0.5, 0.0]) + 0.01 * rng.normal(size=40) - a[:, 1] * 0.7
+    from scipy.optimize import nnls
+
+    want, _ = nnls(a, b)
+    assert np.allclose(nnls_quadratic(a.T @ a, a.T @ b), want, atol=1e-6)
+
+
+def test_fit_recovers_sun_and_albedo_on_a_sphere_under_sunrise():
+    """A sphere (no self-shadowing, so E(n) is the map's exact cosine integral) with a textured albedo under the
+    bundled sunrise map: the fit recovers the albedo up to one colour scale and the sun direction."""
+    v, f = _sphere(4)
+    rc = Raycaster(v, f)
+    env = load_map(builtin_hdri_dir() / "sunrise.exr")
+    n = v / np.linalg.norm(v, axis=1, keepdims=True)
+    front = n[:, 2] > -0.2  # the texels a frontal rig sees
+    pts, nrm = v[front], n[front]
+    rng = np.random.default_rng(3)
+    albedo = np.clip(np.array([0.55, 0.4, 0.3]) * (1 + 0.15 * np.sin(40 * pts[:, :1]) * np.cos(30 * pts[:, 1:2]))
+                     + 0.02 * rng.normal(size=(len(pts), 3)), 0.05, 1)
+    e_true = irradiance_direct(env, nrm)
+    obs = (albedo * e_true / math.pi).astype(np.float32)
+    w = np.ones(len(pts), np.float32)
+    fit = fit_env_albedo(rc, pts, nrm, np.eye(3), obs, w, obs[None], w[None], EnvFitConfig(height_px=16))
+    lit = luminance(e_true) > 0.3 * np.median(luminance(e_true))
+    ratio = fit.albedo[lit] / albedo[lit]
+    spread = float(np.max(ratio.std(0) / ratio.mean(0)))
+    key_true = key_light(env)[0]
+    err = math.degrees(math.acos(np.clip(key_direction(fit.light) @ key_true, -1, 1)))
+    print(f"sphere/sunrise: albedo ratio spread {spread:.3f}, sun error {err:.1f} deg, data residual {fit.data_rel:.4f}")
+    share_fit, share_true = sun_share(fit.light, key_true), sun_share(_coarse(env, fit.light.shape[:2]), key_true)
+    print(f"sun share {share_fit:.3f} (true {share_true:.3f}), key {key_true}")
+    flat = obs[lit] / albedo[lit]  # no light fit: the shading stays in the albedo
+    spread_flat = float(np.max(flat.std(0) / flat.mean(0)))
+    # the albedo's own smooth variation is partly taken for light (the light/albedo ambiguity on a sphere)
+    assert spread < 0.08 and spread < 0.2 * spread_flat
+    assert err < 10.0
+    assert fit.data_rel < 0.03
+    assert share_fit == pytest.approx(share_true, rel=0.2)
+
+
+def _coarse(env, hw):
+    from hdri.sphere import resample_equirect
+
+    return resample_equirect(env, hw[0], hw[1])
