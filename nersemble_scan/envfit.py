@@ -21,6 +21,11 @@ Fit (alternating, robust):
    (Cauchy, scale ``robust_scale``) and step 1 runs again; a learned :class:`shfit.AlbedoPrior` can replace the
    constant prior.
 
+A sun is a point: in a cell model its shadow edges fall at the cell centre's direction, up to half a cell (5.6° at
+16 x 32) off. With ``sun`` on, after the first pass a directional light with exact visibility is added as one more
+non-negative unknown, its direction searched on a grid around the brightest cell (two passes, one cell then a
+third of it); the cells keep the sky.
+
 The scale ambiguity is fixed as for the SH fit: per channel, the unoccluded irradiance on a surface facing +Z (scan
 frame) is neutral with luminance π · ``white_level``.
 """
@@ -35,7 +40,7 @@ import numpy as np
 from scipy.linalg import cho_factor, solve_triangular
 from scipy.optimize import nnls
 
-from hdri.sphere import luminance, pixel_directions, pixel_solid_angles
+from hdri.sphere import direction_to_uv, luminance, pixel_directions, pixel_solid_angles
 from nersemble_scan.raycast import Raycaster
 from nersemble_scan.shfit import AlbedoPrior, ConstantPrior, solve_albedo
 
@@ -53,6 +58,8 @@ class EnvFitConfig:
     white_level: float = 1.0
     chunk_texels: int = 4096
     shadow_fraction: float = 0.25  # a skin texel is "in shadow" when E < this × median skin E
+    sun: bool = True  # refine a directional sun (continuous direction, exact visibility) on top of the cells
+    sun_search_steps: int = 7  # candidates per axis in each of the two search passes
 
 
 @dataclass(frozen=True)
@@ -67,11 +74,18 @@ class EnvFit:
     light_rel: float
     iterations: int
     prior: str
+    sun_direction: np.ndarray | None = None  # (3,) scan frame, when the sun was refined
+    sun_rgb: np.ndarray | None = None  # (3,) its radiance × solid angle (irradiance at normal incidence)
 
     def to_json(self) -> dict:
-        return {"light_map_hw": list(self.light.shape[:2]), "light_map_frame": "scan (docs/conventions.md equirect)",
-                "data_residual_rel": float(self.data_rel), "light_residual_rel": float(self.light_rel),
-                "iterations": int(self.iterations), "prior": self.prior}
+        out = {"light_map_hw": list(self.light.shape[:2]), "light_map_frame": "scan (docs/conventions.md equirect)",
+               "data_residual_rel": float(self.data_rel), "light_residual_rel": float(self.light_rel),
+               "iterations": int(self.iterations), "prior": self.prior}
+        if self.sun_direction is not None:
+            out["sun"] = {"direction_scan": [float(x) for x in self.sun_direction],
+                          "irradiance_rgb": [float(x) for x in self.sun_rgb],
+                          "note": "a directional light on top of the cells; light_env.exr holds it in its cell"}
+        return out
 
 
 def light_grid(height_px: int) -> tuple[np.ndarray, np.ndarray]:
@@ -122,7 +136,8 @@ def nnls_quadratic(q: np.ndarray, c: np.ndarray) -> np.ndarray:
 
 def fit_light_env(a: np.ndarray, fused: np.ndarray, weights: np.ndarray, prior_albedo: np.ndarray,
                   dmat: np.ndarray, smoothness: float) -> np.ndarray:
-    """Per channel NNLS with the smoothness prior: L (J, 3) ≥ 0 with ``P · (A L) ≈ F`` (A = T / π, (M, J))."""
+    """Per channel NNLS with the smoothness prior: L (K, 3) ≥ 0 with ``P · (A L) ≈ F`` (A = T / π, (M, K); ``dmat``
+    (R, K) with zero columns for unknowns it does not smooth, e.g. the sun)."""
     out = np.zeros((a.shape[1], 3))
     dtd = dmat.T @ dmat
     for ch in range(3):
@@ -132,6 +147,51 @@ def fit_light_env(a: np.ndarray, fused: np.ndarray, weights: np.ndarray, prior_a
         rhs = ap.T @ (fused[:, ch] * np.sqrt(np.maximum(weights, 0.0)))
         out[:, ch] = nnls_quadratic(q + lam * dtd, rhs)
     return out
+
+
+def _tangent_basis(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    helper = np.array([0.0, 1.0, 0.0]) if abs(d[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    u = np.cross(d, helper)
+    u /= np.linalg.norm(u)
+    return u, np.cross(d, u)
+
+
+def search_sun(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, a_sky: np.ndarray, target: np.ndarray,
+               weights: np.ndarray, dmat: np.ndarray, smoothness: float, start_scan: np.ndarray,
+               to_scan_rot: np.ndarray, radius_deg: float, steps: int = 7, offset_m: float = 5e-4) -> np.ndarray:
+    """The sun direction (scan frame, unit (3,)) that best explains ``target`` (M,) (luminance of the fused texels)
+    as a smooth sky plus one directional light with exact visibility. The sky is fitted once without the cells
+    within 1.5 ``radius_deg`` of ``start_scan`` (the smoothness prior fills them in); each candidate direction then
+    gets its best non-negative intensity in closed form on the sky's residual. Candidates: two passes of a
+    ``steps`` x ``steps`` grid on the tangent plane, ``radius_deg`` then a third of it, around the best so far."""
+    h = int(round(math.sqrt(a_sky.shape[1] / 2)))
+    dirs, _ = light_grid(h)
+    near = dirs @ np.asarray(start_scan, np.float64) >= math.cos(math.radians(1.5 * radius_deg))
+    sw = np.sqrt(np.maximum(weights, 0.0))
+    a_ex = np.where(near[None, :], 0.0, a_sky) * sw[:, None]
+    q = a_ex.T @ a_ex
+    lam = smoothness * float(np.trace(q)) / len(q)
+    sky = nnls_quadratic(q + lam * dmat.T @ dmat, a_ex.T @ (target * sw))
+    resid = target - a_sky @ sky
+    best, best_gain = np.asarray(start_scan, np.float64), -math.inf
+    radius = math.radians(radius_deg)
+    for _ in range(2):
+        u, v = _tangent_basis(best)
+        centre = best
+        cands = []
+        for du in np.linspace(-radius, radius, steps):
+            for dv in np.linspace(-radius, radius, steps):
+                d = centre + math.tan(du) * u + math.tan(dv) * v
+                cands.append(d / np.linalg.norm(d))
+        t = transfer(rc, points_m, normals, np.asarray(cands) @ to_scan_rot, np.ones(len(cands)), offset_m)
+        num = (weights[:, None] * t * resid[:, None]).sum(0)
+        den = (weights[:, None] * t * t).sum(0)
+        gain = np.where((num > 0) & (den > 0), num**2 / np.maximum(den, 1e-30), -math.inf)
+        k = int(np.argmax(gain))
+        if gain[k] > best_gain:
+            best, best_gain = cands[k], float(gain[k])
+        radius /= 3.0
+    return best
 
 
 def frontal_irradiance(light: np.ndarray, dirs: np.ndarray, omega: np.ndarray) -> np.ndarray:
@@ -159,17 +219,33 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
         fit_idx = fit_idx[np.linspace(0, len(fit_idx) - 1, cfg.max_fit_texels).astype(np.int64)]
     t_fit = transfer(rc, points_m[fit_idx], normals_world[fit_idx], dirs_world, omega, cfg.normal_offset_m)
     a = t_fit.astype(np.float64) / math.pi
-    dmat = smoothness_operator(cfg.height_px)
+    dmat_sky = smoothness_operator(cfg.height_px)
     f_fit, w0 = fused[fit_idx].astype(np.float64), fit_weights[fit_idx].astype(np.float64)
     w = w0.copy()
     p = pri(None, normals_world[fit_idx], w0)
+    sun_dir, t_sun = None, None
     light = np.zeros((len(omega), 3))
+    sun_rgb = np.zeros(3)
     done = 0
     for it in range(max(1, cfg.iterations)):
         done = it + 1
-        light = fit_light_env(a, f_fit, w, p, dmat, cfg.smoothness)
-        e_fit = np.maximum(t_fit @ light, 1e-12)
-        rho = math.pi * f_fit / e_fit
+        if it == 0 and cfg.sun:
+            light = fit_light_env(a, f_fit, w, p, dmat_sky, cfg.smoothness)
+            start = key_direction(light.reshape(cfg.height_px, 2 * cfg.height_px, 3))
+            sun_dir = search_sun(rc, points_m[fit_idx], normals_world[fit_idx], a, luminance(f_fit / p), w, dmat_sky,
+                                 cfg.smoothness, start, to_scan_rot, 180.0 / cfg.height_px, cfg.sun_search_steps,
+                                 cfg.normal_offset_m)
+            t_sun = transfer(rc, points_m[fit_idx], normals_world[fit_idx], (sun_dir @ to_scan_rot)[None], np.ones(1),
+                             cfg.normal_offset_m)[:, 0].astype(np.float64)
+        if t_sun is None:
+            light = fit_light_env(a, f_fit, w, p, dmat_sky, cfg.smoothness)
+            e_fit = t_fit @ light
+        else:
+            x = fit_light_env(np.c_[a, t_sun / math.pi], f_fit, w, p, np.c_[dmat_sky, np.zeros(len(dmat_sky))],
+                              cfg.smoothness)
+            light, sun_rgb = x[:-1], x[-1]
+            e_fit = t_fit @ light + t_sun[:, None] * sun_rgb[None, :]
+        rho = math.pi * f_fit / np.maximum(e_fit, 1e-12)
         lum = luminance(rho)
         med = float(np.median(lum[w0 > 0])) if np.any(w0 > 0) else 1.0
         dev = lum / max(med, 1e-12) - 1.0
@@ -177,14 +253,21 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
         if not isinstance(pri, ConstantPrior):
             p = pri(rho, normals_world[fit_idx], w0)
     e0 = frontal_irradiance(light, dirs_scan, omega)
+    if sun_dir is not None:
+        e0 = e0 + max(float(sun_dir[2]), 0.0) * sun_rgb
     if np.any(e0 <= 0):
         raise ValueError(f"fitted light gives non-positive frontal irradiance {e0}; is the face lit from the front?")
-    light = light * (math.pi * cfg.white_level / e0)[None, :]
+    scale = math.pi * cfg.white_level / e0
+    light, sun_rgb = light * scale[None, :], sun_rgb * scale
     irr = np.zeros((m, 3))
     for start in tqdm(range(0, m, cfg.chunk_texels), desc="irradiance", unit="chunk", leave=False,
                       disable=m < 8 * cfg.chunk_texels):
         sl = slice(start, start + cfg.chunk_texels)
         irr[sl] = transfer(rc, points_m[sl], normals_world[sl], dirs_world, omega, cfg.normal_offset_m) @ light
+        if sun_dir is not None:
+            irr[sl] += transfer(rc, points_m[sl], normals_world[sl], (sun_dir @ to_scan_rot)[None], np.ones(1),
+                                cfg.normal_offset_m) @ sun_rgb[None, :]
+    e_fit = t_fit @ light + (0.0 if t_sun is None else t_sun[:, None] * sun_rgb[None, :])
     floor = 0.02 * np.mean(irr[fit_weights > 0], axis=0, keepdims=True) if np.any(fit_weights > 0) else 1e-6
     e = np.maximum(irr, floor)
     albedo = solve_albedo(values, view_weights, e)
@@ -192,15 +275,20 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
     vw = view_weights[..., None]
     data_rel = math.sqrt(float((vw * (pred - values) ** 2).sum() / max(vw.sum() * 3, 1e-20))) / max(
         float((vw * values).sum() / max(vw.sum() * 3, 1e-20)), 1e-20)
-    pe = p * (t_fit @ light) / math.pi
+    pe = p * e_fit / math.pi
     scale = (w0[:, None] * pe * f_fit).sum(0) / np.maximum((w0[:, None] * pe**2).sum(0), 1e-20)
     lr = f_fit - pe * scale
     light_rel = math.sqrt(float((w0[:, None] * lr**2).sum() / max(w0.sum() * 3, 1e-20))) / max(
         float((w0[:, None] * f_fit).sum() / max(w0.sum() * 3, 1e-20)), 1e-20)
     log.info("env fit (%dx%d, %s prior): data residual %.4f, light residual %.4f", cfg.height_px, 2 * cfg.height_px,
              pri.name, data_rel, light_rel)
-    return EnvFit(light.reshape(cfg.height_px, 2 * cfg.height_px, 3).astype(np.float32), albedo, irr, data_rel,
-                  light_rel, done, pri.name)
+    cells = light.reshape(cfg.height_px, 2 * cfg.height_px, 3).copy()
+    if sun_dir is not None:  # the map holds the sun in its cell (energy preserving), the record its exact direction
+        u, v = direction_to_uv(sun_dir)
+        j, i = min(int(v * cfg.height_px), cfg.height_px - 1), min(int(u * 2 * cfg.height_px), 2 * cfg.height_px - 1)
+        cells[j, i] += sun_rgb / pixel_solid_angles(cfg.height_px, 2 * cfg.height_px)[j]
+    return EnvFit(cells.astype(np.float32), albedo, irr, data_rel, light_rel, done, pri.name,
+                  None if sun_dir is None else sun_dir, None if sun_dir is None else sun_rgb)
 
 
 # --------------------------------------------------------------------------- light diagnostics (pure)
