@@ -42,7 +42,7 @@ from scipy.optimize import nnls
 
 from hdri.sphere import direction_to_uv, luminance, pixel_directions, pixel_solid_angles
 from nersemble_scan.raycast import Raycaster
-from nersemble_scan.shfit import AlbedoPrior, ConstantPrior, solve_albedo
+from nersemble_scan.shfit import AlbedoPrior, ConstantPrior, fit_residuals, solve_albedo
 
 log = logging.getLogger(__name__)
 
@@ -271,15 +271,7 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
     floor = 0.02 * np.mean(irr[fit_weights > 0], axis=0, keepdims=True) if np.any(fit_weights > 0) else 1e-6
     e = np.maximum(irr, floor)
     albedo = solve_albedo(values, view_weights, e)
-    pred = albedo[None] * e[None] / math.pi
-    vw = view_weights[..., None]
-    data_rel = math.sqrt(float((vw * (pred - values) ** 2).sum() / max(vw.sum() * 3, 1e-20))) / max(
-        float((vw * values).sum() / max(vw.sum() * 3, 1e-20)), 1e-20)
-    pe = p * e_fit / math.pi
-    scale = (w0[:, None] * pe * f_fit).sum(0) / np.maximum((w0[:, None] * pe**2).sum(0), 1e-20)
-    lr = f_fit - pe * scale
-    light_rel = math.sqrt(float((w0[:, None] * lr**2).sum() / max(w0.sum() * 3, 1e-20))) / max(
-        float((w0[:, None] * f_fit).sum() / max(w0.sum() * 3, 1e-20)), 1e-20)
+    data_rel, light_rel = fit_residuals(values, view_weights, albedo, e, f_fit, w0, p * e_fit / math.pi)
     log.info("env fit (%dx%d, %s prior): data residual %.4f, light residual %.4f", cfg.height_px, 2 * cfg.height_px,
              pri.name, data_rel, light_rel)
     cells = light.reshape(cfg.height_px, 2 * cfg.height_px, 3).copy()

@@ -114,6 +114,22 @@ def solve_albedo(values: np.ndarray, weights: np.ndarray, irradiance: np.ndarray
     return math.pi * num / np.maximum(den, 1e-20)
 
 
+def fit_residuals(values: np.ndarray, view_weights: np.ndarray, albedo: np.ndarray, irradiance: np.ndarray,
+                  fused: np.ndarray, fit_weights: np.ndarray, prior_shading: np.ndarray) -> tuple[float, float]:
+    """(data_rel, light_rel) of a light fit (module docstring): ``values``/``view_weights`` (V, M, 3) / (V, M),
+    ``albedo``/``irradiance`` (M, 3); ``fused`` (M', 3), ``fit_weights`` (M',) and ``prior_shading`` (M', 3) = P·E/π on
+    the fitted texels (scaled per channel by its best fit before the residual is taken)."""
+    pred = albedo[None] * irradiance[None] / math.pi
+    w = view_weights[..., None]
+    data_rel = math.sqrt(float((w * (pred - values) ** 2).sum() / max(w.sum() * 3, 1e-20))) / max(
+        float((w * values).sum() / max(w.sum() * 3, 1e-20)), 1e-20)
+    pe, fw = prior_shading, fit_weights[:, None]
+    scale = (fw * pe * fused).sum(0) / np.maximum((fw * pe**2).sum(0), 1e-20)
+    light_rel = math.sqrt(float((fw * (fused - pe * scale) ** 2).sum() / max(fit_weights.sum() * 3, 1e-20))) / max(
+        float((fw * fused).sum() / max(fit_weights.sum() * 3, 1e-20)), 1e-20)
+    return data_rel, light_rel
+
+
 def fit_sh_albedo(fused: np.ndarray, normals: np.ndarray, fit_weights: np.ndarray, values: np.ndarray,
                   view_weights: np.ndarray, prior: AlbedoPrior | None = None, iterations: int = 3,
                   white_level: float = 1.0, tol: float = 1e-6, ridge: float = DEFAULT_RIDGE) -> ShFit:
@@ -135,15 +151,6 @@ def fit_sh_albedo(fused: np.ndarray, normals: np.ndarray, fit_weights: np.ndarra
         if isinstance(pri, ConstantPrior) or change < tol:
             break
         p = pri(albedo, normals, fit_weights)
-    pred = albedo[None] * e[None] / math.pi
-    w = view_weights[..., None]
-    data_rel = math.sqrt(float((w * (pred - values) ** 2).sum() / max(w.sum() * 3, 1e-20))) / max(
-        float((w * values).sum() / max(w.sum() * 3, 1e-20)), 1e-20)
-    # light residual with the prior's best per-channel scale
-    pe = p * e / math.pi
-    scale = (fit_weights[:, None] * pe * fused).sum(0) / np.maximum((fit_weights[:, None] * pe**2).sum(0), 1e-20)
-    lr = fused - pe * scale
-    light_rel = math.sqrt(float((fit_weights[:, None] * lr**2).sum() / max(fit_weights.sum() * 3, 1e-20))) / max(
-        float((fit_weights[:, None] * fused).sum() / max(fit_weights.sum() * 3, 1e-20)), 1e-20)
+    data_rel, light_rel = fit_residuals(values, view_weights, albedo, e, fused, fit_weights, p * e / math.pi)
     log.info("SH fit (%s prior): data residual %.4f, light residual %.4f (relative)", pri.name, data_rel, light_rel)
     return ShFit(sh, albedo, e, data_rel, light_rel, done, pri.name)

@@ -94,3 +94,26 @@ def _coarse(env, hw):
     from hdri.sphere import resample_equirect
 
     return resample_equirect(env, hw[0], hw[1])
+
+
+def test_quality_record_flags_each_limit():
+    from nersemble_scan.release import QUALITY_LIMITS, quality_record
+
+    rng = np.random.default_rng(5)
+    albedo = rng.uniform(0.2, 0.6, (1000, 3))
+    irr = np.full((1000, 3), 2.0)
+    ok = quality_record(0.03, albedo, irr, 16, 8, 0.25)
+    assert not ok["flagged"] and ok["skin_at_bounds_frac"] == 0.0 and ok["skin_shadow_frac"] == 0.0
+    clipped = albedo.copy()
+    clipped[:30, 1] = 1.2  # 3 % of the skin above 1
+    shadow = irr.copy()
+    shadow[:300] = 0.2  # 30 % of the skin below a quarter of the median irradiance
+    cases = {"skin_at_bounds_frac": quality_record(0.03, clipped, irr, 16, 8, 0.25),
+             "skin_shadow_frac": quality_record(0.03, albedo, shadow, 16, 8, 0.25),
+             "data_residual_rel": quality_record(0.2, albedo, irr, 16, 8, 0.25),
+             "views_used": quality_record(0.03, albedo, irr, 6, 8, 0.25)}
+    assert cases["skin_at_bounds_frac"]["skin_at_bounds_frac"] == pytest.approx(0.03)
+    assert cases["skin_shadow_frac"]["skin_shadow_frac"] == pytest.approx(0.3)
+    for key, q in cases.items():
+        assert q["flagged"] and len(q["reasons"]) == 1 and q["reasons"][0].startswith(key)
+    assert set(QUALITY_LIMITS) <= set(ok["limits"])

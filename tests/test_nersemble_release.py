@@ -127,7 +127,7 @@ def test_sharded_build_then_package_matches(uniform_release, fixture_root, tmp_p
 
 
 def test_landmarks_detected_and_lifted_when_the_mesh_has_none(fixture_root, tmp_path):
-    from datagen.landmarks import register_detector
+    from datagen.landmarks import register_detector, to_uint8_rgb
     from nersemble_scan import reader
     from nersemble_scan.select import frontal_serial
     from renderers.camera import project_points
@@ -136,14 +136,20 @@ def test_landmarks_detected_and_lifted_when_the_mesh_has_none(fixture_root, tmp_
     geom.mkdir()
     shutil.copy(fixture_root / "geometry" / "001.obj", geom / "001.obj")  # no landmarks.json
     gt_ids = np.array(json.loads((fixture_root / "geometry" / "001.landmarks.json").read_text()))
-    cams = reader.read_cameras(fixture_root, 1)
-    cam = cams[frontal_serial(cams)]
+    cams = reader.read_cameras(fixture_root, 1, UNIFORM)
+    src = reader.open_sequence(fixture_root, 1, UNIFORM)
+    frames = {s: to_uint8_rgb(np.clip(srgb_encode(np.clip(reader.read_frame(src, 0, c), 0, 1)), 0, 1))
+              for s, c in cams.items()}  # what the detector gets
     positions = read_obj(geom / "001.obj").positions
+    used = []
 
-    class Projected:  # a stand-in detector: the true landmarks as seen by the frontal camera
+    class Projected:  # a stand-in detector: the true landmarks as seen by the camera the image came from
         name = "projected-truth"
 
         def detect(self, image):
+            serial = min(frames, key=lambda s: np.abs(frames[s].astype(float) - image).mean())
+            used.append(serial)
+            cam = cams[serial]
             k = cam.K_for(image.shape[1], image.shape[0])
             return [project_points(k, cam.world_to_camera, positions[gt_ids])[0]]
 
@@ -154,11 +160,13 @@ def test_landmarks_detected_and_lifted_when_the_mesh_has_none(fixture_root, tmp_
     scan = load_scan(tmp_path / "rel" / "nersemble_001")
     same = scan.landmarks68_vertex_ids == gt_ids
     # inner landmarks (brows, nose, eyes, lips): the hit triangle's nearest vertex is the landmark itself; jaw points
-    # seen from the frontal camera (10 deg above) lie under the chin, where the ray meets the visible surface instead
+    # seen from the upper row (3 deg above) lie under the chin, where the ray meets the visible surface instead
     err_mm = 1000 * np.linalg.norm(positions[scan.landmarks68_vertex_ids] - positions[gt_ids], axis=1)
     print(f"lifted landmarks: {same.sum()}/68 exact, median error {np.median(err_mm):.2f} mm, max {err_mm.max():.1f} mm")
     assert same[17:].sum() >= 48
     assert err_mm.max() < 15.0  # hidden points (under the chin, the nose base) land on the nearest visible surface
     assert np.median(err_mm) < 1.0
     rec = json.loads((tmp_path / "rel" / "nersemble_001" / "nersemble_scan.json").read_text())
-    assert "lifted" in rec["geometry"]["landmarks"]
+    assert "lifted" in rec["geometry"]["landmarks"] and "landmarks" in rec["geometry"]["scan_frame"]
+    assert used[0] == frontal_serial(cams)  # first the rig's frontal camera, then the one the face looks at
+    assert used[-1] in rec["geometry"]["landmarks"]
