@@ -72,7 +72,7 @@ def cmd_synth(args) -> int:
     lightings = tuple(args.lightings)
     pids = write_fixture(args.out, SynthConfig(subjects=args.subjects, seed=args.seed, image_height_px=args.height,
                                                texture_size_px=args.texture_size, spp=args.spp, layout=args.layout,
-                                               lightings=lightings))
+                                               lightings=lightings, missing_views=tuple(args.missing_views)))
     seqs = ", ".join(f"{s} = {k}" for s, k in zip(LIGHTING_SEQUENCES, lightings, strict=False))
     print(f"wrote {len(pids)} synthetic subjects ({args.layout} layout; {seqs}) to {args.out}")
     return 0
@@ -147,6 +147,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lightings", nargs="+", default=["uniform", "sunrise"], metavar="NAME",
                    help="one sequence per lighting (EXP-1-head, EXP-2-eyes, ... in order): 'uniform' or a bundled "
                    "HDRI (sunrise, courtyard, sunset, city, forest, interior, night, studio); default uniform sunrise")
+    p.add_argument("--missing-views", nargs="*", type=int, default=[], metavar="N",
+                   help="per subject (001 first): leave out the last N cameras' images, like a partial download")
     p.set_defaults(func=cmd_synth)
 
     p = sub.add_parser("select", help="write the selection table (subjects, sequence, frame, reasons)")

@@ -223,7 +223,8 @@ def convert_subject(root: Path, geometry_dir: Path, sel: Selection, cfg: BuildCo
                               fused.samples.values, fused.inlier_weights, env_cfg)
         albedo_m, irradiance, residual, light_map = efit.albedo, efit.irradiance, efit.data_rel, efit.light
         light.update(efit.to_json())
-        light["key_light_scan"] = key_direction(efit.light).tolist()
+        key = efit.sun_direction if efit.sun_direction is not None else key_direction(efit.light)
+        light["key_light_scan"] = [float(x) for x in key]
         light["note"] = "visibility by ray tests; interreflection ignored"
     elif cfg.light_fit == "sh":
         fit = fit_sh_albedo(fused.texture[s.rows, s.cols], normals_scan, fit_w, fused.samples.values,

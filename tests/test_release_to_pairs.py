@@ -18,7 +18,7 @@ def test_pairs_render_from_a_built_release(builtin_library, tmp_path):
     assert nersemble_main(["-q", "synth", "--out", str(tmp_path / "capture"), "--subjects", "2"]) == 0
     assert nersemble_main(
         ["-q", "build", "--nersemble", str(tmp_path / "capture"), "--geometry", str(tmp_path / "capture" / "geometry"),
-         "--out", str(tmp_path / "release"), "--workers", "2"]  # the engine's spawned pool
+         "--out", str(tmp_path / "release"), "--workers", "2", "--texture-size", "256"]  # the engine's spawned pool
     ) == 0
     assert nersemble_main(["-q", "verify", str(tmp_path / "release")]) == 0
     args = ["-q", "pairs", "scans", "--scans", str(tmp_path / "release"), "--hdri", str(builtin_library),
