@@ -8,7 +8,7 @@ import logging
 import numpy as np
 import pytest
 
-from datagen.jobs import JobConfig as RunConfig
+from datagen.jobs import JobConfig
 from datagen.pairs.plan import PlanConfig, Subject, build_plan, scan_view_name, subject_splits
 from datagen.pairs.run import generate
 from manifests.splits import eval_count, hash_key, rank_split
@@ -74,7 +74,7 @@ def test_one_subject_run_warns_on_console_and_in_card(builtin_library, tmp_path,
     with caplog.at_level(logging.WARNING):
         outcome = generate(
             [Subject("sphere0", VIEWS)], _cfg(builtin_library), {"hdri_library": str(builtin_library)}, out,
-            RunConfig(progress=False), layout="opendelight",
+            JobConfig(progress=False), layout="opendelight",
         )  # fmt: skip
     assert {i.split for i in outcome.items} == {"train"}
     assert any("eval" in r.getMessage() and "empty" in r.getMessage() for r in caplog.records if r.levelno == logging.WARNING)
