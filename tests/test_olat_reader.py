@@ -73,14 +73,15 @@ N_SMALL = 12
 
 
 def _write_layout(root: Path, cameras=("Cam00",), capture_id="S001", size=(6, 8), lights_sub=None):
-    """A tiny synthetic capture: OLAT frame of light id k is the constant (k, 10k, 100k); full-lit is -1."""
+    """A tiny synthetic capture: OLAT frame of light id k is the constant (k, 10k, 100k); full-lit is 5000
+    (far brighter than any OLAT frame, as on the stage)."""
     pos = fibonacci_dome(N_SMALL)
     sched = default_frame_schedule(N_SMALL, full_every=5, seed=3)
     write_light_files(root if lights_sub is None else root / lights_sub, pos, sched)
     h, w = size
     for cam in cameras:
         for f, lid in enumerate(sched):
-            val = np.array([lid, 10 * lid, 100 * lid], dtype=np.float32) if lid else np.full(3, -1.0, np.float32)
+            val = np.array([lid, 10 * lid, 100 * lid], dtype=np.float32) if lid else np.full(3, 5000.0, np.float32)
             write_exr(root / cam / capture_id / frame_file_name(capture_id, f), np.broadcast_to(val, (h, w, 3)))
     return sched
 
@@ -97,7 +98,7 @@ def test_stack_mapping_numbering_and_bad_frames(tmp_path):
     np.testing.assert_array_equal(stack.planes[0, :, 0], ids)
     np.testing.assert_array_equal(stack.planes[2, :, 7], 100 * ids)
     np.testing.assert_array_equal(stack.image(3)[2, 5], [4, 40, 400])
-    assert np.all(cap.full_lit()[0] == -1)
+    assert np.all(cap.full_lit()[0] == 5000) and cap.frame_offset == 1
     # bad frames: skipped (even if the file is missing), the light is marked invalid and zero
     bad_frame = int(np.flatnonzero(sched == 5)[0])
     cap.frame_path(bad_frame).unlink()
@@ -117,7 +118,11 @@ def test_stack_errors_size_count_downsample(tmp_path):
     with pytest.raises(OlatLayoutError, match=rf"{cap.frame_path(f).name}: mismatched image size 9x6"):
         load_stack(cap, progress=False)
     write_exr(cap.frame_path(f), np.zeros((6, 8, 3), np.float32))
-    write_exr(cap.frame_path(len(sched)), np.zeros((6, 8, 3), np.float32))  # one file too many
+    # A release may hold up to two files outside the pattern (350 files for 349 frames); three is an error.
+    for k in range(2):
+        write_exr(cap.frame_path(len(sched) + k), np.full((6, 8, 3), 5000.0, np.float32))
+    assert load_stack(cap, progress=False).valid.all() and cap.extra_files() == [len(sched) + 1, len(sched) + 2]
+    write_exr(cap.frame_path(len(sched) + 2), np.zeros((6, 8, 3), np.float32))
     with pytest.raises(OlatLayoutError, match="light pattern has"):
         load_stack(cap, progress=False)
     with pytest.raises(FileNotFoundError, match="cameras here"):

@@ -185,3 +185,23 @@ def test_given_cell_map_follows_rotation():
     assert np.array_equal(W.cell_map_index(own, 256, 512), own)  # identity, same size: used as is
     with pytest.raises(ValueError, match="integer light indices"):
         W.cell_map_index(own + 0.5, 256, 512)
+
+
+def test_yaw_batches_are_column_shifts_and_equal_the_general_path():
+    """Yaw rotations by whole map columns take the prefix-sum path; it must equal the per-rotation cells
+    (independent LUT + exact re-test path) for nearest cells, a given cell map and bad lights alike."""
+    dirs = fibonacci_dome(90)
+    dirs = (dirs - [600, 1550, 540]) / 1700.0
+    env = _env(48, seed=5)
+    w = env.shape[1]
+    rots = np.stack([rotation_y(2 * math.pi * k / 24) for k in range(24)] + [rotation_y(0.123)])  # last: not a shift
+    assert W._yaw_column_shift(rots[5], w) == 20 and W._yaw_column_shift(rots[-1], w) is None
+    valid = np.ones(90, bool)
+    valid[[7, 50]] = False
+    cell_map = W.cell_index(48, w, dirs, yaw_tilt_rotation(0.4, 0.2, 0.1))  # some other given cell map
+    for kwargs in ({}, {"valid": valid}, {"cell_map": cell_map}):
+        batch = W.light_weights_batch(env, dirs, rots, **kwargs)
+        for k in (0, 1, 5, 17, 23, 24):
+            ref = W.light_weights(env, dirs, rots[k], **kwargs)
+            np.testing.assert_allclose(batch[k], ref, rtol=1e-9, atol=1e-12)
+        assert not np.allclose(batch[1], batch[2], rtol=1e-3)

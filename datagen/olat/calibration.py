@@ -9,8 +9,8 @@ centre, px), ``b1`` (affinity), ``b2`` (skew), ``k1..k3``, ``p1``, ``p2``; per c
     dist (OpenCV order k1, k2, p1, p2, k3) = (k1, k2, P2, P1, k3)   # Metashape's P1/P2 are swapped
     world_to_camera = inverse(chunk_to_world · camera_transform)    # scale folded into the translation
 
-Colour: ``rgb' = M · (rgb - black_level)`` with an optional 3x3 ``M`` (JSON ``{"matrix": [[...]]*3,
-"black_level": b}``).
+Colour: ``rgb' = M · (rgb - black)`` with an optional 3x3 ``M`` and per-channel black level, in the official
+``colorcalib.mat`` form (text 4x4 ``[[M, black], [0 0 0 1]]``) or JSON ``{"matrix": [[...]]*3, "black_level": b}``.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 import os
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -143,22 +143,87 @@ def write_metashape_xml(path: str | os.PathLike[str], cameras) -> str:
 
 @dataclass(frozen=True)
 class ColourCalibration:
-    matrix: np.ndarray  # (3, 3)
-    black_level: float = 0.0
+    """``rgb' = M · (rgb - black)``: ``matrix`` ``(3, 3)``, ``black`` ``(3,)`` per channel (same units as rgb)."""
+
+    matrix: np.ndarray
+    black: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    source: str | None = None
 
     def apply(self, rgb: np.ndarray) -> np.ndarray:
         """``(..., 3)`` → ``(..., 3)`` float32: ``M · (rgb - black)``."""
-        x = np.asarray(rgb, dtype=np.float32) - np.float32(self.black_level)
-        return (x @ self.matrix.T.astype(np.float32)).astype(np.float32)
+        x = np.asarray(rgb, dtype=np.float32) - np.asarray(self.black, dtype=np.float32)
+        return (x @ np.asarray(self.matrix, dtype=np.float32).T).astype(np.float32)
+
+    def invert(self, rgb: np.ndarray) -> np.ndarray:
+        """The inverse map, ``M^-1 rgb' + black`` (float64): what a camera recorded before calibration."""
+        x = np.asarray(rgb, dtype=np.float64)
+        return x @ np.linalg.inv(np.asarray(self.matrix, dtype=np.float64)).T + np.asarray(self.black, dtype=np.float64)
+
+    def to_official_text(self) -> str:
+        """The official ``colorcalib.mat`` text form: a 4x4 matrix, ``[[M, black], [0 0 0 1]]``."""
+        m = np.eye(4)
+        m[:3, :3] = self.matrix
+        m[:3, 3] = self.black
+        return "\n".join(" ".join(repr(float(v)) for v in row) for row in m) + "\n"
+
+    def to_json(self) -> dict:
+        return {"matrix": np.asarray(self.matrix).tolist(), "black_level": np.asarray(self.black).tolist(),
+                "source": self.source}
+
+
+def parse_colour_matrix(m: np.ndarray, source: str) -> ColourCalibration:
+    """A 4x4 (or 3x4) ``[[M, black], [0 0 0 1]]`` array → :class:`ColourCalibration` (pure)."""
+    m = np.asarray(m, dtype=np.float64)
+    if m.shape not in ((4, 4), (3, 4)) or not np.all(np.isfinite(m)):
+        raise CalibrationError(f"{source}: expected a 4x4 colour matrix [[M, black], [0 0 0 1]] (or its 3x4 top), got shape {m.shape}")
+    if m.shape == (4, 4) and not np.allclose(m[3], [0, 0, 0, 1]):
+        raise CalibrationError(f"{source}: the last row of a 4x4 colour matrix must be 0 0 0 1, got {m[3].tolist()}")
+    if abs(np.linalg.det(m[:3, :3])) < 1e-9:
+        raise CalibrationError(f"{source}: the 3x3 colour matrix is singular")
+    return ColourCalibration(m[:3, :3].copy(), m[:3, 3].copy(), source)
 
 
 def load_colour_calibration(path: str | os.PathLike[str]) -> ColourCalibration:
+    """Colour matrix with black level from ``path``.
+
+    - the official ``colorcalib.mat``: whitespace-separated text, 4x4 ``[[M, black], [0 0 0 1]]`` (the official
+      scripts read it with ``np.loadtxt``; the relighting script subtracts ``mat[:3, 3]`` and then applies
+      ``mat[:3, :3]``);
+    - a binary MATLAB file of that name holding one 4x4/3x4 numeric variable (read with ``scipy.io.loadmat``,
+      which does not unpickle);
+    - JSON ``{"matrix": 3x3, "black_level": b or [r, g, b]}``.
+    """
     p = Path(path)
-    data = json.loads(p.read_text())
-    unknown = set(data) - {"matrix", "black_level"}
-    if unknown:
-        raise CalibrationError(f"{p}: unknown keys {sorted(unknown)}; expected 'matrix' and optional 'black_level'")
-    m = np.asarray(data.get("matrix"), dtype=np.float64)
-    if m.shape != (3, 3):
-        raise CalibrationError(f"{p}: 'matrix' must be 3x3, got shape {m.shape}")
-    return ColourCalibration(m, float(data.get("black_level", 0.0)))
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: no such colour calibration file (--colour-matrix)")
+    raw = p.read_bytes()
+    if raw.startswith(b"MATLAB"):
+        from scipy.io import loadmat
+
+        arrays = {k: v for k, v in loadmat(str(p)).items() if not k.startswith("__") and isinstance(v, np.ndarray)
+                  and v.dtype.kind in "fiu" and v.shape in ((4, 4), (3, 4))}
+        if len(arrays) != 1:
+            raise CalibrationError(f"{p}: a MATLAB colour calibration must hold exactly one 4x4 or 3x4 numeric variable, has {sorted(arrays)}")
+        return parse_colour_matrix(next(iter(arrays.values())), str(p))
+    text = raw.decode("utf-8", errors="replace").strip()
+    if text.startswith("{"):
+        data = json.loads(text)
+        unknown = set(data) - {"matrix", "black_level"}
+        if unknown:
+            raise CalibrationError(f"{p}: unknown keys {sorted(unknown)}; expected 'matrix' and optional 'black_level'")
+        m = np.asarray(data.get("matrix"), dtype=np.float64)
+        if m.shape != (3, 3):
+            raise CalibrationError(f"{p}: 'matrix' must be 3x3, got shape {m.shape}")
+        black = np.broadcast_to(np.asarray(data.get("black_level", 0.0), dtype=np.float64), (3,)).copy()
+        return ColourCalibration(m, black, str(p))
+    try:
+        rows = [[float(v) for v in line.split()] for line in text.splitlines() if line.strip()]
+        m = np.asarray(rows, dtype=np.float64)
+    except ValueError as exc:
+        raise CalibrationError(f"{p}: not a colour matrix (text 4x4, MATLAB or JSON): {exc}") from exc
+    return parse_colour_matrix(m, str(p))
+
+
+def write_colour_calibration(path: str | os.PathLike[str], colour: ColourCalibration) -> str:
+    """Write the official text form (``colorcalib.mat``) atomically; returns its sha256."""
+    return atomic_write(path, colour.to_official_text())

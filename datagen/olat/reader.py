@@ -6,7 +6,10 @@ Layout (the released extracted data)::
     ROOT/light_pattern_per_frame.json                       (or ROOT/lights/, or --lights DIR)
     ROOT/light_pattern_metadata.json
 
-Pattern frame ``f`` is stored in file number ``f + 1`` (``.000001`` holds frame 0).
+Pattern frame ``f`` is stored in file number ``f + offset``. The offset depends on the capture (the official
+alignment README lists captures whose full-lit frames sit at file numbers 0, 20, ..., 348 and captures one
+later, 1, 21, ..., 349; a release has 350 files from ``.000001``): :func:`detect_frame_offset` finds it from the
+full-lit frames, which are far brighter than any single-light frame; ``frame_offset`` forces it.
 ``light_pattern_per_frame.json`` is a list of ``[frame, light_id]`` (frames 0..F-1); ``light_id`` 0 is a
 fully lit tracking frame, otherwise a 1-based index into ``light_positions`` of
 ``light_pattern_metadata.json`` (331 xyz in mm, rig frame).
@@ -14,8 +17,10 @@ fully lit tracking frame, otherwise a 1-based index into ``light_positions`` of
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
+import math
 import os
 import re
 from collections.abc import Iterator, Sequence
@@ -24,7 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.imageio import ImageReadError, read_exr
+from datagen.olat.calibration import ColourCalibration
+from datagen.olat.codec import check_transfer, code_lut, decode_frame, decode_transfer, default_transfer
 from manifests import atomic_write
 
 log = logging.getLogger(__name__)
@@ -34,6 +40,12 @@ METADATA_NAME = "light_pattern_metadata.json"
 METADATA_KEYS = {"light_positions", "light_patterns"}
 FRAME_SUFFIXES = (".exr", ".avif")
 FULL_PATTERN_DURATION = 16.55  # the duration value the released metadata stores for each light of "full"
+MAX_EXTRA_FILES = 2  # files outside the pattern a capture may hold (350 files, 349 frames, offset 0 or 1)
+OFFSET_MIN_RATIO = 2.0  # full-lit files must be this much brighter (linear mean) than the other files sampled
+OFFSET_SAMPLES = 6  # full-lit frames decoded per candidate offset
+# The official relighting script re-exposes captures ID20088..ID20116 by 2 (sub.startswith("ID2") and
+# 88 <= int(sub[3:]) <= 116): (prefix, first number, last number, factor).
+DEFAULT_EXPOSURE_TABLE: tuple[tuple[str, int, int, float], ...] = (("ID2", 88, 116, 2.0),)
 
 
 class OlatLayoutError(ValueError):
@@ -176,9 +188,86 @@ def default_frame_schedule(n_lights: int, full_every: int = 20, seed: int = 0) -
     return np.asarray(frames, dtype=np.int64)
 
 
-def frame_file_name(capture_id: str, frame: int, suffix: str = ".exr") -> str:
-    """File name of pattern ``frame`` (file number = frame + 1)."""
-    return f"{capture_id}.{frame + 1:06d}{suffix}"
+def frame_file_name(capture_id: str, frame: int, suffix: str = ".exr", offset: int = 1) -> str:
+    """File name of pattern ``frame`` (file number = frame + offset; our own writers use offset 1)."""
+    return f"{capture_id}.{frame + offset:06d}{suffix}"
+
+
+def capture_exposure(capture_id: str, table: Sequence[Sequence] = DEFAULT_EXPOSURE_TABLE) -> float:
+    """Re-exposure factor of a capture from ``table`` rows ``(prefix, first, last, factor)``: a capture id
+    ``prefix + digits`` with ``first <= int(digits) <= last`` gets ``factor``; others 1."""
+    for prefix, first, last, factor in table:
+        rest = capture_id[len(prefix):]
+        if capture_id.startswith(prefix) and rest.isdigit() and int(first) <= int(rest) <= int(last):
+            return float(factor)
+    return 1.0
+
+
+def parse_exposure_table(doc: object, source: str = "exposure table") -> tuple[tuple[str, int, int, float], ...]:
+    """JSON ``[{"prefix": "ID2", "first": 88, "last": 116, "factor": 2.0}, ...]`` → table rows (pure)."""
+    if not isinstance(doc, list):
+        raise OlatLayoutError(f"{source}: must be a JSON list of {{prefix, first, last, factor}} objects")
+    rows = []
+    for row in doc:
+        if not isinstance(row, dict) or set(row) != {"prefix", "first", "last", "factor"}:
+            raise OlatLayoutError(f"{source}: each row needs exactly the keys prefix, first, last, factor; got {row!r}")
+        if float(row["factor"]) <= 0:
+            raise OlatLayoutError(f"{source}: factor must be positive, got {row['factor']}")
+        rows.append((str(row["prefix"]), int(row["first"]), int(row["last"]), float(row["factor"])))
+    return tuple(rows)
+
+
+@dataclass(frozen=True)
+class ReadOptions:
+    """How frame files become linear values: ``linear = clip0(M (exposure · curve(code) - black))``.
+
+    ``transfer`` None: the file type's default (gamma 2.2 for AVIF, linear for EXR). ``colour``: optional
+    colour matrix with black level (the official ``colorcalib.mat``), applied after the re-exposure as the
+    official relighting script does, then clipped at 0. ``exposure`` None: from ``exposure_table``.
+    ``frame_offset`` None: detected per capture.
+    """
+
+    transfer: str | None = None
+    colour: ColourCalibration | None = None
+    exposure: float | None = None
+    exposure_table: tuple[tuple[str, int, int, float], ...] = DEFAULT_EXPOSURE_TABLE
+    frame_offset: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.transfer is not None:
+            check_transfer(self.transfer)
+        if self.exposure is not None and not self.exposure > 0:
+            raise ValueError(f"capture exposure must be positive, got {self.exposure}")
+
+
+@dataclass(frozen=True)
+class FrameReading:
+    """The resolved reading of one capture (recorded in weights and manifests)."""
+
+    transfer: str
+    exposure: float
+    colour: ColourCalibration | None = None
+
+    def linearize(self, decoded) -> np.ndarray:
+        """A :class:`~datagen.olat.codec.DecodedFrame` → linear float32 ``(H, W, 3)``."""
+        if decoded.codes is not None:
+            img = _lut(decoded.bit_depth, self.transfer)[decoded.codes]
+        else:
+            img = decoded.values if self.transfer == "linear" else decode_transfer(decoded.values, self.transfer)
+        if self.exposure != 1.0:
+            img = img * np.float32(self.exposure)
+        if self.colour is not None:
+            img = np.maximum(self.colour.apply(img), 0.0)
+        return np.asarray(img, dtype=np.float32)
+
+    def to_json(self) -> dict:
+        return {"transfer": self.transfer, "capture_exposure": self.exposure,
+                "colour": None if self.colour is None else self.colour.to_json()}
+
+
+@functools.lru_cache(maxsize=8)
+def _lut(bit_depth: int, transfer: str) -> np.ndarray:
+    return code_lut(bit_depth, transfer)
 
 
 def _downsample(img: np.ndarray, factor: int) -> np.ndarray:
@@ -190,76 +279,77 @@ def _downsample(img: np.ndarray, factor: int) -> np.ndarray:
     return crop.reshape(h2, factor, w2, factor, -1).mean(axis=(1, 3), dtype=np.float64).astype(np.float32)
 
 
-def read_frame_image(path: Path) -> np.ndarray:
-    """One frame as float32 ``(H, W, 3)`` linear RGB (EXR; AVIF decoded to [0, 1] without a curve)."""
-    if path.suffix.lower() == ".exr":
-        img = read_exr(path)
-    else:
-        import cv2
-
-        arr = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if arr is None:
-            raise ImageReadError(
-                f"{path}: cannot decode AVIF (this OpenCV build lacks an AVIF reader); use the EXR release"
-            )
-        scale = 65535.0 if arr.dtype == np.uint16 else 255.0
-        img = np.ascontiguousarray(arr[..., 2::-1], dtype=np.float32) / scale  # linear: no colour curve
-    if img.ndim != 3 or img.shape[2] != 3:
-        raise ImageReadError(f"{path}: expected an RGB image, got shape {img.shape}")
-    return img
+def read_frame_image(path: Path, reading: FrameReading | None = None) -> np.ndarray:
+    """One frame as float32 ``(H, W, 3)`` linear RGB (default reading: the file type's transfer, no matrix)."""
+    r = reading or FrameReading(default_transfer(path.suffix), 1.0)
+    return r.linearize(decode_frame(path))
 
 
 @dataclass(frozen=True)
 class OlatCapture:
-    """One subject-camera capture folder ``ROOT/<camera>/<capture_id>``."""
+    """One subject-camera capture folder ``ROOT/<camera>/<capture_id>``; file number = frame + ``frame_offset``."""
 
     root: Path
     camera: str
     capture_id: str
     lights: LightFiles
     suffix: str = ".exr"
+    frame_offset: int = 1
+    reading: FrameReading | None = None
+    offset_evidence: dict | None = None
 
     @property
     def folder(self) -> Path:
         return self.root / self.camera / self.capture_id
 
+    @property
+    def frame_reading(self) -> FrameReading:
+        return self.reading or FrameReading(default_transfer(self.suffix), 1.0)
+
     def frame_path(self, frame: int) -> Path:
-        return self.folder / frame_file_name(self.capture_id, frame, self.suffix)
+        return self.folder / frame_file_name(self.capture_id, frame, self.suffix, self.frame_offset)
+
+    def file_numbers(self) -> set[int]:
+        return present_file_numbers(self.folder, self.capture_id, self.suffix)
 
     def present_frames(self) -> set[int]:
-        pat = re.compile(re.escape(self.capture_id) + r"\.(\d{6})" + re.escape(self.suffix) + "$")
-        out = set()
-        for f in self.folder.iterdir():
-            m = pat.match(f.name)
-            if m:
-                out.add(int(m.group(1)) - 1)
-        return out
+        return {n - self.frame_offset for n in self.file_numbers()}
+
+    def extra_files(self) -> list[int]:
+        """File numbers outside the pattern (e.g. the 350th file of a release)."""
+        n = self.lights.n_frames
+        return sorted(f + self.frame_offset for f in self.present_frames() if f >= n or f < 0)
 
     def check(self, bad_frames: Sequence[int] = ()) -> None:
         """Frame count and light coverage; raises :class:`OlatLayoutError` naming what is wrong."""
         present = self.present_frames()
         n = self.lights.n_frames
-        extra = sorted(f for f in present if f >= n or f < 0)
-        if extra:
+        extra = self.extra_files()
+        if len(extra) > MAX_EXTRA_FILES:
             raise OlatLayoutError(
                 f"{self.folder}: {len(present)} frame files but the light pattern has {n} frames (files "
-                f"{[f + 1 for f in extra[:5]]} are beyond it); wrong light files? pass --lights DIR"
+                f"{extra[:5]} are beyond it with file = frame + {self.frame_offset}); wrong light files? pass --lights DIR"
             )
         bad = set(int(b) for b in bad_frames)
-        missing = sorted(set(range(n)) - present - bad)
+        olat = set(int(f) for f in self.lights.frame_of_light())
+        missing = sorted(olat - present - bad)
         if missing:
             lids = [int(self.lights.frame_light[f]) for f in missing[:5]]
             raise OlatLayoutError(
                 f"{self.folder}: wrong frame count: {len(present)} of {n} frame files; missing file numbers "
-                f"{[f + 1 for f in missing[:5]]} (light ids {lids}); list them as bad frames to skip them"
+                f"{[f + self.frame_offset for f in missing[:5]]} (light ids {lids}) with file = frame + "
+                f"{self.frame_offset}; list them as bad frames to skip them, or check --frame-offset"
             )
+
+    def read(self, frame: int, downsample: int = 1) -> np.ndarray:
+        return _downsample(read_frame_image(self.frame_path(int(frame)), self.frame_reading), downsample)
 
     def image_size(self, bad_frames: Sequence[int] = ()) -> tuple[int, int]:
         """``(H, W)`` of the first readable OLAT frame."""
         bad = set(bad_frames)
         for frame in self.lights.frame_of_light():
             if frame not in bad:
-                return read_frame_image(self.frame_path(int(frame))).shape[:2]
+                return decode_frame(self.frame_path(int(frame))).shape
         raise OlatLayoutError(f"{self.folder}: every OLAT frame is listed as bad")
 
     def iter_olat(self, bad_frames: Sequence[int] = (), downsample: int = 1) -> Iterator[tuple[int, np.ndarray]]:
@@ -268,10 +358,89 @@ class OlatCapture:
         for li, frame in enumerate(self.lights.frame_of_light()):
             if int(frame) in bad:
                 continue
-            yield li, _downsample(read_frame_image(self.frame_path(int(frame))), downsample)
+            yield li, self.read(int(frame), downsample)
 
     def full_lit(self, downsample: int = 1) -> list[np.ndarray]:
-        return [_downsample(read_frame_image(self.frame_path(int(f))), downsample) for f in self.lights.full_lit_frames()]
+        present = self.present_frames()
+        return [self.read(int(f), downsample) for f in self.lights.full_lit_frames() if int(f) in present]
+
+    def record(self) -> dict:
+        """What was read and how (for weights.json and manifests)."""
+        return {"camera": self.camera, "capture_id": self.capture_id, "suffix": self.suffix,
+                "frame_offset": self.frame_offset, "file_numbers": "file = pattern frame + frame_offset",
+                "extra_files": self.extra_files(), "offset_evidence": self.offset_evidence,
+                **self.frame_reading.to_json()}
+
+
+def present_file_numbers(folder: Path, capture_id: str, suffix: str) -> set[int]:
+    pat = re.compile(re.escape(capture_id) + r"\.(\d{6})" + re.escape(suffix) + "$")
+    return {int(m.group(1)) for f in folder.iterdir() if (m := pat.match(f.name))}
+
+
+def feasible_offsets(file_numbers: set[int], lights: LightFiles, bad_frames: Sequence[int] = ()) -> list[int]:
+    """Offsets (file = frame + offset) under which every OLAT frame that is not bad has its file."""
+    if not file_numbers:
+        return []
+    bad = set(int(b) for b in bad_frames)
+    olat = [int(f) for f in lights.frame_of_light() if int(f) not in bad]
+    lo, hi = min(file_numbers) - lights.n_frames, max(file_numbers)
+    return [o for o in range(lo, hi + 1) if all(f + o in file_numbers for f in olat)]
+
+
+def detect_frame_offset(
+    folder: Path, capture_id: str, suffix: str, lights: LightFiles, reading: FrameReading,
+    bad_frames: Sequence[int] = (),
+) -> tuple[int, dict]:
+    """The file ↔ pattern offset of one capture, from the full-lit frames (far brighter than any OLAT frame).
+
+    For every feasible offset, up to ``OFFSET_SAMPLES`` of its full-lit files (interior ones first) are decoded;
+    the offset whose full-lit files are all brighter than ``OFFSET_MIN_RATIO`` times the median of every other
+    sampled file wins. Returns ``(offset, evidence)``; raises :class:`OlatLayoutError` when none fits.
+    """
+    numbers = present_file_numbers(folder, capture_id, suffix)
+    cands = feasible_offsets(numbers, lights, bad_frames)
+    if not cands:
+        raise OlatLayoutError(
+            f"{folder}: no file <-> pattern offset fits: {len(numbers)} files cannot hold the {lights.n_lights} "
+            f"OLAT frames of the {lights.n_frames}-frame pattern at any offset; wrong light files (--lights) or missing files"
+        )
+    full = [int(f) for f in lights.full_lit_frames()]
+    interior = full[1:-1] or full
+    picks = [interior[i] for i in np.linspace(0, len(interior) - 1, min(OFFSET_SAMPLES, len(interior))).round().astype(int)]
+    cache: dict[int, float] = {}
+
+    def brightness(n: int) -> float:
+        if n not in cache:
+            img = reading.linearize(decode_frame(folder / f"{capture_id}.{n:06d}{suffix}"))
+            cache[n] = float(img.mean(dtype=np.float64))
+        return cache[n]
+
+    sets = {o: [f + o for f in picks if f + o in numbers] for o in cands}
+    for o in cands:
+        for n in sets[o]:
+            brightness(n)
+    best, best_ratio = None, 0.0
+    for o in cands:
+        own = [cache[n] for n in sets[o]]
+        others = [v for n, v in cache.items() if n not in sets[o]]
+        if not own or not others:
+            continue
+        ref = float(np.median(others))
+        ratio = min(own) / ref if ref > 0 else (math.inf if min(own) > 0 else 0.0)
+        if ratio > best_ratio:
+            best, best_ratio = o, ratio
+    evidence = {"candidates": cands, "sampled_frames": picks, "ratio": best_ratio if math.isfinite(best_ratio) else None,
+                "min_ratio": OFFSET_MIN_RATIO}
+    if len(cands) == 1 and best is None:
+        return cands[0], {**evidence, "note": "only one offset is feasible"}
+    if best is None or best_ratio < OFFSET_MIN_RATIO:
+        raise OlatLayoutError(
+            f"{folder}: no file <-> pattern offset fits: at the best offset ({best}) the full-lit files are only "
+            f"{best_ratio:.2f}x as bright as the others (need {OFFSET_MIN_RATIO}x); check the light files (--lights) "
+            f"or force it with --frame-offset N (file = frame + N)"
+        )
+    log.info("%s: file = frame + %d (full-lit files %.1fx brighter than the others)", folder, best, best_ratio)
+    return best, {**evidence, "offset": best}
 
 
 @dataclass(frozen=True)
@@ -310,8 +479,14 @@ def open_capture(
     camera: str,
     subject: str,
     lights_dir: str | os.PathLike[str] | None = None,
+    read: ReadOptions | None = None,
+    bad_frames: Sequence[int] = (),
 ) -> OlatCapture:
-    """Locate ``ROOT/<camera>/<subject>``; ``subject`` may be a unique prefix of the capture id."""
+    """Locate ``ROOT/<camera>/<subject>``; ``subject`` may be a unique prefix of the capture id.
+
+    Resolves how its files are read (``read``: transfer, colour matrix, re-exposure) and the file ↔ pattern
+    offset (forced by ``read.frame_offset``, else detected from the full-lit frames).
+    """
     r = Path(root)
     cam_dir = r / camera
     if not cam_dir.is_dir():
@@ -327,8 +502,17 @@ def open_capture(
         capture_id = hits[0]
     lights = load_light_files(r, lights_dir)
     folder = cam_dir / capture_id
-    suffix = next((s for s in FRAME_SUFFIXES if any(folder.glob(f"{capture_id}.*{s}"))), ".exr")
-    return OlatCapture(r, camera, capture_id, lights, suffix)
+    suffix = next((s for s in FRAME_SUFFIXES if any(folder.glob(f"{capture_id}.*{s}"))), None)
+    if suffix is None:
+        raise OlatLayoutError(f"{folder}: no frame files {capture_id}.NNNNNN.exr or .avif")
+    opts = read or ReadOptions()
+    exposure = opts.exposure if opts.exposure is not None else capture_exposure(capture_id, opts.exposure_table)
+    reading = FrameReading(opts.transfer or default_transfer(suffix), exposure, opts.colour)
+    if opts.frame_offset is not None:
+        offset, evidence = int(opts.frame_offset), {"offset": int(opts.frame_offset), "forced": True}
+    else:
+        offset, evidence = detect_frame_offset(folder, capture_id, suffix, lights, reading, bad_frames)
+    return OlatCapture(r, camera, capture_id, lights, suffix, offset, reading, evidence)
 
 
 def load_stack(

@@ -383,6 +383,63 @@ def light_weights(
     return _weights(_radiance(env), h, w, light_dirs, env_to_world, basis, cell_map, valid)
 
 
+def _yaw_column_shift(r: np.ndarray, width: int) -> int | None:
+    """``s`` if ``r`` is a yaw by a whole number ``s`` of map columns (``alpha = 2π s / W``), else None."""
+    alpha = _yaw_angle(check_rotation(r))
+    if alpha is None:
+        return None
+    s = alpha * width / (2.0 * math.pi)
+    k = round(s)
+    return k % width if abs(s - k) < 1e-7 else None
+
+
+@dataclass(frozen=True)
+class _Runs:
+    """Cells of an unrotated map as runs along rows: run r covers row ``row[r]``, columns ``[start[r], stop[r])``."""
+
+    row: np.ndarray
+    start: np.ndarray
+    stop: np.ndarray
+    cell: np.ndarray
+
+
+def _runs(cells: np.ndarray) -> _Runs:
+    h, w = cells.shape
+    change = np.ones((h, w), dtype=bool)
+    change[:, 1:] = cells[:, 1:] != cells[:, :-1]
+    row, start = np.nonzero(change)
+    order = np.lexsort((start, row))
+    row, start = row[order], start[order]
+    stop = np.empty_like(start)
+    stop[:-1] = start[1:]
+    last = np.ones(len(row), dtype=bool)
+    last[:-1] = row[1:] != row[:-1]
+    stop[last] = w
+    return _Runs(row, start, stop, cells[row, start].astype(np.int64))
+
+
+def _weights_by_shift(radiance: np.ndarray, height: int, width: int, cells0: np.ndarray, shifts: np.ndarray, n: int) -> np.ndarray:
+    """Weights of yaw rotations by whole columns, ``(K, N, C)``: a yaw by ``s`` columns gives the cells of the
+    unrotated map shifted by ``s`` columns (world direction of pixel (j, i) = unrotated direction of (j, i - s)),
+    so ``w[n] = Σ_runs of cell n Σ_{i in run} R[j, i + s]``: two look-ups in per-row prefix sums per run."""
+    runs = _runs(cells0)
+    c = radiance.shape[0]
+    rows = radiance.reshape(c, height, width)
+    pre = np.zeros((c, height, 2 * width + 1))
+    np.cumsum(np.concatenate([rows, rows], axis=2), axis=2, out=pre[:, :, 1:])
+    pre = pre.reshape(c, -1)
+    base = runs.row * (2 * width + 1)
+    k = len(shifts)
+    out = np.empty((k, n, c))
+    bins = (runs.cell[None, :] + n * np.arange(k)[:, None]).ravel()
+    lo = (base[None, :] + runs.start[None, :] + shifts[:, None]).ravel()
+    hi = (base[None, :] + runs.stop[None, :] + shifts[:, None]).ravel()
+    for ch in range(c):
+        vals = pre[ch, hi] - pre[ch, lo]
+        out[:, :, ch] = np.bincount(bins, weights=vals, minlength=k * n).reshape(k, n)
+    return out
+
+
 def light_weights_batch(
     env: np.ndarray,
     light_dirs: np.ndarray,
@@ -392,10 +449,35 @@ def light_weights_batch(
     cell_map: np.ndarray | None = None,
     valid: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Weights for many ``env_to_world`` rotations ``(K, 3, 3)`` → ``(K, N, C)`` float64."""
+    """Weights for many ``env_to_world`` rotations ``(K, 3, 3)`` → ``(K, N, C)`` float64.
+
+    Yaw rotations by a whole number of map columns (e.g. ``--rotations N`` with N dividing the map width) are
+    column shifts of one cell map (nearest cells or a given cell map of the map's size): their weights come
+    from per-row prefix sums, a few ms for hundreds of rotations. Other rotations take the general path.
+    """
     h, w = np.asarray(env).shape[:2]
     rad = _radiance(env)
-    return np.stack([_weights(rad, h, w, light_dirs, r, basis, cell_map, valid) for r in np.asarray(rotations)])
+    rots = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
+    n = int(np.asarray(light_dirs).shape[0])
+    out = np.empty((len(rots), n, rad.shape[0]))
+    shifts = [_yaw_column_shift(r, w) for r in rots]
+    fast = [i for i, s in enumerate(shifts) if s is not None]
+    shiftable = basis == "nearest" or (cell_map is not None and np.asarray(cell_map).shape == (h, w))
+    if shiftable and len(fast) > 1:
+        if cell_map is not None:
+            cells0 = cell_map_index(cell_map, h, w, None, light_dirs, valid)
+            if cells0.max() >= n:
+                raise ValueError(f"cell map holds light index {int(cells0.max())} but the rig has {n} lights")
+        else:
+            cells0 = cell_index(h, w, light_dirs, None, valid)
+        out[fast] = _weights_by_shift(rad, h, w, cells0, np.asarray([shifts[i] for i in fast], dtype=np.int64), n)
+    else:
+        fast = []
+    done = set(fast)
+    for i, r in enumerate(rots):
+        if i not in done:
+            out[i] = _weights(rad, h, w, light_dirs, r, basis, cell_map, valid)
+    return out
 
 
 def cell_solid_angles(height: int, width: int, light_dirs: np.ndarray, basis: str = "nearest", valid=None) -> np.ndarray:
