@@ -130,6 +130,20 @@ def test_relight_command_end_to_end(tmp_path, rig, sphere):
     albedo = read_exr(tmp_path / "out" / "albedo.exr")
     centre = np.unravel_index(np.argmax(sphere.normals[..., 2]), sphere.mask.shape)
     np.testing.assert_allclose(albedo[centre], sphere.albedo[centre], rtol=5e-3)
+    assert doc["storage"]["mode"] == "float32"
+    # Half-precision storage (float32 tiles) and streaming (frames decoded once per pass, 1 output per pass
+    # under a tiny memory bound) give the same images and albedo.
+    for mode, rtol, extra in (("float16", 2e-3, []), ("stream", 1e-5, ["--batch", "1"])):
+        a2 = _parser().parse_args(["olat", "relight", "--olat", str(root), "--subject", "S7", "--camera", "Cam00",
+                                   "--hdri", str(hdri), "--rotations", "2", "--exposure", "0.7", "--bad-frames",
+                                   str(bad), "--out", str(tmp_path / mode), "--storage", mode, *extra])
+        assert a2.func(a2) == 0
+        d2 = json.loads((tmp_path / mode / "weights.json").read_text())
+        assert d2["storage"]["mode"] == mode and len(d2["images"]) == 2
+        for k in range(2):
+            ref = read_exr(tmp_path / "out" / f"relit_{k:04d}.exr")
+            np.testing.assert_allclose(read_exr(tmp_path / mode / f"relit_{k:04d}.exr"), ref, rtol=rtol, atol=rtol * ref.max())
+        np.testing.assert_allclose(read_exr(tmp_path / mode / "albedo.exr"), albedo, rtol=rtol, atol=rtol)
 
 
 def test_rotation_arguments():

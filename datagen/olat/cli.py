@@ -54,9 +54,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--scan", type=Path, default=None,
                    help="a scan folder (renderers.scan format; e.g. from `datagen scan synth`) rendered diffuse-only "
                         "instead of the built-in spheres")
+    s.add_argument("--release", choices=["faceolat-avif"], default=None,
+                   help="write the subject exactly as FaceOLAT is released: portrait frames (width --resolution, "
+                        "height x4096/2160), gamma 2.2 after an inverse colour matrix, AVIF q95, 350 files, plus "
+                        "its linear truth under ROOT/groundtruth (see docs/olat.md)")
+    s.add_argument("--extra-frame", choices=["end", "start"], default="end",
+                   help="with --release: where the 350th file is (end: file = frame + 1; start: file = frame + 2)")
+    s.add_argument("--bit-depth", type=int, choices=[8, 10, 12], default=8, help="with --release: AVIF bits (default 8)")
+    s.add_argument("--no-colour-calibration", action="store_true",
+                   help="with --release: keep the camera's raw colours (the official --no-color-calibration form); "
+                        "read it with --colour-matrix ROOT/colorcalib.mat")
+    s.add_argument("--capture-id", default=None, help="with --release: capture id (default ID20001, or the scan id)")
     s.set_defaults(func=_cmd_synth)
 
-    r = osub.add_parser("relight", help="relight one subject-camera stack under an HDRI", epilog=RELIGHT_EPILOG,
+    r = osub.add_parser("relight", help="relight one subject-camera stack under an HDRI", epilog=RELIGHT_EPILOG + READ_HELP,
                         formatter_class=argparse.RawDescriptionHelpFormatter)
     r.add_argument("--olat", required=True, type=Path, help="FaceOLAT ROOT (CamXX/<capture id>/...)")
     r.add_argument("--subject", required=True, help="capture id (or a unique prefix of it)")
@@ -79,7 +90,56 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--albedo-normal", default="0,0,1", help="reference world normal of the albedo proxy")
     r.add_argument("--batch", type=int, default=16, help="rotations relit per matrix product")
     r.add_argument("--device", default="cpu", help="cpu (default), cuda or auto")
+    r.add_argument("--storage", choices=["auto", "float32", "float16", "stream"], default="auto",
+                   help="stack in memory as float32, float16 (half the memory, float32 tiles for the product) or "
+                        "stream (frames decoded once per batch, nothing but a group of frames and the outputs held); "
+                        "auto: the first that fits --max-memory-gb")
+    r.add_argument("--max-memory-gb", type=float, default=8.0, help="memory bound for --storage auto (default 8)")
+    add_read_arguments(r)
     r.set_defaults(func=_cmd_relight)
+
+
+READ_HELP = """\
+reading a release (recorded in weights.json / the manifest):
+  --transfer        gamma2.2 (default for .avif: the official colour-calibration step writes x ** (1/2.2)),
+                    linear (default for .exr; the official relighting script's default), srgb (its --srgb-input)
+  --colour-matrix   the official colorcalib.mat (4x4 text [[M, black], [0 0 0 1]]; a MATLAB file or
+                    {"matrix", "black_level"} JSON also work): linear = M (exposure * curve(x) - black)
+  --capture-exposure F / --exposure-table JSON: re-exposure per capture (default: the official x2 for
+                    ID20088..ID20116; table rows {"prefix": "ID2", "first": 88, "last": 116, "factor": 2})
+  --frame-offset N  file number = pattern frame + N (default: detected from the full-lit frames)
+"""
+
+
+def add_read_arguments(p: argparse.ArgumentParser) -> None:
+    """The options that say how a release's files are read (shared with ``datagen pairs olat``)."""
+    from datagen.olat.codec import TRANSFERS
+
+    g = p.add_argument_group("reading a release")
+    g.add_argument("--transfer", choices=TRANSFERS, default=None,
+                   help="transfer curve of the files (default: gamma2.2 for AVIF, linear for EXR)")
+    g.add_argument("--colour-matrix", type=Path, default=None,
+                   help="colour matrix with black level, the official colorcalib.mat form (default: none)")
+    g.add_argument("--capture-exposure", type=float, default=None,
+                   help="re-exposure factor of the capture (default: from --exposure-table)")
+    g.add_argument("--exposure-table", default=None,
+                   help="JSON text or .json file of re-exposure rows; 'none' for no table (default: official x2 for ID20088-ID20116)")
+    g.add_argument("--frame-offset", type=int, default=None,
+                   help="file number = pattern frame + N (default: detected per capture from the full-lit frames)")
+
+
+def read_options_from(args: argparse.Namespace):
+    from datagen.olat.calibration import load_colour_calibration
+    from datagen.olat.reader import DEFAULT_EXPOSURE_TABLE, ReadOptions, parse_exposure_table
+
+    colour = None if args.colour_matrix is None else load_colour_calibration(args.colour_matrix)
+    if args.exposure_table is None:
+        table = DEFAULT_EXPOSURE_TABLE
+    elif str(args.exposure_table).lower() == "none":
+        table = ()
+    else:
+        table = parse_exposure_table(_json_arg(args.exposure_table), "--exposure-table")
+    return ReadOptions(args.transfer, colour, args.capture_exposure, table, args.frame_offset)
 
 
 def _floats(text: str, n: int, name: str) -> np.ndarray:
@@ -123,45 +183,80 @@ def relight_to_dir(args: argparse.Namespace) -> dict:
 
     from datagen.imageio import read_exr, write_exr, write_png
     from datagen.olat.reader import load_stack, open_capture
-    from datagen.olat.relight import Relighter, albedo_proxy, to_images
+    from datagen.olat.relight import Relighter, to_images
     from datagen.olat.rig import LightRig
     from datagen.olat.weights import light_weights_batch
     from hdri.library import load_map
     from manifests import atomic_write, sha256_file
 
     rotations = parse_rotations(args.rotations, args.env_to_world)
-    capture = open_capture(args.olat, args.camera, args.subject, args.lights)
+    bad = [int(x) for x in args.bad_frames.split(",") if x.strip()]
+    capture = open_capture(args.olat, args.camera, args.subject, args.lights, read_options_from(args), bad)
     centre = None if args.center is None else _floats(args.center, 3, "--center")
     r2w = None if args.rig_to_world is None else np.asarray(_json_arg(args.rig_to_world), dtype=np.float64)
     rig = LightRig.from_positions(capture.lights.positions_mm, centre, r2w)
-    bad = [int(x) for x in args.bad_frames.split(",") if x.strip()]
-    stack = load_stack(capture, bad, args.downsample)
+    from datagen.olat.relight import albedo_from_uniform, memory_bytes, relight_stream, uniform_weights
+
+    h, w = capture.image_size(bad)
+    h, w = h // args.downsample, w // args.downsample
+    n_valid = capture.lights.n_lights
+    budget = int(args.max_memory_gb * 2**30)
+    batch = int(args.batch)
+    mode = args.storage
+    if mode == "auto":
+        mode = next((m for m in ("float32", "float16") if memory_bytes(n_valid, h * w, batch, m) <= budget), "stream")
     env = load_map(Path(args.hdri)).astype(np.float64)
     cell_map = None if args.cell_map is None else read_exr(args.cell_map)
     dirs = rig.directions_world
     out = Path(args.out)
-    relighter = Relighter(stack, args.device)
     images = []
     hdri_sha = sha256_file(args.hdri)
-    for s in tqdm(range(0, len(rotations), args.batch), desc="relight", unit="batch"):
-        rots = rotations[s : s + args.batch]
-        w = light_weights_batch(env, dirs, rots, basis=args.basis, cell_map=cell_map, valid=stack.valid)
-        relit = to_images(relighter.relight(w, args.exposure), stack.height, stack.width)
-        for j, (r, img, wk) in enumerate(zip(rots, relit, w, strict=True)):
+    normal = _floats(args.albedo_normal, 3, "--albedo-normal")
+    bad_set = set(bad)
+    valid = np.array([int(f) not in bad_set for f in capture.lights.frame_of_light()])
+    omega = uniform_weights(dirs, valid, basis=args.basis, cell_map=cell_map)
+    uniform_w = np.repeat(omega[None, :, None], 3, axis=2)
+    if mode == "stream":
+        # Outputs per pass: as many as fit beside one group of frames (each pass decodes the frames once).
+        room = budget - memory_bytes(n_valid, h * w, 0, "stream")
+        batch = max(1, min(batch, room // (12 * h * w) - 1))
+        relighter = None
+        log.info("stream mode: %d outputs per decode pass (%.1f GB bound)", batch, memory_bytes(n_valid, h * w, batch + 1, "stream") / 2**30)
+    else:
+        stack = load_stack(capture, bad, args.downsample, dtype=np.float16 if mode == "float16" else np.float32)
+        relighter = Relighter(stack, args.device)
+    albedo = None
+    for s in tqdm(range(0, len(rotations), batch), desc="relight", unit="batch"):
+        rots = rotations[s : s + batch]
+        wts = light_weights_batch(env, dirs, rots, basis=args.basis, cell_map=cell_map, valid=valid)
+        if relighter is not None:
+            relit = to_images(relighter.relight(wts, args.exposure), h, w)
+        else:
+            extra = s == 0  # the unit environment rides along in the first pass (albedo proxy)
+            wall = np.concatenate([wts * args.exposure, uniform_w]) if extra else wts * args.exposure
+            planar = relight_stream(capture.iter_olat(bad, args.downsample), capture.lights.n_lights, h * w, wall,
+                                    1.0, valid)
+            relit = to_images(planar, h, w)
+            if extra:
+                albedo = albedo_from_uniform(relit[-1], dirs, omega, reference_normal=tuple(normal))
+                relit = relit[:-1]
+        for j, (r, img, wk) in enumerate(zip(rots, relit, wts, strict=True)):
             k = s + j
             write_exr(out / f"relit_{k:04d}.exr", img)
             write_png(out / f"relit_{k:04d}.png", img, srgb=True)
             images.append({"index": k, "exr_path": f"relit_{k:04d}.exr", "png_path": f"relit_{k:04d}.png",
                            "hdri": str(args.hdri), "hdri_sha256": hdri_sha, "env_to_world": r.tolist(),
                            "exposure": float(args.exposure), "weights": wk.tolist()})
-    normal = _floats(args.albedo_normal, 3, "--albedo-normal")
-    albedo = albedo_proxy(stack, dirs, reference_normal=tuple(normal), basis=args.basis, cell_map=cell_map,
-                          device=args.device)
+    if relighter is not None:
+        albedo = albedo_from_uniform(to_images(relighter.relight(uniform_w), h, w)[0], dirs, omega,
+                                     reference_normal=tuple(normal))
     write_exr(out / "albedo.exr", albedo)
+    stack_w, stack_h = w, h
     doc = {
-        "capture": {"root": str(args.olat), "camera": capture.camera, "capture_id": capture.capture_id,
-                    "bad_frames": bad, "downsample": args.downsample, "size_px": [stack.width, stack.height]},
-        "rig": {**rig.to_json(), "n_lights": rig.n_lights, "valid_lights": stack.valid.tolist()},
+        "capture": {"root": str(args.olat), **capture.record(),
+                    "bad_frames": bad, "downsample": args.downsample, "size_px": [stack_w, stack_h]},
+        "storage": {"mode": mode, "batch": batch, "bound_bytes": memory_bytes(n_valid, h * w, batch + 1, mode)},
+        "rig": {**rig.to_json(), "n_lights": rig.n_lights, "valid_lights": valid.tolist()},
         "basis": "cell_map" if cell_map is not None else args.basis,
         "cell_map": None if args.cell_map is None else str(args.cell_map),
         "weights_units": "radiance*sr (irradiance of light i facing it); relit = exposure * sum_i w_i * OLAT_i",
@@ -192,6 +287,17 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         scan = str(Path(args.scan).resolve())
     if args.cameras < 1 or args.resolution < 4:
         raise ValueError("--cameras must be >= 1 and --resolution >= 4")
+    if args.release is not None:
+        from datagen.olat.release import ReleaseConfig, release_size, write_synth_release
+
+        cfg = SynthConfig(cameras=args.cameras, resolution_px=args.resolution, seed=args.seed, spp=args.spp, scan=scan,
+                          height_px=release_size(args.resolution)[1])
+        rcfg = ReleaseConfig(bit_depth=args.bit_depth, extra_frame=args.extra_frame,
+                             colour_calibrated=not args.no_colour_calibration)
+        summary = write_synth_release(args.out, cfg, rcfg, args.capture_id)
+        print(f"wrote {summary['capture_id']} ({len(summary['cameras'])} cameras) in the FaceOLAT AVIF release form to "
+              f"{args.out} (file = frame + {summary['frame_offset']})")
+        return 0
     cfg = SynthConfig(cameras=args.cameras, resolution_px=args.resolution, seed=args.seed, spp=args.spp, scan=scan)
     summary = write_synth_subject(args.out, cfg)
     print(f"wrote synthetic subject {summary['capture_id']} ({len(summary['cameras'])} cameras) to {args.out}")

@@ -239,6 +239,26 @@ class ReadOptions:
         if self.exposure is not None and not self.exposure > 0:
             raise ValueError(f"capture exposure must be positive, got {self.exposure}")
 
+    def to_json(self) -> dict:
+        """A JSON form (for job contexts); :meth:`from_json` reads it back."""
+        return {"transfer": self.transfer, "colour": None if self.colour is None else self.colour.to_json(),
+                "exposure": self.exposure, "exposure_table": [list(r) for r in self.exposure_table],
+                "frame_offset": self.frame_offset}
+
+    @classmethod
+    def from_json(cls, doc: dict | None) -> ReadOptions:
+        if not doc:
+            return cls()
+        unknown = set(doc) - {"transfer", "colour", "exposure", "exposure_table", "frame_offset"}
+        if unknown:
+            raise ValueError(f"read options: unknown keys {sorted(unknown)}")
+        c = doc.get("colour")
+        colour = None if c is None else ColourCalibration(np.asarray(c["matrix"], np.float64),
+                                                          np.asarray(c["black_level"], np.float64), c.get("source"))
+        table = DEFAULT_EXPOSURE_TABLE if doc.get("exposure_table") is None else tuple(
+            (str(a), int(b), int(c_), float(d)) for a, b, c_, d in doc["exposure_table"])
+        return cls(doc.get("transfer"), colour, doc.get("exposure"), table, doc.get("frame_offset"))
+
 
 @dataclass(frozen=True)
 class FrameReading:
@@ -520,11 +540,13 @@ def load_stack(
     bad_frames: Sequence[int] = (),
     downsample: int = 1,
     progress: bool = True,
+    dtype: type = np.float32,
 ) -> OlatStack:
     """Decode one subject-camera stack into a preallocated planar array (one stack in memory at a time).
 
     Bad frames are skipped: their lights are marked invalid and get no weight (their cells go to the
-    nearest valid light in :mod:`datagen.olat.weights`).
+    nearest valid light in :mod:`datagen.olat.weights`). ``dtype`` float16 halves the memory (half precision:
+    relative rounding 2^-11, below an 8-bit AVIF code step and the 10/12-bit ones at mid range).
     """
     from tqdm import tqdm
 
@@ -532,7 +554,7 @@ def load_stack(
     h, w = capture.image_size(bad_frames)
     h2, w2 = h // downsample, w // downsample
     n = capture.lights.n_lights
-    planes = np.zeros((3, n, h2 * w2), dtype=np.float32)
+    planes = np.zeros((3, n, h2 * w2), dtype=dtype)
     valid = np.zeros(n, dtype=bool)
     frames = capture.lights.frame_of_light()
     it = capture.iter_olat(bad_frames, downsample)

@@ -173,3 +173,32 @@ def write_release(
     }
     atomic_write(root / "release.json", json.dumps(summary, indent=1, sort_keys=True))
     return summary
+
+
+def write_synth_release(out_root: str | Path, cfg, rcfg: ReleaseConfig, capture_id: str | None = None,
+                        progress: bool = True) -> dict:
+    """Render a synthetic subject (``datagen.olat.synth``, portrait) and write it in the released form, with
+    the ground truth of ``write_synth_subject`` (albedo, normal, mask) beside the linear OLAT truth."""
+    from datagen.olat.calibration import write_metashape_xml
+    from datagen.olat.reader import default_frame_schedule
+    from datagen.olat.rig import LightRig, fibonacci_dome
+    from datagen.olat.synth import _load_scan, render_ground_truth, render_olat, synth_cameras
+
+    root = Path(out_root)
+    positions = fibonacci_dome(cfg.n_lights)
+    rig = LightRig.from_positions(positions)
+    schedule = default_frame_schedule(cfg.n_lights, seed=cfg.seed)
+    cid = capture_id or ("ID20001" if cfg.scan is None else _load_scan(cfg.scan).scan_id)
+    cams = synth_cameras(cfg)
+    stacks, gt_files = {}, {}
+    for cam in cams:
+        stacks[cam.name] = render_olat(cfg, cam, rig.directions_world, progress=progress)
+        for name, arr in render_ground_truth(cfg, cam).items():
+            rel = f"groundtruth/{cam.name}/{cid}/{name}.exr"
+            gt_files[rel] = write_exr(root / rel, arr)
+    gt_files["calibration/cameras/000.xml"] = write_metashape_xml(root / "calibration" / "cameras" / "000.xml", cams)
+    summary = write_release(root, stacks, cid, positions, schedule, rcfg, extra_summary={
+        "synth": {**asdict(cfg), "rig": rig.to_json()}}, progress=progress)
+    summary["files"].update(gt_files)
+    atomic_write(root / "release.json", json.dumps(summary, indent=1, sort_keys=True))
+    return summary

@@ -29,6 +29,25 @@ from datagen.olat.weights import cell_solid_angles, light_weights
 log = logging.getLogger(__name__)
 
 DEFAULT_CUDA_PIXEL_CHUNK = 1 << 18
+CPU_TILE_PX = 4096  # pixel tile of half-precision stacks: (N, tile) float32 workspace stays in L2
+STREAM_GROUP = 32  # frames per accumulation step of :func:`relight_stream`
+
+
+def memory_bytes(n_lights: int, pixels: int, outputs: int, mode: str, group: int = STREAM_GROUP) -> int:
+    """Memory a relight holds (stack storage + outputs + workspace), in bytes, by ``mode``:
+
+    ``float32``: 12·N·P + 12·K·P; ``float16``: 6·N·P + 12·K·P + 4·N·T; ``stream`` (frames decoded once into groups
+    of G, accumulated): 12·G·P + 12·K·P + one decoded frame (≈ 24·P: codes, linear float32 and its downsampled
+    copy). P pixels, K outputs, T = CPU_TILE_PX.
+    """
+    n, p, k, t = int(n_lights), int(pixels), int(outputs), CPU_TILE_PX
+    if mode == "float32":
+        return 12 * n * p + 12 * k * p
+    if mode == "float16":
+        return 6 * n * p + 12 * k * p + 4 * n * t
+    if mode == "stream":
+        return 12 * group * p + 12 * k * p + 24 * p
+    raise ValueError(f"unknown relight memory mode {mode!r}")
 
 
 def pick_device(device: str = "cpu"):
@@ -51,9 +70,13 @@ class Relighter:
         self.stack = stack
         self.device = pick_device(device)
         p = int(stack.planes.shape[2])
-        default = p if self.device.type == "cpu" else DEFAULT_CUDA_PIXEL_CHUNK
+        half = stack.planes.dtype == np.float16
+        if stack.planes.dtype not in (np.float32, np.float16):
+            raise ValueError(f"stack planes must be float32 or float16, got {stack.planes.dtype}")
+        default = (CPU_TILE_PX if half else p) if self.device.type == "cpu" else DEFAULT_CUDA_PIXEL_CHUNK
         self.pixel_chunk = max(1, int(pixel_chunk or default))
         self._planes = torch.from_numpy(stack.planes)  # zero-copy on CPU
+        self._half = half
         self._resident = None
         if self.device.type != "cpu":
             need = stack.planes.nbytes
@@ -90,6 +113,15 @@ class Relighter:
         out_t = torch.from_numpy(out)
         wt = torch.from_numpy(np.ascontiguousarray(w.transpose(2, 0, 1), dtype=np.float32))  # (3, K, N)
         if self.device.type == "cpu":
+            if self._half:  # half-precision storage: each tile is widened into a float32 workspace, then one sgemm
+                ws = torch.empty((n, self.pixel_chunk), dtype=torch.float32)
+                for ch in range(3):
+                    for s in range(0, p, self.pixel_chunk):
+                        e = min(p, s + self.pixel_chunk)
+                        w_ = ws[:, : e - s]
+                        w_.copy_(self._planes[ch, :, s:e])
+                        torch.mm(wt[ch], w_, out=out_t[ch, :, s:e])
+                return out
             for s in range(0, p, self.pixel_chunk):
                 e = min(p, s + self.pixel_chunk)
                 for ch in range(3):
@@ -100,8 +132,61 @@ class Relighter:
             e = min(p, s + self.pixel_chunk)
             for ch in range(3):
                 src = self._resident[ch, :, s:e] if self._resident is not None else self._planes[ch, :, s:e].to(self.device)
-                out_t[ch, :, s:e].copy_(wd[ch] @ src)
+                out_t[ch, :, s:e].copy_(wd[ch] @ src.float())
         return out
+
+
+def relight_stream(
+    frames,
+    n_lights: int,
+    pixels: int,
+    weights: np.ndarray,
+    exposure: float | np.ndarray = 1.0,
+    valid: np.ndarray | None = None,
+    group: int = STREAM_GROUP,
+) -> np.ndarray:
+    """Out-of-core relighting: ``frames`` yields ``(light index, image (H, W, 3) float32)`` once each (e.g.
+    :meth:`OlatCapture.iter_olat`); nothing but ``group`` frames and the outputs is held.
+
+    Per group of G frames, ``out[c] += W[c][:, group] @ F[c, group]`` (one sgemm with accumulation per channel):
+    the same sum as :meth:`Relighter.relight`, in the memory bound of :func:`memory_bytes` (``stream``) instead
+    of the whole stack. Returns ``(3, K, P)`` float32.
+    """
+    import torch
+
+    w = np.asarray(weights, dtype=np.float64)
+    w = w[None] if w.ndim == 2 else w
+    k, n, c = w.shape
+    if n != n_lights or c != 3:
+        raise ValueError(f"weights must be (K, {n_lights}, 3), got {w.shape}")
+    w = w * np.broadcast_to(np.asarray(exposure, dtype=np.float64), (k,))[:, None, None]
+    if valid is not None:
+        w = np.where(np.asarray(valid, bool)[None, :, None], w, 0.0)
+    wt = torch.from_numpy(np.ascontiguousarray(w.transpose(2, 0, 1), dtype=np.float32))  # (3, K, N)
+    out = np.zeros((3, k, pixels), dtype=np.float32)
+    out_t = torch.from_numpy(out)
+    buf = np.empty((3, group, pixels), dtype=np.float32)
+    buf_t = torch.from_numpy(buf)
+    lights: list[int] = []
+
+    def flush() -> None:
+        g = len(lights)
+        if g:
+            idx = torch.as_tensor(lights, dtype=torch.long)
+            for ch in range(3):
+                out_t[ch].addmm_(wt[ch][:, idx].contiguous(), buf_t[ch, :g])
+            lights.clear()
+
+    for li, img in frames:
+        a = np.asarray(img, dtype=np.float32).reshape(-1, 3)
+        if a.shape[0] != pixels:
+            raise ValueError(f"frame of light {li} has {a.shape[0]} pixels, expected {pixels}")
+        buf[:, len(lights)] = a.T
+        lights.append(int(li))
+        if len(lights) == group:
+            flush()
+    flush()
+    return out
 
 
 def to_images(planar: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -122,6 +207,31 @@ def rig_lambertian_irradiance(normals: np.ndarray, light_dirs: np.ndarray, unit_
     return (cos @ np.asarray(unit_weights, dtype=np.float64)).reshape(n.shape[:-1])
 
 
+def uniform_weights(light_dirs: np.ndarray, valid: np.ndarray, *, basis: str = "nearest",
+                    cell_map: np.ndarray | None = None, map_height: int = 512) -> np.ndarray:
+    """Weights of the constant unit environment, ``(N,)``: each light's cell solid angle (sr)."""
+    if cell_map is not None:
+        h, w = np.asarray(cell_map).shape
+        return light_weights(np.ones((h, w, 1)), light_dirs, cell_map=cell_map, valid=valid)[:, 0]
+    return cell_solid_angles(map_height, 2 * map_height, light_dirs, basis=basis, valid=valid)
+
+
+def albedo_from_uniform(uniform: np.ndarray, light_dirs: np.ndarray, omega: np.ndarray, *,
+                        normals: np.ndarray | None = None,
+                        reference_normal: tuple[float, float, float] = (0.0, 0.0, 1.0)) -> np.ndarray:
+    """The proxy from the stack relit under the unit environment ``uniform`` ``(H, W, 3)`` (weights ``omega``)."""
+    h, w = uniform.shape[:2]
+    if normals is None:
+        ref = np.asarray(reference_normal, dtype=np.float64)
+        denom = np.full((h, w), rig_lambertian_irradiance(ref / np.linalg.norm(ref), light_dirs, omega))
+    else:
+        denom = rig_lambertian_irradiance(normals, light_dirs, omega)
+    denom = denom / math.pi
+    with np.errstate(divide="ignore", invalid="ignore"):
+        albedo = np.where(denom[..., None] > 1e-12, uniform / denom[..., None], 0.0)
+    return albedo.astype(np.float32)
+
+
 def albedo_proxy(
     stack: OlatStack,
     light_dirs: np.ndarray,
@@ -138,19 +248,7 @@ def albedo_proxy(
     ``normals``: optional world normals ``(H, W, 3)``; else ``reference_normal`` for every pixel. The unit
     environment uses the same cells as the relighting (``basis`` or a given ``cell_map``, at its own size).
     """
-    if cell_map is not None:
-        h, w = np.asarray(cell_map).shape
-        omega = light_weights(np.ones((h, w, 1)), light_dirs, cell_map=cell_map, valid=stack.valid)[:, 0]
-    else:
-        omega = cell_solid_angles(map_height, 2 * map_height, light_dirs, basis=basis, valid=stack.valid)
+    omega = uniform_weights(light_dirs, stack.valid, basis=basis, cell_map=cell_map, map_height=map_height)
     weights = np.repeat(omega[None, :, None], 3, axis=2)
     uniform = relight_images(stack, weights, 1.0, device)[0]
-    if normals is None:
-        ref = np.asarray(reference_normal, dtype=np.float64)
-        denom = np.full((stack.height, stack.width), rig_lambertian_irradiance(ref / np.linalg.norm(ref), light_dirs, omega))
-    else:
-        denom = rig_lambertian_irradiance(normals, light_dirs, omega)
-    denom = denom / math.pi
-    with np.errstate(divide="ignore", invalid="ignore"):
-        albedo = np.where(denom[..., None] > 1e-12, uniform / denom[..., None], 0.0)
-    return albedo.astype(np.float32)
+    return albedo_from_uniform(uniform, light_dirs, omega, normals=normals, reference_normal=reference_normal)

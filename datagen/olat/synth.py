@@ -82,6 +82,7 @@ class SynthConfig:
     camera_arc_deg: float = 60.0
     fov_deg: float = 26.0
     scan: str | None = None  # a scan folder (renderers.scan.load_scan): rendered diffuse-only instead of the spheres
+    height_px: int | None = None  # image height (default: resolution_px, square); portrait releases use more
 
 
 @dataclass(frozen=True)
@@ -127,9 +128,10 @@ def synth_cameras(cfg: SynthConfig) -> list[SynthCamera]:
         w2c[:3, :3] = rot
         w2c[:3, 3] = -rot @ pos
         r = cfg.resolution_px
+        h = cfg.height_px or r
         f = (r / 2) / math.tan(math.radians(cfg.fov_deg) / 2)
-        K = np.array([[f, 0, r / 2], [0, f, r / 2], [0, 0, 1.0]])
-        out.append(SynthCamera(f"Cam{k:02d}", K, w2c, r, r))
+        K = np.array([[f, 0, r / 2], [0, f, h / 2], [0, 0, 1.0]])
+        out.append(SynthCamera(f"Cam{k:02d}", K, w2c, r, h))
     return out
 
 

@@ -27,15 +27,20 @@ MATTE_FRACTION = 0.05
 
 
 @functools.lru_cache(maxsize=1)  # one stack per worker process at a time
-def _stack(root: str, camera: str, subject: str, lights: str | None, bad: tuple[int, ...], downsample: int):
-    from datagen.olat.reader import load_stack, open_capture
+def _stack(root: str, camera: str, subject: str, lights: str | None, bad: tuple[int, ...], downsample: int,
+           read: str = "{}"):
+    from datagen.olat.reader import ReadOptions, load_stack, open_capture
     from datagen.olat.relight import Relighter
     from datagen.olat.rig import LightRig
 
-    capture = open_capture(root, camera, subject, lights)
+    capture = open_capture(root, camera, subject, lights, ReadOptions.from_json(json.loads(read)), list(bad))
     stack = load_stack(capture, list(bad), downsample, progress=False)
     rig = LightRig.from_positions(capture.lights.positions_mm)
+    _capture_records[(root, camera, subject)] = capture.record()
     return stack, rig, Relighter(stack)
+
+
+_capture_records: dict[tuple[str, str, str], dict] = {}  # how each capture was read (file offset, curve, ...)
 
 
 @functools.lru_cache(maxsize=16)
@@ -47,6 +52,7 @@ def _stack_for(item: WorkItem, context: dict):
     return _stack(
         context["olat_root"], item.view, item.subject, context.get("lights"),
         tuple(context.get("bad_frames", ())), int(context.get("downsample", 1)),
+        json.dumps(context.get("read") or {}, sort_keys=True),
     )  # fmt: skip
 
 
@@ -62,7 +68,8 @@ def subject_camera_alignment(item: WorkItem, context: dict, stage: Path) -> dict
     """Alignment, landmarks, aligned albedo and mask of a subject-camera (computed once, cached)."""
     key = config_hash(
         [item.resolution_px, context.get("detector", "mediapipe"), context.get("border_scale", DEFAULT_BORDER_SCALE),
-         context.get("downsample", 1), context.get("bad_frames", []), context.get("lights"), context.get("albedo_normal")]
+         context.get("downsample", 1), context.get("bad_frames", []), context.get("lights"), context.get("albedo_normal"),
+         context.get("read")]
     )[:12]  # fmt: skip
     folder = shared_dir(stage) / "olat" / f"{item.subject}_{item.view}_{key}"
     record_path = folder / "alignment.json"
@@ -132,4 +139,5 @@ def produce(item: WorkItem, context: dict, stage: Path) -> dict:
         "landmarks": pre["landmarks"],
         "detector": pre["detector"],
         "light_weights": np.asarray(weights[0]).tolist(),  # (N lights, 3) radiance·sr, before exposure
+        "olat_capture": _capture_records.get((context["olat_root"], item.view, item.subject)),
     }

@@ -17,12 +17,14 @@ Each subject-camera gets --per-view relit images (the paper: 12) sharing one ali
 
 
 def register(psub: argparse._SubParsersAction) -> None:
+    from datagen.olat.cli import READ_HELP, add_read_arguments
     from datagen.pairs.cli import add_run_arguments
 
     p = psub.add_parser(
-        "olat", help="relight OLAT captures into aligned pairs", epilog=EPILOG,
+        "olat", help="relight OLAT captures into aligned pairs", epilog=EPILOG + READ_HELP,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    add_read_arguments(p)
     p.add_argument("--olat", required=True, type=Path, help="FaceOLAT-layout root (ROOT/CamXX/<capture id>/...)")
     add_run_arguments(p)
     p.add_argument("--per-view", type=int, default=12, help="relit images per subject-camera (default 12)")
@@ -58,6 +60,7 @@ def find_subject_cameras(root: Path, cameras, subjects) -> dict[str, list[str]]:
 
 
 def _cmd_olat(args: argparse.Namespace) -> int:
+    from datagen.olat.cli import read_options_from
     from datagen.pairs.cli import _library_licences, execute, plan_config_from
     from datagen.pairs.plan import Subject
 
@@ -74,6 +77,7 @@ def _cmd_olat(args: argparse.Namespace) -> int:
         "detector": args.detector,
         "linear": bool(args.linear),
         "keep_raw": bool(args.keep_raw),
+        "read": read_options_from(args).to_json(),  # transfer, colour matrix, re-exposure, forced file offset
     }
     licences = _library_licences(args.hdri) + [f"OLAT captures in {args.olat.name}: see their licence"]
     return execute(args, subjects, cfg, context, licences=licences, seconds_per_item=0.5)
