@@ -1,12 +1,18 @@
-"""OLAT relighting throughput vs the BLAS roofline, and the official 256-rotation workload.
+"""OLAT relighting throughput vs the BLAS roofline, the official 256-rotation workload, memory bounds at 4K,
+and the accuracy of FaceOLAT's AVIF release.
 
 Prints: relit images/s at 1024x540 with 331 lights (CPU, --threads), the same-shape plain matrix product
-(torch.mm into contiguous outputs, measured in this process: the roofline), their ratio, and the official
-workload (one subject-camera, 256 rotations) with decoding excluded and included. Decoding writes a
-synthetic 331-frame float32 EXR stack (ZIP) to a temp dir and reads it back with the toolkit's reader.
+(torch.mm into contiguous outputs, measured in this process: the roofline), the ratio of each storage mode
+(float32, float16 with float32 tiles, streaming) to it, and the official workload (one subject-camera, 256
+rotations) with decoding excluded and included. Decoding writes a synthetic 331-frame float32 EXR stack (ZIP)
+to a temp dir and reads it back with the toolkit's reader. The memory of each storage mode at the release's
+2160x4096 is printed from relight.memory_bytes (the formula the CLI uses).
 
-    python bench/bench_olat.py                 # full run (~2-3 min on 2 cores, ~5 GB RAM, ~1.5 GB temp disk)
+    python bench/bench_olat.py                 # full run (~3-4 min on 2 cores, ~6 GB RAM, ~1.5 GB temp disk)
     python bench/bench_olat.py --no-decode     # skip the EXR round trip
+    python bench/bench_olat.py --avif-accuracy # + 8/10/12-bit AVIF release vs linear truth under sunrise.exr
+    python bench/bench_olat.py --full-4k       # only: a streamed relight of a 2160x4096 AVIF capture, peak RSS
+                                               #   (~5 min on 2 cores: 331 AVIF decodes at 4K)
 """
 
 from __future__ import annotations
@@ -46,6 +52,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--no-decode", action="store_true")
+    ap.add_argument("--avif-accuracy", action="store_true", help="AVIF release accuracy vs linear truth")
+    ap.add_argument("--full-4k", action="store_true", help="streamed relight of a synthetic 2160x4096 AVIF capture")
     args = ap.parse_args()
 
     import torch
@@ -58,7 +66,7 @@ def main() -> None:
         open_capture,
         write_light_files,
     )
-    from datagen.olat.relight import Relighter
+    from datagen.olat.relight import Relighter, memory_bytes, relight_stream
     from datagen.olat.rig import LightRig, fibonacci_dome
     from datagen.olat.weights import light_weights, light_weights_batch
     from hdri.library import builtin_hdri_dir, load_map
@@ -70,9 +78,12 @@ def main() -> None:
     rng = np.random.default_rng(np.random.SeedSequence([0, 4, 9]))
     print(f"OLAT bench: {w}x{h} px, {n} lights, batch {k}, {args.threads} threads, torch {torch.__version__}")
 
+    rig = LightRig.from_positions(fibonacci_dome(n))
+    if args.full_4k:  # alone in its process, so that the peak RSS is its own
+        _full_4k(rig, n)
+        return
     planes = rng.random((3, n, p), dtype=np.float32)
     stack = OlatStack(planes, np.ones(n, bool), h, w)
-    rig = LightRig.from_positions(fibonacci_dome(n))
     env = load_map(builtin_hdri_dir() / "sunset.exr").astype(np.float64)
 
     # --- weights for the official workload (512x1024 map, exact nearest cells)
@@ -108,6 +119,28 @@ def main() -> None:
     print(f"roofline torch.mm: {t_mm * 1e3:8.1f} ms per {k} images = {k / t_mm:7.1f} img/s ({flops / t_mm / 1e9:.0f} GFLOP/s)")
     print(f"Relighter.relight: {t_ours * 1e3:8.1f} ms per {k} images = {k / t_ours:7.1f} img/s "
           f"(ratio to roofline {t_ours / t_mm:.3f}x; goal <= 1.5x)")
+    half = Relighter(OlatStack(planes.astype(np.float16), np.ones(n, bool), h, w))
+    out16 = np.empty_like(out)
+    half.relight(weights[:k], 1.0, out=out16)
+    t_half = _best(lambda: half.relight(weights[:k], 1.0, out=out16), args.repeats)
+    half = None
+    frames = [np.ascontiguousarray(planes[:, i].T) for i in range(n)]  # as a decoder hands them over, (P, 3)
+    t = time.perf_counter()
+    streamed = relight_stream(iter(enumerate(frames)), n, p, weights[:k])
+    t_stream = time.perf_counter() - t
+    frames = None
+    t_mm3 = _best(roofline, args.repeats)
+    t_mm = min(t_mm, t_mm3)
+    np.testing.assert_allclose(out16[1], ref_out[1].numpy(), rtol=3e-3, atol=3e-3 * float(ref_out[1].max()))
+    np.testing.assert_allclose(streamed[1], ref_out[1].numpy(), rtol=1e-4, atol=1e-4 * float(ref_out[1].max()))
+    print(f"float16 stack (float32 tiles): {t_half * 1e3:8.1f} ms = {t_mm / t_half:.3f}x the roofline's throughput (goal >= 0.5x)")
+    print(f"stream (groups of 32 frames):  {t_stream * 1e3:8.1f} ms = {t_mm / t_stream:.3f}x the roofline's throughput "
+          f"(includes handing over {n} frames)")
+    px4k = 2160 * 4096
+    for ds in (1, 2, 4):
+        pp = px4k // (ds * ds)
+        cells = ", ".join(f"{m} {memory_bytes(n, pp, 16, m) / 2**30:.1f}" for m in ("float32", "float16", "stream"))
+        print(f"memory at 2160x4096 / {ds} ({pp / 1e6:.2f} Mpx), {n} lights, 16 outputs (GiB): {cells}")
 
     # --- official workload: 256 rotations, decoded stack
     t = time.perf_counter()
@@ -116,9 +149,11 @@ def main() -> None:
         relighter.relight(batch, 1.0, out=out if len(batch) == k else None)
     t_relight = time.perf_counter() - t
     print(f"workload ({args.rotations} rotations): weights {t_weights:.2f} s ({t_weights / args.rotations * 1e3:.1f} ms "
-          f"each), relight {t_relight:.2f} s -> {t_weights + t_relight:.2f} s once decoded (goal < 30 s)")
+          f"each), relight {t_relight:.2f} s -> {t_weights + t_relight:.2f} s once decoded (goal < 3 s)")
     planes = pl = stack = relighter = None  # free the 2 GB stack before decoding another
 
+    if args.avif_accuracy:
+        _avif_accuracy()
     if args.no_decode:
         return
     with tempfile.TemporaryDirectory(prefix="bench_olat_") as tmp:
@@ -145,6 +180,97 @@ def main() -> None:
     print(f"decode: {n} EXR frames ({size / 2**20:.0f} MiB float32 ZIP; written in {t_write:.1f} s) read in "
           f"{t_decode:.2f} s ({t_decode / n * 1e3:.1f} ms/frame)")
     print(f"workload with decode: {t_decode + t_weights + t_relight:.2f} s")
+
+
+def _avif_accuracy() -> None:
+    """An analytic Lambertian sphere (portrait frame, 331 lights) written in the released form at 8/10/12 bits,
+    read back with default options; relit under 8 rotations of sunrise.exr vs the same weights on the linear truth."""
+    from datagen.olat.reader import ReadOptions, default_frame_schedule, load_stack, open_capture
+    from datagen.olat.release import ReleaseConfig, portrait, release_size, write_release
+    from datagen.olat.relight import relight_images
+    from datagen.olat.rig import LightRig, fibonacci_dome
+    from datagen.olat.synth import analytic_sphere_olat
+    from datagen.olat.weights import light_weights_batch
+    from hdri.library import builtin_hdri_dir, load_map
+    from hdri.sphere import rotation_y
+
+    pos = fibonacci_dome(331)
+    rig = LightRig.from_positions(pos)
+    width = 64
+    truth = portrait(analytic_sphere_olat(rig.directions_world, width).images, release_size(width)[1])
+    env = load_map(builtin_hdri_dir() / "sunrise.exr").astype(np.float64)
+    rots = np.stack([rotation_y(2 * math.pi * i / 8) for i in range(8)])
+    w = light_weights_batch(env, rig.directions_world, rots)
+    sched = default_frame_schedule(331, seed=1)
+
+    def err(a, b):
+        a, b = a.ravel().astype(np.float64), b.ravel().astype(np.float64)
+        s = a @ b / (a @ a)
+        return float(np.linalg.norm(s * a - b) / np.linalg.norm(b))
+
+    print(f"AVIF release accuracy: analytic sphere {width}x{release_size(width)[1]}, 331 lights, sunrise.exr x 8 yaws; "
+          "relative RMS after one global scale")
+    with tempfile.TemporaryDirectory(prefix="bench_avif_") as tmp:
+        for bits in (8, 10, 12):
+            root = Path(tmp) / str(bits)
+            summary = write_release(root, {"Cam06": truth}, "ID20001", pos, sched, ReleaseConfig(bit_depth=bits))
+            gt = relight_images(load_stack_truth(truth, summary["linear_scale"]), w)
+            cap = open_capture(root, "Cam06", "ID20001")
+            line = f"  {bits:2d}-bit: default read (gamma 2.2) vs linear truth {err(relight_images(load_stack(cap, progress=False), w), gt):.4f}"
+            if bits == 8:
+                for label, opts in (("no curve (linear)", ReadOptions(transfer="linear")),
+                                    ("sRGB curve", ReadOptions(transfer="srgb")),
+                                    ("wrong offset (file = frame)", ReadOptions(frame_offset=0))):
+                    st = load_stack(open_capture(root, "Cam06", "ID20001", read=opts), progress=False)
+                    line += f"; {label} {err(relight_images(st, w), gt):.4f}"
+            print(line)
+
+
+def load_stack_truth(truth: np.ndarray, scale: float):
+    from datagen.olat.reader import OlatStack
+
+    return OlatStack.from_images(truth * np.float32(scale))
+
+
+def _full_4k(rig, n: int) -> None:
+    """A 2160x4096 AVIF capture in the released form whose files are hard links to two encoded frames (a bright
+    full-lit one and a dim OLAT one: 350 distinct decodes, two encodes), streamed with 16 outputs."""
+    import os
+    import resource
+
+    from datagen.olat.codec import encode_avif, encode_transfer, quantize
+    from datagen.olat.reader import default_frame_schedule, open_capture, write_light_files
+    from datagen.olat.relight import memory_bytes, relight_stream
+
+    h, w = 4096, 2160
+    rng = np.random.default_rng(1)
+    yy, xx = np.mgrid[0:h, 0:w]
+    base = 0.5 + 0.4 * np.stack([np.sin(xx / 97.0), np.cos(yy / 131.0), np.sin((xx + yy) / 173.0)], -1)
+    with tempfile.TemporaryDirectory(prefix="bench_4k_") as tmp:
+        root = Path(tmp)
+        sched = default_frame_schedule(n, seed=0)
+        write_light_files(root, rig.positions_mm, sched)
+        folder = root / "Cam06" / "ID20001"
+        folder.mkdir(parents=True)
+        t = time.perf_counter()
+        dim = encode_avif(quantize(encode_transfer(0.02 * base + rng.normal(0, 1e-3, base.shape), "gamma2.2"), 8))
+        bright = encode_avif(quantize(encode_transfer(0.6 * base, "gamma2.2"), 8))
+        (root / "dim.avif").write_bytes(dim)
+        (root / "bright.avif").write_bytes(bright)
+        t_enc = time.perf_counter() - t
+        for k, lid in enumerate(list(sched) + [0]):  # 350 files, extra full-lit frame at the end
+            os.link(root / ("bright.avif" if lid == 0 else "dim.avif"), folder / f"ID20001.{k + 1:06d}.avif")
+        cap = open_capture(root, "Cam06", "ID20001")
+        weights = np.random.default_rng(2).random((16, n, 3)) / n
+        rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+        t = time.perf_counter()
+        out = relight_stream(cap.iter_olat(), n, h * w, weights)
+        t_stream = time.perf_counter() - t
+        rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    print(f"full 4K: {w}x{h}, {n} lights, 16 outputs, streamed: {t_stream:.0f} s ({t_stream / n * 1e3:.0f} ms/frame incl. "
+          f"AVIF decode; 2 frames encoded in {t_enc:.0f} s); peak RSS {rss1 / 2**30:.2f} GiB (before: {rss0 / 2**30:.2f}); "
+          f"formula {memory_bytes(n, h * w, 16, 'stream') / 2**30:.2f} GiB; offset detected {cap.frame_offset}; "
+          f"out {out.shape}")
 
 
 if __name__ == "__main__":
