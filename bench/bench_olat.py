@@ -92,6 +92,11 @@ def main() -> None:
     t = time.perf_counter()
     weights = light_weights_batch(env, rig.directions_world, rots)
     t_weights = time.perf_counter() - t
+    # The per-rotation path (what every rotation cost before the column shifts), on 8 other yaws, same run.
+    t = time.perf_counter()
+    for i in range(8):
+        light_weights(env, rig.directions_world, rotation_y(2 * math.pi * (i + 0.37) / 8))
+    t_per_rotation = (time.perf_counter() - t) / 8
 
     # --- roofline: the plain BLAS product of the same shape into contiguous outputs
     wt = torch.from_numpy(np.ascontiguousarray(weights[:k].transpose(2, 0, 1), dtype=np.float32))
@@ -148,6 +153,8 @@ def main() -> None:
         batch = weights[s : s + k]
         relighter.relight(batch, 1.0, out=out if len(batch) == k else None)
     t_relight = time.perf_counter() - t
+    print(f"weights per rotation: {t_weights / args.rotations * 1e3:.1f} ms as column shifts, {t_per_rotation * 1e3:.1f} ms "
+          f"on the per-rotation path ({t_per_rotation * args.rotations / t_weights:.1f}x)")
     print(f"workload ({args.rotations} rotations): weights {t_weights:.2f} s ({t_weights / args.rotations * 1e3:.1f} ms "
           f"each), relight {t_relight:.2f} s -> {t_weights + t_relight:.2f} s once decoded (goal < 3 s)")
     planes = pl = stack = relighter = None  # free the 2 GB stack before decoding another
@@ -208,6 +215,13 @@ def _avif_accuracy() -> None:
         s = a @ b / (a @ a)
         return float(np.linalg.norm(s * a - b) / np.linalg.norm(b))
 
+    def shadow_err(a, b):
+        """Median per-pixel relative error where the truth is lit but below 10% of its maximum (shadow side)."""
+        a, b = a.astype(np.float64).mean(-1), b.astype(np.float64).mean(-1)
+        s = float((a * b).sum() / (a * a).sum())
+        sel = (b > 1e-3 * b.max()) & (b < 0.1 * b.max())
+        return float(np.median(np.abs(s * a[sel] - b[sel]) / b[sel]))
+
     print(f"AVIF release accuracy: analytic sphere {width}x{release_size(width)[1]}, 331 lights, sunrise.exr x 8 yaws; "
           "relative RMS after one global scale")
     with tempfile.TemporaryDirectory(prefix="bench_avif_") as tmp:
@@ -216,7 +230,9 @@ def _avif_accuracy() -> None:
             summary = write_release(root, {"Cam06": truth}, "ID20001", pos, sched, ReleaseConfig(bit_depth=bits))
             gt = relight_images(load_stack_truth(truth, summary["linear_scale"]), w)
             cap = open_capture(root, "Cam06", "ID20001")
-            line = f"  {bits:2d}-bit: default read (gamma 2.2) vs linear truth {err(relight_images(load_stack(cap, progress=False), w), gt):.4f}"
+            ours = relight_images(load_stack(cap, progress=False), w)
+            line = (f"  {bits:2d}-bit: default read (gamma 2.2) vs linear truth {err(ours, gt):.4f} "
+                    f"(shadow side, median per pixel: {shadow_err(ours, gt):.4f})")
             if bits == 8:
                 for label, opts in (("no curve (linear)", ReadOptions(transfer="linear")),
                                     ("sRGB curve", ReadOptions(transfer="srgb")),

@@ -276,3 +276,31 @@ def test_high_bit_depth_recovers_the_8bit_loss(tmp_path, small, sunrise):
         errs[bits] = _err_after_scale(relit, _relit(_truth_stack(root, "ID20001", sched, 1), w))[0]
     assert errs[10] < 0.5 * errs[8] and errs[12] <= errs[10] * 1.05, errs
     (tmp_path / "errs.json").write_text(json.dumps(errs))
+
+
+def test_exposure_table_rules_and_cli_options(tmp_path):
+    """The official rule is sub.startswith("ID2") and 88 <= int(sub[3:]) <= 116 (x2); a table overrides it."""
+    import argparse
+
+    from datagen.olat.cli import add_read_arguments, read_options_from
+    from datagen.olat.reader import DEFAULT_EXPOSURE_TABLE, capture_exposure, parse_exposure_table
+
+    def official(sub):
+        return 2.0 if sub.startswith("ID2") and 88 <= int(sub[3:]) <= 116 else 1.0
+
+    for sub in ("ID20087", "ID20088", "ID20100", "ID20116", "ID20117", "ID30090", "ID20001"):
+        assert capture_exposure(sub, DEFAULT_EXPOSURE_TABLE) == official(sub), sub
+    table = parse_exposure_table([{"prefix": "ID3", "first": 1, "last": 5, "factor": 1.5}])
+    assert capture_exposure("ID30003", table) == 1.5 and capture_exposure("ID20090", table) == 1.0
+    with pytest.raises(OlatLayoutError, match="exactly the keys"):
+        parse_exposure_table([{"prefix": "ID3", "first": 1}])
+    p = argparse.ArgumentParser()
+    add_read_arguments(p)
+    (tmp_path / "m.mat").write_text("2 0 0 0.01\n0 2 0 0.01\n0 0 2 0.01\n0 0 0 1\n")
+    opts = read_options_from(p.parse_args(["--exposure-table", "none", "--transfer", "srgb", "--frame-offset", "0",
+                                           "--colour-matrix", str(tmp_path / "m.mat")]))
+    assert opts.exposure_table == () and opts.transfer == "srgb" and opts.frame_offset == 0
+    np.testing.assert_array_equal(opts.colour.black, [0.01] * 3)
+    back = ReadOptions.from_json(json.loads(json.dumps(opts.to_json())))
+    np.testing.assert_array_equal(back.colour.matrix, opts.colour.matrix)
+    assert (back.transfer, back.exposure_table, back.frame_offset) == ("srgb", (), 0)

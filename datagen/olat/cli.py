@@ -37,6 +37,12 @@ examples:
   # one given rotation, exact parity with the official Voronoi cells
   datagen olat relight --olat /data/FaceOLAT --subject 001 --camera Cam07 --hdri sunset.exr \\
       --env-to-world '[[1,0,0],[0,1,0],[0,0,1]]' --cell-map voronoi_indices.exr --out out/
+  # the AVIF release as published (gamma 2.2, offset detected), the official 256 rotations at 1/4 resolution
+  datagen olat relight --olat /data/FaceOLAT_AVIF --subject ID20003 --camera Cam06 --hdri grace_cathedral.exr \\
+      --rotations 256 --downsample 4 --out out/
+  # full 2160x4096 frames within 8 GB (streamed if the stack does not fit)
+  datagen olat relight --olat /data/FaceOLAT_AVIF --subject ID20003 --camera Cam06 --hdri sunset.exr --rotations 4 \\
+      --max-memory-gb 8 --out out4k/
 """
 
 
@@ -99,7 +105,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.set_defaults(func=_cmd_relight)
 
 
-READ_HELP = """\
+READ_HELP = """
 reading a release (recorded in weights.json / the manifest):
   --transfer        gamma2.2 (default for .avif: the official colour-calibration step writes x ** (1/2.2)),
                     linear (default for .exr; the official relighting script's default), srgb (its --srgb-input)

@@ -29,7 +29,10 @@ from datagen.olat.weights import cell_solid_angles, light_weights
 log = logging.getLogger(__name__)
 
 DEFAULT_CUDA_PIXEL_CHUNK = 1 << 18
-CPU_TILE_PX = 4096  # pixel tile of half-precision stacks: (N, tile) float32 workspace stays in L2
+# Pixel tile of half-precision stacks: an (N, tile) float32 workspace per sgemm (173 MB for 331 lights). Small,
+# L2-sized tiles were fastest on a quiet machine (0.91x the float32 product at 4096 px) but collapse when the
+# cores are shared (0.09x at load 10: one thread barrier per tile); 131072 px measured 0.42x there.
+CPU_TILE_PX = 1 << 17
 STREAM_GROUP = 32  # frames per accumulation step of :func:`relight_stream`
 
 
