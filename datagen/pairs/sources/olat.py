@@ -41,15 +41,20 @@ RELIGHT_BATCH = 8  # relit images per matrix product; memory 3·K·H·W float32 
 
 
 @functools.lru_cache(maxsize=1)  # one stack per worker process at a time
-def _stack(root: str, camera: str, subject: str, lights: str | None, bad: tuple[int, ...], downsample: int):
-    from datagen.olat.reader import load_stack, open_capture
+def _stack(root: str, camera: str, subject: str, lights: str | None, bad: tuple[int, ...], downsample: int,
+           read: str = "{}"):
+    from datagen.olat.reader import ReadOptions, load_stack, open_capture
     from datagen.olat.relight import Relighter
     from datagen.olat.rig import LightRig
 
-    capture = open_capture(root, camera, subject, lights)
+    capture = open_capture(root, camera, subject, lights, ReadOptions.from_json(json.loads(read)), list(bad))
     stack = load_stack(capture, list(bad), downsample, progress=False)
     rig = LightRig.from_positions(capture.lights.positions_mm)
+    _capture_records[(root, camera, subject)] = capture.record()
     return stack, rig, Relighter(stack)
+
+
+_capture_records: dict[tuple[str, str, str], dict] = {}  # how each capture was read (file offset, curve, ...)
 
 
 @functools.lru_cache(maxsize=16)
@@ -61,6 +66,7 @@ def _stack_for(item: WorkItem, context: dict):
     return _stack(
         context["olat_root"], item.view, item.subject, context.get("lights"),
         tuple(context.get("bad_frames", ())), int(context.get("downsample", 1)),
+        json.dumps(context.get("read") or {}, sort_keys=True),
     )  # fmt: skip
 
 
@@ -83,7 +89,7 @@ def subject_camera_alignment(item: WorkItem, context: dict, shared: Path) -> dic
     key = config_hash(
         [item.resolution_px, context.get("detector", "mediapipe"), context.get("border_scale", DEFAULT_BORDER_SCALE),
          context.get("downsample", 1), context.get("bad_frames", []), context.get("lights"), context.get("albedo_normal"),
-         "soft-masks-v2"]
+         "soft-masks-v2", context.get("read")]
     )[:12]  # fmt: skip
     folder = Path(shared) / "olat" / f"{item.subject}_{item.view}_{key}"
     record_path = folder / "alignment.json"
@@ -181,6 +187,7 @@ def produce_group(items: Sequence[WorkItem], context: dict, shared: Path) -> Ite
     if len(keys) != 1:
         raise ValueError(f"produce_group needs items of one subject-camera, got {sorted(keys)}")
     stack, rig, relighter = _stack_for(items[0], context)
+    capture = _capture_records.get((context["olat_root"], items[0].view, items[0].subject))  # how it was read
     pre = subject_camera_alignment(items[0], context, shared)
     alignment = Alignment.from_json(pre["alignment"])
     basis = context.get("basis", "nearest")
@@ -201,11 +208,12 @@ def produce_group(items: Sequence[WorkItem], context: dict, shared: Path) -> Ite
         for j, pos in enumerate(range(start, stop)):
             image = np.clip(align_image(relit[j], alignment), 0.0, None)
             raw = relit[j] if keep_raw else None
-            yield pos, functools.partial(_write_item, image=image, raw=raw, weights=weights[pos], pre=pre, context=context)
+            yield pos, functools.partial(_write_item, image=image, raw=raw, weights=weights[pos], pre=pre, context=context,
+                                        capture=capture)
 
 
 def _write_item(stage: Path, image: np.ndarray, raw: np.ndarray | None, weights: np.ndarray, pre: dict,
-                context: dict) -> dict:
+                context: dict, capture: dict | None) -> dict:
     shared = Path(pre["folder"])
     files = {"image": "image.png", "albedo": "albedo.png", "mask": "mask.png", "head_mask": "head_mask.png"}
     write_png(stage / "image.png", image, srgb=True)
@@ -224,4 +232,5 @@ def _write_item(stage: Path, image: np.ndarray, raw: np.ndarray | None, weights:
         "landmarks": pre["landmarks"],
         "detector": pre["detector"],
         "light_weights": np.asarray(weights).tolist(),  # (N lights, 3) radiance·sr, before exposure
+        "olat_capture": capture,
     }

@@ -19,12 +19,14 @@ Each subject-camera gets --per-view relit images (the paper: 12) sharing one ali
 
 
 def register(psub: argparse._SubParsersAction) -> None:
+    from datagen.olat.cli import READ_HELP, add_read_arguments
     from datagen.pairs.options import add_run_arguments
 
     p = psub.add_parser(
-        "olat", help="relight OLAT captures into aligned pairs", epilog=EPILOG,
+        "olat", help="relight OLAT captures into aligned pairs", epilog=EPILOG + READ_HELP,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    add_read_arguments(p)
     p.add_argument("--olat", required=True, type=Path, help="FaceOLAT-layout root (ROOT/CamXX/<capture id>/...)")
     add_run_arguments(p)
     p.add_argument("--per-view", type=int_range(1, 1000), default=12, help="relit images per subject-camera, 1-1000 (default 12)")
@@ -66,6 +68,7 @@ def find_subject_cameras(root: Path, cameras, subjects) -> dict[str, list[str]]:
 
 
 def _cmd_olat(args: argparse.Namespace) -> int:
+    from datagen.olat.cli import read_options_from
     from datagen.olat.reader import METADATA_NAME, PER_FRAME_NAME, load_light_files
     from datagen.pairs.options import execute, library_licences, plan_config_from
     from datagen.pairs.plan import Subject
@@ -92,6 +95,7 @@ def _cmd_olat(args: argparse.Namespace) -> int:
         "detector": args.detector,
         "linear": bool(args.linear),
         "keep_raw": bool(args.keep_raw),
+        "read": read_options_from(args).to_json(),  # transfer, colour matrix, re-exposure, forced file offset
     }
     licences = library_licences(args.hdri) + [f"OLAT captures in {args.olat.name}: see their licence"]
     return execute(args, subjects, cfg, context, licences=licences, seconds_per_item=0.5)
