@@ -150,7 +150,7 @@ def test_two_nersemble_shard_builds_of_one_release_at_once(tmp_path):
     write_fixture(root, SynthConfig(subjects=2, image_height_px=96, texture_size_px=64, mesh_resolution=48, spp=4))
     rel = tmp_path / "release"
     base = [sys.executable, "-m", "nersemble_scan.cli", "-q", "build", "--nersemble", str(root), "--geometry",
-            str(root / "geometry"), "--out", str(rel), "--sequence", "SYN-UNIFORM", "--texture-size", "64",
+            str(root / "geometry"), "--out", str(rel), "--sequence", "EXP-1-head", "--texture-size", "64",
             "--light-fit", "none", "--detector", "none"]  # fmt: skip
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parents[1]), os.environ.get("PYTHONPATH", "")])}
     procs = [subprocess.Popen(base + ["--shard", f"{i}/2"], env=env) for i in range(2)]
