@@ -88,9 +88,6 @@ def clear_stale_staging(out: Path, keys: set[str]) -> None:
             shutil.rmtree(entry, ignore_errors=True)
 
 
-STALE_TEMP_AGE_S = 120.0  # a temporary without its writer's pid is stale once untouched this long
-
-
 def _writer_alive(tmp: Path, stem: str) -> bool | None:
     """Whether the process that is writing ``tmp`` (``.<stem>.<pid>-<random>.tmp<suffix>``) still runs; None
     when the name carries no pid."""
@@ -109,22 +106,18 @@ def _writer_alive(tmp: Path, stem: str) -> bool | None:
     return True
 
 
-def remove_stale_temps(folder: Path, names: Sequence[str], min_age_s: float = STALE_TEMP_AGE_S) -> list[Path]:
+def remove_stale_temps(folder: Path, names: Sequence[str]) -> list[Path]:
     """Remove the temporaries (as ``manifests.atomic_path`` names them) of the files ``names`` in ``folder``
-    that a killed run left: their writer's pid no longer runs (names without a pid: untouched for
-    ``min_age_s``). A concurrent live run's temporaries are kept."""
+    that a killed run left, i.e. whose writer's pid no longer runs. A concurrent live run's temporaries are
+    kept, and so are names without a pid (made before temporaries carried one: their writer is unknown)."""
     removed = []
-    now = time.time()
     for n in names:
         stem, suffix = Path(n).stem, Path(n).suffix
         for tmp in Path(folder).glob(f".{stem}.*.tmp{suffix}"):
-            try:
-                alive = _writer_alive(tmp, stem)
-                if alive is False or (alive is None and now - tmp.stat().st_mtime >= min_age_s):
+            if _writer_alive(tmp, stem) is False:
+                with contextlib.suppress(FileNotFoundError):
                     tmp.unlink()
                     removed.append(tmp)
-            except FileNotFoundError:
-                pass
     if removed:
         log.info("removed %d temporary file(s) of a killed run in %s", len(removed), folder)
     return removed

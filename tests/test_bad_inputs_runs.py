@@ -9,7 +9,6 @@ import os
 import shutil
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pyarrow as pa
@@ -311,14 +310,12 @@ def test_stale_temporaries_of_a_killed_run_are_removed(world: World, tmp_path: P
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     killed = out / f".manifest.{int(dead.stdout)}-k1ll3d.tmp.parquet"  # its writer is gone
     live = out / f".plan.{os.getppid()}-l1v3.tmp.json"  # a concurrent writer that still runs
-    old_style, young = out / ".manifest.abc.tmp.parquet", out / ".README.abc.tmp.md"  # no pid in the name
-    for f in (killed, live, old_style, young):
+    unknown = out / ".README.abc.tmp.md"  # no pid in the name: its writer cannot be told, it is kept
+    for f in (killed, live, unknown):
         f.write_bytes(b"half a file")
-    hour_ago = time.time() - 3600
-    os.utime(old_style, (hour_ago, hour_ago))
     assert main(["-q", *world.analytic_argv(out)]) == 0
-    assert not killed.exists() and not old_style.exists()
-    assert live.exists() and young.exists()
+    assert not killed.exists()
+    assert live.exists() and unknown.exists()
     assert main(["-q", "manifest", "verify", str(out)]) == 0
 
 
