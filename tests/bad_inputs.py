@@ -29,7 +29,7 @@ class Case:
     argv: str
     status: int = 2
     names: tuple[str, ...] = ()
-    out: str = "absent"  # "absent": never created; "unchanged": same files and bytes as before
+    out: str = "absent"  # "absent": never created; "unchanged": same files and bytes; "unchanged:<file>": that file
     script: str = "datagen"
     setup: Callable[[World], None] | None = field(default=None, compare=False)
     strict: bool = True  # stderr holds nothing but the ERROR line
@@ -221,4 +221,7 @@ def run_case(world: World, case: Case, capsys) -> tuple[int, str, str]:
         assert not out.exists(), f"{out} was created"
     elif case.out == "unchanged":
         assert snapshot(out) == before, f"{out} changed"
+    elif case.out.startswith("unchanged:"):
+        rel = case.out.split(":", 1)[1]
+        assert (snapshot(out) or {}).get(rel) == (before or {}).get(rel) is not None, f"{out / rel} changed"
     return status, stdout, line

@@ -105,8 +105,9 @@ RESUME_CASES = [
          setup=lambda w: (_copy(w.pairs, w), (w.tmp / "out" / "plan.json").write_text("[1, 2]"))),
     Case("resume:plan.json not utf-8", ANALYTIC, names=("plan.json",), out="unchanged",
          setup=lambda w: (_copy(w.pairs, w), (w.tmp / "out" / "plan.json").write_bytes(b"\xff\xfe{"))),
-    Case("resume:record.json damaged", ANALYTIC, names=("record.json",), out="unchanged",
-         setup=lambda w: (_copy(w.pairs, w), next((w.tmp / "out" / "samples").glob("*/record.json")).write_text("{"))),
+    Case("resume:record.json damaged", ANALYTIC, names=("record.json",), out="unchanged:manifest.parquet",
+         setup=lambda w: (_copy(w.pairs, w), _first_sample(w.tmp / "out").joinpath("record.json").write_text("{"),
+                          shutil.rmtree(sorted((w.tmp / "out" / "samples").iterdir())[-1]))),
     # the same command on a finished run: nothing to do, nothing rewritten
     Case("resume:same command", ANALYTIC, status=0, out="unchanged", setup=lambda w: _copy(w.pairs, w)),
 ]
@@ -164,6 +165,8 @@ VERIFY_CASES = [
          setup=lambda w: _damage(w, lambda o: (o / "manifest.parquet").unlink())),
     Case("verify:manifest garbage", VERIFY, names=("manifest.parquet",), out="unchanged",
          setup=lambda w: _damage(w, lambda o: (o / "manifest.parquet").write_bytes(b"PAR1garbage"))),
+    Case("verify:record.json damaged", VERIFY, status=1, out="unchanged", stdout_names=("record.json: unreadable",),
+         setup=lambda w: _damage(w, lambda o: (_first_sample(o) / "record.json").write_text("{"))),
     Case("verify:untouched", VERIFY, status=0, out="unchanged", stdout_names=("ok",), setup=lambda w: _copy(w.pairs, w)),
 ]
 

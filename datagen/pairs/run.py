@@ -12,7 +12,16 @@ from datagen.jobs import JobConfig, JobResult, remove_stale_temps
 from datagen.pairs import manifest as mf
 from datagen.pairs.engine import run_items, shard_items
 from datagen.pairs.plan import PlanConfig, Subject, WorkItem, build_plan, plan_digest, plan_statistics
-from manifests import atomic_write, canonical_json, sha256_bytes
+from manifests import (
+    atomic_write,
+    canonical_json,
+    config_hash,
+    read_table,
+    read_table_metadata,
+    sha256_bytes,
+    sha256_file,
+)
+from manifests.pairs import MANIFEST_KIND, MANIFEST_NAME
 
 log = logging.getLogger(__name__)
 
@@ -89,6 +98,27 @@ def check_same_plan(out: Path, config: dict[str, Any], items: Sequence[WorkItem]
     )
 
 
+def _finished_and_unchanged(out: Path, name: str, config: dict[str, Any], n_mine: int, result: JobResult,
+                            layout: str | None) -> bool:
+    """A rerun of a finished run: nothing was produced or failed, and the manifest (and for a whole run the
+    card and contact sheet, by ``checksums.sha256``) already are what this run would write. Then nothing is
+    rewritten, so a finished dataset can be re-checked in a read-only folder."""
+    if result.produced or result.failed or layout is not None:
+        return False
+    path = out / name
+    try:
+        if read_table_metadata(path)["config_hash"] != config_hash(config):
+            return False
+        if read_table(path, kind=MANIFEST_KIND).num_rows != n_mine:
+            return False
+        if name == MANIFEST_NAME:
+            listed = mf.read_checksums(out)
+            return all(f in listed and sha256_file(out / f) == listed[f] for f in SINGLE_RUN_FILES[:3])
+    except (OSError, ValueError):
+        return False
+    return True
+
+
 def generate(
     subjects: Sequence[Subject],
     plan_config: PlanConfig,
@@ -115,6 +145,9 @@ def generate(
     result = run_items(items, out, context, run)
     mine = shard_items(items, run)
     name = manifest_name(run)
+    if _finished_and_unchanged(out, name, config, len(mine), result, layout):
+        log.info("%s is complete and unchanged; nothing rewritten", out)
+        return PairsOutcome(items, result, out / name, out)
     # Shards share the plan's config (and hash) so that their manifests merge; the shard is in the name.
     manifest_path = mf.write_manifest(out, mine, config, name)
     if run.shard_count == 1:
