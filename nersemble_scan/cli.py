@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 from dataclasses import asdict
+from pathlib import Path
 
 from datagen.errors import EXIT_STATUSES, CliParser, InputError, configure_logging, run_cli
 from manifests.cli_types import int_list, int_range, out_dir, out_file, positive_float, positive_int, shard
@@ -36,6 +37,12 @@ def _selection_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames-json", help='JSON file {"pid": frame} with per-subject frames')
     p.add_argument("--detector", default="mediapipe",
                    help="landmark detector for the neutral-frame criterion (datagen.landmarks name, or none)")
+
+
+def _folder(path: str | None, option: str, what: str) -> None:
+    """An input folder exists (checked before any work or file)."""
+    if path is not None and not Path(path).is_dir():
+        raise InputError(option if not path else path, f"no such folder ({option}: {what})", "check the path")
 
 
 def _selection_config(args):
@@ -74,6 +81,7 @@ def cmd_synth(args) -> int:
 def cmd_select(args) -> int:
     from nersemble_scan.select import select_subjects, write_selection
 
+    _folder(args.nersemble, "--nersemble", "the NeRSemble root")
     cfg = _selection_config(args)
     rows = select_subjects(args.nersemble, cfg, _detector(args))
     write_selection(args.out, rows, cfg)
@@ -90,6 +98,8 @@ def cmd_build(args) -> int:
                       delighter_path=args.delighter_path, light_fit=args.light_fit, white_level=args.white_level,
                       clean=args.clean, fusion=FusionConfig(texture_size_px=args.texture_size),
                       landmark_detector=None if args.detector in ("none", "") else args.detector)
+    _folder(args.nersemble, "--nersemble", "the NeRSemble root")
+    _folder(args.geometry, "--geometry", "the folder of <pid>.obj/.ply meshes")
     i, n = args.shard
     res = build_release(args.nersemble, args.geometry, args.out, cfg, _selection_config(args), workers=args.workers,
                         executor=args.executor, shard_index=i, shard_count=n, progress=not args.quiet,
@@ -101,6 +111,8 @@ def cmd_build(args) -> int:
 def cmd_package(args) -> int:
     from nersemble_scan.release import package_release
 
+    _folder(args.release, "RELEASE", "the release folder")
+    _folder(args.nersemble, "--nersemble", "the NeRSemble root")
     package_release(args.release, args.nersemble)
     print(f"packaged {args.release}")
     return 0
@@ -109,6 +121,7 @@ def cmd_package(args) -> int:
 def cmd_verify(args) -> int:
     from nersemble_scan.release import verify_release
 
+    _folder(args.release, "RELEASE", "the release folder")
     problems = verify_release(args.release)
     for p in problems:
         print(p)
