@@ -67,6 +67,11 @@ def execute(args: argparse.Namespace, subjects, plan_config, context: dict, lice
     from datagen.pairs.plan import build_plan, plan_statistics
     from datagen.pairs.run import generate
 
+    if plan_config.eval_subjects is not None:
+        unknown = sorted(set(plan_config.eval_subjects) - {s.subject_id for s in subjects})
+        if unknown:
+            raise ValueError(f"--eval-subjects: {unknown} are not subjects of this run; "
+                             f"choose among {sorted(s.subject_id for s in subjects)[:10]}")
     if args.dry_run:
         items = build_plan(subjects, plan_config)
         print(json.dumps(plan_statistics(items, seconds_per_item), indent=2))

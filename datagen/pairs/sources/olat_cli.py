@@ -62,6 +62,9 @@ def find_subject_cameras(root: Path, cameras, subjects) -> dict[str, list[str]]:
                 found.setdefault(sub, []).append(cam)
     if not found:
         raise FileNotFoundError(f"{root}: no capture folders under {cams} (expected ROOT/CamXX/<capture id>/)")
+    missing = sorted(set(subjects or ()) - set(found))
+    if missing:
+        raise ValueError(f"--subjects: {missing} have no capture folder under {root}/CamXX/; have {sorted(found)[:10]}")
     return found
 
 
