@@ -12,22 +12,27 @@ raises ``OSError`` or a ``ValueError`` subclass whose message starts with the fi
 from __future__ import annotations
 
 import argparse
+import contextlib
 import errno
 import logging
 import re
+import signal
 import sys
+import threading
 import traceback
 from typing import Callable, Sequence
 
 from manifests.cli_types import InputError
 
-__all__ = ["InputError", "CliParser", "run_cli", "configure_logging", "describe", "error_line", "EXIT_STATUSES"]
+__all__ = ["InputError", "CliParser", "Terminated", "run_cli", "configure_logging", "describe", "error_line",
+           "EXIT_STATUSES"]
 
 EXIT_OK = 0
 EXIT_FAILED_ITEMS = 1
 EXIT_BAD_INPUT = 2
 EXIT_INTERNAL = 3
 EXIT_INTERRUPTED = 130
+EXIT_TERMINATED = 143
 
 EXIT_STATUSES = f"""\
 exit status:
@@ -36,6 +41,7 @@ exit status:
   {EXIT_BAD_INPUT}    bad input or an unusable file/folder (nothing was started, or what was written is complete)
   {EXIT_INTERNAL}    an internal error (a bug: rerun with -v and report the traceback)
   {EXIT_INTERRUPTED}  interrupted (Ctrl-C / SIGINT); rerun the same command to resume
+  {EXIT_TERMINATED}  terminated (SIGTERM, e.g. a scheduler's preemption); rerun the same command to resume
 errors are one line, `ERROR <file or option>: <what> (<fix>)`; -v prints the traceback too.
 """
 
@@ -128,6 +134,26 @@ def error_line(where: str, what: str, fix: str) -> str:
     return line + (f" ({_one_line(fix)})" if fix else "")
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so that it unwinds like Ctrl-C (staging removed, queued jobs cancelled)."""
+
+
+@contextlib.contextmanager
+def _sigterm_unwinds():
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(_signum, _frame):
+        raise Terminated()
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def _wants_traceback(argv: Sequence[str]) -> bool:
     for a in argv:
         if a == "--":
@@ -146,38 +172,40 @@ def run_cli(
     """Parse ``argv``, run the chosen command and turn every failure into one line and an exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
     verbose = _wants_traceback(argv)
-    command = prog
+    command = [prog]  # the command's name once parsed, for errors that name no file
+
+    def fail(where: str, what: str, fix: str, status: int) -> int:
+        if verbose:
+            traceback.print_exc()
+        print(error_line(where, what, fix), file=sys.stderr)
+        return status
+
     try:
-        parser = build_parser()
-        args = parser.parse_args(argv)
-        sub = [str(v) for k, v in vars(args).items() if (k == "command" or k.endswith(("_command", "_source"))) and v]
-        command = " ".join([prog, *sub])
-        if configure is not None:
-            configure(args)
-        func = getattr(args, "func", None)
-        if func is None:
-            parser.print_help(sys.stderr)
-            return EXIT_BAD_INPUT
-        return int(func(args) or 0)
+        with _sigterm_unwinds():
+            parser = build_parser()
+            args = parser.parse_args(argv)
+            command[0] = " ".join([prog, *(str(v) for k, v in vars(args).items()
+                                          if (k == "command" or k.endswith(("_command", "_source"))) and v)])
+            if configure is not None:
+                configure(args)
+            func = getattr(args, "func", None)
+            if func is None:
+                parser.print_help(sys.stderr)
+                return EXIT_BAD_INPUT
+            return int(func(args) or 0)
+    except Terminated:
+        return fail(command[0], "terminated (SIGTERM)", "rerun the same command to resume; finished work is kept",
+                    EXIT_TERMINATED)
     except KeyboardInterrupt:
-        if verbose:
-            traceback.print_exc()
-        print(error_line(command, "interrupted", "rerun the same command to resume; finished work is kept"),
-              file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return fail(command[0], "interrupted", "rerun the same command to resume; finished work is kept",
+                    EXIT_INTERRUPTED)
     except (OSError, ValueError, KeyError) as exc:
-        if verbose:
-            traceback.print_exc()
-        print(error_line(*describe(exc, command)), file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return fail(*describe(exc, command[0]), EXIT_BAD_INPUT)
     except SystemExit:
         raise  # --help, --version
     except Exception as exc:  # noqa: BLE001 - the boundary: a bug still ends in one line
-        if verbose:
-            traceback.print_exc()
-        print(error_line(command, f"internal error {type(exc).__name__}: {exc}",
-                         "a bug: rerun with -v for the traceback and report it"), file=sys.stderr)
-        return EXIT_INTERNAL
+        return fail(command[0], f"internal error {type(exc).__name__}: {exc}",
+                    "a bug: rerun with -v for the traceback and report it", EXIT_INTERNAL)
 
 
 def configure_logging(args: argparse.Namespace) -> None:

@@ -41,18 +41,30 @@ def _analytic(world: World, out: Path, *extra: str) -> list[str]:
     return [sys.executable, "-m", "datagen.cli", "-q", *argv]
 
 
-@pytest.mark.parametrize("workers", ["1", "2"])
-def test_ctrl_c_is_one_line_status_130_and_resumable(world: World, tmp_path: Path, workers: str) -> None:
+SIGNALS = [  # (workers, signal, to the whole process group (as Ctrl-C in a terminal) or the parent alone, status)
+    ("1", signal.SIGINT, True, 130, "interrupted"),
+    ("2", signal.SIGINT, True, 130, "interrupted"),
+    ("2", signal.SIGTERM, False, 143, "terminated"),
+]
+
+
+@pytest.mark.parametrize("workers,signum,group,status,word", SIGNALS,
+                         ids=[f"{s[1].name}-{s[0]}-workers" for s in SIGNALS])
+def test_a_signal_is_one_line_with_its_status_and_the_run_resumes(world: World, tmp_path: Path, workers: str, signum,
+                                                                  group: bool, status: int, word: str) -> None:
     out = tmp_path / "out"
     cmd = _analytic(world, out, "--workers", workers)
     proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     _wait_for_samples(out, proc)
-    os.killpg(proc.pid, signal.SIGINT)  # as Ctrl-C in a terminal: the whole process group
+    if group:
+        os.killpg(proc.pid, signum)
+    else:
+        os.kill(proc.pid, signum)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130, err
+    assert proc.returncode == status, err
     lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("ERROR ") and "interrupted" in lines[0], err
+    assert len(lines) == 1 and lines[0].startswith("ERROR ") and word in lines[0], err
     assert all((d / "record.json").is_file() for d in (out / "samples").iterdir())  # nothing half-published
     resume = list(cmd)
     resume[resume.index("--workers") + 1] = "1"  # the same plan (--workers is not part of it) resumes
