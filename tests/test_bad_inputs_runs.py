@@ -218,6 +218,8 @@ MERGE_CASES = [
          setup=lambda w: _shards(w, lambda o: shutil.copy(o / SHARD0, o / "manifest.shard-000-of-003.parquet"))),
     Case("merge:no shards", MERGE, names=("no shard manifests",), out="unchanged",
          setup=lambda w: (w.tmp / "out").mkdir()),
+    Case("verify:shards not merged", VERIFY, names=("manifest.parquet", "manifest merge"), out="unchanged",
+         setup=lambda w: _shards(w, lambda o: None)),
     Case("merge:no plan", MERGE, names=("plan.json",), out="unchanged",
          setup=lambda w: _shards(w, lambda o: (o / "plan.json").unlink())),
 ]

@@ -72,8 +72,11 @@ def _cmd_analytic(args: argparse.Namespace) -> int:
 
 
 def _cmd_verify(args: argparse.Namespace) -> int:
-    from datagen.pairs.manifest import verify
+    from datagen.pairs.manifest import MANIFEST_NAME, verify
 
+    if not (args.dir / MANIFEST_NAME).is_file() and any(args.dir.glob("manifest.shard-*.parquet")):
+        raise ValueError(f"{args.dir / MANIFEST_NAME}: missing, the folder holds shard manifests; "
+                         f"run `datagen manifest merge {args.dir}` first")
     problems = verify(args.dir)
     for p in problems:
         print(p)
