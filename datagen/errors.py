@@ -154,6 +154,17 @@ def _sigterm_unwinds():
         signal.signal(signal.SIGTERM, previous)
 
 
+_GLOBAL_FLAG = re.compile(r"-v+|--verbose|-q|--quiet")
+
+
+def hoist_global_flags(argv: Sequence[str]) -> list[str]:
+    """``-v``/``-q`` may come anywhere (``datagen pairs scans ... -v``): moved before the command."""
+    cut = argv.index("--") if "--" in argv else len(argv)
+    head = list(argv[:cut])
+    flags = [a for a in head if _GLOBAL_FLAG.fullmatch(a)]
+    return flags + [a for a in head if not _GLOBAL_FLAG.fullmatch(a)] + list(argv[cut:])
+
+
 def _wants_traceback(argv: Sequence[str]) -> bool:
     for a in argv:
         if a == "--":
@@ -170,7 +181,7 @@ def run_cli(
     configure: Callable[[argparse.Namespace], None] | None = None,
 ) -> int:
     """Parse ``argv``, run the chosen command and turn every failure into one line and an exit status."""
-    argv = list(sys.argv[1:] if argv is None else argv)
+    argv = hoist_global_flags(list(sys.argv[1:] if argv is None else argv))
     verbose = _wants_traceback(argv)
     command = [prog]  # the command's name once parsed, for errors that name no file
 

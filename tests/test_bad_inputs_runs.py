@@ -250,6 +250,7 @@ def test_resume_names_every_option_that_differs(world: World, tmp_path: Path, ca
 
     shutil.copytree(world.pairs, tmp_path / "out")
     argv = world.analytic_argv(tmp_path / "out", "--linear", "--seed", "3")
+    capsys.readouterr()
     assert main(["-q", *argv]) == 2
     line = capsys.readouterr().err.strip()
     assert "--linear False -> True" in line and "--seed 0 -> 3" in line and "--resolution" not in line
@@ -284,6 +285,7 @@ def test_a_fault_is_one_line_with_its_status(fault, world: World, tmp_path: Path
     _, target, make, status, names = fault
     world.tmp = tmp_path
     argv = world.analytic_argv(tmp_path / "out")  # the library is made before the fault is armed
+    capsys.readouterr()
     monkeypatch.setattr(target, _raise(make(world)))
     from datagen.cli import main
 
@@ -298,10 +300,11 @@ def test_a_fault_is_one_line_with_its_status(fault, world: World, tmp_path: Path
 
 def test_verbose_shows_the_traceback_and_the_line(world: World, tmp_path: Path, capsys, monkeypatch) -> None:
     argv = world.analytic_argv(tmp_path / "out")
+    capsys.readouterr()
     monkeypatch.setattr("datagen.pairs.run.run_items", _raise(RuntimeError("boom")))
     from datagen.cli import main
 
-    assert main(["-v", *argv]) == 3
+    assert main([*argv, "-v"]) == 3  # -v is accepted after the command too
     err = capsys.readouterr().err
     assert "Traceback" in err and err.strip().splitlines()[-1].startswith("ERROR ")
 
@@ -353,7 +356,9 @@ def test_eval_report_path_that_is_a_folder(world: World, tmp_path: Path, capsys)
     from datagen.cli import main
 
     (tmp_path / "report").mkdir()
-    assert main(["-q", "eval", str(world.preds), "--manifest", str(world.pairs), "--out", str(tmp_path / "report")]) == 2
+    argv = ["-q", "eval", str(world.preds), "--manifest", str(world.pairs), "--out", str(tmp_path / "report")]
+    capsys.readouterr()
+    assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.startswith("ERROR --out:") and list((tmp_path / "report").iterdir()) == []
 
@@ -374,6 +379,7 @@ def test_a_full_disk_while_recording_failures_still_ends_cleanly(world: World, t
     import datagen.pairs.sources.analytic as analytic
 
     argv = world.analytic_argv(tmp_path / "out", "--max-failures", "100")
+    capsys.readouterr()
     real_write = jobs.atomic_write
 
     def full_disk(path, data):
