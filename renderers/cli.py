@@ -56,14 +56,15 @@ def cmd_render(args: argparse.Namespace) -> int:
 
     scene = load_scene(args.scene)
     check_scene_inputs(scene, args.scene)
-    out = Path(args.out)
+    out = Path(args.out).absolute()
     check_render_dir(out)
     scan = load_scan(scene.scan)
     passes = render_passes(scene, args.renderer, scan=scan)
-    out.absolute().parent.mkdir(parents=True, exist_ok=True)
-    for stale in out.absolute().parent.glob(f".{out.name}.staging-*"):  # left by a killed render
-        shutil.rmtree(stale, ignore_errors=True)
-    stage = out.absolute().with_name(f".{out.name}.staging-{os.getpid()}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    for pattern in (f".{out.name}.staging-*", f".{out.name}.old-*"):  # left by a killed render
+        for stale in out.parent.glob(pattern):
+            shutil.rmtree(stale, ignore_errors=True)
+    stage = out.with_name(f".{out.name}.staging-{os.getpid()}")
     try:
         write_outputs(stage, passes, scene, scan)
         publish_dir(stage, out)
