@@ -9,7 +9,6 @@ import os
 import shutil
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pyarrow as pa
@@ -74,6 +73,10 @@ READ_CASES = [
     Case("pairs olat:no olat root", "pairs olat --olat {tmp}/none --hdri {lib} --out {out}", names=("{tmp}/none",)),
     Case("pairs olat:bad frame beyond the pattern", "pairs olat --olat {olat} --hdri {lib} --out {out} --bad-frames 5000",
          names=("--bad-frames",)),
+    Case("pairs:unknown eval subject", "pairs analytic --hdri {lib} --out {out} --eval-subjects sphere000 nobody",
+         names=("--eval-subjects", "nobody")),
+    Case("pairs olat:unknown subject", "pairs olat --olat {olat} --hdri {lib} --out {out} --subjects synth0000 nobody",
+         names=("--subjects", "nobody")),
     Case("pairs olat:camera missing", "pairs olat --olat {olat} --hdri {lib} --out {out} --cameras Cam99",
          names=("Cam99",)),
     Case("hdri:empty folder", "hdri index {tmp}/maps --out {out}", names=("{tmp}/maps",),
@@ -86,6 +89,16 @@ READ_CASES = [
     Case("align:missing image", "align {tmp}/none.png --out {out}", names=("{tmp}/none.png",)),
     Case("render:folder that is not a render", "render {scene} --renderer mitsuba --out {out}", names=("--out",),
          out="unchanged", setup=lambda w: ((w.tmp / "out").mkdir(), (w.tmp / "out" / "thesis.tex").write_text("x"))),
+    Case("hdri show:no library", "hdri show {tmp}/nolib", names=("{tmp}/nolib",)),
+    Case("manifest stats:no manifest", "manifest stats {tmp}", names=("{tmp}/manifest.parquet",)),
+    Case("nersemble verify:no release", "verify {tmp}/none", names=("{tmp}/none",), script="nersemble-scan"),
+    Case("nersemble package:no release", "package {tmp}/none", names=("{tmp}/none",), script="nersemble-scan"),
+    Case("nersemble select:no root", "select --nersemble {tmp}/none --out {tmp}/sel.parquet", names=("{tmp}/none",),
+         script="nersemble-scan"),
+    Case("nersemble build:no root", "build --nersemble {tmp}/none --geometry {tmp} --out {out}", names=("{tmp}/none",),
+         script="nersemble-scan"),
+    Case("nersemble build:no geometry", "build --nersemble {tmp} --geometry {tmp}/nogeo --out {out}",
+         names=("{tmp}/nogeo",), script="nersemble-scan"),
     Case("nersemble:frames json not an object", "select --nersemble {tmp} --out {tmp}/sel.parquet --frames-json {tmp}/f.json",
          names=("{tmp}/f.json",), script="nersemble-scan", setup=lambda w: (w.tmp / "f.json").write_text("[1, 2]")),
 ]
@@ -106,8 +119,9 @@ RESUME_CASES = [
          setup=lambda w: (_copy(w.pairs, w), (w.tmp / "out" / "plan.json").write_text("[1, 2]"))),
     Case("resume:plan.json not utf-8", ANALYTIC, names=("plan.json",), out="unchanged",
          setup=lambda w: (_copy(w.pairs, w), (w.tmp / "out" / "plan.json").write_bytes(b"\xff\xfe{"))),
-    Case("resume:record.json damaged", ANALYTIC, names=("record.json",), out="unchanged",
-         setup=lambda w: (_copy(w.pairs, w), next((w.tmp / "out" / "samples").glob("*/record.json")).write_text("{"))),
+    Case("resume:record.json damaged", ANALYTIC, names=("record.json",), out="unchanged:manifest.parquet",
+         setup=lambda w: (_copy(w.pairs, w), _first_sample(w.tmp / "out").joinpath("record.json").write_text("{"),
+                          shutil.rmtree(sorted((w.tmp / "out" / "samples").iterdir())[-1]))),
     # the same command on a finished run: nothing to do, nothing rewritten
     Case("resume:same command", ANALYTIC, status=0, out="unchanged", setup=lambda w: _copy(w.pairs, w)),
 ]
@@ -165,6 +179,8 @@ VERIFY_CASES = [
          setup=lambda w: _damage(w, lambda o: (o / "manifest.parquet").unlink())),
     Case("verify:manifest garbage", VERIFY, names=("manifest.parquet",), out="unchanged",
          setup=lambda w: _damage(w, lambda o: (o / "manifest.parquet").write_bytes(b"PAR1garbage"))),
+    Case("verify:record.json damaged", VERIFY, status=1, out="unchanged", stdout_names=("record.json: unreadable",),
+         setup=lambda w: _damage(w, lambda o: (_first_sample(o) / "record.json").write_text("{"))),
     Case("verify:untouched", VERIFY, status=0, out="unchanged", stdout_names=("ok",), setup=lambda w: _copy(w.pairs, w)),
 ]
 
@@ -202,6 +218,8 @@ MERGE_CASES = [
          setup=lambda w: _shards(w, lambda o: shutil.copy(o / SHARD0, o / "manifest.shard-000-of-003.parquet"))),
     Case("merge:no shards", MERGE, names=("no shard manifests",), out="unchanged",
          setup=lambda w: (w.tmp / "out").mkdir()),
+    Case("verify:shards not merged", VERIFY, names=("manifest.parquet", "manifest merge"), out="unchanged",
+         setup=lambda w: _shards(w, lambda o: None)),
     Case("merge:no plan", MERGE, names=("plan.json",), out="unchanged",
          setup=lambda w: _shards(w, lambda o: (o / "plan.json").unlink())),
 ]
@@ -232,6 +250,7 @@ def test_resume_names_every_option_that_differs(world: World, tmp_path: Path, ca
 
     shutil.copytree(world.pairs, tmp_path / "out")
     argv = world.analytic_argv(tmp_path / "out", "--linear", "--seed", "3")
+    capsys.readouterr()
     assert main(["-q", *argv]) == 2
     line = capsys.readouterr().err.strip()
     assert "--linear False -> True" in line and "--seed 0 -> 3" in line and "--resolution" not in line
@@ -266,6 +285,7 @@ def test_a_fault_is_one_line_with_its_status(fault, world: World, tmp_path: Path
     _, target, make, status, names = fault
     world.tmp = tmp_path
     argv = world.analytic_argv(tmp_path / "out")  # the library is made before the fault is armed
+    capsys.readouterr()
     monkeypatch.setattr(target, _raise(make(world)))
     from datagen.cli import main
 
@@ -280,10 +300,11 @@ def test_a_fault_is_one_line_with_its_status(fault, world: World, tmp_path: Path
 
 def test_verbose_shows_the_traceback_and_the_line(world: World, tmp_path: Path, capsys, monkeypatch) -> None:
     argv = world.analytic_argv(tmp_path / "out")
+    capsys.readouterr()
     monkeypatch.setattr("datagen.pairs.run.run_items", _raise(RuntimeError("boom")))
     from datagen.cli import main
 
-    assert main(["-v", *argv]) == 3
+    assert main([*argv, "-v"]) == 3  # -v is accepted after the command too
     err = capsys.readouterr().err
     assert "Traceback" in err and err.strip().splitlines()[-1].startswith("ERROR ")
 
@@ -311,14 +332,12 @@ def test_stale_temporaries_of_a_killed_run_are_removed(world: World, tmp_path: P
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     killed = out / f".manifest.{int(dead.stdout)}-k1ll3d.tmp.parquet"  # its writer is gone
     live = out / f".plan.{os.getppid()}-l1v3.tmp.json"  # a concurrent writer that still runs
-    old_style, young = out / ".manifest.abc.tmp.parquet", out / ".README.abc.tmp.md"  # no pid in the name
-    for f in (killed, live, old_style, young):
+    unknown = out / ".README.abc.tmp.md"  # no pid in the name: its writer cannot be told, it is kept
+    for f in (killed, live, unknown):
         f.write_bytes(b"half a file")
-    hour_ago = time.time() - 3600
-    os.utime(old_style, (hour_ago, hour_ago))
     assert main(["-q", *world.analytic_argv(out)]) == 0
-    assert not killed.exists() and not old_style.exists()
-    assert live.exists() and young.exists()
+    assert not killed.exists()
+    assert live.exists() and unknown.exists()
     assert main(["-q", "manifest", "verify", str(out)]) == 0
 
 
@@ -337,7 +356,9 @@ def test_eval_report_path_that_is_a_folder(world: World, tmp_path: Path, capsys)
     from datagen.cli import main
 
     (tmp_path / "report").mkdir()
-    assert main(["-q", "eval", str(world.preds), "--manifest", str(world.pairs), "--out", str(tmp_path / "report")]) == 2
+    argv = ["-q", "eval", str(world.preds), "--manifest", str(world.pairs), "--out", str(tmp_path / "report")]
+    capsys.readouterr()
+    assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.startswith("ERROR --out:") and list((tmp_path / "report").iterdir()) == []
 
@@ -358,6 +379,7 @@ def test_a_full_disk_while_recording_failures_still_ends_cleanly(world: World, t
     import datagen.pairs.sources.analytic as analytic
 
     argv = world.analytic_argv(tmp_path / "out", "--max-failures", "100")
+    capsys.readouterr()
     real_write = jobs.atomic_write
 
     def full_disk(path, data):

@@ -21,7 +21,16 @@ from datagen.pairs.plan import (
     plan_statistics,
 )
 from datagen.pairs.portable import portable_config
-from manifests import atomic_write, canonical_json, sha256_bytes
+from manifests import (
+    atomic_write,
+    canonical_json,
+    config_hash,
+    read_table,
+    read_table_metadata,
+    sha256_bytes,
+    sha256_file,
+)
+from manifests.pairs import MANIFEST_KIND, MANIFEST_NAME
 
 log = logging.getLogger(__name__)
 
@@ -102,6 +111,27 @@ def check_same_plan(out: Path, config: dict[str, Any], items: Sequence[WorkItem]
     )
 
 
+def _finished_and_unchanged(out: Path, name: str, config: dict[str, Any], n_mine: int, result: JobResult,
+                            layout: str | None) -> bool:
+    """A rerun of a finished run: nothing was produced or failed, and the manifest (and for a whole run the
+    card and contact sheet, by ``checksums.sha256``) already are what this run would write. Then nothing is
+    rewritten, so a finished dataset can be re-checked in a read-only folder."""
+    if result.produced or result.failed or layout is not None:
+        return False
+    path = out / name
+    try:
+        if read_table_metadata(path)["config_hash"] != config_hash(config):
+            return False
+        if read_table(path, kind=MANIFEST_KIND).num_rows != n_mine:
+            return False
+        if name == MANIFEST_NAME:
+            listed = mf.read_checksums(out)
+            return all(f in listed and sha256_file(out / f) == listed[f] for f in SINGLE_RUN_FILES[:3])
+    except (OSError, ValueError):
+        return False
+    return True
+
+
 def generate(
     subjects: Sequence[Subject],
     plan_config: PlanConfig,
@@ -116,7 +146,7 @@ def generate(
     items = build_plan(subjects, plan_config)
     if not items:
         raise ValueError("the plan is empty (no subjects or views); check the inputs and --per-view")
-    # Inputs by content digest and names relative to OUT (portable), output options in the resume digest.
+    # Inputs by content digest, never by absolute path (portable); plan, options and inputs in the resume digest.
     config, sources = portable_config(plan_config.to_json(), context, out)
     config["plan_digest"] = run_digest(items, {**config["context"], "inputs": config["inputs"], "plan": config["plan"]})
     check_same_plan(out, config, items)
@@ -134,6 +164,9 @@ def generate(
     result = run_items(items, out, context, run)
     mine = shard_items(items, run)
     name = manifest_name(run)
+    if _finished_and_unchanged(out, name, config, len(mine), result, layout):
+        log.info("%s is complete and unchanged; nothing rewritten", out)
+        return PairsOutcome(items, result, out / name, out)
     # Shards share the plan's config (and hash) so that their manifests merge; the shard is in the name.
     manifest_path = mf.write_manifest(out, mine, config, name)
     if run.shard_count == 1:
