@@ -420,9 +420,15 @@ def detect_frame_offset(
     numbers = present_file_numbers(folder, capture_id, suffix)
     cands = feasible_offsets(numbers, lights, bad_frames)
     if not cands:
+        bad = set(int(b) for b in bad_frames)
+        olat = [int(f) for f in lights.frame_of_light() if int(f) not in bad]
+        near = sorted(range(-1, 4), key=lambda o: sum(f + o not in numbers for f in olat))[0] if numbers else 1
+        gaps = [f + near for f in olat if f + near not in numbers]
         raise OlatLayoutError(
             f"{folder}: no file <-> pattern offset fits: {len(numbers)} files cannot hold the {lights.n_lights} "
-            f"OLAT frames of the {lights.n_frames}-frame pattern at any offset; wrong light files (--lights) or missing files"
+            f"OLAT frames of the {lights.n_frames}-frame pattern at any offset (with file = frame + {near}: "
+            f"{len(gaps)} files missing, e.g. {gaps[:5]}); wrong light files (--lights), or force --frame-offset N and "
+            f"list the missing frames with --bad-frames"
         )
     full = [int(f) for f in lights.full_lit_frames()]
     interior = full[1:-1] or full

@@ -105,7 +105,6 @@ def write_release_capture(
     olat: np.ndarray,
     frame_light: np.ndarray,
     cfg: ReleaseConfig,
-    scale: float,
     ground_truth: bool = True,
     progress: bool = False,
 ) -> dict[str, str]:
@@ -153,7 +152,7 @@ def write_release(
     files[COLOUR_MATRIX_NAME] = write_colour_calibration(root / COLOUR_MATRIX_NAME, cfg.colour)
     for cam, stack in stacks.items():
         files.update(write_release_capture(root, cam, capture_id, np.asarray(stack, np.float32) * np.float32(scale),
-                                           frame_light, cfg, scale, ground_truth, progress))
+                                           frame_light, cfg, ground_truth, progress))
     summary = {
         "release": "faceolat-avif",
         "config": {**asdict(cfg), "colour": cfg.colour.to_json()},
