@@ -304,3 +304,37 @@ def test_exposure_table_rules_and_cli_options(tmp_path):
     back = ReadOptions.from_json(json.loads(json.dumps(opts.to_json())))
     np.testing.assert_array_equal(back.colour.matrix, opts.colour.matrix)
     assert (back.transfer, back.exposure_table, back.frame_offset) == ("srgb", (), 0)
+
+
+def test_real_light_files_and_the_offset_zero_kind_of_capture(tmp_path, sunrise):
+    """The real FaceOLAT light files (shared fixtures), and the other documented kind of capture: full-lit frames
+    at file numbers 0, 20, 41, ... (the official relighting script reads pattern frame f from file f), so files
+    1..348 hold frames 1..348 and files 349, 350 the next cycle's frames 0 and 1."""
+    from pathlib import Path
+
+    fixtures = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures" / "faceolat"
+    if not (fixtures / "light_pattern_per_frame.json").is_file():
+        pytest.skip(f"real FaceOLAT light files not found in {fixtures}")
+    real = load_light_files(None, fixtures)
+    rig = LightRig.from_positions(real.positions_mm)
+    stack = portrait(analytic_sphere_olat(rig.directions_world, WIDTH).images, release_size(WIDTH)[1])
+    cfg = ReleaseConfig(extra_frame="end")
+    root = tmp_path / "r"
+    write_release(root, {"Cam06": stack}, "ID20001", real.positions_mm, real.frame_light, cfg)
+    assert json.loads((root / "light_pattern_per_frame.json").read_text()) == json.loads(
+        (fixtures / "light_pattern_per_frame.json").read_text())
+    folder = root / "Cam06" / "ID20001"
+    assert open_capture(root, "Cam06", "ID20001").frame_offset == 1
+    # Re-number into the offset-0 kind: file n <- old file n + 1 (frame n), file 350 <- frame 1 again.
+    names = [folder / f"ID20001.{n:06d}.avif" for n in range(1, 351)]
+    data = [p.read_bytes() for p in names]
+    for n in range(1, 350):
+        names[n - 1].write_bytes(data[n])  # old file n + 1 holds frame n
+    names[349].write_bytes(data[1])  # frame 1 of the next cycle
+    cap = open_capture(root, "Cam06", "ID20001")
+    assert cap.frame_offset == 0 and cap.extra_files() == [349, 350]
+    assert cap.frame_path(int(real.frame_of_light()[0])).name == f"ID20001.{int(real.frame_of_light()[0]):06d}.avif"
+    w = _weights(rig, sunrise, k=2)
+    ours = relight_images(load_stack(cap, progress=False), w)
+    ideal = _relit(_ideal_stack(root, "ID20001", real.frame_light, 0, 1.0), w)
+    assert _err_after_scale(ours, ideal)[0] < 0.01
