@@ -21,18 +21,34 @@ class ImageReadError(ValueError):
     """An image file that cannot be read; the message names the file and the reason."""
 
 
+STRIP_ROWS = 256  # rows per strip of the colour transfer functions: bounds their float64 temporaries
+
+
+def _by_strips(func, image: np.ndarray) -> np.ndarray:
+    """``func`` (elementwise) applied to row strips of ``image`` into one float32 array: colour-science works in
+    float64 with several temporaries, so a whole 8192² RGB map would need ~1.5 GB per temporary; by strips the
+    extra memory is a few strips' worth, whatever the size."""
+    arr = np.asarray(image)
+    if arr.ndim < 2 or arr.shape[0] <= STRIP_ROWS:
+        return np.asarray(func(np.clip(arr, 0.0, 1.0)), dtype=np.float32)
+    out = np.empty(arr.shape, np.float32)
+    for r in range(0, arr.shape[0], STRIP_ROWS):
+        out[r : r + STRIP_ROWS] = func(np.clip(arr[r : r + STRIP_ROWS], 0.0, 1.0))
+    return out
+
+
 def srgb_encode(linear: np.ndarray) -> np.ndarray:
     """Linear [0, 1] → sRGB-encoded [0, 1] (colour-science's sRGB inverse EOTF); clips first."""
     from colour.models import eotf_inverse_sRGB
 
-    return np.asarray(eotf_inverse_sRGB(np.clip(linear, 0.0, 1.0)), dtype=np.float32)
+    return _by_strips(eotf_inverse_sRGB, linear)
 
 
 def srgb_decode(encoded: np.ndarray) -> np.ndarray:
     """sRGB-encoded [0, 1] → linear [0, 1]."""
     from colour.models import eotf_sRGB
 
-    return np.asarray(eotf_sRGB(np.clip(encoded, 0.0, 1.0)), dtype=np.float32)
+    return _by_strips(eotf_sRGB, encoded)
 
 
 # --------------------------------------------------------------------------- EXR
@@ -61,9 +77,9 @@ def read_exr(path: str | os.PathLike[str], channels: str | None = None) -> np.nd
         arr = np.stack([chans[c] for c in channels], axis=-1)
         return arr[..., 0].astype(np.float32) if len(channels) == 1 else arr.astype(np.float32)
     if all(c in chans for c in "RGB"):
-        return np.stack([chans["R"], chans["G"], chans["B"]], axis=-1).astype(np.float32)
+        return np.stack([chans["R"], chans["G"], chans["B"]], axis=-1).astype(np.float32, copy=False)
     if len(chans) == 1:
-        return next(iter(chans.values())).astype(np.float32)
+        return next(iter(chans.values())).astype(np.float32, copy=False)
     raise ImageReadError(f"{p}: expected R, G, B channels or a single channel, found {sorted(chans)}")
 
 
@@ -137,10 +153,11 @@ def read_png(path: str | os.PathLike[str]) -> np.ndarray:
     if arr is None:
         raise ImageReadError(f"{p}: not a readable PNG/JPEG image")
     scale = 65535.0 if arr.dtype == np.uint16 else 255.0
-    out = arr.astype(np.float32) / scale
-    if out.ndim == 3:
-        out = out[..., 2::-1] if out.shape[2] >= 3 else out[..., 0]
-    return np.ascontiguousarray(out)
+    if arr.ndim == 3:
+        arr = arr[..., 2::-1] if arr.shape[2] >= 3 else arr[..., 0]
+    out = np.ascontiguousarray(arr, dtype=np.float32)  # one float32 copy (BGR → RGB in the same pass)
+    out /= np.float32(scale)
+    return out
 
 
 def write_png(

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from manifests.imageio import ImageReadError, read_exr, read_png, srgb_decode
+from manifests.imageio import STRIP_ROWS, ImageReadError, read_exr, read_png, srgb_decode
 from renderers.exchange import ScanFormatError
 
 log = logging.getLogger(__name__)
@@ -73,11 +73,15 @@ def decode_normal_map(encoded: np.ndarray, *, from_png: bool) -> np.ndarray:
 
     Texels of (near) zero length become the flat normal (0, 0, 1).
     """
-    n = np.asarray(encoded, np.float32) * 2.0 - 1.0 if from_png else np.asarray(encoded, np.float32)
-    length = np.linalg.norm(n, axis=2, keepdims=True)
-    flat = np.zeros_like(n)
-    flat[..., 2] = 1.0
-    return np.where(length > 1e-6, n / np.maximum(length, 1e-6), flat).astype(np.float32)
+    enc = np.asarray(encoded, np.float32)
+    out = np.empty(enc.shape, np.float32)
+    for r in range(0, enc.shape[0], STRIP_ROWS):  # by strips: the temporaries stay small for 8K maps
+        n = enc[r : r + STRIP_ROWS] * 2.0 - 1.0 if from_png else enc[r : r + STRIP_ROWS]
+        length = np.linalg.norm(n, axis=2, keepdims=True)
+        flat = np.zeros_like(n)
+        flat[..., 2] = 1.0
+        out[r : r + STRIP_ROWS] = np.where(length > 1e-6, n / np.maximum(length, 1e-6), flat)
+    return out
 
 
 def load_normal(path: Path | None, size: int) -> np.ndarray:
