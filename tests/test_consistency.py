@@ -94,11 +94,13 @@ def test_cli_exits_1_when_a_threshold_is_missed(tmp_path):
 @pytest.mark.mitsuba
 @pytest.mark.slow
 def test_builtin_scenes_meet_the_thresholds(tmp_path):
-    """Synthetic head at 256x256, 64 spp, under sunset (low frequency) and studio (high frequency)."""
+    """Synthetic head at 256x256, 64 spp, under sunset (low frequency) and studio (high frequency), and the same
+    head cut open at the neck and mouth seen from 35 degrees below (back faces, docs/rendering.md)."""
     out = tmp_path / "consistency"
     assert main(["consistency", "--builtin", "--spp", "64", "--out", str(out)]) == 0
     report = json.loads((out / "report.json").read_text())
-    assert report["passed"] and len(report["scenes"]) == 2 and report["subsurface"] is False
+    assert report["passed"] and len(report["scenes"]) == 3 and report["subsurface"] is False
+    assert [s["name"] for s in report["scenes"]] == ["scene_sunset", "scene_studio", "scene_open_below_studio"]
     for s in report["scenes"]:
         assert (s["width"], s["height"], s["spp"]) == (256, 256, 64)
         assert s["region_px"] > 10000  # the head fills the frame
