@@ -99,9 +99,13 @@ def test_srgb_and_linear_modes_and_transform(sets):
     np.testing.assert_array_equal(s["albedo"].numpy(), _chw(_png(root / rows[2]["albedo_path"])).astype(np.float32))
     np.testing.assert_allclose(lp["albedo"].numpy(), _srgb_to_linear(s["albedo"].numpy()), atol=1e-6)
     assert float((s["albedo"] - lp["albedo"]).abs().max()) > 0.05  # the modes really differ
-    # EXR vs decoded 8-bit PNG: equal up to sRGB quantisation (slope of the decoding <= 2.28 / 255 / 2)
-    diff = (le["image"] - lp["image"]).abs()
+    # EXR vs decoded 8-bit PNG: equal up to sRGB quantisation (slope of the decoding <= 2.28 / 255 / 2) where the
+    # PNG does not clip (a bright HDRI draw can push radiance above 1: the EXR keeps it, the PNG stores 1)
+    unclipped = le["image"] <= 1.0
+    diff = (le["image"] - lp["image"]).abs()[unclipped]
+    assert unclipped.float().mean() > 0.5
     assert float(diff.max()) < 2.28 * 0.5 / 255 + 1e-6 and float(diff.max()) > 0.0
+    assert torch.all(lp["image"][~unclipped] == 1.0)  # clipped, not wrapped
     flipped = PairDataset(root, split="eval", colour="srgb", transform=_hflip)[2]
     assert torch.equal(flipped["albedo"], s["albedo"].flip(-1)) and torch.equal(flipped["mask"], s["mask"].flip(-1))
 
