@@ -1,21 +1,38 @@
-"""Pairs per minute for each source and renderer at 512x512, 2 workers vs 1.
+"""Pair throughput at steady state, every figure a ratio or rate measured in this one run.
 
-Prints figures only. Each configuration runs a fresh output folder (so nothing is skipped);
-the 1-worker run is the baseline of the same configuration in the same process.
-Run: .venv/bin/python bench/bench_pairs.py [--pairs 4] [--resolution 512] [--spp 64]
+1. Scan pairs, per renderer: the marginal seconds per pair of ``datagen pairs scans`` (1 worker, in this
+   process) — each item's whole production and publication (``engine.produce_item``: passes, landmarks, PNGs,
+   hashes, record, rename), items after the first, so start-up (imports, JIT, the first scan load) is not
+   counted — against the bare beauty render of the *same scene* (the backend's ``render_beauty`` with the
+   sample's aligned camera, HDRI, spp, seed and bounces), timed right after each item so that the machine's
+   load hits both alike. Goal (issue 13): pair / beauty <= 1.3.
+2. OLAT pairs from one subject-camera at ``--resolution`` from ``--raw-resolution`` frames: steady-state
+   pairs/min, i.e. the publish-time spread over the pairs after the first and before the last ``--trim``
+   (start-up: stack decode, alignment, the warp of the stack into the aligned frame), with 1 and 2 workers,
+   and with one item per call (``GROUP_MAX_ITEMS = 1``: the cost without grouping) for comparison.
+   Goals: >= 600 pairs/min with 1 worker; 2 workers >= 1.6x 1 worker.
+
+Prints figures only; asserts nothing. The machine's load changes the absolute figures (say so when quoting
+them); the ratios are measured back to back. Run:
+    .venv/bin/python bench/bench_pairs.py [--scan-pairs 6] [--olat-pairs 96] [--spp 64] [--resolution 512]
+        [--raw-resolution 1024] [--olat DIR] [--skip-blender] [--skip-scans] [--skip-olat] [--repeat 1]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import shutil
 import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from datagen.cli import main as datagen
 
 
-def _timed(argv: list[str]) -> float:
+def _run(argv: list[str]) -> float:
     start = time.perf_counter()
     status = datagen(["-q", *argv, "--no-progress"])
     if status != 0:
@@ -23,34 +40,133 @@ def _timed(argv: list[str]) -> float:
     return time.perf_counter() - start
 
 
+def publish_times(out: Path) -> np.ndarray:
+    """Sorted publish times (s) of the samples of a pair run: each ``record.json`` is written last."""
+    return np.sort([p.stat().st_mtime_ns * 1e-9 for p in out.glob("samples/*/record.json")])
+
+
+def steady_seconds_per_pair(out: Path, trim: int = 0) -> float:
+    """Marginal seconds per pair: publish-time spread over the pairs between the first and last ``trim``."""
+    t = publish_times(out)
+    t = t[trim : len(t) - trim] if trim else t
+    if len(t) < 2:
+        raise SystemExit(f"{out}: too few pairs for a steady-state figure ({len(t)} after trimming {trim})")
+    return float(t[-1] - t[0]) / (len(t) - 1)
+
+
+def bare_beauty_seconds(out: Path, item: dict, context: dict, renderer: str) -> float:
+    """Seconds of the backend's beauty render alone for the scene of one published scan sample."""
+    from datagen.pairs.sources import scan as scan_source
+    from renderers.registry import get_backend
+    from renderers.scene import CameraSpec, EnvironmentSpec, RenderSpec, Scene
+
+    rec = json.loads((out / "samples" / item["sample_id"] / "record.json").read_text())
+    scan_path = context["scans"][item["subject"]]
+    scan = scan_source._scan(scan_path)
+    hdri_path, env, key_light = scan_source._env(context["hdri_library"], item["hdri"]["hdri_id"])
+    size = int(item["resolution_px"])
+    scene = Scene(
+        scan=scan_path,
+        camera=CameraSpec(width=size, height=size, K=rec["camera"]["K"], world_to_camera=rec["camera"]["world_to_camera"]),
+        environment=EnvironmentSpec(hdri=hdri_path, env_to_world=np.asarray(item["hdri"]["env_to_world"]).reshape(3, 3).tolist(),
+                                    exposure=float(item["hdri"]["exposure"]), key_light_dir=key_light),
+        render=RenderSpec(spp=int(item["spp"]), seed=int(item["seed"]) % (2**31), max_bounces=int(context.get("max_bounces", 4))),
+    )  # fmt: skip
+    start = time.perf_counter()
+    get_backend(renderer).render_beauty(scene, scan, np.asarray(env, np.float32))
+    return time.perf_counter() - start
+
+
+def bench_scans(root: Path, args: argparse.Namespace) -> None:
+    import datagen.pairs.engine as engine
+
+    renderers = ["mitsuba"] + ([] if args.skip_blender else ["blender"])
+    per_scan = max(2, args.scan_pairs // 2)
+    print(f"scan pairs: {args.resolution}^2, {args.spp} spp, 2 scans x {per_scan} views, 1 worker; per item after "
+          "the first: the pair's production, then the bare beauty of its scene")
+    print(f"  {'renderer':<8} {'pairs':>5} {'pair (marginal)':>16} {'bare beauty':>12} {'pair / beauty':>14}")
+    produce_item = engine.produce_item
+    for renderer in renderers:
+        for rep in range(args.repeat):
+            out = root / f"scan_{renderer}_{rep}"
+            shutil.rmtree(out, ignore_errors=True)
+            pair_s: list[float] = []
+            bare_s: list[float] = []
+
+            def timed(item_json, context, out_dir, _pair=pair_s, _bare=bare_s, _renderer=renderer):
+                start = time.perf_counter()
+                status = produce_item(item_json, context, out_dir)
+                _pair.append(time.perf_counter() - start)
+                _bare.append(bare_beauty_seconds(Path(out_dir), item_json, context, _renderer))
+                return status
+
+            engine.produce_item = timed
+            try:
+                _run(["pairs", "scans", "--scans", str(root / "scans"), "--hdri", str(root / "lib"), "--out", str(out),
+                      "--per-scan", str(per_scan), "--renderer", renderer, "--spp", str(args.spp), "--resolution",
+                      str(args.resolution), "--eval-subject-fraction", "0", "--workers", "1"])  # fmt: skip
+            finally:
+                engine.produce_item = produce_item
+            pair, beauty = float(np.mean(pair_s[1:])), float(np.mean(bare_s[1:]))
+            ratios = " ".join(f"{p / b:.2f}" for p, b in zip(pair_s[1:], bare_s[1:], strict=True))
+            print(f"  {renderer:<8} {len(pair_s) - 1:>5} {pair:14.2f} s {beauty:10.2f} s {pair / beauty:13.2f}x"
+                  f"   (per pair: {ratios})", flush=True)
+
+
+def bench_olat(root: Path, olat: Path, args: argparse.Namespace) -> None:
+    import datagen.pairs.engine as engine
+
+    common = ["pairs", "olat", "--olat", str(olat), "--hdri", str(root / "lib"), "--per-view", str(args.olat_pairs),
+              "--resolution", str(args.resolution), "--eval-subject-fraction", "0"]  # fmt: skip
+    print(f"OLAT pairs: {args.olat_pairs} pairs of one subject-camera, {args.resolution}^2 from "
+          f"{args.raw_resolution}^2 raw frames; steady state = publish-time spread after the first and before "
+          f"the last {args.trim} pairs")
+    print(f"  {'configuration':<28} {'steady':>12} {'whole run':>12}")
+    for rep in range(args.repeat):
+        rates = {}
+        for name, workers, group in (("1 worker", 1, None), ("2 workers", 2, None), ("1 worker, ungrouped", 1, 1)):
+            out = root / f"olat_{workers}_{group}_{rep}"
+            shutil.rmtree(out, ignore_errors=True)
+            saved = engine.GROUP_MAX_ITEMS
+            if group is not None:
+                engine.GROUP_MAX_ITEMS = group
+            try:
+                wall = _run([*common, "--out", str(out), "--workers", str(workers)])
+            finally:
+                engine.GROUP_MAX_ITEMS = saved
+            rates[name] = 60.0 / steady_seconds_per_pair(out, args.trim)
+            print(f"  {name:<28} {rates[name]:7.0f}/min {60 * args.olat_pairs / wall:7.0f}/min", flush=True)
+        print(f"  2 workers / 1 worker: {rates['2 workers'] / rates['1 worker']:.2f}x; grouped / ungrouped: "
+              f"{rates['1 worker'] / rates['1 worker, ungrouped']:.2f}x")
+
+
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--pairs", type=int, default=4, help="pairs per configuration (default 4)")
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scan-pairs", type=int, default=6, help="scan pairs per renderer (default 6)")
+    ap.add_argument("--olat-pairs", type=int, default=96, help="OLAT pairs per configuration (default 96)")
     ap.add_argument("--resolution", type=int, default=512)
+    ap.add_argument("--raw-resolution", type=int, default=1024, help="OLAT frame size when synthesising (default 1024)")
     ap.add_argument("--spp", type=int, default=64)
+    ap.add_argument("--trim", type=int, default=4, help="OLAT pairs left out at each end of the steady window")
+    ap.add_argument("--olat", type=Path, help="an existing FaceOLAT-layout subject (skips the synthesis, minutes at 1024^2)")
+    ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--skip-blender", action="store_true")
+    ap.add_argument("--skip-scans", action="store_true")
+    ap.add_argument("--skip-olat", action="store_true")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         datagen(["-q", "hdri", "index", "--builtin", "--out", str(root / "lib")])
         datagen(["-q", "scan", "synth", "--out", str(root / "scans"), "--count", "2", "--seed", "0"])
-        scan = root / "scans" / "synth_head_0000"
-        datagen(["-q", "olat", "synth", "--out", str(root / "olat"), "--cameras", "1", "--resolution", str(args.resolution),
-                 "--spp", "4", "--scan", str(scan)])  # fmt: skip
-        per_scan = max(1, args.pairs // 2)
-        configs = {"scan/mitsuba": ["pairs", "scans", "--scans", str(root / "scans"), "--per-scan", str(per_scan),
-                                    "--renderer", "mitsuba", "--spp", str(args.spp)]}  # fmt: skip
-        if not args.skip_blender:
-            configs["scan/blender"] = ["pairs", "scans", "--scans", str(root / "scans"), "--per-scan", str(per_scan),
-                                       "--renderer", "blender", "--spp", str(args.spp)]  # fmt: skip
-        configs["olat/linear"] = ["pairs", "olat", "--olat", str(root / "olat"), "--per-view", str(args.pairs)]
-        print(f"{'config':<14} {'pairs':>5} {'1 worker':>12} {'2 workers':>12} {'speed-up':>9}")
-        for name, argv in configs.items():
-            common = [*argv, "--hdri", str(root / "lib"), "--resolution", str(args.resolution), "--eval-subject-fraction", "0"]
-            n = per_scan * 2 if name.startswith("scan") else args.pairs
-            t1 = _timed([*common, "--out", str(root / f"{name.replace('/', '_')}_w1"), "--workers", "1"])
-            t2 = _timed([*common, "--out", str(root / f"{name.replace('/', '_')}_w2"), "--workers", "2"])
-            print(f"{name:<14} {n:>5} {60 * n / t1:8.1f}/min {60 * n / t2:8.1f}/min {t1 / t2:8.2f}x")
+        if not args.skip_scans:
+            bench_scans(root, args)
+        if not args.skip_olat:
+            olat = args.olat
+            if olat is None:
+                olat = root / "olat"
+                datagen(["-q", "olat", "synth", "--out", str(olat), "--cameras", "1", "--resolution",
+                         str(args.raw_resolution), "--spp", "1", "--scan", str(root / "scans" / "synth_head_0000")])  # fmt: skip
+            bench_olat(root, olat, args)
 
 
 if __name__ == "__main__":

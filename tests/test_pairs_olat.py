@@ -114,3 +114,22 @@ def test_grouping_does_not_change_the_bytes(olat_pairs, builtin_library, monkeyp
     out = olat_pairs / "out"
     assert os.path.samefile(out / grouped[0]["albedo_path"], out / grouped[1]["albedo_path"])
     assert os.path.samefile(out / grouped[0]["mask_path"], out / grouped[2]["mask_path"])
+
+
+def test_relit_in_the_aligned_frame_equals_the_aligned_raw_relight(olat_pairs):
+    """Pairs are relit from the stack warped once into the aligned frame; the warp is linear, so the image
+    equals the raw relit frame (itself checked against the frame files above) aligned afterwards."""
+    from datagen.align import Alignment, align_image
+    from manifests.imageio import srgb_encode
+
+    out = olat_pairs / "out"
+    for r in read_table(out / "manifest.parquet").to_pylist():
+        rec = json.loads((out / "samples" / r["sample_id"] / "record.json").read_text())
+        raw = read_exr(out / rec["files"]["raw_image"]["path"])
+        shared = next((out / "shared" / "olat").iterdir())
+        alignment = Alignment.from_json(json.loads((shared / "alignment.json").read_text())["alignment"])
+        expected = np.round(np.clip(srgb_encode(np.clip(align_image(raw, alignment), 0, None)), 0, 1) * 255)
+        got = np.round(read_png(out / r["image_path"]) * 255)
+        assert got.shape == expected.shape
+        assert np.abs(got - expected).max() <= 1  # one 8-bit level: float rounding at a quantisation edge
+        assert (got != expected).mean() < 0.01

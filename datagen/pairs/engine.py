@@ -151,7 +151,9 @@ def group_calls(todo: list[tuple[str, tuple]], workers: int) -> list[tuple]:
             runs.append((key, [job]))
     calls = []
     for _, jobs in runs:
-        size = max(1, min(GROUP_MAX_ITEMS, math.ceil(len(jobs) / max(1, workers))))
+        # a multiple of the workers in equal calls of at most GROUP_MAX_ITEMS: every worker gets the same share
+        n_calls = max(1, workers) * math.ceil(len(jobs) / (max(1, workers) * GROUP_MAX_ITEMS))
+        size = max(1, math.ceil(len(jobs) / n_calls))
         for start in range(0, len(jobs), size):
             chunk = jobs[start : start + size]
             _, context, out = chunk[0][1]

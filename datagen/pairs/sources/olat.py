@@ -8,7 +8,9 @@ The skin mask is the landmark mask of ``datagen.face_masks`` (face minus eyes, b
 intersected with a foreground matte of the uniform-lit image (light stages have dark backgrounds).
 
 Items of one subject-camera are produced in groups (:func:`group_key`, :func:`produce_group`; the engine
-hands a worker runs of consecutive items of one group): one stack decode, the subject-camera's albedo and
+hands a worker runs of consecutive items of one group): one stack decode, warped once into the aligned frame
+(:func:`_aligned_stack`: the warp is linear, so each pair is relit directly at the output size), the
+subject-camera's albedo and
 mask encoded once as PNGs in ``OUT/shared/olat/`` and hard-linked into each sample, the weights of all
 items of one HDRI in one ``light_weights_batch`` call, the relight of up to :data:`RELIGHT_BATCH` items in one
 matrix product; each item's PNG encoding runs on the engine's publishing threads while the next item is
@@ -35,7 +37,7 @@ from manifests import atomic_write, config_hash, link_or_copy
 from manifests.imageio import read_exr, write_exr, write_png
 
 MATTE_FRACTION = 0.05
-RELIGHT_BATCH = 8  # relit images per matrix product; memory 3·K·H·W float32 (100 MB at 1024², K = 8)
+RELIGHT_BATCH = 16  # relit images per matrix product; memory 3·K·S·S float32 (50 MB at 512², K = 16)
 
 
 @functools.lru_cache(maxsize=1)  # one stack per worker process at a time
@@ -55,11 +57,34 @@ def _env(library: str, hdri_id: str) -> np.ndarray:
     return load_map(resolve_hdri_path(library, hdri_id)).astype(np.float64)
 
 
+def _stack_args(item: WorkItem, context: dict) -> tuple:
+    return (context["olat_root"], item.view, item.subject, context.get("lights"),
+            tuple(context.get("bad_frames", ())), int(context.get("downsample", 1)))  # fmt: skip
+
+
 def _stack_for(item: WorkItem, context: dict):
-    return _stack(
-        context["olat_root"], item.view, item.subject, context.get("lights"),
-        tuple(context.get("bad_frames", ())), int(context.get("downsample", 1)),
-    )  # fmt: skip
+    return _stack(*_stack_args(item, context))
+
+
+@functools.lru_cache(maxsize=1)  # one aligned stack per worker process at a time
+def _aligned_stack(stack_args: tuple, alignment_json: str, keep_full: bool):
+    """The stack warped into the aligned frame once, light by light (``align_image``, the warp of every
+    pair): ``(3, N, S*S)``. The warp is linear, so relighting it equals aligning the relit raw image up to
+    float rounding, at (S / raw)² of the cost and with no per-pair warp. Unless ``keep_full`` (``--keep-raw``
+    relights the raw frame too), the decoded raw stack is released (4 GB for 331 lights at 1024²)."""
+    from datagen.olat.reader import OlatStack
+    from datagen.olat.relight import Relighter
+
+    stack, rig, _ = _stack(*stack_args)
+    alignment = Alignment.from_json(json.loads(alignment_json))
+    size = alignment.size_px
+    planes = np.zeros((3, stack.n_lights, size * size), np.float32)
+    for light in np.flatnonzero(stack.valid):  # invalid (bad-frame) lights stay zero, as in the raw stack
+        planes[:, light, :] = align_image(stack.image(int(light)), alignment).reshape(size * size, 3).T
+    aligned = OlatStack(planes, stack.valid.copy(), size, size)
+    if not keep_full:
+        _stack.cache_clear()
+    return aligned, rig, Relighter(aligned)
 
 
 def foreground_matte(uniform_lit: np.ndarray, fraction: float = MATTE_FRACTION) -> np.ndarray:
@@ -167,27 +192,32 @@ def produce_group(items: Sequence[WorkItem], context: dict, shared: Path) -> Ite
     keys = {group_key(i) for i in items}
     if len(keys) != 1:
         raise ValueError(f"produce_group needs items of one subject-camera, got {sorted(keys)}")
-    stack, rig, relighter = _stack_for(items[0], context)
+    keep_raw = bool(context.get("keep_raw"))
     pre = subject_camera_alignment(items[0], context, shared)
-    alignment = Alignment.from_json(pre["alignment"])
+    aligned, rig, relighter = _aligned_stack(_stack_args(items[0], context), json.dumps(pre["alignment"], sort_keys=True),
+                                             keep_raw)  # fmt: skip
+    raw_stack, _, raw_relighter = _stack_for(items[0], context) if keep_raw else (None, None, None)
     basis = context.get("basis", "nearest")
-    weights = np.empty((len(items), stack.n_lights, 3), np.float64)
+    weights = np.empty((len(items), aligned.n_lights, 3), np.float64)
     by_hdri: dict[str, list[int]] = {}
     for pos, item in enumerate(items):
         by_hdri.setdefault(item.hdri["hdri_id"], []).append(pos)
     for hdri_id, positions in by_hdri.items():  # one batched weight computation per map
         rotations = np.stack([np.asarray(items[p].hdri["env_to_world"], np.float64).reshape(3, 3) for p in positions])
         weights[positions] = light_weights_batch(
-            _env(context["hdri_library"], hdri_id), rig.directions_world, rotations, basis=basis, valid=stack.valid
+            _env(context["hdri_library"], hdri_id), rig.directions_world, rotations, basis=basis, valid=aligned.valid
         )
     exposures = np.array([float(i.hdri["exposure"]) for i in items], np.float64)
-    keep_raw = bool(context.get("keep_raw"))
     for start in range(0, len(items), RELIGHT_BATCH):
         stop = min(len(items), start + RELIGHT_BATCH)
-        relit = to_images(_relight_rows(relighter, weights[start:stop], exposures[start:stop]), stack.height, stack.width)
+        batch_w, batch_e = weights[start:stop], exposures[start:stop]
+        images = to_images(_relight_rows(relighter, batch_w, batch_e), aligned.height, aligned.width)
+        raws = None
+        if keep_raw:
+            raws = to_images(_relight_rows(raw_relighter, batch_w, batch_e), raw_stack.height, raw_stack.width)
         for j, pos in enumerate(range(start, stop)):
-            image = np.clip(align_image(relit[j], alignment), 0.0, None)
-            raw = relit[j] if keep_raw else None
+            image = np.clip(images[j], 0.0, None)
+            raw = None if raws is None else raws[j]
             yield pos, functools.partial(_write_item, image=image, raw=raw, weights=weights[pos], pre=pre, context=context)
 
 
