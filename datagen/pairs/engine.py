@@ -152,10 +152,12 @@ def group_calls(todo: list[tuple[str, tuple]], workers: int) -> list[tuple]:
     calls = []
     for _, jobs in runs:
         # a multiple of the workers in equal calls of at most GROUP_MAX_ITEMS: every worker gets the same share
-        n_calls = max(1, workers) * math.ceil(len(jobs) / (max(1, workers) * GROUP_MAX_ITEMS))
-        size = max(1, math.ceil(len(jobs) / n_calls))
-        for start in range(0, len(jobs), size):
-            chunk = jobs[start : start + size]
+        n_calls = min(len(jobs), max(1, workers) * math.ceil(len(jobs) / (max(1, workers) * GROUP_MAX_ITEMS)))
+        start = 0
+        for k in range(n_calls):  # sizes differ by at most one
+            stop = start + len(jobs) // n_calls + (1 if k < len(jobs) % n_calls else 0)
+            chunk = jobs[start:stop]
+            start = stop
             _, context, out = chunk[0][1]
             calls.append(([args[0] for _, args in chunk], context, out))
     return calls

@@ -1,0 +1,104 @@
+"""What the throughput work of issue 13 must not change: the one-render first-hit passes equal the former
+``aov``/``path`` + area-emitter formulation sample for sample; per-scan caches return the same objects for
+the same scan and new ones for changed content; grouped OLAT calls cover every item once, in plan order."""
+
+from __future__ import annotations
+
+import dataclasses
+import gc
+import json
+import os
+
+import numpy as np
+import pytest
+
+from renderers.camera import framed_camera
+from renderers.material import _PER_OBJECT, material_textures
+from renderers.synth_scan import synth_head
+
+
+@pytest.mark.mitsuba
+def test_first_hit_integrator_equals_the_aov_path_formulation():
+    """The first-hit integrator (one intersection, textures read at the hit) against the formulation it
+    replaced, written out independently here: Mitsuba's ``aov`` integrator (``albedo``, ``sh_normal``) around
+    ``path`` with ``max_depth = 1`` and the mesh as an area emitter of the skin-mask texture. Same sensor,
+    sampler and seed, so the same camera samples: the passes must agree to float precision."""
+    import renderers.mitsuba_backend as mb
+    from renderers.passes import aux_spp
+    from renderers.scene import EnvironmentSpec, RenderSpec, Scene
+
+    mi = mb.mitsuba()
+    scan = synth_head(3, texture_size_px=64, resolution=32)
+    camera = framed_camera(scan.vertices_m, 48, 48, 10.0, -25.0)
+    scene = Scene(scan=".", camera=camera, environment=EnvironmentSpec("unused.exr", np.eye(3), 1.0),
+                  render=RenderSpec(spp=64, seed=7, max_bounces=2))
+    new = mb.render_first_hit(scene, scan, None)
+
+    tex = mb.scan_textures(mi, material_textures(scan))
+    spp = aux_spp(scene.render.spp)
+    old_scene = mi.load_dict({
+        "type": "scene",
+        "integrator": {"type": "aov", "aovs": "albedo:albedo,nn:sh_normal",
+                       "integrator": {"type": "path", "max_depth": 1, "hide_emitters": False}},
+        "sensor": mb.sensor_dict(camera, spp),
+        "scan": mb.build_mesh(mi, scan, {"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": tex["diffuse"]}},
+                              emitter={"type": "area", "radiance": tex["mask"]}),
+    })  # fmt: skip
+    mi.render(old_scene, seed=scene.render.seed + 1, spp=spp)
+    old = mb._channels(old_scene.sensors()[0].film())
+    assert new["A"].mean() > 0.2  # the head covers the frame
+    for name in ("R", "A", "albedo.R", "albedo.G", "albedo.B", "nn.X", "nn.Y", "nn.Z"):
+        np.testing.assert_allclose(new[name], old[name], atol=2e-5, err_msg=name)
+
+
+def test_material_textures_once_per_scan_object_and_new_for_new_content():
+    scan = synth_head(1, texture_size_px=32, resolution=24)
+    first = material_textures(scan)
+    assert material_textures(scan) is first
+    brighter = dataclasses.replace(scan, diffuse_albedo=np.clip(scan.diffuse_albedo * 0.5, 0, 1))
+    other = material_textures(brighter)
+    assert other is not first
+    np.testing.assert_allclose(other.diffuse, 0.5 * first.diffuse, atol=1e-6)
+    before = len(_PER_OBJECT)
+    del brighter, other
+    gc.collect()
+    assert len(_PER_OBJECT) == before - 1  # freed with its scan
+
+
+def test_scan_source_reloads_a_scan_whose_files_changed(tmp_path):
+    from datagen.pairs.sources.scan import _scan
+    from renderers.scan import write_scan
+
+    folder = tmp_path / "head"
+    write_scan(synth_head(2, texture_size_px=32, resolution=24), folder)
+    a = _scan(str(folder))
+    assert _scan(str(folder)) is a
+    meta = folder / "scan.json"
+    data = json.loads(meta.read_text())
+    data["licence"] = "CC0 (edited)"
+    meta.write_text(json.dumps(data))
+    st = meta.stat()
+    os.utime(meta, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    b = _scan(str(folder))
+    assert b is not a and b.licence == "CC0 (edited)"
+
+
+def test_group_calls_cover_every_item_once_in_plan_order_balanced_over_workers():
+    from datagen.pairs.engine import GROUP_MAX_ITEMS, group_calls
+
+    def job(k: int, view: str) -> tuple[str, tuple]:
+        item = {"index": k, "sample_id": f"olat-s-{view}-{k:03d}", "source": "olat", "subject": "s", "view": view,
+                "pitch_deg": 0.0, "yaw_deg": 0.0, "hdri": {}, "renderer": "linear", "spp": 0, "seed": k,
+                "split": "train", "resolution_px": 64}  # fmt: skip
+        return item["sample_id"], (item, {"ctx": 1}, "/out")
+
+    todo = [job(k, "Cam00") for k in range(70)] + [job(70 + k, "Cam01") for k in range(5)]
+    for workers in (1, 2, 3):
+        calls = group_calls(todo, workers)
+        flat = [item["sample_id"] for items, _, _ in calls for item in items]
+        assert flat == [sid for sid, _ in todo]
+        assert all(len({i["view"] for i in items}) == 1 for items, _, _ in calls)  # one subject-camera per call
+        assert all(len(items) <= GROUP_MAX_ITEMS for items, _, _ in calls)
+        cam0 = [len(items) for items, _, _ in calls if items[0]["view"] == "Cam00"]
+        assert len(cam0) % workers == 0 and max(cam0) - min(cam0) <= 1  # equal shares for every worker
+    assert [len(items) for items, _, _ in group_calls(todo[:3], 4)] == [1, 1, 1]  # never an empty call
