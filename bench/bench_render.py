@@ -36,7 +36,7 @@ def rss_mb() -> float:
 
 
 def scene_for(scan, size: int, spp: int, hdri: Path, seed: int = 0, yaw: float = 20.0) -> Scene:
-    from datagen.consistency import frontal_exposure
+    from hdri.sampler import frontal_exposure
 
     cam = framed_camera(scan.vertices_m, size, size, 5.0, yaw)
     return Scene(scan=Path("."), camera=cam,
