@@ -22,7 +22,7 @@ The world stays +Y up; cameras are OpenCV (Mitsuba's camera frame is x left, y u
 the diag(-1, -1, 1) flip). Textures are bound as raw float bitmaps (no colour conversion), bilinear,
 clamped at the border; mesh texcoords are (u, 1 - v) because Mitsuba's bitmap row 0 is at v = 0.
 The bitmap textures are loaded once per scan object and variant (:func:`scan_textures`) and shared by
-the beauty, auxiliary and shadow scenes of every render of that scan.
+the beauty and first-hit scenes of every render of that scan.
 """
 
 from __future__ import annotations
