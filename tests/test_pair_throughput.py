@@ -5,6 +5,7 @@ the same scan and new ones for changed content; grouped OLAT calls cover every i
 from __future__ import annotations
 
 import dataclasses
+import functools
 import gc
 import json
 import os
@@ -102,3 +103,54 @@ def test_group_calls_cover_every_item_once_in_plan_order_balanced_over_workers()
         cam0 = [len(items) for items, _, _ in calls if items[0]["view"] == "Cam00"]
         assert len(cam0) % workers == 0 and max(cam0) - min(cam0) <= 1  # equal shares for every worker
     assert [len(items) for items, _, _ in group_calls(todo[:3], 4)] == [1, 1, 1]  # never an empty call
+
+
+# A grouped source for the engine test below: the closed-form source, grouped by subject, that can be made
+# to break after some items of each group.
+FAIL_AFTER: dict[str, int | None] = {"after": None}
+
+
+def group_key(item) -> str:
+    return item.subject
+
+
+def produce_group(items, context, shared):
+    from datagen.pairs.sources import analytic
+
+    for pos, item in enumerate(items):
+        if FAIL_AFTER["after"] is not None and pos >= FAIL_AFTER["after"]:
+            raise RuntimeError("the group broke")
+        yield pos, functools.partial(analytic.produce, item, context)
+
+
+def test_grouped_engine_path_publishes_the_same_samples_and_records_a_broken_group(builtin_library, tmp_path,
+                                                                                  monkeypatch):
+    import datagen.pairs.engine as engine
+    from datagen.jobs import JobConfig
+    from datagen.pairs.plan import PlanConfig, Subject, build_plan, scan_view_name
+    from datagen.pairs.run import generate
+    from manifests import read_table
+
+    views = tuple((scan_view_name(p, y), float(p), float(y)) for p in (-20, 20) for y in (-40, 0, 40))
+    subjects = [Subject(f"sphere{k:03d}", views) for k in range(2)]
+    cfg = PlanConfig(source="analytic", hdri_library=str(builtin_library), per_view=1, renderer="closed-form", spp=0,
+                     resolution_px=24)  # fmt: skip
+    ctx = {"hdri_library": str(builtin_library)}
+    quiet = JobConfig(progress=False)
+    plain = generate(subjects, cfg, ctx, tmp_path / "plain", quiet)
+
+    monkeypatch.setitem(engine.GROUPED_SOURCES, "analytic", __name__)
+    monkeypatch.setattr(engine, "GROUP_MAX_ITEMS", 4)  # groups of 6 items: two calls each
+    grouped = generate(subjects, cfg, ctx, tmp_path / "grouped", quiet)
+    assert grouped.result.produced == len(build_plan(subjects, cfg)) == 12
+    assert read_table(plain.manifest).to_pylist() == read_table(grouped.manifest).to_pylist()
+
+    monkeypatch.setitem(FAIL_AFTER, "after", 2)  # every call produces two items, then breaks
+    broken = generate(subjects, cfg, ctx, tmp_path / "broken", quiet)
+    assert broken.result.produced == 8 and len(broken.result.failed) == 4  # four calls of three items: the third of each fails
+    failure = json.loads((tmp_path / "broken" / "failures" / f"{broken.result.failed[0]}.json").read_text())
+    assert "the group broke" in failure["error"] and "produce_group" in failure["traceback"]
+    monkeypatch.setitem(FAIL_AFTER, "after", None)
+    again = generate(subjects, cfg, ctx, tmp_path / "broken", quiet)
+    assert again.result.produced == 4 and not again.result.failed
+    assert read_table(again.manifest).to_pylist() == read_table(plain.manifest).to_pylist()
