@@ -186,7 +186,7 @@ def write_builtin_scenes(out_dir: str | os.PathLike[str], config: BuiltinConfig 
     from renderers.scene import EnvironmentSpec, RenderSpec, Scene, write_scene
     from renderers.synth_scan import synth_head
 
-    out = Path(out_dir)
+    out = Path(out_dir).resolve()  # the JSONs hold absolute paths: a relative --out must not be resolved twice
     scan = synth_head(config.head_seed, texture_size_px=config.texture_size_px)
     scan_dir = write_scan(scan, out / "scan", texture_format="exr")
     camera = framed_camera(scan.vertices_m, config.size_px, config.size_px, config.pitch_deg, config.yaw_deg)

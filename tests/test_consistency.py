@@ -116,3 +116,16 @@ def test_builtin_scenes_meet_the_thresholds(tmp_path):
     sheet = read_png(out / "compare.png")
     assert sheet.shape[0] > 4 * 256 and sheet.shape[1] > 3 * 256  # 2 scenes x (image, albedo) rows, 3 columns
     assert Path(report["scenes"][0]["scene"]).is_file()
+
+
+def test_builtin_scenes_written_under_a_relative_folder_point_at_their_scans(tmp_path, monkeypatch):
+    """`datagen consistency --builtin --out rel` once doubled the relative path (rel/builtin/rel/builtin/scan)."""
+    from datagen.consistency import BuiltinConfig, write_builtin_scenes
+    from renderers.scene import load_scene
+
+    monkeypatch.chdir(tmp_path)
+    paths = write_builtin_scenes("rel/builtin", BuiltinConfig(size_px=32, texture_size_px=64, hdris=("studio",)))
+    assert len(paths) == 2  # one HDRI plus the open head
+    for p in paths:
+        scan = load_scene(p).scan
+        assert scan.is_dir() and scan.resolve().parent == (tmp_path / "rel" / "builtin").resolve()
