@@ -41,8 +41,13 @@ NEEDS_USER_DATA = {
 
 def doc_commands(path: Path) -> list[list[str]]:
     """The command lines (as argv lists, program first) of the fenced code blocks of one Markdown file."""
-    commands, in_block = [], False
-    for line in path.read_text(encoding="utf-8").splitlines():
+    commands, in_block, lines = [], False, []
+    for line in path.read_text(encoding="utf-8").splitlines():  # join shell continuations (a trailing backslash)
+        if lines and lines[-1].endswith("\\"):
+            lines[-1] = lines[-1][:-1] + " " + line.strip()
+        else:
+            lines.append(line)
+    for line in lines:
         if line.startswith("```"):
             in_block = not in_block
             continue
