@@ -48,8 +48,14 @@ def test_first_hit_integrator_equals_the_aov_path_formulation():
     mi.render(old_scene, seed=scene.render.seed + 1, spp=spp)
     old = mb._channels(old_scene.sensors()[0].film())
     assert new["A"].mean() > 0.2  # the head covers the frame
-    for name in ("R", "A", "albedo.R", "albedo.G", "albedo.B", "nn.X", "nn.Y", "nn.Z"):
-        np.testing.assert_allclose(new[name], old[name], atol=2e-5, err_msg=name)
+    np.testing.assert_allclose(new["A"], old["A"], atol=2e-5, err_msg="A")
+    # The back-face convention (docs/rendering.md) decides the side by the geometric normal, the old emitter by
+    # the shading frame: they disagree only for the odd silhouette sample, so at most a few pixels differ, and
+    # each by at most one camera sample's share (1 / spp of a value in [0, 1]; 2 / spp for normals in [-1, 1]).
+    for name in ("R", "albedo.R", "albedo.G", "albedo.B", "nn.X", "nn.Y", "nn.Z"):
+        diff = np.abs(new[name] - old[name])
+        assert (diff > 2e-5).mean() < 0.005, name
+        assert diff.max() <= (2.0 if name.startswith("nn") else 1.0) / spp + 2e-5, name
 
 
 def test_material_textures_once_per_scan_object_and_new_for_new_content():
@@ -60,10 +66,11 @@ def test_material_textures_once_per_scan_object_and_new_for_new_content():
     other = material_textures(brighter)
     assert other is not first
     np.testing.assert_allclose(other.diffuse, 0.5 * first.diffuse, atol=1e-6)
-    before = len(_PER_OBJECT)
+    key = (id(brighter), "material_textures")
+    assert key in _PER_OBJECT
     del brighter, other
     gc.collect()
-    assert len(_PER_OBJECT) == before - 1  # freed with its scan
+    assert key not in _PER_OBJECT  # freed with its scan (other tests' entries may be freed too)
 
 
 def test_scan_source_reloads_a_scan_whose_files_changed(tmp_path):
