@@ -30,7 +30,6 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from manifests import atomic_write
-from manifests.cli_types import parse_shard  # noqa: F401 - the one --shard parser, re-exported
 
 log = logging.getLogger(__name__)
 

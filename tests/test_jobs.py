@@ -13,7 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from datagen.jobs import STAGING_DIR, JobConfig, clear_stale_staging, parse_shard, publish_staged, run_jobs
+from datagen.jobs import STAGING_DIR, JobConfig, clear_stale_staging, publish_staged, run_jobs
+from manifests.cli_types import parse_shard
 
 MARKER = "done.json"
 
