@@ -3,7 +3,9 @@ and the accuracy of FaceOLAT's AVIF release.
 
 Prints: relit images/s at 1024x540 with 331 lights (CPU, --threads), the same-shape plain matrix product
 (torch.mm into contiguous outputs, measured in this process: the roofline), the ratio of each storage mode
-(float32, float16 with float32 tiles, streaming) to it, and the official workload (one subject-camera, 256
+(float32; float16 with the native float16 GEMM and with tiles widened to float32; spill, the float16 stack in a
+tile-major file read back per tile; streaming) to it, measured in interleaved rounds (best of each), and the
+official workload (one subject-camera, 256
 rotations) with decoding excluded and included. Decoding writes a synthetic 331-frame float32 EXR stack (ZIP)
 to a temp dir and reads it back with the toolkit's reader. The memory of each storage mode at the release's
 2160x4096 is printed from relight.memory_bytes (the formula the CLI uses).
@@ -11,8 +13,8 @@ to a temp dir and reads it back with the toolkit's reader. The memory of each st
     python bench/bench_olat.py                 # full run (~3-4 min on 2 cores, ~6 GB RAM, ~1.5 GB temp disk)
     python bench/bench_olat.py --no-decode     # skip the EXR round trip
     python bench/bench_olat.py --avif-accuracy # + 8/10/12-bit AVIF release vs linear truth under sunrise.exr
-    python bench/bench_olat.py --full-4k       # only: a streamed relight of a 2160x4096 AVIF capture, peak RSS
-                                               #   (~5 min on 2 cores: 331 AVIF decodes at 4K)
+    python bench/bench_olat.py --full-4k       # only: a spilled relight of a 2160x4096 AVIF capture, peak RSS, ratio
+                                               #   (~6 min on 2 cores: 331 AVIF decodes at 4K; 18 GB temp disk)
 """
 
 from __future__ import annotations
@@ -53,7 +55,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--no-decode", action="store_true")
     ap.add_argument("--avif-accuracy", action="store_true", help="AVIF release accuracy vs linear truth")
-    ap.add_argument("--full-4k", action="store_true", help="streamed relight of a synthetic 2160x4096 AVIF capture")
+    ap.add_argument("--full-4k", action="store_true", help="spilled relight of a synthetic 2160x4096 AVIF capture")
     args = ap.parse_args()
 
     import torch
@@ -66,7 +68,7 @@ def main() -> None:
         open_capture,
         write_light_files,
     )
-    from datagen.olat.relight import Relighter, memory_bytes, relight_stream
+    from datagen.olat.relight import Relighter, SpilledStack, cpu_has_native_half, memory_bytes, relight_stream
     from datagen.olat.rig import LightRig, fibonacci_dome
     from datagen.olat.weights import light_weights, light_weights_batch
     from hdri.library import builtin_hdri_dir, load_map
@@ -113,38 +115,57 @@ def main() -> None:
     def ours() -> None:
         relighter.relight(weights[:k], 1.0, out=out)
 
-    roofline()
-    ours()  # warm-up
-    t_mm = _best(roofline, args.repeats)
-    t_ours = _best(ours, args.repeats)
-    t_mm2 = _best(roofline, args.repeats)  # shared machine: re-measure the roofline after ours
-    t_mm = min(t_mm, t_mm2)
+    half_kernels = ["native", "widen"] if cpu_has_native_half() else ["widen"]
+    planes16 = planes.astype(np.float16)
+    halves = {kern: Relighter(OlatStack(planes16, np.ones(n, bool), h, w), half_kernel=kern) for kern in half_kernels}
+    outs16 = {kern: np.empty_like(out) for kern in half_kernels}
+    frames = [np.ascontiguousarray(planes[:, i].T) for i in range(n)]  # as a decoder hands them over, (P, 3)
+    spill_tmp = tempfile.TemporaryDirectory(prefix="bench_spill_")
+    t = time.perf_counter()
+    spilled = SpilledStack(iter(enumerate(frames)), n, p, spill_tmp.name)
+    t_spill_build = time.perf_counter() - t
+    timed = {"roofline": roofline, "float32": ours,
+             **{f"float16 {kern}": (lambda r=r, o=outs16[kern]: r.relight(weights[:k], 1.0, out=o))
+                for kern, r in halves.items()},
+             "spill": lambda: spilled.relight(weights[:k])}
+    for fn in timed.values():
+        fn()  # warm-up
+    # Interleaved rounds, best of each: on a shared machine the load changes between measurements, not within one.
+    best = {name: math.inf for name in timed}
+    for _ in range(args.repeats + 1):
+        for name, fn in timed.items():
+            t = time.perf_counter()
+            fn()
+            best[name] = min(best[name], time.perf_counter() - t)
+    t_mm = best["roofline"]
     flops = 2.0 * 3 * k * n * p
     np.testing.assert_allclose(out[1], ref_out[1].numpy(), rtol=1e-5, atol=1e-5)
     print(f"roofline torch.mm: {t_mm * 1e3:8.1f} ms per {k} images = {k / t_mm:7.1f} img/s ({flops / t_mm / 1e9:.0f} GFLOP/s)")
-    print(f"Relighter.relight: {t_ours * 1e3:8.1f} ms per {k} images = {k / t_ours:7.1f} img/s "
-          f"(ratio to roofline {t_ours / t_mm:.3f}x; goal <= 1.5x)")
-    half = Relighter(OlatStack(planes.astype(np.float16), np.ones(n, bool), h, w))
-    out16 = np.empty_like(out)
-    half.relight(weights[:k], 1.0, out=out16)
-    t_half = _best(lambda: half.relight(weights[:k], 1.0, out=out16), args.repeats)
-    half = None
-    frames = [np.ascontiguousarray(planes[:, i].T) for i in range(n)]  # as a decoder hands them over, (P, 3)
+    print(f"Relighter.relight: {best['float32'] * 1e3:8.1f} ms per {k} images = {k / best['float32']:7.1f} img/s "
+          f"(ratio to roofline {best['float32'] / t_mm:.3f}x; goal <= 1.5x)")
+    tol = 3e-3 * float(ref_out[1].max())
+    for kern in half_kernels:
+        np.testing.assert_allclose(outs16[kern][1], ref_out[1].numpy(), rtol=3e-3, atol=tol)
+        print(f"float16 stack, {kern:6s} kernel: {best[f'float16 {kern}'] * 1e3:8.1f} ms = "
+              f"{t_mm / best[f'float16 {kern}']:.3f}x the roofline's throughput (goal >= 0.5x)")
+    np.testing.assert_allclose(spilled.relight(weights[:k])[1], ref_out[1].numpy(), rtol=3e-3, atol=tol)
+    print(f"spill ({spilled.half_kernel} kernel, tiles from the page cache): {best['spill'] * 1e3:8.1f} ms = "
+          f"{t_mm / best['spill']:.3f}x the roofline's throughput (goal >= 0.5x; the file written in "
+          f"{t_spill_build:.1f} s from {n} frames)")
+    spilled.close()
+    spill_tmp.cleanup()
+    halves = outs16 = planes16 = spilled = None
     t = time.perf_counter()
     streamed = relight_stream(iter(enumerate(frames)), n, p, weights[:k])
     t_stream = time.perf_counter() - t
     frames = None
-    t_mm3 = _best(roofline, args.repeats)
-    t_mm = min(t_mm, t_mm3)
-    np.testing.assert_allclose(out16[1], ref_out[1].numpy(), rtol=3e-3, atol=3e-3 * float(ref_out[1].max()))
     np.testing.assert_allclose(streamed[1], ref_out[1].numpy(), rtol=1e-4, atol=1e-4 * float(ref_out[1].max()))
-    print(f"float16 stack (float32 tiles): {t_half * 1e3:8.1f} ms = {t_mm / t_half:.3f}x the roofline's throughput (goal >= 0.5x)")
     print(f"stream (groups of 32 frames):  {t_stream * 1e3:8.1f} ms = {t_mm / t_stream:.3f}x the roofline's throughput "
-          f"(includes handing over {n} frames)")
+          f"(includes handing over {n} frames; one pass, not interleaved)")
     px4k = 2160 * 4096
     for ds in (1, 2, 4):
         pp = px4k // (ds * ds)
-        cells = ", ".join(f"{m} {memory_bytes(n, pp, 16, m) / 2**30:.1f}" for m in ("float32", "float16", "stream"))
+        cells = ", ".join(f"{m} {memory_bytes(n, pp, 16, m) / 2**30:.1f}" for m in ("float32", "float16", "spill", "stream"))
         print(f"memory at 2160x4096 / {ds} ({pp / 1e6:.2f} Mpx), {n} lights, 16 outputs (GiB): {cells}")
 
     # --- official workload: 256 rotations, decoded stack
@@ -248,17 +269,24 @@ def load_stack_truth(truth: np.ndarray, scale: float):
     return OlatStack.from_images(truth * np.float32(scale))
 
 
-def _full_4k(rig, n: int) -> None:
+def _full_4k(rig, n: int, outputs: int = 32) -> None:
     """A 2160x4096 AVIF capture in the released form whose files are hard links to two encoded frames (a bright
-    full-lit one and a dim OLAT one: 350 distinct decodes, two encodes), streamed with 16 outputs."""
+    full-lit one and a dim OLAT one: 350 files, 331 distinct decodes, two encodes), relit with ``--storage spill``:
+    the float16 stack written once to a tile-major file, then ``outputs`` images per pass read back tile by tile.
+    Prints the peak RSS of all that, the relight time against the float32 product of the same shape (timed on a
+    1/16 pixel slice after the peak was taken, times 16: the product's cost is linear in the pixels), and checks
+    the result: every OLAT frame is the same dim image, so relit_k = (Σ_i w_k,i) · dim."""
     import os
     import resource
 
+    import torch
+
     from datagen.olat.codec import encode_avif, encode_transfer, quantize
-    from datagen.olat.reader import default_frame_schedule, open_capture, write_light_files
-    from datagen.olat.relight import memory_bytes, relight_stream
+    from datagen.olat.reader import default_frame_schedule, open_capture, read_frame_image, write_light_files
+    from datagen.olat.relight import SpilledStack, memory_bytes, spill_bytes
 
     h, w = 4096, 2160
+    p = h * w
     rng = np.random.default_rng(1)
     yy, xx = np.mgrid[0:h, 0:w]
     base = 0.5 + 0.4 * np.stack([np.sin(xx / 97.0), np.cos(yy / 131.0), np.sin((xx + yy) / 173.0)], -1)
@@ -274,19 +302,47 @@ def _full_4k(rig, n: int) -> None:
         (root / "dim.avif").write_bytes(dim)
         (root / "bright.avif").write_bytes(bright)
         t_enc = time.perf_counter() - t
+        base = xx = yy = None
         for k, lid in enumerate(list(sched) + [0]):  # 350 files, extra full-lit frame at the end
             os.link(root / ("bright.avif" if lid == 0 else "dim.avif"), folder / f"ID20001.{k + 1:06d}.avif")
         cap = open_capture(root, "Cam06", "ID20001")
-        weights = np.random.default_rng(2).random((16, n, 3)) / n
+        weights = np.random.default_rng(2).random((outputs, n, 3)) / n
         rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
         t = time.perf_counter()
-        out = relight_stream(cap.iter_olat(), n, h * w, weights)
-        t_stream = time.perf_counter() - t
+        with SpilledStack(cap.iter_olat(), n, p, root / "spill", progress=True) as sp:
+            t_build = time.perf_counter() - t
+            times = []
+            for _ in range(2):
+                t = time.perf_counter()
+                out = sp.relight(weights)
+                times.append(time.perf_counter() - t)
+            kernel = sp.half_kernel
         rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-    print(f"full 4K: {w}x{h}, {n} lights, 16 outputs, streamed: {t_stream:.0f} s ({t_stream / n * 1e3:.0f} ms/frame incl. "
-          f"AVIF decode; 2 frames encoded in {t_enc:.0f} s); peak RSS {rss1 / 2**30:.2f} GiB (before: {rss0 / 2**30:.2f}); "
-          f"formula {memory_bytes(n, h * w, 16, 'stream') / 2**30:.2f} GiB; offset detected {cap.frame_offset}; "
-          f"out {out.shape}")
+        dim_lin = read_frame_image(root / "dim.avif", cap.frame_reading).reshape(-1, 3)
+    px = np.random.default_rng(3).integers(0, p, 4096)
+    expect = weights.sum(axis=1)[:, :, None] * dim_lin[px].T[None]  # (K, 3, px)
+    got = out[:, :, px].transpose(1, 0, 2)
+    rel = float(np.abs(got - expect).max() / expect.max())
+    out = None
+    sl = p // 16
+    planes = torch.rand((3, n, sl))
+    wt = torch.from_numpy(np.ascontiguousarray(weights.transpose(2, 0, 1), dtype=np.float32))
+    ref = torch.empty((3, outputs, sl))
+    t_mm = math.inf
+    for _ in range(3):
+        t = time.perf_counter()
+        for c in range(3):
+            torch.mm(wt[c], planes[c], out=ref[c])
+        t_mm = min(t_mm, time.perf_counter() - t)
+    t_mm *= p / sl
+    t_best = min(times)
+    print(f"full 4K: {w}x{h}, {n} lights, {outputs} outputs per pass, --storage spill ({kernel} kernel): spill file "
+          f"{spill_bytes(n, p) / 2**30:.1f} GiB written in {t_build:.0f} s ({t_build / n * 1e3:.0f} ms/frame incl. AVIF "
+          f"decode; 2 frames encoded in {t_enc:.0f} s); relight {times[0]:.1f} s then {times[1]:.1f} s; float32 product "
+          f"of that shape {t_mm:.1f} s (1/16 slice x 16) -> {t_mm / t_best:.3f}x the roofline's throughput (goal >= 0.5x); "
+          f"peak RSS {rss1 / 2**30:.2f} GiB (before: {rss0 / 2**30:.2f}; goal <= 8 GB); formula "
+          f"{memory_bytes(n, p, outputs, 'spill') / 2**30:.2f} GiB; max error vs (sum w) * dim {rel:.2e} of the max; "
+          f"offset detected {cap.frame_offset}")
 
 
 if __name__ == "__main__":

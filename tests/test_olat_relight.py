@@ -11,7 +11,15 @@ import pytest
 
 from datagen.olat import cli
 from datagen.olat.reader import OlatStack, default_frame_schedule, frame_file_name, write_light_files
-from datagen.olat.relight import Relighter, albedo_proxy, relight_images, to_images
+from datagen.olat.relight import (
+    Relighter,
+    SpilledStack,
+    albedo_proxy,
+    cpu_has_native_half,
+    half_weights,
+    relight_images,
+    to_images,
+)
 from datagen.olat.rig import LightRig, fibonacci_dome
 from datagen.olat.synth import analytic_sphere_olat
 from datagen.olat.weights import light_weights
@@ -64,6 +72,77 @@ def test_pixel_chunks_and_out_buffer(rig, sphere):
     np.testing.assert_allclose(to_images(out, 32, 32), ref, rtol=1e-4, atol=1e-6)
     with pytest.raises(ValueError, match="weights must be"):
         r.relight(w[:, :5])
+
+
+HALF_KERNELS = ["widen"] + (["native"] if cpu_has_native_half() else [])
+
+
+@pytest.mark.parametrize("kernel", HALF_KERNELS)
+@pytest.mark.parametrize("gain", [1.0, 1e-9, 1e7])
+def test_half_precision_products_match_float64(rig, sphere, kernel, gain):
+    """A float16 stack relit with either kernel equals the float64 sum of its own (rounded) frames within float16's
+    11 significant bits, also for weights far below float16's normal range (1e-9: scaled up) and for outputs far
+    above its maximum 65504 (1e7: scaled down), where an unscaled float16 product would flush to 0 or overflow."""
+    images = sphere.images.astype(np.float16)
+    stack = OlatStack.from_images(images.astype(np.float32))
+    stack = OlatStack(stack.planes.astype(np.float16), stack.valid, stack.height, stack.width)
+    w = np.random.default_rng(np.random.SeedSequence([11])).random((4, rig.n_lights, 3)) ** 4 * (0.05 * gain)
+    got = to_images(Relighter(stack, pixel_chunk=300, half_kernel=kernel).relight(w), 32, 32)
+    ref = np.einsum("knc,nhwc->khwc", w, images.astype(np.float64))
+    assert np.isfinite(got).all()
+    np.testing.assert_allclose(got, ref, rtol=2e-3, atol=2e-3 * ref.max())
+    lit = ref > 0.05 * ref.max()
+    assert np.median(np.abs(got[lit] - ref[lit]) / ref[lit]) < 2e-3
+
+
+def test_half_weights_scales_are_exact_powers_of_two():
+    import torch
+
+    w = torch.tensor([[[1e-9, 2e-9], [0.5, 0.25]]] * 3, dtype=torch.float32)  # (3, K=2, N=2)
+    w16, inv = half_weights(w, np.ones((3, 2)))
+    assert inv is not None and torch.all(inv[:, 1] == 1)  # row 2 needs no scale
+    e = torch.log2(inv[:, 0])
+    assert torch.all(e == torch.round(e)) and torch.all(e < -20)  # row 1 scaled up: its largest weight to [1, 2)
+    assert torch.all((w16.float()[:, 0].amax(dim=1) >= 1) & (w16.float()[:, 0].amax(dim=1) < 2))
+    assert torch.all(w16.float()[:, 0] * inv[:, 0] > 0)
+    w16b, inv_b = half_weights(w[:, 1:], np.ones((3, 2)))
+    assert inv_b is None and torch.equal(w16b.float(), w[:, 1:])  # 0.5 and 0.25 are exact in float16
+
+
+@pytest.mark.parametrize("kernel", HALF_KERNELS)
+def test_spilled_stack_matches_the_in_memory_float16_stack(tmp_path, rig, sphere, kernel):
+    """Frames written once to the tile-major file and read back per tile (tiles not page-aligned, a missing light)
+    give what the in-memory float16 stack gives; nothing is left in the spill folder, before or after close."""
+    images = sphere.images
+    n = rig.n_lights
+    missing = 17
+    frames = ((i, images[i]) for i in range(n) if i != missing)
+    w = np.random.default_rng(np.random.SeedSequence([12])).random((5, n, 3)) * 0.01
+    valid = np.ones(n, bool)
+    valid[missing] = False
+    mem = OlatStack.from_images(images, valid)
+    mem = OlatStack(mem.planes.astype(np.float16), valid, 32, 32)
+    ref = Relighter(mem, pixel_chunk=100, half_kernel=kernel).relight(w, 0.5)
+    with SpilledStack(frames, n, 32 * 32, tmp_path, tile_px=100, half_kernel=kernel) as sp:
+        assert list(tmp_path.iterdir()) == []
+        assert sp.valid.tolist() == valid.tolist()
+        got = sp.relight(w, 0.5)
+        again = sp.relight(w, 0.5)
+    assert list(tmp_path.iterdir()) == []
+    np.testing.assert_array_equal(got, again)
+    np.testing.assert_allclose(got, ref, rtol=1e-6, atol=1e-7 * ref.max())
+    exact = np.einsum("knc,nhwc->khwc", np.where(valid[None, :, None], w, 0) * 0.5, images.astype(np.float64))
+    np.testing.assert_allclose(to_images(got, 32, 32), exact, rtol=3e-3, atol=3e-3 * exact.max())
+    with pytest.raises(ValueError, match="closed"):
+        sp.relight(w)
+
+
+def test_spill_refuses_a_full_disk_naming_the_folder(tmp_path, monkeypatch):
+    import shutil
+
+    monkeypatch.setattr(shutil, "disk_usage", lambda _p: shutil._ntuple_diskusage(10, 10, 1000))
+    with pytest.raises(ValueError, match=r"--spill-dir .* needs"):
+        SpilledStack(iter(()), 331, 2160 * 4096, tmp_path)
 
 
 @pytest.mark.skipif(not __import__("torch").cuda.is_available(), reason="no CUDA device")
@@ -133,13 +212,19 @@ def test_relight_command_end_to_end(tmp_path, rig, sphere):
     assert doc["storage"]["mode"] == "float32"
     # Half-precision storage (float32 tiles) and streaming (frames decoded once per pass, 1 output per pass
     # under a tiny memory bound) give the same images and albedo.
-    for mode, rtol, extra in (("float16", 2e-3, []), ("stream", 1e-5, ["--batch", "1"])):
+    # A spilled stack (float16 file, read back per tile) under the same memory bound as float16: the same images.
+    kernels = [["--half-kernel", "widen"]] + ([["--half-kernel", "native"]] if cpu_has_native_half() else [])
+    for mode, rtol, extra in (("float16", 2e-3, []), ("stream", 1e-5, ["--batch", "1"]),
+                              *(("spill", 2e-3, ["--spill-dir", str(tmp_path / "scratch"), *kern]) for kern in kernels)):
         a2 = _parser().parse_args(["olat", "relight", "--olat", str(root), "--subject", "S7", "--camera", "Cam00",
                                    "--hdri", str(hdri), "--rotations", "2", "--exposure", "0.7", "--bad-frames",
                                    str(bad), "--out", str(tmp_path / mode), "--storage", mode, *extra])
         assert a2.func(a2) == 0
         d2 = json.loads((tmp_path / mode / "weights.json").read_text())
         assert d2["storage"]["mode"] == mode and len(d2["images"]) == 2
+        if mode == "spill":
+            assert d2["storage"]["half_kernel"] == extra[-1]
+            assert list((tmp_path / "scratch").iterdir()) == []  # the spill file was unlinked when opened
         for k in range(2):
             ref = read_exr(tmp_path / "out" / f"relit_{k:04d}.exr")
             np.testing.assert_allclose(read_exr(tmp_path / mode / f"relit_{k:04d}.exr"), ref, rtol=rtol, atol=rtol * ref.max())

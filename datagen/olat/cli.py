@@ -6,10 +6,12 @@ import argparse
 import json
 import logging
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
 
+from datagen.olat.relight import HALF_KERNELS, STORAGE_MODES
 from manifests.cli_types import int_list, int_range, out_dir, positive_float, positive_int, torch_device
 
 log = logging.getLogger(__name__)
@@ -42,9 +44,9 @@ examples:
   # the AVIF release as published (gamma 2.2, offset detected), the official 256 rotations at 1/4 resolution
   datagen olat relight --olat /data/FaceOLAT_AVIF --subject ID20003 --camera Cam06 --hdri grace_cathedral.exr \\
       --rotations 256 --downsample 4 --out out/
-  # full 2160x4096 frames within 8 GB (streamed if the stack does not fit)
-  datagen olat relight --olat /data/FaceOLAT_AVIF --subject ID20003 --camera Cam06 --hdri sunset.exr --rotations 4 \\
-      --max-memory-gb 8 --out out4k/
+  # full 2160x4096 frames within 8 GB: the float16 stack spills to an 18 GB file on --spill-dir (default: --out)
+  datagen olat relight --olat /data/FaceOLAT_AVIF --subject ID20003 --camera Cam06 --hdri sunset.exr --rotations 64 \\
+      --max-memory-gb 8 --spill-dir /scratch --out out4k/
 """
 
 
@@ -99,12 +101,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--albedo-normal", default="0,0,1", help="reference world normal (x,y,z, non-zero) of the albedo proxy")
     r.add_argument("--batch", type=int_range(1, 4096), default=16, help="rotations relit per matrix product, 1-4096 (default 16)")
     r.add_argument("--device", type=torch_device, default="cpu", help="cpu (default), cuda, cuda:N or auto")
-    r.add_argument("--storage", choices=["auto", "float32", "float16", "stream"], default="auto",
-                   help="stack in memory as float32, float16 (half the memory, float32 tiles for the product) or "
-                        "stream (frames decoded once per batch, nothing but a group of frames and the outputs held); "
-                        "auto: the first that fits --max-memory-gb")
+    r.add_argument("--storage", choices=["auto", *STORAGE_MODES], default="auto",
+                   help="the stack in memory as float32, float16 (half the memory), spill (float16 in a file on "
+                        "--spill-dir, decoded once and read back one pixel tile at a time: 6·lights·pixels bytes of "
+                        "disk, ~2 tiles of memory) or stream (no stack: frames decoded again for every batch); "
+                        "auto: float32, float16, then spill if --spill-dir has room, else stream, the first that fits "
+                        "--max-memory-gb. docs/olat.md has the memory formulas")
     r.add_argument("--max-memory-gb", type=positive_float, default=8.0,
                    help="memory bound in GB for --storage auto, > 0 (default 8)")
+    r.add_argument("--spill-dir", type=Path, default=None,
+                   help="folder for the spill file (default: --out); it is unlinked as soon as it is opened, so "
+                        "nothing stays there, even after a crash")
+    r.add_argument("--half-kernel", choices=list(HALF_KERNELS), default="auto",
+                   help="float16/spill product: native float16 GEMM (CPUs with AVX512-FP16/AMX-FP16), widen (tiles "
+                        "widened to float32) or auto (native where the CPU flags have it); recorded in weights.json")
     add_read_arguments(r)
     r.set_defaults(func=_cmd_relight)
 
@@ -237,66 +247,97 @@ def relight_to_dir(args: argparse.Namespace) -> dict:
         raise ValueError(f"--bad-frames: frame(s) {unknown} do not exist; the light pattern has frames "
                          f"0-{capture.lights.n_frames - 1}")
     rig = LightRig.from_positions(capture.lights.positions_mm, centre, r2w)
-    from datagen.olat.relight import albedo_from_uniform, memory_bytes, relight_stream, uniform_weights
+    from datagen.olat.relight import (
+        SpilledStack,
+        albedo_from_uniform,
+        memory_bytes,
+        relight_stream,
+        resolve_half_kernel,
+        spill_bytes,
+        uniform_weights,
+    )
 
     h, w = capture.image_size(bad)
     h, w = h // args.downsample, w // args.downsample
     n_valid = capture.lights.n_lights
     budget = int(args.max_memory_gb * 2**30)
     batch = int(args.batch)
+    out = Path(args.out)
+    spill_dir = Path(args.spill_dir) if getattr(args, "spill_dir", None) is not None else out
+    half_kernel = resolve_half_kernel(getattr(args, "half_kernel", "auto"))
     mode = args.storage
     if mode == "auto":
-        mode = next((m for m in ("float32", "float16") if memory_bytes(n_valid, h * w, batch, m) <= budget), "stream")
+        mode = next((m for m in ("float32", "float16") if memory_bytes(n_valid, h * w, batch, m) <= budget), None)
+        if mode is None:
+            spill_dir.mkdir(parents=True, exist_ok=True)
+            roomy = shutil.disk_usage(spill_dir).free >= spill_bytes(n_valid, h * w)
+            mode = "spill" if roomy and memory_bytes(n_valid, h * w, 1, "spill") <= budget else "stream"
+            if not roomy:
+                log.warning("--spill-dir %s has less than the %.1f GiB a spilled stack needs: streaming instead "
+                            "(every batch decodes the frames again)", spill_dir, spill_bytes(n_valid, h * w) / 2**30)
     env = load_map(Path(args.hdri)).astype(np.float64)
     cell_map = None if args.cell_map is None else read_exr(args.cell_map)
     dirs = rig.directions_world
-    out = Path(args.out)
     images = []
     hdri_sha = sha256_file(args.hdri)
     bad_set = set(bad)
     valid = np.array([int(f) not in bad_set for f in capture.lights.frame_of_light()])
     omega = uniform_weights(dirs, valid, basis=args.basis, cell_map=cell_map)
     uniform_w = np.repeat(omega[None, :, None], 3, axis=2)
-    if mode == "stream":
-        # Outputs per pass: as many as fit beside one group of frames (each pass decodes the frames once).
-        room = budget - memory_bytes(n_valid, h * w, 0, "stream")
-        batch = max(1, min(batch, room // (12 * h * w) - 1))
-        relighter = None
-        log.info("stream mode: %d outputs per decode pass (%.1f GB bound)", batch, memory_bytes(n_valid, h * w, batch + 1, "stream") / 2**30)
+    relighter = None
+    if mode in ("stream", "spill"):
+        # Outputs per pass: as many as fit the bound. Streaming decodes the frames once per pass; a spilled stack is
+        # read back once per pass, so both take the largest batch that fits (at least --batch when it fits).
+        room = budget - memory_bytes(n_valid, h * w, 0, mode)
+        fit = max(1, room // (24 * h * w) - 1)  # 12·P per output, twice while it is converted to images
+        batch = max(1, min(fit, max(batch, len(rotations) if mode == "spill" else batch)))
+        log.info("%s mode: %d outputs per pass (%.1f GB bound)", mode, batch,
+                 memory_bytes(n_valid, h * w, batch + 1, mode) / 2**30)
+        if mode == "spill":
+            if args.device != "cpu":
+                log.warning("--storage spill multiplies on the CPU; --device %s is not used", args.device)
+            relighter = SpilledStack(capture.iter_olat(bad, args.downsample), n_valid, h * w, spill_dir,
+                                     half_kernel=half_kernel, progress=True)
     else:
         stack = load_stack(capture, bad, args.downsample, dtype=np.float16 if mode == "float16" else np.float32)
-        relighter = Relighter(stack, args.device)
+        relighter = Relighter(stack, args.device, half_kernel=half_kernel)
     albedo = None
-    for s in tqdm(range(0, len(rotations), batch), desc="relight", unit="batch"):
-        rots = rotations[s : s + batch]
-        wts = light_weights_batch(env, dirs, rots, basis=args.basis, cell_map=cell_map, valid=valid)
+    try:
+        for s in tqdm(range(0, len(rotations), batch), desc="relight", unit="batch"):
+            rots = rotations[s : s + batch]
+            wts = light_weights_batch(env, dirs, rots, basis=args.basis, cell_map=cell_map, valid=valid)
+            if relighter is not None:
+                relit = to_images(relighter.relight(wts, args.exposure), h, w)
+            else:
+                extra = s == 0  # the unit environment rides along in the first pass (albedo proxy)
+                wall = np.concatenate([wts * args.exposure, uniform_w]) if extra else wts * args.exposure
+                planar = relight_stream(capture.iter_olat(bad, args.downsample), capture.lights.n_lights, h * w, wall,
+                                        1.0, valid)
+                relit = to_images(planar, h, w)
+                if extra:
+                    albedo = albedo_from_uniform(relit[-1], dirs, omega, reference_normal=tuple(normal))
+                    relit = relit[:-1]
+            for j, (r, img, wk) in enumerate(zip(rots, relit, wts, strict=True)):
+                k = s + j
+                write_exr(out / f"relit_{k:04d}.exr", img)
+                write_png(out / f"relit_{k:04d}.png", img, srgb=True)
+                images.append({"index": k, "exr_path": f"relit_{k:04d}.exr", "png_path": f"relit_{k:04d}.png",
+                               "hdri": str(args.hdri), "hdri_sha256": hdri_sha, "env_to_world": r.tolist(),
+                               "exposure": float(args.exposure), "weights": wk.tolist()})
+            relit = None
         if relighter is not None:
-            relit = to_images(relighter.relight(wts, args.exposure), h, w)
-        else:
-            extra = s == 0  # the unit environment rides along in the first pass (albedo proxy)
-            wall = np.concatenate([wts * args.exposure, uniform_w]) if extra else wts * args.exposure
-            planar = relight_stream(capture.iter_olat(bad, args.downsample), capture.lights.n_lights, h * w, wall,
-                                    1.0, valid)
-            relit = to_images(planar, h, w)
-            if extra:
-                albedo = albedo_from_uniform(relit[-1], dirs, omega, reference_normal=tuple(normal))
-                relit = relit[:-1]
-        for j, (r, img, wk) in enumerate(zip(rots, relit, wts, strict=True)):
-            k = s + j
-            write_exr(out / f"relit_{k:04d}.exr", img)
-            write_png(out / f"relit_{k:04d}.png", img, srgb=True)
-            images.append({"index": k, "exr_path": f"relit_{k:04d}.exr", "png_path": f"relit_{k:04d}.png",
-                           "hdri": str(args.hdri), "hdri_sha256": hdri_sha, "env_to_world": r.tolist(),
-                           "exposure": float(args.exposure), "weights": wk.tolist()})
-    if relighter is not None:
-        albedo = albedo_from_uniform(to_images(relighter.relight(uniform_w), h, w)[0], dirs, omega,
-                                     reference_normal=tuple(normal))
+            albedo = albedo_from_uniform(to_images(relighter.relight(uniform_w), h, w)[0], dirs, omega,
+                                         reference_normal=tuple(normal))
+    finally:
+        if isinstance(relighter, SpilledStack):
+            relighter.close()
     write_exr(out / "albedo.exr", albedo)
     stack_w, stack_h = w, h
     doc = {
         "capture": {"root": str(args.olat), **capture.record(),
                     "bad_frames": bad, "downsample": args.downsample, "size_px": [stack_w, stack_h]},
-        "storage": {"mode": mode, "batch": batch, "bound_bytes": memory_bytes(n_valid, h * w, batch + 1, mode)},
+        "storage": {"mode": mode, "batch": batch, "bound_bytes": memory_bytes(n_valid, h * w, batch + 1, mode),
+                    "half_kernel": half_kernel if mode in ("float16", "spill") else None},
         "rig": {**rig.to_json(), "n_lights": rig.n_lights, "valid_lights": valid.tolist()},
         "basis": "cell_map" if cell_map is not None else args.basis,
         "cell_map": None if args.cell_map is None else str(args.cell_map),
