@@ -78,3 +78,31 @@ def test_relight_command_records_the_reading(release, tmp_path):
     cap = doc["capture"]
     assert cap["frame_offset"] == 2 and cap["transfer"] == "gamma2.2" and cap["capture_exposure"] == 1.0
     assert cap["extra_files"] == [1] and cap["offset_evidence"]["ratio"] > 2
+
+
+def test_pairs_from_a_spilled_stack_match_the_in_memory_stack(release, builtin_library, tmp_path):
+    """Under a memory bound the raw stack does not fit, `datagen pairs olat` spills it (float16, read back per tile):
+    the raw relight still equals the ideal reading of the files within 1%, the aligned pairs equal the in-memory run's
+    within float16 rounding, the record says how the stack was held, and no spill file is left in the run."""
+    common = ["-q", "pairs", "olat", "--olat", str(release / "olat"), "--hdri", str(builtin_library), "--per-view", "2",
+              "--resolution", "128", "--no-progress", "--eval-subject-fraction", "0", "--linear"]  # fmt: skip
+    assert datagen_main([*common, "--out", str(tmp_path / "mem")]) == 0
+    assert datagen_main([*common, "--out", str(tmp_path / "spill"), "--max-memory-gb", "0.001", "--keep-raw"]) == 0
+    mem = read_table(tmp_path / "mem" / "manifest.parquet").to_pylist()
+    spill = read_table(tmp_path / "spill" / "manifest.parquet").to_pylist()
+    assert len(mem) == len(spill) == 2
+    for a, b in zip(mem, spill, strict=True):
+        rec = json.loads((tmp_path / "spill" / "samples" / b["sample_id"] / "record.json").read_text())
+        assert rec["olat_capture"]["stack_storage"]["mode"] == "spill"
+        raw = read_exr(tmp_path / "spill" / rec["files"]["raw_image"]["path"]).astype(np.float64)
+        ideal = _ideal_relit(release / "olat", np.asarray(rec["light_weights"]), b["exposure"])
+        s = float((raw * ideal).sum() / (raw * raw).sum())
+        assert np.linalg.norm(s * raw - ideal) / np.linalg.norm(ideal) < 0.01
+        rec_a = json.loads((tmp_path / "mem" / "samples" / a["sample_id"] / "record.json").read_text())
+        assert "stack_storage" not in rec_a["olat_capture"]
+        np.testing.assert_allclose(rec["light_weights"], rec_a["light_weights"], rtol=1e-12)
+        img_a = read_exr(tmp_path / "mem" / rec_a["files"]["image_exr"]["path"])
+        img_b = read_exr(tmp_path / "spill" / rec["files"]["image_exr"]["path"])
+        assert np.abs(img_b - img_a).mean() < 0.01 * np.abs(img_a).mean()
+    leftovers = [p for p in (tmp_path / "spill").rglob("*") if p.name.startswith(".olat-spill-")]
+    assert leftovers == []

@@ -265,11 +265,16 @@ class SpilledStack:
     """
 
     def __init__(self, frames, n_lights: int, pixels: int, spill_dir: str | os.PathLike[str], *,
-                 tile_px: int = CPU_TILE_PX, half_kernel: str = "auto", progress: bool = False) -> None:
+                 tile_px: int = CPU_TILE_PX, half_kernel: str = "auto", progress: bool = False,
+                 height: int | None = None, width: int | None = None) -> None:
         import torch
         from tqdm import tqdm
 
+        self._fd: int | None = None
         self.n_lights, self.pixels, self.tile_px = int(n_lights), int(pixels), max(1, int(tile_px))
+        if height is not None and width is not None and int(height) * int(width) != self.pixels:
+            raise ValueError(f"spilled stack: {height}x{width} px is not {self.pixels} pixels")
+        self.height, self.width = height, width  # the frame size, for :meth:`image` and :func:`relight_images`
         self.half_kernel = resolve_half_kernel(half_kernel)
         need = spill_bytes(self.n_lights, self.pixels)
         spill_dir = Path(spill_dir)
@@ -281,7 +286,7 @@ class SpilledStack:
                              f"--storage stream")
         fd, path = tempfile.mkstemp(prefix=".olat-spill-", suffix=".f16", dir=spill_dir)
         os.unlink(path)  # nothing stays on disk after the descriptor closes, even on a crash
-        self._fd: int | None = fd
+        self._fd = fd
         try:
             os.ftruncate(fd, need)  # unwritten (bad-frame) rows read back as zeros
             self.light_max = np.zeros((3, self.n_lights), dtype=np.float64)
@@ -314,6 +319,24 @@ class SpilledStack:
         while len(view):
             done = os.pwrite(self._fd, view, offset)
             view, offset = view[done:], offset + done
+
+    def image(self, light: int) -> np.ndarray:
+        """Light ``light``'s frame as stored (float16 rounding), ``(H, W, 3)`` float32: one row of every tile."""
+        if self._fd is None:
+            raise ValueError("spilled stack is closed")
+        if self.height is None or self.width is None:
+            raise ValueError("spilled stack: image() needs the frame size (height=, width=)")
+        planes = np.empty((3, self.pixels), dtype=np.float16)
+        for s, e in self._tiles():
+            for ch in range(3):
+                view = memoryview(planes[ch, s:e]).cast("B")
+                offset = self._offset(s, e, ch, int(light))
+                while len(view):
+                    got = os.preadv(self._fd, [view], offset)
+                    if got <= 0:
+                        raise OSError(f"spill file: short read at byte {offset}")
+                    view, offset = view[got:], offset + got
+        return np.ascontiguousarray(planes.T.reshape(self.height, self.width, 3), dtype=np.float32)
 
     def relight(self, weights: np.ndarray, exposure: float | np.ndarray = 1.0) -> np.ndarray:
         """``weights`` ``(K, N, 3)``, ``exposure`` scalar or ``(K,)`` → ``(3, K, P)`` float32 (as :meth:`Relighter.relight`)."""
@@ -376,7 +399,7 @@ class SpilledStack:
         return out
 
     def close(self) -> None:
-        if self._fd is not None:
+        if getattr(self, "_fd", None) is not None:
             os.close(self._fd)
             self._fd = None
 
@@ -384,6 +407,9 @@ class SpilledStack:
         return self
 
     def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self) -> None:  # a cache that drops the stack frees its file
         self.close()
 
 
@@ -446,9 +472,11 @@ def to_images(planar: np.ndarray, height: int, width: int) -> np.ndarray:
     return np.ascontiguousarray(planar.reshape(3, k, height, width).transpose(1, 2, 3, 0))
 
 
-def relight_images(stack: OlatStack, weights: np.ndarray, exposure: float | np.ndarray = 1.0, device: str = "cpu") -> np.ndarray:
-    """Convenience: relit images ``(K, H, W, 3)`` float32."""
-    return to_images(Relighter(stack, device).relight(weights, exposure), stack.height, stack.width)
+def relight_images(stack: OlatStack | SpilledStack, weights: np.ndarray, exposure: float | np.ndarray = 1.0,
+                   device: str = "cpu") -> np.ndarray:
+    """Convenience: relit images ``(K, H, W, 3)`` float32 (a :class:`SpilledStack` relights itself, on the CPU)."""
+    relighter = stack if isinstance(stack, SpilledStack) else Relighter(stack, device)
+    return to_images(relighter.relight(weights, exposure), stack.height, stack.width)
 
 
 def rig_lambertian_irradiance(normals: np.ndarray, light_dirs: np.ndarray, unit_weights: np.ndarray) -> np.ndarray:

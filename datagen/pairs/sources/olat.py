@@ -42,18 +42,33 @@ MATTE_FRACTION = 0.05
 RELIGHT_BATCH = 16  # relit images per matrix product; memory 3·K·S·S float32 (50 MB at 512², K = 16)
 
 
+DEFAULT_MAX_MEMORY_GB = 8.0  # per worker: a raw stack above it is spilled (float16, read back per tile)
+
+
 @functools.lru_cache(maxsize=1)  # one stack per worker process at a time
 def _stack(root: str, camera: str, subject: str, lights: str | None, bad: tuple[int, ...], downsample: int,
-           read: str = "{}"):
+           read: str = "{}", max_memory_gb: float = DEFAULT_MAX_MEMORY_GB, spill_dir: str | None = None):
+    """The raw stack of a subject-camera, float32 in memory if it fits ``max_memory_gb`` (with a relight batch),
+    else a :class:`~datagen.olat.relight.SpilledStack` in ``spill_dir`` (full 2160x4096 release frames: 35 GB as
+    float32, ~2.5 GB spilled). Returns ``(stack, rig, relighter)``; a spilled stack is its own relighter."""
     from datagen.olat.reader import ReadOptions, load_stack, open_capture
-    from datagen.olat.relight import Relighter
+    from datagen.olat.relight import Relighter, SpilledStack, memory_bytes
     from datagen.olat.rig import LightRig
 
     capture = open_capture(root, camera, subject, lights, ReadOptions.from_json(json.loads(read)), list(bad))
-    stack = load_stack(capture, list(bad), downsample, progress=False)
     rig = LightRig.from_positions(capture.lights.positions_mm)
-    _capture_records[(root, camera, subject)] = capture.record()
-    return stack, rig, Relighter(stack)
+    h, w = capture.image_size(list(bad))
+    h, w = h // downsample, w // downsample
+    n = capture.lights.n_lights
+    record = capture.record()
+    if memory_bytes(n, h * w, RELIGHT_BATCH, "float32") <= max_memory_gb * 2**30 or spill_dir is None:
+        stack = load_stack(capture, list(bad), downsample, progress=False)
+        _capture_records[(root, camera, subject)] = record
+        return stack, rig, Relighter(stack)
+    stack = SpilledStack(capture.iter_olat(list(bad), downsample), n, h * w, spill_dir, height=h, width=w)
+    _capture_records[(root, camera, subject)] = {**record, "stack_storage": {
+        "mode": "spill", "half_kernel": stack.half_kernel, "max_memory_gb": float(max_memory_gb)}}
+    return stack, rig, stack
 
 
 _capture_records: dict[tuple[str, str, str], dict] = {}  # how each capture was read (file offset, curve, ...)
@@ -64,14 +79,16 @@ def _env(library: str, hdri_id: str) -> np.ndarray:
     return load_map(resolve_hdri_path(library, hdri_id)).astype(np.float64)
 
 
-def _stack_args(item: WorkItem, context: dict) -> tuple:
+def _stack_args(item: WorkItem, context: dict, shared: Path | None = None) -> tuple:
     return (context["olat_root"], item.view, item.subject, context.get("lights"),
             tuple(context.get("bad_frames", ())), int(context.get("downsample", 1)),
-            json.dumps(context.get("read") or {}, sort_keys=True))  # fmt: skip
+            json.dumps(context.get("read") or {}, sort_keys=True),
+            float(context.get("max_memory_gb", DEFAULT_MAX_MEMORY_GB)),
+            None if shared is None else str(shared))  # fmt: skip
 
 
-def _stack_for(item: WorkItem, context: dict):
-    return _stack(*_stack_args(item, context))
+def _stack_for(item: WorkItem, context: dict, shared: Path | None = None):
+    return _stack(*_stack_args(item, context, shared))
 
 
 @functools.lru_cache(maxsize=1)  # one aligned stack per worker process at a time
@@ -114,7 +131,7 @@ def subject_camera_alignment(item: WorkItem, context: dict, shared: Path) -> dic
     key = config_hash(
         [item.resolution_px, context.get("detector", "mediapipe"), context.get("border_scale", DEFAULT_BORDER_SCALE),
          context.get("downsample", 1), context.get("bad_frames", []), context.get("lights"), context.get("albedo_normal"),
-         "soft-masks-v2", context.get("read")]
+         "soft-masks-v2", context.get("read")] + ([context["max_memory_gb"]] if "max_memory_gb" in context else [])
     )[:12]  # fmt: skip
     folder = Path(shared) / "olat" / f"{item.subject}_{item.view}_{key}"
     record_path = folder / "alignment.json"
@@ -127,7 +144,7 @@ def subject_camera_alignment(item: WorkItem, context: dict, shared: Path) -> dic
     from manifests.imageio import srgb_encode
     from manifests.preview import preview_exposure
 
-    stack, rig, _ = _stack_for(item, context)
+    stack, rig, _ = _stack_for(item, context, shared)
     albedo_raw = albedo_proxy(stack, rig.directions_world, reference_normal=tuple(context.get("albedo_normal", (0, 0, 1))))
     uniform_lit = srgb_encode(preview_exposure(albedo_raw, 95.0, 0.9))
     detector_name = context.get("detector", "mediapipe")
@@ -213,10 +230,10 @@ def produce_group(items: Sequence[WorkItem], context: dict, shared: Path) -> Ite
         raise ValueError(f"produce_group needs items of one subject-camera, got {sorted(keys)}")
     keep_raw = bool(context.get("keep_raw"))
     pre = subject_camera_alignment(items[0], context, shared)
-    aligned, rig, relighter = _aligned_stack(_stack_args(items[0], context), json.dumps(pre["alignment"], sort_keys=True),
-                                             keep_raw)  # fmt: skip
+    aligned, rig, relighter = _aligned_stack(_stack_args(items[0], context, shared),
+                                             json.dumps(pre["alignment"], sort_keys=True), keep_raw)  # fmt: skip
     capture = _capture_records.get((context["olat_root"], items[0].view, items[0].subject))  # how it was read
-    raw_stack, _, raw_relighter = _stack_for(items[0], context) if keep_raw else (None, None, None)
+    raw_stack, _, raw_relighter = _stack_for(items[0], context, shared) if keep_raw else (None, None, None)
     basis = context.get("basis", "nearest")
     weights = np.empty((len(items), aligned.n_lights, 3), np.float64)
     by_hdri: dict[str, list[int]] = {}

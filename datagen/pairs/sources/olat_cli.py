@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from manifests.cli_types import int_list, int_range
+from manifests.cli_types import int_list, int_range, positive_float
 
 EPILOG = """\
 examples:
@@ -38,6 +38,10 @@ def register(psub: argparse._SubParsersAction) -> None:
     p.add_argument("--basis", choices=["nearest", "smooth"], default="nearest", help="HDRI-to-light weights")
     p.add_argument("--detector", default="mediapipe", choices=_detectors(), help="landmark detector (datagen.landmarks registry)")
     p.add_argument("--keep-raw", action="store_true", help="also keep the unaligned relit EXR")
+    p.add_argument("--max-memory-gb", type=positive_float, default=None,
+                   help="raw-stack memory per worker in GB (default 8): a stack over it (full 2160x4096 release frames: "
+                        "35 GB as float32) is spilled as float16 to a file in the run folder and read back per tile, "
+                        "~2.5 GB (see docs/olat.md, storage modes)")
     p.set_defaults(func=_cmd_olat)
 
 
@@ -100,5 +104,7 @@ def _cmd_olat(args: argparse.Namespace) -> int:
         "keep_raw": bool(args.keep_raw),
         "read": read_options_from(args).to_json(),  # transfer, colour matrix, re-exposure, forced file offset
     }
+    if args.max_memory_gb is not None:  # only when given, so that plans without it keep their bytes and digest
+        context["max_memory_gb"] = float(args.max_memory_gb)
     licences = library_licences(args.hdri) + [f"OLAT captures in {args.olat.name}: see their licence"]
     return execute(args, subjects, cfg, context, licences=licences, seconds_per_item=0.5)
