@@ -312,7 +312,9 @@ def _full_4k(rig, n: int, outputs: int = 32) -> None:
         with SpilledStack(cap.iter_olat(), n, p, root / "spill", progress=True) as sp:
             t_build = time.perf_counter() - t
             times = []
+            out = None
             for _ in range(2):
+                out = None  # one output batch alive at a time, as in the CLI
                 t = time.perf_counter()
                 out = sp.relight(weights)
                 times.append(time.perf_counter() - t)
