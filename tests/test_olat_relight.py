@@ -210,11 +210,12 @@ def test_relight_command_end_to_end(tmp_path, rig, sphere):
     centre = np.unravel_index(np.argmax(sphere.normals[..., 2]), sphere.mask.shape)
     np.testing.assert_allclose(albedo[centre], sphere.albedo[centre], rtol=5e-3)
     assert doc["storage"]["mode"] == "float32"
-    # Half-precision storage (float32 tiles) and streaming (frames decoded once per pass, 1 output per pass
-    # under a tiny memory bound) give the same images and albedo.
+    # Half-precision storage and streaming (frames decoded once per pass, 1 output per pass under a tiny memory
+    # bound) give the same images and albedo.
     # A spilled stack (float16 file, read back per tile) under the same memory bound as float16: the same images.
-    kernels = [["--half-kernel", "widen"]] + ([["--half-kernel", "native"]] if cpu_has_native_half() else [])
-    for mode, rtol, extra in (("float16", 2e-3, []), ("stream", 1e-5, ["--batch", "1"]),
+    kernels = [["--max-memory-gb", "0.0001", "--half-kernel", "widen"]]  # one output per pass, as many passes
+    kernels += [["--half-kernel", "native"]] if cpu_has_native_half() else []  # one pass with both
+    for mode, rtol, extra in (("float16", 2e-3, []), ("stream", 1e-5, ["--max-memory-gb", "0.0001"]),
                               *(("spill", 2e-3, ["--spill-dir", str(tmp_path / "scratch"), *kern]) for kern in kernels)):
         a2 = _parser().parse_args(["olat", "relight", "--olat", str(root), "--subject", "S7", "--camera", "Cam00",
                                    "--hdri", str(hdri), "--rotations", "2", "--exposure", "0.7", "--bad-frames",
@@ -222,6 +223,7 @@ def test_relight_command_end_to_end(tmp_path, rig, sphere):
         assert a2.func(a2) == 0
         d2 = json.loads((tmp_path / mode / "weights.json").read_text())
         assert d2["storage"]["mode"] == mode and len(d2["images"]) == 2
+        assert mode == "float16" or d2["storage"]["batch"] == (1 if "0.0001" in extra else 2)
         if mode == "spill":
             assert d2["storage"]["half_kernel"] == extra[-1]
             assert list((tmp_path / "scratch").iterdir()) == []  # the spill file was unlinked when opened

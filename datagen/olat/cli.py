@@ -99,7 +99,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--center", default=None, help="rig centre x,y,z in mm (default: sphere fit)")
     r.add_argument("--rig-to-world", default=None, help="3x3 rig→world rotation as JSON (default identity)")
     r.add_argument("--albedo-normal", default="0,0,1", help="reference world normal (x,y,z, non-zero) of the albedo proxy")
-    r.add_argument("--batch", type=int_range(1, 4096), default=16, help="rotations relit per matrix product, 1-4096 (default 16)")
+    r.add_argument("--batch", type=int_range(1, 4096), default=16, help="rotations relit per matrix product, 1-4096 (default 16; --storage spill and stream "
+                        "take as many as fit --max-memory-gb, to pass over the frames fewer times)")
     r.add_argument("--device", type=torch_device, default="cpu", help="cpu (default), cuda, cuda:N or auto")
     r.add_argument("--storage", choices=["auto", *STORAGE_MODES], default="auto",
                    help="the stack in memory as float32, float16 (half the memory), spill (float16 in a file on "
@@ -286,11 +287,11 @@ def relight_to_dir(args: argparse.Namespace) -> dict:
     uniform_w = np.repeat(omega[None, :, None], 3, axis=2)
     relighter = None
     if mode in ("stream", "spill"):
-        # Outputs per pass: as many as fit the bound. Streaming decodes the frames once per pass; a spilled stack is
-        # read back once per pass, so both take the largest batch that fits (at least --batch when it fits).
+        # Outputs per pass: as many as fit the bound (not --batch). Streaming decodes all frames once per pass and a
+        # spilled stack is read back once per pass, so the fewer passes the better.
         room = budget - memory_bytes(n_valid, h * w, 0, mode)
         fit = max(1, room // (24 * h * w) - 1)  # 12·P per output, twice while it is converted to images
-        batch = max(1, min(fit, max(batch, len(rotations) if mode == "spill" else batch)))
+        batch = max(1, min(fit, len(rotations)))
         log.info("%s mode: %d outputs per pass (%.1f GB bound)", mode, batch,
                  memory_bytes(n_valid, h * w, batch + 1, mode) / 2**30)
         if mode == "spill":
@@ -302,21 +303,23 @@ def relight_to_dir(args: argparse.Namespace) -> dict:
         stack = load_stack(capture, bad, args.downsample, dtype=np.float16 if mode == "float16" else np.float32)
         relighter = Relighter(stack, args.device, half_kernel=half_kernel)
     albedo = None
+    one_pass = mode in ("stream", "spill")  # each pass decodes the frames or reads the file once
     try:
         for s in tqdm(range(0, len(rotations), batch), desc="relight", unit="batch"):
             rots = rotations[s : s + batch]
             wts = light_weights_batch(env, dirs, rots, basis=args.basis, cell_map=cell_map, valid=valid)
-            if relighter is not None:
-                relit = to_images(relighter.relight(wts, args.exposure), h, w)
-            else:
-                extra = s == 0  # the unit environment rides along in the first pass (albedo proxy)
-                wall = np.concatenate([wts * args.exposure, uniform_w]) if extra else wts * args.exposure
+            extra = one_pass and s == 0  # the unit environment rides along in the first pass (albedo proxy)
+            wall = np.concatenate([wts * args.exposure, uniform_w]) if extra else wts * args.exposure
+            if mode == "stream":
                 planar = relight_stream(capture.iter_olat(bad, args.downsample), capture.lights.n_lights, h * w, wall,
                                         1.0, valid)
-                relit = to_images(planar, h, w)
-                if extra:
-                    albedo = albedo_from_uniform(relit[-1], dirs, omega, reference_normal=tuple(normal))
-                    relit = relit[:-1]
+            else:
+                planar = relighter.relight(wall, 1.0)
+            relit = to_images(planar, h, w)
+            planar = None
+            if extra:
+                albedo = albedo_from_uniform(relit[-1], dirs, omega, reference_normal=tuple(normal))
+                relit = relit[:-1]
             for j, (r, img, wk) in enumerate(zip(rots, relit, wts, strict=True)):
                 k = s + j
                 write_exr(out / f"relit_{k:04d}.exr", img)
@@ -325,7 +328,7 @@ def relight_to_dir(args: argparse.Namespace) -> dict:
                                "hdri": str(args.hdri), "hdri_sha256": hdri_sha, "env_to_world": r.tolist(),
                                "exposure": float(args.exposure), "weights": wk.tolist()})
             relit = None
-        if relighter is not None:
+        if albedo is None:
             albedo = albedo_from_uniform(to_images(relighter.relight(uniform_w), h, w)[0], dirs, omega,
                                          reference_normal=tuple(normal))
     finally:
