@@ -19,7 +19,14 @@ Fit (alternating, robust):
 2. albedo | light: ``ρ = π Σ_v w_v I_v E / Σ_v w_v E²`` over all inlier observations of every texel;
 3. robust reweighting: texels whose albedo luminance is far from the median (brows, lips, moles) lose weight
    (Cauchy, scale ``robust_scale``) and step 1 runs again; a learned :class:`shfit.AlbedoPrior` can replace the
-   constant prior.
+   constant prior;
+4. shrinkage toward a uniform light: no light fit can tell low-frequency albedo variation that correlates with
+   the normals (darker sides, redder cheeks) from shading, so a constant prior puts it into the light. With
+   ``s`` the weighted std of ``log(E_fit / E_uniform)`` over the fitted texels (the shading the fit added beyond
+   the ambient visibility) and ``c = albedo_contrast`` the prior std of such albedo variation, the light keeps
+   ``k = max(0, 1 − c²/s²)`` of its departure from the best uniform light (:func:`shrink_to_uniform`, a
+   Wiener / positive-part James–Stein factor): a sun or a sky (s ≫ c) stays, a uniform light stage (s ≈ c) is
+   not turned into a directional one.
 
 A sun is a point: in a cell model its shadow edges fall at the cell centre's direction, up to half a cell (5.6° at
 16 x 32) off. With ``sun`` on, after the first pass a directional light with exact visibility is added as one more
@@ -60,6 +67,7 @@ class EnvFitConfig:
     shadow_fraction: float = 0.25  # a skin texel is "in shadow" when E < this × median skin E
     sun: bool = True  # refine a directional sun (continuous direction, exact visibility) on top of the cells
     sun_search_steps: int = 7  # candidates per axis in each of the two search passes
+    albedo_contrast: float = 0.04  # prior std of the skin's log-albedo variation a light can mimic; 0: no shrinkage
 
 
 @dataclass(frozen=True)
@@ -76,11 +84,14 @@ class EnvFit:
     prior: str
     sun_direction: np.ndarray | None = None  # (3,) scan frame, when the sun was refined
     sun_rgb: np.ndarray | None = None  # (3,) its radiance × solid angle (irradiance at normal incidence)
+    shading_std: float = math.nan  # weighted std of log(E_fit / E_uniform) on the fitted texels, before shrinkage
+    kept: float = 1.0  # share of the fitted light's departure from a uniform light that was kept (shrinkage)
 
     def to_json(self) -> dict:
         out = {"light_map_hw": list(self.light.shape[:2]), "light_map_frame": "scan (docs/conventions.md equirect)",
                "data_residual_rel": float(self.data_rel), "light_residual_rel": float(self.light_rel),
-               "iterations": int(self.iterations), "prior": self.prior}
+               "iterations": int(self.iterations), "prior": self.prior,
+               "shading_std_log": float(self.shading_std), "kept_vs_uniform": float(self.kept)}
         if self.sun_direction is not None:
             out["sun"] = {"direction_scan": [float(x) for x in self.sun_direction],
                           "irradiance_rgb": [float(x) for x in self.sun_rgb],
@@ -252,6 +263,9 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
         w = w0 / (1.0 + (dev / cfg.robust_scale) ** 2)
         if not isinstance(pri, ConstantPrior):
             p = pri(rho, normals_world[fit_idx], w0)
+    e_fit = t_fit @ light + (0.0 if t_sun is None else t_sun[:, None] * sun_rgb[None, :])
+    light, sun_rgb, shading_std, kept = shrink_to_uniform(light, sun_rgb, e_fit, t_fit.sum(axis=1), p, f_fit, w0,
+                                                          cfg.albedo_contrast)
     e0 = frontal_irradiance(light, dirs_scan, omega)
     if sun_dir is not None:
         e0 = e0 + max(float(sun_dir[2]), 0.0) * sun_rgb
@@ -272,15 +286,42 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
     e = np.maximum(irr, floor)
     albedo = solve_albedo(values, view_weights, e)
     data_rel, light_rel = fit_residuals(values, view_weights, albedo, e, f_fit, w0, p * e_fit / math.pi)
-    log.info("env fit (%dx%d, %s prior): data residual %.4f, light residual %.4f", cfg.height_px, 2 * cfg.height_px,
-             pri.name, data_rel, light_rel)
+    log.info("env fit (%dx%d, %s prior): data residual %.4f, light residual %.4f; shading std %.3f, kept %.2f",
+             cfg.height_px, 2 * cfg.height_px, pri.name, data_rel, light_rel, shading_std, kept)
     cells = light.reshape(cfg.height_px, 2 * cfg.height_px, 3).copy()
     if sun_dir is not None:  # the map holds the sun in its cell (energy preserving), the record its exact direction
         u, v = direction_to_uv(sun_dir)
         j, i = min(int(v * cfg.height_px), cfg.height_px - 1), min(int(u * 2 * cfg.height_px), 2 * cfg.height_px - 1)
         cells[j, i] += sun_rgb / pixel_solid_angles(cfg.height_px, 2 * cfg.height_px)[j]
     return EnvFit(cells.astype(np.float32), albedo, irr, data_rel, light_rel, done, pri.name,
-                  None if sun_dir is None else sun_dir, None if sun_dir is None else sun_rgb)
+                  None if sun_dir is None else sun_dir, None if sun_dir is None else sun_rgb, shading_std, kept)
+
+
+def shrink_to_uniform(light: np.ndarray, sun_rgb: np.ndarray, e_fit: np.ndarray, e_unit: np.ndarray,
+                      prior_albedo: np.ndarray, fused: np.ndarray, weights: np.ndarray, albedo_contrast: float,
+                      ) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Shrink a fitted light toward the uniform light by the share of its shading that the albedo could explain.
+
+    ``e_fit`` (M, 3) the fitted irradiance on the fitted texels, ``e_unit`` (M,) the irradiance of a unit uniform
+    light there (the ambient visibility), ``prior_albedo``/``fused``/``weights`` as in :func:`fit_light_env`. The
+    uniform light ``L_u`` (per channel the best constant) is fitted to the same data; ``s² `` is the weighted
+    variance of ``log(lum E_fit / E_unit)``: the shading the fit put in beyond the visibility. Of it, up to
+    ``albedo_contrast²`` is what a light takes from an albedo that is not constant (darker sides, redder cheeks:
+    low-frequency variation that correlates with normals, which no light fit can tell from shading). Wiener-like
+    shrinkage keeps ``k = max(0, 1 − albedo_contrast² / s²)`` of the departure: ``L = L_u + k (L_fit − L_u)``,
+    sun × k. A directional light (s ≫ albedo_contrast) is kept almost whole; under a uniform light (s ≈
+    albedo_contrast) the fit falls back to the uniform light. Returns (light, sun_rgb, s, k)."""
+    sw = np.maximum(weights, 0.0)
+    floor = 0.02 * float(np.mean(e_unit[sw > 0])) if np.any(sw > 0) else 1e-6
+    ratio = np.log(np.maximum(luminance(e_fit), floor) / np.maximum(e_unit, floor))
+    mean = float((sw * ratio).sum() / max(sw.sum(), 1e-30))
+    s = math.sqrt(float((sw * (ratio - mean) ** 2).sum() / max(sw.sum(), 1e-30)))
+    if albedo_contrast <= 0:
+        return light, sun_rgb, s, 1.0
+    k = max(0.0, 1.0 - (albedo_contrast / max(s, 1e-12)) ** 2)
+    basis = prior_albedo * (e_unit / math.pi)[:, None]  # per channel the model of a unit uniform light
+    level = (sw[:, None] * basis * fused).sum(0) / np.maximum((sw[:, None] * basis**2).sum(0), 1e-30)
+    return (1.0 - k) * level[None, :] + k * light, k * np.asarray(sun_rgb, np.float64), s, k
 
 
 # --------------------------------------------------------------------------- light diagnostics (pure)

@@ -88,6 +88,7 @@ def test_fit_recovers_sun_and_albedo_on_a_sphere_under_sunrise():
     assert err < 10.0
     assert fit.data_rel < 0.03
     assert share_fit == pytest.approx(share_true, rel=0.2)
+    assert fit.kept > 0.95  # a directional light is kept almost whole by the shrinkage toward uniform light
 
 
 def _coarse(env, hw):
@@ -117,3 +118,30 @@ def test_quality_record_flags_each_limit():
     for key, q in cases.items():
         assert q["flagged"] and len(q["reasons"]) == 1 and q["reasons"][0].startswith(key)
     assert set(QUALITY_LIMITS) <= set(ok["limits"])
+
+
+def test_uniform_light_is_not_taken_for_albedo_variation():
+    """A sphere under a uniform white light whose albedo is darker toward its sides (a low-frequency variation that
+    correlates with the normal, like a face's): without shrinkage the fit takes that variation for light and leaves
+    the albedo flatter than it is; the shrinkage toward the uniform light (``albedo_contrast``) keeps it."""
+    v, f = _sphere(4)
+    rc = Raycaster(v, f)
+    n = v / np.linalg.norm(v, axis=1, keepdims=True)
+    front = n[:, 2] > -0.2
+    pts, nrm = v[front], n[front]
+    rng = np.random.default_rng(11)
+    albedo = np.array([0.55, 0.4, 0.3]) * np.exp(0.06 * (nrm[:, 2:3] - 0.5)) * (1 + 0.02 * rng.normal(size=(len(pts), 1)))
+    obs = (albedo * 0.8).astype(np.float32)  # uniform radiance 0.8: E = 0.8 π on every normal of a convex sphere
+    w = np.ones(len(pts), np.float32)
+    spreads = {}
+    for contrast in (0.0, EnvFitConfig().albedo_contrast):
+        fit = fit_env_albedo(rc, pts, nrm, np.eye(3), obs, w, obs[None], w[None],
+                             EnvFitConfig(height_px=8, albedo_contrast=contrast))
+        ratio = luminance(fit.albedo) / luminance(albedo)
+        spreads[contrast] = float(ratio.std() / ratio.mean())
+        if contrast > 0:
+            assert fit.kept < 0.5 and fit.shading_std < 2 * contrast
+    print(f"uniform sphere: albedo ratio spread {spreads}")
+    true_spread = float(luminance(albedo).std() / luminance(albedo).mean())
+    assert spreads[EnvFitConfig().albedo_contrast] < 0.5 * spreads[0.0]
+    assert spreads[EnvFitConfig().albedo_contrast] < 0.3 * true_spread
