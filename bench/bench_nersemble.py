@@ -10,8 +10,15 @@ direction error and the sun share of the frontal irradiance (fitted vs true), th
 above 1, the quality flag; plus wall time and peak RSS of the build (the child's ru_maxrss).
 
     python bench/bench_nersemble.py                                     # 192 px, texture 256 (~15 min on 2 cores)
+    python bench/bench_nersemble.py --fits env                          # the env rows only (~3 min)
     python bench/bench_nersemble.py --layouts v2 --lightings sunrise --fits env --height 1604 --texture-size 1024 \\
         --spp 8                                                         # 2200x3208 / 2 (~1100 x 1604 px)
+
+Figures with ``--fits env`` (docs/nersemble_scan.md, "Figures"; skin / all covered dB, v2 | v1): sunrise 35.8 / 28.3 |
+35.8 / 28.4 (spread 0.07, sun 2.3°, share 0.798 / 0.796), courtyard 35.7 / 27.9 | 35.7 / 27.9, uniform 42.2 / 31.8
+| 42.5 / 32.0 — uniform gained 5 dB from the shrinkage of the fitted light toward a uniform light
+(``EnvFitConfig.albedo_contrast``). Below the issue's figures: courtyard skin (36 dB; the light/albedo ambiguity
+of a broad sky) and sunrise all covered (30 dB; the true light gives 28.4 dB at 192 px; the fit 29.4 dB at 384 px).
 """
 
 from __future__ import annotations
