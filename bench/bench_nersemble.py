@@ -15,9 +15,9 @@ above 1, the quality flag; plus wall time and peak RSS of the build (the child's
         --spp 8                                                         # 2200x3208 / 2 (~1100 x 1604 px)
 
 Figures with ``--fits env`` (docs/nersemble_scan.md, "Figures"; skin / all covered dB, v2 | v1): sunrise 35.8 / 28.3 |
-35.8 / 28.4 (spread 0.07, sun 2.3°, share 0.798 / 0.796), courtyard 35.7 / 27.9 | 35.7 / 27.9, uniform 42.2 / 31.8
-| 42.5 / 32.0 — uniform gained 5 dB from the shrinkage of the fitted light toward a uniform light
-(``EnvFitConfig.albedo_contrast``). Below the issue's figures: courtyard skin (36 dB; the light/albedo ambiguity
+35.9 / 28.4 (spread 0.07, sun 2.3°, share 0.799 / 0.796), courtyard 35.8 / 27.7 | 35.8 / 27.7, uniform 42.2 / 31.9
+| 42.5 / 32.1 — uniform gained 5 dB from the shrinkage of the fitted light toward a uniform light
+(``EnvFitConfig.albedo_contrast``, SCAD rule). Below the issue's figures: courtyard skin (36 dB; the light/albedo ambiguity
 of a broad sky) and sunrise all covered (30 dB; the true light gives 28.4 dB at 192 px; the fit 29.4 dB at 384 px).
 """
 

@@ -24,9 +24,10 @@ Fit (alternating, robust):
    the normals (darker sides, redder cheeks) from shading, so a constant prior puts it into the light. With
    ``s`` the weighted std of ``log(E_fit / E_uniform)`` over the fitted texels (the shading the fit added beyond
    the ambient visibility) and ``c = albedo_contrast`` the prior std of such albedo variation, the light keeps
-   ``k = max(0, 1 − c²/s²)`` of its departure from the best uniform light (:func:`shrink_to_uniform`, a
-   Wiener / positive-part James–Stein factor): a sun or a sky (s ≫ c) stays, a uniform light stage (s ≈ c) is
-   not turned into a directional one.
+   ``k`` of its departure from the best uniform light (:func:`shrink_to_uniform`): the SCAD threshold rule on
+   the amplitude ``s`` with threshold ``c`` (:func:`scad_keep`: ``k = max(0, s − c)/s`` up to 2c, all of it beyond
+   3.7c): a sun or a sky (s ≫ c) stays as fitted, a uniform light stage (s ≈ c) is not turned into a directional
+   one.
 
 A sun is a point: in a cell model its shadow edges fall at the cell centre's direction, up to half a cell (5.6° at
 16 x 32) off. With ``sun`` on, after the first pass a directional light with exact visibility is added as one more
@@ -297,6 +298,22 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
                   None if sun_dir is None else sun_dir, None if sun_dir is None else sun_rgb, shading_std, kept)
 
 
+def scad_keep(s: float, threshold: float, a: float = 3.7) -> float:
+    """The share ``ŝ / s`` of an amplitude ``s`` ≥ 0 that the SCAD threshold rule (Fan & Li 2001, ``a`` = 3.7)
+    keeps with threshold ``threshold``: soft thresholding up to 2·threshold (``ŝ = max(0, s − t)``), a linear blend up
+    to ``a``·threshold, the amplitude untouched beyond (a clearly directional light is not biased toward uniform)."""
+    t = float(threshold)
+    if s <= 0:
+        return 0.0
+    if s <= 2.0 * t:
+        est = max(0.0, s - t)
+    elif s <= a * t:
+        est = ((a - 1.0) * s - a * t) / (a - 2.0)
+    else:
+        est = s
+    return est / s
+
+
 def shrink_to_uniform(light: np.ndarray, sun_rgb: np.ndarray, e_fit: np.ndarray, e_unit: np.ndarray,
                       prior_albedo: np.ndarray, fused: np.ndarray, weights: np.ndarray, albedo_contrast: float,
                       ) -> tuple[np.ndarray, np.ndarray, float, float]:
@@ -307,9 +324,9 @@ def shrink_to_uniform(light: np.ndarray, sun_rgb: np.ndarray, e_fit: np.ndarray,
     uniform light ``L_u`` (per channel the best constant) is fitted to the same data; ``s² `` is the weighted
     variance of ``log(lum E_fit / E_unit)``: the shading the fit put in beyond the visibility. Of it, up to
     ``albedo_contrast²`` is what a light takes from an albedo that is not constant (darker sides, redder cheeks:
-    low-frequency variation that correlates with normals, which no light fit can tell from shading). Wiener-like
-    shrinkage keeps ``k = max(0, 1 − albedo_contrast² / s²)`` of the departure: ``L = L_u + k (L_fit − L_u)``,
-    sun × k. A directional light (s ≫ albedo_contrast) is kept almost whole; under a uniform light (s ≈
+    low-frequency variation that correlates with normals, which no light fit can tell from shading). The departure
+    is thresholded like a noisy amplitude (:func:`scad_keep`, threshold ``albedo_contrast``): ``L = L_u + k (L_fit −
+    L_u)``, sun × k. A directional light (s > 3.7 albedo_contrast) is kept whole; under a uniform light (s ≈
     albedo_contrast) the fit falls back to the uniform light. Returns (light, sun_rgb, s, k)."""
     sw = np.maximum(weights, 0.0)
     floor = 0.02 * float(np.mean(e_unit[sw > 0])) if np.any(sw > 0) else 1e-6
@@ -318,7 +335,7 @@ def shrink_to_uniform(light: np.ndarray, sun_rgb: np.ndarray, e_fit: np.ndarray,
     s = math.sqrt(float((sw * (ratio - mean) ** 2).sum() / max(sw.sum(), 1e-30)))
     if albedo_contrast <= 0:
         return light, sun_rgb, s, 1.0
-    k = max(0.0, 1.0 - (albedo_contrast / max(s, 1e-12)) ** 2)
+    k = scad_keep(s, albedo_contrast)
     basis = prior_albedo * (e_unit / math.pi)[:, None]  # per channel the model of a unit uniform light
     level = (sw[:, None] * basis * fused).sum(0) / np.maximum((sw[:, None] * basis**2).sum(0), 1e-30)
     return (1.0 - k) * level[None, :] + k * light, k * np.asarray(sun_rgb, np.float64), s, k

@@ -145,3 +145,15 @@ def test_uniform_light_is_not_taken_for_albedo_variation():
     true_spread = float(luminance(albedo).std() / luminance(albedo).mean())
     assert spreads[EnvFitConfig().albedo_contrast] < 0.5 * spreads[0.0]
     assert spreads[EnvFitConfig().albedo_contrast] < 0.3 * true_spread
+
+
+def test_scad_keep_is_continuous_and_leaves_large_amplitudes_alone():
+    from nersemble_scan.envfit import scad_keep
+
+    t = 0.04
+    assert scad_keep(0.5 * t, t) == 0.0 and scad_keep(1.5 * t, t) == pytest.approx(1 / 3)
+    for edge in (2 * t, 3.7 * t):  # the three pieces meet
+        assert scad_keep(edge * (1 - 1e-9), t) == pytest.approx(scad_keep(edge * (1 + 1e-9), t), abs=1e-6)
+    assert scad_keep(3.8 * t, t) == 1.0 and scad_keep(10 * t, t) == 1.0
+    ks = [scad_keep(s, t) for s in np.linspace(0.01, 0.2, 50)]
+    assert all(b >= a - 1e-12 for a, b in zip(ks, ks[1:], strict=False))  # keeps more of a larger amplitude
