@@ -18,7 +18,8 @@ Figures with ``--fits env`` (docs/nersemble_scan.md, "Figures"; skin / all cover
 35.9 / 28.4 (spread 0.07, sun 2.3°, share 0.799 / 0.796), courtyard 35.8 / 27.7 | 35.8 / 27.7, uniform 42.2 / 31.9
 | 42.5 / 32.1 — uniform gained 5 dB from the shrinkage of the fitted light toward a uniform light
 (``EnvFitConfig.albedo_contrast``, SCAD rule). Below the issue's figures: courtyard skin (36 dB; the light/albedo ambiguity
-of a broad sky) and sunrise all covered (30 dB; the true light gives 28.4 dB at 192 px; the fit 29.4 dB at 384 px).
+of a broad sky; 36.1 dB with ``--height 384``) and sunrise all covered (30 dB; the true light gives 28.4 dB at
+192 px; the fit 29.4 dB at 384 px).
 """
 
 from __future__ import annotations
