@@ -5,8 +5,9 @@ socket or enum differs between Blender versions: render settings, AOVs, the mult
 node creation and socket names, custom normals, images and purging.
 
 Known Cycles behaviours the backend lives with (tested in tests/test_render_backends.py):
-- bpy 5.0 as a module saves only the Combined pass (no AOVs, no Normal pass, one view layer), so each
-  pass is a separate render whose Combined output carries it.
+- bpy 5.0 as a module writes only the Combined pass to the render's own output file, even to a multilayer
+  EXR (no AOVs, no Normal pass, one view layer), although the render result holds every enabled pass: the
+  compositor's File Output node writes them (one single-layer EXR per pass, :func:`write_aovs_to`).
 - The Environment Texture wraps vertically: within half a texel of each pole the bilinear lookup mixes
   the top and bottom rows (0.2 deg caps for a 1024x512 map; negligible as lighting, visible only when
   the camera looks straight at a pole).
@@ -126,6 +127,50 @@ def configure_exr_output(scene, path: Path) -> None:
     ims.exr_codec = "ZIP"
     scene.render.filepath = str(path)
     scene.render.use_file_extension = False
+
+
+def set_color_aovs(scene, names: tuple[str, ...]) -> None:
+    """Exactly these colour shader AOVs on the active view layer (none with ``()``); a render allocates and
+    writes a film pass for each, filled by ``AOV Output`` nodes (:func:`aov_output`) at camera-ray hits."""
+    layer = scene.view_layers[0]
+    for aov in list(layer.aovs):
+        layer.aovs.remove(aov)
+    for name in names:
+        aov = layer.aovs.add()
+        aov.name = name
+        aov.type = "COLOR"
+
+
+def aov_output(tree, name: str, colour_socket) -> None:
+    """Write ``colour_socket`` into the colour AOV ``name``: the pixel value is the box-filtered average over
+    the camera samples, 0 for samples that hit nothing (premultiplied by coverage, like an emission render
+    on a transparent film); signed values are kept."""
+    node = new_node(tree, "ShaderNodeOutputAOV", aov_name=name)
+    link(tree, colour_socket, node.inputs["Color"])
+
+
+def write_aovs_to(scene, directory: Path, names: tuple[str, ...]) -> dict[str, Path]:
+    """A compositor (bpy 5.0: ``scene.compositing_node_group``) whose File Output node writes each colour AOV
+    ``names`` of the next render as a float RGBA EXR into ``directory``; returns the file of each. The
+    render's own output stays the Combined pass (:func:`configure_exr_output`). The node group is a datablock,
+    so :func:`purge_all` removes it (and the scene's reference) with everything else."""
+    bpy = bpy_module()
+    tree = bpy.data.node_groups.new("aov_files", "CompositorNodeTree")
+    layers = new_node(tree, "CompositorNodeRLayers", scene=scene)
+    files = new_node(tree, "CompositorNodeOutputFile", directory=str(directory), file_name="aov_")
+    fmt = files.format
+    with contextlib.suppress(AttributeError, TypeError):
+        fmt.media_type = "IMAGE"
+    fmt.file_format = "OPEN_EXR"
+    fmt.color_mode = "RGBA"
+    fmt.color_depth = "32"
+    fmt.exr_codec = "ZIP"
+    for name in names:
+        files.file_output_items.new("RGBA", name)
+        link(tree, layers.outputs[name], files.inputs[name])
+    scene.compositing_node_group = tree
+    scene.render.use_compositing = True
+    return {name: Path(directory) / f"aov_{name}" for name in names}
 
 
 def set_transparent_film(scene, transparent: bool) -> None:

@@ -1,26 +1,34 @@
 """Blender Cycles backend (bpy 5.0 as a module): translates a :class:`~renderers.scene.Scene`.
 
-Passes are separate Cycles renders of the same scene and camera, each read back from the Combined
-pass (bpy 5.0 as a module saves no AOVs, see renderers/blender_adapter.py):
+Two Cycles renders of the same scene and camera (issue 13: one render per pass paid Cycles' fixed scene
+sync four times more):
 
 1. ``image``: the shared material (renderers/material.py) ``Add(Diffuse(rho), Glossy GGX(r, k_s))`` with
-   an optional tangent-space Normal Map node, under the environment (visible as background).
-2. ``albedo`` + ``alpha``: Emission(albedo texture), black world, transparent film, 0 bounces: the
-   box-filtered texture lookups and the coverage (alpha), like Mitsuba's aov/emitter pass.
-3. ``mask``: Emission(skin-mask texture), likewise.
-4. ``normal``: Emission(0.5 n + 0.5) of the interpolated vertex normal, decoded as 2 c - alpha.
-   Back faces (docs/rendering.md): albedo, mask and shadow are gated by ``1 − Backfacing``; the normal
-   there is ``True Normal``, which Cycles flips toward the camera.
-5. ``shadow`` (only with ``render.shadow_pass``): black world, one delta sun along the key light ``l``
-   with strength π, direct light only, a Diffuse BSDF (shading normal N, no normal map) whose colour is
-   ``[Ng·l > 0]·[N·l > 0] / max(N·l, 1e-4)``: each camera sample then contributes exactly V(l) (shadow ray)
-   times the facing test instead of cos·V, so the box-filtered pixel is the lit fraction with no
-   division of renders and no terminator noise (docs/rendering.md, "Shadow mask"). Shadow-terminator
-   offsets are off for this pass, so shadow rays start at the surface as in Mitsuba.
+   an optional tangent-space Normal Map node, under the environment (visible as background), at
+   ``render.spp``; read from the Combined pass.
+2. the auxiliary render, at ``renderers.passes.aux_spp(spp)`` samples (the same count and seed as
+   Mitsuba's first-hit pass): black world, transparent film, direct light only, one material
+   (:func:`_aux_material`) whose colour AOVs (``AUX_AOVS``, written by the compositor's File Output node:
+   the render's own file holds only Combined, see renderers/blender_adapter.py) are the first-hit lookups,
+   box-filtered over each pixel and 0 where nothing is hit:
 
-Passes 2-5 are first-hit lookups and render at ``renderers.passes.aux_spp(spp)`` samples (the same count and
-seed as Mitsuba's auxiliary passes); only the beauty uses ``render.spp``. The material textures come from
-the per-scan cache of ``renderers.material.material_textures``.
+   - ``albedo``, ``mask``: the albedo and skin-mask textures;
+   - ``normal``: the interpolated vertex normal (signed; AOVs are not clamped);
+   - ``alpha``: the Combined alpha, i.e. the coverage;
+   - ``shadow`` (only with ``render.shadow_pass``): the Combined colour, from one delta sun along the key
+     light ``l`` with strength π and a Diffuse BSDF (shading normal N, no normal map) whose colour is
+     ``[Ng·l > 0]·[N·l > 0] / max(N·l, 1e-4)``: each camera sample then contributes exactly V(l) (shadow
+     ray) times the facing test instead of cos·V, so the box-filtered pixel is the lit fraction with no
+     division of renders and no terminator noise (docs/rendering.md, "Shadow mask"). Shadow-terminator
+     offsets are off for this render, so shadow rays start at the surface as in Mitsuba. Without the
+     shadow pass no sun is linked and the surface is an unlit diffuse one (a zero-strength emission would
+     be dropped by Cycles and leave the surface transparent: alpha 0, and AOVs of the surfaces behind).
+
+   Back faces (docs/rendering.md): albedo, mask and shadow are gated by ``1 − Backfacing``; the normal
+   there is ``True Normal``, which Cycles flips toward the camera. The values equal those of the former
+   one-emission-render-per-pass formulation sample for sample (tests/test_pair_throughput.py).
+
+The material textures come from the per-scan cache of ``renderers.material.material_textures``.
 
 Frames: Blender is Z-up; world→Blender is x_b = x, y_b = −z, z_b = y (``WORLD_TO_BLENDER``).
 Blender's equirect lookup is u = 0.5 − atan2(y_b, x_b)/2π, v from z_b (tested against the
@@ -37,7 +45,6 @@ from __future__ import annotations
 import logging
 import math
 import tempfile
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -141,39 +148,30 @@ def _front_only(tree, geo, value_socket):
     return mul.outputs["Vector"]
 
 
-def _emission_material(tree, image=None, normal: bool = False) -> None:
-    """Emission of a texture (or of the encoded normal) with strength 1, by the back-face convention: a
-    texture is 0 on back faces, the normal there is the geometric normal flipped toward the camera (Cycles
-    flips both ``Normal`` and ``True Normal`` of a back face toward the viewer)."""
-    out = ba.material_output(tree)
-    emit = ba.new_node(tree, "ShaderNodeEmission")
-    emit.inputs["Strength"].default_value = 1.0
-    geo = ba.new_node(tree, "ShaderNodeNewGeometry")
-    if normal:
-        back = ba.new_node(tree, "ShaderNodeVectorMath", operation="SCALE")
-        ba.link(tree, geo.outputs["True Normal"], back.inputs[0])
-        ba.link(tree, geo.outputs["Backfacing"], back.inputs["Scale"])
-        pick = ba.new_node(tree, "ShaderNodeVectorMath", operation="ADD")  # Normal on front faces, True Normal on back
-        ba.link(tree, _front_only(tree, geo, geo.outputs["Normal"]), pick.inputs[0])
-        ba.link(tree, back.outputs["Vector"], pick.inputs[1])
-        enc = ba.new_node(tree, "ShaderNodeVectorMath", operation="MULTIPLY_ADD")
-        ba.link(tree, pick.outputs["Vector"], enc.inputs[0])
-        enc.inputs[1].default_value = (0.5, 0.5, 0.5)
-        enc.inputs[2].default_value = (0.5, 0.5, 0.5)
-        ba.link(tree, enc.outputs["Vector"], emit.inputs["Color"])
-    else:
-        tex = ba.image_texture(tree, image)
-        ba.link(tree, _front_only(tree, geo, tex.outputs["Color"]), emit.inputs["Color"])
-    ba.link(tree, emit.outputs["Emission"], out.inputs["Surface"])
+AUX_AOVS = ("albedo", "mask", "normal")  # colour AOVs of the auxiliary render
+
+
+def _first_hit_aovs(tree, geo, images) -> None:
+    """The colour AOVs of the auxiliary render, by the back-face convention: the albedo and skin-mask textures
+    (0 on back faces) and the interpolated vertex normal, on back faces the geometric normal (Cycles flips both
+    ``Normal`` and ``True Normal`` of a back face toward the viewer)."""
+    for name in ("albedo", "mask"):
+        tex = ba.image_texture(tree, images["diffuse" if name == "albedo" else "mask"])
+        ba.aov_output(tree, name, _front_only(tree, geo, tex.outputs["Color"]))
+    back = ba.new_node(tree, "ShaderNodeVectorMath", operation="SCALE")
+    ba.link(tree, geo.outputs["True Normal"], back.inputs[0])
+    ba.link(tree, geo.outputs["Backfacing"], back.inputs["Scale"])
+    pick = ba.new_node(tree, "ShaderNodeVectorMath", operation="ADD")  # Normal on front faces, True Normal on back
+    ba.link(tree, _front_only(tree, geo, geo.outputs["Normal"]), pick.inputs[0])
+    ba.link(tree, back.outputs["Vector"], pick.inputs[1])
+    ba.aov_output(tree, "normal", pick.outputs["Vector"])
 
 
 SHADOW_COS_FLOOR = 1e-4  # 1/cos is capped here; a sample with N·l below it contributes N·l / 1e-4 < 1
 
 
-def _shadow_material(tree, light_b: np.ndarray) -> None:
+def _shadow_surface(tree, geo, light_b: np.ndarray):
     """Diffuse BSDF with colour [Ng·l > 0]·[N·l > 0] / max(N·l, floor): a sun of strength π then gives V·[facing]."""
-    out = ba.material_output(tree)
-    geo = ba.new_node(tree, "ShaderNodeNewGeometry")
     l_vec = tuple(float(x) for x in light_b)
     dots = {}
     for socket in ("Normal", "True Normal"):
@@ -205,7 +203,21 @@ def _shadow_material(tree, light_b: np.ndarray) -> None:
     diffuse = ba.new_node(tree, "ShaderNodeBsdfDiffuse")
     diffuse.inputs["Roughness"].default_value = 0.0
     ba.link(tree, div.outputs["Value"], diffuse.inputs[ba.DIFFUSE_COLOR])
-    ba.link(tree, diffuse.outputs["BSDF"], out.inputs["Surface"])
+    return diffuse.outputs["BSDF"]
+
+
+def _aux_material(tree, images, light_b: np.ndarray | None) -> None:
+    """The auxiliary render's material: the first-hit AOVs (:func:`_first_hit_aovs`) and, as its Combined
+    colour, the shadow surface for the sun along ``light_b`` (Blender frame), or without the shadow pass an
+    unlit diffuse surface (black). On a transparent film the Combined alpha is the coverage either way."""
+    out = ba.material_output(tree)
+    geo = ba.new_node(tree, "ShaderNodeNewGeometry")
+    _first_hit_aovs(tree, geo, images)
+    if light_b is None:  # unlit (no sun, black world), opaque: a zero emission would be dropped as transparent
+        surface = ba.new_node(tree, "ShaderNodeBsdfDiffuse").outputs["BSDF"]
+    else:
+        surface = _shadow_surface(tree, geo, light_b)
+    ba.link(tree, surface, out.inputs["Surface"])
 
 
 def _build_world(tree, env_image, lookup: np.ndarray) -> None:
@@ -233,34 +245,35 @@ def _black_world(tree) -> None:
     ba.link(tree, bg.outputs["Background"], out.inputs["Surface"])
 
 
-def build_scene(scene: Scene, scan: Scan, env: np.ndarray, shadow_light_dir: np.ndarray | None = None) -> dict:
-    """Create the Blender data for one scene in the (emptied) current scene; returns the pass materials.
+def build_scene(scene: Scene, scan: Scan, env: np.ndarray, aux: bool = True,
+                shadow_light_dir: np.ndarray | None = None) -> dict:
+    """Create the Blender data for one scene in the (emptied) current scene; returns its datablocks.
 
-    With ``shadow_light_dir`` (world, unit) also the shadow-pass material and its sun (not yet linked).
+    With ``aux`` also the auxiliary render's material (:func:`_aux_material`) and the black world; with
+    ``shadow_light_dir`` (world, unit) its shadow surface and the sun (not yet linked).
     """
     import bpy
 
     ba.purge_all()
     bl_scene = bpy.context.scene
     tex = material_textures(scan)
-    images = {"diffuse": ba.float_image("diffuse", tex.diffuse), "specular": ba.float_image("specular", tex.specular),
-              "mask": ba.float_image("mask", tex.skin_mask)}
+    images = {"diffuse": ba.float_image("diffuse", tex.diffuse), "specular": ba.float_image("specular", tex.specular)}
     if tex.normal_encoded is not None:
         images["normal"] = ba.float_image("normal", tex.normal_encoded)
 
-    materials = {name: ba.new_material(name) for name in ("image", "albedo", "mask", "normal")}
+    materials = {"image": ba.new_material("image")}
     _beauty_material(materials["image"].node_tree, tex, images, scene.render.subsurface_mm)
-    _emission_material(materials["albedo"].node_tree, images["diffuse"])
-    _emission_material(materials["mask"].node_tree, images["mask"])
-    _emission_material(materials["normal"].node_tree, normal=True)
-    for name in ("albedo", "mask", "normal"):
-        ba.disable_emission_sampling(materials[name])
-    sun = None
-    if shadow_light_dir is not None:
-        light_b = WORLD_TO_BLENDER @ np.asarray(shadow_light_dir, np.float64)
-        materials["shadow"] = ba.new_material("shadow")
-        _shadow_material(materials["shadow"].node_tree, light_b)
-        sun = ba.sun_light("key_light", light_b, math.pi)
+    sun = black = None
+    if aux:
+        images["mask"] = ba.float_image("mask", tex.skin_mask)
+        light_b = None if shadow_light_dir is None else WORLD_TO_BLENDER @ np.asarray(shadow_light_dir, np.float64)
+        materials["aux"] = ba.new_material("aux")
+        _aux_material(materials["aux"].node_tree, images, light_b)
+        ba.disable_emission_sampling(materials["aux"])
+        if light_b is not None:
+            sun = ba.sun_light("key_light", light_b, math.pi)
+        black = ba.new_world("black")
+        _black_world(black.node_tree)
 
     mesh = bpy.data.meshes.new("scan")
     c = WORLD_TO_BLENDER
@@ -282,8 +295,6 @@ def build_scene(scene: Scene, scan: Scan, env: np.ndarray, shadow_light_dir: np.
 
     env_world = ba.new_world("env")
     _build_world(env_world.node_tree, ba.float_image("environment", env), env_lookup_matrix(scene.environment.env_to_world))
-    black = ba.new_world("black")
-    _black_world(black.node_tree)
     return {"mesh": mesh, "materials": materials, "env_world": env_world, "black_world": black, "object": obj,
             "sun": sun}
 
@@ -294,79 +305,73 @@ def _to_matrix(m: np.ndarray):
     return Matrix([[float(x) for x in row] for row in m])
 
 
-PASS_NAMES = ("image", "albedo", "mask", "normal")
-
-
 def render_beauty(scene: Scene, scan: Scan, env: np.ndarray) -> np.ndarray:
     """(H, W, 3) float32 radiance of the beauty pass alone (no exposure): the baseline of
-    ``bench/bench_pairs.py``."""
-    return render(scene, scan, env, passes=("image",)).image
+    ``bench/bench_pairs.py``; builds and renders nothing of the auxiliary render."""
+    return render(scene, scan, env, aux=False).image
 
 
 def render(scene: Scene, scan: Scan, env: np.ndarray, shadow_light_dir: np.ndarray | None = None,
-           passes: tuple[str, ...] = PASS_NAMES) -> RenderPasses:
-    """Render all passes (radiance without exposure; the caller applies it).
+           aux: bool = True) -> RenderPasses:
+    """Render all passes (radiance without exposure; the caller applies it): the beauty, then the auxiliary
+    render (albedo, mask, normal as AOVs, coverage as its alpha, the shadow mask as its colour).
 
     With ``render.shadow_pass`` the shadow mask is rendered for ``shadow_light_dir`` (world, unit; computed
-    from the scene and map by :func:`renderers.outputs.shadow_light_world` when None). ``passes`` (a subset
-    of :data:`PASS_NAMES`, for :func:`render_beauty`) leaves the others out; their arrays are then zero.
+    from the scene and map by :func:`renderers.outputs.shadow_light_world` when None). ``aux=False`` (for
+    :func:`render_beauty`) renders the beauty only; the other arrays are then zero.
     """
     import bpy
 
     _ensure_init()
-    if passes != PASS_NAMES:
-        scene = replace(scene, render=replace(scene.render, shadow_pass=False))
-    if scene.render.shadow_pass and shadow_light_dir is None:
+    if aux and scene.render.shadow_pass and shadow_light_dir is None:
         from renderers.passes import shadow_light_world
 
         shadow_light_dir = shadow_light_world(scene, env)
-    if not scene.render.shadow_pass:
+    if not (aux and scene.render.shadow_pass):
         shadow_light_dir = None
-    data = build_scene(scene, scan, env, shadow_light_dir)
+    data = build_scene(scene, scan, env, aux, shadow_light_dir)
     bl_scene = bpy.context.scene
     r = scene.render
+    w, h = scene.camera.width, scene.camera.height
+    blank = np.zeros((h, w, 4), np.float32)
     out: dict[str, np.ndarray] = {}
     try:
         with tempfile.TemporaryDirectory(prefix="datagen_cycles_") as tmp:
-            for name in passes:
-                beauty = name == "image"
-                ba.configure_cycles(bl_scene, scene.camera.width, scene.camera.height,
-                                    r.spp if beauty else aux_spp(r.spp), r.seed, r.max_bounces if beauty else 1,
-                                    device=_device)
-                ba.set_transparent_film(bl_scene, not beauty)
-                bl_scene.world = data["env_world"] if beauty else data["black_world"]
-                data["mesh"].materials[0] = data["materials"][name]
-                path = Path(tmp) / f"{name}.exr"
-                ba.configure_exr_output(bl_scene, path)
-                ba.render_still()
-                out[name] = ba.read_rgba_exr(path)
-            if data["sun"] is not None:  # last, so that the sun never lights the other passes
-                ba.configure_cycles(bl_scene, scene.camera.width, scene.camera.height, aux_spp(r.spp), r.seed, 1,
-                                    device=_device)
+            ba.configure_cycles(bl_scene, w, h, r.spp, r.seed, r.max_bounces, device=_device)
+            bl_scene.world = data["env_world"]
+            path = Path(tmp) / "image.exr"
+            ba.configure_exr_output(bl_scene, path)
+            ba.render_still()
+            out["image"] = ba.read_rgba_exr(path)
+            if aux:  # last, so that the sun never lights the beauty
+                ba.configure_cycles(bl_scene, w, h, aux_spp(r.spp), r.seed, 1, device=_device)
                 ba.set_transparent_film(bl_scene, True)
                 bl_scene.world = data["black_world"]
-                data["mesh"].materials[0] = data["materials"]["shadow"]
-                ba.plain_shadow_rays(data["object"])
-                bl_scene.collection.objects.link(data["sun"])
-                path = Path(tmp) / "shadow.exr"
+                data["mesh"].materials[0] = data["materials"]["aux"]
+                if data["sun"] is not None:
+                    ba.plain_shadow_rays(data["object"])
+                    bl_scene.collection.objects.link(data["sun"])
+                path = Path(tmp) / "aux.exr"
                 ba.configure_exr_output(bl_scene, path)
+                ba.set_color_aovs(bl_scene, AUX_AOVS)
+                files = ba.write_aovs_to(bl_scene, Path(tmp), AUX_AOVS)
                 ba.render_still()
-                out["shadow"] = ba.read_rgba_exr(path)
+                out["aux"] = ba.read_rgba_exr(path)
+                out.update({name: ba.read_rgba_exr(file) for name, file in files.items()})
     finally:
+        ba.set_color_aovs(bl_scene, ())
         ba.purge_all()
-    blank = np.zeros((scene.camera.height, scene.camera.width, 4), np.float32)
-    for name in PASS_NAMES:
+    for name in ("aux", *AUX_AOVS):
         out.setdefault(name, blank)
-    alpha = np.clip(out["albedo"][..., 3], 0.0, 1.0)
-    normal_b = 2.0 * out["normal"][..., :3] - out["normal"][..., 3:4]  # premultiplied decode of 0.5 n + 0.5
+    alpha = np.clip(out["aux"][..., 3], 0.0, 1.0)
     return RenderPasses(
         image=out["image"][..., :3].astype(np.float32),
         albedo=out["albedo"][..., :3].astype(np.float32),
         mask=out["mask"][..., 0].astype(np.float32),
         alpha=alpha.astype(np.float32),
-        normal=normalise_normals(normal_b @ WORLD_TO_BLENDER, alpha),  # n = C^T n_b for row vectors
+        normal=normalise_normals(out["normal"][..., :3] @ WORLD_TO_BLENDER, alpha),  # n = C^T n_b for row vectors
         renderer="blender",
         renderer_version=f"{ba.version_string()} (Cycles {bl_scene.cycles.device})",
-        shadow=np.clip(out["shadow"][..., 0], 0.0, 1.0).astype(np.float32) if "shadow" in out else None,
-        shadow_light_dir=None if "shadow" not in out else np.asarray(shadow_light_dir, np.float64),
+        shadow=None if shadow_light_dir is None else np.clip(out["aux"][..., 0], 0.0, 1.0).astype(np.float32),
+        shadow_light_dir=None if shadow_light_dir is None else np.asarray(shadow_light_dir, np.float64),
     )

@@ -1,6 +1,7 @@
 """What the throughput work of issue 13 must not change: the one-render first-hit passes equal the former
-``aov``/``path`` + area-emitter formulation sample for sample; per-scan caches return the same objects for
-the same scan and new ones for changed content; grouped OLAT calls cover every item once, in plan order."""
+formulations sample for sample (Mitsuba: ``aov``/``path`` + area emitter; Cycles: one emission render per
+pass); per-scan caches return the same objects for the same scan and new ones for changed content; grouped
+OLAT calls cover every item once, in plan order."""
 
 from __future__ import annotations
 
@@ -56,6 +57,103 @@ def test_first_hit_integrator_equals_the_aov_path_formulation():
         diff = np.abs(new[name] - old[name])
         assert (diff > 2e-5).mean() < 0.005, name
         assert diff.max() <= (2.0 if name.startswith("nn") else 1.0) / spp + 2e-5, name
+
+
+
+def _emission_render(ba, bl_scene, data, tmp, name, colour, spp, seed):
+    """The former Cycles formulation of one first-hit pass, written out here: a render of its own whose material
+    is ``Emission(colour(tree, geometry))`` of strength 1, black world, transparent film, 0 bounces, read
+    back from the Combined pass (RGBA)."""
+    mat = ba.new_material(f"old_{name}")
+    tree = mat.node_tree
+    geo = ba.new_node(tree, "ShaderNodeNewGeometry")
+    emit = ba.new_node(tree, "ShaderNodeEmission")
+    emit.inputs["Strength"].default_value = 1.0
+    ba.link(tree, colour(tree, geo), emit.inputs["Color"])
+    ba.link(tree, emit.outputs["Emission"], ba.material_output(tree).inputs["Surface"])
+    ba.disable_emission_sampling(mat)
+    data["mesh"].materials[0] = mat
+    ba.configure_cycles(bl_scene, *bl_scene_size(bl_scene), spp, seed, 1)
+    ba.set_transparent_film(bl_scene, True)
+    bl_scene.world = data["black_world"]
+    path = tmp / f"old_{name}.exr"
+    ba.configure_exr_output(bl_scene, path)
+    ba.render_still()
+    return ba.read_rgba_exr(path)
+
+
+def bl_scene_size(bl_scene):
+    return bl_scene.render.resolution_x, bl_scene.render.resolution_y
+
+
+@pytest.mark.blender
+@pytest.mark.slow
+def test_cycles_aux_render_equals_one_emission_render_per_pass(tmp_path):
+    """The one auxiliary Cycles render (colour AOVs for albedo, mask and normal, Combined alpha for coverage) of
+    an open head (back faces seen through the neck and mouth) against the formulation it replaced: one emission
+    render per pass, built here from the back-face convention (docs/rendering.md): texture · (1 − Backfacing)
+    for albedo and mask, ``0.5 n + 0.5`` of Normal (front) or True Normal (back) decoded as ``2 c − alpha``.
+    Same spp and seed, so the same camera samples: the passes must agree to float precision."""
+    import bpy
+
+    import renderers.blender_adapter as ba
+    import renderers.blender_backend as bb
+    from renderers.passes import aux_spp, normalise_normals
+    from renderers.scene import EnvironmentSpec, RenderSpec, Scene
+
+    scan = synth_head(3, texture_size_px=64, resolution=32, open_neck=True, open_mouth=True)
+    camera = framed_camera(scan.vertices_m, 48, 48, -35.0, -25.0)  # from below: the neck opening is in view
+    scene = Scene(scan=".", camera=camera, environment=EnvironmentSpec("unused.exr", np.eye(3), 1.0),
+                  render=RenderSpec(spp=64, seed=7, max_bounces=2))
+    env = np.full((8, 16, 3), 0.5, np.float32)
+    new = bb.render(scene, scan, env)
+
+    spp = aux_spp(scene.render.spp)
+    data = bb.build_scene(scene, scan, env)
+    bl_scene = bpy.context.scene
+    ba.configure_cycles(bl_scene, camera.width, camera.height, spp, scene.render.seed, 1)
+    images = {img.name: img for img in bpy.data.images}
+
+    def front(tree, geo, socket):
+        one_minus = ba.new_node(tree, "ShaderNodeMath", operation="SUBTRACT")
+        one_minus.inputs[0].default_value = 1.0
+        ba.link(tree, geo.outputs["Backfacing"], one_minus.inputs[1])
+        scale = ba.new_node(tree, "ShaderNodeVectorMath", operation="SCALE")
+        ba.link(tree, socket, scale.inputs[0])
+        ba.link(tree, one_minus.outputs["Value"], scale.inputs["Scale"])
+        return scale.outputs["Vector"]
+
+    def texture(image_name):
+        return lambda tree, geo: front(tree, geo, ba.image_texture(tree, images[image_name]).outputs["Color"])
+
+    def encoded_normal(tree, geo):
+        back = ba.new_node(tree, "ShaderNodeVectorMath", operation="SCALE")
+        ba.link(tree, geo.outputs["True Normal"], back.inputs[0])
+        ba.link(tree, geo.outputs["Backfacing"], back.inputs["Scale"])
+        pick = ba.new_node(tree, "ShaderNodeVectorMath", operation="ADD")
+        ba.link(tree, front(tree, geo, geo.outputs["Normal"]), pick.inputs[0])
+        ba.link(tree, back.outputs["Vector"], pick.inputs[1])
+        enc = ba.new_node(tree, "ShaderNodeVectorMath", operation="MULTIPLY_ADD")
+        ba.link(tree, pick.outputs["Vector"], enc.inputs[0])
+        enc.inputs[1].default_value = (0.5, 0.5, 0.5)
+        enc.inputs[2].default_value = (0.5, 0.5, 0.5)
+        return enc.outputs["Vector"]
+
+    try:
+        old = {name: _emission_render(ba, bl_scene, data, tmp_path, name, colour, spp, scene.render.seed)
+               for name, colour in (("albedo", texture("diffuse")), ("mask", texture("mask")),
+                                    ("normal", encoded_normal))}  # fmt: skip
+    finally:
+        ba.purge_all()
+    alpha = np.clip(old["albedo"][..., 3], 0.0, 1.0)
+    normal = normalise_normals((2.0 * old["normal"][..., :3] - old["normal"][..., 3:4]) @ bb.WORLD_TO_BLENDER, alpha)
+    assert 0.2 < alpha.mean() < 0.9 and new.mask.max() > 0.5
+    back = (alpha > 0.99) & (old["albedo"][..., :3].max(axis=-1) < 1e-6)  # only the inside seen: the holes
+    assert back.sum() >= 3, "the view must see back faces"
+    np.testing.assert_array_equal(new.alpha, alpha)
+    np.testing.assert_allclose(new.albedo, old["albedo"][..., :3], atol=1e-6)
+    np.testing.assert_allclose(new.mask, old["mask"][..., 0], atol=1e-6)
+    np.testing.assert_allclose(new.normal, normal, atol=1e-5)
 
 
 def test_material_textures_once_per_scan_object_and_new_for_new_content():
