@@ -5,7 +5,16 @@
    hashes, record, rename), items after the first, so start-up (imports, JIT, the first scan load) is not
    counted — against the bare beauty render of the *same scene* (the backend's ``render_beauty`` with the
    sample's aligned camera, HDRI, spp, seed and bounces), timed right after each item so that the machine's
-   load hits both alike. Goal (issue 13): pair / beauty <= 1.3.
+   load hits both alike. Goal (issue 13): pair / beauty <= 1.3. Printed as ratios of the means over those
+   items, of wall-clock seconds and of this process's CPU seconds (all its threads; ``time.process_time``):
+   on a shared machine other jobs stretch wall time by chance, CPU time much less, so the CPU ratio is the
+   steadier figure under load; but it weighs a pair's single-threaded work (landmark test, PNG encoding)
+   at 1/threads of the multi-threaded renders, so it reads low: the goal is stated in wall time. Both
+   ratios again over the *steady* items, those of the same scan as the item before: the first item of a
+   scan pays its per-scan costs (the scan load, once per scan per worker in ``sources.scan._scan``, and the
+   per-scan texture caches; in the Blender run, after the Mitsuba run of the same process, these caches are
+   already warm), which all views of a scan share (up to 84 on the paper's grid) but only
+   ``--scan-pairs / 2`` share here, so the all-items figure over-weights them.
 2. OLAT pairs from one subject-camera at ``--resolution`` from ``--raw-resolution`` frames: steady-state
    pairs/min, i.e. the publish-time spread over the pairs after the first and before the last ``--trim``
    (start-up: stack decode, alignment, the warp of the stack into the aligned frame), with 1 and 2 workers,
@@ -77,27 +86,37 @@ def bare_beauty_seconds(out: Path, item: dict, context: dict, renderer: str) -> 
     return time.perf_counter() - start
 
 
+def _ratio(pair: list[float], bare: list[float]) -> float:
+    return float(np.mean(pair) / np.mean(bare)) if pair else float("nan")
+
+
 def bench_scans(root: Path, args: argparse.Namespace) -> None:
     import datagen.pairs.engine as engine
 
     renderers = ["mitsuba"] + ([] if args.skip_blender else ["blender"])
     per_scan = max(2, args.scan_pairs // 2)
     print(f"scan pairs: {args.resolution}^2, {args.spp} spp, 2 scans x {per_scan} views, 1 worker; per item after "
-          "the first: the pair's production, then the bare beauty of its scene")
-    print(f"  {'renderer':<8} {'pairs':>5} {'pair (marginal)':>16} {'bare beauty':>12} {'pair / beauty':>14}")
+          "the first: the pair's production, then the bare beauty of its scene; ratios of means, wall-clock "
+          "and CPU seconds; steady = items of the scan of the item before")
+    print(f"  {'renderer':<8} {'pairs':>5} {'pair (marginal)':>16} {'bare beauty':>12} {'pair / beauty':>14} "
+          f"{'CPU ratio':>10} {'steady: wall':>13} {'CPU':>6}")
     produce_item = engine.produce_item
     for renderer in renderers:
         for rep in range(args.repeat):
             out = root / f"scan_{renderer}_{rep}"
             shutil.rmtree(out, ignore_errors=True)
-            pair_s: list[float] = []
-            bare_s: list[float] = []
+            rows: list[tuple[float, float, float, float, bool]] = []  # pair wall, bare wall, pair CPU, bare CPU, new scan
+            subjects: list[str] = []
 
-            def timed(item_json, context, out_dir, _pair=pair_s, _bare=bare_s, _renderer=renderer):
-                start = time.perf_counter()
+            def timed(item_json, context, out_dir, _rows=rows, _subjects=subjects, _renderer=renderer):
+                start, cpu = time.perf_counter(), time.process_time()
                 status = produce_item(item_json, context, out_dir)
-                _pair.append(time.perf_counter() - start)
-                _bare.append(bare_beauty_seconds(Path(out_dir), item_json, context, _renderer))
+                pair, pair_cpu = time.perf_counter() - start, time.process_time() - cpu
+                cpu = time.process_time()
+                bare = bare_beauty_seconds(Path(out_dir), item_json, context, _renderer)
+                new_scan = not _subjects or _subjects[-1] != item_json["subject"]
+                _subjects.append(item_json["subject"])
+                _rows.append((pair, bare, pair_cpu, time.process_time() - cpu, new_scan))
                 return status
 
             engine.produce_item = timed
@@ -107,10 +126,17 @@ def bench_scans(root: Path, args: argparse.Namespace) -> None:
                       str(args.resolution), "--eval-subject-fraction", "0", "--workers", "1"])  # fmt: skip
             finally:
                 engine.produce_item = produce_item
-            pair, beauty = float(np.mean(pair_s[1:])), float(np.mean(bare_s[1:]))
-            ratios = " ".join(f"{p / b:.2f}" for p, b in zip(pair_s[1:], bare_s[1:], strict=True))
-            print(f"  {renderer:<8} {len(pair_s) - 1:>5} {pair:14.2f} s {beauty:10.2f} s {pair / beauty:13.2f}x"
-                  f"   (per pair: {ratios})", flush=True)
+            pair_s, bare_s, pair_cpu, bare_cpu, first = (list(col) for col in zip(*rows[1:], strict=True))
+            steady = [i for i, new in enumerate(first) if not new]
+
+            def pick(values: list[float], _steady=steady) -> list[float]:
+                return [values[i] for i in _steady]
+
+            ratios = " ".join(f"{p / b:.2f}{'*' if new else ''}" for p, b, new in zip(pair_s, bare_s, first, strict=True))
+            print(f"  {renderer:<8} {len(pair_s):>5} {np.mean(pair_s):14.2f} s {np.mean(bare_s):10.2f} s "
+                  f"{_ratio(pair_s, bare_s):13.2f}x {_ratio(pair_cpu, bare_cpu):9.2f}x "
+                  f"{_ratio(pick(pair_s), pick(bare_s)):12.2f}x {_ratio(pick(pair_cpu), pick(bare_cpu)):5.2f}x"
+                  f"   (per pair, wall: {ratios}; * first of its scan)", flush=True)
 
 
 def bench_olat(root: Path, olat: Path, args: argparse.Namespace) -> None:
