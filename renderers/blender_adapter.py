@@ -114,9 +114,9 @@ def set_standard_view(scene) -> None:
 def configure_exr_output(scene, path: Path) -> None:
     """Single-layer float EXR of the Combined pass (RGBA, ZIP).
 
-    bpy 5.0 as a module writes only the Combined pass of the active view layer, even to a multilayer
-    EXR (AOVs, Normal and further view layers were missing in our tests), so the backend renders each
-    pass as its own Combined image. ``media_type`` is new in 5.0.
+    bpy 5.0 as a module writes only the Combined pass of the active view layer here, even to a multilayer
+    EXR (AOVs, Normal and further view layers were missing in our tests); other passes go through the
+    compositor (:func:`write_aovs_to`). ``media_type`` is new in 5.0.
     """
     ims = scene.render.image_settings
     if hasattr(ims, "media_type"):
