@@ -1,7 +1,7 @@
 """Blender Cycles backend (bpy 5.0 as a module): translates a :class:`~renderers.scene.Scene`.
 
-Two Cycles renders of the same scene and camera (issue 13: one render per pass paid Cycles' fixed scene
-sync four times more):
+Two Cycles renders of the same scene and camera (issue 13: one render per auxiliary pass paid Cycles' fixed
+scene sync three more times):
 
 1. ``image``: the shared material (renderers/material.py) ``Add(Diffuse(rho), Glossy GGX(r, k_s))`` with
    an optional tangent-space Normal Map node, under the environment (visible as background), at

@@ -73,17 +73,13 @@ def _emission_render(ba, bl_scene, data, tmp, name, colour, spp, seed):
     ba.link(tree, emit.outputs["Emission"], ba.material_output(tree).inputs["Surface"])
     ba.disable_emission_sampling(mat)
     data["mesh"].materials[0] = mat
-    ba.configure_cycles(bl_scene, *bl_scene_size(bl_scene), spp, seed, 1)
+    ba.configure_cycles(bl_scene, bl_scene.render.resolution_x, bl_scene.render.resolution_y, spp, seed, 1)
     ba.set_transparent_film(bl_scene, True)
     bl_scene.world = data["black_world"]
     path = tmp / f"old_{name}.exr"
     ba.configure_exr_output(bl_scene, path)
     ba.render_still()
     return ba.read_rgba_exr(path)
-
-
-def bl_scene_size(bl_scene):
-    return bl_scene.render.resolution_x, bl_scene.render.resolution_y
 
 
 @pytest.mark.blender
