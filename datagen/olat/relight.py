@@ -171,6 +171,21 @@ def pick_device(device: str = "cpu"):
     return torch.device(device)
 
 
+def channel_weights(weights: np.ndarray, exposure: float | np.ndarray, n_lights: int,
+                    valid: np.ndarray | None = None) -> np.ndarray:
+    """``weights`` ``(K, N, 3)`` or ``(N, 3)`` (radiance·sr) times ``exposure`` (scalar or ``(K,)``), 0 for invalid
+    lights → channel-planar ``(3, K, N)`` float32, the left operand of every relight product."""
+    w = np.asarray(weights, dtype=np.float64)
+    w = w[None] if w.ndim == 2 else w
+    k, n, c = w.shape
+    if n != n_lights or c != 3:
+        raise ValueError(f"weights must be (K, {n_lights}, 3), got {w.shape}")
+    w = w * np.broadcast_to(np.asarray(exposure, dtype=np.float64), (k,))[:, None, None]
+    if valid is not None:
+        w = np.where(np.asarray(valid, bool)[None, :, None], w, 0.0)
+    return np.ascontiguousarray(w.transpose(2, 0, 1), dtype=np.float32)
+
+
 class Relighter:
     """Holds one decoded stack (planar ``(3, N, P)`` float32) and relights it for batches of weights."""
 
@@ -212,21 +227,14 @@ class Relighter:
         """``weights`` ``(K, N, 3)`` (radiance·sr), ``exposure`` scalar or ``(K,)`` → ``(3, K, P)`` float32."""
         import torch
 
-        w = np.asarray(weights, dtype=np.float64)
-        if w.ndim == 2:
-            w = w[None]
-        k, n, c = w.shape
-        if n != self.stack.n_lights or c != 3:
-            raise ValueError(f"weights must be (K, {self.stack.n_lights}, 3), got {w.shape}")
-        w = w * np.broadcast_to(np.asarray(exposure, dtype=np.float64), (k,))[:, None, None]
-        w = np.where(self.stack.valid[None, :, None], w, 0.0)
+        wt = torch.from_numpy(channel_weights(weights, exposure, self.stack.n_lights, self.stack.valid))  # (3, K, N)
+        _, k, n = wt.shape
         p = self.n_pixels
         if out is None:
             out = np.empty((3, k, p), dtype=np.float32)
         elif out.shape != (3, k, p) or out.dtype != np.float32 or not out.flags.c_contiguous:
             raise ValueError(f"out must be a C-contiguous float32 array of shape {(3, k, p)}")
         out_t = torch.from_numpy(out)
-        wt = torch.from_numpy(np.ascontiguousarray(w.transpose(2, 0, 1), dtype=np.float32))  # (3, K, N)
         if self.device.type == "cpu":
             if self._half:  # half precision: a float16 GEMM per tile, or tiles widened to float32 (see module doc)
                 kern = self.half_kernel
@@ -344,14 +352,8 @@ class SpilledStack:
 
         if self._fd is None:
             raise ValueError("spilled stack is closed")
-        w = np.asarray(weights, dtype=np.float64)
-        w = w[None] if w.ndim == 2 else w
-        k, n, c = w.shape
-        if n != self.n_lights or c != 3:
-            raise ValueError(f"weights must be (K, {self.n_lights}, 3), got {w.shape}")
-        w = w * np.broadcast_to(np.asarray(exposure, dtype=np.float64), (k,))[:, None, None]
-        w = np.where(self.valid[None, :, None], w, 0.0)
-        wt = torch.from_numpy(np.ascontiguousarray(w.transpose(2, 0, 1), dtype=np.float32))
+        wt = torch.from_numpy(channel_weights(weights, exposure, self.n_lights, self.valid))  # (3, K, N)
+        _, k, n = wt.shape
         kern = self.half_kernel
         w16, inv = half_weights(wt, self.light_max) if kern == "native" else (None, None)
         out = np.empty((3, k, self.pixels), dtype=np.float32)
@@ -431,15 +433,8 @@ def relight_stream(
     """
     import torch
 
-    w = np.asarray(weights, dtype=np.float64)
-    w = w[None] if w.ndim == 2 else w
-    k, n, c = w.shape
-    if n != n_lights or c != 3:
-        raise ValueError(f"weights must be (K, {n_lights}, 3), got {w.shape}")
-    w = w * np.broadcast_to(np.asarray(exposure, dtype=np.float64), (k,))[:, None, None]
-    if valid is not None:
-        w = np.where(np.asarray(valid, bool)[None, :, None], w, 0.0)
-    wt = torch.from_numpy(np.ascontiguousarray(w.transpose(2, 0, 1), dtype=np.float32))  # (3, K, N)
+    wt = torch.from_numpy(channel_weights(weights, exposure, n_lights, valid))  # (3, K, N)
+    k = wt.shape[1]
     out = np.zeros((3, k, pixels), dtype=np.float32)
     out_t = torch.from_numpy(out)
     buf = np.empty((3, group, pixels), dtype=np.float32)
