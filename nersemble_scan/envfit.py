@@ -69,6 +69,8 @@ class EnvFitConfig:
     sun: bool = True  # refine a directional sun (continuous direction, exact visibility) on top of the cells
     sun_search_steps: int = 7  # candidates per axis in each of the two search passes
     albedo_contrast: float = 0.04  # prior std of the skin's log-albedo variation a light can mimic; 0: no shrinkage
+    shot_noise: bool = True  # weight the light fit's residuals by 1 / signal (shot noise); False: by the fusion weight
+    shot_floor: float = 0.05  # ... with the signal floored at this share of its median
 
 
 @dataclass(frozen=True)
@@ -233,7 +235,8 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
     a = t_fit.astype(np.float64) / math.pi
     dmat_sky = smoothness_operator(cfg.height_px)
     f_fit, w0 = fused[fit_idx].astype(np.float64), fit_weights[fit_idx].astype(np.float64)
-    w = w0.copy()
+    wl = w0 * shot_noise_weights(f_fit, cfg.shot_floor) if cfg.shot_noise else w0
+    w = wl.copy()
     p = pri(None, normals_world[fit_idx], w0)
     sun_dir, t_sun = None, None
     light = np.zeros((len(omega), 3))
@@ -261,7 +264,7 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
         lum = luminance(rho)
         med = float(np.median(lum[w0 > 0])) if np.any(w0 > 0) else 1.0
         dev = lum / max(med, 1e-12) - 1.0
-        w = w0 / (1.0 + (dev / cfg.robust_scale) ** 2)
+        w = wl / (1.0 + (dev / cfg.robust_scale) ** 2)
         if not isinstance(pri, ConstantPrior):
             p = pri(rho, normals_world[fit_idx], w0)
     e_fit = t_fit @ light + (0.0 if t_sun is None else t_sun[:, None] * sun_rgb[None, :])
@@ -296,6 +299,18 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
         cells[j, i] += sun_rgb / pixel_solid_angles(cfg.height_px, 2 * cfg.height_px)[j]
     return EnvFit(cells.astype(np.float32), albedo, irr, data_rel, light_rel, done, pri.name,
                   None if sun_dir is None else sun_dir, None if sun_dir is None else sun_rgb, shading_std, kept)
+
+
+def shot_noise_weights(signal: np.ndarray, floor: float = 0.05) -> np.ndarray:
+    """(M,) relative weights ``median / max(lum, floor · median)`` of (M, 3) linear signals: the inverse variance
+    of shot noise (variance ∝ signal), normalised to 1 at the median, so that a texel in the sky-lit shadow counts
+    by its relative error rather than by its small absolute one. The floor keeps near-black texels (pupils,
+    nostrils) from dominating."""
+    lum = luminance(np.asarray(signal, np.float64))
+    med = float(np.median(lum)) if len(lum) else 1.0
+    if med <= 0:
+        return np.ones(len(lum))
+    return med / np.maximum(lum, floor * med)
 
 
 def scad_keep(s: float, threshold: float, a: float = 3.7) -> float:

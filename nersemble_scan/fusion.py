@@ -8,14 +8,24 @@ For every texel centre covered by the UV layout, its surface point and interpola
 - not occluded: the segment from the point (offset along its normal) to the camera centre hits nothing
   (Mitsuba ``ray_test`` against the mesh), so a camera behind the head contributes nothing to the face.
 
-Weight of a sample: ``cos^angle_power`` × ``clip(d / ramp, 0, 1)`` (d = distance in pixels to the mesh's silhouette
-edges in that view — the outer contour and inner occlusion contours, from a ray-cast depth map — ramp =
-``silhouette_ramp_frac`` × image height) × ``floor + (1 - floor) · m`` (m = the view's
+Weight of a sample: ``cos^angle_power`` × ``clip((d − margin) / ramp, 0, 1)`` (d = distance in pixels to the mesh's
+silhouette edges in that view — the outer contour and inner occlusion contours, from a ray-cast depth map —,
+margin = ``silhouette_margin_px``, ramp = ``silhouette_ramp_frac`` × image height) × ``floor + (1 - floor) · m``
+(m = the view's
 validity/skin mask from the delighter, 1 when it gives none). Robust combination: the weighted median of the
 samples' luminance; samples whose luminance differs from it by more than ``max(inlier_rel · median, inlier_abs)``
 are dropped (a view that disagrees is suppressed) and the rest are averaged with their weights. Texels without
 any inlier are filled from the nearest covered texel (seam/gutter dilation). Coverage per texel = sum of the
 inlier weights (and the inlier view count).
+
+Mixed pixels: a pixel the silhouette crosses holds the surface and whatever lies behind it (the backdrop, the
+cheek behind the nose), and no weight makes it an observation of the surface — when every view of a texel sees it
+near an edge, a weighted mean of such samples is still all mixture (under a low sun, up to 4x the albedo at the
+jaw line). So samples closer than ``silhouette_margin_px`` (4 px) to an edge are dropped: the pixel centre nearest
+the edge is up to 1 px from it and its footprint reaches it (d < 2), the bilinear footprint adds up to √2 px, and
+half a pixel is left for calibration and geometry error. Texels seen only that close to an edge are not covered
+(``coverage.png`` 0, filled by the dilation): at 192 px images that is ≈ 12 % of the texels the layout covers, at
+2200 x 3208 / 2 well under 2 %.
 """
 
 from __future__ import annotations
@@ -41,6 +51,7 @@ class FusionConfig:
     min_cos: float = 0.15
     angle_power: float = 2.0
     silhouette_ramp_frac: float = 0.02
+    silhouette_margin_px: float = 4.0  # samples closer to a silhouette edge are mixed pixels: dropped
     mask_floor: float = 0.2
     inlier_rel: float = 0.12
     inlier_abs: float = 0.01
@@ -163,7 +174,8 @@ def sample_views(surface: TexelSurface, views: list[View], raycaster: Raycaster,
         idx = idx[~blocked]
         sil = silhouette_distance_px(raycaster, view.K, view.world_to_camera, w, h, config.silhouette_max_height_px)
         ramp = max(config.silhouette_ramp_frac * h, 1e-6)
-        wt = cos[idx] ** config.angle_power * np.clip(_bilinear(sil, xy[idx]) / ramp, 0.0, 1.0)
+        clear = _bilinear(sil, xy[idx]) - config.silhouette_margin_px
+        wt = cos[idx] ** config.angle_power * np.clip(clear / ramp, 0.0, 1.0)
         if view.mask is not None:
             wt = wt * (config.mask_floor + (1.0 - config.mask_floor) * np.clip(_bilinear(view.mask, xy[idx]), 0, 1))
         values[i, idx] = _bilinear(view.image, xy[idx])

@@ -28,7 +28,10 @@ a 3x3 matrix near identity (gains ±8 %, cross-talk ±3 %) applied to the linear
 calibration undoes it. ``missing_views`` leaves cameras out of a subject (a partial download).
 
 Renders: Mitsuba ``path`` integrator (max depth 3: direct light and two bounces), Lambertian BSDF with the head's
-diffuse albedo (no specular, no normal map), box filter.
+diffuse albedo (no specular, no normal map), box filter, Mitsuba's low-discrepancy sampler (``ldsampler``; ``spp``
+is rounded up to a power of 4, :func:`sampler_spp`). Its noise stands in for a camera's: at the default 64 spp
+the per-pixel relative noise under ``sunrise`` is ≈ 1 % on lit skin and ≈ 5 % in the sky-lit shadow (the
+independent sampler at 32 spp, used before: 7 % and 17 %, far noisier than a real capture).
 """
 
 from __future__ import annotations
@@ -81,11 +84,20 @@ class SynthConfig:
     texture_size_px: int = 256
     mesh_resolution: int = 96
     lightings: tuple[str, ...] = ("uniform", "sunrise")
-    spp: int = 32
+    spp: int = 64  # rounded up to a power of 4 (low-discrepancy sampler)
     distance_m: float = 1.0
     ccm_terms: int = 7
     video_crf: int = 8
     missing_views: tuple[int, ...] = ()  # per subject (index 0 = participant 001): cameras left out
+
+
+def sampler_spp(spp: int) -> int:
+    """Samples per pixel the low-discrepancy sampler takes for a request of ``spp``: the next power of 4 (it needs
+    a square power of two)."""
+    n = 1
+    while n < int(spp):
+        n *= 4
+    return n
 
 
 def image_size(height_px: int) -> tuple[int, int]:
@@ -156,7 +168,7 @@ def _sensor(mi, k: np.ndarray, w2c: np.ndarray, w: int, h: int, spp: int) -> dic
         "principal_point_offset_x": (0.5 * w - k[0, 2]) / w, "principal_point_offset_y": (0.5 * h - k[1, 2]) / h,
         "near_clip": 1e-3, "far_clip": 1e3, "to_world": mi.ScalarTransform4f(c2w.tolist()),
         "film": {"type": "hdrfilm", "width": w, "height": h, "rfilter": {"type": "box"}, "pixel_format": "rgb"},
-        "sampler": {"type": "independent", "sample_count": int(spp)},
+        "sampler": {"type": "ldsampler", "sample_count": sampler_spp(spp)},
     }
 
 
@@ -198,7 +210,7 @@ def render_rig(scan: Scan, cameras: list[tuple[str, np.ndarray, np.ndarray]], wi
     scene = mi.load_dict(d)
     out = []
     for i in range(len(cameras)):
-        img = mi.render(scene, sensor=i, spp=int(spp), seed=int(seed) * 97 + i)
+        img = mi.render(scene, sensor=i, spp=sampler_spp(spp), seed=int(seed) * 97 + i)
         out.append(np.array(img, dtype=np.float32)[..., :3])
     return out
 

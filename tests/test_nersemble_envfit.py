@@ -157,3 +157,38 @@ def test_scad_keep_is_continuous_and_leaves_large_amplitudes_alone():
     assert scad_keep(3.8 * t, t) == 1.0 and scad_keep(10 * t, t) == 1.0
     ks = [scad_keep(s, t) for s in np.linspace(0.01, 0.2, 50)]
     assert all(b >= a - 1e-12 for a, b in zip(ks, ks[1:], strict=False))  # keeps more of a larger amplitude
+
+
+def test_shot_noise_weights_recover_the_sky_lit_shadow():
+    """Camera noise grows with the signal (shot noise: variance ∝ signal). The sphere under sunrise of the test
+    above, seen by four views with that noise: weighting the light fit by 1 / signal (``shot_noise``, the inverse
+    variance) rather than uniformly lets the sky-lit shadow count by its relative error, and its albedo follows."""
+    from nersemble_scan.envfit import shot_noise_weights
+
+    v, f = _sphere(4)
+    rc = Raycaster(v, f)
+    env = load_map(builtin_hdri_dir() / "sunrise.exr")
+    n = v / np.linalg.norm(v, axis=1, keepdims=True)
+    front = n[:, 2] > -0.2
+    pts, nrm = v[front], n[front]
+    rng = np.random.default_rng(3)
+    albedo = np.clip(np.array([0.55, 0.4, 0.3]) * (1 + 0.15 * np.sin(40 * pts[:, :1]) * np.cos(30 * pts[:, 1:2]))
+                     + 0.02 * rng.normal(size=(len(pts), 3)), 0.05, 1)
+    e_true = irradiance_direct(env, nrm)
+    clean = albedo * e_true / math.pi
+    gain = 0.03**2 * float(np.median(luminance(clean)))  # 3 % noise at the median signal
+    views = np.stack([clean + np.sqrt(gain * clean) * rng.normal(size=clean.shape) for _ in range(4)]).astype(np.float32)
+    ones = np.ones(len(pts), np.float32)
+    shadow = luminance(e_true) < 0.3 * np.median(luminance(e_true))
+    assert shadow.sum() > 200
+    spread = {}
+    for shot in (False, True):
+        fit = fit_env_albedo(rc, pts, nrm, np.eye(3), views.mean(0), ones, views, np.ones((4, len(pts)), np.float32),
+                             EnvFitConfig(height_px=16, shot_noise=shot))
+        r = fit.albedo / albedo
+        spread[shot] = [float(np.max(r[m].std(0) / r[m].mean(0))) for m in (shadow, ~shadow)]
+    print(f"sphere/sunrise with shot noise: albedo ratio spread (shadow, lit) uniform weights {spread[False]}, "
+          f"shot-noise weights {spread[True]}")
+    assert spread[True][0] < 0.6 * spread[False][0] and spread[True][1] <= 1.05 * spread[False][1]
+    sig = np.array([[0.001, 0.001, 0.001], [0.1, 0.1, 0.1], [0.2, 0.2, 0.2], [0.4, 0.4, 0.4]])
+    assert np.allclose(shot_noise_weights(sig), [0.15 / 0.0075, 1.5, 0.75, 0.375])  # floor 0.05 x median 0.15

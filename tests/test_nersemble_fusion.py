@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from hdri.library import builtin_hdri_dir, load_map
-from hdri.sphere import project_sh9, sh9_irradiance
+from hdri.sphere import luminance, project_sh9, sh9_irradiance
 from nersemble_scan.fusion import FusionConfig, View, fuse, weighted_median
 from nersemble_scan.shfit import fit_sh_albedo, normalise_light
 from renderers.camera import orbit_camera
@@ -33,7 +33,7 @@ def test_back_view_contributes_nothing_to_the_face(head):
     a, b = (0.6, 0.3, 0.2), (0.1, 0.9, 0.1)
     views = [_view("front", 0.0, a), _view("back", 180.0, b)]
     # min_cos = -1 disables the front-facing test: only the Mitsuba ray cast can reject the back view on the face
-    cfg = FusionConfig(texture_size_px=64, min_cos=-1.0, silhouette_ramp_frac=1e-6)
+    cfg = FusionConfig(texture_size_px=64, min_cos=-1.0, silhouette_ramp_frac=1e-6, silhouette_margin_px=0.0)
     res = fuse(head.vertices_m, head.faces, head.uvs, head.vertex_normals, views, cfg)
     s = res.surface
     face = (s.normals[:, 2] > 0.5) & (s.points_m[:, 2] > 0.03)
@@ -94,3 +94,31 @@ def test_sh_fit_recovers_a_known_light():
     assert fit.data_rel < 0.02 and fit.light_rel == pytest.approx(0.05, rel=0.3)  # 5 % albedo texture left over
     # frontal irradiance of the normalised light is neutral with luminance pi (white_level 1)
     assert np.allclose(sh9_irradiance(fit.sh9, np.array([0, 0, 1.0])), math.pi)
+
+
+def test_mixed_silhouette_pixels_are_not_observations():
+    """A furnace bound: under a constant environment of radiance L no surface of albedo ρ is brighter than ρ·L
+    (every incoming radiance is ≤ L, interreflection included), and the backdrop (L) is brighter than any of it. So
+    a fused texel above ρ·L holds backdrop: a pixel the silhouette crosses. With the default margin none does;
+    without it (the weight ramp alone) a clear share of the texels does."""
+    from scipy.ndimage import maximum_filter
+
+    from nersemble_scan.synth import image_size, render_rig, rig
+
+    scan = synth_head(5, texture_size_px=64, resolution=48)
+    w, h = image_size(128)
+    cams = rig(h, 1.0, 0.5 * (scan.vertices_m.min(0) + scan.vertices_m.max(0)))
+    radiance = 1.5
+    images = render_rig(scan, cams, w, h, None, None, radiance, 16, 7)
+    views = [View(s, img, k, w2c) for (s, k, w2c), img in zip(cams, images, strict=True)]
+    bound = maximum_filter(luminance(scan.diffuse_albedo), size=(3, 3)) * radiance  # the texture is filtered
+    over = {}
+    for margin in (0.0, FusionConfig().silhouette_margin_px):
+        res = fuse(scan.vertices_m, scan.faces, scan.uvs, scan.vertex_normals, views,
+                   FusionConfig(texture_size_px=64, silhouette_margin_px=margin))
+        s, cov = res.surface, res.covered[res.surface.rows, res.surface.cols]
+        ratio = luminance(res.texture[s.rows, s.cols])[cov] / bound[s.rows, s.cols][cov]
+        over[margin] = (float(np.mean(ratio > 1.05)), int(cov.sum()))
+    (share0, n0), (share, n) = over[0.0], over[FusionConfig().silhouette_margin_px]
+    assert share0 > 0.02 and share == 0.0
+    assert n > 0.6 * n0  # what is dropped is the rim, not the face
