@@ -9,17 +9,15 @@ texels and on all covered texels, the spread of the estimated / true albedo lumi
 direction error and the sun share of the frontal irradiance (fitted vs true), the fraction of covered texels at or
 above 1, the quality flag; plus wall time and peak RSS of the build (the child's ru_maxrss).
 
-    python bench/bench_nersemble.py                                     # 192 px, texture 256 (~15 min on 2 cores)
-    python bench/bench_nersemble.py --fits env                          # the env rows only (~3 min)
+    python bench/bench_nersemble.py                                     # 192 px, texture 256 (~7 min on 2 cores)
+    python bench/bench_nersemble.py --fits env                          # the env rows only (~2 min)
     python bench/bench_nersemble.py --layouts v2 --lightings sunrise --fits env --height 1604 --texture-size 1024 \\
-        --spp 8                                                         # 2200x3208 / 2 (~1100 x 1604 px)
+        --spp 16                                                        # 2200x3208 / 2 (~1100 x 1604 px)
 
-Figures with ``--fits env`` (docs/nersemble_scan.md, "Figures"; skin / all covered dB, v2 | v1): sunrise 35.8 / 28.3 |
-35.9 / 28.4 (spread 0.07, sun 2.3°, share 0.799 / 0.796), courtyard 35.8 / 27.7 | 35.8 / 27.7, uniform 42.2 / 31.9
-| 42.5 / 32.1 — uniform gained 5 dB from the shrinkage of the fitted light toward a uniform light
-(``EnvFitConfig.albedo_contrast``, SCAD rule). Below the issue's figures: courtyard skin (36 dB; the light/albedo ambiguity
-of a broad sky; 36.1 dB with ``--height 384``) and sunrise all covered (30 dB; the true light gives 28.4 dB at
-192 px; the fit 29.4 dB at 384 px).
+Figures with ``--fits env`` (docs/nersemble_scan.md, "Figures"; skin / all covered dB, v2 | v1): sunrise 36.4 / 30.35 |
+36.65 / 30.8 (spread 0.06, sun 1.2°, share 0.816 / 0.796), courtyard 37.5 / 30.75 | 37.6 / 30.65, uniform 42.5 / 34.8 |
+43.3 / 35.0 — every figure of the issue met at the fixture's 192 px (sunrise: skin ≥ 33, spread ≤ 0.10, all covered
+≥ 30; courtyard ≥ 36; uniform ≥ 40; sun within 10°, sun share within 20 %).
 """
 
 from __future__ import annotations
@@ -57,7 +55,7 @@ def main() -> None:
     ap.add_argument("--fits", nargs="+", default=["env", "sh"], choices=("env", "sh", "none"))
     ap.add_argument("--height", type=int, default=192, help="image height in px (3208 / 2 = 1604 for half res)")
     ap.add_argument("--texture-size", type=int, default=256)
-    ap.add_argument("--spp", type=int, default=32)
+    ap.add_argument("--spp", type=int, default=64, help="rounded up to a power of 4 (low-discrepancy sampler)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", help="keep the fixtures and releases here (default: a temporary folder)")
     args = ap.parse_args()

@@ -66,6 +66,22 @@ def key_light(image: np.ndarray, cone_fraction: float = CONE_SOLID_ANGLE_FRACTIO
     return centres[best_k], (best_cone / best_total if best_total > 0 else 0.0)
 
 
+def sun_direction(image: np.ndarray, radius_deg: float = 3.0) -> np.ndarray:
+    """Unit (3,) map-frame direction of the map's brightest compact source: the power-weighted (luminance × solid
+    angle) mean direction of the pixels within ``radius_deg`` of the brightest pixel, at full resolution. Unlike
+    :func:`key_light` (the centre of the brightest 11.5° cone, on a reduced map: 1.5° off the sun of the bundled
+    ``sunrise``, 9.9° off that of ``sunset``) it is where a sun's shadows point."""
+    lum = luminance(image) if image.ndim == 3 else np.asarray(image, np.float64)
+    h, w = lum.shape
+    dirs = pixel_directions(h, w).reshape(-1, 3)
+    power = (lum * pixel_solid_angles(h, w)[:, None]).reshape(-1)
+    peak = dirs[int(np.argmax(power))]
+    near = dirs @ peak >= np.cos(np.radians(radius_deg))
+    c = (dirs[near] * power[near, None]).sum(0)
+    n = float(np.linalg.norm(c))
+    return c / n if n > 0 else peak
+
+
 def frequency_score(image: np.ndarray, cone_fraction: float = CONE_SOLID_ANGLE_FRACTION) -> float:
     """Key-light shadow share in [0, 1] (see module doc)."""
     return key_light(image, cone_fraction)[1]

@@ -5,8 +5,8 @@ Albedo: sRGB PSNR after ``datagen.metrics``' 6-parameter colour fit over the cov
 ground truth and in the release's mask (``psnr_skin_db``) and over all covered texels (``psnr_covered_db``); the
 spread (std / mean) of the estimated / true albedo luminance ratio on those skin texels (``ratio_spread``); the
 fraction of covered texels at or above 1 in some channel (``clipped_frac``). Light (``env`` fits): the angle between
-the fitted and the true key light (``sun_error_deg``, scan frame) and the sun share of the frontal irradiance
-(``envfit.sun_share``, cone of 20° about the true key light) of the fitted light and of the true environment
+the fitted key light and the true sun (``hdri.frequency.sun_direction`` of the map, ``sun_error_deg``, scan frame)
+and the sun share of the frontal irradiance (``envfit.sun_share``, cone of 20° about the true sun) of the fitted light and of the true environment
 resampled to the same grid (``sun_share_est`` / ``sun_share_true``).
 """
 
@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from datagen.metrics import evaluate
+from hdri.frequency import sun_direction
 from hdri.library import builtin_hdri_dir, load_map
 from hdri.sphere import luminance, resample_equirect
 from manifests.imageio import read_exr, read_png, srgb_encode
@@ -48,11 +49,11 @@ def score_scan(scan_dir: str | Path, fixture_root: str | Path, pid: int) -> dict
     light_path = d / "light_env.exr"
     if lighting["type"] == "hdri" and light_path.is_file():
         rot = np.asarray(record["geometry"]["world_to_scan"])[:3, :3]
-        true_key = rot @ np.asarray(lighting["key_light_world"])
+        env = load_map(builtin_hdri_dir() / f"{lighting['hdri']}.exr") * lighting["exposure"]
+        true_key = rot @ np.asarray(lighting["env_to_world"]) @ sun_direction(env)
         est_key = np.asarray(record["light"]["key_light_scan"])
         out["sun_error_deg"] = math.degrees(math.acos(float(np.clip(est_key @ true_key, -1.0, 1.0))))
         light = read_exr(light_path)
-        env = load_map(builtin_hdri_dir() / f"{lighting['hdri']}.exr") * lighting["exposure"]
         truth = resample_equirect(env, light.shape[0], light.shape[1], rot @ np.asarray(lighting["env_to_world"]))
         out["sun_share_est"] = sun_share(light, true_key)
         out["sun_share_true"] = sun_share(truth, true_key)

@@ -64,3 +64,24 @@ def test_score_is_nearly_resolution_independent():
     from hdri.sphere import downsample_equirect
 
     assert frequency_score(downsample_equirect(img, 4)) == pytest.approx(frequency_score(img), abs=0.03)
+
+
+def test_sun_direction_is_the_suns_centroid_not_the_key_cone():
+    """A small sun (Gaussian, σ 0.4°, off the pixel grid) beside a bright patch of sky 8° away (like the
+    bundled sunset): the key cone leans toward the patch, the sun direction stays on the sun."""
+    import math
+
+    from hdri.frequency import key_light, sun_direction
+
+    h, w = 512, 1024
+    dirs = pixel_directions(h, w)
+    el, az = math.radians(12.3), math.radians(40.17)
+    true = np.array([math.cos(el) * math.sin(az), math.sin(el), math.cos(el) * math.cos(az)])
+    ang = np.degrees(np.arccos(np.clip(dirs @ true, -1, 1)))
+    img = np.full((h, w, 3), 0.2) + 2e4 * np.exp(-0.5 * (ang / 0.4) ** 2)[..., None]
+    centre = true + np.array([0.0, 0.14, 0.0])
+    img[np.degrees(np.arccos(np.clip(dirs @ (centre / np.linalg.norm(centre)), -1, 1))) < 6.0] += 40.0
+    err = math.degrees(math.acos(min(1.0, float(sun_direction(img) @ true))))
+    key_err = math.degrees(math.acos(min(1.0, float(key_light(img)[0] @ true))))
+    print(f"sun direction error {err:.3f} deg, key cone {key_err:.2f} deg")
+    assert err < 0.1 and key_err > 1.0

@@ -21,14 +21,14 @@ from renderers.scan import load_scan
 pytestmark = [pytest.mark.mitsuba, pytest.mark.slow]
 
 
-UNIFORM, SUNRISE = "EXP-1-head", "EXP-2-eyes"  # the fixture's sequences, lit by its lightings in this order
+UNIFORM, SUNRISE, COURTYARD = "EXP-1-head", "EXP-2-eyes", "EXP-3-cheeks+nose"  # lit by the fixture's lightings in order
 
 
 @pytest.fixture(scope="module")
 def fixture_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("nersemble")
     write_fixture(root, SynthConfig(subjects=2, image_height_px=192, texture_size_px=256, spp=32,
-                                    lightings=("uniform", "sunrise")))
+                                    lightings=("uniform", "sunrise", "courtyard")))
     return root
 
 
@@ -56,6 +56,19 @@ def test_uniform_light_without_delighting(uniform_release, fixture_root):
         assert sc["ratio_spread"] < 0.08  # uniform light: the fused radiance is the albedo up to one scale
 
 
+@pytest.mark.parametrize(("sequence", "skin_db"), [(UNIFORM, 40.0), (COURTYARD, 36.0)])
+def test_env_fit_under_uniform_and_courtyard_light(fixture_root, tmp_path, sequence, skin_db):
+    """The issue's skin figures for the other two lightings at the fixture's 192 px: uniform ≥ 40 dB (the fit must
+    not take the skin's low-frequency albedo variation for light), courtyard ≥ 36 dB (a broad sky)."""
+    res = build_release(fixture_root, fixture_root / "geometry", tmp_path / "rel",
+                        BuildConfig(texture_size_px=256, light_fit="env"),
+                        SelectionConfig(sequence=sequence, include=(1,)), progress=False)
+    assert res.produced == 1
+    sc = score_scan(tmp_path / "rel" / "nersemble_001", fixture_root, 1)
+    print(f"{sequence}/env: {sc}")
+    assert sc["psnr_skin_db"] >= skin_db and sc["ratio_spread"] <= 0.10
+
+
 def test_directional_light_env_fit_beats_sh(fixture_root, tmp_path):
     """A low sun from one side (sunrise): the visibility-aware fit recovers the albedo, the sun and its share of the
     light; the SH fit (no visibility, order 2) and no fit do worse."""
@@ -68,9 +81,9 @@ def test_directional_light_env_fit_beats_sh(fixture_root, tmp_path):
         scores[fit] = score_scan(tmp_path / fit / "nersemble_001", fixture_root, 1)
         print(f"sunrise/{fit}: {scores[fit]}")
     env = scores["env"]
-    assert env["psnr_skin_db"] >= 33.0
+    assert env["psnr_skin_db"] >= 33.0 and env["psnr_covered_db"] >= 30.0  # the issue's figures at 192 px
     assert env["psnr_skin_db"] > scores["sh"]["psnr_skin_db"]  # low-contrast skin: the spread is the sharper figure
-    assert env["ratio_spread"] < 0.12 and env["ratio_spread"] < 0.5 * scores["sh"]["ratio_spread"]
+    assert env["ratio_spread"] <= 0.10 and env["ratio_spread"] < 0.5 * scores["sh"]["ratio_spread"]
     assert env["sun_error_deg"] < 10.0
     assert env["sun_share_est"] == pytest.approx(env["sun_share_true"], rel=0.2)
     row = read_table(tmp_path / "env" / "manifest.parquet").to_pylist()[0]
