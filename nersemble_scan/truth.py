@@ -6,7 +6,8 @@ ground truth and in the release's mask (``psnr_skin_db``) and over all covered t
 spread (std / mean) of the estimated / true albedo luminance ratio on those skin texels (``ratio_spread``); the
 fraction of covered texels at or above 1 in some channel (``clipped_frac``). Light (``env`` fits): the angle between
 the fitted key light and the true sun (``hdri.frequency.sun_direction`` of the map, ``sun_error_deg``, scan frame)
-and the sun share of the frontal irradiance (``envfit.sun_share``, cone of 20° about the true sun) of the fitted light and of the true environment
+and the sun share of the frontal irradiance (``envfit.sun_share``, cone of 20° about the true sun), for maps with a
+sun (frequency class ``high``: ``sunrise``, ``studio``) of the fitted light and of the true environment
 resampled to the same grid (``sun_share_est`` / ``sun_share_true``).
 """
 
@@ -19,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from datagen.metrics import evaluate
-from hdri.frequency import sun_direction
+from hdri.frequency import frequency_class, frequency_score, sun_direction
 from hdri.library import builtin_hdri_dir, load_map
 from hdri.sphere import luminance, resample_equirect
 from manifests.imageio import read_exr, read_png, srgb_encode
@@ -47,9 +48,10 @@ def score_scan(scan_dir: str | Path, fixture_root: str | Path, pid: int) -> dict
     out["ratio_spread"] = float(ratio.std() / ratio.mean())
     lighting = json.loads((gt_dir / "lighting.json").read_text())["sequences"][record["sequence"]]
     light_path = d / "light_env.exr"
-    if lighting["type"] == "hdri" and light_path.is_file():
+    env = (load_map(builtin_hdri_dir() / f"{lighting['hdri']}.exr") * lighting["exposure"]
+           if lighting["type"] == "hdri" else None)
+    if env is not None and light_path.is_file() and frequency_class(frequency_score(env)) == "high":
         rot = np.asarray(record["geometry"]["world_to_scan"])[:3, :3]
-        env = load_map(builtin_hdri_dir() / f"{lighting['hdri']}.exr") * lighting["exposure"]
         true_key = rot @ np.asarray(lighting["env_to_world"]) @ sun_direction(env)
         est_key = np.asarray(record["light"]["key_light_scan"])
         out["sun_error_deg"] = math.degrees(math.acos(float(np.clip(est_key @ true_key, -1.0, 1.0))))
