@@ -13,8 +13,9 @@ is then explained as a little extra environment light). Observed radiance is Lam
 Fit (alternating, robust):
 
 1. light | albedo prior ``P``: per channel, non-negative least squares
-   ``min_{L ≥ 0} Σ_x w(x) (P(x) (T L)(x)/π − F(x))² + λ ‖D L‖²`` over skin texels (F the fused texture, w the fusion
-   weights, T the transfer matrix above, D the differences between 4-neighbour cells, wrapping in longitude,
+   ``min_{L ≥ 0} Σ_x w(x) (P(x) (T L)(x)/π − F(x))² + λ ‖D L‖²`` over the fitted texels (F the fused texture, w the
+   fusion weights — the caller gives texels outside the skin a lower one, ``outside_skin_weight`` — times the
+   shot-noise weights 1 / F, T the transfer matrix above, D the differences between 4-neighbour cells, wrapping in longitude,
    λ = ``smoothness`` · tr(AᵀWA) / J). The constant prior fits "albedo as uniform as possible", its scale with L;
 2. albedo | light: ``ρ = π Σ_v w_v I_v E / Σ_v w_v E²`` over all inlier observations of every texel;
 3. robust reweighting: texels whose albedo luminance is far from the median (brows, lips, moles) lose weight
@@ -60,7 +61,8 @@ class EnvFitConfig:
     height_px: int = 16  # the light map is height x 2·height cells
     smoothness: float = 3e-3
     normal_offset_m: float = 5e-4
-    max_fit_texels: int = 12000
+    max_fit_texels: int = 24000
+    outside_skin_weight: float = 0.3  # covered texels outside the landmark skin mask count this much in the light fit
     iterations: int = 3
     robust_scale: float = 0.25
     white_level: float = 1.0
@@ -217,7 +219,7 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
                    fused: np.ndarray, fit_weights: np.ndarray, values: np.ndarray, view_weights: np.ndarray,
                    config: EnvFitConfig | None = None, prior: AlbedoPrior | None = None) -> EnvFit:
     """The joint fit (module docstring). Texel arrays: ``points_m``/``normals_world`` (M, 3) in the mesh's (world)
-    frame, ``fused`` (M, 3), ``fit_weights`` (M,) (0 outside the skin), ``values``/``view_weights`` (V, M, 3) /
+    frame, ``fused`` (M, 3), ``fit_weights`` (M,) (0: not in the light fit), ``values``/``view_weights`` (V, M, 3) /
     (V, M) the per-view observations; ``to_scan_rot`` (3, 3) world → scan rotation (the light map's frame)."""
     from tqdm import tqdm
 
@@ -231,7 +233,9 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
         raise ValueError("light fit: no texel with weight > 0 (nothing covered on the skin)")
     if len(fit_idx) > cfg.max_fit_texels:  # deterministic, evenly spread subset
         fit_idx = fit_idx[np.linspace(0, len(fit_idx) - 1, cfg.max_fit_texels).astype(np.int64)]
-    t_fit = transfer(rc, points_m[fit_idx], normals_world[fit_idx], dirs_world, omega, cfg.normal_offset_m)
+    t_fit = np.concatenate([transfer(rc, points_m[fit_idx[i:i + cfg.chunk_texels]],
+                                     normals_world[fit_idx[i:i + cfg.chunk_texels]], dirs_world, omega,
+                                     cfg.normal_offset_m) for i in range(0, len(fit_idx), cfg.chunk_texels)])
     a = t_fit.astype(np.float64) / math.pi
     dmat_sky = smoothness_operator(cfg.height_px)
     f_fit, w0 = fused[fit_idx].astype(np.float64), fit_weights[fit_idx].astype(np.float64)

@@ -213,7 +213,10 @@ def convert_subject(root: Path, geometry_dir: Path, sel: Selection, cfg: BuildCo
     irradiance, residual, light_map = None, math.nan, None
     if cfg.light_fit == "env":
         env_cfg = replace(cfg.env, white_level=cfg.white_level)
-        efit = fit_env_albedo(rc, s.points_m, s.normals, to_scan[:3, :3], fused.texture[s.rows, s.cols], fit_w,
+        # the light fit sees the whole covered head: the landmark skin mask is the inner face, and without the sides,
+        # the top and the jaw line the light from behind and below is extrapolated (docs/nersemble_scan.md, step 5)
+        env_w = fused.weight_sum[s.rows, s.cols] * np.where(skin_m > 0.5, 1.0, env_cfg.outside_skin_weight)
+        efit = fit_env_albedo(rc, s.points_m, s.normals, to_scan[:3, :3], fused.texture[s.rows, s.cols], env_w,
                               fused.samples.values, fused.inlier_weights, env_cfg)
         albedo_m, irradiance, residual, light_map = efit.albedo, efit.irradiance, efit.data_rel, efit.light
         light.update(efit.to_json())
