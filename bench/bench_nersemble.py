@@ -14,10 +14,11 @@ above 1, the quality flag; plus wall time and peak RSS of the build (the child's
     python bench/bench_nersemble.py --layouts v2 --lightings sunrise --fits env --height 1604 --texture-size 1024 \\
         --spp 16                                                        # 2200x3208 / 2 (~1100 x 1604 px)
 
-Figures with ``--fits env`` (docs/nersemble_scan.md, "Figures"; skin / all covered dB, v2 | v1): sunrise 36.4 / 30.35 |
-36.65 / 30.8 (spread 0.06, sun 1.2°, share 0.816 / 0.796), courtyard 37.5 / 30.75 | 37.6 / 30.65, uniform 42.5 / 34.8 |
-43.3 / 35.0 — every figure of the issue met at the fixture's 192 px (sunrise: skin ≥ 33, spread ≤ 0.10, all covered
-≥ 30; courtyard ≥ 36; uniform ≥ 40; sun within 10°, sun share within 20 %).
+Figures with ``--fits env`` (docs/nersemble_scan.md, "Figures"; skin / all covered dB, v2 | v1): sunrise 35.7 / 30.4 |
+35.9 / 31.0 (spread 0.084 | 0.081, sun 3.8° | 3.6°, share 0.864 / 0.814), courtyard 37.7 / 32.3 | 37.8 / 32.55, uniform
+42.5 / 34.7 | 43.3 / 35.0 — every figure of the issue met at the fixture's 192 px (sunrise: skin ≥ 33, spread ≤ 0.10,
+all covered ≥ 30; courtyard ≥ 36; uniform ≥ 40; sun within 10°, sun share within 20 %), also with ``--seed 1`` and
+``--seed 2``. At 2200 x 3208 / 2: sunrise 37.8 / 33.05, 82 s and 2.4 GB per subject.
 """
 
 from __future__ import annotations

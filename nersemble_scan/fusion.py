@@ -25,7 +25,7 @@ jaw line). So samples closer than ``silhouette_margin_px`` (4 px) to an edge are
 the edge is up to 1 px from it and its footprint reaches it (d < 2), the bilinear footprint adds up to √2 px, and
 half a pixel is left for calibration and geometry error. Texels seen only that close to an edge are not covered
 (``coverage.png`` 0, filled by the dilation): at 192 px images that is ≈ 12 % of the texels the layout covers, at
-2200 x 3208 / 2 well under 2 %.
+2200 x 3208 / 2 0.2 %.
 """
 
 from __future__ import annotations
