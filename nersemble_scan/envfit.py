@@ -15,8 +15,9 @@ Fit (alternating, robust):
 1. light | albedo prior ``P``: per channel, non-negative least squares
    ``min_{L ≥ 0} Σ_x w(x) (P(x) (T L)(x)/π − F(x))² + λ ‖D L‖²`` over the fitted texels (F the fused texture, w the
    fusion weights — the caller gives texels outside the skin a lower one, ``outside_skin_weight`` — times the
-   shot-noise weights 1 / F, T the transfer matrix above, D the differences between 4-neighbour cells, wrapping in longitude,
-   λ = ``smoothness`` · tr(AᵀWA) / J). The constant prior fits "albedo as uniform as possible", its scale with L;
+   shot-noise weights 1 / F; T the transfer matrix above, D the differences between 4-neighbour cells, wrapping in
+   longitude, λ = ``smoothness`` · tr(AᵀWA) / J). The constant prior fits "albedo as uniform as possible", its
+   scale with L;
 2. albedo | light: ``ρ = π Σ_v w_v I_v E / Σ_v w_v E²`` over all inlier observations of every texel;
 3. robust reweighting: texels whose albedo luminance is far from the median (brows, lips, moles) lose weight
    (Cauchy, scale ``robust_scale``) and step 1 runs again; a learned :class:`shfit.AlbedoPrior` can replace the

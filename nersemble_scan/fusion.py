@@ -11,12 +11,11 @@ For every texel centre covered by the UV layout, its surface point and interpola
 Weight of a sample: ``cos^angle_power`` × ``clip((d − margin) / ramp, 0, 1)`` (d = distance in pixels to the mesh's
 silhouette edges in that view — the outer contour and inner occlusion contours, from a ray-cast depth map —,
 margin = ``silhouette_margin_px``, ramp = ``silhouette_ramp_frac`` × image height) × ``floor + (1 - floor) · m``
-(m = the view's
-validity/skin mask from the delighter, 1 when it gives none). Robust combination: the weighted median of the
-samples' luminance; samples whose luminance differs from it by more than ``max(inlier_rel · median, inlier_abs)``
-are dropped (a view that disagrees is suppressed) and the rest are averaged with their weights. Texels without
-any inlier are filled from the nearest covered texel (seam/gutter dilation). Coverage per texel = sum of the
-inlier weights (and the inlier view count).
+(m = the view's validity/skin mask from the delighter, 1 when it gives none). Robust combination: the weighted
+median of the samples' luminance; samples whose luminance differs from it by more than
+``max(inlier_rel · median, inlier_abs)`` are dropped (a view that disagrees is suppressed) and the rest are averaged
+with their weights. Texels without any inlier are filled from the nearest covered texel (seam/gutter dilation).
+Coverage per texel = sum of the inlier weights (and the inlier view count).
 
 Mixed pixels: a pixel the silhouette crosses holds the surface and whatever lies behind it (the backdrop, the
 cheek behind the nose), and no weight makes it an observation of the surface — when every view of a texel sees it
