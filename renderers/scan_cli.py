@@ -55,6 +55,13 @@ def _check(args: argparse.Namespace) -> int:
     return 0
 
 
+def scan_subcommands(subparsers: argparse._SubParsersAction) -> argparse._SubParsersAction:
+    """The ``datagen scan`` group's own sub-command action, for modules on higher floors that add commands to it
+    (``scan import``, ``scan landmarks`` live in ``datagen``); ``register`` must have run first."""
+    group = subparsers.choices["scan"]
+    return next(a for a in group._actions if isinstance(a, argparse._SubParsersAction))
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``scan synth`` and ``scan check`` to the ``datagen`` CLI."""
     scan = subparsers.add_parser("scan", help="procedural head scans and scan-folder checks",
