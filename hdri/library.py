@@ -23,7 +23,7 @@ import numpy as np
 import pyarrow as pa
 
 from hdri import frequency as freq
-from hdri import sphere
+from hdri import polyhaven, sphere
 from manifests import atomic_write, link_or_copy, read_table, sha256_file, write_table
 from manifests.imageio import ImageReadError, read_exr, read_hdr
 from manifests.splits import eval_count as splits_eval_count
@@ -33,7 +33,7 @@ log = logging.getLogger(__name__)
 
 TABLE_NAME = "hdri.parquet"
 TABLE_KIND = "hdri_library"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: polyhaven_id, categories, tags, authors (Poly Haven provenance)
 HDRI_SUFFIXES = (".exr", ".hdr")
 PRESORTED_FOLDERS = {"high": "high", "med": "med", "medium": "med", "mid": "med", "low": "low"}
 SPLIT_SALT = "opendelight-hdri-split-v1"
@@ -59,6 +59,10 @@ SCHEMA = pa.schema(
         ("mean_radiance", pa.float64()),
         ("source_name", pa.string()),
         ("licence", pa.string()),
+        ("polyhaven_id", pa.string()),
+        ("categories", pa.list_(pa.string())),
+        ("tags", pa.list_(pa.string())),
+        ("authors", pa.list_(pa.string())),
     ]
 )
 
@@ -266,8 +270,10 @@ def index_library(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     files: list[tuple[Path, str]] = []
-    if builtin:
-        files += [(p, BUILTIN_LICENCE) for p in find_hdri_files([builtin_hdri_dir()])]
+    builtin_dir = builtin_hdri_dir() if builtin else None
+    if builtin_dir is not None:
+        files += [(p, BUILTIN_LICENCE) for p in find_hdri_files([builtin_dir])]
+    provenance = polyhaven.Provenance(builtin_dir)  # polyhaven.parquet beside the maps, or bpy's license.txt
     files += [(p, config.licence) for p in find_hdri_files(sources)]
     if not files:
         raise FileNotFoundError("no .exr or .hdr maps found in the given sources (or pass --builtin)")
@@ -300,6 +306,7 @@ def index_library(
         stats = analyse_map(img)
         auto = freq.frequency_class(stats["frequency_score"], config.low_med_threshold, config.med_high_threshold)
         given = given_class_of(path)
+        origin = provenance.of(path, sha) or {}
         records.append(
             {
                 "hdri_id": hdri_id,
@@ -311,7 +318,12 @@ def index_library(
                 "auto_class": auto,
                 "given_class": given,
                 "source_name": path.name,
-                "licence": licence,
+                "licence": origin.get("licence") or licence,
+                "polyhaven_id": origin.get("asset_id"),
+                "categories": list(origin.get("categories") or []),
+                "tags": list(origin.get("tags") or []),
+                "authors": list(origin.get("authors") or []),
+                "polyhaven_note": origin.get("note"),  # for the card only (not a column)
                 **stats,
             }
         )
@@ -401,6 +413,14 @@ def library_card(records: Sequence[dict], rejected: Sequence[dict], config: Inde
         )
     licences = sorted({r["licence"] for r in records})
     lines += ["", "## Licences", ""] + [f"- {lic}" for lic in licences] + [""]
+    credits = polyhaven.credit_lines(records)
+    if credits:
+        lines += ["## Credits", "", "Poly Haven originals (polyhaven.com, CC0) and their authors:", ""] + credits + [""]
+    labels = polyhaven.label_agreement(records)
+    if labels:
+        lines += ["## Frequency classes vs Poly Haven's labels", "",
+                  f"Our automatic class of the {labels['n_maps']} maps Poly Haven labels:", ""]
+        lines += polyhaven.agreement_lines(labels) + [""]
     return "\n".join(lines)
 
 
