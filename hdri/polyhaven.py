@@ -502,7 +502,7 @@ def _receive(rf: RemoteFile, fd: int, have: int, client: _Client, on_bytes: Call
             while start + got < rf.size_bytes:
                 if client.stop.is_set():
                     raise FetchFailure(rf.asset_id, "stopped; rerun to resume")
-                chunk = resp.read(min(CHUNK_BYTES, rf.size_bytes - start - got))
+                chunk = resp.read1(min(CHUNK_BYTES, rf.size_bytes - start - got))
                 if not chunk:
                     break
                 if start + got == 0 and _looks_like_html(chunk[:64]):
