@@ -144,7 +144,8 @@ def _cmd_fetch_polyhaven(args: argparse.Namespace) -> int:
               f"downloaded, {r.already_verified} already there; {r.downloaded_bytes} bytes "
               f"({_human_bytes(r.downloaded_bytes)}) received in {seconds:.1f} s")
         if r.table is not None:
-            print(f"table {r.table}; next: datagen hdri index {args.out} --out LIB")
+            print(f"table {r.table}; next: datagen hdri index {args.out} --out LIB  (maps: Poly Haven, CC0; "
+                  "powered by Poly Haven, polyhaven.com)")
     for failure in r.failures:
         print(failure.line(), file=sys.stderr)
     if r.failures:

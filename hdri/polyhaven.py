@@ -210,18 +210,23 @@ def retry_after_s(value: str | None) -> float | None:
 class _Client:
     """GET with a User-Agent, a timeout, backoff on 429 (honouring Retry-After, for every worker) and 5xx."""
 
-    def __init__(self, config: FetchConfig, sleep: Callable[[float], None] = time.sleep) -> None:
+    def __init__(self, config: FetchConfig) -> None:
         self.config = config
         self.user_agent = user_agent(config.contact)
-        self._sleep = sleep
         self._lock = threading.Lock()
         self._not_before = 0.0  # time.monotonic() before which nobody sends (a 429's Retry-After)
-        self.stop = threading.Event()
+        self.stop = threading.Event()  # set on Ctrl-C / SIGTERM: waits end, downloads stop at their next chunk
+
+    def _sleep(self, seconds: float) -> None:
+        if self.stop.wait(seconds):
+            raise FetchFailure("run", "stopped; rerun the same command to resume")
 
     def open(self, url: str, headers: Mapping[str, str] | None = None) -> http.client.HTTPResponse:
-        with self._lock:
-            wait = self._not_before - time.monotonic()
-        if wait > 0:
+        while True:
+            with self._lock:
+                wait = self._not_before - time.monotonic()
+            if wait <= 0:
+                break
             self._sleep(wait)
         req = urllib.request.Request(url, headers={"User-Agent": self.user_agent, **(headers or {})})
         return urllib.request.urlopen(req, timeout=self.config.timeout_s)  # noqa: S310 - http(s) checked in config
@@ -261,8 +266,7 @@ class _Client:
                 if retry is None:
                     raise FetchFailure(where, f"HTTP {exc.code} {exc.reason}") from None
             except (urllib.error.URLError, OSError, http.client.HTTPException) as exc:
-                retry = self.transient(exc)
-                assert retry is not None
+                retry = self.transient(exc) or _Retry(f"{type(exc).__name__}: {exc}")
             if not retry.progressed:
                 tries += 1
             if tries > self.config.retries:
@@ -397,6 +401,9 @@ def list_files(config: FetchConfig, client: _Client, failures: list[Failure]) ->
             files = client.get_json(_api(config, f"files/{asset_id}"))
             return remote_file(asset_id, meta, files, config.resolution, config.file_format)
         except FetchFailure as exc:
+            if exc.what.startswith("HTTP 404"):
+                return Failure(asset_id, f"{exc.what} ({exc.where})", "the API lists it but has no files for it; "
+                               "retry later or leave it out")
             return Failure(asset_id, f"{exc.what} ({exc.where})")
         except ValueError as exc:
             return Failure(asset_id, str(exc), "choose another --resolution/--format, or skip this asset")
@@ -552,12 +559,12 @@ def read_downloads(folder: str | os.PathLike[str]) -> list[dict]:
 
 
 def fetch_polyhaven(config: FetchConfig, out_dir: str | os.PathLike[str], *, dry_run: bool = False,
-                    progress: bool = True, sleep: Callable[[float], None] = time.sleep) -> FetchResult:
+                    progress: bool = True) -> FetchResult:
     """List, download and verify; write ``out_dir/polyhaven.parquet``. Failures are in the result, not raised."""
     from tqdm import tqdm
 
     out = Path(out_dir)
-    client = _Client(config, sleep)
+    client = _Client(config)
     result = FetchResult(out)
     result.listed_assets, result.files = list_files(config, client, result.failures)
     if dry_run or not result.files:

@@ -22,6 +22,11 @@ OPTION_TABLE: dict[tuple[str, str], dict[str, list[str]]] = {
     ("datagen", "hdri index --builtin --out {out}"): {
         "--eval-fraction": ["-0.1", "1.5", "nan", "x"], "--eval-count": ["-1", "1.5"], "--min-width": ["0", "7", "abc"],
     },
+    ("datagen", "hdri fetch polyhaven --out {out} --api-url http://127.0.0.1:9 --retries 0 --dry-run"): {
+        "--resolution": ["16k"], "--format": ["png"], "--limit": ["-1"], "--workers": ["0", "9"], "--timeout": ["0"],
+        "--retries": ["-1"], "--retry-wait": ["-1", "nan"], "--api-url": ["ftp://x", "api.polyhaven.com"],
+        "--categories": [","],
+    },
     ("datagen", "scan synth --out {out} --seed 0"): {
         "--seed": ["-1", "x", str(2**31)], "--count": ["0", "-3"], "--texture-size": ["15", "1e3"],
         "--resolution": ["23", "0"], "--format": ["tiff"],

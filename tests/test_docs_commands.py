@@ -35,6 +35,7 @@ NEEDS_USER_DATA = {
     "align photo.jpg": "a photo of the user's (tests/test_align.py aligns the FFHQ fixtures)",
     "eval predictions/": "a model's predictions (tests/test_eval_cli.py)",
     "hdri index ~/hdris": "the user's own HDRI folder (tests/test_hdri_library.py indexes folders)",
+    "hdri fetch polyhaven": "the network (Poly Haven's API; tests/test_polyhaven.py fetches from a local server)",
     "build --nersemble ROOT": "a NeRSemble download (tests/test_nersemble_release.py builds the synthetic fixture)",
 }
 
