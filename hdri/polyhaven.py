@@ -270,7 +270,7 @@ class _Client:
             if not retry.progressed:
                 tries += 1
             if tries > self.config.retries:
-                raise FetchFailure(where, f"{retry.what}; gave up after {tries} tries") from None
+                raise FetchFailure(where, f"{retry.what} (gave up after {tries} tries)") from None
             wait = retry.wait_s if retry.wait_s is not None else self.config.retry_wait_s * 2 ** max(tries - 1, 0)
             wait = min(wait, self.config.max_wait_s)
             if retry.hold_all:
@@ -292,9 +292,9 @@ class _Client:
             try:
                 return json.loads(body.decode("utf-8"))
             except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+                log.debug("%s: %s", url, exc)
                 cut = f" of {declared} declared" if declared else ""
-                raise _Retry(f"not complete JSON ({len(body)} bytes{cut}; {exc.__class__.__name__}: {exc}); "
-                             "the response was cut off or is not the API's") from None
+                raise _Retry(f"not complete JSON ({len(body)} bytes{cut}: cut off, or not the API's answer)") from None
 
         return self.retrying(url, attempt)
 
@@ -402,9 +402,9 @@ def list_files(config: FetchConfig, client: _Client, failures: list[Failure]) ->
             return remote_file(asset_id, meta, files, config.resolution, config.file_format)
         except FetchFailure as exc:
             if exc.what.startswith("HTTP 404"):
-                return Failure(asset_id, f"{exc.what} ({exc.where})", "the API lists it but has no files for it; "
+                return Failure(asset_id, f"{exc.what} at {exc.where}", "the API lists it but has no files for it; "
                                "retry later or leave it out")
-            return Failure(asset_id, f"{exc.what} ({exc.where})")
+            return Failure(asset_id, f"{exc.what} at {exc.where}")
         except ValueError as exc:
             return Failure(asset_id, str(exc), "choose another --resolution/--format, or skip this asset")
 
@@ -600,8 +600,7 @@ def fetch_polyhaven(config: FetchConfig, out_dir: str | os.PathLike[str], *, dry
             sha, got = download_file(rf, out, client, on_bytes)
             return rf, sha, got, None
         except FetchFailure as exc:
-            log.warning("%s: %s", exc.where, exc.what)
-            return rf, None, 0, Failure(rf.asset_id, f"{exc.what} ({rf.url})")
+            return rf, None, 0, Failure(rf.asset_id, f"{exc.what} at {rf.url}")
 
     pool = ThreadPoolExecutor(max_workers=config.workers, thread_name_prefix="polyhaven-get")
     try:

@@ -350,10 +350,12 @@ def test_index_carries_polyhaven_metadata_and_show_compares_classes_with_labels(
     haven = haven_factory(subset=ids)
     src = tmp_path / "hdris"
     assert _fetch(haven, src, "--format", "hdr") == 0
+    write_hdr(src / "ph_07_1k.hdr", _map(101))  # replaced after the download: its Poly Haven row no longer applies
     lib = tmp_path / "lib"
     assert datagen_main(["-q", "hdri", "index", str(src), "--out", str(lib), "--eval-count", "2"]) == 0
-    rows = {r["polyhaven_id"]: r for r in pq.read_table(lib / "hdri.parquet").to_pylist()}
-    assert sorted(rows) == ids
+    rows = {r["polyhaven_id"] or r["hdri_id"]: r for r in pq.read_table(lib / "hdri.parquet").to_pylist()}
+    assert sorted(rows) == [*ids[:7], "ph_07_1k"]
+    assert rows.pop("ph_07_1k")["categories"] == []
     for asset_id, r in rows.items():
         meta = assets[asset_id]["meta"]
         assert r["categories"] == sorted(meta["categories"]) and r["tags"] == sorted(meta["tags"])
@@ -365,13 +367,13 @@ def test_index_carries_polyhaven_metadata_and_show_compares_classes_with_labels(
     capsys.readouterr()
     assert datagen_main(["hdri", "show", str(lib)]) == 0
     shown = capsys.readouterr().out
-    # ph_00/02/04/06 (suns) and ph_05 (a sky) are labelled high contrast; ph_01/03/07 (skies) low contrast
+    # ph_00/02/04/06 (suns) and ph_05 (a sky) are labelled high contrast; ph_01/03 (skies) low contrast
     assert "| high contrast | 5 | 1 | 0 | 4 |" in shown
-    assert "| low contrast | 3 | 3 | 0 | 0 |" in shown
+    assert "| low contrast | 2 | 2 | 0 | 0 |" in shown
     indoor = [i for i in range(8) if i % 3 == 0]  # ph_00, ph_03, ph_06: indoor, artificial light, studio
     n_high = sum(1 for i in indoor if i % 2 == 0)
     assert f"| studio | {len(indoor)} | {len(indoor) - n_high} | 0 | {n_high} |" in shown
-    assert "on 88% of 8 maps" in shown  # 7 of 8 contrast labels agree
+    assert "on 86% of 7 maps" in shown  # 6 of 7 contrast labels agree
 
 
 def test_builtin_maps_name_their_poly_haven_originals(builtin_library):
