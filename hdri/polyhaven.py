@@ -21,7 +21,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import email.utils
-import fcntl
 import hashlib
 import http.client
 import json
@@ -456,7 +455,11 @@ def download_file(rf: RemoteFile, out_dir: Path, client: _Client, on_bytes: Call
     fd = os.open(part, os.O_RDWR | os.O_CREAT, 0o644)
     try:
         try:
+            import fcntl  # POSIX; elsewhere two runs into one folder are not guarded
+
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except ImportError:
+            pass
         except BlockingIOError:
             raise FetchFailure(rf.asset_id, f"{part} is being written by another process") from None
 

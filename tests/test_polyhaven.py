@@ -190,7 +190,7 @@ class FakeHaven:
             req.end_headers()
             req.wfile.write(data[:half])
             req.wfile.flush()
-            time.sleep(0.2)  # let the client read the first half, then reset the connection (RST)
+            time.sleep(0.3)  # let the client read the first half, then reset the connection (RST)
             req.connection.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
             req.connection.close()
             req.close_connection = True
@@ -271,8 +271,8 @@ def test_fetch_with_faults_verifies_good_names_bad_and_resumes(haven_factory, as
     log = haven.log
     # the reset file was resumed with a Range from where the connection broke, and the server answered 206
     ph03 = [e for e in log if e["asset"] == "ph_03" and "/dl/" in e["path"]]
-    assert [e["range"] for e in ph03] == [None, ph03[0]["sent"]] and ph03[0]["sent"] > 0
-    assert ph03[1]["status"] == 206 and ph03[0]["sent"] + ph03[1]["sent"] == len(assets["ph_03"]["exr"])
+    assert len(ph03) == 2 and ph03[0]["range"] is None and 0 < ph03[1]["range"] <= ph03[0]["sent"]
+    assert ph03[1]["status"] == 206 and ph03[1]["range"] + ph03[1]["sent"] == len(assets["ph_03"]["exr"])
     # a server that ignores the Range (200 with the whole file) is handled: the file is still exact (checked above)
     ph29 = [e for e in log if e["asset"] == "ph_29" and "/dl/" in e["path"]]
     assert ph29[1]["range"] is not None and ph29[1]["status"] == 200
