@@ -35,7 +35,7 @@ import urllib.request
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Mapping, Sequence
+from typing import Callable, Iterable, Iterator, Mapping, Sequence
 
 import pyarrow as pa
 
@@ -408,10 +408,22 @@ def list_files(config: FetchConfig, client: _Client, failures: list[Failure]) ->
             return Failure(asset_id, str(exc), "choose another --resolution/--format, or skip this asset")
 
     out: list[RemoteFile] = []
-    with ThreadPoolExecutor(max_workers=config.workers, thread_name_prefix="polyhaven-list") as pool:
-        for res in pool.map(one, assets):
-            (failures if isinstance(res, Failure) else out).append(res)
+    for res in _pool_map(client, one, assets):
+        (failures if isinstance(res, Failure) else out).append(res)
     return len(assets), out
+
+
+def _pool_map(client: _Client, fn: Callable, items: Sequence) -> Iterator:
+    """``fn`` over ``items`` in ``client.config.workers`` threads, in order; Ctrl-C/SIGTERM stops them promptly."""
+    pool = ThreadPoolExecutor(max_workers=client.config.workers, thread_name_prefix="polyhaven")
+    try:
+        yield from pool.map(fn, items)
+    except BaseException:
+        client.stop.set()  # waits end and downloads stop at their next chunk; .part files stay for a resume
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    finally:
+        pool.shutdown(wait=True)
 
 
 # --------------------------------------------------------------------------- one file
@@ -579,8 +591,7 @@ def fetch_polyhaven(config: FetchConfig, out_dir: str | os.PathLike[str], *, dry
         have = part.stat().st_size if part.is_file() else 0
         return rf, verified_sha256(out / rf.filename, rf), min(have, rf.size_bytes)
 
-    with ThreadPoolExecutor(max_workers=config.workers, thread_name_prefix="polyhaven-check") as pool:
-        states = list(pool.map(local, result.files))
+    states = list(_pool_map(client, local, result.files))
     todo = []
     for rf, sha, have in states:
         if sha is not None:
@@ -605,21 +616,15 @@ def fetch_polyhaven(config: FetchConfig, out_dir: str | os.PathLike[str], *, dry
         except FetchFailure as exc:
             return rf, None, 0, Failure(rf.asset_id, f"{exc.what} at {rf.url}")
 
-    pool = ThreadPoolExecutor(max_workers=config.workers, thread_name_prefix="polyhaven-get")
     try:
-        for rf, sha, got, failure in pool.map(one, todo):
+        for rf, sha, got, failure in _pool_map(client, one, todo):
             result.downloaded_bytes += got
             if failure is not None:
                 result.failures.append(failure)
             else:
                 result.downloaded_files += 1
                 result.verified.append(_row(rf, str(sha)))
-    except BaseException:
-        client.stop.set()  # Ctrl-C / SIGTERM: running downloads stop at their next chunk, .part files stay
-        pool.shutdown(wait=True, cancel_futures=True)
-        raise
     finally:
-        pool.shutdown(wait=True)
         bar.close()
     result.table = write_downloads(out, result.verified, config)
     return result
