@@ -9,11 +9,16 @@ listing. Nothing here contacts the network.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import os
 import re
+import signal
 import socket
 import struct
+import subprocess
+import sys
 import threading
 import time
 import urllib.parse
@@ -195,6 +200,17 @@ class FakeHaven:
             req.connection.close()
             req.close_connection = True
             return
+        if fault == "slow":  # a slow connection: 512 bytes every 20 ms
+            self.record(req, asset_id, 200, len(data), start)
+            req.send_response(200)
+            req.send_header("Content-Type", "application/octet-stream")
+            req.send_header("Content-Length", str(len(data)))
+            req.end_headers()
+            with contextlib.suppress(OSError):
+                for k in range(0, len(data), 512):
+                    req.wfile.write(data[k:k + 512])
+                    time.sleep(0.02)
+            return
         if start is not None and fault != "reset_then_no_range":
             body = data[start:]
             self.record(req, asset_id, 206, len(body), start)
@@ -318,6 +334,29 @@ def test_partial_file_from_a_killed_run_is_resumed(haven_factory, assets, tmp_pa
     assert reqs["ph_00"]["range"] is None
     for asset_id in ("ph_00", "ph_01"):
         assert _sha((out / f"{asset_id}_1k.exr").read_bytes()) == _sha(assets[asset_id]["exr"])
+
+
+def test_ctrl_c_keeps_the_partial_file_and_a_rerun_resumes_it(haven_factory, assets, tmp_path):
+    haven = haven_factory({"ph_00": "slow"}, subset=["ph_00"])
+    out = tmp_path / "hdris"
+    part = out / "ph_00_1k.exr.part"
+    repo = Path(__file__).resolve().parents[1]
+    proc = subprocess.Popen([sys.executable, "-m", "datagen.cli", "-q", "hdri", "fetch", "polyhaven", "--out", str(out),
+                             "--api-url", haven.url, "--no-progress"], cwd=repo,
+                            env={**os.environ, "PYTHONPATH": str(repo)}, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 30
+    while not (part.is_file() and part.stat().st_size > 0) and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130 and "interrupted" in err, err
+    kept = part.stat().st_size
+    assert 0 < kept < len(assets["ph_00"]["exr"]) and not (out / "ph_00_1k.exr").exists()
+    haven.faults.clear()
+    haven.log.clear()
+    assert _fetch(haven, out) == 0
+    assert [e["range"] for e in haven.log if "/dl/" in e["path"]] == [kept]
+    assert _sha((out / "ph_00_1k.exr").read_bytes()) == _sha(assets["ph_00"]["exr"])
 
 
 def test_cut_off_listing_is_named_not_a_crash(haven_factory, tmp_path, capsys):
