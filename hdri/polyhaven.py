@@ -230,7 +230,7 @@ class _Client:
         req = urllib.request.Request(url, headers={"User-Agent": self.user_agent, **(headers or {})})
         return urllib.request.urlopen(req, timeout=self.config.timeout_s)  # noqa: S310 - http(s) checked in config
 
-    def transient(self, exc: BaseException, progressed: bool = False) -> _Retry | None:
+    def transient(self, exc: BaseException) -> _Retry | None:
         """The :class:`_Retry` an exception stands for, None when it is permanent."""
         if isinstance(exc, urllib.error.HTTPError):
             code = exc.code
@@ -239,13 +239,13 @@ class _Client:
                 wait = min(wait, self.config.max_wait_s)
             if code == 429:
                 after = f"Retry-After {wait:g} s" if wait is not None else "no Retry-After"
-                return _Retry(f"HTTP 429 Too Many Requests ({after})", wait, progressed, hold_all=True)
+                return _Retry(f"HTTP 429 Too Many Requests ({after})", wait, hold_all=True)
             if 500 <= code < 600:
-                return _Retry(f"HTTP {code} {exc.reason}", wait, progressed)
+                return _Retry(f"HTTP {code} {exc.reason}", wait)
             return None
         if isinstance(exc, (urllib.error.URLError, OSError, http.client.HTTPException)):
             reason = getattr(exc, "reason", None) or exc
-            return _Retry(f"{type(exc).__name__}: {reason}", None, progressed)
+            return _Retry(f"{type(exc).__name__}: {reason}")
         return None
 
     def retrying(self, where: str, attempt: Callable[[], object]) -> object:
