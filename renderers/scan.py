@@ -62,6 +62,10 @@ MAX_EXTENT_M = 10.0  # toolkit layout: a mesh larger than this is not in metres
 DEFAULT_MAP_SIZE_PX = 16  # size of constant default maps when no map at all gives a size
 NUM_LANDMARKS = 68
 JSON_KEYS = frozenset({"id", "licence", "source", "landmarks68", "material"})
+# `source` as an object (written by `datagen scan import`, renderers.scan_import): what was imported and how
+SOURCE_KEYS = frozenset({"importer", "files", "format", "units", "transform", "orientation", "maps", "notes"})
+SOURCE_LIST_KEYS = frozenset({"files", "notes"})
+SOURCE_DICT_KEYS = frozenset({"units", "transform", "orientation", "maps"})
 
 
 @dataclass(frozen=True)
@@ -104,7 +108,7 @@ class Scan:
     landmarks68_vertex_ids: np.ndarray | None = None
     material: MaterialParams = field(default_factory=MaterialParams)
     licence: str = "unknown"
-    source: str = "unknown"
+    source: str | dict[str, Any] = "unknown"  # a string, or the import record (docs/scan_format.md, "source")
     source_vertex_ids: np.ndarray | None = None
 
 
@@ -141,11 +145,51 @@ def _parse_json(path: Path | None, folder: Path) -> dict[str, Any]:
     unknown = sorted(set(data) - JSON_KEYS)
     if unknown:
         raise ScanFormatError(f"{path}: unknown key(s) {unknown}; allowed: {sorted(JSON_KEYS)}")
-    for key in ("id", "licence", "source"):
+    for key in ("id", "licence"):
         if key in data and not (isinstance(data[key], str) and data[key]):
             raise ScanFormatError(f"{path}: '{key}' must be a non-empty string")
+    if "source" in data:
+        check_source(data["source"], str(path))
     data.setdefault("id", folder.name)
     return data
+
+
+def check_source(value: Any, where: str) -> None:
+    """``source`` is a non-empty string or an import record: an object with keys of :data:`SOURCE_KEYS`
+    (unknown keys rejected); ``files`` a list of ``{"path", "sha256"}``, ``notes`` a list of strings,
+    ``transform`` ``{"matrix": 4x4 numbers, ...}``, ``units``/``orientation``/``maps`` objects."""
+    if isinstance(value, str):
+        if not value:
+            raise ScanFormatError(f"{where}: 'source' must be a non-empty string or an object")
+        return
+    if not isinstance(value, dict):
+        raise ScanFormatError(f"{where}: 'source' must be a string or an object with keys {sorted(SOURCE_KEYS)}")
+    unknown = sorted(set(value) - SOURCE_KEYS)
+    if unknown:
+        raise ScanFormatError(f"{where}: unknown source key(s) {unknown}; allowed: {sorted(SOURCE_KEYS)}")
+    for key in SOURCE_LIST_KEYS & set(value):
+        if not isinstance(value[key], list):
+            raise ScanFormatError(f"{where}: source.{key} must be a list")
+    for key in SOURCE_DICT_KEYS & set(value):
+        if not isinstance(value[key], dict):
+            raise ScanFormatError(f"{where}: source.{key} must be an object")
+    for k in ("importer", "format"):
+        if k in value and not isinstance(value[k], str):
+            raise ScanFormatError(f"{where}: source.{k} must be a string")
+    for i, entry in enumerate(value.get("files", [])):
+        if (not isinstance(entry, dict) or set(entry) != {"path", "sha256"} or not isinstance(entry["path"], str)
+                or not (isinstance(entry["sha256"], str) and len(entry["sha256"]) == 64)):
+            raise ScanFormatError(f"{where}: source.files[{i}] must be {{\"path\": ..., \"sha256\": <64 hex>}}")
+    if not all(isinstance(n, str) for n in value.get("notes", [])):
+        raise ScanFormatError(f"{where}: source.notes must be a list of strings")
+    if "transform" in value:
+        m = value["transform"].get("matrix")
+        ok = isinstance(m, list) and len(m) == 4 and all(
+            isinstance(r, list) and len(r) == 4
+            and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in r)
+            for r in m)
+        if not ok:
+            raise ScanFormatError(f"{where}: source.transform.matrix must be a 4x4 list of finite numbers")
 
 
 def _parse_material(value: Any, path: Path) -> MaterialParams:
@@ -294,7 +338,7 @@ def load_scan(folder: str | Path) -> Scan:
         landmarks68_vertex_ids=landmark_ids,
         material=material,
         licence=str(meta.get("licence", "unknown")),
-        source=str(meta.get("source", "unknown")),
+        source=meta.get("source", "unknown"),
         source_vertex_ids=src,
     )
 
@@ -320,6 +364,7 @@ def validate_scan(scan: Scan) -> None:
         raise ValueError("Scan.landmarks68_vertex_ids must be (68,)")
     if scan.source_vertex_ids is not None and np.asarray(scan.source_vertex_ids).shape != (v.shape[0],):
         raise ValueError("Scan.source_vertex_ids must be (V,)")
+    check_source(scan.source, "Scan.source")
 
 
 def obj_arrays(scan: Scan) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:

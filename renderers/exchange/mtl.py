@@ -1,0 +1,199 @@
+"""Wavefront MTL reading (materials of an OBJ as scanning services and DCC tools export them) and texture paths.
+
+Statements used: ``newmtl``, ``Kd``, ``Ks``, ``Pr``, ``map_Kd``, ``map_Ks``, ``map_Pr``, ``norm``, ``map_Bump``
+/ ``bump`` / ``map_bump``. Texture statements take options before the file name (the file name may contain
+spaces): ``-bm mult`` (bump/normal strength), ``-o``/``-s``/``-t`` (offset, scale, turbulence: 1 to 3 numbers),
+``-mm base gain``, ``-clamp``, ``-blendu``, ``-blendv``, ``-cc``, ``-boost``, ``-texres``, ``-imfchan``, ``-type``.
+An option not in that list is an error naming the line. Other statements (``Ka``, ``Ns``, ``d``, ``illum``,
+``map_d``, ...) are reported as ignored. Texture paths may be relative to the MTL's folder, absolute, or written
+with backslashes; a path that exists only with different letter case is an error that names both spellings.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from renderers.exchange import ScanFormatError
+
+log = logging.getLogger(__name__)
+
+# texture statement → map kind of the scan format
+MAP_STATEMENTS = {
+    "map_kd": "diffuse",
+    "map_ks": "specular",
+    "map_pr": "roughness",
+    "norm": "normal",
+    "map_bump": "normal",
+    "bump": "normal",
+}
+# option → (min, max) number of arguments
+MAP_OPTIONS = {
+    "-bm": (1, 1), "-o": (1, 3), "-s": (1, 3), "-t": (1, 3), "-mm": (2, 2), "-clamp": (1, 1), "-blendu": (1, 1),
+    "-blendv": (1, 1), "-cc": (1, 1), "-boost": (1, 1), "-texres": (1, 1), "-imfchan": (1, 1), "-type": (1, 1),
+}
+_NUMBER = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
+_WINDOWS_ABS = re.compile(r"^[A-Za-z]:/")
+
+
+@dataclass(frozen=True)
+class TextureRef:
+    """One texture statement: the resolved file, the text as written, its options and where it was written."""
+
+    path: Path
+    written: str
+    statement: str
+    options: dict[str, tuple[str, ...]]
+    where: str  # "<mtl file>:<line>"
+    note: str = ""  # how the path was resolved when it was not taken as written
+
+
+@dataclass(frozen=True)
+class MtlMaterial:
+    """A material: linear constants (``kd``, ``ks`` RGB; ``pr`` roughness) and its texture maps by kind."""
+
+    name: str
+    kd: tuple[float, float, float] | None = None
+    ks: tuple[float, float, float] | None = None
+    pr: float | None = None
+    maps: dict[str, TextureRef] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class MtlFile:
+    path: Path
+    materials: dict[str, MtlMaterial]
+    ignored: tuple[str, ...]  # statements read but not used (reported in the import record)
+
+
+def resolve_texture(written: str, mtl_path: Path, where: str, statement: str) -> tuple[Path, str]:
+    """The texture file a statement names: (path, note). Backslashes become slashes; a relative name is looked up
+    beside the MTL; an absolute one that does not exist falls back to its file name beside the MTL (noted).
+    Raises ScanFormatError for a missing file (and names the other spelling for a letter-case mismatch)."""
+    text = written.strip().strip('"').replace("\\", "/")
+    base = mtl_path.parent
+    candidates: list[tuple[Path, str]] = []
+    if text.startswith("/") or _WINDOWS_ABS.match(text):
+        candidates.append((Path(text), ""))
+        candidates.append((base / Path(text).name, f"absolute path {written!r} not found; used {Path(text).name} "
+                                                    "beside the MTL"))
+    else:
+        candidates.append((base / text, "" if text == written.strip() else f"{written!r} read as {text!r}"))
+    for cand, note in candidates:
+        if cand.is_file():
+            return cand, note
+    for cand, _ in candidates:  # a name that exists with other letter case: say so (file systems differ)
+        parent = cand.parent
+        if parent.is_dir():
+            other = [p for p in parent.iterdir() if p.name.lower() == cand.name.lower() and p.name != cand.name]
+            if other:
+                raise ScanFormatError(
+                    f"{where}: {statement} texture {cand.name!r} not found but {other[0].name!r} exists (names "
+                    f"differ in letter case); write {other[0].name} in the MTL or rename the file")
+    raise ScanFormatError(
+        f"{where}: {statement} texture {written.strip()!r} not found (looked for {candidates[0][0]}); "
+        "put the texture there or fix the path in the MTL")
+
+
+def _parse_map(tokens: list[str], where: str, statement: str) -> tuple[dict[str, tuple[str, ...]], str]:
+    options: dict[str, tuple[str, ...]] = {}
+    i = 0
+    while i < len(tokens) and tokens[i].startswith("-") and not _NUMBER.match(tokens[i]):
+        opt = tokens[i].lower()
+        if opt not in MAP_OPTIONS:
+            raise ScanFormatError(
+                f"{where}: unknown option {tokens[i]!r} in {statement}; remove it (known: {' '.join(MAP_OPTIONS)})")
+        lo, hi = MAP_OPTIONS[opt]
+        args: list[str] = []
+        j = i + 1
+        while j < len(tokens) and len(args) < hi and (len(args) < lo or _NUMBER.match(tokens[j])):
+            args.append(tokens[j])
+            j += 1
+        if len(args) < lo or j >= len(tokens):
+            raise ScanFormatError(f"{where}: {statement} option {opt} needs {lo} value(s) and a file name after it; "
+                                  "fix the statement")
+        options[opt] = tuple(args)
+        i = j
+    name = " ".join(tokens[i:])
+    if not name:
+        raise ScanFormatError(f"{where}: {statement} has no file name; give the texture file")
+    return options, name
+
+
+def _floats(tokens: list[str], where: str, n: int) -> tuple[float, ...]:
+    try:
+        vals = [float(t) for t in tokens[:n]]
+    except ValueError as exc:
+        raise ScanFormatError(f"{where}: expected {n} number(s), got {' '.join(tokens)!r}; fix the value") from exc
+    if len(vals) == 1 and n == 3:  # "Kd 0.5" means grey
+        vals = vals * 3
+    if len(vals) != n:
+        raise ScanFormatError(f"{where}: expected {n} number(s), got {' '.join(tokens)!r}; fix the value")
+    return tuple(vals)
+
+
+def read_mtl(path: str | Path) -> MtlFile:
+    """Parse an MTL file into its materials; texture files are resolved (and must exist)."""
+    p = Path(path)
+    try:
+        lines = p.read_text(encoding="utf-8", errors="replace").splitlines()
+    except OSError as exc:
+        raise ScanFormatError(f"{p}: cannot read the material file ({exc}); check the mtllib name in the OBJ") from exc
+    materials: dict[str, dict] = {}
+    current: dict | None = None
+    ignored: set[str] = set()
+    for lineno, raw in enumerate(lines, start=1):
+        tokens = raw.strip().split()
+        if not tokens or tokens[0].startswith("#"):
+            continue
+        key, rest = tokens[0].lower(), tokens[1:]
+        where = f"{p}:{lineno}"
+        if key == "newmtl":
+            name = " ".join(rest)
+            current = materials.setdefault(name, {"name": name, "maps": {}})
+            continue
+        if current is None:
+            raise ScanFormatError(f"{where}: {tokens[0]} before any newmtl; start the file with 'newmtl NAME'")
+        if key == "kd":
+            current["kd"] = _floats(rest, where, 3)
+        elif key == "ks":
+            current["ks"] = _floats(rest, where, 3)
+        elif key == "pr":
+            current["pr"] = _floats(rest, where, 1)[0]
+        elif key in MAP_STATEMENTS:
+            kind = MAP_STATEMENTS[key]
+            options, written = _parse_map(rest, where, tokens[0])
+            if kind in current["maps"]:
+                raise ScanFormatError(f"{where}: material {current['name']!r} has a second {kind} map "
+                                      f"({current['maps'][kind].statement} and {tokens[0]}); keep one")
+            resolved, note = resolve_texture(written, p, where, tokens[0])
+            current["maps"][kind] = TextureRef(resolved, written, tokens[0], options, where, note)
+        else:
+            ignored.add(tokens[0])
+    mats = {name: MtlMaterial(name=m["name"], kd=m.get("kd"), ks=m.get("ks"), pr=m.get("pr"), maps=m["maps"])
+            for name, m in materials.items()}
+    return MtlFile(path=p, materials=mats, ignored=tuple(sorted(ignored)))
+
+
+def obj_material_refs(path: str | Path) -> tuple[list[str], list[tuple[str, int]], bool]:
+    """The ``mtllib`` file names, per ``f`` line in file order the ``usemtl`` name in force (``""`` before any)
+    with the line's corner count (so polygons map onto ``read_obj``'s fan triangles), and whether ``vn`` lines
+    exist."""
+    libs: list[str] = []
+    per_face: list[tuple[str, int]] = []
+    current = ""
+    has_vn = False
+    with open(path, encoding="utf-8", errors="replace") as fh:
+        for raw in fh:
+            head = raw[:7]
+            if head.startswith(("f ", "f\t")):
+                per_face.append((current, len(raw.split()) - 1))
+            elif head.startswith("vn"):
+                has_vn = True
+            elif head.startswith("usemtl"):
+                current = raw[6:].strip()
+            elif head.startswith("mtllib"):
+                libs.append(raw[6:].strip())
+    return libs, per_face, has_vn

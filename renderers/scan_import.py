@@ -1,0 +1,757 @@
+"""Scans as users hold them → scan folders in the toolkit's format (``datagen scan import``; docs/scan_format.md,
+"Importing scans").
+
+One pipeline, one direction: **read** the source (OBJ + MTL; glTF/GLB; PLY/OBJ with vertex colours and no UVs)
+into a validated :class:`SourceMesh` → check the UV layout (one 0–1 tile, materials that do not overlap) →
+**maps** merged per kind over the materials, with the colour handling of each map (colour maps sRGB-decoded,
+data maps plain values; normal maps checked for object space and DirectX green) → **units** (m / cm / mm from the
+head's size, or given) and **axes** (``up``/``front`` given, or a face-based finder ``orient``, or the geometric
+guess) → a :class:`renderers.scan.Scan` written by :func:`renderers.scan.write_scan`, with everything that was
+done recorded in ``scan.json`` ``source``.
+
+Orientation, in order: ``up`` and ``front`` (both given) fix it; otherwise :func:`guess_orientation` (documented
+geometric rule) gives a first rotation and, when ``orient`` is passed, ``orient(scan, guess)`` may correct it:
+it receives the scan in metres already turned by ``guess`` (3x3, source → world) and returns a 3x3 world
+rotation applied on top (``None`` keeps the guess). A face-based finder plugs in there.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import shutil
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from manifests.files import sha256_file
+from manifests.imageio import srgb_decode
+from renderers.exchange import ScanFormatError
+from renderers.exchange.maps import decode_normal_map
+from renderers.exchange.mtl import obj_material_refs, read_mtl
+from renderers.exchange.obj import read_obj
+from renderers.exchange.textures import Texture, read_texture
+from renderers.mesh import seam_continuous_normals, split_seams
+from renderers.scan import MaterialParams, Scan, write_scan
+from renderers.uv_raster import bake_vertex_attribute, fill_gutters, rasterize_uv
+
+log = logging.getLogger(__name__)
+
+IMPORTER = "datagen scan import (renderers.scan_import)"
+MESH_SUFFIXES = (".obj", ".gltf", ".glb", ".ply")
+UNITS_PER_METRE = {"m": 1.0, "cm": 100.0, "mm": 1000.0, "in": 1000.0 / 25.4}
+HEAD_EXTENT_M = 0.25  # a head (with some neck) is about this large along its longest axis
+UNIT_TOLERANCE = 3.2  # the detected unit must bring the size within this factor of HEAD_EXTENT_M
+AXES = {"+x": (1.0, 0.0, 0.0), "-x": (-1.0, 0.0, 0.0), "+y": (0.0, 1.0, 0.0), "-y": (0.0, -1.0, 0.0),
+        "+z": (0.0, 0.0, 1.0), "-z": (0.0, 0.0, -1.0)}
+UDIM_TOLERANCE = 1e-4  # UVs this far outside [0, 1] still count as the first tile (exporters round)
+OVERLAP_RASTER_PX = 512  # resolution of the material-overlap and material-id rasters
+OVERLAP_FRACTION = 0.002  # materials sharing more than this fraction of the tile overlap
+OBJECT_SPACE_MEAN_Z = 0.5  # a tangent-space map is mostly blue: mean z below this looks object-space
+GREEN_CORRELATION = 0.2  # |integrability correlation| above this decides the green convention
+DEFAULT_BAKE_PX = 1024
+
+OrientFn = Callable[[Scan, np.ndarray], "np.ndarray | None"]
+
+
+@dataclass(frozen=True)
+class MapSource:
+    """One texture of one material: ``load()`` gives the :class:`Texture`; ``label`` names it in messages and in
+    the record; ``channel`` picks one channel (roughness); ``scale`` multiplies the decoded values (glTF factors,
+    MTL ``-bm`` for normals)."""
+
+    label: str
+    load: Callable[[], Texture]
+    key: str  # identity: two materials naming the same file share it
+    channel: int | None = None
+    scale: float = 1.0
+    notes: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class MaterialSource:
+    name: str
+    maps: dict[str, MapSource] = field(default_factory=dict)  # kind → map ("diffuse", "specular", "roughness", "normal")
+    diffuse_constant: tuple[float, float, float] | None = None  # linear
+    roughness_constant: float | None = None
+
+
+@dataclass(frozen=True)
+class SourceMesh:
+    """What a reader found, in file units and file axes. ``face_material`` (F,) indexes ``materials``."""
+
+    format: str
+    path: Path
+    positions: np.ndarray
+    texcoords: np.ndarray
+    face_v: np.ndarray
+    face_vt: np.ndarray
+    face_material: np.ndarray
+    materials: tuple[MaterialSource, ...]
+    files: tuple[Path, ...]
+    notes: tuple[str, ...] = ()
+    file_axes: tuple[str, str] | None = None  # (up, front) the format defines (glTF: +Y up, +Z front)
+    baked: dict[str, np.ndarray] = field(default_factory=dict)  # kind → linear map made by the reader (bakes)
+
+
+@dataclass(frozen=True)
+class ImportOptions:
+    """``units`` (m/cm/mm/in) or None = detect; ``up``/``front`` (``+x`` …) or None = find; ``normal_green``
+    ``auto``/``opengl``/``directx``; ``bake_px`` texture size for vertex-colour bakes; ``texture_format`` of
+    the written maps; ``scan_id`` (default: the source's file stem)."""
+
+    units: str | None = None
+    up: str | None = None
+    front: str | None = None
+    normal_green: str = "auto"
+    bake_px: int = DEFAULT_BAKE_PX
+    texture_format: str = "png"
+    scan_id: str | None = None
+
+
+# --------------------------------------------------------------------------- readers
+
+
+def _file_texture(path: Path) -> Callable[[], Texture]:
+    return lambda: read_texture(path)
+
+
+def read_obj_source(path: Path) -> SourceMesh:
+    """OBJ + MTL with UVs (an OBJ without ``vt`` lines goes to :func:`read_vertex_colour_source`)."""
+    obj = read_obj(path)
+    libs, per_face, has_vn = obj_material_refs(path)
+    names: list[str] = []
+    materials: list[MaterialSource] = []
+    files = [path]
+    notes = []
+    if has_vn:
+        notes.append("vertex normals (vn) ignored: the format recomputes them from the geometry")
+    mtl_materials: dict[str, Any] = {}
+    for lib in libs:
+        mtl_path = path.parent / lib.replace("\\", "/")
+        if not mtl_path.is_file():
+            raise ScanFormatError(f"{path}: mtllib {lib!r} not found beside the OBJ; put {Path(lib).name} there "
+                                  "or fix the mtllib line")
+        mtl = read_mtl(mtl_path)
+        files.append(mtl_path)
+        if mtl.ignored:
+            notes.append(f"{mtl_path.name}: statements ignored: {' '.join(mtl.ignored)}")
+        mtl_materials.update(mtl.materials)
+    used = list(dict.fromkeys(name for name, _ in per_face))
+    for name in used:
+        m = mtl_materials.get(name)
+        if m is None:
+            if name:
+                notes.append(f"usemtl {name!r} has no definition in the MTL: defaults")
+            materials.append(MaterialSource(name=name or "(none)"))
+            names.append(name)
+            continue
+        maps: dict[str, MapSource] = {}
+        for kind, ref in m.maps.items():
+            opts = dict(ref.options)
+            map_notes = [ref.note] if ref.note else []
+            scale = 1.0
+            channel = None
+            for opt, vals in opts.items():
+                if opt == "-bm":
+                    if kind != "normal":
+                        raise ScanFormatError(f"{ref.where}: -bm applies to bump/normal maps, not {ref.statement}; "
+                                              "remove it")
+                    scale = float(vals[0])
+                elif opt in ("-o", "-s"):
+                    default = 0.0 if opt == "-o" else 1.0
+                    if any(float(v) != default for v in vals):
+                        raise ScanFormatError(
+                            f"{ref.where}: {ref.statement} {opt} {' '.join(vals)} moves the texture on the UVs; "
+                            "bake the offset/scale into the UVs and remove the option")
+                elif opt == "-mm":
+                    if (float(vals[0]), float(vals[1])) != (0.0, 1.0):
+                        raise ScanFormatError(f"{ref.where}: {ref.statement} -mm {' '.join(vals)} remaps the values; "
+                                              "bake it into the texture and remove the option")
+                elif opt == "-imfchan":
+                    channel = "rgbmlz".find(vals[0].lower())
+                    if channel < 0 or channel > 2:
+                        raise ScanFormatError(f"{ref.where}: -imfchan {vals[0]} is not r, g or b; give r, g or b")
+                else:
+                    map_notes.append(f"{ref.statement} option {opt} {' '.join(vals)} ignored (no effect on values)")
+            maps[kind] = MapSource(label=os.path.relpath(ref.path, path.parent), load=_file_texture(ref.path),
+                                   key=str(ref.path.resolve()), channel=channel, scale=scale, notes=tuple(map_notes))
+            if ref.path not in files:
+                files.append(ref.path)
+        if m.ks is not None and "specular" not in maps:
+            notes.append(f"material {name!r}: Ks {m.ks} ignored (a Phong constant, not the format's F0 scale)")
+        if m.kd is not None and "diffuse" in maps:
+            notes.append(f"material {name!r}: Kd ignored (map_Kd gives the colour)")
+        materials.append(MaterialSource(name=name, maps=maps, diffuse_constant=m.kd if "diffuse" not in maps else None,
+                                        roughness_constant=m.pr))
+        names.append(name)
+    index = {n: i for i, n in enumerate(names)}
+    poly_mat = np.array([index[n] for n, _ in per_face], np.int64)
+    n_tri = np.array([max(c - 2, 0) for _, c in per_face], np.int64)
+    face_material = np.repeat(poly_mat, n_tri)
+    if face_material.shape[0] != obj.face_v.shape[0]:  # continuation lines or odd records: one material
+        log.warning("%s: could not map usemtl onto faces; treating all faces as one material", path)
+        face_material = np.zeros(obj.face_v.shape[0], np.int64)
+        materials = materials[:1] or [MaterialSource(name="(none)")]
+    return SourceMesh(format="obj+mtl", path=path, positions=obj.positions, texcoords=obj.texcoords,
+                      face_v=obj.face_v, face_vt=obj.face_vt, face_material=face_material,
+                      materials=tuple(materials), files=tuple(files), notes=tuple(notes))
+
+
+def _pil_texture(image: Any, label: str) -> Callable[[], Texture]:
+    def load() -> Texture:
+        arr = np.asarray(image)
+        if arr.dtype == np.uint16 or str(getattr(image, "mode", "")).startswith("I;16"):
+            pix, enc = arr.astype(np.float32) / 65535.0, "16-bit"
+        elif arr.dtype == np.uint8:
+            pix, enc = arr.astype(np.float32) / 255.0, "8-bit"
+        elif arr.dtype == bool:
+            pix, enc = arr.astype(np.float32), "8-bit"
+        else:
+            pix, enc = arr.astype(np.float32), "float"
+        if pix.ndim == 2:
+            pix = pix[..., None]
+        if pix.shape[0] != pix.shape[1]:
+            import cv2
+
+            n = max(pix.shape[:2])
+            pix = cv2.resize(pix, (n, n), interpolation=cv2.INTER_LINEAR)
+            pix = pix[..., None] if pix.ndim == 2 else pix
+        return Texture(path=Path(label), pixels=np.ascontiguousarray(pix), encoding=enc)
+
+    return load
+
+
+def _gltf_files(path: Path) -> list[Path]:
+    files = [path]
+    if path.suffix.lower() == ".gltf":
+        try:
+            doc = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ScanFormatError(f"{path}: not valid glTF JSON ({exc}); re-export it") from exc
+        for item in [*doc.get("buffers", []), *doc.get("images", [])]:
+            uri = item.get("uri") if isinstance(item, dict) else None
+            if isinstance(uri, str) and not uri.startswith("data:"):
+                ref = path.parent / uri
+                if not ref.is_file():
+                    raise ScanFormatError(f"{path}: references {uri!r}, which is missing; put it beside the file")
+                files.append(ref)
+    return files
+
+
+def read_gltf_source(path: Path) -> SourceMesh:
+    """glTF 2.0 / GLB through trimesh: every mesh primitive (node transforms applied) is one material with its
+    ``baseColorTexture``, ``normalTexture`` and ``metallicRoughnessTexture`` (roughness = green channel)."""
+    import trimesh
+
+    files = _gltf_files(path)
+    try:
+        scene = trimesh.load(str(path), force="scene", process=False)
+    except Exception as exc:  # trimesh raises many types for malformed files
+        raise ScanFormatError(f"{path}: not a readable glTF/GLB ({exc}); re-export it") from exc
+    meshes = [g for g in scene.dump() if isinstance(g, trimesh.Trimesh)]
+    if not meshes:
+        raise ScanFormatError(f"{path}: holds no triangle mesh; export the head as a mesh")
+    pos_all, uv_all, faces_all, mats, fmat = [], [], [], [], []
+    offset = 0
+    notes = []
+    for k, mesh in enumerate(meshes):
+        uv = getattr(mesh.visual, "uv", None)
+        if uv is None or len(uv) != len(mesh.vertices):
+            raise ScanFormatError(f"{path}: mesh {k} has no TEXCOORD_0; export the head with UVs")
+        mat = getattr(mesh.visual, "material", None)
+        maps: dict[str, MapSource] = {}
+        constant = None
+        rough_const = None
+        label = f"{path.name}#mesh{k}"
+        if mat is not None:
+            base = getattr(mat, "baseColorTexture", None)
+            factor = getattr(mat, "baseColorFactor", None)
+            f = None if factor is None else np.asarray(factor, np.float64)[:3]
+            if f is not None and f.max() > 1.0:  # trimesh keeps factors as 0-255 integers
+                f = f / 255.0
+            if base is not None:
+                scale = 1.0 if f is None else float(np.mean(f))
+                if f is not None and not np.allclose(f, f[0]):
+                    notes.append(f"{label}: baseColorFactor {f.tolist()} applied as its mean {scale:.4g}")
+                maps["diffuse"] = MapSource(label=f"{label}.baseColorTexture", load=_pil_texture(base, label),
+                                            key=f"{label}.base", scale=scale)
+            elif f is not None:
+                constant = tuple(float(x) for x in f)
+            normal = getattr(mat, "normalTexture", None)
+            if normal is not None:
+                maps["normal"] = MapSource(label=f"{label}.normalTexture", load=_pil_texture(normal, label),
+                                           key=f"{label}.normal")
+            mr = getattr(mat, "metallicRoughnessTexture", None)
+            rf = getattr(mat, "roughnessFactor", None)
+            if mr is not None:
+                maps["roughness"] = MapSource(label=f"{label}.metallicRoughnessTexture (G)",
+                                              load=_pil_texture(mr, label), key=f"{label}.mr", channel=1,
+                                              scale=1.0 if rf is None else float(rf))
+            elif rf is not None:
+                rough_const = float(rf)
+        mats.append(MaterialSource(name=label, maps=maps, diffuse_constant=constant, roughness_constant=rough_const))
+        pos_all.append(np.asarray(mesh.vertices, np.float64))
+        uv_all.append(np.asarray(uv, np.float64))
+        faces_all.append(np.asarray(mesh.faces, np.int64) + offset)
+        fmat.append(np.full(len(mesh.faces), k, np.int64))
+        offset += len(mesh.vertices)
+    positions = np.concatenate(pos_all)
+    welded, inverse = np.unique(positions, axis=0, return_inverse=True)  # glTF splits vertices at UV seams
+    inverse = inverse.reshape(-1)
+    faces = np.concatenate(faces_all)
+    notes.append(f"{positions.shape[0]} glTF vertices welded into {welded.shape[0]} positions (split at UV seams)")
+    return SourceMesh(format="gltf", path=path, positions=welded, texcoords=np.concatenate(uv_all),
+                      face_v=inverse[faces], face_vt=faces, face_material=np.concatenate(fmat),
+                      materials=tuple(mats), files=tuple(files), notes=tuple(notes), file_axes=("+y", "+z"))
+
+
+def read_vertex_colour_source(path: Path, bake_px: int) -> SourceMesh:
+    """PLY (or OBJ without UVs) with vertex colours: unwrapped with xatlas, colours (8-bit sRGB-encoded, decoded to
+    linear) interpolated over each triangle into a ``bake_px``² diffuse map."""
+    import trimesh
+    import xatlas
+
+    try:
+        mesh = trimesh.load(str(path), force="mesh", process=False)
+    except Exception as exc:
+        raise ScanFormatError(f"{path}: not a readable mesh ({exc}); re-export it") from exc
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise ScanFormatError(f"{path}: holds no triangle mesh; export the head as a mesh")
+    positions = np.asarray(mesh.vertices, np.float64)
+    faces = np.asarray(mesh.faces, np.int64)
+    notes = []
+    colours = None
+    if getattr(mesh.visual, "kind", None) == "vertex":
+        colours = np.asarray(mesh.visual.vertex_colors)[:, :3]
+    if colours is None or len(colours) != len(positions):
+        raise ScanFormatError(f"{path}: has neither UVs nor vertex colours; export it with a texture and UVs, "
+                              "or with vertex colours")
+    vmap, indices, uvs = xatlas.parametrize(positions.astype(np.float32), faces.astype(np.uint32))
+    vmap = vmap.astype(np.int64)
+    indices = indices.astype(np.int64)
+    uvs = uvs.astype(np.float64)
+    linear = srgb_decode(colours.astype(np.float32) / 255.0).reshape(-1, 3)
+    tri, bary = rasterize_uv(uvs, indices, bake_px)
+    baked = bake_vertex_attribute(linear[vmap], indices, tri, bary)
+    baked = fill_gutters(baked, tri >= 0)
+    notes.append(f"no UVs: unwrapped with xatlas ({int(vmap.size)} UV vertices); vertex colours (8-bit sRGB) "
+                 f"decoded and baked into a {bake_px}x{bake_px} diffuse map")
+    return SourceMesh(format=f"{path.suffix.lower()[1:]}-vertex-colour", path=path, positions=positions,
+                      texcoords=uvs, face_v=vmap[indices], face_vt=indices,
+                      face_material=np.zeros(len(indices), np.int64), materials=(MaterialSource(name="vertex colours"),),
+                      files=(path,), notes=tuple(notes), baked={"diffuse": baked})
+
+
+def _has_texcoords(path: Path) -> bool:
+    with open(path, encoding="utf-8", errors="replace") as fh:
+        return any(line.startswith("vt ") or line.startswith("vt\t") for line in fh)
+
+
+def read_source(path: str | Path, bake_px: int = DEFAULT_BAKE_PX) -> SourceMesh:
+    """The reader for ``path``'s format (a mesh file, or a folder holding exactly one)."""
+    p = Path(path)
+    if p.is_dir():
+        found = sorted(q for q in p.iterdir() if q.suffix.lower() in MESH_SUFFIXES and q.is_file())
+        if len(found) != 1:
+            raise ScanFormatError(f"{p}: holds {len(found)} mesh files ({', '.join(q.name for q in found) or 'none'}); "
+                                  f"give the mesh file itself ({'/'.join(MESH_SUFFIXES)})")
+        p = found[0]
+    if not p.is_file():
+        raise ScanFormatError(f"{p}: no such file; give an .obj, .gltf, .glb or .ply mesh")
+    suffix = p.suffix.lower()
+    if suffix == ".obj":
+        return read_obj_source(p) if _has_texcoords(p) else read_vertex_colour_source(p, bake_px)
+    if suffix in (".gltf", ".glb"):
+        return read_gltf_source(p)
+    if suffix == ".ply":
+        return read_vertex_colour_source(p, bake_px)
+    raise ScanFormatError(f"{p}: format {suffix or '(none)'} is not imported; export OBJ + MTL, glTF/GLB or PLY")
+
+
+# --------------------------------------------------------------------------- UV layout checks
+
+
+def check_uv_layout(src: SourceMesh) -> None:
+    """Refuse UDIM tiles (UVs outside [0, 1]) and materials whose UV footprints overlap (their maps cannot be
+    merged into one map set)."""
+    used = src.texcoords[np.unique(src.face_vt)]
+    lo, hi = used.min(axis=0), used.max(axis=0)
+    if np.any(lo < -UDIM_TOLERANCE) or np.any(hi > 1 + UDIM_TOLERANCE):
+        tiles_u = int(math.floor(hi[0] - UDIM_TOLERANCE)) - int(math.floor(lo[0] + UDIM_TOLERANCE)) + 1
+        tiles_v = int(math.floor(hi[1] - UDIM_TOLERANCE)) - int(math.floor(lo[1] + UDIM_TOLERANCE)) + 1
+        raise ScanFormatError(
+            f"{src.path}: UVs span u {lo[0]:.3g}..{hi[0]:.3g}, v {lo[1]:.3g}..{hi[1]:.3g} ({tiles_u}x{tiles_v} "
+            "UDIM tiles or repeats); the format holds one 0-1 tile: re-pack the UVs into 0-1 with one texture set")
+    n_mat = len(src.materials)
+    if n_mat < 2:
+        return
+    import cv2
+
+    cover = []
+    kernel = np.ones((3, 3), np.uint8)
+    for m in range(n_mat):
+        sel = src.face_material == m
+        if not sel.any():
+            cover.append(np.zeros((OVERLAP_RASTER_PX,) * 2, bool))
+            continue
+        c = rasterize_uv(src.texcoords, src.face_vt[sel], OVERLAP_RASTER_PX)[0] >= 0
+        cover.append(cv2.erode(c.astype(np.uint8), kernel).astype(bool))  # shared chart borders are no overlap
+    for a in range(n_mat):
+        for b in range(a + 1, n_mat):
+            frac = float(np.mean(cover[a] & cover[b]))
+            if frac > OVERLAP_FRACTION:
+                raise ScanFormatError(
+                    f"{src.path}: materials {src.materials[a].name!r} and {src.materials[b].name!r} overlap on "
+                    f"{100 * frac:.1f} % of the UV tile, so their maps cannot be merged into one map set; give "
+                    "each material its own UV region (re-pack the UVs) or bake them into one texture")
+
+
+# --------------------------------------------------------------------------- maps
+
+
+def _decode(kind: str, tex: Texture, ms: MapSource) -> tuple[np.ndarray, list[str]]:
+    """Linear values of one texture for ``kind`` and the conversions done."""
+    pix = tex.pixels
+    conv = list(ms.notes) + ([tex.note] if tex.note else [])
+    if kind == "roughness":
+        ch = ms.channel if ms.channel is not None else 0
+        ch = min(ch, pix.shape[2] - 1)
+        conv.append(f"{tex.encoding}, plain values, channel {'RGBA'[ch]}")
+        out = pix[..., ch : ch + 1]
+    elif kind == "normal":
+        if pix.shape[2] < 3:
+            raise ScanFormatError(f"{tex.path}: a one-channel bump (height) map; the format needs a tangent-space "
+                                  "normal map (RGB): bake the height into normals and give that as norm")
+        rgb = pix[..., :3]
+        signed = tex.is_float and float(rgb.min()) < 0.0
+        conv.append(f"{tex.encoding}, plain values" + (", vectors as stored" if signed else ", decoded as 2·v − 1"))
+        out = decode_normal_map(rgb, from_png=not signed)
+    else:
+        rgb = np.repeat(pix[..., :1], 3, axis=2) if pix.shape[2] < 3 else pix[..., :3]
+        if kind == "diffuse" and not tex.is_float:
+            out = srgb_decode(rgb)
+            conv.append(f"{tex.encoding}, sRGB-decoded to linear")
+        else:
+            out = np.ascontiguousarray(rgb, np.float32)
+            conv.append(f"{tex.encoding}, " + ("linear as stored" if kind == "diffuse" else "plain values"))
+    if ms.scale != 1.0 and kind != "normal":
+        out = out * np.float32(ms.scale)
+        conv.append(f"multiplied by {ms.scale:.6g}")
+    return np.ascontiguousarray(out, np.float32), conv
+
+
+def _material_id_map(src: SourceMesh, size: int) -> np.ndarray:
+    """(size, size) int: the material whose faces cover each texel; uncovered texels take the nearest one."""
+    import cv2
+
+    n = min(size, OVERLAP_RASTER_PX * 2)
+    tri = rasterize_uv(src.texcoords, src.face_vt, n)[0]
+    ids = np.where(tri >= 0, src.face_material[np.maximum(tri, 0)], -1)
+    if np.any(ids < 0):
+        _, labels = cv2.distanceTransformWithLabels((ids < 0).astype(np.uint8), cv2.DIST_L2, 5,
+                                                    labelType=cv2.DIST_LABEL_PIXEL)
+        covered = ids >= 0
+        label_of = np.zeros(int(labels.max()) + 1, np.int64)
+        label_of[labels[covered]] = ids[covered]
+        ids = label_of[labels]
+    if n != size:
+        ids = cv2.resize(ids.astype(np.int32), (size, size), interpolation=cv2.INTER_NEAREST)
+    return ids
+
+
+def _constant(kind: str, m: MaterialSource) -> tuple[np.ndarray | None, str]:
+    if kind == "diffuse" and m.diffuse_constant is not None:
+        return np.array(m.diffuse_constant, np.float32), f"material {m.name!r}: constant {m.diffuse_constant} (linear)"
+    if kind == "roughness" and m.roughness_constant is not None:
+        return np.array([m.roughness_constant], np.float32), f"material {m.name!r}: constant {m.roughness_constant}"
+    return None, ""
+
+
+def merge_maps(src: SourceMesh, kind: str) -> tuple[np.ndarray | None, dict[str, Any]]:
+    """The linear map of ``kind`` over all materials (None when no material has one) and its record
+    ``{"files": [...], "conversions": [...]}``. Materials with different textures are merged by the UV region
+    their faces cover; a material without a map of this kind contributes its constant (or the default)."""
+    import cv2
+
+    used_mats = sorted(set(np.unique(src.face_material).tolist()))
+    sources = {m: src.materials[m].maps.get(kind) for m in used_mats}
+    constants = {m: _constant(kind, src.materials[m]) for m in used_mats}
+    if all(s is None for s in sources.values()) and all(c[0] is None for c in constants.values()):
+        return None, {}
+    record: dict[str, Any] = {"files": [], "conversions": []}
+    decoded: dict[str, np.ndarray] = {}
+    for ms in sources.values():
+        if ms is not None and ms.key not in decoded:
+            tex = ms.load()
+            decoded[ms.key], conv = _decode(kind, tex, ms)
+            record["files"].append(ms.label)
+            record["conversions"].extend(f"{ms.label}: {c}" for c in conv)
+    keys = {None if s is None else s.key for s in sources.values()}
+    if len(keys) == 1 and None not in keys:
+        return decoded[next(iter(keys))], record
+    size = max([d.shape[0] for d in decoded.values()] or [DEFAULT_BAKE_PX // 2])
+    channels = 1 if kind == "roughness" else 3
+    default = {"diffuse": 0.5, "specular": 1.0, "roughness": float("nan"), "normal": 0.0}[kind]
+    ids = _material_id_map(src, size)
+    out = np.empty((size, size, channels), np.float32)
+    for m in used_mats:
+        sel = ids == m
+        ms = sources[m]
+        if ms is not None:
+            img = decoded[ms.key]
+            if img.shape[0] != size:
+                img = cv2.resize(img, (size, size), interpolation=cv2.INTER_LINEAR).reshape(size, size, -1)
+            out[sel] = img[sel]
+        else:
+            const, text = constants[m]
+            if const is None:
+                const = np.array([0.0, 0.0, 1.0] if kind == "normal" else [default] * channels, np.float32)
+                text = f"material {src.materials[m].name!r}: no {kind} map, default"
+            out[sel] = const[:channels]
+            record["conversions"].append(text)
+    if len(used_mats) > 1:
+        record["conversions"].append(f"{len(used_mats)} materials merged into one {size}x{size} map by UV region")
+    return out, record
+
+
+def normal_green_correlation(normal_map: np.ndarray, stride: int = 1) -> float:
+    """Integrability test of a tangent-space normal map: for n ∝ (−∂h/∂u, −∂h/∂v, 1) (OpenGL, green = +v) the
+    mixed derivatives agree, ∂n_x/∂v = ∂n_y/∂u; with DirectX green (n_y negated) they are opposite. Returns the
+    correlation of ∂n_x/∂v with ∂n_y/∂u over the map (image rows run toward −v): > 0 OpenGL, < 0 DirectX,
+    near 0 undetermined (a map without relief)."""
+    n = np.asarray(normal_map, np.float32)[::stride, ::stride]
+    z = np.maximum(n[..., 2], 0.05)
+    gx, gy = n[..., 0] / z, n[..., 1] / z  # −∂h/∂u, −∂h/∂v (up to scale)
+    dgx_dv = -(gx[2:, 1:-1] - gx[:-2, 1:-1])  # rows increase toward −v
+    dgy_du = gy[1:-1, 2:] - gy[1:-1, :-2]
+    a, b = dgx_dv.ravel().astype(np.float64), dgy_du.ravel().astype(np.float64)
+    a, b = a - a.mean(), b - b.mean()
+    den = math.sqrt(float(np.dot(a, a)) * float(np.dot(b, b)))
+    return float(np.dot(a, b) / den) if den > 0 else 0.0
+
+
+def check_normal_map(normal_map: np.ndarray, label: str, green: str) -> tuple[np.ndarray, list[str]]:
+    """Refuse object-space maps; detect (``green="auto"``) or apply the green convention. Returns the OpenGL map
+    and what was done."""
+    mean_z = float(normal_map[..., 2].mean())
+    if mean_z < OBJECT_SPACE_MEAN_Z:
+        raise ScanFormatError(
+            f"{label}: looks like an object-space normal map (mean z = {mean_z:.2f}; a tangent-space map is mostly "
+            "blue, z ≈ 1); re-bake it as a tangent-space (OpenGL) normal map")
+    notes = []
+    if green == "auto":
+        corr = normal_green_correlation(normal_map, stride=max(1, normal_map.shape[0] // 2048))
+        if corr < -GREEN_CORRELATION:
+            green = "directx"
+            notes.append(f"DirectX green detected (integrability correlation {corr:.2f}): green flipped to OpenGL")
+        elif corr > GREEN_CORRELATION:
+            green = "opengl"
+            notes.append(f"OpenGL green (integrability correlation {corr:.2f})")
+        else:
+            green = "opengl"
+            notes.append(f"green convention undetermined (correlation {corr:.2f}): kept as OpenGL")
+    else:
+        notes.append(f"green convention {green} (given)" + (": green flipped to OpenGL" if green == "directx" else ""))
+    if green == "directx":
+        normal_map = normal_map.copy()
+        normal_map[..., 1] *= -1.0
+    return normal_map, notes
+
+
+# --------------------------------------------------------------------------- units and axes
+
+
+def detect_units(positions: np.ndarray) -> tuple[str, float]:
+    """(unit, extent) from the bounding box's largest side: the unit among m / cm / mm that brings it nearest (in
+    ratio) to a head's :data:`HEAD_EXTENT_M`; refused when even that one is off by more than
+    :data:`UNIT_TOLERANCE`."""
+    extent = float(np.max(np.ptp(positions, axis=0)))
+    if not extent > 0:
+        raise ScanFormatError("mesh: all vertices coincide; the mesh is empty")
+    best = min(("m", "cm", "mm"), key=lambda u: abs(math.log(extent / UNITS_PER_METRE[u] / HEAD_EXTENT_M)))
+    size_m = extent / UNITS_PER_METRE[best]
+    if not HEAD_EXTENT_M / UNIT_TOLERANCE <= size_m <= HEAD_EXTENT_M * UNIT_TOLERANCE:
+        raise ScanFormatError(
+            f"mesh: bounding box is {extent:.4g} units, not a head in m, cm or mm; give the unit with --units")
+    return best, extent
+
+
+def axes_rotation(up: str, front: str) -> np.ndarray:
+    """3x3 rotation taking the source's ``up`` axis to +Y and its ``front`` (where the face looks) to +Z."""
+    u, f = np.array(AXES[up]), np.array(AXES[front])
+    if abs(float(np.dot(u, f))) > 0.5:
+        raise ScanFormatError(f"--up {up} --front {front}: the axes must be perpendicular; pick two different axes")
+    return np.stack([np.cross(u, f), u, f])
+
+
+def guess_orientation(positions: np.ndarray) -> tuple[np.ndarray, str, str, str]:
+    """Geometric guess of (rotation, up, front, rule): up = the bounding box's longest axis, positive end; front =
+    the longer of the other two (a head is deeper than wide), toward its sharper end (the nose: fewer vertices
+    within 3 % of the extent from the extreme than the back of the head)."""
+    p = np.asarray(positions, np.float64)
+    ext = np.ptp(p, axis=0)
+    order = np.argsort(-ext, kind="stable")
+    up_axis, front_axis = int(order[0]), int(order[1])
+    c = p[:, front_axis]
+    band = 0.03 * ext[front_axis]
+    n_plus = int(np.sum(c >= c.max() - band))
+    n_minus = int(np.sum(c <= c.min() + band))
+    up = "+" + "xyz"[up_axis]
+    front = ("+" if n_plus <= n_minus else "-") + "xyz"[front_axis]
+    rule = (f"geometric guess: up = longest axis ({up}), front = sharper end of the next longest ({front}; "
+            f"{min(n_plus, n_minus)} vs {max(n_plus, n_minus)} vertices near the ends)")
+    return axes_rotation(up, front), up, front, rule
+
+
+# --------------------------------------------------------------------------- the pipeline
+
+
+def _rel(path: Path, base: Path) -> str:
+    return Path(os.path.relpath(path.resolve(), base.resolve())).as_posix()
+
+
+def build_scan(src: SourceMesh, options: ImportOptions, orient: OrientFn | None = None) -> Scan:
+    """A :class:`Scan` in the toolkit's frame from ``src``, with the import record as ``source``."""
+    check_uv_layout(src)
+    base = src.path.parent
+    maps_record: dict[str, Any] = {}
+    merged: dict[str, np.ndarray] = {}
+    for kind in ("diffuse", "specular", "roughness", "normal"):
+        if kind in src.baked:
+            merged[kind] = src.baked[kind]
+            maps_record[kind] = {"files": [src.path.name], "conversions": ["baked from vertex colours (linear)"]}
+            continue
+        img, rec = merge_maps(src, kind)
+        if img is not None:
+            merged[kind], maps_record[kind] = img, rec
+    material = MaterialParams()
+    normal_strengths = {ms.scale for m in src.materials for k, ms in m.maps.items() if k == "normal"}
+    if "normal" in merged:
+        label = ", ".join(maps_record["normal"]["files"]) or src.path.name
+        merged["normal"], notes = check_normal_map(merged["normal"], label, options.normal_green)
+        maps_record["normal"]["conversions"].extend(notes)
+        if len(normal_strengths) == 1 and next(iter(normal_strengths)) != 1.0:
+            material = replace(material, normal_strength=float(next(iter(normal_strengths))))
+            maps_record["normal"]["conversions"].append(f"-bm {material.normal_strength:g} → material.normal_strength")
+    if "roughness" in merged:
+        rough = merged.pop("roughness")[..., 0]
+        tri = rasterize_uv(src.texcoords, src.face_vt, min(rough.shape[0], 512))[0] >= 0
+        import cv2
+
+        small = cv2.resize(rough, tri.shape[::-1], interpolation=cv2.INTER_AREA) if rough.shape[0] != tri.shape[0] else rough
+        vals = small[tri & np.isfinite(small)]
+        r = float(np.clip(np.mean(vals) if vals.size else 0.35, 1e-3, 1.0))
+        material = replace(material, specular_roughness=r)
+        maps_record["roughness"]["conversions"].append(
+            f"mean over the UV layout {r:.4g} → material.specular_roughness (the format holds one roughness)")
+    # units
+    if options.units is not None:
+        unit = options.units
+        extent = float(np.max(np.ptp(src.positions, axis=0)))
+        units_record = {"unit": unit, "how": "given (--units)", "extent_units": extent}
+    else:
+        try:
+            unit, extent = detect_units(src.positions)
+        except ScanFormatError as exc:
+            raise ScanFormatError(f"{src.path}: {str(exc).split(': ', 1)[1]}") from exc
+        units_record = {"unit": unit, "how": f"detected: bounding box {extent:.4g} units is a head in {unit}",
+                        "extent_units": extent}
+    scale = 1.0 / UNITS_PER_METRE[unit]
+    units_record["scale_to_m"] = scale
+    # axes
+    if options.up is not None or options.front is not None:
+        if options.up is None or options.front is None:
+            raise ScanFormatError("--up/--front: give both (e.g. --up +z --front -y) or neither; the face finder "
+                                  "or the geometric guess decides otherwise")
+        rot = axes_rotation(options.up, options.front)
+        orient_record = {"method": "given (--up/--front)", "up": options.up, "front": options.front}
+    elif src.file_axes is not None:
+        rot = axes_rotation(*src.file_axes)
+        orient_record = {"method": f"the format's axes ({src.format}: up {src.file_axes[0]}, front "
+                                   f"{src.file_axes[1]})", "up": src.file_axes[0], "front": src.file_axes[1]}
+    else:
+        rot, up, front, rule = guess_orientation(src.positions)
+        orient_record = {"method": rule, "up": up, "front": front}
+    positions_m = (src.positions * scale) @ rot.T
+
+    vertices, uvs, faces, ids = split_seams(positions_m, src.texcoords, src.face_v, src.face_vt)
+    size = max([m.shape[0] for m in merged.values()] or [16])
+    diffuse = merged.get("diffuse")
+    if diffuse is None:
+        diffuse = np.full((size, size, 3), 0.5, np.float32)
+        maps_record["diffuse"] = {"files": [], "conversions": ["no diffuse map: constant linear grey 0.5"]}
+    specular = merged.get("specular")
+    if specular is None:
+        specular = np.ones((diffuse.shape[0],) * 2 + (3,), np.float32)
+    normal = merged.get("normal")
+    if normal is None:
+        normal = np.zeros((diffuse.shape[0],) * 2 + (3,), np.float32)
+        normal[..., 2] = 1.0
+    notes = list(src.notes)
+    record: dict[str, Any] = {
+        "importer": IMPORTER,
+        "format": src.format,
+        "files": [{"path": _rel(f, base), "sha256": sha256_file(f)} for f in src.files],
+        "units": units_record,
+        "orientation": orient_record,
+        "maps": maps_record,
+        "notes": notes,
+    }
+
+    def make(v: np.ndarray, n_rec: dict[str, Any]) -> Scan:
+        return Scan(
+            scan_id=options.scan_id or src.path.stem, root=Path("."), vertices_m=v, faces=faces, uvs=uvs,
+            vertex_normals=seam_continuous_normals(v, faces, ids), diffuse_albedo=diffuse, specular_albedo=specular,
+            normal_map=normal, skin_mask=np.ones((16, 16), np.float32), material=material, source=n_rec,
+            source_vertex_ids=ids)
+
+    final_rot = rot
+    if orient is not None and orient_record["method"].startswith("geometric guess"):
+        correction = orient(make(vertices, record), rot)
+        if correction is not None:
+            corr = np.asarray(correction, np.float64)
+            if corr.shape != (3, 3) or not np.allclose(corr @ corr.T, np.eye(3), atol=1e-6):
+                raise ValueError("orient() must return a 3x3 rotation or None")
+            final_rot = corr @ rot
+            vertices = vertices @ corr.T
+            orient_record["method"] = "face finder (on top of the geometric guess)"
+    matrix = np.eye(4)
+    matrix[:3, :3] = scale * final_rot
+    record["transform"] = {"matrix": [[float(x) for x in row] for row in matrix],
+                           "maps": "world = matrix @ [x, y, z, 1] of the source vertices (no translation)"}
+    notes.append("no skin mask in the source: none written (every texel counts as skin)")
+    return make(vertices, record)
+
+
+def import_scan(source: str | Path, out_dir: str | Path, options: ImportOptions | None = None,
+                orient: OrientFn | None = None) -> Path:
+    """Import one scan into ``out_dir/<scan id>`` (written in a staging folder, then renamed into place; an existing
+    folder of that name is replaced). Returns the folder."""
+    opts = options or ImportOptions()
+    src = read_source(source, bake_px=opts.bake_px)
+    scan = build_scan(src, opts, orient)
+    out = Path(out_dir)
+    final = out / scan.scan_id
+    stage = out / f".staging-{scan.scan_id}.{os.getpid()}"
+    if stage.exists():
+        shutil.rmtree(stage)
+    try:
+        write_scan(scan, stage, texture_format=opts.texture_format)
+        (stage / "skin_mask.png").unlink()  # none in the source: the loader's default (all skin) says the same
+        if final.exists():
+            old = out / f".old-{scan.scan_id}.{os.getpid()}"
+            final.rename(old)
+            stage.rename(final)
+            shutil.rmtree(old)
+        else:
+            stage.rename(final)
+    finally:
+        if stage.exists():
+            shutil.rmtree(stage, ignore_errors=True)
+    log.info("%s → %s", src.path, final)
+    return final
