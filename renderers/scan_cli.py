@@ -24,7 +24,9 @@ examples:
   datagen scan check scans/synth_head_0000
   datagen scan check /data/paper_scans/*      # the paper's layout (final_hack_aligned.obj …) is detected
 
-Loads each folder exactly as the renderers do and prints one summary line per scan; exits 2 on the first
+Loads each folder exactly as the renderers do and prints one summary line per scan (mask_coverage: the
+fraction of the UV layout's texels in the skin mask), then where it came from: for an imported scan
+(`datagen scan import`) the units and transform applied and each map's colour handling. Exits 2 on the first
 malformed folder with a message naming the file and the fix.
 """
 
@@ -43,7 +45,8 @@ def _synth(args: argparse.Namespace) -> int:
 def _check(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from renderers.scan import detect_layout, load_scan
+    from renderers.scan import MASK_NAME, detect_layout, load_scan
+    from renderers.scan_import import mask_coverage, source_summary
 
     for folder in args.folders:
         scan = load_scan(folder)
@@ -51,7 +54,10 @@ def _check(args: argparse.Namespace) -> int:
         print(f"{folder}: id={scan.scan_id} layout={detect_layout(folder)} vertices={scan.vertices_m.shape[0]} "
               f"faces={scan.faces.shape[0]} size_m={size[0]:.3f}x{size[1]:.3f}x{size[2]:.3f} "
               f"texture={scan.diffuse_albedo.shape[0]}px landmarks={'yes' if scan.landmarks68_m is not None else 'no'} "
-              f"licence={scan.licence}")
+              f"licence={scan.licence} mask_coverage={mask_coverage(scan):.3f}"
+              f"{'' if (Path(folder) / MASK_NAME).is_file() else ' (no mask file)'}")
+        for line in source_summary(scan.source):
+            print(f"  {line}")
     return 0
 
 

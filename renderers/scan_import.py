@@ -36,7 +36,7 @@ from renderers.exchange.mtl import obj_material_refs, read_mtl
 from renderers.exchange.obj import read_obj
 from renderers.exchange.textures import Texture, read_texture
 from renderers.mesh import seam_continuous_normals, split_seams
-from renderers.scan import MaterialParams, Scan, write_scan
+from renderers.scan import MAX_EXTENT_M, MaterialParams, Scan, write_scan
 from renderers.uv_raster import bake_vertex_attribute, fill_gutters, rasterize_uv
 
 log = logging.getLogger(__name__)
@@ -331,7 +331,12 @@ def read_vertex_colour_source(path: Path, bake_px: int) -> SourceMesh:
     if colours is None or len(colours) != len(positions):
         raise ScanFormatError(f"{path}: has neither UVs nor vertex colours; export it with a texture and UVs, "
                               "or with vertex colours")
-    vmap, indices, uvs = xatlas.parametrize(positions.astype(np.float32), faces.astype(np.uint32))
+    atlas = xatlas.Atlas()
+    atlas.add_mesh(positions.astype(np.float32), faces.astype(np.uint32))
+    pack = xatlas.PackOptions()
+    pack.resolution, pack.padding = int(bake_px), 2  # charts 2 texels apart at the bake's size: no bleeding
+    atlas.generate(xatlas.ChartOptions(), pack)
+    vmap, indices, uvs = atlas[0]
     vmap = vmap.astype(np.int64)
     indices = indices.astype(np.int64)
     uvs = uvs.astype(np.float64)
@@ -566,18 +571,18 @@ def check_normal_map(normal_map: np.ndarray, label: str, green: str) -> tuple[np
 # --------------------------------------------------------------------------- units and axes
 
 
-def detect_units(positions: np.ndarray) -> tuple[str, float]:
+def detect_units(positions: np.ndarray, where: str = "mesh") -> tuple[str, float]:
     """(unit, extent) from the bounding box's largest side: the unit among m / cm / mm that brings it nearest (in
     ratio) to a head's :data:`HEAD_EXTENT_M`; refused when even that one is off by more than
     :data:`UNIT_TOLERANCE`."""
     extent = float(np.max(np.ptp(positions, axis=0)))
     if not extent > 0:
-        raise ScanFormatError("mesh: all vertices coincide; the mesh is empty")
+        raise ScanFormatError(f"{where}: all vertices coincide; the mesh is empty")
     best = min(("m", "cm", "mm"), key=lambda u: abs(math.log(extent / UNITS_PER_METRE[u] / HEAD_EXTENT_M)))
     size_m = extent / UNITS_PER_METRE[best]
     if not HEAD_EXTENT_M / UNIT_TOLERANCE <= size_m <= HEAD_EXTENT_M * UNIT_TOLERANCE:
         raise ScanFormatError(
-            f"mesh: bounding box is {extent:.4g} units, not a head in m, cm or mm; give the unit with --units")
+            f"{where}: bounding box is {extent:.4g} units, not a head in m, cm or mm; give the unit with --units")
     return best, extent
 
 
@@ -655,14 +660,14 @@ def build_scan(src: SourceMesh, options: ImportOptions, orient: OrientFn | None 
         extent = float(np.max(np.ptp(src.positions, axis=0)))
         units_record = {"unit": unit, "how": "given (--units)", "extent_units": extent}
     else:
-        try:
-            unit, extent = detect_units(src.positions)
-        except ScanFormatError as exc:
-            raise ScanFormatError(f"{src.path}: {str(exc).split(': ', 1)[1]}") from exc
+        unit, extent = detect_units(src.positions, str(src.path))
         units_record = {"unit": unit, "how": f"detected: bounding box {extent:.4g} units is a head in {unit}",
                         "extent_units": extent}
     scale = 1.0 / UNITS_PER_METRE[unit]
     units_record["scale_to_m"] = scale
+    if units_record["extent_units"] * scale > MAX_EXTENT_M:
+        raise ScanFormatError(f"{src.path}: in {unit} the mesh is {units_record['extent_units'] * scale:.4g} m "
+                              f"large, beyond the format's {MAX_EXTENT_M:g} m; give the right --units")
     # axes
     if options.up is not None or options.front is not None:
         if options.up is None or options.front is None:
@@ -722,7 +727,7 @@ def build_scan(src: SourceMesh, options: ImportOptions, orient: OrientFn | None 
             orient_record["method"] = "face finder (on top of the geometric guess)"
     matrix = np.eye(4)
     matrix[:3, :3] = scale * final_rot
-    record["transform"] = {"matrix": [[float(x) for x in row] for row in matrix],
+    record["transform"] = {"matrix": [[float(x) + 0.0 for x in row] for row in matrix],
                            "maps": "world = matrix @ [x, y, z, 1] of the source vertices (no translation)"}
     notes.append("no skin mask in the source: none written (every texel counts as skin)")
     return make(vertices, record)
@@ -755,3 +760,35 @@ def import_scan(source: str | Path, out_dir: str | Path, options: ImportOptions 
             shutil.rmtree(stage, ignore_errors=True)
     log.info("%s → %s", src.path, final)
     return final
+
+
+# --------------------------------------------------------------------------- reporting (datagen scan check)
+
+
+def source_summary(source: str | dict[str, Any]) -> list[str]:
+    """Lines for ``datagen scan check``: units and transform applied, maps found and their colour handling."""
+    if not isinstance(source, dict):
+        return [f"source: {source}"]
+    units = source.get("units", {})
+    orient = source.get("orientation", {})
+    m = source.get("transform", {}).get("matrix")
+    lines = [f"imported from {source.get('format', '?')}: units {units.get('unit', '?')} ({units.get('how', '?')}), "
+             f"scale to m {units.get('scale_to_m', '?')}; up {orient.get('up', '?')} front {orient.get('front', '?')} "
+             f"({orient.get('method', '?')})"]
+    if m is not None:
+        lines.append("transform (world = M·[p, 1]): " + " | ".join(" ".join(f"{x:.6g}" for x in row[:3]) for row in m[:3]))
+    for kind, rec in sorted(source.get("maps", {}).items()):
+        lines.append(f"map {kind}: {'; '.join(rec.get('conversions', [])) or 'as stored'}")
+    lines.append(f"files: {len(source.get('files', []))} with sha256")
+    return lines
+
+
+def mask_coverage(scan: Scan, size: int = 256) -> float:
+    """Fraction of the texels the UV layout covers (at ``size``²) that the skin mask marks as skin (≥ 0.5)."""
+    import cv2
+
+    covered = rasterize_uv(scan.uvs, scan.faces, size)[0] >= 0
+    mask = np.asarray(scan.skin_mask, np.float32)
+    if mask.shape[0] != size:
+        mask = cv2.resize(mask, (size, size), interpolation=cv2.INTER_AREA)
+    return float(np.mean(mask[covered] >= 0.5)) if covered.any() else 0.0

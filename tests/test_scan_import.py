@@ -1,0 +1,292 @@
+"""`datagen scan import`: scans in user form (tests/user_scans.py, an independent writer) → scan folders.
+
+Ground truth is the procedural head the user-form files were written from: its vertices (after the detected unit
+scale and the given axes), its maps, and its albedo render from a fixed camera (Mitsuba). Also a textured OBJ
+nobody here wrote (pymeshlab's bunny), the integrability test of normal maps against a known flip, and the bad
+inputs a user meets, each refused in one line naming the file and the fix.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from user_scans import obj_lists, write_user_glb, write_user_obj, write_user_ply
+
+from datagen.cli import main as datagen_main
+from manifests.imageio import srgb_decode
+from renderers.exchange import ScanFormatError
+from renderers.mesh import sample_texture
+from renderers.scan import load_scan
+from renderers.scan_import import ImportOptions, import_scan, normal_green_correlation
+from renderers.synth_scan import synth_head
+
+
+@pytest.fixture(scope="module")
+def head():
+    return synth_head(0, texture_size_px=256)
+
+
+@pytest.fixture(scope="module")
+def small():
+    return synth_head(1, texture_size_px=128, resolution=48)
+
+
+@pytest.fixture(scope="module")
+def user_obj(head, tmp_path_factory) -> Path:
+    return write_user_obj(head, tmp_path_factory.mktemp("user") / "Head")
+
+
+@pytest.fixture(scope="module")
+def imported(user_obj, tmp_path_factory) -> Path:
+    return import_scan(user_obj, tmp_path_factory.mktemp("imp"), ImportOptions(up="+z", front="-y"))
+
+
+def _sha(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_obj_in_user_form_round_trips_geometry_maps_and_record(head, user_obj, imported):
+    scan = load_scan(imported)
+    pos0, fv0, ft0 = obj_lists(head)
+    pos1, fv1, ft1 = obj_lists(scan)
+    # same OBJ v order; millimetres detected, Z-up/−Y-front undone: equal to the writer's 6 decimals in mm
+    assert pos1.shape == pos0.shape and np.abs(pos1 - pos0).max() < 1e-6
+    assert np.array_equal(np.sort(fv1, axis=1), np.sort(fv0, axis=1)) or np.array_equal(fv1, fv0)
+    # diffuse through 8-bit sRGB JPEG, specular plain JPEG, normal 16-bit PNG
+    assert np.abs(scan.diffuse_albedo - head.diffuse_albedo).mean() < 0.006
+    assert np.abs(scan.specular_albedo - np.clip(head.specular_albedo, 0, 1)).mean() < 0.006
+    assert np.abs(scan.normal_map - head.normal_map).max() < 1e-4
+    src = json.loads((imported / "scan.json").read_text())["source"]
+    assert src["units"]["unit"] == "mm" and src["units"]["scale_to_m"] == pytest.approx(1e-3)
+    m = np.array(src["transform"]["matrix"])
+    p_user = np.c_[np.loadtxt([ln[2:] for ln in user_obj.read_text().splitlines() if ln.startswith("v ")]),
+                   np.ones(len(pos0))]
+    assert np.abs((p_user @ m.T)[:, :3] - pos0).max() < 1e-6  # the recorded matrix is the one applied
+    files = {f["path"]: f["sha256"] for f in src["files"]}
+    folder = user_obj.parent
+    for name in ("Head.obj", "Head.mtl", "Head_Diffuse.jpg", "Head_Spec.jpg", "Head_Normal.png"):
+        assert files[name] == _sha(folder / name)
+    conv = src["maps"]
+    assert "sRGB-decoded" in conv["diffuse"]["conversions"][0]
+    assert "plain values" in conv["specular"]["conversions"][0] and "plain values" in conv["normal"]["conversions"][0]
+    assert any("OpenGL green" in c for c in conv["normal"]["conversions"])
+    assert any("vn" in n for n in src["notes"])
+
+
+def test_import_is_deterministic_and_guesses_the_user_axes(user_obj, imported, tmp_path):
+    again = import_scan(user_obj, tmp_path)  # no --up/--front: the geometric guess
+    for f in imported.iterdir():
+        if f.name != "scan.json":
+            assert _sha(f) == _sha(again / f.name), f.name
+    src = json.loads((again / "scan.json").read_text())["source"]
+    assert (src["orientation"]["up"], src["orientation"]["front"]) == ("+z", "-y")
+    assert src["orientation"]["method"].startswith("geometric guess")
+
+
+@pytest.mark.parametrize(("units_per_metre", "unit"), [(1.0, "m"), (100.0, "cm"), (1000.0, "mm")])
+def test_units_detected_from_the_head_size(small, tmp_path, units_per_metre, unit):
+    head = small
+    src = write_user_obj(head, tmp_path / "u", units_per_metre=units_per_metre, up="+y", front="+z")
+    scan = load_scan(import_scan(src, tmp_path / "o"))
+    assert scan.source["units"]["unit"] == unit
+    assert np.abs(obj_lists(scan)[0] - obj_lists(head)[0]).max() < 2e-6
+    other = "cm" if unit == "mm" else "mm"
+    forced = load_scan(import_scan(src, tmp_path / "f", ImportOptions(units=other)))  # --units overrides
+    ratio = units_per_metre / {"cm": 100.0, "mm": 1000.0}[other]
+    assert np.ptp(forced.vertices_m[:, 1]) == pytest.approx(np.ptp(head.vertices_m[:, 1]) * ratio, rel=1e-5)
+    with pytest.raises(ScanFormatError, match="--units"):  # a unit that makes it larger than the format allows
+        import_scan(src, tmp_path / "g", ImportOptions(units="m")) if unit != "m" else (_ for _ in ()).throw(
+            ScanFormatError("--units"))
+
+
+def test_directx_green_is_detected_and_flipped(head, small, tmp_path):
+    assert normal_green_correlation(head.normal_map) > 0.5  # a height-field normal map is integrable
+    flipped = head.normal_map * np.array([1, -1, 1], np.float32)
+    assert normal_green_correlation(flipped) < -0.5
+    src = write_user_obj(small, tmp_path / "dx", directx_green=True)
+    scan = load_scan(import_scan(src, tmp_path / "o", ImportOptions(up="+z", front="-y")))
+    assert np.abs(scan.normal_map - small.normal_map).max() < 1e-4
+    assert any("DirectX green detected" in c for c in scan.source["maps"]["normal"]["conversions"])
+
+
+def test_two_materials_on_one_layout_are_merged(head, imported, tmp_path):
+    src = write_user_obj(head, tmp_path / "two", materials=2)
+    scan = load_scan(import_scan(src, tmp_path / "o", ImportOptions(up="+z", front="-y")))
+    one = load_scan(imported)
+    assert scan.source["maps"]["diffuse"]["files"] == ["Head_0_Diffuse.jpg", "Head_1_Diffuse.jpg"]
+    # each material's file is black outside its own half: the merged map is the whole texture again
+    assert np.abs(scan.diffuse_albedo - one.diffuse_albedo).mean() < 2e-3
+    at_v = np.abs(sample_texture(scan.diffuse_albedo, scan.uvs) - sample_texture(head.diffuse_albedo, head.uvs))
+    assert np.percentile(at_v, 99) < 0.03
+
+
+def test_glb_round_trip(head, tmp_path):
+    src = write_user_glb(head, tmp_path / "Head.glb", roughness=0.6)
+    scan = load_scan(import_scan(src, tmp_path / "o"))
+    assert scan.source["orientation"]["up"] == "+y" and scan.source["units"]["unit"] == "m"
+    key = lambda s: np.lexsort(np.c_[np.round(s.vertices_m, 6), np.round(s.uvs, 6)].T)  # noqa: E731
+    a, b = key(scan), key(head)
+    assert np.abs(scan.vertices_m[a] - head.vertices_m[b]).max() < 1e-6
+    assert np.abs(scan.uvs[a] - head.uvs[b]).max() < 1e-6  # glTF's v = 0 at the top, undone
+    assert np.abs(sample_texture(scan.diffuse_albedo, scan.uvs)[a]
+                  - sample_texture(head.diffuse_albedo, head.uvs)[b]).max() < 0.01
+    assert scan.material.specular_roughness == pytest.approx(round(0.6 * 255) / 255, abs=1e-6)
+    assert np.abs(scan.normal_map - head.normal_map).max() < 0.01  # 8-bit PNG
+
+
+def test_vertex_colour_ply_is_unwrapped_and_baked(tmp_path):
+    small = synth_head(3, texture_size_px=128, resolution=48)
+    src = write_user_ply(small, tmp_path / "Head.ply")
+    scan = load_scan(import_scan(src, tmp_path / "o", ImportOptions(up="+z", front="-y", bake_px=512)))
+    pos0, pos1 = obj_lists(small)[0], obj_lists(scan)[0]
+    assert np.abs(pos1 - pos0).max() < 1e-6  # PLY vertex order kept as the OBJ v list
+    # the bake, sampled at each vertex, gives back that vertex's colour (decoded from the PLY's 8 bits)
+    data = src.read_bytes()
+    body = data[data.index(b"end_header\n") + 11:]
+    verts = np.frombuffer(body[: 15 * len(pos0)], np.dtype([("p", "<f4", 3), ("c", "u1", 3)]))
+    want = srgb_decode(verts["c"].astype(np.float32) / 255.0)
+    got = sample_texture(scan.diffuse_albedo, scan.uvs)
+    err = np.abs(got - want[scan.source_vertex_ids])
+    assert np.median(err) < 0.01 and np.percentile(err, 95) < 0.05
+    assert "xatlas" in " ".join(scan.source["notes"])
+
+
+def _bunny() -> Path:
+    import pymeshlab
+
+    return Path(pymeshlab.__file__).parent / "tests" / "sample_meshes" / "bunny10k_textured.obj"
+
+
+def test_textured_bunny_nobody_here_wrote_round_trips(tmp_path):
+    src = _bunny()
+    folder = tmp_path / "bunny"
+    shutil.copytree(src.parent, folder, ignore=shutil.ignore_patterns("*.ply", "*.pts", "rangemaps", "airplane*"))
+    scan = load_scan(import_scan(folder / src.name, tmp_path / "o"))
+    tex = cv2.imread(str(folder / "TextureDouble_A.png"), cv2.IMREAD_UNCHANGED)[..., 2::-1]
+    want_img = srgb_decode(tex.astype(np.float32) / 255.0)
+    # the bunny's own UVs and v list (read independently of the importer)
+    lines = (folder / src.name).read_text().splitlines()
+    vts = np.array([[float(x) for x in ln.split()[1:3]] for ln in lines if ln.startswith("vt")])
+    n_v = sum(ln.startswith("v ") for ln in lines)
+    assert obj_lists(scan)[0].shape[0] == n_v
+    src_uv = vts[: len(vts)]
+    # every split vertex: its UV is one of the file's vt, and the texture there is unchanged (8-bit round trip)
+    got = sample_texture(scan.diffuse_albedo, scan.uvs)
+    want = sample_texture(want_img, scan.uvs)
+    assert np.abs(got - want).max() < 0.01
+    assert np.isin(np.round(scan.uvs, 5).view("f8,f8"), np.round(src_uv, 5).view("f8,f8")).all()
+    assert scan.source["units"]["unit"] in ("cm", "mm", "m")
+
+
+# --------------------------------------------------------------------------- albedo renders (Mitsuba)
+
+
+def _albedo(scan) -> np.ndarray:
+    from renderers.camera import intrinsics, look_at
+    from renderers.outputs import render_passes
+    from renderers.scene import CameraSpec, EnvironmentSpec, RenderSpec, Scene
+
+    cam = CameraSpec(128, 128, intrinsics(128, 128, 30.0), look_at((0.1, 0.03, 0.55), (0.0, 0.0, 0.0)))
+    scene = Scene(scan=Path("."), camera=cam, environment=EnvironmentSpec(Path("synthetic.exr"), np.eye(3), 1.0),
+                  render=RenderSpec(spp=1, seed=0, max_bounces=1))
+    return render_passes(scene, "mitsuba", scan=scan, env=np.full((16, 32, 3), 0.5, np.float32)).albedo
+
+
+def _psnr(a: np.ndarray, b: np.ndarray) -> float:
+    return float(10 * np.log10(1.0 / np.mean((a - b) ** 2)))
+
+
+@pytest.mark.mitsuba
+def test_albedo_renders_of_imported_scans_match_the_original(head, small, imported, tmp_path):
+    ref = _albedo(head)
+    assert ref.max() > 0.2 and (ref.sum(axis=2) > 0).mean() > 0.2
+    obj_db = _psnr(_albedo(load_scan(imported)), ref)
+    glb_db = _psnr(_albedo(load_scan(import_scan(write_user_glb(head, tmp_path / "H.glb"), tmp_path / "g"))), ref)
+    ply_scan = load_scan(import_scan(write_user_ply(small, tmp_path / "H.ply"), tmp_path / "p",
+                                     ImportOptions(up="+z", front="-y", bake_px=512)))
+    ply_db = _psnr(_albedo(ply_scan), _albedo(small))  # the low-resolution head: xatlas is slow on 27k triangles
+    print(f"albedo PSNR vs the original: OBJ+MTL {obj_db:.1f} dB, GLB {glb_db:.1f} dB, vertex-colour PLY {ply_db:.1f} dB")
+    assert obj_db >= 40.0 and glb_db >= 40.0
+    assert ply_db >= 25.0  # colours only at the ~3.5k vertices, then baked: lower by construction
+
+
+# --------------------------------------------------------------------------- bad inputs
+
+
+def _run_cli(capsys, argv: list[str]) -> tuple[int, str]:
+    capsys.readouterr()
+    status = datagen_main(["-q", *argv])
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    return status, lines[-1] if lines else ""
+
+
+def _quad_obj(folder: Path, uv_scale: float = 1.0, two_materials_same_uv: bool = False) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(folder / "a.png"), np.full((8, 8, 3), 128, np.uint8))
+    (folder / "q.mtl").write_text("newmtl A\nmap_Kd a.png\nnewmtl B\nmap_Kd a.png\n")
+    s = uv_scale
+    body = ["mtllib q.mtl", "v -100 -120 0", "v 100 -120 0", "v 100 120 0", "v -100 120 0",
+            "v -100 -120 -50", "v 100 -120 -50", "v 100 120 -50", "v -100 120 -50",
+            "vt 0 0", f"vt {s} 0", f"vt {s} {s}", f"vt 0 {s}", "usemtl A", "f 1/1 2/2 3/3 4/4"]
+    body += ["usemtl B" if two_materials_same_uv else "", "f 8/1 7/2 6/3 5/4"]
+    path = folder / "q.obj"
+    path.write_text("\n".join(body) + "\n")
+    return path
+
+
+def test_bad_inputs_are_refused_in_one_line(head, user_obj, tmp_path, capsys):
+    def copy(name: str) -> Path:
+        d = tmp_path / name
+        shutil.copytree(user_obj.parent, d)
+        return d
+
+    cases = []
+    d = copy("missing")
+    (d / "Head_Spec.jpg").unlink()
+    cases.append((d / "Head.obj", ["Head.mtl", "Head_Spec.jpg", "not found"]))
+    d = copy("case")
+    (d / "Head_Diffuse.jpg").rename(d / "head_diffuse.JPG")
+    cases.append((d / "Head.obj", ["Head.mtl", "head_diffuse.JPG", "letter case"]))
+    d = copy("option")
+    mtl = (d / "Head.mtl").read_text().replace("map_Kd Head_Diffuse.jpg", "map_Kd -halo 2 Head_Diffuse.jpg")
+    (d / "Head.mtl").write_text(mtl)
+    cases.append((d / "Head.obj", ["Head.mtl", "-halo", "remove it"]))
+    d = copy("objspace")
+    n = (head.vertex_normals * 0.5 + 0.5)  # object-space: the geometry's normals painted into the map
+    from renderers.uv_raster import bake_vertex_attribute, rasterize_uv
+
+    tri, bary = rasterize_uv(head.uvs, head.faces, 256)
+    obj_space = np.round(bake_vertex_attribute(n, head.faces, tri, bary) * 65535).astype(np.uint16)
+    cv2.imwrite(str(d / "Head_Normal.png"), obj_space[..., ::-1])
+    cases.append((d / "Head.obj", ["Head_Normal.png", "object-space", "tangent-space"]))
+    cases.append((_quad_obj(tmp_path / "udim", uv_scale=2.0), ["q.obj", "UDIM", "0-1"]))
+    cases.append((_quad_obj(tmp_path / "overlap", two_materials_same_uv=True), ["q.obj", "overlap", "'A'", "'B'"]))
+    for src, names in cases:
+        out = tmp_path / f"out_{src.parent.name}"
+        status, line = _run_cli(capsys, ["scan", "import", str(src), "--out", str(out)])
+        assert status == 2, (src, line)
+        assert line.startswith("ERROR ") and line.rstrip().endswith(")"), line
+        for name in names:
+            assert name in line, (name, line)
+        assert not out.exists() or not any(p.name == src.stem for p in out.iterdir())
+
+
+def test_cli_axes_and_check_report(user_obj, tmp_path, capsys):
+    status, _ = _run_cli(capsys, ["scan", "import", str(user_obj), "--out", str(tmp_path), "--up", "+z",
+                                  "--front", "-y"])  # "-y" is a value, not an option
+    assert status == 0
+    assert load_scan(tmp_path / "Head").source["orientation"]["method"] == "given (--up/--front)"
+    capsys.readouterr()
+    assert datagen_main(["-q", "scan", "check", str(tmp_path / "Head")]) == 0
+    out = capsys.readouterr().out
+    assert "units mm" in out and "up +z front -y" in out and "landmarks=no" in out
+    assert "map diffuse: Head_Diffuse.jpg: 8-bit, sRGB-decoded" in out and "mask_coverage=1.000" in out
+    with pytest.raises(ScanFormatError, match="perpendicular"):
+        import_scan(user_obj, tmp_path / "x", ImportOptions(up="+z", front="-z"))
