@@ -290,3 +290,92 @@ def test_cli_axes_and_check_report(user_obj, tmp_path, capsys):
     assert "map diffuse: Head_Diffuse.jpg: 8-bit, sRGB-decoded" in out and "mask_coverage=1.000" in out
     with pytest.raises(ScanFormatError, match="perpendicular"):
         import_scan(user_obj, tmp_path / "x", ImportOptions(up="+z", front="-z"))
+
+
+# --------------------------------------------------------------------------- texture formats, MTL statements
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return synth_head(2, texture_size_px=64, resolution=24)
+
+
+def test_texture_formats_and_their_colour_handling(tiny, tmp_path):
+    import tifffile
+    from user_scans import srgb_encode
+
+    from manifests.imageio import write_exr
+
+    src = write_user_obj(tiny, tmp_path / "u")
+    lin = np.asarray(tiny.diffuse_albedo, np.float64)
+    enc = srgb_encode(lin)
+    files = {  # name → (writer, tolerance on the decoded linear diffuse)
+        "d8.png": (lambda p: cv2.imwrite(str(p), np.round(enc * 255).astype(np.uint8)[..., ::-1]), 0.005),
+        "d16.png": (lambda p: cv2.imwrite(str(p), np.round(enc * 65535).astype(np.uint16)[..., ::-1]), 1e-4),
+        "d8.tif": (lambda p: tifffile.imwrite(p, np.round(enc * 255).astype(np.uint8), photometric="rgb"), 0.005),
+        "d16.tif": (lambda p: tifffile.imwrite(p, np.round(enc * 65535).astype(np.uint16), photometric="rgb"), 1e-4),
+        "d32.tif": (lambda p: tifffile.imwrite(p, np.round(enc * 4294967295.0).astype(np.uint32), photometric="rgb"), 1e-6),
+        "df.tif": (lambda p: tifffile.imwrite(p, lin.astype(np.float32), photometric="rgb"), 1e-6),  # float: linear as stored
+        "d.exr": (lambda p: write_exr(p, lin.astype(np.float32)), 1e-6),
+    }
+    mtl = (src.parent / "Head.mtl").read_text()
+    for name, (write, tol) in files.items():
+        write(src.parent / name)
+        (src.parent / "Head.mtl").write_text(mtl.replace("map_Kd Head_Diffuse.jpg", f"map_Kd {name}"))
+        scan = load_scan(import_scan(src, tmp_path / name.replace(".", "_"), ImportOptions(
+            up="+z", front="-y", texture_format="exr")))
+        err = np.abs(scan.diffuse_albedo - lin).max()
+        assert err < tol, (name, err)
+        handling = scan.source["maps"]["diffuse"]["conversions"][0]
+        assert ("linear as stored" in handling) == (name in ("df.tif", "d.exr")), (name, handling)
+
+
+def test_mtl_statements_paths_and_constants(tiny, tmp_path):
+    src = write_user_obj(tiny, tmp_path / "u")
+    mtl = src.parent / "Head.mtl"
+    mtl.write_text("newmtl Head\nKd 0.8 0.8 0.8\nPr 0.42\nmap_Kd C:\\Users\\scan\\exports\\Head_Diffuse.jpg\n"
+                   "map_Ks -clamp on .\\Head_Spec.jpg\nnorm -bm 0.5 Head_Normal.png\n")
+    scan = load_scan(import_scan(src, tmp_path / "a", ImportOptions(up="+z", front="-y")))
+    assert scan.material.specular_roughness == pytest.approx(0.42)
+    assert scan.material.normal_strength == pytest.approx(0.5)
+    record = json.dumps(scan.source)
+    assert "used Head_Diffuse.jpg beside the MTL" in record and "-clamp on ignored" in record
+    assert np.abs(scan.diffuse_albedo - tiny.diffuse_albedo).mean() < 0.006
+    cv2.imwrite(str(src.parent / "rough.png"), np.full((16, 16), 77, np.uint8))
+    mtl.write_text("newmtl Head\nKd 0.2 0.3 0.4\nmap_Pr rough.png\n")
+    scan = load_scan(import_scan(src, tmp_path / "b", ImportOptions(up="+z", front="-y", texture_format="exr")))
+    assert np.allclose(scan.diffuse_albedo, [0.2, 0.3, 0.4], atol=1e-6)  # Kd: linear constant
+    assert scan.material.specular_roughness == pytest.approx(77 / 255, abs=1e-6)  # plain values, not decoded
+
+
+def test_orientation_finder_plugs_in_after_the_guess(tiny, tmp_path):
+    src = write_user_obj(tiny, tmp_path / "u", up="+y", front="+z", units_per_metre=1.0)
+    turn = np.array([[-1.0, 0, 0], [0, 1, 0], [0, 0, -1]])  # a finder that says: it looks the other way
+    seen = {}
+
+    def finder(scan, guess):
+        seen["guess"], seen["size"] = guess, np.ptp(scan.vertices_m, axis=0)
+        return turn
+
+    scan = load_scan(import_scan(src, tmp_path / "o", orient=finder))
+    assert np.allclose(seen["guess"], np.eye(3)) and seen["size"].max() < 0.3  # metres, after the guess
+    assert np.abs(obj_lists(scan)[0] - obj_lists(tiny)[0] @ turn.T).max() < 1e-6
+    m = np.array(scan.source["transform"]["matrix"])
+    assert np.allclose(m[:3, :3], turn) and scan.source["orientation"]["method"].startswith("face finder")
+
+
+def test_vertex_colour_obj_without_uvs(tiny, tmp_path):
+    from user_scans import srgb_encode, world_to_user
+
+    pos = obj_lists(tiny)[0]
+    colour = np.clip(0.2 + 2.0 * (pos - pos.min(axis=0)), 0, 1)  # a smooth linear gradient over the head
+    user = world_to_user(pos, "+z", "-y") * 1000.0
+    lines = [f"v {x:.5f} {y:.5f} {z:.5f} {r:.5f} {g:.5f} {b:.5f}" for (x, y, z), (r, g, b) in
+             zip(user, srgb_encode(colour), strict=True)]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in obj_lists(tiny)[1]]
+    (tmp_path / "vc.obj").write_text("\n".join(lines) + "\n")
+    scan = load_scan(import_scan(tmp_path / "vc.obj", tmp_path / "o", ImportOptions(bake_px=256)))
+    assert scan.source["format"] == "obj-vertex-colour"
+    assert np.abs(obj_lists(scan)[0] - pos).max() < 1e-6  # the geometric guess finds Z up, −Y front here too
+    got = sample_texture(scan.diffuse_albedo, scan.uvs)
+    assert np.percentile(np.abs(got - colour[scan.source_vertex_ids]), 95) < 0.01

@@ -25,11 +25,15 @@ import numpy as np
 AXIS = {"+x": (1, 0, 0), "-x": (-1, 0, 0), "+y": (0, 1, 0), "-y": (0, -1, 0), "+z": (0, 0, 1), "-z": (0, 0, -1)}
 
 
-def srgb_encode_8(linear: np.ndarray) -> np.ndarray:
-    """IEC 61966-2-1 encoding written out (not the toolkit's helper), to 8 bits."""
+def srgb_encode(linear: np.ndarray) -> np.ndarray:
+    """IEC 61966-2-1 encoding written out (not the toolkit's helper), float in [0, 1]."""
     x = np.clip(np.asarray(linear, np.float64), 0.0, 1.0)
-    enc = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
-    return np.round(enc * 255.0).astype(np.uint8)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+
+
+def srgb_encode_8(linear: np.ndarray) -> np.ndarray:
+    """:func:`srgb_encode` to 8 bits."""
+    return np.round(srgb_encode(linear) * 255.0).astype(np.uint8)
 
 
 def world_to_user(points: np.ndarray, up: str, front: str) -> np.ndarray:
