@@ -9,20 +9,20 @@ head's size, or given) and **axes** (``up``/``front`` given, or a face-based fin
 guess) → a :class:`renderers.scan.Scan` written by :func:`renderers.scan.write_scan`, with everything that was
 done recorded in ``scan.json`` ``source``.
 
-Orientation, in order: ``up`` and ``front`` (both given) fix it; otherwise :func:`guess_orientation` (documented
-geometric rule) gives a first rotation and, when ``orient`` is passed, ``orient(scan, guess)`` may correct it:
+Orientation, in order: ``up`` and ``front`` (both given) fix it; otherwise the format's own axes (glTF) or
+:func:`guess_orientation` (documented geometric rule) give a first rotation and, when ``orient`` is passed,
+``orient(scan, guess)`` may correct it:
 it receives the scan in metres already turned by ``guess`` (3x3, source → world) and returns a 3x3 world
 rotation applied on top (``None`` keeps the guess). A face-based finder plugs in there.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
 import shutil
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -31,13 +31,15 @@ import numpy as np
 from manifests.files import sha256_file
 from manifests.imageio import srgb_decode
 from renderers.exchange import ScanFormatError
+from renderers.exchange.gltf import read_gltf_source
 from renderers.exchange.maps import decode_normal_map
-from renderers.exchange.mtl import obj_material_refs, read_mtl
-from renderers.exchange.obj import read_obj
-from renderers.exchange.textures import Texture, read_texture
+from renderers.exchange.mtl import read_obj_source
+from renderers.exchange.source import MapSource, MaterialSource, SourceMesh
+from renderers.exchange.textures import Texture
+from renderers.exchange.vertex_colours import read_vertex_colour_source
 from renderers.mesh import seam_continuous_normals, split_seams
 from renderers.scan import MAX_EXTENT_M, MaterialParams, Scan, write_scan
-from renderers.uv_raster import bake_vertex_attribute, fill_gutters, rasterize_uv
+from renderers.uv_raster import rasterize_uv
 
 log = logging.getLogger(__name__)
 
@@ -59,46 +61,6 @@ OrientFn = Callable[[Scan, np.ndarray], "np.ndarray | None"]
 
 
 @dataclass(frozen=True)
-class MapSource:
-    """One texture of one material: ``load()`` gives the :class:`Texture`; ``label`` names it in messages and in
-    the record; ``channel`` picks one channel (roughness); ``scale`` multiplies the decoded values (glTF factors,
-    MTL ``-bm`` for normals)."""
-
-    label: str
-    load: Callable[[], Texture]
-    key: str  # identity: two materials naming the same file share it
-    channel: int | None = None
-    scale: float = 1.0
-    notes: tuple[str, ...] = ()
-
-
-@dataclass(frozen=True)
-class MaterialSource:
-    name: str
-    maps: dict[str, MapSource] = field(default_factory=dict)  # kind → map ("diffuse", "specular", "roughness", "normal")
-    diffuse_constant: tuple[float, float, float] | None = None  # linear
-    roughness_constant: float | None = None
-
-
-@dataclass(frozen=True)
-class SourceMesh:
-    """What a reader found, in file units and file axes. ``face_material`` (F,) indexes ``materials``."""
-
-    format: str
-    path: Path
-    positions: np.ndarray
-    texcoords: np.ndarray
-    face_v: np.ndarray
-    face_vt: np.ndarray
-    face_material: np.ndarray
-    materials: tuple[MaterialSource, ...]
-    files: tuple[Path, ...]
-    notes: tuple[str, ...] = ()
-    file_axes: tuple[str, str] | None = None  # (up, front) the format defines (glTF: +Y up, +Z front)
-    baked: dict[str, np.ndarray] = field(default_factory=dict)  # kind → linear map made by the reader (bakes)
-
-
-@dataclass(frozen=True)
 class ImportOptions:
     """``units`` (m/cm/mm/in) or None = detect; ``up``/``front`` (``+x`` …) or None = find; ``normal_green``
     ``auto``/``opengl``/``directx``; ``bake_px`` texture size for vertex-colour bakes; ``texture_format`` of
@@ -114,242 +76,6 @@ class ImportOptions:
 
 
 # --------------------------------------------------------------------------- readers
-
-
-def _file_texture(path: Path) -> Callable[[], Texture]:
-    return lambda: read_texture(path)
-
-
-def read_obj_source(path: Path) -> SourceMesh:
-    """OBJ + MTL with UVs (an OBJ without ``vt`` lines goes to :func:`read_vertex_colour_source`)."""
-    obj = read_obj(path)
-    libs, per_face, has_vn = obj_material_refs(path)
-    names: list[str] = []
-    materials: list[MaterialSource] = []
-    files = [path]
-    notes = []
-    if has_vn:
-        notes.append("vertex normals (vn) ignored: the format recomputes them from the geometry")
-    mtl_materials: dict[str, Any] = {}
-    for lib in libs:
-        mtl_path = path.parent / lib.replace("\\", "/")
-        if not mtl_path.is_file():
-            raise ScanFormatError(f"{path}: mtllib {lib!r} not found beside the OBJ; put {Path(lib).name} there "
-                                  "or fix the mtllib line")
-        mtl = read_mtl(mtl_path)
-        files.append(mtl_path)
-        if mtl.ignored:
-            notes.append(f"{mtl_path.name}: statements ignored: {' '.join(mtl.ignored)}")
-        mtl_materials.update(mtl.materials)
-    used = list(dict.fromkeys(name for name, _ in per_face))
-    for name in used:
-        m = mtl_materials.get(name)
-        if m is None:
-            if name:
-                notes.append(f"usemtl {name!r} has no definition in the MTL: defaults")
-            materials.append(MaterialSource(name=name or "(none)"))
-            names.append(name)
-            continue
-        maps: dict[str, MapSource] = {}
-        for kind, ref in m.maps.items():
-            opts = dict(ref.options)
-            map_notes = [ref.note] if ref.note else []
-            scale = 1.0
-            channel = None
-            for opt, vals in opts.items():
-                if opt == "-bm":
-                    if kind != "normal":
-                        raise ScanFormatError(f"{ref.where}: -bm applies to bump/normal maps, not {ref.statement}; "
-                                              "remove it")
-                    scale = float(vals[0])
-                elif opt in ("-o", "-s"):
-                    default = 0.0 if opt == "-o" else 1.0
-                    if any(float(v) != default for v in vals):
-                        raise ScanFormatError(
-                            f"{ref.where}: {ref.statement} {opt} {' '.join(vals)} moves the texture on the UVs; "
-                            "bake the offset/scale into the UVs and remove the option")
-                elif opt == "-mm":
-                    if (float(vals[0]), float(vals[1])) != (0.0, 1.0):
-                        raise ScanFormatError(f"{ref.where}: {ref.statement} -mm {' '.join(vals)} remaps the values; "
-                                              "bake it into the texture and remove the option")
-                elif opt == "-imfchan":
-                    channel = "rgbmlz".find(vals[0].lower())
-                    if channel < 0 or channel > 2:
-                        raise ScanFormatError(f"{ref.where}: -imfchan {vals[0]} is not r, g or b; give r, g or b")
-                else:
-                    map_notes.append(f"{ref.statement} option {opt} {' '.join(vals)} ignored (no effect on values)")
-            maps[kind] = MapSource(label=os.path.relpath(ref.path, path.parent), load=_file_texture(ref.path),
-                                   key=str(ref.path.resolve()), channel=channel, scale=scale, notes=tuple(map_notes))
-            if ref.path not in files:
-                files.append(ref.path)
-        if m.ks is not None and "specular" not in maps:
-            notes.append(f"material {name!r}: Ks {m.ks} ignored (a Phong constant, not the format's F0 scale)")
-        if m.kd is not None and "diffuse" in maps:
-            notes.append(f"material {name!r}: Kd ignored (map_Kd gives the colour)")
-        materials.append(MaterialSource(name=name, maps=maps, diffuse_constant=m.kd if "diffuse" not in maps else None,
-                                        roughness_constant=m.pr))
-        names.append(name)
-    index = {n: i for i, n in enumerate(names)}
-    poly_mat = np.array([index[n] for n, _ in per_face], np.int64)
-    n_tri = np.array([max(c - 2, 0) for _, c in per_face], np.int64)
-    face_material = np.repeat(poly_mat, n_tri)
-    if face_material.shape[0] != obj.face_v.shape[0]:  # continuation lines or odd records: one material
-        log.warning("%s: could not map usemtl onto faces; treating all faces as one material", path)
-        face_material = np.zeros(obj.face_v.shape[0], np.int64)
-        materials = materials[:1] or [MaterialSource(name="(none)")]
-    return SourceMesh(format="obj+mtl", path=path, positions=obj.positions, texcoords=obj.texcoords,
-                      face_v=obj.face_v, face_vt=obj.face_vt, face_material=face_material,
-                      materials=tuple(materials), files=tuple(files), notes=tuple(notes))
-
-
-def _pil_texture(image: Any, label: str) -> Callable[[], Texture]:
-    def load() -> Texture:
-        arr = np.asarray(image)
-        if arr.dtype == np.uint16 or str(getattr(image, "mode", "")).startswith("I;16"):
-            pix, enc = arr.astype(np.float32) / 65535.0, "16-bit"
-        elif arr.dtype == np.uint8:
-            pix, enc = arr.astype(np.float32) / 255.0, "8-bit"
-        elif arr.dtype == bool:
-            pix, enc = arr.astype(np.float32), "8-bit"
-        else:
-            pix, enc = arr.astype(np.float32), "float"
-        if pix.ndim == 2:
-            pix = pix[..., None]
-        if pix.shape[0] != pix.shape[1]:
-            import cv2
-
-            n = max(pix.shape[:2])
-            pix = cv2.resize(pix, (n, n), interpolation=cv2.INTER_LINEAR)
-            pix = pix[..., None] if pix.ndim == 2 else pix
-        return Texture(path=Path(label), pixels=np.ascontiguousarray(pix), encoding=enc)
-
-    return load
-
-
-def _gltf_files(path: Path) -> list[Path]:
-    files = [path]
-    if path.suffix.lower() == ".gltf":
-        try:
-            doc = json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ScanFormatError(f"{path}: not valid glTF JSON ({exc}); re-export it") from exc
-        for item in [*doc.get("buffers", []), *doc.get("images", [])]:
-            uri = item.get("uri") if isinstance(item, dict) else None
-            if isinstance(uri, str) and not uri.startswith("data:"):
-                ref = path.parent / uri
-                if not ref.is_file():
-                    raise ScanFormatError(f"{path}: references {uri!r}, which is missing; put it beside the file")
-                files.append(ref)
-    return files
-
-
-def read_gltf_source(path: Path) -> SourceMesh:
-    """glTF 2.0 / GLB through trimesh: every mesh primitive (node transforms applied) is one material with its
-    ``baseColorTexture``, ``normalTexture`` and ``metallicRoughnessTexture`` (roughness = green channel)."""
-    import trimesh
-
-    files = _gltf_files(path)
-    try:
-        scene = trimesh.load(str(path), force="scene", process=False)
-    except Exception as exc:  # trimesh raises many types for malformed files
-        raise ScanFormatError(f"{path}: not a readable glTF/GLB ({exc}); re-export it") from exc
-    meshes = [g for g in scene.dump() if isinstance(g, trimesh.Trimesh)]
-    if not meshes:
-        raise ScanFormatError(f"{path}: holds no triangle mesh; export the head as a mesh")
-    pos_all, uv_all, faces_all, mats, fmat = [], [], [], [], []
-    offset = 0
-    notes = []
-    for k, mesh in enumerate(meshes):
-        uv = getattr(mesh.visual, "uv", None)
-        if uv is None or len(uv) != len(mesh.vertices):
-            raise ScanFormatError(f"{path}: mesh {k} has no TEXCOORD_0; export the head with UVs")
-        mat = getattr(mesh.visual, "material", None)
-        maps: dict[str, MapSource] = {}
-        constant = None
-        rough_const = None
-        label = f"{path.name}#mesh{k}"
-        if mat is not None:
-            base = getattr(mat, "baseColorTexture", None)
-            factor = getattr(mat, "baseColorFactor", None)
-            f = None if factor is None else np.asarray(factor, np.float64)[:3]
-            if f is not None and f.max() > 1.0:  # trimesh keeps factors as 0-255 integers
-                f = f / 255.0
-            if base is not None:
-                scale = 1.0 if f is None else float(np.mean(f))
-                if f is not None and not np.allclose(f, f[0]):
-                    notes.append(f"{label}: baseColorFactor {f.tolist()} applied as its mean {scale:.4g}")
-                maps["diffuse"] = MapSource(label=f"{label}.baseColorTexture", load=_pil_texture(base, label),
-                                            key=f"{label}.base", scale=scale)
-            elif f is not None:
-                constant = tuple(float(x) for x in f)
-            normal = getattr(mat, "normalTexture", None)
-            if normal is not None:
-                maps["normal"] = MapSource(label=f"{label}.normalTexture", load=_pil_texture(normal, label),
-                                           key=f"{label}.normal")
-            mr = getattr(mat, "metallicRoughnessTexture", None)
-            rf = getattr(mat, "roughnessFactor", None)
-            if mr is not None:
-                maps["roughness"] = MapSource(label=f"{label}.metallicRoughnessTexture (G)",
-                                              load=_pil_texture(mr, label), key=f"{label}.mr", channel=1,
-                                              scale=1.0 if rf is None else float(rf))
-            elif rf is not None:
-                rough_const = float(rf)
-        mats.append(MaterialSource(name=label, maps=maps, diffuse_constant=constant, roughness_constant=rough_const))
-        pos_all.append(np.asarray(mesh.vertices, np.float64))
-        uv_all.append(np.asarray(uv, np.float64))
-        faces_all.append(np.asarray(mesh.faces, np.int64) + offset)
-        fmat.append(np.full(len(mesh.faces), k, np.int64))
-        offset += len(mesh.vertices)
-    positions = np.concatenate(pos_all)
-    welded, inverse = np.unique(positions, axis=0, return_inverse=True)  # glTF splits vertices at UV seams
-    inverse = inverse.reshape(-1)
-    faces = np.concatenate(faces_all)
-    notes.append(f"{positions.shape[0]} glTF vertices welded into {welded.shape[0]} positions (split at UV seams)")
-    return SourceMesh(format="gltf", path=path, positions=welded, texcoords=np.concatenate(uv_all),
-                      face_v=inverse[faces], face_vt=faces, face_material=np.concatenate(fmat),
-                      materials=tuple(mats), files=tuple(files), notes=tuple(notes), file_axes=("+y", "+z"))
-
-
-def read_vertex_colour_source(path: Path, bake_px: int) -> SourceMesh:
-    """PLY (or OBJ without UVs) with vertex colours: unwrapped with xatlas, colours (8-bit sRGB-encoded, decoded to
-    linear) interpolated over each triangle into a ``bake_px``² diffuse map."""
-    import trimesh
-    import xatlas
-
-    try:
-        mesh = trimesh.load(str(path), force="mesh", process=False)
-    except Exception as exc:
-        raise ScanFormatError(f"{path}: not a readable mesh ({exc}); re-export it") from exc
-    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-        raise ScanFormatError(f"{path}: holds no triangle mesh; export the head as a mesh")
-    positions = np.asarray(mesh.vertices, np.float64)
-    faces = np.asarray(mesh.faces, np.int64)
-    notes = []
-    colours = None
-    if getattr(mesh.visual, "kind", None) == "vertex":
-        colours = np.asarray(mesh.visual.vertex_colors)[:, :3]
-    if colours is None or len(colours) != len(positions):
-        raise ScanFormatError(f"{path}: has neither UVs nor vertex colours; export it with a texture and UVs, "
-                              "or with vertex colours")
-    atlas = xatlas.Atlas()
-    atlas.add_mesh(positions.astype(np.float32), faces.astype(np.uint32))
-    pack = xatlas.PackOptions()
-    pack.resolution, pack.padding = int(bake_px), 2  # charts 2 texels apart at the bake's size: no bleeding
-    atlas.generate(xatlas.ChartOptions(), pack)
-    vmap, indices, uvs = atlas[0]
-    vmap = vmap.astype(np.int64)
-    indices = indices.astype(np.int64)
-    uvs = uvs.astype(np.float64)
-    linear = srgb_decode(colours.astype(np.float32) / 255.0).reshape(-1, 3)
-    tri, bary = rasterize_uv(uvs, indices, bake_px)
-    baked = bake_vertex_attribute(linear[vmap], indices, tri, bary)
-    baked = fill_gutters(baked, tri >= 0)
-    notes.append(f"no UVs: unwrapped with xatlas ({int(vmap.size)} UV vertices); vertex colours (8-bit sRGB) "
-                 f"decoded and baked into a {bake_px}x{bake_px} diffuse map")
-    return SourceMesh(format=f"{path.suffix.lower()[1:]}-vertex-colour", path=path, positions=positions,
-                      texcoords=uvs, face_v=vmap[indices], face_vt=indices,
-                      face_material=np.zeros(len(indices), np.int64), materials=(MaterialSource(name="vertex colours"),),
-                      files=(path,), notes=tuple(notes), baked={"diffuse": baked})
 
 
 def _has_texcoords(path: Path) -> bool:
@@ -644,10 +370,10 @@ def build_scan(src: SourceMesh, options: ImportOptions, orient: OrientFn | None 
             material = replace(material, normal_strength=float(next(iter(normal_strengths))))
             maps_record["normal"]["conversions"].append(f"-bm {material.normal_strength:g} → material.normal_strength")
     if "roughness" in merged:
-        rough = merged.pop("roughness")[..., 0]
-        tri = rasterize_uv(src.texcoords, src.face_vt, min(rough.shape[0], 512))[0] >= 0
         import cv2
 
+        rough = merged.pop("roughness")[..., 0]
+        tri = rasterize_uv(src.texcoords, src.face_vt, min(rough.shape[0], 512))[0] >= 0
         small = cv2.resize(rough, tri.shape[::-1], interpolation=cv2.INTER_AREA) if rough.shape[0] != tri.shape[0] else rough
         vals = small[tri & np.isfinite(small)]
         r = float(np.clip(np.mean(vals) if vals.size else 0.35, 1e-3, 1.0))
@@ -716,7 +442,7 @@ def build_scan(src: SourceMesh, options: ImportOptions, orient: OrientFn | None 
             source_vertex_ids=ids)
 
     final_rot = rot
-    if orient is not None and orient_record["method"].startswith("geometric guess"):
+    if orient is not None and options.up is None:  # the axes were not given: the finder may correct them
         correction = orient(make(vertices, record), rot)
         if correction is not None:
             corr = np.asarray(correction, np.float64)
@@ -724,7 +450,7 @@ def build_scan(src: SourceMesh, options: ImportOptions, orient: OrientFn | None 
                 raise ValueError("orient() must return a 3x3 rotation or None")
             final_rot = corr @ rot
             vertices = vertices @ corr.T
-            orient_record["method"] = "face finder (on top of the geometric guess)"
+            orient_record["method"] = f"face finder (on top of: {orient_record['method']})"
     matrix = np.eye(4)
     matrix[:3, :3] = scale * final_rot
     record["transform"] = {"matrix": [[float(x) + 0.0 for x in row] for row in matrix],

@@ -115,15 +115,17 @@ def test_directx_green_is_detected_and_flipped(head, small, tmp_path):
     assert any("DirectX green detected" in c for c in scan.source["maps"]["normal"]["conversions"])
 
 
-def test_two_materials_on_one_layout_are_merged(head, imported, tmp_path):
-    src = write_user_obj(head, tmp_path / "two", materials=2)
-    scan = load_scan(import_scan(src, tmp_path / "o", ImportOptions(up="+z", front="-y")))
-    one = load_scan(imported)
+def test_two_materials_on_one_layout_are_merged(small, tmp_path):
+    one = load_scan(import_scan(write_user_obj(small, tmp_path / "one"), tmp_path / "o1",
+                                ImportOptions(up="+z", front="-y")))
+    src = write_user_obj(small, tmp_path / "two", materials=2)
+    scan = load_scan(import_scan(src, tmp_path / "o2", ImportOptions(up="+z", front="-y")))
     assert scan.source["maps"]["diffuse"]["files"] == ["Head_0_Diffuse.jpg", "Head_1_Diffuse.jpg"]
     # each material's file is black outside its own half: the merged map is the whole texture again
     assert np.abs(scan.diffuse_albedo - one.diffuse_albedo).mean() < 2e-3
-    at_v = np.abs(sample_texture(scan.diffuse_albedo, scan.uvs) - sample_texture(head.diffuse_albedo, head.uvs))
+    at_v = np.abs(sample_texture(scan.diffuse_albedo, scan.uvs) - sample_texture(small.diffuse_albedo, small.uvs))
     assert np.percentile(at_v, 99) < 0.03
+    assert np.abs(scan.normal_map - small.normal_map).mean() < 1e-3
 
 
 def test_glb_round_trip(head, tmp_path):
@@ -175,12 +177,11 @@ def test_textured_bunny_nobody_here_wrote_round_trips(tmp_path):
     vts = np.array([[float(x) for x in ln.split()[1:3]] for ln in lines if ln.startswith("vt")])
     n_v = sum(ln.startswith("v ") for ln in lines)
     assert obj_lists(scan)[0].shape[0] == n_v
-    src_uv = vts[: len(vts)]
     # every split vertex: its UV is one of the file's vt, and the texture there is unchanged (8-bit round trip)
     got = sample_texture(scan.diffuse_albedo, scan.uvs)
     want = sample_texture(want_img, scan.uvs)
     assert np.abs(got - want).max() < 0.01
-    assert np.isin(np.round(scan.uvs, 5).view("f8,f8"), np.round(src_uv, 5).view("f8,f8")).all()
+    assert np.isin(np.round(scan.uvs, 5).view("f8,f8"), np.round(vts, 5).view("f8,f8")).all()
     assert scan.source["units"]["unit"] in ("cm", "mm", "m")
 
 
@@ -288,6 +289,8 @@ def test_cli_axes_and_check_report(user_obj, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "units mm" in out and "up +z front -y" in out and "landmarks=no" in out
     assert "map diffuse: Head_Diffuse.jpg: 8-bit, sRGB-decoded" in out and "mask_coverage=1.000" in out
+    status, line = _run_cli(capsys, ["scan", "import", str(user_obj), str(user_obj), "--out", str(tmp_path / "y")])
+    assert status == 2 and "same scan id 'Head'" in line and not (tmp_path / "y" / "Head").exists()
     with pytest.raises(ScanFormatError, match="perpendicular"):
         import_scan(user_obj, tmp_path / "x", ImportOptions(up="+z", front="-z"))
 
@@ -361,7 +364,7 @@ def test_orientation_finder_plugs_in_after_the_guess(tiny, tmp_path):
     assert np.allclose(seen["guess"], np.eye(3)) and seen["size"].max() < 0.3  # metres, after the guess
     assert np.abs(obj_lists(scan)[0] - obj_lists(tiny)[0] @ turn.T).max() < 1e-6
     m = np.array(scan.source["transform"]["matrix"])
-    assert np.allclose(m[:3, :3], turn) and scan.source["orientation"]["method"].startswith("face finder")
+    assert np.allclose(m[:3, :3], turn) and scan.source["orientation"]["method"].startswith("face finder (on top of: geo")
 
 
 def test_vertex_colour_obj_without_uvs(tiny, tmp_path):

@@ -1,5 +1,7 @@
 """File formats of scans, one module per format: ``obj`` (Wavefront OBJ meshes), ``maps`` (UV-space texture
-maps). They raise :class:`ScanFormatError` naming the file, what is wrong and the fix."""
+maps); for ``datagen scan import``: ``mtl`` (OBJ + MTL), ``textures`` (JPEG/PNG/TIFF/EXR), ``gltf``,
+``vertex_colours`` (PLY/OBJ without UVs), all producing the record of ``source``.
+They raise :class:`ScanFormatError` naming the file, what is wrong and the fix."""
 
 
 class ScanFormatError(ValueError):

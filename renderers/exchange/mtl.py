@@ -12,11 +12,17 @@ with backslashes; a path that exists only with different letter case is an error
 from __future__ import annotations
 
 import logging
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 from renderers.exchange import ScanFormatError
+from renderers.exchange.obj import read_obj
+from renderers.exchange.source import MapSource, MaterialSource, SourceMesh, file_texture
 
 log = logging.getLogger(__name__)
 
@@ -197,3 +203,86 @@ def obj_material_refs(path: str | Path) -> tuple[list[str], list[tuple[str, int]
             elif head.startswith("mtllib"):
                 libs.append(raw[6:].strip())
     return libs, per_face, has_vn
+
+
+def read_obj_source(path: Path) -> SourceMesh:
+    """OBJ + MTL with UVs (an OBJ without ``vt`` lines goes to :func:`read_vertex_colour_source`)."""
+    obj = read_obj(path)
+    libs, per_face, has_vn = obj_material_refs(path)
+    names: list[str] = []
+    materials: list[MaterialSource] = []
+    files = [path]
+    notes = []
+    if has_vn:
+        notes.append("vertex normals (vn) ignored: the format recomputes them from the geometry")
+    mtl_materials: dict[str, Any] = {}
+    for lib in libs:
+        mtl_path = path.parent / lib.replace("\\", "/")
+        if not mtl_path.is_file():
+            raise ScanFormatError(f"{path}: mtllib {lib!r} not found beside the OBJ; put {Path(lib).name} there "
+                                  "or fix the mtllib line")
+        mtl = read_mtl(mtl_path)
+        files.append(mtl_path)
+        if mtl.ignored:
+            notes.append(f"{mtl_path.name}: statements ignored: {' '.join(mtl.ignored)}")
+        mtl_materials.update(mtl.materials)
+    used = list(dict.fromkeys(name for name, _ in per_face))
+    for name in used:
+        m = mtl_materials.get(name)
+        if m is None:
+            if name:
+                notes.append(f"usemtl {name!r} has no definition in the MTL: defaults")
+            materials.append(MaterialSource(name=name or "(none)"))
+            names.append(name)
+            continue
+        maps: dict[str, MapSource] = {}
+        for kind, ref in m.maps.items():
+            opts = dict(ref.options)
+            map_notes = [ref.note] if ref.note else []
+            scale = 1.0
+            channel = None
+            for opt, vals in opts.items():
+                if opt == "-bm":
+                    if kind != "normal":
+                        raise ScanFormatError(f"{ref.where}: -bm applies to bump/normal maps, not {ref.statement}; "
+                                              "remove it")
+                    scale = float(vals[0])
+                elif opt in ("-o", "-s"):
+                    default = 0.0 if opt == "-o" else 1.0
+                    if any(float(v) != default for v in vals):
+                        raise ScanFormatError(
+                            f"{ref.where}: {ref.statement} {opt} {' '.join(vals)} moves the texture on the UVs; "
+                            "bake the offset/scale into the UVs and remove the option")
+                elif opt == "-mm":
+                    if (float(vals[0]), float(vals[1])) != (0.0, 1.0):
+                        raise ScanFormatError(f"{ref.where}: {ref.statement} -mm {' '.join(vals)} remaps the values; "
+                                              "bake it into the texture and remove the option")
+                elif opt == "-imfchan":
+                    channel = "rgbmlz".find(vals[0].lower())
+                    if channel < 0 or channel > 2:
+                        raise ScanFormatError(f"{ref.where}: -imfchan {vals[0]} is not r, g or b; give r, g or b")
+                else:
+                    map_notes.append(f"{ref.statement} option {opt} {' '.join(vals)} ignored (no effect on values)")
+            maps[kind] = MapSource(label=os.path.relpath(ref.path, path.parent), load=file_texture(ref.path),
+                                   key=str(ref.path.resolve()), channel=channel, scale=scale, notes=tuple(map_notes))
+            if ref.path not in files:
+                files.append(ref.path)
+        if m.ks is not None and "specular" not in maps:
+            notes.append(f"material {name!r}: Ks {m.ks} ignored (a Phong constant, not the format's F0 scale)")
+        if m.kd is not None and "diffuse" in maps:
+            notes.append(f"material {name!r}: Kd ignored (map_Kd gives the colour)")
+        materials.append(MaterialSource(name=name, maps=maps, diffuse_constant=m.kd if "diffuse" not in maps else None,
+                                        roughness_constant=m.pr))
+        names.append(name)
+    index = {n: i for i, n in enumerate(names)}
+    poly_mat = np.array([index[n] for n, _ in per_face], np.int64)
+    n_tri = np.array([max(c - 2, 0) for _, c in per_face], np.int64)
+    face_material = np.repeat(poly_mat, n_tri)
+    if face_material.shape[0] != obj.face_v.shape[0]:  # continuation lines or odd records: one material
+        log.warning("%s: could not map usemtl onto faces; treating all faces as one material", path)
+        face_material = np.zeros(obj.face_v.shape[0], np.int64)
+        materials = materials[:1] or [MaterialSource(name="(none)")]
+    return SourceMesh(format="obj+mtl", path=path, positions=obj.positions, texcoords=obj.texcoords,
+                      face_v=obj.face_v, face_vt=obj.face_vt, face_material=face_material,
+                      materials=tuple(materials), files=tuple(files), notes=tuple(notes))
+
