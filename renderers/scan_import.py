@@ -29,10 +29,8 @@ from typing import Any, Callable
 import numpy as np
 
 from manifests.files import sha256_file
-from manifests.imageio import srgb_decode
 from renderers.exchange import ScanFormatError
 from renderers.exchange.gltf import read_gltf_source
-from renderers.exchange.maps import decode_normal_map
 from renderers.exchange.mtl import read_obj_source
 from renderers.exchange.source import MapSource, MaterialSource, SourceMesh
 from renderers.exchange.textures import Texture
@@ -147,29 +145,25 @@ def check_uv_layout(src: SourceMesh) -> None:
 
 def _decode(kind: str, tex: Texture, ms: MapSource) -> tuple[np.ndarray, list[str]]:
     """Linear values of one texture for ``kind`` and the conversions done."""
-    pix = tex.pixels
     conv = list(ms.notes) + ([tex.note] if tex.note else [])
     if kind == "roughness":
-        ch = ms.channel if ms.channel is not None else 0
-        ch = min(ch, pix.shape[2] - 1)
+        ch = min(ms.channel if ms.channel is not None else 0, tex.channels - 1)
         conv.append(f"{tex.encoding}, plain values, channel {'RGBA'[ch]}")
-        out = pix[..., ch : ch + 1]
+        out = tex.pixels[..., ch : ch + 1]
     elif kind == "normal":
-        if pix.shape[2] < 3:
+        if tex.channels < 3:
             raise ScanFormatError(f"{tex.path}: a one-channel bump (height) map; the format needs a tangent-space "
                                   "normal map (RGB): bake the height into normals and give that as norm")
-        rgb = pix[..., :3]
-        signed = tex.is_float and float(rgb.min()) < 0.0
+        signed = tex.is_float and float(tex.data[..., :3].min()) < 0.0
         conv.append(f"{tex.encoding}, plain values" + (", vectors as stored" if signed else ", decoded as 2·v − 1"))
-        out = decode_normal_map(rgb, from_png=not signed)
+        out = tex.unit_vectors()
+    elif kind == "diffuse" and not tex.is_float:
+        out = tex.srgb_decoded_rgb()
+        conv.append(f"{tex.encoding}, sRGB-decoded to linear")
     else:
-        rgb = np.repeat(pix[..., :1], 3, axis=2) if pix.shape[2] < 3 else pix[..., :3]
-        if kind == "diffuse" and not tex.is_float:
-            out = srgb_decode(rgb)
-            conv.append(f"{tex.encoding}, sRGB-decoded to linear")
-        else:
-            out = np.ascontiguousarray(rgb, np.float32)
-            conv.append(f"{tex.encoding}, " + ("linear as stored" if kind == "diffuse" else "plain values"))
+        pix = tex.pixels
+        out = np.repeat(pix[..., :1], 3, axis=2) if tex.channels < 3 else pix[..., :3]
+        conv.append(f"{tex.encoding}, " + ("linear as stored" if kind == "diffuse" else "plain values"))
     if ms.scale != 1.0 and kind != "normal":
         out = out * np.float32(ms.scale)
         conv.append(f"multiplied by {ms.scale:.6g}")

@@ -12,29 +12,17 @@ import numpy as np
 
 from renderers.exchange import ScanFormatError
 from renderers.exchange.source import MapSource, MaterialSource, SourceMesh
-from renderers.exchange.textures import Texture
+from renderers.exchange.textures import Texture, make_texture
 
 
 def _pil_texture(image: Any, label: str) -> Callable[[], Texture]:
+    """A loader of one texture trimesh decoded (a PIL image: 8-bit, or 16-bit as mode I;16 / I)."""
+
     def load() -> Texture:
         arr = np.asarray(image)
-        if arr.dtype == np.uint16 or str(getattr(image, "mode", "")).startswith("I;16"):
-            pix, enc = arr.astype(np.float32) / 65535.0, "16-bit"
-        elif arr.dtype == np.uint8:
-            pix, enc = arr.astype(np.float32) / 255.0, "8-bit"
-        elif arr.dtype == bool:
-            pix, enc = arr.astype(np.float32), "8-bit"
-        else:
-            pix, enc = arr.astype(np.float32), "float"
-        if pix.ndim == 2:
-            pix = pix[..., None]
-        if pix.shape[0] != pix.shape[1]:
-            import cv2
-
-            n = max(pix.shape[:2])
-            pix = cv2.resize(pix, (n, n), interpolation=cv2.INTER_LINEAR)
-            pix = pix[..., None] if pix.ndim == 2 else pix
-        return Texture(path=Path(label), pixels=np.ascontiguousarray(pix), encoding=enc)
+        if arr.dtype in (np.int32, np.int64) and arr.size and 0 <= arr.min() and arr.max() <= 65535:
+            arr = arr.astype(np.uint16)
+        return make_texture(Path(label), arr)
 
     return load
 

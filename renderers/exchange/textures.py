@@ -1,6 +1,7 @@
-"""Texture files as users hold them: JPEG, PNG (8/16-bit), TIFF (8/16/32-bit integer or float) and OpenEXR, read
-into float32 with what they held (integer bits or float), so the importer can decide the colour handling per map
-(docs/scan_format.md, "Importing scans"). Non-square textures are resampled to square (UVs are normalised)."""
+"""Texture files as users hold them: JPEG, PNG (8/16-bit), TIFF (8/16/32-bit integer or float) and OpenEXR, kept
+as read (integer samples or float) with what they held, so the importer can decide the colour handling per map
+(docs/scan_format.md, "Importing scans") and decode integer data through lookup tables (exact, and without
+float temporaries of the whole map). Non-square textures are resampled to square (UVs are normalised)."""
 
 from __future__ import annotations
 
@@ -10,21 +11,22 @@ from pathlib import Path
 
 import numpy as np
 
-from manifests.imageio import ImageReadError, read_exr
+from manifests.imageio import STRIP_ROWS, ImageReadError, read_exr, srgb_decode
 from renderers.exchange import ScanFormatError
 
 log = logging.getLogger(__name__)
 
 TEXTURE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".exr")
+INTEGER_ENCODINGS = {np.dtype(np.uint8): "8-bit", np.dtype(np.uint16): "16-bit", np.dtype(np.uint32): "32-bit"}
 
 
 @dataclass(frozen=True)
 class Texture:
-    """``pixels`` (H, W, C) float32 (C = 1, 3 or 4; integer data scaled to [0, 1], float data as stored),
-    ``encoding`` ``"8-bit"``, ``"16-bit"``, ``"32-bit"`` (integer) or ``"float"``, ``note`` (resampling)."""
+    """``data`` (H, W, C) as stored (C = 1 to 4): uint8 / uint16 / uint32 samples or float32 values;
+    ``encoding`` ``"8-bit"``, ``"16-bit"``, ``"32-bit"`` (integer) or ``"float"``; ``note`` (resampling)."""
 
     path: Path
-    pixels: np.ndarray
+    data: np.ndarray
     encoding: str
     note: str = ""
 
@@ -32,20 +34,51 @@ class Texture:
     def is_float(self) -> bool:
         return self.encoding == "float"
 
+    @property
+    def channels(self) -> int:
+        return int(self.data.shape[2])
 
-def _from_integer(arr: np.ndarray, path: Path) -> tuple[np.ndarray, str]:
-    if arr.dtype == np.uint8:
-        scale, enc = 255.0, "8-bit"
-    elif arr.dtype == np.uint16:
-        scale, enc = 65535.0, "16-bit"
-    elif arr.dtype == np.uint32:
-        scale, enc = 4294967295.0, "32-bit"
-    else:
-        raise ScanFormatError(f"{path}: texture sample type {arr.dtype} is not supported; re-export it as 8/16-bit "
-                              "PNG, TIFF or float EXR")
-    out = np.asarray(arr, np.float32)
-    out /= np.float32(scale)
-    return out, enc
+    @property
+    def pixels(self) -> np.ndarray:
+        """float32 (H, W, C): integer samples scaled to [0, 1], float data as stored."""
+        if self.is_float:
+            return self.data
+        out = np.asarray(self.data, np.float32)
+        out /= np.float32(np.iinfo(self.data.dtype).max)
+        return out
+
+    def srgb_decoded_rgb(self) -> np.ndarray:
+        """(H, W, 3) float32 linear from sRGB-encoded integer data (grey repeated), by a lookup table for 8/16-bit."""
+        rgb = self.data[..., :3] if self.channels >= 3 else self.data[..., :1]
+        if self.data.dtype in (np.uint8, np.uint16):
+            levels = np.iinfo(self.data.dtype).max
+            lut = srgb_decode(np.arange(levels + 1, dtype=np.float64) / levels).astype(np.float32)
+            out = lut[rgb]
+        else:
+            out = srgb_decode(self.pixels[..., : rgb.shape[2]])
+        return np.repeat(out, 3, axis=2) if out.shape[2] == 1 else np.ascontiguousarray(out)
+
+    def unit_vectors(self) -> np.ndarray:
+        """(H, W, 3) float32 unit vectors of a normal map: integer data and non-negative float data are
+        0.5·n + 0.5, float data with negative values holds n itself; zero-length texels become (0, 0, 1)."""
+        rgb = self.data[..., :3]
+        signed = self.is_float and float(rgb.min()) < 0.0
+        if self.data.dtype in (np.uint8, np.uint16):
+            levels = np.iinfo(self.data.dtype).max
+            lut = (np.arange(levels + 1, dtype=np.float64) / levels * 2.0 - 1.0).astype(np.float32)
+            out = lut[rgb]
+        else:
+            out = np.array(self.pixels[..., :3], np.float32)
+            if not signed:
+                out *= 2.0
+                out -= 1.0
+        for r in range(0, out.shape[0], STRIP_ROWS):  # normalised in place, by strips
+            n = out[r : r + STRIP_ROWS]
+            length = np.linalg.norm(n, axis=2, keepdims=True)
+            zero = length[..., 0] <= 1e-6
+            n /= np.maximum(length, 1e-6)
+            n[zero] = (0.0, 0.0, 1.0)
+        return out
 
 
 def read_texture(path: str | Path) -> Texture:
@@ -59,10 +92,9 @@ def read_texture(path: str | Path) -> Texture:
                               "TIFF or EXR")
     if suffix == ".exr":
         try:
-            pix = read_exr(p)
+            arr = read_exr(p)
         except ImageReadError as exc:
             raise ScanFormatError(f"{exc}; re-export it as float OpenEXR") from exc
-        enc = "float"
     elif suffix in (".tif", ".tiff"):
         import tifffile
 
@@ -72,29 +104,43 @@ def read_texture(path: str | Path) -> Texture:
             raise ScanFormatError(f"{p}: not a readable TIFF ({exc}); re-export it") from exc
         if arr.ndim == 3 and arr.shape[0] in (1, 3, 4) and arr.shape[2] not in (1, 3, 4):
             arr = np.moveaxis(arr, 0, -1)  # planar storage
-        if np.issubdtype(arr.dtype, np.floating):
-            pix, enc = np.asarray(arr, np.float32), "float"
-        else:
-            pix, enc = _from_integer(arr, p)
     else:
         arr = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
         if arr is None:
             raise ScanFormatError(f"{p}: not a readable {suffix[1:].upper()} image; re-export it")
         if arr.ndim == 3:
             arr = np.concatenate([arr[..., 2::-1], arr[..., 3:]], axis=2) if arr.shape[2] >= 3 else arr[..., :1]
-        pix, enc = _from_integer(arr, p)
-    if pix.ndim == 2:
-        pix = pix[..., None]
-    if pix.ndim != 3 or pix.shape[0] == 0 or pix.shape[1] == 0 or pix.shape[2] not in (1, 2, 3, 4):
-        raise ScanFormatError(f"{p}: unexpected image shape {pix.shape}; re-export it as RGB or grey")
-    if not np.all(np.isfinite(pix)):
-        raise ScanFormatError(f"{p}: texture holds NaN or infinite values; re-export it")
+    return make_texture(p, arr)
+
+
+def make_texture(path: Path, arr: np.ndarray) -> Texture:
+    """A :class:`Texture` from an array as decoded (integer samples or floats), checked and made square."""
+    import cv2
+
+    a = np.asarray(arr)
+    if a.dtype == bool:
+        a = a.astype(np.uint8) * np.uint8(255)
+    if np.issubdtype(a.dtype, np.floating):
+        a, enc = np.asarray(a, np.float32), "float"
+    elif a.dtype in INTEGER_ENCODINGS:
+        enc = INTEGER_ENCODINGS[a.dtype]
+    else:
+        raise ScanFormatError(f"{path}: texture sample type {a.dtype} is not supported; re-export it as 8/16-bit "
+                              "PNG, TIFF or float EXR")
+    if a.ndim == 2:
+        a = a[..., None]
+    if a.ndim != 3 or a.shape[0] == 0 or a.shape[1] == 0 or a.shape[2] not in (1, 2, 3, 4):
+        raise ScanFormatError(f"{path}: unexpected image shape {a.shape}; re-export it as RGB or grey")
+    if enc == "float" and not np.all(np.isfinite(a)):
+        raise ScanFormatError(f"{path}: texture holds NaN or infinite values; re-export it")
     note = ""
-    h, w = pix.shape[:2]
+    h, w = a.shape[:2]
     if h != w:
         n = max(h, w)
-        pix = cv2.resize(pix, (n, n), interpolation=cv2.INTER_LINEAR)
-        pix = pix[..., None] if pix.ndim == 2 else pix
+        if a.dtype == np.uint32:
+            a, enc = a.astype(np.float32) / np.float32(np.iinfo(np.uint32).max), "float"
+        a = cv2.resize(a, (n, n), interpolation=cv2.INTER_LINEAR)
+        a = a[..., None] if a.ndim == 2 else a
         note = f"resampled {w}x{h} to {n}x{n} (the format's maps are square; UVs are normalised)"
-        log.info("%s: %s", p, note)
-    return Texture(path=p, pixels=np.ascontiguousarray(pix, np.float32), encoding=enc, note=note)
+        log.info("%s: %s", path, note)
+    return Texture(path=path, data=np.ascontiguousarray(a), encoding=enc, note=note)
