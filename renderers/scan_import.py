@@ -261,8 +261,8 @@ def normal_green_correlation(normal_map: np.ndarray, stride: int = 1) -> float:
 
 
 def check_normal_map(normal_map: np.ndarray, label: str, green: str) -> tuple[np.ndarray, list[str]]:
-    """Refuse object-space maps; detect (``green="auto"``) or apply the green convention. Returns the OpenGL map
-    and what was done."""
+    """Refuse object-space maps; detect (``green="auto"``) or apply the green convention (flipping green in place).
+    Returns the OpenGL map and what was done."""
     mean_z = float(normal_map[..., 2].mean())
     if mean_z < OBJECT_SPACE_MEAN_Z:
         raise ScanFormatError(
@@ -283,8 +283,7 @@ def check_normal_map(normal_map: np.ndarray, label: str, green: str) -> tuple[np
     else:
         notes.append(f"green convention {green} (given)" + (": green flipped to OpenGL" if green == "directx" else ""))
     if green == "directx":
-        normal_map = normal_map.copy()
-        normal_map[..., 1] *= -1.0
+        normal_map[..., 1] *= -1.0  # in place: the caller's decoded map
     return normal_map, notes
 
 
