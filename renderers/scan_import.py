@@ -106,8 +106,8 @@ def read_source(path: str | Path, bake_px: int = DEFAULT_BAKE_PX) -> SourceMesh:
 
 
 def check_uv_layout(src: SourceMesh) -> None:
-    """Refuse UDIM tiles (UVs outside [0, 1]) and materials whose UV footprints overlap (their maps cannot be
-    merged into one map set)."""
+    """Refuse UDIM tiles (UVs outside [0, 1]) and materials with different maps whose UV footprints overlap (their
+    maps cannot be merged into one map set)."""
     used = src.texcoords[np.unique(src.face_vt)]
     lo, hi = used.min(axis=0), used.max(axis=0)
     if np.any(lo < -UDIM_TOLERANCE) or np.any(hi > 1 + UDIM_TOLERANCE):
@@ -117,7 +117,10 @@ def check_uv_layout(src: SourceMesh) -> None:
             f"{src.path}: UVs span u {lo[0]:.3g}..{hi[0]:.3g}, v {lo[1]:.3g}..{hi[1]:.3g} ({tiles_u}x{tiles_v} "
             "UDIM tiles or repeats); the format holds one 0-1 tile: re-pack the UVs into 0-1 with one texture set")
     n_mat = len(src.materials)
-    if n_mat < 2:
+    used_mats = np.unique(src.face_material).tolist()
+    signatures = {(tuple(sorted((k, ms.key, ms.channel, ms.scale) for k, ms in src.materials[m].maps.items())),
+                   src.materials[m].diffuse_constant, src.materials[m].roughness_constant) for m in used_mats}
+    if len(signatures) < 2:  # the same maps everywhere: nothing to merge, overlaps are harmless
         return
     import cv2
 
@@ -343,6 +346,34 @@ def build_scan(src: SourceMesh, options: ImportOptions, orient: OrientFn | None 
     """A :class:`Scan` in the toolkit's frame from ``src``, with the import record as ``source``."""
     check_uv_layout(src)
     base = src.path.parent
+    # units
+    if options.units is not None:
+        unit = options.units
+        extent = float(np.max(np.ptp(src.positions, axis=0)))
+        units_record = {"unit": unit, "how": "given (--units)", "extent_units": extent}
+    else:
+        unit, extent = detect_units(src.positions, str(src.path))
+        units_record = {"unit": unit, "how": f"detected: bounding box {extent:.4g} units is a head in {unit}",
+                        "extent_units": extent}
+    scale = 1.0 / UNITS_PER_METRE[unit]
+    units_record["scale_to_m"] = scale
+    if units_record["extent_units"] * scale > MAX_EXTENT_M:
+        raise ScanFormatError(f"{src.path}: in {unit} the mesh is {units_record['extent_units'] * scale:.4g} m "
+                              f"large, beyond the format's {MAX_EXTENT_M:g} m; give the right --units")
+    # axes (units and axes first: they are cheap and may refuse the scan before its maps are decoded)
+    if options.up is not None or options.front is not None:
+        if options.up is None or options.front is None:
+            raise ScanFormatError("--up/--front: give both (e.g. --up +z --front -y) or neither; the face finder "
+                                  "or the geometric guess decides otherwise")
+        rot = axes_rotation(options.up, options.front)
+        orient_record = {"method": "given (--up/--front)", "up": options.up, "front": options.front}
+    elif src.file_axes is not None:
+        rot = axes_rotation(*src.file_axes)
+        orient_record = {"method": f"the format's axes ({src.format}: up {src.file_axes[0]}, front "
+                                   f"{src.file_axes[1]})", "up": src.file_axes[0], "front": src.file_axes[1]}
+    else:
+        rot, up, front, rule = guess_orientation(src.positions)
+        orient_record = {"method": rule, "up": up, "front": front}
     maps_record: dict[str, Any] = {}
     merged: dict[str, np.ndarray] = {}
     for kind in ("diffuse", "specular", "roughness", "normal"):
@@ -373,34 +404,6 @@ def build_scan(src: SourceMesh, options: ImportOptions, orient: OrientFn | None 
         material = replace(material, specular_roughness=r)
         maps_record["roughness"]["conversions"].append(
             f"mean over the UV layout {r:.4g} → material.specular_roughness (the format holds one roughness)")
-    # units
-    if options.units is not None:
-        unit = options.units
-        extent = float(np.max(np.ptp(src.positions, axis=0)))
-        units_record = {"unit": unit, "how": "given (--units)", "extent_units": extent}
-    else:
-        unit, extent = detect_units(src.positions, str(src.path))
-        units_record = {"unit": unit, "how": f"detected: bounding box {extent:.4g} units is a head in {unit}",
-                        "extent_units": extent}
-    scale = 1.0 / UNITS_PER_METRE[unit]
-    units_record["scale_to_m"] = scale
-    if units_record["extent_units"] * scale > MAX_EXTENT_M:
-        raise ScanFormatError(f"{src.path}: in {unit} the mesh is {units_record['extent_units'] * scale:.4g} m "
-                              f"large, beyond the format's {MAX_EXTENT_M:g} m; give the right --units")
-    # axes
-    if options.up is not None or options.front is not None:
-        if options.up is None or options.front is None:
-            raise ScanFormatError("--up/--front: give both (e.g. --up +z --front -y) or neither; the face finder "
-                                  "or the geometric guess decides otherwise")
-        rot = axes_rotation(options.up, options.front)
-        orient_record = {"method": "given (--up/--front)", "up": options.up, "front": options.front}
-    elif src.file_axes is not None:
-        rot = axes_rotation(*src.file_axes)
-        orient_record = {"method": f"the format's axes ({src.format}: up {src.file_axes[0]}, front "
-                                   f"{src.file_axes[1]})", "up": src.file_axes[0], "front": src.file_axes[1]}
-    else:
-        rot, up, front, rule = guess_orientation(src.positions)
-        orient_record = {"method": rule, "up": up, "front": front}
     positions_m = (src.positions * scale) @ rot.T
 
     vertices, uvs, faces, ids = split_seams(positions_m, src.texcoords, src.face_v, src.face_vt)

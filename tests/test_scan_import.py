@@ -231,7 +231,8 @@ def _run_cli(capsys, argv: list[str]) -> tuple[int, str]:
 def _quad_obj(folder: Path, uv_scale: float = 1.0, two_materials_same_uv: bool = False) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(folder / "a.png"), np.full((8, 8, 3), 128, np.uint8))
-    (folder / "q.mtl").write_text("newmtl A\nmap_Kd a.png\nnewmtl B\nmap_Kd a.png\n")
+    cv2.imwrite(str(folder / "b.png"), np.full((8, 8, 3), 64, np.uint8))
+    (folder / "q.mtl").write_text("newmtl A\nmap_Kd a.png\nnewmtl B\nmap_Kd b.png\n")
     s = uv_scale
     body = ["mtllib q.mtl", "v -100 -120 0", "v 100 -120 0", "v 100 120 0", "v -100 120 0",
             "v -100 -120 -50", "v 100 -120 -50", "v 100 120 -50", "v -100 120 -50",
