@@ -26,6 +26,10 @@ OPTION_TABLE: dict[tuple[str, str], dict[str, list[str]]] = {
         "--seed": ["-1", "x", str(2**31)], "--count": ["0", "-3"], "--texture-size": ["15", "1e3"],
         "--resolution": ["23", "0"], "--format": ["tiff"],
     },
+    ("datagen", "scan import {tmp}/Head.obj --out {out}"): {
+        "--units": ["km"], "--up": ["up", "z"], "--front": ["-w"], "--normal-green": ["blue"],
+        "--bake-size": ["63", "x"], "--format": ["tiff"],
+    },
     ("datagen", "render {scene} --renderer mitsuba --out {out}"): {"--renderer": ["povray"]},
     ("datagen", "consistency --builtin --out {out}"): {"--spp": ["0", "-1", "x"], "--size": ["0", "15"]},
     ("datagen", "olat synth --out {out}"): {
@@ -64,6 +68,7 @@ OPTION_TABLE: dict[tuple[str, str], dict[str, list[str]]] = {
 OUT_FOLDER_COMMANDS = [
     "hdri index --builtin --out {out}",
     "scan synth --out {out} --seed 0",
+    "scan import {tmp}/Head.obj --out {out}",
     "render {scene} --renderer mitsuba --out {out}",
     "consistency --builtin --out {out}",
     "olat synth --out {out}",

@@ -383,3 +383,27 @@ def test_vertex_colour_obj_without_uvs(tiny, tmp_path):
     assert np.abs(obj_lists(scan)[0] - pos).max() < 1e-6  # the geometric guess finds Z up, −Y front here too
     got = sample_texture(scan.diffuse_albedo, scan.uvs)
     assert np.percentile(np.abs(got - colour[scan.source_vertex_ids]), 95) < 0.01
+
+
+def test_gltf_with_external_files_and_forced_green(tiny, tmp_path, capsys):
+    import trimesh
+
+    glb = write_user_glb(tiny, tmp_path / "g" / "Head.glb")
+    files = trimesh.load(str(glb), force="scene").export(file_type="gltf")  # {name: bytes}: .gltf, .bin, images
+    folder = tmp_path / "external"
+    folder.mkdir()
+    for name, data in files.items():
+        (folder / name).write_bytes(data)
+    gltf = next(folder.glob("*.gltf"))
+    scan = load_scan(import_scan(gltf, tmp_path / "o"))
+    listed = {f["path"]: f["sha256"] for f in scan.source["files"]}
+    assert set(listed) == set(files) and all(listed[n] == _sha(folder / n) for n in files)
+    a, b = (np.unique(np.round(x.vertices_m, 6), axis=0) for x in (scan, tiny))
+    assert a.shape == b.shape and np.abs(a - b).max() < 2e-6
+    status, _ = _run_cli(capsys, ["scan", "import", str(glb), "--out", str(tmp_path / "dx"), "--normal-green",
+                                  "directx"])
+    assert status == 0
+    forced = load_scan(tmp_path / "dx" / "Head")
+    assert "green convention directx (given)" in " ".join(forced.source["maps"]["normal"]["conversions"])
+    flipped = np.array(tiny.normal_map) * np.array([1, -1, 1], np.float32)  # the given convention is obeyed
+    assert np.abs(forced.normal_map - flipped).max() < 0.01
