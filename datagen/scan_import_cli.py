@@ -18,11 +18,14 @@ examples:
   datagen scan import Head.obj --out scans --up +z --front -y  # Z up, face toward -Y
   datagen scan import scan.glb bust.ply --out scans --units mm # one folder per input
   datagen scan import Head.obj --out scans --normal-green directx
+  datagen scan import Head.obj --out scans --normal-space object   # an object-space normal map, converted
 
 Reads OBJ + MTL (map_Kd, map_Ks, map_Pr/Pr, norm/map_Bump/bump with -bm), glTF/GLB (baseColorTexture,
 normalTexture, metallicRoughnessTexture) and PLY/OBJ with vertex colours and no UVs (unwrapped with xatlas,
 colours baked into a --bake-size texture). Textures: JPEG, PNG (8/16-bit), TIFF (8/16/32-bit), EXR.
-Colour maps are sRGB-decoded (float maps kept linear); specular, roughness and normal maps are plain values.
+Colour maps are sRGB-decoded (float maps kept linear); specular, roughness and normal maps are plain values;
+a normal map's green convention is detected (an integrability test), an object-space one refused unless
+--normal-space object converts it.
 Units: m / cm / mm from the head's size unless --units; axes: --up/--front, else glTF's own (+Y up, +Z front),
 else a geometric guess (longest axis up, the nose's end front). Everything done is recorded in scan.json
 "source" (transform, units, files with sha256, conversions per map); `datagen scan check` shows it.
@@ -43,6 +46,7 @@ def _import(args: argparse.Namespace) -> int:
                              "import them into different --out folders")
         stems[stem] = src
     opts = ImportOptions(units=args.units, up=args.up, front=args.front, normal_green=args.normal_green,
+                         normal_space=args.normal_space,
                          bake_px=args.bake_size, texture_format=args.format)
     for src in tqdm(args.sources, desc="scan import", unit="scan", disable=len(args.sources) < 2):
         print(import_scan(src, args.out, opts))
@@ -68,6 +72,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--front", choices=tuple(AXES), help="the axis the face looks along (e.g. --front -y)")
     p.add_argument("--normal-green", choices=("auto", "opengl", "directx"), default="auto",
                    help="green convention of the normal map (default auto: detected by an integrability test)")
+    p.add_argument("--normal-space", choices=("auto", "tangent", "object"), default="auto",
+                   help="space of the normal map (default auto: tangent, an object-space-looking map refused; "
+                        "object: converted to tangent space from the geometry)")
     p.add_argument("--bake-size", type=int_range(64, 16384), default=1024, metavar="PX",
                    help="texture size for vertex-colour bakes, 64-16384 (default 1024)")
     p.add_argument("--format", choices=("png", "exr"), default="png",

@@ -37,7 +37,7 @@ from renderers.exchange.textures import Texture
 from renderers.exchange.vertex_colours import read_vertex_colour_source
 from renderers.mesh import seam_continuous_normals, split_seams
 from renderers.scan import MAX_EXTENT_M, MaterialParams, Scan, write_scan
-from renderers.uv_raster import rasterize_uv
+from renderers.uv_raster import object_to_tangent_space, rasterize_uv
 
 log = logging.getLogger(__name__)
 
@@ -61,13 +61,15 @@ OrientFn = Callable[[Scan, np.ndarray], "np.ndarray | None"]
 @dataclass(frozen=True)
 class ImportOptions:
     """``units`` (m/cm/mm/in) or None = detect; ``up``/``front`` (``+x`` …) or None = find; ``normal_green``
-    ``auto``/``opengl``/``directx``; ``bake_px`` texture size for vertex-colour bakes; ``texture_format`` of
+    ``auto``/``opengl``/``directx``; ``normal_space`` ``auto`` (tangent; object-space refused), ``tangent`` or
+    ``object`` (converted from the geometry); ``bake_px`` texture size for vertex-colour bakes; ``texture_format`` of
     the written maps; ``scan_id`` (default: the source's file stem)."""
 
     units: str | None = None
     up: str | None = None
     front: str | None = None
     normal_green: str = "auto"
+    normal_space: str = "auto"
     bake_px: int = DEFAULT_BAKE_PX
     texture_format: str = "png"
     scan_id: str | None = None
@@ -263,14 +265,25 @@ def normal_green_correlation(normal_map: np.ndarray, stride: int = 1) -> float:
     return float(np.dot(a, b) / den) if den > 0 else 0.0
 
 
-def check_normal_map(normal_map: np.ndarray, label: str, green: str) -> tuple[np.ndarray, list[str]]:
-    """Refuse object-space maps; detect (``green="auto"``) or apply the green convention (flipping green in place).
-    Returns the OpenGL map and what was done."""
+def check_normal_map(normal_map: np.ndarray, label: str, green: str, space: str = "auto",
+                     geometry: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+                     ) -> tuple[np.ndarray, list[str]]:
+    """Object-space maps (mean z below :data:`OBJECT_SPACE_MEAN_Z`) are refused (``space="auto"``) or converted
+    from the geometry (``space="object"``; ``geometry`` = (vertices, faces, uvs, vertex normals) in the map's
+    frame); tangent-space maps get their green convention detected (``green="auto"``) or applied (flipping green
+    in place). Returns the OpenGL tangent-space map and what was done."""
     mean_z = float(normal_map[..., 2].mean())
-    if mean_z < OBJECT_SPACE_MEAN_Z:
-        raise ScanFormatError(
-            f"{label}: looks like an object-space normal map (mean z = {mean_z:.2f}; a tangent-space map is mostly "
-            "blue, z ≈ 1); re-bake it as a tangent-space (OpenGL) normal map")
+    if space == "object" or (space == "auto" and mean_z < OBJECT_SPACE_MEAN_Z):
+        if space == "auto":
+            raise ScanFormatError(
+                f"{label}: looks like an object-space normal map (mean z = {mean_z:.2f}; a tangent-space map is "
+                "mostly blue, z ≈ 1); re-bake it as a tangent-space (OpenGL) normal map, or pass "
+                "--normal-space object to convert it from the geometry")
+        if geometry is None:
+            raise ValueError("check_normal_map: converting an object-space map needs the geometry")
+        converted = object_to_tangent_space(normal_map, *geometry)
+        return converted, [f"object space (mean z {mean_z:.2f}) converted to tangent space (OpenGL) from the mesh's "
+                           "interpolated normal and tangent frames"]
     notes = []
     if green == "auto":
         corr = normal_green_correlation(normal_map, stride=max(1, normal_map.shape[0] // 2048))
@@ -388,7 +401,12 @@ def build_scan(src: SourceMesh, options: ImportOptions, orient: OrientFn | None 
     normal_strengths = {ms.scale for m in src.materials for k, ms in m.maps.items() if k == "normal"}
     if "normal" in merged:
         label = ", ".join(maps_record["normal"]["files"]) or src.path.name
-        merged["normal"], notes = check_normal_map(merged["normal"], label, options.normal_green)
+        geometry = None
+        if options.normal_space == "object":
+            sv, suv, sf, sids = split_seams(src.positions, src.texcoords, src.face_v, src.face_vt)
+            geometry = (sv, sf, suv, seam_continuous_normals(sv, sf, sids))
+        merged["normal"], notes = check_normal_map(merged["normal"], label, options.normal_green,
+                                                   options.normal_space, geometry)
         maps_record["normal"]["conversions"].extend(notes)
         if len(normal_strengths) == 1 and next(iter(normal_strengths)) != 1.0:
             material = replace(material, normal_strength=float(next(iter(normal_strengths))))

@@ -108,3 +108,38 @@ def fill_gutters(image: np.ndarray, covered: np.ndarray, iterations: int = 8) ->
     if not known.all():
         cur[~known] = cur[known].mean(axis=0)
     return cur[..., 0] if squeeze else cur
+
+
+def object_to_tangent_space(normal_os: np.ndarray, vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
+                            vertex_normals: np.ndarray) -> np.ndarray:
+    """An object-space normal map (H, W, 3 unit vectors, in the frame of ``vertices``) → the tangent-space map
+    (OpenGL, green = +v) that the renderers turn back into it: per texel the mesh's interpolated normal N and
+    tangent T (``renderers.mesh.vertex_tangents``, Gram-Schmidt against N), B = N × T, value (T·n, B·n, N·n).
+    Texels no triangle covers are filled from their neighbours. Rigid motions and uniform scale of the mesh
+    change nothing (the map and the mesh must share the frame)."""
+    from renderers.mesh import vertex_tangents
+
+    n_os = np.asarray(normal_os, np.float32)
+    size = n_os.shape[0]
+    tri, bary = rasterize_uv(uvs, faces, size)
+    covered = tri >= 0
+    tangents = vertex_tangents(vertices, faces, uvs, vertex_normals)
+    out = np.zeros(n_os.shape, np.float32)
+    out[..., 2] = 1.0
+    f = np.asarray(faces, np.int64)
+    for r in range(0, size, 256):  # by strips of rows: the per-texel frames stay small
+        t_s, b_s, cov = tri[r : r + 256], bary[r : r + 256], covered[r : r + 256]
+        yy, xx = np.nonzero(cov)
+        corners = f[t_s[yy, xx]]
+        w = b_s[yy, xx].astype(np.float64)
+        nrm = np.einsum("kj,kjc->kc", w, np.asarray(vertex_normals, np.float64)[corners])
+        nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+        tan = np.einsum("kj,kjc->kc", w, tangents[corners])
+        tan -= nrm * np.sum(tan * nrm, axis=1, keepdims=True)
+        tan /= np.maximum(np.linalg.norm(tan, axis=1, keepdims=True), 1e-12)
+        bit = np.cross(nrm, tan)
+        n = n_os[r : r + 256][yy, xx].astype(np.float64)
+        out[r + yy, xx] = np.stack([np.sum(tan * n, 1), np.sum(bit * n, 1), np.sum(nrm * n, 1)], axis=1)
+    out = fill_gutters(out, covered)
+    out /= np.maximum(np.linalg.norm(out, axis=2, keepdims=True), 1e-6)
+    return out

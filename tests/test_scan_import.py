@@ -407,3 +407,33 @@ def test_gltf_with_external_files_and_forced_green(tiny, tmp_path, capsys):
     assert "green convention directx (given)" in " ".join(forced.source["maps"]["normal"]["conversions"])
     flipped = np.array(tiny.normal_map) * np.array([1, -1, 1], np.float32)  # the given convention is obeyed
     assert np.abs(forced.normal_map - flipped).max() < 0.01
+
+
+def test_object_space_normal_map_converted_from_the_geometry(small, tmp_path):
+    from renderers.uv_raster import bake_vertex_attribute, rasterize_uv
+
+    src = write_user_obj(small, tmp_path / "u")
+    # the mesh's own normals, in the user frame (Z up, −Y front), painted as an object-space map: in tangent
+    # space they are the unperturbed normal (0, 0, 1) everywhere
+    from user_scans import world_to_user
+
+    n_user = world_to_user(small.vertex_normals, "+z", "-y")
+    tri, bary = rasterize_uv(small.uvs, small.faces, 128)
+    painted = bake_vertex_attribute(n_user, small.faces, tri, bary)
+    painted /= np.maximum(np.linalg.norm(painted, axis=2, keepdims=True), 1e-6)
+    cv2.imwrite(str(src.parent / "Head_Normal.png"), np.round((painted * 0.5 + 0.5) * 65535).astype(np.uint16)[..., ::-1])
+    with pytest.raises(ScanFormatError, match="--normal-space object"):
+        import_scan(src, tmp_path / "refused", ImportOptions(up="+z", front="-y"))
+    scan = load_scan(import_scan(src, tmp_path / "o", ImportOptions(up="+z", front="-y", normal_space="object")))
+    inner = cv2.erode((tri >= 0).astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    z = scan.normal_map[..., 2][inner]
+    assert np.median(z) > 0.9999 and np.percentile(z, 1) > 0.995  # within ~6° everywhere, ~0.8° typically
+    assert "converted to tangent space" in " ".join(scan.source["maps"]["normal"]["conversions"])
+    # a constant direction painted (the face's +Z, i.e. the user's −Y): the tangent-space z is then N·d per texel
+    d_user = world_to_user(np.array([0.0, 0.0, 1.0]), "+z", "-y")
+    const = np.broadcast_to(d_user.astype(np.float32), painted.shape)
+    cv2.imwrite(str(src.parent / "Head_Normal.png"), np.round((const * 0.5 + 0.5) * 65535).astype(np.uint16)[..., ::-1])
+    scan = load_scan(import_scan(src, tmp_path / "c", ImportOptions(up="+z", front="-y", normal_space="object")))
+    n_dot_d = painted @ d_user  # N·d, N the geometric normals painted above
+    got = scan.normal_map[..., 2][inner]
+    assert np.ptp(n_dot_d[inner]) > 1.5 and np.abs(got - n_dot_d[inner]).max() < 0.02
