@@ -437,3 +437,16 @@ def test_object_space_normal_map_converted_from_the_geometry(small, tmp_path):
     n_dot_d = painted @ d_user  # N·d, N the geometric normals painted above
     got = scan.normal_map[..., 2][inner]
     assert np.ptp(n_dot_d[inner]) > 1.5 and np.abs(got - n_dot_d[inner]).max() < 0.02
+
+
+def test_scan_json_source_record_is_validated(imported, tmp_path):
+    folder = tmp_path / "s"
+    shutil.copytree(imported, folder)
+    meta = json.loads((folder / "scan.json").read_text())
+    assert load_scan(folder).source == meta["source"]  # the record loads back as written
+    for bad, match in (({"bogus": 1}, "unknown source key"), ({"files": [{"path": "a"}]}, r"source.files\[0\]"),
+                       ({"transform": {"matrix": [[1, 0, 0]]}}, "4x4"), ({"notes": "x"}, "must be a list"), ("", "")):
+        (folder / "scan.json").write_text(json.dumps({**meta, "source": {**meta["source"], **bad}}
+                                                     if isinstance(bad, dict) else {**meta, "source": bad}))
+        with pytest.raises(ScanFormatError, match=match or "non-empty"):
+            load_scan(folder)
