@@ -14,11 +14,11 @@ log = logging.getLogger(__name__)
 
 EPILOG = """\
 examples:
-  datagen scan import Head.obj --out scans                     # scans/Head/ (units and axes found)
-  datagen scan import Head.obj --out scans --up +z --front -y  # Z up, face toward -Y
-  datagen scan import scan.glb bust.ply --out scans --units mm # one folder per input
+  datagen scan import Head.obj --out scans                      # scans/Head/ (units and axes found)
+  datagen scan import Head.obj --out scans --up +z --front -y   # Z up, face toward -Y
+  datagen scan import scan.glb bust.ply --out scans --units mm  # one folder per input
   datagen scan import Head.obj --out scans --normal-green directx
-  datagen scan import Head.obj --out scans --normal-space object   # an object-space normal map, converted
+  datagen scan import Head.obj --out scans --normal-space object  # an object-space normal map, converted
 
 Reads OBJ + MTL (map_Kd, map_Ks, map_Pr/Pr, norm/map_Bump/bump with -bm), glTF/GLB (baseColorTexture,
 normalTexture, metallicRoughnessTexture) and PLY/OBJ with vertex colours and no UVs (unwrapped with xatlas,

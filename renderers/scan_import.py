@@ -408,7 +408,10 @@ def build_scan(src: SourceMesh, options: ImportOptions, orient: OrientFn | None 
         merged["normal"], notes = check_normal_map(merged["normal"], label, options.normal_green,
                                                    options.normal_space, geometry)
         maps_record["normal"]["conversions"].extend(notes)
-        if len(normal_strengths) == 1 and next(iter(normal_strengths)) != 1.0:
+        if len(normal_strengths) > 1:
+            maps_record["normal"]["conversions"].append(
+                f"-bm differs between materials ({sorted(normal_strengths)}): ignored, normal_strength 1")
+        elif len(normal_strengths) == 1 and next(iter(normal_strengths)) != 1.0:
             material = replace(material, normal_strength=float(next(iter(normal_strengths))))
             maps_record["normal"]["conversions"].append(f"-bm {material.normal_strength:g} → material.normal_strength")
     if "roughness" in merged:
