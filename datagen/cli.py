@@ -16,6 +16,7 @@ from datagen.errors import EXIT_STATUSES, CliParser, configure_logging, run_cli
 COMMAND_MODULES = (
     "hdri.cli",
     "renderers.scan_cli",
+    "datagen.scan_landmarks_cli",
     "renderers.cli",
     "datagen.consistency_cli",
     "datagen.olat.cli",

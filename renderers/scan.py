@@ -8,7 +8,8 @@ Format (full text: docs/scan_format.md; frame: docs/conventions.md):
 - ``normal.{png,exr}``: tangent-space, OpenGL (green = +v = texture up); PNG value = 0.5·n + 0.5.
 - ``skin_mask.png`` (optional): UV space, 1 = skin.
 - ``scan.json``: ``id``, ``licence``, ``source``, optional ``landmarks68`` (68 0-based indices into the OBJ
-  ``v`` list, iBUG order) and ``material`` (:class:`MaterialParams` fields). Unknown keys are rejected.
+  ``v`` list, iBUG order), ``landmarks68_confidence`` (68 numbers in [0, 1]) and ``material``
+  (:class:`MaterialParams` fields). Unknown keys are rejected.
 
 UV convention: OBJ ``v = 0`` is the bottom row of the texture image: texel row = (1 − v)·H, column = u·W.
 
@@ -61,7 +62,7 @@ PAPER_MM_THRESHOLD = 10.0  # paper layout: a bounding box larger than this (in f
 MAX_EXTENT_M = 10.0  # toolkit layout: a mesh larger than this is not in metres
 DEFAULT_MAP_SIZE_PX = 16  # size of constant default maps when no map at all gives a size
 NUM_LANDMARKS = 68
-JSON_KEYS = frozenset({"id", "licence", "source", "landmarks68", "material"})
+JSON_KEYS = frozenset({"id", "licence", "source", "landmarks68", "landmarks68_confidence", "material"})
 
 
 @dataclass(frozen=True)
@@ -86,6 +87,7 @@ class Scan:
     - ``skin_mask`` (H, W) float32 in [0, 1] (UV space)
     - ``landmarks68_m`` (68, 3) float64 positions of the iBUG landmarks, or None
     - ``landmarks68_vertex_ids`` (68,) int64 indices into the OBJ's ``v`` list as stored in scan.json, or None
+    - ``landmarks68_confidence`` (68,) float64 in [0, 1] (found landmarks, ``datagen scan landmarks``), or None
     - ``source_vertex_ids`` (V,) int64: for each (split) vertex, its index in the OBJ ``v`` list; None means
       the identity (the vertices *are* the ``v`` list). Seam duplicates share a source id.
     """
@@ -106,6 +108,7 @@ class Scan:
     licence: str = "unknown"
     source: str = "unknown"
     source_vertex_ids: np.ndarray | None = None
+    landmarks68_confidence: np.ndarray | None = None
 
 
 def landmark_vertex_ids(scan: Scan) -> np.ndarray | None:
@@ -200,6 +203,21 @@ def _parse_landmarks(value: Any, json_path: Path, mesh_path: Path, n_v: int, use
     return ids
 
 
+def _parse_confidence(value: Any, json_path: Path, has_landmarks: bool) -> np.ndarray | None:
+    if value is None:
+        return None
+    if not has_landmarks:
+        raise ScanFormatError(f"{json_path}: 'landmarks68_confidence' without 'landmarks68'; give both or neither")
+    if (
+        not isinstance(value, list)
+        or len(value) != NUM_LANDMARKS
+        or not all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) and 0 <= c <= 1
+                   for c in value)
+    ):
+        raise ScanFormatError(f"{json_path}: 'landmarks68_confidence' must be a list of {NUM_LANDMARKS} numbers in [0, 1]")
+    return np.array(value, dtype=np.float64)
+
+
 # --------------------------------------------------------------------------- load / write
 
 
@@ -268,6 +286,7 @@ def load_scan(folder: str | Path) -> Scan:
     used = np.zeros(positions.shape[0], bool)
     used[obj.face_v.ravel()] = True
     landmark_ids = _parse_landmarks(meta.get("landmarks68"), json_path, mesh_path, positions.shape[0], used)
+    confidence = _parse_confidence(meta.get("landmarks68_confidence"), json_path, landmark_ids is not None)
     material = _parse_material(meta.get("material"), json_path)
 
     vertices, uvs, faces, src = split_seams(positions, obj.texcoords, obj.face_v, obj.face_vt)
@@ -296,6 +315,7 @@ def load_scan(folder: str | Path) -> Scan:
         licence=str(meta.get("licence", "unknown")),
         source=str(meta.get("source", "unknown")),
         source_vertex_ids=src,
+        landmarks68_confidence=confidence,
     )
 
 
@@ -357,6 +377,8 @@ def _scan_json(scan: Scan, landmark_ids: np.ndarray | None) -> str:
     }
     if landmark_ids is not None:
         data["landmarks68"] = [int(i) for i in landmark_ids]
+        if scan.landmarks68_confidence is not None:
+            data["landmarks68_confidence"] = [float(c) for c in scan.landmarks68_confidence]
     return json.dumps(data, indent=2, sort_keys=True) + "\n"
 
 

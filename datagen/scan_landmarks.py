@@ -1,0 +1,660 @@
+"""Landmarks, orientation and UV masks of a scan found from its own renders (issue 19, items 2 and 3).
+
+A scan without ``landmarks68`` (or one whose up axis and facing are unknown) is rendered from a few views
+around the front with our own renderer (``renderers.registry``, Mitsuba by default) under uniform light;
+each view's image is the albedo pass (what uniform light shows of a Lambertian surface) times a soft
+top-front shading from the view's normal pass, on black. The shading makes geometry-only scans (constant
+albedo, no texture) readable too: the detector finds a face on the shaded geometry alone.
+
+Pipeline (:func:`find_landmarks`):
+
+1. *Coarse*: views that frame the whole mesh find the face at all; no face in any of them refuses the
+   scan (:class:`NoFaceError`, one line: ``no face found in N views of FOLDER``).
+2. *Fine*: views framed on the coarse landmarks (``fill`` of the image), at the yaws/pitches of
+   :class:`LandmarkOptions`. Each view's 68 detected points are lifted onto the mesh by ray casting
+   (:func:`cast_rays`: vectorised Möller–Trumbore against the triangles whose projected bounding box holds
+   the pixel).
+3. *Combine* per landmark over views: inner landmarks (17–67) from every view that hits the mesh; jaw
+   contour points (0–16, a silhouette in most views) only from views where the hit lies on the point's own
+   side of the face (x of the subject's right for 0–7, left for 9–16) and the surface there faces the camera
+   or is the silhouette, so a contour point that the nose hides is not counted. Outlier views are dropped
+   by median + MAD in 3D (distance to the coordinate-wise median above ``MAD_K`` · 1.4826 · MAD, at least
+   ``MIN_OUTLIER_MM``); the inliers' mean is snapped to the nearest surface vertex.
+4. Result (:class:`FoundLandmarks`): OBJ ``v`` indices (``source_vertex_ids``) for scan.json, positions,
+   per-landmark confidence in [0, 1] = (inlier views / fine views) · exp(−(spread / ``SPREAD_SCALE_MM``)²)
+   and the cross-view spread (RMS distance of the inliers to their mean, mm). A face whose eye distance is
+   not that of a human head (``EYE_DISTANCE_MM``) is refused too.
+
+Orientation (:func:`find_orientation`) tries the 24 axis-aligned rotations and keeps the one whose frontal
+view shows an upright, frontal face. UV masks (:func:`uv_masks`) back-project landmark-based image masks
+from the fine views into UV space, visibility-aware (a texel votes in a view only where it is the first
+surface along the camera ray and faces the camera), weighted by the cosine to the camera.
+Geometry helpers (:func:`rasterize`, :func:`cast_rays`) are pure numpy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import logging
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from datagen.face_masks import face_region_mask, skin_mask
+from datagen.landmarks import LandmarkDetector, get_detector
+from manifests.cli_types import InputError
+from manifests.imageio import srgb_encode
+from renderers.camera import framed_camera, pixel_rays, project_points, view_direction
+from renderers.registry import get_backend
+from renderers.scan import Scan
+from renderers.scene import CameraSpec, EnvironmentSpec, RenderSpec, Scene
+
+log = logging.getLogger(__name__)
+
+JAW = np.arange(0, 17)
+INNER = np.arange(17, 68)
+JAW_RIGHT = np.arange(0, 8)  # the subject's right (-x)
+JAW_LEFT = np.arange(9, 17)  # the subject's left (+x)
+MAD_K = 3.0
+MIN_OUTLIER_MM = 2.0  # never drop a view closer than this to the median
+SPREAD_SCALE_MM = 4.0  # confidence falls to 1/e at this cross-view spread
+EYE_DISTANCE_MM = (40.0, 95.0)  # plausible distance between the eye centres of a head (adults ~ 60-65)
+UPRIGHT_MAX_DEG = 30.0  # find_orientation: the eyes-above-mouth direction within this of image-up
+FRONTAL_MAX = 0.3  # find_orientation: |nose tip - eye midpoint| / eye distance across the image
+PROXY_TEXTURE_PX = 512  # textures are downsampled to at most this for the detection renders
+
+
+class NoFaceError(InputError):
+    """The detector found no (plausible) face on the scan's renders; the scan is refused, never mis-aligned."""
+
+
+@dataclass(frozen=True)
+class LandmarkOptions:
+    """Renders and combination. Views are (pitch, yaw) in degrees (renderers.camera's convention)."""
+
+    size_px: int = 320
+    fine_views: tuple[tuple[float, float], ...] = ((0.0, 0.0), (0.0, -20.0), (0.0, 20.0), (12.0, 0.0), (-10.0, 0.0))
+    coarse_views: tuple[tuple[float, float], ...] = ((0.0, 0.0), (0.0, -30.0), (0.0, 30.0))
+    fill: float = 0.75  # fine views: the coarse landmarks reach this fraction of the half image
+    spp: int = 4  # first-hit passes are box-filtered texture lookups; 4 samples suffice for detection
+    renderer: str = "mitsuba"
+    detector: str = "mediapipe"
+    min_views: int = 2  # fine views with a face needed
+
+    def __post_init__(self) -> None:
+        if not 64 <= int(self.size_px) <= 4096:
+            raise ValueError(f"size_px must be in [64, 4096], got {self.size_px}")
+        if not 0.1 < float(self.fill) <= 1.0:
+            raise ValueError(f"fill must be in (0.1, 1], got {self.fill}")
+        if not self.fine_views or not self.coarse_views:
+            raise ValueError("fine_views and coarse_views must not be empty")
+        if not 1 <= int(self.min_views) <= len(self.fine_views):
+            raise ValueError(f"min_views must be in [1, {len(self.fine_views)}], got {self.min_views}")
+
+
+@dataclass(frozen=True)
+class ViewRender:
+    """One detection render: ``image`` (H, W, 3) sRGB-encoded in [0, 1], ``alpha`` (H, W), world ``normal``."""
+
+    pitch_deg: float
+    yaw_deg: float
+    camera: CameraSpec
+    image: np.ndarray
+    alpha: np.ndarray
+    normal: np.ndarray
+
+
+@dataclass(frozen=True)
+class FoundLandmarks:
+    """What :func:`find_landmarks` returns.
+
+    - ``source_vertex_ids`` (68,) int64: indices into the OBJ ``v`` list (scan.json ``landmarks68``)
+    - ``vertex_ids`` (68,) int64: indices into ``scan.vertices_m`` (split vertices)
+    - ``positions_m`` (68, 3): the snapped vertices' positions; ``combined_m`` (68, 3): before snapping
+    - ``confidence`` (68,) in [0, 1]; ``spread_mm`` (68,): RMS distance of the inlier views to their mean
+    - ``views_used`` (68,) int: inlier views per landmark; ``views_with_face``: fine views where a face was found
+    - ``views``: the fine renders and ``detections`` their (68, 2) points (None where no face), for the masks
+    """
+
+    source_vertex_ids: np.ndarray
+    vertex_ids: np.ndarray
+    positions_m: np.ndarray
+    combined_m: np.ndarray
+    confidence: np.ndarray
+    spread_mm: np.ndarray
+    views_used: np.ndarray
+    views_with_face: int
+    views: tuple[ViewRender, ...] = ()
+    detections: tuple[np.ndarray | None, ...] = ()
+
+
+# --------------------------------------------------------------------------- geometry (pure numpy)
+
+
+def rasterize(tri_xy: np.ndarray, height: int, width: int, tri_depth: np.ndarray | None = None,
+              max_batch: int = 2_000_000) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Which triangle covers each pixel centre: ``(face_id (H, W) int64, -1 where none; bary (H, W, 3);
+    depth (H, W), inf where none)``.
+
+    ``tri_xy`` (F, 3, 2) continuous pixel coordinates (pixel (i, j)'s centre at (i + 0.5, j + 0.5)).
+    With ``tri_depth`` (F, 3) (camera depth, > 0) the nearest triangle wins (perspective-correct: 1/z
+    interpolated) and ``bary`` are screen-space weights; without, any covering triangle (UV layouts do not
+    overlap). Triangles are processed in batches of similar bounding-box size.
+    """
+    t = np.asarray(tri_xy, np.float64)
+    n_px = int(height) * int(width)
+    face_id = np.full(n_px, -1, np.int64)
+    bary = np.zeros((n_px, 3))
+    depth = np.full(n_px, np.inf)
+    if t.size == 0:
+        return face_id.reshape(height, width), bary.reshape(height, width, 3), depth.reshape(height, width)
+    lo, hi = t.min(axis=1), t.max(axis=1)
+    x0 = np.maximum(np.ceil(lo[:, 0] - 0.5), 0).astype(np.int64)
+    x1 = np.minimum(np.floor(hi[:, 0] - 0.5), width - 1).astype(np.int64)
+    y0 = np.maximum(np.ceil(lo[:, 1] - 0.5), 0).astype(np.int64)
+    y1 = np.minimum(np.floor(hi[:, 1] - 0.5), height - 1).astype(np.int64)
+    bw, bh = x1 - x0 + 1, y1 - y0 + 1
+    keep = np.flatnonzero((bw > 0) & (bh > 0))
+    if tri_depth is not None:
+        keep = keep[np.all(np.asarray(tri_depth)[keep] > 0, axis=1)]
+    order = keep[np.argsort(bw[keep] * bh[keep], kind="stable")]
+    pix_all, face_all, bary_all, z_all = [], [], [], []
+    start = 0
+    while start < len(order):
+        n = 1  # double the batch while its padded candidate grid stays under max_batch pixels
+        while start + 2 * n <= len(order):
+            cand = order[start : start + 2 * n]
+            if int(bw[cand].max()) * int(bh[cand].max()) * 2 * n > max_batch:
+                break
+            n *= 2
+        stop = start + n
+        idx = order[start:stop]
+        start = stop
+        mw, mh = int(bw[idx].max()), int(bh[idx].max())
+        ox, oy = np.meshgrid(np.arange(mw), np.arange(mh))
+        ox, oy = ox.ravel(), oy.ravel()
+        ix = x0[idx, None] + ox[None]
+        iy = y0[idx, None] + oy[None]
+        ok = (ox[None] < bw[idx, None]) & (oy[None] < bh[idx, None])
+        px, py = ix + 0.5, iy + 0.5
+        a, b, c = t[idx, 0], t[idx, 1], t[idx, 2]
+        den = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+        good = np.abs(den) > 1e-12
+        inv = np.where(good, 1.0 / np.where(good, den, 1.0), 0.0)[:, None]
+        l1 = ((px - a[:, 0, None]) * (c[:, 1, None] - a[:, 1, None]) - (py - a[:, 1, None]) * (c[:, 0, None] - a[:, 0, None])) * inv
+        l2 = ((b[:, 0, None] - a[:, 0, None]) * (py - a[:, 1, None]) - (b[:, 1, None] - a[:, 1, None]) * (px - a[:, 0, None])) * inv
+        l0 = 1.0 - l1 - l2
+        eps = -1e-9
+        ok &= good[:, None] & (l0 >= eps) & (l1 >= eps) & (l2 >= eps)
+        fi, ki = np.nonzero(ok)
+        if fi.size == 0:
+            continue
+        w = np.stack([l0[fi, ki], l1[fi, ki], l2[fi, ki]], axis=1)
+        pix_all.append(iy[fi, ki] * width + ix[fi, ki])
+        face_all.append(idx[fi])
+        bary_all.append(w)
+        if tri_depth is not None:
+            inv_z = (w / np.asarray(tri_depth, np.float64)[idx[fi]]).sum(axis=1)
+            z_all.append(1.0 / inv_z)
+        else:
+            z_all.append(np.zeros(fi.size))
+    if not pix_all:
+        return face_id.reshape(height, width), bary.reshape(height, width, 3), depth.reshape(height, width)
+    pix, fac = np.concatenate(pix_all), np.concatenate(face_all)
+    bar, zz = np.concatenate(bary_all), np.concatenate(z_all)
+    sel = np.lexsort((zz, pix))  # by pixel, nearest first
+    first = np.ones(sel.size, bool)
+    first[1:] = pix[sel][1:] != pix[sel][:-1]
+    sel = sel[first]
+    face_id[pix[sel]] = fac[sel]
+    bary[pix[sel]] = bar[sel]
+    depth[pix[sel]] = zz[sel] if tri_depth is not None else 0.0
+    return face_id.reshape(height, width), bary.reshape(height, width, 3), depth.reshape(height, width)
+
+
+def cast_rays(camera: CameraSpec, px: np.ndarray, vertices: np.ndarray, faces: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """First hits of the camera rays through continuous pixel coordinates ``px`` (N, 2).
+
+    Returns ``(points (N, 3), face ids (N,))``: NaN / -1 where a ray misses. Möller–Trumbore against only the
+    triangles whose projected bounding box contains the pixel (all vertices in front of the camera).
+    """
+    k, m = camera.K_array, camera.world_to_camera_array
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    xy, z = project_points(k, m, v)
+    txy = xy[f]
+    front = np.all(z[f] > 1e-6, axis=1)
+    lo, hi = txy.min(axis=1), txy.max(axis=1)
+    p = np.asarray(px, np.float64).reshape(-1, 2)
+    origins, dirs = pixel_rays(k, m, p)
+    points = np.full((len(p), 3), np.nan)
+    ids = np.full(len(p), -1, np.int64)
+    for i, (x, y) in enumerate(p):
+        if not np.all(np.isfinite((x, y))):
+            continue
+        cand = np.flatnonzero(front & (lo[:, 0] <= x) & (hi[:, 0] >= x) & (lo[:, 1] <= y) & (hi[:, 1] >= y))
+        if cand.size == 0:
+            continue
+        tri = v[f[cand]]
+        v0, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+        d, o = dirs[i], origins[i]
+        pv = np.cross(d, e2)
+        det = np.einsum("fk,fk->f", e1, pv)
+        good = np.abs(det) > 1e-18
+        inv = np.where(good, 1.0 / np.where(good, det, 1.0), 0.0)
+        s = o - v0
+        u = np.einsum("fk,fk->f", s, pv) * inv
+        q = np.cross(s, e1)
+        w = (q @ d) * inv
+        t = np.einsum("fk,fk->f", e2, q) * inv
+        hit = good & (u >= -1e-9) & (w >= -1e-9) & (u + w <= 1 + 1e-9) & (t > 1e-6)
+        if not hit.any():
+            continue
+        j = np.flatnonzero(hit)[np.argmin(t[hit])]
+        points[i] = o + t[j] * d
+        ids[i] = cand[j]
+    return points, ids
+
+
+def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Unit geometric normals (F, 3) of counter-clockwise triangles."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+
+
+def axis_rotations() -> list[np.ndarray]:
+    """The 24 proper rotations that map coordinate axes onto signed coordinate axes (identity first)."""
+    out = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            r = np.zeros((3, 3))
+            r[np.arange(3), perm] = signs
+            if np.linalg.det(r) > 0:
+                out.append(r)
+    out.sort(key=lambda r: (not np.allclose(r, np.eye(3)), -np.trace(r)))
+    return out
+
+
+# --------------------------------------------------------------------------- renders
+
+
+def render_proxy(scan: Scan) -> Scan:
+    """The scan as the detection renders need it: diffuse downsampled to at most ``PROXY_TEXTURE_PX``, no
+    specular, flat normal map (geometry and UVs unchanged). One object, so textures are uploaded once."""
+    import cv2
+
+    diffuse = np.asarray(scan.diffuse_albedo, np.float32)
+    if diffuse.shape[0] > PROXY_TEXTURE_PX:
+        diffuse = cv2.resize(diffuse, (PROXY_TEXTURE_PX, PROXY_TEXTURE_PX), interpolation=cv2.INTER_AREA)
+    flat = np.zeros((16, 16, 3), np.float32)
+    flat[..., 2] = 1.0
+    return dataclasses.replace(scan, diffuse_albedo=diffuse, specular_albedo=np.zeros((16, 16, 3), np.float32),
+                               normal_map=flat, skin_mask=np.ones((16, 16), np.float32))
+
+
+def _uniform_env() -> np.ndarray:
+    return np.ones((16, 32, 3), np.float32)
+
+
+def shade_view(albedo: np.ndarray, normal: np.ndarray, alpha: np.ndarray, light_dir: np.ndarray) -> np.ndarray:
+    """The detection image: albedo (uniform light, linear) × (0.35 + 0.65 max(0, n·l)), normalised so the
+    99th percentile of the covered pixels is 0.9, sRGB-encoded, black background. (H, W, 3) in [0, 1]."""
+    a = np.asarray(alpha, np.float32)
+    shade = 0.35 + 0.65 * np.clip(np.asarray(normal, np.float32) @ np.asarray(light_dir, np.float32), 0.0, 1.0)
+    img = np.asarray(albedo, np.float32) * shade[..., None] * a[..., None]
+    covered = img[a > 0.5]
+    top = float(np.percentile(covered, 99)) if covered.size else 1.0
+    img = img * (0.9 / max(top, 1e-6))
+    return np.clip(srgb_encode(np.clip(img, 0.0, 1.0)), 0.0, 1.0).astype(np.float32)
+
+
+def render_view(proxy: Scan, camera: CameraSpec, pitch_deg: float, yaw_deg: float, options: LandmarkOptions
+                ) -> ViewRender:
+    """One detection render with the registered backend under a uniform white environment."""
+    backend = get_backend(options.renderer)
+    scene = Scene(scan=proxy.root, camera=camera, environment=EnvironmentSpec(hdri="uniform.exr"),
+                  render=RenderSpec(spp=int(options.spp), seed=0, max_bounces=1))
+    passes = backend.render(scene, proxy, _uniform_env())
+    light = view_direction(pitch_deg, yaw_deg) + np.array([0.0, 0.8, 0.0])
+    light /= np.linalg.norm(light)
+    image = shade_view(passes.albedo, passes.normal, passes.alpha, light)
+    return ViewRender(float(pitch_deg), float(yaw_deg), camera, image, passes.alpha, passes.normal)
+
+
+def _detect(det: LandmarkDetector, view: ViewRender) -> np.ndarray | None:
+    faces = det.detect(view.image)
+    return faces[0] if faces else None
+
+
+# --------------------------------------------------------------------------- combination
+
+
+def robust_mean(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean of the inliers of ``points`` (N, 3) after median + MAD outlier rejection; returns (mean, inlier mask)."""
+    p = np.asarray(points, np.float64)
+    med = np.median(p, axis=0)
+    dist = np.linalg.norm(p - med, axis=1)
+    mad = float(np.median(np.abs(dist - np.median(dist))))
+    limit = max(float(np.median(dist)) + MAD_K * 1.4826 * mad, MIN_OUTLIER_MM / 1000.0)
+    inl = dist <= limit
+    return p[inl].mean(axis=0), inl
+
+
+def _jaw_ok(i: int, hit: np.ndarray, normal: np.ndarray, cam_pos: np.ndarray, mid_x: float) -> bool:
+    """A jaw point counts from a view when its hit lies on its own side of the face and the surface faces the
+    camera (or is the silhouette: a grazing hit there is what the 2D contour means)."""
+    if i in JAW_RIGHT and hit[0] > mid_x:
+        return False
+    if i in JAW_LEFT and hit[0] < mid_x:
+        return False
+    to_cam = cam_pos - hit
+    cos = float(normal @ to_cam) / max(float(np.linalg.norm(to_cam)), 1e-12)
+    return cos > -0.05  # facing or grazing; a back-facing hit is another surface
+
+
+def _lift_view(scan: Scan, view: ViewRender, pts2d: np.ndarray, fnorm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    hits, fids = cast_rays(view.camera, pts2d, scan.vertices_m, scan.faces)
+    normals = np.where(fids[:, None] >= 0, fnorm[np.maximum(fids, 0)], np.nan)
+    return hits, normals
+
+
+def combine_views(scan: Scan, views: Sequence[ViewRender], detections: Sequence[np.ndarray | None]
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(combined positions (68, 3) NaN where no view counts, spread_mm (68,), inlier views (68,))."""
+    fnorm = face_normals(scan.vertices_m, scan.faces)
+    lifted = []
+    for view, det in zip(views, detections, strict=True):
+        if det is None:
+            continue
+        hits, normals = _lift_view(scan, view, det, fnorm)
+        lifted.append((view, hits, normals))
+    combined = np.full((68, 3), np.nan)
+    spread = np.full(68, np.nan)
+    used = np.zeros(68, np.int64)
+    if not lifted:
+        return combined, spread, used
+    # the face's mid-plane: median x of the nose bridge and tip hits over views
+    nose = np.concatenate([h[27:31] for _, h, _ in lifted])
+    nose = nose[np.all(np.isfinite(nose), axis=1)]
+    mid_x = float(np.median(nose[:, 0])) if len(nose) else 0.0
+    for i in range(68):
+        cands = []
+        for view, hits, normals in lifted:
+            if not np.all(np.isfinite(hits[i])):
+                continue
+            if i in JAW and not _jaw_ok(i, hits[i], normals[i], view.camera.position_m, mid_x):
+                continue
+            cands.append(hits[i])
+        if not cands:
+            continue
+        mean, inl = robust_mean(np.array(cands))
+        combined[i] = mean
+        pts = np.array(cands)[inl]
+        spread[i] = float(np.sqrt(np.mean(np.sum((pts - mean) ** 2, axis=1)))) * 1000.0
+        used[i] = int(inl.sum())
+    return combined, spread, used
+
+
+def snap_to_vertices(scan: Scan, points_m: np.ndarray) -> np.ndarray:
+    """Index into ``scan.vertices_m`` of the nearest vertex used by a face, for each point (N, 3)."""
+    from scipy.spatial import cKDTree
+
+    used = np.unique(np.asarray(scan.faces, np.int64))
+    tree = cKDTree(np.asarray(scan.vertices_m, np.float64)[used])
+    _, j = tree.query(np.asarray(points_m, np.float64))
+    return used[np.asarray(j, np.int64)]
+
+
+# --------------------------------------------------------------------------- public API
+
+
+def _framing_points(scan: Scan) -> np.ndarray:
+    v = np.asarray(scan.vertices_m, np.float64)
+    used = np.unique(np.asarray(scan.faces, np.int64))
+    return v[used]
+
+
+def _where(scan: Scan, where: str | None) -> str:
+    return where or str(scan.root)
+
+
+def find_landmarks(scan: Scan, options: LandmarkOptions | None = None, detector: LandmarkDetector | None = None,
+                   where: str | None = None) -> FoundLandmarks:
+    """The 68 iBUG landmarks of ``scan`` (our frame: +Y up, face toward +Z) found on its renders.
+
+    Raises :class:`NoFaceError` (``where`` names the scan, default its folder) when no view shows a face, when
+    fewer than ``options.min_views`` fine views do, or when the face found is implausible for a head.
+    """
+    opt = options or LandmarkOptions()
+    det = detector if detector is not None else get_detector(opt.detector)
+    proxy = render_proxy(scan)
+    size = int(opt.size_px)
+    pts = _framing_points(scan)
+    coarse = None
+    tried = 0
+    for pitch, yaw in opt.coarse_views:
+        cam = framed_camera(pts, size, size, pitch, yaw, fill=0.9)
+        view = render_view(proxy, cam, pitch, yaw, opt)
+        tried += 1
+        found = _detect(det, view)
+        if found is None:
+            continue
+        hits, _ = cast_rays(cam, found, scan.vertices_m, scan.faces)
+        if np.sum(np.all(np.isfinite(hits), axis=1)) >= 34:
+            coarse = hits[np.all(np.isfinite(hits), axis=1)]
+            break
+    if coarse is None:
+        raise NoFaceError(_where(scan, where), f"no face found in {tried} views of the scan",
+                          "landmarks need a human face toward +Z, +Y up; check the orientation or give landmarks68")
+    centre = (coarse.min(axis=0) + coarse.max(axis=0)) / 2.0
+    views, detections = [], []
+    for pitch, yaw in opt.fine_views:
+        cam = framed_camera(coarse, size, size, pitch, yaw, fill=opt.fill, center_m=centre)
+        view = render_view(proxy, cam, pitch, yaw, opt)
+        views.append(view)
+        detections.append(_detect(det, view))
+    n_face = sum(d is not None for d in detections)
+    if n_face < opt.min_views:
+        raise NoFaceError(_where(scan, where), f"no face found in {len(views) - n_face} of {len(views)} close views "
+                          f"(need {opt.min_views})", "check the scan's orientation or give landmarks68")
+    combined, spread, used = combine_views(scan, views, detections)
+    missing = np.flatnonzero(~np.all(np.isfinite(combined), axis=1))
+    if missing.size:
+        raise NoFaceError(_where(scan, where), f"landmarks {missing.tolist()[:8]} hit the mesh in no view",
+                          "the face is not a closed surface there; give landmarks68")
+    eye_mm = float(np.linalg.norm(combined[36:42].mean(0) - combined[42:48].mean(0))) * 1000.0
+    if not EYE_DISTANCE_MM[0] <= eye_mm <= EYE_DISTANCE_MM[1]:
+        raise NoFaceError(_where(scan, where), f"no face found: the detected eyes are {eye_mm:.1f} mm apart (a head: "
+                          f"{EYE_DISTANCE_MM[0]:g}-{EYE_DISTANCE_MM[1]:g} mm)", "the mesh must be in metres; "
+                          "check the units or give landmarks68")
+    vid = snap_to_vertices(scan, combined)
+    src = vid if scan.source_vertex_ids is None else np.asarray(scan.source_vertex_ids, np.int64)[vid]
+    conf = (used / float(len(views))) * np.exp(-((spread / SPREAD_SCALE_MM) ** 2))
+    return FoundLandmarks(
+        source_vertex_ids=np.asarray(src, np.int64),
+        vertex_ids=np.asarray(vid, np.int64),
+        positions_m=np.asarray(scan.vertices_m, np.float64)[vid].copy(),
+        combined_m=combined,
+        confidence=np.clip(conf, 0.0, 1.0),
+        spread_mm=spread,
+        views_used=used,
+        views_with_face=int(n_face),
+        views=tuple(views),
+        detections=tuple(detections),
+    )
+
+
+def rotate_scan(scan: Scan, rotation: np.ndarray) -> Scan:
+    """``scan`` with its vertices, normals and landmark positions rotated by ``rotation`` (3x3) about the origin."""
+    r = np.asarray(rotation, np.float64)
+    lm = None if scan.landmarks68_m is None else np.asarray(scan.landmarks68_m) @ r.T
+    return dataclasses.replace(scan, vertices_m=np.asarray(scan.vertices_m) @ r.T,
+                               vertex_normals=np.asarray(scan.vertex_normals) @ r.T, landmarks68_m=lm)
+
+
+def upright_frontal_score(landmarks_px: np.ndarray) -> float | None:
+    """How upright and frontal a detected face is in its image, in (0, 1]; None when it is neither.
+
+    Upright: the mouth-to-eyes direction within ``UPRIGHT_MAX_DEG`` of image-up; frontal: the nose tip
+    (iBUG 30) within ``FRONTAL_MAX`` eye distances of the eyes' midpoint across the face, and the image-left
+    eye on the image left (a face seen from behind through the mesh would be mirrored).
+    """
+    lm = np.asarray(landmarks_px, np.float64)
+    le, re = lm[36:42].mean(0), lm[42:48].mean(0)
+    mouth = 0.5 * (lm[48] + lm[54])
+    up = 0.5 * (le + re) - mouth
+    eye = re - le
+    d = float(np.linalg.norm(eye))
+    if d < 1e-6 or np.linalg.norm(up) < 1e-6:
+        return None
+    roll = math.degrees(math.atan2(up[0], -up[1]))
+    if abs(roll) > UPRIGHT_MAX_DEG or eye[0] <= 0:
+        return None
+    across = abs(float((lm[30] - 0.5 * (le + re)) @ (eye / d))) / d
+    if across > FRONTAL_MAX:
+        return None
+    return float(math.cos(math.radians(roll)) * (1.0 - across))
+
+
+def find_orientation(scan: Scan, options: LandmarkOptions | None = None, detector: LandmarkDetector | None = None,
+                     where: str | None = None, size_px: int = 224) -> np.ndarray:
+    """The rotation (3x3, proper, axis-aligned) that turns ``scan`` into our frame (+Y up, face toward +Z).
+
+    Tries the 24 axis-aligned rotations (identity first): each rotated mesh is rendered from the frontal
+    camera (on +Z, +Y up) and scored by :func:`upright_frontal_score`; the best-scoring rotation wins (a
+    score above 0.97 stops the search early). Apply it as ``vertices @ R.T`` (:func:`rotate_scan`).
+    Raises :class:`NoFaceError` when no candidate shows an upright, frontal face.
+    """
+    opt = options or LandmarkOptions()
+    det = detector if detector is not None else get_detector(opt.detector)
+    base = render_proxy(scan)
+    best, best_score = None, -1.0
+    tried = 0
+    for r in axis_rotations():
+        cand = rotate_scan(base, r)
+        cam = framed_camera(_framing_points(cand), size_px, size_px, 0.0, 0.0, fill=0.9)
+        tried += 1
+        found = _detect(det, render_view(cand, cam, 0.0, 0.0, opt))
+        score = None if found is None else upright_frontal_score(found)
+        log.debug("orientation candidate %s: score %s", r.tolist(), score)
+        if score is not None and score > best_score:
+            best, best_score = r, score
+            if score > 0.97:
+                break
+    if best is None:
+        raise NoFaceError(_where(scan, where), f"no face found in {tried} views of the scan (24 axis-aligned "
+                          "orientations)", "give the up axis and facing by hand (--up/--front)")
+    return best.copy()
+
+
+# --------------------------------------------------------------------------- UV masks
+
+
+MaskFunction = Callable[[np.ndarray, tuple[int, int]], np.ndarray]
+
+
+@dataclass(frozen=True)
+class TexelSurface:
+    """Surface point of each texel of an N×N UV map: ``valid`` (N, N) bool, ``points_m``, ``normals`` (N, N, 3)."""
+
+    valid: np.ndarray
+    points_m: np.ndarray
+    normals: np.ndarray
+
+
+def texel_surface(scan: Scan, size_px: int) -> TexelSurface:
+    """Rasterise the UV layout (docs/scan_format.md: texel row = (1 − v)·N) into per-texel 3D points and normals."""
+    uv = np.asarray(scan.uvs, np.float64)
+    f = np.asarray(scan.faces, np.int64)
+    n = int(size_px)
+    tri = np.stack([uv[f][..., 0] * n, (1.0 - uv[f][..., 1]) * n], axis=-1)
+    fid, bary, _ = rasterize(tri, n, n)
+    valid = fid >= 0
+    fi = np.maximum(fid, 0)
+    v = np.asarray(scan.vertices_m, np.float64)
+    pts = np.einsum("hwk,hwkc->hwc", bary, v[f[fi]])
+    nrm = np.einsum("hwk,hwkc->hwc", bary, np.asarray(scan.vertex_normals, np.float64)[f[fi]])
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-12)
+    return TexelSurface(valid, np.where(valid[..., None], pts, 0.0), np.where(valid[..., None], nrm, 0.0))
+
+
+def view_depth(scan: Scan, camera: CameraSpec) -> np.ndarray:
+    """(H, W) camera depth (m) of the first surface at each pixel centre, inf where none (z-buffer)."""
+    xy, z = project_points(camera.K_array, camera.world_to_camera_array, scan.vertices_m)
+    f = np.asarray(scan.faces, np.int64)
+    _, _, depth = rasterize(xy[f], int(camera.height), int(camera.width), tri_depth=z[f])
+    return depth
+
+
+def backproject(surface: TexelSurface, scan: Scan, cameras: Sequence[CameraSpec],
+                image_masks: Sequence[Sequence[np.ndarray]], depth_tol_m: float = 0.002,
+                min_cos: float = 0.15) -> tuple[list[np.ndarray], np.ndarray]:
+    """Image masks → UV: for each set of masks (one (H, W) per camera), the texels' cosine-weighted mean over
+    the views where the texel is visible (its depth within ``depth_tol_m`` of the view's z-buffer at its
+    pixel, facing the camera with cos > ``min_cos``). Returns (one (N, N) float32 map per set, weight sum)."""
+    pts = surface.points_m[surface.valid]
+    nrm = surface.normals[surface.valid]
+    n_sets = len(image_masks)
+    acc = [np.zeros(len(pts)) for _ in range(n_sets)]
+    wsum = np.zeros(len(pts))
+    for ci, cam in enumerate(cameras):
+        depth = view_depth(scan, cam)
+        xy, z = project_points(cam.K_array, cam.world_to_camera_array, pts)
+        h, w = depth.shape
+        ix = np.floor(xy[:, 0]).astype(np.int64)
+        iy = np.floor(xy[:, 1]).astype(np.int64)
+        inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h) & (z > 0)
+        ixc, iyc = np.clip(ix, 0, w - 1), np.clip(iy, 0, h - 1)
+        # the nearest surface among the pixel and its 4-neighbours (lenient at silhouettes and edges)
+        near = depth[iyc, ixc]
+        for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            near = np.minimum(near, np.where(np.isfinite(depth[np.clip(iyc + dy, 0, h - 1), np.clip(ixc + dx, 0, w - 1)]),
+                                             depth[np.clip(iyc + dy, 0, h - 1), np.clip(ixc + dx, 0, w - 1)], near))
+        to_cam = cam.position_m - pts
+        cos = np.einsum("nk,nk->n", nrm, to_cam) / np.maximum(np.linalg.norm(to_cam, axis=1), 1e-12)
+        vis = inside & (z <= near + depth_tol_m) & (cos > min_cos)
+        wt = np.where(vis, cos, 0.0)
+        wsum += wt
+        for si in range(n_sets):
+            m = np.asarray(image_masks[si][ci], np.float64)
+            acc[si] += wt * m[iyc, ixc]
+    out = []
+    for si in range(n_sets):
+        full = np.zeros(surface.valid.shape, np.float32)
+        full[surface.valid] = np.where(wsum > 0, acc[si] / np.maximum(wsum, 1e-12), 0.0)
+        out.append(full)
+    weights = np.zeros(surface.valid.shape, np.float32)
+    weights[surface.valid] = wsum
+    return out, weights
+
+
+def uv_masks(scan: Scan, found: FoundLandmarks, size_px: int | None = None,
+             face_mask_fn: MaskFunction = face_region_mask) -> tuple[np.ndarray, np.ndarray]:
+    """(skin mask, face mask), (N, N) float32 in [0, 1] in UV space, back-projected from the fine views.
+
+    In each view the image masks are computed from the combined 3D landmarks projected into it (consistent
+    across views): the skin mask by ``datagen.face_masks.skin_mask`` (our convention), the face mask by
+    ``face_mask_fn(landmarks_px, (H, W))`` (default ``face_region_mask``; the paper-convention function plugs
+    in here), both intersected with the view's coverage. ``size_px`` defaults to the diffuse map's size,
+    clipped to [256, 1024].
+    """
+    n = int(size_px) if size_px is not None else int(np.clip(scan.diffuse_albedo.shape[0], 256, 1024))
+    surface = texel_surface(scan, n)
+    cams, skins, faces = [], [], []
+    for view in found.views:
+        cam = view.camera
+        lm2d, _ = project_points(cam.K_array, cam.world_to_camera_array, found.combined_m)
+        shape = (int(cam.height), int(cam.width))
+        cover = np.asarray(view.alpha, np.float32)
+        cams.append(cam)
+        skins.append(skin_mask(lm2d, shape, matte=cover))
+        faces.append(np.minimum(np.asarray(face_mask_fn(lm2d, shape), np.float32), cover))
+    (skin_uv, face_uv), _ = backproject(surface, scan, cams, [skins, faces])
+    return np.clip(skin_uv, 0.0, 1.0), np.clip(face_uv, 0.0, 1.0)
+

@@ -1,0 +1,133 @@
+"""`datagen scan landmarks FOLDER...`: find a scan's 68 landmarks (and its UV masks) from its own renders.
+
+Adds ``landmarks`` to the ``datagen scan`` group (``renderers.scan_cli.scan_subcommands``). The method is
+``datagen.scan_landmarks`` (renders, MediaPipe, ray casting, robust combination); the format is
+docs/scan_format.md (``landmarks68``, ``landmarks68_confidence``, ``skin_mask.png``, ``face_mask.png``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from manifests.cli_types import int_range
+
+log = logging.getLogger(__name__)
+
+FACE_MASK_NAME = "face_mask.png"
+
+EPILOG = """\
+examples:
+  datagen scan landmarks scans/head_0001                 # writes landmarks68 + landmarks68_confidence
+  datagen scan landmarks scans/*                          # every scan folder, one line each
+  datagen scan landmarks scans/head_0001 --masks          # also skin_mask.png / face_mask.png (if absent)
+  datagen scan landmarks scans/head_0001 --masks --force  # replace existing masks
+
+Each scan (in our frame: +Y up, face toward +Z, metres) is rendered from a few views around the front with
+the renderer under uniform light, shaded so geometry-only scans work too; MediaPipe's landmarks are lifted
+onto the mesh by ray casting, combined over views (outlier views dropped, jaw contour only from views
+where it is visible or the silhouette) and snapped to vertices. scan.json is rewritten atomically with
+only `landmarks68` and `landmarks68_confidence` changed (every other key kept). A scan on which no face is
+found is refused with one line (exit 2), never annotated. --masks back-projects landmark-based image
+masks from the views into UV space: skin_mask.png (the skin-mask convention of datagen align) and
+face_mask.png (the face region), each only when absent unless --force.
+"""
+
+
+def _scan_json_path(folder: Path) -> Path:
+    from renderers.scan import JSON_NAME
+
+    return folder / JSON_NAME
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        return {"id": path.parent.name}
+    return json.loads(path.read_text(encoding="utf-8"))  # load_scan validated it already
+
+
+def annotate(folder: Path, *, masks: bool = False, force: bool = False, size_px: int = 320,
+             renderer: str = "mitsuba", detector: Any = None, detector_name: str = "mediapipe") -> dict[str, Any]:
+    """Find the landmarks of the scan in ``folder``, write them into its scan.json (and the masks); returns a
+    summary (mean / min confidence, median spread, views with a face, mask files written)."""
+    from datagen.scan_landmarks import LandmarkOptions, find_landmarks, uv_masks
+    from manifests import atomic_write
+    from manifests.imageio import write_png
+    from renderers.scan import MASK_NAME, PAPER_MASK, detect_layout, load_scan
+
+    scan = load_scan(folder)
+    opt = LandmarkOptions(size_px=size_px, renderer=renderer, detector=detector_name)
+    found = find_landmarks(scan, opt, detector=detector, where=str(folder))
+    json_path = _scan_json_path(folder)
+    data = _read_json(json_path)
+    data["landmarks68"] = [int(i) for i in found.source_vertex_ids]
+    data["landmarks68_confidence"] = [round(float(c), 4) for c in found.confidence]
+    written = []
+    if masks:
+        skin_name = MASK_NAME if detect_layout(folder) == "toolkit" else PAPER_MASK
+        todo = [name for name in (skin_name, FACE_MASK_NAME) if force or not (folder / name).is_file()]
+        if todo:
+            skin_uv, face_uv = uv_masks(scan, found)
+            for name in todo:
+                write_png(folder / name, skin_uv if name == skin_name else face_uv, srgb=False)
+                written.append(name)
+        for name in sorted({skin_name, FACE_MASK_NAME} - set(todo)):
+            log.info("%s: %s exists; kept (--force replaces it)", folder, name)
+    atomic_write(json_path, json.dumps(data, indent=2, sort_keys=True) + "\n")
+    load_scan(folder)  # what we wrote must load
+    return {
+        "confidence_mean": float(found.confidence.mean()),
+        "confidence_min": float(found.confidence.min()),
+        "spread_mm_median": float(np.median(found.spread_mm)),
+        "views_with_face": found.views_with_face,
+        "views": len(found.views),
+        "masks": written,
+    }
+
+
+def _run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from datagen.landmarks import get_detector
+
+    det = get_detector(args.detector)
+    try:
+        for folder in tqdm(args.folders, desc="scan landmarks", unit="scan", disable=len(args.folders) < 2):
+            s = annotate(folder, masks=args.masks, force=args.force, size_px=args.size, renderer=args.renderer,
+                         detector=det, detector_name=args.detector)
+            masks = f" masks={','.join(s['masks'])}" if s["masks"] else ""
+            print(f"{folder}: landmarks68 written, confidence mean {s['confidence_mean']:.2f} "
+                  f"(min {s['confidence_min']:.2f}), spread median {s['spread_mm_median']:.1f} mm, "
+                  f"face in {s['views_with_face']}/{s['views']} views{masks}")
+    finally:
+        close = getattr(det, "close", None)
+        if close is not None:
+            close()
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``scan landmarks`` to the ``datagen scan`` group."""
+    from datagen.landmarks import available_detectors
+    from renderers.registry import RENDERERS
+    from renderers.scan_cli import scan_subcommands
+
+    sub = scan_subcommands(subparsers)
+    p = sub.add_parser("landmarks", help="find a scan's 68 landmarks (and UV masks) from its renders",
+                       description="Find the 68 iBUG landmarks of scan folders from renders of the scan and "
+                                   "write them into scan.json (in place, atomically).",
+                       epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("folders", nargs="+", type=Path, help="scan folders (our format or the paper's layout)")
+    p.add_argument("--masks", action="store_true", help="also write skin_mask.png and face_mask.png (UV space)")
+    p.add_argument("--force", action="store_true", help="with --masks: replace existing mask files")
+    p.add_argument("--size", type=int_range(128, 2048), default=320, metavar="PX",
+                   help="square render size of the detection views, 128-2048 (default 320)")
+    p.add_argument("--renderer", choices=RENDERERS, default="mitsuba", help="renderer of the views (default mitsuba)")
+    p.add_argument("--detector", choices=available_detectors(), default="mediapipe",
+                   help="landmark detector (default mediapipe)")
+    p.set_defaults(func=_run)
