@@ -75,7 +75,7 @@ class NoFaceError(InputError):
 class LandmarkOptions:
     """Renders and combination. Views are (pitch, yaw) in degrees (renderers.camera's convention)."""
 
-    size_px: int = 320
+    size_px: int = 256
     fine_views: tuple[tuple[float, float], ...] = ((0.0, 0.0), (0.0, -20.0), (0.0, 20.0), (12.0, 0.0), (-10.0, 0.0))
     coarse_views: tuple[tuple[float, float], ...] = ((0.0, 0.0), (0.0, -30.0), (0.0, 30.0))
     fill: float = 0.75  # fine views: the coarse landmarks reach this fraction of the half image

@@ -51,7 +51,7 @@ def _read_json(path: Path) -> dict[str, Any]:
     return json.loads(path.read_text(encoding="utf-8"))  # load_scan validated it already
 
 
-def annotate(folder: Path, *, masks: bool = False, force: bool = False, size_px: int = 320,
+def annotate(folder: Path, *, masks: bool = False, force: bool = False, size_px: int = 256,
              renderer: str = "mitsuba", detector: Any = None, detector_name: str = "mediapipe") -> dict[str, Any]:
     """Find the landmarks of the scan in ``folder``, write them into its scan.json (and the masks); returns a
     summary (mean / min confidence, median spread, views with a face, mask files written)."""
@@ -125,8 +125,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("folders", nargs="+", type=Path, help="scan folders (our format or the paper's layout)")
     p.add_argument("--masks", action="store_true", help="also write skin_mask.png and face_mask.png (UV space)")
     p.add_argument("--force", action="store_true", help="with --masks: replace existing mask files")
-    p.add_argument("--size", type=int_range(128, 2048), default=320, metavar="PX",
-                   help="square render size of the detection views, 128-2048 (default 320)")
+    p.add_argument("--size", type=int_range(128, 2048), default=256, metavar="PX",
+                   help="square render size of the detection views, 128-2048 (default 256)")
     p.add_argument("--renderer", choices=RENDERERS, default="mitsuba", help="renderer of the views (default mitsuba)")
     p.add_argument("--detector", choices=available_detectors(), default="mediapipe",
                    help="landmark detector (default mediapipe)")
