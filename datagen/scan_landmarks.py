@@ -411,6 +411,116 @@ def snap_to_vertices(scan: Scan, points_m: np.ndarray) -> np.ndarray:
     return used[np.asarray(j, np.int64)]
 
 
+# --------------------------------------------------------------------------- topology presets
+
+
+@dataclass(frozen=True)
+class TopologyPreset:
+    """68 iBUG landmark vertex ids of a known mesh topology (0-based OBJ ``v`` indices), and how to recognise it.
+
+    A preset applies when the scan's layout is ``layout`` (None: any) and its OBJ has one of ``vertex_counts``
+    vertices (None: any count above the largest id); :func:`preset_landmarks` then checks that the landmarks
+    it gives form a plausible face in our frame before using them.
+    """
+
+    name: str
+    citation: str
+    landmarks68: tuple[int, ...]
+    vertex_counts: tuple[int, ...] | None = None
+    layout: str | None = None
+
+    def __post_init__(self) -> None:
+        if len(self.landmarks68) != 68:
+            raise ValueError(f"preset {self.name}: needs 68 landmark ids, got {len(self.landmarks68)}")
+
+
+PRESETS: tuple[TopologyPreset, ...] = (
+    TopologyPreset(
+        name="ict-facekit",
+        # ICT-FaceKit (MIT), README "Facial Landmarks": "Multi-PIE 68 point facial landmarks indices", 0-based,
+        # https://github.com/ICT-VGL/ICT-FaceKit (the full model has 26719 vertices; its face area 9409 and the
+        # narrow face area 6706 keep the same leading vertex order).
+        citation="https://github.com/ICT-VGL/ICT-FaceKit README, Facial Landmarks (Multi-PIE 68)",
+        landmarks68=(
+            1225, 1888, 1052, 367, 1719, 1722, 2199, 1447, 966, 3661, 4390, 3927, 3924, 2608, 3272, 4088, 3443,
+            268, 493, 1914, 2044, 1401, 3615, 4240, 4114, 2734, 2509, 978, 4527, 4942, 4857, 1140, 2075, 1147,
+            4269, 3360, 1507, 1542, 1537, 1528, 1518, 1511, 3742, 3751, 3756, 3721, 3725, 3732, 5708, 5695, 2081,
+            0, 4275, 6200, 6213, 6346, 6461, 5518, 5957, 5841, 5702, 5711, 5533, 6216, 6207, 6470, 5517, 5966,
+        ),  # fmt: skip
+        vertex_counts=(26719, 9409, 6706),
+    ),
+    TopologyPreset(
+        name="opendelight-release",
+        # The paper's code, synthetic/align_render.py LDM_INDEX (yxuhan/OpenDelight): the vertices of
+        # final_hack_aligned.obj (as trimesh loads it with process=False) that it projects to align its renders.
+        citation="https://github.com/yxuhan/OpenDelight synthetic/align_render.py LDM_INDEX",
+        landmarks68=(
+            2053, 1593, 1727, 729, 940, 839, 1421, 824, 1492, 3068, 2926, 3085, 3186, 2970, 3967, 3822, 4277,
+            460, 835, 534, 2170, 2146, 4365, 4384, 2768, 2754, 2697,
+            1553, 4537, 4798, 4782, 97, 2217, 1673, 4424, 2347,
+            1573, 1288, 1201, 1141, 1068, 1469,
+            4163, 3376, 3541, 3802, 3306, 3322,
+            5182, 5229, 2222, 5399, 4429, 5758, 5743, 5887, 5964, 5481, 5448, 5365,
+            5179, 5250, 5325, 5778, 5732, 5943, 5480, 5426,
+        ),  # fmt: skip
+        layout="paper",
+    ),
+)
+
+
+def plausible_face(points_m: np.ndarray) -> str | None:
+    """None when 68 landmark positions (our frame) look like an upright face toward +Z, else the reason."""
+    p = np.asarray(points_m, np.float64)
+    right_eye, left_eye = p[36:42].mean(0), p[42:48].mean(0)
+    eye_mm = float(np.linalg.norm(left_eye - right_eye)) * 1000.0
+    if not EYE_DISTANCE_MM[0] <= eye_mm <= EYE_DISTANCE_MM[1]:
+        return f"the eyes are {eye_mm:.1f} mm apart (a head: {EYE_DISTANCE_MM[0]:g}-{EYE_DISTANCE_MM[1]:g} mm)"
+    if left_eye[0] <= right_eye[0]:
+        return "the subject's right eye (36-41) is not on -x"
+    mouth = 0.5 * (p[48] + p[54])
+    if mouth[1] >= min(right_eye[1], left_eye[1]):
+        return "the mouth is not below the eyes (+Y up)"
+    if p[30, 2] <= 0.5 * (right_eye[2] + left_eye[2]):
+        return "the nose tip is not in front of the eyes (face toward +Z)"
+    return None
+
+
+def obj_vertex_count(scan: Scan) -> int:
+    """Number of vertices of the scan's OBJ ``v`` list (``source_vertex_ids`` span; the vertices otherwise)."""
+    if scan.source_vertex_ids is None:
+        return int(np.asarray(scan.vertices_m).shape[0])
+    return int(np.asarray(scan.source_vertex_ids).max()) + 1
+
+
+def preset_landmarks(scan: Scan, layout: str | None = None) -> tuple[TopologyPreset, np.ndarray] | None:
+    """The first preset whose topology matches ``scan`` and whose landmarks form a plausible face:
+    (preset, OBJ ``v`` ids (68,)); None when none does (then detect). ``layout`` is the scan folder's
+    (``renderers.scan.detect_layout``), needed for layout-bound presets."""
+    n = obj_vertex_count(scan)
+    src = None if scan.source_vertex_ids is None else np.asarray(scan.source_vertex_ids, np.int64)
+    for preset in PRESETS:
+        ids = np.asarray(preset.landmarks68, np.int64)
+        if preset.layout is not None and preset.layout != layout:
+            continue
+        if (preset.vertex_counts is not None and n not in preset.vertex_counts) or int(ids.max()) >= n:
+            continue
+        if src is None:
+            split = ids
+        else:
+            first = np.full(n, -1, np.int64)
+            first[src[::-1]] = np.arange(src.size)[::-1]
+            split = first[ids]
+            if np.any(split < 0):
+                log.info("preset %s: a landmark vertex is unused by the faces; not this topology", preset.name)
+                continue
+        reason = plausible_face(np.asarray(scan.vertices_m, np.float64)[split])
+        if reason is not None:
+            log.info("preset %s matches the vertex count but not the face (%s); detecting instead", preset.name, reason)
+            continue
+        return preset, ids
+    return None
+
+
 # --------------------------------------------------------------------------- public API
 
 
@@ -422,6 +532,40 @@ def _framing_points(scan: Scan) -> np.ndarray:
 
 def _where(scan: Scan, where: str | None) -> str:
     return where or str(scan.root)
+
+
+def fine_views(scan: Scan, face_points_m: np.ndarray, options: LandmarkOptions | None = None,
+               proxy: Scan | None = None) -> list[ViewRender]:
+    """The renders of ``options.fine_views``, framed on ``face_points_m`` (e.g. coarse or preset landmarks)."""
+    opt = options or LandmarkOptions()
+    proxy = render_proxy(scan) if proxy is None else proxy
+    pts = np.asarray(face_points_m, np.float64)
+    centre = (pts.min(axis=0) + pts.max(axis=0)) / 2.0
+    size = int(opt.size_px)
+    out = []
+    for pitch, yaw in opt.fine_views:
+        cam = framed_camera(pts, size, size, pitch, yaw, fill=opt.fill, center_m=centre)
+        out.append(render_view(proxy, cam, pitch, yaw, opt))
+    return out
+
+
+def from_preset(scan: Scan, source_ids: np.ndarray, options: LandmarkOptions | None = None,
+                with_views: bool = False) -> FoundLandmarks:
+    """A :class:`FoundLandmarks` for landmarks given by a topology preset (confidence 1, spread 0); with
+    ``with_views`` the fine views are rendered too (for :func:`uv_masks`)."""
+    src = np.asarray(source_ids, np.int64)
+    sv = None if scan.source_vertex_ids is None else np.asarray(scan.source_vertex_ids, np.int64)
+    if sv is None:
+        vid = src
+    else:
+        first = np.full(int(max(sv.max(), src.max())) + 1, -1, np.int64)
+        first[sv[::-1]] = np.arange(sv.size)[::-1]
+        vid = first[src]
+    pos = np.asarray(scan.vertices_m, np.float64)[vid].copy()
+    views = tuple(fine_views(scan, pos, options)) if with_views else ()
+    return FoundLandmarks(source_vertex_ids=src, vertex_ids=vid, positions_m=pos, combined_m=pos.copy(),
+                          confidence=np.ones(68), spread_mm=np.zeros(68), views_used=np.zeros(68, np.int64),
+                          views_with_face=0, views=views, detections=(None,) * len(views))
 
 
 def find_landmarks(scan: Scan, options: LandmarkOptions | None = None, detector: LandmarkDetector | None = None,
@@ -452,13 +596,8 @@ def find_landmarks(scan: Scan, options: LandmarkOptions | None = None, detector:
     if coarse is None:
         raise NoFaceError(_where(scan, where), f"no face found in {tried} views of the scan",
                           "landmarks need a human face toward +Z, +Y up; check the orientation or give landmarks68")
-    centre = (coarse.min(axis=0) + coarse.max(axis=0)) / 2.0
-    views, detections = [], []
-    for pitch, yaw in opt.fine_views:
-        cam = framed_camera(coarse, size, size, pitch, yaw, fill=opt.fill, center_m=centre)
-        view = render_view(proxy, cam, pitch, yaw, opt)
-        views.append(view)
-        detections.append(_detect(det, view))
+    views = fine_views(scan, coarse, opt, proxy)
+    detections = [_detect(det, view) for view in views]
     n_face = sum(d is not None for d in detections)
     if n_face < opt.min_views:
         raise NoFaceError(_where(scan, where), f"no face found in {len(views) - n_face} of {len(views)} close views "
@@ -468,11 +607,10 @@ def find_landmarks(scan: Scan, options: LandmarkOptions | None = None, detector:
     if missing.size:
         raise NoFaceError(_where(scan, where), f"landmarks {missing.tolist()[:8]} hit the mesh in no view",
                           "the face is not a closed surface there; give landmarks68")
-    eye_mm = float(np.linalg.norm(combined[36:42].mean(0) - combined[42:48].mean(0))) * 1000.0
-    if not EYE_DISTANCE_MM[0] <= eye_mm <= EYE_DISTANCE_MM[1]:
-        raise NoFaceError(_where(scan, where), f"no face found: the detected eyes are {eye_mm:.1f} mm apart (a head: "
-                          f"{EYE_DISTANCE_MM[0]:g}-{EYE_DISTANCE_MM[1]:g} mm)", "the mesh must be in metres; "
-                          "check the units or give landmarks68")
+    reason = plausible_face(combined)
+    if reason is not None:
+        raise NoFaceError(_where(scan, where), f"no face found: {reason}", "the scan must be in metres, +Y up, "
+                          "face toward +Z; check the units and orientation or give landmarks68")
     vid = snap_to_vertices(scan, combined)
     src = vid if scan.source_vertex_ids is None else np.asarray(scan.source_vertex_ids, np.int64)[vid]
     conf = (used / float(len(views))) * np.exp(-((spread / SPREAD_SCALE_MM) ** 2))

@@ -35,7 +35,10 @@ where it is visible or the silhouette) and snapped to vertices. scan.json is rew
 only `landmarks68` and `landmarks68_confidence` changed (every other key kept). A scan on which no face is
 found is refused with one line (exit 2), never annotated. --masks back-projects landmark-based image
 masks from the views into UV space: skin_mask.png (the skin-mask convention of datagen align) and
-face_mask.png (the face region), each only when absent unless --force.
+face_mask.png (the face region), each only when absent unless --force. A mesh with a known topology
+(ICT-FaceKit's 26719/9409/6706 vertices, the paper's released final_hack_aligned.obj) gets its landmarks
+from the topology's published index list (confidence 1) when they form a plausible face; --detect
+detects anyway.
 """
 
 
@@ -52,17 +55,25 @@ def _read_json(path: Path) -> dict[str, Any]:
 
 
 def annotate(folder: Path, *, masks: bool = False, force: bool = False, size_px: int = 256,
-             renderer: str = "mitsuba", detector: Any = None, detector_name: str = "mediapipe") -> dict[str, Any]:
+             renderer: str = "mitsuba", detector: Any = None, detector_name: str = "mediapipe",
+             detect: bool = False) -> dict[str, Any]:
     """Find the landmarks of the scan in ``folder``, write them into its scan.json (and the masks); returns a
-    summary (mean / min confidence, median spread, views with a face, mask files written)."""
-    from datagen.scan_landmarks import LandmarkOptions, find_landmarks, uv_masks
+    summary (preset name or None, mean / min confidence, median spread, views with a face, mask files written).
+
+    A known topology (``datagen.scan_landmarks.PRESETS``) gives the landmarks directly unless ``detect``."""
+    from datagen.scan_landmarks import LandmarkOptions, find_landmarks, from_preset, preset_landmarks, uv_masks
     from manifests import atomic_write
     from manifests.imageio import write_png
     from renderers.scan import MASK_NAME, PAPER_MASK, detect_layout, load_scan
 
     scan = load_scan(folder)
     opt = LandmarkOptions(size_px=size_px, renderer=renderer, detector=detector_name)
-    found = find_landmarks(scan, opt, detector=detector, where=str(folder))
+    preset = None if detect else preset_landmarks(scan, detect_layout(folder))
+    if preset is not None:
+        log.info("%s: topology preset %s (%s)", folder, preset[0].name, preset[0].citation)
+        found = from_preset(scan, preset[1], opt, with_views=masks)
+    else:
+        found = find_landmarks(scan, opt, detector=detector, where=str(folder))
     json_path = _scan_json_path(folder)
     data = _read_json(json_path)
     data["landmarks68"] = [int(i) for i in found.source_vertex_ids]
@@ -87,6 +98,7 @@ def annotate(folder: Path, *, masks: bool = False, force: bool = False, size_px:
         "views_with_face": found.views_with_face,
         "views": len(found.views),
         "masks": written,
+        "preset": None if preset is None else preset[0].name,
     }
 
 
@@ -95,12 +107,15 @@ def _run(args: argparse.Namespace) -> int:
 
     from datagen.landmarks import get_detector
 
-    det = get_detector(args.detector)
+    det = get_detector(args.detector)  # built once for all scans (a preset scan does not use it)
     try:
         for folder in tqdm(args.folders, desc="scan landmarks", unit="scan", disable=len(args.folders) < 2):
             s = annotate(folder, masks=args.masks, force=args.force, size_px=args.size, renderer=args.renderer,
-                         detector=det, detector_name=args.detector)
+                         detector=det, detector_name=args.detector, detect=args.detect)
             masks = f" masks={','.join(s['masks'])}" if s["masks"] else ""
+            if s["preset"] is not None:
+                print(f"{folder}: landmarks68 written from the {s['preset']} topology preset{masks}")
+                continue
             print(f"{folder}: landmarks68 written, confidence mean {s['confidence_mean']:.2f} "
                   f"(min {s['confidence_min']:.2f}), spread median {s['spread_mm_median']:.1f} mm, "
                   f"face in {s['views_with_face']}/{s['views']} views{masks}")
@@ -125,6 +140,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("folders", nargs="+", type=Path, help="scan folders (our format or the paper's layout)")
     p.add_argument("--masks", action="store_true", help="also write skin_mask.png and face_mask.png (UV space)")
     p.add_argument("--force", action="store_true", help="with --masks: replace existing mask files")
+    p.add_argument("--detect", action="store_true",
+                   help="detect even when the mesh matches a known topology preset (ICT-FaceKit, the paper's release)")
     p.add_argument("--size", type=int_range(128, 2048), default=256, metavar="PX",
                    help="square render size of the detection views, 128-2048 (default 256)")
     p.add_argument("--renderer", choices=RENDERERS, default="mitsuba", help="renderer of the views (default mitsuba)")

@@ -225,3 +225,61 @@ def test_cli_annotates_and_refuses_the_bunny(tmp_path: Path, detector, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"ERROR {bunny}: no face found in 3 views")
     assert not (bunny / "scan.json").exists()
+
+
+def _as_topology(scan, ids: tuple[int, ...], n_vertices: int):
+    """``scan`` re-indexed so that its designed landmarks sit at ``ids`` of an ``n_vertices``-long vertex list
+    (extra vertices on small triangles inside the head), source ids = the list itself."""
+    from renderers.scan import landmark_vertex_ids
+
+    v, f, uv, nrm = scan.vertices_m, scan.faces, scan.uvs, scan.vertex_normals
+    lm = landmark_vertex_ids(scan)
+    n_extra = n_vertices - len(v)
+    assert n_extra >= 3
+    extra_v = np.random.default_rng(1).uniform(-0.01, 0.01, (n_extra, 3))  # a strip of triangles inside the head
+    allv = np.concatenate([v, extra_v])
+    strip = len(v) + np.arange(n_extra - 2)[:, None] + np.arange(3)[None]
+    allf = np.concatenate([f, strip])
+    order = np.full(n_vertices, -1, np.int64)  # new index -> old index
+    order[list(ids)] = lm
+    rest = np.setdiff1d(np.arange(n_vertices), lm)
+    order[order < 0] = rest
+    new_of_old = np.empty(n_vertices, np.int64)
+    new_of_old[order] = np.arange(n_vertices)
+    pad = lambda a, fill: np.concatenate([a, np.full((n_extra, a.shape[1]), fill)])[order]  # noqa: E731
+    return dataclasses.replace(scan, vertices_m=allv[order], faces=new_of_old[allf], uvs=pad(uv, 0.5),
+                               vertex_normals=pad(nrm, 0.0), source_vertex_ids=np.arange(n_vertices),
+                               landmarks68_m=None, landmarks68_vertex_ids=None)
+
+
+def test_topology_preset_gives_the_published_ids_and_checks_the_face():
+    ict = next(p for p in sl.PRESETS if p.name == "ict-facekit")
+    scan = synth_head(0, texture_size_px=32, resolution=64)
+    n = min(c for c in ict.vertex_counts if c >= len(scan.vertices_m) + 3)
+    head = _as_topology(scan, ict.landmarks68, n)
+    hit = sl.preset_landmarks(head)
+    assert hit is not None and hit[0].name == "ict-facekit"
+    f = sl.from_preset(head, hit[1])
+    assert np.allclose(f.positions_m, scan.landmarks68_m)  # the designed landmarks, exactly
+    # same topology, but the published ids land on another face's vertices: refused, detection takes over
+    shuffled = _as_topology(scan, tuple(np.random.default_rng(0).permutation(ict.landmarks68)), n)
+    assert sl.preset_landmarks(shuffled) is None
+    # the paper's preset only for the paper's layout
+    assert all(p.layout != "toolkit" for p in sl.PRESETS)
+    assert sl.preset_landmarks(scan) is None  # 64-row synthetic head: no known topology
+
+
+def test_paper_layout_gets_the_release_preset(tmp_path: Path):
+    from datagen.scan_landmarks_cli import annotate
+    from renderers.scan import write_paper_layout
+
+    paper = next(p for p in sl.PRESETS if p.name == "opendelight-release")
+    scan = synth_head(1, texture_size_px=32, resolution=48)
+    head = _as_topology(scan, paper.landmarks68, max(max(paper.landmarks68) + 1, len(scan.vertices_m) + 3))
+    folder = write_paper_layout(head, tmp_path / "paper", units_per_metre=1000.0)
+    summary = annotate(folder)  # no renders: the preset gives the landmarks
+    assert summary["preset"] == "opendelight-release"
+    back = load_scan(folder)
+    assert list(back.landmarks68_vertex_ids) == list(paper.landmarks68)
+    assert np.allclose(back.landmarks68_m, scan.landmarks68_m, atol=1e-6)
+    assert np.all(back.landmarks68_confidence == 1.0)
