@@ -302,11 +302,46 @@ def _uniform_env() -> np.ndarray:
     return np.ones((16, 32, 3), np.float32)
 
 
-def shade_view(albedo: np.ndarray, normal: np.ndarray, alpha: np.ndarray, light_dir: np.ndarray) -> np.ndarray:
-    """The detection image: albedo (uniform light, linear) × (0.35 + 0.65 max(0, n·l)), normalised so the
-    99th percentile of the covered pixels is 0.9, sRGB-encoded, black background. (H, W, 3) in [0, 1]."""
+# Detection light: toward the camera plus this much +Y (a soft top-front key); textured / geometry-only scans.
+LIGHT_UP = 0.8
+LIGHT_UP_GEOMETRY = 0.6
+# Geometry-only scans: darkening per unit of image-space normal divergence (per pixel) brings out the lip line,
+# mouth corners and eye sockets (measured on the procedural heads, seeds 0-3: inner mean 8.3 mm with it,
+# 11.6 mm without); textured scans do better without (5.0 vs 5.3 mm), their albedo shows the features.
+CAVITY_GAIN = 6.0
+CONSTANT_ALBEDO_CV = 0.02  # albedo luminance std / mean below this: a geometry-only scan
+
+
+def geometry_only(scan: Scan) -> bool:
+    """True when the diffuse albedo is (nearly) constant: the features must come from the shaded geometry."""
+    lum = np.asarray(scan.diffuse_albedo, np.float32) @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+    mean = float(lum.mean())
+    return mean <= 0.0 or float(lum.std()) / mean < CONSTANT_ALBEDO_CV
+
+
+def cavity(normal: np.ndarray, alpha: np.ndarray, world_to_camera: np.ndarray, gain: float = CAVITY_GAIN) -> np.ndarray:
+    """(H, W) factor in [0.2, 1.5]: 1 + ``gain`` · div(n) of the camera-frame normals in image axes
+    (negative in creases: the lip line, mouth corners, eye sockets, nostrils; positive on ridges), blurred by
+    1 px and 1 outside the eroded coverage (the silhouette's jump is not a crease)."""
+    import cv2
+
+    n = np.asarray(normal, np.float32) @ np.asarray(world_to_camera, np.float32)[:3, :3].T
+    div = np.gradient(n[..., 0], axis=1) + np.gradient(n[..., 1], axis=0)
+    inside = cv2.erode((np.asarray(alpha) > 0.5).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    div = cv2.GaussianBlur(np.where(inside, div, 0.0).astype(np.float32), (0, 0), 1.0)
+    return np.clip(1.0 + gain * div, 0.2, 1.5)
+
+
+def shade_view(albedo: np.ndarray, normal: np.ndarray, alpha: np.ndarray, light_dir: np.ndarray,
+               world_to_camera: np.ndarray, cavity_gain: float = 0.0) -> np.ndarray:
+    """The detection image: albedo (uniform light, linear) × (0.35 + 0.65 max(0, n·l)) × :func:`cavity`
+    (with ``cavity_gain``; 0 = none),
+    normalised so the 99th percentile of the covered pixels is 0.9, sRGB-encoded, black background.
+    (H, W, 3) in [0, 1]. The shading and the cavity term carry the geometry when the albedo is constant."""
     a = np.asarray(alpha, np.float32)
     shade = 0.35 + 0.65 * np.clip(np.asarray(normal, np.float32) @ np.asarray(light_dir, np.float32), 0.0, 1.0)
+    if cavity_gain:
+        shade = shade * cavity(normal, alpha, world_to_camera, cavity_gain)
     img = np.asarray(albedo, np.float32) * shade[..., None] * a[..., None]
     covered = img[a > 0.5]
     top = float(np.percentile(covered, 99)) if covered.size else 1.0
@@ -314,16 +349,19 @@ def shade_view(albedo: np.ndarray, normal: np.ndarray, alpha: np.ndarray, light_
     return np.clip(srgb_encode(np.clip(img, 0.0, 1.0)), 0.0, 1.0).astype(np.float32)
 
 
-def render_view(proxy: Scan, camera: CameraSpec, pitch_deg: float, yaw_deg: float, options: LandmarkOptions
-                ) -> ViewRender:
-    """One detection render with the registered backend under a uniform white environment."""
+def render_view(proxy: Scan, camera: CameraSpec, pitch_deg: float, yaw_deg: float, options: LandmarkOptions,
+                geometry: bool | None = None) -> ViewRender:
+    """One detection render with the registered backend under a uniform white environment; ``geometry``
+    (default: :func:`geometry_only` of the proxy) selects the geometry-only shading."""
+    geometry = geometry_only(proxy) if geometry is None else geometry
     backend = get_backend(options.renderer)
     scene = Scene(scan=proxy.root, camera=camera, environment=EnvironmentSpec(hdri="uniform.exr"),
                   render=RenderSpec(spp=int(options.spp), seed=0, max_bounces=1))
     passes = backend.render(scene, proxy, _uniform_env())
-    light = view_direction(pitch_deg, yaw_deg) + np.array([0.0, 0.8, 0.0])
+    light = view_direction(pitch_deg, yaw_deg) + np.array([0.0, LIGHT_UP_GEOMETRY if geometry else LIGHT_UP, 0.0])
     light /= np.linalg.norm(light)
-    image = shade_view(passes.albedo, passes.normal, passes.alpha, light)
+    image = shade_view(passes.albedo, passes.normal, passes.alpha, light, camera.world_to_camera_array,
+                       CAVITY_GAIN if geometry else 0.0)
     return ViewRender(float(pitch_deg), float(yaw_deg), camera, image, passes.alpha, passes.normal)
 
 

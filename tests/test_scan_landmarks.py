@@ -26,7 +26,8 @@ INNER, JAW = sl.INNER, sl.JAW
 # over 17-67) is NOT met; these bounds are what the method holds with a margin and fail on a mis-lift
 # (a landmark on the wrong feature is > 15 mm off).
 INNER_MEAN_MM, INNER_MAX_MM = 7.0, 30.0
-GEOMETRY_INNER_MEAN_MM = 20.0
+GEOMETRY_INNER_MEAN_MM = 17.0  # per head (measured 13.7 and 5.7 mm on seeds 0 and 1)
+GEOMETRY_MEAN_OF_HEADS_MM = 12.0
 
 
 def _withheld(scan):
@@ -157,15 +158,20 @@ def test_landmarks_of_textured_heads(heads, found):
 
 @pytest.mark.mitsuba
 @pytest.mark.slow
-def test_landmarks_of_a_geometry_only_head(heads, detector):
-    scan = _withheld(heads[0])
-    grey = dataclasses.replace(scan, diffuse_albedo=np.full((16, 16, 3), 0.5, np.float32))
-    f = sl.find_landmarks(grey, detector=detector)
-    e = _errors_mm(f, heads[0].landmarks68_m)
-    print(f"geometry only: inner mean {e[INNER].mean():.2f} max {e[INNER].max():.2f} mm, jaw mean {e[JAW].mean():.2f}")
-    assert f.views_with_face >= 2
-    assert e[INNER].mean() <= GEOMETRY_INNER_MEAN_MM
-    assert np.median(e[36:48]) <= 8.0  # the eye sockets are found on the shaded geometry alone
+def test_landmarks_of_geometry_only_heads(heads, detector):
+    means = []
+    for seed, scan in heads.items():
+        grey = dataclasses.replace(_withheld(scan), diffuse_albedo=np.full((16, 16, 3), 0.5, np.float32))
+        assert sl.geometry_only(grey) and not sl.geometry_only(scan)
+        f = sl.find_landmarks(grey, detector=detector)
+        e = _errors_mm(f, scan.landmarks68_m)
+        print(f"geometry only, seed {seed}: inner mean {e[INNER].mean():.2f} max {e[INNER].max():.2f} mm, "
+              f"jaw mean {e[JAW].mean():.2f} mm")
+        assert f.views_with_face >= 2
+        assert e[INNER].mean() <= GEOMETRY_INNER_MEAN_MM
+        assert np.median(e[36:48]) <= 8.0  # the eye sockets are found on the shaded geometry alone
+        means.append(e[INNER].mean())
+    assert np.mean(means) <= GEOMETRY_MEAN_OF_HEADS_MM
 
 
 @pytest.mark.mitsuba
