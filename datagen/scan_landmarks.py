@@ -396,10 +396,47 @@ def _jaw_ok(i: int, hit: np.ndarray, normal: np.ndarray, cam_pos: np.ndarray, mi
     return cos > -0.05  # facing or grazing; a back-facing hit is another surface
 
 
-def _lift_view(scan: Scan, view: ViewRender, pts2d: np.ndarray, fnorm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    hits, fids = cast_rays(view.camera, pts2d, scan.vertices_m, scan.faces)
-    normals = np.where(fids[:, None] >= 0, fnorm[np.maximum(fids, 0)], np.nan)
-    return hits, normals
+RIM_MM = 4.0  # a ray through a hole takes the nearest front-facing vertex this close to it
+
+
+def lift_points(camera: CameraSpec, px: np.ndarray, scan: Scan, fnorm: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Surface points (N, 3), their normals (N, 3) and whether each is a direct hit (N,) for pixel
+    coordinates ``px`` (N, 2); NaN where none.
+
+    Direct: the first hit of the camera ray is a front face. Otherwise (the ray misses, or its first hit is a
+    back face because it went through a hole: an open mouth, a cut neck) the point is the vertex nearest to
+    the ray (perpendicular distance at most ``RIM_MM``, else NaN) that faces the camera or grazes it: the rim
+    of the hole or the silhouette. :func:`combine_views` uses such points only for a landmark that no view
+    hits directly.
+    """
+    v = np.asarray(scan.vertices_m, np.float64)
+    fn = face_normals(v, scan.faces) if fnorm is None else fnorm
+    hits, fids = cast_rays(camera, px, v, scan.faces)
+    cam = camera.position_m
+    normals = np.where(fids[:, None] >= 0, fn[np.maximum(fids, 0)], np.nan)
+    direct = (fids >= 0) & (np.einsum("nk,nk->n", np.nan_to_num(normals), cam - np.nan_to_num(hits)) > 0)
+    redo = np.flatnonzero(~direct)
+    if redo.size:
+        used = np.unique(np.asarray(scan.faces, np.int64))
+        vn = np.asarray(scan.vertex_normals, np.float64)[used]
+        rel = v[used] - cam
+        dist = np.linalg.norm(rel, axis=1)
+        facing = np.einsum("vk,vk->v", vn, -rel) / np.maximum(dist, 1e-12) > -0.05
+        _, dirs = pixel_rays(camera.K_array, camera.world_to_camera_array, np.asarray(px, np.float64)[redo])
+        for j, d in zip(redo, dirs, strict=True):
+            hits[j], normals[j] = np.nan, np.nan
+            if not np.all(np.isfinite(d)):
+                continue
+            t = rel @ d
+            ok = facing & (t > 0)
+            if not ok.any():
+                continue
+            perp = np.linalg.norm(rel[ok] - t[ok, None] * d, axis=1)
+            k = np.flatnonzero(ok)[np.argmin(perp)]
+            if float(perp.min()) * 1000.0 <= RIM_MM:
+                hits[j], normals[j] = v[used[k]], vn[k]
+    return hits, normals, direct
 
 
 def combine_views(scan: Scan, views: Sequence[ViewRender], detections: Sequence[np.ndarray | None]
@@ -410,31 +447,31 @@ def combine_views(scan: Scan, views: Sequence[ViewRender], detections: Sequence[
     for view, det in zip(views, detections, strict=True):
         if det is None:
             continue
-        hits, normals = _lift_view(scan, view, det, fnorm)
-        lifted.append((view, hits, normals))
+        lifted.append((view, *lift_points(view.camera, det, scan, fnorm)))
     combined = np.full((68, 3), np.nan)
     spread = np.full(68, np.nan)
     used = np.zeros(68, np.int64)
     if not lifted:
         return combined, spread, used
     # the face's mid-plane: median x of the nose bridge and tip hits over views
-    nose = np.concatenate([h[27:31] for _, h, _ in lifted])
+    nose = np.concatenate([h[27:31] for _, h, _, _ in lifted])
     nose = nose[np.all(np.isfinite(nose), axis=1)]
     mid_x = float(np.median(nose[:, 0])) if len(nose) else 0.0
     for i in range(68):
-        cands = []
-        for view, hits, normals in lifted:
+        cands: dict[bool, list[np.ndarray]] = {True: [], False: []}
+        for view, hits, normals, direct in lifted:
             if not np.all(np.isfinite(hits[i])):
                 continue
             if i in JAW and not _jaw_ok(i, hits[i], normals[i], view.camera.position_m, mid_x):
                 continue
-            cands.append(hits[i])
-        if not cands:
+            cands[bool(direct[i])].append(hits[i])
+        pts = cands[True] or cands[False]  # rim / silhouette points only where no view hits directly
+        if not pts:
             continue
-        mean, inl = robust_mean(np.array(cands))
+        mean, inl = robust_mean(np.array(pts))
         combined[i] = mean
-        pts = np.array(cands)[inl]
-        spread[i] = float(np.sqrt(np.mean(np.sum((pts - mean) ** 2, axis=1)))) * 1000.0
+        inliers = np.array(pts)[inl]
+        spread[i] = float(np.sqrt(np.mean(np.sum((inliers - mean) ** 2, axis=1)))) * 1000.0
         used[i] = int(inl.sum())
     return combined, spread, used
 
@@ -627,7 +664,7 @@ def find_landmarks(scan: Scan, options: LandmarkOptions | None = None, detector:
         found = _detect(det, view)
         if found is None:
             continue
-        hits, _ = cast_rays(cam, found, scan.vertices_m, scan.faces)
+        hits, _, _ = lift_points(cam, found, scan)
         if np.sum(np.all(np.isfinite(hits), axis=1)) >= 34:
             coarse = hits[np.all(np.isfinite(hits), axis=1)]
             break

@@ -211,11 +211,17 @@ def test_cli_annotates_and_refuses_the_bunny(tmp_path: Path, detector, capsys):
     from datagen.scan_landmarks_cli import annotate
     from renderers.exchange.obj import read_obj, write_obj
 
-    # a head without landmarks: annotated in place, every other scan.json key kept
-    folder = write_scan(_withheld(synth_head(1, texture_size_px=256)), tmp_path / "head")
+    # an open head (cut neck, open mouth, like real scans) without landmarks: annotated in place, every other
+    # scan.json key kept; the inner lips, whose rays go through the mouth slit, land on the lips' rim
+    truth = synth_head(1, texture_size_px=256, open_neck=True, open_mouth=True)
+    folder = write_scan(_withheld(truth), tmp_path / "head")
     summary = annotate(folder, masks=True, detector=detector)
     back = load_scan(folder)
     assert back.landmarks68_vertex_ids is not None and back.landmarks68_confidence is not None
+    e = np.linalg.norm(back.landmarks68_m - truth.landmarks68_m, axis=1) * 1000.0
+    with capsys.disabled():
+        print(f"open head: inner mean {e[INNER].mean():.2f} mm, inner lips 60-67 mean {e[60:].mean():.2f} mm")
+    assert e[INNER].mean() <= INNER_MEAN_MM and e[60:].mean() <= 8.0
     assert summary["masks"] == ["face_mask.png"]  # skin_mask.png existed and was kept
     assert json.loads((folder / "scan.json").read_text())["licence"] == "CC0-1.0"
     # the bunny: refused in one line, scan.json untouched
