@@ -63,6 +63,7 @@ MIN_OUTLIER_MM = 2.0  # never drop a view closer than this to the median
 SPREAD_SCALE_MM = 4.0  # confidence falls to 1/e at this cross-view spread
 EYE_DISTANCE_MM = (40.0, 95.0)  # plausible distance between the eye centres of a head (adults ~ 60-65)
 UPRIGHT_MAX_DEG = 30.0  # find_orientation: the eyes-above-mouth direction within this of image-up
+ORIENTATION_ACCEPT = 0.9  # find_orientation: a candidate scoring this (and passing the 3D checks) ends the search
 FRONTAL_MAX = 0.3  # find_orientation: |nose tip - eye midpoint| / eye distance across the image
 PROXY_TEXTURE_PX = 512  # textures are downsampled to at most this for the detection renders
 
@@ -560,6 +561,26 @@ def plausible_face(points_m: np.ndarray) -> str | None:
     return None
 
 
+NOSE_RADIUS_EYES = 1.2  # nose_is_foremost: search radius around the eyes' midpoint, in eye distances
+NOSE_GAP_EYES = 0.35  # nose_is_foremost: largest distance of iBUG 30 from the foremost vertex, in eye distances
+
+
+def nose_is_foremost(points_m: np.ndarray, vertices_m: np.ndarray) -> bool:
+    """Whether iBUG 30 (the nose tip) lies at the most forward (+Z) vertex of the mesh near the eyes (within
+    ``NOSE_GAP_EYES`` eye distances of it; vertices within ``NOSE_RADIUS_EYES`` eye distances of the eyes'
+    midpoint). An upright face hallucinated on an upside-down one (its brows read as a mouth) fails: the
+    real nose tip is then above the detected eyes, far from the detected one."""
+    p = np.asarray(points_m, np.float64)
+    eyes = np.stack([p[36:42].mean(0), p[42:48].mean(0)])
+    d = float(np.linalg.norm(eyes[1] - eyes[0]))
+    v = np.asarray(vertices_m, np.float64)
+    near = v[np.linalg.norm(v - eyes.mean(0), axis=1) <= NOSE_RADIUS_EYES * d]
+    if not np.all(np.isfinite(p[30])) or near.size == 0 or d <= 0:
+        return False
+    tip = near[np.argmax(near[:, 2])]
+    return float(np.linalg.norm(tip - p[30])) <= NOSE_GAP_EYES * d
+
+
 def obj_vertex_count(scan: Scan) -> int:
     """Number of vertices of the scan's OBJ ``v`` list (``source_vertex_ids`` span; the vertices otherwise)."""
     if scan.source_vertex_ids is None:
@@ -740,8 +761,10 @@ def find_orientation(scan: Scan, options: LandmarkOptions | None = None, detecto
     """The rotation (3x3, proper, axis-aligned) that turns ``scan`` into our frame (+Y up, face toward +Z).
 
     Tries the 24 axis-aligned rotations (identity first): each rotated mesh is rendered from the frontal
-    camera (on +Z, +Y up) and scored by :func:`upright_frontal_score`; the best-scoring rotation wins (a
-    score above 0.97 stops the search early). Apply it as ``vertices @ R.T`` (:func:`rotate_scan`).
+    camera (on +Z, +Y up) and scored by :func:`upright_frontal_score`; a candidate counts only when its
+    detected landmarks, lifted onto the mesh, form a plausible face (:func:`plausible_face`) whose nose tip
+    is the foremost point (:func:`nose_is_foremost`). The best-scoring rotation wins (a score of ``ORIENTATION_ACCEPT``
+    stops the search early). Apply it as ``vertices @ R.T`` (:func:`rotate_scan`).
     Raises :class:`NoFaceError` when no candidate shows an upright, frontal face.
     """
     opt = options or LandmarkOptions()
@@ -755,10 +778,15 @@ def find_orientation(scan: Scan, options: LandmarkOptions | None = None, detecto
         tried += 1
         found = _detect(det, render_view(cand, cam, 0.0, 0.0, opt))
         score = None if found is None else upright_frontal_score(found)
+        if score is not None:  # the face must hold in 3D too: plausible, its nose tip the foremost point
+            pts, _, _ = lift_points(cam, found, cand)
+            inner = pts[INNER]
+            if not np.all(np.isfinite(inner)) or plausible_face(pts) is not None or not nose_is_foremost(pts, cand.vertices_m):
+                score = None
         log.debug("orientation candidate %s: score %s", r.tolist(), score)
         if score is not None and score > best_score:
             best, best_score = r, score
-            if score > 0.97:
+            if score >= ORIENTATION_ACCEPT:
                 break
     if best is None:
         raise NoFaceError(_where(scan, where), f"no face found in {tried} views of the scan (24 axis-aligned "

@@ -119,6 +119,29 @@ def test_axis_rotations_are_the_24_proper_ones_and_robust_mean_drops_an_outlier(
     assert np.allclose(mean, np.delete(pts, 2, axis=0).mean(0))
 
 
+def test_face_checks_reject_an_upside_down_reading():
+    scan = synth_head(3, texture_size_px=32, resolution=64)
+    lm = scan.landmarks68_m
+    assert sl.plausible_face(lm) is None and sl.nose_is_foremost(lm, scan.vertices_m)
+    # what MediaPipe read on a head turned upside down (found in the bench): its eyes, with the brows below
+    # them taken for the mouth and the nose put between; plausible in 2D and 3D, but the foremost point near
+    # the eyes is the real nose tip above them
+    turn = np.diag([-1.0, -1.0, 1.0])  # 180 degrees about the view axis
+    mesh, real = scan.vertices_m @ turn.T, lm @ turn.T
+    fake = np.empty_like(real)
+    fake[:] = real[17:27].mean(0)  # jaw, mouth: at the brows
+    fake[36:42], fake[42:48] = real[42:48], real[36:42]  # labelled by image side: 36-41 on -x
+    mid = 0.5 * (real[36:48].mean(0) + real[17:27].mean(0))
+    near = mesh[np.linalg.norm(mesh[:, :2] - mid[:2], axis=1) < 0.002]
+    fake[27:36] = near[np.argmax(near[:, 2])]  # the frontal ray's hit between the eyes and the brows
+    assert sl.plausible_face(fake) is None
+    assert not sl.nose_is_foremost(fake, mesh)
+    wrong_side = lm.copy()
+    wrong_side[[*range(36, 48)]] = lm[[*range(42, 48), *range(36, 42)]]  # eyes swapped: a mirrored reading
+    assert "right eye" in sl.plausible_face(wrong_side)
+    assert "apart" in sl.plausible_face(lm * 3.0)  # a head in the wrong units
+
+
 def test_scan_json_confidence_is_validated_and_round_trips(tmp_path: Path):
     scan = synth_head(0, texture_size_px=32, resolution=32)
     conf = np.linspace(0.0, 1.0, 68)
