@@ -3,8 +3,9 @@
 A scan without ``landmarks68`` (or one whose up axis and facing are unknown) is rendered from a few views
 around the front with our own renderer (``renderers.registry``, Mitsuba by default) under uniform light;
 each view's image is the albedo pass (what uniform light shows of a Lambertian surface) times a soft
-top-front shading from the view's normal pass, on black. The shading makes geometry-only scans (constant
-albedo, no texture) readable too: the detector finds a face on the shaded geometry alone.
+top-front shading from the view's normal pass, on black. The shading, with a cavity term for geometry-only
+scans (constant albedo, no texture; :func:`geometry_only`), lets the detector find a face on the shaded
+geometry alone.
 
 Pipeline (:func:`find_landmarks`):
 
@@ -12,8 +13,8 @@ Pipeline (:func:`find_landmarks`):
    scan (:class:`NoFaceError`, one line: ``no face found in N views of FOLDER``).
 2. *Fine*: views framed on the coarse landmarks (``fill`` of the image), at the yaws/pitches of
    :class:`LandmarkOptions`. Each view's 68 detected points are lifted onto the mesh by ray casting
-   (:func:`cast_rays`: vectorised Möller–Trumbore against the triangles whose projected bounding box holds
-   the pixel).
+   (:func:`lift_points`; :func:`cast_rays` is vectorised Möller–Trumbore against the triangles whose projected
+   bounding box holds the pixel; a ray through a hole lands on its rim).
 3. *Combine* per landmark over views: inner landmarks (17–67) from every view that hits the mesh; jaw
    contour points (0–16, a silhouette in most views) only from views where the hit lies on the point's own
    side of the face (x of the subject's right for 0–7, left for 9–16) and the surface there faces the camera
@@ -22,11 +23,13 @@ Pipeline (:func:`find_landmarks`):
    ``MIN_OUTLIER_MM``); the inliers' mean is snapped to the nearest surface vertex.
 4. Result (:class:`FoundLandmarks`): OBJ ``v`` indices (``source_vertex_ids``) for scan.json, positions,
    per-landmark confidence in [0, 1] = (inlier views / fine views) · exp(−(spread / ``SPREAD_SCALE_MM``)²)
-   and the cross-view spread (RMS distance of the inliers to their mean, mm). A face whose eye distance is
-   not that of a human head (``EYE_DISTANCE_MM``) is refused too.
+   and the cross-view spread (RMS distance of the inliers to their mean, mm). A face that is not plausible
+   in 3D (:func:`plausible_face`: eye distance ``EYE_DISTANCE_MM``, sides, mouth below, nose in front) is
+   refused too.
 
-Orientation (:func:`find_orientation`) tries the 24 axis-aligned rotations and keeps the one whose frontal
-view shows an upright, frontal face. UV masks (:func:`uv_masks`) back-project landmark-based image masks
+Topology presets (:data:`PRESETS`, :func:`preset_landmarks`) replace detection for known meshes (ICT-FaceKit,
+the paper's release). Orientation (:func:`find_orientation`) tries the 24 axis-aligned rotations and keeps
+the one whose frontal view shows an upright, frontal face that also holds in 3D. UV masks (:func:`uv_masks`) back-project landmark-based image masks
 from the fine views into UV space, visibility-aware (a texel votes in a view only where it is the first
 surface along the camera ray and faces the camera), weighted by the cosine to the camera.
 Geometry helpers (:func:`rasterize`, :func:`cast_rays`) are pure numpy.
