@@ -20,7 +20,8 @@ Pipeline (:func:`find_landmarks`):
    side of the face (x of the subject's right for 0–7, left for 9–16) and the surface there faces the camera
    or is the silhouette, so a contour point that the nose hides is not counted. Outlier views are dropped
    by median + MAD in 3D (distance to the coordinate-wise median above ``MAD_K`` · 1.4826 · MAD, at least
-   ``MIN_OUTLIER_MM``); the inliers' mean is snapped to the nearest surface vertex.
+   ``MIN_OUTLIER_MM``); the inliers' mean (inner landmarks weighted by cos(normal, ray) ** ``WEIGHT_POWER``)
+   is snapped to the nearest surface vertex.
 4. Result (:class:`FoundLandmarks`): OBJ ``v`` indices (``source_vertex_ids``) for scan.json, positions,
    per-landmark confidence in [0, 1] = (inlier views / fine views) · exp(−(spread / ``SPREAD_SCALE_MM``)²)
    and the cross-view spread (RMS distance of the inliers to their mean, mm). A face that is not plausible
@@ -400,6 +401,10 @@ def _jaw_ok(i: int, hit: np.ndarray, normal: np.ndarray, cam_pos: np.ndarray, mi
     return cos > -0.05  # facing or grazing; a back-facing hit is another surface
 
 
+# Inner landmarks: a view's point is weighted by cos(surface normal, ray to the camera) ** this (a 2D error on
+# a surface seen at a grazing angle moves the lifted point most); measured on the procedural heads, seeds 0-3:
+# inner mean 4.75 mm with 3, 5.04 mm unweighted. Jaw points stay unweighted (their contour is a silhouette).
+WEIGHT_POWER = 3.0
 RIM_MM = 4.0  # a ray through a hole takes the nearest front-facing vertex this close to it
 
 
@@ -463,16 +468,22 @@ def combine_views(scan: Scan, views: Sequence[ViewRender], detections: Sequence[
     mid_x = float(np.median(nose[:, 0])) if len(nose) else 0.0
     for i in range(68):
         cands: dict[bool, list[np.ndarray]] = {True: [], False: []}
+        wts: dict[bool, list[float]] = {True: [], False: []}
         for view, hits, normals, direct in lifted:
             if not np.all(np.isfinite(hits[i])):
                 continue
             if i in JAW and not _jaw_ok(i, hits[i], normals[i], view.camera.position_m, mid_x):
                 continue
             cands[bool(direct[i])].append(hits[i])
-        pts = cands[True] or cands[False]  # rim / silhouette points only where no view hits directly
+            to_cam = view.camera.position_m - hits[i]
+            wts[bool(direct[i])].append(max(float(normals[i] @ to_cam) / float(np.linalg.norm(to_cam)), 0.05))
+        key = bool(cands[True])
+        pts = cands[key]  # rim / silhouette points only where no view hits directly
         if not pts:
             continue
         mean, inl = robust_mean(np.array(pts))
+        w = np.array(wts[key])[inl] ** (0.0 if i in JAW else WEIGHT_POWER)
+        mean = (np.array(pts)[inl] * w[:, None]).sum(0) / w.sum()
         combined[i] = mean
         inliers = np.array(pts)[inl]
         spread[i] = float(np.sqrt(np.mean(np.sum((inliers - mean) ** 2, axis=1)))) * 1000.0

@@ -21,12 +21,12 @@ from renderers.synth_scan import synth_head
 
 INNER, JAW = sl.INNER, sl.JAW
 # Measured (see docs/scan_format.md "Landmarks found from renders"): MediaPipe on the procedural heads is
-# 3.2-3.5 mm off in 2D even in the frontal view (its face-mesh -> iBUG table and the heads' designed
+# 2.5-3.6 mm off in 2D even in the frontal view (its face-mesh -> iBUG table and the heads' designed
 # landmarks differ most at the outer brows and the lower nose), so the issue's goal (mean <= 2 mm, max <= 5 mm
 # over 17-67) is NOT met; these bounds are what the method holds with a margin and fail on a mis-lift
 # (a landmark on the wrong feature is > 15 mm off).
-INNER_MEAN_MM, INNER_MAX_MM = 7.0, 30.0
-GEOMETRY_INNER_MEAN_MM = 17.0  # per head (measured 13.7 and 5.7 mm on seeds 0 and 1)
+INNER_MEAN_MM, INNER_MAX_MM = 7.0, 30.0  # measured 5.4 / 25 and 4.7 / 20 mm (seeds 0, 1)
+GEOMETRY_INNER_MEAN_MM = 17.0  # per head (measured 12.8 and 5.5 mm on seeds 0 and 1)
 GEOMETRY_MEAN_OF_HEADS_MM = 12.0
 
 
