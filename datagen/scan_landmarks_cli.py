@@ -33,7 +33,8 @@ the renderer under uniform light, shaded so geometry-only scans work too; MediaP
 onto the mesh by ray casting, combined over views (outlier views dropped, jaw contour only from views
 where it is visible or the silhouette) and snapped to vertices. scan.json is rewritten atomically with
 only `landmarks68` and `landmarks68_confidence` changed (every other key kept). A scan on which no face is
-found is refused with one line (exit 2), never annotated. --masks back-projects landmark-based image
+found is refused with one line (exit 2), never annotated; with several folders the run stops at the first
+refused one (those before it are annotated). --masks back-projects landmark-based image
 masks from the views into UV space: skin_mask.png (the skin-mask convention of datagen align) and
 face_mask.png (the face region), each only when absent unless --force. A mesh with a known topology
 (ICT-FaceKit's 26719/9409/6706 vertices, the paper's released final_hack_aligned.obj) gets its landmarks
