@@ -17,6 +17,7 @@ COMMAND_MODULES = (
     "hdri.cli",
     "renderers.scan_cli",
     "datagen.scan_import_cli",
+    "datagen.scan_landmarks_cli",
     "renderers.cli",
     "datagen.consistency_cli",
     "datagen.olat.cli",
