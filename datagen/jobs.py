@@ -2,13 +2,18 @@
 
 Used by the pair engine (``datagen.pairs.engine``: one job = one sample) and by ``nersemble-scan build``
 (one job = one subject). A job has a key (its id) and a final folder. It is produced in
-``OUT/.staging/<key>.<pid>/`` and published by renaming the whole folder into place once its completion
+``OUT/.staging/<key>.<host>.<pid>.<start>/`` and published by renaming the whole folder into place once its
 marker (a record file, written last) is there: a final folder either exists complete or not at all, whatever
 kills the run (SIGKILL included). Rerunning skips published jobs and redoes the rest; a failing job is
 recorded in ``OUT/failures/<key>.json`` (removed once it succeeds) and the run goes on.
 
-Staging folders are per process and per key, and a run clears only the stale staging of *its own* keys,
-so concurrent shards writing into one OUT never delete each other's work.
+Staging folders are per process and per key, ``OUT/.staging/<key>.<host>.<pid>.<start>/`` (the writer tag of
+``manifests.writers``), and a run clears only the staging of *its own* keys whose writer is dead: on this
+host a pid that no longer runs (or was recycled: another start time), on another host a lease (the folder's
+mtime, renewed by a heartbeat while the job runs) older than ``manifests.writers.LEASE_S``. So concurrent
+shards, and nodes of a cluster writing into one shared OUT, never delete each other's live work. Two
+attempts of one job (a task retried on another node while the first still ran) both stage; the first rename
+publishes, the second finds the published marker and reports "skipped": a job is published exactly once.
 
 Execution (:func:`dispatch`): in-process (1 worker), a spawned process pool (cores shared out), or Ray.
 """
@@ -30,6 +35,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from manifests import atomic_write
+from manifests.writers import HEARTBEAT, LEASE_S, Writer, current_writer, fs_now, writer_alive, writer_tag
 
 log = logging.getLogger(__name__)
 
@@ -76,47 +82,76 @@ class JobResult:
     seconds: float = 0.0
 
 
-def clear_stale_staging(out: Path, keys: set[str]) -> None:
-    """Remove staging folders that a killed run of *these* keys left; other shards running into the same
-    OUT keep theirs."""
+def stage_name(key: str) -> str:
+    """This process's staging folder name for ``key``: ``<key>.<host>.<pid>.<start>`` (``manifests.writers``)."""
+    return f"{key}.{writer_tag()}"
+
+
+def _stage_owner(name: str, keys: set[str]) -> tuple[str, Writer | None] | None:
+    """(key, writer) of a staging folder name of one of ``keys``; writer None for the old ``<key>.<pid>``
+    names (before names carried host and start time); None when the folder is not one of ``keys``."""
+    parts = name.rsplit(".", 3)
+    if len(parts) == 4 and parts[0] in keys:
+        writer = Writer.parse(".".join(parts[1:]))
+        if writer is not None:
+            return parts[0], writer
+    key, _, pid = name.rpartition(".")
+    if key in keys and pid.isdigit():
+        return key, None
+    return None
+
+
+def clear_stale_staging(out: Path, keys: set[str], lease_s: float = LEASE_S) -> list[Path]:
+    """Remove the staging folders of *these* keys whose writer is dead (``manifests.writers.writer_alive``:
+    on this host a pid that no longer runs or was recycled; on another host a lease older than ``lease_s``).
+    Other shards' keys and live writers' folders, on any host, are kept; old-style ``<key>.<pid>`` folders
+    of these keys are removed, as the rule before host-tagged names did. Returns what it removed."""
     staging = Path(out) / STAGING_DIR
     if not staging.is_dir():
-        return
-    for entry in staging.iterdir():
-        if entry.name.rsplit(".", 1)[0] in keys:
-            shutil.rmtree(entry, ignore_errors=True)
-
-
-def _writer_alive(tmp: Path, stem: str) -> bool | None:
-    """Whether the process that is writing ``tmp`` (``.<stem>.<pid>-<random>.tmp<suffix>``) still runs; None
-    when the name carries no pid."""
-    head = tmp.name[len(stem) + 2:].split("-", 1)[0]
-    if not head.isdigit():
-        return None
-    pid = int(head)
-    if pid == os.getpid():
-        return False  # not writing it now: this run calls us before it writes
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def remove_stale_temps(folder: Path, names: Sequence[str]) -> list[Path]:
-    """Remove the temporaries (as ``manifests.atomic_path`` names them) of the files ``names`` in ``folder``
-    that a killed run left, i.e. whose writer's pid no longer runs. A concurrent live run's temporaries are
-    kept, and so are names without a pid (made before temporaries carried one: their writer is unknown)."""
+        return []
+    now = fs_now(staging)
     removed = []
+    for entry in staging.iterdir():
+        owner = _stage_owner(entry.name, keys)
+        if owner is None or (owner[1] is not None and writer_alive(owner[1], entry, lease_s, now)):
+            continue
+        shutil.rmtree(entry, ignore_errors=True)
+        removed.append(entry)
+    if removed:
+        log.info("removed %d staging folder(s) of dead writers in %s", len(removed), staging)
+    return removed
+
+
+def _temp_writer(tmp: Path, stem: str) -> Writer | int | None:
+    """The writer of ``tmp`` (``.<stem>.<tag>-<random>.tmp<suffix>``): a Writer, a bare pid for the names
+    before tags (``.<stem>.<pid>-<random>...``), None when the name carries neither."""
+    head = tmp.name[len(stem) + 2:].split("-", 1)[0]
+    if head.isdigit():
+        return int(head)
+    return Writer.parse(head)
+
+
+def remove_stale_temps(folder: Path, names: Sequence[str], lease_s: float = LEASE_S) -> list[Path]:
+    """Remove the temporaries (as ``manifests.atomic_path`` names them) of the files ``names`` in ``folder``
+    whose writer is dead (the rule of :func:`clear_stale_staging`; a temporary's lease is its mtime). A live
+    run's temporaries, on any host, are kept; so are names without a writer (their writer is unknown). Old
+    names with a bare pid are judged as before: that pid on this host."""
+    removed = []
+    now = fs_now(Path(folder)) if Path(folder).is_dir() else time.time()
+    me = current_writer()
     for n in names:
         stem, suffix = Path(n).stem, Path(n).suffix
         for tmp in Path(folder).glob(f".{stem}.*.tmp{suffix}"):
-            if _writer_alive(tmp, stem) is False:
-                with contextlib.suppress(FileNotFoundError):
-                    tmp.unlink()
-                    removed.append(tmp)
+            writer = _temp_writer(tmp, stem)
+            if writer is None:
+                continue
+            if isinstance(writer, int):
+                writer = Writer(me.host, writer, 0)
+            if writer_alive(writer, tmp, lease_s, now):
+                continue
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+                removed.append(tmp)
     if removed:
         log.info("removed %d temporary file(s) of a killed run in %s", len(removed), folder)
     return removed
@@ -138,11 +173,12 @@ def publish_staged(out: Path, key: str, final: Path, marker: str, produce: Calla
     out, final = Path(out), Path(final)
     if (final / marker).is_file():
         return key, "skipped", ""
-    stage = out / STAGING_DIR / f"{key}.{os.getpid()}"
+    stage = out / STAGING_DIR / stage_name(key)  # this process's own: nobody else writes it
     shutil.rmtree(stage, ignore_errors=True)
     stage.mkdir(parents=True)
     try:
-        produce(stage)
+        with HEARTBEAT.hold(stage):  # its lease, for runs on other hosts that meet it
+            produce(stage)
         if not (stage / marker).is_file():
             raise RuntimeError(f"job {key} wrote no {marker}")
         final.parent.mkdir(parents=True, exist_ok=True)
@@ -160,6 +196,8 @@ def publish_staged(out: Path, key: str, final: Path, marker: str, produce: Calla
         return key, "produced", ""
     except Exception as exc:  # noqa: BLE001 - any job failure is recorded, the run goes on
         shutil.rmtree(stage, ignore_errors=True)
+        if (final / marker).is_file():  # another attempt (a retry elsewhere) published it meanwhile
+            return key, "skipped", ""
         message = f"{type(exc).__name__}: {exc}"
         try:
             atomic_write(failure_path(out, key),
@@ -178,7 +216,8 @@ def run_jobs(func: Callable[..., Status | list[Status]], jobs: Sequence[tuple[st
     """Run ``func(*args)`` for every ``(key, args)`` of ``jobs`` (already this shard's) not yet ``done(key)``.
 
     ``func`` returns a :data:`Status` (normally through :func:`publish_staged`). Clears the stale staging of
-    these keys first, shows one progress bar, stops after more than ``cfg.max_failures`` failures.
+    these keys first and again at the end (what workers killed during the run left; another host's only once
+    its lease expired), shows one progress bar, stops after more than ``cfg.max_failures`` failures.
 
     ``batch`` (optional) groups the jobs still to do into calls that each produce several jobs (the pair
     engine's items of one OLAT subject-camera share a decoded stack): ``batch(todo)`` returns the argument
@@ -214,6 +253,8 @@ def run_jobs(func: Callable[..., Status | list[Status]], jobs: Sequence[tuple[st
         result.stopped_early = dispatch(func, calls, cfg, account)
     finally:
         bar.close()
+    # a worker killed mid-job (a node lost, its task retried elsewhere) left its staging: gone once it is dead
+    clear_stale_staging(out, {key for key, _ in jobs})
     result.seconds = time.perf_counter() - start
     if result.stopped_early:
         log.error("stopped: %d failures exceed --max-failures %s", len(result.failed), cfg.max_failures)

@@ -15,6 +15,8 @@ import tempfile
 from pathlib import Path
 from typing import Any, Iterator
 
+from manifests.writers import writer_tag
+
 _CHUNK_BYTES = 1 << 20
 _UMASK = os.umask(0o022)
 os.umask(_UMASK)
@@ -24,14 +26,14 @@ os.umask(_UMASK)
 def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` on success.
 
-    The temporary (``.<stem>.<pid>-<random>.tmp<suffix>``) keeps the final suffix so writers that dispatch on
-    it work.
+    The temporary (``.<stem>.<host>.<pid>.<start>-<random>.tmp<suffix>``, the writer tag of
+    ``manifests.writers``) keeps the final suffix so writers that dispatch on it work.
     On an exception the temporary is removed and ``path`` is left untouched.
     """
     final = Path(path)
     final.parent.mkdir(parents=True, exist_ok=True)
-    # the writer's pid in the name lets a later run tell a killed writer's leftover from a live one's
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{final.stem}.{os.getpid()}-", suffix=f".tmp{final.suffix}",
+    # the writer's tag in the name lets a later run tell a killed writer's leftover from a live one's
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{final.stem}.{writer_tag()}-", suffix=f".tmp{final.suffix}",
                                     dir=final.parent)
     os.close(fd)
     tmp = Path(tmp_name)
