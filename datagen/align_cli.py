@@ -25,6 +25,8 @@ alignment.json holds, per image, the 68 iBUG landmarks (raw and aligned, continu
 top-left pixel's centre is (0.5, 0.5)), the 3x3 matrix raw -> aligned, the crop quad and the detector; warp a
 prediction back with datagen.align.unalign_image(pred, Alignment.from_json(rec["alignment"])).
 Images without a face are listed under "skipped" and do not stop the run. See docs/alignment.md.
+The folder is written whole (staged beside it, then swapped in; an earlier alignment there is replaced, a
+folder holding other files is refused) and by one run at a time (lock .DIR.lock beside it).
 """
 
 
@@ -152,10 +154,13 @@ def _cmd_align(args: argparse.Namespace) -> int:
     missing = [str(p) for p in args.images if not p.is_file()]
     if missing:
         raise FileNotFoundError(f"no such image: {', '.join(missing)}")
-    doc = align_files(
-        list(args.images), args.out, size_px=args.size, border_scale=args.border_scale,
-        detector_name=args.detector, masks=args.masks, bits=args.bits,
-    )
+    from manifests.writers import staged_output
+
+    with staged_output(args.out, "alignment.json") as stage:  # written whole, one writer per --out
+        doc = align_files(
+            list(args.images), stage, size_px=args.size, border_scale=args.border_scale,
+            detector_name=args.detector, masks=args.masks, bits=args.bits,
+        )
     for s in doc["skipped"]:
         print(f"skipped {s['source']}: {s['reason']}")
     print(f"aligned {len(doc['images'])} of {len(args.images)} images -> {args.out / 'alignment.json'}")

@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import os
 import shutil
 import time
@@ -58,10 +59,19 @@ class JobConfig:
     shard_count: int = 1
     max_failures: int | None = 10  # stop after more failures than this; None: never stop
     progress: bool = True
+    # Ray only: what each task asks of its node (renderer and BLAS threads are capped to cpus_per_task), and
+    # whether the driver's own code is shipped to the workers (runtime_env py_modules; else installed on every node)
+    cpus_per_task: float = 1.0
+    gpus_per_task: float = 0.0
+    memory_per_task_gb: float | None = None
+    ray_ship_code: bool = False
 
     def __post_init__(self) -> None:
         if self.executor not in EXECUTORS:
             raise ValueError(f"unknown executor {self.executor!r}; use local or ray")
+        if not self.cpus_per_task > 0 or self.gpus_per_task < 0 or (self.memory_per_task_gb is not None
+                                                                   and not self.memory_per_task_gb > 0):
+            raise ValueError("--cpus-per-task must be > 0, --gpus-per-task >= 0, --memory-per-task-gb > 0")
         if not (0 <= self.shard_index < self.shard_count):
             raise ValueError(f"--shard {self.shard_index}/{self.shard_count}: need 0 <= I < N")
         if self.workers < 1:
@@ -162,16 +172,18 @@ def failure_path(out: Path, key: str) -> Path:
 
 
 def publish_staged(out: Path, key: str, final: Path, marker: str, produce: Callable[[Path], None],
-                   key_field: str = "key") -> Status:
+                   key_field: str = "key", complete: Callable[[Path], bool] | None = None) -> Status:
     """Produce one job in its staging folder and publish it by rename; never raises for the job's own errors.
 
     ``produce(stage)`` writes every file of the job into ``stage`` with ``marker`` (the completion record)
-    last. A final folder without its marker (an older, interrupted layout) is replaced. Returns
+    last. A final folder without its marker (an older, interrupted layout) is replaced, and so is one that
+    ``complete(final)`` (default: the marker is a file) finds damaged: a resume re-checks what it skips. Returns
     ``(key, status, message)``; a failure is recorded in ``OUT/failures/<key>.json`` as
     ``{key_field: key, "error": ..., "traceback": ...}``.
     """
     out, final = Path(out), Path(final)
-    if (final / marker).is_file():
+    is_complete = complete or (lambda folder: (folder / marker).is_file())
+    if is_complete(final):
         return key, "skipped", ""
     stage = out / STAGING_DIR / stage_name(key)  # this process's own: nobody else writes it
     shutil.rmtree(stage, ignore_errors=True)
@@ -182,12 +194,12 @@ def publish_staged(out: Path, key: str, final: Path, marker: str, produce: Calla
         if not (stage / marker).is_file():
             raise RuntimeError(f"job {key} wrote no {marker}")
         final.parent.mkdir(parents=True, exist_ok=True)
-        if final.exists() and not (final / marker).is_file():
-            shutil.rmtree(final)  # an incomplete folder without its record
+        if final.exists() and not is_complete(final):
+            shutil.rmtree(final)  # an incomplete folder, or one whose record is damaged
         try:
             os.rename(stage, final)  # atomic publish of the complete folder
         except OSError:
-            if (final / marker).is_file():  # another worker published it first
+            if is_complete(final):  # another worker published it first
                 shutil.rmtree(stage, ignore_errors=True)
                 return key, "skipped", ""
             raise
@@ -196,7 +208,7 @@ def publish_staged(out: Path, key: str, final: Path, marker: str, produce: Calla
         return key, "produced", ""
     except Exception as exc:  # noqa: BLE001 - any job failure is recorded, the run goes on
         shutil.rmtree(stage, ignore_errors=True)
-        if (final / marker).is_file():  # another attempt (a retry elsewhere) published it meanwhile
+        if is_complete(final):  # another attempt (a retry elsewhere) published it meanwhile
             return key, "skipped", ""
         message = f"{type(exc).__name__}: {exc}"
         try:
@@ -284,8 +296,7 @@ def _exit_with_parent(parent_pid: int, poll_s: float = PARENT_POLL_S) -> None:
 def _init_worker(threads: int, parent_pid: int | None = None) -> None:
     """Give each pool worker its share of the cores (renderers and BLAS otherwise each start one thread per
     core, and N workers on N cores oversubscribe them N-fold) and tie its life to the parent's."""
-    for var in ("OPENDELIGHT_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ[var] = str(threads)
+    _cap_threads(threads)
     if parent_pid is not None:
         _exit_with_parent(parent_pid)
 
@@ -344,22 +355,112 @@ def _run_pool(func, calls, cfg: JobConfig, account) -> bool:
     return False
 
 
+PACKAGES = ("manifests", "hdri", "renderers", "datagen", "nersemble_scan")  # the floors (docs/architecture.md)
+DIST_NAME = "opendelight-datagen"
+_IDENTITY: dict[str, str] = {}
+
+
+class CodeMismatch(ValueError):
+    """A Ray worker runs other code than the driver (another version, or the same version edited)."""
+
+
+def code_identity() -> dict[str, str]:
+    """This process's toolkit: the distribution's version and a sha256 over the source of its packages (the
+    same version number with edited code differs too). Computed once per process."""
+    if not _IDENTITY:
+        import hashlib
+        import importlib.metadata
+
+        try:
+            version = importlib.metadata.version(DIST_NAME)
+        except importlib.metadata.PackageNotFoundError:
+            version = "not installed"
+        root = Path(__file__).resolve().parents[1]
+        digest = hashlib.sha256()
+        for pkg in PACKAGES:
+            for f in sorted((root / pkg).rglob("*.py")):
+                digest.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+        _IDENTITY.update(version=version, source_sha256=digest.hexdigest(), root=str(root))
+    return dict(_IDENTITY)
+
+
+def _check_identity(expected: dict[str, str]) -> None:
+    mine = code_identity()
+    if (mine["version"], mine["source_sha256"]) != (expected["version"], expected["source_sha256"]):
+        import socket
+
+        raise CodeMismatch(
+            f"Ray worker on host {socket.gethostname()}: {DIST_NAME} {mine['version']} (source "
+            f"{mine['source_sha256'][:12]}, {mine['root']}) differs from the driver's {expected['version']} (source "
+            f"{expected['source_sha256'][:12]}) (install the same code on every node, or pass --ray-ship-code "
+            "to ship the driver's; see docs/scale.md)")
+
+
+def _cap_threads(threads: int) -> None:
+    """Renderer, torch and BLAS threads of this process (set before they start; Mitsuba and Cycles read
+    ``OPENDELIGHT_THREADS`` when they initialise)."""
+    for var in ("OPENDELIGHT_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = str(threads)
+
+
+def _small(result: Any) -> bool:
+    """A task's result is a Status or a list of them: keys and messages, never arrays (workers write)."""
+    items = result if isinstance(result, list) else [result]
+    return all(isinstance(x, tuple) and len(x) == 3 and all(isinstance(v, str) for v in x) for x in items)
+
+
+def ray_task(func: Callable[..., Any], expected: dict[str, str], threads: int, *args: Any) -> Any:
+    """What runs on a Ray worker: check the code is the driver's, cap threads to the task's CPUs, run ``func``
+    (which writes its outputs to the shared OUT itself) and return its small result."""
+    _check_identity(expected)
+    _cap_threads(threads)
+    result = func(*args)
+    if not _small(result):
+        raise TypeError(f"{getattr(func, '__name__', func)} returned {type(result).__name__}, not statuses: "
+                        "jobs write their outputs and return only (key, status, message)")
+    return result
+
+
+def ray_init_kwargs(cfg: JobConfig) -> dict[str, Any]:
+    """How the driver joins (``--ray-address``) or starts Ray, with the driver's code shipped when asked."""
+    kwargs: dict[str, Any] = {"log_to_driver": False}
+    if cfg.ray_address:
+        kwargs["address"] = cfg.ray_address
+    else:
+        kwargs.update(num_cpus=max(1, math.ceil(cfg.workers * cfg.cpus_per_task)), include_dashboard=False)
+    if cfg.ray_ship_code:
+        root = Path(code_identity()["root"])
+        kwargs["runtime_env"] = {"py_modules": [str(root / pkg) for pkg in PACKAGES],
+                                 "env_vars": {"PYTHONDONTWRITEBYTECODE": "1"}}
+    return kwargs
+
+
 def _run_ray(func, calls, cfg: JobConfig, account) -> bool:
     import ray
 
     started_here = not ray.is_initialized()
     if started_here:
-        if cfg.ray_address:
-            ray.init(address=cfg.ray_address, log_to_driver=False)
-        else:
-            ray.init(num_cpus=cfg.workers, include_dashboard=False, log_to_driver=False)
+        ray.init(**ray_init_kwargs(cfg))
+    threads = max(1, int(cfg.cpus_per_task))
+    options: dict[str, Any] = {"num_cpus": cfg.cpus_per_task, "max_retries": 3}  # retries: a lost node's tasks
+    if cfg.gpus_per_task:
+        options["num_gpus"] = cfg.gpus_per_task
+    if cfg.memory_per_task_gb:
+        options["memory"] = int(cfg.memory_per_task_gb * 2**30)
+    expected = code_identity()
     try:
-        remote = ray.remote(num_cpus=1, max_retries=2)(func)
-        pending = [remote.remote(*args) for args in calls]
+        remote = ray.remote(**options)(ray_task)
+        pending = [remote.remote(func, expected, threads, *args) for args in calls]
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
             for ref in done:
-                if account(ray.get(ref)):
+                try:
+                    result = ray.get(ref)
+                except CodeMismatch as exc:  # Ray raises the worker's exception as an instance of its class
+                    for r in pending:
+                        ray.cancel(r)
+                    raise CodeMismatch(str(exc).splitlines()[-1].split("CodeMismatch: ")[-1]) from None
+                if account(result):
                     for r in pending:
                         ray.cancel(r)
                     return True

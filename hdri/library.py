@@ -264,7 +264,6 @@ def index_library(
     from tqdm import tqdm
 
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     files: list[tuple[Path, str]] = []
     if builtin:
         files += [(p, BUILTIN_LICENCE) for p in find_hdri_files([builtin_hdri_dir()])]
@@ -316,6 +315,14 @@ def index_library(
             }
         )
 
+    if not records:  # an empty library is no success: name what was searched and why each map failed
+        from manifests.cli_types import InputError
+
+        first = rejected[0]
+        raise InputError(", ".join(str(s) for s in sources) or "SRC",
+                         f"none of the {len(files)} map(s) found is usable, all were rejected (first: {first['source']}: "
+                         f"{first['reason']})", "fix or replace the maps; each one's reason is logged as a warning")
+    out.mkdir(parents=True, exist_ok=True)
     splits = assign_splits([r["sha256"] for r in records], config.eval_fraction, config.eval_count)
     for r, s in zip(records, splits, strict=True):
         r["split"] = s

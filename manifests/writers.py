@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
 import logging
 import os
 import re
@@ -29,6 +30,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 log = logging.getLogger(__name__)
 
@@ -191,3 +193,168 @@ class Heartbeat:
 
 
 HEARTBEAT = Heartbeat()
+
+
+# --------------------------------------------------------------------------- one writer per output folder
+
+
+class OutputBusy(ValueError):
+    """Another live writer holds the output folder; the message names it and the folder."""
+
+
+def _lock_holder(path: Path) -> tuple[Writer | None, str]:
+    try:
+        text = path.read_text(encoding="utf-8")
+        doc = json.loads(text)
+        return Writer(str(doc["host"]), int(doc["pid"]), int(doc["start"])), text
+    except FileNotFoundError:
+        raise
+    except (OSError, ValueError, KeyError, TypeError):
+        return None, ""
+
+
+class OutputLock:
+    """One writer per output folder ``out``: the lock file ``<parent>/.<name>.lock`` (JSON: host, pid, start,
+    command), created exclusively, renewed by the heartbeat while held, removed on release.
+
+    A lock whose holder is dead by :func:`writer_alive` (this host: pid gone or recycled; another host: lease
+    older than ``lease_s``) is taken over; a live one raises :class:`OutputBusy`. Taking over renames the stale
+    lock aside first and checks it moved the stale one (two takers cannot both win)."""
+
+    def __init__(self, out: Path, lease_s: float = LEASE_S, what: str = "--out") -> None:
+        out = Path(out).absolute()
+        self.out, self.lease_s, self.what = out, lease_s, what
+        self.path = out.parent / f".{out.name}.lock"
+        self._hold: contextlib.AbstractContextManager | None = None
+
+    def acquire(self) -> OutputLock:
+        import sys
+
+        me = current_writer()
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        record = json.dumps({"host": me.host, "pid": me.pid, "start": me.start, "command": " ".join(sys.argv)[:500]})
+        for _ in range(5):
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                try:
+                    holder, text = _lock_holder(self.path)
+                except FileNotFoundError:
+                    continue  # released meanwhile: try again
+                if holder is None:  # being written right now, or garbage: its age decides
+                    try:
+                        age = fs_now(self.path.parent) - self.path.stat().st_mtime
+                    except FileNotFoundError:
+                        continue
+                    if age <= self.lease_s:
+                        raise self._busy(None) from None
+                elif writer_alive(holder, self.path, self.lease_s):
+                    raise self._busy(holder) from None
+                self._take_over(text)
+                continue
+            with os.fdopen(fd, "w", encoding="utf-8") as fh:
+                fh.write(record)
+            self._hold = HEARTBEAT.hold(self.path)
+            self._hold.__enter__()
+            return self
+        raise self._busy(None)
+
+    def _take_over(self, stale_text: str) -> None:
+        aside = self.path.with_name(f"{self.path.name}.takeover.{writer_tag()}")
+        try:
+            os.rename(self.path, aside)
+        except FileNotFoundError:
+            return
+        try:
+            moved = aside.read_text(encoding="utf-8")
+        except OSError:
+            moved = None
+        if moved == stale_text:
+            log.warning("%s: took over the lock of a writer that is gone (%s)", self.out, stale_text or "unreadable")
+        else:  # another taker won and we moved its fresh lock: put it back
+            with contextlib.suppress(OSError):
+                os.link(aside, self.path)
+        with contextlib.suppress(OSError):
+            aside.unlink()
+
+    def _busy(self, holder: Writer | None) -> OutputBusy:
+        who = "another process" if holder is None else f"host {holder.host}, pid {holder.pid}"
+        return OutputBusy(f"{self.what} {self.out}: {who} is writing into this folder (lock {self.path}) (wait for it "
+                          "to end or choose another folder; a lock of a writer that is gone is taken over by itself)")
+
+    def release(self) -> None:
+        if self._hold is not None:
+            self._hold.__exit__(None, None, None)
+            self._hold = None
+            with contextlib.suppress(FileNotFoundError):
+                self.path.unlink()
+
+    def __enter__(self) -> OutputLock:
+        return self.acquire()
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+
+def clear_stale_beside(out: Path, lease_s: float = LEASE_S) -> list[Path]:
+    """Remove the ``.<name>.staging.<tag>`` / ``.<name>.old.<tag>`` folders beside ``out`` whose writer is dead
+    (and the ``.<name>.staging-<pid>`` / ``.<name>.old-<pid>`` ones of the versions before writer tags, as
+    they were: all of them). An ``old`` folder while ``out`` is missing (a writer killed between moving the
+    earlier output aside and putting the new one in place) is put back at ``out`` instead."""
+    import shutil
+
+    out = Path(out).absolute()
+    if not out.parent.is_dir():
+        return []
+    removed = []
+    now = fs_now(out.parent)
+    for entry in out.parent.glob(f".{out.name}.*"):
+        rest = entry.name[len(out.name) + 2:]
+        kind, _, tag = rest.partition(".")
+        if kind in ("staging", "old"):
+            writer = Writer.parse(tag)
+            if writer is None or writer_alive(writer, entry, lease_s, now):
+                continue
+        elif not re.fullmatch(r"(staging|old)-\d+", rest):
+            continue
+        if kind.startswith("old") and not out.exists():  # killed between its two renames: the old output is back
+            os.rename(entry, out)
+            log.warning("%s: restored the earlier output that a killed writer had moved aside", out)
+            continue
+        shutil.rmtree(entry, ignore_errors=True)
+        removed.append(entry)
+    return removed
+
+
+@contextlib.contextmanager
+def staged_output(out: Path, marker: str, what: str = "--out") -> Iterator[Path]:
+    """Write a whole output folder through staging: ``with staged_output(out, "weights.json") as stage:``
+    write everything into ``stage``; on success it replaces ``out`` wholesale by rename (a crash leaves the
+    old ``out`` intact, never a mix); on an error nothing of it stays. One writer per ``out`` at a time
+    (:class:`OutputLock`). ``out`` must be new, empty or an earlier output of the same kind (it holds
+    ``marker``); anything else is refused, never deleted."""
+    import shutil
+
+    out = Path(out).absolute()
+    if out.is_dir() and any(out.iterdir()) and not (out / marker).is_file():
+        raise ValueError(f"{what} {out}: holds files that are not an earlier output of this command (no {marker}) "
+                         "(give a new or empty folder)")
+    with OutputLock(out, what=what):
+        clear_stale_beside(out)
+        stage = out.with_name(f".{out.name}.staging.{writer_tag()}")
+        shutil.rmtree(stage, ignore_errors=True)
+        stage.mkdir(parents=True)
+        try:
+            with HEARTBEAT.hold(stage):
+                yield stage
+            if not (stage / marker).is_file():
+                raise RuntimeError(f"{out}: the command wrote no {marker}")
+            if out.exists():
+                old = out.with_name(f".{out.name}.old.{writer_tag()}")
+                os.rename(out, old)
+                os.rename(stage, out)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.rename(stage, out)
+        finally:
+            shutil.rmtree(stage, ignore_errors=True)

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from datagen.face_masks import skin_mask as landmark_skin_mask
-from datagen.jobs import FAILURES_DIR, STAGING_DIR, JobConfig, JobResult, Status, publish_staged, run_jobs
+from datagen.jobs import FAILURES_DIR, STAGING_DIR, JobConfig, JobResult, Status, failure_path, publish_staged, run_jobs
 from hdri.sphere import luminance
 from manifests import ManifestError, atomic_write, canonical_json, read_table, resolve_inside, sha256_file, write_table
 from manifests.imageio import write_exr, write_png
@@ -350,7 +350,7 @@ def build_release(nersemble: str | Path, geometry: str | Path, release: str | Pa
     rel.mkdir(parents=True, exist_ok=True)
     rows = select_subjects(nersemble, scfg, detector)
     write_selection(rel / SELECTION_NAME, rows, scfg)
-    if not any(r.selected for r in rows):
+    if not any(r.selected or r.failed for r in rows):
         why = "; ".join(f"{r.pid:03d}: {r.reason}" for r in rows) or "no participant folders with camera_params.json"
         raise reader.NersembleError(f"{nersemble}: no subject to convert ({why})")
     job = JobConfig(workers=workers, executor=executor, shard_index=shard_index, shard_count=shard_count,
@@ -359,7 +359,13 @@ def build_release(nersemble: str | Path, geometry: str | Path, release: str | Pa
     jobs = [(scan_id_for(r.pid), (str(nersemble), str(geometry), asdict(r), cfg, str(rel))) for r in chosen]
     result = run_jobs(_produce, jobs, rel, job, done=lambda sid: (rel / sid / RECORD_NAME).is_file(),
                       desc="subjects", unit="scan")
-    if package if package is not None else shard_count == 1:
+    for r in job.mine([x for x in rows if x.failed]):  # damaged downloads: failures, named, not silent skips
+        sid = scan_id_for(r.pid)
+        atomic_write(failure_path(rel, sid), json.dumps({"scan_id": sid, "error": r.reason, "traceback": ""}, indent=2))
+        log.warning("scan %s failed: %s", sid, r.reason)
+        result.planned += 1
+        result.failed.append(sid)
+    if (package if package is not None else shard_count == 1) and _scan_dirs(rel):
         package_release(rel, nersemble)
     return result
 
@@ -409,6 +415,10 @@ def _card(records: list[dict], meta_rows: dict[int, dict[str, str]], excluded: l
         f"- scans: {len(records)}",
         f"- subjects not converted: {len(excluded)}",
     ]
+    damaged = [r for r in excluded if r.get("failed")]
+    if damaged:  # files there but unreadable: a failure to fix (re-download), not a choice
+        lines.append(f"- of them **failed** (files present but unreadable; re-download, then rerun the build): {len(damaged)}")
+        lines += [f"  - {int(r['pid']):03d}: {r['reason']}" for r in damaged]
     for col in demographics:
         vals = [meta_rows.get(r["subject"], {}).get(col) for r in records]
         vals = [v for v in vals if v]

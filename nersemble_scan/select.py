@@ -7,6 +7,9 @@ Sequence: ``sequence`` if given, else among the face sequences on disk (never BA
 metadata marks available (``x``/``m``; every one when the row marks none) and that hold at least ``min_views``
 cameras' images: the first of ``SEQUENCE_PREFERENCE``, else the first by name. Partial downloads: cameras without
 images are left out and listed (``views_missing``); fewer than ``min_views`` skips the subject with its reason.
+Damaged downloads: a participant whose calibration files exist but cannot be read (a truncated
+``camera_params.json``) is not selected and is marked ``failed``: the build reports it as a failure, unlike
+a participant that is merely absent from the metadata (taken, "no metadata row") or excluded by it.
 Neutral frame: ``frames[pid]`` if given, else ``frame`` if given, else, among candidate frames (every
 ``stride``-th), the one minimising ``mouth openness + |eye openness − median eye openness|`` from 68 landmarks in
 the most frontal camera: the mouth closed and the eyes at their usual opening (neither wide nor blinking).
@@ -31,7 +34,7 @@ log = logging.getLogger(__name__)
 
 SEQUENCE_PREFERENCE = ("EXP-1-head", "EXP-2-eyes", "FREE")
 SELECTION_KIND = "nersemble_selection"
-SELECTION_SCHEMA_VERSION = 2  # 2: views_available, views_missing
+SELECTION_SCHEMA_VERSION = 3  # 2: views_available, views_missing; 3: failed
 
 
 @dataclass(frozen=True)
@@ -56,6 +59,7 @@ class Selection:
     frame_reason: str = ""
     views_available: str = ""  # comma-separated serials with images for the chosen frame
     views_missing: str = ""  # calibrated serials without images (partial download)
+    failed: bool = False  # its files exist but cannot be read (a damaged download): a failure of the build, not a skip
 
     def available_serials(self) -> list[str]:
         return [s for s in self.views_available.split(",") if s]
@@ -208,12 +212,23 @@ def select_subjects(root: str | Path, config: SelectionConfig | None = None,
             out.append(Selection(pid, False, "accessories in metadata: " + ", ".join(flags)))
             continue
         try:
+            reader.read_camera_params(reader.camera_params_path(r, pid))
+        except reader.NersembleError as exc:
+            log.warning("participant %03d: unreadable, a failure: %s", pid, exc)
+            out.append(Selection(pid, False, f"unreadable: {exc}", failed=True))
+            continue
+        try:
             seq = choose_sequence(r, pid, cfg.sequence, meta.get(pid), cfg.min_views)
+        except reader.NersembleError as exc:
+            out.append(Selection(pid, False, f"not usable: {exc}"))
+            continue
+        try:
             frame, why = choose_frame(r, pid, seq, cfg, detector)
             calibrated = list(reader.read_cameras(r, pid, seq))
             present = set(reader.open_sequence(r, pid, seq).serials(frame))
-        except reader.NersembleError as exc:
-            out.append(Selection(pid, False, f"not usable: {exc}"))
+        except reader.NersembleError as exc:  # files that are there (the sequence is) but cannot be read
+            log.warning("participant %03d: unreadable, a failure: %s", pid, exc)
+            out.append(Selection(pid, False, f"unreadable: {exc}", seq, failed=True))
             continue
         have = [s for s in calibrated if s in present]
         missing = [s for s in calibrated if s not in present]

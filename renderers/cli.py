@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
-import shutil
 from pathlib import Path
 
 from manifests.cli_types import out_dir
+from manifests.writers import staged_output
 from renderers.registry import RENDERERS
 
 log = logging.getLogger(__name__)
@@ -24,7 +23,8 @@ Outputs in DIR: image.exr (linear radiance x exposure), albedo.exr, mask.png, al
 landmarks.json (when the scan has landmarks), image.png / albedo.png (sRGB previews), render.json.
 
 An existing DIR is replaced wholesale (nothing of an earlier render survives); it must be empty or hold a
-render (render.json). The new outputs are written beside it first, so a crash leaves the old folder intact.
+render (render.json). The new outputs are written beside it first, so a crash leaves the old folder intact;
+a second render into the same DIR while one runs is refused (lock .DIR.lock beside it).
 
 Examples:
   datagen render scene.json --renderer mitsuba --out out/mitsuba
@@ -38,17 +38,6 @@ def check_render_dir(out: Path) -> None:
                          "give a new or empty folder")
 
 
-def publish_dir(stage: Path, out: Path) -> None:
-    """Put the complete folder ``stage`` at ``out``, replacing an earlier ``out`` wholesale."""
-    if not out.exists():
-        os.rename(stage, out)
-        return
-    old = out.with_name(f".{out.name}.old-{os.getpid()}")
-    os.rename(out, old)
-    os.rename(stage, out)
-    shutil.rmtree(old, ignore_errors=True)
-
-
 def cmd_render(args: argparse.Namespace) -> int:
     from renderers.outputs import render_passes, write_outputs
     from renderers.scan import load_scan
@@ -58,18 +47,11 @@ def cmd_render(args: argparse.Namespace) -> int:
     check_scene_inputs(scene, args.scene)
     out = Path(args.out).absolute()
     check_render_dir(out)
-    scan = load_scan(scene.scan)
-    passes = render_passes(scene, args.renderer, scan=scan)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    for pattern in (f".{out.name}.staging-*", f".{out.name}.old-*"):  # left by a killed render
-        for stale in out.parent.glob(pattern):
-            shutil.rmtree(stale, ignore_errors=True)
-    stage = out.with_name(f".{out.name}.staging-{os.getpid()}")
-    try:
+    # staged beside DIR, swapped in whole; one render into DIR at a time (a second one is refused at once)
+    with staged_output(out, "render.json") as stage:
+        scan = load_scan(scene.scan)
+        passes = render_passes(scene, args.renderer, scan=scan)
         write_outputs(stage, passes, scene, scan)
-        publish_dir(stage, out)
-    finally:
-        shutil.rmtree(stage, ignore_errors=True)
     print(f"{args.renderer}: {scene.camera.width}x{scene.camera.height} at {scene.render.spp} spp -> {args.out}"
           f" (coverage {float(passes.alpha.mean()):.3f})")
     return 0

@@ -63,6 +63,10 @@ READ_CASES = [
          names=("light_pattern_per_frame.json",), setup=lambda w: _lights(w, "light_pattern_per_frame.json", "")),
     Case("relight:truncated metadata light file", RELIGHT + " --lights {tmp}/lights",
          names=("light_pattern_metadata.json",), setup=lambda w: _lights(w, "light_pattern_metadata.json", '{"light_')),
+    Case("relight:empty light list", RELIGHT + " --lights {tmp}/lights", names=("light_pattern_per_frame.json",),
+         setup=lambda w: _lights(w, "light_pattern_per_frame.json", "[]")),
+    Case("relight:no light positions", RELIGHT + " --lights {tmp}/lights", names=("light_pattern_metadata.json",),
+         setup=lambda w: _lights(w, "light_pattern_metadata.json", '{"light_positions": []}')),
     Case("pairs:no library", "pairs analytic --hdri {tmp}/nolib --out {out}", names=("{tmp}/nolib",)),
     Case("pairs:library is not parquet", "pairs analytic --hdri {tmp}/lib --out {out}", names=("hdri.parquet",),
          setup=lambda w: ((w.tmp / "lib").mkdir(), (w.tmp / "lib" / "hdri.parquet").write_text("PAR1 no"))),
@@ -81,6 +85,10 @@ READ_CASES = [
          names=("Cam99",)),
     Case("hdri:empty folder", "hdri index {tmp}/maps --out {out}", names=("{tmp}/maps",),
          setup=lambda w: (w.tmp / "maps").mkdir()),
+    Case("hdri:only bad maps", "hdri index {tmp}/maps --out {out}", names=("{tmp}/maps", "none of the 2"),
+         setup=lambda w: ((w.tmp / "maps").mkdir(), (w.tmp / "maps" / "a.exr").write_bytes(b"not an exr"),
+                          (w.tmp / "maps" / "b.hdr").write_text("#?RADIANCE\n")),
+         strict=False),  # the progress bar of the maps read comes first
     Case("hdri:missing source", "hdri index {tmp}/nothing --out {out}", names=("{tmp}/nothing",)),
     Case("hdri:no source", "hdri index --out {out}", names=("SRC",)),
     Case("scan check:not a scan", "scan check {tmp}", names=("{tmp}",)),
@@ -119,9 +127,7 @@ RESUME_CASES = [
          setup=lambda w: (_copy(w.pairs, w), (w.tmp / "out" / "plan.json").write_text("[1, 2]"))),
     Case("resume:plan.json not utf-8", ANALYTIC, names=("plan.json",), out="unchanged",
          setup=lambda w: (_copy(w.pairs, w), (w.tmp / "out" / "plan.json").write_bytes(b"\xff\xfe{"))),
-    Case("resume:record.json damaged", ANALYTIC, names=("record.json",), out="unchanged:manifest.parquet",
-         setup=lambda w: (_copy(w.pairs, w), _first_sample(w.tmp / "out").joinpath("record.json").write_text("{"),
-                          shutil.rmtree(sorted((w.tmp / "out" / "samples").iterdir())[-1]))),
+    # a damaged record.json on resume is produced again (tests/test_leftovers.py), not an error
     # the same command on a finished run: nothing to do, nothing rewritten
     Case("resume:same command", ANALYTIC, status=0, out="unchanged", setup=lambda w: _copy(w.pairs, w)),
 ]
@@ -206,6 +212,17 @@ def _overlap(o: Path) -> None:
     _rewrite(o / SHARD1, lambda rows: rows + first)
 
 
+def _tampered(o: Path) -> None:
+    """Shard 1's stored config edited, its stored config hash left as it was."""
+    from manifests import canonical_json
+
+    table = pq.read_table(o / SHARD1)
+    meta = dict(table.schema.metadata)
+    config = json.loads(meta[b"opendelight.config"])
+    meta[b"opendelight.config"] = canonical_json({**config, "edited": True}).encode()
+    pq.write_table(table.replace_schema_metadata(meta), o / SHARD1)
+
+
 MERGE = "manifest merge {out}"
 MERGE_CASES = [
     Case("merge:a shard missing", MERGE, names=("shards [1] of 2",), out="unchanged",
@@ -216,6 +233,8 @@ MERGE_CASES = [
     Case("merge:overlapping shards", MERGE, names=(SHARD1, SHARD0), out="unchanged", setup=lambda w: _shards(w, _overlap)),
     Case("merge:shards of two counts", MERGE, names=("different shard counts",), out="unchanged",
          setup=lambda w: _shards(w, lambda o: shutil.copy(o / SHARD0, o / "manifest.shard-000-of-003.parquet"))),
+    Case("merge:config hash disagrees", MERGE, names=(SHARD1, "config hash"), out="unchanged",
+         setup=lambda w: _shards(w, _tampered)),
     Case("merge:no shards", MERGE, names=("no shard manifests",), out="unchanged",
          setup=lambda w: (w.tmp / "out").mkdir()),
     Case("verify:shards not merged", VERIFY, names=("manifest.parquet", "manifest merge"), out="unchanged",

@@ -7,7 +7,9 @@ import json
 import logging
 import math
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -15,6 +17,8 @@ from datagen.olat.relight import HALF_KERNELS, STORAGE_MODES
 from manifests.cli_types import int_list, int_range, out_dir, positive_float, positive_int, torch_device
 
 log = logging.getLogger(__name__)
+
+WEIGHTS_NAME = "weights.json"  # written last: an output folder of `olat relight` holds it
 
 SYNTH_EPILOG = """\
 Renders a synthetic OLAT subject with Mitsuba (a textured diffuse sphere plus a smaller shadow-casting
@@ -33,7 +37,9 @@ RELIGHT_EPILOG = """\
 Relit image k = exposure · Σ_i w_ki · OLAT_i (linear), with w_ki the integral of the HDRI radiance over the
 cell of light i (exact pixel solid angles, radiance·sr; see docs/olat.md). Writes DIR/relit_XXXX.exr
 (linear), DIR/relit_XXXX.png (sRGB), DIR/albedo.exr (diffuse-albedo proxy) and DIR/weights.json (per image:
-hdri, env_to_world, exposure, the Nx3 weights).
+hdri, env_to_world, exposure, the Nx3 weights). DIR is written whole: staged beside it and swapped in at the
+end (an earlier relight there is replaced; a folder holding other files is refused); a second relight into
+the same DIR while one runs is refused (lock .DIR.lock beside it).
 
 examples:
   # 8 rotations about +Y, evenly spaced yaw
@@ -211,20 +217,39 @@ def parse_rotations(rotations: int | None, env_to_world: str | None) -> np.ndarr
     return np.stack([rotation_y(2.0 * math.pi * k / n) for k in range(n)])
 
 
-def relight_to_dir(args: argparse.Namespace) -> dict:
-    """The relight command as a function (also used by the tests); returns the weights.json document."""
-    from tqdm import tqdm
+@dataclass(frozen=True)
+class _RelightInputs:
+    """Everything ``olat relight`` reads and checks before it writes a file."""
 
-    from datagen.olat.reader import load_stack, open_capture
-    from datagen.olat.relight import Relighter, pick_device, to_images
+    rotations: np.ndarray  # (K, 3, 3) env_to_world
+    normal: np.ndarray  # reference normal of the albedo proxy
+    bad: list[int]
+    capture: Any  # datagen.olat.reader.OlatCapture
+    rig: Any  # datagen.olat.rig.LightRig
+    size_hw: tuple[int, int]  # after --downsample
+    valid: np.ndarray  # (lights,) bool
+    env: np.ndarray  # the HDRI, float64
+    hdri_sha256: str
+    cell_map: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class _Storage:
+    mode: str  # float32, float16, spill or stream
+    batch: int  # rotations per pass (per matrix product)
+    half_kernel: str
+
+
+def _relight_inputs(args: argparse.Namespace) -> _RelightInputs:
+    """Parse the options and open the capture: everything that can be wrong with the inputs fails here."""
+    from datagen.olat.reader import open_capture
+    from datagen.olat.relight import pick_device
     from datagen.olat.rig import LightRig
-    from datagen.olat.weights import light_weights_batch
     from hdri.library import load_map
     from hdri.sphere import check_rotation
-    from manifests import atomic_write, sha256_file
-    from manifests.imageio import read_exr, write_exr, write_png
+    from manifests import sha256_file
+    from manifests.imageio import read_exr
 
-    # Everything is parsed and read before the first file is written.
     rotations = parse_rotations(args.rotations, args.env_to_world)
     normal = _floats(args.albedo_normal, 3, "--albedo-normal")
     if np.linalg.norm(normal) < 1e-9:
@@ -248,107 +273,148 @@ def relight_to_dir(args: argparse.Namespace) -> dict:
         raise ValueError(f"--bad-frames: frame(s) {unknown} do not exist; the light pattern has frames "
                          f"0-{capture.lights.n_frames - 1}")
     rig = LightRig.from_positions(capture.lights.positions_mm, centre, r2w)
-    from datagen.olat.relight import (
-        SpilledStack,
-        albedo_from_uniform,
-        memory_bytes,
-        relight_stream,
-        resolve_half_kernel,
-        spill_bytes,
-        uniform_weights,
-    )
-
     h, w = capture.image_size(bad)
-    h, w = h // args.downsample, w // args.downsample
-    n_valid = capture.lights.n_lights
-    budget = int(args.max_memory_gb * 2**30)
-    batch = int(args.batch)
-    out = Path(args.out)
-    spill_dir = Path(args.spill_dir) if getattr(args, "spill_dir", None) is not None else out
-    half_kernel = resolve_half_kernel(getattr(args, "half_kernel", "auto"))
-    mode = args.storage
-    if mode == "auto":
-        mode = next((m for m in ("float32", "float16") if memory_bytes(n_valid, h * w, batch, m) <= budget), None)
-        if mode is None:
-            spill_dir.mkdir(parents=True, exist_ok=True)
-            roomy = shutil.disk_usage(spill_dir).free >= spill_bytes(n_valid, h * w)
-            mode = "spill" if roomy and memory_bytes(n_valid, h * w, 1, "spill") <= budget else "stream"
-            if not roomy:
-                log.warning("--spill-dir %s has less than the %.1f GiB a spilled stack needs: streaming instead "
-                            "(every batch decodes the frames again)", spill_dir, spill_bytes(n_valid, h * w) / 2**30)
-    env = load_map(Path(args.hdri)).astype(np.float64)
-    cell_map = None if args.cell_map is None else read_exr(args.cell_map)
-    dirs = rig.directions_world
-    images = []
-    hdri_sha = sha256_file(args.hdri)
     bad_set = set(bad)
     valid = np.array([int(f) not in bad_set for f in capture.lights.frame_of_light()])
-    omega = uniform_weights(dirs, valid, basis=args.basis, cell_map=cell_map)
-    uniform_w = np.repeat(omega[None, :, None], 3, axis=2)
-    relighter = None
+    env = load_map(Path(args.hdri)).astype(np.float64)
+    cell_map = None if args.cell_map is None else read_exr(args.cell_map)
+    return _RelightInputs(rotations, normal, bad, capture, rig, (h // args.downsample, w // args.downsample), valid,
+                          env, sha256_file(args.hdri), cell_map)
+
+
+def _relight_storage(args: argparse.Namespace, inp: _RelightInputs, spill_dir: Path) -> _Storage:
+    """How the stack is held (--storage, or the first mode that fits --max-memory-gb) and rotations per pass."""
+    from datagen.olat.relight import memory_bytes, resolve_half_kernel, spill_bytes
+
+    pixels = inp.size_hw[0] * inp.size_hw[1]
+    n_valid = inp.capture.lights.n_lights
+    budget = int(args.max_memory_gb * 2**30)
+    batch = int(args.batch)
+    mode = args.storage
+    if mode == "auto":
+        mode = next((m for m in ("float32", "float16") if memory_bytes(n_valid, pixels, batch, m) <= budget), None)
+        if mode is None:
+            spill_dir.mkdir(parents=True, exist_ok=True)
+            roomy = shutil.disk_usage(spill_dir).free >= spill_bytes(n_valid, pixels)
+            mode = "spill" if roomy and memory_bytes(n_valid, pixels, 1, "spill") <= budget else "stream"
+            if not roomy:
+                log.warning("--spill-dir %s has less than the %.1f GiB a spilled stack needs: streaming instead "
+                            "(every batch decodes the frames again)", spill_dir, spill_bytes(n_valid, pixels) / 2**30)
     if mode in ("stream", "spill"):
         # Outputs per pass: as many as fit the bound (not --batch). Streaming decodes all frames once per pass and a
         # spilled stack is read back once per pass, so the fewer passes the better.
-        room = budget - memory_bytes(n_valid, h * w, 0, mode)
-        fit = max(1, room // (24 * h * w) - 1)  # 12·P per output, twice while it is converted to images
-        batch = max(1, min(fit, len(rotations)))
+        room = budget - memory_bytes(n_valid, pixels, 0, mode)
+        fit = max(1, room // (24 * pixels) - 1)  # 12·P per output, twice while it is converted to images
+        batch = max(1, min(fit, len(inp.rotations)))
         log.info("%s mode: %d outputs per pass (%.1f GB bound)", mode, batch,
-                 memory_bytes(n_valid, h * w, batch + 1, mode) / 2**30)
-        if mode == "spill":
-            if args.device != "cpu":
-                log.warning("--storage spill multiplies on the CPU; --device %s is not used", args.device)
-            relighter = SpilledStack(capture.iter_olat(bad, args.downsample), n_valid, h * w, spill_dir,
-                                     half_kernel=half_kernel, progress=True)
-    else:
-        stack = load_stack(capture, bad, args.downsample, dtype=np.float16 if mode == "float16" else np.float32)
-        relighter = Relighter(stack, args.device, half_kernel=half_kernel)
-    albedo = None
-    one_pass = mode in ("stream", "spill")  # each pass decodes the frames or reads the file once
+                 memory_bytes(n_valid, pixels, batch + 1, mode) / 2**30)
+    return _Storage(mode, batch, resolve_half_kernel(getattr(args, "half_kernel", "auto")))
+
+
+def _relight_images(args: argparse.Namespace, inp: _RelightInputs, st: _Storage, stage: Path,
+                    spill_dir: Path) -> tuple[list[dict], np.ndarray]:
+    """Relight every rotation into ``stage`` (relit_XXXX.exr/.png); returns the image records and the albedo
+    proxy (from the unit environment, riding along in the first pass when the stack is not held in memory)."""
+    from tqdm import tqdm
+
+    from datagen.olat.reader import load_stack
+    from datagen.olat.relight import (
+        Relighter,
+        SpilledStack,
+        albedo_from_uniform,
+        relight_stream,
+        to_images,
+        uniform_weights,
+    )
+    from datagen.olat.weights import light_weights_batch
+    from manifests.imageio import write_exr, write_png
+
+    h, w = inp.size_hw
+    capture, dirs, valid = inp.capture, inp.rig.directions_world, inp.valid
+    omega = uniform_weights(dirs, valid, basis=args.basis, cell_map=inp.cell_map)
+    uniform_w = np.repeat(omega[None, :, None], 3, axis=2)
+    relighter = None
+    if st.mode == "spill":
+        if args.device != "cpu":
+            log.warning("--storage spill multiplies on the CPU; --device %s is not used", args.device)
+        relighter = SpilledStack(capture.iter_olat(inp.bad, args.downsample), capture.lights.n_lights, h * w, spill_dir,
+                                 half_kernel=st.half_kernel, progress=True)
+    elif st.mode != "stream":
+        stack = load_stack(capture, inp.bad, args.downsample, dtype=np.float16 if st.mode == "float16" else np.float32)
+        relighter = Relighter(stack, args.device, half_kernel=st.half_kernel)
+    images, albedo = [], None
+    one_pass = st.mode in ("stream", "spill")  # each pass decodes the frames or reads the file once
     try:
-        for s in tqdm(range(0, len(rotations), batch), desc="relight", unit="batch"):
-            rots = rotations[s : s + batch]
-            wts = light_weights_batch(env, dirs, rots, basis=args.basis, cell_map=cell_map, valid=valid)
+        for s in tqdm(range(0, len(inp.rotations), st.batch), desc="relight", unit="batch"):
+            rots = inp.rotations[s : s + st.batch]
+            wts = light_weights_batch(inp.env, dirs, rots, basis=args.basis, cell_map=inp.cell_map, valid=valid)
             extra = one_pass and s == 0  # the unit environment rides along in the first pass (albedo proxy)
             wall = np.concatenate([wts * args.exposure, uniform_w]) if extra else wts * args.exposure
-            if mode == "stream":
-                planar = relight_stream(capture.iter_olat(bad, args.downsample), capture.lights.n_lights, h * w, wall,
-                                        1.0, valid)
+            if st.mode == "stream":
+                planar = relight_stream(capture.iter_olat(inp.bad, args.downsample), capture.lights.n_lights, h * w,
+                                        wall, 1.0, valid)
             else:
                 planar = relighter.relight(wall, 1.0)
             relit = to_images(planar, h, w)
             planar = None
             if extra:
-                albedo = albedo_from_uniform(relit[-1], dirs, omega, reference_normal=tuple(normal))
+                albedo = albedo_from_uniform(relit[-1], dirs, omega, reference_normal=tuple(inp.normal))
                 relit = relit[:-1]
             for j, (r, img, wk) in enumerate(zip(rots, relit, wts, strict=True)):
                 k = s + j
-                write_exr(out / f"relit_{k:04d}.exr", img)
-                write_png(out / f"relit_{k:04d}.png", img, srgb=True)
+                write_exr(stage / f"relit_{k:04d}.exr", img)
+                write_png(stage / f"relit_{k:04d}.png", img, srgb=True)
                 images.append({"index": k, "exr_path": f"relit_{k:04d}.exr", "png_path": f"relit_{k:04d}.png",
-                               "hdri": str(args.hdri), "hdri_sha256": hdri_sha, "env_to_world": r.tolist(),
+                               "hdri": str(args.hdri), "hdri_sha256": inp.hdri_sha256, "env_to_world": r.tolist(),
                                "exposure": float(args.exposure), "weights": wk.tolist()})
             relit = None
         if albedo is None:
             albedo = albedo_from_uniform(to_images(relighter.relight(uniform_w), h, w)[0], dirs, omega,
-                                         reference_normal=tuple(normal))
+                                         reference_normal=tuple(inp.normal))
     finally:
         if isinstance(relighter, SpilledStack):
             relighter.close()
-    write_exr(out / "albedo.exr", albedo)
-    stack_w, stack_h = w, h
-    doc = {
-        "capture": {"root": str(args.olat), **capture.record(),
-                    "bad_frames": bad, "downsample": args.downsample, "size_px": [stack_w, stack_h]},
-        "storage": {"mode": mode, "batch": batch, "bound_bytes": memory_bytes(n_valid, h * w, batch + 1, mode),
-                    "half_kernel": half_kernel if mode in ("float16", "spill") else None},
-        "rig": {**rig.to_json(), "n_lights": rig.n_lights, "valid_lights": valid.tolist()},
-        "basis": "cell_map" if cell_map is not None else args.basis,
+    return images, albedo
+
+
+def _weights_doc(args: argparse.Namespace, inp: _RelightInputs, st: _Storage, images: list[dict]) -> dict:
+    from datagen.olat.relight import memory_bytes
+
+    h, w = inp.size_hw
+    rig = inp.rig
+    return {
+        "capture": {"root": str(args.olat), **inp.capture.record(),
+                    "bad_frames": inp.bad, "downsample": args.downsample, "size_px": [w, h]},
+        "storage": {"mode": st.mode, "batch": st.batch,
+                    "bound_bytes": memory_bytes(inp.capture.lights.n_lights, h * w, st.batch + 1, st.mode),
+                    "half_kernel": st.half_kernel if st.mode in ("float16", "spill") else None},
+        "rig": {**rig.to_json(), "n_lights": rig.n_lights, "valid_lights": inp.valid.tolist()},
+        "basis": "cell_map" if inp.cell_map is not None else args.basis,
         "cell_map": None if args.cell_map is None else str(args.cell_map),
         "weights_units": "radiance*sr (irradiance of light i facing it); relit = exposure * sum_i w_i * OLAT_i",
-        "albedo": {"path": "albedo.exr", "reference_normal": normal.tolist()},
+        "albedo": {"path": "albedo.exr", "reference_normal": inp.normal.tolist()},
         "images": images,
     }
-    atomic_write(out / "weights.json", json.dumps(doc, indent=1))
+
+
+def relight_to_dir(args: argparse.Namespace) -> dict:
+    """The relight command as a function (also used by the tests); returns the weights.json document.
+
+    Stages: read and check every input (nothing written yet), choose the storage, relight into a staging
+    folder beside ``--out``, write albedo.exr and weights.json (last), then swap the folder in whole
+    (``manifests.writers.staged_output``: one writer per ``--out``, a crash leaves the earlier output)."""
+    from manifests import atomic_write
+    from manifests.imageio import write_exr
+    from manifests.writers import staged_output
+
+    inp = _relight_inputs(args)
+    with staged_output(Path(args.out), WEIGHTS_NAME) as stage:
+        spill_dir = Path(args.spill_dir) if getattr(args, "spill_dir", None) is not None else stage
+        st = _relight_storage(args, inp, spill_dir)
+        images, albedo = _relight_images(args, inp, st, stage, spill_dir)
+        write_exr(stage / "albedo.exr", albedo)
+        doc = _weights_doc(args, inp, st, images)
+        atomic_write(stage / WEIGHTS_NAME, json.dumps(doc, indent=1))
     return doc
 
 

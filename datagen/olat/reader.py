@@ -111,11 +111,17 @@ def parse_light_files(per_frame: object, metadata: object, source: str = "light 
         pos = np.asarray(metadata["light_positions"], dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise OlatLayoutError(f"{source}: light_positions must be a list of [x, y, z] numbers ({exc})") from exc
+    if pos.size == 0:
+        raise OlatLayoutError(f"{Path(source) / METADATA_NAME}: light_positions is empty; the file must list the "
+                              "rig's lights as [x, y, z] mm (check the file, or pass --lights DIR)")
     if pos.ndim != 2 or pos.shape[1] != 3 or not np.all(np.isfinite(pos)):
         raise OlatLayoutError(f"{source}: light_positions must be N finite [x, y, z] triples, got shape {pos.shape}")
     n = pos.shape[0]
     if not isinstance(per_frame, list) or not all(isinstance(x, list) and len(x) == 2 for x in per_frame):
         raise OlatLayoutError(f"{source}: {PER_FRAME_NAME} must be a list of [frame, light_id] pairs")
+    if not per_frame:
+        raise OlatLayoutError(f"{Path(source) / PER_FRAME_NAME}: the frame list is empty; it must map every frame "
+                              "to its light ([frame, light_id] pairs; check the file, or pass --lights DIR)")
     try:
         pairs = np.asarray(per_frame, dtype=np.int64)
     except (TypeError, ValueError) as exc:
@@ -394,6 +400,13 @@ class OlatCapture:
                 **self.frame_reading.to_json()}
 
 
+def stray_files(folder: Path, capture_id: str, suffix: str) -> list[str]:
+    """Names in a capture folder that are not its frame files ``<capture_id>.NNNNNN<suffix>`` (hidden files
+    aside): never read, so worth a word."""
+    pat = re.compile(re.escape(capture_id) + r"\.(\d{6})" + re.escape(suffix) + "$")
+    return sorted(f.name for f in folder.iterdir() if not f.name.startswith(".") and not pat.match(f.name))
+
+
 def present_file_numbers(folder: Path, capture_id: str, suffix: str) -> set[int]:
     pat = re.compile(re.escape(capture_id) + r"\.(\d{6})" + re.escape(suffix) + "$")
     return {int(m.group(1)) for f in folder.iterdir() if (m := pat.match(f.name))}
@@ -533,6 +546,12 @@ def open_capture(
     suffix = next((s for s in FRAME_SUFFIXES if any(folder.glob(f"{capture_id}.*{s}"))), None)
     if suffix is None:
         raise OlatLayoutError(f"{folder}: no frame files {capture_id}.NNNNNN.exr or .avif")
+    stray = stray_files(folder, capture_id, suffix)
+    if stray:
+        # a warning, not an error: frames are read by their exact names, so a stray file changes no output, and a
+        # misnamed frame of the pattern is already an error (a missing frame) in OlatCapture.check
+        log.warning("%s: %d file(s) that are not frames of %s and are not read: %s%s", folder, len(stray), capture_id,
+                    ", ".join(stray[:5]), " ..." if len(stray) > 5 else "")
     opts = read or ReadOptions()
     exposure = opts.exposure if opts.exposure is not None else capture_exposure(capture_id, opts.exposure_table)
     reading = FrameReading(opts.transfer or default_transfer(suffix), exposure, opts.colour)

@@ -62,7 +62,18 @@ def sample_dir(out_dir: Path, sample_id: str) -> Path:
 
 
 def is_done(out_dir: Path, sample_id: str) -> bool:
-    return (sample_dir(out_dir, sample_id) / RECORD_NAME).is_file()
+    return sample_complete(sample_dir(out_dir, sample_id))
+
+
+def sample_complete(folder: Path) -> bool:
+    """Whether a published sample folder is intact enough to skip on a resume: its record reads as a record
+    and every file it lists is there (a damaged one is produced again; hashes are `manifest verify`'s job)."""
+    try:
+        record = json.loads((Path(folder) / RECORD_NAME).read_text(encoding="utf-8"))
+        files = record["files"]
+        return isinstance(files, dict) and all((Path(folder) / Path(f["path"]).name).is_file() for f in files.values())
+    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError):
+        return False
 
 
 def read_record(out_dir: Path, sample_id: str) -> dict[str, Any]:
@@ -90,7 +101,7 @@ def _publish(item: WorkItem, out: Path, write: Callable[[Path], dict]) -> Status
         atomic_write(stage / RECORD_NAME, canonical_json(record) + "\n")
 
     return publish_staged(out, item.sample_id, sample_dir(out, item.sample_id), RECORD_NAME, produce,
-                          key_field="sample_id")
+                          key_field="sample_id", complete=sample_complete)
 
 
 def produce_item(item_json: dict[str, Any], context: dict[str, Any], out_dir: str) -> Status:

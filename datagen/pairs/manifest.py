@@ -23,6 +23,7 @@ from datagen.pairs.plan import WorkItem
 from manifests import (
     ManifestError,
     atomic_write,
+    config_hash,
     read_table,
     read_table_metadata,
     resolve_inside,
@@ -418,6 +419,10 @@ def merge(out_dir: str | Path, shard_names: Sequence[str], name: str = MANIFEST_
         raise ManifestError(f"{root / PLAN_NAME}: missing; merge needs the plan the shards were made from")
     digest = plan["config"].get("plan_digest")
     metas = {s: read_table_metadata(root / s) for s in shard_names}
+    tampered = [s for s, m in metas.items() if config_hash(m["config"]) != m["config_hash"]]
+    if tampered:
+        raise ManifestError(f"{root / tampered[0]}: its stored config hash disagrees with its config (edited or "
+                            f"corrupt metadata; {len(tampered)} such shard(s)); rerun that shard to rewrite it")
     foreign = [s for s, m in metas.items() if not isinstance(m["config"], dict) or m["config"].get("plan_digest") != digest]
     if foreign:
         raise ManifestError(f"{root / foreign[0]}: made by another plan than {PLAN_NAME} (plan digests differ; "

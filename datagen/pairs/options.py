@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from manifests.cli_types import fraction, int_range, nonneg_int, out_dir, positive_int, shard
+from manifests.cli_types import float_range, fraction, int_range, nonneg_int, out_dir, positive_int, shard
 
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
@@ -21,6 +21,15 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=positive_int, default=1, help="parallel worker processes, >= 1 (default 1)")
     p.add_argument("--executor", choices=["local", "ray"], default="local", help="local process pool or Ray")
     p.add_argument("--ray-address", default=None, help="Ray cluster address (default: start a local Ray)")
+    p.add_argument("--cpus-per-task", type=float_range(0, 1024, lo_open=True), default=1.0,
+                   help="Ray: CPUs each task asks for, in (0, 1024]; renderer threads are capped to it (default 1)")
+    p.add_argument("--gpus-per-task", type=float_range(0, 64), default=0.0,
+                   help="Ray: GPUs each task asks for, in [0, 64] (default 0)")
+    p.add_argument("--memory-per-task-gb", type=float_range(0, 4096, lo_open=True), default=None,
+                   help="Ray: memory each task reserves in GB, in (0, 4096] (default: none reserved)")
+    p.add_argument("--ray-ship-code", action="store_true",
+                   help="Ray: ship this checkout's packages to every worker (runtime_env); without it every node "
+                        "must have the same version installed (checked: a mismatch stops the run)")
     p.add_argument("--shard", type=shard, default=(0, 1), metavar="I/N",
                    help="produce only items with index %% N == I, 0 <= I < N (default 0/1)")
     p.add_argument("--max-failures", type=nonneg_int, default=10, help="stop after more failed items than this, >= 0 (default 10)")
@@ -55,6 +64,10 @@ def run_config_from(args: argparse.Namespace):
         workers=args.workers,
         executor=args.executor,
         ray_address=args.ray_address,
+        cpus_per_task=args.cpus_per_task,
+        gpus_per_task=args.gpus_per_task,
+        memory_per_task_gb=args.memory_per_task_gb,
+        ray_ship_code=args.ray_ship_code,
         shard_index=i,
         shard_count=n,
         max_failures=args.max_failures,
