@@ -265,12 +265,34 @@ def run_jobs(func: Callable[..., Status | list[Status]], jobs: Sequence[tuple[st
         result.stopped_early = dispatch(func, calls, cfg, account)
     finally:
         bar.close()
-    # a worker killed mid-job (a node lost, its task retried elsewhere) left its staging: gone once it is dead
-    clear_stale_staging(out, {key for key, _ in jobs})
+    _sweep_after_run(out, {key for key, _ in jobs}, done)
     result.seconds = time.perf_counter() - start
     if result.stopped_early:
         log.error("stopped: %d failures exceed --max-failures %s", len(result.failed), cfg.max_failures)
     return result
+
+
+STAGING_GRACE_S = 10.0  # how long the end of a run waits for this host's orphaned writers to die
+
+
+def _sweep_after_run(out: Path, keys: set[str], done: Callable[[str], bool]) -> None:
+    """A worker killed mid-job (a node lost, its task retried elsewhere) left its staging: remove it once its
+    writer is dead. A killed worker of this host may take a moment to die after its task was retried and
+    published (Ray ends a lost raylet's workers asynchronously): wait up to ``STAGING_GRACE_S`` for those of
+    published keys. Another host's are removed by a later run once their lease expired."""
+    deadline = time.monotonic() + STAGING_GRACE_S
+    here = current_writer().host
+    while True:
+        clear_stale_staging(out, keys)
+        staging = Path(out) / STAGING_DIR
+        left = [o for e in (staging.iterdir() if staging.is_dir() else []) if (o := _stage_owner(e.name, keys))]
+        waiting = [k for k, w in left if w is not None and w.host == here and done(k)]
+        if not waiting or time.monotonic() > deadline:
+            if waiting:
+                log.warning("%d staging folder(s) of finished jobs still have a live writer on this host: %s",
+                            len(waiting), waiting[:5])
+            return
+        time.sleep(0.2)
 
 
 # --------------------------------------------------------------------------- execution

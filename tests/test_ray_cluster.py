@@ -1,0 +1,133 @@
+"""Ray for real (datagen.jobs on a `ray.cluster_utils.Cluster`: two raylets of 1 CPU on this machine): a node
+removed mid-run loses nothing and duplicates nothing, its staging does not stay behind, tasks get their CPU
+share as thread caps, and a worker with other code is refused by name."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from bad_inputs import World, world_fixture  # noqa: F401 - the shared `world` fixture
+
+from datagen.jobs import STAGING_DIR, CodeMismatch, JobConfig, code_identity, dispatch, ray_task, run_jobs
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_a_worker_with_other_code_is_refused_by_name():
+    mine = code_identity()
+    assert len(mine["source_sha256"]) == 64
+    with pytest.raises(CodeMismatch, match="Ray worker on host .* differs from the driver's 9.9"):
+        ray_task(lambda: None, {**mine, "version": "9.9"}, 1)
+    with pytest.raises(CodeMismatch, match="--ray-ship-code"):
+        ray_task(lambda: None, {**mine, "source_sha256": "0" * 64}, 1)
+    assert ray_task(lambda k: (k, "produced", ""), mine, 1, "a") == ("a", "produced", "")
+    with pytest.raises(TypeError, match="not statuses"):
+        ray_task(lambda: [1.0] * 3, mine, 1)  # results are statuses, never data
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    pytest.importorskip("ray")
+    import ray
+    from ray.cluster_utils import Cluster
+
+    saved = os.environ.get("PYTHONPATH")
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(ROOT), str(ROOT / "tests")] + ([saved] if saved else []))
+    c = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
+    try:
+        yield c
+    finally:
+        if ray.is_initialized():
+            ray.shutdown()
+        c.shutdown()
+        if saved is None:
+            os.environ.pop("PYTHONPATH", None)
+        else:
+            os.environ["PYTHONPATH"] = saved
+
+
+def _remove_when(cluster, node, ready, removed_at: list) -> threading.Thread:
+    """Remove ``node`` (its raylet and workers killed) once ``ready()``; note when."""
+
+    def run() -> None:
+        deadline = time.monotonic() + 300
+        while not ready() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        cluster.remove_node(node, allow_graceful=False)
+        removed_at.append(time.monotonic())
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    return t
+
+
+@pytest.mark.slow
+def test_a_node_lost_mid_run_every_job_once_no_staging_left(cluster, tmp_path):
+    import ray
+    from ray_jobs import slow_job, thread_caps
+
+    worker = cluster.add_node(num_cpus=1)
+    cluster.wait_for_nodes()
+    out = tmp_path / "out"
+    keys = [f"k{i:02d}" for i in range(8)]
+    cfg = JobConfig(workers=2, executor="ray", ray_address=cluster.address, max_failures=0, progress=False)
+    ray.init(address=cluster.address, log_to_driver=False)
+    try:
+        seen: list = []
+        dispatch(thread_caps, [("a",), ("b",)], cfg, lambda r: seen.append(r) or False)
+        assert [json.loads(m)["OPENDELIGHT_THREADS"] for _, _, m in seen] == ["1", "1"]  # capped to its 1 CPU
+        staging = out / STAGING_DIR
+
+        def both_busy() -> bool:  # both nodes hold a job in their staging: removing one loses work in flight
+            return staging.is_dir() and sum(1 for d in staging.iterdir() if (d / "begun").exists()) >= 2
+
+        removed_at: list = []
+        remover = _remove_when(cluster, worker, both_busy, removed_at)
+        res = run_jobs(slow_job, [(k, (k, str(out), 1.0)) for k in keys], out, cfg,
+                       done=lambda k: (out / "items" / k / "done.json").is_file(), desc="t", unit="job")
+        ended = time.monotonic()
+        remover.join(timeout=60)
+    finally:
+        ray.shutdown()
+    assert removed_at and removed_at[0] < ended  # the worker node was removed during the run, a job in hand
+    assert res.planned == 8 and res.produced + res.skipped == 8 and not res.failed  # planned = published
+    assert sorted(p.name for p in (out / "items").iterdir()) == keys  # each once
+    assert [json.loads((out / "items" / k / "data.json").read_text())["key"] for k in keys] == keys
+    assert not any(out.joinpath(STAGING_DIR).iterdir())  # the lost node's staging was removed (its writer is dead)
+
+
+@pytest.mark.slow
+def test_a_pair_run_on_a_cluster_that_loses_a_node_verifies(cluster, world: World, tmp_path):
+    """The real pipeline (`datagen pairs analytic --executor ray --ray-address`), a node removed once samples
+    appear: the run ends with every planned sample, `manifest verify` OK, nothing in staging."""
+    worker = cluster.add_node(num_cpus=1)
+    cluster.wait_for_nodes()
+    out = tmp_path / "out"
+    argv = world.analytic_argv(out, "--executor", "ray", "--ray-address", cluster.address, "--workers", "2")
+    argv[argv.index("--subjects") + 1] = "2"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "tests")])}
+    proc = subprocess.Popen([sys.executable, "-m", "datagen.cli", "-q", *argv], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    samples = out / "samples"
+    removed_at: list = []
+    remover = _remove_when(cluster, worker, lambda: samples.is_dir() and any(samples.iterdir()) or proc.poll() is not None,
+                           removed_at)
+    _, err = proc.communicate(timeout=600)
+    remover.join(timeout=60)
+    assert proc.returncode == 0, err
+    assert removed_at  # (best effort: a fast run may end before the node goes; the test above always loses a job)
+    plan = json.loads((out / "plan.json").read_text())
+    planned = sorted(it["sample_id"] for it in plan["items"])
+    assert sorted(p.name for p in samples.iterdir()) == planned
+    verify = subprocess.run([sys.executable, "-m", "datagen.cli", "-q", "manifest", "verify", str(out)], env=env,
+                            capture_output=True, text=True, timeout=300)
+    assert verify.returncode == 0, verify.stdout + verify.stderr
+    left = sorted(p.name for p in (out / STAGING_DIR).iterdir()) if (out / STAGING_DIR).is_dir() else []
+    assert not left, [(n, os.path.exists(f"/proc/{n.split('.')[-2]}"), list((out / STAGING_DIR / n).iterdir())) for n in left]
