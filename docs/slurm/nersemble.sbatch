@@ -1,0 +1,33 @@
+#!/bin/bash
+# A SLURM array job for `nersemble-scan build`: array task I of N converts the subjects of shard I/N into one
+# shared release folder; a dependent job packages it (manifest, card, checksums) and verifies it.
+#
+#   export NERSEMBLE=/shared/nersemble GEOMETRY=/shared/geometry RELEASE=/shared/release BUILD_ARGS="--light-fit env"
+#   jid=$(sbatch --parsable --array=0-15 docs/slurm/nersemble.sbatch)
+#   sbatch --dependency=afterok:$jid --export=ALL,STEP=package docs/slurm/nersemble.sbatch
+#SBATCH --job-name=nersemble-scan
+#SBATCH --cpus-per-task=4
+#SBATCH --mem=32G
+#SBATCH --time=24:00:00
+#SBATCH --requeue
+#SBATCH --output=%x-%A_%a.out
+set -euo pipefail
+
+: "${NERSEMBLE:?set NERSEMBLE, the NeRSemble root}"
+: "${RELEASE:?set RELEASE, the shared release folder}"
+NERSEMBLE_SCAN=${NERSEMBLE_SCAN:-nersemble-scan}   # e.g. "python -m nersemble_scan.cli" from a checkout
+STEP=${STEP:-shard}
+
+if [ "$STEP" = package ]; then
+    $NERSEMBLE_SCAN package "$RELEASE" --nersemble "$NERSEMBLE"
+    $NERSEMBLE_SCAN verify "$RELEASE"
+    exit 0
+fi
+
+: "${GEOMETRY:?set GEOMETRY, the folder of <pid>.obj/.ply meshes}"
+I=${SLURM_ARRAY_TASK_ID:?submit as an array job: sbatch --array=0-N-1}
+N=${SHARDS:-${SLURM_ARRAY_TASK_COUNT:?set SHARDS or submit as an array job}}
+export OPENDELIGHT_THREADS=${SLURM_CPUS_PER_TASK:-1}
+export OMP_NUM_THREADS=$OPENDELIGHT_THREADS
+# shellcheck disable=SC2086  # BUILD_ARGS is a list of options
+$NERSEMBLE_SCAN -q build --nersemble "$NERSEMBLE" --geometry "$GEOMETRY" --out "$RELEASE" --shard "$I/$N" $BUILD_ARGS

@@ -1,0 +1,39 @@
+#!/bin/bash
+# A SLURM array job for `datagen pairs`: array task I of N produces shard I/N into one shared --out; a second,
+# dependent job merges the shard manifests and verifies the set (docs/scale.md, "SLURM").
+#
+#   export OUT=/shared/run1 HDRI=/shared/hdri_lib SOURCE=scans PAIR_ARGS="--scans /shared/scans --per-scan 8"
+#   jid=$(sbatch --parsable --array=0-15 docs/slurm/pairs.sbatch)
+#   sbatch --dependency=afterok:$jid --export=ALL,STEP=merge docs/slurm/pairs.sbatch
+#
+# Every array task must use the same options (they make one plan; a shard of another plan is refused at
+# merge). A preempted or failed task is rerun with the same command (`--requeue` or sbatch again): it
+# resumes, skipping what it published. OUT, HDRI and the inputs must be on a file system all nodes share.
+#SBATCH --job-name=opendelight-pairs
+#SBATCH --cpus-per-task=4
+#SBATCH --mem=16G
+#SBATCH --time=24:00:00
+#SBATCH --requeue
+#SBATCH --output=%x-%A_%a.out
+set -euo pipefail
+
+: "${OUT:?set OUT, the shared output folder}"
+: "${HDRI:?set HDRI, the HDRI library (datagen hdri index)}"
+SOURCE=${SOURCE:-scans}                 # scans | olat | analytic
+PAIR_ARGS=${PAIR_ARGS:-}                # the source's own options, the same in every task
+DATAGEN=${DATAGEN:-datagen}             # e.g. "python -m datagen.cli" from a checkout
+STEP=${STEP:-shard}
+
+if [ "$STEP" = merge ]; then
+    $DATAGEN manifest merge "$OUT"
+    $DATAGEN manifest verify "$OUT"
+    exit 0
+fi
+
+I=${SLURM_ARRAY_TASK_ID:?submit as an array job: sbatch --array=0-N-1}
+N=${SHARDS:-${SLURM_ARRAY_TASK_COUNT:?set SHARDS or submit as an array job}}
+# the renderers use as many threads as SLURM gave this task (not every core of the node)
+export OPENDELIGHT_THREADS=${SLURM_CPUS_PER_TASK:-1}
+export OMP_NUM_THREADS=$OPENDELIGHT_THREADS
+# shellcheck disable=SC2086  # PAIR_ARGS is a list of options
+$DATAGEN -q pairs "$SOURCE" --hdri "$HDRI" --out "$OUT" --shard "$I/$N" --no-progress $PAIR_ARGS
