@@ -92,6 +92,17 @@ class JobResult:
     seconds: float = 0.0
 
 
+@dataclass(frozen=True)
+class Lanes:
+    """Calls in lanes: each lane's calls run one after another in one worker process of its own (the pool
+    gets one process per lane), e.g. every call of a lane shares state a worker caches (an OLAT stack)."""
+
+    lanes: tuple[tuple[tuple, ...], ...]
+
+    def flat(self) -> list[tuple]:
+        return [c for lane in self.lanes for c in lane]
+
+
 def stage_name(key: str) -> str:
     """This process's staging folder name for ``key``: ``<key>.<host>.<pid>.<start>`` (``manifests.writers``)."""
     return f"{key}.{writer_tag()}"
@@ -233,7 +244,8 @@ def run_jobs(func: Callable[..., Status | list[Status]], jobs: Sequence[tuple[st
 
     ``batch`` (optional) groups the jobs still to do into calls that each produce several jobs (the pair
     engine's items of one OLAT subject-camera share a decoded stack): ``batch(todo)`` returns the argument
-    tuples of those calls, and ``func(*args)`` then returns one :data:`Status` per job it produced.
+    tuples of those calls (or :class:`Lanes` of them, each lane pinned to one worker process), and
+    ``func(*args)`` then returns one :data:`Status` per job it produced.
     """
     from tqdm import tqdm
 
@@ -343,7 +355,14 @@ def _spawn_safe_sys_path():
 def dispatch(func: Callable[..., Any], calls: Sequence[tuple], cfg: JobConfig, account: Callable[[Any], bool]) -> bool:
     """Run ``func(*args)`` for every tuple of ``calls`` in-process (1 worker), in a spawned process pool,
     or on Ray; ``account(result)`` sees each result as it arrives and returns True to stop early.
-    Returns whether it stopped early. ``func`` must be importable by name (pool and Ray pickle it)."""
+    Returns whether it stopped early. ``func`` must be importable by name (pool and Ray pickle it).
+
+    ``calls`` may be :class:`Lanes`: in the pool each lane then runs in a process of its own, its calls in
+    order (Ray and one worker run them in lane order)."""
+    if isinstance(calls, Lanes):
+        if cfg.executor == "local" and cfg.workers > 1 and len(calls.lanes) > 1:
+            return _run_lanes(func, calls, cfg, account)
+        calls = calls.flat()
     if cfg.executor == "ray":
         return _run_ray(func, calls, cfg, account)
     if cfg.workers == 1:
@@ -455,6 +474,36 @@ def ray_init_kwargs(cfg: JobConfig) -> dict[str, Any]:
         kwargs["runtime_env"] = {"py_modules": [str(root / pkg) for pkg in PACKAGES],
                                  "env_vars": {"PYTHONDONTWRITEBYTECODE": "1"}}
     return kwargs
+
+
+def _run_lanes(func, lanes: Lanes, cfg: JobConfig, account) -> bool:
+    """One single-process pool per lane (strict affinity: a lane's calls always meet the same process and
+    what it caches); the cores are shared out as in :func:`_run_pool`."""
+    threads = max(1, (os.cpu_count() or 1) // len(lanes.lanes))
+    pools = []
+    pending: dict = {}
+    queues = [list(reversed(lane)) for lane in lanes.lanes]
+    try:
+        with _spawn_safe_sys_path():  # the processes start with the first submits
+            for k, q in enumerate(queues):
+                pools.append(ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn"),
+                                                 initializer=_init_worker, initargs=(threads, os.getpid())))
+                if q:
+                    pending[pools[k].submit(func, *q.pop())] = k
+        while pending:
+            done, _ = wait(list(pending), return_when=FIRST_COMPLETED)
+            for fut in done:
+                k = pending.pop(fut)
+                if account(fut.result()):
+                    return True
+                if queues[k]:
+                    pending[pools[k].submit(func, *queues[k].pop())] = k
+        return False
+    finally:  # Ctrl-C, an error or an early stop: start nothing more, let the running calls end
+        for f in pending:
+            f.cancel()
+        for pool in pools:
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _run_ray(func, calls, cfg: JobConfig, account) -> bool:

@@ -27,3 +27,8 @@ def thread_caps(key: str):
     """What a task sees of its thread caps."""
     caps = {v: os.environ.get(v) for v in ("OPENDELIGHT_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
     return key, "produced", json.dumps(caps)
+
+
+def whoami(items: list, tag: str):
+    """One status per item, its message the pid of the process that ran the call."""
+    return [(str(i), "produced", f"{tag} {os.getpid()}") for i in items]

@@ -1,14 +1,15 @@
 """Idempotent, resumable, sharded production of pair samples (one job of :mod:`datagen.jobs` per sample).
 
-Every item is produced in ``OUT/.staging/<sample_id>.<pid>/`` and published by renaming the whole folder to
+Every item is produced in ``OUT/.staging/<sample_id>.<host>.<pid>.<start>/`` and published by renaming the whole folder to
 ``OUT/samples/<sample_id>/`` once its ``record.json`` is written (:func:`datagen.jobs.publish_staged`): a
 sample folder either exists complete or not at all, whatever kills the run (SIGKILL included). Rerunning the
 same command skips published samples and redoes the rest; a failing item is recorded in
 ``OUT/failures/<sample_id>.json`` and the run goes on.
 
 Grouped sources (:data:`GROUPED_SOURCES`; OLAT: items of one subject-camera share a decoded stack, an
-alignment, an albedo and a mask) are dispatched as runs of consecutive items of one group
-(:func:`group_calls`); the source's ``produce_group`` computes them one after another and hands back one
+alignment, an albedo and a mask) are dispatched as runs of consecutive items of one group: with at least
+as many groups as workers whole groups go to one worker each (:func:`group_lanes`, each stack decoded once
+per run), else every group is split over the workers (:func:`group_calls`); the source's ``produce_group`` computes them one after another and hands back one
 writer per item, and each item is published on a small thread pool (:data:`PUBLISH_THREADS`) while the next
 one is computed, so PNG encoding and hashing overlap compute. Every item is still published on its own (a
 kill loses only the items in flight) and its bytes do not depend on the grouping.
@@ -25,7 +26,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from pathlib import Path
 from typing import Any
 
-from datagen.jobs import JobConfig, JobResult, Status, publish_staged, run_jobs
+from datagen.jobs import JobConfig, JobResult, Lanes, Status, publish_staged, run_jobs
 from datagen.pairs.plan import WorkItem
 from manifests import atomic_write, canonical_json, sha256_file
 
@@ -148,9 +149,8 @@ def produce_group(items_json: list[dict[str, Any]], context: dict[str, Any], out
     return [statuses[k] for k in range(len(items))]
 
 
-def group_calls(todo: list[tuple[str, tuple]], workers: int) -> list[tuple]:
-    """Runs of consecutive items (plan order) of one group, at most :data:`GROUP_MAX_ITEMS` long and short
-    enough that every worker gets a share of a group: ``produce_group``'s argument tuples."""
+def _group_runs(todo: list[tuple[str, tuple]]) -> list[tuple[str, list[tuple[str, tuple]]]]:
+    """Runs of consecutive jobs (plan order) of one group, with their group key."""
     runs: list[tuple[str, list[tuple[str, tuple]]]] = []
     for job in todo:
         item_json = job[1][0]
@@ -160,17 +160,52 @@ def group_calls(todo: list[tuple[str, tuple]], workers: int) -> list[tuple]:
             runs[-1][1].append(job)
         else:
             runs.append((key, [job]))
+    return runs
+
+
+def _chunks(jobs: list[tuple[str, tuple]], n_calls: int) -> list[tuple]:
+    """``n_calls`` calls of consecutive jobs, sizes differing by at most one."""
+    calls, start = [], 0
+    for k in range(n_calls):
+        stop = start + len(jobs) // n_calls + (1 if k < len(jobs) % n_calls else 0)
+        chunk = jobs[start:stop]
+        start = stop
+        _, context, out = chunk[0][1]
+        calls.append(([args[0] for _, args in chunk], context, out))
+    return calls
+
+
+def group_lanes(todo: list[tuple[str, tuple]], workers: int) -> Lanes | None:
+    """Group affinity: with at least as many groups as workers (and more than one worker), whole groups go to
+    one worker each — ``workers`` lanes, groups dealt largest first to the lane with the fewest items (plan
+    order within a lane), each group in calls of at most :data:`GROUP_MAX_ITEMS` — so every stack is decoded
+    once per run. None when groups are fewer than workers (then :func:`group_calls` splits them)."""
+    runs = _group_runs(todo)
+    groups: dict[str, list[tuple[str, tuple]]] = {}
+    for key, jobs in runs:
+        groups.setdefault(key, []).extend(jobs)
+    if workers < 2 or len(groups) < workers:
+        return None
+    lanes: list[list[str]] = [[] for _ in range(workers)]
+    load = [0] * workers
+    for key in sorted(groups, key=lambda g: -len(groups[g])):  # stable: ties keep plan order
+        k = min(range(workers), key=lambda j: load[j])
+        lanes[k].append(key)
+        load[k] += len(groups[key])
+    order = {key: n for n, key in enumerate(groups)}
+    return Lanes(tuple(tuple(c for key in sorted(lane, key=order.get)
+                             for c in _chunks(groups[key], math.ceil(len(groups[key]) / GROUP_MAX_ITEMS)))
+                       for lane in lanes if lane))
+
+
+def group_calls(todo: list[tuple[str, tuple]], workers: int) -> list[tuple]:
+    """Runs of consecutive items (plan order) of one group, at most :data:`GROUP_MAX_ITEMS` long and short
+    enough that every worker gets a share of a group: ``produce_group``'s argument tuples."""
     calls = []
-    for _, jobs in runs:
+    for _, jobs in _group_runs(todo):
         # a multiple of the workers in equal calls of at most GROUP_MAX_ITEMS: every worker gets the same share
         n_calls = min(len(jobs), max(1, workers) * math.ceil(len(jobs) / (max(1, workers) * GROUP_MAX_ITEMS)))
-        start = 0
-        for k in range(n_calls):  # sizes differ by at most one
-            stop = start + len(jobs) // n_calls + (1 if k < len(jobs) % n_calls else 0)
-            chunk = jobs[start:stop]
-            start = stop
-            _, context, out = chunk[0][1]
-            calls.append(([args[0] for _, args in chunk], context, out))
+        calls += _chunks(jobs, n_calls)
     return calls
 
 
@@ -181,5 +216,5 @@ def run_items(items: Sequence[WorkItem], out_dir: str | Path, context: dict[str,
     grouped = bool(items) and all(i.source in GROUPED_SOURCES for i in items)
     if grouped:
         return run_jobs(produce_group, jobs, out, run, done=lambda sid: is_done(out, sid), desc="pairs", unit="item",
-                        batch=lambda todo: group_calls(todo, run.workers))
+                        batch=lambda todo: group_lanes(todo, run.workers) or group_calls(todo, run.workers))
     return run_jobs(produce_item, jobs, out, run, done=lambda sid: is_done(out, sid), desc="pairs", unit="item")

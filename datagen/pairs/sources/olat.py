@@ -25,6 +25,7 @@ are ordered differently, so single rows are padded to two.
 from __future__ import annotations
 
 import functools
+import gc
 import json
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
@@ -218,6 +219,19 @@ def _relight_rows(relighter, weights: np.ndarray, exposures: np.ndarray) -> np.n
     return relighter.relight(weights, exposures)[:, :k]
 
 
+_held: list[tuple] = []  # the stack arguments of the group whose stacks this process holds
+
+
+def _hold_only(stack_args: tuple) -> None:
+    """A worker never holds two decoded stacks at once: moving to another subject-camera releases the cached
+    stacks of the last one before the new one is decoded (lru_cache alone would hold both while decoding)."""
+    if _held and _held[0] != stack_args:
+        _aligned_stack.cache_clear()
+        _stack.cache_clear()
+        gc.collect()
+    _held[:] = [stack_args]
+
+
 def produce_group(items: Sequence[WorkItem], context: dict, shared: Path) -> Iterator[tuple[int, Callable[[Path], dict]]]:
     """Compute items of one subject-camera (:func:`group_key`) in order; yields ``(position, write)`` per item,
     where ``write(stage)`` encodes its files into ``stage`` and returns what :func:`produce` returns (the engine
@@ -229,6 +243,7 @@ def produce_group(items: Sequence[WorkItem], context: dict, shared: Path) -> Ite
     if len(keys) != 1:
         raise ValueError(f"produce_group needs items of one subject-camera, got {sorted(keys)}")
     keep_raw = bool(context.get("keep_raw"))
+    _hold_only(_stack_args(items[0], context, shared))
     pre = subject_camera_alignment(items[0], context, shared)
     aligned, rig, relighter = _aligned_stack(_stack_args(items[0], context, shared),
                                              json.dumps(pre["alignment"], sort_keys=True), keep_raw)  # fmt: skip
