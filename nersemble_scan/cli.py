@@ -112,7 +112,7 @@ def cmd_build(args) -> int:
     i, n = args.shard
     res = build_release(args.nersemble, args.geometry, args.out, cfg, _selection_config(args), workers=args.workers,
                         executor=args.executor, shard_index=i, shard_count=n, progress=not args.quiet,
-                        detector=_detector(args))
+                        detector=_detector(args), ray_address=args.ray_address)
     print(json.dumps(asdict(res)))
     if res.produced + res.skipped == 0:
         print(f"nersemble-scan: error: no subject was converted; see {args.out}/failures/ and "
@@ -193,6 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clean", default="auto", choices=("auto", "always", "never"))
     p.add_argument("--workers", type=positive_int, default=1, help="worker processes, >= 1 (default 1)")
     p.add_argument("--executor", default="local", choices=("local", "ray"))
+    p.add_argument("--ray-address", default=None, help="Ray cluster address (default: start a local Ray)")
     p.add_argument("--shard", type=shard, default=(0, 1), metavar="I/N",
                    help="build only subjects with index %% N == I, 0 <= I < N (default 0/1)")
     p.set_defaults(func=cmd_build)

@@ -339,7 +339,7 @@ def _produce(root: str, geometry_dir: str, sel_json: dict, cfg: BuildConfig, rel
 def build_release(nersemble: str | Path, geometry: str | Path, release: str | Path, cfg: BuildConfig | None = None,
                   selection: SelectionConfig | None = None, *, workers: int = 1, executor: str = "local",
                   shard_index: int = 0, shard_count: int = 1, package: bool | None = None,
-                  progress: bool = True, detector=None) -> JobResult:
+                  progress: bool = True, detector=None, ray_address: str | None = None) -> JobResult:
     """Select, convert (resumable, sharded), and — unsharded, or when ``package`` — package the release.
 
     ``detector``: landmark function for the neutral-frame criterion (e.g. ``select.LazyLandmarks()``), or None.
@@ -353,8 +353,8 @@ def build_release(nersemble: str | Path, geometry: str | Path, release: str | Pa
     if not any(r.selected or r.failed for r in rows):
         why = "; ".join(f"{r.pid:03d}: {r.reason}" for r in rows) or "no participant folders with camera_params.json"
         raise reader.NersembleError(f"{nersemble}: no subject to convert ({why})")
-    job = JobConfig(workers=workers, executor=executor, shard_index=shard_index, shard_count=shard_count,
-                    max_failures=None, progress=progress)  # a failing subject never stops the build
+    job = JobConfig(workers=workers, executor=executor, ray_address=ray_address, shard_index=shard_index,
+                    shard_count=shard_count, max_failures=None, progress=progress)  # a failing subject never stops the build
     chosen = job.mine([x for x in rows if x.selected])
     jobs = [(scan_id_for(r.pid), (str(nersemble), str(geometry), asdict(r), cfg, str(rel))) for r in chosen]
     result = run_jobs(_produce, jobs, rel, job, done=lambda sid: (rel / sid / RECORD_NAME).is_file(),

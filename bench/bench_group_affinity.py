@@ -1,0 +1,99 @@
+"""Group affinity of the OLAT pair engine (issue 21, deliverable 6): multi-camera runs with 1 and 2 workers,
+with affinity (whole subject-cameras per worker, ``datagen.pairs.engine.group_lanes``) and without (every
+group split over the workers, the engine before this change), and the same engine on one camera.
+
+Rates are pairs/min over the middle 80 % of publish times (each ``record.json`` is written last), and over
+the whole run; the ratios are measured back to back in one process, the figures to trust on a shared machine.
+
+    PYTHONPATH=$PWD .venv/bin/python bench/bench_group_affinity.py --olat OLAT_DIR --per-view 64 --resolution 128
+
+(OLAT_DIR: ``datagen olat synth --cameras 2 --scan SCAN ...``; a face is needed for the alignment.)
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from datagen.cli import main as datagen  # noqa: E402
+
+
+def middle_rate(out: Path) -> float:
+    """Pairs per minute over the middle 80 % of the publish times."""
+    t = np.sort([p.stat().st_mtime_ns * 1e-9 for p in out.glob("samples/*/record.json")])
+    lo, hi = int(0.1 * len(t)), int(0.9 * len(t)) - 1
+    if hi - lo < 1:
+        raise SystemExit(f"{out}: too few pairs ({len(t)})")
+    return 60.0 * (hi - lo) / float(t[hi] - t[lo])
+
+
+def run(common: list[str], out: Path, workers: int, affinity: bool) -> tuple[float, float, int]:
+    import datagen.pairs.engine as engine
+
+    shutil.rmtree(out, ignore_errors=True)
+    saved = engine.group_lanes
+    if not affinity:
+        engine.group_lanes = lambda todo, workers: None  # the engine before: every group split over the workers
+    try:
+        start = time.perf_counter()
+        status = datagen(["-q", *common, "--out", str(out), "--workers", str(workers), "--no-progress"])
+        wall = time.perf_counter() - start
+    finally:
+        engine.group_lanes = saved
+    if status != 0:
+        raise SystemExit(f"pairs olat failed with status {status}")
+    n = len(list(out.glob("samples/*/record.json")))
+    return middle_rate(out), 60.0 * n / wall, n
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--olat", type=Path, required=True, help="FaceOLAT-layout root with >= 2 cameras")
+    ap.add_argument("--hdri", type=Path, default=None, help="HDRI library (default: the builtin maps, indexed)")
+    ap.add_argument("--per-view", type=int, default=64)
+    ap.add_argument("--resolution", type=int, default=128)
+    ap.add_argument("--cameras", nargs="+", default=["Cam00", "Cam01"])
+    args = ap.parse_args()
+    work = Path(tempfile.mkdtemp(prefix="bench_affinity_"))
+    lib = args.hdri
+    if lib is None:
+        lib = work / "lib"
+        assert datagen(["-q", "hdri", "index", "--builtin", "--out", str(lib)]) == 0
+    base = ["pairs", "olat", "--olat", str(args.olat), "--hdri", str(lib), "--per-view", str(args.per_view),
+            "--resolution", str(args.resolution), "--eval-subject-fraction", "0"]  # fmt: skip
+    multi = [*base, "--cameras", *args.cameras]
+    single = [*base, "--cameras", args.cameras[0]]
+    print(f"{len(args.cameras)} cameras x {args.per_view} pairs at {args.resolution}^2 (single: {args.cameras[0]})")
+    print(f"  {'configuration':<40} {'middle 80%':>12} {'whole run':>12}")
+    rates = {}
+    for name, argv, workers, affinity in (
+        ("multi-camera, 1 worker", multi, 1, True),
+        ("multi-camera, 2 workers, no affinity", multi, 2, False),
+        ("multi-camera, 2 workers, affinity", multi, 2, True),
+        ("one camera, 1 worker", single, 1, True),
+        ("one camera, 2 workers", single, 2, True),
+    ):
+        mid, whole, n = run(argv, work / name.replace(" ", "_").replace(",", ""), workers, affinity)
+        rates[name] = (mid, whole)
+        print(f"  {name:<40} {mid:8.0f}/min {whole:8.0f}/min  ({n} pairs)", flush=True)
+    one = rates["multi-camera, 1 worker"]
+    print(f"  2 workers / 1 worker, multi-camera: no affinity {rates['multi-camera, 2 workers, no affinity'][0] / one[0]:.2f}x,"
+          f" affinity {rates['multi-camera, 2 workers, affinity'][0] / one[0]:.2f}x (whole run: "
+          f"{rates['multi-camera, 2 workers, no affinity'][1] / one[1]:.2f}x, "
+          f"{rates['multi-camera, 2 workers, affinity'][1] / one[1]:.2f}x)")
+    print(f"  multi-camera / one camera, 1 worker: {one[0] / rates['one camera, 1 worker'][0]:.2f}x; "
+          f"one camera 2 workers / 1 worker: {rates['one camera, 2 workers'][0] / rates['one camera, 1 worker'][0]:.2f}x")
+    shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
