@@ -131,3 +131,34 @@ def test_a_pair_run_on_a_cluster_that_loses_a_node_verifies(cluster, world: Worl
     assert verify.returncode == 0, verify.stdout + verify.stderr
     left = sorted(p.name for p in (out / STAGING_DIR).iterdir()) if (out / STAGING_DIR).is_dir() else []
     assert not left, [(n, os.path.exists(f"/proc/{n.split('.')[-2]}"), list((out / STAGING_DIR / n).iterdir())) for n in left]
+
+
+@pytest.mark.slow
+def test_a_killed_ray_driver_resumes_with_the_same_command(cluster, world: World, tmp_path):
+    """SIGKILL the driver of a Ray pair run once samples appear; the same command then finishes the run:
+    every planned sample once, `manifest verify` OK, nothing left in staging."""
+    import signal
+
+    cluster.add_node(num_cpus=1)
+    cluster.wait_for_nodes()
+    out = tmp_path / "out"
+    argv = world.analytic_argv(out, "--executor", "ray", "--ray-address", cluster.address, "--workers", "2")
+    argv[argv.index("--subjects") + 1] = "3"
+    cmd = [sys.executable, "-m", "datagen.cli", "-q", *argv]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "tests")])}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    samples = out / "samples"
+    deadline = time.monotonic() + 300
+    while not (samples.is_dir() and any(samples.iterdir())) and proc.poll() is None:
+        assert time.monotonic() < deadline, "no sample appeared"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=60)
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    plan = json.loads((out / "plan.json").read_text())
+    assert sorted(p.name for p in samples.iterdir()) == sorted(it["sample_id"] for it in plan["items"])
+    verify = subprocess.run([sys.executable, "-m", "datagen.cli", "-q", "manifest", "verify", str(out)], env=env,
+                            capture_output=True, text=True, timeout=300)
+    assert verify.returncode == 0, verify.stdout + verify.stderr
+    assert not (out / STAGING_DIR).is_dir() or not any((out / STAGING_DIR).iterdir())
