@@ -137,7 +137,9 @@ def writer_alive(writer: Writer, path: Path, lease_s: float = LEASE_S, now: floa
         if not _pid_runs(writer.pid):
             return False
         start = process_start(writer.pid)
-        return start is None or writer.start == 0 or start == writer.start
+        if start is None:  # gone since the kill test (Linux), or no /proc here: then the pid alone decides
+            return not Path("/proc/self/stat").exists()
+        return writer.start == 0 or start == writer.start
     try:
         mtime = Path(path).stat().st_mtime
     except FileNotFoundError:
