@@ -416,11 +416,15 @@ def code_identity() -> dict[str, str]:
             version = importlib.metadata.version(DIST_NAME)
         except importlib.metadata.PackageNotFoundError:
             version = "not installed"
-        root = Path(__file__).resolve().parents[1]
+        import importlib.util
+
         digest = hashlib.sha256()
-        for pkg in PACKAGES:
-            for f in sorted((root / pkg).rglob("*.py")):
-                digest.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+        for pkg in PACKAGES:  # each where this process imports it from (--ray-ship-code puts each apart)
+            spec = importlib.util.find_spec(pkg)  # locates, does not import
+            folder = Path(next(iter(spec.submodule_search_locations))) if spec and spec.submodule_search_locations else None
+            for f in sorted(folder.rglob("*.py")) if folder else []:
+                digest.update(f"{pkg}/{f.relative_to(folder).as_posix()}".encode() + b"\0" + f.read_bytes() + b"\0")
+        root = Path(__file__).resolve().parents[1]
         _IDENTITY.update(version=version, source_sha256=digest.hexdigest(), root=str(root))
     return dict(_IDENTITY)
 
@@ -470,8 +474,10 @@ def ray_init_kwargs(cfg: JobConfig) -> dict[str, Any]:
     else:
         kwargs.update(num_cpus=max(1, math.ceil(cfg.workers * cfg.cpus_per_task)), include_dashboard=False)
     if cfg.ray_ship_code:
-        root = Path(code_identity()["root"])
-        kwargs["runtime_env"] = {"py_modules": [str(root / pkg) for pkg in PACKAGES],
+        import importlib.util
+
+        folders = [next(iter(importlib.util.find_spec(pkg).submodule_search_locations)) for pkg in PACKAGES]
+        kwargs["runtime_env"] = {"py_modules": folders,
                                  "env_vars": {"PYTHONDONTWRITEBYTECODE": "1"}}
     return kwargs
 
