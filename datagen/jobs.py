@@ -2,13 +2,18 @@
 
 Used by the pair engine (``datagen.pairs.engine``: one job = one sample) and by ``nersemble-scan build``
 (one job = one subject). A job has a key (its id) and a final folder. It is produced in
-``OUT/.staging/<key>.<pid>/`` and published by renaming the whole folder into place once its completion
+``OUT/.staging/<key>.<host>.<pid>.<start>/`` and published by renaming the whole folder into place once its
 marker (a record file, written last) is there: a final folder either exists complete or not at all, whatever
 kills the run (SIGKILL included). Rerunning skips published jobs and redoes the rest; a failing job is
 recorded in ``OUT/failures/<key>.json`` (removed once it succeeds) and the run goes on.
 
-Staging folders are per process and per key, and a run clears only the stale staging of *its own* keys,
-so concurrent shards writing into one OUT never delete each other's work.
+Staging folders are per process and per key, ``OUT/.staging/<key>.<host>.<pid>.<start>/`` (the writer tag of
+``manifests.writers``), and a run clears only the staging of *its own* keys whose writer is dead: on this
+host a pid that no longer runs (or was recycled: another start time), on another host a lease (the folder's
+mtime, renewed by a heartbeat while the job runs) older than ``manifests.writers.LEASE_S``. So concurrent
+shards, and nodes of a cluster writing into one shared OUT, never delete each other's live work. Two
+attempts of one job (a task retried on another node while the first still ran) both stage; the first rename
+publishes, the second finds the published marker and reports "skipped": a job is published exactly once.
 
 Execution (:func:`dispatch`): in-process (1 worker), a spawned process pool (cores shared out), or Ray.
 """
@@ -18,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import os
 import shutil
 import time
@@ -30,6 +36,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from manifests import atomic_write
+from manifests.writers import HEARTBEAT, LEASE_S, Writer, current_writer, fs_now, writer_alive, writer_tag
 
 log = logging.getLogger(__name__)
 
@@ -52,10 +59,19 @@ class JobConfig:
     shard_count: int = 1
     max_failures: int | None = 10  # stop after more failures than this; None: never stop
     progress: bool = True
+    # Ray only: what each task asks of its node (renderer and BLAS threads are capped to cpus_per_task), and
+    # whether the driver's own code is shipped to the workers (runtime_env py_modules; else installed on every node)
+    cpus_per_task: float = 1.0
+    gpus_per_task: float = 0.0
+    memory_per_task_gb: float | None = None
+    ray_ship_code: bool = False
 
     def __post_init__(self) -> None:
         if self.executor not in EXECUTORS:
             raise ValueError(f"unknown executor {self.executor!r}; use local or ray")
+        if not self.cpus_per_task > 0 or self.gpus_per_task < 0 or (self.memory_per_task_gb is not None
+                                                                   and not self.memory_per_task_gb > 0):
+            raise ValueError("--cpus-per-task must be > 0, --gpus-per-task >= 0, --memory-per-task-gb > 0")
         if not (0 <= self.shard_index < self.shard_count):
             raise ValueError(f"--shard {self.shard_index}/{self.shard_count}: need 0 <= I < N")
         if self.workers < 1:
@@ -76,47 +92,87 @@ class JobResult:
     seconds: float = 0.0
 
 
-def clear_stale_staging(out: Path, keys: set[str]) -> None:
-    """Remove staging folders that a killed run of *these* keys left; other shards running into the same
-    OUT keep theirs."""
+@dataclass(frozen=True)
+class Lanes:
+    """Calls in lanes: each lane's calls run one after another in one worker process of its own (the pool
+    gets one process per lane), e.g. every call of a lane shares state a worker caches (an OLAT stack)."""
+
+    lanes: tuple[tuple[tuple, ...], ...]
+
+    def flat(self) -> list[tuple]:
+        return [c for lane in self.lanes for c in lane]
+
+
+def stage_name(key: str) -> str:
+    """This process's staging folder name for ``key``: ``<key>.<host>.<pid>.<start>`` (``manifests.writers``)."""
+    return f"{key}.{writer_tag()}"
+
+
+def _stage_owner(name: str, keys: set[str]) -> tuple[str, Writer | None] | None:
+    """(key, writer) of a staging folder name of one of ``keys``; writer None for the old ``<key>.<pid>``
+    names (before names carried host and start time); None when the folder is not one of ``keys``."""
+    parts = name.rsplit(".", 3)
+    if len(parts) == 4 and parts[0] in keys:
+        writer = Writer.parse(".".join(parts[1:]))
+        if writer is not None:
+            return parts[0], writer
+    key, _, pid = name.rpartition(".")
+    if key in keys and pid.isdigit():
+        return key, None
+    return None
+
+
+def clear_stale_staging(out: Path, keys: set[str], lease_s: float = LEASE_S) -> list[Path]:
+    """Remove the staging folders of *these* keys whose writer is dead (``manifests.writers.writer_alive``:
+    on this host a pid that no longer runs or was recycled; on another host a lease older than ``lease_s``).
+    Other shards' keys and live writers' folders, on any host, are kept; old-style ``<key>.<pid>`` folders
+    of these keys are removed, as the rule before host-tagged names did. Returns what it removed."""
     staging = Path(out) / STAGING_DIR
     if not staging.is_dir():
-        return
-    for entry in staging.iterdir():
-        if entry.name.rsplit(".", 1)[0] in keys:
-            shutil.rmtree(entry, ignore_errors=True)
-
-
-def _writer_alive(tmp: Path, stem: str) -> bool | None:
-    """Whether the process that is writing ``tmp`` (``.<stem>.<pid>-<random>.tmp<suffix>``) still runs; None
-    when the name carries no pid."""
-    head = tmp.name[len(stem) + 2:].split("-", 1)[0]
-    if not head.isdigit():
-        return None
-    pid = int(head)
-    if pid == os.getpid():
-        return False  # not writing it now: this run calls us before it writes
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def remove_stale_temps(folder: Path, names: Sequence[str]) -> list[Path]:
-    """Remove the temporaries (as ``manifests.atomic_path`` names them) of the files ``names`` in ``folder``
-    that a killed run left, i.e. whose writer's pid no longer runs. A concurrent live run's temporaries are
-    kept, and so are names without a pid (made before temporaries carried one: their writer is unknown)."""
+        return []
+    now = fs_now(staging)
     removed = []
+    for entry in staging.iterdir():
+        owner = _stage_owner(entry.name, keys)
+        if owner is None or (owner[1] is not None and writer_alive(owner[1], entry, lease_s, now)):
+            continue
+        shutil.rmtree(entry, ignore_errors=True)
+        removed.append(entry)
+    if removed:
+        log.info("removed %d staging folder(s) of dead writers in %s", len(removed), staging)
+    return removed
+
+
+def _temp_writer(tmp: Path, stem: str) -> Writer | int | None:
+    """The writer of ``tmp`` (``.<stem>.<tag>-<random>.tmp<suffix>``): a Writer, a bare pid for the names
+    before tags (``.<stem>.<pid>-<random>...``), None when the name carries neither."""
+    head = tmp.name[len(stem) + 2:].split("-", 1)[0]
+    if head.isdigit():
+        return int(head)
+    return Writer.parse(head)
+
+
+def remove_stale_temps(folder: Path, names: Sequence[str], lease_s: float = LEASE_S) -> list[Path]:
+    """Remove the temporaries (as ``manifests.atomic_path`` names them) of the files ``names`` in ``folder``
+    whose writer is dead (the rule of :func:`clear_stale_staging`; a temporary's lease is its mtime). A live
+    run's temporaries, on any host, are kept; so are names without a writer (their writer is unknown). Old
+    names with a bare pid are judged as before: that pid on this host."""
+    removed = []
+    now = fs_now(Path(folder)) if Path(folder).is_dir() else time.time()
+    me = current_writer()
     for n in names:
         stem, suffix = Path(n).stem, Path(n).suffix
         for tmp in Path(folder).glob(f".{stem}.*.tmp{suffix}"):
-            if _writer_alive(tmp, stem) is False:
-                with contextlib.suppress(FileNotFoundError):
-                    tmp.unlink()
-                    removed.append(tmp)
+            writer = _temp_writer(tmp, stem)
+            if writer is None:
+                continue
+            if isinstance(writer, int):
+                writer = Writer(me.host, writer, 0)
+            if writer_alive(writer, tmp, lease_s, now):
+                continue
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+                removed.append(tmp)
     if removed:
         log.info("removed %d temporary file(s) of a killed run in %s", len(removed), folder)
     return removed
@@ -127,31 +183,34 @@ def failure_path(out: Path, key: str) -> Path:
 
 
 def publish_staged(out: Path, key: str, final: Path, marker: str, produce: Callable[[Path], None],
-                   key_field: str = "key") -> Status:
+                   key_field: str = "key", complete: Callable[[Path], bool] | None = None) -> Status:
     """Produce one job in its staging folder and publish it by rename; never raises for the job's own errors.
 
     ``produce(stage)`` writes every file of the job into ``stage`` with ``marker`` (the completion record)
-    last. A final folder without its marker (an older, interrupted layout) is replaced. Returns
+    last. A final folder without its marker (an older, interrupted layout) is replaced, and so is one that
+    ``complete(final)`` (default: the marker is a file) finds damaged: a resume re-checks what it skips. Returns
     ``(key, status, message)``; a failure is recorded in ``OUT/failures/<key>.json`` as
     ``{key_field: key, "error": ..., "traceback": ...}``.
     """
     out, final = Path(out), Path(final)
-    if (final / marker).is_file():
+    is_complete = complete or (lambda folder: (folder / marker).is_file())
+    if is_complete(final):
         return key, "skipped", ""
-    stage = out / STAGING_DIR / f"{key}.{os.getpid()}"
+    stage = out / STAGING_DIR / stage_name(key)  # this process's own: nobody else writes it
     shutil.rmtree(stage, ignore_errors=True)
     stage.mkdir(parents=True)
     try:
-        produce(stage)
+        with HEARTBEAT.hold(stage):  # its lease, for runs on other hosts that meet it
+            produce(stage)
         if not (stage / marker).is_file():
             raise RuntimeError(f"job {key} wrote no {marker}")
         final.parent.mkdir(parents=True, exist_ok=True)
-        if final.exists() and not (final / marker).is_file():
-            shutil.rmtree(final)  # an incomplete folder without its record
+        if final.exists() and not is_complete(final):
+            shutil.rmtree(final)  # an incomplete folder, or one whose record is damaged
         try:
             os.rename(stage, final)  # atomic publish of the complete folder
         except OSError:
-            if (final / marker).is_file():  # another worker published it first
+            if is_complete(final):  # another worker published it first
                 shutil.rmtree(stage, ignore_errors=True)
                 return key, "skipped", ""
             raise
@@ -160,6 +219,8 @@ def publish_staged(out: Path, key: str, final: Path, marker: str, produce: Calla
         return key, "produced", ""
     except Exception as exc:  # noqa: BLE001 - any job failure is recorded, the run goes on
         shutil.rmtree(stage, ignore_errors=True)
+        if is_complete(final):  # another attempt (a retry elsewhere) published it meanwhile
+            return key, "skipped", ""
         message = f"{type(exc).__name__}: {exc}"
         try:
             atomic_write(failure_path(out, key),
@@ -178,11 +239,13 @@ def run_jobs(func: Callable[..., Status | list[Status]], jobs: Sequence[tuple[st
     """Run ``func(*args)`` for every ``(key, args)`` of ``jobs`` (already this shard's) not yet ``done(key)``.
 
     ``func`` returns a :data:`Status` (normally through :func:`publish_staged`). Clears the stale staging of
-    these keys first, shows one progress bar, stops after more than ``cfg.max_failures`` failures.
+    these keys first and again at the end (what workers killed during the run left; another host's only once
+    its lease expired), shows one progress bar, stops after more than ``cfg.max_failures`` failures.
 
     ``batch`` (optional) groups the jobs still to do into calls that each produce several jobs (the pair
     engine's items of one OLAT subject-camera share a decoded stack): ``batch(todo)`` returns the argument
-    tuples of those calls, and ``func(*args)`` then returns one :data:`Status` per job it produced.
+    tuples of those calls (or :class:`Lanes` of them, each lane pinned to one worker process), and
+    ``func(*args)`` then returns one :data:`Status` per job it produced.
     """
     from tqdm import tqdm
 
@@ -214,10 +277,34 @@ def run_jobs(func: Callable[..., Status | list[Status]], jobs: Sequence[tuple[st
         result.stopped_early = dispatch(func, calls, cfg, account)
     finally:
         bar.close()
+    _sweep_after_run(out, {key for key, _ in jobs}, done)
     result.seconds = time.perf_counter() - start
     if result.stopped_early:
         log.error("stopped: %d failures exceed --max-failures %s", len(result.failed), cfg.max_failures)
     return result
+
+
+STAGING_GRACE_S = 10.0  # how long the end of a run waits for this host's orphaned writers to die
+
+
+def _sweep_after_run(out: Path, keys: set[str], done: Callable[[str], bool]) -> None:
+    """A worker killed mid-job (a node lost, its task retried elsewhere) left its staging: remove it once its
+    writer is dead. A killed worker of this host may take a moment to die after its task was retried and
+    published (Ray ends a lost raylet's workers asynchronously): wait up to ``STAGING_GRACE_S`` for those of
+    published keys. Another host's are removed by a later run once their lease expired."""
+    deadline = time.monotonic() + STAGING_GRACE_S
+    here = current_writer().host
+    while True:
+        clear_stale_staging(out, keys)
+        staging = Path(out) / STAGING_DIR
+        left = [o for e in (staging.iterdir() if staging.is_dir() else []) if (o := _stage_owner(e.name, keys))]
+        waiting = [k for k, w in left if w is not None and w.host == here and done(k)]
+        if not waiting or time.monotonic() > deadline:
+            if waiting:
+                log.warning("%d staging folder(s) of finished jobs still have a live writer on this host: %s",
+                            len(waiting), waiting[:5])
+            return
+        time.sleep(0.2)
 
 
 # --------------------------------------------------------------------------- execution
@@ -243,8 +330,7 @@ def _exit_with_parent(parent_pid: int, poll_s: float = PARENT_POLL_S) -> None:
 def _init_worker(threads: int, parent_pid: int | None = None) -> None:
     """Give each pool worker its share of the cores (renderers and BLAS otherwise each start one thread per
     core, and N workers on N cores oversubscribe them N-fold) and tie its life to the parent's."""
-    for var in ("OPENDELIGHT_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ[var] = str(threads)
+    _cap_threads(threads)
     if parent_pid is not None:
         _exit_with_parent(parent_pid)
 
@@ -269,7 +355,14 @@ def _spawn_safe_sys_path():
 def dispatch(func: Callable[..., Any], calls: Sequence[tuple], cfg: JobConfig, account: Callable[[Any], bool]) -> bool:
     """Run ``func(*args)`` for every tuple of ``calls`` in-process (1 worker), in a spawned process pool,
     or on Ray; ``account(result)`` sees each result as it arrives and returns True to stop early.
-    Returns whether it stopped early. ``func`` must be importable by name (pool and Ray pickle it)."""
+    Returns whether it stopped early. ``func`` must be importable by name (pool and Ray pickle it).
+
+    ``calls`` may be :class:`Lanes`: in the pool each lane then runs in a process of its own, its calls in
+    order (Ray and one worker run them in lane order)."""
+    if isinstance(calls, Lanes):
+        if cfg.executor == "local" and cfg.workers > 1 and len(calls.lanes) > 1:
+            return _run_lanes(func, calls, cfg, account)
+        calls = calls.flat()
     if cfg.executor == "ray":
         return _run_ray(func, calls, cfg, account)
     if cfg.workers == 1:
@@ -303,22 +396,148 @@ def _run_pool(func, calls, cfg: JobConfig, account) -> bool:
     return False
 
 
+PACKAGES = ("manifests", "hdri", "renderers", "datagen", "nersemble_scan")  # the floors (docs/architecture.md)
+DIST_NAME = "opendelight-datagen"
+_IDENTITY: dict[str, str] = {}
+
+
+class CodeMismatch(ValueError):
+    """A Ray worker runs other code than the driver (another version, or the same version edited)."""
+
+
+def code_identity() -> dict[str, str]:
+    """This process's toolkit: the distribution's version and a sha256 over the source of its packages (the
+    same version number with edited code differs too). Computed once per process."""
+    if not _IDENTITY:
+        import hashlib
+        import importlib.metadata
+
+        try:
+            version = importlib.metadata.version(DIST_NAME)
+        except importlib.metadata.PackageNotFoundError:
+            version = "not installed"
+        import importlib.util
+
+        digest = hashlib.sha256()
+        for pkg in PACKAGES:  # each where this process imports it from (--ray-ship-code puts each apart)
+            spec = importlib.util.find_spec(pkg)  # locates, does not import
+            folder = Path(next(iter(spec.submodule_search_locations))) if spec and spec.submodule_search_locations else None
+            for f in sorted(folder.rglob("*.py")) if folder else []:
+                digest.update(f"{pkg}/{f.relative_to(folder).as_posix()}".encode() + b"\0" + f.read_bytes() + b"\0")
+        root = Path(__file__).resolve().parents[1]
+        _IDENTITY.update(version=version, source_sha256=digest.hexdigest(), root=str(root))
+    return dict(_IDENTITY)
+
+
+def _check_identity(expected: dict[str, str]) -> None:
+    mine = code_identity()
+    if (mine["version"], mine["source_sha256"]) != (expected["version"], expected["source_sha256"]):
+        import socket
+
+        raise CodeMismatch(
+            f"Ray worker on host {socket.gethostname()}: {DIST_NAME} {mine['version']} (source "
+            f"{mine['source_sha256'][:12]}, {mine['root']}) differs from the driver's {expected['version']} (source "
+            f"{expected['source_sha256'][:12]}) (install the same code on every node, or pass --ray-ship-code "
+            "to ship the driver's; see docs/scale.md)")
+
+
+def _cap_threads(threads: int) -> None:
+    """Renderer, torch and BLAS threads of this process (set before they start; Mitsuba and Cycles read
+    ``OPENDELIGHT_THREADS`` when they initialise)."""
+    for var in ("OPENDELIGHT_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = str(threads)
+
+
+def _small(result: Any) -> bool:
+    """A task's result is a Status or a list of them: keys and messages, never arrays (workers write)."""
+    items = result if isinstance(result, list) else [result]
+    return all(isinstance(x, tuple) and len(x) == 3 and all(isinstance(v, str) for v in x) for x in items)
+
+
+def ray_task(func: Callable[..., Any], expected: dict[str, str], threads: int, *args: Any) -> Any:
+    """What runs on a Ray worker: check the code is the driver's, cap threads to the task's CPUs, run ``func``
+    (which writes its outputs to the shared OUT itself) and return its small result."""
+    _check_identity(expected)
+    _cap_threads(threads)
+    result = func(*args)
+    if not _small(result):
+        raise TypeError(f"{getattr(func, '__name__', func)} returned {type(result).__name__}, not statuses: "
+                        "jobs write their outputs and return only (key, status, message)")
+    return result
+
+
+def ray_init_kwargs(cfg: JobConfig) -> dict[str, Any]:
+    """How the driver joins (``--ray-address``) or starts Ray, with the driver's code shipped when asked."""
+    kwargs: dict[str, Any] = {"log_to_driver": False}
+    if cfg.ray_address:
+        kwargs["address"] = cfg.ray_address
+    else:
+        kwargs.update(num_cpus=max(1, math.ceil(cfg.workers * cfg.cpus_per_task)), include_dashboard=False)
+    if cfg.ray_ship_code:
+        import importlib.util
+
+        folders = [next(iter(importlib.util.find_spec(pkg).submodule_search_locations)) for pkg in PACKAGES]
+        kwargs["runtime_env"] = {"py_modules": folders,
+                                 "env_vars": {"PYTHONDONTWRITEBYTECODE": "1"}}
+    return kwargs
+
+
+def _run_lanes(func, lanes: Lanes, cfg: JobConfig, account) -> bool:
+    """One single-process pool per lane (strict affinity: a lane's calls always meet the same process and
+    what it caches); the cores are shared out as in :func:`_run_pool`."""
+    threads = max(1, (os.cpu_count() or 1) // len(lanes.lanes))
+    pools = []
+    pending: dict = {}
+    queues = [list(reversed(lane)) for lane in lanes.lanes]
+    try:
+        with _spawn_safe_sys_path():  # the processes start with the first submits
+            for k, q in enumerate(queues):
+                pools.append(ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn"),
+                                                 initializer=_init_worker, initargs=(threads, os.getpid())))
+                if q:
+                    pending[pools[k].submit(func, *q.pop())] = k
+        while pending:
+            done, _ = wait(list(pending), return_when=FIRST_COMPLETED)
+            for fut in done:
+                k = pending.pop(fut)
+                if account(fut.result()):
+                    return True
+                if queues[k]:
+                    pending[pools[k].submit(func, *queues[k].pop())] = k
+        return False
+    finally:  # Ctrl-C, an error or an early stop: start nothing more, let the running calls end
+        for f in pending:
+            f.cancel()
+        for pool in pools:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
 def _run_ray(func, calls, cfg: JobConfig, account) -> bool:
     import ray
 
     started_here = not ray.is_initialized()
     if started_here:
-        if cfg.ray_address:
-            ray.init(address=cfg.ray_address, log_to_driver=False)
-        else:
-            ray.init(num_cpus=cfg.workers, include_dashboard=False, log_to_driver=False)
+        ray.init(**ray_init_kwargs(cfg))
+    threads = max(1, int(cfg.cpus_per_task))
+    options: dict[str, Any] = {"num_cpus": cfg.cpus_per_task, "max_retries": 3}  # retries: a lost node's tasks
+    if cfg.gpus_per_task:
+        options["num_gpus"] = cfg.gpus_per_task
+    if cfg.memory_per_task_gb:
+        options["memory"] = int(cfg.memory_per_task_gb * 2**30)
+    expected = code_identity()
     try:
-        remote = ray.remote(num_cpus=1, max_retries=2)(func)
-        pending = [remote.remote(*args) for args in calls]
+        remote = ray.remote(**options)(ray_task)
+        pending = [remote.remote(func, expected, threads, *args) for args in calls]
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
             for ref in done:
-                if account(ray.get(ref)):
+                try:
+                    result = ray.get(ref)
+                except CodeMismatch as exc:  # Ray raises the worker's exception as an instance of its class
+                    for r in pending:
+                        ray.cancel(r)
+                    raise CodeMismatch(str(exc).splitlines()[-1].split("CodeMismatch: ")[-1]) from None
+                if account(result):
                     for r in pending:
                         ray.cancel(r)
                     return True
