@@ -20,6 +20,7 @@ examples:
   datagen align photo.jpg --out aligned/                 # aligned/photo.png + aligned/alignment.json
   datagen align shots/*.png --out aligned/ --size 1024 --border-scale 1.0   # plain FFHQ crop
   datagen align shots/*.png --out aligned/ --masks       # also aligned/<name>_mask.png (landmark skin mask)
+                                                         # and aligned/<name>_face_mask.png (the paper's face region)
 
 alignment.json holds, per image, the 68 iBUG landmarks (raw and aligned, continuous pixel coordinates: the
 top-left pixel's centre is (0.5, 0.5)), the 3x3 matrix raw -> aligned, the crop quad and the detector; warp a
@@ -46,7 +47,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--size", type=int_range(8, 8192), default=DEFAULT_SIZE_PX,
                    help=f"output side, 8-8192 px (default {DEFAULT_SIZE_PX})")
     p.add_argument("--detector", default="mediapipe", choices=available_detectors(), help="landmark detector")
-    p.add_argument("--masks", action="store_true", help="also write the landmark skin mask of each aligned image")
+    p.add_argument("--masks", action="store_true",
+                   help="also write each aligned image's landmark skin mask (<name>_mask.png) and its face-region "
+                        "mask in the paper's align_mask_face convention (<name>_face_mask.png)")
     p.add_argument("--bits", type=int, choices=(8, 16), default=8, help="PNG bit depth of the aligned images")
     p.set_defaults(func=_cmd_align)
 
@@ -83,6 +86,7 @@ def align_files(
     from datagen import align as al
     from datagen.face_masks import skin_mask
     from datagen.landmarks import get_detector
+    from datagen.paper_masks import PersonSegmenter, paper_face_mask
     from manifests import atomic_write, sha256_file
     from manifests.imageio import ImageReadError, read_png, write_png
 
@@ -93,6 +97,7 @@ def align_files(
     out_dir.mkdir(parents=True, exist_ok=True)
     records, skipped = [], []
     det = get_detector(detector_name)
+    segmenter = PersonSegmenter() if masks else None
     try:
         names = _output_names(images)
         for path, name in tqdm(list(zip(images, names, strict=True)), desc="align", unit="img", disable=not progress):
@@ -130,8 +135,14 @@ def align_files(
                 out_mask = out_dir / f"{name}_mask.png"
                 rec["mask"] = out_mask.name
                 rec["mask_sha256"] = write_png(out_mask, m, srgb=False, bits=8)
+                face = paper_face_mask(aligned, lm_aligned, matte=segmenter.matte(aligned))
+                out_face = out_dir / f"{name}_face_mask.png"
+                rec["face_mask"] = out_face.name
+                rec["face_mask_sha256"] = write_png(out_face, face, srgb=False, bits=8)
             records.append(rec)
     finally:
+        if segmenter is not None:
+            segmenter.close()
         close = getattr(det, "close", None)
         if callable(close):
             close()

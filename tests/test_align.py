@@ -277,6 +277,14 @@ def test_cli_aligns_astronaut_and_skips_blank(tmp_path, capsys):
     assert np.abs(aligned - np.clip(ref, 0, 1)).mean() < 2.0 / 255
     mask = read_png(out / rec["mask"])
     assert 0.05 < mask.mean() < 0.6
+    # The paper-convention face region beside it: eyes and lips inside (holes of the skin mask), most of the skin in.
+    face = read_png(out / rec["face_mask"])
+    assert rec["face_mask"] == "astro_face_mask.png" and sha256_file(out / rec["face_mask"]) == rec["face_mask_sha256"]
+    lm_a = np.array(rec["landmarks_aligned_px"])
+    for pt in (lm_a[36:42].mean(0), lm_a[42:48].mean(0), lm_a[48:60].mean(0)):
+        x, y = int(pt[0]), int(pt[1])
+        assert face[y, x] > 0.5 and mask[y, x] < 0.5
+    assert ((face > 0.5) & (mask > 0.5)).sum() > 0.6 * (mask > 0.5).sum()  # its forehead may reach into hair
     # Nothing aligned at all -> exit status 1, still a report, no crash.
     assert main(["align", str(src / "blank.png"), "--out", str(tmp_path / "none")]) == 1
     assert json.loads((tmp_path / "none" / "alignment.json").read_text())["images"] == []
