@@ -131,7 +131,10 @@ def test_verify_catches_a_modified_file(builtin_library, tmp_path):
     data[-20] ^= 0xFF
     victim.write_bytes(bytes(data))
     problems = verify(tmp_path / "v")
-    assert len(problems) == 1 and rows[2]["albedo_path"] in problems[0]
+    assert rows[2]["albedo_path"] in problems[0]
+    # ... and, where the layout export hard-links it, its copy in opendelight/ (the same bytes): nothing else.
+    assert len(problems) <= 2 and all("does not match" in p for p in problems)
+    assert len(problems) == 1 or problems[1].startswith("opendelight/")
 
 
 def test_opendelight_layout(builtin_library, tmp_path):

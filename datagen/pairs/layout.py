@@ -11,7 +11,10 @@ one albedo and mask per subject-camera: its warp is shared.
 Every file is an 8-bit PNG of mode RGB, as in the paper's files (its loaders multiply images by masks and
 batch them with ``default_collate``, so a 1-channel mask does not stack with a 3-channel one): colour files
 are hard links to the samples (copies across file systems); masks, stored grey in the samples, are written
-as RGB with three equal channels. Docs: docs/consumers.md.
+as RGB with three equal channels. ``opendelight/checksums.sha256`` lists every exported file (``sha256sum -c``
+format, paths relative to ``opendelight/``) and is itself listed in ``OUT/checksums.sha256``; ``datagen manifest
+verify`` checks both (a missing, modified or stray exported file is a problem). An export replaces the files of
+an earlier one. Docs: docs/consumers.md.
 """
 
 from __future__ import annotations
@@ -21,17 +24,18 @@ from pathlib import Path
 
 import numpy as np
 
+from datagen.pairs.manifest import LAYOUT_DIR, layout_files, write_checksums
 from manifests import link_or_copy, read_table, resolve_inside
 from manifests.imageio import read_png, write_png
 
-LAYOUT_DIR = "opendelight"
 SPLIT_NAMES = {"train": "train", "eval": "val"}
 SCAN_FOLDERS = {"image": "align_image", "albedo": "align_diffuse", "mask": "mask", "normal": "align_normal", "shadow_mask": "align_shadow_mask"}
 OLAT_SHARED = {"albedo": "align_diffuse", "mask": "align_mask_face", "head_mask": "align_mask"}
 MASK_KINDS = frozenset({"mask", "shadow_mask", "head_mask"})
 
 
-def _publish(root: Path, rel: str, kind: str, target: Path) -> None:
+def _publish(root: Path, rel: str, kind: str, target: Path, written: set[Path]) -> None:
+    written.add(target)
     source = resolve_inside(root, rel)
     if kind not in MASK_KINDS:
         link_or_copy(source, target)
@@ -48,18 +52,20 @@ def export_opendelight(out_dir: str | Path, manifest_name: str = "manifest.parqu
     rows = read_table(root / manifest_name, kind="pairs").to_pylist()
     layout = root / LAYOUT_DIR
     counters: dict[tuple, int] = defaultdict(int)
+    written: set[Path] = set()
     for r in rows:
         split = SPLIT_NAMES[r["split"]]
         if r["source"] == "olat":
             key = ("olat", r["subject"], r["view"])
             k = counters[key]
             counters[key] += 1
-            _publish(root, r["image_path"], "image", layout / split / "align_image" / r["subject"] / r["view"] / f"{k:03d}.png")
+            _publish(root, r["image_path"], "image", layout / split / "align_image" / r["subject"] / r["view"] / f"{k:03d}.png",
+                     written)
             if k == 0:
                 stem = f"{r['subject']}_{r['view']}.png"
                 for kind, folder in OLAT_SHARED.items():
                     if r.get(f"{kind}_path"):
-                        _publish(root, r[f"{kind}_path"], kind, layout / split / folder / stem)
+                        _publish(root, r[f"{kind}_path"], kind, layout / split / folder / stem, written)
         else:
             key = ("scan", r["subject"])
             k = counters[key]
@@ -67,5 +73,10 @@ def export_opendelight(out_dir: str | Path, manifest_name: str = "manifest.parqu
             for kind, folder in SCAN_FOLDERS.items():
                 rel = r.get(f"{kind}_path")
                 if rel:
-                    _publish(root, rel, kind, layout / split / r["subject"] / folder / f"{k:05d}.png")
+                    _publish(root, rel, kind, layout / split / r["subject"] / folder / f"{k:05d}.png", written)
+    names = {t.relative_to(layout).as_posix() for t in written}
+    for stale in set(layout_files(root)) - names:  # files of an earlier export that this one did not write
+        (layout / stale).unlink()
+    layout.mkdir(parents=True, exist_ok=True)
+    write_checksums(layout, sorted(names))
     return layout

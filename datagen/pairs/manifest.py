@@ -221,6 +221,8 @@ def _fit(img: np.ndarray, size: int) -> np.ndarray:
 PLAN_NAME = "plan.json"
 CHECKSUMS_NAME = "checksums.sha256"  # sha256sum -c format: the manifest, its card and its contact sheet
 CARD_NAME = "README.md"
+LAYOUT_DIR = "opendelight"  # `--layout opendelight` export (datagen.pairs.layout), with its own checksum list
+LAYOUT_CHECKSUMS = f"{LAYOUT_DIR}/{CHECKSUMS_NAME}"  # listed in OUT/checksums.sha256 when the layout exists
 SHEET_NAME = "contact_sheet.png"
 REQUIRED_PATHS = tuple(f"{k}_path" for k in ("image", "albedo", "mask"))
 _SHARD_RE = re.compile(r"manifest\.shard-(\d+)-of-(\d+)\.parquet")
@@ -245,7 +247,8 @@ def read_plan_file(out_dir: str | Path) -> dict[str, Any] | None:
 
 
 def write_checksums(out_dir: Path, names: Sequence[str]) -> Path:
-    """``OUT/checksums.sha256`` over ``names`` (those that exist), in ``sha256sum -c`` format."""
+    """``OUT/checksums.sha256`` over ``names`` (those that exist; POSIX paths relative to ``out_dir``), in
+    ``sha256sum -c`` format."""
     lines = [f"{sha256_file(out_dir / n)}  {n}" for n in sorted(names) if (out_dir / n).is_file()]
     path = out_dir / CHECKSUMS_NAME
     atomic_write(path, "\n".join(lines) + "\n")
@@ -279,7 +282,9 @@ def verify(out_dir: str | Path, name: str = MANIFEST_NAME) -> list[str]:
     - against ``plan.json``: every planned sample has exactly one row, no row is unplanned, rows match the plan;
     - every referenced file exists and matches its sha256; each sample folder holds exactly the files of its
       ``record.json`` (stray files are reported) and agrees with its row; no sample folder lacks a row;
-    - the card, contact sheet and manifest match ``checksums.sha256`` (the complete, unsharded manifest).
+    - the card, contact sheet and manifest match ``checksums.sha256`` (the complete, unsharded manifest);
+    - the ``opendelight/`` layout export, when there is one: its ``opendelight/checksums.sha256`` is listed in
+      ``checksums.sha256`` and matches, and lists exactly the export's files (none missing, modified or stray).
     """
     root = Path(out_dir)
     path = root / name
@@ -319,6 +324,7 @@ def verify(out_dir: str | Path, name: str = MANIFEST_NAME) -> list[str]:
     problems += _check_sample_folders(root, set(ids), name)
     if name == MANIFEST_NAME:
         problems += _check_checksums(root)
+        problems += _check_layout(root)
     return problems
 
 
@@ -373,7 +379,7 @@ def _check_checksums(root: Path) -> list[str]:
         return [f"{CHECKSUMS_NAME}: missing; rerun the same command (or `datagen manifest merge`) to write it"]
     problems = []
     listed = read_checksums(root)
-    for fname in (MANIFEST_NAME, CARD_NAME, SHEET_NAME):
+    for fname in (MANIFEST_NAME, CARD_NAME, SHEET_NAME, LAYOUT_CHECKSUMS):
         if fname not in listed:
             if (root / fname).is_file():
                 problems.append(f"{fname}: not listed in {CHECKSUMS_NAME}")
@@ -382,6 +388,34 @@ def _check_checksums(root: Path) -> list[str]:
             problems.append(f"{fname}: missing (listed in {CHECKSUMS_NAME})")
         elif sha256_file(root / fname) != listed[fname]:
             problems.append(f"{fname}: does not match {CHECKSUMS_NAME} (modified or corrupt)")
+    return problems
+
+
+def layout_files(out_dir: str | Path) -> list[str]:
+    """Every file of the ``opendelight/`` export except its checksum list, POSIX paths relative to it."""
+    layout = Path(out_dir) / LAYOUT_DIR
+    found = (p.relative_to(layout).as_posix() for p in layout.rglob("*") if p.is_file())
+    return sorted(rel for rel in found if rel != CHECKSUMS_NAME)
+
+
+def _check_layout(root: Path) -> list[str]:
+    """The layout export against its own list (a missing layout with a listed list is reported by
+    :func:`_check_checksums`)."""
+    layout = root / LAYOUT_DIR
+    if not layout.is_dir():
+        return []
+    if not (layout / CHECKSUMS_NAME).is_file():
+        return [f"{LAYOUT_CHECKSUMS}: missing; rerun the same command (with --layout opendelight) to rewrite the export"]
+    problems = []
+    listed = read_checksums(layout)
+    present = set(layout_files(root))
+    for rel, sha in sorted(listed.items()):
+        if rel not in present:
+            problems.append(f"{LAYOUT_DIR}/{rel}: missing (listed in {LAYOUT_CHECKSUMS})")
+        elif sha256_file(layout / rel) != sha:
+            problems.append(f"{LAYOUT_DIR}/{rel}: does not match {LAYOUT_CHECKSUMS} (modified or corrupt)")
+    for rel in sorted(present - set(listed)):
+        problems.append(f"{LAYOUT_DIR}/{rel}: a stray file (not in {LAYOUT_CHECKSUMS})")
     return problems
 
 
@@ -448,7 +482,7 @@ def merge(out_dir: str | Path, shard_names: Sequence[str], name: str = MANIFEST_
     write_table(path, merged, kind=MANIFEST_KIND, schema_version=SCHEMA_VERSION, config=config, schema=SCHEMA)
     write_card(root, path, config, plan.get("licences", []), [])
     write_pairs_contact_sheet(root, path)
-    write_checksums(root, (MANIFEST_NAME, CARD_NAME, SHEET_NAME))
+    write_checksums(root, (MANIFEST_NAME, CARD_NAME, SHEET_NAME, LAYOUT_CHECKSUMS))
     return path
 
 

@@ -175,10 +175,10 @@ def generate(
             mf.write_pairs_contact_sheet(out, manifest_path)
         else:  # no stale sheet of an earlier run
             (out / mf.SHEET_NAME).unlink(missing_ok=True)
-        mf.write_checksums(out, SINGLE_RUN_FILES[:3])
         if layout == "opendelight":
             from datagen.pairs.layout import export_opendelight
 
             export_opendelight(out, name)
+        mf.write_checksums(out, [*SINGLE_RUN_FILES[:3], mf.LAYOUT_CHECKSUMS])  # the export's list, when there is one
     log.info("%s", canonical_json(plan_statistics(items)))
     return PairsOutcome(items, result, manifest_path, out)
