@@ -87,6 +87,13 @@ def _disk(radius_px: float) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
 
 
+def _fill_holes(mask: np.ndarray) -> np.ndarray:
+    """``mask`` (bool) with every region not connected to the image border filled."""
+    flood = np.pad(mask.astype(np.uint8), 1)
+    cv2.floodFill(flood, None, (0, 0), 2)
+    return mask | (flood[1:-1, 1:-1] == 0)
+
+
 def _gmm_component_ll(x: np.ndarray, mu: np.ndarray, cov: np.ndarray, wt: np.ndarray) -> np.ndarray:
     out = np.empty((len(x), len(wt)))
     for j in range(len(wt)):
@@ -182,8 +189,9 @@ def paper_face_mask(
 
     ``image``: (H, W, 3) sRGB, uint8 or float in [0, 1] (the colour model reads it); ``landmarks``: (68, 2)
     iBUG points in continuous pixel coordinates; ``matte``: optional (H, W) person / foreground matte in
-    [0, 1] (selfie segmentation, render coverage); ``feather_px``: the soft edge (default: the paper's,
-    1.5 px at 512 px, scaled with the image height; 0 for a hard mask).
+    [0, 1] (selfie segmentation, render coverage, light-stage matte): the region stays where it is > 0.5
+    (holes filled); ``feather_px``: the soft edge (default: the paper's, 1.5 px at 512 px, scaled with the
+    image height; 0 for a hard mask).
     """
     from datagen.align import check_landmarks
     from datagen.landmarks import to_uint8_rgb
@@ -199,7 +207,7 @@ def paper_face_mask(
             mt = mt[..., 0]
         if mt.shape != (h, w):
             raise ValueError(f"matte is {mt.shape}, image is {(h, w)}")
-        person = mt > 0.5
+        person = _fill_holes(mt > 0.5)  # dark pupils or nostrils can dip below a luminance matte's threshold
     reg = _regions(lm, (h, w), p)
     d = float(reg["d"])
     # Work in the bounding box of the candidates (plus a margin for the background samples).
@@ -248,15 +256,11 @@ def paper_face_mask(
     _, comp = cv2.connectedComponents(out)
     keep = np.unique(comp[core & (out > 0)])
     out = np.isin(comp, keep[keep > 0]).astype(np.uint8)
-    out = cv2.morphologyEx(out, cv2.MORPH_CLOSE, _disk(p.close_d * d))
-    flood = np.pad(out, 1)
-    cv2.floodFill(flood, None, (0, 0), 2)
-    out[flood[1:-1, 1:-1] == 0] = 1  # holes (eyes, mouth, nostrils) filled
+    out = _fill_holes(cv2.morphologyEx(out, cv2.MORPH_CLOSE, _disk(p.close_d * d)) > 0).astype(np.uint8)  # eyes, mouth
     smooth = cv2.GaussianBlur(out.astype(np.float32), (0, 0), p.edge_smooth_d * d) > 0.5
     full = np.zeros((h, w), np.float32)
     full[win] = smooth
-    if matte is not None:
-        full = np.minimum(full, person.astype(np.float32))
+    full[~person] = 0.0
     return feather(full, paper_feather_px(h) if feather_px is None else float(feather_px))
 
 

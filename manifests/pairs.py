@@ -4,7 +4,8 @@ consumer (``manifests.torch``, ``datagen eval``).
 A pair manifest is ``ROOT/manifest.parquet`` (kind ``pairs``) with one row per sample; every
 ``<kind>_path``/``<kind>_sha256`` column pair is relative to ROOT, the folder holding the manifest.
 Colour files: ``image``/``albedo`` are sRGB-encoded PNGs, ``image_exr``/``albedo_exr`` linear EXRs; ``mask``
-is a grey PNG in [0, 1] (the skin mask times coverage); ``head_mask`` the whole-head matte (OLAT).
+is a grey PNG in [0, 1] (the skin mask times coverage); ``head_mask`` the whole-head matte (OLAT); ``face_mask``
+the face region in the paper's ``align_mask_face`` convention (``datagen.paper_masks``; scan and OLAT pairs).
 """
 
 from __future__ import annotations
@@ -34,7 +35,9 @@ FILE_NAMES = (
     "raw_albedo",
     "raw_mask",
     "head_mask",  # whole-head matte (OLAT; the paper's align_mask)
+    "face_mask",  # face region in the paper's align_mask_face convention (scan, OLAT)
 )
+OPTIONAL_KINDS = ("face_mask",)  # file kinds added within schema 1: older manifests lack their columns
 READ_KINDS = ("image", "albedo", "mask", "image_exr", "albedo_exr")  # what a consumer reads of a row
 NEEDED_KINDS = ("image", "albedo", "mask")  # a row without one of these cannot be consumed
 COLOURS = ("linear", "srgb")

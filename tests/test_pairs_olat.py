@@ -92,6 +92,14 @@ def test_faceolat_training_layout(olat_pairs):
     assert sorted(p.name for p in (layout / "align_image" / sub / cam).iterdir()) == ["000.png", "001.png", "002.png"]
     assert (layout / "align_diffuse" / f"{sub}_{cam}.png").read_bytes() == (olat_pairs / "out" / rows[0]["albedo_path"]).read_bytes()
     assert math.isfinite(rows[0]["exposure"])
+    # align_mask_face holds the paper's face-region convention (face_mask: eyes and lips inside), not our skin mask
+    face = read_png(layout / "align_mask_face" / f"{sub}_{cam}.png")[..., 0]
+    np.testing.assert_array_equal(face, read_png(olat_pairs / "out" / rows[0]["face_mask_path"]))
+    skin = read_png(olat_pairs / "out" / rows[0]["mask_path"])
+    lm = np.asarray(rows[0]["landmarks"]).reshape(68, 2)
+    for pt in (lm[36:42].mean(0), lm[42:48].mean(0), lm[48:60].mean(0)):
+        assert face[int(pt[1]), int(pt[0])] > 0.5 and skin[int(pt[1]), int(pt[0])] < 0.5
+    assert ((face > 0.5) & (skin > 0.5)).sum() > 0.6 * (skin > 0.5).sum()
 
 
 def _soft_widths(mask: np.ndarray) -> list[int]:
@@ -121,12 +129,17 @@ def test_faceolat_masks_are_soft_rgb_files_like_the_papers(olat_pairs, shared_fi
     face, head = face[..., 0], head[..., 0]
     real_face, real_head = read_png(real / "align_mask_face" / real_stem)[..., 0], read_png(real / "align_mask" / real_stem)[..., 0]
     # the paper's face mask lies inside its whole-head matte, and so does ours; the head matte covers more
-    assert (real_face <= real_head + 2 / 255).mean() > 0.999 and (face <= head + 1e-6).all()
+    # (ours up to the head matte's soft edge and the dark pupils, which a luminance matte leaves out and the face
+    # region keeps in)
+    inside = (face <= head + 2 / 255).mean()
+    assert (real_face <= real_head + 2 / 255).mean() > 0.999 and inside > 0.99, inside
     assert head.mean() > face.mean() > 0.02 and real_head.mean() > real_face.mean()
-    # soft at the silhouette like the paper's: the widest soft crossings, scaled to 512 px, match within 2x
-    ours = np.percentile(_soft_widths(face), 90) * 512 / 128
+    # soft at the silhouette like the paper's: the widest soft crossings (90th percentile, in pixels) are soft, and
+    # no wider than the paper's scaled to 128 px plus the two pixels that sampling any Gaussian edge at 128 px
+    # leaves soft (the face region has few hard interior crossings: its eyes and lips are inside)
+    ours = np.percentile(_soft_widths(face), 90)
     theirs = np.percentile(_soft_widths(real_face), 90)
-    assert theirs >= 3 and 0.5 * theirs <= ours <= 2.0 * theirs, (ours, theirs)
+    assert theirs >= 3 and 1 <= ours <= theirs * 128 / 512 + 2, (ours, theirs)
 
 
 def test_grouping_does_not_change_the_bytes(olat_pairs, builtin_library, monkeypatch, tmp_path):

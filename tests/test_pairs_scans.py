@@ -78,6 +78,21 @@ def test_manifest_layout_and_splits(scan_pairs):
     img = srgb_decode(read_png(scan_pairs / rows[0]["image_path"]))
     assert img[inner].mean() > 0.05
     assert (scan_pairs / "opendelight" / "val" / eval_subject / "align_shadow_mask" / "00000.png").is_file()
+    # The layout's mask/ (what the paper's SyntheticDataset multiplies by) is the paper-convention face region:
+    # eyes and lips inside, unlike our skin mask; inside the render's coverage.
+    r0 = min(rows, key=lambda r: abs(r["yaw_deg"]) + abs(r["pitch_deg"]))  # the most frontal view: both eyes seen
+    face = read_png(scan_pairs / r0["face_mask_path"])
+    skin = read_png(scan_pairs / r0["mask_path"])
+    split = "val" if r0["split"] == "eval" else "train"
+    k = [r["sample_id"] for r in rows if r["subject"] == r0["subject"]].index(r0["sample_id"])
+    exported = read_png(scan_pairs / "opendelight" / split / r0["subject"] / "mask" / f"{k:05d}.png")
+    np.testing.assert_array_equal(exported[..., 0], face)
+    n = read_png(scan_pairs / r0["normal_path"]) * 2 - 1
+    lm = np.asarray(r0["landmarks"], float).reshape(68, 2)
+    for pt in (lm[36:42].mean(0), lm[42:48].mean(0), lm[48:60].mean(0)):
+        assert face[int(pt[1]), int(pt[0])] > 0.5 and skin[int(pt[1]), int(pt[0])] < 0.5
+    assert ((face > 0.5) & (skin > 0.5)).sum() > 0.8 * (skin > 0.5).sum()
+    assert (face[np.linalg.norm(n, axis=-1) < 0.5] < 0.05).all()  # nothing where the render has no surface
 
 
 def test_shadow_mask_is_dark_where_skin_faces_away_from_the_key_light(scan_pairs, builtin_library):

@@ -2,10 +2,14 @@
 
 Synthetic scans (the paper's ``SyntheticDataset``: ``{split}/*/align_image/*.png``, the other kinds by
 replacing ``align_image`` in the path): ``{root}/{train|val}/{scan_id}/align_image/%05d.png``,
-``align_diffuse/%05d.png``, ``mask/%05d.png`` (+ ``align_normal``, ``align_shadow_mask`` when produced).
+``align_diffuse/%05d.png``, ``mask/%05d.png`` (+ ``align_normal``, ``align_shadow_mask`` when produced); ``mask/``
+is what that loader multiplies by, so it gets the face region in the paper's ``align_mask_face`` convention
+(``face_mask``, :mod:`datagen.paper_masks`), or the skin mask for pairs that have none (analytic spheres, runs
+made before it existed).
 FaceOLAT (``FaceOLATDataset``: ``{split}/align_image/*/*/*.png``, sub and camera from the two parent folders):
 ``{root}/{train|val}/align_image/{sub}/{CamXX}/{000..}.png``, ``align_diffuse/{sub}_{CamXX}.png``,
-``align_mask_face/{sub}_{CamXX}.png`` (soft skin mask), ``align_mask/{sub}_{CamXX}.png`` (whole-head matte);
+``align_mask_face/{sub}_{CamXX}.png`` (``face_mask``, the paper's face-region convention; the skin mask where a
+pair has none), ``align_mask/{sub}_{CamXX}.png`` (whole-head matte);
 one albedo and mask per subject-camera: its warp is shared.
 
 Every file is an 8-bit PNG of mode RGB, as in the paper's files (its loaders multiply images by masks and
@@ -29,9 +33,15 @@ from manifests import link_or_copy, read_table, resolve_inside
 from manifests.imageio import read_png, write_png
 
 SPLIT_NAMES = {"train": "train", "eval": "val"}
-SCAN_FOLDERS = {"image": "align_image", "albedo": "align_diffuse", "mask": "mask", "normal": "align_normal", "shadow_mask": "align_shadow_mask"}
-OLAT_SHARED = {"albedo": "align_diffuse", "mask": "align_mask_face", "head_mask": "align_mask"}
-MASK_KINDS = frozenset({"mask", "shadow_mask", "head_mask"})
+# folder <- the first file kind of the row that it has (the face region before our skin mask)
+SCAN_FOLDERS = {"align_image": ("image",), "align_diffuse": ("albedo",), "mask": ("face_mask", "mask"),
+                "align_normal": ("normal",), "align_shadow_mask": ("shadow_mask",)}
+OLAT_SHARED = {"align_diffuse": ("albedo",), "align_mask_face": ("face_mask", "mask"), "align_mask": ("head_mask",)}
+MASK_KINDS = frozenset({"mask", "shadow_mask", "head_mask", "face_mask"})
+
+
+def _first(row: dict, kinds: tuple[str, ...]) -> tuple[str, str] | None:
+    return next(((k, row[f"{k}_path"]) for k in kinds if row.get(f"{k}_path")), None)
 
 
 def _publish(root: Path, rel: str, kind: str, target: Path, written: set[Path]) -> None:
@@ -63,17 +73,16 @@ def export_opendelight(out_dir: str | Path, manifest_name: str = "manifest.parqu
                      written)
             if k == 0:
                 stem = f"{r['subject']}_{r['view']}.png"
-                for kind, folder in OLAT_SHARED.items():
-                    if r.get(f"{kind}_path"):
-                        _publish(root, r[f"{kind}_path"], kind, layout / split / folder / stem, written)
+                for folder, kinds in OLAT_SHARED.items():
+                    if found := _first(r, kinds):
+                        _publish(root, found[1], found[0], layout / split / folder / stem, written)
         else:
             key = ("scan", r["subject"])
             k = counters[key]
             counters[key] += 1
-            for kind, folder in SCAN_FOLDERS.items():
-                rel = r.get(f"{kind}_path")
-                if rel:
-                    _publish(root, rel, kind, layout / split / r["subject"] / folder / f"{k:05d}.png", written)
+            for folder, kinds in SCAN_FOLDERS.items():
+                if found := _first(r, kinds):
+                    _publish(root, found[1], found[0], layout / split / r["subject"] / folder / f"{k:05d}.png", written)
     names = {t.relative_to(layout).as_posix() for t in written}
     for stale in set(layout_files(root)) - names:  # files of an earlier export that this one did not write
         (layout / stale).unlink()

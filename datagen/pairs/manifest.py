@@ -29,7 +29,16 @@ from manifests import (
     sha256_file,
     write_table,
 )
-from manifests.pairs import FILE_NAMES, MANIFEST_KIND, MANIFEST_NAME, REQUIRED, SCHEMA, SCHEMA_VERSION, SOURCE_INDEX
+from manifests.pairs import (
+    FILE_NAMES,
+    MANIFEST_KIND,
+    MANIFEST_NAME,
+    OPTIONAL_KINDS,
+    REQUIRED,
+    SCHEMA,
+    SCHEMA_VERSION,
+    SOURCE_INDEX,
+)
 
 log = logging.getLogger(__name__)
 
@@ -290,7 +299,8 @@ def verify(out_dir: str | Path, name: str = MANIFEST_NAME) -> list[str]:
     path = root / name
     table = read_table(path, kind=MANIFEST_KIND, max_schema_version=SCHEMA_VERSION)
     problems = [f"{name}: missing column {c}" for c in REQUIRED if c not in table.column_names]
-    missing_schema = [f.name for f in SCHEMA if f.name not in table.column_names]
+    optional = {f"{k}_{suffix}" for k in OPTIONAL_KINDS for suffix in ("path", "sha256")}
+    missing_schema = [f.name for f in SCHEMA if f.name not in table.column_names and f.name not in optional]
     problems += [f"{name}: missing column {c}" for c in missing_schema if c not in REQUIRED]
     if problems:
         return problems

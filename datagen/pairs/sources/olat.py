@@ -7,7 +7,10 @@ The result is cached under ``OUT/shared/olat/`` (deterministic, atomic), so para
 The skin mask is the landmark mask of ``datagen.face_masks`` (face minus eyes, brows, lips, nostrils)
 intersected with a soft foreground matte of the uniform-lit image (light stages have dark backgrounds), so it
 is soft at the silhouette and hard inside, like the paper's ``align_mask_face`` files; that matte, feathered
-like the paper's, is the whole-head mask ``head_mask`` (the paper's ``align_mask``).
+like the paper's, is the whole-head mask ``head_mask`` (the paper's ``align_mask``). ``face_mask`` is the face
+region in the paper's ``align_mask_face`` convention (:func:`datagen.paper_masks.paper_face_mask` of the aligned
+uniform-lit image, its landmarks and the head matte: hairline, ears, eyes/brows/lips inside); computed once
+per subject-camera with the rest.
 
 Items of one subject-camera are produced in groups (:func:`group_key`, :func:`produce_group`; the engine
 hands a worker runs of consecutive items of one group): one stack decode, warped once into the aligned frame
@@ -131,7 +134,7 @@ def subject_camera_alignment(item: WorkItem, context: dict, shared: Path) -> dic
     key = config_hash(
         [item.resolution_px, context.get("detector", "mediapipe"), context.get("border_scale", DEFAULT_BORDER_SCALE),
          context.get("downsample", 1), context.get("bad_frames", []), context.get("lights"), context.get("albedo_normal"),
-         "soft-masks-v2", context.get("read")] + ([context["max_memory_gb"]] if "max_memory_gb" in context else [])
+         "soft-masks-v3", context.get("read")] + ([context["max_memory_gb"]] if "max_memory_gb" in context else [])
     )[:12]  # fmt: skip
     folder = Path(shared) / "olat" / f"{item.subject}_{item.view}_{key}"
     record_path = folder / "alignment.json"
@@ -141,6 +144,7 @@ def subject_camera_alignment(item: WorkItem, context: dict, shared: Path) -> dic
     from datagen.face_masks import paper_feather_px, skin_mask
     from datagen.landmarks import get_detector
     from datagen.olat.relight import albedo_proxy
+    from datagen.paper_masks import paper_face_mask
     from manifests.imageio import srgb_encode
     from manifests.preview import preview_exposure
 
@@ -156,29 +160,35 @@ def subject_camera_alignment(item: WorkItem, context: dict, shared: Path) -> dic
     albedo = np.clip(align_image(albedo_raw, alignment), 0.0, None)
     head = foreground_matte(albedo, feather_px=paper_feather_px(item.resolution_px))
     mask = skin_mask(aligned_lm, (item.resolution_px, item.resolution_px), matte=head)
+    face = paper_face_mask(align_image(uniform_lit, alignment), aligned_lm, matte=head)
     write_exr(folder / "albedo.exr", albedo)
     write_exr(folder / "mask.exr", mask)
     write_exr(folder / "head_mask.exr", head)
+    write_exr(folder / "face_mask.exr", face)
     record = {
         "alignment": alignment.to_json(),
         "landmarks_raw": raw_lm.tolist(),
         "landmarks": aligned_lm.tolist(),
         "detector": detector_name,
     }
-    _write_shared_pngs(folder, albedo, mask, head)
+    _write_shared_pngs(folder, albedo, mask, head, face)
     atomic_write(record_path, json.dumps(record, indent=1, sort_keys=True))  # last: the folder is complete
     return _read_shared(str(folder), record_path.stat().st_mtime_ns)
 
 
-SHARED_FILES = {"albedo": "albedo.png", "mask": "mask.png", "head_mask": "head_mask.png", "albedo_exr": "albedo.exr"}
+SHARED_FILES = {"albedo": "albedo.png", "mask": "mask.png", "head_mask": "head_mask.png", "face_mask": "face_mask.png",
+                "albedo_exr": "albedo.exr"}  # fmt: skip
+SHARED_MASKS = ("mask", "head_mask", "face_mask")
 
 
-def _write_shared_pngs(folder: Path, albedo: np.ndarray, mask: np.ndarray, head_mask: np.ndarray) -> None:
-    """The per-sample albedo, skin-mask and head-mask files, encoded once per subject-camera (linked into every
-    sample)."""
+def _write_shared_pngs(folder: Path, albedo: np.ndarray, mask: np.ndarray, head_mask: np.ndarray,
+                       face_mask: np.ndarray) -> None:
+    """The per-sample albedo, skin-mask, head-mask and face-mask files, encoded once per subject-camera (linked
+    into every sample)."""
     write_png(folder / SHARED_FILES["albedo"], np.clip(albedo, 0.0, 1.0), srgb=True)
     write_png(folder / SHARED_FILES["mask"], mask, srgb=False)
     write_png(folder / SHARED_FILES["head_mask"], head_mask, srgb=False)
+    write_png(folder / SHARED_FILES["face_mask"], face_mask, srgb=False)
 
 
 @functools.lru_cache(maxsize=4)
@@ -191,8 +201,9 @@ def _read_shared(folder: str, stamp: int) -> dict:
     record["albedo"] = read_exr(base / "albedo.exr")
     record["mask"] = read_exr(base / "mask.exr")
     record["head_mask"] = read_exr(base / "head_mask.exr")
+    record["face_mask"] = read_exr(base / "face_mask.exr")
     if not all((base / name).is_file() for name in SHARED_FILES.values()):
-        _write_shared_pngs(base, record["albedo"], record["mask"], record["head_mask"])
+        _write_shared_pngs(base, record["albedo"], record["mask"], record["head_mask"], record["face_mask"])
     record["folder"] = folder
     return record
 
@@ -262,9 +273,9 @@ def produce_group(items: Sequence[WorkItem], context: dict, shared: Path) -> Ite
 def _write_item(stage: Path, image: np.ndarray, raw: np.ndarray | None, weights: np.ndarray, pre: dict,
                 context: dict, capture: dict | None) -> dict:
     shared = Path(pre["folder"])
-    files = {"image": "image.png", "albedo": "albedo.png", "mask": "mask.png", "head_mask": "head_mask.png"}
+    files = {"image": "image.png", "albedo": "albedo.png", **{k: SHARED_FILES[k] for k in SHARED_MASKS}}
     write_png(stage / "image.png", image, srgb=True)
-    for kind in ("albedo", "mask", "head_mask"):
+    for kind in ("albedo", *SHARED_MASKS):
         link_or_copy(shared / SHARED_FILES[kind], stage / files[kind])
     if context.get("linear"):
         write_exr(stage / "image.exr", image)

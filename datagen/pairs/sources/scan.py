@@ -9,6 +9,9 @@ no black borders where the crop leaves the raw frame, exact anti-aliased targets
 ``alignment`` is the raw → aligned matrix of the raw camera, as for photos.
 ``normal`` is the camera-space shading normal encoded 0.5·n + 0.5; ``shadow_mask`` is the backends'
 shadow pass (1 where the HDRI's key light reaches the surface unoccluded; docs/rendering.md).
+``face_mask`` is the face region in the paper's ``align_mask_face`` convention
+(:func:`datagen.paper_masks.paper_face_mask` of the rendered albedo, sRGB-encoded, with the projected
+landmarks and the render's coverage as the matte: hairline, ears, eyes/brows/lips inside).
 """
 
 from __future__ import annotations
@@ -83,6 +86,8 @@ def camera_space_normals(normal_world: np.ndarray, world_to_camera: np.ndarray) 
 
 
 def produce(item: WorkItem, context: dict, stage: Path) -> dict:
+    from datagen.paper_masks import paper_face_mask
+    from manifests.imageio import srgb_encode
     from renderers.camera import project_points
     from renderers.outputs import landmarks_2d, render_passes
     from renderers.scene import EnvironmentSpec, RenderSpec, Scene
@@ -119,12 +124,15 @@ def produce(item: WorkItem, context: dict, stage: Path) -> dict:
     n_cam = camera_space_normals(passes.normal, aligned.world_to_camera_array)
     covered = np.linalg.norm(n_cam, axis=-1, keepdims=True) > 1e-6
     files = {"image": "image.png", "albedo": "albedo.png", "mask": "mask.png", "normal": "normal.png",
-             "shadow_mask": "shadow_mask.png"}
+             "shadow_mask": "shadow_mask.png", "face_mask": "face_mask.png"}
     write_png(stage / "shadow_mask.png", passes.shadow, srgb=False)
     write_png(stage / "image.png", np.clip(passes.image, 0.0, None), srgb=True)
     write_png(stage / "albedo.png", np.clip(passes.albedo, 0.0, 1.0), srgb=True)
     write_png(stage / "mask.png", passes.mask, srgb=False)
     write_png(stage / "normal.png", np.where(covered, 0.5 * n_cam + 0.5, 0.0), srgb=False)
+    aligned_lm, _ = project_points(aligned.K_array, aligned.world_to_camera_array, np.asarray(scan.landmarks68_m, np.float64))
+    face = paper_face_mask(srgb_encode(np.clip(passes.albedo, 0.0, 1.0)), aligned_lm, matte=covered[..., 0].astype(np.float32))
+    write_png(stage / "face_mask.png", face, srgb=False)
     if context.get("linear"):
         write_exr(stage / "image.exr", passes.image)
         write_exr(stage / "albedo.exr", passes.albedo)
