@@ -103,9 +103,10 @@ def test_synthetic_export_collates_with_the_papers_faceolat_files(synthetic_expo
         batch = default_collate([syn[0], real[0], real[-1]])
         assert batch["img"].shape == batch["gt"].shape == batch["mask"].shape == (3, 3, RES, RES)
         assert batch["data_source"].tolist() == [0, 1, 1]
-        # the mask is the manifest's grey skin mask in all three channels, so img * mask keeps its meaning
+        # the mask is the manifest's grey face-region mask (face_mask: the convention of the paper's align_mask_face)
+        # in all three channels, so img * mask keeps its meaning and both sources share one convention
         row = next(r for r in read_table(synthetic_export / "manifest.parquet").to_pylist() if r["split"] == ("eval" if split == "val" else "train"))
-        grey = torch.from_numpy(read_png(synthetic_export / row["mask_path"]))
+        grey = torch.from_numpy(read_png(synthetic_export / row["face_mask_path"]))
         assert torch.equal(batch["mask"][0], grey.expand(3, RES, RES))
         assert 0.05 < float(grey.mean()) < 0.9
     enh = synthetic_items(ours, "train", enhancer=True)
