@@ -14,7 +14,8 @@ examples:
   datagen pairs olat --olat /data/FaceOLAT --hdri lib --out fo --cameras Cam06 Cam07 --downsample 2 --workers 2
 
 Each subject-camera gets --per-view relit images (the paper: 12) sharing one alignment, one albedo
-(the uniform-light proxy) and one landmark skin mask. Eval subjects only meet eval HDRIs.
+(the uniform-light proxy), one landmark skin mask and one face mask in the paper's align_mask_face convention
+(hairline, ears, eyes/brows/lips inside; docs/alignment.md). Eval subjects only meet eval HDRIs.
 """
 
 
