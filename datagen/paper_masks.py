@@ -103,7 +103,7 @@ def _gmm_component_ll(x: np.ndarray, mu: np.ndarray, cov: np.ndarray, wt: np.nda
     return out
 
 
-def _gmm_fit(x: np.ndarray, k: int, iters: int = 15) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _gmm_fit(x: np.ndarray, k: int, iters: int = 8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A k-component full-covariance Gaussian mixture by EM, initialised from lightness-sorted slices."""
     x = np.asarray(x, np.float64)
     n, dim = x.shape
