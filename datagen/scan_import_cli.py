@@ -4,18 +4,28 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import re
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
 
 from manifests.cli_types import InputError, int_range, out_dir
+
+if TYPE_CHECKING:
+    from renderers.scan_import import OrientFn
 
 log = logging.getLogger(__name__)
 
 EPILOG = """\
 examples:
-  datagen scan import Head.obj --out scans                      # scans/Head/ (units and axes found)
-  datagen scan import Head.obj --out scans --up +z --front -y   # Z up, face toward -Y
+  datagen scan import Head.obj --out scans                      # scans/Head/: units, axes and landmarks found
+  datagen scan import Head.obj --out scans --masks              # also skin_mask.png / face_mask.png in UV space
+  datagen scan import Head.obj --out scans --up +z --front -y   # Z up, face toward -Y (landmarks still found)
+  datagen scan import bunny.obj --out scans --landmarks none    # not a face: import the mesh only
   datagen scan import scan.glb bust.ply --out scans --units mm  # one folder per input
   datagen scan import Head.obj --out scans --normal-green directx
   datagen scan import Head.obj --out scans --normal-space object  # an object-space normal map, converted
@@ -27,10 +37,64 @@ Colour maps are sRGB-decoded (float maps kept linear); specular, roughness and n
 a normal map's green convention is detected (an integrability test), an object-space one refused unless
 --normal-space object converts it.
 Units: m / cm / mm from the head's size unless --units; axes: --up/--front, else glTF's own (+Y up, +Z front),
-else a geometric guess (longest axis up, the nose's end front). Everything done is recorded in scan.json
-"source" (transform, units, files with sha256, conversions per map); `datagen scan check` shows it.
-Axes are +x -x +y -y +z -z.
+else the face: the geometric guess (longest axis up, the nose's end front) corrected by the face finder
+(the 24 axis-aligned turns rendered, the upright frontal face kept). Then the 68 landmarks are found from
+renders (as `datagen scan landmarks`) and written into scan.json with their confidence before the folder is
+published. A scan on which no face is found is refused in one line (exit 2) and nothing is written;
+--landmarks none skips both face-based steps (geometric guess, no landmarks68).
+Everything done is recorded in scan.json "source" (transform, units, files with sha256, conversions per
+map); `datagen scan check` shows it and the landmark confidence. Axes are +x -x +y -y +z -z.
 """
+
+
+def face_orient(detector: Any, where: str, size_px: int = 256, renderer: str = "mitsuba") -> OrientFn:
+    """The ``orient`` hook of ``renderers.scan_import.import_scan`` backed by the face finder
+    (``datagen.scan_landmarks.find_orientation``): the scan arrives turned by the geometric guess and the finder's
+    axis-aligned rotation is applied on top. Formats with axes of their own (glTF) keep them. A scan on which no
+    face is found in any of the 24 orientations is refused (``NoFaceError``, named ``where``)."""
+    from datagen.scan_landmarks import LandmarkOptions, find_orientation
+
+    opt = LandmarkOptions(size_px=size_px, renderer=renderer)
+
+    def orient(scan: Any, guess: np.ndarray) -> np.ndarray | None:
+        if isinstance(scan.source, dict) and scan.source.get("format") == "gltf":
+            return None  # glTF defines +Y up, +Z front
+        return find_orientation(scan, opt, detector=detector, where=where)
+
+    return orient
+
+
+def landmark_finisher(detector: Any, where: str, masks: bool, size_px: int = 256,
+                      renderer: str = "mitsuba") -> Callable[[Path], None]:
+    """The ``finish`` hook of ``import_scan``: finds the landmarks of the staged scan
+    (``datagen.scan_landmarks_cli.annotate``) and writes ``landmarks68`` + ``landmarks68_confidence`` (and with
+    ``masks`` the UV skin and face masks) into it before it is published; no face found refuses the scan."""
+    from datagen.scan_landmarks_cli import annotate
+
+    def finish(stage: Path) -> None:
+        summary = annotate(stage, masks=masks, size_px=size_px, renderer=renderer, detector=detector, where=where)
+        log.info("%s: landmarks68 found, confidence median %.2f (min %.2f), face in %d/%d views%s", where,
+                 summary["confidence_median"], summary["confidence_min"], summary["views_with_face"],
+                 summary["views"], f", masks {', '.join(summary['masks'])}" if summary["masks"] else "")
+        if summary["masks"]:
+            _note_masks(stage, summary["masks"])
+        finish.summary = summary  # type: ignore[attr-defined]
+
+    return finish
+
+
+def _note_masks(stage: Path, written: list[str]) -> None:
+    """Replace the importer's "no skin mask" note: the masks were back-projected from the landmark views."""
+    from manifests import atomic_write
+    from renderers.scan import JSON_NAME
+
+    path = stage / JSON_NAME
+    data = json.loads(path.read_text(encoding="utf-8"))
+    notes = [n for n in data["source"].get("notes", []) if not n.startswith("no skin mask in the source")]
+    notes.append(f"no masks in the source: {', '.join(written)} back-projected from the landmark views "
+                 "(datagen.scan_landmarks.uv_masks)")
+    data["source"]["notes"] = notes
+    atomic_write(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
 
 
 def _import(args: argparse.Namespace) -> int:
@@ -45,16 +109,44 @@ def _import(args: argparse.Namespace) -> int:
             raise InputError(str(src), f"gives the same scan id {stem!r} as {stems[stem]}",
                              "import them into different --out folders")
         stems[stem] = src
+    if args.masks and args.landmarks == "none":
+        raise InputError("--masks", "needs the landmarks (the masks are built from them)",
+                         "drop --landmarks none, or --masks")
     opts = ImportOptions(units=args.units, up=args.up, front=args.front, normal_green=args.normal_green,
                          normal_space=args.normal_space,
                          bake_px=args.bake_size, texture_format=args.format)
-    for src in tqdm(args.sources, desc="scan import", unit="scan", disable=len(args.sources) < 2):
-        print(import_scan(src, args.out, opts))
+    det = None
+    if args.landmarks == "auto":
+        from datagen.landmarks import get_detector
+
+        det = get_detector(args.detector)  # built once for all scans
+    try:
+        for src in tqdm(args.sources, desc="scan import", unit="scan", disable=len(args.sources) < 2):
+            orient = finish = None
+            if det is not None:
+                orient = face_orient(det, str(src), args.size, args.renderer)
+                finish = landmark_finisher(det, str(src), args.masks, args.size, args.renderer)
+            folder = import_scan(src, args.out, opts, orient=orient, finish=finish)
+            s = getattr(finish, "summary", None)
+            if s is None:
+                print(f"{folder}: imported, no landmarks (--landmarks none)")
+            else:
+                masks = f", masks {','.join(s['masks'])}" if s["masks"] else ""
+                how = (f"from the {s['preset']} topology preset" if s["preset"] else
+                       f"confidence median {s['confidence_median']:.2f} (min {s['confidence_min']:.2f}), "
+                       f"face in {s['views_with_face']}/{s['views']} views")
+                print(f"{folder}: imported, landmarks68 {how}{masks}")
+    finally:
+        close = getattr(det, "close", None)
+        if close is not None:
+            close()
     return 0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``scan import`` to the ``datagen scan`` group (renderers.scan_cli registers the group)."""
+    from datagen.landmarks import available_detectors
+    from renderers.registry import RENDERERS
     from renderers.scan_cli import scan_subcommands
     from renderers.scan_import import AXES, UNITS_PER_METRE
 
@@ -82,4 +174,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     # "-y" after --front is a value, not an option: argparse treats strings matching this (private) pattern like
     # negative numbers, i.e. as values, when the parser has no option that looks like one (tests/test_scan_import)
     p._negative_number_matcher = re.compile(r"^-\d+$|^-\d*\.\d+$|^-[xyz]$")
+    p.add_argument("--landmarks", choices=("auto", "none"), default="auto",
+                   help="auto (default): the face-based steps, i.e. the up axis and facing found from the face "
+                        "(unless --up/--front or glTF) and landmarks68 found from renders; a scan without a face "
+                        "is refused. none: the geometric axis guess, no landmarks (any mesh imports)")
+    p.add_argument("--masks", action="store_true",
+                   help="also write skin_mask.png and face_mask.png (UV space, from the landmark views)")
+    p.add_argument("--size", type=int_range(128, 2048), default=256, metavar="PX",
+                   help="square render size of the face-finding views, 128-2048 (default 256)")
+    p.add_argument("--renderer", choices=RENDERERS, default="mitsuba",
+                   help="renderer of the face-finding views (default mitsuba)")
+    p.add_argument("--detector", choices=available_detectors(), default="mediapipe",
+                   help="landmark detector (default mediapipe)")
     p.set_defaults(func=_import)

@@ -57,11 +57,12 @@ def _read_json(path: Path) -> dict[str, Any]:
 
 def annotate(folder: Path, *, masks: bool = False, force: bool = False, size_px: int = 256,
              renderer: str = "mitsuba", detector: Any = None, detector_name: str = "mediapipe",
-             detect: bool = False) -> dict[str, Any]:
+             detect: bool = False, where: str | None = None) -> dict[str, Any]:
     """Find the landmarks of the scan in ``folder``, write them into its scan.json (and the masks); returns a
     summary (preset name or None, mean / min confidence, median spread, views with a face, mask files written).
 
-    A known topology (``datagen.scan_landmarks.PRESETS``) gives the landmarks directly unless ``detect``."""
+    A known topology (``datagen.scan_landmarks.PRESETS``) gives the landmarks directly unless ``detect``.
+    ``where`` names the scan in a refusal (default the folder; ``scan import`` names the source file)."""
     from datagen.scan_landmarks import LandmarkOptions, find_landmarks, from_preset, preset_landmarks, uv_masks
     from manifests import atomic_write
     from manifests.imageio import write_png
@@ -74,7 +75,7 @@ def annotate(folder: Path, *, masks: bool = False, force: bool = False, size_px:
         log.info("%s: topology preset %s (%s)", folder, preset[0].name, preset[0].citation)
         found = from_preset(scan, preset[1], opt, with_views=masks)
     else:
-        found = find_landmarks(scan, opt, detector=detector, where=str(folder))
+        found = find_landmarks(scan, opt, detector=detector, where=where or str(folder))
     json_path = _scan_json_path(folder)
     data = _read_json(json_path)
     data["landmarks68"] = [int(i) for i in found.source_vertex_ids]
@@ -95,6 +96,7 @@ def annotate(folder: Path, *, masks: bool = False, force: bool = False, size_px:
     return {
         "confidence_mean": float(found.confidence.mean()),
         "confidence_min": float(found.confidence.min()),
+        "confidence_median": float(np.median(found.confidence)),
         "spread_mm_median": float(np.median(found.spread_mm)),
         "views_with_face": found.views_with_face,
         "views": len(found.views),

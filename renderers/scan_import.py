@@ -355,6 +355,14 @@ def _rel(path: Path, base: Path) -> str:
     return Path(os.path.relpath(path.resolve(), base.resolve())).as_posix()
 
 
+def _axis_name(row: np.ndarray) -> str:
+    """The source axis (``+x`` …) that a row of an axis-aligned rotation (source → world) picks; ``?`` if none."""
+    for name, axis in AXES.items():
+        if np.allclose(row, axis, atol=1e-6):
+            return name
+    return "?"
+
+
 def build_scan(src: SourceMesh, options: ImportOptions, orient: OrientFn | None = None) -> Scan:
     """A :class:`Scan` in the toolkit's frame from ``src``, with the import record as ``source``."""
     check_uv_layout(src)
@@ -467,7 +475,8 @@ def build_scan(src: SourceMesh, options: ImportOptions, orient: OrientFn | None 
                 raise ValueError("orient() must return a 3x3 rotation or None")
             final_rot = corr @ rot
             vertices = vertices @ corr.T
-            orient_record["method"] = f"face finder (on top of: {orient_record['method']})"
+            orient_record.update(method=f"face finder (on top of: {orient_record['method']})",
+                                 up=_axis_name(final_rot[1]), front=_axis_name(final_rot[2]))
     matrix = np.eye(4)
     matrix[:3, :3] = scale * final_rot
     record["transform"] = {"matrix": [[float(x) + 0.0 for x in row] for row in matrix],
@@ -477,9 +486,12 @@ def build_scan(src: SourceMesh, options: ImportOptions, orient: OrientFn | None 
 
 
 def import_scan(source: str | Path, out_dir: str | Path, options: ImportOptions | None = None,
-                orient: OrientFn | None = None) -> Path:
+                orient: OrientFn | None = None, finish: Callable[[Path], None] | None = None) -> Path:
     """Import one scan into ``out_dir/<scan id>`` (written in a staging folder, then renamed into place; an existing
-    folder of that name is replaced). Returns the folder."""
+    folder of that name is replaced). Returns the folder.
+
+    ``finish(stage)`` runs on the complete staged folder before it is published (e.g. landmarks written into its
+    scan.json); when it raises, nothing is published and an existing folder is kept."""
     opts = options or ImportOptions()
     src = read_source(source, bake_px=opts.bake_px)
     scan = build_scan(src, opts, orient)
@@ -491,6 +503,8 @@ def import_scan(source: str | Path, out_dir: str | Path, options: ImportOptions 
     try:
         write_scan(scan, stage, texture_format=opts.texture_format)
         (stage / "skin_mask.png").unlink()  # none in the source: the loader's default (all skin) says the same
+        if finish is not None:
+            finish(stage)
         if final.exists():
             old = out / f".old-{scan.scan_id}.{os.getpid()}"
             final.rename(old)
