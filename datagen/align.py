@@ -157,6 +157,14 @@ def compute_alignment(
     return Alignment(quad, h, int(size_px), float(border_scale), (int(raw_shape_px[0]), int(raw_shape_px[1])))
 
 
+def corner_displacement_px(reference: Alignment, other: Alignment) -> float:
+    """How far ``other``'s aligned crop is from ``reference``'s, in aligned pixels: the largest distance of
+    ``other``'s crop corners (its quad in the raw image), mapped into ``reference``'s aligned frame, from that
+    frame's corners. 0 for the same crop; both alignments must be of the same raw image."""
+    corners = transform_points(reference.raw_to_aligned, other.quad_px)
+    return float(np.max(np.linalg.norm(corners - output_corners(reference.size_px), axis=1)))
+
+
 def _to_cv(matrix: np.ndarray) -> np.ndarray:
     """Continuous-coordinate homography -> OpenCV's integer-centre convention (index = continuous - 0.5)."""
     t_in = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]], np.float64)

@@ -20,6 +20,9 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
+NO_FACE_FIX = ("nothing written; a mesh that is not a face imports with --landmarks none; for a head check the "
+               "units (--units) or give --up/--front")
+
 EPILOG = """\
 examples:
   datagen scan import Head.obj --out scans                      # scans/Head/: units, axes and landmarks found
@@ -52,14 +55,17 @@ def face_orient(detector: Any, where: str, size_px: int = 256, renderer: str = "
     (``datagen.scan_landmarks.find_orientation``): the scan arrives turned by the geometric guess and the finder's
     axis-aligned rotation is applied on top. Formats with axes of their own (glTF) keep them. A scan on which no
     face is found in any of the 24 orientations is refused (``NoFaceError``, named ``where``)."""
-    from datagen.scan_landmarks import LandmarkOptions, find_orientation
+    from datagen.scan_landmarks import LandmarkOptions, NoFaceError, find_orientation
 
     opt = LandmarkOptions(size_px=size_px, renderer=renderer)
 
     def orient(scan: Any, guess: np.ndarray) -> np.ndarray | None:
         if isinstance(scan.source, dict) and scan.source.get("format") == "gltf":
             return None  # glTF defines +Y up, +Z front
-        return find_orientation(scan, opt, detector=detector, where=where)
+        try:
+            return find_orientation(scan, opt, detector=detector, where=where)
+        except NoFaceError as err:
+            raise NoFaceError(err.where, err.what, NO_FACE_FIX) from None
 
     return orient
 
@@ -69,10 +75,15 @@ def landmark_finisher(detector: Any, where: str, masks: bool, size_px: int = 256
     """The ``finish`` hook of ``import_scan``: finds the landmarks of the staged scan
     (``datagen.scan_landmarks_cli.annotate``) and writes ``landmarks68`` + ``landmarks68_confidence`` (and with
     ``masks`` the UV skin and face masks) into it before it is published; no face found refuses the scan."""
+    from datagen.scan_landmarks import NoFaceError
     from datagen.scan_landmarks_cli import annotate
 
     def finish(stage: Path) -> None:
-        summary = annotate(stage, masks=masks, size_px=size_px, renderer=renderer, detector=detector, where=where)
+        try:
+            summary = annotate(stage, masks=masks, size_px=size_px, renderer=renderer, detector=detector,
+                               where=where)
+        except NoFaceError as err:
+            raise NoFaceError(err.where, err.what, NO_FACE_FIX) from None
         log.info("%s: landmarks68 found, confidence median %.2f (min %.2f), face in %d/%d views%s", where,
                  summary["confidence_median"], summary["confidence_min"], summary["views_with_face"],
                  summary["views"], f", masks {', '.join(summary['masks'])}" if summary["masks"] else "")

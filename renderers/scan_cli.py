@@ -56,6 +56,10 @@ def _check(args: argparse.Namespace) -> int:
               f"texture={scan.diffuse_albedo.shape[0]}px landmarks={'yes' if scan.landmarks68_m is not None else 'no'} "
               f"licence={scan.licence} mask_coverage={mask_coverage(scan):.3f}"
               f"{'' if (Path(folder) / MASK_NAME).is_file() else ' (no mask file)'}")
+        if scan.landmarks68_confidence is not None:
+            conf = np.asarray(scan.landmarks68_confidence, np.float64)
+            print(f"  landmark confidence median {np.median(conf):.2f} min {conf.min():.2f} "
+                  f"(inner 17-67 median {np.median(conf[17:]):.2f}; {int(np.sum(conf < 0.5))} of 68 below 0.5)")
         for line in source_summary(scan.source):
             print(f"  {line}")
     return 0

@@ -33,7 +33,7 @@ OPTION_TABLE: dict[tuple[str, str], dict[str, list[str]]] = {
     },
     ("datagen", "scan import {tmp}/Head.obj --out {out}"): {
         "--units": ["km"], "--up": ["up", "z"], "--front": ["-w"], "--normal-green": ["blue"],
-        "--bake-size": ["63", "x"], "--format": ["tiff"],
+        "--bake-size": ["63", "x"], "--format": ["tiff"], "--landmarks": ["some"], "--size": ["64"],
     },
     ("datagen", "render {scene} --renderer mitsuba --out {out}"): {"--renderer": ["povray"]},
     ("datagen", "consistency --builtin --out {out}"): {"--spp": ["0", "-1", "x"], "--size": ["0", "15"]},

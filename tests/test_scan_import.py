@@ -282,7 +282,7 @@ def test_bad_inputs_are_refused_in_one_line(head, user_obj, tmp_path, capsys):
 
 def test_cli_axes_and_check_report(user_obj, tmp_path, capsys):
     status, _ = _run_cli(capsys, ["scan", "import", str(user_obj), "--out", str(tmp_path), "--up", "+z",
-                                  "--front", "-y"])  # "-y" is a value, not an option
+                                  "--front", "-y", "--landmarks", "none"])  # "-y" is a value, not an option
     assert status == 0
     assert load_scan(tmp_path / "Head").source["orientation"]["method"] == "given (--up/--front)"
     capsys.readouterr()
