@@ -7,7 +7,6 @@ import argparse
 import json
 import logging
 import re
-from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -70,28 +69,32 @@ def face_orient(detector: Any, where: str, size_px: int = 256, renderer: str = "
     return orient
 
 
-def landmark_finisher(detector: Any, where: str, masks: bool, size_px: int = 256,
-                      renderer: str = "mitsuba") -> Callable[[Path], None]:
+class LandmarkStep:
     """The ``finish`` hook of ``import_scan``: finds the landmarks of the staged scan
     (``datagen.scan_landmarks_cli.annotate``) and writes ``landmarks68`` + ``landmarks68_confidence`` (and with
-    ``masks`` the UV skin and face masks) into it before it is published; no face found refuses the scan."""
-    from datagen.scan_landmarks import NoFaceError
-    from datagen.scan_landmarks_cli import annotate
+    ``masks`` the UV skin and face masks) into it before it is published; no face found refuses the scan.
+    ``summary`` holds annotate's summary once it has run."""
 
-    def finish(stage: Path) -> None:
+    def __init__(self, detector: Any, where: str, masks: bool, size_px: int = 256, renderer: str = "mitsuba"):
+        self.detector, self.where, self.masks = detector, where, masks
+        self.size_px, self.renderer = size_px, renderer
+        self.summary: dict[str, Any] | None = None
+
+    def __call__(self, stage: Path) -> None:
+        from datagen.scan_landmarks import NoFaceError
+        from datagen.scan_landmarks_cli import annotate
+
         try:
-            summary = annotate(stage, masks=masks, size_px=size_px, renderer=renderer, detector=detector,
-                               where=where)
+            s = annotate(stage, masks=self.masks, size_px=self.size_px, renderer=self.renderer,
+                         detector=self.detector, where=self.where)
         except NoFaceError as err:
             raise NoFaceError(err.where, err.what, NO_FACE_FIX) from None
-        log.info("%s: landmarks68 found, confidence median %.2f (min %.2f), face in %d/%d views%s", where,
-                 summary["confidence_median"], summary["confidence_min"], summary["views_with_face"],
-                 summary["views"], f", masks {', '.join(summary['masks'])}" if summary["masks"] else "")
-        if summary["masks"]:
-            _note_masks(stage, summary["masks"])
-        finish.summary = summary  # type: ignore[attr-defined]
-
-    return finish
+        log.info("%s: landmarks68 found, confidence median %.2f (min %.2f), face in %d/%d views%s", self.where,
+                 s["confidence_median"], s["confidence_min"], s["views_with_face"], s["views"],
+                 f", masks {', '.join(s['masks'])}" if s["masks"] else "")
+        if s["masks"]:
+            _note_masks(stage, s["masks"])
+        self.summary = s
 
 
 def _note_masks(stage: Path, written: list[str]) -> None:
@@ -133,12 +136,12 @@ def _import(args: argparse.Namespace) -> int:
         det = get_detector(args.detector)  # built once for all scans
     try:
         for src in tqdm(args.sources, desc="scan import", unit="scan", disable=len(args.sources) < 2):
-            orient = finish = None
+            orient, finish = None, None
             if det is not None:
                 orient = face_orient(det, str(src), args.size, args.renderer)
-                finish = landmark_finisher(det, str(src), args.masks, args.size, args.renderer)
+                finish = LandmarkStep(det, str(src), args.masks, args.size, args.renderer)
             folder = import_scan(src, args.out, opts, orient=orient, finish=finish)
-            s = getattr(finish, "summary", None)
+            s = None if finish is None else finish.summary
             if s is None:
                 print(f"{folder}: imported, no landmarks (--landmarks none)")
             else:

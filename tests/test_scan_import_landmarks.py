@@ -28,9 +28,9 @@ INNER, JAW = np.arange(17, 68), np.arange(0, 17)
 # issue's goal (mean <= 2 mm, max <= 5 mm) is not met (MediaPipe's 2D bias, see "Landmarks found from renders").
 # The bounds hold the measured values with a margin and fail on a mis-oriented or mis-lifted face (> 15 mm).
 INNER_MEAN_MM, INNER_MAX_MM = 7.0, 30.0
-# Measured: the imported scan's FFHQ crop at 512² is 13.8 px (mean over 6 views of the largest corner
-# displacement) from the original's, 1 px is NOT met: the mouth centre found is 3.3 mm high and 4.2 mm forward.
-# A wrong feature (eyes or mouth 15 mm off) moves the corners by > 40 px.
+# Measured: the largest corner displacement of the imported scan's FFHQ crop at 512² from the original's is
+# 12.9 px mean over the 6 views (max 17.6 px); 1 px is NOT met: the mouth centre found is 3.3 mm high and 4.2 mm
+# forward of the designed one. A wrong feature (the mouth 15 mm off) moves the corners by > 40 px.
 CROP_MEAN_PX, CROP_MAX_PX = 20.0, 30.0
 VIEWS = ((0.0, 0.0), (0.0, -38.18), (0.0, 38.18), (-23.33, -16.36), (23.33, 16.36), (11.67, -60.0))
 
