@@ -1,5 +1,10 @@
 """`datagen scan import SRC... --out DIR`: scans as users hold them (OBJ + MTL, glTF/GLB, vertex-colour PLY/OBJ)
-→ scan folders in the toolkit's format (pipeline: renderers.scan_import; format: docs/scan_format.md)."""
+→ scan folders in the toolkit's format (pipeline: renderers.scan_import; format: docs/scan_format.md).
+
+The face-based steps (default ``--landmarks auto``) plug into the library's two hooks: ``orient``
+(:func:`face_orient`, ``datagen.scan_landmarks.find_orientation`` on top of the geometric guess) and ``finish``
+(:class:`LandmarkStep`, landmarks68 and optional UV masks written into the staged folder before it is renamed
+into place). The library (renderers floor) knows nothing of faces."""
 
 from __future__ import annotations
 
@@ -195,9 +200,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--masks", action="store_true",
                    help="also write skin_mask.png and face_mask.png (UV space, from the landmark views)")
     p.add_argument("--size", type=int_range(128, 2048), default=256, metavar="PX",
-                   help="square render size of the face-finding views, 128-2048 (default 256)")
+                   help="square render size of the landmark views, 128-2048 (default 256)")
     p.add_argument("--renderer", choices=RENDERERS, default="mitsuba",
-                   help="renderer of the face-finding views (default mitsuba)")
+                   help="renderer of the face-finding renders (default mitsuba)")
     p.add_argument("--detector", choices=available_detectors(), default="mediapipe",
                    help="landmark detector (default mediapipe)")
     p.set_defaults(func=_import)

@@ -13,7 +13,8 @@ Orientation, in order: ``up`` and ``front`` (both given) fix it; otherwise the f
 :func:`guess_orientation` (documented geometric rule) give a first rotation and, when ``orient`` is passed,
 ``orient(scan, guess)`` may correct it:
 it receives the scan in metres already turned by ``guess`` (3x3, source → world) and returns a 3x3 world
-rotation applied on top (``None`` keeps the guess). A face-based finder plugs in there.
+rotation applied on top (``None`` keeps the guess). A face-based finder plugs in there. ``finish(stage)`` runs on
+the complete staged folder before it is renamed into place (``datagen scan import`` writes the landmarks there).
 """
 
 from __future__ import annotations
