@@ -9,12 +9,13 @@ from dataclasses import asdict
 from pathlib import Path
 
 from datagen.errors import EXIT_STATUSES, CliParser, InputError, configure_logging, run_cli
-from manifests.cli_types import int_list, int_range, out_dir, out_file, positive_float, positive_int, shard
+from manifests.cli_types import float_range, int_list, int_range, out_dir, out_file, positive_float, positive_int, shard
 
 EPILOG = """\
 examples:
   nersemble-scan synth --out fixture --subjects 2                 # official v2 layout (mp4) + geometry + ground truth
   nersemble-scan synth --out fixture_v1 --layout v1 --lightings sunrise courtyard uniform
+  nersemble-scan synth --out fixture_l --material lambertian       # diffuse-only renders (no highlights)
   nersemble-scan select --nersemble fixture --out sel.parquet      # subjects, sequence, neutral frame, reasons
   nersemble-scan build --nersemble fixture --geometry fixture/geometry --out RELEASE \\
       --sequence EXP-2-eyes --texture-size 256                    # fuse, fit the light, write scans + manifest
@@ -80,7 +81,10 @@ def cmd_synth(args) -> int:
     lightings = tuple(args.lightings)
     pids = write_fixture(args.out, SynthConfig(subjects=args.subjects, seed=args.seed, image_height_px=args.height,
                                                texture_size_px=args.texture_size, spp=args.spp, layout=args.layout,
-                                               lightings=lightings, missing_views=tuple(args.missing_views)))
+                                               lightings=lightings, missing_views=tuple(args.missing_views),
+                                               material=args.material, specular_roughness=args.roughness,
+                                               specular_f0=args.specular_f0,
+                                               subsurface_blur_px=args.subsurface_blur))
     seqs = ", ".join(f"{s} = {k}" for s, k in zip(LIGHTING_SEQUENCES, lightings, strict=False))
     print(f"wrote {len(pids)} synthetic subjects ({args.layout} layout; {seqs}) to {args.out}")
     return 0
@@ -166,6 +170,15 @@ def build_parser() -> argparse.ArgumentParser:
                    "HDRI (sunrise, courtyard, sunset, city, forest, interior, night, studio); default uniform sunrise")
     p.add_argument("--missing-views", nargs="*", type=int_range(0, 16), default=[], metavar="N",
                    help="per subject (001 first): leave out the last N cameras' images (0-16), like a partial download")
+    p.add_argument("--material", default="skin", choices=("skin", "lambertian"),
+                   help="skin: the head's specular map (T-zone higher), GGX lobe and normal map (default); "
+                   "lambertian: diffuse only (the fixture before issue 20)")
+    p.add_argument("--roughness", type=float_range(0.02, 1.0), default=0.35,
+                   help="skin: GGX roughness r (alpha = r^2), 0.02-1 (default 0.35)")
+    p.add_argument("--specular-f0", type=float_range(0.0, 1.0), default=0.08,
+                   help="skin: k_s = specular map x F0, 0-1 (default 0.08: T-zone k_s 0.08, cheeks ~0.05)")
+    p.add_argument("--subsurface-blur", type=float_range(0.0, 64.0), default=0.0, metavar="PX",
+                   help="skin: the diffuse term sees the normal map blurred by this sigma in texels (0 = off)")
     p.set_defaults(func=cmd_synth)
 
     p = sub.add_parser("select", help="write the selection table (subjects, sequence, frame, reasons)")

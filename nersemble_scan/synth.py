@@ -11,7 +11,7 @@
 - v1 (``layout="v1"``): ``<pid>/camera_params.json``, ``<pid>/sequences/<SEQ>/frame_00000/images-2x/cam_<serial>.png``
   and ``<pid>/annotations/<SEQ>/color_correction/<serial>.npy`` (4x4 affine applied to sRGB values).
 - both: ``ROOT/geometry/<pid>.obj`` (world frame) + ``<pid>.landmarks.json``; ``ROOT/ground_truth/<pid>/``
-  ``diffuse_albedo.exr``, ``skin_mask.png``, ``lighting.json`` (per sequence: the lighting, ``env_to_world``
+  ``diffuse_albedo.exr``, ``specular_albedo.exr``, ``normal.exr``, ``scan/`` (the head as rendered), ``skin_mask.png``, ``lighting.json`` (per sequence: the lighting, ``env_to_world``
   (world frame), exposure, the key-light direction in the world; ``head_to_world`` (4x4)).
 
 Lightings (``lightings``): ``"uniform"`` (constant white environment, radiance 0.8) or the name of a bundled HDRI
@@ -27,8 +27,19 @@ The head and rig sit in a world frame whose origin is away from the head and rot
 a 3x3 matrix near identity (gains ±8 %, cross-talk ±3 %) applied to the linear render before encoding; the
 calibration undoes it. ``missing_views`` leaves cameras out of a subject (a partial download).
 
-Renders: Mitsuba ``path`` integrator (max depth 3: direct light and two bounces), Lambertian BSDF with the head's
-diffuse albedo (no specular, no normal map), box filter, Mitsuba's low-discrepancy sampler (``ldsampler``; ``spp``
+Material (``material``): ``"skin"`` (default) renders with the toolkit's shared material (renderers/material.py, the
+renderers' own Mitsuba BSDF): the head's diffuse albedo, its spatially varying specular map (T-zone higher, cheeks
+lower, lips/brows/nostrils low) × ``specular_f0`` as k_s of one GGX lobe of roughness ``specular_roughness``, and its
+tangent-space normal map (pores, fine bumps, lip lines); ``subsurface_blur_px`` > 0 lets the diffuse half see the
+normal map blurred (:func:`blurred_normal_map`, the "separate diffuse normals" stand-in for subsurface scattering).
+F0 defaults to 0.08, not skin's 0.028 at normal incidence: the shared material has no Fresnel growth toward
+grazing and measured faces (oily T-zone) show highlights of that strength (the issue's outside capture: k_s 0.08,
+α 0.35). ``"lambertian"`` is the fixture before issue 20 (one-sided diffuse, no highlights). Ground truth keeps every
+map: ``ground_truth/<pid>/scan/`` is the head as rendered (a scan folder, head frame, EXR maps; the subsurface blur
+is not representable there), plus ``specular_albedo.exr`` and ``normal.exr`` next to ``diffuse_albedo.exr``, and
+``lighting.json["material"]`` (type, roughness, F0, blur).
+
+Renders: Mitsuba ``path`` integrator (max depth 3: direct light and two bounces), box filter, Mitsuba's low-discrepancy sampler (``ldsampler``; ``spp``
 is rounded up to a power of 4, :func:`sampler_spp`). Its noise stands in for a camera's: at the default 64 spp
 the per-pixel relative noise under ``sunrise`` is ≈ 1 % on lit skin and ≈ 5 % in the sky-lit shadow (the
 independent sampler at 32 spp, used before: 7 % and 17 %, far noisier than a real capture).
@@ -41,7 +52,7 @@ import io
 import json
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -56,7 +67,7 @@ from nersemble_scan.reader import FULL_HEIGHT_PX, FULL_WIDTH_PX, SERIALS
 from renderers.camera import orbit_camera
 from renderers.exchange.obj import write_obj
 from renderers.mitsuba_variant import mitsuba
-from renderers.scan import Scan, obj_arrays
+from renderers.scan import Scan, obj_arrays, write_scan
 from renderers.synth_scan import synth_head
 
 log = logging.getLogger(__name__)
@@ -89,6 +100,13 @@ class SynthConfig:
     ccm_terms: int = 7
     video_crf: int = 8
     missing_views: tuple[int, ...] = ()  # per subject (index 0 = participant 001): cameras left out
+    material: str = "skin"  # "skin" (the head's specular map, GGX lobe, normal map) or "lambertian" (diffuse only)
+    specular_roughness: float = 0.35  # GGX roughness r of the skin lobe (alpha = r**2)
+    specular_f0: float = 0.08  # k_s = specular map x F0 (renderers/material.py); 0.08: see the module docstring
+    subsurface_blur_px: float = 0.0  # skin: the diffuse term sees the normal map blurred by this sigma (texels)
+
+
+MATERIALS = ("skin", "lambertian")
 
 
 def sampler_spp(spp: int) -> int:
@@ -172,13 +190,52 @@ def _sensor(mi, k: np.ndarray, w2c: np.ndarray, w: int, h: int, spp: int) -> dic
     }
 
 
-def _mesh(mi, scan: Scan):
-    import drjit as dr
-
+def lambertian_bsdf(mi, scan: Scan) -> dict:
+    """The Lambertian fixture's BSDF: one-sided diffuse with the head's albedo (no specular, no normal map)."""
     tex = {"type": "bitmap", "data": mi.TensorXf(np.ascontiguousarray(scan.diffuse_albedo, np.float32)), "raw": True,
            "filter_type": "bilinear", "wrap_mode": "clamp"}
+    return {"type": "diffuse", "reflectance": tex}
+
+
+def blurred_normal_map(normal_map: np.ndarray, sigma_px: float) -> np.ndarray:
+    """The tangent-space map low-passed (Gaussian, ``sigma_px`` texels, u wraps) and renormalised: what the diffuse
+    term of subsurface-scattering skin sees (light diffuses under the surface, so pores and fine wrinkles shade
+    the diffuse term less than the specular one; the "separate diffuse normals" approximation)."""
+    from scipy.ndimage import gaussian_filter
+
+    n = gaussian_filter(np.asarray(normal_map, np.float64), (sigma_px, sigma_px, 0.0), mode=("nearest", "wrap",
+                                                                                              "nearest"))
+    return (n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-8)).astype(np.float32)
+
+
+def skin_bsdf(mi, scan: Scan, subsurface_blur_px: float = 0.0) -> dict:
+    """The renderers' shared material (renderers/material.py: diffuse + GGX lobe with the scan's specular map,
+    roughness and normal map), so the fixture is rendered with exactly what a scan relit by the toolkit shows.
+    With ``subsurface_blur_px`` > 0 the diffuse half of the same blend sees :func:`blurred_normal_map` instead."""
+    from renderers.material import material_textures
+    from renderers.mitsuba_backend import scan_textures, shared_bsdf
+
+    tex = material_textures(scan)
+    if subsurface_blur_px <= 0 or tex.normal_encoded is None:
+        return shared_bsdf(mi, tex)
+    t = scan_textures(mi, tex)
+    blurred = blurred_normal_map(2.0 * tex.normal_encoded - 1.0, subsurface_blur_px)
+    diffuse_n = mi.load_dict({"type": "bitmap", "data": mi.TensorXf(np.ascontiguousarray(0.5 * blurred + 0.5)),
+                              "raw": True, "filter_type": "bilinear", "wrap_mode": "clamp"})
+    return {"type": "twosided", "bsdf": {
+        "type": "blendbsdf", "weight": 0.5,
+        "diffuse": {"type": "normalmap", "normalmap": diffuse_n,
+                    "bsdf": {"type": "diffuse", "reflectance": t["diffuse2"]}},
+        "specular": {"type": "normalmap", "normalmap": t["normal"],
+                     "bsdf": {"type": "roughconductor", "material": "none", "distribution": "ggx",
+                              "alpha": tex.alpha, "specular_reflectance": t["specular2"]}}}}
+
+
+def _mesh(mi, scan: Scan, bsdf: dict):
+    import drjit as dr
+
     props = mi.Properties()
-    props["bsdf"] = mi.load_dict({"type": "diffuse", "reflectance": tex})
+    props["bsdf"] = mi.load_dict(bsdf)
     v = np.asarray(scan.vertices_m, np.float32)
     mesh = mi.Mesh("head", len(v), len(scan.faces), props=props, has_vertex_normals=True, has_vertex_texcoords=True)
     params = mi.traverse(mesh)
@@ -194,10 +251,12 @@ def _mesh(mi, scan: Scan):
 
 def render_rig(scan: Scan, cameras: list[tuple[str, np.ndarray, np.ndarray]], width: int, height: int,
                env: np.ndarray | None, env_to_world: np.ndarray | None, radiance_scale: float, spp: int,
-               seed: int) -> list[np.ndarray]:
-    """Linear renders (H, W, 3) float32 of a diffuse-only scan; ``env`` None = uniform environment."""
+               seed: int, material: str = "lambertian", subsurface_blur_px: float = 0.0) -> list[np.ndarray]:
+    """Linear renders (H, W, 3) float32 of the scan (``material`` "lambertian": diffuse only; "skin": the shared
+    material, :func:`skin_bsdf`); ``env`` None = uniform environment."""
     mi = mitsuba()
-    d: dict = {"type": "scene", "integrator": {"type": "path", "max_depth": 3}, "head": _mesh(mi, scan)}
+    bsdf = skin_bsdf(mi, scan, subsurface_blur_px) if material == "skin" else lambertian_bsdf(mi, scan)
+    d: dict = {"type": "scene", "integrator": {"type": "path", "max_depth": 3}, "head": _mesh(mi, scan, bsdf)}
     if env is None:
         d["env"] = {"type": "constant", "radiance": {"type": "rgb", "value": [radiance_scale] * 3}}
     else:
@@ -261,6 +320,17 @@ def _to8(linear: np.ndarray) -> np.ndarray:
     return np.round(np.clip(srgb_encode(np.clip(linear, 0.0, 1.0)), 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
+def truth_scan(head: Scan, cfg: SynthConfig) -> Scan:
+    """The head as the fixture renders it: ``skin`` keeps its specular and normal maps with the config's roughness
+    and F0; ``lambertian`` has a zero specular map and a flat normal map (what a diffuse-only render shows)."""
+    if cfg.material == "skin":
+        return replace(head, material=replace(head.material, specular_roughness=float(cfg.specular_roughness),
+                                              specular_f0=float(cfg.specular_f0)))
+    flat = np.zeros_like(head.normal_map)
+    flat[..., 2] = 1.0
+    return replace(head, specular_albedo=np.zeros_like(head.specular_albedo), normal_map=flat)
+
+
 def write_fixture(out: str | Path, config: SynthConfig | None = None) -> list[int]:
     """Write the synthetic capture (module docstring); returns the participant ids."""
     from tqdm import tqdm
@@ -270,6 +340,8 @@ def write_fixture(out: str | Path, config: SynthConfig | None = None) -> list[in
         raise ValueError(f"layout must be v1 or v2, got {cfg.layout!r}")
     if len(cfg.lightings) > len(LIGHTING_SEQUENCES) or not cfg.lightings:
         raise ValueError(f"give 1..{len(LIGHTING_SEQUENCES)} lightings")
+    if cfg.material not in MATERIALS:
+        raise ValueError(f"material must be one of {MATERIALS}, got {cfg.material!r}")
     root = Path(out)
     w, h = image_size(cfg.image_height_px)
     envs = {n: load_map(builtin_hdri_dir() / f"{n}.exr") for n in cfg.lightings if n != "uniform"}
@@ -278,7 +350,7 @@ def write_fixture(out: str | Path, config: SynthConfig | None = None) -> list[in
     meta_rows, people = [], []
     for pid in tqdm(pids, desc="synth subjects", unit="subject", disable=len(pids) < 2):
         rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, pid, SALT]))
-        scan = synth_head(cfg.seed + pid - 1, cfg.texture_size_px, cfg.mesh_resolution)
+        scan = truth_scan(synth_head(cfg.seed + pid - 1, cfg.texture_size_px, cfg.mesh_resolution), cfg)
         centre = 0.5 * (scan.vertices_m.min(0) + scan.vertices_m.max(0))
         cams = rig(h, cfg.distance_m, centre)  # head frame
         h2w = head_to_world(rng)
@@ -299,15 +371,20 @@ def write_fixture(out: str | Path, config: SynthConfig | None = None) -> list[in
                 write_jpg(pdir / "sequences" / "BACKGROUND" / f"image_{s}.jpg", np.full((h, w, 3), 40, np.uint8))
         else:
             atomic_write(pdir / "camera_params.json", json.dumps(params, indent=1) + "\n")
-        lighting: dict = {"head_to_world": h2w.tolist(), "layout": cfg.layout, "sequences": {}}
+        lighting: dict = {"head_to_world": h2w.tolist(), "layout": cfg.layout, "sequences": {},
+                          "material": {"type": cfg.material, "specular_roughness": scan.material.specular_roughness,
+                                       "specular_f0": scan.material.specular_f0,
+                                       "subsurface_blur_px": cfg.subsurface_blur_px if cfg.material == "skin" else 0.0}}
         for k, (seq, kind) in enumerate(seqs.items()):
             if kind == "uniform":
-                images = render_rig(scan, cams, w, h, None, None, UNIFORM_RADIANCE, cfg.spp, pid * 10 + k)
+                images = render_rig(scan, cams, w, h, None, None, UNIFORM_RADIANCE, cfg.spp, pid * 10 + k,
+                                    cfg.material, cfg.subsurface_blur_px)
                 lighting["sequences"][seq] = {"type": "uniform", "radiance": UNIFORM_RADIANCE}
             else:
                 e2h = _env_rotation(envs[kind], rng)
                 exposure = frontal_exposure(envs[kind], e2h)
-                images = render_rig(scan, cams, w, h, envs[kind], e2h, exposure, cfg.spp, pid * 10 + k)
+                images = render_rig(scan, cams, w, h, envs[kind], e2h, exposure, cfg.spp, pid * 10 + k,
+                                    cfg.material, cfg.subsurface_blur_px)
                 lighting["sequences"][seq] = {
                     "type": "hdri", "hdri": kind, "exposure": exposure, "env_to_world": (h2w[:3, :3] @ e2h).tolist(),
                     "key_light_world": (h2w[:3, :3] @ e2h @ key_light(envs[kind])[0]).tolist()}
@@ -331,6 +408,9 @@ def write_fixture(out: str | Path, config: SynthConfig | None = None) -> list[in
         atomic_write(root / "geometry" / f"{pid:03d}.landmarks.json", json.dumps([int(i) for i in lm]) + "\n")
         gt = root / "ground_truth" / f"{pid:03d}"
         write_exr(gt / "diffuse_albedo.exr", scan.diffuse_albedo)
+        write_exr(gt / "specular_albedo.exr", scan.specular_albedo)
+        write_exr(gt / "normal.exr", scan.normal_map)
+        write_scan(scan, gt / "scan", texture_format="exr")
         write_png(gt / "skin_mask.png", scan.skin_mask, srgb=False)
         atomic_write(gt / "lighting.json", json.dumps(lighting, indent=1) + "\n")
         row = {"ID": str(pid), "wears_glasses": ""}

@@ -27,7 +27,7 @@ UNIFORM, SUNRISE, COURTYARD = "EXP-1-head", "EXP-2-eyes", "EXP-3-cheeks+nose"  #
 @pytest.fixture(scope="module")
 def fixture_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("nersemble")
-    write_fixture(root, SynthConfig(subjects=2, image_height_px=192, texture_size_px=256, spp=32,
+    write_fixture(root, SynthConfig(subjects=2, image_height_px=192, texture_size_px=256, spp=32, material="lambertian",
                                     lightings=("uniform", "sunrise", "courtyard")))
     return root
 

@@ -97,3 +97,33 @@ def test_rig_geometry_and_landmark_face_frame(fixtures):
     assert max(abs(p - np.median(upper)) for p in upper) < 1.0 and np.median(upper) > np.median(lower) + 25.0
     frontal = facing_serial(cams, centre, w2s[2, :3])
     assert frontal in (reader.SERIALS[3], reader.SERIALS[4])  # the two middle cameras of the upper row
+
+
+def test_skin_fixture_specular_lobe_obeys_the_furnace_bound():
+    """``material="skin"`` renders the head's GGX lobe: under a constant environment of radiance L the diffuse term
+    leaves ρL whatever the normals (so the skin render minus the Lambertian render is the specular term alone), and
+    a lobe without Fresnel growth reflects at most k_s·L and, at roughness 0.35 seen near normal incidence, most of
+    it (directional albedo of GGX + Smith at α = 0.12 is > 0.8 up to 60°). The T-zone (higher map) is brighter."""
+    from dataclasses import replace
+
+    from nersemble_scan.synth import UNIFORM_RADIANCE, image_size, render_rig, rig, truth_scan
+    from renderers.synth_scan import synth_head
+
+    cfg = SynthConfig(material="skin", specular_f0=0.08)
+    head = truth_scan(synth_head(0, 64, 48), cfg)
+    const = replace(head, specular_albedo=np.ones_like(head.specular_albedo))  # k_s = 0.08 everywhere
+    w, h = image_size(64)
+    centre = 0.5 * (head.vertices_m.min(0) + head.vertices_m.max(0))
+    cams = [rig(h, 1.0, centre)[3]]  # a near-frontal upper camera
+    skin, lamb = (render_rig(const, cams, w, h, None, None, UNIFORM_RADIANCE, 64, 1, m)[0]
+                  for m in ("skin", "lambertian"))
+    spec = (skin - lamb).mean(axis=2) / UNIFORM_RADIANCE
+    face = lamb.mean(axis=2) > 0.05 * UNIFORM_RADIANCE
+    centre_px = np.zeros_like(face)
+    centre_px[h // 4: 3 * h // 4, w // 4: 3 * w // 4] = True  # the face, seen head-on
+    vals = spec[face & centre_px]
+    assert 0.8 * 0.08 < float(np.median(vals)) <= 0.08 * 1.02
+    assert 0.8 * 0.08 < float(vals.mean()) <= 0.08 * 1.02
+    truth_img = render_rig(head, cams, w, h, None, None, UNIFORM_RADIANCE, 64, 1, "skin")[0]
+    ratio = float(np.median(((truth_img - lamb).mean(axis=2) / UNIFORM_RADIANCE)[face & centre_px])) / 0.08
+    assert 0.6 < ratio < 1.0  # the map (0.6–1.0 on the face) scales the lobe
