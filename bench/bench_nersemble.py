@@ -36,9 +36,11 @@ CHILD = ("import resource, sys; from nersemble_scan.cli import main; rc = main(s
          "print('MAXRSS_KB', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); sys.exit(rc)")
 
 
-def _build(root: Path, out: Path, sequence: str, fit: str, texture: int) -> tuple[float, float]:
+def _build(root: Path, out: Path, sequence: str, fit: str, texture: int, specular: str = "none",
+           ) -> tuple[float, float]:
     args = ["-q", "build", "--nersemble", str(root), "--geometry", str(root / "geometry"), "--out", str(out),
-            "--sequence", sequence, "--light-fit", fit, "--texture-size", str(texture), "--detector", "none"]
+            "--sequence", sequence, "--light-fit", fit, "--texture-size", str(texture), "--detector", "none",
+            "--specular", specular if fit == "env" else "none"]
     t = time.perf_counter()
     res = subprocess.run([sys.executable, "-c", CHILD, *args], capture_output=True, text=True,
                          env=dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path)))
@@ -58,40 +60,65 @@ def main() -> None:
     ap.add_argument("--texture-size", type=int, default=256)
     ap.add_argument("--spp", type=int, default=64, help="rounded up to a power of 4 (low-discrepancy sampler)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--material", default="skin", choices=("skin", "lambertian"),
+                    help="fixture material (skin: specular map, GGX lobe, normal map; lambertian: diffuse only)")
+    ap.add_argument("--specular", nargs="+", default=["estimate", "none"], choices=("estimate", "none"),
+                    help="build modes for the env fit (the other fits always use none)")
+    ap.add_argument("--relight", action="store_true",
+                    help="also the relighting score (truth.relight_score: courtyard, sunset, studio from 3 held-out "
+                    "views) of each env build, and of the same release with true maps swapped in")
     ap.add_argument("--out", help="keep the fixtures and releases here (default: a temporary folder)")
     args = ap.parse_args()
 
     from nersemble_scan.synth import LIGHTING_SEQUENCES, SynthConfig, image_size, write_fixture
-    from nersemble_scan.truth import score_scan
+    from nersemble_scan.truth import RelightConfig, relight_score, score_scan, truth_in_scan_frame, with_maps
+    from renderers.scan import load_scan
 
     base = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench_nersemble_"))
     w, h = image_size(args.height)
     print(f"images {w}x{h}, texture {args.texture_size}^2, {args.spp} spp, 16 views; fixtures under {base}")
-    header = (f"{'layout':6} {'lighting':10} {'fit':4} {'skin dB':>8} {'cov dB':>7} {'spread':>7} {'sun err':>8} "
-              f"{'sun share':>14} {'>=1':>6} {'flag':>5} {'time s':>7} {'peak MB':>8}")
+    header = (f"{'layout':6} {'lighting':10} {'fit':4} {'spec':8} {'skin dB':>8} {'cov dB':>7} {'spread':>7} "
+              f"{'sun err':>8} {'sun share':>14} {'>=1':>6} {'ks err':>7} {'rough':>5} {'flag':>5} {'time s':>7} "
+              f"{'peak MB':>8}")
     print(header)
     for layout in args.layouts:
         root = base / f"fixture_{layout}"
         t = time.perf_counter()
         write_fixture(root, SynthConfig(subjects=1, seed=args.seed, layout=layout, image_height_px=args.height,
                                         texture_size_px=max(256, args.texture_size), spp=args.spp,
-                                        lightings=tuple(args.lightings)))
+                                        lightings=tuple(args.lightings), material=args.material))
         print(f"# {layout} fixture written in {time.perf_counter() - t:.1f} s")
         for seq, lighting in zip(LIGHTING_SEQUENCES, args.lightings, strict=False):
             for fit in args.fits:
-                rel = base / f"release_{layout}_{lighting}_{fit}"
-                wall, mb = _build(root, rel, seq, fit, args.texture_size)
-                sc = score_scan(rel / "nersemble_001", root, 1)
-                q = json.loads((rel / "nersemble_001" / "nersemble_scan.json").read_text()).get("quality", {})
-                sun = f"{sc['sun_error_deg']:7.1f}°" if "sun_error_deg" in sc else f"{'-':>8}"
-                share = (f"{sc['sun_share_est']:.3f}/{sc['sun_share_true']:.3f}" if "sun_share_est" in sc
-                         else "-")
-                print(f"{layout:6} {lighting:10} {fit:4} {sc['psnr_skin_db']:8.2f} {sc['psnr_covered_db']:7.2f} "
-                      f"{sc['ratio_spread']:7.3f} {sun} {share:>14} {sc['clipped_frac']:6.3f} "
-                      f"{'yes' if q.get('flagged') else 'no':>5} {wall:7.1f} {mb:8.0f}", flush=True)
-                if q.get("flagged"):
-                    print(f"#   flagged: {'; '.join(q['reasons'])}")
-
+                for spec in (args.specular if fit == "env" else ["none"]):
+                    rel = base / f"release_{layout}_{lighting}_{fit}_{spec}"
+                    wall, mb = _build(root, rel, seq, fit, args.texture_size, spec)
+                    d = rel / "nersemble_001"
+                    sc = score_scan(d, root, 1)
+                    q = json.loads((d / "nersemble_scan.json").read_text()).get("quality", {})
+                    sun = f"{sc['sun_error_deg']:7.1f}°" if "sun_error_deg" in sc else f"{'-':>8}"
+                    share = (f"{sc['sun_share_est']:.3f}/{sc['sun_share_true']:.3f}" if "sun_share_est" in sc
+                             else "-")
+                    print(f"{layout:6} {lighting:10} {fit:4} {spec:8} {sc['psnr_skin_db']:8.2f} "
+                          f"{sc['psnr_covered_db']:7.2f} {sc['ratio_spread']:7.3f} {sun} {share:>14} "
+                          f"{sc['clipped_frac']:6.3f} {sc['specular_rel_err']:7.3f} {sc['roughness_est']:5.2f} "
+                          f"{'yes' if q.get('flagged') else 'no':>5} {wall:7.1f} {mb:8.0f}", flush=True)
+                    if q.get("flagged"):
+                        print(f"#   flagged: {'; '.join(q['reasons'])}")
+                    if args.relight and fit == "env":
+                        est, truth = load_scan(d), truth_in_scan_frame(d, root, 1)
+                        cfg = RelightConfig(height_px=args.height)
+                        for name, which in (("release", ()), ("+ true albedo", ("diffuse",)),
+                                            ("+ true specular", ("specular",)),
+                                            ("+ true albedo, specular", ("diffuse", "specular")),
+                                            ("+ true maps", ("diffuse", "specular", "normal"))):
+                            if spec == "none" or not which:
+                                t = time.perf_counter()
+                                r = relight_score(d, root, 1, cfg, scan=with_maps(est, truth, which))
+                                per = " ".join(f"{k} {v:.2f}" for k, v in r["image_psnr_db"].items())
+                                print(f"#   relight {name:26} mean {r['image_psnr_mean_db']:6.2f} min "
+                                      f"{r['image_psnr_min_db']:6.2f} dB ({time.perf_counter() - t:.0f} s): {per}",
+                                      flush=True)
 
 if __name__ == "__main__":
     main()

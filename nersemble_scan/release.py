@@ -41,6 +41,7 @@ from nersemble_scan.select import (
     write_selection,
 )
 from nersemble_scan.shfit import fit_sh_albedo
+from nersemble_scan.specular import SpecularConfig, SpecularFit, fit_specular
 from renderers.camera import camera_centre, pixel_rays, project_points
 from renderers.scan import MaterialParams, Scan, load_scan, write_scan
 
@@ -50,6 +51,7 @@ RECORD_NAME = "nersemble_scan.json"
 COVERAGE_NAME = "coverage.png"
 PREVIEW_NAME = "diffuse_albedo_preview.png"
 LIGHT_NAME = "light_env.exr"
+SPECULAR_CONFIDENCE_NAME = "specular_confidence.png"
 MANIFEST_NAME = "manifest.parquet"
 README_NAME = "README.md"
 CHECKSUMS_NAME = "checksums.sha256"
@@ -76,6 +78,8 @@ class BuildConfig:
     min_views: int = 8
     fusion: FusionConfig = field(default_factory=FusionConfig)
     env: EnvFitConfig = field(default_factory=EnvFitConfig)
+    specular: str = "none"  # "estimate" (specular.py; needs light_fit env) or "none" (the documented default map)
+    specular_config: SpecularConfig = field(default_factory=SpecularConfig)
 
 
 # Quality limits (docs/nersemble_scan.md, "Quality flags"): a subject beyond any of them is flagged in the manifest
@@ -146,6 +150,22 @@ def _landmarks(rc: Raycaster, mesh, cams: dict[str, reader.Camera], images: dict
     return lift_landmarks(rc, mesh, cam.K_for(img.shape[1], img.shape[0]), cam.world_to_camera, lm2d)
 
 
+def _estimate_specular(rc: Raycaster, s, views: list[View], fused, efit, to_scan: np.ndarray, env_cfg: EnvFitConfig,
+                       skin_m: np.ndarray, cfg: BuildConfig) -> tuple[SpecularFit, np.ndarray]:
+    """Specular k_s and roughness under the fitted light (specular.py), and the diffuse albedo with the specular
+    part removed (texels seen by fewer than two views keep the env fit's albedo)."""
+    by_serial = {v.serial: camera_centre(v.world_to_camera) for v in views}
+    centres = np.stack([by_serial[serial] for serial in fused.samples.serials])
+    skin = fused.covered[s.rows, s.cols] & (skin_m > 0.5)
+    spec = fit_specular(rc, s.points_m, s.normals, centres, fused.samples.values, fused.samples.weights, efit,
+                        to_scan[:3, :3], env_cfg.height_px, skin, s.rows, s.cols, cfg.texture_size_px,
+                        cfg.specular_config)
+    floor = 0.02 * np.mean(efit.irradiance[skin], axis=0, keepdims=True) if skin.any() else 1e-6
+    rho = math.pi * spec.diffuse_radiance / np.maximum(efit.irradiance, floor)
+    seen = (fused.samples.weights > 0).sum(0) >= 2
+    return spec, np.where(seen[:, None], rho, efit.albedo)
+
+
 def convert_subject(root: Path, geometry_dir: Path, sel: Selection, cfg: BuildConfig, out: Path) -> dict[str, Any]:
     """Convert one selected subject into the scan folder ``out`` (written in place); returns its record."""
     fcfg = replace(cfg.fusion, texture_size_px=cfg.texture_size_px)
@@ -210,7 +230,9 @@ def convert_subject(root: Path, geometry_dir: Path, sel: Selection, cfg: BuildCo
     fit_w = fused.weight_sum[s.rows, s.cols] * (skin_m > 0.5)
     if fit_w.sum() <= 0:
         fit_w = fused.weight_sum[s.rows, s.cols]
-    irradiance, residual, light_map = None, math.nan, None
+    irradiance, residual, light_map, spec = None, math.nan, None, None
+    if cfg.specular not in ("estimate", "none"):
+        raise ValueError(f"unknown specular mode {cfg.specular!r}; use estimate or none")
     if cfg.light_fit == "env":
         env_cfg = replace(cfg.env, white_level=cfg.white_level)
         # the light fit sees the whole covered head: the landmark skin mask is the inner face, and without the sides,
@@ -223,6 +245,8 @@ def convert_subject(root: Path, geometry_dir: Path, sel: Selection, cfg: BuildCo
         key = efit.sun_direction if efit.sun_direction is not None else key_direction(efit.light)
         light["key_light_scan"] = [float(x) for x in key]
         light["note"] = "visibility by ray tests; interreflection ignored"
+        if cfg.specular == "estimate":
+            spec, albedo_m = _estimate_specular(rc, s, views, fused, efit, to_scan, env_cfg, skin_m, cfg)
     elif cfg.light_fit == "sh":
         fit = fit_sh_albedo(fused.texture[s.rows, s.cols], normals_scan, fit_w, fused.samples.values,
                             fused.inlier_weights, white_level=cfg.white_level)
@@ -246,14 +270,20 @@ def convert_subject(root: Path, geometry_dir: Path, sel: Selection, cfg: BuildCo
     normals = mesh.normals @ to_scan[:3, :3].T
     sid = scan_id_for(sel.pid)
     diffuse = np.maximum(up(albedo, size), 0.0).astype(np.float32)
+    material, spec_map = MaterialParams(), default_specular(size)
+    if spec is not None:
+        material = replace(material, specular_roughness=spec.roughness)
+        k_img = dilate_fill(s.to_image(spec.k_s / np.float32(material.specular_f0)), fused.covered)
+        spec_map = np.repeat(np.maximum(up(k_img, size), 0.0)[..., None], 3, axis=2).astype(np.float32)
     scan = Scan(
         scan_id=sid, root=out, vertices_m=vertices, faces=mesh.faces, uvs=mesh.uvs, vertex_normals=normals,
-        diffuse_albedo=diffuse, specular_albedo=default_specular(size), normal_map=geometry_normal_map(size),
+        diffuse_albedo=diffuse, specular_albedo=spec_map, normal_map=geometry_normal_map(size),
         skin_mask=up(skin_full, size, is_mask=True), landmarks68_m=None if lm3d is None else lm3d @ to_scan[:3, :3].T
-        + to_scan[:3, 3], landmarks68_vertex_ids=landmark_ids, material=MaterialParams(), licence=cfg.licence,
+        + to_scan[:3, 3], landmarks68_vertex_ids=landmark_ids, material=material, licence=cfg.licence,
         source=(f"NeRSemble participant {sel.pid:03d}, {sel.sequence} frame {sel.frame}; diffuse estimated (fusion of "
                 f"{len(fused.views_used())} views, delighter {delighter.name}, light fit {cfg.light_fit}); "
-                "specular default; normal from geometry; see nersemble_scan.json"),
+                f"specular {'estimated' if spec is not None else 'default'}; normal from geometry; see "
+                "nersemble_scan.json"),
         source_vertex_ids=mesh.source_vertex_ids,
     )
     write_scan(scan, out, texture_format=cfg.texture_format)
@@ -261,6 +291,10 @@ def convert_subject(root: Path, geometry_dir: Path, sel: Selection, cfg: BuildCo
         write_png(out / PREVIEW_NAME, np.clip(diffuse, 0.0, 1.0), srgb=True)
     if light_map is not None:
         write_exr(out / LIGHT_NAME, light_map)
+    if spec is not None:
+        light["specular"] = spec.to_json()
+        write_png(out / SPECULAR_CONFIDENCE_NAME, up(dilate_fill(s.to_image(spec.confidence), fused.covered), size,
+                                                    is_mask=True), srgb=False, bits=8)
     n_views = max(len(views), 1)
     write_png(out / COVERAGE_NAME, up(np.clip(fused.inlier_views / n_views, 0, 1), size, is_mask=True), srgb=False,
               bits=8)
@@ -280,7 +314,10 @@ def convert_subject(root: Path, geometry_dir: Path, sel: Selection, cfg: BuildCo
                                     "none": "estimated (multi-view fusion, per-view delighting)"}[cfg.light_fit]
                  + ("; unclipped EXR, clipped sRGB preview in " + PREVIEW_NAME if cfg.texture_format == "exr" else
                     "; clipped to [0, 1] (PNG)"),
-                 "specular_albedo": "default (1.0 x material.specular_f0 = 0.028)",
+                 "specular_albedo": ("estimated (GGX lobe fitted to the views' view-dependent signal under the fitted "
+                                     f"light, roughness {spec.roughness:.2f}; confidence in "
+                                     f"{SPECULAR_CONFIDENCE_NAME})" if spec is not None else
+                                     "default (1.0 x material.specular_f0 = 0.028)"),
                  "normal": "geometry (flat tangent-space map; shading normals are the mesh's)",
                  "skin_mask": "fused from per-view landmark skin masks (datagen.face_masks)" if lm3d is not None
                  else "all ones (no landmarks)",

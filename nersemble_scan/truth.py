@@ -8,24 +8,38 @@ fraction of covered texels at or above 1 in some channel (``clipped_frac``). Lig
 the fitted key light and the true sun (``hdri.frequency.sun_direction`` of the map, ``sun_error_deg``, scan frame)
 and the sun share of the frontal irradiance (``envfit.sun_share``, cone of 20° about the true sun), for maps with a
 sun (frequency class ``high``: ``sunrise``, ``studio``) of the fitted light and of the true environment
-resampled to the same grid (``sun_share_est`` / ``sun_share_true``).
+resampled to the same grid (``sun_share_est`` / ``sun_share_true``). Other maps (:func:`map_errors`, fixtures that
+keep ``ground_truth/<pid>/scan``): k_s = map × F0 median relative error (``specular_rel_err``), the normal map's
+median angular error (``normal_err_deg``), the roughness (``roughness_est`` / ``roughness_true``).
+
+Relighting (:func:`relight_score`, issue 20): the release scan and the ground-truth head (moved into the scan
+frame) rendered with the toolkit's Mitsuba backend and shared material under held-out maps (``courtyard``,
+``sunset``, ``studio``; key light turned 45° to the side, exposed for a frontal irradiance of 0.8π) from held-out
+views (35° above, 70° to the side, 40° below; 1 m, the rig's field), same sampler seed for both (correlated
+noise), compared on the face (the truth's skin mask where both cover the pixel fully) by sRGB PSNR after the
+6-parameter colour fit. :func:`with_maps` swaps true maps into the release to measure what each map buys.
 """
 
 from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass, replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from datagen.metrics import evaluate
-from hdri.frequency import frequency_class, frequency_score, sun_direction
+from hdri.frequency import frequency_class, frequency_score, key_light, sun_direction
 from hdri.library import builtin_hdri_dir, load_map
-from hdri.sphere import luminance, resample_equirect
+from hdri.sampler import frontal_exposure
+from hdri.sphere import luminance, resample_equirect, rotation_y
 from manifests.imageio import read_exr, read_png, srgb_encode
 from nersemble_scan.envfit import sun_share
-from renderers.scan import load_scan
+from renderers.camera import orbit_camera
+from renderers.scan import Scan, load_scan
+from renderers.scene import CameraSpec, EnvironmentSpec, RenderSpec, Scene
 
 
 def score_scan(scan_dir: str | Path, fixture_root: str | Path, pid: int) -> dict[str, float]:
@@ -46,6 +60,8 @@ def score_scan(scan_dir: str | Path, fixture_root: str | Path, pid: int) -> dict
     }
     ratio = luminance(est[mask]) / np.maximum(luminance(gt[mask]), 1e-4)
     out["ratio_spread"] = float(ratio.std() / ratio.mean())
+    if (gt_dir / "scan").is_dir():  # fixtures since issue 20: every map
+        out.update(map_errors(scan, load_scan(gt_dir / "scan"), resample(mask.astype(np.float32), mask.shape[0]) > 0.5))
     lighting = json.loads((gt_dir / "lighting.json").read_text())["sequences"][record["sequence"]]
     light_path = d / "light_env.exr"
     env = (load_map(builtin_hdri_dir() / f"{lighting['hdri']}.exr") * lighting["exposure"]
@@ -59,4 +75,144 @@ def score_scan(scan_dir: str | Path, fixture_root: str | Path, pid: int) -> dict
         truth = resample_equirect(env, light.shape[0], light.shape[1], rot @ np.asarray(lighting["env_to_world"]))
         out["sun_share_est"] = sun_share(light, true_key)
         out["sun_share_true"] = sun_share(truth, true_key)
+    return out
+
+
+# --------------------------------------------------------------------------- relighting under held-out light and views
+
+HELD_OUT_LIGHTS = ("courtyard", "sunset", "studio")  # bundled HDRIs; the fixture's sequences use uniform and sunrise
+HELD_OUT_VIEWS_DEG = ((35.0, 0.0), (0.0, 70.0), (-40.0, 0.0))  # (pitch, yaw): above, to the side, below; none of the 16
+HELD_OUT_KEY_AZIMUTH_DEG = 45.0  # each map's key light is turned 45° to the subject's left of the face
+RELIGHT_DISTANCE_M = 1.0
+
+
+@dataclass(frozen=True)
+class RelightConfig:
+    """Held-out renders: images ``height_px`` high (NeRSemble aspect), the rig's field, ``spp`` samples (Mitsuba,
+    the shared material, ``max_bounces`` scattering events), the lights and views above."""
+
+    height_px: int = 192
+    spp: int = 64
+    max_bounces: int = 2
+    lights: tuple[str, ...] = HELD_OUT_LIGHTS
+    views_deg: tuple[tuple[float, float], ...] = HELD_OUT_VIEWS_DEG
+    seed: int = 7
+
+
+def truth_in_scan_frame(scan_dir: str | Path, fixture_root: str | Path, pid: int) -> Scan:
+    """The fixture's ground-truth head (``ground_truth/<pid>/scan``, head frame, every map as rendered) moved into
+    the release scan's frame (``world_to_scan`` of the release record after the fixture's ``head_to_world``)."""
+    d, gt_dir = Path(scan_dir), Path(fixture_root) / "ground_truth" / f"{int(pid):03d}"
+    record = json.loads((d / "nersemble_scan.json").read_text())
+    lighting = json.loads((gt_dir / "lighting.json").read_text())
+    m = np.asarray(record["geometry"]["world_to_scan"]) @ np.asarray(lighting["head_to_world"])
+    truth = load_scan(gt_dir / "scan")
+    rot, t = m[:3, :3], m[:3, 3]
+    lm = None if truth.landmarks68_m is None else truth.landmarks68_m @ rot.T + t
+    return replace(truth, vertices_m=truth.vertices_m @ rot.T + t, vertex_normals=truth.vertex_normals @ rot.T,
+                   landmarks68_m=lm)
+
+
+def resample(img: np.ndarray, size: int) -> np.ndarray:
+    """A map at ``size``² (area average down, bilinear up; signed values kept, unlike the release's upsampler)."""
+    a = np.asarray(img, np.float32)
+    if a.shape[0] == size:
+        return a
+    return cv2.resize(a, (size, size), interpolation=cv2.INTER_AREA if size < a.shape[0] else cv2.INTER_LINEAR)
+
+
+def with_maps(scan: Scan, donor: Scan, which: tuple[str, ...]) -> Scan:
+    """``scan`` with the maps named in ``which`` (``diffuse``, ``specular``, ``normal``) taken from ``donor`` (same UV
+    layout; resampled to ``scan``'s size); ``specular`` brings the donor's roughness and F0 with it."""
+    size = scan.diffuse_albedo.shape[0]
+    out = scan
+    if "diffuse" in which:
+        out = replace(out, diffuse_albedo=resample(donor.diffuse_albedo, size))
+    if "specular" in which:
+        out = replace(out, specular_albedo=resample(donor.specular_albedo, size), material=replace(
+            out.material, specular_roughness=donor.material.specular_roughness,
+            specular_f0=donor.material.specular_f0))
+    if "normal" in which:
+        n = resample(donor.normal_map, size)
+        out = replace(out, normal_map=(n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-8)))
+    return out
+
+
+def held_out_scene(scan_dir: Path, light: str, view_deg: tuple[float, float], centre_m: np.ndarray,
+                   cfg: RelightConfig) -> tuple[Scene, np.ndarray]:
+    """A renderer scene (scan frame) for one held-out light and view, and the exposed map to render it with."""
+    from nersemble_scan.synth import VERTICAL_FIELD_M, image_size
+
+    env_path = builtin_hdri_dir() / f"{light}.exr"
+    env = load_map(env_path)
+    key = key_light(env)[0]
+    e2w = rotation_y(math.radians(HELD_OUT_KEY_AZIMUTH_DEG) - math.atan2(key[0], key[2]))
+    exposure = frontal_exposure(env, e2w)
+    w, h = image_size(cfg.height_px)
+    f = h * RELIGHT_DISTANCE_M / VERTICAL_FIELD_M
+    k = ((f, 0.0, w / 2.0), (0.0, f, h / 2.0), (0.0, 0.0, 1.0))
+    w2c = orbit_camera(centre_m, RELIGHT_DISTANCE_M, *view_deg)
+    scene = Scene(scan=scan_dir, camera=CameraSpec(width=w, height=h, K=k, world_to_camera=w2c.tolist()),
+                  environment=EnvironmentSpec(hdri=env_path, env_to_world=e2w.tolist(), exposure=exposure),
+                  render=RenderSpec(spp=cfg.spp, seed=cfg.seed, max_bounces=cfg.max_bounces))
+    return scene, (env * exposure).astype(np.float32)
+
+
+def relight_images(scan: Scan, truth: Scan, scan_dir: Path, cfg: RelightConfig) -> list[dict]:
+    """Per (light, view): the estimate's and the truth's renders (linear), the face region (the truth's skin mask
+    where both are fully covered)."""
+    from renderers.mitsuba_backend import render_beauty, render_first_hit
+
+    centre = 0.5 * (truth.vertices_m.min(0) + truth.vertices_m.max(0))
+    out = []
+    for light in cfg.lights:
+        for view in cfg.views_deg:
+            scene, env = held_out_scene(scan_dir, light, view, centre, cfg)
+            est, ref = render_beauty(scene, scan, env), render_beauty(scene, truth, env)
+            aux_t, aux_e = render_first_hit(scene, truth, None), render_first_hit(scene, scan, None)
+            face = (aux_t["R"] > 0.5) & (aux_t["A"] > 0.999) & (aux_e["A"] > 0.999)
+            out.append({"light": light, "view": view, "estimate": est, "truth": ref, "face": face})
+    return out
+
+
+def image_psnr_db(estimate: np.ndarray, truth: np.ndarray, face: np.ndarray) -> float:
+    """sRGB PSNR on the face region after the 6-parameter colour fit (``datagen.metrics.evaluate``)."""
+    enc = [srgb_encode(np.clip(x, 0.0, 1.0)) for x in (estimate, truth)]
+    return evaluate(enc[0], enc[1], face, with_lpips=False).psnr_db
+
+
+def map_errors(scan: Scan, truth: Scan, mask_uv: np.ndarray) -> dict[str, float]:
+    """Each map against truth on the texels of ``mask_uv`` (the release's texture size): specular k_s (map × F0)
+    median relative error, normal map median angular error (tangent space, degrees); albedo PSNR is
+    :func:`score_scan`'s."""
+    size = mask_uv.shape[0]
+    ks_t = resample(truth.specular_albedo, size).mean(axis=2) * truth.material.specular_f0
+    ks_e = resample(scan.specular_albedo, size).mean(axis=2) * scan.material.specular_f0
+    n_t, n_e = resample(truth.normal_map, size), resample(scan.normal_map, size)
+    cos = (n_t * n_e).sum(-1) / np.maximum(np.linalg.norm(n_t, axis=-1) * np.linalg.norm(n_e, axis=-1), 1e-8)
+    rel = np.abs(ks_e - ks_t)[mask_uv] / np.maximum(ks_t[mask_uv], 1e-6)
+    return {"specular_rel_err": float(np.median(rel)),
+            "normal_err_deg": float(np.degrees(np.median(np.arccos(np.clip(cos[mask_uv], -1.0, 1.0))))),
+            "roughness_est": float(scan.material.specular_roughness),
+            "roughness_true": float(truth.material.specular_roughness)}
+
+
+def relight_score(scan_dir: str | Path, fixture_root: str | Path, pid: int, cfg: RelightConfig | None = None,
+                  scan: Scan | None = None) -> dict:
+    """The relighting score of a built scan (or of ``scan``, e.g. the release with some true maps swapped in):
+    image PSNR on the face per held-out (light, view) and their mean / min, plus :func:`map_errors` on the skin
+    texels the release covers."""
+    cfg = cfg or RelightConfig()
+    d = Path(scan_dir)
+    est = scan if scan is not None else load_scan(d)
+    truth = truth_in_scan_frame(d, fixture_root, pid)
+    rows = relight_images(est, truth, d, cfg)
+    per = {f"{r['light']}@{r['view'][0]:+.0f}/{r['view'][1]:+.0f}": image_psnr_db(r["estimate"], r["truth"], r["face"])
+           for r in rows}
+    gt_dir = Path(fixture_root) / "ground_truth" / f"{int(pid):03d}"
+    cov = read_png(d / "coverage.png") > 0
+    skin = resample(read_png(gt_dir / "skin_mask.png"), cov.shape[0]) > 0.5
+    out = {"image_psnr_db": per, "image_psnr_mean_db": float(np.mean(list(per.values()))),
+           "image_psnr_min_db": float(np.min(list(per.values())))}
+    out.update(map_errors(est, truth, skin & cov & (resample(est.skin_mask, cov.shape[0]) > 0.5)))
     return out

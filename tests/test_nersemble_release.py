@@ -184,3 +184,23 @@ def test_landmarks_detected_and_lifted_when_the_mesh_has_none(fixture_root, tmp_
     assert "lifted" in rec["geometry"]["landmarks"] and "landmarks" in rec["geometry"]["scan_frame"]
     assert used[0] == frontal_serial(cams)  # first the rig's frontal camera, then the one the face looks at
     assert used[-1] in rec["geometry"]["landmarks"]
+
+
+def test_relighting_score_sees_the_maps(uniform_release, fixture_root):
+    """The relighting score (truth.relight_score) renders the release and the true head under a held-out map from a
+    held-out view. The release with every true map swapped in is the true head (same mesh, same sampler seed): it
+    must agree far beyond the noise, which checks the frames (head → world → scan) and the face region. This
+    fixture is Lambertian, so the release's default specular (k_s 0.028) is a visible error under the studio key
+    light, and swapping in the true (zero) specular map must buy several dB; its map error is reported as total."""
+    from nersemble_scan.truth import RelightConfig, relight_score, truth_in_scan_frame, with_maps
+
+    d = uniform_release / "nersemble_001"
+    cfg = RelightConfig(height_px=96, spp=16, lights=("studio",), views_deg=((35.0, 0.0), (0.0, 70.0)))
+    est, truth = load_scan(d), truth_in_scan_frame(d, fixture_root, 1)
+    same = relight_score(d, fixture_root, 1, cfg, scan=with_maps(est, truth, ("diffuse", "specular", "normal")))
+    assert same["image_psnr_min_db"] > 60.0 and same["specular_rel_err"] == 0.0
+    default_spec = relight_score(d, fixture_root, 1, cfg, scan=with_maps(est, truth, ("diffuse",)))
+    true_spec = relight_score(d, fixture_root, 1, cfg, scan=with_maps(est, truth, ("diffuse", "specular")))
+    print(f"relight studio: default specular {default_spec['image_psnr_db']}, true {true_spec['image_psnr_db']}")
+    assert true_spec["image_psnr_min_db"] > default_spec["image_psnr_min_db"] + 3.0
+    assert default_spec["specular_rel_err"] > 1e3  # k_s 0.028 where the truth has none

@@ -1,0 +1,225 @@
+"""Specular albedo and roughness from the views' view-dependent signal, jointly with the diffuse albedo
+(docs/nersemble_scan.md, step 5b; issue 20).
+
+With the light fitted (``envfit``: the cells of the coarse environment and the directional sun, scan frame) and the
+geometry known, the renderers' material (renderers/material.py: Lambertian + one GGX lobe with Smith masking, no
+Fresnel growth, ``alpha = r**2``) predicts each observation of texel ``x`` from view ``v`` as::
+
+    I_v(x) = ρ(x) E(x) / π  +  k_s(x) · S_v(x; r),
+    S_v(x; r) = Σ_j L_j V(x, ω_j) cos θ_j Δω_j · D(h_vj) G(ω_j, ω_v) / (4 cos θ_j cos θ_v)   (+ the sun's term)
+
+linear in ``ρ`` and ``k_s`` for a fixed roughness ``r``. ``E`` does not depend on the view, so per texel the mean
+over the views takes ``ρ`` and the deviations from it take ``k_s`` alone (weighted least squares with the fusion's
+sample weights ``w̃``, normalised per texel)::
+
+    k̂(x) = Σ_v w̃ ⟨I_v − Ī, S_v − S̄⟩ / Σ_v w̃ |S_v − S̄|²,    ρ(x) = π (Ī − k_s S̄) / E
+
+- **Roughness**: one global value, a grid search (``SpecularConfig.roughness_grid``) for the least relative residual
+  on the skin texels that see a highlight (``max_fit_texels`` of them, evenly spread).
+- **Regularisation** (non-negative, smooth, regional where few views see a highlight): each texel's ``k̂`` comes with
+  its precision ``W = n_eff · Σ_v w̃ |S_v − S̄|² / (3 Ī²) / noise_rel²`` (how strongly the views' lobe differs, in
+  units of the relative image noise); the map is the normalised convolution
+  ``k = (G_σ * (W k̂) + τ k_reg) / (G_σ * W + τ)`` with ``τ = 1 / prior_std²`` and ``k_reg`` the same convolution at
+  the regional scale (``regional_sigma_px``; the skin median where even that has no support), clipped at 0.
+  ``confidence = G_σ * W / (G_σ * W + τ)`` is written as ``specular_confidence.png``.
+- The diffuse albedo is then solved with the specular part removed: highlights no longer raise it.
+
+All samples the fusion kept (not only its luminance inliers: a highlight is exactly the view that disagrees) enter.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import gaussian_filter
+
+from hdri.sphere import luminance, pixel_solid_angles
+from nersemble_scan.envfit import EnvFit, light_grid, transfer
+from nersemble_scan.raycast import Raycaster
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SpecularConfig:
+    roughness_grid: tuple[float, ...] = (0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.6)
+    max_fit_texels: int = 6000  # skin texels of the roughness search
+    noise_rel: float = 0.02  # relative noise of one observation (camera + codec + model error)
+    prior_std: float = 0.03  # prior std of k_s around its regional value
+    sigma_px: float = 1.0  # smoothing of the per-texel estimates, in texels at 256² (scaled with the texture)
+    regional_sigma_px: float = 12.0  # the regional value's scale, in texels at 256²
+    chunk_texels: int = 2048
+    normal_offset_m: float = 5e-4
+
+
+@dataclass(frozen=True)
+class SpecularFit:
+    """``k_s`` (M,) per texel (regularised), ``confidence`` (M,) in [0, 1], ``roughness`` (global),
+    ``diffuse_radiance`` (M, 3) = Ī − k_s S̄ (the views' mean with the specular part removed; ρ = π · it / E), the
+    per-roughness search residuals, the skin median k_s."""
+
+    k_s: np.ndarray
+    confidence: np.ndarray
+    roughness: float
+    diffuse_radiance: np.ndarray
+    search: dict[float, float]
+    k_s_skin_median: float
+
+    def to_json(self) -> dict:
+        return {"model": "GGX (Smith), no Fresnel growth, alpha = r^2 (renderers/material.py)",
+                "roughness": float(self.roughness), "k_s_skin_median": float(self.k_s_skin_median),
+                "roughness_search_residual": {f"{r:.3f}": float(v) for r, v in sorted(self.search.items())},
+                "confidence_mean": float(self.confidence.mean()) if len(self.confidence) else 0.0}
+
+
+def smith_g1(cos_t: np.ndarray, a2: float) -> np.ndarray:
+    c = np.clip(cos_t, 1e-4, 1.0)
+    return 2.0 / (1.0 + np.sqrt(1.0 + a2 * (1.0 - c * c) / (c * c)))
+
+
+def ggx_lobe(cos_i: np.ndarray, cos_o: np.ndarray, cos_h: np.ndarray, roughness: float) -> np.ndarray:
+    """``D(h) G(i, o) / (4 cos_i cos_o)`` per unit k_s (the renderers' lobe, alpha = roughness²)."""
+    a2 = float(roughness) ** 4
+    d = a2 / (math.pi * (cos_h * cos_h * (a2 - 1.0) + 1.0) ** 2)
+    return d * smith_g1(cos_i, a2) * smith_g1(cos_o, a2) / (4.0 * np.maximum(cos_i, 1e-4) * np.maximum(cos_o, 1e-4))
+
+
+def sky_and_sun(efit: EnvFit, height_px: int) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """The fitted light as (J, 3) cell radiance without the sun (``light_env.exr`` holds the sun in its cell), the
+    sun's direction (scan frame) and irradiance at normal incidence."""
+    cells = np.asarray(efit.light, np.float64).copy()
+    if efit.sun_direction is not None:
+        from hdri.sphere import direction_to_uv
+
+        u, v = direction_to_uv(np.asarray(efit.sun_direction))
+        j, i = min(int(v * height_px), height_px - 1), min(int(u * 2 * height_px), 2 * height_px - 1)
+        cells[j, i] -= np.asarray(efit.sun_rgb) / pixel_solid_angles(height_px, 2 * height_px)[j]
+    return cells.reshape(-1, 3), efit.sun_direction, efit.sun_rgb
+
+
+def lobe_signal(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_centres: np.ndarray,
+                efit: EnvFit, to_scan_rot: np.ndarray, height_px: int, roughness: tuple[float, ...],
+                cfg: SpecularConfig) -> np.ndarray:
+    """(R, V, M, 3) float32: ``S_v(x; r)`` for every roughness, view and texel (world-frame points and normals)."""
+    sky, sun_dir, sun_rgb = sky_and_sun(efit, height_px)
+    dirs_scan, omega = light_grid(height_px)
+    dirs = dirs_scan @ np.asarray(to_scan_rot, np.float64)
+    sun_w = None if sun_dir is None else (np.asarray(sun_dir) @ np.asarray(to_scan_rot, np.float64))
+    m, nv = len(points_m), len(cam_centres)
+    out = np.zeros((len(roughness), nv, m, 3), np.float32)
+    sky32 = sky.astype(np.float32)
+    for s in range(0, m, cfg.chunk_texels):
+        sl = slice(s, s + cfg.chunk_texels)
+        p, n = points_m[sl], normals[sl]
+        t = transfer(rc, p, n, dirs, omega, cfg.normal_offset_m)  # V cos Δω  (c, J) float32
+        lit = t > 0
+        cos_i = (n @ dirs.T).astype(np.float32)
+        g1_i = [smith_g1(cos_i, float(r) ** 4) for r in roughness]
+        t_sun = None
+        if sun_w is not None:
+            t_sun = transfer(rc, p, n, sun_w[None], np.ones(1), cfg.normal_offset_m)[:, 0].astype(np.float64)
+            cos_is = n @ sun_w
+        for v, c in enumerate(cam_centres):
+            wo = c[None, :] - p
+            wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+            cos_o = (n * wo).sum(1)
+            # cos θ_h = n·(ω_i + ω_o) / |ω_i + ω_o| without forming the half vectors
+            cos_h = (cos_i + cos_o[:, None].astype(np.float32)) / np.sqrt(
+                np.maximum(2.0 + 2.0 * (wo @ dirs.T), 1e-8)).astype(np.float32)
+            front = (cos_o > 0)[:, None]
+            if t_sun is not None:
+                cos_hs = (cos_is + cos_o) / np.sqrt(np.maximum(2.0 + 2.0 * (wo @ sun_w), 1e-8))
+            for k, r in enumerate(roughness):
+                a2 = float(r) ** 4
+                d = a2 / (math.pi * (cos_h * cos_h * (a2 - 1.0) + 1.0) ** 2)
+                f = np.where(lit & front, t * d * g1_i[k] / (4.0 * np.maximum(cos_i, 1e-4)), 0.0).astype(np.float32)
+                sig = (f @ sky32) * (smith_g1(cos_o, a2) / np.maximum(cos_o, 1e-4))[:, None]
+                if t_sun is not None:
+                    fs = ggx_lobe(cos_is, cos_o, cos_hs, r) * (cos_o > 0)
+                    sig = sig + (t_sun * fs)[:, None] * np.asarray(sun_rgb)[None, :]
+                out[k, v, sl] = sig
+    return out
+
+
+def per_texel(values: np.ndarray, weights: np.ndarray, sig: np.ndarray) -> tuple[np.ndarray, ...]:
+    """(k̂, precision W without the noise scale, relative residual, Ī (M, 3), S̄ (M, 3)) of the closed form."""
+    w = weights.astype(np.float64)
+    wsum = w.sum(0)
+    wt = w / np.maximum(wsum, 1e-12)[None]
+    i_bar = np.einsum("vm,vmc->mc", wt, values)
+    s_bar = np.einsum("vm,vmc->mc", wt, sig)
+    di, ds = values - i_bar[None], sig - s_bar[None]
+    num = np.einsum("vm,vmc->m", wt, di * ds)
+    den = np.einsum("vm,vmc->m", wt, ds * ds)
+    k = num / np.maximum(den, 1e-20)
+    kp = np.maximum(k, 0.0)
+    res = np.einsum("vm,vmc->m", wt, (di - kp[None, :, None] * ds) ** 2)
+    scale = np.maximum(luminance(i_bar), 1e-6) ** 2
+    n_eff = wsum**2 / np.maximum((w * w).sum(0), 1e-20)
+    return k, n_eff * den / (3.0 * scale), res / scale, i_bar, s_bar
+
+
+def normalised_conv(values: np.ndarray, weights: np.ndarray, known: np.ndarray, sigma: float) -> tuple[np.ndarray, ...]:
+    """(G * (W v), G * W) on an (N, N) texture, u wrapping."""
+    mode = ("nearest", "wrap")
+    wv = gaussian_filter(np.where(known, weights * values, 0.0), sigma, mode=mode)
+    ww = gaussian_filter(np.where(known, weights, 0.0), sigma, mode=mode)
+    return wv, ww
+
+
+def fit_specular(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_centres: np.ndarray,
+                 values: np.ndarray, weights: np.ndarray, efit: EnvFit, to_scan_rot: np.ndarray, height_px: int,
+                 skin: np.ndarray, rows: np.ndarray, cols: np.ndarray, size_px: int,
+                 config: SpecularConfig | None = None) -> SpecularFit:
+    """The fit of the module docstring. Texel arrays (M, ...): world-frame ``points_m``/``normals``; ``values`` /
+    ``weights`` (V, M, 3) / (V, M) the views' samples; ``skin`` (M,) bool; ``rows``/``cols`` the texels' places in
+    the ``size_px``² texture; ``cam_centres`` (V, 3) world."""
+    cfg = config or SpecularConfig()
+    m = len(points_m)
+    values = np.asarray(values, np.float64)
+    weights = np.asarray(weights, np.float64)
+    seen = (weights > 0).sum(0) >= 2
+    # roughness: a search on the skin texels where some view sees a highlight
+    cand = np.flatnonzero(skin & seen)
+    if len(cand) > 4 * cfg.max_fit_texels:
+        cand = cand[np.linspace(0, len(cand) - 1, 4 * cfg.max_fit_texels).astype(np.int64)]
+    mid = cfg.roughness_grid[len(cfg.roughness_grid) // 2]
+    probe = lobe_signal(rc, points_m[cand], normals[cand], cam_centres, efit, to_scan_rot, height_px, (mid,), cfg)[0]
+    _, prec, _, _, _ = per_texel(values[:, cand], weights[:, cand], probe)
+    strong = cand[np.argsort(-prec)[: cfg.max_fit_texels]]
+    strong.sort()
+    sig = lobe_signal(rc, points_m[strong], normals[strong], cam_centres, efit, to_scan_rot, height_px,
+                      cfg.roughness_grid, cfg)
+    search = {}
+    for k, r in enumerate(cfg.roughness_grid):
+        _, _, res, _, _ = per_texel(values[:, strong], weights[:, strong], sig[k])
+        search[float(r)] = float(np.mean(res))
+    rough = min(search, key=search.get)
+    # k_s per texel at that roughness, then regularised in the texture
+    sig_all = lobe_signal(rc, points_m, normals, cam_centres, efit, to_scan_rot, height_px, (rough,), cfg)[0]
+    k_hat, prec, _, i_bar, s_bar = per_texel(values, weights, sig_all)
+    prec = np.where(seen, prec / cfg.noise_rel**2, 0.0)
+    known = np.zeros((size_px, size_px), bool)
+    known[rows, cols] = True
+    img_k, img_w = np.zeros((size_px, size_px)), np.zeros((size_px, size_px))
+    img_k[rows, cols], img_w[rows, cols] = np.nan_to_num(k_hat), prec
+    scale = size_px / 256.0
+    wv, ww = normalised_conv(img_k, img_w, known, cfg.sigma_px * scale)
+    rv, rw = normalised_conv(img_k, img_w, known, cfg.regional_sigma_px * scale)
+    strong_skin = skin & (prec > np.median(prec[skin])) if skin.any() else prec > 0
+    k_global = float(np.median(np.maximum(k_hat[strong_skin], 0.0))) if strong_skin.any() else 0.0
+    tau = 1.0 / cfg.prior_std**2
+    k_reg = (rv + tau * 1e-3 * k_global) / (rw + tau * 1e-3)  # the skin median only where no texel is near
+    k_map = np.maximum((wv + tau * k_reg) / (ww + tau), 0.0)
+    conf = ww / (ww + tau)
+    k_s, confidence = k_map[rows, cols], conf[rows, cols]
+    diffuse_radiance = i_bar - k_s[:, None] * s_bar
+    log.info("specular fit: roughness %.2f (search %s), k_s on skin median %.4f, mean confidence %.2f", rough,
+             ", ".join(f"{r:.2f}:{v:.2e}" for r, v in search.items()), float(np.median(k_s[skin])) if skin.any()
+             else math.nan, float(confidence.mean()) if m else 0.0)
+    return SpecularFit(k_s.astype(np.float32), confidence.astype(np.float32), float(rough),
+                       diffuse_radiance, search,
+                       float(np.median(k_s[skin])) if skin.any() else k_global)
