@@ -78,7 +78,7 @@ def main() -> None:
     w, h = image_size(args.height)
     print(f"images {w}x{h}, texture {args.texture_size}^2, {args.spp} spp, 16 views; fixtures under {base}")
     header = (f"{'layout':6} {'lighting':10} {'fit':4} {'spec':8} {'skin dB':>8} {'cov dB':>7} {'spread':>7} "
-              f"{'sun err':>8} {'sun share':>14} {'>=1':>6} {'ks err':>7} {'rough':>5} {'flag':>5} {'time s':>7} "
+              f"{'sun err':>8} {'sun share':>14} {'>=1':>6} {'ks err/scaled':>13} {'rough':>5} {'flag':>5} {'time s':>7} "
               f"{'peak MB':>8}")
     print(header)
     for layout in args.layouts:
@@ -101,7 +101,8 @@ def main() -> None:
                              else "-")
                     print(f"{layout:6} {lighting:10} {fit:4} {spec:8} {sc['psnr_skin_db']:8.2f} "
                           f"{sc['psnr_covered_db']:7.2f} {sc['ratio_spread']:7.3f} {sun} {share:>14} "
-                          f"{sc['clipped_frac']:6.3f} {sc['specular_rel_err']:7.3f} {sc['roughness_est']:5.2f} "
+                          f"{sc['clipped_frac']:6.3f} {sc['specular_rel_err']:.2f}/{sc['specular_rel_err_scaled']:.2f} "
+                          f"{sc['roughness_est']:5.2f} "
                           f"{'yes' if q.get('flagged') else 'no':>5} {wall:7.1f} {mb:8.0f}", flush=True)
                     if q.get("flagged"):
                         print(f"#   flagged: {'; '.join(q['reasons'])}")

@@ -100,10 +100,47 @@ def sky_and_sun(efit: EnvFit, height_px: int) -> tuple[np.ndarray, np.ndarray | 
     return cells.reshape(-1, 3), efit.sun_direction, efit.sun_rgb
 
 
+def curvature_per_m(points_m: np.ndarray, normals: np.ndarray, rows: np.ndarray, cols: np.ndarray,
+                    size_px: int) -> np.ndarray:
+    """(M,) how fast the shading normal turns along the surface (radians per metre, the larger of the two texture
+    directions), from neighbouring texels (u wraps; neighbours farther than 3 median texel spacings, i.e. across a
+    seam, are ignored)."""
+    pts = np.full((size_px, size_px, 3), np.nan)
+    nrm = np.full((size_px, size_px, 3), np.nan)
+    pts[rows, cols], nrm[rows, cols] = points_m, normals
+    out = np.zeros(len(rows))
+    steps = []
+    for axis in (0, 1):
+        dp = np.linalg.norm(np.roll(pts, -1, axis=axis) - pts, axis=2)
+        dn = np.linalg.norm(np.roll(nrm, -1, axis=axis) - nrm, axis=2)
+        steps.append((dp, dn))
+    med = np.nanmedian(np.concatenate([dp[np.isfinite(dp)] for dp, _ in steps]))
+    for dp, dn in steps:
+        k = np.where(np.isfinite(dp) & (dp < 3.0 * med) & (dp > 0), dn / np.maximum(dp, 1e-12), 0.0)
+        out = np.maximum(out, k[rows, cols])
+    return out
+
+
+def footprint_spread(points_m: np.ndarray, normals: np.ndarray, curvature: np.ndarray, cam_centres: np.ndarray,
+                     focal_px: np.ndarray) -> np.ndarray:
+    """(V, M) std (radians) of the shading normal over what one observation averages: the pixel's footprint on the
+    surface (``distance / focal`` metres, stretched by 1 / sqrt(cos θ_o)) and the bilinear sampling of the texel's
+    projection (together a std of 0.5 of that length) times the curvature. The views see the lobe filtered by it."""
+    out = np.zeros((len(cam_centres), len(points_m)))
+    for v, c in enumerate(cam_centres):
+        wo = c[None, :] - points_m
+        dist = np.linalg.norm(wo, axis=1)
+        cos_o = np.clip((normals * wo).sum(1) / np.maximum(dist, 1e-12), 0.05, 1.0)
+        out[v] = 0.5 * curvature * dist / float(focal_px[v]) / np.sqrt(cos_o)
+    return out
+
+
 def lobe_signal(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_centres: np.ndarray,
                 efit: EnvFit, to_scan_rot: np.ndarray, height_px: int, roughness: tuple[float, ...],
-                cfg: SpecularConfig) -> np.ndarray:
-    """(R, V, M, 3) float32: ``S_v(x; r)`` for every roughness, view and texel (world-frame points and normals)."""
+                cfg: SpecularConfig, spread: np.ndarray | None = None) -> np.ndarray:
+    """(R, V, M, 3) float32: ``S_v(x; r)`` for every roughness, view and texel (world-frame points and normals).
+    ``spread`` (V, M): the normal's std over each observation's footprint (:func:`footprint_spread`); the lobe is
+    widened to ``alpha² + 2 spread²`` (filtering the distribution of normals, Toksvig-style), energy kept."""
     sky, sun_dir, sun_rgb = sky_and_sun(efit, height_px)
     dirs_scan, omega = light_grid(height_px)
     dirs = dirs_scan @ np.asarray(to_scan_rot, np.float64)
@@ -132,13 +169,18 @@ def lobe_signal(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_ce
             front = (cos_o > 0)[:, None]
             if t_sun is not None:
                 cos_hs = (cos_is + cos_o) / np.sqrt(np.maximum(2.0 + 2.0 * (wo @ sun_w), 1e-8))
+            extra = 0.0 if spread is None else 2.0 * spread[v, sl] ** 2
             for k, r in enumerate(roughness):
-                a2 = float(r) ** 4
-                d = a2 / (math.pi * (cos_h * cos_h * (a2 - 1.0) + 1.0) ** 2)
+                a2 = float(r) ** 4 + extra  # (c,) or scalar
+                a2c = np.asarray(a2, np.float32).reshape(-1, 1) if spread is not None else np.float32(a2)
+                d = a2c / (math.pi * (cos_h * cos_h * (a2c - 1.0) + 1.0) ** 2)
                 f = np.where(lit & front, t * d * g1_i[k] / (4.0 * np.maximum(cos_i, 1e-4)), 0.0).astype(np.float32)
-                sig = (f @ sky32) * (smith_g1(cos_o, a2) / np.maximum(cos_o, 1e-4))[:, None]
+                sig = (f @ sky32) * (smith_g1(cos_o, float(r) ** 4) / np.maximum(cos_o, 1e-4))[:, None]
                 if t_sun is not None:
-                    fs = ggx_lobe(cos_is, cos_o, cos_hs, r) * (cos_o > 0)
+                    a2s = np.asarray(a2, np.float64)
+                    ds = a2s / (math.pi * (cos_hs * cos_hs * (a2s - 1.0) + 1.0) ** 2)
+                    fs = ds * smith_g1(cos_is, float(r) ** 4) * smith_g1(cos_o, float(r) ** 4) / (
+                        4.0 * np.maximum(cos_is, 1e-4) * np.maximum(cos_o, 1e-4)) * (cos_o > 0) * (cos_is > 0)
                     sig = sig + (t_sun * fs)[:, None] * np.asarray(sun_rgb)[None, :]
                 out[k, v, sl] = sig
     return out
@@ -173,11 +215,16 @@ def normalised_conv(values: np.ndarray, weights: np.ndarray, known: np.ndarray, 
 def fit_specular(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_centres: np.ndarray,
                  values: np.ndarray, weights: np.ndarray, efit: EnvFit, to_scan_rot: np.ndarray, height_px: int,
                  skin: np.ndarray, rows: np.ndarray, cols: np.ndarray, size_px: int,
-                 config: SpecularConfig | None = None) -> SpecularFit:
+                 config: SpecularConfig | None = None, focal_px: np.ndarray | None = None) -> SpecularFit:
     """The fit of the module docstring. Texel arrays (M, ...): world-frame ``points_m``/``normals``; ``values`` /
     ``weights`` (V, M, 3) / (V, M) the views' samples; ``skin`` (M,) bool; ``rows``/``cols`` the texels' places in
-    the ``size_px``² texture; ``cam_centres`` (V, 3) world."""
+    the ``size_px``² texture; ``cam_centres`` (V, 3) world; ``focal_px`` (V,) the views' focal lengths in pixels of
+    the images sampled (None: no footprint filtering)."""
     cfg = config or SpecularConfig()
+    spread = None
+    if focal_px is not None:
+        spread = footprint_spread(points_m, normals, curvature_per_m(points_m, normals, rows, cols, size_px),
+                                  cam_centres, np.asarray(focal_px, np.float64))
     m = len(points_m)
     values = np.asarray(values, np.float64)
     weights = np.asarray(weights, np.float64)
@@ -187,19 +234,20 @@ def fit_specular(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     if len(cand) > 4 * cfg.max_fit_texels:
         cand = cand[np.linspace(0, len(cand) - 1, 4 * cfg.max_fit_texels).astype(np.int64)]
     mid = cfg.roughness_grid[len(cfg.roughness_grid) // 2]
-    probe = lobe_signal(rc, points_m[cand], normals[cand], cam_centres, efit, to_scan_rot, height_px, (mid,), cfg)[0]
+    probe = lobe_signal(rc, points_m[cand], normals[cand], cam_centres, efit, to_scan_rot, height_px, (mid,), cfg,
+                        None if spread is None else spread[:, cand])[0]
     _, prec, _, _, _ = per_texel(values[:, cand], weights[:, cand], probe)
     strong = cand[np.argsort(-prec)[: cfg.max_fit_texels]]
     strong.sort()
     sig = lobe_signal(rc, points_m[strong], normals[strong], cam_centres, efit, to_scan_rot, height_px,
-                      cfg.roughness_grid, cfg)
+                      cfg.roughness_grid, cfg, None if spread is None else spread[:, strong])
     search = {}
     for k, r in enumerate(cfg.roughness_grid):
         _, _, res, _, _ = per_texel(values[:, strong], weights[:, strong], sig[k])
         search[float(r)] = float(np.mean(res))
     rough = min(search, key=search.get)
     # k_s per texel at that roughness, then regularised in the texture
-    sig_all = lobe_signal(rc, points_m, normals, cam_centres, efit, to_scan_rot, height_px, (rough,), cfg)[0]
+    sig_all = lobe_signal(rc, points_m, normals, cam_centres, efit, to_scan_rot, height_px, (rough,), cfg, spread)[0]
     k_hat, prec, _, i_bar, s_bar = per_texel(values, weights, sig_all)
     prec = np.where(seen, prec / cfg.noise_rel**2, 0.0)
     known = np.zeros((size_px, size_px), bool)

@@ -9,7 +9,8 @@ the fitted key light and the true sun (``hdri.frequency.sun_direction`` of the m
 and the sun share of the frontal irradiance (``envfit.sun_share``, cone of 20° about the true sun), for maps with a
 sun (frequency class ``high``: ``sunrise``, ``studio``) of the fitted light and of the true environment
 resampled to the same grid (``sun_share_est`` / ``sun_share_true``). Other maps (:func:`map_errors`, fixtures that
-keep ``ground_truth/<pid>/scan``): k_s = map × F0 median relative error (``specular_rel_err``), the normal map's
+keep ``ground_truth/<pid>/scan``): k_s = map × F0 median relative error (``specular_rel_err``; ``..._scaled`` after
+the diffuse albedo's luminance scale, which the light fit leaves open and k_s shares), the normal map's
 median angular error (``normal_err_deg``), the roughness (``roughness_est`` / ``roughness_true``).
 
 Relighting (:func:`relight_score`, issue 20): the release scan and the ground-truth head (moved into the scan
@@ -61,7 +62,8 @@ def score_scan(scan_dir: str | Path, fixture_root: str | Path, pid: int) -> dict
     ratio = luminance(est[mask]) / np.maximum(luminance(gt[mask]), 1e-4)
     out["ratio_spread"] = float(ratio.std() / ratio.mean())
     if (gt_dir / "scan").is_dir():  # fixtures since issue 20: every map
-        out.update(map_errors(scan, load_scan(gt_dir / "scan"), resample(mask.astype(np.float32), mask.shape[0]) > 0.5))
+        k_scale = float(np.median(luminance(gt[mask]) / np.maximum(luminance(est[mask]), 1e-4)))
+        out.update(map_errors(scan, load_scan(gt_dir / "scan"), mask, k_scale))
     lighting = json.loads((gt_dir / "lighting.json").read_text())["sequences"][record["sequence"]]
     light_path = d / "light_env.exr"
     env = (load_map(builtin_hdri_dir() / f"{lighting['hdri']}.exr") * lighting["exposure"]
@@ -181,17 +183,20 @@ def image_psnr_db(estimate: np.ndarray, truth: np.ndarray, face: np.ndarray) -> 
     return evaluate(enc[0], enc[1], face, with_lpips=False).psnr_db
 
 
-def map_errors(scan: Scan, truth: Scan, mask_uv: np.ndarray) -> dict[str, float]:
+def map_errors(scan: Scan, truth: Scan, mask_uv: np.ndarray, k_scale: float = 1.0) -> dict[str, float]:
     """Each map against truth on the texels of ``mask_uv`` (the release's texture size): specular k_s (map × F0)
     median relative error, normal map median angular error (tangent space, degrees); albedo PSNR is
-    :func:`score_scan`'s."""
+    :func:`score_scan`'s. ``k_scale``: the estimate's light/albedo scale (truth / estimate luminance of the diffuse
+    albedo; the light fit fixes the scale only up to ``white_level``, and k_s shares it) for
+    ``specular_rel_err_scaled``."""
     size = mask_uv.shape[0]
     ks_t = resample(truth.specular_albedo, size).mean(axis=2) * truth.material.specular_f0
     ks_e = resample(scan.specular_albedo, size).mean(axis=2) * scan.material.specular_f0
     n_t, n_e = resample(truth.normal_map, size), resample(scan.normal_map, size)
     cos = (n_t * n_e).sum(-1) / np.maximum(np.linalg.norm(n_t, axis=-1) * np.linalg.norm(n_e, axis=-1), 1e-8)
     rel = np.abs(ks_e - ks_t)[mask_uv] / np.maximum(ks_t[mask_uv], 1e-6)
-    return {"specular_rel_err": float(np.median(rel)),
+    rel_scaled = np.abs(k_scale * ks_e - ks_t)[mask_uv] / np.maximum(ks_t[mask_uv], 1e-6)
+    return {"specular_rel_err": float(np.median(rel)), "specular_rel_err_scaled": float(np.median(rel_scaled)),
             "normal_err_deg": float(np.degrees(np.median(np.arccos(np.clip(cos[mask_uv], -1.0, 1.0))))),
             "roughness_est": float(scan.material.specular_roughness),
             "roughness_true": float(truth.material.specular_roughness)}
