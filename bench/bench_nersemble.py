@@ -18,7 +18,18 @@ Figures with ``--fits env`` (docs/nersemble_scan.md, "Figures"; skin / all cover
 35.9 / 31.0 (spread 0.084 | 0.081, sun 3.8° | 3.6°, share 0.864 / 0.814), courtyard 37.7 / 32.3 | 37.8 / 32.55, uniform
 42.5 / 34.7 | 43.3 / 35.0 — every figure of the issue met at the fixture's 192 px (sunrise: skin ≥ 33, spread ≤ 0.10,
 all covered ≥ 30; courtyard ≥ 36; uniform ≥ 40; sun within 10°, sun share within 20 %), also with ``--seed 1`` and
-``--seed 2``. At 2200 x 3208 / 2: sunrise 37.8 / 33.05, 82 s and 2.4 GB per subject.
+``--seed 2``. At 2200 x 3208 / 2: sunrise 37.8 / 33.05, 82 s and 2.4 GB per subject (those on the Lambertian
+fixture, ``--material lambertian``).
+
+Issue 20 (skin fixture, the default; ``--relight`` adds the relighting score, truth.relight_score, of each env
+build and of the ``--specular none`` release with true maps swapped in):
+
+    python bench/bench_nersemble.py --layouts v2 --lightings sunrise --fits env --specular none estimate --relight
+
+sunrise/env/none: skin 35.80 / all covered 29.35 dB, spread 0.086, k_s error 0.56 (0.50 after the albedo scale);
+relit mean / min 32.9 / 29.7 dB (+ true specular 35.4 / 34.0, + true albedo and specular 50.6 / 47.6);
+``--specular estimate`` (experimental): skin 35.2 dB, spread 0.089, k_s error 0.54 (0.46), roughness 0.40 (0.35),
+relit 29.9 / 25.8 dB (docs/nersemble_scan.md, "Relighting score").
 """
 
 from __future__ import annotations
