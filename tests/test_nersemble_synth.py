@@ -127,3 +127,16 @@ def test_skin_fixture_specular_lobe_obeys_the_furnace_bound():
     truth_img = render_rig(head, cams, w, h, None, None, UNIFORM_RADIANCE, 64, 1, "skin")[0]
     ratio = float(np.median(((truth_img - lamb).mean(axis=2) / UNIFORM_RADIANCE)[face & centre_px])) / 0.08
     assert 0.6 < ratio < 1.0  # the map (0.6–1.0 on the face) scales the lobe
+
+
+@pytest.mark.parametrize("args", [["--roughness", "0"], ["--roughness", "nan"], ["--specular-f0", "-0.1"],
+                                  ["--subsurface-blur", "-1"], ["--material", "velvet"]])
+def test_synth_material_options_are_checked(args, tmp_path, capsys):
+    """A bad material option is refused while the command line is read: one ERROR line naming it, exit 2, nothing
+    written."""
+    from nersemble_scan.cli import main
+
+    out = tmp_path / "fx"
+    assert main(["synth", "--out", str(out), *args]) == 2
+    err = capsys.readouterr().err
+    assert args[0] in err and "ERROR" in err and not out.exists()
