@@ -52,6 +52,7 @@ COVERAGE_NAME = "coverage.png"
 PREVIEW_NAME = "diffuse_albedo_preview.png"
 LIGHT_NAME = "light_env.exr"
 SPECULAR_CONFIDENCE_NAME = "specular_confidence.png"
+SATURATED = 0.97  # linear value at which a sample counts as clipped for the specular fit
 MANIFEST_NAME = "manifest.parquet"
 README_NAME = "README.md"
 CHECKSUMS_NAME = "checksums.sha256"
@@ -157,12 +158,14 @@ def _estimate_specular(rc: Raycaster, s, views: list[View], fused, efit, to_scan
     by_serial = {v.serial: camera_centre(v.world_to_camera) for v in views}
     centres = np.stack([by_serial[serial] for serial in fused.samples.serials])
     skin = fused.covered[s.rows, s.cols] & (skin_m > 0.5)
-    spec = fit_specular(rc, s.points_m, s.normals, centres, fused.samples.values, fused.samples.weights, efit,
+    # a saturated sample (some channel at the sensor's top) cuts its highlight: not an observation of the lobe
+    weights = np.where(fused.samples.values.max(axis=2) >= SATURATED, 0.0, fused.samples.weights)
+    spec = fit_specular(rc, s.points_m, s.normals, centres, fused.samples.values, weights, efit,
                         to_scan[:3, :3], env_cfg.height_px, skin, s.rows, s.cols, cfg.texture_size_px,
                         cfg.specular_config)
     floor = 0.02 * np.mean(efit.irradiance[skin], axis=0, keepdims=True) if skin.any() else 1e-6
     rho = math.pi * spec.diffuse_radiance / np.maximum(efit.irradiance, floor)
-    seen = (fused.samples.weights > 0).sum(0) >= 2
+    seen = (weights > 0).sum(0) >= 2
     return spec, np.where(seen[:, None], rho, efit.albedo)
 
 

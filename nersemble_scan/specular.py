@@ -53,6 +53,10 @@ class SpecularConfig:
     regional_sigma_px: float = 12.0  # the regional value's scale, in texels at 256²
     chunk_texels: int = 2048
     normal_offset_m: float = 5e-4
+    refine_light: bool = True  # refine the light on the view-dependent signal first (refine_light)
+    refine_texels: int = 2500  # strongest-highlight skin texels it uses
+    refine_iterations: int = 2
+    refine_ridge: float = 1e-2
 
 
 @dataclass(frozen=True)
@@ -212,6 +216,80 @@ def normalised_conv(values: np.ndarray, weights: np.ndarray, known: np.ndarray, 
     return wv, ww
 
 
+def lobe_kernel(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_centres: np.ndarray,
+                dirs: np.ndarray, omega: np.ndarray, sun_w: np.ndarray | None, roughness: float,
+                cfg: SpecularConfig) -> np.ndarray:
+    """(V, M, J + 1) float32: each light cell's (and, last, the unit sun's) contribution to ``S_v`` per unit
+    radiance (world-frame geometry and directions): ``S_v = kernel @ [cells; sun]``."""
+    m = len(points_m)
+    out = np.zeros((len(cam_centres), m, len(omega) + 1), np.float32)
+    t = transfer(rc, points_m, normals, dirs, omega, cfg.normal_offset_m).astype(np.float64)
+    cos_i = normals @ dirs.T
+    ts = (np.zeros(m) if sun_w is None else
+          transfer(rc, points_m, normals, sun_w[None], np.ones(1), cfg.normal_offset_m)[:, 0].astype(np.float64))
+    cos_is = normals @ (np.zeros(3) if sun_w is None else sun_w)
+    for v, c in enumerate(cam_centres):
+        wo = c[None, :] - points_m
+        wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+        cos_o = (normals * wo).sum(1)
+        cos_h = (cos_i + cos_o[:, None]) / np.sqrt(np.maximum(2.0 + 2.0 * (wo @ dirs.T), 1e-8))
+        out[v, :, :-1] = t * ggx_lobe(cos_i, cos_o[:, None], cos_h, roughness) * (cos_o[:, None] > 0) * (t > 0)
+        if sun_w is not None:
+            cos_hs = (cos_is + cos_o) / np.sqrt(np.maximum(2.0 + 2.0 * (wo @ sun_w), 1e-8))
+            out[v, :, -1] = ts * ggx_lobe(cos_is, cos_o, cos_hs, roughness) * (cos_o > 0)
+    return out
+
+
+def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_centres: np.ndarray,
+                 values: np.ndarray, weights: np.ndarray, efit: EnvFit, to_scan_rot: np.ndarray, height_px: int,
+                 roughness: float, cfg: SpecularConfig) -> EnvFit:
+    """The fitted light refined on the view-dependent signal of the texels given (those that see a highlight): the
+    diffuse-only fit is a smooth sky that explains the shading but not the reflections (docs/nersemble_scan.md,
+    "Specular estimation"). The views' deviations ``I_v − Ī = k_s(x) Σ_j ΔK_vj(x) L_j`` are bilinear in (k_s, L):
+    alternate L | k_s (ridge toward the diffuse fit's light, ``refine_ridge`` · tr(AᵀA)/J, clipped at 0) and k_s | L
+    (the closed form), the scale fixed by keeping the diffuse fit's frontal irradiance (its white level)."""
+    sky, sun_dir, sun_rgb = sky_and_sun(efit, height_px)
+    dirs_scan, omega = light_grid(height_px)
+    rot = np.asarray(to_scan_rot, np.float64)
+    dirs = dirs_scan @ rot
+    sun_w = None if sun_dir is None else np.asarray(sun_dir) @ rot
+    kern = lobe_kernel(rc, points_m, normals, cam_centres, dirs, omega, sun_w, roughness, cfg)
+    l_d = np.vstack([sky, np.zeros((1, 3)) if sun_rgb is None else np.asarray(sun_rgb)[None]])
+    front = np.append(np.maximum(dirs_scan[:, 2], 0.0) * omega, 0.0 if sun_dir is None else max(float(sun_dir[2]), 0))
+    e0 = front @ l_d
+    w = np.asarray(weights, np.float64)
+    wt = w / np.maximum(w.sum(0), 1e-12)[None]
+    kd = kern - np.einsum("vm,vmj->mj", wt, kern)[None]
+    yd = values - np.einsum("vm,vmc->mc", wt, values)[None]
+    sw = np.sqrt(wt)
+    k = np.full(len(points_m), 0.05)
+    light = l_d
+    for _ in range(cfg.refine_iterations):
+        a = (kd * (k[None, :, None] * sw[..., None])).reshape(-1, kd.shape[2]).astype(np.float64)
+        ata = a.T @ a
+        lam = cfg.refine_ridge * np.trace(ata) / ata.shape[0]
+        rhs = a.T @ (yd * sw[..., None]).reshape(-1, 3) + lam * l_d
+        light = np.maximum(np.linalg.solve(ata + lam * np.eye(ata.shape[0]), rhs), 0.0)
+        light *= (e0 / np.maximum(front @ light, 1e-12))[None]
+        k = np.maximum(per_texel(values, weights, np.einsum("vmj,jc->vmc", kern, light))[0], 0.0)
+    cells = light[:-1].reshape(efit.light.shape).copy()
+    new_sun = None if sun_dir is None else light[-1]
+    if sun_dir is not None:
+        from hdri.sphere import direction_to_uv
+
+        u, v = direction_to_uv(np.asarray(sun_dir))
+        j, i = min(int(v * height_px), height_px - 1), min(int(u * 2 * height_px), 2 * height_px - 1)
+        cells[j, i] += new_sun / pixel_solid_angles(height_px, 2 * height_px)[j]
+    up = dirs_scan[:, 1] > 0
+    log.info("specular light refinement: upper sky x%.2f, lower x%.2f, sun x%.2f of the diffuse fit",
+             luminance(light[:-1][up]).sum() / max(luminance(sky[up]).sum(), 1e-12),
+             luminance(light[:-1][~up]).sum() / max(luminance(sky[~up]).sum(), 1e-12),
+             float(luminance(light[-1]) / max(float(luminance(l_d[-1])), 1e-12)))
+    from dataclasses import replace
+
+    return replace(efit, light=cells.astype(np.float32), sun_rgb=new_sun)
+
+
 def fit_specular(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_centres: np.ndarray,
                  values: np.ndarray, weights: np.ndarray, efit: EnvFit, to_scan_rot: np.ndarray, height_px: int,
                  skin: np.ndarray, rows: np.ndarray, cols: np.ndarray, size_px: int,
@@ -239,6 +317,11 @@ def fit_specular(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     _, prec, _, _, _ = per_texel(values[:, cand], weights[:, cand], probe)
     strong = cand[np.argsort(-prec)[: cfg.max_fit_texels]]
     strong.sort()
+    if cfg.refine_light:
+        few = cand[np.argsort(-prec)[: cfg.refine_texels]]
+        few.sort()
+        efit = refine_light(rc, points_m[few], normals[few], cam_centres, values[:, few], weights[:, few], efit,
+                            to_scan_rot, height_px, mid, cfg)
     sig = lobe_signal(rc, points_m[strong], normals[strong], cam_centres, efit, to_scan_rot, height_px,
                       cfg.roughness_grid, cfg, None if spread is None else spread[:, strong])
     search = {}
