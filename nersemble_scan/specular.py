@@ -48,8 +48,8 @@ class SpecularConfig:
     roughness_grid: tuple[float, ...] = (0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.6)
     max_fit_texels: int = 6000  # skin texels of the roughness search
     noise_rel: float = 0.02  # relative noise of one observation (camera + codec + model error)
-    prior_std: float = 0.03  # prior std of k_s around its regional value
-    sigma_px: float = 1.0  # smoothing of the per-texel estimates, in texels at 256² (scaled with the texture)
+    prior_std: float = 0.01  # prior std of k_s around its regional value
+    sigma_px: float = 3.0  # smoothing of the per-texel estimates, in texels at 256² (scaled with the texture)
     regional_sigma_px: float = 12.0  # the regional value's scale, in texels at 256²
     chunk_texels: int = 2048
     normal_offset_m: float = 5e-4
