@@ -158,7 +158,7 @@ def remove_stale_temps(folder: Path, names: Sequence[str], lease_s: float = LEAS
     run's temporaries, on any host, are kept; so are names without a writer (their writer is unknown). Old
     names with a bare pid are judged as before: that pid on this host."""
     removed = []
-    now = fs_now(Path(folder)) if Path(folder).is_dir() else time.time()
+    now = fs_now(Path(folder))  # the local clock when the folder cannot be written
     me = current_writer()
     for n in names:
         stem, suffix = Path(n).stem, Path(n).suffix

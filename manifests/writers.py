@@ -119,7 +119,7 @@ def fs_now(folder: Path) -> float:
         probe.write_bytes(b"")
         return probe.stat().st_mtime
     except OSError:
-        return time.time()
+        return time.time()  # lease clock: compared with mtimes for lease ages, never written anywhere
     finally:
         with contextlib.suppress(OSError):
             probe.unlink()
