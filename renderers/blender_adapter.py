@@ -97,6 +97,28 @@ def configure_cycles(scene, width: int, height: int, spp: int, seed: int, max_bo
     set_standard_view(scene)
 
 
+def set_denoising(scene, on: bool, device: str = "CPU") -> None:
+    """Cycles' built-in Intel Open Image Denoise on the next render's Combined pass (``render.denoise``):
+    ``use_denoising``, ``denoiser = 'OPENIMAGEDENOISE'``, guides ``'RGB_ALBEDO_NORMAL'`` (Cycles' denoising
+    albedo and normal from the same render's samples), prefilter ``'ACCURATE'``, quality ``'HIGH'``, on the GPU
+    only when Cycles renders there. ``on=False`` is :func:`configure_cycles`' unbiased default. The view layer's
+    own switch (``view_layer.cycles.use_denoising``) is set too."""
+    c = scene.cycles
+    c.use_denoising = bool(on)
+    if not on:
+        return
+    c.denoiser = "OPENIMAGEDENOISE"
+    c.denoising_input_passes = "RGB_ALBEDO_NORMAL"
+    c.denoising_prefilter = "ACCURATE"
+    with contextlib.suppress(AttributeError, TypeError):  # 4.1+
+        c.denoising_quality = "HIGH"
+    with contextlib.suppress(AttributeError, TypeError):  # 4.1+
+        c.denoising_use_gpu = device == "GPU"
+    for layer in scene.view_layers:
+        with contextlib.suppress(AttributeError):
+            layer.cycles.use_denoising = True
+
+
 def set_standard_view(scene) -> None:
     """Standard view transform, no look, exposure 0, gamma 1 (EXR data is linear regardless)."""
     vs = scene.view_settings

@@ -28,6 +28,9 @@ scene sync three more times):
    there is ``True Normal``, which Cycles flips toward the camera. The values equal those of the former
    one-emission-render-per-pass formulation sample for sample (tests/test_pair_throughput.py).
 
+With ``render.denoise = "oidn"`` the beauty render runs Cycles' built-in Intel Open Image Denoise (albedo +
+normal guides, ``renderers.blender_adapter.set_denoising``); the auxiliary render never does.
+
 The material textures come from the per-scan cache of ``renderers.material.material_textures``.
 
 Frames: Blender is Z-up; world→Blender is x_b = x, y_b = −z, z_b = y (``WORLD_TO_BLENDER``).
@@ -338,6 +341,8 @@ def render(scene: Scene, scan: Scan, env: np.ndarray, shadow_light_dir: np.ndarr
     try:
         with tempfile.TemporaryDirectory(prefix="datagen_cycles_") as tmp:
             ba.configure_cycles(bl_scene, w, h, r.spp, r.seed, r.max_bounces, device=_device)
+            if r.denoise == "oidn":  # the beauty only: the auxiliary render below is configured without it
+                ba.set_denoising(bl_scene, True, device=_device)
             bl_scene.world = data["env_world"]
             path = Path(tmp) / "image.exr"
             ba.configure_exr_output(bl_scene, path)

@@ -20,6 +20,9 @@
    escapes the scene, else 0 (0 on back faces). The box-filtered film average is the lit fraction of the
    pixel, with no division and so no noise at the terminator (docs/rendering.md); its samples are those of
    ``alpha``.
+4. Denoising (only with ``render.denoise = "oidn"``): the beauty is denoised by Intel Open Image Denoise on the
+   CPU (OptiX with a CUDA variant), guided by the albedo and normal of 2 (renderers/denoise.py); the passes of
+   2 and 3 are never denoised.
 
 The world stays +Y up; cameras are OpenCV (Mitsuba's camera frame is x left, y up, z forward, hence
 the diag(-1, -1, 1) flip). Textures are bound as raw float bitmaps (no colour conversion), bilinear,
@@ -291,12 +294,19 @@ def render(scene: Scene, scan: Scan, env: np.ndarray, shadow_light_dir: np.ndarr
     alpha = ch["A"].astype(np.float32)
     if r.shadow_pass:
         shadow = np.clip(ch["shadow.Y"], 0.0, 1.0).astype(np.float32)
+    albedo = _stack(ch, ("albedo.R", "albedo.G", "albedo.B"))
+    normal = normalise_normals(_stack(ch, ("nn.X", "nn.Y", "nn.Z")), alpha)
+    if r.denoise == "oidn":  # the beauty only; the first-hit passes are its guides and stay exact
+        from renderers.denoise import denoise_beauty
+
+        world_to_sensor = np.linalg.inv(OPENCV_TO_MITSUBA_CAMERA) @ scene.camera.world_to_camera_array
+        image = denoise_beauty(image, albedo, normal, mi=mi, world_to_sensor=world_to_sensor)
     return RenderPasses(
         image=image,
-        albedo=_stack(ch, ("albedo.R", "albedo.G", "albedo.B")),
+        albedo=albedo,
         mask=ch["R"].astype(np.float32),
         alpha=np.clip(alpha, 0.0, 1.0),
-        normal=normalise_normals(_stack(ch, ("nn.X", "nn.Y", "nn.Z")), alpha),
+        normal=normal,
         renderer="mitsuba",
         renderer_version=f"{mi.__version__} ({mi.variant()})",
         shadow=shadow,

@@ -11,9 +11,10 @@ docs/conventions.md.
  "environment": {"hdri": "<.exr or .hdr>", "env_to_world": <3x3>, "exposure": 1.0,
                  "key_light_dir": [x, y, z]},
  "render": {"spp": 64, "seed": 0, "max_bounces": 4, "pixel_filter": "box", "subsurface_mm": 0.0,
-            "shadow_pass": false}}
+            "shadow_pass": false, "denoise": "none"}}
 ```
-(``key_light_dir``, map frame, is optional: absent = computed from the map.)
+(``key_light_dir``, map frame, is optional: absent = computed from the map. ``denoise`` is optional:
+absent = ``"none"``, and it is written only when it is not ``"none"``, so scenes without it stay byte-identical.)
 """
 
 from __future__ import annotations
@@ -31,6 +32,9 @@ from manifests import atomic_write
 
 Matrix = tuple[tuple[float, ...], ...]
 PIXEL_FILTERS = ("box",)
+# render.denoise: "none" (the default: unbiased Monte Carlo) or "oidn" (Intel Open Image Denoise on the beauty
+# only, guided by albedo + normal; docs/rendering.md, "Denoising").
+DENOISERS = ("none", "oidn")
 # What both backends accept: Cycles' int seed and bounce limit (1024), Blender's largest sample count (2^24).
 MAX_SIZE_PX = 16384
 MAX_SPP = 1 << 24
@@ -189,6 +193,9 @@ class RenderSpec:
     ``subsurface_mm`` > 0 replaces Lambertian diffuse by Cycles' random-walk subsurface scattering with
     mean free paths ``subsurface_mm * (1.0, 0.2, 0.1)`` mm (R, G, B); Blender only (Mitsuba refuses it),
     for production renders; 0 (the default) keeps the shared material.
+    ``denoise`` is ``"none"`` (the default) or ``"oidn"``: the beauty image is denoised by Intel Open Image
+    Denoise with albedo + normal guides (Cycles' built-in OIDN; Mitsuba through ``mitsuba-oidn``); the albedo,
+    mask, alpha, normal and shadow passes are never denoised (docs/rendering.md, "Denoising").
     """
 
     spp: int = 64
@@ -197,8 +204,12 @@ class RenderSpec:
     pixel_filter: str = "box"
     subsurface_mm: float = 0.0
     shadow_pass: bool = False
+    denoise: str = "none"
 
     def __post_init__(self) -> None:
+        if not isinstance(self.denoise, str) or self.denoise not in DENOISERS:
+            raise SceneError(f"render.denoise must be one of {list(DENOISERS)}, got {self.denoise!r} "
+                             "(\"none\" renders without a denoiser)")
         if not isinstance(self.shadow_pass, (bool, np.bool_)):
             raise SceneError(f"render.shadow_pass must be true or false, got {self.shadow_pass!r}")
         object.__setattr__(self, "shadow_pass", bool(self.shadow_pass))
@@ -287,13 +298,16 @@ def scene_to_dict(scene: Scene, base_dir: str | os.PathLike[str] | None = None) 
                            "exposure": e.exposure}
     if e.key_light_dir is not None:  # absent = computed from the map
         env["key_light_dir"] = list(e.key_light_dir)
+    render = {"spp": int(r.spp), "seed": int(r.seed), "max_bounces": int(r.max_bounces),
+              "pixel_filter": r.pixel_filter, "subsurface_mm": r.subsurface_mm, "shadow_pass": r.shadow_pass}
+    if r.denoise != "none":  # absent = "none": scenes without a denoiser keep their bytes (and hashes)
+        render["denoise"] = r.denoise
     return {
         "scan": _path_str(scene.scan, base),
         "camera": {"width": int(c.width), "height": int(c.height), "K": [list(row) for row in c.K],
                    "world_to_camera": [list(row) for row in c.world_to_camera]},
         "environment": env,
-        "render": {"spp": int(r.spp), "seed": int(r.seed), "max_bounces": int(r.max_bounces),
-                   "pixel_filter": r.pixel_filter, "subsurface_mm": r.subsurface_mm, "shadow_pass": r.shadow_pass},
+        "render": render,
     }
 
 
