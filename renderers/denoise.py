@@ -6,7 +6,7 @@ seed, they are identical: tests/test_denoise.py).
 
 - Cycles denoises inside its render (its built-in Intel Open Image Denoise, albedo + normal guides from the
   beauty's own samples, ``renderers.blender_adapter.set_denoising``); nothing here is used for it.
-- Mitsuba: :func:`denoise_beauty` runs OIDN's ``RT`` filter (HDR, prefiltered guides, high quality) on the CPU
+- Mitsuba: :func:`denoise_beauty` runs OIDN's ``RT`` filter (HDR, clean guides, high quality) on the CPU
   through ``mitsuba-oidn`` (the Mitsuba developers' binding; its OIDN runs on Dr.Jit's thread pool, so the
   renderer's thread cap also caps the denoiser), guided by the first-hit pass's albedo and shading normal.
   With a CUDA variant of Mitsuba (``cuda_*``) it uses OptiX instead (``mi.OptixDenoiser``, normals in the
@@ -22,6 +22,10 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 OIDN_PACKAGE = "mitsuba-oidn>=0.1.2,<0.2"
+# The first-hit guides are box-filtered texture lookups and normals, not Monte Carlo estimates: OIDN's "clean
+# aux" mode. Measured (synthetic head, 128 px, studio, against 4096 spp, skin PSNR): 31.9 / 36.5 / 41.1 dB at
+# 4 / 16 / 64 spp with it, 31.7 / 35.5 / 39.5 dB with OIDN's prefilter of the guides (clean_aux off).
+CLEAN_AUX = True
 
 
 def _guides(albedo: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -31,12 +35,12 @@ def _guides(albedo: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, np.ndar
     return a, n
 
 
-def oidn_cpu(image: np.ndarray, albedo: np.ndarray, normal: np.ndarray) -> np.ndarray:
+def oidn_cpu(image: np.ndarray, albedo: np.ndarray, normal: np.ndarray, clean_aux: bool = CLEAN_AUX) -> np.ndarray:
     """(H, W, 3) float32: ``image`` (linear HDR radiance) denoised by OIDN on the CPU with albedo + normal guides.
 
-    The guides are prefiltered by OIDN (``clean_aux`` off, like Cycles' ``ACCURATE`` prefilter): the first-hit
-    passes are rendered at ``renderers.passes.aux_spp`` samples and are antialiased, not noise-free, at the
-    silhouette.
+    The guides are taken as noise-free (``clean_aux``, :data:`CLEAN_AUX`): the first-hit passes carry no path
+    tracing noise, only each pixel's box-filtered coverage and texture detail at ``renderers.passes.aux_spp``
+    samples.
     """
     try:
         import mitsuba_oidn
@@ -44,7 +48,7 @@ def oidn_cpu(image: np.ndarray, albedo: np.ndarray, normal: np.ndarray) -> np.nd
         raise RuntimeError(f"render.denoise 'oidn' needs the OIDN binding: pip install '{OIDN_PACKAGE}'") from exc
     color = np.ascontiguousarray(np.maximum(np.nan_to_num(image, nan=0.0, posinf=0.0), 0.0), np.float32)
     a, n = _guides(albedo, normal)
-    out = mitsuba_oidn.denoise(color, a, n, hdr=True, clean_aux=False, quality=mitsuba_oidn.Quality.High)
+    out = mitsuba_oidn.denoise(color, a, n, hdr=True, clean_aux=bool(clean_aux), quality=mitsuba_oidn.Quality.High)
     return np.asarray(out, np.float32).reshape(color.shape)
 
 

@@ -1,0 +1,171 @@
+"""Denoising as a throughput lever (issue 21, item 4): equal-quality spp and CPU-seconds, both backends.
+
+For each backend, the procedural head (``renderers.synth_scan.synth_head(0)``) under a builtin HDRI, framed like
+``bench/bench_render.py``, all passes of a scan pair (shadow pass on), 3 bounces:
+
+1. a reference at ``--ref-spp`` (default 4096; another seed than every other render);
+2. the raw (``render.denoise = "none"``) beauty at ``--raw-spp`` (default 256): its PSNR against the reference on
+   the skin region (skin mask > 0.5, eroded by 3 px so that silhouette pixels do not count; peak = the
+   reference's maximum there);
+3. a sweep of denoised renders (``render.denoise = "oidn"``) at 4, 8, 16, ... spp: the smallest spp whose PSNR
+   reaches the raw one (and the spp interpolated in log2 spp between the sweep's neighbours);
+4. the high band (pores, the texture's finest detail): ``hp(x) = x − GaussianBlur_σ=2px(x)``; per render the
+   high-pass PSNR (hp(render) against hp(reference)), the fraction of the reference's high band that the render
+   reproduces, ``kept = <hp(render), hp(ref)> / <hp(ref), hp(ref)>`` (noise is uncorrelated with the reference
+   and averages out of it; a blurred render has kept < 1; the raw render's kept is below 1 only by the
+   reference's own residual noise), and the high-band power ratio ``|hp(render)|² / |hp(ref)|²``;
+5. CPU-seconds (user + system, this process and its children, ``os.times``) of one pair at ``--raw-spp`` raw and
+   at the equal-quality spp denoised, each timed ``--repeat`` more times after the sweep (warm: kernels compiled,
+   caches filled; the least kept), and their ratio. Goal: >= 4x fewer CPU-seconds at equal PSNR with the high band kept.
+
+Prints figures and ratios only; no assertion. On this 2-core machine shared with other jobs, scale down:
+  PYTHONPATH=. .venv/bin/python bench/bench_denoise.py --size 256 --ref-spp 2048
+Full size: PYTHONPATH=. .venv/bin/python bench/bench_denoise.py   (512 px, 4096 spp reference; Cycles ~15 min)
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_render import scene_for  # noqa: E402
+
+from hdri.library import builtin_hdri_dir, load_map  # noqa: E402
+from renderers.outputs import render_passes  # noqa: E402
+from renderers.synth_scan import synth_head  # noqa: E402
+
+HIGH_PASS_SIGMA_PX = 2.0
+
+
+def cpu_seconds() -> float:
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+def high_pass(image: np.ndarray) -> np.ndarray:
+    from scipy.ndimage import gaussian_filter
+
+    return image - gaussian_filter(image, (HIGH_PASS_SIGMA_PX, HIGH_PASS_SIGMA_PX, 0))
+
+
+class Metrics:
+    """PSNR and high-band figures of renders against one reference, on the eroded skin region."""
+
+    def __init__(self, ref) -> None:
+        from scipy.ndimage import binary_erosion
+
+        self.region = binary_erosion(ref.mask > 0.5, iterations=3)
+        self.ref = ref.image[self.region].astype(np.float64)
+        self.ref_hp = high_pass(ref.image)[self.region].astype(np.float64)
+        self.peak = float(self.ref.max())
+
+    def __call__(self, image: np.ndarray) -> dict[str, float]:
+        x = image[self.region].astype(np.float64)
+        hp = high_pass(image)[self.region].astype(np.float64)
+        ref_power = float(np.sum(self.ref_hp**2))
+        return {
+            "psnr": 10 * math.log10(self.peak**2 / float(np.mean((x - self.ref) ** 2))),
+            "hp_psnr": 10 * math.log10(self.peak**2 / float(np.mean((hp - self.ref_hp) ** 2))),
+            "kept": float(np.sum(hp * self.ref_hp)) / ref_power,
+            "hp_power": float(np.sum(hp**2)) / ref_power,
+        }
+
+
+def equal_quality_spp(sweep: list[tuple[int, float]], target: float) -> tuple[int | None, float | None]:
+    """(smallest swept spp whose PSNR >= target, spp interpolated in log2 spp), None when never reached."""
+    prev = None
+    for spp, psnr in sweep:
+        if psnr >= target:
+            if prev is None:
+                return spp, float(spp)
+            (s0, p0) = prev
+            f = (target - p0) / (psnr - p0) if psnr > p0 else 1.0
+            return spp, float(2 ** (math.log2(s0) + f * (math.log2(spp) - math.log2(s0))))
+        prev = (spp, psnr)
+    return None, None
+
+
+def bench_backend(renderer: str, args, scan, env, base) -> None:
+    def render(spp: int, seed: int, denoise: str):
+        scene = dataclasses.replace(base, render=dataclasses.replace(base.render, spp=spp, seed=seed, denoise=denoise))
+        c0, w0 = cpu_seconds(), time.perf_counter()
+        passes = render_passes(scene, renderer, scan=scan, env=env)
+        return passes, cpu_seconds() - c0, time.perf_counter() - w0
+
+    print(f"\n== {renderer}: {args.size} px, reference {args.ref_spp} spp, raw {args.raw_spp} spp, {args.hdri}", flush=True)
+    ref, c_ref, w_ref = render(args.ref_spp, 1000, "none")
+    metric = Metrics(ref)
+    print(f"reference: {c_ref:.1f} CPU-s ({w_ref:.1f} s wall); region {int(metric.region.sum())} px", flush=True)
+    raw, c_raw, _ = render(args.raw_spp, 1, "none")
+    m_raw = metric(raw.image)
+    row = "{:>9} {:>6} {:>8} {:>9} {:>6} {:>8} {:>8}"
+    print(row.format("render", "spp", "PSNR", "hp PSNR", "kept", "hp pow", "CPU-s"))
+    print(row.format("raw", args.raw_spp, f"{m_raw['psnr']:.2f}", f"{m_raw['hp_psnr']:.2f}", f"{m_raw['kept']:.3f}",
+                     f"{m_raw['hp_power']:.3f}", f"{c_raw:.1f}"), flush=True)
+    sweep, figures = [], {}
+    for spp in args.sweep:
+        den, c_den, _ = render(spp, 1, "oidn")
+        m = metric(den.image)
+        figures[spp] = m
+        sweep.append((spp, m["psnr"]))
+        print(row.format("denoised", spp, f"{m['psnr']:.2f}", f"{m['hp_psnr']:.2f}", f"{m['kept']:.3f}",
+                         f"{m['hp_power']:.3f}", f"{c_den:.1f}"), flush=True)
+    spp_eq, spp_interp = equal_quality_spp(sweep, m_raw["psnr"])
+    if spp_eq is None:
+        print(f"{renderer}: no swept spp reaches the raw {args.raw_spp}-spp PSNR {m_raw['psnr']:.2f} dB when denoised; "
+              "ratio not defined (extend --sweep)")
+        return
+    # warm timings of the two renders compared (kernels compiled and caches filled by the sweep), alternated,
+    # the least of --repeat each (other jobs on the machine only ever add time)
+    raw_t, den_t = [], []
+    for _ in range(args.repeat):
+        raw_t.append(render(args.raw_spp, 1, "none")[1:])
+        den_t.append(render(spp_eq, 1, "oidn")[1:])
+    (c_raw_warm, w_raw_warm), (c_den_warm, w_den_warm) = min(raw_t), min(den_t)
+    m_eq = figures[spp_eq]
+    print(f"{renderer}: denoised reaches the raw {args.raw_spp}-spp PSNR ({m_raw['psnr']:.2f} dB) at {spp_eq} spp "
+          f"({m_eq['psnr']:.2f} dB; interpolated {spp_interp:.0f} spp): {args.raw_spp / spp_eq:.1f}x fewer samples")
+    print(f"{renderer}: high band at equal PSNR: kept {m_eq['kept']:.3f} (raw {m_raw['kept']:.3f}), "
+          f"hp PSNR {m_eq['hp_psnr']:.2f} dB (raw {m_raw['hp_psnr']:.2f}), power {m_eq['hp_power']:.3f} "
+          f"(raw {m_raw['hp_power']:.3f})")
+    print(f"{renderer}: CPU-seconds per pair (warm): raw {args.raw_spp} spp {c_raw_warm:.2f} ({w_raw_warm:.2f} s wall), "
+          f"denoised {spp_eq} spp {c_den_warm:.2f} ({w_den_warm:.2f} s wall): ratio {c_raw_warm / c_den_warm:.2f}x "
+          f"(goal >= 4x)", flush=True)
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                epilog="example: PYTHONPATH=. .venv/bin/python bench/bench_denoise.py --size 256 "
+                                       "--ref-spp 2048 --backends mitsuba")
+    p.add_argument("--size", type=int, default=512, help="image width = height, px (default 512)")
+    p.add_argument("--ref-spp", type=int, default=4096, help="reference spp (default 4096)")
+    p.add_argument("--raw-spp", type=int, default=256, help="spp of the raw renders to equal (default 256)")
+    p.add_argument("--sweep", type=lambda s: [int(x) for x in s.split(",")], default=[4, 8, 16, 32, 64, 128, 256],
+                   help="denoised spp, comma separated, ascending (default 4,8,...,256)")
+    p.add_argument("--backends", default="mitsuba,blender", help="comma separated (default mitsuba,blender)")
+    p.add_argument("--repeat", type=int, default=2, help="warm timings of the two compared renders (default 2)")
+    p.add_argument("--hdri", default="studio", help="builtin HDRI name (default studio: high frequency)")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    # spp 8, 32, 128 are not perfect squares: Mitsuba's independent sampler (noisier); said once here, not per render
+    logging.getLogger("renderers.mitsuba_backend").setLevel(logging.ERROR)
+    scan = synth_head(0)
+    hdri = builtin_hdri_dir() / f"{args.hdri}.exr"
+    env = load_map(hdri)
+    base = scene_for(scan, args.size, 16, hdri)
+    base = dataclasses.replace(base, render=dataclasses.replace(base.render, shadow_pass=True))  # a scan pair's passes
+    for renderer in args.backends.split(","):
+        bench_backend(renderer, args, scan, env, base)
+
+
+if __name__ == "__main__":
+    main()
