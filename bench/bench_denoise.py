@@ -7,7 +7,7 @@ For each backend, the procedural head (``renderers.synth_scan.synth_head(0)``) u
 2. the raw (``render.denoise = "none"``) beauty at ``--raw-spp`` (default 256): its PSNR against the reference on
    the skin region (skin mask > 0.5, eroded by 3 px so that silhouette pixels do not count; peak = the
    reference's maximum there);
-3. a sweep of denoised renders (``render.denoise = "oidn"``) at 4, 8, 16, ... spp: the smallest spp whose PSNR
+3. a sweep of denoised renders (``render.denoise = "oidn"``) at 4, 8, 16, ... spp (Mitsuba: 4, 16, 64, 256): the smallest spp whose PSNR
    reaches the raw one (and the spp interpolated in log2 spp between the sweep's neighbours);
 4. the high band (pores, the texture's finest detail): ``hp(x) = x − GaussianBlur_σ=2px(x)``; per render the
    high-pass PSNR (hp(render) against hp(reference)), the fraction of the reference's high band that the render
@@ -19,7 +19,8 @@ For each backend, the procedural head (``renderers.synth_scan.synth_head(0)``) u
    caches filled; the least kept), and their ratio. Goal: >= 4x fewer CPU-seconds at equal PSNR with the high band kept.
 
 Prints figures and ratios only; no assertion. On this 2-core machine shared with other jobs, scale down:
-  PYTHONPATH=. .venv/bin/python bench/bench_denoise.py --size 256 --ref-spp 2048
+  PYTHONPATH=. .venv/bin/python bench/bench_denoise.py --size 256 --backends mitsuba
+  PYTHONPATH=. .venv/bin/python bench/bench_denoise.py --size 256 --ref-spp 2048 --backends blender
 Full size: PYTHONPATH=. .venv/bin/python bench/bench_denoise.py   (512 px, 4096 spp reference; Cycles ~15 min)
 """
 
@@ -44,6 +45,9 @@ from renderers.outputs import render_passes  # noqa: E402
 from renderers.synth_scan import synth_head  # noqa: E402
 
 HIGH_PASS_SIGMA_PX = 2.0
+# Mitsuba keeps exactly spp stratified samples only for perfect squares (renderers.mitsuba_backend.sampler_dict);
+# 8, 32, 128 fall back to its independent sampler, noisier than the 4 below them, which would garble the sweep.
+DEFAULT_SWEEP = {"mitsuba": [4, 16, 64, 256], "blender": [4, 8, 16, 32, 64, 128, 256]}
 
 
 def cpu_seconds() -> float:
@@ -101,6 +105,9 @@ def bench_backend(renderer: str, args, scan, env, base) -> None:
         passes = render_passes(scene, renderer, scan=scan, env=env)
         return passes, cpu_seconds() - c0, time.perf_counter() - w0
 
+    if renderer == "mitsuba" and math.isqrt(args.ref_spp) ** 2 != args.ref_spp:
+        print(f"warning: --ref-spp {args.ref_spp} is not a perfect square: Mitsuba's reference then uses the "
+              "independent sampler (noisier); prefer 1024 or 4096")
     print(f"\n== {renderer}: {args.size} px, reference {args.ref_spp} spp, raw {args.raw_spp} spp, {args.hdri}", flush=True)
     ref, c_ref, w_ref = render(args.ref_spp, 1000, "none")
     metric = Metrics(ref)
@@ -112,7 +119,8 @@ def bench_backend(renderer: str, args, scan, env, base) -> None:
     print(row.format("raw", args.raw_spp, f"{m_raw['psnr']:.2f}", f"{m_raw['hp_psnr']:.2f}", f"{m_raw['kept']:.3f}",
                      f"{m_raw['hp_power']:.3f}", f"{c_raw:.1f}"), flush=True)
     sweep, figures = [], {}
-    for spp in args.sweep:
+    spps = args.sweep or DEFAULT_SWEEP[renderer]
+    for spp in spps:
         den, c_den, _ = render(spp, 1, "oidn")
         m = metric(den.image)
         figures[spp] = m
@@ -149,8 +157,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--size", type=int, default=512, help="image width = height, px (default 512)")
     p.add_argument("--ref-spp", type=int, default=4096, help="reference spp (default 4096)")
     p.add_argument("--raw-spp", type=int, default=256, help="spp of the raw renders to equal (default 256)")
-    p.add_argument("--sweep", type=lambda s: [int(x) for x in s.split(",")], default=[4, 8, 16, 32, 64, 128, 256],
-                   help="denoised spp, comma separated, ascending (default 4,8,...,256)")
+    p.add_argument("--sweep", type=lambda s: [int(x) for x in s.split(",")], default=None,
+                   help="denoised spp, comma separated, ascending (default: Cycles 4,8,16,...,256; Mitsuba 4,16,64,256, "
+                        "the powers of four where its stratified ldsampler keeps the count)")
     p.add_argument("--backends", default="mitsuba,blender", help="comma separated (default mitsuba,blender)")
     p.add_argument("--repeat", type=int, default=2, help="warm timings of the two compared renders (default 2)")
     p.add_argument("--hdri", default="studio", help="builtin HDRI name (default studio: high frequency)")

@@ -111,3 +111,25 @@ def test_denoised_beauty_is_closer_to_the_reference_and_targets_stay_exact(rende
     assert gain > 6.0, (psnr(raw), psnr(den))
     bias = den.image[skin].mean() / ref.image[skin].mean() - 1.0
     assert abs(bias) < 0.03, bias
+
+
+@pytest.mark.mitsuba
+def test_pairs_scans_denoise_changes_the_image_only(builtin_library, tmp_path):
+    from datagen.cli import main as datagen_main
+    from manifests import read_table
+
+    assert datagen_main(["-q", "scan", "synth", "--out", str(tmp_path / "scans"), "--count", "1", "--seed", "3",
+                         "--texture-size", "64", "--resolution", "32"]) == 0
+    runs = {}
+    for name, extra in (("raw", []), ("oidn", ["--denoise", "oidn"])):
+        args = ["-q", "pairs", "scans", "--scans", str(tmp_path / "scans"), "--hdri", str(builtin_library), "--out",
+                str(tmp_path / name), "--per-scan", "1", "--resolution", "32", "--spp", "4", "--no-progress",
+                "--eval-subject-fraction", "0", *extra]  # fmt: skip
+        assert datagen_main(args) == 0
+        (row,) = read_table(tmp_path / name / "manifest.parquet").to_pylist()
+        runs[name] = row
+    for key in ("albedo_path", "mask_path", "normal_path", "shadow_mask_path"):
+        a, b = (tmp_path / n / runs[n][key] for n in ("raw", "oidn"))
+        assert a.read_bytes() == b.read_bytes(), key
+    a, b = (tmp_path / n / runs[n]["image_path"] for n in ("raw", "oidn"))
+    assert a.read_bytes() != b.read_bytes()

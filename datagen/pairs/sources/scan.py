@@ -104,7 +104,8 @@ def produce(item: WorkItem, context: dict, stage: Path) -> dict:
             key_light_dir=key_light_dir,
         ),
         render=RenderSpec(
-            spp=item.spp, seed=item.seed % (2**31), max_bounces=int(context.get("max_bounces", 4)), shadow_pass=True
+            spp=item.spp, seed=item.seed % (2**31), max_bounces=int(context.get("max_bounces", 4)), shadow_pass=True,
+            denoise=str(context.get("denoise", "none")),
         ),
     )
     # The raw landmarks only place the crop: a projection, no visibility test (that runs once, below, for the

@@ -16,6 +16,7 @@ examples:
   datagen hdri index --builtin --out lib
   datagen pairs scans --scans scans --hdri lib --out pairs --per-scan 12 --renderer mitsuba --spp 64
   datagen pairs scans --scans scans --hdri lib --out pairs --per-scan 12 --dry-run   # plan statistics only
+  datagen pairs scans --scans scans --hdri lib --out pairs --spp 64 --denoise oidn    # opt-in denoised images
 
 Views come from the paper's grid (7 pitches in [-35, 35] deg x 12 yaws in [-60, 60] deg), in a seeded
 order; each (view, HDRI sample) is one sample. Eval scans only meet eval HDRIs.
@@ -35,6 +36,9 @@ def register(psub: argparse._SubParsersAction) -> None:
     p.add_argument("--per-view", type=int_range(1, 1000), default=1, help="HDRI samples per view, 1-1000 (default 1)")
     p.add_argument("--renderer", choices=RENDERERS, default="mitsuba")
     p.add_argument("--spp", type=int_range(1, 1 << 24), default=64, help="samples per pixel, >= 1 (default 64)")
+    p.add_argument("--denoise", choices=["none", "oidn"], default="none",
+                   help="denoise the image (never the albedo, mask, normal or shadow targets) with Intel Open Image "
+                        "Denoise: opt-in, see docs/rendering.md 'Denoising' (default none)")
     p.add_argument("--raw-resolution", type=int_range(16, 8192), default=None,
                    help="raw render size before alignment, 16-8192 px (default --resolution)")
     p.add_argument("--keep-raw", action="store_true", help="also keep the unaligned raw passes")
@@ -90,6 +94,8 @@ def _cmd_scans(args: argparse.Namespace) -> int:
         "linear": bool(args.linear),
         "keep_raw": bool(args.keep_raw),
     }
+    if args.denoise != "none":  # absent = none: runs without it keep their digest (resume) unchanged
+        context["denoise"] = args.denoise
     licences = library_licences(args.hdri) + sorted({f"scan {k}: {load_scan(v).licence}" for k, v in scans.items()})
     per_item = (args.resolution / 512) ** 2 * args.spp / 64 * (2.0 if args.renderer == "mitsuba" else 10.0)
     return execute(args, subjects, cfg, context, licences=licences, seconds_per_item=per_item)
