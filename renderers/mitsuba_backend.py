@@ -21,8 +21,8 @@
    pixel, with no division and so no noise at the terminator (docs/rendering.md); its samples are those of
    ``alpha``.
 4. Denoising (only with ``render.denoise = "oidn"``): the beauty is denoised by Intel Open Image Denoise on the
-   CPU (OptiX with a CUDA variant), guided by the albedo and normal of 2 (renderers/denoise.py); the passes of
-   2 and 3 are never denoised.
+   CPU (OptiX with a CUDA variant), guided by the albedo of 2 and the normal-mapped shading normal (an extra AOV
+   of 2 only then, :data:`GUIDE_AOVS`; renderers/denoise.py); the passes of 2 and 3 are never denoised.
 
 The world stays +Y up; cameras are OpenCV (Mitsuba's camera frame is x left, y up, z forward, hence
 the diag(-1, -1, 1) flip). Textures are bound as raw float bitmaps (no colour conversion), bilinear,
@@ -168,10 +168,14 @@ def _stack(ch: dict[str, np.ndarray], names: tuple[str, ...]) -> np.ndarray:
 
 SHADOW_RAY_OFFSET_REL = 1e-6  # shadow-ray origin offset, relative to 1 + max|p| (Mitsuba's own: ~1e-4)
 AUX_AOVS = ("albedo.R", "albedo.G", "albedo.B", "nn.X", "nn.Y", "nn.Z", "shadow.Y")
+# Only with render.denoise: the denoiser's normal guide, the shading normal *with* the normal map (pores live in
+# the normal map; a guide without them lets the denoiser blur them away). Never a target: ``normal`` stays ``nn``.
+GUIDE_AOVS = ("gn.X", "gn.Y", "gn.Z")
 _first_hit_integrator_class = None
 
 
-def first_hit_integrator(mi, albedo_texture, mask_texture, light_dir_world: np.ndarray | None):
+def first_hit_integrator(mi, albedo_texture, mask_texture, light_dir_world: np.ndarray | None,
+                         guide: bool = False, normal_texture=None):
     """One :class:`mi.SamplingIntegrator` for every first-hit pass (issue 13: one intersection per camera
     sample instead of an ``aov``/``path`` render plus a separate shadow render).
 
@@ -180,7 +184,9 @@ def first_hit_integrator(mi, albedo_texture, mask_texture, light_dir_world: np.n
     ``aov`` integrator's ``albedo`` of a diffuse BSDF returns), ``nn.*`` = the shading normal, ``shadow.Y`` =
     V(l)·[n_g·l > 0]·[n_s·l > 0] for the key light ``l`` (0 without ``light_dir_world``): both normals flipped
     toward the camera on back faces, a shadow ray toward ``l`` from the point lifted by only
-    ``SHADOW_RAY_OFFSET_REL`` (docs above).
+    ``SHADOW_RAY_OFFSET_REL`` (docs above). With ``guide`` also :data:`GUIDE_AOVS`: the shading normal perturbed
+    by ``normal_texture`` (encoded 0.5 n + 0.5, tangent space of the shading frame, as Mitsuba's ``normalmap``
+    BSDF; the plain shading normal when None), for the denoiser.
     """
     global _first_hit_integrator_class
     import drjit as dr
@@ -190,10 +196,11 @@ def first_hit_integrator(mi, albedo_texture, mask_texture, light_dir_world: np.n
         class FirstHitIntegrator(mi.SamplingIntegrator):
             variant = mi.variant()
 
-            def __init__(self, props, albedo, mask, light_dir):
+            def __init__(self, props, albedo, mask, light_dir, guide=False, normal_map=None):
                 super().__init__(props)
                 self.albedo, self.mask = albedo, mask
                 self.light = None if light_dir is None else mi.ScalarVector3f([float(x) for x in light_dir])
+                self.guide, self.normal_map = bool(guide), normal_map
 
             def sample(self, scene, sampler, ray, medium=None, active=True):
                 si = scene.ray_intersect(mi.Ray3f(ray), active)
@@ -221,22 +228,29 @@ def first_hit_integrator(mi, albedo_texture, mask_texture, light_dir_world: np.n
                     occluded = scene.ray_test(mi.Ray3f(origin, light), facing)
                     lit = dr.select(facing & ~occluded, 1.0, 0.0)
                 aovs = [albedo.x, albedo.y, albedo.z, n.x, n.y, n.z, lit]
+                if self.guide:
+                    g = n
+                    if self.normal_map is not None:  # as Mitsuba's normalmap BSDF: 2 t - 1 in the shading frame
+                        local = dr.normalize(2.0 * mi.Vector3f(self.normal_map.eval(si, front)) - 1.0)
+                        g = dr.select(front, dr.normalize(si.sh_frame.to_world(local)), n)
+                    aovs += [g.x, g.y, g.z]
                 return mi.Spectrum(mask), valid, aovs
 
             def aov_names(self):
-                return list(AUX_AOVS)
+                return list(AUX_AOVS) + (list(GUIDE_AOVS) if self.guide else [])
 
             def to_string(self):
                 return f"FirstHitIntegrator[light={self.light}]"
 
         _first_hit_integrator_class = FirstHitIntegrator
     light = None if light_dir_world is None else np.asarray(light_dir_world, np.float64)
-    return _first_hit_integrator_class(mi.Properties(), albedo_texture, mask_texture, light)
+    return _first_hit_integrator_class(mi.Properties(), albedo_texture, mask_texture, light, guide, normal_texture)
 
 
 def render_first_hit(scene: Scene, scan: Scan, light_dir_world: np.ndarray | None) -> dict[str, np.ndarray]:
     """The auxiliary passes in one render at ``aux_spp`` samples and seed ``render.seed + 1``: film channels
-    ``R`` (mask), ``A`` (coverage) and :data:`AUX_AOVS` (the shadow channel only with ``light_dir_world``)."""
+    ``R`` (mask), ``A`` (coverage) and :data:`AUX_AOVS` (the shadow channel only with ``light_dir_world``), and
+    with ``render.denoise`` the denoiser's normal guide :data:`GUIDE_AOVS`."""
     mi = mitsuba()
     r = scene.render
     spp = aux_spp(r.spp)
@@ -246,7 +260,9 @@ def render_first_hit(scene: Scene, scan: Scan, light_dir_world: np.ndarray | Non
         "sensor": sensor_dict(scene.camera, spp),
         "scan": build_mesh(mi, scan, {"type": "diffuse"}),  # the integrator reads the textures itself
     })
-    integrator = first_hit_integrator(mi, tex["diffuse"], tex["mask"], light_dir_world)
+    guide = r.denoise != "none"
+    integrator = first_hit_integrator(mi, tex["diffuse"], tex["mask"], light_dir_world, guide=guide,
+                                      normal_texture=tex["normal"] if guide else None)
     mi.render(aux_scene, integrator=integrator, seed=int(r.seed) + 1, spp=spp)
     ch = _channels(aux_scene.sensors()[0].film())
     del aux_scene
@@ -300,7 +316,8 @@ def render(scene: Scene, scan: Scan, env: np.ndarray, shadow_light_dir: np.ndarr
         from renderers.denoise import denoise_beauty
 
         world_to_sensor = np.linalg.inv(OPENCV_TO_MITSUBA_CAMERA) @ scene.camera.world_to_camera_array
-        image = denoise_beauty(image, albedo, normal, mi=mi, world_to_sensor=world_to_sensor)
+        guide_normal = normalise_normals(_stack(ch, GUIDE_AOVS), alpha)
+        image = denoise_beauty(image, albedo, guide_normal, mi=mi, world_to_sensor=world_to_sensor)
     return RenderPasses(
         image=image,
         albedo=albedo,
