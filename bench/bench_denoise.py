@@ -14,7 +14,9 @@ For each backend, the procedural head (``renderers.synth_scan.synth_head(0)``) u
    reproduces, ``kept = <hp(render), hp(ref)> / <hp(ref), hp(ref)>`` (noise is uncorrelated with the reference
    and averages out of it; a blurred render has kept < 1; the raw render's kept is below 1 only by the
    reference's own residual noise), and the high-band power ratio ``|hp(render)|² / |hp(ref)|²``;
-5. CPU-seconds (user + system, this process and its children, ``os.times``) of one pair at ``--raw-spp`` raw and
+5. with ``--curve``: raw renders at the swept spp too, and for each the denoised spp of equal PSNR (the saving
+   at lower quality targets than ``--raw-spp``);
+6. CPU-seconds (user + system, this process and its children, ``os.times``) of one pair at ``--raw-spp`` raw and
    at the equal-quality spp denoised, each timed ``--repeat`` more times after the sweep (warm: kernels compiled,
    caches filled; the least kept), and their ratio. Goal: >= 4x fewer CPU-seconds at equal PSNR with the high band kept.
 
@@ -127,6 +129,19 @@ def bench_backend(renderer: str, args, scan, env, base) -> None:
         sweep.append((spp, m["psnr"]))
         print(row.format("denoised", spp, f"{m['psnr']:.2f}", f"{m['hp_psnr']:.2f}", f"{m['kept']:.3f}",
                          f"{m['hp_power']:.3f}", f"{c_den:.1f}"), flush=True)
+    if args.curve:  # the same question at lower quality targets: raw renders at the swept spp too
+        print(f"{renderer}: equal-quality curve (raw spp -> raw PSNR -> denoised spp reaching it, interpolated)")
+        for spp in spps:
+            raw_s, c_s, _ = render(spp, 1, "none")
+            target = metric(raw_s.image)["psnr"]
+            _, interp = equal_quality_spp(sweep, target)
+            if interp is None:
+                reach = "not reached"
+            elif sweep[0][1] >= target:  # already at the sweep's lowest spp: a bound only
+                reach = f"<= {sweep[0][0]} spp (>= {spp / sweep[0][0]:.1f}x fewer)"
+            else:
+                reach = f"{interp:.1f} spp ({spp / interp:.1f}x fewer)"
+            print(f"  raw {spp:>4} spp {target:6.2f} dB ({c_s:.1f} CPU-s) -> denoised {reach}", flush=True)
     spp_eq, spp_interp = equal_quality_spp(sweep, m_raw["psnr"])
     if spp_eq is None:
         print(f"{renderer}: no swept spp reaches the raw {args.raw_spp}-spp PSNR {m_raw['psnr']:.2f} dB when denoised; "
@@ -161,6 +176,8 @@ def main(argv: list[str] | None = None) -> None:
                    help="denoised spp, comma separated, ascending (default: Cycles 4,8,16,...,256; Mitsuba 4,16,64,256, "
                         "the powers of four where its stratified ldsampler keeps the count)")
     p.add_argument("--backends", default="mitsuba,blender", help="comma separated (default mitsuba,blender)")
+    p.add_argument("--curve", action="store_true",
+                   help="also render raw at the swept spp: the denoised spp of equal PSNR at each quality level")
     p.add_argument("--repeat", type=int, default=2, help="warm timings of the two compared renders (default 2)")
     p.add_argument("--hdri", default="studio", help="builtin HDRI name (default studio: high frequency)")
     args = p.parse_args(argv)
