@@ -7,8 +7,9 @@ seed, they are identical: tests/test_denoise.py).
 - Cycles denoises inside its render (its built-in Intel Open Image Denoise, albedo + normal guides from the
   beauty's own samples, ``renderers.blender_adapter.set_denoising``); nothing here is used for it.
 - Mitsuba: :func:`denoise_beauty` runs OIDN's ``RT`` filter (HDR, clean guides, high quality) on the CPU
-  through ``mitsuba-oidn`` (the Mitsuba developers' binding; its OIDN runs on Dr.Jit's thread pool, so the
-  renderer's thread cap also caps the denoiser), guided by the first-hit pass's albedo and shading normal.
+  through ``mitsuba-oidn`` (bindings from the Mitsuba project's organisation; its OIDN runs on Dr.Jit's thread
+  pool, so the renderer's thread cap also caps the denoiser), guided by the first-hit pass's albedo and its
+  normal-mapped shading normal.
   With a CUDA variant of Mitsuba (``cuda_*``) it uses OptiX instead (``mi.OptixDenoiser``, normals in the
   sensor frame); that branch cannot run on the CPU-only machines this toolkit is tested on.
 """
