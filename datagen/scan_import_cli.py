@@ -9,6 +9,7 @@ into place). The library (renderers floor) knows nothing of faces."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import re
@@ -119,6 +120,7 @@ def _note_masks(stage: Path, written: list[str]) -> None:
 def _import(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    from datagen.scan_landmarks_cli import open_detector
     from renderers.scan_import import ImportOptions, import_scan
 
     stems: dict[str, Path] = {}
@@ -134,12 +136,7 @@ def _import(args: argparse.Namespace) -> int:
     opts = ImportOptions(units=args.units, up=args.up, front=args.front, normal_green=args.normal_green,
                          normal_space=args.normal_space,
                          bake_px=args.bake_size, texture_format=args.format)
-    det = None
-    if args.landmarks == "auto":
-        from datagen.landmarks import get_detector
-
-        det = get_detector(args.detector)  # built once for all scans
-    try:
+    with open_detector(args.detector) if args.landmarks == "auto" else contextlib.nullcontext() as det:
         for src in tqdm(args.sources, desc="scan import", unit="scan", disable=len(args.sources) < 2):
             orient, finish = None, None
             if det is not None:
@@ -155,17 +152,12 @@ def _import(args: argparse.Namespace) -> int:
                        f"confidence median {s['confidence_median']:.2f} (min {s['confidence_min']:.2f}), "
                        f"face in {s['views_with_face']}/{s['views']} views")
                 print(f"{folder}: imported, landmarks68 {how}{masks}")
-    finally:
-        close = getattr(det, "close", None)
-        if close is not None:
-            close()
     return 0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``scan import`` to the ``datagen scan`` group (renderers.scan_cli registers the group)."""
-    from datagen.landmarks import available_detectors
-    from renderers.registry import RENDERERS
+    from datagen.scan_landmarks_cli import add_view_options
     from renderers.scan_cli import scan_subcommands
     from renderers.scan_import import AXES, UNITS_PER_METRE
 
@@ -199,10 +191,5 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "is refused. none: the geometric axis guess, no landmarks (any mesh imports)")
     p.add_argument("--masks", action="store_true",
                    help="also write skin_mask.png and face_mask.png (UV space, from the landmark views)")
-    p.add_argument("--size", type=int_range(128, 2048), default=256, metavar="PX",
-                   help="square render size of the landmark views, 128-2048 (default 256)")
-    p.add_argument("--renderer", choices=RENDERERS, default="mitsuba",
-                   help="renderer of the face-finding renders (default mitsuba)")
-    p.add_argument("--detector", choices=available_detectors(), default="mediapipe",
-                   help="landmark detector (default mediapipe)")
+    add_view_options(p, "landmark views")
     p.set_defaults(func=_import)

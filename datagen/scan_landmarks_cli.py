@@ -8,8 +8,10 @@ docs/scan_format.md (``landmarks68``, ``landmarks68_confidence``, ``skin_mask.pn
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -105,13 +107,37 @@ def annotate(folder: Path, *, masks: bool = False, force: bool = False, size_px:
     }
 
 
+@contextlib.contextmanager
+def open_detector(name: str) -> Iterator[Any]:
+    """The landmark detector ``name``, built once for all scans of a command and closed at its end."""
+    from datagen.landmarks import get_detector
+
+    det = get_detector(name)
+    try:
+        yield det
+    finally:
+        close = getattr(det, "close", None)
+        if close is not None:
+            close()
+
+
+def add_view_options(p: argparse.ArgumentParser, views: str) -> None:
+    """``--size``, ``--renderer``, ``--detector``: how the face-finding views are rendered and read (``scan
+    landmarks`` and ``scan import``); ``views`` names them in the help."""
+    from datagen.landmarks import available_detectors
+    from renderers.registry import RENDERERS
+
+    p.add_argument("--size", type=int_range(128, 2048), default=256, metavar="PX",
+                   help=f"square render size of the {views}, 128-2048 (default 256)")
+    p.add_argument("--renderer", choices=RENDERERS, default="mitsuba", help=f"renderer of the {views} (default mitsuba)")
+    p.add_argument("--detector", choices=available_detectors(), default="mediapipe",
+                   help="landmark detector (default mediapipe)")
+
+
 def _run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from datagen.landmarks import get_detector
-
-    det = get_detector(args.detector)  # built once for all scans (a preset scan does not use it)
-    try:
+    with open_detector(args.detector) as det:  # a preset scan does not use it
         for folder in tqdm(args.folders, desc="scan landmarks", unit="scan", disable=len(args.folders) < 2):
             s = annotate(folder, masks=args.masks, force=args.force, size_px=args.size, renderer=args.renderer,
                          detector=det, detector_name=args.detector, detect=args.detect)
@@ -122,17 +148,11 @@ def _run(args: argparse.Namespace) -> int:
             print(f"{folder}: landmarks68 written, confidence mean {s['confidence_mean']:.2f} "
                   f"(min {s['confidence_min']:.2f}), spread median {s['spread_mm_median']:.1f} mm, "
                   f"face in {s['views_with_face']}/{s['views']} views{masks}")
-    finally:
-        close = getattr(det, "close", None)
-        if close is not None:
-            close()
     return 0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``scan landmarks`` to the ``datagen scan`` group."""
-    from datagen.landmarks import available_detectors
-    from renderers.registry import RENDERERS
     from renderers.scan_cli import scan_subcommands
 
     sub = scan_subcommands(subparsers)
@@ -145,9 +165,5 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--force", action="store_true", help="with --masks: replace existing mask files")
     p.add_argument("--detect", action="store_true",
                    help="detect even when the mesh matches a known topology preset (ICT-FaceKit, the paper's release)")
-    p.add_argument("--size", type=int_range(128, 2048), default=256, metavar="PX",
-                   help="square render size of the detection views, 128-2048 (default 256)")
-    p.add_argument("--renderer", choices=RENDERERS, default="mitsuba", help="renderer of the views (default mitsuba)")
-    p.add_argument("--detector", choices=available_detectors(), default="mediapipe",
-                   help="landmark detector (default mediapipe)")
+    add_view_options(p, "detection views")
     p.set_defaults(func=_run)
