@@ -30,6 +30,7 @@ TINY = {
 # commands of the README that need what only a user has (their parsing is still checked)
 NEEDS_USER_DATA = {
     "scan import Head.obj": "a user's scan (tests/test_scan_import.py imports user-form heads)",
+    "scan landmarks scans/Head": "the user's imported scan (tests/test_scan_landmarks.py annotates procedural heads)",
     "render scene.json": "a scene JSON of the user's (docs/rendering.md; tests/test_render_backends.py renders scenes)",
     "consistency --builtin": "256 px x 256 spp in both renderers (tests/test_consistency.py runs it at 64 spp)",
     "pairs olat": "a FaceOLAT download at /data/FaceOLAT (tests/test_pairs_olat.py runs the synthetic subject)",
