@@ -125,6 +125,17 @@ def paper_feather_px(size_px: int) -> float:
     return PAPER_FEATHER_PX_AT_512 * size_px / 512.0
 
 
+def matte_2d(matte: np.ndarray, shape_px: tuple[int, int]) -> np.ndarray:
+    """A foreground matte as (H, W) float32 (the first channel of an (H, W, C) one); its shape must be
+    ``shape_px``."""
+    mt = np.asarray(matte, np.float32)
+    if mt.ndim == 3:
+        mt = mt[..., 0]
+    if mt.shape != tuple(shape_px):
+        raise ValueError(f"matte is {mt.shape}, image is {tuple(shape_px)}")
+    return mt
+
+
 def skin_mask(
     landmarks: np.ndarray,
     shape_px: tuple[int, int],
@@ -142,12 +153,7 @@ def skin_mask(
         _fill(mask, poly, 0)
     out = mask.astype(np.float32)
     if matte is not None:
-        mt = np.asarray(matte, np.float32)
-        if mt.ndim == 3:
-            mt = mt[..., 0]
-        if mt.shape != (h, w):
-            raise ValueError(f"matte is {mt.shape}, mask is {(h, w)}")
-        out = np.minimum(out, np.clip(mt, 0.0, 1.0))
+        out = np.minimum(out, np.clip(matte_2d(matte, (h, w)), 0.0, 1.0))
     return out
 
 

@@ -42,7 +42,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from datagen.face_masks import _fill, _frame, face_polygons, feather, paper_feather_px
+from datagen.face_masks import _fill, _frame, face_polygons, feather, matte_2d, paper_feather_px
 
 log = logging.getLogger(__name__)
 
@@ -202,12 +202,7 @@ def paper_face_mask(
     h, w = rgb.shape[:2]
     person = np.ones((h, w), bool)
     if matte is not None:
-        mt = np.asarray(matte, np.float32)
-        if mt.ndim == 3:
-            mt = mt[..., 0]
-        if mt.shape != (h, w):
-            raise ValueError(f"matte is {mt.shape}, image is {(h, w)}")
-        person = _fill_holes(mt > 0.5)  # dark pupils or nostrils can dip below a luminance matte's threshold
+        person = _fill_holes(matte_2d(matte, (h, w)) > 0.5)  # dark pupils or nostrils can dip below a luminance matte's threshold
     reg = _regions(lm, (h, w), p)
     d = float(reg["d"])
     # Work in the bounding box of the candidates (plus a margin for the background samples).
