@@ -36,8 +36,8 @@ MEDIAPIPE_TO_IBUG68: tuple[int, ...] = (
     # 0-16 jaw contour, image-left ear level to image-right ear level via the chin (152 = iBUG 8)
     162, 234, 93, 58, 172, 136, 149, 148, 152, 377, 378, 365, 397, 288, 323, 454, 389,
     # 17-21 image-left brow (outer -> inner), 22-26 image-right brow (inner -> outer)
-    71, 63, 105, 66, 107,
-    336, 296, 334, 293, 301,
+    70, 63, 105, 66, 107,
+    336, 296, 334, 293, 300,
     # 27-30 nose bridge (top -> tip), 31-35 lower nose (image-left alar -> image-right alar)
     168, 197, 5, 4,
     75, 97, 2, 326, 305,
@@ -46,7 +46,7 @@ MEDIAPIPE_TO_IBUG68: tuple[int, ...] = (
     # 42-47 image-right eye (inner corner, upper lid x2, outer corner, lower lid x2)
     362, 385, 387, 263, 373, 380,
     # 48-59 outer lip (left corner, upper lip to right corner, lower lip back)
-    61, 39, 37, 0, 267, 269, 291, 405, 314, 17, 84, 181,
+    61, 39, 37, 0, 267, 269, 291, 321, 314, 17, 84, 91,
     # 60-67 inner lip
     78, 82, 13, 312, 308, 317, 14, 87,
 )  # fmt: skip

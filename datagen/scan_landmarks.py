@@ -48,6 +48,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from datagen.face_masks import face_region_mask, skin_mask
+from datagen.landmark_refine import refine_landmarks
 from datagen.landmarks import LandmarkDetector, get_detector
 from manifests.cli_types import InputError
 from manifests.imageio import srgb_encode
@@ -88,6 +89,7 @@ class LandmarkOptions:
     renderer: str = "mitsuba"
     detector: str = "mediapipe"
     min_views: int = 2  # fine views with a face needed
+    refine: bool = True  # put the lips', eyes' and brows' points on their colour regions (datagen.landmark_refine)
 
     def __post_init__(self) -> None:
         if not 64 <= int(self.size_px) <= 4096:
@@ -491,6 +493,33 @@ def combine_views(scan: Scan, views: Sequence[ViewRender], detections: Sequence[
     return combined, spread, used
 
 
+NOSE_TIP_RADIUS_MM = 8.0  # refine_nose: the pronasale is searched this close to the combined iBUG 30
+RIDGE_XY_MM = 2.0  # refine_nose: a ridge point is the frontmost surface within this (x, y) distance
+
+
+def refine_nose(scan: Scan, points_m: np.ndarray) -> np.ndarray:
+    """The nose bridge on the geometry (our frame, face toward +Z): iBUG 30 at the pronasale, the most
+    forward (+Z) vertex within ``NOSE_TIP_RADIUS_MM`` of the combined point, and 28 / 29 evenly spaced between
+    27 and 30 (the 300-W markup spaces the bridge points evenly), each on the frontmost surface at its (x, y).
+    Points with no surface there keep their combined position."""
+    p = np.asarray(points_m, np.float64).copy()
+    if not np.all(np.isfinite(p[27:31])):
+        return p
+    v = np.asarray(scan.vertices_m, np.float64)
+    used = np.unique(np.asarray(scan.faces, np.int64))
+    front = used[np.asarray(scan.vertex_normals, np.float64)[used, 2] > 0.3]
+    near = front[np.linalg.norm(v[front] - p[30], axis=1) <= NOSE_TIP_RADIUS_MM / 1000.0]
+    if near.size:
+        p[30] = v[near[np.argmax(v[near, 2])]]
+    for k, i in ((1, 28), (2, 29)):
+        target = p[27] + (p[30] - p[27]) * k / 3.0
+        cand = front[np.linalg.norm(v[front, :2] - target[:2], axis=1) <= RIDGE_XY_MM / 1000.0]
+        if cand.size:
+            top = cand[np.argmax(v[cand, 2])]
+            p[i] = np.array([target[0], target[1], v[top, 2]])
+    return p
+
+
 def snap_to_vertices(scan: Scan, points_m: np.ndarray) -> np.ndarray:
     """Index into ``scan.vertices_m`` of the nearest vertex used by a face, for each point (N, 3)."""
     from scipy.spatial import cKDTree
@@ -708,6 +737,9 @@ def find_landmarks(scan: Scan, options: LandmarkOptions | None = None, detector:
                           "landmarks need a human face toward +Z, +Y up; check the orientation or give landmarks68")
     views = fine_views(scan, coarse, opt, proxy)
     detections = [_detect(det, view) for view in views]
+    if opt.refine and not geometry_only(proxy):  # colour regions need a texture
+        detections = [None if d is None else refine_landmarks(v.image, d, v.alpha)[0]
+                      for v, d in zip(views, detections, strict=True)]
     n_face = sum(d is not None for d in detections)
     if n_face < opt.min_views:
         raise NoFaceError(_where(scan, where), f"no face found in {len(views) - n_face} of {len(views)} close views "
@@ -718,6 +750,8 @@ def find_landmarks(scan: Scan, options: LandmarkOptions | None = None, detector:
         raise NoFaceError(_where(scan, where), f"landmarks {missing.tolist()[:8]} hit the mesh in no view",
                           "the face is not a closed surface there; give landmarks68")
     reason = plausible_face(combined)
+    if reason is None:
+        combined = refine_nose(scan, combined)
     if reason is not None:
         raise NoFaceError(_where(scan, where), f"no face found: {reason}", "the scan must be in metres, +Y up, "
                           "face toward +Z; check the units and orientation or give landmarks68")

@@ -219,8 +219,48 @@ def grid_mesh(resolution: int, p: HeadParams) -> tuple[np.ndarray, np.ndarray, n
     return positions, texcoords, np.concatenate(fv), np.concatenate(ft)
 
 
+BROW_HALF_HEIGHT_M = 0.0042  # the painted brow band: |y - brow centre line| below this (its 50 % edge)
+BROW_INNER_M, BROW_OUTER_M = 0.013, 0.057  # |x| of the band's inner and outer ends (50 % edges)
+
+
+def brow_centre_y(ax: np.ndarray | float, p: HeadParams) -> np.ndarray | float:
+    """y (m) of the painted brow band's centre line at |x| = ``ax`` (an arch peaking above the eye)."""
+    return p.brow_y_m + 0.0055 * (1.0 - ((ax - 0.032) / 0.026) ** 2)
+
+
+def lip_contours(x: np.ndarray | float, p: HeadParams) -> tuple[np.ndarray, np.ndarray]:
+    """(upper, lower) y (m) of the painted lips' outer contour at ``x`` (they meet at the corners x = ±mw)."""
+    mw, lh, my = p.mouth_half_width_m, p.lip_height_m, p.mouth_y_m
+    x = np.asarray(x, np.float64)
+    q = np.sqrt(np.clip(1.0 - (x / mw) ** 2, 0.0, 1.0))
+    bow = 1.0 - 0.12 * np.exp(-0.5 * (x / 0.003) ** 2) + 0.06 * np.exp(-0.5 * ((np.abs(x) - 0.22 * mw) / 0.004) ** 2)
+    return my + lh * q**0.7 * bow, my - 1.12 * lh * q**0.8
+
+
+def subnasale_y(p: HeadParams) -> float:
+    """y (m) of the subnasale: on the midline below the nose tip, where the columella meets the upper lip,
+    taken as the most concave point (largest d²z/dy²) of the designed midline profile z(y) between the tip
+    and the mouth."""
+    y = np.linspace(p.nose_tip_y_m - 0.002, p.mouth_y_m + p.lip_height_m, 400)
+    z = face_relief(np.zeros_like(y), y, p) + p.depth_front_m * np.sqrt(np.clip(1 - (y / p.half_height_bottom_m) ** 2, 0, 1))
+    curv = np.gradient(np.gradient(z, y), y)
+    return float(y[int(np.argmax(curv))])
+
+
 def landmark_targets(p: HeadParams) -> np.ndarray:
-    """68 designed frontal (x, y) positions in metres, iBUG order (point 0 on the subject's right = −x)."""
+    """68 designed frontal (x, y) positions in metres, iBUG order (point 0 on the subject's right = −x).
+
+    They follow the iBUG 300-W 68-point markup (Sagonas et al., "300 Faces In-The-Wild Challenge: database
+    and results", IVC 2016, its 68-point mark-up figure) on the designed anatomy: the brows 17–21 / 22–26
+    along the painted band's UPPER contour from its outer to its inner end (evenly spaced in x); the eye
+    points on the eyelid contour (the painted eye ellipse: corners 36/39, 42/45 at its ends, lid points at
+    a third and two thirds of its width); the nose bridge 27–30 from between the eyes to the tip (30 is the
+    most forward vertex, :func:`pick_landmarks`), the lower nose 31–35 at the subnasale's height (33 =
+    :func:`subnasale_y`, 31/35 the alar base beside the nostrils); the outer lip 48–59 on the painted lips'
+    contour (:func:`lip_contours`: corners 48/54 at the commissures where the contours meet, 50/52 on the
+    cupid's bow peaks), the inner lip 60–67 on the closed mouth's line (upper and lower inner points meet).
+    The jaw contour 0–16 is a designed outline of the lower face.
+    """
     pts = np.zeros((68, 2))
     # jaw 0–16: from the right temple-level cheek, around the chin, to the left
     y_top = p.eye_y_m - 0.004
@@ -229,33 +269,38 @@ def landmark_targets(p: HeadParams) -> np.ndarray:
         jaw_half = p.half_width_m * (0.86 - 0.12 * p.jaw_taper)
         pts[k] = (-jaw_half * math.cos(a), y_top - (y_top - (p.chin_y_m - 0.001)) * math.sin(a) ** 1.15)
         pts[k, 0] *= 1.0 - 0.35 * p.jaw_taper * math.sin(a) ** 2
-    # brows 17–21 (right, outer → inner), 22–26 (left, inner → outer)
+    # brows 17–21 (right, outer → inner), 22–26 (left, inner → outer), on the band's upper contour
     for k in range(5):
-        xb = 0.056 - 0.0105 * k
-        yb = p.brow_y_m + 0.0055 * (1.0 - ((xb - 0.032) / 0.026) ** 2)
+        xb = BROW_OUTER_M - (BROW_OUTER_M - BROW_INNER_M) * k / 4
+        yb = float(brow_centre_y(xb, p)) + BROW_HALF_HEIGHT_M
         pts[17 + k] = (-xb, yb)
         pts[26 - k] = (xb, yb)
     # nose bridge 27–30 (top → tip), base 31–35 (right → left)
     for k in range(4):
         pts[27 + k] = (0.0, p.eye_y_m - (p.eye_y_m - p.nose_tip_y_m) * k / 3)
-    base_y = p.nose_tip_y_m - 0.008
+    base_y = subnasale_y(p)
     for k in range(5):
         pts[31 + k] = ((k - 2) * p.nose_half_width_m * 0.42, base_y + (0.0015 if abs(k - 2) == 2 else 0.0))
-    # eyes: 36–41 right (outer corner, upper lid ×2, inner corner, lower lid ×2), 42–47 left (inner first)
+    # eyes: 36–41 right (outer corner, upper lid ×2, inner corner, lower lid ×2), 42–47 left (inner first);
+    # the lid points on the ellipse at ±a third of its half width
     ew, eh = p.eye_half_width_m, p.eye_half_height_m
-    ring = [(-ew, 0.0), (-ew / 3, eh), (ew / 3, eh), (ew, 0.0), (ew / 3, -eh), (-ew / 3, -eh)]
+    lid = eh * math.sqrt(1.0 - 1.0 / 9.0)
+    ring = [(-ew, 0.0), (-ew / 3, lid), (ew / 3, lid), (ew, 0.0), (ew / 3, -lid), (-ew / 3, -lid)]
     for k, (dx, dy) in enumerate(ring):
         pts[36 + k] = (-p.eye_x_m + dx, p.eye_y_m + dy)
         pts[42 + k] = (p.eye_x_m + dx, p.eye_y_m + dy)
-    # lips: outer 48–59 clockwise from the right corner, inner 60–67
-    mw, lh, my = p.mouth_half_width_m, p.lip_height_m, p.mouth_y_m
-    outer = [(-mw, 0.0), (-0.6 * mw, 0.75 * lh), (-0.22 * mw, lh), (0.0, 0.88 * lh), (0.22 * mw, lh),
-             (0.6 * mw, 0.75 * lh), (mw, 0.0), (0.6 * mw, -0.9 * lh), (0.25 * mw, -1.1 * lh), (0.0, -1.12 * lh),
-             (-0.25 * mw, -1.1 * lh), (-0.6 * mw, -0.9 * lh)]
-    inner = [(-0.8 * mw, 0.0), (-0.3 * mw, 0.12 * lh), (0.0, 0.12 * lh), (0.3 * mw, 0.12 * lh), (0.8 * mw, 0.0),
-             (0.3 * mw, -0.12 * lh), (0.0, -0.12 * lh), (-0.3 * mw, -0.12 * lh)]
-    for k, (dx, dy) in enumerate(outer + inner):
-        pts[48 + k] = (dx, my + dy)
+    # lips: outer 48–59 clockwise from the right corner on the painted contour, inner 60–67 on the mouth line
+    mw, my = p.mouth_half_width_m, p.mouth_y_m
+    upper_x = [-mw, -0.6 * mw, -0.22 * mw, 0.0, 0.22 * mw, 0.6 * mw, mw]
+    lower_x = [2 / 3 * mw, 1 / 3 * mw, 0.0, -1 / 3 * mw, -2 / 3 * mw]  # evenly spaced corner to corner
+    up, _ = lip_contours(np.array(upper_x), p)
+    _, lo = lip_contours(np.array(lower_x), p)
+    outer = list(zip(upper_x, up, strict=True)) + list(zip(lower_x, lo, strict=True))
+    outer[0], outer[6] = (-mw, my), (mw, my)  # the commissures
+    inner = [(-0.8 * mw, my), (-0.3 * mw, my), (0.0, my), (0.3 * mw, my), (0.8 * mw, my),
+             (0.3 * mw, my), (0.0, my), (-0.3 * mw, my)]
+    for k, (x, y) in enumerate(outer + inner):
+        pts[48 + k] = (x, y)
     return pts
 
 
@@ -305,11 +350,8 @@ class Regions:
 
 def lip_region(x: np.ndarray, y: np.ndarray, p: HeadParams, soft_m: float = 0.0008) -> np.ndarray:
     """Soft lip indicator: between an upper contour with a cupid's bow and a fuller lower contour."""
-    mw, lh, my = p.mouth_half_width_m, p.lip_height_m, p.mouth_y_m
-    q = np.sqrt(np.clip(1.0 - (x / mw) ** 2, 0.0, 1.0))
-    bow = 1.0 - 0.12 * np.exp(-0.5 * (x / 0.003) ** 2) + 0.06 * np.exp(-0.5 * ((np.abs(x) - 0.22 * mw) / 0.004) ** 2)
-    y_up = my + lh * q**0.7 * bow
-    y_lo = my - 1.12 * lh * q**0.8
+    y_up, y_lo = lip_contours(x, p)
+    q = np.sqrt(np.clip(1.0 - (x / p.mouth_half_width_m) ** 2, 0.0, 1.0))
     return _smoothstep((y_up - y) / soft_m + 0.5) * _smoothstep((y - y_lo) / soft_m + 0.5) * (q > 0)
 
 
@@ -319,8 +361,8 @@ def regions(points: np.ndarray, front: np.ndarray, p: HeadParams) -> Regions:
     on_face = (front > 0.5).astype(np.float64)
     ax = np.abs(x)
     lips = lip_region(x, y, p) * on_face
-    brow_y = p.brow_y_m + 0.0055 * (1.0 - ((ax - 0.032) / 0.026) ** 2)
-    brows = (_smoothstep((0.0042 - np.abs(y - brow_y)) / 0.0018 + 0.5)
+    brow_y = brow_centre_y(ax, p)
+    brows = (_smoothstep((BROW_HALF_HEIGHT_M - np.abs(y - brow_y)) / 0.0018 + 0.5)
              * _smoothstep((ax - 0.010) / 0.006) * _smoothstep((0.060 - ax) / 0.006)) * on_face
     eyes = _ellipse_inside(ax, y, p.eye_x_m, p.eye_y_m, p.eye_half_width_m, p.eye_half_height_m, 0.0008) * on_face
     r_eye = np.hypot(ax - p.eye_x_m, y - p.eye_y_m)
@@ -343,10 +385,10 @@ def skin_mask_from_regions(r: Regions, points: np.ndarray, p: HeadParams) -> np.
     eye_out = _ellipse_inside(ax, y, p.eye_x_m, p.eye_y_m, p.eye_half_width_m + 0.004,
                               p.eye_half_height_m + 0.004, 0.001) * on_face
     lip_out = _ellipse_inside(x, y, 0.0, p.mouth_y_m - 0.08 * p.lip_height_m, p.mouth_half_width_m + 0.004,
-                              1.07 * p.lip_height_m + 0.004, 0.001) * on_face
+                              1.07 * p.lip_height_m + 0.0055, 0.001) * on_face  # the lips' full contour inside
     nos_out = _ellipse_inside(ax, y, 0.35 * p.nose_half_width_m, p.nose_tip_y_m - 0.0075, 0.0055, 0.004,
                               0.001) * on_face
-    brow_y = p.brow_y_m + 0.0055 * (1.0 - ((ax - 0.032) / 0.026) ** 2)
+    brow_y = brow_centre_y(ax, p)
     brow_out = (_smoothstep((0.0075 - np.abs(y - brow_y)) / 0.001 + 0.5)
                 * _smoothstep((ax - 0.006) / 0.002) * _smoothstep((0.066 - ax) / 0.002)) * on_face
     non_skin = np.maximum.reduce([eye_out, lip_out, nos_out, brow_out])

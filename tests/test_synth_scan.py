@@ -9,7 +9,7 @@ import pytest
 
 from renderers.mesh import sample_texture, vertex_tangents
 from renderers.scan import landmark_vertex_ids, load_scan
-from renderers.synth_scan import synth_head, write_synth_heads
+from renderers.synth_scan import BROW_HALF_HEIGHT_M, synth_head, write_synth_heads
 
 TEX = 128  # small textures keep the tests fast; geometry is independent of the texture size
 
@@ -105,7 +105,11 @@ def test_maps_are_plausible(head) -> None:
     ids = landmark_vertex_ids(head)
     skin = sample_texture(d, head.uvs[ids[0:17]]).mean(0)
     lips = sample_texture(d, head.uvs[ids[[50, 52, 57]]]).mean(0)
-    brow = sample_texture(d, head.uvs[ids[[19, 24]]]).mean(0)
+    # brow landmarks lie on the band's upper contour (iBUG): sample the band half its height below them
+    below = head.landmarks68_m[[19, 24]] - [0.0, BROW_HALF_HEIGHT_M, 0.0]
+    front = np.where(head.vertices_m[:, 2] > 0.02)[0]
+    inside = front[np.argmin(np.linalg.norm(head.vertices_m[front, None] - below[None], axis=2), axis=0)]
+    brow = sample_texture(d, head.uvs[inside]).mean(0)
     assert skin[0] > skin[1] > skin[2] > 0.02 and skin[0] < 0.7  # skin-like: red > green > blue, not white
     assert lips[0] / lips[1] > 1.15 * skin[0] / skin[1]  # lips are redder than skin
     assert brow.mean() < 0.6 * skin.mean()  # brows are dark
