@@ -138,7 +138,7 @@ def _region(lab: np.ndarray, valid: np.ndarray, pts: np.ndarray, outline: np.nda
     ol = np.round(outline - [x0 + 0.5, y0 + 0.5]).astype(np.int32)
     if len(ol) >= 3:
         cv2.fillPoly(poly, [cv2.convexHull(ol)], 1)
-    cv2.polylines(poly, [ol], False, 1, thickness=max(1, int(round(0.03 * eyes))))
+    cv2.polylines(poly, [ol], False, 1, thickness=max(1, int(round(0.08 * eyes))))
     counts = np.bincount(lab_img[poly > 0].ravel(), minlength=n)
     counts[0] = 0
     k = int(np.argmax(counts))

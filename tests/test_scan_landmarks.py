@@ -268,11 +268,18 @@ def _as_topology(scan, ids: tuple[int, ...], n_vertices: int):
     from renderers.scan import landmark_vertex_ids
 
     v, f, uv, nrm = scan.vertices_m, scan.faces, scan.uvs, scan.vertex_normals
-    lm = landmark_vertex_ids(scan)
+    lm = np.array(landmark_vertex_ids(scan), np.int64)
     n_extra = n_vertices - len(v)
-    assert n_extra >= 3
+    assert n_extra >= 3 + 68
     extra_v = np.random.default_rng(1).uniform(-0.01, 0.01, (n_extra, 3))  # a strip of triangles inside the head
     allv = np.concatenate([v, extra_v])
+    # a closed mouth's inner lips may share a vertex; a topology has one per landmark: copy it onto an extra one
+    seen: set[int] = set()
+    for k, i in enumerate(lm.tolist()):
+        if i in seen:
+            lm[k] = n_vertices - 1 - k
+            allv[lm[k]] = v[i]
+        seen.add(int(lm[k]))
     strip = len(v) + np.arange(n_extra - 2)[:, None] + np.arange(3)[None]
     allf = np.concatenate([f, strip])
     order = np.full(n_vertices, -1, np.int64)  # new index -> old index
@@ -290,7 +297,7 @@ def _as_topology(scan, ids: tuple[int, ...], n_vertices: int):
 def test_topology_preset_gives_the_published_ids_and_checks_the_face():
     ict = next(p for p in sl.PRESETS if p.name == "ict-facekit")
     scan = synth_head(0, texture_size_px=32, resolution=64)
-    n = min(c for c in ict.vertex_counts if c >= len(scan.vertices_m) + 3)
+    n = min(c for c in ict.vertex_counts if c >= len(scan.vertices_m) + 3 + 68)
     head = _as_topology(scan, ict.landmarks68, n)
     hit = sl.preset_landmarks(head)
     assert hit is not None and hit[0].name == "ict-facekit"
@@ -310,7 +317,7 @@ def test_paper_layout_gets_the_release_preset(tmp_path: Path):
 
     paper = next(p for p in sl.PRESETS if p.name == "opendelight-release")
     scan = synth_head(1, texture_size_px=32, resolution=48)
-    head = _as_topology(scan, paper.landmarks68, max(max(paper.landmarks68) + 1, len(scan.vertices_m) + 3))
+    head = _as_topology(scan, paper.landmarks68, max(max(paper.landmarks68) + 1, len(scan.vertices_m) + 3 + 68))
     folder = write_paper_layout(head, tmp_path / "paper", units_per_metre=1000.0)
     summary = annotate(folder)  # no renders: the preset gives the landmarks
     assert summary["preset"] == "opendelight-release"

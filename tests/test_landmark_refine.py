@@ -1,0 +1,96 @@
+"""Landmark refinement on colour regions (datagen.landmark_refine): drawn faces whose feature contours are known
+analytically; the "detection" is the truth moved by a known, feature-wise offset, as a detector's bias is."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from datagen.landmark_refine import refine_landmarks
+
+SKIN = np.array([0.80, 0.62, 0.52])
+LIP = np.array([0.75, 0.40, 0.40])
+BROW = np.array([0.25, 0.18, 0.14])
+SCLERA = np.array([0.93, 0.92, 0.90])
+H = W = 256
+MOUTH_C, MOUTH_HW, MOUTH_HH = np.array([128.0, 190.0]), 30.0, 11.0  # mouth centre, half width, lip half height
+EYES = ((88.0, 110.0), (168.0, 110.0))  # image-left eye (iBUG 36-41) first
+EYE_HW, EYE_HH = 15.0, 6.0
+BROW_Y, BROW_HH, BROW_X = 84.0, 5.0, ((56.0, 112.0), (144.0, 200.0))  # band centre, half height, x ends
+
+
+def _face() -> tuple[np.ndarray, np.ndarray]:
+    """(image, truth (68, 2)) of a drawn face: lips between two parabolas meeting at the corners, eye ellipses,
+    brow bands; points on their contours by the iBUG rules the refinement follows."""
+    yy, xx = np.mgrid[0:H, 0:W] + 0.5
+    img = np.ones((H, W, 3)) * SKIN
+    dx = (xx - MOUTH_C[0]) / MOUTH_HW
+    q = np.sqrt(np.clip(1 - dx**2, 0, None))  # elliptic lips: blunt commissures like real ones
+    lips = (np.abs(dx) < 1) & (yy > MOUTH_C[1] - MOUTH_HH * q) & (yy < MOUTH_C[1] + MOUTH_HH * q)
+    img[lips] = LIP
+    img[lips & (np.abs(yy - MOUTH_C[1]) < 0.8)] = LIP * 0.4  # the line where the lips meet
+    for cx, cy in EYES:
+        img[((xx - cx) / EYE_HW) ** 2 + ((yy - cy) / EYE_HH) ** 2 < 1] = SCLERA
+    for x0, x1 in BROW_X:
+        img[(xx > x0) & (xx < x1) & (np.abs(yy - BROW_Y) < BROW_HH)] = BROW
+    t = np.zeros((68, 2))
+    for k, (x0, x1) in enumerate(BROW_X):  # 17-21 and 22-26 left to right on the upper edge
+        t[17 + 5 * k : 22 + 5 * k] = np.stack([np.linspace(x0, x1, 5), np.full(5, BROW_Y - BROW_HH)], 1)
+    for k, (cx, cy) in enumerate(EYES):
+        lid = EYE_HH * np.sqrt(1 - 1 / 9)
+        ring = [(-EYE_HW, 0), (-EYE_HW / 3, -lid), (EYE_HW / 3, -lid), (EYE_HW, 0), (EYE_HW / 3, lid), (-EYE_HW / 3, lid)]
+        t[36 + 6 * k : 42 + 6 * k] = np.array(ring) + [cx, cy]
+    cx, cy = MOUTH_C
+    up_x = np.array([-1, -2 / 3, -1 / 3, 0, 1 / 3, 2 / 3, 1]) * MOUTH_HW
+    t[48:55] = np.stack([cx + up_x, cy - MOUTH_HH * np.sqrt(1 - (up_x / MOUTH_HW) ** 2)], 1)
+    lo_x = np.array([2 / 3, 1 / 3, 0, -1 / 3, -2 / 3]) * MOUTH_HW
+    t[55:60] = np.stack([cx + lo_x, cy + MOUTH_HH * np.sqrt(1 - (lo_x / MOUTH_HW) ** 2)], 1)
+    in_x = np.array([-0.8, -1 / 3, 0, 1 / 3, 0.8, 1 / 3, 0, -1 / 3]) * MOUTH_HW
+    t[60:68] = np.stack([cx + in_x, np.full(8, cy)], 1)
+    t[0:17] = np.stack([np.linspace(40, 216, 17), 150 + 80 * np.sin(np.linspace(0, np.pi, 17))], 1)
+    t[27:36] = np.stack([np.full(9, 128.0), np.linspace(110, 160, 9)], 1)
+    return np.clip(img, 0, 1).astype(np.float32), t
+
+
+def _biased(truth: np.ndarray, seed: int) -> np.ndarray:
+    """The truth with a per-feature shift (up to 3.5 px) and per-point noise (0.8 px): a detector's error."""
+    rng = np.random.default_rng(seed)
+    det = truth.copy()
+    for ids in (range(17, 22), range(22, 27), range(36, 42), range(42, 48), range(48, 68)):
+        det[list(ids)] += rng.uniform(-3.5, 3.5, 2) + rng.normal(0, 0.8, (len(ids), 2))
+    return det
+
+
+def _upper_lip_y(x: np.ndarray) -> np.ndarray:
+    return MOUTH_C[1] - MOUTH_HH * np.sqrt(np.clip(1 - ((x - MOUTH_C[0]) / MOUTH_HW) ** 2, 0, None))
+
+
+def test_points_move_onto_the_known_contours():
+    img, truth = _face()
+    for seed in range(3):
+        det = _biased(truth, seed)
+        ref, moved = refine_landmarks(img, det)
+        assert moved[17:27].all() and moved[36:68].all() and not moved[:17].any() and not moved[27:36].any()
+        err_det = np.linalg.norm(det - truth, axis=1)
+        err = np.linalg.norm(ref - truth, axis=1)
+        # ends (the regions' extremes) and the evenly spaced points between them (brows, eyelids, lower lip)
+        placed = [*range(17, 27), *range(36, 48), 48, *range(54, 60)]
+        assert err[placed].max() <= 1.5, (seed, np.round(err[placed], 2))
+        assert err[placed].mean() < 0.5 * err_det[placed].mean()
+        # the upper lip and the lip line keep the detected position along the mouth and move onto the contour
+        across = np.abs(ref[49:54, 1] - _upper_lip_y(ref[49:54, 0]))
+        assert across.max() <= 1.0, (seed, across)
+        assert np.abs(ref[60:68, 1] - MOUTH_C[1]).max() <= 1.0
+        assert np.allclose(ref[[49, 50, 51, 52, 53, 61, 62, 63, 65, 66, 67], 0],
+                           det[[49, 50, 51, 52, 53, 61, 62, 63, 65, 66, 67], 0], atol=0.5)
+
+
+def test_unclear_evidence_keeps_the_detection():
+    img, truth = _face()
+    flat = np.ones_like(img) * SKIN.astype(np.float32)  # no features in the image: nothing to refine on
+    det = _biased(truth, 0)
+    ref, moved = refine_landmarks(flat, det)
+    assert not moved.any() and np.array_equal(ref, det)
+    # a detection far from the features (a wrong face): a region is found but the move bound refuses it
+    far = det + [0.0, 40.0]
+    ref, moved = refine_landmarks(img, far)
+    assert np.max(np.linalg.norm(ref - far, axis=1)) <= 0.2 * np.linalg.norm(far[36:42].mean(0) - far[42:48].mean(0)) + 1e-9
