@@ -34,10 +34,13 @@ log = logging.getLogger(__name__)
 MIN_SEPARATION = 2.0  # Otsu classes: (mean difference) / pooled std at least this
 EXTENT_RANGE = (0.7, 1.4)  # region extent along the axis / detected extent
 MAX_MOVE_EYES = 0.2  # largest move of a point, in inter-ocular distances
-LINE_BAND_EYES = 0.04  # the lip line is searched this close (inter-ocular distances) to the corners' line
+LINE_BAND_EYES = 0.06  # the lip line is searched this close (inter-ocular distances) to the region's middle
 END_BAND_PX = 1.0
-END_BAND_UPPER_PX = 2.0  # ends on the upper contour (brows): its highest pixel this close to the extreme  # the ends: mean of the region's pixels this close to its extreme along the axis
-NEAR_EYES = 0.12  # the region is searched within this many inter-ocular distances of the detected points
+EDGE_SEARCH_PX = 2.5  # subpixel edges: the score's threshold crossing is searched this far beyond a region pixel
+END_BAND_UPPER_PX = 2.0
+CUT_CHECK_PX = 2.0  # an end whose pixel this far beyond it is off the (eroded) subject was cut by the silhouette  # ends on the upper contour (brows): its highest pixel this close to the extreme  # the ends: mean of the region's pixels this close to its extreme along the axis
+SILHOUETTE_EYES = 0.05  # pixels this close (inter-ocular distances) to the silhouette are not searched
+TOPHAT_EYES = 0.3  # dark features: the top-hat's disc, in inter-ocular distances (wider than a brow is tall)
 RING_EYES = (0.18, 0.28)  # skin colour: median over pixels this far (inter-ocular distances) from the points
 
 
@@ -53,22 +56,62 @@ class Feature:
     line: tuple[int, ...] = ()  # onto the region's darkest row (a closed mouth's lip line)
     outline: tuple[int, ...] = ()  # the detected points that outline the region (default: ids)
     lab_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)  # CIELAB L, a, b weights of the colour distance
+    dark: bool = False  # score = darkness against the local surround (black top-hat of L), not colour distance
+    near_eyes: float = 0.12  # the region is searched this close (inter-ocular distances) to the detected points
     even: tuple[tuple[int, ...], ...] = ()  # chains end .. end whose inner points are evenly spaced along the axis
     ends_upper: bool = False  # the ends on the region's upper contour (brows), else at its middle
 
 
 FEATURES: tuple[Feature, ...] = (
-    Feature("mouth", tuple(range(48, 68)), (48, 54), upper=(49, 50, 51, 52, 53), lower=(55, 56, 57, 58, 59),
-            line=(60, 61, 62, 63, 64, 65, 66, 67), outline=tuple(range(48, 60)), lab_weights=(0.0, 1.0, 1.0),
-            even=((54, 55, 56, 57, 58, 59, 48),)),
-    Feature("eye_right", tuple(range(36, 42)), (36, 39), upper=(37, 38), lower=(40, 41),
-            even=((36, 37, 38, 39), (36, 41, 40, 39))),
-    Feature("eye_left", tuple(range(42, 48)), (42, 45), upper=(43, 44), lower=(46, 47),
-            even=((42, 43, 44, 45), (42, 47, 46, 45))),
-    Feature("brow_right", tuple(range(17, 22)), (17, 21), upper=(18, 19, 20), lab_weights=(1.0, 0.0, 0.0),
-            even=((17, 18, 19, 20, 21),), ends_upper=True),
-    Feature("brow_left", tuple(range(22, 27)), (22, 26), upper=(23, 24, 25), lab_weights=(1.0, 0.0, 0.0),
-            even=((22, 23, 24, 25, 26),), ends_upper=True),
+    Feature(
+        "mouth",
+        tuple(range(48, 68)),
+        (48, 54),
+        upper=(49, 50, 51, 52, 53),
+        lower=(55, 56, 57, 58, 59),
+        line=(60, 61, 62, 63, 64, 65, 66, 67),
+        outline=tuple(range(48, 60)),
+        lab_weights=(0.0, 1.0, 1.0),
+        even=((54, 55, 56, 57, 58, 59, 48),),
+    ),
+    Feature(
+        "eye_right",
+        tuple(range(36, 42)),
+        (36, 39),
+        upper=(37, 38),
+        lower=(40, 41),
+        even=((36, 37, 38, 39), (36, 41, 40, 39)),
+    ),
+    Feature(
+        "eye_left",
+        tuple(range(42, 48)),
+        (42, 45),
+        upper=(43, 44),
+        lower=(46, 47),
+        even=((42, 43, 44, 45), (42, 47, 46, 45)),
+    ),
+    Feature(
+        "brow_right",
+        tuple(range(17, 22)),
+        (17, 21),
+        upper=(18, 19, 20),
+        lab_weights=(1.0, 0.0, 0.0),
+        even=((17, 18, 19, 20, 21),),
+        ends_upper=True,
+        dark=True,
+        near_eyes=0.2,
+    ),
+    Feature(
+        "brow_left",
+        tuple(range(22, 27)),
+        (22, 26),
+        upper=(23, 24, 25),
+        lab_weights=(1.0, 0.0, 0.0),
+        even=((22, 23, 24, 25, 26),),
+        ends_upper=True,
+        dark=True,
+        near_eyes=0.2,
+    ),
 )
 
 
@@ -101,9 +144,51 @@ def _otsu(values: np.ndarray) -> tuple[float, float]:
     return float(0.5 * (v[i] + v[i + 1])), float((m1[i] - m0[i]) / pooled)
 
 
-def _region(lab: np.ndarray, valid: np.ndarray, pts: np.ndarray, outline: np.ndarray, eyes: float,
-            weights: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> tuple[np.ndarray, np.ndarray, float] | None:
-    """(pixel centres (N, 2) of the feature's region, its distance-from-skin image, separation) or None."""
+@dataclass(frozen=True)
+class _Score:
+    """A feature's score window (blurred colour distance or darkness), its Otsu threshold and its origin."""
+
+    values: np.ndarray
+    threshold: float
+    x0: int
+    y0: int
+
+    def crossing(self, start: np.ndarray, direction: np.ndarray, max_px: float) -> float | None:
+        """Distance (px) from ``start`` (inside the region) along the unit ``direction`` to where the
+        bilinearly interpolated score falls below the threshold (linear between 0.1-px samples); None if it
+        does not within ``max_px``."""
+        h, w = self.values.shape
+        steps = np.arange(0.0, max_px + 1e-9, 0.1)
+        q = start[None] + steps[:, None] * direction[None] - [self.x0 + 0.5, self.y0 + 0.5]
+        x, y = np.clip(q[:, 0], 0, w - 1.001), np.clip(q[:, 1], 0, h - 1.001)
+        ix, iy = np.floor(x).astype(int), np.floor(y).astype(int)
+        fx, fy = x - ix, y - iy
+        v = self.values
+        val = (
+            v[iy, ix] * (1 - fx) * (1 - fy)
+            + v[iy, ix + 1] * fx * (1 - fy)
+            + v[iy + 1, ix] * (1 - fx) * fy
+            + v[iy + 1, ix + 1] * fx * fy
+        )
+        below = np.flatnonzero(val < self.threshold)
+        if below.size == 0 or below[0] == 0:
+            return None
+        k = int(below[0])
+        a, b = float(val[k - 1]), float(val[k])
+        return float(steps[k - 1] + 0.1 * (a - self.threshold) / max(a - b, 1e-12))
+
+
+def _region(
+    lab: np.ndarray,
+    valid: np.ndarray,
+    pts: np.ndarray,
+    outline: np.ndarray,
+    eyes: float,
+    weights: tuple[float, float, float] = (1.0, 1.0, 1.0),
+    dark: bool = False,
+    near_eyes: float = 0.12,
+) -> tuple[np.ndarray, _Score, float] | None:
+    """(pixel centres (N, 2) of the feature's region, its score and threshold, separation) or None."""
     import cv2
 
     h, w = lab.shape[:2]
@@ -122,10 +207,17 @@ def _region(lab: np.ndarray, valid: np.ndarray, pts: np.ndarray, outline: np.nda
     ring = ok & (r >= RING_EYES[0]) & (r <= RING_EYES[1])
     if ring.sum() < 8:
         return None
-    skin = np.median(win[ring], axis=0)
-    dist = np.linalg.norm((win - skin) * np.asarray(weights, np.float32), axis=-1)
+    if dark:  # dark hair on skin: L below its local closing (a black top-hat) ignores smooth shading
+        k = max(3, int(round(TOPHAT_EYES * eyes)) | 1)
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+        light = np.where(ok, win[..., 0], np.median(win[..., 0][ok]) if ok.any() else 0.0)  # no dark background
+        light = np.ascontiguousarray(light, np.float32)
+        dist = cv2.morphologyEx(light, cv2.MORPH_BLACKHAT, kernel)
+    else:
+        skin = np.median(win[ring], axis=0)
+        dist = np.linalg.norm((win - skin) * np.asarray(weights, np.float32), axis=-1)
     dist = cv2.GaussianBlur(np.ascontiguousarray(dist, np.float32), (0, 0), 0.7)  # texture grain (hair, pores)
-    near = ok & (r <= NEAR_EYES)
+    near = ok & (r <= near_eyes)
     thr, sep = _otsu(dist[near])
     if not np.isfinite(thr):
         return None
@@ -145,21 +237,30 @@ def _region(lab: np.ndarray, valid: np.ndarray, pts: np.ndarray, outline: np.nda
     if counts[k] == 0:
         return None
     sel = lab_img == k
-    return px[sel], np.where(ok, dist, 0.0), sep
+    return px[sel], _Score(np.where(ok, dist, 0.0), float(thr), x0, y0), sep
 
 
-def refine_landmarks(image: np.ndarray, landmarks_px: np.ndarray, alpha: np.ndarray | None = None,
-                     features: tuple[Feature, ...] = FEATURES) -> tuple[np.ndarray, np.ndarray]:
+def refine_landmarks(
+    image: np.ndarray,
+    landmarks_px: np.ndarray,
+    alpha: np.ndarray | None = None,
+    features: tuple[Feature, ...] = FEATURES,
+) -> tuple[np.ndarray, np.ndarray]:
     """(refined (68, 2), moved (68,) bool): ``landmarks_px`` with the lips', eyes' and brows' points put on
     their regions' contours in ``image`` ((H, W, 3) RGB in [0, 1], sRGB-encoded; ``alpha`` (H, W) > 0.5 where
     the subject is). A feature whose evidence is unclear, or whose points would move more than the bound,
     keeps its detection."""
+    import cv2
+
     lm = np.asarray(landmarks_px, np.float64)
     out = lm.copy()
     moved = np.zeros(len(lm), bool)
     lab = _lab(image)
     h, w = lab.shape[:2]
-    valid = np.ones((h, w), bool) if alpha is None else np.asarray(alpha) > 0.5
+    valid = np.ones((h, w), np.uint8) if alpha is None else (np.asarray(alpha) > 0.5).astype(np.uint8)
+    eyes_px = float(np.linalg.norm(lm[36:42].mean(0) - lm[42:48].mean(0)))
+    rim = max(1, int(round(SILHOUETTE_EYES * eyes_px)))  # the shaded, anti-aliased rim is no feature
+    valid = cv2.erode(valid, np.ones((2 * rim + 1, 2 * rim + 1), np.uint8), borderValue=1) > 0
     eyes = float(np.linalg.norm(lm[36:42].mean(0) - lm[42:48].mean(0)))
     if eyes <= 1.0:
         return out, moved
@@ -170,10 +271,10 @@ def refine_landmarks(image: np.ndarray, landmarks_px: np.ndarray, alpha: np.ndar
         ids = np.array(feat.ids)
         pts = lm[ids]
         outline = lm[np.array(feat.outline or feat.ids)]
-        found = _region(lab, valid, pts, outline, eyes, feat.lab_weights)
+        found = _region(lab, valid, pts, outline, eyes, feat.lab_weights, feat.dark, feat.near_eyes)
         if found is None:
             continue
-        region, _, sep = found
+        region, score, sep = found
         a, b = lm[feat.ends[0]], lm[feat.ends[1]]
         axis = b - a
         length = float(np.linalg.norm(axis))
@@ -181,10 +282,12 @@ def refine_landmarks(image: np.ndarray, landmarks_px: np.ndarray, alpha: np.ndar
             log.debug("refine %s: unclear (separation %.2f)", feat.name, sep)
             continue
         u = axis / length
-        # the region's own principal axis (a tilted or bent detection does not tilt it), oriented like the ends
-        evals, evecs = np.linalg.eigh(np.cov((region - region.mean(0)).T))
-        pa = evecs[:, int(np.argmax(evals))]
-        u = pa if pa @ u >= 0 else -pa
+        if feat.ends_upper:  # brows: along = across the face's up, so "upper" is the face's up (an arch's
+            pa = np.array([-up[1], up[0]])  # ends are cut across it, not across the arch's slope)
+        else:  # the region's own principal axis (a tilted or bent detection does not tilt it)
+            evals, evecs = np.linalg.eigh(np.cov((region - region.mean(0)).T))
+            pa = evecs[:, int(np.argmax(evals))]
+        u = pa if pa @ u >= 0 else -pa  # oriented like the detected ends
         v = up - (up @ u) * u  # across the axis, toward the face's up
         v /= max(float(np.linalg.norm(v)), 1e-9)
         c = 0.5 * (a + b)
@@ -194,29 +297,47 @@ def refine_landmarks(image: np.ndarray, landmarks_px: np.ndarray, alpha: np.ndar
         if not EXTENT_RANGE[0] <= extent / length <= EXTENT_RANGE[1]:
             log.debug("refine %s: region extent %.1f px vs %.1f detected", feat.name, extent, length)
             continue
-        new = {}
+        new: dict[int, np.ndarray] = {}
+        cut: set[int] = set()
         band = END_BAND_UPPER_PX if feat.ends_upper else END_BAND_PX
         lo_band, hi_band = t <= t.min() + band, t >= t.max() - band
-        for end, band in ((feat.ends[0], lo_band), (feat.ends[1], hi_band)):
-            across = float(s[band].max()) + 0.5 if feat.ends_upper else float(s[band].mean())
-            new[end] = c + u * t[band].mean() + v * across
+        line_s = None
+        if feat.line:  # the lips' line, searched about the region's middle
+            line_s = _dark_line(image, region, t, s, float(s.mean()), LINE_BAND_EYES * eyes)
+        for end, band, sign in ((feat.ends[0], lo_band, -1.0), (feat.ends[1], hi_band, 1.0)):
+            te = float(t[band].mean())
+            if line_s is not None:  # the commissures: where the lips' line meets the region's end
+                across = float(np.interp(te, line_s[0], line_s[1]))
+            elif feat.ends_upper:
+                across = float(s[band].max())
+            else:
+                across = float(s[band].mean())
+            # where the score crosses the threshold beyond the extreme pixels (subpixel), then for the brows
+            # the upper contour's edge there
+            step = score.crossing(c + u * te + v * across, sign * u, EDGE_SEARCH_PX)
+            te += sign * (0.5 if step is None else step)
+            if feat.ends_upper:
+                up_step = score.crossing(c + u * (te - sign * 0.5) + v * across, v, EDGE_SEARCH_PX)
+                across += 0.5 if up_step is None else up_step
+            new[end] = c + u * te + v * across
+            beyond = np.floor(new[end] + sign * u * CUT_CHECK_PX).astype(int)
+            inside = 0 <= beyond[0] < w and 0 <= beyond[1] < h and bool(valid[beyond[1], beyond[0]])
+            if not inside:  # the region ends at the silhouette (or the image edge), not at the feature's end
+                cut.add(end)
         along = {i: float((lm[i] - c) @ u) for i in feat.ids}
         for chain in feat.even:  # evenly spaced between the (refined) ends, as iBUG spaces them
             t0, t1 = float((new[chain[0]] - c) @ u), float((new[chain[-1]] - c) @ u)
             for k, i in enumerate(chain[1:-1], start=1):
                 along[i] = t0 + (t1 - t0) * k / (len(chain) - 1)
-        line_s = None
-        if feat.line:
-            corner_s = 0.5 * float((new[feat.ends[0]] - c) @ v + (new[feat.ends[1]] - c) @ v)
-            line_s = _dark_line(image, region, t, s, corner_s, LINE_BAND_EYES * eyes)
         for side, group in ((1.0, feat.upper), (-1.0, feat.lower)):
             for i in group:
                 ti = along[i]
                 col = np.abs(t - ti) <= 0.75
                 if not col.any():
                     continue
-                edge = float(np.max(side * s[col])) + 0.5  # the outer edge of the boundary pixel
-                new[i] = c + u * ti + v * side * edge
+                inner = float(np.max(side * s[col]))  # the boundary pixel's centre, then the subpixel crossing
+                step = score.crossing(c + u * ti + v * side * inner, side * v, EDGE_SEARCH_PX)
+                new[i] = c + u * ti + v * side * (inner + (0.5 if step is None else step))
         if line_s is not None:
             for i in feat.line:
                 ti = along[i]
@@ -229,13 +350,16 @@ def refine_landmarks(image: np.ndarray, landmarks_px: np.ndarray, alpha: np.ndar
         if np.max(np.linalg.norm(cand[ids] - lm[ids], axis=1)) > max_move:
             log.debug("refine %s: a point would move more than %.1f px; kept", feat.name, max_move)
             continue
+        for i in cut:  # an end cut by the silhouette keeps its detection and counts as not refined
+            cand[i] = lm[i]
         out = cand
-        moved[list(new)] = True
+        moved[[i for i in new if i not in cut]] = True
     return out, moved
 
 
-def _dark_line(image: np.ndarray, region: np.ndarray, t: np.ndarray, s: np.ndarray, corner_s: float,
-               band: float) -> tuple[np.ndarray, np.ndarray] | None:
+def _dark_line(
+    image: np.ndarray, region: np.ndarray, t: np.ndarray, s: np.ndarray, corner_s: float, band: float
+) -> tuple[np.ndarray, np.ndarray] | None:
     """The lip line: per 1-px step along the axis, the across-axis position of the darkest region pixel
     (luminance) within ``band`` of the corners' line (``corner_s``), smoothed; (t samples, s) or None."""
     rgb = np.asarray(image, np.float32)

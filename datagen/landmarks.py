@@ -31,7 +31,9 @@ log = logging.getLogger(__name__)
 # the dlib/iBUG layout (it appears e.g. in ByteDance's LatentSync 1.5, Apache-2.0, and many face-mesh tools);
 # each entry is the mesh vertex closest to the iBUG definition on MediaPipe's canonical face model.  Image-left
 # comes first, as in iBUG: mesh vertex 33 is the outer corner of the image-left eye (iBUG 36), 61 / 291 are the
-# mouth corners (iBUG 48 / 54).  Checked by tests/test_landmarks.py (topology on a real portrait).
+# mouth corners (iBUG 48 / 54).  Checked by tests/test_landmarks.py (topology on a real portrait).  The outer brow
+# points (70 / 300) and the lower lip's points next to the corners (321 / 91) follow the published table of
+# PeizhiYan/Mediapipe_2_Dlib_Landmarks (MIT); see docs/alignment.md for how they were checked.
 MEDIAPIPE_TO_IBUG68: tuple[int, ...] = (
     # 0-16 jaw contour, image-left ear level to image-right ear level via the chin (152 = iBUG 8)
     162, 234, 93, 58, 172, 136, 149, 148, 152, 377, 378, 365, 397, 288, 323, 454, 389,

@@ -15,13 +15,17 @@ Pipeline (:func:`find_landmarks`):
    :class:`LandmarkOptions`. Each view's 68 detected points are lifted onto the mesh by ray casting
    (:func:`lift_points`; :func:`cast_rays` is vectorised Möller–Trumbore against the triangles whose projected
    bounding box holds the pixel; a ray through a hole lands on its rim).
+   Before lifting, on textured scans each view's points are refined on its render (:func:`refine_views`,
+   ``datagen.landmark_refine``: lips, eyes and brows put on their colour regions' contours as iBUG 300-W
+   defines them; a landmark refined in at least ``MIN_REFINED_VIEWS`` views is taken from those views only).
 3. *Combine* per landmark over views: inner landmarks (17–67) from every view that hits the mesh; jaw
    contour points (0–16, a silhouette in most views) only from views where the hit lies on the point's own
    side of the face (x of the subject's right for 0–7, left for 9–16) and the surface there faces the camera
    or is the silhouette, so a contour point that the nose hides is not counted. Outlier views are dropped
    by median + MAD in 3D (distance to the coordinate-wise median above ``MAD_K`` · 1.4826 · MAD, at least
    ``MIN_OUTLIER_MM``); the inliers' mean (inner landmarks weighted by cos(normal, ray) ** ``WEIGHT_POWER``)
-   is snapped to the nearest surface vertex.
+   is snapped to the nearest surface vertex, after :func:`refine_nose` put iBUG 30 on the pronasale and 28 / 29
+   evenly on the bridge.
 4. Result (:class:`FoundLandmarks`): OBJ ``v`` indices (``source_vertex_ids``) for scan.json, positions,
    per-landmark confidence in [0, 1] = (inlier views / fine views) · exp(−(spread / ``SPREAD_SCALE_MM``)²)
    and the cross-view spread (RMS distance of the inliers to their mean, mm). A face that is not plausible
@@ -370,6 +374,30 @@ def render_view(proxy: Scan, camera: CameraSpec, pitch_deg: float, yaw_deg: floa
     image = shade_view(passes.albedo, passes.normal, passes.alpha, light, camera.world_to_camera_array,
                        CAVITY_GAIN if geometry else 0.0)
     return ViewRender(float(pitch_deg), float(yaw_deg), camera, image, passes.alpha, passes.normal)
+
+
+MIN_REFINED_VIEWS = 2  # refine_views: a landmark refined in this many views is taken from those views only
+
+
+def refine_views(views: Sequence[ViewRender], detections: Sequence[np.ndarray | None]) -> list[np.ndarray | None]:
+    """Each view's detection refined on its render (:func:`datagen.landmark_refine.refine_landmarks`). A
+    landmark refined in at least ``MIN_REFINED_VIEWS`` views is NaN (not counted) in the views where its
+    feature's evidence was unclear or the move too large: there the detector itself is off (MediaPipe on a
+    yawed view squeezes the mouth to one side), so its unrefined point would only pull the mean."""
+    out, moved = [], []
+    for view, det in zip(views, detections, strict=True):
+        if det is None:
+            out.append(None)
+            moved.append(np.zeros(68, bool))
+            continue
+        pts, m = refine_landmarks(view.image, det, view.alpha)
+        out.append(pts)
+        moved.append(m)
+    count = np.sum(moved, axis=0)
+    for pts, m in zip(out, moved, strict=True):
+        if pts is not None:
+            pts[(~m) & (count >= MIN_REFINED_VIEWS)] = np.nan
+    return out
 
 
 def _detect(det: LandmarkDetector, view: ViewRender) -> np.ndarray | None:
@@ -738,8 +766,7 @@ def find_landmarks(scan: Scan, options: LandmarkOptions | None = None, detector:
     views = fine_views(scan, coarse, opt, proxy)
     detections = [_detect(det, view) for view in views]
     if opt.refine and not geometry_only(proxy):  # colour regions need a texture
-        detections = [None if d is None else refine_landmarks(v.image, d, v.alpha)[0]
-                      for v, d in zip(views, detections, strict=True)]
+        detections = refine_views(views, detections)
     n_face = sum(d is not None for d in detections)
     if n_face < opt.min_views:
         raise NoFaceError(_where(scan, where), f"no face found in {len(views) - n_face} of {len(views)} close views "

@@ -317,6 +317,20 @@ def pick_landmarks(positions: np.ndarray, normals: np.ndarray, used: np.ndarray,
     return ids.astype(np.int64)
 
 
+def landmarks_on_surface(p: HeadParams, vertices_m: np.ndarray, nose_tip_m: np.ndarray) -> np.ndarray:
+    """(68, 3): the designed landmark targets put on the front surface (z interpolated linearly from the
+    mesh's front vertices) without snapping them to vertices; iBUG 30 is ``nose_tip_m`` (a vertex by
+    definition). What a landmark finder could at best return if it were not restricted to vertex ids."""
+    from scipy.interpolate import griddata
+
+    v = np.asarray(vertices_m, np.float64)
+    front = v[:, 2] > 0.02
+    xy = landmark_targets(p)
+    out = np.c_[xy, griddata(v[front, :2], v[front, 2], xy, method="linear")]
+    out[30] = nose_tip_m
+    return out
+
+
 # --------------------------------------------------------------------------- textures (pure)
 
 

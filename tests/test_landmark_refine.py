@@ -37,7 +37,14 @@ def _face() -> tuple[np.ndarray, np.ndarray]:
         t[17 + 5 * k : 22 + 5 * k] = np.stack([np.linspace(x0, x1, 5), np.full(5, BROW_Y - BROW_HH)], 1)
     for k, (cx, cy) in enumerate(EYES):
         lid = EYE_HH * np.sqrt(1 - 1 / 9)
-        ring = [(-EYE_HW, 0), (-EYE_HW / 3, -lid), (EYE_HW / 3, -lid), (EYE_HW, 0), (EYE_HW / 3, lid), (-EYE_HW / 3, lid)]
+        ring = [
+            (-EYE_HW, 0),
+            (-EYE_HW / 3, -lid),
+            (EYE_HW / 3, -lid),
+            (EYE_HW, 0),
+            (EYE_HW / 3, lid),
+            (-EYE_HW / 3, lid),
+        ]
         t[36 + 6 * k : 42 + 6 * k] = np.array(ring) + [cx, cy]
     cx, cy = MOUTH_C
     up_x = np.array([-1, -2 / 3, -1 / 3, 0, 1 / 3, 2 / 3, 1]) * MOUTH_HW
@@ -80,8 +87,11 @@ def test_points_move_onto_the_known_contours():
         across = np.abs(ref[49:54, 1] - _upper_lip_y(ref[49:54, 0]))
         assert across.max() <= 1.0, (seed, across)
         assert np.abs(ref[60:68, 1] - MOUTH_C[1]).max() <= 1.0
-        assert np.allclose(ref[[49, 50, 51, 52, 53, 61, 62, 63, 65, 66, 67], 0],
-                           det[[49, 50, 51, 52, 53, 61, 62, 63, 65, 66, 67], 0], atol=0.5)
+        assert np.allclose(
+            ref[[49, 50, 51, 52, 53, 61, 62, 63, 65, 66, 67], 0],
+            det[[49, 50, 51, 52, 53, 61, 62, 63, 65, 66, 67], 0],
+            atol=0.5,
+        )
 
 
 def test_unclear_evidence_keeps_the_detection():
@@ -93,4 +103,7 @@ def test_unclear_evidence_keeps_the_detection():
     # a detection far from the features (a wrong face): a region is found but the move bound refuses it
     far = det + [0.0, 40.0]
     ref, moved = refine_landmarks(img, far)
-    assert np.max(np.linalg.norm(ref - far, axis=1)) <= 0.2 * np.linalg.norm(far[36:42].mean(0) - far[42:48].mean(0)) + 1e-9
+    assert (
+        np.max(np.linalg.norm(ref - far, axis=1))
+        <= 0.2 * np.linalg.norm(far[36:42].mean(0) - far[42:48].mean(0)) + 1e-9
+    )

@@ -21,17 +21,19 @@ from user_scans import obj_lists, write_user_obj
 
 from datagen.cli import main as datagen_main
 from renderers.scan import load_scan
-from renderers.synth_scan import synth_head
+from renderers.synth_scan import head_params, landmarks_on_surface, synth_head
 
 INNER, JAW = np.arange(17, 68), np.arange(0, 17)
-# Measured on this head (seed 0; docs/scan_format.md "Importing scans"): inner mean 4.9 mm, max 19.9 mm; the
-# issue's goal (mean <= 2 mm, max <= 5 mm) is not met (MediaPipe's 2D bias, see "Landmarks found from renders").
-# The bounds hold the measured values with a margin and fail on a mis-oriented or mis-lifted face (> 15 mm).
-INNER_MEAN_MM, INNER_MAX_MM = 7.0, 30.0
+# Measured on this head (seed 0; docs/scan_format.md "Importing scans"): inner mean 1.84 mm, max 7.0 mm. The issue's
+# mean goal (<= 2 mm) is asserted; its max goal (<= 5 mm) is NOT met (the lower nose, 31), so the max bound is the
+# measured value with a margin (a mis-oriented or mis-lifted face is > 15 mm off).
+INNER_MEAN_MM, INNER_MAX_MM = 2.0, 8.5
 # Measured: the largest corner displacement of the imported scan's FFHQ crop at 512² from the original's is
-# 12.9 px mean over the 6 views (max 17.6 px); 1 px is NOT met: the mouth centre found is 3.3 mm high and 4.2 mm
-# forward of the designed one. A wrong feature (the mouth 15 mm off) moves the corners by > 40 px.
-CROP_MEAN_PX, CROP_MAX_PX = 20.0, 30.0
+# 2.9 px mean over the 6 views (max 4.1 px); 1 px is NOT met. Its floor: landmarks68 are vertex ids, and the
+# head's designed landmarks themselves, put on the surface but not snapped to its vertices (about 2 mm apart
+# here), are 5.8 px mean from the snapped ones (printed below); 1 px needs the very same vertices. A wrong
+# feature (the mouth 15 mm off) moves the corners by > 40 px.
+CROP_MEAN_PX, CROP_MAX_PX = 4.0, 6.0
 VIEWS = ((0.0, 0.0), (0.0, -38.18), (0.0, 38.18), (-23.33, -16.36), (23.33, 16.36), (11.67, -60.0))
 
 
@@ -101,7 +103,8 @@ def test_crops_of_the_imported_scan_align_with_the_originals(head, imported, cap
     from renderers.camera import project_points
 
     scan = load_scan(imported)
-    shifts, wrong = [], []
+    shifts, wrong, floor = [], [], []
+    unsnapped = landmarks_on_surface(head_params(0), head.vertices_m, head.landmarks68_m[30])  # the head is seed 0
     for pitch, yaw in VIEWS:
         cam = raw_camera(head, 512, pitch, yaw)
         cam_imported = raw_camera(scan, 512, pitch, yaw)  # framed on the vertices, which are the same
@@ -117,11 +120,13 @@ def test_crops_of_the_imported_scan_align_with_the_originals(head, imported, cap
         moved = np.array(head.landmarks68_m, np.float64)
         moved[48:68] -= [0.0, 0.015, 0.0]  # the mouth 15 mm low: the crop must notice
         wrong.append(corner_displacement_px(ref, crop(moved)))
+        floor.append(corner_displacement_px(ref, crop(unsnapped)))
     shifts = np.array(shifts)
     with capsys.disabled():
         print(f"\nFFHQ crop 512² of the imported scan vs the original, largest corner displacement over "
               f"{len(VIEWS)} views: mean {shifts.mean():.2f} px, max {shifts.max():.2f} px "
-              f"(1 px {'holds' if shifts.max() <= 1.0 else 'does NOT hold'})")
+              f"(1 px {'holds' if shifts.max() <= 1.0 else 'does NOT hold'}); the designed landmarks unsnapped: "
+              f"mean {np.mean(floor):.2f} px")
     assert shifts.mean() <= CROP_MEAN_PX and shifts.max() <= CROP_MAX_PX
     assert min(wrong) > 40.0
 

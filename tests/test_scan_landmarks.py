@@ -20,12 +20,14 @@ from renderers.scan import load_scan, write_scan
 from renderers.synth_scan import synth_head
 
 INNER, JAW = sl.INNER, sl.JAW
-# Measured (see docs/scan_format.md "Landmarks found from renders"): MediaPipe on the procedural heads is
-# 2.5-3.6 mm off in 2D even in the frontal view (its face-mesh -> iBUG table and the heads' designed
-# landmarks differ most at the outer brows and the lower nose), so the issue's goal (mean <= 2 mm, max <= 5 mm
-# over 17-67) is NOT met; these bounds are what the method holds with a margin and fail on a mis-lift
-# (a landmark on the wrong feature is > 15 mm off).
-INNER_MEAN_MM, INNER_MAX_MM = 7.0, 30.0  # measured 5.4 / 25 and 4.7 / 20 mm (seeds 0, 1)
+# Measured (docs/scan_format.md "Landmarks found from renders"; MediaPipe detections refined on the renders,
+# datagen.landmark_refine): inner 17-67 mean 1.60 / 1.44 mm, max 7.0 / 6.2 mm (seeds 0, 1). The issue's mean goal
+# (<= 2 mm) is asserted; its max goal (<= 5 mm) is NOT met (the lower nose 31/35 and a brow end are 6-7 mm off),
+# so the max bound is the measured value with a margin (a landmark on the wrong feature is > 15 mm off).
+INNER_MEAN_MM, INNER_MAX_MM = 2.0, 8.5
+GROUP_MEAN_MM = {"brows": (range(17, 27), 3.0), "eyes": (range(36, 48), 2.5), "outer lip": (range(48, 60), 1.5),
+                 "inner lip": (range(60, 68), 2.5)}  # measured 1.4/2.4, 1.9/0.8, 0.8/1.0, 1.6/1.8 mm
+OPEN_INNER_MEAN_MM, OPEN_INNER_LIPS_MM = 3.0, 6.5  # open neck and mouth (CLI): measured 2.2 and 5.0 mm
 GEOMETRY_INNER_MEAN_MM = 17.0  # per head (measured 12.8 and 5.5 mm on seeds 0 and 1)
 GEOMETRY_MEAN_OF_HEADS_MM = 12.0
 
@@ -168,9 +170,10 @@ def test_landmarks_of_textured_heads(heads, found):
         e = _errors_mm(found[seed], scan.landmarks68_m)
         print(f"seed {seed}: inner mean {e[INNER].mean():.2f} max {e[INNER].max():.2f} mm, jaw mean "
               f"{e[JAW].mean():.2f} max {e[JAW].max():.2f} mm, spread median {np.median(found[seed].spread_mm):.1f} mm")
+        print("   " + ", ".join(f"{g} {e[list(r)].mean():.2f}" for g, (r, _) in GROUP_MEAN_MM.items()))
         assert e[INNER].mean() <= INNER_MEAN_MM and e[INNER].max() <= INNER_MAX_MM
-        assert np.median(e[36:48]) <= 5.0  # eyes and lips: the best-defined features
-        assert np.median(e[48:68]) <= 6.0
+        for r, bound in GROUP_MEAN_MM.values():
+            assert e[list(r)].mean() <= bound
         f = found[seed]
         # the ids are OBJ v indices of the vertices returned, and confidence falls with the spread
         assert np.array_equal(np.asarray(scan.source_vertex_ids)[f.vertex_ids], f.source_vertex_ids)
@@ -244,7 +247,7 @@ def test_cli_annotates_and_refuses_the_bunny(tmp_path: Path, detector, capsys):
     e = np.linalg.norm(back.landmarks68_m - truth.landmarks68_m, axis=1) * 1000.0
     with capsys.disabled():
         print(f"open head: inner mean {e[INNER].mean():.2f} mm, inner lips 60-67 mean {e[60:].mean():.2f} mm")
-    assert e[INNER].mean() <= INNER_MEAN_MM and e[60:].mean() <= 8.0
+    assert e[INNER].mean() <= OPEN_INNER_MEAN_MM and e[60:].mean() <= OPEN_INNER_LIPS_MM
     assert summary["masks"] == ["face_mask.png"]  # skin_mask.png existed and was kept
     assert json.loads((folder / "scan.json").read_text())["licence"] == "CC0-1.0"
     # the bunny: refused in one line, scan.json untouched

@@ -176,3 +176,14 @@ def test_cli_writes_consecutive_seeds(tmp_path: Path, heads) -> None:
     np.testing.assert_allclose(second.vertices_m, heads[1].vertices_m, atol=1e-8)  # = synth_head(2)
     args = parser.parse_args(["scan", "check", str(tmp_path / "synth_head_0001")])
     assert args.func(args) == 0
+
+
+def test_landmarks_on_surface_are_the_targets_before_snapping(head) -> None:
+    from renderers.synth_scan import head_params, landmark_targets, landmarks_on_surface
+
+    p = head_params(0)
+    pts = landmarks_on_surface(p, head.vertices_m, head.landmarks68_m[30])
+    np.testing.assert_allclose(pts[:, :2], np.r_[landmark_targets(p)[:30], pts[30:31, :2], landmark_targets(p)[31:]])
+    # the snapped landmarks are the front vertices nearest in (x, y): within about a vertex spacing in 3D
+    e = np.linalg.norm(pts - head.landmarks68_m, axis=1) * 1000.0
+    assert e[17:].max() < 3.0 and e[17:].mean() > 0.2  # close, but not the same points

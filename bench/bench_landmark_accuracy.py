@@ -1,0 +1,111 @@
+"""Accuracy of the landmarks found from a scan's renders (datagen.scan_landmarks), per landmark group, with and
+without the refinement on the render (datagen.landmark_refine, refine_nose), and the per-landmark 2D bias of
+the detections in the frontal fine view.
+
+Procedural heads (renderers.synth_scan), landmarks withheld; truth = their designed landmark vertices. The
+fine views are rendered and detected once per head; "raw" combines the detections as they are, "refined" after
+``refine_views`` and ``refine_nose`` (what ``find_landmarks`` does by default). Also printed: the FFHQ crop shift
+at 512² (as tests/test_scan_import_landmarks.py measures it) and its floor, the shift that the designed
+landmarks themselves (lifted onto the surface, not snapped to vertices) already have against the snapped ones.
+Prints figures; no assertion. Run: .venv/bin/python bench/bench_landmark_accuracy.py [--seeds 0 1] [--bias]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import numpy as np
+
+from datagen import scan_landmarks as sl
+from datagen.landmarks import get_detector
+from renderers.camera import project_points
+from renderers.synth_scan import head_params, landmarks_on_surface, synth_head
+
+GROUPS = {
+    "brows 17-26": range(17, 27),
+    "bridge 27-30": range(27, 31),
+    "lower nose 31-35": range(31, 36),
+    "eyes 36-47": range(36, 48),
+    "outer lip 48-59": range(48, 60),
+    "inner lip 60-67": range(60, 68),
+}
+CROP_VIEWS = ((0.0, 0.0), (0.0, -38.18), (0.0, 38.18), (-23.33, -16.36), (23.33, 16.36), (11.67, -60.0))
+
+
+def crop_shift_px(head, points_m: np.ndarray) -> np.ndarray:
+    """Largest FFHQ-crop corner displacement at 512² of ``points_m`` against the head's landmarks, per view."""
+    from datagen.align import compute_alignment, corner_displacement_px
+    from datagen.pairs.sources.scan import raw_camera
+
+    out = []
+    for pitch, yaw in CROP_VIEWS:
+        cam = raw_camera(head, 512, pitch, yaw)
+
+        def crop(p: np.ndarray, cam=cam):
+            lm, _ = project_points(cam.K_array, cam.world_to_camera_array, p)
+            return compute_alignment(lm, (512, 512), 512)
+
+        out.append(corner_displacement_px(crop(head.landmarks68_m), crop(points_m)))
+    return np.array(out)
+
+
+def report(label: str, head, positions_m: np.ndarray) -> None:
+    e = np.linalg.norm(positions_m - head.landmarks68_m, axis=1) * 1000.0
+    worst = 17 + np.argsort(e[17:])[::-1][:3]
+    shift = crop_shift_px(head, positions_m)
+    print(
+        f"  {label:8s} inner 17-67 mean {e[17:].mean():.2f} mm max {e[17:].max():.2f} mm (worst "
+        + ", ".join(f"{i}: {e[i]:.1f}" for i in worst)
+        + f"); jaw 0-16 mean {e[:17].mean():.2f} mm; "
+        f"FFHQ crop 512² shift mean {shift.mean():.2f} px max {shift.max():.2f} px"
+    )
+    print(
+        "           "
+        + "; ".join(f"{g} {e[list(r)].mean():.2f}/{e[list(r)].max():.1f}" for g, r in GROUPS.items())
+        + "  (mean/max mm)"
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--texture", type=int, default=512, help="texture size of the heads")
+    ap.add_argument("--bias", action="store_true", help="print the per-landmark 2D bias table (frontal view)")
+    args = ap.parse_args()
+    det = get_detector("mediapipe")
+    opt = sl.LandmarkOptions()
+    for seed in args.seeds:
+        head = synth_head(seed, texture_size_px=args.texture)
+        scan = dataclasses.replace(head, landmarks68_m=None, landmarks68_vertex_ids=None)
+        plain = sl.find_landmarks(scan, dataclasses.replace(opt, refine=False), det)  # renders + raw detections
+        views, raw = list(plain.views), list(plain.detections)
+        refined = sl.refine_views(views, raw)
+        print(f"seed {seed} (texture {args.texture}²):")
+        for label, dets, nose in (("raw", raw, False), ("refined", refined, True)):
+            comb, _, _ = sl.combine_views(scan, views, dets)
+            if nose:
+                comb = sl.refine_nose(scan, comb)
+            report(label, head, scan.vertices_m[sl.snap_to_vertices(scan, comb)])
+        floor = crop_shift_px(head, landmarks_on_surface(head_params(seed), head.vertices_m, head.landmarks68_m[30]))
+        print(
+            f"  floor    designed landmarks on the surface vs their vertices: FFHQ crop shift mean {floor.mean():.2f} "
+            f"px max {floor.max():.2f} px"
+        )
+        if args.bias:
+            v = views[0]
+            xy, z = project_points(v.camera.K_array, v.camera.world_to_camera_array, head.landmarks68_m)
+            mm = z / v.camera.K_array[0, 0] * 1000.0
+            print("  2D bias in the frontal view (image x right, y down; mm at the landmark), raw -> refined:")
+            for g, r in GROUPS.items():
+                cells = []
+                for i in r:
+                    a = (raw[0][i] - xy[i]) * mm[i]
+                    b = (refined[0][i] - xy[i]) * mm[i] if np.all(np.isfinite(refined[0][i])) else (np.nan, np.nan)
+                    cells.append(f"{i}:({a[0]:+.1f},{a[1]:+.1f})->({b[0]:+.1f},{b[1]:+.1f})")
+                print(f"    {g}: " + " ".join(cells))
+    det.close()
+
+
+if __name__ == "__main__":
+    main()
