@@ -62,6 +62,35 @@ class Feature:
     ends_upper: bool = False  # the ends on the region's upper contour (brows), else at its middle
 
 
+def _eye(name: str, first: int) -> Feature:
+    """An eye: iBUG ``first`` .. ``first`` + 5 (corner, upper lid ×2, corner, lower lid ×2)."""
+    k = first
+    return Feature(
+        name,
+        tuple(range(k, k + 6)),
+        (k, k + 3),
+        upper=(k + 1, k + 2),
+        lower=(k + 4, k + 5),
+        even=((k, k + 1, k + 2, k + 3), (k, k + 5, k + 4, k + 3)),
+    )
+
+
+def _brow(name: str, first: int) -> Feature:
+    """A brow: iBUG ``first`` .. ``first`` + 4 on its upper contour, a dark region (hair on skin)."""
+    ids = tuple(range(first, first + 5))
+    return Feature(
+        name,
+        ids,
+        (ids[0], ids[-1]),
+        upper=ids[1:-1],
+        lab_weights=(1.0, 0.0, 0.0),
+        even=(ids,),
+        ends_upper=True,
+        dark=True,
+        near_eyes=0.2,
+    )
+
+
 FEATURES: tuple[Feature, ...] = (
     Feature(
         "mouth",
@@ -74,44 +103,8 @@ FEATURES: tuple[Feature, ...] = (
         lab_weights=(0.0, 1.0, 1.0),
         even=((54, 55, 56, 57, 58, 59, 48),),
     ),
-    Feature(
-        "eye_right",
-        tuple(range(36, 42)),
-        (36, 39),
-        upper=(37, 38),
-        lower=(40, 41),
-        even=((36, 37, 38, 39), (36, 41, 40, 39)),
-    ),
-    Feature(
-        "eye_left",
-        tuple(range(42, 48)),
-        (42, 45),
-        upper=(43, 44),
-        lower=(46, 47),
-        even=((42, 43, 44, 45), (42, 47, 46, 45)),
-    ),
-    Feature(
-        "brow_right",
-        tuple(range(17, 22)),
-        (17, 21),
-        upper=(18, 19, 20),
-        lab_weights=(1.0, 0.0, 0.0),
-        even=((17, 18, 19, 20, 21),),
-        ends_upper=True,
-        dark=True,
-        near_eyes=0.2,
-    ),
-    Feature(
-        "brow_left",
-        tuple(range(22, 27)),
-        (22, 26),
-        upper=(23, 24, 25),
-        lab_weights=(1.0, 0.0, 0.0),
-        even=((22, 23, 24, 25, 26),),
-        ends_upper=True,
-        dark=True,
-        near_eyes=0.2,
-    ),
+    *(_eye(name, first) for name, first in (("eye_right", 36), ("eye_left", 42))),
+    *(_brow(name, first) for name, first in (("brow_right", 17), ("brow_left", 22))),
 )
 
 
