@@ -19,7 +19,10 @@ following the 300-W definitions:
 Guards (otherwise the detection is kept, per feature): the two classes must be separated by at least
 ``MIN_SEPARATION`` pooled standard deviations, the region's extent along the axis must be within
 ``EXTENT_RANGE`` of the detected one, and no point may move more than ``MAX_MOVE_EYES`` inter-ocular
-distances. Pure numpy + OpenCV; works on any RGB image (renders and photos alike).
+distances. Pure numpy + OpenCV, on any RGB image, but made for what ``datagen.scan_landmarks`` feeds it: a
+scan's albedo rendered under uniform light, neutral expression, closed mouth. On a photo it is not used (on
+``skimage.data.astronaut()``, an open smile with teeth and lashes, the lip line and the eye corners it finds are
+no better than the detector's), and ``datagen.align`` keeps the detector's points.
 """
 
 from __future__ import annotations
