@@ -127,7 +127,8 @@ class FoundLandmarks:
     - ``positions_m`` (68, 3): the snapped vertices' positions; ``combined_m`` (68, 3): before snapping
     - ``confidence`` (68,) in [0, 1]; ``spread_mm`` (68,): RMS distance of the inlier views to their mean
     - ``views_used`` (68,) int: inlier views per landmark; ``views_with_face``: fine views where a face was found
-    - ``views``: the fine renders and ``detections`` their (68, 2) points (None where no face), for the masks
+    - ``views``: the fine renders and ``detections`` their (68, 2) points as combined (refined on textured
+      scans; NaN where a view does not count for a landmark; None where no face), for the masks
     """
 
     source_vertex_ids: np.ndarray

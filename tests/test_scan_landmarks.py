@@ -28,7 +28,7 @@ INNER_MEAN_MM, INNER_MAX_MM = 2.0, 8.5
 GROUP_MEAN_MM = {"brows": (range(17, 27), 3.0), "eyes": (range(36, 48), 2.5), "outer lip": (range(48, 60), 1.5),
                  "inner lip": (range(60, 68), 2.5)}  # measured 1.4/2.4, 1.9/0.8, 0.8/1.0, 1.6/1.8 mm
 OPEN_INNER_MEAN_MM, OPEN_INNER_LIPS_MM = 3.0, 6.5  # open neck and mouth (CLI): measured 2.2 and 5.0 mm
-GEOMETRY_INNER_MEAN_MM = 17.0  # per head (measured 12.8 and 5.5 mm on seeds 0 and 1)
+GEOMETRY_INNER_MEAN_MM = 17.0  # per head (measured 12.9 and 5.8 mm on seeds 0 and 1; no refinement there)
 GEOMETRY_MEAN_OF_HEADS_MM = 12.0
 
 
