@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -161,27 +162,37 @@ def read_png(path: str | os.PathLike[str]) -> np.ndarray:
 
 
 def write_png(
-    path: str | os.PathLike[str], image: np.ndarray, *, srgb: bool, bits: int = 8
+    path: str | os.PathLike[str],
+    image: np.ndarray,
+    *,
+    srgb: bool,
+    bits: int = 8,
+    encode: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> str:
     """Write ``image`` in [0, 1] as PNG; ``srgb=True`` encodes linear colour to sRGB first.
 
-    Masks and other non-colour data pass ``srgb=False``. Returns the sha256.
+    Masks and other non-colour data pass ``srgb=False``. ``encode`` (elementwise, e.g. a normal map's
+    0.5·n + 0.5) is applied first. The work runs by row strips of :data:`STRIP_ROWS` straight into the
+    integer image, so the only whole-map temporary is the 8/16-bit array cv2 encodes (no float copies of the
+    map; the bytes are those of the whole-map computation: every step is elementwise). Returns the sha256.
     """
     import cv2
 
-    arr = np.asarray(image, dtype=np.float32)
-    if srgb:
-        arr = srgb_encode(arr)
-    arr = np.clip(arr, 0.0, 1.0)
-    if bits == 8:
-        q = np.round(arr * 255.0).astype(np.uint8)
-    elif bits == 16:
-        q = np.round(arr * 65535.0).astype(np.uint16)
-    else:
+    if bits not in (8, 16):
         raise ValueError("bits must be 8 or 16")
-    if q.ndim == 3:
-        q = q[..., ::-1]
+    src = np.asarray(image)
+    top, dtype = (255.0, np.uint8) if bits == 8 else (65535.0, np.uint16)
+    q = np.empty(src.shape, dtype)
+    for r in range(0, max(src.shape[0], 1), STRIP_ROWS):
+        arr = np.asarray(src[r : r + STRIP_ROWS], dtype=np.float32)
+        if encode is not None:
+            arr = np.asarray(encode(arr), dtype=np.float32)
+        if srgb:
+            arr = srgb_encode(arr)
+        arr = np.clip(arr, 0.0, 1.0)
+        strip = np.round(arr * top).astype(dtype)
+        q[r : r + STRIP_ROWS] = strip[..., ::-1] if strip.ndim == 3 else strip
     with atomic_path(path) as tmp:
-        if not cv2.imwrite(str(tmp), np.ascontiguousarray(q)):
+        if not cv2.imwrite(str(tmp), q):
             raise OSError(f"could not write {path}")
     return sha256_file(path)

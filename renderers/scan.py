@@ -461,7 +461,8 @@ def write_scan(scan: Scan, folder: str | Path, *, texture_format: str = "png", p
         put(NORMAL_STEM, scan.normal_map, srgb=False, fmt="exr")
     else:  # 16 bit: 8-bit 0.5·n + 0.5 cannot store a flat normal exactly (128/255 tilts it by 0.2°)
         _remove(out / f"{NORMAL_STEM}.exr")
-        write_png(out / f"{NORMAL_STEM}.png", encode_normal_map(scan.normal_map), srgb=False, bits=16)
+        write_png(out / f"{NORMAL_STEM}.png", scan.normal_map, srgb=False, bits=16,
+                  encode=encode_normal_map)
     write_png(out / MASK_NAME, scan.skin_mask, srgb=False, bits=png_bits)
     atomic_write(out / JSON_NAME, _scan_json(scan, lm))
     return out
@@ -480,7 +481,7 @@ def write_paper_layout(scan: Scan, folder: str | Path, *, units_per_metre: float
     write_obj(out / PAPER_MESH, rotate_x_180(positions) * units_per_metre, texcoords, face_v, face_vt)
     write_png(out / PAPER_DIFFUSE, scan.diffuse_albedo, srgb=True)
     write_png(out / PAPER_SPECULAR, np.clip(scan.specular_albedo, 0.0, 1.0), srgb=False)
-    write_png(out / PAPER_NORMAL, encode_normal_map(scan.normal_map), srgb=False)
+    write_png(out / PAPER_NORMAL, scan.normal_map, srgb=False, encode=encode_normal_map)
     write_png(out / PAPER_MASK, scan.skin_mask, srgb=False)
     atomic_write(out / JSON_NAME, _scan_json(scan, lm))
     return out

@@ -81,3 +81,36 @@ def test_large_maps_load_within_the_bound_and_exactly(big_scans, fmt):
     np.testing.assert_allclose(np.asarray(r["diffuse_corner"]), want[:8, :8], atol=tol)
     np.testing.assert_allclose(np.asarray(r["diffuse_row"]), want[SIZE // 2 + 3], atol=tol)
     assert r["normal_norm_err"] < 1e-5
+
+
+def _whole_map_png(path, image, *, srgb: bool, bits: int) -> None:
+    """The encoder as it was before it ran by strips (whole-map float temporaries): the reference bytes."""
+    import cv2
+
+    arr = np.asarray(image, dtype=np.float32)
+    if srgb:
+        arr = srgb_encode(arr)
+    arr = np.clip(arr, 0.0, 1.0)
+    q = np.round(arr * (255.0 if bits == 8 else 65535.0)).astype(np.uint8 if bits == 8 else np.uint16)
+    if q.ndim == 3:
+        q = q[..., ::-1]
+    assert cv2.imwrite(str(path), np.ascontiguousarray(q))
+
+
+@pytest.mark.parametrize("shape", [(700, 333, 3), (513, 513), (256, 90, 3)])
+@pytest.mark.parametrize("srgb", [True, False])
+@pytest.mark.parametrize("bits", [8, 16])
+def test_png_encoder_by_strips_writes_the_whole_map_bytes(tmp_path, shape, srgb, bits):
+    from renderers.exchange.maps import encode_normal_map
+
+    rng = np.random.default_rng(sum(shape) + 7 * bits + srgb)
+    img = rng.uniform(-0.1, 1.1, shape).astype(np.float32)  # values outside [0, 1] exercise the clip
+    img[: shape[0] // 3] = np.round(img[: shape[0] // 3] * 255) / 255  # exact quantisation levels and ties
+    write_png(tmp_path / "strips.png", img, srgb=srgb, bits=bits)
+    _whole_map_png(tmp_path / "whole.png", img, srgb=srgb, bits=bits)
+    assert (tmp_path / "strips.png").read_bytes() == (tmp_path / "whole.png").read_bytes()
+    if len(shape) == 3 and not srgb:  # a normal map: the 0.5·n + 0.5 encode applied by strips
+        n = img * 2.0 - 1.0
+        write_png(tmp_path / "n_strips.png", n, srgb=False, bits=bits, encode=encode_normal_map)
+        _whole_map_png(tmp_path / "n_whole.png", encode_normal_map(n), srgb=False, bits=bits)
+        assert (tmp_path / "n_strips.png").read_bytes() == (tmp_path / "n_whole.png").read_bytes()
