@@ -32,6 +32,7 @@ import numpy as np
 from manifests.files import sha256_file
 from renderers.exchange import ScanFormatError
 from renderers.exchange.gltf import read_gltf_source
+from renderers.exchange.maps import height_to_normal_map
 from renderers.exchange.mtl import read_obj_source
 from renderers.exchange.source import MapSource, MaterialSource, SourceMesh
 from renderers.exchange.textures import Texture
@@ -57,6 +58,40 @@ GREEN_CORRELATION = 0.2  # |integrability correlation| above this decides the gr
 DEFAULT_BAKE_PX = 1024
 
 OrientFn = Callable[[Scan, np.ndarray], "np.ndarray | None"]
+
+
+@dataclass(frozen=True)
+class BumpFrame:
+    """What turns a bump (height) map into normals: heights are texel value × ``-bm`` in the source's units
+    (``metres_per_unit`` each), and one UV unit spans ``metres_per_uv`` on the surface (see
+    :func:`metres_per_uv`)."""
+
+    metres_per_unit: float
+    metres_per_uv: float
+
+
+def metres_per_uv(positions_m: np.ndarray, texcoords: np.ndarray, face_v: np.ndarray, face_vt: np.ndarray) -> float:
+    """The UV layout's scale: sqrt(the mesh's surface area / the UV area its faces cover), metres per UV unit
+    (one texel of an N² map spans this / N). Faces with no area in either space count in both sums as they are."""
+    p = np.asarray(positions_m, np.float64)
+    t = np.asarray(texcoords, np.float64)
+    a, b, c = (p[face_v[:, k]] for k in range(3))
+    area_3d = 0.5 * float(np.linalg.norm(np.cross(b - a, c - a), axis=1).sum())
+    ta, tb, tc = (t[face_vt[:, k]] for k in range(3))
+    e1, e2 = tb - ta, tc - ta
+    area_uv = 0.5 * float(np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).sum())
+    if not (area_uv > 0 and area_3d > 0):
+        raise ScanFormatError("the UV layout (or the mesh) has no area; a bump map cannot be converted to normals "
+                              "without it: give a tangent-space normal map instead")
+    return math.sqrt(area_3d / area_uv)
+
+
+def is_height_map(tex: Texture) -> bool:
+    """A bump (height) map: one or two channels (grey, grey + alpha), or RGB with equal channels everywhere."""
+    if tex.channels < 3:
+        return True
+    d = tex.data
+    return bool(np.array_equal(d[..., 0], d[..., 1]) and np.array_equal(d[..., 1], d[..., 2]))
 
 
 @dataclass(frozen=True)
@@ -149,17 +184,35 @@ def check_uv_layout(src: SourceMesh) -> None:
 # --------------------------------------------------------------------------- maps
 
 
-def _decode(kind: str, tex: Texture, ms: MapSource) -> tuple[np.ndarray, list[str]]:
-    """Linear values of one texture for ``kind`` and the conversions done."""
+def _height_normals(tex: Texture, ms: MapSource, bump: BumpFrame) -> tuple[np.ndarray, str]:
+    """Tangent-space (OpenGL) normals of a bump map: height (m) = value × ``-bm`` × the unit, on texels
+    ``metres_per_uv / N`` apart; and the record line."""
+    size = tex.data.shape[0]
+    m_per_value = ms.scale * bump.metres_per_unit
+    texel_m = bump.metres_per_uv / size
+    height = tex.pixels[..., 0] * np.float32(m_per_value)
+    normals = height_to_normal_map(height, texel_m)
+    tilt = float(np.degrees(np.arccos(np.clip(normals[..., 2].min(), -1.0, 1.0))))
+    return normals, (f"{tex.encoding} bump (height) map converted to tangent-space normals (OpenGL): height = value "
+                     f"× -bm {ms.scale:g} source units = value × {m_per_value * 1e3:.6g} mm; texel {texel_m * 1e3:.6g} "
+                     f"mm (sqrt(surface area / UV area) = {bump.metres_per_uv:.6g} m per UV unit, {size} texels); "
+                     f"central differences; steepest tilt {tilt:.3g}°")
+
+
+def _decode(kind: str, tex: Texture, ms: MapSource, bump: BumpFrame | None = None) -> tuple[np.ndarray, list[str]]:
+    """Linear values of one texture for ``kind`` and the conversions done (a bump map for ``normal`` becomes
+    normals through ``bump``)."""
     conv = list(ms.notes) + ([tex.note] if tex.note else [])
     if kind == "roughness":
         ch = min(ms.channel if ms.channel is not None else 0, tex.channels - 1)
         conv.append(f"{tex.encoding}, plain values, channel {'RGBA'[ch]}")
         out = tex.pixels[..., ch : ch + 1]
+    elif kind == "normal" and is_height_map(tex):
+        if bump is None:
+            raise ValueError("_decode: a bump (height) map needs the BumpFrame to become normals")
+        out, text = _height_normals(tex, ms, bump)
+        conv.append(text)
     elif kind == "normal":
-        if tex.channels < 3:
-            raise ScanFormatError(f"{tex.path}: a one-channel bump (height) map; the format needs a tangent-space "
-                                  "normal map (RGB): bake the height into normals and give that as norm")
         signed = tex.is_float and float(tex.data[..., :3].min()) < 0.0
         conv.append(f"{tex.encoding}, plain values" + (", vectors as stored" if signed else ", decoded as 2·v − 1"))
         out = tex.unit_vectors()
@@ -203,10 +256,11 @@ def _constant(kind: str, m: MaterialSource) -> tuple[np.ndarray | None, str]:
     return None, ""
 
 
-def merge_maps(src: SourceMesh, kind: str) -> tuple[np.ndarray | None, dict[str, Any]]:
+def merge_maps(src: SourceMesh, kind: str, bump: BumpFrame | None = None) -> tuple[np.ndarray | None, dict[str, Any]]:
     """The linear map of ``kind`` over all materials (None when no material has one) and its record
-    ``{"files": [...], "conversions": [...]}``. Materials with different textures are merged by the UV region
-    their faces cover; a material without a map of this kind contributes its constant (or the default)."""
+    ``{"files": [...], "conversions": [...]}`` (plus ``"from_height": [files]`` for normal maps converted from
+    bump maps through ``bump``). Materials with different textures are merged by the UV region their faces cover;
+    a material without a map of this kind contributes its constant (or the default)."""
     import cv2
 
     used_mats = sorted(set(np.unique(src.face_material).tolist()))
@@ -219,7 +273,9 @@ def merge_maps(src: SourceMesh, kind: str) -> tuple[np.ndarray | None, dict[str,
     for ms in sources.values():
         if ms is not None and ms.key not in decoded:
             tex = ms.load()
-            decoded[ms.key], conv = _decode(kind, tex, ms)
+            decoded[ms.key], conv = _decode(kind, tex, ms, bump)
+            if kind == "normal" and is_height_map(tex):
+                record.setdefault("from_height", []).append(ms.label)
             record["files"].append(ms.label)
             record["conversions"].extend(f"{ms.label}: {c}" for c in conv)
     keys = {None if s is None else s.key for s in sources.values()}
@@ -398,17 +454,25 @@ def build_scan(src: SourceMesh, options: ImportOptions, orient: OrientFn | None 
         orient_record = {"method": rule, "up": up, "front": front}
     maps_record: dict[str, Any] = {}
     merged: dict[str, np.ndarray] = {}
+    bump = None
+    if any("normal" in m.maps for m in src.materials) and len(src.face_vt):
+        bump = BumpFrame(scale, metres_per_uv(src.positions * scale, src.texcoords, src.face_v, src.face_vt))
     for kind in ("diffuse", "specular", "roughness", "normal"):
         if kind in src.baked:
             merged[kind] = src.baked[kind]
             maps_record[kind] = {"files": [src.path.name], "conversions": ["baked from vertex colours (linear)"]}
             continue
-        img, rec = merge_maps(src, kind)
+        img, rec = merge_maps(src, kind, bump)
         if img is not None:
             merged[kind], maps_record[kind] = img, rec
     material = MaterialParams()
-    normal_strengths = {ms.scale for m in src.materials for k, ms in m.maps.items() if k == "normal"}
-    if "normal" in merged:
+    from_height = set(maps_record.get("normal", {}).pop("from_height", []))
+    normal_strengths = {ms.scale for m in src.materials for k, ms in m.maps.items()
+                        if k == "normal" and ms.label not in from_height}  # a bump map's -bm is in its heights
+    if "normal" in merged and from_height == set(maps_record["normal"]["files"]):
+        maps_record["normal"]["conversions"].append(
+            "tangent space, OpenGL green by construction (no object-space or green test on converted heights)")
+    elif "normal" in merged:
         label = ", ".join(maps_record["normal"]["files"]) or src.path.name
         geometry = None
         if options.normal_space == "object":

@@ -450,3 +450,51 @@ def test_scan_json_source_record_is_validated(imported, tmp_path):
                                                      if isinstance(bad, dict) else {**meta, "source": bad}))
         with pytest.raises(ScanFormatError, match=match or "non-empty"):
             load_scan(folder)
+
+
+def _flat_patch(side_m: float, n: int = 9):
+    """A flat square patch in the toolkit frame (facing +Z), UVs spanning the whole tile, plain maps."""
+    from renderers.scan import Scan
+
+    g = np.linspace(0.0, 1.0, n)
+    u, v = np.meshgrid(g, g)
+    uvs = np.stack([u.ravel(), v.ravel()], axis=1)
+    verts = np.stack([(u.ravel() - 0.5) * side_m, (v.ravel() - 0.5) * side_m, np.zeros(n * n)], axis=1)
+    i = np.arange(n * n).reshape(n, n)
+    a, b, c, d = i[:-1, :-1].ravel(), i[:-1, 1:].ravel(), i[1:, 1:].ravel(), i[1:, :-1].ravel()
+    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    flat = np.zeros((16, 16, 3), np.float32)
+    flat[..., 2] = 1.0
+    normals = np.tile([0.0, 0.0, 1.0], (n * n, 1))
+    return Scan(scan_id="patch", root=Path("."), vertices_m=verts, faces=faces, uvs=uvs, vertex_normals=normals,
+                diffuse_albedo=np.full((16, 16, 3), 0.5, np.float32), specular_albedo=np.ones((16, 16, 3), np.float32),
+                normal_map=flat, skin_mask=np.ones((16, 16), np.float32))
+
+
+def test_bump_height_map_becomes_tangent_normals_of_the_analytic_gradient(tmp_path):
+    """A 16-bit grey bump map (``bump -bm``) on a 0.2 m patch written in millimetres: the imported normal map
+    equals n ∝ (−∂h/∂x, −∂h/∂y, 1) of the analytic height h = -bm · value mm, x = 0.2 m · u, y = 0.2 m · v."""
+    side_m, size, k, amp, bm = 0.2, 256, 3, 0.4, 6.0
+    rows, cols = np.mgrid[0:size, 0:size]
+    u, v = (cols + 0.5) / size, 1.0 - (rows + 0.5) / size  # texel centres (row 0 = top = v 1)
+    w = 2 * np.pi * k
+    value = 0.5 + amp * np.sin(w * u) * np.cos(w * v)
+    src = write_user_obj(_flat_patch(side_m), tmp_path / "u", height=value, bump_multiplier=bm)
+    assert "bump -bm 6 Head_Height.png" in (src.parent / "Head.mtl").read_text()
+    scan = load_scan(import_scan(src, tmp_path / "imp", ImportOptions(up="+z", front="-y")))
+    m_per_value = bm * 1e-3  # -bm is in the file's units (mm)
+    dh_dx = m_per_value * amp * w * np.cos(w * u) * np.cos(w * v) / side_m
+    dh_dy = -m_per_value * amp * w * np.sin(w * u) * np.sin(w * v) / side_m
+    truth = np.stack([-dh_dx, -dh_dy, np.ones_like(dh_dx)], axis=2)
+    truth /= np.linalg.norm(truth, axis=2, keepdims=True)
+    got = np.asarray(scan.normal_map, np.float64)
+    angle = np.degrees(np.arccos(np.clip((got * truth).sum(axis=2), -1, 1)))
+    inner = angle[1:-1, 1:-1]  # the map's border uses one-sided differences
+    assert np.degrees(np.arccos(truth[..., 2].min())) > 10  # the relief is steep enough to tell scales apart
+    assert inner.max() < 0.25, inner.max()
+    assert angle.max() < 2.0, angle.max()
+    rec = scan.source["maps"]["normal"]
+    assert rec["files"] == ["Head_Height.png"]
+    text = " ".join(rec["conversions"])
+    assert "bump (height) map converted" in text and "-bm 6" in text and "0.78125 mm" in text  # 200 mm / 256
+    assert scan.material.normal_strength == 1.0  # -bm is spent on the heights

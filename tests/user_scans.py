@@ -72,14 +72,16 @@ def _vertex_normals(positions: np.ndarray, face_v: np.ndarray) -> np.ndarray:
 def write_user_obj(scan, folder: str | Path, *, stem: str = "Head", units_per_metre: float = 1000.0,
                    up: str = "+z", front: str = "-y", jpeg_quality: int = 97, normal_bits: int = 16,
                    directx_green: bool = False, write_vn: bool = True, mtl_extra: str = "",
-                   materials: int = 1) -> Path:
+                   materials: int = 1, height: np.ndarray | None = None, bump_multiplier: float | None = None) -> Path:
     """Write ``scan`` as ``<stem>.obj`` + ``<stem>.mtl`` with ``<stem>_Diffuse.jpg`` (sRGB 8-bit JPEG),
     ``<stem>_Spec.jpg`` (plain values) and ``<stem>_Normal.png`` (tangent space, 0.5·n + 0.5, ``normal_bits``
     deep, green flipped when ``directx_green``), positions × ``units_per_metre`` in the frame (``up``, ``front``).
 
     ``materials=2`` splits the faces into two materials by the u of their first corner (u < 0.5 / u >= 0.5), each
     with its own texture files holding only its half (the other half black), like multi-material exports.
-    ``mtl_extra`` is appended to every material (e.g. options a test needs). Returns the OBJ path.
+    ``mtl_extra`` is appended to every material (e.g. options a test needs). ``height`` (H, W) in [0, 1] writes a
+    bump map instead of the normal map: ``<stem>_Height.png`` (16-bit grey) as ``bump [-bm bump_multiplier]``
+    (heights = value × multiplier in the file's units). Returns the OBJ path.
     """
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)
@@ -106,10 +108,19 @@ def write_user_obj(scan, folder: str | Path, *, stem: str = "Head", units_per_me
         d[:, ~keep], s[:, ~keep], n[:, ~keep] = 0, 0, 0
         _write_image(out / f"{name}_Diffuse.jpg", d, jpeg_quality)
         _write_image(out / f"{name}_Spec.jpg", s, jpeg_quality)
-        _write_image(out / f"{name}_Normal.png", n)
+        if height is None:
+            _write_image(out / f"{name}_Normal.png", n)
+            relief = f"norm {name}_Normal.png"
+        else:
+            hmap = np.round(np.clip(np.asarray(height, np.float64), 0, 1) * 65535).astype(np.uint16)
+            if materials > 1:  # this material's half only, like the other maps
+                hmap[:, ((np.arange(hmap.shape[1]) + 0.5) / hmap.shape[1] >= 0.5) != bool(k)] = 0
+            _write_image(out / f"{name}_Height.png", hmap)
+            bm = "" if bump_multiplier is None else f"-bm {bump_multiplier:g} "
+            relief = f"bump {bm}{name}_Height.png"
         mtl_lines += [f"newmtl {name}", "Ka 1.000 1.000 1.000", "Kd 0.800 0.800 0.800", "Ks 0.500 0.500 0.500",
                       "Ns 250.0", "d 1.0", "illum 2", f"map_Kd {name}_Diffuse.jpg", f"map_Ks {name}_Spec.jpg",
-                      f"norm {name}_Normal.png", mtl_extra, ""]
+                      relief, mtl_extra, ""]
     (out / f"{stem}.mtl").write_text("# exported by a scanning service\n" + "\n".join(mtl_lines), encoding="utf-8")
     lines = ["# scanning service export", f"mtllib {stem}.mtl", "o Head"]
     lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in user]

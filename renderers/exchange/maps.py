@@ -115,3 +115,32 @@ def load_mask(path: Path | None, size: int) -> np.ndarray:
 def encode_normal_map(normals: np.ndarray) -> np.ndarray:
     """Unit normals in [-1, 1] → PNG values 0.5·n + 0.5 in [0, 1]."""
     return (np.asarray(normals, np.float32) * 0.5 + 0.5).astype(np.float32)
+
+
+def height_to_normal_map(height: np.ndarray, metres_per_texel: float) -> np.ndarray:
+    """A height field in metres (H, W), row 0 at the top (v = 1), texels ``metres_per_texel`` apart on the
+    surface → unit tangent-space normals (H, W, 3) float32, OpenGL convention (x along +u, y along +v = up the
+    image): n ∝ (−∂h/∂x, −∂h/∂y, 1), central differences (one-sided at the map's border).
+
+    Runs by row strips with a one-row halo (the same numbers as the whole map), so 8K maps need no whole-map
+    float64 temporaries."""
+    h = np.asarray(height)
+    if h.ndim != 2:
+        raise ValueError(f"height_to_normal_map: expected (H, W), got {h.shape}")
+    if not metres_per_texel > 0:
+        raise ValueError("height_to_normal_map: metres_per_texel must be positive")
+    rows = h.shape[0]
+    out = np.empty(h.shape + (3,), np.float32)
+    for r in range(0, rows, STRIP_ROWS):
+        lo, hi = max(r - 1, 0), min(r + STRIP_ROWS + 1, rows)
+        block = np.asarray(h[lo:hi], np.float64)
+        d_row = np.gradient(block, axis=0) if block.shape[0] > 1 else np.zeros_like(block)
+        d_col = np.gradient(block, axis=1) if block.shape[1] > 1 else np.zeros_like(block)
+        keep = slice(r - lo, r - lo + min(STRIP_ROWS, rows - r))
+        gx = d_col[keep] / metres_per_texel  # ∂h/∂x (x along +u: columns)
+        gy = -d_row[keep] / metres_per_texel  # ∂h/∂y (y along +v: rows run toward −v)
+        inv = 1.0 / np.sqrt(gx * gx + gy * gy + 1.0)
+        out[r : r + STRIP_ROWS, :, 0] = -gx * inv
+        out[r : r + STRIP_ROWS, :, 1] = -gy * inv
+        out[r : r + STRIP_ROWS, :, 2] = inv
+    return out
