@@ -120,6 +120,23 @@ def feather(mask: np.ndarray, sigma_px: float) -> np.ndarray:
     return np.clip(cv2.GaussianBlur(m, (0, 0), sigmaX=float(sigma_px), borderType=cv2.BORDER_REPLICATE), 0.0, 1.0)
 
 
+def enclosed_holes(mask: np.ndarray, threshold: float = 0.5) -> np.ndarray:
+    """(H, W) bool: the pixels of ``mask`` below ``threshold`` that are fully enclosed by the mask, i.e. in a
+    4-connected component of ``mask < threshold`` that does not reach the image border (the holes that
+    morphological hole filling closes; the foreground is 8-connected)."""
+    background = (np.asarray(mask) < threshold).astype(np.uint8)
+    _, labels = cv2.connectedComponents(background, connectivity=4)
+    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    return (background == 1) & ~np.isin(labels, border)
+
+
+def fill_holes(mask: np.ndarray, threshold: float = 0.5) -> np.ndarray:
+    """``mask`` (H, W) float32 with its :func:`enclosed_holes` set to 1."""
+    out = np.array(mask, np.float32)
+    out[enclosed_holes(out, threshold)] = 1.0
+    return out
+
+
 def paper_feather_px(size_px: int) -> float:
     """The feather of the paper's face masks at an output size of ``size_px``."""
     return PAPER_FEATHER_PX_AT_512 * size_px / 512.0

@@ -143,3 +143,40 @@ def test_faceolat_reference_mask_iou():
     print("FaceOLAT face-region IoU:", np.round(region_iou, 3), "skin inside their mask:", np.round(inside_frac, 3))
     assert np.mean(region_iou) > 0.65 and min(region_iou) > 0.5
     assert np.mean(inside_frac) > 0.7
+
+
+def test_head_matte_has_no_holes_on_the_faceolat_examples():
+    """The whole-head matte (``foreground_matte``, the paper's ``align_mask``) of the paper's own aligned albedo:
+    no region below 0.5 enclosed by the matte (hole count by scipy's hole filling, an independent computation),
+    and its IoU with the paper's ``align_mask`` not worse than the unfilled matte's (mean over the examples; per
+    file within 0.005: filling also closes the background pockets that the rig, lit behind the head in these
+    albedos, encloses beside the silhouette)."""
+    from scipy import ndimage
+
+    from datagen.pairs.sources.olat import foreground_matte
+    from manifests.imageio import read_png, srgb_decode
+
+    paths = sorted((FIXTURES / "faceolat_example").glob("*/align_diffuse/*.png"))
+    if not paths:
+        pytest.skip("FaceOLAT example fixtures absent")
+
+    def holes(m: np.ndarray) -> int:
+        fg = m > 0.5
+        return int(ndimage.label(ndimage.binary_fill_holes(fg) & ~fg)[1])
+
+    before, after = [], []
+    for p in paths:
+        albedo = srgb_decode(read_png(p))
+        ref = read_png(p.parent.parent / "align_mask" / p.name)
+        ref = ref[..., 0] if ref.ndim == 3 else ref
+        feather_px = face_masks.paper_feather_px(albedo.shape[0])
+        unfilled = foreground_matte(albedo, feather_px=feather_px, fill=False)
+        filled = foreground_matte(albedo, feather_px=feather_px)
+        assert holes(unfilled) > 0, p  # the dark pupils, nostrils and hair strands the fill must close
+        assert holes(filled) == 0, (p, holes(filled))
+        assert np.all(filled >= unfilled - 1e-6)  # only holes are filled: nothing is taken away
+        before.append(face_masks.iou(unfilled, ref))
+        after.append(face_masks.iou(filled, ref))
+    print("align_mask IoU unfilled", np.round(before, 4), "filled", np.round(after, 4))
+    assert np.mean(after) >= np.mean(before)
+    assert min(a - b for a, b in zip(after, before, strict=True)) > -0.005

@@ -116,17 +116,26 @@ def _aligned_stack(stack_args: tuple, alignment_json: str, keep_full: bool):
     return aligned, rig, Relighter(aligned)
 
 
-def foreground_matte(uniform_lit: np.ndarray, fraction: float = MATTE_FRACTION, feather_px: float = 0.0) -> np.ndarray:
+def foreground_matte(
+    uniform_lit: np.ndarray, fraction: float = MATTE_FRACTION, feather_px: float = 0.0, fill: bool = True
+) -> np.ndarray:
     """Light-stage captures have a dark background: a soft foreground matte that ramps linearly from 0 at
-    ``fraction`` to 1 at ``2·fraction`` of the uniform-lit luminance's 95th percentile, then feathered by
-    ``feather_px``. The whole-head mask, and the trim of the landmark mask where it overhangs the silhouette."""
-    from datagen.face_masks import feather
+    ``fraction`` to 1 at ``2·fraction`` of the uniform-lit luminance's 95th percentile, its holes (dark pupils,
+    nostrils, hair strands: regions below 0.5 fully enclosed by the matte) filled, then feathered by
+    ``feather_px`` (and the pockets the blur opens filled again), so it has no holes, like the paper's
+    ``align_mask``; ``fill=False`` keeps them. The whole-head mask, and the trim of the landmark mask where it
+    overhangs the silhouette."""
+    from datagen.face_masks import feather, fill_holes
 
     lum = np.asarray(uniform_lit, np.float32).mean(axis=-1)
     ref = float(np.percentile(lum, 95))
     if ref <= 0:
         return np.ones_like(lum)
-    return feather(np.clip(lum / (fraction * ref) - 1.0, 0.0, 1.0), feather_px)
+    ramp = np.clip(lum / (fraction * ref) - 1.0, 0.0, 1.0)
+    if not fill:
+        return feather(ramp, feather_px)
+    ramp = fill_holes(ramp)
+    return fill_holes(feather(ramp, feather_px)) if feather_px > 0 else ramp
 
 
 def subject_camera_alignment(item: WorkItem, context: dict, shared: Path) -> dict:
@@ -135,7 +144,7 @@ def subject_camera_alignment(item: WorkItem, context: dict, shared: Path) -> dic
     key = config_hash(
         [item.resolution_px, context.get("detector", "mediapipe"), context.get("border_scale", DEFAULT_BORDER_SCALE),
          context.get("downsample", 1), context.get("bad_frames", []), context.get("lights"), context.get("albedo_normal"),
-         "soft-masks-v3", context.get("read")] + ([context["max_memory_gb"]] if "max_memory_gb" in context else [])
+         "soft-masks-v4", context.get("read")] + ([context["max_memory_gb"]] if "max_memory_gb" in context else [])
     )[:12]  # fmt: skip
     folder = Path(shared) / "olat" / f"{item.subject}_{item.view}_{key}"
     record_path = folder / "alignment.json"
