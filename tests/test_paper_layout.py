@@ -109,6 +109,19 @@ def test_synthetic_export_collates_with_the_papers_faceolat_files(synthetic_expo
         grey = torch.from_numpy(read_png(synthetic_export / row["face_mask_path"]))
         assert torch.equal(batch["mask"][0], grey.expand(3, RES, RES))
         assert 0.05 < float(grey.mean()) < 0.9
+        # the same face region under the folder name of the FaceOLAT side (align_mask_face), mask/ unchanged
+        faces = sorted((ours / split).glob(f"{row['subject']}/align_mask_face/*.png"))
+        assert [f.name for f in faces] == [f.name for f in sorted((ours / split).glob(f"{row['subject']}/mask/*.png"))]
+        for f in faces:
+            assert f.read_bytes() == (f.parent.parent / "mask" / f.name).read_bytes(), f
+            face = torch.from_numpy(read_png(f))
+            assert face.shape == (RES, RES, 3) and all(torch.equal(face[..., c], grey) for c in range(3))
+    listed = {line.split("  ", 1)[1] for line in (ours / "checksums.sha256").read_text().splitlines()}
+    exported = {f.relative_to(ours).as_posix() for f in ours.rglob("*.png")}
+    assert exported == listed and any("/align_mask_face/" in n for n in listed)  # the new folder is verifiable
+    from datagen.pairs.manifest import verify
+
+    assert verify(synthetic_export) == []
     enh = synthetic_items(ours, "train", enhancer=True)
     batch = default_collate(enh * 2)
     assert batch["shadow_mask"].shape == (2, 1, RES, RES) and batch["normal"].shape == (2, 3, RES, RES)
@@ -122,7 +135,7 @@ def test_every_file_has_the_papers_name_size_depth_and_mode(synthetic_export, sh
             assert png_header(f) == real, f
     files = sorted((synthetic_export / "opendelight").glob("*/*/*/*.png"))
     folders = {f.parent.name for f in files}
-    assert folders == {"align_image", "align_diffuse", "mask", "align_normal", "align_shadow_mask"}
+    assert folders == {"align_image", "align_diffuse", "mask", "align_mask_face", "align_normal", "align_shadow_mask"}
     for f in files:
         assert png_header(f) == (RES, RES, 8, 2), f
         assert len(f.stem) == 5 and f.stem.isdigit(), f  # the paper's "%05d.png"

@@ -5,7 +5,9 @@ replacing ``align_image`` in the path): ``{root}/{train|val}/{scan_id}/align_ima
 ``align_diffuse/%05d.png``, ``mask/%05d.png`` (+ ``align_normal``, ``align_shadow_mask`` when produced); ``mask/``
 is what that loader multiplies by, so it gets the face region in the paper's ``align_mask_face`` convention
 (``face_mask``, :mod:`datagen.paper_masks`), or the skin mask for pairs that have none (analytic spheres, runs
-made before it existed).
+made before it existed). ``align_mask_face/%05d.png`` holds the face region too, under the folder name the
+FaceOLAT side uses, so both sources carry it in the same folder; only pairs that have a ``face_mask`` get it
+(no skin mask stands in for it there).
 FaceOLAT (``FaceOLATDataset``: ``{split}/align_image/*/*/*.png``, sub and camera from the two parent folders):
 ``{root}/{train|val}/align_image/{sub}/{CamXX}/{000..}.png``, ``align_diffuse/{sub}_{CamXX}.png``,
 ``align_mask_face/{sub}_{CamXX}.png`` (``face_mask``, the paper's face-region convention; the skin mask where a
@@ -35,7 +37,7 @@ from manifests.imageio import read_png, write_png
 SPLIT_NAMES = {"train": "train", "eval": "val"}
 # folder <- the first file kind of the row that it has (the face region before our skin mask)
 SCAN_FOLDERS = {"align_image": ("image",), "align_diffuse": ("albedo",), "mask": ("face_mask", "mask"),
-                "align_normal": ("normal",), "align_shadow_mask": ("shadow_mask",)}
+                "align_mask_face": ("face_mask",), "align_normal": ("normal",), "align_shadow_mask": ("shadow_mask",)}
 OLAT_SHARED = {"align_diffuse": ("albedo",), "align_mask_face": ("face_mask", "mask"), "align_mask": ("head_mask",)}
 MASK_KINDS = frozenset({"mask", "shadow_mask", "head_mask", "face_mask"})
 
