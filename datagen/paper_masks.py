@@ -21,7 +21,9 @@ distance ``m`` of :mod:`datagen.face_masks`, so it works at any resolution and i
    brow, lip and nostril polygons) against a mixture learnt from what is certainly not skin (the brows and
    eyes, the background beside the head) plus the candidate pixels that the previous round called non-skin
    (a few rounds of self-training; ear pixels never train the non-skin model and get a prior in favour of
-   skin, since ears are darker and redder than the face). The log-likelihood ratio is smoothed and
+   skin, since ears are darker and redder than the face). Candidate pixels that clip (any 8-bit channel at
+   ``clipped_level`` or above: specular highlights on a lit forehead, which lose the skin's colour) get
+   ``clipped_prior`` in favour of skin instead of their colour's ratio. The log-likelihood ratio is smoothed and
    thresholded at 0.
 4. *One smooth region*: certain face ∪ skin candidates, opened (drops hair strands), the component(s) that
    touch the certain face, closed, holes filled, smoothed by a Gaussian and re-thresholded, then feathered
@@ -73,6 +75,8 @@ class PaperMaskParams:
     open_d: float = 0.05
     close_d: float = 0.08
     edge_smooth_d: float = 0.03
+    clipped_level: int = 250  # 8-bit sRGB level of any channel from which a pixel counts as clipped (a highlight)
+    clipped_prior: float = 10.0  # log-odds of skin given to clipped candidate pixels in place of their colour's
 
 
 def _poly_mask(shape: tuple[int, int], polys: list[np.ndarray]) -> np.ndarray:
@@ -245,6 +249,9 @@ def paper_face_mask(
     elif skin.sum() < 50:
         log.debug("paper_face_mask: too little certain skin for a colour model; the landmark region only")
     llr[core] = 50.0
+    # a specular highlight that clips the sensor has lost the skin's colour (near white, the skin model calls it
+    # "other" and the forehead under a light loses a bay): its colour decides nothing, the smoothing fills in
+    llr[(rgb[win].max(axis=2) >= p.clipped_level) & unc] = p.clipped_prior
     llr = cv2.GaussianBlur(llr, (0, 0), p.llr_smooth_d * d) + ears.astype(np.float32) * p.ear_prior
     out = ((llr > 0.0) & env & person_w).astype(np.uint8) | core
     out = cv2.morphologyEx(out, cv2.MORPH_OPEN, _disk(p.open_d * d)) | core

@@ -114,8 +114,10 @@ def test_matte_and_shape_checks():
 
 
 def test_paper_align_mask_face_iou(shared_fixtures):
-    """Our mask from the paper's aligned frame 000 against the paper's align_mask_face (one per
-    subject-camera, shared by its 12 frames): IoU >= 0.85 for each of the four examples."""
+    """Our mask from the paper's aligned frames against the paper's align_mask_face (one per subject-camera,
+    shared by its 12 relit frames): IoU >= 0.85 for each of the four examples on frames 000, 005 and 009 (a few
+    of the 12 that bench/bench_face_masks.py measures, to stay fast; 005 and 009 light the forehead until it
+    clips on 073_Cam28 and 081_Cam06, which the clipped-highlight rule keeps in the region)."""
     pytest.importorskip("mediapipe.python.solutions.selfie_segmentation", reason="needs mediapipe 0.10.21")
     from datagen.landmarks import get_detector
     from datagen.paper_masks import photo_face_mask
@@ -125,10 +127,12 @@ def test_paper_align_mask_face_iou(shared_fixtures):
     found = {}
     with get_detector("mediapipe") as det:
         for split, sub, cam in PAPER_EXAMPLES:
-            image = read_png(root / split / "align_image" / sub / cam / "000.png")
             ref = read_png(root / split / "align_mask_face" / f"{sub}_{cam}.png")
-            faces = det.detect(image)
-            assert faces, f"no face in {sub}/{cam}"
-            found[f"{sub}_{cam}"] = iou(photo_face_mask(image, faces[0]), ref[..., 0] if ref.ndim == 3 else ref)
+            ref = ref[..., 0] if ref.ndim == 3 else ref
+            for frame in ("000", "005", "009"):
+                image = read_png(root / split / "align_image" / sub / cam / f"{frame}.png")
+                faces = det.detect(image)
+                assert faces, f"no face in {sub}/{cam}/{frame}"
+                found[f"{sub}_{cam}/{frame}"] = iou(photo_face_mask(image, faces[0]), ref)
     print("IoU with the paper's align_mask_face:", {k: round(v, 3) for k, v in found.items()})
     assert min(found.values()) >= 0.85, found
