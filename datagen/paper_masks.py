@@ -18,8 +18,9 @@ distance ``m`` of :mod:`datagen.face_masks`, so it works at any resolution and i
    candidates to the head.
 3. *Skin or not*: per pixel, colour (CIE Lab of a lightly blurred image) and texture (local standard
    deviation of L) feature vectors; a Gaussian mixture learnt from the certain skin (step 1 minus the eye,
-   brow, lip and nostril polygons) against a mixture learnt from what is certainly not skin (the brows and
-   eyes, the background beside the head) plus the candidate pixels that the previous round called non-skin
+   brow, lip and nostril polygons) against a mixture learnt from what is certainly not skin (the background
+   beside the head; not the brows and eyes, which resemble a forehead in shadow) plus the candidate pixels
+   that the previous round called non-skin
    (a few rounds of self-training; ear pixels never train the non-skin model and get a prior in favour of
    skin, since ears are darker and redder than the face). Candidate pixels that clip (any 8-bit channel at
    ``clipped_level`` or above: specular highlights on a lit forehead, which lose the skin's colour) get
@@ -177,8 +178,7 @@ def _regions(lm: np.ndarray, shape: tuple[int, int], p: PaperMaskParams) -> dict
     ears = _poly_mask(shape, boxes) & (1 - core_m)
     polys = face_polygons(lm)
     holes_all = _poly_mask(shape, polys["holes"])
-    not_skin = _poly_mask(shape, polys["holes"][:4])  # eyes and brows: hair-like and surely not skin
-    return {"core": core_m, "env": env | ears, "ears": ears, "holes": holes_all, "not_skin": not_skin,
+    return {"core": core_m, "env": env | ears, "ears": ears, "holes": holes_all,
             "d": np.float64(d)}  # fmt: skip
 
 
@@ -223,7 +223,9 @@ def paper_face_mask(
     skin = core & (reg["holes"][win] == 0)
     skin = cv2.erode(skin.astype(np.uint8), _disk(p.skin_erode_d * d)) > 0
     near = cv2.dilate(env.astype(np.uint8), _disk(0.3 * d)) > 0
-    other = (near & ~person_w) | (reg["not_skin"][win] > 0)
+    # "not skin" starts from the background beside the head only: the brows and eyes (hair-like, but inside the
+    # region in this convention) look like a forehead in shadow and made the model cut it out under side light
+    other = near & ~person_w
     unc = env & person_w & ~core
     rng = np.random.default_rng(_SEED)
 
