@@ -30,7 +30,7 @@ calibration undoes it. ``missing_views`` leaves cameras out of a subject (a part
 Material (``material``): ``"skin"`` (default) renders with the toolkit's shared material (renderers/material.py, the
 renderers' own Mitsuba BSDF): the head's diffuse albedo, its spatially varying specular map (T-zone higher, cheeks
 lower, lips/brows/nostrils low) × ``specular_f0`` as k_s of one GGX lobe of roughness ``specular_roughness``, and its
-tangent-space normal map (pores, fine bumps, lip lines); ``subsurface_blur_px`` > 0 lets the diffuse half see the
+tangent-space normal map (pores, fine bumps, lip lines, wrinkles); ``subsurface_blur_px`` > 0 lets the diffuse half see the
 normal map blurred (:func:`blurred_normal_map`, the "separate diffuse normals" stand-in for subsurface scattering).
 F0 defaults to 0.08, not skin's 0.028 at normal incidence: the shared material has no Fresnel growth toward
 grazing and measured faces (oily T-zone) show highlights of that strength (the issue's outside capture: k_s 0.08,

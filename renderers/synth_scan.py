@@ -397,7 +397,8 @@ def texture_maps(p: HeadParams, size_px: int, rng: np.random.Generator,
     spec = np.clip(spec, 0.0, 1.0)
     specular = np.repeat(spec[..., None], 3, axis=2).astype(np.float32)
 
-    normal = normal_map_from_height(points, pore_height_m(r, fine, pores, rng, scale))
+    relief = pore_height_m(r, fine, pores, rng, scale) + wrinkle_height_m(points, r, p)
+    normal = normal_map_from_height(points, relief)
     mask = skin_mask_from_regions(r, points, p)
     return diffuse, specular, normal, mask
 
@@ -409,6 +410,56 @@ def pore_height_m(r: Regions, fine: np.ndarray, pores: np.ndarray, rng: np.rando
     vertical = gaussian_filter(rng.standard_normal(fine.shape), (0.4 * scale, 1.5 * scale), mode=("nearest", "wrap"))
     vertical /= max(float(vertical.std()), 1e-12)
     return (skin_w * (1.6e-5 * fine - 3.5e-5 * pores) + r.lips * 1.5e-5 * vertical).astype(np.float64)
+
+
+def _groove(x: np.ndarray, y: np.ndarray, a: tuple[float, float], b: tuple[float, float], width_m: float,
+            depth_m: float, taper: tuple[bool, bool] = (True, True)) -> np.ndarray:
+    """Height (metres, ≤ 0) of a straight groove from ``a`` to ``b`` (frontal x, y): a Gaussian cross-section of
+    std ``width_m`` and depth ``depth_m``, tapering to zero over the outer quarter of its length at the ends
+    ``taper`` names (an untapered end runs 5 % past its point, to overlap the next piece)."""
+    ax, ay = a
+    dx, dy = b[0] - ax, b[1] - ay
+    length = math.hypot(dx, dy)
+    along = ((x - ax) * dx + (y - ay) * dy) / length**2  # 0 at a, 1 at b
+    across = np.abs((x - ax) * dy - (y - ay) * dx) / length
+    ends = (_smoothstep(4.0 * along) if taper[0] else (along >= -0.05)) * (
+        _smoothstep(4.0 * (1.0 - along)) if taper[1] else (along <= 1.05))
+    return -depth_m * ends * np.exp(-0.5 * (across / width_m) ** 2)
+
+
+def wrinkle_height_m(points: np.ndarray, r: Regions, p: HeadParams) -> np.ndarray:
+    """Wrinkle-scale relief (N, N) in metres on the face (issue 20, item 3): grooves 0.5–1.5 mm wide (Gaussian std)
+    and 30–150 µm deep, in the range skin profilometry reports for fine lines and moderate wrinkles of adults —
+    four forehead lines, two glabellar lines between the brows, three crow's-feet lines at each outer eye corner,
+    a line under each eye and the nasolabial folds (the deepest and widest). The pore-scale height
+    (:func:`pore_height_m`) lies below what a 2200 x 3208 / 2 capture resolves; these lie above it. Off the skin
+    (eyes, lips) they fade with the skin weight."""
+    x, y = points[..., 0], points[..., 1]
+    h = np.zeros_like(x)
+    for k, scale in enumerate((1.0, 0.85, 0.7, 0.5)):  # forehead: slightly arched, shallower toward the hairline
+        yk = p.brow_y_m + 0.013 + 0.0085 * k
+        bow = 0.004 * ((x / 0.05) ** 2)
+        h += (-70e-6 * scale * _smoothstep((0.048 - np.abs(x)) / 0.012)
+              * np.exp(-0.5 * ((y - yk + bow) / 0.0007) ** 2))
+    for side in (-1.0, 1.0):
+        gx = side * 0.0065  # glabellar ("frown") lines
+        h += _groove(x, y, (gx, p.brow_y_m - 0.004), (side * 0.0050, p.brow_y_m + 0.014), 0.0006, 60e-6)
+        cx, cy = side * (p.eye_x_m + p.eye_half_width_m + 0.005), p.eye_y_m
+        for ang in (-28.0, 0.0, 28.0):  # crow's feet, fanning out from the outer eye corner
+            t = math.radians(ang)
+            h += _groove(x, y, (cx, cy + 0.002 * math.sin(t)),
+                         (cx + side * 0.014 * math.cos(t), cy + 0.014 * math.sin(t)), 0.0005, 45e-6)
+        ey = p.eye_y_m - p.eye_half_height_m - 0.006  # under-eye line
+        h += _groove(x, y, (side * (p.eye_x_m - 0.012), ey + 0.001), (side * (p.eye_x_m + 0.014), ey - 0.001),
+                     0.0006, 30e-6)
+        # nasolabial fold: from beside the nose's wing to beside the mouth corner, in two straight pieces
+        top = (side * (p.nose_half_width_m + 0.004), p.nose_tip_y_m - 0.002)
+        mid = (side * (p.nose_half_width_m + 0.010), 0.5 * (p.nose_tip_y_m + p.mouth_y_m) - 0.002)
+        low = (side * (p.mouth_half_width_m + 0.007), p.mouth_y_m - 0.012)
+        h += np.minimum(_groove(x, y, top, mid, 0.0015, 150e-6, (True, False)),
+                        _groove(x, y, mid, low, 0.0015, 150e-6, (False, True)))
+    skin_w = np.clip(1.0 - r.eyes - r.lips, 0.0, 1.0) * r.front
+    return (h * skin_w).astype(np.float64)
 
 
 def normal_map_from_height(points: np.ndarray, height_m: np.ndarray) -> np.ndarray:

@@ -1,0 +1,103 @@
+"""nersemble_scan.normal_detail on closed-form cases: a plane with sinusoidal bumps, Lambertian, under a sun and an
+ambient sky (irradiance in closed form, independent of the estimator's linearisation)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from nersemble_scan.envfit import light_grid
+from nersemble_scan.normal_detail import (
+    NormalDetailConfig,
+    estimate_normal_detail,
+    face_uv_jacobians,
+    irradiance_gradient,
+    tangent_frames,
+)
+
+N = 128
+SIDE_M = 0.0128  # 0.1 mm texels
+WAVE_M = 0.0016  # bumps 1.6 mm apart: wrinkle scale
+AMP_M = 12e-6  # slope amplitude 2π·12e-6/1.6e-3 = 0.047 (2.7°)
+
+
+def _plane(height_fn):
+    """Texel grid of the plane z = 0 (u = x / side, v = y / side; row 0 at v = 1): points, the true tangent-space
+    normals of the height field, the metric G and the flat tangent frame."""
+    c = (np.arange(N) + 0.5) / N
+    x, y = np.meshgrid(c * SIDE_M, (1.0 - c) * SIDE_M)
+    h = height_fn(x, y)
+    hx = np.gradient(h, axis=1) / (SIDE_M / N)
+    hy = -np.gradient(h, axis=0) / (SIDE_M / N)
+    n = np.stack([-hx, -hy, np.ones_like(h)], -1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    verts = np.array([[0, 0, 0], [SIDE_M, 0, 0], [0, SIDE_M, 0]], float)
+    jac = face_uv_jacobians(verts, np.array([[0, 1, 2]]), np.array([[0, 0], [1, 0], [0, 1]], float))
+    t, b, g = tangent_frames(np.array([[0.0, 0.0, 1.0]]), jac)
+    return n, np.broadcast_to(g[0], (N, N, 2, 2)).copy(), t[0], b[0]
+
+
+def _observe(n_true, sun_dir, sun, ambient, albedo):
+    """log of the albedo a Lambertian fit with the flat normal returns: ρ E(n) / E(z), E in closed form."""
+    e = lambda n: math.pi * ambient + sun * np.maximum(n @ sun_dir, 0.0)  # noqa: E731
+    e0 = e(np.array([0.0, 0.0, 1.0]))
+    return np.log(albedo * e(n_true) / e0), sun * sun_dir / e0
+
+
+def _angle_deg(a, b):
+    return np.degrees(np.arccos(np.clip(np.sum(a * b, -1), -1.0, 1.0)))
+
+
+def test_bumps_across_the_light_are_recovered_within_a_quarter_degree():
+    n_true, metric, t, b = _plane(lambda x, y: AMP_M * np.sin(2 * math.pi * x / WAVE_M))
+    sun_dir = np.array([math.sin(math.radians(50)), 0.0, math.cos(math.radians(50))])
+    log_rho, g = _observe(n_true, sun_dir, 2.0, 0.15, 0.45)
+    grad = np.broadcast_to([g @ t, g @ b], (N, N, 2)).copy()
+    domain = np.ones((N, N), bool)
+    cfg = NormalDetailConfig(smoothness=1e-3)
+    est = estimate_normal_detail(log_rho, grad, metric, domain, np.ones((N, N)), SIDE_M / N, cfg)
+    inner = np.zeros((N, N), bool)
+    inner[16:-16, 16:-16] = True
+    flat_err = np.median(_angle_deg(n_true, np.array([0, 0, 1.0]))[inner])
+    err = _angle_deg(n_true, est.normal_map)[inner]
+    assert flat_err > 1.5  # the bumps are there (2.7° amplitude)
+    assert np.median(err) < 0.25 and np.percentile(err, 95) < 0.5
+    assert est.confidence[inner].min() > 0.9
+
+
+def test_flat_where_nothing_supports_detail():
+    """The same bumps, but the left half gives no data (gate 0): it stays flat with confidence 0, the right half
+    is still recovered."""
+    n_true, metric, t, b = _plane(lambda x, y: AMP_M * np.sin(2 * math.pi * x / WAVE_M))
+    sun_dir = np.array([math.sin(math.radians(50)), 0.0, math.cos(math.radians(50))])
+    log_rho, g = _observe(n_true, sun_dir, 2.0, 0.15, 0.45)
+    grad = np.broadcast_to([g @ t, g @ b], (N, N, 2)).copy()
+    gate = np.ones((N, N))
+    gate[:, : N // 2] = 0.0
+    est = estimate_normal_detail(
+        log_rho, grad, metric, np.ones((N, N), bool), gate, SIDE_M / N, NormalDetailConfig(smoothness=1e-3)
+    )
+    left = np.zeros((N, N), bool)
+    left[:, 8 : N // 2 - 24] = True
+    assert np.max(_angle_deg(est.normal_map, np.array([0, 0, 1.0]))[left]) < 0.3
+    assert np.all(est.confidence[:, : N // 2] == 0)
+    right = np.zeros((N, N), bool)
+    right[16:-16, N // 2 + 24 : -16] = True
+    assert np.median(_angle_deg(n_true, est.normal_map)[right]) < 0.3
+
+
+def test_irradiance_gradient_matches_finite_differences():
+    dirs, omega = light_grid(16)
+    rng = np.random.default_rng(3)
+    light = rng.uniform(0.2, 1.0, len(dirs))
+    n0 = np.array([[0.3, 0.2, 0.9]])
+    n0 /= np.linalg.norm(n0)
+    cos = n0 @ dirs.T
+    e, grad = irradiance_gradient(np.maximum(cos, 0.0) * omega, cos, light, dirs)
+    tilt = np.cross(n0[0], [0.0, 1.0, 0.0])
+    tilt *= 1e-4 / np.linalg.norm(tilt)
+    e_plus = (np.maximum((n0 + tilt) @ dirs.T, 0.0) * omega) @ light
+    e_minus = (np.maximum((n0 - tilt) @ dirs.T, 0.0) * omega) @ light
+    assert abs(float(e[0]) - float(((np.maximum(cos, 0) * omega) @ light)[0])) < 1e-12
+    np.testing.assert_allclose((e_plus - e_minus)[0] / 2.0, grad[0] @ tilt, rtol=2e-3)
