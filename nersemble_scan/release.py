@@ -27,7 +27,7 @@ from manifests import ManifestError, atomic_write, canonical_json, read_table, r
 from manifests.imageio import write_exr, write_png
 from nersemble_scan import reader
 from nersemble_scan.delight import ViewContext, make_delighter
-from nersemble_scan.envfit import EnvFitConfig, fit_env_albedo, key_direction
+from nersemble_scan.envfit import EnvFit, EnvFitConfig, fit_env_albedo, key_direction
 from nersemble_scan.fusion import FusionConfig, View, dilate_fill, fuse
 from nersemble_scan.geometry import face_frame, find_geometry, load_subject_mesh, rig_frame
 from nersemble_scan.maps import ResizeUpsampler, default_specular, geometry_normal_map
@@ -151,27 +151,108 @@ def _landmarks(rc: Raycaster, mesh, cams: dict[str, reader.Camera], images: dict
     return lift_landmarks(rc, mesh, cam.K_for(img.shape[1], img.shape[0]), cam.world_to_camera, lm2d)
 
 
-def _estimate_specular(rc: Raycaster, s, views: list[View], fused, efit, to_scan: np.ndarray, env_cfg: EnvFitConfig,
-                       skin_m: np.ndarray, cfg: BuildConfig) -> tuple[SpecularFit, np.ndarray]:
-    """Specular k_s and roughness under the fitted light (specular.py), and the diffuse albedo with the specular
-    part removed (texels seen by fewer than two views keep the env fit's albedo)."""
-    by_serial = {v.serial: camera_centre(v.world_to_camera) for v in views}
-    centres = np.stack([by_serial[serial] for serial in fused.samples.serials])
-    skin = fused.covered[s.rows, s.cols] & (skin_m > 0.5)
-    # a saturated sample (some channel at the sensor's top) cuts its highlight: not an observation of the lobe
-    weights = np.where(fused.samples.values.max(axis=2) >= SATURATED, 0.0, fused.samples.weights)
-    spec = fit_specular(rc, s.points_m, s.normals, centres, fused.samples.values, weights, efit,
-                        to_scan[:3, :3], env_cfg.height_px, skin, s.rows, s.cols, cfg.texture_size_px,
-                        cfg.specular_config)
-    floor = 0.02 * np.mean(efit.irradiance[skin], axis=0, keepdims=True) if skin.any() else 1e-6
-    rho = math.pi * spec.diffuse_radiance / np.maximum(efit.irradiance, floor)
-    seen = (weights > 0).sum(0) >= 2
-    return spec, np.where(seen[:, None], rho, efit.albedo)
+# --------------------------------------------------------------------------- the stages of one subject
+#
+# convert_subject = open_capture -> load_geometry -> find_landmarks -> scan_frame -> fuse_views -> fit_light
+#                   -> estimate_specular -> estimate_normal_map -> assemble_maps -> write_subject
+# Each stage takes the earlier stages' frozen results and returns its own (docs/nersemble_scan.md, "Conversion per
+# subject").
 
 
-def convert_subject(root: Path, geometry_dir: Path, sel: Selection, cfg: BuildConfig, out: Path) -> dict[str, Any]:
-    """Convert one selected subject into the scan folder ``out`` (written in place); returns its record."""
-    fcfg = replace(cfg.fusion, texture_size_px=cfg.texture_size_px)
+@dataclass(frozen=True)
+class Capture:
+    """The subject's readable views at the selected frame: ``cams``/``images`` by serial (the cameras used),
+    ``all_cams`` every calibrated camera, ``missing`` serial -> why it was left out."""
+
+    all_cams: dict[str, reader.Camera]
+    cams: dict[str, reader.Camera]
+    images: dict[str, np.ndarray]
+    missing: dict[str, str]
+
+
+@dataclass(frozen=True)
+class SubjectGeometry:
+    """The cleaned/unwrapped mesh (NeRSemble world frame), its source-vertex positions and the ray caster."""
+
+    path: Path
+    mesh: Any  # geometry.SubjectMesh
+    src_pos: np.ndarray  # (n_source_vertices, 3)
+    rc: Raycaster
+
+
+@dataclass(frozen=True)
+class Landmarks:
+    """68 source-vertex ids (None: no landmarks), their world positions and how they were found."""
+
+    ids: np.ndarray | None
+    points_m: np.ndarray | None
+    note: str
+
+
+@dataclass(frozen=True)
+class ScanFrame:
+    world_to_scan: np.ndarray  # (4, 4)
+    note: str
+
+
+@dataclass(frozen=True)
+class FusedViews:
+    """The delit views, the fused texture (``fusion.FusionResult``) and the skin mask in UV (``skin_uv`` (N, N)) and
+    per texel of the surface (``skin_m`` (M,))."""
+
+    views: list[View]
+    fused: Any  # fusion.FusionResult
+    delighter: str
+    skin_uv: np.ndarray
+    skin_m: np.ndarray
+
+
+@dataclass(frozen=True)
+class LightFit:
+    """The global light fit: per texel albedo (M, 3) and irradiance (M, 3, or None), the data residual, the
+    record's ``light`` entry, the light map (env fit) and the env fit itself (None for sh/none)."""
+
+    albedo_m: np.ndarray
+    irradiance: np.ndarray | None
+    residual: float
+    light: dict[str, Any]
+    light_map: np.ndarray | None
+    efit: EnvFit | None
+    env_cfg: EnvFitConfig | None
+
+
+@dataclass(frozen=True)
+class SpecularResult:
+    """The specular fit (None: the default map) and the diffuse albedo per texel it leaves (M, 3)."""
+
+    fit: SpecularFit | None
+    albedo_m: np.ndarray
+
+
+@dataclass(frozen=True)
+class NormalMap:
+    """A tangent-space normal map at the output size (``image`` (size, size, 3)) and the record's description."""
+
+    image: np.ndarray
+    note: str
+
+
+@dataclass(frozen=True)
+class ReleaseMaps:
+    """Everything ``write_subject`` writes besides the mesh: maps at the output size and the quality record."""
+
+    size: int
+    upsampler: Any  # maps.Upsampler
+    diffuse: np.ndarray
+    specular: np.ndarray
+    normal: NormalMap
+    skin: np.ndarray
+    material: MaterialParams
+    quality: dict[str, Any]
+
+
+def open_capture(root: Path, sel: Selection, min_views: int) -> Capture:
+    """Read the selected frame of every camera whose images are present; fewer than ``min_views`` is an error."""
     src = reader.open_sequence(root, sel.pid, sel.sequence)
     present = set(sel.available_serials() or src.serials(sel.frame))
     all_cams = reader.read_cameras(root, sel.pid, sel.sequence)
@@ -179,137 +260,208 @@ def convert_subject(root: Path, geometry_dir: Path, sel: Selection, cfg: BuildCo
     images, failed = _read_views(src, sel.frame, {s: c for s, c in all_cams.items() if s in present})
     missing.update(failed)
     cams = {s: all_cams[s] for s in images}
-    if len(cams) < cfg.min_views:
+    if len(cams) < min_views:
         raise reader.NersembleError(f"participant {sel.pid:03d}: only {len(cams)} readable views in {sel.sequence} "
-                                    f"(< min views {cfg.min_views}); left out: {sorted(missing)}")
-    mesh_path = find_geometry(geometry_dir, sel.pid)
-    mesh = load_subject_mesh(mesh_path, clean=cfg.clean)
+                                    f"(< min views {min_views}); left out: {sorted(missing)}")
+    return Capture(all_cams, cams, images, missing)
+
+
+def load_geometry(geometry_dir: Path, pid: int, clean: str) -> SubjectGeometry:
+    mesh_path = find_geometry(geometry_dir, pid)
+    mesh = load_subject_mesh(mesh_path, clean=clean)
     n_src = int(mesh.source_vertex_ids.max()) + 1
     src_pos = np.zeros((n_src, 3))
     src_pos[mesh.source_vertex_ids] = mesh.vertices_m
-    rc = Raycaster(mesh.vertices_m, mesh.faces)
+    return SubjectGeometry(mesh_path, mesh, src_pos, Raycaster(mesh.vertices_m, mesh.faces))
+
+
+def find_landmarks(geo: SubjectGeometry, cap: Capture, pid: int, detector: str | None) -> Landmarks:
+    """From the geometry's landmarks.json, else detected in the frontal camera (again in the camera the face looks
+    at when that is another one) and lifted to the mesh."""
+    mesh, rc, cams, images = geo.mesh, geo.rc, cap.cams, cap.images
     landmark_ids, landmark_note = mesh.landmarks68, "from the geometry's landmarks.json"
-    if landmark_ids is None and cfg.landmark_detector:
+    if landmark_ids is None and detector:
         serial = frontal_serial(cams)
-        landmark_ids = _landmarks(rc, mesh, cams, images, serial, cfg.landmark_detector)
+        landmark_ids = _landmarks(rc, mesh, cams, images, serial, detector)
         if landmark_ids is not None:  # detect again in the camera the face actually looks at
-            frame = face_frame(src_pos[landmark_ids], mesh.vertices_m)
+            frame = face_frame(geo.src_pos[landmark_ids], mesh.vertices_m)
             facing = facing_serial(cams, -frame[:3, :3].T @ frame[:3, 3], frame[2, :3])
             if facing != serial:
-                again = _landmarks(rc, mesh, cams, images, facing, cfg.landmark_detector)
+                again = _landmarks(rc, mesh, cams, images, facing, detector)
                 if again is not None:
                     landmark_ids, serial = again, facing
-        landmark_note = (f"detected ({cfg.landmark_detector}) in camera {serial} and lifted to the mesh by ray casting"
-                         if landmark_ids is not None else f"none ({cfg.landmark_detector} found no face in {serial})")
+        landmark_note = (f"detected ({detector}) in camera {serial} and lifted to the mesh by ray casting"
+                         if landmark_ids is not None else f"none ({detector} found no face in {serial})")
         if landmark_ids is None:
-            log.warning("participant %03d: no landmarks (%s)", sel.pid, landmark_note)
+            log.warning("participant %03d: no landmarks (%s)", pid, landmark_note)
     elif landmark_ids is None:
         landmark_note = "none (no landmarks.json, no detector)"
-    lm3d = None if landmark_ids is None else src_pos[landmark_ids]
+    lm3d = None if landmark_ids is None else geo.src_pos[landmark_ids]
+    return Landmarks(landmark_ids, lm3d, landmark_note)
+
+
+def scan_frame(geo: SubjectGeometry, lms: Landmarks, cams: dict[str, reader.Camera]) -> ScanFrame:
+    """World -> scan frame from the landmarks, else from the rig (mean camera up)."""
+    vertices = geo.mesh.vertices_m
+    if lms.points_m is not None:
+        return ScanFrame(face_frame(lms.points_m, vertices), "landmarks (eye to eye, mouth to eyes)")
+    centre = 0.5 * (vertices.min(0) + vertices.max(0))
+    to_scan = rig_frame(np.stack([c.centre_m for c in cams.values()]),
+                        np.stack([-c.world_to_camera[1, :3] for c in cams.values()]), centre)
+    return ScanFrame(to_scan, "rig (mean camera up; no landmarks)")
+
+
+def fuse_views(cap: Capture, geo: SubjectGeometry, lms: Landmarks, sel: Selection, cfg: BuildConfig) -> FusedViews:
+    """Delight every view, fuse them into the texture and the per-view landmark skin masks into the UV skin mask."""
+    fcfg = replace(cfg.fusion, texture_size_px=cfg.texture_size_px)
     delighter = make_delighter(cfg.delighter, cfg.delighter_path)
-    if lm3d is not None:
-        to_scan, frame_note = face_frame(lm3d, mesh.vertices_m), "landmarks (eye to eye, mouth to eyes)"
-    else:
-        centre = 0.5 * (mesh.vertices_m.min(0) + mesh.vertices_m.max(0))
-        to_scan = rig_frame(np.stack([c.centre_m for c in cams.values()]),
-                            np.stack([-c.world_to_camera[1, :3] for c in cams.values()]), centre)
-        frame_note = "rig (mean camera up; no landmarks)"
     views = []
-    for serial, cam in cams.items():
-        image = images[serial]
+    for serial, cam in cap.cams.items():
+        image = cap.images[serial]
         h, w = image.shape[:2]
         k = cam.K_for(w, h)
-        lm2d = None if lm3d is None else project_points(k, cam.world_to_camera, lm3d)[0]
+        lm2d = None if lms.points_m is None else project_points(k, cam.world_to_camera, lms.points_m)[0]
         pred, mask = delighter(image, ViewContext(sel.pid, serial, lm2d))
         skin = None if lm2d is None else landmark_skin_mask(lm2d, (h, w))
         views.append(View(serial, pred, k, cam.world_to_camera, mask, skin))
-    fused = fuse(mesh.vertices_m, mesh.faces, mesh.uvs, mesh.normals, views, fcfg, rc)
-    s = fused.surface
+    mesh = geo.mesh
+    fused = fuse(mesh.vertices_m, mesh.faces, mesh.uvs, mesh.normals, views, fcfg, geo.rc)
     n = cfg.texture_size_px
-    skin_uv = np.nan_to_num(fused.aux, nan=0.0) if lm3d is not None else np.ones((n, n), np.float32)
-    skin_m = skin_uv[s.rows, s.cols]
+    skin_uv = np.nan_to_num(fused.aux, nan=0.0) if lms.points_m is not None else np.ones((n, n), np.float32)
+    return FusedViews(views, fused, delighter.name, skin_uv, skin_uv[fused.surface.rows, fused.surface.cols])
+
+
+def fit_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, cfg: BuildConfig) -> LightFit:
+    """The global light (``cfg.light_fit``: env, sh or none) and the Lambertian albedo under it."""
+    fused, skin_m, to_scan = fv.fused, fv.skin_m, frame.world_to_scan
+    s = fused.surface
     normals_scan = s.normals @ to_scan[:3, :3].T
     light: dict[str, Any] = {"model": cfg.light_fit}
     fit_w = fused.weight_sum[s.rows, s.cols] * (skin_m > 0.5)
     if fit_w.sum() <= 0:
         fit_w = fused.weight_sum[s.rows, s.cols]
-    irradiance, residual, light_map, spec = None, math.nan, None, None
-    if cfg.specular not in ("estimate", "none"):
-        raise ValueError(f"unknown specular mode {cfg.specular!r}; use estimate or none")
     if cfg.light_fit == "env":
         env_cfg = replace(cfg.env, white_level=cfg.white_level)
         # the light fit sees the whole covered head: the landmark skin mask is the inner face, and without the sides,
         # the top and the jaw line the light from behind and below is extrapolated (docs/nersemble_scan.md, step 5)
         env_w = fused.weight_sum[s.rows, s.cols] * np.where(skin_m > 0.5, 1.0, env_cfg.outside_skin_weight)
-        efit = fit_env_albedo(rc, s.points_m, s.normals, to_scan[:3, :3], fused.texture[s.rows, s.cols], env_w,
+        efit = fit_env_albedo(geo.rc, s.points_m, s.normals, to_scan[:3, :3], fused.texture[s.rows, s.cols], env_w,
                               fused.samples.values, fused.inlier_weights, env_cfg)
-        albedo_m, irradiance, residual, light_map = efit.albedo, efit.irradiance, efit.data_rel, efit.light
         light.update(efit.to_json())
         key = efit.sun_direction if efit.sun_direction is not None else key_direction(efit.light)
         light["key_light_scan"] = [float(x) for x in key]
         light["note"] = "visibility by ray tests; interreflection ignored"
-        if cfg.specular == "estimate":
-            spec, albedo_m = _estimate_specular(rc, s, views, fused, efit, to_scan, env_cfg, skin_m, cfg)
-    elif cfg.light_fit == "sh":
+        return LightFit(efit.albedo, efit.irradiance, efit.data_rel, light, efit.light, efit, env_cfg)
+    if cfg.light_fit == "sh":
         fit = fit_sh_albedo(fused.texture[s.rows, s.cols], normals_scan, fit_w, fused.samples.values,
                             fused.inlier_weights, white_level=cfg.white_level)
-        albedo_m, irradiance, residual = fit.albedo, fit.irradiance, fit.data_rel
         light.update(fit.to_json())
-    elif cfg.light_fit == "none":
-        albedo_m = fused.texture[s.rows, s.cols] / np.float32(cfg.white_level)
+        return LightFit(fit.albedo, fit.irradiance, fit.data_rel, light, None, None, None)
+    if cfg.light_fit == "none":
         light["note"] = "no light fit: albedo = fused image / white_level (uniform white light assumed)"
-    else:
-        raise ValueError(f"unknown light fit {cfg.light_fit!r}; use env, sh or none")
+        return LightFit(fused.texture[s.rows, s.cols] / np.float32(cfg.white_level), None, math.nan, light, None,
+                        None, None)
+    raise ValueError(f"unknown light fit {cfg.light_fit!r}; use env, sh or none")
+
+
+def estimate_specular(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf: LightFit,
+                      cfg: BuildConfig) -> SpecularResult:
+    """Specular k_s and roughness under the fitted light (specular.py; ``--specular estimate`` with the env fit),
+    and the diffuse albedo with the specular part removed (texels seen by fewer than two views keep the env fit's
+    albedo). Otherwise the default map and the light fit's albedo."""
+    if cfg.specular != "estimate" or lf.efit is None or lf.env_cfg is None:
+        return SpecularResult(None, lf.albedo_m)
+    fused, efit, s = fv.fused, lf.efit, fv.fused.surface
+    by_serial = {v.serial: camera_centre(v.world_to_camera) for v in fv.views}
+    centres = np.stack([by_serial[serial] for serial in fused.samples.serials])
+    skin = fused.covered[s.rows, s.cols] & (fv.skin_m > 0.5)
+    # a saturated sample (some channel at the sensor's top) cuts its highlight: not an observation of the lobe
+    weights = np.where(fused.samples.values.max(axis=2) >= SATURATED, 0.0, fused.samples.weights)
+    spec = fit_specular(geo.rc, s.points_m, s.normals, centres, fused.samples.values, weights, efit,
+                        frame.world_to_scan[:3, :3], lf.env_cfg.height_px, skin, s.rows, s.cols, cfg.texture_size_px,
+                        cfg.specular_config)
+    floor = 0.02 * np.mean(efit.irradiance[skin], axis=0, keepdims=True) if skin.any() else 1e-6
+    rho = math.pi * spec.diffuse_radiance / np.maximum(efit.irradiance, floor)
+    seen = (weights > 0).sum(0) >= 2
+    return SpecularResult(spec, np.where(seen[:, None], rho, efit.albedo))
+
+
+def estimate_normal_map(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf: LightFit,
+                        spec: SpecularResult, size: int) -> NormalMap:
+    """The normal-detail stage: a tangent-space normal map at ``size`` from the fused views under the fitted light.
+    Today the flat map (the shading normals are the mesh's); the place for a normal-detail estimator."""
+    return NormalMap(geometry_normal_map(size), "geometry (flat tangent-space map; shading normals are the mesh's)")
+
+
+def assemble_maps(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf: LightFit, spec: SpecularResult,
+                  cfg: BuildConfig) -> ReleaseMaps:
+    """The quality record and the maps at the output size (diffuse unclipped above, specular, normal, skin)."""
+    fused, s, skin_m = fv.fused, fv.fused.surface, fv.skin_m
     covered_m = fused.covered[s.rows, s.cols]
     skin_cov = covered_m & (skin_m > 0.5)
-    quality = quality_record(residual, albedo_m[skin_cov], None if irradiance is None else irradiance[skin_cov],
+    irr = lf.irradiance
+    quality = quality_record(lf.residual, spec.albedo_m[skin_cov], None if irr is None else irr[skin_cov],
                              len(fused.views_used()), cfg.min_views, cfg.env.shadow_fraction)
-    albedo = s.to_image(np.maximum(albedo_m, 0.0).astype(np.float32))  # unclipped above (EXR); no negative albedo
+    albedo = s.to_image(np.maximum(spec.albedo_m, 0.0).astype(np.float32))  # unclipped above (EXR); no negative
     albedo = dilate_fill(albedo, fused.covered).astype(np.float32)
     up = ResizeUpsampler()
-    size = int(cfg.output_size_px or n)
-    skin_full = np.clip(dilate_fill(skin_uv, fused.geometry), 0.0, 1.0)
+    size = int(cfg.output_size_px or cfg.texture_size_px)
+    skin_full = np.clip(dilate_fill(fv.skin_uv, fused.geometry), 0.0, 1.0)
+    diffuse = np.maximum(up(albedo, size), 0.0).astype(np.float32)
+    material, spec_map = MaterialParams(), default_specular(size)
+    if spec.fit is not None:
+        material = replace(material, specular_roughness=spec.fit.roughness)
+        k_img = dilate_fill(s.to_image(spec.fit.k_s / np.float32(material.specular_f0)), fused.covered)
+        spec_map = np.repeat(np.maximum(up(k_img, size), 0.0)[..., None], 3, axis=2).astype(np.float32)
+    normal = estimate_normal_map(fv, geo, frame, lf, spec, size)
+    return ReleaseMaps(size, up, diffuse, spec_map, normal, up(skin_full, size, is_mask=True), material, quality)
+
+
+def write_subject(out: Path, sel: Selection, cfg: BuildConfig, cap: Capture, geo: SubjectGeometry, lms: Landmarks,
+                  frame: ScanFrame, fv: FusedViews, lf: LightFit, spec: SpecularResult,
+                  maps: ReleaseMaps) -> dict[str, Any]:
+    """Write the scan (renderers.scan.write_scan), the previews, the light, the confidence and coverage maps and,
+    last, ``nersemble_scan.json``; returns the record."""
+    mesh, fused, to_scan, s = geo.mesh, fv.fused, frame.world_to_scan, fv.fused.surface
+    n, size, up, lm3d = cfg.texture_size_px, maps.size, maps.upsampler, lms.points_m
+    fcfg = replace(cfg.fusion, texture_size_px=cfg.texture_size_px)
     vertices = mesh.vertices_m @ to_scan[:3, :3].T + to_scan[:3, 3]
     normals = mesh.normals @ to_scan[:3, :3].T
     sid = scan_id_for(sel.pid)
-    diffuse = np.maximum(up(albedo, size), 0.0).astype(np.float32)
-    material, spec_map = MaterialParams(), default_specular(size)
-    if spec is not None:
-        material = replace(material, specular_roughness=spec.roughness)
-        k_img = dilate_fill(s.to_image(spec.k_s / np.float32(material.specular_f0)), fused.covered)
-        spec_map = np.repeat(np.maximum(up(k_img, size), 0.0)[..., None], 3, axis=2).astype(np.float32)
+    light = dict(lf.light)
     scan = Scan(
         scan_id=sid, root=out, vertices_m=vertices, faces=mesh.faces, uvs=mesh.uvs, vertex_normals=normals,
-        diffuse_albedo=diffuse, specular_albedo=spec_map, normal_map=geometry_normal_map(size),
-        skin_mask=up(skin_full, size, is_mask=True), landmarks68_m=None if lm3d is None else lm3d @ to_scan[:3, :3].T
-        + to_scan[:3, 3], landmarks68_vertex_ids=landmark_ids, material=material, licence=cfg.licence,
+        diffuse_albedo=maps.diffuse, specular_albedo=maps.specular, normal_map=maps.normal.image,
+        skin_mask=maps.skin, landmarks68_m=None if lm3d is None else lm3d @ to_scan[:3, :3].T
+        + to_scan[:3, 3], landmarks68_vertex_ids=lms.ids, material=maps.material, licence=cfg.licence,
         source=(f"NeRSemble participant {sel.pid:03d}, {sel.sequence} frame {sel.frame}; diffuse estimated (fusion of "
-                f"{len(fused.views_used())} views, delighter {delighter.name}, light fit {cfg.light_fit}); "
-                f"specular {'estimated' if spec is not None else 'default'}; normal from geometry; see "
+                f"{len(fused.views_used())} views, delighter {fv.delighter}, light fit {cfg.light_fit}); "
+                f"specular {'estimated' if spec.fit is not None else 'default'}; normal from geometry; see "
                 "nersemble_scan.json"),
         source_vertex_ids=mesh.source_vertex_ids,
     )
     write_scan(scan, out, texture_format=cfg.texture_format)
     if cfg.texture_format == "exr":
-        write_png(out / PREVIEW_NAME, np.clip(diffuse, 0.0, 1.0), srgb=True)
-    if light_map is not None:
-        write_exr(out / LIGHT_NAME, light_map)
-    if spec is not None:
-        light["specular"] = spec.to_json()
-        write_png(out / SPECULAR_CONFIDENCE_NAME, up(dilate_fill(s.to_image(spec.confidence), fused.covered), size,
-                                                    is_mask=True), srgb=False, bits=8)
-    n_views = max(len(views), 1)
+        write_png(out / PREVIEW_NAME, np.clip(maps.diffuse, 0.0, 1.0), srgb=True)
+    if lf.light_map is not None:
+        write_exr(out / LIGHT_NAME, lf.light_map)
+    if spec.fit is not None:
+        light["specular"] = spec.fit.to_json()
+        write_png(out / SPECULAR_CONFIDENCE_NAME, up(dilate_fill(s.to_image(spec.fit.confidence), fused.covered),
+                                                    size, is_mask=True), srgb=False, bits=8)
+    n_views = max(len(fv.views), 1)
     write_png(out / COVERAGE_NAME, up(np.clip(fused.inlier_views / n_views, 0, 1), size, is_mask=True), srgb=False,
               bits=8)
     layout = fused.geometry
-    skin_layout = layout & (skin_uv > 0.5)
+    skin_layout = layout & (fv.skin_uv > 0.5)
     record = {
         "scan_id": sid, "subject": int(sel.pid), "sequence": sel.sequence, "frame": int(sel.frame),
         "selection_reason": sel.reason, "frame_reason": sel.frame_reason,
-        "views_used": fused.views_used(), "views_total": len(all_cams), "views_missing": dict(sorted(missing.items())),
+        "views_used": fused.views_used(), "views_total": len(cap.all_cams),
+        "views_missing": dict(sorted(cap.missing.items())),
         "coverage_layout": float(fused.covered[layout].mean()) if layout.any() else 0.0,
         "coverage_skin": float(fused.covered[skin_layout].mean()) if skin_layout.any() else 0.0,
-        "light": light, "quality": quality, "delighter": delighter.name,
+        "light": light, "quality": maps.quality, "delighter": fv.delighter,
         "upsampler": up.name if size != n else "none", "texture_size_px": n, "map_size_px": size,
         "maps": {"diffuse_albedo": {"env": "estimated (multi-view fusion, per-view delighting, visibility-aware "
                                            "environment light fit)",
@@ -318,21 +470,36 @@ def convert_subject(root: Path, geometry_dir: Path, sel: Selection, cfg: BuildCo
                  + ("; unclipped EXR, clipped sRGB preview in " + PREVIEW_NAME if cfg.texture_format == "exr" else
                     "; clipped to [0, 1] (PNG)"),
                  "specular_albedo": ("estimated (GGX lobe fitted to the views' view-dependent signal under the fitted "
-                                     f"light, roughness {spec.roughness:.2f}; confidence in "
-                                     f"{SPECULAR_CONFIDENCE_NAME})" if spec is not None else
+                                     f"light, roughness {spec.fit.roughness:.2f}; confidence in "
+                                     f"{SPECULAR_CONFIDENCE_NAME})" if spec.fit is not None else
                                      "default (1.0 x material.specular_f0 = 0.028)"),
-                 "normal": "geometry (flat tangent-space map; shading normals are the mesh's)",
+                 "normal": maps.normal.note,
                  "skin_mask": "fused from per-view landmark skin masks (datagen.face_masks)" if lm3d is not None
                  else "all ones (no landmarks)",
                  "upsampling": f"{up.name} (plain resampler) {n} -> {size}" if size != n else "none"},
-        "geometry": {"file": mesh_path.name, "notes": list(mesh.notes), "world_to_scan": to_scan.tolist(),
-                     "scan_frame": frame_note, "landmarks": landmark_note},
+        "geometry": {"file": geo.path.name, "notes": list(mesh.notes), "world_to_scan": to_scan.tolist(),
+                     "scan_frame": frame.note, "landmarks": lms.note},
         "config": {"fusion": asdict(fcfg), "env": asdict(cfg.env), "white_level": cfg.white_level,
                    "clean": cfg.clean, "min_views": cfg.min_views},
     }
     record["files"] = {p.name: sha256_file(p) for p in sorted(out.iterdir()) if p.is_file() and p.name != RECORD_NAME}
     atomic_write(out / RECORD_NAME, json.dumps(record, indent=1, sort_keys=True) + "\n")
     return record
+
+
+def convert_subject(root: Path, geometry_dir: Path, sel: Selection, cfg: BuildConfig, out: Path) -> dict[str, Any]:
+    """Convert one selected subject into the scan folder ``out`` (written in place); returns its record."""
+    if cfg.specular not in ("estimate", "none"):
+        raise ValueError(f"unknown specular mode {cfg.specular!r}; use estimate or none")
+    cap = open_capture(root, sel, cfg.min_views)
+    geo = load_geometry(geometry_dir, sel.pid, cfg.clean)
+    lms = find_landmarks(geo, cap, sel.pid, cfg.landmark_detector)
+    frame = scan_frame(geo, lms, cap.cams)
+    fv = fuse_views(cap, geo, lms, sel, cfg)
+    lf = fit_light(fv, geo, frame, cfg)
+    spec = estimate_specular(fv, geo, frame, lf, cfg)
+    maps = assemble_maps(fv, geo, frame, lf, spec, cfg)
+    return write_subject(out, sel, cfg, cap, geo, lms, frame, fv, lf, spec, maps)
 
 
 def lift_landmarks(rc: Raycaster, mesh, K: np.ndarray, world_to_camera: np.ndarray, lm2d: np.ndarray,
