@@ -31,6 +31,16 @@ relit mean / min 32.9 / 29.7 dB (+ true specular 35.4 / 34.0, + true albedo and 
 ``--specular estimate`` (experimental, with the light refinement): skin 35.44 dB, spread 0.083, k_s error 0.42
 (0.31 after the albedo scale), roughness 0.35 (truth 0.35), relit 32.1 / 28.1 dB (docs/nersemble_scan.md,
 "Relighting score"; before the refinement 35.2 dB, 0.089, 0.54 (0.46), 0.40, 29.9 / 25.8).
+
+Normal detail (issue 20 item 3; ``--normals flat estimate``, the error also after low-passing both maps by
+``--normal-bands`` texels):
+
+    python bench/bench_nersemble.py --layouts v2 --lightings sunrise --fits env --specular none \\
+        --normals flat estimate --height 1604 --texture-size 1024 --spp 16 --normal-bands 1 2 3
+
+sunrise/env at 2200 x 3208 / 2: median angular error on skin, estimate / flat, 1.086° / 1.276° at σ 1 texel (−15 %;
+the issue asks −30 %: not met), 0.591° / 0.678° at σ 2, 0.355° / 0.384° at σ 3 (docs/nersemble_scan.md, "Normal
+detail").
 """
 
 from __future__ import annotations
@@ -49,10 +59,10 @@ CHILD = ("import resource, sys; from nersemble_scan.cli import main; rc = main(s
 
 
 def _build(root: Path, out: Path, sequence: str, fit: str, texture: int, specular: str = "none",
-           ) -> tuple[float, float]:
+           normals: str = "flat") -> tuple[float, float]:
     args = ["-q", "build", "--nersemble", str(root), "--geometry", str(root / "geometry"), "--out", str(out),
             "--sequence", sequence, "--light-fit", fit, "--texture-size", str(texture), "--detector", "none",
-            "--specular", specular if fit == "env" else "none"]
+            "--specular", specular if fit == "env" else "none", "--normals", normals if fit == "env" else "flat"]
     t = time.perf_counter()
     res = subprocess.run([sys.executable, "-c", CHILD, *args], capture_output=True, text=True,
                          env=dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path)))
@@ -76,6 +86,10 @@ def main() -> None:
                     help="fixture material (skin: specular map, GGX lobe, normal map; lambertian: diffuse only)")
     ap.add_argument("--specular", nargs="+", default=["estimate", "none"], choices=("estimate", "none"),
                     help="build modes for the env fit (the other fits always use none)")
+    ap.add_argument("--normals", nargs="+", default=["flat"], choices=("estimate", "flat"),
+                    help="normal-map modes for the env fit (issue 20 item 3; the other fits always use flat)")
+    ap.add_argument("--normal-bands", nargs="+", type=float, default=[1.0, 2.0], metavar="SIGMA_PX",
+                    help="normal error also after low-passing both maps by these Gaussian sigmas (release texels)")
     ap.add_argument("--relight", action="store_true",
                     help="also the relighting score (truth.relight_score: courtyard, sunset, studio from 3 held-out "
                     "views) of each env build, and of the same release with true maps swapped in")
@@ -102,11 +116,13 @@ def main() -> None:
         print(f"# {layout} fixture written in {time.perf_counter() - t:.1f} s")
         for seq, lighting in zip(LIGHTING_SEQUENCES, args.lightings, strict=False):
             for fit in args.fits:
-                for spec in (args.specular if fit == "env" else ["none"]):
-                    rel = base / f"release_{layout}_{lighting}_{fit}_{spec}"
-                    wall, mb = _build(root, rel, seq, fit, args.texture_size, spec)
+                modes = [(sp, nm) for sp in (args.specular if fit == "env" else ["none"])
+                         for nm in (args.normals if fit == "env" else ["flat"])]
+                for spec, nrm in modes:
+                    rel = base / f"release_{layout}_{lighting}_{fit}_{spec}" + ("_normals" if nrm == "estimate" else "")
+                    wall, mb = _build(root, rel, seq, fit, args.texture_size, spec, nrm)
                     d = rel / "nersemble_001"
-                    sc = score_scan(d, root, 1)
+                    sc = score_scan(d, root, 1, tuple(args.normal_bands))
                     q = json.loads((d / "nersemble_scan.json").read_text()).get("quality", {})
                     sun = f"{sc['sun_error_deg']:7.1f}°" if "sun_error_deg" in sc else f"{'-':>8}"
                     share = (f"{sc['sun_share_est']:.3f}/{sc['sun_share_true']:.3f}" if "sun_share_est" in sc
@@ -118,6 +134,10 @@ def main() -> None:
                           f"{'yes' if q.get('flagged') else 'no':>5} {wall:7.1f} {mb:8.0f}", flush=True)
                     if q.get("flagged"):
                         print(f"#   flagged: {'; '.join(q['reasons'])}")
+                    bands = " ".join(f"σ {b:g} px {sc[f'normal_err_deg_lp{b:g}']:.3f}° (flat "
+                                     f"{sc[f'normal_flat_err_deg_lp{b:g}']:.3f}°)" for b in args.normal_bands)
+                    print(f"#   normals {nrm}: median angular error on skin {sc['normal_err_deg']:.3f}°; "
+                          f"low-passed {bands}", flush=True)
                     if args.relight and fit == "env":
                         est, truth = load_scan(d), truth_in_scan_frame(d, root, 1)
                         cfg = RelightConfig(height_px=args.height)

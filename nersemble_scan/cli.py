@@ -110,7 +110,7 @@ def cmd_build(args) -> int:
                       delighter_path=args.delighter_path, light_fit=args.light_fit, white_level=args.white_level,
                       clean=args.clean, fusion=FusionConfig(texture_size_px=args.texture_size),
                       min_views=args.min_views, texture_format=args.texture_format, specular=args.specular,
-                      landmark_detector=None if args.detector in ("none", "") else args.detector)
+                      normals=args.normals, landmark_detector=None if args.detector in ("none", "") else args.detector)
     _folder(args.nersemble, "--nersemble", "the NeRSemble root")
     _folder(args.geometry, "--geometry", "the folder of <pid>.obj/.ply meshes")
     i, n = args.shard
@@ -202,6 +202,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--specular", default="none", choices=("estimate", "none"),
                    help="estimate: specular albedo map + roughness from the views under the fitted light (needs "
                    "--light-fit env; the diffuse albedo then excludes highlights); none: the default map (default none)")
+    p.add_argument("--normals", default="flat", choices=("estimate", "flat"),
+                   help="estimate: tangent-space normal detail from the shading under the fitted light, with "
+                   "normal_confidence.png (needs --light-fit env; experimental); flat: the mesh's normals (default)")
     p.add_argument("--texture-format", default="exr", choices=("exr", "png"),
                    help="exr: unclipped linear albedo + clipped PNG preview (default); png: clipped")
     p.add_argument("--white-level", type=positive_float, default=1.0,

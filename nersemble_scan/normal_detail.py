@@ -58,7 +58,7 @@ class NormalDetailConfig:
     hard shadow edge)."""
 
     highpass_sigma_m: float = 1.5e-3
-    smoothness: float = 0.05
+    smoothness: float = 1.0
     edge_margin_m: float = 2e-3  # no data rows this close to the domain's boundary or the sun's shadow edge
     robust_scale: float = 3.0
     passes: int = 2

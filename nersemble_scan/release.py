@@ -22,16 +22,25 @@ import numpy as np
 
 from datagen.face_masks import skin_mask as landmark_skin_mask
 from datagen.jobs import FAILURES_DIR, STAGING_DIR, JobConfig, JobResult, Status, failure_path, publish_staged, run_jobs
-from hdri.sphere import luminance
+from hdri.sphere import direction_to_uv, luminance, pixel_solid_angles
 from manifests import ManifestError, atomic_write, canonical_json, read_table, resolve_inside, sha256_file, write_table
 from manifests.imageio import write_exr, write_png
 from nersemble_scan import reader
 from nersemble_scan.delight import ViewContext, make_delighter
-from nersemble_scan.envfit import EnvFit, EnvFitConfig, fit_env_albedo, key_direction
+from nersemble_scan.envfit import EnvFit, EnvFitConfig, fit_env_albedo, key_direction, light_grid, transfer
 from nersemble_scan.fusion import FusionConfig, View, dilate_fill, fuse
 from nersemble_scan.geometry import face_frame, find_geometry, load_subject_mesh, rig_frame
 from nersemble_scan.maps import ResizeUpsampler, default_specular, geometry_normal_map
-from nersemble_scan.raycast import Raycaster
+from nersemble_scan.normal_detail import (
+    NormalDetail,
+    NormalDetailConfig,
+    edge_gate,
+    estimate_normal_detail,
+    face_uv_jacobians,
+    irradiance_gradient,
+    tangent_frames,
+)
+from nersemble_scan.raycast import Raycaster, rasterize_uv
 from nersemble_scan.select import (
     LazyLandmarks,
     Selection,
@@ -52,6 +61,7 @@ COVERAGE_NAME = "coverage.png"
 PREVIEW_NAME = "diffuse_albedo_preview.png"
 LIGHT_NAME = "light_env.exr"
 SPECULAR_CONFIDENCE_NAME = "specular_confidence.png"
+NORMAL_CONFIDENCE_NAME = "normal_confidence.png"
 SATURATED = 0.97  # linear value at which a sample counts as clipped for the specular fit
 MANIFEST_NAME = "manifest.parquet"
 README_NAME = "README.md"
@@ -81,6 +91,8 @@ class BuildConfig:
     env: EnvFitConfig = field(default_factory=EnvFitConfig)
     specular: str = "none"  # "estimate" (specular.py; needs light_fit env) or "none" (the documented default map)
     specular_config: SpecularConfig = field(default_factory=SpecularConfig)
+    normals: str = "flat"  # "estimate" (normal_detail.py; needs light_fit env) or "flat" (the mesh's normals)
+    normal_config: NormalDetailConfig = field(default_factory=NormalDetailConfig)
 
 
 # Quality limits (docs/nersemble_scan.md, "Quality flags"): a subject beyond any of them is flagged in the manifest
@@ -231,10 +243,15 @@ class SpecularResult:
 
 @dataclass(frozen=True)
 class NormalMap:
-    """A tangent-space normal map at the output size (``image`` (size, size, 3)) and the record's description."""
+    """A tangent-space normal map at the output size (``image`` (size, size, 3)) and the record's description; an
+    estimated one also brings its ``confidence`` (size, size) in [0, 1], the diffuse albedo per texel (M, 3) with
+    the shading the detail explains taken out (``albedo_m``) and its record entry (``record``)."""
 
     image: np.ndarray
     note: str
+    confidence: np.ndarray | None = None
+    albedo_m: np.ndarray | None = None
+    record: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -386,11 +403,96 @@ def estimate_specular(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf
     return SpecularResult(spec, np.where(seen[:, None], rho, efit.albedo))
 
 
+def _cells_without_sun(efit: EnvFit) -> np.ndarray:
+    """(J, 3) the fitted light's cells with the point sun taken out of its cell (``efit.light`` holds it there)."""
+    cells = np.asarray(efit.light, np.float64).copy()
+    if efit.sun_direction is not None:
+        h = cells.shape[0]
+        u, v = direction_to_uv(efit.sun_direction)
+        j, i = min(int(v * h), h - 1), min(int(u * 2 * h), 2 * h - 1)
+        cells[j, i] -= efit.sun_rgb / pixel_solid_angles(h, 2 * h)[j]
+    return np.maximum(cells, 0.0).reshape(-1, 3)
+
+
+def _normal_detail(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit: EnvFit, env_cfg: EnvFitConfig,
+                   albedo_m: np.ndarray, cfg: BuildConfig) -> NormalDetail:
+    """Normal detail from the shading the env fit left in the albedo (normal_detail.py): the domain is the covered
+    skin seen by at least two inlier views; ĝ = ∇_n E / E from the fitted light (cells and sun) with the light
+    fit's ray-tested visibility, in the scan format's tangent frame of each texel's triangle; no data rows near the
+    domain's border or the sun's shadow edge (``normal_detail.edge_gate``)."""
+    fused, mesh, s, rc = fv.fused, geo.mesh, fv.fused.surface, geo.rc
+    n = cfg.texture_size_px
+    face, _ = rasterize_uv(mesh.uvs, mesh.faces, n)
+    jac = face_uv_jacobians(mesh.vertices_m, mesh.faces, mesh.uvs)[face[s.rows, s.cols]]
+    t_vec, b_vec, metric = tangent_frames(s.normals, jac)
+    dom = fused.covered[s.rows, s.cols] & (fv.skin_m > 0.5) & (fused.inlier_views[s.rows, s.cols] >= 2)
+    idx = np.flatnonzero(dom)
+    dirs_scan, omega = light_grid(env_cfg.height_px)
+    rot = frame.world_to_scan[:3, :3]
+    dirs_world = dirs_scan @ rot
+    cells = luminance(_cells_without_sun(efit))
+    grad = np.zeros((len(idx), 2))
+    sun_seen = np.zeros(len(idx), bool)
+    for start in range(0, len(idx), env_cfg.chunk_texels):
+        sl = idx[start:start + env_cfg.chunk_texels]
+        pts, nrm = s.points_m[sl], s.normals[sl]
+        e, g = irradiance_gradient(transfer(rc, pts, nrm, dirs_world, omega, env_cfg.normal_offset_m),
+                                   nrm @ dirs_world.T, cells, dirs_world)
+        if efit.sun_direction is not None:
+            sun_w = (np.asarray(efit.sun_direction, np.float64) @ rot)[None]
+            e_s, g_s = irradiance_gradient(transfer(rc, pts, nrm, sun_w, np.ones(1), env_cfg.normal_offset_m),
+                                           nrm @ sun_w.T, np.array([float(luminance(efit.sun_rgb))]), sun_w)
+            e, g = e + e_s, g + g_s
+            sun_seen[start:start + len(sl)] = e_s > 0
+        g = g / np.maximum(e, 1e-9)[:, None]
+        grad[start:start + len(sl)] = np.c_[np.sum(g * t_vec[sl], 1), np.sum(g * b_vec[sl], 1)]
+    grad_img = np.zeros((n, n, 2))
+    grad_img[s.rows[idx], s.cols[idx]] = grad
+    metric_img = np.zeros((n, n, 2, 2))
+    metric_img[..., 0, 0] = metric_img[..., 1, 1] = 1.0
+    metric_img[s.rows, s.cols] = metric
+    domain = s.to_image(dom, fill=False)
+    log_albedo = s.to_image(np.log(np.maximum(luminance(albedo_m), 1e-4)))
+    det = np.abs(metric[dom, 0, 0] * metric[dom, 1, 1] - metric[dom, 0, 1] * metric[dom, 1, 0])
+    texel_m = float(np.median(np.sqrt(det))) / n if dom.any() else 1.0
+    sun_img = np.zeros((n, n), bool)
+    sun_img[s.rows[idx], s.cols[idx]] = sun_seen
+    gate = edge_gate(domain, (sun_img,) if efit.sun_direction is not None else (),
+                     cfg.normal_config.edge_margin_m / max(texel_m, 1e-12))
+    return estimate_normal_detail(log_albedo, grad_img, metric_img, domain, gate, texel_m, cfg.normal_config)
+
+
+def _resize_normals(normal_map: np.ndarray, size: int) -> np.ndarray:
+    """A tangent-space normal map at ``size``² (signed bilinear / area resampling, renormalised)."""
+    import cv2
+
+    m = np.asarray(normal_map, np.float32)
+    if m.shape[0] != size:
+        m = cv2.resize(m, (size, size), interpolation=cv2.INTER_LINEAR if size > m.shape[0] else cv2.INTER_AREA)
+    return (m / np.maximum(np.linalg.norm(m, axis=-1, keepdims=True), 1e-8)).astype(np.float32)
+
+
 def estimate_normal_map(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf: LightFit,
-                        spec: SpecularResult, size: int) -> NormalMap:
+                        spec: SpecularResult, size: int, cfg: BuildConfig) -> NormalMap:
     """The normal-detail stage: a tangent-space normal map at ``size`` from the fused views under the fitted light.
-    Today the flat map (the shading normals are the mesh's); the place for a normal-detail estimator."""
-    return NormalMap(geometry_normal_map(size), "geometry (flat tangent-space map; shading normals are the mesh's)")
+    ``--normals flat`` (default): the flat map (the shading normals are the mesh's). ``--normals estimate`` (env
+    fit): the detail the shading left in the albedo (:func:`_normal_detail`), its confidence, and the albedo with
+    that shading divided out (so a relit scan does not count it twice)."""
+    flat = NormalMap(geometry_normal_map(size), "geometry (flat tangent-space map; shading normals are the mesh's)")
+    if cfg.normals == "flat":
+        return flat
+    if cfg.normals != "estimate":
+        raise ValueError(f"unknown normals mode {cfg.normals!r}; use estimate or flat")
+    if lf.efit is None or lf.env_cfg is None:
+        raise ValueError("--normals estimate needs the env light fit (--light-fit env)")
+    s = fv.fused.surface
+    detail = _normal_detail(fv, geo, frame, lf.efit, lf.env_cfg, spec.albedo_m, cfg)
+    albedo_m = spec.albedo_m * np.exp(-detail.log_shading[s.rows, s.cols])[:, None]
+    note = ("estimated (tangent-space detail from the shading left in the albedo under the fitted light, "
+            f"normal_detail.py; confidence in {NORMAL_CONFIDENCE_NAME}; flat outside the covered skin)")
+    conf = ResizeUpsampler()(detail.confidence, size, is_mask=True)
+    return NormalMap(_resize_normals(detail.normal_map, size), note, conf, albedo_m.astype(np.float32),
+                     detail.to_json())
 
 
 def assemble_maps(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf: LightFit, spec: SpecularResult,
@@ -400,12 +502,14 @@ def assemble_maps(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf: Li
     covered_m = fused.covered[s.rows, s.cols]
     skin_cov = covered_m & (skin_m > 0.5)
     irr = lf.irradiance
-    quality = quality_record(lf.residual, spec.albedo_m[skin_cov], None if irr is None else irr[skin_cov],
+    size = int(cfg.output_size_px or cfg.texture_size_px)
+    normal = estimate_normal_map(fv, geo, frame, lf, spec, size, cfg)
+    albedo_m = spec.albedo_m if normal.albedo_m is None else normal.albedo_m
+    quality = quality_record(lf.residual, albedo_m[skin_cov], None if irr is None else irr[skin_cov],
                              len(fused.views_used()), cfg.min_views, cfg.env.shadow_fraction)
-    albedo = s.to_image(np.maximum(spec.albedo_m, 0.0).astype(np.float32))  # unclipped above (EXR); no negative
+    albedo = s.to_image(np.maximum(albedo_m, 0.0).astype(np.float32))  # unclipped above (EXR); no negative
     albedo = dilate_fill(albedo, fused.covered).astype(np.float32)
     up = ResizeUpsampler()
-    size = int(cfg.output_size_px or cfg.texture_size_px)
     skin_full = np.clip(dilate_fill(fv.skin_uv, fused.geometry), 0.0, 1.0)
     diffuse = np.maximum(up(albedo, size), 0.0).astype(np.float32)
     material, spec_map = MaterialParams(), default_specular(size)
@@ -413,7 +517,6 @@ def assemble_maps(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf: Li
         material = replace(material, specular_roughness=spec.fit.roughness)
         k_img = dilate_fill(s.to_image(spec.fit.k_s / np.float32(material.specular_f0)), fused.covered)
         spec_map = np.repeat(np.maximum(up(k_img, size), 0.0)[..., None], 3, axis=2).astype(np.float32)
-    normal = estimate_normal_map(fv, geo, frame, lf, spec, size)
     return ReleaseMaps(size, up, diffuse, spec_map, normal, up(skin_full, size, is_mask=True), material, quality)
 
 
@@ -436,7 +539,8 @@ def write_subject(out: Path, sel: Selection, cfg: BuildConfig, cap: Capture, geo
         + to_scan[:3, 3], landmarks68_vertex_ids=lms.ids, material=maps.material, licence=cfg.licence,
         source=(f"NeRSemble participant {sel.pid:03d}, {sel.sequence} frame {sel.frame}; diffuse estimated (fusion of "
                 f"{len(fused.views_used())} views, delighter {fv.delighter}, light fit {cfg.light_fit}); "
-                f"specular {'estimated' if spec.fit is not None else 'default'}; normal from geometry; see "
+                f"specular {'estimated' if spec.fit is not None else 'default'}; normal "
+                f"{'from geometry' if maps.normal.confidence is None else 'estimated (shading, fitted light)'}; see "
                 "nersemble_scan.json"),
         source_vertex_ids=mesh.source_vertex_ids,
     )
@@ -449,6 +553,9 @@ def write_subject(out: Path, sel: Selection, cfg: BuildConfig, cap: Capture, geo
         light["specular"] = spec.fit.to_json()
         write_png(out / SPECULAR_CONFIDENCE_NAME, up(dilate_fill(s.to_image(spec.fit.confidence), fused.covered),
                                                     size, is_mask=True), srgb=False, bits=8)
+    if maps.normal.confidence is not None:
+        light["normal_detail"] = maps.normal.record
+        write_png(out / NORMAL_CONFIDENCE_NAME, maps.normal.confidence, srgb=False, bits=8)
     n_views = max(len(fv.views), 1)
     write_png(out / COVERAGE_NAME, up(np.clip(fused.inlier_views / n_views, 0, 1), size, is_mask=True), srgb=False,
               bits=8)
@@ -480,7 +587,8 @@ def write_subject(out: Path, sel: Selection, cfg: BuildConfig, cap: Capture, geo
         "geometry": {"file": geo.path.name, "notes": list(mesh.notes), "world_to_scan": to_scan.tolist(),
                      "scan_frame": frame.note, "landmarks": lms.note},
         "config": {"fusion": asdict(fcfg), "env": asdict(cfg.env), "white_level": cfg.white_level,
-                   "clean": cfg.clean, "min_views": cfg.min_views},
+                   "clean": cfg.clean, "min_views": cfg.min_views, "normals": cfg.normals,
+                   **({"normal_detail": asdict(cfg.normal_config)} if cfg.normals == "estimate" else {})},
     }
     record["files"] = {p.name: sha256_file(p) for p in sorted(out.iterdir()) if p.is_file() and p.name != RECORD_NAME}
     atomic_write(out / RECORD_NAME, json.dumps(record, indent=1, sort_keys=True) + "\n")
@@ -601,7 +709,11 @@ def _card(records: list[dict], meta_rows: dict[int, dict[str, str]], excluded: l
         "prior; interreflection is ignored. The albedo is stored unclipped (`diffuse_albedo.exr`, linear); "
         f"`{PREVIEW_NAME}` is a clipped sRGB preview. Per-scan fit residuals are in `manifest.parquet`.",
         "- **Specular albedo**: a documented default (1.0 × F0 0.028), not measured.",
-        "- **Normal map**: flat; shading normals come from the input geometry, which is the user's reconstruction.",
+        ("- **Normal map**: estimated in the scans whose `maps.normal` says so (`--normals estimate`: tangent-space "
+         "detail from the shading left in the albedo under the fitted light, `normal_confidence.png` per scan, flat "
+         "off the covered skin); otherwise flat, the shading normals coming from the input geometry."
+         if any(r.get("maps", {}).get("normal", "").startswith("estimated") for r in records) else
+         "- **Normal map**: flat; shading normals come from the input geometry, which is the user's reconstruction."),
         "- **Upsampling**: a plain resampler when the map size exceeds the fused texture (no detail is invented).",
         "- **Coverage**: `coverage.png` per scan (fraction of views whose sample was used per texel).", "",
         "## Quality", "",

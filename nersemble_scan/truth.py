@@ -43,8 +43,10 @@ from renderers.scan import Scan, load_scan
 from renderers.scene import CameraSpec, EnvironmentSpec, RenderSpec, Scene
 
 
-def score_scan(scan_dir: str | Path, fixture_root: str | Path, pid: int) -> dict[str, float]:
-    """Scores of one built scan folder against ground truth (module docstring)."""
+def score_scan(scan_dir: str | Path, fixture_root: str | Path, pid: int, normal_band_px: tuple[float, ...] = (),
+               ) -> dict[str, float]:
+    """Scores of one built scan folder against ground truth (module docstring); ``normal_band_px``: see
+    :func:`map_errors`."""
     d, gt_dir = Path(scan_dir), Path(fixture_root) / "ground_truth" / f"{int(pid):03d}"
     scan = load_scan(d)
     record = json.loads((d / "nersemble_scan.json").read_text())
@@ -63,7 +65,7 @@ def score_scan(scan_dir: str | Path, fixture_root: str | Path, pid: int) -> dict
     out["ratio_spread"] = float(ratio.std() / ratio.mean())
     if (gt_dir / "scan").is_dir():  # fixtures since issue 20: every map
         k_scale = float(np.median(luminance(gt[mask]) / np.maximum(luminance(est[mask]), 1e-4)))
-        out.update(map_errors(scan, load_scan(gt_dir / "scan"), mask, k_scale))
+        out.update(map_errors(scan, load_scan(gt_dir / "scan"), mask, k_scale, normal_band_px))
     lighting = json.loads((gt_dir / "lighting.json").read_text())["sequences"][record["sequence"]]
     light_path = d / "light_env.exr"
     env = (load_map(builtin_hdri_dir() / f"{lighting['hdri']}.exr") * lighting["exposure"]
@@ -183,23 +185,50 @@ def image_psnr_db(estimate: np.ndarray, truth: np.ndarray, face: np.ndarray) -> 
     return evaluate(enc[0], enc[1], face, with_lpips=False).psnr_db
 
 
-def map_errors(scan: Scan, truth: Scan, mask_uv: np.ndarray, k_scale: float = 1.0) -> dict[str, float]:
+def normal_angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(H, W) angle in degrees between two (H, W, 3) normal maps (normalised here)."""
+    cos = (a * b).sum(-1) / np.maximum(np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1), 1e-8)
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def lowpass_normals(normal_map: np.ndarray, sigma_px: float) -> np.ndarray:
+    """A normal map low-passed to a band: a Gaussian of ``sigma_px`` texels on its vectors, renormalised (u wraps
+    as in the fixture's layout; rows clamp)."""
+    from scipy.ndimage import gaussian_filter
+
+    if sigma_px <= 0:
+        return np.asarray(normal_map, np.float32)
+    m = np.stack([gaussian_filter(np.asarray(normal_map[..., c], np.float64), sigma_px, mode=("nearest", "wrap"))
+                  for c in range(3)], -1)
+    return (m / np.maximum(np.linalg.norm(m, axis=-1, keepdims=True), 1e-12)).astype(np.float32)
+
+
+def map_errors(scan: Scan, truth: Scan, mask_uv: np.ndarray, k_scale: float = 1.0,
+               normal_band_px: tuple[float, ...] = ()) -> dict[str, float]:
     """Each map against truth on the texels of ``mask_uv`` (the release's texture size): specular k_s (map × F0)
     median relative error, normal map median angular error (tangent space, degrees); albedo PSNR is
     :func:`score_scan`'s. ``k_scale``: the estimate's light/albedo scale (truth / estimate luminance of the diffuse
     albedo; the light fit fixes the scale only up to ``white_level``, and k_s shares it) for
-    ``specular_rel_err_scaled``."""
+    ``specular_rel_err_scaled``. ``normal_band_px``: for each σ (texels of the release's texture) both maps are
+    low-passed by :func:`lowpass_normals` first — the band a capture resolves — giving ``normal_err_deg_lp<σ>``
+    and the flat map's ``normal_flat_err_deg_lp<σ>`` in the same band."""
     size = mask_uv.shape[0]
     ks_t = resample(truth.specular_albedo, size).mean(axis=2) * truth.material.specular_f0
     ks_e = resample(scan.specular_albedo, size).mean(axis=2) * scan.material.specular_f0
     n_t, n_e = resample(truth.normal_map, size), resample(scan.normal_map, size)
-    cos = (n_t * n_e).sum(-1) / np.maximum(np.linalg.norm(n_t, axis=-1) * np.linalg.norm(n_e, axis=-1), 1e-8)
     rel = np.abs(ks_e - ks_t)[mask_uv] / np.maximum(ks_t[mask_uv], 1e-6)
     rel_scaled = np.abs(k_scale * ks_e - ks_t)[mask_uv] / np.maximum(ks_t[mask_uv], 1e-6)
-    return {"specular_rel_err": float(np.median(rel)), "specular_rel_err_scaled": float(np.median(rel_scaled)),
-            "normal_err_deg": float(np.degrees(np.median(np.arccos(np.clip(cos[mask_uv], -1.0, 1.0))))),
-            "roughness_est": float(scan.material.specular_roughness),
-            "roughness_true": float(truth.material.specular_roughness)}
+    out = {"specular_rel_err": float(np.median(rel)), "specular_rel_err_scaled": float(np.median(rel_scaled)),
+           "normal_err_deg": float(np.median(normal_angle_deg(n_t, n_e)[mask_uv])),
+           "roughness_est": float(scan.material.specular_roughness),
+           "roughness_true": float(truth.material.specular_roughness)}
+    flat = np.zeros_like(n_t)
+    flat[..., 2] = 1.0
+    for sigma in normal_band_px:
+        lt = lowpass_normals(n_t, sigma)
+        out[f"normal_err_deg_lp{sigma:g}"] = float(np.median(normal_angle_deg(lt, lowpass_normals(n_e, sigma))[mask_uv]))
+        out[f"normal_flat_err_deg_lp{sigma:g}"] = float(np.median(normal_angle_deg(lt, flat)[mask_uv]))
+    return out
 
 
 def relight_score(scan_dir: str | Path, fixture_root: str | Path, pid: int, cfg: RelightConfig | None = None,

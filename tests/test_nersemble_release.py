@@ -97,6 +97,30 @@ def test_directional_light_env_fit_beats_sh(fixture_root, tmp_path):
     assert verify_release(tmp_path / "env") == []
 
 
+def test_normal_detail_estimate_is_written_with_confidence_and_flat_off_the_skin(fixture_root, tmp_path):
+    """``--normals estimate`` on the Lambertian fixture (true normal map flat): the map is a valid tangent-space
+    map, flat with confidence 0 off the release's skin mask, with ``normal_confidence.png`` beside it;
+    the false detail albedo texture leaves on the flat truth stays small (median under 1.5° on skin)."""
+    rel = tmp_path / "rel"
+    rc = main(["-q", "build", "--nersemble", str(fixture_root), "--geometry", str(fixture_root / "geometry"),
+               "--out", str(rel), "--sequence", SUNRISE, "--subjects", "1", "--texture-size", "128",
+               "--normals", "estimate"])
+    assert rc == 0 and verify_release(rel) == []
+    d = rel / "nersemble_001"
+    scan = load_scan(d)
+    conf = read_png(d / "normal_confidence.png")
+    assert conf.shape == (128, 128) and conf.max() > 0.5
+    assert np.allclose(np.linalg.norm(scan.normal_map, axis=-1), 1.0, atol=1e-3)
+    tilt = np.degrees(np.arccos(np.clip(scan.normal_map[..., 2], -1.0, 1.0)))
+    off_skin = scan.skin_mask <= 0.5  # the release's own skin mask: the estimate's domain is inside it
+    assert tilt[off_skin].max() < 1e-3 and conf[off_skin].max() == 0 and tilt[conf > 0].max() > 0.1
+    record = json.loads((d / "nersemble_scan.json").read_text())
+    assert record["maps"]["normal"].startswith("estimated") and record["config"]["normals"] == "estimate"
+    false_detail = float(np.median(tilt[~off_skin & (conf > 0)]))  # the truth is flat: every tilt is an error
+    print(f"sunrise/env/normals estimate: median false tilt on skin {false_detail:.2f}°")
+    assert false_detail < 1.5
+
+
 def test_verify_catches_a_bad_file(uniform_release, tmp_path):
     rel = tmp_path / "rel"
     shutil.copytree(uniform_release, rel)
