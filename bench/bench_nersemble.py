@@ -119,7 +119,7 @@ def main() -> None:
                 modes = [(sp, nm) for sp in (args.specular if fit == "env" else ["none"])
                          for nm in (args.normals if fit == "env" else ["flat"])]
                 for spec, nrm in modes:
-                    rel = base / f"release_{layout}_{lighting}_{fit}_{spec}" + ("_normals" if nrm == "estimate" else "")
+                    rel = base / (f"release_{layout}_{lighting}_{fit}_{spec}" + ("_normals" if nrm == "estimate" else ""))
                     wall, mb = _build(root, rel, seq, fit, args.texture_size, spec, nrm)
                     d = rel / "nersemble_001"
                     sc = score_scan(d, root, 1, tuple(args.normal_bands))
