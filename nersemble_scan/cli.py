@@ -199,9 +199,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--delighter-path", help="predictions folder (folder) or model file (torchscript; trusted only)")
     p.add_argument("--light-fit", default="env", choices=("env", "sh", "none"),
                    help="env: visibility-aware equirect light (default); sh: order-2 SH, no shadows; none")
-    p.add_argument("--specular", default="none", choices=("estimate", "none"),
-                   help="estimate: specular albedo map + roughness from the views under the fitted light (needs "
-                   "--light-fit env; the diffuse albedo then excludes highlights); none: the default map (default none)")
+    p.add_argument("--specular", default="estimate", choices=("estimate", "none"),
+                   help="estimate: specular albedo map + roughness from the views under the fitted light (default; "
+                   "with --light-fit env, else the default map); none: the default map (k_s 0.028, roughness 0.35)")
     p.add_argument("--texture-format", default="exr", choices=("exr", "png"),
                    help="exr: unclipped linear albedo + clipped PNG preview (default); png: clipped")
     p.add_argument("--white-level", type=positive_float, default=1.0,

@@ -79,7 +79,7 @@ class BuildConfig:
     min_views: int = 8
     fusion: FusionConfig = field(default_factory=FusionConfig)
     env: EnvFitConfig = field(default_factory=EnvFitConfig)
-    specular: str = "none"  # "estimate" (specular.py; needs light_fit env) or "none" (the documented default map)
+    specular: str = "estimate"  # "estimate" (specular.py; with light_fit env) or "none" (the documented default map)
     specular_config: SpecularConfig = field(default_factory=SpecularConfig)
 
 
@@ -367,19 +367,25 @@ def fit_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, cfg: Build
 def estimate_specular(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf: LightFit,
                       cfg: BuildConfig) -> SpecularResult:
     """Specular k_s and roughness under the fitted light (specular.py; ``--specular estimate`` with the env fit),
-    and the diffuse albedo with the specular part removed (texels seen by fewer than two views keep the env fit's
-    albedo). Otherwise the default map and the light fit's albedo."""
+    lobe widened by each view's pixel footprint (``SpecularConfig.footprint``). The diffuse albedo stays the light
+    fit's (its luminance inliers already drop the views that see a highlight; re-solving it with the fitted lobe
+    removed relit worse, docs/nersemble_scan.md "Specular estimation") unless ``SpecularConfig.resolve_diffuse``
+    (then texels seen by fewer than two views keep the env fit's albedo). Otherwise the default map."""
     if cfg.specular != "estimate" or lf.efit is None or lf.env_cfg is None:
         return SpecularResult(None, lf.albedo_m)
     fused, efit, s = fv.fused, lf.efit, fv.fused.surface
     by_serial = {v.serial: camera_centre(v.world_to_camera) for v in fv.views}
     centres = np.stack([by_serial[serial] for serial in fused.samples.serials])
+    focal = {v.serial: 0.5 * float(v.K[0, 0] + v.K[1, 1]) for v in fv.views}
+    focal_px = np.array([focal[serial] for serial in fused.samples.serials]) if cfg.specular_config.footprint else None
     skin = fused.covered[s.rows, s.cols] & (fv.skin_m > 0.5)
     # a saturated sample (some channel at the sensor's top) cuts its highlight: not an observation of the lobe
     weights = np.where(fused.samples.values.max(axis=2) >= SATURATED, 0.0, fused.samples.weights)
     spec = fit_specular(geo.rc, s.points_m, s.normals, centres, fused.samples.values, weights, efit,
                         frame.world_to_scan[:3, :3], lf.env_cfg.height_px, skin, s.rows, s.cols, cfg.texture_size_px,
-                        cfg.specular_config)
+                        cfg.specular_config, focal_px)
+    if not cfg.specular_config.resolve_diffuse:  # the light fit's albedo (its inliers already drop the highlights)
+        return SpecularResult(spec, lf.albedo_m)
     floor = 0.02 * np.mean(efit.irradiance[skin], axis=0, keepdims=True) if skin.any() else 1e-6
     rho = math.pi * spec.diffuse_radiance / np.maximum(efit.irradiance, floor)
     seen = (weights > 0).sum(0) >= 2

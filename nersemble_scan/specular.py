@@ -22,7 +22,11 @@ sample weights ``w̃``, normalised per texel)::
   ``k = (G_σ * (W k̂) + τ k_reg) / (G_σ * W + τ)`` with ``τ = 1 / prior_std²`` and ``k_reg`` the same convolution at
   the regional scale (``regional_sigma_px``; the skin median where even that has no support), clipped at 0.
   ``confidence = G_σ * W / (G_σ * W + τ)`` is written as ``specular_confidence.png``.
-- The diffuse albedo is then solved with the specular part removed: highlights no longer raise it.
+- The lobe is widened by each observation's pixel footprint (``footprint``: the normal's spread over what one
+  pixel averages, :func:`footprint_spread`); without it a coarse view sees a lower, broader peak than the model.
+- The diffuse albedo ``diffuse_radiance`` = Ī − k_s S̄ (the views' mean with the specular part removed); the release
+  keeps the light fit's albedo unless ``resolve_diffuse`` (docs/nersemble_scan.md, "Specular estimation": the
+  re-solved albedo relit worse on the fixture, the fusion's luminance inliers already drop the highlight views).
 
 All samples the fusion kept (not only its luminance inliers: a highlight is exactly the view that disagrees) enter.
 """
@@ -48,15 +52,17 @@ class SpecularConfig:
     roughness_grid: tuple[float, ...] = (0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.6)
     max_fit_texels: int = 6000  # skin texels of the roughness search
     noise_rel: float = 0.02  # relative noise of one observation (camera + codec + model error)
-    prior_std: float = 0.01  # prior std of k_s around its regional value
+    prior_std: float = 0.001  # prior std of k_s around its regional value (strong: a patchy lobe relights worse)
     sigma_px: float = 3.0  # smoothing of the per-texel estimates, in texels at 256² (scaled with the texture)
-    regional_sigma_px: float = 12.0  # the regional value's scale, in texels at 256²
+    regional_sigma_px: float = 60.0  # the regional value's scale, in texels at 256² (forehead / cheek / chin scale)
     chunk_texels: int = 2048
     normal_offset_m: float = 5e-4
     refine_light: bool = True  # refine the light on the view-dependent signal first (refine_light)
     refine_texels: int = 2500  # strongest-highlight skin texels it uses
     refine_iterations: int = 2
     refine_ridge: float = 1e-2
+    footprint: bool = True  # widen the lobe by each observation's pixel footprint (footprint_spread; the release)
+    resolve_diffuse: bool = False  # the release's diffuse albedo = π (Ī − k_s S̄) / E instead of the light fit's
 
 
 @dataclass(frozen=True)

@@ -61,7 +61,7 @@ def test_env_fit_under_uniform_and_courtyard_light(fixture_root, tmp_path, seque
     """The issue's skin figures for the other two lightings at the fixture's 192 px: uniform ≥ 40 dB (the fit must
     not take the skin's low-frequency albedo variation for light), courtyard ≥ 36 dB (a broad sky)."""
     res = build_release(fixture_root, fixture_root / "geometry", tmp_path / "rel",
-                        BuildConfig(texture_size_px=256, light_fit="env"),
+                        BuildConfig(texture_size_px=256, light_fit="env", specular="none"),  # the light fit's figures
                         SelectionConfig(sequence=sequence, include=(1,)), progress=False)
     assert res.produced == 1
     sc = score_scan(tmp_path / "rel" / "nersemble_001", fixture_root, 1)
@@ -76,7 +76,7 @@ def test_directional_light_env_fit_beats_sh(fixture_root, tmp_path):
     scores = {}
     for fit in ("env", "sh", "none"):
         res = build_release(fixture_root, fixture_root / "geometry", tmp_path / fit,
-                            BuildConfig(texture_size_px=256, light_fit=fit), sel, progress=False)
+                            BuildConfig(texture_size_px=256, light_fit=fit, specular="none"), sel, progress=False)
         assert res.produced == 1
         scores[fit] = score_scan(tmp_path / fit / "nersemble_001", fixture_root, 1)
         print(f"sunrise/{fit}: {scores[fit]}")

@@ -47,3 +47,37 @@ def test_closed_form_recovers_k_s_and_ignores_the_diffuse_level():
     assert float(np.max(prec[:50])) < 1e-6 < float(np.median(prec[50:]))
     rho = i_bar - k[:, None] * s_bar
     assert float(np.median(np.abs(rho[50:] / diffuse[50:] - 1))) < 0.05
+
+
+def test_default_release_estimates_a_specular_map_that_relights_better(tmp_path):
+    """End to end on a small skin fixture (sunrise, 16 views, 128 px): the default build (``--specular estimate``)
+    gets the roughness within 30 % and k_s (after the albedo scale) closer to the truth than the default map, and
+    under a held-out studio light from held-out views the release renders closer to the true head than the same
+    release with the default specular map (``--specular none``)."""
+    from dataclasses import replace
+
+    from nersemble_scan.release import BuildConfig, build_release
+    from nersemble_scan.select import SelectionConfig
+    from nersemble_scan.synth import SynthConfig, write_fixture
+    from nersemble_scan.truth import RelightConfig, relight_score, score_scan
+    from renderers.scan import MaterialParams, load_scan
+
+    root = tmp_path / "fx"
+    write_fixture(root, SynthConfig(subjects=1, image_height_px=128, texture_size_px=128, spp=16,
+                                    lightings=("sunrise",), material="skin"))
+    assert BuildConfig().specular == "estimate"
+    res = build_release(root, root / "geometry", tmp_path / "rel", BuildConfig(texture_size_px=128),
+                        SelectionConfig(sequence="EXP-1-head"), progress=False)
+    assert res.produced == 1
+    d = tmp_path / "rel" / "nersemble_001"
+    sc = score_scan(d, root, 1)
+    est = load_scan(d)
+    default = replace(est, specular_albedo=np.ones_like(est.specular_albedo), material=MaterialParams())
+    assert abs(sc["roughness_est"] / sc["roughness_true"] - 1) <= 0.3
+    cfg = RelightConfig(height_px=96, spp=16, lights=("studio",), views_deg=((35.0, 0.0), (0.0, 70.0)))
+    r_est = relight_score(d, root, 1, cfg)
+    r_def = relight_score(d, root, 1, cfg, scan=default)
+    print(f"k_s error {sc['specular_rel_err']:.2f} (default map {r_def['specular_rel_err']:.2f}); relit "
+          f"{r_est['image_psnr_db']} vs default map {r_def['image_psnr_db']}")
+    assert sc["specular_rel_err"] < r_def["specular_rel_err"]
+    assert r_est["image_psnr_min_db"] > r_def["image_psnr_min_db"]
