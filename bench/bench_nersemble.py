@@ -28,9 +28,9 @@ build and of the ``--specular none`` release with true maps swapped in):
 
 sunrise/env/none: skin 35.80 / all covered 29.35 dB, spread 0.086, k_s error 0.56 (0.50 after the albedo scale);
 relit mean / min 32.9 / 29.7 dB (+ true specular 35.4 / 34.0, + true albedo and specular 50.6 / 47.6);
-``--specular estimate`` (experimental, with the light refinement): skin 35.44 dB, spread 0.083, k_s error 0.42
-(0.31 after the albedo scale), roughness 0.35 (truth 0.35), relit 32.1 / 28.1 dB (docs/nersemble_scan.md,
-"Relighting score"; before the refinement 35.2 dB, 0.089, 0.54 (0.46), 0.40, 29.9 / 25.8).
+``--specular estimate`` (the default: footprint-widened lobe, strong regional prior, the light fit's albedo): skin
+35.80 dB, spread 0.086, k_s error 0.27 (0.18 after the albedo scale), roughness 0.35 (truth 0.35), relit 35.2 / 33.8
+dB (docs/nersemble_scan.md, "Relighting score" and "Specular estimation").
 """
 
 from __future__ import annotations
