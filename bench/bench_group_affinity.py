@@ -55,6 +55,14 @@ def run(common: list[str], out: Path, workers: int, affinity: bool) -> tuple[flo
     return middle_rate(out), 60.0 * n / wall, n
 
 
+def hdri_library(given: Path | None, work: Path) -> Path:
+    """The HDRI library to sample: ``given``, else the builtin maps indexed into ``work/lib``."""
+    if given is not None:
+        return given
+    assert datagen(["-q", "hdri", "index", "--builtin", "--out", str(work / "lib")]) == 0
+    return work / "lib"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--olat", type=Path, required=True, help="FaceOLAT-layout root with >= 2 cameras")
@@ -62,12 +70,11 @@ def main() -> None:
     ap.add_argument("--per-view", type=int, default=64)
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--cameras", nargs="+", default=["Cam00", "Cam01"])
+    ap.add_argument("--skip-split", action="store_true",
+                    help="skip the 2-worker run without affinity (the engine before group affinity)")
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="bench_affinity_"))
-    lib = args.hdri
-    if lib is None:
-        lib = work / "lib"
-        assert datagen(["-q", "hdri", "index", "--builtin", "--out", str(lib)]) == 0
+    lib = hdri_library(args.hdri, work)
     base = ["pairs", "olat", "--olat", str(args.olat), "--hdri", str(lib), "--per-view", str(args.per_view),
             "--resolution", str(args.resolution), "--eval-subject-fraction", "0"]  # fmt: skip
     multi = [*base, "--cameras", *args.cameras]
@@ -82,6 +89,9 @@ def main() -> None:
         ("one camera, 1 worker", single, 1, True),
         ("one camera, 2 workers", single, 2, True),
     ):
+        if args.skip_split and not affinity:
+            rates[name] = (float("nan"), float("nan"))
+            continue
         mid, whole, n = run(argv, work / name.replace(" ", "_").replace(",", ""), workers, affinity)
         rates[name] = (mid, whole)
         print(f"  {name:<40} {mid:8.0f}/min {whole:8.0f}/min  ({n} pairs)", flush=True)

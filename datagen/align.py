@@ -176,6 +176,21 @@ def _scale(sx: float, sy: float) -> np.ndarray:
     return np.diag([sx, sy, 1.0])
 
 
+def _prefilter_size(shape_px: tuple[int, int], m: np.ndarray) -> tuple[tuple[int, int] | None, np.ndarray]:
+    """When the warp ``m`` shrinks an image of ``shape_px`` (H, W) by more than 1.5x: the (W, H) to reduce it to by
+    area averaging first and the matrix from that reduced image; else ``(None, m)``."""
+    # Local scale of the warp at the image centre (Jacobian of the homography): raw px per output px.
+    h_in, w_in = shape_px
+    cx, cy = w_in / 2.0, h_in / 2.0
+    pts = transform_points(m, np.array([[cx, cy], [cx + 1, cy], [cx, cy + 1]]))
+    out_per_in = max(np.hypot(*(pts[1] - pts[0])), np.hypot(*(pts[2] - pts[0])))
+    shrink = 1.0 / max(out_per_in, 1e-12)
+    if shrink <= 1.5:
+        return None, m
+    new_w, new_h = max(1, int(round(w_in / shrink))), max(1, int(round(h_in / shrink)))
+    return (new_w, new_h), m @ _scale(w_in / new_w, h_in / new_h)  # small continuous -> raw continuous -> aligned
+
+
 def warp_image(
     image: np.ndarray,
     matrix: np.ndarray,
@@ -199,16 +214,9 @@ def warp_image(
         img = img.astype(np.uint8)
     m = np.asarray(matrix, np.float64)
     if not is_mask and prefilter:
-        # Local scale of the warp at the image centre (Jacobian of the homography): raw px per output px.
-        h_in, w_in = img.shape[:2]
-        cx, cy = w_in / 2.0, h_in / 2.0
-        pts = transform_points(m, np.array([[cx, cy], [cx + 1, cy], [cx, cy + 1]]))
-        out_per_in = max(np.hypot(*(pts[1] - pts[0])), np.hypot(*(pts[2] - pts[0])))
-        shrink = 1.0 / max(out_per_in, 1e-12)
-        if shrink > 1.5:
-            new_w, new_h = max(1, int(round(w_in / shrink))), max(1, int(round(h_in / shrink)))
-            img = cv2.resize(img, (new_w, new_h), interpolation=cv2.INTER_AREA)
-            m = m @ _scale(w_in / new_w, h_in / new_h)  # small continuous -> raw continuous -> aligned
+        reduced, m = _prefilter_size(img.shape[:2], m)
+        if reduced is not None:
+            img = cv2.resize(img, reduced, interpolation=cv2.INTER_AREA)
     flags = cv2.INTER_NEAREST if is_mask else cv2.INTER_CUBIC
     h_out, w_out = int(out_shape_px[0]), int(out_shape_px[1])
     src = img
@@ -235,6 +243,26 @@ def align_image(image: np.ndarray, alignment: Alignment, *, is_mask: bool = Fals
         raise ValueError(f"image is {h}x{w} but the alignment was computed for {alignment.raw_shape_px}")
     s = alignment.size_px
     return warp_image(image, alignment.raw_to_aligned, (s, s), is_mask=is_mask)
+
+
+def align_planes(planes: np.ndarray, alignment: Alignment, out: np.ndarray) -> np.ndarray:
+    """:func:`align_image` of channel-major images: ``planes`` ``(C, H, W)`` float32 (each plane C-contiguous,
+    e.g. one light's channels of a planar OLAT stack) into ``out`` ``(C, S, S)``, plane by plane. The same values
+    bit for bit as warping the interleaved image (OpenCV filters every channel alike), without interleaving
+    the input or de-interleaving the result; the prefilter size is decided once for all planes."""
+    c, h, w = planes.shape
+    if (h, w) != tuple(alignment.raw_shape_px):
+        raise ValueError(f"image is {h}x{w} but the alignment was computed for {alignment.raw_shape_px}")
+    s = alignment.size_px
+    if out.shape != (c, s, s) or out.dtype != planes.dtype:
+        raise ValueError(f"out must be {(c, s, s)} {planes.dtype}, got {out.shape} {out.dtype}")
+    reduced, m = _prefilter_size((h, w), np.asarray(alignment.raw_to_aligned, np.float64))
+    cv_m = _to_cv(m)
+    for k in range(c):
+        src = planes[k] if reduced is None else cv2.resize(planes[k], reduced, interpolation=cv2.INTER_AREA)
+        cv2.warpPerspective(src, cv_m, (s, s), dst=out[k], flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_CONSTANT,
+                            borderValue=(0.0,) * 4)
+    return out
 
 
 def unalign_image(aligned: np.ndarray, alignment: Alignment, *, is_mask: bool = False) -> np.ndarray:

@@ -54,22 +54,59 @@ def srgb_decode(encoded: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- EXR
 
 
-def read_exr(path: str | os.PathLike[str], channels: str | None = None) -> np.ndarray:
-    """Read an EXR as float32 ``(H, W, 3)`` RGB, or ``(H, W)`` for one channel.
+def _exr_channels(p: Path) -> dict[str, np.ndarray]:
+    """Every channel of an EXR file, each a 2-D array as stored (no interleaving copy)."""
+    import OpenEXR
 
-    ``channels`` picks named channels (e.g. ``"Y"``); by default RGB, falling back
-    to the only channel of a single-channel file.
-    """
+    if not p.is_file():
+        raise ImageReadError(f"{p}: no such file")
+    try:
+        with OpenEXR.File(str(p), separate_channels=True) as f:
+            return {name: np.asarray(ch.pixels) for name, ch in f.channels().items()}
+    except Exception as exc:  # OpenEXR raises plain exceptions for corrupt data
+        raise ImageReadError(f"{p}: not a readable EXR file ({exc}); re-export it as OpenEXR") from exc
+
+
+def read_exr_planes(path: str | os.PathLike[str], out: np.ndarray | None = None) -> np.ndarray:
+    """Read an RGB EXR channel-major, float32 ``(3, H, W)``: the values of :func:`read_exr` without
+    interleaving them (a stack that is stored planar needs no transposing copy per frame). ``out``: a float32
+    ``(3, H, W)`` array (e.g. a view into a stack) that receives them when the file has its size; the result
+    is ``out`` then, else a new array."""
+    p = Path(path)
+    chans = _exr_channels(p)
+    if not all(c in chans for c in "RGB"):
+        raise ImageReadError(f"{p}: expected R, G, B channels, found {sorted(chans)}")
+    rgb = [chans["R"], chans["G"], chans["B"]]
+    if out is None or out.shape != (3, *rgb[0].shape) or out.dtype != np.float32:
+        return np.stack(rgb).astype(np.float32, copy=False)
+    for c in range(3):
+        np.copyto(out[c], rgb[c])
+    return out
+
+
+def exr_size(path: str | os.PathLike[str]) -> tuple[int, int]:
+    """``(H, W)`` of an EXR file's data window, from its header alone (no pixel is decoded)."""
     import OpenEXR
 
     p = Path(path)
     if not p.is_file():
         raise ImageReadError(f"{p}: no such file")
     try:
-        with OpenEXR.File(str(p), separate_channels=True) as f:
-            chans = {name: np.asarray(ch.pixels) for name, ch in f.channels().items()}
+        with OpenEXR.File(str(p), header_only=True) as f:
+            lo, hi = f.header()["dataWindow"]
     except Exception as exc:  # OpenEXR raises plain exceptions for corrupt data
         raise ImageReadError(f"{p}: not a readable EXR file ({exc}); re-export it as OpenEXR") from exc
+    return int(hi[1] - lo[1] + 1), int(hi[0] - lo[0] + 1)
+
+
+def read_exr(path: str | os.PathLike[str], channels: str | None = None) -> np.ndarray:
+    """Read an EXR as float32 ``(H, W, 3)`` RGB, or ``(H, W)`` for one channel.
+
+    ``channels`` picks named channels (e.g. ``"Y"``); by default RGB, falling back
+    to the only channel of a single-channel file.
+    """
+    p = Path(path)
+    chans = _exr_channels(p)
     if channels is not None:
         missing = [c for c in channels if c not in chans]
         if missing:

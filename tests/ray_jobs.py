@@ -32,3 +32,38 @@ def thread_caps(key: str):
 def whoami(items: list, tag: str):
     """One status per item, its message the pid of the process that ran the call."""
     return [(str(i), "produced", f"{tag} {os.getpid()}") for i in items]
+
+
+# A grouped pair source for the engine on Ray (``datagen.pairs.engine.GROUPED_SOURCES["held"]``): each process
+# "decodes" a group's stack when it first meets the group (a marker file per decode), and every item's file
+# says which process made it. Registered in every Ray worker by ``register_held_source`` (a setup hook).
+
+HELD_SOURCE = "held"
+_held_group: list[str] = []
+
+
+def register_held_source() -> None:
+    from datagen.pairs import engine
+
+    engine.GROUPED_SOURCES[HELD_SOURCE] = __name__
+
+
+def group_key(item) -> str:
+    return f"{item.subject}/{item.view}"
+
+
+def produce_group(items, context: dict, shared: Path):
+    key = group_key(items[0])
+    if _held_group != [key]:  # a new stack for this process: "decode" it (one marker per decode)
+        _held_group[:] = [key]
+        decodes = Path(shared) / "decodes"
+        decodes.mkdir(parents=True, exist_ok=True)
+        (decodes / f"{key.replace('/', '_')}.{os.getpid()}.{time.monotonic_ns()}").write_text("")
+    for pos, item in enumerate(items):
+        time.sleep(float(context["delay_s"]))
+
+        def write(stage: Path, item=item) -> dict:
+            (stage / "data.json").write_text(json.dumps({"sample_id": item.sample_id, "group": key, "pid": os.getpid()}))
+            return {"files": {"data": "data.json"}}
+
+        yield pos, write

@@ -297,3 +297,19 @@ def test_output_names_never_collide():
 
     names = _output_names([Path("a.png"), Path("x/a.png"), Path("a_2.png"), Path("y/a.jpg")])
     assert len(set(names)) == 4 and names[0] == "a"
+
+
+@pytest.mark.parametrize("scale", [0.8, 0.3])  # 0.3: shrunk by the area prefilter first
+def test_planar_alignment_equals_the_interleaved_one(scale):
+    """OLAT stacks are warped plane by plane into the aligned frame: the same values, bit for bit, as
+    warping the interleaved image."""
+    rng = _rng(21)
+    image = rng.random((90, 110, 3), dtype=np.float32)
+    c, s = scale * math.cos(0.1), scale * math.sin(0.1)
+    a = align.Alignment(np.zeros((4, 2)), np.array([[c, -s, -20.0], [s, c, -5.0], [0, 0, 1]]), 32, 0.85, (90, 110))
+    assert (align._prefilter_size((90, 110), a.raw_to_aligned)[0] is None) == (scale > 1 / 1.5)
+    out = np.full((3, 32, 32), np.nan, np.float32)
+    align.align_planes(np.ascontiguousarray(image.transpose(2, 0, 1)), a, out)
+    np.testing.assert_array_equal(out, np.moveaxis(align.align_image(image, a), -1, 0))
+    with pytest.raises(ValueError, match="alignment was computed for"):
+        align.align_planes(np.zeros((3, 10, 10), np.float32), a, out)

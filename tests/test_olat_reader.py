@@ -183,3 +183,29 @@ def test_metashape_roundtrip_and_conventions(tmp_path):
     assert math.isfinite(uv[0])
     with pytest.raises(CalibrationError, match="no <chunk>"):
         parse_metashape_xml("<foo/>")
+
+
+@pytest.mark.parametrize("suffix,bits", [(".exr", 32), (".avif", 8), (".avif", 10)])
+def test_planar_frame_reading_equals_the_interleaved_reading(tmp_path, suffix, bits):
+    """Stacks are decoded channel-major (no interleaved image per frame): the values are those of the
+    interleaved reading bit for bit, for every file type, transfer, re-exposure and the colour matrix."""
+    from datagen.olat.calibration import ColourCalibration
+    from datagen.olat.codec import encode_avif
+    from datagen.olat.reader import FrameReading, read_frame_image, read_frame_planes
+
+    rng = np.random.default_rng(bits)
+    path = tmp_path / f"f{suffix}"
+    if suffix == ".exr":
+        write_exr(path, rng.random((5, 7, 3), dtype=np.float32) * 3)
+        transfers = ("linear", "gamma2.2", "srgb")
+    else:
+        dtype = np.uint8 if bits == 8 else np.uint16
+        path.write_bytes(encode_avif(rng.integers(0, 1 << bits, (8, 10, 3)).astype(dtype), bits))
+        transfers = ("gamma2.2", "srgb")
+    colour = ColourCalibration(np.array([[1.1, 0.05, -0.02], [0.0, 0.9, 0.1], [0.03, -0.04, 1.2]]),
+                               np.array([0.01, 0.0, 0.02]))
+    for transfer in transfers:
+        for reading in (FrameReading(transfer, 1.0), FrameReading(transfer, 1.7), FrameReading(transfer, 1.7, colour)):
+            planes = read_frame_planes(path, reading)
+            assert planes.dtype == np.float32 and planes.flags.c_contiguous
+            np.testing.assert_array_equal(planes, np.moveaxis(read_frame_image(path, reading), -1, 0))

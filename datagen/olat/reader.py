@@ -32,6 +32,7 @@ import numpy as np
 from datagen.olat.calibration import ColourCalibration
 from datagen.olat.codec import check_transfer, code_lut, decode_frame, decode_transfer, default_transfer
 from manifests import atomic_write
+from manifests.imageio import exr_size, read_exr_planes
 
 log = logging.getLogger(__name__)
 
@@ -313,6 +314,34 @@ def read_frame_image(path: Path, reading: FrameReading | None = None) -> np.ndar
     return r.linearize(decode_frame(path))
 
 
+def read_frame_planes(path: Path, reading: FrameReading | None = None, out: np.ndarray | None = None) -> np.ndarray:
+    """:func:`read_frame_image` channel-major, float32 ``(3, H, W)``, the same values bit for bit. Without a
+    colour matrix no interleaved image is made: an EXR's channels are read as stored, an AVIF's codes
+    looked up per channel; the re-exposure is the same float32 product. With a matrix, the interleaved
+    image transposed. ``out`` (float32 ``(3, H, W)``, e.g. a view into a stack) receives the values when the
+    frame has its size, and is returned; else the result is a new array (the caller compares sizes)."""
+    r = reading or FrameReading(default_transfer(path.suffix), 1.0)
+    if r.colour is not None:
+        planes = np.ascontiguousarray(np.moveaxis(read_frame_image(path, r), -1, 0))
+    elif path.suffix.lower() == ".exr":
+        planes = read_exr_planes(path, out if r.transfer == "linear" else None)
+        if r.transfer != "linear":
+            planes = decode_transfer(planes, r.transfer)
+    else:
+        decoded = decode_frame(path)
+        lut = _lut(decoded.bit_depth, r.transfer)
+        fits = out is not None and out.shape == (3, *decoded.shape) and out.dtype == np.float32
+        planes = out if fits else np.empty((3, *decoded.shape), np.float32)
+        for c in range(3):
+            np.take(lut, decoded.codes[..., c], out=planes[c])
+    if r.exposure != 1.0 and r.colour is None:
+        planes *= np.float32(r.exposure)
+    if out is not None and planes is not out and planes.shape == out.shape:
+        np.copyto(out, planes)
+        return out
+    return planes
+
+
 @dataclass(frozen=True)
 class OlatCapture:
     """One subject-camera capture folder ``ROOT/<camera>/<capture_id>``; file number = frame + ``frame_offset``."""
@@ -372,12 +401,24 @@ class OlatCapture:
     def read(self, frame: int, downsample: int = 1) -> np.ndarray:
         return _downsample(read_frame_image(self.frame_path(int(frame)), self.frame_reading), downsample)
 
+    def read_planes(self, frame: int, downsample: int = 1, out: np.ndarray | None = None) -> np.ndarray:
+        """:meth:`read` channel-major, ``(3, H', W')`` float32, into ``out`` when it has the frame's size
+        (:func:`read_frame_planes`; downsampled as ``read``)."""
+        if downsample == 1:
+            return read_frame_planes(self.frame_path(int(frame)), self.frame_reading, out)
+        planes = np.moveaxis(self.read(frame, downsample), -1, 0)
+        if out is not None and out.shape == planes.shape:
+            np.copyto(out, planes)
+            return out
+        return np.ascontiguousarray(planes)
+
     def image_size(self, bad_frames: Sequence[int] = ()) -> tuple[int, int]:
-        """``(H, W)`` of the first readable OLAT frame."""
+        """``(H, W)`` of the first readable OLAT frame (an EXR's from its header)."""
         bad = set(bad_frames)
         for frame in self.lights.frame_of_light():
             if frame not in bad:
-                return decode_frame(self.frame_path(int(frame))).shape
+                path = self.frame_path(int(frame))
+                return exr_size(path) if path.suffix.lower() == ".exr" else decode_frame(path).shape
         raise OlatLayoutError(f"{self.folder}: every OLAT frame is listed as bad")
 
     def iter_olat(self, bad_frames: Sequence[int] = (), downsample: int = 1) -> Iterator[tuple[int, np.ndarray]]:
@@ -584,15 +625,20 @@ def load_stack(
     planes = np.zeros((3, n, h2 * w2), dtype=dtype)
     valid = np.zeros(n, dtype=bool)
     frames = capture.lights.frame_of_light()
-    it = capture.iter_olat(bad_frames, downsample)
-    for li, img in tqdm(it, total=n - len(set(bad_frames) & set(frames.tolist())), desc=f"decode {capture.camera}",
-                        disable=not progress, unit="img"):
-        if img.shape[:2] != (h2, w2):
+    bad = set(int(b) for b in bad_frames)
+    todo = [(li, int(f)) for li, f in enumerate(frames) if int(f) not in bad]
+    # float32: each frame read straight into its place (planar as stored: no interleaved or transposing copy)
+    direct = planes.dtype == np.float32
+    for li, frame in tqdm(todo, desc=f"decode {capture.camera}", disable=not progress, unit="img"):
+        dst = planes[:, li].reshape(3, h2, w2)
+        img = capture.read_planes(frame, downsample, dst if direct else None)
+        if img.shape[1:] != (h2, w2):
             raise OlatLayoutError(
-                f"{capture.frame_path(int(frames[li]))}: mismatched image size {img.shape[1]}x{img.shape[0]} "
+                f"{capture.frame_path(frame)}: mismatched image size {img.shape[2]}x{img.shape[1]} "
                 f"(after downsampling), the stack is {w2}x{h2}; all frames of a capture must have one size"
             )
-        planes[:, li] = img.reshape(-1, 3).T
+        if img is not dst:
+            dst[...] = img
         valid[li] = True
     if not valid.any():
         raise OlatLayoutError(f"{capture.folder}: no usable OLAT frame")

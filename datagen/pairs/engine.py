@@ -8,8 +8,9 @@ same command skips published samples and redoes the rest; a failing item is reco
 
 Grouped sources (:data:`GROUPED_SOURCES`; OLAT: items of one subject-camera share a decoded stack, an
 alignment, an albedo and a mask) are dispatched as runs of consecutive items of one group: with at least
-as many groups as workers whole groups go to one worker each (:func:`group_lanes`, each stack decoded once
-per run), else every group is split over the workers (:func:`group_calls`); the source's ``produce_group`` computes them one after another and hands back one
+as many groups as workers whole groups go to one worker each (:func:`group_lanes`; on Ray one task per
+group, :func:`group_tasks`: each stack decoded once per run), else every group is split over the workers
+(:func:`group_calls`); the source's ``produce_group`` computes them one after another and hands back one
 writer per item, and each item is published on a small thread pool (:data:`PUBLISH_THREADS`) while the next
 one is computed, so PNG encoding and hashing overlap compute. Every item is still published on its own (a
 kill loses only the items in flight) and its bytes do not depend on the grouping.
@@ -175,20 +176,29 @@ def _chunks(jobs: list[tuple[str, tuple]], n_calls: int) -> list[tuple]:
     return calls
 
 
+def _groups(todo: list[tuple[str, tuple]]) -> dict[str, list[tuple[str, tuple]]]:
+    """Every group's jobs (plan order), groups in the order they first appear."""
+    groups: dict[str, list[tuple[str, tuple]]] = {}
+    for key, jobs in _group_runs(todo):
+        groups.setdefault(key, []).extend(jobs)
+    return groups
+
+
+def _largest_first(groups: dict[str, list]) -> list[str]:
+    return sorted(groups, key=lambda g: -len(groups[g]))  # stable: ties keep plan order
+
+
 def group_lanes(todo: list[tuple[str, tuple]], workers: int) -> Lanes | None:
     """Group affinity: with at least as many groups as workers (and more than one worker), whole groups go to
     one worker each — ``workers`` lanes, groups dealt largest first to the lane with the fewest items (plan
     order within a lane), each group in calls of at most :data:`GROUP_MAX_ITEMS` — so every stack is decoded
     once per run. None when groups are fewer than workers (then :func:`group_calls` splits them)."""
-    runs = _group_runs(todo)
-    groups: dict[str, list[tuple[str, tuple]]] = {}
-    for key, jobs in runs:
-        groups.setdefault(key, []).extend(jobs)
+    groups = _groups(todo)
     if workers < 2 or len(groups) < workers:
         return None
     lanes: list[list[str]] = [[] for _ in range(workers)]
     load = [0] * workers
-    for key in sorted(groups, key=lambda g: -len(groups[g])):  # stable: ties keep plan order
+    for key in _largest_first(groups):
         k = min(range(workers), key=lambda j: load[j])
         lanes[k].append(key)
         load[k] += len(groups[key])
@@ -196,6 +206,25 @@ def group_lanes(todo: list[tuple[str, tuple]], workers: int) -> Lanes | None:
     return Lanes(tuple(tuple(c for key in sorted(lane, key=order.get)
                              for c in _chunks(groups[key], math.ceil(len(groups[key]) / GROUP_MAX_ITEMS)))
                        for lane in lanes if lane))
+
+
+def group_tasks(todo: list[tuple[str, tuple]], workers: int) -> list[tuple] | None:
+    """Group affinity on Ray, where no call can be pinned to a process: with at least as many groups as
+    workers, one call per whole group (largest first, so the last to start are the shortest), so every stack
+    is decoded once per run whichever worker Ray gives the task. A retried task (its node lost) skips the items
+    its first attempt published. None when groups are fewer than workers (then :func:`group_calls` splits them)."""
+    groups = _groups(todo)
+    if len(groups) < max(1, workers):
+        return None
+    return [_chunks(groups[key], 1)[0] for key in _largest_first(groups)]
+
+
+def group_batches(run: JobConfig) -> Callable[[list[tuple[str, tuple]]], Lanes | list[tuple]]:
+    """How :func:`run_items` groups a grouped source's jobs into calls: whole groups per worker when there are
+    enough of them (lanes of a process pool; whole-group tasks on Ray), else every group split over the workers."""
+    if run.executor == "ray":
+        return lambda todo: group_tasks(todo, run.workers) or group_calls(todo, run.workers)
+    return lambda todo: group_lanes(todo, run.workers) or group_calls(todo, run.workers)
 
 
 def group_calls(todo: list[tuple[str, tuple]], workers: int) -> list[tuple]:
@@ -216,5 +245,5 @@ def run_items(items: Sequence[WorkItem], out_dir: str | Path, context: dict[str,
     grouped = bool(items) and all(i.source in GROUPED_SOURCES for i in items)
     if grouped:
         return run_jobs(produce_group, jobs, out, run, done=lambda sid: is_done(out, sid), desc="pairs", unit="item",
-                        batch=lambda todo: group_lanes(todo, run.workers) or group_calls(todo, run.workers))
+                        batch=group_batches(run))
     return run_jobs(produce_item, jobs, out, run, done=lambda sid: is_done(out, sid), desc="pairs", unit="item")

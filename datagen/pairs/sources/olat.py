@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.align import DEFAULT_BORDER_SCALE, Alignment, align_image, transform_points
+from datagen.align import DEFAULT_BORDER_SCALE, Alignment, align_image, align_planes, transform_points
 from datagen.pairs.engine import shared_dir
 from datagen.pairs.plan import WorkItem, resolve_hdri_path
 from hdri.library import load_map
@@ -108,8 +108,14 @@ def _aligned_stack(stack_args: tuple, alignment_json: str, keep_full: bool):
     alignment = Alignment.from_json(json.loads(alignment_json))
     size = alignment.size_px
     planes = np.zeros((3, stack.n_lights, size * size), np.float32)
-    for light in np.flatnonzero(stack.valid):  # invalid (bad-frame) lights stay zero, as in the raw stack
-        planes[:, light, :] = align_image(stack.image(int(light)), alignment).reshape(size * size, 3).T
+    if isinstance(stack, OlatStack):  # planar in memory: each light's planes warped as they lie
+        raw = stack.planes.reshape(3, stack.n_lights, stack.height, stack.width)
+        dst = planes.reshape(3, stack.n_lights, size, size)
+        for light in np.flatnonzero(stack.valid):  # invalid (bad-frame) lights stay zero, as in the raw stack
+            align_planes(raw[:, light], alignment, dst[:, light])
+    else:  # a spilled stack: its images one at a time
+        for light in np.flatnonzero(stack.valid):
+            planes[:, light, :] = align_image(stack.image(int(light)), alignment).reshape(size * size, 3).T
     aligned = OlatStack(planes, stack.valid.copy(), size, size)
     if not keep_full:
         _stack.cache_clear()
