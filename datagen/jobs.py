@@ -466,6 +466,25 @@ def ray_task(func: Callable[..., Any], expected: dict[str, str], threads: int, *
     return result
 
 
+def ray_chunk(func: Callable[..., Any], expected: dict[str, str], threads: int, calls: Sequence[tuple]) -> list[Any]:
+    """Several calls in one Ray task (:func:`ray_task` each, in order): their results, in order."""
+    return [ray_task(func, expected, threads, *args) for args in calls]
+
+
+RAY_TASKS_PER_WORKER = 8  # calls go to Ray in chunks: about this many tasks per worker slot, at least
+RAY_MAX_CHUNK = 8  # and at most this many calls per task
+
+
+def ray_chunks(calls: Sequence[tuple], workers: int) -> list[list[tuple]]:
+    """The calls in consecutive chunks, one Ray task each: a task's scheduling and result round trip through the
+    driver costs CPU on the driver and the raylets (which share the workers' cores) and leaves the worker idle
+    meanwhile, once per task; a chunk pays it once for several calls. At least ``RAY_TASKS_PER_WORKER`` tasks per
+    worker slot keep the load balanced (the last chunks end within one chunk of each other); a task retried on
+    another node redoes only its chunk's unpublished items (publish_staged skips the published)."""
+    size = max(1, min(RAY_MAX_CHUNK, len(calls) // (RAY_TASKS_PER_WORKER * max(1, workers))))
+    return [list(calls[k:k + size]) for k in range(0, len(calls), size)]
+
+
 def ray_init_kwargs(cfg: JobConfig) -> dict[str, Any]:
     """How the driver joins (``--ray-address``) or starts Ray, with the driver's code shipped when asked."""
     kwargs: dict[str, Any] = {"log_to_driver": False}
@@ -526,8 +545,8 @@ def _run_ray(func, calls, cfg: JobConfig, account) -> bool:
         options["memory"] = int(cfg.memory_per_task_gb * 2**30)
     expected = code_identity()
     try:
-        remote = ray.remote(**options)(ray_task)
-        pending = [remote.remote(func, expected, threads, *args) for args in calls]
+        remote = ray.remote(**options)(ray_chunk)
+        pending = [remote.remote(func, expected, threads, chunk) for chunk in ray_chunks(calls, cfg.workers)]
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
             for ref in done:
@@ -537,7 +556,7 @@ def _run_ray(func, calls, cfg: JobConfig, account) -> bool:
                     for r in pending:
                         ray.cancel(r)
                     raise CodeMismatch(str(exc).splitlines()[-1].split("CodeMismatch: ")[-1]) from None
-                if account(result):
+                if any(account(r) for r in result):  # stops at the first that asks to
                     for r in pending:
                         ray.cancel(r)
                     return True

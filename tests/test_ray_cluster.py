@@ -15,7 +15,19 @@ from pathlib import Path
 import pytest
 from bad_inputs import World, world_fixture  # noqa: F401 - the shared `world` fixture
 
-from datagen.jobs import STAGING_DIR, CodeMismatch, JobConfig, code_identity, dispatch, ray_task, run_jobs
+from datagen.jobs import (
+    RAY_MAX_CHUNK,
+    RAY_TASKS_PER_WORKER,
+    STAGING_DIR,
+    CodeMismatch,
+    JobConfig,
+    code_identity,
+    dispatch,
+    ray_chunk,
+    ray_chunks,
+    ray_task,
+    run_jobs,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -30,6 +42,27 @@ def test_a_worker_with_other_code_is_refused_by_name():
     assert ray_task(lambda k: (k, "produced", ""), mine, 1, "a") == ("a", "produced", "")
     with pytest.raises(TypeError, match="not statuses"):
         ray_task(lambda: [1.0] * 3, mine, 1)  # results are statuses, never data
+
+
+@pytest.mark.parametrize(("n_calls", "workers"), [(0, 2), (3, 2), (72, 2), (1008, 2), (1008, 16), (17, 1)])
+def test_calls_go_to_ray_in_chunks_that_keep_every_worker_busy(n_calls, workers):
+    calls = [(f"k{i}",) for i in range(n_calls)]
+    chunks = ray_chunks(calls, workers)
+    assert [c for chunk in chunks for c in chunk] == calls  # every call once, in order
+    assert all(1 <= len(chunk) <= RAY_MAX_CHUNK for chunk in chunks)
+    if len(calls) >= RAY_TASKS_PER_WORKER * workers:  # enough calls: several tasks per worker slot
+        assert len(chunks) >= min(RAY_TASKS_PER_WORKER * workers, len(calls) // RAY_MAX_CHUNK)
+    else:  # few calls: one per task, so none waits behind another while a worker idles
+        assert len(chunks) == len(calls)
+    assert all(len(chunk) == len(chunks[0]) for chunk in chunks[:-1])  # equal chunks but the last
+
+
+def test_a_chunk_returns_each_calls_result_in_order():
+    mine = code_identity()
+    got = ray_chunk(lambda k: (k, "produced", ""), mine, 1, [("a",), ("b",), ("c",)])
+    assert got == [("a", "produced", ""), ("b", "produced", ""), ("c", "produced", "")]
+    with pytest.raises(CodeMismatch):  # each call is checked as a task of its own would be
+        ray_chunk(lambda k: (k, "produced", ""), {**mine, "version": "9.9"}, 1, [("a",)])
 
 
 @pytest.fixture(scope="module")
