@@ -102,10 +102,12 @@ def _remove_when(cluster, node, ready, removed_at: list) -> threading.Thread:
 
 
 @pytest.mark.slow
-def test_a_node_lost_mid_run_every_job_once_no_staging_left(cluster, tmp_path):
+@pytest.mark.parametrize("tasks_per_worker", [RAY_TASKS_PER_WORKER, 1])  # 1: two chunks of 4 jobs, one per node
+def test_a_node_lost_mid_run_every_job_once_no_staging_left(cluster, tmp_path, monkeypatch, tasks_per_worker):
     import ray
     from ray_jobs import slow_job, thread_caps
 
+    monkeypatch.setattr("datagen.jobs.RAY_TASKS_PER_WORKER", tasks_per_worker)  # the driver chunks the calls
     worker = cluster.add_node(num_cpus=1)
     cluster.wait_for_nodes()
     out = tmp_path / "out"
