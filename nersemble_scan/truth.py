@@ -50,10 +50,11 @@ def score_scan(scan_dir: str | Path, fixture_root: str | Path, pid: int, normal_
     d, gt_dir = Path(scan_dir), Path(fixture_root) / "ground_truth" / f"{int(pid):03d}"
     scan = load_scan(d)
     record = json.loads((d / "nersemble_scan.json").read_text())
-    gt = read_exr(gt_dir / "diffuse_albedo.exr")
-    skin = read_png(gt_dir / "skin_mask.png") > 0.5
-    cov = read_png(d / "coverage.png") > 0
     est = scan.diffuse_albedo
+    size = est.shape[0]  # truth at the release's texture size (the fixture's may differ)
+    gt = resample(read_exr(gt_dir / "diffuse_albedo.exr"), size)
+    skin = resample(read_png(gt_dir / "skin_mask.png"), size) > 0.5
+    cov = read_png(d / "coverage.png") > 0
     mask = skin & cov & (scan.skin_mask > 0.5)
     out = {
         "psnr_skin_db": evaluate(srgb_encode(np.clip(est, 0, 1)), srgb_encode(gt), mask, with_lpips=False).psnr_db,

@@ -119,6 +119,9 @@ def test_normal_detail_estimate_is_written_with_confidence_and_flat_off_the_skin
     false_detail = float(np.median(tilt[~off_skin & (conf > 0)]))  # the truth is flat: every tilt is an error
     print(f"sunrise/env/normals estimate: median false tilt on skin {false_detail:.2f}°")
     assert false_detail < 1.5
+    sc = score_scan(d, fixture_root, 1)  # a release at 128² against the fixture's 256² truth: resampled, not refused
+    print(f"sunrise/env at 128²: skin {sc['psnr_skin_db']:.2f} dB, spread {sc['ratio_spread']:.3f}")
+    assert sc["psnr_skin_db"] > 30.0 and sc["ratio_spread"] < 0.15
 
 
 def test_verify_catches_a_bad_file(uniform_release, tmp_path):
