@@ -39,6 +39,15 @@ class ResizeUpsampler:
         return np.clip(out, 0.0, 1.0 if is_mask else None).astype(np.float32)
 
 
+def resample_signed(img: np.ndarray, size_px: int) -> np.ndarray:
+    """A square map at ``size_px``² (area average down, bilinear up), float32; signed values kept, unlike
+    :class:`ResizeUpsampler` (normal maps, scores)."""
+    a = np.asarray(img, np.float32)
+    if a.shape[0] == size_px:
+        return a
+    return cv2.resize(a, (size_px, size_px), interpolation=cv2.INTER_AREA if size_px < a.shape[0] else cv2.INTER_LINEAR)
+
+
 def default_specular(size_px: int) -> np.ndarray:
     return np.full((size_px, size_px, 3), DEFAULT_SPECULAR_SCALE, np.float32)
 

@@ -30,7 +30,7 @@ from nersemble_scan.delight import ViewContext, make_delighter
 from nersemble_scan.envfit import EnvFit, EnvFitConfig, fit_env_albedo, key_direction, light_grid, transfer
 from nersemble_scan.fusion import FusionConfig, View, dilate_fill, fuse
 from nersemble_scan.geometry import face_frame, find_geometry, load_subject_mesh, rig_frame
-from nersemble_scan.maps import ResizeUpsampler, default_specular, geometry_normal_map
+from nersemble_scan.maps import ResizeUpsampler, default_specular, geometry_normal_map, resample_signed
 from nersemble_scan.normal_detail import (
     NormalDetail,
     NormalDetailConfig,
@@ -469,12 +469,8 @@ def _normal_detail(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit:
 
 
 def _resize_normals(normal_map: np.ndarray, size: int) -> np.ndarray:
-    """A tangent-space normal map at ``size``² (signed bilinear / area resampling, renormalised)."""
-    import cv2
-
-    m = np.asarray(normal_map, np.float32)
-    if m.shape[0] != size:
-        m = cv2.resize(m, (size, size), interpolation=cv2.INTER_LINEAR if size > m.shape[0] else cv2.INTER_AREA)
+    """A tangent-space normal map at ``size``² (:func:`nersemble_scan.maps.resample_signed`, renormalised)."""
+    m = resample_signed(normal_map, size)
     return (m / np.maximum(np.linalg.norm(m, axis=-1, keepdims=True), 1e-8)).astype(np.float32)
 
 

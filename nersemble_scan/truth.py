@@ -28,7 +28,6 @@ import math
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from datagen.metrics import evaluate
@@ -38,6 +37,7 @@ from hdri.sampler import frontal_exposure
 from hdri.sphere import luminance, resample_equirect, rotation_y
 from manifests.imageio import read_exr, read_png, srgb_encode
 from nersemble_scan.envfit import sun_share
+from nersemble_scan.maps import resample_signed as resample
 from renderers.camera import orbit_camera
 from renderers.scan import Scan, load_scan
 from renderers.scene import CameraSpec, EnvironmentSpec, RenderSpec, Scene
@@ -116,14 +116,6 @@ def truth_in_scan_frame(scan_dir: str | Path, fixture_root: str | Path, pid: int
     lm = None if truth.landmarks68_m is None else truth.landmarks68_m @ rot.T + t
     return replace(truth, vertices_m=truth.vertices_m @ rot.T + t, vertex_normals=truth.vertex_normals @ rot.T,
                    landmarks68_m=lm)
-
-
-def resample(img: np.ndarray, size: int) -> np.ndarray:
-    """A map at ``size``² (area average down, bilinear up; signed values kept, unlike the release's upsampler)."""
-    a = np.asarray(img, np.float32)
-    if a.shape[0] == size:
-        return a
-    return cv2.resize(a, (size, size), interpolation=cv2.INTER_AREA if size < a.shape[0] else cv2.INTER_LINEAR)
 
 
 def with_maps(scan: Scan, donor: Scan, which: tuple[str, ...]) -> Scan:
