@@ -1,10 +1,11 @@
 """Accuracy of the landmarks found from a scan's renders (datagen.scan_landmarks), per landmark group, with and
-without the refinement on the render (datagen.landmark_refine, refine_nose), and the per-landmark 2D bias of
-the detections in the frontal fine view.
+without the refinement on the render (datagen.landmark_refine) and on the geometry (refine_nose,
+refine_lower_nose), and the per-landmark 2D bias of the detections in the frontal fine view.
 
 Procedural heads (renderers.synth_scan), landmarks withheld; truth = their designed landmark vertices. The
-fine views are rendered and detected once per head; "raw" combines the detections as they are, "refined" after
-``refine_views`` and ``refine_nose`` (what ``find_landmarks`` does by default). Also printed: the FFHQ crop shift
+fine views are rendered and detected once per head; "raw" combines the detections as they are, "colour" after
+``refine_views`` only, "refined" also after ``refine_nose`` and ``refine_lower_nose`` (what ``find_landmarks``
+does by default); a summary of the inner landmarks per seed closes the output. Also printed: the FFHQ crop shift
 at 512² (as tests/test_scan_import_landmarks.py measures it) and its floor, the shift that the designed
 landmarks themselves (lifted onto the surface, not snapped to vertices) already have against the snapped ones.
 Prints figures; no assertion. Run: .venv/bin/python bench/bench_landmark_accuracy.py [--seeds 0 1] [--bias]
@@ -50,7 +51,8 @@ def crop_shift_px(head, points_m: np.ndarray) -> np.ndarray:
     return np.array(out)
 
 
-def report(label: str, head, positions_m: np.ndarray) -> None:
+def report(label: str, head, positions_m: np.ndarray) -> np.ndarray:
+    """Print the errors of ``positions_m`` (68, 3) against the head's landmarks; returns them (mm)."""
     e = np.linalg.norm(positions_m - head.landmarks68_m, axis=1) * 1000.0
     worst = 17 + np.argsort(e[17:])[::-1][:3]
     shift = crop_shift_px(head, positions_m)
@@ -65,6 +67,7 @@ def report(label: str, head, positions_m: np.ndarray) -> None:
         + "; ".join(f"{g} {e[list(r)].mean():.2f}/{e[list(r)].max():.1f}" for g, r in GROUPS.items())
         + "  (mean/max mm)"
     )
+    return e
 
 
 def main() -> None:
@@ -75,6 +78,7 @@ def main() -> None:
     args = ap.parse_args()
     det = get_detector("mediapipe")
     opt = sl.LandmarkOptions()
+    summary = []
     for seed in args.seeds:
         head = synth_head(seed, texture_size_px=args.texture)
         scan = dataclasses.replace(head, landmarks68_m=None, landmarks68_vertex_ids=None)
@@ -82,11 +86,12 @@ def main() -> None:
         views, raw = list(plain.views), list(plain.detections)
         refined = sl.refine_views(views, raw)
         print(f"seed {seed} (texture {args.texture}²):")
-        for label, dets, nose in (("raw", raw, False), ("refined", refined, True)):
+        for label, dets, nose in (("raw", raw, False), ("colour", refined, False), ("refined", refined, True)):
             comb, _, _ = sl.combine_views(scan, views, dets)
             if nose:
-                comb = sl.refine_nose(scan, comb)
-            report(label, head, scan.vertices_m[sl.snap_to_vertices(scan, comb)])
+                comb = sl.refine_lower_nose(scan, sl.refine_nose(scan, comb))
+            e = report(label, head, scan.vertices_m[sl.snap_to_vertices(scan, comb)])
+        summary.append((seed, e))
         floor = crop_shift_px(head, landmarks_on_surface(head_params(seed), head.vertices_m, head.landmarks68_m[30]))
         print(
             f"  floor    designed landmarks on the surface vs their vertices: FFHQ crop shift mean {floor.mean():.2f} "
@@ -105,6 +110,14 @@ def main() -> None:
                     cells.append(f"{i}:({a[0]:+.1f},{a[1]:+.1f})->({b[0]:+.1f},{b[1]:+.1f})")
                 print(f"    {g}: " + " ".join(cells))
     det.close()
+    print("summary, inner 17-67 as find_landmarks returns them (snapped to vertices):")
+    for seed, e in summary:
+        worst = 17 + np.argsort(e[17:])[::-1][:3]
+        print(
+            f"  seed {seed}: mean {e[17:].mean():.2f} mm, max {e[17:].max():.2f} mm (worst "
+            + ", ".join(f"{i}: {e[i]:.1f}" for i in worst)
+            + ")"
+        )
 
 
 if __name__ == "__main__":

@@ -9,7 +9,9 @@ following the 300-W definitions:
   feature), split from the skin by Otsu's threshold inside a window around the detected points; the
   connected component that holds most of the detected outline;
 - *ends* (mouth corners 48/54, eye corners 36/39 and 42/45, brow ends 17/21 and 22/26): the region's extreme
-  along the feature's axis (the mean of its pixels within ``END_BAND_PX`` of the extreme);
+  along the feature's axis (the mean of its pixels within ``END_BAND_PX`` of the extreme); a brow's region is
+  first cut where its upper contour leaves the brow's arch (:func:`_brow_span`: the shaded rim of the eye
+  socket below a brow end scores as dark too);
 - *contour* points (outer lip 49–53 / 55–59, eyelids 37/38/40/41 and 43/44/46/47, brows 18–20 / 23–25 on the
   upper contour as iBUG annotates them): at the detected point's own position along the axis, moved across
   it onto the region's boundary on the point's side;
@@ -38,10 +40,11 @@ MIN_SEPARATION = 2.0  # Otsu classes: (mean difference) / pooled std at least th
 EXTENT_RANGE = (0.7, 1.4)  # region extent along the axis / detected extent
 MAX_MOVE_EYES = 0.2  # largest move of a point, in inter-ocular distances
 LINE_BAND_EYES = 0.06  # the lip line is searched this close (inter-ocular distances) to the region's middle
-END_BAND_PX = 1.0
+END_BAND_PX = 1.0  # the ends: mean of the region's pixels this close to its extreme along the axis
 EDGE_SEARCH_PX = 2.5  # subpixel edges: the score's threshold crossing is searched this far beyond a region pixel
-END_BAND_UPPER_PX = 2.0
-CUT_CHECK_PX = 2.0  # an end whose pixel this far beyond it is off the (eroded) subject was cut by the silhouette  # ends on the upper contour (brows): its highest pixel this close to the extreme  # the ends: mean of the region's pixels this close to its extreme along the axis
+END_BAND_UPPER_PX = 2.0  # ends on the upper contour (brows): its highest pixel this close to the extreme
+CUT_CHECK_PX = 2.0  # an end whose pixel this far beyond it is off the (eroded) subject was cut by the silhouette
+HOOK_DROP = 0.5  # brows: the region ends where its upper contour falls this many brow heights below the arch
 SILHOUETTE_EYES = 0.05  # pixels this close (inter-ocular distances) to the silhouette are not searched
 TOPHAT_EYES = 0.3  # dark features: the top-hat's disc, in inter-ocular distances (wider than a brow is tall)
 RING_EYES = (0.18, 0.28)  # skin colour: median over pixels this far (inter-ocular distances) from the points
@@ -289,6 +292,11 @@ def refine_landmarks(
         c = 0.5 * (a + b)
         t = (region - c) @ u
         s = (region - c) @ v
+        if feat.ends_upper:  # a brow's region can run on down the eye socket's shaded rim: cut such hooks off
+            keep = _brow_span(t, s)
+            region, t, s = region[keep], t[keep], s[keep]
+            if len(t) < 8:
+                continue
         extent = float(t.max() - t.min())
         if not EXTENT_RANGE[0] <= extent / length <= EXTENT_RANGE[1]:
             log.debug("refine %s: region extent %.1f px vs %.1f detected", feat.name, extent, length)
@@ -351,6 +359,33 @@ def refine_landmarks(
         out = cand
         moved[[i for i in new if i not in cut]] = True
     return out, moved
+
+
+def _brow_span(t: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Which pixels (along-axis ``t``, across-axis ``s`` toward the face's up) of a brow's region belong to the
+    brow itself: a brow is a band whose upper contour follows an arch, so a quadratic is fitted to the upper
+    contour (highest ``s`` per 1-px column) over the middle half of the region, and the brow ends, walking
+    outward from the middle, at the first column whose upper contour lies more than ``HOOK_DROP`` brow heights
+    (the median height of the middle columns) below the fit; the region beyond (the shading of the eye
+    socket's rim below an end, which the darkness score also picks up) is dropped. (N,) bool."""
+    cols = np.arange(np.floor(t.min()), np.ceil(t.max()) + 1.0)
+    near = np.abs(t[None] - cols[:, None]) <= 0.5  # (columns, pixels)
+    filled = near.any(axis=1)
+    top = np.where(near, s[None], -np.inf).max(axis=1)
+    bottom = np.where(near, s[None], np.inf).min(axis=1)
+    middle = filled & (np.abs(cols - 0.5 * (t.min() + t.max())) <= 0.25 * (t.max() - t.min()))
+    if middle.sum() < 5:
+        return np.ones(t.shape, bool)
+    height = float(np.median(top[middle] - bottom[middle]))
+    arch = np.polyval(np.polyfit(cols[middle], top[middle], 2), cols)
+    brow = filled & (top >= arch - HOOK_DROP * max(height, 1.0))
+    centre = int(np.flatnonzero(middle)[len(np.flatnonzero(middle)) // 2])
+    lo = hi = centre
+    while lo > 0 and brow[lo - 1]:
+        lo -= 1
+    while hi < len(cols) - 1 and brow[hi + 1]:
+        hi += 1
+    return (t >= cols[lo] - 0.5) & (t <= cols[hi] + 0.5)
 
 
 def _dark_line(

@@ -24,8 +24,9 @@ Pipeline (:func:`find_landmarks`):
    or is the silhouette, so a contour point that the nose hides is not counted. Outlier views are dropped
    by median + MAD in 3D (distance to the coordinate-wise median above ``MAD_K`` · 1.4826 · MAD, at least
    ``MIN_OUTLIER_MM``); the inliers' mean (inner landmarks weighted by cos(normal, ray) ** ``WEIGHT_POWER``)
-   is snapped to the nearest surface vertex, after :func:`refine_nose` put iBUG 30 on the pronasale and 28 / 29
-   evenly on the bridge.
+   is snapped to the nearest surface vertex, after :func:`refine_nose` put iBUG 30 on the pronasale, 27 at the
+   eyes' height and 28 / 29 evenly on the bridge, and :func:`refine_lower_nose` put 31–35 on the nose's lower
+   outline from the surface's curvature (33 the subnasale, 31 / 35 the alar base; :func:`front_field`).
 4. Result (:class:`FoundLandmarks`): OBJ ``v`` indices (``source_vertex_ids``) for scan.json, positions,
    per-landmark confidence in [0, 1] = (inlier views / fine views) · exp(−(spread / ``SPREAD_SCALE_MM``)²)
    and the cross-view spread (RMS distance of the inliers to their mean, mm). A face that is not plausible
@@ -524,13 +525,19 @@ def combine_views(scan: Scan, views: Sequence[ViewRender], detections: Sequence[
 
 NOSE_TIP_RADIUS_MM = 8.0  # refine_nose: the pronasale is searched this close to the combined iBUG 30
 RIDGE_XY_MM = 2.0  # refine_nose: a ridge point is the frontmost surface within this (x, y) distance
+# refine_nose: iBUG 27 this many eye distances above the eye centres' midpoint. The 300-W markup's mean shape (dlib's
+# 68-point mean face, e.g. in faceswap's aligner) has 27 at y 0.2034 and the eye centres (36-41, 42-47) at y 0.2160,
+# 0.5293 apart: 0.024. MediaPipe's vertex 168 (the table's 27) sits on the nasion, higher: 2-5 mm on our heads.
+BRIDGE_TOP_EYES = 0.024
 
 
 def refine_nose(scan: Scan, points_m: np.ndarray) -> np.ndarray:
     """The nose bridge on the geometry (our frame, face toward +Z): iBUG 30 at the pronasale, the most
-    forward (+Z) vertex within ``NOSE_TIP_RADIUS_MM`` of the combined point, and 28 / 29 evenly spaced between
-    27 and 30 (the 300-W markup spaces the bridge points evenly), each on the frontmost surface at its (x, y).
-    Points with no surface there keep their combined position."""
+    forward (+Z) vertex within ``NOSE_TIP_RADIUS_MM`` of the combined point; 27 at its combined x but at the
+    height of the eye centres (36–41, 42–47) plus ``BRIDGE_TOP_EYES`` eye distances, where the 300-W markup
+    puts it (the detector's own point is the nasion); and 28 / 29 evenly spaced between 27 and 30 (the 300-W
+    markup spaces the bridge points evenly), each on the frontmost surface at its (x, y). Points with no
+    surface there keep their combined position."""
     p = np.asarray(points_m, np.float64).copy()
     if not np.all(np.isfinite(p[27:31])):
         return p
@@ -540,6 +547,12 @@ def refine_nose(scan: Scan, points_m: np.ndarray) -> np.ndarray:
     near = front[np.linalg.norm(v[front] - p[30], axis=1) <= NOSE_TIP_RADIUS_MM / 1000.0]
     if near.size:
         p[30] = v[near[np.argmax(v[near, 2])]]
+    if np.all(np.isfinite(p[36:48])):  # 27 at the eyes' height, as the 300-W markup has it (BRIDGE_TOP_EYES)
+        right, left = p[36:42].mean(0), p[42:48].mean(0)
+        y27 = 0.5 * (right[1] + left[1]) + BRIDGE_TOP_EYES * float(np.linalg.norm(left - right))
+        cand = front[np.linalg.norm(v[front, :2] - [p[27, 0], y27], axis=1) <= RIDGE_XY_MM / 1000.0]
+        if cand.size:
+            p[27] = np.array([p[27, 0], y27, v[cand[np.argmax(v[cand, 2])], 2]])
     for k, i in ((1, 28), (2, 29)):
         target = p[27] + (p[30] - p[27]) * k / 3.0
         cand = front[np.linalg.norm(v[front, :2] - target[:2], axis=1) <= RIDGE_XY_MM / 1000.0]
@@ -547,6 +560,157 @@ def refine_nose(scan: Scan, points_m: np.ndarray) -> np.ndarray:
             top = cand[np.argmax(v[cand, 2])]
             p[i] = np.array([target[0], target[1], v[top, 2]])
     return p
+
+
+@dataclass(frozen=True)
+class FrontField:
+    """The frontmost surface of a scan over a window of our frame's (x, y) plane (face toward +Z), seen along
+    −Z: pixel (row, col) lies at (``xs[col]``, ``ys[row]``), rows downward in y. ``height_m`` (H, W) is z of the
+    surface (NaN where none); ``laplacian`` and ``hyy`` (1/m) are ∇²z and ∂²z/∂y² of the surface smoothed
+    (from the interpolated vertex normals' slopes): > 0 in creases, < 0 on bumps."""
+
+    xs: np.ndarray
+    ys: np.ndarray
+    height_m: np.ndarray
+    laplacian: np.ndarray
+    hyy: np.ndarray
+
+    def pixel(self, x_m: float, y_m: float) -> tuple[int, int]:
+        """(row, col) of the pixel nearest to (x, y)."""
+        return int(np.argmin(np.abs(self.ys - y_m))), int(np.argmin(np.abs(self.xs - x_m)))
+
+    def point(self, row: int, col: int) -> np.ndarray:
+        """(3,) surface point of a pixel (NaN where no surface)."""
+        return np.array([self.xs[col], self.ys[row], self.height_m[row, col]])
+
+
+def front_field(
+    scan: Scan, x_range_m: tuple[float, float], y_range_m: tuple[float, float], step_m: float, sigma_m: float
+) -> FrontField:
+    """:class:`FrontField` of ``scan`` on a grid of ``step_m`` over the window, the slopes smoothed by a Gaussian
+    of ``sigma_m`` (normalised over the covered pixels) before differentiating. The front-facing triangles are
+    rasterised orthographically (:func:`rasterize`, nearest to +Z wins); heights and vertex normals are
+    interpolated with the barycentric weights (pure numpy + OpenCV)."""
+    import cv2
+
+    v = np.asarray(scan.vertices_m, np.float64)
+    f = np.asarray(scan.faces, np.int64)
+    f = f[face_normals(v, f)[:, 2] > 0.0]
+    x0, x1 = float(x_range_m[0]), float(x_range_m[1])
+    y0, y1 = float(y_range_m[0]), float(y_range_m[1])
+    w = max(int(math.ceil((x1 - x0) / step_m)), 3)
+    h = max(int(math.ceil((y1 - y0) / step_m)), 3)
+    px = np.stack([(v[:, 0] - x0) / step_m, (y1 - v[:, 1]) / step_m], axis=1)
+    depth = float(v[:, 2].max()) + 10.0 - v[:, 2]  # far behind: 1/z interpolation is then linear to 1e-6
+    fid, bary, _ = rasterize(px[f], h, w, tri_depth=depth[f])
+    ok = fid >= 0
+    tri = f[np.maximum(fid, 0)]
+    z = np.where(ok, np.einsum("hwk,hwk->hw", bary, v[tri, 2]), np.nan)
+    n = np.einsum("hwk,hwkc->hwc", bary, np.asarray(scan.vertex_normals, np.float64)[tri])
+    nz = np.maximum(n[..., 2], 0.05)
+    okf = ok.astype(np.float32)
+    sig = max(float(sigma_m) / step_m, 0.5)
+    weight = cv2.GaussianBlur(okf, (0, 0), sig)
+
+    def smooth(a: np.ndarray) -> np.ndarray:
+        return cv2.GaussianBlur(np.where(ok, a, 0.0).astype(np.float32), (0, 0), sig) / np.maximum(weight, 1e-6)
+
+    gx = smooth(-n[..., 0] / nz)  # dz/dx
+    gy = smooth(-n[..., 1] / nz)  # dz/dy (y up; rows run down)
+    hyy = -np.gradient(gy, axis=0) / step_m
+    lap = np.gradient(gx, axis=1) / step_m + hyy
+    inside = ok & (weight > 0.5)
+    xs = x0 + (np.arange(w) + 0.5) * step_m
+    ys = y1 - (np.arange(h) + 0.5) * step_m
+    return FrontField(xs, ys, z, np.where(inside, lap, np.nan), np.where(inside, hyy, np.nan))
+
+
+# refine_lower_nose (window, grid and smoothing in inter-ocular distances of the combined eye centres)
+NOSE_FIELD_STEP_EYES = 1.0 / 256.0  # grid step (0.25 mm at 64 mm)
+NOSE_FIELD_SIGMA_EYES = 1.0 / 64.0  # smoothing of the slopes (1 mm): above the facets of a ~2 mm mesh
+ALA_LEVEL = 0.35  # the nose's convex region: Laplacian below this fraction of the tip's (most convex) value
+ALA_ANGLE_DEG = 60.0  # 31 / 35: the region's extreme toward this direction below the horizontal, outward
+LOWER_NOSE_MAX_MOVE_EYES = 0.15  # a refined point further than this from the combined one keeps the latter
+
+
+def refine_lower_nose(scan: Scan, points_m: np.ndarray) -> np.ndarray:
+    """The lower nose 31–35 on the geometry (our frame, face toward +Z), from the frontmost surface's
+    curvature (:func:`front_field`, a window around the nose):
+
+    - 33 (subnasale): on the nose tip's column, between the tip (30) and the upper lip (51), the most
+      concave point of the vertical profile (largest ∂²z/∂y²): where the columella meets the lip;
+    - 31 / 35 (alar base): the nose's convex region (Laplacian below ``ALA_LEVEL`` of the tip's, the
+      component holding the tip) reaches down and outward over the alae; its extreme toward
+      ``ALA_ANGLE_DEG`` below the horizontal on each side is the lowest, outer point of the ala's outline;
+    - 32 / 34: on the nose's lower outline, the crease traced from 33 outward (:func:`_trace_crease`), half
+      way across to 31 / 35.
+
+    Each point is put on the frontmost surface at its (x, y); a point with no evidence (no concave row, no
+    convex region, no surface) or one that would move more than ``LOWER_NOSE_MAX_MOVE_EYES`` keeps its
+    combined position. Needs 30, 33, 51 and the eyes (36–47) finite."""
+    import cv2
+
+    p = np.asarray(points_m, np.float64).copy()
+    if not np.all(np.isfinite(p[[30, 33, 51, *range(36, 48)]])):
+        return p
+    eyes = float(np.linalg.norm(p[36:42].mean(0) - p[42:48].mean(0)))
+    tip, lip = p[30], p[51]
+    if eyes <= 0 or lip[1] >= tip[1]:
+        return p
+    field = front_field(
+        scan,
+        (tip[0] - 0.45 * eyes, tip[0] + 0.45 * eyes),
+        (lip[1] - 0.05 * eyes, tip[1] + 0.15 * eyes),
+        NOSE_FIELD_STEP_EYES * eyes,
+        NOSE_FIELD_SIGMA_EYES * eyes,
+    )
+    limit = LOWER_NOSE_MAX_MOVE_EYES * eyes
+    new: dict[int, np.ndarray] = {}
+    row_tip, col_tip = field.pixel(tip[0], tip[1])
+    rows = np.flatnonzero((field.ys < tip[1]) & (field.ys > lip[1]))
+    column = field.hyy[rows, col_tip]
+    if rows.size and np.any(np.isfinite(column)) and np.nanmax(column) > 0:
+        new[33] = field.point(int(rows[int(np.nanargmax(column))]), col_tip)
+    r = max(1, int(round(0.04 * eyes / (NOSE_FIELD_STEP_EYES * eyes))))
+    patch = field.laplacian[max(row_tip - r, 0) : row_tip + r + 1, max(col_tip - r, 0) : col_tip + r + 1]
+    if np.any(np.isfinite(patch)) and np.nanmin(patch) < 0:
+        dr, dc = np.unravel_index(int(np.nanargmin(patch)), patch.shape)
+        seed_px = (max(row_tip - r, 0) + int(dr), max(col_tip - r, 0) + int(dc))
+        convex = np.nan_to_num(field.laplacian, nan=0.0) < ALA_LEVEL * float(np.nanmin(patch))
+        _, labels = cv2.connectedComponents(convex.astype(np.uint8), connectivity=8)
+        rr, cc = np.nonzero(labels == labels[seed_px])
+        a = math.radians(ALA_ANGLE_DEG)
+        for i, side in ((31, -1.0), (35, 1.0)):
+            out = side * (field.xs[cc] - tip[0])
+            sel = (out > 0) & (field.ys[rr] < tip[1])
+            if sel.any():
+                k = int(np.argmax(np.where(sel, out * math.cos(a) - field.ys[rr] * math.sin(a), -np.inf)))
+                new[i] = field.point(int(rr[k]), int(cc[k]))
+    if 33 in new:
+        r33, c33 = field.pixel(new[33][0], new[33][1])
+        for i, j in ((32, 31), (34, 35)):
+            if j in new:  # along the nose's lower outline (the crease traced from 33) half way to 31 / 35
+                mid = 0.5 * (new[33] + new[j])
+                row = _trace_crease(field.hyy, r33, c33, field.pixel(mid[0], mid[1])[1])
+                if row is not None:
+                    new[i] = field.point(row, field.pixel(mid[0], mid[1])[1])
+    for i, q in new.items():
+        if np.all(np.isfinite(q)) and float(np.linalg.norm(q[:2] - p[i, :2])) <= limit:
+            p[i] = q
+    return p
+
+
+def _trace_crease(hyy: np.ndarray, row: int, col: int, to_col: int, reach_px: int = 2) -> int | None:
+    """Follow a crease (the row of largest ``hyy``) from pixel (row, col) column by column to ``to_col``, moving
+    at most ``reach_px`` rows per column; the row reached, or None where the crease fades (``hyy`` <= 0)."""
+    step = 1 if to_col >= col else -1
+    for c in range(col + step, to_col + step, step):
+        lo = max(row - reach_px, 0)
+        window = hyy[lo : row + reach_px + 1, c]
+        if not np.any(np.isfinite(window)) or np.nanmax(window) <= 0:
+            return None
+        row = lo + int(np.nanargmax(window))
+    return row
 
 
 def snap_to_vertices(scan: Scan, points_m: np.ndarray) -> np.ndarray:
@@ -779,7 +943,7 @@ def find_landmarks(scan: Scan, options: LandmarkOptions | None = None, detector:
                           "the face is not a closed surface there; give landmarks68")
     reason = plausible_face(combined)
     if reason is None:
-        combined = refine_nose(scan, combined)
+        combined = refine_lower_nose(scan, refine_nose(scan, combined))
     if reason is not None:
         raise NoFaceError(_where(scan, where), f"no face found: {reason}", "the scan must be in metres, +Y up, "
                           "face toward +Z; check the units and orientation or give landmarks68")

@@ -107,3 +107,39 @@ def test_unclear_evidence_keeps_the_detection():
         np.max(np.linalg.norm(ref - far, axis=1))
         <= 0.2 * np.linalg.norm(far[36:42].mean(0) - far[42:48].mean(0)) + 1e-9
     )
+
+
+def _socket_rims(img: np.ndarray) -> np.ndarray:
+    """``img`` with a shaded arc (the rim of an eye socket: darker than skin, lighter than a brow) from each brow
+    end's lower corner down around its eye: a dark score the brow's region runs on into, as on a render."""
+    yy, xx = np.mgrid[0:H, 0:W] + 0.5
+    out = img.copy()
+    for (cx, cy), ends in zip(EYES, BROW_X, strict=True):
+        r = np.hypot(xx - cx, yy - cy)
+        angle = np.degrees(np.arctan2(cy - yy, np.abs(xx - cx)))  # 90 straight up, 0 level with the eye
+        for xe in ends:
+            r0, a0 = (
+                np.hypot(xe - cx, BROW_Y + BROW_HH - cy),
+                np.degrees(np.arctan2(cy - BROW_Y - BROW_HH, abs(xe - cx))),
+            )
+            rim = (np.abs(r - r0) < 1.6) & ((xx - cx) * (xe - cx) > 0) & (angle > -15.0) & (angle < a0 + 3.0)
+            out[rim] = SKIN * 0.5
+    return out.astype(np.float32)
+
+
+def test_brow_ends_do_not_follow_the_eye_sockets_rim(monkeypatch):
+    import datagen.landmark_refine as lr
+
+    img, truth = _face()
+    img = _socket_rims(img)
+    brows = list(range(17, 27))
+    for seed in range(3):
+        det = _biased(truth, seed)
+        ref, moved = refine_landmarks(img, det)
+        err = np.linalg.norm(ref - truth, axis=1)
+        assert moved[brows].all() and err[brows].max() <= 1.5, (seed, np.round(err[brows], 2))
+    # the rims are there: without the cut the brows' ends run down them (or the brows are refused)
+    monkeypatch.setattr(lr, "HOOK_DROP", np.inf)
+    ref, moved = refine_landmarks(img, _biased(truth, 0))
+    err = np.linalg.norm(ref - truth, axis=1)
+    assert err[[17, 21, 22, 26]].max() > 3.0 or not moved[brows].any()

@@ -24,10 +24,9 @@ from renderers.scan import load_scan
 from renderers.synth_scan import head_params, landmarks_on_surface, synth_head
 
 INNER, JAW = np.arange(17, 68), np.arange(0, 17)
-# Measured on this head (seed 0; docs/scan_format.md "Importing scans"): inner mean 1.84 mm, max 7.0 mm. The issue's
-# mean goal (<= 2 mm) is asserted; its max goal (<= 5 mm) is NOT met (the lower nose, 31), so the max bound is the
-# measured value with a margin (a mis-oriented or mis-lifted face is > 15 mm off).
-INNER_MEAN_MM, INNER_MAX_MM = 2.0, 8.5
+# Measured on this head (seed 0; docs/scan_format.md "Importing scans"): inner mean 1.37 mm, max 3.73 mm (35). The
+# issue's goals (mean <= 2 mm, max <= 5 mm) are asserted (a mis-oriented or mis-lifted face is > 15 mm off).
+INNER_MEAN_MM, INNER_MAX_MM = 2.0, 5.0
 # Measured: the largest corner displacement of the imported scan's FFHQ crop at 512² from the original's is
 # 2.9 px mean over the 6 views (max 4.1 px); 1 px is NOT met. Its floor: landmarks68 are vertex ids, and the
 # head's designed landmarks themselves, put on the surface but not snapped to its vertices (about 2 mm apart

@@ -21,12 +21,17 @@ from renderers.synth_scan import synth_head
 
 INNER, JAW = sl.INNER, sl.JAW
 # Measured (docs/scan_format.md "Landmarks found from renders"; MediaPipe detections refined on the renders,
-# datagen.landmark_refine): inner 17-67 mean 1.60 / 1.44 mm, max 7.0 / 6.2 mm (seeds 0, 1). The issue's mean goal
-# (<= 2 mm) is asserted; its max goal (<= 5 mm) is NOT met (the lower nose 31/35 and a brow end are 6-7 mm off),
-# so the max bound is the measured value with a margin (a landmark on the wrong feature is > 15 mm off).
-INNER_MEAN_MM, INNER_MAX_MM = 2.0, 8.5
-GROUP_MEAN_MM = {"brows": (range(17, 27), 3.0), "eyes": (range(36, 48), 2.5), "outer lip": (range(48, 60), 1.5),
-                 "inner lip": (range(60, 68), 2.5)}  # measured 1.4/2.4, 1.9/0.8, 0.8/1.0, 1.6/1.8 mm
+# datagen.landmark_refine, and on the geometry, refine_nose / refine_lower_nose): inner 17-67 mean 1.35 / 1.07 mm,
+# max 3.73 / 3.56 mm (seeds 0, 1; seeds 2, 3 in the bench: 0.87 / 1.00, max 3.96 / 4.69). The issue's goals
+# (mean <= 2 mm, max <= 5 mm) are asserted.
+INNER_MEAN_MM, INNER_MAX_MM = 2.0, 5.0
+GROUP_MEAN_MM = {
+    "brows": (range(17, 27), 3.0),
+    "lower nose": (range(31, 36), 2.5),
+    "eyes": (range(36, 48), 2.5),
+    "outer lip": (range(48, 60), 1.5),
+    "inner lip": (range(60, 68), 2.5),
+}  # measured 1.4/0.5, 1.5/1.4, 1.9/0.8, 0.8/1.0, 1.6/1.8 mm
 OPEN_INNER_MEAN_MM, OPEN_INNER_LIPS_MM = 3.0, 6.5  # open neck and mouth (CLI): measured 2.2 and 5.0 mm
 GEOMETRY_INNER_MEAN_MM = 17.0  # per head (measured 12.9 and 5.8 mm on seeds 0 and 1; no refinement there)
 GEOMETRY_MEAN_OF_HEADS_MM = 12.0
@@ -142,6 +147,60 @@ def test_face_checks_reject_an_upside_down_reading():
     wrong_side[[*range(36, 48)]] = lm[[*range(42, 48), *range(36, 42)]]  # eyes swapped: a mirrored reading
     assert "right eye" in sl.plausible_face(wrong_side)
     assert "apart" in sl.plausible_face(lm * 3.0)  # a head in the wrong units
+
+
+def test_front_field_curvature_of_a_gaussian_bump_matches_the_formula():
+    # z = A exp(-r²/2s²) meshed at 0.5 mm with its analytic normals; the field smooths the slopes by a Gaussian
+    # of sigma, so its Laplacian is that of the bump convolved: B exp(-r²/2S²), S² = s² + sigma², B = A s²/S²,
+    # ∇²z = B exp(-r²/2S²) (r²/S⁴ - 2/S²)
+    from types import SimpleNamespace
+
+    a, s, sigma = 5e-3, 4e-3, 1e-3
+    g = np.arange(-20e-3, 20.001e-3, 0.5e-3)
+    xx, yy = np.meshgrid(g, g)
+    z = a * np.exp(-(xx**2 + yy**2) / (2 * s**2))
+    verts = np.stack([xx, yy, z], -1).reshape(-1, 3)
+    n = np.stack([xx / s**2 * z, yy / s**2 * z, np.ones_like(z)], -1).reshape(-1, 3)  # (-dz/dx, -dz/dy, 1)
+    k = len(g)
+    i, j = np.meshgrid(np.arange(k - 1), np.arange(k - 1), indexing="ij")
+    v00, v01, v10, v11 = i * k + j, i * k + j + 1, (i + 1) * k + j, (i + 1) * k + j + 1
+    faces = np.concatenate([np.stack([v00, v01, v11], -1).reshape(-1, 3), np.stack([v00, v11, v10], -1).reshape(-1, 3)])
+    mesh = SimpleNamespace(vertices_m=verts, faces=faces, vertex_normals=n / np.linalg.norm(n, axis=1, keepdims=True))
+    field = sl.front_field(mesh, (-10e-3, 10e-3), (-10e-3, 10e-3), 0.1e-3, sigma)
+    big_s2 = s**2 + sigma**2
+    b = a * s**2 / big_s2
+    for r in (0.0, 2e-3, 4e-3, 6e-3):
+        row, col = field.pixel(r, 0.0)
+        x = field.xs[col]
+        want = b * np.exp(-(x**2) / (2 * big_s2)) * (x**2 / big_s2**2 - 2 / big_s2)
+        assert abs(field.laplacian[row, col] - want) <= 0.03 * abs(b * 2 / big_s2), (r, field.laplacian[row, col], want)
+        assert abs(field.height_m[row, col] - a * np.exp(-(x**2) / (2 * s**2))) < 2e-5
+    row, col = field.pixel(0.0, 0.0)
+    assert abs(field.hyy[row, col] - 0.5 * field.laplacian[row, col]) < 0.02 * abs(field.laplacian[row, col])
+
+
+def test_lower_nose_and_bridge_top_are_put_back_on_the_heads_anatomy():
+    # the procedural heads' designed landmarks (300-W markup on their anatomy) as the truth; the input is the truth
+    # moved as the detector's convention moves it (31 / 35 medially, the lower nose up, 27 onto the nasion)
+    for seed in (0, 1):
+        head = synth_head(seed, texture_size_px=32)
+        truth = head.landmarks68_m
+        eyes = float(np.linalg.norm(truth[36:42].mean(0) - truth[42:48].mean(0)))
+        det = truth.copy()
+        det[31, 0] += 0.0045
+        det[35, 0] -= 0.0045
+        det[31:36, 1] += 0.003
+        det[27, 1] += 0.005
+        out = sl.refine_lower_nose(head, sl.refine_nose(head, det))
+        e_in = np.linalg.norm(det - truth, axis=1) * 1000.0
+        e = np.linalg.norm(out - truth, axis=1) * 1000.0
+        assert e[31:36].max() <= 3.5 and e[31:36].mean() < 0.6 * e_in[31:36].mean(), (seed, np.round(e[27:36], 2))
+        assert e[27] <= 2.5 and e[27] < 0.5 * e_in[27], (seed, e[27])
+        assert np.array_equal(out[[*range(0, 27), *range(36, 68)]], det[[*range(0, 27), *range(36, 68)]])
+        # a point further than the move bound from what the geometry says keeps its input
+        far = det.copy()
+        far[31, 0] += 0.3 * eyes
+        assert np.array_equal(sl.refine_lower_nose(head, far)[31], far[31])
 
 
 def test_scan_json_confidence_is_validated_and_round_trips(tmp_path: Path):
