@@ -645,18 +645,48 @@ def refine_lower_nose(scan: Scan, points_m: np.ndarray) -> np.ndarray:
     - 32 / 34: on the nose's lower outline, the crease traced from 33 outward (:func:`_trace_crease`), half
       way across to 31 / 35.
 
-    Each point is put on the frontmost surface at its (x, y); a point with no evidence (no concave row, no
-    convex region, no surface) or one that would move more than ``LOWER_NOSE_MAX_MOVE_EYES`` keeps its
-    combined position. Needs 30, 33, 51 and the eyes (36–47) finite."""
-    import cv2
-
+    All of it in the face's frame (:func:`face_frame`: x along the eyes, so a head turned or tilted about the
+    view axis in the scan's frame is seen square). Each point is put on the frontmost surface at its (x, y); a
+    point with no evidence (no concave row, no convex region, no surface) or one that would move more than
+    ``LOWER_NOSE_MAX_MOVE_EYES`` keeps its combined position. Needs 30, 33, 51 and the eyes (36–47) finite."""
     p = np.asarray(points_m, np.float64).copy()
     if not np.all(np.isfinite(p[[30, 33, 51, *range(36, 48)]])):
         return p
+    r = face_frame(p)
     eyes = float(np.linalg.norm(p[36:42].mean(0) - p[42:48].mean(0)))
-    tip, lip = p[30], p[51]
-    if eyes <= 0 or lip[1] >= tip[1]:
+    if r is None or eyes <= 0:
         return p
+    q = p @ r.T
+    limit = LOWER_NOSE_MAX_MOVE_EYES * eyes
+    for i, found in _lower_nose(rotate_scan(scan, r), q, eyes).items():
+        if np.all(np.isfinite(found)) and float(np.linalg.norm(found[:2] - q[i, :2])) <= limit:
+            p[i] = found @ r
+    return p
+
+
+def face_frame(points_m: np.ndarray) -> np.ndarray | None:
+    """Rotation (3, 3; rows x̂, ŷ, ẑ, apply as ``points @ R.T``) into the face's frame: x̂ from the right to the
+    left eye centre (36–41 → 42–47), ŷ the scan's +Y made orthogonal to it, ẑ = x̂ × ŷ (toward the front).
+    None when the eyes are not finite or lie along +Y."""
+    p = np.asarray(points_m, np.float64)
+    x = p[42:48].mean(0) - p[36:42].mean(0)
+    if not np.all(np.isfinite(x)) or np.linalg.norm(x) <= 0:
+        return None
+    x = x / np.linalg.norm(x)
+    y = np.array([0.0, 1.0, 0.0]) - x[1] * x
+    if np.linalg.norm(y) < 0.5:
+        return None
+    y /= np.linalg.norm(y)
+    return np.stack([x, y, np.cross(x, y)])
+
+
+def _lower_nose(scan: Scan, p: np.ndarray, eyes: float) -> dict[int, np.ndarray]:
+    """:func:`refine_lower_nose`'s search in the face's frame: {landmark: surface point} where evidence was found."""
+    import cv2
+
+    tip, lip = p[30], p[51]
+    if lip[1] >= tip[1]:
+        return {}
     field = front_field(
         scan,
         (tip[0] - 0.45 * eyes, tip[0] + 0.45 * eyes),
@@ -664,7 +694,6 @@ def refine_lower_nose(scan: Scan, points_m: np.ndarray) -> np.ndarray:
         NOSE_FIELD_STEP_EYES * eyes,
         NOSE_FIELD_SIGMA_EYES * eyes,
     )
-    limit = LOWER_NOSE_MAX_MOVE_EYES * eyes
     new: dict[int, np.ndarray] = {}
     row_tip, col_tip = field.pixel(tip[0], tip[1])
     rows = np.flatnonzero((field.ys < tip[1]) & (field.ys > lip[1]))
@@ -694,10 +723,7 @@ def refine_lower_nose(scan: Scan, points_m: np.ndarray) -> np.ndarray:
                 row = _trace_crease(field.hyy, r33, c33, field.pixel(mid[0], mid[1])[1])
                 if row is not None:
                     new[i] = field.point(row, field.pixel(mid[0], mid[1])[1])
-    for i, q in new.items():
-        if np.all(np.isfinite(q)) and float(np.linalg.norm(q[:2] - p[i, :2])) <= limit:
-            p[i] = q
-    return p
+    return new
 
 
 def _trace_crease(hyy: np.ndarray, row: int, col: int, to_col: int, reach_px: int = 2) -> int | None:

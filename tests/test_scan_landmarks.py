@@ -181,14 +181,16 @@ def test_front_field_curvature_of_a_gaussian_bump_matches_the_formula():
 
 def test_lower_nose_and_bridge_top_are_put_back_on_the_heads_anatomy():
     # the procedural heads' designed landmarks (300-W markup on their anatomy) as the truth; the input is the truth
-    # moved as the detector's convention moves it (31 / 35 medially, the lower nose up, 27 onto the nasion)
-    for seed in (0, 1):
-        head = synth_head(seed, texture_size_px=32)
+    # moved as the detector's convention moves it (31 / 35 medially, the lower nose up, 27 onto the nasion); the
+    # second head is turned 10 degrees in the scan's frame (the lower nose is searched in the face's frame)
+    c, s = np.cos(np.radians(10.0)), np.sin(np.radians(10.0))
+    for seed, turn in ((0, np.eye(3)), (1, np.eye(3)), (0, np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]))):
+        head = sl.rotate_scan(synth_head(seed, texture_size_px=32), turn)
         truth = head.landmarks68_m
         eyes = float(np.linalg.norm(truth[36:42].mean(0) - truth[42:48].mean(0)))
         det = truth.copy()
-        det[31, 0] += 0.0045
-        det[35, 0] -= 0.0045
+        det[31] += turn @ [0.0045, 0.0, 0.0]
+        det[35] -= turn @ [0.0045, 0.0, 0.0]
         det[31:36, 1] += 0.003
         det[27, 1] += 0.005
         out = sl.refine_lower_nose(head, sl.refine_nose(head, det))
