@@ -24,9 +24,11 @@ Pipeline (:func:`find_landmarks`):
    or is the silhouette, so a contour point that the nose hides is not counted. Outlier views are dropped
    by median + MAD in 3D (distance to the coordinate-wise median above ``MAD_K`` · 1.4826 · MAD, at least
    ``MIN_OUTLIER_MM``); the inliers' mean (inner landmarks weighted by cos(normal, ray) ** ``WEIGHT_POWER``)
-   is snapped to the nearest surface vertex, after :func:`refine_nose` put iBUG 30 on the pronasale and 28 / 29
-   evenly on the bridge.
-4. Result (:class:`FoundLandmarks`): OBJ ``v`` indices (``source_vertex_ids``) for scan.json, positions,
+   is put on the surface (:func:`snap_to_surface`: the mesh's closest point, a triangle and barycentric
+   weights, so nothing is lost to the vertex spacing), after :func:`refine_nose` put iBUG 30 on the pronasale
+   and 28 / 29 evenly on the bridge.
+4. Result (:class:`FoundLandmarks`): the surface points (scan.json ``landmarks68_surface``) and their nearest
+   triangle corners as OBJ ``v`` indices (``source_vertex_ids``, scan.json ``landmarks68``), positions,
    per-landmark confidence in [0, 1] = (inlier views / fine views) · exp(−(spread / ``SPREAD_SCALE_MM``)²)
    and the cross-view spread (RMS distance of the inliers to their mean, mm). A face that is not plausible
    in 3D (:func:`plausible_face`: eye distance ``EYE_DISTANCE_MM``, sides, mouth below, nose in front) is
@@ -57,8 +59,9 @@ from datagen.landmarks import LandmarkDetector, get_detector
 from manifests.cli_types import InputError
 from manifests.imageio import srgb_encode
 from renderers.camera import framed_camera, pixel_rays, project_points, view_direction
+from renderers.mesh import closest_surface_points
 from renderers.registry import get_backend
-from renderers.scan import Scan
+from renderers.scan import Scan, SurfacePoints, nearest_corners
 from renderers.scene import CameraSpec, EnvironmentSpec, RenderSpec, Scene
 
 log = logging.getLogger(__name__)
@@ -122,9 +125,12 @@ class ViewRender:
 class FoundLandmarks:
     """What :func:`find_landmarks` returns.
 
-    - ``source_vertex_ids`` (68,) int64: indices into the OBJ ``v`` list (scan.json ``landmarks68``)
-    - ``vertex_ids`` (68,) int64: indices into ``scan.vertices_m`` (split vertices)
-    - ``positions_m`` (68, 3): the snapped vertices' positions; ``combined_m`` (68, 3): before snapping
+    - ``source_vertex_ids`` (68,) int64: indices into the OBJ ``v`` list (scan.json ``landmarks68``): the
+      corners of the ``surface`` triangles nearest the points (the landmark vertices themselves for a preset)
+    - ``vertex_ids`` (68,) int64: the same vertices as indices into ``scan.vertices_m`` (split vertices)
+    - ``surface``: the landmarks on the mesh's triangles (scan.json ``landmarks68_surface``), None for a preset
+    - ``positions_m`` (68, 3): the landmarks as ``Scan.landmarks68_m`` will hold them (the surface points, a
+      preset's vertices); ``combined_m`` (68, 3): the combined views' points before they were put on the surface
     - ``confidence`` (68,) in [0, 1]; ``spread_mm`` (68,): RMS distance of the inlier views to their mean
     - ``views_used`` (68,) int: inlier views per landmark; ``views_with_face``: fine views where a face was found
     - ``views``: the fine renders and ``detections`` their (68, 2) points as combined (refined on textured
@@ -141,6 +147,7 @@ class FoundLandmarks:
     views_with_face: int
     views: tuple[ViewRender, ...] = ()
     detections: tuple[np.ndarray | None, ...] = ()
+    surface: SurfacePoints | None = None
 
 
 # --------------------------------------------------------------------------- geometry (pure numpy)
@@ -549,6 +556,14 @@ def refine_nose(scan: Scan, points_m: np.ndarray) -> np.ndarray:
     return p
 
 
+def snap_to_surface(scan: Scan, points_m: np.ndarray) -> SurfacePoints:
+    """The mesh's closest point to each point (N, 3) as a triangle of ``scan.faces`` and barycentric weights
+    (:func:`renderers.mesh.closest_surface_points`): a combined point (a mean of surface points from several
+    views, a little off the surface) put back on it without the vertex spacing's loss."""
+    fid, w, _ = closest_surface_points(scan.vertices_m, scan.faces, points_m)
+    return SurfacePoints(fid, w)
+
+
 def snap_to_vertices(scan: Scan, points_m: np.ndarray) -> np.ndarray:
     """Index into ``scan.vertices_m`` of the nearest vertex used by a face, for each point (N, 3)."""
     from scipy.spatial import cKDTree
@@ -783,13 +798,14 @@ def find_landmarks(scan: Scan, options: LandmarkOptions | None = None, detector:
     if reason is not None:
         raise NoFaceError(_where(scan, where), f"no face found: {reason}", "the scan must be in metres, +Y up, "
                           "face toward +Z; check the units and orientation or give landmarks68")
-    vid = snap_to_vertices(scan, combined)
+    surface = snap_to_surface(scan, combined)
+    vid = nearest_corners(scan.vertices_m, scan.faces, surface)
     src = vid if scan.source_vertex_ids is None else np.asarray(scan.source_vertex_ids, np.int64)[vid]
     conf = (used / float(len(views))) * np.exp(-((spread / SPREAD_SCALE_MM) ** 2))
     return FoundLandmarks(
         source_vertex_ids=np.asarray(src, np.int64),
         vertex_ids=np.asarray(vid, np.int64),
-        positions_m=np.asarray(scan.vertices_m, np.float64)[vid].copy(),
+        positions_m=surface.interpolate(scan.vertices_m, scan.faces),
         combined_m=combined,
         confidence=np.clip(conf, 0.0, 1.0),
         spread_mm=spread,
@@ -797,11 +813,13 @@ def find_landmarks(scan: Scan, options: LandmarkOptions | None = None, detector:
         views_with_face=int(n_face),
         views=tuple(views),
         detections=tuple(detections),
+        surface=surface,
     )
 
 
 def rotate_scan(scan: Scan, rotation: np.ndarray) -> Scan:
-    """``scan`` with its vertices, normals and landmark positions rotated by ``rotation`` (3x3) about the origin."""
+    """``scan`` with its vertices, normals and landmark positions rotated by ``rotation`` (3x3) about the origin
+    (surface landmarks, barycentric, need no change)."""
     r = np.asarray(rotation, np.float64)
     lm = None if scan.landmarks68_m is None else np.asarray(scan.landmarks68_m) @ r.T
     return dataclasses.replace(scan, vertices_m=np.asarray(scan.vertices_m) @ r.T,

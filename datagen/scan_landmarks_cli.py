@@ -68,7 +68,7 @@ def annotate(folder: Path, *, masks: bool = False, force: bool = False, size_px:
     from datagen.scan_landmarks import LandmarkOptions, find_landmarks, from_preset, preset_landmarks, uv_masks
     from manifests import atomic_write
     from manifests.imageio import write_png
-    from renderers.scan import MASK_NAME, PAPER_MASK, detect_layout, load_scan
+    from renderers.scan import MASK_NAME, PAPER_MASK, detect_layout, load_scan, surface_json
 
     scan = load_scan(folder)
     opt = LandmarkOptions(size_px=size_px, renderer=renderer, detector=detector_name)
@@ -81,6 +81,10 @@ def annotate(folder: Path, *, masks: bool = False, force: bool = False, size_px:
     json_path = _scan_json_path(folder)
     data = _read_json(json_path)
     data["landmarks68"] = [int(i) for i in found.source_vertex_ids]
+    if found.surface is not None:  # triangle ids of the loaded scan's faces = the OBJ's triangles, in order
+        data["landmarks68_surface"] = surface_json(found.surface)
+    else:  # a preset gives vertices: a surface record of earlier landmarks would contradict them
+        data.pop("landmarks68_surface", None)
     data["landmarks68_confidence"] = [round(float(c), 4) for c in found.confidence]
     written = []
     if masks:

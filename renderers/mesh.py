@@ -114,3 +114,51 @@ def rotate_x_180(points: np.ndarray) -> np.ndarray:
     p = np.array(points, dtype=np.float64, copy=True)
     p[..., 1:] *= -1.0
     return p
+
+
+def barycentric_interpolate(
+    values: np.ndarray, faces: np.ndarray, face_ids: np.ndarray, weights: np.ndarray
+) -> np.ndarray:
+    """(N, C) per-vertex ``values`` (V, C) (positions, UVs, normals) at points on triangles ``faces[face_ids]``
+    given by the ``weights`` (N, 3) of their corners."""
+    tri = np.asarray(values, np.float64)[np.asarray(faces, np.int64)[np.asarray(face_ids, np.int64)]]
+    return np.einsum("nk,nkc->nc", np.asarray(weights, np.float64), tri)
+
+
+def closest_surface_points(
+    vertices: np.ndarray, faces: np.ndarray, points: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The point of the triangle mesh nearest to each of ``points`` (N, 3): ``(face ids (N,), barycentric
+    weights (N, 3) of the triangle's corners, in [0, 1] and summing to 1, closest points (N, 3))``.
+
+    Exact (trimesh's point–triangle distance); only the triangles that can be nearest are tested: a triangle
+    farther than its corners' bounding sphere allows from the point cannot beat the nearest vertex.
+    Degenerate (zero-area) triangles are never chosen when another is as near.
+    """
+    from scipy.spatial import cKDTree
+    from trimesh.triangles import closest_point, points_to_barycentric
+
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    p = np.asarray(points, np.float64).reshape(-1, 3)
+    tri = v[f]
+    area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    good = np.flatnonzero(area2 > 1e-18 * max(float(area2.max(initial=0.0)), 1e-300))
+    if good.size == 0:
+        raise ValueError("closest_surface_points: the mesh has no triangle of non-zero area")
+    centre = tri[good].mean(axis=1)
+    radius = np.linalg.norm(tri[good] - centre[:, None], axis=2).max(axis=1)
+    used = np.unique(f[good])
+    nearest_vertex, _ = cKDTree(v[used]).query(p)
+    face_ids = np.empty(len(p), np.int64)
+    weights = np.empty((len(p), 3))
+    out = np.empty((len(p), 3))
+    for i, q in enumerate(p):
+        cand = good[np.linalg.norm(centre - q, axis=1) - radius <= nearest_vertex[i] * (1.0 + 1e-9) + 1e-15]
+        hits = closest_point(tri[cand], np.broadcast_to(q, (cand.size, 3)))
+        j = int(np.argmin(np.linalg.norm(hits - q, axis=1)))
+        face_ids[i], out[i] = cand[j], hits[j]
+        w = points_to_barycentric(tri[cand[j] : cand[j] + 1], hits[j : j + 1])[0]
+        w = np.clip(w, 0.0, 1.0)
+        weights[i] = w / w.sum()
+    return face_ids, weights, out

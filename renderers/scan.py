@@ -8,8 +8,9 @@ Format (full text: docs/scan_format.md; frame: docs/conventions.md):
 - ``normal.{png,exr}``: tangent-space, OpenGL (green = +v = texture up); PNG value = 0.5·n + 0.5.
 - ``skin_mask.png`` (optional): UV space, 1 = skin.
 - ``scan.json``: ``id``, ``licence``, ``source``, optional ``landmarks68`` (68 0-based indices into the OBJ
-  ``v`` list, iBUG order), ``landmarks68_confidence`` (68 numbers in [0, 1]) and ``material``
-  (:class:`MaterialParams` fields). Unknown keys are rejected.
+  ``v`` list, iBUG order), ``landmarks68_surface`` (68 × [triangle, w1, w2]: the landmarks as points on the
+  OBJ's triangles, below the vertex spacing; needs ``landmarks68``), ``landmarks68_confidence`` (68 numbers in
+  [0, 1]) and ``material`` (:class:`MaterialParams` fields). Unknown keys are rejected.
 
 UV convention: OBJ ``v = 0`` is the bottom row of the texture image: texel row = (1 − v)·H, column = u·W.
 
@@ -41,7 +42,7 @@ from renderers.exchange.maps import (
     load_specular,
 )
 from renderers.exchange.obj import read_obj, write_obj
-from renderers.mesh import rotate_x_180, seam_continuous_normals, split_seams
+from renderers.mesh import barycentric_interpolate, rotate_x_180, seam_continuous_normals, split_seams
 
 log = logging.getLogger(__name__)
 
@@ -62,7 +63,10 @@ PAPER_MM_THRESHOLD = 10.0  # paper layout: a bounding box larger than this (in f
 MAX_EXTENT_M = 10.0  # toolkit layout: a mesh larger than this is not in metres
 DEFAULT_MAP_SIZE_PX = 16  # size of constant default maps when no map at all gives a size
 NUM_LANDMARKS = 68
-JSON_KEYS = frozenset({"id", "licence", "source", "landmarks68", "landmarks68_confidence", "material"})
+JSON_KEYS = frozenset({"id", "licence", "source", "landmarks68", "landmarks68_surface", "landmarks68_confidence",
+                       "material"})
+SURFACE_DECIMALS = 9  # landmarks68_surface weights are written rounded to this many decimals (byte-determinism)
+WEIGHT_TOLERANCE = 1e-6  # landmarks68_surface: w1 + w2 may exceed 1 by this much (rounding)
 # `source` as an object (written by `datagen scan import`, renderers.scan_import): what was imported and how
 SOURCE_KEYS = frozenset({"importer", "files", "format", "units", "transform", "orientation", "maps", "notes"})
 SOURCE_LIST_KEYS = frozenset({"files", "notes"})
@@ -79,6 +83,23 @@ class MaterialParams:
 
 
 @dataclass(frozen=True)
+class SurfacePoints:
+    """Points on a scan's triangles (``landmarks68_surface``): ``face_ids`` (N,) int64 into ``Scan.faces``, which
+    are the OBJ's triangles in file order (polygons fan-triangulated; the seam split keeps the order and the
+    corners), and ``weights`` (N, 3) float64 barycentric weights of the triangle's three corners in their ``f``
+    order, each in [0, 1], summing to 1. Barycentric weights survive any affine transform of the mesh (the
+    importer's unit scale and axis turn, the paper layout's rotation), positions would not."""
+
+    face_ids: np.ndarray
+    weights: np.ndarray
+
+    def interpolate(self, values: np.ndarray, faces: np.ndarray) -> np.ndarray:
+        """(N, C) per-vertex ``values`` at the points: the vertices give the positions, ``Scan.uvs`` the UVs
+        (``faces`` and ``values`` at one level: the split vertices or the OBJ's ``v`` list; same triangles)."""
+        return barycentric_interpolate(values, faces, self.face_ids, self.weights)
+
+
+@dataclass(frozen=True)
 class Scan:
     """A loaded scan. Geometry is split at UV seams: one UV and one normal per vertex.
 
@@ -89,8 +110,12 @@ class Scan:
     - ``diffuse_albedo`` (H, W, 3) float32 linear; ``specular_albedo`` (H, W, 3) float32 linear
     - ``normal_map`` (H, W, 3) float32 tangent-space unit vectors (OpenGL, green up), in [-1, 1]
     - ``skin_mask`` (H, W) float32 in [0, 1] (UV space)
-    - ``landmarks68_m`` (68, 3) float64 positions of the iBUG landmarks, or None
-    - ``landmarks68_vertex_ids`` (68,) int64 indices into the OBJ's ``v`` list as stored in scan.json, or None
+    - ``landmarks68_m`` (68, 3) float64 positions of the iBUG landmarks, or None: the surface points of
+      ``landmarks68_surface`` when present, else the vertices of ``landmarks68_vertex_ids``
+      (:func:`landmark_positions` computes them)
+    - ``landmarks68_vertex_ids`` (68,) int64 indices into the OBJ's ``v`` list as stored in scan.json, or None;
+      with ``landmarks68_surface``, each is a corner of its landmark's triangle (writers take the nearest one)
+    - ``landmarks68_surface`` (:class:`SurfacePoints` of 68) the landmarks on the triangles, or None
     - ``landmarks68_confidence`` (68,) float64 in [0, 1] (found landmarks, ``datagen scan landmarks``), or None
     - ``source_vertex_ids`` (V,) int64: for each (split) vertex, its index in the OBJ ``v`` list; None means
       the identity (the vertices *are* the ``v`` list). Seam duplicates share a source id.
@@ -113,6 +138,34 @@ class Scan:
     source: str | dict[str, Any] = "unknown"  # a string, or the import record (docs/scan_format.md, "source")
     source_vertex_ids: np.ndarray | None = None
     landmarks68_confidence: np.ndarray | None = None
+    landmarks68_surface: SurfacePoints | None = None
+
+
+def landmark_positions(positions: np.ndarray, faces: np.ndarray, vertex_ids: np.ndarray | None,
+                       surface: SurfacePoints | None) -> np.ndarray | None:
+    """The landmark positions (68, 3) a :class:`Scan` holds: the points of ``surface`` on the triangles
+    ``faces`` when given, else the vertices ``positions[vertex_ids]``; None without landmarks. ``positions`` /
+    ``faces`` / ``vertex_ids`` at one level: the OBJ's ``v`` list and triangles, or the split vertices."""
+    if surface is not None:
+        return surface.interpolate(positions, faces)
+    if vertex_ids is None:
+        return None
+    return np.asarray(positions, np.float64)[np.asarray(vertex_ids, np.int64)].copy()
+
+
+def nearest_corners(positions: np.ndarray, faces: np.ndarray, surface: SurfacePoints) -> np.ndarray:
+    """For each surface point, the corner of its triangle nearest to it (indices into ``positions``): the
+    ``landmarks68`` vertex id that goes with ``landmarks68_surface``."""
+    corners = np.asarray(faces, np.int64)[np.asarray(surface.face_ids, np.int64)]
+    pts = surface.interpolate(positions, faces)
+    d = np.linalg.norm(np.asarray(positions, np.float64)[corners] - pts[:, None], axis=2)
+    return corners[np.arange(len(corners)), np.argmin(d, axis=1)]
+
+
+def without_landmarks(scan: Scan) -> Scan:
+    """``scan`` with every landmark field cleared (positions, vertex ids, surface points, confidence)."""
+    return dataclasses.replace(scan, landmarks68_m=None, landmarks68_vertex_ids=None, landmarks68_surface=None,
+                               landmarks68_confidence=None)
 
 
 def landmark_vertex_ids(scan: Scan) -> np.ndarray | None:
@@ -247,6 +300,47 @@ def _parse_landmarks(value: Any, json_path: Path, mesh_path: Path, n_v: int, use
     return ids
 
 
+def _parse_surface(value: Any, json_path: Path, mesh_path: Path, face_v: np.ndarray,
+                   ids: np.ndarray | None) -> SurfacePoints | None:
+    if value is None:
+        return None
+    key = "landmarks68_surface"
+    if ids is None:
+        raise ScanFormatError(f"{json_path}: '{key}' without 'landmarks68'; give the vertex ids too (the nearest "
+                              "corner of each landmark's triangle)")
+
+    def number(x: Any) -> bool:
+        return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+    if not (isinstance(value, list) and len(value) == NUM_LANDMARKS and all(
+            isinstance(e, list) and len(e) == 3 and isinstance(e[0], int) and not isinstance(e[0], bool)
+            and number(e[1]) and number(e[2]) for e in value)):
+        raise ScanFormatError(f"{json_path}: '{key}' must be a list of {NUM_LANDMARKS} [triangle index, w1, w2] "
+                              "(0-based into the OBJ's triangles, barycentric weights of its 2nd and 3rd corner)")
+    n_f = int(face_v.shape[0])
+    for i, (t, w1, w2) in enumerate(value):
+        if not 0 <= t < n_f:
+            raise ScanFormatError(f"{json_path}: {key}[{i}] triangle {t} is outside the {n_f} triangles of "
+                                  f"{mesh_path.name} (0-based, in file order, polygons fan-triangulated)")
+        if not (0.0 <= w1 <= 1.0 and 0.0 <= w2 <= 1.0 and w1 + w2 <= 1.0 + WEIGHT_TOLERANCE):
+            raise ScanFormatError(f"{json_path}: {key}[{i}] weights {w1!r}, {w2!r} must be in [0, 1] with "
+                                  "w1 + w2 <= 1 (w0 = 1 - w1 - w2)")
+        if int(ids[i]) not in face_v[t]:
+            raise ScanFormatError(f"{json_path}: landmarks68[{i}] = {int(ids[i])} is not a corner of "
+                                  f"{key}[{i}]'s triangle {t} (corners {[int(c) for c in face_v[t]]}); the "
+                                  "vertex id must be the triangle corner nearest the point")
+    arr = np.array([[e[1], e[2]] for e in value], np.float64)
+    w = np.c_[np.maximum(1.0 - arr.sum(axis=1), 0.0), arr]
+    return SurfacePoints(np.array([e[0] for e in value], np.int64), w / w.sum(axis=1, keepdims=True))
+
+
+def surface_json(surface: SurfacePoints) -> list[list[int | float]]:
+    """``landmarks68_surface`` as written: [triangle, w1, w2] with the weights rounded to ``SURFACE_DECIMALS``."""
+    w = np.asarray(surface.weights, np.float64)
+    return [[int(t), round(float(a), SURFACE_DECIMALS), round(float(b), SURFACE_DECIMALS)]
+            for t, a, b in zip(np.asarray(surface.face_ids, np.int64), w[:, 1], w[:, 2], strict=True)]
+
+
 def _parse_confidence(value: Any, json_path: Path, has_landmarks: bool) -> np.ndarray | None:
     if value is None:
         return None
@@ -330,6 +424,7 @@ def load_scan(folder: str | Path) -> Scan:
     used = np.zeros(positions.shape[0], bool)
     used[obj.face_v.ravel()] = True
     landmark_ids = _parse_landmarks(meta.get("landmarks68"), json_path, mesh_path, positions.shape[0], used)
+    surface = _parse_surface(meta.get("landmarks68_surface"), json_path, mesh_path, obj.face_v, landmark_ids)
     confidence = _parse_confidence(meta.get("landmarks68_confidence"), json_path, landmark_ids is not None)
     material = _parse_material(meta.get("material"), json_path)
 
@@ -353,8 +448,9 @@ def load_scan(folder: str | Path) -> Scan:
         specular_albedo=specular,
         normal_map=normal_map,
         skin_mask=mask,
-        landmarks68_m=None if landmark_ids is None else positions[landmark_ids].copy(),
+        landmarks68_m=landmark_positions(positions, obj.face_v, landmark_ids, surface),
         landmarks68_vertex_ids=landmark_ids,
+        landmarks68_surface=surface,
         material=material,
         licence=str(meta.get("licence", "unknown")),
         source=meta.get("source", "unknown"),
@@ -384,7 +480,29 @@ def validate_scan(scan: Scan) -> None:
         raise ValueError("Scan.landmarks68_vertex_ids must be (68,)")
     if scan.source_vertex_ids is not None and np.asarray(scan.source_vertex_ids).shape != (v.shape[0],):
         raise ValueError("Scan.source_vertex_ids must be (V,)")
+    if scan.landmarks68_surface is not None:
+        _validate_surface(scan, scan.landmarks68_surface, v, f)
     check_source(scan.source, "Scan.source")
+
+
+def _validate_surface(scan: Scan, sp: SurfacePoints, v: np.ndarray, f: np.ndarray) -> None:
+    fid, w = np.asarray(sp.face_ids), np.asarray(sp.weights, np.float64)
+    if scan.landmarks68_vertex_ids is None:
+        raise ValueError("Scan.landmarks68_surface needs landmarks68_vertex_ids (the nearest triangle corners)")
+    if fid.shape != (NUM_LANDMARKS,) or w.shape != (NUM_LANDMARKS, 3):
+        raise ValueError("Scan.landmarks68_surface must hold (68,) face ids and (68, 3) weights")
+    if fid.min() < 0 or fid.max() >= f.shape[0]:
+        raise ValueError("Scan.landmarks68_surface.face_ids must index Scan.faces")
+    if not (np.all(w >= 0.0) and np.all(w <= 1.0) and np.allclose(w.sum(axis=1), 1.0, atol=WEIGHT_TOLERANCE)):
+        raise ValueError("Scan.landmarks68_surface.weights must be in [0, 1] and sum to 1")
+    corners = f[fid.astype(np.int64)]
+    if scan.source_vertex_ids is not None:
+        corners = np.asarray(scan.source_vertex_ids, np.int64)[corners]
+    if not np.all(np.any(corners == np.asarray(scan.landmarks68_vertex_ids, np.int64)[:, None], axis=1)):
+        raise ValueError("Scan.landmarks68_vertex_ids must be corners of the landmarks68_surface triangles")
+    pts = sp.interpolate(v, f)
+    if scan.landmarks68_m is None or not np.allclose(np.asarray(scan.landmarks68_m, np.float64), pts, atol=1e-6):
+        raise ValueError("Scan.landmarks68_m must be the landmarks68_surface points (renderers.scan.landmark_positions)")
 
 
 def obj_arrays(scan: Scan) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
@@ -414,6 +532,7 @@ def _remove(path: Path) -> None:
 
 
 def _scan_json(scan: Scan, landmark_ids: np.ndarray | None) -> str:
+    """scan.json text: sorted keys, fixed rounding of the surface weights, so equal scans give equal bytes."""
     data: dict[str, Any] = {
         "id": scan.scan_id,
         "licence": scan.licence,
@@ -422,6 +541,8 @@ def _scan_json(scan: Scan, landmark_ids: np.ndarray | None) -> str:
     }
     if landmark_ids is not None:
         data["landmarks68"] = [int(i) for i in landmark_ids]
+        if scan.landmarks68_surface is not None:
+            data["landmarks68_surface"] = surface_json(scan.landmarks68_surface)
         if scan.landmarks68_confidence is not None:
             data["landmarks68_confidence"] = [float(c) for c in scan.landmarks68_confidence]
     return json.dumps(data, indent=2, sort_keys=True) + "\n"

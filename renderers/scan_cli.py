@@ -4,8 +4,12 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from manifests.cli_types import int_range, out_dir, positive_int
+
+if TYPE_CHECKING:
+    from renderers.scan import Scan
 
 SYNTH_EPILOG = """\
 examples:
@@ -42,6 +46,13 @@ def _synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def _landmark_kind(scan: Scan) -> str:
+    """``surface`` (landmarks68_surface), ``vertices`` (landmarks68 only) or ``no``."""
+    if scan.landmarks68_surface is not None:
+        return "surface"
+    return "no" if scan.landmarks68_vertex_ids is None else "vertices"
+
+
 def _check(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -53,7 +64,7 @@ def _check(args: argparse.Namespace) -> int:
         size = np.ptp(scan.vertices_m, axis=0)
         print(f"{folder}: id={scan.scan_id} layout={detect_layout(folder)} vertices={scan.vertices_m.shape[0]} "
               f"faces={scan.faces.shape[0]} size_m={size[0]:.3f}x{size[1]:.3f}x{size[2]:.3f} "
-              f"texture={scan.diffuse_albedo.shape[0]}px landmarks={'yes' if scan.landmarks68_m is not None else 'no'} "
+              f"texture={scan.diffuse_albedo.shape[0]}px landmarks={_landmark_kind(scan)} "
               f"licence={scan.licence} mask_coverage={mask_coverage(scan):.3f}"
               f"{'' if (Path(folder) / MASK_NAME).is_file() else ' (no mask file)'}")
         if scan.landmarks68_confidence is not None:

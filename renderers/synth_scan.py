@@ -21,7 +21,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 
 from renderers.mesh import seam_continuous_normals, split_seams
-from renderers.scan import MaterialParams, Scan, write_scan
+from renderers.scan import MaterialParams, Scan, SurfacePoints, landmark_positions, nearest_corners, write_scan
 
 log = logging.getLogger(__name__)
 
@@ -317,10 +317,53 @@ def pick_landmarks(positions: np.ndarray, normals: np.ndarray, used: np.ndarray,
     return ids.astype(np.int64)
 
 
+def frontal_surface(positions: np.ndarray, face_v: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where the rays along −Z through the points ``xy`` (N, 2) first meet the front of the mesh: (face ids (N,),
+    barycentric weights (N, 3)); face id −1 where the first triangle hit faces away or none is hit (a hole)."""
+    v = np.asarray(positions, np.float64)
+    f = np.asarray(face_v, np.int64)
+    tri = v[f]
+    a, b, c = tri[:, 0, :2], tri[:, 1, :2], tri[:, 2, :2]
+    den = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    ok = np.abs(den) > 1e-18
+    inv = np.where(ok, 1.0 / np.where(ok, den, 1.0), 0.0)
+    lo, hi = tri[:, :, :2].min(axis=1), tri[:, :, :2].max(axis=1)
+    ids = np.full(len(xy), -1, np.int64)
+    weights = np.zeros((len(xy), 3))
+    for i, (x, y) in enumerate(np.asarray(xy, np.float64)):
+        cand = np.flatnonzero(ok & (lo[:, 0] <= x) & (hi[:, 0] >= x) & (lo[:, 1] <= y) & (hi[:, 1] >= y))
+        w1 = ((x - a[cand, 0]) * (c[cand, 1] - a[cand, 1]) - (y - a[cand, 1]) * (c[cand, 0] - a[cand, 0])) * inv[cand]
+        w2 = ((b[cand, 0] - a[cand, 0]) * (y - a[cand, 1]) - (b[cand, 1] - a[cand, 1]) * (x - a[cand, 0])) * inv[cand]
+        w = np.c_[1.0 - w1 - w2, w1, w2]
+        inside = np.all(w >= -1e-12, axis=1)
+        if not inside.any():
+            continue
+        z = np.einsum("nk,nk->n", w[inside], tri[cand[inside], :, 2])
+        j = int(np.argmax(z))
+        if den[cand[inside][j]] > 0:  # counter-clockwise seen from +Z: the triangle faces the ray's origin
+            ids[i] = cand[inside][j]
+            weights[i] = np.clip(w[inside][j], 0.0, 1.0) / np.clip(w[inside][j], 0.0, 1.0).sum()
+    return ids, weights
+
+
+def landmark_surface(p: HeadParams, positions: np.ndarray, face_v: np.ndarray, snapped: np.ndarray) -> SurfacePoints:
+    """The designed landmarks as points on the triangles (``landmarks68_surface``): each target of
+    :func:`landmark_targets` where the ray along −Z through it meets the front surface (not snapped to a
+    vertex); iBUG 30 (the most forward vertex) and any target over a hole (an open mouth's inner lip) at their
+    ``snapped`` vertex (:func:`pick_landmarks`), as a corner of one of its triangles with weight 1."""
+    fid, w = frontal_surface(positions, face_v, landmark_targets(p))
+    f = np.asarray(face_v, np.int64)
+    for i in [30, *np.flatnonzero(fid < 0).tolist()]:
+        t, k = np.argwhere(f == snapped[i])[0]
+        fid[i], w[i] = t, np.eye(3)[k]
+    return SurfacePoints(fid.astype(np.int64), w)
+
+
 def landmarks_on_surface(p: HeadParams, vertices_m: np.ndarray, nose_tip_m: np.ndarray) -> np.ndarray:
     """(68, 3): the designed landmark targets put on the front surface (z interpolated linearly from the
     mesh's front vertices) without snapping them to vertices; iBUG 30 is ``nose_tip_m`` (a vertex by
-    definition). What a landmark finder could at best return if it were not restricted to vertex ids."""
+    definition). An approximation from the vertices alone of the head's own ``landmarks68_m``, which
+    :func:`landmark_surface` puts exactly on its triangles."""
     from scipy.interpolate import griddata
 
     v = np.asarray(vertices_m, np.float64)
@@ -579,7 +622,8 @@ def synth_head(seed: int, texture_size_px: int = 512, resolution: int = DEFAULT_
     src_normals[src] = normals
     used = np.zeros(positions.shape[0], bool)
     used[src] = True
-    lm = pick_landmarks(positions, src_normals, used, p)
+    surface = landmark_surface(p, positions, face_v, pick_landmarks(positions, src_normals, used, p))
+    lm = nearest_corners(positions, face_v, surface)
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), SALT, 1]))
     diffuse, specular, normal_map, mask = texture_maps(p, texture_size_px, rng)
     return Scan(
@@ -593,8 +637,9 @@ def synth_head(seed: int, texture_size_px: int = 512, resolution: int = DEFAULT_
         specular_albedo=specular,
         normal_map=normal_map,
         skin_mask=mask,
-        landmarks68_m=positions[lm].copy(),
+        landmarks68_m=landmark_positions(positions, face_v, lm, surface),
         landmarks68_vertex_ids=lm,
+        landmarks68_surface=surface,
         material=MaterialParams(),
         licence=LICENCE,
         source=f"opendelight-datagen renderers.synth_scan (seed {int(seed)}, resolution {resolution}"

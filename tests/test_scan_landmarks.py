@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from datagen import scan_landmarks as sl
-from renderers.scan import load_scan, write_scan
+from renderers.scan import landmark_vertex_ids, load_scan, write_scan
 from renderers.synth_scan import synth_head
 
 INNER, JAW = sl.INNER, sl.JAW
@@ -33,7 +33,9 @@ GEOMETRY_MEAN_OF_HEADS_MM = 12.0
 
 
 def _withheld(scan):
-    return dataclasses.replace(scan, landmarks68_m=None, landmarks68_vertex_ids=None)
+    from renderers.scan import without_landmarks
+
+    return without_landmarks(scan)
 
 
 def _errors_mm(found: sl.FoundLandmarks, truth_m: np.ndarray) -> np.ndarray:
@@ -268,8 +270,6 @@ def test_cli_annotates_and_refuses_the_bunny(tmp_path: Path, detector, capsys):
 def _as_topology(scan, ids: tuple[int, ...], n_vertices: int):
     """``scan`` re-indexed so that its designed landmarks sit at ``ids`` of an ``n_vertices``-long vertex list
     (extra vertices on small triangles inside the head), source ids = the list itself."""
-    from renderers.scan import landmark_vertex_ids
-
     v, f, uv, nrm = scan.vertices_m, scan.faces, scan.uvs, scan.vertex_normals
     lm = np.array(landmark_vertex_ids(scan), np.int64)
     n_extra = n_vertices - len(v)
@@ -294,7 +294,7 @@ def _as_topology(scan, ids: tuple[int, ...], n_vertices: int):
     pad = lambda a, fill: np.concatenate([a, np.full((n_extra, a.shape[1]), fill)])[order]  # noqa: E731
     return dataclasses.replace(scan, vertices_m=allv[order], faces=new_of_old[allf], uvs=pad(uv, 0.5),
                                vertex_normals=pad(nrm, 0.0), source_vertex_ids=np.arange(n_vertices),
-                               landmarks68_m=None, landmarks68_vertex_ids=None)
+                               landmarks68_m=None, landmarks68_vertex_ids=None, landmarks68_surface=None)
 
 
 def test_topology_preset_gives_the_published_ids_and_checks_the_face():
@@ -305,7 +305,7 @@ def test_topology_preset_gives_the_published_ids_and_checks_the_face():
     hit = sl.preset_landmarks(head)
     assert hit is not None and hit[0].name == "ict-facekit"
     f = sl.from_preset(head, hit[1])
-    assert np.allclose(f.positions_m, scan.landmarks68_m)  # the designed landmarks, exactly
+    assert np.allclose(f.positions_m, scan.vertices_m[landmark_vertex_ids(scan)])  # the designed vertices, exactly
     # same topology, but the published ids land on another face's vertices: refused, detection takes over
     shuffled = _as_topology(scan, tuple(np.random.default_rng(0).permutation(ict.landmarks68)), n)
     assert sl.preset_landmarks(shuffled) is None
@@ -326,5 +326,6 @@ def test_paper_layout_gets_the_release_preset(tmp_path: Path):
     assert summary["preset"] == "opendelight-release"
     back = load_scan(folder)
     assert list(back.landmarks68_vertex_ids) == list(paper.landmarks68)
-    assert np.allclose(back.landmarks68_m, scan.landmarks68_m, atol=1e-6)
+    assert np.allclose(back.landmarks68_m, scan.vertices_m[landmark_vertex_ids(scan)], atol=1e-6)
+    assert back.landmarks68_surface is None  # a preset gives vertex ids only
     assert np.all(back.landmarks68_confidence == 1.0)

@@ -76,8 +76,10 @@ def test_landmark_anatomy(head, heads) -> None:
         assert lm[17:27, 1].mean() > eyes_y  # brows above eyes
         # iBUG 0-16 and 36 are on the subject's right (−x), mirrored by 16 and 45
         assert lm[36, 0] < 0 < lm[45, 0] and lm[0, 0] < 0 < lm[16, 0]
+        # mirrored targets; z on the triangles, whose diagonals are not mirror images: within 0.3 mm
         for a, b in ((36, 45), (39, 42), (0, 16), (48, 54), (17, 26), (31, 35)):
-            np.testing.assert_allclose(lm[a] * [-1, 1, 1], lm[b], atol=1e-9)
+            np.testing.assert_allclose(lm[a, :2] * [-1, 1], lm[b, :2], atol=1e-9)
+            assert abs(lm[a, 2] - lm[b, 2]) < 3e-4
         assert abs(lm[8, 0]) < 1e-9 and abs(lm[27, 0]) < 1e-9  # chin and bridge on the midline
         assert np.all(np.diff(lm[27:31, 1]) < 0)  # nose bridge runs down to the tip
         ids = landmark_vertex_ids(s)
@@ -100,21 +102,28 @@ def test_skin_mask_excludes_lips_eyes_and_brows(head, heads) -> None:
         assert sample_texture(s.skin_mask, s.uvs[near : near + 1])[0] > 0.95
 
 
+def _frontal_uvs(s, xy: np.ndarray) -> np.ndarray:
+    """UVs of the front surface at (x, y) (where a ray along −Z meets it)."""
+    from renderers.scan import SurfacePoints
+    from renderers.synth_scan import frontal_surface
+
+    fid, w = frontal_surface(s.vertices_m, s.faces, np.asarray(xy, np.float64))
+    assert np.all(fid >= 0)
+    return SurfacePoints(fid, w).interpolate(s.uvs, s.faces)
+
+
 def test_maps_are_plausible(head) -> None:
     d, sp, n = head.diffuse_albedo, head.specular_albedo, head.normal_map
-    ids = landmark_vertex_ids(head)
-    skin = sample_texture(d, head.uvs[ids[0:17]]).mean(0)
-    lips = sample_texture(d, head.uvs[ids[[50, 52, 57]]]).mean(0)
+    lm_uv = head.landmarks68_surface.interpolate(head.uvs, head.faces)  # the texture at the landmarks themselves
+    skin = sample_texture(d, lm_uv[0:17]).mean(0)
+    lips = sample_texture(d, lm_uv[[50, 52, 57]]).mean(0)
     # brow landmarks lie on the band's upper contour (iBUG): sample the band half its height below them
-    below = head.landmarks68_m[[19, 24]] - [0.0, BROW_HALF_HEIGHT_M, 0.0]
-    front = np.where(head.vertices_m[:, 2] > 0.02)[0]
-    inside = front[np.argmin(np.linalg.norm(head.vertices_m[front, None] - below[None], axis=2), axis=0)]
-    brow = sample_texture(d, head.uvs[inside]).mean(0)
+    brow = sample_texture(d, _frontal_uvs(head, head.landmarks68_m[[19, 24], :2] - [0.0, BROW_HALF_HEIGHT_M])).mean(0)
     assert skin[0] > skin[1] > skin[2] > 0.02 and skin[0] < 0.7  # skin-like: red > green > blue, not white
     assert lips[0] / lips[1] > 1.15 * skin[0] / skin[1]  # lips are redder than skin
     assert brow.mean() < 0.6 * skin.mean()  # brows are dark
     assert np.all(d >= 0) and np.all(d <= 1) and np.all(sp >= 0) and np.all(sp <= 1)
-    assert sample_texture(sp, head.uvs[ids[[50, 57]]]).mean() < sample_texture(sp, head.uvs[ids[[29]]]).mean()
+    assert sample_texture(sp, lm_uv[[50, 57]]).mean() < sample_texture(sp, lm_uv[[29]]).mean()
     # normal map: unit length, mostly up, with pore-scale detail (non-zero tilt on the skin)
     np.testing.assert_allclose(np.linalg.norm(n, axis=2), 1.0, atol=1e-5)
     assert n[..., 2].min() > 0.5
@@ -133,7 +142,8 @@ def test_normal_map_is_consistent_with_tangent_frame(head) -> None:
     ids = landmark_vertex_ids(head)
     b = np.cross(head.vertex_normals[ids], t[ids])
     assert np.all(t[ids, 0] > 0.3)  # +u runs toward +x on the face
-    assert np.all(b[:, 1] > 0.3)  # +v runs up (less so where the jaw and nose base face down)
+    assert np.all(np.delete(b[:, 1], 8) > 0.3)  # +v runs up (less so where the jaw and nose base face down) ...
+    assert b[8, 1] > 0.2  # ... and least on the chin (8), which faces down by about 70°
     assert np.all(np.einsum("ij,ij->i", np.cross(t[ids], b), head.vertex_normals[ids]) > 0.99)  # right-handed
 
 
@@ -178,12 +188,27 @@ def test_cli_writes_consecutive_seeds(tmp_path: Path, heads) -> None:
     assert args.func(args) == 0
 
 
-def test_landmarks_on_surface_are_the_targets_before_snapping(head) -> None:
+def test_landmarks_are_the_targets_on_the_triangles_not_snapped(head) -> None:
     from renderers.synth_scan import head_params, landmark_targets, landmarks_on_surface
 
     p = head_params(0)
-    pts = landmarks_on_surface(p, head.vertices_m, head.landmarks68_m[30])
-    np.testing.assert_allclose(pts[:, :2], np.r_[landmark_targets(p)[:30], pts[30:31, :2], landmark_targets(p)[31:]])
-    # the snapped landmarks are the front vertices nearest in (x, y): within about a vertex spacing in 3D
-    e = np.linalg.norm(pts - head.landmarks68_m, axis=1) * 1000.0
-    assert e[17:].max() < 3.0 and e[17:].mean() > 0.2  # close, but not the same points
+    lm, sp, ids = head.landmarks68_m, head.landmarks68_surface, landmark_vertex_ids(head)
+    assert sp is not None
+    # every landmark but the nose tip (a vertex by definition) is its designed (x, y) target, on its triangle
+    targets = landmark_targets(p)
+    others = np.r_[0:30, 31:68]
+    np.testing.assert_allclose(lm[others, :2], targets[others], atol=1e-12)
+    tri = head.vertices_m[head.faces[sp.face_ids]]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    assert np.all(normal[:, 2] > 0)  # front-facing triangles
+    assert np.all(np.abs(np.einsum("nk,nk->n", lm - tri[:, 0], normal)) < 1e-12)  # in the triangle's plane
+    np.testing.assert_allclose(lm[30], head.vertices_m[ids[30]])
+    # the vertex the target lies closest to among its triangle's corners; the snapping was up to about a vertex
+    # spacing, which is what the sub-vertex points remove (their z agrees with a linear interpolation of the
+    # front vertices to 0.2 mm)
+    d_corners = np.linalg.norm(tri - lm[:, None], axis=2)
+    np.testing.assert_allclose(np.linalg.norm(head.vertices_m[ids] - lm, axis=1), d_corners.min(axis=1))
+    e = np.linalg.norm(head.vertices_m[ids] - lm, axis=1) * 1000.0
+    assert e[17:].max() < 3.0 and e[17:].mean() > 0.2
+    z = landmarks_on_surface(p, head.vertices_m, lm[30])[:, 2]
+    assert np.abs(z - lm[:, 2]).max() < 2e-4
