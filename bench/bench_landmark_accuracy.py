@@ -2,12 +2,18 @@
 without the refinement on the render (datagen.landmark_refine, refine_nose), and the per-landmark 2D bias of
 the detections in the frontal fine view.
 
-Procedural heads (renderers.synth_scan), landmarks withheld; truth = their designed landmark vertices. The
-fine views are rendered and detected once per head; "raw" combines the detections as they are, "refined" after
-``refine_views`` and ``refine_nose`` (what ``find_landmarks`` does by default). Also printed: the FFHQ crop shift
-at 512² (as tests/test_scan_import_landmarks.py measures it) and its floor, the shift that the designed
-landmarks themselves (lifted onto the surface, not snapped to vertices) already have against the snapped ones.
-Prints figures; no assertion. Run: .venv/bin/python bench/bench_landmark_accuracy.py [--seeds 0 1] [--bias]
+Procedural heads (renderers.synth_scan), landmarks withheld. Reference: the heads' designed landmarks on their
+triangles, not snapped to vertices (``landmarks68_surface``, = ``Scan.landmarks68_m``). The fine views are
+rendered and detected once per head; "raw" combines the detections as they are, "refined" after
+``refine_views`` and ``refine_nose`` (what ``find_landmarks`` does by default). Each is reported two ways:
+"surface", the combined points put on the mesh (``snap_to_surface``, what scan.json ``landmarks68_surface``
+now stores) against the designed points, and "vertex", the nearest vertex (``snap_to_vertices``, all that
+``landmarks68`` alone could store) against the designed points' own vertices (the snapped-vs-snapped figure of
+the format before ``landmarks68_surface``). Also printed: the FFHQ crop shift at 512² (as
+tests/test_scan_import_landmarks.py measures it) for both, what vertex ids alone cost the designed landmarks,
+and the surface shift with the eyes' or the mouth corners' points replaced by the truth (which feature the
+remaining shift comes from). Prints figures; no assertion.
+Run: .venv/bin/python bench/bench_landmark_accuracy.py [--seeds 0 1] [--bias]
 """
 
 from __future__ import annotations
@@ -20,7 +26,8 @@ import numpy as np
 from datagen import scan_landmarks as sl
 from datagen.landmarks import get_detector
 from renderers.camera import project_points
-from renderers.synth_scan import head_params, landmarks_on_surface, synth_head
+from renderers.scan import landmark_vertex_ids, without_landmarks
+from renderers.synth_scan import synth_head
 
 GROUPS = {
     "brows 17-26": range(17, 27),
@@ -33,8 +40,9 @@ GROUPS = {
 CROP_VIEWS = ((0.0, 0.0), (0.0, -38.18), (0.0, 38.18), (-23.33, -16.36), (23.33, 16.36), (11.67, -60.0))
 
 
-def crop_shift_px(head, points_m: np.ndarray) -> np.ndarray:
-    """Largest FFHQ-crop corner displacement at 512² of ``points_m`` against the head's landmarks, per view."""
+def crop_shift_px(head, points_m: np.ndarray, reference_m: np.ndarray | None = None) -> np.ndarray:
+    """Largest FFHQ-crop corner displacement at 512² of ``points_m`` against ``reference_m`` (default the head's
+    landmarks), per view."""
     from datagen.align import compute_alignment, corner_displacement_px
     from datagen.pairs.sources.scan import raw_camera
 
@@ -46,22 +54,23 @@ def crop_shift_px(head, points_m: np.ndarray) -> np.ndarray:
             lm, _ = project_points(cam.K_array, cam.world_to_camera_array, p)
             return compute_alignment(lm, (512, 512), 512)
 
-        out.append(corner_displacement_px(crop(head.landmarks68_m), crop(points_m)))
+        ref = head.landmarks68_m if reference_m is None else reference_m
+        out.append(corner_displacement_px(crop(ref), crop(points_m)))
     return np.array(out)
 
 
-def report(label: str, head, positions_m: np.ndarray) -> None:
-    e = np.linalg.norm(positions_m - head.landmarks68_m, axis=1) * 1000.0
+def report(label: str, head, positions_m: np.ndarray, reference_m: np.ndarray) -> None:
+    e = np.linalg.norm(positions_m - reference_m, axis=1) * 1000.0
     worst = 17 + np.argsort(e[17:])[::-1][:3]
-    shift = crop_shift_px(head, positions_m)
+    shift = crop_shift_px(head, positions_m, reference_m)
     print(
-        f"  {label:8s} inner 17-67 mean {e[17:].mean():.2f} mm max {e[17:].max():.2f} mm (worst "
+        f"  {label:16s} inner 17-67 mean {e[17:].mean():.2f} mm max {e[17:].max():.2f} mm (worst "
         + ", ".join(f"{i}: {e[i]:.1f}" for i in worst)
         + f"); jaw 0-16 mean {e[:17].mean():.2f} mm; "
         f"FFHQ crop 512² shift mean {shift.mean():.2f} px max {shift.max():.2f} px"
     )
     print(
-        "           "
+        "                   "
         + "; ".join(f"{g} {e[list(r)].mean():.2f}/{e[list(r)].max():.1f}" for g, r in GROUPS.items())
         + "  (mean/max mm)"
     )
@@ -77,7 +86,8 @@ def main() -> None:
     opt = sl.LandmarkOptions()
     for seed in args.seeds:
         head = synth_head(seed, texture_size_px=args.texture)
-        scan = dataclasses.replace(head, landmarks68_m=None, landmarks68_vertex_ids=None)
+        scan = without_landmarks(head)
+        designed_vertices = head.vertices_m[landmark_vertex_ids(head)]
         plain = sl.find_landmarks(scan, dataclasses.replace(opt, refine=False), det)  # renders + raw detections
         views, raw = list(plain.views), list(plain.detections)
         refined = sl.refine_views(views, raw)
@@ -86,11 +96,20 @@ def main() -> None:
             comb, _, _ = sl.combine_views(scan, views, dets)
             if nose:
                 comb = sl.refine_nose(scan, comb)
-            report(label, head, scan.vertices_m[sl.snap_to_vertices(scan, comb)])
-        floor = crop_shift_px(head, landmarks_on_surface(head_params(seed), head.vertices_m, head.landmarks68_m[30]))
+            on_mesh = sl.snap_to_surface(scan, comb).interpolate(scan.vertices_m, scan.faces)
+            report(f"{label} surface", head, on_mesh, head.landmarks68_m)
+            report(f"{label} vertex", head, scan.vertices_m[sl.snap_to_vertices(scan, comb)], designed_vertices)
+            if nose:
+                parts = []
+                for name, idx in (("eyes 36-47", list(range(36, 48))), ("mouth corners 48/54", [48, 54])):
+                    fixed = on_mesh.copy()
+                    fixed[idx] = head.landmarks68_m[idx]
+                    parts.append(f"{name} at the truth {crop_shift_px(head, fixed).mean():.2f} px")
+                print("  refined surface crop shift mean with " + ", with ".join(parts))
+        floor = crop_shift_px(head, designed_vertices)
         print(
-            f"  floor    designed landmarks on the surface vs their vertices: FFHQ crop shift mean {floor.mean():.2f} "
-            f"px max {floor.max():.2f} px"
+            f"  vertex ids alone: the designed landmarks' vertices vs the designed landmarks: FFHQ crop shift mean "
+            f"{floor.mean():.2f} px max {floor.max():.2f} px"
         )
         if args.bias:
             v = views[0]

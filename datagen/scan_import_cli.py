@@ -77,7 +77,8 @@ def face_orient(detector: Any, where: str, size_px: int = 256, renderer: str = "
 
 class LandmarkStep:
     """The ``finish`` hook of ``import_scan``: finds the landmarks of the staged scan
-    (``datagen.scan_landmarks_cli.annotate``) and writes ``landmarks68`` + ``landmarks68_confidence`` (and with
+    (``datagen.scan_landmarks_cli.annotate``) and writes ``landmarks68``, ``landmarks68_surface`` and
+    ``landmarks68_confidence`` (and with
     ``masks`` the UV skin and face masks) into it before it is published; no face found refuses the scan.
     ``summary`` holds annotate's summary once it has run."""
 

@@ -2,7 +2,8 @@
 
 Adds ``landmarks`` to the ``datagen scan`` group (``renderers.scan_cli.scan_subcommands``). The method is
 ``datagen.scan_landmarks`` (renders, MediaPipe, ray casting, robust combination); the format is
-docs/scan_format.md (``landmarks68``, ``landmarks68_confidence``, ``skin_mask.png``, ``face_mask.png``).
+docs/scan_format.md (``landmarks68``, ``landmarks68_surface``, ``landmarks68_confidence``, ``skin_mask.png``,
+``face_mask.png``).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ FACE_MASK_NAME = "face_mask.png"
 
 EPILOG = """\
 examples:
-  datagen scan landmarks scans/head_0001                 # writes landmarks68 + landmarks68_confidence
+  datagen scan landmarks scans/head_0001                 # writes landmarks68 (+ _surface, _confidence)
   datagen scan landmarks scans/*                          # every scan folder, one line each
   datagen scan landmarks scans/head_0001 --masks          # also skin_mask.png / face_mask.png (if absent)
   datagen scan landmarks scans/head_0001 --masks --force  # replace existing masks
@@ -33,8 +34,10 @@ examples:
 Each scan (in our frame: +Y up, face toward +Z, metres) is rendered from a few views around the front with
 the renderer under uniform light, shaded so geometry-only scans work too; MediaPipe's landmarks are lifted
 onto the mesh by ray casting, combined over views (outlier views dropped, jaw contour only from views
-where it is visible or the silhouette) and snapped to vertices. scan.json is rewritten atomically with
-only `landmarks68` and `landmarks68_confidence` changed (every other key kept). A scan on which no face is
+where it is visible or the silhouette) and put on the mesh (its closest point: a triangle and barycentric
+weights, `landmarks68_surface`; `landmarks68` are the nearest triangle corners). scan.json is rewritten
+atomically with only `landmarks68`, `landmarks68_surface` and `landmarks68_confidence` changed (every other
+key kept; a topology preset gives vertex ids and drops `landmarks68_surface`). A scan on which no face is
 found is refused with one line (exit 2), never annotated; with several folders the run stops at the first
 refused one (those before it are annotated). --masks back-projects landmark-based image
 masks from the views into UV space: skin_mask.png (the skin-mask convention of datagen align) and

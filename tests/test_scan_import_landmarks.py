@@ -4,7 +4,8 @@ with landmarks68 found from its renders; the textured bunny of the pymeshlab whe
 imported with --landmarks none.
 
 Ground truth is the procedural head the user-form files were written from (renderers.synth_scan): its vertices,
-its designed landmarks and its true UV skin mask; the alignment figure projects both scans' 3D landmarks through
+its designed landmarks (on its triangles, not snapped: ``landmarks68_surface``) and its true UV skin mask; the
+alignment figure projects both scans' 3D landmarks (``Scan.landmarks68_m``, the surface points) through
 the scan pair source's own raw camera (datagen.pairs.sources.scan.raw_camera) and compares the FFHQ crops that
 datagen.align computes from them (no pair is rendered: the crop depends only on the projected landmarks).
 """
@@ -20,20 +21,24 @@ import pytest
 from user_scans import obj_lists, write_user_obj
 
 from datagen.cli import main as datagen_main
-from renderers.scan import load_scan
-from renderers.synth_scan import head_params, landmarks_on_surface, synth_head
+from renderers.scan import landmark_vertex_ids, load_scan
+from renderers.synth_scan import synth_head
 
 INNER, JAW = np.arange(17, 68), np.arange(0, 17)
-# Measured on this head (seed 0; docs/scan_format.md "Importing scans"): inner mean 1.84 mm, max 7.0 mm. The issue's
+# Measured on this head (seed 0; docs/scan_format.md "Importing scans"; found surface points vs the designed
+# points): inner mean 1.69 mm, max 6.4 mm (vertex vs vertex, before landmarks68_surface: 1.84 / 7.0 mm). The issue's
 # mean goal (<= 2 mm) is asserted; its max goal (<= 5 mm) is NOT met (the lower nose, 31), so the max bound is the
 # measured value with a margin (a mis-oriented or mis-lifted face is > 15 mm off).
 INNER_MEAN_MM, INNER_MAX_MM = 2.0, 8.5
-# Measured: the largest corner displacement of the imported scan's FFHQ crop at 512² from the original's is
-# 2.9 px mean over the 6 views (max 4.1 px); 1 px is NOT met. Its floor: landmarks68 are vertex ids, and the
-# head's designed landmarks themselves, put on the surface but not snapped to its vertices (about 2 mm apart
-# here), are 5.8 px mean from the snapped ones (printed below); 1 px needs the very same vertices. A wrong
-# feature (the mouth 15 mm off) moves the corners by > 40 px.
-CROP_MEAN_PX, CROP_MAX_PX = 4.0, 6.0
+# Measured: the largest corner displacement of the imported scan's FFHQ crop at 512² from the original's, both
+# from their landmarks68_surface points (the original's: its designed landmarks), is 3.2 px mean over the 6 views
+# (max 3.4 px); 1 px is NOT met. Vertex ids are no longer the floor (alone they cost 5.9 px, printed below):
+# what remains is the found mouth corners (48 / 54), 0.6-0.8 mm inside the designed commissures in the frontal
+# views (bench/bench_landmark_accuracy.py; with them at the truth the shift is 0.65 px). At 512² the crop moves
+# 1 px for a 0.5 mm shift of the eyes' or mouth's centre or a 0.3 % change of the eye or eye-to-mouth distance.
+# (Vertex ids on both sides, the format before landmarks68_surface, gave 2.9 / 4.1 px.) A wrong feature (the
+# mouth 15 mm off) moves the corners by > 40 px.
+CROP_MEAN_PX, CROP_MAX_PX = 4.0, 4.5
 VIEWS = ((0.0, 0.0), (0.0, -38.18), (0.0, 38.18), (-23.33, -16.36), (23.33, 16.36), (11.67, -60.0))
 
 
@@ -103,8 +108,10 @@ def test_crops_of_the_imported_scan_align_with_the_originals(head, imported, cap
     from renderers.camera import project_points
 
     scan = load_scan(imported)
-    shifts, wrong, floor = [], [], []
-    unsnapped = landmarks_on_surface(head_params(0), head.vertices_m, head.landmarks68_m[30])  # the head is seed 0
+    assert scan.landmarks68_surface is not None and head.landmarks68_surface is not None
+    shifts, wrong, vertex_only, old = [], [], [], []
+    head_vertices = head.vertices_m[landmark_vertex_ids(head)]  # what landmarks68 alone holds
+    scan_vertices = scan.vertices_m[landmark_vertex_ids(scan)]
     for pitch, yaw in VIEWS:
         cam = raw_camera(head, 512, pitch, yaw)
         cam_imported = raw_camera(scan, 512, pitch, yaw)  # framed on the vertices, which are the same
@@ -120,13 +127,15 @@ def test_crops_of_the_imported_scan_align_with_the_originals(head, imported, cap
         moved = np.array(head.landmarks68_m, np.float64)
         moved[48:68] -= [0.0, 0.015, 0.0]  # the mouth 15 mm low: the crop must notice
         wrong.append(corner_displacement_px(ref, crop(moved)))
-        floor.append(corner_displacement_px(ref, crop(unsnapped)))
+        vertex_only.append(corner_displacement_px(ref, crop(head_vertices)))
+        old.append(corner_displacement_px(crop(head_vertices), crop(scan_vertices)))
     shifts = np.array(shifts)
     with capsys.disabled():
         print(f"\nFFHQ crop 512² of the imported scan vs the original, largest corner displacement over "
               f"{len(VIEWS)} views: mean {shifts.mean():.2f} px, max {shifts.max():.2f} px "
-              f"(1 px {'holds' if shifts.max() <= 1.0 else 'does NOT hold'}); the designed landmarks unsnapped: "
-              f"mean {np.mean(floor):.2f} px")
+              f"(1 px {'holds' if shifts.max() <= 1.0 else 'does NOT hold'}); vertex ids alone: the original's "
+              f"{np.mean(vertex_only):.2f} px from its designed landmarks, imported vs original "
+              f"{np.mean(old):.2f} px mean, max {np.max(old):.2f} px")
     assert shifts.mean() <= CROP_MEAN_PX and shifts.max() <= CROP_MAX_PX
     assert min(wrong) > 40.0
 

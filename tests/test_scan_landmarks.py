@@ -1,6 +1,7 @@
 """Landmarks, orientation and UV masks found from a scan's own renders (datagen.scan_landmarks, issue 19).
 
-Ground truth: the procedural heads' designed landmarks (renderers.synth_scan), withheld from the search;
+Ground truth: the procedural heads' designed landmarks (renderers.synth_scan; on their triangles, not snapped to
+vertices: ``landmarks68_surface``), withheld from the search; compared with the found points on the surface;
 their true UV skin masks; analytic geometry for the rasteriser and the ray caster; the textured bunny of
 the pymeshlab wheel (a mesh nobody here wrote) as a non-face. Renders are cached per module.
 """
@@ -21,14 +22,16 @@ from renderers.synth_scan import synth_head
 
 INNER, JAW = sl.INNER, sl.JAW
 # Measured (docs/scan_format.md "Landmarks found from renders"; MediaPipe detections refined on the renders,
-# datagen.landmark_refine): inner 17-67 mean 1.60 / 1.44 mm, max 7.0 / 6.2 mm (seeds 0, 1). The issue's mean goal
-# (<= 2 mm) is asserted; its max goal (<= 5 mm) is NOT met (the lower nose 31/35 and a brow end are 6-7 mm off),
-# so the max bound is the measured value with a margin (a landmark on the wrong feature is > 15 mm off).
+# datagen.landmark_refine; found points on the surface vs the designed points): inner 17-67 mean 1.53 / 1.47 mm,
+# max 5.6 / 8.0 mm (seeds 0, 1; vertex vs vertex, before landmarks68_surface: 1.60 / 1.44, 7.0 / 6.2 mm). The
+# issue's mean goal (<= 2 mm) is asserted; its max goal (<= 5 mm) is NOT met (the lower nose 31/35 and a brow end
+# are 5-8 mm off), so the max bound is the measured value with a margin (a landmark on the wrong feature is
+# > 15 mm off).
 INNER_MEAN_MM, INNER_MAX_MM = 2.0, 8.5
 GROUP_MEAN_MM = {"brows": (range(17, 27), 3.0), "eyes": (range(36, 48), 2.5), "outer lip": (range(48, 60), 1.5),
-                 "inner lip": (range(60, 68), 2.5)}  # measured 1.4/2.4, 1.9/0.8, 0.8/1.0, 1.6/1.8 mm
-OPEN_INNER_MEAN_MM, OPEN_INNER_LIPS_MM = 3.0, 6.5  # open neck and mouth (CLI): measured 2.2 and 5.0 mm
-GEOMETRY_INNER_MEAN_MM = 17.0  # per head (measured 12.9 and 5.8 mm on seeds 0 and 1; no refinement there)
+                 "inner lip": (range(60, 68), 2.5)}  # measured 1.3/2.5, 0.6/0.5, 1.1/1.2, 1.6/1.5 mm
+OPEN_INNER_MEAN_MM, OPEN_INNER_LIPS_MM = 3.0, 6.5  # open neck and mouth (CLI): measured 2.3 and 4.8 mm
+GEOMETRY_INNER_MEAN_MM = 17.0  # per head (measured 12.6 and 5.7 mm on seeds 0 and 1; no refinement there)
 GEOMETRY_MEAN_OF_HEADS_MM = 12.0
 
 
@@ -177,8 +180,11 @@ def test_landmarks_of_textured_heads(heads, found):
         for r, bound in GROUP_MEAN_MM.values():
             assert e[list(r)].mean() <= bound
         f = found[seed]
-        # the ids are OBJ v indices of the vertices returned, and confidence falls with the spread
+        # the ids are OBJ v indices of the nearest corners of the surface points' triangles, the positions the
+        # surface points; confidence falls with the spread
         assert np.array_equal(np.asarray(scan.source_vertex_ids)[f.vertex_ids], f.source_vertex_ids)
+        assert np.all(np.any(scan.faces[f.surface.face_ids] == f.vertex_ids[:, None], axis=1))
+        assert np.allclose(f.surface.interpolate(scan.vertices_m, scan.faces), f.positions_m)
         assert np.all((f.confidence >= 0) & (f.confidence <= 1))
         lo, hi = f.spread_mm <= np.median(f.spread_mm), f.spread_mm > np.median(f.spread_mm)
         assert f.confidence[lo].mean() > f.confidence[hi].mean()
@@ -246,6 +252,11 @@ def test_cli_annotates_and_refuses_the_bunny(tmp_path: Path, detector, capsys):
     summary = annotate(folder, masks=True, detector=detector)
     back = load_scan(folder)
     assert back.landmarks68_vertex_ids is not None and back.landmarks68_confidence is not None
+    # written as points on the triangles (landmarks68_surface), the vertex ids their nearest corners
+    assert back.landmarks68_surface is not None
+    corners = back.vertices_m[back.faces[back.landmarks68_surface.face_ids]]
+    near = np.linalg.norm(corners - back.landmarks68_m[:, None], axis=2).min(axis=1)
+    assert np.allclose(np.linalg.norm(back.vertices_m[landmark_vertex_ids(back)] - back.landmarks68_m, axis=1), near)
     e = np.linalg.norm(back.landmarks68_m - truth.landmarks68_m, axis=1) * 1000.0
     with capsys.disabled():
         print(f"open head: inner mean {e[INNER].mean():.2f} mm, inner lips 60-67 mean {e[60:].mean():.2f} mm")
@@ -316,13 +327,22 @@ def test_topology_preset_gives_the_published_ids_and_checks_the_face():
 
 def test_paper_layout_gets_the_release_preset(tmp_path: Path):
     from datagen.scan_landmarks_cli import annotate
+    from renderers.exchange.obj import read_obj
     from renderers.scan import write_paper_layout
 
     paper = next(p for p in sl.PRESETS if p.name == "opendelight-release")
     scan = synth_head(1, texture_size_px=32, resolution=48)
     head = _as_topology(scan, paper.landmarks68, max(max(paper.landmarks68) + 1, len(scan.vertices_m) + 3 + 68))
     folder = write_paper_layout(head, tmp_path / "paper", units_per_metre=1000.0)
+    # earlier surface landmarks (each at a corner of a triangle of its vertex) must not outlive the preset's ids
+    faces = read_obj(folder / "final_hack_aligned.obj").face_v
+    stale = [[int(np.argwhere(faces == i)[0, 0]), 0.0, 0.0] for i in paper.landmarks68]
+    stale_ids = [int(faces[t, 0]) for t, _, _ in stale]
+    data = json.loads((folder / "scan.json").read_text())
+    (folder / "scan.json").write_text(json.dumps({**data, "landmarks68": stale_ids, "landmarks68_surface": stale}))
+    assert load_scan(folder).landmarks68_surface is not None
     summary = annotate(folder)  # no renders: the preset gives the landmarks
+    assert "landmarks68_surface" not in json.loads((folder / "scan.json").read_text())
     assert summary["preset"] == "opendelight-release"
     back = load_scan(folder)
     assert list(back.landmarks68_vertex_ids) == list(paper.landmarks68)

@@ -175,3 +175,19 @@ def test_closest_surface_points_against_a_dense_sampling(head) -> None:
     # a point on the surface is its own closest point
     _, _, same = closest_surface_points(head.vertices_m, head.faces, head.landmarks68_m)
     np.testing.assert_allclose(same, head.landmarks68_m, atol=1e-12)
+
+
+def test_scan_check_names_the_landmark_record(head, written, tmp_path, capsys) -> None:
+    import argparse
+
+    from renderers import scan_cli
+
+    parser = argparse.ArgumentParser(prog="datagen")
+    scan_cli.register(parser.add_subparsers())
+    vertex_only = _edit(written, tmp_path, "ids", lambda d: d.pop("landmarks68_surface"))
+    bare = write_scan(without_landmarks(head), tmp_path / "bare")
+    for folder, kind in ((written, "surface"), (vertex_only, "vertices"), (bare, "no")):
+        capsys.readouterr()
+        args = parser.parse_args(["scan", "check", str(folder)])
+        assert args.func(args) == 0
+        assert f" landmarks={kind} " in capsys.readouterr().out
