@@ -150,11 +150,15 @@ def closest_surface_points(
     radius = np.linalg.norm(tri[good] - centre[:, None], axis=2).max(axis=1)
     used = np.unique(f[good])
     nearest_vertex, _ = cKDTree(v[used]).query(p)
+    centres = cKDTree(centre)
     face_ids = np.empty(len(p), np.int64)
     weights = np.empty((len(p), 3))
     out = np.empty((len(p), 3))
     for i, q in enumerate(p):
-        cand = good[np.linalg.norm(centre - q, axis=1) - radius <= nearest_vertex[i] * (1.0 + 1e-9) + 1e-15]
+        bound = nearest_vertex[i] * (1.0 + 1e-9) + 1e-15
+        near = np.asarray(centres.query_ball_point(q, bound + float(radius.max())), np.int64)
+        near = near[np.linalg.norm(centre[near] - q, axis=1) - radius[near] <= bound]
+        cand = good[near]
         hits = closest_point(tri[cand], np.broadcast_to(q, (cand.size, 3)))
         j = int(np.argmin(np.linalg.norm(hits - q, axis=1)))
         face_ids[i], out[i] = cand[j], hits[j]

@@ -83,7 +83,9 @@ def test_rig_geometry_and_landmark_face_frame(fixtures):
     r = w2s[:3, :3] @ h2w[:3, :3]  # head frame -> scan frame: the face frame undoes the world's rotation
     assert math.degrees(math.acos(np.clip(r[0, 0], -1, 1))) < 2.0  # eye to eye = the head's +X
     tilt = math.degrees(math.acos(np.clip(r[2, 2], -1, 1)))
-    assert tilt < 10.0  # mouth-to-eyes up: tilted a little by the face's profile (mouth ahead of the eyes)
+    # mouth-to-eyes up: tilted a little by the face's profile (mouth ahead of the eyes): 10.3° from the head's
+    # designed landmarks, and the vertex ids of this 40-row mesh (the corners nearest them) move it by about 1°
+    assert tilt < 12.0
     cams = reader.read_cameras(root, 1)
     pitches = {}
     for s, c in cams.items():

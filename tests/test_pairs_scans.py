@@ -64,6 +64,26 @@ def test_landmarks_land_where_the_ffhq_crop_puts_them(scan_pairs):
         assert transform_points(np.asarray(r["alignment"]).reshape(3, 3), lm).shape == (68, 2)
 
 
+def test_the_crop_follows_the_surface_landmarks_not_their_vertices(scan_pairs):
+    # the written heads carry landmarks68_surface: the pair engine's crop and its aligned landmarks are the
+    # projections of those points (Scan.landmarks68_m), not of the landmarks68 vertices next to them
+    from renderers.camera import project_points
+    from renderers.scan import landmark_vertex_ids, load_scan
+
+    out, _ = scan_pairs
+    r = read_table(out / "manifest.parquet").to_pylist()[0]
+    scan = load_scan(out.parent / "scans" / r["subject"])
+    assert scan.landmarks68_surface is not None
+    raw = json.loads((out / "samples" / r["sample_id"] / "record.json").read_text())["raw_camera"]
+    k, w2c = np.asarray(raw["K"]), np.asarray(raw["world_to_camera"])
+    h = np.asarray(r["alignment"]).reshape(3, 3)
+    lm = np.asarray(r["landmarks"], float).reshape(68, 2)
+    surface = transform_points(h, project_points(k, w2c, scan.landmarks68_m)[0])
+    vertices = transform_points(h, project_points(k, w2c, scan.vertices_m[landmark_vertex_ids(scan)])[0])
+    np.testing.assert_allclose(lm, surface, atol=1e-4)
+    assert np.abs(vertices - lm).max() > 0.2  # aligned px: the vertices would have put them elsewhere
+
+
 def test_manifest_layout_and_splits(scan_pairs):
     scan_pairs, eval_subject = scan_pairs
     assert verify(scan_pairs) == []
