@@ -1,6 +1,7 @@
 """Landmarks, orientation and UV masks found from a scan's own renders (datagen.scan_landmarks, issue 19).
 
-Ground truth: the procedural heads' designed landmarks (renderers.synth_scan), withheld from the search;
+Ground truth: the procedural heads' designed landmarks (renderers.synth_scan; on their triangles, not snapped to
+vertices: ``landmarks68_surface``), withheld from the search; compared with the found points on the surface;
 their true UV skin masks; analytic geometry for the rasteriser and the ray caster; the textured bunny of
 the pymeshlab wheel (a mesh nobody here wrote) as a non-face. Renders are cached per module.
 """
@@ -16,29 +17,31 @@ import numpy as np
 import pytest
 
 from datagen import scan_landmarks as sl
-from renderers.scan import load_scan, write_scan
+from renderers.scan import landmark_vertex_ids, load_scan, write_scan
 from renderers.synth_scan import synth_head
 
 INNER, JAW = sl.INNER, sl.JAW
 # Measured (docs/scan_format.md "Landmarks found from renders"; MediaPipe detections refined on the renders,
-# datagen.landmark_refine, and on the geometry, refine_nose / refine_lower_nose): inner 17-67 mean 1.35 / 1.07 mm,
-# max 3.73 / 3.56 mm (seeds 0, 1; seeds 2, 3 in the bench: 0.87 / 1.00, max 3.96 / 4.69). The issue's goals
-# (mean <= 2 mm, max <= 5 mm) are asserted.
+# datagen.landmark_refine, and on the geometry, refine_nose / refine_lower_nose; found points on the surface vs the
+# designed points, landmarks68_surface): inner 17-67 mean 1.26 / 1.10 mm, max 3.32 / 3.13 mm (seeds 0, 1; seeds 2, 3
+# in the bench: 1.10 / 0.96, max 3.57 / 2.53). The issue's goals (mean <= 2 mm, max <= 5 mm) are asserted.
 INNER_MEAN_MM, INNER_MAX_MM = 2.0, 5.0
 GROUP_MEAN_MM = {
     "brows": (range(17, 27), 3.0),
-    "lower nose": (range(31, 36), 2.5),
+    "lower nose": (range(31, 36), 3.5),
     "eyes": (range(36, 48), 2.5),
     "outer lip": (range(48, 60), 1.5),
     "inner lip": (range(60, 68), 2.5),
-}  # measured 1.4/0.5, 1.5/1.4, 1.9/0.8, 0.8/1.0, 1.6/1.8 mm
+}  # measured 1.37/1.13, 2.77/1.66, 0.58/0.54, 1.12/1.20, 1.57/1.51 mm (seeds 0/1)
 OPEN_INNER_MEAN_MM, OPEN_INNER_LIPS_MM = 3.0, 6.5  # open neck and mouth (CLI): measured 2.2 and 5.0 mm
 GEOMETRY_INNER_MEAN_MM = 17.0  # per head (measured 12.9 and 5.8 mm on seeds 0 and 1; no refinement there)
 GEOMETRY_MEAN_OF_HEADS_MM = 12.0
 
 
 def _withheld(scan):
-    return dataclasses.replace(scan, landmarks68_m=None, landmarks68_vertex_ids=None)
+    from renderers.scan import without_landmarks
+
+    return without_landmarks(scan)
 
 
 def _errors_mm(found: sl.FoundLandmarks, truth_m: np.ndarray) -> np.ndarray:
@@ -196,7 +199,9 @@ def test_lower_nose_and_bridge_top_are_put_back_on_the_heads_anatomy():
         out = sl.refine_lower_nose(head, sl.refine_nose(head, det))
         e_in = np.linalg.norm(det - truth, axis=1) * 1000.0
         e = np.linalg.norm(out - truth, axis=1) * 1000.0
-        assert e[31:36].max() <= 3.5 and e[31:36].mean() < 0.6 * e_in[31:36].mean(), (seed, np.round(e[27:36], 2))
+        # measured against the designed points on the triangles (landmarks68_surface): 31-35 mean 2.8 / 1.6 mm from
+        # 4.0 mm in (seeds 0, 1; the steep underside of the nose turns 1-2 mm in y into as much in z)
+        assert e[31:36].max() <= 3.5 and e[31:36].mean() < 0.8 * e_in[31:36].mean(), (seed, np.round(e[27:36], 2))
         assert e[27] <= 2.5 and e[27] < 0.5 * e_in[27], (seed, e[27])
         assert np.array_equal(out[[*range(0, 27), *range(36, 68)]], det[[*range(0, 27), *range(36, 68)]])
         # a point further than the move bound from what the geometry says keeps its input
@@ -236,8 +241,11 @@ def test_landmarks_of_textured_heads(heads, found):
         for r, bound in GROUP_MEAN_MM.values():
             assert e[list(r)].mean() <= bound
         f = found[seed]
-        # the ids are OBJ v indices of the vertices returned, and confidence falls with the spread
+        # the ids are OBJ v indices of the nearest corners of the surface points' triangles, the positions the
+        # surface points; confidence falls with the spread
         assert np.array_equal(np.asarray(scan.source_vertex_ids)[f.vertex_ids], f.source_vertex_ids)
+        assert np.all(np.any(scan.faces[f.surface.face_ids] == f.vertex_ids[:, None], axis=1))
+        assert np.allclose(f.surface.interpolate(scan.vertices_m, scan.faces), f.positions_m)
         assert np.all((f.confidence >= 0) & (f.confidence <= 1))
         lo, hi = f.spread_mm <= np.median(f.spread_mm), f.spread_mm > np.median(f.spread_mm)
         assert f.confidence[lo].mean() > f.confidence[hi].mean()
@@ -305,6 +313,11 @@ def test_cli_annotates_and_refuses_the_bunny(tmp_path: Path, detector, capsys):
     summary = annotate(folder, masks=True, detector=detector)
     back = load_scan(folder)
     assert back.landmarks68_vertex_ids is not None and back.landmarks68_confidence is not None
+    # written as points on the triangles (landmarks68_surface), the vertex ids their nearest corners
+    assert back.landmarks68_surface is not None
+    corners = back.vertices_m[back.faces[back.landmarks68_surface.face_ids]]
+    near = np.linalg.norm(corners - back.landmarks68_m[:, None], axis=2).min(axis=1)
+    assert np.allclose(np.linalg.norm(back.vertices_m[landmark_vertex_ids(back)] - back.landmarks68_m, axis=1), near)
     e = np.linalg.norm(back.landmarks68_m - truth.landmarks68_m, axis=1) * 1000.0
     with capsys.disabled():
         print(f"open head: inner mean {e[INNER].mean():.2f} mm, inner lips 60-67 mean {e[60:].mean():.2f} mm")
@@ -329,8 +342,6 @@ def test_cli_annotates_and_refuses_the_bunny(tmp_path: Path, detector, capsys):
 def _as_topology(scan, ids: tuple[int, ...], n_vertices: int):
     """``scan`` re-indexed so that its designed landmarks sit at ``ids`` of an ``n_vertices``-long vertex list
     (extra vertices on small triangles inside the head), source ids = the list itself."""
-    from renderers.scan import landmark_vertex_ids
-
     v, f, uv, nrm = scan.vertices_m, scan.faces, scan.uvs, scan.vertex_normals
     lm = np.array(landmark_vertex_ids(scan), np.int64)
     n_extra = n_vertices - len(v)
@@ -355,7 +366,7 @@ def _as_topology(scan, ids: tuple[int, ...], n_vertices: int):
     pad = lambda a, fill: np.concatenate([a, np.full((n_extra, a.shape[1]), fill)])[order]  # noqa: E731
     return dataclasses.replace(scan, vertices_m=allv[order], faces=new_of_old[allf], uvs=pad(uv, 0.5),
                                vertex_normals=pad(nrm, 0.0), source_vertex_ids=np.arange(n_vertices),
-                               landmarks68_m=None, landmarks68_vertex_ids=None)
+                               landmarks68_m=None, landmarks68_vertex_ids=None, landmarks68_surface=None)
 
 
 def test_topology_preset_gives_the_published_ids_and_checks_the_face():
@@ -366,7 +377,7 @@ def test_topology_preset_gives_the_published_ids_and_checks_the_face():
     hit = sl.preset_landmarks(head)
     assert hit is not None and hit[0].name == "ict-facekit"
     f = sl.from_preset(head, hit[1])
-    assert np.allclose(f.positions_m, scan.landmarks68_m)  # the designed landmarks, exactly
+    assert np.allclose(f.positions_m, scan.vertices_m[landmark_vertex_ids(scan)])  # the designed vertices, exactly
     # same topology, but the published ids land on another face's vertices: refused, detection takes over
     shuffled = _as_topology(scan, tuple(np.random.default_rng(0).permutation(ict.landmarks68)), n)
     assert sl.preset_landmarks(shuffled) is None
@@ -377,15 +388,25 @@ def test_topology_preset_gives_the_published_ids_and_checks_the_face():
 
 def test_paper_layout_gets_the_release_preset(tmp_path: Path):
     from datagen.scan_landmarks_cli import annotate
+    from renderers.exchange.obj import read_obj
     from renderers.scan import write_paper_layout
 
     paper = next(p for p in sl.PRESETS if p.name == "opendelight-release")
     scan = synth_head(1, texture_size_px=32, resolution=48)
     head = _as_topology(scan, paper.landmarks68, max(max(paper.landmarks68) + 1, len(scan.vertices_m) + 3 + 68))
     folder = write_paper_layout(head, tmp_path / "paper", units_per_metre=1000.0)
+    # earlier surface landmarks (each at a corner of a triangle of its vertex) must not outlive the preset's ids
+    faces = read_obj(folder / "final_hack_aligned.obj").face_v
+    stale = [[int(np.argwhere(faces == i)[0, 0]), 0.0, 0.0] for i in paper.landmarks68]
+    stale_ids = [int(faces[t, 0]) for t, _, _ in stale]
+    data = json.loads((folder / "scan.json").read_text())
+    (folder / "scan.json").write_text(json.dumps({**data, "landmarks68": stale_ids, "landmarks68_surface": stale}))
+    assert load_scan(folder).landmarks68_surface is not None
     summary = annotate(folder)  # no renders: the preset gives the landmarks
+    assert "landmarks68_surface" not in json.loads((folder / "scan.json").read_text())
     assert summary["preset"] == "opendelight-release"
     back = load_scan(folder)
     assert list(back.landmarks68_vertex_ids) == list(paper.landmarks68)
-    assert np.allclose(back.landmarks68_m, scan.landmarks68_m, atol=1e-6)
+    assert np.allclose(back.landmarks68_m, scan.vertices_m[landmark_vertex_ids(scan)], atol=1e-6)
+    assert back.landmarks68_surface is None  # a preset gives vertex ids only
     assert np.all(back.landmarks68_confidence == 1.0)
