@@ -9,14 +9,23 @@ following the 300-W definitions:
   feature), split from the skin by Otsu's threshold inside a window around the detected points; the
   connected component that holds most of the detected outline;
 - *ends* (mouth corners 48/54, eye corners 36/39 and 42/45, brow ends 17/21 and 22/26): the region's extreme
-  along the feature's axis (the mean of its pixels within ``END_BAND_PX`` of the extreme); a brow's region is
-  first cut where its upper contour leaves the brow's arch (:func:`_brow_span`: the shaded rim of the eye
-  socket below a brow end scores as dark too);
+  along the feature's axis (the mean of its pixels within ``END_BAND_PX`` of the extreme), then on along the
+  axis to where the score falls to halfway between the skin's and the region's own just inside the extreme
+  (``END_INSIDE_PX``; the brows: to Otsu's threshold). A render's pixel filter and the texture blur the
+  edge, and Otsu's threshold lies nearer the feature's score than the skin's, so its crossing is inside the
+  edge (0.7 px at the commissures of the procedural heads on the 256² detection renders, 0.5 mm); a blurred
+  edge is where the score is halfway. The mouth corners lie on the lips' dark line, extrapolated straight to
+  the end from the stretch before it (:func:`_line_at_end`), the line's rows found to a fraction of a pixel
+  (:func:`_valley`). A brow's region is first cut where its upper contour leaves the brow's arch
+  (:func:`_brow_span`: the shaded rim of the eye socket below a brow end scores as dark too);
 - *contour* points (outer lip 49–53 / 55–59, eyelids 37/38/40/41 and 43/44/46/47, brows 18–20 / 23–25 on the
   upper contour as iBUG annotates them): at the detected point's own position along the axis, moved across
   it onto the region's boundary on the point's side;
 - inner lip points 61–63 / 65–67 of a closed mouth: onto the darkest row of the lip region (the line where
   the lips meet) at their position along the axis; 60 / 64 stay where detected along the axis, on that line.
+
+Pointed commissures (lip outlines meeting at an angle, the lips thinning to nothing) are still found inside:
+on a drawn mouth blurred by 1 px, 1.5 px (0.2 px for blunt, elliptic ends; tests/test_landmark_refine.py).
 
 Guards (otherwise the detection is kept, per feature): the two classes must be separated by at least
 ``MIN_SEPARATION`` pooled standard deviations, the region's extent along the axis must be within
@@ -41,6 +50,8 @@ EXTENT_RANGE = (0.7, 1.4)  # region extent along the axis / detected extent
 MAX_MOVE_EYES = 0.2  # largest move of a point, in inter-ocular distances
 LINE_BAND_EYES = 0.06  # the lip line is searched this close (inter-ocular distances) to the region's middle
 END_BAND_PX = 1.0  # the ends: mean of the region's pixels this close to its extreme along the axis
+END_INSIDE_PX = 2.0  # the ends: the region's own score is the median over this far inside the extreme
+LINE_FIT_EYES = 0.08  # the lip line at a corner: extrapolated from a straight fit over this long a stretch
 EDGE_SEARCH_PX = 2.5  # subpixel edges: the score's threshold crossing is searched this far beyond a region pixel
 END_BAND_UPPER_PX = 2.0  # ends on the upper contour (brows): its highest pixel this close to the extreme
 CUT_CHECK_PX = 2.0  # an end whose pixel this far beyond it is off the (eroded) subject was cut by the silhouette
@@ -151,30 +162,44 @@ class _Score:
     threshold: float
     x0: int
     y0: int
+    skin: float = 0.0  # the score's median on the skin ring
 
-    def crossing(self, start: np.ndarray, direction: np.ndarray, max_px: float) -> float | None:
-        """Distance (px) from ``start`` (inside the region) along the unit ``direction`` to where the
-        bilinearly interpolated score falls below the threshold (linear between 0.1-px samples); None if it
-        does not within ``max_px``."""
+    def _sample(self, start: np.ndarray, direction: np.ndarray, steps: np.ndarray) -> np.ndarray:
+        """The bilinearly interpolated score at ``start`` + ``steps`` × the unit ``direction``."""
         h, w = self.values.shape
-        steps = np.arange(0.0, max_px + 1e-9, 0.1)
         q = start[None] + steps[:, None] * direction[None] - [self.x0 + 0.5, self.y0 + 0.5]
         x, y = np.clip(q[:, 0], 0, w - 1.001), np.clip(q[:, 1], 0, h - 1.001)
         ix, iy = np.floor(x).astype(int), np.floor(y).astype(int)
         fx, fy = x - ix, y - iy
         v = self.values
-        val = (
+        return (
             v[iy, ix] * (1 - fx) * (1 - fy)
             + v[iy, ix + 1] * fx * (1 - fy)
             + v[iy + 1, ix] * (1 - fx) * fy
             + v[iy + 1, ix + 1] * fx * fy
         )
-        below = np.flatnonzero(val < self.threshold)
+
+    def crossing(
+        self, start: np.ndarray, direction: np.ndarray, max_px: float, level: float | None = None
+    ) -> float | None:
+        """Distance (px) from ``start`` (inside the region) along the unit ``direction`` to where the
+        bilinearly interpolated score falls below ``level`` (default the threshold; linear between 0.1-px
+        samples); None if it does not within ``max_px``."""
+        steps = np.arange(0.0, max_px + 1e-9, 0.1)
+        val = self._sample(start, direction, steps)
+        level = self.threshold if level is None else level
+        below = np.flatnonzero(val < level)
         if below.size == 0 or below[0] == 0:
             return None
         k = int(below[0])
         a, b = float(val[k - 1]), float(val[k])
-        return float(steps[k - 1] + 0.1 * (a - self.threshold) / max(a - b, 1e-12))
+        return float(steps[k - 1] + 0.1 * (a - level) / max(a - b, 1e-12))
+
+    def half_level(self, start: np.ndarray, direction: np.ndarray) -> float:
+        """The level halfway between the skin's score and the region's own just inside ``start`` (the median
+        over ``END_INSIDE_PX`` back from it against ``direction``): where a blurred edge between the two is."""
+        inside = float(np.median(self._sample(start, -direction, np.arange(0.0, END_INSIDE_PX + 1e-9, 0.1))))
+        return 0.5 * (inside + self.skin)
 
 
 def _region(
@@ -236,7 +261,7 @@ def _region(
     if counts[k] == 0:
         return None
     sel = lab_img == k
-    return px[sel], _Score(np.where(ok, dist, 0.0), float(thr), x0, y0), sep
+    return px[sel], _Score(np.where(ok, dist, 0.0), float(thr), x0, y0, float(np.median(dist[ring]))), sep
 
 
 def refine_landmarks(
@@ -311,14 +336,16 @@ def refine_landmarks(
         for end, band, sign in ((feat.ends[0], lo_band, -1.0), (feat.ends[1], hi_band, 1.0)):
             te = float(t[band].mean())
             if line_s is not None:  # the commissures: where the lips' line meets the region's end
-                across = float(np.interp(te, line_s[0], line_s[1]))
+                across = _line_at_end(line_s, te, sign, LINE_FIT_EYES * eyes)
             elif feat.ends_upper:
                 across = float(s[band].max())
             else:
                 across = float(s[band].mean())
             # where the score crosses the threshold beyond the extreme pixels (subpixel), then for the brows
             # the upper contour's edge there
-            step = score.crossing(c + u * te + v * across, sign * u, EDGE_SEARCH_PX)
+            start = c + u * te + v * across
+            level = None if feat.ends_upper else score.half_level(start, sign * u)
+            step = score.crossing(start, sign * u, EDGE_SEARCH_PX, level)
             te += sign * (0.5 if step is None else step)
             if feat.ends_upper:
                 up_step = score.crossing(c + u * (te - sign * 0.5) + v * across, v, EDGE_SEARCH_PX)
@@ -392,7 +419,8 @@ def _dark_line(
     image: np.ndarray, region: np.ndarray, t: np.ndarray, s: np.ndarray, corner_s: float, band: float
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """The lip line: per 1-px step along the axis, the across-axis position of the darkest region pixel
-    (luminance) within ``band`` of the corners' line (``corner_s``), smoothed; (t samples, s) or None."""
+    (luminance) within ``band`` of the corners' line (``corner_s``), to a fraction of a pixel by
+    :func:`_valley`, smoothed; (t samples, s) or None."""
     rgb = np.asarray(image, np.float32)
     lum = rgb[..., :3] @ np.array([0.2126, 0.7152, 0.0722], np.float32)
     ij = np.floor(region).astype(np.int64)
@@ -402,10 +430,41 @@ def _dark_line(
         col = (np.abs(t - tc) <= 0.75) & (np.abs(s - corner_s) <= band)
         if col.sum() < 3:
             continue
-        k = np.argmin(val[col])
+        vc, sc = val[col], s[col]
+        k = int(np.argmin(vc))
         ts.append(tc)
-        ss.append(float(s[col][k]))
+        ss.append(_valley(sc, vc, float(sc[k])))
     if len(ts) < 3:
         return None
     ss_arr = np.convolve(np.pad(np.array(ss), 1, mode="edge"), np.ones(3) / 3.0, mode="valid")
     return np.array(ts), ss_arr
+
+
+def _line_at_end(line: tuple[np.ndarray, np.ndarray], te: float, sign: float, reach: float) -> float:
+    """The lips' line (t samples, s) at the region's end ``te`` (``sign`` -1 the low end, +1 the high end): a
+    straight line fitted over ``reach`` px of the line that ends ``END_INSIDE_PX`` short of the end,
+    extrapolated to it. Over the last pixels the lips blend into the skin, so the darkest pixel of a column
+    there is any pixel (on a yawed view it dropped 1-2 px below the line); plain interpolation if the
+    stretch has fewer than 3 samples."""
+    ts, ss = line
+    back = sign * (te - ts)  # px back from the end
+    near = (back >= END_INSIDE_PX) & (back <= END_INSIDE_PX + reach)
+    if near.sum() < 3:
+        return float(np.interp(te, ts, ss))
+    slope, icept = np.polyfit(ts[near], ss[near], 1)
+    return float(slope * te + icept)
+
+
+def _valley(s: np.ndarray, val: np.ndarray, s_min: float) -> float:
+    """The bottom of a dark line across a column: the vertex of a parabola fitted (least squares) to the
+    column's pixels (across-axis ``s``, luminance ``val``) within 1.6 px of its darkest one at ``s_min``; that
+    pixel's ``s`` if the fit has no minimum within 1 px of it (a pixel centre alone is off by up to half a
+    pixel, which at the commissures is 0.35 mm on the detection renders)."""
+    near = np.abs(s - s_min) <= 1.6
+    if np.unique(np.round(s[near], 1)).size < 3:
+        return s_min
+    a, b, _ = np.polyfit(s[near] - s_min, val[near], 2)
+    if a <= 0:
+        return s_min
+    vertex = -b / (2.0 * a)
+    return s_min + float(vertex) if abs(vertex) <= 1.0 else s_min

@@ -143,3 +143,65 @@ def test_brow_ends_do_not_follow_the_eye_sockets_rim(monkeypatch):
     ref, moved = refine_landmarks(img, _biased(truth, 0))
     err = np.linalg.norm(ref - truth, axis=1)
     assert err[[17, 21, 22, 26]].max() > 3.0 or not moved[brows].any()
+
+
+def _blurred_mouth(img: np.ndarray, centre: np.ndarray, power: float, sigma_px: float) -> np.ndarray:
+    """``img`` with its lips redrawn about ``centre`` (sub-pixel), half height ``MOUTH_HH`` × (1 − dx²)^power
+    (0.5: blunt elliptic ends, 1: pointed, the outlines meeting at an angle), the dark line between them;
+    4×4 samples per pixel (anti-aliased, as a render's pixel filter), then a Gaussian blur of ``sigma_px``
+    (the texture's and the optics' blur). The commissures are at ``centre`` ± (``MOUTH_HW``, 0)."""
+    import cv2
+
+    sub = (np.arange(4) + 0.5) / 4
+    yy = (np.arange(H)[:, None] + sub[None]).reshape(-1)
+    xx = (np.arange(W)[:, None] + sub[None]).reshape(-1)
+    dx = (xx[None] - centre[0]) / MOUTH_HW
+    half = MOUTH_HH * np.clip(1 - dx**2, 0, None) ** power
+    dy = yy[:, None] - centre[1]
+    lips = (np.abs(dx) < 1) & (np.abs(dy) < half)
+    line = lips & (np.abs(dy) < 0.8)
+    colour = np.where(line[..., None], LIP * 0.4, np.where(lips[..., None], LIP, 0.0))
+    cover = lips.reshape(H, 4, W, 4).mean(axis=(1, 3))
+    colour = colour.reshape(H, 4, W, 4, 3).mean(axis=(1, 3))
+    out = img.astype(np.float64).copy()
+    near = (np.abs(np.arange(W)[None] + 0.5 - centre[0]) < MOUTH_HW + 6) & (
+        np.abs(np.arange(H)[:, None] + 0.5 - centre[1]) < MOUTH_HH + 6
+    )
+    out[near] = (colour + (1 - cover)[..., None] * SKIN)[near]
+    return cv2.GaussianBlur(out.astype(np.float32), (0, 0), sigma_px)
+
+
+def test_mouth_corners_at_the_commissures_of_a_blurred_mouth(monkeypatch):
+    """The lip outlines meet at the commissures; blurred, the lips' colour fades into the skin's over a few
+    pixels, and Otsu's threshold (nearer the lips' colour than the skin's) put the corners inside; the corners
+    are where the colour is halfway between the lips' just inside and the skin's, and on the lips' dark line
+    to a fraction of a pixel."""
+    import datagen.landmark_refine as lr
+
+    img, truth = _face()
+    results = {}
+    for power in (0.5, 1.0):
+        for k, off in enumerate(((0.3, 0.2), (-0.35, 0.45), (0.1, -0.3))):
+            centre = MOUTH_C + off
+            face = _blurred_mouth(img, centre, power, 1.0)
+            corners = np.array([centre - [MOUTH_HW, 0.0], centre + [MOUTH_HW, 0.0]])
+            t = truth.copy()
+            t[[48, 54]] = corners
+            det = _biased(t, k)
+            ref, moved = refine_landmarks(face, det)
+            assert moved[[48, 54]].all()
+            out_px = np.array([corners[0, 0] - ref[48, 0], ref[54, 0] - corners[1, 0]])  # + beyond the corner
+            results[(power, k)] = (out_px, ref[[48, 54], 1] - centre[1])
+    for (power, k), (out_px, across) in results.items():
+        print(f"power {power} case {k}: beyond the commissures {np.round(out_px, 2)} px, across {np.round(across, 2)}")
+        # blunt ends (measured -0.16 to -0.24 px): at the commissure; pointed ends (measured -1.5 to -1.6 px,
+        # -2.3 px with the threshold's crossing): the thin tip fades below half the lips' contrast, still inside
+        assert np.abs(out_px).max() <= (0.35 if power == 0.5 else 1.9), (power, k, out_px)
+        assert np.abs(across).max() <= 0.3, (power, k, across)
+    # the cue matters: with the threshold's crossing instead the blunt corners are well inside
+    monkeypatch.setattr(lr._Score, "half_level", lambda self, start, direction: self.threshold)
+    face = _blurred_mouth(img, MOUTH_C + (0.3, 0.2), 0.5, 1.0)
+    t = truth.copy()
+    t[[48, 54]] = [MOUTH_C + (0.3 - MOUTH_HW, 0.2), MOUTH_C + (0.3 + MOUTH_HW, 0.2)]
+    ref, _ = refine_landmarks(face, _biased(t, 0))
+    assert min(t[48, 0] - ref[48, 0], ref[54, 0] - t[54, 0]) < -0.4

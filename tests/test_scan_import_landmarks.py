@@ -30,14 +30,14 @@ INNER, JAW = np.arange(17, 68), np.arange(0, 17)
 # mis-oriented or mis-lifted face is > 15 mm off).
 INNER_MEAN_MM, INNER_MAX_MM = 2.0, 5.0
 # Measured: the largest corner displacement of the imported scan's FFHQ crop at 512² from the original's, both
-# from their landmarks68_surface points (the original's: its designed landmarks), is 3.2 px mean over the 6 views
-# (max 3.4 px); 1 px is NOT met. Vertex ids are no longer the floor (alone they cost 5.9 px, printed below):
-# what remains is the found mouth corners (48 / 54), 0.6-0.8 mm inside the designed commissures in the frontal
-# views (bench/bench_landmark_accuracy.py; with them at the truth the shift is 0.65 px). At 512² the crop moves
-# 1 px for a 0.5 mm shift of the eyes' or mouth's centre or a 0.3 % change of the eye or eye-to-mouth distance.
-# (Vertex ids on both sides, the format before landmarks68_surface, gave 2.9 / 4.1 px.) A wrong feature (the
-# mouth 15 mm off) moves the corners by > 40 px.
-CROP_MEAN_PX, CROP_MAX_PX = 4.0, 4.5
+# from their landmarks68_surface points (the original's: its designed landmarks), is 1.41 px mean over the 6
+# views (max 2.25 px); 1 px is NOT met (3.2 / 3.4 px before the mouth corners were put at the lips' blurred edge
+# and on the lip line to a fraction of a pixel, datagen.landmark_refine). Vertex ids are no longer the floor
+# (alone they cost 5.9 px, printed below). At 512² the crop moves 1 px for a 0.5 mm shift of the eyes' or
+# mouth's centre or a 0.3 % change of the eye or eye-to-mouth distance. (Vertex ids on both sides, the format
+# before landmarks68_surface, gave 2.9 / 4.1 px.) A wrong feature (the mouth 15 mm off) moves the corners by
+# > 40 px.
+CROP_MEAN_PX, CROP_MAX_PX = 1.8, 2.8
 VIEWS = ((0.0, 0.0), (0.0, -38.18), (0.0, 38.18), (-23.33, -16.36), (23.33, 16.36), (11.67, -60.0))
 
 
