@@ -26,7 +26,7 @@ from renderers.synth_scan import synth_head
 
 INNER, JAW = np.arange(17, 68), np.arange(0, 17)
 # Measured on this head (seed 0; docs/scan_format.md "Importing scans"; found surface points vs the designed
-# points): inner mean 1.29 mm, max 3.40 mm. The goals (mean <= 2 mm, max <= 5 mm) are asserted (a
+# points): inner mean 1.25 mm, max 3.41 mm. The goals (mean <= 2 mm, max <= 5 mm) are asserted (a
 # mis-oriented or mis-lifted face is > 15 mm off).
 INNER_MEAN_MM, INNER_MAX_MM = 2.0, 5.0
 # Measured: the largest corner displacement of the imported scan's FFHQ crop at 512² from the original's, both
