@@ -7,8 +7,9 @@ For each backend, the procedural head (``renderers.synth_scan.synth_head(0)``) u
 2. the raw (``render.denoise = "none"``) beauty at ``--raw-spp`` (default 256): its PSNR against the reference on
    the skin region (skin mask > 0.5, eroded by 3 px so that silhouette pixels do not count; peak = the
    reference's maximum there);
-3. a sweep of denoised renders (``render.denoise = "oidn"``) at 4, 8, 16, ... spp (Mitsuba: 4, 16, 64, 256): the smallest spp whose PSNR
-   reaches the raw one (and the spp interpolated in log2 spp between the sweep's neighbours);
+3. per denoiser of ``--methods`` (default ``oidn,oidn-demodulated``, compared in the same run), a sweep of
+   denoised renders at 4, 8, 16, ... spp (Mitsuba: 4, 9, 16, 25, 36, 64, 144, 256, perfect squares): the smallest spp
+   whose PSNR reaches the raw one (and the spp interpolated in log2 spp between the sweep's neighbours);
 4. the high band (pores, the texture's finest detail): ``hp(x) = x − GaussianBlur_σ=2px(x)``; per render the
    high-pass PSNR (hp(render) against hp(reference)), the fraction of the reference's high band that the render
    reproduces, ``kept = <hp(render), hp(ref)> / <hp(ref), hp(ref)>`` (noise is uncorrelated with the reference
@@ -49,7 +50,9 @@ from renderers.synth_scan import synth_head  # noqa: E402
 HIGH_PASS_SIGMA_PX = 2.0
 # Mitsuba keeps exactly spp stratified samples only for perfect squares (renderers.mitsuba_backend.sampler_dict);
 # 8, 32, 128 fall back to its independent sampler, noisier than the 4 below them, which would garble the sweep.
-DEFAULT_SWEEP = {"mitsuba": [4, 16, 64, 256], "blender": [4, 8, 16, 32, 64, 128, 256]}
+# 9, 25, 36 and 144 are perfect squares (multijitter keeps the count).
+DEFAULT_SWEEP = {"mitsuba": [4, 9, 16, 25, 36, 64, 144, 256], "blender": [4, 8, 16, 32, 64, 128, 256]}
+LABELS = {"oidn-demodulated": "demod"}  # the table's first column is 9 characters wide
 
 
 def cpu_seconds() -> float:
@@ -120,49 +123,61 @@ def bench_backend(renderer: str, args, scan, env, base) -> None:
     print(row.format("render", "spp", "PSNR", "hp PSNR", "kept", "hp pow", "CPU-s"))
     print(row.format("raw", args.raw_spp, f"{m_raw['psnr']:.2f}", f"{m_raw['hp_psnr']:.2f}", f"{m_raw['kept']:.3f}",
                      f"{m_raw['hp_power']:.3f}", f"{c_raw:.1f}"), flush=True)
-    sweep, figures = [], {}
     spps = args.sweep or DEFAULT_SWEEP[renderer]
-    for spp in spps:
-        den, c_den, _ = render(spp, 1, "oidn")
-        m = metric(den.image)
-        figures[spp] = m
-        sweep.append((spp, m["psnr"]))
-        print(row.format("denoised", spp, f"{m['psnr']:.2f}", f"{m['hp_psnr']:.2f}", f"{m['kept']:.3f}",
-                         f"{m['hp_power']:.3f}", f"{c_den:.1f}"), flush=True)
+    results = {}
+    for method in args.methods:
+        sweep, figures = [], {}
+        for spp in spps:
+            den, c_den, _ = render(spp, 1, method)
+            m = metric(den.image)
+            figures[spp] = m
+            sweep.append((spp, m["psnr"]))
+            print(row.format(LABELS.get(method, method), spp, f"{m['psnr']:.2f}", f"{m['hp_psnr']:.2f}",
+                             f"{m['kept']:.3f}", f"{m['hp_power']:.3f}", f"{c_den:.1f}"), flush=True)
+        results[method] = (sweep, figures)
     if args.curve:  # the same question at lower quality targets: raw renders at the swept spp too
         print(f"{renderer}: equal-quality curve (raw spp -> raw PSNR -> denoised spp reaching it, interpolated)")
         for spp in spps:
             raw_s, c_s, _ = render(spp, 1, "none")
             target = metric(raw_s.image)["psnr"]
-            _, interp = equal_quality_spp(sweep, target)
-            if interp is None:
-                reach = "not reached"
-            elif sweep[0][1] >= target:  # already at the sweep's lowest spp: a bound only
-                reach = f"<= {sweep[0][0]} spp (>= {spp / sweep[0][0]:.1f}x fewer)"
-            else:
-                reach = f"{interp:.1f} spp ({spp / interp:.1f}x fewer)"
-            print(f"  raw {spp:>4} spp {target:6.2f} dB ({c_s:.1f} CPU-s) -> denoised {reach}", flush=True)
-    spp_eq, spp_interp = equal_quality_spp(sweep, m_raw["psnr"])
-    if spp_eq is None:
-        print(f"{renderer}: no swept spp reaches the raw {args.raw_spp}-spp PSNR {m_raw['psnr']:.2f} dB when denoised; "
-              "ratio not defined (extend --sweep)")
-        return
-    # warm timings of the two renders compared (kernels compiled and caches filled by the sweep), alternated,
-    # the least of --repeat each (other jobs on the machine only ever add time)
-    raw_t, den_t = [], []
+            for method, (sweep, _) in results.items():
+                _, interp = equal_quality_spp(sweep, target)
+                if interp is None:
+                    reach = "not reached"
+                elif sweep[0][1] >= target:  # already at the sweep's lowest spp: a bound only
+                    reach = f"<= {sweep[0][0]} spp (>= {spp / sweep[0][0]:.1f}x fewer)"
+                else:
+                    reach = f"{interp:.1f} spp ({spp / interp:.1f}x fewer)"
+                print(f"  raw {spp:>4} spp {target:6.2f} dB ({c_s:.1f} CPU-s) -> {method} {reach}", flush=True)
+    equal = {}
+    for method, (sweep, _) in results.items():
+        spp_eq, spp_interp = equal_quality_spp(sweep, m_raw["psnr"])
+        if spp_eq is None:
+            print(f"{renderer} {method}: no swept spp reaches the raw {args.raw_spp}-spp PSNR {m_raw['psnr']:.2f} dB "
+                  "when denoised; ratio not defined (extend --sweep)")
+        else:
+            equal[method] = (spp_eq, spp_interp)
+    # warm timings of the renders compared (kernels compiled and caches filled by the sweep), alternated, the
+    # least of --repeat each (other jobs on the machine only ever add time)
+    timings: dict[str, list] = {"none": [], **{m: [] for m in equal}}
     for _ in range(args.repeat):
-        raw_t.append(render(args.raw_spp, 1, "none")[1:])
-        den_t.append(render(spp_eq, 1, "oidn")[1:])
-    (c_raw_warm, w_raw_warm), (c_den_warm, w_den_warm) = min(raw_t), min(den_t)
-    m_eq = figures[spp_eq]
-    print(f"{renderer}: denoised reaches the raw {args.raw_spp}-spp PSNR ({m_raw['psnr']:.2f} dB) at {spp_eq} spp "
-          f"({m_eq['psnr']:.2f} dB; interpolated {spp_interp:.0f} spp): {args.raw_spp / spp_eq:.1f}x fewer samples")
-    print(f"{renderer}: high band at equal PSNR: kept {m_eq['kept']:.3f} (raw {m_raw['kept']:.3f}), "
-          f"hp PSNR {m_eq['hp_psnr']:.2f} dB (raw {m_raw['hp_psnr']:.2f}), power {m_eq['hp_power']:.3f} "
-          f"(raw {m_raw['hp_power']:.3f})")
-    print(f"{renderer}: CPU-seconds per pair (warm): raw {args.raw_spp} spp {c_raw_warm:.2f} ({w_raw_warm:.2f} s wall), "
-          f"denoised {spp_eq} spp {c_den_warm:.2f} ({w_den_warm:.2f} s wall): ratio {c_raw_warm / c_den_warm:.2f}x "
-          f"(goal >= 4x)", flush=True)
+        timings["none"].append(render(args.raw_spp, 1, "none")[1:])
+        for method, (spp_eq, _) in equal.items():
+            timings[method].append(render(spp_eq, 1, method)[1:])
+    c_raw_warm, w_raw_warm = min(timings["none"])
+    print(f"{renderer}: raw {args.raw_spp} spp: {m_raw['psnr']:.2f} dB, CPU-s per pair (warm) {c_raw_warm:.2f} "
+          f"({w_raw_warm:.2f} s wall)")
+    for method, (spp_eq, spp_interp) in equal.items():
+        c_den_warm, w_den_warm = min(timings[method])
+        m_eq = results[method][1][spp_eq]
+        print(f"{renderer} {method}: reaches the raw {args.raw_spp}-spp PSNR ({m_raw['psnr']:.2f} dB) at {spp_eq} spp "
+              f"({m_eq['psnr']:.2f} dB; interpolated {spp_interp:.0f} spp): {args.raw_spp / spp_eq:.1f}x fewer samples")
+        print(f"{renderer} {method}: high band at equal PSNR: kept {m_eq['kept']:.3f} (raw {m_raw['kept']:.3f}), "
+              f"hp PSNR {m_eq['hp_psnr']:.2f} dB (raw {m_raw['hp_psnr']:.2f}), power {m_eq['hp_power']:.3f} "
+              f"(raw {m_raw['hp_power']:.3f})")
+        print(f"{renderer} {method}: CPU-seconds per pair (warm): raw {args.raw_spp} spp {c_raw_warm:.2f}, denoised "
+              f"{spp_eq} spp {c_den_warm:.2f} ({w_den_warm:.2f} s wall): ratio {c_raw_warm / c_den_warm:.2f}x "
+              f"(goal >= 4x)", flush=True)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -179,6 +194,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--curve", action="store_true",
                    help="also render raw at the swept spp: the denoised spp of equal PSNR at each quality level")
     p.add_argument("--repeat", type=int, default=2, help="warm timings of the two compared renders (default 2)")
+    p.add_argument("--methods", type=lambda s: s.split(","), default=["oidn", "oidn-demodulated"],
+                   help="render.denoise values compared, comma separated (default oidn,oidn-demodulated)")
     p.add_argument("--hdri", default="studio", help="builtin HDRI name (default studio: high frequency)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)

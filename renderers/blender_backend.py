@@ -29,7 +29,10 @@ scene sync three more times):
    one-emission-render-per-pass formulation sample for sample (tests/test_pair_throughput.py).
 
 With ``render.denoise = "oidn"`` the beauty render runs Cycles' built-in Intel Open Image Denoise (albedo +
-normal guides, ``renderers.blender_adapter.set_denoising``); the auxiliary render never does.
+normal guides, ``renderers.blender_adapter.set_denoising``); the auxiliary render never does. With
+``"oidn-demodulated"`` Cycles does not denoise: the auxiliary render also writes the normal-mapped shading normal
+and the specular albedo (``GUIDE_AOVS``), and the beauty is denoised afterwards as Mitsuba's, divided by the
+shading model of renderers/denoise.py (OIDN on the CPU through ``mitsuba-oidn``).
 
 The material textures come from the per-scan cache of ``renderers.material.material_textures``.
 
@@ -53,6 +56,7 @@ from pathlib import Path
 import numpy as np
 
 from renderers import blender_adapter as ba
+from renderers.denoise import DEMODULATED
 from renderers.material import material_textures
 from renderers.passes import RenderPasses, aux_spp, normalise_normals
 from renderers.scan import Scan
@@ -152,6 +156,9 @@ def _front_only(tree, geo, value_socket):
 
 
 AUX_AOVS = ("albedo", "mask", "normal")  # colour AOVs of the auxiliary render
+# and, only with render.denoise = "oidn-demodulated", the shading model's inputs: the shading normal *with* the
+# normal map (the denoiser's guide; never a target) and the specular albedo k_s
+GUIDE_AOVS = ("guide_normal", "ks")
 
 
 def _first_hit_aovs(tree, geo, images) -> None:
@@ -168,6 +175,27 @@ def _first_hit_aovs(tree, geo, images) -> None:
     ba.link(tree, _front_only(tree, geo, geo.outputs["Normal"]), pick.inputs[0])
     ba.link(tree, back.outputs["Vector"], pick.inputs[1])
     ba.aov_output(tree, "normal", pick.outputs["Vector"])
+
+
+def _guide_aovs(tree, geo, images) -> None:
+    """:data:`GUIDE_AOVS`: the Normal Map node's normal (the plain shading normal for a flat map) on front faces,
+    ``True Normal`` on back faces, and the specular texture (0 on back faces)."""
+    shading = geo.outputs["Normal"]
+    if "normal" in images:
+        t_nmap = ba.image_texture(tree, images["normal"])
+        nmap = ba.new_node(tree, "ShaderNodeNormalMap", space="TANGENT", uv_map="UVMap")
+        nmap.inputs[ba.NORMALMAP_STRENGTH].default_value = 1.0
+        ba.link(tree, t_nmap.outputs["Color"], nmap.inputs[ba.NORMALMAP_COLOR])
+        shading = nmap.outputs["Normal"]
+    back = ba.new_node(tree, "ShaderNodeVectorMath", operation="SCALE")
+    ba.link(tree, geo.outputs["True Normal"], back.inputs[0])
+    ba.link(tree, geo.outputs["Backfacing"], back.inputs["Scale"])
+    pick = ba.new_node(tree, "ShaderNodeVectorMath", operation="ADD")
+    ba.link(tree, _front_only(tree, geo, shading), pick.inputs[0])
+    ba.link(tree, back.outputs["Vector"], pick.inputs[1])
+    ba.aov_output(tree, "guide_normal", pick.outputs["Vector"])
+    t_spec = ba.image_texture(tree, images["specular"])
+    ba.aov_output(tree, "ks", _front_only(tree, geo, t_spec.outputs["Color"]))
 
 
 SHADOW_COS_FLOOR = 1e-4  # 1/cos is capped here; a sample with N·l below it contributes N·l / 1e-4 < 1
@@ -209,13 +237,16 @@ def _shadow_surface(tree, geo, light_b: np.ndarray):
     return diffuse.outputs["BSDF"]
 
 
-def _aux_material(tree, images, light_b: np.ndarray | None) -> None:
+def _aux_material(tree, images, light_b: np.ndarray | None, guide: bool = False) -> None:
     """The auxiliary render's material: the first-hit AOVs (:func:`_first_hit_aovs`) and, as its Combined
     colour, the shadow surface for the sun along ``light_b`` (Blender frame), or without the shadow pass an
-    unlit diffuse surface (black). On a transparent film the Combined alpha is the coverage either way."""
+    unlit diffuse surface (black). On a transparent film the Combined alpha is the coverage either way. With
+    ``guide`` also :data:`GUIDE_AOVS`."""
     out = ba.material_output(tree)
     geo = ba.new_node(tree, "ShaderNodeNewGeometry")
     _first_hit_aovs(tree, geo, images)
+    if guide:
+        _guide_aovs(tree, geo, images)
     if light_b is None:  # unlit (no sun, black world), opaque: a zero emission would be dropped as transparent
         surface = ba.new_node(tree, "ShaderNodeBsdfDiffuse").outputs["BSDF"]
     else:
@@ -271,7 +302,7 @@ def build_scene(scene: Scene, scan: Scan, env: np.ndarray, aux: bool = True,
         images["mask"] = ba.float_image("mask", tex.skin_mask)
         light_b = None if shadow_light_dir is None else WORLD_TO_BLENDER @ np.asarray(shadow_light_dir, np.float64)
         materials["aux"] = ba.new_material("aux")
-        _aux_material(materials["aux"].node_tree, images, light_b)
+        _aux_material(materials["aux"].node_tree, images, light_b, guide=scene.render.denoise == DEMODULATED)
         ba.disable_emission_sampling(materials["aux"])
         if light_b is not None:
             sun = ba.sun_light("key_light", light_b, math.pi)
@@ -358,8 +389,9 @@ def render(scene: Scene, scan: Scan, env: np.ndarray, shadow_light_dir: np.ndarr
                     bl_scene.collection.objects.link(data["sun"])
                 path = Path(tmp) / "aux.exr"
                 ba.configure_exr_output(bl_scene, path)
-                ba.set_color_aovs(bl_scene, AUX_AOVS)
-                files = ba.write_aovs_to(bl_scene, Path(tmp), AUX_AOVS)
+                names = AUX_AOVS + (GUIDE_AOVS if r.denoise == DEMODULATED else ())
+                ba.set_color_aovs(bl_scene, names)
+                files = ba.write_aovs_to(bl_scene, Path(tmp), names)
                 ba.render_still()
                 out["aux"] = ba.read_rgba_exr(path)
                 out.update({name: ba.read_rgba_exr(file) for name, file in files.items()})
@@ -369,9 +401,16 @@ def render(scene: Scene, scan: Scan, env: np.ndarray, shadow_light_dir: np.ndarr
     for name in ("aux", *AUX_AOVS):
         out.setdefault(name, blank)
     alpha = np.clip(out["aux"][..., 3], 0.0, 1.0)
+    image = out["image"][..., :3].astype(np.float32)
+    albedo = out["albedo"][..., :3].astype(np.float32)
+    if aux and r.denoise == DEMODULATED:  # the beauty only, after both renders; the targets stay as rendered
+        from renderers.denoise import demodulated_beauty
+
+        image = demodulated_beauty(image, albedo, out["ks"][..., :3], out["guide_normal"][..., :3] @ WORLD_TO_BLENDER,
+                                   alpha, scene, env, material_textures(scan).alpha)
     return RenderPasses(
-        image=out["image"][..., :3].astype(np.float32),
-        albedo=out["albedo"][..., :3].astype(np.float32),
+        image=image,
+        albedo=albedo,
         mask=out["mask"][..., 0].astype(np.float32),
         alpha=alpha.astype(np.float32),
         normal=normalise_normals(out["normal"][..., :3] @ WORLD_TO_BLENDER, alpha),  # n = C^T n_b for row vectors

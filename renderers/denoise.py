@@ -1,4 +1,5 @@
-"""Denoising of the beauty pass (``render.denoise = "oidn"``; docs/rendering.md, "Denoising").
+"""Denoising of the beauty pass (``render.denoise = "oidn"`` or ``"oidn-demodulated"``; docs/rendering.md,
+"Denoising").
 
 Only the beauty image is ever denoised. The albedo, mask, alpha, normal and shadow passes are the training
 targets and guides and stay exactly what the first-hit render returned (with denoising on or off, at the same
@@ -12,6 +13,12 @@ seed, they are identical: tests/test_denoise.py).
   normal-mapped shading normal.
   With a CUDA variant of Mitsuba (``cuda_*``) it uses OptiX instead (``mi.OptixDenoiser``, normals in the
   sensor frame); that branch cannot run on the CPU-only machines this toolkit is tested on.
+- ``"oidn-demodulated"`` (:func:`denoise_demodulated`): the same denoiser on the *ratio* of the beauty to a
+  noise-free shading model of the first-hit passes (:func:`shading_model`: albedo x unshadowed irradiance at
+  the normal-mapped normal + specular albedo x unshadowed GGX highlight from the map's brightest pixels), then
+  multiplied back by that model. The model carries the high band (albedo pores, normal-map pores, their
+  specular sparkle) exactly; the denoiser only sees visibility and inter-reflection, which are smooth. With an
+  identity denoiser the result is the raw beauty again (the division is undone exactly).
 """
 
 from __future__ import annotations
@@ -21,6 +28,24 @@ import logging
 import numpy as np
 
 log = logging.getLogger(__name__)
+
+DEMODULATED = "oidn-demodulated"
+# Shading model of "oidn-demodulated" (measured, synthetic head 128 px, studio, 64 spp, skin PSNR against 1024
+# spp: albedo-only demodulation 41.5 dB, the diffuse model alone 41.9, + the specular of the 64 brightest pixels
+# of the 64-row map 45.0, of 256 pixels 45.0, a split-sum prefiltered specular table instead 43.6):
+IRRADIANCE_ROWS = 32  # the map reduced to 32 rows (energy preserving) for the irradiance table ...
+IRRADIANCE_TABLE_ROWS = 32  # ... tabulated over a 32 x 64 grid of normals, looked up bilinearly
+HIGHLIGHT_ROWS = 64  # the map reduced to 64 rows (2.8 deg pixels) ...
+HIGHLIGHT_PIXELS = 64  # ... and its brightest pixels (by radiance x solid angle) for the specular term
+# The pixel-averaged normal is shorter than 1 where the normal map varies inside the pixel; the highlight there is
+# the average over those normals, wider than the lobe at their mean. Toksvig's correction, with the per-axis slope
+# variance 1 - |n| and alpha^2 = 2 sigma^2 (Beckmann's slopes): alpha_eff^2 = alpha^2 + 2 (1 - |n|) / |n|.
+# Measured (same head, 128 px, 16 / 64 spp): 41.1 / 44.9 dB without it (high band kept 1.07 / 1.03: the model's
+# pores too sharp), 42.8 / 45.8 dB with it (kept 1.01 / 1.01); factor 1: 42.2 / 45.7, factor 4: 42.9 / 45.6.
+TOKSVIG = 2.0
+# OIDN's filter quality for the ratio (whose detail the model holds): "High" as for "oidn"; "Fast" costs a third
+# (256 px: 0.17 against 0.59 CPU-s) and lost 0.9 dB at 16 spp, 1.0 dB at 64 spp (256 px, against 1024 spp).
+DEMODULATED_QUALITY = "High"
 
 OIDN_PACKAGE = "mitsuba-oidn>=0.1.2,<0.2"
 # The first-hit guides are box-filtered texture lookups and normals, not Monte Carlo estimates: OIDN's "clean
@@ -36,7 +61,8 @@ def _guides(albedo: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, np.ndar
     return a, n
 
 
-def oidn_cpu(image: np.ndarray, albedo: np.ndarray, normal: np.ndarray, clean_aux: bool = CLEAN_AUX) -> np.ndarray:
+def oidn_cpu(image: np.ndarray, albedo: np.ndarray, normal: np.ndarray, clean_aux: bool = CLEAN_AUX,
+             quality: str = "High") -> np.ndarray:
     """(H, W, 3) float32: ``image`` (linear HDR radiance) denoised by OIDN on the CPU with albedo + normal guides.
 
     The guides are taken as noise-free (``clean_aux``, :data:`CLEAN_AUX`): the first-hit passes carry no path
@@ -49,7 +75,8 @@ def oidn_cpu(image: np.ndarray, albedo: np.ndarray, normal: np.ndarray, clean_au
         raise RuntimeError(f"render.denoise 'oidn' needs the OIDN binding: pip install '{OIDN_PACKAGE}'") from exc
     color = np.ascontiguousarray(np.maximum(np.nan_to_num(image, nan=0.0, posinf=0.0), 0.0), np.float32)
     a, n = _guides(albedo, normal)
-    out = mitsuba_oidn.denoise(color, a, n, hdr=True, clean_aux=bool(clean_aux), quality=mitsuba_oidn.Quality.High)
+    out = mitsuba_oidn.denoise(color, a, n, hdr=True, clean_aux=bool(clean_aux),
+                               quality=getattr(mitsuba_oidn.Quality, quality))
     return np.asarray(out, np.float32).reshape(color.shape)
 
 
@@ -65,10 +92,136 @@ def optix_cuda(mi, image: np.ndarray, albedo: np.ndarray, normal: np.ndarray, wo
 
 
 def denoise_beauty(image: np.ndarray, albedo: np.ndarray, normal: np.ndarray, *, mi=None,
-                   world_to_sensor: np.ndarray | None = None) -> np.ndarray:
+                   world_to_sensor: np.ndarray | None = None, quality: str = "High") -> np.ndarray:
     """The beauty ``image`` denoised with the albedo + world-space normal guides: OptiX when ``mi`` (the mitsuba
-    module) runs a CUDA variant and ``world_to_sensor`` is given, else OIDN on the CPU."""
+    module) runs a CUDA variant and ``world_to_sensor`` is given, else OIDN on the CPU at ``quality``."""
     if mi is not None and world_to_sensor is not None and mi.variant().startswith("cuda"):
         log.debug("denoising with OptiX (%s)", mi.variant())
         return optix_cuda(mi, image, albedo, normal, world_to_sensor)
-    return oidn_cpu(image, albedo, normal)
+    return oidn_cpu(image, albedo, normal, quality=quality)
+
+
+def view_directions(camera) -> np.ndarray:
+    """(H, W, 3) float64: world-space unit vectors from each pixel centre's surface point toward the camera
+    (``camera``: :class:`renderers.scene.CameraSpec`, OpenCV pinhole)."""
+    k = camera.K_array
+    w, h = int(camera.width), int(camera.height)
+    xs, ys = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    d = np.stack([(xs - k[0, 2]) / k[0, 0], (ys - k[1, 2]) / k[1, 1], np.ones_like(xs)], axis=-1)
+    d = d @ camera.camera_to_world_array[:3, :3].T
+    return -d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def _map_samples(env: np.ndarray, env_to_world: np.ndarray, rows: int) -> tuple[np.ndarray, np.ndarray]:
+    """World directions (M, 3) and radiance x solid angle (M, C) of the map's pixels, reduced to ``rows``."""
+    from hdri.sphere import check_rotation, pixel_directions, pixel_solid_angles, reduce_equirect
+
+    img = reduce_equirect(env, rows)
+    h, w = img.shape[:2]
+    dirs = pixel_directions(h, w).reshape(-1, 3) @ check_rotation(env_to_world).T
+    power = (img * pixel_solid_angles(h, w)[:, None, None]).reshape(h * w, -1)
+    return dirs, power
+
+
+def _smith_g1(cos: np.ndarray, alpha2: float) -> np.ndarray:
+    return 2.0 * cos / (cos + np.sqrt(alpha2 + (1.0 - alpha2) * cos * cos))
+
+
+def ggx_highlight(normal: np.ndarray, view: np.ndarray, dirs: np.ndarray, power: np.ndarray,
+                  alpha_ggx: float | np.ndarray, chunk: int = 4096) -> np.ndarray:
+    """(P, C): ``sum_j power_j D(h_j) G(l_j, v) / (4 n.v)`` over the lights ``dirs`` (M, 3), unshadowed, at
+    unit ``normal`` and ``view`` (P, 3): the single-scattering GGX lobe of renderers/material.py without its
+    ``k_s`` (``f cos = k_s D G / (4 n.v)``), 0 where ``n.l <= 0``. ``alpha_ggx``: one value or one per pixel (P,)."""
+    a2_all = np.broadcast_to(np.asarray(alpha_ggx, np.float64) ** 2, (normal.shape[0],))[:, None]
+    out = np.zeros((normal.shape[0], power.shape[1]))
+    for s in range(0, normal.shape[0], chunk):
+        n, v, a2 = normal[s : s + chunk], view[s : s + chunk], a2_all[s : s + chunk]
+        nv = np.maximum(np.sum(n * v, axis=-1), 1e-4)[:, None]
+        nl = n @ dirs.T
+        half_len = np.sqrt(np.maximum(2.0 + 2.0 * (v @ dirs.T), 1e-12))  # |l + v|
+        nh = (nl + nv) / half_len
+        d = a2 / (np.pi * (nh * nh * (a2 - 1.0) + 1.0) ** 2)
+        g = _smith_g1(np.maximum(nl, 0.0), a2) * _smith_g1(nv, a2)
+        out[s : s + chunk] = np.where(nl > 0.0, d * g / (4.0 * nv), 0.0) @ power
+    return out
+
+
+def shading_model(albedo: np.ndarray, specular: np.ndarray, normal: np.ndarray, view: np.ndarray, env: np.ndarray,
+                  env_to_world: np.ndarray, alpha_ggx: float, normal_length: np.ndarray | None = None
+                  ) -> np.ndarray:
+    """(H, W, 3) float32: a noise-free, unshadowed model of the beauty at every pixel (the denominator of
+    ``"oidn-demodulated"``): ``albedo · E(n) / π + specular · highlight(n, v)`` with ``E`` the map's irradiance
+    at the (normal-mapped) shading ``normal`` (tabulated over :data:`IRRADIANCE_TABLE_ROWS` rows of normals from
+    the map reduced to :data:`IRRADIANCE_ROWS` rows) and ``highlight`` the GGX lobe (:func:`ggx_highlight`) of
+    the :data:`HIGHLIGHT_PIXELS` brightest pixels of the map reduced to :data:`HIGHLIGHT_ROWS` rows, its lobe
+    widened by :data:`TOKSVIG` where ``normal_length`` (the pixel-averaged normal's length, (H, W)) is < 1. No
+    visibility, no inter-reflection: those stay in the ratio that the denoiser sees. Radiance without exposure,
+    the map placed by ``env_to_world``; 0 where ``normal`` is 0 (nothing hit)."""
+    from hdri.sphere import direction_to_uv, pixel_directions, reduce_equirect, sample_bilinear
+
+    shape = normal.shape
+    env = reduce_equirect(np.asarray(env, np.float64), HIGHLIGHT_ROWS)  # once; the irradiance rows from it
+    n = np.asarray(normal, np.float64).reshape(-1, 3)
+    v = np.asarray(view, np.float64).reshape(-1, 3)
+    dirs, power = _map_samples(env, env_to_world, IRRADIANCE_ROWS)
+    rows = IRRADIANCE_TABLE_ROWS
+    grid = pixel_directions(rows, 2 * rows).reshape(-1, 3)  # a world-frame table over normals
+    table = (np.maximum(grid @ dirs.T, 0.0) @ power).reshape(rows, 2 * rows, -1) / np.pi
+    irradiance = sample_bilinear(table, *direction_to_uv(n))
+    dirs, power = _map_samples(env, env_to_world, HIGHLIGHT_ROWS)
+    top = np.argsort(-power.sum(axis=1), kind="stable")[:HIGHLIGHT_PIXELS]
+    alpha = float(alpha_ggx)
+    if normal_length is not None:
+        ell = np.clip(np.asarray(normal_length, np.float64).reshape(-1), 1e-3, 1.0)
+        alpha = np.sqrt(alpha**2 + TOKSVIG * (1.0 - ell) / ell)
+    highlight = ggx_highlight(n, v, dirs[top], power[top], alpha)
+    hit = (np.sum(n * n, axis=-1) > 0.5)[:, None]
+    model = np.where(hit, np.asarray(albedo, np.float64).reshape(-1, 3) * irradiance
+                     + np.asarray(specular, np.float64).reshape(-1, 3) * highlight, 0.0)
+    return model.reshape(shape).astype(np.float32)
+
+
+def demodulated(image: np.ndarray, model: np.ndarray, coverage: np.ndarray, denoise) -> np.ndarray:
+    """``denoise(ratio, guide) · F`` with ``ratio = image / F``: ``F`` is the shading ``model`` where the surface
+    covers the pixel (floored at 1e-3 of its median there, so that unlit pixels do not blow noise up), blended
+    by ``coverage`` with that median for the background (whose ratio is then the radiance on the skin's
+    scale); ``guide`` is the coverage as OIDN's albedo (the model already holds the albedo's detail). An
+    identity ``denoise`` returns ``image`` up to float rounding. Without covered pixels: ``denoise(image,
+    None)``."""
+    cov = np.clip(np.asarray(coverage, np.float32), 0.0, 1.0)[..., None]
+    covered = (cov[..., 0] > 0.5) & np.all(model > 0.0, axis=-1)
+    if not covered.any():
+        return denoise(image, None)
+    scale = np.median(model[covered], axis=0).astype(np.float32)
+    factor = cov * np.maximum(model, np.float32(1e-3) * scale) + (1.0 - cov) * scale
+    ratio = (np.asarray(image, np.float32) / factor).astype(np.float32)
+    guide = np.ascontiguousarray(np.repeat(cov, 3, axis=-1), np.float32)
+    return (denoise(ratio, guide) * factor).astype(np.float32)
+
+
+def denoise_demodulated(image: np.ndarray, model: np.ndarray, coverage: np.ndarray, normal: np.ndarray, *,
+                        mi=None, world_to_sensor: np.ndarray | None = None) -> np.ndarray:
+    """``render.denoise = "oidn-demodulated"``: :func:`demodulated` with :func:`denoise_beauty` (OIDN on the
+    CPU, OptiX with a CUDA Mitsuba) guided by the coverage and the normal-mapped ``normal``."""
+
+    def run(x: np.ndarray, guide: np.ndarray | None) -> np.ndarray:
+        albedo = np.ones_like(x) if guide is None else guide
+        return denoise_beauty(x, albedo, normal, mi=mi, world_to_sensor=world_to_sensor, quality=DEMODULATED_QUALITY)
+
+    return demodulated(image, model, coverage, run)
+
+
+def demodulated_beauty(image: np.ndarray, albedo: np.ndarray, specular: np.ndarray, guide_normal_sum: np.ndarray,
+                       alpha: np.ndarray, scene, env: np.ndarray, alpha_ggx: float, *, mi=None,
+                       world_to_sensor: np.ndarray | None = None) -> np.ndarray:
+    """Both backends' ``"oidn-demodulated"`` step: the beauty ``image`` (radiance without exposure) denoised
+    through :func:`shading_model` of the first-hit ``albedo``, ``specular`` (k_s) and pixel-averaged
+    normal-mapped normal ``guide_normal_sum`` (world frame, coverage-weighted as rendered; its length gives the
+    Toksvig widening), coverage ``alpha``, for the camera and map placement of ``scene``."""
+    from renderers.passes import normalise_normals
+
+    normal = normalise_normals(guide_normal_sum, alpha)
+    length = np.linalg.norm(np.asarray(guide_normal_sum, np.float64), axis=-1) / np.maximum(alpha, 1e-6)
+    model = shading_model(albedo, specular, normal, view_directions(scene.camera), env,
+                          scene.environment.env_to_world_array, alpha_ggx, normal_length=length)
+    return denoise_demodulated(image, model, alpha, normal, mi=mi, world_to_sensor=world_to_sensor)

@@ -20,9 +20,10 @@
    escapes the scene, else 0 (0 on back faces). The box-filtered film average is the lit fraction of the
    pixel, with no division and so no noise at the terminator (docs/rendering.md); its samples are those of
    ``alpha``.
-4. Denoising (only with ``render.denoise = "oidn"``): the beauty is denoised by Intel Open Image Denoise on the
-   CPU (OptiX with a CUDA variant), guided by the albedo of 2 and the normal-mapped shading normal (an extra AOV
-   of 2 only then, :data:`GUIDE_AOVS`; renderers/denoise.py); the passes of 2 and 3 are never denoised.
+4. Denoising (only with ``render.denoise`` ``"oidn"`` or ``"oidn-demodulated"``): the beauty is denoised by Intel
+   Open Image Denoise on the CPU (OptiX with a CUDA variant), guided by the albedo of 2 and the normal-mapped
+   shading normal (extra AOVs of 2 only then, :data:`GUIDE_AOVS`, with the specular albedo for the demodulated
+   mode's shading model; renderers/denoise.py); the passes of 2 and 3 are never denoised.
 
 The world stays +Y up; cameras are OpenCV (Mitsuba's camera frame is x left, y up, z forward, hence
 the diag(-1, -1, 1) flip). Textures are bound as raw float bitmaps (no colour conversion), bilinear,
@@ -170,12 +171,12 @@ SHADOW_RAY_OFFSET_REL = 1e-6  # shadow-ray origin offset, relative to 1 + max|p|
 AUX_AOVS = ("albedo.R", "albedo.G", "albedo.B", "nn.X", "nn.Y", "nn.Z", "shadow.Y")
 # Only with render.denoise: the denoiser's normal guide, the shading normal *with* the normal map (pores live in
 # the normal map; a guide without them lets the denoiser blur them away). Never a target: ``normal`` stays ``nn``.
-GUIDE_AOVS = ("gn.X", "gn.Y", "gn.Z")
+GUIDE_AOVS = ("gn.X", "gn.Y", "gn.Z", "ks.R", "ks.G", "ks.B")  # ks: the specular albedo k_s (demodulation)
 _first_hit_integrator_class = None
 
 
 def first_hit_integrator(mi, albedo_texture, mask_texture, light_dir_world: np.ndarray | None,
-                         guide: bool = False, normal_texture=None):
+                         guide: bool = False, normal_texture=None, specular2_texture=None):
     """One :class:`mi.SamplingIntegrator` for every first-hit pass (issue 13: one intersection per camera
     sample instead of an ``aov``/``path`` render plus a separate shadow render).
 
@@ -186,7 +187,8 @@ def first_hit_integrator(mi, albedo_texture, mask_texture, light_dir_world: np.n
     toward the camera on back faces, a shadow ray toward ``l`` from the point lifted by only
     ``SHADOW_RAY_OFFSET_REL`` (docs above). With ``guide`` also :data:`GUIDE_AOVS`: the shading normal perturbed
     by ``normal_texture`` (encoded 0.5 n + 0.5, tangent space of the shading frame, as Mitsuba's ``normalmap``
-    BSDF; the plain shading normal when None), for the denoiser.
+    BSDF; the plain shading normal when None), and half of ``specular2_texture`` (the beauty's doubled k_s; 0
+    when None), for the denoiser.
     """
     global _first_hit_integrator_class
     import drjit as dr
@@ -196,11 +198,11 @@ def first_hit_integrator(mi, albedo_texture, mask_texture, light_dir_world: np.n
         class FirstHitIntegrator(mi.SamplingIntegrator):
             variant = mi.variant()
 
-            def __init__(self, props, albedo, mask, light_dir, guide=False, normal_map=None):
+            def __init__(self, props, albedo, mask, light_dir, guide=False, normal_map=None, specular2=None):
                 super().__init__(props)
                 self.albedo, self.mask = albedo, mask
                 self.light = None if light_dir is None else mi.ScalarVector3f([float(x) for x in light_dir])
-                self.guide, self.normal_map = bool(guide), normal_map
+                self.guide, self.normal_map, self.specular2 = bool(guide), normal_map, specular2
 
             def sample(self, scene, sampler, ray, medium=None, active=True):
                 si = scene.ray_intersect(mi.Ray3f(ray), active)
@@ -233,7 +235,10 @@ def first_hit_integrator(mi, albedo_texture, mask_texture, light_dir_world: np.n
                     if self.normal_map is not None:  # as Mitsuba's normalmap BSDF: 2 t - 1 in the shading frame
                         local = dr.normalize(2.0 * mi.Vector3f(self.normal_map.eval(si, front)) - 1.0)
                         g = dr.select(front, dr.normalize(si.sh_frame.to_world(local)), n)
-                    aovs += [g.x, g.y, g.z]
+                    ks = mi.Color3f(0.0)
+                    if self.specular2 is not None:
+                        ks = dr.select(front, 0.5 * self.specular2.eval(si, front), mi.Color3f(0.0))
+                    aovs += [g.x, g.y, g.z, ks.x, ks.y, ks.z]
                 return mi.Spectrum(mask), valid, aovs
 
             def aov_names(self):
@@ -244,7 +249,8 @@ def first_hit_integrator(mi, albedo_texture, mask_texture, light_dir_world: np.n
 
         _first_hit_integrator_class = FirstHitIntegrator
     light = None if light_dir_world is None else np.asarray(light_dir_world, np.float64)
-    return _first_hit_integrator_class(mi.Properties(), albedo_texture, mask_texture, light, guide, normal_texture)
+    return _first_hit_integrator_class(mi.Properties(), albedo_texture, mask_texture, light, guide, normal_texture,
+                                       specular2_texture)
 
 
 def render_first_hit(scene: Scene, scan: Scan, light_dir_world: np.ndarray | None) -> dict[str, np.ndarray]:
@@ -262,7 +268,8 @@ def render_first_hit(scene: Scene, scan: Scan, light_dir_world: np.ndarray | Non
     })
     guide = r.denoise != "none"
     integrator = first_hit_integrator(mi, tex["diffuse"], tex["mask"], light_dir_world, guide=guide,
-                                      normal_texture=tex["normal"] if guide else None)
+                                      normal_texture=tex["normal"] if guide else None,
+                                      specular2_texture=tex["specular2"] if guide else None)
     mi.render(aux_scene, integrator=integrator, seed=int(r.seed) + 1, spp=spp)
     ch = _channels(aux_scene.sensors()[0].film())
     del aux_scene
@@ -312,12 +319,17 @@ def render(scene: Scene, scan: Scan, env: np.ndarray, shadow_light_dir: np.ndarr
         shadow = np.clip(ch["shadow.Y"], 0.0, 1.0).astype(np.float32)
     albedo = _stack(ch, ("albedo.R", "albedo.G", "albedo.B"))
     normal = normalise_normals(_stack(ch, ("nn.X", "nn.Y", "nn.Z")), alpha)
-    if r.denoise == "oidn":  # the beauty only; the first-hit passes are its guides and stay exact
-        from renderers.denoise import denoise_beauty
+    if r.denoise != "none":  # the beauty only; the first-hit passes are its guides and stay exact
+        from renderers import denoise as dn
 
         world_to_sensor = np.linalg.inv(OPENCV_TO_MITSUBA_CAMERA) @ scene.camera.world_to_camera_array
-        guide_normal = normalise_normals(_stack(ch, GUIDE_AOVS), alpha)
-        image = denoise_beauty(image, albedo, guide_normal, mi=mi, world_to_sensor=world_to_sensor)
+        if r.denoise == dn.DEMODULATED:
+            image = dn.demodulated_beauty(image, albedo, _stack(ch, GUIDE_AOVS[3:]), _stack(ch, GUIDE_AOVS[:3]), alpha,
+                                          scene, env, material_textures(scan).alpha, mi=mi,
+                                          world_to_sensor=world_to_sensor)
+        else:
+            guide_normal = normalise_normals(_stack(ch, GUIDE_AOVS[:3]), alpha)
+            image = dn.denoise_beauty(image, albedo, guide_normal, mi=mi, world_to_sensor=world_to_sensor)
     return RenderPasses(
         image=image,
         albedo=albedo,

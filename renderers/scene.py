@@ -32,9 +32,10 @@ from manifests import atomic_write
 
 Matrix = tuple[tuple[float, ...], ...]
 PIXEL_FILTERS = ("box",)
-# render.denoise: "none" (the default: unbiased Monte Carlo) or "oidn" (Intel Open Image Denoise on the beauty
-# only, guided by albedo + normal; docs/rendering.md, "Denoising").
-DENOISERS = ("none", "oidn")
+# render.denoise: "none" (the default: unbiased Monte Carlo), "oidn" (Intel Open Image Denoise on the beauty
+# only, guided by albedo + normal) or "oidn-demodulated" (OIDN on the beauty divided by a noise-free shading
+# model of the first-hit passes, multiplied back after; docs/rendering.md, "Denoising").
+DENOISERS = ("none", "oidn", "oidn-demodulated")
 # What both backends accept: Cycles' int seed and bounce limit (1024), Blender's largest sample count (2^24).
 MAX_SIZE_PX = 16384
 MAX_SPP = 1 << 24
@@ -193,9 +194,11 @@ class RenderSpec:
     ``subsurface_mm`` > 0 replaces Lambertian diffuse by Cycles' random-walk subsurface scattering with
     mean free paths ``subsurface_mm * (1.0, 0.2, 0.1)`` mm (R, G, B); Blender only (Mitsuba refuses it),
     for production renders; 0 (the default) keeps the shared material.
-    ``denoise`` is ``"none"`` (the default) or ``"oidn"``: the beauty image is denoised by Intel Open Image
-    Denoise with albedo + normal guides (Cycles' built-in OIDN; Mitsuba through ``mitsuba-oidn``); the albedo,
-    mask, alpha, normal and shadow passes are never denoised (docs/rendering.md, "Denoising").
+    ``denoise`` is ``"none"`` (the default), ``"oidn"`` (the beauty image is denoised by Intel Open Image
+    Denoise with albedo + normal guides: Cycles' built-in OIDN; Mitsuba through ``mitsuba-oidn``) or
+    ``"oidn-demodulated"`` (the beauty divided by a noise-free shading model of the first-hit passes is denoised,
+    then multiplied back); the albedo, mask, alpha, normal and shadow passes are never denoised
+    (docs/rendering.md, "Denoising").
     """
 
     spp: int = 64

@@ -1,10 +1,14 @@
-"""render.denoise ("oidn"): validated, opt-in, the beauty only, and it really removes noise.
+"""render.denoise ("oidn", "oidn-demodulated"): validated, opt-in, the beauty only, and it really removes noise.
 
 - The scene field: default "none", unknown values refused by name, written to JSON only when on (scenes without
   a denoiser keep their bytes).
 - OIDN on the CPU (renderers.denoise.oidn_cpu), on a synthetic image whose clean value is known: the noise
   goes, and a sharp albedo edge that the guide shows survives (the high band is not blurred away).
-- Both backends on a procedural head at 64 x 64 px: at 4 spp the denoised beauty is much closer to an
+- "oidn-demodulated": dividing by a shading model and multiplying back is exact (an identity denoiser returns the
+  image; a perfectly smoothing one returns the model's albedo checker with its exact contrast, OIDN within 1 %);
+  the model is physical (a constant map gives albedo x radiance; the GGX highlight of one light conserves energy
+  and peaks at the mirror direction).
+- Both backends and both denoisers on a procedural head at 64 x 64 px: at 4 spp the denoised beauty is much closer to an
   independent 256-spp render (another seed) than the raw one, without a bias of the skin's mean radiance; the
   albedo, mask, alpha, normal and shadow passes are identical with denoising on and off at the same seed.
 """
@@ -33,30 +37,41 @@ def test_denoise_field_default_round_trip_and_refusals():
     default = scene_from_dict(_scene_dict(spp=4))
     assert default.render.denoise == "none"
     assert "denoise" not in scene_to_dict(default)["render"]  # off: the JSON (and any hash of it) is unchanged
-    on = scene_from_dict(_scene_dict(spp=4, denoise="oidn"))
-    assert on.render.denoise == "oidn"
-    again = scene_from_dict(json.loads(json.dumps(scene_to_dict(on))))
-    assert again.render == on.render
+    for method in ("oidn", "oidn-demodulated"):
+        on = scene_from_dict(_scene_dict(spp=4, denoise=method))
+        assert on.render.denoise == method
+        again = scene_from_dict(json.loads(json.dumps(scene_to_dict(on))))
+        assert again.render == on.render
     for bad in ("OIDN", "optix", "", None, True, 1):
         with pytest.raises(SceneError, match="render.denoise must be one of"):
             scene_from_dict(_scene_dict(denoise=bad))
+
+
+def _checker_image(seed: int = 0, shape: float = 8.0):
+    """(checker, albedo, smooth shading, clean = albedo x shading, noisy, +z normals), 64 x 64 px: 8-px albedo
+    squares of contrast 4; unbiased relative noise 1/sqrt(``shape``) shared by the channels."""
+    rng = np.random.default_rng(seed)
+    h = w = 64
+    yy, xx = np.mgrid[0:h, 0:w] / h
+    checker = (((np.arange(w) // 8)[None, :] + (np.arange(h) // 8)[:, None]) % 2).astype(np.float32)
+    albedo = np.stack([0.2 + 0.6 * checker] * 3, axis=-1).astype(np.float32)
+    shading = (0.6 + 0.4 * np.cos(2.0 * xx) * np.cos(1.5 * yy))[..., None].astype(np.float32)
+    clean = albedo * shading
+    noisy = (clean * rng.gamma(shape, 1.0 / shape, (h, w, 1))).astype(np.float32)
+    normal = np.zeros_like(clean)
+    normal[..., 2] = 1.0
+    return checker, albedo, shading, clean, noisy, normal
+
+
+def _contrast(image: np.ndarray, checker: np.ndarray) -> float:
+    return float(image[checker > 0].mean() / image[checker == 0].mean())
 
 
 @pytest.mark.mitsuba
 def test_oidn_removes_noise_and_keeps_a_guided_albedo_edge():
     from renderers.denoise import oidn_cpu
 
-    rng = np.random.default_rng(0)
-    h = w = 64
-    yy, xx = np.mgrid[0:h, 0:w] / h
-    checker = (((np.arange(w) // 8)[None, :] + (np.arange(h) // 8)[:, None]) % 2).astype(np.float32)
-    albedo = np.stack([0.2 + 0.6 * checker] * 3, axis=-1).astype(np.float32)  # 8-px squares, contrast 4
-    shading = (0.6 + 0.4 * np.cos(2.0 * xx) * np.cos(1.5 * yy))[..., None].astype(np.float32)
-    clean = albedo * shading
-    # unbiased, 35 % relative noise shared by the channels (a path tracer's sample weights)
-    noisy = (clean * rng.gamma(8.0, 1.0 / 8.0, (h, w, 1))).astype(np.float32)
-    normal = np.zeros_like(clean)
-    normal[..., 2] = 1.0
+    checker, albedo, _, clean, noisy, normal = _checker_image()  # 35 % noise: a path tracer's sample weights
     out = oidn_cpu(noisy, albedo, normal)
     assert out.shape == clean.shape and out.dtype == np.float32
 
@@ -68,6 +83,80 @@ def test_oidn_removes_noise_and_keeps_a_guided_albedo_edge():
     ratio_clean = clean[checker > 0].mean() / clean[checker == 0].mean()
     ratio_out = out[checker > 0].mean() / out[checker == 0].mean()
     assert abs(ratio_out / ratio_clean - 1.0) < 0.05
+
+
+def test_demodulation_is_undone_exactly_and_keeps_the_albedo_checker():
+    from renderers.denoise import demodulated
+
+    checker, albedo, shading, clean, noisy, _ = _checker_image(1)
+    # a model that knows the albedo but not the shading (a ramp instead of the cosine bumps)
+    model = (albedo * np.linspace(0.5, 1.0, 64, dtype=np.float32)[None, :, None]).astype(np.float32)
+    coverage = np.ones(noisy.shape[:2], np.float32)
+    same = demodulated(noisy, model, coverage, lambda x, guide: x)
+    np.testing.assert_allclose(same, noisy, rtol=1e-6)  # the division is undone exactly
+    # a denoiser that smooths the ratio completely keeps the model's albedo detail exactly: with constant shading
+    # the checker's contrast comes out as the albedo's, 4, however noisy the input
+    flat = (albedo * np.random.default_rng(2).gamma(2.0, 0.5, (64, 64, 1))).astype(np.float32)
+    smooth = demodulated(flat, model, coverage, lambda x, guide: np.full_like(x, x.mean(axis=(0, 1))))
+    assert _contrast(smooth / model * albedo, checker) == pytest.approx(4.0, rel=1e-6)
+    assert _contrast(smooth, checker) == pytest.approx(_contrast(model, checker), rel=1e-6)
+    # nothing covered: the image is denoised as it is
+    assert demodulated(noisy, model, np.zeros_like(coverage), lambda x, guide: x * 0 + 1).max() == 1
+
+
+@pytest.mark.mitsuba
+def test_oidn_demodulated_keeps_the_checker_contrast_and_removes_noise():
+    from renderers.denoise import denoise_demodulated
+
+    checker, albedo, shading, clean, noisy, normal = _checker_image(3)
+    model = (albedo * np.linspace(0.5, 1.0, 64, dtype=np.float32)[None, :, None]).astype(np.float32)
+    out = denoise_demodulated(noisy, model, np.ones(noisy.shape[:2], np.float32), normal)
+
+    def psnr(a):
+        return 10 * np.log10(float(clean.max()) ** 2 / np.mean((a - clean) ** 2))
+
+    assert psnr(out) > psnr(noisy) + 10.0
+    assert abs(_contrast(out, checker) / _contrast(clean, checker) - 1.0) < 0.01  # "oidn": < 5 %
+
+
+def test_shading_model_is_physical():
+    from hdri.sphere import pixel_directions, pixel_solid_angles
+    from renderers.denoise import HIGHLIGHT_ROWS, shading_model
+
+    rng = np.random.default_rng(0)
+    n = rng.normal(size=(300, 1, 3))
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    albedo = rng.uniform(0.1, 0.9, n.shape)
+    zero = np.zeros_like(n)
+    # a constant map of radiance L: irradiance pi L from every normal, the diffuse model albedo x L
+    model = shading_model(albedo, zero, n, n, np.full((32, 64, 3), 2.0), np.eye(3), 0.12)
+    np.testing.assert_allclose(model, 2.0 * albedo, rtol=2e-3)
+    # one light of power phi along l (one pixel of a map at the highlight's resolution): the GGX lobe alone
+    h = HIGHLIGHT_ROWS
+    env = np.zeros((h, 2 * h, 3))
+    env[h // 3, 20] = 500.0
+    l_dir = pixel_directions(h, 2 * h)[h // 3, 20]
+    phi = 500.0 * pixel_solid_angles(h, 2 * h)[h // 3]
+    up = np.cross(l_dir, [0.0, 0.0, 1.0])
+    up /= np.linalg.norm(up)
+    normal = np.cos(0.5) * l_dir + np.sin(0.5) * up  # the light 0.5 rad off the normal
+    bitangent = np.cos(0.5) * up - np.sin(0.5) * l_dir
+    tangent = np.cross(normal, bitangent)
+    # view directions over the normal's hemisphere (midpoint grid in cos theta and phi): sum of highlight x cos
+    # x d omega = phi cos(theta_l) x the lobe's directional albedo, <= 1 (single scattering, no Fresnel)
+    mu = (np.arange(200) + 0.5) / 200
+    az = (np.arange(400) + 0.5) / 400 * 2 * np.pi
+    mm, aa = np.meshgrid(mu, az, indexing="ij")
+    st = np.sqrt(1 - mm**2)
+    view = mm[..., None] * normal + (st * np.cos(aa))[..., None] * bitangent + (st * np.sin(aa))[..., None] * tangent
+    ks = np.ones(view.shape)
+    spec = shading_model(np.zeros_like(view), ks, np.broadcast_to(normal, view.shape).copy(), view, env, np.eye(3),
+                         0.12)[..., 0]
+    energy = float(np.sum(spec * mm) * (1 / 200) * (2 * np.pi / 400))
+    assert 0.9 < energy / (phi * np.cos(0.5)) <= 1.0
+    mirror = 2 * np.cos(0.5) * normal - l_dir
+    peak = view.reshape(-1, 3)[np.argmax(spec)]
+    assert float(peak @ mirror) > np.cos(np.radians(2.0))
 
 
 def _head_scene(spp: int, seed: int, denoise: str) -> tuple[Scene, object, np.ndarray]:
@@ -87,11 +176,12 @@ def _head_scene(spp: int, seed: int, denoise: str) -> tuple[Scene, object, np.nd
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("method", ["oidn", "oidn-demodulated"])
 @pytest.mark.parametrize("renderer", BACKENDS)
-def test_denoised_beauty_is_closer_to_the_reference_and_targets_stay_exact(renderer):
+def test_denoised_beauty_is_closer_to_the_reference_and_targets_stay_exact(renderer, method):
     from renderers.outputs import render_passes
 
-    scene, scan, env = _head_scene(4, 3, "oidn")
+    scene, scan, env = _head_scene(4, 3, method)
     raw = render_passes(dataclasses.replace(scene, render=dataclasses.replace(scene.render, denoise="none")),
                         renderer, scan=scan, env=env)
     den = render_passes(scene, renderer, scan=scan, env=env)
@@ -121,15 +211,16 @@ def test_pairs_scans_denoise_changes_the_image_only(builtin_library, tmp_path):
     assert datagen_main(["-q", "scan", "synth", "--out", str(tmp_path / "scans"), "--count", "1", "--seed", "3",
                          "--texture-size", "64", "--resolution", "32"]) == 0
     runs = {}
-    for name, extra in (("raw", []), ("oidn", ["--denoise", "oidn"])):
+    for name, extra in (("raw", []), ("oidn", ["--denoise", "oidn"]), ("demod", ["--denoise", "oidn-demodulated"])):
         args = ["-q", "pairs", "scans", "--scans", str(tmp_path / "scans"), "--hdri", str(builtin_library), "--out",
                 str(tmp_path / name), "--per-scan", "1", "--resolution", "32", "--spp", "4", "--no-progress",
                 "--eval-subject-fraction", "0", *extra]  # fmt: skip
         assert datagen_main(args) == 0
         (row,) = read_table(tmp_path / name / "manifest.parquet").to_pylist()
         runs[name] = row
-    for key in ("albedo_path", "mask_path", "normal_path", "shadow_mask_path"):
-        a, b = (tmp_path / n / runs[n][key] for n in ("raw", "oidn"))
-        assert a.read_bytes() == b.read_bytes(), key
-    a, b = (tmp_path / n / runs[n]["image_path"] for n in ("raw", "oidn"))
-    assert a.read_bytes() != b.read_bytes()
+    for method in ("oidn", "demod"):
+        for key in ("albedo_path", "mask_path", "normal_path", "shadow_mask_path"):
+            a, b = (tmp_path / n / runs[n][key] for n in ("raw", method))
+            assert a.read_bytes() == b.read_bytes(), key
+        a, b = (tmp_path / n / runs[n]["image_path"] for n in ("raw", method))
+        assert a.read_bytes() != b.read_bytes()

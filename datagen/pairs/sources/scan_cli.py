@@ -9,6 +9,7 @@ import numpy as np
 
 from manifests.cli_types import int_range
 from renderers.registry import RENDERERS
+from renderers.scene import DENOISERS
 
 EPILOG = """\
 examples:
@@ -36,9 +37,10 @@ def register(psub: argparse._SubParsersAction) -> None:
     p.add_argument("--per-view", type=int_range(1, 1000), default=1, help="HDRI samples per view, 1-1000 (default 1)")
     p.add_argument("--renderer", choices=RENDERERS, default="mitsuba")
     p.add_argument("--spp", type=int_range(1, 1 << 24), default=64, help="samples per pixel, >= 1 (default 64)")
-    p.add_argument("--denoise", choices=["none", "oidn"], default="none",
+    p.add_argument("--denoise", choices=list(DENOISERS), default="none",
                    help="denoise the image (never the albedo, mask, normal or shadow targets) with Intel Open Image "
-                        "Denoise: opt-in, see docs/rendering.md 'Denoising' (default none)")
+                        "Denoise, oidn-demodulated: of the image divided by a noise-free shading model: opt-in, see "
+                        "docs/rendering.md 'Denoising' (default none)")
     p.add_argument("--raw-resolution", type=int_range(16, 8192), default=None,
                    help="raw render size before alignment, 16-8192 px (default --resolution)")
     p.add_argument("--keep-raw", action="store_true", help="also keep the unaligned raw passes")
