@@ -1,7 +1,9 @@
 """Denoising as a throughput lever (issue 21, item 4): equal-quality spp and CPU-seconds, both backends.
 
 For each backend, the procedural head (``renderers.synth_scan.synth_head(0)``) under a builtin HDRI, framed like
-``bench/bench_render.py``, all passes of a scan pair (shadow pass on), 3 bounces:
+``bench/bench_render.py``, all passes of a scan pair (shadow pass on, its key light given as the HDRI library's
+``key_light_dir`` column gives it to ``datagen pairs scans``: not recomputed per render, which cost 0.6 CPU-s a
+render on a 512 x 1024 map before and is no part of a pair's cost), 3 bounces:
 
 1. a reference at ``--ref-spp`` (default 4096; another seed than every other render);
 2. the raw (``render.denoise = "none"``) beauty at ``--raw-spp`` (default 256): its PSNR against the reference on
@@ -43,6 +45,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_render import scene_for  # noqa: E402
 
+from hdri.frequency import key_light  # noqa: E402
 from hdri.library import builtin_hdri_dir, load_map  # noqa: E402
 from renderers.outputs import render_passes  # noqa: E402
 from renderers.synth_scan import synth_head  # noqa: E402
@@ -196,16 +199,25 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--repeat", type=int, default=2, help="warm timings of the two compared renders (default 2)")
     p.add_argument("--methods", type=lambda s: s.split(","), default=["oidn", "oidn-demodulated"],
                    help="render.denoise values compared, comma separated (default oidn,oidn-demodulated)")
+    p.add_argument("--demod-quality", choices=["High", "Balanced", "Fast"], default=None,
+                   help="OIDN filter quality of oidn-demodulated (default renderers.denoise.DEMODULATED_QUALITY)")
     p.add_argument("--hdri", default="studio", help="builtin HDRI name (default studio: high frequency)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
+    if args.demod_quality:
+        import renderers.denoise
+
+        renderers.denoise.DEMODULATED_QUALITY = args.demod_quality
+    print(f"oidn-demodulated: OIDN quality {__import__('renderers.denoise').denoise.DEMODULATED_QUALITY}")
     # spp 8, 32, 128 are not perfect squares: Mitsuba's independent sampler (noisier); said once here, not per render
     logging.getLogger("renderers.mitsuba_backend").setLevel(logging.ERROR)
     scan = synth_head(0)
     hdri = builtin_hdri_dir() / f"{args.hdri}.exr"
     env = load_map(hdri)
     base = scene_for(scan, args.size, 16, hdri)
-    base = dataclasses.replace(base, render=dataclasses.replace(base.render, shadow_pass=True))  # a scan pair's passes
+    base = dataclasses.replace(base, render=dataclasses.replace(base.render, shadow_pass=True),  # a scan pair's passes
+                               environment=dataclasses.replace(base.environment,
+                                                               key_light_dir=tuple(key_light(env)[0].tolist())))
     for renderer in args.backends.split(","):
         bench_backend(renderer, args, scan, env, base)
 

@@ -46,6 +46,7 @@ TOKSVIG = 2.0
 # OIDN's filter quality for the ratio (whose detail the model holds): "High" as for "oidn"; "Fast" costs a third
 # (256 px: 0.17 against 0.59 CPU-s) and lost 0.9 dB at 16 spp, 1.0 dB at 64 spp (256 px, against 1024 spp).
 DEMODULATED_QUALITY = "High"
+CROP_MARGIN_PX = 16  # the denoised box: the covered pixels' bounding box widened by this much
 
 OIDN_PACKAGE = "mitsuba-oidn>=0.1.2,<0.2"
 # The first-hit guides are box-filtered texture lookups and normals, not Monte Carlo estimates: OIDN's "clean
@@ -162,7 +163,9 @@ def shading_model(albedo: np.ndarray, specular: np.ndarray, normal: np.ndarray, 
     shape = normal.shape
     env = reduce_equirect(np.asarray(env, np.float64), HIGHLIGHT_ROWS)  # once; the irradiance rows from it
     n = np.asarray(normal, np.float64).reshape(-1, 3)
-    v = np.asarray(view, np.float64).reshape(-1, 3)
+    hit = np.sum(n * n, axis=-1) > 0.5  # only there: the background costs nothing
+    n = n[hit]
+    v = np.asarray(view, np.float64).reshape(-1, 3)[hit]
     dirs, power = _map_samples(env, env_to_world, IRRADIANCE_ROWS)
     rows = IRRADIANCE_TABLE_ROWS
     grid = pixel_directions(rows, 2 * rows).reshape(-1, 3)  # a world-frame table over normals
@@ -172,31 +175,40 @@ def shading_model(albedo: np.ndarray, specular: np.ndarray, normal: np.ndarray, 
     top = np.argsort(-power.sum(axis=1), kind="stable")[:HIGHLIGHT_PIXELS]
     alpha = float(alpha_ggx)
     if normal_length is not None:
-        ell = np.clip(np.asarray(normal_length, np.float64).reshape(-1), 1e-3, 1.0)
+        ell = np.clip(np.asarray(normal_length, np.float64).reshape(-1)[hit], 1e-3, 1.0)
         alpha = np.sqrt(alpha**2 + TOKSVIG * (1.0 - ell) / ell)
     highlight = ggx_highlight(n, v, dirs[top], power[top], alpha)
-    hit = (np.sum(n * n, axis=-1) > 0.5)[:, None]
-    model = np.where(hit, np.asarray(albedo, np.float64).reshape(-1, 3) * irradiance
-                     + np.asarray(specular, np.float64).reshape(-1, 3) * highlight, 0.0)
+    model = np.zeros((hit.size, 3))
+    model[hit] = (np.asarray(albedo, np.float64).reshape(-1, 3)[hit] * irradiance
+                  + np.asarray(specular, np.float64).reshape(-1, 3)[hit] * highlight)
     return model.reshape(shape).astype(np.float32)
 
 
-def demodulated(image: np.ndarray, model: np.ndarray, coverage: np.ndarray, denoise) -> np.ndarray:
-    """``denoise(ratio, guide) · F`` with ``ratio = image / F``: ``F`` is the shading ``model`` where the surface
+def demodulated(image: np.ndarray, model: np.ndarray, coverage: np.ndarray, normal: np.ndarray, denoise) -> np.ndarray:
+    """``denoise(ratio, guide, normal) · F`` with ``ratio = image / F``: ``F`` is the shading ``model`` where the surface
     covers the pixel (floored at 1e-3 of its median there, so that unlit pixels do not blow noise up), blended
     by ``coverage`` with that median for the background (whose ratio is then the radiance on the skin's
     scale); ``guide`` is the coverage as OIDN's albedo (the model already holds the albedo's detail). An
-    identity ``denoise`` returns ``image`` up to float rounding. Without covered pixels: ``denoise(image,
-    None)``."""
+    identity ``denoise`` returns ``image`` up to float rounding. Only the bounding box of the covered pixels,
+    widened by :data:`CROP_MARGIN_PX`, is denoised: farther out the pixel is the map seen directly (no surface,
+    no path-tracing noise but the pixel's own footprint) and stays as rendered. Without covered pixels:
+    ``denoise(image, None, normal)``."""
+    image = np.asarray(image, np.float32)
     cov = np.clip(np.asarray(coverage, np.float32), 0.0, 1.0)[..., None]
     covered = (cov[..., 0] > 0.5) & np.all(model > 0.0, axis=-1)
     if not covered.any():
-        return denoise(image, None)
-    scale = np.median(model[covered], axis=0).astype(np.float32)
+        return denoise(image, None, normal)
+    rows, cols = np.nonzero(cov[..., 0] > 0.0)
+    m = CROP_MARGIN_PX
+    box = (slice(max(rows.min() - m, 0), rows.max() + m + 1), slice(max(cols.min() - m, 0), cols.max() + m + 1))
+    cov, model = cov[box], model[box]
+    scale = np.median(model[covered[box]], axis=0).astype(np.float32)
     factor = cov * np.maximum(model, np.float32(1e-3) * scale) + (1.0 - cov) * scale
-    ratio = (np.asarray(image, np.float32) / factor).astype(np.float32)
+    ratio = np.ascontiguousarray(image[box] / factor, np.float32)
     guide = np.ascontiguousarray(np.repeat(cov, 3, axis=-1), np.float32)
-    return (denoise(ratio, guide) * factor).astype(np.float32)
+    out = image.copy()
+    out[box] = denoise(ratio, guide, np.ascontiguousarray(np.asarray(normal, np.float32)[box])) * factor
+    return out
 
 
 def denoise_demodulated(image: np.ndarray, model: np.ndarray, coverage: np.ndarray, normal: np.ndarray, *,
@@ -204,11 +216,11 @@ def denoise_demodulated(image: np.ndarray, model: np.ndarray, coverage: np.ndarr
     """``render.denoise = "oidn-demodulated"``: :func:`demodulated` with :func:`denoise_beauty` (OIDN on the
     CPU, OptiX with a CUDA Mitsuba) guided by the coverage and the normal-mapped ``normal``."""
 
-    def run(x: np.ndarray, guide: np.ndarray | None) -> np.ndarray:
+    def run(x: np.ndarray, guide: np.ndarray | None, n: np.ndarray) -> np.ndarray:
         albedo = np.ones_like(x) if guide is None else guide
-        return denoise_beauty(x, albedo, normal, mi=mi, world_to_sensor=world_to_sensor, quality=DEMODULATED_QUALITY)
+        return denoise_beauty(x, albedo, n, mi=mi, world_to_sensor=world_to_sensor, quality=DEMODULATED_QUALITY)
 
-    return demodulated(image, model, coverage, run)
+    return demodulated(image, model, coverage, normal, run)
 
 
 def demodulated_beauty(image: np.ndarray, albedo: np.ndarray, specular: np.ndarray, guide_normal_sum: np.ndarray,

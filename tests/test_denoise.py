@@ -86,22 +86,30 @@ def test_oidn_removes_noise_and_keeps_a_guided_albedo_edge():
 
 
 def test_demodulation_is_undone_exactly_and_keeps_the_albedo_checker():
-    from renderers.denoise import demodulated
+    from renderers.denoise import CROP_MARGIN_PX, demodulated
 
-    checker, albedo, shading, clean, noisy, _ = _checker_image(1)
+    checker, albedo, shading, clean, noisy, normal = _checker_image(1)
     # a model that knows the albedo but not the shading (a ramp instead of the cosine bumps)
     model = (albedo * np.linspace(0.5, 1.0, 64, dtype=np.float32)[None, :, None]).astype(np.float32)
     coverage = np.ones(noisy.shape[:2], np.float32)
-    same = demodulated(noisy, model, coverage, lambda x, guide: x)
+    same = demodulated(noisy, model, coverage, normal, lambda x, guide, n: x)
     np.testing.assert_allclose(same, noisy, rtol=1e-6)  # the division is undone exactly
     # a denoiser that smooths the ratio completely keeps the model's albedo detail exactly: with constant shading
     # the checker's contrast comes out as the albedo's, 4, however noisy the input
     flat = (albedo * np.random.default_rng(2).gamma(2.0, 0.5, (64, 64, 1))).astype(np.float32)
-    smooth = demodulated(flat, model, coverage, lambda x, guide: np.full_like(x, x.mean(axis=(0, 1))))
+    smooth = demodulated(flat, model, coverage, normal, lambda x, guide, n: np.full_like(x, x.mean(axis=(0, 1))))
     assert _contrast(smooth / model * albedo, checker) == pytest.approx(4.0, rel=1e-6)
     assert _contrast(smooth, checker) == pytest.approx(_contrast(model, checker), rel=1e-6)
     # nothing covered: the image is denoised as it is
-    assert demodulated(noisy, model, np.zeros_like(coverage), lambda x, guide: x * 0 + 1).max() == 1
+    assert demodulated(noisy, model, np.zeros_like(coverage), normal, lambda x, guide, n: x * 0 + 1).max() == 1
+    # a small covered square: only its box (+ margin) is denoised, the background beyond stays as rendered
+    small = np.zeros_like(coverage)
+    small[40:44, 40:44] = 1.0
+    out = demodulated(noisy, model, small, normal, lambda x, guide, n: np.zeros_like(x) + 7.0 * (n[..., 2:] > 0))
+    box = np.zeros(coverage.shape, bool)
+    box[40 - CROP_MARGIN_PX : 44 + CROP_MARGIN_PX, 40 - CROP_MARGIN_PX : 44 + CROP_MARGIN_PX] = True
+    np.testing.assert_array_equal(out[~box], noisy[~box])
+    assert np.all(out[box] != noisy[box])
 
 
 @pytest.mark.mitsuba
