@@ -47,6 +47,7 @@ from bench_render import scene_for  # noqa: E402
 
 from hdri.frequency import key_light  # noqa: E402
 from hdri.library import builtin_hdri_dir, load_map  # noqa: E402
+from renderers import denoise as dn  # noqa: E402
 from renderers.outputs import render_passes  # noqa: E402
 from renderers.synth_scan import synth_head  # noqa: E402
 
@@ -205,10 +206,8 @@ def main(argv: list[str] | None = None) -> None:
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     if args.demod_quality:
-        import renderers.denoise
-
-        renderers.denoise.DEMODULATED_QUALITY = args.demod_quality
-    print(f"oidn-demodulated: OIDN quality {__import__('renderers.denoise').denoise.DEMODULATED_QUALITY}")
+        dn.DEMODULATED_QUALITY = args.demod_quality
+    print(f"oidn-demodulated: OIDN quality {dn.DEMODULATED_QUALITY}")
     # spp 8, 32, 128 are not perfect squares: Mitsuba's independent sampler (noisier); said once here, not per render
     logging.getLogger("renderers.mitsuba_backend").setLevel(logging.ERROR)
     scan = synth_head(0)

@@ -5,8 +5,9 @@ Only the beauty image is ever denoised. The albedo, mask, alpha, normal and shad
 targets and guides and stay exactly what the first-hit render returned (with denoising on or off, at the same
 seed, they are identical: tests/test_denoise.py).
 
-- Cycles denoises inside its render (its built-in Intel Open Image Denoise, albedo + normal guides from the
-  beauty's own samples, ``renderers.blender_adapter.set_denoising``); nothing here is used for it.
+- ``"oidn"`` with Cycles: Cycles denoises inside its render (its built-in Intel Open Image Denoise, albedo +
+  normal guides from the beauty's own samples, ``renderers.blender_adapter.set_denoising``); nothing here is
+  used for it. ``"oidn-demodulated"`` with Cycles uses :func:`demodulated_beauty` below, as Mitsuba does.
 - Mitsuba: :func:`denoise_beauty` runs OIDN's ``RT`` filter (HDR, clean guides, high quality) on the CPU
   through ``mitsuba-oidn`` (bindings from the Mitsuba project's organisation; its OIDN runs on Dr.Jit's thread
   pool, so the renderer's thread cap also caps the denoiser), guided by the first-hit pass's albedo and its
