@@ -8,7 +8,13 @@ fine views are rendered and detected once per head; "raw" combines the detection
 does by default); a summary of the inner landmarks per seed closes the output. Also printed: the FFHQ crop shift
 at 512² (as tests/test_scan_import_landmarks.py measures it) and its floor, the shift that the designed
 landmarks themselves (lifted onto the surface, not snapped to vertices) already have against the snapped ones.
+With ``--tilt DEG`` the heads are posed in the scan's frame instead (untilted, then pitched, turned and rolled by
+±DEG, ``datagen.head_pose.rotation_xyz`` about the origin; truth posed alike) and ``find_landmarks`` runs as it is
+("after") and without its second pass in the face's frame (``repose_deg`` inf, "before"); each case prints both
+and the pose the first pass estimated. With ``--orientation`` each posed head is also turned into a user form's
+axes (Z up, face toward -Y) and only ``find_orientation`` (what ``datagen scan import`` runs) is checked: it must give the axis turn back.
 Prints figures; no assertion. Run: .venv/bin/python bench/bench_landmark_accuracy.py [--seeds 0 1] [--bias]
+[--tilt 10 [--orientation]]
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ import dataclasses
 import numpy as np
 
 from datagen import scan_landmarks as sl
+from datagen.head_pose import rotation_xyz
 from datagen.landmarks import get_detector
 from renderers.camera import project_points
 from renderers.synth_scan import head_params, landmarks_on_surface, synth_head
@@ -70,12 +77,107 @@ def report(label: str, head, positions_m: np.ndarray) -> np.ndarray:
     return e
 
 
+USER_AXES = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # ours -> Z up, face toward -Y
+
+
+def tilt_cases(deg: float) -> list[tuple[str, tuple[float, float, float]]]:
+    """(label, (pitch, yaw, roll) degrees): untilted, then +-``deg`` about x, y and z."""
+    out = [("0", (0.0, 0.0, 0.0))]
+    for k, name in enumerate(("pitch", "yaw", "roll")):
+        for sign in (1.0, -1.0):
+            a = [0.0, 0.0, 0.0]
+            a[k] = sign * deg
+            out.append((f"{name} {sign * deg:+g}", (a[0], a[1], a[2])))
+    return out
+
+
+def _attempt(scan, opt: sl.LandmarkOptions, det) -> sl.FoundLandmarks | str:
+    """``find_landmarks`` or, where it refuses the scan, the refusal's reason."""
+    try:
+        return sl.find_landmarks(scan, opt, det)
+    except sl.NoFaceError as exc:
+        return str(exc)
+
+
+def inner_errors(found: sl.FoundLandmarks, truth_m: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(found.positions_m - truth_m, axis=1)[17:] * 1000.0
+
+
+def run_tilts(seeds: list[int], deg: float, texture: int, orientation: bool) -> None:
+    """The ``--tilt`` table: per seed and pose, inner 17-67 mean / max before and after the second pass."""
+    det = get_detector("mediapipe")
+    opt = sl.LandmarkOptions()
+    before_opt = dataclasses.replace(opt, repose_deg=float("inf"))
+    rows = []
+    for seed in seeds:
+        head = synth_head(seed, texture_size_px=texture)
+        for label, angles in tilt_cases(deg):
+            r = rotation_xyz(*angles)
+            posed = sl.rotate_scan(head, r)
+            scan = dataclasses.replace(posed, landmarks68_m=None, landmarks68_vertex_ids=None)
+            if orientation:
+                turn = sl.find_orientation(sl.rotate_scan(scan, USER_AXES), opt, det)
+                ok = np.array_equal(turn, USER_AXES.T)
+                print(
+                    f"seed {seed} {label:9s}: find_orientation {'recovered' if ok else 'WRONG ' + str(turn.tolist())}",
+                    flush=True,
+                )
+                continue
+            after = _attempt(scan, opt, det)
+            before = (
+                after if isinstance(after, sl.FoundLandmarks) and after.passes == 1 else _attempt(scan, before_opt, det)
+            )
+            errors = {
+                k: None if isinstance(v, str) else inner_errors(v, posed.landmarks68_m)
+                for k, v in (("before", before), ("after", after))
+            }
+            cells = [
+                f"{k} refused ({v})"
+                if isinstance(v, str)
+                else f"{k} mean {errors[k].mean():.2f} max "
+                f"{errors[k].max():.2f} mm (worst {17 + int(np.argmax(errors[k]))})"
+                for k, v in (("before", before), ("after", after))
+            ]
+            if isinstance(after, sl.FoundLandmarks):
+                pose = after.head_pose
+                cells.append(f"passes {after.passes}; estimated {pose.describe() if pose else 'none'}")
+            print(f"seed {seed} {label:9s}: " + "; ".join(cells), flush=True)
+            rows.append((label, errors))
+    det.close()
+    if orientation:
+        return
+    print("per pose over the seeds, inner 17-67 (mean of the per-head means; largest max; heads refused):")
+    for label, _ in tilt_cases(deg):
+        cells = []
+        for k in ("before", "after"):
+            es = [e[k] for lab, e in rows if lab == label and e[k] is not None]
+            refused = sum(e[k] is None for lab, e in rows if lab == label)
+            got = f"mean {np.mean([e.mean() for e in es]):.2f} max {max(e.max() for e in es):.2f} mm" if es else "-"
+            cells.append(f"{k} {got}" + (f", {refused} refused" if refused else ""))
+        print(f"  {label:9s}: " + "; ".join(cells))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--texture", type=int, default=512, help="texture size of the heads")
     ap.add_argument("--bias", action="store_true", help="print the per-landmark 2D bias table (frontal view)")
+    ap.add_argument(
+        "--tilt",
+        type=float,
+        default=None,
+        metavar="DEG",
+        help="pose the heads by +-DEG about x, y, z and compare find_landmarks with and without its second pass",
+    )
+    ap.add_argument(
+        "--orientation",
+        action="store_true",
+        help="with --tilt: check find_orientation on each posed head (in user axes) instead",
+    )
     args = ap.parse_args()
+    if args.tilt is not None:
+        run_tilts(args.seeds, args.tilt, args.texture, args.orientation)
+        return
     det = get_detector("mediapipe")
     opt = sl.LandmarkOptions()
     summary = []

@@ -27,7 +27,14 @@ Pipeline (:func:`find_landmarks`):
    is snapped to the nearest surface vertex, after :func:`refine_nose` put iBUG 30 on the pronasale, 27 at the
    eyes' height and 28 / 29 evenly on the bridge, and :func:`refine_lower_nose` put 31–35 on the nose's lower
    outline from the surface's curvature (33 the subnasale, 31 / 35 the alar base; :func:`front_field`).
-4. Result (:class:`FoundLandmarks`): OBJ ``v`` indices (``source_vertex_ids``) for scan.json, positions,
+4. *Face frame*: the head's pose in the scan's frame is estimated from the combined landmarks
+   (:func:`datagen.head_pose.head_pose`, a robust similarity fit to a published mean face); a head more than
+   ``LandmarkOptions.repose_deg`` off (user scans sit pitched, turned or rolled by 10-15 degrees after the
+   importer's axis-aligned turn) gets steps 2-3 again on the scan turned upright by that pose, framed on the
+   first pass's landmarks, so the views around the front, the nose refinement's "most forward" and the
+   brow / lip refinement's image axes are the face's; its result is turned back into the scan's frame
+   (a jaw contour point that the first pass found in no view, as for a rolled head, may come from the second).
+5. Result (:class:`FoundLandmarks`): OBJ ``v`` indices (``source_vertex_ids``) for scan.json, positions,
    per-landmark confidence in [0, 1] = (inlier views / fine views) · exp(−(spread / ``SPREAD_SCALE_MM``)²)
    and the cross-view spread (RMS distance of the inliers to their mean, mm). A face that is not plausible
    in 3D (:func:`plausible_face`: eye distance ``EYE_DISTANCE_MM``, sides, mouth below, nose in front) is
@@ -53,6 +60,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from datagen.face_masks import face_region_mask, skin_mask
+from datagen.head_pose import HeadPose, head_pose
 from datagen.landmark_refine import refine_landmarks
 from datagen.landmarks import LandmarkDetector, get_detector
 from manifests.cli_types import InputError
@@ -95,6 +103,7 @@ class LandmarkOptions:
     detector: str = "mediapipe"
     min_views: int = 2  # fine views with a face needed
     refine: bool = True  # put the lips', eyes' and brows' points on their colour regions (datagen.landmark_refine)
+    repose_deg: float = 5.0  # a head posed further off than this (datagen.head_pose) gets a second pass in its frame
 
     def __post_init__(self) -> None:
         if not 64 <= int(self.size_px) <= 4096:
@@ -103,6 +112,8 @@ class LandmarkOptions:
             raise ValueError(f"fill must be in (0.1, 1], got {self.fill}")
         if not self.fine_views or not self.coarse_views:
             raise ValueError("fine_views and coarse_views must not be empty")
+        if not float(self.repose_deg) >= 0.0:
+            raise ValueError(f"repose_deg must be >= 0 (inf: never a second pass), got {self.repose_deg}")
         if not 1 <= int(self.min_views) <= len(self.fine_views):
             raise ValueError(f"min_views must be in [1, {len(self.fine_views)}], got {self.min_views}")
 
@@ -129,7 +140,10 @@ class FoundLandmarks:
     - ``confidence`` (68,) in [0, 1]; ``spread_mm`` (68,): RMS distance of the inlier views to their mean
     - ``views_used`` (68,) int: inlier views per landmark; ``views_with_face``: fine views where a face was found
     - ``views``: the fine renders and ``detections`` their (68, 2) points as combined (refined on textured
-      scans; NaN where a view does not count for a landmark; None where no face), for the masks
+      scans; NaN where a view does not count for a landmark; None where no face), for the masks; their cameras
+      and normals in the scan's frame (after a second pass their ``pitch_deg`` / ``yaw_deg`` are the face's)
+    - ``head_pose``: the pose estimated from the first pass's landmarks (:func:`datagen.head_pose.head_pose`;
+      None for a preset or too few points); ``passes``: 2 when the views were set up again in the face's frame
     """
 
     source_vertex_ids: np.ndarray
@@ -142,6 +156,8 @@ class FoundLandmarks:
     views_with_face: int
     views: tuple[ViewRender, ...] = ()
     detections: tuple[np.ndarray | None, ...] = ()
+    head_pose: HeadPose | None = None
+    passes: int = 1
 
 
 # --------------------------------------------------------------------------- geometry (pure numpy)
@@ -930,8 +946,12 @@ def find_landmarks(scan: Scan, options: LandmarkOptions | None = None, detector:
                    where: str | None = None) -> FoundLandmarks:
     """The 68 iBUG landmarks of ``scan`` (our frame: +Y up, face toward +Z) found on its renders.
 
-    Raises :class:`NoFaceError` (``where`` names the scan, default its folder) when no view shows a face, when
-    fewer than ``options.min_views`` fine views do, or when the face found is implausible for a head.
+    A first pass sets the fine views up in the scan's frame; when the head pose estimated from its landmarks
+    (:func:`datagen.head_pose.head_pose`) is more than ``options.repose_deg`` off, a second pass renders,
+    detects, combines and refines in the face's frame (the scan turned upright by the pose, the result turned
+    back) and its landmarks are returned. Raises :class:`NoFaceError` (``where`` names the scan, default its
+    folder) when no view shows a face, when fewer than ``options.min_views`` fine views do, or when the face
+    found is implausible for a head.
     """
     opt = options or LandmarkOptions()
     det = detector if detector is not None else get_detector(opt.detector)
@@ -954,7 +974,40 @@ def find_landmarks(scan: Scan, options: LandmarkOptions | None = None, detector:
     if coarse is None:
         raise NoFaceError(_where(scan, where), f"no face found in {tried} views of the scan",
                           "landmarks need a human face toward +Z, +Y up; check the orientation or give landmarks68")
-    views = fine_views(scan, coarse, opt, proxy)
+    first = _fine_pass(scan, proxy, coarse, opt, det, where)
+    pose = head_pose(first.combined_m)
+    if pose is not None and pose.angle_deg > float(opt.repose_deg):
+        r = pose.rotation.T  # scan frame -> face frame (points @ r.T)
+        log.info("%s: head pose %s (%.1f deg off); second pass in the face's frame", _where(scan, where),
+                 pose.describe(), pose.angle_deg)
+        frame_pts = first.combined_m[np.all(np.isfinite(first.combined_m), axis=1)] @ r.T
+        try:
+            second = _fine_pass(rotate_scan(scan, r), rotate_scan(proxy, r), frame_pts, opt, det, where)
+        except NoFaceError as exc:  # the first pass found a face: keep it rather than refuse
+            log.warning("%s: second pass in the face's frame failed (%s); first pass kept", _where(scan, where), exc)
+        else:
+            if np.all(np.isfinite(second.combined_m)) or not np.all(np.isfinite(first.combined_m)):
+                _require_all(second.combined_m, scan, where)
+                return dataclasses.replace(_turned_back(second, scan, r), head_pose=pose, passes=2)
+            log.warning("%s: second pass in the face's frame misses landmarks; first pass kept", _where(scan, where))
+    _require_all(first.combined_m, scan, where)
+    return dataclasses.replace(first, head_pose=pose)
+
+
+def _require_all(combined_m: np.ndarray, scan: Scan, where: str | None) -> None:
+    missing = np.flatnonzero(~np.all(np.isfinite(combined_m), axis=1))
+    if missing.size:
+        raise NoFaceError(_where(scan, where), f"landmarks {missing.tolist()[:8]} hit the mesh in no view",
+                          "the face is not a closed surface there; give landmarks68")
+
+
+def _fine_pass(scan: Scan, proxy: Scan, face_points_m: np.ndarray, opt: LandmarkOptions, det: LandmarkDetector,
+               where: str | None) -> FoundLandmarks:
+    """Fine views framed on ``face_points_m``, detected, refined, combined, checked and snapped, in the scan's
+    frame. The inner landmarks must all hit the mesh; a jaw contour point that hits it in no view (a head rolled
+    in the scan's frame puts the chin's points on the other side of the scan's x = nose plane) is NaN in
+    ``combined_m`` (its ``vertex_ids`` entry -1): :func:`find_landmarks` refuses it unless a second pass finds it."""
+    views = fine_views(scan, face_points_m, opt, proxy)
     detections = [_detect(det, view) for view in views]
     if opt.refine and not geometry_only(proxy):  # colour regions need a texture
         detections = refine_views(views, detections)
@@ -963,23 +1016,22 @@ def find_landmarks(scan: Scan, options: LandmarkOptions | None = None, detector:
         raise NoFaceError(_where(scan, where), f"no face found in {len(views) - n_face} of {len(views)} close views "
                           f"(need {opt.min_views})", "check the scan's orientation or give landmarks68")
     combined, spread, used = combine_views(scan, views, detections)
-    missing = np.flatnonzero(~np.all(np.isfinite(combined), axis=1))
-    if missing.size:
-        raise NoFaceError(_where(scan, where), f"landmarks {missing.tolist()[:8]} hit the mesh in no view",
-                          "the face is not a closed surface there; give landmarks68")
+    _require_all(combined[INNER], scan, where)
     reason = plausible_face(combined)
     if reason is None:
         combined = refine_lower_nose(scan, refine_nose(scan, combined))
     if reason is not None:
         raise NoFaceError(_where(scan, where), f"no face found: {reason}", "the scan must be in metres, +Y up, "
                           "face toward +Z; check the units and orientation or give landmarks68")
-    vid = snap_to_vertices(scan, combined)
-    src = vid if scan.source_vertex_ids is None else np.asarray(scan.source_vertex_ids, np.int64)[vid]
-    conf = (used / float(len(views))) * np.exp(-((spread / SPREAD_SCALE_MM) ** 2))
+    found = np.all(np.isfinite(combined), axis=1)
+    vid = np.full(68, -1, np.int64)
+    vid[found] = snap_to_vertices(scan, combined[found])
+    src = vid if scan.source_vertex_ids is None else np.where(found, np.asarray(scan.source_vertex_ids, np.int64)[vid], -1)
+    conf = (used / float(len(views))) * np.exp(-((np.nan_to_num(spread, nan=np.inf) / SPREAD_SCALE_MM) ** 2))
     return FoundLandmarks(
         source_vertex_ids=np.asarray(src, np.int64),
-        vertex_ids=np.asarray(vid, np.int64),
-        positions_m=np.asarray(scan.vertices_m, np.float64)[vid].copy(),
+        vertex_ids=vid,
+        positions_m=np.where(found[:, None], np.asarray(scan.vertices_m, np.float64)[vid], np.nan),
         combined_m=combined,
         confidence=np.clip(conf, 0.0, 1.0),
         spread_mm=spread,
@@ -988,6 +1040,22 @@ def find_landmarks(scan: Scan, options: LandmarkOptions | None = None, detector:
         views=tuple(views),
         detections=tuple(detections),
     )
+
+
+def _turned_back(found: FoundLandmarks, scan: Scan, rotation: np.ndarray) -> FoundLandmarks:
+    """``found`` of ``scan`` turned by ``rotation`` (points @ rotation.T) expressed in ``scan``'s own frame:
+    positions turned back, the views' cameras and normals too (a camera of the turned scene sees the unturned
+    scene through world_to_camera @ [rotation 0; 0 1]); vertex ids, images and detections are unchanged."""
+    r = np.asarray(rotation, np.float64)
+    turn = np.eye(4)
+    turn[:3, :3] = r
+    views = tuple(
+        dataclasses.replace(v, camera=dataclasses.replace(v.camera, world_to_camera=v.camera.world_to_camera_array @ turn),
+                            normal=np.asarray(v.normal) @ r)
+        for v in found.views
+    )
+    pos = np.where(found.vertex_ids[:, None] >= 0, np.asarray(scan.vertices_m, np.float64)[found.vertex_ids], np.nan)
+    return dataclasses.replace(found, positions_m=pos, combined_m=found.combined_m @ r, views=views)
 
 
 def rotate_scan(scan: Scan, rotation: np.ndarray) -> Scan:

@@ -82,6 +82,10 @@ def annotate(folder: Path, *, masks: bool = False, force: bool = False, size_px:
     data = _read_json(json_path)
     data["landmarks68"] = [int(i) for i in found.source_vertex_ids]
     data["landmarks68_confidence"] = [round(float(c), 4) for c in found.confidence]
+    pose = head_pose_note(found)
+    if pose is not None and isinstance(data.get("source"), dict):  # an import record: scan check shows its notes
+        notes = [n for n in data["source"].get("notes", []) if not n.startswith(HEAD_POSE_NOTE)]
+        data["source"]["notes"] = [*notes, pose]
     written = []
     if masks:
         skin_name = MASK_NAME if detect_layout(folder) == "toolkit" else PAPER_MASK
@@ -104,7 +108,21 @@ def annotate(folder: Path, *, masks: bool = False, force: bool = False, size_px:
         "views": len(found.views),
         "masks": written,
         "preset": None if preset is None else preset[0].name,
+        "head_pose": pose,
     }
+
+
+HEAD_POSE_NOTE = "head pose in the scan's frame"
+
+
+def head_pose_note(found: Any) -> str | None:
+    """One line on the head pose that ``find_landmarks`` estimated (None for a preset): its angles against
+    MediaPipe's mean face (datagen.head_pose) and whether the views were set up again in the face's frame."""
+    pose = found.head_pose
+    if pose is None:
+        return None
+    how = "views set up again in the face's frame" if found.passes == 2 else "views in the scan's frame"
+    return f"{HEAD_POSE_NOTE} (landmarks vs a mean face): {pose.describe()}, {pose.angle_deg:.1f} deg off; {how}"
 
 
 @contextlib.contextmanager
@@ -148,6 +166,8 @@ def _run(args: argparse.Namespace) -> int:
             print(f"{folder}: landmarks68 written, confidence mean {s['confidence_mean']:.2f} "
                   f"(min {s['confidence_min']:.2f}), spread median {s['spread_mm_median']:.1f} mm, "
                   f"face in {s['views_with_face']}/{s['views']} views{masks}")
+            if s["head_pose"] is not None:
+                print(f"  {s['head_pose']}")
     return 0
 
 

@@ -588,7 +588,8 @@ def import_scan(source: str | Path, out_dir: str | Path, options: ImportOptions 
 
 
 def source_summary(source: str | dict[str, Any]) -> list[str]:
-    """Lines for ``datagen scan check``: units and transform applied, maps found and their colour handling."""
+    """Lines for ``datagen scan check``: units and transform applied, maps found and their colour handling, and
+    the import record's notes (what was converted or assumed; the head pose the landmark step estimated)."""
     if not isinstance(source, dict):
         return [f"source: {source}"]
     units = source.get("units", {})
@@ -602,6 +603,7 @@ def source_summary(source: str | dict[str, Any]) -> list[str]:
     for kind, rec in sorted(source.get("maps", {}).items()):
         lines.append(f"map {kind}: {'; '.join(rec.get('conversions', [])) or 'as stored'}")
     lines.append(f"files: {len(source.get('files', []))} with sha256")
+    lines.extend(f"note: {n}" for n in source.get("notes", []))
     return lines
 
 
