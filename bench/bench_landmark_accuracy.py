@@ -116,12 +116,12 @@ def run_tilts(seeds: list[int], deg: float, texture: int, orientation: bool) -> 
             posed = sl.rotate_scan(head, r)
             scan = dataclasses.replace(posed, landmarks68_m=None, landmarks68_vertex_ids=None)
             if orientation:
-                turn = sl.find_orientation(sl.rotate_scan(scan, USER_AXES), opt, det)
-                ok = np.array_equal(turn, USER_AXES.T)
-                print(
-                    f"seed {seed} {label:9s}: find_orientation {'recovered' if ok else 'WRONG ' + str(turn.tolist())}",
-                    flush=True,
-                )
+                try:
+                    turn = sl.find_orientation(sl.rotate_scan(scan, USER_AXES), opt, det)
+                    got = "recovered" if np.array_equal(turn, USER_AXES.T) else f"WRONG {turn.tolist()}"
+                except sl.NoFaceError as exc:
+                    got = f"refused ({exc})"
+                print(f"seed {seed} {label:9s}: find_orientation {got}", flush=True)
                 continue
             after = _attempt(scan, opt, det)
             before = (

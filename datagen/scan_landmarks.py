@@ -82,7 +82,7 @@ SPREAD_SCALE_MM = 4.0  # confidence falls to 1/e at this cross-view spread
 EYE_DISTANCE_MM = (40.0, 95.0)  # plausible distance between the eye centres of a head (adults ~ 60-65)
 UPRIGHT_MAX_DEG = 30.0  # find_orientation: the eyes-above-mouth direction within this of image-up
 ORIENTATION_ACCEPT = 0.9  # find_orientation: a candidate scoring this (and passing the 3D checks) ends the search
-FRONTAL_MAX = 0.3  # find_orientation: |nose tip - eye midpoint| / eye distance across the image
+FRONTAL_MAX = 0.5  # find_orientation: |nose tip - eye midpoint| / eye distance across the image (see docs)
 PROXY_TEXTURE_PX = 512  # textures are downsampled to at most this for the detection renders
 
 

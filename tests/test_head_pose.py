@@ -114,3 +114,14 @@ def test_landmarks_of_a_head_turned_in_its_scan_frame(detector):  # noqa: F811 (
     xy, _ = project_points(view.camera.K_array, view.camera.world_to_camera_array, found.combined_m)
     ok = np.all(np.isfinite(det2d), axis=1) & (np.arange(68) >= 17)
     assert np.median(np.linalg.norm(xy[ok] - det2d[ok], axis=1)) < 3.0
+
+
+# Measured (bench/bench_landmark_accuracy.py --tilt 15 --orientation): seeds 0-3 posed +-15 degrees about x, y and z
+# and written in a Z-up, -Y-facing user form are all turned back by find_orientation; with the frontal bound at 0.3
+# eye distances (before) this head turned 15 degrees was refused (nose tip 0.34 eye distances across).
+@pytest.mark.mitsuba
+@pytest.mark.slow
+def test_orientation_of_a_head_turned_15_degrees_in_user_axes(detector):  # noqa: F811 (the imported fixture)
+    to_ours = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # Z up, face toward -Y
+    head = sl.rotate_scan(synth_head(0), rotation_xyz(yaw_deg=15.0))
+    assert np.array_equal(sl.find_orientation(sl.rotate_scan(head, to_ours.T), detector=detector), to_ours)
