@@ -994,8 +994,10 @@ def find_landmarks(scan: Scan, options: LandmarkOptions | None = None, detector:
     return dataclasses.replace(first, head_pose=pose)
 
 
-def _require_all(combined_m: np.ndarray, scan: Scan, where: str | None) -> None:
-    missing = np.flatnonzero(~np.all(np.isfinite(combined_m), axis=1))
+def _require_all(combined_m: np.ndarray, scan: Scan, where: str | None, ids: np.ndarray | None = None) -> None:
+    """Refuse the scan when a landmark of ``ids`` (default all 68) hit the mesh in no view."""
+    ids = np.arange(len(combined_m)) if ids is None else np.asarray(ids)
+    missing = ids[~np.all(np.isfinite(np.asarray(combined_m)[ids]), axis=1)]
     if missing.size:
         raise NoFaceError(_where(scan, where), f"landmarks {missing.tolist()[:8]} hit the mesh in no view",
                           "the face is not a closed surface there; give landmarks68")
@@ -1016,7 +1018,7 @@ def _fine_pass(scan: Scan, proxy: Scan, face_points_m: np.ndarray, opt: Landmark
         raise NoFaceError(_where(scan, where), f"no face found in {len(views) - n_face} of {len(views)} close views "
                           f"(need {opt.min_views})", "check the scan's orientation or give landmarks68")
     combined, spread, used = combine_views(scan, views, detections)
-    _require_all(combined[INNER], scan, where)
+    _require_all(combined, scan, where, INNER)
     reason = plausible_face(combined)
     if reason is None:
         combined = refine_lower_nose(scan, refine_nose(scan, combined))

@@ -125,3 +125,12 @@ def test_orientation_of_a_head_turned_15_degrees_in_user_axes(detector):  # noqa
     to_ours = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # Z up, face toward -Y
     head = sl.rotate_scan(synth_head(0), rotation_xyz(yaw_deg=15.0))
     assert np.array_equal(sl.find_orientation(sl.rotate_scan(head, to_ours.T), detector=detector), to_ours)
+
+
+def test_a_landmark_in_no_view_is_named_in_the_refusal():
+    combined = np.zeros((68, 3))
+    combined[[5, 20]] = np.nan
+    with pytest.raises(sl.NoFaceError, match=r"landmarks \[20\] hit the mesh in no view"):
+        sl._require_all(combined, None, "scan", sl.INNER)  # the inner landmarks only (the jaw may come later)
+    with pytest.raises(sl.NoFaceError, match=r"landmarks \[5, 20\]"):
+        sl._require_all(combined, None, "scan")
