@@ -1,7 +1,8 @@
-"""Normal detail beyond the mesh from shading under the fitted light (docs/nersemble_scan.md, step 6; issue 20).
+"""Normal detail beyond the mesh from the diffuse shading and the views' highlights under the fitted light
+(docs/nersemble_scan.md, "Normal detail"; issue 20).
 
 Pure math: arrays in, arrays out; the ray tests that give the light's visibility are the caller's
-(``release._normal_detail``).
+(``release.normal_inputs``).
 
 Model. Under the fitted environment the diffuse irradiance ``E(n)`` of a texel is smooth in its normal ``n``; to
 first order about the mesh normal ``n0``, for a small tilt ``δn`` in the tangent plane
@@ -22,12 +23,18 @@ albedo edges are not shading), plus ``smoothness · ‖∇h‖²`` (a ridge on t
 direction is unconstrained — a single light constrains only the slope along ``ĝ`` locally — the map stays flat).
 The normal map is ``normalize(−∂h/∂T, −∂h/∂B, 1)`` in the scan format's tangent frame (T along +u, B = N × T);
 the per-texel confidence is the data's share of the curvature of the objective,
-``w |ĝ|² / (w |ĝ|² + smoothness)`` in [0, 1] (0 where no data row: flat).
+``c / (c + smoothness)`` with ``c = w |ĝ|² + Σ_v w_v |g_v|²`` in [0, 1] (0 where no data row: flat).
 
-What it cannot do: tell albedo texture at the detail's own scale from shading (one light; the views' diffuse
+The diffuse rows cannot tell albedo texture at the detail's own scale from shading (one light; the views' diffuse
 shading is view-independent), so albedo texture in the high-pass band becomes false slopes of about
-``Δρ/ρ / |ĝ|`` radians; the smoothness weight trades that against the detail it keeps. The view-dependent
-(specular) part, which would constrain the normal independently of the albedo, is not used yet.
+``Δρ/ρ / |ĝ|`` radians, and one light constrains only the slope along ĝ. **Highlights** (:class:`SpecularRows`,
+:func:`specular_rows`): each observation is ``I_v = ρ E(n)/π + k_s S_v(n)`` (the specular stage's k_s, roughness
+and the light its lobe was fitted with); the deviations from the views' weighted mean drop ``ρ E`` exactly, and
+linearised in the tilt (:func:`lobe_and_gradient`) each view gives ``k_s (∇S_v − ∇S̄) · ∇h = k_s (S_v − S̄) −
+(I_v − Ī)`` (over Ī). The views' half vectors differ, so the rows of one texel constrain both slope directions, and
+none depends on the albedo. Their targets are high-passed like the albedo (:func:`highpass_rows`); they are weighed
+against the diffuse rows by the two kinds' measured residual spread (the highlight rows' as a function of |g|,
+:func:`solve_height`), then Cauchy-reweighted like them.
 
 Units: heights in metres, slopes dimensionless (per metre along the surface), angles in radians; texture arrays
 are (N, N, ...) with row 0 at the top (v = 1), columns along +u (docs/scan_format.md, UV convention).
@@ -55,15 +62,22 @@ class NormalDetailConfig:
     absolute deviation; ``passes``: solves (the first unweighted, then reweighted); ``max_slope``: tilts beyond
     this (tan) are clipped; ``min_gradient``: texels whose |ĝ| (per radian) is below this give no data row;
     ``edge_margin_m``: the caller's :func:`edge_gate` margin (albedo edges at the skin mask's border, the point sun's
-    hard shadow edge)."""
+    hard shadow edge); ``specular``: use the views' highlights (:class:`SpecularRows`, when the caller gives them);
+    ``specular_weight``: a factor on their weight (1: each kind of row weighed by its measured noise,
+    :func:`solve_height`); ``specular_highpass``: the highlight rows'
+    targets high-passed per view like the albedo (the mesh is right above ``highpass_sigma_m``; what the lobe model
+    gets wrong there — the light's distribution, the regional k_s — is smooth and would integrate to false tilt)."""
 
     highpass_sigma_m: float = 1.5e-3
-    smoothness: float = 1.0
+    smoothness: float = 0.5
     edge_margin_m: float = 2e-3  # no data rows this close to the domain's boundary or the sun's shadow edge
     robust_scale: float = 3.0
     passes: int = 2
     max_slope: float = 0.35
     min_gradient: float = 0.05
+    specular: bool = True
+    specular_highpass: bool = True
+    specular_weight: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -107,6 +121,178 @@ def irradiance_gradient(
     return t @ np.asarray(light, np.float64), lv @ np.asarray(dirs, np.float64)
 
 
+@dataclass(frozen=True)
+class SpecularRows:
+    """The views' highlights as rows on the slope, per domain texel (K, in the row-major order of the domain
+    image) and view (V): ``grad`` (V, K, 2) float32 ``g_v = k_s (∇S_v − ∇S̄) / Ī`` in the tangent frame (T, B), per
+    radian; ``target`` (V, K) float32 ``y_v = (k_s (S_v − S̄) − (I_v − Ī)) / Ī``; ``weight`` (V, K) float32
+    ``w̃_v n_eff`` (0: no row). The row is ``g_v · ∇h = y_v`` (:func:`specular_rows`)."""
+
+    grad: np.ndarray
+    target: np.ndarray
+    weight: np.ndarray
+
+
+def lobe_and_gradient(
+    vis_domega: np.ndarray,
+    dirs: np.ndarray,
+    sky: np.ndarray,
+    normals: np.ndarray,
+    wo: np.ndarray,
+    roughness: float,
+    extra_a2: np.ndarray | float = 0.0,
+    sun_dir: np.ndarray | None = None,
+    sun_vis: np.ndarray | None = None,
+    sun_irradiance: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The renderers' GGX lobe per unit k_s seen from each view and its gradient in the normal, per texel.
+
+    ``S = Σ_j L_j V_j Δω_j D(n·h_j) G1(n·ω_j) G1(n·ω_o) / (4 n·ω_o)`` (+ the sun: ``E_sun V_sun D G1 G1 / (4 n·ω_o)``;
+    the same lobe as ``specular.lobe_signal``, α² = roughness⁴ + ``extra_a2``). ``vis_domega`` (c, J) = V_j Δω_j
+    (0 where occluded), ``dirs`` (J, 3), ``sky`` (J,) radiance, ``normals`` (c, 3) unit, ``wo`` (V, c, 3) unit
+    directions to the views, ``extra_a2`` scalar or (V, c). Gradient: ``∂S/∂n = Σ_j A_j D'_j (ω_j + ω_o) / |ω_j + ω_o|
+    − S ω_o / (n·ω_o)`` (the half vector's cosine and the 1 / cos θ_o factor; the Smith terms and the horizon are
+    held fixed — they vary slowly next to the lobe). Returns (S (V, c), ∂S/∂n (V, c, 3)), zero where ``n·ω_o ≤ 0``;
+    the sky's part in float32."""
+    a2_r = float(roughness) ** 4
+    nv, c = wo.shape[0], len(normals)
+    extra = np.broadcast_to(np.asarray(extra_a2, np.float64), (nv, c))
+    cos_i = (normals @ dirs.T).astype(np.float32)
+    base = np.where(cos_i > 0, vis_domega, 0.0).astype(np.float32) * sky.astype(np.float32)[None, :]
+    base *= _smith_g1(np.maximum(cos_i, 1e-4), a2_r).astype(np.float32)
+    dirs32 = dirs.astype(np.float32)
+    cs = None
+    if sun_dir is not None and sun_vis is not None:
+        cs = normals @ sun_dir
+        sun_base = np.where(cs > 0, sun_vis, 0.0) * sun_irradiance * _smith_g1(np.maximum(cs, 1e-4), a2_r)
+    s_out, g_out = np.zeros((nv, c)), np.zeros((nv, c, 3))
+    for v in range(nv):
+        w = wo[v]
+        cos_o = np.sum(normals * w, 1)
+        co = np.maximum(cos_o, 1e-3)
+        a2 = a2_r + extra[v]
+        amp_o = _smith_g1(co, a2_r) / (4.0 * co)
+        length = np.sqrt(np.maximum(2.0 + 2.0 * (w.astype(np.float32) @ dirs32.T), 1e-8))
+        cos_h = (cos_i + co.astype(np.float32)[:, None]) / length
+        a2c = a2.astype(np.float32)[:, None]
+        r = 1.0 / (cos_h * cos_h * (a2c - 1.0) + 1.0)
+        r2 = r * r
+        amp = base * (amp_o.astype(np.float32) / np.float32(math.pi))[:, None]
+        s = np.sum(amp * r2, 1, dtype=np.float64) * a2
+        bj = amp * (cos_h * r2 * r / length)
+        bj *= -4.0 * a2c * (a2c - 1.0)
+        g = bj @ dirs32 + w * np.sum(bj, 1, dtype=np.float64)[:, None]
+        if cs is not None:
+            ls = math.sqrt(2.0) * np.sqrt(np.maximum(1.0 + w @ sun_dir, 1e-8))
+            chs = (cs + co) / ls
+            rs = 1.0 / (chs * chs * (a2 - 1.0) + 1.0)
+            ampl = sun_base * amp_o / math.pi
+            s = s + ampl * a2 * rs * rs
+            bs = ampl * (-4.0 * a2 * (a2 - 1.0)) * chs * rs**3 / ls
+            g = g + bs[:, None] * (sun_dir[None, :] + w)
+        g = g - s[:, None] * w / co[:, None]
+        front = cos_o > 1e-3
+        s_out[v], g_out[v] = np.where(front, s, 0.0), np.where(front[:, None], g, 0.0)
+    return s_out, g_out
+
+
+def _smith_g1(cos_t: np.ndarray, a2: float) -> np.ndarray:
+    c = np.clip(cos_t, 1e-4, 1.0)
+    return 2.0 / (1.0 + np.sqrt(1.0 + a2 * (1.0 - c * c) / (c * c)))
+
+
+def specular_rows(
+    lobe: np.ndarray,
+    lobe_grad_tb: np.ndarray,
+    values: np.ndarray,
+    weights: np.ndarray,
+    k_s: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The rows of :class:`SpecularRows` for a set of texels from the views' lobe and observations.
+
+    ``lobe`` (V, c) = S_v, ``lobe_grad_tb`` (V, c, 2) = ∂S_v/∂n along (T, B), ``values`` (V, c) the observations'
+    luminance, ``weights`` (V, c) ≥ 0 the samples' weights, ``k_s`` (c,). Each observation is
+    ``I_v = ρ E(n) / π + k_s S_v(n)``; ``E`` does not depend on the view, so the deviations from the weighted mean
+    over the views take out the albedo and the diffuse shading entirely: ``I_v − Ī = k_s (S_v − S̄)(n)``, and to first
+    order in the tilt ``δn = −∇h``: ``k_s (∇S_v − ∇S̄) · ∇h = k_s (S_v − S̄) − (I_v − Ī)``, divided by Ī (relative
+    units, so the rows' noise is the observations' relative noise). Texels with fewer than two views: no rows."""
+    w = np.asarray(weights, np.float64)
+    wsum = w.sum(0)
+    ok = ((w > 0).sum(0) >= 2) & (wsum > 0)
+    wt = w / np.maximum(wsum, 1e-12)[None]
+    i_bar = np.sum(wt * values, 0)
+    s_bar = np.sum(wt * lobe, 0)
+    g_bar = np.einsum("vc,vci->ci", wt, lobe_grad_tb)
+    inv = np.where(ok & (i_bar > 1e-6), 1.0 / np.maximum(i_bar, 1e-6), 0.0)
+    grad = (k_s * inv)[None, :, None] * (lobe_grad_tb - g_bar[None])
+    target = (k_s[None] * (lobe - s_bar[None]) - (values - i_bar[None])) * inv[None]
+    n_eff = wsum**2 / np.maximum((w * w).sum(0), 1e-20)
+    weight = np.where(ok[None] & (inv[None] > 0), wt * n_eff[None], 0.0)
+    return grad.astype(np.float32), target.astype(np.float32), weight.astype(np.float32)
+
+
+def highpass_rows(rows: SpecularRows, domain: np.ndarray, sigma_px: float) -> SpecularRows:
+    """The rows with each view's target high-passed over the texels where that view has a row (a Gaussian of
+    ``sigma_px`` normalised by the rows' weights, as :func:`highpass`)."""
+    rr, cc = np.nonzero(domain)
+    target = np.zeros_like(rows.target)
+    img_w, img_y = np.zeros(domain.shape), np.zeros(domain.shape)
+    for v in range(rows.target.shape[0]):
+        img_w[rr, cc] = rows.weight[v]
+        img_y[rr, cc] = rows.weight[v] * rows.target[v]
+        low = gaussian_filter(img_y, sigma_px, mode="nearest") / np.maximum(
+            gaussian_filter(img_w, sigma_px, mode="nearest"), 1e-12
+        )
+        target[v] = np.where(rows.weight[v] > 0, rows.target[v] - low[rr, cc], 0.0)
+    return SpecularRows(rows.grad, target.astype(np.float32), rows.weight)
+
+
+@dataclass(frozen=True)
+class NormalInputs:
+    """What :func:`estimate_normal_detail` reads, as one object (the release builds it; bench/bench_normal_detail.py
+    saves it and solves on it again): the diffuse rows' images, the gate, the texel size and the highlight rows."""
+
+    log_albedo: np.ndarray
+    grad_dir: np.ndarray
+    metric: np.ndarray
+    domain: np.ndarray
+    data_weight: np.ndarray
+    texel_m: float
+    specular: SpecularRows | None = None
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        out = {
+            "log_albedo": self.log_albedo,
+            "grad_dir": self.grad_dir,
+            "metric": self.metric,
+            "domain": self.domain,
+            "data_weight": self.data_weight,
+            "texel_m": np.asarray(self.texel_m),
+        }
+        if self.specular is not None:
+            out.update(spec_grad=self.specular.grad, spec_target=self.specular.target, spec_weight=self.specular.weight)
+        return out
+
+    @classmethod
+    def from_arrays(cls, a: dict[str, np.ndarray]) -> NormalInputs:
+        spec = SpecularRows(a["spec_grad"], a["spec_target"], a["spec_weight"]) if "spec_grad" in a else None
+        return cls(
+            a["log_albedo"], a["grad_dir"], a["metric"], a["domain"], a["data_weight"], float(a["texel_m"]), spec
+        )
+
+    def estimate(self, config: NormalDetailConfig | None = None) -> NormalDetail:
+        return estimate_normal_detail(
+            self.log_albedo,
+            self.grad_dir,
+            self.metric,
+            self.domain,
+            self.data_weight,
+            self.texel_m,
+            config,
+            self.specular,
+        )
+
+
 def face_uv_jacobians(vertices_m: np.ndarray, faces: np.ndarray, uvs: np.ndarray) -> np.ndarray:
     """(F, 3, 2) float64: per triangle ``[∂P/∂u, ∂P/∂v]`` in metres per unit of u and v (zero for a degenerate UV
     triangle)."""
@@ -145,23 +331,27 @@ def highpass(image: np.ndarray, domain: np.ndarray, sigma_px: float) -> np.ndarr
     return np.where(domain, x - low, 0.0)
 
 
-def edge_gate(domain: np.ndarray, edges_of: tuple[np.ndarray, ...], margin_px: float) -> np.ndarray:
-    """(N, N) float64 data gate: 1 on ``domain`` texels at least ``margin_px`` from its boundary and from every
-    boundary of the (N, N) bool maps in ``edges_of`` (e.g. where the sun is visible: the model's point-sun shadow edge
-    is hard where the capture's is a penumbra, and the ratio there is no normal), else 0."""
+def edge_gate(
+    domain: np.ndarray,
+    edges_of: tuple[np.ndarray, ...],
+    margin_px: float,
+    border: bool = True,
+) -> np.ndarray:
+    """(N, N) float64 data gate: 1 on ``domain`` texels at least ``margin_px`` from its boundary (``border``: the
+    albedo edges of brows, eyes, lips, which only the diffuse rows see) and from every boundary of the (N, N) bool
+    maps in ``edges_of`` (e.g. where the sun is visible: the model's point-sun shadow edge is hard where the
+    capture's is a penumbra, and the ratio there is no normal), else 0."""
     from scipy.ndimage import distance_transform_edt
 
-    ok = distance_transform_edt(domain) >= margin_px
+    ok = distance_transform_edt(domain) >= margin_px if border else domain.copy()
     for m in edges_of:
         inside, outside = m & domain, ~m & domain
         if inside.any() and outside.any():
+            # the distance of each texel to the nearest texel of the other side of the edge (not to the domain's
+            # border, which ``border`` handles)
             ok &= (
-                np.minimum(
-                    np.where(inside, distance_transform_edt(inside), np.inf),
-                    np.where(outside, distance_transform_edt(outside), np.inf),
-                )
-                >= margin_px
-            )
+                np.where(inside, distance_transform_edt(~outside), distance_transform_edt(~inside)) >= margin_px
+            ) | ~domain
     return ok.astype(np.float64)
 
 
@@ -218,6 +408,40 @@ def _solve_spd(lhs: sp.csr_matrix, rhs: np.ndarray, x0: np.ndarray) -> np.ndarra
     return x
 
 
+def _cauchy(res: np.ndarray, w0: np.ndarray, robust_scale: float) -> np.ndarray:
+    """``w0 / (1 + (r / (robust_scale · 1.4826 · MAD))²)`` with the MAD over the rows of positive weight."""
+    live = w0 > 0
+    mad = float(np.median(np.abs(res[live]))) if np.any(live) else 0.0
+    if mad <= 0:
+        return w0
+    return w0 / (1.0 + (res / (robust_scale * 1.4826 * mad)) ** 2)
+
+
+def _balance(
+    res_d: np.ndarray, live_d: np.ndarray, res_s: np.ndarray, live_s: np.ndarray, g_len: np.ndarray
+) -> np.ndarray:
+    """Per highlight row ``σ_d² / σ_s²(|g|)``: the diffuse rows' noise (1.4826 MAD of their residuals) over the
+    highlight rows' noise measured as a function of their gradient's length, ``σ_s² = a + b |g|²`` fitted to the
+    squared robust spread in 8 quantile bins of |g| (``a``: the observations' noise; ``b |g|²``: what grows with the
+    lobe's steepness — the linearisation and the k_s error multiply the slope). 1 where either kind has no rows."""
+    out = np.ones_like(res_s)
+    if not np.any(live_d) or not np.any(live_s):
+        return out
+    sd2 = (1.4826 * float(np.median(np.abs(res_d[live_d])))) ** 2
+    gl, rs = g_len[live_s], np.abs(res_s[live_s])
+    edges = np.quantile(gl, np.linspace(0.0, 1.0, 9))
+    x, y = [], []
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        m = (gl >= lo) & (gl <= hi)
+        if m.sum() > 10:
+            x.append(float(np.median(gl[m])) ** 2)
+            y.append((1.4826 * float(np.median(rs[m]))) ** 2)
+    a_mat = np.c_[np.ones(len(x)), x]
+    a, b = np.maximum(np.linalg.lstsq(a_mat, np.asarray(y), rcond=None)[0], 0.0) if len(x) >= 2 else (max(y), 0.0)
+    a = max(a, 1e-3 * max(y))
+    return sd2 / (a + b * g_len**2)
+
+
 def solve_height(
     grad_dir: np.ndarray,
     target: np.ndarray,
@@ -227,15 +451,22 @@ def solve_height(
     smoothness: float,
     robust_scale: float = 3.0,
     passes: int = 2,
-) -> tuple[np.ndarray, np.ndarray]:
+    specular: SpecularRows | None = None,
+    specular_weight: float = 1.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Regularised least squares for a height field ``h`` (metres) on ``domain`` (N, N) bool.
 
-    Data rows: ``weights (ĝ · ∇h + target)`` with ``grad_dir`` (N, N, 2) = ĝ in the tangent frame (per radian),
+    Diffuse rows: ``weights (ĝ · ∇h + target)`` with ``grad_dir`` (N, N, 2) = ĝ in the tangent frame (per radian),
     ``target`` (N, N) = b, ``weights`` (N, N) ≥ 0, ``metric`` (N, N, 2, 2) = G of :func:`tangent_frames` (so
-    ``∇h = G⁻¹ (∂h/∂u, ∂h/∂v)``). Regulariser: ``smoothness`` × the squared forward differences of h per metre
-    (u and v steps, their lengths |P_u|/N, |P_v|/N), plus a 1e-9 ridge on h (its constant is free). Passes after
-    the first reweight the data rows by Cauchy on the residual (scale ``robust_scale`` × its MAD). Returns
-    (h (N, N), the final data weights (N, N))."""
+    ``∇h = G⁻¹ (∂h/∂u, ∂h/∂v)``). Highlight rows (``specular``, per domain texel and view): ``weight (g_v · ∇h −
+    y_v)`` times ``specular_weight · (σ_d / σ_s)²``, the two kinds' robust spreads (1.4826 MAD) of the targets in the
+    first pass and of the residuals after it — each kind weighed by its own measured noise, so the diffuse rows keep
+    unit weight and ``smoothness`` its meaning. Regulariser: ``smoothness`` × the squared forward differences of h per metre (u and
+    v steps, their lengths |P_u|/N, |P_v|/N), plus a 1e-9 ridge on h (its constant is free). The rows of one texel
+    enter the normal equations as a 2 x 2 tensor on its slope (``Σ w g gᵀ``), so two views with different half
+    vectors constrain both slope directions. Passes after the first reweight each row by Cauchy on its residual
+    (scale ``robust_scale`` × the MAD of its kind). Returns (h (N, N), the final diffuse weights (N, N), the data's
+    curvature on the slope ``tr Σ w g gᵀ`` (N, N))."""
     n = domain.shape[0]
     idx = _grid_index(domain)
     k = int(domain.sum())
@@ -250,13 +481,22 @@ def solve_height(
             -2,
         )
         / safe[..., None, None]
-    )
-    # ĝ · G⁻¹ (h_u, h_v) = (G⁻ᵀ ĝ) · (h_u, h_v)
-    coef = np.einsum("...ij,...j->...i", inv_t, grad_dir)
-    a_data, tex = derivative_rows(idx, coef[..., 0], coef[..., 1], n)
+    )  # G⁻ᵀ
+    one, zero = np.ones(domain.shape), np.zeros(domain.shape)
+    d_u, tex = derivative_rows(idx, one, zero, n)  # ∂h/∂u at the texels ``tex`` (domain index)
+    d_v, _ = derivative_rows(idx, zero, one, n)
     rr, cc = np.nonzero(domain)
-    y = -target[rr, cc][tex]
+    git = inv_t[rr, cc][tex]  # (R, 2, 2) G⁻ᵀ of each row's texel
+    g_d = grad_dir[rr, cc][tex]
+    y_d = -target[rr, cc][tex]
     w0 = weights[rr, cc][tex]
+    if specular is not None:
+        g_s = specular.grad[:, tex].astype(np.float64)
+        y_s = specular.target[:, tex].astype(np.float64)
+        ws_base = specular.weight[:, tex].astype(np.float64)
+        live_s = ws_base > 0
+        g_len_s = np.linalg.norm(g_s, axis=-1)
+        ws0 = ws_base * float(specular_weight) * _balance(y_d, w0 > 0, y_s, live_s, g_len_s)
     reg = []
     for dr, dc, axis in ((0, 1, 0), (-1, 0, 1)):  # +u (next column) and +v (previous row)
         r, c, j = _pairs(idx, dr, dc)
@@ -269,22 +509,43 @@ def solve_height(
     scale2 = float(np.median(np.concatenate([np.abs(x.data) for x in reg]))) ** 2 if k else 1.0
     lhs_reg = smoothness * (a_reg.T @ a_reg) + 1e-9 * scale2 * sp.identity(k, format="csr")
     w = w0.copy()
+    ws = ws0.copy() if specular is not None else None
     h = np.zeros(k)
     for p in range(max(1, passes)):
-        aw = sp.diags(w) @ a_data
-        lhs = (aw.T @ a_data + lhs_reg).tocsr()
-        h = _solve_spd(lhs, aw.T @ y, h)
+        tensor = w[:, None, None] * g_d[:, :, None] * g_d[:, None, :]
+        vec = (w * y_d)[:, None] * g_d
+        if ws is not None:
+            tensor = tensor + np.einsum("vr,vri,vrj->rij", ws, g_s, g_s)
+            vec = vec + np.einsum("vr,vri->ri", ws * y_s, g_s)
+        # in (h_u, h_v): G⁻ᵀ M G⁻¹ and G⁻ᵀ B
+        t_uv = np.einsum("rij,rjk,rlk->ril", git, tensor, git)
+        b_uv = np.einsum("rij,rj->ri", git, vec)
+        lhs = (
+            d_u.T @ sp.diags(t_uv[:, 0, 0]) @ d_u
+            + d_u.T @ sp.diags(t_uv[:, 0, 1]) @ d_v
+            + d_v.T @ sp.diags(t_uv[:, 1, 0]) @ d_u
+            + d_v.T @ sp.diags(t_uv[:, 1, 1]) @ d_v
+            + lhs_reg
+        ).tocsr()
+        h = _solve_spd(lhs, d_u.T @ b_uv[:, 0] + d_v.T @ b_uv[:, 1], h)
         if p + 1 < passes:
-            res = a_data @ h - y
-            mad = float(np.median(np.abs(res[w0 > 0]))) if np.any(w0 > 0) else 0.0
-            if mad <= 0:
-                break
-            w = w0 / (1.0 + (res / (robust_scale * 1.4826 * mad)) ** 2)
+            slope = np.einsum("rji,rj->ri", git, np.stack([d_u @ h, d_v @ h], 1))  # G⁻¹ (h_u, h_v)
+            res_d = np.sum(g_d * slope, 1) - y_d
+            w = _cauchy(res_d, w0, robust_scale)
+            if ws is not None:
+                res_s = np.einsum("vri,ri->vr", g_s, slope) - y_s
+                ws0 = ws_base * float(specular_weight) * _balance(res_d, w0 > 0, res_s, live_s, g_len_s)
+                ws = _cauchy(res_s, ws0, robust_scale)
     out = np.zeros(domain.shape)
     out[domain] = h
     wimg = np.zeros(domain.shape)
     wimg[rr[tex], cc[tex]] = w
-    return out, wimg
+    curv = w * np.sum(g_d * g_d, 1)
+    if ws is not None:
+        curv = curv + np.einsum("vr,vri,vri->r", ws, g_s, g_s)
+    cimg = np.zeros(domain.shape)
+    cimg[rr[tex], cc[tex]] = curv
+    return out, wimg, cimg
 
 
 def height_to_normals(
@@ -323,6 +584,7 @@ def estimate_normal_detail(
     data_weight: np.ndarray,
     texel_m: float,
     config: NormalDetailConfig | None = None,
+    specular: SpecularRows | None = None,
 ) -> NormalDetail:
     """Normal detail from the shading left in the albedo (module docstring).
 
@@ -330,24 +592,40 @@ def estimate_normal_detail(
     ∇_n E / E in the tangent frame (T, B), per radian; ``metric`` (N, N, 2, 2): G of :func:`tangent_frames`;
     ``domain`` (N, N) bool: texels that may carry detail (covered skin); ``data_weight`` (N, N) ≥ 0: the gate (0:
     no data row, e.g. too few views); ``texel_m``: the texels' typical size on the surface (metres), which turns
-    ``highpass_sigma_m`` into texels."""
+    ``highpass_sigma_m`` into texels; ``specular``: the views' highlight rows (:class:`SpecularRows`; used when
+    ``config.specular``), weighed against the diffuse rows by the two kinds' measured noise (:func:`solve_height`)."""
     cfg = config or NormalDetailConfig()
+    if not cfg.specular:
+        specular = None
     n = domain.shape[0]
     g_len = np.linalg.norm(grad_dir, axis=-1)
     weight = np.where(domain & (g_len >= cfg.min_gradient), np.maximum(data_weight, 0.0), 0.0)
     flat = np.zeros((n, n, 3), np.float32)
     flat[..., 2] = 1.0
-    if int(domain.sum()) < 16 or not np.any(weight > 0):
+    has_spec = specular is not None and bool(np.any(specular.weight > 0))
+    if int(domain.sum()) < 16 or not (np.any(weight > 0) or has_spec):
         zero = np.zeros((n, n), np.float32)
         return NormalDetail(flat, zero, zero, zero, int(domain.sum()), 0)
     sigma_px = max(cfg.highpass_sigma_m / max(texel_m, 1e-12), 0.5)
     b = highpass(np.where(domain, log_albedo, 0.0), domain, sigma_px)
-    h, w_final = solve_height(grad_dir, b, weight, metric, domain, cfg.smoothness, cfg.robust_scale, cfg.passes)
+    if has_spec and cfg.specular_highpass:
+        specular = highpass_rows(specular, domain, sigma_px)
+    h, w_final, curv = solve_height(
+        grad_dir,
+        b,
+        weight,
+        metric,
+        domain,
+        cfg.smoothness,
+        cfg.robust_scale,
+        cfg.passes,
+        specular if has_spec else None,
+        cfg.specular_weight,
+    )
     normals, slope = height_to_normals(h, metric, domain, cfg.max_slope)
     normals = np.where(domain[..., None], normals, flat)
     shading = np.where(domain, -np.sum(grad_dir * slope, axis=-1), 0.0)
-    k = w_final * g_len**2
-    confidence = np.where(w_final > 0, k / (k + cfg.smoothness), 0.0)
+    confidence = np.where(curv > 0, curv / (curv + cfg.smoothness), 0.0)
     log.info(
         "normal detail: %d domain texels, %d data rows, median slope %.2f°, high-pass %.1f px",
         int(domain.sum()),
@@ -361,5 +639,5 @@ def estimate_normal_detail(
         confidence.astype(np.float32),
         shading.astype(np.float32),
         int(domain.sum()),
-        int((w_final > 0).sum()),
+        int(((w_final > 0) | (curv > 0)).sum()),
     )

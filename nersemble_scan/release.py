@@ -34,10 +34,13 @@ from nersemble_scan.maps import ResizeUpsampler, default_specular, geometry_norm
 from nersemble_scan.normal_detail import (
     NormalDetail,
     NormalDetailConfig,
+    NormalInputs,
+    SpecularRows,
     edge_gate,
-    estimate_normal_detail,
     face_uv_jacobians,
     irradiance_gradient,
+    lobe_and_gradient,
+    specular_rows,
     tangent_frames,
 )
 from nersemble_scan.raycast import Raycaster, rasterize_uv
@@ -50,7 +53,14 @@ from nersemble_scan.select import (
     write_selection,
 )
 from nersemble_scan.shfit import fit_sh_albedo
-from nersemble_scan.specular import SpecularConfig, SpecularFit, fit_specular
+from nersemble_scan.specular import (
+    SpecularConfig,
+    SpecularFit,
+    curvature_per_m,
+    fit_specular,
+    footprint_spread,
+    sky_and_sun,
+)
 from renderers.camera import camera_centre, pixel_rays, project_points
 from renderers.scan import MaterialParams, Scan, load_scan, write_scan
 
@@ -420,12 +430,13 @@ def _cells_without_sun(efit: EnvFit) -> np.ndarray:
     return np.maximum(cells, 0.0).reshape(-1, 3)
 
 
-def _normal_detail(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit: EnvFit, env_cfg: EnvFitConfig,
-                   albedo_m: np.ndarray, cfg: BuildConfig) -> NormalDetail:
-    """Normal detail from the shading the env fit left in the albedo (normal_detail.py): the domain is the covered
-    skin seen by at least two inlier views; ĝ = ∇_n E / E from the fitted light (cells and sun) with the light
-    fit's ray-tested visibility, in the scan format's tangent frame of each texel's triangle; no data rows near the
-    domain's border or the sun's shadow edge (``normal_detail.edge_gate``)."""
+def normal_inputs(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit: EnvFit, env_cfg: EnvFitConfig,
+                  spec: SpecularResult, cfg: BuildConfig) -> NormalInputs:
+    """The normal-detail stage's rows (normal_detail.py): the domain is the covered skin seen by at least two inlier
+    views; ĝ = ∇_n E / E from the fitted light (cells and sun) with the light fit's ray-tested visibility, in the
+    scan format's tangent frame of each texel's triangle; no data rows near the domain's border or the sun's shadow
+    edge (``normal_detail.edge_gate``). With a specular fit (and ``NormalDetailConfig.specular``), the views'
+    highlights under the light the lobe was fitted with (``normal_detail.specular_rows``; the same visibility)."""
     fused, mesh, s, rc = fv.fused, geo.mesh, fv.fused.surface, geo.rc
     n = cfg.texture_size_px
     face, _ = rasterize_uv(mesh.uvs, mesh.faces, n)
@@ -439,33 +450,96 @@ def _normal_detail(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit:
     cells = luminance(_cells_without_sun(efit))
     grad = np.zeros((len(idx), 2))
     sun_seen = np.zeros(len(idx), bool)
+    hl = highlight_setup(fv, spec, env_cfg, rot) if cfg.normal_config.specular and spec.fit is not None else None
+    if hl is not None:
+        nv = len(hl["centres"])
+        spec_g, spec_y, spec_w = (np.zeros((nv, len(idx), 2), np.float32), np.zeros((nv, len(idx)), np.float32),
+                                  np.zeros((nv, len(idx)), np.float32))
     for start in range(0, len(idx), env_cfg.chunk_texels):
         sl = idx[start:start + env_cfg.chunk_texels]
         pts, nrm = s.points_m[sl], s.normals[sl]
-        e, g = irradiance_gradient(transfer(rc, pts, nrm, dirs_world, omega, env_cfg.normal_offset_m),
-                                   nrm @ dirs_world.T, cells, dirs_world)
+        t_cells = transfer(rc, pts, nrm, dirs_world, omega, env_cfg.normal_offset_m)
+        cos = nrm @ dirs_world.T
+        e, g = irradiance_gradient(t_cells, cos, cells, dirs_world)
+        t_sun = None
         if efit.sun_direction is not None:
             sun_w = (np.asarray(efit.sun_direction, np.float64) @ rot)[None]
-            e_s, g_s = irradiance_gradient(transfer(rc, pts, nrm, sun_w, np.ones(1), env_cfg.normal_offset_m),
-                                           nrm @ sun_w.T, np.array([float(luminance(efit.sun_rgb))]), sun_w)
+            t_sun = transfer(rc, pts, nrm, sun_w, np.ones(1), env_cfg.normal_offset_m)
+            e_s, g_s = irradiance_gradient(t_sun, nrm @ sun_w.T, np.array([float(luminance(efit.sun_rgb))]), sun_w)
             e, g = e + e_s, g + g_s
             sun_seen[start:start + len(sl)] = e_s > 0
         g = g / np.maximum(e, 1e-9)[:, None]
         grad[start:start + len(sl)] = np.c_[np.sum(g * t_vec[sl], 1), np.sum(g * b_vec[sl], 1)]
+        if hl is not None:
+            part = slice(start, start + len(sl))
+            vis = np.where(cos > 0, t_cells / np.maximum(cos, 1e-12), 0.0)
+            spec_g[:, part], spec_y[:, part], spec_w[:, part] = highlight_rows(
+                hl, sl, pts, nrm, vis, t_vec[sl], b_vec[sl], fused, rc, env_cfg)
     grad_img = np.zeros((n, n, 2))
     grad_img[s.rows[idx], s.cols[idx]] = grad
     metric_img = np.zeros((n, n, 2, 2))
     metric_img[..., 0, 0] = metric_img[..., 1, 1] = 1.0
     metric_img[s.rows, s.cols] = metric
     domain = s.to_image(dom, fill=False)
-    log_albedo = s.to_image(np.log(np.maximum(luminance(albedo_m), 1e-4)))
+    log_albedo = s.to_image(np.log(np.maximum(luminance(spec.albedo_m), 1e-4)))
     det = np.abs(metric[dom, 0, 0] * metric[dom, 1, 1] - metric[dom, 0, 1] * metric[dom, 1, 0])
     texel_m = float(np.median(np.sqrt(det))) / n if dom.any() else 1.0
     sun_img = np.zeros((n, n), bool)
     sun_img[s.rows[idx], s.cols[idx]] = sun_seen
     gate = edge_gate(domain, (sun_img,) if efit.sun_direction is not None else (),
                      cfg.normal_config.edge_margin_m / max(texel_m, 1e-12))
-    return estimate_normal_detail(log_albedo, grad_img, metric_img, domain, gate, texel_m, cfg.normal_config)
+    rows = None
+    if hl is not None:
+        # the sun's shadow edge is the lobe model's too; the albedo edges at the domain's border are not
+        gate_s = edge_gate(domain, (sun_img,) if efit.sun_direction is not None else (),
+                           cfg.normal_config.edge_margin_m / max(texel_m, 1e-12), border=False)
+        gate_k = gate_s[s.rows[idx], s.cols[idx]]
+        rows = SpecularRows(spec_g, spec_y, (spec_w * gate_k[None]).astype(np.float32))
+    return NormalInputs(log_albedo, grad_img, metric_img, domain, gate, texel_m, rows)
+
+
+def highlight_setup(fv: FusedViews, spec: SpecularResult, env_cfg: EnvFitConfig, rot: np.ndarray) -> dict[str, Any]:
+    """What the highlight rows need from the specular stage: the light its lobe was fitted with (sky cells and sun,
+    luminance, world frame), the roughness, k_s, the views' centres and focal lengths (the footprint spread of the
+    lobe, as ``fit_specular``), the samples' weights without saturated samples (as ``estimate_specular``)."""
+    fit, fused, s = spec.fit, fv.fused, fv.fused.surface
+    light = fit.light
+    sky, sun_dir, sun_rgb = sky_and_sun(light, env_cfg.height_px)
+    by_serial = {v.serial: camera_centre(v.world_to_camera) for v in fv.views}
+    focal = {v.serial: 0.5 * float(v.K[0, 0] + v.K[1, 1]) for v in fv.views}
+    curvature = curvature_per_m(s.points_m, s.normals, s.rows, s.cols, s.size_px)
+    return {"sky": luminance(np.maximum(sky, 0.0)), "dirs_world": light_grid(env_cfg.height_px)[0] @ rot, "sun_w": None if sun_dir is None else np.asarray(sun_dir) @ rot,
+            "sun_e": 0.0 if sun_rgb is None else float(luminance(np.asarray(sun_rgb))),
+            "roughness": fit.roughness, "k_s": fit.k_s,
+            "centres": np.stack([by_serial[x] for x in fused.samples.serials]),
+            "focal": np.array([focal[x] for x in fused.samples.serials]), "curvature": curvature,
+            "weights": np.where(fused.samples.values.max(axis=2) >= SATURATED, 0.0, fused.samples.weights)}
+
+
+def highlight_rows(hl: dict[str, Any], sl: np.ndarray, pts: np.ndarray, nrm: np.ndarray, vis: np.ndarray,
+                   t_vec: np.ndarray, b_vec: np.ndarray, fused, rc: Raycaster, env_cfg: EnvFitConfig,
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The highlight rows (``normal_detail.specular_rows``) of the texels ``sl``: each view's lobe and its gradient
+    (``normal_detail.lobe_and_gradient``, widened by the footprint spread) against its observation."""
+    spread = footprint_spread(pts, nrm, hl["curvature"][sl], hl["centres"], hl["focal"])
+    sun_vis = None
+    if hl["sun_w"] is not None:
+        sun_vis = transfer(rc, pts, nrm, hl["sun_w"][None], np.ones(1), env_cfg.normal_offset_m)[:, 0]
+        sun_vis = np.where(nrm @ hl["sun_w"] > 0, sun_vis / np.maximum(nrm @ hl["sun_w"], 1e-12), 0.0)
+    wo = hl["centres"][:, None, :] - pts[None]
+    wo /= np.linalg.norm(wo, axis=2, keepdims=True)
+    lobe, grad = lobe_and_gradient(vis, hl["dirs_world"], hl["sky"], nrm, wo, hl["roughness"], 2.0 * spread**2,
+                                   hl["sun_w"], sun_vis, hl["sun_e"])
+    lobe_tb = np.stack([np.sum(grad * t_vec[None], 2), np.sum(grad * b_vec[None], 2)], 2)
+    values = luminance(fused.samples.values[:, sl])
+    return specular_rows(lobe, lobe_tb, values, hl["weights"][:, sl], hl["k_s"][sl].astype(np.float64))
+
+
+def _normal_detail(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit: EnvFit, env_cfg: EnvFitConfig,
+                   spec: SpecularResult, cfg: BuildConfig) -> NormalDetail:
+    """Normal detail from the shading the env fit left in the albedo and from the views' highlights
+    (:func:`normal_inputs`, normal_detail.py)."""
+    return normal_inputs(fv, geo, frame, efit, env_cfg, spec, cfg).estimate(cfg.normal_config)
 
 
 def _resize_normals(normal_map: np.ndarray, size: int) -> np.ndarray:
@@ -488,7 +562,7 @@ def estimate_normal_map(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, 
     if lf.efit is None or lf.env_cfg is None:
         raise ValueError("--normals estimate needs the env light fit (--light-fit env)")
     s = fv.fused.surface
-    detail = _normal_detail(fv, geo, frame, lf.efit, lf.env_cfg, spec.albedo_m, cfg)
+    detail = _normal_detail(fv, geo, frame, lf.efit, lf.env_cfg, spec, cfg)
     albedo_m = spec.albedo_m * np.exp(-detail.log_shading[s.rows, s.cols])[:, None]
     note = ("estimated (tangent-space detail from the shading left in the albedo under the fitted light, "
             f"normal_detail.py; confidence in {NORMAL_CONFIDENCE_NAME}; flat outside the covered skin)")

@@ -69,7 +69,8 @@ class SpecularConfig:
 class SpecularFit:
     """``k_s`` (M,) per texel (regularised), ``confidence`` (M,) in [0, 1], ``roughness`` (global),
     ``diffuse_radiance`` (M, 3) = Ī − k_s S̄ (the views' mean with the specular part removed; ρ = π · it / E), the
-    per-roughness search residuals, the skin median k_s."""
+    per-roughness search residuals, the skin median k_s; ``light`` the light the lobe was computed with (the
+    refined one when ``refine_light``; the normal-detail stage reuses it)."""
 
     k_s: np.ndarray
     confidence: np.ndarray
@@ -77,6 +78,7 @@ class SpecularFit:
     diffuse_radiance: np.ndarray
     search: dict[float, float]
     k_s_skin_median: float
+    light: EnvFit | None = None
 
     def to_json(self) -> dict:
         return {"model": "GGX (Smith), no Fresnel growth, alpha = r^2 (renderers/material.py)",
@@ -359,4 +361,4 @@ def fit_specular(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
              else math.nan, float(confidence.mean()) if m else 0.0)
     return SpecularFit(k_s.astype(np.float32), confidence.astype(np.float32), float(rough),
                        diffuse_radiance, search,
-                       float(np.median(k_s[skin])) if skin.any() else k_global)
+                       float(np.median(k_s[skin])) if skin.any() else k_global, efit)

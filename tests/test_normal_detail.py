@@ -101,3 +101,110 @@ def test_irradiance_gradient_matches_finite_differences():
     e_minus = (np.maximum((n0 - tilt) @ dirs.T, 0.0) * omega) @ light
     assert abs(float(e[0]) - float(((np.maximum(cos, 0) * omega) @ light)[0])) < 1e-12
     np.testing.assert_allclose((e_plus - e_minus)[0] / 2.0, grad[0] @ tilt, rtol=2e-3)
+
+
+def _ggx_sun(n, wo, sun_dir, sun, roughness):
+    """The renderers' lobe per unit k_s under a sun (specular.ggx_lobe × cos θ_i × E_sun), n (…, 3), wo (…, 3)."""
+    from nersemble_scan.specular import ggx_lobe
+
+    cos_i, cos_o = n @ sun_dir, np.sum(n * wo, -1)
+    hv = sun_dir + wo
+    cos_h = np.sum(n * hv, -1) / np.linalg.norm(hv, axis=-1)
+    return np.where((cos_i > 0) & (cos_o > 0), ggx_lobe(cos_i, cos_o, cos_h, roughness) * cos_i * sun, 0.0)
+
+
+def test_lobe_gradient_matches_finite_differences_of_the_renderers_lobe():
+    from nersemble_scan.normal_detail import lobe_and_gradient
+
+    rng = np.random.default_rng(5)
+    sun_dir = np.array([math.sin(math.radians(40)), 0.1, math.cos(math.radians(40))])
+    sun_dir /= np.linalg.norm(sun_dir)
+    n0 = np.array([[0.0, 0.0, 1.0]]) + rng.normal(0, 0.05, (64, 3))
+    n0 /= np.linalg.norm(n0, axis=1, keepdims=True)
+    wo = np.array([-math.sin(math.radians(35)), 0.05, math.cos(math.radians(35))]) + rng.normal(0, 0.1, (64, 3))
+    wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+    no_sky = np.zeros((64, 1))
+    s, g = lobe_and_gradient(
+        no_sky, np.array([[0.0, 0.0, 1.0]]), np.zeros(1), n0, wo[None], 0.35, 0.0, sun_dir, np.ones(64), 2.0
+    )
+    s, g = s[0], g[0]
+    np.testing.assert_allclose(s, _ggx_sun(n0, wo, sun_dir, 2.0, 0.35), rtol=1e-6)
+    for axis in (np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])):
+        tilt = axis - n0 * (n0 @ axis)[:, None]
+        eps = 1e-4
+        fd = _ggx_sun(n0 + eps * tilt, wo, sun_dir, 2.0, 0.35) - _ggx_sun(n0 - eps * tilt, wo, sun_dir, 2.0, 0.35)
+        fd /= 2 * eps
+        big = np.abs(fd) > 0.1 * np.abs(fd).max()
+        # the Smith terms are held fixed in the gradient: a few per cent off where the lobe is steep
+        np.testing.assert_allclose(np.sum(g * tilt, 1)[big], fd[big], rtol=0.08)
+
+
+def test_highlights_recover_a_slope_the_diffuse_shading_cannot_see():
+    """Bumps whose slope is along B while the sun (and so ĝ) lies along T: the diffuse rows constrain nothing across
+    the light, so the shading alone leaves the map flat. Six views around the sun's mirror direction, each seeing
+    the GGX highlight with a different half vector, recover the slope (observations rendered with the renderers'
+    lobe at the true normals, 1 % camera noise, 2 % albedo texture; the estimator only linearises the lobe about the
+    flat normal)."""
+    from nersemble_scan.normal_detail import SpecularRows, lobe_and_gradient, specular_rows
+
+    n_true, metric, t, b = _plane(lambda x, y: AMP_M * np.sin(2 * math.pi * y / WAVE_M))
+    sun_dir = np.array([math.sin(math.radians(45)), 0.0, math.cos(math.radians(45))])
+    sun, ambient, k_s, rough = 2.0, 0.15, 0.05, 0.35
+    rng = np.random.default_rng(11)
+    rho = 0.45 * (1.0 + 0.02 * rng.standard_normal((N, N)))  # albedo texture: noise in every diffuse row
+    log_rho, g = _observe(n_true, sun_dir, sun, ambient, rho)
+    grad = np.broadcast_to([g @ t, g @ b], (N, N, 2)).copy()
+    assert abs(g @ b) < 1e-12  # ĝ has no component across the light
+    c = (np.arange(N) + 0.5) / N
+    x, y = np.meshgrid(c * SIDE_M, (1.0 - c) * SIDE_M)
+    pts = np.stack([x - SIDE_M / 2, y - SIDE_M / 2, np.zeros_like(x)], -1).reshape(-1, 3)
+    n_t = n_true.reshape(-1, 3)
+    e_true = math.pi * ambient + sun * np.maximum(n_t @ sun_dir, 0.0)
+    flat_n = np.broadcast_to([0.0, 0.0, 1.0], pts.shape)
+    values, lobe, lobe_tb = [], [], []
+    for ax, ay in ((-45, -8), (-45, 8), (-38, -4), (-52, 4), (-45, 0), (-30, 12)):  # views near the mirror direction
+        cam = np.array([math.sin(math.radians(ax)), math.sin(math.radians(ay)), 1.0])
+        cam = cam / np.linalg.norm(cam)
+        wo = cam[None, :] - pts
+        wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+        clean = rho.ravel() * e_true / math.pi + k_s * _ggx_sun(n_t, wo, sun_dir, sun, rough)
+        values.append(clean * (1.0 + 0.01 * rng.standard_normal(len(pts))))  # 1 % camera noise
+        s, gr = lobe_and_gradient(
+            np.zeros((len(pts), 1)),
+            np.array([[0.0, 0.0, 1.0]]),
+            np.zeros(1),
+            flat_n,
+            wo[None],
+            rough,
+            0.0,
+            sun_dir,
+            np.ones(len(pts)),
+            sun,
+        )
+        lobe.append(s[0])
+        lobe_tb.append(np.c_[gr[0] @ t, gr[0] @ b])
+    rows = SpecularRows(
+        *specular_rows(
+            np.array(lobe),
+            np.array(lobe_tb),
+            np.array(values),
+            np.ones((len(values), len(pts))),
+            np.full(len(pts), k_s),
+        )
+    )
+    domain = np.ones((N, N), bool)
+    cfg = NormalDetailConfig(smoothness=1e-3)
+    inner = np.zeros((N, N), bool)
+    inner[16:-16, 16:-16] = True
+    flat_err = np.median(_angle_deg(n_true, np.array([0, 0, 1.0]))[inner])
+    diffuse_only = estimate_normal_detail(log_rho, grad, metric, domain, np.ones((N, N)), SIDE_M / N, cfg)
+    both = estimate_normal_detail(log_rho, grad, metric, domain, np.ones((N, N)), SIDE_M / N, cfg, rows)
+    assert flat_err > 1.5
+    assert np.median(_angle_deg(n_true, diffuse_only.normal_map)[inner]) > 0.9 * flat_err
+    err = _angle_deg(n_true, both.normal_map)[inner]
+    print(
+        f"slope across the light: flat {flat_err:.2f}°, diffuse only "
+        f"{np.median(_angle_deg(n_true, diffuse_only.normal_map)[inner]):.2f}°, with highlights {np.median(err):.2f}°"
+    )
+    assert np.median(err) < 0.25 * flat_err
+    assert both.confidence[inner].min() > 0.5
