@@ -35,12 +35,13 @@ dB (docs/nersemble_scan.md, "Relighting score" and "Specular estimation").
 Normal detail (issue 20 item 3; ``--normals flat estimate``, the error also after low-passing both maps by
 ``--normal-bands`` texels):
 
-    python bench/bench_nersemble.py --layouts v2 --lightings sunrise --fits env --specular none \\
+    python bench/bench_nersemble.py --layouts v2 --lightings sunrise --fits env --specular estimate \\
         --normals flat estimate --height 1604 --texture-size 1024 --spp 16 --normal-bands 1 2 3
 
-sunrise/env at 2200 x 3208 / 2: median angular error on skin, estimate / flat, 1.086° / 1.276° at σ 1 texel (−15 %;
-the issue asks −30 %: not met), 0.591° / 0.678° at σ 2, 0.355° / 0.384° at σ 3 (docs/nersemble_scan.md, "Normal
-detail").
+sunrise/env at 2200 x 3208 / 2, with the views' highlights (``--specular estimate``; with ``--specular none`` only the
+diffuse rows: 1.086° / 1.276° at σ 1, −15 %): median angular error on skin, estimate / flat, 0.890° / 1.276° at σ 1
+texel (−30.2 %; the issue asks −30 %), 0.519° / 0.678° at σ 2, 0.343° / 0.384° at σ 3 (docs/nersemble_scan.md,
+"Normal detail"; the stage alone on dumped inputs: bench/bench_normal_detail.py).
 """
 
 from __future__ import annotations

@@ -203,8 +203,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="estimate: specular albedo map + roughness from the views under the fitted light (default; "
                    "with --light-fit env, else the default map); none: the default map (k_s 0.028, roughness 0.35)")
     p.add_argument("--normals", default="flat", choices=("estimate", "flat"),
-                   help="estimate: tangent-space normal detail from the shading under the fitted light, with "
-                   "normal_confidence.png (needs --light-fit env; experimental); flat: the mesh's normals (default)")
+                   help="estimate: tangent-space normal detail from the shading under the fitted light and, with "
+                   "--specular estimate, the views' highlights, with normal_confidence.png (needs --light-fit env); "
+                   "flat: the mesh's normals (default)")
     p.add_argument("--texture-format", default="exr", choices=("exr", "png"),
                    help="exr: unclipped linear albedo + clipped PNG preview (default); png: clipped")
     p.add_argument("--white-level", type=positive_float, default=1.0,
