@@ -15,6 +15,9 @@ the skin texels where the truth, low-passed at σ 3, tilts more than 1°).
     python bench/bench_normal_detail.py inputs DUMP.pkl ROWS.npz
     python bench/bench_normal_detail.py run DUMP.pkl ROWS.npz FIX '{}' '{"specular_weight": 0}'
 
+The dump is this script's own cache of in-memory objects (a pickle, for a developer's iterations on one machine):
+load only a dump you made yourself, never one from elsewhere; the toolkit itself never unpickles anything.
+
 Each ``run`` line prints the configuration, the skin / wrinkle errors per band (estimate and flat), and the time
 and peak RSS of the solve. Figures: docs/nersemble_scan.md, "Normal detail".
 """
