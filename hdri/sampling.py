@@ -20,12 +20,25 @@ def bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray, *, border_x: str =
     clamp mode, an equirect map's poles), ``"wrap"`` repeats the image (a texture's repeat mode, an equirect
     map's longitude).
     """
+    img = np.asarray(image)
+    return apply_taps(img, bilinear_taps(img.shape[0], img.shape[1], x, y, border_x=border_x, border_y=border_y))
+
+
+def bilinear_taps(height: int, width: int, x: np.ndarray, y: np.ndarray, *, border_x: str = "clamp",
+                  border_y: str = "clamp") -> tuple[np.ndarray, ...]:
+    """The corner indices and weights of :func:`bilinear` for an ``height`` x ``width`` image, to apply to several
+    images of that size with :func:`apply_taps` (the same values as :func:`bilinear` for each)."""
     if border_x not in BORDERS or border_y not in BORDERS:
         raise ValueError(f"border must be one of {BORDERS}, got {border_x!r}, {border_y!r}")
+    xa, xb, fx = _axis(np.asarray(x, dtype=np.float64) - 0.5, int(width), border_x)
+    ya, yb, fy = _axis(np.asarray(y, dtype=np.float64) - 0.5, int(height), border_y)
+    return xa, xb, fx, ya, yb, fy
+
+
+def apply_taps(image: np.ndarray, taps: tuple[np.ndarray, ...]) -> np.ndarray:
+    """Bilinear samples of ``image`` (H, W[, C]) at the taps of :func:`bilinear_taps`, float64."""
     img = np.asarray(image)
-    h, w = img.shape[:2]
-    xa, xb, fx = _axis(np.asarray(x, dtype=np.float64) - 0.5, w, border_x)
-    ya, yb, fy = _axis(np.asarray(y, dtype=np.float64) - 0.5, h, border_y)
+    xa, xb, fx, ya, yb, fy = taps
     if img.ndim == 3:
         fx, fy = fx[..., None], fy[..., None]
     top = img[ya, xa] * (1 - fx) + img[ya, xb] * fx

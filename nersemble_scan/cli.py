@@ -107,6 +107,7 @@ def cmd_build(args) -> int:
     from nersemble_scan.release import BuildConfig, build_release
 
     cfg = BuildConfig(texture_size_px=args.texture_size, output_size_px=args.map_size, delighter=args.delighter,
+                      analysis_size_px=args.analysis_size,
                       delighter_path=args.delighter_path, light_fit=args.light_fit, white_level=args.white_level,
                       clean=args.clean, fusion=FusionConfig(texture_size_px=args.texture_size),
                       min_views=args.min_views, texture_format=args.texture_format, specular=args.specular,
@@ -192,7 +193,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--geometry", required=True, help="folder with <pid:03d>.obj/.ply meshes (NeRSemble world frame)")
     p.add_argument("--out", required=True, type=out_dir, help="release folder (new, or a build to resume)")
     p.add_argument("--texture-size", type=int_range(16, 16384), default=1024,
-                   help="fused UV texture size in px, 16-16384 (default 1024)")
+                   help="UV texture size in px the diffuse albedo is fused from the views at, 16-16384 (default 1024)")
+    p.add_argument("--analysis-size", type=int_range(16, 16384), default=1024,
+                   help="the light, specular and normal fits run on a fusion at min(texture, this) size (default "
+                   "1024); a larger texture is fused from the views at its own size, streamed")
     p.add_argument("--map-size", type=int_range(16, 16384),
                    help="written map size in px, 16-16384 (upsampled with a plain resampler), e.g. 4096")
     p.add_argument("--delighter", default="none", choices=("none", "folder", "torchscript"))

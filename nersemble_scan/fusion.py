@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 from scipy.ndimage import distance_transform_edt
 
-from hdri.sampling import bilinear
+from hdri.sampling import apply_taps, bilinear, bilinear_taps
 from hdri.sphere import luminance
 from nersemble_scan.raycast import Raycaster, rasterize_uv
 from renderers.camera import camera_centre
@@ -115,10 +115,12 @@ class ViewSamples:
 
 
 def silhouette_distance_px(raycaster: Raycaster, K: np.ndarray, world_to_camera: np.ndarray, width: int, height: int,
-                           max_height_px: int, depth_jump_m: float = 0.01) -> np.ndarray:
+                           max_height_px: int, depth_jump_m: float = 0.01, full_size: bool = True) -> np.ndarray:
     """(H, W) float32: distance in pixels of this image from each covered pixel to the nearest silhouette edge (0
     outside): the outer contour and inner occlusion contours, where the ray-cast depth of neighbouring pixels jumps
-    by more than ``depth_jump_m`` (e.g. the nose seen from the side)."""
+    by more than ``depth_jump_m`` (e.g. the nose seen from the side). Ray cast at most ``max_height_px`` tall;
+    ``full_size=False`` returns that map as cast (distances still in pixels of this image; sample it with
+    :func:`sample_scaled`) instead of resizing it to (H, W)."""
     scale = min(1.0, max_height_px / height)
     w, h = max(1, int(round(width * scale))), max(1, int(round(height * scale)))
     k = np.diag([w / width, h / height, 1.0]) @ K
@@ -126,9 +128,16 @@ def silhouette_distance_px(raycaster: Raycaster, K: np.ndarray, world_to_camera:
     cov = np.isfinite(depth)
     inside = cov & ~_far_side_of_jump(depth, depth_jump_m)
     dist = cv2.distanceTransform(np.pad(inside, 1).astype(np.uint8), cv2.DIST_L2, 5)[1:-1, 1:-1] / scale
-    if scale < 1.0:
+    if scale < 1.0 and full_size:
         dist = cv2.resize(dist, (width, height), interpolation=cv2.INTER_LINEAR)
     return dist.astype(np.float32)
+
+
+def sample_scaled(image: np.ndarray, xy: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Bilinear samples of a map covering a ``width`` x ``height`` image at a smaller size, at continuous pixel
+    coordinates (M, 2) of the full image (continuous coordinates scale exactly)."""
+    h, w = image.shape[:2]
+    return _bilinear(image, np.asarray(xy, np.float64) * np.array([w / width, h / height]))
 
 
 def _far_side_of_jump(depth: np.ndarray, jump_m: float) -> np.ndarray:
@@ -146,6 +155,37 @@ def _bilinear(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return bilinear(image, xy[:, 0], xy[:, 1]).astype(np.float32)
 
 
+def _sample_view(points_m: np.ndarray, normals: np.ndarray, view: View, sil: np.ndarray, raycaster: Raycaster,
+                 config: FusionConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """One view's samples of the texels given (points/normals (M, 3)): (indices of the texels it sees, values
+    (k, 3) float32, weights (k,), aux (k,) or None); ``sil`` the view's :func:`silhouette_distance_px` map, at the
+    image's size or smaller. Texels facing away are dropped before anything else is computed for them."""
+    h, w = view.image.shape[:2]
+    r, t = view.world_to_camera[:3, :3], view.world_to_camera[:3, 3]
+    centre = camera_centre(view.world_to_camera)
+    to_cam = centre - points_m
+    dist = np.linalg.norm(to_cam, axis=1)
+    cos = np.sum(normals * to_cam, axis=1) / np.maximum(dist, 1e-12)
+    idx = np.flatnonzero(cos > config.min_cos)
+    cam = points_m[idx] @ r.T + t
+    z = cam[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xy = (cam @ view.K.T)[:, :2] / z[:, None]
+    ok = (z > 1e-6) & (xy[:, 0] >= 0) & (xy[:, 0] < w) & (xy[:, 1] >= 0) & (xy[:, 1] < h)
+    idx, xy = idx[ok], xy[ok]
+    origins = points_m[idx] + config.normal_offset_m * normals[idx]
+    seen = ~raycaster.occluded(origins, np.broadcast_to(centre, origins.shape))
+    idx, xy = idx[seen], xy[seen]
+    taps = bilinear_taps(h, w, xy[:, 0], xy[:, 1])  # one set of taps for every map of this view
+    ramp = max(config.silhouette_ramp_frac * h, 1e-6)
+    clear = sample_scaled(sil, xy, w, h) - config.silhouette_margin_px
+    wt = cos[idx] ** config.angle_power * np.clip(clear / ramp, 0.0, 1.0)
+    if view.mask is not None:
+        wt = wt * (config.mask_floor + (1.0 - config.mask_floor) * np.clip(apply_taps(view.mask, taps), 0, 1))
+    aux = None if view.aux is None else apply_taps(view.aux, taps).astype(np.float32)
+    return idx, apply_taps(view.image, taps).astype(np.float32), wt, aux
+
+
 def sample_views(surface: TexelSurface, views: list[View], raycaster: Raycaster, config: FusionConfig) -> ViewSamples:
     """Project every texel into every view: values and weights (see the module docstring)."""
     from tqdm import tqdm
@@ -156,31 +196,11 @@ def sample_views(surface: TexelSurface, views: list[View], raycaster: Raycaster,
     aux = np.full((len(views), m), np.nan, np.float32)
     for i, view in enumerate(tqdm(views, desc="project views", unit="view", leave=False, disable=len(views) < 4)):
         h, w = view.image.shape[:2]
-        r, t = view.world_to_camera[:3, :3], view.world_to_camera[:3, 3]
-        cam = surface.points_m @ r.T + t
-        z = cam[:, 2]
-        centre = camera_centre(view.world_to_camera)
-        to_cam = centre - surface.points_m
-        dist = np.linalg.norm(to_cam, axis=1)
-        cos = np.sum(surface.normals * to_cam, axis=1) / np.maximum(dist, 1e-12)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xy = (cam @ view.K.T)[:, :2] / z[:, None]
-        ok = (z > 1e-6) & (cos > config.min_cos)
-        ok &= (xy[:, 0] >= 0) & (xy[:, 0] < w) & (xy[:, 1] >= 0) & (xy[:, 1] < h)
-        idx = np.flatnonzero(ok)
-        origins = surface.points_m[idx] + config.normal_offset_m * surface.normals[idx]
-        blocked = raycaster.occluded(origins, np.broadcast_to(centre, origins.shape))
-        idx = idx[~blocked]
         sil = silhouette_distance_px(raycaster, view.K, view.world_to_camera, w, h, config.silhouette_max_height_px)
-        ramp = max(config.silhouette_ramp_frac * h, 1e-6)
-        clear = _bilinear(sil, xy[idx]) - config.silhouette_margin_px
-        wt = cos[idx] ** config.angle_power * np.clip(clear / ramp, 0.0, 1.0)
-        if view.mask is not None:
-            wt = wt * (config.mask_floor + (1.0 - config.mask_floor) * np.clip(_bilinear(view.mask, xy[idx]), 0, 1))
-        values[i, idx] = _bilinear(view.image, xy[idx])
-        weights[i, idx] = wt
-        if view.aux is not None:
-            aux[i, idx] = _bilinear(view.aux, xy[idx])
+        idx, vals, wts, a = _sample_view(surface.points_m, surface.normals, view, sil, raycaster, config)
+        values[i, idx], weights[i, idx] = vals, wts
+        if a is not None:
+            aux[i, idx] = a
     return ViewSamples(tuple(v.serial for v in views), values, weights, aux)
 
 
@@ -225,31 +245,43 @@ def dilate_fill(image: np.ndarray, known: np.ndarray) -> np.ndarray:
     return image[ri, ci]
 
 
-def combine(samples: ViewSamples, surface: TexelSurface, config: FusionConfig) -> FusionResult:
-    """Robust per-texel combination of the view samples (module docstring) and dilation."""
-    lum = luminance(samples.values)
-    w = samples.weights.astype(np.float64)
+def robust_mean(values: np.ndarray, weights: np.ndarray, config: FusionConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The per-texel combination of (V, M, 3) samples with (V, M) weights: (weighted mean of the luminance inliers
+    (M, 3) float64, the inlier weights (V, M) float64, 0 for outliers; module docstring)."""
+    lum = luminance(values)
+    w = weights.astype(np.float64)
     med = weighted_median(lum, w)
     tol = np.maximum(config.inlier_rel * np.abs(med), config.inlier_abs)
     inlier = (w > 0) & (np.abs(lum - med[None]) <= tol[None])
     wi = np.where(inlier, w, 0.0)
+    fused = np.einsum("vm,vmc->mc", wi, values) / np.maximum(wi.sum(axis=0), 1e-12)[:, None]
+    return fused, wi
+
+
+def _aux_mean(aux: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """(M,) the views' extra channel averaged with their (V, M) weights (all samples, not only the inliers)."""
+    has_aux = ~np.isnan(aux)
+    wa = np.where(has_aux, weights.astype(np.float64), 0.0)
+    return np.where(wa.sum(0) > 0, np.nansum(wa * np.nan_to_num(aux), axis=0) / np.maximum(wa.sum(0), 1e-12),
+                    np.nan)
+
+
+def combine(samples: ViewSamples, surface: TexelSurface, config: FusionConfig) -> FusionResult:
+    """Robust per-texel combination of the view samples (module docstring) and dilation."""
+    fused, wi = robust_mean(samples.values, samples.weights, config)
     wsum = wi.sum(axis=0)
-    fused = np.einsum("vm,vmc->mc", wi, samples.values) / np.maximum(wsum, 1e-12)[:, None]
     covered_m = wsum > 0
     tex = surface.to_image(fused.astype(np.float32))
     covered = surface.to_image(covered_m, fill=False)
     geometry = surface.to_image(np.ones(len(surface.rows), bool), fill=False)
     tex = dilate_fill(tex, covered).astype(np.float32)
-    has_aux = ~np.isnan(samples.aux)
-    wa = np.where(has_aux, w, 0.0)
-    aux = np.where(wa.sum(0) > 0, np.nansum(wa * np.nan_to_num(samples.aux), axis=0) / np.maximum(wa.sum(0), 1e-12),
-                   np.nan)
+    aux = _aux_mean(samples.aux, samples.weights)
     log.info("fusion: %d of %d layout texels covered (%.1f%%); %d views contribute", int(covered.sum()),
              int(geometry.sum()), 100.0 * covered.sum() / max(geometry.sum(), 1), int((wi.sum(1) > 0).sum()))
     return FusionResult(
         texture=tex,
         weight_sum=surface.to_image(wsum.astype(np.float32)),
-        inlier_views=surface.to_image(inlier.sum(axis=0).astype(np.float32)),
+        inlier_views=surface.to_image((wi > 0).sum(axis=0).astype(np.float32)),
         covered=covered,
         geometry=geometry,
         inlier_weights=wi.astype(np.float32),
@@ -266,3 +298,62 @@ def fuse(vertices_m: np.ndarray, faces: np.ndarray, uvs: np.ndarray, normals: np
     rc = raycaster or Raycaster(vertices_m, faces)
     surface = texel_surface(vertices_m, faces, uvs, normals, cfg.texture_size_px)
     return combine(sample_views(surface, views, rc, cfg), surface, cfg)
+
+
+@dataclass(frozen=True)
+class TextureFusion:
+    """A texture fused from the views at its own size by :func:`fuse_texture`, without the per-view samples:
+    ``texture`` (N, N, 3) float32 (dilated), ``weight_sum`` / ``inlier_views`` (N, N) float32, ``covered`` /
+    ``geometry`` (N, N) bool, ``aux`` (N, N) float32 (NaN where no view had one) and ``surface``."""
+
+    texture: np.ndarray
+    weight_sum: np.ndarray
+    inlier_views: np.ndarray
+    covered: np.ndarray
+    geometry: np.ndarray
+    aux: np.ndarray
+    surface: TexelSurface
+
+    @property
+    def size_px(self) -> int:
+        return self.surface.size_px
+
+
+def fuse_texture(vertices_m: np.ndarray, faces: np.ndarray, uvs: np.ndarray, normals: np.ndarray, views: list[View],
+                 config: FusionConfig, raycaster: Raycaster, chunk_texels: int = 1 << 18) -> TextureFusion:
+    """The fusion of :func:`fuse` (same samples, weights and robust combination) at ``config.texture_size_px``,
+    streamed: the texels go through in chunks of ``chunk_texels``, each projected into every view and combined at
+    once, so memory holds one chunk's (V, chunk, 3) samples instead of every view's samples of every texel (at
+    4096², 16 views: 45 MB instead of 2 GB, and no per-view copy at the image's size: the silhouette maps stay at
+    their ray-cast size, ``silhouette_max_height_px``)."""
+    from tqdm import tqdm
+
+    surface = texel_surface(vertices_m, faces, uvs, normals, config.texture_size_px)
+    sils = [silhouette_distance_px(raycaster, v.K, v.world_to_camera, v.image.shape[1], v.image.shape[0],
+                                   config.silhouette_max_height_px, full_size=False) for v in views]
+    m, nv = len(surface.rows), len(views)
+    fused = np.zeros((m, 3), np.float32)
+    wsum = np.zeros(m, np.float32)
+    n_in = np.zeros(m, np.float32)
+    aux = np.full(m, np.nan, np.float32)
+    for start in tqdm(range(0, m, chunk_texels), desc="fuse texels", unit="chunk", leave=False,
+                      disable=m < 8 * chunk_texels):
+        sl = slice(start, min(start + chunk_texels, m))
+        pts, nrm = surface.points_m[sl], surface.normals[sl]
+        values = np.zeros((nv, len(pts), 3), np.float32)
+        weights = np.zeros((nv, len(pts)), np.float32)
+        aux_v = np.full((nv, len(pts)), np.nan, np.float32)
+        for i, view in enumerate(views):
+            idx, vals, wts, a = _sample_view(pts, nrm, view, sils[i], raycaster, config)
+            values[i, idx], weights[i, idx] = vals, wts
+            if a is not None:
+                aux_v[i, idx] = a
+        f, wi = robust_mean(values, weights, config)
+        fused[sl], wsum[sl], n_in[sl] = f, wi.sum(axis=0), (wi > 0).sum(axis=0)
+        aux[sl] = _aux_mean(aux_v, weights)
+    covered = surface.to_image(wsum > 0, fill=False)
+    geometry = surface.to_image(np.ones(m, bool), fill=False)
+    log.info("fusion at %d²: %d of %d layout texels covered (%.1f%%), streamed in chunks of %d texels",
+             surface.size_px, int(covered.sum()), m, 100.0 * covered.sum() / max(m, 1), chunk_texels)
+    return TextureFusion(dilate_fill(surface.to_image(fused), covered).astype(np.float32), surface.to_image(wsum),
+                         surface.to_image(n_in), covered, geometry, surface.to_image(aux, fill=np.nan), surface)

@@ -83,22 +83,29 @@ def rasterize_uv(uvs: np.ndarray, faces: np.ndarray, size_px: int) -> tuple[np.n
     f = np.asarray(faces, np.int64)
     flat = np.c_[uv[:, 0], uv[:, 1], np.zeros(len(uv))]
     rc = Raycaster(flat, f)
-    cols, rows = np.meshgrid(np.arange(n), np.arange(n))
-    u = (cols.ravel() + 0.5) / n
-    v = 1.0 - (rows.ravel() + 0.5) / n
-    origins = np.c_[u, v, np.ones(u.size)]
-    dirs = np.broadcast_to(np.array([0.0, 0.0, -1.0]), origins.shape)
-    hit, _, prim = rc.first_hit(origins, dirs)
-    face = np.where(hit, prim, -1)
-    bary = np.zeros((u.size, 3))
-    ok = face >= 0
-    tri = uv[f[face[ok]]]  # (M, 3, 2)
-    p = np.c_[u[ok], v[ok]]
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    v0, v1, v2 = b - a, c - a, p - a
-    den = v0[:, 0] * v1[:, 1] - v1[:, 0] * v0[:, 1]
-    den = np.where(np.abs(den) < 1e-30, 1e-30, den)
-    l1 = (v2[:, 0] * v1[:, 1] - v1[:, 0] * v2[:, 1]) / den
-    l2 = (v0[:, 0] * v2[:, 1] - v2[:, 0] * v0[:, 1]) / den
-    bary[ok] = np.clip(np.c_[1.0 - l1 - l2, l1, l2], 0.0, 1.0)
-    return face.reshape(n, n), bary.reshape(n, n, 3)
+    face = np.full((n, n), -1, np.int64)
+    bary = np.zeros((n, n, 3))
+    block = max(1, (1 << 20) // n)  # rows per ray batch: about a million rays (memory bound at 4096² and up)
+    for r0 in range(0, n, block):
+        rows = np.arange(r0, min(r0 + block, n))
+        cols, rr = np.meshgrid(np.arange(n), rows)
+        u = (cols.ravel() + 0.5) / n
+        v = 1.0 - (rr.ravel() + 0.5) / n
+        origins = np.c_[u, v, np.ones(u.size)]
+        dirs = np.broadcast_to(np.array([0.0, 0.0, -1.0]), origins.shape)
+        hit, _, prim = rc.first_hit(origins, dirs)
+        fb = np.where(hit, prim, -1)
+        bb = np.zeros((u.size, 3))
+        ok = fb >= 0
+        tri = uv[f[fb[ok]]]  # (M, 3, 2)
+        p = np.c_[u[ok], v[ok]]
+        a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+        v0, v1, v2 = b - a, c - a, p - a
+        den = v0[:, 0] * v1[:, 1] - v1[:, 0] * v0[:, 1]
+        den = np.where(np.abs(den) < 1e-30, 1e-30, den)
+        l1 = (v2[:, 0] * v1[:, 1] - v1[:, 0] * v2[:, 1]) / den
+        l2 = (v0[:, 0] * v2[:, 1] - v2[:, 0] * v0[:, 1]) / den
+        bb[ok] = np.clip(np.c_[1.0 - l1 - l2, l1, l2], 0.0, 1.0)
+        face[rows] = fb.reshape(len(rows), n)
+        bary[rows] = bb.reshape(len(rows), n, 3)
+    return face, bary

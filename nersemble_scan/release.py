@@ -28,7 +28,7 @@ from manifests.imageio import write_exr, write_png
 from nersemble_scan import reader
 from nersemble_scan.delight import ViewContext, make_delighter
 from nersemble_scan.envfit import EnvFit, EnvFitConfig, fit_env_albedo, key_direction, light_grid, transfer
-from nersemble_scan.fusion import FusionConfig, View, dilate_fill, fuse
+from nersemble_scan.fusion import FusionConfig, TextureFusion, View, dilate_fill, fuse, fuse_texture
 from nersemble_scan.geometry import face_frame, find_geometry, load_subject_mesh, rig_frame
 from nersemble_scan.maps import ResizeUpsampler, default_specular, geometry_normal_map, resample_signed
 from nersemble_scan.normal_detail import (
@@ -76,8 +76,12 @@ SOURCE_LICENCE = ("NeRSemble terms of use (non-commercial research only; redistr
 
 @dataclass(frozen=True)
 class BuildConfig:
-    texture_size_px: int = 1024
-    output_size_px: int | None = None  # None: the texture size (no upsampling); 4096 for the paper's 4K
+    texture_size_px: int = 1024  # the diffuse albedo is fused from the views at this size (4096: the paper's 4K)
+    output_size_px: int | None = None  # None: the texture size (no upsampling); else resized to it (plain resampler)
+    # the light fit, the specular fit and the normal detail (every stage that keeps each view's samples of each
+    # texel) run on a fusion at min(texture, analysis) size; a larger texture is fused from the views at its own
+    # size, streamed (fusion.fuse_texture), and divided by the irradiance at its own texels (release.fine_albedo)
+    analysis_size_px: int = 1024
     delighter: str = "none"
     delighter_path: str | None = None
     light_fit: str = "env"  # "env" (visibility-aware equirect), "sh" (order-2 SH, no visibility) or "none"
@@ -93,6 +97,11 @@ class BuildConfig:
     specular_config: SpecularConfig = field(default_factory=SpecularConfig)
     normals: str = "flat"  # "estimate" (normal_detail.py; needs light_fit env) or "flat" (the mesh's normals)
     normal_config: NormalDetailConfig = field(default_factory=NormalDetailConfig)
+
+    @property
+    def analysis_px(self) -> int:
+        """The size of the fusion the light, specular and normal stages work on."""
+        return min(int(self.texture_size_px), int(self.analysis_size_px))
 
 
 # Quality limits (docs/nersemble_scan.md, "Quality flags"): a subject beyond any of them is flagged in the manifest
@@ -209,14 +218,17 @@ class ScanFrame:
 
 @dataclass(frozen=True)
 class FusedViews:
-    """The delit views, the fused texture (``fusion.FusionResult``) and the skin mask in UV (``skin_uv`` (N, N)) and
-    per texel of the surface (``skin_m`` (M,))."""
+    """The delit views, the fused texture (``fusion.FusionResult``, at the analysis size) and the skin mask in UV
+    (``skin_uv`` (N, N)) and per texel of the surface (``skin_m`` (M,)); ``fine`` the texture fused from the views
+    at the texture size when that is larger (``fusion.TextureFusion``), else None."""
 
     views: list[View]
     fused: Any  # fusion.FusionResult
     delighter: str
     skin_uv: np.ndarray
     skin_m: np.ndarray
+    fine: TextureFusion | None = None
+    fine_skin_uv: np.ndarray | None = None  # the skin mask at the fine texture's size
 
 
 @dataclass(frozen=True)
@@ -329,8 +341,10 @@ def scan_frame(geo: SubjectGeometry, lms: Landmarks, cams: dict[str, reader.Came
 
 
 def fuse_views(cap: Capture, geo: SubjectGeometry, lms: Landmarks, sel: Selection, cfg: BuildConfig) -> FusedViews:
-    """Delight every view, fuse them into the texture and the per-view landmark skin masks into the UV skin mask."""
-    fcfg = replace(cfg.fusion, texture_size_px=cfg.texture_size_px)
+    """Delight every view, fuse them into the texture and the per-view landmark skin masks into the UV skin mask: at
+    the analysis size with every view's samples (for the light, specular and normal stages) and, when the texture
+    is larger, again at the texture size, streamed (``FusedViews.fine``)."""
+    fcfg = replace(cfg.fusion, texture_size_px=cfg.analysis_px)
     delighter = make_delighter(cfg.delighter, cfg.delighter_path)
     views = []
     for serial, cam in cap.cams.items():
@@ -343,9 +357,16 @@ def fuse_views(cap: Capture, geo: SubjectGeometry, lms: Landmarks, sel: Selectio
         views.append(View(serial, pred, k, cam.world_to_camera, mask, skin))
     mesh = geo.mesh
     fused = fuse(mesh.vertices_m, mesh.faces, mesh.uvs, mesh.normals, views, fcfg, geo.rc)
-    n = cfg.texture_size_px
+    n = cfg.analysis_px
     skin_uv = np.nan_to_num(fused.aux, nan=0.0) if lms.points_m is not None else np.ones((n, n), np.float32)
-    return FusedViews(views, fused, delighter.name, skin_uv, skin_uv[fused.surface.rows, fused.surface.cols])
+    fine, fine_skin = None, None
+    if cfg.texture_size_px > n:
+        fine = fuse_texture(mesh.vertices_m, mesh.faces, mesh.uvs, mesh.normals, views,
+                            replace(fcfg, texture_size_px=cfg.texture_size_px), geo.rc)
+        fine_skin = (np.nan_to_num(fine.aux, nan=0.0) if lms.points_m is not None
+                     else np.ones_like(fine.weight_sum))
+    return FusedViews(views, fused, delighter.name, skin_uv, skin_uv[fused.surface.rows, fused.surface.cols], fine,
+                      fine_skin)
 
 
 def fit_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, cfg: BuildConfig) -> LightFit:
@@ -399,7 +420,7 @@ def estimate_specular(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf
     # a saturated sample (some channel at the sensor's top) cuts its highlight: not an observation of the lobe
     weights = np.where(fused.samples.values.max(axis=2) >= SATURATED, 0.0, fused.samples.weights)
     spec = fit_specular(geo.rc, s.points_m, s.normals, centres, fused.samples.values, weights, efit,
-                        frame.world_to_scan[:3, :3], lf.env_cfg.height_px, skin, s.rows, s.cols, cfg.texture_size_px,
+                        frame.world_to_scan[:3, :3], lf.env_cfg.height_px, skin, s.rows, s.cols, cfg.analysis_px,
                         cfg.specular_config, focal_px)
     if not cfg.specular_config.resolve_diffuse:  # the light fit's albedo (its inliers already drop the highlights)
         return SpecularResult(spec, lf.albedo_m)
@@ -427,7 +448,7 @@ def _normal_detail(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit:
     fit's ray-tested visibility, in the scan format's tangent frame of each texel's triangle; no data rows near the
     domain's border or the sun's shadow edge (``normal_detail.edge_gate``)."""
     fused, mesh, s, rc = fv.fused, geo.mesh, fv.fused.surface, geo.rc
-    n = cfg.texture_size_px
+    n = cfg.analysis_px
     face, _ = rasterize_uv(mesh.uvs, mesh.faces, n)
     jac = face_uv_jacobians(mesh.vertices_m, mesh.faces, mesh.uvs)[face[s.rows, s.cols]]
     t_vec, b_vec, metric = tangent_frames(s.normals, jac)
@@ -509,10 +530,16 @@ def assemble_maps(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf: Li
     albedo_m = spec.albedo_m if normal.albedo_m is None else normal.albedo_m
     quality = quality_record(lf.residual, albedo_m[skin_cov], None if irr is None else irr[skin_cov],
                              len(fused.views_used()), cfg.min_views, cfg.env.shadow_fraction)
-    albedo = s.to_image(np.maximum(albedo_m, 0.0).astype(np.float32))  # unclipped above (EXR); no negative
-    albedo = dilate_fill(albedo, fused.covered).astype(np.float32)
     up = ResizeUpsampler()
-    skin_full = np.clip(dilate_fill(fv.skin_uv, fused.geometry), 0.0, 1.0)
+    if fv.fine is None:
+        albedo = s.to_image(np.maximum(albedo_m, 0.0).astype(np.float32))  # unclipped above (EXR); no negative
+        albedo = dilate_fill(albedo, fused.covered).astype(np.float32)
+        skin_full = np.clip(dilate_fill(fv.skin_uv, fused.geometry), 0.0, 1.0)
+    else:  # the texture fused at its own size, divided by the irradiance at its texels
+        sf = fv.fine.surface
+        albedo = sf.to_image(np.maximum(fine_albedo(fv, geo, frame, lf, albedo_m, cfg), 0.0).astype(np.float32))
+        albedo = dilate_fill(albedo, fv.fine.covered).astype(np.float32)
+        skin_full = np.clip(dilate_fill(fv.fine_skin_uv, fv.fine.geometry), 0.0, 1.0)
     diffuse = np.maximum(up(albedo, size), 0.0).astype(np.float32)
     material, spec_map = MaterialParams(), default_specular(size)
     if spec.fit is not None:
@@ -520,6 +547,47 @@ def assemble_maps(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf: Li
         k_img = dilate_fill(s.to_image(spec.fit.k_s / np.float32(material.specular_f0)), fused.covered)
         spec_map = np.repeat(np.maximum(up(k_img, size), 0.0)[..., None], 3, axis=2).astype(np.float32)
     return ReleaseMaps(size, up, diffuse, spec_map, normal, up(skin_full, size, is_mask=True), material, quality)
+
+
+def fine_albedo(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf: LightFit, albedo_m: np.ndarray,
+                cfg: BuildConfig) -> np.ndarray:
+    """(M_fine, 3) the diffuse albedo of the texels of ``fv.fine`` (the texture fused from the views at its own
+    size): ``ρ = π F / E`` — what the light fit solves per texel (``ρ = π Σ w I E / Σ w E²`` with E the same for
+    every view of a texel is π times the inlier mean over E) — with F the fine fusion and E the fitted light's
+    irradiance at the fine texels: the sky's part (smooth: 16 x 32 cells) resampled bilinearly from the analysis
+    size, the point sun's part ray-tested at every fine texel (its shadow edges are sharp). The later stages'
+    corrections of the analysis-size albedo (normal detail's shading, a re-solved diffuse) are carried over as a
+    ratio resampled the same way. ``--light-fit none``: F / white level."""
+    fine, fused, s = fv.fine, fv.fused, fv.fused.surface
+    sf, n_f = fine.surface, fine.size_px
+    f_fine = fine.texture[sf.rows, sf.cols].astype(np.float64)
+    if lf.irradiance is None:
+        rho = f_fine / cfg.white_level
+    else:
+        sky = np.asarray(lf.irradiance, np.float64)
+        sun = lf.efit is not None and lf.efit.sun_direction is not None
+        if sun:
+            sun_w = np.asarray(lf.efit.sun_direction, np.float64) @ frame.world_to_scan[:3, :3]
+            sun_rgb = np.asarray(lf.efit.sun_rgb, np.float64)
+            t_c = transfer(geo.rc, s.points_m, s.normals, sun_w[None], np.ones(1), lf.env_cfg.normal_offset_m)[:, 0]
+            sky = sky - t_c[:, None] * sun_rgb[None]
+        sky_img = dilate_fill(s.to_image(np.maximum(sky, 0.0).astype(np.float32)), fused.geometry)
+        e = resample_signed(sky_img, n_f)[sf.rows, sf.cols].astype(np.float64)
+        if sun:
+            chunk = 1 << 18
+            for start in range(0, len(sf.rows), chunk):
+                sl = slice(start, start + chunk)
+                t_f = transfer(geo.rc, sf.points_m[sl], sf.normals[sl], sun_w[None], np.ones(1),
+                               lf.env_cfg.normal_offset_m)[:, 0]
+                e[sl] += t_f[:, None] * sun_rgb[None]
+        covered = fused.covered[s.rows, s.cols]
+        floor = 0.02 * np.mean(lf.irradiance[covered], axis=0, keepdims=True) if covered.any() else 1e-6
+        rho = math.pi * f_fine / np.maximum(e, floor)
+    if albedo_m is not lf.albedo_m:  # a later stage changed the analysis-size albedo: carry its ratio over
+        ratio = np.where(lf.albedo_m > 1e-6, albedo_m / np.maximum(lf.albedo_m, 1e-6), 1.0)
+        ratio_img = dilate_fill(s.to_image(ratio.astype(np.float32)), fused.covered)
+        rho = rho * resample_signed(ratio_img, n_f)[sf.rows, sf.cols]
+    return rho
 
 
 def write_subject(out: Path, sel: Selection, cfg: BuildConfig, cap: Capture, geo: SubjectGeometry, lms: Landmarks,
@@ -530,6 +598,7 @@ def write_subject(out: Path, sel: Selection, cfg: BuildConfig, cap: Capture, geo
     mesh, fused, to_scan, s = geo.mesh, fv.fused, frame.world_to_scan, fv.fused.surface
     n, size, up, lm3d = cfg.texture_size_px, maps.size, maps.upsampler, lms.points_m
     fcfg = replace(cfg.fusion, texture_size_px=cfg.texture_size_px)
+    tex = fv.fine if fv.fine is not None else fused  # the texture at its own size: coverage and layout
     vertices = mesh.vertices_m @ to_scan[:3, :3].T + to_scan[:3, 3]
     normals = mesh.normals @ to_scan[:3, :3].T
     sid = scan_id_for(sel.pid)
@@ -559,19 +628,20 @@ def write_subject(out: Path, sel: Selection, cfg: BuildConfig, cap: Capture, geo
         light["normal_detail"] = maps.normal.record
         write_png(out / NORMAL_CONFIDENCE_NAME, maps.normal.confidence, srgb=False, bits=8)
     n_views = max(len(fv.views), 1)
-    write_png(out / COVERAGE_NAME, up(np.clip(fused.inlier_views / n_views, 0, 1), size, is_mask=True), srgb=False,
+    write_png(out / COVERAGE_NAME, up(np.clip(tex.inlier_views / n_views, 0, 1), size, is_mask=True), srgb=False,
               bits=8)
-    layout = fused.geometry
-    skin_layout = layout & (fv.skin_uv > 0.5)
+    layout = tex.geometry
+    skin_layout = layout & ((fv.skin_uv if fv.fine is None else fv.fine_skin_uv) > 0.5)
     record = {
         "scan_id": sid, "subject": int(sel.pid), "sequence": sel.sequence, "frame": int(sel.frame),
         "selection_reason": sel.reason, "frame_reason": sel.frame_reason,
         "views_used": fused.views_used(), "views_total": len(cap.all_cams),
         "views_missing": dict(sorted(cap.missing.items())),
-        "coverage_layout": float(fused.covered[layout].mean()) if layout.any() else 0.0,
-        "coverage_skin": float(fused.covered[skin_layout].mean()) if skin_layout.any() else 0.0,
+        "coverage_layout": float(tex.covered[layout].mean()) if layout.any() else 0.0,
+        "coverage_skin": float(tex.covered[skin_layout].mean()) if skin_layout.any() else 0.0,
         "light": light, "quality": maps.quality, "delighter": fv.delighter,
         "upsampler": up.name if size != n else "none", "texture_size_px": n, "map_size_px": size,
+        "analysis_size_px": cfg.analysis_px,
         "maps": {"diffuse_albedo": {"env": "estimated (multi-view fusion, per-view delighting, visibility-aware "
                                            "environment light fit)",
                                     "sh": "estimated (multi-view fusion, per-view delighting, global SH light fit)",
@@ -585,7 +655,10 @@ def write_subject(out: Path, sel: Selection, cfg: BuildConfig, cap: Capture, geo
                  "normal": maps.normal.note,
                  "skin_mask": "fused from per-view landmark skin masks (datagen.face_masks)" if lm3d is not None
                  else "all ones (no landmarks)",
-                 "upsampling": f"{up.name} (plain resampler) {n} -> {size}" if size != n else "none"},
+                 "upsampling": f"{up.name} (plain resampler) {n} -> {size}" if size != n else "none",
+                 "analysis": (f"diffuse albedo fused from the views at {n}²; the light, the specular map and the "
+                              f"normal detail estimated on a {cfg.analysis_px}² fusion, their maps resized to "
+                              f"{size}²" if cfg.analysis_px < n else f"every map estimated at {n}²")},
         "geometry": {"file": geo.path.name, "notes": list(mesh.notes), "world_to_scan": to_scan.tolist(),
                      "scan_frame": frame.note, "landmarks": lms.note},
         "config": {"fusion": asdict(fcfg), "env": asdict(cfg.env), "white_level": cfg.white_level,

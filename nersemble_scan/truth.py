@@ -243,3 +243,89 @@ def relight_score(scan_dir: str | Path, fixture_root: str | Path, pid: int, cfg:
            "image_psnr_min_db": float(np.min(list(per.values())))}
     out.update(map_errors(est, truth, skin & cov & (resample(est.skin_mask, cov.shape[0]) > 0.5)))
     return out
+
+
+# --------------------------------------------------------------------------- effective resolution of a texture
+
+
+@dataclass(frozen=True)
+class ResolutionScore:
+    """Radially averaged spectra of an estimated texture against the truth over square patches (:func:`resolution`):
+    per frequency band (``band_edges`` in cycles per texel, ``centres`` the bands' mean frequency) the truth's power
+    ``p_true``, the estimate's ``p_est``, the transfer gain ``gain = Re P_est,true / P_true`` (the share of the true
+    detail the estimate holds, in phase: 1 = all of it, 0 = none; noise does not raise it), the coherence
+    ``|P_est,true|² / (P_est P_true)`` and ``patches`` used; ``cutoff`` the first frequency (cycles per texel,
+    interpolated) where the gain falls below one half (NaN when it never does)."""
+
+    band_edges: np.ndarray
+    centres: np.ndarray
+    p_true: np.ndarray
+    p_est: np.ndarray
+    gain: np.ndarray
+    coherence: np.ndarray
+    patches: int
+    cutoff: float
+
+
+def _patch_corners(mask: np.ndarray, patch: int) -> list[tuple[int, int]]:
+    """Top-left corners of non-overlapping ``patch``² squares lying entirely inside ``mask``."""
+    inside = np.cumsum(np.cumsum(np.pad(mask.astype(np.int64), ((1, 0), (1, 0))), 0), 1)
+    out = []
+    for r in range(0, mask.shape[0] - patch + 1, patch):
+        for c in range(0, mask.shape[1] - patch + 1, patch):
+            if inside[r + patch, c + patch] - inside[r, c + patch] - inside[r + patch, c] + inside[r, c] == patch**2:
+                out.append((r, c))
+    return out
+
+
+def resolution(estimate: np.ndarray, truth: np.ndarray, mask: np.ndarray, patch_px: int = 128,
+               band_edges: np.ndarray | None = None) -> ResolutionScore:
+    """How much of the truth's texture detail an estimate holds, by frequency: over every ``patch_px``² square
+    entirely inside ``mask``, the relative luminance contrast of each map (luminance / its patch mean − 1, a plane
+    removed: the light fit's scale and shading gradients are not detail) under a Hann window, 2D FFT, power and
+    cross spectra averaged over patches and over rings of radius f (cycles per texel; ``band_edges`` default 16
+    bands up to 0.5). ``gain`` below 1 at f: the estimate is blurred there (an upsampled texture: ≈ 0 beyond the
+    Nyquist frequency of the size it was fused at)."""
+    est, gt = np.asarray(estimate, np.float64), np.asarray(truth, np.float64)
+    if est.ndim == 3:
+        est, gt = luminance(est), luminance(gt)
+    edges = np.linspace(0.0, 0.5, 17) if band_edges is None else np.asarray(band_edges, np.float64)
+    n = int(patch_px)
+    f = np.fft.fftfreq(n)
+    radius = np.hypot(f[:, None], f[None, :])
+    which = np.digitize(radius, edges) - 1
+    nb = len(edges) - 1
+    win = np.outer(np.hanning(n), np.hanning(n))
+    yy, xx = np.mgrid[0:n, 0:n] / n - 0.5
+    plane = np.c_[np.ones(n * n), yy.ravel(), xx.ravel()]
+    p_tt, p_ee, p_et, count = np.zeros(nb), np.zeros(nb), np.zeros(nb, complex), np.zeros(nb)
+    corners = _patch_corners(np.asarray(mask, bool), n)
+    for r, c in corners:
+        spectra = []
+        for img in (est, gt):
+            p = img[r:r + n, c:c + n]
+            p = p / max(float(p.mean()), 1e-9) - 1.0
+            p = p - (plane @ np.linalg.lstsq(plane, p.ravel(), rcond=None)[0]).reshape(n, n)
+            spectra.append(np.fft.fft2(p * win))
+        fe, ft = spectra
+        for b in range(nb):
+            sel = which == b
+            p_tt[b] += np.sum(np.abs(ft[sel]) ** 2)
+            p_ee[b] += np.sum(np.abs(fe[sel]) ** 2)
+            p_et[b] += np.sum(fe[sel] * np.conj(ft[sel]))
+            count[b] += sel.sum()
+    with np.errstate(invalid="ignore", divide="ignore"):
+        gain = p_et.real / p_tt
+        coherence = np.abs(p_et) ** 2 / (p_ee * p_tt)
+        p_true, p_est = p_tt / count, p_ee / count
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    cutoff = math.nan
+    below = np.flatnonzero(gain < 0.5)
+    if len(below) and len(corners):
+        b = int(below[0])
+        if b == 0:
+            cutoff = float(centres[0])
+        else:  # linear interpolation between the last band above one half and the first below
+            g0, g1 = gain[b - 1], gain[b]
+            cutoff = float(centres[b - 1] + (g0 - 0.5) / (g0 - g1) * (centres[b] - centres[b - 1]))
+    return ResolutionScore(edges, centres, p_true, p_est, gain, coherence, len(corners), cutoff)
