@@ -97,6 +97,25 @@ def test_directional_light_env_fit_beats_sh(fixture_root, tmp_path):
     assert verify_release(tmp_path / "env") == []
 
 
+def test_texture_above_the_analysis_size_is_fused_at_its_size_and_meets_the_figures(fixture_root, tmp_path):
+    """--texture-size above --analysis-size: the light is fitted on the smaller fusion, the albedo fused from the
+    views at the texture's size and divided by the irradiance at its own texels (release.fine_albedo); the sunrise
+    figures hold (skin ≥ 33 dB, spread ≤ 0.10) and the record says which size did what."""
+    res = build_release(fixture_root, fixture_root / "geometry", tmp_path / "rel",
+                        BuildConfig(texture_size_px=256, analysis_size_px=128, light_fit="env", specular="none"),
+                        SelectionConfig(sequence=SUNRISE, include=(1,)), progress=False)  # fmt: skip
+    assert res.produced == 1
+    d = tmp_path / "rel" / "nersemble_001"
+    record = json.loads((d / "nersemble_scan.json").read_text())
+    assert (record["texture_size_px"], record["analysis_size_px"], record["upsampler"]) == (256, 128, "none")
+    assert read_exr(d / "diffuse_albedo.exr").shape[:2] == (256, 256)
+    assert read_png(d / "coverage.png").shape[:2] == (256, 256)
+    sc = score_scan(d, fixture_root, 1)
+    print(f"sunrise/env at 256² on a 128² analysis: {sc}")
+    assert sc["psnr_skin_db"] >= 33.0 and sc["ratio_spread"] <= 0.10
+    assert verify_release(tmp_path / "rel") == []
+
+
 def test_normal_detail_estimate_is_written_with_confidence_and_flat_off_the_skin(fixture_root, tmp_path):
     """``--normals estimate`` on the Lambertian fixture (true normal map flat): the map is a valid tangent-space
     map, flat with confidence 0 off the release's skin mask, with ``normal_confidence.png`` beside it;
