@@ -192,8 +192,9 @@ def build_parser() -> argparse.ArgumentParser:
     _selection_args(p)
     p.add_argument("--geometry", required=True, help="folder with <pid:03d>.obj/.ply meshes (NeRSemble world frame)")
     p.add_argument("--out", required=True, type=out_dir, help="release folder (new, or a build to resume)")
-    p.add_argument("--texture-size", type=int_range(16, 16384), default=1024,
-                   help="UV texture size in px the diffuse albedo is fused from the views at, 16-16384 (default 1024)")
+    p.add_argument("--texture-size", type=int_range(16, 16384), default=4096,
+                   help="UV texture size in px the diffuse albedo is fused from the views at, 16-16384 (default 4096, "
+                   "the paper's 4K; about 6 GB peak RSS for 16 views at 2200 x 3208)")
     p.add_argument("--analysis-size", type=int_range(16, 16384), default=1024,
                    help="the light, specular and normal fits run on a fusion at min(texture, this) size (default "
                    "1024); a larger texture is fused from the views at its own size, streamed")

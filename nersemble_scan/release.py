@@ -76,7 +76,7 @@ SOURCE_LICENCE = ("NeRSemble terms of use (non-commercial research only; redistr
 
 @dataclass(frozen=True)
 class BuildConfig:
-    texture_size_px: int = 1024  # the diffuse albedo is fused from the views at this size (4096: the paper's 4K)
+    texture_size_px: int = 4096  # the diffuse albedo is fused from the views at this size: the paper's 4K
     output_size_px: int | None = None  # None: the texture size (no upsampling); else resized to it (plain resampler)
     # the light fit, the specular fit and the normal detail (every stage that keeps each view's samples of each
     # texel) run on a fusion at min(texture, analysis) size; a larger texture is fused from the views at its own
