@@ -95,10 +95,18 @@ def texel_surface(vertices_m: np.ndarray, faces: np.ndarray, uvs: np.ndarray, no
     """Surface point and normal of every texel centre that a UV triangle covers."""
     face, bary = rasterize_uv(uvs, faces, size_px)
     rows, cols = np.nonzero(face >= 0)
-    f = np.asarray(faces)[face[rows, cols]]
-    b = bary[rows, cols]
-    pts = np.einsum("mk,mkc->mc", b, np.asarray(vertices_m, np.float64)[f])
-    nrm = np.einsum("mk,mkc->mc", b, np.asarray(normals, np.float64)[f])
+    tri = face[rows, cols]
+    del face
+    vertices, vnormals, faces = (np.asarray(vertices_m, np.float64), np.asarray(normals, np.float64),
+                                 np.asarray(faces))  # fmt: skip
+    pts, nrm = np.empty((len(rows), 3)), np.empty((len(rows), 3))
+    block = 1 << 20  # texels per block: the (block, 3, 3) corner gathers stay small at 4096² and up
+    for start in range(0, len(rows), block):
+        sl = slice(start, start + block)
+        f = faces[tri[sl]]
+        b = bary[rows[sl], cols[sl]]
+        pts[sl] = np.einsum("mk,mkc->mc", b, vertices[f])
+        nrm[sl] = np.einsum("mk,mkc->mc", b, vnormals[f])
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
     return TexelSurface(rows, cols, pts, nrm, int(size_px))
 
