@@ -1040,17 +1040,16 @@ def _fine_pass(scan: Scan, proxy: Scan, face_points_m: np.ndarray, opt: Landmark
     if reason is not None:
         raise NoFaceError(_where(scan, where), f"no face found: {reason}", "the scan must be in metres, +Y up, "
                           "face toward +Z; check the units and orientation or give landmarks68")
-    found = np.all(np.isfinite(combined), axis=1)
-    # a pass that misses a jaw point (refused by find_landmarks unless a second pass finds it) has no surface points
-    surface = snap_to_surface(scan, combined) if found.all() else None
-    vid = np.full(68, -1, np.int64)
+    # a pass that misses a jaw point is never returned (find_landmarks refuses it unless a second pass finds the
+    # point): only its combined points are used, so it gets no surface points, vertex ids (-1) or positions (NaN)
+    surface = snap_to_surface(scan, combined) if np.all(np.isfinite(combined)) else None
     if surface is not None:
-        vid[:] = nearest_corners(scan.vertices_m, scan.faces, surface)
+        vid = nearest_corners(scan.vertices_m, scan.faces, surface)
         positions = surface.interpolate(scan.vertices_m, scan.faces)
+        src = vid if scan.source_vertex_ids is None else np.asarray(scan.source_vertex_ids, np.int64)[vid]
     else:
-        vid[found] = snap_to_vertices(scan, combined[found])
-        positions = np.where(found[:, None], np.asarray(scan.vertices_m, np.float64)[vid], np.nan)
-    src = vid if scan.source_vertex_ids is None else np.where(found, np.asarray(scan.source_vertex_ids, np.int64)[vid], -1)
+        vid = src = np.full(68, -1, np.int64)
+        positions = np.full((68, 3), np.nan)
     conf = (used / float(len(views))) * np.exp(-((np.nan_to_num(spread, nan=np.inf) / SPREAD_SCALE_MM) ** 2))
     return FoundLandmarks(
         source_vertex_ids=np.asarray(src, np.int64),
@@ -1081,7 +1080,7 @@ def _turned_back(found: FoundLandmarks, scan: Scan, rotation: np.ndarray) -> Fou
     )
     if found.surface is not None:  # barycentric: the same triangles and weights in either frame
         pos = found.surface.interpolate(scan.vertices_m, scan.faces)
-    else:
+    else:  # vertex ids only (a FoundLandmarks built by hand)
         pos = np.where(found.vertex_ids[:, None] >= 0, np.asarray(scan.vertices_m, np.float64)[found.vertex_ids], np.nan)
     return dataclasses.replace(found, positions_m=pos, combined_m=found.combined_m @ r, views=views)
 

@@ -51,6 +51,8 @@ import scipy.sparse as sp
 from scipy.ndimage import gaussian_filter
 from scipy.sparse.linalg import cg
 
+from nersemble_scan.specular import smith_g1
+
 log = logging.getLogger(__name__)
 
 
@@ -159,19 +161,19 @@ def lobe_and_gradient(
     extra = np.broadcast_to(np.asarray(extra_a2, np.float64), (nv, c))
     cos_i = (normals @ dirs.T).astype(np.float32)
     base = np.where(cos_i > 0, vis_domega, 0.0).astype(np.float32) * sky.astype(np.float32)[None, :]
-    base *= _smith_g1(np.maximum(cos_i, 1e-4), a2_r).astype(np.float32)
+    base *= smith_g1(np.maximum(cos_i, 1e-4), a2_r).astype(np.float32)
     dirs32 = dirs.astype(np.float32)
     cs = None
     if sun_dir is not None and sun_vis is not None:
         cs = normals @ sun_dir
-        sun_base = np.where(cs > 0, sun_vis, 0.0) * sun_irradiance * _smith_g1(np.maximum(cs, 1e-4), a2_r)
+        sun_base = np.where(cs > 0, sun_vis, 0.0) * sun_irradiance * smith_g1(np.maximum(cs, 1e-4), a2_r)
     s_out, g_out = np.zeros((nv, c)), np.zeros((nv, c, 3))
     for v in range(nv):
         w = wo[v]
         cos_o = np.sum(normals * w, 1)
         co = np.maximum(cos_o, 1e-3)
         a2 = a2_r + extra[v]
-        amp_o = _smith_g1(co, a2_r) / (4.0 * co)
+        amp_o = smith_g1(co, a2_r) / (4.0 * co)
         length = np.sqrt(np.maximum(2.0 + 2.0 * (w.astype(np.float32) @ dirs32.T), 1e-8))
         cos_h = (cos_i + co.astype(np.float32)[:, None]) / length
         a2c = a2.astype(np.float32)[:, None]
@@ -194,11 +196,6 @@ def lobe_and_gradient(
         front = cos_o > 1e-3
         s_out[v], g_out[v] = np.where(front, s, 0.0), np.where(front[:, None], g, 0.0)
     return s_out, g_out
-
-
-def _smith_g1(cos_t: np.ndarray, a2: float) -> np.ndarray:
-    c = np.clip(cos_t, 1e-4, 1.0)
-    return 2.0 / (1.0 + np.sqrt(1.0 + a2 * (1.0 - c * c) / (c * c)))
 
 
 def specular_rows(
@@ -436,6 +433,8 @@ def _balance(
         if m.sum() > 10:
             x.append(float(np.median(gl[m])) ** 2)
             y.append((1.4826 * float(np.median(rs[m]))) ** 2)
+    if not y:  # fewer than ~90 live highlight rows: no bin to measure their noise in
+        return out
     a_mat = np.c_[np.ones(len(x)), x]
     a, b = np.maximum(np.linalg.lstsq(a_mat, np.asarray(y), rcond=None)[0], 0.0) if len(x) >= 2 else (max(y), 0.0)
     a = max(a, 1e-3 * max(y))

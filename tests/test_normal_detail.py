@@ -208,3 +208,17 @@ def test_highlights_recover_a_slope_the_diffuse_shading_cannot_see():
     )
     assert np.median(err) < 0.25 * flat_err
     assert both.confidence[inner].min() > 0.5
+
+
+def test_highlight_noise_balance_with_too_few_rows_for_a_bin_is_neutral():
+    # fewer live highlight rows than the 8 quantile bins x 10 rows need: no noise model, weight 1 (it raised before)
+    from nersemble_scan.normal_detail import _balance
+
+    rng = np.random.default_rng(0)
+    res_d, live_d = rng.normal(0.0, 0.1, 500), np.ones(500, bool)
+    res_s, live_s = rng.normal(0.0, 0.2, 60), np.ones(60, bool)
+    w = _balance(res_d, live_d, res_s, live_s, np.abs(rng.normal(1.0, 0.3, 60)))
+    assert np.array_equal(w, np.ones(60))
+    many = rng.normal(0.0, 0.2, 4000)
+    w = _balance(res_d, live_d, many, np.ones(4000, bool), np.abs(rng.normal(1.0, 0.3, 4000)))
+    assert np.all(w > 0) and abs(float(np.median(w)) - (0.1 / 0.2) ** 2) < 0.15  # sigma_d^2 / sigma_s^2
