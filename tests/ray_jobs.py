@@ -39,7 +39,7 @@ def whoami(items: list, tag: str):
 # says which process made it. Registered in every Ray worker by ``register_held_source`` (a setup hook).
 
 HELD_SOURCE = "held"
-_held_group: list[str] = []
+_held_group: list[str] = []  # "shared folder|group" this process holds
 
 
 def register_held_source() -> None:
@@ -54,8 +54,12 @@ def group_key(item) -> str:
 
 def produce_group(items, context: dict, shared: Path):
     key = group_key(items[0])
-    if _held_group != [key]:  # a new stack for this process: "decode" it (one marker per decode)
-        _held_group[:] = [key]
+    # a new stack for this process: "decode" it (one marker per decode). Keyed by the run's shared folder too: Ray
+    # reuses worker processes across runs on one cluster, and a process that held this group in an earlier run
+    # must decode it again in this one (the test then saw a group published with no decode of it)
+    held = f"{shared}|{key}"
+    if _held_group != [held]:
+        _held_group[:] = [held]
         decodes = Path(shared) / "decodes"
         decodes.mkdir(parents=True, exist_ok=True)
         (decodes / f"{key.replace('/', '_')}.{os.getpid()}.{time.monotonic_ns()}").write_text("")
