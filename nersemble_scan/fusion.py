@@ -30,7 +30,7 @@ half a pixel is left for calibration and geometry error. Texels seen only that c
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import cv2
 import numpy as np
@@ -114,31 +114,56 @@ def texel_surface(vertices_m: np.ndarray, faces: np.ndarray, uvs: np.ndarray, no
 @dataclass(frozen=True)
 class ViewSamples:
     """Per-view samples of the texels: ``values`` (V, M, 3) float32, ``weights`` (V, M) float32 (0 = unusable),
-    ``aux`` (V, M) float32 samples of the views' extra channel (NaN where a view has none)."""
+    ``aux`` (V, M) float32 samples of the views' extra channel (NaN where a view has none); ``silhouettes`` the
+    views' :func:`view_silhouettes` maps the weights came from (pass them on to fuse the same views again)."""
 
     serials: tuple[str, ...]
     values: np.ndarray
     weights: np.ndarray
     aux: np.ndarray
+    silhouettes: tuple[np.ndarray, ...]
 
 
 def silhouette_distance_px(raycaster: Raycaster, K: np.ndarray, world_to_camera: np.ndarray, width: int, height: int,
-                           max_height_px: int, depth_jump_m: float = 0.01, full_size: bool = True) -> np.ndarray:
-    """(H, W) float32: distance in pixels of this image from each covered pixel to the nearest silhouette edge (0
-    outside): the outer contour and inner occlusion contours, where the ray-cast depth of neighbouring pixels jumps
-    by more than ``depth_jump_m`` (e.g. the nose seen from the side). Ray cast at most ``max_height_px`` tall;
-    ``full_size=False`` returns that map as cast (distances still in pixels of this image; sample it with
-    :func:`sample_scaled`) instead of resizing it to (H, W)."""
+                           max_height_px: int, depth_jump_m: float = 0.01) -> np.ndarray:
+    """(h, w) float32 at the ray-cast size (:func:`silhouette_size_px`): distance in pixels of this ``width`` x
+    ``height`` image from each covered pixel to the nearest silhouette edge (0 outside): the outer contour and inner
+    occlusion contours, where the ray-cast depth of neighbouring pixels jumps by more than ``depth_jump_m`` (e.g. the
+    nose seen from the side). Sample it at the image's pixel coordinates with :func:`sample_scaled`."""
+    w, h = silhouette_size_px(width, height, max_height_px)
     scale = min(1.0, max_height_px / height)
-    w, h = max(1, int(round(width * scale))), max(1, int(round(height * scale)))
     k = np.diag([w / width, h / height, 1.0]) @ K
     depth = raycaster.depth(k, world_to_camera, w, h)
     cov = np.isfinite(depth)
     inside = cov & ~_far_side_of_jump(depth, depth_jump_m)
     dist = cv2.distanceTransform(np.pad(inside, 1).astype(np.uint8), cv2.DIST_L2, 5)[1:-1, 1:-1] / scale
-    if scale < 1.0 and full_size:
-        dist = cv2.resize(dist, (width, height), interpolation=cv2.INTER_LINEAR)
     return dist.astype(np.float32)
+
+
+def silhouette_size_px(width: int, height: int, max_height_px: int) -> tuple[int, int]:
+    """(w, h): the size a ``width`` x ``height`` image's silhouette map is ray cast at (at most ``max_height_px``
+    tall, the aspect kept)."""
+    scale = min(1.0, max_height_px / height)
+    return max(1, int(round(width * scale))), max(1, int(round(height * scale)))
+
+
+def view_silhouettes(views: list[View], raycaster: Raycaster, config: FusionConfig) -> tuple[np.ndarray, ...]:
+    """Every view's :func:`silhouette_distance_px` map (one ray cast per view): cast once, shared by every fusion of
+    these views with this ``config.silhouette_max_height_px`` (:func:`fuse`, :func:`fuse_texture`)."""
+    return tuple(silhouette_distance_px(raycaster, v.K, v.world_to_camera, v.image.shape[1], v.image.shape[0],
+                                        config.silhouette_max_height_px) for v in views)  # fmt: skip
+
+
+def _checked_silhouettes(views: list[View], silhouettes: tuple[np.ndarray, ...], config: FusionConfig) -> None:
+    """Raise unless ``silhouettes`` are one map per view at the size :func:`view_silhouettes` casts them for
+    ``config``."""
+    if len(silhouettes) != len(views):
+        raise ValueError(f"{len(silhouettes)} silhouette maps for {len(views)} views")
+    for v, sil in zip(views, silhouettes, strict=True):
+        w, h = silhouette_size_px(v.image.shape[1], v.image.shape[0], config.silhouette_max_height_px)
+        if sil.shape != (h, w):
+            raise ValueError(f"view {v.serial}: silhouette map {sil.shape}, expected {(h, w)} (another "
+                             "silhouette_max_height_px or other views?)")  # fmt: skip
 
 
 def sample_scaled(image: np.ndarray, xy: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -166,8 +191,7 @@ def _bilinear(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
 def _sample_view(points_m: np.ndarray, normals: np.ndarray, view: View, sil: np.ndarray, raycaster: Raycaster,
                  config: FusionConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
     """One view's samples of the texels given (points/normals (M, 3)): (indices of the texels it sees, values
-    (k, 3) float32, weights (k,), aux (k,) or None); ``sil`` the view's :func:`silhouette_distance_px` map, at the
-    image's size or smaller. Texels facing away are dropped before anything else is computed for them."""
+    (k, 3) float32, weights (k,), aux (k,) or None); ``sil`` the view's :func:`silhouette_distance_px` map. Texels facing away are dropped before anything else is computed for them."""
     h, w = view.image.shape[:2]
     r, t = view.world_to_camera[:3, :3], view.world_to_camera[:3, 3]
     centre = camera_centre(view.world_to_camera)
@@ -194,22 +218,30 @@ def _sample_view(points_m: np.ndarray, normals: np.ndarray, view: View, sil: np.
     return idx, apply_taps(view.image, taps).astype(np.float32), wt, aux
 
 
-def sample_views(surface: TexelSurface, views: list[View], raycaster: Raycaster, config: FusionConfig) -> ViewSamples:
-    """Project every texel into every view: values and weights (see the module docstring)."""
+def sample_views(surface: TexelSurface, views: list[View], raycaster: Raycaster, config: FusionConfig,
+                 silhouettes: tuple[np.ndarray, ...] | None = None) -> ViewSamples:
+    """Project every texel into every view: values and weights (see the module docstring); ``silhouettes`` from
+    :func:`view_silhouettes` (cast here when not given)."""
+    sils = view_silhouettes(views, raycaster, config) if silhouettes is None else silhouettes
+    _checked_silhouettes(views, sils, config)
+    return _project(surface.points_m, surface.normals, views, sils, raycaster, config, progress=len(views) >= 4)
+
+
+def _project(points_m: np.ndarray, normals: np.ndarray, views: list[View], silhouettes: tuple[np.ndarray, ...],
+             raycaster: Raycaster, config: FusionConfig, progress: bool = False) -> ViewSamples:
+    """Every view's samples of the texels given (points/normals (M, 3)), scattered into (V, M) arrays."""
     from tqdm import tqdm
 
-    m = len(surface.rows)
+    m = len(points_m)
     values = np.zeros((len(views), m, 3), np.float32)
     weights = np.zeros((len(views), m), np.float32)
     aux = np.full((len(views), m), np.nan, np.float32)
-    for i, view in enumerate(tqdm(views, desc="project views", unit="view", leave=False, disable=len(views) < 4)):
-        h, w = view.image.shape[:2]
-        sil = silhouette_distance_px(raycaster, view.K, view.world_to_camera, w, h, config.silhouette_max_height_px)
-        idx, vals, wts, a = _sample_view(surface.points_m, surface.normals, view, sil, raycaster, config)
+    for i, view in enumerate(tqdm(views, desc="project views", unit="view", leave=False, disable=not progress)):
+        idx, vals, wts, a = _sample_view(points_m, normals, view, silhouettes[i], raycaster, config)
         values[i, idx], weights[i, idx] = vals, wts
         if a is not None:
             aux[i, idx] = a
-    return ViewSamples(tuple(v.serial for v in views), values, weights, aux)
+    return ViewSamples(tuple(v.serial for v in views), values, weights, aux, silhouettes)
 
 
 def weighted_median(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -274,40 +306,6 @@ def _aux_mean(aux: np.ndarray, weights: np.ndarray) -> np.ndarray:
                     np.nan)
 
 
-def combine(samples: ViewSamples, surface: TexelSurface, config: FusionConfig) -> FusionResult:
-    """Robust per-texel combination of the view samples (module docstring) and dilation."""
-    fused, wi = robust_mean(samples.values, samples.weights, config)
-    wsum = wi.sum(axis=0)
-    covered_m = wsum > 0
-    tex = surface.to_image(fused.astype(np.float32))
-    covered = surface.to_image(covered_m, fill=False)
-    geometry = surface.to_image(np.ones(len(surface.rows), bool), fill=False)
-    tex = dilate_fill(tex, covered).astype(np.float32)
-    aux = _aux_mean(samples.aux, samples.weights)
-    log.info("fusion: %d of %d layout texels covered (%.1f%%); %d views contribute", int(covered.sum()),
-             int(geometry.sum()), 100.0 * covered.sum() / max(geometry.sum(), 1), int((wi.sum(1) > 0).sum()))
-    return FusionResult(
-        texture=tex,
-        weight_sum=surface.to_image(wsum.astype(np.float32)),
-        inlier_views=surface.to_image((wi > 0).sum(axis=0).astype(np.float32)),
-        covered=covered,
-        geometry=geometry,
-        inlier_weights=wi.astype(np.float32),
-        aux=surface.to_image(aux.astype(np.float32), fill=np.nan),
-        samples=samples,
-        surface=surface,
-    )
-
-
-def fuse(vertices_m: np.ndarray, faces: np.ndarray, uvs: np.ndarray, normals: np.ndarray, views: list[View],
-         config: FusionConfig | None = None, raycaster: Raycaster | None = None) -> FusionResult:
-    """Fuse the views into an N x N UV texture (N = ``config.texture_size_px``); mesh in the cameras' world frame."""
-    cfg = config or FusionConfig()
-    rc = raycaster or Raycaster(vertices_m, faces)
-    surface = texel_surface(vertices_m, faces, uvs, normals, cfg.texture_size_px)
-    return combine(sample_views(surface, views, rc, cfg), surface, cfg)
-
-
 @dataclass(frozen=True)
 class TextureFusion:
     """A texture fused from the views at its own size by :func:`fuse_texture`, without the per-view samples:
@@ -327,19 +325,62 @@ class TextureFusion:
         return self.surface.size_px
 
 
+def _combine_texels(samples: ViewSamples, config: FusionConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Robust per-texel combination of (V, M) view samples (module docstring): (the fused texels (M, 3) float64, the
+    inlier weights (V, M) float64, the fused extra channel (M,) float64, NaN where no view had one)."""
+    fused, wi = robust_mean(samples.values, samples.weights, config)
+    return fused, wi, _aux_mean(samples.aux, samples.weights)
+
+
+def _texel_maps(surface: TexelSurface, fused: np.ndarray, weight_sum: np.ndarray, inlier_views: np.ndarray,
+                aux: np.ndarray) -> TextureFusion:
+    """The per-texel results (M, ...) of :func:`_combine_texels` as (N, N) maps, the texture dilated."""
+    covered = surface.to_image(np.asarray(weight_sum) > 0, fill=False)
+    geometry = surface.to_image(np.ones(len(surface.rows), bool), fill=False)
+    texture = dilate_fill(surface.to_image(fused.astype(np.float32, copy=False)), covered).astype(np.float32)
+    return TextureFusion(texture, surface.to_image(weight_sum.astype(np.float32, copy=False)),
+                         surface.to_image(inlier_views.astype(np.float32, copy=False)), covered, geometry,
+                         surface.to_image(aux.astype(np.float32, copy=False), fill=np.nan), surface)  # fmt: skip
+
+
+def combine(samples: ViewSamples, surface: TexelSurface, config: FusionConfig) -> FusionResult:
+    """Robust per-texel combination of the view samples (module docstring) and dilation."""
+    fused, wi, aux = _combine_texels(samples, config)
+    maps = _texel_maps(surface, fused, wi.sum(axis=0), (wi > 0).sum(axis=0), aux)
+    n_cov, n_geo = int(maps.covered.sum()), len(surface.rows)
+    log.info("fusion: %d of %d layout texels covered (%.1f%%); %d views contribute", n_cov, n_geo,
+             100.0 * n_cov / max(n_geo, 1), int((wi.sum(1) > 0).sum()))
+    return FusionResult(**{f.name: getattr(maps, f.name) for f in fields(maps)}, inlier_weights=wi.astype(np.float32),
+                        samples=samples)  # fmt: skip
+
+
+def fuse(vertices_m: np.ndarray, faces: np.ndarray, uvs: np.ndarray, normals: np.ndarray, views: list[View],
+         config: FusionConfig | None = None, raycaster: Raycaster | None = None,
+         silhouettes: tuple[np.ndarray, ...] | None = None) -> FusionResult:
+    """Fuse the views into an N x N UV texture (N = ``config.texture_size_px``); mesh in the cameras' world frame;
+    ``silhouettes`` from :func:`view_silhouettes` (cast here when not given; ``result.samples.silhouettes`` holds
+    the maps used, for :func:`fuse_texture` of the same views)."""
+    cfg = config or FusionConfig()
+    rc = raycaster or Raycaster(vertices_m, faces)
+    surface = texel_surface(vertices_m, faces, uvs, normals, cfg.texture_size_px)
+    return combine(sample_views(surface, views, rc, cfg, silhouettes), surface, cfg)
+
+
 def fuse_texture(vertices_m: np.ndarray, faces: np.ndarray, uvs: np.ndarray, normals: np.ndarray, views: list[View],
-                 config: FusionConfig, raycaster: Raycaster, chunk_texels: int = 1 << 18) -> TextureFusion:
-    """The fusion of :func:`fuse` (same samples, weights and robust combination) at ``config.texture_size_px``,
-    streamed: the texels go through in chunks of ``chunk_texels``, each projected into every view and combined at
-    once, so memory holds one chunk's (V, chunk, 3) samples instead of every view's samples of every texel (at
-    4096², 16 views: 45 MB instead of 2 GB, and no per-view copy at the image's size: the silhouette maps stay at
-    their ray-cast size, ``silhouette_max_height_px``)."""
+                 config: FusionConfig, raycaster: Raycaster, chunk_texels: int = 1 << 18,
+                 silhouettes: tuple[np.ndarray, ...] | None = None) -> TextureFusion:
+    """The fusion of :func:`fuse` (the same projection, weights and robust combination: the same code) at
+    ``config.texture_size_px``, streamed: the texels go through in chunks of ``chunk_texels``, each projected into
+    every view and combined at once, so memory holds one chunk's (V, chunk, 3) samples instead of every view's
+    samples of every texel (at 4096², 16 views: 50 MB instead of 3.2 GB). ``silhouettes``: the views' maps from
+    :func:`view_silhouettes` — pass ``fuse(...).samples.silhouettes`` to reuse the ray casts of a fusion of the same
+    views (cast here when not given)."""
     from tqdm import tqdm
 
     surface = texel_surface(vertices_m, faces, uvs, normals, config.texture_size_px)
-    sils = [silhouette_distance_px(raycaster, v.K, v.world_to_camera, v.image.shape[1], v.image.shape[0],
-                                   config.silhouette_max_height_px, full_size=False) for v in views]
-    m, nv = len(surface.rows), len(views)
+    sils = view_silhouettes(views, raycaster, config) if silhouettes is None else silhouettes
+    _checked_silhouettes(views, sils, config)
+    m = len(surface.rows)
     fused = np.zeros((m, 3), np.float32)
     wsum = np.zeros(m, np.float32)
     n_in = np.zeros(m, np.float32)
@@ -347,21 +388,10 @@ def fuse_texture(vertices_m: np.ndarray, faces: np.ndarray, uvs: np.ndarray, nor
     for start in tqdm(range(0, m, chunk_texels), desc="fuse texels", unit="chunk", leave=False,
                       disable=m < 8 * chunk_texels):
         sl = slice(start, min(start + chunk_texels, m))
-        pts, nrm = surface.points_m[sl], surface.normals[sl]
-        values = np.zeros((nv, len(pts), 3), np.float32)
-        weights = np.zeros((nv, len(pts)), np.float32)
-        aux_v = np.full((nv, len(pts)), np.nan, np.float32)
-        for i, view in enumerate(views):
-            idx, vals, wts, a = _sample_view(pts, nrm, view, sils[i], raycaster, config)
-            values[i, idx], weights[i, idx] = vals, wts
-            if a is not None:
-                aux_v[i, idx] = a
-        f, wi = robust_mean(values, weights, config)
-        fused[sl], wsum[sl], n_in[sl] = f, wi.sum(axis=0), (wi > 0).sum(axis=0)
-        aux[sl] = _aux_mean(aux_v, weights)
-    covered = surface.to_image(wsum > 0, fill=False)
-    geometry = surface.to_image(np.ones(m, bool), fill=False)
+        f, wi, a = _combine_texels(_project(surface.points_m[sl], surface.normals[sl], views, sils, raycaster, config),
+                                   config)  # fmt: skip
+        fused[sl], wsum[sl], n_in[sl], aux[sl] = f, wi.sum(axis=0), (wi > 0).sum(axis=0), a
+    res = _texel_maps(surface, fused, wsum, n_in, aux)
     log.info("fusion at %d²: %d of %d layout texels covered (%.1f%%), streamed in chunks of %d texels",
-             surface.size_px, int(covered.sum()), m, 100.0 * covered.sum() / max(m, 1), chunk_texels)
-    return TextureFusion(dilate_fill(surface.to_image(fused), covered).astype(np.float32), surface.to_image(wsum),
-                         surface.to_image(n_in), covered, geometry, surface.to_image(aux, fill=np.nan), surface)
+             surface.size_px, int(res.covered.sum()), m, 100.0 * res.covered.sum() / max(m, 1), chunk_texels)
+    return res

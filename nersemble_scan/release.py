@@ -372,7 +372,8 @@ def fuse_views(cap: Capture, geo: SubjectGeometry, lms: Landmarks, sel: Selectio
     fine, fine_skin = None, None
     if cfg.texture_size_px > n:
         fine = fuse_texture(mesh.vertices_m, mesh.faces, mesh.uvs, mesh.normals, views,
-                            replace(fcfg, texture_size_px=cfg.texture_size_px), geo.rc)
+                            replace(fcfg, texture_size_px=cfg.texture_size_px), geo.rc,
+                            silhouettes=fused.samples.silhouettes)  # the analysis fusion's ray casts, reused
         fine_skin = (np.nan_to_num(fine.aux, nan=0.0) if lms.points_m is not None
                      else np.ones_like(fine.weight_sum))
     return FusedViews(views, fused, delighter.name, skin_uv, skin_uv[fused.surface.rows, fused.surface.cols], fine,

@@ -3,13 +3,24 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from hdri.library import builtin_hdri_dir, load_map
 from hdri.sphere import luminance, project_sh9, sh9_irradiance
-from nersemble_scan.fusion import FusionConfig, View, fuse, weighted_median
+from nersemble_scan.fusion import (
+    FusionConfig,
+    View,
+    fuse,
+    fuse_texture,
+    sample_scaled,
+    silhouette_distance_px,
+    view_silhouettes,
+    weighted_median,
+)
+from nersemble_scan.raycast import Raycaster
 from nersemble_scan.shfit import fit_sh_albedo, normalise_light
 from renderers.camera import orbit_camera
 from renderers.synth_scan import synth_head
@@ -122,3 +133,67 @@ def test_mixed_silhouette_pixels_are_not_observations():
     (share0, n0), (share, n) = over[0.0], over[FusionConfig().silhouette_margin_px]
     assert share0 > 0.02 and share == 0.0
     assert n > 0.6 * n0  # what is dropped is the rim, not the face
+
+
+def _textured_views(seed, size=64):
+    rng = np.random.default_rng(seed)
+    k = np.array([[size / 0.36, 0, size / 2], [0, size / 0.36, size / 2], [0, 0, 1.0]])
+    return [View(f"v{i}", rng.uniform(0.1, 0.9, (size, size, 3)).astype(np.float32), k,
+                 orbit_camera((0, 0, 0), 1.0, pitch, yaw), aux=rng.uniform(0, 1, (size, size)).astype(np.float32))
+            for i, (pitch, yaw) in enumerate([(0.0, -20.0), (5.0, 0.0), (-10.0, 25.0)])]  # fmt: skip
+
+
+def test_silhouettes_are_cast_once_per_view_and_shared(head, monkeypatch):
+    """fuse then fuse_texture of the same views ray cast each view's silhouette once (the fine fusion reuses the
+    analysis fusion's maps), and the shared maps give the fine texture bit for bit what its own casts give. The
+    maps are cast below the image size (40 of 64 px), where each sample reads the cast map at the image's scaled
+    pixel coordinates in both fusions: the streamed fusion equals the whole one at the same size."""
+    views = _textured_views(7)
+    cfg = FusionConfig(texture_size_px=64, silhouette_max_height_px=40)
+    rc = Raycaster(head.vertices_m, head.faces)
+    calls = []
+    depth = rc.depth
+
+    def counted(k, w2c, width, height):
+        calls.append((width, height))
+        return depth(k, w2c, width, height)
+
+    monkeypatch.setattr(rc, "depth", counted)
+    coarse = fuse(head.vertices_m, head.faces, head.uvs, head.vertex_normals, views, replace(cfg, texture_size_px=32),
+                  rc)  # fmt: skip
+    shared = fuse_texture(head.vertices_m, head.faces, head.uvs, head.vertex_normals, views, cfg, rc,
+                          chunk_texels=97, silhouettes=coarse.samples.silhouettes)  # fmt: skip
+    assert calls == [(40, 40)] * len(views)  # one cast per view, at the cast size, for both fusions
+    own = fuse_texture(head.vertices_m, head.faces, head.uvs, head.vertex_normals, views, cfg, rc, chunk_texels=97)
+    assert len(calls) == 2 * len(views)  # without shared maps it casts its own
+    assert shared.covered.sum() > 300
+    for name in ("texture", "weight_sum", "inlier_views", "covered", "aux"):
+        np.testing.assert_array_equal(getattr(shared, name), getattr(own, name))
+    whole = fuse(head.vertices_m, head.faces, head.uvs, head.vertex_normals, views, cfg, rc,
+                 silhouettes=coarse.samples.silhouettes)  # fmt: skip
+    assert len(calls) == 2 * len(views)
+    np.testing.assert_array_equal(shared.covered, whole.covered)
+    np.testing.assert_allclose(shared.texture, whole.texture, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(shared.weight_sum, whole.weight_sum, rtol=1e-6)
+    np.testing.assert_array_equal(shared.inlier_views, whole.inlier_views)
+    with pytest.raises(ValueError, match="silhouette map"):  # maps cast for another size are refused
+        fuse_texture(head.vertices_m, head.faces, head.uvs, head.vertex_normals, views, replace(cfg,
+                     silhouette_max_height_px=64), rc, silhouettes=coarse.samples.silhouettes)  # fmt: skip
+
+
+def test_a_silhouette_map_cast_smaller_reads_the_full_size_distances(head):
+    """The map ray cast at half the image's height, sampled at the image's pixel coordinates, gives the distances
+    of the map cast at the image's size (in the image's pixels) to within the cast's pixel (2 image pixels) plus the
+    bilinear footprint: what every fusion now samples instead of a copy resized to the image."""
+    view = _textured_views(3, size=96)[1]
+    rc = Raycaster(head.vertices_m, head.faces)
+    # the outer contour only (inner occlusion contours are found by a depth jump between neighbouring pixels, which
+    # depends on the pixel size)
+    full = silhouette_distance_px(rc, view.K, view.world_to_camera, 96, 96, 96, depth_jump_m=1.0)
+    half = silhouette_distance_px(rc, view.K, view.world_to_camera, 96, 96, 48, depth_jump_m=1.0)
+    assert full.shape == (96, 96) and half.shape == (48, 48)
+    assert view_silhouettes([view], rc, FusionConfig(silhouette_max_height_px=48))[0].shape == (48, 48)
+    ys, xs = np.nonzero(full > 6.0)  # well inside the silhouette (the edge itself moves with the cast's pixels)
+    assert len(ys) > 500 and full.max() > 15.0
+    got = sample_scaled(half, np.stack([xs + 0.5, ys + 0.5], axis=1), 96, 96)
+    assert np.abs(got - full[ys, xs]).max() <= 2.0 + math.sqrt(2.0)
