@@ -55,7 +55,7 @@ class FusionConfig:
     inlier_rel: float = 0.12
     inlier_abs: float = 0.01
     normal_offset_m: float = 2e-4
-    silhouette_max_height_px: int = 640  # silhouettes are ray cast at most this tall (then scaled)
+    silhouette_max_height_px: int = 640  # silhouettes are ray cast at most this tall (distances in image pixels)
 
 
 @dataclass(frozen=True)
@@ -191,7 +191,8 @@ def _bilinear(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
 def _sample_view(points_m: np.ndarray, normals: np.ndarray, view: View, sil: np.ndarray, raycaster: Raycaster,
                  config: FusionConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
     """One view's samples of the texels given (points/normals (M, 3)): (indices of the texels it sees, values
-    (k, 3) float32, weights (k,), aux (k,) or None); ``sil`` the view's :func:`silhouette_distance_px` map. Texels facing away are dropped before anything else is computed for them."""
+    (k, 3) float32, weights (k,), aux (k,) or None); ``sil`` the view's :func:`silhouette_distance_px` map. Texels
+    facing away are dropped before anything else is computed for them."""
     h, w = view.image.shape[:2]
     r, t = view.world_to_camera[:3, :3], view.world_to_camera[:3, 3]
     centre = camera_centre(view.world_to_camera)
