@@ -62,7 +62,8 @@ from nersemble_scan.specular import (
     sky_and_sun,
 )
 from renderers.camera import camera_centre, pixel_rays, project_points
-from renderers.scan import MaterialParams, Scan, load_scan, write_scan
+from renderers.mesh import closest_surface_points
+from renderers.scan import MaterialParams, Scan, SurfacePoints, load_scan, nearest_corners, write_scan
 
 log = logging.getLogger(__name__)
 
@@ -174,7 +175,7 @@ def _read_views(src, frame: int, cams: dict[str, reader.Camera]) -> tuple[dict[s
 
 
 def _landmarks(rc: Raycaster, mesh, cams: dict[str, reader.Camera], images: dict[str, np.ndarray], serial: str,
-               detector: str) -> np.ndarray | None:
+               detector: str) -> SurfacePoints | None:
     lm2d = LazyLandmarks(detector)(images[serial])
     if lm2d is None:
         return None
@@ -213,11 +214,14 @@ class SubjectGeometry:
 
 @dataclass(frozen=True)
 class Landmarks:
-    """68 source-vertex ids (None: no landmarks), their world positions and how they were found."""
+    """68 source-vertex ids (None: no landmarks), their world positions and how they were found; detected ones are
+    also points on the mesh's triangles (``surface``: face ids into ``SubjectGeometry.mesh.faces``, which are the
+    written OBJ's triangles in order), ``points_m`` then being those points and ``ids`` their nearest corners."""
 
     ids: np.ndarray | None
     points_m: np.ndarray | None
     note: str
+    surface: SurfacePoints | None = None
 
 
 @dataclass(frozen=True)
@@ -318,23 +322,28 @@ def find_landmarks(geo: SubjectGeometry, cap: Capture, pid: int, detector: str |
     """From the geometry's landmarks.json, else detected in the frontal camera (again in the camera the face looks
     at when that is another one) and lifted to the mesh."""
     mesh, rc, cams, images = geo.mesh, geo.rc, cap.cams, cap.images
-    landmark_ids, landmark_note = mesh.landmarks68, "from the geometry's landmarks.json"
+    landmark_ids, landmark_note, surface = mesh.landmarks68, "from the geometry's landmarks.json", None
     if landmark_ids is None and detector:
         serial = frontal_serial(cams)
-        landmark_ids = _landmarks(rc, mesh, cams, images, serial, detector)
-        if landmark_ids is not None:  # detect again in the camera the face actually looks at
-            frame = face_frame(geo.src_pos[landmark_ids], mesh.vertices_m)
+        surface = _landmarks(rc, mesh, cams, images, serial, detector)
+        if surface is not None:  # detect again in the camera the face actually looks at
+            frame = face_frame(surface.interpolate(mesh.vertices_m, mesh.faces), mesh.vertices_m)
             facing = facing_serial(cams, -frame[:3, :3].T @ frame[:3, 3], frame[2, :3])
             if facing != serial:
                 again = _landmarks(rc, mesh, cams, images, facing, detector)
                 if again is not None:
-                    landmark_ids, serial = again, facing
-        landmark_note = (f"detected ({detector}) in camera {serial} and lifted to the mesh by ray casting"
-                         if landmark_ids is not None else f"none ({detector} found no face in {serial})")
-        if landmark_ids is None:
+                    surface, serial = again, facing
+        landmark_note = (f"detected ({detector}) in camera {serial} and lifted to the mesh by ray casting (points on "
+                         "its triangles: scan.json landmarks68_surface)"
+                         if surface is not None else f"none ({detector} found no face in {serial})")
+        if surface is None:
             log.warning("participant %03d: no landmarks (%s)", pid, landmark_note)
+        else:  # the vertex ids that go with the surface points: each point's nearest triangle corner
+            landmark_ids = mesh.source_vertex_ids[nearest_corners(mesh.vertices_m, mesh.faces, surface)]
     elif landmark_ids is None:
         landmark_note = "none (no landmarks.json, no detector)"
+    if surface is not None:
+        return Landmarks(landmark_ids, surface.interpolate(mesh.vertices_m, mesh.faces), landmark_note, surface)
     lm3d = None if landmark_ids is None else geo.src_pos[landmark_ids]
     return Landmarks(landmark_ids, lm3d, landmark_note)
 
@@ -682,7 +691,8 @@ def write_subject(out: Path, sel: Selection, cfg: BuildConfig, cap: Capture, geo
         scan_id=sid, root=out, vertices_m=vertices, faces=mesh.faces, uvs=mesh.uvs, vertex_normals=normals,
         diffuse_albedo=maps.diffuse, specular_albedo=maps.specular, normal_map=maps.normal.image,
         skin_mask=maps.skin, landmarks68_m=None if lm3d is None else lm3d @ to_scan[:3, :3].T
-        + to_scan[:3, 3], landmarks68_vertex_ids=lms.ids, material=maps.material, licence=cfg.licence,
+        + to_scan[:3, 3], landmarks68_vertex_ids=lms.ids, landmarks68_surface=lms.surface,  # barycentric: any frame
+        material=maps.material, licence=cfg.licence,
         source=(f"NeRSemble participant {sel.pid:03d}, {sel.sequence} frame {sel.frame}; diffuse estimated (fusion of "
                 f"{len(fused.views_used())} views, delighter {fv.delighter}, light fit {cfg.light_fit}); "
                 f"specular {'estimated' if spec.fit is not None else 'default'}; normal "
@@ -761,10 +771,12 @@ def convert_subject(root: Path, geometry_dir: Path, sel: Selection, cfg: BuildCo
 
 
 def lift_landmarks(rc: Raycaster, mesh, K: np.ndarray, world_to_camera: np.ndarray, lm2d: np.ndarray,
-                   ) -> np.ndarray | None:
-    """68 source-vertex ids under 2D landmarks (continuous pixels): the ray through each landmark hits a triangle,
-    whose vertex nearest to the hit point is taken; a ray that misses (a contour point just outside the silhouette)
-    takes the vertex closest to the ray. None when more than 10 rays miss (the landmarks do not fit the mesh)."""
+                   ) -> SurfacePoints | None:
+    """68 points on the mesh's triangles (face ids into ``mesh.faces``) under 2D landmarks (continuous pixels): the
+    ray through each landmark meets the plane of the triangle it hits, and that point is put on the surface (the
+    mesh's closest point, ``renderers.mesh.closest_surface_points``: the point itself when the triangle holds it);
+    a ray that misses (a contour point just outside the silhouette) takes the vertex closest to the ray. None when
+    more than 10 rays miss (the landmarks do not fit the mesh)."""
     centre = camera_centre(world_to_camera)
     lm = np.asarray(lm2d, np.float64)
     best_t, best_prim, dirs = np.full(len(lm), np.inf), np.full(len(lm), -1), None
@@ -779,18 +791,22 @@ def lift_landmarks(rc: Raycaster, mesh, K: np.ndarray, world_to_camera: np.ndarr
     hit, t, prim = np.isfinite(best_t), best_t, best_prim
     if (~hit).sum() > 10:
         return None
-    out = np.empty(len(dirs), np.int64)
-    if hit.any():
-        p = centre + dirs[hit] * t[hit, None]
-        tri = mesh.faces[prim[hit]]
-        d = np.linalg.norm(mesh.vertices_m[tri] - p[:, None, :], axis=2)
-        out[hit] = tri[np.arange(len(tri)), np.argmin(d, axis=1)]
+    points = np.empty((len(dirs), 3))
+    if hit.any():  # the landmark's own ray (not a jittered one) on the plane of the nearest hit's triangle
+        tri = mesh.vertices_m[mesh.faces[prim[hit]]]
+        normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        along = np.sum(normal * dirs[hit], axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_plane = np.sum(normal * (tri[:, 0] - centre), axis=1) / along
+        near = np.isfinite(t_plane) & (np.abs(t_plane - t[hit]) <= 0.01 * t[hit])  # else grazing: the hit distance
+        points[hit] = centre + dirs[hit] * np.where(near, t_plane, t[hit])[:, None]
     for i in np.flatnonzero(~hit):
         rel = mesh.vertices_m - centre
         along = rel @ dirs[i]
         perp = np.linalg.norm(rel - along[:, None] * dirs[i], axis=1)
-        out[i] = int(np.argmin(np.where(along > 0, perp, np.inf)))
-    return mesh.source_vertex_ids[out].astype(np.int64)
+        points[i] = mesh.vertices_m[int(np.argmin(np.where(along > 0, perp, np.inf)))]
+    face_ids, weights, _ = closest_surface_points(mesh.vertices_m, mesh.faces, points)
+    return SurfacePoints(face_ids, weights)
 
 
 def _produce(root: str, geometry_dir: str, sel_json: dict, cfg: BuildConfig, release: str) -> Status:

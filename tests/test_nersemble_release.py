@@ -49,6 +49,7 @@ def test_uniform_light_without_delighting(uniform_release, fixture_root):
     for pid in (1, 2):
         scan = load_scan(uniform_release / f"nersemble_{pid:03d}")
         assert scan.landmarks68_vertex_ids is not None and scan.diffuse_albedo.shape == (256, 256, 3)
+        assert scan.landmarks68_surface is None  # from the geometry's landmarks.json (vertex ids): kept as such
         sc = score_scan(uniform_release / f"nersemble_{pid:03d}", fixture_root, pid)
         print(f"uniform/none subject {pid}: {sc}")
         assert sc["skin_texels"] > 5000
@@ -187,10 +188,14 @@ def test_sharded_build_then_package_matches(uniform_release, fixture_root, tmp_p
 
 
 def test_landmarks_detected_and_lifted_when_the_mesh_has_none(fixture_root, tmp_path):
+    """A stand-in detector sees the head's true landmarks (its designed points on the triangles, not vertices); the
+    release keeps the ray hits as ``landmarks68_surface``, which lie closer to the truth than their nearest
+    vertices (``landmarks68``), load and write back unchanged, and two builds give the same scan.json bytes."""
     from datagen.landmarks import register_detector, to_uint8_rgb
     from nersemble_scan import reader
     from nersemble_scan.select import frontal_serial
     from renderers.camera import project_points
+    from renderers.scan import write_scan
 
     geom = tmp_path / "geometry"
     geom.mkdir()
@@ -200,7 +205,10 @@ def test_landmarks_detected_and_lifted_when_the_mesh_has_none(fixture_root, tmp_
     src = reader.open_sequence(fixture_root, 1, UNIFORM)
     frames = {s: to_uint8_rgb(np.clip(srgb_encode(np.clip(reader.read_frame(src, 0, c), 0, 1)), 0, 1))
               for s, c in cams.items()}  # what the detector gets
-    positions = read_obj(geom / "001.obj").positions
+    obj = read_obj(geom / "001.obj")
+    positions = obj.positions
+    truth = load_scan(fixture_root / "ground_truth" / "001" / "scan").landmarks68_surface  # on the same triangles
+    true_m = truth.interpolate(positions, obj.face_v)  # world frame
     used = []
 
     class Projected:  # a stand-in detector: the true landmarks as seen by the camera the image came from
@@ -211,22 +219,46 @@ def test_landmarks_detected_and_lifted_when_the_mesh_has_none(fixture_root, tmp_
             used.append(serial)
             cam = cams[serial]
             k = cam.K_for(image.shape[1], image.shape[0])
-            return [project_points(k, cam.world_to_camera, positions[gt_ids])[0]]
+            return [project_points(k, cam.world_to_camera, true_m)[0]]
 
     register_detector("projected-truth", Projected)
-    build_release(fixture_root, geom, tmp_path / "rel", BuildConfig(texture_size_px=64, light_fit="none",
-                                                                    landmark_detector="projected-truth"),
-                  SelectionConfig(sequence=UNIFORM, include=(1,)), progress=False)
-    scan = load_scan(tmp_path / "rel" / "nersemble_001")
+    builds = []
+    for name in ("rel", "again"):
+        build_release(fixture_root, geom, tmp_path / name, BuildConfig(texture_size_px=64, light_fit="none",
+                                                                       landmark_detector="projected-truth"),
+                      SelectionConfig(sequence=UNIFORM, include=(1,)), progress=False)
+        builds.append(tmp_path / name / "nersemble_001")
+    out = builds[0]
+    assert verify_release(tmp_path / "rel") == []
+    assert (out / "scan.json").read_bytes() == (builds[1] / "scan.json").read_bytes()  # byte-deterministic
+    scan = load_scan(out)
+    assert scan.landmarks68_surface is not None
     same = scan.landmarks68_vertex_ids == gt_ids
-    # inner landmarks (brows, nose, eyes, lips): the hit triangle's nearest vertex is the landmark itself; jaw points
+    # inner landmarks (brows, nose, eyes, lips): the hit triangle's nearest vertex is the landmark's; jaw points
     # seen from the upper row (3 deg above) lie under the chin, where the ray meets the visible surface instead
     err_mm = 1000 * np.linalg.norm(positions[scan.landmarks68_vertex_ids] - positions[gt_ids], axis=1)
     print(f"lifted landmarks: {same.sum()}/68 exact, median error {np.median(err_mm):.2f} mm, max {err_mm.max():.1f} mm")
     assert same[17:].sum() >= 48
     assert err_mm.max() < 15.0  # hidden points (under the chin, the nose base) land on the nearest visible surface
     assert np.median(err_mm) < 1.0
-    rec = json.loads((tmp_path / "rel" / "nersemble_001" / "nersemble_scan.json").read_text())
+    rec = json.loads((out / "nersemble_scan.json").read_text())
+    # the surface points (in the scan frame) against the true points moved by the record's world -> scan
+    to_scan = np.array(rec["geometry"]["world_to_scan"])
+    true_scan = true_m @ to_scan[:3, :3].T + to_scan[:3, 3]
+    surf_mm = 1000 * np.linalg.norm(scan.landmarks68_m - true_scan, axis=1)
+    snapped = read_obj(out / "mesh.obj").positions[scan.landmarks68_vertex_ids]
+    vert_mm = 1000 * np.linalg.norm(snapped - true_scan, axis=1)
+    for name, e in (("surface points", surf_mm), ("nearest vertices", vert_mm)):
+        print(f"{name}: median {np.median(e):.4f} mm, mean {np.mean(e):.3f}, max {e.max():.2f}; inner 17-67 median "
+              f"{np.median(e[17:]):.4f}, max {e[17:].max():.3f}")
+    # the inner points are seen: the hits are the true points (float32 rays), far below the vertex spacing, which
+    # the nearest vertices are not (about 1 mm off in the median); a hidden jaw point is off either way
+    assert np.median(surf_mm[17:]) < 0.01 and surf_mm[17:].max() < 0.5
+    assert np.median(vert_mm[17:]) > 0.3  # so the vertex ids alone fail the line above
+    assert np.mean(surf_mm) < 0.5 * np.mean(vert_mm)
+    assert json.loads((out / "scan.json").read_text())["landmarks68_surface"] is not None
+    write_scan(scan, tmp_path / "rewritten")  # read back and written again: the same landmark record
+    assert (tmp_path / "rewritten" / "scan.json").read_bytes() == (out / "scan.json").read_bytes()
     assert "lifted" in rec["geometry"]["landmarks"] and "landmarks" in rec["geometry"]["scan_frame"]
     assert used[0] == frontal_serial(cams)  # first the rig's frontal camera, then the one the face looks at
     assert used[-1] in rec["geometry"]["landmarks"]
