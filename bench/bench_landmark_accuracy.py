@@ -200,7 +200,7 @@ def main() -> None:
         for label, dets, nose in (("raw", raw, False), ("colour", refined, False), ("refined", refined, True)):
             comb, _, _ = sl.combine_views(scan, views, dets)
             if nose:
-                comb = sl.refine_lower_nose(scan, sl.refine_nose(scan, comb))
+                comb = sl.refine_geometry(scan, comb)
             on_mesh = sl.snap_to_surface(scan, comb).interpolate(scan.vertices_m, scan.faces)
             e = report(f"{label} surface", head, on_mesh, head.landmarks68_m)
             report(f"{label} vertex", head, scan.vertices_m[sl.snap_to_vertices(scan, comb)], designed_vertices)

@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hdri.sphere import rotation_x, rotation_y, rotation_z
+
 POSE_IDS = np.arange(27, 68)
 # MediaPipe canonical face model vertices (mm) at iBUG 27-67 (MEDIAPIPE_TO_IBUG68[27:68]): 168 197 5 4 | 75 97 2 326
 # 305 | 33 160 158 133 153 144 | 362 385 387 263 373 380 | 61 39 37 0 267 269 291 321 314 17 84 91 | 78 82 13 312
@@ -85,11 +87,7 @@ class HeadPose:
 def rotation_xyz(pitch_deg: float = 0.0, yaw_deg: float = 0.0, roll_deg: float = 0.0) -> np.ndarray:
     """``Rz(roll) @ Ry(yaw) @ Rx(-pitch)``: the rotation whose :class:`HeadPose` angles are these (a head posed
     with it looks up by ``pitch_deg``, turns toward +x by ``yaw_deg``, tilts its up toward −x by ``roll_deg``)."""
-    p, y, r = (math.radians(a) for a in (-pitch_deg, yaw_deg, roll_deg))
-    rx = np.array([[1.0, 0.0, 0.0], [0.0, math.cos(p), -math.sin(p)], [0.0, math.sin(p), math.cos(p)]])
-    ry = np.array([[math.cos(y), 0.0, math.sin(y)], [0.0, 1.0, 0.0], [-math.sin(y), 0.0, math.cos(y)]])
-    rz = np.array([[math.cos(r), -math.sin(r), 0.0], [math.sin(r), math.cos(r), 0.0], [0.0, 0.0, 1.0]])
-    return rz @ ry @ rx
+    return rotation_z(math.radians(roll_deg)) @ rotation_y(math.radians(yaw_deg)) @ rotation_x(math.radians(-pitch_deg))
 
 
 def similarity_fit(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:

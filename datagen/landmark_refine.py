@@ -39,6 +39,7 @@ no better than the detector's), and ``datagen.align`` keeps the detector's point
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,6 +60,17 @@ HOOK_DROP = 0.5  # brows: the region ends where its upper contour falls this man
 SILHOUETTE_EYES = 0.05  # pixels this close (inter-ocular distances) to the silhouette are not searched
 TOPHAT_EYES = 0.3  # dark features: the top-hat's disc, in inter-ocular distances (wider than a brow is tall)
 RING_EYES = (0.18, 0.28)  # skin colour: median over pixels this far (inter-ocular distances) from the points
+AXIS_ITERATIONS = 4  # axis_from_ends: at most this many passes (principal axis first, then the ends' line)
+AXIS_TOLERANCE_DEG = 0.2  # ... until the ends' line turns by less than this
+MIDLINE_FIT_SHARE = 0.2  # blunt ends: the midline is fitted over this share of the region's length back from an end
+CONTOUR_MIN_WIDTH_PX = 6.0  # the mouth's ends: columns at least this wide are measured (_end_from_contours)
+CONTOUR_MIN_COLUMNS = 5  # ... at least this many
+CONTOUR_FIT_COLUMNS = 12  # ... at most this many, the nearest the end
+CONTOUR_REACH_SHARE = 0.35  # ... within this share of the region's length back from an end
+CONTOUR_BLUNT_POWERS = (0.35, 0.5)  # ... blunt end shapes w ∝ d ** power (1: pointed)
+CONTOUR_POINTED_RATIO = 1.75  # ... the pointed shape must fit this many times better than the blunt ones
+CONTOUR_MAX_EXTRAPOLATION_PX = 6.0  # ... and its root lie at most this far beyond the first wide column
+CONVEX_SHARE = 0.1  # convex features: components holding this share of the main one's outline pixels join it
 
 
 @dataclass(frozen=True)
@@ -77,6 +89,8 @@ class Feature:
     near_eyes: float = 0.12  # the region is searched this close (inter-ocular distances) to the detected points
     even: tuple[tuple[int, ...], ...] = ()  # chains end .. end whose inner points are evenly spaced along the axis
     ends_upper: bool = False  # the ends on the region's upper contour (brows), else at its middle
+    convex: bool = False  # the region is the convex hull of every component the outline holds (an eye's opening)
+    axis_from_ends: bool = False  # the axis is the line through the found ends (iterated), not the principal axis
 
 
 def _eye(name: str, first: int) -> Feature:
@@ -89,6 +103,8 @@ def _eye(name: str, first: int) -> Feature:
         upper=(k + 1, k + 2),
         lower=(k + 4, k + 5),
         even=((k, k + 1, k + 2, k + 3), (k, k + 5, k + 4, k + 3)),
+        convex=True,
+        axis_from_ends=True,
     )
 
 
@@ -163,6 +179,12 @@ class _Score:
     x0: int
     y0: int
     skin: float = 0.0  # the score's median on the skin ring
+    inside: float = float("nan")  # the score's median over the region
+
+    @property
+    def half(self) -> float:
+        """Halfway between the skin's and the region's median score: where a blurred edge between the two is."""
+        return 0.5 * (self.skin + self.inside)
 
     def _sample(self, start: np.ndarray, direction: np.ndarray, steps: np.ndarray) -> np.ndarray:
         """The bilinearly interpolated score at ``start`` + ``steps`` × the unit ``direction``."""
@@ -202,6 +224,18 @@ class _Score:
         return 0.5 * (inside + self.skin)
 
 
+@dataclass(frozen=True)
+class _Axes:
+    """A feature's region in its axis frame: its pixels lie ``t`` along the unit axis ``u`` and ``s`` across it
+    (unit ``v``, toward the face's up) from the centre ``c`` (image px)."""
+
+    t: np.ndarray
+    s: np.ndarray
+    c: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+
+
 def _region(
     lab: np.ndarray,
     valid: np.ndarray,
@@ -211,8 +245,13 @@ def _region(
     weights: tuple[float, float, float] = (1.0, 1.0, 1.0),
     dark: bool = False,
     near_eyes: float = 0.12,
+    convex: bool = False,
 ) -> tuple[np.ndarray, _Score, float] | None:
-    """(pixel centres (N, 2) of the feature's region, its score and threshold, separation) or None."""
+    """(pixel centres (N, 2) of the feature's region, its score and threshold, separation) or None.
+
+    The region is the connected component that holds most of the detected outline; with ``convex``, the
+    convex hull of every component that holds at least ``CONVEX_SHARE`` of that one's outline pixels (an eye's
+    opening: the sclera on both sides of an iris whose colour can be the skin's, which splits it in two)."""
     import cv2
 
     h, w = lab.shape[:2]
@@ -261,7 +300,14 @@ def _region(
     if counts[k] == 0:
         return None
     sel = lab_img == k
-    return px[sel], _Score(np.where(ok, dist, 0.0), float(thr), x0, y0, float(np.median(dist[ring]))), sep
+    if convex:
+        parts = np.isin(lab_img, np.flatnonzero(counts >= CONVEX_SHARE * counts[k]))
+        yx = np.argwhere(parts)
+        hull = np.zeros_like(mask)
+        cv2.fillPoly(hull, [cv2.convexHull(np.ascontiguousarray(yx[:, ::-1], np.int32))], 1)
+        sel = (hull > 0) & near
+    values = np.where(ok, dist, 0.0)
+    return px[sel], _Score(values, float(thr), x0, y0, float(np.median(dist[ring])), float(np.median(dist[sel]))), sep
 
 
 def refine_landmarks(
@@ -295,7 +341,7 @@ def refine_landmarks(
         ids = np.array(feat.ids)
         pts = lm[ids]
         outline = lm[np.array(feat.outline or feat.ids)]
-        found = _region(lab, valid, pts, outline, eyes, feat.lab_weights, feat.dark, feat.near_eyes)
+        found = _region(lab, valid, pts, outline, eyes, feat.lab_weights, feat.dark, feat.near_eyes, feat.convex)
         if found is None:
             continue
         region, score, sep = found
@@ -312,49 +358,33 @@ def refine_landmarks(
             evals, evecs = np.linalg.eigh(np.cov((region - region.mean(0)).T))
             pa = evecs[:, int(np.argmax(evals))]
         u = pa if pa @ u >= 0 else -pa  # oriented like the detected ends
-        v = up - (up @ u) * u  # across the axis, toward the face's up
-        v /= max(float(np.linalg.norm(v)), 1e-9)
         c = 0.5 * (a + b)
-        t = (region - c) @ u
-        s = (region - c) @ v
         if feat.ends_upper:  # a brow's region can run on down the eye socket's shaded rim: cut such hooks off
-            keep = _brow_span(t, s)
-            region, t, s = region[keep], t[keep], s[keep]
-            if len(t) < 8:
+            v = _across(up, u)
+            keep = _brow_span((region - c) @ u, (region - c) @ v)
+            region = region[keep]
+            if len(region) < 8:
                 continue
-        extent = float(t.max() - t.min())
+        extent = float(np.ptp((region - c) @ u))
         if not EXTENT_RANGE[0] <= extent / length <= EXTENT_RANGE[1]:
             log.debug("refine %s: region extent %.1f px vs %.1f detected", feat.name, extent, length)
             continue
-        new: dict[int, np.ndarray] = {}
-        cut: set[int] = set()
-        band = END_BAND_UPPER_PX if feat.ends_upper else END_BAND_PX
-        lo_band, hi_band = t <= t.min() + band, t >= t.max() - band
         line_s = None
-        if feat.line:  # the lips' line, searched about the region's middle
-            line_s = _dark_line(image, region, t, s, float(s.mean()), LINE_BAND_EYES * eyes)
-        for end, band, sign in ((feat.ends[0], lo_band, -1.0), (feat.ends[1], hi_band, 1.0)):
-            te = float(t[band].mean())
-            if line_s is not None:  # the commissures: where the lips' line meets the region's end
-                across = _line_at_end(line_s, te, sign, LINE_FIT_EYES * eyes)
-            elif feat.ends_upper:
-                across = float(s[band].max())
-            else:
-                across = float(s[band].mean())
-            # where the score crosses the threshold beyond the extreme pixels (subpixel), then for the brows
-            # the upper contour's edge there
-            start = c + u * te + v * across
-            level = None if feat.ends_upper else score.half_level(start, sign * u)
-            step = score.crossing(start, sign * u, EDGE_SEARCH_PX, level)
-            te += sign * (0.5 if step is None else step)
-            if feat.ends_upper:
-                up_step = score.crossing(c + u * (te - sign * 0.5) + v * across, v, EDGE_SEARCH_PX)
-                across += 0.5 if up_step is None else up_step
-            new[end] = c + u * te + v * across
-            beyond = np.floor(new[end] + sign * u * CUT_CHECK_PX).astype(int)
-            inside = 0 <= beyond[0] < w and 0 <= beyond[1] < h and bool(valid[beyond[1], beyond[0]])
-            if not inside:  # the region ends at the silhouette (or the image edge), not at the feature's end
-                cut.add(end)
+        passes = AXIS_ITERATIONS if feat.axis_from_ends else 1
+        for k in range(passes):
+            v = _across(up, u)
+            t = (region - c) @ u
+            s = (region - c) @ v
+            if feat.line:  # the lips' line, searched about the region's middle
+                line_s = _dark_line(image, region, t, s, float(s.mean()), LINE_BAND_EYES * eyes)
+            new, cut = _ends(feat, score, _Axes(t, s, c, u, v), line_s, eyes, valid)
+            if k == passes - 1:
+                break
+            axis = new[feat.ends[1]] - new[feat.ends[0]]  # the corners' line is the feature's axis (iBUG)
+            turned = axis / max(float(np.linalg.norm(axis)), 1e-9)
+            if float(turned @ u) > math.cos(math.radians(AXIS_TOLERANCE_DEG)):
+                break
+            u = turned
         along = {i: float((lm[i] - c) @ u) for i in feat.ids}
         for chain in feat.even:  # evenly spaced between the (refined) ends, as iBUG spaces them
             t0, t1 = float((new[chain[0]] - c) @ u), float((new[chain[-1]] - c) @ u)
@@ -386,6 +416,149 @@ def refine_landmarks(
         out = cand
         moved[[i for i in new if i not in cut]] = True
     return out, moved
+
+
+def _across(up: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """The unit direction across the axis ``u``, toward the face's ``up``."""
+    v = up - (up @ u) * u
+    return v / max(float(np.linalg.norm(v)), 1e-9)
+
+
+def _ends(
+    feat: Feature,
+    score: _Score,
+    ax: _Axes,
+    line_s: tuple[np.ndarray, np.ndarray] | None,
+    eyes: float,
+    valid: np.ndarray,
+) -> tuple[dict[int, np.ndarray], set[int]]:
+    """The feature's two ends on its region (pixels at ``t`` along ``u`` and ``s`` along ``v`` from ``c``): ({end
+    id: point}, the ends cut by the silhouette or the image edge)."""
+    t, s, c, u, v = ax.t, ax.s, ax.c, ax.u, ax.v
+    h, w = valid.shape
+    new: dict[int, np.ndarray] = {}
+    cut: set[int] = set()
+    band_px = END_BAND_UPPER_PX if feat.ends_upper else END_BAND_PX
+    lo_band, hi_band = t <= t.min() + band_px, t >= t.max() - band_px
+    for end, band, sign in ((feat.ends[0], lo_band, -1.0), (feat.ends[1], hi_band, 1.0)):
+        te = float(t[band].mean())
+        if line_s is not None:  # the commissures: where the lips' line meets the region's end
+            across = _line_at_end(line_s, te, sign, LINE_FIT_EYES * eyes)
+        elif feat.ends_upper:
+            across = float(s[band].max())
+        elif feat.axis_from_ends:  # a blunt end: on the region's midline (a band's mean follows the axis' tilt)
+            across = _midline_at_end(score, ax, te, sign, MIDLINE_FIT_SHARE * float(np.ptp(t)))
+        else:
+            across = float(s[band].mean())
+        # where the score crosses the threshold beyond the extreme pixels (subpixel), then for the brows
+        # the upper contour's edge there
+        start = c + u * te + v * across
+        level = None if feat.ends_upper else score.half_level(start, sign * u)
+        step = score.crossing(start, sign * u, EDGE_SEARCH_PX, level)
+        extreme, te = te, te + sign * (0.5 if step is None else step)
+        if line_s is not None:  # the mouth: where its outlines meet (a pointed commissure's tip fades, above)
+            met = _end_from_contours(score, ax, extreme, sign, CONTOUR_REACH_SHARE * float(np.ptp(t)))
+            if met is not None:
+                te = met
+                across = _line_at_end(line_s, te, sign, LINE_FIT_EYES * eyes)
+        if feat.ends_upper:
+            up_step = score.crossing(c + u * (te - sign * 0.5) + v * across, v, EDGE_SEARCH_PX)
+            across += 0.5 if up_step is None else up_step
+        new[end] = c + u * te + v * across
+        beyond = np.floor(new[end] + sign * u * CUT_CHECK_PX).astype(int)
+        inside = 0 <= beyond[0] < w and 0 <= beyond[1] < h and bool(valid[beyond[1], beyond[0]])
+        if not inside:  # the region ends at the silhouette (or the image edge), not at the feature's end
+            cut.add(end)
+    return new, cut
+
+
+def _column_edges(
+    score: _Score,
+    ax: _Axes,
+    te: float,
+    sign: float,
+    reach: float,
+    level: float | None = None,
+) -> np.ndarray:
+    """(K, 3) rows (t, upper edge, lower edge) of the region's 1-px columns from ``END_BAND_PX`` to ``reach`` px
+    back from its end ``te`` (``sign`` -1 the low end, +1 the high end): the score's crossings of ``level``
+    (default the threshold) up and down from the column's outermost pixels, to a fraction of a pixel. Columns
+    without both crossings are left out."""
+    t, s, c, u, v = ax.t, ax.s, ax.c, ax.u, ax.v
+    rows = []
+    for back in np.arange(END_BAND_PX, max(reach, END_BAND_PX) + 1e-9, 1.0):
+        tc = te - sign * back
+        col = np.abs(t - tc) <= 0.5
+        if col.sum() < 2:
+            continue
+        hi, lo = float(s[col].max()), float(s[col].min())
+        up = score.crossing(c + u * tc + v * hi, v, EDGE_SEARCH_PX, level)
+        down = score.crossing(c + u * tc + v * lo, -v, EDGE_SEARCH_PX, level)
+        if up is not None and down is not None:
+            rows.append((tc, hi + up, lo - down))
+    return np.array(rows).reshape(-1, 3)
+
+
+def _midline_at_end(
+    score: _Score,
+    ax: _Axes,
+    te: float,
+    sign: float,
+    reach: float,
+) -> float:
+    """The region's midline at its end ``te``: the middle of each column's edges (:func:`_column_edges`), a
+    straight line fitted to them and extrapolated to the end. Where an end is blunt (an eye's corner seen at
+    pixel scale) its extreme pixels along a slightly tilted axis lie to one side of the midline, and a new
+    axis through them tilts further; the midline does not follow the axis. The band's mean where fewer than 3
+    columns have both edges."""
+    t, s = ax.t, ax.s
+    edges = _column_edges(score, ax, te, sign, reach)
+    if len(edges) < 3:
+        return float(s[np.abs(t - te) <= END_BAND_PX].mean())
+    slope, icept = np.polyfit(edges[:, 0], 0.5 * (edges[:, 1] + edges[:, 2]), 1)
+    return float(slope * te + icept)
+
+
+def _end_from_contours(
+    score: _Score,
+    ax: _Axes,
+    te: float,
+    sign: float,
+    reach: float,
+) -> float | None:
+    """Where a pointed end's outlines meet, or None for a blunt end (its half-level crossing stands).
+
+    The region's width w is measured in its 1-px columns back from the extreme ``te`` (``sign`` -1 the low
+    end, +1 the high end; edges at the score's half level, :func:`_column_edges`) where it is at least
+    ``CONTOUR_MIN_WIDTH_PX`` wide (there a blurred band keeps its full contrast, so its half-level edges are the
+    drawn ones). Near an end ``w ** (1 / power)`` is a parabola in t for the end's shape: power 1 for outlines
+    meeting at an angle, 0.5 for an elliptic end, 0.35 blunter still (the procedural heads' lips). A parabola
+    is fitted for each; when the pointed one fits ``CONTOUR_POINTED_RATIO`` times better than both blunt ones,
+    its root (w = 0) is the end: a pointed tip's blurred score never reaches the half level, and its crossing
+    lies 1.5 px inside (a drawn mouth blurred by 1 px). Shapes in between are not told apart by a dozen
+    columns' widths (their misfits differ by less than the widths' noise) and keep the crossing. None also
+    without ``CONTOUR_MIN_COLUMNS`` wide columns or a root within ``CONTOUR_MAX_EXTRAPOLATION_PX`` beyond the
+    first of them."""
+    edges = _column_edges(score, ax, te, sign, reach, score.half)
+    if len(edges) == 0:
+        return None
+    width = edges[:, 1] - edges[:, 2]
+    wide = np.flatnonzero(width >= CONTOUR_MIN_WIDTH_PX)[:CONTOUR_FIT_COLUMNS]  # the wide columns nearest the end
+    if wide.size < CONTOUR_MIN_COLUMNS:
+        return None
+    d = sign * (edges[wide, 0] - te)  # along the axis toward the end, relative to te
+    fits = {}
+    for power in (*CONTOUR_BLUNT_POWERS, 1.0):
+        y = width[wide] ** (1.0 / power)
+        coef = np.polyfit(d, y, 2)
+        fits[power] = (float(np.sqrt(np.mean((np.polyval(coef, d) - y) ** 2))) / max(float(np.ptp(y)), 1e-9), coef)
+    if fits[1.0][0] * CONTOUR_POINTED_RATIO > min(fits[p][0] for p in CONTOUR_BLUNT_POWERS):
+        return None
+    roots = np.roots(fits[1.0][1])
+    roots = roots[np.isreal(roots)].real
+    first = float(d.max())
+    roots = roots[(roots >= first) & (roots <= first + CONTOUR_MAX_EXTRAPOLATION_PX)]
+    return te + sign * float(roots.min()) if roots.size else None
 
 
 def _brow_span(t: np.ndarray, s: np.ndarray) -> np.ndarray:

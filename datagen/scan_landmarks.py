@@ -20,7 +20,8 @@ Pipeline (:func:`find_landmarks`):
    defines them; a landmark refined in at least ``MIN_REFINED_VIEWS`` views is taken from those views only).
 3. *Combine* per landmark over views: inner landmarks (17–67) from every view that hits the mesh; jaw
    contour points (0–16, a silhouette in most views) only from views where the hit lies on the point's own
-   side of the face (x of the subject's right for 0–7, left for 9–16) and the surface there faces the camera
+   side of the face (the subject's right for 0–7, left for 9–16, of the face's own mid-plane: :func:`mid_plane`,
+   the mean face fitted to the combined inner landmarks) and the surface there faces the camera
    or is the silhouette, so a contour point that the nose hides is not counted. Outlier views are dropped
    by median + MAD in 3D (distance to the coordinate-wise median above ``MAD_K`` · 1.4826 · MAD, at least
    ``MIN_OUTLIER_MM``); the inliers' mean (inner landmarks weighted by cos(normal, ray) ** ``WEIGHT_POWER``)
@@ -444,16 +445,33 @@ def robust_mean(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return p[inl].mean(axis=0), inl
 
 
-def _jaw_ok(i: int, hit: np.ndarray, normal: np.ndarray, cam_pos: np.ndarray, mid_x: float) -> bool:
-    """A jaw point counts from a view when its hit lies on its own side of the face and the surface faces the
-    camera (or is the silhouette: a grazing hit there is what the 2D contour means)."""
-    if i in JAW_RIGHT and hit[0] > mid_x:
+def _jaw_ok(i: int, hit: np.ndarray, normal: np.ndarray, cam_pos: np.ndarray, side: Callable[[np.ndarray], float]
+            ) -> bool:
+    """A jaw point counts from a view when its hit lies on its own side of the face (``side(hit)``: the signed
+    distance to the face's mid-plane, + toward the subject's left) and the surface faces the camera (or is the
+    silhouette: a grazing hit there is what the 2D contour means)."""
+    if i in JAW_RIGHT and side(hit) > 0.0:
         return False
-    if i in JAW_LEFT and hit[0] < mid_x:
+    if i in JAW_LEFT and side(hit) < 0.0:
         return False
     to_cam = cam_pos - hit
     cos = float(normal @ to_cam) / max(float(np.linalg.norm(to_cam)), 1e-12)
     return cos > -0.05  # facing or grazing; a back-facing hit is another surface
+
+
+def mid_plane(inner_m: np.ndarray, nose_hits_m: np.ndarray) -> Callable[[np.ndarray], float]:
+    """The face's mid-plane as a signed distance (m, + toward the subject's left): the plane x = 0 of the mean
+    face fitted to the combined inner landmarks (:func:`datagen.head_pose.head_pose`; 68 rows, NaN where not
+    combined), so a head turned or rolled in the scan's frame is split along its own symmetry plane. Without a
+    pose (too few landmarks) the plane x = median x of ``nose_hits_m`` (the nose bridge and tip's hits)."""
+    pose = head_pose(inner_m)
+    if pose is not None:
+        normal = np.asarray(pose.rotation, np.float64)[:, 0]
+        origin = np.asarray(pose.translation_m, np.float64)
+        return lambda p: float((np.asarray(p, np.float64) - origin) @ normal)
+    nose = nose_hits_m[np.all(np.isfinite(nose_hits_m), axis=1)]
+    mid_x = float(np.median(nose[:, 0])) if len(nose) else 0.0
+    return lambda p: float(np.asarray(p, np.float64)[0] - mid_x)
 
 
 # Inner landmarks: a view's point is weighted by cos(surface normal, ray to the camera) ** this (a 2D error on
@@ -517,17 +535,16 @@ def combine_views(scan: Scan, views: Sequence[ViewRender], detections: Sequence[
     used = np.zeros(68, np.int64)
     if not lifted:
         return combined, spread, used
-    # the face's mid-plane: median x of the nose bridge and tip hits over views
-    nose = np.concatenate([h[27:31] for _, h, _, _ in lifted])
-    nose = nose[np.all(np.isfinite(nose), axis=1)]
-    mid_x = float(np.median(nose[:, 0])) if len(nose) else 0.0
-    for i in range(68):
+    side = None  # the face's mid-plane (mid_plane), from the inner landmarks combined first
+    for i in (*INNER, *JAW):
+        if i == JAW[0]:
+            side = mid_plane(combined, np.concatenate([h[27:31] for _, h, _, _ in lifted]))
         cands: dict[bool, list[np.ndarray]] = {True: [], False: []}
         wts: dict[bool, list[float]] = {True: [], False: []}
         for view, hits, normals, direct in lifted:
             if not np.all(np.isfinite(hits[i])):
                 continue
-            if i in JAW and not _jaw_ok(i, hits[i], normals[i], view.camera.position_m, mid_x):
+            if i in JAW and not _jaw_ok(i, hits[i], normals[i], view.camera.position_m, side):
                 continue
             cands[bool(direct[i])].append(hits[i])
             to_cam = view.camera.position_m - hits[i]
@@ -544,6 +561,49 @@ def combine_views(scan: Scan, views: Sequence[ViewRender], detections: Sequence[
         spread[i] = float(np.sqrt(np.mean(np.sum((inliers - mean) ** 2, axis=1)))) * 1000.0
         used[i] = int(inl.sum())
     return combined, spread, used
+
+
+# refine_eyelids: per eye, (corner, lid point, lid point, corner) of the upper and the lower lid (iBUG 300-W)
+EYELIDS = ((36, 37, 38, 39), (36, 41, 40, 39), (42, 43, 44, 45), (42, 47, 46, 45))
+EYELID_MAX_MOVE_EYES = 0.05  # a lid point is moved along its lid by at most this (inter-ocular distances)
+
+
+def refine_eyelids(points_m: np.ndarray) -> np.ndarray:
+    """The lid points 37/38, 41/40 (43/44, 47/46) at a third and two thirds of the way from corner to corner
+    along the face's x (:func:`face_frame`), as the 300-W markup spaces them, moved along their lid: the lid
+    through the corners and both lid points (a parabola in x, least squares, for y and z in the face's frame)
+    is followed by the difference of its values. Each view spaced them evenly in its image, where the lid's
+    depth (it bulges 2-3 mm in front of the corners) foreshortens the spacing differently per view: 1-3 px
+    off the designed points on the yawed and pitched fine views of the procedural heads. A move beyond
+    ``EYELID_MAX_MOVE_EYES`` or a missing point keeps the points as they are."""
+    p = np.asarray(points_m, np.float64).copy()
+    r = face_frame(p)
+    if r is None or not np.all(np.isfinite(p[36:48])):
+        return p
+    eyes = float(np.linalg.norm(p[36:42].mean(0) - p[42:48].mean(0)))
+    q = p @ r.T
+    out = q.copy()
+    for lid in EYELIDS:
+        pts = q[list(lid)]
+        x0, x1 = pts[0, 0], pts[3, 0]
+        if abs(x1 - x0) <= 0.0:
+            continue
+        fit_y = np.polyfit(pts[:, 0], pts[:, 1], 2)
+        fit_z = np.polyfit(pts[:, 0], pts[:, 2], 2)
+        for k, i in ((1, lid[1]), (2, lid[2])):
+            xt = x0 + (x1 - x0) * k / 3.0
+            xi = q[i, 0]
+            if abs(xt - xi) > EYELID_MAX_MOVE_EYES * eyes:
+                continue
+            out[i] = q[i] + [xt - xi, np.polyval(fit_y, xt) - np.polyval(fit_y, xi),
+                             np.polyval(fit_z, xt) - np.polyval(fit_z, xi)]
+    return out @ r
+
+
+def refine_geometry(scan: Scan, points_m: np.ndarray) -> np.ndarray:
+    """The combined points refined on the geometry, in order: :func:`refine_eyelids`, :func:`refine_nose`
+    (27 uses the eyes), :func:`refine_lower_nose`."""
+    return refine_lower_nose(scan, refine_nose(scan, refine_eyelids(points_m)))
 
 
 NOSE_TIP_RADIUS_MM = 8.0  # refine_nose: the pronasale is searched this close to the combined iBUG 30
@@ -1021,9 +1081,8 @@ def _require_all(combined_m: np.ndarray, scan: Scan, where: str | None, ids: np.
 def _fine_pass(scan: Scan, proxy: Scan, face_points_m: np.ndarray, opt: LandmarkOptions, det: LandmarkDetector,
                where: str | None) -> FoundLandmarks:
     """Fine views framed on ``face_points_m``, detected, refined, combined, checked and snapped, in the scan's
-    frame. The inner landmarks must all hit the mesh; a jaw contour point that hits it in no view (a head rolled
-    in the scan's frame puts the chin's points on the other side of the scan's x = nose plane) is NaN in
-    ``combined_m`` (its ``vertex_ids`` entry -1): :func:`find_landmarks` refuses it unless a second pass finds it."""
+    frame. The inner landmarks must all hit the mesh; a jaw contour point that hits it in no view (none where
+    it lies on its own side of the face's mid-plane and faces the camera) is NaN in ``combined_m`` (its ``vertex_ids`` entry -1): :func:`find_landmarks` refuses it unless a second pass finds it."""
     views = fine_views(scan, face_points_m, opt, proxy)
     detections = [_detect(det, view) for view in views]
     if opt.refine and not geometry_only(proxy):  # colour regions need a texture
@@ -1036,7 +1095,7 @@ def _fine_pass(scan: Scan, proxy: Scan, face_points_m: np.ndarray, opt: Landmark
     _require_all(combined, scan, where, INNER)
     reason = plausible_face(combined)
     if reason is None:
-        combined = refine_lower_nose(scan, refine_nose(scan, combined))
+        combined = refine_geometry(scan, combined)
     if reason is not None:
         raise NoFaceError(_where(scan, where), f"no face found: {reason}", "the scan must be in metres, +Y up, "
                           "face toward +Z; check the units and orientation or give landmarks68")

@@ -174,8 +174,9 @@ def _blurred_mouth(img: np.ndarray, centre: np.ndarray, power: float, sigma_px: 
 def test_mouth_corners_at_the_commissures_of_a_blurred_mouth(monkeypatch):
     """The lip outlines meet at the commissures; blurred, the lips' colour fades into the skin's over a few
     pixels, and Otsu's threshold (nearer the lips' colour than the skin's) put the corners inside; the corners
-    are where the colour is halfway between the lips' just inside and the skin's, and on the lips' dark line
-    to a fraction of a pixel."""
+    of blunt lips are where the colour is halfway between the lips' just inside and the skin's, those of pointed
+    lips (the outlines meeting at an angle) where the outlines, measured where the lips are wide, meet; both on
+    the lips' dark line to a fraction of a pixel."""
     import datagen.landmark_refine as lr
 
     img, truth = _face()
@@ -194,9 +195,10 @@ def test_mouth_corners_at_the_commissures_of_a_blurred_mouth(monkeypatch):
             results[(power, k)] = (out_px, ref[[48, 54], 1] - centre[1])
     for (power, k), (out_px, across) in results.items():
         print(f"power {power} case {k}: beyond the commissures {np.round(out_px, 2)} px, across {np.round(across, 2)}")
-        # blunt ends (measured -0.16 to -0.24 px): at the commissure; pointed ends (measured -1.5 to -1.6 px,
-        # -2.3 px with the threshold's crossing): the thin tip fades below half the lips' contrast, still inside
-        assert np.abs(out_px).max() <= (0.35 if power == 0.5 else 1.9), (power, k, out_px)
+        # blunt ends (measured -0.15 to -0.24 px): the half-level crossing, at the commissure; pointed ends
+        # (measured -0.06 to +0.11 px): where the outlines meet (_end_from_contours), 1.5-1.6 px inside before
+        # with the crossing, whose level the thin tip's blurred colour never reaches
+        assert np.abs(out_px).max() <= (0.35 if power == 0.5 else 0.5), (power, k, out_px)
         assert np.abs(across).max() <= 0.3, (power, k, across)
     # the cue matters: with the threshold's crossing instead the blunt corners are well inside
     monkeypatch.setattr(lr._Score, "half_level", lambda self, start, direction: self.threshold)

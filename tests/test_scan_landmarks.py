@@ -210,6 +210,34 @@ def test_lower_nose_and_bridge_top_are_put_back_on_the_heads_anatomy():
         assert np.array_equal(sl.refine_lower_nose(head, far)[31], far[31])
 
 
+def test_jaw_sides_follow_the_faces_mid_plane_on_a_turned_head():
+    # a head turned 30 degrees toward +x in the scan's frame: its nose sits further toward +x than its chin, so the
+    # scan's plane x = the nose's x (the rule before mid_plane) puts jaw points 9 and 10 (the subject's left of the
+    # chin) on the right side and drops them in every view. The "detections" are the truth projected into views
+    # around the face's front, so every point lifts onto its designed position: each jaw point must be combined
+    # there, from views on its own side of the face's mid-plane.
+    from datagen.head_pose import rotation_xyz
+    from renderers.camera import framed_camera, project_points
+
+    turn = rotation_xyz(yaw_deg=30.0)
+    head = sl.rotate_scan(synth_head(0, texture_size_px=32), turn)
+    truth = head.landmarks68_m
+    nose_x = float(np.median(truth[27:31, 0]))
+    assert truth[9, 0] < nose_x and truth[10, 0] < nose_x  # the old rule's wrong side (left points on -x of it)
+    views, dets = [], []
+    for pitch, yaw in ((0.0, 30.0), (0.0, 10.0), (0.0, 50.0), (12.0, 30.0), (-10.0, 30.0)):
+        cam = framed_camera(truth, 256, 256, pitch, yaw, fill=0.75)
+        px, _ = project_points(cam.K_array, cam.world_to_camera_array, truth)
+        blank = np.zeros((256, 256, 3), np.float32)
+        views.append(sl.ViewRender(pitch, yaw, cam, blank, np.ones((256, 256), np.float32), blank))
+        dets.append(px)
+    side = sl.mid_plane(np.where(np.arange(68)[:, None] >= 17, truth, np.nan), truth[27:31])
+    assert all(side(truth[i]) < 0 for i in sl.JAW_RIGHT) and all(side(truth[i]) > 0 for i in sl.JAW_LEFT)
+    combined, _, used = sl.combine_views(head, views, dets)
+    e = np.linalg.norm(combined - truth, axis=1) * 1000.0
+    assert np.all(used[JAW] >= 1) and e[JAW].max() < 0.5, np.round(e[JAW], 2)
+
+
 def test_scan_json_confidence_is_validated_and_round_trips(tmp_path: Path):
     scan = synth_head(0, texture_size_px=32, resolution=32)
     conf = np.linspace(0.0, 1.0, 68)
