@@ -19,7 +19,7 @@ remaining shift comes from). With ``--tilt DEG`` the heads are posed in the scan
 and the pose the first pass estimated. With ``--orientation`` each posed head is also turned into a user form's
 axes (Z up, face toward -Y) and only ``find_orientation`` (what ``datagen scan import`` runs) is checked: it must give the axis turn back.
 Prints figures; no assertion. Run: .venv/bin/python bench/bench_landmark_accuracy.py [--seeds 0 1] [--bias]
-[--tilt 10 [--orientation]]
+[--texture 256 512] [--tilt 10 [--orientation]] (several textures: every seed at each, one run)
 """
 
 from __future__ import annotations
@@ -168,7 +168,9 @@ def run_tilts(seeds: list[int], deg: float, texture: int, orientation: bool) -> 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
-    ap.add_argument("--texture", type=int, default=512, help="texture size of the heads")
+    ap.add_argument(
+        "--texture", type=int, nargs="+", default=[512], help="texture size(s) of the heads (several: each in turn)"
+    )
     ap.add_argument("--bias", action="store_true", help="print the per-landmark 2D bias table (frontal view)")
     ap.add_argument(
         "--tilt",
@@ -184,19 +186,20 @@ def main() -> None:
     )
     args = ap.parse_args()
     if args.tilt is not None:
-        run_tilts(args.seeds, args.tilt, args.texture, args.orientation)
+        for texture in args.texture:
+            run_tilts(args.seeds, args.tilt, texture, args.orientation)
         return
     det = get_detector("mediapipe")
     opt = sl.LandmarkOptions()
     summary = []
-    for seed in args.seeds:
-        head = synth_head(seed, texture_size_px=args.texture)
+    for texture, seed in ((t, s) for t in args.texture for s in args.seeds):
+        head = synth_head(seed, texture_size_px=texture)
         scan = without_landmarks(head)
         designed_vertices = head.vertices_m[landmark_vertex_ids(head)]
         plain = sl.find_landmarks(scan, dataclasses.replace(opt, refine=False), det)  # renders + raw detections
         views, raw = list(plain.views), list(plain.detections)
         refined = sl.refine_views(views, raw)
-        print(f"seed {seed} (texture {args.texture}²):")
+        print(f"seed {seed} (texture {texture}²):")
         for label, dets, nose in (("raw", raw, False), ("colour", refined, False), ("refined", refined, True)):
             comb, _, _ = sl.combine_views(scan, views, dets)
             if nose:
@@ -211,7 +214,7 @@ def main() -> None:
                     fixed[idx] = head.landmarks68_m[idx]
                     parts.append(f"{name} at the truth {crop_shift_px(head, fixed).mean():.2f} px")
                 print("  refined surface crop shift mean with " + ", with ".join(parts))
-        summary.append((seed, e))
+        summary.append((seed, texture, e, crop_shift_px(head, on_mesh)))
         floor = crop_shift_px(head, designed_vertices)
         print(
             f"  vertex ids alone: the designed landmarks' vertices vs the designed landmarks: FFHQ crop shift mean "
@@ -231,12 +234,12 @@ def main() -> None:
                 print(f"    {g}: " + " ".join(cells))
     det.close()
     print("summary, inner 17-67 as find_landmarks returns them (on the surface, against the designed points):")
-    for seed, e in summary:
+    for seed, texture, e, shift in summary:
         worst = 17 + np.argsort(e[17:])[::-1][:3]
         print(
-            f"  seed {seed}: mean {e[17:].mean():.2f} mm, max {e[17:].max():.2f} mm (worst "
+            f"  seed {seed} ({texture}²): mean {e[17:].mean():.2f} mm, max {e[17:].max():.2f} mm (worst "
             + ", ".join(f"{i}: {e[i]:.1f}" for i in worst)
-            + ")"
+            + f"); FFHQ crop 512² shift mean {shift.mean():.2f} px max {shift.max():.2f} px"
         )
 
 

@@ -7,7 +7,10 @@ following the 300-W definitions:
 
 - the feature's region: pixels whose CIELAB colour is far from the skin's (the median of a ring around the
   feature), split from the skin by Otsu's threshold inside a window around the detected points; the
-  connected component that holds most of the detected outline;
+  connected component that holds most of the detected outline; for an eye the convex hull of every component
+  the outline holds (the sclera on both sides of an iris whose colour can be the skin's: a dark iris on dark
+  skin split the sclera in two, the region was half an eye, the refinement refused it and the detector's
+  eye points, 2-5 px off, made procedural head seed 4's crop shift 4.2 px);
 - *ends* (mouth corners 48/54, eye corners 36/39 and 42/45, brow ends 17/21 and 22/26): the region's extreme
   along the feature's axis (the mean of its pixels within ``END_BAND_PX`` of the extreme), then on along the
   axis to where the score falls to halfway between the skin's and the region's own just inside the extreme
@@ -16,16 +19,23 @@ following the 300-W definitions:
   edge (0.7 px at the commissures of the procedural heads on the 256² detection renders, 0.5 mm); a blurred
   edge is where the score is halfway. The mouth corners lie on the lips' dark line, extrapolated straight to
   the end from the stretch before it (:func:`_line_at_end`), the line's rows found to a fraction of a pixel
-  (:func:`_valley`). A brow's region is first cut where its upper contour leaves the brow's arch
-  (:func:`_brow_span`: the shaded rim of the eye socket below a brow end scores as dark too);
+  (:func:`_valley`); a pointed mouth end (the lip outlines meeting at an angle) is where the outlines meet,
+  extrapolated from the columns where the lips are wide (:func:`_end_from_contours`). An eye corner lies on
+  the region's midline extrapolated to the end (:func:`_midline_at_end`), and the eye's axis is the line
+  through its corners (iterated from the region's principal axis): the mean of a blunt end's extreme pixels
+  follows a tilted axis and tilts it further (0.9 px off across on seed 4). A brow's region is first cut where
+  its upper contour leaves the brow's arch (:func:`_brow_span`: the shaded rim of the eye socket below a brow
+  end scores as dark too);
 - *contour* points (outer lip 49–53 / 55–59, eyelids 37/38/40/41 and 43/44/46/47, brows 18–20 / 23–25 on the
   upper contour as iBUG annotates them): at the detected point's own position along the axis, moved across
   it onto the region's boundary on the point's side;
 - inner lip points 61–63 / 65–67 of a closed mouth: onto the darkest row of the lip region (the line where
   the lips meet) at their position along the axis; 60 / 64 stay where detected along the axis, on that line.
 
-Pointed commissures (lip outlines meeting at an angle, the lips thinning to nothing) are still found inside:
-on a drawn mouth blurred by 1 px, 1.5 px (0.2 px for blunt, elliptic ends; tests/test_landmark_refine.py).
+Mouth corners on a drawn mouth blurred by 1 px (tests/test_landmark_refine.py): blunt, elliptic ends 0.15-0.24
+px inside, pointed ends -0.06 to +0.11 px (1.5-1.6 px inside with the half-level crossing alone). Ends between
+the two (width ∝ distance ** 0.75), or pointed ends blurred by 1.5 px, are not told apart from blunt ones and
+keep the crossing: 0.6-1.0 px and 1.7-1.9 px inside (``bench/bench_commissures.py``).
 
 Guards (otherwise the detection is kept, per feature): the two classes must be separated by at least
 ``MIN_SEPARATION`` pooled standard deviations, the region's extent along the axis must be within

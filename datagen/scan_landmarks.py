@@ -26,7 +26,8 @@ Pipeline (:func:`find_landmarks`):
    by median + MAD in 3D (distance to the coordinate-wise median above ``MAD_K`` · 1.4826 · MAD, at least
    ``MIN_OUTLIER_MM``); the inliers' mean (inner landmarks weighted by cos(normal, ray) ** ``WEIGHT_POWER``)
    is put on the surface (:func:`snap_to_surface`: the mesh's closest point, a triangle and barycentric
-   weights, so nothing is lost to the vertex spacing), after :func:`refine_nose` put iBUG 30 on the pronasale,
+   weights, so nothing is lost to the vertex spacing), after :func:`refine_eyelids` spaced the lid points
+   along the face's x between the eye corners, :func:`refine_nose` put iBUG 30 on the pronasale,
    27 at the eyes' height and 28 / 29 evenly on the bridge, and :func:`refine_lower_nose` put 31–35 on the
    nose's lower outline from the surface's curvature (33 the subnasale, 31 / 35 the alar base; :func:`front_field`).
 4. *Face frame*: the head's pose in the scan's frame is estimated from the combined landmarks

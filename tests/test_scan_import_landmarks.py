@@ -25,19 +25,22 @@ from renderers.scan import landmark_vertex_ids, load_scan
 from renderers.synth_scan import synth_head
 
 INNER, JAW = np.arange(17, 68), np.arange(0, 17)
-# Measured on this head (seed 0; docs/scan_format.md "Importing scans"; found surface points vs the designed
-# points): inner mean 1.25 mm, max 3.41 mm. The issue's goals (mean <= 2 mm, max <= 5 mm) are asserted (a
-# mis-oriented or mis-lifted face is > 15 mm off).
+# The head's maps are 512²: the landmark renders downsample every diffuse map to at most 512² (PROXY_TEXTURE_PX in
+# datagen.scan_landmarks), so a user's 2K-8K scan is seen as a 512² one; 256² (2 mm texels) is coarser than any
+# of them (docs/scan_format.md "Importing scans" keeps its figures).
+TEXTURE_PX = 512
+# Measured on this head (seed 0, 512²; found surface points vs the designed points): inner mean 1.14 mm, max
+# 3.44 mm (256²: 1.21 / 3.29). The issue's goals (mean <= 2 mm, max <= 5 mm) are asserted (a mis-oriented or
+# mis-lifted face is > 15 mm off).
 INNER_MEAN_MM, INNER_MAX_MM = 2.0, 5.0
 # Measured: the largest corner displacement of the imported scan's FFHQ crop at 512² from the original's, both
-# from their landmarks68_surface points (the original's: its designed landmarks), is 1.41 px mean over the 6
-# views (max 2.25 px); 1 px is NOT met (3.2 / 3.4 px before the mouth corners were put at the lips' blurred edge
-# and on the lip line to a fraction of a pixel, datagen.landmark_refine). Vertex ids are no longer the floor
-# (alone they cost 5.9 px, printed below). At 512² the crop moves 1 px for a 0.5 mm shift of the eyes' or
-# mouth's centre or a 0.3 % change of the eye or eye-to-mouth distance. (Vertex ids on both sides, the format
-# before landmarks68_surface, gave 2.9 / 4.1 px.) A wrong feature (the mouth 15 mm off) moves the corners by
-# > 40 px.
-CROP_MEAN_PX, CROP_MAX_PX = 1.8, 2.8
+# from their landmarks68_surface points (the original's: its designed landmarks), is 0.63 px mean over the 6
+# views, max 0.80 px: the issue's 1 px holds and is asserted (at 256² maps 1.43 / 2.27 px, not met there; 1.41 /
+# 2.25 px at 256² before the eyes' and lids' refinement of datagen.landmark_refine / refine_eyelids, 3.2 / 3.4 px
+# before the mouth corners were put at the lips' blurred edge). At 512² the crop moves 1 px for a 0.5 mm shift of
+# the eyes' or mouth's centre or a 0.3 % change of the eye or eye-to-mouth distance (0.2 mm). Vertex ids alone
+# cost 5.9 px (printed below). A wrong feature (the mouth 15 mm off) moves the corners by > 40 px.
+CROP_MEAN_PX, CROP_MAX_PX = 0.8, 1.0
 VIEWS = ((0.0, 0.0), (0.0, -38.18), (0.0, 38.18), (-23.33, -16.36), (23.33, 16.36), (11.67, -60.0))
 
 
@@ -49,7 +52,7 @@ def detector_ready():
 
 @pytest.fixture(scope="module")
 def head():
-    return synth_head(0, texture_size_px=256)
+    return synth_head(0, texture_size_px=TEXTURE_PX)
 
 
 @pytest.fixture(scope="module")

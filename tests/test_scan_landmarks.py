@@ -23,8 +23,8 @@ from renderers.synth_scan import synth_head
 INNER, JAW = sl.INNER, sl.JAW
 # Measured (docs/scan_format.md "Landmarks found from renders"; MediaPipe detections refined on the renders,
 # datagen.landmark_refine, and on the geometry, refine_nose / refine_lower_nose; found points on the surface vs the
-# designed points, landmarks68_surface): inner 17-67 mean 1.26 / 1.10 mm, max 3.32 / 3.13 mm (seeds 0, 1; seeds 2, 3
-# in the bench: 1.10 / 0.96, max 3.57 / 2.53). The goals (mean <= 2 mm, max <= 5 mm) are asserted.
+# designed points, landmarks68_surface): inner 17-67 mean 1.14 / 1.08 mm, max 3.35 / 3.16 mm (seeds 0, 1; seeds 0-9
+# in the bench: docs/scan_format.md). The goals (mean <= 2 mm, max <= 5 mm) are asserted.
 INNER_MEAN_MM, INNER_MAX_MM = 2.0, 5.0
 GROUP_MEAN_MM = {
     "brows": (range(17, 27), 3.0),
@@ -32,9 +32,9 @@ GROUP_MEAN_MM = {
     "eyes": (range(36, 48), 2.5),
     "outer lip": (range(48, 60), 1.5),
     "inner lip": (range(60, 68), 2.5),
-}  # measured 1.37/1.13, 2.77/1.66, 0.58/0.54, 1.12/1.20, 1.57/1.51 mm (seeds 0/1)
+}  # measured 1.37/1.13, 2.80/1.72, 0.19/0.50, 1.00/1.09, 1.58/1.52 mm (seeds 0/1)
 OPEN_INNER_MEAN_MM, OPEN_INNER_LIPS_MM = 3.0, 6.5  # open neck and mouth (CLI): measured 2.2 and 5.0 mm
-GEOMETRY_INNER_MEAN_MM = 17.0  # per head (measured 12.9 and 5.8 mm on seeds 0 and 1; no refinement there)
+GEOMETRY_INNER_MEAN_MM = 17.0  # per head (measured 11.8 and 5.6 mm on seeds 0 and 1; no colour refinement there)
 GEOMETRY_MEAN_OF_HEADS_MM = 12.0
 
 
