@@ -5,7 +5,7 @@ refine_lower_nose), and the per-landmark 2D bias of the detections in the fronta
 Procedural heads (renderers.synth_scan), landmarks withheld. Reference: the heads' designed landmarks on their
 triangles, not snapped to vertices (``landmarks68_surface``, = ``Scan.landmarks68_m``). The fine views are
 rendered and detected once per head; "raw" combines the detections as they are, "colour" after
-``refine_views`` only, "refined" also after ``refine_nose`` and ``refine_lower_nose`` (what ``find_landmarks``
+``refine_views`` only, "refined" also after ``refine_geometry`` (``refine_eyelids``, ``refine_nose``, ``refine_lower_nose``: what ``find_landmarks``
 does by default); a summary of the inner landmarks per seed (refined, on the surface) closes the output. Each is reported two ways:
 "surface", the combined points put on the mesh (``snap_to_surface``, what scan.json ``landmarks68_surface``
 now stores) against the designed points, and "vertex", the nearest vertex (``snap_to_vertices``, all that
