@@ -35,7 +35,7 @@ following the 300-W definitions:
 Mouth corners on a drawn mouth blurred by 1 px (tests/test_landmark_refine.py): blunt, elliptic ends 0.15-0.24
 px inside, pointed ends -0.06 to +0.11 px (1.5-1.6 px inside with the half-level crossing alone). Ends between
 the two (width ∝ distance ** 0.75), or pointed ends blurred by 1.5 px, are not told apart from blunt ones and
-keep the crossing: 0.6-1.0 px and 1.7-1.9 px inside (``bench/bench_commissures.py``).
+keep the crossing: 0.6-1.0 px and (five of six) 1.7-1.9 px inside (``bench/bench_commissures.py``).
 
 Guards (otherwise the detection is kept, per feature): the two classes must be separated by at least
 ``MIN_SEPARATION`` pooled standard deviations, the region's extent along the axis must be within
