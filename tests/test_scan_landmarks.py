@@ -23,8 +23,8 @@ from renderers.synth_scan import synth_head
 INNER, JAW = sl.INNER, sl.JAW
 # Measured (docs/scan_format.md "Landmarks found from renders"; MediaPipe detections refined on the renders,
 # datagen.landmark_refine, and on the geometry, refine_nose / refine_lower_nose; found points on the surface vs the
-# designed points, landmarks68_surface): inner 17-67 mean 1.26 / 1.10 mm, max 3.32 / 3.13 mm (seeds 0, 1; seeds 2, 3
-# in the bench: 1.10 / 0.96, max 3.57 / 2.53). The goals (mean <= 2 mm, max <= 5 mm) are asserted.
+# designed points, landmarks68_surface): inner 17-67 mean 1.14 / 1.08 mm, max 3.35 / 3.16 mm (seeds 0, 1; seeds 0-9
+# in the bench: docs/scan_format.md). The goals (mean <= 2 mm, max <= 5 mm) are asserted.
 INNER_MEAN_MM, INNER_MAX_MM = 2.0, 5.0
 GROUP_MEAN_MM = {
     "brows": (range(17, 27), 3.0),
@@ -32,9 +32,9 @@ GROUP_MEAN_MM = {
     "eyes": (range(36, 48), 2.5),
     "outer lip": (range(48, 60), 1.5),
     "inner lip": (range(60, 68), 2.5),
-}  # measured 1.37/1.13, 2.77/1.66, 0.58/0.54, 1.12/1.20, 1.57/1.51 mm (seeds 0/1)
-OPEN_INNER_MEAN_MM, OPEN_INNER_LIPS_MM = 3.0, 6.5  # open neck and mouth (CLI): measured 2.2 and 5.0 mm
-GEOMETRY_INNER_MEAN_MM = 17.0  # per head (measured 12.9 and 5.8 mm on seeds 0 and 1; no refinement there)
+}  # measured 1.37/1.13, 2.80/1.72, 0.19/0.50, 1.00/1.09, 1.58/1.52 mm (seeds 0/1)
+OPEN_INNER_MEAN_MM, OPEN_INNER_LIPS_MM = 3.0, 6.5  # open neck and mouth (CLI): measured 1.76 and 4.76 mm
+GEOMETRY_INNER_MEAN_MM = 17.0  # per head (measured 11.8 and 5.6 mm on seeds 0 and 1; no colour refinement there)
 GEOMETRY_MEAN_OF_HEADS_MM = 12.0
 
 
@@ -208,6 +208,34 @@ def test_lower_nose_and_bridge_top_are_put_back_on_the_heads_anatomy():
         far = det.copy()
         far[31, 0] += 0.3 * eyes
         assert np.array_equal(sl.refine_lower_nose(head, far)[31], far[31])
+
+
+def test_jaw_sides_follow_the_faces_mid_plane_on_a_turned_head():
+    # a head turned 30 degrees toward +x in the scan's frame: its nose sits further toward +x than its chin, so the
+    # scan's plane x = the nose's x (the rule before mid_plane) puts jaw points 9 and 10 (the subject's left of the
+    # chin) on the right side and drops them in every view. The "detections" are the truth projected into views
+    # around the face's front, so every point lifts onto its designed position: each jaw point must be combined
+    # there, from views on its own side of the face's mid-plane.
+    from datagen.head_pose import rotation_xyz
+    from renderers.camera import framed_camera, project_points
+
+    turn = rotation_xyz(yaw_deg=30.0)
+    head = sl.rotate_scan(synth_head(0, texture_size_px=32), turn)
+    truth = head.landmarks68_m
+    nose_x = float(np.median(truth[27:31, 0]))
+    assert truth[9, 0] < nose_x and truth[10, 0] < nose_x  # the old rule's wrong side (left points on -x of it)
+    views, dets = [], []
+    for pitch, yaw in ((0.0, 30.0), (0.0, 10.0), (0.0, 50.0), (12.0, 30.0), (-10.0, 30.0)):
+        cam = framed_camera(truth, 256, 256, pitch, yaw, fill=0.75)
+        px, _ = project_points(cam.K_array, cam.world_to_camera_array, truth)
+        blank = np.zeros((256, 256, 3), np.float32)
+        views.append(sl.ViewRender(pitch, yaw, cam, blank, np.ones((256, 256), np.float32), blank))
+        dets.append(px)
+    side = sl.mid_plane(np.where(np.arange(68)[:, None] >= 17, truth, np.nan), truth[27:31])
+    assert all(side(truth[i]) < 0 for i in sl.JAW_RIGHT) and all(side(truth[i]) > 0 for i in sl.JAW_LEFT)
+    combined, _, used = sl.combine_views(head, views, dets)
+    e = np.linalg.norm(combined - truth, axis=1) * 1000.0
+    assert np.all(used[JAW] >= 1) and e[JAW].max() < 0.5, np.round(e[JAW], 2)
 
 
 def test_scan_json_confidence_is_validated_and_round_trips(tmp_path: Path):
