@@ -26,7 +26,7 @@ from nersemble_scan import release
 from nersemble_scan.fusion import dilate_fill
 
 STAGES = ("open_capture", "load_geometry", "find_landmarks", "scan_frame", "fuse_views", "fit_light",
-          "estimate_specular", "assemble_maps", "write_subject")  # fmt: skip
+          "estimate_specular", "fuse_fine", "assemble_maps", "write_subject")  # fmt: skip
 
 
 def peak_rss_mb() -> float:

@@ -92,6 +92,10 @@ class BuildConfig:
     # texel) run on a fusion at min(texture, analysis) size; a larger texture is fused from the views at its own
     # size, streamed (fusion.fuse_texture), and divided by the irradiance at its own texels (release.fine_albedo)
     analysis_size_px: int = 1024
+    # the analysis fusion reads the views box-downsampled by the largest integer factor that keeps their pixels no
+    # larger than its texels on the head (analysis_view_factor): a texel sampled bilinearly in a view 3x finer reads
+    # 2 x 2 of the ~9 pixels it covers (aliasing: noise and sub-texel detail); False: the views as captured
+    analysis_prefilter: bool = True
     delighter: str = "none"
     delighter_path: str | None = None
     light_fit: str = "env"  # "env" (visibility-aware equirect), "sh" (order-2 SH, no visibility) or "none"
@@ -185,7 +189,7 @@ def _landmarks(rc: Raycaster, mesh, cams: dict[str, reader.Camera], images: dict
 # --------------------------------------------------------------------------- the stages of one subject
 #
 # convert_subject = open_capture -> load_geometry -> find_landmarks -> scan_frame -> fuse_views -> fit_light
-#                   -> estimate_specular -> estimate_normal_map -> assemble_maps -> write_subject
+#                   -> estimate_specular -> fuse_fine -> assemble_maps (estimate_normal_map) -> write_subject
 # Each stage takes the earlier stages' frozen results and returns its own (docs/nersemble_scan.md, "Conversion per
 # subject").
 
@@ -228,9 +232,11 @@ class ScanFrame:
 
 @dataclass(frozen=True)
 class FusedViews:
-    """The delit views, the fused texture (``fusion.FusionResult``, at the analysis size) and the skin mask in UV
-    (``skin_uv`` (N, N)) and per texel of the surface (``skin_m`` (M,)); ``fine`` the texture fused from the views
-    at the texture size when that is larger (``fusion.TextureFusion``), else None."""
+    """The delit views the analysis fusion read (``views``), the fused texture (``fusion.FusionResult``, at the
+    analysis size) and the skin mask in UV (``skin_uv`` (N, N)) and per texel of the surface (``skin_m`` (M,));
+    ``fine`` the texture fused from the views at the texture size when that is larger (``fusion.TextureFusion``,
+    by :func:`fuse_fine`, after the specular stage: its peak memory is not added to the fine fusion's), else None;
+    ``source_views`` the delit views as captured until then (None once fused or when not needed)."""
 
     views: list[View]
     fused: Any  # fusion.FusionResult
@@ -239,12 +245,15 @@ class FusedViews:
     skin_m: np.ndarray
     fine: TextureFusion | None = None
     fine_skin_uv: np.ndarray | None = None  # the skin mask at the fine texture's size
+    source_views: list[View] | None = None
 
 
 @dataclass(frozen=True)
 class LightFit:
     """The global light fit: per texel albedo (M, 3) and irradiance (M, 3, or None), the data residual, the
-    record's ``light`` entry, the light map (env fit) and the env fit itself (None for sh/none)."""
+    record's ``light`` entry, the light map (env fit) and the env fit itself (None for sh/none). ``sun_transfer``
+    (M,) float32: the point sun's ``V max(0, n·ω)`` at the analysis texels (ray-tested once, :func:`sun_transfer`;
+    the specular, normal-detail and fine-albedo stages reuse it), None without a sun or when no stage needs it."""
 
     albedo_m: np.ndarray
     irradiance: np.ndarray | None
@@ -253,14 +262,22 @@ class LightFit:
     light_map: np.ndarray | None
     efit: EnvFit | None
     env_cfg: EnvFitConfig | None
+    sun_transfer: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
 class SpecularResult:
-    """The specular fit (None: the default map) and the diffuse albedo per texel it leaves (M, 3)."""
+    """The specular fit (None: the default map) and the diffuse albedo per texel it leaves (M, 3); with a fit, what
+    it was fitted on, for the normal detail's highlight rows: the views' ``centres`` (V, 3, world, in the samples'
+    order), ``focal_px`` (V,) and the texels' ``curvature`` (M,) of the footprint spread (None without
+    ``SpecularConfig.footprint``), the samples' ``weights`` (V, M) with saturated samples dropped."""
 
     fit: SpecularFit | None
     albedo_m: np.ndarray
+    centres: np.ndarray | None = None
+    focal_px: np.ndarray | None = None
+    curvature: np.ndarray | None = None
+    weights: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -350,13 +367,48 @@ def scan_frame(geo: SubjectGeometry, lms: Landmarks, cams: dict[str, reader.Came
     return ScanFrame(to_scan, "rig (mean camera up; no landmarks)")
 
 
+def analysis_view_factor(mesh, cams: dict[str, reader.Camera], images: dict[str, np.ndarray], size_px: int) -> int:
+    """The largest integer ``f`` with ``f`` x the views' pixel on the head (median over views of distance to the
+    head's centre / focal length) no larger than a texel of the ``size_px``² layout (sqrt of the mesh's area per
+    texel of its UV area), at least 1: the box-downsampling factor of the views for the analysis fusion."""
+    v, f, uv = mesh.vertices_m, mesh.faces, mesh.uvs
+    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum()
+    e1, e2 = uv[f[:, 1]] - uv[f[:, 0]], uv[f[:, 2]] - uv[f[:, 0]]
+    uv_area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).sum()
+    texel_m = math.sqrt(area / max(uv_area * size_px**2, 1e-30))
+    centre = 0.5 * (v.min(0) + v.max(0))
+    pixel_m = []
+    for serial, cam in cams.items():
+        h, w = images[serial].shape[:2]
+        k = cam.K_for(w, h)
+        pixel_m.append(float(np.linalg.norm(cam.centre_m - centre)) / (0.5 * float(k[0, 0] + k[1, 1])))
+    return max(1, int(math.floor(texel_m / float(np.median(pixel_m)) + 1e-6)))
+
+
+def box_downsample(image: np.ndarray, factor: int) -> np.ndarray:
+    """(H // f, W // f, ...) means of ``f`` x ``f`` pixel blocks (the last rows / columns that do not fill a block
+    are dropped, so continuous pixel coordinates scale exactly by 1 / f: ``K' = diag(1/f, 1/f, 1) K``)."""
+    if factor == 1:
+        return image
+    h, w = image.shape[0] // factor, image.shape[1] // factor
+    x = np.asarray(image[: h * factor, : w * factor], np.float32)
+    return x.reshape(h, factor, w, factor, *x.shape[2:]).mean(axis=(1, 3), dtype=np.float64).astype(np.float32)
+
+
 def fuse_views(cap: Capture, geo: SubjectGeometry, lms: Landmarks, sel: Selection, cfg: BuildConfig) -> FusedViews:
     """Delight every view, fuse them into the texture and the per-view landmark skin masks into the UV skin mask: at
     the analysis size with every view's samples (for the light, specular and normal stages) and, when the texture
-    is larger, again at the texture size, streamed (``FusedViews.fine``)."""
+    is larger, again at the texture size by :func:`fuse_fine` (a later stage). The analysis fusion reads the views
+    box-downsampled by :func:`analysis_view_factor` (``BuildConfig.analysis_prefilter``; ``FusedViews.views`` are
+    those), the fine fusion the views as captured (``FusedViews.source_views`` until then)."""
     fcfg = replace(cfg.fusion, texture_size_px=cfg.analysis_px)
     delighter = make_delighter(cfg.delighter, cfg.delighter_path)
-    views = []
+    mesh = geo.mesh
+    n = cfg.analysis_px
+    factor = analysis_view_factor(mesh, cap.cams, cap.images, n) if cfg.analysis_prefilter else 1
+    if factor > 1:
+        log.info("participant %03d: the analysis fusion (%d²) reads the views box-downsampled %dx", sel.pid, n, factor)
+    views, analysis_views = [], []
     for serial, cam in cap.cams.items():
         image = cap.images[serial]
         h, w = image.shape[:2]
@@ -365,18 +417,31 @@ def fuse_views(cap: Capture, geo: SubjectGeometry, lms: Landmarks, sel: Selectio
         pred, mask = delighter(image, ViewContext(sel.pid, serial, lm2d))
         skin = None if lm2d is None else landmark_skin_mask(lm2d, (h, w))
         views.append(View(serial, pred, k, cam.world_to_camera, mask, skin))
-    mesh = geo.mesh
-    fused = fuse(mesh.vertices_m, mesh.faces, mesh.uvs, mesh.normals, views, fcfg, geo.rc)
-    n = cfg.analysis_px
+        if factor > 1:
+            k_a = np.diag([1.0 / factor, 1.0 / factor, 1.0]) @ k
+            skin_a = None if lm2d is None else landmark_skin_mask(lm2d / factor, (h // factor, w // factor))
+            analysis_views.append(View(serial, box_downsample(pred, factor), k_a, cam.world_to_camera,
+                                       None if mask is None else box_downsample(mask, factor), skin_a))
+    if factor == 1:
+        analysis_views = views
+    fused = fuse(mesh.vertices_m, mesh.faces, mesh.uvs, mesh.normals, analysis_views, fcfg, geo.rc)
     skin_uv = np.nan_to_num(fused.aux, nan=0.0) if lms.points_m is not None else np.ones((n, n), np.float32)
-    fine, fine_skin = None, None
-    if cfg.texture_size_px > n:
-        fine = fuse_texture(mesh.vertices_m, mesh.faces, mesh.uvs, mesh.normals, views,
-                            replace(fcfg, texture_size_px=cfg.texture_size_px), geo.rc)
-        fine_skin = (np.nan_to_num(fine.aux, nan=0.0) if lms.points_m is not None
-                     else np.ones_like(fine.weight_sum))
-    return FusedViews(views, fused, delighter.name, skin_uv, skin_uv[fused.surface.rows, fused.surface.cols], fine,
-                      fine_skin)
+    return FusedViews(analysis_views, fused, delighter.name, skin_uv, skin_uv[fused.surface.rows, fused.surface.cols],
+                      source_views=views if cfg.texture_size_px > n else None)
+
+
+def fuse_fine(fv: FusedViews, geo: SubjectGeometry, lms: Landmarks, cfg: BuildConfig) -> FusedViews:
+    """The texture fused from the views as captured at the texture size when it is larger than the analysis size
+    (``fusion.fuse_texture``, streamed; the fused skin mask at that size too); else ``fv`` as it is. Run after the
+    specular stage, so that stage's copies of the analysis samples and the 4096² texel surface are never held at
+    once (docs/nersemble_scan.md, "The paper's 4K")."""
+    if fv.source_views is None:
+        return fv
+    mesh = geo.mesh
+    fine = fuse_texture(mesh.vertices_m, mesh.faces, mesh.uvs, mesh.normals, fv.source_views,
+                        replace(cfg.fusion, texture_size_px=cfg.texture_size_px), geo.rc)
+    fine_skin = (np.nan_to_num(fine.aux, nan=0.0) if lms.points_m is not None else np.ones_like(fine.weight_sum))
+    return replace(fv, fine=fine, fine_skin_uv=fine_skin, source_views=None)
 
 
 def fit_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, cfg: BuildConfig) -> LightFit:
@@ -399,7 +464,11 @@ def fit_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, cfg: Build
         key = efit.sun_direction if efit.sun_direction is not None else key_direction(efit.light)
         light["key_light_scan"] = [float(x) for x in key]
         light["note"] = "visibility by ray tests; interreflection ignored"
-        return LightFit(efit.albedo, efit.irradiance, efit.data_rel, light, efit.light, efit, env_cfg)
+        needs_sun = (cfg.texture_size_px > cfg.analysis_px or cfg.specular == "estimate"
+                     or cfg.normals == "estimate")
+        t_sun = (sun_transfer(geo.rc, s.points_m, s.normals, efit, to_scan[:3, :3], env_cfg.normal_offset_m)
+                 if needs_sun else None)
+        return LightFit(efit.albedo, efit.irradiance, efit.data_rel, light, efit.light, efit, env_cfg, t_sun)
     if cfg.light_fit == "sh":
         fit = fit_sh_albedo(fused.texture[s.rows, s.cols], normals_scan, fit_w, fused.samples.values,
                             fused.inlier_weights, white_level=cfg.white_level)
@@ -410,6 +479,20 @@ def fit_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, cfg: Build
         return LightFit(fused.texture[s.rows, s.cols] / np.float32(cfg.white_level), None, math.nan, light, None,
                         None, None)
     raise ValueError(f"unknown light fit {cfg.light_fit!r}; use env, sh or none")
+
+
+def sun_transfer(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, efit: EnvFit, to_scan_rot: np.ndarray,
+                 offset_m: float, chunk: int = 1 << 18) -> np.ndarray | None:
+    """(M,) float32 ``V(x, ω_sun) max(0, n·ω_sun)`` of the env fit's point sun at world-frame texels (ray tests by
+    chunks of ``chunk`` texels), None without a sun: what ``envfit.transfer`` gives for the sun's direction."""
+    if efit.sun_direction is None:
+        return None
+    sun_w = (np.asarray(efit.sun_direction, np.float64) @ np.asarray(to_scan_rot, np.float64))[None]
+    out = np.zeros(len(points_m), np.float32)
+    for start in range(0, len(points_m), chunk):
+        sl = slice(start, start + chunk)
+        out[sl] = transfer(rc, points_m[sl], normals[sl], sun_w, np.ones(1), offset_m)[:, 0]
+    return out
 
 
 def estimate_specular(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf: LightFit,
@@ -425,19 +508,23 @@ def estimate_specular(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf
     by_serial = {v.serial: camera_centre(v.world_to_camera) for v in fv.views}
     centres = np.stack([by_serial[serial] for serial in fused.samples.serials])
     focal = {v.serial: 0.5 * float(v.K[0, 0] + v.K[1, 1]) for v in fv.views}
-    focal_px = np.array([focal[serial] for serial in fused.samples.serials]) if cfg.specular_config.footprint else None
+    focal_px = curvature = None
+    if cfg.specular_config.footprint:
+        focal_px = np.array([focal[serial] for serial in fused.samples.serials])
+        curvature = curvature_per_m(s.points_m, s.normals, s.rows, s.cols, s.size_px)
     skin = fused.covered[s.rows, s.cols] & (fv.skin_m > 0.5)
     # a saturated sample (some channel at the sensor's top) cuts its highlight: not an observation of the lobe
     weights = np.where(fused.samples.values.max(axis=2) >= SATURATED, 0.0, fused.samples.weights)
     spec = fit_specular(geo.rc, s.points_m, s.normals, centres, fused.samples.values, weights, efit,
                         frame.world_to_scan[:3, :3], lf.env_cfg.height_px, skin, s.rows, s.cols, cfg.analysis_px,
-                        cfg.specular_config, focal_px)
-    if not cfg.specular_config.resolve_diffuse:  # the light fit's albedo (its inliers already drop the highlights)
-        return SpecularResult(spec, lf.albedo_m)
-    floor = 0.02 * np.mean(efit.irradiance[skin], axis=0, keepdims=True) if skin.any() else 1e-6
-    rho = math.pi * spec.diffuse_radiance / np.maximum(efit.irradiance, floor)
-    seen = (weights > 0).sum(0) >= 2
-    return SpecularResult(spec, np.where(seen[:, None], rho, efit.albedo))
+                        cfg.specular_config, focal_px, curvature=curvature, sun_transfer=lf.sun_transfer)
+    albedo_m = lf.albedo_m
+    if cfg.specular_config.resolve_diffuse:  # else the light fit's albedo (its inliers already drop the highlights)
+        floor = 0.02 * np.mean(efit.irradiance[skin], axis=0, keepdims=True) if skin.any() else 1e-6
+        rho = math.pi * spec.diffuse_radiance / np.maximum(efit.irradiance, floor)
+        seen = (weights > 0).sum(0) >= 2
+        albedo_m = np.where(seen[:, None], rho, efit.albedo)
+    return SpecularResult(spec, albedo_m, centres, focal_px, curvature, weights)
 
 
 def _cells_without_sun(efit: EnvFit) -> np.ndarray:
@@ -452,12 +539,13 @@ def _cells_without_sun(efit: EnvFit) -> np.ndarray:
 
 
 def normal_inputs(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit: EnvFit, env_cfg: EnvFitConfig,
-                  spec: SpecularResult, cfg: BuildConfig) -> NormalInputs:
+                  spec: SpecularResult, cfg: BuildConfig, sun_t: np.ndarray | None = None) -> NormalInputs:
     """The normal-detail stage's rows (normal_detail.py): the domain is the covered skin seen by at least two inlier
     views; ĝ = ∇_n E / E from the fitted light (cells and sun) with the light fit's ray-tested visibility, in the
     scan format's tangent frame of each texel's triangle; no data rows near the domain's border or the sun's shadow
     edge (``normal_detail.edge_gate``). With a specular fit (and ``NormalDetailConfig.specular``), the views'
-    highlights under the light the lobe was fitted with (``normal_detail.specular_rows``; the same visibility)."""
+    highlights under the light the lobe was fitted with (``normal_detail.specular_rows``; the same visibility).
+    ``sun_t`` (M,): the sun's transfer at the analysis texels (``LightFit.sun_transfer``); None: ray-tested here."""
     fused, mesh, s, rc = fv.fused, geo.mesh, fv.fused.surface, geo.rc
     n = cfg.analysis_px
     face, _ = rasterize_uv(mesh.uvs, mesh.faces, n)
@@ -471,7 +559,7 @@ def normal_inputs(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit: 
     cells = luminance(_cells_without_sun(efit))
     grad = np.zeros((len(idx), 2))
     sun_seen = np.zeros(len(idx), bool)
-    hl = highlight_setup(fv, spec, env_cfg, rot) if cfg.normal_config.specular and spec.fit is not None else None
+    hl = highlight_setup(spec, env_cfg, rot) if cfg.normal_config.specular and spec.fit is not None else None
     if hl is not None:
         nv = len(hl["centres"])
         spec_g, spec_y, spec_w = (np.zeros((nv, len(idx), 2), np.float32), np.zeros((nv, len(idx)), np.float32),
@@ -485,7 +573,8 @@ def normal_inputs(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit: 
         t_sun = None
         if efit.sun_direction is not None:
             sun_w = (np.asarray(efit.sun_direction, np.float64) @ rot)[None]
-            t_sun = transfer(rc, pts, nrm, sun_w, np.ones(1), env_cfg.normal_offset_m)
+            t_sun = (transfer(rc, pts, nrm, sun_w, np.ones(1), env_cfg.normal_offset_m) if sun_t is None
+                     else sun_t[sl][:, None])
             e_s, g_s = irradiance_gradient(t_sun, nrm @ sun_w.T, np.array([float(luminance(efit.sun_rgb))]), sun_w)
             e, g = e + e_s, g + g_s
             sun_seen[start:start + len(sl)] = e_s > 0
@@ -495,7 +584,7 @@ def normal_inputs(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit: 
             part = slice(start, start + len(sl))
             vis = np.where(cos > 0, t_cells / np.maximum(cos, 1e-12), 0.0)
             spec_g[:, part], spec_y[:, part], spec_w[:, part] = highlight_rows(
-                hl, sl, pts, nrm, vis, t_vec[sl], b_vec[sl], fused, rc, env_cfg)
+                hl, sl, pts, nrm, vis, t_vec[sl], b_vec[sl], fused, None if t_sun is None else t_sun[:, 0])
     grad_img = np.zeros((n, n, 2))
     grad_img[s.rows[idx], s.cols[idx]] = grad
     metric_img = np.zeros((n, n, 2, 2))
@@ -519,34 +608,34 @@ def normal_inputs(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit: 
     return NormalInputs(log_albedo, grad_img, metric_img, domain, gate, texel_m, rows)
 
 
-def highlight_setup(fv: FusedViews, spec: SpecularResult, env_cfg: EnvFitConfig, rot: np.ndarray) -> dict[str, Any]:
-    """What the highlight rows need from the specular stage: the light its lobe was fitted with (sky cells and sun,
-    luminance, world frame), the roughness, k_s, the views' centres and focal lengths (the footprint spread of the
-    lobe, as ``fit_specular``), the samples' weights without saturated samples (as ``estimate_specular``)."""
-    fit, fused, s = spec.fit, fv.fused, fv.fused.surface
-    light = fit.light
-    sky, sun_dir, sun_rgb = sky_and_sun(light, env_cfg.height_px)
-    by_serial = {v.serial: camera_centre(v.world_to_camera) for v in fv.views}
-    focal = {v.serial: 0.5 * float(v.K[0, 0] + v.K[1, 1]) for v in fv.views}
-    curvature = curvature_per_m(s.points_m, s.normals, s.rows, s.cols, s.size_px)
-    return {"sky": luminance(np.maximum(sky, 0.0)), "dirs_world": light_grid(env_cfg.height_px)[0] @ rot, "sun_w": None if sun_dir is None else np.asarray(sun_dir) @ rot,
+def highlight_setup(spec: SpecularResult, env_cfg: EnvFitConfig, rot: np.ndarray) -> dict[str, Any]:
+    """What the highlight rows need from the specular stage, as it fitted the lobe: the light (the refined one: sky
+    cells and sun, luminance, world frame), the roughness, k_s, the views' centres, focal lengths and the texels'
+    curvature (the footprint spread; none when ``SpecularConfig.footprint`` is off) and the samples' weights without
+    saturated samples (``SpecularResult``)."""
+    fit = spec.fit
+    sky, sun_dir, sun_rgb = sky_and_sun(fit.light, env_cfg.height_px)
+    return {"sky": luminance(np.maximum(sky, 0.0)), "dirs_world": light_grid(env_cfg.height_px)[0] @ rot,
+            "sun_w": None if sun_dir is None else np.asarray(sun_dir) @ rot,
             "sun_e": 0.0 if sun_rgb is None else float(luminance(np.asarray(sun_rgb))),
-            "roughness": fit.roughness, "k_s": fit.k_s,
-            "centres": np.stack([by_serial[x] for x in fused.samples.serials]),
-            "focal": np.array([focal[x] for x in fused.samples.serials]), "curvature": curvature,
-            "weights": np.where(fused.samples.values.max(axis=2) >= SATURATED, 0.0, fused.samples.weights)}
+            "roughness": fit.roughness, "k_s": fit.k_s, "centres": spec.centres, "focal": spec.focal_px,
+            "curvature": spec.curvature, "weights": spec.weights}
 
 
 def highlight_rows(hl: dict[str, Any], sl: np.ndarray, pts: np.ndarray, nrm: np.ndarray, vis: np.ndarray,
-                   t_vec: np.ndarray, b_vec: np.ndarray, fused, rc: Raycaster, env_cfg: EnvFitConfig,
+                   t_vec: np.ndarray, b_vec: np.ndarray, fused, t_sun: np.ndarray | None,
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The highlight rows (``normal_detail.specular_rows``) of the texels ``sl``: each view's lobe and its gradient
-    (``normal_detail.lobe_and_gradient``, widened by the footprint spread) against its observation."""
-    spread = footprint_spread(pts, nrm, hl["curvature"][sl], hl["centres"], hl["focal"])
+    (``normal_detail.lobe_and_gradient``, widened by the footprint spread as the specular fit widened it) against
+    its observation; ``t_sun`` (len(sl),) the sun's transfer ``V max(0, n·ω)`` at them (``normal_inputs``'s)."""
+    if hl["focal"] is None:
+        spread = np.zeros((len(hl["centres"]), len(sl)))
+    else:
+        spread = footprint_spread(pts, nrm, hl["curvature"][sl], hl["centres"], hl["focal"])
     sun_vis = None
     if hl["sun_w"] is not None:
-        sun_vis = transfer(rc, pts, nrm, hl["sun_w"][None], np.ones(1), env_cfg.normal_offset_m)[:, 0]
-        sun_vis = np.where(nrm @ hl["sun_w"] > 0, sun_vis / np.maximum(nrm @ hl["sun_w"], 1e-12), 0.0)
+        cos_s = nrm @ hl["sun_w"]
+        sun_vis = np.where(cos_s > 0, t_sun / np.maximum(cos_s, 1e-12), 0.0)
     wo = hl["centres"][:, None, :] - pts[None]
     wo /= np.linalg.norm(wo, axis=2, keepdims=True)
     lobe, grad = lobe_and_gradient(vis, hl["dirs_world"], hl["sky"], nrm, wo, hl["roughness"], 2.0 * spread**2,
@@ -557,10 +646,10 @@ def highlight_rows(hl: dict[str, Any], sl: np.ndarray, pts: np.ndarray, nrm: np.
 
 
 def _normal_detail(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit: EnvFit, env_cfg: EnvFitConfig,
-                   spec: SpecularResult, cfg: BuildConfig) -> NormalDetail:
+                   spec: SpecularResult, cfg: BuildConfig, sun_t: np.ndarray | None = None) -> NormalDetail:
     """Normal detail from the shading the env fit left in the albedo and from the views' highlights
     (:func:`normal_inputs`, normal_detail.py)."""
-    return normal_inputs(fv, geo, frame, efit, env_cfg, spec, cfg).estimate(cfg.normal_config)
+    return normal_inputs(fv, geo, frame, efit, env_cfg, spec, cfg, sun_t).estimate(cfg.normal_config)
 
 
 def _resize_normals(normal_map: np.ndarray, size: int) -> np.ndarray:
@@ -583,7 +672,7 @@ def estimate_normal_map(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, 
     if lf.efit is None or lf.env_cfg is None:
         raise ValueError("--normals estimate needs the env light fit (--light-fit env)")
     s = fv.fused.surface
-    detail = _normal_detail(fv, geo, frame, lf.efit, lf.env_cfg, spec, cfg)
+    detail = _normal_detail(fv, geo, frame, lf.efit, lf.env_cfg, spec, cfg, lf.sun_transfer)
     albedo_m = spec.albedo_m * np.exp(-detail.log_shading[s.rows, s.cols])[:, None]
     note = ("estimated (tangent-space detail from the shading left in the albedo under the fitted light, "
             f"normal_detail.py; confidence in {NORMAL_CONFIDENCE_NAME}; flat outside the covered skin)")
@@ -643,7 +732,10 @@ def fine_albedo(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf: Ligh
         if sun:
             sun_w = np.asarray(lf.efit.sun_direction, np.float64) @ frame.world_to_scan[:3, :3]
             sun_rgb = np.asarray(lf.efit.sun_rgb, np.float64)
-            t_c = transfer(geo.rc, s.points_m, s.normals, sun_w[None], np.ones(1), lf.env_cfg.normal_offset_m)[:, 0]
+            t_c = lf.sun_transfer
+            if t_c is None:  # a LightFit made without it
+                t_c = sun_transfer(geo.rc, s.points_m, s.normals, lf.efit, frame.world_to_scan[:3, :3],
+                                   lf.env_cfg.normal_offset_m)
             sky = sky - t_c[:, None] * sun_rgb[None]
         sky_img = dilate_fill(s.to_image(np.maximum(sky, 0.0).astype(np.float32)), fused.geometry)
         e = resample_signed(sky_img, n_f)[sf.rows, sf.cols].astype(np.float64)
@@ -755,6 +847,7 @@ def convert_subject(root: Path, geometry_dir: Path, sel: Selection, cfg: BuildCo
     fv = fuse_views(cap, geo, lms, sel, cfg)
     lf = fit_light(fv, geo, frame, cfg)
     spec = estimate_specular(fv, geo, frame, lf, cfg)
+    fv = fuse_fine(fv, geo, lms, cfg)
     maps = assemble_maps(fv, geo, frame, lf, spec, cfg)
     return write_subject(out, sel, cfg, cap, geo, lms, frame, fv, lf, spec, maps)
 

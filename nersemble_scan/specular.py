@@ -15,12 +15,16 @@ sample weights ``w̃``, normalised per texel)::
     k̂(x) = Σ_v w̃ ⟨I_v − Ī, S_v − S̄⟩ / Σ_v w̃ |S_v − S̄|²,    ρ(x) = π (Ī − k_s S̄) / E
 
 - **Roughness**: one global value, a grid search (``SpecularConfig.roughness_grid``) for the least relative residual
-  on the skin texels that see a highlight (``max_fit_texels`` of them, evenly spread).
+  on the skin texels that see a highlight (``max_fit_texels`` of them, evenly spread), refined to the vertex of the
+  parabola through the best grid point and its neighbours (:func:`search_vertex`). It is the lobe's *effective*
+  width: relief the mesh does not hold (pores, wrinkles) widens the lobe the views see, and a flat-normal release
+  renders right with that width.
 - **Regularisation** (non-negative, smooth, regional where few views see a highlight): each texel's ``k̂`` comes with
   its precision ``W = n_eff · Σ_v w̃ |S_v − S̄|² / (3 Ī²) / noise_rel²`` (how strongly the views' lobe differs, in
   units of the relative image noise); the map is the normalised convolution
   ``k = (G_σ * (W k̂) + τ k_reg) / (G_σ * W + τ)`` with ``τ = 1 / prior_std²`` and ``k_reg`` the same convolution at
-  the regional scale (``regional_sigma_px``; the skin median where even that has no support), clipped at 0.
+  the regional scale (``regional_sigma_px``; the skin median where even that has no support), clipped at 0; per
+  region (``by_region``: the skin, the rest of the head), so that neither pulls the other (:func:`regularised_map`).
   ``confidence = G_σ * W / (G_σ * W + τ)`` is written as ``specular_confidence.png``.
 - The lobe is widened by each observation's pixel footprint (``footprint``: the normal's spread over what one
   pixel averages, :func:`footprint_spread`); without it a coarse view sees a lower, broader peak than the model.
@@ -63,6 +67,8 @@ class SpecularConfig:
     refine_ridge: float = 1e-2
     footprint: bool = True  # widen the lobe by each observation's pixel footprint (footprint_spread; the release)
     resolve_diffuse: bool = False  # the release's diffuse albedo = π (Ī − k_s S̄) / E instead of the light fit's
+    by_region: bool = True  # the map's regional value per region (skin, the rest), not across them (regularised_map)
+    roughness_vertex: bool = True  # the roughness between grid points (search_vertex), not the grid's minimum
 
 
 @dataclass(frozen=True)
@@ -149,10 +155,13 @@ def footprint_spread(points_m: np.ndarray, normals: np.ndarray, curvature: np.nd
 
 def lobe_signal(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_centres: np.ndarray,
                 efit: EnvFit, to_scan_rot: np.ndarray, height_px: int, roughness: tuple[float, ...],
-                cfg: SpecularConfig, spread: np.ndarray | None = None) -> np.ndarray:
+                cfg: SpecularConfig, spread: np.ndarray | None = None,
+                sun_transfer: np.ndarray | None = None) -> np.ndarray:
     """(R, V, M, 3) float32: ``S_v(x; r)`` for every roughness, view and texel (world-frame points and normals).
     ``spread`` (V, M): the normal's std over each observation's footprint (:func:`footprint_spread`); the lobe is
-    widened to ``alpha² + 2 spread²`` (filtering the distribution of normals, Toksvig-style), energy kept."""
+    widened to ``alpha² + 2 spread²`` (filtering the distribution of normals, Toksvig-style), energy kept.
+    ``sun_transfer`` (M,): the sun's ``V max(0, n·ω)`` at the texels when already ray-tested (the light fit's,
+    ``release.LightFit.sun_transfer``, same offset); None: ray-tested here."""
     sky, sun_dir, sun_rgb = sky_and_sun(efit, height_px)
     dirs_scan, omega = light_grid(height_px)
     dirs = dirs_scan @ np.asarray(to_scan_rot, np.float64)
@@ -169,7 +178,8 @@ def lobe_signal(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_ce
         g1_i = [smith_g1(cos_i, float(r) ** 4) for r in roughness]
         t_sun = None
         if sun_w is not None:
-            t_sun = transfer(rc, p, n, sun_w[None], np.ones(1), cfg.normal_offset_m)[:, 0].astype(np.float64)
+            t_sun = (transfer(rc, p, n, sun_w[None], np.ones(1), cfg.normal_offset_m)[:, 0] if sun_transfer is None
+                     else sun_transfer[sl]).astype(np.float64)
             cos_is = n @ sun_w
         for v, c in enumerate(cam_centres):
             wo = c[None, :] - p
@@ -222,6 +232,61 @@ def normalised_conv(values: np.ndarray, weights: np.ndarray, known: np.ndarray, 
     wv = gaussian_filter(np.where(known, weights * values, 0.0), sigma, mode=mode)
     ww = gaussian_filter(np.where(known, weights, 0.0), sigma, mode=mode)
     return wv, ww
+
+
+def search_vertex(search: dict[float, float]) -> float:
+    """The roughness at the least search residual: the vertex of the parabola through the grid's minimum and its two
+    neighbours (when the minimum is inside the grid and the three are convex), kept between those neighbours; else
+    the grid's minimum. The residual is smooth in the roughness and the grid coarse (steps of 0.05): at 2200 x 3208
+    / 2 its two best values differed by 0.2 % (docs/nersemble_scan.md, "Specular estimation at larger sizes")."""
+    rs = sorted(search)
+    i = min(range(len(rs)), key=lambda j: search[rs[j]])
+    if i == 0 or i == len(rs) - 1:
+        return float(rs[i])
+    (r0, f0), (r1, f1), (r2, f2) = ((r, search[r]) for r in rs[i - 1:i + 2])
+    den = (r1 - r0) * (f1 - f2) - (r1 - r2) * (f1 - f0)
+    if den == 0:
+        return float(r1)
+    vertex = r1 - 0.5 * ((r1 - r0) ** 2 * (f1 - f2) - (r1 - r2) ** 2 * (f1 - f0)) / den
+    return float(np.clip(vertex, r0, r2))
+
+
+def regularised_map(k_hat: np.ndarray, prec: np.ndarray, skin: np.ndarray, rows: np.ndarray, cols: np.ndarray,
+                    size_px: int, cfg: SpecularConfig) -> tuple[np.ndarray, np.ndarray, float]:
+    """(k_s (M,), confidence (M,), the skin's median) from the per-texel estimates and precisions: the normalised
+    convolution of the module docstring, per region when ``cfg.by_region`` (the skin texels' map from skin texels
+    only, the rest's from the rest: on the head beyond the face — its sides and top, seen at grazing angles, under
+    the least constrained part of the light — the estimates run low and at 2200 x 3208 / 2 they held 72 % of the
+    precision, so one regional value pulled the skin down by a third; docs/nersemble_scan.md)."""
+    scale = size_px / 256.0
+    tau = 1.0 / cfg.prior_std**2
+    img_k, img_w = np.zeros((size_px, size_px)), np.zeros((size_px, size_px))
+    img_k[rows, cols], img_w[rows, cols] = np.nan_to_num(k_hat), prec
+
+    def median_strong(sel: np.ndarray) -> float | None:
+        """The median k̂ (clipped at 0) over the region's texels of above-median precision (None: no such texel)."""
+        strong = sel & (prec > np.median(prec[sel])) if sel.any() else np.zeros(len(sel), bool)
+        return float(np.median(np.maximum(k_hat[strong], 0.0))) if strong.any() else None
+
+    fallback = median_strong(skin) if skin.any() else (
+        float(np.median(np.maximum(k_hat[prec > 0], 0.0))) if (prec > 0).any() else 0.0)
+    fallback = 0.0 if fallback is None else fallback
+    regions = ([(skin, fallback), (~skin, median_strong(~skin))] if cfg.by_region
+               else [(np.ones(len(k_hat), bool), fallback)])
+    k_s, confidence = np.zeros(len(k_hat)), np.zeros(len(k_hat))
+    for sel, k_global in regions:
+        if not sel.any():
+            continue
+        k_global = fallback if k_global is None else k_global
+        known = np.zeros((size_px, size_px), bool)
+        known[rows[sel], cols[sel]] = True
+        wv, ww = normalised_conv(img_k, img_w, known, cfg.sigma_px * scale)
+        rv, rw = normalised_conv(img_k, img_w, known, cfg.regional_sigma_px * scale)
+        k_reg = (rv + tau * 1e-3 * k_global) / (rw + tau * 1e-3)  # the region's median only where no texel is near
+        k_map = np.maximum((wv + tau * k_reg) / (ww + tau), 0.0)
+        conf = ww / (ww + tau)
+        k_s[sel], confidence[sel] = k_map[rows[sel], cols[sel]], conf[rows[sel], cols[sel]]
+    return k_s, confidence, fallback
 
 
 def lobe_kernel(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_centres: np.ndarray,
@@ -301,16 +366,19 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
 def fit_specular(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_centres: np.ndarray,
                  values: np.ndarray, weights: np.ndarray, efit: EnvFit, to_scan_rot: np.ndarray, height_px: int,
                  skin: np.ndarray, rows: np.ndarray, cols: np.ndarray, size_px: int,
-                 config: SpecularConfig | None = None, focal_px: np.ndarray | None = None) -> SpecularFit:
+                 config: SpecularConfig | None = None, focal_px: np.ndarray | None = None,
+                 curvature: np.ndarray | None = None, sun_transfer: np.ndarray | None = None) -> SpecularFit:
     """The fit of the module docstring. Texel arrays (M, ...): world-frame ``points_m``/``normals``; ``values`` /
     ``weights`` (V, M, 3) / (V, M) the views' samples; ``skin`` (M,) bool; ``rows``/``cols`` the texels' places in
     the ``size_px``² texture; ``cam_centres`` (V, 3) world; ``focal_px`` (V,) the views' focal lengths in pixels of
-    the images sampled (None: no footprint filtering)."""
+    the images sampled (None: no footprint filtering); ``curvature`` (M,) :func:`curvature_per_m` when the caller
+    has it; ``sun_transfer`` (M,) the sun's transfer at the texels when ray-tested already (:func:`lobe_signal`)."""
     cfg = config or SpecularConfig()
     spread = None
     if focal_px is not None:
-        spread = footprint_spread(points_m, normals, curvature_per_m(points_m, normals, rows, cols, size_px),
-                                  cam_centres, np.asarray(focal_px, np.float64))
+        if curvature is None:
+            curvature = curvature_per_m(points_m, normals, rows, cols, size_px)
+        spread = footprint_spread(points_m, normals, curvature, cam_centres, np.asarray(focal_px, np.float64))
     m = len(points_m)
     values = np.asarray(values, np.float64)
     weights = np.asarray(weights, np.float64)
@@ -320,8 +388,11 @@ def fit_specular(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     if len(cand) > 4 * cfg.max_fit_texels:
         cand = cand[np.linspace(0, len(cand) - 1, 4 * cfg.max_fit_texels).astype(np.int64)]
     mid = cfg.roughness_grid[len(cfg.roughness_grid) // 2]
+    def sun_at(idx):
+        return None if sun_transfer is None else sun_transfer[idx]
+
     probe = lobe_signal(rc, points_m[cand], normals[cand], cam_centres, efit, to_scan_rot, height_px, (mid,), cfg,
-                        None if spread is None else spread[:, cand])[0]
+                        None if spread is None else spread[:, cand], sun_at(cand))[0]
     _, prec, _, _, _ = per_texel(values[:, cand], weights[:, cand], probe)
     strong = cand[np.argsort(-prec)[: cfg.max_fit_texels]]
     strong.sort()
@@ -331,30 +402,20 @@ def fit_specular(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
         efit = refine_light(rc, points_m[few], normals[few], cam_centres, values[:, few], weights[:, few], efit,
                             to_scan_rot, height_px, mid, cfg)
     sig = lobe_signal(rc, points_m[strong], normals[strong], cam_centres, efit, to_scan_rot, height_px,
-                      cfg.roughness_grid, cfg, None if spread is None else spread[:, strong])
+                      cfg.roughness_grid, cfg, None if spread is None else spread[:, strong], sun_at(strong))
     search = {}
     for k, r in enumerate(cfg.roughness_grid):
         _, _, res, _, _ = per_texel(values[:, strong], weights[:, strong], sig[k])
         search[float(r)] = float(np.mean(res))
     rough = min(search, key=search.get)
+    if cfg.roughness_vertex:
+        rough = search_vertex(search)
     # k_s per texel at that roughness, then regularised in the texture
-    sig_all = lobe_signal(rc, points_m, normals, cam_centres, efit, to_scan_rot, height_px, (rough,), cfg, spread)[0]
+    sig_all = lobe_signal(rc, points_m, normals, cam_centres, efit, to_scan_rot, height_px, (rough,), cfg, spread,
+                          sun_transfer)[0]
     k_hat, prec, _, i_bar, s_bar = per_texel(values, weights, sig_all)
     prec = np.where(seen, prec / cfg.noise_rel**2, 0.0)
-    known = np.zeros((size_px, size_px), bool)
-    known[rows, cols] = True
-    img_k, img_w = np.zeros((size_px, size_px)), np.zeros((size_px, size_px))
-    img_k[rows, cols], img_w[rows, cols] = np.nan_to_num(k_hat), prec
-    scale = size_px / 256.0
-    wv, ww = normalised_conv(img_k, img_w, known, cfg.sigma_px * scale)
-    rv, rw = normalised_conv(img_k, img_w, known, cfg.regional_sigma_px * scale)
-    strong_skin = skin & (prec > np.median(prec[skin])) if skin.any() else prec > 0
-    k_global = float(np.median(np.maximum(k_hat[strong_skin], 0.0))) if strong_skin.any() else 0.0
-    tau = 1.0 / cfg.prior_std**2
-    k_reg = (rv + tau * 1e-3 * k_global) / (rw + tau * 1e-3)  # the skin median only where no texel is near
-    k_map = np.maximum((wv + tau * k_reg) / (ww + tau), 0.0)
-    conf = ww / (ww + tau)
-    k_s, confidence = k_map[rows, cols], conf[rows, cols]
+    k_s, confidence, k_global = regularised_map(k_hat, prec, skin, rows, cols, size_px, cfg)
     diffuse_radiance = i_bar - k_s[:, None] * s_bar
     log.info("specular fit: roughness %.2f (search %s), k_s on skin median %.4f, mean confidence %.2f", rough,
              ", ".join(f"{r:.2f}:{v:.2e}" for r, v in search.items()), float(np.median(k_s[skin])) if skin.any()

@@ -250,3 +250,30 @@ def test_relighting_score_sees_the_maps(uniform_release, fixture_root):
     print(f"relight studio: default specular {default_spec['image_psnr_db']}, true {true_spec['image_psnr_db']}")
     assert true_spec["image_psnr_min_db"] > default_spec["image_psnr_min_db"] + 3.0
     assert default_spec["specular_rel_err"] > 1e3  # k_s 0.028 where the truth has none
+
+
+def test_analysis_views_are_box_downsampled_by_the_texel_to_pixel_ratio():
+    """The analysis fusion's views (release.analysis_view_factor, box_downsample): on a plane of known size the
+    factor is floor(texel / pixel) from the layout's texel and the camera's pixel footprint; a box-downsampled
+    linear ramp holds at each new pixel centre the ramp's value at the matching continuous coordinate of the
+    original (the K' = diag(1/f, 1/f, 1) K convention), and the mean of every block."""
+    from types import SimpleNamespace
+
+    from nersemble_scan.release import analysis_view_factor, box_downsample
+
+    side_m, n = 0.2, 100  # texels of 2 mm
+    mesh = SimpleNamespace(vertices_m=np.array([[0, 0, 0], [side_m, 0, 0], [side_m, side_m, 0], [0, side_m, 0]], float),
+                           faces=np.array([[0, 1, 2], [0, 2, 3]]), uvs=np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float))
+    centre = np.array([side_m / 2, side_m / 2, 0.0])
+    for focal_px, want in ((1000.0, 2), (2000.0, 4), (400.0, 1)):  # pixel = 1 m / focal: 1 mm, 0.5 mm, 2.5 mm
+        k = np.array([[focal_px, 0, 50.0], [0, focal_px, 50.0], [0, 0, 1]])
+        cam = SimpleNamespace(centre_m=centre + [0, 0, 1.0], K_for=lambda w, h, k=k: k)
+        assert analysis_view_factor(mesh, {"a": cam}, {"a": np.zeros((100, 100, 3))}, n) == want
+    y, x = np.mgrid[0:12, 0:9] + 0.5  # pixel centres in continuous coordinates
+    ramp = np.stack([0.3 * x + 0.1 * y, 2.0 - 0.05 * x, 0.7 * y], -1).astype(np.float32)
+    small = box_downsample(ramp, 3)
+    assert small.shape == (4, 3, 3)
+    jy, jx = np.mgrid[0:4, 0:3] + 0.5
+    xs, ys = 3 * jx, 3 * jy  # the new pixel centres in the original's coordinates
+    np.testing.assert_allclose(small, np.stack([0.3 * xs + 0.1 * ys, 2.0 - 0.05 * xs, 0.7 * ys], -1), atol=1e-5)
+    assert box_downsample(ramp, 1) is ramp

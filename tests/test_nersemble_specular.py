@@ -81,3 +81,89 @@ def test_default_release_estimates_a_specular_map_that_relights_better(tmp_path)
           f"{r_est['image_psnr_db']} vs default map {r_def['image_psnr_db']}")
     assert sc["specular_rel_err"] < r_def["specular_rel_err"]
     assert r_est["image_psnr_min_db"] > r_def["image_psnr_min_db"]
+
+
+def test_the_sun_ray_tested_once_gives_the_stages_what_they_cast_themselves(tmp_path):
+    """The light fit's ``sun_transfer`` (one ray test of the sun per analysis texel) is what the specular fit, the
+    normal detail's diffuse and highlight rows and the fine albedo each cast for themselves before: with it and with
+    it left out (each stage ray-tests again) their outputs are identical; ``highlight_setup`` takes the views'
+    centres, focal lengths, curvature and weights from the specular stage, and with the footprint off the highlight
+    rows are the lobe without footprint widening."""
+    from dataclasses import replace
+
+    from nersemble_scan import release as R
+    from nersemble_scan.envfit import transfer
+    from nersemble_scan.select import SelectionConfig, select_subjects
+    from nersemble_scan.synth import SynthConfig, write_fixture
+
+    root = tmp_path / "fx"
+    write_fixture(root, SynthConfig(subjects=1, image_height_px=96, texture_size_px=64, mesh_resolution=48, spp=4,
+                                    lightings=("sunrise",), material="skin"))
+    cfg = R.BuildConfig(texture_size_px=96, analysis_size_px=64, landmark_detector=None, normals="estimate",
+                        specular_config=replace(R.SpecularConfig(), max_fit_texels=300, refine_texels=200))
+    sel = next(r for r in select_subjects(root, SelectionConfig(sequence="EXP-1-head"), None) if r.selected)
+    cap = R.open_capture(root, sel, cfg.min_views)
+    geo = R.load_geometry(root / "geometry", sel.pid, cfg.clean)
+    lms = R.find_landmarks(geo, cap, sel.pid, None)
+    frame = R.scan_frame(geo, lms, cap.cams)
+    fv = R.fuse_views(cap, geo, lms, sel, cfg)
+    lf = R.fit_light(fv, geo, frame, cfg)
+    s = fv.fused.surface
+    assert lf.efit.sun_direction is not None and lf.sun_transfer is not None
+    sun_w = np.asarray(lf.efit.sun_direction) @ frame.world_to_scan[:3, :3]
+    direct = transfer(geo.rc, s.points_m, s.normals, sun_w[None], np.ones(1), lf.env_cfg.normal_offset_m)[:, 0]
+    assert np.array_equal(lf.sun_transfer, direct) and (direct > 0).mean() > 0.2
+    lf_none = replace(lf, sun_transfer=None)
+    spec, spec_none = R.estimate_specular(fv, geo, frame, lf, cfg), R.estimate_specular(fv, geo, frame, lf_none, cfg)
+    assert np.array_equal(spec.fit.k_s, spec_none.fit.k_s) and spec.fit.roughness == spec_none.fit.roughness
+    ni = R.normal_inputs(fv, geo, frame, lf.efit, lf.env_cfg, spec, cfg, lf.sun_transfer)
+    ni_none = R.normal_inputs(fv, geo, frame, lf.efit, lf.env_cfg, spec, cfg)
+    for a, b in zip(ni.to_arrays().values(), ni_none.to_arrays().values(), strict=True):
+        assert np.array_equal(a, b)
+    assert float(np.abs(ni.specular.weight).sum()) > 0
+    fv = R.fuse_fine(fv, geo, lms, cfg)
+    assert fv.fine is not None and fv.source_views is None
+    albedo = R.fine_albedo(fv, geo, frame, lf, lf.albedo_m, cfg)
+    assert np.array_equal(albedo, R.fine_albedo(fv, geo, frame, lf_none, lf.albedo_m, cfg))
+    # the highlight rows' footprint follows the specular stage's: none when it had none
+    hl = R.highlight_setup(spec, lf.env_cfg, frame.world_to_scan[:3, :3])
+    assert hl["focal"] is not None and np.array_equal(hl["weights"], spec.weights)
+    no_fp = replace(cfg, specular_config=replace(cfg.specular_config, footprint=False))
+    spec_nf = R.estimate_specular(fv, geo, frame, lf, no_fp)
+    assert spec_nf.focal_px is None and spec_nf.curvature is None
+    ni_nf = R.normal_inputs(fv, geo, frame, lf.efit, lf.env_cfg, replace(spec_nf, fit=spec.fit), no_fp,
+                            lf.sun_transfer)
+    assert not np.array_equal(ni_nf.specular.grad, ni.specular.grad)
+
+
+def test_roughness_between_grid_points_is_the_vertex_of_the_search_parabola():
+    from nersemble_scan.specular import SpecularConfig, search_vertex
+
+    grid = SpecularConfig().roughness_grid
+    assert abs(search_vertex({r: (r - 0.37) ** 2 + 0.03 for r in grid}) - 0.37) < 1e-9
+    assert search_vertex({r: (r - 0.1) ** 2 for r in grid}) == min(grid)  # minimum at the grid's edge: kept
+    flat = {r: 3.0 for r in grid} | {0.3: 2.0, 0.35: 1.0, 0.4: 1.0}  # a tie: the vertex lies midway
+    assert abs(search_vertex(flat) - 0.375) < 1e-9
+
+
+def test_a_region_with_much_precision_does_not_pull_the_skin_map():
+    """The head beyond the face (its sides and top) can hold most of the precision with estimates far from the
+    skin's: per region, the skin's map keeps the skin's level; one regional value across both does not."""
+    from dataclasses import replace
+
+    from nersemble_scan.specular import SpecularConfig, regularised_map
+
+    n = 64
+    rows, cols = np.mgrid[0:n, 0:n]
+    rows, cols = rows.ravel(), cols.ravel()
+    skin = cols < n // 2
+    rng = np.random.default_rng(3)
+    k_hat = np.where(skin, 0.06, 0.02) + 0.01 * rng.standard_normal(len(rows))
+    prec = np.where(skin, 1.0, 10.0) * 1e6 * rng.uniform(0.5, 1.5, len(rows))
+    cfg = SpecularConfig()
+    k_reg, conf, k_med = regularised_map(k_hat, prec, skin, rows, cols, n, cfg)
+    k_one, _, _ = regularised_map(k_hat, prec, skin, rows, cols, n, replace(cfg, by_region=False))
+    assert abs(float(np.median(k_reg[skin])) / 0.06 - 1) < 0.05
+    assert abs(float(np.median(k_reg[~skin])) / 0.02 - 1) < 0.1
+    assert float(np.median(k_one[skin])) < 0.8 * 0.06
+    assert abs(k_med / 0.06 - 1) < 0.1 and 0 < conf.min() <= conf.max() <= 1
