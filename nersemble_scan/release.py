@@ -614,6 +614,9 @@ def highlight_setup(spec: SpecularResult, env_cfg: EnvFitConfig, rot: np.ndarray
     curvature (the footprint spread; none when ``SpecularConfig.footprint`` is off) and the samples' weights without
     saturated samples (``SpecularResult``)."""
     fit = spec.fit
+    if spec.centres is None or spec.weights is None:
+        raise ValueError("the specular result lacks what its fit used (centres, weights): make it with "
+                         "estimate_specular (a dump from before these fields must be made again)")
     sky, sun_dir, sun_rgb = sky_and_sun(fit.light, env_cfg.height_px)
     return {"sky": luminance(np.maximum(sky, 0.0)), "dirs_world": light_grid(env_cfg.height_px)[0] @ rot,
             "sun_w": None if sun_dir is None else np.asarray(sun_dir) @ rot,
