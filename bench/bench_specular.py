@@ -1,0 +1,79 @@
+"""The specular stage (``specular.fit_specular``, ``--specular estimate``) iterated on dumped inputs.
+
+A 2200 x 3208 / 2 build takes 10–25 min on the 2-core machine; ``bench/bench_normal_detail.py dump`` runs its
+stages once (release.open_capture … release.estimate_specular, at ``--texture-size``, i.e. the analysis fusion
+every release size uses) and pickles what the later stages read; ``run`` fits the specular map again on that
+(``release.estimate_specular`` on the pickled fusion and light fit) for each configuration given
+(``SpecularConfig`` fields as JSON) and scores it against the fixture's truth like ``truth.map_errors`` on the
+analysis texels (covered skin in the truth's and the release's masks): k_s median relative error after the
+diffuse albedo's luminance scale and raw, the roughness, the correlation with the true k_s.
+
+    python -m nersemble_scan.cli synth --out FIX --subjects 1 --height 1604 --texture-size 1024 --spp 16 \\
+        --lightings sunrise
+    python bench/bench_normal_detail.py dump FIX DUMP.pkl --texture-size 1024
+    python bench/bench_specular.py DUMP.pkl FIX '{}' '{"by_region": false, "roughness_vertex": false}'
+
+The dump is a developer's cache of in-memory objects (a pickle, for iterations on one machine): load only a dump
+you made yourself, never one from elsewhere; the toolkit itself never unpickles anything.
+Figures: docs/nersemble_scan.md, "Specular estimation", "At larger sizes".
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pickle
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+
+def run(dump_path: Path, fixture: Path, configs: list[dict]) -> None:
+    from hdri.sphere import luminance
+    from manifests.imageio import read_exr, read_png
+    from nersemble_scan import release as R
+    from nersemble_scan.maps import resample_signed as resample
+    from nersemble_scan.raycast import Raycaster
+    from renderers.scan import load_scan
+
+    with dump_path.open("rb") as f:
+        st = pickle.load(f)
+    mesh = st["mesh"]
+    geo = R.SubjectGeometry(st["path"], mesh, st["src_pos"], Raycaster(mesh.vertices_m, mesh.faces))
+    fv = R.FusedViews(st["views"], st["fused"], "none", st["skin_uv"], st["skin_m"])
+    lf, s = st["lf"], st["fused"].surface
+    gt_dir = fixture / "ground_truth" / f"{st['pid']:03d}"
+    truth = load_scan(gt_dir / "scan")
+    n = s.size_px
+    ks_t = (resample(truth.specular_albedo, n).mean(axis=2) * truth.material.specular_f0)[s.rows, s.cols]
+    gt_albedo = resample(read_exr(gt_dir / "diffuse_albedo.exr"), n)[s.rows, s.cols]
+    mask = (st["fused"].covered[s.rows, s.cols] & (st["skin_m"] > 0.5)
+            & (resample(read_png(gt_dir / "skin_mask.png"), n)[s.rows, s.cols] > 0.5))  # fmt: skip
+    k_scale = float(np.median(luminance(gt_albedo[mask]) / np.maximum(luminance(lf.albedo_m[mask]), 1e-4)))
+    for kw in configs:
+        cfg = R.BuildConfig(texture_size_px=st["texture_size_px"], specular_config=replace(R.SpecularConfig(), **kw))
+        t = time.perf_counter()
+        spec = R.estimate_specular(fv, geo, st["frame"], lf, cfg)
+        wall = time.perf_counter() - t
+        k = spec.fit.k_s.astype(np.float64)
+        rel = np.abs(k_scale * k - ks_t)[mask] / ks_t[mask]
+        raw = np.abs(k - ks_t)[mask] / ks_t[mask]
+        print(f"{json.dumps(kw)}: k_s error {np.median(rel):.3f} after the albedo scale ({k_scale:.3f}), "
+              f"{np.median(raw):.3f} raw; roughness {spec.fit.roughness:.3f} (truth "
+              f"{truth.material.specular_roughness:.2f}); correlation {np.corrcoef(k[mask], ks_t[mask])[0, 1]:.2f}; "
+              f"{wall:.0f} s", flush=True)  # fmt: skip
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("dump", type=Path, help="made by bench/bench_normal_detail.py dump")
+    ap.add_argument("fixture", type=Path)
+    ap.add_argument("configs", nargs="*", default=["{}"], help="SpecularConfig fields as JSON, one fit each")
+    args = ap.parse_args()
+    run(args.dump, args.fixture, [json.loads(c) for c in args.configs])
+
+
+if __name__ == "__main__":
+    main()
