@@ -18,8 +18,9 @@ following the 300-W definitions:
   edge, and Otsu's threshold lies nearer the feature's score than the skin's, so its crossing is inside the
   edge (0.7 px at the commissures of the procedural heads on the 256² detection renders, 0.5 mm); a blurred
   edge is where the score is halfway. The mouth corners lie on the lips' dark line, extrapolated straight to
-  the end from the stretch before it (:func:`_line_at_end`), the line's rows found to a fraction of a pixel
-  (:func:`_valley`); a pointed mouth end (the lip outlines meeting at an angle) is where the outlines meet,
+  the end from the stretch before it (:func:`_line_at_end`) and taken at the end found (not at the extreme
+  pixels' column: on views from above the line rises toward the corners, which came out 0.2-0.6 px low), the
+  line's rows found to a fraction of a pixel (:func:`_valley`) in a band that follows the line's bend; a pointed mouth end (the lip outlines meeting at an angle) is where the outlines meet,
   extrapolated from the columns where the lips are wide (:func:`_end_from_contours`). An eye corner lies on
   the region's midline extrapolated to the end (:func:`_midline_at_end`), and the eye's axis is the line
   through its corners (iterated from the region's principal axis): the mean of a blunt end's extreme pixels
@@ -470,7 +471,7 @@ def _ends(
             met = _end_from_contours(score, ax, extreme, sign, CONTOUR_REACH_SHARE * float(np.ptp(t)))
             if met is not None:
                 te = met
-                across = _line_at_end(line_s, te, sign, LINE_FIT_EYES * eyes)
+            across = _line_at_end(line_s, te, sign, LINE_FIT_EYES * eyes)  # the line at the end itself
         if feat.ends_upper:
             up_step = score.crossing(c + u * (te - sign * 0.5) + v * across, v, EDGE_SEARCH_PX)
             across += 0.5 if up_step is None else up_step
@@ -602,23 +603,30 @@ def _dark_line(
     image: np.ndarray, region: np.ndarray, t: np.ndarray, s: np.ndarray, corner_s: float, band: float
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """The lip line: per 1-px step along the axis, the across-axis position of the darkest region pixel
-    (luminance) within ``band`` of the corners' line (``corner_s``), to a fraction of a pixel by
-    :func:`_valley`, smoothed; (t samples, s) or None."""
+    (luminance) within ``band`` of the line, to a fraction of a pixel by :func:`_valley`, smoothed; (t samples,
+    s) or None. The band is centred first on the corners' line (``corner_s``), then on a parabola fitted to
+    that first line: on a turned or pitched view the line bends by more than the band toward an end (4-5 px
+    at the near corner of the yawed fine views), and a band about a straight line cut it off there, so the
+    darkest pixels of the last columns were the band's edge and the corner came out low."""
     rgb = np.asarray(image, np.float32)
     lum = rgb[..., :3] @ np.array([0.2126, 0.7152, 0.0722], np.float32)
     ij = np.floor(region).astype(np.int64)
     val = lum[ij[:, 1], ij[:, 0]]
-    ts, ss = [], []
-    for tc in np.arange(np.floor(t.min()), np.ceil(t.max()) + 1.0):
-        col = (np.abs(t - tc) <= 0.75) & (np.abs(s - corner_s) <= band)
-        if col.sum() < 3:
-            continue
-        vc, sc = val[col], s[col]
-        k = int(np.argmin(vc))
-        ts.append(tc)
-        ss.append(_valley(sc, vc, float(sc[k])))
-    if len(ts) < 3:
-        return None
+    cols = np.arange(np.floor(t.min()), np.ceil(t.max()) + 1.0)
+    centre = np.full(cols.shape, float(corner_s))
+    for _ in range(2):
+        ts, ss = [], []
+        for tc, sc0 in zip(cols, centre, strict=True):
+            col = (np.abs(t - tc) <= 0.75) & (np.abs(s - sc0) <= band)
+            if col.sum() < 3:
+                continue
+            vc, sc = val[col], s[col]
+            k = int(np.argmin(vc))
+            ts.append(tc)
+            ss.append(_valley(sc, vc, float(sc[k])))
+        if len(ts) < 3:
+            return None
+        centre = np.polyval(np.polyfit(ts, ss, 2), cols)
     ss_arr = np.convolve(np.pad(np.array(ss), 1, mode="edge"), np.ones(3) / 3.0, mode="valid")
     return np.array(ts), ss_arr
 
