@@ -13,7 +13,7 @@ now stores) against the designed points, and "vertex", the nearest vertex (``sna
 the format before ``landmarks68_surface``). Also printed: the FFHQ crop shift at 512² (as
 tests/test_scan_import_landmarks.py measures it) for both, what vertex ids alone cost the designed landmarks,
 and the surface shift with the eyes' or the mouth corners' points replaced by the truth (which feature the
-remaining shift comes from). With ``--tilt DEG`` the heads are posed in the scan's frame instead (untilted, then pitched, turned and rolled by
+remaining shift comes from), with the 3D errors of the points the crop uses (the eye means, 48 and 54). With ``--tilt DEG`` the heads are posed in the scan's frame instead (untilted, then pitched, turned and rolled by
 ±DEG, ``datagen.head_pose.rotation_xyz`` about the origin; truth posed alike) and ``find_landmarks`` runs as it is
 ("after") and without its second pass in the face's frame (``repose_deg`` inf, "before"); each case prints both
 and the pose the first pass estimated. With ``--orientation`` each posed head is also turned into a user form's
@@ -214,6 +214,18 @@ def main() -> None:
                     fixed[idx] = head.landmarks68_m[idx]
                     parts.append(f"{name} at the truth {crop_shift_px(head, fixed).mean():.2f} px")
                 print("  refined surface crop shift mean with " + ", with ".join(parts))
+                err = (on_mesh - head.landmarks68_m) * 1000.0
+                crop_points = {
+                    "eye mean 36-41": err[36:42].mean(0),
+                    "eye mean 42-47": err[42:48].mean(0),
+                    "48": err[48],
+                    "54": err[54],
+                }
+                print(
+                    "  refined surface errors of the crop's points (x, y, z mm; our frame: x the subject's left, "
+                    "y up, z forward): "
+                    + "; ".join(f"{k} ({v[0]:+.2f}, {v[1]:+.2f}, {v[2]:+.2f})" for k, v in crop_points.items())
+                )
         summary.append((seed, texture, e, crop_shift_px(head, on_mesh)))
         floor = crop_shift_px(head, designed_vertices)
         print(

@@ -34,8 +34,8 @@ TEXTURE_PX = 512
 # mis-lifted face is > 15 mm off).
 INNER_MEAN_MM, INNER_MAX_MM = 2.0, 5.0
 # Measured: the largest corner displacement of the imported scan's FFHQ crop at 512² from the original's, both
-# from their landmarks68_surface points (the original's: its designed landmarks), is 0.63 px mean over the 6
-# views, max 0.80 px: the issue's 1 px holds and is asserted (at 256² maps 1.43 / 2.27 px, not met there; 1.41 /
+# from their landmarks68_surface points (the original's: its designed landmarks), is 0.60 px mean over the 6
+# views, max 0.79 px (0.63 / 0.80 before the mouth corners' height was taken at the end found): the issue's 1 px holds and is asserted (at 256² maps 1.43 / 2.27 px, not met there; 1.41 /
 # 2.25 px at 256² before the eyes' and lids' refinement of datagen.landmark_refine / refine_eyelids, 3.2 / 3.4 px
 # before the mouth corners were put at the lips' blurred edge). At 512² the crop moves 1 px for a 0.5 mm shift of
 # the eyes' or mouth's centre or a 0.3 % change of the eye or eye-to-mouth distance (0.2 mm). Vertex ids alone
