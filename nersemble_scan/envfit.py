@@ -30,6 +30,18 @@ Fit (alternating, robust):
    the amplitude ``s`` with threshold ``c`` (:func:`scad_keep`: ``k = max(0, s − c)/s`` up to 2c, all of it beyond
    3.7c): a sun or a sky (s ≫ c) stays as fitted, a uniform light stage (s ≈ c) is not turned into a directional
    one.
+5. the views' specular reflection (with the cameras given, ``EnvFitConfig.specular``): the renderers' GGX lobe
+   reflects the sky into every view, an additive term that is view-independent to first order and on dark skin as
+   large as the diffuse one in the sun's shadow (the fixture's second head: albedo luminance 0.07, k_s ≈ 0.06). A
+   Lambertian model explains it as more sky, so the sun's share falls and the sun's shading stays in the albedo.
+   The model of the fused texture becomes ``F = P (A L) + β Ḡ L`` (Ḡ: the fusion inliers' mean lobe kernel per
+   cell and for the sun, :func:`view_lobes`, at ``specular_roughness``), β (3,) the specular albedo relative to
+   the prior's, estimated after each light pass from the views' deviations from their mean, which are specular
+   alone (:func:`lobe_scale`, on ``specular_texels`` texels, all the fusion's samples): with the sun, its column
+   and the sky's are regressed separately and the sun's scale kept (the point sun's highlight is where the fit
+   puts it; the smooth sky's reflections are not: on the test's sphere β came out 0.4–0.7 of the truth with one
+   column, 0.73–0.78 with the sun's);
+   the albedo is solved from the observations with each view's modelled reflection removed.
 
 A sun is a point: in a cell model its shadow edges fall at the cell centre's direction, up to half a cell (5.6° at
 16 x 32) off. With ``sun`` on, after the first pass a directional light with exact visibility is added as one more
@@ -74,6 +86,11 @@ class EnvFitConfig:
     albedo_contrast: float = 0.04  # prior std of the skin's log-albedo variation a light can mimic; 0: no shrinkage
     shot_noise: bool = True  # weight the light fit's residuals by 1 / signal (shot noise); False: by the fusion weight
     shot_floor: float = 0.05  # ... with the signal floored at this share of its median
+    specular: bool = True  # with the cameras given: model the views' specular reflection (k_s / albedo per channel)
+    specular_roughness: float = 0.35  # GGX roughness r of that lobe (alpha = r²; the release's default roughness)
+    specular_texels: int = 4000  # fitted texels whose views' deviations estimate it (evenly spread)
+    specular_from_sun: bool = True
+    specular_passes: int = 1  # light | scale, scale | light alternations per pass of the robust loop
 
 
 @dataclass(frozen=True)
@@ -92,12 +109,15 @@ class EnvFit:
     sun_rgb: np.ndarray | None = None  # (3,) its radiance × solid angle (irradiance at normal incidence)
     shading_std: float = math.nan  # weighted std of log(E_fit / E_uniform) on the fitted texels, before shrinkage
     kept: float = 1.0  # share of the fitted light's departure from a uniform light that was kept (shrinkage)
+    specular_rgb: np.ndarray | None = None  # (3,) k_s in the normalised light's units, when the reflection was modelled
 
     def to_json(self) -> dict:
         out = {"light_map_hw": list(self.light.shape[:2]), "light_map_frame": "scan (docs/conventions.md equirect)",
                "data_residual_rel": float(self.data_rel), "light_residual_rel": float(self.light_rel),
                "iterations": int(self.iterations), "prior": self.prior,
                "shading_std_log": float(self.shading_std), "kept_vs_uniform": float(self.kept)}
+        if self.specular_rgb is not None:
+            out["specular_k_s_rgb"] = [float(x) for x in self.specular_rgb]
         if self.sun_direction is not None:
             out["sun"] = {"direction_scan": [float(x) for x in self.sun_direction],
                           "irradiance_rgb": [float(x) for x in self.sun_rgb],
@@ -152,16 +172,22 @@ def nnls_quadratic(q: np.ndarray, c: np.ndarray) -> np.ndarray:
 
 
 def fit_light_env(a: np.ndarray, fused: np.ndarray, weights: np.ndarray, prior_albedo: np.ndarray,
-                  dmat: np.ndarray, smoothness: float) -> np.ndarray:
+                  dmat: np.ndarray, smoothness: float, lobe: np.ndarray | None = None,
+                  lobe_scale: np.ndarray | None = None) -> np.ndarray:
     """Per channel NNLS with the smoothness prior: L (K, 3) ≥ 0 with ``P · (A L) ≈ F`` (A = T / π, (M, K); ``dmat``
-    (R, K) with zero columns for unknowns it does not smooth, e.g. the sun)."""
+    (R, K) with zero columns for unknowns it does not smooth, e.g. the sun). With ``lobe`` (M, K), the views' mean
+    specular kernel, and ``lobe_scale`` (3,) the specular albedo relative to the prior's: ``(P A + β G) L ≈ F``."""
     out = np.zeros((a.shape[1], 3))
     dtd = dmat.T @ dmat
     for ch in range(3):
-        ap = a * (prior_albedo[:, ch] * np.sqrt(np.maximum(weights, 0.0)))[:, None]
+        sw = np.sqrt(np.maximum(weights, 0.0))
+        ap = a * prior_albedo[:, ch, None]
+        if lobe is not None and lobe_scale is not None and lobe_scale[ch] > 0:
+            ap = ap + float(lobe_scale[ch]) * lobe
+        ap = ap * sw[:, None]
         q = ap.T @ ap
         lam = smoothness * float(np.trace(q)) / len(q)
-        rhs = ap.T @ (fused[:, ch] * np.sqrt(np.maximum(weights, 0.0)))
+        rhs = ap.T @ (fused[:, ch] * sw)
         out[:, ch] = nnls_quadratic(q + lam * dtd, rhs)
     return out
 
@@ -216,12 +242,67 @@ def frontal_irradiance(light: np.ndarray, dirs: np.ndarray, omega: np.ndarray) -
     return (np.maximum(dirs[:, 2], 0.0) * omega) @ light
 
 
+def view_lobes(points_m: np.ndarray, normals: np.ndarray, cam_centres: np.ndarray, dirs: np.ndarray,
+               t_cells: np.ndarray, sun_w: np.ndarray | None, t_sun: np.ndarray | None, roughness: float):
+    """Per camera, the (M, J [+ 1]) specular kernel of the renderers' GGX lobe (``specular.ggx_lobe``) against each
+    light cell (and, last, a unit sun) with the visibility of ``t_cells`` (M, J) / ``t_sun`` (M,) (``transfer``):
+    ``S_v = kernel @ [cells; sun]`` per unit specular albedo (world-frame geometry and directions)."""
+    from nersemble_scan.specular import ggx_lobe  # specular.py builds on this module
+
+    f32 = np.float32
+    cos_i = (normals @ dirs.T).astype(f32)  # float32: the (M, J) lobe per view is the stage's cost
+    t32 = np.asarray(t_cells, f32)
+    cos_is = None if sun_w is None else normals @ sun_w
+    for c in np.asarray(cam_centres, np.float64):
+        wo = c[None, :] - points_m
+        wo /= np.maximum(np.linalg.norm(wo, axis=1, keepdims=True), 1e-12)
+        cos_o = (normals * wo).sum(1)
+        front = cos_o > 0
+        cos_h = (cos_i + cos_o[:, None].astype(f32)) / np.sqrt(np.maximum(2.0 + 2.0 * (wo @ dirs.T), 1e-8)).astype(f32)
+        k = t32 * ggx_lobe(cos_i, cos_o[:, None].astype(f32), cos_h, roughness) * front[:, None]
+        if sun_w is not None:
+            cos_hs = (cos_is + cos_o) / np.sqrt(np.maximum(2.0 + 2.0 * (wo @ sun_w), 1e-8))
+            k = np.c_[k, (t_sun * ggx_lobe(cos_is, cos_o, cos_hs, roughness) * front).astype(f32)]
+        yield k
+
+
+def lobe_scale(values: np.ndarray, weights: np.ndarray, kernels: np.ndarray, light: np.ndarray,
+               texel_weights: np.ndarray, sun: bool = False) -> np.ndarray:
+    """(3,) ≥ 0 the specular albedo per channel in the light's units (the prior albedo's): the views' deviations
+    from their mean are specular alone (the diffuse term does not depend on the view), so per channel
+    ``β = Σ_x t_x Σ_v w̃ (I_v − Ī)(S_v − S̄) / Σ_x t_x Σ_v w̃ (S_v − S̄)²`` with ``S_v = kernel_v @ light``.
+    ``values`` (V, B, 3), ``weights`` (V, B) (0: unusable), ``kernels`` (V, B, K), ``light`` (K, 3),
+    ``texel_weights`` (B,)."""
+    w = np.asarray(weights, np.float64)
+    wt = w / np.maximum(w.sum(0), 1e-12)[None]
+    tw = np.where((w > 0).sum(0) >= 2, np.maximum(texel_weights, 0.0), 0.0)
+    di = values - np.einsum("vb,vbc->bc", wt, values)[None]
+    rw = wt * tw[None]
+    parts = [kernels] if not sun else [kernels[..., :-1], kernels[..., -1:]]
+    lights = [light] if not sun else [light[:-1], light[-1:]]
+    ds = []
+    for kp, lp in zip(parts, lights, strict=True):
+        sig = np.matmul(kp, lp.astype(kernels.dtype)).astype(np.float64)
+        ds.append(sig - np.einsum("vb,vbc->bc", wt, sig)[None])
+    out = np.zeros(3)
+    for ch in range(3):
+        x = np.stack([d[..., ch].ravel() for d in ds], 1)
+        xw = x * rw.ravel()[:, None]
+        coef = np.linalg.lstsq(xw.T @ x + 1e-30 * np.eye(len(ds)), xw.T @ di[..., ch].ravel(), rcond=None)[0]
+        out[ch] = coef[-1]
+    return np.maximum(out, 0.0)
+
+
 def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarray, to_scan_rot: np.ndarray,
                    fused: np.ndarray, fit_weights: np.ndarray, values: np.ndarray, view_weights: np.ndarray,
-                   config: EnvFitConfig | None = None, prior: AlbedoPrior | None = None) -> EnvFit:
+                   config: EnvFitConfig | None = None, prior: AlbedoPrior | None = None,
+                   cam_centres: np.ndarray | None = None, sample_weights: np.ndarray | None = None) -> EnvFit:
     """The joint fit (module docstring). Texel arrays: ``points_m``/``normals_world`` (M, 3) in the mesh's (world)
     frame, ``fused`` (M, 3), ``fit_weights`` (M,) (0: not in the light fit), ``values``/``view_weights`` (V, M, 3) /
-    (V, M) the per-view observations; ``to_scan_rot`` (3, 3) world → scan rotation (the light map's frame)."""
+    (V, M) the per-view observations (``view_weights``: the fusion's inliers, whose mean ``fused`` is);
+    ``to_scan_rot`` (3, 3) world → scan rotation (the light map's frame). ``cam_centres`` (V, 3) world: the views'
+    specular reflection is modelled (``EnvFitConfig.specular``; module docstring, step 5), its scale estimated from
+    the views' deviations with ``sample_weights`` (V, M) (all the fusion's samples; default ``view_weights``)."""
     from tqdm import tqdm
 
     cfg = config or EnvFitConfig()
@@ -243,9 +324,13 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
     wl = w0 * shot_noise_weights(f_fit, cfg.shot_floor) if cfg.shot_noise else w0
     w = wl.copy()
     p = pri(None, normals_world[fit_idx], w0)
-    sun_dir, t_sun = None, None
+    specular = cfg.specular and cam_centres is not None
+    spw = np.asarray(view_weights if sample_weights is None else sample_weights, np.float64)
+    sun_dir, t_sun, sun_w = None, None, None
     light = np.zeros((len(omega), 3))
     sun_rgb = np.zeros(3)
+    beta = np.zeros(3)
+    g_bar, sub, kern_sub = None, None, None
     done = 0
     for it in range(max(1, cfg.iterations)):
         done = it + 1
@@ -255,25 +340,36 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
             sun_dir = search_sun(rc, points_m[fit_idx], normals_world[fit_idx], a, luminance(f_fit / p), w, dmat_sky,
                                  cfg.smoothness, start, to_scan_rot, 180.0 / cfg.height_px, cfg.sun_search_steps,
                                  cfg.normal_offset_m)
-            t_sun = transfer(rc, points_m[fit_idx], normals_world[fit_idx], (sun_dir @ to_scan_rot)[None], np.ones(1),
+            sun_w = sun_dir @ to_scan_rot
+            t_sun = transfer(rc, points_m[fit_idx], normals_world[fit_idx], sun_w[None], np.ones(1),
                              cfg.normal_offset_m)[:, 0].astype(np.float64)
-        if t_sun is None:
-            light = fit_light_env(a, f_fit, w, p, dmat_sky, cfg.smoothness)
-            e_fit = t_fit @ light
-        else:
-            x = fit_light_env(np.c_[a, t_sun / math.pi], f_fit, w, p, np.c_[dmat_sky, np.zeros(len(dmat_sky))],
-                              cfg.smoothness)
-            light, sun_rgb = x[:-1], x[-1]
-            e_fit = t_fit @ light + t_sun[:, None] * sun_rgb[None, :]
-        rho = math.pi * f_fit / np.maximum(e_fit, 1e-12)
+        if it == 0 and specular:
+            g_bar, sub, kern_sub = _lobe_kernels(points_m[fit_idx], normals_world[fit_idx], cam_centres, dirs_world,
+                                                 t_fit, sun_w, t_sun, view_weights[:, fit_idx], spw[:, fit_idx], cfg)
+            v_sub, w_sub = values[:, fit_idx[sub]].astype(np.float64), _usable(values, spw, fit_idx[sub])
+        a_full = a if t_sun is None else np.c_[a, t_sun / math.pi]
+        d_full = dmat_sky if t_sun is None else np.c_[dmat_sky, np.zeros(len(dmat_sky))]
+        for _ in range(cfg.specular_passes if specular else 1):
+            x = fit_light_env(a_full, f_fit, w, p, d_full, cfg.smoothness, g_bar, beta)
+            if specular:  # the views' deviations under this light: the specular albedo (relative to the prior's)
+                beta = lobe_scale(v_sub, w_sub, kern_sub, x, wl[sub], cfg.specular_from_sun and t_sun is not None)
+        light, sun_rgb = (x, np.zeros(3)) if t_sun is None else (x[:-1], x[-1])
+        e_fit = t_fit @ light + (0.0 if t_sun is None else t_sun[:, None] * sun_rgb[None, :])
+        f_dif = f_fit if g_bar is None else f_fit - beta[None, :] * (g_bar @ x)
+        rho = math.pi * f_dif / np.maximum(e_fit, 1e-12)
         lum = luminance(rho)
         med = float(np.median(lum[w0 > 0])) if np.any(w0 > 0) else 1.0
         dev = lum / max(med, 1e-12) - 1.0
         w = wl / (1.0 + (dev / cfg.robust_scale) ** 2)
         if not isinstance(pri, ConstantPrior):
             p = pri(rho, normals_world[fit_idx], w0)
+    if specular:  # the last light with the last scale
+        x = fit_light_env(a_full, f_fit, w, p, d_full, cfg.smoothness, g_bar, beta)
+        light, sun_rgb = (x, np.zeros(3)) if t_sun is None else (x[:-1], x[-1])
     e_fit = t_fit @ light + (0.0 if t_sun is None else t_sun[:, None] * sun_rgb[None, :])
-    light, sun_rgb, shading_std, kept = shrink_to_uniform(light, sun_rgb, e_fit, t_fit.sum(axis=1), p, f_fit, w0,
+    f_dif = f_fit if g_bar is None else f_fit - beta[None, :] * (g_bar @ np.vstack([light, sun_rgb[None]])[
+        : g_bar.shape[1]])
+    light, sun_rgb, shading_std, kept = shrink_to_uniform(light, sun_rgb, e_fit, t_fit.sum(axis=1), p, f_dif, w0,
                                                           cfg.albedo_contrast)
     e0 = frontal_irradiance(light, dirs_scan, omega)
     if sun_dir is not None:
@@ -282,28 +378,70 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
         raise ValueError(f"fitted light gives non-positive frontal irradiance {e0}; is the face lit from the front?")
     scale = math.pi * cfg.white_level / e0
     light, sun_rgb = light * scale[None, :], sun_rgb * scale
+    k_s = beta / scale  # the specular albedo in the normalised light's units
+    x_all = light if sun_dir is None else np.vstack([light, sun_rgb[None]])
     irr = np.zeros((m, 3))
+    diffuse_values = np.array(values, np.float32, copy=True) if specular else values
     for start in tqdm(range(0, m, cfg.chunk_texels), desc="irradiance", unit="chunk", leave=False,
                       disable=m < 8 * cfg.chunk_texels):
         sl = slice(start, start + cfg.chunk_texels)
-        irr[sl] = transfer(rc, points_m[sl], normals_world[sl], dirs_world, omega, cfg.normal_offset_m) @ light
+        t_c = transfer(rc, points_m[sl], normals_world[sl], dirs_world, omega, cfg.normal_offset_m)
+        irr[sl] = t_c @ light
+        t_s = None
         if sun_dir is not None:
-            irr[sl] += transfer(rc, points_m[sl], normals_world[sl], (sun_dir @ to_scan_rot)[None], np.ones(1),
-                                cfg.normal_offset_m) @ sun_rgb[None, :]
+            t_s = transfer(rc, points_m[sl], normals_world[sl], sun_w[None], np.ones(1), cfg.normal_offset_m)[:, 0]
+            irr[sl] += t_s[:, None] * sun_rgb[None, :]
+        if specular:  # each view's observation with its modelled reflection removed
+            for v, kern in enumerate(view_lobes(points_m[sl], normals_world[sl], cam_centres, dirs_world,
+                                                t_c, sun_w, t_s, cfg.specular_roughness)):
+                diffuse_values[v, sl] -= (kern @ x_all * k_s[None, :]).astype(np.float32)
     e_fit = t_fit @ light + (0.0 if t_sun is None else t_sun[:, None] * sun_rgb[None, :])
     floor = 0.02 * np.mean(irr[fit_weights > 0], axis=0, keepdims=True) if np.any(fit_weights > 0) else 1e-6
     e = np.maximum(irr, floor)
-    albedo = solve_albedo(values, view_weights, e)
-    data_rel, light_rel = fit_residuals(values, view_weights, albedo, e, f_fit, w0, p * e_fit / math.pi)
-    log.info("env fit (%dx%d, %s prior): data residual %.4f, light residual %.4f; shading std %.3f, kept %.2f",
-             cfg.height_px, 2 * cfg.height_px, pri.name, data_rel, light_rel, shading_std, kept)
+    albedo = solve_albedo(diffuse_values, view_weights, e)
+    if specular:
+        albedo = np.maximum(albedo, 0.0)
+    data_rel, light_rel = fit_residuals(diffuse_values, view_weights, albedo, e, f_dif, w0, p * e_fit / math.pi)
+    log.info("env fit (%dx%d, %s prior): data residual %.4f, light residual %.4f; shading std %.3f, kept %.2f%s",
+             cfg.height_px, 2 * cfg.height_px, pri.name, data_rel, light_rel, shading_std, kept,
+             f"; specular k_s {np.round(k_s, 4).tolist()}" if specular else "")
     cells = light.reshape(cfg.height_px, 2 * cfg.height_px, 3).copy()
     if sun_dir is not None:  # the map holds the sun in its cell (energy preserving), the record its exact direction
         u, v = direction_to_uv(sun_dir)
         j, i = min(int(v * cfg.height_px), cfg.height_px - 1), min(int(u * 2 * cfg.height_px), 2 * cfg.height_px - 1)
         cells[j, i] += sun_rgb / pixel_solid_angles(cfg.height_px, 2 * cfg.height_px)[j]
     return EnvFit(cells.astype(np.float32), albedo, irr, data_rel, light_rel, done, pri.name,
-                  None if sun_dir is None else sun_dir, None if sun_dir is None else sun_rgb, shading_std, kept)
+                  None if sun_dir is None else sun_dir, None if sun_dir is None else sun_rgb, shading_std, kept,
+                  k_s if specular else None)
+
+
+def _usable(values: np.ndarray, weights: np.ndarray, idx: np.ndarray, saturated: float = 0.97) -> np.ndarray:
+    """(V, B) the sample weights of texels ``idx``, 0 where a channel is at the sensor's top (a cut highlight)."""
+    return np.where(np.asarray(values[:, idx]).max(axis=2) >= saturated, 0.0, weights[:, idx])
+
+
+def _lobe_kernels(points_m: np.ndarray, normals: np.ndarray, cam_centres: np.ndarray, dirs: np.ndarray,
+                  t_fit: np.ndarray, sun_w: np.ndarray | None, t_sun: np.ndarray | None, inlier_w: np.ndarray,
+                  sample_w: np.ndarray, cfg: EnvFitConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """On the fitted texels: the inlier views' mean lobe kernel Ḡ (M, K) (the fused texture is the inliers' mean,
+    so it holds ``k_s Ḡ L``), an evenly spread subset (B,) of the texels seen by two views or more, and every
+    view's kernel there (V, B, K) float32 (:func:`view_lobes`)."""
+    m = len(points_m)
+    wt = inlier_w / np.maximum(inlier_w.sum(0), 1e-12)[None]
+    k = t_fit.shape[1] + (0 if sun_w is None else 1)
+    g_bar = np.zeros((m, k))
+    for s in range(0, m, cfg.chunk_texels):
+        sl = slice(s, s + cfg.chunk_texels)
+        for v, kern in enumerate(view_lobes(points_m[sl], normals[sl], cam_centres, dirs, t_fit[sl],
+                                            sun_w, None if t_sun is None else t_sun[sl], cfg.specular_roughness)):
+            g_bar[sl] += wt[v, sl, None] * kern
+    seen = np.flatnonzero((sample_w > 0).sum(0) >= 2)
+    sub = seen[np.linspace(0, len(seen) - 1, min(cfg.specular_texels, len(seen))).astype(np.int64)] if len(seen) \
+        else np.zeros(0, np.int64)
+    kern_sub = np.stack(list(view_lobes(
+        points_m[sub], normals[sub], cam_centres, dirs, t_fit[sub], sun_w,
+        None if t_sun is None else t_sun[sub], cfg.specular_roughness)))
+    return g_bar, sub, kern_sub
 
 
 def shot_noise_weights(signal: np.ndarray, floor: float = 0.05) -> np.ndarray:

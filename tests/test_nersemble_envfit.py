@@ -192,3 +192,63 @@ def test_shot_noise_weights_recover_the_sky_lit_shadow():
     assert spread[True][0] < 0.6 * spread[False][0] and spread[True][1] <= 1.05 * spread[False][1]
     sig = np.array([[0.001, 0.001, 0.001], [0.1, 0.1, 0.1], [0.2, 0.2, 0.2], [0.4, 0.4, 0.4]])
     assert np.allclose(shot_noise_weights(sig), [0.15 / 0.0075, 1.5, 0.75, 0.375])  # floor 0.05 x median 0.15
+
+
+def test_specular_reflection_of_the_sky_is_not_taken_for_sky_light():
+    """Dark skin under a side sun (the fixture's second head, ``--seed 1``: albedo luminance ≈ 0.07, k_s ≈ 0.06).
+    The GGX lobe reflects the sky into every view, an additive term as large as the diffuse one in the sun's shadow;
+    a Lambertian fit explains it as more sky, so the sun's share falls and the shading stays in the albedo. Views
+    rendered by direct quadrature of the map (a sphere: no self-shadowing) and the lobe of the renderers' material:
+    with the cameras, the fit models the reflection and the albedo and the sun share follow the truth."""
+    from hdri.sphere import pixel_directions, pixel_solid_angles, resample_equirect, rotation_y
+    from nersemble_scan.specular import ggx_lobe
+
+    v, f = _sphere(4)
+    rc = Raycaster(v, f)
+    raw = load_map(builtin_hdri_dir() / "sunrise.exr")
+    key = key_light(raw)[0]
+    rot = rotation_y(math.radians(60.0) - math.atan2(key[0], key[2]))  # the sun 60° to the side, as on the fixture
+    env = resample_equirect(raw, 64, 128, rot)
+    key_true = rot @ key
+    n = v / np.linalg.norm(v, axis=1, keepdims=True)
+    front = n[:, 2] > -0.2
+    pts, nrm = v[front], n[front]
+    rng = np.random.default_rng(5)
+    albedo = np.array([0.11, 0.06, 0.04]) * (1 + 0.1 * np.sin(40 * pts[:, :1]) * np.cos(30 * pts[:, 1:2])
+                                             + 0.02 * rng.normal(size=(len(pts), 1)))
+    k_s, rough = 0.06, 0.35
+    dirs = pixel_directions(64, 128).reshape(-1, 3)
+    rad = env.reshape(-1, 3) * np.repeat(pixel_solid_angles(64, 128), 128)[:, None]  # finer than the fit's 16 x 32
+    cos_i = nrm @ dirs.T
+    e_true = np.maximum(cos_i, 0.0) @ rad
+    cams = np.array([[math.sin(math.radians(y)) * math.cos(math.radians(p)), math.sin(math.radians(p)),
+                      math.cos(math.radians(y)) * math.cos(math.radians(p))]
+                     for p in (3.0, -30.0) for y in np.linspace(-60.0, 60.0, 5)])  # 1 m, two rows like the rig
+    views, weights = [], []
+    for c in cams:
+        wo = c[None] - pts
+        wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+        cos_o = (nrm * wo).sum(1)
+        cos_h = (cos_i + cos_o[:, None]) / np.sqrt(np.maximum(2.0 + 2.0 * (wo @ dirs.T), 1e-8))
+        lobe = np.where(cos_i > 0, cos_i * ggx_lobe(cos_i, cos_o[:, None], cos_h, rough), 0.0)
+        views.append(albedo * e_true / math.pi + k_s * (lobe @ rad))
+        weights.append(np.where(cos_o > 0.15, 1.0, 0.0))
+    views, weights = np.asarray(views, np.float32), np.asarray(weights, np.float32)
+    seen = weights.sum(0) >= 2
+    fused = (np.einsum("vm,vmc->mc", weights, views) / np.maximum(weights.sum(0), 1)[:, None]).astype(np.float32)
+    res = {}
+    for name, centres in (("lambertian", None), ("specular", cams)):
+        fit = fit_env_albedo(rc, pts, nrm, np.eye(3), fused, seen.astype(np.float32), views, weights,
+                             EnvFitConfig(height_px=16), cam_centres=centres)
+        ratio = luminance(fit.albedo[seen]) / luminance(albedo[seen])
+        res[name] = (float(ratio.std() / ratio.mean()), sun_share(fit.light, key_true), fit)
+    share_true = sun_share(_coarse(env, (16, 32)), key_true)
+    (s_lam, sh_lam, _), (s_spec, sh_spec, fit) = res["lambertian"], res["specular"]
+    # k_s in the fit's units: the light is normalised, so k_s carries the albedo's per-channel scale
+    k_true = k_s * np.median(fit.albedo[seen] / albedo[seen], axis=0)
+    print(f"dark sphere, side sun, k_s {k_s}: albedo ratio spread {s_lam:.3f} (Lambertian fit) -> {s_spec:.3f} (with "
+          f"the lobe), sun share {sh_lam:.3f} -> {sh_spec:.3f} (true {share_true:.3f}); k_s {fit.specular_rgb} "
+          f"(true {k_true})")
+    assert s_spec < 0.6 * s_lam
+    assert abs(sh_spec - share_true) < 0.75 * abs(sh_lam - share_true)
+    assert np.all(np.abs(fit.specular_rgb / k_true - 1) < 0.35)
