@@ -215,6 +215,23 @@ def sh9_irradiance(coeffs: np.ndarray, normals: np.ndarray) -> np.ndarray:
     return sh9_basis(normals) @ (c * factors)
 
 
+def map_samples(
+    image: np.ndarray, env_to_world: np.ndarray | None = None, max_height: int = 128
+) -> tuple[np.ndarray, np.ndarray]:
+    """The map as point lights: unit world directions ``(M, 3)`` of its pixels and their radiance x solid angle
+    ``(M, C)``, after box-reducing it to at most ``max_height`` rows (:func:`reduce_equirect`); the map placed
+    by ``env_to_world`` (identity when None)."""
+    img = np.asarray(image, dtype=np.float64)
+    if img.ndim == 2:
+        img = img[..., None]
+    img = reduce_equirect(img, max_height)
+    h, w = img.shape[:2]
+    dirs = pixel_directions(h, w).reshape(-1, 3)
+    if env_to_world is not None:
+        dirs = dirs @ check_rotation(env_to_world).T
+    return dirs, (img * pixel_solid_angles(h, w)[:, None, None]).reshape(h * w, img.shape[2])
+
+
 def irradiance_direct(
     image: np.ndarray,
     normals: np.ndarray,
@@ -226,15 +243,7 @@ def irradiance_direct(
     The map is box-reduced to at most ``max_height`` rows first (exact for the cosine
     lobe up to the reduced pixel size). ``normals`` ``(..., 3)`` → ``(..., C)``.
     """
-    img = np.asarray(image, dtype=np.float64)
-    if img.ndim == 2:
-        img = img[..., None]
-    img = reduce_equirect(img, max_height)
-    h, w = img.shape[:2]
-    dirs = pixel_directions(h, w).reshape(-1, 3)
-    if env_to_world is not None:
-        dirs = dirs @ check_rotation(env_to_world).T
-    radiance = (img * pixel_solid_angles(h, w)[:, None, None]).reshape(-1, img.shape[2])
+    dirs, radiance = map_samples(image, env_to_world, max_height)
     n = np.asarray(normals, dtype=np.float64)
     flat = n.reshape(-1, 3)
     out = np.empty((flat.shape[0], radiance.shape[1]))

@@ -51,7 +51,7 @@ import scipy.sparse as sp
 from scipy.ndimage import gaussian_filter
 from scipy.sparse.linalg import cg
 
-from nersemble_scan.specular import smith_g1
+from renderers.material import smith_g1
 
 log = logging.getLogger(__name__)
 

@@ -43,6 +43,7 @@ from scipy.ndimage import gaussian_filter
 from hdri.sphere import luminance, pixel_solid_angles
 from nersemble_scan.envfit import EnvFit, light_grid, transfer
 from nersemble_scan.raycast import Raycaster
+from renderers.material import smith_g1
 
 log = logging.getLogger(__name__)
 
@@ -85,11 +86,6 @@ class SpecularFit:
                 "roughness": float(self.roughness), "k_s_skin_median": float(self.k_s_skin_median),
                 "roughness_search_residual": {f"{r:.3f}": float(v) for r, v in sorted(self.search.items())},
                 "confidence_mean": float(self.confidence.mean()) if len(self.confidence) else 0.0}
-
-
-def smith_g1(cos_t: np.ndarray, a2: float) -> np.ndarray:
-    c = np.clip(cos_t, 1e-4, 1.0)
-    return 2.0 / (1.0 + np.sqrt(1.0 + a2 * (1.0 - c * c) / (c * c)))
 
 
 def ggx_lobe(cos_i: np.ndarray, cos_o: np.ndarray, cos_h: np.ndarray, roughness: float) -> np.ndarray:

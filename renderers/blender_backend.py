@@ -118,6 +118,16 @@ def camera_params(camera: CameraSpec) -> dict:
 SSS_RADIUS_RATIOS = (1.0, 0.2, 0.1)  # skin-like R, G, B mean free paths relative to render.subsurface_mm
 
 
+def _normal_map(tree, images):
+    """The tangent-space Normal Map node on the scan's normal texture (``images["normal"]``): its ``Normal``
+    output, the shading normal of the beauty and of the demodulation guide."""
+    t_nmap = ba.image_texture(tree, images["normal"])
+    nmap = ba.new_node(tree, "ShaderNodeNormalMap", space="TANGENT", uv_map="UVMap")
+    nmap.inputs[ba.NORMALMAP_STRENGTH].default_value = 1.0  # strength is baked into the texture
+    ba.link(tree, t_nmap.outputs["Color"], nmap.inputs[ba.NORMALMAP_COLOR])
+    return nmap.outputs["Normal"]
+
+
 def _beauty_material(tree, tex, images, subsurface_mm: float = 0.0) -> None:
     out = ba.material_output(tree)
     t_diffuse = ba.image_texture(tree, images["diffuse"])
@@ -131,12 +141,9 @@ def _beauty_material(tree, tex, images, subsurface_mm: float = 0.0) -> None:
     ba.link(tree, t_diffuse.outputs["Color"], diffuse.inputs[ba.DIFFUSE_COLOR])
     ba.link(tree, t_spec.outputs["Color"], glossy.inputs[ba.GLOSSY_COLOR])
     if "normal" in images:
-        t_nmap = ba.image_texture(tree, images["normal"])
-        nmap = ba.new_node(tree, "ShaderNodeNormalMap", space="TANGENT", uv_map="UVMap")
-        nmap.inputs[ba.NORMALMAP_STRENGTH].default_value = 1.0  # strength is baked into the texture
-        ba.link(tree, t_nmap.outputs["Color"], nmap.inputs[ba.NORMALMAP_COLOR])
-        ba.link(tree, nmap.outputs["Normal"], diffuse.inputs[ba.DIFFUSE_NORMAL])
-        ba.link(tree, nmap.outputs["Normal"], glossy.inputs[ba.GLOSSY_NORMAL])
+        mapped = _normal_map(tree, images)
+        ba.link(tree, mapped, diffuse.inputs[ba.DIFFUSE_NORMAL])
+        ba.link(tree, mapped, glossy.inputs[ba.GLOSSY_NORMAL])
     add = ba.new_node(tree, "ShaderNodeAddShader")
     ba.link(tree, diffuse.outputs[0], add.inputs[0])  # "BSDF" (Diffuse) or "BSSRDF" (Subsurface)
     ba.link(tree, glossy.outputs["BSDF"], add.inputs[1])
@@ -155,6 +162,18 @@ def _front_only(tree, geo, value_socket):
     return mul.outputs["Vector"]
 
 
+def _front_or_true_normal(tree, geo, normal_socket):
+    """``normal_socket`` on front faces, ``True Normal`` on back faces (Cycles flips both ``Normal`` and ``True
+    Normal`` of a back face toward the viewer): the back-face convention of the normal AOVs."""
+    back = ba.new_node(tree, "ShaderNodeVectorMath", operation="SCALE")
+    ba.link(tree, geo.outputs["True Normal"], back.inputs[0])
+    ba.link(tree, geo.outputs["Backfacing"], back.inputs["Scale"])
+    pick = ba.new_node(tree, "ShaderNodeVectorMath", operation="ADD")
+    ba.link(tree, _front_only(tree, geo, normal_socket), pick.inputs[0])
+    ba.link(tree, back.outputs["Vector"], pick.inputs[1])
+    return pick.outputs["Vector"]
+
+
 AUX_AOVS = ("albedo", "mask", "normal")  # colour AOVs of the auxiliary render
 # and, only with render.denoise = "oidn-demodulated", the shading model's inputs: the shading normal *with* the
 # normal map (the denoiser's guide; never a target) and the specular albedo k_s
@@ -168,32 +187,14 @@ def _first_hit_aovs(tree, geo, images) -> None:
     for name in ("albedo", "mask"):
         tex = ba.image_texture(tree, images["diffuse" if name == "albedo" else "mask"])
         ba.aov_output(tree, name, _front_only(tree, geo, tex.outputs["Color"]))
-    back = ba.new_node(tree, "ShaderNodeVectorMath", operation="SCALE")
-    ba.link(tree, geo.outputs["True Normal"], back.inputs[0])
-    ba.link(tree, geo.outputs["Backfacing"], back.inputs["Scale"])
-    pick = ba.new_node(tree, "ShaderNodeVectorMath", operation="ADD")  # Normal on front faces, True Normal on back
-    ba.link(tree, _front_only(tree, geo, geo.outputs["Normal"]), pick.inputs[0])
-    ba.link(tree, back.outputs["Vector"], pick.inputs[1])
-    ba.aov_output(tree, "normal", pick.outputs["Vector"])
+    ba.aov_output(tree, "normal", _front_or_true_normal(tree, geo, geo.outputs["Normal"]))
 
 
 def _guide_aovs(tree, geo, images) -> None:
     """:data:`GUIDE_AOVS`: the Normal Map node's normal (the plain shading normal for a flat map) on front faces,
     ``True Normal`` on back faces, and the specular texture (0 on back faces)."""
-    shading = geo.outputs["Normal"]
-    if "normal" in images:
-        t_nmap = ba.image_texture(tree, images["normal"])
-        nmap = ba.new_node(tree, "ShaderNodeNormalMap", space="TANGENT", uv_map="UVMap")
-        nmap.inputs[ba.NORMALMAP_STRENGTH].default_value = 1.0
-        ba.link(tree, t_nmap.outputs["Color"], nmap.inputs[ba.NORMALMAP_COLOR])
-        shading = nmap.outputs["Normal"]
-    back = ba.new_node(tree, "ShaderNodeVectorMath", operation="SCALE")
-    ba.link(tree, geo.outputs["True Normal"], back.inputs[0])
-    ba.link(tree, geo.outputs["Backfacing"], back.inputs["Scale"])
-    pick = ba.new_node(tree, "ShaderNodeVectorMath", operation="ADD")
-    ba.link(tree, _front_only(tree, geo, shading), pick.inputs[0])
-    ba.link(tree, back.outputs["Vector"], pick.inputs[1])
-    ba.aov_output(tree, "guide_normal", pick.outputs["Vector"])
+    shading = _normal_map(tree, images) if "normal" in images else geo.outputs["Normal"]
+    ba.aov_output(tree, "guide_normal", _front_or_true_normal(tree, geo, shading))
     t_spec = ba.image_texture(tree, images["specular"])
     ba.aov_output(tree, "ks", _front_only(tree, geo, t_spec.outputs["Color"]))
 

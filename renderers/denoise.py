@@ -28,6 +28,8 @@ import logging
 
 import numpy as np
 
+from renderers.material import smith_g1
+
 log = logging.getLogger(__name__)
 
 DEMODULATED = "oidn-demodulated"
@@ -105,28 +107,14 @@ def denoise_beauty(image: np.ndarray, albedo: np.ndarray, normal: np.ndarray, *,
 
 def view_directions(camera) -> np.ndarray:
     """(H, W, 3) float64: world-space unit vectors from each pixel centre's surface point toward the camera
-    (``camera``: :class:`renderers.scene.CameraSpec`, OpenCV pinhole)."""
-    k = camera.K_array
+    (``camera``: :class:`renderers.scene.CameraSpec`, OpenCV pinhole): the reversed rays of
+    :func:`renderers.camera.pixel_rays`."""
+    from renderers.camera import pixel_rays
+
     w, h = int(camera.width), int(camera.height)
     xs, ys = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-    d = np.stack([(xs - k[0, 2]) / k[0, 0], (ys - k[1, 2]) / k[1, 1], np.ones_like(xs)], axis=-1)
-    d = d @ camera.camera_to_world_array[:3, :3].T
-    return -d / np.linalg.norm(d, axis=-1, keepdims=True)
-
-
-def _map_samples(env: np.ndarray, env_to_world: np.ndarray, rows: int) -> tuple[np.ndarray, np.ndarray]:
-    """World directions (M, 3) and radiance x solid angle (M, C) of the map's pixels, reduced to ``rows``."""
-    from hdri.sphere import check_rotation, pixel_directions, pixel_solid_angles, reduce_equirect
-
-    img = reduce_equirect(env, rows)
-    h, w = img.shape[:2]
-    dirs = pixel_directions(h, w).reshape(-1, 3) @ check_rotation(env_to_world).T
-    power = (img * pixel_solid_angles(h, w)[:, None, None]).reshape(h * w, -1)
-    return dirs, power
-
-
-def _smith_g1(cos: np.ndarray, alpha2: float) -> np.ndarray:
-    return 2.0 * cos / (cos + np.sqrt(alpha2 + (1.0 - alpha2) * cos * cos))
+    _, d = pixel_rays(camera.K_array, camera.world_to_camera_array, np.stack([xs, ys], axis=-1))
+    return -d.reshape(h, w, 3)
 
 
 def ggx_highlight(normal: np.ndarray, view: np.ndarray, dirs: np.ndarray, power: np.ndarray,
@@ -143,7 +131,7 @@ def ggx_highlight(normal: np.ndarray, view: np.ndarray, dirs: np.ndarray, power:
         half_len = np.sqrt(np.maximum(2.0 + 2.0 * (v @ dirs.T), 1e-12))  # |l + v|
         nh = (nl + nv) / half_len
         d = a2 / (np.pi * (nh * nh * (a2 - 1.0) + 1.0) ** 2)
-        g = _smith_g1(np.maximum(nl, 0.0), a2) * _smith_g1(nv, a2)
+        g = smith_g1(nl, a2) * smith_g1(nv, a2)  # nl <= 0: masked below
         out[s : s + chunk] = np.where(nl > 0.0, d * g / (4.0 * nv), 0.0) @ power
     return out
 
@@ -159,7 +147,14 @@ def shading_model(albedo: np.ndarray, specular: np.ndarray, normal: np.ndarray, 
     widened by :data:`TOKSVIG` where ``normal_length`` (the pixel-averaged normal's length, (H, W)) is < 1. No
     visibility, no inter-reflection: those stay in the ratio that the denoiser sees. Radiance without exposure,
     the map placed by ``env_to_world``; 0 where ``normal`` is 0 (nothing hit)."""
-    from hdri.sphere import direction_to_uv, pixel_directions, reduce_equirect, sample_bilinear
+    from hdri.sphere import (
+        direction_to_uv,
+        irradiance_direct,
+        map_samples,
+        pixel_directions,
+        reduce_equirect,
+        sample_bilinear,
+    )
 
     shape = normal.shape
     env = reduce_equirect(np.asarray(env, np.float64), HIGHLIGHT_ROWS)  # once; the irradiance rows from it
@@ -167,12 +162,11 @@ def shading_model(albedo: np.ndarray, specular: np.ndarray, normal: np.ndarray, 
     hit = np.sum(n * n, axis=-1) > 0.5  # only there: the background costs nothing
     n = n[hit]
     v = np.asarray(view, np.float64).reshape(-1, 3)[hit]
-    dirs, power = _map_samples(env, env_to_world, IRRADIANCE_ROWS)
     rows = IRRADIANCE_TABLE_ROWS
-    grid = pixel_directions(rows, 2 * rows).reshape(-1, 3)  # a world-frame table over normals
-    table = (np.maximum(grid @ dirs.T, 0.0) @ power).reshape(rows, 2 * rows, -1) / np.pi
+    grid = pixel_directions(rows, 2 * rows)  # a world-frame table over normals
+    table = irradiance_direct(env, grid, env_to_world, IRRADIANCE_ROWS) / np.pi
     irradiance = sample_bilinear(table, *direction_to_uv(n))
-    dirs, power = _map_samples(env, env_to_world, HIGHLIGHT_ROWS)
+    dirs, power = map_samples(env, env_to_world, HIGHLIGHT_ROWS)
     top = np.argsort(-power.sum(axis=1), kind="stable")[:HIGHLIGHT_PIXELS]
     alpha = float(alpha_ggx)
     if normal_length is not None:

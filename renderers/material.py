@@ -89,6 +89,15 @@ def specular_colour(specular_albedo: np.ndarray, params: MaterialParams) -> np.n
     )
 
 
+def smith_g1(cos_t: np.ndarray, a2: float | np.ndarray) -> np.ndarray:
+    """Smith's GGX shadowing (or masking) term ``G1 = 2 / (1 + sqrt(1 + alpha² tan²θ))`` of the lobe above at
+    ``cos_t = n·ω`` (clipped to [1e-4, 1]) for ``a2 = alpha²`` (one value or an array broadcasting with
+    ``cos_t``); the separable ``G = G1(wi) G1(wo)``. Used by the denoiser's shading model
+    (renderers/denoise.py) and the scan half's specular fits (nersemble_scan/specular.py, normal_detail.py)."""
+    c = np.clip(cos_t, 1e-4, 1.0)
+    return 2.0 / (1.0 + np.sqrt(1.0 + a2 * (1.0 - c * c) / (c * c)))
+
+
 def bake_normal_strength(normal_map: np.ndarray, strength: float) -> np.ndarray:
     """Tangent-space ``normal_map`` (H, W, 3) in [-1, 1] → unit normals with ``strength`` applied."""
     n = np.asarray(normal_map, np.float32)
