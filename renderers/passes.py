@@ -8,7 +8,9 @@ the passes; it is named in :mod:`renderers.registry`.
 
 from __future__ import annotations
 
+import hashlib
 import logging
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -60,11 +62,40 @@ def normalise_normals(normal_sum: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     return np.where(ok, n / np.maximum(length, 1e-12), 0.0).astype(np.float32)
 
 
+# The map-frame key light of every map seen in this process (issue 21: 0.58 CPU-s of hdri.frequency.key_light on a
+# 512 x 1024 map, once per render before), keyed by the map's content (a digest of its float32 pixels, shape
+# included): a new or changed map misses, the same pixels hit whatever array holds them. The rotation is applied
+# after the lookup (a 3 x 3 product), so every rotation of one map shares its entry. At most KEY_LIGHT_CACHE_SIZE
+# maps (least recently used dropped).
+KEY_LIGHT_CACHE_SIZE = 32
+_KEY_LIGHTS: OrderedDict[tuple, tuple[np.ndarray, float]] = OrderedDict()
+
+
+def map_key_light(env: np.ndarray) -> tuple[np.ndarray, float]:
+    """``hdri.frequency.key_light(env)`` (map frame, unit (3,); score), computed once per map content in this
+    process (:data:`KEY_LIGHT_CACHE_SIZE` maps): the same values as the uncached call, a copy each time."""
+    img = np.ascontiguousarray(env, np.float32)
+    key = (img.shape, hashlib.blake2b(img.data, digest_size=16).hexdigest())
+    hit = _KEY_LIGHTS.get(key)
+    if hit is None:
+        from hdri.frequency import key_light
+
+        d_map, score = key_light(img)
+        hit = (np.array(d_map, np.float64), float(score))
+        _KEY_LIGHTS[key] = hit
+        while len(_KEY_LIGHTS) > KEY_LIGHT_CACHE_SIZE:
+            _KEY_LIGHTS.popitem(last=False)
+    else:
+        _KEY_LIGHTS.move_to_end(key)
+    return hit[0].copy(), hit[1]
+
+
 def shadow_light_world(scene: Scene, env: np.ndarray | None) -> np.ndarray:
     """World-space unit direction (3,) toward the key light: ``env_to_world @ d_map``.
 
     ``d_map`` is ``environment.key_light_dir`` when the scene gives it, else ``hdri.frequency.key_light(env)``
-    (the brightest compact light of the map, as in the HDRI library's ``key_light_dir`` column).
+    (the brightest compact light of the map, as in the HDRI library's ``key_light_dir`` column), computed once
+    per map in a process (:func:`map_key_light`).
     """
     e = scene.environment
     if e.key_light_dir is not None:
@@ -72,9 +103,7 @@ def shadow_light_world(scene: Scene, env: np.ndarray | None) -> np.ndarray:
     else:
         if env is None:
             raise ValueError("the shadow pass needs the environment map (or environment.key_light_dir in the scene)")
-        from hdri.frequency import key_light
-
-        d_map, score = key_light(np.asarray(env, np.float32))
+        d_map, score = map_key_light(env)
         if score <= 0.0:
             log.warning("%s: the map has no light; the shadow pass uses the map's +Y as key light", e.hdri)
     d = e.env_to_world_array @ np.asarray(d_map, np.float64)

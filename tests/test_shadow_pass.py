@@ -192,6 +192,35 @@ def test_key_light_of_the_test_map_is_its_bright_pixel():
     assert np.allclose(d, key_map_direction(), atol=1e-9) and score > 0.9
 
 
+def test_key_light_is_computed_once_per_map_and_equals_the_uncached_one(monkeypatch):
+    import renderers.passes as passes
+    from hdri import frequency
+
+    calls = []
+
+    def counted(image, *args, **kwargs):
+        calls.append(image.shape)
+        return key_light(image, *args, **kwargs)
+
+    monkeypatch.setattr(passes, "_KEY_LIGHTS", type(passes._KEY_LIGHTS)())  # an empty cache: this test's own
+    monkeypatch.setattr(frequency, "key_light", counted)
+    first = key_env()
+    moved = np.full_like(first, 1e-3)
+    moved[MAP_HW[0] - 1 - KEY_PIXEL[0], MAP_HW[1] // 3] = 500.0  # another map: its key light elsewhere
+    rotations = [np.eye(3), sphere.rotation_y(0.7), sphere.yaw_tilt_rotation(-1.1, 0.3)]
+    for env in (first, moved, first.copy(), moved.copy()):  # the same pixels in a new array hit the cache
+        for rot in rotations:
+            got = passes.shadow_light_world(scene_for(env_to_world=rot), env)
+            d_map, _ = key_light(env)  # uncached, computed here
+            want = rot @ d_map
+            assert np.array_equal(got, want / np.linalg.norm(want))
+    assert calls == [first.shape, moved.shape]  # once per map, whatever its rotation
+    assert not np.allclose(key_light(first)[0], key_light(moved)[0])  # the test could tell the maps apart
+    first[0, 0] = 7.0  # changed pixels: a new key, recomputed (the dim pixel does not move the key light)
+    passes.shadow_light_world(scene_for(), first)
+    assert len(calls) == 3
+
+
 @pytest.mark.parametrize("renderer", BACKENDS)
 def test_shadow_mask_matches_a_ray_traced_expectation(renderer):
     p = rendered(renderer)
