@@ -26,7 +26,13 @@ render on a 512 x 1024 map before and is no part of a pair's cost), 3 bounces:
 Prints figures and ratios only; no assertion. On this 2-core machine shared with other jobs, scale down:
   PYTHONPATH=. .venv/bin/python bench/bench_denoise.py --size 256 --backends mitsuba
   PYTHONPATH=. .venv/bin/python bench/bench_denoise.py --size 256 --ref-spp 2048 --backends blender
-Full size: PYTHONPATH=. .venv/bin/python bench/bench_denoise.py   (512 px, 4096 spp reference; Cycles ~15 min)
+Full size: PYTHONPATH=. .venv/bin/python bench/bench_denoise.py   (512 px, 4096 spp reference: Mitsuba's alone
+535 CPU-s, Cycles' several times that)
+The sweep only needs to bracket the crossing (docs/rendering.md: 9-16 spp at 256², 4-9 at 512²), e.g.
+  ... bench/bench_denoise.py --size 512 --backends mitsuba --methods oidn-demodulated --sweep 4,9,16,25,36,64
+  ... bench/bench_denoise.py --size 512 --ref-spp 2048 --backends blender --methods oidn-demodulated
+      --sweep 4,8,16,32,64
+  ... bench/bench_denoise.py --size 256 --backends mitsuba --methods oidn-demodulated --hdri sunrise   (a sunny map)
 """
 
 from __future__ import annotations
@@ -192,8 +198,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--ref-spp", type=int, default=4096, help="reference spp (default 4096)")
     p.add_argument("--raw-spp", type=int, default=256, help="spp of the raw renders to equal (default 256)")
     p.add_argument("--sweep", type=lambda s: [int(x) for x in s.split(",")], default=None,
-                   help="denoised spp, comma separated, ascending (default: Cycles 4,8,16,...,256; Mitsuba 4,16,64,256, "
-                        "the powers of four where its stratified ldsampler keeps the count)")
+                   help="denoised spp, comma separated, ascending (default: Cycles 4,8,16,...,256; Mitsuba "
+                        "4,9,16,25,36,64,144,256, the perfect squares where its stratified samplers keep the count)")
     p.add_argument("--backends", default="mitsuba,blender", help="comma separated (default mitsuba,blender)")
     p.add_argument("--curve", action="store_true",
                    help="also render raw at the swept spp: the denoised spp of equal PSNR at each quality level")
