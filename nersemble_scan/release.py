@@ -62,7 +62,7 @@ from nersemble_scan.specular import (
     sky_and_sun,
 )
 from renderers.camera import camera_centre, pixel_rays, project_points
-from renderers.mesh import closest_surface_points
+from renderers.mesh import closest_surface_points, surface_and_uv_areas
 from renderers.scan import MaterialParams, Scan, SurfacePoints, load_scan, nearest_corners, write_scan
 
 log = logging.getLogger(__name__)
@@ -380,10 +380,8 @@ def analysis_view_factor(mesh, cams: dict[str, reader.Camera], images: dict[str,
     """The largest integer ``f`` with ``f`` x the views' pixel on the head (median over views of distance to the
     head's centre / focal length) no larger than a texel of the ``size_px``² layout (sqrt of the mesh's area per
     texel of its UV area), at least 1: the box-downsampling factor of the views for the analysis fusion."""
-    v, f, uv = mesh.vertices_m, mesh.faces, mesh.uvs
-    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum()
-    e1, e2 = uv[f[:, 1]] - uv[f[:, 0]], uv[f[:, 2]] - uv[f[:, 0]]
-    uv_area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).sum()
+    v = mesh.vertices_m
+    area, uv_area = surface_and_uv_areas(v, mesh.uvs, mesh.faces, mesh.faces)
     texel_m = math.sqrt(area / max(uv_area * size_px**2, 1e-30))
     centre = 0.5 * (v.min(0) + v.max(0))
     pixel_m = []
@@ -417,6 +415,9 @@ def fuse_views(cap: Capture, geo: SubjectGeometry, lms: Landmarks, sel: Selectio
     factor = analysis_view_factor(mesh, cap.cams, cap.images, n) if cfg.analysis_prefilter else 1
     if factor > 1:
         log.info("participant %03d: the analysis fusion (%d²) reads the views box-downsampled %dx", sel.pid, n, factor)
+        log.debug("participant %03d: the analysis fusion's silhouette margin (%g px) is in the downsampled views' "
+                  "pixels: %g px of the views as captured", sel.pid, cfg.fusion.silhouette_margin_px,
+                  factor * cfg.fusion.silhouette_margin_px)  # fmt: skip
     views, analysis_views = [], []
     for serial, cam in cap.cams.items():
         image = cap.images[serial]
@@ -698,7 +699,13 @@ def estimate_normal_map(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, 
 
 def assemble_maps(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf: LightFit, spec: SpecularResult,
                   cfg: BuildConfig) -> ReleaseMaps:
-    """The quality record and the maps at the output size (diffuse unclipped above, specular, normal, skin)."""
+    """The quality record and the maps at the output size (diffuse unclipped above, specular, normal, skin). Raises
+    ValueError when the texture is larger than the analysis size and :func:`fuse_fine` has not run (``fv.fine``
+    None, ``fv.source_views`` set)."""
+    if fv.source_views is not None:  # fuse_fine not run: the analysis texture upsampled would pass as the texture
+        raise ValueError(f"the texture ({cfg.texture_size_px}²) is larger than the analysis fusion "
+                         f"({fv.fused.surface.size_px}²) but was not fused at its own size: run fuse_fine before "
+                         "assemble_maps")  # fmt: skip
     fused, s, skin_m = fv.fused, fv.fused.surface, fv.skin_m
     covered_m = fused.covered[s.rows, s.cols]
     skin_cov = covered_m & (skin_m > 0.5)

@@ -89,6 +89,23 @@ def vertex_tangents(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray, no
     return acc / length[:, None]
 
 
+def surface_and_uv_areas(
+    positions: np.ndarray, texcoords: np.ndarray, face_v: np.ndarray, face_vt: np.ndarray
+) -> tuple[float, float]:
+    """(area_3d, area_uv): the summed areas of the (F, 3) triangles ``face_v`` into ``positions`` (N, 3) (in the
+    positions' units squared, m² for scans) and ``face_vt`` into ``texcoords`` (T, 2) (UV units², the unit square
+    is 1). Faces with no area in either space count in both sums as they are. sqrt(area_3d / area_uv) is the UV
+    layout's scale: one texel of an N² map spans sqrt(area_3d / area_uv) / N."""
+    p = np.asarray(positions, np.float64)
+    t = np.asarray(texcoords, np.float64)
+    a, b, c = (p[face_v[:, k]] for k in range(3))
+    area_3d = 0.5 * float(np.linalg.norm(np.cross(b - a, c - a), axis=1).sum())
+    ta, tb, tc = (t[face_vt[:, k]] for k in range(3))
+    e1, e2 = tb - ta, tc - ta
+    area_uv = 0.5 * float(np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).sum())
+    return area_3d, area_uv
+
+
 def uv_to_pixel(uvs: np.ndarray, height: int, width: int) -> np.ndarray:
     """UVs (..., 2) → continuous pixel coordinates (..., 2) as (x = column, y = row), pixel centres at +0.5.
 

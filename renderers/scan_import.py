@@ -37,7 +37,7 @@ from renderers.exchange.mtl import read_obj_source
 from renderers.exchange.source import MapSource, MaterialSource, SourceMesh
 from renderers.exchange.textures import Texture
 from renderers.exchange.vertex_colours import read_vertex_colour_source
-from renderers.mesh import seam_continuous_normals, split_seams
+from renderers.mesh import seam_continuous_normals, split_seams, surface_and_uv_areas
 from renderers.scan import MAX_EXTENT_M, MaterialParams, Scan, write_scan
 from renderers.uv_raster import object_to_tangent_space, rasterize_uv
 
@@ -73,13 +73,7 @@ class BumpFrame:
 def metres_per_uv(positions_m: np.ndarray, texcoords: np.ndarray, face_v: np.ndarray, face_vt: np.ndarray) -> float:
     """The UV layout's scale: sqrt(the mesh's surface area / the UV area its faces cover), metres per UV unit
     (one texel of an N² map spans this / N). Faces with no area in either space count in both sums as they are."""
-    p = np.asarray(positions_m, np.float64)
-    t = np.asarray(texcoords, np.float64)
-    a, b, c = (p[face_v[:, k]] for k in range(3))
-    area_3d = 0.5 * float(np.linalg.norm(np.cross(b - a, c - a), axis=1).sum())
-    ta, tb, tc = (t[face_vt[:, k]] for k in range(3))
-    e1, e2 = tb - ta, tc - ta
-    area_uv = 0.5 * float(np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).sum())
+    area_3d, area_uv = surface_and_uv_areas(positions_m, texcoords, face_v, face_vt)
     if not (area_uv > 0 and area_3d > 0):
         raise ScanFormatError("the UV layout (or the mesh) has no area; a bump map cannot be converted to normals "
                               "without it: give a tangent-space normal map instead")

@@ -12,7 +12,7 @@ import pytest
 
 from manifests.imageio import srgb_encode, write_exr, write_png
 from renderers.exchange.obj import read_obj, write_obj
-from renderers.mesh import sample_texture, vertex_tangents
+from renderers.mesh import sample_texture, surface_and_uv_areas, vertex_tangents
 from renderers.scan import (
     MaterialParams,
     Scan,
@@ -189,6 +189,17 @@ def test_uv_convention_v0_is_bottom_row() -> None:
     out = sample_texture(img, np.array([[0.5, 0.95], [0.5, 0.05]]), wrap=False)
     np.testing.assert_allclose(out[0], (1, 0, 0))
     np.testing.assert_allclose(out[1], (0, 0, 1))
+
+
+def test_surface_and_uv_areas_of_a_rotated_rectangle() -> None:
+    """A 0.2 x 0.3 m rectangle (two triangles, rotated out of every axis plane) mapped onto the UV square's lower
+    half: 0.06 m² and 0.5 UV units², whatever the rotation; the (F, 3) corner indices may differ between spaces."""
+    rot = np.linalg.qr(np.random.default_rng(7).standard_normal((3, 3)))[0]
+    pos = np.array([[0.0, 0.0, 0.0], [0.2, 0.0, 0.0], [0.2, 0.3, 0.0], [0.0, 0.3, 0.0]]) @ rot.T
+    uv = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 0.5], [0.0, 0.5], [9.0, 9.0]])
+    face_v = np.array([[0, 1, 2], [0, 2, 3]])
+    area_3d, area_uv = surface_and_uv_areas(pos, uv[::-1], face_v, 4 - face_v)  # uv reversed, indices remapped
+    assert area_3d == pytest.approx(0.06, rel=1e-12) and area_uv == pytest.approx(0.5, rel=1e-12)
 
 
 def test_tangents_follow_u_and_bitangent_v(tmp_path: Path) -> None:
