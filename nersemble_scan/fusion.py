@@ -24,7 +24,9 @@ jaw line). So samples closer than ``silhouette_margin_px`` (4 px) to an edge are
 the edge is up to 1 px from it and its footprint reaches it (d < 2), the bilinear footprint adds up to √2 px, and
 half a pixel is left for calibration and geometry error. Texels seen only that close to an edge are not covered
 (``coverage.png`` 0, filled by the dilation): at 192 px images that is ≈ 12 % of the texels the layout covers, at
-2200 x 3208 / 2 0.2 %.
+2200 x 3208 / 2 0.2 %. The margin is in the pixels of the views given (the ramp, a fraction of their height, is not): a view box-downsampled by
+``f`` (the release's analysis prefilter, ``release.analysis_view_factor``) drops samples within ``f`` x 4 pixels of
+the image it came from — a stated choice, docs/nersemble_scan.md "The analysis views prefiltered".
 """
 
 from __future__ import annotations
@@ -50,7 +52,9 @@ class FusionConfig:
     min_cos: float = 0.15
     angle_power: float = 2.0
     silhouette_ramp_frac: float = 0.02
-    silhouette_margin_px: float = 4.0  # samples closer to a silhouette edge are mixed pixels: dropped
+    # samples closer to a silhouette edge are mixed pixels: dropped. In the pixels of the views fused: the release's
+    # prefiltered analysis views (box-downsampled f x) drop f x 4 px of the views as captured (module docstring)
+    silhouette_margin_px: float = 4.0
     mask_floor: float = 0.2
     inlier_rel: float = 0.12
     inlier_abs: float = 0.01
