@@ -116,6 +116,20 @@ def texel_surface(vertices_m: np.ndarray, faces: np.ndarray, uvs: np.ndarray, no
 
 
 @dataclass(frozen=True)
+class SilhouetteMap:
+    """One view's :func:`silhouette_distance_px` map ``distance_px`` (h, w) float32 at the ray-cast size, with what
+    it was cast for: the view's ``serial``, ``K`` (3, 3) and ``world_to_camera`` (4, 4) and its image size
+    ``image_wh_px`` (width, height). A fusion given the map checks them against its view (another view, pose or
+    image scale, e.g. a box-downsampled copy, is refused); the mesh is not recorded (the caller's raycaster)."""
+
+    serial: str
+    K: np.ndarray
+    world_to_camera: np.ndarray
+    image_wh_px: tuple[int, int]
+    distance_px: np.ndarray
+
+
+@dataclass(frozen=True)
 class ViewSamples:
     """Per-view samples of the texels: ``values`` (V, M, 3) float32, ``weights`` (V, M) float32 (0 = unusable),
     ``aux`` (V, M) float32 samples of the views' extra channel (NaN where a view has none); ``silhouettes`` the
@@ -125,7 +139,7 @@ class ViewSamples:
     values: np.ndarray
     weights: np.ndarray
     aux: np.ndarray
-    silhouettes: tuple[np.ndarray, ...]
+    silhouettes: tuple[SilhouetteMap, ...]
 
 
 def silhouette_distance_px(raycaster: Raycaster, K: np.ndarray, world_to_camera: np.ndarray, width: int, height: int,
@@ -151,22 +165,30 @@ def silhouette_size_px(width: int, height: int, max_height_px: int) -> tuple[int
     return max(1, int(round(width * scale))), max(1, int(round(height * scale)))
 
 
-def view_silhouettes(views: list[View], raycaster: Raycaster, config: FusionConfig) -> tuple[np.ndarray, ...]:
-    """Every view's :func:`silhouette_distance_px` map (one ray cast per view): cast once, shared by every fusion of
-    these views with this ``config.silhouette_max_height_px`` (:func:`fuse`, :func:`fuse_texture`)."""
-    return tuple(silhouette_distance_px(raycaster, v.K, v.world_to_camera, v.image.shape[1], v.image.shape[0],
-                                        config.silhouette_max_height_px) for v in views)  # fmt: skip
+def view_silhouettes(views: list[View], raycaster: Raycaster, config: FusionConfig) -> tuple[SilhouetteMap, ...]:
+    """Every view's :func:`silhouette_distance_px` map (one ray cast per view) with the camera it was cast for: cast
+    once, shared by every fusion of these views with this ``config.silhouette_max_height_px`` (:func:`fuse`,
+    :func:`fuse_texture`)."""
+    return tuple(SilhouetteMap(v.serial, v.K, v.world_to_camera, (v.image.shape[1], v.image.shape[0]),
+                               silhouette_distance_px(raycaster, v.K, v.world_to_camera, v.image.shape[1],
+                                                      v.image.shape[0], config.silhouette_max_height_px))
+                 for v in views)  # fmt: skip
 
 
-def _checked_silhouettes(views: list[View], silhouettes: tuple[np.ndarray, ...], config: FusionConfig) -> None:
-    """Raise unless ``silhouettes`` are one map per view at the size :func:`view_silhouettes` casts them for
-    ``config``."""
+def _checked_silhouettes(views: list[View], silhouettes: tuple[SilhouetteMap, ...], config: FusionConfig) -> None:
+    """Raise unless ``silhouettes`` are one map per view, cast for that view (serial, K, pose, image size) at the
+    size :func:`view_silhouettes` casts them for ``config``."""
     if len(silhouettes) != len(views):
         raise ValueError(f"{len(silhouettes)} silhouette maps for {len(views)} views")
     for v, sil in zip(views, silhouettes, strict=True):
-        w, h = silhouette_size_px(v.image.shape[1], v.image.shape[0], config.silhouette_max_height_px)
-        if sil.shape != (h, w):
-            raise ValueError(f"view {v.serial}: silhouette map {sil.shape}, expected {(h, w)} (another "
+        wh = (v.image.shape[1], v.image.shape[0])
+        same_camera = np.array_equal(sil.K, v.K) and np.array_equal(sil.world_to_camera, v.world_to_camera)
+        if sil.serial != v.serial or sil.image_wh_px != wh or not same_camera:
+            raise ValueError(f"view {v.serial} ({wh[0]} x {wh[1]}): silhouette map cast for view {sil.serial} "
+                             f"({sil.image_wh_px[0]} x {sil.image_wh_px[1]}) or another K / pose")  # fmt: skip
+        w, h = silhouette_size_px(wh[0], wh[1], config.silhouette_max_height_px)
+        if sil.distance_px.shape != (h, w):
+            raise ValueError(f"view {v.serial}: silhouette map {sil.distance_px.shape}, expected {(h, w)} (another "
                              "silhouette_max_height_px or other views?)")  # fmt: skip
 
 
@@ -224,7 +246,7 @@ def _sample_view(points_m: np.ndarray, normals: np.ndarray, view: View, sil: np.
 
 
 def sample_views(surface: TexelSurface, views: list[View], raycaster: Raycaster, config: FusionConfig,
-                 silhouettes: tuple[np.ndarray, ...] | None = None) -> ViewSamples:
+                 silhouettes: tuple[SilhouetteMap, ...] | None = None) -> ViewSamples:
     """Project every texel into every view: values and weights (see the module docstring); ``silhouettes`` from
     :func:`view_silhouettes` (cast here when not given)."""
     sils = view_silhouettes(views, raycaster, config) if silhouettes is None else silhouettes
@@ -232,7 +254,7 @@ def sample_views(surface: TexelSurface, views: list[View], raycaster: Raycaster,
     return _project(surface.points_m, surface.normals, views, sils, raycaster, config, progress=len(views) >= 4)
 
 
-def _project(points_m: np.ndarray, normals: np.ndarray, views: list[View], silhouettes: tuple[np.ndarray, ...],
+def _project(points_m: np.ndarray, normals: np.ndarray, views: list[View], silhouettes: tuple[SilhouetteMap, ...],
              raycaster: Raycaster, config: FusionConfig, progress: bool = False) -> ViewSamples:
     """Every view's samples of the texels given (points/normals (M, 3)), scattered into (V, M) arrays."""
     from tqdm import tqdm
@@ -242,7 +264,7 @@ def _project(points_m: np.ndarray, normals: np.ndarray, views: list[View], silho
     weights = np.zeros((len(views), m), np.float32)
     aux = np.full((len(views), m), np.nan, np.float32)
     for i, view in enumerate(tqdm(views, desc="project views", unit="view", leave=False, disable=not progress)):
-        idx, vals, wts, a = _sample_view(points_m, normals, view, silhouettes[i], raycaster, config)
+        idx, vals, wts, a = _sample_view(points_m, normals, view, silhouettes[i].distance_px, raycaster, config)
         values[i, idx], weights[i, idx] = vals, wts
         if a is not None:
             aux[i, idx] = a
@@ -361,7 +383,7 @@ def combine(samples: ViewSamples, surface: TexelSurface, config: FusionConfig) -
 
 def fuse(vertices_m: np.ndarray, faces: np.ndarray, uvs: np.ndarray, normals: np.ndarray, views: list[View],
          config: FusionConfig | None = None, raycaster: Raycaster | None = None,
-         silhouettes: tuple[np.ndarray, ...] | None = None) -> FusionResult:
+         silhouettes: tuple[SilhouetteMap, ...] | None = None) -> FusionResult:
     """Fuse the views into an N x N UV texture (N = ``config.texture_size_px``); mesh in the cameras' world frame;
     ``silhouettes`` from :func:`view_silhouettes` (cast here when not given; ``result.samples.silhouettes`` holds
     the maps used, for :func:`fuse_texture` of the same views)."""
@@ -373,7 +395,7 @@ def fuse(vertices_m: np.ndarray, faces: np.ndarray, uvs: np.ndarray, normals: np
 
 def fuse_texture(vertices_m: np.ndarray, faces: np.ndarray, uvs: np.ndarray, normals: np.ndarray, views: list[View],
                  config: FusionConfig, raycaster: Raycaster, chunk_texels: int = 1 << 18,
-                 silhouettes: tuple[np.ndarray, ...] | None = None) -> TextureFusion:
+                 silhouettes: tuple[SilhouetteMap, ...] | None = None) -> TextureFusion:
     """The fusion of :func:`fuse` (the same projection, weights and robust combination: the same code) at
     ``config.texture_size_px``, streamed: the texels go through in chunks of ``chunk_texels``, each projected into
     every view and combined at once, so memory holds one chunk's (V, chunk, 3) samples instead of every view's

@@ -179,6 +179,13 @@ def test_silhouettes_are_cast_once_per_view_and_shared(head, monkeypatch):
     with pytest.raises(ValueError, match="silhouette map"):  # maps cast for another size are refused
         fuse_texture(head.vertices_m, head.faces, head.uvs, head.vertex_normals, views, replace(cfg,
                      silhouette_max_height_px=64), rc, silhouettes=coarse.samples.silhouettes)  # fmt: skip
+    # maps cast for other views (order, pose, or a box-downsampled copy: another K and size) are refused
+    sils = coarse.samples.silhouettes
+    moved = [replace(views[0], world_to_camera=views[1].world_to_camera), *views[1:]]
+    half = [replace(v, image=v.image[::2, ::2], K=np.diag([0.5, 0.5, 1.0]) @ v.K) for v in views]
+    for others, maps in ((views, sils[::-1]), (moved, sils), (half, sils), (views[:2], sils[:1] * 2)):
+        with pytest.raises(ValueError, match="cast for view"):
+            fuse_texture(head.vertices_m, head.faces, head.uvs, head.vertex_normals, others, cfg, rc, silhouettes=maps)
 
 
 def test_a_silhouette_map_cast_smaller_reads_the_full_size_distances(head):
@@ -192,7 +199,7 @@ def test_a_silhouette_map_cast_smaller_reads_the_full_size_distances(head):
     full = silhouette_distance_px(rc, view.K, view.world_to_camera, 96, 96, 96, depth_jump_m=1.0)
     half = silhouette_distance_px(rc, view.K, view.world_to_camera, 96, 96, 48, depth_jump_m=1.0)
     assert full.shape == (96, 96) and half.shape == (48, 48)
-    assert view_silhouettes([view], rc, FusionConfig(silhouette_max_height_px=48))[0].shape == (48, 48)
+    assert view_silhouettes([view], rc, FusionConfig(silhouette_max_height_px=48))[0].distance_px.shape == (48, 48)
     ys, xs = np.nonzero(full > 6.0)  # well inside the silhouette (the edge itself moves with the cast's pixels)
     assert len(ys) > 500 and full.max() > 15.0
     got = sample_scaled(half, np.stack([xs + 0.5, ys + 0.5], axis=1), 96, 96)
