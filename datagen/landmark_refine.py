@@ -20,8 +20,9 @@ following the 300-W definitions:
   edge is where the score is halfway. The mouth corners lie on the lips' dark line, extrapolated straight to
   the end from the stretch before it (:func:`_line_at_end`) and taken at the end found (not at the extreme
   pixels' column: on views from above the line rises toward the corners, which came out 0.2-0.6 px low), the
-  line's rows found to a fraction of a pixel (:func:`_valley`) in a band that follows the line's bend; a pointed mouth end (the lip outlines meeting at an angle) is where the outlines meet,
-  extrapolated from the columns where the lips are wide (:func:`_end_from_contours`). An eye corner lies on
+  line's rows found to a fraction of a pixel (:func:`_valley`) in a band that follows the line's bend; a
+  pointed mouth end (the lip outlines meeting at an angle) is where the outlines meet, extrapolated from the
+  columns where the lips are wide (:func:`_end_from_contours`). An eye corner lies on
   the region's midline extrapolated to the end (:func:`_midline_at_end`), and the eye's axis is the line
   through its corners (iterated from the region's principal axis): the mean of a blunt end's extreme pixels
   follows a tilted axis and tilts it further (0.9 px off across on seed 4). A brow's region is first cut where
@@ -607,13 +608,15 @@ def _dark_line(
     s) or None. The band is centred first on the corners' line (``corner_s``), then on a parabola fitted to
     that first line: on a turned or pitched view the line bends by more than the band toward an end (4-5 px
     at the near corner of the yawed fine views), and a band about a straight line cut it off there, so the
-    darkest pixels of the last columns were the band's edge and the corner came out low."""
+    darkest pixels of the last columns were the band's edge and the corner came out low. Where fewer than 3
+    columns have 3 pixels in the parabola's band the first line stands (None only if the first pass fails)."""
     rgb = np.asarray(image, np.float32)
     lum = rgb[..., :3] @ np.array([0.2126, 0.7152, 0.0722], np.float32)
     ij = np.floor(region).astype(np.int64)
     val = lum[ij[:, 1], ij[:, 0]]
     cols = np.arange(np.floor(t.min()), np.ceil(t.max()) + 1.0)
     centre = np.full(cols.shape, float(corner_s))
+    line: tuple[list[float], list[float]] | None = None
     for _ in range(2):
         ts, ss = [], []
         for tc, sc0 in zip(cols, centre, strict=True):
@@ -624,11 +627,14 @@ def _dark_line(
             k = int(np.argmin(vc))
             ts.append(tc)
             ss.append(_valley(sc, vc, float(sc[k])))
-        if len(ts) < 3:
-            return None
+        if len(ts) < 3:  # the first pass: no line; the second: the first pass's line stands
+            break
+        line = (ts, ss)
         centre = np.polyval(np.polyfit(ts, ss, 2), cols)
-    ss_arr = np.convolve(np.pad(np.array(ss), 1, mode="edge"), np.ones(3) / 3.0, mode="valid")
-    return np.array(ts), ss_arr
+    if line is None:
+        return None
+    ss_arr = np.convolve(np.pad(np.array(line[1]), 1, mode="edge"), np.ones(3) / 3.0, mode="valid")
+    return np.array(line[0]), ss_arr
 
 
 def _line_at_end(line: tuple[np.ndarray, np.ndarray], te: float, sign: float, reach: float) -> float:

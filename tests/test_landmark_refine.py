@@ -207,3 +207,144 @@ def test_mouth_corners_at_the_commissures_of_a_blurred_mouth(monkeypatch):
     t[[48, 54]] = [MOUTH_C + (0.3 - MOUTH_HW, 0.2), MOUTH_C + (0.3 + MOUTH_HW, 0.2)]
     ref, _ = refine_landmarks(face, _biased(t, 0))
     assert min(t[48, 0] - ref[48, 0], ref[54, 0] - t[54, 0]) < -0.4
+
+
+def _eyes_with_irises(
+    img: np.ndarray, centre_off: tuple[float, float], tilt_deg: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(``img`` with its eyes redrawn about their centres + ``centre_off``, tilted by ``tilt_deg``, each split by
+    an iris of the skin's own colour wider than the opening (a dark iris on dark skin), 4×4 samples per pixel,
+    blurred by 0.7 px; the drawn corners (4, 2): 36, 39, 42, 45)."""
+    import cv2
+
+    sub = (np.arange(4) + 0.5) / 4
+    yy = (np.arange(H)[:, None] + sub[None]).reshape(-1)[:, None]
+    xx = (np.arange(W)[:, None] + sub[None]).reshape(-1)[None]
+    a = np.radians(tilt_deg)
+    colour = img.astype(np.float64).repeat(4, 0).repeat(4, 1)
+    corners = []
+    for cx, cy in EYES:
+        cx, cy = cx + centre_off[0], cy + centre_off[1]
+        du = (xx - cx) * np.cos(a) + (yy - cy) * np.sin(a)
+        dv = -(xx - cx) * np.sin(a) + (yy - cy) * np.cos(a)
+        opening = (du / EYE_HW) ** 2 + (dv / EYE_HH) ** 2 < 1
+        colour[opening] = SCLERA
+        colour[opening & (np.hypot(xx - cx, yy - cy) < EYE_HH + 1.5)] = SKIN
+        end = EYE_HW * np.array([np.cos(a), np.sin(a)])
+        corners += [np.array([cx, cy]) - end, np.array([cx, cy]) + end]
+    out = colour.reshape(H, 4, W, 4, 3).mean(axis=(1, 3))
+    return cv2.GaussianBlur(out.astype(np.float32), (0, 0), 0.7), np.array(corners)
+
+
+def test_eye_corners_of_an_opening_split_by_a_skin_coloured_iris():
+    """The sclera on both sides of an iris of the skin's colour are two regions; the opening is their convex hull,
+    its corners on its midline with the eye's axis through them (axis_from_ends). Without the hull the region is
+    half an eye, its extent is refused and the detection (1-4 px off) stays."""
+    import dataclasses
+
+    import datagen.landmark_refine as lr
+
+    img, truth = _face()
+    corner_ids = [36, 39, 42, 45]
+    no_hull = tuple(dataclasses.replace(f, convex=False) if f.convex else f for f in lr.FEATURES)
+    for k, (off, tilt, bound_px) in enumerate(
+        (((0.3, 0.2), 0.0, 0.5), ((-0.35, 0.45), 6.0, 2.0), ((0.1, -0.3), -8.0, 2.0))
+    ):
+        face, corners = _eyes_with_irises(img, off, tilt)
+        t = truth.copy()
+        t[corner_ids] = corners
+        det = _biased(t, k)
+        ref, moved = refine_landmarks(face, det)
+        err = np.linalg.norm(ref[corner_ids] - corners, axis=1)
+        err_det = np.linalg.norm(det[corner_ids] - corners, axis=1)
+        # level eyes measured 0.14-0.37 px; tilted ones 0.5-1.3 px, off across the axis (the corners' line
+        # turns less than the drawn eye; a plain ellipse does the same, the iris is not the cause)
+        assert moved[36:48].all() and err.max() <= bound_px, (tilt, np.round(err, 2))
+        assert err.mean() < 0.6 * err_det.mean(), (tilt, np.round(err, 2), np.round(err_det, 2))
+        if k == 0:
+            ref_nh, moved_nh = refine_landmarks(face, det, features=no_hull)
+            err_nh = np.linalg.norm(ref_nh[corner_ids] - corners, axis=1)
+            assert not moved_nh[36:48].any() or err_nh.max() > bound_px, np.round(err_nh, 2)
+
+
+def _lip_line_image(bend_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(image, region pixel centres (N, 2), t, s) of lips whose dark line rises ``bend_px`` from the middle to
+    the ends as a parabola (s = bend_px (t / MOUTH_HW)², s up), the lips darkening toward the line."""
+    cx, cy = MOUTH_C
+    img = np.ones((H, W, 3), np.float32) * SKIN.astype(np.float32)
+    x = np.arange(int(cx - MOUTH_HW), int(cx + MOUTH_HW))
+    y = np.arange(int(cy - MOUTH_HH - 4), int(cy + MOUTH_HH))
+    xx, yy = np.meshgrid(x + 0.5, y + 0.5)
+    t, s = (xx - cx).ravel(), (cy - yy).ravel()
+    line_s = bend_px * (t / MOUTH_HW) ** 2
+    shade = 0.3 + 0.7 * np.clip(np.abs(s - line_s) / 6.0, 0.0, 1.0)  # darkest on the line, a 1-px valley
+    img[yy.astype(int).ravel(), xx.astype(int).ravel()] = LIP * shade[:, None]
+    return img, np.stack([xx.ravel(), yy.ravel()], 1), t, s
+
+
+def test_lip_line_found_where_it_bends_out_of_a_fixed_band():
+    from datagen.landmark_refine import _dark_line
+
+    bend, band = 7.0, 3.5
+    img, region, t, s = _lip_line_image(bend)
+    line = _dark_line(img, region, t, s, 0.0, band)
+    assert line is not None
+    ts, ss = line
+    truth = bend * (ts / MOUTH_HW) ** 2
+    ends = np.abs(ts) >= MOUTH_HW - 2
+    # out of reach of a band about the corners' line there: its pixels lie within ``band``, a valley's vertex
+    # within 1 px of its darkest pixel
+    assert truth[ends].min() > band + 1.0 + 1.0
+    assert np.abs(ss - truth).max() <= 0.5, np.round(ss - truth, 2)  # measured 0.37 px
+
+
+def test_lip_line_of_the_first_pass_stands_when_the_second_finds_too_few_columns():
+    """Two rows of region pixels, at s = -1.5 and +1.5, the darker at +1.5: the first pass (band 2 about 0) finds
+    the line at +1.5 in every column; the band about that holds one row (2 pixels a column), too few: the first
+    pass's line is kept, not lost."""
+    from datagen.landmark_refine import _dark_line
+
+    img, region, t, s = _lip_line_image(0.0)
+    rows = np.isin(np.round(s, 1), [-1.5, 1.5])
+    region, t, s = region[rows], t[rows], s[rows]
+    img = img.copy()
+    ij = np.floor(region).astype(int)
+    img[ij[:, 1], ij[:, 0]] = (LIP * np.where(s > 0, 0.3, 0.8)[:, None]).astype(np.float32)
+    line = _dark_line(img, region, t, s, 0.0, 2.0)
+    assert line is not None
+    assert np.allclose(line[1], s.max()), np.unique(np.round(line[1], 2))
+
+
+def _lid_points(offsets_m: dict[int, float]) -> np.ndarray:
+    """(68, 3) points whose eyes lie level in the face's frame (+Y up, +Z front), the lids parabolas in x for y
+    and z through the corners; lid points at a third and two thirds from corner to corner, each moved along its
+    lid by ``offsets_m`` in x."""
+    p = np.zeros((68, 3))
+    p[:, 1] = np.linspace(0.05, -0.08, 68)  # the rest of the face: below and above, not on the eyes' line
+    for lids, cx in ((((36, 37, 38, 39), (36, 41, 40, 39)), -0.032), (((42, 43, 44, 45), (42, 47, 46, 45)), 0.032)):
+        for lid, sign in zip(lids, (1.0, -1.0), strict=True):
+            for k, i in enumerate(lid):
+                x = cx - 0.015 + 0.01 * k + offsets_m.get(i, 0.0)
+                d = ((x - cx) / 0.015) ** 2
+                p[i] = [x, sign * 0.006 * (1 - d), 0.003 * (1 - d)]
+    return p
+
+
+def test_refine_eyelids_spaces_lid_points_and_keeps_missing_or_far_ones():
+    from datagen.scan_landmarks import EYELID_MAX_MOVE_EYES, refine_eyelids
+
+    eyes_m = 0.064
+    cap = EYELID_MAX_MOVE_EYES * eyes_m
+    truth = _lid_points({})
+    # both eyes alike (their centres stay level: the face's frame is the points'); 38 and 44 beyond the cap
+    off = {37: 0.4 * cap, 40: -0.6 * cap, 38: 1.5 * cap, 43: 0.4 * cap, 46: -0.6 * cap, 44: 1.5 * cap}
+    p = _lid_points(off)
+    out = refine_eyelids(p)
+    near = [37, 40, 43, 46]
+    assert np.allclose(out[near], truth[near], atol=1e-9)  # onto the lid at the thirds
+    assert np.array_equal(out[[38, 44]], p[[38, 44]])  # a move beyond the cap is not made
+    untouched = [i for i in range(68) if i not in near]
+    assert np.allclose(out[untouched], p[untouched], atol=1e-12)
+    missing = p.copy()
+    missing[41] = np.nan
+    assert np.array_equal(refine_eyelids(missing), missing, equal_nan=True)
