@@ -3,23 +3,24 @@ without the refinement on the render (datagen.landmark_refine) and on the geomet
 refine_lower_nose), and the per-landmark 2D bias of the detections in the frontal fine view.
 
 Procedural heads (renderers.synth_scan), landmarks withheld. Reference: the heads' designed landmarks on their
-triangles, not snapped to vertices (``landmarks68_surface``, = ``Scan.landmarks68_m``). The fine views are
-rendered and detected once per head; "raw" combines the detections as they are, "colour" after
-``refine_views`` only, "refined" also after ``refine_geometry`` (``refine_eyelids``, ``refine_nose``, ``refine_lower_nose``: what ``find_landmarks``
-does by default); a summary of the inner landmarks per seed (refined, on the surface) closes the output. Each is reported two ways:
-"surface", the combined points put on the mesh (``snap_to_surface``, what scan.json ``landmarks68_surface``
-now stores) against the designed points, and "vertex", the nearest vertex (``snap_to_vertices``, all that
-``landmarks68`` alone could store) against the designed points' own vertices (the snapped-vs-snapped figure of
-the format before ``landmarks68_surface``). Also printed: the FFHQ crop shift at 512² (as
-tests/test_scan_import_landmarks.py measures it) for both, what vertex ids alone cost the designed landmarks,
-and the surface shift with the eyes' or the mouth corners' points replaced by the truth (which feature the
-remaining shift comes from), with the 3D errors of the points the crop uses (the eye means, 48 and 54). With ``--tilt DEG`` the heads are posed in the scan's frame instead (untilted, then pitched, turned and rolled by
-±DEG, ``datagen.head_pose.rotation_xyz`` about the origin; truth posed alike) and ``find_landmarks`` runs as it is
-("after") and without its second pass in the face's frame (``repose_deg`` inf, "before"); each case prints both
-and the pose the first pass estimated. With ``--orientation`` each posed head is also turned into a user form's
-axes (Z up, face toward -Y) and only ``find_orientation`` (what ``datagen scan import`` runs) is checked: it must give the axis turn back.
-Prints figures; no assertion. Run: .venv/bin/python bench/bench_landmark_accuracy.py [--seeds 0 1] [--bias]
-[--texture 256 512] [--tilt 10 [--orientation]] (several textures: every seed at each, one run)
+triangles, not snapped to vertices (``landmarks68_surface``, = ``Scan.landmarks68_m``). The fine views are rendered
+and detected once per head; "raw" combines the detections as they are, "colour" after ``refine_views`` only,
+"refined" also after ``refine_geometry`` (``refine_eyelids``, ``refine_nose``, ``refine_lower_nose``: what
+``find_landmarks`` does by default); a summary of the inner landmarks per seed (refined, on the surface) closes the
+output. Each is reported two ways: "surface", the combined points put on the mesh (``snap_to_surface``, what
+scan.json ``landmarks68_surface`` now stores) against the designed points, and "vertex", the nearest vertex
+(``snap_to_vertices``, all that ``landmarks68`` alone could store) against the designed points' own vertices (the
+snapped-vs-snapped figure of the format before ``landmarks68_surface``). Also printed: the FFHQ crop shift at 512²
+(as tests/test_scan_import_landmarks.py measures it) for both, what vertex ids alone cost the designed landmarks,
+and the surface shift with the eyes' or the mouth corners' points replaced by the truth (which feature the remaining
+shift comes from), with the 3D errors of the points the crop uses (the eye means, 48 and 54). With ``--tilt DEG``
+the heads are posed in the scan's frame instead (untilted, then pitched, turned and rolled by ±DEG,
+``datagen.head_pose.rotation_xyz`` about the origin; truth posed alike) and ``find_landmarks`` runs as it is
+("after") and without its second pass in the face's frame (``repose_deg`` inf, "before"); each case prints both and
+the pose the first pass estimated. With ``--orientation`` each posed head is also turned into a user form's axes (Z
+up, face toward -Y) and only ``find_orientation`` (what ``datagen scan import`` runs) is checked: it must give the
+axis turn back. Prints figures; no assertion. Run: .venv/bin/python bench/bench_landmark_accuracy.py [--seeds 0 1]
+[--bias] [--texture 256 512] [--tilt 10 [--orientation]] (several textures: every seed at each, one run)
 """
 
 from __future__ import annotations

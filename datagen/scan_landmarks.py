@@ -1083,7 +1083,8 @@ def _fine_pass(scan: Scan, proxy: Scan, face_points_m: np.ndarray, opt: Landmark
                where: str | None) -> FoundLandmarks:
     """Fine views framed on ``face_points_m``, detected, refined, combined, checked and snapped, in the scan's
     frame. The inner landmarks must all hit the mesh; a jaw contour point that hits it in no view (none where
-    it lies on its own side of the face's mid-plane and faces the camera) is NaN in ``combined_m`` (its ``vertex_ids`` entry -1): :func:`find_landmarks` refuses it unless a second pass finds it."""
+    it lies on its own side of the face's mid-plane and faces the camera) is NaN in ``combined_m`` (its
+    ``vertex_ids`` entry -1): :func:`find_landmarks` refuses it unless a second pass finds it."""
     views = fine_views(scan, face_points_m, opt, proxy)
     detections = [_detect(det, view) for view in views]
     if opt.refine and not geometry_only(proxy):  # colour regions need a texture
