@@ -518,13 +518,15 @@ def _midline_at_end(
     sign: float,
     reach: float,
 ) -> float:
-    """The region's midline at its end ``te``: the middle of each column's edges (:func:`_column_edges`), a
-    straight line fitted to them and extrapolated to the end. Where an end is blunt (an eye's corner seen at
-    pixel scale) its extreme pixels along a slightly tilted axis lie to one side of the midline, and a new
-    axis through them tilts further; the midline does not follow the axis. The band's mean where fewer than 3
-    columns have both edges."""
+    """The region's midline at its end ``te``: the middle of each column's edges (:func:`_column_edges`, at the
+    score's half level, where the blurred edge is), a straight line fitted to them and extrapolated to the end.
+    Where an end is blunt (an eye's corner seen at pixel scale) its extreme pixels along a slightly tilted axis
+    lie to one side of the midline, and a new axis through them tilts further; the midline does not follow the
+    axis. The band's mean where fewer than 3 columns have both edges. (At Otsu's threshold, nearer the sclera's
+    score, an eye's outer pixels near its corner were already below it: one column of five had both edges, the
+    band's mean was taken and the corners' line turned 0.5-0.7° less than a drawn eye tilted 6° / -8°.)"""
     t, s = ax.t, ax.s
-    edges = _column_edges(score, ax, te, sign, reach)
+    edges = _column_edges(score, ax, te, sign, reach, score.half)
     if len(edges) < 3:
         return float(s[np.abs(t - te) <= END_BAND_PX].mean())
     slope, icept = np.polyfit(edges[:, 0], 0.5 * (edges[:, 1] + edges[:, 2]), 1)

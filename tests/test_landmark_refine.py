@@ -252,7 +252,7 @@ def test_eye_corners_of_an_opening_split_by_a_skin_coloured_iris():
     corner_ids = [36, 39, 42, 45]
     no_hull = tuple(dataclasses.replace(f, convex=False) if f.convex else f for f in lr.FEATURES)
     for k, (off, tilt, bound_px) in enumerate(
-        (((0.3, 0.2), 0.0, 0.5), ((-0.35, 0.45), 6.0, 0.5), ((0.1, -0.3), -8.0, 0.5))
+        (((0.3, 0.2), 0.0, 0.25), ((-0.35, 0.45), 6.0, 0.25), ((0.1, -0.3), -8.0, 0.25))
     ):
         face, corners = _eyes_with_irises(img, off, tilt)
         t = truth.copy()
@@ -261,8 +261,9 @@ def test_eye_corners_of_an_opening_split_by_a_skin_coloured_iris():
         ref, moved = refine_landmarks(face, det)
         err = np.linalg.norm(ref[corner_ids] - corners, axis=1)
         err_det = np.linalg.norm(det[corner_ids] - corners, axis=1)
-        # measured 0.02-0.17 px level, 0.15-0.40 px tilted 6° / -8° (the plain principal axis: 0.9 / 0.55-0.7
-        # / 0.04-0.39). Before the drawing erased _face's level eyes the opening was their union with the
+        # measured 0.00-0.17 px level and tilted 6° / -8°; 0.02-0.40 px with the midline's edges at Otsu's
+        # threshold (the band's mean at the corner, see _midline_at_end); the plain principal axis 0.9 / 0.55-0.7
+        # / 0.04-0.39. Before the drawing erased _face's level eyes the opening was their union with the
         # tilted one, whose axis turns about half as far: 1.0-1.33 px off across the drawn eye's axis
         assert moved[36:48].all() and err.max() <= bound_px, (tilt, np.round(err, 2))
         assert err.mean() < 0.6 * err_det.mean(), (tilt, np.round(err, 2), np.round(err_det, 2))
