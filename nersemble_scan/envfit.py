@@ -65,6 +65,7 @@ from scipy.optimize import nnls
 from hdri.sphere import direction_to_uv, luminance, pixel_directions, pixel_solid_angles
 from nersemble_scan.raycast import Raycaster
 from nersemble_scan.shfit import AlbedoPrior, ConstantPrior, fit_residuals, solve_albedo
+from renderers.material import ggx_lobe
 
 log = logging.getLogger(__name__)
 
@@ -242,22 +243,10 @@ def frontal_irradiance(light: np.ndarray, dirs: np.ndarray, omega: np.ndarray) -
     return (np.maximum(dirs[:, 2], 0.0) * omega) @ light
 
 
-def ggx_reflectance(cos_i: np.ndarray, cos_o: np.ndarray, cos_h: np.ndarray, roughness: float) -> np.ndarray:
-    """``D(h) G1(i) G1(o) / (4 cos_i cos_o)`` per unit k_s: the renderers' lobe (GGX, separable Smith masking, alpha =
-    roughness², no Fresnel growth; the cosines clipped at 1e-4). Here rather than in specular.py, which builds on this
-    module (its ``ggx_lobe`` is the same function)."""
-    a2 = float(roughness) ** 4
-    d = a2 / (math.pi * (cos_h * cos_h * (a2 - 1.0) + 1.0) ** 2)
-    ci, co = np.clip(cos_i, 1e-4, 1.0), np.clip(cos_o, 1e-4, 1.0)
-    g = 4.0 / ((1.0 + np.sqrt(1.0 + a2 * (1.0 - ci * ci) / (ci * ci)))
-               * (1.0 + np.sqrt(1.0 + a2 * (1.0 - co * co) / (co * co))))
-    return d * g / (4.0 * np.maximum(cos_i, 1e-4) * np.maximum(cos_o, 1e-4))
-
-
 def view_lobes(points_m: np.ndarray, normals: np.ndarray, cam_centres: np.ndarray, dirs: np.ndarray,
                t_cells: np.ndarray, sun_w: np.ndarray | None, t_sun: np.ndarray | None, roughness: float):
-    """Per camera, the (M, J [+ 1]) specular kernel of the renderers' GGX lobe (:func:`ggx_reflectance`) against each
-    light cell (and, last, a unit sun) with the visibility of ``t_cells`` (M, J) / ``t_sun`` (M,) (``transfer``):
+    """Per camera, the (M, J [+ 1]) specular kernel of the renderers' GGX lobe (renderers/material.py's
+    :func:`ggx_lobe`) against each light cell (and, last, a unit sun) with the visibility of ``t_cells`` (M, J) / ``t_sun`` (M,) (``transfer``):
     ``S_v = kernel @ [cells; sun]`` per unit specular albedo (world-frame geometry and directions)."""
     f32 = np.float32
     cos_i = (normals @ dirs.T).astype(f32)  # float32: the (M, J) lobe per view is the stage's cost
@@ -269,10 +258,10 @@ def view_lobes(points_m: np.ndarray, normals: np.ndarray, cam_centres: np.ndarra
         cos_o = (normals * wo).sum(1)
         front = cos_o > 0
         cos_h = (cos_i + cos_o[:, None].astype(f32)) / np.sqrt(np.maximum(2.0 + 2.0 * (wo @ dirs.T), 1e-8)).astype(f32)
-        k = t32 * ggx_reflectance(cos_i, cos_o[:, None].astype(f32), cos_h, roughness) * front[:, None]
+        k = t32 * ggx_lobe(cos_i, cos_o[:, None].astype(f32), cos_h, roughness) * front[:, None]
         if sun_w is not None:
             cos_hs = (cos_is + cos_o) / np.sqrt(np.maximum(2.0 + 2.0 * (wo @ sun_w), 1e-8))
-            k = np.c_[k, (t_sun * ggx_reflectance(cos_is, cos_o, cos_hs, roughness) * front).astype(f32)]
+            k = np.c_[k, (t_sun * ggx_lobe(cos_is, cos_o, cos_hs, roughness) * front).astype(f32)]
         yield k
 
 

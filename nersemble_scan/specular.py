@@ -47,7 +47,7 @@ from scipy.ndimage import gaussian_filter
 from hdri.sphere import luminance, pixel_solid_angles
 from nersemble_scan.envfit import EnvFit, light_grid, transfer
 from nersemble_scan.raycast import Raycaster
-from renderers.material import smith_g1
+from renderers.material import ggx_lobe, smith_g1
 
 log = logging.getLogger(__name__)
 
@@ -92,13 +92,6 @@ class SpecularFit:
                 "roughness": float(self.roughness), "k_s_skin_median": float(self.k_s_skin_median),
                 "roughness_search_residual": {f"{r:.3f}": float(v) for r, v in sorted(self.search.items())},
                 "confidence_mean": float(self.confidence.mean()) if len(self.confidence) else 0.0}
-
-
-def ggx_lobe(cos_i: np.ndarray, cos_o: np.ndarray, cos_h: np.ndarray, roughness: float) -> np.ndarray:
-    """``D(h) G(i, o) / (4 cos_i cos_o)`` per unit k_s (the renderers' lobe, alpha = roughness²)."""
-    a2 = float(roughness) ** 4
-    d = a2 / (math.pi * (cos_h * cos_h * (a2 - 1.0) + 1.0) ** 2)
-    return d * smith_g1(cos_i, a2) * smith_g1(cos_o, a2) / (4.0 * np.maximum(cos_i, 1e-4) * np.maximum(cos_o, 1e-4))
 
 
 def sky_and_sun(efit: EnvFit, height_px: int) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:

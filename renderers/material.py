@@ -98,6 +98,16 @@ def smith_g1(cos_t: np.ndarray, a2: float | np.ndarray) -> np.ndarray:
     return 2.0 / (1.0 + np.sqrt(1.0 + a2 * (1.0 - c * c) / (c * c)))
 
 
+def ggx_lobe(cos_i: np.ndarray, cos_o: np.ndarray, cos_h: np.ndarray, roughness: float | np.ndarray) -> np.ndarray:
+    """``D(h) G1(i) G1(o) / (4 cos_i cos_o)`` per unit k_s: the GGX lobe above (alpha = roughness², separable Smith
+    masking :func:`smith_g1`, no Fresnel growth; the cosines clipped at 1e-4), ``roughness`` one value or an array
+    broadcasting with the cosines (a Python float keeps float32 cosines float32). Used by the scan half's light and
+    specular fits (nersemble_scan/envfit.py, specular.py) and the denoiser's highlight (renderers/denoise.py)."""
+    a2 = float(roughness) ** 4 if np.ndim(roughness) == 0 else np.asarray(roughness, np.float64) ** 4
+    d = a2 / (np.pi * (cos_h * cos_h * (a2 - 1.0) + 1.0) ** 2)
+    return d * smith_g1(cos_i, a2) * smith_g1(cos_o, a2) / (4.0 * np.maximum(cos_i, 1e-4) * np.maximum(cos_o, 1e-4))
+
+
 def bake_normal_strength(normal_map: np.ndarray, strength: float) -> np.ndarray:
     """Tangent-space ``normal_map`` (H, W, 3) in [-1, 1] → unit normals with ``strength`` applied."""
     n = np.asarray(normal_map, np.float32)
