@@ -108,7 +108,8 @@ def cmd_build(args) -> int:
 
     cfg = BuildConfig(texture_size_px=args.texture_size, output_size_px=args.map_size, delighter=args.delighter,
                       analysis_size_px=args.analysis_size,
-                      delighter_path=args.delighter_path, light_fit=args.light_fit, white_level=args.white_level,
+                      delighter_path=args.delighter_path, light_fit=args.light_fit,
+                      light_reflection=args.light_reflection, white_level=args.white_level,
                       clean=args.clean, fusion=FusionConfig(texture_size_px=args.texture_size),
                       min_views=args.min_views, texture_format=args.texture_format, specular=args.specular,
                       normals=args.normals, landmark_detector=None if args.detector in ("none", "") else args.detector)
@@ -204,6 +205,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--delighter-path", help="predictions folder (folder) or model file (torchscript; trusted only)")
     p.add_argument("--light-fit", default="env", choices=("env", "sh", "none"),
                    help="env: visibility-aware equirect light (default); sh: order-2 SH, no shadows; none")
+    p.add_argument("--light-reflection", action=argparse.BooleanOptionalAction, default=False,
+                   help="with --light-fit env: model the views' specular (GGX) reflection while fitting the light, so "
+                   "the sky mirrored by a dark or shiny face is not taken for sky light (seed 1 of the bench: sun "
+                   "share 0.64 -> 0.68 of 0.76 true); slower light fit (~3x). Off by default: it relit one bench "
+                   "subject worse (docs/nersemble_scan.md)")
     p.add_argument("--specular", default="estimate", choices=("estimate", "none"),
                    help="estimate: specular albedo map + roughness from the views under the fitted light (default; "
                    "with --light-fit env, else the default map); none: the default map (k_s 0.028, roughness 0.35)")

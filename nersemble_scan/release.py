@@ -100,6 +100,10 @@ class BuildConfig:
     delighter: str = "none"
     delighter_path: str | None = None
     light_fit: str = "env"  # "env" (visibility-aware equirect), "sh" (order-2 SH, no visibility) or "none"
+    # with light_fit env: model the views' GGX reflection in the light fit (envfit.py step 5; the cameras and every
+    # sample's weight passed), so a dark subject's reflected sky is not read as sky light. Off by default: seed 2 of
+    # the v2 sunrise bench relit worse with it (docs/nersemble_scan.md, "The views' reflection in the light fit")
+    light_reflection: bool = False
     white_level: float = 1.0
     clean: str = "auto"
     landmark_detector: str | None = "mediapipe"  # for meshes without <pid>.landmarks.json; None = no landmarks
@@ -456,6 +460,12 @@ def fuse_fine(fv: FusedViews, geo: SubjectGeometry, lms: Landmarks, cfg: BuildCo
     return replace(fv, fine=fine, fine_skin_uv=fine_skin, source_views=None)
 
 
+def camera_centres(fv: FusedViews) -> np.ndarray:
+    """(V, 3) world-frame camera centres in the order of the fusion's samples (``fused.samples.serials``)."""
+    by_serial = {v.serial: camera_centre(v.world_to_camera) for v in fv.views}
+    return np.stack([by_serial[serial] for serial in fv.fused.samples.serials])
+
+
 def fit_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, cfg: BuildConfig) -> LightFit:
     """The global light (``cfg.light_fit``: env, sh or none) and the Lambertian albedo under it."""
     fused, skin_m, to_scan = fv.fused, fv.skin_m, frame.world_to_scan
@@ -470,8 +480,12 @@ def fit_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, cfg: Build
         # the light fit sees the whole covered head: the landmark skin mask is the inner face, and without the sides,
         # the top and the jaw line the light from behind and below is extrapolated (docs/nersemble_scan.md, step 5)
         env_w = fused.weight_sum[s.rows, s.cols] * np.where(skin_m > 0.5, 1.0, env_cfg.outside_skin_weight)
+        centres = sample_w = None
+        if cfg.light_reflection:  # the views' reflection modelled: their centres in the samples' order
+            centres, sample_w = camera_centres(fv), fused.samples.weights
         efit = fit_env_albedo(geo.rc, s.points_m, s.normals, to_scan[:3, :3], fused.texture[s.rows, s.cols], env_w,
-                              fused.samples.values, fused.inlier_weights, env_cfg)
+                              fused.samples.values, fused.inlier_weights, env_cfg, cam_centres=centres,
+                              sample_weights=sample_w)
         light.update(efit.to_json())
         key = efit.sun_direction if efit.sun_direction is not None else key_direction(efit.light)
         light["key_light_scan"] = [float(x) for x in key]
@@ -517,8 +531,7 @@ def estimate_specular(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf
     if cfg.specular != "estimate" or lf.efit is None or lf.env_cfg is None:
         return SpecularResult(None, lf.albedo_m)
     fused, efit, s = fv.fused, lf.efit, fv.fused.surface
-    by_serial = {v.serial: camera_centre(v.world_to_camera) for v in fv.views}
-    centres = np.stack([by_serial[serial] for serial in fused.samples.serials])
+    centres = camera_centres(fv)
     focal = {v.serial: 0.5 * float(v.K[0, 0] + v.K[1, 1]) for v in fv.views}
     focal_px = curvature = None
     if cfg.specular_config.footprint:

@@ -252,3 +252,48 @@ def test_specular_reflection_of_the_sky_is_not_taken_for_sky_light():
     assert s_spec < 0.6 * s_lam
     assert abs(sh_spec - share_true) < 0.75 * abs(sh_lam - share_true)
     assert np.all(np.abs(fit.specular_rgb / k_true - 1) < 0.35)
+
+
+def test_light_reflection_option_reaches_the_light_fit(tmp_path, monkeypatch):
+    """``BuildConfig.light_reflection`` (CLI ``--light-reflection``) hands the env fit the views' camera centres in
+    the samples' order and every sample's weight: on a skin fixture (speculars) the fitted k_s is recorded and the
+    albedo moves; off, the fit is called as before (no cameras) and gives the same albedo as a direct call."""
+    from dataclasses import replace
+
+    from scan_stages import light_fit_inputs
+
+    from nersemble_scan import release as R
+    from nersemble_scan.cli import build_parser
+    from nersemble_scan.synth import SynthConfig, write_fixture
+    from renderers.camera import camera_centre
+
+    args = ["build", "--nersemble", "n", "--geometry", "g", "--out", "o"]
+    assert build_parser().parse_args(args).light_reflection is False
+    assert build_parser().parse_args([*args, "--light-reflection"]).light_reflection is True
+    root = tmp_path / "fx"
+    write_fixture(root, SynthConfig(subjects=1, image_height_px=96, texture_size_px=64, mesh_resolution=48, spp=4,
+                                    lightings=("sunrise",), material="skin"))
+    off = R.BuildConfig(texture_size_px=64, analysis_size_px=64, landmark_detector=None, specular="none")
+    assert off.light_reflection is False
+    fv, geo, _, frame = light_fit_inputs(root, off)
+    calls = []
+    real = R.fit_env_albedo
+
+    def spy(*a, **k):
+        calls.append((a, k))
+        return real(*a, **k)
+
+    monkeypatch.setattr(R, "fit_env_albedo", spy)
+    lf_off = R.fit_light(fv, geo, frame, off)
+    lf_on = R.fit_light(fv, geo, frame, replace(off, light_reflection=True))
+    (a_off, k_off), (_, k_on) = calls
+    assert k_off["cam_centres"] is None and k_off["sample_weights"] is None
+    serial_of = {v.serial: v for v in fv.views}
+    for c, serial in zip(k_on["cam_centres"], fv.fused.samples.serials, strict=True):
+        assert np.allclose(c, camera_centre(serial_of[serial].world_to_camera))
+    assert k_on["sample_weights"] is fv.fused.samples.weights
+    direct = real(*a_off)  # today's call: no cameras
+    assert np.array_equal(lf_off.albedo_m, direct.albedo) and lf_off.efit.specular_rgb is None
+    assert "specular_k_s_rgb" not in lf_off.light and len(lf_on.light["specular_k_s_rgb"]) == 3
+    assert lf_on.efit.specular_rgb is not None and float(np.min(lf_on.efit.specular_rgb)) > 0
+    assert float(np.abs(lf_on.albedo_m - lf_off.albedo_m).max()) > 1e-3

@@ -91,9 +91,10 @@ def test_the_sun_ray_tested_once_gives_the_stages_what_they_cast_themselves(tmp_
     rows are the lobe without footprint widening."""
     from dataclasses import replace
 
+    from scan_stages import light_fit_inputs
+
     from nersemble_scan import release as R
     from nersemble_scan.envfit import transfer
-    from nersemble_scan.select import SelectionConfig, select_subjects
     from nersemble_scan.synth import SynthConfig, write_fixture
 
     root = tmp_path / "fx"
@@ -101,12 +102,7 @@ def test_the_sun_ray_tested_once_gives_the_stages_what_they_cast_themselves(tmp_
                                     lightings=("sunrise",), material="skin"))
     cfg = R.BuildConfig(texture_size_px=96, analysis_size_px=64, landmark_detector=None, normals="estimate",
                         specular_config=replace(R.SpecularConfig(), max_fit_texels=300, refine_texels=200))
-    sel = next(r for r in select_subjects(root, SelectionConfig(sequence="EXP-1-head"), None) if r.selected)
-    cap = R.open_capture(root, sel, cfg.min_views)
-    geo = R.load_geometry(root / "geometry", sel.pid, cfg.clean)
-    lms = R.find_landmarks(geo, cap, sel.pid, None)
-    frame = R.scan_frame(geo, lms, cap.cams)
-    fv = R.fuse_views(cap, geo, lms, sel, cfg)
+    fv, geo, lms, frame = light_fit_inputs(root, cfg)
     lf = R.fit_light(fv, geo, frame, cfg)
     s = fv.fused.surface
     assert lf.efit.sun_direction is not None and lf.sun_transfer is not None
