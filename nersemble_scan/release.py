@@ -858,6 +858,7 @@ def write_subject(out: Path, sel: Selection, cfg: BuildConfig, cap: Capture, geo
                      "scan_frame": frame.note, "landmarks": lms.note},
         "config": {"fusion": asdict(fcfg), "env": asdict(cfg.env), "white_level": cfg.white_level,
                    "clean": cfg.clean, "min_views": cfg.min_views, "normals": cfg.normals,
+                   "light_reflection": cfg.light_reflection,
                    **({"normal_detail": asdict(cfg.normal_config)} if cfg.normals == "estimate" else {})},
     }
     record["files"] = {p.name: sha256_file(p) for p in sorted(out.iterdir()) if p.is_file() and p.name != RECORD_NAME}

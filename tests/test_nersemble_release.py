@@ -50,6 +50,8 @@ def test_uniform_light_without_delighting(uniform_release, fixture_root):
         scan = load_scan(uniform_release / f"nersemble_{pid:03d}")
         assert scan.landmarks68_vertex_ids is not None and scan.diffuse_albedo.shape == (256, 256, 3)
         assert scan.landmarks68_surface is None  # from the geometry's landmarks.json (vertex ids): kept as such
+        record = json.loads((uniform_release / f"nersemble_{pid:03d}" / "nersemble_scan.json").read_text())
+        assert record["config"]["light_reflection"] is False  # the option's default, recorded
         sc = score_scan(uniform_release / f"nersemble_{pid:03d}", fixture_root, pid)
         print(f"uniform/none subject {pid}: {sc}")
         assert sc["skin_texels"] > 5000
