@@ -111,6 +111,7 @@ class EnvFit:
     shading_std: float = math.nan  # weighted std of log(E_fit / E_uniform) on the fitted texels, before shrinkage
     kept: float = 1.0  # share of the fitted light's departure from a uniform light that was kept (shrinkage)
     specular_rgb: np.ndarray | None = None  # (3,) k_s in the normalised light's units, when the reflection was modelled
+    sun_transfer: np.ndarray | None = None  # (M,) float32 the sun's V max(0, n·ω) at every texel, as ray-tested here
 
     def to_json(self) -> dict:
         out = {"light_map_hw": list(self.light.shape[:2]), "light_map_frame": "scan (docs/conventions.md equirect)",
@@ -381,6 +382,7 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
     x_all = light if sun_dir is None else np.vstack([light, sun_rgb[None]])
     irr = np.zeros((m, 3))
     diffuse_values = np.array(values, np.float32, copy=True) if specular else values
+    sun_t = None if sun_dir is None else np.zeros(m, np.float32)  # kept: later stages reuse the ray tests
     for start in tqdm(range(0, m, cfg.chunk_texels), desc="irradiance", unit="chunk", leave=False,
                       disable=m < 8 * cfg.chunk_texels):
         sl = slice(start, start + cfg.chunk_texels)
@@ -390,6 +392,7 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
         if sun_dir is not None:
             t_s = transfer(rc, points_m[sl], normals_world[sl], sun_w[None], np.ones(1), cfg.normal_offset_m)[:, 0]
             irr[sl] += t_s[:, None] * sun_rgb[None, :]
+            sun_t[sl] = t_s
         if specular:  # each view's observation with its modelled reflection removed
             for v, kern in enumerate(view_lobes(points_m[sl], normals_world[sl], cam_centres, dirs_world,
                                                 t_c, sun_w, t_s, cfg.specular_roughness)):
@@ -411,7 +414,7 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
         cells[j, i] += sun_rgb / pixel_solid_angles(cfg.height_px, 2 * cfg.height_px)[j]
     return EnvFit(cells.astype(np.float32), albedo, irr, data_rel, light_rel, done, pri.name,
                   None if sun_dir is None else sun_dir, None if sun_dir is None else sun_rgb, shading_std, kept,
-                  k_s if specular else None)
+                  k_s if specular else None, sun_t)
 
 
 def _usable(values: np.ndarray, weights: np.ndarray, idx: np.ndarray, saturated: float = 0.97) -> np.ndarray:

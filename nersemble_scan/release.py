@@ -260,8 +260,9 @@ class FusedViews:
 class LightFit:
     """The global light fit: per texel albedo (M, 3) and irradiance (M, 3, or None), the data residual, the
     record's ``light`` entry, the light map (env fit) and the env fit itself (None for sh/none). ``sun_transfer``
-    (M,) float32: the point sun's ``V max(0, n·ω)`` at the analysis texels (ray-tested once, :func:`sun_transfer`;
-    the specular, normal-detail and fine-albedo stages reuse it), None without a sun or when no stage needs it."""
+    (M,) float32: the point sun's ``V max(0, n·ω)`` at the analysis texels (ray-tested once, by the env fit:
+    ``EnvFit.sun_transfer``; the specular, normal-detail and fine-albedo stages reuse it), None without a sun or
+    when no stage needs it."""
 
     albedo_m: np.ndarray
     irradiance: np.ndarray | None
@@ -493,8 +494,7 @@ def fit_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, cfg: Build
         light["note"] = "visibility by ray tests; interreflection ignored"
         needs_sun = (cfg.texture_size_px > cfg.analysis_px or cfg.specular == "estimate"
                      or cfg.normals == "estimate")
-        t_sun = (sun_transfer(geo.rc, s.points_m, s.normals, efit, to_scan[:3, :3], env_cfg.normal_offset_m)
-                 if needs_sun else None)
+        t_sun = efit.sun_transfer if needs_sun else None  # the env fit's own ray tests of the sun, kept
         return LightFit(efit.albedo, efit.irradiance, efit.data_rel, light, efit.light, efit, env_cfg, t_sun)
     if cfg.light_fit == "sh":
         fit = fit_sh_albedo(fused.texture[s.rows, s.cols], normals_scan, fit_w, fused.samples.values,
@@ -541,9 +541,12 @@ def estimate_specular(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf
     skin = fused.covered[s.rows, s.cols] & (fv.skin_m > 0.5)
     # a saturated sample (some channel at the sensor's top) cuts its highlight: not an observation of the lobe
     weights = np.where(fused.samples.values.max(axis=2) >= SATURATED, 0.0, fused.samples.weights)
+    # the light fit's sun ray tests stand for the lobe's only when both offset their rays from the surface alike
+    same_offset = cfg.specular_config.normal_offset_m == lf.env_cfg.normal_offset_m
     spec = fit_specular(geo.rc, s.points_m, s.normals, centres, fused.samples.values, weights, efit,
                         frame.world_to_scan[:3, :3], lf.env_cfg.height_px, skin, s.rows, s.cols, cfg.analysis_px,
-                        cfg.specular_config, focal_px, curvature=curvature, sun_transfer=lf.sun_transfer)
+                        cfg.specular_config, focal_px, curvature=curvature,
+                        sun_transfer=lf.sun_transfer if same_offset else None)
     albedo_m = lf.albedo_m
     if cfg.specular_config.resolve_diffuse:  # else the light fit's albedo (its inliers already drop the highlights)
         floor = 0.02 * np.mean(efit.irradiance[skin], axis=0, keepdims=True) if skin.any() else 1e-6
@@ -586,6 +589,9 @@ def normal_inputs(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit: 
     grad = np.zeros((len(idx), 2))
     sun_seen = np.zeros(len(idx), bool)
     hl = highlight_setup(spec, env_cfg, rot) if cfg.normal_config.specular and spec.fit is not None else None
+    if hl is not None and hl["weights"].shape != fused.samples.weights.shape:
+        raise ValueError(f"the specular result's sample weights {hl['weights'].shape} are not this fusion's "
+                         f"{fused.samples.weights.shape}: make it with estimate_specular on these views")
     if hl is not None:
         nv = len(hl["centres"])
         spec_g, spec_y, spec_w = (np.zeros((nv, len(idx), 2), np.float32), np.zeros((nv, len(idx)), np.float32),

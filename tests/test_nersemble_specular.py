@@ -112,14 +112,35 @@ def test_the_sun_ray_tested_once_gives_the_stages_what_they_cast_themselves(tmp_
     lf_none = replace(lf, sun_transfer=None)
     spec, spec_none = R.estimate_specular(fv, geo, frame, lf, cfg), R.estimate_specular(fv, geo, frame, lf_none, cfg)
     assert np.array_equal(spec.fit.k_s, spec_none.fit.k_s) and spec.fit.roughness == spec_none.fit.roughness
-    ni = R.normal_inputs(fv, geo, frame, lf.efit, lf.env_cfg, spec, cfg, lf.sun_transfer)
+    # with the shared transfer, the normal detail and the fine albedo cast no sun ray of their own (one direction)
+    sun_casts = []
+
+    def counting(rc, points, normals, dirs, omega, offset):
+        if len(dirs) == 1:
+            sun_casts.append(len(points))
+        return transfer(rc, points, normals, dirs, omega, offset)
+
+    R.transfer = counting
+    try:
+        ni = R.normal_inputs(fv, geo, frame, lf.efit, lf.env_cfg, spec, cfg, lf.sun_transfer)
+        assert sun_casts == []
+        R.normal_inputs(fv, geo, frame, lf.efit, lf.env_cfg, spec, cfg)
+        assert sum(sun_casts) > 0  # without it, the stage casts the sun itself
+    finally:
+        R.transfer = transfer
     ni_none = R.normal_inputs(fv, geo, frame, lf.efit, lf.env_cfg, spec, cfg)
     for a, b in zip(ni.to_arrays().values(), ni_none.to_arrays().values(), strict=True):
         assert np.array_equal(a, b)
     assert float(np.abs(ni.specular.weight).sum()) > 0
     fv = R.fuse_fine(fv, geo, lms, cfg)
     assert fv.fine is not None and fv.source_views is None
-    albedo = R.fine_albedo(fv, geo, frame, lf, lf.albedo_m, cfg)
+    sun_casts.clear()
+    R.transfer = counting
+    try:
+        albedo = R.fine_albedo(fv, geo, frame, lf, lf.albedo_m, cfg)
+        assert sum(sun_casts) == len(fv.fine.surface.rows)  # the fine texels' own, none at the analysis texels
+    finally:
+        R.transfer = transfer
     assert np.array_equal(albedo, R.fine_albedo(fv, geo, frame, lf_none, lf.albedo_m, cfg))
     # the highlight rows' footprint follows the specular stage's: none when it had none
     hl = R.highlight_setup(spec, lf.env_cfg, frame.world_to_scan[:3, :3])
