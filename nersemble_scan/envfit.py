@@ -70,6 +70,9 @@ from renderers.material import ggx_lobe
 log = logging.getLogger(__name__)
 
 
+SATURATED = 0.97  # linear value at which a sample counts as clipped (a cut highlight): not an observation of a lobe
+
+
 @dataclass(frozen=True)
 class EnvFitConfig:
     height_px: int = 16  # the light map is height x 2·height cells
@@ -325,7 +328,8 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
     w = wl.copy()
     p = pri(None, normals_world[fit_idx], w0)
     specular = cfg.specular and cam_centres is not None
-    spw = np.asarray(view_weights if sample_weights is None else sample_weights, np.float64)
+    spw = (np.asarray(view_weights if sample_weights is None else sample_weights, np.float64) if specular
+           else None)  # (V, M) float64: only the reflection model reads it
     sun_dir, t_sun, sun_w = None, None, None
     light = np.zeros((len(omega), 3))
     sun_rgb = np.zeros(3)
@@ -417,7 +421,7 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
                   k_s if specular else None, sun_t)
 
 
-def _usable(values: np.ndarray, weights: np.ndarray, idx: np.ndarray, saturated: float = 0.97) -> np.ndarray:
+def _usable(values: np.ndarray, weights: np.ndarray, idx: np.ndarray, saturated: float = SATURATED) -> np.ndarray:
     """(V, B) the sample weights of texels ``idx``, 0 where a channel is at the sensor's top (a cut highlight)."""
     return np.where(np.asarray(values[:, idx]).max(axis=2) >= saturated, 0.0, weights[:, idx])
 

@@ -115,7 +115,7 @@ def texel_surface(vertices_m: np.ndarray, faces: np.ndarray, uvs: np.ndarray, no
     return TexelSurface(rows, cols, pts, nrm, int(size_px))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # array fields: compared by identity
 class SilhouetteMap:
     """One view's :func:`silhouette_distance_px` map ``distance_px`` (h, w) float32 at the ray-cast size, with what
     it was cast for: the view's ``serial``, ``K`` (3, 3) and ``world_to_camera`` (4, 4) and its image size

@@ -27,7 +27,7 @@ from manifests import ManifestError, atomic_write, canonical_json, read_table, r
 from manifests.imageio import write_exr, write_png
 from nersemble_scan import reader
 from nersemble_scan.delight import ViewContext, make_delighter
-from nersemble_scan.envfit import EnvFit, EnvFitConfig, fit_env_albedo, key_direction, light_grid, transfer
+from nersemble_scan.envfit import SATURATED, EnvFit, EnvFitConfig, fit_env_albedo, key_direction, light_grid, transfer
 from nersemble_scan.fusion import FusionConfig, TextureFusion, View, dilate_fill, fuse, fuse_texture
 from nersemble_scan.geometry import face_frame, find_geometry, load_subject_mesh, rig_frame
 from nersemble_scan.maps import ResizeUpsampler, default_specular, geometry_normal_map, resample_signed
@@ -73,7 +73,6 @@ PREVIEW_NAME = "diffuse_albedo_preview.png"
 LIGHT_NAME = "light_env.exr"
 SPECULAR_CONFIDENCE_NAME = "specular_confidence.png"
 NORMAL_CONFIDENCE_NAME = "normal_confidence.png"
-SATURATED = 0.97  # linear value at which a sample counts as clipped for the specular fit
 MANIFEST_NAME = "manifest.parquet"
 README_NAME = "README.md"
 CHECKSUMS_NAME = "checksums.sha256"
@@ -590,7 +589,7 @@ def normal_inputs(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit: 
     sun_seen = np.zeros(len(idx), bool)
     hl = highlight_setup(spec, env_cfg, rot) if cfg.normal_config.specular and spec.fit is not None else None
     if hl is not None and hl["weights"].shape != fused.samples.weights.shape:
-        raise ValueError(f"the specular result's sample weights {hl['weights'].shape} are not this fusion's "
+        raise ValueError(f"the specular result's sample weights {hl['weights'].shape} do not have this fusion's shape "
                          f"{fused.samples.weights.shape}: make it with estimate_specular on these views")
     if hl is not None:
         nv = len(hl["centres"])

@@ -201,7 +201,7 @@ def test_specular_reflection_of_the_sky_is_not_taken_for_sky_light():
     rendered by direct quadrature of the map (a sphere: no self-shadowing) and the lobe of the renderers' material:
     with the cameras, the fit models the reflection and the albedo and the sun share follow the truth."""
     from hdri.sphere import pixel_directions, pixel_solid_angles, resample_equirect, rotation_y
-    from nersemble_scan.specular import ggx_lobe
+    from renderers.material import ggx_lobe
 
     v, f = _sphere(4)
     rc = Raycaster(v, f)
