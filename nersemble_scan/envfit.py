@@ -350,7 +350,7 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
         if it == 0 and specular:
             g_bar, sub, kern_sub = _lobe_kernels(points_m[fit_idx], normals_world[fit_idx], cam_centres, dirs_world,
                                                  t_fit, sun_w, t_sun, view_weights[:, fit_idx], spw[:, fit_idx], cfg)
-            v_sub, w_sub = values[:, fit_idx[sub]].astype(np.float64), _usable(values, spw, fit_idx[sub])
+            v_sub, w_sub = values[:, fit_idx[sub]].astype(np.float64), unsaturated_weights(values, spw, fit_idx[sub])
         a_full = a if t_sun is None else np.c_[a, t_sun / math.pi]
         d_full = dmat_sky if t_sun is None else np.c_[dmat_sky, np.zeros(len(dmat_sky))]
         for _ in range(cfg.specular_passes if specular else 1):
@@ -421,8 +421,10 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
                   k_s if specular else None, sun_t)
 
 
-def _usable(values: np.ndarray, weights: np.ndarray, idx: np.ndarray, saturated: float = SATURATED) -> np.ndarray:
-    """(V, B) the sample weights of texels ``idx``, 0 where a channel is at the sensor's top (a cut highlight)."""
+def unsaturated_weights(values: np.ndarray, weights: np.ndarray, idx: np.ndarray | slice = slice(None),
+                        saturated: float = SATURATED) -> np.ndarray:
+    """(V, B) the sample weights (V, M) of texels ``idx`` (all by default), 0 where a channel of the sample (V, M, 3)
+    is at the sensor's top (a cut highlight: not an observation of the lobe)."""
     return np.where(np.asarray(values[:, idx]).max(axis=2) >= saturated, 0.0, weights[:, idx])
 
 

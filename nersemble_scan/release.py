@@ -27,7 +27,15 @@ from manifests import ManifestError, atomic_write, canonical_json, read_table, r
 from manifests.imageio import write_exr, write_png
 from nersemble_scan import reader
 from nersemble_scan.delight import ViewContext, make_delighter
-from nersemble_scan.envfit import SATURATED, EnvFit, EnvFitConfig, fit_env_albedo, key_direction, light_grid, transfer
+from nersemble_scan.envfit import (
+    EnvFit,
+    EnvFitConfig,
+    fit_env_albedo,
+    key_direction,
+    light_grid,
+    transfer,
+    unsaturated_weights,
+)
 from nersemble_scan.fusion import FusionConfig, TextureFusion, View, dilate_fill, fuse, fuse_texture
 from nersemble_scan.geometry import face_frame, find_geometry, load_subject_mesh, rig_frame
 from nersemble_scan.maps import ResizeUpsampler, default_specular, geometry_normal_map, resample_signed
@@ -539,7 +547,7 @@ def estimate_specular(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf
         curvature = curvature_per_m(s.points_m, s.normals, s.rows, s.cols, s.size_px)
     skin = fused.covered[s.rows, s.cols] & (fv.skin_m > 0.5)
     # a saturated sample (some channel at the sensor's top) cuts its highlight: not an observation of the lobe
-    weights = np.where(fused.samples.values.max(axis=2) >= SATURATED, 0.0, fused.samples.weights)
+    weights = unsaturated_weights(fused.samples.values, fused.samples.weights)
     # the light fit's sun ray tests stand for the lobe's only when both offset their rays from the surface alike
     same_offset = cfg.specular_config.normal_offset_m == lf.env_cfg.normal_offset_m
     spec = fit_specular(geo.rc, s.points_m, s.normals, centres, fused.samples.values, weights, efit,
