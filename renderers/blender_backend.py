@@ -150,7 +150,7 @@ def _beauty_material(tree, tex, images, subsurface_mm: float = 0.0) -> None:
     ba.link(tree, add.outputs["Shader"], out.inputs["Surface"])
 
 
-def _front_only(tree, geo, value_socket):
+def front_only(tree, geo, value_socket):
     """``value · (1 − Backfacing)``: the back-face convention's 0 for albedo, mask and shadow (Cycles' emission
     is two-sided; docs/rendering.md, "Back faces")."""
     front = ba.new_node(tree, "ShaderNodeMath", operation="SUBTRACT")
@@ -162,14 +162,14 @@ def _front_only(tree, geo, value_socket):
     return mul.outputs["Vector"]
 
 
-def _front_or_true_normal(tree, geo, normal_socket):
+def front_or_true_normal(tree, geo, normal_socket):
     """``normal_socket`` on front faces, ``True Normal`` on back faces (Cycles flips both ``Normal`` and ``True
     Normal`` of a back face toward the viewer): the back-face convention of the normal AOVs."""
     back = ba.new_node(tree, "ShaderNodeVectorMath", operation="SCALE")
     ba.link(tree, geo.outputs["True Normal"], back.inputs[0])
     ba.link(tree, geo.outputs["Backfacing"], back.inputs["Scale"])
     pick = ba.new_node(tree, "ShaderNodeVectorMath", operation="ADD")
-    ba.link(tree, _front_only(tree, geo, normal_socket), pick.inputs[0])
+    ba.link(tree, front_only(tree, geo, normal_socket), pick.inputs[0])
     ba.link(tree, back.outputs["Vector"], pick.inputs[1])
     return pick.outputs["Vector"]
 
@@ -186,17 +186,17 @@ def _first_hit_aovs(tree, geo, images) -> None:
     ``Normal`` and ``True Normal`` of a back face toward the viewer)."""
     for name in ("albedo", "mask"):
         tex = ba.image_texture(tree, images["diffuse" if name == "albedo" else "mask"])
-        ba.aov_output(tree, name, _front_only(tree, geo, tex.outputs["Color"]))
-    ba.aov_output(tree, "normal", _front_or_true_normal(tree, geo, geo.outputs["Normal"]))
+        ba.aov_output(tree, name, front_only(tree, geo, tex.outputs["Color"]))
+    ba.aov_output(tree, "normal", front_or_true_normal(tree, geo, geo.outputs["Normal"]))
 
 
 def _guide_aovs(tree, geo, images) -> None:
     """:data:`GUIDE_AOVS`: the Normal Map node's normal (the plain shading normal for a flat map) on front faces,
     ``True Normal`` on back faces, and the specular texture (0 on back faces)."""
     shading = _normal_map(tree, images) if "normal" in images else geo.outputs["Normal"]
-    ba.aov_output(tree, "guide_normal", _front_or_true_normal(tree, geo, shading))
+    ba.aov_output(tree, "guide_normal", front_or_true_normal(tree, geo, shading))
     t_spec = ba.image_texture(tree, images["specular"])
-    ba.aov_output(tree, "ks", _front_only(tree, geo, t_spec.outputs["Color"]))
+    ba.aov_output(tree, "ks", front_only(tree, geo, t_spec.outputs["Color"]))
 
 
 SHADOW_COS_FLOOR = 1e-4  # 1/cos is capped here; a sample with N·l below it contributes N·l / 1e-4 < 1

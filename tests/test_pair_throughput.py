@@ -87,9 +87,10 @@ def _emission_render(ba, bl_scene, data, tmp, name, colour, spp, seed):
 def test_cycles_aux_render_equals_one_emission_render_per_pass(tmp_path):
     """The one auxiliary Cycles render (colour AOVs for albedo, mask and normal, Combined alpha for coverage) of
     an open head (back faces seen through the neck and mouth) against the formulation it replaced: one emission
-    render per pass, built here from the back-face convention (docs/rendering.md): texture · (1 − Backfacing)
-    for albedo and mask, ``0.5 n + 0.5`` of Normal (front) or True Normal (back) decoded as ``2 c − alpha``.
-    Same spp and seed, so the same camera samples: the passes must agree to float precision."""
+    render per pass of the same back-face convention (docs/rendering.md), from the backend's node helpers:
+    texture · (1 − Backfacing) (``front_only``) for albedo and mask, ``0.5 n + 0.5`` of Normal (front) or True
+    Normal (back) (``front_or_true_normal``) decoded as ``2 c − alpha``. Same spp and seed, so the same camera
+    samples: the passes must agree to float precision."""
     import bpy
 
     import renderers.blender_adapter as ba
@@ -110,27 +111,12 @@ def test_cycles_aux_render_equals_one_emission_render_per_pass(tmp_path):
     ba.configure_cycles(bl_scene, camera.width, camera.height, spp, scene.render.seed, 1)
     images = {img.name: img for img in bpy.data.images}
 
-    def front(tree, geo, socket):
-        one_minus = ba.new_node(tree, "ShaderNodeMath", operation="SUBTRACT")
-        one_minus.inputs[0].default_value = 1.0
-        ba.link(tree, geo.outputs["Backfacing"], one_minus.inputs[1])
-        scale = ba.new_node(tree, "ShaderNodeVectorMath", operation="SCALE")
-        ba.link(tree, socket, scale.inputs[0])
-        ba.link(tree, one_minus.outputs["Value"], scale.inputs["Scale"])
-        return scale.outputs["Vector"]
-
     def texture(image_name):
-        return lambda tree, geo: front(tree, geo, ba.image_texture(tree, images[image_name]).outputs["Color"])
+        return lambda tree, geo: bb.front_only(tree, geo, ba.image_texture(tree, images[image_name]).outputs["Color"])
 
     def encoded_normal(tree, geo):
-        back = ba.new_node(tree, "ShaderNodeVectorMath", operation="SCALE")
-        ba.link(tree, geo.outputs["True Normal"], back.inputs[0])
-        ba.link(tree, geo.outputs["Backfacing"], back.inputs["Scale"])
-        pick = ba.new_node(tree, "ShaderNodeVectorMath", operation="ADD")
-        ba.link(tree, front(tree, geo, geo.outputs["Normal"]), pick.inputs[0])
-        ba.link(tree, back.outputs["Vector"], pick.inputs[1])
         enc = ba.new_node(tree, "ShaderNodeVectorMath", operation="MULTIPLY_ADD")
-        ba.link(tree, pick.outputs["Vector"], enc.inputs[0])
+        ba.link(tree, bb.front_or_true_normal(tree, geo, geo.outputs["Normal"]), enc.inputs[0])
         enc.inputs[1].default_value = (0.5, 0.5, 0.5)
         enc.inputs[2].default_value = (0.5, 0.5, 0.5)
         return enc.outputs["Vector"]
