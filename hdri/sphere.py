@@ -222,14 +222,22 @@ def map_samples(
     ``(M, C)``, after box-reducing it to at most ``max_height`` rows (:func:`reduce_equirect`); the map placed
     by ``env_to_world`` (identity when None)."""
     img = np.asarray(image, dtype=np.float64)
-    if img.ndim == 2:
-        img = img[..., None]
-    img = reduce_equirect(img, max_height)
+    img = reduce_equirect(img[..., None] if img.ndim == 2 else img, max_height)
     h, w = img.shape[:2]
     dirs = pixel_directions(h, w).reshape(-1, 3)
     if env_to_world is not None:
         dirs = dirs @ check_rotation(env_to_world).T
-    return dirs, (img * pixel_solid_angles(h, w)[:, None, None]).reshape(h * w, img.shape[2])
+    return dirs, pixel_radiance_sr(img)
+
+
+def pixel_radiance_sr(image: np.ndarray) -> np.ndarray:
+    """Radiance x solid angle (:func:`pixel_solid_angles`) of every pixel of a map ``(H, W)`` or ``(H, W, C)``:
+    ``(H*W, C)`` float64 in row-major pixel order, the map as point lights (no reduction, no directions)."""
+    img = np.asarray(image, dtype=np.float64)
+    if img.ndim == 2:
+        img = img[..., None]
+    h, w = img.shape[:2]
+    return (img * pixel_solid_angles(h, w)[:, None, None]).reshape(h * w, img.shape[2])
 
 
 def irradiance_direct(

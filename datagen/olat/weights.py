@@ -31,7 +31,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hdri.sphere import check_rotation, direction_to_uv, pixel_directions, pixel_solid_angles, rotation_y
+from hdri.sphere import (
+    check_rotation,
+    direction_to_uv,
+    pixel_directions,
+    pixel_radiance_sr,
+    pixel_solid_angles,
+    rotation_y,
+)
 
 BASES = ("nearest", "smooth")
 LUT_CANDIDATES = 8
@@ -324,12 +331,9 @@ def barycentric_cells(
 
 
 def _radiance(env: np.ndarray) -> np.ndarray:
-    """``L · Ω`` per map pixel, channel-major ``(C, H*W)`` float64 (contiguous rows for bincount)."""
-    img = np.asarray(env, dtype=np.float64)
-    if img.ndim == 2:
-        img = img[..., None]
-    h, w, c = img.shape
-    return np.ascontiguousarray((img * pixel_solid_angles(h, w)[:, None, None]).reshape(-1, c).T)
+    """``L · Ω`` per map pixel (:func:`hdri.sphere.pixel_radiance_sr`), channel-major ``(C, H*W)`` float64
+    (contiguous rows for bincount)."""
+    return np.ascontiguousarray(pixel_radiance_sr(env).T)
 
 
 def _weights(
