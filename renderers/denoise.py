@@ -28,7 +28,7 @@ import logging
 
 import numpy as np
 
-from renderers.material import smith_g1
+from renderers.material import ggx_d, smith_g1
 
 log = logging.getLogger(__name__)
 
@@ -121,7 +121,11 @@ def ggx_highlight(normal: np.ndarray, view: np.ndarray, dirs: np.ndarray, power:
                   alpha_ggx: float | np.ndarray, chunk: int = 4096) -> np.ndarray:
     """(P, C): ``sum_j power_j D(h_j) G(l_j, v) / (4 n.v)`` over the lights ``dirs`` (M, 3), unshadowed, at
     unit ``normal`` and ``view`` (P, 3): the single-scattering GGX lobe of renderers/material.py without its
-    ``k_s`` (``f cos = k_s D G / (4 n.v)``), 0 where ``n.l <= 0``. ``alpha_ggx``: one value or one per pixel (P,)."""
+    ``k_s`` (``f cos = k_s D G / (4 n.v)``), 0 where ``n.l <= 0``. ``alpha_ggx``: one value or one per pixel (P,).
+
+    Its D and G1 are the lobe's (:func:`~renderers.material.ggx_d`, :func:`~renderers.material.smith_g1`); it is
+    not ``n.l · ggx_lobe``: the lobe clips its 1/cos_i at 1e-4, here n.l cancels 1/n.l exactly, which differs
+    where 0 < n.l < 1e-4 (by a few 1e-5 relative in the sum)."""
     a2_all = np.broadcast_to(np.asarray(alpha_ggx, np.float64) ** 2, (normal.shape[0],))[:, None]
     out = np.zeros((normal.shape[0], power.shape[1]))
     for s in range(0, normal.shape[0], chunk):
@@ -130,9 +134,8 @@ def ggx_highlight(normal: np.ndarray, view: np.ndarray, dirs: np.ndarray, power:
         nl = n @ dirs.T
         half_len = np.sqrt(np.maximum(2.0 + 2.0 * (v @ dirs.T), 1e-12))  # |l + v|
         nh = (nl + nv) / half_len
-        d = a2 / (np.pi * (nh * nh * (a2 - 1.0) + 1.0) ** 2)
         g = smith_g1(nl, a2) * smith_g1(nv, a2)  # nl <= 0: masked below
-        out[s : s + chunk] = np.where(nl > 0.0, d * g / (4.0 * nv), 0.0) @ power
+        out[s : s + chunk] = np.where(nl > 0.0, ggx_d(nh, a2) * g / (4.0 * nv), 0.0) @ power  # no 1/max(nl, 1e-4)
     return out
 
 

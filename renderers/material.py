@@ -98,13 +98,21 @@ def smith_g1(cos_t: np.ndarray, a2: float | np.ndarray) -> np.ndarray:
     return 2.0 / (1.0 + np.sqrt(1.0 + a2 * (1.0 - c * c) / (c * c)))
 
 
+def ggx_d(cos_h: np.ndarray, a2: float | np.ndarray) -> np.ndarray:
+    """The GGX (Trowbridge-Reitz) normal distribution ``D(h) = alpha² / (π (cos²θ_h (alpha² − 1) + 1)²)`` at
+    ``cos_h = n·h`` for ``a2 = alpha²`` (one value or an array broadcasting with ``cos_h``; a Python float keeps
+    float32 cosines float32). Used by :func:`ggx_lobe` and the denoiser's highlight (renderers/denoise.py)."""
+    return a2 / (np.pi * (cos_h * cos_h * (a2 - 1.0) + 1.0) ** 2)
+
+
 def ggx_lobe(cos_i: np.ndarray, cos_o: np.ndarray, cos_h: np.ndarray, roughness: float | np.ndarray) -> np.ndarray:
-    """``D(h) G1(i) G1(o) / (4 cos_i cos_o)`` per unit k_s: the GGX lobe above (alpha = roughness², separable Smith
-    masking :func:`smith_g1`, no Fresnel growth; the cosines clipped at 1e-4), ``roughness`` one value or an array
-    broadcasting with the cosines (a Python float keeps float32 cosines float32). Used by the scan half's light and
-    specular fits (nersemble_scan/envfit.py, specular.py) and the denoiser's highlight (renderers/denoise.py)."""
+    """``D(h) G1(i) G1(o) / (4 cos_i cos_o)`` per unit k_s: the GGX lobe above (:func:`ggx_d` with alpha =
+    roughness², separable Smith masking :func:`smith_g1`, no Fresnel growth; the cosines clipped at 1e-4),
+    ``roughness`` one value or an array broadcasting with the cosines (a Python float keeps float32 cosines
+    float32). Used by the scan half's light and specular fits (nersemble_scan/envfit.py, specular.py); the
+    denoiser's highlight (renderers/denoise.py) shares its D and G1 but not the clipped 1/cos_i."""
     a2 = float(roughness) ** 4 if np.ndim(roughness) == 0 else np.asarray(roughness, np.float64) ** 4
-    d = a2 / (np.pi * (cos_h * cos_h * (a2 - 1.0) + 1.0) ** 2)
+    d = ggx_d(cos_h, a2)
     return d * smith_g1(cos_i, a2) * smith_g1(cos_o, a2) / (4.0 * np.maximum(cos_i, 1e-4) * np.maximum(cos_o, 1e-4))
 
 
