@@ -14,23 +14,10 @@ above 1, the quality flag; plus wall time and peak RSS of the build (the child's
     python bench/bench_nersemble.py --layouts v2 --lightings sunrise --fits env --height 1604 --texture-size 1024 \\
         --spp 16                                                        # 2200x3208 / 2 (~1100 x 1604 px)
 
-Figures with ``--fits env`` (docs/nersemble_scan.md, "Figures"; skin / all covered dB, v2 | v1): sunrise 35.7 / 30.4 |
-35.9 / 31.0 (spread 0.084 | 0.081, sun 3.8° | 3.6°, share 0.864 / 0.814), courtyard 37.7 / 32.3 | 37.8 / 32.55, uniform
-42.5 / 34.7 | 43.3 / 35.0 — every figure of the issue met at the fixture's 192 px (sunrise: skin ≥ 33, spread ≤ 0.10,
-all covered ≥ 30; courtyard ≥ 36; uniform ≥ 40; sun within 10°, sun share within 20 %), also with ``--seed 1`` and
-``--seed 2``. At 2200 x 3208 / 2: sunrise 37.8 / 33.05, 82 s and 2.4 GB per subject (those on the Lambertian
-fixture, ``--material lambertian``).
-
-Issue 20 (skin fixture, the default; ``--relight`` adds the relighting score, truth.relight_score, of each env
-build and of the ``--specular none`` release with true maps swapped in):
+Issue 20 (skin fixture, the default): ``--relight`` adds the relighting score (truth.relight_score) of each env
+build and of the ``--specular none`` release with true maps swapped in:
 
     python bench/bench_nersemble.py --layouts v2 --lightings sunrise --fits env --specular none estimate --relight
-
-sunrise/env/none: skin 35.80 / all covered 29.35 dB, spread 0.086, k_s error 0.56 (0.50 after the albedo scale);
-relit mean / min 32.9 / 29.7 dB (+ true specular 35.4 / 34.0, + true albedo and specular 50.6 / 47.6);
-``--specular estimate`` (the default: footprint-widened lobe, strong regional prior, the light fit's albedo): skin
-35.80 dB, spread 0.086, k_s error 0.27 (0.18 after the albedo scale), roughness 0.35 (truth 0.35), relit 35.2 / 33.8
-dB (docs/nersemble_scan.md, "Relighting score" and "Specular estimation").
 
 Normal detail (issue 20 item 3; ``--normals flat estimate``, the error also after low-passing both maps by
 ``--normal-bands`` texels):
@@ -38,10 +25,10 @@ Normal detail (issue 20 item 3; ``--normals flat estimate``, the error also afte
     python bench/bench_nersemble.py --layouts v2 --lightings sunrise --fits env --specular estimate \\
         --normals flat estimate --height 1604 --texture-size 1024 --spp 16 --normal-bands 1 2 3
 
-sunrise/env at 2200 x 3208 / 2, with the views' highlights (``--specular estimate``; with ``--specular none`` only the
-diffuse rows: 1.086° / 1.276° at σ 1, −15 %): median angular error on skin, estimate / flat, 0.890° / 1.276° at σ 1
-texel (−30.2 %; the issue asks −30 %), 0.519° / 0.678° at σ 2, 0.343° / 0.384° at σ 3 (docs/nersemble_scan.md,
-"Normal detail"; the stage alone on dumped inputs: bench/bench_normal_detail.py).
+The figures these commands give are kept in one place, docs/nersemble_scan.md (not repeated here, where they went
+stale): "Figures" (per layout, lighting and light fit at 192 px and at 2200 x 3208 / 2, the other seeds, time and
+peak memory), "Relighting score" and "Specular estimation" (``--relight``, ``--specular``, ``--seed``) and
+"Normal detail" (``--normals``; the stage alone on dumped inputs: bench/bench_normal_detail.py).
 """
 
 from __future__ import annotations
