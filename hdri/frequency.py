@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from hdri.sphere import luminance, pixel_directions, pixel_solid_angles, reduce_equirect
+from hdri.sphere import luminance, map_samples, pixel_directions, reduce_equirect
 
 CONE_SOLID_ANGLE_FRACTION = 0.01
 ANALYSIS_HEIGHT = 128
@@ -42,13 +42,16 @@ def analysis_map(image: np.ndarray, max_height: int = ANALYSIS_HEIGHT) -> np.nda
     return reduce_equirect(image, max_height)
 
 
+def _luminance_samples(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit map-frame directions ``(M, 3)`` of a map's pixels and their luminance x solid angle ``(M,)``
+    (:func:`hdri.sphere.map_samples` of the luminance, at the map's own size)."""
+    dirs, power = map_samples(luminance(image) if np.ndim(image) == 3 else image, None, None)
+    return dirs, power[:, 0]
+
+
 def key_light(image: np.ndarray, cone_fraction: float = CONE_SOLID_ANGLE_FRACTION) -> tuple[np.ndarray, float]:
     """The key-light direction ``c`` (map frame, unit (3,)) and the score (see module doc)."""
-    img = analysis_map(image)
-    lum = luminance(img) if img.ndim == 3 else img
-    h, w = lum.shape
-    dirs = pixel_directions(h, w).reshape(-1, 3)
-    power = (lum * pixel_solid_angles(h, w)[:, None]).reshape(-1)
+    dirs, power = _luminance_samples(analysis_map(image))
     if float(power.sum()) <= 0.0:
         return np.array([0.0, 1.0, 0.0]), 0.0
     brightest = dirs[np.argsort(-power, kind="stable")[:BRIGHTEST_CENTRES]]
@@ -71,10 +74,7 @@ def sun_direction(image: np.ndarray, radius_deg: float = 3.0) -> np.ndarray:
     angle) mean direction of the pixels within ``radius_deg`` of the brightest pixel, at full resolution. Unlike
     :func:`key_light` (the centre of the brightest 11.5° cone, on a reduced map: 1.5° off the sun of the bundled
     ``sunrise``, 9.9° off that of ``sunset``) it is where a sun's shadows point."""
-    lum = luminance(image) if image.ndim == 3 else np.asarray(image, np.float64)
-    h, w = lum.shape
-    dirs = pixel_directions(h, w).reshape(-1, 3)
-    power = (lum * pixel_solid_angles(h, w)[:, None]).reshape(-1)
+    dirs, power = _luminance_samples(image)
     peak = dirs[int(np.argmax(power))]
     near = dirs @ peak >= np.cos(np.radians(radius_deg))
     c = (dirs[near] * power[near, None]).sum(0)

@@ -196,16 +196,8 @@ def sh9_basis(directions: np.ndarray) -> np.ndarray:
 
 def project_sh9(image: np.ndarray, env_to_world: np.ndarray | None = None) -> np.ndarray:
     """Radiance SH coefficients ``c_k = ∫ L(ω) Y_k(ω) dω`` in the world frame, shape ``(9, C)``."""
-    img = np.asarray(image, dtype=np.float64)
-    if img.ndim == 2:
-        img = img[..., None]
-    h, w = img.shape[:2]
-    dirs = pixel_directions(h, w)
-    if env_to_world is not None:
-        dirs = dirs @ check_rotation(env_to_world).T
-    basis = sh9_basis(dirs)  # (H, W, 9)
-    weighted = img * pixel_solid_angles(h, w)[:, None, None]
-    return np.einsum("hwk,hwc->kc", basis, weighted)
+    dirs, weighted = map_samples(image, env_to_world, None)
+    return np.einsum("mk,mc->kc", sh9_basis(dirs), weighted)
 
 
 def sh9_irradiance(coeffs: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -216,13 +208,16 @@ def sh9_irradiance(coeffs: np.ndarray, normals: np.ndarray) -> np.ndarray:
 
 
 def map_samples(
-    image: np.ndarray, env_to_world: np.ndarray | None = None, max_height: int = 128
+    image: np.ndarray, env_to_world: np.ndarray | None = None, max_height: int | None = 128
 ) -> tuple[np.ndarray, np.ndarray]:
     """The map as point lights: unit world directions ``(M, 3)`` of its pixels and their radiance x solid angle
-    ``(M, C)``, after box-reducing it to at most ``max_height`` rows (:func:`reduce_equirect`); the map placed
-    by ``env_to_world`` (identity when None)."""
+    ``(M, C)`` (:func:`pixel_radiance_sr`), after box-reducing it to at most ``max_height`` rows
+    (:func:`reduce_equirect`; None: the map's own pixels); the map placed by ``env_to_world`` (identity when
+    None)."""
     img = np.asarray(image, dtype=np.float64)
-    img = reduce_equirect(img[..., None] if img.ndim == 2 else img, max_height)
+    img = img[..., None] if img.ndim == 2 else img
+    if max_height is not None:
+        img = reduce_equirect(img, max_height)
     h, w = img.shape[:2]
     dirs = pixel_directions(h, w).reshape(-1, 3)
     if env_to_world is not None:
