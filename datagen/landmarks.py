@@ -21,7 +21,7 @@ import logging
 import os
 import tempfile
 from collections.abc import Callable
-from typing import Protocol, runtime_checkable
+from typing import Protocol, Self, runtime_checkable
 
 import numpy as np
 
@@ -131,48 +131,29 @@ def _quiet_stderr():
                 log.debug("mediapipe stderr: %s", text)
 
 
-class MediaPipeDetector:
-    """MediaPipe face mesh (static-image mode) mapped to iBUG 68. Use as a context manager or call ``close``."""
+class MediaPipeGraph:
+    """One legacy MediaPipe solution graph (``SolutionBase``: the face mesh here, the selfie segmentation in
+    datagen/paper_masks.py), built and warmed up with C-level stderr captured (:func:`_quiet_stderr`). Use as a
+    context manager or call ``close``; closed also when collected. ``what`` names it in the closed error."""
 
-    name = "mediapipe"
+    what = "graph"
 
-    def __init__(self, max_faces: int = 4) -> None:
-        if max_faces < 1:
-            raise ValueError(f"max_faces must be >= 1, got {max_faces}")
-        try:
-            with _quiet_stderr():
-                import mediapipe  # noqa: F401
-                from mediapipe.python.solution_base import SolutionBase
-                from mediapipe.python.solutions import face_mesh
-        except ImportError as exc:
-            raise ImportError(
-                "the MediaPipe detector needs mediapipe 0.10.21 (the last release with the legacy face mesh "
-                "and its bundled model): pip install --no-deps mediapipe==0.10.21  (see docs/alignment.md)"
-            ) from exc
-        self.version = getattr(mediapipe, "__version__", "unknown")
+    def __init__(self, binary_graph_path: str, side_inputs: dict[str, object], outputs: list[str]) -> None:
+        from mediapipe.python.solution_base import SolutionBase
+
+        self._graph = None
         with _quiet_stderr():
-            self._graph = SolutionBase(
-                binary_graph_path=face_mesh._BINARYPB_FILE_PATH,
-                side_inputs={"num_faces": int(max_faces), "with_attention": False, "use_prev_landmarks": False},
-                outputs=["multi_face_landmarks"],
-            )
+            self._graph = SolutionBase(binary_graph_path=binary_graph_path, side_inputs=side_inputs, outputs=outputs)
             # Warm up inside the same redirect: the graph's threads log (glog/TFLite) while loading the models.
             self._graph.process({"image": np.zeros((64, 64, 3), np.uint8)})
 
-    def detect(self, image: np.ndarray) -> list[np.ndarray]:
-        rgb = to_uint8_rgb(image)
-        h, w = rgb.shape[:2]
+    def _process(self, image: np.ndarray) -> tuple[np.ndarray, object]:
+        """``image`` as 8-bit RGB (:func:`to_uint8_rgb`) and the graph's outputs on it."""
         if self._graph is None:
-            raise RuntimeError("detector is closed")
+            raise RuntimeError(f"{self.what} is closed")
+        rgb = to_uint8_rgb(image)
         with _quiet_stderr():  # glog warnings on the first frames
-            res = self._graph.process({"image": rgb})
-        faces = []
-        for face in res.multi_face_landmarks or []:
-            # MediaPipe normalises by the image size with 0 at the left/top edge: continuous coordinates.
-            mesh = np.array([[p.x * w, p.y * h] for p in face.landmark], np.float64)
-            faces.append(mesh_to_ibug68(mesh))
-        faces.sort(key=_face_area, reverse=True)
-        return faces
+            return rgb, self._graph.process({"image": rgb})
 
     def close(self) -> None:
         if self._graph is not None:
@@ -186,11 +167,48 @@ class MediaPipeDetector:
         except Exception:  # pragma: no cover - interpreter shutdown
             pass
 
-    def __enter__(self) -> MediaPipeDetector:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class MediaPipeDetector(MediaPipeGraph):
+    """MediaPipe face mesh (static-image mode) mapped to iBUG 68. Use as a context manager or call ``close``."""
+
+    name = "mediapipe"
+    what = "detector"
+
+    def __init__(self, max_faces: int = 4) -> None:
+        if max_faces < 1:
+            raise ValueError(f"max_faces must be >= 1, got {max_faces}")
+        try:
+            with _quiet_stderr():
+                import mediapipe  # noqa: F401
+                from mediapipe.python.solutions import face_mesh
+        except ImportError as exc:
+            raise ImportError(
+                "the MediaPipe detector needs mediapipe 0.10.21 (the last release with the legacy face mesh "
+                "and its bundled model): pip install --no-deps mediapipe==0.10.21  (see docs/alignment.md)"
+            ) from exc
+        self.version = getattr(mediapipe, "__version__", "unknown")
+        super().__init__(
+            face_mesh._BINARYPB_FILE_PATH,
+            {"num_faces": int(max_faces), "with_attention": False, "use_prev_landmarks": False},
+            ["multi_face_landmarks"],
+        )
+
+    def detect(self, image: np.ndarray) -> list[np.ndarray]:
+        rgb, res = self._process(image)
+        h, w = rgb.shape[:2]
+        faces = []
+        for face in res.multi_face_landmarks or []:
+            # MediaPipe normalises by the image size with 0 at the left/top edge: continuous coordinates.
+            mesh = np.array([[p.x * w, p.y * h] for p in face.landmark], np.float64)
+            faces.append(mesh_to_ibug68(mesh))
+        faces.sort(key=_face_area, reverse=True)
+        return faces
 
 
 _REGISTRY: dict[str, Callable[..., LandmarkDetector]] = {}

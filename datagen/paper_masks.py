@@ -46,6 +46,7 @@ import cv2
 import numpy as np
 
 from datagen.face_masks import _fill, _frame, face_polygons, feather, matte_2d, paper_feather_px
+from datagen.landmarks import MediaPipeGraph, _quiet_stderr
 
 log = logging.getLogger(__name__)
 
@@ -268,51 +269,27 @@ def paper_face_mask(
     return feather(full, paper_feather_px(h) if feather_px is None else float(feather_px))
 
 
-class PersonSegmenter:
+class PersonSegmenter(MediaPipeGraph):
     """MediaPipe selfie segmentation (the general model, 256x256, inside the ``mediapipe`` 0.10.21 wheel):
     ``matte(image) -> (H, W) float32`` person probability. Use as a context manager or call ``close``."""
 
-    def __init__(self) -> None:
-        from datagen.landmarks import _quiet_stderr
+    what = "segmenter"
 
+    def __init__(self) -> None:
         try:
             with _quiet_stderr():
-                from mediapipe.python.solution_base import SolutionBase
                 from mediapipe.python.solutions import selfie_segmentation
         except ImportError as exc:
             raise ImportError("person segmentation needs mediapipe 0.10.21: pip install --no-deps mediapipe==0.10.21 "
                               "(see docs/alignment.md)") from exc
-        with _quiet_stderr():
-            self._graph = SolutionBase(binary_graph_path=selfie_segmentation._BINARYPB_FILE_PATH,
-                                       side_inputs={"model_selection": 0}, outputs=["segmentation_mask"])
-            self._graph.process({"image": np.zeros((64, 64, 3), np.uint8)})
+        super().__init__(selfie_segmentation._BINARYPB_FILE_PATH, {"model_selection": 0}, ["segmentation_mask"])
 
     def matte(self, image: np.ndarray) -> np.ndarray:
-        from datagen.landmarks import _quiet_stderr, to_uint8_rgb
-
-        if self._graph is None:
-            raise RuntimeError("segmenter is closed")
-        rgb = to_uint8_rgb(image)
-        with _quiet_stderr():
-            res = self._graph.process({"image": rgb})
+        rgb, res = self._process(image)
         out = np.asarray(res.segmentation_mask, np.float32)
         if out.shape != rgb.shape[:2]:
             out = cv2.resize(out, (rgb.shape[1], rgb.shape[0]), interpolation=cv2.INTER_LINEAR)
         return np.clip(out, 0.0, 1.0)
-
-    def close(self) -> None:
-        if self._graph is not None:
-            from datagen.landmarks import _quiet_stderr
-
-            with _quiet_stderr():
-                self._graph.close()
-            self._graph = None
-
-    def __enter__(self) -> PersonSegmenter:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 @functools.lru_cache(maxsize=1)
