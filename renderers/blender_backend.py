@@ -93,10 +93,8 @@ def env_lookup_matrix(env_to_world: np.ndarray) -> np.ndarray:
 
 def camera_params(camera: CameraSpec) -> dict:
     """Blender camera data and object matrix for an OpenCV camera (square pixels only)."""
-    k = camera.K_array
+    k = camera.square_pixel_K("Blender")
     w, h = int(camera.width), int(camera.height)
-    if not math.isclose(k[0, 0], k[1, 1], rel_tol=1e-6):
-        raise ValueError(f"Blender backend needs square pixels (fx == fy), got fx={k[0, 0]}, fy={k[1, 1]}")
     big = max(w, h)
     if w >= h:
         fit, lens = "HORIZONTAL", k[0, 0] * SENSOR_MM / w

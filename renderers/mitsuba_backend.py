@@ -72,10 +72,8 @@ def sampler_dict(spp: int) -> dict:
 def sensor_dict(camera: CameraSpec, spp: int) -> dict:
     """Mitsuba ``perspective`` sensor for an OpenCV camera (square pixels only)."""
     mi = mitsuba()
-    k = camera.K_array
+    k = camera.square_pixel_K("Mitsuba")
     w, h = int(camera.width), int(camera.height)
-    if not math.isclose(k[0, 0], k[1, 1], rel_tol=1e-6):
-        raise ValueError(f"Mitsuba backend needs square pixels (fx == fy), got fx={k[0, 0]}, fy={k[1, 1]}")
     fov_x = math.degrees(2.0 * math.atan(0.5 * w / k[0, 0]))
     to_world = camera.camera_to_world_array @ OPENCV_TO_MITSUBA_CAMERA
     return {

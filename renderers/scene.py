@@ -20,6 +20,7 @@ absent = ``"none"``, and it is written only when it is not ``"none"``, so scenes
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -136,6 +137,14 @@ class CameraSpec:
     @property
     def world_to_camera_array(self) -> np.ndarray:
         return np.asarray(self.world_to_camera, dtype=np.float64)
+
+    def square_pixel_K(self, backend: str) -> np.ndarray:
+        """``K`` (3x3 float64) for a renderer that takes one focal length (both backends): ValueError naming
+        ``backend`` unless fx == fy (to 1e-6 relative)."""
+        k = self.K_array
+        if not math.isclose(k[0, 0], k[1, 1], rel_tol=1e-6):
+            raise ValueError(f"{backend} backend needs square pixels (fx == fy), got fx={k[0, 0]}, fy={k[1, 1]}")
+        return k
 
     @property
     def camera_to_world_array(self) -> np.ndarray:

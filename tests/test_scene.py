@@ -109,6 +109,36 @@ def test_look_at_is_an_opencv_camera():
     assert np.allclose(xy[1, 0] - 50.0, k[0, 0] * 0.1 / 2.0)  # pinhole closed form
 
 
+def test_backends_refuse_non_square_pixels_by_name():
+    """Both backends take one focal length: fx != fy is refused (naming the backend) before any renderer loads;
+    fx == fy to 1e-6 relative passes with ``K`` as given."""
+    from renderers.blender_backend import camera_params
+
+    k = np.asarray(cam.intrinsics(96, 64, 30.0), float)
+    w2c = cam.orbit_camera((0.0, 0.0, 0.0), 0.7, 0.0, 0.0)
+    np.testing.assert_array_equal(CameraSpec(96, 64, k, w2c).square_pixel_K("Mitsuba"), k)
+    near = k.copy()
+    near[1, 1] *= 1 + 1e-7
+    assert camera_params(CameraSpec(96, 64, near, w2c))["lens"] > 0
+    wide = k.copy()
+    wide[1, 1] *= 1.01
+    for name in ("Mitsuba", "Blender"):
+        with pytest.raises(ValueError, match=f"{name} backend needs square pixels"):
+            CameraSpec(96, 64, wide, w2c).square_pixel_K(name)
+    with pytest.raises(ValueError, match="Blender backend needs square pixels"):
+        camera_params(CameraSpec(96, 64, wide, w2c))
+
+
+@pytest.mark.mitsuba
+def test_mitsuba_sensor_refuses_non_square_pixels():
+    from renderers.mitsuba_backend import sensor_dict
+
+    k = np.asarray(cam.intrinsics(96, 64, 30.0), float)
+    k[1, 1] *= 1.01
+    with pytest.raises(ValueError, match="Mitsuba backend needs square pixels"):
+        sensor_dict(CameraSpec(96, 64, k, cam.orbit_camera((0.0, 0.0, 0.0), 0.7, 0.0, 0.0)), 4)
+
+
 def test_orbit_views_look_at_the_centre_from_the_stated_side():
     centre = np.array([0.01, 0.05, -0.02])
     for pitch, yaw in cam.view_grid():
