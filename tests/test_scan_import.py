@@ -386,6 +386,33 @@ def test_vertex_colour_obj_without_uvs(tiny, tmp_path):
     assert np.percentile(np.abs(got - colour[scan.source_vertex_ids]), 95) < 0.01
 
 
+@pytest.mark.parametrize("suffix", [".obj", ".ply"])
+def test_geometry_only_mesh_is_unwrapped_without_maps(tiny, tmp_path, suffix):
+    """A range scan (vertices and triangles, no UVs, no colours) imports: unwrapped by xatlas, the geometry kept,
+    the maps the format's defaults (uniform grey diffuse, flat normals); its landmarks come from shaded renders (tests/test_scan_landmarks.py)."""
+    import trimesh
+    from user_scans import world_to_user
+
+    from renderers.uv_raster import rasterize_uv
+
+    pos, face_v, _ = obj_lists(tiny)
+    src = tmp_path / f"range{suffix}"
+    user = world_to_user(pos, "+z", "-y") * 1000.0  # millimetres, Z up, face toward −Y
+    trimesh.Trimesh(user, face_v, process=False).export(src)  # v and f only (no vt, no colours), by trimesh
+    scan = load_scan(import_scan(src, tmp_path / "o", ImportOptions(up="+z", front="-y", bake_px=256)))
+    assert scan.source["format"] == f"{suffix[1:]}-geometry"
+    assert np.abs(obj_lists(scan)[0] - pos).max() < 1e-6 and len(scan.faces) == len(face_v)
+    # a UV layout of its own: every triangle has UV area, the charts do not overlap (rasterised coverage = area)
+    uv_tri = scan.uvs[scan.faces]
+    uv_area = 0.5 * np.abs(np.cross(uv_tri[:, 1] - uv_tri[:, 0], uv_tri[:, 2] - uv_tri[:, 0]))
+    assert uv_area.min() > 0 and np.all((scan.uvs >= 0) & (scan.uvs <= 1))
+    covered = float(np.mean(rasterize_uv(scan.uvs, scan.faces, 512)[0] >= 0))
+    assert covered == pytest.approx(float(uv_area.sum()), rel=0.05)
+    assert np.ptp(scan.diffuse_albedo) == 0.0  # uniform grey: the landmark step's geometry-only case
+    assert np.allclose(scan.normal_map, [0.0, 0.0, 1.0], atol=1e-4)
+    assert any("geometry only" in n for n in scan.source["notes"])
+
+
 def test_gltf_with_external_files_and_forced_green(tiny, tmp_path, capsys):
     import trimesh
 
