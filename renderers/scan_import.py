@@ -300,29 +300,52 @@ def merge_maps(src: SourceMesh, kind: str, bump: BumpFrame | None = None) -> tup
     return out, record
 
 
-def normal_green_correlation(normal_map: np.ndarray, stride: int = 1) -> float:
+def normal_green_correlation(normal_map: np.ndarray, stride: int = 1, valid: np.ndarray | None = None) -> float:
     """Integrability test of a tangent-space normal map: for n ∝ (−∂h/∂u, −∂h/∂v, 1) (OpenGL, green = +v) the
     mixed derivatives agree, ∂n_x/∂v = ∂n_y/∂u; with DirectX green (n_y negated) they are opposite. Returns the
     correlation of ∂n_x/∂v with ∂n_y/∂u over the map (image rows run toward −v): > 0 OpenGL, < 0 DirectX,
-    near 0 undetermined (a map without relief)."""
+    near 0 undetermined (a map without relief). ``valid`` (the strided map's shape, bool): the texels the UV
+    layout covers; differences touching any other texel are left out (gutters, and the black or grey fill
+    outside a material's footprint in a merged map, are no surface and would swamp the relief)."""
     n = np.asarray(normal_map, np.float32)[::stride, ::stride]
     z = np.maximum(n[..., 2], 0.05)
     gx, gy = n[..., 0] / z, n[..., 1] / z  # −∂h/∂u, −∂h/∂v (up to scale)
     dgx_dv = -(gx[2:, 1:-1] - gx[:-2, 1:-1])  # rows increase toward −v
     dgy_du = gy[1:-1, 2:] - gy[1:-1, :-2]
     a, b = dgx_dv.ravel().astype(np.float64), dgy_du.ravel().astype(np.float64)
+    if valid is not None:
+        v = np.asarray(valid, bool)
+        if v.shape != n.shape[:2]:
+            raise ValueError(f"normal_green_correlation: valid is {v.shape}, the strided map {n.shape[:2]}")
+        keep = (v[1:-1, 1:-1] & v[2:, 1:-1] & v[:-2, 1:-1] & v[1:-1, 2:] & v[1:-1, :-2]).ravel()
+        a, b = a[keep], b[keep]
+        if a.size < 2:
+            return 0.0
     a, b = a - a.mean(), b - b.mean()
     den = math.sqrt(float(np.dot(a, a)) * float(np.dot(b, b)))
     return float(np.dot(a, b) / den) if den > 0 else 0.0
 
 
+def layout_texels(texcoords: np.ndarray, face_vt: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    """(rows, cols) bool: the texels whose centre the UV layout's triangles cover, shrunk by one texel (a texel
+    on a chart's edge holds the gutter's bleed as much as the surface)."""
+    import cv2
+
+    size = max(rows, cols)
+    covered = (rasterize_uv(texcoords, face_vt, size)[0] >= 0).astype(np.uint8)
+    if (rows, cols) != (size, size):
+        covered = cv2.resize(covered, (cols, rows), interpolation=cv2.INTER_NEAREST)
+    return cv2.erode(covered, np.ones((3, 3), np.uint8)).astype(bool)
+
+
 def check_normal_map(normal_map: np.ndarray, label: str, green: str, space: str = "auto",
-                     geometry: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
-                     ) -> tuple[np.ndarray, list[str]]:
+                     geometry: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
+                     layout: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, list[str]]:
     """Object-space maps (mean z below :data:`OBJECT_SPACE_MEAN_Z`) are refused (``space="auto"``) or converted
     from the geometry (``space="object"``; ``geometry`` = (vertices, faces, uvs, vertex normals) in the map's
-    frame); tangent-space maps get their green convention detected (``green="auto"``) or applied (flipping green
-    in place). Returns the OpenGL tangent-space map and what was done."""
+    frame); tangent-space maps get their green convention detected (``green="auto"``, on the texels the UV
+    ``layout`` = (texcoords, face_vt) covers when given) or applied (flipping green in place). Returns the
+    OpenGL tangent-space map and what was done."""
     mean_z = float(normal_map[..., 2].mean())
     if space == "object" or (space == "auto" and mean_z < OBJECT_SPACE_MEAN_Z):
         if space == "auto":
@@ -337,7 +360,11 @@ def check_normal_map(normal_map: np.ndarray, label: str, green: str, space: str 
                            "interpolated normal and tangent frames"]
     notes = []
     if green == "auto":
-        corr = normal_green_correlation(normal_map, stride=max(1, normal_map.shape[0] // 2048))
+        stride = max(1, normal_map.shape[0] // 2048)
+        valid = None
+        if layout is not None:
+            valid = layout_texels(*layout, -(-normal_map.shape[0] // stride), -(-normal_map.shape[1] // stride))
+        corr = normal_green_correlation(normal_map, stride=stride, valid=valid)
         if corr < -GREEN_CORRELATION:
             green = "directx"
             notes.append(f"DirectX green detected (integrability correlation {corr:.2f}): green flipped to OpenGL")
@@ -473,7 +500,7 @@ def build_scan(src: SourceMesh, options: ImportOptions, orient: OrientFn | None 
             sv, suv, sf, sids = split_seams(src.positions, src.texcoords, src.face_v, src.face_vt)
             geometry = (sv, sf, suv, seam_continuous_normals(sv, sf, sids))
         merged["normal"], notes = check_normal_map(merged["normal"], label, options.normal_green,
-                                                   options.normal_space, geometry)
+                                                   options.normal_space, geometry, (src.texcoords, src.face_vt))
         maps_record["normal"]["conversions"].extend(notes)
         if len(normal_strengths) > 1:
             maps_record["normal"]["conversions"].append(

@@ -128,6 +128,22 @@ def test_two_materials_on_one_layout_are_merged(small, tmp_path):
     assert np.abs(scan.normal_map - small.normal_map).mean() < 1e-3
 
 
+
+def test_directx_green_of_merged_materials_is_detected_on_the_layout(tmp_path):
+    """Two materials written DirectX: the green test of the merged map looks at the texels the UV layout covers
+    only. Over the whole map the black fill outside each material's half (−1 once decoded) decides instead:
+    +0.22 on this 384² head (read as OpenGL, the map kept DirectX), −0.14 on the 512² seed-0 head; on the
+    layout −0.68 / −0.67, as for one material."""
+    head = synth_head(1, texture_size_px=384, resolution=48)
+    opts = ImportOptions(up="+z", front="-y")
+    gl = load_scan(import_scan(write_user_obj(head, tmp_path / "gl", materials=2), tmp_path / "o1", opts))
+    dx = load_scan(import_scan(write_user_obj(head, tmp_path / "dx", materials=2, directx_green=True),
+                               tmp_path / "o2", opts))
+    assert any("DirectX green detected" in c for c in dx.source["maps"]["normal"]["conversions"])
+    assert any("OpenGL green (" in c for c in gl.source["maps"]["normal"]["conversions"])
+    assert np.abs(dx.normal_map - gl.normal_map).mean() < 1e-4  # flipped back: the OpenGL merge's map
+
+
 def test_glb_round_trip(head, tmp_path):
     src = write_user_glb(head, tmp_path / "Head.glb", roughness=0.6)
     scan = load_scan(import_scan(src, tmp_path / "o"))
