@@ -2,8 +2,8 @@
 
 Adds ``landmarks`` to the ``datagen scan`` group (``renderers.scan_cli.scan_subcommands``). The method is
 ``datagen.scan_landmarks`` (renders, MediaPipe, ray casting, robust combination); the format is
-docs/scan_format.md (``landmarks68``, ``landmarks68_surface``, ``landmarks68_confidence``, ``skin_mask.png``,
-``face_mask.png``).
+docs/scan_format.md (``landmarks68``, ``landmarks68_surface``, ``landmarks68_confidence``,
+``landmarks68_spread_mm``, ``skin_mask.png``, ``face_mask.png``).
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ import argparse
 import contextlib
 import json
 import logging
+import math
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -22,7 +23,6 @@ from manifests.cli_types import int_range
 
 log = logging.getLogger(__name__)
 
-FACE_MASK_NAME = "face_mask.png"
 
 EPILOG = """\
 examples:
@@ -36,7 +36,8 @@ the renderer under uniform light, shaded so geometry-only scans work too; MediaP
 onto the mesh by ray casting, combined over views (outlier views dropped, jaw contour only from views
 where it is visible or the silhouette) and put on the mesh (its closest point: a triangle and barycentric
 weights, `landmarks68_surface`; `landmarks68` are the nearest triangle corners). scan.json is rewritten
-atomically with only `landmarks68`, `landmarks68_surface` and `landmarks68_confidence` changed (every other
+atomically with only `landmarks68`, `landmarks68_surface`, `landmarks68_confidence` and
+`landmarks68_spread_mm` (the cross-view spread, mm) changed (every other
 key kept; a topology preset gives vertex ids and drops `landmarks68_surface`). A scan on which no face is
 found is refused with one line (exit 2), never annotated; with several folders the run stops at the first
 refused one (those before it are annotated). --masks back-projects landmark-based image
@@ -71,7 +72,15 @@ def annotate(folder: Path, *, masks: bool = False, force: bool = False, size_px:
     from datagen.scan_landmarks import LandmarkOptions, find_landmarks, from_preset, preset_landmarks, uv_masks
     from manifests import atomic_write
     from manifests.imageio import write_png
-    from renderers.scan import MASK_NAME, PAPER_MASK, detect_layout, load_scan, surface_json
+    from renderers.scan import (
+        FACE_MASK_NAME,
+        MASK_NAME,
+        PAPER_MASK,
+        detect_layout,
+        load_scan,
+        spread_json,
+        surface_json,
+    )
 
     scan = load_scan(folder)
     opt = LandmarkOptions(size_px=size_px, renderer=renderer, detector=detector_name)
@@ -89,6 +98,7 @@ def annotate(folder: Path, *, masks: bool = False, force: bool = False, size_px:
     else:  # a preset gives vertices: a surface record of earlier landmarks would contradict them
         data.pop("landmarks68_surface", None)
     data["landmarks68_confidence"] = [round(float(c), 4) for c in found.confidence]
+    data["landmarks68_spread_mm"] = spread_json(found.spread_mm)  # what `scan check` reports beside the confidence
     pose = head_pose_note(found)
     if pose is not None and isinstance(data.get("source"), dict):  # an import record: scan check shows its notes
         notes = [n for n in data["source"].get("notes", []) if not n.startswith(HEAD_POSE_NOTE)]
@@ -110,7 +120,7 @@ def annotate(folder: Path, *, masks: bool = False, force: bool = False, size_px:
         "confidence_mean": float(found.confidence.mean()),
         "confidence_min": float(found.confidence.min()),
         "confidence_median": float(np.median(found.confidence)),
-        "spread_mm_median": float(np.median(found.spread_mm)),
+        "spread_mm_median": float(np.nanmedian(found.spread_mm)) if np.isfinite(found.spread_mm).any() else math.nan,
         "views_with_face": found.views_with_face,
         "views": len(found.views),
         "masks": written,

@@ -10,7 +10,8 @@ Format (full text: docs/scan_format.md; frame: docs/conventions.md):
 - ``scan.json``: ``id``, ``licence``, ``source``, optional ``landmarks68`` (68 0-based indices into the OBJ
   ``v`` list, iBUG order), ``landmarks68_surface`` (68 × [triangle, w1, w2]: the landmarks as points on the
   OBJ's triangles, below the vertex spacing; needs ``landmarks68``), ``landmarks68_confidence`` (68 numbers in
-  [0, 1]) and ``material`` (:class:`MaterialParams` fields). Unknown keys are rejected.
+  [0, 1]), ``landmarks68_spread_mm`` (68 numbers >= 0 or null: the landmark search's cross-view spread) and
+  ``material`` (:class:`MaterialParams` fields). Unknown keys are rejected.
 
 UV convention: OBJ ``v = 0`` is the bottom row of the texture image: texel row = (1 − v)·H, column = u·W.
 
@@ -26,7 +27,7 @@ import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -52,6 +53,7 @@ DIFFUSE_STEM = "diffuse_albedo"
 SPECULAR_STEM = "specular_albedo"
 NORMAL_STEM = "normal"
 MASK_NAME = "skin_mask.png"
+FACE_MASK_NAME = "face_mask.png"  # UV face region (datagen scan landmarks --masks); the loader does not read it
 
 PAPER_MESH = "final_hack_aligned.obj"
 PAPER_DIFFUSE = "diff_sr_4x.png"
@@ -64,7 +66,7 @@ MAX_EXTENT_M = 10.0  # toolkit layout: a mesh larger than this is not in metres
 DEFAULT_MAP_SIZE_PX = 16  # size of constant default maps when no map at all gives a size
 NUM_LANDMARKS = 68
 JSON_KEYS = frozenset({"id", "licence", "source", "landmarks68", "landmarks68_surface", "landmarks68_confidence",
-                       "material"})
+                       "landmarks68_spread_mm", "material"})
 SURFACE_DECIMALS = 9  # landmarks68_surface weights are written rounded to this many decimals (byte-determinism)
 WEIGHT_TOLERANCE = 1e-6  # landmarks68_surface: w1 + w2 may exceed 1 by this much (rounding)
 # `source` as an object (written by `datagen scan import`, renderers.scan_import): what was imported and how
@@ -117,6 +119,8 @@ class Scan:
       with ``landmarks68_surface``, each is a corner of its landmark's triangle (writers take the nearest one)
     - ``landmarks68_surface`` (:class:`SurfacePoints` of 68) the landmarks on the triangles, or None
     - ``landmarks68_confidence`` (68,) float64 in [0, 1] (found landmarks, ``datagen scan landmarks``), or None
+    - ``landmarks68_spread_mm`` (68,) float64 >= 0, NaN where no view counted: the found landmarks' cross-view
+      spread (RMS distance of the inlier views' points to their mean, mm), or None
     - ``source_vertex_ids`` (V,) int64: for each (split) vertex, its index in the OBJ ``v`` list; None means
       the identity (the vertices *are* the ``v`` list). Seam duplicates share a source id.
     """
@@ -139,6 +143,7 @@ class Scan:
     source_vertex_ids: np.ndarray | None = None
     landmarks68_confidence: np.ndarray | None = None
     landmarks68_surface: SurfacePoints | None = None
+    landmarks68_spread_mm: np.ndarray | None = None
 
 
 def landmark_positions(positions: np.ndarray, faces: np.ndarray, vertex_ids: np.ndarray | None,
@@ -163,9 +168,9 @@ def nearest_corners(positions: np.ndarray, faces: np.ndarray, surface: SurfacePo
 
 
 def without_landmarks(scan: Scan) -> Scan:
-    """``scan`` with every landmark field cleared (positions, vertex ids, surface points, confidence)."""
+    """``scan`` with every landmark field cleared (positions, vertex ids, surface points, confidence, spread)."""
     return dataclasses.replace(scan, landmarks68_m=None, landmarks68_vertex_ids=None, landmarks68_surface=None,
-                               landmarks68_confidence=None)
+                               landmarks68_confidence=None, landmarks68_spread_mm=None)
 
 
 def landmark_vertex_ids(scan: Scan) -> np.ndarray | None:
@@ -341,19 +346,27 @@ def surface_json(surface: SurfacePoints) -> list[list[int | float]]:
             for t, a, b in zip(np.asarray(surface.face_ids, np.int64), w[:, 1], w[:, 2], strict=True)]
 
 
-def _parse_confidence(value: Any, json_path: Path, has_landmarks: bool) -> np.ndarray | None:
+def _parse_per_landmark(value: Any, json_path: Path, has_landmarks: bool, key: str, what: str,
+                        valid: Callable[[float], bool], nullable: bool = False) -> np.ndarray | None:
+    """One number per landmark under ``key`` (68 of them, each passing ``valid``; null → NaN when ``nullable``),
+    or None when absent; it needs ``landmarks68``."""
     if value is None:
         return None
     if not has_landmarks:
-        raise ScanFormatError(f"{json_path}: 'landmarks68_confidence' without 'landmarks68'; give both or neither")
-    if (
-        not isinstance(value, list)
-        or len(value) != NUM_LANDMARKS
-        or not all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) and 0 <= c <= 1
-                   for c in value)
-    ):
-        raise ScanFormatError(f"{json_path}: 'landmarks68_confidence' must be a list of {NUM_LANDMARKS} numbers in [0, 1]")
-    return np.array(value, dtype=np.float64)
+        raise ScanFormatError(f"{json_path}: '{key}' without 'landmarks68'; give both or neither")
+
+    def number(c: Any) -> bool:
+        return isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) and valid(c)
+
+    if not isinstance(value, list) or len(value) != NUM_LANDMARKS or not all(
+            (nullable and c is None) or number(c) for c in value):
+        raise ScanFormatError(f"{json_path}: '{key}' must be a list of {NUM_LANDMARKS} {what}")
+    return np.array([np.nan if c is None else c for c in value], dtype=np.float64)
+
+
+def spread_json(spread_mm: np.ndarray) -> list[float | None]:
+    """``landmarks68_spread_mm`` as written: millimetres to 3 decimals, null for NaN (no view counted)."""
+    return [None if not math.isfinite(float(c)) else round(float(c), 3) for c in np.asarray(spread_mm, np.float64)]
 
 
 # --------------------------------------------------------------------------- load / write
@@ -425,7 +438,11 @@ def load_scan(folder: str | Path) -> Scan:
     used[obj.face_v.ravel()] = True
     landmark_ids = _parse_landmarks(meta.get("landmarks68"), json_path, mesh_path, positions.shape[0], used)
     surface = _parse_surface(meta.get("landmarks68_surface"), json_path, mesh_path, obj.face_v, landmark_ids)
-    confidence = _parse_confidence(meta.get("landmarks68_confidence"), json_path, landmark_ids is not None)
+    has_ids = landmark_ids is not None
+    confidence = _parse_per_landmark(meta.get("landmarks68_confidence"), json_path, has_ids,
+                                     "landmarks68_confidence", "numbers in [0, 1]", lambda c: 0 <= c <= 1)
+    spread = _parse_per_landmark(meta.get("landmarks68_spread_mm"), json_path, has_ids, "landmarks68_spread_mm",
+                                 "numbers >= 0 (null where no view counted)", lambda c: c >= 0, nullable=True)
     material = _parse_material(meta.get("material"), json_path)
 
     vertices, uvs, faces, src = split_seams(positions, obj.texcoords, obj.face_v, obj.face_vt)
@@ -456,6 +473,7 @@ def load_scan(folder: str | Path) -> Scan:
         source=meta.get("source", "unknown"),
         source_vertex_ids=src,
         landmarks68_confidence=confidence,
+        landmarks68_spread_mm=spread,
     )
 
 
@@ -545,6 +563,8 @@ def _scan_json(scan: Scan, landmark_ids: np.ndarray | None) -> str:
             data["landmarks68_surface"] = surface_json(scan.landmarks68_surface)
         if scan.landmarks68_confidence is not None:
             data["landmarks68_confidence"] = [float(c) for c in scan.landmarks68_confidence]
+        if scan.landmarks68_spread_mm is not None:
+            data["landmarks68_spread_mm"] = spread_json(scan.landmarks68_spread_mm)
     return json.dumps(data, indent=2, sort_keys=True) + "\n"
 
 

@@ -9,6 +9,8 @@ from typing import TYPE_CHECKING
 from manifests.cli_types import int_range, out_dir, positive_int
 
 if TYPE_CHECKING:
+    import numpy as np
+
     from renderers.scan import Scan
 
 SYNTH_EPILOG = """\
@@ -29,8 +31,9 @@ examples:
   datagen scan check /data/paper_scans/*      # the paper's layout (final_hack_aligned.obj …) is detected
 
 Loads each folder exactly as the renderers do and prints one summary line per scan (mask_coverage: the
-fraction of the UV layout's texels in the skin mask), then where it came from: for an imported scan
-(`datagen scan import`) the units and transform applied and each map's colour handling. Exits 2 on the first
+fraction of the UV layout's texels in the skin mask), the found landmarks' confidence and cross-view spread,
+face_mask.png's coverage, then where it came from: for an imported scan (`datagen scan import`) the units and
+transform applied and each map's colour handling. Exits 2 on the first
 malformed folder with a message naming the file and the fix.
 """
 
@@ -53,10 +56,44 @@ def _landmark_kind(scan: Scan) -> str:
     return "no" if scan.landmarks68_vertex_ids is None else "vertices"
 
 
+def spread_summary(spread_mm: np.ndarray) -> str:
+    """One line on the landmark search's cross-view spread (``Scan.landmarks68_spread_mm``, NaN = no view)."""
+    import numpy as np
+
+    s = np.asarray(spread_mm, np.float64)
+    ok = np.isfinite(s)
+    if not ok.any():
+        return "landmark cross-view spread: no landmark seen in a view"
+    worst = int(np.nanargmax(s))
+    return (f"landmark cross-view spread median {np.median(s[ok]):.2f} mm, max {s[worst]:.2f} mm (landmark {worst}; "
+            f"inner 17-67 median {np.nanmedian(s[17:]) if ok[17:].any() else float('nan'):.2f} mm; "
+            f"{int((~ok).sum())} seen in no view)")
+
+
+def face_mask_summary(scan: Scan, path: Path) -> str | None:
+    """One line on ``face_mask.png`` when the folder has one: the fraction of the UV layout it covers and the
+    fraction of that region the skin mask calls skin."""
+    import cv2
+    import numpy as np
+
+    from manifests.imageio import read_png
+    from renderers.scan_import import mask_coverage
+
+    if not path.is_file():
+        return None
+    face = read_png(path)
+    face = face.max(axis=2) if face.ndim == 3 else face
+    skin = cv2.resize(np.asarray(scan.skin_mask, np.float32), face.shape[::-1], interpolation=cv2.INTER_AREA)
+    region = mask_coverage(scan, mask=face)
+    both = mask_coverage(scan, mask=np.where(face >= 0.5, skin, 0.0))
+    return (f"{path.name}: coverage {region:.3f} of the UV layout; skin mask {both / region if region else 0.0:.3f} "
+            "of that region")
+
+
 def _check(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from renderers.scan import MASK_NAME, detect_layout, load_scan
+    from renderers.scan import FACE_MASK_NAME, MASK_NAME, detect_layout, load_scan
     from renderers.scan_import import mask_coverage, source_summary
 
     for folder in args.folders:
@@ -71,6 +108,11 @@ def _check(args: argparse.Namespace) -> int:
             conf = np.asarray(scan.landmarks68_confidence, np.float64)
             print(f"  landmark confidence median {np.median(conf):.2f} min {conf.min():.2f} "
                   f"(inner 17-67 median {np.median(conf[17:]):.2f}; {int(np.sum(conf < 0.5))} of 68 below 0.5)")
+        if scan.landmarks68_spread_mm is not None:
+            print(f"  {spread_summary(scan.landmarks68_spread_mm)}")
+        face_line = face_mask_summary(scan, Path(folder) / FACE_MASK_NAME)
+        if face_line:
+            print(f"  {face_line}")
         for line in source_summary(scan.source):
             print(f"  {line}")
     return 0

@@ -628,12 +628,13 @@ def source_summary(source: str | dict[str, Any]) -> list[str]:
     return lines
 
 
-def mask_coverage(scan: Scan, size: int = 256) -> float:
-    """Fraction of the texels the UV layout covers (at ``size``²) that the skin mask marks as skin (≥ 0.5)."""
+def mask_coverage(scan: Scan, size: int = 256, mask: np.ndarray | None = None) -> float:
+    """Fraction of the texels the UV layout covers (at ``size``²) that the skin mask (or ``mask``, a UV-space
+    mask of any size) marks (≥ 0.5)."""
     import cv2
 
     covered = rasterize_uv(scan.uvs, scan.faces, size)[0] >= 0
-    mask = np.asarray(scan.skin_mask, np.float32)
+    mask = np.asarray(scan.skin_mask if mask is None else mask, np.float32)
     if mask.shape[0] != size:
         mask = cv2.resize(mask, (size, size), interpolation=cv2.INTER_AREA)
     return float(np.mean(mask[covered] >= 0.5)) if covered.any() else 0.0

@@ -100,6 +100,18 @@ def test_user_form_head_is_oriented_and_landmarked_by_its_face(head, imported, c
     assert datagen_main(["-q", "scan", "check", str(imported)]) == 0
     out = capsys.readouterr().out
     assert f"landmark confidence median {np.median(conf):.2f} min {conf.min():.2f}" in out
+    # the cross-view spread is stored beside the confidence, which it bounds: conf = (views used / views) ·
+    # exp(−(spread / 4 mm)²) ≤ exp(−(spread / 4 mm)²)
+    spread = np.asarray(scan.landmarks68_spread_mm)
+    seen = np.isfinite(spread)
+    assert spread.shape == (68,) and seen[17:].all() and np.all(spread[seen] >= 0)
+    assert np.all(conf[seen] <= np.exp(-((spread[seen] - 1e-3) / 4.0) ** 2) + 1e-4) and np.all(conf[~seen] == 0)
+    assert f"landmark cross-view spread median {np.median(spread[seen]):.2f} mm" in out
+    from renderers.uv_raster import rasterize_uv
+
+    covered = rasterize_uv(scan.uvs, scan.faces, 256)[0] >= 0
+    face256 = cv2.resize(face, (256, 256), interpolation=cv2.INTER_AREA)
+    assert f"face_mask.png: coverage {np.mean(face256[covered] >= 0.5):.3f} of the UV layout" in out
 
 
 @pytest.mark.mitsuba

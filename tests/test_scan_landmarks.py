@@ -254,6 +254,27 @@ def test_scan_json_confidence_is_validated_and_round_trips(tmp_path: Path):
         load_scan(out)
 
 
+def test_scan_json_spread_is_validated_and_round_trips(tmp_path: Path):
+    """``landmarks68_spread_mm``: 68 numbers >= 0, null where no view counted (NaN in memory), written to 3
+    decimals; malformed lists are refused naming the key."""
+    scan = synth_head(0, texture_size_px=32, resolution=32)
+    spread = np.linspace(0.0, 6.8, 68)
+    spread[5] = np.nan
+    out = write_scan(dataclasses.replace(scan, landmarks68_spread_mm=spread), tmp_path / "s")
+    data = json.loads((out / "scan.json").read_text())
+    assert data["landmarks68_spread_mm"][5] is None and data["landmarks68_spread_mm"][67] == 6.8
+    back = load_scan(out).landmarks68_spread_mm
+    assert np.isnan(back[5]) and np.allclose(np.delete(back, 5), np.delete(np.round(spread, 3), 5))
+    for bad in ([0.5] * 67, [-0.1] + [0.5] * 67, [True] * 68, ["x"] * 68):
+        (out / "scan.json").write_text(json.dumps({**data, "landmarks68_spread_mm": bad}))
+        with pytest.raises(ValueError, match="'landmarks68_spread_mm' must be a list of 68 numbers >= 0"):
+            load_scan(out)
+    (out / "scan.json").write_text(json.dumps({k: v for k, v in data.items() if k not in ("landmarks68",
+                                                                                        "landmarks68_surface")}))
+    with pytest.raises(ValueError, match="'landmarks68_spread_mm' without 'landmarks68'"):
+        load_scan(out)
+
+
 # --------------------------------------------------------------------------- found from renders
 
 
