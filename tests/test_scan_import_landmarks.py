@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from user_scans import obj_lists, write_user_obj
+from user_scans import obj_lists, write_user_glb, write_user_obj
 
 from datagen.cli import main as datagen_main
 from renderers.scan import landmark_vertex_ids, load_scan
@@ -152,6 +152,42 @@ def test_crops_of_the_imported_scan_align_with_the_originals(head, imported, cap
               f"{np.mean(old):.2f} px mean, max {np.max(old):.2f} px")
     assert shifts.mean() <= CROP_MEAN_PX and shifts.max() <= CROP_MAX_PX
     assert min(wrong) > 40.0
+
+
+@pytest.mark.mitsuba
+@pytest.mark.slow
+def test_the_same_head_through_glb_meets_the_landmark_and_alignment_goals(head, detector_ready, tmp_path):
+    """The issue's figures through glTF too: the same head as a GLB (its own axes and metres; one vertex per
+    corner, welded on import) with every default. Measured: inner mean 1.05 mm, max 3.37 mm; crop 0.48 / 0.58 px
+    (mean / max over the six views). Through a vertex-colour PLY of this head the goals are not met (inner 2.00 /
+    11.43 mm, crop 3.29 / 4.84 px: docs/scan_format.md), so no test asserts them there."""
+    src = write_user_glb(head, tmp_path / "user" / "Head.glb")
+    assert datagen_main(["-q", "scan", "import", str(src), "--out", str(tmp_path / "imp")]) == 0
+    scan = load_scan(tmp_path / "imp" / "Head")
+    e = np.linalg.norm(scan.landmarks68_m - head.landmarks68_m, axis=1) * 1000.0
+    shifts = _crop_shifts(head, scan.landmarks68_m)
+    print(f"\nGLB: inner mean {e[INNER].mean():.2f} mm, max {e[INNER].max():.2f} mm; crop 512² mean "
+          f"{shifts.mean():.2f} px, max {shifts.max():.2f} px")
+    assert e[INNER].mean() <= INNER_MEAN_MM and e[INNER].max() <= INNER_MAX_MM
+    assert shifts.mean() <= CROP_MEAN_PX and shifts.max() <= CROP_MAX_PX
+
+
+def _crop_shifts(head, points_m: np.ndarray) -> np.ndarray:
+    """Largest corner displacement (px) of the FFHQ crop at 512² from ``points_m`` vs from the head's designed
+    landmarks, both projected through the scan pair source's raw camera of the head, per view of VIEWS."""
+    from datagen.align import compute_alignment, corner_displacement_px
+    from datagen.pairs.sources.scan import raw_camera
+    from renderers.camera import project_points
+
+    out = []
+    for pitch, yaw in VIEWS:
+        cam = raw_camera(head, 512, pitch, yaw)
+
+        def crop(p: np.ndarray, camera=cam):
+            return compute_alignment(project_points(camera.K_array, camera.world_to_camera_array, p)[0], (512, 512), 512)
+
+        out.append(corner_displacement_px(crop(head.landmarks68_m), crop(points_m)))
+    return np.array(out)
 
 
 def _bunny(tmp_path: Path) -> Path:
