@@ -128,6 +128,22 @@ def test_two_materials_on_one_layout_are_merged(small, tmp_path):
     assert np.abs(scan.normal_map - small.normal_map).mean() < 1e-3
 
 
+
+def test_directx_green_of_merged_materials_is_detected_on_the_layout(tmp_path):
+    """Two materials written DirectX: the green test of the merged map looks at the texels the UV layout covers
+    only. Over the whole map the black fill outside each material's half (−1 once decoded) decides instead:
+    +0.22 on this 384² head (read as OpenGL, the map kept DirectX), −0.14 on the 512² seed-0 head; on the
+    layout −0.68 / −0.67, as for one material."""
+    head = synth_head(1, texture_size_px=384, resolution=48)
+    opts = ImportOptions(up="+z", front="-y")
+    gl = load_scan(import_scan(write_user_obj(head, tmp_path / "gl", materials=2), tmp_path / "o1", opts))
+    dx = load_scan(import_scan(write_user_obj(head, tmp_path / "dx", materials=2, directx_green=True),
+                               tmp_path / "o2", opts))
+    assert any("DirectX green detected" in c for c in dx.source["maps"]["normal"]["conversions"])
+    assert any("OpenGL green (" in c for c in gl.source["maps"]["normal"]["conversions"])
+    assert np.abs(dx.normal_map - gl.normal_map).mean() < 1e-4  # flipped back: the OpenGL merge's map
+
+
 def test_glb_round_trip(head, tmp_path):
     src = write_user_glb(head, tmp_path / "Head.glb", roughness=0.6)
     scan = load_scan(import_scan(src, tmp_path / "o"))
@@ -384,6 +400,33 @@ def test_vertex_colour_obj_without_uvs(tiny, tmp_path):
     assert np.abs(obj_lists(scan)[0] - pos).max() < 1e-6  # the geometric guess finds Z up, −Y front here too
     got = sample_texture(scan.diffuse_albedo, scan.uvs)
     assert np.percentile(np.abs(got - colour[scan.source_vertex_ids]), 95) < 0.01
+
+
+@pytest.mark.parametrize("suffix", [".obj", ".ply"])
+def test_geometry_only_mesh_is_unwrapped_without_maps(tiny, tmp_path, suffix):
+    """A range scan (vertices and triangles, no UVs, no colours) imports: unwrapped by xatlas, the geometry kept,
+    the maps the format's defaults (uniform grey diffuse, flat normals); its landmarks come from shaded renders (tests/test_scan_landmarks.py)."""
+    import trimesh
+    from user_scans import world_to_user
+
+    from renderers.uv_raster import rasterize_uv
+
+    pos, face_v, _ = obj_lists(tiny)
+    src = tmp_path / f"range{suffix}"
+    user = world_to_user(pos, "+z", "-y") * 1000.0  # millimetres, Z up, face toward −Y
+    trimesh.Trimesh(user, face_v, process=False).export(src)  # v and f only (no vt, no colours), by trimesh
+    scan = load_scan(import_scan(src, tmp_path / "o", ImportOptions(up="+z", front="-y", bake_px=256)))
+    assert scan.source["format"] == f"{suffix[1:]}-geometry"
+    assert np.abs(obj_lists(scan)[0] - pos).max() < 1e-6 and len(scan.faces) == len(face_v)
+    # a UV layout of its own: every triangle has UV area, the charts do not overlap (rasterised coverage = area)
+    uv_tri = scan.uvs[scan.faces]
+    uv_area = 0.5 * np.abs(np.cross(uv_tri[:, 1] - uv_tri[:, 0], uv_tri[:, 2] - uv_tri[:, 0]))
+    assert uv_area.min() > 0 and np.all((scan.uvs >= 0) & (scan.uvs <= 1))
+    covered = float(np.mean(rasterize_uv(scan.uvs, scan.faces, 512)[0] >= 0))
+    assert covered == pytest.approx(float(uv_area.sum()), rel=0.05)
+    assert np.ptp(scan.diffuse_albedo) == 0.0  # uniform grey: the landmark step's geometry-only case
+    assert np.allclose(scan.normal_map, [0.0, 0.0, 1.0], atol=1e-4)
+    assert any("geometry only" in n for n in scan.source["notes"])
 
 
 def test_gltf_with_external_files_and_forced_green(tiny, tmp_path, capsys):
