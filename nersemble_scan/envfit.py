@@ -40,8 +40,15 @@ Fit (alternating, robust):
    alone (:func:`lobe_scale`, on ``specular_texels`` texels, all the fusion's samples): with the sun, its column
    and the sky's are regressed separately and the sun's scale kept (the point sun's highlight is where the fit
    puts it; the smooth sky's reflections are not: on the test's sphere β came out 0.4–0.7 of the truth with one
-   column, 0.73–0.78 with the sun's);
+   column, 0.73–0.78 with the sun's; where the sun's column is empty or negligible, a zero or a shadowed sun, the
+   one column of the whole lobe instead, so the reflection is not silently turned off);
+   after the shrinkage (step 4) changed the light, β is fitted again against the light it is removed with;
    the albedo is solved from the observations with each view's modelled reflection removed.
+
+:func:`fit_env_albedo` runs these as named stages: inputs (:func:`_fit_texels`) → sun (:func:`_find_sun`) →
+reflection model (:func:`_reflection`) → light (:func:`_alternate`, steps 1–3 and 5) → shrinkage
+(:func:`_shrink`) → scale (:func:`_normalise`) → irradiance and diffuse observations at every texel
+(:func:`_irradiance_pass`) → albedo.
 
 A sun is a point: in a cell model its shadow edges fall at the cell centre's direction, up to half a cell (5.6° at
 16 x 32) off. With ``sun`` on, after the first pass a directional light with exact visibility is added as one more
@@ -56,7 +63,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.linalg import cho_factor, solve_triangular
@@ -270,17 +277,20 @@ def view_lobes(points_m: np.ndarray, normals: np.ndarray, cam_centres: np.ndarra
 
 
 def lobe_scale(values: np.ndarray, weights: np.ndarray, kernels: np.ndarray, light: np.ndarray,
-               texel_weights: np.ndarray, sun: bool = False) -> np.ndarray:
+               texel_weights: np.ndarray, sun: bool = False, min_sun_share: float = 0.02) -> np.ndarray:
     """(3,) ≥ 0 the specular albedo per channel in the light's units (the prior albedo's): the views' deviations
     from their mean are specular alone (the diffuse term does not depend on the view), so per channel
     ``β = Σ_x t_x Σ_v w̃ (I_v − Ī)(S_v − S̄) / Σ_x t_x Σ_v w̃ (S_v − S̄)²`` with ``S_v = kernel_v @ light``.
     ``values`` (V, B, 3), ``weights`` (V, B) (0: unusable), ``kernels`` (V, B, K), ``light`` (K, 3),
-    ``texel_weights`` (B,)."""
+    ``texel_weights`` (B,). With ``sun`` (the last unknown is the sun) the sun's deviations and the sky's are two
+    columns and the sun's coefficient is kept; where the sun's column holds less than ``min_sun_share`` of the two
+    columns' weighted energy (a weak, a zero or a shadowed sun: its coefficient is undetermined) the channel falls
+    back to the one column of the whole lobe."""
     w = np.asarray(weights, np.float64)
     wt = w / np.maximum(w.sum(0), 1e-12)[None]
     tw = np.where((w > 0).sum(0) >= 2, np.maximum(texel_weights, 0.0), 0.0)
     di = values - np.einsum("vb,vbc->bc", wt, values)[None]
-    rw = wt * tw[None]
+    rw = (wt * tw[None]).ravel()
     parts = [kernels] if not sun else [kernels[..., :-1], kernels[..., -1:]]
     lights = [light] if not sun else [light[:-1], light[-1:]]
     ds = []
@@ -290,10 +300,209 @@ def lobe_scale(values: np.ndarray, weights: np.ndarray, kernels: np.ndarray, lig
     out = np.zeros(3)
     for ch in range(3):
         x = np.stack([d[..., ch].ravel() for d in ds], 1)
-        xw = x * rw.ravel()[:, None]
-        coef = np.linalg.lstsq(xw.T @ x + 1e-30 * np.eye(len(ds)), xw.T @ di[..., ch].ravel(), rcond=None)[0]
+        energy = (rw[:, None] * x * x).sum(0)
+        if sun and energy[1] < min_sun_share * max(float(energy.sum()), 1e-300):
+            x = x.sum(1, keepdims=True)  # the sun adds nothing to fit on: the whole lobe, one column
+        xw = x * rw[:, None]
+        coef = np.linalg.lstsq(xw.T @ x + 1e-30 * np.eye(x.shape[1]), xw.T @ di[..., ch].ravel(), rcond=None)[0]
         out[ch] = coef[-1]
     return np.maximum(out, 0.0)
+
+
+@dataclass(frozen=True)
+class _FitTexels:
+    """The light fit's texels (an evenly spread subset of those with weight > 0) and what every pass reads there."""
+
+    idx: np.ndarray  # (N,) indices into the texel arrays
+    t: np.ndarray  # (N, J) float32 transfer to the cells
+    a: np.ndarray  # (N, J) float64 t / π
+    fused: np.ndarray  # (N, 3) float64
+    w0: np.ndarray  # (N,) the caller's fit weights
+    wl: np.ndarray  # (N,) ... times the shot-noise weights (the fit's base weights)
+
+
+@dataclass(frozen=True)
+class _Sun:
+    """The refined point sun: direction in the scan and world frames, its transfer at the fitted texels."""
+
+    scan: np.ndarray  # (3,)
+    world: np.ndarray  # (3,)
+    t_fit: np.ndarray  # (N,) float64
+
+
+@dataclass(frozen=True)
+class _Reflection:
+    """The views' reflection model on the fitted texels (:func:`_lobe_kernels`) and the subset's observations."""
+
+    g_bar: np.ndarray  # (N, K) the inliers' mean lobe kernel
+    sub: np.ndarray  # (B,) indices into the fitted texels
+    kernels: np.ndarray  # (V, B, K) float32
+    values: np.ndarray  # (V, B, 3) float64
+    weights: np.ndarray  # (V, B) unsaturated sample weights
+
+
+@dataclass(frozen=True)
+class _Light:
+    """A fitted light in the fit's units: cells (J, 3), the sun's (3,) (zeros without one), the specular albedo β
+    (3,) relative to the prior's (zeros without the reflection model), the robust weights and prior it ended with."""
+
+    cells: np.ndarray
+    sun_rgb: np.ndarray
+    beta: np.ndarray
+    weights: np.ndarray
+    prior: np.ndarray
+    iterations: int
+
+    def unknowns(self, sun: _Sun | None) -> np.ndarray:
+        """(K, 3) the cells and, with a sun, its row last (the transfer's and the lobe's column order)."""
+        return self.cells if sun is None else np.vstack([self.cells, self.sun_rgb[None]])
+
+    def irradiance(self, ft: _FitTexels, sun: _Sun | None) -> np.ndarray:
+        """(N, 3) at the fitted texels."""
+        return ft.t @ self.cells + (0.0 if sun is None else sun.t_fit[:, None] * self.sun_rgb[None, :])
+
+
+def _fit_texels(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, dirs_world: np.ndarray, omega: np.ndarray,
+                fused: np.ndarray, fit_weights: np.ndarray, cfg: EnvFitConfig) -> _FitTexels:
+    """Stage 1, inputs: at most ``max_fit_texels`` of the weighted texels, their transfer (ray tests) and weights."""
+    idx = np.flatnonzero(fit_weights > 0)
+    if len(idx) == 0:
+        raise ValueError("light fit: no texel with weight > 0 (nothing covered on the skin)")
+    if len(idx) > cfg.max_fit_texels:  # deterministic, evenly spread subset
+        idx = idx[np.linspace(0, len(idx) - 1, cfg.max_fit_texels).astype(np.int64)]
+    t = np.concatenate([transfer(rc, points_m[idx[i:i + cfg.chunk_texels]], normals[idx[i:i + cfg.chunk_texels]],
+                                 dirs_world, omega, cfg.normal_offset_m) for i in range(0, len(idx), cfg.chunk_texels)])
+    f_fit, w0 = fused[idx].astype(np.float64), fit_weights[idx].astype(np.float64)
+    wl = w0 * shot_noise_weights(f_fit, cfg.shot_floor) if cfg.shot_noise else w0
+    return _FitTexels(idx, t, t.astype(np.float64) / math.pi, f_fit, w0, wl)
+
+
+def _find_sun(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, ft: _FitTexels, prior: np.ndarray,
+              dmat: np.ndarray, to_scan_rot: np.ndarray, cfg: EnvFitConfig) -> _Sun:
+    """Stage 2, the sun: a first cells-only light, its key direction, the search (:func:`search_sun`)."""
+    cells = fit_light_env(ft.a, ft.fused, ft.wl, prior, dmat, cfg.smoothness)
+    start = key_direction(cells.reshape(cfg.height_px, 2 * cfg.height_px, 3))
+    pts, nrm = points_m[ft.idx], normals[ft.idx]
+    scan = search_sun(rc, pts, nrm, ft.a, luminance(ft.fused / prior), ft.wl, dmat, cfg.smoothness, start,
+                      to_scan_rot, 180.0 / cfg.height_px, cfg.sun_search_steps, cfg.normal_offset_m)
+    world = scan @ to_scan_rot
+    t_fit = transfer(rc, pts, nrm, world[None], np.ones(1), cfg.normal_offset_m)[:, 0].astype(np.float64)
+    return _Sun(scan, world, t_fit)
+
+
+def _reflection(points_m: np.ndarray, normals: np.ndarray, ft: _FitTexels, sun: _Sun | None, cam_centres: np.ndarray,
+                dirs_world: np.ndarray, values: np.ndarray, view_weights: np.ndarray, sample_weights: np.ndarray,
+                cfg: EnvFitConfig) -> _Reflection:
+    """Stage 3, the reflection model's kernels (module docstring, step 5)."""
+    idx = ft.idx
+    g_bar, sub, kern = _lobe_kernels(points_m[idx], normals[idx], cam_centres, dirs_world, ft.t,
+                                     None if sun is None else sun.world, None if sun is None else sun.t_fit,
+                                     view_weights[:, idx], sample_weights[:, idx], cfg)
+    return _Reflection(g_bar, sub, kern, values[:, idx[sub]].astype(np.float64),
+                       unsaturated_weights(values, sample_weights, idx[sub]))
+
+
+def _fit_scale(refl: _Reflection, ft: _FitTexels, sun: _Sun | None, x: np.ndarray, cfg: EnvFitConfig) -> np.ndarray:
+    """β (3,) for the unknowns ``x`` (K, 3) (:func:`lobe_scale` on the reflection's texel subset)."""
+    return lobe_scale(refl.values, refl.weights, refl.kernels, x, ft.wl[refl.sub],
+                      cfg.specular_from_sun and sun is not None)
+
+
+def _diffuse_part(ft: _FitTexels, refl: _Reflection | None, x: np.ndarray, beta: np.ndarray) -> np.ndarray:
+    """(N, 3) the fused texture with the modelled reflection ``β Ḡ x`` removed (as it is without the model)."""
+    return ft.fused if refl is None else ft.fused - beta[None, :] * (refl.g_bar @ x)
+
+
+def _alternate(ft: _FitTexels, sun: _Sun | None, refl: _Reflection | None, pri: AlbedoPrior, prior: np.ndarray,
+               normals: np.ndarray, dmat_sky: np.ndarray, cfg: EnvFitConfig) -> _Light:
+    """Stage 4, the light: alternating light | albedo prior (and scale | light with the reflection), robust."""
+    a_full = ft.a if sun is None else np.c_[ft.a, sun.t_fit / math.pi]
+    d_full = dmat_sky if sun is None else np.c_[dmat_sky, np.zeros(len(dmat_sky))]
+    w, p, beta, x, done = ft.wl.copy(), prior, np.zeros(3), None, 0
+    g_bar = None if refl is None else refl.g_bar
+    for it in range(max(1, cfg.iterations)):
+        done = it + 1
+        for _ in range(cfg.specular_passes if refl is not None else 1):
+            x = fit_light_env(a_full, ft.fused, w, p, d_full, cfg.smoothness, g_bar, beta)
+            if refl is not None:  # the views' deviations under this light: β relative to the prior
+                beta = _fit_scale(refl, ft, sun, x, cfg)
+        cells, sun_rgb = (x, np.zeros(3)) if sun is None else (x[:-1], x[-1])
+        e_fit = ft.t @ cells + (0.0 if sun is None else sun.t_fit[:, None] * sun_rgb[None, :])
+        rho = math.pi * _diffuse_part(ft, refl, x, beta) / np.maximum(e_fit, 1e-12)
+        lum = luminance(rho)
+        med = float(np.median(lum[ft.w0 > 0])) if np.any(ft.w0 > 0) else 1.0
+        dev = lum / max(med, 1e-12) - 1.0
+        w = ft.wl / (1.0 + (dev / cfg.robust_scale) ** 2)
+        if not isinstance(pri, ConstantPrior):
+            p = pri(rho, normals[ft.idx], ft.w0)
+    if refl is not None:  # the last light with the last scale
+        x = fit_light_env(a_full, ft.fused, w, p, d_full, cfg.smoothness, g_bar, beta)
+    cells, sun_rgb = (x, np.zeros(3)) if sun is None else (x[:-1], x[-1])
+    return _Light(cells, np.asarray(sun_rgb, np.float64), beta, w, p, done)
+
+
+def _shrink(ft: _FitTexels, sun: _Sun | None, refl: _Reflection | None, lt: _Light,
+            cfg: EnvFitConfig) -> tuple[_Light, float, float]:
+    """Stage 5, shrinkage toward a uniform light (:func:`shrink_to_uniform`); with the reflection modelled and the
+    light changed, β is fitted again against the light it will be removed with. Returns (light, s, k)."""
+    f_dif = _diffuse_part(ft, refl, lt.unknowns(sun), lt.beta)
+    cells, sun_rgb, s, k = shrink_to_uniform(lt.cells, lt.sun_rgb, lt.irradiance(ft, sun), ft.t.sum(axis=1), lt.prior,
+                                             f_dif, ft.w0, cfg.albedo_contrast)
+    out = replace(lt, cells=cells, sun_rgb=np.asarray(sun_rgb, np.float64))
+    if refl is not None and k < 1.0:
+        out = replace(out, beta=_fit_scale(refl, ft, sun, out.unknowns(sun), cfg))
+    return out, s, k
+
+
+def _normalise(lt: _Light, sun: _Sun | None, dirs_scan: np.ndarray, omega: np.ndarray, white_level: float) -> _Light:
+    """Stage 6, the scale: the unoccluded irradiance facing +Z neutral with luminance π · ``white_level`` (β follows
+    into the normalised light's units: k_s = β / scale)."""
+    e0 = frontal_irradiance(lt.cells, dirs_scan, omega)
+    if sun is not None:
+        e0 = e0 + max(float(sun.scan[2]), 0.0) * lt.sun_rgb
+    if np.any(e0 <= 0):
+        raise ValueError(f"fitted light gives non-positive frontal irradiance {e0}; is the face lit from the front?")
+    scale = math.pi * white_level / e0
+    return replace(lt, cells=lt.cells * scale[None, :], sun_rgb=lt.sun_rgb * scale, beta=lt.beta / scale)
+
+
+def _irradiance_pass(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, dirs_world: np.ndarray,
+                     omega: np.ndarray, lt: _Light, sun: _Sun | None, cam_centres: np.ndarray | None,
+                     values: np.ndarray, cfg: EnvFitConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Stage 7, every texel: the irradiance (M, 3), the observations with each view's modelled reflection removed
+    (``values`` itself without the model) and the sun's transfer (M,) float32 (None without a sun)."""
+    from tqdm import tqdm
+
+    m = len(points_m)
+    x_all, k_s = lt.unknowns(sun), lt.beta
+    irr = np.zeros((m, 3))
+    diffuse_values = np.array(values, np.float32, copy=True) if cam_centres is not None else values
+    sun_t = None if sun is None else np.zeros(m, np.float32)  # kept: later stages reuse the ray tests
+    for start in tqdm(range(0, m, cfg.chunk_texels), desc="irradiance", unit="chunk", leave=False,
+                      disable=m < 8 * cfg.chunk_texels):
+        sl = slice(start, start + cfg.chunk_texels)
+        t_c = transfer(rc, points_m[sl], normals[sl], dirs_world, omega, cfg.normal_offset_m)
+        irr[sl] = t_c @ lt.cells
+        t_s = None
+        if sun is not None:
+            t_s = transfer(rc, points_m[sl], normals[sl], sun.world[None], np.ones(1), cfg.normal_offset_m)[:, 0]
+            irr[sl] += t_s[:, None] * lt.sun_rgb[None, :]
+            sun_t[sl] = t_s
+        if cam_centres is not None:  # each view's observation with its modelled reflection removed
+            for v, kern in enumerate(view_lobes(points_m[sl], normals[sl], cam_centres, dirs_world, t_c,
+                                                None if sun is None else sun.world, t_s, cfg.specular_roughness)):
+                diffuse_values[v, sl] -= (kern @ x_all * k_s[None, :]).astype(np.float32)
+    return irr, diffuse_values, sun_t
+
+
+def _light_map(lt: _Light, sun: _Sun | None, height_px: int) -> np.ndarray:
+    """(H, 2H, 3) float32 the cells, the sun added to its cell (energy preserving; the record keeps its direction)."""
+    cells = lt.cells.reshape(height_px, 2 * height_px, 3).copy()
+    if sun is not None:
+        u, v = direction_to_uv(sun.scan)
+        j, i = min(int(v * height_px), height_px - 1), min(int(u * 2 * height_px), 2 * height_px - 1)
+        cells[j, i] += lt.sun_rgb / pixel_solid_angles(height_px, 2 * height_px)[j]
+    return cells.astype(np.float32)
 
 
 def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarray, to_scan_rot: np.ndarray,
@@ -305,120 +514,45 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
     (V, M) the per-view observations (``view_weights``: the fusion's inliers, whose mean ``fused`` is);
     ``to_scan_rot`` (3, 3) world → scan rotation (the light map's frame). ``cam_centres`` (V, 3) world: the views'
     specular reflection is modelled (``EnvFitConfig.specular``; module docstring, step 5), its scale estimated from
-    the views' deviations with ``sample_weights`` (V, M) (all the fusion's samples; default ``view_weights``)."""
-    from tqdm import tqdm
+    the views' deviations with ``sample_weights`` (V, M) (all the fusion's samples; default ``view_weights``).
 
+    A pipeline of named stages: inputs (:func:`_fit_texels`) → sun (:func:`_find_sun`) → reflection model
+    (:func:`_reflection`) → light (:func:`_alternate`) → shrinkage (:func:`_shrink`) → scale (:func:`_normalise`)
+    → irradiance and diffuse observations (:func:`_irradiance_pass`) → albedo (``shfit.solve_albedo``)."""
     cfg = config or EnvFitConfig()
     pri = prior or ConstantPrior()
     dirs_scan, omega = light_grid(cfg.height_px)
     dirs_world = dirs_scan @ np.asarray(to_scan_rot, np.float64)  # R^T d for row vectors
-    m = len(points_m)
-    fit_idx = np.flatnonzero(fit_weights > 0)
-    if len(fit_idx) == 0:
-        raise ValueError("light fit: no texel with weight > 0 (nothing covered on the skin)")
-    if len(fit_idx) > cfg.max_fit_texels:  # deterministic, evenly spread subset
-        fit_idx = fit_idx[np.linspace(0, len(fit_idx) - 1, cfg.max_fit_texels).astype(np.int64)]
-    t_fit = np.concatenate([transfer(rc, points_m[fit_idx[i:i + cfg.chunk_texels]],
-                                     normals_world[fit_idx[i:i + cfg.chunk_texels]], dirs_world, omega,
-                                     cfg.normal_offset_m) for i in range(0, len(fit_idx), cfg.chunk_texels)])
-    a = t_fit.astype(np.float64) / math.pi
     dmat_sky = smoothness_operator(cfg.height_px)
-    f_fit, w0 = fused[fit_idx].astype(np.float64), fit_weights[fit_idx].astype(np.float64)
-    wl = w0 * shot_noise_weights(f_fit, cfg.shot_floor) if cfg.shot_noise else w0
-    w = wl.copy()
-    p = pri(None, normals_world[fit_idx], w0)
-    specular = cfg.specular and cam_centres is not None
-    spw = (np.asarray(view_weights if sample_weights is None else sample_weights, np.float64) if specular
-           else None)  # (V, M) float64: only the reflection model reads it
-    sun_dir, t_sun, sun_w = None, None, None
-    light = np.zeros((len(omega), 3))
-    sun_rgb = np.zeros(3)
-    beta = np.zeros(3)
-    g_bar, sub, kern_sub = None, None, None
-    done = 0
-    for it in range(max(1, cfg.iterations)):
-        done = it + 1
-        if it == 0 and cfg.sun:
-            light = fit_light_env(a, f_fit, w, p, dmat_sky, cfg.smoothness)
-            start = key_direction(light.reshape(cfg.height_px, 2 * cfg.height_px, 3))
-            sun_dir = search_sun(rc, points_m[fit_idx], normals_world[fit_idx], a, luminance(f_fit / p), w, dmat_sky,
-                                 cfg.smoothness, start, to_scan_rot, 180.0 / cfg.height_px, cfg.sun_search_steps,
-                                 cfg.normal_offset_m)
-            sun_w = sun_dir @ to_scan_rot
-            t_sun = transfer(rc, points_m[fit_idx], normals_world[fit_idx], sun_w[None], np.ones(1),
-                             cfg.normal_offset_m)[:, 0].astype(np.float64)
-        if it == 0 and specular:
-            g_bar, sub, kern_sub = _lobe_kernels(points_m[fit_idx], normals_world[fit_idx], cam_centres, dirs_world,
-                                                 t_fit, sun_w, t_sun, view_weights[:, fit_idx], spw[:, fit_idx], cfg)
-            v_sub, w_sub = values[:, fit_idx[sub]].astype(np.float64), unsaturated_weights(values, spw, fit_idx[sub])
-        a_full = a if t_sun is None else np.c_[a, t_sun / math.pi]
-        d_full = dmat_sky if t_sun is None else np.c_[dmat_sky, np.zeros(len(dmat_sky))]
-        for _ in range(cfg.specular_passes if specular else 1):
-            x = fit_light_env(a_full, f_fit, w, p, d_full, cfg.smoothness, g_bar, beta)
-            if specular:  # the views' deviations under this light: the specular albedo (relative to the prior's)
-                beta = lobe_scale(v_sub, w_sub, kern_sub, x, wl[sub], cfg.specular_from_sun and t_sun is not None)
-        light, sun_rgb = (x, np.zeros(3)) if t_sun is None else (x[:-1], x[-1])
-        e_fit = t_fit @ light + (0.0 if t_sun is None else t_sun[:, None] * sun_rgb[None, :])
-        f_dif = f_fit if g_bar is None else f_fit - beta[None, :] * (g_bar @ x)
-        rho = math.pi * f_dif / np.maximum(e_fit, 1e-12)
-        lum = luminance(rho)
-        med = float(np.median(lum[w0 > 0])) if np.any(w0 > 0) else 1.0
-        dev = lum / max(med, 1e-12) - 1.0
-        w = wl / (1.0 + (dev / cfg.robust_scale) ** 2)
-        if not isinstance(pri, ConstantPrior):
-            p = pri(rho, normals_world[fit_idx], w0)
-    if specular:  # the last light with the last scale
-        x = fit_light_env(a_full, f_fit, w, p, d_full, cfg.smoothness, g_bar, beta)
-        light, sun_rgb = (x, np.zeros(3)) if t_sun is None else (x[:-1], x[-1])
-    e_fit = t_fit @ light + (0.0 if t_sun is None else t_sun[:, None] * sun_rgb[None, :])
-    f_dif = f_fit if g_bar is None else f_fit - beta[None, :] * (g_bar @ np.vstack([light, sun_rgb[None]])[
-        : g_bar.shape[1]])
-    light, sun_rgb, shading_std, kept = shrink_to_uniform(light, sun_rgb, e_fit, t_fit.sum(axis=1), p, f_dif, w0,
-                                                          cfg.albedo_contrast)
-    e0 = frontal_irradiance(light, dirs_scan, omega)
-    if sun_dir is not None:
-        e0 = e0 + max(float(sun_dir[2]), 0.0) * sun_rgb
-    if np.any(e0 <= 0):
-        raise ValueError(f"fitted light gives non-positive frontal irradiance {e0}; is the face lit from the front?")
-    scale = math.pi * cfg.white_level / e0
-    light, sun_rgb = light * scale[None, :], sun_rgb * scale
-    k_s = beta / scale  # the specular albedo in the normalised light's units
-    x_all = light if sun_dir is None else np.vstack([light, sun_rgb[None]])
-    irr = np.zeros((m, 3))
-    diffuse_values = np.array(values, np.float32, copy=True) if specular else values
-    sun_t = None if sun_dir is None else np.zeros(m, np.float32)  # kept: later stages reuse the ray tests
-    for start in tqdm(range(0, m, cfg.chunk_texels), desc="irradiance", unit="chunk", leave=False,
-                      disable=m < 8 * cfg.chunk_texels):
-        sl = slice(start, start + cfg.chunk_texels)
-        t_c = transfer(rc, points_m[sl], normals_world[sl], dirs_world, omega, cfg.normal_offset_m)
-        irr[sl] = t_c @ light
-        t_s = None
-        if sun_dir is not None:
-            t_s = transfer(rc, points_m[sl], normals_world[sl], sun_w[None], np.ones(1), cfg.normal_offset_m)[:, 0]
-            irr[sl] += t_s[:, None] * sun_rgb[None, :]
-            sun_t[sl] = t_s
-        if specular:  # each view's observation with its modelled reflection removed
-            for v, kern in enumerate(view_lobes(points_m[sl], normals_world[sl], cam_centres, dirs_world,
-                                                t_c, sun_w, t_s, cfg.specular_roughness)):
-                diffuse_values[v, sl] -= (kern @ x_all * k_s[None, :]).astype(np.float32)
-    e_fit = t_fit @ light + (0.0 if t_sun is None else t_sun[:, None] * sun_rgb[None, :])
+    ft = _fit_texels(rc, points_m, normals_world, dirs_world, omega, fused, fit_weights, cfg)
+    p0 = pri(None, normals_world[ft.idx], ft.w0)
+    sun = _find_sun(rc, points_m, normals_world, ft, p0, dmat_sky, to_scan_rot, cfg) if cfg.sun else None
+    centres = cam_centres if cfg.specular else None
+    refl = None
+    if centres is not None:  # (V, M) float64 sample weights: only the reflection model reads them
+        spw = np.asarray(view_weights if sample_weights is None else sample_weights, np.float64)
+        refl = _reflection(points_m, normals_world, ft, sun, centres, dirs_world, values, view_weights, spw, cfg)
+    lt = _alternate(ft, sun, refl, pri, p0, normals_world, dmat_sky, cfg)
+    lt, shading_std, kept = _shrink(ft, sun, refl, lt, cfg)
+    f_dif = _diffuse_part(ft, refl, lt.unknowns(sun), lt.beta)  # in the fit's units, for the light residual
+    lt_n = _normalise(lt, sun, dirs_scan, omega, cfg.white_level)
+    irr, diffuse_values, sun_t = _irradiance_pass(rc, points_m, normals_world, dirs_world, omega, lt_n, sun, centres,
+                                                  values, cfg)
     floor = 0.02 * np.mean(irr[fit_weights > 0], axis=0, keepdims=True) if np.any(fit_weights > 0) else 1e-6
     e = np.maximum(irr, floor)
     albedo = solve_albedo(diffuse_values, view_weights, e)
-    if specular:
+    if refl is not None:
         albedo = np.maximum(albedo, 0.0)
-    data_rel, light_rel = fit_residuals(diffuse_values, view_weights, albedo, e, f_dif, w0, p * e_fit / math.pi)
+    e_fit = lt_n.irradiance(ft, sun)
+    model = lt.prior * e_fit / math.pi
+    data_rel, light_rel = fit_residuals(diffuse_values, view_weights, albedo, e, f_dif, ft.w0, model)
+    k_s = lt_n.beta if refl is not None else None
     log.info("env fit (%dx%d, %s prior): data residual %.4f, light residual %.4f; shading std %.3f, kept %.2f%s",
              cfg.height_px, 2 * cfg.height_px, pri.name, data_rel, light_rel, shading_std, kept,
-             f"; specular k_s {np.round(k_s, 4).tolist()}" if specular else "")
-    cells = light.reshape(cfg.height_px, 2 * cfg.height_px, 3).copy()
-    if sun_dir is not None:  # the map holds the sun in its cell (energy preserving), the record its exact direction
-        u, v = direction_to_uv(sun_dir)
-        j, i = min(int(v * cfg.height_px), cfg.height_px - 1), min(int(u * 2 * cfg.height_px), 2 * cfg.height_px - 1)
-        cells[j, i] += sun_rgb / pixel_solid_angles(cfg.height_px, 2 * cfg.height_px)[j]
-    return EnvFit(cells.astype(np.float32), albedo, irr, data_rel, light_rel, done, pri.name,
-                  None if sun_dir is None else sun_dir, None if sun_dir is None else sun_rgb, shading_std, kept,
-                  k_s if specular else None, sun_t)
+             f"; specular k_s {np.round(k_s, 4).tolist()}" if k_s is not None else "")
+    return EnvFit(_light_map(lt_n, sun, cfg.height_px), albedo, irr, data_rel, light_rel, lt.iterations, pri.name,
+                  None if sun is None else sun.scan, None if sun is None else lt_n.sun_rgb, shading_std, kept, k_s,
+                  sun_t)
 
 
 def unsaturated_weights(values: np.ndarray, weights: np.ndarray, idx: np.ndarray | slice = slice(None),

@@ -257,7 +257,7 @@ def test_specular_reflection_of_the_sky_is_not_taken_for_sky_light():
 def test_light_reflection_option_reaches_the_light_fit(tmp_path, monkeypatch):
     """``BuildConfig.light_reflection`` (CLI ``--light-reflection``) hands the env fit the views' camera centres in
     the samples' order and every sample's weight: on a skin fixture (speculars) the fitted k_s is recorded and the
-    albedo moves; off, the fit is called as before (no cameras) and gives the same albedo as a direct call."""
+    albedo moves; off, the fit is called as before (no cameras) and gives the albedo of a call built here."""
     from dataclasses import replace
 
     from scan_stages import light_fit_inputs
@@ -286,14 +286,39 @@ def test_light_reflection_option_reaches_the_light_fit(tmp_path, monkeypatch):
     monkeypatch.setattr(R, "fit_env_albedo", spy)
     lf_off = R.fit_light(fv, geo, frame, off)
     lf_on = R.fit_light(fv, geo, frame, replace(off, light_reflection=True))
-    (a_off, k_off), (_, k_on) = calls
+    (_, k_off), (_, k_on) = calls
     assert k_off["cam_centres"] is None and k_off["sample_weights"] is None
     serial_of = {v.serial: v for v in fv.views}
     for c, serial in zip(k_on["cam_centres"], fv.fused.samples.serials, strict=True):
         assert np.allclose(c, camera_centre(serial_of[serial].world_to_camera))
     assert k_on["sample_weights"] is fv.fused.samples.weights
-    direct = real(*a_off)  # today's call: no cameras
+    # an independent call, its arguments built here from the documented contract (docs/nersemble_scan.md, step 5:
+    # the whole covered head, texels outside the landmark skin at outside_skin_weight; the scan frame's rotation)
+    s = fv.fused.surface
+    env_w = fv.fused.weight_sum[s.rows, s.cols] * np.where(fv.skin_m > 0.5, 1.0, off.env.outside_skin_weight)
+    direct = real(geo.rc, s.points_m, s.normals, frame.world_to_scan[:3, :3], fv.fused.texture[s.rows, s.cols], env_w,
+                  fv.fused.samples.values, fv.fused.inlier_weights, replace(off.env, white_level=off.white_level))
     assert np.array_equal(lf_off.albedo_m, direct.albedo) and lf_off.efit.specular_rgb is None
     assert "specular_k_s_rgb" not in lf_off.light and len(lf_on.light["specular_k_s_rgb"]) == 3
     assert lf_on.efit.specular_rgb is not None and float(np.min(lf_on.efit.specular_rgb)) > 0
     assert float(np.abs(lf_on.albedo_m - lf_off.albedo_m).max()) > 1e-3
+
+
+def test_lobe_scale_falls_back_to_the_whole_lobe_without_a_sun():
+    """``lobe_scale`` keeps the sun's coefficient of a two-column regression (sky, sun); with a sun of zero (a sky
+    without one, or NNLS putting none in a channel) that column is empty and β would silently be 0, the reflection
+    turned off. Views synthesised from random kernels: diffuse (the same in every view) + k_s · kernel @ light."""
+    from nersemble_scan.envfit import lobe_scale
+
+    rng = np.random.default_rng(2)
+    v, b, k = 6, 300, 9  # views, texels, unknowns (8 cells + the sun)
+    kernels = rng.uniform(0.0, 1.0, (v, b, k)).astype(np.float32)
+    k_s = np.array([0.05, 0.04, 0.03])
+    diffuse = rng.uniform(0.1, 0.3, (b, 3))
+    weights = np.ones((v, b))
+    for sun in (np.array([0.0, 0.0, 0.0]), np.array([0.0, 2.0, 0.0]), np.array([3.0, 2.0, 1.0])):
+        light = np.vstack([rng.uniform(0.2, 1.0, (k - 1, 3)), sun[None]])
+        values = diffuse[None] + k_s[None, None] * np.einsum("vbk,kc->vbc", kernels.astype(np.float64), light)
+        beta = lobe_scale(values, weights, kernels, light, np.ones(b), sun=True)
+        assert np.allclose(beta, k_s, rtol=1e-6), (sun, beta)  # the sun's coefficient or, without it, the whole lobe's
+        assert np.allclose(lobe_scale(values, weights, kernels, light, np.ones(b)), k_s, rtol=1e-6)
