@@ -406,17 +406,20 @@ class CodeMismatch(ValueError):
 
 
 def code_identity() -> dict[str, str]:
-    """This process's toolkit: the distribution's version and a sha256 over the source of its packages (the
-    same version number with edited code differs too). Computed once per process."""
+    """This process's toolkit: its version and a sha256 over the source of its packages (the same version number
+    with edited code differs too). Computed once per process.
+
+    The version is the one the imported source declares (``datagen.__version__``), not the installed
+    distribution's metadata: ``--ray-ship-code`` ships the package folders without any ``*.dist-info``, so a node
+    that has only the dependencies installed would report "not installed" and be refused, and a checkout on
+    ``PYTHONPATH`` in front of an installed wheel would report the wheel's version for code that is not the wheel."""
     if not _IDENTITY:
         import hashlib
-        import importlib.metadata
-
-        try:
-            version = importlib.metadata.version(DIST_NAME)
-        except importlib.metadata.PackageNotFoundError:
-            version = "not installed"
         import importlib.util
+
+        import datagen
+
+        version = str(datagen.__version__)
 
         digest = hashlib.sha256()
         for pkg in PACKAGES:  # each where this process imports it from (--ray-ship-code puts each apart)

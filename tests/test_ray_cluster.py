@@ -44,6 +44,29 @@ def test_a_worker_with_other_code_is_refused_by_name():
         ray_task(lambda: [1.0] * 3, mine, 1)  # results are statuses, never data
 
 
+def test_shipped_code_on_a_node_without_the_installed_package_is_accepted(monkeypatch):
+    """--ray-ship-code hands Ray the package folders (no *.dist-info): a node with only the dependencies installed
+    runs the driver's source and must pass the identity check; the version it reports is the source's own, the
+    one the wheel is built with."""
+    import importlib.metadata
+    import tomllib
+
+    import datagen.jobs as jobs
+
+    driver = code_identity()
+
+    def not_installed(name):
+        raise importlib.metadata.PackageNotFoundError(name)
+
+    monkeypatch.setattr(importlib.metadata, "version", not_installed)
+    monkeypatch.setattr(jobs, "_IDENTITY", {})  # a fresh worker process: nothing cached
+    worker = code_identity()
+    assert (worker["version"], worker["source_sha256"]) == (driver["version"], driver["source_sha256"])
+    assert ray_task(lambda k: (k, "produced", ""), driver, 1, "a") == ("a", "produced", "")
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert worker["version"] == project["version"]  # the number a mismatch message names is the wheel's
+
+
 @pytest.mark.parametrize(("n_calls", "workers"), [(0, 2), (3, 2), (72, 2), (1008, 2), (1008, 16), (17, 1)])
 def test_calls_go_to_ray_in_chunks_that_keep_every_worker_busy(n_calls, workers):
     calls = [(f"k{i}",) for i in range(n_calls)]
