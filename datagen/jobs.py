@@ -504,6 +504,36 @@ def ray_init_kwargs(cfg: JobConfig) -> dict[str, Any]:
     return kwargs
 
 
+RAY_OPTIONS = {"CPU": "--cpus-per-task", "GPU": "--gpus-per-task", "memory": "--memory-per-task-gb"}
+
+
+def ray_request(cfg: JobConfig) -> dict[str, float]:
+    """What one task asks Ray for, in Ray's resource names and units (memory in bytes)."""
+    request = {"CPU": float(cfg.cpus_per_task)}
+    if cfg.gpus_per_task:
+        request["GPU"] = float(cfg.gpus_per_task)
+    if cfg.memory_per_task_gb:
+        request["memory"] = float(int(cfg.memory_per_task_gb * 2**30))
+    return request
+
+
+def ray_unfit(request: dict[str, float], nodes: Sequence[dict[str, Any]]) -> str | None:
+    """Why no alive node of the cluster (``ray.nodes()``) can ever run one task of ``request``, or None when one
+    can. Ray queues such a task forever without a word to the driver; the run would wait in silence."""
+    alive = [n.get("Resources", {}) for n in nodes if n.get("Alive")]
+    if any(all(res.get(k, 0.0) >= v for k, v in request.items()) for res in alive):
+        return None
+
+    def shown(key: str, value: float) -> str:
+        return f"{value / 2**30:.1f} GB" if key == "memory" else f"{value:g}"
+
+    short = [k for k in request if not any(res.get(k, 0.0) >= request[k] for res in alive)] or list(request)
+    asked = ", ".join(f"{RAY_OPTIONS[k]} {shown(k, request[k])}" for k in short)
+    most = ", ".join(f"{k} {shown(k, max((res.get(k, 0.0) for res in alive), default=0.0))}" for k in request)
+    return (f"{asked}: no node of the Ray cluster can run one task ({len(alive)} node(s) alive, the most any has: {most}) "
+            "(ask for at most what one node has, or start a node that has it first)")
+
+
 def _run_lanes(func, lanes: Lanes, cfg: JobConfig, account) -> bool:
     """One single-process pool per lane (strict affinity: a lane's calls always meet the same process and
     what it caches); the cores are shared out as in :func:`_run_pool`."""
@@ -548,6 +578,9 @@ def _run_ray(func, calls, cfg: JobConfig, account) -> bool:
         options["memory"] = int(cfg.memory_per_task_gb * 2**30)
     expected = code_identity()
     try:
+        unfit = ray_unfit(ray_request(cfg), ray.nodes())
+        if unfit:
+            raise ValueError(unfit)
         remote = ray.remote(**options)(ray_chunk)
         pending = [remote.remote(func, expected, threads, chunk) for chunk in ray_chunks(calls, cfg.workers)]
         while pending:

@@ -25,7 +25,9 @@ from datagen.jobs import (
     dispatch,
     ray_chunk,
     ray_chunks,
+    ray_request,
     ray_task,
+    ray_unfit,
     run_jobs,
 )
 
@@ -65,6 +67,26 @@ def test_shipped_code_on_a_node_without_the_installed_package_is_accepted(monkey
     assert ray_task(lambda k: (k, "produced", ""), driver, 1, "a") == ("a", "produced", "")
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     assert worker["version"] == project["version"]  # the number a mismatch message names is the wheel's
+
+
+def test_a_task_no_node_can_run_is_named_not_queued():
+    """Ray queues a task whose request no node has forever, in silence: the run names the option instead."""
+    gib = 2**30
+    nodes = [{"Alive": True, "Resources": {"CPU": 4.0, "memory": 6.0 * gib}},
+             {"Alive": True, "Resources": {"CPU": 2.0, "GPU": 1.0, "memory": 3.0 * gib}},
+             {"Alive": False, "Resources": {"CPU": 64.0, "GPU": 8.0, "memory": 512.0 * gib}}]  # dead: no help
+
+    def unfit(**options):
+        return ray_unfit(ray_request(JobConfig(executor="ray", **options)), nodes)
+
+    assert unfit(cpus_per_task=4, memory_per_task_gb=6) is None and unfit(cpus_per_task=2, gpus_per_task=1) is None
+    assert unfit(cpus_per_task=0.5, gpus_per_task=0.25) is None  # fractions share a node's units
+    assert "--gpus-per-task 2" in unfit(gpus_per_task=2) and "GPU 1" in unfit(gpus_per_task=2)
+    assert "--cpus-per-task 8" in unfit(cpus_per_task=8) and "CPU 4" in unfit(cpus_per_task=8)
+    assert "--memory-per-task-gb 7.0 GB" in unfit(memory_per_task_gb=7)
+    both = unfit(cpus_per_task=4, gpus_per_task=1)  # each fits some node, no node fits both
+    assert both is not None and "--cpus-per-task 4" in both and "--gpus-per-task 1" in both
+    assert "0 node(s) alive" in ray_unfit({"CPU": 1.0}, nodes[2:])
 
 
 @pytest.mark.parametrize(("n_calls", "workers"), [(0, 2), (3, 2), (72, 2), (1008, 2), (1008, 16), (17, 1)])
@@ -159,6 +181,27 @@ def test_a_node_lost_mid_run_every_job_once_no_staging_left(cluster, tmp_path, m
     assert sorted(p.name for p in (out / "items").iterdir()) == keys  # each once
     assert [json.loads((out / "items" / k / "data.json").read_text())["key"] for k in keys] == keys
     assert not any(out.joinpath(STAGING_DIR).iterdir())  # the lost node's staging was removed (its writer is dead)
+
+
+@pytest.mark.slow
+def test_a_request_no_raylet_can_hold_stops_the_run_at_once(cluster, tmp_path):
+    """Every raylet here has 1 CPU: --cpus-per-task 2 used to wait forever without a word."""
+    from ray_jobs import thread_caps
+
+    cfg = JobConfig(workers=1, executor="ray", ray_address=cluster.address, cpus_per_task=2, progress=False)
+    raised: list = []
+
+    def run() -> None:
+        try:
+            dispatch(thread_caps, [("a",)], cfg, lambda r: False)
+        except ValueError as exc:
+            raised.append(str(exc))
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    t.join(timeout=120)
+    assert not t.is_alive(), "the run waited for a node that does not exist"
+    assert raised and raised[0].startswith("--cpus-per-task 2: no node") and "CPU 1" in raised[0]
 
 
 @pytest.mark.slow
