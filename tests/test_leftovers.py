@@ -136,6 +136,22 @@ def test_a_resume_reproduces_a_sample_whose_record_is_damaged(world: World, tmp_
     assert main(["-q", "manifest", "verify", str(out)]) == 0
 
 
+def test_a_resume_reproduces_a_sample_whose_file_was_cut_short(world: World, tmp_path):
+    """A listed file that is there but shorter than published (a truncated copy, a disk error) is no done sample:
+    the resume produces it again (a stat per file, no hashing) instead of trusting it until `manifest verify`."""
+    from datagen.cli import main
+
+    out = tmp_path / "out"
+    shutil.copytree(world.pairs, out)
+    sample = sorted((out / "samples").iterdir())[0]
+    image = sample / "image.png"
+    original = image.read_bytes()
+    image.write_bytes(original[: len(original) // 2])
+    assert main(["-q", *world.analytic_argv(out)]) == 0
+    assert image.read_bytes() == original  # produced again, the same bytes
+    assert main(["-q", "manifest", "verify", str(out)]) == 0
+
+
 @pytest.fixture(scope="module")
 def nersemble_two(tmp_path_factory) -> Path:
     """Two synthetic NeRSemble participants (made once for this module; copy before changing)."""

@@ -69,11 +69,19 @@ def is_done(out_dir: Path, sample_id: str) -> bool:
 
 def sample_complete(folder: Path) -> bool:
     """Whether a published sample folder is intact enough to skip on a resume: its record reads as a record
-    and every file it lists is there (a damaged one is produced again; hashes are `manifest verify`'s job)."""
+    and every file it lists is there with the size it was published with (a damaged one is produced again; a
+    ``stat`` per file, no reading: hashes are `manifest verify`'s job). Records without sizes (written before
+    they were recorded) are checked for presence only."""
     try:
         record = json.loads((Path(folder) / RECORD_NAME).read_text(encoding="utf-8"))
         files = record["files"]
-        return isinstance(files, dict) and all((Path(folder) / Path(f["path"]).name).is_file() for f in files.values())
+        if not isinstance(files, dict):
+            return False
+        for f in files.values():
+            path = Path(folder) / Path(f["path"]).name
+            if not path.is_file() or ("size_bytes" in f and path.stat().st_size != int(f["size_bytes"])):
+                return False
+        return True
     except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError):
         return False
 
@@ -96,7 +104,8 @@ def _publish(item: WorkItem, out: Path, write: Callable[[Path], dict]) -> Status
     def produce(stage: Path) -> None:
         produced = write(stage)
         files = {
-            name: {"path": f"{SAMPLES_DIR}/{item.sample_id}/{fname}", "sha256": sha256_file(stage / fname)}
+            name: {"path": f"{SAMPLES_DIR}/{item.sample_id}/{fname}", "sha256": sha256_file(stage / fname),
+                   "size_bytes": (stage / fname).stat().st_size}  # what a resume checks without reading the file
             for name, fname in sorted(produced.pop("files").items())
         }
         record = {"item": item.to_json(), "files": files, **produced}
