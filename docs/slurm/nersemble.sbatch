@@ -5,6 +5,11 @@
 #   export NERSEMBLE=/shared/nersemble GEOMETRY=/shared/geometry RELEASE=/shared/release BUILD_ARGS="--light-fit env"
 #   jid=$(sbatch --parsable --array=0-15 docs/slurm/nersemble.sbatch)
 #   sbatch --dependency=afterok:$jid --export=ALL,STEP=package docs/slurm/nersemble.sbatch
+#
+# A shard with a participant whose files exist but cannot be read ends with exit 1 (it is named on stderr and
+# in RELEASE/failures/): afterok then holds the package step. Re-download it and rerun that shard
+# (SHARDS=N sbatch --array=I ...), or accept the failure and submit the package step yourself
+# (sbatch --export=ALL,STEP=package ...): the card lists every failed participant.
 #SBATCH --job-name=nersemble-scan
 #SBATCH --cpus-per-task=4
 #SBATCH --mem=32G
@@ -27,6 +32,11 @@ fi
 : "${GEOMETRY:?set GEOMETRY, the folder of <pid>.obj/.ply meshes}"
 I=${SLURM_ARRAY_TASK_ID:?submit as an array job: sbatch --array=0-N-1}
 N=${SHARDS:-${SLURM_ARRAY_TASK_COUNT:?set SHARDS or submit as an array job}}
+# the array task id is the shard: ids run 0..N-1 (to rerun some shards: SHARDS=N sbatch --array=3,7 ...)
+if [ "$I" -ge "$N" ]; then
+    echo "ERROR SLURM_ARRAY_TASK_ID $I: shard ids run 0..$((N - 1)) for $N shards (submit --array=0-$((N - 1)); to rerun some shards set SHARDS=$N or the full count)" >&2
+    exit 2
+fi
 export OPENDELIGHT_THREADS=${SLURM_CPUS_PER_TASK:-1}
 export OMP_NUM_THREADS=$OPENDELIGHT_THREADS
 # shellcheck disable=SC2086  # BUILD_ARGS is a list of options

@@ -32,6 +32,11 @@ fi
 
 I=${SLURM_ARRAY_TASK_ID:?submit as an array job: sbatch --array=0-N-1}
 N=${SHARDS:-${SLURM_ARRAY_TASK_COUNT:?set SHARDS or submit as an array job}}
+# the array task id is the shard: ids run 0..N-1 (to rerun some shards: SHARDS=N sbatch --array=3,7 ...)
+if [ "$I" -ge "$N" ]; then
+    echo "ERROR SLURM_ARRAY_TASK_ID $I: shard ids run 0..$((N - 1)) for $N shards (submit --array=0-$((N - 1)); to rerun some shards set SHARDS=$N or the full count)" >&2
+    exit 2
+fi
 # the renderers use as many threads as SLURM gave this task (not every core of the node)
 export OPENDELIGHT_THREADS=${SLURM_CPUS_PER_TASK:-1}
 export OMP_NUM_THREADS=$OPENDELIGHT_THREADS
