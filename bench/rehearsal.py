@@ -34,10 +34,28 @@ def publish_times(out: Path) -> np.ndarray:
     return np.sort([p.stat().st_mtime_ns * 1e-9 for p in out.glob("samples/*/record.json")])
 
 
-def middle_rate(t: np.ndarray) -> float:
-    """Pairs/min over the middle 80 % of publish times (start-up and the tail left out)."""
+MIN_WINDOW_S = 5.0  # a middle window shorter than this is a burst of publishes, not a rate
+
+
+def middle_rate(t: np.ndarray, min_window_s: float = MIN_WINDOW_S) -> float:
+    """Pairs/min over the middle 80 % of publish times (start-up and the tail left out); NaN when that window
+    spans under ``min_window_s``: pairs that cost milliseconds publish in bursts after a run's fixed start (the
+    1-node OLAT run at 32 px: 200 pairs in under a second gave "15,211 pairs/min" and an "efficiency" of 0.07)."""
     lo, hi = int(0.1 * len(t)), int(0.9 * len(t)) - 1
-    return 60.0 * (hi - lo) / float(t[hi] - t[lo]) if hi > lo and t[hi] > t[lo] else float("nan")
+    if hi <= lo or float(t[hi] - t[lo]) < min_window_s:
+        return float("nan")
+    return 60.0 * (hi - lo) / float(t[hi] - t[lo])
+
+
+def efficiency(two_nodes: float, one_node: float) -> float | None:
+    """2-node rate / (2 x 1-node rate); None when either rate is no figure (NaN)."""
+    if not (np.isfinite(two_nodes) and np.isfinite(one_node)) or one_node <= 0:
+        return None
+    return round(two_nodes / (2 * one_node), 3)
+
+
+def shown(value: float | None, width: int, digits: int = 1) -> str:
+    return f"{'n/a':>{width}}" if value is None or not np.isfinite(value) else f"{value:{width}.{digits}f}"
 
 
 class Stages:
@@ -126,7 +144,7 @@ def pair_run(
         "pairs": pairs,
         "produced_now": n,
         "shard_wall_s": [round(w, 2) for w in walls],
-        "pairs_per_min_middle": round(middle, 1),
+        "pairs_per_min_middle": round(middle, 1) if np.isfinite(middle) else None,  # None: no window (see middle_rate)
         "pairs_per_min_whole": round(60.0 * n / sum(walls), 1) if n else float("nan"),
     }
 
@@ -255,16 +273,23 @@ def main() -> None:
     print("\nhalf   nodes  pairs  pairs/min (middle 80 %)  per node  pairs/min (whole run)  per node")
     for h in halves:
         two, one = stages.done[f"{h}_2nodes"], stages.done[f"{h}_1node"]
-        eff_mid = two["pairs_per_min_middle"] / (2 * one["pairs_per_min_middle"])
-        eff_whole = two["pairs_per_min_whole"] / (2 * one["pairs_per_min_whole"])
-        report["halves"][h] = {"efficiency_middle": round(eff_mid, 3), "efficiency_whole": round(eff_whole, 3)}
+        rates = {
+            k: {n: float("nan") if s[k] is None else float(s[k]) for n, s in ((1, one), (2, two))}
+            for k in ("pairs_per_min_middle", "pairs_per_min_whole")
+        }
+        eff_mid = efficiency(rates["pairs_per_min_middle"][2], rates["pairs_per_min_middle"][1])
+        eff_whole = efficiency(rates["pairs_per_min_whole"][2], rates["pairs_per_min_whole"][1])
+        report["halves"][h] = {"efficiency_middle": eff_mid, "efficiency_whole": eff_whole}
         for nodes, s in ((1, one), (2, two)):
+            mid, whole = rates["pairs_per_min_middle"][nodes], rates["pairs_per_min_whole"][nodes]
             print(
-                f"{h:6s} {nodes:5d} {s['pairs']:6d} {s['pairs_per_min_middle']:24.1f} "
-                f"{s['pairs_per_min_middle'] / nodes:9.1f} {s['pairs_per_min_whole']:22.1f} "
-                f"{s['pairs_per_min_whole'] / nodes:9.1f}"
+                f"{h:6s} {nodes:5d} {s['pairs']:6d} {shown(mid, 24)} {shown(mid / nodes, 9)} {shown(whole, 22)} "
+                f"{shown(whole / nodes, 9)}"
             )
-        print(f"{h:6s} scaling efficiency 2 nodes vs 1: {eff_mid:.2f} (middle 80 %), {eff_whole:.2f} (whole run)")
+        print(
+            f"{h:6s} scaling efficiency 2 nodes vs 1: {shown(eff_mid, 0, 2)} (middle 80 %), "
+            f"{shown(eff_whole, 0, 2)} (whole run)"
+        )
     print("\nstage wall times (s):", {k: v["wall_s"] for k, v in stages.done.items()})
     print(f"load average {os.getloadavg()}")
     (work / "rehearsal.json").write_text(json.dumps(report, indent=2))
