@@ -131,8 +131,9 @@ def cluster():
             os.environ["PYTHONPATH"] = saved
 
 
-def _remove_when(cluster, node, ready, removed_at: list) -> threading.Thread:
-    """Remove ``node`` (its raylet and workers killed) once ``ready()``; note when."""
+def _remove_when(cluster, node, ready, removed_at: list, published=None) -> threading.Thread:
+    """Remove ``node`` (its raylet and workers killed) once ``ready()``; note when (and, given ``published``,
+    how many items were published by then: fewer than planned means the run still had work in hand)."""
 
     def run() -> None:
         deadline = time.monotonic() + 300
@@ -140,6 +141,8 @@ def _remove_when(cluster, node, ready, removed_at: list) -> threading.Thread:
             time.sleep(0.05)
         cluster.remove_node(node, allow_graceful=False)
         removed_at.append(time.monotonic())
+        if published is not None:
+            removed_at.append(published())
 
     t = threading.Thread(target=run, daemon=True)
     t.start()
@@ -206,26 +209,26 @@ def test_a_request_no_raylet_can_hold_stops_the_run_at_once(cluster, tmp_path):
 
 @pytest.mark.slow
 def test_a_pair_run_on_a_cluster_that_loses_a_node_verifies(cluster, world: World, tmp_path):
-    """The real pipeline (`datagen pairs analytic --executor ray --ray-address`), a node removed once samples
-    appear: the run ends with every planned sample, `manifest verify` OK, nothing in staging."""
+    """The real pipeline (`datagen pairs analytic --executor ray --ray-address`), a node removed while samples
+    are still to come: the run ends with every planned sample, `manifest verify` OK, nothing in staging."""
     worker = cluster.add_node(num_cpus=1)
     cluster.wait_for_nodes()
     out = tmp_path / "out"
     argv = world.analytic_argv(out, "--executor", "ray", "--ray-address", cluster.address, "--workers", "2")
-    argv[argv.index("--subjects") + 1] = "2"
+    argv[argv.index("--subjects") + 1] = "4"  # 24 pairs: most still to come when the first is published
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "tests")])}
     proc = subprocess.Popen([sys.executable, "-m", "datagen.cli", "-q", *argv], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     samples = out / "samples"
     removed_at: list = []
     remover = _remove_when(cluster, worker, lambda: samples.is_dir() and any(samples.iterdir()) or proc.poll() is not None,
-                           removed_at)
+                           removed_at, published=lambda: len(list(samples.iterdir())) if samples.is_dir() else 0)
     _, err = proc.communicate(timeout=600)
     remover.join(timeout=60)
     assert proc.returncode == 0, err
-    assert removed_at  # (best effort: a fast run may end before the node goes; the test above always loses a job)
     plan = json.loads((out / "plan.json").read_text())
     planned = sorted(it["sample_id"] for it in plan["items"])
+    assert removed_at and removed_at[1] < len(planned), "the node went after the run had published everything"
     assert sorted(p.name for p in samples.iterdir()) == planned
     verify = subprocess.run([sys.executable, "-m", "datagen.cli", "-q", "manifest", "verify", str(out)], env=env,
                             capture_output=True, text=True, timeout=300)
