@@ -564,12 +564,30 @@ def _run_lanes(func, lanes: Lanes, cfg: JobConfig, account) -> bool:
             pool.shutdown(wait=True, cancel_futures=True)
 
 
+@contextlib.contextmanager
+def _sigterm_kept():
+    """Keep this process's SIGTERM handler across ``ray.init``, which replaces it with its own ``sys.exit`` (the
+    driver then aborted, exit 134, with Ray's stack dump, where a preempted run must unwind and exit 143 like a
+    local one: datagen.errors)."""
+    import signal
+    import threading
+
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.getsignal(signal.SIGTERM) if main else None
+    try:
+        yield
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
 def _run_ray(func, calls, cfg: JobConfig, account) -> bool:
     import ray
 
     started_here = not ray.is_initialized()
     if started_here:
-        ray.init(**ray_init_kwargs(cfg))
+        with _sigterm_kept():
+            ray.init(**ray_init_kwargs(cfg))
     threads = max(1, int(cfg.cpus_per_task))
     options: dict[str, Any] = {"num_cpus": cfg.cpus_per_task, "max_retries": 3}  # retries: a lost node's tasks
     if cfg.gpus_per_task:

@@ -238,9 +238,12 @@ def test_a_pair_run_on_a_cluster_that_loses_a_node_verifies(cluster, world: Worl
 
 
 @pytest.mark.slow
-def test_a_killed_ray_driver_resumes_with_the_same_command(cluster, world: World, tmp_path):
-    """SIGKILL the driver of a Ray pair run once samples appear; the same command then finishes the run:
-    every planned sample once, `manifest verify` OK, nothing left in staging."""
+@pytest.mark.parametrize("how", ["SIGKILL", "SIGTERM"])
+def test_a_killed_ray_driver_resumes_with_the_same_command(cluster, world: World, tmp_path, how):
+    """SIGKILL the driver of a Ray pair run once samples appear, or SIGTERM it (a scheduler's preemption: exit 143
+    with one ERROR line, like a local run; ray.init had replaced the handler, so the driver aborted with exit 134
+    and Ray's stack dump); the same command then finishes the run: every planned sample once, `manifest verify`
+    OK, nothing left in staging."""
     import signal
 
     cluster.add_node(num_cpus=1)
@@ -250,14 +253,18 @@ def test_a_killed_ray_driver_resumes_with_the_same_command(cluster, world: World
     argv[argv.index("--subjects") + 1] = "3"
     cmd = [sys.executable, "-m", "datagen.cli", "-q", *argv]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "tests")])}
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     samples = out / "samples"
     deadline = time.monotonic() + 300
     while not (samples.is_dir() and any(samples.iterdir())) and proc.poll() is None:
         assert time.monotonic() < deadline, "no sample appeared"
         time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait(timeout=60)
+    proc.send_signal(getattr(signal, how))
+    _, err = proc.communicate(timeout=120)
+    if how == "SIGTERM":
+        errors = [ln for ln in err.splitlines() if ln.startswith("ERROR")]
+        assert proc.returncode == 143, err
+        assert len(errors) == 1 and "terminated (SIGTERM)" in errors[0] and "SIGTERM received" not in err
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     plan = json.loads((out / "plan.json").read_text())
