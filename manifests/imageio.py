@@ -143,6 +143,17 @@ def write_exr(path: str | os.PathLike[str], image: np.ndarray, *, half: bool = F
 # --------------------------------------------------------------------------- HDR / PNG via OpenCV
 
 
+def _imread(cv2, path: Path):
+    """``cv2.imread`` without OpenCV's own log lines: a damaged file is reported once, by the caller's error
+    (OpenCV printed ``[ERROR:0@…] global loadsave.cpp … imread_ …`` or ``[ WARN:0@…] … read_chunk …`` on stderr
+    beside it, even under ``-q``)."""
+    previous = cv2.setLogLevel(0)  # 0: silent
+    try:
+        return cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    finally:
+        cv2.setLogLevel(previous)
+
+
 def read_hdr(path: str | os.PathLike[str]) -> np.ndarray:
     """Read a Radiance ``.hdr`` (RGBE) file as float32 linear RGB ``(H, W, 3)``."""
     import cv2
@@ -154,7 +165,7 @@ def read_hdr(path: str | os.PathLike[str]) -> np.ndarray:
         magic = fh.read(10)
     if not (magic.startswith(b"#?RADIANCE") or magic.startswith(b"#?RGBE")):
         raise ImageReadError(f"{p}: not a Radiance HDR file (missing '#?RADIANCE' header)")
-    arr = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    arr = _imread(cv2, p)
     if arr is None or arr.ndim != 3:
         raise ImageReadError(f"{p}: truncated or corrupt Radiance HDR data")
     return np.ascontiguousarray(arr[..., ::-1], dtype=np.float32)
@@ -187,7 +198,7 @@ def read_png(path: str | os.PathLike[str]) -> np.ndarray:
     p = Path(path)
     if not p.is_file():
         raise ImageReadError(f"{p}: no such file")
-    arr = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    arr = _imread(cv2, p)
     if arr is None:
         raise ImageReadError(f"{p}: not a readable PNG/JPEG image")
     scale = 65535.0 if arr.dtype == np.uint16 else 255.0
