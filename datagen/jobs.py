@@ -489,8 +489,10 @@ def ray_chunks(calls: Sequence[tuple], workers: int) -> list[list[tuple]]:
 
 
 def ray_init_kwargs(cfg: JobConfig) -> dict[str, Any]:
-    """How the driver joins (``--ray-address``) or starts Ray, with the driver's code shipped when asked."""
-    kwargs: dict[str, Any] = {"log_to_driver": False}
+    """How the driver joins (``--ray-address``) or starts Ray, with the driver's code shipped when asked. Ray's
+    own log lines follow this process's level: under ``-q`` (warnings and errors only) its INFO lines ("Started a
+    local Ray instance", one "Pushing file package" per shipped package) stay off stderr."""
+    kwargs: dict[str, Any] = {"log_to_driver": False, "logging_level": max(logging.INFO, logging.getLogger().level)}
     if cfg.ray_address:
         kwargs["address"] = cfg.ray_address
     else:

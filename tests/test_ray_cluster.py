@@ -25,6 +25,7 @@ from datagen.jobs import (
     dispatch,
     ray_chunk,
     ray_chunks,
+    ray_init_kwargs,
     ray_request,
     ray_task,
     ray_unfit,
@@ -87,6 +88,16 @@ def test_a_task_no_node_can_run_is_named_not_queued():
     both = unfit(cpus_per_task=4, gpus_per_task=1)  # each fits some node, no node fits both
     assert both is not None and "--cpus-per-task 4" in both and "--gpus-per-task 1" in both
     assert "0 node(s) alive" in ray_unfit({"CPU": 1.0}, nodes[2:])
+
+
+def test_ray_logs_at_info_only_when_this_process_does(monkeypatch):
+    import logging
+
+    cfg = JobConfig(executor="ray")
+    monkeypatch.setattr(logging.getLogger(), "level", logging.WARNING)  # datagen -q
+    assert ray_init_kwargs(cfg)["logging_level"] == logging.WARNING
+    monkeypatch.setattr(logging.getLogger(), "level", logging.DEBUG)  # -vv: Ray stays at INFO, not its debug flood
+    assert ray_init_kwargs(cfg)["logging_level"] == logging.INFO
 
 
 @pytest.mark.parametrize(("n_calls", "workers"), [(0, 2), (3, 2), (72, 2), (1008, 2), (1008, 16), (17, 1)])
