@@ -406,17 +406,20 @@ class CodeMismatch(ValueError):
 
 
 def code_identity() -> dict[str, str]:
-    """This process's toolkit: the distribution's version and a sha256 over the source of its packages (the
-    same version number with edited code differs too). Computed once per process."""
+    """This process's toolkit: its version and a sha256 over the source of its packages (the same version number
+    with edited code differs too). Computed once per process.
+
+    The version is the one the imported source declares (``datagen.__version__``), not the installed
+    distribution's metadata: ``--ray-ship-code`` ships the package folders without any ``*.dist-info``, so a node
+    that has only the dependencies installed would report "not installed" and be refused, and a checkout on
+    ``PYTHONPATH`` in front of an installed wheel would report the wheel's version for code that is not the wheel."""
     if not _IDENTITY:
         import hashlib
-        import importlib.metadata
-
-        try:
-            version = importlib.metadata.version(DIST_NAME)
-        except importlib.metadata.PackageNotFoundError:
-            version = "not installed"
         import importlib.util
+
+        import datagen
+
+        version = str(datagen.__version__)
 
         digest = hashlib.sha256()
         for pkg in PACKAGES:  # each where this process imports it from (--ray-ship-code puts each apart)
@@ -486,8 +489,10 @@ def ray_chunks(calls: Sequence[tuple], workers: int) -> list[list[tuple]]:
 
 
 def ray_init_kwargs(cfg: JobConfig) -> dict[str, Any]:
-    """How the driver joins (``--ray-address``) or starts Ray, with the driver's code shipped when asked."""
-    kwargs: dict[str, Any] = {"log_to_driver": False}
+    """How the driver joins (``--ray-address``) or starts Ray, with the driver's code shipped when asked. Ray's
+    own log lines follow this process's level: under ``-q`` (warnings and errors only) its INFO lines ("Started a
+    local Ray instance", one "Pushing file package" per shipped package) stay off stderr."""
+    kwargs: dict[str, Any] = {"log_to_driver": False, "logging_level": max(logging.INFO, logging.getLogger().level)}
     if cfg.ray_address:
         kwargs["address"] = cfg.ray_address
     else:
@@ -499,6 +504,36 @@ def ray_init_kwargs(cfg: JobConfig) -> dict[str, Any]:
         kwargs["runtime_env"] = {"py_modules": folders,
                                  "env_vars": {"PYTHONDONTWRITEBYTECODE": "1"}}
     return kwargs
+
+
+RAY_OPTIONS = {"CPU": "--cpus-per-task", "GPU": "--gpus-per-task", "memory": "--memory-per-task-gb"}
+
+
+def ray_request(cfg: JobConfig) -> dict[str, float]:
+    """What one task asks Ray for, in Ray's resource names and units (memory in bytes)."""
+    request = {"CPU": float(cfg.cpus_per_task)}
+    if cfg.gpus_per_task:
+        request["GPU"] = float(cfg.gpus_per_task)
+    if cfg.memory_per_task_gb:
+        request["memory"] = float(int(cfg.memory_per_task_gb * 2**30))
+    return request
+
+
+def ray_unfit(request: dict[str, float], nodes: Sequence[dict[str, Any]]) -> str | None:
+    """Why no alive node of the cluster (``ray.nodes()``) can ever run one task of ``request``, or None when one
+    can. Ray queues such a task forever without a word to the driver; the run would wait in silence."""
+    alive = [n.get("Resources", {}) for n in nodes if n.get("Alive")]
+    if any(all(res.get(k, 0.0) >= v for k, v in request.items()) for res in alive):
+        return None
+
+    def shown(key: str, value: float) -> str:
+        return f"{value / 2**30:.1f} GB" if key == "memory" else f"{value:g}"
+
+    short = [k for k in request if not any(res.get(k, 0.0) >= request[k] for res in alive)] or list(request)
+    asked = ", ".join(f"{RAY_OPTIONS[k]} {shown(k, request[k])}" for k in short)
+    most = ", ".join(f"{k} {shown(k, max((res.get(k, 0.0) for res in alive), default=0.0))}" for k in request)
+    return (f"{asked}: no node of the Ray cluster can run one task ({len(alive)} node(s) alive, the most any has: {most}) "
+            "(ask for at most what one node has, or start a node that has it first)")
 
 
 def _run_lanes(func, lanes: Lanes, cfg: JobConfig, account) -> bool:
@@ -531,12 +566,30 @@ def _run_lanes(func, lanes: Lanes, cfg: JobConfig, account) -> bool:
             pool.shutdown(wait=True, cancel_futures=True)
 
 
+@contextlib.contextmanager
+def _sigterm_kept():
+    """Keep this process's SIGTERM handler across ``ray.init``, which replaces it with its own ``sys.exit`` (the
+    driver then aborted, exit 134, with Ray's stack dump, where a preempted run must unwind and exit 143 like a
+    local one: datagen.errors)."""
+    import signal
+    import threading
+
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.getsignal(signal.SIGTERM) if main else None
+    try:
+        yield
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
 def _run_ray(func, calls, cfg: JobConfig, account) -> bool:
     import ray
 
     started_here = not ray.is_initialized()
     if started_here:
-        ray.init(**ray_init_kwargs(cfg))
+        with _sigterm_kept():
+            ray.init(**ray_init_kwargs(cfg))
     threads = max(1, int(cfg.cpus_per_task))
     options: dict[str, Any] = {"num_cpus": cfg.cpus_per_task, "max_retries": 3}  # retries: a lost node's tasks
     if cfg.gpus_per_task:
@@ -545,6 +598,9 @@ def _run_ray(func, calls, cfg: JobConfig, account) -> bool:
         options["memory"] = int(cfg.memory_per_task_gb * 2**30)
     expected = code_identity()
     try:
+        unfit = ray_unfit(ray_request(cfg), ray.nodes())
+        if unfit:
+            raise ValueError(unfit)
         remote = ray.remote(**options)(ray_chunk)
         pending = [remote.remote(func, expected, threads, chunk) for chunk in ray_chunks(calls, cfg.workers)]
         while pending:

@@ -25,7 +25,10 @@ from datagen.jobs import (
     dispatch,
     ray_chunk,
     ray_chunks,
+    ray_init_kwargs,
+    ray_request,
     ray_task,
+    ray_unfit,
     run_jobs,
 )
 
@@ -42,6 +45,59 @@ def test_a_worker_with_other_code_is_refused_by_name():
     assert ray_task(lambda k: (k, "produced", ""), mine, 1, "a") == ("a", "produced", "")
     with pytest.raises(TypeError, match="not statuses"):
         ray_task(lambda: [1.0] * 3, mine, 1)  # results are statuses, never data
+
+
+def test_shipped_code_on_a_node_without_the_installed_package_is_accepted(monkeypatch):
+    """--ray-ship-code hands Ray the package folders (no *.dist-info): a node with only the dependencies installed
+    runs the driver's source and must pass the identity check; the version it reports is the source's own, the
+    one the wheel is built with."""
+    import importlib.metadata
+    import tomllib
+
+    import datagen.jobs as jobs
+
+    driver = code_identity()
+
+    def not_installed(name):
+        raise importlib.metadata.PackageNotFoundError(name)
+
+    monkeypatch.setattr(importlib.metadata, "version", not_installed)
+    monkeypatch.setattr(jobs, "_IDENTITY", {})  # a fresh worker process: nothing cached
+    worker = code_identity()
+    assert (worker["version"], worker["source_sha256"]) == (driver["version"], driver["source_sha256"])
+    assert ray_task(lambda k: (k, "produced", ""), driver, 1, "a") == ("a", "produced", "")
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert worker["version"] == project["version"]  # the number a mismatch message names is the wheel's
+
+
+def test_a_task_no_node_can_run_is_named_not_queued():
+    """Ray queues a task whose request no node has forever, in silence: the run names the option instead."""
+    gib = 2**30
+    nodes = [{"Alive": True, "Resources": {"CPU": 4.0, "memory": 6.0 * gib}},
+             {"Alive": True, "Resources": {"CPU": 2.0, "GPU": 1.0, "memory": 3.0 * gib}},
+             {"Alive": False, "Resources": {"CPU": 64.0, "GPU": 8.0, "memory": 512.0 * gib}}]  # dead: no help
+
+    def unfit(**options):
+        return ray_unfit(ray_request(JobConfig(executor="ray", **options)), nodes)
+
+    assert unfit(cpus_per_task=4, memory_per_task_gb=6) is None and unfit(cpus_per_task=2, gpus_per_task=1) is None
+    assert unfit(cpus_per_task=0.5, gpus_per_task=0.25) is None  # fractions share a node's units
+    assert "--gpus-per-task 2" in unfit(gpus_per_task=2) and "GPU 1" in unfit(gpus_per_task=2)
+    assert "--cpus-per-task 8" in unfit(cpus_per_task=8) and "CPU 4" in unfit(cpus_per_task=8)
+    assert "--memory-per-task-gb 7.0 GB" in unfit(memory_per_task_gb=7)
+    both = unfit(cpus_per_task=4, gpus_per_task=1)  # each fits some node, no node fits both
+    assert both is not None and "--cpus-per-task 4" in both and "--gpus-per-task 1" in both
+    assert "0 node(s) alive" in ray_unfit({"CPU": 1.0}, nodes[2:])
+
+
+def test_ray_logs_at_info_only_when_this_process_does(monkeypatch):
+    import logging
+
+    cfg = JobConfig(executor="ray")
+    monkeypatch.setattr(logging.getLogger(), "level", logging.WARNING)  # datagen -q
+    assert ray_init_kwargs(cfg)["logging_level"] == logging.WARNING
+    monkeypatch.setattr(logging.getLogger(), "level", logging.DEBUG)  # -vv: Ray stays at INFO, not its debug flood
+    assert ray_init_kwargs(cfg)["logging_level"] == logging.INFO
 
 
 @pytest.mark.parametrize(("n_calls", "workers"), [(0, 2), (3, 2), (72, 2), (1008, 2), (1008, 16), (17, 1)])
@@ -86,8 +142,9 @@ def cluster():
             os.environ["PYTHONPATH"] = saved
 
 
-def _remove_when(cluster, node, ready, removed_at: list) -> threading.Thread:
-    """Remove ``node`` (its raylet and workers killed) once ``ready()``; note when."""
+def _remove_when(cluster, node, ready, removed_at: list, published=None) -> threading.Thread:
+    """Remove ``node`` (its raylet and workers killed) once ``ready()``; note when (and, given ``published``,
+    how many items were published by then: fewer than planned means the run still had work in hand)."""
 
     def run() -> None:
         deadline = time.monotonic() + 300
@@ -95,6 +152,8 @@ def _remove_when(cluster, node, ready, removed_at: list) -> threading.Thread:
             time.sleep(0.05)
         cluster.remove_node(node, allow_graceful=False)
         removed_at.append(time.monotonic())
+        if published is not None:
+            removed_at.append(published())
 
     t = threading.Thread(target=run, daemon=True)
     t.start()
@@ -139,27 +198,48 @@ def test_a_node_lost_mid_run_every_job_once_no_staging_left(cluster, tmp_path, m
 
 
 @pytest.mark.slow
+def test_a_request_no_raylet_can_hold_stops_the_run_at_once(cluster, tmp_path):
+    """Every raylet here has 1 CPU: --cpus-per-task 2 used to wait forever without a word."""
+    from ray_jobs import thread_caps
+
+    cfg = JobConfig(workers=1, executor="ray", ray_address=cluster.address, cpus_per_task=2, progress=False)
+    raised: list = []
+
+    def run() -> None:
+        try:
+            dispatch(thread_caps, [("a",)], cfg, lambda r: False)
+        except ValueError as exc:
+            raised.append(str(exc))
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    t.join(timeout=120)
+    assert not t.is_alive(), "the run waited for a node that does not exist"
+    assert raised and raised[0].startswith("--cpus-per-task 2: no node") and "CPU 1" in raised[0]
+
+
+@pytest.mark.slow
 def test_a_pair_run_on_a_cluster_that_loses_a_node_verifies(cluster, world: World, tmp_path):
-    """The real pipeline (`datagen pairs analytic --executor ray --ray-address`), a node removed once samples
-    appear: the run ends with every planned sample, `manifest verify` OK, nothing in staging."""
+    """The real pipeline (`datagen pairs analytic --executor ray --ray-address`), a node removed while samples
+    are still to come: the run ends with every planned sample, `manifest verify` OK, nothing in staging."""
     worker = cluster.add_node(num_cpus=1)
     cluster.wait_for_nodes()
     out = tmp_path / "out"
     argv = world.analytic_argv(out, "--executor", "ray", "--ray-address", cluster.address, "--workers", "2")
-    argv[argv.index("--subjects") + 1] = "2"
+    argv[argv.index("--subjects") + 1] = "4"  # 24 pairs: most still to come when the first is published
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "tests")])}
     proc = subprocess.Popen([sys.executable, "-m", "datagen.cli", "-q", *argv], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     samples = out / "samples"
     removed_at: list = []
     remover = _remove_when(cluster, worker, lambda: samples.is_dir() and any(samples.iterdir()) or proc.poll() is not None,
-                           removed_at)
+                           removed_at, published=lambda: len(list(samples.iterdir())) if samples.is_dir() else 0)
     _, err = proc.communicate(timeout=600)
     remover.join(timeout=60)
     assert proc.returncode == 0, err
-    assert removed_at  # (best effort: a fast run may end before the node goes; the test above always loses a job)
     plan = json.loads((out / "plan.json").read_text())
     planned = sorted(it["sample_id"] for it in plan["items"])
+    assert removed_at and removed_at[1] < len(planned), "the node went after the run had published everything"
     assert sorted(p.name for p in samples.iterdir()) == planned
     verify = subprocess.run([sys.executable, "-m", "datagen.cli", "-q", "manifest", "verify", str(out)], env=env,
                             capture_output=True, text=True, timeout=300)
@@ -169,9 +249,12 @@ def test_a_pair_run_on_a_cluster_that_loses_a_node_verifies(cluster, world: Worl
 
 
 @pytest.mark.slow
-def test_a_killed_ray_driver_resumes_with_the_same_command(cluster, world: World, tmp_path):
-    """SIGKILL the driver of a Ray pair run once samples appear; the same command then finishes the run:
-    every planned sample once, `manifest verify` OK, nothing left in staging."""
+@pytest.mark.parametrize("how", ["SIGKILL", "SIGTERM"])
+def test_a_killed_ray_driver_resumes_with_the_same_command(cluster, world: World, tmp_path, how):
+    """SIGKILL the driver of a Ray pair run once samples appear, or SIGTERM it (a scheduler's preemption: exit 143
+    with one ERROR line, like a local run; ray.init had replaced the handler, so the driver aborted with exit 134
+    and Ray's stack dump); the same command then finishes the run: every planned sample once, `manifest verify`
+    OK, nothing left in staging."""
     import signal
 
     cluster.add_node(num_cpus=1)
@@ -181,14 +264,18 @@ def test_a_killed_ray_driver_resumes_with_the_same_command(cluster, world: World
     argv[argv.index("--subjects") + 1] = "3"
     cmd = [sys.executable, "-m", "datagen.cli", "-q", *argv]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "tests")])}
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     samples = out / "samples"
     deadline = time.monotonic() + 300
     while not (samples.is_dir() and any(samples.iterdir())) and proc.poll() is None:
         assert time.monotonic() < deadline, "no sample appeared"
         time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait(timeout=60)
+    proc.send_signal(getattr(signal, how))
+    _, err = proc.communicate(timeout=120)
+    if how == "SIGTERM":
+        errors = [ln for ln in err.splitlines() if ln.startswith("ERROR")]
+        assert proc.returncode == 143, err
+        assert len(errors) == 1 and "terminated (SIGTERM)" in errors[0] and "SIGTERM received" not in err
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     plan = json.loads((out / "plan.json").read_text())
