@@ -6,7 +6,7 @@ scene sync three more times):
 1. ``image``: the shared material (renderers/material.py) ``Add(Diffuse(rho), Glossy GGX(r, k_s))`` with
    an optional tangent-space Normal Map node, under the environment (visible as background), at
    ``render.spp``; read from the Combined pass.
-2. the auxiliary render, at ``renderers.passes.aux_spp(spp)`` samples (the same count and seed as
+2. the auxiliary render, at ``renderers.passes.aux_spp(render)`` samples (the same count and seed as
    Mitsuba's first-hit pass): black world, transparent film, direct light only, one material
    (:func:`_aux_material`) whose colour AOVs (``AUX_AOVS``, written by the compositor's File Output node:
    the render's own file holds only Combined, see renderers/blender_adapter.py) are the first-hit lookups,
@@ -379,7 +379,7 @@ def render(scene: Scene, scan: Scan, env: np.ndarray, shadow_light_dir: np.ndarr
             ba.render_still()
             out["image"] = ba.read_rgba_exr(path)
             if aux:  # last, so that the sun never lights the beauty
-                ba.configure_cycles(bl_scene, w, h, aux_spp(r.spp), r.seed, 1, device=_device)
+                ba.configure_cycles(bl_scene, w, h, aux_spp(r), r.seed, 1, device=_device)
                 ba.set_transparent_film(bl_scene, True)
                 bl_scene.world = data["black_world"]
                 data["mesh"].materials[0] = data["materials"]["aux"]

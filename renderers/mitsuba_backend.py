@@ -10,7 +10,7 @@
    convention of docs/rendering.md ("Back faces"): where the ray hits a back face (geometric normal facing
    away from the camera) the sample counts for coverage but its mask and albedo are 0 and its normal is the
    geometric normal flipped toward the camera. Same film and box filter as the beauty, so albedo/mask/alpha
-   are box-filtered texture lookups like Cycles' passes. Rendered at ``renderers.passes.aux_spp(spp)``
+   are box-filtered texture lookups like Cycles' passes. Rendered at ``renderers.passes.aux_spp(render)``
    samples: first-hit lookups need no path-tracing spp. (Until issue 13 this was an ``aov`` integrator around
    ``path`` with ``max_depth = 1`` and the mesh as an area emitter of the mask, plus a separate shadow render
    at the full spp: the same values, 1.8 s more per pair.)
@@ -257,7 +257,7 @@ def render_first_hit(scene: Scene, scan: Scan, light_dir_world: np.ndarray | Non
     with ``render.denoise`` the denoiser's normal guide :data:`GUIDE_AOVS`."""
     mi = mitsuba()
     r = scene.render
-    spp = aux_spp(r.spp)
+    spp = aux_spp(r)
     tex = scan_textures(mi, material_textures(scan))
     aux_scene = mi.load_dict({
         "type": "scene",

@@ -15,23 +15,30 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from renderers.scene import Scene
+from renderers.scene import RenderSpec, Scene
 
 log = logging.getLogger(__name__)
 
-# Samples per pixel of the first-hit passes (albedo, mask, alpha, normal, shadow mask). They are box-filtered
-# averages of a bounded function of the first hit (a texture lookup, the coverage, a 0/1 visibility), so they
-# need no path-tracing spp: 16 stratified samples (Mitsuba ldsampler, Cycles Sobol-Burley) put each pixel's
-# coverage within a few percent at the silhouette and are exact inside. Measured with
-# `datagen consistency --builtin` (docs/rendering.md): every Blender <-> Mitsuba threshold is kept. The
-# beauty keeps its own spp; the aux passes never take more than the beauty (issue 13: at 64 spp they cost
-# 1.8 s of a 4.7 s pair).
+# Samples per pixel of the first-hit passes (albedo, mask, alpha, normal, shadow mask): the training targets. They
+# are box-filtered averages of a bounded function of the first hit (a texture lookup, the coverage, a 0/1
+# visibility), so they need no path-tracing spp: 16 stratified samples (Mitsuba ldsampler, Cycles Sobol-Burley) put
+# each pixel's coverage within a few percent at the silhouette and are exact inside. Measured with
+# `datagen consistency --builtin` (docs/rendering.md): every Blender <-> Mitsuba threshold is kept.
 AUX_SPP = 16
 
 
-def aux_spp(spp: int) -> int:
-    """Samples per pixel of the auxiliary (first-hit) passes for a beauty rendered at ``spp``."""
-    return max(1, min(int(spp), AUX_SPP))
+def aux_spp(render: RenderSpec) -> int:
+    """Samples per pixel of the first-hit passes (the targets) of a render with the settings ``render``.
+
+    The targets' quality is that of a pair, not the beauty's spp: :data:`AUX_SPP` for every render whose beauty
+    is meant at pair quality, i.e. a denoised one (``render.denoise != "none"``, whatever its spp: issue 21,
+    the equal-quality denoised spp is 4-16) and a raw one at ``spp >= AUX_SPP``. Only a raw beauty below
+    :data:`AUX_SPP` spp (a preview, a test at a tiny spp) renders its targets at its own spp, never more than
+    the beauty (issue 13: at 64 spp they had cost 1.8 s of a 4.7 s pair). So a denoised render's targets equal,
+    sample for sample at the same seed, those of any raw render at >= AUX_SPP spp (tests/test_denoise.py)."""
+    if render.denoise != "none":
+        return AUX_SPP
+    return max(1, min(int(render.spp), AUX_SPP))
 
 
 @dataclass(frozen=True)

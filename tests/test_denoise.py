@@ -9,8 +9,10 @@
   the model is physical (a constant map gives albedo x radiance; the GGX highlight of one light conserves energy
   and peaks at the mirror direction).
 - Both backends and both denoisers on a procedural head at 64 x 64 px: at 4 spp the denoised beauty is much closer to an
-  independent 256-spp render (another seed) than the raw one, without a bias of the skin's mean radiance; the
-  albedo, mask, alpha, normal and shadow passes are identical with denoising on and off at the same seed.
+  independent 256-spp render (another seed) than the raw one, without a bias of the skin's mean radiance.
+- The targets do not depend on the denoiser (renderers.passes.aux_spp): a denoised render at 4 spp has the albedo,
+  mask, alpha, normal and shadow passes of a raw render at 16 or 64 spp with the same seed, value for value (both
+  render them at AUX_SPP = 16), not those of a raw 4-spp render (its targets at 4 spp, a preview's).
 """
 
 from __future__ import annotations
@@ -167,7 +169,7 @@ def test_shading_model_is_physical():
     assert float(peak @ mirror) > np.cos(np.radians(2.0))
 
 
-def _head_scene(spp: int, seed: int, denoise: str) -> tuple[Scene, object, np.ndarray]:
+def _head_scene(spp: int, seed: int, denoise: str, size_px: int = 64) -> tuple[Scene, object, np.ndarray]:
     from hdri.library import builtin_hdri_dir, load_map
     from hdri.sampler import frontal_exposure
     from renderers.camera import framed_camera
@@ -176,17 +178,47 @@ def _head_scene(spp: int, seed: int, denoise: str) -> tuple[Scene, object, np.nd
     scan = synth_head(0, texture_size_px=256)
     hdri = builtin_hdri_dir() / "studio.exr"
     env = load_map(hdri)
-    cam = framed_camera(scan.vertices_m, 64, 64, 5.0, 20.0)
+    cam = framed_camera(scan.vertices_m, size_px, size_px, 5.0, 20.0)
     scene = Scene(scan=Path("."), camera=cam,
                   environment=EnvironmentSpec(hdri, np.eye(3), frontal_exposure(env, np.eye(3))),
                   render=RenderSpec(spp=spp, seed=seed, max_bounces=3, shadow_pass=True, denoise=denoise))
     return scene, scan, env
 
 
+TARGETS = ("albedo", "mask", "alpha", "normal", "shadow")
+
+
+@pytest.mark.parametrize("method", ["oidn", "oidn-demodulated"])
+@pytest.mark.parametrize("renderer", BACKENDS)
+def test_denoised_targets_are_those_of_a_raw_render_at_pair_quality(renderer, method):
+    """A denoised 4-spp render's targets against raw renders of the same scene and seed: equal to those at 16 and
+    64 spp (all at AUX_SPP), different from those at 4 spp (a raw preview's targets take its spp). Before issue 21
+    the denoised render's targets took its 4 spp, so the first comparison failed."""
+    from renderers.outputs import render_passes
+    from renderers.passes import AUX_SPP
+
+    scene, scan, env = _head_scene(4, 5, method, size_px=32)
+    den = render_passes(scene, renderer, scan=scan, env=env)
+    assert den.alpha.mean() > 0.2 and den.shadow is not None
+
+    def raw(spp: int):
+        return render_passes(dataclasses.replace(scene, render=dataclasses.replace(scene.render, spp=spp,
+                                                                                   denoise="none")),
+                             renderer, scan=scan, env=env)
+
+    for spp in (AUX_SPP, 64):
+        ref = raw(spp)
+        assert not np.array_equal(ref.image, den.image)
+        for name in TARGETS:
+            assert np.array_equal(getattr(ref, name), getattr(den, name)), (spp, name)
+    preview = raw(4)  # its coverage has 4 samples a pixel: silhouette pixels differ
+    assert not np.array_equal(preview.alpha, den.alpha)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("method", ["oidn", "oidn-demodulated"])
 @pytest.mark.parametrize("renderer", BACKENDS)
-def test_denoised_beauty_is_closer_to_the_reference_and_targets_stay_exact(renderer, method):
+def test_denoised_beauty_is_closer_to_the_reference(renderer, method):
     from renderers.outputs import render_passes
 
     scene, scan, env = _head_scene(4, 3, method)
@@ -196,8 +228,6 @@ def test_denoised_beauty_is_closer_to_the_reference_and_targets_stay_exact(rende
     ref = render_passes(dataclasses.replace(scene, render=dataclasses.replace(scene.render, spp=256, seed=11,
                                                                               denoise="none")),
                         renderer, scan=scan, env=env)
-    for name in ("albedo", "mask", "alpha", "normal", "shadow"):
-        assert np.array_equal(getattr(raw, name), getattr(den, name)), name
     skin = ref.mask > 0.5
     assert skin.sum() > 500
     peak = float(ref.image[skin].max())
@@ -213,15 +243,18 @@ def test_denoised_beauty_is_closer_to_the_reference_and_targets_stay_exact(rende
 
 @pytest.mark.mitsuba
 def test_pairs_scans_denoise_changes_the_image_only(builtin_library, tmp_path):
+    """`datagen pairs scans` denoised at 4 spp against raw at 16 spp (the pair quality of the targets,
+    renderers.passes.aux_spp): the target files are byte-identical, the image is not."""
     from datagen.cli import main as datagen_main
     from manifests import read_table
 
     assert datagen_main(["-q", "scan", "synth", "--out", str(tmp_path / "scans"), "--count", "1", "--seed", "3",
                          "--texture-size", "64", "--resolution", "32"]) == 0
     runs = {}
-    for name, extra in (("raw", []), ("oidn", ["--denoise", "oidn"]), ("demod", ["--denoise", "oidn-demodulated"])):
+    for name, extra in (("raw", ["--spp", "16"]), ("oidn", ["--spp", "4", "--denoise", "oidn"]),
+                        ("demod", ["--spp", "4", "--denoise", "oidn-demodulated"])):
         args = ["-q", "pairs", "scans", "--scans", str(tmp_path / "scans"), "--hdri", str(builtin_library), "--out",
-                str(tmp_path / name), "--per-scan", "1", "--resolution", "32", "--spp", "4", "--no-progress",
+                str(tmp_path / name), "--per-scan", "1", "--resolution", "32", "--no-progress",
                 "--eval-subject-fraction", "0", *extra]  # fmt: skip
         assert datagen_main(args) == 0
         (row,) = read_table(tmp_path / name / "manifest.parquet").to_pylist()

@@ -37,7 +37,7 @@ def test_first_hit_integrator_equals_the_aov_path_formulation():
     new = mb.render_first_hit(scene, scan, None)
 
     tex = mb.scan_textures(mi, material_textures(scan))
-    spp = aux_spp(scene.render.spp)
+    spp = aux_spp(scene.render)
     old_scene = mi.load_dict({
         "type": "scene",
         "integrator": {"type": "aov", "aovs": "albedo:albedo,nn:sh_normal",
@@ -105,7 +105,7 @@ def test_cycles_aux_render_equals_one_emission_render_per_pass(tmp_path):
     env = np.full((8, 16, 3), 0.5, np.float32)
     new = bb.render(scene, scan, env)
 
-    spp = aux_spp(scene.render.spp)
+    spp = aux_spp(scene.render)
     data = bb.build_scene(scene, scan, env)
     bl_scene = bpy.context.scene
     ba.configure_cycles(bl_scene, camera.width, camera.height, spp, scene.render.seed, 1)
