@@ -22,6 +22,12 @@ render on a 512 x 1024 map before and is no part of a pair's cost), 3 bounces:
 6. CPU-seconds (user + system, this process and its children, ``os.times``) of one pair at ``--raw-spp`` raw and
    at the equal-quality spp denoised, each timed ``--repeat`` more times after the sweep (warm: kernels compiled,
    caches filled; the least kept), and their ratio. Goal: >= 4x fewer CPU-seconds at equal PSNR with the high band kept.
+   "Per pair" is one whole ``renderers.outputs.render_passes`` call: the beauty render, the first-hit render of
+   the targets (at ``renderers.passes.aux_spp``: 16 spp for every denoised render, so the denoised pair pays the
+   same targets as the raw one), the denoiser (shading model, OIDN) and the exposure. It leaves out what
+   ``datagen pairs scans`` adds per pair whatever the spp (docs/scale.md, "Scan pairs": landmark visibility,
+   PNG encoding, hashes, the record) and the once-per-scan texture build and map load; those lower the ratio
+   of whole pairs (docs/rendering.md, "Denoising").
 
 Prints figures and ratios only; no assertion. On this 2-core machine shared with other jobs, scale down:
   PYTHONPATH=. .venv/bin/python bench/bench_denoise.py --size 256 --backends mitsuba

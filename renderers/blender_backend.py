@@ -29,8 +29,9 @@ scene sync three more times):
    one-emission-render-per-pass formulation sample for sample (tests/test_pair_throughput.py).
 
 With ``render.denoise = "oidn"`` the beauty render runs Cycles' built-in Intel Open Image Denoise (albedo +
-normal guides, ``renderers.blender_adapter.set_denoising``); the auxiliary render never does. With
-``"oidn-demodulated"`` Cycles does not denoise: the auxiliary render also writes the normal-mapped shading normal
+normal guides, ``renderers.blender_adapter.set_denoising``); the auxiliary render never does (and, as for any
+denoised render, takes 16 spp whatever the beauty's: ``renderers.passes.aux_spp``). With ``"oidn-demodulated"``
+Cycles does not denoise: the auxiliary render also writes the normal-mapped shading normal
 and the specular albedo (``GUIDE_AOVS``), and the beauty is denoised afterwards as Mitsuba's, divided by the
 shading model of renderers/denoise.py (OIDN on the CPU through ``mitsuba-oidn``).
 

@@ -2,8 +2,9 @@
 "Denoising").
 
 Only the beauty image is ever denoised. The albedo, mask, alpha, normal and shadow passes are the training
-targets and guides and stay exactly what the first-hit render returned (with denoising on or off, at the same
-seed, they are identical: tests/test_denoise.py).
+targets and guides and stay exactly what the first-hit render returned, at ``renderers.passes.AUX_SPP`` samples
+whatever the beauty's spp (``renderers.passes.aux_spp``): a denoised render's are those of a raw render at
+>= 16 spp with the same seed, array for array (tests/test_denoise.py).
 
 - ``"oidn"`` with Cycles: Cycles denoises inside its render (its built-in Intel Open Image Denoise, albedo +
   normal guides from the beauty's own samples, ``renderers.blender_adapter.set_denoising``); nothing here is
@@ -70,8 +71,8 @@ def oidn_cpu(image: np.ndarray, albedo: np.ndarray, normal: np.ndarray, clean_au
     """(H, W, 3) float32: ``image`` (linear HDR radiance) denoised by OIDN on the CPU with albedo + normal guides.
 
     The guides are taken as noise-free (``clean_aux``, :data:`CLEAN_AUX`): the first-hit passes carry no path
-    tracing noise, only each pixel's box-filtered coverage and texture detail at ``renderers.passes.aux_spp``
-    samples.
+    tracing noise, only each pixel's box-filtered coverage and texture detail at ``renderers.passes.AUX_SPP``
+    samples (``renderers.passes.aux_spp`` of a denoised render).
     """
     try:
         import mitsuba_oidn
