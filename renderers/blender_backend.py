@@ -6,7 +6,7 @@ scene sync three more times):
 1. ``image``: the shared material (renderers/material.py) ``Add(Diffuse(rho), Glossy GGX(r, k_s))`` with
    an optional tangent-space Normal Map node, under the environment (visible as background), at
    ``render.spp``; read from the Combined pass.
-2. the auxiliary render, at ``renderers.passes.aux_spp(spp)`` samples (the same count and seed as
+2. the auxiliary render, at ``renderers.passes.aux_spp(render)`` samples (the same count and seed as
    Mitsuba's first-hit pass): black world, transparent film, direct light only, one material
    (:func:`_aux_material`) whose colour AOVs (``AUX_AOVS``, written by the compositor's File Output node:
    the render's own file holds only Combined, see renderers/blender_adapter.py) are the first-hit lookups,
@@ -29,8 +29,9 @@ scene sync three more times):
    one-emission-render-per-pass formulation sample for sample (tests/test_pair_throughput.py).
 
 With ``render.denoise = "oidn"`` the beauty render runs Cycles' built-in Intel Open Image Denoise (albedo +
-normal guides, ``renderers.blender_adapter.set_denoising``); the auxiliary render never does. With
-``"oidn-demodulated"`` Cycles does not denoise: the auxiliary render also writes the normal-mapped shading normal
+normal guides, ``renderers.blender_adapter.set_denoising``); the auxiliary render never does (and, as for any
+denoised render, takes 16 spp whatever the beauty's: ``renderers.passes.aux_spp``). With ``"oidn-demodulated"``
+Cycles does not denoise: the auxiliary render also writes the normal-mapped shading normal
 and the specular albedo (``GUIDE_AOVS``), and the beauty is denoised afterwards as Mitsuba's, divided by the
 shading model of renderers/denoise.py (OIDN on the CPU through ``mitsuba-oidn``).
 
@@ -379,7 +380,7 @@ def render(scene: Scene, scan: Scan, env: np.ndarray, shadow_light_dir: np.ndarr
             ba.render_still()
             out["image"] = ba.read_rgba_exr(path)
             if aux:  # last, so that the sun never lights the beauty
-                ba.configure_cycles(bl_scene, w, h, aux_spp(r.spp), r.seed, 1, device=_device)
+                ba.configure_cycles(bl_scene, w, h, aux_spp(r), r.seed, 1, device=_device)
                 ba.set_transparent_film(bl_scene, True)
                 bl_scene.world = data["black_world"]
                 data["mesh"].materials[0] = data["materials"]["aux"]
