@@ -2,6 +2,7 @@
 ``release.convert_subject``, and the analysis-size albedo beside the release for the resolution comparison.
 
     python bench/bench_large_texture.py --nersemble FIX --out REL --texture-size 4096 [--analysis-size 1024]
+        [--specular estimate|none] [--fine-low-band on|off]
 
 The build is ``build_release`` as ``nersemble-scan build --texture-size N --analysis-size A --sequence S`` runs it
 (landmarks from the geometry); each stage is wrapped to log its wall time and the process's peak RSS so far
@@ -43,6 +44,12 @@ def main() -> None:
     ap.add_argument("--analysis-size", type=int, default=1024)
     ap.add_argument("--sequence", default="EXP-1-head")
     ap.add_argument("--specular", default="estimate", choices=("estimate", "none"))
+    ap.add_argument(
+        "--fine-low-band",
+        default="on",
+        choices=("on", "off"),
+        help="the texture's low band from the analysis albedo (BuildConfig.fine_low_band; off: its own)",
+    )
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     log = logging.getLogger("bench_large_texture")
@@ -70,7 +77,7 @@ def main() -> None:
     for name in STAGES:
         wrap(name)
     cfg = release.BuildConfig(texture_size_px=args.texture_size, analysis_size_px=args.analysis_size,
-                              specular=args.specular)  # fmt: skip
+                              specular=args.specular, fine_low_band=args.fine_low_band == "on")  # fmt: skip
     from nersemble_scan.select import SelectionConfig
 
     t0 = time.perf_counter()

@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from datagen.face_masks import skin_mask as landmark_skin_mask
@@ -38,7 +39,13 @@ from nersemble_scan.envfit import (
 )
 from nersemble_scan.fusion import FusionConfig, TextureFusion, View, dilate_fill, fuse, fuse_texture
 from nersemble_scan.geometry import face_frame, find_geometry, load_subject_mesh, rig_frame
-from nersemble_scan.maps import ResizeUpsampler, default_specular, geometry_normal_map, resample_signed
+from nersemble_scan.maps import (
+    ResizeUpsampler,
+    combine_bands,
+    default_specular,
+    geometry_normal_map,
+    resample_signed,
+)
 from nersemble_scan.normal_detail import (
     NormalDetail,
     NormalDetailConfig,
@@ -104,6 +111,10 @@ class BuildConfig:
     # larger than its texels on the head (analysis_view_factor): a texel sampled bilinearly in a view 3x finer reads
     # 2 x 2 of the ~9 pixels it covers (aliasing: noise and sub-texel detail); False: the views as captured
     analysis_prefilter: bool = True
+    # a texture above the analysis size takes its low band from the analysis albedo and its high band (above the
+    # analysis size's Nyquist frequency) from its own fusion (release.fine_albedo, maps.combine_bands); False: the
+    # fine fusion's albedo whole (its own, noisier low band)
+    fine_low_band: bool = True
     delighter: str = "none"
     delighter_path: str | None = None
     light_fit: str = "env"  # "env" (visibility-aware equirect), "sh" (order-2 SH, no visibility) or "none"
@@ -763,12 +774,17 @@ def assemble_maps(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf: Li
 def fine_albedo(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf: LightFit, albedo_m: np.ndarray,
                 cfg: BuildConfig) -> np.ndarray:
     """(M_fine, 3) the diffuse albedo of the texels of ``fv.fine`` (the texture fused from the views at its own
-    size): ``ρ = π F / E`` — what the light fit solves per texel (``ρ = π Σ w I E / Σ w E²`` with E the same for
-    every view of a texel is π times the inlier mean over E) — with F the fine fusion and E the fitted light's
-    irradiance at the fine texels: the sky's part (smooth: 16 x 32 cells) resampled bilinearly from the analysis
-    size, the point sun's part ray-tested at every fine texel (its shadow edges are sharp). The later stages'
-    corrections of the analysis-size albedo (normal detail's shading, a re-solved diffuse) are carried over as a
-    ratio resampled the same way. ``--light-fit none``: F / white level."""
+    size). The fine fusion's own albedo is ``ρ = π F / E`` — what the light fit solves per texel (``ρ = π Σ w I E /
+    Σ w E²`` with E the same for every view of a texel is π times the inlier mean over E) — with F the fine fusion
+    and E the fitted light's irradiance at the fine texels: the sky's part (smooth: 16 x 32 cells) resampled
+    bilinearly from the analysis size, the point sun's part ray-tested at every fine texel (its shadow edges are
+    sharp); ``--light-fit none``: F / white level. With ``BuildConfig.fine_low_band`` (default) only its high band
+    is kept: ``maps.combine_bands`` of the analysis-size albedo ``albedo_m`` (the final one, after the later
+    stages' corrections: specular, normal detail) with it, so the map's low band is the analysis fusion's (its
+    prefiltered views average about 9 pixels per texel; the fine texel reads 2 x 2 by bilinear sampling) and the
+    detail above the analysis size's Nyquist frequency is the fine fusion's, whole; where the analysis fusion
+    covers no texel the fine map keeps its own low band. Off: ``ρ`` with the later stages' corrections carried
+    over as a ratio resampled from the analysis size."""
     fine, fused, s = fv.fine, fv.fused, fv.fused.surface
     sf, n_f = fine.surface, fine.size_px
     f_fine = fine.texture[sf.rows, sf.cols].astype(np.float64)
@@ -797,6 +813,13 @@ def fine_albedo(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf: Ligh
         covered = fused.covered[s.rows, s.cols]
         floor = 0.02 * np.mean(lf.irradiance[covered], axis=0, keepdims=True) if covered.any() else 1e-6
         rho = math.pi * f_fine / np.maximum(e, floor)
+    if cfg.fine_low_band:
+        rho_img = dilate_fill(sf.to_image(np.maximum(rho, 0.0).astype(np.float32)), fine.covered)
+        del rho
+        low = dilate_fill(s.to_image(np.maximum(albedo_m, 0.0).astype(np.float32)), fused.covered)
+        own_low = cv2.resize(rho_img, (s.size_px, s.size_px), interpolation=cv2.INTER_AREA)
+        low = np.where(fused.covered[..., None], low, own_low)  # the fine map's own low band where no analysis texel
+        return combine_bands(low, rho_img)[sf.rows, sf.cols]
     if albedo_m is not lf.albedo_m:  # a later stage changed the analysis-size albedo: carry its ratio over
         ratio = np.where(lf.albedo_m > 1e-6, albedo_m / np.maximum(lf.albedo_m, 1e-6), 1.0)
         ratio_img = dilate_fill(s.to_image(ratio.astype(np.float32)), fused.covered)
@@ -871,14 +894,18 @@ def write_subject(out: Path, sel: Selection, cfg: BuildConfig, cap: Capture, geo
                  "skin_mask": "fused from per-view landmark skin masks (datagen.face_masks)" if lm3d is not None
                  else "all ones (no landmarks)",
                  "upsampling": f"{up.name} (plain resampler) {n} -> {size}" if size != n else "none",
-                 "analysis": (f"diffuse albedo fused from the views at {n}²; the light, the specular map and the "
-                              f"normal detail estimated on a {cfg.analysis_px}² fusion, their maps resized to "
-                              f"{size}²" if cfg.analysis_px < n else f"every map estimated at {n}²")},
+                 "analysis": (f"diffuse albedo fused from the views at {n}²"
+                              + (f", its low band (below the Nyquist frequency of {cfg.analysis_px}²) from the "
+                                 f"{cfg.analysis_px}² albedo" if cfg.fine_low_band else "")
+                              + f"; the light, the specular map and the normal detail estimated on a "
+                              f"{cfg.analysis_px}² fusion, their maps resized to {size}²"
+                              if cfg.analysis_px < n else f"every map estimated at {n}²")},
         "geometry": {"file": geo.path.name, "notes": list(mesh.notes), "world_to_scan": to_scan.tolist(),
                      "scan_frame": frame.note, "landmarks": lms.note},
         "config": {"fusion": asdict(fcfg), "env": asdict(cfg.env), "white_level": cfg.white_level,
                    "clean": cfg.clean, "min_views": cfg.min_views, "normals": cfg.normals,
                    "light_reflection": cfg.light_reflection,
+                   "fine_low_band": cfg.fine_low_band,
                    **({"normal_detail": asdict(cfg.normal_config)} if cfg.normals == "estimate" else {})},
     }
     record["files"] = {p.name: sha256_file(p) for p in sorted(out.iterdir()) if p.is_file() and p.name != RECORD_NAME}

@@ -13,6 +13,7 @@ import pytest
 from scipy.ndimage import gaussian_filter
 
 from nersemble_scan.fusion import FusionConfig, View, fuse, fuse_texture
+from nersemble_scan.maps import combine_bands
 from nersemble_scan.raycast import Raycaster
 from nersemble_scan.truth import resolution
 from renderers.camera import orbit_camera
@@ -87,3 +88,42 @@ def test_a_texture_fused_at_its_size_holds_detail_an_upsampled_fusion_does_not()
     assert r_fine.patches >= 4
     assert r_fine.gain[band] >= 0.5, r_fine.gain
     assert r_up.gain[band] <= 0.15, r_up.gain
+
+
+def test_band_combination_takes_the_low_band_from_the_small_map_and_keeps_the_fine_detail():
+    """maps.combine_bands on a synthetic albedo: a smooth field times stripes of 3 texels at 256² (0.33 cycles per
+    texel, beyond the Nyquist frequency of the 64² map). The fine estimate carries a smooth error (a light error,
+    σ 8 %) and white noise (3 %), the 64² one only noise of 1 %: the combination's ratio spread against the truth
+    falls to what the fine map's high-band noise and the small map leave, and the stripes are kept (gain ≥ 0.9).
+    Exact cases: the small map equal to the fine one's area average gives the fine map back; gain 0 gives the
+    small map upsampled."""
+    rng = np.random.default_rng(11)
+    size, small = 256, 64
+    yy, xx = np.mgrid[0:size, 0:size] / size
+    base = 0.45 + 0.15 * np.sin(2.0 * math.pi * xx) * np.cos(math.pi * yy)
+    truth = (base * (1.0 + 0.2 * np.sin(2.0 * math.pi * np.arange(size) / 3.0))[None, :]).astype(np.float32)
+    smooth_err = gaussian_filter(rng.standard_normal((size, size)), 24.0, mode="wrap")
+    smooth_err *= 0.08 / smooth_err.std()
+    fine = truth * (1.0 + smooth_err + 0.03 * rng.standard_normal((size, size)))
+    low = cv2.resize(truth, (small, small), interpolation=cv2.INTER_AREA)
+    low = low * (1.0 + 0.01 * rng.standard_normal(low.shape))
+    out = combine_bands(low.astype(np.float32), fine.astype(np.float32))
+
+    def spread(img):
+        ratio = img / truth
+        return float(ratio.std() / ratio.mean())
+
+    assert spread(fine) > 0.08
+    assert spread(out) < 0.5 * spread(fine)
+    assert spread(out) < 1.5 * math.hypot(0.03, 0.01)  # what is left: the fine map's high band, the small map's noise
+    mask = np.ones((size, size), bool)
+    edges = np.array([0.0, 0.1, 0.2, 0.3, 0.37, 0.5])
+    assert resolution(fine, truth, mask, 64, edges).gain[3] >= 0.9  # the stripes, in the fine map
+    assert resolution(out, truth, mask, 64, edges).gain[3] >= 0.9  # and kept by the combination
+    upsampled = cv2.resize(low.astype(np.float32), (size, size), interpolation=cv2.INTER_CUBIC)
+    assert resolution(upsampled, truth, mask, 64, edges).gain[3] <= 0.1  # not in the small map
+    rgb = np.repeat(fine[..., None], 3, axis=2).astype(np.float32)
+    own = cv2.resize(rgb, (small, small), interpolation=cv2.INTER_AREA)
+    np.testing.assert_allclose(combine_bands(own, rgb), rgb, rtol=1e-5)
+    np.testing.assert_allclose(combine_bands(low.astype(np.float32), fine.astype(np.float32), 0.0), upsampled,
+                               rtol=1e-6)  # fmt: skip
