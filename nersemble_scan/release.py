@@ -112,8 +112,8 @@ class BuildConfig:
     # 2 x 2 of the ~9 pixels it covers (aliasing: noise and sub-texel detail); False: the views as captured
     analysis_prefilter: bool = True
     # a texture above the analysis size takes its low band from the analysis albedo and its high band (above the
-    # analysis size's Nyquist frequency) from its own fusion (release.fine_albedo, maps.combine_bands); False: the
-    # fine fusion's albedo whole (its own, noisier low band)
+    # analysis size's Nyquist frequency) from its own fusion (release.fine_albedo, maps.combine_bands) when the
+    # analysis fusion read the views prefiltered (factor > 1: less noisy); False: the fine fusion's albedo whole
     fine_low_band: bool = True
     delighter: str = "none"
     delighter_path: str | None = None
@@ -272,6 +272,8 @@ class FusedViews:
     fine: TextureFusion | None = None
     fine_skin_uv: np.ndarray | None = None  # the skin mask at the fine texture's size
     source_views: list[View] | None = None
+    # set by fuse_fine: the analysis fusion read other views than the fine one (box-downsampled: analysis_prefilter)
+    analysis_prefiltered: bool = False
 
 
 @dataclass(frozen=True)
@@ -477,7 +479,8 @@ def fuse_fine(fv: FusedViews, geo: SubjectGeometry, lms: Landmarks, cfg: BuildCo
     fine = fuse_texture(mesh.vertices_m, mesh.faces, mesh.uvs, mesh.normals, fv.source_views,
                         replace(cfg.fusion, texture_size_px=cfg.texture_size_px), geo.rc, silhouettes=shared)
     fine_skin = (np.nan_to_num(fine.aux, nan=0.0) if lms.points_m is not None else np.ones_like(fine.weight_sum))
-    return replace(fv, fine=fine, fine_skin_uv=fine_skin, source_views=None)
+    return replace(fv, fine=fine, fine_skin_uv=fine_skin, source_views=None,
+                   analysis_prefiltered=fv.views is not fv.source_views)  # fmt: skip
 
 
 def camera_centres(fv: FusedViews) -> np.ndarray:
@@ -778,12 +781,15 @@ def fine_albedo(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf: Ligh
     Σ w E²`` with E the same for every view of a texel is π times the inlier mean over E) — with F the fine fusion
     and E the fitted light's irradiance at the fine texels: the sky's part (smooth: 16 x 32 cells) resampled
     bilinearly from the analysis size, the point sun's part ray-tested at every fine texel (its shadow edges are
-    sharp); ``--light-fit none``: F / white level. With ``BuildConfig.fine_low_band`` (default) only its high band
-    is kept: ``maps.combine_bands`` of the analysis-size albedo ``albedo_m`` (the final one, after the later
+    sharp); ``--light-fit none``: F / white level. With ``BuildConfig.fine_low_band`` (default) and an analysis
+    fusion that read the views prefiltered (``fv.analysis_prefiltered``: box-downsampled by a factor above 1) only
+    its high band is kept: ``maps.combine_bands`` of the analysis-size albedo ``albedo_m`` (the final one, after the later
     stages' corrections: specular, normal detail) with it, so the map's low band is the analysis fusion's (its
     prefiltered views average about 9 pixels per texel; the fine texel reads 2 x 2 by bilinear sampling) and the
     detail above the analysis size's Nyquist frequency is the fine fusion's, whole; where the analysis fusion
-    covers no texel the fine map keeps its own low band. Off: ``ρ`` with the later stages' corrections carried
+    covers no texel the fine map keeps its own low band. Without a prefilter the analysis fusion reads the same
+    pixels as the fine one, coarser (no less noise: at 192 px its low band was the worse, docs/nersemble_scan.md).
+    Otherwise: ``ρ`` with the later stages' corrections carried
     over as a ratio resampled from the analysis size."""
     fine, fused, s = fv.fine, fv.fused, fv.fused.surface
     sf, n_f = fine.surface, fine.size_px
@@ -813,7 +819,7 @@ def fine_albedo(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf: Ligh
         covered = fused.covered[s.rows, s.cols]
         floor = 0.02 * np.mean(lf.irradiance[covered], axis=0, keepdims=True) if covered.any() else 1e-6
         rho = math.pi * f_fine / np.maximum(e, floor)
-    if cfg.fine_low_band:
+    if cfg.fine_low_band and fv.analysis_prefiltered:
         rho_img = dilate_fill(sf.to_image(np.maximum(rho, 0.0).astype(np.float32)), fine.covered)
         del rho
         low = dilate_fill(s.to_image(np.maximum(albedo_m, 0.0).astype(np.float32)), fused.covered)
@@ -896,7 +902,8 @@ def write_subject(out: Path, sel: Selection, cfg: BuildConfig, cap: Capture, geo
                  "upsampling": f"{up.name} (plain resampler) {n} -> {size}" if size != n else "none",
                  "analysis": (f"diffuse albedo fused from the views at {n}²"
                               + (f", its low band (below the Nyquist frequency of {cfg.analysis_px}²) from the "
-                                 f"{cfg.analysis_px}² albedo" if cfg.fine_low_band else "")
+                                 f"{cfg.analysis_px}² albedo" if cfg.fine_low_band and fv.analysis_prefiltered
+                                 else "")
                               + f"; the light, the specular map and the normal detail estimated on a "
                               f"{cfg.analysis_px}² fusion, their maps resized to {size}²"
                               if cfg.analysis_px < n else f"every map estimated at {n}²")},

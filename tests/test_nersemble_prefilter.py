@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import cv2
 import numpy as np
 import pytest
 
@@ -40,8 +41,30 @@ def test_prefiltered_analysis_views_and_the_fine_fusion_it_leaves_alone(tmp_path
     assert not np.array_equal(fv.fused.texture, plain.fused.texture)
     with pytest.raises(ValueError, match="fuse_fine"):
         R.assemble_maps(fv, geo, None, None, None, cfg)  # the check comes before any stage reads its inputs
-    fine, fine_plain = R.fuse_fine(fv, geo, lms, cfg).fine, R.fuse_fine(plain, geo, lms, cfg).fine
+    fv_fine, plain_fine = R.fuse_fine(fv, geo, lms, cfg), R.fuse_fine(plain, geo, lms, cfg)
+    fine, fine_plain = fv_fine.fine, plain_fine.fine
     assert fine is not None and fine.size_px == 64
     for name in ("texture", "weight_sum", "inlier_views", "covered", "geometry"):
         assert np.array_equal(getattr(fine, name), getattr(fine_plain, name)), name
     assert np.array_equal(fine.aux, fine_plain.aux, equal_nan=True)
+    # the fine albedo takes its low band from the analysis albedo when the analysis fusion read prefiltered views
+    # (release.fine_albedo, maps.combine_bands); without a prefilter it keeps its own
+    assert fv_fine.analysis_prefiltered and not plain_fine.analysis_prefiltered
+    frame = R.scan_frame(geo, lms, cap.cams)
+    own = replace(cfg, fine_low_band=False)
+    lf_plain = R.fit_light(plain_fine, geo, frame, cfg)
+    assert np.array_equal(R.fine_albedo(plain_fine, geo, frame, lf_plain, lf_plain.albedo_m, cfg),
+                          R.fine_albedo(plain_fine, geo, frame, lf_plain, lf_plain.albedo_m, own))  # fmt: skip
+    lf = R.fit_light(fv_fine, geo, frame, cfg)
+    s, sf = fv_fine.fused.surface, fine.surface
+
+    def low_band(rho):  # the fine map area-averaged to the analysis size, at the analysis texels
+        img = R.dilate_fill(sf.to_image(rho.astype(np.float32)), fine.covered)
+        return cv2.resize(img, (s.size_px, s.size_px), interpolation=cv2.INTER_AREA)[s.rows, s.cols]
+
+    cov = fv_fine.fused.covered[s.rows, s.cols]
+    err = {}
+    for name, c in (("analysis", cfg), ("own", own)):
+        err[name] = np.abs(low_band(R.fine_albedo(fv_fine, geo, frame, lf, lf.albedo_m, c)) - lf.albedo_m)[cov].mean()
+    print(f"fine albedo low band against the analysis albedo: {err}")
+    assert err["analysis"] < 0.5 * err["own"], err
