@@ -20,6 +20,7 @@ and nowhere else (``_to_cv``).  See docs/alignment.md.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -245,23 +246,104 @@ def align_image(image: np.ndarray, alignment: Alignment, *, is_mask: bool = Fals
     return warp_image(image, alignment.raw_to_aligned, (s, s), is_mask=is_mask)
 
 
+_TAB_BITS = 5  # OpenCV's INTER_BITS: remap positions are kept in 1/32 pixel
+_TAB_SIZE = 1 << _TAB_BITS
+_REMAP_CHANNELS = 4  # planes remapped together: OpenCV computes a position's cubic weights once for 4 channels
+
+
+@dataclass(frozen=True)
+class PlaneWarp:
+    """:func:`align_image`'s warp of one alignment, prepared once for many planes (an OLAT stack's 3 N): the
+    area prefilter's size and the fixed-point sampling map that ``cv2.warpPerspective`` would compute for
+    every call, so that each plane costs only the prefilter and a ``cv2.remap`` (4 planes per call).
+
+    ``reduced_px``: (W, H) the raw plane is area-averaged to first, or None (no prefilter); ``map_xy_px``:
+    (S, S, 2) int16, the integer source pixel (x, y) of each output pixel in the (reduced) plane;
+    ``map_fraction``: (S, S) uint16, its 1/32-pixel fraction as OpenCV's table index (y_frac * 32 + x_frac).
+    """
+
+    raw_shape_px: tuple[int, int]
+    size_px: int
+    reduced_px: tuple[int, int] | None
+    map_xy_px: np.ndarray
+    map_fraction: np.ndarray
+
+    def warp(self, planes: Sequence[np.ndarray], out: Sequence[np.ndarray]) -> None:
+        """Warp 2-D float32 ``planes`` (H, W) into the S x S float32 arrays ``out`` (views are fine, e.g.
+        ``out[k]`` of an aligned stack), 4 at a time; the same values bit for bit as :func:`align_image` of each
+        plane (OpenCV filters every channel of a pixel with the same weights)."""
+        if len(planes) != len(out):
+            raise ValueError(f"{len(planes)} planes but {len(out)} outputs")
+        s = self.size_px
+        for plane, dst in zip(planes, out, strict=True):
+            if plane.shape != tuple(self.raw_shape_px):
+                raise ValueError(f"image is {plane.shape[0]}x{plane.shape[1]} but the alignment was computed for "
+                                 f"{self.raw_shape_px}")  # fmt: skip
+            if dst.shape != (s, s) or dst.dtype != np.float32 or plane.dtype != np.float32:
+                raise ValueError(f"planes and outputs must be float32, outputs {(s, s)}; got {plane.dtype} "
+                                 f"{dst.shape} {dst.dtype}")  # fmt: skip
+        group = np.empty((s, s, _REMAP_CHANNELS), np.float32)
+        for start in range(0, len(planes), _REMAP_CHANNELS):
+            srcs = [self._reduce(p) for p in planes[start : start + _REMAP_CHANNELS]]
+            k = len(srcs)
+            srcs += srcs[-1:] * (_REMAP_CHANNELS - k)  # a short last group: its last plane again, result dropped
+            cv2.remap(cv2.merge(srcs), self.map_xy_px, self.map_fraction, cv2.INTER_CUBIC, dst=group,
+                      borderMode=cv2.BORDER_CONSTANT, borderValue=(0.0,) * 4)  # fmt: skip
+            dsts = list(out[start : start + k])
+            contiguous = [d if d.flags.c_contiguous else np.empty((s, s), np.float32) for d in dsts]
+            cv2.mixChannels([group], contiguous, [v for j in range(k) for v in (j, j)])
+            for d, c in zip(dsts, contiguous, strict=True):
+                if c is not d:
+                    d[...] = c
+
+    def _reduce(self, plane: np.ndarray) -> np.ndarray:
+        if self.reduced_px is None:
+            return np.ascontiguousarray(plane)
+        return cv2.resize(plane, self.reduced_px, interpolation=cv2.INTER_AREA)
+
+
+def _warp_map(cv_matrix: np.ndarray, size_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """The fixed-point map of ``cv2.warpPerspective(src, cv_matrix, (S, S))`` (forward matrix, OpenCV pixel
+    centres): its inverse by the same LU solve, then per output pixel (x, y) ``W = 32 / (m6 x + m7 y + m8)``,
+    ``X = round((m1 y + m2 + m0 x) W)`` (and Y alike) in float64, as OpenCV evaluates them; the integer part
+    ``X >> 5`` and the fraction ``X & 31``. Positions beyond int16 are clamped, as OpenCV does."""
+    ok, inv = cv2.invert(np.asarray(cv_matrix, np.float64), flags=cv2.DECOMP_LU)
+    if not ok:
+        raise ValueError("the alignment's homography is singular")
+    m = inv.reshape(-1)
+    s = int(size_px)
+    x = np.arange(s, dtype=np.float64)[None, :]
+    y = np.arange(s, dtype=np.float64)[:, None]
+    w = (m[7] * y + m[8]) + m[6] * x
+    nonzero = w != 0
+    w = np.where(nonzero, _TAB_SIZE / np.where(nonzero, w, 1.0), 0.0)
+    big = float(np.iinfo(np.int32).max)
+    fx = np.rint(np.clip(((m[1] * y + m[2]) + m[0] * x) * w, -big - 1, big)).astype(np.int64)
+    fy = np.rint(np.clip(((m[4] * y + m[5]) + m[3] * x) * w, -big - 1, big)).astype(np.int64)
+    xy = np.stack([fx >> _TAB_BITS, fy >> _TAB_BITS], axis=-1).clip(-32768, 32767).astype(np.int16)
+    fraction = ((fy & (_TAB_SIZE - 1)) * _TAB_SIZE + (fx & (_TAB_SIZE - 1))).astype(np.uint16)
+    return xy, fraction
+
+
+def plane_warp(alignment: Alignment) -> PlaneWarp:
+    """Prepare :func:`align_image`'s warp (images: area prefilter when shrinking, then cubic) for many planes."""
+    h, w = alignment.raw_shape_px
+    reduced, m = _prefilter_size((h, w), np.asarray(alignment.raw_to_aligned, np.float64))
+    xy, fraction = _warp_map(_to_cv(m), alignment.size_px)
+    return PlaneWarp((int(h), int(w)), int(alignment.size_px), reduced, xy, fraction)
+
+
 def align_planes(planes: np.ndarray, alignment: Alignment, out: np.ndarray) -> np.ndarray:
-    """:func:`align_image` of channel-major images: ``planes`` ``(C, H, W)`` float32 (each plane C-contiguous,
-    e.g. one light's channels of a planar OLAT stack) into ``out`` ``(C, S, S)``, plane by plane. The same values
-    bit for bit as warping the interleaved image (OpenCV filters every channel alike), without interleaving
-    the input or de-interleaving the result; the prefilter size is decided once for all planes."""
+    """:func:`align_image` of channel-major images: ``planes`` ``(C, H, W)`` float32 into ``out`` ``(C, S, S)``,
+    the same values bit for bit as warping the interleaved image, without interleaving the input or
+    de-interleaving the result. For many planes of one alignment, prepare :func:`plane_warp` once instead."""
     c, h, w = planes.shape
     if (h, w) != tuple(alignment.raw_shape_px):
         raise ValueError(f"image is {h}x{w} but the alignment was computed for {alignment.raw_shape_px}")
     s = alignment.size_px
     if out.shape != (c, s, s) or out.dtype != planes.dtype:
         raise ValueError(f"out must be {(c, s, s)} {planes.dtype}, got {out.shape} {out.dtype}")
-    reduced, m = _prefilter_size((h, w), np.asarray(alignment.raw_to_aligned, np.float64))
-    cv_m = _to_cv(m)
-    for k in range(c):
-        src = planes[k] if reduced is None else cv2.resize(planes[k], reduced, interpolation=cv2.INTER_AREA)
-        cv2.warpPerspective(src, cv_m, (s, s), dst=out[k], flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_CONSTANT,
-                            borderValue=(0.0,) * 4)
+    plane_warp(alignment).warp(list(planes), list(out))
     return out
 
 

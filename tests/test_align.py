@@ -313,3 +313,30 @@ def test_planar_alignment_equals_the_interleaved_one(scale):
     np.testing.assert_array_equal(out, np.moveaxis(align.align_image(image, a), -1, 0))
     with pytest.raises(ValueError, match="alignment was computed for"):
         align.align_planes(np.zeros((3, 10, 10), np.float32), a, out)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_prepared_plane_warp_equals_warp_perspective(seed):
+    """The OLAT stack's warp prepares OpenCV's fixed-point sampling map once (``plane_warp``) and remaps 4 planes
+    per call: every plane equals ``align_image`` (``cv2.warpPerspective``, which computes its map per call) bit for
+    bit, for homographies with perspective terms, shrinking (area prefilter) or not, with a plane count that
+    is not a multiple of 4, into strided outputs, and with parts of the crop outside the raw frame."""
+    rng = _rng(100 + seed)
+    h, w = int(rng.integers(60, 140)), int(rng.integers(60, 140))
+    size = int(rng.integers(16, 72))
+    scale = 0.15 + 0.2 * seed + float(rng.uniform(0.0, 0.05))  # aligned px per raw px: seeds 0-2 shrink > 1.5x
+    angle = float(rng.uniform(-0.6, 0.6))
+    c, s = scale * math.cos(angle), scale * math.sin(angle)
+    p6, p7 = rng.normal(0.0, 2e-4, 2) if seed % 2 else (0.0, 0.0)
+    matrix = np.array([[c, -s, float(rng.uniform(-0.3, 0.1)) * size], [s, c, float(rng.uniform(-0.3, 0.1)) * size],
+                       [p6, p7, 1.0]])  # fmt: skip
+    a = align.Alignment(np.zeros((4, 2)), matrix, size, 0.85, (h, w))
+    assert (align._prefilter_size((h, w), matrix)[0] is not None) == (seed < 3)
+    n = 5 + seed  # 5 .. 10 planes: short last groups of 1, 2 or 3
+    planes = rng.random((n, h, w), dtype=np.float32) * rng.uniform(0.1, 100.0)
+    out = np.full((size, n, size), np.nan, np.float32)  # out[:, k]: strided (not C-contiguous) outputs
+    align.plane_warp(a).warp(list(planes), [out[:, k] for k in range(n)])
+    for k in range(n):
+        np.testing.assert_array_equal(out[:, k], align.align_image(planes[k], a))
+    with pytest.raises(ValueError, match="alignment was computed for"):
+        align.plane_warp(a).warp([np.zeros((h + 1, w), np.float32)], [out[:, 0]])

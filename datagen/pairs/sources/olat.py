@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.align import DEFAULT_BORDER_SCALE, Alignment, align_image, align_planes, transform_points
+from datagen.align import DEFAULT_BORDER_SCALE, Alignment, align_image, plane_warp, transform_points
 from datagen.pairs.engine import shared_dir
 from datagen.pairs.plan import WorkItem, resolve_hdri_path
 from hdri.library import load_map
@@ -97,10 +97,11 @@ def _stack_for(item: WorkItem, context: dict, shared: Path | None = None):
 
 @functools.lru_cache(maxsize=1)  # one aligned stack per worker process at a time
 def _aligned_stack(stack_args: tuple, alignment_json: str, keep_full: bool):
-    """The stack warped into the aligned frame once, light by light (``align_image``, the warp of every
-    pair): ``(3, N, S*S)``. The warp is linear, so relighting it equals aligning the relit raw image up to
-    float rounding, at (S / raw)² of the cost and with no per-pair warp. Unless ``keep_full`` (``--keep-raw``
-    relights the raw frame too), the decoded raw stack is released (4 GB for 331 lights at 1024²)."""
+    """The stack warped into the aligned frame once (``align_image``'s warp of every plane, bit for bit, by
+    one :func:`~datagen.align.plane_warp` prepared for the subject-camera): ``(3, N, S*S)``. The warp is
+    linear, so relighting it equals aligning the relit raw image up to float rounding, at (S / raw)² of the
+    cost and with no per-pair warp. Unless ``keep_full`` (``--keep-raw`` relights the raw frame too), the
+    decoded raw stack is released (4 GB for 331 lights at 1024²)."""
     from datagen.olat.reader import OlatStack
     from datagen.olat.relight import Relighter
 
@@ -108,11 +109,12 @@ def _aligned_stack(stack_args: tuple, alignment_json: str, keep_full: bool):
     alignment = Alignment.from_json(json.loads(alignment_json))
     size = alignment.size_px
     planes = np.zeros((3, stack.n_lights, size * size), np.float32)
-    if isinstance(stack, OlatStack):  # planar in memory: each light's planes warped as they lie
+    if isinstance(stack, OlatStack):  # planar in memory: every plane warped as it lies, by one prepared warp
         raw = stack.planes.reshape(3, stack.n_lights, stack.height, stack.width)
         dst = planes.reshape(3, stack.n_lights, size, size)
-        for light in np.flatnonzero(stack.valid):  # invalid (bad-frame) lights stay zero, as in the raw stack
-            align_planes(raw[:, light], alignment, dst[:, light])
+        lights = np.flatnonzero(stack.valid)  # invalid (bad-frame) lights stay zero, as in the raw stack
+        plane_warp(alignment).warp([raw[c, i] for i in lights for c in range(3)],
+                                   [dst[c, i] for i in lights for c in range(3)])  # fmt: skip
     else:  # a spilled stack: its images one at a time
         for light in np.flatnonzero(stack.valid):
             planes[:, light, :] = align_image(stack.image(int(light)), alignment).reshape(size * size, 3).T
