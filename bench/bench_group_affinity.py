@@ -72,6 +72,8 @@ def main() -> None:
     ap.add_argument("--cameras", nargs="+", default=["Cam00", "Cam01"])
     ap.add_argument("--skip-split", action="store_true",
                     help="skip the 2-worker run without affinity (the engine before group affinity)")
+    ap.add_argument("--one-worker", action="store_true",
+                    help="only the 1-worker runs (the multi-camera / one-camera ratio; one stack in memory at a time)")
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="bench_affinity_"))
     lib = hdri_library(args.hdri, work)
@@ -89,13 +91,16 @@ def main() -> None:
         ("one camera, 1 worker", single, 1, True),
         ("one camera, 2 workers", single, 2, True),
     ):
-        if args.skip_split and not affinity:
+        if (args.skip_split and not affinity) or (args.one_worker and workers > 1):
             rates[name] = (float("nan"), float("nan"))
             continue
         mid, whole, n = run(argv, work / name.replace(" ", "_").replace(",", ""), workers, affinity)
         rates[name] = (mid, whole)
         print(f"  {name:<40} {mid:8.0f}/min {whole:8.0f}/min  ({n} pairs)", flush=True)
     one = rates["multi-camera, 1 worker"]
+    bound = 1.6 * args.per_view / 9
+    print(f"  (within 10 % needs the second camera's fixed cost <= 1.6 n / 9 = {bound:.0f} pair-times at n = "
+          f"{args.per_view})")
     print(f"  2 workers / 1 worker, multi-camera: no affinity {rates['multi-camera, 2 workers, no affinity'][0] / one[0]:.2f}x,"
           f" affinity {rates['multi-camera, 2 workers, affinity'][0] / one[0]:.2f}x (whole run: "
           f"{rates['multi-camera, 2 workers, no affinity'][1] / one[1]:.2f}x, "

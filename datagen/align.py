@@ -255,7 +255,8 @@ _REMAP_CHANNELS = 4  # planes remapped together: OpenCV computes a position's cu
 class PlaneWarp:
     """:func:`align_image`'s warp of one alignment, prepared once for many planes (an OLAT stack's 3 N): the
     area prefilter's size and the fixed-point sampling map that ``cv2.warpPerspective`` would compute for
-    every call, so that each plane costs only the prefilter and a ``cv2.remap`` (4 planes per call).
+    every call, so that 4 planes at a time are interleaved once, area-averaged by one ``cv2.resize`` and
+    sampled by one ``cv2.remap`` (OpenCV's position and weight work is then shared by 4 channels).
 
     ``reduced_px``: (W, H) the raw plane is area-averaged to first, or None (no prefilter); ``map_xy_px``:
     (S, S, 2) int16, the integer source pixel (x, y) of each output pixel in the (reduced) plane;
@@ -271,7 +272,7 @@ class PlaneWarp:
     def warp(self, planes: Sequence[np.ndarray], out: Sequence[np.ndarray]) -> None:
         """Warp 2-D float32 ``planes`` (H, W) into the S x S float32 arrays ``out`` (views are fine, e.g.
         ``out[k]`` of an aligned stack), 4 at a time; the same values bit for bit as :func:`align_image` of each
-        plane (OpenCV filters every channel of a pixel with the same weights)."""
+        plane (OpenCV filters every channel of a pixel with the same weights, in the prefilter and the remap)."""
         if len(planes) != len(out):
             raise ValueError(f"{len(planes)} planes but {len(out)} outputs")
         s = self.size_px
@@ -284,10 +285,13 @@ class PlaneWarp:
                                  f"{dst.shape} {dst.dtype}")  # fmt: skip
         group = np.empty((s, s, _REMAP_CHANNELS), np.float32)
         for start in range(0, len(planes), _REMAP_CHANNELS):
-            srcs = [self._reduce(p) for p in planes[start : start + _REMAP_CHANNELS]]
+            srcs = list(planes[start : start + _REMAP_CHANNELS])
             k = len(srcs)
             srcs += srcs[-1:] * (_REMAP_CHANNELS - k)  # a short last group: its last plane again, result dropped
-            cv2.remap(cv2.merge(srcs), self.map_xy_px, self.map_fraction, cv2.INTER_CUBIC, dst=group,
+            src = cv2.merge(srcs)  # interleaved once: the prefilter and the remap each run once for 4 planes
+            if self.reduced_px is not None:
+                src = cv2.resize(src, self.reduced_px, interpolation=cv2.INTER_AREA)
+            cv2.remap(src, self.map_xy_px, self.map_fraction, cv2.INTER_CUBIC, dst=group,
                       borderMode=cv2.BORDER_CONSTANT, borderValue=(0.0,) * 4)  # fmt: skip
             dsts = list(out[start : start + k])
             contiguous = [d if d.flags.c_contiguous else np.empty((s, s), np.float32) for d in dsts]
@@ -295,11 +299,6 @@ class PlaneWarp:
             for d, c in zip(dsts, contiguous, strict=True):
                 if c is not d:
                     d[...] = c
-
-    def _reduce(self, plane: np.ndarray) -> np.ndarray:
-        if self.reduced_px is None:
-            return np.ascontiguousarray(plane)
-        return cv2.resize(plane, self.reduced_px, interpolation=cv2.INTER_AREA)
 
 
 def _warp_map(cv_matrix: np.ndarray, size_px: int) -> tuple[np.ndarray, np.ndarray]:
