@@ -4,6 +4,9 @@ group split over the workers, the engine before this change), and the same engin
 
 Rates are pairs/min over the middle 80 % of publish times (each ``record.json`` is written last), and over
 the whole run; the ratios are measured back to back in one process, the figures to trust on a shared machine.
+Each run also prints its longest pause between publishes inside that window, in seconds and in pair-times of
+the same run (with one worker and two cameras: the camera switch, the second camera's fixed cost), the figure
+that does not depend on the load changing between runs; ``--one-worker`` runs only the 1-worker cases.
 
     PYTHONPATH=$PWD .venv/bin/python bench/bench_group_affinity.py --olat OLAT_DIR --per-view 64 --resolution 128
 
@@ -27,13 +30,29 @@ sys.path.insert(0, str(ROOT))
 from datagen.cli import main as datagen  # noqa: E402
 
 
-def middle_rate(out: Path) -> float:
-    """Pairs per minute over the middle 80 % of the publish times."""
+def _publish_times(out: Path) -> tuple[np.ndarray, int, int]:
     t = np.sort([p.stat().st_mtime_ns * 1e-9 for p in out.glob("samples/*/record.json")])
     lo, hi = int(0.1 * len(t)), int(0.9 * len(t)) - 1
-    if hi - lo < 1:
+    if hi - lo < 2:
         raise SystemExit(f"{out}: too few pairs ({len(t)})")
+    return t, lo, hi
+
+
+def middle_rate(out: Path) -> float:
+    """Pairs per minute over the middle 80 % of the publish times."""
+    t, lo, hi = _publish_times(out)
     return 60.0 * (hi - lo) / float(t[hi] - t[lo])
+
+
+def largest_stall(out: Path) -> tuple[float, float]:
+    """The longest pause between two publishes inside the middle 80 % (with one worker and 2 cameras: the camera
+    switch, i.e. the second camera's fixed cost), in seconds and in pair-times of the same window without it,
+    so both at the same load: the goal needs it at most 1.6 n / 9 pair-times."""
+    t, lo, hi = _publish_times(out)
+    gaps = np.diff(t[lo : hi + 1])
+    stall = float(gaps.max())
+    pair_s = (float(t[hi] - t[lo]) - stall) / (len(gaps) - 1)
+    return stall, stall / pair_s - 1.0
 
 
 def run(common: list[str], out: Path, workers: int, affinity: bool) -> tuple[float, float, int]:
@@ -52,7 +71,7 @@ def run(common: list[str], out: Path, workers: int, affinity: bool) -> tuple[flo
     if status != 0:
         raise SystemExit(f"pairs olat failed with status {status}")
     n = len(list(out.glob("samples/*/record.json")))
-    return middle_rate(out), 60.0 * n / wall, n
+    return middle_rate(out), 60.0 * n / wall, n, largest_stall(out)
 
 
 def hdri_library(given: Path | None, work: Path) -> Path:
@@ -72,8 +91,11 @@ def main() -> None:
     ap.add_argument("--cameras", nargs="+", default=["Cam00", "Cam01"])
     ap.add_argument("--skip-split", action="store_true",
                     help="skip the 2-worker run without affinity (the engine before group affinity)")
-    ap.add_argument("--one-worker", action="store_true",
-                    help="only the 1-worker runs (the multi-camera / one-camera ratio; one stack in memory at a time)")
+    ap.add_argument(
+        "--one-worker",
+        action="store_true",
+        help="only the 1-worker runs (the multi-camera / one-camera ratio; one stack in memory at a time)",
+    )
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="bench_affinity_"))
     lib = hdri_library(args.hdri, work)
@@ -94,13 +116,14 @@ def main() -> None:
         if (args.skip_split and not affinity) or (args.one_worker and workers > 1):
             rates[name] = (float("nan"), float("nan"))
             continue
-        mid, whole, n = run(argv, work / name.replace(" ", "_").replace(",", ""), workers, affinity)
+        mid, whole, n, (stall_s, stall_pairs) = run(argv, work / name.replace(" ", "_").replace(",", ""), workers,
+                                                     affinity)  # fmt: skip
         rates[name] = (mid, whole)
-        print(f"  {name:<40} {mid:8.0f}/min {whole:8.0f}/min  ({n} pairs)", flush=True)
+        print(f"  {name:<40} {mid:8.0f}/min {whole:8.0f}/min  ({n} pairs; longest pause in the window "
+              f"{stall_s:.1f} s = {stall_pairs:.0f} pair-times)", flush=True)  # fmt: skip
     one = rates["multi-camera, 1 worker"]
     bound = 1.6 * args.per_view / 9
-    print(f"  (within 10 % needs the second camera's fixed cost <= 1.6 n / 9 = {bound:.0f} pair-times at n = "
-          f"{args.per_view})")
+    print(f"  (within 10 % needs the camera switch's pause <= 1.6 n / 9 = {bound:.0f} pair-times, n = {args.per_view})")
     print(f"  2 workers / 1 worker, multi-camera: no affinity {rates['multi-camera, 2 workers, no affinity'][0] / one[0]:.2f}x,"
           f" affinity {rates['multi-camera, 2 workers, affinity'][0] / one[0]:.2f}x (whole run: "
           f"{rates['multi-camera, 2 workers, no affinity'][1] / one[1]:.2f}x, "
