@@ -251,7 +251,7 @@ _TAB_SIZE = 1 << _TAB_BITS
 _REMAP_CHANNELS = 4  # planes remapped together: OpenCV computes a position's cubic weights once for 4 channels
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # array fields: compared by identity
 class PlaneWarp:
     """:func:`align_image`'s warp of one alignment, prepared once for many planes (an OLAT stack's 3 N): the
     area prefilter's size and the fixed-point sampling map that ``cv2.warpPerspective`` would compute for
