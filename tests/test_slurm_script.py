@@ -92,6 +92,69 @@ def test_an_array_id_past_the_shard_count_is_named_before_anything_runs(script, 
     assert not (tmp_path / "release").exists()
 
 
+def _array_task(script: Path, tmp_path: Path, **slurm: str) -> subprocess.CompletedProcess:
+    """One array task of ``script`` with these SLURM_* / SHARDS variables; the tool it would run is `false`."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SLURM_") and k != "SHARDS"}
+    env.update(
+        OUT=str(tmp_path),
+        HDRI=str(tmp_path),
+        NERSEMBLE=str(tmp_path),
+        GEOMETRY=str(tmp_path),
+        RELEASE=str(tmp_path / "release"),
+        DATAGEN="echo RAN",
+        NERSEMBLE_SCAN="echo RAN",
+        **slurm,
+    )
+    return subprocess.run(["bash", str(script)], env=env, capture_output=True, text=True, timeout=60)
+
+
+@pytest.mark.parametrize("script", [SCRIPT, NERSEMBLE_SCRIPT], ids=["pairs", "nersemble"])
+@pytest.mark.parametrize(("ids", "task"), [([3, 7], 7), ([1, 2, 3], 1), ([0, 2, 4], 2)], ids=["3,7", "1-3", "0-4:2"])
+def test_a_partial_array_without_shards_is_refused_not_run_as_a_smaller_plan(script, ids, task, tmp_path):
+    """Rerunning some shards of 16 as `sbatch --array=3,7` without SHARDS: the task count (2) is not the shard
+    count; run as shard 7/2 (or 1/3 of `--array=1-3`) it would publish a shard of another plan."""
+    slurm = {
+        "SLURM_ARRAY_TASK_ID": str(task),
+        "SLURM_ARRAY_TASK_COUNT": str(len(ids)),
+        "SLURM_ARRAY_TASK_MIN": str(min(ids)),
+        "SLURM_ARRAY_TASK_MAX": str(max(ids)),
+    }
+    done = _array_task(script, tmp_path, **slurm)
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert done.stderr.startswith("ERROR ") and "SHARDS" in done.stderr and "RAN" not in done.stdout
+    again = _array_task(script, tmp_path, SHARDS="16", **slurm)  # the fix the message names
+    assert again.returncode == 0 and "RAN" in again.stdout and f"--shard {task}/16" in again.stdout, again.stderr
+
+
+@pytest.mark.parametrize("script", [SCRIPT, NERSEMBLE_SCRIPT], ids=["pairs", "nersemble"])
+def test_a_whole_array_runs_its_task_count_as_the_shard_count(script, tmp_path):
+    slurm = {
+        "SLURM_ARRAY_TASK_ID": "1",
+        "SLURM_ARRAY_TASK_COUNT": "4",
+        "SLURM_ARRAY_TASK_MIN": "0",
+        "SLURM_ARRAY_TASK_MAX": "3",
+    }
+    done = _array_task(script, tmp_path, **slurm)
+    assert done.returncode == 0 and "--shard 1/4" in done.stdout, done.stderr
+
+
+def test_a_rerun_that_looks_like_a_whole_array_meets_the_published_shard_count(tmp_path):
+    """`--array=0,1` of 16 without SHARDS is, to SLURM's variables, a whole array of 2: the shard manifests the
+    first run published in OUT (-of-016) name the count instead."""
+    (tmp_path / "manifest.shard-005-of-016.parquet").write_bytes(b"")
+    slurm = {
+        "SLURM_ARRAY_TASK_ID": "1",
+        "SLURM_ARRAY_TASK_COUNT": "2",
+        "SLURM_ARRAY_TASK_MIN": "0",
+        "SLURM_ARRAY_TASK_MAX": "1",
+    }
+    done = _array_task(SCRIPT, tmp_path, **slurm)
+    assert done.returncode == 2 and "RAN" not in done.stdout, done.stdout + done.stderr
+    assert done.stderr.startswith("ERROR ") and "shards of 16" in done.stderr and "SHARDS=16" in done.stderr
+    again = _array_task(SCRIPT, tmp_path, SHARDS="16", **slurm)
+    assert again.returncode == 0 and "--shard 1/16" in again.stdout, again.stderr
+
+
 @pytest.mark.mitsuba
 @pytest.mark.slow
 @pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")

@@ -21,6 +21,7 @@ set -euo pipefail
 : "${NERSEMBLE:?set NERSEMBLE, the NeRSemble root}"
 : "${RELEASE:?set RELEASE, the shared release folder}"
 NERSEMBLE_SCAN=${NERSEMBLE_SCAN:-nersemble-scan}   # e.g. "python -m nersemble_scan.cli" from a checkout
+BUILD_ARGS=${BUILD_ARGS:-}                # nersemble-scan build options, the same in every task
 STEP=${STEP:-shard}
 
 if [ "$STEP" = package ]; then
@@ -36,6 +37,16 @@ N=${SHARDS:-${SLURM_ARRAY_TASK_COUNT:?set SHARDS or submit as an array job}}
 if [ "$I" -ge "$N" ]; then
     echo "ERROR SLURM_ARRAY_TASK_ID $I: shard ids run 0..$((N - 1)) for $N shards (submit --array=0-$((N - 1)); to rerun some shards set SHARDS=$N or the full count)" >&2
     exit 2
+fi
+# without SHARDS the array's task count is the shard count only for a whole array 0..N-1: a rerun of some shards
+# (--array=3,7 of 16) would run them as shards of 2 and the merge would meet -of-002 beside -of-016 manifests
+if [ -z "${SHARDS:-}" ]; then
+    LO=${SLURM_ARRAY_TASK_MIN:-0}
+    HI=${SLURM_ARRAY_TASK_MAX:-$((N - 1))}
+    if [ "$LO" -ne 0 ] || [ "$((HI + 1))" -ne "$N" ]; then
+        echo "ERROR SHARDS unset: this array runs $N task(s) with ids $LO..$HI, not the whole array 0..$((N - 1)), so its task count is not the shard count (to rerun some shards set SHARDS to the full count: SHARDS=16 sbatch --array=3,7 ...)" >&2
+        exit 2
+    fi
 fi
 export OPENDELIGHT_THREADS=${SLURM_CPUS_PER_TASK:-1}
 export OMP_NUM_THREADS=$OPENDELIGHT_THREADS

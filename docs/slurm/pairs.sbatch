@@ -37,6 +37,27 @@ if [ "$I" -ge "$N" ]; then
     echo "ERROR SLURM_ARRAY_TASK_ID $I: shard ids run 0..$((N - 1)) for $N shards (submit --array=0-$((N - 1)); to rerun some shards set SHARDS=$N or the full count)" >&2
     exit 2
 fi
+# without SHARDS the array's task count is the shard count only for a whole array 0..N-1: a rerun of some shards
+# (--array=3,7 of 16) would run them as shards of 2 and the merge would meet -of-002 beside -of-016 manifests
+if [ -z "${SHARDS:-}" ]; then
+    LO=${SLURM_ARRAY_TASK_MIN:-0}
+    HI=${SLURM_ARRAY_TASK_MAX:-$((N - 1))}
+    if [ "$LO" -ne 0 ] || [ "$((HI + 1))" -ne "$N" ]; then
+        echo "ERROR SHARDS unset: this array runs $N task(s) with ids $LO..$HI, not the whole array 0..$((N - 1)), so its task count is not the shard count (to rerun some shards set SHARDS to the full count: SHARDS=16 sbatch --array=3,7 ...)" >&2
+        exit 2
+    fi
+fi
+# a rerun that no array variable can tell from a whole array (--array=0,1 of 16 without SHARDS: ids 0..1, 2 tasks)
+# meets the shard manifests the first run published under another count
+for m in "$OUT"/manifest.shard-*-of-*.parquet; do
+    [ -e "$m" ] || continue
+    M=${m##*-of-}
+    M=$((10#${M%.parquet}))
+    if [ "$M" -ne "$N" ]; then
+        echo "ERROR $m: OUT holds shards of $M, this task would write shard $I of $N (to rerun some shards set SHARDS=$M)" >&2
+        exit 2
+    fi
+done
 # the renderers use as many threads as SLURM gave this task (not every core of the node)
 export OPENDELIGHT_THREADS=${SLURM_CPUS_PER_TASK:-1}
 export OMP_NUM_THREADS=$OPENDELIGHT_THREADS
