@@ -519,6 +519,14 @@ def ray_request(cfg: JobConfig) -> dict[str, float]:
     return request
 
 
+RAY_REMOTE_KEYS = {"CPU": "num_cpus", "GPU": "num_gpus", "memory": "memory"}
+
+
+def ray_remote_options(request: dict[str, float]) -> dict[str, Any]:
+    """``request`` (:func:`ray_request`) as ``ray.remote`` options (memory in whole bytes)."""
+    return {RAY_REMOTE_KEYS[k]: int(v) if k == "memory" else v for k, v in request.items()}
+
+
 def ray_unfit(request: dict[str, float], nodes: Sequence[dict[str, Any]]) -> str | None:
     """Why no alive node of the cluster (``ray.nodes()``) can ever run one task of ``request``, or None when one
     can. Ray queues such a task forever without a word to the driver; the run would wait in silence."""
@@ -591,14 +599,11 @@ def _run_ray(func, calls, cfg: JobConfig, account) -> bool:
         with _sigterm_kept():
             ray.init(**ray_init_kwargs(cfg))
     threads = max(1, int(cfg.cpus_per_task))
-    options: dict[str, Any] = {"num_cpus": cfg.cpus_per_task, "max_retries": 3}  # retries: a lost node's tasks
-    if cfg.gpus_per_task:
-        options["num_gpus"] = cfg.gpus_per_task
-    if cfg.memory_per_task_gb:
-        options["memory"] = int(cfg.memory_per_task_gb * 2**30)
+    request = ray_request(cfg)
+    options = {**ray_remote_options(request), "max_retries": 3}  # retries: a lost node's tasks
     expected = code_identity()
     try:
-        unfit = ray_unfit(ray_request(cfg), ray.nodes())
+        unfit = ray_unfit(request, ray.nodes())
         if unfit:
             raise ValueError(unfit)
         remote = ray.remote(**options)(ray_chunk)

@@ -26,6 +26,7 @@ from datagen.jobs import (
     ray_chunk,
     ray_chunks,
     ray_init_kwargs,
+    ray_remote_options,
     ray_request,
     ray_task,
     ray_unfit,
@@ -88,6 +89,12 @@ def test_a_task_no_node_can_run_is_named_not_queued():
     both = unfit(cpus_per_task=4, gpus_per_task=1)  # each fits some node, no node fits both
     assert both is not None and "--cpus-per-task 4" in both and "--gpus-per-task 1" in both
     assert "0 node(s) alive" in ray_unfit({"CPU": 1.0}, nodes[2:])
+
+
+def test_the_remote_options_are_the_request_checked_against_the_nodes():
+    cfg = JobConfig(executor="ray", cpus_per_task=2, gpus_per_task=0.5, memory_per_task_gb=1.5)
+    assert ray_remote_options(ray_request(cfg)) == {"num_cpus": 2.0, "num_gpus": 0.5, "memory": 3 * 2**29}
+    assert ray_remote_options(ray_request(JobConfig(executor="ray"))) == {"num_cpus": 1.0}  # nothing else reserved
 
 
 def test_ray_logs_at_info_only_when_this_process_does(monkeypatch):
