@@ -529,7 +529,8 @@ def ray_remote_options(request: dict[str, float]) -> dict[str, Any]:
 
 def ray_unfit(request: dict[str, float], nodes: Sequence[dict[str, Any]]) -> str | None:
     """Why no alive node of the cluster (``ray.nodes()``) can ever run one task of ``request``, or None when one
-    can. Ray queues such a task forever without a word to the driver; the run would wait in silence."""
+    can, naming per node (nodes alike in what is asked counted together) what falls short. Ray queues such a
+    task forever without a word to the driver; the run would wait in silence."""
     alive = [n.get("Resources", {}) for n in nodes if n.get("Alive")]
     if any(all(res.get(k, 0.0) >= v for k, v in request.items()) for res in alive):
         return None
@@ -539,9 +540,41 @@ def ray_unfit(request: dict[str, float], nodes: Sequence[dict[str, Any]]) -> str
 
     short = [k for k in request if not any(res.get(k, 0.0) >= request[k] for res in alive)] or list(request)
     asked = ", ".join(f"{RAY_OPTIONS[k]} {shown(k, request[k])}" for k in short)
-    most = ", ".join(f"{k} {shown(k, max((res.get(k, 0.0) for res in alive), default=0.0))}" for k in request)
-    return (f"{asked}: no node of the Ray cluster can run one task ({len(alive)} node(s) alive, the most any has: {most}) "
+    kinds: dict[tuple[float, ...], int] = {}
+    for res in alive:
+        kind = tuple(res.get(k, 0.0) for k in request)
+        kinds[kind] = kinds.get(kind, 0) + 1
+    per_node = []
+    for kind, count in sorted(kinds.items(), key=lambda kc: -kc[1]):
+        has = dict(zip(request, kind, strict=True))
+        met = ", ".join(f"{k} {shown(k, has[k])}" for k in request if has[k] >= request[k])
+        lacks = ", ".join(f"{k} {shown(k, has[k])}" for k in request if has[k] < request[k])
+        node = f"{count} nodes" if count > 1 else "the node" if met else "1 node"
+        per_node.append(f"{node}{' with ' + met if met else ''} {'have' if count > 1 else 'has'} {lacks}")
+    return (f"{asked}: no node of the Ray cluster can run one task ({len(alive)} node(s) alive"
+            + (": " + "; ".join(per_node) if per_node else "") + ") "
             "(ask for at most what one node has, or start a node that has it first)")
+
+
+RAY_FIT_GRACE_S = 30.0  # how long a request no alive node can hold waits for nodes still joining
+RAY_FIT_POLL_S = 2.0
+
+
+def ray_wait_fit(request: dict[str, float], nodes: Callable[[], Sequence[dict[str, Any]]],
+                 grace_s: float = RAY_FIT_GRACE_S, *, poll_s: float = RAY_FIT_POLL_S,
+                 sleep: Callable[[float], None] = time.sleep,
+                 clock: Callable[[], float] = time.monotonic) -> str | None:
+    """:func:`ray_unfit` of ``nodes()``, asked again every ``poll_s`` for up to ``grace_s`` while it is not None:
+    an autoscaling or SLURM-started cluster is still adding nodes when the driver joins. None as soon as a node
+    can run one task; else the last reason."""
+    deadline = clock() + grace_s
+    unfit = ray_unfit(request, nodes())
+    if unfit:
+        log.info("no node of the Ray cluster can run one task yet: waiting up to %g s for nodes to join", grace_s)
+    while unfit and clock() < deadline:
+        sleep(min(poll_s, max(0.0, deadline - clock())))
+        unfit = ray_unfit(request, nodes())
+    return unfit
 
 
 def _run_lanes(func, lanes: Lanes, cfg: JobConfig, account) -> bool:
@@ -603,7 +636,7 @@ def _run_ray(func, calls, cfg: JobConfig, account) -> bool:
     options = {**ray_remote_options(request), "max_retries": 3}  # retries: a lost node's tasks
     expected = code_identity()
     try:
-        unfit = ray_unfit(request, ray.nodes())
+        unfit = ray_wait_fit(request, ray.nodes, RAY_FIT_GRACE_S)
         if unfit:
             raise ValueError(unfit)
         remote = ray.remote(**options)(ray_chunk)

@@ -30,6 +30,7 @@ from datagen.jobs import (
     ray_request,
     ray_task,
     ray_unfit,
+    ray_wait_fit,
     run_jobs,
 )
 
@@ -89,6 +90,48 @@ def test_a_task_no_node_can_run_is_named_not_queued():
     both = unfit(cpus_per_task=4, gpus_per_task=1)  # each fits some node, no node fits both
     assert both is not None and "--cpus-per-task 4" in both and "--gpus-per-task 1" in both
     assert "0 node(s) alive" in ray_unfit({"CPU": 1.0}, nodes[2:])
+
+
+def test_a_request_split_across_nodes_names_what_each_node_lacks():
+    """{CPU 8} and {CPU 2, GPU 1} against 4 CPU + 1 GPU: the most of each (CPU 8, GPU 1) would meet it; each node
+    meets only a part, and the message says which part falls short where."""
+    nodes = [{"Alive": True, "Resources": {"CPU": 8.0}}, {"Alive": True, "Resources": {"CPU": 2.0, "GPU": 1.0}}]
+    why = ray_unfit({"CPU": 4.0, "GPU": 1.0}, nodes)
+    assert "the node with CPU 8 has GPU 0" in why and "the node with GPU 1 has CPU 2" in why
+    assert "CPU 8, GPU 1" not in why
+    alike = ray_unfit({"CPU": 8.0}, [{"Alive": True, "Resources": {"CPU": 4.0}}] * 3)
+    assert "3 nodes have CPU 4" in alike  # alike nodes counted together, not listed one by one
+
+
+class _Clock:
+    """A clock that moves only when slept on: the grace period costs the test no time."""
+
+    def __init__(self) -> None:
+        self.now_s = 0.0
+        self.sleeps: list[float] = []
+
+    def sleep(self, s: float) -> None:
+        self.sleeps.append(s)
+        self.now_s += s
+
+
+def test_a_request_waits_a_grace_period_for_nodes_still_joining():
+    small = [{"Alive": True, "Resources": {"CPU": 1.0}}]
+    joined = small + [{"Alive": True, "Resources": {"CPU": 8.0}}]
+    views = iter([small, small, small, joined])  # the third poll still finds only the head node
+    clock = _Clock()
+    got = ray_wait_fit({"CPU": 8.0}, lambda: next(views), 30.0, poll_s=2.0, sleep=clock.sleep,
+                       clock=lambda: clock.now_s)
+    assert got is None and clock.now_s == 6.0  # ran once the node joined, 3 polls later
+    clock = _Clock()
+    polls: list = []
+    got = ray_wait_fit({"CPU": 8.0}, lambda: polls.append(1) or small, 5.0, poll_s=2.0, sleep=clock.sleep,
+                       clock=lambda: clock.now_s)
+    assert got is not None and got.startswith("--cpus-per-task 8: no node")
+    assert clock.now_s == 5.0 and len(polls) == 4  # 0, 2, 4, 5 s: asked until the grace ran out, not longer
+    clock = _Clock()
+    assert ray_wait_fit({"CPU": 1.0}, lambda: small, 30.0, sleep=clock.sleep, clock=lambda: clock.now_s) is None
+    assert clock.sleeps == []  # a request that fits never waits
 
 
 def test_the_remote_options_are_the_request_checked_against_the_nodes():
@@ -205,10 +248,13 @@ def test_a_node_lost_mid_run_every_job_once_no_staging_left(cluster, tmp_path, m
 
 
 @pytest.mark.slow
-def test_a_request_no_raylet_can_hold_stops_the_run_at_once(cluster, tmp_path):
+def test_a_request_no_raylet_can_hold_stops_the_run_at_once(cluster, tmp_path, monkeypatch):
     """Every raylet here has 1 CPU: --cpus-per-task 2 used to wait forever without a word."""
     from ray_jobs import thread_caps
 
+    import datagen.jobs as jobs
+
+    monkeypatch.setattr(jobs, "RAY_FIT_GRACE_S", 0.5)  # no raylet joins here: the grace period only costs time
     cfg = JobConfig(workers=1, executor="ray", ray_address=cluster.address, cpus_per_task=2, progress=False)
     raised: list = []
 
