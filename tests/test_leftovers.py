@@ -152,6 +152,32 @@ def test_a_resume_reproduces_a_sample_whose_file_was_cut_short(world: World, tmp
     assert main(["-q", "manifest", "verify", str(out)]) == 0
 
 
+def test_a_resume_checks_old_records_without_sizes_for_presence_only(tmp_path):
+    """Records written before sizes were recorded list files without ``size_bytes``: such a file counts at any
+    size, but must still be there as a file; a record with sizes is held to them."""
+    from datagen.pairs.engine import RECORD_NAME, sample_complete
+
+    def sample(name: str, files: dict) -> Path:
+        folder = tmp_path / name
+        folder.mkdir()
+        (folder / "image.png").write_bytes(b"12345")
+        (folder / RECORD_NAME).write_text(json.dumps({"files": files}))
+        return folder
+
+    old = sample("old", {"image": {"path": "samples/old/image.png"}})
+    assert sample_complete(old)
+    (old / "image.png").write_bytes(b"1")  # another size: an old record cannot tell
+    assert sample_complete(old)
+    (old / "image.png").unlink()
+    assert not sample_complete(old)
+    (old / "image.png").mkdir()  # a folder where the file was is no file
+    assert not sample_complete(old)
+    sized = sample("sized", {"image": {"path": "samples/sized/image.png", "size_bytes": 5}})
+    assert sample_complete(sized)
+    (sized / "image.png").write_bytes(b"1234")
+    assert not sample_complete(sized)
+
+
 @pytest.fixture(scope="module")
 def nersemble_two(tmp_path_factory) -> Path:
     """Two synthetic NeRSemble participants (made once for this module; copy before changing)."""

@@ -72,14 +72,16 @@ def sample_complete(folder: Path) -> bool:
     and every file it lists is there with the size it was published with (a damaged one is produced again; a
     ``stat`` per file, no reading: hashes are `manifest verify`'s job). Records without sizes (written before
     they were recorded) are checked for presence only."""
+    from stat import S_ISREG
+
     try:
         record = json.loads((Path(folder) / RECORD_NAME).read_text(encoding="utf-8"))
         files = record["files"]
         if not isinstance(files, dict):
             return False
         for f in files.values():
-            path = Path(folder) / Path(f["path"]).name
-            if not path.is_file() or ("size_bytes" in f and path.stat().st_size != int(f["size_bytes"])):
+            st = (Path(folder) / Path(f["path"]).name).stat()  # one stat: a missing file raises (not done)
+            if not S_ISREG(st.st_mode) or ("size_bytes" in f and st.st_size != int(f["size_bytes"])):
                 return False
         return True
     except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError):
