@@ -405,6 +405,16 @@ class CodeMismatch(ValueError):
     """A Ray worker runs other code than the driver (another version, or the same version edited)."""
 
 
+def toolkit_version() -> str:
+    """The opendelight-datagen version of the imported source (``datagen.__version__``): what the code running
+    here declares, also from a checkout or as ``--ray-ship-code`` ships it, where no installed metadata exists
+    (or an installed wheel's would name other code). The one source for the toolkit's version: the Ray identity
+    check and the dataset card both read it."""
+    import datagen
+
+    return str(datagen.__version__)
+
+
 def code_identity() -> dict[str, str]:
     """This process's toolkit: its version and a sha256 over the source of its packages (the same version number
     with edited code differs too). Computed once per process.
@@ -417,10 +427,7 @@ def code_identity() -> dict[str, str]:
         import hashlib
         import importlib.util
 
-        import datagen
-
-        version = str(datagen.__version__)
-
+        version = toolkit_version()
         digest = hashlib.sha256()
         for pkg in PACKAGES:  # each where this process imports it from (--ray-ship-code puts each apart)
             spec = importlib.util.find_spec(pkg)  # locates, does not import

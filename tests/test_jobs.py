@@ -160,3 +160,27 @@ def test_two_nersemble_shard_builds_of_one_release_at_once(tmp_path):
     assert subprocess.run(pkg, env=env, timeout=300).returncode == 0
     assert sorted(p.name for p in rel.glob("nersemble_*")) == ["nersemble_001", "nersemble_002"]
     assert verify_release(rel) == []
+
+
+def test_the_card_and_the_ray_identity_read_one_toolkit_version(monkeypatch):
+    """From a checkout or with --ray-ship-code no opendelight-datagen metadata is installed: the card listed
+    "not installed" while the Ray identity check named the source's version. Both read the source's now."""
+    import importlib.metadata
+    import tomllib
+
+    import datagen.jobs as jobs
+    from datagen.pairs.manifest import toolkit_versions
+
+    real = importlib.metadata.version
+
+    def no_toolkit(name):
+        if name == "opendelight-datagen":
+            raise importlib.metadata.PackageNotFoundError(name)
+        return real(name)
+
+    monkeypatch.setattr(importlib.metadata, "version", no_toolkit)
+    monkeypatch.setattr(jobs, "_IDENTITY", {})  # computed afresh
+    project = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())["project"]
+    card = toolkit_versions()["opendelight-datagen"]
+    assert card == jobs.code_identity()["version"] == project["version"]  # the number the wheel is built with
+    assert toolkit_versions()["numpy"] == real("numpy")  # the dependencies' stay the installed ones

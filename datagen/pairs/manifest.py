@@ -18,6 +18,7 @@ from typing import Any, Sequence
 import numpy as np
 import pyarrow as pa
 
+from datagen.jobs import toolkit_version
 from datagen.pairs.engine import RECORD_NAME, SAMPLES_DIR, is_done, read_record
 from datagen.pairs.plan import WorkItem
 from manifests import (
@@ -93,8 +94,10 @@ def write_manifest(out_dir: Path, items: Sequence[WorkItem], config: dict[str, A
 
 
 def toolkit_versions() -> dict[str, str]:
-    versions = {}
-    for dist in ("opendelight-datagen", "bpy", "mitsuba", "torch", "numpy"):
+    """The versions a card lists: the toolkit's from its source (:func:`datagen.jobs.toolkit_version`, as the Ray
+    identity check reads it: a checkout or shipped code has no installed metadata), the dependencies' installed."""
+    versions = {"opendelight-datagen": toolkit_version()}
+    for dist in ("bpy", "mitsuba", "torch", "numpy"):
         try:
             versions[dist] = importlib.metadata.version(dist)
         except importlib.metadata.PackageNotFoundError:
