@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import os
+import threading
 from pathlib import Path
 from typing import Callable
 
@@ -143,15 +144,27 @@ def write_exr(path: str | os.PathLike[str], image: np.ndarray, *, half: bool = F
 # --------------------------------------------------------------------------- HDR / PNG via OpenCV
 
 
+_CV_QUIET_LOCK = threading.Lock()
+_cv_quiet: dict[str, int] = {"readers": 0, "level_before": 0}  # guarded by _CV_QUIET_LOCK
+
+
 def _imread(cv2, path: Path):
     """``cv2.imread`` without OpenCV's own log lines: a damaged file is reported once, by the caller's error
     (OpenCV printed ``[ERROR:0@…] global loadsave.cpp … imread_ …`` or ``[ WARN:0@…] … read_chunk …`` on stderr
-    beside it, even under ``-q``)."""
-    previous = cv2.setLogLevel(0)  # 0: silent
+    beside it, even under ``-q``). OpenCV's level is process-wide: the first of concurrent readers silences it
+    and the last restores the level from before the first (each restoring its own would leave a later reader
+    unsilenced, or the level silent for good); the reads themselves still run at once."""
+    with _CV_QUIET_LOCK:
+        if _cv_quiet["readers"] == 0:
+            _cv_quiet["level_before"] = cv2.setLogLevel(0)  # 0: silent
+        _cv_quiet["readers"] += 1
     try:
         return cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     finally:
-        cv2.setLogLevel(previous)
+        with _CV_QUIET_LOCK:
+            _cv_quiet["readers"] -= 1
+            if _cv_quiet["readers"] == 0:
+                cv2.setLogLevel(_cv_quiet["level_before"])
 
 
 def read_hdr(path: str | os.PathLike[str]) -> np.ndarray:
