@@ -47,6 +47,12 @@ def middle_rate(t: np.ndarray, min_window_s: float = MIN_WINDOW_S) -> float:
     return 60.0 * (hi - lo) / float(t[hi] - t[lo])
 
 
+def whole_rate(pairs: int, walls_s: list[float]) -> float | None:
+    """Pairs/min over the shards' whole wall time; None (JSON null, like a middle rate with no window) when
+    nothing was produced: NaN is no JSON, and json.dumps wrote it into stages.json and rehearsal.json as is."""
+    return round(60.0 * pairs / sum(walls_s), 1) if pairs and sum(walls_s) > 0 else None
+
+
 def efficiency(two_nodes: float, one_node: float) -> float | None:
     """2-node rate / (2 x 1-node rate); None when either rate is no figure (NaN)."""
     if not (np.isfinite(two_nodes) and np.isfinite(one_node)) or one_node <= 0:
@@ -145,7 +151,7 @@ def pair_run(
         "produced_now": n,
         "shard_wall_s": [round(w, 2) for w in walls],
         "pairs_per_min_middle": round(middle, 1) if np.isfinite(middle) else None,  # None: no window (see middle_rate)
-        "pairs_per_min_whole": round(60.0 * n / sum(walls), 1) if n else float("nan"),
+        "pairs_per_min_whole": whole_rate(n, walls),
     }
 
 

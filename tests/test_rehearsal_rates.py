@@ -5,6 +5,7 @@ meaningless 15,211 pairs/min and an "efficiency" of 0.07."""
 from __future__ import annotations
 
 import importlib.util
+import json
 import math
 from pathlib import Path
 
@@ -28,3 +29,13 @@ def test_efficiency_is_no_figure_when_a_rate_is_none():
     assert rehearsal.efficiency(2035.1, float("nan")) is None
     assert rehearsal.efficiency(float("nan"), 100.0) is None
     assert rehearsal.shown(None, 5) == "  n/a" and rehearsal.shown(0.8645, 0, 2) == "0.86"
+
+
+def test_a_whole_run_rate_of_nothing_produced_is_json_null():
+    assert rehearsal.whole_rate(30, [20.0, 10.0]) == 60.0
+    assert rehearsal.whole_rate(0, [5.0, 6.0]) is None  # a resumed run that had nothing left to do
+    json.loads(json.dumps({"pairs_per_min_whole": rehearsal.whole_rate(0, [5.0])}), parse_constant=_no_constant)
+
+
+def _no_constant(name: str):
+    raise AssertionError(f"{name} is not JSON")
