@@ -405,6 +405,16 @@ class CodeMismatch(ValueError):
     """A Ray worker runs other code than the driver (another version, or the same version edited)."""
 
 
+def toolkit_version() -> str:
+    """The opendelight-datagen version of the imported source (``datagen.__version__``): what the code running
+    here declares, also from a checkout or as ``--ray-ship-code`` ships it, where no installed metadata exists
+    (or an installed wheel's would name other code). The one source for the toolkit's version: the Ray identity
+    check and the dataset card both read it."""
+    import datagen
+
+    return str(datagen.__version__)
+
+
 def code_identity() -> dict[str, str]:
     """This process's toolkit: its version and a sha256 over the source of its packages (the same version number
     with edited code differs too). Computed once per process.
@@ -417,10 +427,7 @@ def code_identity() -> dict[str, str]:
         import hashlib
         import importlib.util
 
-        import datagen
-
-        version = str(datagen.__version__)
-
+        version = toolkit_version()
         digest = hashlib.sha256()
         for pkg in PACKAGES:  # each where this process imports it from (--ray-ship-code puts each apart)
             spec = importlib.util.find_spec(pkg)  # locates, does not import
@@ -519,9 +526,18 @@ def ray_request(cfg: JobConfig) -> dict[str, float]:
     return request
 
 
+RAY_REMOTE_KEYS = {"CPU": "num_cpus", "GPU": "num_gpus", "memory": "memory"}
+
+
+def ray_remote_options(request: dict[str, float]) -> dict[str, Any]:
+    """``request`` (:func:`ray_request`) as ``ray.remote`` options (memory in whole bytes)."""
+    return {RAY_REMOTE_KEYS[k]: int(v) if k == "memory" else v for k, v in request.items()}
+
+
 def ray_unfit(request: dict[str, float], nodes: Sequence[dict[str, Any]]) -> str | None:
     """Why no alive node of the cluster (``ray.nodes()``) can ever run one task of ``request``, or None when one
-    can. Ray queues such a task forever without a word to the driver; the run would wait in silence."""
+    can, naming per node (nodes alike in what is asked counted together) what falls short. Ray queues such a
+    task forever without a word to the driver; the run would wait in silence."""
     alive = [n.get("Resources", {}) for n in nodes if n.get("Alive")]
     if any(all(res.get(k, 0.0) >= v for k, v in request.items()) for res in alive):
         return None
@@ -531,9 +547,41 @@ def ray_unfit(request: dict[str, float], nodes: Sequence[dict[str, Any]]) -> str
 
     short = [k for k in request if not any(res.get(k, 0.0) >= request[k] for res in alive)] or list(request)
     asked = ", ".join(f"{RAY_OPTIONS[k]} {shown(k, request[k])}" for k in short)
-    most = ", ".join(f"{k} {shown(k, max((res.get(k, 0.0) for res in alive), default=0.0))}" for k in request)
-    return (f"{asked}: no node of the Ray cluster can run one task ({len(alive)} node(s) alive, the most any has: {most}) "
+    kinds: dict[tuple[float, ...], int] = {}
+    for res in alive:
+        kind = tuple(res.get(k, 0.0) for k in request)
+        kinds[kind] = kinds.get(kind, 0) + 1
+    per_node = []
+    for kind, count in sorted(kinds.items(), key=lambda kc: -kc[1]):
+        has = dict(zip(request, kind, strict=True))
+        met = ", ".join(f"{k} {shown(k, has[k])}" for k in request if has[k] >= request[k])
+        lacks = ", ".join(f"{k} {shown(k, has[k])}" for k in request if has[k] < request[k])
+        node = f"{count} nodes" if count > 1 else "the node" if met else "1 node"
+        per_node.append(f"{node}{' with ' + met if met else ''} {'have' if count > 1 else 'has'} {lacks}")
+    return (f"{asked}: no node of the Ray cluster can run one task ({len(alive)} node(s) alive"
+            + (": " + "; ".join(per_node) if per_node else "") + ") "
             "(ask for at most what one node has, or start a node that has it first)")
+
+
+RAY_FIT_GRACE_S = 30.0  # how long a request no alive node can hold waits for nodes still joining
+RAY_FIT_POLL_S = 2.0
+
+
+def ray_wait_fit(request: dict[str, float], nodes: Callable[[], Sequence[dict[str, Any]]],
+                 grace_s: float = RAY_FIT_GRACE_S, *, poll_s: float = RAY_FIT_POLL_S,
+                 sleep: Callable[[float], None] = time.sleep,
+                 clock: Callable[[], float] = time.monotonic) -> str | None:
+    """:func:`ray_unfit` of ``nodes()``, asked again every ``poll_s`` for up to ``grace_s`` while it is not None:
+    an autoscaling or SLURM-started cluster is still adding nodes when the driver joins. None as soon as a node
+    can run one task; else the last reason."""
+    deadline = clock() + grace_s
+    unfit = ray_unfit(request, nodes())
+    if unfit:
+        log.info("no node of the Ray cluster can run one task yet: waiting up to %g s for nodes to join", grace_s)
+    while unfit and clock() < deadline:
+        sleep(min(poll_s, max(0.0, deadline - clock())))
+        unfit = ray_unfit(request, nodes())
+    return unfit
 
 
 def _run_lanes(func, lanes: Lanes, cfg: JobConfig, account) -> bool:
@@ -591,14 +639,11 @@ def _run_ray(func, calls, cfg: JobConfig, account) -> bool:
         with _sigterm_kept():
             ray.init(**ray_init_kwargs(cfg))
     threads = max(1, int(cfg.cpus_per_task))
-    options: dict[str, Any] = {"num_cpus": cfg.cpus_per_task, "max_retries": 3}  # retries: a lost node's tasks
-    if cfg.gpus_per_task:
-        options["num_gpus"] = cfg.gpus_per_task
-    if cfg.memory_per_task_gb:
-        options["memory"] = int(cfg.memory_per_task_gb * 2**30)
+    request = ray_request(cfg)
+    options = {**ray_remote_options(request), "max_retries": 3}  # retries: a lost node's tasks
     expected = code_identity()
     try:
-        unfit = ray_unfit(ray_request(cfg), ray.nodes())
+        unfit = ray_wait_fit(request, ray.nodes, RAY_FIT_GRACE_S)
         if unfit:
             raise ValueError(unfit)
         remote = ray.remote(**options)(ray_chunk)
