@@ -48,7 +48,9 @@ Units: m / cm / mm from the head's size unless --units; axes: --up/--front, else
 else the face: the geometric guess (longest axis up, the nose's end front) corrected by the face finder
 (the 24 axis-aligned turns rendered, the upright frontal face kept). Then the 68 landmarks are found from
 renders (as `datagen scan landmarks`) and written into scan.json with their confidence before the folder is
-published. A scan on which no face is found is refused in one line (exit 2) and nothing is written;
+published. A scan on which no face is found is refused in one line (exit 2) and nothing is written; one whose
+face is found but whose landmarks are not reliable (the views disagree: a geometry-only scan's shaded renders)
+is imported without landmarks68, said in its line with the fix (a textured export, or landmarks68 by hand);
 --landmarks none skips both face-based steps (geometric guess, no landmarks68).
 Everything done is recorded in scan.json "source" (transform, units, files with sha256, conversions per
 map); `datagen scan check` shows it and the landmark confidence. Axes are +x -x +y -y +z -z.
@@ -79,7 +81,9 @@ class LandmarkStep:
     """The ``finish`` hook of ``import_scan``: finds the landmarks of the staged scan
     (``datagen.scan_landmarks_cli.annotate``) and writes ``landmarks68``, ``landmarks68_surface`` and
     ``landmarks68_confidence`` (and with
-    ``masks`` the UV skin and face masks) into it before it is published; no face found refuses the scan.
+    ``masks`` the UV skin and face masks) into it before it is published; no face found refuses the scan;
+    landmarks that are not reliable (``datagen.scan_landmarks.reliability_problem``) are not written: the scan
+    imports without them, with a note, and ``summary`` is ``{"unreliable": reason and fix}``.
     ``summary`` holds annotate's summary once it has run."""
 
     def __init__(self, detector: Any, where: str, masks: bool, size_px: int = 256, renderer: str = "mitsuba"):
@@ -88,12 +92,17 @@ class LandmarkStep:
         self.summary: dict[str, Any] | None = None
 
     def __call__(self, stage: Path) -> None:
-        from datagen.scan_landmarks import NoFaceError
+        from datagen.scan_landmarks import NoFaceError, UnreliableLandmarksError
         from datagen.scan_landmarks_cli import annotate
 
         try:
             s = annotate(stage, masks=self.masks, size_px=self.size_px, renderer=self.renderer,
                          detector=self.detector, where=self.where)
+        except UnreliableLandmarksError as err:  # a face, mis-read: the scan imports without landmarks68
+            log.info("%s: %s; imported without landmarks68 (%s)", err.where, err.what, err.fix)
+            _note(stage, f"no landmarks68: {err.what} ({err.fix})")
+            self.summary = {"unreliable": f"{err.what} ({err.fix})"}
+            return
         except NoFaceError as err:
             raise NoFaceError(err.where, err.what, NO_FACE_FIX) from None
         log.info("%s: landmarks68 found, confidence median %.2f (min %.2f), face in %d/%d views%s", self.where,
@@ -102,6 +111,17 @@ class LandmarkStep:
         if s["masks"]:
             _note_masks(stage, s["masks"])
         self.summary = s
+
+
+def _note(stage: Path, note: str) -> None:
+    """Append ``note`` to the staged scan.json's ``source.notes`` (what `scan check` shows)."""
+    from manifests import atomic_write
+    from renderers.scan import JSON_NAME
+
+    path = stage / JSON_NAME
+    data = json.loads(path.read_text(encoding="utf-8"))
+    data["source"]["notes"] = [*data["source"].get("notes", []), note]
+    atomic_write(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
 
 
 def _note_masks(stage: Path, written: list[str]) -> None:
@@ -147,6 +167,8 @@ def _import(args: argparse.Namespace) -> int:
             s = None if finish is None else finish.summary
             if s is None:
                 print(f"{folder}: imported, no landmarks (--landmarks none)")
+            elif "unreliable" in s:
+                print(f"{folder}: imported, no landmarks68: {s['unreliable']}")
             else:
                 masks = f", masks {','.join(s['masks'])}" if s["masks"] else ""
                 how = (f"from the {s['preset']} topology preset" if s["preset"] else

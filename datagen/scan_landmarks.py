@@ -42,7 +42,9 @@ Pipeline (:func:`find_landmarks`):
    per-landmark confidence in [0, 1] = (inlier views / fine views) · exp(−(spread / ``SPREAD_SCALE_MM``)²)
    and the cross-view spread (RMS distance of the inliers to their mean, mm). A face that is not plausible
    in 3D (:func:`plausible_face`: eye distance ``EYE_DISTANCE_MM``, sides, mouth below, nose in front) is
-   refused too.
+   refused too, and so are landmarks the views disagree on (:func:`reliability_problem`: the inner landmarks'
+   median spread above ``RELIABLE_INNER_SPREAD_MM``, as on a geometry-only scan's renders;
+   :class:`UnreliableLandmarksError`), unless ``LandmarkOptions.reliable_only`` is False.
 
 Topology presets (:data:`PRESETS`, :func:`preset_landmarks`) replace detection for known meshes (ICT-FaceKit,
 the paper's release). Orientation (:func:`find_orientation`) tries the 24 axis-aligned rotations and keeps
@@ -95,6 +97,24 @@ class NoFaceError(InputError):
     """The detector found no (plausible) face on the scan's renders; the scan is refused, never mis-aligned."""
 
 
+# A face whose inner landmarks' median cross-view spread exceeds this is refused (UnreliableLandmarksError).
+# Measured (procedural heads, seeds 0-9, 512² maps; docs/scan_format.md "Importing scans"): textured heads
+# 0.6-0.9 mm with inner errors <= 1.2 mm mean; the same heads geometry-only (grey) 2.3-2.9 mm at 5.6-11.8 mm
+# mean error. The spread is what the scan itself shows of the error: the views of a mis-read face disagree.
+RELIABLE_INNER_SPREAD_MM = 1.5
+UNRELIABLE_FIX = ("a geometry-only scan's shaded renders do not show the face well enough; export the scan with its "
+                  "texture or vertex colours, or write landmarks68 into scan.json")
+
+
+class UnreliableLandmarksError(NoFaceError):
+    """A face was found but its landmarks are not reliable (:func:`reliability_problem`): refused rather than
+    written; ``found`` holds them (for a caller that reports them)."""
+
+    def __init__(self, where: str, what: str, fix: str, found: FoundLandmarks) -> None:
+        super().__init__(where, what, fix)
+        self.found = found
+
+
 @dataclass(frozen=True)
 class LandmarkOptions:
     """Renders and combination. Views are (pitch, yaw) in degrees (renderers.camera's convention)."""
@@ -109,6 +129,7 @@ class LandmarkOptions:
     min_views: int = 2  # fine views with a face needed
     refine: bool = True  # put the lips', eyes' and brows' points on their colour regions (datagen.landmark_refine)
     repose_deg: float = 5.0  # a head posed further off than this (datagen.head_pose) gets a second pass in its frame
+    reliable_only: bool = True  # refuse landmarks that fail reliability_problem (False: return them; benches)
 
     def __post_init__(self) -> None:
         if not 64 <= int(self.size_px) <= 4096:
@@ -1064,10 +1085,32 @@ def find_landmarks(scan: Scan, options: LandmarkOptions | None = None, detector:
         else:
             if np.all(np.isfinite(second.combined_m)) or not np.all(np.isfinite(first.combined_m)):
                 _require_all(second.combined_m, scan, where)
-                return dataclasses.replace(_turned_back(second, scan, r), head_pose=pose, passes=2)
+                return _reliable(dataclasses.replace(_turned_back(second, scan, r), head_pose=pose, passes=2),
+                                 opt, scan, where)
             log.warning("%s: second pass in the face's frame misses landmarks; first pass kept", _where(scan, where))
     _require_all(first.combined_m, scan, where)
-    return dataclasses.replace(first, head_pose=pose)
+    return _reliable(dataclasses.replace(first, head_pose=pose), opt, scan, where)
+
+
+def reliability_problem(found: FoundLandmarks) -> str | None:
+    """Why ``found`` is not reliable enough to align images with, or None: the median cross-view spread of the
+    inner landmarks (17-67) above ``RELIABLE_INNER_SPREAD_MM`` (the views disagree: the face is mis-read, as on
+    the shaded renders of a geometry-only scan). A preset (spread 0) always passes."""
+    spread = np.asarray(found.spread_mm, np.float64)[INNER]
+    spread = spread[np.isfinite(spread)]
+    median = float(np.median(spread)) if spread.size else math.inf
+    if median <= RELIABLE_INNER_SPREAD_MM:
+        return None
+    return (f"landmarks not reliable: the views disagree by {median:.1f} mm (median cross-view spread of the inner "
+            f"landmarks 17-67; reliable up to {RELIABLE_INNER_SPREAD_MM:g} mm)")
+
+
+def _reliable(found: FoundLandmarks, opt: LandmarkOptions, scan: Scan, where: str | None) -> FoundLandmarks:
+    """``found``, or :class:`UnreliableLandmarksError` when ``opt.reliable_only`` and it fails the rule."""
+    reason = reliability_problem(found) if opt.reliable_only else None
+    if reason is not None:
+        raise UnreliableLandmarksError(_where(scan, where), reason, UNRELIABLE_FIX, found)
+    return found
 
 
 def _require_all(combined_m: np.ndarray, scan: Scan, where: str | None, ids: np.ndarray | None = None) -> None:

@@ -39,7 +39,8 @@ weights, `landmarks68_surface`; `landmarks68` are the nearest triangle corners).
 atomically with only `landmarks68`, `landmarks68_surface`, `landmarks68_confidence` and
 `landmarks68_spread_mm` (the cross-view spread, mm) changed (every other
 key kept; a topology preset gives vertex ids and drops `landmarks68_surface`). A scan on which no face is
-found is refused with one line (exit 2), never annotated; with several folders the run stops at the first
+found, or whose landmarks are not reliable (the inner landmarks' median cross-view spread above 1.5 mm, as on
+a geometry-only scan's shaded renders), is refused with one line (exit 2), never annotated; with several folders the run stops at the first
 refused one (those before it are annotated). --masks back-projects landmark-based image
 masks from the views into UV space: skin_mask.png (the skin-mask convention of datagen align) and
 face_mask.png (the face region), each only when absent unless --force. A mesh with a known topology

@@ -235,3 +235,30 @@ def test_masks_need_the_landmarks(tmp_path, capsys):
                          "--landmarks", "none", "--masks"]) == 2
     err = _last_error(capsys)
     assert len(err) == 1 and err[0].startswith("ERROR --masks:")
+
+
+@pytest.mark.mitsuba
+@pytest.mark.slow
+def test_geometry_only_head_imports_without_landmarks_and_says_why(head, detector_ready, tmp_path, capsys):
+    """The same head as a range scan (v and f only, by trimesh): its shaded renders show a face whose landmarks
+    are 5-12 mm off (tests/test_scan_landmarks.py); the import keeps the mesh, writes no landmarks68 and says so in
+    one line with the fix, and `scan landmarks` refuses it in one line."""
+    import trimesh
+    from user_scans import world_to_user
+
+    pos, face_v, _ = obj_lists(head)
+    src = tmp_path / "Range.obj"
+    trimesh.Trimesh(world_to_user(pos, "+z", "-y") * 1000.0, face_v, process=False).export(src)
+    out = tmp_path / "o"
+    capsys.readouterr()
+    assert datagen_main(["-q", "scan", "import", str(src), "--out", str(out), "--up", "+z", "--front", "-y"]) == 0
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "imported, no landmarks68: landmarks not reliable" in lines[0], lines
+    assert "texture" in lines[0] and "landmarks68 into scan.json" in lines[0]  # the fix is named
+    scan = load_scan(out / "Range")
+    assert scan.landmarks68_vertex_ids is None and scan.landmarks68_surface is None
+    assert any(n.startswith("no landmarks68: landmarks not reliable") for n in scan.source["notes"])
+    assert datagen_main(["-q", "scan", "landmarks", str(out / "Range")]) == 2
+    err = _last_error(capsys)
+    assert len(err) == 1 and err[0].startswith(f"ERROR {out / 'Range'}: landmarks not reliable"), err
+    assert load_scan(out / "Range").landmarks68_vertex_ids is None  # nothing written

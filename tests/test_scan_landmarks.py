@@ -302,15 +302,23 @@ def test_landmarks_of_textured_heads(heads, found):
 
 @pytest.mark.mitsuba
 @pytest.mark.slow
-def test_landmarks_of_geometry_only_heads(heads, detector):
+def test_landmarks_of_geometry_only_heads_are_refused_as_unreliable(heads, found, detector):
+    """Geometry-only heads (grey) still show a face on the shaded renders, but its landmarks are too far off to
+    align with: the reliability rule (the views' disagreement, which the scan itself shows) refuses them and
+    accepts the same heads textured. The refusal is checked against the truth: what it refuses misses the goals."""
     means = []
     for seed, scan in heads.items():
         grey = dataclasses.replace(_withheld(scan), diffuse_albedo=np.full((16, 16, 3), 0.5, np.float32))
         assert sl.geometry_only(grey) and not sl.geometry_only(scan)
-        f = sl.find_landmarks(grey, detector=detector)
+        with pytest.raises(sl.UnreliableLandmarksError, match="landmarks not reliable") as refused:
+            sl.find_landmarks(grey, detector=detector)
+        f = refused.value.found
         e = _errors_mm(f, scan.landmarks68_m)
         print(f"geometry only, seed {seed}: inner mean {e[INNER].mean():.2f} max {e[INNER].max():.2f} mm, "
-              f"jaw mean {e[JAW].mean():.2f} mm")
+              f"jaw mean {e[JAW].mean():.2f} mm; inner spread median {np.median(f.spread_mm[INNER]):.2f} mm "
+              f"(textured {np.median(found[seed].spread_mm[INNER]):.2f} mm)")
+        assert e[INNER].mean() > INNER_MEAN_MM or e[INNER].max() > INNER_MAX_MM  # refused for a reason
+        assert sl.reliability_problem(found[seed]) is None  # the textured head passes (goals met: see above)
         assert f.views_with_face >= 2
         assert e[INNER].mean() <= GEOMETRY_INNER_MEAN_MM
         assert np.median(e[36:48]) <= 8.0  # the eye sockets are found on the shaded geometry alone
