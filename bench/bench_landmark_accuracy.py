@@ -6,8 +6,8 @@ Procedural heads (renderers.synth_scan), landmarks withheld. Reference: the head
 triangles, not snapped to vertices (``landmarks68_surface``, = ``Scan.landmarks68_m``). The fine views are rendered
 and detected once per head; "raw" combines the detections as they are, "colour" after ``refine_views`` only,
 "refined" also after ``refine_geometry`` (``refine_eyelids``, ``refine_nose``, ``refine_lower_nose``: what
-``find_landmarks`` does by default); a summary of the inner landmarks per seed (refined, on the surface) closes the
-output. Each is reported two ways: "surface", the combined points put on the mesh (``snap_to_surface``, what
+``find_landmarks`` does by default); a summary of the inner landmarks per seed (refined, on the surface; with their median cross-view spread and
+what the reliability rule, ``datagen.scan_landmarks.reliability_problem``, makes of it) closes the output. Each is reported two ways: "surface", the combined points put on the mesh (``snap_to_surface``, what
 scan.json ``landmarks68_surface`` now stores) against the designed points, and "vertex", the nearest vertex
 (``snap_to_vertices``, all that ``landmarks68`` alone could store) against the designed points' own vertices (the
 snapped-vs-snapped figure of the format before ``landmarks68_surface``). Also printed: the FFHQ crop shift at 512²
@@ -197,12 +197,13 @@ def main() -> None:
         head = synth_head(seed, texture_size_px=texture)
         scan = without_landmarks(head)
         designed_vertices = head.vertices_m[landmark_vertex_ids(head)]
-        plain = sl.find_landmarks(scan, dataclasses.replace(opt, refine=False), det)  # renders + raw detections
+        # renders + raw detections; the reliability rule is judged below on the refined spread, as find_landmarks does
+        plain = sl.find_landmarks(scan, dataclasses.replace(opt, refine=False, reliable_only=False), det)
         views, raw = list(plain.views), list(plain.detections)
         refined = sl.refine_views(views, raw)
         print(f"seed {seed} (texture {texture}²):")
         for label, dets, nose in (("raw", raw, False), ("colour", refined, False), ("refined", refined, True)):
-            comb, _, _ = sl.combine_views(scan, views, dets)
+            comb, spread, _ = sl.combine_views(scan, views, dets)
             if nose:
                 comb = sl.refine_geometry(scan, comb)
             on_mesh = sl.snap_to_surface(scan, comb).interpolate(scan.vertices_m, scan.faces)
@@ -227,7 +228,7 @@ def main() -> None:
                     "y up, z forward): "
                     + "; ".join(f"{k} ({v[0]:+.2f}, {v[1]:+.2f}, {v[2]:+.2f})" for k, v in crop_points.items())
                 )
-        summary.append((seed, texture, e, crop_shift_px(head, on_mesh)))
+        summary.append((seed, texture, e, crop_shift_px(head, on_mesh), spread))
         floor = crop_shift_px(head, designed_vertices)
         print(
             f"  vertex ids alone: the designed landmarks' vertices vs the designed landmarks: FFHQ crop shift mean "
@@ -247,12 +248,14 @@ def main() -> None:
                 print(f"    {g}: " + " ".join(cells))
     det.close()
     print("summary, inner 17-67 as find_landmarks returns them (on the surface, against the designed points):")
-    for seed, texture, e, shift in summary:
+    for seed, texture, e, shift, spread in summary:
         worst = 17 + np.argsort(e[17:])[::-1][:3]
         print(
             f"  seed {seed} ({texture}²): mean {e[17:].mean():.2f} mm, max {e[17:].max():.2f} mm (worst "
             + ", ".join(f"{i}: {e[i]:.1f}" for i in worst)
-            + f"); FFHQ crop 512² shift mean {shift.mean():.2f} px max {shift.max():.2f} px"
+            + f"); FFHQ crop 512² shift mean {shift.mean():.2f} px max {shift.max():.2f} px; inner cross-view spread "
+            f"median {np.nanmedian(spread[17:]):.2f} mm (reliability rule: "
+            f"{'refused' if np.nanmedian(spread[17:]) > sl.RELIABLE_INNER_SPREAD_MM else 'accepted'})"
         )
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from user_scans import obj_lists, write_user_glb, write_user_obj, write_user_ply
+from user_scans import obj_lists, srgb_encode_8, write_user_glb, write_user_obj, write_user_ply
 
 from datagen.cli import main as datagen_main
 from manifests.imageio import srgb_decode
@@ -156,6 +156,39 @@ def test_glb_round_trip(head, tmp_path):
                   - sample_texture(head.diffuse_albedo, head.uvs)[b]).max() < 0.01
     assert scan.material.specular_roughness == pytest.approx(round(0.6 * 255) / 255, abs=1e-6)
     assert np.abs(scan.normal_map - head.normal_map).max() < 0.01  # 8-bit PNG
+
+
+def test_dense_vertex_colour_ply_keeps_the_surface_and_samples_the_map(tmp_path):
+    """The test writer's ``spacing_mm``: the head subdivided (the surface unchanged: same area, every new vertex on
+    an old triangle) until the face's median edge is at most the spacing, colours the map sampled at the UVs."""
+    import trimesh
+    from user_scans import face_box, median_edge_m, world_to_user
+
+    from renderers.mesh import closest_surface_points
+
+    head = synth_head(3, texture_size_px=128, resolution=48)
+    coarse = median_edge_m(head.vertices_m, head.faces, face_box(head)) * 1000.0
+    spacing = coarse / 3.0  # two rounds of halving
+    mesh = trimesh.load(write_user_ply(head, tmp_path / "Dense.ply", spacing_mm=spacing), process=False)
+    pos = np.asarray(mesh.vertices, np.float64)
+    box = np.sort(world_to_user(face_box(head), "+z", "-y") * 1000.0, axis=0)
+    assert spacing / 2.0 < median_edge_m(pos, mesh.faces, box) <= spacing
+    assert len(mesh.faces) == 16 * len(head.faces)
+    turn = world_to_user(np.eye(3), "+z", "-y")  # rows: the world axes in the user frame (orthonormal)
+    back = (pos / 1000.0) @ turn.T  # user mm -> world m
+    area = lambda v, f: 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum()  # noqa: E731
+    assert area(back, np.asarray(mesh.faces)) == pytest.approx(area(head.vertices_m, head.faces), rel=1e-5)
+    _, _, near = closest_surface_points(head.vertices_m, head.faces, back[::97])
+    assert np.linalg.norm(near - back[::97], axis=1).max() < 1e-6  # on the old triangles (float32 mm: ~1e-8 m)
+    # colours: the original vertices keep the map's colour at their UV (8-bit sRGB)
+    want = srgb_encode_8(sample_texture(head.diffuse_albedo, head.uvs))
+    got = np.asarray(mesh.visual.vertex_colors)[:, :3]
+    key = {tuple(np.round(p, 4)): i for i, p in enumerate(back)}
+    ids = [key.get(tuple(np.round(p, 4))) for p in head.vertices_m]
+    hit = np.array([i is not None for i in ids])
+    assert hit.mean() > 0.99
+    diff = np.abs(got[[i for i in ids if i is not None]].astype(int) - want[hit].astype(int))
+    assert np.median(diff) <= 1 and np.percentile(diff, 95) <= 8  # seam vertices take one side's UV
 
 
 def test_vertex_colour_ply_is_unwrapped_and_baked(tmp_path):

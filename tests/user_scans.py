@@ -192,21 +192,77 @@ def write_user_glb(scan, path: str | Path, *, roughness: float = 0.5) -> Path:
     return p
 
 
+def subdivided(positions: np.ndarray, uvs: np.ndarray, faces: np.ndarray, levels: int
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``levels`` rounds of 1-to-4 midpoint subdivision of a mesh with one UV per vertex: the surface is unchanged
+    (new vertices lie on the old triangles, their UVs interpolated alike), edges halve per round, winding kept."""
+    pos, uv, f = np.asarray(positions, np.float64), np.asarray(uvs, np.float64), np.asarray(faces, np.int64)
+    for _ in range(int(levels)):
+        edges = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+        uniq, inv = np.unique(edges, axis=0, return_inverse=True)
+        mid = len(pos) + inv.reshape(-1, 3)  # per face: midpoints of (a b), (b c), (c a)
+        pos = np.vstack([pos, pos[uniq].mean(axis=1)])
+        uv = np.vstack([uv, uv[uniq].mean(axis=1)])
+        a, b, c = f.T
+        ab, bc, ca = mid.T
+        f = np.concatenate([np.stack(t, axis=1) for t in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))])
+    return pos, uv, f
+
+
+def median_edge_m(positions: np.ndarray, faces: np.ndarray, box: np.ndarray | None = None) -> float:
+    """Median edge length of a triangle mesh (its vertex spacing), in the positions' units; with ``box`` ((2, 3):
+    low and high corner) only of the edges whose midpoint lies in it (e.g. the face)."""
+    p, f = np.asarray(positions, np.float64), np.asarray(faces, np.int64)
+    a, b = p[f], p[f[:, [1, 2, 0]]]
+    length = np.linalg.norm(b - a, axis=2).ravel()
+    if box is not None:
+        mid = ((a + b) / 2.0).reshape(-1, 3)
+        length = length[np.all((mid >= box[0]) & (mid <= box[1]), axis=1)]
+    return float(np.median(length))
+
+
+def face_box(scan) -> np.ndarray:
+    """(2, 3) box around the scan's 68 landmarks: where the face's vertex spacing is measured."""
+    lm = np.asarray(scan.landmarks68_m, np.float64)
+    return np.stack([lm.min(axis=0), lm.max(axis=0)])
+
+
 def write_user_ply(scan, path: str | Path, *, units_per_metre: float = 1000.0, up: str = "+z",
-                   front: str = "-y") -> Path:
-    """Write ``scan`` as a binary little-endian PLY: one vertex per OBJ ``v`` (welded), 8-bit sRGB colours from
-    the diffuse map sampled (nearest texel) at the vertex's UV, triangles; no UVs, no texture."""
+                   front: str = "-y", spacing_mm: float | None = None) -> Path:
+    """Write ``scan`` as a binary little-endian PLY: 8-bit sRGB vertex colours, triangles; no UVs, no texture.
+
+    Default: one vertex per OBJ ``v`` (welded), its colour the diffuse map's nearest texel at the vertex's UV (the
+    head's own ~2 mm vertex spacing). With ``spacing_mm`` the mesh is first subdivided (1-to-4 midpoint rounds,
+    the surface unchanged) until its median edge over the face (:func:`face_box`) is at most ``spacing_mm``, as a
+    scanner's dense export is, and
+    each vertex gets the map bilinearly sampled at its interpolated UV; vertices on UV seams are welded after."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    positions, face_v, face_vt = obj_lists(scan)
-    user = (world_to_user(positions, up, front) * units_per_metre).astype(np.float32)
-    uvs = np.asarray(scan.uvs)
-    first_uv = np.zeros((len(positions), 2))
-    first_uv[face_v.ravel()] = uvs[face_vt.ravel()]
     h, w = scan.diffuse_albedo.shape[:2]
-    cols = np.clip((first_uv[:, 0] * w).astype(int), 0, w - 1)
-    rows = np.clip(((1 - first_uv[:, 1]) * h).astype(int), 0, h - 1)
-    rgb = srgb_encode_8(scan.diffuse_albedo[rows, cols])
+    if spacing_mm is None:
+        positions, face_v, face_vt = obj_lists(scan)
+        uvs = np.asarray(scan.uvs)
+        first_uv = np.zeros((len(positions), 2))
+        first_uv[face_v.ravel()] = uvs[face_vt.ravel()]
+        cols = np.clip((first_uv[:, 0] * w).astype(int), 0, w - 1)
+        rows = np.clip(((1 - first_uv[:, 1]) * h).astype(int), 0, h - 1)
+        linear = scan.diffuse_albedo[rows, cols]
+    else:
+        spacing_m = float(spacing_mm) / 1000.0
+        edge = median_edge_m(scan.vertices_m, scan.faces, face_box(scan))
+        levels = max(0, int(np.ceil(np.log2(edge / spacing_m)))) if edge > spacing_m else 0
+        pos, uv, f = subdivided(scan.vertices_m, scan.uvs, scan.faces, levels)
+        key = np.round(pos * 1e7).astype(np.int64)  # weld split (seam) vertices at the same place (0.1 um)
+        _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+        positions, face_v, uv = pos[first], inverse.reshape(-1)[f], uv[first]
+        n, cols = len(uv), 1024  # remap wants maps under 32767 rows: the lookups laid out 1024 a row
+        pad = -n % cols
+        mx = np.pad(uv[:, 0] * w - 0.5, (0, pad)).astype(np.float32).reshape(-1, cols)
+        my = np.pad((1.0 - uv[:, 1]) * h - 0.5, (0, pad)).astype(np.float32).reshape(-1, cols)
+        linear = cv2.remap(np.asarray(scan.diffuse_albedo, np.float32), mx, my, cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REPLICATE).reshape(-1, 3)[:n]
+    user = (world_to_user(positions, up, front) * units_per_metre).astype(np.float32)
+    rgb = srgb_encode_8(linear)
     header = ("ply\nformat binary_little_endian 1.0\ncomment user scan\n"
               f"element vertex {len(user)}\nproperty float x\nproperty float y\nproperty float z\n"
               "property uchar red\nproperty uchar green\nproperty uchar blue\n"
