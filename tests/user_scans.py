@@ -192,20 +192,25 @@ def write_user_glb(scan, path: str | Path, *, roughness: float = 0.5) -> Path:
     return p
 
 
-def subdivided(positions: np.ndarray, uvs: np.ndarray, faces: np.ndarray, levels: int
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def subdivided(positions: np.ndarray, uvs: np.ndarray, faces: np.ndarray, levels: int,
+               box: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``levels`` rounds of 1-to-4 midpoint subdivision of a mesh with one UV per vertex: the surface is unchanged
-    (new vertices lie on the old triangles, their UVs interpolated alike), edges halve per round, winding kept."""
+    (new vertices lie on the old triangles, their UVs interpolated alike), edges halve per round, winding kept.
+    With ``box`` ((2, 3) corners) only the triangles with a corner in it are split (T-junctions at its border:
+    the new vertex lies on the neighbour's edge, so the surface has no gap)."""
     pos, uv, f = np.asarray(positions, np.float64), np.asarray(uvs, np.float64), np.asarray(faces, np.int64)
     for _ in range(int(levels)):
-        edges = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+        split = (np.ones(len(f), bool) if box is None else
+                 np.any(np.all((pos[f] >= box[0]) & (pos[f] <= box[1]), axis=2), axis=1))
+        keep, g = f[~split], f[split]
+        edges = np.sort(g[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
         uniq, inv = np.unique(edges, axis=0, return_inverse=True)
         mid = len(pos) + inv.reshape(-1, 3)  # per face: midpoints of (a b), (b c), (c a)
         pos = np.vstack([pos, pos[uniq].mean(axis=1)])
         uv = np.vstack([uv, uv[uniq].mean(axis=1)])
-        a, b, c = f.T
+        a, b, c = g.T
         ab, bc, ca = mid.T
-        f = np.concatenate([np.stack(t, axis=1) for t in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))])
+        f = np.concatenate([keep] + [np.stack(t, axis=1) for t in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))])
     return pos, uv, f
 
 
@@ -221,6 +226,9 @@ def median_edge_m(positions: np.ndarray, faces: np.ndarray, box: np.ndarray | No
     return float(np.median(length))
 
 
+FACE_MARGIN_M = 0.02  # write_user_ply(face_only=True): the dense region reaches this far beyond the landmarks
+
+
 def face_box(scan) -> np.ndarray:
     """(2, 3) box around the scan's 68 landmarks: where the face's vertex spacing is measured."""
     lm = np.asarray(scan.landmarks68_m, np.float64)
@@ -228,14 +236,16 @@ def face_box(scan) -> np.ndarray:
 
 
 def write_user_ply(scan, path: str | Path, *, units_per_metre: float = 1000.0, up: str = "+z",
-                   front: str = "-y", spacing_mm: float | None = None) -> Path:
+                   front: str = "-y", spacing_mm: float | None = None, face_only: bool = False) -> Path:
     """Write ``scan`` as a binary little-endian PLY: 8-bit sRGB vertex colours, triangles; no UVs, no texture.
 
     Default: one vertex per OBJ ``v`` (welded), its colour the diffuse map's nearest texel at the vertex's UV (the
     head's own ~2 mm vertex spacing). With ``spacing_mm`` the mesh is first subdivided (1-to-4 midpoint rounds,
     the surface unchanged) until its median edge over the face (:func:`face_box`) is at most ``spacing_mm``, as a
     scanner's dense export is, and
-    each vertex gets the map bilinearly sampled at its interpolated UV; vertices on UV seams are welded after."""
+    each vertex gets the map bilinearly sampled at its interpolated UV; vertices on UV seams are welded after.
+    ``face_only`` subdivides only around the face (:func:`face_box` grown by ``FACE_MARGIN_M``; T-junctions at
+    its border), a small file for tests whose landmarks see only the face."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     h, w = scan.diffuse_albedo.shape[:2]
@@ -251,7 +261,8 @@ def write_user_ply(scan, path: str | Path, *, units_per_metre: float = 1000.0, u
         spacing_m = float(spacing_mm) / 1000.0
         edge = median_edge_m(scan.vertices_m, scan.faces, face_box(scan))
         levels = max(0, int(np.ceil(np.log2(edge / spacing_m)))) if edge > spacing_m else 0
-        pos, uv, f = subdivided(scan.vertices_m, scan.uvs, scan.faces, levels)
+        grown = face_box(scan) + np.array([[-1.0], [1.0]]) * FACE_MARGIN_M
+        pos, uv, f = subdivided(scan.vertices_m, scan.uvs, scan.faces, levels, grown if face_only else None)
         key = np.round(pos * 1e7).astype(np.int64)  # weld split (seam) vertices at the same place (0.1 um)
         _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
         positions, face_v, uv = pos[first], inverse.reshape(-1)[f], uv[first]
