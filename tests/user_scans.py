@@ -245,7 +245,7 @@ def write_user_ply(scan, path: str | Path, *, units_per_metre: float = 1000.0, u
     scanner's dense export is, and
     each vertex gets the map bilinearly sampled at its interpolated UV; vertices on UV seams are welded after.
     ``face_only`` subdivides only around the face (:func:`face_box` grown by ``FACE_MARGIN_M``; T-junctions at
-    its border), a small file for tests whose landmarks see only the face."""
+    its border), a smaller file for tests whose landmarks see only the face."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     h, w = scan.diffuse_albedo.shape[:2]
