@@ -547,13 +547,15 @@ def ray_unfit(request: dict[str, float], nodes: Sequence[dict[str, Any]]) -> str
 
     short = [k for k in request if not any(res.get(k, 0.0) >= request[k] for res in alive)] or list(request)
     asked = ", ".join(f"{RAY_OPTIONS[k]} {shown(k, request[k])}" for k in short)
-    kinds: dict[tuple[float, ...], int] = {}
+    # alike = alike as shown (Ray's per-node memory differs by a few bytes) and on the same side of each ask
+    kinds: dict[tuple, tuple[dict[str, float], int]] = {}
     for res in alive:
-        kind = tuple(res.get(k, 0.0) for k in request)
-        kinds[kind] = kinds.get(kind, 0) + 1
+        has = {k: res.get(k, 0.0) for k in request}
+        kind = tuple((shown(k, has[k]), has[k] >= request[k]) for k in request)
+        first, count = kinds.get(kind, (has, 0))
+        kinds[kind] = (first, count + 1)
     per_node = []
-    for kind, count in sorted(kinds.items(), key=lambda kc: -kc[1]):
-        has = dict(zip(request, kind, strict=True))
+    for has, count in sorted(kinds.values(), key=lambda hc: -hc[1]):
         met = ", ".join(f"{k} {shown(k, has[k])}" for k in request if has[k] >= request[k])
         lacks = ", ".join(f"{k} {shown(k, has[k])}" for k in request if has[k] < request[k])
         node = f"{count} nodes" if count > 1 else "the node" if met else "1 node"

@@ -101,6 +101,10 @@ def test_a_request_split_across_nodes_names_what_each_node_lacks():
     assert "CPU 8, GPU 1" not in why
     alike = ray_unfit({"CPU": 8.0}, [{"Alive": True, "Resources": {"CPU": 4.0}}] * 3)
     assert "3 nodes have CPU 4" in alike  # alike nodes counted together, not listed one by one
+    gib = 2**30  # Ray's per-node memory differs by a few bytes: nodes alike as shown are counted together
+    near = [{"Alive": True, "Resources": {"CPU": 4.0, "memory": 6.0 * gib + d}} for d in (0.0, 3.0, -5.0, 8192.0)]
+    why = ray_unfit({"CPU": 1.0, "memory": 7.0 * gib}, near)
+    assert "4 nodes with CPU 4 have memory 6.0 GB" in why and why.count("memory 6.0 GB") == 1
 
 
 class _Clock:
