@@ -575,15 +575,24 @@ def ray_wait_fit(request: dict[str, float], nodes: Callable[[], Sequence[dict[st
                  clock: Callable[[], float] = time.monotonic) -> str | None:
     """:func:`ray_unfit` of ``nodes()``, asked again every ``poll_s`` for up to ``grace_s`` while it is not None:
     an autoscaling or SLURM-started cluster is still adding nodes when the driver joins. None as soon as a node
-    can run one task; else the last reason."""
-    deadline = clock() + grace_s
+    can run one task; else the last reason, saying how long it waited."""
+    start = clock()
+    deadline = start + grace_s
     unfit = ray_unfit(request, nodes())
-    if unfit:
-        log.info("no node of the Ray cluster can run one task yet: waiting up to %g s for nodes to join", grace_s)
+    if unfit and grace_s > 0:
+        log.warning("no node of the Ray cluster can run one task yet: waiting up to %g s for nodes to join", grace_s)
     while unfit and clock() < deadline:
         sleep(min(poll_s, max(0.0, deadline - clock())))
         unfit = ray_unfit(request, nodes())
+    if unfit and grace_s > 0:
+        unfit += f" (waited {clock() - start:.0f} s for nodes to join)"
     return unfit
+
+
+def ray_fit_grace_s(cfg: JobConfig) -> float:
+    """How long a request no alive node can hold waits for nodes to join: the grace period when joining a
+    cluster (``--ray-address``), none for the local Ray this process starts (no node will ever join it)."""
+    return RAY_FIT_GRACE_S if cfg.ray_address else 0.0
 
 
 def _run_lanes(func, lanes: Lanes, cfg: JobConfig, account) -> bool:
@@ -645,7 +654,7 @@ def _run_ray(func, calls, cfg: JobConfig, account) -> bool:
     options = {**ray_remote_options(request), "max_retries": 3}  # retries: a lost node's tasks
     expected = code_identity()
     try:
-        unfit = ray_wait_fit(request, ray.nodes, RAY_FIT_GRACE_S)
+        unfit = ray_wait_fit(request, ray.nodes, ray_fit_grace_s(cfg))
         if unfit:
             raise ValueError(unfit)
         remote = ray.remote(**options)(ray_chunk)

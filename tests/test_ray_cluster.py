@@ -5,6 +5,7 @@ share as thread caps, and a worker with other code is refused by name."""
 from __future__ import annotations
 
 import json
+import logging
 import os
 import subprocess
 import sys
@@ -25,6 +26,7 @@ from datagen.jobs import (
     dispatch,
     ray_chunk,
     ray_chunks,
+    ray_fit_grace_s,
     ray_init_kwargs,
     ray_remote_options,
     ray_request,
@@ -136,6 +138,40 @@ def test_a_request_waits_a_grace_period_for_nodes_still_joining():
     clock = _Clock()
     assert ray_wait_fit({"CPU": 1.0}, lambda: small, 30.0, sleep=clock.sleep, clock=lambda: clock.now_s) is None
     assert clock.sleeps == []  # a request that fits never waits
+
+
+def test_the_grace_period_is_only_for_joining_a_cluster_and_said_out_loud(caplog):
+    """A local Ray (no --ray-address) gets no node later: --gpus-per-task 1 on a CPU-only machine stops at once.
+    Joining a cluster waits, with a WARNING (SLURM runs -q) and an error that says how long it waited."""
+    small = [{"Alive": True, "Resources": {"CPU": 1.0}}]
+    assert ray_fit_grace_s(JobConfig(executor="ray")) == 0.0
+    assert ray_fit_grace_s(JobConfig(executor="ray", ray_address="auto")) > 0.0
+    clock = _Clock()
+    with caplog.at_level(logging.WARNING, logger="datagen.jobs"):
+        why = ray_wait_fit({"GPU": 1.0}, lambda: small, ray_fit_grace_s(JobConfig(executor="ray")),
+                           sleep=clock.sleep, clock=lambda: clock.now_s)
+    assert why.startswith("--gpus-per-task 1: no node") and clock.sleeps == [] and "waited" not in why
+    assert not caplog.records  # nothing to wait for, nothing said about waiting
+    with caplog.at_level(logging.WARNING, logger="datagen.jobs"):
+        why = ray_wait_fit({"GPU": 1.0}, lambda: small, 6.0, poll_s=2.0, sleep=clock.sleep, clock=lambda: clock.now_s)
+    assert why.endswith("(waited 6 s for nodes to join)") and clock.now_s == 6.0
+    assert [r.levelno for r in caplog.records] == [logging.WARNING] and "6 s" in caplog.records[0].getMessage()
+
+
+def test_a_local_ray_run_that_no_node_can_hold_stops_without_waiting(monkeypatch):
+    """_run_ray itself: a started (here: stand-in) local Ray is never polled for nodes to join."""
+    import types
+
+    import datagen.jobs as jobs
+
+    polls: list = []
+    fake = types.SimpleNamespace(is_initialized=lambda: True,
+                                 nodes=lambda: polls.append(1) or [{"Alive": True, "Resources": {"CPU": 1.0}}])
+    monkeypatch.setitem(sys.modules, "ray", fake)
+    monkeypatch.setattr(jobs, "RAY_FIT_GRACE_S", 0.2)  # were it used, the run would poll more than once
+    with pytest.raises(ValueError, match="--gpus-per-task 1: no node"):
+        dispatch(len, [("a",)], JobConfig(executor="ray", gpus_per_task=1, progress=False), lambda r: False)
+    assert len(polls) == 1
 
 
 def test_the_remote_options_are_the_request_checked_against_the_nodes():
