@@ -55,7 +55,7 @@ def largest_stall(out: Path) -> tuple[float, float]:
     return stall, stall / pair_s - 1.0
 
 
-def run(common: list[str], out: Path, workers: int, affinity: bool) -> tuple[float, float, int]:
+def run(common: list[str], out: Path, workers: int, affinity: bool) -> tuple[float, float, int, tuple[float, float]]:
     import datagen.pairs.engine as engine
 
     shutil.rmtree(out, ignore_errors=True)
