@@ -94,6 +94,19 @@ def test_shards_merge_to_the_single_run(builtin_library, tmp_path):
     assert a == b
 
 
+def test_a_shard_of_another_count_into_a_folder_of_shards_is_refused_by_name(builtin_library, tmp_path):
+    """Shard 1/2 into a folder holding shard manifests of 3 (a SLURM rerun whose task count is not the shard
+    count, or a plain --shard slip) would leave -of-002 beside -of-003 for the merge: refused, nothing written."""
+    out = tmp_path / "sharded"
+    _run(builtin_library, out, run=JobConfig(shard_index=0, shard_count=3, progress=False))
+    before = sorted(p.name for p in out.rglob("*"))
+    with pytest.raises(ValueError, match=r"shard manifests of 3 shards .*shard 1 of 2 .*--shard 1/3.*new OUT"):
+        _run(builtin_library, out, run=JobConfig(shard_index=1, shard_count=2, progress=False))
+    assert sorted(p.name for p in out.rglob("*")) == before
+    _run(builtin_library, out, run=JobConfig(shard_index=1, shard_count=3, progress=False))  # the same count runs
+    assert len(list(out.glob("manifest.shard-*-of-003.parquet"))) == 2
+
+
 def test_failures_are_recorded_and_do_not_stop_the_run(builtin_library, tmp_path, monkeypatch):
     from datagen.pairs.sources import analytic
 

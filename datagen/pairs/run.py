@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -47,6 +48,27 @@ def manifest_name(run: JobConfig) -> str:
     if run.shard_count == 1:
         return mf.MANIFEST_NAME
     return f"manifest.shard-{run.shard_index:03d}-of-{run.shard_count:03d}.parquet"
+
+
+SHARD_MANIFEST = re.compile(r"manifest\.shard-(\d+)-of-(\d+)\.parquet")
+
+
+def check_shard_count(out: Path, run: JobConfig) -> None:
+    """A shard of N into a folder that already holds shard manifests of another count is refused: the merge
+    would meet shards of both counts (e.g. a SLURM rerun of some shards whose task count is not the shard
+    count), and the items of shard I/N are not those of I/M. Whole runs (one manifest) are not affected."""
+    if run.shard_count == 1 or not out.is_dir():
+        return
+    found = [(p.name, int(m.group(2))) for p in sorted(out.glob("manifest.shard-*-of-*.parquet"))
+             if (m := SHARD_MANIFEST.fullmatch(p.name))]
+    other = sorted({n for _, n in found} - {run.shard_count})
+    if other:
+        example = next(name for name, n in found if n == other[0])
+        raise ValueError(
+            f"{out}: holds the shard manifests of {' and '.join(map(str, other))} shards (e.g. {example}); this "
+            f"run would write shard {run.shard_index} of {run.shard_count} (rerun with --shard "
+            f"{run.shard_index}/{other[0]}, the count of the shards published, or use a new OUT)"
+        )
 
 
 # Context keys that say where the inputs are, not what is made: moving a dataset's inputs to another mount
@@ -150,6 +172,7 @@ def generate(
     config, sources = portable_config(plan_config.to_json(), context, out)
     config["plan_digest"] = run_digest(items, {**config["context"], "inputs": config["inputs"], "plan": config["plan"]})
     check_same_plan(out, config, items)
+    check_shard_count(out, run)
     warning = empty_split_warning(items)
     if warning:
         log.warning("%s", warning)

@@ -39,7 +39,8 @@ if [ "$I" -ge "$N" ]; then
     exit 2
 fi
 # without SHARDS the array's task count is the shard count only for a whole array 0..N-1: a rerun of some shards
-# (--array=3,7 of 16) would run them as shards of 2 and the merge would meet -of-002 beside -of-016 manifests
+# (--array=0,5 of 16) would run task 0 as shard 0 of 2, half of all the subjects instead of the sixteenth it
+# stands for (a build writes no shard manifests: the package step cannot tell, the shard would just be another)
 if [ -z "${SHARDS:-}" ]; then
     LO=${SLURM_ARRAY_TASK_MIN:-0}
     HI=${SLURM_ARRAY_TASK_MAX:-$((N - 1))}

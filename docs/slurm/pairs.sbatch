@@ -48,7 +48,9 @@ if [ -z "${SHARDS:-}" ]; then
     fi
 fi
 # a rerun that no array variable can tell from a whole array (--array=0,1 of 16 without SHARDS: ids 0..1, 2 tasks)
-# meets the shard manifests the first run published under another count
+# meets the shard manifests the first run published under another count; `datagen pairs --shard I/N` refuses
+# the same (datagen.pairs.run.check_shard_count, for plain --shard and Ray runs too): this check names the
+# SHARDS fix before the task starts
 for m in "$OUT"/manifest.shard-*-of-*.parquet; do
     [ -e "$m" ] || continue
     M=${m##*-of-}
