@@ -107,6 +107,30 @@ def test_a_shard_of_another_count_into_a_folder_of_shards_is_refused_by_name(bui
     assert len(list(out.glob("manifest.shard-*-of-003.parquet"))) == 2
 
 
+def test_a_denoised_run_published_before_the_targets_spp_rule_is_refused_not_mixed(builtin_library, tmp_path,
+                                                                                    monkeypatch):
+    """A denoised render's targets moved from the beauty's spp to 16 (renderers.passes.aux_spp): a denoised run
+    begun under the old rule (here: its digest without the rule) resumed by this code would keep its 4-spp
+    targets beside new 16-spp ones. It is refused, naming the rule; a raw run's digest is unchanged."""
+    import datagen.pairs.run as run
+    from renderers.passes import AUX_SPP
+
+    def pairs(out, denoise="oidn", spp=4):
+        return generate(_subjects(2), _cfg(builtin_library, spp=spp),
+                        {"hdri_library": str(builtin_library), "denoise": denoise}, out, JobConfig(progress=False))
+
+    with monkeypatch.context() as m:
+        m.setattr(run, "rule_options", lambda plan_config, context: {})  # the code before the rule
+        pairs(tmp_path / "old")
+        pairs(tmp_path / "raw", denoise="none")
+    with pytest.raises(ValueError, match=rf"different plan.*targets' spp of a denoised render.*None -> {AUX_SPP}"):
+        pairs(tmp_path / "old")
+    pairs(tmp_path / "raw", denoise="none")  # resumes: a raw render's targets did not change
+    fresh = json.loads(pairs(tmp_path / "new").manifest.with_name("plan.json").read_text())
+    assert fresh["config"]["context"]["targets_spp"] == AUX_SPP
+    pairs(tmp_path / "new")  # and a run begun with the rule resumes
+
+
 def test_failures_are_recorded_and_do_not_stop_the_run(builtin_library, tmp_path, monkeypatch):
     from datagen.pairs.sources import analytic
 

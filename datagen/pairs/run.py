@@ -75,7 +75,24 @@ def check_shard_count(out: Path, run: JobConfig) -> None:
 # point does not change the plan. Every other context key is an option that changes the outputs.
 LOCATION_KEYS = frozenset({"hdri_library", "scans", "olat_root", "lights"})
 OPTION_NAMES = {"resolution_px": "--resolution", "hdri_library": "--hdri", "sampler": "the HDRI sampler settings",
-                "light_files_sha256": "the light files (--lights)"}
+                "light_files_sha256": "the light files (--lights)",
+                "targets_spp": "the targets' spp of a denoised render (renderers.passes.aux_spp)"}
+
+
+def rule_options(plan_config: PlanConfig, context: dict[str, Any]) -> dict[str, Any]:
+    """What the outputs depend on that no option states, for the resume digest: a denoised render's targets
+    (albedo, mask, normal, shadow) are rendered at ``renderers.passes.aux_spp`` samples, not the beauty's
+    (16 since it changed from the beauty's spp): ``targets_spp`` when it differs from ``--spp``. A denoised run
+    published under another rule is then refused by name, not resumed into a mix of targets; a raw run's
+    targets (``min(spp, 16)``) did not change and its digest stays what it was."""
+    denoise = str(context.get("denoise", "none"))
+    if denoise == "none":
+        return {}
+    from renderers.passes import aux_spp
+    from renderers.scene import RenderSpec
+
+    spp = aux_spp(RenderSpec(spp=max(1, int(plan_config.spp)), denoise=denoise))
+    return {} if spp == plan_config.spp else {"targets_spp": spp}
 
 
 SINGLE_RUN_FILES = (mf.MANIFEST_NAME, mf.CARD_NAME, mf.SHEET_NAME, mf.CHECKSUMS_NAME)
@@ -169,7 +186,7 @@ def generate(
     if not items:
         raise ValueError("the plan is empty (no subjects or views); check the inputs and --per-view")
     # Inputs by content digest, never by absolute path (portable); plan, options and inputs in the resume digest.
-    config, sources = portable_config(plan_config.to_json(), context, out)
+    config, sources = portable_config(plan_config.to_json(), {**context, **rule_options(plan_config, context)}, out)
     config["plan_digest"] = run_digest(items, {**config["context"], "inputs": config["inputs"], "plan": config["plan"]})
     check_same_plan(out, config, items)
     check_shard_count(out, run)
