@@ -547,13 +547,15 @@ def ray_unfit(request: dict[str, float], nodes: Sequence[dict[str, Any]]) -> str
 
     short = [k for k in request if not any(res.get(k, 0.0) >= request[k] for res in alive)] or list(request)
     asked = ", ".join(f"{RAY_OPTIONS[k]} {shown(k, request[k])}" for k in short)
-    kinds: dict[tuple[float, ...], int] = {}
+    # alike = alike as shown (Ray's per-node memory differs by a few bytes) and on the same side of each ask
+    kinds: dict[tuple, tuple[dict[str, float], int]] = {}
     for res in alive:
-        kind = tuple(res.get(k, 0.0) for k in request)
-        kinds[kind] = kinds.get(kind, 0) + 1
+        has = {k: res.get(k, 0.0) for k in request}
+        kind = tuple((shown(k, has[k]), has[k] >= request[k]) for k in request)
+        first, count = kinds.get(kind, (has, 0))
+        kinds[kind] = (first, count + 1)
     per_node = []
-    for kind, count in sorted(kinds.items(), key=lambda kc: -kc[1]):
-        has = dict(zip(request, kind, strict=True))
+    for has, count in sorted(kinds.values(), key=lambda hc: -hc[1]):
         met = ", ".join(f"{k} {shown(k, has[k])}" for k in request if has[k] >= request[k])
         lacks = ", ".join(f"{k} {shown(k, has[k])}" for k in request if has[k] < request[k])
         node = f"{count} nodes" if count > 1 else "the node" if met else "1 node"
@@ -573,15 +575,24 @@ def ray_wait_fit(request: dict[str, float], nodes: Callable[[], Sequence[dict[st
                  clock: Callable[[], float] = time.monotonic) -> str | None:
     """:func:`ray_unfit` of ``nodes()``, asked again every ``poll_s`` for up to ``grace_s`` while it is not None:
     an autoscaling or SLURM-started cluster is still adding nodes when the driver joins. None as soon as a node
-    can run one task; else the last reason."""
-    deadline = clock() + grace_s
+    can run one task; else the last reason, saying how long it waited."""
+    start = clock()
+    deadline = start + grace_s
     unfit = ray_unfit(request, nodes())
-    if unfit:
-        log.info("no node of the Ray cluster can run one task yet: waiting up to %g s for nodes to join", grace_s)
+    if unfit and grace_s > 0:
+        log.warning("no node of the Ray cluster can run one task yet: waiting up to %g s for nodes to join", grace_s)
     while unfit and clock() < deadline:
         sleep(min(poll_s, max(0.0, deadline - clock())))
         unfit = ray_unfit(request, nodes())
+    if unfit and grace_s > 0:
+        unfit += f" (waited {clock() - start:.0f} s for nodes to join)"
     return unfit
+
+
+def ray_fit_grace_s(cfg: JobConfig) -> float:
+    """How long a request no alive node can hold waits for nodes to join: the grace period when joining a
+    cluster (``--ray-address``), none for the local Ray this process starts (no node will ever join it)."""
+    return RAY_FIT_GRACE_S if cfg.ray_address else 0.0
 
 
 def _run_lanes(func, lanes: Lanes, cfg: JobConfig, account) -> bool:
@@ -643,7 +654,7 @@ def _run_ray(func, calls, cfg: JobConfig, account) -> bool:
     options = {**ray_remote_options(request), "max_retries": 3}  # retries: a lost node's tasks
     expected = code_identity()
     try:
-        unfit = ray_wait_fit(request, ray.nodes, RAY_FIT_GRACE_S)
+        unfit = ray_wait_fit(request, ray.nodes, ray_fit_grace_s(cfg))
         if unfit:
             raise ValueError(unfit)
         remote = ray.remote(**options)(ray_chunk)

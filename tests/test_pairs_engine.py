@@ -94,6 +94,43 @@ def test_shards_merge_to_the_single_run(builtin_library, tmp_path):
     assert a == b
 
 
+def test_a_shard_of_another_count_into_a_folder_of_shards_is_refused_by_name(builtin_library, tmp_path):
+    """Shard 1/2 into a folder holding shard manifests of 3 (a SLURM rerun whose task count is not the shard
+    count, or a plain --shard slip) would leave -of-002 beside -of-003 for the merge: refused, nothing written."""
+    out = tmp_path / "sharded"
+    _run(builtin_library, out, run=JobConfig(shard_index=0, shard_count=3, progress=False))
+    before = sorted(p.name for p in out.rglob("*"))
+    with pytest.raises(ValueError, match=r"shard manifests of 3 shards .*shard 1 of 2 .*--shard 1/3.*new OUT"):
+        _run(builtin_library, out, run=JobConfig(shard_index=1, shard_count=2, progress=False))
+    assert sorted(p.name for p in out.rglob("*")) == before
+    _run(builtin_library, out, run=JobConfig(shard_index=1, shard_count=3, progress=False))  # the same count runs
+    assert len(list(out.glob("manifest.shard-*-of-003.parquet"))) == 2
+
+
+def test_a_denoised_run_published_before_the_targets_spp_rule_is_refused_not_mixed(builtin_library, tmp_path,
+                                                                                    monkeypatch):
+    """A denoised render's targets moved from the beauty's spp to 16 (renderers.passes.aux_spp): a denoised run
+    begun under the old rule (here: its digest without the rule) resumed by this code would keep its 4-spp
+    targets beside new 16-spp ones. It is refused, naming the rule; a raw run's digest is unchanged."""
+    import datagen.pairs.run as run
+    from renderers.passes import AUX_SPP
+
+    def pairs(out, denoise="oidn", spp=4):
+        return generate(_subjects(2), _cfg(builtin_library, spp=spp),
+                        {"hdri_library": str(builtin_library), "denoise": denoise}, out, JobConfig(progress=False))
+
+    with monkeypatch.context() as m:
+        m.setattr(run, "rule_options", lambda plan_config, context: {})  # the code before the rule
+        pairs(tmp_path / "old")
+        pairs(tmp_path / "raw", denoise="none")
+    with pytest.raises(ValueError, match=rf"different plan.*targets' spp of a denoised render.*None -> {AUX_SPP}"):
+        pairs(tmp_path / "old")
+    pairs(tmp_path / "raw", denoise="none")  # resumes: a raw render's targets did not change
+    fresh = json.loads(pairs(tmp_path / "new").manifest.with_name("plan.json").read_text())
+    assert fresh["config"]["context"]["targets_spp"] == AUX_SPP
+    pairs(tmp_path / "new")  # and a run begun with the rule resumes
+
+
 def test_failures_are_recorded_and_do_not_stop_the_run(builtin_library, tmp_path, monkeypatch):
     from datagen.pairs.sources import analytic
 

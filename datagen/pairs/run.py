@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -49,11 +50,49 @@ def manifest_name(run: JobConfig) -> str:
     return f"manifest.shard-{run.shard_index:03d}-of-{run.shard_count:03d}.parquet"
 
 
+SHARD_MANIFEST = re.compile(r"manifest\.shard-(\d+)-of-(\d+)\.parquet")
+
+
+def check_shard_count(out: Path, run: JobConfig) -> None:
+    """A shard of N into a folder that already holds shard manifests of another count is refused: the merge
+    would meet shards of both counts (e.g. a SLURM rerun of some shards whose task count is not the shard
+    count), and the items of shard I/N are not those of I/M. Whole runs (one manifest) are not affected."""
+    if run.shard_count == 1 or not out.is_dir():
+        return
+    found = [(p.name, int(m.group(2))) for p in sorted(out.glob("manifest.shard-*-of-*.parquet"))
+             if (m := SHARD_MANIFEST.fullmatch(p.name))]
+    other = sorted({n for _, n in found} - {run.shard_count})
+    if other:
+        example = next(name for name, n in found if n == other[0])
+        raise ValueError(
+            f"{out}: holds the shard manifests of {' and '.join(map(str, other))} shards (e.g. {example}); this "
+            f"run would write shard {run.shard_index} of {run.shard_count} (rerun with --shard "
+            f"{run.shard_index}/{other[0]}, the count of the shards published, or use a new OUT)"
+        )
+
+
 # Context keys that say where the inputs are, not what is made: moving a dataset's inputs to another mount
 # point does not change the plan. Every other context key is an option that changes the outputs.
 LOCATION_KEYS = frozenset({"hdri_library", "scans", "olat_root", "lights"})
 OPTION_NAMES = {"resolution_px": "--resolution", "hdri_library": "--hdri", "sampler": "the HDRI sampler settings",
-                "light_files_sha256": "the light files (--lights)"}
+                "light_files_sha256": "the light files (--lights)",
+                "targets_spp": "the targets' spp of a denoised render (renderers.passes.aux_spp)"}
+
+
+def rule_options(plan_config: PlanConfig, context: dict[str, Any]) -> dict[str, Any]:
+    """What the outputs depend on that no option states, for the resume digest: a denoised render's targets
+    (albedo, mask, normal, shadow) are rendered at ``renderers.passes.aux_spp`` samples, not the beauty's
+    (16 since it changed from the beauty's spp): ``targets_spp`` when it differs from ``--spp``. A denoised run
+    published under another rule is then refused by name, not resumed into a mix of targets; a raw run's
+    targets (``min(spp, 16)``) did not change and its digest stays what it was."""
+    denoise = str(context.get("denoise", "none"))
+    if denoise == "none":
+        return {}
+    from renderers.passes import aux_spp
+    from renderers.scene import RenderSpec
+
+    spp = aux_spp(RenderSpec(spp=max(1, int(plan_config.spp)), denoise=denoise))
+    return {} if spp == plan_config.spp else {"targets_spp": spp}
 
 
 SINGLE_RUN_FILES = (mf.MANIFEST_NAME, mf.CARD_NAME, mf.SHEET_NAME, mf.CHECKSUMS_NAME)
@@ -147,9 +186,10 @@ def generate(
     if not items:
         raise ValueError("the plan is empty (no subjects or views); check the inputs and --per-view")
     # Inputs by content digest, never by absolute path (portable); plan, options and inputs in the resume digest.
-    config, sources = portable_config(plan_config.to_json(), context, out)
+    config, sources = portable_config(plan_config.to_json(), {**context, **rule_options(plan_config, context)}, out)
     config["plan_digest"] = run_digest(items, {**config["context"], "inputs": config["inputs"], "plan": config["plan"]})
     check_same_plan(out, config, items)
+    check_shard_count(out, run)
     warning = empty_split_warning(items)
     if warning:
         log.warning("%s", warning)
