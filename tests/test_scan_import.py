@@ -462,6 +462,98 @@ def test_geometry_only_mesh_is_unwrapped_without_maps(tiny, tmp_path, suffix):
     assert any("geometry only" in n for n in scan.source["notes"])
 
 
+def _face_colour_ply(tiny, path: Path, writer: str) -> np.ndarray:
+    """A PLY of ``tiny`` (mm, Z up, −Y front) with one 8-bit sRGB colour per face, a smooth function of the face's
+    centroid; written by trimesh, or by hand as a scanning tool writes it (``property uchar red`` on the face
+    element, ASCII). Returns the colours (F, 3) uint8 in the file's face order."""
+    import trimesh
+    from user_scans import world_to_user
+
+    pos, face_v, _ = obj_lists(tiny)
+    centroid = pos[face_v].mean(axis=1)
+    rgb = srgb_encode_8(np.clip(0.1 + 2.5 * (centroid - pos.min(axis=0)), 0, 1))
+    user = world_to_user(pos, "+z", "-y") * 1000.0
+    if writer == "trimesh":
+        fc = np.c_[rgb, np.full(len(rgb), 255, np.uint8)]
+        trimesh.Trimesh(user, face_v, face_colors=fc, process=False).export(path)
+        assert trimesh.load(path, process=False).visual.kind == "face"
+    else:
+        lines = ["ply", "format ascii 1.0", "comment written like a scanner's export", f"element vertex {len(user)}",
+                 "property float x", "property float y", "property float z", f"element face {len(face_v)}",
+                 "property list uchar int vertex_indices", "property uchar red", "property uchar green",
+                 "property uchar blue", "end_header"]
+        lines += [f"{x:.6f} {y:.6f} {z:.6f}" for x, y, z in user]
+        lines += [f"3 {a} {b} {c} {r} {g} {bl}" for (a, b, c), (r, g, bl) in zip(face_v, rgb, strict=True)]
+        path.write_text("\n".join(lines) + "\n")
+    return rgb
+
+
+@pytest.mark.parametrize("writer", ["trimesh", "by hand"])
+def test_face_colour_ply_is_baked_per_face(tiny, tmp_path, writer):
+    """Face colours (``visual.kind == "face"``) are baked, each face's colour over its texels — not dropped as a
+    geometry-only scan (grey, with a note saying there are no colours)."""
+    rgb = _face_colour_ply(tiny, tmp_path / "faces.ply", writer)
+    scan = load_scan(import_scan(tmp_path / "faces.ply", tmp_path / "o",
+                                 ImportOptions(up="+z", front="-y", bake_px=256)))
+    assert scan.source["format"] == "ply-face-colour"
+    pos, face_v, _ = obj_lists(scan)
+    assert np.abs(pos - obj_lists(tiny)[0]).max() < 1e-6 and len(face_v) == len(rgb)
+    want = srgb_decode(rgb.astype(np.float32) / 255.0)  # the file's faces, in order (xatlas keeps it)
+    got = sample_texture(scan.diffuse_albedo, scan.uvs[scan.faces].mean(axis=1))  # at each triangle's UV centroid
+    err = np.abs(got - want)
+    assert np.median(err) < 0.005 and np.percentile(err, 95) < 0.02
+    assert any("face colours" in n for n in scan.source["notes"])
+    assert not any("no colours" in n for n in scan.source["notes"])
+
+
+def _face_key(scan) -> np.ndarray:
+    """Each face's centroid (µm, rounded) and its diffuse colour at its UV centroid, faces sorted by centroid."""
+    pos, face_v, face_vt = obj_lists(scan)
+    centroid = np.round(pos[face_v].mean(axis=1) * 1e6)
+    colour = sample_texture(scan.diffuse_albedo, np.asarray(scan.uvs)[face_vt].mean(axis=1))
+    order = np.lexsort(centroid.T[::-1])
+    return np.c_[centroid[order], colour[order]]
+
+
+def test_uv_texture_ply_is_read_as_a_textured_mesh_or_refused(tiny, tmp_path):
+    """A PLY with per-vertex UVs and ``comment TextureFile`` is a textured mesh: its UVs and its texture, not a new
+    xatlas layout with grey albedo. Without a texture it names (trimesh writes none), or naming a missing file,
+    it is refused with the fix."""
+    import trimesh
+    from user_scans import world_to_user
+
+    user = world_to_user(np.asarray(tiny.vertices_m), "+z", "-y") * 1000.0  # seam-split: one UV per vertex
+    uvs = np.asarray(tiny.uvs)
+    cv2.imwrite(str(tmp_path / "skin.png"), srgb_encode_8(tiny.diffuse_albedo)[..., ::-1])
+
+    def write(name: str, comment: str | None) -> Path:
+        lines = ["ply", "format ascii 1.0"] + ([f"comment TextureFile {comment}"] if comment else [])
+        lines += [f"element vertex {len(user)}", "property float x", "property float y", "property float z",
+                  "property float texture_u", "property float texture_v", f"element face {len(tiny.faces)}",
+                  "property list uchar int vertex_indices", "end_header"]
+        lines += [f"{x:.6f} {y:.6f} {z:.6f} {u:.7f} {v:.7f}" for (x, y, z), (u, v) in zip(user, uvs, strict=True)]
+        lines += [f"3 {a} {b} {c}" for a, b, c in np.asarray(tiny.faces)]
+        (tmp_path / name).write_text("\n".join(lines) + "\n")
+        return tmp_path / name
+
+    scan = load_scan(import_scan(write("tex.ply", "skin.png"), tmp_path / "o", ImportOptions(up="+z", front="-y")))
+    assert scan.source["format"] == "ply-texture"
+    assert "skin.png" in {f["path"] for f in scan.source["files"]}
+    assert scan.diffuse_albedo.shape == tiny.diffuse_albedo.shape
+    assert np.abs(scan.diffuse_albedo - tiny.diffuse_albedo).mean() < 0.006  # through 8-bit sRGB PNG
+    a, b = _face_key(scan), _face_key(tiny)  # the same faces, each coloured through its own UVs
+    assert a.shape == b.shape and np.abs(a[:, :3] - b[:, :3]).max() <= 1.0
+    assert np.percentile(np.abs(a[:, 3:] - b[:, 3:]), 95) < 0.02
+    for name, comment, words in (("none.ply", None, "names no texture"), ("gone.ply", "gone.png", "not next to it")):
+        with pytest.raises(ScanFormatError, match=words + ".*export OBJ\\+MTL or GLB"):
+            import_scan(write(name, comment), tmp_path / name, ImportOptions(up="+z", front="-y"))
+    mesh = trimesh.Trimesh(user, np.asarray(tiny.faces), process=False,
+                           visual=trimesh.visual.TextureVisuals(uv=uvs))
+    mesh.export(tmp_path / "by_trimesh.ply")  # UVs as s/t, no TextureFile
+    with pytest.raises(ScanFormatError, match="names no texture"):
+        import_scan(tmp_path / "by_trimesh.ply", tmp_path / "t", ImportOptions(up="+z", front="-y"))
+
+
 def test_gltf_with_external_files_and_forced_green(tiny, tmp_path, capsys):
     import trimesh
 

@@ -1,8 +1,11 @@
-"""Meshes with vertex colours and no UVs (PLY, or OBJ without ``vt``) through trimesh: unwrapped with xatlas
-(charts 2 texels apart at the bake size), the 8-bit sRGB colours decoded to linear and interpolated over each
-triangle into a diffuse map, gutters filled. A mesh with neither UVs nor colours (a range scan: geometry only) is
-unwrapped the same way and gets no maps (the scan format's defaults: a uniform grey diffuse albedo), so its
-landmarks come from shaded renders of the geometry."""
+"""Meshes without a UV layout of their own (PLY, or OBJ without ``vt``) through trimesh: unwrapped with xatlas
+(charts 2 texels apart at the bake size), vertex or face colours (8-bit sRGB) decoded to linear and baked into a
+diffuse map (vertex colours interpolated over each triangle, a face's colour over its texels), gutters filled. A
+mesh with neither UVs nor colours (``visual.kind is None``: a range scan, geometry only) is unwrapped the same way
+and gets no maps (the scan format's defaults: a uniform grey diffuse albedo), so its landmarks come from shaded
+renders of the geometry. A PLY with UVs (``texture_u``/``texture_v``, ``u``/``v`` or ``s``/``t``) is read as a
+textured mesh when its header names the texture (``comment TextureFile``) and the file is there; otherwise it is
+refused, naming the fix."""
 
 from __future__ import annotations
 
@@ -12,14 +15,15 @@ import numpy as np
 
 from manifests.imageio import srgb_decode
 from renderers.exchange import ScanFormatError
-from renderers.exchange.source import MaterialSource, SourceMesh
+from renderers.exchange.source import MapSource, MaterialSource, SourceMesh, file_texture
 from renderers.uv_raster import bake_vertex_attribute, fill_gutters, rasterize_uv
 
 
 def read_vertex_colour_source(path: Path, bake_px: int) -> SourceMesh:
-    """PLY (or OBJ without UVs) with vertex colours: unwrapped with xatlas, colours (8-bit sRGB-encoded, decoded to
-    linear) interpolated over each triangle into a ``bake_px``² diffuse map. Without colours (geometry only) the
-    mesh is unwrapped at ``bake_px`` and no map is made."""
+    """PLY (or OBJ without UVs) by what trimesh finds on it (``visual.kind``): vertex colours (interpolated over each
+    triangle) or face colours (each over its triangle's texels), 8-bit sRGB decoded to linear, baked into a
+    ``bake_px``² diffuse map on an xatlas layout; nothing (``None``: geometry only), unwrapped at ``bake_px`` with no
+    map; UVs (``texture``), read as a textured PLY (:func:`_textured_ply_source`) or refused."""
     import trimesh
     import xatlas
 
@@ -29,15 +33,26 @@ def read_vertex_colour_source(path: Path, bake_px: int) -> SourceMesh:
         raise ScanFormatError(f"{path}: not a readable mesh ({exc}); re-export it") from exc
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise ScanFormatError(f"{path}: holds no triangle mesh; export the head as a mesh")
+    kind = getattr(mesh.visual, "kind", None)
+    if kind == "texture":
+        return _textured_ply_source(path, mesh)
     positions = np.asarray(mesh.vertices, np.float64)
     faces = np.asarray(mesh.faces, np.int64)
     notes = []
-    colours = None
-    if getattr(mesh.visual, "kind", None) == "vertex":
+    if kind == "vertex":
         colours = np.asarray(mesh.visual.vertex_colors)[:, :3]
-    if colours is not None and len(colours) != len(positions):
-        raise ScanFormatError(f"{path}: has {len(colours)} vertex colours for {len(positions)} vertices; re-export "
-                              "it with one colour per vertex")
+        if len(colours) != len(positions):
+            raise ScanFormatError(f"{path}: has {len(colours)} vertex colours for {len(positions)} vertices; "
+                                  "re-export it with one colour per vertex")
+    elif kind == "face":
+        colours = np.asarray(mesh.visual.face_colors)[:, :3]
+        if len(colours) != len(faces):
+            raise ScanFormatError(f"{path}: has {len(colours)} face colours for {len(faces)} triangles; re-export "
+                                  "it with one colour per face (or per vertex)")
+    elif kind is None:
+        colours = None
+    else:
+        raise ScanFormatError(f"{path}: its colours or texture ({kind}) are not read; export OBJ+MTL or GLB")
     atlas = xatlas.Atlas()
     atlas.add_mesh(positions.astype(np.float32), faces.astype(np.uint32))
     pack = xatlas.PackOptions()
@@ -54,14 +69,55 @@ def read_vertex_colour_source(path: Path, bake_px: int) -> SourceMesh:
                      f"at {bake_px}x{bake_px}); no maps, so the format's defaults apply (uniform grey diffuse "
                      "albedo) and landmarks come from shaded renders of the geometry")
     else:
-        kind = "vertex-colour"
+        if len(indices) != len(faces):  # xatlas keeps the triangles, in order; a face colour needs that
+            raise ScanFormatError(f"{path}: the unwrap changed the triangle count ({len(faces)} -> {len(indices)}); "
+                                  "export OBJ+MTL or GLB")
         linear = srgb_decode(colours.astype(np.float32) / 255.0).reshape(-1, 3)
         tri, bary = rasterize_uv(uvs, indices, bake_px)
-        baked["diffuse"] = fill_gutters(bake_vertex_attribute(linear[vmap], indices, tri, bary), tri >= 0)
-        notes.append(f"no UVs: unwrapped with xatlas ({int(vmap.size)} UV vertices); vertex colours (8-bit sRGB) "
-                     f"decoded and baked into a {bake_px}x{bake_px} diffuse map")
+        if kind == "vertex":
+            kind, what = "vertex-colour", "vertex colours (8-bit sRGB) decoded and interpolated"
+            image = bake_vertex_attribute(linear[vmap], indices, tri, bary)
+        else:
+            kind, what = "face-colour", "face colours (8-bit sRGB) decoded, each over its triangle's texels,"
+            image = np.where((tri >= 0)[..., None], linear[np.maximum(tri, 0)], np.float32(0.0)).astype(np.float32)
+        baked["diffuse"] = fill_gutters(image, tri >= 0)
+        notes.append(f"no UVs: unwrapped with xatlas ({int(vmap.size)} UV vertices); {what} baked into a "
+                     f"{bake_px}x{bake_px} diffuse map")
     return SourceMesh(format=f"{path.suffix.lower()[1:]}-{kind}", path=path, positions=positions,
                       texcoords=uvs, face_v=vmap[indices], face_vt=indices,
                       face_material=np.zeros(len(indices), np.int64),
-                      materials=(MaterialSource(name="geometry only" if colours is None else "vertex colours"),),
+                      materials=(MaterialSource(name="geometry only" if colours is None else kind.replace("-", " ") + "s"),),
                       files=(path,), notes=tuple(notes), baked=baked)
+
+
+def _ply_texture_name(path: Path) -> str | None:
+    """The file the PLY header names in ``comment TextureFile NAME`` (the convention of MeshLab and scanners)."""
+    with open(path, "rb") as fh:
+        head = fh.read(1 << 16)
+    for raw in head.split(b"end_header", 1)[0].decode("latin-1").splitlines():
+        words = raw.split(None, 2)
+        if len(words) == 3 and words[0] == "comment" and words[1].lower() == "texturefile":
+            return words[2].strip()
+    return None
+
+
+def _textured_ply_source(path: Path, mesh: object) -> SourceMesh:
+    """A PLY with per-vertex (or per-corner) UVs and the texture its header names: one material, diffuse map."""
+    name = _ply_texture_name(path)
+    if name is None:
+        raise ScanFormatError(f"{path}: has UVs but names no texture (no 'comment TextureFile' in the header); "
+                              "export OBJ+MTL or GLB")
+    texture = path.parent / name
+    if not texture.is_file():
+        raise ScanFormatError(f"{path}: names texture {name!r}, which is not next to it; put it there, or export "
+                              "OBJ+MTL or GLB")
+    vertices = np.asarray(mesh.vertices, np.float64)  # type: ignore[attr-defined]
+    faces = np.asarray(mesh.faces, np.int64)  # type: ignore[attr-defined]
+    uvs = np.asarray(mesh.visual.uv, np.float64)  # type: ignore[attr-defined]
+    welded, inverse = np.unique(vertices, axis=0, return_inverse=True)  # trimesh splits vertices at UV seams
+    diffuse = MapSource(label=name, load=file_texture(texture), key=str(texture))
+    return SourceMesh(format="ply-texture", path=path, positions=welded, texcoords=uvs,
+                      face_v=inverse.reshape(-1)[faces], face_vt=faces,
+                      face_material=np.zeros(len(faces), np.int64),
+                      materials=(MaterialSource(name=name, maps={"diffuse": diffuse}),), files=(path, texture),
+                      notes=(f"UVs and texture {name!r} (comment TextureFile) read as a textured mesh",))
