@@ -34,7 +34,8 @@ Loads each folder exactly as the renderers do and prints one summary line per sc
 fraction of the UV layout's texels in the skin mask), the found landmarks' confidence and cross-view spread,
 face_mask.png's coverage, then where it came from: for an imported scan (`datagen scan import`) the units and
 transform applied and each map's colour handling. Exits 2 on the first
-malformed folder with a message naming the file and the fix.
+malformed folder with a message naming the file and the fix; an unreadable face_mask.png (optional, not read
+by the loader) is a warning line, not a failure.
 """
 
 
@@ -72,16 +73,21 @@ def spread_summary(spread_mm: np.ndarray) -> str:
 
 def face_mask_summary(scan: Scan, path: Path) -> str | None:
     """One line on ``face_mask.png`` when the folder has one: the fraction of the UV layout it covers and the
-    fraction of that region the skin mask calls skin."""
+    fraction of that region the skin mask calls skin; a warning line when it cannot be read (the file is optional
+    and the loader does not read it, so the folder still loads: ``scan check`` warns and does not fail)."""
     import cv2
     import numpy as np
 
-    from manifests.imageio import read_png
+    from manifests.imageio import ImageReadError, read_png
     from renderers.scan_import import mask_coverage
 
     if not path.is_file():
         return None
-    face = read_png(path)
+    try:
+        face = read_png(path)
+    except ImageReadError as exc:
+        return (f"warning: {exc}; the loader does not read it (the folder renders as is); rewrite it with "
+                f"`datagen scan landmarks {path.parent} --masks --force`")
     face = face.max(axis=2) if face.ndim == 3 else face
     skin = cv2.resize(np.asarray(scan.skin_mask, np.float32), face.shape[::-1], interpolation=cv2.INTER_AREA)
     region = mask_coverage(scan, mask=face)

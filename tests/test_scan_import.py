@@ -340,6 +340,10 @@ def test_cli_axes_and_check_report(user_obj, tmp_path, capsys):
     assert "units mm" in out and "up +z front -y" in out and "landmarks=no" in out
     assert "map diffuse: Head_Diffuse.jpg: 8-bit, sRGB-decoded" in out and "mask_coverage=1.000" in out
     assert "note: no skin mask in the source" in out  # the import record's notes (and the landmark step's head pose)
+    (tmp_path / "Head" / "face_mask.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")  # damaged optional file
+    assert datagen_main(["-q", "scan", "check", str(tmp_path / "Head")]) == 0  # warned, not failed: the folder loads
+    out = capsys.readouterr().out
+    assert "warning:" in out and "face_mask.png: not a readable" in out and "--masks --force" in out
     status, line = _run_cli(capsys, ["scan", "import", str(user_obj), str(user_obj), "--out", str(tmp_path / "y")])
     assert status == 2 and "same scan id 'Head'" in line and not (tmp_path / "y" / "Head").exists()
     with pytest.raises(ScanFormatError, match="perpendicular"):
