@@ -205,7 +205,9 @@ def _parse_json(path: Path | None, folder: Path) -> dict[str, Any]:
         raise ScanFormatError(f"{path}: must hold a JSON object with keys {sorted(JSON_KEYS)}")
     unknown = sorted(set(data) - JSON_KEYS)
     if unknown:
-        raise ScanFormatError(f"{path}: unknown key(s) {unknown}; allowed: {sorted(JSON_KEYS)}")
+        raise ScanFormatError(f"{path}: unknown key(s) {unknown}; allowed: {sorted(JSON_KEYS)} (scan.json has no "
+                              "format version: a key a newer toolkit writes is refused here; update this checkout, "
+                              "or delete the key if you do not need it)")
     for key in ("id", "licence"):
         if key in data and not (isinstance(data[key], str) and data[key]):
             raise ScanFormatError(f"{path}: '{key}' must be a non-empty string")

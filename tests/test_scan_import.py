@@ -623,6 +623,10 @@ def test_scan_json_source_record_is_validated(imported, tmp_path):
                                                      if isinstance(bad, dict) else {**meta, "source": bad}))
         with pytest.raises(ScanFormatError, match=match or "non-empty"):
             load_scan(folder)
+    # a key of a newer toolkit (as landmarks68_spread_mm is to checkouts before it): refused, naming the way out
+    (folder / "scan.json").write_text(json.dumps({**meta, "landmarks68_from_the_future": [0.0] * 68}))
+    with pytest.raises(ScanFormatError, match=r"unknown key.*no format version.*update this checkout.*delete the key"):
+        load_scan(folder)
 
 
 def _flat_patch(side_m: float, n: int = 9):
