@@ -55,6 +55,7 @@ OVERLAP_RASTER_PX = 512  # resolution of the material-overlap and material-id ra
 OVERLAP_FRACTION = 0.002  # materials sharing more than this fraction of the tile overlap
 OBJECT_SPACE_MEAN_Z = 0.5  # a tangent-space map is mostly blue: mean z below this looks object-space
 GREEN_CORRELATION = 0.2  # |integrability correlation| above this decides the green convention
+MIN_GREEN_TEXELS = 256  # layout texels the green test needs (noise of the correlation ~ 1/sqrt(n) = 0.06 here)
 DEFAULT_BAKE_PX = 1024
 
 OrientFn = Callable[[Scan, np.ndarray], "np.ndarray | None"]
@@ -338,13 +339,21 @@ def layout_texels(texcoords: np.ndarray, face_vt: np.ndarray, rows: int, cols: i
     return cv2.erode(covered, np.ones((3, 3), np.uint8)).astype(bool)
 
 
+def normal_map_layout(src: SourceMesh) -> tuple[np.ndarray, np.ndarray]:
+    """(texcoords, face_vt) of the faces whose material has a normal (or bump) map file: the green test's texels.
+    The other materials' UV regions hold the flat default in a merged map: no relief, and steps at the borders."""
+    has_map = np.array(["normal" in m.maps for m in src.materials], bool)
+    return src.texcoords, src.face_vt[has_map[src.face_material]]
+
+
 def check_normal_map(normal_map: np.ndarray, label: str, green: str, space: str = "auto",
                      geometry: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
                      layout: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, list[str]]:
     """Object-space maps (mean z below :data:`OBJECT_SPACE_MEAN_Z`) are refused (``space="auto"``) or converted
     from the geometry (``space="object"``; ``geometry`` = (vertices, faces, uvs, vertex normals) in the map's
     frame); tangent-space maps get their green convention detected (``green="auto"``, on the texels the UV
-    ``layout`` = (texcoords, face_vt) covers when given) or applied (flipping green in place). Returns the
+    ``layout`` = (texcoords, face_vt) covers when given, :func:`normal_map_layout`; over the whole map, with a
+    note, when that is under :data:`MIN_GREEN_TEXELS` texels) or applied (flipping green in place). Returns the
     OpenGL tangent-space map and what was done."""
     mean_z = float(normal_map[..., 2].mean())
     if space == "object" or (space == "auto" and mean_z < OBJECT_SPACE_MEAN_Z):
@@ -364,6 +373,10 @@ def check_normal_map(normal_map: np.ndarray, label: str, green: str, space: str 
         valid = None
         if layout is not None:
             valid = layout_texels(*layout, -(-normal_map.shape[0] // stride), -(-normal_map.shape[1] // stride))
+            if int(valid.sum()) < MIN_GREEN_TEXELS:
+                notes.append(f"the UV layout of the normal-mapped faces covers {int(valid.sum())} texels "
+                             f"(< {MIN_GREEN_TEXELS}): green tested over the whole map")
+                valid = None
         corr = normal_green_correlation(normal_map, stride=stride, valid=valid)
         if corr < -GREEN_CORRELATION:
             green = "directx"
@@ -500,7 +513,7 @@ def build_scan(src: SourceMesh, options: ImportOptions, orient: OrientFn | None 
             sv, suv, sf, sids = split_seams(src.positions, src.texcoords, src.face_v, src.face_vt)
             geometry = (sv, sf, suv, seam_continuous_normals(sv, sf, sids))
         merged["normal"], notes = check_normal_map(merged["normal"], label, options.normal_green,
-                                                   options.normal_space, geometry, (src.texcoords, src.face_vt))
+                                                   options.normal_space, geometry, normal_map_layout(src))
         maps_record["normal"]["conversions"].extend(notes)
         if len(normal_strengths) > 1:
             maps_record["normal"]["conversions"].append(

@@ -144,6 +144,49 @@ def test_directx_green_of_merged_materials_is_detected_on_the_layout(tmp_path):
     assert np.abs(dx.normal_map - gl.normal_map).mean() < 1e-4  # flipped back: the OpenGL merge's map
 
 
+def test_green_test_reads_only_the_normal_mapped_materials(tmp_path):
+    """Materials without a normal map hold the flat default in the merged map (no relief, a step at each border):
+    the green test looks at the normal-mapped faces only and reads the correlation of the map alone. Here 32 bands
+    in u alternate a DirectX-mapped material with one without a normal map: over the whole layout the borders
+    pull the correlation toward 0 (−0.62 vs −0.67 on this head); on the mapped faces it is that of the map."""
+    import dataclasses
+
+    from renderers.scan_import import check_normal_map, layout_texels, merge_maps, normal_map_layout, read_source
+
+    head = synth_head(1, texture_size_px=384, resolution=48)
+    src = read_source(write_user_obj(head, tmp_path / "dx", directx_green=True))
+    mapped = src.materials[0]
+    flat = dataclasses.replace(mapped, name="no normal map",
+                               maps={k: v for k, v in mapped.maps.items() if k != "normal"})
+    bands = np.floor(src.texcoords[src.face_vt[:, 0], 0] * 32).astype(int) % 2
+    striped = dataclasses.replace(src, materials=(mapped, flat), face_material=bands)
+    merged = merge_maps(striped, "normal")[0]
+    n = merged.shape[0]
+    texcoords, face_vt = normal_map_layout(striped)
+    assert np.array_equal(face_vt, src.face_vt[bands == 0])
+    alone = normal_green_correlation(head.normal_map * np.array([1, -1, 1], np.float32),
+                                     valid=layout_texels(texcoords, face_vt, n, n))  # the file's own relief there
+    on_mapped = normal_green_correlation(merged, valid=layout_texels(texcoords, face_vt, n, n))
+    on_all = normal_green_correlation(merged, valid=layout_texels(src.texcoords, src.face_vt, n, n))
+    assert abs(on_mapped - alone) < 0.005 < abs(on_all - alone)
+    _, notes = check_normal_map(merged.copy(), "striped", "auto", layout=normal_map_layout(striped))
+    assert notes == [f"DirectX green detected (integrability correlation {on_mapped:.2f}): green flipped to OpenGL"]
+
+
+def test_green_test_on_a_tiny_layout_falls_back_to_the_whole_map(small):
+    """A layout covering fewer than MIN_GREEN_TEXELS texels of the map (here one triangle over a few texels) is
+    too few for the correlation: the test runs over the whole map and says so (it used to read 0 from < 2
+    stencils: "undetermined", a DirectX map kept unflipped)."""
+    from renderers.scan_import import MIN_GREEN_TEXELS, check_normal_map
+
+    dx = small.normal_map * np.array([1, -1, 1], np.float32)
+    n = dx.shape[0]
+    uv = np.array([[0.3, 0.3], [0.3 + 4 / n, 0.3], [0.3, 0.3 + 4 / n]])  # 4 texels on a side: ~1 after erosion
+    out, notes = check_normal_map(dx.copy(), "tiny layout", "auto", layout=(uv, np.array([[0, 1, 2]])))
+    assert f"(< {MIN_GREEN_TEXELS}): green tested over the whole map" in notes[0]
+    assert notes[1].startswith("DirectX green detected") and np.abs(out - small.normal_map).max() < 1e-6
+
+
 def test_glb_round_trip(head, tmp_path):
     src = write_user_glb(head, tmp_path / "Head.glb", roughness=0.6)
     scan = load_scan(import_scan(src, tmp_path / "o"))
