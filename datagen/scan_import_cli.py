@@ -39,8 +39,10 @@ examples:
   datagen scan import Head.obj --out scans --normal-space object  # an object-space normal map, converted
 
 Reads OBJ + MTL (map_Kd, map_Ks, map_Pr/Pr, norm/map_Bump/bump with -bm), glTF/GLB (baseColorTexture,
-normalTexture, metallicRoughnessTexture) and PLY/OBJ with vertex colours and no UVs (unwrapped with xatlas,
-colours baked into a --bake-size texture). Textures: JPEG, PNG (8/16-bit), TIFF (8/16/32-bit), EXR.
+normalTexture, metallicRoughnessTexture), PLY/OBJ with vertex colours and no UVs and PLY with face colours
+(unwrapped with xatlas, colours baked into a --bake-size texture), PLY with UVs and `comment TextureFile`
+(a textured mesh; UVs without a named texture are refused), and PLY/OBJ with geometry only (no maps).
+Textures: JPEG, PNG (8/16-bit), TIFF (8/16/32-bit), EXR.
 Colour maps are sRGB-decoded (float maps kept linear); specular, roughness and normal maps are plain values;
 a normal map's green convention is detected (an integrability test), an object-space one refused unless
 --normal-space object converts it.
@@ -185,7 +187,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     from renderers.scan_import import AXES, UNITS_PER_METRE
 
     sub = scan_subcommands(subparsers)
-    p = sub.add_parser("import", help="import user scans (OBJ+MTL, glTF/GLB, vertex-colour PLY) as scan folders",
+    p = sub.add_parser("import", help="import user scans (OBJ+MTL, glTF/GLB, PLY with colours or a texture) as scan folders",
                        description="Import textured head meshes as exported by scanning services and DCC tools "
                                    "into scan folders of the toolkit's format, one per input.",
                        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
