@@ -144,6 +144,49 @@ def test_directx_green_of_merged_materials_is_detected_on_the_layout(tmp_path):
     assert np.abs(dx.normal_map - gl.normal_map).mean() < 1e-4  # flipped back: the OpenGL merge's map
 
 
+def test_green_test_reads_only_the_normal_mapped_materials(tmp_path):
+    """Materials without a normal map hold the flat default in the merged map (no relief, a step at each border):
+    the green test looks at the normal-mapped faces only and reads the correlation of the map alone. Here 32 bands
+    in u alternate a DirectX-mapped material with one without a normal map: over the whole layout the borders
+    pull the correlation toward 0 (−0.62 vs −0.67 on this head); on the mapped faces it is that of the map."""
+    import dataclasses
+
+    from renderers.scan_import import check_normal_map, layout_texels, merge_maps, normal_map_layout, read_source
+
+    head = synth_head(1, texture_size_px=384, resolution=48)
+    src = read_source(write_user_obj(head, tmp_path / "dx", directx_green=True))
+    mapped = src.materials[0]
+    flat = dataclasses.replace(mapped, name="no normal map",
+                               maps={k: v for k, v in mapped.maps.items() if k != "normal"})
+    bands = np.floor(src.texcoords[src.face_vt[:, 0], 0] * 32).astype(int) % 2
+    striped = dataclasses.replace(src, materials=(mapped, flat), face_material=bands)
+    merged = merge_maps(striped, "normal")[0]
+    n = merged.shape[0]
+    texcoords, face_vt = normal_map_layout(striped)
+    assert np.array_equal(face_vt, src.face_vt[bands == 0])
+    alone = normal_green_correlation(head.normal_map * np.array([1, -1, 1], np.float32),
+                                     valid=layout_texels(texcoords, face_vt, n, n))  # the file's own relief there
+    on_mapped = normal_green_correlation(merged, valid=layout_texels(texcoords, face_vt, n, n))
+    on_all = normal_green_correlation(merged, valid=layout_texels(src.texcoords, src.face_vt, n, n))
+    assert abs(on_mapped - alone) < 0.005 < abs(on_all - alone)
+    _, notes = check_normal_map(merged.copy(), "striped", "auto", layout=normal_map_layout(striped))
+    assert notes == [f"DirectX green detected (integrability correlation {on_mapped:.2f}): green flipped to OpenGL"]
+
+
+def test_green_test_on_a_tiny_layout_falls_back_to_the_whole_map(small):
+    """A layout covering fewer than MIN_GREEN_TEXELS texels of the map (here one triangle over a few texels) is
+    too few for the correlation: the test runs over the whole map and says so (it used to read 0 from < 2
+    stencils: "undetermined", a DirectX map kept unflipped)."""
+    from renderers.scan_import import MIN_GREEN_TEXELS, check_normal_map
+
+    dx = small.normal_map * np.array([1, -1, 1], np.float32)
+    n = dx.shape[0]
+    uv = np.array([[0.3, 0.3], [0.3 + 4 / n, 0.3], [0.3, 0.3 + 4 / n]])  # 4 texels on a side: ~1 after erosion
+    out, notes = check_normal_map(dx.copy(), "tiny layout", "auto", layout=(uv, np.array([[0, 1, 2]])))
+    assert f"(< {MIN_GREEN_TEXELS}): green tested over the whole map" in notes[0]
+    assert notes[1].startswith("DirectX green detected") and np.abs(out - small.normal_map).max() < 1e-6
+
+
 def test_glb_round_trip(head, tmp_path):
     src = write_user_glb(head, tmp_path / "Head.glb", roughness=0.6)
     scan = load_scan(import_scan(src, tmp_path / "o"))
@@ -340,6 +383,10 @@ def test_cli_axes_and_check_report(user_obj, tmp_path, capsys):
     assert "units mm" in out and "up +z front -y" in out and "landmarks=no" in out
     assert "map diffuse: Head_Diffuse.jpg: 8-bit, sRGB-decoded" in out and "mask_coverage=1.000" in out
     assert "note: no skin mask in the source" in out  # the import record's notes (and the landmark step's head pose)
+    (tmp_path / "Head" / "face_mask.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")  # damaged optional file
+    assert datagen_main(["-q", "scan", "check", str(tmp_path / "Head")]) == 0  # warned, not failed: the folder loads
+    out = capsys.readouterr().out
+    assert "warning:" in out and "face_mask.png: not a readable" in out and "--masks --force" in out
     status, line = _run_cli(capsys, ["scan", "import", str(user_obj), str(user_obj), "--out", str(tmp_path / "y")])
     assert status == 2 and "same scan id 'Head'" in line and not (tmp_path / "y" / "Head").exists()
     with pytest.raises(ScanFormatError, match="perpendicular"):
@@ -462,6 +509,98 @@ def test_geometry_only_mesh_is_unwrapped_without_maps(tiny, tmp_path, suffix):
     assert any("geometry only" in n for n in scan.source["notes"])
 
 
+def _face_colour_ply(tiny, path: Path, writer: str) -> np.ndarray:
+    """A PLY of ``tiny`` (mm, Z up, −Y front) with one 8-bit sRGB colour per face, a smooth function of the face's
+    centroid; written by trimesh, or by hand as a scanning tool writes it (``property uchar red`` on the face
+    element, ASCII). Returns the colours (F, 3) uint8 in the file's face order."""
+    import trimesh
+    from user_scans import world_to_user
+
+    pos, face_v, _ = obj_lists(tiny)
+    centroid = pos[face_v].mean(axis=1)
+    rgb = srgb_encode_8(np.clip(0.1 + 2.5 * (centroid - pos.min(axis=0)), 0, 1))
+    user = world_to_user(pos, "+z", "-y") * 1000.0
+    if writer == "trimesh":
+        fc = np.c_[rgb, np.full(len(rgb), 255, np.uint8)]
+        trimesh.Trimesh(user, face_v, face_colors=fc, process=False).export(path)
+        assert trimesh.load(path, process=False).visual.kind == "face"
+    else:
+        lines = ["ply", "format ascii 1.0", "comment written like a scanner's export", f"element vertex {len(user)}",
+                 "property float x", "property float y", "property float z", f"element face {len(face_v)}",
+                 "property list uchar int vertex_indices", "property uchar red", "property uchar green",
+                 "property uchar blue", "end_header"]
+        lines += [f"{x:.6f} {y:.6f} {z:.6f}" for x, y, z in user]
+        lines += [f"3 {a} {b} {c} {r} {g} {bl}" for (a, b, c), (r, g, bl) in zip(face_v, rgb, strict=True)]
+        path.write_text("\n".join(lines) + "\n")
+    return rgb
+
+
+@pytest.mark.parametrize("writer", ["trimesh", "by hand"])
+def test_face_colour_ply_is_baked_per_face(tiny, tmp_path, writer):
+    """Face colours (``visual.kind == "face"``) are baked, each face's colour over its texels — not dropped as a
+    geometry-only scan (grey, with a note saying there are no colours)."""
+    rgb = _face_colour_ply(tiny, tmp_path / "faces.ply", writer)
+    scan = load_scan(import_scan(tmp_path / "faces.ply", tmp_path / "o",
+                                 ImportOptions(up="+z", front="-y", bake_px=256)))
+    assert scan.source["format"] == "ply-face-colour"
+    pos, face_v, _ = obj_lists(scan)
+    assert np.abs(pos - obj_lists(tiny)[0]).max() < 1e-6 and len(face_v) == len(rgb)
+    want = srgb_decode(rgb.astype(np.float32) / 255.0)  # the file's faces, in order (xatlas keeps it)
+    got = sample_texture(scan.diffuse_albedo, scan.uvs[scan.faces].mean(axis=1))  # at each triangle's UV centroid
+    err = np.abs(got - want)
+    assert np.median(err) < 0.005 and np.percentile(err, 95) < 0.02
+    assert any("face colours" in n for n in scan.source["notes"])
+    assert not any("no colours" in n for n in scan.source["notes"])
+
+
+def _face_key(scan) -> np.ndarray:
+    """Each face's centroid (µm, rounded) and its diffuse colour at its UV centroid, faces sorted by centroid."""
+    pos, face_v, face_vt = obj_lists(scan)
+    centroid = np.round(pos[face_v].mean(axis=1) * 1e6)
+    colour = sample_texture(scan.diffuse_albedo, np.asarray(scan.uvs)[face_vt].mean(axis=1))
+    order = np.lexsort(centroid.T[::-1])
+    return np.c_[centroid[order], colour[order]]
+
+
+def test_uv_texture_ply_is_read_as_a_textured_mesh_or_refused(tiny, tmp_path):
+    """A PLY with per-vertex UVs and ``comment TextureFile`` is a textured mesh: its UVs and its texture, not a new
+    xatlas layout with grey albedo. Without a texture it names (trimesh writes none), or naming a missing file,
+    it is refused with the fix."""
+    import trimesh
+    from user_scans import world_to_user
+
+    user = world_to_user(np.asarray(tiny.vertices_m), "+z", "-y") * 1000.0  # seam-split: one UV per vertex
+    uvs = np.asarray(tiny.uvs)
+    cv2.imwrite(str(tmp_path / "skin.png"), srgb_encode_8(tiny.diffuse_albedo)[..., ::-1])
+
+    def write(name: str, comment: str | None) -> Path:
+        lines = ["ply", "format ascii 1.0"] + ([f"comment TextureFile {comment}"] if comment else [])
+        lines += [f"element vertex {len(user)}", "property float x", "property float y", "property float z",
+                  "property float texture_u", "property float texture_v", f"element face {len(tiny.faces)}",
+                  "property list uchar int vertex_indices", "end_header"]
+        lines += [f"{x:.6f} {y:.6f} {z:.6f} {u:.7f} {v:.7f}" for (x, y, z), (u, v) in zip(user, uvs, strict=True)]
+        lines += [f"3 {a} {b} {c}" for a, b, c in np.asarray(tiny.faces)]
+        (tmp_path / name).write_text("\n".join(lines) + "\n")
+        return tmp_path / name
+
+    scan = load_scan(import_scan(write("tex.ply", "skin.png"), tmp_path / "o", ImportOptions(up="+z", front="-y")))
+    assert scan.source["format"] == "ply-texture"
+    assert "skin.png" in {f["path"] for f in scan.source["files"]}
+    assert scan.diffuse_albedo.shape == tiny.diffuse_albedo.shape
+    assert np.abs(scan.diffuse_albedo - tiny.diffuse_albedo).mean() < 0.006  # through 8-bit sRGB PNG
+    a, b = _face_key(scan), _face_key(tiny)  # the same faces, each coloured through its own UVs
+    assert a.shape == b.shape and np.abs(a[:, :3] - b[:, :3]).max() <= 1.0
+    assert np.percentile(np.abs(a[:, 3:] - b[:, 3:]), 95) < 0.02
+    for name, comment, words in (("none.ply", None, "names no texture"), ("gone.ply", "gone.png", "not next to it")):
+        with pytest.raises(ScanFormatError, match=words + ".*export OBJ\\+MTL or GLB"):
+            import_scan(write(name, comment), tmp_path / name, ImportOptions(up="+z", front="-y"))
+    mesh = trimesh.Trimesh(user, np.asarray(tiny.faces), process=False,
+                           visual=trimesh.visual.TextureVisuals(uv=uvs))
+    mesh.export(tmp_path / "by_trimesh.ply")  # UVs as s/t, no TextureFile
+    with pytest.raises(ScanFormatError, match="names no texture"):
+        import_scan(tmp_path / "by_trimesh.ply", tmp_path / "t", ImportOptions(up="+z", front="-y"))
+
+
 def test_gltf_with_external_files_and_forced_green(tiny, tmp_path, capsys):
     import trimesh
 
@@ -527,6 +666,10 @@ def test_scan_json_source_record_is_validated(imported, tmp_path):
                                                      if isinstance(bad, dict) else {**meta, "source": bad}))
         with pytest.raises(ScanFormatError, match=match or "non-empty"):
             load_scan(folder)
+    # a key of a newer toolkit (as landmarks68_spread_mm is to checkouts before it): refused, naming the way out
+    (folder / "scan.json").write_text(json.dumps({**meta, "landmarks68_from_the_future": [0.0] * 68}))
+    with pytest.raises(ScanFormatError, match=r"unknown key.*no format version.*update this checkout.*delete the key"):
+        load_scan(folder)
 
 
 def _flat_patch(side_m: float, n: int = 9):
