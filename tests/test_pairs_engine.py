@@ -100,8 +100,10 @@ def test_a_shard_of_another_count_into_a_folder_of_shards_is_refused_by_name(bui
     out = tmp_path / "sharded"
     _run(builtin_library, out, run=JobConfig(shard_index=0, shard_count=3, progress=False))
     before = sorted(p.name for p in out.rglob("*"))
-    with pytest.raises(ValueError, match=r"shard manifests of 3 shards .*shard 1 of 2 .*--shard 1/3.*new OUT"):
+    with pytest.raises(ValueError, match=r"shard manifests of 3 shards .*shard 1 of 2 .*--shard I/3, I in 0\.\.2.*new OUT"):
         _run(builtin_library, out, run=JobConfig(shard_index=1, shard_count=2, progress=False))
+    with pytest.raises(ValueError, match=r"--shard I/3, I in 0\.\.2"):  # never an impossible "--shard 5/3"
+        _run(builtin_library, out, run=JobConfig(shard_index=5, shard_count=8, progress=False))
     assert sorted(p.name for p in out.rglob("*")) == before
     _run(builtin_library, out, run=JobConfig(shard_index=1, shard_count=3, progress=False))  # the same count runs
     assert len(list(out.glob("manifest.shard-*-of-003.parquet"))) == 2

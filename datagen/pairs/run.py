@@ -66,8 +66,8 @@ def check_shard_count(out: Path, run: JobConfig) -> None:
         example = next(name for name, n in found if n == other[0])
         raise ValueError(
             f"{out}: holds the shard manifests of {' and '.join(map(str, other))} shards (e.g. {example}); this "
-            f"run would write shard {run.shard_index} of {run.shard_count} (rerun with --shard "
-            f"{run.shard_index}/{other[0]}, the count of the shards published, or use a new OUT)"
+            f"run would write shard {run.shard_index} of {run.shard_count} (rerun with --shard I/{other[0]}, I in "
+            f"0..{other[0] - 1}, the count of the shards published, or use a new OUT)"
         )
 
 
