@@ -18,7 +18,6 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from datagen.face_masks import skin_mask as landmark_skin_mask
@@ -822,9 +821,8 @@ def fine_albedo(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf: Ligh
     if cfg.fine_low_band and fv.analysis_prefiltered:
         rho_img = dilate_fill(sf.to_image(np.maximum(rho, 0.0).astype(np.float32)), fine.covered)
         del rho
-        low = dilate_fill(s.to_image(np.maximum(albedo_m, 0.0).astype(np.float32)), fused.covered)
-        own_low = cv2.resize(rho_img, (s.size_px, s.size_px), interpolation=cv2.INTER_AREA)
-        low = np.where(fused.covered[..., None], low, own_low)  # the fine map's own low band where no analysis texel
+        own_low = ResizeUpsampler()(rho_img, s.size_px)  # the fine map's own low band where no analysis texel
+        low = np.where(fused.covered[..., None], s.to_image(np.maximum(albedo_m, 0.0).astype(np.float32)), own_low)
         return combine_bands(low, rho_img)[sf.rows, sf.cols]
     if albedo_m is not lf.albedo_m:  # a later stage changed the analysis-size albedo: carry its ratio over
         ratio = np.where(lf.albedo_m > 1e-6, albedo_m / np.maximum(lf.albedo_m, 1e-6), 1.0)

@@ -10,7 +10,7 @@ from dataclasses import replace
 import cv2
 import numpy as np
 import pytest
-from scipy.ndimage import gaussian_filter
+from scipy.ndimage import convolve1d, gaussian_filter, uniform_filter1d
 
 from nersemble_scan.fusion import FusionConfig, View, fuse, fuse_texture
 from nersemble_scan.maps import combine_bands
@@ -127,3 +127,28 @@ def test_band_combination_takes_the_low_band_from_the_small_map_and_keeps_the_fi
     np.testing.assert_allclose(combine_bands(own, rgb), rgb, rtol=1e-5)
     np.testing.assert_allclose(combine_bands(low.astype(np.float32), fine.astype(np.float32), 0.0), upsampled,
                                rtol=1e-6)  # fmt: skip
+
+
+def test_band_combination_stays_bounded_next_to_a_sharp_edge_against_a_dark_region():
+    """A bright (0.5) to dark (0.01–0.1) step at 256², the fine map exact up to 3 % noise, the 64² map blurrier than
+    the fine one's area average (its views box-averaged over 4 texels then sampled bilinearly, as the analysis
+    fusion reads its prefiltered views): the combined map stays within the ratio bound of the fine one, so against
+    the truth within about 2 x (a rim on the dark side) at every position of the edge against the small map's
+    texels. Dividing the fine map by its own low band upsampled bicubically (the formulation before) reached
+    ≈ 1000 x there: the bicubic undershoots to ≤ 0 next to the step. Far from the edge the result is the truth
+    within the noise."""
+    rng = np.random.default_rng(5)
+    size, small = 256, 64
+    tent = np.array([1.0, 2.0, 3.0, 4.0, 3.0, 2.0, 1.0]) / 16.0  # bilinear at 4-texel spacing
+    for dark in (0.01, 0.05, 0.1):
+        for edge in range(124, 132):
+            truth = np.full((size, size), 0.5, np.float32)
+            truth[:, edge:] = dark
+            fine = np.maximum(truth * (1.0 + 0.03 * rng.standard_normal(truth.shape)), 0.0).astype(np.float32)
+            seen = convolve1d(uniform_filter1d(truth, 4, axis=1), tent, axis=1)
+            low = cv2.resize(seen.astype(np.float32), (small, small), interpolation=cv2.INTER_AREA)
+            out = combine_bands(low, fine)
+            assert (out / truth).max() <= 2.5, (dark, edge, (out / truth).max())
+            assert (out / truth).min() >= 0.4, (dark, edge, (out / truth).min())
+            far = np.abs(np.arange(size) - edge) > 16
+            assert np.abs(out[:, far] / truth[:, far] - 1.0).mean() < 0.05, (dark, edge)
