@@ -782,7 +782,8 @@ def fine_albedo(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf: Ligh
     bilinearly from the analysis size, the point sun's part ray-tested at every fine texel (its shadow edges are
     sharp); ``--light-fit none``: F / white level. With ``BuildConfig.fine_low_band`` (default) and an analysis
     fusion that read the views prefiltered (``fv.analysis_prefiltered``: box-downsampled by a factor above 1) only
-    its high band is kept: ``maps.combine_bands`` of the analysis-size albedo ``albedo_m`` (the final one, after the later
+    its high band is kept: ``maps.combine_bands`` (a ratio field bounded to [1/2, 2]) of the analysis-size albedo
+    ``albedo_m`` (the final one, after the later
     stages' corrections: specular, normal detail) with it, so the map's low band is the analysis fusion's (its
     prefiltered views average about 9 pixels per texel; the fine texel reads 2 x 2 by bilinear sampling) and the
     detail above the analysis size's Nyquist frequency is the fine fusion's, whole; where the analysis fusion
