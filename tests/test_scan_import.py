@@ -718,3 +718,42 @@ def test_bump_height_map_becomes_tangent_normals_of_the_analytic_gradient(tmp_pa
     text = " ".join(rec["conversions"])
     assert "bump (height) map converted" in text and "-bm 6" in text and "0.78125 mm" in text  # 200 mm / 256
     assert scan.material.normal_strength == 1.0  # -bm is spent on the heights
+
+
+def _uv_ply(tiny, path: Path, comments: tuple[str, ...] = (), texnumber: bool = False,
+            colours: np.ndarray | None = None) -> Path:
+    """An ASCII PLY of ``tiny`` in user form with per-vertex UVs, the given header comments, optionally a face
+    ``texnumber`` (all 0) and 8-bit vertex colours."""
+    from user_scans import world_to_user
+
+    user = world_to_user(np.asarray(tiny.vertices_m), "+z", "-y") * 1000.0
+    uvs = np.asarray(tiny.uvs)
+    lines = ["ply", "format ascii 1.0"] + [f"comment {c}" for c in comments]
+    lines += [f"element vertex {len(user)}", "property float x", "property float y", "property float z",
+              "property float texture_u", "property float texture_v"]
+    lines += ["property uchar red", "property uchar green", "property uchar blue"] if colours is not None else []
+    lines += [f"element face {len(tiny.faces)}", "property list uchar int vertex_indices"]
+    lines += ["property int texnumber"] if texnumber else []
+    lines += ["end_header"]
+    rgb = colours if colours is not None else np.zeros((len(user), 0), int)
+    lines += [" ".join([f"{x:.6f} {y:.6f} {z:.6f} {u:.7f} {v:.7f}", *map(str, c)])
+              for (x, y, z), (u, v), c in zip(user, uvs, rgb, strict=True)]
+    lines += [f"3 {a} {b} {c}" + (" 0" if texnumber else "") for a, b, c in np.asarray(tiny.faces)]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_uv_ply_with_texture_pages_is_refused_by_name(tiny, tmp_path):
+    """Metashape-style PLYs list one ``TextureFile`` per page and give each face a ``texnumber``: reading the first
+    page for every face would colour the others wrongly, silently, so either is refused naming what is there."""
+    for name in ("p0.png", "p1.png"):
+        cv2.imwrite(str(tmp_path / name), srgb_encode_8(tiny.diffuse_albedo)[..., ::-1])
+    opts = ImportOptions(up="+z", front="-y")
+    two = _uv_ply(tiny, tmp_path / "two.ply", ("TextureFile p0.png", "TextureFile p1.png"))
+    with pytest.raises(ScanFormatError, match=r"2 textures \(p0.png, p1.png\).*export OBJ\+MTL or GLB"):
+        import_scan(two, tmp_path / "o2", opts)
+    paged = _uv_ply(tiny, tmp_path / "paged.ply", ("TextureFile p0.png",), texnumber=True)
+    with pytest.raises(ScanFormatError, match="texnumber"):
+        import_scan(paged, tmp_path / "o3", opts)
+    one = _uv_ply(tiny, tmp_path / "one.ply", ("TextureFile p0.png",))  # the same file with one page is read
+    assert load_scan(import_scan(one, tmp_path / "o1", opts)).source["format"] == "ply-texture"

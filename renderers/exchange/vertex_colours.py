@@ -90,20 +90,29 @@ def read_vertex_colour_source(path: Path, bake_px: int) -> SourceMesh:
                       files=(path,), notes=tuple(notes), baked=baked)
 
 
-def _ply_texture_name(path: Path) -> str | None:
-    """The file the PLY header names in ``comment TextureFile NAME`` (the convention of MeshLab and scanners)."""
+def _ply_texture_names(path: Path) -> tuple[list[str], bool]:
+    """The files the PLY header names in ``comment TextureFile NAME`` (the convention of MeshLab and scanners), in
+    header order, and whether it declares a ``texnumber`` property (a face's texture page, Metashape-style)."""
     with open(path, "rb") as fh:
         head = fh.read(1 << 16)
+    names, texnumber = [], False
     for raw in head.split(b"end_header", 1)[0].decode("latin-1").splitlines():
         words = raw.split(None, 2)
         if len(words) == 3 and words[0] == "comment" and words[1].lower() == "texturefile":
-            return words[2].strip()
-    return None
+            names.append(words[2].strip())
+        elif words and words[0] == "property" and words[-1].split()[-1].lower() == "texnumber":
+            texnumber = True
+    return names, texnumber
 
 
 def _textured_ply_source(path: Path, mesh: object) -> SourceMesh:
     """A PLY with per-vertex (or per-corner) UVs and the texture its header names: one material, diffuse map."""
-    name = _ply_texture_name(path)
+    names, texnumber = _ply_texture_names(path)
+    if len(names) > 1 or texnumber:
+        pages = f"{len(names)} textures ({', '.join(names)})" if len(names) > 1 else "a per-face texnumber"
+        raise ScanFormatError(f"{path}: its header names {pages}: texture pages per face are not read (every face "
+                              "would be sampled from the first); export OBJ+MTL or GLB, or bake to one texture")
+    name = names[0] if names else None
     if name is None:
         raise ScanFormatError(f"{path}: has UVs but names no texture (no 'comment TextureFile' in the header); "
                               "export OBJ+MTL or GLB")
