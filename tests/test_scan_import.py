@@ -591,8 +591,9 @@ def test_uv_texture_ply_is_read_as_a_textured_mesh_or_refused(tiny, tmp_path):
     a, b = _face_key(scan), _face_key(tiny)  # the same faces, each coloured through its own UVs
     assert a.shape == b.shape and np.abs(a[:, :3] - b[:, :3]).max() <= 1.0
     assert np.percentile(np.abs(a[:, 3:] - b[:, 3:]), 95) < 0.02
-    for name, comment, words in (("none.ply", None, "names no texture"), ("gone.ply", "gone.png", "not next to it")):
-        with pytest.raises(ScanFormatError, match=words + ".*export OBJ\\+MTL or GLB"):
+    for name, comment, words in (("none.ply", None, "names no texture.*export OBJ\\+MTL or GLB"),
+                                 ("gone.ply", "gone.png", "'gone.png' not found.*fix the path in the PLY header")):
+        with pytest.raises(ScanFormatError, match=words):
             import_scan(write(name, comment), tmp_path / name, ImportOptions(up="+z", front="-y"))
     mesh = trimesh.Trimesh(user, np.asarray(tiny.faces), process=False,
                            visual=trimesh.visual.TextureVisuals(uv=uvs))
@@ -757,3 +758,18 @@ def test_uv_ply_with_texture_pages_is_refused_by_name(tiny, tmp_path):
         import_scan(paged, tmp_path / "o3", opts)
     one = _uv_ply(tiny, tmp_path / "one.ply", ("TextureFile p0.png",))  # the same file with one page is read
     assert load_scan(import_scan(one, tmp_path / "o1", opts)).source["format"] == "ply-texture"
+
+
+def test_uv_ply_texture_is_found_as_an_mtl_texture_is(tiny, tmp_path):
+    """The header's name is resolved like an MTL's: a Windows absolute path that is not here falls back to the file
+    of that name beside the PLY (noted); a name differing only in letter case is refused naming the other."""
+    cv2.imwrite(str(tmp_path / "a.png"), srgb_encode_8(tiny.diffuse_albedo)[..., ::-1])
+    opts = ImportOptions(up="+z", front="-y")
+    win = _uv_ply(tiny, tmp_path / "win.ply", ("TextureFile C:\\scans\\a.png",))
+    scan = load_scan(import_scan(win, tmp_path / "o1", opts))
+    assert scan.source["format"] == "ply-texture" and "a.png" in {f["path"] for f in scan.source["files"]}
+    assert np.abs(scan.diffuse_albedo - tiny.diffuse_albedo).mean() < 0.006
+    assert any("beside the PLY" in n for n in scan.source["notes"])
+    case = _uv_ply(tiny, tmp_path / "case.ply", ("TextureFile A.PNG",))
+    with pytest.raises(ScanFormatError, match="'a.png' exists.*letter case.*in the PLY header"):
+        import_scan(case, tmp_path / "o2", opts)

@@ -74,17 +74,19 @@ class MtlFile:
     ignored: tuple[str, ...]  # statements read but not used (reported in the import record)
 
 
-def resolve_texture(written: str, mtl_path: Path, where: str, statement: str) -> tuple[Path, str]:
+def resolve_texture(written: str, mtl_path: Path, where: str, statement: str, beside: str = "the MTL",
+                    named_in: str = "the MTL") -> tuple[Path, str]:
     """The texture file a statement names: (path, note). Backslashes become slashes; a relative name is looked up
-    beside the MTL; an absolute one that does not exist falls back to its file name beside the MTL (noted).
-    Raises ScanFormatError for a missing file (and names the other spelling for a letter-case mismatch)."""
+    beside ``mtl_path`` (the file that names it: ``beside`` in words); an absolute one that does not exist falls back
+    to its file name there (noted). Raises ScanFormatError for a missing file (and names the other spelling for a
+    letter-case mismatch), the fix worded for where the name is written (``named_in``)."""
     text = written.strip().strip('"').replace("\\", "/")
     base = mtl_path.parent
     candidates: list[tuple[Path, str]] = []
     if text.startswith("/") or _WINDOWS_ABS.match(text):
         candidates.append((Path(text), ""))
         candidates.append((base / Path(text).name, f"absolute path {written!r} not found; used {Path(text).name} "
-                                                    "beside the MTL"))
+                                                    f"beside {beside}"))
     else:
         candidates.append((base / text, "" if text == written.strip() else f"{written!r} read as {text!r}"))
     for cand, note in candidates:
@@ -97,10 +99,10 @@ def resolve_texture(written: str, mtl_path: Path, where: str, statement: str) ->
             if other:
                 raise ScanFormatError(
                     f"{where}: {statement} texture {cand.name!r} not found but {other[0].name!r} exists (names "
-                    f"differ in letter case); write {other[0].name} in the MTL or rename the file")
+                    f"differ in letter case); write {other[0].name} in {named_in} or rename the file")
     raise ScanFormatError(
         f"{where}: {statement} texture {written.strip()!r} not found (looked for {candidates[0][0]}); "
-        "put the texture there or fix the path in the MTL")
+        f"put the texture there or fix the path in {named_in}")
 
 
 def _parse_map(tokens: list[str], where: str, statement: str) -> tuple[dict[str, tuple[str, ...]], str]:

@@ -4,7 +4,8 @@ diffuse map (vertex colours interpolated over each triangle, a face's colour ove
 mesh with neither UVs nor colours (``visual.kind is None``: a range scan, geometry only) is unwrapped the same way
 and gets no maps (the scan format's defaults: a uniform grey diffuse albedo), so its landmarks come from shaded
 renders of the geometry. A PLY with UVs (``texture_u``/``texture_v``, ``u``/``v`` or ``s``/``t``) is read as a
-textured mesh when its header names the texture (``comment TextureFile``) and the file is there; otherwise it is
+textured mesh when its header names the texture (``comment TextureFile``, found as an MTL's textures are:
+backslashes, an absolute path falling back to the name beside the PLY) and the file is there; otherwise it is
 refused, naming the fix."""
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import numpy as np
 
 from manifests.imageio import srgb_decode
 from renderers.exchange import ScanFormatError
+from renderers.exchange.mtl import resolve_texture
 from renderers.exchange.source import MapSource, MaterialSource, SourceMesh, file_texture
 from renderers.uv_raster import bake_vertex_attribute, fill_gutters, rasterize_uv
 
@@ -116,10 +118,8 @@ def _textured_ply_source(path: Path, mesh: object) -> SourceMesh:
     if name is None:
         raise ScanFormatError(f"{path}: has UVs but names no texture (no 'comment TextureFile' in the header); "
                               "export OBJ+MTL or GLB")
-    texture = path.parent / name
-    if not texture.is_file():
-        raise ScanFormatError(f"{path}: names texture {name!r}, which is not next to it; put it there, or export "
-                              "OBJ+MTL or GLB")
+    texture, resolved = resolve_texture(name, path, str(path), "comment TextureFile", beside="the PLY",
+                                        named_in="the PLY header")
     vertices = np.asarray(mesh.vertices, np.float64)  # type: ignore[attr-defined]
     faces = np.asarray(mesh.faces, np.int64)  # type: ignore[attr-defined]
     uvs = np.asarray(mesh.visual.uv, np.float64)  # type: ignore[attr-defined]
@@ -129,4 +129,5 @@ def _textured_ply_source(path: Path, mesh: object) -> SourceMesh:
                       face_v=inverse.reshape(-1)[faces], face_vt=faces,
                       face_material=np.zeros(len(faces), np.int64),
                       materials=(MaterialSource(name=name, maps={"diffuse": diffuse}),), files=(path, texture),
-                      notes=(f"UVs and texture {name!r} (comment TextureFile) read as a textured mesh",))
+                      notes=(f"UVs and texture {name!r} (comment TextureFile) read as a textured mesh",
+                             *([resolved] if resolved else [])))
