@@ -41,7 +41,8 @@ examples:
 Reads OBJ + MTL (map_Kd, map_Ks, map_Pr/Pr, norm/map_Bump/bump with -bm), glTF/GLB (baseColorTexture,
 normalTexture, metallicRoughnessTexture), PLY/OBJ with vertex colours and no UVs and PLY with face colours
 (unwrapped with xatlas, colours baked into a --bake-size texture), PLY with UVs and `comment TextureFile`
-(a textured mesh; UVs without a named texture are refused), and PLY/OBJ with geometry only (no maps).
+(a textured mesh; one texture page only), PLY with UVs and vertex colours but no texture named (the colours
+baked, UVs ignored), and PLY/OBJ with geometry only (no maps).
 Textures: JPEG, PNG (8/16-bit), TIFF (8/16/32-bit), EXR.
 Colour maps are sRGB-decoded (float maps kept linear); specular, roughness and normal maps are plain values;
 a normal map's green convention is detected (an integrability test), an object-space one refused unless

@@ -773,3 +773,19 @@ def test_uv_ply_texture_is_found_as_an_mtl_texture_is(tiny, tmp_path):
     case = _uv_ply(tiny, tmp_path / "case.ply", ("TextureFile A.PNG",))
     with pytest.raises(ScanFormatError, match="'a.png' exists.*letter case.*in the PLY header"):
         import_scan(case, tmp_path / "o2", opts)
+
+
+def test_uv_ply_with_vertex_colours_and_no_texture_bakes_the_colours(tiny, tmp_path):
+    """UVs and vertex colours but no ``TextureFile``: the colours are the surface's, so they are baked (the UVs
+    ignored, noted), each vertex's colour read back from the bake at its new UV; without colours it is refused."""
+    rgb = srgb_encode_8(sample_texture(tiny.diffuse_albedo, tiny.uvs)).astype(int)  # smooth: the bake can hold it
+    src = _uv_ply(tiny, tmp_path / "coloured.ply", colours=rgb)
+    scan = load_scan(import_scan(src, tmp_path / "o", ImportOptions(up="+z", front="-y", bake_px=256)))
+    assert scan.source["format"] == "ply-vertex-colour"
+    assert any("UVs are ignored" in n for n in scan.source["notes"])
+    want = srgb_decode(rgb.astype(np.float32) / 255.0)
+    got = sample_texture(scan.diffuse_albedo, scan.uvs)
+    err = np.abs(got - want[scan.source_vertex_ids])
+    assert np.median(err) < 0.01 and np.percentile(err, 95) < 0.05
+    with pytest.raises(ScanFormatError, match="names no texture.*no vertex colours"):
+        import_scan(_uv_ply(tiny, tmp_path / "bare.ply"), tmp_path / "b", ImportOptions(up="+z", front="-y"))

@@ -5,8 +5,9 @@ mesh with neither UVs nor colours (``visual.kind is None``: a range scan, geomet
 and gets no maps (the scan format's defaults: a uniform grey diffuse albedo), so its landmarks come from shaded
 renders of the geometry. A PLY with UVs (``texture_u``/``texture_v``, ``u``/``v`` or ``s``/``t``) is read as a
 textured mesh when its header names the texture (``comment TextureFile``, found as an MTL's textures are:
-backslashes, an absolute path falling back to the name beside the PLY) and the file is there; otherwise it is
-refused, naming the fix."""
+backslashes, an absolute path falling back to the name beside the PLY) and the file is there; with vertex colours
+and no texture named, the colours are baked as above (the UVs ignored, noted); otherwise it is refused, naming the
+fix."""
 
 from __future__ import annotations
 
@@ -25,7 +26,8 @@ def read_vertex_colour_source(path: Path, bake_px: int) -> SourceMesh:
     """PLY (or OBJ without UVs) by what trimesh finds on it (``visual.kind``): vertex colours (interpolated over each
     triangle) or face colours (each over its triangle's texels), 8-bit sRGB decoded to linear, baked into a
     ``bake_px``² diffuse map on an xatlas layout; nothing (``None``: geometry only), unwrapped at ``bake_px`` with no
-    map; UVs (``texture``), read as a textured PLY (:func:`_textured_ply_source`) or refused."""
+    map; UVs (``texture``), read as a textured PLY (:func:`_textured_ply_source`), or without a texture named but
+    with vertex colours (trimesh keeps them in ``vertex_attributes['color']``) baked as vertex colours, else refused."""
     import trimesh
     import xatlas
 
@@ -36,13 +38,19 @@ def read_vertex_colour_source(path: Path, bake_px: int) -> SourceMesh:
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise ScanFormatError(f"{path}: holds no triangle mesh; export the head as a mesh")
     kind = getattr(mesh.visual, "kind", None)
+    notes = []
+    uv_colours = None
     if kind == "texture":
-        return _textured_ply_source(path, mesh)
+        uv_colours = getattr(mesh, "vertex_attributes", {}).get("color")
+        if _ply_texture_names(path) != ([], False) or uv_colours is None:
+            return _textured_ply_source(path, mesh)
+        kind = "vertex"  # UVs and vertex colours, no texture named: the colours are the surface's, baked as below
+        notes.append("UVs and vertex colours but no texture named (no 'comment TextureFile'): the UVs are ignored, "
+                     "the vertex colours baked on a new layout")
     positions = np.asarray(mesh.vertices, np.float64)
     faces = np.asarray(mesh.faces, np.int64)
-    notes = []
     if kind == "vertex":
-        colours = np.asarray(mesh.visual.vertex_colors)[:, :3]
+        colours = np.asarray(mesh.visual.vertex_colors if uv_colours is None else uv_colours)[:, :3]
         if len(colours) != len(positions):
             raise ScanFormatError(f"{path}: has {len(colours)} vertex colours for {len(positions)} vertices; "
                                   "re-export it with one colour per vertex")
@@ -116,8 +124,8 @@ def _textured_ply_source(path: Path, mesh: object) -> SourceMesh:
                               "would be sampled from the first); export OBJ+MTL or GLB, or bake to one texture")
     name = names[0] if names else None
     if name is None:
-        raise ScanFormatError(f"{path}: has UVs but names no texture (no 'comment TextureFile' in the header); "
-                              "export OBJ+MTL or GLB")
+        raise ScanFormatError(f"{path}: has UVs but names no texture (no 'comment TextureFile' in the header) and has "
+                              "no vertex colours; add the texture's comment, or export OBJ+MTL or GLB")
     texture, resolved = resolve_texture(name, path, str(path), "comment TextureFile", beside="the PLY",
                                         named_in="the PLY header")
     vertices = np.asarray(mesh.vertices, np.float64)  # type: ignore[attr-defined]
