@@ -86,8 +86,9 @@ def face_mask_summary(scan: Scan, path: Path) -> str | None:
     try:
         face = read_png(path)
     except ImageReadError as exc:
-        return (f"warning: {exc}; the loader does not read it (the folder renders as is); rewrite it with "
-                f"`datagen scan landmarks {path.parent} --masks --force`")
+        return (f"warning: {exc}; the loader does not read it (the folder renders as is): delete {path} (optional); "
+                f"only for a scan without hand-made landmarks or skin mask, `datagen scan landmarks {path.parent} "
+                "--masks --force` writes it again (and rewrites landmarks68 and skin_mask.png)")
     face = face.max(axis=2) if face.ndim == 3 else face
     skin = cv2.resize(np.asarray(scan.skin_mask, np.float32), face.shape[::-1], interpolation=cv2.INTER_AREA)
     region = mask_coverage(scan, mask=face)

@@ -386,7 +386,9 @@ def test_cli_axes_and_check_report(user_obj, tmp_path, capsys):
     (tmp_path / "Head" / "face_mask.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")  # damaged optional file
     assert datagen_main(["-q", "scan", "check", str(tmp_path / "Head")]) == 0  # warned, not failed: the folder loads
     out = capsys.readouterr().out
-    assert "warning:" in out and "face_mask.png: not a readable" in out and "--masks --force" in out
+    assert "warning:" in out and "face_mask.png: not a readable" in out
+    assert f"delete {tmp_path / 'Head' / 'face_mask.png'}" in out  # the harmless fix; the rewrite only with its cost
+    assert "only for a scan without hand-made" in out and "rewrites landmarks68 and skin_mask.png" in out
     status, line = _run_cli(capsys, ["scan", "import", str(user_obj), str(user_obj), "--out", str(tmp_path / "y")])
     assert status == 2 and "same scan id 'Head'" in line and not (tmp_path / "y" / "Head").exists()
     with pytest.raises(ScanFormatError, match="perpendicular"):
