@@ -52,8 +52,9 @@ else the face: the geometric guess (longest axis up, the nose's end front) corre
 (the 24 axis-aligned turns rendered, the upright frontal face kept). Then the 68 landmarks are found from
 renders (as `datagen scan landmarks`) and written into scan.json with their confidence before the folder is
 published. A scan on which no face is found is refused in one line (exit 2) and nothing is written; one whose
-face is found but whose landmarks are not reliable (the views disagree: a geometry-only scan's shaded renders)
-is imported without landmarks68, said in its line with the fix (a textured export, or landmarks68 by hand);
+face is found but whose landmarks are not reliable (the views disagree: a geometry-only scan's shaded renders;
+the bound is --max-landmark-spread-mm) is imported without landmarks68 (and without the --masks, built from
+them), said in its line with the fix (a textured export, or landmarks68 by hand);
 --landmarks none skips both face-based steps (geometric guess, no landmarks68).
 Everything done is recorded in scan.json "source" (transform, units, files with sha256, conversions per
 map); `datagen scan check` shows it and the landmark confidence. Axes are +x -x +y -y +z -z.
@@ -89,9 +90,10 @@ class LandmarkStep:
     imports without them, with a note, and ``summary`` is ``{"unreliable": reason and fix}``.
     ``summary`` holds annotate's summary once it has run."""
 
-    def __init__(self, detector: Any, where: str, masks: bool, size_px: int = 256, renderer: str = "mitsuba"):
+    def __init__(self, detector: Any, where: str, masks: bool, size_px: int = 256, renderer: str = "mitsuba",
+                 max_spread_mm: float | None = None):
         self.detector, self.where, self.masks = detector, where, masks
-        self.size_px, self.renderer = size_px, renderer
+        self.size_px, self.renderer, self.max_spread_mm = size_px, renderer, max_spread_mm
         self.summary: dict[str, Any] | None = None
 
     def __call__(self, stage: Path) -> None:
@@ -100,7 +102,7 @@ class LandmarkStep:
 
         try:
             s = annotate(stage, masks=self.masks, size_px=self.size_px, renderer=self.renderer,
-                         detector=self.detector, where=self.where)
+                         detector=self.detector, where=self.where, max_spread_mm=self.max_spread_mm)
         except UnreliableLandmarksError as err:  # a face, mis-read: the scan imports without landmarks68
             log.info("%s: %s; imported without landmarks68 (%s)", err.where, err.what, err.fix)
             _note(stage, f"no landmarks68: {err.what} ({err.fix})")
@@ -165,13 +167,15 @@ def _import(args: argparse.Namespace) -> int:
             orient, finish = None, None
             if det is not None:
                 orient = face_orient(det, str(src), args.size, args.renderer)
-                finish = LandmarkStep(det, str(src), args.masks, args.size, args.renderer)
+                finish = LandmarkStep(det, str(src), args.masks, args.size, args.renderer,
+                                      args.max_landmark_spread_mm)
             folder = import_scan(src, args.out, opts, orient=orient, finish=finish)
             s = None if finish is None else finish.summary
             if s is None:
                 print(f"{folder}: imported, no landmarks (--landmarks none)")
             elif "unreliable" in s:
-                print(f"{folder}: imported, no landmarks68: {s['unreliable']}")
+                skipped = " and no masks (--masks needs the landmarks)" if args.masks else ""
+                print(f"{folder}: imported, no landmarks68{skipped}: {s['unreliable']}")
             else:
                 masks = f", masks {','.join(s['masks'])}" if s["masks"] else ""
                 how = (f"from the {s['preset']} topology preset" if s["preset"] else

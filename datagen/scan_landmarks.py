@@ -102,8 +102,17 @@ class NoFaceError(InputError):
 # 0.6-0.9 mm with inner errors <= 1.2 mm mean; the same heads geometry-only (grey) 2.3-2.9 mm at 5.6-11.8 mm
 # mean error. The spread is what the scan itself shows of the error: the views of a mis-read face disagree.
 RELIABLE_INNER_SPREAD_MM = 1.5
-UNRELIABLE_FIX = ("a geometry-only scan's shaded renders do not show the face well enough; export the scan with its "
-                  "texture or vertex colours, or write landmarks68 into scan.json")
+
+
+def unreliable_fix(geometry_only_scan: bool) -> str:
+    """The fix named with an :class:`UnreliableLandmarksError`, worded from what the scan is: a geometry-only
+    scan's shaded renders are the known cause; a textured (real) scan may simply not fit the bound, which was
+    calibrated on procedural heads (``--max-landmark-spread-mm`` raises it)."""
+    if geometry_only_scan:
+        return ("a geometry-only scan's shaded renders do not show the face well enough; export the scan with its "
+                "texture or vertex colours, or write landmarks68 into scan.json")
+    return ("the textured scan's views disagree on the face; write landmarks68 into scan.json, or, if the bound "
+            "(calibrated on procedural heads) does not fit this scan, raise --max-landmark-spread-mm")
 
 
 class UnreliableLandmarksError(NoFaceError):
@@ -130,6 +139,7 @@ class LandmarkOptions:
     refine: bool = True  # put the lips', eyes' and brows' points on their colour regions (datagen.landmark_refine)
     repose_deg: float = 5.0  # a head posed further off than this (datagen.head_pose) gets a second pass in its frame
     reliable_only: bool = True  # refuse landmarks that fail reliability_problem (False: return them; benches)
+    max_inner_spread_mm: float = RELIABLE_INNER_SPREAD_MM  # reliability_problem's bound (--max-landmark-spread-mm)
 
     def __post_init__(self) -> None:
         if not 64 <= int(self.size_px) <= 4096:
@@ -140,6 +150,8 @@ class LandmarkOptions:
             raise ValueError("fine_views and coarse_views must not be empty")
         if not float(self.repose_deg) >= 0.0:
             raise ValueError(f"repose_deg must be >= 0 (inf: never a second pass), got {self.repose_deg}")
+        if not float(self.max_inner_spread_mm) > 0.0:
+            raise ValueError(f"max_inner_spread_mm must be > 0, got {self.max_inner_spread_mm}")
         if not 1 <= int(self.min_views) <= len(self.fine_views):
             raise ValueError(f"min_views must be in [1, {len(self.fine_views)}], got {self.min_views}")
 
@@ -1092,24 +1104,24 @@ def find_landmarks(scan: Scan, options: LandmarkOptions | None = None, detector:
     return _reliable(dataclasses.replace(first, head_pose=pose), opt, scan, where)
 
 
-def reliability_problem(found: FoundLandmarks) -> str | None:
+def reliability_problem(found: FoundLandmarks, max_spread_mm: float = RELIABLE_INNER_SPREAD_MM) -> str | None:
     """Why ``found`` is not reliable enough to align images with, or None: the median cross-view spread of the
-    inner landmarks (17-67) above ``RELIABLE_INNER_SPREAD_MM`` (the views disagree: the face is mis-read, as on
-    the shaded renders of a geometry-only scan). A preset (spread 0) always passes."""
+    inner landmarks (17-67) above ``max_spread_mm`` (default ``RELIABLE_INNER_SPREAD_MM``; the views disagree: the
+    face is mis-read, as on the shaded renders of a geometry-only scan). A preset (spread 0) always passes."""
     spread = np.asarray(found.spread_mm, np.float64)[INNER]
     spread = spread[np.isfinite(spread)]
     median = float(np.median(spread)) if spread.size else math.inf
-    if median <= RELIABLE_INNER_SPREAD_MM:
+    if median <= float(max_spread_mm):
         return None
     return (f"landmarks not reliable: the views disagree by {median:.1f} mm (median cross-view spread of the inner "
-            f"landmarks 17-67; reliable up to {RELIABLE_INNER_SPREAD_MM:g} mm)")
+            f"landmarks 17-67; reliable up to {float(max_spread_mm):g} mm)")
 
 
 def _reliable(found: FoundLandmarks, opt: LandmarkOptions, scan: Scan, where: str | None) -> FoundLandmarks:
     """``found``, or :class:`UnreliableLandmarksError` when ``opt.reliable_only`` and it fails the rule."""
-    reason = reliability_problem(found) if opt.reliable_only else None
+    reason = reliability_problem(found, opt.max_inner_spread_mm) if opt.reliable_only else None
     if reason is not None:
-        raise UnreliableLandmarksError(_where(scan, where), reason, UNRELIABLE_FIX, found)
+        raise UnreliableLandmarksError(_where(scan, where), reason, unreliable_fix(geometry_only(scan)), found)
     return found
 
 

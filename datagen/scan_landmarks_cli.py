@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import logging
 import math
@@ -19,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from manifests.cli_types import int_range
+from manifests.cli_types import float_range, int_range
 
 log = logging.getLogger(__name__)
 
@@ -40,7 +41,7 @@ atomically with only `landmarks68`, `landmarks68_surface`, `landmarks68_confiden
 `landmarks68_spread_mm` (the cross-view spread, mm) changed (every other
 key kept; a topology preset gives vertex ids and drops `landmarks68_surface`). A scan on which no face is
 found, or whose landmarks are not reliable (the inner landmarks' median cross-view spread above 1.5 mm, as on
-a geometry-only scan's shaded renders), is refused with one line (exit 2), never annotated; with several folders the run stops at the first
+a geometry-only scan's shaded renders; --max-landmark-spread-mm sets the bound), is refused with one line (exit 2), never annotated; with several folders the run stops at the first
 refused one (those before it are annotated). --masks back-projects landmark-based image
 masks from the views into UV space: skin_mask.png (the skin-mask convention of datagen align) and
 face_mask.png (the face region), each only when absent unless --force. A mesh with a known topology
@@ -64,12 +65,13 @@ def _read_json(path: Path) -> dict[str, Any]:
 
 def annotate(folder: Path, *, masks: bool = False, force: bool = False, size_px: int = 256,
              renderer: str = "mitsuba", detector: Any = None, detector_name: str = "mediapipe",
-             detect: bool = False, where: str | None = None) -> dict[str, Any]:
+             detect: bool = False, where: str | None = None, max_spread_mm: float | None = None) -> dict[str, Any]:
     """Find the landmarks of the scan in ``folder``, write them into its scan.json (and the masks); returns a
     summary (preset name or None, mean / min confidence, median spread, views with a face, mask files written).
 
     A known topology (``datagen.scan_landmarks.PRESETS``) gives the landmarks directly unless ``detect``.
-    ``where`` names the scan in a refusal (default the folder; ``scan import`` names the source file)."""
+    ``where`` names the scan in a refusal (default the folder; ``scan import`` names the source file);
+    ``max_spread_mm`` is the reliability rule's bound (default ``RELIABLE_INNER_SPREAD_MM``)."""
     from datagen.scan_landmarks import LandmarkOptions, find_landmarks, from_preset, preset_landmarks, uv_masks
     from manifests import atomic_write
     from manifests.imageio import write_png
@@ -85,6 +87,8 @@ def annotate(folder: Path, *, masks: bool = False, force: bool = False, size_px:
 
     scan = load_scan(folder)
     opt = LandmarkOptions(size_px=size_px, renderer=renderer, detector=detector_name)
+    if max_spread_mm is not None:
+        opt = dataclasses.replace(opt, max_inner_spread_mm=float(max_spread_mm))
     preset = None if detect else preset_landmarks(scan, detect_layout(folder))
     if preset is not None:
         log.info("%s: topology preset %s (%s)", folder, preset[0].name, preset[0].citation)
@@ -161,6 +165,7 @@ def add_view_options(p: argparse.ArgumentParser, views: str) -> None:
     """``--size``, ``--renderer``, ``--detector``: how the face-finding views are rendered and read (``scan
     landmarks`` and ``scan import``); ``views`` names them in the help."""
     from datagen.landmarks import available_detectors
+    from datagen.scan_landmarks import RELIABLE_INNER_SPREAD_MM
     from renderers.registry import RENDERERS
 
     p.add_argument("--size", type=int_range(128, 2048), default=256, metavar="PX",
@@ -168,6 +173,10 @@ def add_view_options(p: argparse.ArgumentParser, views: str) -> None:
     p.add_argument("--renderer", choices=RENDERERS, default="mitsuba", help=f"renderer of the {views} (default mitsuba)")
     p.add_argument("--detector", choices=available_detectors(), default="mediapipe",
                    help="landmark detector (default mediapipe)")
+    p.add_argument("--max-landmark-spread-mm", type=float_range(0.0, lo_open=True), default=None, metavar="MM",
+                   help="refuse landmarks whose inner median cross-view spread exceeds this (default "
+                        f"{RELIABLE_INNER_SPREAD_MM:g}, calibrated on procedural heads; a real textured scan it "
+                        "does not fit may need more)")
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -176,7 +185,8 @@ def _run(args: argparse.Namespace) -> int:
     with open_detector(args.detector) as det:  # a preset scan does not use it
         for folder in tqdm(args.folders, desc="scan landmarks", unit="scan", disable=len(args.folders) < 2):
             s = annotate(folder, masks=args.masks, force=args.force, size_px=args.size, renderer=args.renderer,
-                         detector=det, detector_name=args.detector, detect=args.detect)
+                         detector=det, detector_name=args.detector, detect=args.detect,
+                         max_spread_mm=args.max_landmark_spread_mm)
             masks = f" masks={','.join(s['masks'])}" if s["masks"] else ""
             if s["preset"] is not None:
                 print(f"{folder}: landmarks68 written from the {s['preset']} topology preset{masks}")

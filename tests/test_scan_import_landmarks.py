@@ -289,3 +289,59 @@ def test_geometry_only_head_imports_without_landmarks_and_says_why(head, detecto
     err = _last_error(capsys)
     assert len(err) == 1 and err[0].startswith(f"ERROR {out / 'Range'}: landmarks not reliable"), err
     assert load_scan(out / "Range").landmarks68_vertex_ids is None  # nothing written
+
+
+def _spread_found(spread_mm: float, views_used: int = 3):
+    """A found-landmarks record whose every landmark has cross-view spread ``spread_mm`` from ``views_used`` views
+    (positions: vertices 0-67 of the scan; only the reliability rule reads the spread)."""
+    from datagen.scan_landmarks import FoundLandmarks
+
+    ids = np.arange(68, dtype=np.int64)
+    return FoundLandmarks(source_vertex_ids=ids, vertex_ids=ids, positions_m=np.zeros((68, 3)),
+                          combined_m=np.zeros((68, 3)), confidence=np.full(68, 0.5), spread_mm=np.full(68, spread_mm),
+                          views_used=np.full(68, views_used), views_with_face=5)
+
+
+def test_unreliable_fix_is_worded_from_the_scan_and_the_bound_can_be_raised(tmp_path, capsys, monkeypatch):
+    """The refusal blames a geometry-only scan's renders only for a geometry-only scan; a textured scan is told of
+    --max-landmark-spread-mm, which `scan import` and `scan landmarks` pass to the rule (here with the views'
+    landmarks replaced by a 2 mm spread, the rule itself run). With --masks, the import's line says no masks."""
+    import contextlib
+    import dataclasses
+
+    import datagen.scan_landmarks as sl
+    import datagen.scan_landmarks_cli as slc
+
+    textured = synth_head(1, texture_size_px=64, resolution=24)
+    grey = dataclasses.replace(textured, diffuse_albedo=np.full((16, 16, 3), 0.5, np.float32))
+    fixes = {}
+    for name, scan in (("textured", textured), ("grey", grey)):
+        with pytest.raises(sl.UnreliableLandmarksError) as refused:
+            sl._reliable(_spread_found(2.0), sl.LandmarkOptions(), scan, name)
+        fixes[name] = refused.value.fix
+    assert "geometry-only" in fixes["grey"] and "geometry-only" not in fixes["textured"]
+    assert "--max-landmark-spread-mm" in fixes["textured"]
+    bounds = []
+
+    def fake_find(scan, opt, detector=None, where=None):
+        bounds.append(opt.max_inner_spread_mm)
+        return sl._reliable(_spread_found(2.0), opt, scan, where)
+
+    monkeypatch.setattr(sl, "find_landmarks", fake_find)
+    monkeypatch.setattr(slc, "open_detector", lambda name: contextlib.nullcontext(object()))
+    src = write_user_obj(textured, tmp_path / "user" / "Head")
+    axes = ["--up", "+z", "--front", "-y"]
+    capsys.readouterr()
+    assert datagen_main(["-q", "scan", "import", str(src), "--out", str(tmp_path / "a"), *axes, "--masks"]) == 0
+    line = capsys.readouterr().out.strip()
+    assert "imported, no landmarks68 and no masks" in line and "--max-landmark-spread-mm" in line, line
+    assert not (tmp_path / "a" / "Head" / "skin_mask.png").exists()
+    assert datagen_main(["-q", "scan", "import", str(src), "--out", str(tmp_path / "b"), *axes,
+                         "--max-landmark-spread-mm", "2.5"]) == 0
+    assert "imported, landmarks68" in capsys.readouterr().out
+    assert load_scan(tmp_path / "b" / "Head").landmarks68_vertex_ids is not None
+    assert datagen_main(["-q", "scan", "landmarks", str(tmp_path / "a" / "Head"), "--max-landmark-spread-mm",
+                         "2.5"]) == 0
+    assert load_scan(tmp_path / "a" / "Head").landmarks68_vertex_ids is not None
+    assert datagen_main(["-q", "scan", "landmarks", str(tmp_path / "a" / "Head")]) == 2  # the default bound
+    assert bounds == [sl.RELIABLE_INNER_SPREAD_MM, 2.5, 2.5, sl.RELIABLE_INNER_SPREAD_MM]
