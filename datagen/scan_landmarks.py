@@ -74,7 +74,7 @@ from manifests.imageio import srgb_encode
 from renderers.camera import framed_camera, pixel_rays, project_points, view_direction
 from renderers.mesh import closest_surface_points
 from renderers.registry import get_backend
-from renderers.scan import Scan, SurfacePoints, nearest_corners
+from renderers.scan import RELIABLE_INNER_SPREAD_MM, Scan, SurfacePoints, inner_spread_problem, nearest_corners
 from renderers.scene import CameraSpec, EnvironmentSpec, RenderSpec, Scene
 
 log = logging.getLogger(__name__)
@@ -97,11 +97,8 @@ class NoFaceError(InputError):
     """The detector found no (plausible) face on the scan's renders; the scan is refused, never mis-aligned."""
 
 
-# A face whose inner landmarks' median cross-view spread exceeds this is refused (UnreliableLandmarksError).
-# Measured (procedural heads, seeds 0-9, 512² maps; docs/scan_format.md "Importing scans"): textured heads
-# 0.6-0.9 mm with inner errors <= 1.2 mm mean; the same heads geometry-only (grey) 2.3-2.9 mm at 5.6-11.8 mm
-# mean error. The spread is what the scan itself shows of the error: the views of a mis-read face disagree.
-RELIABLE_INNER_SPREAD_MM = 1.5
+# A face whose inner landmarks' median cross-view spread exceeds RELIABLE_INNER_SPREAD_MM is refused
+# (UnreliableLandmarksError); the bound and its figures live in renderers.scan, where `scan check` applies it too.
 
 
 def unreliable_fix(geometry_only_scan: bool) -> str:
@@ -1108,13 +1105,7 @@ def reliability_problem(found: FoundLandmarks, max_spread_mm: float = RELIABLE_I
     """Why ``found`` is not reliable enough to align images with, or None: the median cross-view spread of the
     inner landmarks (17-67) above ``max_spread_mm`` (default ``RELIABLE_INNER_SPREAD_MM``; the views disagree: the
     face is mis-read, as on the shaded renders of a geometry-only scan). A preset (spread 0) always passes."""
-    spread = np.asarray(found.spread_mm, np.float64)[INNER]
-    spread = spread[np.isfinite(spread)]
-    median = float(np.median(spread)) if spread.size else math.inf
-    if median <= float(max_spread_mm):
-        return None
-    return (f"landmarks not reliable: the views disagree by {median:.1f} mm (median cross-view spread of the inner "
-            f"landmarks 17-67; reliable up to {float(max_spread_mm):g} mm)")
+    return inner_spread_problem(found.spread_mm, max_spread_mm)
 
 
 def _reliable(found: FoundLandmarks, opt: LandmarkOptions, scan: Scan, where: str | None) -> FoundLandmarks:

@@ -366,6 +366,30 @@ def _parse_per_landmark(value: Any, json_path: Path, has_landmarks: bool, key: s
     return np.array([np.nan if c is None else c for c in value], dtype=np.float64)
 
 
+# The landmark search's reliability rule (datagen.scan_landmarks.reliability_problem; `scan check` applies it to
+# a stored landmarks68_spread_mm): landmarks whose inner ones' median cross-view spread exceeds this are refused.
+# Measured (procedural heads, seeds 0-9, 512² maps; docs/scan_format.md "Importing scans"): textured heads
+# 0.6-0.9 mm with inner errors <= 1.2 mm mean; the same heads geometry-only (grey) 2.3-2.9 mm at 5.6-11.8 mm
+# mean error. The spread is what the scan itself shows of the error: the views of a mis-read face disagree.
+RELIABLE_INNER_SPREAD_MM = 1.5
+INNER_LANDMARKS = np.arange(17, 68)  # iBUG 17-67: brows, nose, eyes, mouth (0-16: the jaw contour)
+
+
+def inner_spread_problem(spread_mm: np.ndarray, max_spread_mm: float = RELIABLE_INNER_SPREAD_MM,
+                         counted: np.ndarray | None = None) -> str | None:
+    """The reliability rule on a cross-view spread (68,) in mm, NaN where no view counted: why the landmarks are
+    not reliable, or None. The median over the inner landmarks (17-67) that have a spread (and ``counted``, a (68,)
+    bool, where given) must not exceed ``max_spread_mm``."""
+    spread = np.asarray(spread_mm, np.float64)
+    keep = np.isfinite(spread) if counted is None else np.isfinite(spread) & np.asarray(counted, bool)
+    inner = spread[INNER_LANDMARKS][keep[INNER_LANDMARKS]]
+    median = float(np.median(inner)) if inner.size else math.inf
+    if median <= float(max_spread_mm):
+        return None
+    return (f"landmarks not reliable: the views disagree by {median:.1f} mm (median cross-view spread of the inner "
+            f"landmarks 17-67; reliable up to {float(max_spread_mm):g} mm)")
+
+
 def spread_json(spread_mm: np.ndarray) -> list[float | None]:
     """``landmarks68_spread_mm`` as written: millimetres to 3 decimals, null for NaN (no view counted)."""
     return [None if not math.isfinite(float(c)) else round(float(c), 3) for c in np.asarray(spread_mm, np.float64)]

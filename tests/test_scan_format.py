@@ -344,3 +344,28 @@ def test_landmark_on_unused_vertex_is_rejected(tmp_path: Path) -> None:
     (tmp_path / "u" / "scan.json").write_text(json.dumps(meta))
     with pytest.raises(ScanFormatError, match="no face uses"):
         load_scan(tmp_path / "u")
+
+
+def test_scan_check_warns_on_stored_landmarks_that_fail_the_reliability_rule(tmp_path: Path, capsys) -> None:
+    """Scans annotated before the rule keep landmarks the search now refuses: `scan check` says so (a warning, the
+    folder still loads) when the stored inner spread's median exceeds the bound; the jaw's spread does not count."""
+    from datagen.cli import main as datagen_main
+    from renderers.scan import RELIABLE_INNER_SPREAD_MM, inner_spread_problem
+
+    pos, *_ = latlong_sphere()
+    lo, hi = 0.5 * RELIABLE_INNER_SPREAD_MM, 2.0 * RELIABLE_INNER_SPREAD_MM
+    lines = {}
+    for name, inner, jaw in (("bad", hi, lo), ("good", lo, hi)):
+        folder = tmp_path / name
+        make_folder(folder, landmarks=seam_landmarks(pos))
+        meta = json.loads((folder / "scan.json").read_text())
+        spread = [jaw] * 17 + [inner] * 51
+        spread[20] = None  # no view counted: left out of the median
+        meta["landmarks68_spread_mm"] = spread
+        (folder / "scan.json").write_text(json.dumps(meta))
+        assert (inner_spread_problem(load_scan(folder).landmarks68_spread_mm) is None) == (name == "good")
+        capsys.readouterr()
+        assert datagen_main(["-q", "scan", "check", str(folder)]) == 0
+        lines[name] = [ln for ln in capsys.readouterr().out.splitlines() if "warning:" in ln]
+    assert len(lines["bad"]) == 1 and f"disagree by {hi:.1f} mm" in lines["bad"][0]
+    assert "write landmarks68 by hand" in lines["bad"][0] and lines["good"] == []
