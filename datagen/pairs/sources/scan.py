@@ -51,6 +51,19 @@ def _env(library: str, hdri_id: str) -> tuple[str, np.ndarray, list[float]]:
     return str(entry.path), load_map(entry.path), [float(x) for x in entry.key_light_dir]
 
 
+def require_landmarks(scans: dict[str, str]) -> None:
+    """Refuse, before any work is planned, a listed scan (scan_id → folder) without ``landmarks68``: the pairs'
+    alignment and ground-truth landmarks are its landmarks projected. ``InputError`` names the scan.json and the
+    fix (the loads fill the per-process cache :func:`produce` reads)."""
+    from manifests.cli_types import InputError
+    from renderers.scan import JSON_NAME
+
+    for path in scans.values():
+        if _scan(path).landmarks68_m is None:
+            raise InputError(str(Path(path) / JSON_NAME), "has no landmarks68; the pairs' alignment needs them",
+                             f"run `datagen scan landmarks {path}`, or write landmarks68 into it by hand")
+
+
 def raw_camera(scan, resolution_px: int, pitch_deg: float, yaw_deg: float):
     """The raw render's camera: the head framed on the (pitch, yaw) view of the paper's grid."""
     from renderers.camera import framed_camera
@@ -95,7 +108,8 @@ def produce(item: WorkItem, context: dict, stage: Path) -> dict:
     scan_path = context["scans"][item.subject]
     scan = _scan(scan_path)
     if scan.landmarks68_m is None:
-        raise ValueError(f"scan {scan_path} has no landmarks68 in scan.json; alignment needs them")
+        raise ValueError(f"scan {scan_path} has no landmarks68 in scan.json (edited since the plan was made?); "
+                         f"run `datagen scan landmarks {scan_path}`")
     hdri_path, env, key_light_dir = _env(context["hdri_library"], item.hdri["hdri_id"])
     raw_px = int(context.get("raw_resolution") or item.resolution_px)
     camera = raw_camera(scan, raw_px, item.pitch_deg, item.yaw_deg)

@@ -84,9 +84,11 @@ def scan_subjects(scan_ids, per_scan: int, seed: int):
 
 def _cmd_scans(args: argparse.Namespace) -> int:
     from datagen.pairs.options import execute, library_licences, plan_config_from
+    from datagen.pairs.sources.scan import require_landmarks
     from renderers.scan import load_scan
 
     scans = find_scans(args.scans)
+    require_landmarks(scans)  # before any work: every pair's alignment needs them
     subjects = scan_subjects(sorted(scans), args.per_scan, args.seed)
     cfg = plan_config_from(args, "scan", renderer=args.renderer, spp=args.spp)
     context = {
