@@ -203,7 +203,7 @@ def main() -> None:
         refined = sl.refine_views(views, raw)
         print(f"seed {seed} (texture {texture}²):")
         for label, dets, nose in (("raw", raw, False), ("colour", refined, False), ("refined", refined, True)):
-            comb, spread, _ = sl.combine_views(scan, views, dets)
+            comb, spread, used = sl.combine_views(scan, views, dets)
             if nose:
                 comb = sl.refine_geometry(scan, comb)
             on_mesh = sl.snap_to_surface(scan, comb).interpolate(scan.vertices_m, scan.faces)
@@ -228,7 +228,8 @@ def main() -> None:
                     "y up, z forward): "
                     + "; ".join(f"{k} ({v[0]:+.2f}, {v[1]:+.2f}, {v[2]:+.2f})" for k, v in crop_points.items())
                 )
-        summary.append((seed, texture, e, crop_shift_px(head, on_mesh), spread))
+        problem = sl.reliability_problem(dataclasses.replace(plain, spread_mm=spread, views_used=used))
+        summary.append((seed, texture, e, crop_shift_px(head, on_mesh), spread, problem))
         floor = crop_shift_px(head, designed_vertices)
         print(
             f"  vertex ids alone: the designed landmarks' vertices vs the designed landmarks: FFHQ crop shift mean "
@@ -248,14 +249,14 @@ def main() -> None:
                 print(f"    {g}: " + " ".join(cells))
     det.close()
     print("summary, inner 17-67 as find_landmarks returns them (on the surface, against the designed points):")
-    for seed, texture, e, shift, spread in summary:
+    for seed, texture, e, shift, spread, problem in summary:
         worst = 17 + np.argsort(e[17:])[::-1][:3]
         print(
             f"  seed {seed} ({texture}²): mean {e[17:].mean():.2f} mm, max {e[17:].max():.2f} mm (worst "
             + ", ".join(f"{i}: {e[i]:.1f}" for i in worst)
             + f"); FFHQ crop 512² shift mean {shift.mean():.2f} px max {shift.max():.2f} px; inner cross-view spread "
             f"median {np.nanmedian(spread[17:]):.2f} mm (reliability rule: "
-            f"{'refused' if np.nanmedian(spread[17:]) > sl.RELIABLE_INNER_SPREAD_MM else 'accepted'})"
+            f"{'accepted' if problem is None else 'refused'})"
         )
 
 

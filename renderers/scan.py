@@ -368,9 +368,11 @@ def _parse_per_landmark(value: Any, json_path: Path, has_landmarks: bool, key: s
 
 # The landmark search's reliability rule (datagen.scan_landmarks.reliability_problem; `scan check` applies it to
 # a stored landmarks68_spread_mm): landmarks whose inner ones' median cross-view spread exceeds this are refused.
-# Measured (procedural heads, seeds 0-9, 512² maps; docs/scan_format.md "Importing scans"): textured heads
-# 0.6-0.9 mm with inner errors <= 1.2 mm mean; the same heads geometry-only (grey) 2.3-2.9 mm at 5.6-11.8 mm
-# mean error. The spread is what the scan itself shows of the error: the views of a mis-read face disagree.
+# Measured (find_landmarks defaults, procedural heads seeds 0-9, 512² maps; docs/scan_format.md "Reliability
+# rule"): inner spread median 0.68-1.13 mm on the textured heads (inner error 0.93-1.14 mm mean), 2.17-3.75 mm on
+# the same heads geometry-only (grey; 5.2-11.8 mm mean error): the bound is 1.3x above the textured maximum and
+# 1.4x below the geometry-only minimum. The spread is what the scan itself shows of the error: the views of a
+# mis-read face disagree.
 RELIABLE_INNER_SPREAD_MM = 1.5
 INNER_LANDMARKS = np.arange(17, 68)  # iBUG 17-67: brows, nose, eyes, mouth (0-16: the jaw contour)
 
