@@ -1104,8 +1104,13 @@ def find_landmarks(scan: Scan, options: LandmarkOptions | None = None, detector:
 def reliability_problem(found: FoundLandmarks, max_spread_mm: float = RELIABLE_INNER_SPREAD_MM) -> str | None:
     """Why ``found`` is not reliable enough to align images with, or None: the median cross-view spread of the
     inner landmarks (17-67) above ``max_spread_mm`` (default ``RELIABLE_INNER_SPREAD_MM``; the views disagree: the
-    face is mis-read, as on the shaded renders of a geometry-only scan). A preset (spread 0) always passes."""
-    return inner_spread_problem(found.spread_mm, max_spread_mm)
+    face is mis-read, as on the shaded renders of a geometry-only scan), over the landmarks with 2 or more views
+    used (``combine_views`` gives a landmark only one view hits spread 0), too few of them failing as well
+    (``renderers.scan.inner_spread_problem``). A preset (no views used, spread 0) always passes."""
+    used = np.asarray(found.views_used)
+    if not used.any():  # given by a topology preset, not found
+        return None
+    return inner_spread_problem(found.spread_mm, max_spread_mm, counted=used >= 2)
 
 
 def _reliable(found: FoundLandmarks, opt: LandmarkOptions, scan: Scan, where: str | None) -> FoundLandmarks:

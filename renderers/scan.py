@@ -375,17 +375,24 @@ def _parse_per_landmark(value: Any, json_path: Path, has_landmarks: bool, key: s
 # mis-read face disagree.
 RELIABLE_INNER_SPREAD_MM = 1.5
 INNER_LANDMARKS = np.arange(17, 68)  # iBUG 17-67: brows, nose, eyes, mouth (0-16: the jaw contour)
+# The rule's median needs this many inner landmarks with a spread (seen in 2+ views: one view's spread is 0)
+MIN_SPREAD_LANDMARKS = 26  # half of the 51 inner ones
 
 
 def inner_spread_problem(spread_mm: np.ndarray, max_spread_mm: float = RELIABLE_INNER_SPREAD_MM,
                          counted: np.ndarray | None = None) -> str | None:
     """The reliability rule on a cross-view spread (68,) in mm, NaN where no view counted: why the landmarks are
     not reliable, or None. The median over the inner landmarks (17-67) that have a spread (and ``counted``, a (68,)
-    bool, where given) must not exceed ``max_spread_mm``."""
+    bool, where given: the search passes its landmarks seen in 2 or more views, since a landmark only one view
+    hits has spread 0) must not exceed ``max_spread_mm``; fewer than ``MIN_SPREAD_LANDMARKS`` such landmarks
+    fail too (the views agree on too little of the face to tell)."""
     spread = np.asarray(spread_mm, np.float64)
     keep = np.isfinite(spread) if counted is None else np.isfinite(spread) & np.asarray(counted, bool)
     inner = spread[INNER_LANDMARKS][keep[INNER_LANDMARKS]]
-    median = float(np.median(inner)) if inner.size else math.inf
+    if inner.size < MIN_SPREAD_LANDMARKS:
+        return (f"landmarks not reliable: only {inner.size} of the {len(INNER_LANDMARKS)} inner landmarks 17-67 "
+                f"were seen in 2 or more views (the cross-view spread needs {MIN_SPREAD_LANDMARKS})")
+    median = float(np.median(inner))
     if median <= float(max_spread_mm):
         return None
     return (f"landmarks not reliable: the views disagree by {median:.1f} mm (median cross-view spread of the inner "

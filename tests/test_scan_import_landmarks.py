@@ -12,6 +12,7 @@ datagen.align computes from them (no pair is rendered: the crop depends only on 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -345,3 +346,27 @@ def test_unreliable_fix_is_worded_from_the_scan_and_the_bound_can_be_raised(tmp_
     assert load_scan(tmp_path / "a" / "Head").landmarks68_vertex_ids is not None
     assert datagen_main(["-q", "scan", "landmarks", str(tmp_path / "a" / "Head")]) == 2  # the default bound
     assert bounds == [sl.RELIABLE_INNER_SPREAD_MM, 2.5, 2.5, sl.RELIABLE_INNER_SPREAD_MM]
+
+
+def test_reliability_rule_counts_only_landmarks_seen_in_two_views():
+    """``combine_views`` gives a landmark that one view hits spread 0: such landmarks do not count towards the
+    inner median (they would pull it towards agreement that no two views showed), and too few counted fail."""
+    import datagen.scan_landmarks as sl
+
+    def found(single: int, spreads: list[float]):
+        f = _spread_found(0.0)
+        spread, used = f.spread_mm.copy(), f.views_used.copy()
+        inner = np.arange(17, 68)
+        used[inner[:single]], spread[inner[:single]] = 1, 0.0
+        spread[inner[single:]] = spreads
+        return dataclasses.replace(f, spread_mm=spread, views_used=used)
+
+    bound = sl.RELIABLE_INNER_SPREAD_MM
+    mixed = found(20, [0.5 * bound] * 10 + [1.5 * bound] * 21)  # all 51: median 0.5x bound; the 31 counted: 1.5x
+    assert np.median(mixed.spread_mm[17:]) <= bound
+    assert "disagree by" in sl.reliability_problem(mixed)
+    assert sl.reliability_problem(found(20, [0.5 * bound] * 31)) is None
+    few = sl.reliability_problem(found(26, [0.5 * bound] * 25))
+    assert few is not None and "only 25 of the 51" in few
+    preset = dataclasses.replace(_spread_found(0.0), views_used=np.zeros(68, np.int64))
+    assert sl.reliability_problem(preset) is None
