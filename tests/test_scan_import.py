@@ -232,6 +232,16 @@ def test_dense_vertex_colour_ply_keeps_the_surface_and_samples_the_map(tmp_path)
     assert hit.mean() > 0.99
     diff = np.abs(got[[i for i in ids if i is not None]].astype(int) - want[hit].astype(int))
     assert np.median(diff) <= 1 and np.percentile(diff, 95) <= 8  # seam vertices take one side's UV
+    # the new vertices: the map at the UV of the point of the original head they lie on (its triangle and
+    # barycentric weights found independently of the writer's subdivision)
+    new = np.setdiff1d(np.arange(len(back)), [i for i in ids if i is not None])[::5]  # every 5th: fast
+    assert 5 * len(new) > 10 * len(head.vertices_m)
+    fid, bary, _ = closest_surface_points(head.vertices_m, head.faces, back[new])
+    uv_new = np.einsum("nk,nkj->nj", bary, np.asarray(head.uvs)[np.asarray(head.faces)[fid]])
+    want_new = srgb_encode_8(sample_texture(head.diffuse_albedo, uv_new)).astype(int)
+    diff_new = np.abs(got[new].astype(int) - want_new)
+    assert np.median(diff_new) <= 1 and np.percentile(diff_new, 95) <= 8, (np.median(diff_new),
+                                                                         np.percentile(diff_new, 95))
 
 
 def test_vertex_colour_ply_is_unwrapped_and_baked(tmp_path):
