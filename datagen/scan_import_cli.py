@@ -13,6 +13,7 @@ import contextlib
 import json
 import logging
 import re
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -118,29 +119,28 @@ class LandmarkStep:
         self.summary = s
 
 
-def _note(stage: Path, note: str) -> None:
-    """Append ``note`` to the staged scan.json's ``source.notes`` (what `scan check` shows)."""
+def _edit_notes(stage: Path, edit: Callable[[list[str]], list[str]]) -> None:
+    """Rewrite the staged scan.json's ``source.notes`` (what `scan check` shows) as ``edit`` of them: read,
+    changed, written atomically (temp name, then rename)."""
     from manifests import atomic_write
     from renderers.scan import JSON_NAME
 
     path = stage / JSON_NAME
     data = json.loads(path.read_text(encoding="utf-8"))
-    data["source"]["notes"] = [*data["source"].get("notes", []), note]
+    data["source"]["notes"] = edit(list(data["source"].get("notes", [])))
     atomic_write(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
+
+
+def _note(stage: Path, note: str) -> None:
+    """Append ``note`` to the staged scan.json's ``source.notes``."""
+    _edit_notes(stage, lambda notes: [*notes, note])
 
 
 def _note_masks(stage: Path, written: list[str]) -> None:
     """Replace the importer's "no skin mask" note: the masks were back-projected from the landmark views."""
-    from manifests import atomic_write
-    from renderers.scan import JSON_NAME
-
-    path = stage / JSON_NAME
-    data = json.loads(path.read_text(encoding="utf-8"))
-    notes = [n for n in data["source"].get("notes", []) if not n.startswith("no skin mask in the source")]
-    notes.append(f"no masks in the source: {', '.join(written)} back-projected from the landmark views "
-                 "(datagen.scan_landmarks.uv_masks)")
-    data["source"]["notes"] = notes
-    atomic_write(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
+    masks = (f"no masks in the source: {', '.join(written)} back-projected from the landmark views "
+             "(datagen.scan_landmarks.uv_masks)")
+    _edit_notes(stage, lambda notes: [*(n for n in notes if not n.startswith("no skin mask in the source")), masks])
 
 
 def _import(args: argparse.Namespace) -> int:

@@ -337,6 +337,14 @@ def test_unreliable_fix_is_worded_from_the_scan_and_the_bound_can_be_raised(tmp_
     line = capsys.readouterr().out.strip()
     assert "imported, no landmarks68 and no masks" in line and "--max-landmark-spread-mm" in line, line
     assert not (tmp_path / "a" / "Head" / "skin_mask.png").exists()
+    from datagen.scan_import_cli import _note_masks
+
+    notes = load_scan(tmp_path / "a" / "Head").source["notes"]
+    no_mask = [n for n in notes if n.startswith("no skin mask in the source")]
+    assert notes[-1].startswith("no landmarks68: landmarks not reliable") and len(no_mask) == 1
+    _note_masks(tmp_path / "a" / "Head", ["skin_mask.png"])  # the other note edit: replaces "no skin mask"
+    after = load_scan(tmp_path / "a" / "Head").source["notes"]
+    assert after[:-1] == [n for n in notes if n not in no_mask] and "skin_mask.png" in after[-1]
     assert datagen_main(["-q", "scan", "import", str(src), "--out", str(tmp_path / "b"), *axes,
                          "--max-landmark-spread-mm", "2.5"]) == 0
     assert "imported, landmarks68" in capsys.readouterr().out
