@@ -13,6 +13,7 @@ import contextlib
 import json
 import logging
 import re
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -41,7 +42,8 @@ examples:
 Reads OBJ + MTL (map_Kd, map_Ks, map_Pr/Pr, norm/map_Bump/bump with -bm), glTF/GLB (baseColorTexture,
 normalTexture, metallicRoughnessTexture), PLY/OBJ with vertex colours and no UVs and PLY with face colours
 (unwrapped with xatlas, colours baked into a --bake-size texture), PLY with UVs and `comment TextureFile`
-(a textured mesh; UVs without a named texture are refused), and PLY/OBJ with geometry only (no maps).
+(a textured mesh; one texture page only), PLY with UVs and vertex colours but no texture named (the colours
+baked, UVs ignored), and PLY/OBJ with geometry only (no maps).
 Textures: JPEG, PNG (8/16-bit), TIFF (8/16/32-bit), EXR.
 Colour maps are sRGB-decoded (float maps kept linear); specular, roughness and normal maps are plain values;
 a normal map's green convention is detected (an integrability test), an object-space one refused unless
@@ -51,8 +53,9 @@ else the face: the geometric guess (longest axis up, the nose's end front) corre
 (the 24 axis-aligned turns rendered, the upright frontal face kept). Then the 68 landmarks are found from
 renders (as `datagen scan landmarks`) and written into scan.json with their confidence before the folder is
 published. A scan on which no face is found is refused in one line (exit 2) and nothing is written; one whose
-face is found but whose landmarks are not reliable (the views disagree: a geometry-only scan's shaded renders)
-is imported without landmarks68, said in its line with the fix (a textured export, or landmarks68 by hand);
+face is found but whose landmarks are not reliable (the views disagree: a geometry-only scan's shaded renders;
+the bound is --max-landmark-spread-mm) is imported without landmarks68 (and without the --masks, built from
+them), said in its line with the fix (a textured export, or landmarks68 by hand);
 --landmarks none skips both face-based steps (geometric guess, no landmarks68).
 Everything done is recorded in scan.json "source" (transform, units, files with sha256, conversions per
 map); `datagen scan check` shows it and the landmark confidence. Axes are +x -x +y -y +z -z.
@@ -88,9 +91,10 @@ class LandmarkStep:
     imports without them, with a note, and ``summary`` is ``{"unreliable": reason and fix}``.
     ``summary`` holds annotate's summary once it has run."""
 
-    def __init__(self, detector: Any, where: str, masks: bool, size_px: int = 256, renderer: str = "mitsuba"):
+    def __init__(self, detector: Any, where: str, masks: bool, size_px: int = 256, renderer: str = "mitsuba",
+                 max_spread_mm: float | None = None):
         self.detector, self.where, self.masks = detector, where, masks
-        self.size_px, self.renderer = size_px, renderer
+        self.size_px, self.renderer, self.max_spread_mm = size_px, renderer, max_spread_mm
         self.summary: dict[str, Any] | None = None
 
     def __call__(self, stage: Path) -> None:
@@ -99,7 +103,7 @@ class LandmarkStep:
 
         try:
             s = annotate(stage, masks=self.masks, size_px=self.size_px, renderer=self.renderer,
-                         detector=self.detector, where=self.where)
+                         detector=self.detector, where=self.where, max_spread_mm=self.max_spread_mm)
         except UnreliableLandmarksError as err:  # a face, mis-read: the scan imports without landmarks68
             log.info("%s: %s; imported without landmarks68 (%s)", err.where, err.what, err.fix)
             _note(stage, f"no landmarks68: {err.what} ({err.fix})")
@@ -115,29 +119,28 @@ class LandmarkStep:
         self.summary = s
 
 
-def _note(stage: Path, note: str) -> None:
-    """Append ``note`` to the staged scan.json's ``source.notes`` (what `scan check` shows)."""
+def _edit_notes(stage: Path, edit: Callable[[list[str]], list[str]]) -> None:
+    """Rewrite the staged scan.json's ``source.notes`` (what `scan check` shows) as ``edit`` of them: read,
+    changed, written atomically (temp name, then rename)."""
     from manifests import atomic_write
     from renderers.scan import JSON_NAME
 
     path = stage / JSON_NAME
     data = json.loads(path.read_text(encoding="utf-8"))
-    data["source"]["notes"] = [*data["source"].get("notes", []), note]
+    data["source"]["notes"] = edit(list(data["source"].get("notes", [])))
     atomic_write(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
+
+
+def _note(stage: Path, note: str) -> None:
+    """Append ``note`` to the staged scan.json's ``source.notes``."""
+    _edit_notes(stage, lambda notes: [*notes, note])
 
 
 def _note_masks(stage: Path, written: list[str]) -> None:
     """Replace the importer's "no skin mask" note: the masks were back-projected from the landmark views."""
-    from manifests import atomic_write
-    from renderers.scan import JSON_NAME
-
-    path = stage / JSON_NAME
-    data = json.loads(path.read_text(encoding="utf-8"))
-    notes = [n for n in data["source"].get("notes", []) if not n.startswith("no skin mask in the source")]
-    notes.append(f"no masks in the source: {', '.join(written)} back-projected from the landmark views "
-                 "(datagen.scan_landmarks.uv_masks)")
-    data["source"]["notes"] = notes
-    atomic_write(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
+    masks = (f"no masks in the source: {', '.join(written)} back-projected from the landmark views "
+             "(datagen.scan_landmarks.uv_masks)")
+    _edit_notes(stage, lambda notes: [*(n for n in notes if not n.startswith("no skin mask in the source")), masks])
 
 
 def _import(args: argparse.Namespace) -> int:
@@ -164,13 +167,15 @@ def _import(args: argparse.Namespace) -> int:
             orient, finish = None, None
             if det is not None:
                 orient = face_orient(det, str(src), args.size, args.renderer)
-                finish = LandmarkStep(det, str(src), args.masks, args.size, args.renderer)
+                finish = LandmarkStep(det, str(src), args.masks, args.size, args.renderer,
+                                      args.max_landmark_spread_mm)
             folder = import_scan(src, args.out, opts, orient=orient, finish=finish)
             s = None if finish is None else finish.summary
             if s is None:
                 print(f"{folder}: imported, no landmarks (--landmarks none)")
             elif "unreliable" in s:
-                print(f"{folder}: imported, no landmarks68: {s['unreliable']}")
+                skipped = " and no masks (--masks needs the landmarks)" if args.masks else ""
+                print(f"{folder}: imported, no landmarks68{skipped}: {s['unreliable']}")
             else:
                 masks = f", masks {','.join(s['masks'])}" if s["masks"] else ""
                 how = (f"from the {s['preset']} topology preset" if s["preset"] else

@@ -74,7 +74,7 @@ from manifests.imageio import srgb_encode
 from renderers.camera import framed_camera, pixel_rays, project_points, view_direction
 from renderers.mesh import closest_surface_points
 from renderers.registry import get_backend
-from renderers.scan import Scan, SurfacePoints, nearest_corners
+from renderers.scan import RELIABLE_INNER_SPREAD_MM, Scan, SurfacePoints, inner_spread_problem, nearest_corners
 from renderers.scene import CameraSpec, EnvironmentSpec, RenderSpec, Scene
 
 log = logging.getLogger(__name__)
@@ -97,13 +97,19 @@ class NoFaceError(InputError):
     """The detector found no (plausible) face on the scan's renders; the scan is refused, never mis-aligned."""
 
 
-# A face whose inner landmarks' median cross-view spread exceeds this is refused (UnreliableLandmarksError).
-# Measured (procedural heads, seeds 0-9, 512² maps; docs/scan_format.md "Importing scans"): textured heads
-# 0.6-0.9 mm with inner errors <= 1.2 mm mean; the same heads geometry-only (grey) 2.3-2.9 mm at 5.6-11.8 mm
-# mean error. The spread is what the scan itself shows of the error: the views of a mis-read face disagree.
-RELIABLE_INNER_SPREAD_MM = 1.5
-UNRELIABLE_FIX = ("a geometry-only scan's shaded renders do not show the face well enough; export the scan with its "
-                  "texture or vertex colours, or write landmarks68 into scan.json")
+# A face whose inner landmarks' median cross-view spread exceeds RELIABLE_INNER_SPREAD_MM is refused
+# (UnreliableLandmarksError); the bound and its figures live in renderers.scan, where `scan check` applies it too.
+
+
+def unreliable_fix(geometry_only_scan: bool) -> str:
+    """The fix named with an :class:`UnreliableLandmarksError`, worded from what the scan is: a geometry-only
+    scan's shaded renders are the known cause; a textured (real) scan may simply not fit the bound, which was
+    calibrated on procedural heads (``--max-landmark-spread-mm`` raises it)."""
+    if geometry_only_scan:
+        return ("a geometry-only scan's shaded renders do not show the face well enough; export the scan with its "
+                "texture or vertex colours, or write landmarks68 into scan.json")
+    return ("the textured scan's views disagree on the face; write landmarks68 into scan.json, or, if the bound "
+            "(calibrated on procedural heads) does not fit this scan, raise --max-landmark-spread-mm")
 
 
 class UnreliableLandmarksError(NoFaceError):
@@ -130,6 +136,7 @@ class LandmarkOptions:
     refine: bool = True  # put the lips', eyes' and brows' points on their colour regions (datagen.landmark_refine)
     repose_deg: float = 5.0  # a head posed further off than this (datagen.head_pose) gets a second pass in its frame
     reliable_only: bool = True  # refuse landmarks that fail reliability_problem (False: return them; benches)
+    max_inner_spread_mm: float = RELIABLE_INNER_SPREAD_MM  # reliability_problem's bound (--max-landmark-spread-mm)
 
     def __post_init__(self) -> None:
         if not 64 <= int(self.size_px) <= 4096:
@@ -140,6 +147,8 @@ class LandmarkOptions:
             raise ValueError("fine_views and coarse_views must not be empty")
         if not float(self.repose_deg) >= 0.0:
             raise ValueError(f"repose_deg must be >= 0 (inf: never a second pass), got {self.repose_deg}")
+        if not float(self.max_inner_spread_mm) > 0.0:
+            raise ValueError(f"max_inner_spread_mm must be > 0, got {self.max_inner_spread_mm}")
         if not 1 <= int(self.min_views) <= len(self.fine_views):
             raise ValueError(f"min_views must be in [1, {len(self.fine_views)}], got {self.min_views}")
 
@@ -1092,24 +1101,23 @@ def find_landmarks(scan: Scan, options: LandmarkOptions | None = None, detector:
     return _reliable(dataclasses.replace(first, head_pose=pose), opt, scan, where)
 
 
-def reliability_problem(found: FoundLandmarks) -> str | None:
+def reliability_problem(found: FoundLandmarks, max_spread_mm: float = RELIABLE_INNER_SPREAD_MM) -> str | None:
     """Why ``found`` is not reliable enough to align images with, or None: the median cross-view spread of the
-    inner landmarks (17-67) above ``RELIABLE_INNER_SPREAD_MM`` (the views disagree: the face is mis-read, as on
-    the shaded renders of a geometry-only scan). A preset (spread 0) always passes."""
-    spread = np.asarray(found.spread_mm, np.float64)[INNER]
-    spread = spread[np.isfinite(spread)]
-    median = float(np.median(spread)) if spread.size else math.inf
-    if median <= RELIABLE_INNER_SPREAD_MM:
+    inner landmarks (17-67) above ``max_spread_mm`` (default ``RELIABLE_INNER_SPREAD_MM``; the views disagree: the
+    face is mis-read, as on the shaded renders of a geometry-only scan), over the landmarks with 2 or more views
+    used (``combine_views`` gives a landmark only one view hits spread 0), too few of them failing as well
+    (``renderers.scan.inner_spread_problem``). A preset (no views used, spread 0) always passes."""
+    used = np.asarray(found.views_used)
+    if not used.any():  # given by a topology preset, not found
         return None
-    return (f"landmarks not reliable: the views disagree by {median:.1f} mm (median cross-view spread of the inner "
-            f"landmarks 17-67; reliable up to {RELIABLE_INNER_SPREAD_MM:g} mm)")
+    return inner_spread_problem(found.spread_mm, max_spread_mm, counted=used >= 2)
 
 
 def _reliable(found: FoundLandmarks, opt: LandmarkOptions, scan: Scan, where: str | None) -> FoundLandmarks:
     """``found``, or :class:`UnreliableLandmarksError` when ``opt.reliable_only`` and it fails the rule."""
-    reason = reliability_problem(found) if opt.reliable_only else None
+    reason = reliability_problem(found, opt.max_inner_spread_mm) if opt.reliable_only else None
     if reason is not None:
-        raise UnreliableLandmarksError(_where(scan, where), reason, UNRELIABLE_FIX, found)
+        raise UnreliableLandmarksError(_where(scan, where), reason, unreliable_fix(geometry_only(scan)), found)
     return found
 
 

@@ -232,6 +232,16 @@ def test_dense_vertex_colour_ply_keeps_the_surface_and_samples_the_map(tmp_path)
     assert hit.mean() > 0.99
     diff = np.abs(got[[i for i in ids if i is not None]].astype(int) - want[hit].astype(int))
     assert np.median(diff) <= 1 and np.percentile(diff, 95) <= 8  # seam vertices take one side's UV
+    # the new vertices: the map at the UV of the point of the original head they lie on (its triangle and
+    # barycentric weights found independently of the writer's subdivision)
+    new = np.setdiff1d(np.arange(len(back)), [i for i in ids if i is not None])[::5]  # every 5th: fast
+    assert 5 * len(new) > 10 * len(head.vertices_m)
+    fid, bary, _ = closest_surface_points(head.vertices_m, head.faces, back[new])
+    uv_new = np.einsum("nk,nkj->nj", bary, np.asarray(head.uvs)[np.asarray(head.faces)[fid]])
+    want_new = srgb_encode_8(sample_texture(head.diffuse_albedo, uv_new)).astype(int)
+    diff_new = np.abs(got[new].astype(int) - want_new)
+    assert np.median(diff_new) <= 1 and np.percentile(diff_new, 95) <= 8, (np.median(diff_new),
+                                                                         np.percentile(diff_new, 95))
 
 
 def test_vertex_colour_ply_is_unwrapped_and_baked(tmp_path):
@@ -386,7 +396,9 @@ def test_cli_axes_and_check_report(user_obj, tmp_path, capsys):
     (tmp_path / "Head" / "face_mask.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")  # damaged optional file
     assert datagen_main(["-q", "scan", "check", str(tmp_path / "Head")]) == 0  # warned, not failed: the folder loads
     out = capsys.readouterr().out
-    assert "warning:" in out and "face_mask.png: not a readable" in out and "--masks --force" in out
+    assert "warning:" in out and "face_mask.png: not a readable" in out
+    assert f"delete {tmp_path / 'Head' / 'face_mask.png'}" in out  # the harmless fix; the rewrite only with its cost
+    assert "only for a scan without hand-made" in out and "rewrites landmarks68 and skin_mask.png" in out
     status, line = _run_cli(capsys, ["scan", "import", str(user_obj), str(user_obj), "--out", str(tmp_path / "y")])
     assert status == 2 and "same scan id 'Head'" in line and not (tmp_path / "y" / "Head").exists()
     with pytest.raises(ScanFormatError, match="perpendicular"):
@@ -591,8 +603,9 @@ def test_uv_texture_ply_is_read_as_a_textured_mesh_or_refused(tiny, tmp_path):
     a, b = _face_key(scan), _face_key(tiny)  # the same faces, each coloured through its own UVs
     assert a.shape == b.shape and np.abs(a[:, :3] - b[:, :3]).max() <= 1.0
     assert np.percentile(np.abs(a[:, 3:] - b[:, 3:]), 95) < 0.02
-    for name, comment, words in (("none.ply", None, "names no texture"), ("gone.ply", "gone.png", "not next to it")):
-        with pytest.raises(ScanFormatError, match=words + ".*export OBJ\\+MTL or GLB"):
+    for name, comment, words in (("none.ply", None, "names no texture.*export OBJ\\+MTL or GLB"),
+                                 ("gone.ply", "gone.png", "'gone.png' not found.*fix the path in the PLY header")):
+        with pytest.raises(ScanFormatError, match=words):
             import_scan(write(name, comment), tmp_path / name, ImportOptions(up="+z", front="-y"))
     mesh = trimesh.Trimesh(user, np.asarray(tiny.faces), process=False,
                            visual=trimesh.visual.TextureVisuals(uv=uvs))
@@ -718,3 +731,73 @@ def test_bump_height_map_becomes_tangent_normals_of_the_analytic_gradient(tmp_pa
     text = " ".join(rec["conversions"])
     assert "bump (height) map converted" in text and "-bm 6" in text and "0.78125 mm" in text  # 200 mm / 256
     assert scan.material.normal_strength == 1.0  # -bm is spent on the heights
+
+
+def _uv_ply(tiny, path: Path, comments: tuple[str, ...] = (), texnumber: bool = False,
+            colours: np.ndarray | None = None) -> Path:
+    """An ASCII PLY of ``tiny`` in user form with per-vertex UVs, the given header comments, optionally a face
+    ``texnumber`` (all 0) and 8-bit vertex colours."""
+    from user_scans import world_to_user
+
+    user = world_to_user(np.asarray(tiny.vertices_m), "+z", "-y") * 1000.0
+    uvs = np.asarray(tiny.uvs)
+    lines = ["ply", "format ascii 1.0"] + [f"comment {c}" for c in comments]
+    lines += [f"element vertex {len(user)}", "property float x", "property float y", "property float z",
+              "property float texture_u", "property float texture_v"]
+    lines += ["property uchar red", "property uchar green", "property uchar blue"] if colours is not None else []
+    lines += [f"element face {len(tiny.faces)}", "property list uchar int vertex_indices"]
+    lines += ["property int texnumber"] if texnumber else []
+    lines += ["end_header"]
+    rgb = colours if colours is not None else np.zeros((len(user), 0), int)
+    lines += [" ".join([f"{x:.6f} {y:.6f} {z:.6f} {u:.7f} {v:.7f}", *map(str, c)])
+              for (x, y, z), (u, v), c in zip(user, uvs, rgb, strict=True)]
+    lines += [f"3 {a} {b} {c}" + (" 0" if texnumber else "") for a, b, c in np.asarray(tiny.faces)]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_uv_ply_with_texture_pages_is_refused_by_name(tiny, tmp_path):
+    """Metashape-style PLYs list one ``TextureFile`` per page and give each face a ``texnumber``: reading the first
+    page for every face would colour the others wrongly, silently, so either is refused naming what is there."""
+    for name in ("p0.png", "p1.png"):
+        cv2.imwrite(str(tmp_path / name), srgb_encode_8(tiny.diffuse_albedo)[..., ::-1])
+    opts = ImportOptions(up="+z", front="-y")
+    two = _uv_ply(tiny, tmp_path / "two.ply", ("TextureFile p0.png", "TextureFile p1.png"))
+    with pytest.raises(ScanFormatError, match=r"2 textures \(p0.png, p1.png\).*export OBJ\+MTL or GLB"):
+        import_scan(two, tmp_path / "o2", opts)
+    paged = _uv_ply(tiny, tmp_path / "paged.ply", ("TextureFile p0.png",), texnumber=True)
+    with pytest.raises(ScanFormatError, match="texnumber"):
+        import_scan(paged, tmp_path / "o3", opts)
+    one = _uv_ply(tiny, tmp_path / "one.ply", ("TextureFile p0.png",))  # the same file with one page is read
+    assert load_scan(import_scan(one, tmp_path / "o1", opts)).source["format"] == "ply-texture"
+
+
+def test_uv_ply_texture_is_found_as_an_mtl_texture_is(tiny, tmp_path):
+    """The header's name is resolved like an MTL's: a Windows absolute path that is not here falls back to the file
+    of that name beside the PLY (noted); a name differing only in letter case is refused naming the other."""
+    cv2.imwrite(str(tmp_path / "a.png"), srgb_encode_8(tiny.diffuse_albedo)[..., ::-1])
+    opts = ImportOptions(up="+z", front="-y")
+    win = _uv_ply(tiny, tmp_path / "win.ply", ("TextureFile C:\\scans\\a.png",))
+    scan = load_scan(import_scan(win, tmp_path / "o1", opts))
+    assert scan.source["format"] == "ply-texture" and "a.png" in {f["path"] for f in scan.source["files"]}
+    assert np.abs(scan.diffuse_albedo - tiny.diffuse_albedo).mean() < 0.006
+    assert any("beside the PLY" in n for n in scan.source["notes"])
+    case = _uv_ply(tiny, tmp_path / "case.ply", ("TextureFile A.PNG",))
+    with pytest.raises(ScanFormatError, match="'a.png' exists.*letter case.*in the PLY header"):
+        import_scan(case, tmp_path / "o2", opts)
+
+
+def test_uv_ply_with_vertex_colours_and_no_texture_bakes_the_colours(tiny, tmp_path):
+    """UVs and vertex colours but no ``TextureFile``: the colours are the surface's, so they are baked (the UVs
+    ignored, noted), each vertex's colour read back from the bake at its new UV; without colours it is refused."""
+    rgb = srgb_encode_8(sample_texture(tiny.diffuse_albedo, tiny.uvs)).astype(int)  # smooth: the bake can hold it
+    src = _uv_ply(tiny, tmp_path / "coloured.ply", colours=rgb)
+    scan = load_scan(import_scan(src, tmp_path / "o", ImportOptions(up="+z", front="-y", bake_px=256)))
+    assert scan.source["format"] == "ply-vertex-colour"
+    assert any("UVs are ignored" in n for n in scan.source["notes"])
+    want = srgb_decode(rgb.astype(np.float32) / 255.0)
+    got = sample_texture(scan.diffuse_albedo, scan.uvs)
+    err = np.abs(got - want[scan.source_vertex_ids])
+    assert np.median(err) < 0.01 and np.percentile(err, 95) < 0.05
+    with pytest.raises(ScanFormatError, match="names no texture.*no vertex colours"):
+        import_scan(_uv_ply(tiny, tmp_path / "bare.ply"), tmp_path / "b", ImportOptions(up="+z", front="-y"))

@@ -4,8 +4,10 @@ diffuse map (vertex colours interpolated over each triangle, a face's colour ove
 mesh with neither UVs nor colours (``visual.kind is None``: a range scan, geometry only) is unwrapped the same way
 and gets no maps (the scan format's defaults: a uniform grey diffuse albedo), so its landmarks come from shaded
 renders of the geometry. A PLY with UVs (``texture_u``/``texture_v``, ``u``/``v`` or ``s``/``t``) is read as a
-textured mesh when its header names the texture (``comment TextureFile``) and the file is there; otherwise it is
-refused, naming the fix."""
+textured mesh when its header names the texture (``comment TextureFile``, found as an MTL's textures are:
+backslashes, an absolute path falling back to the name beside the PLY) and the file is there; with vertex colours
+and no texture named, the colours are baked as above (the UVs ignored, noted); otherwise it is refused, naming the
+fix."""
 
 from __future__ import annotations
 
@@ -15,6 +17,7 @@ import numpy as np
 
 from manifests.imageio import srgb_decode
 from renderers.exchange import ScanFormatError
+from renderers.exchange.mtl import resolve_texture
 from renderers.exchange.source import MapSource, MaterialSource, SourceMesh, file_texture
 from renderers.uv_raster import bake_vertex_attribute, fill_gutters, rasterize_uv
 
@@ -23,7 +26,8 @@ def read_vertex_colour_source(path: Path, bake_px: int) -> SourceMesh:
     """PLY (or OBJ without UVs) by what trimesh finds on it (``visual.kind``): vertex colours (interpolated over each
     triangle) or face colours (each over its triangle's texels), 8-bit sRGB decoded to linear, baked into a
     ``bake_px``² diffuse map on an xatlas layout; nothing (``None``: geometry only), unwrapped at ``bake_px`` with no
-    map; UVs (``texture``), read as a textured PLY (:func:`_textured_ply_source`) or refused."""
+    map; UVs (``texture``), read as a textured PLY (:func:`_textured_ply_source`), or without a texture named but
+    with vertex colours (trimesh keeps them in ``vertex_attributes['color']``) baked as vertex colours, else refused."""
     import trimesh
     import xatlas
 
@@ -34,13 +38,19 @@ def read_vertex_colour_source(path: Path, bake_px: int) -> SourceMesh:
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise ScanFormatError(f"{path}: holds no triangle mesh; export the head as a mesh")
     kind = getattr(mesh.visual, "kind", None)
+    notes = []
+    uv_colours = None
     if kind == "texture":
-        return _textured_ply_source(path, mesh)
+        uv_colours = getattr(mesh, "vertex_attributes", {}).get("color")
+        if _ply_texture_names(path) != ([], False) or uv_colours is None:
+            return _textured_ply_source(path, mesh)
+        kind = "vertex"  # UVs and vertex colours, no texture named: the colours are the surface's, baked as below
+        notes.append("UVs and vertex colours but no texture named (no 'comment TextureFile'): the UVs are ignored, "
+                     "the vertex colours baked on a new layout")
     positions = np.asarray(mesh.vertices, np.float64)
     faces = np.asarray(mesh.faces, np.int64)
-    notes = []
     if kind == "vertex":
-        colours = np.asarray(mesh.visual.vertex_colors)[:, :3]
+        colours = np.asarray(mesh.visual.vertex_colors if uv_colours is None else uv_colours)[:, :3]
         if len(colours) != len(positions):
             raise ScanFormatError(f"{path}: has {len(colours)} vertex colours for {len(positions)} vertices; "
                                   "re-export it with one colour per vertex")
@@ -90,27 +100,34 @@ def read_vertex_colour_source(path: Path, bake_px: int) -> SourceMesh:
                       files=(path,), notes=tuple(notes), baked=baked)
 
 
-def _ply_texture_name(path: Path) -> str | None:
-    """The file the PLY header names in ``comment TextureFile NAME`` (the convention of MeshLab and scanners)."""
+def _ply_texture_names(path: Path) -> tuple[list[str], bool]:
+    """The files the PLY header names in ``comment TextureFile NAME`` (the convention of MeshLab and scanners), in
+    header order, and whether it declares a ``texnumber`` property (a face's texture page, Metashape-style)."""
     with open(path, "rb") as fh:
         head = fh.read(1 << 16)
+    names, texnumber = [], False
     for raw in head.split(b"end_header", 1)[0].decode("latin-1").splitlines():
         words = raw.split(None, 2)
         if len(words) == 3 and words[0] == "comment" and words[1].lower() == "texturefile":
-            return words[2].strip()
-    return None
+            names.append(words[2].strip())
+        elif words and words[0] == "property" and words[-1].split()[-1].lower() == "texnumber":
+            texnumber = True
+    return names, texnumber
 
 
 def _textured_ply_source(path: Path, mesh: object) -> SourceMesh:
     """A PLY with per-vertex (or per-corner) UVs and the texture its header names: one material, diffuse map."""
-    name = _ply_texture_name(path)
+    names, texnumber = _ply_texture_names(path)
+    if len(names) > 1 or texnumber:
+        pages = f"{len(names)} textures ({', '.join(names)})" if len(names) > 1 else "a per-face texnumber"
+        raise ScanFormatError(f"{path}: its header names {pages}: texture pages per face are not read (every face "
+                              "would be sampled from the first); export OBJ+MTL or GLB, or bake to one texture")
+    name = names[0] if names else None
     if name is None:
-        raise ScanFormatError(f"{path}: has UVs but names no texture (no 'comment TextureFile' in the header); "
-                              "export OBJ+MTL or GLB")
-    texture = path.parent / name
-    if not texture.is_file():
-        raise ScanFormatError(f"{path}: names texture {name!r}, which is not next to it; put it there, or export "
-                              "OBJ+MTL or GLB")
+        raise ScanFormatError(f"{path}: has UVs but names no texture (no 'comment TextureFile' in the header) and has "
+                              "no vertex colours; add the texture's comment, or export OBJ+MTL or GLB")
+    texture, resolved = resolve_texture(name, path, str(path), "comment TextureFile", beside="the PLY",
+                                        named_in="the PLY header")
     vertices = np.asarray(mesh.vertices, np.float64)  # type: ignore[attr-defined]
     faces = np.asarray(mesh.faces, np.int64)  # type: ignore[attr-defined]
     uvs = np.asarray(mesh.visual.uv, np.float64)  # type: ignore[attr-defined]
@@ -120,4 +137,5 @@ def _textured_ply_source(path: Path, mesh: object) -> SourceMesh:
                       face_v=inverse.reshape(-1)[faces], face_vt=faces,
                       face_material=np.zeros(len(faces), np.int64),
                       materials=(MaterialSource(name=name, maps={"diffuse": diffuse}),), files=(path, texture),
-                      notes=(f"UVs and texture {name!r} (comment TextureFile) read as a textured mesh",))
+                      notes=(f"UVs and texture {name!r} (comment TextureFile) read as a textured mesh",
+                             *([resolved] if resolved else [])))
