@@ -63,7 +63,9 @@ def combine_bands(
     as a bounded ratio field: ``fine × clip(up(clip((low + ε) / (down(fine) + ε), 1/r, r)), 1/r, r)``, down = area
     average to n², up = bicubic to N² (both :class:`ResizeUpsampler`), r = ``max_ratio``, ε = ``floor`` (dark or
     empty texels: both zero give 1). The correction is taken where both maps are at n² and only that smooth field is
-    upsampled, so the result is never more than r times or less than 1/r times ``fine``: dividing ``fine`` by its
+    upsampled, so with g = 1 (below) the result is never more than r times or less than 1/r times ``fine``
+    (with g < 1 it blends towards up(``low``), which that bound does not cover); with n = N it is ``low`` wherever
+    ``low`` is within r of ``fine``, clipped to the bound elsewhere. Dividing ``fine`` by its
     own low band upsampled (the formulation before) blew up next to a bright-to-dark edge, where the bicubic
     undershoots to ≤ 0 (albedo 11–51 where the truth was 0.01–0.05). With ``low`` = down(``fine``) the ratio is 1
     and the result is ``fine``; a detail ``fine`` holds above n's Nyquist frequency is kept whole (times a smooth
