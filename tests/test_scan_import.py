@@ -733,10 +733,10 @@ def test_bump_height_map_becomes_tangent_normals_of_the_analytic_gradient(tmp_pa
     assert scan.material.normal_strength == 1.0  # -bm is spent on the heights
 
 
-def _uv_ply(tiny, path: Path, comments: tuple[str, ...] = (), texnumber: bool = False,
+def _uv_ply(tiny, path: Path, comments: tuple[str, ...] = (), texnumber: tuple[int, ...] = (),
             colours: np.ndarray | None = None) -> Path:
     """An ASCII PLY of ``tiny`` in user form with per-vertex UVs, the given header comments, optionally a face
-    ``texnumber`` (all 0) and 8-bit vertex colours."""
+    ``texnumber`` (the given pages, cycled over the faces) and 8-bit vertex colours."""
     from user_scans import world_to_user
 
     user = world_to_user(np.asarray(tiny.vertices_m), "+z", "-y") * 1000.0
@@ -751,7 +751,8 @@ def _uv_ply(tiny, path: Path, comments: tuple[str, ...] = (), texnumber: bool = 
     rgb = colours if colours is not None else np.zeros((len(user), 0), int)
     lines += [" ".join([f"{x:.6f} {y:.6f} {z:.6f} {u:.7f} {v:.7f}", *map(str, c)])
               for (x, y, z), (u, v), c in zip(user, uvs, rgb, strict=True)]
-    lines += [f"3 {a} {b} {c}" + (" 0" if texnumber else "") for a, b, c in np.asarray(tiny.faces)]
+    lines += [f"3 {a} {b} {c}" + (f" {texnumber[i % len(texnumber)]}" if texnumber else "")
+              for i, (a, b, c) in enumerate(np.asarray(tiny.faces))]
     path.write_text("\n".join(lines) + "\n")
     return path
 
@@ -765,9 +766,14 @@ def test_uv_ply_with_texture_pages_is_refused_by_name(tiny, tmp_path):
     two = _uv_ply(tiny, tmp_path / "two.ply", ("TextureFile p0.png", "TextureFile p1.png"))
     with pytest.raises(ScanFormatError, match=r"2 textures \(p0.png, p1.png\).*export OBJ\+MTL or GLB"):
         import_scan(two, tmp_path / "o2", opts)
-    paged = _uv_ply(tiny, tmp_path / "paged.ply", ("TextureFile p0.png",), texnumber=True)
-    with pytest.raises(ScanFormatError, match="texnumber"):
+    paged = _uv_ply(tiny, tmp_path / "paged.ply", ("TextureFile p0.png",), texnumber=(0, 1))
+    with pytest.raises(ScanFormatError, match=r"texnumber \(pages 0, 1 for 1 texture"):
         import_scan(paged, tmp_path / "o3", opts)
+    beyond = _uv_ply(tiny, tmp_path / "beyond.ply", ("TextureFile p0.png",), texnumber=(1,))
+    with pytest.raises(ScanFormatError, match=r"texnumber \(pages 1 for 1 texture"):
+        import_scan(beyond, tmp_path / "o4", opts)
+    zero = _uv_ply(tiny, tmp_path / "zero.ply", ("TextureFile p0.png",), texnumber=(0,))  # always written, all 0
+    assert load_scan(import_scan(zero, tmp_path / "o5", opts)).source["format"] == "ply-texture"
     one = _uv_ply(tiny, tmp_path / "one.ply", ("TextureFile p0.png",))  # the same file with one page is read
     assert load_scan(import_scan(one, tmp_path / "o1", opts)).source["format"] == "ply-texture"
 

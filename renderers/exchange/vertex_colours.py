@@ -115,11 +115,24 @@ def _ply_texture_names(path: Path) -> tuple[list[str], bool]:
     return names, texnumber
 
 
+def _texnumber_values(mesh: object) -> np.ndarray:
+    """The distinct face ``texnumber`` values trimesh kept from the PLY (its ``_ply_raw`` metadata); some exporters
+    always write the property, all 0, for a single texture."""
+    raw = getattr(mesh, "metadata", {}).get("_ply_raw", {}).get("face", {}).get("data", {})
+    try:
+        values = np.asarray(raw["texnumber"]).reshape(-1)
+    except (KeyError, TypeError, ValueError):
+        return np.array([-1], np.int64)  # declared but not read back: refused as before (it cannot be checked)
+    return np.unique(values.astype(np.int64))
+
+
 def _textured_ply_source(path: Path, mesh: object) -> SourceMesh:
     """A PLY with per-vertex (or per-corner) UVs and the texture its header names: one material, diffuse map."""
     names, texnumber = _ply_texture_names(path)
-    if len(names) > 1 or texnumber:
-        pages = f"{len(names)} textures ({', '.join(names)})" if len(names) > 1 else "a per-face texnumber"
+    pages_used = _texnumber_values(mesh) if texnumber else np.zeros(0, np.int64)
+    if len(names) > 1 or len(pages_used) > 1 or (len(pages_used) == 1 and pages_used[0] >= max(len(names), 1)):
+        pages = (f"{len(names)} textures ({', '.join(names)})" if len(names) > 1 else
+                 f"a per-face texnumber (pages {', '.join(map(str, pages_used))} for {len(names)} texture)")
         raise ScanFormatError(f"{path}: its header names {pages}: texture pages per face are not read (every face "
                               "would be sampled from the first); export OBJ+MTL or GLB, or bake to one texture")
     name = names[0] if names else None
