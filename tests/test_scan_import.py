@@ -736,7 +736,7 @@ def test_bump_height_map_becomes_tangent_normals_of_the_analytic_gradient(tmp_pa
 def _uv_ply(tiny, path: Path, comments: tuple[str, ...] = (), texnumber: tuple[int, ...] = (),
             colours: np.ndarray | None = None) -> Path:
     """An ASCII PLY of ``tiny`` in user form with per-vertex UVs, the given header comments, optionally a face
-    ``texnumber`` (the given pages, cycled over the faces) and 8-bit vertex colours."""
+    ``texnumber`` (the given pages, cycled over the faces) and vertex colours (8-bit, or float 0-1 if float)."""
     from user_scans import world_to_user
 
     user = world_to_user(np.asarray(tiny.vertices_m), "+z", "-y") * 1000.0
@@ -744,7 +744,8 @@ def _uv_ply(tiny, path: Path, comments: tuple[str, ...] = (), texnumber: tuple[i
     lines = ["ply", "format ascii 1.0"] + [f"comment {c}" for c in comments]
     lines += [f"element vertex {len(user)}", "property float x", "property float y", "property float z",
               "property float texture_u", "property float texture_v"]
-    lines += ["property uchar red", "property uchar green", "property uchar blue"] if colours is not None else []
+    kind = "float" if colours is not None and colours.dtype.kind == "f" else "uchar"  # float: 0-1
+    lines += [f"property {kind} {c}" for c in ("red", "green", "blue")] if colours is not None else []
     lines += [f"element face {len(tiny.faces)}", "property list uchar int vertex_indices"]
     lines += ["property int texnumber"] if texnumber else []
     lines += ["end_header"]
@@ -797,13 +798,14 @@ def test_uv_ply_with_vertex_colours_and_no_texture_bakes_the_colours(tiny, tmp_p
     """UVs and vertex colours but no ``TextureFile``: the colours are the surface's, so they are baked (the UVs
     ignored, noted), each vertex's colour read back from the bake at its new UV; without colours it is refused."""
     rgb = srgb_encode_8(sample_texture(tiny.diffuse_albedo, tiny.uvs)).astype(int)  # smooth: the bake can hold it
-    src = _uv_ply(tiny, tmp_path / "coloured.ply", colours=rgb)
-    scan = load_scan(import_scan(src, tmp_path / "o", ImportOptions(up="+z", front="-y", bake_px=256)))
-    assert scan.source["format"] == "ply-vertex-colour"
-    assert any("UVs are ignored" in n for n in scan.source["notes"])
     want = srgb_decode(rgb.astype(np.float32) / 255.0)
-    got = sample_texture(scan.diffuse_albedo, scan.uvs)
-    err = np.abs(got - want[scan.source_vertex_ids])
-    assert np.median(err) < 0.01 and np.percentile(err, 95) < 0.05
+    for name, stored in (("coloured.ply", rgb), ("float.ply", rgb / 255.0)):  # float colours (0-1) read alike
+        src = _uv_ply(tiny, tmp_path / name, colours=stored)
+        scan = load_scan(import_scan(src, tmp_path / name[:-4], ImportOptions(up="+z", front="-y", bake_px=256)))
+        assert scan.source["format"] == "ply-vertex-colour"
+        assert any("UVs are ignored" in n for n in scan.source["notes"])
+        got = sample_texture(scan.diffuse_albedo, scan.uvs)
+        err = np.abs(got - want[scan.source_vertex_ids])
+        assert np.median(err) < 0.01 and np.percentile(err, 95) < 0.05, name
     with pytest.raises(ScanFormatError, match="names no texture.*no vertex colours"):
         import_scan(_uv_ply(tiny, tmp_path / "bare.ply"), tmp_path / "b", ImportOptions(up="+z", front="-y"))

@@ -50,7 +50,10 @@ def read_vertex_colour_source(path: Path, bake_px: int) -> SourceMesh:
     positions = np.asarray(mesh.vertices, np.float64)
     faces = np.asarray(mesh.faces, np.int64)
     if kind == "vertex":
-        colours = np.asarray(mesh.visual.vertex_colors if uv_colours is None else uv_colours)[:, :3]
+        # trimesh keeps a UV PLY's colours as stored (uchar 0-255 or float 0-1): to_rgba makes them 8-bit, as
+        # visual.vertex_colors does for a PLY without UVs
+        raw = mesh.visual.vertex_colors if uv_colours is None else trimesh.visual.color.to_rgba(uv_colours)
+        colours = np.asarray(raw)[:, :3]
         if len(colours) != len(positions):
             raise ScanFormatError(f"{path}: has {len(colours)} vertex colours for {len(positions)} vertices; "
                                   "re-export it with one colour per vertex")
