@@ -119,9 +119,11 @@ def _check(args: argparse.Namespace) -> int:
         if scan.landmarks68_spread_mm is not None:
             print(f"  {spread_summary(scan.landmarks68_spread_mm)}")
             problem = inner_spread_problem(scan.landmarks68_spread_mm)
-            if problem is not None:  # written by a checkout before the rule: the search refuses such landmarks now
-                print(f"  warning: {problem}; stored before the search refused such landmarks: write landmarks68 "
-                      "by hand (or re-import a textured export); pairs aligned with these are off")
+            if problem is not None:  # an earlier checkout wrote them, or the search ran with a looser bound
+                print(f"  warning: {problem}; the stored spread exceeds the default bound (an earlier checkout, or "
+                      "--max-landmark-spread-mm): write landmarks68 by hand and delete landmarks68_spread_mm "
+                      "(and landmarks68_confidence, landmarks68_surface) from scan.json, or re-import a textured "
+                      "export; pairs aligned with these may be off")
         face_line = face_mask_summary(scan, Path(folder) / FACE_MASK_NAME)
         if face_line:
             print(f"  {face_line}")

@@ -347,8 +347,9 @@ def test_landmark_on_unused_vertex_is_rejected(tmp_path: Path) -> None:
 
 
 def test_scan_check_warns_on_stored_landmarks_that_fail_the_reliability_rule(tmp_path: Path, capsys) -> None:
-    """Scans annotated before the rule keep landmarks the search now refuses: `scan check` says so (a warning, the
-    folder still loads) when the stored inner spread's median exceeds the bound; the jaw's spread does not count."""
+    """Stored landmarks whose spread exceeds the default bound (an earlier checkout, or a looser
+    `--max-landmark-spread-mm`): `scan check` says so (a warning, the folder still loads) when the stored inner
+    spread's median exceeds the bound; the jaw's spread does not count."""
     from datagen.cli import main as datagen_main
     from renderers.scan import RELIABLE_INNER_SPREAD_MM, inner_spread_problem
 
@@ -368,4 +369,5 @@ def test_scan_check_warns_on_stored_landmarks_that_fail_the_reliability_rule(tmp
         assert datagen_main(["-q", "scan", "check", str(folder)]) == 0
         lines[name] = [ln for ln in capsys.readouterr().out.splitlines() if "warning:" in ln]
     assert len(lines["bad"]) == 1 and f"disagree by {hi:.1f} mm" in lines["bad"][0]
-    assert "write landmarks68 by hand" in lines["bad"][0] and lines["good"] == []
+    assert "write landmarks68 by hand and delete landmarks68_spread_mm" in lines["bad"][0] and lines["good"] == []
+    assert "exceeds the default bound" in lines["bad"][0] and "before the search refused" not in lines["bad"][0]
