@@ -74,13 +74,20 @@ from manifests.imageio import srgb_encode
 from renderers.camera import framed_camera, pixel_rays, project_points, view_direction
 from renderers.mesh import closest_surface_points
 from renderers.registry import get_backend
-from renderers.scan import RELIABLE_INNER_SPREAD_MM, Scan, SurfacePoints, inner_spread_problem, nearest_corners
+from renderers.scan import (
+    INNER_LANDMARKS,
+    RELIABLE_INNER_SPREAD_MM,
+    Scan,
+    SurfacePoints,
+    inner_spread_problem,
+    nearest_corners,
+)
 from renderers.scene import CameraSpec, EnvironmentSpec, RenderSpec, Scene
 
 log = logging.getLogger(__name__)
 
 JAW = np.arange(0, 17)
-INNER = np.arange(17, 68)
+INNER = INNER_LANDMARKS
 JAW_RIGHT = np.arange(0, 8)  # the subject's right (-x)
 JAW_LEFT = np.arange(9, 17)  # the subject's left (+x)
 MAD_K = 3.0
@@ -97,8 +104,14 @@ class NoFaceError(InputError):
     """The detector found no (plausible) face on the scan's renders; the scan is refused, never mis-aligned."""
 
 
-# A face whose inner landmarks' median cross-view spread exceeds RELIABLE_INNER_SPREAD_MM is refused
-# (UnreliableLandmarksError); the bound and its figures live in renderers.scan, where `scan check` applies it too.
+def stored_spread_mm(found: FoundLandmarks) -> np.ndarray:
+    """``found.spread_mm`` as ``landmarks68_spread_mm`` stores it: NaN where fewer than 2 views counted (one view's
+    spread is 0, and the reliability rule leaves such landmarks out), so ``scan check`` applies the same rule to the
+    stored spread; a preset's zeros (no views, ``views_with_face`` 0) are kept."""
+    spread = np.asarray(found.spread_mm, np.float64)
+    if found.views_with_face == 0:
+        return spread
+    return np.where(np.asarray(found.views_used) >= 2, spread, np.nan)
 
 
 def unreliable_fix(geometry_only_scan: bool) -> str:
@@ -151,6 +164,9 @@ class LandmarkOptions:
             raise ValueError(f"max_inner_spread_mm must be > 0, got {self.max_inner_spread_mm}")
         if not 1 <= int(self.min_views) <= len(self.fine_views):
             raise ValueError(f"min_views must be in [1, {len(self.fine_views)}], got {self.min_views}")
+        if self.reliable_only and int(self.min_views) < 2:  # one face view: the rule refuses what it admits
+            raise ValueError(f"min_views must be >= 2 with reliable_only (the reliability rule counts landmarks "
+                             f"seen in 2 or more views), got {self.min_views}; or set reliable_only=False")
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import json
 import logging
 import math
@@ -72,7 +71,14 @@ def annotate(folder: Path, *, masks: bool = False, force: bool = False, size_px:
     A known topology (``datagen.scan_landmarks.PRESETS``) gives the landmarks directly unless ``detect``.
     ``where`` names the scan in a refusal (default the folder; ``scan import`` names the source file);
     ``max_spread_mm`` is the reliability rule's bound (default ``RELIABLE_INNER_SPREAD_MM``)."""
-    from datagen.scan_landmarks import LandmarkOptions, find_landmarks, from_preset, preset_landmarks, uv_masks
+    from datagen.scan_landmarks import (
+        LandmarkOptions,
+        find_landmarks,
+        from_preset,
+        preset_landmarks,
+        stored_spread_mm,
+        uv_masks,
+    )
     from manifests import atomic_write
     from manifests.imageio import write_png
     from renderers.scan import (
@@ -86,9 +92,8 @@ def annotate(folder: Path, *, masks: bool = False, force: bool = False, size_px:
     )
 
     scan = load_scan(folder)
-    opt = LandmarkOptions(size_px=size_px, renderer=renderer, detector=detector_name)
-    if max_spread_mm is not None:
-        opt = dataclasses.replace(opt, max_inner_spread_mm=float(max_spread_mm))
+    opt = LandmarkOptions(size_px=size_px, renderer=renderer, detector=detector_name,
+                          **({} if max_spread_mm is None else {"max_inner_spread_mm": float(max_spread_mm)}))
     preset = None if detect else preset_landmarks(scan, detect_layout(folder))
     if preset is not None:
         log.info("%s: topology preset %s (%s)", folder, preset[0].name, preset[0].citation)
@@ -103,7 +108,7 @@ def annotate(folder: Path, *, masks: bool = False, force: bool = False, size_px:
     else:  # a preset gives vertices: a surface record of earlier landmarks would contradict them
         data.pop("landmarks68_surface", None)
     data["landmarks68_confidence"] = [round(float(c), 4) for c in found.confidence]
-    data["landmarks68_spread_mm"] = spread_json(found.spread_mm)  # what `scan check` reports beside the confidence
+    data["landmarks68_spread_mm"] = spread_json(stored_spread_mm(found))  # `scan check` reports it (and its rule)
     pose = head_pose_note(found)
     if pose is not None and isinstance(data.get("source"), dict):  # an import record: scan check shows its notes
         notes = [n for n in data["source"].get("notes", []) if not n.startswith(HEAD_POSE_NOTE)]

@@ -119,8 +119,8 @@ class Scan:
       with ``landmarks68_surface``, each is a corner of its landmark's triangle (writers take the nearest one)
     - ``landmarks68_surface`` (:class:`SurfacePoints` of 68) the landmarks on the triangles, or None
     - ``landmarks68_confidence`` (68,) float64 in [0, 1] (found landmarks, ``datagen scan landmarks``), or None
-    - ``landmarks68_spread_mm`` (68,) float64 >= 0, NaN where no view counted: the found landmarks' cross-view
-      spread (RMS distance of the inlier views' points to their mean, mm), or None
+    - ``landmarks68_spread_mm`` (68,) float64 >= 0, NaN where fewer than 2 views counted (a preset: zeros): the
+      found landmarks' cross-view spread (RMS distance of the inlier views' points to their mean, mm), or None
     - ``source_vertex_ids`` (V,) int64: for each (split) vertex, its index in the OBJ ``v`` list; None means
       the identity (the vertices *are* the ``v`` list). Seam duplicates share a source id.
     """
@@ -367,9 +367,9 @@ def _parse_per_landmark(value: Any, json_path: Path, has_landmarks: bool, key: s
 
 
 # The landmark search's reliability rule (datagen.scan_landmarks.reliability_problem; `scan check` applies it to
-# a stored landmarks68_spread_mm): landmarks whose inner ones' median cross-view spread exceeds this are refused.
-# Measured (find_landmarks defaults, procedural heads seeds 0-9, 512² maps; docs/scan_format.md "Reliability
-# rule"): inner spread median 0.68-1.13 mm on the textured heads (inner error 0.93-1.14 mm mean), 2.17-3.75 mm on
+# a stored landmarks68_spread_mm, null where fewer than 2 views counted, so the same count): landmarks whose inner ones' median cross-view spread exceeds this are refused.
+# Measured with the median over all landmarks, before the 2-view count (find_landmarks defaults, procedural heads
+# seeds 0-9, 512² maps; docs/scan_format.md "Reliability rule"; not re-run since): inner spread median 0.68-1.13 mm on the textured heads (inner error 0.93-1.14 mm mean), 2.17-3.75 mm on
 # the same heads geometry-only (grey; 5.2-11.8 mm mean error): the bound is 1.3x above the textured maximum and
 # 1.4x below the geometry-only minimum. The spread is what the scan itself shows of the error: the views of a
 # mis-read face disagree.
@@ -400,7 +400,7 @@ def inner_spread_problem(spread_mm: np.ndarray, max_spread_mm: float = RELIABLE_
 
 
 def spread_json(spread_mm: np.ndarray) -> list[float | None]:
-    """``landmarks68_spread_mm`` as written: millimetres to 3 decimals, null for NaN (no view counted)."""
+    """``landmarks68_spread_mm`` as written: millimetres to 3 decimals, null for NaN (fewer than 2 views counted)."""
     return [None if not math.isfinite(float(c)) else round(float(c), 3) for c in np.asarray(spread_mm, np.float64)]
 
 
@@ -477,7 +477,7 @@ def load_scan(folder: str | Path) -> Scan:
     confidence = _parse_per_landmark(meta.get("landmarks68_confidence"), json_path, has_ids,
                                      "landmarks68_confidence", "numbers in [0, 1]", lambda c: 0 <= c <= 1)
     spread = _parse_per_landmark(meta.get("landmarks68_spread_mm"), json_path, has_ids, "landmarks68_spread_mm",
-                                 "numbers >= 0 (null where no view counted)", lambda c: c >= 0, nullable=True)
+                                 "numbers >= 0 (null where fewer than 2 views counted)", lambda c: c >= 0, nullable=True)
     material = _parse_material(meta.get("material"), json_path)
 
     vertices, uvs, faces, src = split_seams(positions, obj.texcoords, obj.face_v, obj.face_vt)

@@ -106,7 +106,8 @@ def test_user_form_head_is_oriented_and_landmarked_by_its_face(head, imported, c
     spread = np.asarray(scan.landmarks68_spread_mm)
     seen = np.isfinite(spread)
     assert spread.shape == (68,) and seen[17:].all() and np.all(spread[seen] >= 0)
-    assert np.all(conf[seen] <= np.exp(-((spread[seen] - 1e-3) / 4.0) ** 2) + 1e-4) and np.all(conf[~seen] == 0)
+    # null where fewer than 2 of the 5 fine views counted: conf <= 1/5 there
+    assert np.all(conf[seen] <= np.exp(-((spread[seen] - 1e-3) / 4.0) ** 2) + 1e-4) and np.all(conf[~seen] <= 0.2 + 1e-4)
     assert f"landmark cross-view spread median {np.median(spread[seen]):.2f} mm" in out
     from renderers.uv_raster import rasterize_uv
 

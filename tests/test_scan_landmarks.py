@@ -255,7 +255,7 @@ def test_scan_json_confidence_is_validated_and_round_trips(tmp_path: Path):
 
 
 def test_scan_json_spread_is_validated_and_round_trips(tmp_path: Path):
-    """``landmarks68_spread_mm``: 68 numbers >= 0, null where no view counted (NaN in memory), written to 3
+    """``landmarks68_spread_mm``: 68 numbers >= 0, null where fewer than 2 views counted (NaN in memory), written to 3
     decimals; malformed lists are refused naming the key."""
     scan = synth_head(0, texture_size_px=32, resolution=32)
     spread = np.linspace(0.0, 6.8, 68)
@@ -467,3 +467,35 @@ def test_paper_layout_gets_the_release_preset(tmp_path: Path):
     assert np.allclose(back.landmarks68_m, scan.vertices_m[landmark_vertex_ids(scan)], atol=1e-6)
     assert back.landmarks68_surface is None  # a preset gives vertex ids only
     assert np.all(back.landmarks68_confidence == 1.0)
+
+
+def test_reliable_only_needs_two_views():
+    """The reliability rule counts landmarks seen in 2 or more views, so one face view admits only scans it refuses:
+    ``min_views`` 1 is refused with ``reliable_only`` and allowed without it."""
+    with pytest.raises(ValueError, match="min_views must be >= 2 with reliable_only"):
+        sl.LandmarkOptions(min_views=1)
+    assert sl.LandmarkOptions(min_views=1, reliable_only=False).min_views == 1
+
+
+def test_stored_spread_carries_the_two_view_rule():
+    """``landmarks68_spread_mm`` is written null where fewer than 2 views counted, so the rule on the stored spread
+    (what ``scan check`` has) agrees with the search's rule (which has the view counts); a preset keeps its zeros."""
+    from renderers.scan import inner_spread_problem
+
+    rng = np.random.default_rng(0)
+    spread = rng.uniform(0.5, 1.0, 68)
+    used = np.full(68, 3, np.int64)
+    used[17:47] = 1  # 30 inner landmarks seen once: spread 0 there, as the search leaves it
+    spread[used == 1] = 0.0
+    spread[47:] = 3.0  # the 21 counted inner landmarks disagree
+    zeros = np.zeros((68, 3))
+    found = sl.FoundLandmarks(source_vertex_ids=np.arange(68), vertex_ids=np.arange(68), positions_m=zeros,
+                              combined_m=zeros, confidence=np.ones(68), spread_mm=spread, views_used=used,
+                              views_with_face=5)
+    stored = sl.stored_spread_mm(found)
+    assert np.isnan(stored[used < 2]).all() and np.array_equal(stored[used >= 2], spread[used >= 2])
+    searched = inner_spread_problem(spread, counted=used >= 2)
+    assert searched is not None and inner_spread_problem(stored) == searched
+    assert inner_spread_problem(spread) is None  # the zeros of single views would have hidden it
+    preset = dataclasses.replace(found, spread_mm=np.zeros(68), views_used=np.zeros(68, np.int64), views_with_face=0)
+    assert np.array_equal(sl.stored_spread_mm(preset), np.zeros(68))
