@@ -47,7 +47,7 @@ Pipeline (:func:`find_landmarks`):
    :class:`UnreliableLandmarksError`), unless ``LandmarkOptions.reliable_only`` is False.
 
 Topology presets (:data:`PRESETS`, :func:`preset_landmarks`) replace detection for known meshes (ICT-FaceKit,
-the paper's release). Orientation (:func:`find_orientation`) tries the 24 axis-aligned rotations and keeps
+the paper's release, FLAME). Orientation (:func:`find_orientation`) tries the 24 axis-aligned rotations and keeps
 the one whose frontal view shows an upright, frontal face that also holds in 3D. UV masks (:func:`uv_masks`) back-project landmark-based image masks
 from the fine views into UV space, visibility-aware (a texel votes in a view only where it is the first
 surface along the camera ray and faces the camera), weighted by the cosine to the camera.
@@ -67,6 +67,7 @@ import numpy as np
 
 from datagen.face_masks import face_region_mask, skin_mask
 from datagen.head_pose import HeadPose, head_pose
+from datagen.landmark_presets_flame import FLAME_CITATION, FLAME_LANDMARKS68, flame_topology_problem
 from datagen.landmark_refine import refine_landmarks
 from datagen.landmarks import LandmarkDetector, get_detector
 from manifests.cli_types import InputError
@@ -895,7 +896,8 @@ class TopologyPreset:
     """68 iBUG landmark vertex ids of a known mesh topology (0-based OBJ ``v`` indices), and how to recognise it.
 
     A preset applies when the scan's layout is ``layout`` (None: any) and its OBJ has one of ``vertex_counts``
-    vertices (None: any count above the largest id); :func:`preset_landmarks` then checks that the landmarks
+    vertices (None: any count above the largest id) and ``topology_check(faces_v, n_v)`` (the OBJ-level triangles,
+    the ``v`` count) returns None (None: no check); :func:`preset_landmarks` then checks that the landmarks
     it gives form a plausible face in our frame before using them.
     """
 
@@ -904,6 +906,7 @@ class TopologyPreset:
     landmarks68: tuple[int, ...]
     vertex_counts: tuple[int, ...] | None = None
     layout: str | None = None
+    topology_check: Callable[[np.ndarray, int], str | None] | None = None
 
     def __post_init__(self) -> None:
         if len(self.landmarks68) != 68:
@@ -940,6 +943,10 @@ PRESETS: tuple[TopologyPreset, ...] = (
             5179, 5250, 5325, 5778, 5732, 5943, 5480, 5426,
         ),  # fmt: skip
         layout="paper",
+    ),
+    TopologyPreset(  # FLAME (5023 vertices, 9976 triangles): sources in datagen.landmark_presets_flame
+        name="flame", citation=FLAME_CITATION, landmarks68=FLAME_LANDMARKS68, vertex_counts=(5023,),
+        topology_check=flame_topology_problem,
     ),
 )
 
@@ -999,6 +1006,10 @@ def preset_landmarks(scan: Scan, layout: str | None = None) -> tuple[TopologyPre
         if preset.layout is not None and preset.layout != layout:
             continue
         if (preset.vertex_counts is not None and n not in preset.vertex_counts) or int(ids.max()) >= n:
+            continue
+        faces_v = np.asarray(scan.faces, np.int64) if src is None else src[np.asarray(scan.faces, np.int64)]
+        if preset.topology_check is not None and (why := preset.topology_check(faces_v, n)) is not None:
+            log.info("preset %s matches the vertex count but not the topology (%s)", preset.name, why)
             continue
         if src is None:
             split = ids

@@ -44,9 +44,9 @@ a geometry-only scan's shaded renders; --max-landmark-spread-mm sets the bound),
 refused one (those before it are annotated). --masks back-projects landmark-based image
 masks from the views into UV space: skin_mask.png (the skin-mask convention of datagen align) and
 face_mask.png (the face region), each only when absent unless --force. A mesh with a known topology
-(ICT-FaceKit's 26719/9409/6706 vertices, the paper's released final_hack_aligned.obj) gets its landmarks
-from the topology's published index list (confidence 1) when they form a plausible face; --detect
-detects anyway.
+(ICT-FaceKit's 26719/9409/6706 vertices, the paper's released final_hack_aligned.obj, FLAME's 5023
+vertices and landmark triangles) gets its landmarks from the topology's published index list (confidence 1)
+when they form a plausible face; --detect detects anyway.
 """
 
 
@@ -217,6 +217,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--masks", action="store_true", help="also write skin_mask.png and face_mask.png (UV space)")
     p.add_argument("--force", action="store_true", help="with --masks: replace existing mask files")
     p.add_argument("--detect", action="store_true",
-                   help="detect even when the mesh matches a known topology preset (ICT-FaceKit, the paper's release)")
+                   help="detect even when the mesh matches a known topology preset (ICT-FaceKit, the paper's release, FLAME)")
     add_view_options(p, "detection views")
     p.set_defaults(func=_run)

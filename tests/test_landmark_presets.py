@@ -1,0 +1,141 @@
+"""The FLAME topology preset (datagen.landmark_presets_flame, registered in datagen.scan_landmarks.PRESETS).
+
+FLAME's model files are licensed and stay out of the repository, so the meshes here are synthesised: 5023
+vertices and 9976 triangles of which only the 67 landmark triangles are FLAME's (the preset's fingerprint), the
+landmark vertices placed at a procedural head's designed landmarks (renderers.synth_scan, a plausible face), the
+other triangles random. Such a mesh must get exactly the sourced ids; the same vertices with the landmark
+triangles wired otherwise (5023 vertices, 9976 triangles, a plausible face at the ids) must not.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from datagen import landmark_presets_flame as flame
+from datagen import scan_landmarks as sl
+from renderers.mesh import area_weighted_normals
+from renderers.scan import Scan, load_scan, write_scan
+from renderers.synth_scan import synth_head
+
+IDS = np.asarray(flame.FLAME_LANDMARKS68, np.int64)
+TRIANGLES = np.asarray(flame.FLAME_LANDMARK_TRIANGLES, np.int64)
+
+
+@pytest.fixture(scope="module")
+def designed_m() -> np.ndarray:
+    """A plausible face: the designed 68 landmarks of a small procedural head (our frame, metres)."""
+    return np.asarray(synth_head(0, texture_size_px=16, resolution=32).landmarks68_m, np.float64)
+
+
+def _flame_like(designed_m: np.ndarray, seed: int = 0, rewire: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (5023, 3), triangles (9976, 3)): each landmark vertex at its designed point, its triangle's
+    other corners 1 mm around it, every other vertex inside the head, filler triangles (a strip, then random)
+    among those. ``rewire``: the landmark triangles' other corners shuffled between the triangles (same
+    vertices, counts and landmark positions; not FLAME's structure)."""
+    rng = np.random.default_rng(seed)
+    n = flame.FLAME_VERTEX_COUNT
+    v = designed_m.mean(axis=0) - np.array([0.0, 0.0, 0.05]) + rng.uniform(-0.03, 0.03, (n, 3))
+    for k, tri in enumerate(TRIANGLES):
+        v[tri] = designed_m[k] + rng.normal(0.0, 0.001, (3, 3))
+    v[IDS] = designed_m
+    tris = np.unique(np.sort(TRIANGLES, axis=1), axis=0)  # 67: landmarks 54 and 64 share a triangle
+    if rewire:
+        free = ~np.isin(tris, IDS)
+        tris[free] = rng.permutation(tris[free])
+    rest = rng.permutation(np.setdiff1d(np.arange(n), TRIANGLES))
+    strip = rest[np.arange(len(rest) - 2)[:, None] + np.arange(3)]  # uses every other vertex
+    m, k = flame.FLAME_TRIANGLE_COUNT - len(tris) - len(strip), len(rest)
+    step = rng.integers(1, k // 2, (m, 2))  # three distinct positions along ``rest`` per triangle
+    extra = rest[(rng.integers(0, k, m)[:, None] + np.concatenate([np.zeros((m, 1), np.int64), step.cumsum(1)], 1)) % k]
+    filler = np.concatenate([strip, extra])
+    return v, np.concatenate([tris, filler])
+
+
+def _scan(v: np.ndarray, f: np.ndarray, src: np.ndarray | None = None) -> Scan:
+    grey = np.full((8, 8, 3), 0.5, np.float32)
+    flat = np.zeros((8, 8, 3), np.float32)
+    flat[..., 2] = 1.0
+    return Scan(
+        scan_id="flame-like",
+        root=Path("."),
+        vertices_m=v,
+        faces=f,
+        uvs=np.full((len(v), 2), 0.5),
+        vertex_normals=area_weighted_normals(v, f),
+        diffuse_albedo=grey,
+        specular_albedo=grey,
+        normal_map=flat,
+        skin_mask=np.ones((8, 8), np.float32),
+        source_vertex_ids=src,
+    )
+
+
+def test_sourced_numbers_hang_together():
+    """Each landmark id is a corner of its sourced triangle, the ids are distinct vertices of FLAME's list, one
+    triangle index always names the same corners, and the registered preset carries these numbers."""
+    assert len(IDS) == len(flame.FLAME_LANDMARK_FACE_IDS) == len(TRIANGLES) == 68
+    assert np.all(np.any(TRIANGLES == IDS[:, None], axis=1))
+    assert len(set(IDS.tolist())) == 68 and 0 <= IDS.min() and IDS.max() < flame.FLAME_VERTEX_COUNT
+    assert max(flame.FLAME_LANDMARK_FACE_IDS) < flame.FLAME_TRIANGLE_COUNT
+    # one triangle index, one triangle: the face ids and the corner triples agree with each other
+    by_face: dict[int, tuple[int, int, int]] = {}
+    for fid, tri in zip(flame.FLAME_LANDMARK_FACE_IDS, flame.FLAME_LANDMARK_TRIANGLES, strict=True):
+        assert by_face.setdefault(fid, tri) == tri
+    preset = next(p for p in sl.PRESETS if p.name == "flame")
+    assert preset.landmarks68 == flame.FLAME_LANDMARKS68 and preset.vertex_counts == (flame.FLAME_VERTEX_COUNT,)
+
+
+def test_flame_topology_gets_exactly_the_sourced_ids(designed_m):
+    v, f = _flame_like(designed_m)
+    hit = sl.preset_landmarks(_scan(v, f))
+    assert hit is not None and hit[0].name == "flame"
+    assert hit[1].tolist() == list(flame.FLAME_LANDMARKS68)
+    found = sl.from_preset(_scan(v, f), hit[1])
+    assert np.allclose(found.positions_m, designed_m)  # the designed face, at the preset's ids
+    # exporters that re-sort triangles or rotate their corners keep the topology
+    rng = np.random.default_rng(1)
+    g = np.roll(f[rng.permutation(len(f))], 1, axis=1)
+    assert sl.preset_landmarks(_scan(v, g)) is not None
+    # split at UV seams (vertices re-ordered, 20 landmark vertices duplicated and used by some of their
+    # triangles; source ids back to the v list): the same answer
+    src = np.concatenate([np.arange(len(v)), IDS[:20]])[rng.permutation(len(v) + 20)]
+    first, last = np.empty(len(v), np.int64), np.empty(len(v), np.int64)
+    first[src[::-1]] = np.arange(len(src))[::-1]
+    last[src] = np.arange(len(src))
+    split = first[f]
+    seam = np.flatnonzero(np.isin(f, IDS[:20]).any(axis=1))[::2]
+    split[seam] = last[f[seam]]
+    assert not np.array_equal(split[seam], first[f[seam]])
+    hit = sl.preset_landmarks(_scan(v[src], split, src))
+    assert hit is not None and hit[1].tolist() == list(flame.FLAME_LANDMARKS68)
+
+
+def test_5023_vertices_with_another_structure_is_not_flame(designed_m):
+    v, f = _flame_like(designed_m, rewire=True)
+    assert flame.flame_topology_problem(f, len(v)) is not None
+    assert sl.plausible_face(v[IDS]) is None  # the ids alone would pass: the structure decides
+    assert sl.preset_landmarks(_scan(v, f)) is None
+    v, f = _flame_like(designed_m)
+    assert "triangles" in flame.flame_topology_problem(f[:-1], len(v))  # 9975 triangles
+    assert sl.preset_landmarks(_scan(v, f[:-1])) is None
+    # FLAME's structure but not a face toward +Z: refused by the plausibility check, detection takes over
+    assert sl.preset_landmarks(_scan(v * np.array([1.0, -1.0, -1.0]), f)) is None
+
+
+def test_flame_scan_folder_is_annotated_from_the_preset(designed_m, tmp_path: Path):
+    from datagen.scan_landmarks_cli import annotate
+
+    v, f = _flame_like(designed_m, seed=2)
+    folder = write_scan(_scan(v, f, np.arange(len(v))), tmp_path / "flame")  # source ids: keep the v order
+    summary = annotate(folder)  # no renders: the preset gives the landmarks
+    assert summary["preset"] == "flame"
+    data = json.loads((folder / "scan.json").read_text())
+    assert data["landmarks68"] == list(flame.FLAME_LANDMARKS68)
+    assert "landmarks68_surface" not in data
+    back = load_scan(folder)
+    assert np.allclose(back.landmarks68_m, designed_m, atol=1e-6) and np.all(back.landmarks68_confidence == 1.0)
+    assert back.landmarks68_vertex_ids.tolist() == list(flame.FLAME_LANDMARKS68)
