@@ -67,7 +67,12 @@ import numpy as np
 
 from datagen.face_masks import face_region_mask, skin_mask
 from datagen.head_pose import HeadPose, head_pose
-from datagen.landmark_presets_flame import FLAME_CITATION, FLAME_LANDMARKS68, flame_topology_problem
+from datagen.landmark_presets_flame import (
+    FLAME_CITATION,
+    FLAME_LANDMARKS68,
+    FLAME_VERTEX_COUNT,
+    flame_topology_problem,
+)
 from datagen.landmark_refine import refine_landmarks
 from datagen.landmarks import LandmarkDetector, get_detector
 from manifests.cli_types import InputError
@@ -945,7 +950,8 @@ PRESETS: tuple[TopologyPreset, ...] = (
         layout="paper",
     ),
     TopologyPreset(  # FLAME (5023 vertices, 9976 triangles): sources in datagen.landmark_presets_flame
-        name="flame", citation=FLAME_CITATION, landmarks68=FLAME_LANDMARKS68, vertex_counts=(5023,),
+        name="flame", citation=FLAME_CITATION, landmarks68=FLAME_LANDMARKS68,
+        vertex_counts=(FLAME_VERTEX_COUNT,),
         topology_check=flame_topology_problem,
     ),
 )
