@@ -65,6 +65,7 @@ PAPER_MM_THRESHOLD = 10.0  # paper layout: a bounding box larger than this (in f
 MAX_EXTENT_M = 10.0  # toolkit layout: a mesh larger than this is not in metres
 DEFAULT_MAP_SIZE_PX = 16  # size of constant default maps when no map at all gives a size
 NUM_LANDMARKS = 68
+UNKNOWN = "unknown"  # licence and source of a scan whose scan.json does not give them
 JSON_KEYS = frozenset({"id", "licence", "source", "landmarks68", "landmarks68_surface", "landmarks68_confidence",
                        "landmarks68_spread_mm", "material"})
 SURFACE_DECIMALS = 9  # landmarks68_surface weights are written rounded to this many decimals (byte-determinism)
@@ -196,7 +197,7 @@ def landmark_vertex_ids(scan: Scan) -> np.ndarray | None:
 def _parse_json(path: Path | None, folder: Path) -> dict[str, Any]:
     if path is None or not path.is_file():
         log.info("%s: no %s; id = folder name, licence and source unknown", folder, JSON_NAME)
-        return {"id": folder.name}
+        return {"id": folder.name, "licence": UNKNOWN}
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -214,6 +215,7 @@ def _parse_json(path: Path | None, folder: Path) -> dict[str, Any]:
     if "source" in data:
         check_source(data["source"], str(path))
     data.setdefault("id", folder.name)
+    data.setdefault("licence", UNKNOWN)
     return data
 
 
@@ -280,10 +282,10 @@ def _material_keys() -> list[str]:
     return [f.name for f in dataclasses.fields(MaterialParams)]
 
 
-def _parse_landmarks(value: Any, json_path: Path, mesh_path: Path, n_v: int, used: np.ndarray) -> np.ndarray | None:
-    if value is None:
-        return None
-    if (
+def _check_landmark_list(value: Any, json_path: Path) -> None:
+    """``landmarks68`` as scan.json may hold it (None or 68 integers); the mesh-dependent checks are
+    :func:`_parse_landmarks`'."""
+    if value is not None and (
         not isinstance(value, list)
         or len(value) != NUM_LANDMARKS
         or not all(isinstance(i, int) and not isinstance(i, bool) for i in value)
@@ -291,6 +293,12 @@ def _parse_landmarks(value: Any, json_path: Path, mesh_path: Path, n_v: int, use
         raise ScanFormatError(
             f"{json_path}: 'landmarks68' must be a list of {NUM_LANDMARKS} integer vertex indices (0-based, iBUG order)"
         )
+
+
+def _parse_landmarks(value: Any, json_path: Path, mesh_path: Path, n_v: int, used: np.ndarray) -> np.ndarray | None:
+    _check_landmark_list(value, json_path)
+    if value is None:
+        return None
     ids = np.array(value, dtype=np.int64)
     bad = np.flatnonzero((ids < 0) | (ids >= n_v))
     if bad.size:
@@ -422,6 +430,19 @@ def detect_layout(folder: str | Path) -> str:
     raise ScanFormatError(f"{f / MESH_NAME}: missing; a scan folder needs {MESH_NAME} (or the paper's {PAPER_MESH})")
 
 
+def read_scan_json(folder: str | Path) -> dict[str, Any]:
+    """The scan folder's scan.json as :func:`load_scan` reads it (``{"id": folder name}`` when there is none;
+    unknown keys, ``id``/``licence``/``source`` and the shape of ``landmarks68`` checked), without reading the
+    mesh or the maps: for start-up checks over many scans (``licence``, whether ``landmarks68`` is there).
+    Whether the landmark indices fit the mesh is checked by :func:`load_scan` only."""
+    root = Path(folder).resolve()
+    detect_layout(root)
+    json_path = root / JSON_NAME
+    meta = _parse_json(json_path if json_path.is_file() else None, root)
+    _check_landmark_list(meta.get("landmarks68"), json_path)
+    return meta
+
+
 def load_scan(folder: str | Path) -> Scan:
     """Load a scan folder in the toolkit's format (or the paper's public layout, detected automatically).
 
@@ -445,7 +466,7 @@ def load_scan(folder: str | Path) -> Scan:
         diffuse_path, specular_path = opt(PAPER_DIFFUSE), opt(PAPER_SPECULAR)
         normal_path, mask_path = opt(PAPER_NORMAL), opt(PAPER_MASK)
     json_path = root / JSON_NAME
-    meta = _parse_json(json_path if json_path.is_file() else None, root)
+    meta = read_scan_json(root)
 
     obj = read_obj(mesh_path)
     positions = obj.positions
@@ -504,8 +525,8 @@ def load_scan(folder: str | Path) -> Scan:
         landmarks68_vertex_ids=landmark_ids,
         landmarks68_surface=surface,
         material=material,
-        licence=str(meta.get("licence", "unknown")),
-        source=meta.get("source", "unknown"),
+        licence=str(meta["licence"]),
+        source=meta.get("source", UNKNOWN),
         source_vertex_ids=src,
         landmarks68_confidence=confidence,
         landmarks68_spread_mm=spread,

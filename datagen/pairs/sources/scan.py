@@ -19,6 +19,7 @@ from __future__ import annotations
 import functools
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -51,17 +52,21 @@ def _env(library: str, hdri_id: str) -> tuple[str, np.ndarray, list[float]]:
     return str(entry.path), load_map(entry.path), [float(x) for x in entry.key_light_dir]
 
 
-def require_landmarks(scans: dict[str, str]) -> None:
+def require_landmarks(scans: dict[str, str]) -> dict[str, dict[str, Any]]:
     """Refuse, before any work is planned, a listed scan (scan_id → folder) without ``landmarks68``: the pairs'
     alignment and ground-truth landmarks are its landmarks projected. ``InputError`` names the scan.json and the
-    fix (the loads fill the per-process cache :func:`produce` reads)."""
+    fix. Reads only each scan.json (:func:`renderers.scan.read_scan_json`, no mesh or maps: a run over many scans
+    starts without loading them) and returns them, scan_id → fields, for the other start-up lines (licences)."""
     from manifests.cli_types import InputError
-    from renderers.scan import JSON_NAME
+    from renderers.scan import JSON_NAME, read_scan_json
 
-    for path in scans.values():
-        if _scan(path).landmarks68_m is None:
+    metas = {}
+    for sid, path in scans.items():
+        metas[sid] = meta = read_scan_json(path)
+        if meta.get("landmarks68") is None:
             raise InputError(str(Path(path) / JSON_NAME), "has no landmarks68; the pairs' alignment needs them",
                              f"run `datagen scan landmarks {path}`, or write landmarks68 into it by hand")
+    return metas
 
 
 def raw_camera(scan, resolution_px: int, pitch_deg: float, yaw_deg: float):

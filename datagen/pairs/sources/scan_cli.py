@@ -84,10 +84,10 @@ def scan_subjects(scan_ids, per_scan: int, seed: int):
 
 def _cmd_scans(args: argparse.Namespace) -> int:
     from datagen.pairs.options import execute, library_licences, plan_config_from
-    from datagen.pairs.sources.scan import _scan, require_landmarks
+    from datagen.pairs.sources.scan import require_landmarks
 
     scans = find_scans(args.scans)
-    require_landmarks(scans)  # before any work: every pair's alignment needs them
+    metas = require_landmarks(scans)  # before any work: every pair's alignment needs them (scan.json only)
     subjects = scan_subjects(sorted(scans), args.per_scan, args.seed)
     cfg = plan_config_from(args, "scan", renderer=args.renderer, spp=args.spp)
     context = {
@@ -99,7 +99,6 @@ def _cmd_scans(args: argparse.Namespace) -> int:
     }
     if args.denoise != "none":  # absent = none: runs without it keep their digest (resume) unchanged
         context["denoise"] = args.denoise
-    # _scan: the loads require_landmarks made (cached), not a second load_scan of each folder
-    licences = library_licences(args.hdri) + sorted({f"scan {k}: {_scan(v).licence}" for k, v in scans.items()})
+    licences = library_licences(args.hdri) + sorted({f"scan {k}: {m['licence']}" for k, m in metas.items()})
     per_item = (args.resolution / 512) ** 2 * args.spp / 64 * (2.0 if args.renderer == "mitsuba" else 10.0)
     return execute(args, subjects, cfg, context, licences=licences, seconds_per_item=per_item)
