@@ -244,6 +244,30 @@ def test_dense_vertex_colour_ply_keeps_the_surface_and_samples_the_map(tmp_path)
                                                                          np.percentile(diff_new, 95))
 
 
+def test_features_only_ply_is_dense_at_the_features_and_unchanged_elsewhere(tmp_path):
+    """``write_user_ply(features_only=True)``: the median edge is at most the spacing in each feature box (brows and
+    eyes, nose, lips), the rest of the head keeps its own triangles, and the file is smaller than face_only's."""
+    import trimesh
+    from user_scans import face_box, feature_boxes, median_edge_m, world_to_user
+
+    head = synth_head(3, texture_size_px=64, resolution=48)
+    spacing = median_edge_m(head.vertices_m, head.faces, face_box(head)) * 1000.0 / 3.0  # two rounds of halving
+    feat = trimesh.load(write_user_ply(head, tmp_path / "F.ply", spacing_mm=spacing, features_only=True), process=False)
+    face = trimesh.load(write_user_ply(head, tmp_path / "A.ply", spacing_mm=spacing, face_only=True), process=False)
+    pos = np.asarray(feat.vertices, np.float64)
+    for box in feature_boxes(head):
+        user_box = np.sort(world_to_user(box, "+z", "-y") * 1000.0, axis=0)
+        assert median_edge_m(pos, feat.faces, user_box) <= spacing
+    back_z = float(np.asarray(head.landmarks68_m)[:, 2].min()) - 0.05  # well behind the face: not subdivided
+    back = np.array([[-1.0, -1.0, -1.0], [1.0, 1.0, back_z]])
+    user_back = np.sort(world_to_user(back, "+z", "-y") * 1000.0, axis=0)
+    want = median_edge_m(head.vertices_m, head.faces, back) * 1000.0
+    assert median_edge_m(pos, feat.faces, user_back) == pytest.approx(want, rel=1e-4)
+    assert len(head.faces) < len(feat.faces) < len(face.faces)
+    with pytest.raises(ValueError, match="not both"):
+        write_user_ply(head, tmp_path / "X.ply", spacing_mm=spacing, face_only=True, features_only=True)
+
+
 def test_vertex_colour_ply_is_unwrapped_and_baked(tmp_path):
     small = synth_head(3, texture_size_px=128, resolution=48)
     src = write_user_ply(small, tmp_path / "Head.ply")

@@ -174,22 +174,24 @@ def test_the_same_head_through_glb_meets_the_landmark_and_alignment_goals(head, 
     assert shifts.mean() <= CROP_MEAN_PX and shifts.max() <= CROP_MAX_PX
 
 
-# A vertex-colour PLY dense around the face (write_user_ply spacing_mm=1, face_only: the face's median edge
-# 0.73 mm, 188k triangles; uniform density would be 438k and 2.4x the import time). Measured (seed 0, --bake-size
-# 2048): inner mean 1.21 mm, max 3.51 mm; crop 0.71 / 1.09 px. The uniform 0.73 mm PLY gives 1.24 / 4.11 mm,
-# 0.47 / 0.83 px (docs/scan_format.md): the 1 px max holds there, on this file's xatlas layout it is 9 % over,
-# so the crop is asserted at 1.25 px max here (a wrong mouth or eye, as on the 3 mm PLY, is 3-5 px).
+# A vertex-colour PLY dense around the features (write_user_ply spacing_mm=1, features_only: the brows and eyes,
+# the nose and the lips each boxed and grown by 5 mm, median edge 0.73 mm there, 101k triangles; the rest of the head
+# at its own ~3 mm), imported with every default (--bake-size 1024). Measured (seed 0): inner mean 1.24 mm, max
+# 3.65 mm; crop 0.65 / 0.89 px. Dense over the whole face box + 20 mm with --bake-size 2048 (188k triangles, 3x
+# the CPU time, 1.6x the memory) gave 1.21 / 3.51 mm, 0.71 / 1.09 px; the uniform 0.73 mm PLY 1.24 / 4.11 mm,
+# 0.47 / 0.83 px (docs/scan_format.md). The crop max moves 0.9-1.3 px between xatlas layouts of the same density
+# (docs/scan_format.md), so it is asserted at 1.25 px max here (a wrong mouth or eye, as on the 3 mm PLY, is 3-5 px).
 PLY_CROP_MEAN_PX, PLY_CROP_MAX_PX = 0.8, 1.25
 
 
 @pytest.mark.mitsuba
 @pytest.mark.slow
 def test_dense_vertex_colour_ply_meets_the_landmark_goals(head, detector_ready, tmp_path, capsys):
-    """The issue's figures through a vertex-colour PLY of the same head at a scanner's density (colours at
-    vertices <= 1 mm apart, no UVs: unwrapped with xatlas and baked on import)."""
-    src = write_user_ply(head, tmp_path / "user" / "Head.ply", spacing_mm=1.0, face_only=True)
+    """The issue's figures through a vertex-colour PLY of the same head at a scanner's density where the inner
+    landmarks are (colours at vertices <= 1 mm apart, no UVs: unwrapped with xatlas and baked on import)."""
+    src = write_user_ply(head, tmp_path / "user" / "Head.ply", spacing_mm=1.0, features_only=True)
     assert datagen_main(["-q", "scan", "import", str(src), "--out", str(tmp_path / "imp"), "--up", "+z",
-                         "--front", "-y", "--bake-size", "2048"]) == 0
+                         "--front", "-y"]) == 0
     scan = load_scan(tmp_path / "imp" / "Head")
     assert scan.source["format"] == "ply-vertex-colour"
     e = np.linalg.norm(scan.landmarks68_m - head.landmarks68_m, axis=1) * 1000.0

@@ -196,12 +196,14 @@ def subdivided(positions: np.ndarray, uvs: np.ndarray, faces: np.ndarray, levels
                box: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``levels`` rounds of 1-to-4 midpoint subdivision of a mesh with one UV per vertex: the surface is unchanged
     (new vertices lie on the old triangles, their UVs interpolated alike), edges halve per round, winding kept.
-    With ``box`` ((2, 3) corners) only the triangles with a corner in it are split (T-junctions at its border:
-    the new vertex lies on the neighbour's edge, so the surface has no gap)."""
+    With ``box`` ((2, 3) corners, or (k, 2, 3): several boxes) only the triangles with a corner in one are split
+    (T-junctions at its border: the new vertex lies on the neighbour's edge, so the surface has no gap)."""
     pos, uv, f = np.asarray(positions, np.float64), np.asarray(uvs, np.float64), np.asarray(faces, np.int64)
+    boxes = None if box is None else np.asarray(box, np.float64).reshape(-1, 2, 3)
     for _ in range(int(levels)):
-        split = (np.ones(len(f), bool) if box is None else
-                 np.any(np.all((pos[f] >= box[0]) & (pos[f] <= box[1]), axis=2), axis=1))
+        split = np.ones(len(f), bool) if boxes is None else np.zeros(len(f), bool)
+        for lo, hi in [] if boxes is None else boxes:
+            split |= np.any(np.all((pos[f] >= lo) & (pos[f] <= hi), axis=2), axis=1)
         keep, g = f[~split], f[split]
         edges = np.sort(g[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
         uniq, inv = np.unique(edges, axis=0, return_inverse=True)
@@ -227,6 +229,10 @@ def median_edge_m(positions: np.ndarray, faces: np.ndarray, box: np.ndarray | No
 
 
 FACE_MARGIN_M = 0.02  # write_user_ply(face_only=True): the dense region reaches this far beyond the landmarks
+# write_user_ply(features_only=True): the dense regions, each the box of a group of landmarks (iBUG 0-based) grown
+# by FEATURE_MARGIN_M: brows and eyes, nose, lips (the 51 inner landmarks 17-67; the jaw contour stays coarse)
+FEATURE_GROUPS = (tuple(range(17, 27)) + tuple(range(36, 48)), tuple(range(27, 36)), tuple(range(48, 68)))
+FEATURE_MARGIN_M = 0.005
 
 
 def face_box(scan) -> np.ndarray:
@@ -235,8 +241,17 @@ def face_box(scan) -> np.ndarray:
     return np.stack([lm.min(axis=0), lm.max(axis=0)])
 
 
+def feature_boxes(scan) -> np.ndarray:
+    """(3, 2, 3) boxes around the scan's brows and eyes, nose and lips (:data:`FEATURE_GROUPS`), each grown by
+    :data:`FEATURE_MARGIN_M`."""
+    lm = np.asarray(scan.landmarks68_m, np.float64)
+    grow = np.array([[-1.0], [1.0]]) * FEATURE_MARGIN_M
+    return np.stack([np.stack([lm[list(g)].min(axis=0), lm[list(g)].max(axis=0)]) + grow for g in FEATURE_GROUPS])
+
+
 def write_user_ply(scan, path: str | Path, *, units_per_metre: float = 1000.0, up: str = "+z",
-                   front: str = "-y", spacing_mm: float | None = None, face_only: bool = False) -> Path:
+                   front: str = "-y", spacing_mm: float | None = None, face_only: bool = False,
+                   features_only: bool = False) -> Path:
     """Write ``scan`` as a binary little-endian PLY: 8-bit sRGB vertex colours, triangles; no UVs, no texture.
 
     Default: one vertex per OBJ ``v`` (welded), its colour the diffuse map's nearest texel at the vertex's UV (the
@@ -245,7 +260,11 @@ def write_user_ply(scan, path: str | Path, *, units_per_metre: float = 1000.0, u
     scanner's dense export is, and
     each vertex gets the map bilinearly sampled at its interpolated UV; vertices on UV seams are welded after.
     ``face_only`` subdivides only around the face (:func:`face_box` grown by ``FACE_MARGIN_M``; T-junctions at
-    its border), a smaller file for tests whose landmarks see only the face."""
+    its border), a smaller file for tests whose landmarks see only the face; ``features_only`` only around the
+    brows and eyes, the nose and the lips (:func:`feature_boxes`), smaller still, for tests of the inner
+    landmarks."""
+    if face_only and features_only:
+        raise ValueError("write_user_ply: face_only or features_only, not both")
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     h, w = scan.diffuse_albedo.shape[:2]
@@ -261,8 +280,12 @@ def write_user_ply(scan, path: str | Path, *, units_per_metre: float = 1000.0, u
         spacing_m = float(spacing_mm) / 1000.0
         edge = median_edge_m(scan.vertices_m, scan.faces, face_box(scan))
         levels = max(0, int(np.ceil(np.log2(edge / spacing_m)))) if edge > spacing_m else 0
-        grown = face_box(scan) + np.array([[-1.0], [1.0]]) * FACE_MARGIN_M
-        pos, uv, f = subdivided(scan.vertices_m, scan.uvs, scan.faces, levels, grown if face_only else None)
+        region = None
+        if face_only:
+            region = face_box(scan) + np.array([[-1.0], [1.0]]) * FACE_MARGIN_M
+        elif features_only:
+            region = feature_boxes(scan)
+        pos, uv, f = subdivided(scan.vertices_m, scan.uvs, scan.faces, levels, region)
         key = np.round(pos * 1e7).astype(np.int64)  # weld split (seam) vertices at the same place (0.1 um)
         _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
         positions, face_v, uv = pos[first], inverse.reshape(-1)[f], uv[first]
