@@ -128,12 +128,20 @@ def cmd_build(args) -> int:
 
 
 def cmd_package(args) -> int:
-    from nersemble_scan.release import package_release
+    from nersemble_scan.release import package_release, release_failures
 
     _folder(args.release, "RELEASE", "the release folder")
     _folder(args.nersemble, "--nersemble", "the NeRSemble root")
     package_release(args.release, args.nersemble)
     print(f"packaged {args.release}")
+    failed = release_failures(args.release)
+    for sid, why in failed.items():  # named on stderr (also with -q), as the build names them
+        print(f"nersemble-scan: scan {sid} failed: {why.splitlines()[0] if why else ''}", file=sys.stderr)
+    if failed and not args.allow_failures:
+        print(f"nersemble-scan: error: {len(failed)} participant(s) failed and are not in the release (the card lists "
+              "them); fix them and rerun the build, or pass --allow-failures to package without them",
+              file=sys.stderr)
+        return 1
     return 0
 
 
@@ -232,6 +240,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("package", help="write manifest, README card and checksums (after sharded builds)")
     p.add_argument("release")
     p.add_argument("--nersemble", help="NeRSemble root, for demographic columns from the metadata")
+    p.add_argument("--allow-failures", action="store_true",
+                   help="exit 0 although participants failed (unreadable downloads, failed conversions); they are "
+                   "still named on stderr and in the card (default: exit 1)")
     p.set_defaults(func=cmd_package)
 
     p = sub.add_parser("verify", help="check a release: manifest, checksums, every scan loads")

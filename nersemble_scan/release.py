@@ -1024,7 +1024,7 @@ def _scan_dirs(rel: Path) -> list[Path]:
 
 
 def _card(records: list[dict], meta_rows: dict[int, dict[str, str]], excluded: list[dict],
-          demographics: list[str]) -> str:
+          demographics: list[str], unconverted: dict[str, str] | None = None) -> str:
     flagged = [r for r in records if r.get("quality", {}).get("flagged")]
     lines = [
         "# NeRSemble-Scan release", "",
@@ -1069,6 +1069,10 @@ def _card(records: list[dict], meta_rows: dict[int, dict[str, str]], excluded: l
     if damaged:  # files there but unreadable: a failure to fix (re-download), not a choice
         lines.append(f"- of them **failed** (files present but unreadable; re-download, then rerun the build): {len(damaged)}")
         lines += [f"  - {int(r['pid']):03d}: {r['reason']}" for r in damaged]
+    if unconverted:  # selected, but the conversion failed (failures/<scan_id>.json): also to fix, then rebuild
+        lines.append(f"- selected but **failed** to convert (`{FAILURES_DIR}/<scan_id>.json`; fix, then rerun the "
+                     f"build): {len(unconverted)}")
+        lines += [f"  - {sid}: {why.splitlines()[0] if why else ''}" for sid, why in unconverted.items()]
     for col in demographics:
         vals = [meta_rows.get(r["subject"], {}).get(col) for r in records]
         vals = [v for v in vals if v]
@@ -1133,13 +1137,39 @@ def package_release(release: str | Path, nersemble: str | Path | None = None) ->
     excluded = []
     if (rel / SELECTION_NAME).is_file():
         excluded = [r for r in read_table(rel / SELECTION_NAME).to_pylist() if not r["selected"]]
-    atomic_write(rel / README_NAME, _card(records, meta, excluded, demographics))
+    failed = release_failures(rel)
+    damaged = {scan_id_for(r["pid"]) for r in excluded if r.get("failed")}
+    unconverted = {sid: why for sid, why in failed.items() if sid not in damaged}
+    atomic_write(rel / README_NAME, _card(records, meta, excluded, demographics, unconverted))
     lines = []
     for p in sorted(rel.rglob("*")):
         if p.is_file() and p.name != CHECKSUMS_NAME and not _ignored(p, rel):
             lines.append(f"{sha256_file(p)}  {p.relative_to(rel).as_posix()}")
     atomic_write(rel / CHECKSUMS_NAME, "\n".join(lines) + "\n")
     return rel
+
+
+def release_failures(release: str | Path) -> dict[str, str]:
+    """scan_id → why, for every participant of the release that failed and has no published scan: the damaged
+    downloads of ``selection.parquet`` (``failed``: files there but unreadable) and the conversions recorded in
+    ``failures/<scan_id>.json`` (by any shard) of subjects the selection still selects (one excluded since is
+    not counted). Sorted by scan_id; empty for a complete release."""
+    rel = Path(release)
+    published = {d.name for d in _scan_dirs(rel)}
+    out: dict[str, str] = {}
+    selected = None
+    if (rel / SELECTION_NAME).is_file():
+        rows = read_table(rel / SELECTION_NAME).to_pylist()
+        out.update({scan_id_for(r["pid"]): str(r["reason"]) for r in rows if r.get("failed")})
+        selected = {scan_id_for(r["pid"]) for r in rows if r.get("selected")}
+    for f in sorted((rel / FAILURES_DIR).glob("*.json")) if (rel / FAILURES_DIR).is_dir() else []:
+        if selected is not None and f.stem not in selected and f.stem not in out:
+            continue
+        try:
+            out.setdefault(f.stem, str(json.loads(f.read_text(encoding="utf-8"))["error"]))
+        except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError) as exc:
+            out.setdefault(f.stem, f"failed (its record {f} is unreadable: {exc})")
+    return {sid: why for sid, why in sorted(out.items()) if sid not in published}
 
 
 def _ignored(p: Path, rel: Path) -> bool:

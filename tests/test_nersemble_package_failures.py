@@ -1,0 +1,58 @@
+"""`nersemble-scan package` on a release with failed participants: exit 1 naming each on stderr (as the build
+does), unless --allow-failures; the card lists them either way. Failed = a damaged download (selection.parquet
+``failed``) or a selected subject whose conversion failed (``failures/<scan_id>.json``, no published scan)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+
+from nersemble_scan.cli import main
+
+pytestmark = [pytest.mark.mitsuba]
+
+
+def _stderr_lines(capsys) -> list[str]:
+    return [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+
+
+def test_package_exits_1_naming_failed_participants_unless_allowed(tmp_path, capsys):
+    from nersemble_scan import reader
+    from nersemble_scan.synth import SynthConfig, write_fixture
+
+    root = tmp_path / "nersemble"
+    write_fixture(root, SynthConfig(subjects=3, image_height_px=48, texture_size_px=32, mesh_resolution=24, spp=1))
+    pids = reader.list_participants(root)
+    params = reader.camera_params_path(root, pids[0])
+    params.write_text(params.read_text()[:40])  # a truncated download
+    rel = tmp_path / "release"
+    assert main(["-q", "build", "--nersemble", str(root), "--geometry", str(root / "geometry"), "--out", str(rel),
+                 "--sequence", "EXP-1-head", "--texture-size", "32", "--light-fit", "none", "--detector", "none",
+                 "--min-views", "2", "--shard", "0/1"]) == 1
+    damaged, ok, lost = (f"nersemble_{p:03d}" for p in pids)
+    # a selected subject whose conversion failed: no published folder, its failure record (as run_jobs writes it)
+    shutil.move(rel / lost, tmp_path / lost)
+    (rel / "failures" / f"{lost}.json").write_text(json.dumps({"scan_id": lost, "error": "RuntimeError: boom\nmore"}))
+    (rel / "failures" / f"{ok}.json").write_text(json.dumps({"scan_id": ok, "error": "stale"}))  # published since
+    capsys.readouterr()
+
+    assert main(["-q", "package", str(rel), "--nersemble", str(root)]) == 1
+    err = _stderr_lines(capsys)
+    assert err[0].startswith(f"nersemble-scan: scan {damaged} failed: unreadable") and "camera_params.json" in err[0]
+    assert err[1] == f"nersemble-scan: scan {lost} failed: RuntimeError: boom"
+    assert len(err) == 3 and "2 participant(s) failed" in err[2] and "--allow-failures" in err[2], err
+    card = (rel / "README.md").read_text()
+    assert f"{pids[0]:03d}: unreadable" in card and f"  - {lost}: RuntimeError: boom" in card and ok not in card
+
+    assert main(["-q", "package", str(rel), "--nersemble", str(root), "--allow-failures"]) == 0
+    err = _stderr_lines(capsys)
+    assert len(err) == 2 and damaged in err[0] and lost in err[1]  # still named, exit 0
+
+    shutil.move(tmp_path / lost, rel / lost)  # the subject converted after all (a rerun published it)
+    (rel / "failures" / f"{lost}.json").unlink()
+    params.unlink()
+    shutil.rmtree(rel / "failures")
+    assert main(["-q", "package", str(rel), "--nersemble", str(root)]) == 1  # selection.parquet still says failed
+    assert [damaged in ln for ln in _stderr_lines(capsys)] == [True, False]
