@@ -28,9 +28,33 @@ def test_package_exits_1_naming_failed_participants_unless_allowed(tmp_path, cap
     params = reader.camera_params_path(root, pids[0])
     params.write_text(params.read_text()[:40])  # a truncated download
     rel = tmp_path / "release"
-    assert main(["-q", "build", "--nersemble", str(root), "--geometry", str(root / "geometry"), "--out", str(rel),
-                 "--sequence", "EXP-1-head", "--texture-size", "32", "--light-fit", "none", "--detector", "none",
-                 "--min-views", "2", "--shard", "0/1"]) == 1
+    assert (
+        main(
+            [
+                "-q",
+                "build",
+                "--nersemble",
+                str(root),
+                "--geometry",
+                str(root / "geometry"),
+                "--out",
+                str(rel),
+                "--sequence",
+                "EXP-1-head",
+                "--texture-size",
+                "32",
+                "--light-fit",
+                "none",
+                "--detector",
+                "none",
+                "--min-views",
+                "2",
+                "--shard",
+                "0/1",
+            ]
+        )
+        == 1
+    )
     damaged, ok, lost = (f"nersemble_{p:03d}" for p in pids)
     # a selected subject whose conversion failed: no published folder, its failure record (as run_jobs writes it)
     shutil.move(rel / lost, tmp_path / lost)
