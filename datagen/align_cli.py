@@ -83,14 +83,13 @@ def align_files(
     progress: bool = True,
 ) -> dict:
     """Align each image, write PNGs and ``out_dir/alignment.json``; returns the JSON record."""
-    from tqdm import tqdm
-
     from datagen import align as al
     from datagen.face_masks import skin_mask
     from datagen.landmarks import get_detector
     from datagen.paper_masks import PersonSegmenter, paper_face_mask
     from manifests import atomic_write, sha256_file
     from manifests.imageio import ImageReadError, read_png, write_png
+    from manifests.progress import tqdm
 
     if not 0.1 <= border_scale <= 4.0:
         raise ValueError(f"--border-scale {border_scale} is outside [0.1, 4]")

@@ -240,10 +240,9 @@ def _compare_tiles(blender, mitsuba, label: str) -> tuple[list[np.ndarray], list
 def run_consistency(scene_paths: Sequence[str | os.PathLike[str]], out_dir: str | os.PathLike[str],
                     thresholds: dict[str, float] = THRESHOLDS, progress: bool = True) -> tuple[dict[str, Any], bool]:
     """Render every scene with both backends, write the outputs, ``report.json`` and ``compare.png``."""
-    from tqdm import tqdm
-
     from manifests import atomic_write
     from manifests.preview import write_contact_sheet
+    from manifests.progress import tqdm
     from renderers.outputs import landmarks_2d, render_passes, write_outputs
     from renderers.scan import load_scan
     from renderers.scene import load_scene

@@ -220,7 +220,11 @@ def run_cli(
 
 
 def configure_logging(args: argparse.Namespace) -> None:
-    """Log level from ``-v``/``-q`` (INFO by default)."""
+    """Log level from ``-v``/``-q`` (INFO by default); ``-q`` also turns every progress bar off
+    (:func:`manifests.progress.set_quiet`, inherited by worker processes)."""
+    from manifests.progress import set_quiet
+
+    set_quiet(bool(getattr(args, "quiet", False)))
     verbose = getattr(args, "verbose", 0) or 0
     level = logging.WARNING if getattr(args, "quiet", False) else (logging.DEBUG if verbose > 1 else logging.INFO)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")

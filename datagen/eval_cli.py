@@ -110,9 +110,8 @@ def evaluate_predictions(
     progress: bool = False,
 ) -> dict[str, Any]:
     """Score every prediction of ``split``; returns the report (summary per source and overall, per sample)."""
-    from tqdm import tqdm
-
     from datagen.metrics import evaluate, lpips_status, summarize
+    from manifests.progress import tqdm
 
     if space not in SPACES:
         raise ValueError(f"space must be one of {SPACES}, got {space!r}")

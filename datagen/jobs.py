@@ -247,7 +247,7 @@ def run_jobs(func: Callable[..., Status | list[Status]], jobs: Sequence[tuple[st
     tuples of those calls (or :class:`Lanes` of them, each lane pinned to one worker process), and
     ``func(*args)`` then returns one :data:`Status` per job it produced.
     """
-    from tqdm import tqdm
+    from manifests.progress import tqdm
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -144,9 +144,8 @@ def _note_masks(stage: Path, written: list[str]) -> None:
 
 
 def _import(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
     from datagen.scan_landmarks_cli import open_detector
+    from manifests.progress import tqdm
     from renderers.scan_import import ImportOptions, import_scan
 
     stems: dict[str, Path] = {}

@@ -185,7 +185,7 @@ def add_view_options(p: argparse.ArgumentParser, views: str) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
+    from manifests.progress import tqdm
 
     with open_detector(args.detector) as det:  # a preset scan does not use it
         for folder in tqdm(args.folders, desc="scan landmarks", unit="scan", disable=len(args.folders) < 2):

@@ -265,7 +265,7 @@ def index_library(
     progress: bool = True,
 ) -> IndexResult:
     """Build ``out_dir`` from ``sources`` (files or folders) and optionally the builtin maps."""
-    from tqdm import tqdm
+    from manifests.progress import tqdm
 
     out = Path(out_dir)
     files: list[tuple[Path, str]] = []

@@ -576,7 +576,7 @@ def read_downloads(folder: str | os.PathLike[str]) -> list[dict]:
 def fetch_polyhaven(config: FetchConfig, out_dir: str | os.PathLike[str], *, dry_run: bool = False,
                     progress: bool = True) -> FetchResult:
     """List, download and verify; write ``out_dir/polyhaven.parquet``. Failures are in the result, not raised."""
-    from tqdm import tqdm
+    from manifests.progress import tqdm
 
     out = Path(out_dir)
     client = _Client(config)

@@ -471,7 +471,7 @@ def _irradiance_pass(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, d
                      values: np.ndarray, cfg: EnvFitConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Stage 7, every texel: the irradiance (M, 3), the observations with each view's modelled reflection removed
     (``values`` itself without the model) and the sun's transfer (M,) float32 (None without a sun)."""
-    from tqdm import tqdm
+    from manifests.progress import tqdm
 
     m = len(points_m)
     x_all, k_s = lt.unknowns(sun), lt.beta

@@ -257,7 +257,7 @@ def sample_views(surface: TexelSurface, views: list[View], raycaster: Raycaster,
 def _project(points_m: np.ndarray, normals: np.ndarray, views: list[View], silhouettes: tuple[SilhouetteMap, ...],
              raycaster: Raycaster, config: FusionConfig, progress: bool = False) -> ViewSamples:
     """Every view's samples of the texels given (points/normals (M, 3)), scattered into (V, M) arrays."""
-    from tqdm import tqdm
+    from manifests.progress import tqdm
 
     m = len(points_m)
     values = np.zeros((len(views), m, 3), np.float32)
@@ -402,7 +402,7 @@ def fuse_texture(vertices_m: np.ndarray, faces: np.ndarray, uvs: np.ndarray, nor
     samples of every texel (at 4096², 16 views: 50 MB instead of 3.2 GB). ``silhouettes``: the views' maps from
     :func:`view_silhouettes` — pass ``fuse(...).samples.silhouettes`` to reuse the ray casts of a fusion of the same
     views (cast here when not given)."""
-    from tqdm import tqdm
+    from manifests.progress import tqdm
 
     surface = texel_surface(vertices_m, faces, uvs, normals, config.texture_size_px)
     sils = view_silhouettes(views, raycaster, config) if silhouettes is None else silhouettes

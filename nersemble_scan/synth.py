@@ -333,7 +333,7 @@ def truth_scan(head: Scan, cfg: SynthConfig) -> Scan:
 
 def write_fixture(out: str | Path, config: SynthConfig | None = None) -> list[int]:
     """Write the synthetic capture (module docstring); returns the participant ids."""
-    from tqdm import tqdm
+    from manifests.progress import tqdm
 
     cfg = config or SynthConfig()
     if cfg.layout not in ("v1", "v2"):

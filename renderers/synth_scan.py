@@ -655,7 +655,7 @@ def write_synth_heads(out_dir: str | Path, seed: int, count: int = 1, texture_si
 
     A head depends only on its own seed, so ``--seed 3 --count 2`` and ``--seed 4`` share ``synth_head_0004``.
     """
-    from tqdm import tqdm
+    from manifests.progress import tqdm
 
     out = Path(out_dir)
     folders = []

@@ -315,8 +315,6 @@ def _relight_images(args: argparse.Namespace, inp: _RelightInputs, st: _Storage,
                     spill_dir: Path) -> tuple[list[dict], np.ndarray]:
     """Relight every rotation into ``stage`` (relit_XXXX.exr/.png); returns the image records and the albedo
     proxy (from the unit environment, riding along in the first pass when the stack is not held in memory)."""
-    from tqdm import tqdm
-
     from datagen.olat.reader import load_stack
     from datagen.olat.relight import (
         Relighter,
@@ -328,6 +326,7 @@ def _relight_images(args: argparse.Namespace, inp: _RelightInputs, st: _Storage,
     )
     from datagen.olat.weights import light_weights_batch
     from manifests.imageio import write_exr, write_png
+    from manifests.progress import tqdm
 
     h, w = inp.size_hw
     capture, dirs, valid = inp.capture, inp.rig.directions_world, inp.valid

@@ -616,7 +616,7 @@ def load_stack(
     nearest valid light in :mod:`datagen.olat.weights`). ``dtype`` float16 halves the memory (half precision:
     relative rounding 2^-11, below an 8-bit AVIF code step and the 10/12-bit ones at mid range).
     """
-    from tqdm import tqdm
+    from manifests.progress import tqdm
 
     capture.check(bad_frames)
     h, w = capture.image_size(bad_frames)

@@ -109,7 +109,7 @@ def write_release_capture(
     progress: bool = False,
 ) -> dict[str, str]:
     """One capture: ``olat`` ``(N, H, W, 3)`` linear by light index, already scaled. Returns ``{relpath: sha256}``."""
-    from tqdm import tqdm
+    from manifests.progress import tqdm
 
     root = Path(root)
     n = olat.shape[0]

@@ -276,7 +276,8 @@ class SpilledStack:
                  tile_px: int = CPU_TILE_PX, half_kernel: str = "auto", progress: bool = False,
                  height: int | None = None, width: int | None = None) -> None:
         import torch
-        from tqdm import tqdm
+
+        from manifests.progress import tqdm
 
         self._fd: int | None = None
         self.n_lights, self.pixels, self.tile_px = int(n_lights), int(pixels), max(1, int(tile_px))

@@ -219,8 +219,7 @@ def render_olat(
 
     ``render_seed`` (default ``cfg.seed``) changes only the Monte Carlo samples, not the scene.
     """
-    from tqdm import tqdm
-
+    from manifests.progress import tqdm
     from renderers.mitsuba_variant import mitsuba
 
     mi = mitsuba()
