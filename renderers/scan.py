@@ -283,8 +283,8 @@ def _material_keys() -> list[str]:
 
 
 def _check_landmark_list(value: Any, json_path: Path) -> None:
-    """``landmarks68`` as scan.json may hold it (None or 68 integers); the mesh-dependent checks are
-    :func:`_parse_landmarks`'."""
+    """Refuse a ``landmarks68`` that is neither None nor a list of 68 integers (the checks against the mesh are in
+    :func:`_parse_landmarks`)."""
     if value is not None and (
         not isinstance(value, list)
         or len(value) != NUM_LANDMARKS
@@ -431,8 +431,9 @@ def detect_layout(folder: str | Path) -> str:
 
 
 def read_scan_json(folder: str | Path) -> dict[str, Any]:
-    """The scan folder's scan.json as :func:`load_scan` reads it (``{"id": folder name}`` when there is none;
-    unknown keys, ``id``/``licence``/``source`` and the shape of ``landmarks68`` checked), without reading the
+    """The scan folder's scan.json as :func:`load_scan` reads it (``id`` defaulting to the folder name, ``licence``
+    to ``"unknown"``, also when there is none; unknown keys, ``id``/``licence``/``source`` and the shape of
+    ``landmarks68`` checked), without reading the
     mesh or the maps: for start-up checks over many scans (``licence``, whether ``landmarks68`` is there).
     Whether the landmark indices fit the mesh is checked by :func:`load_scan` only."""
     root = Path(folder).resolve()
