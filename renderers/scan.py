@@ -25,6 +25,7 @@ import dataclasses
 import json
 import logging
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -42,7 +43,7 @@ from renderers.exchange.maps import (
     load_normal,
     load_specular,
 )
-from renderers.exchange.obj import read_obj, write_obj
+from renderers.exchange.obj import ObjMesh, read_obj, write_obj
 from renderers.mesh import barycentric_interpolate, rotate_x_180, seam_continuous_normals, split_seams
 
 log = logging.getLogger(__name__)
@@ -296,7 +297,7 @@ def _check_landmark_list(value: Any, json_path: Path) -> None:
 
 
 def _parse_landmarks(value: Any, json_path: Path, mesh_path: Path, n_v: int, used: np.ndarray) -> np.ndarray | None:
-    _check_landmark_list(value, json_path)
+    """``landmarks68`` against the mesh (its shape was checked by :func:`_check_landmark_list`)."""
     if value is None:
         return None
     ids = np.array(value, dtype=np.int64)
@@ -315,12 +316,13 @@ def _parse_landmarks(value: Any, json_path: Path, mesh_path: Path, n_v: int, use
     return ids
 
 
-def _parse_surface(value: Any, json_path: Path, mesh_path: Path, face_v: np.ndarray,
-                   ids: np.ndarray | None) -> SurfacePoints | None:
+def _check_surface_shape(value: Any, json_path: Path, has_landmarks: bool) -> None:
+    """The mesh-independent checks of ``landmarks68_surface``: it needs ``landmarks68`` and is 68 [triangle, w1, w2]
+    with weights in [0, 1], w1 + w2 <= 1 (the triangles against the mesh are in :func:`_parse_surface`)."""
     if value is None:
-        return None
+        return
     key = "landmarks68_surface"
-    if ids is None:
+    if not has_landmarks:
         raise ScanFormatError(f"{json_path}: '{key}' without 'landmarks68'; give the vertex ids too (the nearest "
                               "corner of each landmark's triangle)")
 
@@ -332,14 +334,23 @@ def _parse_surface(value: Any, json_path: Path, mesh_path: Path, face_v: np.ndar
             and number(e[1]) and number(e[2]) for e in value)):
         raise ScanFormatError(f"{json_path}: '{key}' must be a list of {NUM_LANDMARKS} [triangle index, w1, w2] "
                               "(0-based into the OBJ's triangles, barycentric weights of its 2nd and 3rd corner)")
-    n_f = int(face_v.shape[0])
-    for i, (t, w1, w2) in enumerate(value):
-        if not 0 <= t < n_f:
-            raise ScanFormatError(f"{json_path}: {key}[{i}] triangle {t} is outside the {n_f} triangles of "
-                                  f"{mesh_path.name} (0-based, in file order, polygons fan-triangulated)")
+    for i, (_, w1, w2) in enumerate(value):
         if not (0.0 <= w1 <= 1.0 and 0.0 <= w2 <= 1.0 and w1 + w2 <= 1.0 + WEIGHT_TOLERANCE):
             raise ScanFormatError(f"{json_path}: {key}[{i}] weights {w1!r}, {w2!r} must be in [0, 1] with "
                                   "w1 + w2 <= 1 (w0 = 1 - w1 - w2)")
+
+
+def _parse_surface(value: Any, json_path: Path, mesh_path: Path, face_v: np.ndarray,
+                   ids: np.ndarray | None) -> SurfacePoints | None:
+    """``landmarks68_surface`` against the mesh (its shape was checked by :func:`_check_surface_shape`)."""
+    if value is None or ids is None:
+        return None
+    key = "landmarks68_surface"
+    n_f = int(face_v.shape[0])
+    for i, (t, _, _) in enumerate(value):
+        if not 0 <= t < n_f:
+            raise ScanFormatError(f"{json_path}: {key}[{i}] triangle {t} is outside the {n_f} triangles of "
+                                  f"{mesh_path.name} (0-based, in file order, polygons fan-triangulated)")
         if int(ids[i]) not in face_v[t]:
             raise ScanFormatError(f"{json_path}: landmarks68[{i}] = {int(ids[i])} is not a corner of "
                                   f"{key}[{i}]'s triangle {t} (corners {[int(c) for c in face_v[t]]}); the "
@@ -430,45 +441,57 @@ def detect_layout(folder: str | Path) -> str:
     raise ScanFormatError(f"{f / MESH_NAME}: missing; a scan folder needs {MESH_NAME} (or the paper's {PAPER_MESH})")
 
 
-def read_scan_json(folder: str | Path) -> dict[str, Any]:
-    """The scan folder's scan.json as :func:`load_scan` reads it (``id`` defaulting to the folder name, ``licence``
-    to ``"unknown"``, also when there is none; unknown keys, ``id``/``licence``/``source`` and the shape of
-    ``landmarks68`` checked), without reading the
-    mesh or the maps: for start-up checks over many scans (``licence``, whether ``landmarks68`` is there).
-    Whether the landmark indices fit the mesh is checked by :func:`load_scan` only."""
-    root = Path(folder).resolve()
-    detect_layout(root)
-    json_path = root / JSON_NAME
+@dataclass(frozen=True)
+class _ScanJson:
+    """scan.json with every check that needs no mesh done: the raw fields plus the parsed per-landmark numbers and
+    material."""
+
+    meta: dict[str, Any]
+    confidence: np.ndarray | None
+    spread_mm: np.ndarray | None
+    material: MaterialParams
+
+
+def _read_checked_json(root: Path, json_path: Path) -> _ScanJson:
     meta = _parse_json(json_path if json_path.is_file() else None, root)
     _check_landmark_list(meta.get("landmarks68"), json_path)
-    return meta
+    has_ids = meta.get("landmarks68") is not None
+    _check_surface_shape(meta.get("landmarks68_surface"), json_path, has_ids)
+    confidence = _parse_per_landmark(meta.get("landmarks68_confidence"), json_path, has_ids,
+                                     "landmarks68_confidence", "numbers in [0, 1]", lambda c: 0 <= c <= 1)
+    spread = _parse_per_landmark(meta.get("landmarks68_spread_mm"), json_path, has_ids, "landmarks68_spread_mm",
+                                 "numbers >= 0 (null where fewer than 2 views counted)", lambda c: c >= 0, nullable=True)
+    return _ScanJson(meta, confidence, spread, _parse_material(meta.get("material"), json_path))
 
 
-def load_scan(folder: str | Path) -> Scan:
-    """Load a scan folder in the toolkit's format (or the paper's public layout, detected automatically).
-
-    Returns a :class:`Scan` split at UV seams. Missing maps get the defaults of docs/scan_format.md (logged).
-    Raises :class:`ScanFormatError` naming the offending file and the fix.
-    """
+def read_scan_json(folder: str | Path) -> dict[str, Any]:
+    """The scan folder's scan.json as :func:`load_scan` reads it (``id`` defaulting to the folder name, ``licence``
+    to ``"unknown"``, also when there is none), with every check that needs no mesh: unknown keys,
+    ``id``/``licence``/``source``, the shape of ``landmarks68`` and ``landmarks68_surface``, the ranges of
+    ``landmarks68_confidence``/``landmarks68_spread_mm`` (and that they come with ``landmarks68``), ``material``.
+    Reads neither the mesh nor the maps: for start-up checks over many scans. Whether the landmark indices fit the
+    mesh is :func:`check_scan_mesh`'s."""
     root = Path(folder).resolve()
-    layout = detect_layout(root)
-    if layout == "toolkit":
-        mesh_path = root / MESH_NAME
-        diffuse_path = find_map(root, DIFFUSE_STEM)
-        specular_path = find_map(root, SPECULAR_STEM)
-        normal_path = find_map(root, NORMAL_STEM)
-        mask_path = root / MASK_NAME if (root / MASK_NAME).is_file() else None
-    else:
-        mesh_path = root / PAPER_MESH
+    detect_layout(root)
+    return _read_checked_json(root, root / JSON_NAME).meta
 
-        def opt(name: str) -> Path | None:
-            return root / name if (root / name).is_file() else None
 
-        diffuse_path, specular_path = opt(PAPER_DIFFUSE), opt(PAPER_SPECULAR)
-        normal_path, mask_path = opt(PAPER_NORMAL), opt(PAPER_MASK)
-    json_path = root / JSON_NAME
-    meta = read_scan_json(root)
+@dataclass(frozen=True)
+class _CheckedMesh:
+    """The OBJ as :func:`load_scan` reads it, before the seam split: positions in metres in the toolkit's frame,
+    and the scan.json landmarks checked against it."""
 
+    obj: ObjMesh
+    positions_m: np.ndarray
+    landmark_ids: np.ndarray | None
+    surface: SurfacePoints | None
+
+
+def _mesh_path(root: Path, layout: str) -> Path:
+    return root / (MESH_NAME if layout == "toolkit" else PAPER_MESH)
+
+
+def _read_checked_mesh(mesh_path: Path, layout: str, json_path: Path, meta: dict[str, Any]) -> _CheckedMesh:
     obj = read_obj(mesh_path)
     positions = obj.positions
     extent = float(np.max(positions.max(axis=0) - positions.min(axis=0)))
@@ -487,20 +510,76 @@ def load_scan(folder: str | Path) -> Scan:
         )
     if extent <= 0.0:
         raise ScanFormatError(f"{mesh_path}: all vertices coincide; the mesh is empty")
-    uv_lo, uv_hi = obj.texcoords.min(axis=0), obj.texcoords.max(axis=0)
-    if np.any(uv_lo < -1e-6) or np.any(uv_hi > 1 + 1e-6):
-        log.warning("%s: UVs outside [0, 1] (range %s..%s); textures repeat", mesh_path, uv_lo, uv_hi)
-
     used = np.zeros(positions.shape[0], bool)
     used[obj.face_v.ravel()] = True
     landmark_ids = _parse_landmarks(meta.get("landmarks68"), json_path, mesh_path, positions.shape[0], used)
     surface = _parse_surface(meta.get("landmarks68_surface"), json_path, mesh_path, obj.face_v, landmark_ids)
-    has_ids = landmark_ids is not None
-    confidence = _parse_per_landmark(meta.get("landmarks68_confidence"), json_path, has_ids,
-                                     "landmarks68_confidence", "numbers in [0, 1]", lambda c: 0 <= c <= 1)
-    spread = _parse_per_landmark(meta.get("landmarks68_spread_mm"), json_path, has_ids, "landmarks68_spread_mm",
-                                 "numbers >= 0 (null where fewer than 2 views counted)", lambda c: c >= 0, nullable=True)
-    material = _parse_material(meta.get("material"), json_path)
+    return _CheckedMesh(obj, positions, landmark_ids, surface)
+
+
+def count_obj_vertices(path: str | Path) -> int:
+    """The number of ``v`` lines of an OBJ (the index range of ``landmarks68``) without parsing it: a byte scan,
+    several times cheaper than :func:`renderers.exchange.obj.read_obj`."""
+    p = Path(path)
+    try:
+        data = p.read_bytes()
+    except OSError as exc:
+        raise ScanFormatError(f"{p}: cannot read the mesh ({exc})") from exc
+    data = b"\n" + data
+    if b"\n " in data or b"\n\t" in data:  # indented lines: the slower scan
+        return len(_V_LINE.findall(data))
+    return data.count(b"\nv ") + data.count(b"\nv\t")
+
+
+_V_LINE = re.compile(rb"^[ \t]*v[ \t]", re.MULTILINE)
+
+
+def check_scan_mesh(folder: str | Path, meta: dict[str, Any] | None = None) -> None:
+    """The light start-up pass over the mesh: every ``landmarks68`` index is inside the OBJ's ``v`` list (counted
+    by :func:`count_obj_vertices`: no parse, no maps, no seam split). What needs the faces (a landmark on a vertex
+    no face uses, ``landmarks68_surface``'s triangles) is checked by :func:`load_scan`. ``meta``:
+    :func:`read_scan_json` of the folder, when the caller has it."""
+    root = Path(folder).resolve()
+    layout = detect_layout(root)
+    json_path = root / JSON_NAME
+    if meta is None:
+        meta = _read_checked_json(root, json_path).meta
+    if meta.get("landmarks68") is None:
+        return
+    mesh_path = _mesh_path(root, layout)
+    n_v = count_obj_vertices(mesh_path)
+    _parse_landmarks(meta["landmarks68"], json_path, mesh_path, n_v, np.ones(n_v, bool))
+
+
+def load_scan(folder: str | Path) -> Scan:
+    """Load a scan folder in the toolkit's format (or the paper's public layout, detected automatically).
+
+    Returns a :class:`Scan` split at UV seams. Missing maps get the defaults of docs/scan_format.md (logged).
+    Raises :class:`ScanFormatError` naming the offending file and the fix.
+    """
+    root = Path(folder).resolve()
+    layout = detect_layout(root)
+    mesh_path = _mesh_path(root, layout)
+    if layout == "toolkit":
+        diffuse_path = find_map(root, DIFFUSE_STEM)
+        specular_path = find_map(root, SPECULAR_STEM)
+        normal_path = find_map(root, NORMAL_STEM)
+        mask_path = root / MASK_NAME if (root / MASK_NAME).is_file() else None
+    else:
+
+        def opt(name: str) -> Path | None:
+            return root / name if (root / name).is_file() else None
+
+        diffuse_path, specular_path = opt(PAPER_DIFFUSE), opt(PAPER_SPECULAR)
+        normal_path, mask_path = opt(PAPER_NORMAL), opt(PAPER_MASK)
+    json_path = root / JSON_NAME
+    checked = _read_checked_json(root, json_path)
+    meta = checked.meta
+    mesh = _read_checked_mesh(mesh_path, layout, json_path, meta)
+    obj, positions = mesh.obj, mesh.positions_m
+    uv_lo, uv_hi = obj.texcoords.min(axis=0), obj.texcoords.max(axis=0)
+    if np.any(uv_lo < -1e-6) or np.any(uv_hi > 1 + 1e-6):
+        log.warning("%s: UVs outside [0, 1] (range %s..%s); textures repeat", mesh_path, uv_lo, uv_hi)
 
     vertices, uvs, faces, src = split_seams(positions, obj.texcoords, obj.face_v, obj.face_vt)
     normals = seam_continuous_normals(vertices, faces, src)
@@ -522,15 +601,15 @@ def load_scan(folder: str | Path) -> Scan:
         specular_albedo=specular,
         normal_map=normal_map,
         skin_mask=mask,
-        landmarks68_m=landmark_positions(positions, obj.face_v, landmark_ids, surface),
-        landmarks68_vertex_ids=landmark_ids,
-        landmarks68_surface=surface,
-        material=material,
+        landmarks68_m=landmark_positions(positions, obj.face_v, mesh.landmark_ids, mesh.surface),
+        landmarks68_vertex_ids=mesh.landmark_ids,
+        landmarks68_surface=mesh.surface,
+        material=checked.material,
         licence=str(meta["licence"]),
         source=meta.get("source", UNKNOWN),
         source_vertex_ids=src,
-        landmarks68_confidence=confidence,
-        landmarks68_spread_mm=spread,
+        landmarks68_confidence=checked.confidence,
+        landmarks68_spread_mm=checked.spread_mm,
     )
 
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from datagen.cli import main as datagen_main
 
 
@@ -59,3 +61,33 @@ def test_start_up_checks_read_scan_json_only_not_the_scans(builtin_library, tmp_
     scan_lines = [ln for ln in seen["licences"] if ln.startswith("scan ")]
     assert scan_lines == sorted([f"scan {first.name}: {json.loads((first / 'scan.json').read_text())['licence']}"]
                                 + [f"scan copy{k}: licence {k}" for k in range(1, 10)])
+
+
+@pytest.mark.parametrize("edit", [
+    pytest.param(lambda m: m["landmarks68"].__setitem__(0, 10**7), id="landmark-outside-the-mesh"),
+    pytest.param(lambda m: m.__setitem__("landmarks68_confidence", [7.0] + [1.0] * 67), id="confidence-7"),
+    pytest.param(lambda m: m.__setitem__("material", {"specular_roughness": 0.0}), id="material"),
+])
+def test_a_scan_the_loader_rejects_is_refused_at_start_up(builtin_library, tmp_path, capsys, monkeypatch, edit):
+    """What load_scan refuses in scan.json, also against the mesh, is refused before the plan (exit 2, naming the
+    scan.json), without loading any scan in full (no maps, no seam split)."""
+    import renderers.scan as scan_module
+
+    scans = tmp_path / "scans"
+    assert datagen_main(["-q", "scan", "synth", "--out", str(scans), "--count", "2", "--seed", "5",
+                         "--texture-size", "16", "--resolution", "24"]) == 0
+    bad = sorted(scans.iterdir())[1]
+    meta = json.loads((bad / "scan.json").read_text())
+    edit(meta)
+    (bad / "scan.json").write_text(json.dumps(meta))
+    with pytest.raises(scan_module.ScanFormatError):  # the loader does refuse it
+        scan_module.load_scan(bad)
+    loads = []
+    monkeypatch.setattr(scan_module, "load_scan", lambda folder: loads.append(folder))
+    capsys.readouterr()
+    assert datagen_main(["-q", "pairs", "scans", "--scans", str(scans), "--hdri", str(builtin_library), "--out",
+                         str(tmp_path / "out"), "--per-scan", "1", "--resolution", "32", "--spp", "1",
+                         "--no-progress", "--dry-run"]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(err) == 1 and err[0].startswith(f"ERROR {bad / 'scan.json'}"), err
+    assert loads == []

@@ -52,13 +52,15 @@ def _env(library: str, hdri_id: str) -> tuple[str, np.ndarray, list[float]]:
     return str(entry.path), load_map(entry.path), [float(x) for x in entry.key_light_dir]
 
 
-def require_landmarks(scans: dict[str, str]) -> dict[str, dict[str, Any]]:
-    """Refuse, before any work is planned, a listed scan (scan_id → folder) without ``landmarks68``: the pairs'
-    alignment and ground-truth landmarks are its landmarks projected. ``InputError`` names the scan.json and the
-    fix. Reads only each scan.json (:func:`renderers.scan.read_scan_json`, no mesh or maps: a run over many scans
-    starts without loading them) and returns them, scan_id → fields, for the other start-up lines (licences)."""
+def check_scans_at_start(scans: dict[str, str]) -> dict[str, dict[str, Any]]:
+    """Refuse, before any work is planned, a listed scan (scan_id → folder) that :func:`renderers.scan.load_scan`
+    would reject or that has no ``landmarks68`` (the pairs' alignment and ground-truth landmarks are its landmarks
+    projected); returns each scan.json's fields, scan_id → fields, for the other start-up lines (licences).
+    ``ScanFormatError``/``InputError`` names the file and the fix. Reads each scan.json and OBJ only
+    (:func:`renderers.scan.read_scan_json`, :func:`renderers.scan.check_scan_mesh`: no maps, no seam split), so a
+    run over many scans starts without loading them."""
     from manifests.cli_types import InputError
-    from renderers.scan import JSON_NAME, read_scan_json
+    from renderers.scan import JSON_NAME, check_scan_mesh, read_scan_json
 
     metas = {}
     for sid, path in scans.items():
@@ -66,6 +68,8 @@ def require_landmarks(scans: dict[str, str]) -> dict[str, dict[str, Any]]:
         if meta.get("landmarks68") is None:
             raise InputError(str(Path(path) / JSON_NAME), "has no landmarks68; the pairs' alignment needs them",
                              f"run `datagen scan landmarks {path}`, or write landmarks68 into it by hand")
+    for sid, path in scans.items():  # the OBJs after every scan.json: the cheap refusals first
+        check_scan_mesh(path, metas[sid])
     return metas
 
 

@@ -84,10 +84,10 @@ def scan_subjects(scan_ids, per_scan: int, seed: int):
 
 def _cmd_scans(args: argparse.Namespace) -> int:
     from datagen.pairs.options import execute, library_licences, plan_config_from
-    from datagen.pairs.sources.scan import require_landmarks
+    from datagen.pairs.sources.scan import check_scans_at_start
 
     scans = find_scans(args.scans)
-    metas = require_landmarks(scans)  # before any work: every pair's alignment needs them (scan.json only)
+    metas = check_scans_at_start(scans)  # before any work: what load_scan refuses, and no landmarks68 (no maps)
     subjects = scan_subjects(sorted(scans), args.per_scan, args.seed)
     cfg = plan_config_from(args, "scan", renderer=args.renderer, spp=args.spp)
     context = {
