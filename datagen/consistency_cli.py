@@ -38,7 +38,7 @@ def cmd_consistency(args: argparse.Namespace) -> int:
         raise ValueError("--spp and --size apply to --builtin scenes only; set them in your scene JSON instead")
     if not scenes:
         raise ValueError("no scenes: pass SCENE.json files and/or --builtin")
-    report, ok = run_consistency(scenes, out, progress=not args.quiet)
+    report, ok = run_consistency(scenes, out)  # -q turns the bar off (manifests.progress)
     for s in report["scenes"]:
         lm = s.get("landmarks", {}).get("max_px")
         print(f"{s['name']}: image {s['image']['psnr_db']:.2f} dB (bias {100 * s['image']['mean_rel_diff']:.2f}%), "

@@ -23,6 +23,7 @@ import traceback
 from typing import Callable, Sequence
 
 from manifests.cli_types import InputError
+from manifests.progress import restored_quiet
 
 __all__ = ["InputError", "CliParser", "Terminated", "run_cli", "configure_logging", "describe", "error_line",
            "EXIT_STATUSES"]
@@ -192,7 +193,7 @@ def run_cli(
         return status
 
     try:
-        with _sigterm_unwinds():
+        with _sigterm_unwinds(), restored_quiet():  # -q (configure_logging) holds for this run only
             parser = build_parser()
             args = parser.parse_args(argv)
             command[0] = " ".join([prog, *(str(v) for k, v in vars(args).items()
@@ -221,10 +222,12 @@ def run_cli(
 
 def configure_logging(args: argparse.Namespace) -> None:
     """Log level from ``-v``/``-q`` (INFO by default); ``-q`` also turns every progress bar off
-    (:func:`manifests.progress.set_quiet`, inherited by worker processes)."""
+    (:func:`manifests.progress.set_quiet`, inherited by worker processes; :func:`run_cli` puts the switch back
+    when the command ends)."""
     from manifests.progress import set_quiet
 
-    set_quiet(bool(getattr(args, "quiet", False)))
+    if getattr(args, "quiet", False):  # without -q an inherited OPENDELIGHT_QUIET=1 stays (run_cli restores it)
+        set_quiet(True)
     verbose = getattr(args, "verbose", 0) or 0
     level = logging.WARNING if getattr(args, "quiet", False) else (logging.DEBUG if verbose > 1 else logging.INFO)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")

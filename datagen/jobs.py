@@ -498,7 +498,10 @@ def ray_chunks(calls: Sequence[tuple], workers: int) -> list[list[tuple]]:
 def ray_init_kwargs(cfg: JobConfig) -> dict[str, Any]:
     """How the driver joins (``--ray-address``) or starts Ray, with the driver's code shipped when asked. Ray's
     own log lines follow this process's level: under ``-q`` (warnings and errors only) its INFO lines ("Started a
-    local Ray instance", one "Pushing file package" per shipped package) stay off stderr."""
+    local Ray instance", one "Pushing file package" per shipped package) stay off stderr, and the workers get
+    ``OPENDELIGHT_QUIET`` (no progress bars) through the runtime environment."""
+    from manifests import progress
+
     kwargs: dict[str, Any] = {"log_to_driver": False, "logging_level": max(logging.INFO, logging.getLogger().level)}
     if cfg.ray_address:
         kwargs["address"] = cfg.ray_address
@@ -510,6 +513,9 @@ def ray_init_kwargs(cfg: JobConfig) -> dict[str, Any]:
         folders = [next(iter(importlib.util.find_spec(pkg).submodule_search_locations)) for pkg in PACKAGES]
         kwargs["runtime_env"] = {"py_modules": folders,
                                  "env_vars": {"PYTHONDONTWRITEBYTECODE": "1"}}
+    if progress.quiet():  # -q reaches a cluster's workers too (a local Ray's inherit this process's environment)
+        env = kwargs.setdefault("runtime_env", {}).setdefault("env_vars", {})
+        env[progress.QUIET_ENV] = "1"
     return kwargs
 
 

@@ -2,8 +2,10 @@
 
 :func:`tqdm` is ``tqdm.tqdm`` with one switch added: while :func:`quiet` holds it is disabled, whatever the caller
 asked. The console scripts set the switch from ``-q`` (``datagen.errors.configure_logging`` calls
-:func:`set_quiet`); it lives in the environment variable :data:`QUIET_ENV`, so the worker processes a run starts
-(process pools, a local Ray) inherit it. Without ``-q`` nothing changes: each bar follows its caller's
+:func:`set_quiet`) for the run only (``run_cli`` restores it, :func:`restored_quiet`); it lives in the environment
+variable :data:`QUIET_ENV`, so the worker processes a run starts (process pools, a local Ray) inherit it, and
+``datagen.jobs.ray_init_kwargs`` passes it to a Ray cluster's workers. A run without ``-q`` leaves an inherited
+``OPENDELIGHT_QUIET=1`` in place. Without ``-q`` nothing changes: each bar follows its caller's
 ``disable`` (``--no-progress``, ``progress=False``, "only for several items") and tqdm's own behaviour, which
 writes to stderr whether or not it is a terminal (redirected to a file or a pipe, the updates arrive as
 ``\\r``-separated lines, at most one per 0.1 s, plus the final state).
@@ -12,6 +14,8 @@ writes to stderr whether or not it is a terminal (redirected to a file or a pipe
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 QUIET_ENV = "OPENDELIGHT_QUIET"  # "1": every progress bar off (set from -q); absent: bars as their callers ask
@@ -23,6 +27,20 @@ def set_quiet(quiet: bool) -> None:
         os.environ[QUIET_ENV] = "1"
     else:
         os.environ.pop(QUIET_ENV, None)
+
+
+@contextmanager
+def restored_quiet() -> Iterator[None]:
+    """Put :data:`QUIET_ENV` back as it was on entry (set or absent) when the block ends, however it ends: a
+    console script's ``-q`` holds for that run only (``run_cli``), also when called in-process."""
+    saved = os.environ.get(QUIET_ENV)
+    try:
+        yield
+    finally:
+        if saved is None:
+            os.environ.pop(QUIET_ENV, None)
+        else:
+            os.environ[QUIET_ENV] = saved
 
 
 def quiet() -> bool:

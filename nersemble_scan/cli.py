@@ -117,8 +117,8 @@ def cmd_build(args) -> int:
     _folder(args.geometry, "--geometry", "the folder of <pid>.obj/.ply meshes")
     i, n = args.shard
     res = build_release(args.nersemble, args.geometry, args.out, cfg, _selection_config(args), workers=args.workers,
-                        executor=args.executor, shard_index=i, shard_count=n, progress=not args.quiet,
-                        detector=_detector(args), ray_address=args.ray_address)
+                        executor=args.executor, shard_index=i, shard_count=n, detector=_detector(args),
+                        ray_address=args.ray_address)  # -q turns the bar off (manifests.progress)
     print(json.dumps(asdict(res)))
     if res.produced + res.skipped == 0:
         print(f"nersemble-scan: error: no subject was converted; see {args.out}/failures/ and "

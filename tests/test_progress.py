@@ -54,3 +54,55 @@ def test_the_switch_overrides_callers_and_reaches_child_processes(monkeypatch, c
     assert not progress.quiet() and progress.QUIET_ENV not in os.environ
     list(progress.tqdm(range(3), desc="back", disable=True))  # the caller's own choice still counts
     assert "back" not in capsys.readouterr().err
+
+
+def _run(argv: list[str]) -> tuple[int, bool]:
+    """run_cli with a parser of -q and one command that records whether the bars were off during it."""
+    import argparse
+
+    from datagen.errors import configure_logging, run_cli
+
+    seen = {}
+
+    def build() -> argparse.ArgumentParser:
+        p = argparse.ArgumentParser()
+        p.add_argument("-q", "--quiet", action="store_true")
+        p.set_defaults(func=lambda args: seen.setdefault("quiet", progress.quiet()) and 0)
+        return p
+
+    return run_cli("t", build, argv, configure_logging), seen["quiet"]
+
+
+def test_q_holds_for_its_run_only_and_a_run_without_it_keeps_an_inherited_switch(monkeypatch):
+    monkeypatch.delenv(progress.QUIET_ENV, raising=False)
+    assert _run(["-q"]) == (0, True)
+    assert progress.QUIET_ENV not in os.environ  # put back: the next in-process command shows its bars
+    assert _run([]) == (0, False)
+    monkeypatch.setenv(progress.QUIET_ENV, "1")  # e.g. a batch job's environment
+    assert _run([]) == (0, True)
+    assert os.environ.get(progress.QUIET_ENV) == "1"  # not wiped by a command without -q
+    assert _run(["-q"]) == (0, True) and os.environ.get(progress.QUIET_ENV) == "1"
+
+
+def test_ray_workers_get_the_switch_through_the_runtime_env(monkeypatch):
+    from datagen.jobs import JobConfig, ray_init_kwargs
+
+    monkeypatch.delenv(progress.QUIET_ENV, raising=False)
+    for cfg in (JobConfig(executor="ray", ray_address="ray://head:10001"), JobConfig(executor="ray")):
+        assert progress.QUIET_ENV not in ray_init_kwargs(cfg).get("runtime_env", {}).get("env_vars", {})
+        with progress.restored_quiet():
+            progress.set_quiet(True)
+            assert ray_init_kwargs(cfg)["runtime_env"]["env_vars"][progress.QUIET_ENV] == "1"
+    assert progress.QUIET_ENV not in os.environ
+
+
+def test_no_module_but_manifests_progress_imports_tqdm():
+    """docs/architecture.md: every bar is manifests.progress.tqdm, or -q would miss it."""
+    import re
+
+    pattern = re.compile(r"^\s*(import tqdm|from tqdm[\s.])", re.MULTILINE)
+    packages = ("manifests", "hdri", "renderers", "datagen", "nersemble_scan")
+    files = [p for pkg in packages for p in (ROOT / pkg).rglob("*.py")]
+    assert len(files) > 50 and (ROOT / "manifests" / "progress.py") in files
+    direct = sorted(str(p.relative_to(ROOT)) for p in files if pattern.search(p.read_text(encoding="utf-8")))
+    assert direct == ["manifests/progress.py"], direct
