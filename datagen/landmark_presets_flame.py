@@ -141,16 +141,17 @@ def flame_topology_problem(faces_v: np.ndarray, n_vertices: int) -> str | None:
     """None when a mesh has FLAME's topology, else the reason. ``faces_v`` (F, 3): its triangles as indices into
     its ``v`` list (an OBJ's, before any seam split), ``n_vertices`` the length of that list.
 
-    FLAME's topology: 5023 vertices, 9976 triangles, and each of the 67 distinct landmark triangles of
-    :data:`FLAME_LANDMARK_TRIANGLES` among them (corners in any order, triangles in any order: exporters that
-    re-sort faces keep the mesh). A mesh that merely has 5023 vertices almost never holds those 67 triangles.
+    FLAME's topology: each of the 67 distinct landmark triangles of :data:`FLAME_LANDMARK_TRIANGLES` is among the
+    mesh's triangles (corners in any order, triangles in any order: exporters that re-sort faces keep the mesh).
+    The counts are not checked (the preset's vertex count is any above the largest id): FLAME's full template
+    has 5023 vertices and 9976 triangles, and variants that keep its vertex ids, DECA's ``head_template`` without
+    the eyeballs (3931 vertices, 7800 triangles) or one with teeth appended, hold the same 67 triangles. A mesh
+    with other vertex numbering almost never does.
     """
     f = np.asarray(faces_v, np.int64)
-    if n_vertices != FLAME_VERTEX_COUNT:
-        return f"{n_vertices} vertices (FLAME: {FLAME_VERTEX_COUNT})"
-    if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] != FLAME_TRIANGLE_COUNT:
-        return f"{f.shape[0] if f.ndim == 2 else f.size} triangles (FLAME: {FLAME_TRIANGLE_COUNT})"
-    n = np.int64(FLAME_VERTEX_COUNT)
+    if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] == 0:
+        return f"no (F, 3) triangle list (shape {f.shape})"
+    n = np.int64(max(int(n_vertices), int(f.max()) + 1, FLAME_VERTEX_COUNT))
     key = lambda t: (t[:, 0] * n + t[:, 1]) * n + t[:, 2]  # noqa: E731  (sorted corners -> one int64)
     have = key(np.sort(f, axis=1))
     want = np.unique(key(np.sort(np.asarray(FLAME_LANDMARK_TRIANGLES, np.int64), axis=1)))

@@ -67,12 +67,7 @@ import numpy as np
 
 from datagen.face_masks import face_region_mask, skin_mask
 from datagen.head_pose import HeadPose, head_pose
-from datagen.landmark_presets_flame import (
-    FLAME_CITATION,
-    FLAME_LANDMARKS68,
-    FLAME_VERTEX_COUNT,
-    flame_topology_problem,
-)
+from datagen.landmark_presets_flame import FLAME_CITATION, FLAME_LANDMARKS68, flame_topology_problem
 from datagen.landmark_refine import refine_landmarks
 from datagen.landmarks import LandmarkDetector, get_detector
 from manifests.cli_types import InputError
@@ -949,9 +944,9 @@ PRESETS: tuple[TopologyPreset, ...] = (
         ),  # fmt: skip
         layout="paper",
     ),
-    TopologyPreset(  # FLAME (5023 vertices, 9976 triangles): sources in datagen.landmark_presets_flame
+    TopologyPreset(  # FLAME and variants that keep its vertex ids: sources in datagen.landmark_presets_flame
         name="flame", citation=FLAME_CITATION, landmarks68=FLAME_LANDMARKS68,
-        vertex_counts=(FLAME_VERTEX_COUNT,),
+        vertex_counts=None,  # any count above the largest id: cut-down (no eyeballs) or extended (teeth) meshes
         topology_check=flame_topology_problem,
     ),
 )
@@ -995,7 +990,9 @@ def nose_is_foremost(points_m: np.ndarray, vertices_m: np.ndarray) -> bool:
 
 
 def obj_vertex_count(scan: Scan) -> int:
-    """Number of vertices of the scan's OBJ ``v`` list (``source_vertex_ids`` span; the vertices otherwise)."""
+    """The length of the scan's OBJ ``v`` list as far as its faces use it: the largest ``source_vertex_ids`` + 1
+    (``split_seams`` drops vertices no face uses, so unused ones at the end of the list are not counted); the
+    number of vertices when there are no source ids (an in-memory scan)."""
     if scan.source_vertex_ids is None:
         return int(np.asarray(scan.vertices_m).shape[0])
     return int(np.asarray(scan.source_vertex_ids).max()) + 1
@@ -1007,16 +1004,19 @@ def preset_landmarks(scan: Scan, layout: str | None = None) -> tuple[TopologyPre
     (``renderers.scan.detect_layout``), needed for layout-bound presets."""
     n = obj_vertex_count(scan)
     src = None if scan.source_vertex_ids is None else np.asarray(scan.source_vertex_ids, np.int64)
+    faces_v = None  # the OBJ-level triangles, made once and only for a preset with a topology check
     for preset in PRESETS:
         ids = np.asarray(preset.landmarks68, np.int64)
         if preset.layout is not None and preset.layout != layout:
             continue
         if (preset.vertex_counts is not None and n not in preset.vertex_counts) or int(ids.max()) >= n:
             continue
-        faces_v = np.asarray(scan.faces, np.int64) if src is None else src[np.asarray(scan.faces, np.int64)]
-        if preset.topology_check is not None and (why := preset.topology_check(faces_v, n)) is not None:
-            log.info("preset %s matches the vertex count but not the topology (%s)", preset.name, why)
-            continue
+        if preset.topology_check is not None:
+            if faces_v is None:
+                faces_v = np.asarray(scan.faces, np.int64) if src is None else src[np.asarray(scan.faces, np.int64)]
+            if (why := preset.topology_check(faces_v, n)) is not None:
+                log.info("preset %s: not this topology (%s)", preset.name, why)
+                continue
         if src is None:
             split = ids
         else:
@@ -1028,7 +1028,7 @@ def preset_landmarks(scan: Scan, layout: str | None = None) -> tuple[TopologyPre
                 continue
         reason = plausible_face(np.asarray(scan.vertices_m, np.float64)[split])
         if reason is not None:
-            log.info("preset %s matches the vertex count but not the face (%s); detecting instead", preset.name, reason)
+            log.info("preset %s: its landmarks are not a plausible face (%s); detecting instead", preset.name, reason)
             continue
         return preset, ids
     return None

@@ -86,7 +86,7 @@ def test_sourced_numbers_hang_together():
     for fid, tri in zip(flame.FLAME_LANDMARK_FACE_IDS, flame.FLAME_LANDMARK_TRIANGLES, strict=True):
         assert by_face.setdefault(fid, tri) == tri
     preset = next(p for p in sl.PRESETS if p.name == "flame")
-    assert preset.landmarks68 == flame.FLAME_LANDMARKS68 and preset.vertex_counts == (flame.FLAME_VERTEX_COUNT,)
+    assert preset.landmarks68 == flame.FLAME_LANDMARKS68 and preset.vertex_counts is None  # any count above the ids
 
 
 def test_flame_topology_gets_exactly_the_sourced_ids(designed_m):
@@ -120,8 +120,8 @@ def test_5023_vertices_with_another_structure_is_not_flame(designed_m):
     assert sl.plausible_face(v[IDS]) is None  # the ids alone would pass: the structure decides
     assert sl.preset_landmarks(_scan(v, f)) is None
     v, f = _flame_like(designed_m)
-    assert "triangles" in flame.flame_topology_problem(f[:-1], len(v))  # 9975 triangles
-    assert sl.preset_landmarks(_scan(v, f[:-1])) is None
+    assert "1 of FLAME's 67" in flame.flame_topology_problem(f[1:], len(v))  # a landmark triangle gone
+    assert sl.preset_landmarks(_scan(v, f[1:])) is None
     # FLAME's structure but not a face toward +Z: refused by the plausibility check, detection takes over
     assert sl.preset_landmarks(_scan(v * np.array([1.0, -1.0, -1.0]), f)) is None
 
@@ -139,3 +139,26 @@ def test_flame_scan_folder_is_annotated_from_the_preset(designed_m, tmp_path: Pa
     back = load_scan(folder)
     assert np.allclose(back.landmarks68_m, designed_m, atol=1e-6) and np.all(back.landmarks68_confidence == 1.0)
     assert back.landmarks68_vertex_ids.tolist() == list(flame.FLAME_LANDMARKS68)
+
+
+def test_cut_down_flame_keeps_the_preset_and_renumbered_flame_does_not(designed_m):
+    """DECA's head_template without the eyeballs keeps FLAME's ids 0-3930 and their faces (3931 vertices, fewer
+    triangles); appended vertices and triangles (teeth) keep them too: the preset still applies. The same mesh with
+    its vertices renumbered holds the same shapes but not FLAME's triangles: no preset."""
+    v, f = _flame_like(designed_m, seed=3)
+    keep = 3931
+    cut = f[np.all(f < keep, axis=1)]
+    assert len(cut) < flame.FLAME_TRIANGLE_COUNT and int(cut.max()) < keep  # faces on the dropped vertices gone
+    hit = sl.preset_landmarks(_scan(v[:keep], cut))
+    assert hit is not None and hit[0].name == "flame" and hit[1].tolist() == list(flame.FLAME_LANDMARKS68)
+    n = len(v)
+    teeth_v = np.concatenate([v, v[:40] + np.array([0.0, 0.0, -0.01])])
+    teeth_f = np.concatenate([f, n + np.arange(38)[:, None] + np.arange(3)])
+    hit = sl.preset_landmarks(_scan(teeth_v, teeth_f))
+    assert hit is not None and hit[0].name == "flame"
+    perm = np.random.default_rng(4).permutation(keep)  # new index of each old vertex
+    renumbered_v = np.empty_like(v[:keep])
+    renumbered_v[perm] = v[:keep]
+    renumbered_f = perm[cut]
+    assert flame.flame_topology_problem(renumbered_f, keep) is not None
+    assert sl.preset_landmarks(_scan(renumbered_v, renumbered_f)) is None
