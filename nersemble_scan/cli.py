@@ -128,13 +128,12 @@ def cmd_build(args) -> int:
 
 
 def cmd_package(args) -> int:
-    from nersemble_scan.release import package_release, release_failures
+    from nersemble_scan.release import package_release
 
     _folder(args.release, "RELEASE", "the release folder")
     _folder(args.nersemble, "--nersemble", "the NeRSemble root")
-    package_release(args.release, args.nersemble)
+    failed = package_release(args.release, args.nersemble)
     print(f"packaged {args.release}")
-    failed = release_failures(args.release)
     for sid, why in failed.items():  # named on stderr (also with -q), as the build names them
         print(f"nersemble-scan: scan {sid} failed: {why.splitlines()[0] if why else ''}", file=sys.stderr)
     if failed and not args.allow_failures:

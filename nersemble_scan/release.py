@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import re
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -1070,9 +1071,9 @@ def _card(records: list[dict], meta_rows: dict[int, dict[str, str]], excluded: l
         lines.append(f"- of them **failed** (files present but unreadable; re-download, then rerun the build): {len(damaged)}")
         lines += [f"  - {int(r['pid']):03d}: {r['reason']}" for r in damaged]
     if unconverted:  # selected, but the conversion failed (failures/<scan_id>.json): also to fix, then rebuild
-        lines.append(f"- selected but **failed** to convert (`{FAILURES_DIR}/<scan_id>.json`; fix, then rerun the "
-                     f"build): {len(unconverted)}")
-        lines += [f"  - {sid}: {why.splitlines()[0] if why else ''}" for sid, why in unconverted.items()]
+        lines.append(f"- selected but **failed** to convert (the message is in `{FAILURES_DIR}/<scan_id>.json`; fix, "
+                     f"then rerun the build): {len(unconverted)}")
+        lines += [f"  - {sid}: {_error_type(why)}" for sid, why in unconverted.items()]
     for col in demographics:
         vals = [meta_rows.get(r["subject"], {}).get(col) for r in records]
         vals = [v for v in vals if v]
@@ -1085,6 +1086,14 @@ def _card(records: list[dict], meta_rows: dict[int, dict[str, str]], excluded: l
               "## Files", "", "`manifest.parquet` (one row per scan, sha256 of every file), `checksums.sha256` "
               "(`sha256sum -c checksums.sha256`), `selection.parquet`. Check with `nersemble-scan verify RELEASE`.", ""]
     return "\n".join(lines)
+
+
+def _error_type(why: str) -> str:
+    """The exception type of a failure record's ``error`` ("Type: message", as ``publish_staged`` writes it), for
+    the card: the message can hold per-run paths (``.staging/<scan_id>.<pid>``) and the card's bytes must not
+    depend on the run; "failed" when the record gives no type."""
+    head = why.split(":", 1)[0].strip()
+    return head if ":" in why and re.fullmatch(r"[A-Za-z_][\w.]*", head) else "failed"
 
 
 def _subject_metadata(nersemble: str | Path | None) -> tuple[dict[int, dict[str, str]], list[str]]:
@@ -1102,8 +1111,9 @@ def _subject_metadata(nersemble: str | Path | None) -> tuple[dict[int, dict[str,
     return out, list(DEMOGRAPHIC_COLUMNS) + extra
 
 
-def package_release(release: str | Path, nersemble: str | Path | None = None) -> Path:
-    """Write ``manifest.parquet``, ``README.md`` and ``checksums.sha256`` from the published scan folders."""
+def package_release(release: str | Path, nersemble: str | Path | None = None) -> dict[str, str]:
+    """Write ``manifest.parquet``, ``README.md`` and ``checksums.sha256`` from the published scan folders; returns
+    the release's failed participants, :func:`release_failures` (scan_id → why; the card lists them)."""
     rel = Path(release)
     records = [json.loads((d / RECORD_NAME).read_text()) for d in _scan_dirs(rel)]
     if not records:
@@ -1134,10 +1144,9 @@ def package_release(release: str | Path, nersemble: str | Path | None = None) ->
         rows.append(row)
     write_table(rel / MANIFEST_NAME, rows, kind=MANIFEST_KIND, schema_version=SCHEMA_VERSION,
                 config={"scans": len(rows), "quality_limits": QUALITY_LIMITS})
-    excluded = []
-    if (rel / SELECTION_NAME).is_file():
-        excluded = [r for r in read_table(rel / SELECTION_NAME).to_pylist() if not r["selected"]]
-    failed = release_failures(rel)
+    selection = _selection_rows(rel)
+    excluded = [r for r in selection or [] if not r["selected"]]
+    failed = _release_failures(rel, selection)
     damaged = {scan_id_for(r["pid"]) for r in excluded if r.get("failed")}
     unconverted = {sid: why for sid, why in failed.items() if sid not in damaged}
     atomic_write(rel / README_NAME, _card(records, meta, excluded, demographics, unconverted))
@@ -1146,7 +1155,12 @@ def package_release(release: str | Path, nersemble: str | Path | None = None) ->
         if p.is_file() and p.name != CHECKSUMS_NAME and not _ignored(p, rel):
             lines.append(f"{sha256_file(p)}  {p.relative_to(rel).as_posix()}")
     atomic_write(rel / CHECKSUMS_NAME, "\n".join(lines) + "\n")
-    return rel
+    return failed
+
+
+def _selection_rows(rel: Path) -> list[dict] | None:
+    """``selection.parquet``'s rows, or None when the release has none."""
+    return read_table(rel / SELECTION_NAME).to_pylist() if (rel / SELECTION_NAME).is_file() else None
 
 
 def release_failures(release: str | Path) -> dict[str, str]:
@@ -1155,20 +1169,31 @@ def release_failures(release: str | Path) -> dict[str, str]:
     ``failures/<scan_id>.json`` (by any shard) of subjects the selection still selects (one excluded since is
     not counted). Sorted by scan_id; empty for a complete release."""
     rel = Path(release)
+    return _release_failures(rel, _selection_rows(rel))
+
+
+_SCAN_ID = re.compile(r"nersemble_\d{3,}")
+
+
+def _release_failures(rel: Path, selection: list[dict] | None) -> dict[str, str]:
+    """:func:`release_failures` from the selection's rows (None: no ``selection.parquet``, then every
+    ``failures/<scan_id>.json`` counts)."""
     published = {d.name for d in _scan_dirs(rel)}
     out: dict[str, str] = {}
-    selected = None
-    if (rel / SELECTION_NAME).is_file():
-        rows = read_table(rel / SELECTION_NAME).to_pylist()
-        out.update({scan_id_for(r["pid"]): str(r["reason"]) for r in rows if r.get("failed")})
-        selected = {scan_id_for(r["pid"]) for r in rows if r.get("selected")}
-    for f in sorted((rel / FAILURES_DIR).glob("*.json")) if (rel / FAILURES_DIR).is_dir() else []:
-        if selected is not None and f.stem not in selected and f.stem not in out:
+    if selection is not None:
+        out.update({scan_id_for(r["pid"]): str(r["reason"]) for r in selection if r.get("failed")})
+        candidates = sorted({scan_id_for(r["pid"]) for r in selection if r.get("selected")} - set(out))
+    else:  # the scan ids' names only: atomic_write's temporaries (.<stem>.<tag>.tmp.json) are not records
+        folder = rel / FAILURES_DIR
+        candidates = sorted(f.stem for f in folder.glob("*.json") if _SCAN_ID.fullmatch(f.stem)) if folder.is_dir() else []
+    for sid in candidates:
+        f = failure_path(rel, sid)
+        if not f.is_file():
             continue
         try:
-            out.setdefault(f.stem, str(json.loads(f.read_text(encoding="utf-8"))["error"]))
+            out[sid] = str(json.loads(f.read_text(encoding="utf-8"))["error"])
         except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError) as exc:
-            out.setdefault(f.stem, f"failed (its record {f} is unreadable: {exc})")
+            out[sid] = f"failed (its record {f} is unreadable: {exc})"
     return {sid: why for sid, why in sorted(out.items()) if sid not in published}
 
 

@@ -26,7 +26,8 @@ def test_package_exits_1_naming_failed_participants_unless_allowed(tmp_path, cap
     write_fixture(root, SynthConfig(subjects=3, image_height_px=48, texture_size_px=32, mesh_resolution=24, spp=1))
     pids = reader.list_participants(root)
     params = reader.camera_params_path(root, pids[0])
-    params.write_text(params.read_text()[:40])  # a truncated download
+    intact = params.read_text()
+    params.write_text(intact[:40])  # a truncated download
     rel = tmp_path / "release"
     assert (
         main(
@@ -58,25 +59,46 @@ def test_package_exits_1_naming_failed_participants_unless_allowed(tmp_path, cap
     damaged, ok, lost = (f"nersemble_{p:03d}" for p in pids)
     # a selected subject whose conversion failed: no published folder, its failure record (as run_jobs writes it)
     shutil.move(rel / lost, tmp_path / lost)
-    (rel / "failures" / f"{lost}.json").write_text(json.dumps({"scan_id": lost, "error": "RuntimeError: boom\nmore"}))
+    record = rel / "failures" / f"{lost}.json"
+    record.write_text(json.dumps({"scan_id": lost, "error": f"RuntimeError: boom in {rel}/.staging/{lost}.4242\nmore"}))
     (rel / "failures" / f"{ok}.json").write_text(json.dumps({"scan_id": ok, "error": "stale"}))  # published since
     capsys.readouterr()
 
     assert main(["-q", "package", str(rel), "--nersemble", str(root)]) == 1
     err = _stderr_lines(capsys)
     assert err[0].startswith(f"nersemble-scan: scan {damaged} failed: unreadable") and "camera_params.json" in err[0]
-    assert err[1] == f"nersemble-scan: scan {lost} failed: RuntimeError: boom"
+    assert err[1] == f"nersemble-scan: scan {lost} failed: RuntimeError: boom in {rel}/.staging/{lost}.4242"
     assert len(err) == 3 and "2 participant(s) failed" in err[2] and "--allow-failures" in err[2], err
     card = (rel / "README.md").read_text()
-    assert f"{pids[0]:03d}: unreadable" in card and f"  - {lost}: RuntimeError: boom" in card and ok not in card
+    assert f"{pids[0]:03d}: unreadable" in card and f"\n  - {lost}: RuntimeError\n" in card and ok not in card
+    assert ".staging" not in card and "boom" not in card  # the card names the type only, not the run's message
+    first = {name: (rel / name).read_bytes() for name in ("README.md", "checksums.sha256", "manifest.parquet")}
 
+    # the same failure from another run (another staging pid), and a killed writer's temporary beside it: the
+    # packaging's bytes do not change, and the temporary is no record
+    record.write_text(json.dumps({"scan_id": lost, "error": f"RuntimeError: boom in {rel}/.staging/{lost}.777"}))
+    (rel / "failures" / f".{ok}.host.1.2-abc.tmp.json").write_text("{")
     assert main(["-q", "package", str(rel), "--nersemble", str(root), "--allow-failures"]) == 0
     err = _stderr_lines(capsys)
-    assert len(err) == 2 and damaged in err[0] and lost in err[1]  # still named, exit 0
+    assert len(err) == 2 and damaged in err[0] and lost in err[1] and ".777" in err[1]  # still named, exit 0
+    assert {name: (rel / name).read_bytes() for name in first} == first
 
     shutil.move(tmp_path / lost, rel / lost)  # the subject converted after all (a rerun published it)
-    (rel / "failures" / f"{lost}.json").unlink()
-    params.unlink()
+    record.unlink()
+    params.write_text(intact)  # the download repaired, but not rebuilt
     shutil.rmtree(rel / "failures")
     assert main(["-q", "package", str(rel), "--nersemble", str(root)]) == 1  # selection.parquet still says failed
     assert [damaged in ln for ln in _stderr_lines(capsys)] == [True, False]
+
+
+def test_failure_records_without_a_selection_are_the_scan_ids_not_temporaries(tmp_path):
+    from nersemble_scan.release import release_failures
+
+    failures = tmp_path / "failures"
+    failures.mkdir()
+    (failures / "nersemble_007.json").write_text(json.dumps({"scan_id": "nersemble_007", "error": "ValueError: x"}))
+    (failures / ".nersemble_008.host.12.34-q1w2.tmp.json").write_text("{")  # a killed atomic_write's leftover
+    (tmp_path / "nersemble_009").mkdir()  # published since: its old record does not count
+    (tmp_path / "nersemble_009" / "nersemble_scan.json").write_text("{}")
+    (failures / "nersemble_009.json").write_text(json.dumps({"scan_id": "nersemble_009", "error": "stale"}))
+    assert release_failures(tmp_path) == {"nersemble_007": "ValueError: x"}
