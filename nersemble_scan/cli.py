@@ -117,8 +117,8 @@ def cmd_build(args) -> int:
     _folder(args.geometry, "--geometry", "the folder of <pid>.obj/.ply meshes")
     i, n = args.shard
     res = build_release(args.nersemble, args.geometry, args.out, cfg, _selection_config(args), workers=args.workers,
-                        executor=args.executor, shard_index=i, shard_count=n, progress=not args.quiet,
-                        detector=_detector(args), ray_address=args.ray_address)
+                        executor=args.executor, shard_index=i, shard_count=n, detector=_detector(args),
+                        ray_address=args.ray_address)  # -q turns the bar off (manifests.progress)
     print(json.dumps(asdict(res)))
     if res.produced + res.skipped == 0:
         print(f"nersemble-scan: error: no subject was converted; see {args.out}/failures/ and "
@@ -128,13 +128,12 @@ def cmd_build(args) -> int:
 
 
 def cmd_package(args) -> int:
-    from nersemble_scan.release import package_release, release_failures
+    from nersemble_scan.release import package_release
 
     _folder(args.release, "RELEASE", "the release folder")
     _folder(args.nersemble, "--nersemble", "the NeRSemble root")
-    package_release(args.release, args.nersemble)
+    failed = package_release(args.release, args.nersemble)
     print(f"packaged {args.release}")
-    failed = release_failures(args.release)
     for sid, why in failed.items():  # named on stderr (also with -q), as the build names them
         print(f"nersemble-scan: scan {sid} failed: {why.splitlines()[0] if why else ''}", file=sys.stderr)
     if failed and not args.allow_failures:
