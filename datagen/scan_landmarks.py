@@ -473,6 +473,27 @@ def refine_views(views: Sequence[ViewRender], detections: Sequence[np.ndarray | 
     return out
 
 
+def refine_views_on_geometry(scan: Scan, views: Sequence[ViewRender], detections: Sequence[np.ndarray | None]
+                             ) -> list[np.ndarray | None]:
+    """Geometry-only scans: each view's detection lifted onto the mesh (:func:`lift_points`), its mouth and
+    brows put on the geometry's features (:func:`refine_features`) and projected back into the view, so the
+    views' spread (:func:`reliability_problem`) is that of the refined points, as on a textured scan after
+    :func:`refine_views`. A view whose points miss the mesh keeps its detection."""
+    out: list[np.ndarray | None] = []
+    for view, det in zip(views, detections, strict=True):
+        if det is None:
+            out.append(None)
+            continue
+        hits, _, _ = lift_points(view.camera, det, scan)
+        refined = refine_features(scan, hits)
+        moved = np.any(refined != hits, axis=1) & np.all(np.isfinite(refined), axis=1)
+        xy, _ = project_points(view.camera.K_array, view.camera.world_to_camera_array, refined)
+        pts = np.asarray(det, np.float64).copy()
+        pts[moved] = xy[moved]
+        out.append(pts)
+    return out
+
+
 def _detect(det: LandmarkDetector, view: ViewRender) -> np.ndarray | None:
     faces = det.detect(view.image)
     return faces[0] if faces else None
@@ -647,10 +668,12 @@ def refine_eyelids(points_m: np.ndarray) -> np.ndarray:
     return out @ r
 
 
-def refine_geometry(scan: Scan, points_m: np.ndarray) -> np.ndarray:
-    """The combined points refined on the geometry, in order: :func:`refine_eyelids`, :func:`refine_nose`
+def refine_geometry(scan: Scan, points_m: np.ndarray, features: bool = False) -> np.ndarray:
+    """The combined points refined on the geometry, in order: (with ``features``, for geometry-only scans:
+    :func:`refine_features`, the mouth and brows on their relief), :func:`refine_eyelids`, :func:`refine_nose`
     (27 uses the eyes), :func:`refine_lower_nose`."""
-    return refine_lower_nose(scan, refine_nose(scan, refine_eyelids(points_m)))
+    p = refine_features(scan, points_m) if features else points_m
+    return refine_lower_nose(scan, refine_nose(scan, refine_eyelids(p)))
 
 
 NOSE_TIP_RADIUS_MM = 8.0  # refine_nose: the pronasale is searched this close to the combined iBUG 30
@@ -704,6 +727,7 @@ class FrontField:
     height_m: np.ndarray
     laplacian: np.ndarray
     hyy: np.ndarray
+    slope_y: np.ndarray | None = None  # ∂z/∂y of the smoothed surface (NaN outside)
 
     def pixel(self, x_m: float, y_m: float) -> tuple[int, int]:
         """(row, col) of the pixel nearest to (x, y)."""
@@ -752,7 +776,179 @@ def front_field(
     inside = ok & (weight > 0.5)
     xs = x0 + (np.arange(w) + 0.5) * step_m
     ys = y1 - (np.arange(h) + 0.5) * step_m
-    return FrontField(xs, ys, z, np.where(inside, lap, np.nan), np.where(inside, hyy, np.nan))
+    return FrontField(xs, ys, z, np.where(inside, lap, np.nan), np.where(inside, hyy, np.nan),
+                      np.where(inside, gy, np.nan))
+
+
+# refine_features (geometry-only scans; window, grid and smoothing in inter-ocular distances)
+FEATURE_FIELD_STEP_EYES = 1.0 / 256.0  # 0.25 mm at 64 mm
+FEATURE_FIELD_SIGMA_EYES = 1.0 / 96.0  # smoothing of the slopes (0.7 mm)
+BROAD_SIGMA_EYES = 1.0 / 16.0  # _brow_features: the slope at this smoothing (4 mm) is the background's
+LIP_REACH_EYES = 0.25  # _mouth_features: the vermilion border is searched this far above / below the slit
+BROW_END_LEVEL = 0.4  # _brow_features: a brow ends where its upper contour's fall drops below this of the middle's
+SLIT_END_LEVEL = 0.2  # the mouth slit ends (48 / 54) where its ∂²z/∂y² falls below this fraction of the centre's
+FEATURE_MAX_MOVE_EYES = 0.4  # a refined point further than this from the combined one keeps the latter
+MOUTH, BROWS = np.arange(48, 68), np.arange(17, 27)
+UPPER_LIP, LOWER_LIP = np.arange(49, 54), np.arange(55, 60)
+
+
+def refine_features(scan: Scan, points_m: np.ndarray) -> np.ndarray:
+    """The mouth (48–67) and brows (17–26) put on the geometry's features, for geometry-only scans (no colour
+    regions; on their shaded renders the detector puts the mouth 5–20 mm off). In the face's frame
+    (:func:`face_frame`), on the frontmost surface (:func:`front_field`):
+
+    - the mouth slit: below the nose tip, the most concave row (largest ∂²z/∂y²) of the columns around the
+      mouth's centre, traced outward column by column (:func:`_trace_crease`); the corners 48 / 54 where its
+      ∂²z/∂y² falls below ``SLIT_END_LEVEL`` of the centre's; the inner lip 60–67 on it;
+    - the outer lip's vermilion border: in each point's column, the steepest rise toward the lips (most
+      negative ∂z/∂y above the slit for 49–53, most positive below it for 55–59);
+    - the brows' upper contour (17–26): in each point's column, the steepest fall of the raised brow (most
+      negative ∂z/∂y) within 0.12 inter-ocular distances of its combined height.
+
+    The x of each upper / inner mouth point is its combined x mapped by the combined corners → found corners;
+    the lower lip 55–59 is spaced evenly from corner to corner. A point with
+    no evidence or one moving more than ``FEATURE_MAX_MOVE_EYES`` keeps its combined position. Needs 30 and
+    17–67 finite."""
+    p = np.asarray(points_m, np.float64).copy()
+    if not np.all(np.isfinite(p[[30, *range(17, 68)]])):
+        return p
+    r = face_frame(p)
+    eyes = float(np.linalg.norm(p[36:42].mean(0) - p[42:48].mean(0)))
+    if r is None or eyes <= 0:
+        return p
+    q = p @ r.T
+    turned = rotate_scan(scan, r)
+    new = _mouth_features(turned, q, eyes)
+    new.update(_brow_features(turned, q, eyes))
+    for i, found in new.items():
+        if np.all(np.isfinite(found)) and float(np.linalg.norm(found[:2] - q[i, :2])) <= FEATURE_MAX_MOVE_EYES * eyes:
+            p[i] = found @ r
+    return p
+
+
+def _column_extreme(values: np.ndarray, rows: np.ndarray, col: int, sign: float) -> int | None:
+    """The row of ``rows`` where ``sign`` · values[:, col] is largest (and > 0), or None."""
+    if rows.size == 0:
+        return None
+    v = sign * values[rows, col]
+    if not np.any(np.isfinite(v)) or np.nanmax(v) <= 0:
+        return None
+    return int(rows[int(np.nanargmax(v))])
+
+
+def _mouth_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarray]:
+    """:func:`refine_features`' mouth search in the face's frame: {landmark: surface point}."""
+    left, right = q[48], q[54]
+    mid, half = 0.5 * (left[0] + right[0]), 0.5 * abs(right[0] - left[0])
+    top = q[30, 1] - 0.1 * eyes
+    bottom = min(q[57, 1], q[51, 1]) - 0.45 * eyes
+    if not top > bottom or half <= 0:
+        return {}
+    step = FEATURE_FIELD_STEP_EYES * eyes
+    window = ((mid - half - 0.35 * eyes, mid + half + 0.35 * eyes), (bottom, top))
+    field = front_field(scan, *window, step, FEATURE_FIELD_SIGMA_EYES * eyes)
+    broad = front_field(scan, *window, step, BROAD_SIGMA_EYES * eyes)  # the lips' and chin's own slope
+    centre = np.flatnonzero(np.abs(field.xs - mid) <= 0.06 * eyes)
+    with np.errstate(all="ignore"):
+        profile = np.nanmean(field.hyy[:, centre], axis=1) if centre.size else np.array([np.nan])
+    if not np.any(np.isfinite(profile)) or np.nanmax(profile) <= 0:
+        return {}
+    row0 = int(np.nanargmax(profile))
+    col0 = field.pixel(mid, 0.0)[1]
+    level = SLIT_END_LEVEL * float(field.hyy[row0, col0])
+    if not level > 0:
+        return {}
+    slit = {col0: row0}
+    ends = {}
+    for direction in (-1, 1):
+        row, col = row0, col0
+        while 0 < col < field.xs.size - 1:
+            nxt = _trace_crease(field.hyy, row, col, col + direction)
+            if nxt is None or not field.hyy[nxt, col + direction] > level:
+                break
+            col, row = col + direction, nxt
+            slit[col] = row
+        ends[direction] = (row, col)
+    new = {48: field.point(*ends[-1]), 54: field.point(*ends[1])}
+    span_old = right[0] - left[0]
+    span_new = new[54][0] - new[48][0]
+    if not span_new > 0.5 * span_old:
+        return {}
+    slope = field.slope_y - broad.slope_y
+    for i in range(49, 68):
+        if i == 54:
+            continue
+        if i in LOWER_LIP:  # evenly spaced from corner to corner, as iBUG (and datagen.landmark_refine) spaces them
+            x = new[54][0] - (i - 54) / 6.0 * span_new
+        else:
+            x = new[48][0] + (q[i, 0] - left[0]) / span_old * span_new
+        col = field.pixel(x, 0.0)[1]
+        srow = slit.get(col)
+        if srow is None:
+            continue
+        if i >= 60:
+            new[i] = field.point(srow, col)
+            continue
+        margin = max(1, int(round(0.02 * eyes / step)))  # past the slit's own walls
+        if i in UPPER_LIP:
+            rows = np.arange(max(srow - int(round(LIP_REACH_EYES * eyes / step)), 0), max(srow - margin, 0))
+            row = _column_extreme(slope, rows, col, -1.0)
+        else:
+            rows = np.arange(srow + margin, min(srow + int(round(LIP_REACH_EYES * eyes / step)), field.ys.size))
+            row = _column_extreme(slope, rows, col, 1.0)
+        if row is not None:
+            new[i] = field.point(row, col)
+    return new
+
+
+def _trace_ends(values: np.ndarray, row: int, col: int, level: float, reach_px: int = 2
+                ) -> tuple[dict[int, int], dict[int, tuple[int, int]]]:
+    """Follow a line of large ``values`` (the row of the largest within ``reach_px`` per column) from pixel
+    (row, col) both ways while it stays above ``level``: ({column: row}, {-1 / +1: (row, col) of each end})."""
+    line = {col: row}
+    ends = {}
+    for direction in (-1, 1):
+        r, c = row, col
+        while 0 < c < values.shape[1] - 1:
+            lo = max(r - reach_px, 0)
+            window = values[lo : r + reach_px + 1, c + direction]
+            if not np.any(np.isfinite(window)) or not np.nanmax(window) > level:
+                break
+            c, r = c + direction, lo + int(np.nanargmax(window))
+            line[c] = r
+        ends[direction] = (r, c)
+    return line, ends
+
+
+def _brow_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarray]:
+    """:func:`refine_features`' brow search in the face's frame: {landmark: surface point}. Per brow, the upper
+    contour (steepest fall, most negative ∂z/∂y less that of the surface smoothed by ``BROAD_SIGMA_EYES``, within 0.12 inter-ocular distances of the middle point 19 / 24)
+    is traced both ways while its fall stays above ``BROW_END_LEVEL`` of the middle's; its ends are the brow's
+    ends (17 / 21, 22 / 26) and the five points are spaced evenly in x between them (as the 300-W markup)."""
+    b = q[BROWS]
+    reach = 0.12 * eyes
+    step = FEATURE_FIELD_STEP_EYES * eyes
+    window = ((b[:, 0].min() - 0.15 * eyes, b[:, 0].max() + 0.15 * eyes), (b[:, 1].min() - reach, b[:, 1].max() + reach))
+    field = front_field(scan, *window, step, FEATURE_FIELD_SIGMA_EYES * eyes)
+    broad = front_field(scan, *window, step, BROAD_SIGMA_EYES * eyes)  # the forehead's and brow ridge's own slope
+    fall = np.nan_to_num(broad.slope_y - field.slope_y, nan=0.0)
+    new = {}
+    for ids in (np.arange(17, 22), np.arange(22, 27)):
+        row, col = field.pixel(q[ids[2], 0], q[ids[2], 1])
+        rows = np.flatnonzero(np.abs(field.ys - q[ids[2], 1]) <= reach)
+        start = _column_extreme(fall, rows, col, 1.0)
+        if start is None:
+            continue
+        line, ends = _trace_ends(fall, start, col, BROW_END_LEVEL * float(fall[start, col]))
+        (_, c0), (_, c1) = ends[-1], ends[1]
+        if c1 - c0 < 0.2 * eyes / step:
+            continue
+        outer_first = q[ids[0], 0] < q[ids[4], 0]  # the right brow runs outer -> inner along +x
+        cols = np.linspace(c0, c1, 5) if outer_first else np.linspace(c0, c1, 5)[::-1]
+        for i, c in zip(ids, np.round(cols).astype(int), strict=True):
+            if c in line:
+                new[int(i)] = field.point(line[c], c)
+    return new
 
 
 # refine_lower_nose (window, grid and smoothing in inter-ocular distances of the combined eye centres)
@@ -1156,6 +1352,8 @@ def _fine_pass(scan: Scan, proxy: Scan, face_points_m: np.ndarray, opt: Landmark
     detections = [_detect(det, view) for view in views]
     if opt.refine and not geometry_only(proxy):  # colour regions need a texture
         detections = refine_views(views, detections)
+    elif opt.refine:  # geometry only: the mouth and brows on their relief, each view on its own
+        detections = refine_views_on_geometry(scan, views, detections)
     n_face = sum(d is not None for d in detections)
     if n_face < opt.min_views:
         raise NoFaceError(_where(scan, where), f"no face found in {len(views) - n_face} of {len(views)} close views "
@@ -1164,7 +1362,7 @@ def _fine_pass(scan: Scan, proxy: Scan, face_points_m: np.ndarray, opt: Landmark
     _require_all(combined, scan, where, INNER)
     reason = plausible_face(combined)
     if reason is None:
-        combined = refine_geometry(scan, combined)
+        combined = refine_geometry(scan, combined, features=geometry_only(proxy))
     if reason is not None:
         raise NoFaceError(_where(scan, where), f"no face found: {reason}", "the scan must be in metres, +Y up, "
                           "face toward +Z; check the units and orientation or give landmarks68")

@@ -29,6 +29,8 @@ SALT = 0x5C4A  # separates this generator's random stream from other users of th
 LONGITUDE_WARP = 1.2  # > 0 concentrates vertices and texels on the face (s ≈ 0)
 LATITUDE_WARP = 0.45  # in [0, 1): concentrates rows around the equator (eyes to mouth)
 DEFAULT_RESOLUTION = 96  # rows of the latitude grid; columns = 1.5 × rows (≈ 27k triangles)
+RELIEFS = ("smooth", "features")  # face_relief's variants: soft bumps only / the painted features in the geometry
+FEATURE_RESOLUTION = 288  # rows for relief "features": ~0.7 mm rows and columns on the face (≈ 250k triangles)
 LICENCE = "CC0-1.0"
 
 
@@ -151,8 +153,12 @@ def base_surface(s: np.ndarray, t: np.ndarray, p: HeadParams) -> tuple[np.ndarra
     return np.stack([x, y, z], axis=-1), front
 
 
-def face_relief(x: np.ndarray, y: np.ndarray, p: HeadParams) -> np.ndarray:
-    """Forward (+Z) displacement in metres of the facial features at frontal position (x, y)."""
+def face_relief(x: np.ndarray, y: np.ndarray, p: HeadParams, relief: str = "smooth") -> np.ndarray:
+    """Forward (+Z) displacement in metres of the facial features at frontal position (x, y): soft bumps for the
+    nose, brow ridge, eye sockets, lips and chin; ``relief="features"`` adds :func:`feature_relief` (the painted
+    features' edges in the geometry)."""
+    if relief not in RELIEFS:
+        raise ValueError(f"relief must be one of {RELIEFS}, got {relief!r}")
     ax = np.abs(x)
     d = np.zeros_like(x)
     # lower face and chin filled forward (an ellipsoid recedes too fast below the nose)
@@ -179,17 +185,70 @@ def face_relief(x: np.ndarray, y: np.ndarray, p: HeadParams) -> np.ndarray:
     d += 0.0060 * _gauss(x, y, 0.0, p.mouth_y_m - 0.5 * p.lip_height_m, p.mouth_half_width_m * 0.7, 0.005)
     window = np.clip(1.0 - (x / (1.05 * p.mouth_half_width_m)) ** 2, 0.0, 1.0)  # the mouth line ends at the corners
     d -= 0.0025 * window * np.exp(-0.5 * ((y - p.mouth_y_m) / 0.0012) ** 2)
+    if relief == "features":
+        d += feature_relief(x, y, p)
     return d
 
 
-def surface(s: np.ndarray, t: np.ndarray, p: HeadParams) -> np.ndarray:
+def _step(x: np.ndarray, width_m: float) -> np.ndarray:
+    """0 → 1 across x = 0 (smoothstep over ``width_m``)."""
+    return _smoothstep(x / width_m + 0.5)
+
+
+EYELID_STEP_M = 0.0015  # the lid margins stand this far forward of the eyeball at the fissure
+VERMILION_STEP_M = 0.0012  # the lips' vermilion stands this far forward of the skin at its border
+MOUTH_SLIT_DEPTH_M = 0.003  # the closed mouth's slit between the lips
+EDGE_M = 0.0012  # width of the features' steps: two rows of the FEATURE_RESOLUTION mesh (no staircase)
+
+
+def feature_relief(x: np.ndarray, y: np.ndarray, p: HeadParams) -> np.ndarray:
+    """Forward displacement (metres) that puts the *painted* features' edges into the geometry, as a range scan
+    holds them, so that the designed landmarks (:func:`landmark_targets`) lie on geometric features: the eyelid
+    margins (a step of ``EYELID_STEP_M`` from the eyeball up to the lids exactly on the painted eye ellipse, the
+    palpebral fissure, with the lids rounding off outward), the lips' vermilion border (a
+    step of ``VERMILION_STEP_M`` on the painted outer contour, :func:`lip_contours`, and the mouth slit (``MOUTH_SLIT_DEPTH_M`` deep on the inner-lip line, closing at the commissures),
+    the nostrils (pits on the painted nostrils) with the alar creases around the wings down to the alar base, and
+    the brows as a thin raised band of hair on the painted band (its upper edge is where 17-26 are)."""
+    ax = np.abs(x)
+    d = np.zeros_like(x)
+    # eyes: r = 1 on the painted ellipse; dist ≈ metres outside it (the lid margin's normal distance)
+    ew, eh = p.eye_half_width_m, p.eye_half_height_m
+    ex, ey = ax - p.eye_x_m, y - p.eye_y_m
+    r = np.sqrt((ex / ew) ** 2 + (ey / eh) ** 2)
+    grad = np.hypot(ex / ew**2, ey / eh**2) / np.maximum(r, 1e-9)  # |∇r|, >= 1 / ew
+    dist = (r - 1.0) / np.maximum(grad, 1.0 / ew)
+    lids = EYELID_STEP_M * _step(dist, EDGE_M) * np.exp(-0.5 * (np.maximum(dist, 0.0) / 0.0045) ** 2)
+    d += lids - 0.0006 * np.exp(-0.5 * (dist / EDGE_M) ** 2)  # the margins' shadowed fissure
+    # lips: vermilion between the painted contours, a white roll outside, the slit on the inner-lip line
+    mw, my = p.mouth_half_width_m, p.mouth_y_m
+    y_up, y_lo = lip_contours(x, p)
+    inside = (ax < mw) * np.minimum(y_up - y, y - y_lo)  # > 0 on the vermilion, metres to its border
+    outside = np.where(ax < mw, -inside, np.hypot(ax - mw, y - my))
+    d += VERMILION_STEP_M * _step(np.where(ax < mw, inside, -outside), EDGE_M)
+    closing = np.clip(1.0 - (x / mw) ** 2, 0.0, 1.0) ** 0.25  # full depth to near the corners, 0 at them
+    d -= MOUTH_SLIT_DEPTH_M * closing * np.exp(-0.5 * ((y - my) / (0.7 * EDGE_M)) ** 2)
+    # nostrils: pits on the painted ellipses; alar creases: a groove round each wing's outer edge
+    nx, ny = 0.35 * p.nose_half_width_m, p.nose_tip_y_m - 0.0078
+    d -= 0.003 * _ellipse_inside(ax, y, nx, ny, 0.0028, 0.0017, 0.0008)
+    cx, cy = p.nose_half_width_m * 0.78, p.nose_tip_y_m - 0.005
+    ring = np.hypot((ax - cx) / 0.0062, (y - cy) / 0.0062)
+    lateral = _step(ax - cx + 0.002, 0.003)
+    d -= 0.0012 * lateral * np.exp(-0.5 * ((ring - 1.0) / 0.12) ** 2)
+    # brows: hair as a 0.7 mm band on the painted band
+    band = BROW_HALF_HEIGHT_M - np.abs(y - brow_centre_y(ax, p))
+    d += 0.0007 * _step(band, EDGE_M) * _step(ax - BROW_INNER_M, 0.002) * _step(BROW_OUTER_M - ax, 0.002)
+    return d
+
+
+def surface(s: np.ndarray, t: np.ndarray, p: HeadParams, relief: str = "smooth") -> np.ndarray:
     """The head surface P(s, t) in metres, shape (..., 3)."""
     pts, front = base_surface(s, t, p)
-    pts[..., 2] += front * face_relief(pts[..., 0], pts[..., 1], p)
+    pts[..., 2] += front * face_relief(pts[..., 0], pts[..., 1], p, relief)
     return pts
 
 
-def grid_mesh(resolution: int, p: HeadParams) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def grid_mesh(resolution: int, p: HeadParams, relief: str = "smooth",
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """OBJ-level arrays (positions, texcoords, face_v, face_vt): a latitude/longitude grid with single pole
     vertices and the seam (s = ±1) shared in positions but split in texcoords. Faces wind outward."""
     n_lat = int(resolution)
@@ -197,7 +256,7 @@ def grid_mesh(resolution: int, p: HeadParams) -> tuple[np.ndarray, np.ndarray, n
     s = 2.0 * np.arange(n_lon + 1) / n_lon - 1.0
     t = np.arange(n_lat + 1) / n_lat
     ss, tt = np.meshgrid(s, t)
-    grid = surface(ss, tt, p)  # (n_lat+1, n_lon+1, 3)
+    grid = surface(ss, tt, p, relief)  # (n_lat+1, n_lon+1, 3)
     ring = grid[1:-1, :-1].reshape(-1, 3)
     positions = np.concatenate([grid[0, :1], ring, grid[-1, :1]])
     texcoords = np.stack([(ss + 1.0) / 2.0, 1.0 - tt], axis=-1).reshape(-1, 2)
@@ -605,16 +664,23 @@ def open_faces(positions: np.ndarray, face_v: np.ndarray, face_vt: np.ndarray, p
     return face_v[keep], face_vt[keep]
 
 
-def synth_head(seed: int, texture_size_px: int = 512, resolution: int = DEFAULT_RESOLUTION,
-               open_neck: bool = False, open_mouth: bool = False) -> Scan:
+def synth_head(seed: int, texture_size_px: int = 512, resolution: int | None = None,
+               open_neck: bool = False, open_mouth: bool = False, relief: str = "smooth") -> Scan:
     """A procedural head scan for ``seed``: mesh (~27k triangles at the default resolution), maps of
     ``texture_size_px``² texels and 68 landmarks. Pure (no I/O), deterministic from the seed.
     ``open_neck`` / ``open_mouth`` cut the mesh open below the neck / between the lips like real scans
-    (id suffix ``_open``); what a camera sees through the holes is the inside: back faces (docs/rendering.md)."""
+    (id suffix ``_open``); what a camera sees through the holes is the inside: back faces (docs/rendering.md).
+    ``relief="features"`` (:func:`feature_relief`; id suffix ``_relief``) carries the painted eyes, lips, nostrils
+    and brows in the geometry too, as a range scan would, on a finer mesh (``resolution`` default
+    ``FEATURE_RESOLUTION`` instead of ``DEFAULT_RESOLUTION``); the maps are the same as the smooth head's."""
+    if relief not in RELIEFS:
+        raise ValueError(f"relief must be one of {RELIEFS}, got {relief!r}")
+    if resolution is None:
+        resolution = FEATURE_RESOLUTION if relief == "features" else DEFAULT_RESOLUTION
     if texture_size_px < 16 or resolution < 24:
         raise ValueError("texture_size_px must be >= 16 and resolution >= 24")
     p = head_params(seed)
-    positions, texcoords, face_v, face_vt = grid_mesh(resolution, p)
+    positions, texcoords, face_v, face_vt = grid_mesh(resolution, p, relief)
     face_v, face_vt = open_faces(positions, face_v, face_vt, p, resolution, open_neck, open_mouth)
     vertices, uvs, faces, src = split_seams(positions, texcoords, face_v, face_vt)
     normals = seam_continuous_normals(vertices, faces, src)
@@ -627,7 +693,8 @@ def synth_head(seed: int, texture_size_px: int = 512, resolution: int = DEFAULT_
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), SALT, 1]))
     diffuse, specular, normal_map, mask = texture_maps(p, texture_size_px, rng)
     return Scan(
-        scan_id=f"synth_head_{int(seed):04d}" + ("_open" if open_neck or open_mouth else ""),
+        scan_id=f"synth_head_{int(seed):04d}" + ("_open" if open_neck or open_mouth else "")
+        + ("_relief" if relief == "features" else ""),
         root=Path("."),
         vertices_m=vertices,
         faces=faces,
@@ -643,15 +710,17 @@ def synth_head(seed: int, texture_size_px: int = 512, resolution: int = DEFAULT_
         material=MaterialParams(),
         licence=LICENCE,
         source=f"opendelight-datagen renderers.synth_scan (seed {int(seed)}, resolution {resolution}"
-        + (", open neck" if open_neck else "") + (", open mouth" if open_mouth else "") + ")",
+        + (", open neck" if open_neck else "") + (", open mouth" if open_mouth else "")
+        + (", feature relief" if relief == "features" else "") + ")",
         source_vertex_ids=src,
     )
 
 
 def write_synth_heads(out_dir: str | Path, seed: int, count: int = 1, texture_size_px: int = 512,
-                      resolution: int = DEFAULT_RESOLUTION, texture_format: str = "png",
-                      open_neck: bool = False, open_mouth: bool = False) -> list[Path]:
-    """Write heads for seeds ``seed … seed + count − 1`` to ``out_dir/synth_head_SSSS``; returns the folders.
+                      resolution: int | None = None, texture_format: str = "png",
+                      open_neck: bool = False, open_mouth: bool = False, relief: str = "smooth") -> list[Path]:
+    """Write heads for seeds ``seed … seed + count − 1`` to ``out_dir/synth_head_SSSS``; returns the folders
+    (``resolution`` and ``relief`` as :func:`synth_head`).
 
     A head depends only on its own seed, so ``--seed 3 --count 2`` and ``--seed 4`` share ``synth_head_0004``.
     """
@@ -661,7 +730,7 @@ def write_synth_heads(out_dir: str | Path, seed: int, count: int = 1, texture_si
     folders = []
     for k in tqdm(range(int(count)), desc="synth heads", unit="head", disable=count < 2):
         scan = synth_head(int(seed) + k, texture_size_px=texture_size_px, resolution=resolution,
-                          open_neck=open_neck, open_mouth=open_mouth)
+                          open_neck=open_neck, open_mouth=open_mouth, relief=relief)
         folders.append(write_scan(scan, out / scan.scan_id, texture_format=texture_format))
         log.info("wrote %s", folders[-1])
     return folders
