@@ -728,6 +728,7 @@ class FrontField:
     laplacian: np.ndarray
     hyy: np.ndarray
     slope_y: np.ndarray | None = None  # ∂z/∂y of the smoothed surface (NaN outside)
+    slope_x: np.ndarray | None = None  # ∂z/∂x of the smoothed surface (NaN outside)
 
     def pixel(self, x_m: float, y_m: float) -> tuple[int, int]:
         """(row, col) of the pixel nearest to (x, y)."""
@@ -777,7 +778,7 @@ def front_field(
     xs = x0 + (np.arange(w) + 0.5) * step_m
     ys = y1 - (np.arange(h) + 0.5) * step_m
     return FrontField(xs, ys, z, np.where(inside, lap, np.nan), np.where(inside, hyy, np.nan),
-                      np.where(inside, gy, np.nan))
+                      np.where(inside, gy, np.nan), np.where(inside, gx, np.nan))
 
 
 # refine_features (geometry-only scans; window, grid and smoothing in inter-ocular distances)
@@ -809,19 +810,28 @@ def refine_features(scan: Scan, points_m: np.ndarray) -> np.ndarray:
     the lower lip 55–59 is spaced evenly from corner to corner. A point with
     no evidence or one moving more than ``FEATURE_MAX_MOVE_EYES`` keeps its combined position. Needs 30 and
     17–67 finite."""
+    def search(turned: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarray]:
+        return {**_mouth_features(turned, q, eyes), **_brow_features(turned, q, eyes), **_eye_features(turned, q, eyes)}
+
+    return _refine_in_face_frame(scan, points_m, [30, *range(17, 68)], search, FEATURE_MAX_MOVE_EYES)
+
+
+def _refine_in_face_frame(scan: Scan, points_m: np.ndarray, needed: Sequence[int],
+                          search: Callable[[Scan, np.ndarray, float], dict[int, np.ndarray]], max_move_eyes: float,
+                          ) -> np.ndarray:
+    """``points_m`` with the points ``search`` finds on the scan turned into the face's frame (:func:`face_frame`;
+    called with the turned scan, the points in that frame and the eye distance) turned back; a point moving more
+    than ``max_move_eyes`` eye distances keeps its place, and all do unless the ``needed`` points are finite."""
     p = np.asarray(points_m, np.float64).copy()
-    if not np.all(np.isfinite(p[[30, *range(17, 68)]])):
+    if not np.all(np.isfinite(p[list(needed)])):
         return p
     r = face_frame(p)
     eyes = float(np.linalg.norm(p[36:42].mean(0) - p[42:48].mean(0)))
     if r is None or eyes <= 0:
         return p
     q = p @ r.T
-    turned = rotate_scan(scan, r)
-    new = _mouth_features(turned, q, eyes)
-    new.update(_brow_features(turned, q, eyes))
-    for i, found in new.items():
-        if np.all(np.isfinite(found)) and float(np.linalg.norm(found[:2] - q[i, :2])) <= FEATURE_MAX_MOVE_EYES * eyes:
+    for i, found in search(rotate_scan(scan, r), q, eyes).items():
+        if np.all(np.isfinite(found)) and float(np.linalg.norm(found[:2] - q[i, :2])) <= max_move_eyes * eyes:
             p[i] = found @ r
     return p
 
@@ -901,6 +911,43 @@ def _mouth_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndar
     return new
 
 
+EYE_REACH_EYES = 0.12  # _eye_features: the lid margins are searched this far from the eye's centre (y)
+
+
+def _eye_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarray]:
+    """:func:`refine_features`' eye search in the face's frame: {landmark: surface point}. The lid margins stand
+    in front of the eyeball: on each eye's row through its centre (the mean of its six points) the corners are
+    the steepest rises outward (∂z/∂x less that of the surface smoothed by ``BROAD_SIGMA_EYES``) on either side;
+    in each lid point's column the upper / lower margin is the steepest rise above / below the centre."""
+    new: dict[int, np.ndarray] = {}
+    step = FEATURE_FIELD_STEP_EYES * eyes
+    for ids in (np.arange(36, 42), np.arange(42, 48)):
+        e = q[ids]
+        c = e.mean(0)
+        window = ((c[0] - 0.4 * eyes, c[0] + 0.4 * eyes), (c[1] - EYE_REACH_EYES * eyes, c[1] + EYE_REACH_EYES * eyes))
+        field = front_field(scan, *window, step, FEATURE_FIELD_SIGMA_EYES * eyes)
+        broad = front_field(scan, *window, step, BROAD_SIGMA_EYES * eyes)
+        sx = np.nan_to_num(field.slope_x - broad.slope_x, nan=0.0)
+        sy = np.nan_to_num(field.slope_y - broad.slope_y, nan=0.0)
+        row, col = field.pixel(c[0], c[1])
+        left, right = (ids[0], ids[3]) if e[0, 0] < e[3, 0] else (ids[3], ids[0])  # corners at -x / +x
+        cols = np.arange(field.xs.size)
+        for i, sel, sign in ((left, cols < col, -1.0), (right, cols > col, 1.0)):
+            v = np.where(sel, sign * sx[row], -np.inf)
+            k = int(np.argmax(v))
+            if v[k] > 0:
+                new[int(i)] = field.point(row, k)
+        above = np.flatnonzero(field.ys > c[1])
+        below = np.flatnonzero(field.ys < c[1])
+        for off, rows, sign in ((1, above, 1.0), (2, above, 1.0), (4, below, -1.0), (5, below, -1.0)):
+            i = int(ids[off])
+            ci = field.pixel(q[i, 0], q[i, 1])[1]
+            found = _column_extreme(sy, rows, ci, sign)
+            if found is not None:
+                new[i] = field.point(found, ci)
+    return new
+
+
 def _trace_ends(values: np.ndarray, row: int, col: int, level: float, reach_px: int = 2
                 ) -> tuple[dict[int, int], dict[int, tuple[int, int]]]:
     """Follow a line of large ``values`` (the row of the largest within ``reach_px`` per column) from pixel
@@ -975,19 +1022,7 @@ def refine_lower_nose(scan: Scan, points_m: np.ndarray) -> np.ndarray:
     view axis in the scan's frame is seen square). Each point is put on the frontmost surface at its (x, y); a
     point with no evidence (no concave row, no convex region, no surface) or one that would move more than
     ``LOWER_NOSE_MAX_MOVE_EYES`` keeps its combined position. Needs 30, 33, 51 and the eyes (36–47) finite."""
-    p = np.asarray(points_m, np.float64).copy()
-    if not np.all(np.isfinite(p[[30, 33, 51, *range(36, 48)]])):
-        return p
-    r = face_frame(p)
-    eyes = float(np.linalg.norm(p[36:42].mean(0) - p[42:48].mean(0)))
-    if r is None or eyes <= 0:
-        return p
-    q = p @ r.T
-    limit = LOWER_NOSE_MAX_MOVE_EYES * eyes
-    for i, found in _lower_nose(rotate_scan(scan, r), q, eyes).items():
-        if np.all(np.isfinite(found)) and float(np.linalg.norm(found[:2] - q[i, :2])) <= limit:
-            p[i] = found @ r
-    return p
+    return _refine_in_face_frame(scan, points_m, [30, 33, 51, *range(36, 48)], _lower_nose, LOWER_NOSE_MAX_MOVE_EYES)
 
 
 def face_frame(points_m: np.ndarray) -> np.ndarray | None:

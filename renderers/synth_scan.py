@@ -30,7 +30,7 @@ LONGITUDE_WARP = 1.2  # > 0 concentrates vertices and texels on the face (s ≈ 
 LATITUDE_WARP = 0.45  # in [0, 1): concentrates rows around the equator (eyes to mouth)
 DEFAULT_RESOLUTION = 96  # rows of the latitude grid; columns = 1.5 × rows (≈ 27k triangles)
 RELIEFS = ("smooth", "features")  # face_relief's variants: soft bumps only / the painted features in the geometry
-FEATURE_RESOLUTION = 288  # rows for relief "features": ~0.7 mm rows and columns on the face (≈ 250k triangles)
+FEATURE_RESOLUTION = 144  # rows for relief "features": ~1.4 mm rows on the face (≈ 62k triangles)
 LICENCE = "CC0-1.0"
 
 
@@ -198,7 +198,10 @@ def _step(x: np.ndarray, width_m: float) -> np.ndarray:
 EYELID_STEP_M = 0.0015  # the lid margins stand this far forward of the eyeball at the fissure
 VERMILION_STEP_M = 0.0012  # the lips' vermilion stands this far forward of the skin at its border
 MOUTH_SLIT_DEPTH_M = 0.003  # the closed mouth's slit between the lips
-EDGE_M = 0.0012  # width of the features' steps: two rows of the FEATURE_RESOLUTION mesh (no staircase)
+VERMILION_EDGE_M = 0.002  # the vermilion border's step is this wide (a gentler crease than the subnasale's)
+NOSTRIL_DEPTH_M = 0.003  # the nostrils' pits
+ALAR_CREASE_DEPTH_M = 0.0012  # the groove round each wing of the nose
+EDGE_M = 0.0012  # width of the features' steps (about one row of the FEATURE_RESOLUTION mesh)
 
 
 def feature_relief(x: np.ndarray, y: np.ndarray, p: HeadParams) -> np.ndarray:
@@ -224,16 +227,16 @@ def feature_relief(x: np.ndarray, y: np.ndarray, p: HeadParams) -> np.ndarray:
     y_up, y_lo = lip_contours(x, p)
     inside = (ax < mw) * np.minimum(y_up - y, y - y_lo)  # > 0 on the vermilion, metres to its border
     outside = np.where(ax < mw, -inside, np.hypot(ax - mw, y - my))
-    d += VERMILION_STEP_M * _step(np.where(ax < mw, inside, -outside), EDGE_M)
+    d += VERMILION_STEP_M * _step(np.where(ax < mw, inside, -outside), VERMILION_EDGE_M)
     closing = np.clip(1.0 - (x / mw) ** 2, 0.0, 1.0) ** 0.25  # full depth to near the corners, 0 at them
     d -= MOUTH_SLIT_DEPTH_M * closing * np.exp(-0.5 * ((y - my) / (0.7 * EDGE_M)) ** 2)
     # nostrils: pits on the painted ellipses; alar creases: a groove round each wing's outer edge
     nx, ny = 0.35 * p.nose_half_width_m, p.nose_tip_y_m - 0.0078
-    d -= 0.003 * _ellipse_inside(ax, y, nx, ny, 0.0028, 0.0017, 0.0008)
+    d -= NOSTRIL_DEPTH_M * _ellipse_inside(ax, y, nx, ny, 0.0028, 0.0017, 0.0008)
     cx, cy = p.nose_half_width_m * 0.78, p.nose_tip_y_m - 0.005
     ring = np.hypot((ax - cx) / 0.0062, (y - cy) / 0.0062)
     lateral = _step(ax - cx + 0.002, 0.003)
-    d -= 0.0012 * lateral * np.exp(-0.5 * ((ring - 1.0) / 0.12) ** 2)
+    d -= ALAR_CREASE_DEPTH_M * lateral * np.exp(-0.5 * ((ring - 1.0) / 0.12) ** 2)
     # brows: hair as a 0.7 mm band on the painted band
     band = BROW_HALF_HEIGHT_M - np.abs(y - brow_centre_y(ax, p))
     d += 0.0007 * _step(band, EDGE_M) * _step(ax - BROW_INNER_M, 0.002) * _step(BROW_OUTER_M - ax, 0.002)

@@ -293,6 +293,34 @@ def test_geometry_only_head_imports_without_landmarks_and_says_why(head, detecto
     assert load_scan(out / "Range").landmarks68_vertex_ids is None  # nothing written
 
 
+@pytest.mark.mitsuba
+@pytest.mark.slow
+def test_geometry_only_head_with_feature_relief_gets_landmarks(detector_ready, tmp_path, capsys):
+    """A range scan whose geometry carries the face's features (renderers.synth_scan relief "features": eyelid
+    margins on the eye ellipse, the vermilion border and the mouth slit, nostrils, a raised brow band), exported
+    as v and f lines only (no UVs, no texture: unwrapped by xatlas on import), imports with landmarks68 found on
+    its shaded renders (eyes, mouth and brows put on the relief: datagen.scan_landmarks.refine_features), within
+    the issue's goals against the designed landmarks and under the reliability rule's spread; the smooth head
+    (today's relief) is refused in the test above."""
+    from user_scans import write_user_range_obj
+
+    from renderers.scan import RELIABLE_INNER_SPREAD_MM
+
+    head = synth_head(0, texture_size_px=16, relief="features")
+    src = write_user_range_obj(head, tmp_path / "Range.obj")
+    out = tmp_path / "o"
+    assert datagen_main(["-q", "scan", "import", str(src), "--out", str(out), "--up", "+z", "--front", "-y"]) == 0
+    scan = load_scan(out / "Range")
+    assert scan.landmarks68_surface is not None
+    e = np.linalg.norm(scan.landmarks68_m - head.landmarks68_m, axis=1) * 1000.0
+    spread = np.asarray(scan.landmarks68_spread_mm, np.float64)
+    with capsys.disabled():
+        print(f"\ngeometry-only relief head: inner mean {e[INNER].mean():.2f} mm, max {e[INNER].max():.2f} mm "
+              f"(worst {17 + int(np.argmax(e[INNER]))}); inner spread median {np.nanmedian(spread[INNER]):.2f} mm")
+    assert e[INNER].mean() <= INNER_MEAN_MM and e[INNER].max() <= INNER_MAX_MM
+    assert np.nanmedian(spread[INNER]) <= RELIABLE_INNER_SPREAD_MM
+
+
 def _spread_found(spread_mm: float, views_used: int = 3):
     """A found-landmarks record whose every landmark has cross-view spread ``spread_mm`` from ``views_used`` views
     (positions: vertices 0-67 of the scan; only the reliability rule reads the spread)."""
