@@ -19,8 +19,11 @@ the heads are posed in the scan's frame instead (untilted, then pitched, turned 
 ("after") and without its second pass in the face's frame (``repose_deg`` inf, "before"); each case prints both and
 the pose the first pass estimated. With ``--orientation`` each posed head is also turned into a user form's axes (Z
 up, face toward -Y) and only ``find_orientation`` (what ``datagen scan import`` runs) is checked: it must give the
-axis turn back. Prints figures; no assertion. Run: .venv/bin/python bench/bench_landmark_accuracy.py [--seeds 0 1]
-[--bias] [--texture 256 512] [--tilt 10 [--orientation]] (several textures: every seed at each, one run)
+axis turn back. With ``--geometry`` the heads are geometry-only (diffuse replaced by grey 0.5: "colour" is then
+``refine_views_on_geometry`` and "refined" adds ``refine_geometry(..., features=True)``), with ``--relief features``
+built with the features in their geometry (``synth_head(relief="features")``). Prints figures; no assertion. Run:
+.venv/bin/python bench/bench_landmark_accuracy.py [--seeds 0 1] [--bias] [--texture 256 512] [--tilt 10
+[--orientation]] [--geometry] [--relief features] (several textures: every seed at each, one run)
 """
 
 from __future__ import annotations
@@ -185,6 +188,8 @@ def main() -> None:
         action="store_true",
         help="with --tilt: check find_orientation on each posed head (in user axes) instead",
     )
+    ap.add_argument("--geometry", action="store_true", help="geometry-only heads (grey diffuse, no texture)")
+    ap.add_argument("--relief", default="smooth", choices=("smooth", "features"), help="synth_head's relief")
     args = ap.parse_args()
     if args.tilt is not None:
         for texture in args.texture:
@@ -194,18 +199,20 @@ def main() -> None:
     opt = sl.LandmarkOptions()
     summary = []
     for texture, seed in ((t, s) for t in args.texture for s in args.seeds):
-        head = synth_head(seed, texture_size_px=texture)
+        head = synth_head(seed, texture_size_px=texture, relief=args.relief)
         scan = without_landmarks(head)
+        if args.geometry:
+            scan = dataclasses.replace(scan, diffuse_albedo=np.full((16, 16, 3), 0.5, np.float32))
         designed_vertices = head.vertices_m[landmark_vertex_ids(head)]
         # renders + raw detections; the reliability rule is judged below on the refined spread, as find_landmarks does
         plain = sl.find_landmarks(scan, dataclasses.replace(opt, refine=False, reliable_only=False), det)
         views, raw = list(plain.views), list(plain.detections)
-        refined = sl.refine_views(views, raw)
+        refined = sl.refine_views_on_geometry(scan, views, raw) if args.geometry else sl.refine_views(views, raw)
         print(f"seed {seed} (texture {texture}²):")
         for label, dets, nose in (("raw", raw, False), ("colour", refined, False), ("refined", refined, True)):
             comb, spread, used = sl.combine_views(scan, views, dets)
             if nose:
-                comb = sl.refine_geometry(scan, comb)
+                comb = sl.refine_geometry(scan, comb, features=args.geometry)
             on_mesh = sl.snap_to_surface(scan, comb).interpolate(scan.vertices_m, scan.faces)
             e = report(f"{label} surface", head, on_mesh, head.landmarks68_m)
             report(f"{label} vertex", head, scan.vertices_m[sl.snap_to_vertices(scan, comb)], designed_vertices)

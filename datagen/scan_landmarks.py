@@ -787,6 +787,13 @@ FEATURE_FIELD_SIGMA_EYES = 1.0 / 96.0  # smoothing of the slopes (0.7 mm)
 BROAD_SIGMA_EYES = 1.0 / 16.0  # _brow_features: the slope at this smoothing (4 mm) is the background's
 LIP_REACH_EYES = 0.25  # _mouth_features: the vermilion border is searched this far above / below the slit
 BROW_END_LEVEL = 0.4  # _brow_features: a brow ends where its upper contour's fall drops below this of the middle's
+# Evidence that a feature is in the geometry (below it, refine_features keeps the detection): the mouth slit's
+# curvature (1/m; a crease of radius <= 2.5 mm), the brow's and lids' detail slope, the eye corners' detail slope.
+# The procedural heads' smooth relief (no such features) reaches 264-362 /m, 0.07-0.135, 0.07-0.114 and 0.10-0.15;
+# their feature relief 446-595 /m, 0.19-0.26, 0.20-0.30 and 0.38-0.46 (seeds 0-5, at the designed points).
+SLIT_MIN_CURVATURE = 400.0
+MIN_DETAIL_SLOPE = 0.16
+MIN_CORNER_SLOPE = 0.25
 SLIT_END_LEVEL = 0.2  # the mouth slit ends (48 / 54) where its ∂²z/∂y² falls below this fraction of the centre's
 FEATURE_MAX_MOVE_EYES = 0.4  # a refined point further than this from the combined one keeps the latter
 MOUTH, BROWS = np.arange(48, 68), np.arange(17, 27)
@@ -808,8 +815,10 @@ def refine_features(scan: Scan, points_m: np.ndarray) -> np.ndarray:
 
     The x of each upper / inner mouth point is its combined x mapped by the combined corners → found corners;
     the lower lip 55–59 is spaced evenly from corner to corner. A point with
-    no evidence or one moving more than ``FEATURE_MAX_MOVE_EYES`` keeps its combined position. Needs 30 and
-    17–67 finite."""
+    no evidence or one moving more than ``FEATURE_MAX_MOVE_EYES`` keeps its combined position; so does a feature
+    the geometry does not hold (a slit curvature below ``SLIT_MIN_CURVATURE``, a detail slope below
+    ``MIN_DETAIL_SLOPE`` / ``MIN_CORNER_SLOPE``: a smooth scan keeps its detections, which the reliability rule
+    then judges). Needs 30 and 17–67 finite."""
     def search(turned: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarray]:
         return {**_mouth_features(turned, q, eyes), **_brow_features(turned, q, eyes), **_eye_features(turned, q, eyes)}
 
@@ -836,12 +845,12 @@ def _refine_in_face_frame(scan: Scan, points_m: np.ndarray, needed: Sequence[int
     return p
 
 
-def _column_extreme(values: np.ndarray, rows: np.ndarray, col: int, sign: float) -> int | None:
-    """The row of ``rows`` where ``sign`` · values[:, col] is largest (and > 0), or None."""
+def _column_extreme(values: np.ndarray, rows: np.ndarray, col: int, sign: float, floor: float = 0.0) -> int | None:
+    """The row of ``rows`` where ``sign`` · values[:, col] is largest (and > ``floor``), or None."""
     if rows.size == 0:
         return None
     v = sign * values[rows, col]
-    if not np.any(np.isfinite(v)) or np.nanmax(v) <= 0:
+    if not np.any(np.isfinite(v)) or np.nanmax(v) <= floor:
         return None
     return int(rows[int(np.nanargmax(v))])
 
@@ -861,8 +870,8 @@ def _mouth_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndar
     centre = np.flatnonzero(np.abs(field.xs - mid) <= 0.06 * eyes)
     with np.errstate(all="ignore"):
         profile = np.nanmean(field.hyy[:, centre], axis=1) if centre.size else np.array([np.nan])
-    if not np.any(np.isfinite(profile)) or np.nanmax(profile) <= 0:
-        return {}
+    if not np.any(np.isfinite(profile)) or not np.nanmax(profile) > SLIT_MIN_CURVATURE:
+        return {}  # no crease as sharp as a closed mouth's slit: the detection is kept
     row0 = int(np.nanargmax(profile))
     col0 = field.pixel(mid, 0.0)[1]
     level = SLIT_END_LEVEL * float(field.hyy[row0, col0])
@@ -935,14 +944,14 @@ def _eye_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarra
         for i, sel, sign in ((left, cols < col, -1.0), (right, cols > col, 1.0)):
             v = np.where(sel, sign * sx[row], -np.inf)
             k = int(np.argmax(v))
-            if v[k] > 0:
+            if v[k] > MIN_CORNER_SLOPE:
                 new[int(i)] = field.point(row, k)
         above = np.flatnonzero(field.ys > c[1])
         below = np.flatnonzero(field.ys < c[1])
         for off, rows, sign in ((1, above, 1.0), (2, above, 1.0), (4, below, -1.0), (5, below, -1.0)):
             i = int(ids[off])
             ci = field.pixel(q[i, 0], q[i, 1])[1]
-            found = _column_extreme(sy, rows, ci, sign)
+            found = _column_extreme(sy, rows, ci, sign, MIN_DETAIL_SLOPE)
             if found is not None:
                 new[i] = field.point(found, ci)
     return new
@@ -983,7 +992,7 @@ def _brow_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarr
     for ids in (np.arange(17, 22), np.arange(22, 27)):
         row, col = field.pixel(q[ids[2], 0], q[ids[2], 1])
         rows = np.flatnonzero(np.abs(field.ys - q[ids[2], 1]) <= reach)
-        start = _column_extreme(fall, rows, col, 1.0)
+        start = _column_extreme(fall, rows, col, 1.0, MIN_DETAIL_SLOPE)
         if start is None:
             continue
         line, ends = _trace_ends(fall, start, col, BROW_END_LEVEL * float(fall[start, col]))
