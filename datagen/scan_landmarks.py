@@ -17,7 +17,10 @@ Pipeline (:func:`find_landmarks`):
    bounding box holds the pixel; a ray through a hole lands on its rim).
    Before lifting, on textured scans each view's points are refined on its render (:func:`refine_views`,
    ``datagen.landmark_refine``: lips, eyes and brows put on their colour regions' contours as iBUG 300-W
-   defines them; a landmark refined in at least ``MIN_REFINED_VIEWS`` views is taken from those views only).
+   defines them; a landmark refined in at least ``MIN_REFINED_VIEWS`` views is taken from those views only);
+   on geometry-only scans each view's points are lifted and refined on the geometry instead
+   (:func:`refine_views_on_geometry`, :func:`refine_features`: eyes, mouth and brows on their relief, where the
+   geometry holds them).
 3. *Combine* per landmark over views: inner landmarks (17–67) from every view that hits the mesh; jaw
    contour points (0–16, a silhouette in most views) only from views where the hit lies on the point's own
    side of the face (the subject's right for 0–7, left for 9–16, of the face's own mid-plane: :func:`mid_plane`,

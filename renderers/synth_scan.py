@@ -207,11 +207,13 @@ EDGE_M = 0.0012  # width of the features' steps (about one row of the FEATURE_RE
 def feature_relief(x: np.ndarray, y: np.ndarray, p: HeadParams) -> np.ndarray:
     """Forward displacement (metres) that puts the *painted* features' edges into the geometry, as a range scan
     holds them, so that the designed landmarks (:func:`landmark_targets`) lie on geometric features: the eyelid
-    margins (a step of ``EYELID_STEP_M`` from the eyeball up to the lids exactly on the painted eye ellipse, the
-    palpebral fissure, with the lids rounding off outward), the lips' vermilion border (a
-    step of ``VERMILION_STEP_M`` on the painted outer contour, :func:`lip_contours`, and the mouth slit (``MOUTH_SLIT_DEPTH_M`` deep on the inner-lip line, closing at the commissures),
-    the nostrils (pits on the painted nostrils) with the alar creases around the wings down to the alar base, and
-    the brows as a thin raised band of hair on the painted band (its upper edge is where 17-26 are)."""
+    margins (a step of ``EYELID_STEP_M`` from the eyeball up to the lids exactly on the painted eye ellipse, with a
+    narrow fissure there, the lids rounding off outward), the lips' vermilion border (a step of
+    ``VERMILION_STEP_M`` on the painted outer contour, :func:`lip_contours`), the mouth slit
+    (``MOUTH_SLIT_DEPTH_M`` deep on the inner-lip line, closing at the commissures), the nostrils (pits of
+    ``NOSTRIL_DEPTH_M`` on the painted nostrils) with a groove round each wing of the nose, and the brows as a thin
+    raised band of hair on the painted band (its upper edge is where 17-26 are). Steps are ``EDGE_M`` wide (the
+    vermilion's ``VERMILION_EDGE_M``)."""
     ax = np.abs(x)
     d = np.zeros_like(x)
     # eyes: r = 1 on the painted ellipse; dist ≈ metres outside it (the lid margin's normal distance)

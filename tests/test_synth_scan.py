@@ -212,3 +212,40 @@ def test_landmarks_are_the_targets_on_the_triangles_not_snapped(head) -> None:
     assert e[17:].max() < 3.0 and e[17:].mean() > 0.2
     z = landmarks_on_surface(p, head.vertices_m, lm[30])[:, 2]
     assert np.abs(z - lm[:, 2]).max() < 2e-4
+
+
+def test_feature_relief_puts_the_painted_features_into_the_geometry(head) -> None:
+    """``relief="features"``: the same designed landmarks and maps on a finer mesh whose surface holds the painted
+    features' edges; the default relief is unchanged. Checked on the analytic relief (renderers.synth_scan
+    face_relief, independent of the mesh) along the designed landmarks' own lines."""
+    from renderers.synth_scan import FEATURE_RESOLUTION, face_relief, head_params, landmark_targets
+
+    relief = synth_head(0, texture_size_px=TEX, relief="features")
+    assert relief.scan_id == head.scan_id + "_relief" and len(relief.faces) > 2 * len(head.faces)
+    assert f"resolution {FEATURE_RESOLUTION}" in relief.source
+    np.testing.assert_array_equal(relief.diffuse_albedo, head.diffuse_albedo)
+    np.testing.assert_allclose(relief.landmarks68_m[17:30, :2], head.landmarks68_m[17:30, :2], atol=1e-12)
+    with pytest.raises(ValueError, match="relief must be one of"):
+        synth_head(0, texture_size_px=TEX, relief="bumpy")
+    p = head_params(0)
+    t = landmark_targets(p)
+
+    def added(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return face_relief(x, y, p, "features") - face_relief(x, y, p)
+
+    up = np.array([0.0, 1.0])
+    mm = 0.001
+    # the mouth slit on the inner-lip line (60-67): over 2 mm deeper there than 2 mm above and below it
+    inner = t[60:68]
+    for pt in inner[np.abs(inner[:, 0]) < 0.7 * p.mouth_half_width_m]:
+        z = [added(*(pt + k * 2 * mm * up)[:, None]) for k in (-1, 0, 1)]
+        assert z[1] < min(z[0], z[2]) - 0.002
+    # the vermilion border (upper outer lip 49-53, lower 55-59: the lips stand out) and the lid margins (eyes
+    # 37-38, 43-44 upper, 40-41, 46-47 lower: the lids stand out of the fissure) are steps of most of the designed
+    # height between 1.5 mm on either side of the landmark's contour ("toward" = the side of the mouth / eye centre)
+    for ids, toward, raised_inside, step in ((range(49, 54), -1, True, 0.0012), (range(55, 60), 1, True, 0.0012),
+                                             ((37, 38, 43, 44), -1, False, 0.0015), ((40, 41, 46, 47), 1, False, 0.0015)):
+        for i in ids:
+            inside, outside = t[i] + toward * 1.5 * mm * up, t[i] - toward * 1.5 * mm * up
+            rise = added(*inside[:, None]) - added(*outside[:, None])
+            assert (rise if raised_inside else -rise) > 0.6 * step, (i, rise)
