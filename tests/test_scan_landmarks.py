@@ -34,7 +34,7 @@ GROUP_MEAN_MM = {
     "inner lip": (range(60, 68), 2.5),
 }  # measured 1.37/1.13, 2.80/1.72, 0.19/0.50, 1.00/1.09, 1.58/1.52 mm (seeds 0/1)
 OPEN_INNER_MEAN_MM, OPEN_INNER_LIPS_MM = 3.0, 6.5  # open neck and mouth (CLI): measured 1.76 and 4.76 mm
-GEOMETRY_INNER_MEAN_MM = 17.0  # per head (measured 11.8 and 5.6 mm on seeds 0 and 1; no colour refinement there)
+GEOMETRY_INNER_MEAN_MM = 17.0  # per head (measured 12.1 and 6.1 mm on seeds 0 and 1; no colour refinement there)
 GEOMETRY_MEAN_OF_HEADS_MM = 12.0
 
 
