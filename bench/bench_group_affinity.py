@@ -11,6 +11,12 @@ that does not depend on the load changing between runs; ``--one-worker`` runs on
     PYTHONPATH=$PWD .venv/bin/python bench/bench_group_affinity.py --olat OLAT_DIR --per-view 64 --resolution 128
 
 (OLAT_DIR: ``datagen olat synth --cameras 2 --scan SCAN ...``; a face is needed for the alignment.)
+
+``--avif DIR`` runs the same cases again, in the same process right after the EXR ones, on the released form of
+the same frames: 8-bit AVIF at quality 95, gamma 2.2, 350 files with the extra frame at the end, the full-lit
+frames re-made as the release makes them (``datagen.olat.release.write_release_capture``), at the EXR frames'
+own size (``datagen olat synth --release`` writes portrait frames, 1.9x the pixels of a square one). DIR is
+made from OLAT_DIR once (about 0.4 s per 1024^2 frame) and reused when it holds ``avif_copy.json``.
 """
 
 from __future__ import annotations
@@ -82,28 +88,65 @@ def hdri_library(given: Path | None, work: Path) -> Path:
     return work / "lib"
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--olat", type=Path, required=True, help="FaceOLAT-layout root with >= 2 cameras")
-    ap.add_argument("--hdri", type=Path, default=None, help="HDRI library (default: the builtin maps, indexed)")
-    ap.add_argument("--per-view", type=int, default=64)
-    ap.add_argument("--resolution", type=int, default=128)
-    ap.add_argument("--cameras", nargs="+", default=["Cam00", "Cam01"])
-    ap.add_argument("--skip-split", action="store_true",
-                    help="skip the 2-worker run without affinity (the engine before group affinity)")
-    ap.add_argument(
-        "--one-worker",
-        action="store_true",
-        help="only the 1-worker runs (the multi-camera / one-camera ratio; one stack in memory at a time)",
+def avif_copy(src: Path, dst: Path, cameras: list[str]) -> Path:
+    """The 8-bit AVIF release form of the EXR root ``src`` at ``dst`` (same frames, same size; made once): per
+    camera the OLAT frames by light index, one linear scale for the subject (from the first camera, as
+    ``write_release``), then ``write_release_capture``. Light files and calibration copied."""
+    import json
+
+    from datagen.olat.reader import load_light_files, open_capture
+    from datagen.olat.release import ReleaseConfig, release_scale, write_release_capture
+    from manifests import atomic_write
+
+    done = dst / "avif_copy.json"
+    if done.is_file():
+        return dst
+    lights = load_light_files(src)
+    cfg = ReleaseConfig()
+    dst.mkdir(parents=True, exist_ok=True)
+    for name in ("light_pattern_per_frame.json", "light_pattern_metadata.json"):
+        shutil.copy2(src / name, dst / name)
+    if (src / "calibration").is_dir():
+        shutil.copytree(src / "calibration", dst / "calibration", dirs_exist_ok=True)
+    scale, files = None, {}
+    for cam in cameras:
+        capture_id = next(p.name for p in (src / cam).iterdir() if p.is_dir())
+        cap = open_capture(src, cam, capture_id)
+        h, w = cap.image_size()
+        olat = np.empty((lights.n_lights, h, w, 3), np.float32)
+        for li, frame in enumerate(lights.frame_of_light()):
+            olat[li] = cap.read(int(frame))
+        scale = release_scale(olat, cfg.olat_peak) if scale is None else scale
+        olat *= np.float32(scale)
+        files.update(write_release_capture(dst, cam, capture_id, olat, lights.frame_light, cfg, ground_truth=False))
+        del olat
+    atomic_write(
+        done,
+        json.dumps(
+            {
+                "source": str(src),
+                "linear_scale": scale,
+                "release": "faceolat-avif",
+                "bit_depth": cfg.bit_depth,
+                "quality": cfg.quality,
+                "files": files,
+            },
+            indent=1,
+        ),
     )
-    args = ap.parse_args()
-    work = Path(tempfile.mkdtemp(prefix="bench_affinity_"))
-    lib = hdri_library(args.hdri, work)
-    base = ["pairs", "olat", "--olat", str(args.olat), "--hdri", str(lib), "--per-view", str(args.per_view),
+    return dst
+
+
+def bench_root(label: str, olat: Path, lib: Path, args: argparse.Namespace, work: Path) -> None:
+    """Every case of the bench on one OLAT root, printed."""
+    base = ["pairs", "olat", "--olat", str(olat), "--hdri", str(lib), "--per-view", str(args.per_view),
             "--resolution", str(args.resolution), "--eval-subject-fraction", "0"]  # fmt: skip
     multi = [*base, "--cameras", *args.cameras]
     single = [*base, "--cameras", args.cameras[0]]
-    print(f"{len(args.cameras)} cameras x {args.per_view} pairs at {args.resolution}^2 (single: {args.cameras[0]})")
+    print(
+        f"{label} frames ({olat}): {len(args.cameras)} cameras x {args.per_view} pairs at {args.resolution}^2 "
+        f"(single: {args.cameras[0]})"
+    )
     print(f"  {'configuration':<40} {'middle 80%':>12} {'whole run':>12}")
     rates = {}
     for name, argv, workers, affinity in (
@@ -124,12 +167,50 @@ def main() -> None:
     one = rates["multi-camera, 1 worker"]
     bound = 1.6 * args.per_view / 9
     print(f"  (within 10 % needs the camera switch's pause <= 1.6 n / 9 = {bound:.0f} pair-times, n = {args.per_view})")
-    print(f"  2 workers / 1 worker, multi-camera: no affinity {rates['multi-camera, 2 workers, no affinity'][0] / one[0]:.2f}x,"
-          f" affinity {rates['multi-camera, 2 workers, affinity'][0] / one[0]:.2f}x (whole run: "
-          f"{rates['multi-camera, 2 workers, no affinity'][1] / one[1]:.2f}x, "
-          f"{rates['multi-camera, 2 workers, affinity'][1] / one[1]:.2f}x)")
-    print(f"  multi-camera / one camera, 1 worker: {one[0] / rates['one camera, 1 worker'][0]:.2f}x; "
-          f"one camera 2 workers / 1 worker: {rates['one camera, 2 workers'][0] / rates['one camera, 1 worker'][0]:.2f}x")
+    print(
+        f"  2 workers / 1 worker, multi-camera: no affinity {rates['multi-camera, 2 workers, no affinity'][0] / one[0]:.2f}x,"
+        f" affinity {rates['multi-camera, 2 workers, affinity'][0] / one[0]:.2f}x (whole run: "
+        f"{rates['multi-camera, 2 workers, no affinity'][1] / one[1]:.2f}x, "
+        f"{rates['multi-camera, 2 workers, affinity'][1] / one[1]:.2f}x)"
+    )
+    print(
+        f"  multi-camera / one camera, 1 worker: {one[0] / rates['one camera, 1 worker'][0]:.2f}x; "
+        f"one camera 2 workers / 1 worker: {rates['one camera, 2 workers'][0] / rates['one camera, 1 worker'][0]:.2f}x",
+        flush=True,
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--olat", type=Path, required=True, help="FaceOLAT-layout root with >= 2 cameras")
+    ap.add_argument("--hdri", type=Path, default=None, help="HDRI library (default: the builtin maps, indexed)")
+    ap.add_argument("--per-view", type=int, default=64)
+    ap.add_argument("--resolution", type=int, default=128)
+    ap.add_argument("--cameras", nargs="+", default=["Cam00", "Cam01"])
+    ap.add_argument(
+        "--skip-split",
+        action="store_true",
+        help="skip the 2-worker run without affinity (the engine before group affinity)",
+    )
+    ap.add_argument(
+        "--one-worker",
+        action="store_true",
+        help="only the 1-worker runs (the multi-camera / one-camera ratio; one stack in memory at a time)",
+    )
+    ap.add_argument(
+        "--avif",
+        type=Path,
+        default=None,
+        help="also run every case on the 8-bit AVIF release form of --olat's frames, made here once",
+    )
+    args = ap.parse_args()
+    work = Path(tempfile.mkdtemp(prefix="bench_affinity_"))
+    lib = hdri_library(args.hdri, work)
+    roots = [("EXR", args.olat)]
+    if args.avif is not None:
+        roots.append(("AVIF 8-bit", avif_copy(args.olat, args.avif, args.cameras)))
+    for label, olat in roots:
+        bench_root(label, olat, lib, args, work)
     shutil.rmtree(work, ignore_errors=True)
 
 

@@ -209,3 +209,33 @@ def test_planar_frame_reading_equals_the_interleaved_reading(tmp_path, suffix, b
             planes = read_frame_planes(path, reading)
             assert planes.dtype == np.float32 and planes.flags.c_contiguous
             np.testing.assert_array_equal(planes, np.moveaxis(read_frame_image(path, reading), -1, 0))
+
+
+def test_a_frame_numbered_stray_outside_the_pattern_is_named_once(tmp_path, caplog):
+    """A 331-light capture (349 frames, files 1..349) holding ``synth0000.000999.exr``: the file is never read, and
+    one WARNING per folder names it with its count, beside any non-frame name; the release's extra file next to
+    the pattern (``.000350``) is expected and not named; a second open of the folder says nothing again."""
+    cid = "synth0000"
+    sched = default_frame_schedule(331, seed=5)
+    write_light_files(tmp_path, fibonacci_dome(331), sched)
+    folder = tmp_path / "Cam00" / cid
+    for f, lid in enumerate(sched):
+        value = 5000.0 if lid == 0 else float(lid)
+        write_exr(folder / frame_file_name(cid, f), np.full((2, 2, 3), value, np.float32))
+    assert len(sched) == 349
+    write_exr(folder / f"{cid}.000350.exr", np.full((2, 2, 3), 5000.0, np.float32))  # the release's 350th file
+    write_exr(folder / f"{cid}.000999.exr", np.full((2, 2, 3), -1.0, np.float32))  # the stray
+    (folder / "notes.txt").write_text("x")
+    with caplog.at_level("WARNING", logger="datagen.olat.reader"):
+        cap = open_capture(tmp_path, "Cam00", cid)
+        open_capture(tmp_path, "Cam00", cid)
+    warned = [r for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warned) == 1, [r.getMessage() for r in warned]
+    msg = warned[0].getMessage()
+    assert f"{cid}.000999.exr" in msg and f"{cid}.000350.exr" not in msg
+    assert "2 file(s) not read" in msg and "1 frame file(s) outside the 349-frame light pattern" in msg
+    assert "1 file(s) that are not frames of synth0000: notes.txt" in msg
+    assert cap.frame_offset == 1 and cap.extra_files() == [350, 999]
+    stack = load_stack(cap, progress=False)  # the stray changes nothing read
+    assert stack.valid.all() and stack.planes.min() > 0
+    np.testing.assert_array_equal(stack.planes[0, :, 0], np.arange(1, 332, dtype=np.float32))

@@ -205,3 +205,25 @@ def test_yaw_batches_are_column_shifts_and_equal_the_general_path():
             ref = W.light_weights(env, dirs, rots[k], **kwargs)
             np.testing.assert_allclose(batch[k], ref, rtol=1e-9, atol=1e-12)
         assert not np.allclose(batch[1], batch[2], rtol=1e-3)
+
+
+def test_cell_agreement_and_centroids_equal_the_hand_written_solid_angle_sums():
+    """``cell_agreement`` and ``cell_centroid_directions`` through ``hdri.sphere.pixel_radiance_sr`` equal the sums
+    they wrote by hand before (radiance x the row's solid angle), and are what they claim: agreement 1 for equal
+    maps, the agreeing share of 4 pi for a half-changed one, and the centroid of a whole-sphere cell at the origin."""
+    h, w = 48, 96
+    rng = np.random.default_rng(np.random.SeedSequence([21, 4]))
+    dirs = W._unit(rng.normal(size=(40, 3)))
+    a = W.cell_index(h, w, dirs)
+    b = np.where(rng.random((h, w)) < 0.3, rng.integers(0, 40, (h, w)), a)
+    omega = pixel_solid_angles(h, w)[:, None]
+    old = float(((a == b) * omega).sum() / (omega.sum() * w))
+    assert W.cell_agreement(a, b) == pytest.approx(old, rel=1e-13, abs=0)
+    assert W.cell_agreement(a, a) == pytest.approx(1.0, rel=1e-13)
+    top = np.arange(h)[:, None] < h // 2  # the northern hemisphere differs: agreement is the southern share
+    assert W.cell_agreement(a, np.where(top, -1, a)) == pytest.approx(0.5, abs=1e-12)
+    d = pixel_directions(h, w).reshape(-1, 3) * np.repeat(pixel_solid_angles(h, w), w)[:, None]
+    acc = np.stack([np.bincount(a.ravel(), d[:, k], 40) for k in range(3)], axis=1)
+    np.testing.assert_array_equal(W.cell_centroid_directions(a, 40), W._unit(acc))
+    cos = np.einsum("nk,nk->n", W.cell_centroid_directions(a, 40), dirs)
+    assert cos.min() > 0.9  # each cell's centroid lies near its light

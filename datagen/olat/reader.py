@@ -587,12 +587,6 @@ def open_capture(
     suffix = next((s for s in FRAME_SUFFIXES if any(folder.glob(f"{capture_id}.*{s}"))), None)
     if suffix is None:
         raise OlatLayoutError(f"{folder}: no frame files {capture_id}.NNNNNN.exr or .avif")
-    stray = stray_files(folder, capture_id, suffix)
-    if stray:
-        # a warning, not an error: frames are read by their exact names, so a stray file changes no output, and a
-        # misnamed frame of the pattern is already an error (a missing frame) in OlatCapture.check
-        log.warning("%s: %d file(s) that are not frames of %s and are not read: %s%s", folder, len(stray), capture_id,
-                    ", ".join(stray[:5]), " ..." if len(stray) > 5 else "")
     opts = read or ReadOptions()
     exposure = opts.exposure if opts.exposure is not None else capture_exposure(capture_id, opts.exposure_table)
     reading = FrameReading(opts.transfer or default_transfer(suffix), exposure, opts.colour)
@@ -600,7 +594,47 @@ def open_capture(
         offset, evidence = int(opts.frame_offset), {"offset": int(opts.frame_offset), "forced": True}
     else:
         offset, evidence = detect_frame_offset(folder, capture_id, suffix, lights, reading, bad_frames)
-    return OlatCapture(r, camera, capture_id, lights, suffix, offset, reading, evidence)
+    capture = OlatCapture(r, camera, capture_id, lights, suffix, offset, reading, evidence)
+    _warn_unread(capture)
+    return capture
+
+
+_WARNED: set[tuple[Path, tuple[str, ...]]] = set()  # (folder, unread names) already named in this process
+
+
+def unread_frame_files(capture: OlatCapture) -> list[int]:
+    """File numbers of frame files outside the light pattern that are not the release's one extra file (the
+    pattern frame just before or just after it, ``capture.extra_files`` allows up to ``MAX_EXTRA_FILES``): a
+    ``<id>.000999.exr`` in a 349-frame capture, never read."""
+    n, o = capture.lights.n_frames, capture.frame_offset
+    return [f for f in capture.extra_files() if f not in (o - 1, o + n)]
+
+
+def _warn_unread(capture: OlatCapture) -> None:
+    """One WARNING per capture folder (and process) naming the files in it that are never read: frame-numbered
+    files outside the light pattern (:func:`unread_frame_files`) and names that are not frame files at all
+    (:func:`stray_files`), with their counts. A warning, not an error: frames are read by their exact names, so
+    such a file changes no output, and a misnamed frame of the pattern is an error (a missing frame) in
+    :meth:`OlatCapture.check`."""
+    outside = [f"{capture.capture_id}.{f:06d}{capture.suffix}" for f in unread_frame_files(capture)]
+    other = stray_files(capture.folder, capture.capture_id, capture.suffix)
+    key = (capture.folder, (*outside, *other))
+    if not key[1] or key in _WARNED:
+        return
+    _WARNED.add(key)
+    parts = []
+    if outside:
+        parts.append(
+            f"{len(outside)} frame file(s) outside the {capture.lights.n_frames}-frame light pattern (file = "
+            f"frame + {capture.frame_offset}): {_names(outside)}"
+        )
+    if other:
+        parts.append(f"{len(other)} file(s) that are not frames of {capture.capture_id}: {_names(other)}")
+    log.warning("%s: %d file(s) not read: %s", capture.folder, len(key[1]), "; ".join(parts))
+
+
+def _names(names: list[str], shown: int = 5) -> str:
+    return ", ".join(names[:shown]) + (f" ... ({len(names) - shown} more)" if len(names) > shown else "")
 
 
 def load_stack(

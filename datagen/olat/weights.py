@@ -36,7 +36,6 @@ from hdri.sphere import (
     direction_to_uv,
     pixel_directions,
     pixel_radiance_sr,
-    pixel_solid_angles,
     rotation_y,
 )
 
@@ -495,15 +494,15 @@ def cell_agreement(cells_a: np.ndarray, cells_b: np.ndarray) -> float:
     a, b = np.asarray(cells_a), np.asarray(cells_b)
     if a.shape != b.shape:
         raise ValueError(f"cell maps differ in size: {a.shape} vs {b.shape}")
-    omega = pixel_solid_angles(*a.shape)[:, None]
-    return float(((a == b) * omega).sum() / (omega.sum() * a.shape[1]))
+    same = pixel_radiance_sr(a == b)  # solid angle (sr) of each agreeing pixel, 0 elsewhere
+    return float(same.sum() / pixel_radiance_sr(np.ones(a.shape)).sum())
 
 
 def cell_centroid_directions(cell_map: np.ndarray, n_lights: int) -> np.ndarray:
     """Solid-angle-weighted mean direction of every cell of a ``(H, W)`` cell map, unit ``(N, 3)``."""
     cm = np.rint(np.asarray(cell_map)).astype(np.int64)
     h, w = cm.shape
-    d = pixel_directions(h, w).reshape(-1, 3) * np.repeat(pixel_solid_angles(h, w), w)[:, None]
+    d = pixel_radiance_sr(pixel_directions(h, w))  # direction x solid angle (sr) per pixel, (H*W, 3)
     acc = np.stack([np.bincount(cm.ravel(), d[:, k], n_lights) for k in range(3)], axis=1)
     return _unit(acc)
 
