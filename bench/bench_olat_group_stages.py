@@ -39,6 +39,7 @@ STAGES = (
     ("open capture (offset detection)", "datagen.olat.reader", "open_capture"),
     ("decode stack", "datagen.olat.reader", "load_stack"),
     ("  of which: read EXR/AVIF files", "datagen.olat.reader", "decode_frame"),
+    ("  of which: read EXR/AVIF files", "datagen.olat.reader", "read_exr_planes"),
     ("  of which: linearize", "datagen.olat.reader.FrameReading", "linearize"),
     ("uniform-lit albedo", "datagen.olat.relight", "albedo_proxy"),
     ("landmarks + alignment", "datagen.align", "detect_and_align"),

@@ -239,3 +239,25 @@ def test_a_frame_numbered_stray_outside_the_pattern_is_named_once(tmp_path, capl
     stack = load_stack(cap, progress=False)  # the stray changes nothing read
     assert stack.valid.all() and stack.planes.min() > 0
     np.testing.assert_array_equal(stack.planes[0, :, 0], np.arange(1, 332, dtype=np.float32))
+
+
+def test_8bit_codes_looked_up_into_a_stack_view_equal_the_interleaved_reading(tmp_path):
+    """8-bit AVIF codes go through OpenCV's table look-up straight into the stack's place (a view with strides
+    between channels): every one of the 256 codes in every channel gives the interleaved reading's float32, bit for
+    bit, for both curves and a re-exposure; a non-contiguous target still gets them."""
+    from datagen.olat.codec import encode_avif
+    from datagen.olat.reader import FrameReading, read_frame_image, read_frame_planes
+
+    rng = np.random.default_rng(np.random.SeedSequence([21, 8]))
+    codes = np.stack([rng.permutation(np.tile(np.arange(256), 3)).reshape(24, 32) for _ in range(3)], axis=-1)
+    path = tmp_path / "f.avif"
+    path.write_bytes(encode_avif(codes.astype(np.uint8), 8, quality=100))
+    for reading in (FrameReading("gamma2.2", 1.0), FrameReading("srgb", 1.0), FrameReading("gamma2.2", 2.0)):
+        want = np.moveaxis(read_frame_image(path, reading), -1, 0)
+        stack = np.full((3, 4, 24 * 32), np.nan, np.float32)
+        dst = stack[:, 2].reshape(3, 24, 32)
+        assert read_frame_planes(path, reading, dst) is dst
+        np.testing.assert_array_equal(dst.view(np.uint32), want.view(np.uint32))
+        assert np.isnan(stack[:, [0, 1, 3]]).all()  # nothing written beside the frame's place
+        odd = np.zeros((3, 24, 64), np.float32)[:, :, ::2]  # strided rows: looked up, then copied in
+        np.testing.assert_array_equal(read_frame_planes(path, reading, odd).view(np.uint32), want.view(np.uint32))

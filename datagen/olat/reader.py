@@ -299,6 +299,24 @@ def _lut(bit_depth: int, transfer: str) -> np.ndarray:
     return code_lut(bit_depth, transfer)
 
 
+def _lookup_planes(lut: np.ndarray, codes: np.ndarray, planes: np.ndarray) -> None:
+    """``planes[c] = lut[codes[..., c]]`` for interleaved codes ``(H, W, 3)`` into float32 ``(3, H, W)``. 8-bit
+    codes: split into contiguous planes, then OpenCV's table look-up (the same float32 entries, so the same
+    values bit for bit; a 1024^2 frame in about 3 ms of CPU against 8-13 for ``np.take`` on the strided
+    channels); deeper codes: ``np.take``."""
+    if codes.dtype == np.uint8 and lut.shape == (256,) and lut.dtype == np.float32:
+        import cv2
+
+        for c, plane in enumerate(cv2.split(np.ascontiguousarray(codes))):
+            target = planes[c]
+            got = cv2.LUT(plane, lut, dst=target) if target.flags.c_contiguous else cv2.LUT(plane, lut)
+            if not np.shares_memory(got, target):  # a strided target, or OpenCV made its own array: copied in
+                target[...] = got
+        return
+    for c in range(3):
+        np.take(lut, codes[..., c], out=planes[c])
+
+
 def _downsample(img: np.ndarray, factor: int) -> np.ndarray:
     if factor == 1:
         return img
@@ -332,8 +350,7 @@ def read_frame_planes(path: Path, reading: FrameReading | None = None, out: np.n
         lut = _lut(decoded.bit_depth, r.transfer)
         fits = out is not None and out.shape == (3, *decoded.shape) and out.dtype == np.float32
         planes = out if fits else np.empty((3, *decoded.shape), np.float32)
-        for c in range(3):
-            np.take(lut, decoded.codes[..., c], out=planes[c])
+        _lookup_planes(lut, decoded.codes, planes)
     if r.exposure != 1.0 and r.colour is None:
         planes *= np.float32(r.exposure)
     if out is not None and planes is not out and planes.shape == out.shape:
