@@ -261,3 +261,29 @@ def test_8bit_codes_looked_up_into_a_stack_view_equal_the_interleaved_reading(tm
         assert np.isnan(stack[:, [0, 1, 3]]).all()  # nothing written beside the frame's place
         odd = np.zeros((3, 24, 64), np.float32)[:, :, ::2]  # strided rows: looked up, then copied in
         np.testing.assert_array_equal(read_frame_planes(path, reading, odd).view(np.uint32), want.view(np.uint32))
+
+
+def test_a_populated_stack_equals_the_zeroed_one(tmp_path, monkeypatch):
+    """Large stacks are allocated with their pages mapped at once (``reader.zeroed``): zeros, writable, freed with
+    their last view, and the decoded stack the same bit for bit as with ``np.zeros`` (bad-frame lights stay zero)."""
+    import mmap
+
+    import datagen.olat.reader as reader
+
+    z = reader.zeroed((3, 5, 7), np.float32)
+    assert z.dtype == np.float32 and z.shape == (3, 5, 7) and not z.any()
+    sched = _write_layout(tmp_path)
+    cap = open_capture(tmp_path, "Cam00", "S001")
+    bad = [int(np.flatnonzero(sched == 3)[0])]
+    want = load_stack(cap, bad_frames=bad, progress=False)
+    monkeypatch.setattr(reader, "POPULATE_MIN_BYTES", 0)
+    got = load_stack(cap, bad_frames=bad, progress=False)
+    if hasattr(mmap, "MAP_POPULATE"):
+        owner = got.planes
+        while isinstance(owner, np.ndarray):
+            owner = owner.base
+        owner = owner.obj if isinstance(owner, memoryview) else owner
+        assert isinstance(owner, mmap.mmap) and got.planes.flags.writeable
+    np.testing.assert_array_equal(got.planes.view(np.uint32), want.planes.view(np.uint32))
+    np.testing.assert_array_equal(got.valid, want.valid)
+    assert not got.planes[:, 2].any()  # light id 3 (index 2) was a bad frame: zero

@@ -21,6 +21,7 @@ import functools
 import json
 import logging
 import math
+import mmap
 import os
 import re
 from collections.abc import Iterator, Sequence
@@ -297,6 +298,25 @@ class FrameReading:
 @functools.lru_cache(maxsize=8)
 def _lut(bit_depth: int, transfer: str) -> np.ndarray:
     return code_lut(bit_depth, transfer)
+
+
+POPULATE_MIN_BYTES = 64 << 20  # arrays from this size are mapped with their pages at once (Linux)
+
+
+def zeroed(shape: tuple[int, ...], dtype: type = np.float32) -> np.ndarray:
+    """``np.zeros(shape, dtype)``; from ``POPULATE_MIN_BYTES`` on Linux an anonymous mapping with ``MAP_POPULATE``
+    (the same zeros, every page mapped by one call instead of one page fault per 4 KB page as the decode first
+    writes it: a 331-light 1024^2 stack is 1M faults, several CPU seconds of kernel time on a loaded machine).
+    Falls back to ``np.zeros`` where the flag or the mapping is not available."""
+    nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
+    populate = getattr(mmap, "MAP_POPULATE", None)
+    if populate is None or nbytes < POPULATE_MIN_BYTES:
+        return np.zeros(shape, dtype)
+    try:
+        mapping = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | populate)
+    except (OSError, ValueError):
+        return np.zeros(shape, dtype)
+    return np.frombuffer(mapping, dtype).reshape(shape)  # unmapped when the last view is gone
 
 
 def _lookup_planes(lut: np.ndarray, codes: np.ndarray, planes: np.ndarray) -> None:
@@ -673,7 +693,7 @@ def load_stack(
     h, w = capture.image_size(bad_frames)
     h2, w2 = h // downsample, w // downsample
     n = capture.lights.n_lights
-    planes = np.zeros((3, n, h2 * w2), dtype=dtype)
+    planes = zeroed((3, n, h2 * w2), dtype)
     valid = np.zeros(n, dtype=bool)
     frames = capture.lights.frame_of_light()
     bad = set(int(b) for b in bad_frames)
