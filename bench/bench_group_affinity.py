@@ -206,7 +206,8 @@ def main() -> None:
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="bench_affinity_"))
     lib = hdri_library(args.hdri, work)
-    roots = [("EXR", args.olat)]
+    avif = any(args.olat.glob(f"{args.cameras[0]}/*/*.avif"))
+    roots = [("AVIF" if avif else "EXR", args.olat)]
     if args.avif is not None:
         roots.append(("AVIF 8-bit", avif_copy(args.olat, args.avif, args.cameras)))
     for label, olat in roots:
