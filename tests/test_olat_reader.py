@@ -209,3 +209,81 @@ def test_planar_frame_reading_equals_the_interleaved_reading(tmp_path, suffix, b
             planes = read_frame_planes(path, reading)
             assert planes.dtype == np.float32 and planes.flags.c_contiguous
             np.testing.assert_array_equal(planes, np.moveaxis(read_frame_image(path, reading), -1, 0))
+
+
+def test_a_frame_numbered_stray_outside_the_pattern_is_named_once(tmp_path, caplog):
+    """A 331-light capture (349 frames, files 1..349) holding ``synth0000.000999.exr``: the file is never read, and
+    one WARNING per folder names it with its count, beside any non-frame name; the release's extra file next to
+    the pattern (``.000350``) is expected and not named; a second open of the folder says nothing again."""
+    cid = "synth0000"
+    sched = default_frame_schedule(331, seed=5)
+    write_light_files(tmp_path, fibonacci_dome(331), sched)
+    folder = tmp_path / "Cam00" / cid
+    for f, lid in enumerate(sched):
+        value = 5000.0 if lid == 0 else float(lid)
+        write_exr(folder / frame_file_name(cid, f), np.full((2, 2, 3), value, np.float32))
+    assert len(sched) == 349
+    write_exr(folder / f"{cid}.000350.exr", np.full((2, 2, 3), 5000.0, np.float32))  # the release's 350th file
+    write_exr(folder / f"{cid}.000999.exr", np.full((2, 2, 3), -1.0, np.float32))  # the stray
+    (folder / "notes.txt").write_text("x")
+    with caplog.at_level("WARNING", logger="datagen.olat.reader"):
+        cap = open_capture(tmp_path, "Cam00", cid)
+        open_capture(tmp_path, "Cam00", cid)
+    warned = [r for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warned) == 1, [r.getMessage() for r in warned]
+    msg = warned[0].getMessage()
+    assert f"{cid}.000999.exr" in msg and f"{cid}.000350.exr" not in msg
+    assert "2 file(s) not read" in msg and "1 frame file(s) outside the 349-frame light pattern" in msg
+    assert "1 file(s) that are not frames of synth0000: notes.txt" in msg
+    assert cap.frame_offset == 1 and cap.extra_files() == [350, 999]
+    stack = load_stack(cap, progress=False)  # the stray changes nothing read
+    assert stack.valid.all() and stack.planes.min() > 0
+    np.testing.assert_array_equal(stack.planes[0, :, 0], np.arange(1, 332, dtype=np.float32))
+
+
+def test_8bit_codes_looked_up_into_a_stack_view_equal_the_interleaved_reading(tmp_path):
+    """8-bit AVIF codes go through OpenCV's table look-up straight into the stack's place (a view with strides
+    between channels): every one of the 256 codes in every channel gives the interleaved reading's float32, bit for
+    bit, for both curves and a re-exposure; a non-contiguous target still gets them."""
+    from datagen.olat.codec import encode_avif
+    from datagen.olat.reader import FrameReading, read_frame_image, read_frame_planes
+
+    rng = np.random.default_rng(np.random.SeedSequence([21, 8]))
+    codes = np.stack([rng.permutation(np.tile(np.arange(256), 3)).reshape(24, 32) for _ in range(3)], axis=-1)
+    path = tmp_path / "f.avif"
+    path.write_bytes(encode_avif(codes.astype(np.uint8), 8, quality=100))
+    for reading in (FrameReading("gamma2.2", 1.0), FrameReading("srgb", 1.0), FrameReading("gamma2.2", 2.0)):
+        want = np.moveaxis(read_frame_image(path, reading), -1, 0)
+        stack = np.full((3, 4, 24 * 32), np.nan, np.float32)
+        dst = stack[:, 2].reshape(3, 24, 32)
+        assert read_frame_planes(path, reading, dst) is dst
+        np.testing.assert_array_equal(dst.view(np.uint32), want.view(np.uint32))
+        assert np.isnan(stack[:, [0, 1, 3]]).all()  # nothing written beside the frame's place
+        odd = np.zeros((3, 24, 64), np.float32)[:, :, ::2]  # strided rows: looked up, then copied in
+        np.testing.assert_array_equal(read_frame_planes(path, reading, odd).view(np.uint32), want.view(np.uint32))
+
+
+def test_a_populated_stack_equals_the_zeroed_one(tmp_path, monkeypatch):
+    """Large stacks are allocated with their pages mapped at once (``reader.zeroed``): zeros, writable, freed with
+    their last view, and the decoded stack the same bit for bit as with ``np.zeros`` (bad-frame lights stay zero)."""
+    import mmap
+
+    import datagen.olat.reader as reader
+
+    z = reader.zeroed((3, 5, 7), np.float32)
+    assert z.dtype == np.float32 and z.shape == (3, 5, 7) and not z.any()
+    sched = _write_layout(tmp_path)
+    cap = open_capture(tmp_path, "Cam00", "S001")
+    bad = [int(np.flatnonzero(sched == 3)[0])]
+    want = load_stack(cap, bad_frames=bad, progress=False)
+    monkeypatch.setattr(reader, "POPULATE_MIN_BYTES", 0)
+    got = load_stack(cap, bad_frames=bad, progress=False)
+    if hasattr(mmap, "MAP_POPULATE"):
+        owner = got.planes
+        while isinstance(owner, np.ndarray):
+            owner = owner.base
+        owner = owner.obj if isinstance(owner, memoryview) else owner
+        assert isinstance(owner, mmap.mmap) and got.planes.flags.writeable
+    np.testing.assert_array_equal(got.planes.view(np.uint32), want.planes.view(np.uint32))
+    np.testing.assert_array_equal(got.valid, want.valid)
+    assert not got.planes[:, 2].any()  # light id 3 (index 2) was a bad frame: zero

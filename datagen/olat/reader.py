@@ -21,6 +21,7 @@ import functools
 import json
 import logging
 import math
+import mmap
 import os
 import re
 from collections.abc import Iterator, Sequence
@@ -299,6 +300,43 @@ def _lut(bit_depth: int, transfer: str) -> np.ndarray:
     return code_lut(bit_depth, transfer)
 
 
+POPULATE_MIN_BYTES = 64 << 20  # arrays from this size are mapped with their pages at once (Linux)
+
+
+def zeroed(shape: tuple[int, ...], dtype: type = np.float32) -> np.ndarray:
+    """``np.zeros(shape, dtype)``; from ``POPULATE_MIN_BYTES`` on Linux an anonymous mapping with ``MAP_POPULATE``
+    (the same zeros, every page mapped by one call instead of one page fault per 4 KB page as the decode first
+    writes it: a 331-light 1024^2 stack is 1M faults, several CPU seconds of kernel time on a loaded machine).
+    Falls back to ``np.zeros`` where the flag or the mapping is not available."""
+    nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
+    populate = getattr(mmap, "MAP_POPULATE", None)
+    if populate is None or nbytes < POPULATE_MIN_BYTES:
+        return np.zeros(shape, dtype)
+    try:
+        mapping = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | populate)
+    except (OSError, ValueError):
+        return np.zeros(shape, dtype)
+    return np.frombuffer(mapping, dtype).reshape(shape)  # unmapped when the last view is gone
+
+
+def _lookup_planes(lut: np.ndarray, codes: np.ndarray, planes: np.ndarray) -> None:
+    """``planes[c] = lut[codes[..., c]]`` for interleaved codes ``(H, W, 3)`` into float32 ``(3, H, W)``. 8-bit
+    codes: split into contiguous planes, then OpenCV's table look-up (the same float32 entries, so the same
+    values bit for bit; a 1024^2 frame in about 3 ms of CPU against 8-13 for ``np.take`` on the strided
+    channels); deeper codes: ``np.take``."""
+    if codes.dtype == np.uint8 and lut.shape == (256,) and lut.dtype == np.float32:
+        import cv2
+
+        for c, plane in enumerate(cv2.split(np.ascontiguousarray(codes))):
+            target = planes[c]
+            got = cv2.LUT(plane, lut, dst=target) if target.flags.c_contiguous else cv2.LUT(plane, lut)
+            if not np.shares_memory(got, target):  # a strided target, or OpenCV made its own array: copied in
+                target[...] = got
+        return
+    for c in range(3):
+        np.take(lut, codes[..., c], out=planes[c])
+
+
 def _downsample(img: np.ndarray, factor: int) -> np.ndarray:
     if factor == 1:
         return img
@@ -332,8 +370,7 @@ def read_frame_planes(path: Path, reading: FrameReading | None = None, out: np.n
         lut = _lut(decoded.bit_depth, r.transfer)
         fits = out is not None and out.shape == (3, *decoded.shape) and out.dtype == np.float32
         planes = out if fits else np.empty((3, *decoded.shape), np.float32)
-        for c in range(3):
-            np.take(lut, decoded.codes[..., c], out=planes[c])
+        _lookup_planes(lut, decoded.codes, planes)
     if r.exposure != 1.0 and r.colour is None:
         planes *= np.float32(r.exposure)
     if out is not None and planes is not out and planes.shape == out.shape:
@@ -587,12 +624,6 @@ def open_capture(
     suffix = next((s for s in FRAME_SUFFIXES if any(folder.glob(f"{capture_id}.*{s}"))), None)
     if suffix is None:
         raise OlatLayoutError(f"{folder}: no frame files {capture_id}.NNNNNN.exr or .avif")
-    stray = stray_files(folder, capture_id, suffix)
-    if stray:
-        # a warning, not an error: frames are read by their exact names, so a stray file changes no output, and a
-        # misnamed frame of the pattern is already an error (a missing frame) in OlatCapture.check
-        log.warning("%s: %d file(s) that are not frames of %s and are not read: %s%s", folder, len(stray), capture_id,
-                    ", ".join(stray[:5]), " ..." if len(stray) > 5 else "")
     opts = read or ReadOptions()
     exposure = opts.exposure if opts.exposure is not None else capture_exposure(capture_id, opts.exposure_table)
     reading = FrameReading(opts.transfer or default_transfer(suffix), exposure, opts.colour)
@@ -600,7 +631,47 @@ def open_capture(
         offset, evidence = int(opts.frame_offset), {"offset": int(opts.frame_offset), "forced": True}
     else:
         offset, evidence = detect_frame_offset(folder, capture_id, suffix, lights, reading, bad_frames)
-    return OlatCapture(r, camera, capture_id, lights, suffix, offset, reading, evidence)
+    capture = OlatCapture(r, camera, capture_id, lights, suffix, offset, reading, evidence)
+    _warn_unread(capture)
+    return capture
+
+
+_WARNED: set[tuple[Path, tuple[str, ...]]] = set()  # (folder, unread names) already named in this process
+
+
+def unread_frame_files(capture: OlatCapture) -> list[int]:
+    """File numbers of frame files outside the light pattern that are not the release's one extra file (the
+    pattern frame just before or just after it, ``capture.extra_files`` allows up to ``MAX_EXTRA_FILES``): a
+    ``<id>.000999.exr`` in a 349-frame capture, never read."""
+    n, o = capture.lights.n_frames, capture.frame_offset
+    return [f for f in capture.extra_files() if f not in (o - 1, o + n)]
+
+
+def _warn_unread(capture: OlatCapture) -> None:
+    """One WARNING per capture folder (and process) naming the files in it that are never read: frame-numbered
+    files outside the light pattern (:func:`unread_frame_files`) and names that are not frame files at all
+    (:func:`stray_files`), with their counts. A warning, not an error: frames are read by their exact names, so
+    such a file changes no output, and a misnamed frame of the pattern is an error (a missing frame) in
+    :meth:`OlatCapture.check`."""
+    outside = [f"{capture.capture_id}.{f:06d}{capture.suffix}" for f in unread_frame_files(capture)]
+    other = stray_files(capture.folder, capture.capture_id, capture.suffix)
+    key = (capture.folder, (*outside, *other))
+    if not key[1] or key in _WARNED:
+        return
+    _WARNED.add(key)
+    parts = []
+    if outside:
+        parts.append(
+            f"{len(outside)} frame file(s) outside the {capture.lights.n_frames}-frame light pattern (file = "
+            f"frame + {capture.frame_offset}): {_names(outside)}"
+        )
+    if other:
+        parts.append(f"{len(other)} file(s) that are not frames of {capture.capture_id}: {_names(other)}")
+    log.warning("%s: %d file(s) not read: %s", capture.folder, len(key[1]), "; ".join(parts))
+
+
+def _names(names: list[str], shown: int = 5) -> str:
+    return ", ".join(names[:shown]) + (f" ... ({len(names) - shown} more)" if len(names) > shown else "")
 
 
 def load_stack(
@@ -622,7 +693,7 @@ def load_stack(
     h, w = capture.image_size(bad_frames)
     h2, w2 = h // downsample, w // downsample
     n = capture.lights.n_lights
-    planes = np.zeros((3, n, h2 * w2), dtype=dtype)
+    planes = zeroed((3, n, h2 * w2), dtype)
     valid = np.zeros(n, dtype=bool)
     frames = capture.lights.frame_of_light()
     bad = set(int(b) for b in bad_frames)
