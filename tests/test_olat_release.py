@@ -6,6 +6,7 @@ by the toolkit with default options and compared against an independent "ideal r
 from __future__ import annotations
 
 import json
+import logging
 import math
 import shutil
 
@@ -306,7 +307,7 @@ def test_exposure_table_rules_and_cli_options(tmp_path):
     assert (back.transfer, back.exposure_table, back.frame_offset) == ("srgb", (), 0)
 
 
-def test_real_light_files_and_the_offset_zero_kind_of_capture(tmp_path, sunrise):
+def test_real_light_files_and_the_offset_zero_kind_of_capture(tmp_path, sunrise, caplog):
     """The real FaceOLAT light files (shared fixtures), and the other documented kind of capture: full-lit frames
     at file numbers 0, 20, 41, ... (the official relighting script reads pattern frame f from file f), so files
     1..348 hold frames 1..348 and files 349, 350 the next cycle's frames 0 and 1."""
@@ -331,8 +332,11 @@ def test_real_light_files_and_the_offset_zero_kind_of_capture(tmp_path, sunrise)
     for n in range(1, 350):
         names[n - 1].write_bytes(data[n])  # old file n + 1 holds frame n
     names[349].write_bytes(data[1])  # frame 1 of the next cycle
-    cap = open_capture(root, "Cam06", "ID20001")
+    with caplog.at_level("WARNING", logger="datagen.olat.reader"):
+        cap = open_capture(root, "Cam06", "ID20001")
     assert cap.frame_offset == 0 and cap.extra_files() == [349, 350]
+    # Both extra files are the release's frames next to the pattern: nothing is named as never read.
+    assert [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING] == []
     assert cap.frame_path(int(real.frame_of_light()[0])).name == f"ID20001.{int(real.frame_of_light()[0]):06d}.avif"
     w = _weights(rig, sunrise, k=2)
     ours = relight_images(load_stack(cap, progress=False), w)

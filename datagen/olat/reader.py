@@ -640,11 +640,13 @@ _WARNED: set[tuple[Path, tuple[str, ...]]] = set()  # (folder, unread names) alr
 
 
 def unread_frame_files(capture: OlatCapture) -> list[int]:
-    """File numbers of frame files outside the light pattern that are not the release's one extra file (the
-    pattern frame just before or just after it, ``capture.extra_files`` allows up to ``MAX_EXTRA_FILES``): a
-    ``<id>.000999.exr`` in a 349-frame capture, never read."""
+    """File numbers of frame files outside the light pattern that are not the release's extra files next to it
+    (up to ``MAX_EXTRA_FILES`` files right before or right after the pattern's files, as ``capture.extra_files``
+    allows: an offset-0 capture's files 349, 350 hold the next cycle's frames 0, 1): a ``<id>.000999.exr`` in a
+    349-frame capture, never read."""
     n, o = capture.lights.n_frames, capture.frame_offset
-    return [f for f in capture.extra_files() if f not in (o - 1, o + n)]
+    near = range(o - MAX_EXTRA_FILES, o), range(o + n, o + n + MAX_EXTRA_FILES)
+    return [f for f in capture.extra_files() if not any(f in r for r in near)]
 
 
 def _warn_unread(capture: OlatCapture) -> None:
