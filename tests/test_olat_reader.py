@@ -241,14 +241,40 @@ def test_a_frame_numbered_stray_outside_the_pattern_is_named_once(tmp_path, capl
     np.testing.assert_array_equal(stack.planes[0, :, 0], np.arange(1, 332, dtype=np.float32))
 
 
-def test_8bit_codes_looked_up_into_a_stack_view_equal_the_interleaved_reading(tmp_path):
-    """8-bit AVIF codes go through OpenCV's table look-up straight into the stack's place (a view with strides
-    between channels): every one of the 256 codes in every channel gives the interleaved reading's float32, bit for
-    bit, for both curves and a re-exposure; a non-contiguous target still gets them."""
+def test_every_8bit_code_looked_up_into_a_stack_view_equals_the_table_entry():
+    """``reader._lookup_planes`` (OpenCV's table look-up for 8-bit codes) on synthetic codes, every one of the 256
+    in every channel, gives ``lut[codes]`` bit for bit: for both curves' tables and for a table of arbitrary
+    float32 values (so a shifted or clamped index cannot pass), into a stack's place (a view with strides between
+    channels, nothing written beside it) and into a non-contiguous target."""
+    from datagen.olat.codec import code_lut
+    from datagen.olat.reader import _lookup_planes
+
+    rng = np.random.default_rng(np.random.SeedSequence([21, 8]))
+    codes = np.stack([rng.permutation(np.tile(np.arange(256), 3)).reshape(24, 32) for _ in range(3)], axis=-1)
+    codes = codes.astype(np.uint8)
+    assert all(np.unique(codes[..., c]).size == 256 for c in range(3))
+    tables = [code_lut(8, "gamma2.2"), code_lut(8, "srgb"), rng.standard_normal(256).astype(np.float32)]
+    for lut in tables:
+        want = np.stack([lut[codes[..., c]] for c in range(3)])
+        stack = np.full((3, 4, 24 * 32), np.nan, np.float32)
+        dst = stack[:, 2].reshape(3, 24, 32)
+        assert np.shares_memory(dst, stack)
+        _lookup_planes(lut, codes, dst)
+        np.testing.assert_array_equal(dst.view(np.uint32), want.view(np.uint32))
+        assert np.isnan(stack[:, [0, 1, 3]]).all()  # nothing written beside the frame's place
+        odd = np.zeros((3, 24, 64), np.float32)[:, :, ::2]  # strided rows: looked up, then copied in
+        _lookup_planes(lut, codes, odd)
+        np.testing.assert_array_equal(odd.view(np.uint32), want.view(np.uint32))
+
+
+def test_8bit_avif_planes_into_a_stack_view_equal_the_interleaved_reading(tmp_path):
+    """The file round trip: an 8-bit AVIF (q100 is not lossless, so not every code survives; the look-up of each
+    code is checked above) read channel-major into a stack view and into a strided target equals the interleaved
+    reading bit for bit, for both curves and a re-exposure."""
     from datagen.olat.codec import encode_avif
     from datagen.olat.reader import FrameReading, read_frame_image, read_frame_planes
 
-    rng = np.random.default_rng(np.random.SeedSequence([21, 8]))
+    rng = np.random.default_rng(np.random.SeedSequence([21, 9]))
     codes = np.stack([rng.permutation(np.tile(np.arange(256), 3)).reshape(24, 32) for _ in range(3)], axis=-1)
     path = tmp_path / "f.avif"
     path.write_bytes(encode_avif(codes.astype(np.uint8), 8, quality=100))
@@ -258,8 +284,8 @@ def test_8bit_codes_looked_up_into_a_stack_view_equal_the_interleaved_reading(tm
         dst = stack[:, 2].reshape(3, 24, 32)
         assert read_frame_planes(path, reading, dst) is dst
         np.testing.assert_array_equal(dst.view(np.uint32), want.view(np.uint32))
-        assert np.isnan(stack[:, [0, 1, 3]]).all()  # nothing written beside the frame's place
-        odd = np.zeros((3, 24, 64), np.float32)[:, :, ::2]  # strided rows: looked up, then copied in
+        assert np.isnan(stack[:, [0, 1, 3]]).all()
+        odd = np.zeros((3, 24, 64), np.float32)[:, :, ::2]
         np.testing.assert_array_equal(read_frame_planes(path, reading, odd).view(np.uint32), want.view(np.uint32))
 
 
