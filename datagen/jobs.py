@@ -452,10 +452,23 @@ def _check_identity(expected: dict[str, str]) -> None:
 
 
 def _cap_threads(threads: int) -> None:
-    """Renderer, torch and BLAS threads of this process (set before they start; Mitsuba and Cycles read
-    ``OPENDELIGHT_THREADS`` when they initialise)."""
-    for var in ("OPENDELIGHT_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    """Renderer, torch, BLAS and OpenCV threads of this process (set before they start; Mitsuba and Cycles read
+    ``OPENDELIGHT_THREADS`` when they initialise). OpenCV's own pool (pthreads in opencv-python) ignores
+    ``OMP_NUM_THREADS``: it reads ``OPENCV_FOR_THREADS_NUM`` where cv2 is imported later, and is set with
+    ``cv2.setNumThreads`` where it is already imported (cv2 is not imported for it: a renderer worker needs none)."""
+    import sys
+
+    for var in (
+        "OPENDELIGHT_THREADS",
+        "OMP_NUM_THREADS",
+        "MKL_NUM_THREADS",
+        "OPENBLAS_NUM_THREADS",
+        "OPENCV_FOR_THREADS_NUM",
+    ):
         os.environ[var] = str(threads)
+    cv2 = sys.modules.get("cv2")
+    if cv2 is not None and hasattr(cv2, "setNumThreads"):
+        cv2.setNumThreads(threads)
 
 
 def _small(result: Any) -> bool:

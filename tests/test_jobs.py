@@ -184,3 +184,29 @@ def test_the_card_and_the_ray_identity_read_one_toolkit_version(monkeypatch):
     card = toolkit_versions()["opendelight-datagen"]
     assert card == jobs.code_identity()["version"] == project["version"]  # the number the wheel is built with
     assert toolkit_versions()["numpy"] == real("numpy")  # the dependencies' stay the installed ones
+
+
+def test_capping_threads_caps_opencvs_pool(monkeypatch):
+    """OpenCV's own thread pool ignores OMP_NUM_THREADS: a capped worker must cap it too, in a process that has
+    already imported cv2 (set directly) and in one that imports it after the cap (read from the environment)."""
+    import cv2
+
+    from datagen.jobs import _cap_threads
+
+    capped = ("OPENDELIGHT_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+    for var in (*capped, "OPENCV_FOR_THREADS_NUM"):  # restored after the test
+        if var in os.environ:
+            monkeypatch.setenv(var, os.environ[var])
+        else:
+            monkeypatch.delenv(var, raising=False)
+    before = cv2.getNumThreads()
+    try:
+        _cap_threads(1)
+        assert cv2.getNumThreads() == 1
+    finally:
+        cv2.setNumThreads(before)
+    code = "from datagen.jobs import _cap_threads; _cap_threads(1); import cv2; print(cv2.getNumThreads())"
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OPENCV_FOR_THREADS_NUM")}
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(Path(__file__).parents[1]), env.get("PYTHONPATH")) if p)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "1", out.stderr
