@@ -290,9 +290,11 @@ def test_8bit_avif_planes_into_a_stack_view_equal_the_interleaved_reading(tmp_pa
 
 
 def test_a_populated_stack_equals_the_zeroed_one(tmp_path, monkeypatch):
-    """Large stacks are allocated with their pages mapped at once (``reader.zeroed``): zeros, writable, freed with
-    their last view, and the decoded stack the same bit for bit as with ``np.zeros`` (bad-frame lights stay zero)."""
+    """Large stacks are allocated with their pages mapped at once (``reader.zeroed``): zeros, writable, the mapping
+    freed with its last view, and the decoded stack the same bit for bit as with ``np.zeros`` (bad-frame lights stay
+    zero)."""
     import mmap
+    import weakref
 
     import datagen.olat.reader as reader
 
@@ -304,12 +306,21 @@ def test_a_populated_stack_equals_the_zeroed_one(tmp_path, monkeypatch):
     want = load_stack(cap, bad_frames=bad, progress=False)
     monkeypatch.setattr(reader, "POPULATE_MIN_BYTES", 0)
     got = load_stack(cap, bad_frames=bad, progress=False)
+    mapping = None
     if hasattr(mmap, "MAP_POPULATE"):
         owner = got.planes
         while isinstance(owner, np.ndarray):
             owner = owner.base
         owner = owner.obj if isinstance(owner, memoryview) else owner
         assert isinstance(owner, mmap.mmap) and got.planes.flags.writeable
+        mapping = weakref.ref(owner)
+        del owner
     np.testing.assert_array_equal(got.planes.view(np.uint32), want.planes.view(np.uint32))
     np.testing.assert_array_equal(got.valid, want.valid)
     assert not got.planes[:, 2].any()  # light id 3 (index 2) was a bad frame: zero
+    if mapping is not None:
+        view = got.planes[:, 1]
+        del got
+        assert mapping() is not None  # a view of the stack keeps its mapping
+        del view
+        assert mapping() is None  # the last view gone: the mapping is freed (by reference count, no collection)

@@ -305,9 +305,13 @@ POPULATE_MIN_BYTES = 64 << 20  # arrays from this size are mapped with their pag
 
 def zeroed(shape: tuple[int, ...], dtype: type = np.float32) -> np.ndarray:
     """``np.zeros(shape, dtype)``; from ``POPULATE_MIN_BYTES`` on Linux an anonymous mapping with ``MAP_POPULATE``
-    (the same zeros, every page mapped by one call instead of one page fault per 4 KB page as the decode first
-    writes it: a 331-light 1024^2 stack is 1M faults, several CPU seconds of kernel time on a loaded machine).
-    Falls back to ``np.zeros`` where the flag or the mapping is not available."""
+    (the same zeros, every page mapped inside the one ``mmap`` call instead of as the decode first writes it).
+    The kernel still faults in every 4 KB page (the page-fault count is the same: 147,456 either way for 576 MiB,
+    ``ru_minflt``; a 331-light 1024^2 stack is 1M), it saves only the trap into the kernel and back per page (a
+    331-light 1024^2 stack 3.0 → 2.0-2.5 CPU-s allocated and written). Every page is backed at once, so the
+    planes of bad-frame lights, never written, now hold memory too (3 planes of float32: 12.6 MB per light at
+    1024^2), where ``np.zeros``'s untouched pages cost none. Unmapped when its last view is gone. Falls back to
+    ``np.zeros`` where the flag or the mapping is not available."""
     nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
     populate = getattr(mmap, "MAP_POPULATE", None)
     if populate is None or nbytes < POPULATE_MIN_BYTES:
