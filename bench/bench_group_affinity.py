@@ -16,7 +16,8 @@ that does not depend on the load changing between runs; ``--one-worker`` runs on
 the same frames: 8-bit AVIF at quality 95, gamma 2.2, 350 files with the extra frame at the end, the full-lit
 frames re-made as the release makes them (``datagen.olat.release.write_release_capture``), at the EXR frames'
 own size (``datagen olat synth --release`` writes portrait frames, 1.9x the pixels of a square one). DIR is
-made from OLAT_DIR once (about 0.4 s per 1024^2 frame) and reused when it holds ``avif_copy.json``.
+made from OLAT_DIR once (about 0.4 s per 1024^2 frame; every subject of each camera) and reused when its
+``avif_copy.json`` names the same source, cameras and capture ids (else rebuilt).
 """
 
 from __future__ import annotations
@@ -88,52 +89,82 @@ def hdri_library(given: Path | None, work: Path) -> Path:
     return work / "lib"
 
 
+def source_captures(src: Path, cameras: list[str]) -> dict[str, list[str]]:
+    """``{camera: [capture id, ...]}`` of the EXR root ``src``, every subject of each camera, sorted."""
+    captures = {cam: sorted(p.name for p in (src / cam).iterdir() if p.is_dir()) for cam in cameras}
+    empty = [cam for cam, ids in captures.items() if not ids]
+    if empty:
+        raise SystemExit(f"{src}: no capture folders under {empty}")
+    return captures
+
+
 def avif_copy(src: Path, dst: Path, cameras: list[str]) -> Path:
     """The 8-bit AVIF release form of the EXR root ``src`` at ``dst`` (same frames, same size; made once): per
-    camera the OLAT frames by light index, one linear scale for the subject (from the first camera, as
-    ``write_release``), then ``write_release_capture``. Light files and calibration copied."""
+    camera and subject the OLAT frames by light index, one linear scale per subject (from its first camera, as
+    ``write_release``), then ``write_release_capture``. Light files and calibration copied.
+
+    ``dst/avif_copy.json`` records the source, the cameras and their capture ids and the release settings; a copy
+    is reused only when all of them match, else rebuilt (the old copy's own files removed first, by its record)."""
     import json
 
     from datagen.olat.reader import load_light_files, open_capture
     from datagen.olat.release import ReleaseConfig, release_scale, write_release_capture
     from manifests import atomic_write
 
+    cfg = ReleaseConfig()
+    captures = source_captures(src, cameras)
+    want = {
+        "source": str(src.resolve()),
+        "cameras": captures,
+        "release": "faceolat-avif",
+        "bit_depth": cfg.bit_depth,
+        "quality": cfg.quality,
+    }
     done = dst / "avif_copy.json"
     if done.is_file():
-        return dst
+        try:
+            old = json.loads(done.read_text())
+        except (OSError, ValueError):
+            old = {}
+        if all(old.get(k) == v for k, v in want.items()):
+            return dst
+        print(
+            f"{done}: made from {old.get('source')} {old.get('cameras')}, not {want['source']} {captures}: rebuilding",
+            flush=True,
+        )
+        done.unlink()
+        made = [dst / rel for rel in old.get("files", {})]  # only what that copy wrote
+        for path in made:
+            path.unlink(missing_ok=True)
+        folders = {d for p in made for d in p.parents if d != dst and dst in d.parents}
+        for folder in sorted(folders, key=lambda d: len(d.parts), reverse=True):  # emptied ones, deepest first
+            if folder.is_dir() and not any(folder.iterdir()):
+                folder.rmdir()
+    for cam in cameras:  # a capture folder left in dst would be read as one more subject
+        stale = sorted(p.name for p in (dst / cam).glob("*") if p.is_dir() and p.name not in captures[cam])
+        if stale:
+            raise SystemExit(f"{dst / cam}: capture folders not in {src / cam}: {stale} (not made here; remove them)")
     lights = load_light_files(src)
-    cfg = ReleaseConfig()
     dst.mkdir(parents=True, exist_ok=True)
     for name in ("light_pattern_per_frame.json", "light_pattern_metadata.json"):
         shutil.copy2(src / name, dst / name)
     if (src / "calibration").is_dir():
         shutil.copytree(src / "calibration", dst / "calibration", dirs_exist_ok=True)
-    scale, files = None, {}
+    scales: dict[str, float] = {}
+    files: dict[str, str] = {}
     for cam in cameras:
-        capture_id = next(p.name for p in (src / cam).iterdir() if p.is_dir())
-        cap = open_capture(src, cam, capture_id)
-        h, w = cap.image_size()
-        olat = np.empty((lights.n_lights, h, w, 3), np.float32)
-        for li, frame in enumerate(lights.frame_of_light()):
-            olat[li] = cap.read(int(frame))
-        scale = release_scale(olat, cfg.olat_peak) if scale is None else scale
-        olat *= np.float32(scale)
-        files.update(write_release_capture(dst, cam, capture_id, olat, lights.frame_light, cfg, ground_truth=False))
-        del olat
-    atomic_write(
-        done,
-        json.dumps(
-            {
-                "source": str(src),
-                "linear_scale": scale,
-                "release": "faceolat-avif",
-                "bit_depth": cfg.bit_depth,
-                "quality": cfg.quality,
-                "files": files,
-            },
-            indent=1,
-        ),
-    )
+        for capture_id in captures[cam]:
+            cap = open_capture(src, cam, capture_id)
+            h, w = cap.image_size()
+            olat = np.empty((lights.n_lights, h, w, 3), np.float32)
+            for li, frame in enumerate(lights.frame_of_light()):
+                olat[li] = cap.read(int(frame))
+            if capture_id not in scales:
+                scales[capture_id] = release_scale(olat, cfg.olat_peak)
+            olat *= np.float32(scales[capture_id])
+            files.update(write_release_capture(dst, cam, capture_id, olat, lights.frame_light, cfg, ground_truth=False))
+            del olat
+    atomic_write(done, json.dumps({**want, "linear_scale": scales, "files": files}, indent=1))
     return dst
 
 
