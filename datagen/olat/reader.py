@@ -305,9 +305,13 @@ POPULATE_MIN_BYTES = 64 << 20  # arrays from this size are mapped with their pag
 
 def zeroed(shape: tuple[int, ...], dtype: type = np.float32) -> np.ndarray:
     """``np.zeros(shape, dtype)``; from ``POPULATE_MIN_BYTES`` on Linux an anonymous mapping with ``MAP_POPULATE``
-    (the same zeros, every page mapped by one call instead of one page fault per 4 KB page as the decode first
-    writes it: a 331-light 1024^2 stack is 1M faults, several CPU seconds of kernel time on a loaded machine).
-    Falls back to ``np.zeros`` where the flag or the mapping is not available."""
+    (the same zeros, every page mapped inside the one ``mmap`` call instead of as the decode first writes it).
+    The kernel still faults in every 4 KB page (the page-fault count is the same: 147,456 either way for 576 MiB,
+    ``ru_minflt``; a 331-light 1024^2 stack is 1M), it saves only the trap into the kernel and back per page (a
+    331-light 1024^2 stack 3.0 → 2.0-2.5 CPU-s allocated and written). Every page is backed at once, so the
+    planes of bad-frame lights, never written, now hold memory too (3 planes of float32: 12.6 MB per light at
+    1024^2), where ``np.zeros``'s untouched pages cost none. Unmapped when its last view is gone. Falls back to
+    ``np.zeros`` where the flag or the mapping is not available."""
     nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
     populate = getattr(mmap, "MAP_POPULATE", None)
     if populate is None or nbytes < POPULATE_MIN_BYTES:
@@ -640,11 +644,13 @@ _WARNED: set[tuple[Path, tuple[str, ...]]] = set()  # (folder, unread names) alr
 
 
 def unread_frame_files(capture: OlatCapture) -> list[int]:
-    """File numbers of frame files outside the light pattern that are not the release's one extra file (the
-    pattern frame just before or just after it, ``capture.extra_files`` allows up to ``MAX_EXTRA_FILES``): a
-    ``<id>.000999.exr`` in a 349-frame capture, never read."""
+    """File numbers of frame files outside the light pattern that are not the release's extra files next to it
+    (up to ``MAX_EXTRA_FILES`` files right before or right after the pattern's files, as ``capture.extra_files``
+    allows: an offset-0 capture's files 349, 350 hold the next cycle's frames 0, 1): a ``<id>.000999.exr`` in a
+    349-frame capture, never read."""
     n, o = capture.lights.n_frames, capture.frame_offset
-    return [f for f in capture.extra_files() if f not in (o - 1, o + n)]
+    near = range(o - MAX_EXTRA_FILES, o), range(o + n, o + n + MAX_EXTRA_FILES)
+    return [f for f in capture.extra_files() if not any(f in r for r in near)]
 
 
 def _warn_unread(capture: OlatCapture) -> None:
