@@ -25,7 +25,6 @@ import dataclasses
 import json
 import logging
 import math
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -43,7 +42,7 @@ from renderers.exchange.maps import (
     load_normal,
     load_specular,
 )
-from renderers.exchange.obj import ObjMesh, read_obj, write_obj
+from renderers.exchange.obj import ObjMesh, count_obj_vertices, read_obj, write_obj
 from renderers.mesh import barycentric_interpolate, rotate_x_180, seam_continuous_normals, split_seams
 
 log = logging.getLogger(__name__)
@@ -517,28 +516,12 @@ def _read_checked_mesh(mesh_path: Path, layout: str, json_path: Path, meta: dict
     return _CheckedMesh(obj, positions, landmark_ids, surface)
 
 
-def count_obj_vertices(path: str | Path) -> int:
-    """The number of ``v`` lines of an OBJ (the index range of ``landmarks68``) without parsing it: a byte scan,
-    several times cheaper than :func:`renderers.exchange.obj.read_obj`."""
-    p = Path(path)
-    try:
-        data = p.read_bytes()
-    except OSError as exc:
-        raise ScanFormatError(f"{p}: cannot read the mesh ({exc})") from exc
-    data = b"\n" + data
-    if b"\n " in data or b"\n\t" in data:  # indented lines: the slower scan
-        return len(_V_LINE.findall(data))
-    return data.count(b"\nv ") + data.count(b"\nv\t")
-
-
-_V_LINE = re.compile(rb"^[ \t]*v[ \t]", re.MULTILINE)
-
-
 def check_scan_mesh(folder: str | Path, meta: dict[str, Any] | None = None) -> None:
     """The light start-up pass over the mesh: every ``landmarks68`` index is inside the OBJ's ``v`` list (counted
-    by :func:`count_obj_vertices`: no parse, no maps, no seam split). What needs the faces (a landmark on a vertex
-    no face uses, ``landmarks68_surface``'s triangles) is checked by :func:`load_scan`. ``meta``:
-    :func:`read_scan_json` of the folder, when the caller has it."""
+    by :func:`renderers.exchange.obj.count_obj_vertices`, which stops reading once it is past the largest: no
+    parse, no maps, no seam split). What needs the faces (a landmark on a vertex no face uses,
+    ``landmarks68_surface``'s triangles) is checked by :func:`load_scan`. ``meta``: :func:`read_scan_json` of the
+    folder, when the caller has it."""
     root = Path(folder).resolve()
     layout = detect_layout(root)
     json_path = root / JSON_NAME
@@ -547,8 +530,10 @@ def check_scan_mesh(folder: str | Path, meta: dict[str, Any] | None = None) -> N
     if meta.get("landmarks68") is None:
         return
     mesh_path = _mesh_path(root, layout)
-    n_v = count_obj_vertices(mesh_path)
-    _parse_landmarks(meta["landmarks68"], json_path, mesh_path, n_v, np.ones(n_v, bool))
+    ids = meta["landmarks68"]
+    # reading stops once every index is inside (exact count, for the message, when one is not)
+    n_v = count_obj_vertices(mesh_path, stop_above=max(ids) if ids else None)
+    _parse_landmarks(ids, json_path, mesh_path, n_v, np.ones(n_v, bool))
 
 
 def load_scan(folder: str | Path) -> Scan:

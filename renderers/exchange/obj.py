@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import logging
 import re
 from dataclasses import dataclass
@@ -97,13 +98,16 @@ def _parse_faces(p: Path, faces: list[tuple[str, int, int, int]]) -> tuple[np.nd
     return idx[corners, 0], idx[corners, 1], len(faces)
 
 
-def _read_obj_fast(p: Path, lines: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int] | None:
+_Read = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]  # positions, texcoords, face_v, face_vt, #polygons
+
+
+def _read_obj_fast(p: Path, text: str, lines: list[str]) -> _Read | None:
     """Vectorised reading of the common case (plain ``v x y z``, ``vt u v``, positive face indices); None when
     the file needs the line-by-line reader (which also locates errors by line number)."""
     v = [ln[2:] for ln in lines if ln[:2] == "v "]
     vt = [ln[3:] for ln in lines if ln[:3] == "vt "]
     f = [ln[2:] for ln in lines if ln[:2] == "f "]
-    if any(ln[:1] == " " for ln in lines):
+    if any(ln[:1] == " " for ln in lines) or "v" in lines or _has_other_space(text):
         return None
     try:
         positions = np.array(" ".join(v).split(), dtype=np.float64)
@@ -150,6 +154,81 @@ def _read_obj_slow(p: Path, lines: list[str]) -> tuple[np.ndarray, np.ndarray, n
     return positions, texcoords, fv, fvt, n_poly
 
 
+def _open_text(p: Path) -> io.TextIOWrapper:
+    """The OBJ as text: UTF-8 (a leading byte-order mark dropped, undecodable bytes replaced), universal newlines
+    (``\\r\\n`` and a lone ``\\r`` read as ``\\n``)."""
+    return open(p, encoding="utf-8-sig", errors="replace")  # noqa: SIM115 (the callers close it)
+
+
+def _lines(text: str) -> list[str]:
+    """OBJ text → its logical lines: a backslash before a newline continues the line, tabs are spaces, and the
+    line boundaries are :meth:`str.splitlines`'s (``\\f``, ``\\v``, ``\\x1c``-``\\x1e``, ``\\x85``, U+2028/9 too)."""
+    return text.replace("\\\n", " ").replace("\t", " ").splitlines()
+
+
+# whitespace (str.isspace) that is neither a line boundary, a tab nor a space: the fast reader's "v " test would
+# miss a ``v`` record separated by one of these, the line-by-line reader (str.split) does not
+_OTHER_SPACE = "\x1f\xa0\u1680\u2000\u2001\u2002\u2003\u2004\u2005\u2006\u2007\u2008\u2009\u200a\u202f\u205f\u3000"
+# the line boundaries of str.splitlines besides \n (\r is \n already: universal newlines)
+_OTHER_BOUNDARY = "\x0b\x0c\x1c\x1d\x1e\x85\u2028\u2029"
+
+
+def _has_any(text: str, chars: str) -> bool:
+    """Whether ``text`` holds one of ``chars`` (only their ASCII ones are looked for in an ASCII text)."""
+    return any(c in text for c in chars if c < "\x80" or not text.isascii())
+
+
+def _has_other_space(text: str) -> bool:
+    return _has_any(text, _OTHER_SPACE)
+
+
+# a logical line (joined with "\n") whose first whitespace-separated field is "v": the line-by-line reader's test
+_V_RECORD = re.compile(r"^[^\S\n]*v(?:[^\S\n]|$)", re.MULTILINE)
+_COUNT_CHUNK_CHARS = 1 << 22
+
+
+def _count_v_records(text: str) -> int:
+    """The ``v`` records among whole lines ``text`` (its backslash-newlines joined already)."""
+    text = text.replace("\t", " ")
+    if _has_any(text, _OTHER_BOUNDARY):  # lines cut at more than \n: rejoin them with \n
+        return len(_V_RECORD.findall("\n".join(text.splitlines())))
+    t = "\n" + text
+    if "\n " in t or "\nv\n" in t or t.endswith("\nv") or _has_other_space(text):
+        return len(_V_RECORD.findall(text))
+    return t.count("\nv ")  # the common file: every v record is a line starting "v "
+
+
+def count_obj_vertices(path: str | Path, stop_above: int | None = None) -> int:
+    """The number of ``v`` records of an OBJ (the index range of ``landmarks68``), the count :func:`read_obj`
+    reads (same decoding, line continuation and line boundaries), without parsing the numbers.
+
+    ``stop_above``: stop reading once the count exceeds it (the OBJ's ``v`` lines usually come first, so a
+    start-up check of indices ``<= stop_above`` need not read the faces); the count returned is then
+    ``stop_above + 1`` or more, a lower bound. Without it (or when the file has no more), the exact count.
+    """
+    p = Path(path)
+    n = 0
+    carry = ""
+    try:
+        with _open_text(p) as fh:
+            while True:
+                chunk = fh.read(_COUNT_CHUNK_CHARS)
+                text = (carry + chunk).replace("\\\n", " ")
+                cut = len(text)
+                if chunk:  # the last line may continue in the next chunk (a backslash-newline across the cut)
+                    if _has_any(text, _OTHER_BOUNDARY):
+                        pieces = text.splitlines(keepends=True)
+                        cut -= len(pieces[-1]) if pieces else 0
+                    else:
+                        cut = text.rfind("\n") + 1
+                carry = text[cut:]
+                n += _count_v_records(text[:cut])
+                if not chunk or (stop_above is not None and n > stop_above):
+                    return n
+    except OSError as exc:
+        raise ScanFormatError(f"{p}: cannot read the mesh ({exc})") from exc
+
+
 def read_obj(path: str | Path) -> ObjMesh:
     """Parse a Wavefront OBJ (``v``, ``vt``, ``f`` with ``v/vt`` or ``v/vt/vn``; other records ignored).
 
@@ -158,11 +237,12 @@ def read_obj(path: str | Path) -> ObjMesh:
     """
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8", errors="replace")
+        with _open_text(p) as fh:
+            text = fh.read()
     except OSError as exc:
         raise ScanFormatError(f"{p}: cannot read the mesh ({exc})") from exc
-    lines = text.replace("\\\n", " ").replace("\t", " ").splitlines()
-    fast = _read_obj_fast(p, lines)
+    lines = _lines(text)
+    fast = _read_obj_fast(p, text, lines)
     if fast is not None:
         positions, texcoords, fv, fvt, n_poly = fast
     else:
