@@ -20,7 +20,7 @@ import signal
 import sys
 import threading
 import traceback
-from typing import Callable, Sequence
+from typing import Callable, Iterator, Sequence
 
 from manifests.cli_types import InputError
 from manifests.progress import restored_quiet
@@ -175,6 +175,17 @@ def _wants_traceback(argv: Sequence[str]) -> bool:
     return False
 
 
+@contextlib.contextmanager
+def _restored_root_level() -> Iterator[None]:
+    """Put the root logger's level back as it was on entry when the block ends, however it ends."""
+    root = logging.getLogger()
+    saved = root.level
+    try:
+        yield
+    finally:
+        root.setLevel(saved)
+
+
 def run_cli(
     prog: str,
     build_parser: Callable[[], argparse.ArgumentParser],
@@ -193,7 +204,8 @@ def run_cli(
         return status
 
     try:
-        with _sigterm_unwinds(), restored_quiet():  # -q (configure_logging) holds for this run only
+        # -q/-v (configure_logging) hold for this run only: the next in-process command starts from the same state
+        with _sigterm_unwinds(), restored_quiet(), _restored_root_level():
             parser = build_parser()
             args = parser.parse_args(argv)
             command[0] = " ".join([prog, *(str(v) for k, v in vars(args).items()
@@ -222,8 +234,8 @@ def run_cli(
 
 def configure_logging(args: argparse.Namespace) -> None:
     """Log level from ``-v``/``-q`` (INFO by default); ``-q`` also turns every progress bar off
-    (:func:`manifests.progress.set_quiet`, inherited by worker processes; :func:`run_cli` puts the switch back
-    when the command ends)."""
+    (:func:`manifests.progress.set_quiet`, inherited by worker processes; :func:`run_cli` puts the switch and the
+    root logger's level back when the command ends)."""
     from manifests.progress import set_quiet
 
     if getattr(args, "quiet", False):  # without -q an inherited OPENDELIGHT_QUIET=1 stays (run_cli restores it)
@@ -231,3 +243,4 @@ def configure_logging(args: argparse.Namespace) -> None:
     verbose = getattr(args, "verbose", 0) or 0
     level = logging.WARNING if getattr(args, "quiet", False) else (logging.DEBUG if verbose > 1 else logging.INFO)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger().setLevel(level)  # basicConfig sets nothing once the root has a handler (an earlier run)

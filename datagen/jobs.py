@@ -499,7 +499,9 @@ def ray_init_kwargs(cfg: JobConfig) -> dict[str, Any]:
     """How the driver joins (``--ray-address``) or starts Ray, with the driver's code shipped when asked. Ray's
     own log lines follow this process's level: under ``-q`` (warnings and errors only) its INFO lines ("Started a
     local Ray instance", one "Pushing file package" per shipped package) stay off stderr, and the workers get
-    ``OPENDELIGHT_QUIET`` (no progress bars) through the runtime environment."""
+    ``OPENDELIGHT_QUIET`` (no progress bars) through the runtime environment. Used only when this process starts or
+    joins Ray itself: where Ray is already initialised (a caller's ``ray.init``), none of this, the runtime_env
+    included, is applied (:func:`_run_ray` logs a warning when that drops a runtime_env)."""
     from manifests import progress
 
     kwargs: dict[str, Any] = {"log_to_driver": False, "logging_level": max(logging.INFO, logging.getLogger().level)}
@@ -655,6 +657,10 @@ def _run_ray(func, calls, cfg: JobConfig, account) -> bool:
     if started_here:
         with _sigterm_kept():
             ray.init(**ray_init_kwargs(cfg))
+    elif "runtime_env" in (kwargs := ray_init_kwargs(cfg)):
+        log.warning("Ray was already initialised in this process: the runtime_env asked here (%s) is not applied; "
+                    "the workers keep that ray.init's (shipped code, -q's OPENDELIGHT_QUIET only if it gave them)",
+                    ", ".join(sorted(kwargs["runtime_env"])))
     threads = max(1, int(cfg.cpus_per_task))
     request = ray_request(cfg)
     options = {**ray_remote_options(request), "max_retries": 3}  # retries: a lost node's tasks

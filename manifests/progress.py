@@ -32,7 +32,8 @@ def set_quiet(quiet: bool) -> None:
 @contextmanager
 def restored_quiet() -> Iterator[None]:
     """Put :data:`QUIET_ENV` back as it was on entry (set or absent) when the block ends, however it ends: a
-    console script's ``-q`` holds for that run only (``run_cli``), also when called in-process."""
+    console script's ``-q`` holds for that run only (``run_cli``), also when called in-process. Not thread-safe:
+    :data:`os.environ` is process-wide, so two runs in threads of one process share (and restore over) one switch."""
     saved = os.environ.get(QUIET_ENV)
     try:
         yield

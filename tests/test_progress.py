@@ -84,6 +84,36 @@ def test_q_holds_for_its_run_only_and_a_run_without_it_keeps_an_inherited_switch
     assert _run(["-q"]) == (0, True) and os.environ.get(progress.QUIET_ENV) == "1"
 
 
+def test_q_does_not_leak_its_log_level_into_the_next_in_process_run(monkeypatch):
+    """basicConfig sets no level once the root logger has a handler (pytest's, or an earlier run's): -q used to
+    leave the root at WARNING for every later command of the process, and a run without it did not set INFO."""
+    import argparse
+    import logging
+
+    from datagen.errors import configure_logging, run_cli
+
+    monkeypatch.delenv(progress.QUIET_ENV, raising=False)
+    root = logging.getLogger()
+    assert root.handlers  # the case where basicConfig is a no-op
+    seen: list[int] = []
+
+    def build() -> argparse.ArgumentParser:
+        p = argparse.ArgumentParser()
+        p.add_argument("-q", "--quiet", action="store_true")
+        p.set_defaults(func=lambda args: seen.append(logging.getLogger().getEffectiveLevel()) or 0)
+        return p
+
+    saved = root.level
+    root.setLevel(logging.ERROR)  # a level neither run would choose
+    try:
+        assert run_cli("t", build, ["-q"], configure_logging) == 0
+        assert root.level == logging.ERROR  # put back when the run ended
+        assert run_cli("t", build, [], configure_logging) == 0
+        assert seen == [logging.WARNING, logging.INFO] and root.level == logging.ERROR
+    finally:
+        root.setLevel(saved)
+
+
 def test_ray_workers_get_the_switch_through_the_runtime_env(monkeypatch):
     from datagen.jobs import JobConfig, ray_init_kwargs
 
