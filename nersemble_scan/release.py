@@ -1172,9 +1172,6 @@ def release_failures(release: str | Path) -> dict[str, str]:
     return _release_failures(rel, _selection_rows(rel))
 
 
-_SCAN_ID = re.compile(r"nersemble_\d{3,}")
-
-
 def _release_failures(rel: Path, selection: list[dict] | None) -> dict[str, str]:
     """:func:`release_failures` from the selection's rows (None: no ``selection.parquet``, then every
     ``failures/<scan_id>.json`` counts)."""
@@ -1183,9 +1180,10 @@ def _release_failures(rel: Path, selection: list[dict] | None) -> dict[str, str]
     if selection is not None:
         out.update({scan_id_for(r["pid"]): str(r["reason"]) for r in selection if r.get("failed")})
         candidates = sorted({scan_id_for(r["pid"]) for r in selection if r.get("selected")} - set(out))
-    else:  # the scan ids' names only: atomic_write's temporaries (.<stem>.<tag>.tmp.json) are not records
+    else:  # every record but atomic_write's temporaries (.<stem>.<tag>.tmp.json: hidden names, never a scan id)
         folder = rel / FAILURES_DIR
-        candidates = sorted(f.stem for f in folder.glob("*.json") if _SCAN_ID.fullmatch(f.stem)) if folder.is_dir() else []
+        records = folder.glob("*.json") if folder.is_dir() else ()
+        candidates = sorted(f.stem for f in records if not f.name.startswith("."))
     for sid in candidates:
         f = failure_path(rel, sid)
         if not f.is_file():
