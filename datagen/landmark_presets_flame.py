@@ -146,14 +146,17 @@ def flame_topology_problem(faces_v: np.ndarray, n_vertices: int) -> str | None:
     The counts are not checked (the preset's vertex count is any above the largest id): FLAME's full template
     has 5023 vertices and 9976 triangles, and variants that keep its vertex ids, DECA's ``head_template`` without
     the eyeballs (3931 vertices, 7800 triangles) or one with teeth appended, hold the same 67 triangles. A mesh
-    with other vertex numbering almost never does.
+    with other vertex numbering almost never does. ``n_vertices`` is not needed (kept for the preset's
+    ``topology_check`` signature).
     """
     f = np.asarray(faces_v, np.int64)
     if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] == 0:
         return f"no (F, 3) triangle list (shape {f.shape})"
-    n = np.int64(max(int(n_vertices), int(f.max()) + 1, FLAME_VERTEX_COUNT))
+    # only triangles within FLAME's ids can be landmark triangles: keyed base 5023, the key stays below 2^37 (a
+    # base of the mesh's vertex count overflowed int64 above ~2.1 M vertices, and a wrapped key could match)
+    n = np.int64(FLAME_VERTEX_COUNT)
     key = lambda t: (t[:, 0] * n + t[:, 1]) * n + t[:, 2]  # noqa: E731  (sorted corners -> one int64)
-    have = key(np.sort(f, axis=1))
+    have = key(np.sort(f[np.all((f >= 0) & (f < n), axis=1)], axis=1))
     want = np.unique(key(np.sort(np.asarray(FLAME_LANDMARK_TRIANGLES, np.int64), axis=1)))
     missing = int(np.count_nonzero(~np.isin(want, have)))
     if missing:

@@ -1258,7 +1258,7 @@ def preset_landmarks(scan: Scan, layout: str | None = None) -> tuple[TopologyPre
             if faces_v is None:
                 faces_v = np.asarray(scan.faces, np.int64) if src is None else src[np.asarray(scan.faces, np.int64)]
             if (why := preset.topology_check(faces_v, n)) is not None:
-                log.info("preset %s: not this topology (%s)", preset.name, why)
+                log.debug("preset %s: not this topology (%s)", preset.name, why)  # every non-FLAME scan: no news
                 continue
         if src is None:
             split = ids

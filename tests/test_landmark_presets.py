@@ -162,3 +162,43 @@ def test_cut_down_flame_keeps_the_preset_and_renumbered_flame_does_not(designed_
     renumbered_f = perm[cut]
     assert flame.flame_topology_problem(renumbered_f, keep) is not None
     assert sl.preset_landmarks(_scan(renumbered_v, renumbered_f)) is None
+
+
+def _wrapping_triangle(key: int, n: int) -> np.ndarray | None:
+    """Sorted corners (x <= y <= z < n) whose base-n key wraps (int64) onto ``key``, or None for this n."""
+    for wraps in (1, 2, 3):
+        x, rest = divmod(key + wraps * 2**64, n * n)
+        y, z = divmod(rest, n)
+        if x <= y <= z < n:
+            return np.array([x, y, z], np.int64)
+    return None
+
+
+def test_a_mesh_of_millions_of_vertices_cannot_pass_for_flame_by_a_wrapped_key(designed_m):
+    """The fingerprint keyed each triangle in base max(#vertices, 5023): above ~2.1 M vertices the key overflowed
+    int64, and a triangle far from FLAME's ids could stand in for a missing landmark triangle."""
+    v, f = _flame_like(designed_m, seed=5)
+    gone = np.sort(np.asarray(flame.FLAME_LANDMARK_TRIANGLES[0], np.int64))
+    rest = f[~np.all(np.sort(f, axis=1) == gone, axis=1)]
+    assert len(rest) == len(f) - 1 and "1 of FLAME's 67" in flame.flame_topology_problem(rest, len(v))
+    key = int((gone[0] * 5023 + gone[1]) * 5023 + gone[2])
+    for n in range(2_650_000, 4_000_000, 997):  # the old base was the vertex count: find one that wraps onto it
+        old_key = int((gone[0] * n + gone[1]) * n + gone[2])
+        spoof = _wrapping_triangle(old_key, n)
+        if spoof is not None:
+            break
+    assert spoof is not None and key != old_key
+    x, y, z = (int(c) for c in spoof)
+    assert ((x * n + y) * n + z + 2**63) % 2**64 - 2**63 == old_key  # int64's wrap: the old fingerprint's collision
+    assert "1 of FLAME's 67" in flame.flame_topology_problem(np.concatenate([rest, spoof[None]]), n)
+    assert flame.flame_topology_problem(np.concatenate([f, spoof[None]]), n) is None  # extra vertices: still FLAME
+
+
+def test_a_scan_of_another_topology_is_no_info_line(designed_m, caplog):
+    import logging
+
+    v, f = _flame_like(designed_m, rewire=True)
+    with caplog.at_level(logging.DEBUG, logger="datagen.scan_landmarks"):
+        assert sl.preset_landmarks(_scan(v, f)) is None
+    said = [r for r in caplog.records if "not this topology" in r.getMessage()]
+    assert said and all(r.levelno == logging.DEBUG for r in said)
