@@ -800,6 +800,26 @@ MIN_DETAIL_SLOPE = 0.16
 MIN_CORNER_SLOPE = 0.25
 SLIT_END_LEVEL = 0.2  # the mouth slit ends (48 / 54) where its ∂²z/∂y² falls below this fraction of the centre's
 FEATURE_MAX_MOVE_EYES = 0.4  # a refined point further than this from the combined one keeps the latter
+# Per group, tighter (issue 19, review of noisy scans): a move beyond these keeps the point where it was. Measured
+# on the clean relief heads (seeds 0-3; per view, detections with 2.5 mm error): see docs/scan_format.md.
+FEATURE_MAX_MOVE_EYES_BY_GROUP = ((np.arange(17, 27), 0.25), (np.arange(36, 48), 0.15))
+# Evidence relative to the window's own noise floor: a feature counts only if its peak also exceeds NOISE_K times
+# the window's robust noise level (1.4826 MAD of the same quantity over the window's pixels); the brows' peak is
+# that of the fall averaged over the columns within BROW_EVIDENCE_EYES of the middle point (a brow is a line, a
+# noise spike is not), the eye corners' and lids' over EYE_EVIDENCE_PX pixels across.
+NOISE_K = 2.0
+BROW_EVIDENCE_EYES = 0.08
+# The brow's fall at its start must exceed BROW_MIN_SNR times the window's grain (grain_level, a 9-pixel box: 2.25
+# mm): clean relief heads 0-3 reach 45-58, the same heads with 0.2 / 0.3 mm noise along the normals 19 / 15, smooth
+# heads with 0.2 / 0.3 mm noise 24 / 20 (at the designed points; the brows of such scans are left unrefined).
+# Likewise the slit's curvature (the profile's peak) MOUTH_MIN_SNR times its window's grain: clean relief heads
+# 0-3 292-400, seed 0 with 0.2 / 0.3 mm noise 30 / 22 (relief) and 43 / 33 (smooth).
+GRAIN_BOX_PX = 9
+BROW_MIN_SNR = 35.0
+MOUTH_MIN_SNR = 100.0
+BROW_NOISE_K = 1.5  # the averaged profile's noise is lower than the pixels' (whose MAD the brow's band inflates)
+EYE_EVIDENCE_PX = 2
+BROW_LENGTH_TOLERANCE = 0.25  # _brow_features: a traced brow this much (fraction) longer / shorter than detected is noise
 MOUTH, BROWS = np.arange(48, 68), np.arange(17, 27)
 UPPER_LIP, LOWER_LIP = np.arange(49, 54), np.arange(55, 60)
 
@@ -822,19 +842,26 @@ def refine_features(scan: Scan, points_m: np.ndarray) -> np.ndarray:
     no evidence or one moving more than ``FEATURE_MAX_MOVE_EYES`` keeps its combined position; so does a feature
     the geometry does not hold (a slit curvature below ``SLIT_MIN_CURVATURE``, a detail slope below
     ``MIN_DETAIL_SLOPE`` / ``MIN_CORNER_SLOPE``: a smooth scan keeps its detections, which the reliability rule
-    then judges). Needs 30 and 17–67 finite."""
+    then judges) or not above the window's own noise (:func:`grain_level`, ``BROW_MIN_SNR``, ``MOUTH_MIN_SNR``;
+    :func:`noise_level`, ``NOISE_K``: a noisy scan's brows and mouth are left unrefined rather than put on false
+    contours, on which every view would agree). The brows and eyes move at most
+    ``FEATURE_MAX_MOVE_EYES_BY_GROUP``. Needs 30 and 17–67 finite."""
     def search(turned: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarray]:
         return {**_mouth_features(turned, q, eyes), **_brow_features(turned, q, eyes), **_eye_features(turned, q, eyes)}
 
-    return _refine_in_face_frame(scan, points_m, [30, *range(17, 68)], search, FEATURE_MAX_MOVE_EYES)
+    limits = np.full(68, FEATURE_MAX_MOVE_EYES)
+    for ids, limit in FEATURE_MAX_MOVE_EYES_BY_GROUP:
+        limits[ids] = np.minimum(limits[ids], limit)
+    return _refine_in_face_frame(scan, points_m, [30, *range(17, 68)], search, limits)
 
 
 def _refine_in_face_frame(scan: Scan, points_m: np.ndarray, needed: Sequence[int],
-                          search: Callable[[Scan, np.ndarray, float], dict[int, np.ndarray]], max_move_eyes: float,
-                          ) -> np.ndarray:
+                          search: Callable[[Scan, np.ndarray, float], dict[int, np.ndarray]],
+                          max_move_eyes: float | np.ndarray) -> np.ndarray:
     """``points_m`` with the points ``search`` finds on the scan turned into the face's frame (:func:`face_frame`;
     called with the turned scan, the points in that frame and the eye distance) turned back; a point moving more
-    than ``max_move_eyes`` eye distances keeps its place, and all do unless the ``needed`` points are finite."""
+    than ``max_move_eyes`` eye distances (a number, or one per landmark) keeps its place, and all do unless the
+    ``needed`` points are finite."""
     p = np.asarray(points_m, np.float64).copy()
     if not np.all(np.isfinite(p[list(needed)])):
         return p
@@ -843,10 +870,30 @@ def _refine_in_face_frame(scan: Scan, points_m: np.ndarray, needed: Sequence[int
     if r is None or eyes <= 0:
         return p
     q = p @ r.T
+    limit = np.broadcast_to(np.asarray(max_move_eyes, np.float64), (68,))
     for i, found in search(rotate_scan(scan, r), q, eyes).items():
-        if np.all(np.isfinite(found)) and float(np.linalg.norm(found[:2] - q[i, :2])) <= max_move_eyes * eyes:
+        if np.all(np.isfinite(found)) and float(np.linalg.norm(found[:2] - q[i, :2])) <= limit[i] * eyes:
             p[i] = found @ r
     return p
+
+
+def noise_level(values: np.ndarray) -> float:
+    """Robust noise level of ``values`` (1.4826 × the median absolute deviation over the finite ones; 0 if none)."""
+    v = np.asarray(values, np.float64)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return 0.0
+    return 1.4826 * float(np.median(np.abs(v - np.median(v))))
+
+
+def grain_level(values: np.ndarray, box_px: int = GRAIN_BOX_PX) -> float:
+    """The scan's own noise in ``values`` (a field with no NaN): :func:`noise_level` of what a ``box_px`` box
+    filter removes. A feature as broad as a brow's band or a lid's step passes the filter; a noisy mesh's grain
+    (white noise along the normals of a 0.1-0.3 mm MVS / structured-light scan) does not."""
+    import cv2
+
+    v = np.asarray(values, np.float32)
+    return noise_level(v - cv2.blur(v, (box_px, box_px)))
 
 
 def _column_extreme(values: np.ndarray, rows: np.ndarray, col: int, sign: float, floor: float = 0.0) -> int | None:
@@ -872,10 +919,16 @@ def _mouth_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndar
     field = front_field(scan, *window, step, FEATURE_FIELD_SIGMA_EYES * eyes)
     broad = front_field(scan, *window, step, BROAD_SIGMA_EYES * eyes)  # the lips' and chin's own slope
     centre = np.flatnonzero(np.abs(field.xs - mid) <= 0.06 * eyes)
-    with np.errstate(all="ignore"):
-        profile = np.nanmean(field.hyy[:, centre], axis=1) if centre.size else np.array([np.nan])
+    if centre.size:  # the mean of each row's finite values (NaN where none: an open mouth's hole)
+        cells = field.hyy[:, centre]
+        count = np.sum(np.isfinite(cells), axis=1)
+        profile = np.where(count > 0, np.nansum(cells, axis=1) / np.maximum(count, 1), np.nan)
+    else:
+        profile = np.array([np.nan])
     if not np.any(np.isfinite(profile)) or not np.nanmax(profile) > SLIT_MIN_CURVATURE:
         return {}  # no crease as sharp as a closed mouth's slit: the detection is kept
+    if not np.nanmax(profile) > MOUTH_MIN_SNR * grain_level(np.nan_to_num(field.hyy, nan=0.0)):
+        return {}  # a noisy scan: its grain would end the slit's trace anywhere (the detection is kept)
     row0 = int(np.nanargmax(profile))
     col0 = field.pixel(mid, 0.0)[1]
     level = SLIT_END_LEVEL * float(field.hyy[row0, col0])
@@ -932,6 +985,8 @@ def _eye_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarra
     in front of the eyeball: on each eye's row through its centre (the mean of its six points) the corners are
     the steepest rises outward (∂z/∂x less that of the surface smoothed by ``BROAD_SIGMA_EYES``) on either side;
     in each lid point's column the upper / lower margin is the steepest rise above / below the centre."""
+    import cv2
+
     new: dict[int, np.ndarray] = {}
     step = FEATURE_FIELD_STEP_EYES * eyes
     for ids in (np.arange(36, 42), np.arange(42, 48)):
@@ -942,21 +997,26 @@ def _eye_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarra
         broad = front_field(scan, *window, step, BROAD_SIGMA_EYES * eyes)
         sx = np.nan_to_num(field.slope_x - broad.slope_x, nan=0.0)
         sy = np.nan_to_num(field.slope_y - broad.slope_y, nan=0.0)
+        floor_x = max(MIN_CORNER_SLOPE, NOISE_K * noise_level(field.slope_x - broad.slope_x))
+        floor_y = max(MIN_DETAIL_SLOPE, NOISE_K * noise_level(field.slope_y - broad.slope_y))
+        k = 2 * EYE_EVIDENCE_PX + 1  # averaged across the edge's run: a corner's rows, a lid's columns
+        sx_avg = cv2.blur(sx.astype(np.float32), (1, k))
+        sy_avg = cv2.blur(sy.astype(np.float32), (k, 1))
         row, col = field.pixel(c[0], c[1])
         left, right = (ids[0], ids[3]) if e[0, 0] < e[3, 0] else (ids[3], ids[0])  # corners at -x / +x
         cols = np.arange(field.xs.size)
         for i, sel, sign in ((left, cols < col, -1.0), (right, cols > col, 1.0)):
             v = np.where(sel, sign * sx[row], -np.inf)
-            k = int(np.argmax(v))
-            if v[k] > MIN_CORNER_SLOPE:
-                new[int(i)] = field.point(row, k)
+            j = int(np.argmax(v))
+            if v[j] > MIN_CORNER_SLOPE and sign * sx_avg[row, j] > floor_x:
+                new[int(i)] = field.point(row, j)
         above = np.flatnonzero(field.ys > c[1])
         below = np.flatnonzero(field.ys < c[1])
         for off, rows, sign in ((1, above, 1.0), (2, above, 1.0), (4, below, -1.0), (5, below, -1.0)):
             i = int(ids[off])
             ci = field.pixel(q[i, 0], q[i, 1])[1]
             found = _column_extreme(sy, rows, ci, sign, MIN_DETAIL_SLOPE)
-            if found is not None:
+            if found is not None and sign * sy_avg[found, ci] > floor_y:
                 new[i] = field.point(found, ci)
     return new
 
@@ -991,17 +1051,29 @@ def _brow_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarr
     window = ((b[:, 0].min() - 0.15 * eyes, b[:, 0].max() + 0.15 * eyes), (b[:, 1].min() - reach, b[:, 1].max() + reach))
     field = front_field(scan, *window, step, FEATURE_FIELD_SIGMA_EYES * eyes)
     broad = front_field(scan, *window, step, BROAD_SIGMA_EYES * eyes)  # the forehead's and brow ridge's own slope
-    fall = np.nan_to_num(broad.slope_y - field.slope_y, nan=0.0)
+    fall_raw = broad.slope_y - field.slope_y
+    noise = noise_level(fall_raw)
+    fall = np.nan_to_num(fall_raw, nan=0.0)
+    grain = grain_level(fall)
     new = {}
     for ids in (np.arange(17, 22), np.arange(22, 27)):
         row, col = field.pixel(q[ids[2], 0], q[ids[2], 1])
         rows = np.flatnonzero(np.abs(field.ys - q[ids[2], 1]) <= reach)
-        start = _column_extreme(fall, rows, col, 1.0, MIN_DETAIL_SLOPE)
-        if start is None:
+        near = np.flatnonzero(np.abs(field.xs - q[ids[2], 0]) <= BROW_EVIDENCE_EYES * eyes)
+        profile = fall[:, near].mean(axis=1, keepdims=True) if near.size else fall[:, col : col + 1]
+        # the brow's edge in the averaged profile, above the absolute and the noise floor; then its row in the column
+        edge = _column_extreme(profile, rows, 0, 1.0, max(MIN_DETAIL_SLOPE, BROW_NOISE_K * noise))
+        if edge is None:
+            continue
+        start = _column_extreme(fall, rows[np.abs(rows - edge) <= EYE_EVIDENCE_PX], col, 1.0, MIN_DETAIL_SLOPE)
+        if start is None or not fall[start, col] > BROW_MIN_SNR * grain:  # a noisy scan's brow: not refined
             continue
         line, ends = _trace_ends(fall, start, col, BROW_END_LEVEL * float(fall[start, col]))
         (_, c0), (_, c1) = ends[-1], ends[1]
         if c1 - c0 < 0.2 * eyes / step:
+            continue
+        detected = abs(q[ids[4], 0] - q[ids[0], 0]) / step
+        if abs((c1 - c0) - detected) > BROW_LENGTH_TOLERANCE * detected:  # a noise dip or spike ended the trace
             continue
         outer_first = q[ids[0], 0] < q[ids[4], 0]  # the right brow runs outer -> inner along +x
         cols = np.linspace(c0, c1, 5) if outer_first else np.linspace(c0, c1, 5)[::-1]
@@ -1426,7 +1498,7 @@ def _fine_pass(scan: Scan, proxy: Scan, face_points_m: np.ndarray, opt: Landmark
     _require_all(combined, scan, where, INNER)
     reason = plausible_face(combined)
     if reason is None:
-        combined = refine_geometry(scan, combined, features=geometry_only(proxy))
+        combined = refine_geometry(scan, combined, features=opt.refine and geometry_only(proxy))
     if reason is not None:
         raise NoFaceError(_where(scan, where), f"no face found: {reason}", "the scan must be in metres, +Y up, "
                           "face toward +Z; check the units and orientation or give landmarks68")

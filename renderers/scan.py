@@ -391,7 +391,12 @@ def _parse_per_landmark(value: Any, json_path: Path, has_landmarks: bool, key: s
 # seeds 0-9, 512² maps; docs/scan_format.md "Reliability rule"; not re-run since): inner spread median 0.68-1.13 mm on the textured heads (inner error 0.93-1.14 mm mean), 2.17-3.75 mm on
 # the same heads geometry-only (grey; 5.2-11.8 mm mean error): the bound is 1.3x above the textured maximum and
 # 1.4x below the geometry-only minimum. The spread is what the scan itself shows of the error: the views of a
-# mis-read face disagree.
+# mis-read face disagree. Not where the points were refined on the scan's own geometry (geometry-only scans,
+# datagen.scan_landmarks.refine_views_on_geometry): every view refined on the same geometry lands on the same
+# feature, right or false (a noisy relief head's four views fell from 4.0 to 0.9 mm on brow contours up to 24 mm off,
+# issue 19 review), so there the agreement is only as good as refine_features' evidence (its noise floors), not a
+# check of it. The raw detections' spread is no substitute: 2.3-2.7 mm on clean relief heads whose refined points
+# are right (docs/scan_format.md "What a geometry-only scan needs to be annotated").
 RELIABLE_INNER_SPREAD_MM = 1.5
 INNER_LANDMARKS = np.arange(17, 68)  # iBUG 17-67: brows, nose, eyes, mouth (0-16: the jaw contour)
 # The rule's median needs this many inner landmarks with a spread (seen in 2+ views: one view's spread is 0)

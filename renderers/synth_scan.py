@@ -724,8 +724,9 @@ def synth_head(seed: int, texture_size_px: int = 512, resolution: int | None = N
 def write_synth_heads(out_dir: str | Path, seed: int, count: int = 1, texture_size_px: int = 512,
                       resolution: int | None = None, texture_format: str = "png",
                       open_neck: bool = False, open_mouth: bool = False, relief: str = "smooth") -> list[Path]:
-    """Write heads for seeds ``seed … seed + count − 1`` to ``out_dir/synth_head_SSSS``; returns the folders
-    (``resolution`` and ``relief`` as :func:`synth_head`).
+    """Write heads for seeds ``seed … seed + count − 1`` to ``out_dir/synth_head_SSSS`` (the head's ``scan_id``:
+    ``synth_head_SSSS_open`` with ``open_neck`` / ``open_mouth``, ``synth_head_SSSS_relief`` with
+    ``relief="features"``); returns the folders (``resolution`` and ``relief`` as :func:`synth_head`).
 
     A head depends only on its own seed, so ``--seed 3 --count 2`` and ``--seed 4`` share ``synth_head_0004``.
     """

@@ -182,6 +182,52 @@ def test_front_field_curvature_of_a_gaussian_bump_matches_the_formula():
     assert abs(field.hyy[row, col] - 0.5 * field.laplacian[row, col]) < 0.02 * abs(field.laplacian[row, col])
 
 
+def _with_normal_noise(scan, sigma_mm: float, seed: int):
+    """``scan`` with white noise of ``sigma_mm`` along its vertex normals (one draw per source vertex, so seam copies
+    move together) and its normals recomputed: the grain of an MVS / structured-light range scan (0.1-0.3 mm)."""
+    from renderers.mesh import seam_continuous_normals
+
+    src = np.asarray(scan.source_vertex_ids, np.int64)
+    offset_m = np.random.default_rng([seed, 19]).standard_normal(int(src.max()) + 1)[src] * sigma_mm / 1000.0
+    v = scan.vertices_m + offset_m[:, None] * scan.vertex_normals
+    return dataclasses.replace(scan, vertices_m=v, vertex_normals=seam_continuous_normals(v, scan.faces, src))
+
+
+@pytest.mark.parametrize("relief", ["features", "smooth"])
+def test_feature_refinement_on_a_noisy_scan_is_right_or_left_undone(relief):
+    """Issue 19, review of the geometry-only refinement: with 0.2 / 0.3 mm of noise along the normals, the brows'
+    search found false contours 10-28 mm off, and every view refined on the same geometry agreed on them (the
+    spread rule cannot see it). Per view (the designed points plus a detector-like error: 1.5 mm shared by the
+    views, 0.5 mm each) refine_features, combined, then refine_geometry(features=True), as the geometry-only
+    path runs. Either the result meets the goals on the points the refinement moved (each within 5 mm, the inner
+    mean within 2 mm) or the refinement left them where the detector put them."""
+    head = synth_head(0, texture_size_px=16, relief=relief)
+    truth = head.landmarks68_m
+    for sigma_mm in (0.2, 0.3):
+        scan = _with_normal_noise(head, sigma_mm, 0)
+        rng = np.random.default_rng([0, 7])
+        bias = rng.standard_normal((68, 2)) * 1.5 / np.sqrt(2) / 1000.0
+        raw, refined = [], []
+        for _ in range(3):
+            p = truth.copy()
+            p[:, :2] += bias + rng.standard_normal((68, 2)) * 0.5 / 1000.0
+            raw.append(p)
+            refined.append(sl.refine_features(scan, p))
+        raw, refined = np.array(raw), np.array(refined)
+        combined_raw = raw.mean(0)
+        final = sl.refine_geometry(scan, refined.mean(0), features=True)
+        unrefined = sl.refine_geometry(scan, combined_raw, features=False)
+        moved = np.any(refined != raw, axis=(0, 2)) | np.any(sl.refine_features(scan, refined.mean(0)) != refined.mean(0), axis=1)
+        err = np.linalg.norm(final - truth, axis=1) * 1000.0
+        inner = np.zeros(68, bool)
+        inner[17:68] = True
+        worst = int(np.argmax(np.where(moved & inner, err, -1.0)))
+        assert not (moved & inner).any() or err[worst] <= 5.0, (relief, sigma_mm, worst, err[worst])
+        # the refinement does not pull the inner mean past the goal (the unmoved points: as without it)
+        err_unrefined = np.linalg.norm(unrefined - truth, axis=1) * 1000.0
+        assert err[inner].mean() <= max(2.0, err_unrefined[inner].mean()), (relief, sigma_mm, err[inner].mean())
+
+
 def test_lower_nose_and_bridge_top_are_put_back_on_the_heads_anatomy():
     # the procedural heads' designed landmarks (300-W markup on their anatomy) as the truth; the input is the truth
     # moved as the detector's convention moves it (31 / 35 medially, the lower nose up, 27 onto the nasion); the

@@ -312,18 +312,13 @@ def write_user_ply(scan, path: str | Path, *, units_per_metre: float = 1000.0, u
 
 
 def write_user_range_obj(scan, path: str | Path, *, units_per_metre: float = 1000.0, up: str = "+z",
-                         front: str = "-y", uvs: bool = False) -> Path:
-    """Write ``scan``'s geometry alone as a range scan exports it: ``v`` and ``f`` lines (no ``vn`` or material;
-    with ``uvs`` also the scan's ``vt``, a UV layout with no texture), positions × ``units_per_metre`` in the frame
-    (``up``, ``front``). Returns the path."""
-    positions, face_v, face_vt = obj_lists(scan)
+                         front: str = "-y") -> Path:
+    """Write ``scan``'s geometry alone as a range scan exports it: ``v`` and ``f`` lines (no ``vt``, ``vn`` or
+    material), positions × ``units_per_metre`` in the frame (``up``, ``front``). Returns the path."""
+    positions, face_v, _ = obj_lists(scan)
     user = world_to_user(positions, up, front) * units_per_metre
     lines = ["# range scan export"] + [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in user]
-    if uvs:
-        lines += [f"vt {u:.7f} {v:.7f}" for u, v in np.asarray(scan.uvs, np.float64)]
-        lines += [f"f {a}/{ta} {b}/{tb} {c}/{tc}" for (a, b, c), (ta, tb, tc) in zip(face_v + 1, face_vt + 1, strict=True)]
-    else:
-        lines += [f"f {a} {b} {c}" for a, b, c in face_v + 1]
+    lines += [f"f {a} {b} {c}" for a, b, c in face_v + 1]
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines) + "\n", encoding="utf-8")
