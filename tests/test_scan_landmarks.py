@@ -193,6 +193,17 @@ def _with_normal_noise(scan, sigma_mm: float, seed: int):
     return dataclasses.replace(scan, vertices_m=v, vertex_normals=seam_continuous_normals(v, scan.faces, src))
 
 
+def test_grain_level_sees_white_noise_and_not_a_broad_feature():
+    # a smooth step (a brow band's edge, 2 mm wide at 0.25 mm pixels) has next to no grain; white noise of sigma s
+    # keeps (1 - 1/81) of its variance through "value less its 9x9 box mean": grain = s sqrt(1 - 2/81 + 1/81)
+    rows = np.arange(200)[:, None] * np.ones((1, 200))
+    step = 0.2 / (1.0 + np.exp(-(rows - 100.0) / 2.0))
+    noise = np.random.default_rng(3).standard_normal((200, 200)) * 0.01
+    assert sl.grain_level(step) < 0.002
+    assert abs(sl.grain_level(noise) - 0.01 * np.sqrt(1 - 1 / 81)) < 0.0005
+    assert abs(sl.noise_level(noise) - 0.01) < 0.0005
+
+
 @pytest.mark.parametrize("relief", ["features", "smooth"])
 def test_feature_refinement_on_a_noisy_scan_is_right_or_left_undone(relief):
     """Issue 19, review of the geometry-only refinement: with 0.2 / 0.3 mm of noise along the normals, the brows'
