@@ -814,12 +814,15 @@ BROW_EVIDENCE_EYES = 0.08
 # heads with 0.2 / 0.3 mm noise 24 / 20 (at the designed points; the brows of such scans are left unrefined).
 # Likewise the slit's curvature (the profile's peak) MOUTH_MIN_SNR times its window's grain: clean relief heads
 # 0-3 292-400, seed 0 with 0.2 / 0.3 mm noise 30 / 22 (relief) and 43 / 33 (smooth).
+# And an eye corner's detail slope (the row's peak) EYE_CORNER_MIN_SNR times its window's: clean 72-83, noisy
+# (0.2-0.5 mm, relief and smooth) 10-21. The lids have no such floor (clean 46-55, noisy up to 35: too close).
 GRAIN_BOX_PX = 9
 BROW_MIN_SNR = 35.0
 MOUTH_MIN_SNR = 100.0
+EYE_CORNER_MIN_SNR = 40.0
 BROW_NOISE_K = 1.5  # the averaged profile's noise is lower than the pixels' (whose MAD the brow's band inflates)
 EYE_EVIDENCE_PX = 2
-BROW_LENGTH_TOLERANCE = 0.25  # _brow_features: a traced brow this much (fraction) longer / shorter than detected is noise
+BROW_LENGTH_TOLERANCE = 0.25  # _brow_features: a traced brow this fraction longer / shorter than detected is noise
 MOUTH, BROWS = np.arange(48, 68), np.arange(17, 27)
 UPPER_LIP, LOWER_LIP = np.arange(49, 54), np.arange(55, 60)
 
@@ -999,6 +1002,7 @@ def _eye_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarra
         sy = np.nan_to_num(field.slope_y - broad.slope_y, nan=0.0)
         floor_x = max(MIN_CORNER_SLOPE, NOISE_K * noise_level(field.slope_x - broad.slope_x))
         floor_y = max(MIN_DETAIL_SLOPE, NOISE_K * noise_level(field.slope_y - broad.slope_y))
+        grain_x = grain_level(sx)
         k = 2 * EYE_EVIDENCE_PX + 1  # averaged across the edge's run: a corner's rows, a lid's columns
         sx_avg = cv2.blur(sx.astype(np.float32), (1, k))
         sy_avg = cv2.blur(sy.astype(np.float32), (k, 1))
@@ -1008,7 +1012,7 @@ def _eye_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarra
         for i, sel, sign in ((left, cols < col, -1.0), (right, cols > col, 1.0)):
             v = np.where(sel, sign * sx[row], -np.inf)
             j = int(np.argmax(v))
-            if v[j] > MIN_CORNER_SLOPE and sign * sx_avg[row, j] > floor_x:
+            if v[j] > max(MIN_CORNER_SLOPE, EYE_CORNER_MIN_SNR * grain_x) and sign * sx_avg[row, j] > floor_x:
                 new[int(i)] = field.point(row, j)
         above = np.flatnonzero(field.ys > c[1])
         below = np.flatnonzero(field.ys < c[1])
@@ -1042,9 +1046,13 @@ def _trace_ends(values: np.ndarray, row: int, col: int, level: float, reach_px: 
 
 def _brow_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarray]:
     """:func:`refine_features`' brow search in the face's frame: {landmark: surface point}. Per brow, the upper
-    contour (steepest fall, most negative ∂z/∂y less that of the surface smoothed by ``BROAD_SIGMA_EYES``, within 0.12 inter-ocular distances of the middle point 19 / 24)
-    is traced both ways while its fall stays above ``BROW_END_LEVEL`` of the middle's; its ends are the brow's
-    ends (17 / 21, 22 / 26) and the five points are spaced evenly in x between them (as the 300-W markup)."""
+    contour (steepest fall, most negative ∂z/∂y less that of the surface smoothed by ``BROAD_SIGMA_EYES``, within
+    0.12 inter-ocular distances of the middle point 19 / 24; its row the peak of the fall averaged over the columns
+    within ``BROW_EVIDENCE_EYES``, above ``BROW_NOISE_K`` × :func:`noise_level`, and the start's fall above
+    ``BROW_MIN_SNR`` × :func:`grain_level`) is traced both ways while its fall stays above ``BROW_END_LEVEL`` of
+    the middle's; its ends are the brow's ends (17 / 21, 22 / 26) and the five points are spaced evenly in x
+    between them (as the 300-W markup), unless the traced length is off the detected one by more than
+    ``BROW_LENGTH_TOLERANCE``."""
     b = q[BROWS]
     reach = 0.12 * eyes
     step = FEATURE_FIELD_STEP_EYES * eyes

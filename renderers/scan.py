@@ -395,7 +395,7 @@ def _parse_per_landmark(value: Any, json_path: Path, has_landmarks: bool, key: s
 # datagen.scan_landmarks.refine_views_on_geometry): every view refined on the same geometry lands on the same
 # feature, right or false (a noisy relief head's four views fell from 4.0 to 0.9 mm on brow contours up to 24 mm off,
 # issue 19 review), so there the agreement is only as good as refine_features' evidence (its noise floors), not a
-# check of it. The raw detections' spread is no substitute: 2.3-2.7 mm on clean relief heads whose refined points
+# check of it. The raw detections' spread is no substitute: 1.9-2.7 mm on clean relief heads 0-3 whose refined points
 # are right (docs/scan_format.md "What a geometry-only scan needs to be annotated").
 RELIABLE_INNER_SPREAD_MM = 1.5
 INNER_LANDMARKS = np.arange(17, 68)  # iBUG 17-67: brows, nose, eyes, mouth (0-16: the jaw contour)
