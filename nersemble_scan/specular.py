@@ -66,6 +66,8 @@ class SpecularConfig:
     refine_texels: int = 2500  # strongest-highlight skin texels it uses
     refine_iterations: int = 2
     refine_ridge: float = 1e-2
+    refine_scale: str = "texels"  # the refined light's scale: the diffuse fit's irradiance at the refinement's
+    # texels (what the diffuse data fix; refine_light), or "front": its frontal irradiance (before issue 20's ks20)
     footprint: bool = True  # widen the lobe by each observation's pixel footprint (footprint_spread; the release)
     resolve_diffuse: bool = False  # the release's diffuse albedo = π (Ī − k_s S̄) / E instead of the light fit's
     by_region: bool = True  # the map's regional value per region (skin, the rest), not across them (regularised_map)
@@ -309,7 +311,9 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     diffuse-only fit is a smooth sky that explains the shading but not the reflections (docs/nersemble_scan.md,
     "Specular estimation"). The views' deviations ``I_v − Ī = k_s(x) Σ_j ΔK_vj(x) L_j`` are bilinear in (k_s, L):
     alternate L | k_s (ridge toward the diffuse fit's light, ``refine_ridge`` · tr(AᵀA)/J, clipped at 0) and k_s | L
-    (the closed form), the scale fixed by keeping the diffuse fit's frontal irradiance (its white level)."""
+    (the closed form), the scale fixed by keeping the diffuse fit's irradiance summed over these texels
+    (``refine_scale="texels"``: what the diffuse data fix, and the albedo's scale, which k_s shares, comes from; or
+    ``"front"``: its frontal irradiance, its white level)."""
     sky, sun_dir, sun_rgb = sky_and_sun(efit, height_px)
     dirs_scan, omega = light_grid(height_px)
     rot = np.asarray(to_scan_rot, np.float64)
@@ -318,6 +322,12 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     kern = lobe_kernel(rc, points_m, normals, cam_centres, dirs, omega, sun_w, roughness, cfg)
     l_d = np.vstack([sky, np.zeros((1, 3)) if sun_rgb is None else np.asarray(sun_rgb)[None]])
     front = np.append(np.maximum(dirs_scan[:, 2], 0.0) * omega, 0.0 if sun_dir is None else max(float(sun_dir[2]), 0))
+    if cfg.refine_scale == "texels":  # the irradiance the refinement's texels receive, summed (V cos Δω per cell)
+        ts = (np.zeros(len(points_m)) if sun_w is None else
+              transfer(rc, points_m, normals, sun_w[None], np.ones(1), cfg.normal_offset_m)[:, 0])
+        front = np.append(transfer(rc, points_m, normals, dirs, omega, cfg.normal_offset_m).sum(0), ts.sum())
+    elif cfg.refine_scale != "front":
+        raise ValueError(f"refine_scale {cfg.refine_scale!r}: 'front' or 'texels'")
     e0 = front @ l_d
     w = np.asarray(weights, np.float64)
     wt = w / np.maximum(w.sum(0), 1e-12)[None]

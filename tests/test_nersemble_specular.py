@@ -184,3 +184,69 @@ def test_a_region_with_much_precision_does_not_pull_the_skin_map():
     assert abs(float(np.median(k_reg[~skin])) / 0.02 - 1) < 0.1
     assert float(np.median(k_one[skin])) < 0.8 * 0.06
     assert abs(k_med / 0.06 - 1) < 0.1 and 0 < conf.min() <= conf.max() <= 1
+
+
+def test_refined_light_keeps_the_diffuse_fits_irradiance_at_its_texels():
+    """``refine_scale="texels"``: the light refined on the views' deviations is scaled so that the texels it is
+    refined on receive, summed, the diffuse fit's irradiance (what the diffuse data fix, and what the albedo's
+    scale, which k_s shares, comes from), checked by ray-testing the refined light's cells and sun independently;
+    the default ``"front"`` keeps the frontal irradiance instead, and the two differ when the refinement moves light
+    between directions."""
+    from dataclasses import replace
+
+    import trimesh
+
+    from hdri.sphere import pixel_solid_angles
+    from nersemble_scan.envfit import EnvFit, light_grid, transfer
+    from nersemble_scan.raycast import Raycaster
+    from nersemble_scan.specular import SpecularConfig, lobe_kernel, refine_light, sky_and_sun
+
+    s = trimesh.creation.icosphere(subdivisions=3, radius=0.1)
+    v, f = np.asarray(s.vertices, np.float64), np.asarray(s.faces, np.int64)
+    rc = Raycaster(v, f)
+    pts = v[v[:, 2] > 0.05]
+    nrm = pts / np.linalg.norm(pts, axis=1, keepdims=True)
+    cams = np.array([[x, y, 1.0] for x in (-0.6, 0.0, 0.6) for y in (-0.4, 0.0, 0.4)])
+    h = 8
+    dirs, omega = light_grid(h)
+    sun_d = np.array([0.5, 0.5, 0.7071])
+    sun_d /= np.linalg.norm(sun_d)
+    sun_rgb = np.array([2.0, 1.8, 1.5])
+    true_sky = np.full((len(omega), 3), 0.2) + 1.5 * (dirs[:, 0] < -0.5)[:, None]  # a bright side the fit misses
+    diffuse_sky = np.full((len(omega), 3), 0.35)
+
+    def efit_of(sky):
+        cells = sky.reshape(h, 2 * h, 3).copy()
+        from hdri.sphere import direction_to_uv
+
+        uu, vv = direction_to_uv(sun_d)
+        j, i = min(int(vv * h), h - 1), min(int(uu * 2 * h), 2 * h - 1)
+        cells[j, i] += sun_rgb / pixel_solid_angles(h, 2 * h)[j]
+        return EnvFit(light=cells.astype(np.float32), albedo=np.zeros((len(pts), 3)), irradiance=np.zeros((len(pts), 3)),
+                      data_rel=0.0, light_rel=0.0, iterations=1, prior="test", sun_direction=sun_d, sun_rgb=sun_rgb)
+
+    rng = np.random.default_rng(3)
+    k_true = rng.uniform(0.03, 0.08, len(pts))
+    kern = lobe_kernel(rc, pts, nrm, cams, dirs, omega, sun_d, 0.35, SpecularConfig())
+    values = 0.3 + k_true[None, :, None] * np.einsum("vmj,jc->vmc", kern, np.vstack([true_sky, sun_rgb[None]]))
+    weights = np.ones(values.shape[:2])
+    given = efit_of(diffuse_sky)
+    t_cells = transfer(rc, pts, nrm, dirs, omega).astype(np.float64)
+    t_sun = transfer(rc, pts, nrm, sun_d[None], np.ones(1))[:, 0].astype(np.float64)
+
+    def irradiance_sum(efit):
+        sky, _, sun = sky_and_sun(efit, h)
+        return (t_cells @ sky).sum(0) + t_sun.sum() * np.asarray(sun)
+
+    def frontal(efit):
+        sky, _, sun = sky_and_sun(efit, h)
+        return (np.maximum(dirs[:, 2], 0) * omega) @ sky + max(float(sun_d[2]), 0.0) * np.asarray(sun)
+
+    out = {}
+    for mode in ("texels", "front"):
+        cfg = replace(SpecularConfig(), refine_scale=mode, refine_iterations=3)
+        out[mode] = refine_light(rc, pts, nrm, cams, values, weights, given, np.eye(3), h, 0.35, cfg)
+    assert np.allclose(irradiance_sum(out["texels"]), irradiance_sum(given), rtol=1e-5)
+    assert np.allclose(frontal(out["front"]), frontal(given), rtol=1e-5)
+    # the refinement moved light toward the bright side, so the two constraints give different scales
+    assert not np.allclose(irradiance_sum(out["front"]), irradiance_sum(given), rtol=1e-2)
