@@ -801,7 +801,8 @@ MIN_CORNER_SLOPE = 0.25
 SLIT_END_LEVEL = 0.2  # the mouth slit ends (48 / 54) where its ∂²z/∂y² falls below this fraction of the centre's
 FEATURE_MAX_MOVE_EYES = 0.4  # a refined point further than this from the combined one keeps the latter
 # Per group, tighter (issue 19, review of noisy scans): a move beyond these keeps the point where it was. Measured
-# on the clean relief heads (seeds 0-3; per view, detections with 2.5 mm error): see docs/scan_format.md.
+# on the clean relief heads (seeds 0-1; per view, detections with 2.5 mm error; the brows' 14 mm against a
+# 15.3-15.8 mm limit, about 9 % headroom): see docs/scan_format.md.
 FEATURE_MAX_MOVE_EYES_BY_GROUP = ((np.arange(17, 27), 0.25), (np.arange(36, 48), 0.15))
 # Evidence relative to the window's own noise floor: a feature counts only if its peak also exceeds NOISE_K times
 # the window's robust noise level (1.4826 MAD of the same quantity over the window's pixels); the brows' peak is

@@ -190,7 +190,7 @@ def test_refined_light_keeps_the_diffuse_fits_irradiance_at_its_texels():
     """``refine_scale="texels"``: the light refined on the views' deviations is scaled so that the texels it is
     refined on receive, summed, the diffuse fit's irradiance (what the diffuse data fix, and what the albedo's
     scale, which k_s shares, comes from), checked by ray-testing the refined light's cells and sun independently;
-    the default ``"front"`` keeps the frontal irradiance instead, and the two differ when the refinement moves light
+    the old rule ``"front"`` keeps the frontal irradiance instead, and the two differ when the refinement moves light
     between directions."""
     from dataclasses import replace
 

@@ -62,6 +62,8 @@ def test_counting_across_chunk_cuts_and_stopping_early(tmp_path, monkeypatch):
         assert count_obj_vertices(path, stop_above=exact - 1) == exact
         assert count_obj_vertices(path, stop_above=exact + 10) == exact
         assert count_obj_vertices(path, stop_above=1) >= 2
+        if chunk <= 7:  # small reads: it stops before the end (the bound is a lower bound, not the count)
+            assert count_obj_vertices(path, stop_above=1) < exact, chunk
 
 
 def test_the_start_up_check_accepts_a_cr_only_scan_that_loads(tmp_path):

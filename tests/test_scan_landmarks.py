@@ -239,6 +239,29 @@ def test_feature_refinement_on_a_noisy_scan_is_right_or_left_undone(relief):
         assert err[inner].mean() <= max(2.0, err_unrefined[inner].mean()), (relief, sigma_mm, err[inner].mean())
 
 
+def test_feature_refinement_still_runs_on_a_clean_relief_scan():
+    """The other side of the noisy-scan test (which passes when nothing is refined): on the clean relief head the
+    same per-view detections are refined (brows, mouth and eye corners move) and the inner mean error falls."""
+    head = synth_head(0, texture_size_px=16, relief="features")
+    truth = head.landmarks68_m
+    rng = np.random.default_rng([0, 7])
+    bias = rng.standard_normal((68, 2)) * 1.5 / np.sqrt(2) / 1000.0
+    raw = []
+    for _ in range(3):
+        p = truth.copy()
+        p[:, :2] += bias + rng.standard_normal((68, 2)) * 0.5 / 1000.0
+        raw.append(p)
+    refined = np.array([sl.refine_features(head, p) for p in raw])
+    moved = np.any(refined != np.array(raw), axis=(0, 2))
+    for group in (range(17, 27), range(48, 68), (36, 39, 42, 45)):
+        assert moved[list(group)].any(), list(group)
+    final = sl.refine_geometry(head, refined.mean(0), features=True)
+    unrefined = sl.refine_geometry(head, np.array(raw).mean(0), features=False)
+    err = np.linalg.norm(final - truth, axis=1)[17:68].mean() * 1000.0
+    err_unrefined = np.linalg.norm(unrefined - truth, axis=1)[17:68].mean() * 1000.0
+    assert err < err_unrefined, (err, err_unrefined)
+
+
 def test_lower_nose_and_bridge_top_are_put_back_on_the_heads_anatomy():
     # the procedural heads' designed landmarks (300-W markup on their anatomy) as the truth; the input is the truth
     # moved as the detector's convention moves it (31 / 35 medially, the lower nose up, 27 onto the nasion); the
