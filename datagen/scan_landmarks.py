@@ -71,6 +71,7 @@ import numpy as np
 from datagen.face_masks import face_region_mask, skin_mask
 from datagen.head_pose import HeadPose, head_pose
 from datagen.landmark_presets_flame import FLAME_CITATION, FLAME_LANDMARKS68, flame_topology_problem
+from datagen.landmark_presets_ict import ICT_CITATION, ICT_LANDMARKS68, ict_topology_problem
 from datagen.landmark_refine import refine_landmarks
 from datagen.landmarks import LandmarkDetector, get_detector
 from manifests.cli_types import InputError
@@ -1238,19 +1239,10 @@ class TopologyPreset:
 
 
 PRESETS: tuple[TopologyPreset, ...] = (
-    TopologyPreset(
-        name="ict-facekit",
-        # ICT-FaceKit (MIT), README "Facial Landmarks": "Multi-PIE 68 point facial landmarks indices", 0-based,
-        # https://github.com/ICT-VGL/ICT-FaceKit (the full model has 26719 vertices; its face area 9409 and the
-        # narrow face area 6706 keep the same leading vertex order).
-        citation="https://github.com/ICT-VGL/ICT-FaceKit README, Facial Landmarks (Multi-PIE 68)",
-        landmarks68=(
-            1225, 1888, 1052, 367, 1719, 1722, 2199, 1447, 966, 3661, 4390, 3927, 3924, 2608, 3272, 4088, 3443,
-            268, 493, 1914, 2044, 1401, 3615, 4240, 4114, 2734, 2509, 978, 4527, 4942, 4857, 1140, 2075, 1147,
-            4269, 3360, 1507, 1542, 1537, 1528, 1518, 1511, 3742, 3751, 3756, 3721, 3725, 3732, 5708, 5695, 2081,
-            0, 4275, 6200, 6213, 6346, 6461, 5518, 5957, 5841, 5702, 5711, 5533, 6216, 6207, 6470, 5517, 5966,
-        ),  # fmt: skip
-        vertex_counts=(26719, 9409, 6706),
+    TopologyPreset(  # ICT-FaceKit: full, face-area, narrow, parts appended; sources in datagen.landmark_presets_ict
+        name="ict-facekit", citation=ICT_CITATION, landmarks68=ICT_LANDMARKS68,
+        vertex_counts=None,  # recognised by the quads around its landmarks, not by 26719 / 9409 / 6706 vertices
+        topology_check=ict_topology_problem,
     ),
     TopologyPreset(
         name="opendelight-release",

@@ -44,8 +44,8 @@ a geometry-only scan's shaded renders; --max-landmark-spread-mm sets the bound),
 refused one (those before it are annotated). --masks back-projects landmark-based image
 masks from the views into UV space: skin_mask.png (the skin-mask convention of datagen align) and
 face_mask.png (the face region), each only when absent unless --force. A mesh with a known topology
-(ICT-FaceKit's 26719/9409/6706 vertices, the paper's released final_hack_aligned.obj, FLAME recognised by
-its 67 landmark triangles) gets its landmarks from the topology's published index list (confidence 1)
+(ICT-FaceKit recognised by the 272 quads around its landmarks, the paper's released final_hack_aligned.obj,
+FLAME by its 67 landmark triangles) gets its landmarks from the topology's published index list (confidence 1)
 when they form a plausible face; --detect detects anyway.
 """
 

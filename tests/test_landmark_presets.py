@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from datagen import landmark_presets_flame as flame
+from datagen import landmark_presets_ict as ict
 from datagen import scan_landmarks as sl
 from renderers.mesh import area_weighted_normals
 from renderers.scan import Scan, load_scan, write_scan
@@ -202,3 +203,119 @@ def test_a_scan_of_another_topology_is_no_info_line(designed_m, caplog):
         assert sl.preset_landmarks(_scan(v, f)) is None
     said = [r for r in caplog.records if "not this topology" in r.getMessage()]
     assert said and all(r.levelno == logging.DEBUG for r in said)
+
+
+# --------------------------------------------------------------------------- ICT-FaceKit (datagen.landmark_presets_ict)
+# ICT-FaceKit's mesh is MIT but ~2.5 MB and not fetched at test time: the meshes below carry only its fingerprint
+# (the 272 quads around the 68 landmark ids, triangulated) with synthetic positions, the rest a random strip.
+
+ICT_IDS = np.asarray(ict.ICT_LANDMARKS68, np.int64)
+ICT_QUADS = np.asarray(ict.ICT_LANDMARK_QUADS, np.int64)
+
+
+def _ict_like(
+    designed_m: np.ndarray, n_vertices: int, seed: int = 0, rewire: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (n, 3), triangles): each landmark vertex at its designed point, the other corners of its quads
+    1 mm around it, every other vertex inside the head; each quad split on a random diagonal, then a strip over
+    the other vertices, triangles shuffled and their corners rotated. ``rewire``: the quads' non-landmark
+    corners shuffled between the quads (same vertices, count and landmark positions; not ICT's structure)."""
+    rng = np.random.default_rng(seed)
+    v = designed_m.mean(axis=0) - np.array([0.0, 0.0, 0.05]) + rng.uniform(-0.03, 0.03, (n_vertices, 3))
+    quads = ICT_QUADS.copy()
+    for k, i in enumerate(ICT_IDS):
+        around = np.unique(quads[np.any(quads == i, axis=1)])
+        v[around] = designed_m[k] + rng.normal(0.0, 0.001, (len(around), 3))
+    v[ICT_IDS] = designed_m
+    if rewire:
+        free = ~np.isin(quads, ICT_IDS)
+        quads[free] = rng.permutation(quads[free])
+    diag = rng.integers(0, 2, len(quads)).astype(bool)  # split on a-c or on b-d
+    tris = np.concatenate([np.where(diag[:, None], quads[:, [0, 1, 2]], quads[:, [0, 1, 3]]),
+                           np.where(diag[:, None], quads[:, [0, 2, 3]], quads[:, [1, 2, 3]])])  # fmt: skip
+    rest = rng.permutation(np.setdiff1d(np.arange(n_vertices), quads))
+    strip = rest[np.arange(len(rest) - 2)[:, None] + np.arange(3)]
+    f = np.concatenate([tris, strip])
+    return v, np.roll(f[rng.permutation(len(f))], int(rng.integers(0, 3)), axis=1)
+
+
+def test_ict_sourced_numbers_hang_together():
+    """68 distinct ids; each landmark is an interior corner of its four quads, which close around it (each edge
+    out of it in two of them, once each way: one consistently oriented fan); no two landmarks share a quad;
+    every corner lies in the narrow face area (ids < 6706), so all three variants carry the fingerprint; the
+    registered preset carries these numbers and no vertex count."""
+    table = ict._ICT_TABLE
+    assert len(ICT_IDS) == 68 == len(set(ICT_IDS.tolist())) and len(ICT_QUADS) == 68 * 4
+    for i, quads in table:
+        q = np.asarray(quads, np.int64)
+        assert q.shape == (4, 4) and np.all(np.count_nonzero(q == i, axis=1) == 1)
+        out, back = [], []
+        for quad in q.tolist():
+            k = quad.index(i)
+            out.append(quad[(k + 1) % 4])  # directed edge i -> next corner
+            back.append(quad[(k - 1) % 4])  # directed edge previous corner -> i
+        assert sorted(out) == sorted(back) and len(set(out)) == 4  # each neighbour once each way: a closed fan
+    assert int(ICT_QUADS.max()) < ict.ICT_VERTEX_COUNTS["narrow face area"]
+    preset = next(p for p in sl.PRESETS if p.name == "ict-facekit")
+    assert preset.landmarks68 == ict.ICT_LANDMARKS68 and preset.vertex_counts is None
+    assert preset.topology_check is ict.ict_topology_problem
+
+
+@pytest.mark.parametrize("variant", ["full", "face area", "narrow face area"])
+def test_ict_variants_get_exactly_the_ids(designed_m, variant):
+    v, f = _ict_like(designed_m, ict.ICT_VERTEX_COUNTS[variant], seed=len(variant))
+    assert ict.ict_topology_problem(f, len(v)) is None
+    hit = sl.preset_landmarks(_scan(v, f))
+    assert hit is not None and hit[0].name == "ict-facekit" and hit[1].tolist() == list(ict.ICT_LANDMARKS68)
+    assert np.allclose(sl.from_preset(_scan(v, f), hit[1]).positions_m, designed_m)
+    assert flame.flame_topology_problem(f, len(v)) is not None  # and it is not FLAME
+
+
+def test_ict_with_an_extra_part_keeps_the_preset(designed_m):
+    """A face-area mesh with a part appended (vertices and triangles after ICT's, e.g. a cap or a prop) has a
+    count of no variant: the old count rule missed it, the fingerprint keeps it."""
+    v, f = _ict_like(designed_m, ict.ICT_VERTEX_COUNTS["face area"], seed=6)
+    n, extra = len(v), 300
+    part_v = np.concatenate([v, v[:extra] + np.array([0.0, 0.1, 0.0])])
+    part_f = np.concatenate([f, n + np.arange(extra - 2)[:, None] + np.arange(3)])
+    assert len(part_v) not in ict.ICT_VERTEX_COUNTS.values()
+    hit = sl.preset_landmarks(_scan(part_v, part_f))
+    assert hit is not None and hit[0].name == "ict-facekit" and hit[1].tolist() == list(ict.ICT_LANDMARKS68)
+
+
+def test_renumbered_ict_is_refused(designed_m):
+    """The same mesh with its vertices renumbered: all of them (the landmarks move away from the ids), or all
+    but the landmark vertices (a plausible face stays at the ids, only the numbering of their neighbours
+    changes): not ICT's quads, no preset."""
+    v, f = _ict_like(designed_m, ict.ICT_VERTEX_COUNTS["face area"], seed=7)
+    rng = np.random.default_rng(8)
+    others = np.setdiff1d(np.arange(len(v)), ICT_IDS)
+    keep_ids = np.arange(len(v))  # landmark ids kept, every other vertex renumbered
+    keep_ids[others] = others[rng.permutation(len(others))]
+    for perm in (rng.permutation(len(v)), keep_ids):  # new index of each old vertex
+        w = np.empty_like(v)
+        w[perm] = v
+        assert "272 of ICT-FaceKit's 272" in ict.ict_topology_problem(perm[f], len(v))
+        assert sl.preset_landmarks(_scan(w, perm[f])) is None
+    assert sl.plausible_face(w[ICT_IDS]) is None  # the last one's ids alone would pass: the numbering decides
+
+
+@pytest.mark.parametrize("variant", ["full", "face area", "narrow face area"])
+def test_ict_counts_with_another_structure_are_not_ict(designed_m, variant):
+    """ICT's vertex count and a plausible face at ICT's ids (what the old count rule took), other quads: no."""
+    v, f = _ict_like(designed_m, ict.ICT_VERTEX_COUNTS[variant], seed=9, rewire=True)
+    assert len(v) == ict.ICT_VERTEX_COUNTS[variant] and sl.plausible_face(v[ICT_IDS]) is None
+    assert ict.ict_topology_problem(f, len(v)) is not None
+    assert sl.preset_landmarks(_scan(v, f)) is None
+
+
+def test_one_ict_quad_gone_or_split_otherwise_is_not_ict(designed_m):
+    v, f = _ict_like(designed_m, ict.ICT_VERTEX_COUNTS["narrow face area"], seed=10)
+    a, b, c, d = (int(x) for x in ICT_QUADS[5])
+    in_quad = np.all(np.isin(f, [a, b, c, d]), axis=1)
+    assert np.count_nonzero(in_quad) == 2
+    assert "1 of ICT-FaceKit's 272" in ict.ict_topology_problem(f[~in_quad], len(v))
+    # the quad's two triangles on different diagonals (one of each split) do not make it
+    odd = np.concatenate([f[~in_quad], [[a, b, c], [b, c, d]]])
+    assert "1 of ICT-FaceKit's 272" in ict.ict_topology_problem(odd, len(v))
+    assert sl.preset_landmarks(_scan(v, odd)) is None

@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 
 from datagen import scan_landmarks as sl
-from renderers.scan import landmark_vertex_ids, load_scan, write_scan
+from datagen.landmark_presets_ict import ICT_LANDMARK_QUADS
+from renderers.scan import Scan, landmark_vertex_ids, load_scan, write_scan
 from renderers.synth_scan import synth_head
 
 INNER, JAW = sl.INNER, sl.JAW
@@ -509,14 +510,19 @@ def _as_topology(scan, ids: tuple[int, ...], n_vertices: int):
 def test_topology_preset_gives_the_published_ids_and_checks_the_face():
     ict = next(p for p in sl.PRESETS if p.name == "ict-facekit")
     scan = synth_head(0, texture_size_px=32, resolution=64)
-    n = min(c for c in ict.vertex_counts if c >= len(scan.vertices_m) + 3 + 68)
-    head = _as_topology(scan, ict.landmarks68, n)
+    n = next(c for c in (6706, 9409, 26719) if c >= len(scan.vertices_m) + 3 + 68)  # ICT-FaceKit's variants
+    quads = np.asarray(ICT_LANDMARK_QUADS, np.int64)  # its fingerprint, fan-triangulated onto the mesh
+
+    def with_quads(s: Scan) -> Scan:
+        return dataclasses.replace(s, faces=np.concatenate([s.faces, quads[:, :3], quads[:, [0, 2, 3]]]))
+
+    head = with_quads(_as_topology(scan, ict.landmarks68, n))
     hit = sl.preset_landmarks(head)
     assert hit is not None and hit[0].name == "ict-facekit"
     f = sl.from_preset(head, hit[1])
     assert np.allclose(f.positions_m, scan.vertices_m[landmark_vertex_ids(scan)])  # the designed vertices, exactly
     # same topology, but the published ids land on another face's vertices: refused, detection takes over
-    shuffled = _as_topology(scan, tuple(np.random.default_rng(0).permutation(ict.landmarks68)), n)
+    shuffled = with_quads(_as_topology(scan, tuple(np.random.default_rng(0).permutation(ict.landmarks68)), n))
     assert sl.preset_landmarks(shuffled) is None
     # the paper's preset only for the paper's layout
     assert all(p.layout != "toolkit" for p in sl.PRESETS)
