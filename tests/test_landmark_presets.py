@@ -75,6 +75,20 @@ def _scan(v: np.ndarray, f: np.ndarray, src: np.ndarray | None = None) -> Scan:
     )
 
 
+def _seam_split(v: np.ndarray, f: np.ndarray, dup: np.ndarray, rng: np.random.Generator) -> Scan:
+    """The mesh split at UV seams as a loader does: vertices re-ordered, the ``dup`` vertices duplicated and each
+    copy used by some of their triangles, source ids back to the ``v`` list."""
+    src = np.concatenate([np.arange(len(v)), dup])[rng.permutation(len(v) + len(dup))]
+    first, last = np.empty(len(v), np.int64), np.empty(len(v), np.int64)
+    first[src[::-1]] = np.arange(len(src))[::-1]
+    last[src] = np.arange(len(src))
+    split = first[f]
+    seam = np.flatnonzero(np.isin(f, dup).any(axis=1))[::2]
+    split[seam] = last[f[seam]]
+    assert not np.array_equal(split[seam], first[f[seam]])
+    return _scan(v[src], split, src)
+
+
 def test_sourced_numbers_hang_together():
     """Each landmark id is a corner of its sourced triangle, the ids are distinct vertices of FLAME's list, one
     triangle index always names the same corners, and the registered preset carries these numbers."""
@@ -101,17 +115,7 @@ def test_flame_topology_gets_exactly_the_sourced_ids(designed_m):
     rng = np.random.default_rng(1)
     g = np.roll(f[rng.permutation(len(f))], 1, axis=1)
     assert sl.preset_landmarks(_scan(v, g)) is not None
-    # split at UV seams (vertices re-ordered, 20 landmark vertices duplicated and used by some of their
-    # triangles; source ids back to the v list): the same answer
-    src = np.concatenate([np.arange(len(v)), IDS[:20]])[rng.permutation(len(v) + 20)]
-    first, last = np.empty(len(v), np.int64), np.empty(len(v), np.int64)
-    first[src[::-1]] = np.arange(len(src))[::-1]
-    last[src] = np.arange(len(src))
-    split = first[f]
-    seam = np.flatnonzero(np.isin(f, IDS[:20]).any(axis=1))[::2]
-    split[seam] = last[f[seam]]
-    assert not np.array_equal(split[seam], first[f[seam]])
-    hit = sl.preset_landmarks(_scan(v[src], split, src))
+    hit = sl.preset_landmarks(_seam_split(v, f, IDS[:20], rng))  # split at UV seams: the same answer
     assert hit is not None and hit[1].tolist() == list(flame.FLAME_LANDMARKS68)
 
 
@@ -269,6 +273,9 @@ def test_ict_variants_get_exactly_the_ids(designed_m, variant):
     assert hit is not None and hit[0].name == "ict-facekit" and hit[1].tolist() == list(ict.ICT_LANDMARKS68)
     assert np.allclose(sl.from_preset(_scan(v, f), hit[1]).positions_m, designed_m)
     assert flame.flame_topology_problem(f, len(v)) is not None  # and it is not FLAME
+    split = _seam_split(v, f, ICT_IDS[::3], np.random.default_rng(11))  # split at UV seams: the same answer
+    hit = sl.preset_landmarks(split)
+    assert hit is not None and hit[0].name == "ict-facekit" and hit[1].tolist() == list(ict.ICT_LANDMARKS68)
 
 
 def test_ict_with_an_extra_part_keeps_the_preset(designed_m):
@@ -319,3 +326,14 @@ def test_one_ict_quad_gone_or_split_otherwise_is_not_ict(designed_m):
     odd = np.concatenate([f[~in_quad], [[a, b, c], [b, c, d]]])
     assert "1 of ICT-FaceKit's 272" in ict.ict_topology_problem(odd, len(v))
     assert sl.preset_landmarks(_scan(v, odd)) is None
+
+
+def test_ict_scan_folder_is_annotated_from_the_preset(designed_m, tmp_path: Path):
+    from datagen.scan_landmarks_cli import annotate
+
+    v, f = _ict_like(designed_m, ict.ICT_VERTEX_COUNTS["narrow face area"], seed=12)
+    folder = write_scan(_scan(v, f, np.arange(len(v))), tmp_path / "ict")
+    assert annotate(folder)["preset"] == "ict-facekit"  # no renders: the preset gives the landmarks
+    back = load_scan(folder)
+    assert back.landmarks68_vertex_ids.tolist() == list(ict.ICT_LANDMARKS68)
+    assert np.allclose(back.landmarks68_m, designed_m, atol=1e-6)
