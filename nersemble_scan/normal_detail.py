@@ -36,6 +36,13 @@ none depends on the albedo. Their targets are high-passed like the albedo (:func
 against the diffuse rows by the two kinds' measured residual spread (the highlight rows' as a function of |g|,
 :func:`solve_height`), then Cauchy-reweighted like them.
 
+**The albedo** the release writes is the fit's divided, per colour channel, by the irradiance ratio the estimated
+detail gives under the fitted light, ``E_c(n̂) / E_c(n0)`` (:func:`irradiance_ratio`, exact up to light cells that
+cross the texel's horizon), so the scan rendered with the detail normals under the capture's light gives back the
+observations and the relief's shading leaves the albedo to the extent the normal map holds it. The luminance
+``exp(ĝ · δn)`` used before differs from it by the light's colour (a warm sun and a blue sky shade the same
+relief differently per channel) and at second order in the tilt.
+
 Units: heights in metres, slopes dimensionless (per metre along the surface), angles in radians; texture arrays
 are (N, N, ...) with row 0 at the top (v = 1), columns along +u (docs/scan_format.md, UV convention).
 """
@@ -86,13 +93,16 @@ class NormalDetailConfig:
 class NormalDetail:
     """``normal_map`` (N, N, 3) float32 unit tangent-space normals (flat (0, 0, 1) outside the domain);
     ``height_m`` (N, N) float32 (0 outside); ``confidence`` (N, N) float32 in [0, 1]; ``log_shading`` (N, N)
-    float32 the model's ``ĝ · δn`` of the estimate (the log of the shading the detail adds, for the albedo);
-    ``domain_texels`` / ``data_texels`` counts."""
+    float32 the model's ``ĝ · δn`` of the estimate (the log of the luminance shading the detail adds, linearised);
+    ``shading_ratio`` (N, N, 3) float32 ``E_c(n̂) / E_c(n0)`` per colour channel (:func:`irradiance_ratio`: what the
+    albedo is divided by so that the released albedo under the detail normals gives back the observations; 1
+    outside the domain); ``domain_texels`` / ``data_texels`` counts."""
 
     normal_map: np.ndarray
     height_m: np.ndarray
     confidence: np.ndarray
     log_shading: np.ndarray
+    shading_ratio: np.ndarray
     domain_texels: int
     data_texels: int
 
@@ -121,6 +131,18 @@ def irradiance_gradient(
     c = np.asarray(cos, np.float64)
     lv = np.where(c > 0, t / np.maximum(c, 1e-12), 0.0) * np.asarray(light, np.float64)[None, :]
     return t @ np.asarray(light, np.float64), lv @ np.asarray(dirs, np.float64)
+
+
+def irradiance_ratio(grad_tb: np.ndarray, slope: np.ndarray, floor: float = 0.2) -> np.ndarray:
+    """``E(n̂) / E(n0)`` per texel and channel for the detail normal ``n̂ = normalize(n0 − s_T T − s_B B)`` of the
+    slopes ``slope`` (..., 2) = (∂h/∂T, ∂h/∂B), from ``grad_tb`` (..., C, 2) = ``∇_n E_c / E_c`` in the tangent
+    frame (per radian; :func:`irradiance_gradient`). Exact while no light cell crosses the texel's horizon (the
+    visibility is the mesh's, a geometric term the shading normal does not change): ``n̂ · ω = (n0 · ω − s · ω_TB) /
+    √(1 + |s|²)`` for every direction, so ``E_c(n̂) = (E_c(n0) − ∇E_c · s) / √(1 + |s|²)``; bounded below by
+    ``floor`` (a tilt that turns a texel away from all of its light is beyond the model). Returns (..., C)."""
+    s = np.asarray(slope, np.float64)
+    lin = 1.0 - np.einsum("...ci,...i->...c", np.asarray(grad_tb, np.float64), s)
+    return np.maximum(lin / np.sqrt(1.0 + np.sum(s * s, -1))[..., None], floor)
 
 
 @dataclass(frozen=True)
@@ -247,7 +269,9 @@ def highpass_rows(rows: SpecularRows, domain: np.ndarray, sigma_px: float) -> Sp
 @dataclass(frozen=True)
 class NormalInputs:
     """What :func:`estimate_normal_detail` reads, as one object (the release builds it; bench/bench_normal_detail.py
-    saves it and solves on it again): the diffuse rows' images, the gate, the texel size and the highlight rows."""
+    saves it and solves on it again): the diffuse rows' images, the gate, the texel size and the highlight rows;
+    ``grad_rgb`` (N, N, 3, 2): ``∇_n E_c / E_c`` per colour channel (for the albedo's :func:`irradiance_ratio`;
+    None: the luminance ``grad_dir`` for every channel)."""
 
     log_albedo: np.ndarray
     grad_dir: np.ndarray
@@ -256,6 +280,7 @@ class NormalInputs:
     data_weight: np.ndarray
     texel_m: float
     specular: SpecularRows | None = None
+    grad_rgb: np.ndarray | None = None
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         out = {
@@ -268,13 +293,22 @@ class NormalInputs:
         }
         if self.specular is not None:
             out.update(spec_grad=self.specular.grad, spec_target=self.specular.target, spec_weight=self.specular.weight)
+        if self.grad_rgb is not None:
+            out["grad_rgb"] = self.grad_rgb
         return out
 
     @classmethod
     def from_arrays(cls, a: dict[str, np.ndarray]) -> NormalInputs:
         spec = SpecularRows(a["spec_grad"], a["spec_target"], a["spec_weight"]) if "spec_grad" in a else None
         return cls(
-            a["log_albedo"], a["grad_dir"], a["metric"], a["domain"], a["data_weight"], float(a["texel_m"]), spec
+            a["log_albedo"],
+            a["grad_dir"],
+            a["metric"],
+            a["domain"],
+            a["data_weight"],
+            float(a["texel_m"]),
+            spec,
+            a.get("grad_rgb"),
         )
 
     def estimate(self, config: NormalDetailConfig | None = None) -> NormalDetail:
@@ -287,6 +321,7 @@ class NormalInputs:
             self.texel_m,
             config,
             self.specular,
+            self.grad_rgb,
         )
 
 
@@ -584,6 +619,7 @@ def estimate_normal_detail(
     texel_m: float,
     config: NormalDetailConfig | None = None,
     specular: SpecularRows | None = None,
+    grad_rgb: np.ndarray | None = None,
 ) -> NormalDetail:
     """Normal detail from the shading left in the albedo (module docstring).
 
@@ -592,7 +628,9 @@ def estimate_normal_detail(
     ``domain`` (N, N) bool: texels that may carry detail (covered skin); ``data_weight`` (N, N) ≥ 0: the gate (0:
     no data row, e.g. too few views); ``texel_m``: the texels' typical size on the surface (metres), which turns
     ``highpass_sigma_m`` into texels; ``specular``: the views' highlight rows (:class:`SpecularRows`; used when
-    ``config.specular``), weighed against the diffuse rows by the two kinds' measured noise (:func:`solve_height`)."""
+    ``config.specular``), weighed against the diffuse rows by the two kinds' measured noise (:func:`solve_height`);
+    ``grad_rgb`` (N, N, 3, 2): ``∇_n E_c / E_c`` per colour channel for the albedo's ``shading_ratio`` (None: ĝ for
+    every channel)."""
     cfg = config or NormalDetailConfig()
     if not cfg.specular:
         specular = None
@@ -604,7 +642,7 @@ def estimate_normal_detail(
     has_spec = specular is not None and bool(np.any(specular.weight > 0))
     if int(domain.sum()) < 16 or not (np.any(weight > 0) or has_spec):
         zero = np.zeros((n, n), np.float32)
-        return NormalDetail(flat, zero, zero, zero, int(domain.sum()), 0)
+        return NormalDetail(flat, zero, zero, zero, np.ones((n, n, 3), np.float32), int(domain.sum()), 0)
     sigma_px = max(cfg.highpass_sigma_m / max(texel_m, 1e-12), 0.5)
     b = highpass(np.where(domain, log_albedo, 0.0), domain, sigma_px)
     if has_spec and cfg.specular_highpass:
@@ -624,6 +662,8 @@ def estimate_normal_detail(
     normals, slope = height_to_normals(h, metric, domain, cfg.max_slope)
     normals = np.where(domain[..., None], normals, flat)
     shading = np.where(domain, -np.sum(grad_dir * slope, axis=-1), 0.0)
+    g_c = np.repeat(grad_dir[..., None, :], 3, -2) if grad_rgb is None else np.asarray(grad_rgb)
+    ratio = np.where(domain[..., None], irradiance_ratio(g_c, slope), 1.0)
     confidence = np.where(curv > 0, curv / (curv + cfg.smoothness), 0.0)
     log.info(
         "normal detail: %d domain texels, %d data rows, median slope %.2f°, high-pass %.1f px",
@@ -637,6 +677,7 @@ def estimate_normal_detail(
         h.astype(np.float32),
         confidence.astype(np.float32),
         shading.astype(np.float32),
+        ratio.astype(np.float32),
         int(domain.sum()),
         int(((w_final > 0) | (curv > 0)).sum()),
     )

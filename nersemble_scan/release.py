@@ -606,8 +606,10 @@ def normal_inputs(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit: 
     dirs_scan, omega = light_grid(env_cfg.height_px)
     rot = frame.world_to_scan[:3, :3]
     dirs_world = dirs_scan @ rot
-    cells = luminance(_cells_without_sun(efit))
+    cells_rgb = _cells_without_sun(efit)
+    cells = luminance(cells_rgb)
     grad = np.zeros((len(idx), 2))
+    grad_rgb = np.zeros((len(idx), 3, 2))  # per channel, for the albedo's irradiance ratio
     sun_seen = np.zeros(len(idx), bool)
     hl = highlight_setup(spec, env_cfg, rot) if cfg.normal_config.specular and spec.fit is not None else None
     if hl is not None and hl["weights"].shape != fused.samples.weights.shape:
@@ -623,6 +625,7 @@ def normal_inputs(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit: 
         t_cells = transfer(rc, pts, nrm, dirs_world, omega, env_cfg.normal_offset_m)
         cos = nrm @ dirs_world.T
         e, g = irradiance_gradient(t_cells, cos, cells, dirs_world)
+        ec_gc = [irradiance_gradient(t_cells, cos, cells_rgb[:, c], dirs_world) for c in range(3)]
         t_sun = None
         if efit.sun_direction is not None:
             sun_w = (np.asarray(efit.sun_direction, np.float64) @ rot)[None]
@@ -630,9 +633,14 @@ def normal_inputs(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit: 
                      else sun_t[sl][:, None])
             e_s, g_s = irradiance_gradient(t_sun, nrm @ sun_w.T, np.array([float(luminance(efit.sun_rgb))]), sun_w)
             e, g = e + e_s, g + g_s
+            sun_c = [irradiance_gradient(t_sun, nrm @ sun_w.T, np.array([float(efit.sun_rgb[c])]), sun_w) for c in range(3)]
+            ec_gc = [(ec + es, gc + gs) for (ec, gc), (es, gs) in zip(ec_gc, sun_c, strict=True)]
             sun_seen[start:start + len(sl)] = e_s > 0
         g = g / np.maximum(e, 1e-9)[:, None]
         grad[start:start + len(sl)] = np.c_[np.sum(g * t_vec[sl], 1), np.sum(g * b_vec[sl], 1)]
+        for c, (ec, gc) in enumerate(ec_gc):
+            gc = gc / np.maximum(ec, 1e-9)[:, None]
+            grad_rgb[start:start + len(sl), c] = np.c_[np.sum(gc * t_vec[sl], 1), np.sum(gc * b_vec[sl], 1)]
         if hl is not None:
             part = slice(start, start + len(sl))
             vis = np.where(cos > 0, t_cells / np.maximum(cos, 1e-12), 0.0)
@@ -640,6 +648,8 @@ def normal_inputs(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit: 
                 hl, sl, pts, nrm, vis, t_vec[sl], b_vec[sl], fused, None if t_sun is None else t_sun[:, 0])
     grad_img = np.zeros((n, n, 2))
     grad_img[s.rows[idx], s.cols[idx]] = grad
+    grad_rgb_img = np.zeros((n, n, 3, 2), np.float32)
+    grad_rgb_img[s.rows[idx], s.cols[idx]] = grad_rgb
     metric_img = np.zeros((n, n, 2, 2))
     metric_img[..., 0, 0] = metric_img[..., 1, 1] = 1.0
     metric_img[s.rows, s.cols] = metric
@@ -658,7 +668,7 @@ def normal_inputs(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit: 
                            cfg.normal_config.edge_margin_m / max(texel_m, 1e-12), border=False)
         gate_k = gate_s[s.rows[idx], s.cols[idx]]
         rows = SpecularRows(spec_g, spec_y, (spec_w * gate_k[None]).astype(np.float32))
-    return NormalInputs(log_albedo, grad_img, metric_img, domain, gate, texel_m, rows)
+    return NormalInputs(log_albedo, grad_img, metric_img, domain, gate, texel_m, rows, grad_rgb_img)
 
 
 def highlight_setup(spec: SpecularResult, env_cfg: EnvFitConfig, rot: np.ndarray) -> dict[str, Any]:
@@ -729,7 +739,7 @@ def estimate_normal_map(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, 
         raise ValueError("--normals estimate needs the env light fit (--light-fit env)")
     s = fv.fused.surface
     detail = _normal_detail(fv, geo, frame, lf.efit, lf.env_cfg, spec, cfg, lf.sun_transfer)
-    albedo_m = spec.albedo_m * np.exp(-detail.log_shading[s.rows, s.cols])[:, None]
+    albedo_m = spec.albedo_m / detail.shading_ratio[s.rows, s.cols]  # per channel: E_c(n̂) / E_c(n0)
     note = ("estimated (tangent-space detail from the shading left in the albedo under the fitted light, "
             f"normal_detail.py; confidence in {NORMAL_CONFIDENCE_NAME}; flat outside the covered skin)")
     conf = ResizeUpsampler()(detail.confidence, size, is_mask=True)

@@ -10,6 +10,7 @@ import numpy as np
 from nersemble_scan.envfit import light_grid
 from nersemble_scan.normal_detail import (
     NormalDetailConfig,
+    NormalInputs,
     estimate_normal_detail,
     face_uv_jacobians,
     irradiance_gradient,
@@ -85,6 +86,68 @@ def test_flat_where_nothing_supports_detail():
     right = np.zeros((N, N), bool)
     right[16:-16, N // 2 + 24 : -16] = True
     assert np.median(_angle_deg(n_true, est.normal_map)[right]) < 0.3
+
+
+def test_relief_shading_under_a_coloured_light_leaves_every_channel_of_the_albedo():
+    """The bumps under a warm sun and a blue sky: the relief shades the red channel (sun-lit) ~3x as strongly as the
+    blue one (mostly sky), so dividing the albedo by the luminance shading ``exp(ĝ · δn)`` (what the release did)
+    leaves the relief embossed in red and inverted in blue. The per-channel irradiance ratio of the estimated
+    detail (``shading_ratio``, ``E_c(n̂) / E_c(n0)`` with each channel's gradient) takes it out of every channel,
+    and it agrees with the closed-form ratio of the estimated normals."""
+    n_true, metric, t, b = _plane(lambda x, y: AMP_M * np.sin(2 * math.pi * x / WAVE_M))
+    sun_dir = np.array([math.sin(math.radians(50)), 0.0, math.cos(math.radians(50))])
+    sun, sky = 2.0 * np.array([1.0, 0.55, 0.25]), np.array([0.05, 0.10, 0.25])
+    lum_w = np.array([0.2126, 0.7152, 0.0722])
+    albedo = np.array([0.55, 0.40, 0.32])
+
+    def irradiance(n):  # (..., 3) per channel: uniform sky (π L, any tilt) + the sun
+        return math.pi * sky + sun * np.maximum(n @ sun_dir, 0.0)[..., None]
+
+    e0 = irradiance(np.array([0.0, 0.0, 1.0]))
+    rho_fit = albedo * irradiance(n_true) / e0  # the Lambertian fit's albedo with the flat (mesh) normal
+    g_rgb = (sun[:, None] * sun_dir[None, :]) / e0[:, None]  # ∇_n E_c / E_c, (3, 3)
+    g_lum = (lum_w @ sun) * sun_dir / (lum_w @ e0)
+    grad = np.broadcast_to([g_lum @ t, g_lum @ b], (N, N, 2)).copy()
+    grad_rgb = np.broadcast_to(np.stack([g_rgb @ t, g_rgb @ b], -1), (N, N, 3, 2)).copy()
+    domain = np.ones((N, N), bool)
+    est = NormalInputs(
+        np.log(rho_fit @ lum_w), grad, metric, domain, np.ones((N, N)), SIDE_M / N, None, grad_rgb
+    ).estimate(NormalDetailConfig(smoothness=1e-3))
+    inner = np.zeros((N, N), bool)
+    inner[16:-16, 16:-16] = True
+
+    def rms(log_ratio):  # per channel over the inner texels
+        return np.sqrt(np.mean(log_ratio[inner] ** 2, axis=0))
+
+    baked = rms(np.log(rho_fit / albedo))  # the relief's shading in each channel
+    luminance_only = rms(np.log(rho_fit * np.exp(-est.log_shading)[..., None] / albedo))
+    per_channel = rms(np.log(rho_fit / est.shading_ratio / albedo))
+    print(
+        f"relief shading in the albedo (rms log, R G B): baked {baked}, luminance-only {luminance_only}, "
+        f"per channel {per_channel}"
+    )
+    assert baked[0] > 2.5 * baked[2] > 0.02  # the light's colour shades the channels differently
+    assert luminance_only[0] > 0.2 * baked[0] and luminance_only[2] > 0.5 * baked[2]  # what the release left
+    assert np.all(per_channel < 0.1 * baked)
+    closed_form = irradiance(est.normal_map.astype(np.float64)) / e0
+    # the sun's share exactly; the uniform sky's (π L at any tilt: light from below the mesh's horizon tilts in)
+    # to second order in the tilt (|s|² / 2 ≈ 1e-3)
+    np.testing.assert_allclose(est.shading_ratio[inner], closed_form[inner], rtol=2e-3)
+    assert np.array_equal(
+        NormalInputs.from_arrays(
+            NormalInputs(
+                np.zeros((2, 2)),
+                grad[:2, :2],
+                metric[:2, :2],
+                domain[:2, :2],
+                np.ones((2, 2)),
+                1.0,
+                None,
+                grad_rgb[:2, :2],
+            ).to_arrays()
+        ).grad_rgb,
+        grad_rgb[:2, :2],
+    )
 
 
 def test_irradiance_gradient_matches_finite_differences():
