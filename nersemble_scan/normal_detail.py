@@ -122,15 +122,22 @@ def irradiance_gradient(
     light: np.ndarray,
     dirs: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Irradiance and its gradient in the normal, per texel, for one channel or the luminance of the light.
+    """Irradiance and its gradient in the normal, per texel, for one channel or the luminance of the light, or for
+    each of C channels.
 
     ``transfer`` (M, J) = ``V max(0, n·ω_j) Δω_j`` (``envfit.transfer``), ``cos`` (M, J) = ``n·ω_j``, ``light``
-    (J,) radiance per cell, ``dirs`` (J, 3) unit cell directions (same frame as the normals). Returns (E (M,),
-    ∇_n E (M, 3)): ``∂E/∂n = Σ_j L_j V_j Δω_j ω_j`` over the cells above the horizon (``V Δω = transfer / cos``)."""
+    (J,) or (J, C) radiance per cell, ``dirs`` (J, 3) unit cell directions (same frame as the normals). Returns (E
+    (M,), ∇_n E (M, 3)), or (M, C) and (M, C, 3) per channel: ``∂E/∂n = Σ_j L_j V_j Δω_j ω_j`` over the cells
+    above the horizon (``V Δω = transfer / cos``)."""
     t = np.asarray(transfer, np.float64)
     c = np.asarray(cos, np.float64)
-    lv = np.where(c > 0, t / np.maximum(c, 1e-12), 0.0) * np.asarray(light, np.float64)[None, :]
-    return t @ np.asarray(light, np.float64), lv @ np.asarray(dirs, np.float64)
+    light = np.asarray(light, np.float64)
+    d = np.asarray(dirs, np.float64)
+    vd = np.where(c > 0, t / np.maximum(c, 1e-12), 0.0)  # V Δω
+    if light.ndim == 1:
+        return t @ light, (vd * light[None, :]) @ d
+    weighted = (light[:, :, None] * d[:, None, :]).reshape(len(d), -1)  # (J, C·3)
+    return t @ light, (vd @ weighted).reshape(len(t), light.shape[1], 3)
 
 
 def irradiance_ratio(grad_tb: np.ndarray, slope: np.ndarray, floor: float = 0.2) -> np.ndarray:

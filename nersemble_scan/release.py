@@ -625,7 +625,7 @@ def normal_inputs(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit: 
         t_cells = transfer(rc, pts, nrm, dirs_world, omega, env_cfg.normal_offset_m)
         cos = nrm @ dirs_world.T
         e, g = irradiance_gradient(t_cells, cos, cells, dirs_world)
-        ec_gc = [irradiance_gradient(t_cells, cos, cells_rgb[:, c], dirs_world) for c in range(3)]
+        e_c, g_c = irradiance_gradient(t_cells, cos, cells_rgb, dirs_world)  # (c, 3), (c, 3, 3)
         t_sun = None
         if efit.sun_direction is not None:
             sun_w = (np.asarray(efit.sun_direction, np.float64) @ rot)[None]
@@ -633,14 +633,14 @@ def normal_inputs(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit: 
                      else sun_t[sl][:, None])
             e_s, g_s = irradiance_gradient(t_sun, nrm @ sun_w.T, np.array([float(luminance(efit.sun_rgb))]), sun_w)
             e, g = e + e_s, g + g_s
-            sun_c = [irradiance_gradient(t_sun, nrm @ sun_w.T, np.array([float(efit.sun_rgb[c])]), sun_w) for c in range(3)]
-            ec_gc = [(ec + es, gc + gs) for (ec, gc), (es, gs) in zip(ec_gc, sun_c, strict=True)]
+            e_cs, g_cs = irradiance_gradient(t_sun, nrm @ sun_w.T, np.asarray(efit.sun_rgb, np.float64)[None], sun_w)
+            e_c, g_c = e_c + e_cs, g_c + g_cs
             sun_seen[start:start + len(sl)] = e_s > 0
         g = g / np.maximum(e, 1e-9)[:, None]
         grad[start:start + len(sl)] = np.c_[np.sum(g * t_vec[sl], 1), np.sum(g * b_vec[sl], 1)]
-        for c, (ec, gc) in enumerate(ec_gc):
-            gc = gc / np.maximum(ec, 1e-9)[:, None]
-            grad_rgb[start:start + len(sl), c] = np.c_[np.sum(gc * t_vec[sl], 1), np.sum(gc * b_vec[sl], 1)]
+        g_c = g_c / np.maximum(e_c, 1e-9)[:, :, None]
+        grad_rgb[start:start + len(sl)] = np.stack([np.sum(g_c * t_vec[sl][:, None], 2),
+                                                    np.sum(g_c * b_vec[sl][:, None], 2)], 2)
         if hl is not None:
             part = slice(start, start + len(sl))
             vis = np.where(cos > 0, t_cells / np.maximum(cos, 1e-12), 0.0)

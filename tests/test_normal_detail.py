@@ -164,6 +164,12 @@ def test_irradiance_gradient_matches_finite_differences():
     e_minus = (np.maximum((n0 - tilt) @ dirs.T, 0.0) * omega) @ light
     assert abs(float(e[0]) - float(((np.maximum(cos, 0) * omega) @ light)[0])) < 1e-12
     np.testing.assert_allclose((e_plus - e_minus)[0] / 2.0, grad[0] @ tilt, rtol=2e-3)
+    rgb = np.stack([light, light[::-1], np.sqrt(light)], 1)  # per channel: each column as its own light
+    e_c, g_c = irradiance_gradient(np.maximum(cos, 0.0) * omega, cos, rgb, dirs)
+    for c in range(3):
+        e1, g1 = irradiance_gradient(np.maximum(cos, 0.0) * omega, cos, rgb[:, c], dirs)
+        np.testing.assert_allclose(e_c[:, c], e1, rtol=1e-12)
+        np.testing.assert_allclose(g_c[:, c], g1, rtol=1e-12)
 
 
 def _ggx_sun(n, wo, sun_dir, sun, roughness):
