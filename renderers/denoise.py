@@ -59,6 +59,38 @@ OIDN_PACKAGE = "mitsuba-oidn>=0.1.2,<0.2"
 CLEAN_AUX = True
 
 
+# OIDN's HDR mode scales its input by an exposure taken from the image itself (``inputScale`` unset: its
+# "autoexposure", 0.18 over the geometric mean of the mean luminance of ~16 x 16-px bins). OIDN sums those
+# float32 log-luminances in a parallel reduction whose order follows the thread count, so the same image
+# denoised at 1 and 2 threads differed in the last bits of the scale and then in every pixel (measured, OIDN 2.5
+# of mitsuba-oidn 0.1.2 on Dr.Jit's pool: 256 x 128 px and larger differed between 1, 2 and 3 threads; 64 px did
+# not; the same thread count gave the same bits run after run). :func:`oidn_input_scale` computes that exposure
+# in NumPy (float64, fixed order) and passes it, after which the output is the same at every thread count
+# (tests/test_denoise.py). Constants of OIDN's autoexposure (core/autoexposure.h, core/color.isph):
+AUTOEXPOSURE_BIN_PX = 16
+AUTOEXPOSURE_KEY = 0.18
+AUTOEXPOSURE_EPS = 1e-8
+LUMINANCE_RGB = (0.212671, 0.715160, 0.072169)
+
+
+def oidn_input_scale(image: np.ndarray) -> float:
+    """OIDN's HDR exposure of ``image`` ((H, W, 3) linear radiance, >= 0), computed in a fixed order: the
+    image cut into ``ceil(H / 16) x ceil(W / 16)`` bins (bin ``i`` spans rows ``i H // n`` to ``(i + 1) H // n``),
+    each bin's mean luminance ``L``, and ``0.18 / 2^mean(log2 L)`` over the bins with ``L > 1e-8`` (1 when
+    none). The value OIDN computes itself, up to its float32 rounding, but the same bits at any thread count."""
+    img = np.asarray(image, np.float64)
+    h, w = img.shape[:2]
+    lum = np.clip(np.nan_to_num(img, nan=0.0), 0.0, float(np.finfo(np.float32).max)) @ np.asarray(LUMINANCE_RGB)
+    rows = np.arange(-(-h // AUTOEXPOSURE_BIN_PX) + 1) * h // -(-h // AUTOEXPOSURE_BIN_PX)
+    cols = np.arange(-(-w // AUTOEXPOSURE_BIN_PX) + 1) * w // -(-w // AUTOEXPOSURE_BIN_PX)
+    sums = np.add.reduceat(np.add.reduceat(lum, rows[:-1], axis=0), cols[:-1], axis=1)
+    mean = sums / np.outer(np.diff(rows), np.diff(cols))
+    lit = mean[mean > AUTOEXPOSURE_EPS]
+    if lit.size == 0:
+        return 1.0
+    return float(AUTOEXPOSURE_KEY / np.exp2(np.mean(np.log2(lit))))
+
+
 def _guides(albedo: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """OIDN's guide conventions: albedo in [0, 1], normal in [-1, 1] (zero where nothing is hit)."""
     a = np.ascontiguousarray(np.clip(albedo, 0.0, 1.0), np.float32)
@@ -72,7 +104,8 @@ def oidn_cpu(image: np.ndarray, albedo: np.ndarray, normal: np.ndarray, clean_au
 
     The guides are taken as noise-free (``clean_aux``, :data:`CLEAN_AUX`): the first-hit passes carry no path
     tracing noise, only each pixel's box-filtered coverage and texture detail at ``renderers.passes.AUX_SPP``
-    samples (``renderers.passes.aux_spp`` of a denoised render).
+    samples (``renderers.passes.aux_spp`` of a denoised render). The HDR exposure is given
+    (:func:`oidn_input_scale`), not left to OIDN, so the result does not depend on the thread count.
     """
     try:
         import mitsuba_oidn
@@ -81,7 +114,7 @@ def oidn_cpu(image: np.ndarray, albedo: np.ndarray, normal: np.ndarray, clean_au
     color = np.ascontiguousarray(np.maximum(np.nan_to_num(image, nan=0.0, posinf=0.0), 0.0), np.float32)
     a, n = _guides(albedo, normal)
     out = mitsuba_oidn.denoise(color, a, n, hdr=True, clean_aux=bool(clean_aux),
-                               quality=getattr(mitsuba_oidn.Quality, quality))
+                               quality=getattr(mitsuba_oidn.Quality, quality), input_scale=oidn_input_scale(color))
     return np.asarray(out, np.float32).reshape(color.shape)
 
 

@@ -265,3 +265,84 @@ def test_pairs_scans_denoise_changes_the_image_only(builtin_library, tmp_path):
             assert a.read_bytes() == b.read_bytes(), key
         a, b = (tmp_path / n / runs[n]["image_path"] for n in ("raw", method))
         assert a.read_bytes() != b.read_bytes()
+
+
+def _thread_count_image() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(image, albedo, normal) 256 x 128 px: 16 x 8 autoexposure bins, enough for OIDN's reduction over them to be
+    split between threads (at 1 / 2 / 3 threads it gave three exposures in the last bits without a given scale)."""
+    rng = np.random.default_rng(1)
+    yy, xx = np.mgrid[0:256, 0:128] / 64
+    clean = (0.5 + 0.4 * np.sin(9 * xx) * np.cos(7 * yy))[..., None] * np.array([1.0, 0.8, 0.6])
+    image = (37.0 * clean * rng.gamma(4.0, 0.25, (256, 128, 1))).astype(np.float32)
+    albedo = np.repeat(((xx * 16).astype(int) % 2 * 0.5 + 0.2)[..., None], 3, axis=-1).astype(np.float32)
+    normal = np.zeros_like(image)
+    normal[..., 2] = 1.0
+    return image, albedo, normal
+
+
+def test_oidn_input_scale_is_oidns_exposure_formula():
+    from renderers.denoise import oidn_input_scale
+
+    # a constant luminance L: every bin's mean is L, the exposure 0.18 / L (whatever the bins' sizes)
+    grey = np.full((50, 37, 3), 3.0, np.float32)
+    assert oidn_input_scale(grey) == pytest.approx(0.18 / 3.0, rel=1e-12)
+    # two halves of luminance a and b, cut on the bins' edges: the geometric mean of the bins, 0.18 / sqrt(a b)
+    halves = np.full((32, 64, 3), 2.0, np.float32)
+    halves[:, 32:] = 8.0
+    assert oidn_input_scale(halves) == pytest.approx(0.18 / 4.0, rel=1e-12)
+    # black bins do not count; an image without light gets 1
+    halves[:, 32:] = 0.0
+    assert oidn_input_scale(halves) == pytest.approx(0.18 / 2.0, rel=1e-12)
+    assert oidn_input_scale(np.zeros((20, 20, 3), np.float32)) == 1.0
+
+
+@pytest.mark.mitsuba
+def test_oidn_gives_the_same_bits_at_any_thread_count():
+    """OIDN computes its HDR exposure as a parallel float reduction whose order follows the thread count: left to
+    it, this image denoised at 1, 2 and 3 threads differed in every pixel. With the exposure given
+    (renderers.denoise.oidn_input_scale) the result is the same bits at each count and is OIDN's own result to
+    float rounding (so it is the same exposure, not another one: a factor of 2 moves pixels by 9-18 %)."""
+    import drjit as dr
+    import mitsuba_oidn
+
+    from renderers.denoise import oidn_cpu
+    from renderers.mitsuba_variant import mitsuba
+
+    mitsuba()
+    image, albedo, normal = _thread_count_image()
+    before = dr.thread_count()
+    try:
+        outs = []
+        for threads in (1, 2, 3, 1):
+            dr.set_thread_count(threads)
+            outs.append(oidn_cpu(image, albedo, normal))
+        dr.set_thread_count(2)
+        own = mitsuba_oidn.denoise(image, albedo, normal, hdr=True, clean_aux=True, quality=mitsuba_oidn.Quality.High)
+    finally:
+        dr.set_thread_count(before)
+    for out in outs[1:]:
+        assert out.tobytes() == outs[0].tobytes()
+    np.testing.assert_allclose(outs[0], own, rtol=1e-4, atol=1e-4 * float(own.mean()))
+
+
+@pytest.mark.mitsuba
+def test_denoised_render_is_the_same_at_1_and_2_threads():
+    """The whole Mitsuba render with "oidn-demodulated" (the beauty, its targets) at 1 and 2 threads: the same
+    bytes. At 160 px the covered box is large enough for OIDN's exposure to be split between threads (before the
+    exposure was given, the 2-thread beauty differed from the 1-thread one; at 128 px it did not)."""
+    import drjit as dr
+
+    from renderers.outputs import render_passes
+
+    scene, scan, env = _head_scene(4, 5, "oidn-demodulated", size_px=160)
+    before = dr.thread_count()
+    try:
+        renders = []
+        for threads in (1, 2):
+            dr.set_thread_count(threads)
+            renders.append(render_passes(scene, "mitsuba", scan=scan, env=env))
+    finally:
+        dr.set_thread_count(before)
+    one, two = renders
+    for name in ("image", *TARGETS):
+        assert getattr(one, name).tobytes() == getattr(two, name).tobytes(), name
