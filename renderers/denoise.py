@@ -91,6 +91,17 @@ def oidn_input_scale(image: np.ndarray) -> float:
     return float(AUTOEXPOSURE_KEY / np.exp2(np.mean(np.log2(lit))))
 
 
+_CPU_DEVICES: list = []  # the one OIDN CPU device of this process, made on first use
+
+
+def _cpu_device(mitsuba_oidn):
+    """OIDN's CPU device, named: ``mitsuba_oidn.denoise`` without a device picks "the fastest physical device",
+    which on a machine with an NVIDIA GPU is OIDN's CUDA device (other kernels, other bits than a CPU node's)."""
+    if not _CPU_DEVICES:
+        _CPU_DEVICES.append(mitsuba_oidn.Device(mitsuba_oidn.DeviceType.CPU))
+    return _CPU_DEVICES[0]
+
+
 def _guides(albedo: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """OIDN's guide conventions: albedo in [0, 1], normal in [-1, 1] (zero where nothing is hit)."""
     a = np.ascontiguousarray(np.clip(albedo, 0.0, 1.0), np.float32)
@@ -105,7 +116,8 @@ def oidn_cpu(image: np.ndarray, albedo: np.ndarray, normal: np.ndarray, clean_au
     The guides are taken as noise-free (``clean_aux``, :data:`CLEAN_AUX`): the first-hit passes carry no path
     tracing noise, only each pixel's box-filtered coverage and texture detail at ``renderers.passes.AUX_SPP``
     samples (``renderers.passes.aux_spp`` of a denoised render). The HDR exposure is given
-    (:func:`oidn_input_scale`), not left to OIDN, so the result does not depend on the thread count.
+    (:func:`oidn_input_scale`), not left to OIDN, so the result does not depend on the thread count, and the
+    device is OIDN's CPU device also where a GPU is present (:func:`_cpu_device`).
     """
     try:
         import mitsuba_oidn
@@ -114,7 +126,8 @@ def oidn_cpu(image: np.ndarray, albedo: np.ndarray, normal: np.ndarray, clean_au
     color = np.ascontiguousarray(np.maximum(np.nan_to_num(image, nan=0.0, posinf=0.0), 0.0), np.float32)
     a, n = _guides(albedo, normal)
     out = mitsuba_oidn.denoise(color, a, n, hdr=True, clean_aux=bool(clean_aux),
-                               quality=getattr(mitsuba_oidn.Quality, quality), input_scale=oidn_input_scale(color))
+                               quality=getattr(mitsuba_oidn.Quality, quality), input_scale=oidn_input_scale(color),
+                               device=_cpu_device(mitsuba_oidn))
     return np.asarray(out, np.float32).reshape(color.shape)
 
 
