@@ -122,8 +122,8 @@ def bench_scans(root: Path, args: argparse.Namespace) -> None:
             engine.produce_item = timed
             try:
                 _run(["pairs", "scans", "--scans", str(root / "scans"), "--hdri", str(root / "lib"), "--out", str(out),
-                      "--per-scan", str(per_scan), "--renderer", renderer, "--spp", str(args.spp), "--resolution",
-                      str(args.resolution), "--eval-subject-fraction", "0", "--workers", "1"])  # fmt: skip
+                      "--per-scan", str(per_scan), "--renderer", renderer, "--spp", str(args.spp), "--denoise", "none",
+                      "--resolution", str(args.resolution), "--eval-subject-fraction", "0", "--workers", "1"])  # fmt: skip
             finally:
                 engine.produce_item = produce_item
             pair_s, bare_s, pair_cpu, bare_cpu, first = (list(col) for col in zip(*rows[1:], strict=True))

@@ -233,6 +233,8 @@ def main() -> None:
         str(args.resolution),
         "--spp",
         str(args.spp),
+        "--denoise",
+        "none",  # raw, as the rehearsal's figures were measured (pairs scans denoises by default since issue 21)
         "--renderer",
         "mitsuba",
     ]

@@ -29,7 +29,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resolution", type=int, default=512, help="pair size in px (default 512)")
     p.add_argument("--scans", type=int, default=3, help="synthetic head scans (default 3)")
     p.add_argument("--per-scan", type=int, default=4, help="views per scan (default 4)")
-    p.add_argument("--spp", type=int, default=64, help="Mitsuba samples per pixel for scan pairs (default 64)")
+    p.add_argument("--spp", type=int, default=None,
+                   help="Mitsuba samples per pixel for scan pairs (default: that of datagen pairs scans, 16 denoised)")
     p.add_argument("--olat-cameras", type=int, default=2, help="cameras of the synthetic OLAT subject (default 2)")
     p.add_argument("--olat-per-view", type=int, default=6, help="relit images per OLAT camera (default 6)")
     p.add_argument("--consistency-spp", type=int, default=64, help="spp of the Cycles/Mitsuba check (default 64)")
@@ -54,8 +55,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         ("synthetic OLAT subject", ["olat", "synth", "--out", str(olat), "--cameras", str(args.olat_cameras),
                                     "--resolution", str(args.resolution), "--spp", "4", "--scan", str(scans / scan_ids[0])]),
         ("scan pairs", ["pairs", "scans", "--scans", str(scans), "--hdri", str(lib), "--out", str(out / "pairs_scans"),
-                        "--per-scan", str(args.per_scan), "--resolution", str(args.resolution), "--spp", str(args.spp),
-                        "--workers", str(args.workers), "--layout", "opendelight", "--eval-subjects", scan_ids[-1]]),
+                        "--per-scan", str(args.per_scan), "--resolution", str(args.resolution),
+                        *(["--spp", str(args.spp)] if args.spp is not None else []), "--workers", str(args.workers),
+                        "--layout", "opendelight", "--eval-subjects", scan_ids[-1]]),
         ("OLAT pairs", ["pairs", "olat", "--olat", str(olat), "--hdri", str(lib), "--out", str(out / "pairs_olat"),
                         "--per-view", str(args.olat_per_view), "--resolution", str(args.resolution),
                         "--workers", "1", "--layout", "opendelight", "--eval-subject-fraction", "0"]),

@@ -242,29 +242,46 @@ def test_denoised_beauty_is_closer_to_the_reference(renderer, method):
 
 
 @pytest.mark.mitsuba
-def test_pairs_scans_denoise_changes_the_image_only(builtin_library, tmp_path):
-    """`datagen pairs scans` denoised at 4 spp against raw at 16 spp (the pair quality of the targets,
-    renderers.passes.aux_spp): the target files are byte-identical, the image is not."""
+def test_pairs_scans_denoise_changes_the_image_only_and_is_the_default(builtin_library, tmp_path, capsys):
+    """`datagen pairs scans` raw at 16 spp (--denoise none; the pair quality of the targets,
+    renderers.passes.aux_spp) against "oidn" at 4 spp and the default command (no --denoise, no --spp:
+    "oidn-demodulated" at 16 spp): the target files are byte-identical, the image is not. The default is recorded
+    in plan.json (the resume digest) and the manifest's config; a raw run records no denoise key (runs made before
+    the default changed keep their digest), and each folder refuses the other's command by name."""
     from datagen.cli import main as datagen_main
-    from manifests import read_table
+    from datagen.pairs.sources.scan_cli import DENOISED_SPP
+    from manifests import read_table, read_table_metadata
 
     assert datagen_main(["-q", "scan", "synth", "--out", str(tmp_path / "scans"), "--count", "1", "--seed", "3",
                          "--texture-size", "64", "--resolution", "32"]) == 0
+
+    def pairs(name: str, *extra: str) -> int:
+        return datagen_main(["-q", "pairs", "scans", "--scans", str(tmp_path / "scans"), "--hdri", str(builtin_library),
+                             "--out", str(tmp_path / name), "--per-scan", "1", "--resolution", "32", "--no-progress",
+                             "--eval-subject-fraction", "0", *extra])  # fmt: skip
+
     runs = {}
-    for name, extra in (("raw", ["--spp", "16"]), ("oidn", ["--spp", "4", "--denoise", "oidn"]),
-                        ("demod", ["--spp", "4", "--denoise", "oidn-demodulated"])):
-        args = ["-q", "pairs", "scans", "--scans", str(tmp_path / "scans"), "--hdri", str(builtin_library), "--out",
-                str(tmp_path / name), "--per-scan", "1", "--resolution", "32", "--no-progress",
-                "--eval-subject-fraction", "0", *extra]  # fmt: skip
-        assert datagen_main(args) == 0
+    for name, extra in (("raw", ["--spp", "16", "--denoise", "none"]), ("oidn", ["--spp", "4", "--denoise", "oidn"]),
+                        ("default", [])):
+        assert pairs(name, *extra) == 0
         (row,) = read_table(tmp_path / name / "manifest.parquet").to_pylist()
         runs[name] = row
-    for method in ("oidn", "demod"):
+    for method in ("oidn", "default"):
         for key in ("albedo_path", "mask_path", "normal_path", "shadow_mask_path"):
             a, b = (tmp_path / n / runs[n][key] for n in ("raw", method))
             assert a.read_bytes() == b.read_bytes(), key
         a, b = (tmp_path / n / runs[n]["image_path"] for n in ("raw", method))
         assert a.read_bytes() != b.read_bytes()
+    for name, spp, denoise in (("default", DENOISED_SPP, "oidn-demodulated"), ("raw", 16, None)):
+        config = json.loads((tmp_path / name / "plan.json").read_text())["config"]
+        assert config["plan"]["spp"] == spp and config["context"].get("denoise") == denoise, name
+        assert read_table_metadata(tmp_path / name / "manifest.parquet")["config"] == config, name
+    capsys.readouterr()
+    assert pairs("default", "--spp", "16", "--denoise", "none") == 2
+    assert "differs in --denoise 'oidn-demodulated' -> None" in capsys.readouterr().err
+    assert pairs("raw", "--spp", "16") == 2
+    assert "differs in --denoise None -> 'oidn-demodulated'" in capsys.readouterr().err
+    assert pairs("default") == 0  # resumes (finished: nothing rendered)
 
 
 def _thread_count_image() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -346,3 +363,4 @@ def test_denoised_render_is_the_same_at_1_and_2_threads():
     one, two = renders
     for name in ("image", *TARGETS):
         assert getattr(one, name).tobytes() == getattr(two, name).tobytes(), name
+

@@ -25,7 +25,7 @@ TINY = {
     "scan synth": ["--texture-size", "64", "--resolution", "32"],
     "olat synth": ["--cameras", "1", "--resolution", "64", "--spp", "1"],
     "olat relight": ["--rotations", "2"],
-    "pairs scans": ["--per-scan", "1", "--resolution", "64", "--spp", "1", "--workers", "1", "--no-progress"],
+    "pairs scans": ["--per-scan", "1", "--resolution", "64", "--spp", "1", "--denoise", "none", "--workers", "1", "--no-progress"],
 }
 # commands of the README that need what only a user has (their parsing is still checked)
 NEEDS_USER_DATA = {

@@ -26,7 +26,7 @@ def scan_pairs(builtin_library, tmp_path_factory):
     eval_subject = sorted(p.name for p in (root / "scans").iterdir())[1]
     args = [
         "-q", "pairs", "scans", "--scans", str(root / "scans"), "--hdri", str(builtin_library), "--out", str(root / "out"),
-        "--per-scan", "2", "--resolution", "96", "--spp", "8", "--keep-raw", "--linear", "--layout", "opendelight",
+        "--per-scan", "2", "--resolution", "96", "--spp", "8", "--denoise", "none", "--keep-raw", "--linear", "--layout", "opendelight",
         "--no-progress", "--eval-subjects", eval_subject,
     ]  # fmt: skip
     assert datagen_main(args) == 0
@@ -151,7 +151,7 @@ def test_blender_pool_workers_start_after_the_parent_imported_bpy(builtin_librar
     assert any("scripts" in p and "bpy" in p for p in sys.path)
     assert datagen_main(["-q", "scan", "synth", "--out", str(tmp_path / "scans"), "--count", "1", "--seed", "0", "--texture-size", "128"]) == 0
     args = ["-q", "pairs", "scans", "--scans", str(tmp_path / "scans"), "--hdri", str(builtin_library), "--out",
-            str(tmp_path / "out"), "--per-scan", "2", "--resolution", "32", "--spp", "4", "--renderer", "blender",
+            str(tmp_path / "out"), "--per-scan", "2", "--resolution", "32", "--spp", "4", "--denoise", "none", "--renderer", "blender",
             "--workers", "2", "--no-progress", "--eval-subject-fraction", "0"]  # fmt: skip
     assert datagen_main(args) == 0
     assert len(read_table(tmp_path / "out" / "manifest.parquet")) == 2
@@ -162,7 +162,7 @@ def test_the_same_command_twice_gives_identical_manifests(builtin_library, tmp_p
     outs = []
     for name in ("a", "b"):
         args = ["-q", "pairs", "scans", "--scans", str(tmp_path / "scans"), "--hdri", str(builtin_library), "--out",
-                str(tmp_path / name), "--per-scan", "2", "--resolution", "32", "--spp", "4", "--no-progress"]  # fmt: skip
+                str(tmp_path / name), "--per-scan", "2", "--resolution", "32", "--spp", "4", "--denoise", "none", "--no-progress"]  # fmt: skip
         assert datagen_main(args) == 0
         outs.append((tmp_path / name / "manifest.parquet").read_bytes())
     assert outs[0] == outs[1]  # renders, hashes and all

@@ -88,7 +88,7 @@ def synthetic_export(builtin_library, tmp_path_factory):
     root = tmp_path_factory.mktemp("paper_layout")
     assert datagen_main(["-q", "scan", "synth", "--out", str(root / "scans"), "--count", "2", "--seed", "3", "--texture-size", "128"]) == 0
     args = ["-q", "pairs", "scans", "--scans", str(root / "scans"), "--hdri", str(builtin_library), "--out", str(root / "out"),
-            "--per-scan", "1", "--resolution", str(RES), "--spp", "1", "--layout", "opendelight", "--no-progress"]  # fmt: skip
+            "--per-scan", "1", "--resolution", str(RES), "--spp", "1", "--denoise", "none", "--layout", "opendelight", "--no-progress"]  # fmt: skip
     assert datagen_main(args) == 0
     return root / "out"
 

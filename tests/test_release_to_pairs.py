@@ -23,7 +23,7 @@ def test_pairs_render_from_a_built_release(builtin_library, tmp_path):
     assert nersemble_main(["-q", "verify", str(tmp_path / "release")]) == 0
     args = ["-q", "pairs", "scans", "--scans", str(tmp_path / "release"), "--hdri", str(builtin_library),
             "--out", str(tmp_path / "pairs"), "--per-scan", "2", "--resolution", "64", "--spp", "4", "--no-progress",
-            "--eval-subject-fraction", "0"]
+            "--eval-subject-fraction", "0", "--denoise", "none"]
     assert datagen_main(args) == 0
     rows = read_table(tmp_path / "pairs" / "manifest.parquet").to_pylist()
     assert len(rows) == 4 and verify(tmp_path / "pairs") == []

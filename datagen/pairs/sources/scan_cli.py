@@ -11,13 +11,32 @@ from manifests.cli_types import int_range
 from renderers.registry import RENDERERS
 from renderers.scene import DENOISERS
 
+# The defaults of the image (issue 21, item 4; docs/rendering.md "Denoising"): denoised by "oidn-demodulated" at
+# DENOISED_SPP, the smallest swept spp that reached a raw 256-spp render's PSNR at both sizes and maps measured
+# (256 px studio and sunrise: 16, 512 px studio: 9), which also costs fewer CPU-seconds than a raw render at
+# RAW_SPP. A raw run (--denoise none) keeps RAW_SPP, the default before, so the command it was made with
+# (plus --denoise none) resumes it.
+DEFAULT_DENOISE = "oidn-demodulated"
+DENOISED_SPP = 16
+RAW_SPP = 64
+
+
+def default_spp(denoise: str) -> int:
+    """--spp when the command does not give it: :data:`RAW_SPP` raw, :data:`DENOISED_SPP` denoised."""
+    return RAW_SPP if denoise == "none" else DENOISED_SPP
+
 EPILOG = """\
 examples:
   datagen scan synth --out scans --count 4 --seed 0
   datagen hdri index --builtin --out lib
-  datagen pairs scans --scans scans --hdri lib --out pairs --per-scan 12 --renderer mitsuba --spp 64
+  datagen pairs scans --scans scans --hdri lib --out pairs --per-scan 12 --renderer mitsuba   # denoised, 16 spp
   datagen pairs scans --scans scans --hdri lib --out pairs --per-scan 12 --dry-run   # plan statistics only
-  datagen pairs scans --scans scans --hdri lib --out pairs --spp 64 --denoise oidn    # opt-in denoised images
+  datagen pairs scans --scans scans --hdri lib --out pairs --denoise none            # raw Monte Carlo, 64 spp
+
+The image is denoised by default (--denoise oidn-demodulated at 16 spp: at least the quality of a raw
+256-spp image at 256 and 512 px, for fewer CPU-seconds than a raw 64-spp one; docs/rendering.md
+"Denoising"); the albedo, mask, normal and shadow targets never are. --denoise none renders it raw (at
+64 spp unless --spp says otherwise), as runs made before the default changed.
 
 Views come from the paper's grid (7 pitches in [-35, 35] deg x 12 yaws in [-60, 60] deg), in a seeded
 order; each (view, HDRI sample) is one sample. Eval scans only meet eval HDRIs.
@@ -36,11 +55,14 @@ def register(psub: argparse._SubParsersAction) -> None:
     p.add_argument("--per-scan", type=int_range(1, 84), default=12, help="views per scan, 1-84 (default 12)")
     p.add_argument("--per-view", type=int_range(1, 1000), default=1, help="HDRI samples per view, 1-1000 (default 1)")
     p.add_argument("--renderer", choices=RENDERERS, default="mitsuba")
-    p.add_argument("--spp", type=int_range(1, 1 << 24), default=64, help="samples per pixel, >= 1 (default 64)")
-    p.add_argument("--denoise", choices=list(DENOISERS), default="none",
-                   help="denoise the image (never the albedo, mask, normal or shadow targets) with Intel Open Image "
-                        "Denoise, oidn-demodulated: of the image divided by a noise-free shading model: opt-in, see "
-                        "docs/rendering.md 'Denoising' (default none)")
+    p.add_argument("--spp", type=int_range(1, 1 << 24), default=None,
+                   help=f"samples per pixel of the image, >= 1 (default {DENOISED_SPP} denoised, {RAW_SPP} with "
+                        "--denoise none)")
+    p.add_argument("--denoise", choices=list(DENOISERS), default=DEFAULT_DENOISE,
+                   help="how the image is denoised (never the albedo, mask, normal or shadow targets): "
+                        "oidn-demodulated: Intel Open Image Denoise on the image divided by a noise-free shading "
+                        "model; oidn: on the image; none: raw Monte Carlo; see docs/rendering.md 'Denoising' "
+                        f"(default {DEFAULT_DENOISE})")
     p.add_argument("--raw-resolution", type=int_range(16, 8192), default=None,
                    help="raw render size before alignment, 16-8192 px (default --resolution)")
     p.add_argument("--keep-raw", action="store_true", help="also keep the unaligned raw passes")
@@ -89,6 +111,8 @@ def _cmd_scans(args: argparse.Namespace) -> int:
     scans = find_scans(args.scans)
     metas = check_scans_at_start(scans)  # before any work: what load_scan refuses, and no landmarks68 (no maps)
     subjects = scan_subjects(sorted(scans), args.per_scan, args.seed)
+    if args.spp is None:
+        args.spp = default_spp(args.denoise)
     cfg = plan_config_from(args, "scan", renderer=args.renderer, spp=args.spp)
     context = {
         "hdri_library": str(args.hdri),
@@ -101,4 +125,6 @@ def _cmd_scans(args: argparse.Namespace) -> int:
         context["denoise"] = args.denoise
     licences = library_licences(args.hdri) + sorted({f"scan {k}: {m['licence']}" for k, m in metas.items()})
     per_item = (args.resolution / 512) ** 2 * args.spp / 64 * (2.0 if args.renderer == "mitsuba" else 10.0)
+    if args.denoise != "none":  # + the 16-spp targets, the shading model and OIDN (about 2 CPU-s at 512 px)
+        per_item += (args.resolution / 512) ** 2 * 2.0
     return execute(args, subjects, cfg, context, licences=licences, seconds_per_item=per_item)
