@@ -286,11 +286,11 @@ def test_pairs_scans_denoise_changes_the_image_only_and_is_the_default(builtin_l
 
 def _thread_count_image() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(image, albedo, normal) 256 x 128 px: 16 x 8 autoexposure bins, enough for OIDN's reduction over them to be
-    split between threads (at 1 / 2 / 3 threads it gave three exposures in the last bits without a given scale)."""
+    split between threads (at 1, 2 and 3 threads it gave three exposures in the last bits without a given scale)."""
     rng = np.random.default_rng(1)
     yy, xx = np.mgrid[0:256, 0:128] / 64
     clean = (0.5 + 0.4 * np.sin(9 * xx) * np.cos(7 * yy))[..., None] * np.array([1.0, 0.8, 0.6])
-    image = (37.0 * clean * rng.gamma(4.0, 0.25, (256, 128, 1))).astype(np.float32)
+    image = (0.3 * clean * rng.gamma(4.0, 0.25, (256, 128, 1))).astype(np.float32)
     albedo = np.repeat(((xx * 16).astype(int) % 2 * 0.5 + 0.2)[..., None], 3, axis=-1).astype(np.float32)
     normal = np.zeros_like(image)
     normal[..., 2] = 1.0
@@ -316,9 +316,10 @@ def test_oidn_input_scale_is_oidns_exposure_formula():
 @pytest.mark.mitsuba
 def test_oidn_gives_the_same_bits_at_any_thread_count():
     """OIDN computes its HDR exposure as a parallel float reduction whose order follows the thread count: left to
-    it, this image denoised at 1, 2 and 3 threads differed in every pixel. With the exposure given
-    (renderers.denoise.oidn_input_scale) the result is the same bits at each count and is OIDN's own result to
-    float rounding (so it is the same exposure, not another one: a factor of 2 moves pixels by 9-18 %)."""
+    it, this image denoised at 1, 2 and 3 threads gave three results. With the exposure given
+    (renderers.denoise.oidn_input_scale) the result is the same bits at 1, 2 and 3 threads and again at 1, and is
+    OIDN's own result to float rounding (the same exposure: a factor of 2 in it moved pixels of this image at
+    37x its radiance by 9-18 %)."""
     import drjit as dr
     import mitsuba_oidn
 
