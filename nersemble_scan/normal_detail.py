@@ -96,7 +96,8 @@ class NormalDetail:
     float32 the model's ``ĝ · δn`` of the estimate (the log of the luminance shading the detail adds, linearised);
     ``shading_ratio`` (N, N, 3) float32 ``E_c(n̂) / E_c(n0)`` per colour channel (:func:`irradiance_ratio`: what the
     albedo is divided by so that the released albedo under the detail normals gives back the observations; 1
-    outside the domain); ``domain_texels`` / ``data_texels`` counts."""
+    outside the domain); ``domain_texels`` / ``data_texels`` counts; ``ratio_clamped_texels``: domain texels whose
+    ratio the bounds of :func:`irradiance_ratio` moved (or that were NaN)."""
 
     normal_map: np.ndarray
     height_m: np.ndarray
@@ -105,11 +106,13 @@ class NormalDetail:
     shading_ratio: np.ndarray
     domain_texels: int
     data_texels: int
+    ratio_clamped_texels: int = 0
 
     def to_json(self) -> dict:
         return {
             "domain_texels": int(self.domain_texels),
             "data_texels": int(self.data_texels),
+            "ratio_clamped_texels": int(self.ratio_clamped_texels),
             "confidence_mean_domain": float(self.confidence[self.confidence > 0].mean())
             if np.any(self.confidence > 0)
             else 0.0,
@@ -140,16 +143,41 @@ def irradiance_gradient(
     return t @ light, (vd @ weighted).reshape(len(t), light.shape[1], 3)
 
 
-def irradiance_ratio(grad_tb: np.ndarray, slope: np.ndarray, floor: float = 0.2) -> np.ndarray:
+RATIO_BOUNDS = (0.5, 2.0)  # irradiance_ratio: each channel's ratio (and the luminance's) stays within these
+RATIO_CHANNEL_FACTOR = 1.25  # irradiance_ratio: each channel's ratio within this factor of the luminance's
+
+
+def irradiance_ratio(
+    grad_tb: np.ndarray,
+    slope: np.ndarray,
+    grad_ref: np.ndarray | None = None,
+    bounds: tuple[float, float] = RATIO_BOUNDS,
+    channel_factor: float = RATIO_CHANNEL_FACTOR,
+) -> tuple[np.ndarray, np.ndarray]:
     """``E(n̂) / E(n0)`` per texel and channel for the detail normal ``n̂ = normalize(n0 − s_T T − s_B B)`` of the
     slopes ``slope`` (..., 2) = (∂h/∂T, ∂h/∂B), from ``grad_tb`` (..., C, 2) = ``∇_n E_c / E_c`` in the tangent
     frame (per radian; :func:`irradiance_gradient`). Exact while no light cell crosses the texel's horizon (the
     visibility is the mesh's, a geometric term the shading normal does not change): ``n̂ · ω = (n0 · ω − s · ω_TB) /
-    √(1 + |s|²)`` for every direction, so ``E_c(n̂) = (E_c(n0) − ∇E_c · s) / √(1 + |s|²)``; bounded below by
-    ``floor`` (a tilt that turns a texel away from all of its light is beyond the model). Returns (..., C)."""
+    √(1 + |s|²)`` for every direction, so ``E_c(n̂) = (E_c(n0) − ∇E_c · s) / √(1 + |s|²)``.
+
+    Bounded (the linear model is beyond its range where a tilt turns a texel toward or away from most of its light,
+    near the sun's terminator, where |ĝ| grows without bound): the luminance's ratio (from ``grad_ref`` (..., 2),
+    the luminance ĝ; None: the channels' mean gradient) within ``bounds``, and each channel's within ``bounds`` and
+    within ``channel_factor`` of the bounded luminance ratio, so a clamp changes the albedo's brightness by at most
+    2× and its hue by at most the factor (1.25: the channels' ratios differ by ``(ĝ_c − ĝ) · s``; the tests' warm
+    sun over a blue sky gives |ĝ_c − ĝ| up to 0.67 per radian (blue), so log 1.25 = 0.22 admits slopes up to 0.33
+    along ĝ, about ``max_slope``, before a clamp). NaN (a NaN gradient or slope) falls back to 1. Returns (ratio (..., C),
+    clamped (...) bool: a channel was moved by the bounds or was NaN)."""
     s = np.asarray(slope, np.float64)
-    lin = 1.0 - np.einsum("...ci,...i->...c", np.asarray(grad_tb, np.float64), s)
-    return np.maximum(lin / np.sqrt(1.0 + np.sum(s * s, -1))[..., None], floor)
+    g = np.asarray(grad_tb, np.float64)
+    g_ref = np.mean(g, axis=-2) if grad_ref is None else np.asarray(grad_ref, np.float64)
+    norm = 1.0 / np.sqrt(1.0 + np.sum(s * s, -1))
+    raw = (1.0 - np.einsum("...ci,...i->...c", g, s)) * norm[..., None]
+    lo, hi = bounds
+    ref = np.fmin(np.fmax(np.nan_to_num((1.0 - np.sum(g_ref * s, -1)) * norm, nan=1.0), lo), hi)[..., None]
+    ratio = np.fmin(np.fmax(np.nan_to_num(raw, nan=1.0), np.fmax(lo, ref / channel_factor)),
+                    np.fmin(hi, ref * channel_factor))  # fmt: skip
+    return ratio, np.any(ratio != raw, axis=-1)
 
 
 @dataclass(frozen=True)
@@ -670,7 +698,8 @@ def estimate_normal_detail(
     normals = np.where(domain[..., None], normals, flat)
     shading = np.where(domain, -np.sum(grad_dir * slope, axis=-1), 0.0)
     g_c = np.repeat(grad_dir[..., None, :], 3, -2) if grad_rgb is None else np.asarray(grad_rgb)
-    ratio = np.where(domain[..., None], irradiance_ratio(g_c, slope), 1.0)
+    ratio, clamped = irradiance_ratio(g_c, slope, grad_dir)
+    ratio = np.where(domain[..., None], ratio, 1.0)
     confidence = np.where(curv > 0, curv / (curv + cfg.smoothness), 0.0)
     log.info(
         "normal detail: %d domain texels, %d data rows, median slope %.2f°, high-pass %.1f px",
@@ -687,4 +716,5 @@ def estimate_normal_detail(
         ratio.astype(np.float32),
         int(domain.sum()),
         int(((w_final > 0) | (curv > 0)).sum()),
+        int((clamped & domain).sum()),
     )

@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 
+from nersemble_scan import normal_detail as nd
 from nersemble_scan.envfit import light_grid
 from nersemble_scan.normal_detail import (
     NormalDetailConfig,
@@ -14,6 +15,7 @@ from nersemble_scan.normal_detail import (
     estimate_normal_detail,
     face_uv_jacobians,
     irradiance_gradient,
+    irradiance_ratio,
     tangent_frames,
 )
 
@@ -128,7 +130,7 @@ def test_relief_shading_under_a_coloured_light_leaves_every_channel_of_the_albed
     )
     assert baked[0] > 2.5 * baked[2] > 0.02  # the light's colour shades the channels differently
     assert luminance_only[0] > 0.2 * baked[0] and luminance_only[2] > 0.5 * baked[2]  # what the release left
-    assert np.all(per_channel < 0.1 * baked)
+    assert np.all(per_channel < 0.1 * baked) and est.ratio_clamped_texels == 0  # the bounds leave it exact
     closed_form = irradiance(est.normal_map.astype(np.float64)) / e0
     # the sun's share exactly; the uniform sky's (π L at any tilt: light from below the mesh's horizon tilts in)
     # to second order in the tilt (|s|² / 2 ≈ 1e-3)
@@ -148,6 +150,28 @@ def test_relief_shading_under_a_coloured_light_leaves_every_channel_of_the_albed
         ).grad_rgb,
         grad_rgb[:2, :2],
     )
+
+
+def test_irradiance_ratio_is_bounded_near_the_terminator_and_nan_gives_one():
+    """Near the sun's terminator ĝ grows without bound: a red-only sun there (ĝ_R = 20 per radian, ĝ_G = ĝ_B = 1)
+    and a 0.1 slope give a negative linear red ratio (1 − 2) / √1.01, which a lone floor held at 0.2 while green
+    and blue stay 0.895: albedo ×5 in red and ×1.1 in blue, a hue shift. Bounded, every channel stays within
+    ``RATIO_BOUNDS`` and the channels within ``RATIO_CHANNEL_FACTOR`` of one another's luminance reference, the
+    texel is reported clamped; a small tilt under mild gradients is left exact (the closed form); NaN gives 1."""
+    lo, hi = nd.RATIO_BOUNDS
+    grazing = np.array([[20.0, 0.0], [1.0, 0.0], [1.0, 0.0]])
+    ratio, clamped = irradiance_ratio(grazing, np.array([0.1, 0.0]))
+    assert bool(clamped) and np.all((ratio >= lo) & (ratio <= hi))
+    assert ratio.max() / ratio.min() <= nd.RATIO_CHANNEL_FACTOR**2 + 1e-12
+    mild = np.array([[0.6, 0.1], [0.4, 0.0], [0.2, -0.1]])
+    s = np.array([0.05, -0.02])
+    ratio, clamped = irradiance_ratio(mild, s)
+    assert not bool(clamped)
+    np.testing.assert_allclose(ratio, (1.0 - mild @ s) / math.sqrt(1.0 + s @ s), rtol=1e-12)
+    ratio, clamped = irradiance_ratio(np.array([[np.nan, 0.0], [1.0, 0.0], [1.0, 0.0]]), np.array([0.1, 0.0]))
+    assert ratio[0] == 1.0 and bool(clamped)
+    ratio, _ = irradiance_ratio(grazing, np.array([np.nan, 0.0]))
+    assert np.all(ratio == 1.0)
 
 
 def test_irradiance_gradient_matches_finite_differences():
