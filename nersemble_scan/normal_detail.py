@@ -670,6 +670,8 @@ def estimate_normal_detail(
     if not cfg.specular:
         specular = None
     n = domain.shape[0]
+    if grad_rgb is not None and np.shape(grad_rgb) != (n, n, 3, 2):
+        raise ValueError(f"grad_rgb has shape {np.shape(grad_rgb)}; it must be ({n}, {n}, 3, 2): (T, B) per channel")
     g_len = np.linalg.norm(grad_dir, axis=-1)
     weight = np.where(domain & (g_len >= cfg.min_gradient), np.maximum(data_weight, 0.0), 0.0)
     flat = np.zeros((n, n, 3), np.float32)
@@ -697,7 +699,7 @@ def estimate_normal_detail(
     normals, slope = height_to_normals(h, metric, domain, cfg.max_slope)
     normals = np.where(domain[..., None], normals, flat)
     shading = np.where(domain, -np.sum(grad_dir * slope, axis=-1), 0.0)
-    g_c = np.repeat(grad_dir[..., None, :], 3, -2) if grad_rgb is None else np.asarray(grad_rgb)
+    g_c = np.repeat(grad_dir[..., None, :], 3, -2) if grad_rgb is None else np.asarray(grad_rgb, np.float64)
     ratio, clamped = irradiance_ratio(g_c, slope, grad_dir)
     ratio = np.where(domain[..., None], ratio, 1.0)
     confidence = np.where(curv > 0, curv / (curv + cfg.smoothness), 0.0)

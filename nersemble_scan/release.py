@@ -588,6 +588,31 @@ def _cells_without_sun(efit: EnvFit) -> np.ndarray:
     return np.maximum(cells, 0.0).reshape(-1, 3)
 
 
+def tangent_gradients(t_cells: np.ndarray, cos: np.ndarray, cells_rgb: np.ndarray, dirs: np.ndarray,
+                      t_vec: np.ndarray, b_vec: np.ndarray,
+                      sun: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """ĝ = ∇_n E / E in the tangent frame for c texels (``normal_detail.irradiance_gradient``): of the light's
+    luminance (c, 2) and of each colour channel (c, 3, 2), and whether the sun reaches each texel (c,) bool.
+    ``t_cells`` / ``cos`` (c, J): the cells' transfer and cosines, ``cells_rgb`` (J, 3) radiance, ``dirs`` (J, 3),
+    ``t_vec`` / ``b_vec`` (c, 3) the tangent frame; ``sun``: (transfer (c, 1), cosine (c, 1), direction (1, 3),
+    irradiance rgb (3,)) or None."""
+    cells_rgb = np.asarray(cells_rgb, np.float64)
+    e, g = irradiance_gradient(t_cells, cos, luminance(cells_rgb), dirs)
+    e_c, g_c = irradiance_gradient(t_cells, cos, cells_rgb, dirs)  # (c, 3), (c, 3, 3)
+    sun_seen = np.zeros(len(e), bool)
+    if sun is not None:
+        t_sun, cos_sun, sun_dir, sun_rgb = sun
+        e_s, g_s = irradiance_gradient(t_sun, cos_sun, np.array([float(luminance(sun_rgb))]), sun_dir)
+        e_cs, g_cs = irradiance_gradient(t_sun, cos_sun, np.asarray(sun_rgb, np.float64)[None], sun_dir)
+        e, g, e_c, g_c, sun_seen = e + e_s, g + g_s, e_c + e_cs, g_c + g_cs, e_s > 0
+    g = g / np.maximum(e, 1e-9)[:, None]
+    g_c = g_c / np.maximum(e_c, 1e-9)[:, :, None]
+    grad = np.c_[np.sum(g * t_vec, 1), np.sum(g * b_vec, 1)]
+    grad_rgb = np.stack([np.sum(g_c * t_vec[:, None], 2), np.sum(g_c * b_vec[:, None], 2)], 2)
+    return grad, grad_rgb, sun_seen
+
+
 def normal_inputs(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit: EnvFit, env_cfg: EnvFitConfig,
                   spec: SpecularResult, cfg: BuildConfig, sun_t: np.ndarray | None = None) -> NormalInputs:
     """The normal-detail stage's rows (normal_detail.py): the domain is the covered skin seen by at least two inlier
@@ -607,7 +632,6 @@ def normal_inputs(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit: 
     rot = frame.world_to_scan[:3, :3]
     dirs_world = dirs_scan @ rot
     cells_rgb = _cells_without_sun(efit)
-    cells = luminance(cells_rgb)
     grad = np.zeros((len(idx), 2))
     grad_rgb = np.zeros((len(idx), 3, 2))  # per channel, for the albedo's irradiance ratio
     sun_seen = np.zeros(len(idx), bool)
@@ -624,31 +648,22 @@ def normal_inputs(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit: 
         pts, nrm = s.points_m[sl], s.normals[sl]
         t_cells = transfer(rc, pts, nrm, dirs_world, omega, env_cfg.normal_offset_m)
         cos = nrm @ dirs_world.T
-        e, g = irradiance_gradient(t_cells, cos, cells, dirs_world)
-        e_c, g_c = irradiance_gradient(t_cells, cos, cells_rgb, dirs_world)  # (c, 3), (c, 3, 3)
-        t_sun = None
+        t_sun, sun = None, None
         if efit.sun_direction is not None:
             sun_w = (np.asarray(efit.sun_direction, np.float64) @ rot)[None]
             t_sun = (transfer(rc, pts, nrm, sun_w, np.ones(1), env_cfg.normal_offset_m) if sun_t is None
                      else sun_t[sl][:, None])
-            e_s, g_s = irradiance_gradient(t_sun, nrm @ sun_w.T, np.array([float(luminance(efit.sun_rgb))]), sun_w)
-            e, g = e + e_s, g + g_s
-            e_cs, g_cs = irradiance_gradient(t_sun, nrm @ sun_w.T, np.asarray(efit.sun_rgb, np.float64)[None], sun_w)
-            e_c, g_c = e_c + e_cs, g_c + g_cs
-            sun_seen[start:start + len(sl)] = e_s > 0
-        g = g / np.maximum(e, 1e-9)[:, None]
-        grad[start:start + len(sl)] = np.c_[np.sum(g * t_vec[sl], 1), np.sum(g * b_vec[sl], 1)]
-        g_c = g_c / np.maximum(e_c, 1e-9)[:, :, None]
-        grad_rgb[start:start + len(sl)] = np.stack([np.sum(g_c * t_vec[sl][:, None], 2),
-                                                    np.sum(g_c * b_vec[sl][:, None], 2)], 2)
+            sun = (t_sun, nrm @ sun_w.T, sun_w, np.asarray(efit.sun_rgb, np.float64))
+        part = slice(start, start + len(sl))
+        grad[part], grad_rgb[part], sun_seen[part] = tangent_gradients(t_cells, cos, cells_rgb, dirs_world,
+                                                                       t_vec[sl], b_vec[sl], sun)
         if hl is not None:
-            part = slice(start, start + len(sl))
             vis = np.where(cos > 0, t_cells / np.maximum(cos, 1e-12), 0.0)
             spec_g[:, part], spec_y[:, part], spec_w[:, part] = highlight_rows(
                 hl, sl, pts, nrm, vis, t_vec[sl], b_vec[sl], fused, None if t_sun is None else t_sun[:, 0])
     grad_img = np.zeros((n, n, 2))
     grad_img[s.rows[idx], s.cols[idx]] = grad
-    grad_rgb_img = np.zeros((n, n, 3, 2), np.float32)
+    grad_rgb_img = np.zeros((n, n, 3, 2))  # float64 like grad_dir: the ratio's channels compare with it
     grad_rgb_img[s.rows[idx], s.cols[idx]] = grad_rgb
     metric_img = np.zeros((n, n, 2, 2))
     metric_img[..., 0, 0] = metric_img[..., 1, 1] = 1.0

@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from nersemble_scan import normal_detail as nd
 from nersemble_scan.envfit import light_grid
@@ -172,6 +173,53 @@ def test_irradiance_ratio_is_bounded_near_the_terminator_and_nan_gives_one():
     assert ratio[0] == 1.0 and bool(clamped)
     ratio, _ = irradiance_ratio(grazing, np.array([np.nan, 0.0]))
     assert np.all(ratio == 1.0)
+
+
+def test_release_gradients_per_channel_equal_the_luminance_ones_under_a_grey_light():
+    """The release's per-channel ĝ (``release.tangent_gradients``, what ``normal_inputs`` stores as ``grad_rgb``):
+    under a grey light (every cell and the sun equal in R, G and B) each channel's ∇E_c / E_c is the luminance's
+    ĝ, texel by texel; under a coloured light channel c's equals the luminance ĝ of a grey light of channel c's
+    values (the channel axis in its place, T and B in theirs). Random normals, frames, visibility and light."""
+    from nersemble_scan.release import tangent_gradients
+
+    rng = np.random.default_rng(5)
+    dirs, omega = light_grid(8)
+    c = 7
+    nrm = rng.normal(size=(c, 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    t_vec = np.cross(nrm, rng.normal(size=(c, 3)))
+    t_vec /= np.linalg.norm(t_vec, axis=1, keepdims=True)
+    b_vec = np.cross(nrm, t_vec)
+    cos = nrm @ dirs.T
+    t_cells = (rng.random(cos.shape) > 0.3) * np.maximum(cos, 0.0) * omega[None]
+    sun_dir = np.array([[0.3, 0.5, 0.8]]) / np.linalg.norm([0.3, 0.5, 0.8])
+    cos_sun = nrm @ sun_dir.T
+    t_sun = (rng.random((c, 1)) > 0.3) * np.maximum(cos_sun, 0.0)
+    grey = rng.uniform(0.1, 1.0, len(dirs))
+    for sun in (None, (t_sun, cos_sun, sun_dir, np.full(3, 2.0))):
+        grad, grad_rgb, _ = tangent_gradients(t_cells, cos, np.repeat(grey[:, None], 3, 1), dirs, t_vec, b_vec, sun)
+        assert grad_rgb.shape == (c, 3, 2) and np.abs(grad).max() > 0.1
+        for ch in range(3):
+            np.testing.assert_allclose(grad_rgb[:, ch], grad, rtol=1e-10, atol=1e-12)
+    rgb = rng.uniform(0.1, 1.0, (len(dirs), 3))
+    sun_rgb = np.array([2.0, 1.0, 0.5])
+    _, grad_rgb, seen = tangent_gradients(t_cells, cos, rgb, dirs, t_vec, b_vec, (t_sun, cos_sun, sun_dir, sun_rgb))
+    assert np.array_equal(seen, t_sun[:, 0] > 0)
+    for ch in range(3):
+        one = (t_sun, cos_sun, sun_dir, np.full(3, sun_rgb[ch]))
+        grad, _, _ = tangent_gradients(t_cells, cos, np.repeat(rgb[:, ch : ch + 1], 3, 1), dirs, t_vec, b_vec, one)
+        np.testing.assert_allclose(grad_rgb[:, ch], grad, rtol=1e-10, atol=1e-12)
+
+
+def test_grad_rgb_of_another_shape_is_refused():
+    """A per-channel gradient that is not (N, N, 3, 2) (here one (3, 2) for every texel, which would broadcast)
+    is refused with its shape in the message rather than read as something else."""
+    n_true, metric, t, b = _plane(lambda x, y: AMP_M * np.sin(2 * math.pi * x / WAVE_M))
+    grad = np.broadcast_to([0.5, 0.0], (N, N, 2)).copy()
+    with pytest.raises(ValueError, match=r"grad_rgb has shape \(3, 2\)"):
+        NormalInputs(
+            np.zeros((N, N)), grad, metric, np.ones((N, N), bool), np.ones((N, N)), SIDE_M / N, None, np.ones((3, 2))
+        ).estimate()
 
 
 def test_irradiance_gradient_matches_finite_differences():
