@@ -18,13 +18,31 @@ preset's fingerprint (checked offline).
   incident on the 68 ids). No vertex position, texture coordinate, shape vector or other part of the face list
   is kept here.
 
-Licence: ICT-FaceKit is released under the MIT License, "Copyright (c) 2020 USC Institute for Creative
-Technologies"; permission is granted "to deal in the Software without restriction, including without
-limitation the rights to use, copy, modify, merge, publish, distribute, sublicense, and/or sell copies", on
-the condition that the copyright notice and permission notice are included in all copies or substantial
-portions of the Software (the full text: https://github.com/ICT-VGL/ICT-FaceKit/blob/master/LICENSE). The 68
-ids and 272 quads are facts about the topology (1156 small integers of a file of ~2.5 MB), cited here with that
-notice.
+Licence: ICT-FaceKit is released under the MIT License. The 68 ids and 272 quads are facts about the topology
+(1156 small integers of a file of ~2.5 MB), cited here with its copyright and permission notice, verbatim
+from https://github.com/ICT-VGL/ICT-FaceKit/blob/master/LICENSE (commit da5f95a):
+
+    MIT License
+
+    Copyright (c) 2020 USC Institute for Creative Technologies
+
+    Permission is hereby granted, free of charge, to any person obtaining a copy
+    of this software and associated documentation files (the "Software"), to deal
+    in the Software without restriction, including without limitation the rights
+    to use, copy, modify, merge, publish, distribute, sublicense, and/or sell
+    copies of the Software, and to permit persons to whom the Software is
+    furnished to do so, subject to the following conditions:
+
+    The above copyright notice and this permission notice shall be included in all
+    copies or substantial portions of the Software.
+
+    THE SOFTWARE IS PROVIDED "AS IS", WITHOUT WARRANTY OF ANY KIND, EXPRESS OR
+    IMPLIED, INCLUDING BUT NOT LIMITED TO THE WARRANTIES OF MERCHANTABILITY,
+    FITNESS FOR A PARTICULAR PURPOSE AND NONINFRINGEMENT. IN NO EVENT SHALL THE
+    AUTHORS OR COPYRIGHT HOLDERS BE LIABLE FOR ANY CLAIM, DAMAGES OR OTHER
+    LIABILITY, WHETHER IN AN ACTION OF CONTRACT, TORT OR OTHERWISE, ARISING FROM,
+    OUT OF OR IN CONNECTION WITH THE SOFTWARE OR THE USE OR OTHER DEALINGS IN THE
+    SOFTWARE.
 """
 
 from __future__ import annotations

@@ -337,3 +337,25 @@ def test_ict_scan_folder_is_annotated_from_the_preset(designed_m, tmp_path: Path
     back = load_scan(folder)
     assert back.landmarks68_vertex_ids.tolist() == list(ict.ICT_LANDMARKS68)
     assert np.allclose(back.landmarks68_m, designed_m, atol=1e-6)
+
+
+def test_ict_module_carries_the_mit_notice():
+    """ICT-FaceKit's MIT licence asks that its copyright and permission notice be included with substantial portions:
+    the module that cites its numbers carries the copyright line, the grant, its condition and the disclaimer."""
+    text = " ".join(ict.__doc__.split())
+    for part in (
+        "Copyright (c) 2020 USC Institute for Creative Technologies",
+        "Permission is hereby granted, free of charge, to any person obtaining a copy of this software and associated "
+        'documentation files (the "Software"), to deal in the Software without restriction, including without '
+        "limitation the rights to use, copy, modify, merge, publish, distribute, sublicense, and/or sell copies of "
+        "the Software, and to permit persons to whom the Software is furnished to do so, subject to the following "
+        "conditions:",
+        "The above copyright notice and this permission notice shall be included in all copies or substantial "
+        "portions of the Software.",
+        'THE SOFTWARE IS PROVIDED "AS IS", WITHOUT WARRANTY OF ANY KIND, EXPRESS OR IMPLIED, INCLUDING BUT NOT '
+        "LIMITED TO THE WARRANTIES OF MERCHANTABILITY, FITNESS FOR A PARTICULAR PURPOSE AND NONINFRINGEMENT. IN NO "
+        "EVENT SHALL THE AUTHORS OR COPYRIGHT HOLDERS BE LIABLE FOR ANY CLAIM, DAMAGES OR OTHER LIABILITY, WHETHER "
+        "IN AN ACTION OF CONTRACT, TORT OR OTHERWISE, ARISING FROM, OUT OF OR IN CONNECTION WITH THE SOFTWARE OR "
+        "THE USE OR OTHER DEALINGS IN THE SOFTWARE.",
+    ):
+        assert part in text, part
