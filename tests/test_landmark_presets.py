@@ -339,6 +339,24 @@ def test_ict_scan_folder_is_annotated_from_the_preset(designed_m, tmp_path: Path
     assert np.allclose(back.landmarks68_m, designed_m, atol=1e-6)
 
 
+def test_an_ict_mesh_in_a_paper_layout_folder_gets_the_ict_preset(designed_m, monkeypatch):
+    """ICT-FaceKit comes before the paper's release in ``PRESETS``, and that order is meant: ICT is recognised by a
+    fingerprint of the mesh itself (the 272 quads around its landmarks), the paper's preset only by the folder's
+    layout and a large enough vertex count (no topology check), so a mesh that carries ICT's fingerprint is ICT's
+    in whatever folder it sits, and the paper's ids into it would be arbitrary vertices. The mesh here is made so
+    that both presets' landmarks form a plausible face (the paper's ids placed at the designed points too): with
+    the order reversed the paper's preset takes it, so the order alone decides."""
+    paper = next(p for p in sl.PRESETS if p.name == "opendelight-release")
+    v, f = _ict_like(designed_m, ict.ICT_VERTEX_COUNTS["narrow face area"], seed=13)
+    v[np.asarray(paper.landmarks68, np.int64)] = designed_m
+    v[ICT_IDS] = designed_m
+    hit = sl.preset_landmarks(_scan(v, f), layout="paper")
+    assert hit is not None and hit[0].name == "ict-facekit" and hit[1].tolist() == list(ict.ICT_LANDMARKS68)
+    monkeypatch.setattr(sl, "PRESETS", tuple(reversed(sl.PRESETS)))
+    hit = sl.preset_landmarks(_scan(v, f), layout="paper")
+    assert hit is not None and hit[0].name == "opendelight-release"  # both fit: the order is what decides
+
+
 def test_ict_module_carries_the_mit_notice():
     """ICT-FaceKit's MIT licence asks that its copyright and permission notice be included with substantial portions:
     the module that cites its numbers carries the copyright line, the grant, its condition and the disclaimer."""
