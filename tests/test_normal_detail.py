@@ -6,7 +6,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
+from nersemble_scan import normal_detail as nd
 from nersemble_scan.envfit import light_grid
 from nersemble_scan.normal_detail import (
     NormalDetailConfig,
@@ -14,6 +16,7 @@ from nersemble_scan.normal_detail import (
     estimate_normal_detail,
     face_uv_jacobians,
     irradiance_gradient,
+    irradiance_ratio,
     tangent_frames,
 )
 
@@ -128,7 +131,7 @@ def test_relief_shading_under_a_coloured_light_leaves_every_channel_of_the_albed
     )
     assert baked[0] > 2.5 * baked[2] > 0.02  # the light's colour shades the channels differently
     assert luminance_only[0] > 0.2 * baked[0] and luminance_only[2] > 0.5 * baked[2]  # what the release left
-    assert np.all(per_channel < 0.1 * baked)
+    assert np.all(per_channel < 0.1 * baked) and est.ratio_clamped_texels == 0  # the bounds leave it exact
     closed_form = irradiance(est.normal_map.astype(np.float64)) / e0
     # the sun's share exactly; the uniform sky's (π L at any tilt: light from below the mesh's horizon tilts in)
     # to second order in the tilt (|s|² / 2 ≈ 1e-3)
@@ -148,6 +151,75 @@ def test_relief_shading_under_a_coloured_light_leaves_every_channel_of_the_albed
         ).grad_rgb,
         grad_rgb[:2, :2],
     )
+
+
+def test_irradiance_ratio_is_bounded_near_the_terminator_and_nan_gives_one():
+    """Near the sun's terminator ĝ grows without bound: a red-only sun there (ĝ_R = 20 per radian, ĝ_G = ĝ_B = 1)
+    and a 0.1 slope give a negative linear red ratio (1 − 2) / √1.01, which a lone floor held at 0.2 while green
+    and blue stay 0.895: albedo ×5 in red and ×1.1 in blue, a hue shift. Bounded, every channel stays within
+    ``RATIO_BOUNDS`` and the channels within ``RATIO_CHANNEL_FACTOR`` of one another's luminance reference, the
+    texel is reported clamped; a small tilt under mild gradients is left exact (the closed form); NaN gives 1."""
+    lo, hi = nd.RATIO_BOUNDS
+    grazing = np.array([[20.0, 0.0], [1.0, 0.0], [1.0, 0.0]])
+    ratio, clamped = irradiance_ratio(grazing, np.array([0.1, 0.0]))
+    assert bool(clamped) and np.all((ratio >= lo) & (ratio <= hi))
+    assert ratio.max() / ratio.min() <= nd.RATIO_CHANNEL_FACTOR**2 + 1e-12
+    mild = np.array([[0.6, 0.1], [0.4, 0.0], [0.2, -0.1]])
+    s = np.array([0.05, -0.02])
+    ratio, clamped = irradiance_ratio(mild, s)
+    assert not bool(clamped)
+    np.testing.assert_allclose(ratio, (1.0 - mild @ s) / math.sqrt(1.0 + s @ s), rtol=1e-12)
+    ratio, clamped = irradiance_ratio(np.array([[np.nan, 0.0], [1.0, 0.0], [1.0, 0.0]]), np.array([0.1, 0.0]))
+    assert ratio[0] == 1.0 and bool(clamped)
+    ratio, _ = irradiance_ratio(grazing, np.array([np.nan, 0.0]))
+    assert np.all(ratio == 1.0)
+
+
+def test_release_gradients_per_channel_equal_the_luminance_ones_under_a_grey_light():
+    """The release's per-channel ĝ (``release.tangent_gradients``, what ``normal_inputs`` stores as ``grad_rgb``):
+    under a grey light (every cell and the sun equal in R, G and B) each channel's ∇E_c / E_c is the luminance's
+    ĝ, texel by texel; under a coloured light channel c's equals the luminance ĝ of a grey light of channel c's
+    values (the channel axis in its place, T and B in theirs). Random normals, frames, visibility and light."""
+    from nersemble_scan.release import tangent_gradients
+
+    rng = np.random.default_rng(5)
+    dirs, omega = light_grid(8)
+    c = 7
+    nrm = rng.normal(size=(c, 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    t_vec = np.cross(nrm, rng.normal(size=(c, 3)))
+    t_vec /= np.linalg.norm(t_vec, axis=1, keepdims=True)
+    b_vec = np.cross(nrm, t_vec)
+    cos = nrm @ dirs.T
+    t_cells = (rng.random(cos.shape) > 0.3) * np.maximum(cos, 0.0) * omega[None]
+    sun_dir = np.array([[0.3, 0.5, 0.8]]) / np.linalg.norm([0.3, 0.5, 0.8])
+    cos_sun = nrm @ sun_dir.T
+    t_sun = (rng.random((c, 1)) > 0.3) * np.maximum(cos_sun, 0.0)
+    grey = rng.uniform(0.1, 1.0, len(dirs))
+    for sun in (None, (t_sun, cos_sun, sun_dir, np.full(3, 2.0))):
+        grad, grad_rgb, _ = tangent_gradients(t_cells, cos, np.repeat(grey[:, None], 3, 1), dirs, t_vec, b_vec, sun)
+        assert grad_rgb.shape == (c, 3, 2) and np.abs(grad).max() > 0.1
+        for ch in range(3):
+            np.testing.assert_allclose(grad_rgb[:, ch], grad, rtol=1e-10, atol=1e-12)
+    rgb = rng.uniform(0.1, 1.0, (len(dirs), 3))
+    sun_rgb = np.array([2.0, 1.0, 0.5])
+    _, grad_rgb, seen = tangent_gradients(t_cells, cos, rgb, dirs, t_vec, b_vec, (t_sun, cos_sun, sun_dir, sun_rgb))
+    assert np.array_equal(seen, t_sun[:, 0] > 0)
+    for ch in range(3):
+        one = (t_sun, cos_sun, sun_dir, np.full(3, sun_rgb[ch]))
+        grad, _, _ = tangent_gradients(t_cells, cos, np.repeat(rgb[:, ch : ch + 1], 3, 1), dirs, t_vec, b_vec, one)
+        np.testing.assert_allclose(grad_rgb[:, ch], grad, rtol=1e-10, atol=1e-12)
+
+
+def test_grad_rgb_of_another_shape_is_refused():
+    """A per-channel gradient that is not (N, N, 3, 2) (here one (3, 2) for every texel, which would broadcast)
+    is refused with its shape in the message rather than read as something else."""
+    n_true, metric, t, b = _plane(lambda x, y: AMP_M * np.sin(2 * math.pi * x / WAVE_M))
+    grad = np.broadcast_to([0.5, 0.0], (N, N, 2)).copy()
+    with pytest.raises(ValueError, match=r"grad_rgb has shape \(3, 2\)"):
+        NormalInputs(
+            np.zeros((N, N)), grad, metric, np.ones((N, N), bool), np.ones((N, N)), SIDE_M / N, None, np.ones((3, 2))
+        ).estimate()
 
 
 def test_irradiance_gradient_matches_finite_differences():
