@@ -733,6 +733,14 @@ class FrontField:
     hyy: np.ndarray
     slope_y: np.ndarray | None = None  # ∂z/∂y of the smoothed surface (NaN outside)
     slope_x: np.ndarray | None = None  # ∂z/∂x of the smoothed surface (NaN outside)
+    edge_px: float = 0.0  # the median edge of the triangles over the window, in pixels (a per-vertex error's scale)
+
+    @property
+    def grain_box_px(self) -> int:
+        """The box of :func:`grain_level` for this field: ``GRAIN_BOX_PX``, or ``GRAIN_BOX_EDGES`` mesh edges where
+        that is wider (odd): a per-vertex error varies over the mesh's own edges, and on a coarse mesh a 9-pixel
+        box passes most of it (it moves the search all the same)."""
+        return max(GRAIN_BOX_PX, 2 * int(round(GRAIN_BOX_EDGES * self.edge_px / 2.0)) + 1)
 
     def pixel(self, x_m: float, y_m: float) -> tuple[int, int]:
         """(row, col) of the pixel nearest to (x, y)."""
@@ -762,6 +770,10 @@ def front_field(
     px = np.stack([(v[:, 0] - x0) / step_m, (y1 - v[:, 1]) / step_m], axis=1)
     depth = float(v[:, 2].max()) + 10.0 - v[:, 2]  # far behind: 1/z interpolation is then linear to 1e-6
     fid, bary, _ = rasterize(px[f], h, w, tri_depth=depth[f])
+    tri_px = px[f]
+    over = np.all(tri_px.max(axis=1) >= 0, axis=1) & (tri_px[:, :, 0].min(axis=1) <= w) & (tri_px[:, :, 1].min(axis=1) <= h)
+    edges = np.linalg.norm(tri_px[over] - np.roll(tri_px[over], 1, axis=1), axis=2)
+    edge_px = float(np.median(edges)) if edges.size else 0.0
     ok = fid >= 0
     tri = f[np.maximum(fid, 0)]
     z = np.where(ok, np.einsum("hwk,hwk->hw", bary, v[tri, 2]), np.nan)
@@ -782,7 +794,7 @@ def front_field(
     xs = x0 + (np.arange(w) + 0.5) * step_m
     ys = y1 - (np.arange(h) + 0.5) * step_m
     return FrontField(xs, ys, z, np.where(inside, lap, np.nan), np.where(inside, hyy, np.nan),
-                      np.where(inside, gy, np.nan), np.where(inside, gx, np.nan))
+                      np.where(inside, gy, np.nan), np.where(inside, gx, np.nan), edge_px)
 
 
 # refine_features (geometry-only scans; window, grid and smoothing in inter-ocular distances)
@@ -810,17 +822,21 @@ FEATURE_MAX_MOVE_EYES_BY_GROUP = ((np.arange(17, 27), 0.25), (np.arange(36, 48),
 # noise spike is not), the eye corners' and lids' over EYE_EVIDENCE_PX pixels across.
 NOISE_K = 2.0
 BROW_EVIDENCE_EYES = 0.08
-# The brow's fall at its start must exceed BROW_MIN_SNR times the window's grain (grain_level, a 9-pixel box: 2.25
-# mm): clean relief heads 0-3 reach 45-58, the same heads with 0.2 / 0.3 mm noise along the normals 19 / 15, smooth
-# heads with 0.2 / 0.3 mm noise 24 / 20 (at the designed points; the brows of such scans are left unrefined).
-# Likewise the slit's curvature (the profile's peak) MOUTH_MIN_SNR times its window's grain: clean relief heads
-# 0-3 292-400, seed 0 with 0.2 / 0.3 mm noise 30 / 22 (relief) and 43 / 33 (smooth).
-# And an eye corner's detail slope (the row's peak) EYE_CORNER_MIN_SNR times its window's: clean 72-83, noisy
-# (0.2-0.5 mm, relief and smooth) 10-21. The lids have no such floor (clean 46-55, noisy up to 35: too close).
+# Each feature's peak must also stand clear of the scan's grain in the very field the search reads (after its 0.7 mm
+# smoothing; grain_level, the MAD of what a box of GRAIN_BOX_PX = 2.25 mm, or GRAIN_BOX_EDGES mesh edges where wider,
+# removes): peak > *_MIN_SNR x grain, and peak - GRAIN_DISCOUNT_K x grain above the absolute floor above. Calibrated
+# (issue 19, noise19) on relief / smooth heads on a 0.7 mm mesh with sigma 0.1-0.3 mm of noise along the normals
+# (docs/scan_format.md "Noisy scans"): the ratio falls as 1/sigma; the floors sit where the search without them
+# goes wrong (brows from 0.2 mm: ratio 10.6-15.3 at 0.2, 18.2-24 at 0.1) or where smooth heads' noise peaks stop
+# (eye corners <= 10.1, lids <= 6.3, vermilion, slit), so 0.1 mm scans are refined and 0.3 mm ones right or left.
 GRAIN_BOX_PX = 9
-BROW_MIN_SNR = 35.0
-MOUTH_MIN_SNR = 100.0
-EYE_CORNER_MIN_SNR = 40.0
+GRAIN_BOX_EDGES = 2.0
+BROW_MIN_SNR = 16.0
+MOUTH_MIN_SNR = 60.0
+EYE_CORNER_MIN_SNR = 12.0
+LID_MIN_SNR = 8.0
+LIP_MIN_SNR = 8.0
+GRAIN_DISCOUNT_K = 2.0
 BROW_NOISE_K = 1.5  # the averaged profile's noise is lower than the pixels' (whose MAD the brow's band inflates)
 EYE_EVIDENCE_PX = 2
 BROW_LENGTH_TOLERANCE = 0.25  # _brow_features: a traced brow this fraction longer / shorter than detected is noise
@@ -846,9 +862,10 @@ def refine_features(scan: Scan, points_m: np.ndarray) -> np.ndarray:
     no evidence or one moving more than ``FEATURE_MAX_MOVE_EYES`` keeps its combined position; so does a feature
     the geometry does not hold (a slit curvature below ``SLIT_MIN_CURVATURE``, a detail slope below
     ``MIN_DETAIL_SLOPE`` / ``MIN_CORNER_SLOPE``: a smooth scan keeps its detections, which the reliability rule
-    then judges) or not above the window's own noise (:func:`grain_level`, ``BROW_MIN_SNR``, ``MOUTH_MIN_SNR``;
-    :func:`noise_level`, ``NOISE_K``: a noisy scan's brows and mouth are left unrefined rather than put on false
-    contours, on which every view would agree). The brows and eyes move at most
+    then judges) or not clear of the scan's grain in the field the search reads (:func:`_clear_of_grain`,
+    :func:`grain_level`: ``BROW_MIN_SNR``, ``MOUTH_MIN_SNR``, ``LIP_MIN_SNR``, ``EYE_CORNER_MIN_SNR``,
+    ``LID_MIN_SNR``; :func:`noise_level`, ``NOISE_K``: a feature drowned in noise is left unrefined rather than put
+    on a false contour, on which every view would agree). The brows and eyes move at most
     ``FEATURE_MAX_MOVE_EYES_BY_GROUP``. Needs 30 and 17–67 finite."""
     def search(turned: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarray]:
         return {**_mouth_features(turned, q, eyes), **_brow_features(turned, q, eyes), **_eye_features(turned, q, eyes)}
@@ -900,6 +917,15 @@ def grain_level(values: np.ndarray, box_px: int = GRAIN_BOX_PX) -> float:
     return noise_level(v - cv2.blur(v, (box_px, box_px)))
 
 
+def _clear_of_grain(what: str, peak: float, grain: float, min_snr: float, floor: float = 0.0) -> bool:
+    """Whether a feature's ``peak`` stands ``min_snr`` times above the ``grain`` (:func:`grain_level`) of the field
+    the search reads, and, less ``GRAIN_DISCOUNT_K`` grains (what the grain alone can add to a peak searched for),
+    still above the feature's absolute ``floor``. The ratio is logged (debug): the noise floors' calibration."""
+    snr = float(peak) / float(grain) if grain > 0 else math.inf
+    log.debug("evidence %s: peak %.4g grain %.4g snr %.2f min %.1f", what, peak, grain, snr, min_snr)
+    return snr > min_snr and float(peak) - GRAIN_DISCOUNT_K * float(grain) > floor
+
+
 def _column_extreme(values: np.ndarray, rows: np.ndarray, col: int, sign: float, floor: float = 0.0) -> int | None:
     """The row of ``rows`` where ``sign`` · values[:, col] is largest (and > ``floor``), or None."""
     if rows.size == 0:
@@ -931,7 +957,8 @@ def _mouth_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndar
         profile = np.array([np.nan])
     if not np.any(np.isfinite(profile)) or not np.nanmax(profile) > SLIT_MIN_CURVATURE:
         return {}  # no crease as sharp as a closed mouth's slit: the detection is kept
-    if not np.nanmax(profile) > MOUTH_MIN_SNR * grain_level(np.nan_to_num(field.hyy, nan=0.0)):
+    if not _clear_of_grain("mouth", float(np.nanmax(profile)), grain_level(np.nan_to_num(field.hyy, nan=0.0), field.grain_box_px),
+                           MOUTH_MIN_SNR, SLIT_MIN_CURVATURE):
         return {}  # a noisy scan: its grain would end the slit's trace anywhere (the detection is kept)
     row0 = int(np.nanargmax(profile))
     col0 = field.pixel(mid, 0.0)[1]
@@ -955,6 +982,7 @@ def _mouth_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndar
     if not span_new > 0.5 * span_old:
         return {}
     slope = field.slope_y - broad.slope_y
+    grain_lip = grain_level(np.nan_to_num(slope, nan=0.0), field.grain_box_px)
     for i in range(49, 68):
         if i == 54:
             continue
@@ -976,7 +1004,9 @@ def _mouth_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndar
         else:
             rows = np.arange(srow + margin, min(srow + int(round(LIP_REACH_EYES * eyes / step)), field.ys.size))
             row = _column_extreme(slope, rows, col, 1.0)
-        if row is not None:
+        sign = -1.0 if i in UPPER_LIP else 1.0
+        if row is not None and _clear_of_grain(f"vermilion {i}", sign * float(slope[row, col]), grain_lip,
+                                               LIP_MIN_SNR, MIN_DETAIL_SLOPE):
             new[i] = field.point(row, col)
     return new
 
@@ -1003,7 +1033,7 @@ def _eye_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarra
         sy = np.nan_to_num(field.slope_y - broad.slope_y, nan=0.0)
         floor_x = max(MIN_CORNER_SLOPE, NOISE_K * noise_level(field.slope_x - broad.slope_x))
         floor_y = max(MIN_DETAIL_SLOPE, NOISE_K * noise_level(field.slope_y - broad.slope_y))
-        grain_x = grain_level(sx)
+        grain_x, grain_y = grain_level(sx, field.grain_box_px), grain_level(sy, field.grain_box_px)
         k = 2 * EYE_EVIDENCE_PX + 1  # averaged across the edge's run: a corner's rows, a lid's columns
         sx_avg = cv2.blur(sx.astype(np.float32), (1, k))
         sy_avg = cv2.blur(sy.astype(np.float32), (k, 1))
@@ -1013,7 +1043,8 @@ def _eye_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarra
         for i, sel, sign in ((left, cols < col, -1.0), (right, cols > col, 1.0)):
             v = np.where(sel, sign * sx[row], -np.inf)
             j = int(np.argmax(v))
-            if v[j] > max(MIN_CORNER_SLOPE, EYE_CORNER_MIN_SNR * grain_x) and sign * sx_avg[row, j] > floor_x:
+            if (v[j] > MIN_CORNER_SLOPE and sign * sx_avg[row, j] > floor_x
+                    and _clear_of_grain(f"eye_corner {int(i)}", v[j], grain_x, EYE_CORNER_MIN_SNR, MIN_CORNER_SLOPE)):
                 new[int(i)] = field.point(row, j)
         above = np.flatnonzero(field.ys > c[1])
         below = np.flatnonzero(field.ys < c[1])
@@ -1021,7 +1052,8 @@ def _eye_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarra
             i = int(ids[off])
             ci = field.pixel(q[i, 0], q[i, 1])[1]
             found = _column_extreme(sy, rows, ci, sign, MIN_DETAIL_SLOPE)
-            if found is not None and sign * sy_avg[found, ci] > floor_y:
+            if (found is not None and sign * sy_avg[found, ci] > floor_y
+                    and _clear_of_grain(f"lid {i}", sign * sy[found, ci], grain_y, LID_MIN_SNR, MIN_DETAIL_SLOPE)):
                 new[i] = field.point(found, ci)
     return new
 
@@ -1063,7 +1095,7 @@ def _brow_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarr
     fall_raw = broad.slope_y - field.slope_y
     noise = noise_level(fall_raw)
     fall = np.nan_to_num(fall_raw, nan=0.0)
-    grain = grain_level(fall)
+    grain = grain_level(fall, field.grain_box_px)
     new = {}
     for ids in (np.arange(17, 22), np.arange(22, 27)):
         row, col = field.pixel(q[ids[2], 0], q[ids[2], 1])
@@ -1075,7 +1107,8 @@ def _brow_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarr
         if edge is None:
             continue
         start = _column_extreme(fall, rows[np.abs(rows - edge) <= EYE_EVIDENCE_PX], col, 1.0, MIN_DETAIL_SLOPE)
-        if start is None or not fall[start, col] > BROW_MIN_SNR * grain:  # a noisy scan's brow: not refined
+        if start is None or not _clear_of_grain(f"brow {int(ids[2])}", fall[start, col], grain, BROW_MIN_SNR,
+                                                MIN_DETAIL_SLOPE):  # a noisy scan's brow: not refined
             continue
         line, ends = _trace_ends(fall, start, col, BROW_END_LEVEL * float(fall[start, col]))
         (_, c0), (_, c1) = ends[-1], ends[1]
@@ -1098,6 +1131,12 @@ NOSE_FIELD_SIGMA_EYES = 1.0 / 64.0  # smoothing of the slopes (1 mm): above the 
 ALA_LEVEL = 0.35  # the nose's convex region: Laplacian below this fraction of the tip's (most convex) value
 ALA_ANGLE_DEG = 60.0  # 31 / 35: the region's extreme toward this direction below the horizontal, outward
 LOWER_NOSE_MAX_MOVE_EYES = 0.15  # a refined point further than this from the combined one keeps the latter
+# Noise floors (grain ratios as for refine_features, a fixed 9-pixel box): 33's concavity, and the tip's convexity
+# that seeds the alae 31 / 35 (32 / 34 follow them). At 0.3 mm of noise the tip reaches >= 22 on a 0.7 mm mesh and
+# >= 24 on the default one (refined, right); at 0.8 mm (0.7 mm mesh) <= 17 and 1 mm (default) <= 18, where it moved
+# 31 / 35 up to 10-14 mm off.
+SUBNASALE_MIN_SNR = 10.0
+NOSE_TIP_MIN_SNR = 20.0
 
 
 def refine_lower_nose(scan: Scan, points_m: np.ndarray) -> np.ndarray:
@@ -1153,11 +1192,16 @@ def _lower_nose(scan: Scan, p: np.ndarray, eyes: float) -> dict[int, np.ndarray]
     row_tip, col_tip = field.pixel(tip[0], tip[1])
     rows = np.flatnonzero((field.ys < tip[1]) & (field.ys > lip[1]))
     column = field.hyy[rows, col_tip]
-    if rows.size and np.any(np.isfinite(column)) and np.nanmax(column) > 0:
+    # judged at the fixed 9-pixel box: this field's 1 mm smoothing already spans a coarse mesh's facets
+    grain_hyy = grain_level(np.nan_to_num(field.hyy, nan=0.0))
+    grain_lap = grain_level(np.nan_to_num(field.laplacian, nan=0.0))
+    if (rows.size and np.any(np.isfinite(column)) and np.nanmax(column) > 0
+            and _clear_of_grain("subnasale 33", float(np.nanmax(column)), grain_hyy, SUBNASALE_MIN_SNR)):
         new[33] = field.point(int(rows[int(np.nanargmax(column))]), col_tip)
     r = max(1, int(round(0.04 * eyes / (NOSE_FIELD_STEP_EYES * eyes))))
     patch = field.laplacian[max(row_tip - r, 0) : row_tip + r + 1, max(col_tip - r, 0) : col_tip + r + 1]
-    if np.any(np.isfinite(patch)) and np.nanmin(patch) < 0:
+    if (np.any(np.isfinite(patch)) and np.nanmin(patch) < 0
+            and _clear_of_grain("nose tip", -float(np.nanmin(patch)), grain_lap, NOSE_TIP_MIN_SNR)):
         dr, dc = np.unravel_index(int(np.nanargmin(patch)), patch.shape)
         seed_px = (max(row_tip - r, 0) + int(dr), max(col_tip - r, 0) + int(dc))
         convex = np.nan_to_num(field.laplacian, nan=0.0) < ALA_LEVEL * float(np.nanmin(patch))

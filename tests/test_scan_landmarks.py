@@ -262,6 +262,63 @@ def test_feature_refinement_still_runs_on_a_clean_relief_scan():
     assert err < err_unrefined, (err, err_unrefined)
 
 
+def _fine_face(seed: int, relief: str):
+    """A procedural head on a mesh of 0.7 mm edges on the face (400 rows), its faces cut to the front of the head
+    (what the searches' windows see; the rest only costs time): a range scan's resolution."""
+    head = synth_head(seed, texture_size_px=16, relief=relief, resolution=400)
+    lm, c = head.landmarks68_m, head.vertices_m[head.faces].mean(axis=1)
+    keep = (c[:, 2] > lm[30, 2] - 0.09) & (np.abs(c[:, 0] - lm[30, 0]) < 0.085) & (c[:, 1] > lm[8, 1] - 0.03)
+    return dataclasses.replace(head, faces=head.faces[keep & (c[:, 1] < lm[19, 1] + 0.05)])
+
+
+def test_feature_refinement_runs_on_a_fine_scan_with_range_scan_noise():
+    """Issue 19, the noise floors recalibrated: a fine relief scan (0.7 mm mesh) with 0.1 mm of noise along the
+    normals, the low end of a real range scan's, is still refined (brows, mouth and eye corners move) and the inner
+    mean error falls; the floors before refused its brows and eye corners (their grain ratios 17-24 and 29-43
+    against floors of 35 and 40)."""
+    head = _fine_face(0, "features")
+    scan = _with_normal_noise(head, 0.1, 0)
+    truth = head.landmarks68_m
+    rng = np.random.default_rng([0, 7])
+    bias = rng.standard_normal((68, 2)) * 1.5 / np.sqrt(2) / 1000.0
+    raw = []
+    for _ in range(2):
+        p = truth.copy()
+        p[:, :2] += bias + rng.standard_normal((68, 2)) * 0.5 / 1000.0
+        raw.append(p)
+    refined = np.array([sl.refine_features(scan, p) for p in raw])
+    moved = np.any(refined != np.array(raw), axis=(0, 2))
+    for group in (range(17, 27), range(48, 68), (36, 39, 42, 45)):
+        assert moved[list(group)].any(), list(group)
+    final = sl.refine_geometry(scan, refined.mean(0), features=True)
+    unrefined = sl.refine_geometry(scan, np.array(raw).mean(0), features=False)
+    err = np.linalg.norm(final - truth, axis=1)[17:68] * 1000.0
+    err_unrefined = np.linalg.norm(unrefined - truth, axis=1)[17:68] * 1000.0
+    assert err.mean() < err_unrefined.mean() and err.max() <= 5.0, (err.mean(), err_unrefined.mean(), err.max())
+
+
+def test_lower_nose_is_left_alone_where_the_scans_grain_drowns_it():
+    """refine_lower_nose's noise floor: with 0.3 mm of noise along the normals the lower nose is still refined and
+    its error falls; with 1 mm (the nose tip's convexity below NOSE_TIP_MIN_SNR grains) the alae 31 / 35 and
+    32 / 34 keep the detections (before: moved onto the noise)."""
+    head = synth_head(0, texture_size_px=32)
+    truth = head.landmarks68_m
+    det = truth.copy()
+    det[31, 0] += 0.0045
+    det[35, 0] -= 0.0045
+    det[31:36, 1] += 0.003
+    e_in = np.linalg.norm(det[31:36] - truth[31:36], axis=1) * 1000.0
+    for sigma_mm in (0.3, 1.0):
+        scan = _with_normal_noise(head, sigma_mm, 0)
+        out = sl.refine_lower_nose(scan, det)
+        e = np.linalg.norm(out[31:36] - truth[31:36], axis=1) * 1000.0
+        if sigma_mm < 1.0:
+            assert e.mean() < 0.8 * e_in.mean(), (sigma_mm, np.round(e, 2))
+        else:
+            assert np.array_equal(out[[31, 32, 34, 35]], det[[31, 32, 34, 35]]), np.round(e, 2)
+            assert e.mean() <= e_in.mean() + 0.5, np.round(e, 2)
+
+
 def test_lower_nose_and_bridge_top_are_put_back_on_the_heads_anatomy():
     # the procedural heads' designed landmarks (300-W markup on their anatomy) as the truth; the input is the truth
     # moved as the detector's convention moves it (31 / 35 medially, the lower nose up, 27 onto the nasion); the
