@@ -239,27 +239,33 @@ def test_feature_refinement_on_a_noisy_scan_is_right_or_left_undone(relief):
         assert err[inner].mean() <= max(2.0, err_unrefined[inner].mean()), (relief, sigma_mm, err[inner].mean())
 
 
+def _refined_per_view(scan, truth: np.ndarray, n_views: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The geometry-only path on detector-like views (the designed points plus 1.5 mm shared by the views and 0.5 mm
+    each): per view refine_features, combined, refine_geometry(features=True). (moved (68,) in any view, inner
+    17-67 errors in mm after, and without the feature refinement)."""
+    rng = np.random.default_rng([0, 7])
+    bias = rng.standard_normal((68, 2)) * 1.5 / np.sqrt(2) / 1000.0
+    raw = []
+    for _ in range(n_views):
+        p = truth.copy()
+        p[:, :2] += bias + rng.standard_normal((68, 2)) * 0.5 / 1000.0
+        raw.append(p)
+    refined = np.array([sl.refine_features(scan, p) for p in raw])
+    moved = np.any(refined != np.array(raw), axis=(0, 2))
+    final = sl.refine_geometry(scan, refined.mean(0), features=True)
+    unrefined = sl.refine_geometry(scan, np.array(raw).mean(0), features=False)
+    err = np.linalg.norm(final - truth, axis=1)[17:68] * 1000.0
+    return moved, err, np.linalg.norm(unrefined - truth, axis=1)[17:68] * 1000.0
+
+
 def test_feature_refinement_still_runs_on_a_clean_relief_scan():
     """The other side of the noisy-scan test (which passes when nothing is refined): on the clean relief head the
     same per-view detections are refined (brows, mouth and eye corners move) and the inner mean error falls."""
     head = synth_head(0, texture_size_px=16, relief="features")
-    truth = head.landmarks68_m
-    rng = np.random.default_rng([0, 7])
-    bias = rng.standard_normal((68, 2)) * 1.5 / np.sqrt(2) / 1000.0
-    raw = []
-    for _ in range(3):
-        p = truth.copy()
-        p[:, :2] += bias + rng.standard_normal((68, 2)) * 0.5 / 1000.0
-        raw.append(p)
-    refined = np.array([sl.refine_features(head, p) for p in raw])
-    moved = np.any(refined != np.array(raw), axis=(0, 2))
+    moved, err, err_unrefined = _refined_per_view(head, head.landmarks68_m, 3)
     for group in (range(17, 27), range(48, 68), (36, 39, 42, 45)):
         assert moved[list(group)].any(), list(group)
-    final = sl.refine_geometry(head, refined.mean(0), features=True)
-    unrefined = sl.refine_geometry(head, np.array(raw).mean(0), features=False)
-    err = np.linalg.norm(final - truth, axis=1)[17:68].mean() * 1000.0
-    err_unrefined = np.linalg.norm(unrefined - truth, axis=1)[17:68].mean() * 1000.0
-    assert err < err_unrefined, (err, err_unrefined)
+    assert err.mean() < err_unrefined.mean(), (err.mean(), err_unrefined.mean())
 
 
 def _fine_face(seed: int, relief: str):
@@ -277,23 +283,9 @@ def test_feature_refinement_runs_on_a_fine_scan_with_range_scan_noise():
     mean error falls; the floors before refused its brows and eye corners (their grain ratios 17-24 and 29-43
     against floors of 35 and 40)."""
     head = _fine_face(0, "features")
-    scan = _with_normal_noise(head, 0.1, 0)
-    truth = head.landmarks68_m
-    rng = np.random.default_rng([0, 7])
-    bias = rng.standard_normal((68, 2)) * 1.5 / np.sqrt(2) / 1000.0
-    raw = []
-    for _ in range(2):
-        p = truth.copy()
-        p[:, :2] += bias + rng.standard_normal((68, 2)) * 0.5 / 1000.0
-        raw.append(p)
-    refined = np.array([sl.refine_features(scan, p) for p in raw])
-    moved = np.any(refined != np.array(raw), axis=(0, 2))
+    moved, err, err_unrefined = _refined_per_view(_with_normal_noise(head, 0.1, 0), head.landmarks68_m, 2)
     for group in (range(17, 27), range(48, 68), (36, 39, 42, 45)):
         assert moved[list(group)].any(), list(group)
-    final = sl.refine_geometry(scan, refined.mean(0), features=True)
-    unrefined = sl.refine_geometry(scan, np.array(raw).mean(0), features=False)
-    err = np.linalg.norm(final - truth, axis=1)[17:68] * 1000.0
-    err_unrefined = np.linalg.norm(unrefined - truth, axis=1)[17:68] * 1000.0
     assert err.mean() < err_unrefined.mean() and err.max() <= 5.0, (err.mean(), err_unrefined.mean(), err.max())
 
 
