@@ -180,3 +180,96 @@ def test_relit_in_the_aligned_frame_equals_the_aligned_raw_relight(olat_pairs):
         assert got.shape == expected.shape
         assert np.abs(got - expected).max() <= 1  # one 8-bit level: float rounding at a quantisation edge
         assert (got != expected).mean() < 0.01
+
+
+def test_the_next_stacks_are_decoded_into_the_released_ones_memory(olat_pairs):
+    """A worker moving to the next subject-camera decodes its raw stack and warps its aligned stack into the
+    memory of the last ones once nothing views them (no page faults, no zeroing): the same values bit for bit as
+    into new zeros, whatever the memory held (poisoned with NaN here), bad-frame lights zero; while a view of
+    the old stack is alive, its memory is left alone."""
+    from datagen.align import Alignment
+    from datagen.olat.reader import load_stack, open_capture
+    from datagen.pairs.sources import olat as source
+
+    root = str(olat_pairs / "olat")
+    shared = next((olat_pairs / "out" / "shared" / "olat").iterdir())
+    alignment_json = json.dumps(json.loads((shared / "alignment.json").read_text())["alignment"], sort_keys=True)
+    subject = next(p.name for p in (olat_pairs / "olat" / "Cam00").iterdir() if p.is_dir())
+    capture = open_capture(root, "Cam00", subject)
+    bad = (int(capture.lights.frame_of_light()[2]),)
+    args = (root, "Cam00", subject, None, bad, 1)
+
+    def release():
+        source._aligned_stack.cache_clear()
+        source._stack.cache_clear()
+
+    release()
+    source._memory.clear()
+    first = source._aligned_stack(args, alignment_json, False)[0]  # new memory for both, the raw released
+    want_aligned = first.planes.copy()
+    want_raw = load_stack(capture, bad, progress=False).planes  # new zeros
+    del first
+    release()
+    memory = {kind: source._memory[kind].ctypes.data for kind in ("raw", "aligned")}  # no reference kept here
+    source._memory["raw"][...] = np.nan
+    source._memory["aligned"][...] = np.nan
+    raw = source._stack(*args)[0]
+    assert raw.planes.ctypes.data == memory["raw"]
+    np.testing.assert_array_equal(raw.planes.view(np.uint32), want_raw.view(np.uint32))
+    assert not raw.planes[:, 2].any()  # the bad frame's light: zero, not the NaN left in the memory
+    del raw
+    aligned = source._aligned_stack(args, alignment_json, False)[0]
+    assert aligned.planes.ctypes.data == memory["aligned"]
+    np.testing.assert_array_equal(aligned.planes.view(np.uint32), want_aligned.view(np.uint32))
+    assert not aligned.planes[:, 2].any()
+    assert Alignment.from_json(json.loads(alignment_json)).size_px ** 2 == aligned.planes.shape[2]
+
+    held = aligned.planes[:, 0].copy(), aligned.planes[:, 0]  # a view of the old aligned stack stays alive
+    del aligned
+    release()
+    again = source._aligned_stack(args, alignment_json, False)[0]
+    assert not np.shares_memory(again.planes, held[1])
+    np.testing.assert_array_equal(held[1], held[0])  # left alone
+    np.testing.assert_array_equal(again.planes.view(np.uint32), want_aligned.view(np.uint32))
+    release()
+
+
+def test_importing_the_detector_keeps_no_frame_of_the_caller(monkeypatch):
+    """A detector whose import keeps an exception (MediaPipe's ``audio_record`` keeps sounddevice's ImportError)
+    keeps, through the traceback's frames and their callers, every frame that was on the stack; built the first
+    time on a thread of its own (``_import_detector``), it keeps none of the caller's, so a stack held by a caller
+    (``produce_group``'s first subject-camera) is freed with it. Built directly, the same detector keeps it."""
+    import weakref
+
+    import datagen.landmarks as landmarks
+    from datagen.pairs.sources import olat as source
+
+    kept: list[BaseException] = []
+
+    class Detector:
+        name = "leaky"
+
+        def detect(self, image):
+            return []
+
+    def factory():
+        try:
+            raise ImportError("an optional module is absent")
+        except ImportError as exc:
+            kept.append(exc)  # as a module keeps it at import
+        return Detector()
+
+    class Stack:  # stands for a decoded stack held in the caller's frame
+        pass
+
+    monkeypatch.setitem(landmarks._REGISTRY, "leaky-test", factory)
+
+    def caller(build) -> weakref.ref:
+        stack = Stack()
+        build("leaky-test")
+        return weakref.ref(stack)
+
+    assert caller(source._import_detector)() is None
+    assert kept and kept[-1].__traceback__ is not None  # the factory did keep its exception (and frames)
+    assert caller(landmarks.get_detector)() is not None  # built on the caller's thread, the stack is kept
+    source._import_detector.cache_clear()

@@ -686,12 +686,16 @@ def load_stack(
     downsample: int = 1,
     progress: bool = True,
     dtype: type = np.float32,
+    out: np.ndarray | None = None,
 ) -> OlatStack:
     """Decode one subject-camera stack into a preallocated planar array (one stack in memory at a time).
 
     Bad frames are skipped: their lights are marked invalid and get no weight (their cells go to the
     nearest valid light in :mod:`datagen.olat.weights`). ``dtype`` float16 halves the memory (half precision:
-    relative rounding 2^-11, below an 8-bit AVIF code step and the 10/12-bit ones at mid range).
+    relative rounding 2^-11, below an 8-bit AVIF code step and the 10/12-bit ones at mid range). ``out``: the
+    ``(3, N, H*W)`` array of ``dtype`` to decode into (e.g. the memory of a released stack, whatever it holds:
+    every valid light's planes are overwritten and the bad-frame lights' set to zero); else a new one
+    (:func:`zeroed`).
     """
     from manifests.progress import tqdm
 
@@ -699,7 +703,12 @@ def load_stack(
     h, w = capture.image_size(bad_frames)
     h2, w2 = h // downsample, w // downsample
     n = capture.lights.n_lights
-    planes = zeroed((3, n, h2 * w2), dtype)
+    if out is None:
+        planes = zeroed((3, n, h2 * w2), dtype)
+    elif out.shape != (3, n, h2 * w2) or out.dtype != np.dtype(dtype):
+        raise ValueError(f"out must be {(3, n, h2 * w2)} {np.dtype(dtype)}, got {out.shape} {out.dtype}")
+    else:
+        planes = out
     valid = np.zeros(n, dtype=bool)
     frames = capture.lights.frame_of_light()
     bad = set(int(b) for b in bad_frames)
@@ -719,5 +728,8 @@ def load_stack(
         valid[li] = True
     if not valid.any():
         raise OlatLayoutError(f"{capture.folder}: no usable OLAT frame")
+    if out is not None:
+        for li in np.flatnonzero(~valid):  # a reused array: the bad-frame lights' planes as a new one has them
+            planes[:, li] = 0
     log.info("%s: decoded %d/%d lights at %dx%d", capture.folder, int(valid.sum()), n, w2, h2)
     return OlatStack(planes, valid, h2, w2)

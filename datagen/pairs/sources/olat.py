@@ -30,6 +30,9 @@ from __future__ import annotations
 import functools
 import gc
 import json
+import logging
+import sys
+import threading
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
@@ -41,6 +44,8 @@ from datagen.pairs.plan import WorkItem, resolve_hdri_path
 from hdri.library import load_map
 from manifests import atomic_write, config_hash, link_or_copy
 from manifests.imageio import read_exr, write_exr, write_png
+
+log = logging.getLogger(__name__)
 
 MATTE_FRACTION = 0.05
 RELIGHT_BATCH = 16  # relit images per matrix product; memory 3·K·S·S float32 (50 MB at 512², K = 16)
@@ -66,7 +71,10 @@ def _stack(root: str, camera: str, subject: str, lights: str | None, bad: tuple[
     n = capture.lights.n_lights
     record = capture.record()
     if memory_bytes(n, h * w, RELIGHT_BATCH, "float32") <= max_memory_gb * 2**30 or spill_dir is None:
-        stack = load_stack(capture, list(bad), downsample, progress=False)
+        memory = _released("raw", (3, n, h * w))  # the last raw stack's memory, once released, or None
+        stack = load_stack(capture, list(bad), downsample, progress=False, out=memory)
+        if memory is None:
+            _keep("raw", stack.planes)
         _capture_records[(root, camera, subject)] = record
         return stack, rig, Relighter(stack)
     stack = SpilledStack(capture.iter_olat(list(bad), downsample), n, h * w, spill_dir, height=h, width=w)
@@ -76,6 +84,57 @@ def _stack(root: str, camera: str, subject: str, lights: str | None, bad: tuple[
 
 
 _capture_records: dict[tuple[str, str, str], dict] = {}  # how each capture was read (file offset, curve, ...)
+
+_memory: dict[str, np.ndarray] = {}  # "raw" / "aligned": the flat array under this process's last stack of each kind
+
+
+def _root(array: np.ndarray) -> np.ndarray:
+    """The array whose memory ``array`` views (numpy collapses a view's ``base`` to it)."""
+    while isinstance(array.base, np.ndarray):
+        array = array.base
+    return array
+
+
+def _released(kind: str, shape: tuple[int, ...]) -> np.ndarray | None:
+    """A float32 ``shape`` view into the memory of this process's last stack of ``kind`` once nothing views it any
+    more (the stack was released: its caches cleared, no relighter or image left on it), holding whatever it
+    held; else None, and the caller allocates (``reader.zeroed``) and registers it with :func:`_keep`.
+    Decoding the next subject-camera into the released stack's pages costs no page faults and no zeroing (a
+    4.2 GB raw stack: ~1M faults, several CPU-s of kernel time, and as much again to unmap it), the same
+    values (``load_stack`` overwrites every valid light and zeroes the others). The memory stays held between
+    groups (the raw stack's once it is warped), so a worker's resident memory is its peak, the raw and the
+    aligned stack of one subject-camera, throughout, never more (a spare too small or of another kind is let
+    go before the new one is allocated)."""
+    n = int(np.prod(shape))
+    spare = _memory.get(kind)
+    if spare is None:
+        return None
+    # references: _memory's, this frame's, getrefcount's argument; a live view of the old stack adds its base
+    if spare.size < n or sys.getrefcount(spare) > 3:
+        del _memory[kind], spare  # in use, or too small: let it go (freed with its last view), allocate anew
+        return None
+    log.info("%s stack: into the released one's memory (%.2f GB)", kind, n * 4 / 2**30)
+    return spare.reshape(-1)[:n].reshape(shape)
+
+
+def _keep(kind: str, array: np.ndarray) -> np.ndarray:
+    """Register ``array``'s memory as this process's ``kind`` stack memory (:func:`_released`), when it is one
+    contiguous float32 allocation viewed whole; returns ``array``."""
+    root = _root(array)
+    if root.dtype == np.float32 and root.flags.c_contiguous and root.size == array.size:
+        _memory[kind] = root
+    return array
+
+
+def _fresh(kind: str, shape: tuple[int, ...]) -> np.ndarray:
+    """The released ``kind`` memory as ``shape`` (:func:`_released`, not zeroed), or a new zeroed array kept for
+    the next subject-camera."""
+    from datagen.olat.reader import zeroed
+
+    got = _released(kind, shape)
+    if got is not None:
+        return got
+    return _keep(kind, zeroed((int(np.prod(shape)),), np.float32).reshape(shape))
 
 
 @functools.lru_cache(maxsize=16)
@@ -108,11 +167,13 @@ def _aligned_stack(stack_args: tuple, alignment_json: str, keep_full: bool):
     stack, rig, _ = _stack(*stack_args)
     alignment = Alignment.from_json(json.loads(alignment_json))
     size = alignment.size_px
-    planes = np.zeros((3, stack.n_lights, size * size), np.float32)
+    planes = _fresh("aligned", (3, stack.n_lights, size * size))  # the last aligned stack's memory, or new
+    for light in np.flatnonzero(~stack.valid):  # invalid (bad-frame) lights stay zero, as in the raw stack
+        planes[:, light] = 0
     if isinstance(stack, OlatStack):  # planar in memory: every plane warped as it lies, by one prepared warp
         raw = stack.planes.reshape(3, stack.n_lights, stack.height, stack.width)
         dst = planes.reshape(3, stack.n_lights, size, size)
-        lights = np.flatnonzero(stack.valid)  # invalid (bad-frame) lights stay zero, as in the raw stack
+        lights = np.flatnonzero(stack.valid)
         plane_warp(alignment).warp([raw[c, i] for i in lights for c in range(3)],
                                    [dst[c, i] for i in lights for c in range(3)])  # fmt: skip
     else:  # a spilled stack: its images one at a time
@@ -146,6 +207,32 @@ def foreground_matte(
     return fill_holes(feather(ramp, feather_px)) if feather_px > 0 else ramp
 
 
+@functools.lru_cache(maxsize=8)
+def _import_detector(name: str) -> None:
+    """Build the landmark detector ``name`` once per process on a thread of its own, so that its modules are
+    imported there. A module that keeps an exception from its import keeps the traceback's frames and, through
+    each frame's caller, every frame that was on the stack: MediaPipe's ``audio_record`` keeps sounddevice's
+    ``ImportError``, and imported from inside :func:`produce_group` it kept the first subject-camera's frames, its
+    raw and aligned stacks with them (5.2 GB at 1024² → 512²), for the life of the process. A new thread's
+    stack holds none of ours."""
+    from datagen.landmarks import get_detector
+
+    failure: list[BaseException] = []
+
+    def build() -> None:
+        try:
+            get_detector(name)
+        except BaseException as exc:  # re-raised on the caller's thread (traceback cut: it holds this thread's frames)
+            failure.append(exc.with_traceback(None))
+
+    thread = threading.Thread(target=build, name=f"import-{name}-detector")
+    thread.start()
+    thread.join()
+    if failure:
+        _import_detector.cache_clear()
+        raise failure[0]
+
+
 def subject_camera_alignment(item: WorkItem, context: dict, shared: Path) -> dict:
     """Alignment, landmarks, aligned albedo and mask of a subject-camera (computed once, cached under the
     run's ``shared`` folder and read once per process)."""
@@ -166,10 +253,11 @@ def subject_camera_alignment(item: WorkItem, context: dict, shared: Path) -> dic
     from manifests.imageio import srgb_encode
     from manifests.preview import preview_exposure
 
+    detector_name = context.get("detector", "mediapipe")
+    _import_detector(detector_name)  # before any frame here holds a stack
     stack, rig, _ = _stack_for(item, context, shared)
     albedo_raw = albedo_proxy(stack, rig.directions_world, reference_normal=tuple(context.get("albedo_normal", (0, 0, 1))))
     uniform_lit = srgb_encode(preview_exposure(albedo_raw, 95.0, 0.9))
-    detector_name = context.get("detector", "mediapipe")
     found = detect_and_align(uniform_lit, get_detector(detector_name), item.resolution_px, float(context.get("border_scale", DEFAULT_BORDER_SCALE)))
     if found is None:
         raise ValueError(f"no face found by {detector_name} on the uniform-lit image of {item.subject}/{item.view}")
