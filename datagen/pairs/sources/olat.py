@@ -103,8 +103,8 @@ def _released(kind: str, shape: tuple[int, ...]) -> np.ndarray | None:
     4.2 GB raw stack: ~1M faults, several CPU-s of kernel time, and as much again to unmap it), the same
     values (``load_stack`` overwrites every valid light and zeroes the others). The memory stays held between
     groups (the raw stack's once it is warped), so a worker's resident memory is its peak, the raw and the
-    aligned stack of one subject-camera, throughout, never more (a spare too small or of another kind is let
-    go before the new one is allocated)."""
+    aligned stack of one subject-camera, throughout, never more (a kept array too small for the next stack is
+    let go before the new one is allocated)."""
     n = int(np.prod(shape))
     spare = _memory.get(kind)
     if spare is None:
@@ -340,7 +340,8 @@ _held: list[tuple] = []  # the stack arguments of the group whose stacks this pr
 
 def _hold_only(stack_args: tuple) -> None:
     """A worker never holds two decoded stacks at once: moving to another subject-camera releases the cached
-    stacks of the last one before the new one is decoded (lru_cache alone would hold both while decoding)."""
+    stacks of the last one before the new one is decoded (lru_cache alone would hold both while decoding); the
+    new one is then decoded into their memory (:func:`_released`)."""
     if _held and _held[0] != stack_args:
         _aligned_stack.cache_clear()
         _stack.cache_clear()
