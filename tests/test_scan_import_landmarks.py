@@ -295,6 +295,9 @@ def test_geometry_only_head_imports_without_landmarks_and_says_why(head, detecto
     assert load_scan(out / "Range").landmarks68_vertex_ids is None  # nothing written
 
 
+RELIEF_ROWS = 128  # the relief head's mesh rows for the geometry-only import (docstring below)
+
+
 @pytest.mark.mitsuba
 @pytest.mark.slow
 def test_geometry_only_head_with_feature_relief_gets_landmarks(detector_ready, tmp_path, capsys):
@@ -303,12 +306,19 @@ def test_geometry_only_head_with_feature_relief_gets_landmarks(detector_ready, t
     as v and f lines only (no UVs, no texture: unwrapped by xatlas on import), imports with landmarks68 found on
     its shaded renders (eyes, mouth and brows put on the relief: datagen.scan_landmarks.refine_features), within
     the issue's goals against the designed landmarks and under the reliability rule's spread; the smooth head
-    (today's relief) is refused in the test above."""
+    (today's relief) is refused in the test above.
+
+    On RELIEF_ROWS rows, not the generator's 144 (FEATURE_RESOLUTION, 62k triangles): the xatlas unwrap of the
+    v + f mesh is most of the test's time and grows faster than the triangle count (about 33 vs 54 CPU-s, loaded).
+    Measured at 128 rows (49k triangles): inner mean 1.40 mm, max 3.48 mm (56), spread median 0.42 mm (144 rows:
+    1.40 / 3.90 mm, 0.82 mm; 136 rows: 1.29 / 3.39 mm, 0.60 mm). With refine_features disabled it is refused by
+    the reliability rule (spread 1.9 mm: the test fails). Fewer rows miss the goals: 112 and 120 rows put a mouth
+    corner 43 mm off (inner mean 13-15 mm), 96 rows is refused."""
     from user_scans import write_user_range_obj
 
     from renderers.scan import RELIABLE_INNER_SPREAD_MM
 
-    head = synth_head(0, texture_size_px=16, relief="features")
+    head = synth_head(0, texture_size_px=16, relief="features", resolution=RELIEF_ROWS)
     src = write_user_range_obj(head, tmp_path / "Range.obj")
     out = tmp_path / "o"
     assert datagen_main(["-q", "scan", "import", str(src), "--out", str(out), "--up", "+z", "--front", "-y"]) == 0
