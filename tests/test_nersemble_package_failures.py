@@ -23,7 +23,11 @@ def test_package_exits_1_naming_failed_participants_unless_allowed(tmp_path, cap
     from nersemble_scan.synth import SynthConfig, write_fixture
 
     root = tmp_path / "nersemble"
-    write_fixture(root, SynthConfig(subjects=3, image_height_px=48, texture_size_px=32, mesh_resolution=24, spp=1))
+    # one lighting: the build reads EXP-1-head only (the default second, sunrise, cost half the test's CPU time)
+    tiny = SynthConfig(
+        subjects=3, image_height_px=48, texture_size_px=32, mesh_resolution=24, spp=1, lightings=("uniform",)
+    )
+    write_fixture(root, tiny)
     pids = reader.list_participants(root)
     params = reader.camera_params_path(root, pids[0])
     intact = params.read_text()
