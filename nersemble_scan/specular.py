@@ -68,6 +68,10 @@ class SpecularConfig:
     refine_ridge: float = 1e-2
     refine_scale: str = "texels"  # the refined light's scale: the diffuse fit's irradiance at the refinement's
     # texels (what the diffuse data fix; refine_light), or "front": its frontal irradiance (before issue 20's ks20)
+    refine_spread_texels: int = 2500  # skin texels evenly spread over the face added to them (refine_light)
+    refine_hold: float = 1.0  # weight of holding the diffuse fit's irradiance at each refinement texel (0: off)
+    refine_k: str = "global"  # k_s in the light step: "global" (the texels' median) or "texel" (each closed form)
+    refine_relative: bool = True  # the light step's rows weighted by 1 / Ī² (relative noise), not absolute
     footprint: bool = True  # widen the lobe by each observation's pixel footprint (footprint_spread; the release)
     resolve_diffuse: bool = False  # the release's diffuse albedo = π (Ī − k_s S̄) / E instead of the light fit's
     by_region: bool = True  # the map's regional value per region (skin, the rest), not across them (regularised_map)
@@ -307,13 +311,20 @@ def lobe_kernel(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_ce
 def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_centres: np.ndarray,
                  values: np.ndarray, weights: np.ndarray, efit: EnvFit, to_scan_rot: np.ndarray, height_px: int,
                  roughness: float, cfg: SpecularConfig) -> EnvFit:
-    """The fitted light refined on the view-dependent signal of the texels given (those that see a highlight): the
-    diffuse-only fit is a smooth sky that explains the shading but not the reflections (docs/nersemble_scan.md,
-    "Specular estimation"). The views' deviations ``I_v − Ī = k_s(x) Σ_j ΔK_vj(x) L_j`` are bilinear in (k_s, L):
-    alternate L | k_s (ridge toward the diffuse fit's light, ``refine_ridge`` · tr(AᵀA)/J, clipped at 0) and k_s | L
-    (the closed form), the scale fixed by keeping the diffuse fit's irradiance summed over these texels
-    (``refine_scale="texels"``: what the diffuse data fix, and the albedo's scale, which k_s shares, comes from; or
-    ``"front"``: its frontal irradiance, its white level)."""
+    """The fitted light refined on the view-dependent signal of the texels given (by :func:`fit_specular`: those that
+    see the strongest highlight and ``refine_spread_texels`` spread over the skin): the diffuse-only fit is a smooth
+    sky that explains the shading but not the reflections (docs/nersemble_scan.md, "Specular estimation"). The
+    views' deviations ``I_v − Ī = k_s(x) Σ_j ΔK_vj(x) L_j`` are bilinear in (k_s, L): alternate L | k_s (ridge toward
+    the diffuse fit's light, ``refine_ridge`` · tr(AᵀA)/J, clipped at 0) and k_s | L (the closed form), the scale
+    fixed by keeping the diffuse fit's irradiance summed over these texels (``refine_scale="texels"``: what the
+    diffuse data fix, and the albedo's scale, which k_s shares, comes from; or ``"front"``: its frontal irradiance,
+    its white level). The light step (issue 20's sky20; docs/nersemble_scan.md, "The sky the lobe sees"):
+    ``refine_k="global"`` gives every texel the texels' median k_s, so a texel whose views show less lobe than the
+    light predicts darkens the light rather than its own k_s (``"texel"``: its own closed form, which absorbs it);
+    ``refine_relative`` weights each texel's rows by 1 / Ī² (the views' noise is relative: the side away from the
+    sun, dim, counts by its relative error); ``refine_hold`` > 0 adds rows that hold each texel's irradiance to the
+    diffuse fit's, relative (what the diffuse data fix: the low-frequency sky), weighted ``refine_hold`` times the
+    deviations' trace."""
     sky, sun_dir, sun_rgb = sky_and_sun(efit, height_px)
     dirs_scan, omega = light_grid(height_px)
     rot = np.asarray(to_scan_rot, np.float64)
@@ -322,26 +333,50 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     kern = lobe_kernel(rc, points_m, normals, cam_centres, dirs, omega, sun_w, roughness, cfg)
     l_d = np.vstack([sky, np.zeros((1, 3)) if sun_rgb is None else np.asarray(sun_rgb)[None]])
     front = np.append(np.maximum(dirs_scan[:, 2], 0.0) * omega, 0.0 if sun_dir is None else max(float(sun_dir[2]), 0))
-    if cfg.refine_scale == "texels":  # the irradiance the refinement's texels receive, summed (V cos Δω per cell)
+    t_all = None  # (M, J + 1) V cos Δω per cell and the sun's V cos at the texels, when a rule needs it
+    if cfg.refine_scale == "texels" or cfg.refine_hold > 0:
         ts = (np.zeros(len(points_m)) if sun_w is None else
               transfer(rc, points_m, normals, sun_w[None], np.ones(1), cfg.normal_offset_m)[:, 0])
-        front = np.append(transfer(rc, points_m, normals, dirs, omega, cfg.normal_offset_m).sum(0), ts.sum())
+        t_all = np.c_[transfer(rc, points_m, normals, dirs, omega, cfg.normal_offset_m), ts].astype(np.float64)
+    if cfg.refine_scale == "texels":  # the irradiance the refinement's texels receive, summed
+        front = t_all.sum(0)
     elif cfg.refine_scale != "front":
         raise ValueError(f"refine_scale {cfg.refine_scale!r}: 'front' or 'texels'")
+    if cfg.refine_k not in ("texel", "global"):
+        raise ValueError(f"refine_k {cfg.refine_k!r}: 'texel' or 'global'")
     e0 = front @ l_d
     w = np.asarray(weights, np.float64)
     wt = w / np.maximum(w.sum(0), 1e-12)[None]
     kd = kern - np.einsum("vm,vmj->mj", wt, kern)[None]
     yd = values - np.einsum("vm,vmc->mc", wt, values)[None]
     sw = np.sqrt(wt)
+    if cfg.refine_relative:  # the views' noise is relative: a texel's rows count by their error relative to Ī
+        i_bar = luminance(np.einsum("vm,vmc->mc", wt, values))
+        sw = sw / np.maximum(i_bar, 1e-3 * max(float(np.median(i_bar)), 1e-12))[None, :]
+    hold_q = hold_c = None
+    if cfg.refine_hold > 0:  # each texel's irradiance held to the diffuse fit's, relative (luminance)
+        e_d = t_all @ l_d
+        inv = 1.0 / np.maximum(luminance(e_d), 1e-6 * max(float(luminance(e_d).max()), 1e-30))
+        hold_q = (t_all * inv[:, None] ** 2).T @ t_all
+        hold_c = (t_all * inv[:, None] ** 2).T @ e_d
     k = np.full(len(points_m), 0.05)
     light = l_d
+    nk = kd.shape[2]
     for _ in range(cfg.refine_iterations):
-        a = (kd * (k[None, :, None] * sw[..., None])).reshape(-1, kd.shape[2]).astype(np.float64)
-        ata = a.T @ a
-        lam = cfg.refine_ridge * np.trace(ata) / ata.shape[0]
-        rhs = a.T @ (yd * sw[..., None]).reshape(-1, 3) + lam * l_d
-        light = np.maximum(np.linalg.solve(ata + lam * np.eye(ata.shape[0]), rhs), 0.0)
+        ku = k if cfg.refine_k == "texel" else np.full(len(k), float(np.median(k)))
+        ata, atb = np.zeros((nk, nk)), np.zeros((nk, 3))
+        for s0 in range(0, len(points_m), cfg.chunk_texels):  # the normal equations by chunks of texels
+            sl = slice(s0, s0 + cfg.chunk_texels)
+            a = (kd[:, sl] * (ku[None, sl, None] * sw[:, sl, None])).reshape(-1, nk).astype(np.float64)
+            ata += a.T @ a
+            atb += a.T @ (yd[:, sl] * sw[:, sl, None]).reshape(-1, 3)
+        lam = cfg.refine_ridge * np.trace(ata) / nk
+        rhs = atb + lam * l_d
+        q = ata + lam * np.eye(nk)
+        if hold_q is not None:
+            mu = cfg.refine_hold * np.trace(ata) / max(float(np.trace(hold_q)), 1e-30)
+            q, rhs = q + mu * hold_q, rhs + mu * hold_c
+        light = np.maximum(np.linalg.solve(q, rhs), 0.0)
         light *= (e0 / np.maximum(front @ light, 1e-12))[None]
         k = np.maximum(per_texel(values, weights, np.einsum("vmj,jc->vmc", kern, light))[0], 0.0)
     cells = light[:-1].reshape(efit.light.shape).copy()
@@ -397,6 +432,11 @@ def fit_specular(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     strong.sort()
     if cfg.refine_light:
         few = cand[np.argsort(-prec)[: cfg.refine_texels]]
+        if cfg.refine_spread_texels > 0:  # and texels evenly spread over the skin: the side away from the sun too
+            rest = np.setdiff1d(np.flatnonzero(skin & seen), few)
+            if len(rest):
+                pick = np.linspace(0, len(rest) - 1, min(cfg.refine_spread_texels, len(rest))).astype(np.int64)
+                few = np.union1d(few, rest[pick])
         few.sort()
         efit = refine_light(rc, points_m[few], normals[few], cam_centres, values[:, few], weights[:, few], efit,
                             to_scan_rot, height_px, mid, cfg)

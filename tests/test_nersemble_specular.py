@@ -250,3 +250,79 @@ def test_refined_light_keeps_the_diffuse_fits_irradiance_at_its_texels():
     assert np.allclose(frontal(out["front"]), frontal(given), rtol=1e-5)
     # the refinement moved light toward the bright side, so the two constraints give different scales
     assert not np.allclose(irradiance_sum(out["front"]), irradiance_sum(given), rtol=1e-2)
+
+
+def test_refinement_takes_the_sky_out_where_only_the_shaded_side_reflects():
+    """Issue 20's k_s level: a diffuse fit puts the shaded side's unmodelled light (the head's bounce light) into the
+    sky it faces, so the lobe computed with it is too bright where only that side reflects. Sphere, sun from the
+    side, nine frontal views; the diffuse data are the given light's (it explains them), the views' lobe is the true
+    sky's. The default refinement (texels across the surface, one k_s level in its light step, relative weights,
+    each texel's diffuse irradiance held) brings the shaded side's predicted lobe toward the truth's and its k̂ up;
+    refined on the strongest highlights alone (the sun side; ``refine_spread_texels=0`` and the light step of
+    before) the sky it reflects stays the given one."""
+    from dataclasses import replace
+
+    import trimesh
+
+    from hdri.sphere import direction_to_uv, pixel_solid_angles
+    from nersemble_scan.envfit import EnvFit, light_grid, transfer
+    from nersemble_scan.raycast import Raycaster
+    from nersemble_scan.specular import SpecularConfig, fit_specular, lobe_kernel, sky_and_sun
+
+    s = trimesh.creation.icosphere(subdivisions=4, radius=0.1)
+    v, f = np.asarray(s.vertices, np.float64), np.asarray(s.faces, np.int64)
+    rc = Raycaster(v, f)
+    pts = v[v[:, 2] > 0.02]
+    nrm = pts / np.linalg.norm(pts, axis=1, keepdims=True)
+    cams = np.array([[x, y, 1.0] for x in (-0.8, -0.4, 0.0, 0.4, 0.8) for y in (-0.4, 0.0, 0.4)])
+    h = 8
+    dirs, omega = light_grid(h)
+    sun_d = np.array([0.85, 0.3, 0.35]) / np.linalg.norm([0.85, 0.3, 0.35])
+    sun_rgb = np.array([6.0, 5.4, 4.4])
+    shade = transfer(rc, pts, nrm, sun_d[None], np.ones(1))[:, 0] == 0
+    # the cells the shaded texels' mirror directions hit (twice as often as the sunlit texels')
+    wo = cams[None] - pts[:, None]
+    wo /= np.linalg.norm(wo, axis=2, keepdims=True)
+    mirror = 2 * (wo * nrm[:, None]).sum(2, keepdims=True) * nrm[:, None] - wo
+    hits = [np.bincount(np.argmax(mirror[sel].reshape(-1, 3) @ dirs.T, axis=1), minlength=len(dirs)) / sel.sum()
+            for sel in (shade, ~shade)]
+    patch = (hits[0] > 2 * hits[1]) & (hits[0] > 0)
+    true_sky = np.full((len(omega), 3), 0.25) * np.array([0.8, 0.9, 1.0]) + 0.15 * np.maximum(dirs[:, 1], 0)[:, None]
+    given_sky = true_sky + 0.5 * patch[:, None]
+    cells = given_sky.reshape(h, 2 * h, 3).copy()
+    uu, vv = direction_to_uv(sun_d)
+    j, i = min(int(vv * h), h - 1), min(int(uu * 2 * h), 2 * h - 1)
+    cells[j, i] += sun_rgb / pixel_solid_angles(h, 2 * h)[j]
+    given = EnvFit(light=cells.astype(np.float32), albedo=np.zeros((len(pts), 3)), irradiance=np.zeros((len(pts), 3)),
+                   data_rel=0.0, light_rel=0.0, iterations=1, prior="test", sun_direction=sun_d, sun_rgb=sun_rgb)
+    rng = np.random.default_rng(3)
+    k_true = 0.06
+    kern = lobe_kernel(rc, pts, nrm, cams, dirs, omega, sun_d, 0.35, SpecularConfig())
+    t_sun = transfer(rc, pts, nrm, sun_d[None], np.ones(1))[:, 0]
+    e_given = transfer(rc, pts, nrm, dirs, omega) @ given_sky + t_sun[:, None] * sun_rgb[None]
+    values = 0.5 * e_given / math.pi + k_true * np.einsum("vmj,jc->vmc", kern, np.vstack([true_sky, sun_rgb[None]]))
+    values *= 1 + 0.005 * rng.standard_normal(values.shape)
+    size = 64
+    uv = np.array([direction_to_uv(n) for n in nrm])
+    cols, rows = (np.minimum((uv[:, k] * size).astype(int), size - 1) for k in (0, 1))
+
+    def lobe_dev(light):  # per shaded texel, the std over the views of the predicted lobe (luminance-free mean)
+        sig = np.einsum("vmj,jc->vmc", kern[:, shade], light).mean(2)
+        return np.sqrt(((sig - sig.mean(0)) ** 2).mean(0))
+
+    truth = lobe_dev(np.vstack([true_sky, sun_rgb[None]]))
+    out = {}
+    old = dict(refine_spread_texels=0, refine_hold=0.0, refine_k="texel", refine_relative=False)
+    for name, kw in (("default", {}), ("strongest only", old)):
+        cfg = replace(SpecularConfig(), refine_texels=len(pts) // 20, roughness_grid=(0.3, 0.35, 0.4), **kw)
+        fit = fit_specular(rc, pts, nrm, cams, values, np.ones(values.shape[:2]), given, np.eye(3), h,
+                           np.ones(len(pts), bool), rows, cols, size, cfg)
+        sky, _, sun = sky_and_sun(fit.light, h)
+        out[name] = (float(np.median(lobe_dev(np.vstack([sky, np.asarray(sun)[None]])) / truth)),
+                     float(np.median(fit.k_s[shade]) / k_true))
+    given_ratio = float(np.median(lobe_dev(np.vstack([given_sky, sun_rgb[None]])) / truth))
+    print(f"shaded side's lobe / truth's: given {given_ratio:.2f}, {out}")
+    assert given_ratio > 2.5  # the case: the given sky's lobe is far too bright there
+    assert out["strongest only"][0] > 0.9 * given_ratio  # the sun side's texels do not see it
+    assert out["default"][0] < 0.6 * given_ratio  # the default refinement takes much of it out ...
+    assert out["default"][1] > out["strongest only"][1] + 0.08  # ... and the shaded side's k_s level rises
