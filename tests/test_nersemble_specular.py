@@ -255,7 +255,7 @@ def test_refined_light_keeps_the_diffuse_fits_irradiance_at_its_texels():
 def test_refinement_takes_the_sky_out_where_only_the_shaded_side_reflects():
     """Issue 20's k_s level: a diffuse fit puts the shaded side's unmodelled light (the head's bounce light) into the
     sky it faces, so the lobe computed with it is too bright where only that side reflects. Sphere, sun from the
-    side, nine frontal views; the diffuse data are the given light's (it explains them), the views' lobe is the true
+    side, fifteen frontal views; the diffuse data are the given light's (it explains them), the views' lobe is the true
     sky's. The default refinement (texels across the surface, one k_s level in its light step, relative weights,
     each texel's diffuse irradiance held) brings the shaded side's predicted lobe toward the truth's and its k̂ up;
     refined on the strongest highlights alone (the sun side; ``refine_spread_texels=0`` and the light step of
