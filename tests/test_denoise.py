@@ -278,9 +278,9 @@ def test_pairs_scans_denoise_changes_the_image_only_and_is_the_default(builtin_l
         assert read_table_metadata(tmp_path / name / "manifest.parquet")["config"] == config, name
     capsys.readouterr()
     assert pairs("default", "--spp", "16", "--denoise", "none") == 2
-    assert "differs in --denoise 'oidn-demodulated' -> None" in capsys.readouterr().err
+    assert "differs in --denoise 'oidn-demodulated' -> 'none'" in capsys.readouterr().err
     assert pairs("raw", "--spp", "16") == 2
-    assert "differs in --denoise None -> 'oidn-demodulated'" in capsys.readouterr().err
+    assert "differs in --denoise 'none' -> 'oidn-demodulated'" in capsys.readouterr().err
     assert pairs("default") == 0  # resumes (finished: nothing rendered)
 
 

@@ -77,6 +77,10 @@ LOCATION_KEYS = frozenset({"hdri_library", "scans", "olat_root", "lights"})
 OPTION_NAMES = {"resolution_px": "--resolution", "hdri_library": "--hdri", "sampler": "the HDRI sampler settings",
                 "light_files_sha256": "the light files (--lights)",
                 "targets_spp": "the targets' spp of a denoised render (renderers.passes.aux_spp)"}
+# Options a run records only when not at their default, shown in a refusal by that default (a value the CLI
+# takes) where a run lacks them; the digest keeps them absent. A raw scan run records no "denoise"
+# (datagen.pairs.sources.scan_cli), so "--denoise 'none' -> 'oidn-demodulated'", not "None -> ...".
+ABSENT_OPTION_VALUES = {"denoise": "none"}
 
 
 def rule_options(plan_config: PlanConfig, context: dict[str, Any]) -> dict[str, Any]:
@@ -85,7 +89,7 @@ def rule_options(plan_config: PlanConfig, context: dict[str, Any]) -> dict[str, 
     (16 since it changed from the beauty's spp): ``targets_spp`` when it differs from ``--spp``. A denoised run
     published under another rule is then refused by name, not resumed into a mix of targets; a raw run's
     targets (``min(spp, 16)``) did not change and its digest stays what it was."""
-    denoise = str(context.get("denoise", "none"))
+    denoise = str(context.get("denoise", ABSENT_OPTION_VALUES["denoise"]))
     if denoise == "none":
         return {}
     from renderers.passes import aux_spp
@@ -121,7 +125,8 @@ def plan_differences(old: dict[str, Any], config: dict[str, Any], items: Sequenc
     new_opts = output_options(config["context"])
     for key in sorted(set(old_opts) | set(new_opts)):
         if old_opts.get(key) != new_opts.get(key):
-            diffs.append(f"{option_name(key)} {old_opts.get(key)!r} -> {new_opts.get(key)!r}")
+            was, now = (opts.get(key, ABSENT_OPTION_VALUES.get(key)) for opts in (old_opts, new_opts))
+            diffs.append(f"{option_name(key)} {was!r} -> {now!r}")
     old_inputs, new_inputs = old["config"].get("inputs") or {}, config.get("inputs") or {}
     for key in sorted(set(old_inputs) | set(new_inputs)):
         if old_inputs.get(key) != new_inputs.get(key):
