@@ -243,13 +243,14 @@ def test_denoised_beauty_is_closer_to_the_reference(renderer, method):
 
 @pytest.mark.mitsuba
 def test_pairs_scans_denoise_changes_the_image_only_and_is_the_default(builtin_library, tmp_path, capsys):
-    """`datagen pairs scans` raw at 16 spp (--denoise none; the pair quality of the targets,
-    renderers.passes.aux_spp) against "oidn" at 4 spp and the default command (no --denoise, no --spp:
-    "oidn-demodulated" at 16 spp): the target files are byte-identical, the image is not. The default is recorded
-    in plan.json (the resume digest) and the manifest's config; a raw run records no denoise key (runs made before
-    the default changed keep their digest), and each folder refuses the other's command by name."""
+    """`datagen pairs scans --denoise none` without --spp (the raw default, 64 spp; its targets at
+    min(64, 16) = 16 spp, the pair quality of renderers.passes.aux_spp) against "oidn" at 4 spp and the default
+    command (no --denoise, no --spp: "oidn-demodulated" at 16 spp): the target files are byte-identical, the
+    image is not. The default is recorded in plan.json (the resume digest) and the manifest's config; a raw run
+    records no denoise key (runs made before the default changed keep their digest) and resumes under its own
+    command, and each folder refuses the other's command by name."""
     from datagen.cli import main as datagen_main
-    from datagen.pairs.sources.scan_cli import DENOISED_SPP
+    from datagen.pairs.sources.scan_cli import DENOISED_SPP, RAW_SPP
     from manifests import read_table, read_table_metadata
 
     assert datagen_main(["-q", "scan", "synth", "--out", str(tmp_path / "scans"), "--count", "1", "--seed", "3",
@@ -261,7 +262,7 @@ def test_pairs_scans_denoise_changes_the_image_only_and_is_the_default(builtin_l
                              "--eval-subject-fraction", "0", *extra])  # fmt: skip
 
     runs = {}
-    for name, extra in (("raw", ["--spp", "16", "--denoise", "none"]), ("oidn", ["--spp", "4", "--denoise", "oidn"]),
+    for name, extra in (("raw", ["--denoise", "none"]), ("oidn", ["--spp", "4", "--denoise", "oidn"]),
                         ("default", [])):
         assert pairs(name, *extra) == 0
         (row,) = read_table(tmp_path / name / "manifest.parquet").to_pylist()
@@ -272,16 +273,19 @@ def test_pairs_scans_denoise_changes_the_image_only_and_is_the_default(builtin_l
             assert a.read_bytes() == b.read_bytes(), key
         a, b = (tmp_path / n / runs[n]["image_path"] for n in ("raw", method))
         assert a.read_bytes() != b.read_bytes()
-    for name, spp, denoise in (("default", DENOISED_SPP, "oidn-demodulated"), ("raw", 16, None)):
+    for name, spp, denoise in (("default", DENOISED_SPP, "oidn-demodulated"), ("raw", RAW_SPP, None)):
         config = json.loads((tmp_path / name / "plan.json").read_text())["config"]
         assert config["plan"]["spp"] == spp and config["context"].get("denoise") == denoise, name
         assert read_table_metadata(tmp_path / name / "manifest.parquet")["config"] == config, name
     capsys.readouterr()
-    assert pairs("default", "--spp", "16", "--denoise", "none") == 2
-    assert "differs in --denoise 'oidn-demodulated' -> 'none'" in capsys.readouterr().err
-    assert pairs("raw", "--spp", "16") == 2
-    assert "differs in --denoise 'none' -> 'oidn-demodulated'" in capsys.readouterr().err
-    assert pairs("default") == 0  # resumes (finished: nothing rendered)
+    assert pairs("default", "--denoise", "none") == 2
+    err = capsys.readouterr().err
+    assert f"--spp {DENOISED_SPP} -> {RAW_SPP}" in err and "--denoise 'oidn-demodulated' -> 'none'" in err, err
+    assert pairs("raw") == 2  # an old raw run under the new default command
+    err = capsys.readouterr().err
+    assert f"differs in --spp {RAW_SPP} -> {DENOISED_SPP}; --denoise 'none' -> 'oidn-demodulated'" in err, err
+    for name, extra in (("default", []), ("raw", ["--denoise", "none"])):
+        assert pairs(name, *extra) == 0, name  # resumes (finished: nothing rendered)
 
 
 def _thread_count_image() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
