@@ -74,11 +74,12 @@ LUMINANCE_RGB = (0.212671, 0.715160, 0.072169)
 
 
 def oidn_input_scale(image: np.ndarray) -> float:
-    """OIDN's HDR exposure of ``image`` ((H, W, 3) linear radiance, >= 0), computed in a fixed order: the
+    """OIDN's HDR exposure of ``image`` ((H, W, 3) linear radiance, >= 0; of an (H, W, 4) image its RGB, as
+    OIDN ignores a fourth channel), computed in a fixed order: the
     image cut into ``ceil(H / 16) x ceil(W / 16)`` bins (bin ``i`` spans rows ``i H // n`` to ``(i + 1) H // n``),
     each bin's mean luminance ``L``, and ``0.18 / 2^mean(log2 L)`` over the bins with ``L > 1e-8`` (1 when
     none). The value OIDN computes itself, up to its float32 rounding, but the same bits at any thread count."""
-    img = np.asarray(image, np.float64)
+    img = np.asarray(image, np.float64)[..., :3]
     h, w = img.shape[:2]
     lum = np.clip(np.nan_to_num(img, nan=0.0), 0.0, float(np.finfo(np.float32).max)) @ np.asarray(LUMINANCE_RGB)
     rows = np.arange(-(-h // AUTOEXPOSURE_BIN_PX) + 1) * h // -(-h // AUTOEXPOSURE_BIN_PX)

@@ -317,6 +317,21 @@ def test_oidn_input_scale_is_oidns_exposure_formula():
     assert oidn_input_scale(np.zeros((20, 20, 3), np.float32)) == 1.0
 
 
+def test_oidn_input_scale_splits_bins_as_oidn_and_takes_rgba():
+    """A height that is no multiple of 16: 17 rows make ceil(17 / 16) = 2 bins, which OIDN bounds at i H / n
+    (rows 0-7 and 8-16), not every 16 rows (0-15 and 16). Rows 0-7 of luminance 1 and 8-16 of 4: OIDN's bins are
+    1 and 4, 0.18 / sqrt(1 x 4) = 0.09; cut every 16 rows they would be 2.5 and 4, 0.18 / sqrt(10) = 0.0569. A
+    fourth channel (alpha) is not light and does not count."""
+    from renderers.denoise import oidn_input_scale
+
+    image = np.ones((17, 16, 3), np.float32)
+    image[8:] = 4.0
+    assert oidn_input_scale(image) == pytest.approx(0.18 / 2.0, rel=1e-9)
+    assert oidn_input_scale(image) != pytest.approx(0.18 / np.sqrt(10.0), rel=1e-3)
+    rgba = np.concatenate([image, np.linspace(0.0, 50.0, 17 * 16).reshape(17, 16, 1)], axis=-1).astype(np.float32)
+    assert oidn_input_scale(rgba) == oidn_input_scale(image)
+
+
 @pytest.mark.mitsuba
 def test_oidn_gives_the_same_bits_at_any_thread_count():
     """OIDN computes its HDR exposure as a parallel float reduction whose order follows the thread count: left to
