@@ -60,12 +60,16 @@ CLEAN_AUX = True
 
 
 # OIDN's HDR mode scales its input by an exposure taken from the image itself (``inputScale`` unset: its
-# "autoexposure", 0.18 over the geometric mean of the mean luminance of ~16 x 16-px bins). OIDN sums those
-# float32 log-luminances in a parallel reduction whose order follows the thread count, so the same image
-# denoised at 1 and 2 threads differed in the last bits of the scale and then in every pixel (measured, OIDN 2.5
-# of mitsuba-oidn 0.1.2 on Dr.Jit's pool: 256 x 128 px and larger differed between 1, 2 and 3 threads; 64 px did
-# not; the same thread count gave the same bits run after run). :func:`oidn_input_scale` computes that exposure
-# in NumPy (float64, fixed order) and passes it, after which the output is the same at every thread count
+# "autoexposure", 0.18 over the geometric mean of the mean luminance of ~16 x 16-px bins), a parallel sum of
+# float32 log-luminances. Upstream OIDN sums them with oneTBB's ``parallel_deterministic_reduce`` (since v2.0.0,
+# commit f669610: the same bits at any thread count). The copy bundled in mitsuba-oidn runs on Dr.Jit's
+# nanothread pool instead of oneTBB (its README), and its stand-in for that reduce cuts the bins into
+# min(bins, 16 x threads) blocks (devices/cpu/tasking.h of mitsuba-renderer/oidn, read at 267312d): the grouping
+# of the float32 sums follows the thread count, so the same image denoised at 1 and 2 threads differed in the
+# last bits of the scale and then in every pixel (measured, OIDN 2.5 of mitsuba-oidn 0.1.2: 256 x 128 px and
+# larger differed between 1, 2 and 3 threads; 64 px, 16 bins, a bin a block at any thread count, did not; the
+# same thread count gave the same bits run after run). :func:`oidn_input_scale` computes that exposure in NumPy
+# (float64, fixed order) and passes it, after which the output is the same at every thread count
 # (tests/test_denoise.py). Constants of OIDN's autoexposure (core/autoexposure.h, core/color.isph):
 AUTOEXPOSURE_BIN_PX = 16
 AUTOEXPOSURE_KEY = 0.18

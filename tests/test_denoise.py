@@ -334,8 +334,9 @@ def test_oidn_input_scale_splits_bins_as_oidn_and_takes_rgba():
 
 @pytest.mark.mitsuba
 def test_oidn_gives_the_same_bits_at_any_thread_count():
-    """OIDN computes its HDR exposure as a parallel float reduction whose order follows the thread count: left to
-    it, this image denoised at 1, 2 and 3 threads gave three results. With the exposure given
+    """mitsuba-oidn's OIDN (on Dr.Jit's pool, not oneTBB) computes its HDR exposure as a parallel float reduction
+    whose order follows the thread count: left to it, this image denoised at 1, 2 and 3 threads gave three
+    results. With the exposure given
     (renderers.denoise.oidn_input_scale) the result is the same bits at 1, 2 and 3 threads and again at 1, and is
     OIDN's own result to float rounding (the same exposure: a factor of 2 in it moved pixels of this image at
     37x its radiance by 9-18 %)."""
