@@ -385,3 +385,24 @@ def test_denoised_render_is_the_same_at_1_and_2_threads():
     for name in ("image", *TARGETS):
         assert getattr(one, name).tobytes() == getattr(two, name).tobytes(), name
 
+
+
+def test_dry_run_estimate_ranks_denoised_and_raw_pairs_as_measured():
+    """`pairs scans --dry-run`'s seconds a pair against the CPU-s of render_passes measured at 512²
+    (docs/rendering.md, "Denoising" (d) and "Cycles at 512²"): Mitsuba's default, denoised at 16 spp (5.04
+    CPU-s), is 1.75x cheaper than the raw default at 64 spp (8.84); Cycles denoised at 16 spp (15.7 CPU-s) is
+    8.2x cheaper than raw at 256 spp (128.2). The estimate ranks them so and within 15 % of those ratios; at 256²
+    (other measurements: Mitsuba raw 256 spp 8.26 vs denoised 16 spp 1.49, Cycles 29.89 vs 5.44) it ranks
+    them too. The fixed part of a denoised pair shrinks with the pixels: 4x at half the size."""
+    from datagen.pairs.sources.scan_cli import seconds_per_pair
+
+    def ratio(res, renderer, raw_spp):
+        return seconds_per_pair(res, raw_spp, renderer, "none") / seconds_per_pair(res, 16, renderer, "oidn-demodulated")
+
+    assert ratio(512, "mitsuba", 64) == pytest.approx(8.84 / 5.04, rel=0.15)
+    assert ratio(512, "blender", 256) == pytest.approx(128.2 / 15.7, rel=0.15)
+    assert ratio(256, "mitsuba", 256) > 1.0 and ratio(256, "blender", 256) > 1.0
+    for renderer in ("mitsuba", "blender"):
+        fixed = [seconds_per_pair(r, 16, renderer, "oidn") - seconds_per_pair(r, 16, renderer, "none")
+                 for r in (256, 512)]
+        assert fixed[0] > 0.0 and fixed[1] == pytest.approx(4 * fixed[0], rel=1e-12)

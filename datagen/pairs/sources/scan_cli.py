@@ -21,6 +21,27 @@ DENOISED_SPP = 16
 RAW_SPP = 64
 
 
+# --dry-run's estimate, seconds a pair on one worker: a raw 512² pair at 64 spp takes SECONDS_512_64SPP (linear
+# in spp and pixels), a denoised one DENOISE_FIXED_512 more (its 16-spp targets, the shading model, OIDN; in
+# proportion to the pixels). The fixed part is the measured CPU-s of render_passes at 512² (docs/rendering.md,
+# "Denoising" (d) and "Cycles at 512²") put on the estimate's scale: Mitsuba raw 64 spp 8.84, denoised 16 spp
+# 5.04 CPU-s: 5.04 x 2.0 / 8.84 - 2.0 x 16 / 64 = 0.64; Cycles raw 256 spp 128.2, denoised 16 spp 15.7 CPU-s:
+# 15.7 x 40 / 128.2 - 10 x 16 / 64 = 2.40. (It was 2.0 for both, which put Mitsuba's denoised 16 spp at 2.5 s a
+# pair against raw 64 spp's 2.0, dearer, where it measured 1.75x cheaper.)
+SECONDS_512_64SPP = {"mitsuba": 2.0, "blender": 10.0}
+DENOISE_FIXED_512 = {"mitsuba": 0.65, "blender": 2.4}
+
+
+def seconds_per_pair(resolution: int, spp: int, renderer: str, denoise: str) -> float:
+    """--dry-run's estimate of the seconds a pair takes one worker (:data:`SECONDS_512_64SPP`,
+    :data:`DENOISE_FIXED_512`)."""
+    pixels = (resolution / 512) ** 2
+    seconds = pixels * spp / 64 * SECONDS_512_64SPP.get(renderer, SECONDS_512_64SPP["blender"])
+    if denoise != "none":
+        seconds += pixels * DENOISE_FIXED_512.get(renderer, DENOISE_FIXED_512["blender"])
+    return seconds
+
+
 def default_spp(denoise: str) -> int:
     """--spp when the command does not give it: :data:`RAW_SPP` raw, :data:`DENOISED_SPP` denoised."""
     return RAW_SPP if denoise == "none" else DENOISED_SPP
@@ -124,7 +145,5 @@ def _cmd_scans(args: argparse.Namespace) -> int:
     if args.denoise != "none":  # absent = none: runs without it keep their digest (resume) unchanged
         context["denoise"] = args.denoise
     licences = library_licences(args.hdri) + sorted({f"scan {k}: {m['licence']}" for k, m in metas.items()})
-    per_item = (args.resolution / 512) ** 2 * args.spp / 64 * (2.0 if args.renderer == "mitsuba" else 10.0)
-    if args.denoise != "none":  # + the 16-spp targets, the shading model and OIDN (about 2 CPU-s at 512 px)
-        per_item += (args.resolution / 512) ** 2 * 2.0
+    per_item = seconds_per_pair(args.resolution, args.spp, args.renderer, args.denoise)
     return execute(args, subjects, cfg, context, licences=licences, seconds_per_item=per_item)
