@@ -243,13 +243,14 @@ def test_denoised_beauty_is_closer_to_the_reference(renderer, method):
 
 @pytest.mark.mitsuba
 def test_pairs_scans_denoise_changes_the_image_only_and_is_the_default(builtin_library, tmp_path, capsys):
-    """`datagen pairs scans` raw at 16 spp (--denoise none; the pair quality of the targets,
-    renderers.passes.aux_spp) against "oidn" at 4 spp and the default command (no --denoise, no --spp:
-    "oidn-demodulated" at 16 spp): the target files are byte-identical, the image is not. The default is recorded
-    in plan.json (the resume digest) and the manifest's config; a raw run records no denoise key (runs made before
-    the default changed keep their digest), and each folder refuses the other's command by name."""
+    """`datagen pairs scans --denoise none` without --spp (the raw default, 64 spp; its targets at
+    min(64, 16) = 16 spp, the pair quality of renderers.passes.aux_spp) against "oidn" at 4 spp and the default
+    command (no --denoise, no --spp: "oidn-demodulated" at 16 spp): the target files are byte-identical, the
+    image is not. The default is recorded in plan.json (the resume digest) and the manifest's config; a raw run
+    records no denoise key (runs made before the default changed keep their digest) and resumes under its own
+    command, and each folder refuses the other's command by name."""
     from datagen.cli import main as datagen_main
-    from datagen.pairs.sources.scan_cli import DENOISED_SPP
+    from datagen.pairs.sources.scan_cli import DENOISED_SPP, RAW_SPP
     from manifests import read_table, read_table_metadata
 
     assert datagen_main(["-q", "scan", "synth", "--out", str(tmp_path / "scans"), "--count", "1", "--seed", "3",
@@ -261,7 +262,7 @@ def test_pairs_scans_denoise_changes_the_image_only_and_is_the_default(builtin_l
                              "--eval-subject-fraction", "0", *extra])  # fmt: skip
 
     runs = {}
-    for name, extra in (("raw", ["--spp", "16", "--denoise", "none"]), ("oidn", ["--spp", "4", "--denoise", "oidn"]),
+    for name, extra in (("raw", ["--denoise", "none"]), ("oidn", ["--spp", "4", "--denoise", "oidn"]),
                         ("default", [])):
         assert pairs(name, *extra) == 0
         (row,) = read_table(tmp_path / name / "manifest.parquet").to_pylist()
@@ -272,16 +273,19 @@ def test_pairs_scans_denoise_changes_the_image_only_and_is_the_default(builtin_l
             assert a.read_bytes() == b.read_bytes(), key
         a, b = (tmp_path / n / runs[n]["image_path"] for n in ("raw", method))
         assert a.read_bytes() != b.read_bytes()
-    for name, spp, denoise in (("default", DENOISED_SPP, "oidn-demodulated"), ("raw", 16, None)):
+    for name, spp, denoise in (("default", DENOISED_SPP, "oidn-demodulated"), ("raw", RAW_SPP, None)):
         config = json.loads((tmp_path / name / "plan.json").read_text())["config"]
         assert config["plan"]["spp"] == spp and config["context"].get("denoise") == denoise, name
         assert read_table_metadata(tmp_path / name / "manifest.parquet")["config"] == config, name
     capsys.readouterr()
-    assert pairs("default", "--spp", "16", "--denoise", "none") == 2
-    assert "differs in --denoise 'oidn-demodulated' -> None" in capsys.readouterr().err
-    assert pairs("raw", "--spp", "16") == 2
-    assert "differs in --denoise None -> 'oidn-demodulated'" in capsys.readouterr().err
-    assert pairs("default") == 0  # resumes (finished: nothing rendered)
+    assert pairs("default", "--denoise", "none") == 2
+    err = capsys.readouterr().err
+    assert f"--spp {DENOISED_SPP} -> {RAW_SPP}" in err and "--denoise 'oidn-demodulated' -> 'none'" in err, err
+    assert pairs("raw") == 2  # an old raw run under the new default command
+    err = capsys.readouterr().err
+    assert f"differs in --spp {RAW_SPP} -> {DENOISED_SPP}; --denoise 'none' -> 'oidn-demodulated'" in err, err
+    for name, extra in (("default", []), ("raw", ["--denoise", "none"])):
+        assert pairs(name, *extra) == 0, name  # resumes (finished: nothing rendered)
 
 
 def _thread_count_image() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -313,10 +317,26 @@ def test_oidn_input_scale_is_oidns_exposure_formula():
     assert oidn_input_scale(np.zeros((20, 20, 3), np.float32)) == 1.0
 
 
+def test_oidn_input_scale_splits_bins_as_oidn_and_takes_rgba():
+    """A height that is no multiple of 16: 17 rows make ceil(17 / 16) = 2 bins, which OIDN bounds at i H / n
+    (rows 0-7 and 8-16), not every 16 rows (0-15 and 16). Rows 0-7 of luminance 1 and 8-16 of 4: OIDN's bins are
+    1 and 4, 0.18 / sqrt(1 x 4) = 0.09; cut every 16 rows they would be 2.5 and 4, 0.18 / sqrt(10) = 0.0569. A
+    fourth channel (alpha) is not light and does not count."""
+    from renderers.denoise import oidn_input_scale
+
+    image = np.ones((17, 16, 3), np.float32)
+    image[8:] = 4.0
+    assert oidn_input_scale(image) == pytest.approx(0.18 / 2.0, rel=1e-9)
+    assert oidn_input_scale(image) != pytest.approx(0.18 / np.sqrt(10.0), rel=1e-3)
+    rgba = np.concatenate([image, np.linspace(0.0, 50.0, 17 * 16).reshape(17, 16, 1)], axis=-1).astype(np.float32)
+    assert oidn_input_scale(rgba) == oidn_input_scale(image)
+
+
 @pytest.mark.mitsuba
 def test_oidn_gives_the_same_bits_at_any_thread_count():
-    """OIDN computes its HDR exposure as a parallel float reduction whose order follows the thread count: left to
-    it, this image denoised at 1, 2 and 3 threads gave three results. With the exposure given
+    """mitsuba-oidn's OIDN (on Dr.Jit's pool, not oneTBB) computes its HDR exposure as a parallel float reduction
+    whose order follows the thread count: left to it, this image denoised at 1, 2 and 3 threads gave three
+    results. With the exposure given
     (renderers.denoise.oidn_input_scale) the result is the same bits at 1, 2 and 3 threads and again at 1, and is
     OIDN's own result to float rounding (the same exposure: a factor of 2 in it moved pixels of this image at
     37x its radiance by 9-18 %)."""
@@ -365,3 +385,24 @@ def test_denoised_render_is_the_same_at_1_and_2_threads():
     for name in ("image", *TARGETS):
         assert getattr(one, name).tobytes() == getattr(two, name).tobytes(), name
 
+
+
+def test_dry_run_estimate_ranks_denoised_and_raw_pairs_as_measured():
+    """`pairs scans --dry-run`'s seconds a pair against the CPU-s of render_passes measured at 512²
+    (docs/rendering.md, "Denoising" (d) and "Cycles at 512²"): Mitsuba's default, denoised at 16 spp (5.04
+    CPU-s), is 1.75x cheaper than the raw default at 64 spp (8.84); Cycles denoised at 16 spp (15.7 CPU-s) is
+    8.2x cheaper than raw at 256 spp (128.2). The estimate ranks them so and within 15 % of those ratios; at 256²
+    (other measurements: Mitsuba raw 256 spp 8.26 vs denoised 16 spp 1.49, Cycles 29.89 vs 5.44) it ranks
+    them too. The fixed part of a denoised pair shrinks with the pixels: 4x at half the size."""
+    from datagen.pairs.sources.scan_cli import seconds_per_pair
+
+    def ratio(res, renderer, raw_spp):
+        return seconds_per_pair(res, raw_spp, renderer, "none") / seconds_per_pair(res, 16, renderer, "oidn-demodulated")
+
+    assert ratio(512, "mitsuba", 64) == pytest.approx(8.84 / 5.04, rel=0.15)
+    assert ratio(512, "blender", 256) == pytest.approx(128.2 / 15.7, rel=0.15)
+    assert ratio(256, "mitsuba", 256) > 1.0 and ratio(256, "blender", 256) > 1.0
+    for renderer in ("mitsuba", "blender"):
+        fixed = [seconds_per_pair(r, 16, renderer, "oidn") - seconds_per_pair(r, 16, renderer, "none")
+                 for r in (256, 512)]
+        assert fixed[0] > 0.0 and fixed[1] == pytest.approx(4 * fixed[0], rel=1e-12)
