@@ -809,6 +809,18 @@ BROW_END_LEVEL = 0.4  # _brow_features: a brow ends where its upper contour's fa
 # The procedural heads' smooth relief (no such features) reaches 264-362 /m, 0.07-0.135, 0.07-0.114 and 0.10-0.15;
 # their feature relief 446-595 /m, 0.19-0.26, 0.20-0.30 and 0.38-0.46 (seeds 0-5, at the designed points).
 SLIT_MIN_CURVATURE = 400.0
+# The slit's depth (issue 19, mouth19; slit_depth_m): the curvature above is per pixel of a field smoothed by 0.7 mm,
+# so it grows as the mesh gets finer (a smooth head's lip junction, seeds 0-4: 253-368 /m on the 1.9 mm default mesh,
+# 350-390 on a 2 mm one, 426-577 on 1.5 mm, 602-790 on 1.1 mm, 766-987 on 0.7 mm) and the floor passes smooth lips from
+# 1.5 mm edges down. The groove's two-sided depth (bottom within 1.5 mm of the curvature peak, walls within 5 mm) is
+# the geometry itself: smooth heads 1.07-2.25 mm on 0.7-1.5 mm meshes (seeds 0-5), the relief heads' 3 mm slit
+# 3.3-5.1 mm there. A mesh coarser than SLIT_DEPTH_MAX_EDGE_M does not resolve it (relief seed 2 on its 2 mm default
+# mesh: 1.98 mm, as deep as a smooth lip junction; smooth heads there <= 1.15): the curvature floor alone judges
+# such a mesh, as it was calibrated on them. See docs/scan_format.md "Noisy scans".
+SLIT_MIN_DEPTH_M = 0.0027
+SLIT_BOTTOM_EYES = 1.5 / 64.0
+SLIT_WALL_EYES = 5.0 / 64.0
+SLIT_DEPTH_MAX_EDGE_M = 0.0018
 MIN_DETAIL_SLOPE = 0.16
 MIN_CORNER_SLOPE = 0.25
 SLIT_END_LEVEL = 0.2  # the mouth slit ends (48 / 54) where its ∂²z/∂y² falls below this fraction of the centre's
@@ -937,6 +949,29 @@ def _column_extreme(values: np.ndarray, rows: np.ndarray, col: int, sign: float,
     return int(rows[int(np.nanargmax(v))])
 
 
+def slit_depth_m(field: FrontField, cols: np.ndarray, row: int, eyes: float) -> float:
+    """Depth (m) of a horizontal groove near ``row``, both walls counted: on the surface's height profile (averaged
+    over ``cols``), the bottom is the lowest point within ``SLIT_BOTTOM_EYES`` of ``row``, each wall the highest
+    point within ``SLIT_WALL_EYES`` above / below the bottom, and the depth the lower wall's height over the
+    bottom (a one-sided step, a slope or a bump gives <= 0). Measured on the heights at a fixed physical scale, so
+    the same geometry gives the same depth on any mesh that resolves it. A hole in the profile near ``row`` (an
+    open mouth) counts as infinitely deep."""
+    cells = field.height_m[:, cols]
+    count = np.sum(np.isfinite(cells), axis=1)
+    z = np.where(count > 0, np.nansum(cells, axis=1) / np.maximum(count, 1), np.nan)
+    step = float(abs(field.ys[0] - field.ys[1])) if field.ys.size > 1 else 1.0
+    near = max(1, int(round(SLIT_BOTTOM_EYES * eyes / step)))
+    wall = max(1, int(round(SLIT_WALL_EYES * eyes / step)))
+    seg = z[max(row - near, 0) : row + near + 1]
+    if seg.size == 0 or not np.all(np.isfinite(seg)):
+        return math.inf if seg.size else 0.0
+    bottom = max(row - near, 0) + int(np.argmin(seg))
+    above, below = z[max(bottom - wall, 0) : bottom], z[bottom + 1 : bottom + wall + 1]
+    if not (np.any(np.isfinite(above)) and np.any(np.isfinite(below))):
+        return 0.0
+    return float(min(np.nanmax(above), np.nanmax(below)) - z[bottom])
+
+
 def _mouth_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarray]:
     """:func:`refine_features`' mouth search in the face's frame: {landmark: surface point}."""
     left, right = q[48], q[54]
@@ -962,6 +997,11 @@ def _mouth_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndar
                            MOUTH_MIN_SNR, SLIT_MIN_CURVATURE):
         return {}  # a noisy scan: its grain would end the slit's trace anywhere (the detection is kept)
     row0 = int(np.nanargmax(profile))
+    if field.edge_px * step <= SLIT_DEPTH_MAX_EDGE_M:  # a mesh fine enough to show the slit's depth
+        depth = slit_depth_m(field, centre, row0, eyes)
+        log.debug("slit depth %.3g mm (min %.3g)", 1000 * depth, 1000 * SLIT_MIN_DEPTH_M)
+        if not depth > SLIT_MIN_DEPTH_M:
+            return {}  # a smooth head's lip junction, not a slit (its curvature alone passes on a fine mesh)
     col0 = field.pixel(mid, 0.0)[1]
     level = SLIT_END_LEVEL * float(field.hyy[row0, col0])
     if not level > 0:
@@ -1137,6 +1177,16 @@ LOWER_NOSE_MAX_MOVE_EYES = 0.15  # a refined point further than this from the co
 # >= 24 on the default one (refined, right); at 0.8 mm (0.7 mm mesh) <= 17 and 1 mm (default) <= 18, where it moved
 # 31 / 35 up to 10-14 mm off.
 SUBNASALE_MIN_SNR = 10.0
+# 33 is searched above this fraction of the way from the upper lip (51) to the tip (30): the vermilion's own step is a
+# crease too, at the lip's top, and on a fine mesh it can be the sharpest of the column (issue 19, mouth19: relief
+# seed 1 on a 0.7 mm mesh put 33 at 0.07 of the way, 9 mm off, and seed 4 at 0.14 with a floor of 0.2). The heads'
+# subnasale lies at 0.33-0.68 (seeds 0-5; seed 4 the lowest, 4.8 mm above 51): thin margins, 1.2 mm to seed 4's
+# subnasale, 1.6 mm to its lip crease, against a detector's 1.5 mm.
+SUBNASALE_MIN_FRACTION = 0.25
+# 32 / 34: the crease traced from 33 must end within this of the chord 33 - 31 / 35 (the heads' designed points lie
+# 0.011-0.013 eye distances below it, seeds 0-9); relief seed 1 on a 0.7 mm mesh traced 34 down the philtrum onto
+# the lip, 0.076 below (5.7 mm off; 8.5 mm with 0.1 mm of noise). Beyond it the detection is kept.
+LOWER_OUTLINE_TOL_EYES = 0.05
 NOSE_TIP_MIN_SNR = 20.0
 
 
@@ -1144,13 +1194,14 @@ def refine_lower_nose(scan: Scan, points_m: np.ndarray) -> np.ndarray:
     """The lower nose 31–35 on the geometry (our frame, face toward +Z), from the frontmost surface's
     curvature (:func:`front_field`, a window around the nose):
 
-    - 33 (subnasale): on the nose tip's column, between the tip (30) and the upper lip (51), the most
-      concave point of the vertical profile (largest ∂²z/∂y²): where the columella meets the lip;
+    - 33 (subnasale): on the nose tip's column, between the tip (30) and the upper lip (51) but above
+      ``SUBNASALE_MIN_FRACTION`` of the way from the lip (clear of the vermilion's step), the most concave point of
+      the vertical profile (largest ∂²z/∂y²): where the columella meets the lip;
     - 31 / 35 (alar base): the nose's convex region (Laplacian below ``ALA_LEVEL`` of the tip's, the
       component holding the tip) reaches down and outward over the alae; its extreme toward
       ``ALA_ANGLE_DEG`` below the horizontal on each side is the lowest, outer point of the ala's outline;
     - 32 / 34: on the nose's lower outline, the crease traced from 33 outward (:func:`_trace_crease`), half
-      way across to 31 / 35.
+      way across to 31 / 35, if it ends within ``LOWER_OUTLINE_TOL_EYES`` of the chord 33 – 31 / 35.
 
     All of it in the face's frame (:func:`face_frame`: x along the eyes, so a head turned or tilted about the
     view axis in the scan's frame is seen square). Each point is put on the frontmost surface at its (x, y); a
@@ -1191,7 +1242,7 @@ def _lower_nose(scan: Scan, p: np.ndarray, eyes: float) -> dict[int, np.ndarray]
     )
     new: dict[int, np.ndarray] = {}
     row_tip, col_tip = field.pixel(tip[0], tip[1])
-    rows = np.flatnonzero((field.ys < tip[1]) & (field.ys > lip[1]))
+    rows = np.flatnonzero((field.ys < tip[1]) & (field.ys > lip[1] + SUBNASALE_MIN_FRACTION * (tip[1] - lip[1])))
     column = field.hyy[rows, col_tip]
     # judged at the fixed 9-pixel box: this field's 1 mm smoothing already spans a coarse mesh's facets
     grain_hyy = grain_level(np.nan_to_num(field.hyy, nan=0.0))
@@ -1221,7 +1272,7 @@ def _lower_nose(scan: Scan, p: np.ndarray, eyes: float) -> dict[int, np.ndarray]
             if j in new:  # along the nose's lower outline (the crease traced from 33) half way to 31 / 35
                 mid = 0.5 * (new[33] + new[j])
                 row = _trace_crease(field.hyy, r33, c33, field.pixel(mid[0], mid[1])[1])
-                if row is not None:
+                if row is not None and abs(field.ys[row] - mid[1]) <= LOWER_OUTLINE_TOL_EYES * eyes:
                     new[i] = field.point(row, field.pixel(mid[0], mid[1])[1])
     return new
 

@@ -290,6 +290,37 @@ def test_feature_refinement_runs_on_a_fine_scan_with_range_scan_noise():
     assert err.mean() < err_unrefined.mean() and err.max() <= 5.0, (err.mean(), err_unrefined.mean(), err.max())
 
 
+def _detected(truth: np.ndarray, seed: int) -> np.ndarray:
+    """The designed points with a detector-like error (1.5 mm rms in x / y)."""
+    p = truth.copy()
+    p[:, :2] += np.random.default_rng([seed, 7]).standard_normal((68, 2)) * 1.5 / np.sqrt(2) / 1000.0
+    return p
+
+
+def test_mouth_is_refined_where_the_slit_is_deep_on_any_mesh():
+    """Issue 19 (mouth19): the slit's curvature floor was set on the 1.9 mm default mesh; on a 0.7 mm mesh a smooth
+    head's lip junction passes it (966 /m against 400) and its mouth was "refined" 6-7 mm off. The slit must also
+    be a groove of SLIT_MIN_DEPTH_M both sides (slit_depth_m; the smooth heads' lip junction 1.1-2.3 mm deep, the
+    relief heads' slit 3.3-5.1 mm): the smooth head keeps its detected mouth on the fine mesh and the default one,
+    the relief head's mouth is still refined on the fine mesh and its error falls (judged against the designed
+    points)."""
+    mouth = list(range(48, 68))
+    for head in (_fine_face(0, "smooth"), synth_head(0, texture_size_px=16)):
+        det = _detected(head.landmarks68_m, 0)
+        assert np.array_equal(sl.refine_features(head, det)[mouth], det[mouth])
+    head = _fine_face(1, "features")
+    det = _detected(head.landmarks68_m, 1)
+    out = sl.refine_features(head, det)
+    moved = np.any(out[mouth] != det[mouth], axis=1)
+    err_in, err = (np.linalg.norm(x[mouth] - head.landmarks68_m[mouth], axis=1) * 1000.0 for x in (det, out))
+    assert moved.all() and err.mean() < err_in.mean(), (np.round(err_in, 1), np.round(err, 1))  # 1.44 -> 1.35 mm
+    # the subnasale on the columella, not on the vermilion's step above 51 (was 9.1 mm off), and 32 / 34 on the
+    # nose's lower outline, not traced down the philtrum (34: 5.7 mm off)
+    nose = sl.refine_lower_nose(head, out)
+    err_nose_in, err_nose = (np.linalg.norm(x[31:36] - head.landmarks68_m[31:36], axis=1) * 1000.0 for x in (out, nose))
+    assert err_nose.max() <= max(err_nose_in.max(), 3.5), (np.round(err_nose_in, 1), np.round(err_nose, 1))
+
+
 def test_lower_nose_is_left_alone_where_the_scans_grain_drowns_it():
     """refine_lower_nose's noise floor: with 0.3 mm of noise along the normals the lower nose is still refined and
     its error falls; with 1 mm (the nose tip's convexity below NOSE_TIP_MIN_SNR grains) the alae 31 / 35 and
