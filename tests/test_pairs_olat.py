@@ -273,3 +273,40 @@ def test_importing_the_detector_keeps_no_frame_of_the_caller(monkeypatch):
     assert kept and kept[-1].__traceback__ is not None  # the factory did keep its exception (and frames)
     assert caller(landmarks.get_detector)() is not None  # built on the caller's thread, the stack is kept
     source._import_detector.cache_clear()
+
+
+def test_the_detector_built_to_import_its_modules_is_closed(monkeypatch):
+    """``_import_detector`` builds a detector only to import its modules off the caller's stack: that one is
+    closed on its thread (a kept import exception would otherwise hold it, MediaPipe's graph open), and the
+    thread is a daemon (an interrupted join does not make the interpreter's shutdown wait for it)."""
+    import threading
+
+    import datagen.landmarks as landmarks
+    from datagen.pairs.sources import olat as source
+
+    built: list[threading.Thread] = []
+    closed: list[threading.Thread] = []
+
+    class Detector:
+        name = "closing"
+
+        def detect(self, image):
+            return []
+
+        def close(self):
+            closed.append(threading.current_thread())
+
+    def factory():
+        built.append(threading.current_thread())
+        return Detector()
+
+    monkeypatch.setitem(landmarks._REGISTRY, "closing-test", factory)
+    source._import_detector.cache_clear()
+    try:
+        source._import_detector("closing-test")
+    finally:
+        source._import_detector.cache_clear()
+    assert len(built) == 1 and built[0] is not threading.main_thread()
+    assert closed == built  # closed once, on the thread that built it
+    assert built[0].daemon
+

@@ -209,23 +209,28 @@ def foreground_matte(
 
 @functools.lru_cache(maxsize=8)
 def _import_detector(name: str) -> None:
-    """Build the landmark detector ``name`` once per process on a thread of its own, so that its modules are
-    imported there. A module that keeps an exception from its import keeps the traceback's frames and, through
-    each frame's caller, every frame that was on the stack: MediaPipe's ``audio_record`` keeps sounddevice's
-    ``ImportError``, and imported from inside :func:`produce_group` it kept the first subject-camera's frames, its
-    raw and aligned stacks with them (5.2 GB at 1024² → 512²), for the life of the process. A new thread's
-    stack holds none of ours."""
+    """Import the modules of the landmark detector ``name`` on a thread of its own (the first call per name in a
+    process), by building one there and closing it; the caller builds the detector it uses afterwards. A module
+    that keeps an exception from its import keeps the traceback's frames and, through each frame's caller, every
+    frame that was on the stack: MediaPipe's ``audio_record`` keeps sounddevice's ``ImportError``, and imported
+    from inside :func:`produce_group` it kept the first subject-camera's frames, its raw and aligned stacks with
+    them (5.2 GB at 1024² → 512²), for the life of the process. A new thread's stack holds none of ours; the
+    detector built there is still held by that exception (its constructor's frame), so it is closed (its graph,
+    ~10-13 MB) rather than left to a collection that never comes. The thread is a daemon: an interrupted join
+    (Ctrl-C, SIGTERM) does not make the interpreter's shutdown wait for it."""
     from datagen.landmarks import get_detector
 
     failure: list[BaseException] = []
 
     def build() -> None:
         try:
-            get_detector(name)
+            close = getattr(get_detector(name), "close", None)
+            if close is not None:
+                close()
         except BaseException as exc:  # re-raised on the caller's thread (traceback cut: it holds this thread's frames)
             failure.append(exc.with_traceback(None))
 
-    thread = threading.Thread(target=build, name=f"import-{name}-detector")
+    thread = threading.Thread(target=build, name=f"import-{name}-detector", daemon=True)
     thread.start()
     thread.join()
     if failure:
