@@ -310,3 +310,29 @@ def test_the_detector_built_to_import_its_modules_is_closed(monkeypatch):
     assert closed == built  # closed once, on the thread that built it
     assert built[0].daemon
 
+
+def test_a_spilled_stack_lets_the_last_in_memory_one_go(olat_pairs, tmp_path):
+    """A stack over ``max_memory_gb`` is spilled: the memory kept from an earlier in-memory raw stack is let go
+    (else it stays resident beside the spill, what the bound is there to prevent); the aligned one is kept."""
+    import weakref
+
+    from datagen.olat.relight import SpilledStack
+    from datagen.pairs.sources import olat as source
+
+    root = str(olat_pairs / "olat")
+    subject = next(p.name for p in (olat_pairs / "olat" / "Cam00").iterdir() if p.is_dir())
+    source._aligned_stack.cache_clear()
+    source._stack.cache_clear()
+    old_raw, old_aligned = np.zeros(10**6, np.float32), np.zeros(10, np.float32)
+    source._memory.update(raw=old_raw, aligned=old_aligned)
+    gone = weakref.ref(old_raw)
+    del old_raw
+    try:
+        stack = source._stack(root, "Cam00", subject, None, (), 1, "{}", 1e-6, str(tmp_path))[0]
+        assert isinstance(stack, SpilledStack)
+        assert "raw" not in source._memory and gone() is None
+        assert source._memory["aligned"] is old_aligned
+    finally:
+        source._stack.cache_clear()
+        source._memory.clear()
+

@@ -77,6 +77,7 @@ def _stack(root: str, camera: str, subject: str, lights: str | None, bad: tuple[
             _keep("raw", stack.planes)
         _capture_records[(root, camera, subject)] = record
         return stack, rig, Relighter(stack)
+    _memory.pop("raw", None)  # an earlier in-memory raw stack's: not kept resident beside the spill
     stack = SpilledStack(capture.iter_olat(list(bad), downsample), n, h * w, spill_dir, height=h, width=w)
     _capture_records[(root, camera, subject)] = {**record, "stack_storage": {
         "mode": "spill", "half_kernel": stack.half_kernel, "max_memory_gb": float(max_memory_gb)}}
