@@ -336,3 +336,15 @@ def test_a_spilled_stack_lets_the_last_in_memory_one_go(olat_pairs, tmp_path):
         source._stack.cache_clear()
         source._memory.clear()
 
+
+def test_an_in_process_run_leaves_no_stack_behind(olat_pairs, builtin_library, tmp_path):
+    """``datagen pairs olat`` in-process (one worker; ``datagen.cli.main`` from a notebook or a test) lets go of
+    its stacks at the end of the run: no cached raw or aligned stack, no memory kept for a next one."""
+    from datagen.pairs.sources import olat as source
+
+    args = ["-q", "pairs", "olat", "--olat", str(olat_pairs / "olat"), "--hdri", str(builtin_library), "--out",
+            str(tmp_path / "out"), "--per-view", "1", "--resolution", "64", "--no-progress", "--workers", "1",
+            "--eval-subject-fraction", "0"]  # fmt: skip
+    assert datagen_main(args) == 0
+    assert source._memory == {}
+    assert source._stack.cache_info().currsize == 0 and source._aligned_stack.cache_info().currsize == 0

@@ -355,6 +355,19 @@ def _hold_only(stack_args: tuple) -> None:
     _held[:] = [stack_args]
 
 
+def release_stacks() -> None:
+    """Let go of this process's stacks: the cached raw and aligned ones and the memory kept for the next
+    subject-camera (:func:`_released`; 5.2 GB for 331 lights at 1024² → 512²), freed with their last views.
+    ``datagen pairs olat`` calls it at the end of the run, so an in-process run (one worker; ``datagen.cli.main``
+    from a notebook or a test) leaves none behind; a pool worker's memory goes with its process."""
+    _aligned_stack.cache_clear()
+    _stack.cache_clear()
+    _memory.clear()
+    _held.clear()
+    _capture_records.clear()
+    gc.collect()
+
+
 def produce_group(items: Sequence[WorkItem], context: dict, shared: Path) -> Iterator[tuple[int, Callable[[Path], dict]]]:
     """Compute items of one subject-camera (:func:`group_key`) in order; yields ``(position, write)`` per item,
     where ``write(stage)`` encodes its files into ``stage`` and returns what :func:`produce` returns (the engine

@@ -108,4 +108,9 @@ def _cmd_olat(args: argparse.Namespace) -> int:
     if args.max_memory_gb is not None:  # only when given, so that plans without it keep their bytes and digest
         context["max_memory_gb"] = float(args.max_memory_gb)
     licences = library_licences(args.hdri) + [f"OLAT captures in {args.olat.name}: see their licence"]
-    return execute(args, subjects, cfg, context, licences=licences, seconds_per_item=0.5)
+    try:
+        return execute(args, subjects, cfg, context, licences=licences, seconds_per_item=0.5)
+    finally:  # an in-process run (one worker) keeps no stack after it
+        from datagen.pairs.sources.olat import release_stacks
+
+        release_stacks()
