@@ -96,6 +96,19 @@ def _root(array: np.ndarray) -> np.ndarray:
     return array
 
 
+def _unviewed_refs() -> int:
+    """``sys.getrefcount`` of an array held by a dict alone, read as :func:`_released` reads it (the dict's
+    reference, this frame's, and the argument's where the interpreter counts it: 3 on CPython 3.11, but what a
+    call adds differs between versions). ``test_the_next_stacks_are_decoded_into_the_released_ones_memory``
+    checks that a held view still keeps the memory from reuse."""
+    probe = {"kind": np.empty(1, np.float32)}
+    spare = probe.get("kind")
+    return sys.getrefcount(spare)
+
+
+_UNVIEWED_REFS = _unviewed_refs()
+
+
 def _released(kind: str, shape: tuple[int, ...]) -> np.ndarray | None:
     """A float32 ``shape`` view into the memory of this process's last stack of ``kind`` once nothing views it any
     more (the stack was released: its caches cleared, no relighter or image left on it), holding whatever it
@@ -110,8 +123,8 @@ def _released(kind: str, shape: tuple[int, ...]) -> np.ndarray | None:
     spare = _memory.get(kind)
     if spare is None:
         return None
-    # references: _memory's, this frame's, getrefcount's argument; a live view of the old stack adds its base
-    if spare.size < n or sys.getrefcount(spare) > 3:
+    # a live view of the old stack adds its base to the references of an unviewed one (_UNVIEWED_REFS)
+    if spare.size < n or sys.getrefcount(spare) > _UNVIEWED_REFS:
         del _memory[kind], spare  # in use, or too small: let it go (freed with its last view), allocate anew
         return None
     log.info("%s stack: into the released one's memory (%.2f GB)", kind, n * 4 / 2**30)
