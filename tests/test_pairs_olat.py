@@ -273,3 +273,78 @@ def test_importing_the_detector_keeps_no_frame_of_the_caller(monkeypatch):
     assert kept and kept[-1].__traceback__ is not None  # the factory did keep its exception (and frames)
     assert caller(landmarks.get_detector)() is not None  # built on the caller's thread, the stack is kept
     source._import_detector.cache_clear()
+
+
+def test_the_detector_built_to_import_its_modules_is_closed(monkeypatch):
+    """``_import_detector`` builds a detector only to import its modules off the caller's stack: that one is
+    closed on its thread (a kept import exception would otherwise hold it, MediaPipe's graph open), and the
+    thread is a daemon (an interrupted join does not make the interpreter's shutdown wait for it)."""
+    import threading
+
+    import datagen.landmarks as landmarks
+    from datagen.pairs.sources import olat as source
+
+    built: list[threading.Thread] = []
+    closed: list[threading.Thread] = []
+
+    class Detector:
+        name = "closing"
+
+        def detect(self, image):
+            return []
+
+        def close(self):
+            closed.append(threading.current_thread())
+
+    def factory():
+        built.append(threading.current_thread())
+        return Detector()
+
+    monkeypatch.setitem(landmarks._REGISTRY, "closing-test", factory)
+    source._import_detector.cache_clear()
+    try:
+        source._import_detector("closing-test")
+    finally:
+        source._import_detector.cache_clear()
+    assert len(built) == 1 and built[0] is not threading.main_thread()
+    assert closed == built  # closed once, on the thread that built it
+    assert built[0].daemon
+
+
+def test_a_spilled_stack_lets_the_last_in_memory_one_go(olat_pairs, tmp_path):
+    """A stack over ``max_memory_gb`` is spilled: the memory kept from an earlier in-memory raw stack is let go
+    (else it stays resident beside the spill, what the bound is there to prevent); the aligned one is kept."""
+    import weakref
+
+    from datagen.olat.relight import SpilledStack
+    from datagen.pairs.sources import olat as source
+
+    root = str(olat_pairs / "olat")
+    subject = next(p.name for p in (olat_pairs / "olat" / "Cam00").iterdir() if p.is_dir())
+    source._aligned_stack.cache_clear()
+    source._stack.cache_clear()
+    old_raw, old_aligned = np.zeros(10**6, np.float32), np.zeros(10, np.float32)
+    source._memory.update(raw=old_raw, aligned=old_aligned)
+    gone = weakref.ref(old_raw)
+    del old_raw
+    try:
+        stack = source._stack(root, "Cam00", subject, None, (), 1, "{}", 1e-6, str(tmp_path))[0]
+        assert isinstance(stack, SpilledStack)
+        assert "raw" not in source._memory and gone() is None
+        assert source._memory["aligned"] is old_aligned
+    finally:
+        source._stack.cache_clear()
+        source._memory.clear()
+
+
+def test_an_in_process_run_leaves_no_stack_behind(olat_pairs, builtin_library, tmp_path):
+    """``datagen pairs olat`` in-process (one worker; ``datagen.cli.main`` from a notebook or a test) lets go of
+    its stacks at the end of the run: no cached raw or aligned stack, no memory kept for a next one."""
+    from datagen.pairs.sources import olat as source
+
+    args = ["-q", "pairs", "olat", "--olat", str(olat_pairs / "olat"), "--hdri", str(builtin_library), "--out",
+            str(tmp_path / "out"), "--per-view", "1", "--resolution", "64", "--no-progress", "--workers", "1",
+            "--eval-subject-fraction", "0"]  # fmt: skip
+    assert datagen_main(args) == 0
+    assert source._memory == {}
+    assert source._stack.cache_info().currsize == 0 and source._aligned_stack.cache_info().currsize == 0

@@ -77,6 +77,7 @@ def _stack(root: str, camera: str, subject: str, lights: str | None, bad: tuple[
             _keep("raw", stack.planes)
         _capture_records[(root, camera, subject)] = record
         return stack, rig, Relighter(stack)
+    _memory.pop("raw", None)  # an earlier in-memory raw stack's: not kept resident beside the spill
     stack = SpilledStack(capture.iter_olat(list(bad), downsample), n, h * w, spill_dir, height=h, width=w)
     _capture_records[(root, camera, subject)] = {**record, "stack_storage": {
         "mode": "spill", "half_kernel": stack.half_kernel, "max_memory_gb": float(max_memory_gb)}}
@@ -95,6 +96,19 @@ def _root(array: np.ndarray) -> np.ndarray:
     return array
 
 
+def _unviewed_refs() -> int:
+    """``sys.getrefcount`` of an array held by a dict alone, read as :func:`_released` reads it (the dict's
+    reference, this frame's, and the argument's where the interpreter counts it: 3 on CPython 3.11, but what a
+    call adds differs between versions). ``test_the_next_stacks_are_decoded_into_the_released_ones_memory``
+    checks that a held view still keeps the memory from reuse."""
+    probe = {"kind": np.empty(1, np.float32)}
+    spare = probe.get("kind")
+    return sys.getrefcount(spare)
+
+
+_UNVIEWED_REFS = _unviewed_refs()
+
+
 def _released(kind: str, shape: tuple[int, ...]) -> np.ndarray | None:
     """A float32 ``shape`` view into the memory of this process's last stack of ``kind`` once nothing views it any
     more (the stack was released: its caches cleared, no relighter or image left on it), holding whatever it
@@ -109,8 +123,8 @@ def _released(kind: str, shape: tuple[int, ...]) -> np.ndarray | None:
     spare = _memory.get(kind)
     if spare is None:
         return None
-    # references: _memory's, this frame's, getrefcount's argument; a live view of the old stack adds its base
-    if spare.size < n or sys.getrefcount(spare) > 3:
+    # a live view of the old stack adds its base to the references of an unviewed one (_UNVIEWED_REFS)
+    if spare.size < n or sys.getrefcount(spare) > _UNVIEWED_REFS:
         del _memory[kind], spare  # in use, or too small: let it go (freed with its last view), allocate anew
         return None
     log.info("%s stack: into the released one's memory (%.2f GB)", kind, n * 4 / 2**30)
@@ -209,23 +223,28 @@ def foreground_matte(
 
 @functools.lru_cache(maxsize=8)
 def _import_detector(name: str) -> None:
-    """Build the landmark detector ``name`` once per process on a thread of its own, so that its modules are
-    imported there. A module that keeps an exception from its import keeps the traceback's frames and, through
-    each frame's caller, every frame that was on the stack: MediaPipe's ``audio_record`` keeps sounddevice's
-    ``ImportError``, and imported from inside :func:`produce_group` it kept the first subject-camera's frames, its
-    raw and aligned stacks with them (5.2 GB at 1024² → 512²), for the life of the process. A new thread's
-    stack holds none of ours."""
+    """Import the modules of the landmark detector ``name`` on a thread of its own (the first call per name in a
+    process), by building one there and closing it; the caller builds the detector it uses afterwards. A module
+    that keeps an exception from its import keeps the traceback's frames and, through each frame's caller, every
+    frame that was on the stack: MediaPipe's ``audio_record`` keeps sounddevice's ``ImportError``, and imported
+    from inside :func:`produce_group` it kept the first subject-camera's frames, its raw and aligned stacks with
+    them (5.2 GB at 1024² → 512²), for the life of the process. A new thread's stack holds none of ours; the
+    detector built there is still held by that exception (its constructor's frame), so it is closed (its graph,
+    ~10-13 MB) rather than left to a collection that never comes. The thread is a daemon: an interrupted join
+    (Ctrl-C, SIGTERM) does not make the interpreter's shutdown wait for it."""
     from datagen.landmarks import get_detector
 
     failure: list[BaseException] = []
 
     def build() -> None:
         try:
-            get_detector(name)
+            close = getattr(get_detector(name), "close", None)
+            if close is not None:
+                close()
         except BaseException as exc:  # re-raised on the caller's thread (traceback cut: it holds this thread's frames)
             failure.append(exc.with_traceback(None))
 
-    thread = threading.Thread(target=build, name=f"import-{name}-detector")
+    thread = threading.Thread(target=build, name=f"import-{name}-detector", daemon=True)
     thread.start()
     thread.join()
     if failure:
@@ -347,6 +366,19 @@ def _hold_only(stack_args: tuple) -> None:
         _stack.cache_clear()
         gc.collect()
     _held[:] = [stack_args]
+
+
+def release_stacks() -> None:
+    """Let go of this process's stacks: the cached raw and aligned ones and the memory kept for the next
+    subject-camera (:func:`_released`; 5.2 GB for 331 lights at 1024² → 512²), freed with their last views.
+    ``datagen pairs olat`` calls it at the end of the run, so an in-process run (one worker; ``datagen.cli.main``
+    from a notebook or a test) leaves none behind; a pool worker's memory goes with its process."""
+    _aligned_stack.cache_clear()
+    _stack.cache_clear()
+    _memory.clear()
+    _held.clear()
+    _capture_records.clear()
+    gc.collect()
 
 
 def produce_group(items: Sequence[WorkItem], context: dict, shared: Path) -> Iterator[tuple[int, Callable[[Path], dict]]]:
