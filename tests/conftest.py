@@ -25,3 +25,14 @@ def builtin_library(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("builtin_library")
     index_library([], out, builtin=True, progress=False)
     return out
+
+
+@pytest.fixture(scope="session")
+def nersemble_two(tmp_path_factory) -> Path:
+    """Two tiny synthetic NeRSemble participants (48 px views, 32² texture), written once per test session for
+    test_leftovers.py and test_slurm_script.py. Read-only: a test that changes it works on a copy."""
+    from nersemble_scan.synth import SynthConfig, write_fixture
+
+    root = tmp_path_factory.mktemp("nersemble_two") / "root"
+    write_fixture(root, SynthConfig(subjects=2, image_height_px=48, texture_size_px=32, mesh_resolution=24, spp=1))
+    return root

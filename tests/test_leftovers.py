@@ -178,18 +178,9 @@ def test_a_resume_checks_old_records_without_sizes_for_presence_only(tmp_path):
     assert not sample_complete(sized)
 
 
-@pytest.fixture(scope="module")
-def nersemble_two(tmp_path_factory) -> Path:
-    """Two synthetic NeRSemble participants (made once for this module; copy before changing)."""
-    from nersemble_scan.synth import SynthConfig, write_fixture
-
-    root = tmp_path_factory.mktemp("nersemble") / "root"
-    write_fixture(root, SynthConfig(subjects=2, image_height_px=48, texture_size_px=32, mesh_resolution=24, spp=1))
-    return root
-
-
 def _damaged_copy(src: Path, tmp_path: Path, keep: int = 0) -> tuple[Path, list[int]]:
-    """A copy whose first participant's camera_params.json is truncated (a broken download)."""
+    """A copy of ``src`` (conftest's shared, read-only ``nersemble_two``) whose first participant's
+    camera_params.json is truncated (a broken download)."""
     from nersemble_scan import reader
 
     root = tmp_path / "nersemble"

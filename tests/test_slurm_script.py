@@ -133,15 +133,11 @@ def test_a_rerun_that_looks_like_a_whole_array_meets_the_published_shard_count(t
 @pytest.mark.mitsuba
 @pytest.mark.slow
 @pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
-def test_the_nersemble_array_script_builds_shards_then_packages_and_verifies(tmp_path):
+def test_the_nersemble_array_script_builds_shards_then_packages_and_verifies(nersemble_two, tmp_path):
     """docs/slurm/nersemble.sbatch as SLURM runs it: two array tasks build one participant each into the shared
-    release, the dependent step packages it (manifest, card, checksums) and verifies it."""
-    import pyarrow.parquet as pq
-
-    from nersemble_scan.synth import SynthConfig, write_fixture
-
-    root = tmp_path / "nersemble"
-    write_fixture(root, SynthConfig(subjects=2, image_height_px=48, texture_size_px=32, mesh_resolution=24, spp=1))
+    release, the dependent step packages it (manifest, card, checksums) and verifies it. The capture is conftest's
+    shared ``nersemble_two``, only read (the release is written outside it)."""
+    root = nersemble_two
     release = tmp_path / "release"
     env = {
         **os.environ,
