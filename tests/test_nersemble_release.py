@@ -74,10 +74,11 @@ def test_env_fit_under_uniform_and_courtyard_light(fixture_root, tmp_path, seque
 
 def test_directional_light_env_fit_beats_sh(fixture_root, tmp_path):
     """A low sun from one side (sunrise): the visibility-aware fit recovers the albedo, the sun and its share of the
-    light; the SH fit (no visibility, order 2) and no fit do worse."""
+    light; the SH fit (no visibility, order 2) does worse. No fit is not built here: its albedo keeps the sun's
+    shading, which the absolute spread bound (≤ 0.10) refuses with a wide margin (measured about 0.67 at 192 px)."""
     sel = SelectionConfig(sequence=SUNRISE, include=(1,))
     scores = {}
-    for fit in ("env", "sh", "none"):
+    for fit in ("env", "sh"):
         res = build_release(fixture_root, fixture_root / "geometry", tmp_path / fit,
                             BuildConfig(texture_size_px=256, light_fit=fit, specular="none"), sel, progress=False)
         assert res.produced == 1
