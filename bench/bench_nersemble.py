@@ -19,6 +19,9 @@ build and of the ``--specular none`` release with true maps swapped in:
 
     python bench/bench_nersemble.py --layouts v2 --lightings sunrise --fits env --specular none estimate --relight
 
+``--light-reflection off on`` builds each env row twice on the same fixture, without and with the views' reflection
+modelled in the light fit (``build --light-reflection``; the ``spec`` column then reads ``estimate+refl``).
+
 Normal detail (issue 20 item 3; ``--normals flat estimate``, the error also after low-passing both maps by
 ``--normal-bands`` texels):
 
@@ -47,10 +50,11 @@ CHILD = ("import resource, sys; from nersemble_scan.cli import main; rc = main(s
 
 
 def _build(root: Path, out: Path, sequence: str, fit: str, texture: int, specular: str = "none",
-           normals: str = "flat") -> tuple[float, float]:
+           normals: str = "flat", reflection: str = "off") -> tuple[float, float]:
     args = ["-q", "build", "--nersemble", str(root), "--geometry", str(root / "geometry"), "--out", str(out),
             "--sequence", sequence, "--light-fit", fit, "--texture-size", str(texture), "--detector", "none",
-            "--specular", specular if fit == "env" else "none", "--normals", normals if fit == "env" else "flat"]
+            "--specular", specular if fit == "env" else "none", "--normals", normals if fit == "env" else "flat",
+            "--light-reflection" if fit == "env" and reflection == "on" else "--no-light-reflection"]
     t = time.perf_counter()
     res = subprocess.run([sys.executable, "-c", CHILD, *args], capture_output=True, text=True,
                          env=dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path)))
@@ -78,6 +82,9 @@ def main() -> None:
                     help="normal-map modes for the env fit (issue 20 item 3; the other fits always use flat)")
     ap.add_argument("--normal-bands", nargs="+", type=float, default=[1.0, 2.0], metavar="SIGMA_PX",
                     help="normal error also after low-passing both maps by these Gaussian sigmas (release texels)")
+    ap.add_argument("--light-reflection", nargs="+", default=["off"], choices=("off", "on"),
+                    help="the env fit with the views' reflection modelled (build --light-reflection), off and/or on; "
+                    "one fixture serves both")
     ap.add_argument("--relight", action="store_true",
                     help="also the relighting score (truth.relight_score: courtyard, sunset, studio from 3 held-out "
                     "views) of each env build, and of the same release with true maps swapped in")
@@ -104,18 +111,21 @@ def main() -> None:
         print(f"# {layout} fixture written in {time.perf_counter() - t:.1f} s")
         for seq, lighting in zip(LIGHTING_SEQUENCES, args.lightings, strict=False):
             for fit in args.fits:
-                modes = [(sp, nm) for sp in (args.specular if fit == "env" else ["none"])
-                         for nm in (args.normals if fit == "env" else ["flat"])]
-                for spec, nrm in modes:
-                    rel = base / (f"release_{layout}_{lighting}_{fit}_{spec}" + ("_normals" if nrm == "estimate" else ""))
-                    wall, mb = _build(root, rel, seq, fit, args.texture_size, spec, nrm)
+                modes = [(sp, nm, rf) for sp in (args.specular if fit == "env" else ["none"])
+                         for nm in (args.normals if fit == "env" else ["flat"])
+                         for rf in (args.light_reflection if fit == "env" else ["off"])]
+                for spec, nrm, refl in modes:
+                    rel = base / (f"release_{layout}_{lighting}_{fit}_{spec}" + ("_normals" if nrm == "estimate" else "")
+                                  + ("_reflection" if refl == "on" else ""))
+                    wall, mb = _build(root, rel, seq, fit, args.texture_size, spec, nrm, refl)
                     d = rel / "nersemble_001"
                     sc = score_scan(d, root, 1, tuple(args.normal_bands))
                     q = json.loads((d / "nersemble_scan.json").read_text()).get("quality", {})
                     sun = f"{sc['sun_error_deg']:7.1f}°" if "sun_error_deg" in sc else f"{'-':>8}"
                     share = (f"{sc['sun_share_est']:.3f}/{sc['sun_share_true']:.3f}" if "sun_share_est" in sc
                              else "-")
-                    print(f"{layout:6} {lighting:10} {fit:4} {spec:8} {sc['psnr_skin_db']:8.2f} "
+                    spec_col = spec + ("+refl" if refl == "on" else "")
+                    print(f"{layout:6} {lighting:10} {fit:4} {spec_col:8} {sc['psnr_skin_db']:8.2f} "
                           f"{sc['psnr_covered_db']:7.2f} {sc['ratio_spread']:7.3f} {sun} {share:>14} "
                           f"{sc['clipped_frac']:6.3f} {sc['specular_rel_err']:.2f}/{sc['specular_rel_err_scaled']:.2f} "
                           f"{sc['roughness_est']:5.2f} "
