@@ -215,8 +215,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--light-reflection", action=argparse.BooleanOptionalAction, default=False,
                    help="with --light-fit env: model the views' specular (GGX) reflection while fitting the light, so "
                    "the sky mirrored by a dark or shiny face is not taken for sky light (seed 1 of the bench: sun "
-                   "share 0.64 -> 0.68 of 0.76 true); slower light fit (~3x). Off by default: it relit one bench "
-                   "subject worse (docs/nersemble_scan.md)")
+                   "share 0.64 -> 0.68 of 0.76 true); slower light fit (~3x). Off by default: it relights two of the "
+                   "bench's subjects worse, also with the current specular refinement (docs/nersemble_scan.md)")
     p.add_argument("--specular", default="estimate", choices=("estimate", "none"),
                    help="estimate: specular albedo map + roughness from the views under the fitted light (default; "
                    "with --light-fit env, else the default map); none: the default map (k_s 0.028, roughness 0.35)")
