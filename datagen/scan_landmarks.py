@@ -833,6 +833,9 @@ BROW_EVIDENCE_EYES = 0.08
 GRAIN_BOX_PX = 9
 GRAIN_BOX_EDGES = 2.0
 BROW_MIN_SNR = 16.0
+# ...at the GRAIN_BOX_PX box; a box widened to GRAIN_BOX_EDGES mesh edges also removes the clean relief's own shape
+# (a box's residual grows as its width squared), so the floor falls as sqrt(GRAIN_BOX_PX / box) (brow19, issue 19):
+# the 128-144-row relief head (box 15-19 px) reaches 15.6-19.4 clean, <= 8.3 at 0.2-0.3 mm of noise; floor 11-12.4.
 MOUTH_MIN_SNR = 60.0
 EYE_CORNER_MIN_SNR = 12.0
 LID_MIN_SNR = 8.0
@@ -1097,6 +1100,7 @@ def _brow_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarr
     noise = noise_level(fall_raw)
     fall = np.nan_to_num(fall_raw, nan=0.0)
     grain = grain_level(fall, field.grain_box_px)
+    min_snr = BROW_MIN_SNR * math.sqrt(GRAIN_BOX_PX / field.grain_box_px)
     new = {}
     for ids in (np.arange(17, 22), np.arange(22, 27)):
         row, col = field.pixel(q[ids[2], 0], q[ids[2], 1])
@@ -1108,7 +1112,7 @@ def _brow_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarr
         if edge is None:
             continue
         start = _column_extreme(fall, rows[np.abs(rows - edge) <= EYE_EVIDENCE_PX], col, 1.0, MIN_DETAIL_SLOPE)
-        if start is None or not _clear_of_grain(f"brow {int(ids[2])}", fall[start, col], grain, BROW_MIN_SNR,
+        if start is None or not _clear_of_grain(f"brow {int(ids[2])}", fall[start, col], grain, min_snr,
                                                 MIN_DETAIL_SLOPE):  # a noisy scan's brow: not refined
             continue
         line, ends = _trace_ends(fall, start, col, BROW_END_LEVEL * float(fall[start, col]))

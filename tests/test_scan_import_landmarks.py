@@ -295,7 +295,7 @@ def test_geometry_only_head_imports_without_landmarks_and_says_why(head, detecto
     assert load_scan(out / "Range").landmarks68_vertex_ids is None  # nothing written
 
 
-RELIEF_ROWS = 128  # the relief head's mesh rows for the geometry-only import (docstring below)
+RELIEF_ROWS = 136  # the relief head's mesh rows for the geometry-only import (docstring below)
 
 
 @pytest.mark.mitsuba
@@ -310,10 +310,11 @@ def test_geometry_only_head_with_feature_relief_gets_landmarks(detector_ready, t
 
     On RELIEF_ROWS rows, not the generator's 144 (FEATURE_RESOLUTION, 62k triangles): the xatlas unwrap of the
     v + f mesh is most of the test's time and grows faster than the triangle count (about 33 vs 54 CPU-s, loaded).
-    Measured at 128 rows (49k triangles): inner mean 1.40 mm, max 3.48 mm (56), spread median 0.42 mm (144 rows:
-    1.40 / 3.90 mm, 0.82 mm; 136 rows: 1.29 / 3.39 mm, 0.60 mm). With refine_features disabled it is refused by
-    the reliability rule (spread 1.9 mm: the test fails). Fewer rows miss the goals: 112 and 120 rows put a mouth
-    corner 43 mm off (inner mean 13-15 mm), 96 rows is refused."""
+    Measured at 136 rows (about 55k triangles; brow19, after the noise floors of noise19): inner mean 1.30 mm, max
+    3.41 mm (32), spread median 0.60 mm (144 rows: 1.43 / 3.91 mm (40), 0.80 mm). 128 rows (1.40 / 3.48 mm before
+    noise19) is now refused (spread 2.4 mm), hence 136. With refine_features disabled it is refused by the
+    reliability rule (spread 1.9 mm: the test fails). Fewer rows miss the goals: 112 and 120 rows put a mouth
+    corner 43 mm off (inner mean 13-15 mm), 96 rows is refused (both before noise19)."""
     from user_scans import write_user_range_obj
 
     from renderers.scan import RELIABLE_INNER_SPREAD_MM
