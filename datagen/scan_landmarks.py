@@ -1178,7 +1178,7 @@ ALA_ANGLE_DEG = 60.0  # 31 / 35: the region's extreme toward this direction belo
 LOWER_NOSE_MAX_MOVE_EYES = 0.15  # a refined point further than this from the combined one keeps the latter
 # Noise floors (grain ratios as for refine_features, a fixed 9-pixel box): 33's concavity, and the tip's convexity
 # that seeds the alae 31 / 35 (32 / 34 follow them). At 0.3 mm of noise the tip reaches >= 22 on a 0.7 mm mesh and
-# >= 24 on the default one (refined, right); at 0.8 mm (0.7 mm mesh) <= 17 and 1 mm (default) <= 18, where it moved
+# >= 23 on the default one (relief seeds 0-3: 23.1-34.9; refined, right); at 0.8 mm (0.7 mm mesh) <= 17 and 1 mm (default) <= 18, where it moved
 # 31 / 35 up to 10-14 mm off.
 SUBNASALE_MIN_SNR = 10.0
 # 33 is searched above this fraction of the way from the upper lip (51) to the tip (30): the vermilion's own step is a
