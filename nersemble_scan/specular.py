@@ -319,8 +319,11 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     fixed by keeping the diffuse fit's irradiance summed over these texels (``refine_scale="texels"``: what the
     diffuse data fix, and the albedo's scale, which k_s shares, comes from; or ``"front"``: its frontal irradiance,
     its white level). The light step (issue 20's sky20; docs/nersemble_scan.md, "The sky the lobe sees"):
-    ``refine_k="global"`` gives every texel the texels' median k_s, so a texel whose views show less lobe than the
-    light predicts darkens the light rather than its own k_s (``"texel"``: its own closed form, which absorbs it);
+    ``refine_k="global"`` gives every texel one k_s level, the least squares of the light step's own rows under the
+    current light (Σ sw² ⟨ΔI, ΔS⟩ / Σ sw² |ΔS|²; not the median k̂, which is 0 — a singular step — when over half
+    the texels' k̂ clip at 0), so a texel whose views show less lobe than the light predicts darkens the light rather
+    than its own k_s (``"texel"``: its own closed form, which absorbs it); no level above 0 (a matte or
+    cross-polarised subject, a uniform light) or no rows keep the light as it is;
     ``refine_relative`` weights each texel's rows by 1 / Ī² (the views' noise is relative: the side away from the
     sun, dim, counts by its relative error); ``refine_hold`` > 0 adds rows that hold each texel's irradiance to the
     diffuse fit's, relative (what the diffuse data fix: the low-frequency sky), weighted ``refine_hold`` times the
@@ -361,15 +364,26 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
         hold_c = (t_all * inv[:, None] ** 2).T @ e_d
     k = np.full(len(points_m), 0.05)
     light = l_d
+    stepped = False  # whether a light step ran (none: the light comes back as given)
     nk = kd.shape[2]
     for _ in range(cfg.refine_iterations):
-        ku = k if cfg.refine_k == "texel" else np.full(len(k), float(np.median(k)))
+        if cfg.refine_k == "global":  # the one k_s level: least squares on the light step's own rows, this light
+            sd = np.einsum("vmj,jc->vmc", kd, light)
+            den = float(np.sum(sw[..., None] ** 2 * sd * sd))
+            level = float(np.sum(sw[..., None] ** 2 * yd * sd)) / den if den > 0 else 0.0
+            if not level > 1e-9:  # no lobe the views show (matte, cross-polarised, uniform light; 1e-9: a reflectance
+                break  # far below what an image holds, above the rounding of no signal): keep the light
+            ku = np.full(len(k), level)
+        else:
+            ku = k
         ata, atb = np.zeros((nk, nk)), np.zeros((nk, 3))
         for s0 in range(0, len(points_m), cfg.chunk_texels):  # the normal equations by chunks of texels
             sl = slice(s0, s0 + cfg.chunk_texels)
             a = (kd[:, sl] * (ku[None, sl, None] * sw[:, sl, None])).reshape(-1, nk).astype(np.float64)
             ata += a.T @ a
             atb += a.T @ (yd[:, sl] * sw[:, sl, None]).reshape(-1, 3)
+        if not np.trace(ata) > 0:  # k_s 0 everywhere: the light step has no rows
+            break
         lam = cfg.refine_ridge * np.trace(ata) / nk
         rhs = atb + lam * l_d
         q = ata + lam * np.eye(nk)
@@ -378,7 +392,11 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
             q, rhs = q + mu * hold_q, rhs + mu * hold_c
         light = np.maximum(np.linalg.solve(q, rhs), 0.0)
         light *= (e0 / np.maximum(front @ light, 1e-12))[None]
+        stepped = True
         k = np.maximum(per_texel(values, weights, np.einsum("vmj,jc->vmc", kern, light))[0], 0.0)
+    if not stepped:
+        log.info("specular light refinement: no view-dependent signal at the texels, the light kept")
+        return efit
     cells = light[:-1].reshape(efit.light.shape).copy()
     new_sun = None if sun_dir is None else light[-1]
     if sun_dir is not None:

@@ -252,22 +252,15 @@ def test_refined_light_keeps_the_diffuse_fits_irradiance_at_its_texels():
     assert not np.allclose(irradiance_sum(out["front"]), irradiance_sum(given), rtol=1e-2)
 
 
-def test_refinement_takes_the_sky_out_where_only_the_shaded_side_reflects():
-    """Issue 20's k_s level: a diffuse fit puts the shaded side's unmodelled light (the head's bounce light) into the
-    sky it faces, so the lobe computed with it is too bright where only that side reflects. Sphere, sun from the
-    side, fifteen frontal views; the diffuse data are the given light's (it explains them), the views' lobe is the true
-    sky's. The default refinement (texels across the surface, one k_s level in its light step, relative weights,
-    each texel's diffuse irradiance held) brings the shaded side's predicted lobe toward the truth's and its k̂ up;
-    refined on the strongest highlights alone (the sun side; ``refine_spread_texels=0`` and the light step of
-    before) the sky it reflects stays the given one."""
-    from dataclasses import replace
-
+def _shaded_sphere(k_true: float, noise: float) -> dict:
+    """The sphere of the shaded-side test: sun from the side, fifteen frontal views, the diffuse data the given
+    light's and the views' lobe (``k_true``) the true sky's, relative noise ``noise``."""
     import trimesh
 
     from hdri.sphere import direction_to_uv, pixel_solid_angles
     from nersemble_scan.envfit import EnvFit, light_grid, transfer
     from nersemble_scan.raycast import Raycaster
-    from nersemble_scan.specular import SpecularConfig, fit_specular, lobe_kernel, sky_and_sun
+    from nersemble_scan.specular import SpecularConfig, lobe_kernel
 
     s = trimesh.creation.icosphere(subdivisions=4, radius=0.1)
     v, f = np.asarray(s.vertices, np.float64), np.asarray(s.faces, np.int64)
@@ -296,15 +289,35 @@ def test_refinement_takes_the_sky_out_where_only_the_shaded_side_reflects():
     given = EnvFit(light=cells.astype(np.float32), albedo=np.zeros((len(pts), 3)), irradiance=np.zeros((len(pts), 3)),
                    data_rel=0.0, light_rel=0.0, iterations=1, prior="test", sun_direction=sun_d, sun_rgb=sun_rgb)
     rng = np.random.default_rng(3)
-    k_true = 0.06
     kern = lobe_kernel(rc, pts, nrm, cams, dirs, omega, sun_d, 0.35, SpecularConfig())
     t_sun = transfer(rc, pts, nrm, sun_d[None], np.ones(1))[:, 0]
     e_given = transfer(rc, pts, nrm, dirs, omega) @ given_sky + t_sun[:, None] * sun_rgb[None]
     values = 0.5 * e_given / math.pi + k_true * np.einsum("vmj,jc->vmc", kern, np.vstack([true_sky, sun_rgb[None]]))
-    values *= 1 + 0.005 * rng.standard_normal(values.shape)
+    values *= 1 + noise * rng.standard_normal(values.shape)
     size = 64
     uv = np.array([direction_to_uv(n) for n in nrm])
     cols, rows = (np.minimum((uv[:, k] * size).astype(int), size - 1) for k in (0, 1))
+    return dict(rc=rc, pts=pts, nrm=nrm, cams=cams, h=h, kern=kern, shade=shade, true_sky=true_sky,
+                given_sky=given_sky, sun_rgb=sun_rgb, given=given, values=values, rows=rows, cols=cols, size=size)
+
+
+def test_refinement_takes_the_sky_out_where_only_the_shaded_side_reflects():
+    """Issue 20's k_s level: a diffuse fit puts the shaded side's unmodelled light (the head's bounce light) into the
+    sky it faces, so the lobe computed with it is too bright where only that side reflects. Sphere, sun from the
+    side, fifteen frontal views; the diffuse data are the given light's (it explains them), the views' lobe is the true
+    sky's. The default refinement (texels across the surface, one k_s level in its light step, relative weights,
+    each texel's diffuse irradiance held) brings the shaded side's predicted lobe toward the truth's and its k̂ up;
+    refined on the strongest highlights alone (the sun side; ``refine_spread_texels=0`` and the light step of
+    before) the sky it reflects stays the given one."""
+    from dataclasses import replace
+
+    from nersemble_scan.specular import SpecularConfig, fit_specular, sky_and_sun
+
+    k_true = 0.06
+    c = _shaded_sphere(k_true, 0.005)
+    rc, pts, nrm, cams, h, kern, shade = (c[k] for k in ("rc", "pts", "nrm", "cams", "h", "kern", "shade"))
+    true_sky, given_sky, sun_rgb, given, values = (c[k] for k in ("true_sky", "given_sky", "sun_rgb", "given", "values"))
+    rows, cols, size = c["rows"], c["cols"], c["size"]
 
     def lobe_dev(light):  # per shaded texel, the std over the views of the predicted lobe (luminance-free mean)
         sig = np.einsum("vmj,jc->vmc", kern[:, shade], light).mean(2)
@@ -326,3 +339,21 @@ def test_refinement_takes_the_sky_out_where_only_the_shaded_side_reflects():
     assert out["strongest only"][0] > 0.9 * given_ratio  # the sun side's texels do not see it
     assert out["default"][0] < 0.6 * given_ratio  # the default refinement takes much of it out ...
     assert out["default"][1] > out["strongest only"][1] + 0.08  # ... and the shaded side's k_s level rises
+
+
+def test_refinement_keeps_the_light_where_the_views_show_no_lobe():
+    """A matte (or cross-polarised) subject: the views show no view-dependent signal, so more than half of the
+    texels' k̂ clip at 0; the default light step (one k_s level) must not be singular (it was: the median k_s 0 made
+    its normal equations, ridge and hold all 0) and, with nothing to refine on, gives the light back as given; the
+    k_s map is then the prior's floor."""
+    from dataclasses import replace
+
+    from nersemble_scan.specular import SpecularConfig, fit_specular
+
+    c = _shaded_sphere(0.0, 0.0)
+    cfg = replace(SpecularConfig(), refine_texels=len(c["pts"]) // 20, roughness_grid=(0.3, 0.35, 0.4))
+    fit = fit_specular(c["rc"], c["pts"], c["nrm"], c["cams"], c["values"], np.ones(c["values"].shape[:2]),
+                       c["given"], np.eye(3), c["h"], np.ones(len(c["pts"]), bool), c["rows"], c["cols"], c["size"], cfg)
+    assert np.array_equal(fit.light.light, c["given"].light)
+    assert np.array_equal(np.asarray(fit.light.sun_rgb), np.asarray(c["given"].sun_rgb))
+    assert float(np.median(fit.k_s)) < 1e-3
