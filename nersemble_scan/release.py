@@ -938,7 +938,8 @@ def write_subject(out: Path, sel: Selection, cfg: BuildConfig, cap: Capture, geo
                    "clean": cfg.clean, "min_views": cfg.min_views, "normals": cfg.normals,
                    "light_reflection": cfg.light_reflection,
                    "fine_low_band": cfg.fine_low_band,
-                   **({"normal_detail": asdict(cfg.normal_config)} if cfg.normals == "estimate" else {})},
+                   **({"normal_detail": asdict(cfg.normal_config)} if cfg.normals == "estimate" else {}),
+                   **({"specular": asdict(cfg.specular_config)} if cfg.specular == "estimate" else {})},
     }
     record["files"] = {p.name: sha256_file(p) for p in sorted(out.iterdir()) if p.is_file() and p.name != RECORD_NAME}
     atomic_write(out / RECORD_NAME, json.dumps(record, indent=1, sort_keys=True) + "\n")

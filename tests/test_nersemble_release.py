@@ -52,6 +52,7 @@ def test_uniform_light_without_delighting(uniform_release, fixture_root):
         assert scan.landmarks68_surface is None  # from the geometry's landmarks.json (vertex ids): kept as such
         record = json.loads((uniform_release / f"nersemble_{pid:03d}" / "nersemble_scan.json").read_text())
         assert record["config"]["light_reflection"] is False  # the option's default, recorded
+        assert record["config"]["specular"]["refine_k"] == "global"  # the specular fit's config, recorded
         sc = score_scan(uniform_release / f"nersemble_{pid:03d}", fixture_root, pid)
         print(f"uniform/none subject {pid}: {sc}")
         assert sc["skin_texels"] > 5000
