@@ -350,7 +350,12 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     e0 = front @ l_d
     w = np.asarray(weights, np.float64)
     wt = w / np.maximum(w.sum(0), 1e-12)[None]
-    kd = kern - np.einsum("vm,vmj->mj", wt, kern)[None]
+    k_mean = np.einsum("vm,vmj->mj", wt, kern)  # (M, J + 1) float64; the deviations kern - k_mean by chunks below
+
+    def kern_dev(sl: slice) -> np.ndarray:
+        """(V, m, J + 1) float64: the chunk's kernel deviations from the views' mean (no full-size copy: at
+        M = 5000 the full float64 deviations and a cast copy of each chunk held 883 MiB, this 462)."""
+        return kern[:, sl] - k_mean[None, sl]
     yd = values - np.einsum("vm,vmc->mc", wt, values)[None]
     sw = np.sqrt(wt)
     if cfg.refine_relative:  # the views' noise is relative: a texel's rows count by their error relative to Ī
@@ -365,10 +370,13 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     k = np.full(len(points_m), 0.05)
     light = l_d
     stepped = False  # whether a light step ran (none: the light comes back as given)
-    nk = kd.shape[2]
+    nk = kern.shape[2]
+    chunks = [slice(s0, s0 + cfg.chunk_texels) for s0 in range(0, len(points_m), cfg.chunk_texels)]
     for _ in range(cfg.refine_iterations):
         if cfg.refine_k == "global":  # the one k_s level: least squares on the light step's own rows, this light
-            sd = np.einsum("vmj,jc->vmc", kd, light)
+            sd = np.zeros(yd.shape)
+            for sl in chunks:
+                sd[:, sl] = np.einsum("vmj,jc->vmc", kern_dev(sl), light)
             den = float(np.sum(sw[..., None] ** 2 * sd * sd))
             level = float(np.sum(sw[..., None] ** 2 * yd * sd)) / den if den > 0 else 0.0
             if not level > 1e-9:  # no lobe the views show (matte, cross-polarised, uniform light; 1e-9: a reflectance
@@ -377,9 +385,10 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
         else:
             ku = k
         ata, atb = np.zeros((nk, nk)), np.zeros((nk, 3))
-        for s0 in range(0, len(points_m), cfg.chunk_texels):  # the normal equations by chunks of texels
-            sl = slice(s0, s0 + cfg.chunk_texels)
-            a = (kd[:, sl] * (ku[None, sl, None] * sw[:, sl, None])).reshape(-1, nk).astype(np.float64)
+        for sl in chunks:  # the normal equations by chunks of texels
+            a = kern_dev(sl)
+            a *= ku[None, sl, None] * sw[:, sl, None]
+            a = a.reshape(-1, nk)
             ata += a.T @ a
             atb += a.T @ (yd[:, sl] * sw[:, sl, None]).reshape(-1, 3)
         if not np.trace(ata) > 0:  # k_s 0 everywhere: the light step has no rows
