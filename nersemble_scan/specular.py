@@ -315,8 +315,8 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     see the strongest highlight and ``refine_spread_texels`` spread over the skin): the diffuse-only fit is a smooth
     sky that explains the shading but not the reflections (docs/nersemble_scan.md, "Specular estimation"). The
     views' deviations ``I_v − Ī = k_s(x) Σ_j ΔK_vj(x) L_j`` are bilinear in (k_s, L): alternate L | k_s (ridge toward
-    the diffuse fit's light, ``refine_ridge`` · tr(AᵀA)/J, clipped at 0) and k_s | L (the closed form), the scale
-    fixed by keeping the diffuse fit's irradiance summed over these texels (``refine_scale="texels"``: what the
+    the diffuse fit's light, ``refine_ridge`` · tr(AᵀA)/(J + 1) over the J cells and the sun, clipped at 0) and
+    k_s | L (the closed form), the scale fixed by keeping the diffuse fit's irradiance summed over these texels (``refine_scale="texels"``: what the
     diffuse data fix, and the albedo's scale, which k_s shares, comes from; or ``"front"``: its frontal irradiance,
     its white level). The light step (issue 20's sky20; docs/nersemble_scan.md, "The sky the lobe sees"):
     ``refine_k="global"`` gives every texel one k_s level, the least squares of the light step's own rows under the
