@@ -323,7 +323,10 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     current light (Σ sw² ⟨ΔI, ΔS⟩ / Σ sw² |ΔS|²; not the median k̂, which is 0 — a singular step — when over half
     the texels' k̂ clip at 0), so a texel whose views show less lobe than the light predicts darkens the light rather
     than its own k_s (``"texel"``: its own closed form, which absorbs it); no level above 0 (a matte or
-    cross-polarised subject, a uniform light) or no rows keep the light as it is;
+    cross-polarised subject, a uniform light), a first level within 5 of its standard errors of 0 (a matte subject's
+    noise: ``se = sqrt(Σ sw² |ΔI − level ΔS|² / (n − 1) / Σ sw² |ΔS|²)`` over the n rows, tested on the first
+    iteration only, where the light is the given one and not yet fitted to these rows) or no rows keep the light as
+    it is;
     ``refine_relative`` weights each texel's rows by 1 / Ī² (the views' noise is relative: the side away from the
     sun, dim, counts by its relative error); ``refine_hold`` > 0 adds rows that hold each texel's irradiance to the
     diffuse fit's, relative (what the diffuse data fix: the low-frequency sky), weighted ``refine_hold`` times the
@@ -372,15 +375,27 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     stepped = False  # whether a light step ran (none: the light comes back as given)
     nk = kern.shape[2]
     chunks = [slice(s0, s0 + cfg.chunk_texels) for s0 in range(0, len(points_m), cfg.chunk_texels)]
-    for _ in range(cfg.refine_iterations):
+    for it in range(cfg.refine_iterations):
         if cfg.refine_k == "global":  # the one k_s level: least squares on the light step's own rows, this light
             sd = np.zeros(yd.shape)
             for sl in chunks:
                 sd[:, sl] = np.einsum("vmj,jc->vmc", kern_dev(sl), light)
-            den = float(np.sum(sw[..., None] ** 2 * sd * sd))
-            level = float(np.sum(sw[..., None] ** 2 * yd * sd)) / den if den > 0 else 0.0
+            sw2 = sw[..., None] ** 2
+            den = float(np.sum(sw2 * sd * sd))
+            level = float(np.sum(sw2 * yd * sd)) / den if den > 0 else 0.0
             if not level > 1e-9:  # no lobe the views show (matte, cross-polarised, uniform light; 1e-9: a reflectance
                 break  # far below what an image holds, above the rounding of no signal): keep the light
+            if it == 0:  # the level must stand out of the views' noise (its standard error; a matte subject's noise
+                # gives a level of either sign, and a light fitted to it moved 163 % L1). Only the first iteration:
+                # there the light is the given one, independent of these rows, so level / se is a t-statistic; after
+                # a light step the light was fitted to the same rows and the ratio no longer tests for a lobe.
+                n_rows = float(np.count_nonzero(sw))
+                res = float(np.sum(sw2 * (yd - level * sd) ** 2))
+                se = math.sqrt(res / max(n_rows - 1.0, 1.0) / den)
+                if level < 5.0 * se:
+                    log.info("specular light refinement: k_s level %.3g below 5 standard errors (%.3g), the light "
+                             "kept", level, se)
+                    break
             ku = np.full(len(k), level)
         else:
             ku = k

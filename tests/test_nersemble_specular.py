@@ -357,3 +357,21 @@ def test_refinement_keeps_the_light_where_the_views_show_no_lobe():
     assert np.array_equal(fit.light.light, c["given"].light)
     assert np.array_equal(np.asarray(fit.light.sun_rgb), np.asarray(c["given"].sun_rgb))
     assert float(np.median(fit.k_s)) < 1e-3
+
+
+def test_refinement_keeps_the_light_where_the_views_show_only_noise():
+    """A matte subject with 0.5 % relative noise: the k_s level of the first light step is the noise's (either sign,
+    well within 5 standard errors of 0), so the light comes back bit for bit for every draw (draw 2 once moved it by
+    163 % L1, the sun [6, 5.4, 4.4] -> [0.61, 0.26, 0.48]: a light fitted to the noise)."""
+    from dataclasses import replace
+
+    from nersemble_scan.specular import SpecularConfig, fit_specular
+
+    c = _shaded_sphere(0.0, 0.0)
+    cfg = replace(SpecularConfig(), refine_texels=len(c["pts"]) // 20, roughness_grid=(0.35,))
+    for seed in (0, 1, 2, 3):
+        vals = c["values"] * (1 + 0.005 * np.random.default_rng(seed).standard_normal(c["values"].shape))
+        fit = fit_specular(c["rc"], c["pts"], c["nrm"], c["cams"], vals, np.ones(vals.shape[:2]), c["given"],
+                           np.eye(3), c["h"], np.ones(len(c["pts"]), bool), c["rows"], c["cols"], c["size"], cfg)
+        assert np.array_equal(fit.light.light, c["given"].light), seed
+        assert np.array_equal(np.asarray(fit.light.sun_rgb), np.asarray(c["given"].sun_rgb)), seed
