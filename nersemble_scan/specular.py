@@ -70,12 +70,18 @@ class SpecularConfig:
     # texels (what the diffuse data fix; refine_light), or "front": its frontal irradiance (before issue 20's ks20)
     refine_spread_texels: int = 2500  # skin texels evenly spread over the face added to them (refine_light)
     refine_hold: float = 1.0  # weight of holding the diffuse fit's irradiance at each refinement texel (0: off)
-    refine_k: str = "global"  # k_s in the light step: "global" (the texels' median) or "texel" (each closed form)
+    refine_k: str = "global"  # k_s in the light step: "global" (one level for all texels) or "texel" (each closed form)
+    refine_level: str = "pooled"  # refine_k="global"'s level: "pooled" (least squares on the light step's rows;
+    # review12 replaced the texels' median k̂, which is 0 when over half clip) — recorded so a release tells them apart
     refine_relative: bool = True  # the light step's rows weighted by 1 / Ī² (relative noise), not absolute
     footprint: bool = True  # widen the lobe by each observation's pixel footprint (footprint_spread; the release)
     resolve_diffuse: bool = False  # the release's diffuse albedo = π (Ī − k_s S̄) / E instead of the light fit's
     by_region: bool = True  # the map's regional value per region (skin, the rest), not across them (regularised_map)
     roughness_vertex: bool = True  # the roughness between grid points (search_vertex), not the grid's minimum
+
+    def __post_init__(self) -> None:
+        if self.refine_level != "pooled":
+            raise ValueError(f"refine_level {self.refine_level!r}: only 'pooled' (the median level was dropped)")
 
 
 @dataclass(frozen=True)

@@ -375,3 +375,16 @@ def test_refinement_keeps_the_light_where_the_views_show_only_noise():
                            np.eye(3), c["h"], np.ones(len(c["pts"]), bool), c["rows"], c["cols"], c["size"], cfg)
         assert np.array_equal(fit.light.light, c["given"].light), seed
         assert np.array_equal(np.asarray(fit.light.sun_rgb), np.asarray(c["given"].sun_rgb)), seed
+
+
+def test_release_record_tells_the_pooled_k_s_level_from_the_median():
+    """``refine_level`` is recorded by ``asdict`` (the release's config record), and only "pooled" is accepted."""
+    from dataclasses import asdict, replace
+
+    import pytest
+
+    from nersemble_scan.specular import SpecularConfig
+
+    assert asdict(SpecularConfig())["refine_level"] == "pooled"
+    with pytest.raises(ValueError, match="refine_level"):
+        replace(SpecularConfig(), refine_level="median")
