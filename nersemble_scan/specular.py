@@ -423,7 +423,8 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
         light = np.maximum(np.linalg.solve(q, rhs), 0.0)
         light *= (e0 / np.maximum(front @ light, 1e-12))[None]
         stepped = True
-        k = np.maximum(per_texel(values, weights, np.einsum("vmj,jc->vmc", kern, light))[0], 0.0)
+        if cfg.refine_k == "texel":  # each texel's k_s for the next light step ("global" takes its level instead)
+            k = np.maximum(per_texel(values, weights, np.einsum("vmj,jc->vmc", kern, light))[0], 0.0)
     if not stepped:
         log.info("specular light refinement: no view-dependent signal at the texels, the light kept")
         return efit
