@@ -20,6 +20,7 @@ import contextlib
 import logging
 import os
 import tempfile
+import threading
 from collections.abc import Callable
 from typing import Protocol, Self, runtime_checkable
 
@@ -109,26 +110,32 @@ def _flush_c_stdio() -> None:
         pass
 
 
+_STDERR_LOCK = threading.RLock()  # fd 2 is process-wide: one redirection at a time (re-entrant: nested on a thread)
+
+
 @contextlib.contextmanager
 def _quiet_stderr():
-    """Silence C-level stderr (mediapipe prints a harmless protobuf traceback and glog lines at import/init)."""
-    try:
-        fd = os.dup(2)
-    except OSError:  # pragma: no cover
-        yield
-        return
-    with tempfile.TemporaryFile(mode="w+b") as tmp:
-        os.dup2(tmp.fileno(), 2)
+    """Silence C-level stderr (mediapipe prints a harmless protobuf traceback and glog lines at import/init).
+    Held under a module lock: detectors may be opened or closed on other threads, and two overlapping redirections
+    would restore fd 2 to the other's temp file."""
+    with _STDERR_LOCK:
         try:
+            fd = os.dup(2)
+        except OSError:  # pragma: no cover
             yield
-        finally:
-            _flush_c_stdio()
-            os.dup2(fd, 2)
-            os.close(fd)
-            tmp.seek(0)
-            text = tmp.read().decode("utf-8", "replace").strip()
-            if text:
-                log.debug("mediapipe stderr: %s", text)
+            return
+        with tempfile.TemporaryFile(mode="w+b") as tmp:
+            os.dup2(tmp.fileno(), 2)
+            try:
+                yield
+            finally:
+                _flush_c_stdio()
+                os.dup2(fd, 2)
+                os.close(fd)
+                tmp.seek(0)
+                text = tmp.read().decode("utf-8", "replace").strip()
+                if text:
+                    log.debug("mediapipe stderr: %s", text)
 
 
 class MediaPipeGraph:

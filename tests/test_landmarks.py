@@ -97,3 +97,35 @@ def test_mediapipe_float_input_and_no_face(mp_detector):
     c = mp_detector.detect(big)[0]
     assert np.median(np.abs(c - 2 * a)) < 2.0
     assert mp_detector.detect(np.full((256, 256, 3), 128, np.uint8)) == []
+
+
+def test_quiet_stderr_on_two_threads_leaves_fd_2_where_it_was():
+    """Two threads silencing stderr at once (detectors closed on other threads): the second enters while the first
+    is inside and leaves after it; fd 2 must end where it began (unlocked, the second restored the first's temp file)."""
+    import os
+    import threading
+    import time
+
+    from datagen.landmarks import _quiet_stderr
+
+    before = os.fstat(2).st_ino
+    a_in, b_tried = threading.Event(), threading.Event()
+
+    def first():
+        with _quiet_stderr():
+            a_in.set()
+            b_tried.wait(2.0)
+            time.sleep(0.02)
+
+    def second():
+        a_in.wait(2.0)
+        b_tried.set()
+        with _quiet_stderr():
+            time.sleep(0.1)
+
+    threads = [threading.Thread(target=first), threading.Thread(target=second)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(5.0)
+    assert os.fstat(2).st_ino == before
