@@ -70,12 +70,18 @@ class SpecularConfig:
     # texels (what the diffuse data fix; refine_light), or "front": its frontal irradiance (before issue 20's ks20)
     refine_spread_texels: int = 2500  # skin texels evenly spread over the face added to them (refine_light)
     refine_hold: float = 1.0  # weight of holding the diffuse fit's irradiance at each refinement texel (0: off)
-    refine_k: str = "global"  # k_s in the light step: "global" (the texels' median) or "texel" (each closed form)
+    refine_k: str = "global"  # k_s in the light step: "global" (one level for all texels) or "texel" (each closed form)
+    refine_level: str = "pooled"  # refine_k="global"'s level: "pooled" (least squares on the light step's rows;
+    # review12 replaced the texels' median k̂, which is 0 when over half clip) — recorded so a release tells them apart
     refine_relative: bool = True  # the light step's rows weighted by 1 / Ī² (relative noise), not absolute
     footprint: bool = True  # widen the lobe by each observation's pixel footprint (footprint_spread; the release)
     resolve_diffuse: bool = False  # the release's diffuse albedo = π (Ī − k_s S̄) / E instead of the light fit's
     by_region: bool = True  # the map's regional value per region (skin, the rest), not across them (regularised_map)
     roughness_vertex: bool = True  # the roughness between grid points (search_vertex), not the grid's minimum
+
+    def __post_init__(self) -> None:
+        if self.refine_level != "pooled":
+            raise ValueError(f"refine_level {self.refine_level!r}: only 'pooled' (the median level was dropped)")
 
 
 @dataclass(frozen=True)
@@ -323,7 +329,10 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     current light (Σ sw² ⟨ΔI, ΔS⟩ / Σ sw² |ΔS|²; not the median k̂, which is 0 — a singular step — when over half
     the texels' k̂ clip at 0), so a texel whose views show less lobe than the light predicts darkens the light rather
     than its own k_s (``"texel"``: its own closed form, which absorbs it); no level above 0 (a matte or
-    cross-polarised subject, a uniform light) or no rows keep the light as it is;
+    cross-polarised subject, a uniform light), a first level within 5 of its standard errors of 0 (a matte subject's
+    noise: ``se = sqrt(Σ sw² |ΔI − level ΔS|² / (n − 1) / Σ sw² |ΔS|²)`` over the n rows, tested on the first
+    iteration only, where the light is the given one and not yet fitted to these rows) or no rows keep the light as
+    it is;
     ``refine_relative`` weights each texel's rows by 1 / Ī² (the views' noise is relative: the side away from the
     sun, dim, counts by its relative error); ``refine_hold`` > 0 adds rows that hold each texel's irradiance to the
     diffuse fit's, relative (what the diffuse data fix: the low-frequency sky), weighted ``refine_hold`` times the
@@ -372,15 +381,27 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     stepped = False  # whether a light step ran (none: the light comes back as given)
     nk = kern.shape[2]
     chunks = [slice(s0, s0 + cfg.chunk_texels) for s0 in range(0, len(points_m), cfg.chunk_texels)]
-    for _ in range(cfg.refine_iterations):
+    for it in range(cfg.refine_iterations):
         if cfg.refine_k == "global":  # the one k_s level: least squares on the light step's own rows, this light
             sd = np.zeros(yd.shape)
             for sl in chunks:
                 sd[:, sl] = np.einsum("vmj,jc->vmc", kern_dev(sl), light)
-            den = float(np.sum(sw[..., None] ** 2 * sd * sd))
-            level = float(np.sum(sw[..., None] ** 2 * yd * sd)) / den if den > 0 else 0.0
+            sw2 = sw[..., None] ** 2
+            den = float(np.sum(sw2 * sd * sd))
+            level = float(np.sum(sw2 * yd * sd)) / den if den > 0 else 0.0
             if not level > 1e-9:  # no lobe the views show (matte, cross-polarised, uniform light; 1e-9: a reflectance
                 break  # far below what an image holds, above the rounding of no signal): keep the light
+            if it == 0:  # the level must stand out of the views' noise (its standard error; a matte subject's noise
+                # gives a level of either sign, and a light fitted to it moved 163 % L1). Only the first iteration:
+                # there the light is the given one, independent of these rows, so level / se is a t-statistic; after
+                # a light step the light was fitted to the same rows and the ratio no longer tests for a lobe.
+                n_rows = float(np.count_nonzero(sw))
+                res = float(np.sum(sw2 * (yd - level * sd) ** 2))
+                se = math.sqrt(res / max(n_rows - 1.0, 1.0) / den)
+                if level < 5.0 * se:
+                    log.info("specular light refinement: k_s level %.3g below 5 standard errors (%.3g), the light "
+                             "kept", level, se)
+                    break
             ku = np.full(len(k), level)
         else:
             ku = k
@@ -402,7 +423,8 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
         light = np.maximum(np.linalg.solve(q, rhs), 0.0)
         light *= (e0 / np.maximum(front @ light, 1e-12))[None]
         stepped = True
-        k = np.maximum(per_texel(values, weights, np.einsum("vmj,jc->vmc", kern, light))[0], 0.0)
+        if cfg.refine_k == "texel":  # each texel's k_s for the next light step ("global" takes its level instead)
+            k = np.maximum(per_texel(values, weights, np.einsum("vmj,jc->vmc", kern, light))[0], 0.0)
     if not stepped:
         log.info("specular light refinement: no view-dependent signal at the texels, the light kept")
         return efit
