@@ -17,11 +17,13 @@ built-in thresholds (0.5) are used.  See docs/alignment.md for the 468 -> 68 tab
 from __future__ import annotations
 
 import contextlib
+import importlib
 import logging
 import os
 import tempfile
 import threading
 from collections.abc import Callable
+from types import ModuleType
 from typing import Protocol, Self, runtime_checkable
 
 import numpy as np
@@ -181,6 +183,20 @@ class MediaPipeGraph:
         self.close()
 
 
+def _import_face_mesh() -> tuple[object, object]:
+    """``mediapipe`` and its legacy face-mesh module (imported under :func:`_quiet_stderr`)."""
+    try:
+        with _quiet_stderr():
+            import mediapipe
+            from mediapipe.python.solutions import face_mesh
+    except ImportError as exc:
+        raise ImportError(
+            "the MediaPipe detector needs mediapipe 0.10.21 (the last release with the legacy face mesh "
+            "and its bundled model): pip install --no-deps mediapipe==0.10.21  (see docs/alignment.md)"
+        ) from exc
+    return mediapipe, face_mesh
+
+
 class MediaPipeDetector(MediaPipeGraph):
     """MediaPipe face mesh (static-image mode) mapped to iBUG 68. Use as a context manager or call ``close``."""
 
@@ -190,15 +206,7 @@ class MediaPipeDetector(MediaPipeGraph):
     def __init__(self, max_faces: int = 4) -> None:
         if max_faces < 1:
             raise ValueError(f"max_faces must be >= 1, got {max_faces}")
-        try:
-            with _quiet_stderr():
-                import mediapipe  # noqa: F401
-                from mediapipe.python.solutions import face_mesh
-        except ImportError as exc:
-            raise ImportError(
-                "the MediaPipe detector needs mediapipe 0.10.21 (the last release with the legacy face mesh "
-                "and its bundled model): pip install --no-deps mediapipe==0.10.21  (see docs/alignment.md)"
-            ) from exc
+        mediapipe, face_mesh = _import_face_mesh()
         self.version = getattr(mediapipe, "__version__", "unknown")
         super().__init__(
             face_mesh._BINARYPB_FILE_PATH,
@@ -219,13 +227,82 @@ class MediaPipeDetector(MediaPipeGraph):
 
 
 _REGISTRY: dict[str, Callable[..., LandmarkDetector]] = {}
+_IMPORTS: dict[str, Callable[[], object]] = {}  # a detector's module imports, run off the caller's stack first
 
 
-def register_detector(name: str, factory: Callable[..., LandmarkDetector]) -> None:
-    """Make ``get_detector(name)`` build a detector with ``factory(**kwargs)``."""
+def _cut_tracebacks(exc: BaseException) -> BaseException:
+    """``exc`` and the exceptions it chains (cause, context) without their tracebacks, which hold the frames
+    they passed through; each keeps its formatted traceback as a note."""
+    import traceback
+
+    seen: set[int] = set()
+    e: BaseException | None = exc
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        if e.__traceback__ is not None:
+            e.add_note("raised on thread " + threading.current_thread().name + ":\n"
+                       + "".join(traceback.format_tb(e.__traceback__)).rstrip())  # fmt: skip
+            e.with_traceback(None)
+        e = e.__cause__ if e.__cause__ is not None else e.__context__
+    return exc
+
+
+def on_fresh_thread(fn: Callable[[], object], what: str = "fresh") -> object:
+    """``fn()`` run on a new thread of its own (a daemon, joined): what it returns, or its exception raised here
+    without the frames it passed through (:func:`_cut_tracebacks`). A module that keeps an exception from its
+    import (MediaPipe's ``tasks/python/audio/core/audio_record.py`` keeps sounddevice's ``ImportError``) keeps
+    the traceback's frames and, through each frame's caller, every frame on the stack at the time, with their
+    locals, for the life of the process: imported on the caller's stack, a caller's 8K texture or decoded OLAT
+    stack stays alive (docs/scale.md, "A leak found on the way"). A new thread's stack holds none of the
+    caller's frames. A daemon: an interrupted join (Ctrl-C, SIGTERM) does not make the shutdown wait for it."""
+    result: list[object] = []
+    failure: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            result.append(fn())
+        except BaseException as exc:  # raised on the caller's thread, cut of this thread's frames
+            failure.append(_cut_tracebacks(exc))
+
+    thread = threading.Thread(target=run, name=f"{what}-thread", daemon=True)
+    thread.start()
+    thread.join()
+    if failure:
+        exc = failure.pop()
+        raise exc
+    return result.pop()
+
+
+def import_off_stack(module: str) -> ModuleType:
+    """``importlib.import_module(module)`` under :func:`_quiet_stderr` on a fresh thread (:func:`on_fresh_thread`),
+    for code that imports mediapipe outside :func:`get_detector` (``paper_masks.PersonSegmenter``)."""
+
+    def load() -> ModuleType:
+        with _quiet_stderr():
+            return importlib.import_module(module)
+
+    return on_fresh_thread(load, f"import-{module}")  # type: ignore[return-value]
+
+
+_first_done: set[str] = set()  # names whose first build (or imports) ran on a fresh thread in this process
+_first_locks: dict[str, threading.Lock] = {}
+_first_locks_guard = threading.Lock()
+
+
+def register_detector(
+    name: str, factory: Callable[..., LandmarkDetector], imports: Callable[[], object] | None = None
+) -> None:
+    """Make ``get_detector(name)`` build a detector with ``factory(**kwargs)``. ``imports`` (optional): the
+    factory's module imports, run on a fresh thread by the first ``get_detector(name)`` of a process instead of
+    the first build (:func:`get_detector`)."""
     if not name or not name.replace("-", "").replace("_", "").isalnum():
         raise ValueError(f"bad detector name {name!r}")
     _REGISTRY[name] = factory
+    if imports is None:
+        _IMPORTS.pop(name, None)
+    else:
+        _IMPORTS[name] = imports
+    _first_done.discard(name)  # a new factory's first build runs off the stack again
 
 
 def available_detectors() -> tuple[str, ...]:
@@ -233,13 +310,30 @@ def available_detectors() -> tuple[str, ...]:
 
 
 def get_detector(name: str = "mediapipe", **kwargs) -> LandmarkDetector:
-    """Build the registered detector ``name``."""
+    """Build the registered detector ``name``. The first build per name in a process runs on a fresh thread
+    (:func:`on_fresh_thread`), so that a module import which keeps an exception keeps none of the caller's
+    frames (MediaPipe's does: every caller's arrays would stay alive); where the detector was registered with
+    ``imports``, only those run there and the detector is built here. Thread-safe: concurrent first calls
+    for one name wait for the first; an import or build that fails is raised here, without its frames, and
+    tried again by the next call."""
     if name not in _REGISTRY:
         raise ValueError(f"unknown landmark detector {name!r}; available: {', '.join(available_detectors())}")
-    det = _REGISTRY[name](**kwargs)
+    factory, imports = _REGISTRY[name], _IMPORTS.get(name)
+    det = None
+    if name not in _first_done:
+        with _first_locks_guard:
+            lock = _first_locks.setdefault(name, threading.Lock())
+        with lock:
+            if name not in _first_done:
+                built = on_fresh_thread(imports if imports is not None else lambda: factory(**kwargs),
+                                        f"first-{name}-detector")  # fmt: skip
+                det = None if imports is not None else built
+                _first_done.add(name)
+    if det is None:
+        det = factory(**kwargs)
     if not isinstance(det, LandmarkDetector):
         raise TypeError(f"detector factory {name!r} returned {type(det).__name__}, which lacks name/detect")
     return det
 
 
-register_detector("mediapipe", MediaPipeDetector)
+register_detector("mediapipe", MediaPipeDetector, imports=_import_face_mesh)

@@ -46,7 +46,7 @@ import cv2
 import numpy as np
 
 from datagen.face_masks import _fill, _frame, face_polygons, feather, matte_2d, paper_feather_px
-from datagen.landmarks import MediaPipeGraph, _quiet_stderr
+from datagen.landmarks import MediaPipeGraph, import_off_stack
 
 log = logging.getLogger(__name__)
 
@@ -276,9 +276,8 @@ class PersonSegmenter(MediaPipeGraph):
     what = "segmenter"
 
     def __init__(self) -> None:
-        try:
-            with _quiet_stderr():
-                from mediapipe.python.solutions import selfie_segmentation
+        try:  # off the caller's stack: mediapipe's first import keeps every frame on it (landmarks.import_off_stack)
+            selfie_segmentation = import_off_stack("mediapipe.python.solutions.selfie_segmentation")
         except ImportError as exc:
             raise ImportError("person segmentation needs mediapipe 0.10.21: pip install --no-deps mediapipe==0.10.21 "
                               "(see docs/alignment.md)") from exc

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import threading
+import time
+import weakref
+
 import numpy as np
 import pytest
 
@@ -129,3 +133,181 @@ def test_quiet_stderr_on_two_threads_leaves_fd_2_where_it_was():
     for t in threads:
         t.join(5.0)
     assert os.fstat(2).st_ino == before
+
+
+# --- the first build of a detector runs off the caller's stack (MediaPipe's import keeps the caller's frames) ---
+
+_kept: list[BaseException] = []  # what a module keeps from its import (MediaPipe's audio_record: sounddevice's error)
+
+
+def _keep_an_exception() -> None:
+    try:
+        raise ImportError("an optional module is absent")
+    except ImportError as exc:
+        _kept.append(exc)  # its traceback's frame, and through f_back every frame on the stack, stay alive
+
+
+class _Quiet:
+    name = "quiet"
+
+    def detect(self, image):
+        return []
+
+
+@pytest.fixture
+def registered():
+    """Register test detectors by name (and unregister them, with their first-build mark, afterwards)."""
+    names: list[str] = []
+
+    def register(name, factory, imports=None):
+        landmarks.register_detector(name, factory, imports=imports)
+        names.append(name)
+
+    yield register
+    for name in names:
+        landmarks._REGISTRY.pop(name, None)
+        landmarks._IMPORTS.pop(name, None)
+        landmarks._first_done.discard(name)
+    _kept.clear()
+
+
+def _caller_holding_a_big_array(build) -> weakref.ref:
+    """A caller (a scan import's 8K texture, an OLAT stack) that builds a detector while it holds an array."""
+    big = np.ones(1 << 20, np.float32)
+    build()
+    return weakref.ref(big)
+
+
+def test_the_first_build_keeps_no_frame_of_the_caller(registered):
+    """A factory whose import keeps an exception keeps every frame on the stack with it; ``get_detector``'s first
+    build per name runs on a fresh thread, so the caller's array is freed when it returns. Built directly on the
+    caller's stack, the same factory keeps the array (the control: the factory does leak)."""
+    built_on: list[threading.Thread] = []
+
+    def leaky() -> _Quiet:
+        if not _kept:  # the first import only, as a module's
+            _keep_an_exception()
+        built_on.append(threading.current_thread())
+        return _Quiet()
+
+    registered("leaky-test", leaky)
+    gone = _caller_holding_a_big_array(lambda: landmarks.get_detector("leaky-test"))
+    assert gone() is None
+    assert _kept and _kept[0].__traceback__ is not None  # the factory did keep its exception, frames and all
+    assert built_on[0] is not threading.main_thread() and built_on[0].daemon
+    assert isinstance(landmarks.get_detector("leaky-test"), _Quiet)
+    assert built_on[1] is threading.current_thread()  # later builds: on the caller's thread
+    _kept.clear()
+    assert _caller_holding_a_big_array(leaky)() is not None  # built directly: the caller's array is kept
+
+
+def test_imports_run_off_the_stack_and_the_detector_here(registered):
+    """A detector registered with ``imports`` (MediaPipe's): the first ``get_detector`` runs only the imports on a
+    fresh thread, once per process, and builds the detector on the caller's thread; the caller's array is freed."""
+    imported_on: list[threading.Thread] = []
+    built_on: list[threading.Thread] = []
+
+    def imports() -> None:
+        imported_on.append(threading.current_thread())
+        _keep_an_exception()
+
+    def factory() -> _Quiet:
+        built_on.append(threading.current_thread())
+        return _Quiet()
+
+    registered("imports-test", factory, imports=imports)
+    assert _caller_holding_a_big_array(lambda: landmarks.get_detector("imports-test"))() is None
+    landmarks.get_detector("imports-test")
+    assert len(imported_on) == 1 and imported_on[0] is not threading.current_thread()
+    assert built_on == [threading.current_thread()] * 2
+
+
+def test_a_failed_first_build_is_raised_here_without_its_frames_and_tried_again(registered):
+    """The factory's error is raised in the caller, its traceback (and its cause's) cut of the thread's frames
+    (which would keep whatever they held) but kept as a note; the next call tries again."""
+    calls: list[int] = []
+
+    def factory() -> _Quiet:
+        calls.append(1)
+        if len(calls) == 1:
+            try:
+                import no_such_module_for_the_test  # noqa: F401
+            except ImportError as exc:
+                raise ImportError("the test detector needs no_such_module_for_the_test") from exc
+        return _Quiet()
+
+    registered("failing-test", factory)
+    with pytest.raises(ImportError, match="needs no_such_module") as info:
+        landmarks.get_detector("failing-test")
+    frames = []
+    tb = info.value.__traceback__
+    while tb is not None:
+        frames.append(tb.tb_frame.f_code.co_name)
+        tb = tb.tb_next
+    assert "factory" not in frames and "get_detector" in frames
+    assert info.value.__cause__ is not None and info.value.__cause__.__traceback__ is None
+    assert any("in factory" in note for note in info.value.__notes__)
+    assert isinstance(landmarks.get_detector("failing-test"), _Quiet) and len(calls) == 2
+
+
+def test_concurrent_first_builds_import_once(registered):
+    """Two threads asking for a detector for the first time at once: its imports run once, both get a detector."""
+    imported: list[int] = []
+    go = threading.Barrier(2)
+
+    def imports() -> None:
+        imported.append(1)
+        time.sleep(0.1)  # the second caller arrives while the first imports
+
+    registered("concurrent-test", _Quiet, imports=imports)
+    got: list[object] = []
+
+    def ask() -> None:
+        go.wait(5.0)
+        got.append(landmarks.get_detector("concurrent-test"))
+
+    threads = [threading.Thread(target=ask) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(5.0)
+    assert imported == [1] and len(got) == 2 and all(isinstance(d, _Quiet) for d in got)
+
+
+_FIRST_MEDIAPIPE_IMPORT = """
+import gc, sys, weakref
+import numpy as np
+
+def caller():
+    big = np.ones(1 << 20, np.float32)
+    if sys.argv[1] == "detector":
+        from datagen.landmarks import get_detector
+        get_detector("mediapipe").close()
+    else:
+        from datagen.paper_masks import PersonSegmenter
+        PersonSegmenter().close()
+    assert "mediapipe" in sys.modules
+    return weakref.ref(big)
+
+gone = caller()
+gc.collect()
+print("freed" if gone() is None else "kept")
+"""
+
+
+@pytest.mark.parametrize("first", ["detector", "segmenter"])
+def test_mediapipes_first_import_keeps_no_frame_of_the_caller(first):
+    """The real leak, in a fresh process (mediapipe's first import): a detector or person segmenter built while
+    the caller holds an array leaves the array to be freed when the caller returns."""
+    pytest.importorskip("mediapipe.python.solutions.face_mesh", reason="needs mediapipe 0.10.21 (legacy face mesh)")
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = str(Path(landmarks.__file__).resolve().parents[1])  # the checkout whose datagen is under test
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])}
+    out = subprocess.run([sys.executable, "-c", _FIRST_MEDIAPIPE_IMPORT, first], capture_output=True, text=True,
+                         env=env, timeout=120)  # fmt: skip
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split()[-1] == "freed"

@@ -32,7 +32,6 @@ import gc
 import json
 import logging
 import sys
-import threading
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
@@ -221,37 +220,6 @@ def foreground_matte(
     return fill_holes(feather(ramp, feather_px)) if feather_px > 0 else ramp
 
 
-@functools.lru_cache(maxsize=8)
-def _import_detector(name: str) -> None:
-    """Import the modules of the landmark detector ``name`` on a thread of its own (the first call per name in a
-    process), by building one there and closing it; the caller builds the detector it uses afterwards. A module
-    that keeps an exception from its import keeps the traceback's frames and, through each frame's caller, every
-    frame that was on the stack: MediaPipe's ``audio_record`` keeps sounddevice's ``ImportError``, and imported
-    from inside :func:`produce_group` it kept the first subject-camera's frames, its raw and aligned stacks with
-    them (5.2 GB at 1024² → 512²), for the life of the process. A new thread's stack holds none of ours; the
-    detector built there is still held by that exception (its constructor's frame), so it is closed (its graph,
-    ~10-13 MB) rather than left to a collection that never comes. The thread is a daemon: an interrupted join
-    (Ctrl-C, SIGTERM) does not make the interpreter's shutdown wait for it."""
-    from datagen.landmarks import get_detector
-
-    failure: list[BaseException] = []
-
-    def build() -> None:
-        try:
-            close = getattr(get_detector(name), "close", None)
-            if close is not None:
-                close()
-        except BaseException as exc:  # re-raised on the caller's thread (traceback cut: it holds this thread's frames)
-            failure.append(exc.with_traceback(None))
-
-    thread = threading.Thread(target=build, name=f"import-{name}-detector", daemon=True)
-    thread.start()
-    thread.join()
-    if failure:
-        _import_detector.cache_clear()
-        raise failure[0]
-
-
 def subject_camera_alignment(item: WorkItem, context: dict, shared: Path) -> dict:
     """Alignment, landmarks, aligned albedo and mask of a subject-camera (computed once, cached under the
     run's ``shared`` folder and read once per process)."""
@@ -273,7 +241,6 @@ def subject_camera_alignment(item: WorkItem, context: dict, shared: Path) -> dic
     from manifests.preview import preview_exposure
 
     detector_name = context.get("detector", "mediapipe")
-    _import_detector(detector_name)  # before any frame here holds a stack
     stack, rig, _ = _stack_for(item, context, shared)
     albedo_raw = albedo_proxy(stack, rig.directions_world, reference_normal=tuple(context.get("albedo_normal", (0, 0, 1))))
     uniform_lit = srgb_encode(preview_exposure(albedo_raw, 95.0, 0.9))
