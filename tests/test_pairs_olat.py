@@ -271,3 +271,22 @@ def test_an_in_process_run_leaves_no_stack_behind(olat_pairs, builtin_library, t
     assert datagen_main(args) == 0
     assert source._memory == {}
     assert source._stack.cache_info().currsize == 0 and source._aligned_stack.cache_info().currsize == 0
+    assert source._env.cache_info().currsize == 0  # the HDRI maps of its weights: let go (cache_clear zeroes the counts)
+
+
+def test_release_stacks_lets_the_hdri_maps_go(monkeypatch):
+    """The float64 HDRI maps kept for the weights (``_env``, up to 16) are freed by ``release_stacks``, not kept
+    for the life of the process."""
+    import weakref
+
+    from datagen.pairs.sources import olat as source
+
+    monkeypatch.setattr(source, "resolve_hdri_path", lambda library, hdri_id: f"{library}/{hdri_id}.exr")
+    monkeypatch.setattr(source, "load_map", lambda path: np.full((8, 16, 3), len(path), np.float32))
+    source._env.cache_clear()
+    env = source._env("lib", "sky")
+    assert env.dtype == np.float64 and source._env("lib", "sky") is env  # cached
+    gone = weakref.ref(env)
+    del env
+    source.release_stacks()
+    assert gone() is None and source._env.cache_info().currsize == 0

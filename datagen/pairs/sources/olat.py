@@ -152,6 +152,8 @@ def _fresh(kind: str, shape: tuple[int, ...]) -> np.ndarray:
 
 @functools.lru_cache(maxsize=16)
 def _env(library: str, hdri_id: str) -> np.ndarray:
+    """An HDRI map as float64 for the light weights, the last 16 kept (items of one map recur across groups;
+    24 B a texel: 48 MB at 2048x1024); let go by :func:`release_stacks`."""
     return load_map(resolve_hdri_path(library, hdri_id)).astype(np.float64)
 
 
@@ -337,11 +339,13 @@ def _hold_only(stack_args: tuple) -> None:
 
 def release_stacks() -> None:
     """Let go of this process's stacks: the cached raw and aligned ones and the memory kept for the next
-    subject-camera (:func:`_released`; 5.2 GB for 331 lights at 1024² → 512²), freed with their last views.
-    ``datagen pairs olat`` calls it at the end of the run, so an in-process run (one worker; ``datagen.cli.main``
-    from a notebook or a test) leaves none behind; a pool worker's memory goes with its process."""
+    subject-camera (:func:`_released`; 5.2 GB for 331 lights at 1024² → 512²), freed with their last views, and
+    the HDRI maps kept for the weights (:func:`_env`, up to 16 float64 maps). ``datagen pairs olat`` calls it at
+    the end of the run, so an in-process run (one worker; ``datagen.cli.main`` from a notebook or a test) leaves
+    none behind; a pool worker's memory goes with its process."""
     _aligned_stack.cache_clear()
     _stack.cache_clear()
+    _env.cache_clear()
     _memory.clear()
     _held.clear()
     _capture_records.clear()
