@@ -234,83 +234,6 @@ def test_the_next_stacks_are_decoded_into_the_released_ones_memory(olat_pairs):
     release()
 
 
-def test_importing_the_detector_keeps_no_frame_of_the_caller(monkeypatch):
-    """A detector whose import keeps an exception (MediaPipe's ``audio_record`` keeps sounddevice's ImportError)
-    keeps, through the traceback's frames and their callers, every frame that was on the stack; built the first
-    time on a thread of its own (``_import_detector``), it keeps none of the caller's, so a stack held by a caller
-    (``produce_group``'s first subject-camera) is freed with it. Built directly, the same detector keeps it."""
-    import weakref
-
-    import datagen.landmarks as landmarks
-    from datagen.pairs.sources import olat as source
-
-    kept: list[BaseException] = []
-
-    class Detector:
-        name = "leaky"
-
-        def detect(self, image):
-            return []
-
-    def factory():
-        try:
-            raise ImportError("an optional module is absent")
-        except ImportError as exc:
-            kept.append(exc)  # as a module keeps it at import
-        return Detector()
-
-    class Stack:  # stands for a decoded stack held in the caller's frame
-        pass
-
-    monkeypatch.setitem(landmarks._REGISTRY, "leaky-test", factory)
-
-    def caller(build) -> weakref.ref:
-        stack = Stack()
-        build("leaky-test")
-        return weakref.ref(stack)
-
-    assert caller(source._import_detector)() is None
-    assert kept and kept[-1].__traceback__ is not None  # the factory did keep its exception (and frames)
-    assert caller(landmarks.get_detector)() is not None  # built on the caller's thread, the stack is kept
-    source._import_detector.cache_clear()
-
-
-def test_the_detector_built_to_import_its_modules_is_closed(monkeypatch):
-    """``_import_detector`` builds a detector only to import its modules off the caller's stack: that one is
-    closed on its thread (a kept import exception would otherwise hold it, MediaPipe's graph open), and the
-    thread is a daemon (an interrupted join does not make the interpreter's shutdown wait for it)."""
-    import threading
-
-    import datagen.landmarks as landmarks
-    from datagen.pairs.sources import olat as source
-
-    built: list[threading.Thread] = []
-    closed: list[threading.Thread] = []
-
-    class Detector:
-        name = "closing"
-
-        def detect(self, image):
-            return []
-
-        def close(self):
-            closed.append(threading.current_thread())
-
-    def factory():
-        built.append(threading.current_thread())
-        return Detector()
-
-    monkeypatch.setitem(landmarks._REGISTRY, "closing-test", factory)
-    source._import_detector.cache_clear()
-    try:
-        source._import_detector("closing-test")
-    finally:
-        source._import_detector.cache_clear()
-    assert len(built) == 1 and built[0] is not threading.main_thread()
-    assert closed == built  # closed once, on the thread that built it
-    assert built[0].daemon
-
-
 def test_a_spilled_stack_lets_the_last_in_memory_one_go(olat_pairs, tmp_path):
     """A stack over ``max_memory_gb`` is spilled: the memory kept from an earlier in-memory raw stack is let go
     (else it stays resident beside the spill, what the bound is there to prevent); the aligned one is kept."""
@@ -348,3 +271,22 @@ def test_an_in_process_run_leaves_no_stack_behind(olat_pairs, builtin_library, t
     assert datagen_main(args) == 0
     assert source._memory == {}
     assert source._stack.cache_info().currsize == 0 and source._aligned_stack.cache_info().currsize == 0
+    assert source._env.cache_info().currsize == 0  # the HDRI maps of its weights: let go (cache_clear zeroes the counts)
+
+
+def test_release_stacks_lets_the_hdri_maps_go(monkeypatch):
+    """The float64 HDRI maps kept for the weights (``_env``, up to 16) are freed by ``release_stacks``, not kept
+    for the life of the process."""
+    import weakref
+
+    from datagen.pairs.sources import olat as source
+
+    monkeypatch.setattr(source, "resolve_hdri_path", lambda library, hdri_id: f"{library}/{hdri_id}.exr")
+    monkeypatch.setattr(source, "load_map", lambda path: np.full((8, 16, 3), len(path), np.float32))
+    source._env.cache_clear()
+    env = source._env("lib", "sky")
+    assert env.dtype == np.float64 and source._env("lib", "sky") is env  # cached
+    gone = weakref.ref(env)
+    del env
+    source.release_stacks()
+    assert gone() is None and source._env.cache_info().currsize == 0
