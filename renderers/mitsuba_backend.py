@@ -34,6 +34,7 @@ the beauty and first-hit scenes of every render of that scan.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 
@@ -50,23 +51,59 @@ log = logging.getLogger(__name__)
 OPENCV_TO_MITSUBA_CAMERA = np.diag([-1.0, -1.0, 1.0, 1.0])
 
 
-def sampler_dict(spp: int) -> dict:
-    """A low-discrepancy sampler that keeps exactly ``spp`` samples (like Cycles' Sobol-Burley).
+# Mitsuba's stratified samplers, best first (both ~6 dB less noise than ``independent`` at 64 spp on a head). Each
+# keeps only some sample counts and rounds the others up, with a warning (Mitsuba 3.9, read back from the loaded
+# sampler: ``ldsampler`` keeps 4, 16, 64, 256, ..., so 1 becomes 4; ``multijitter`` keeps k*k, k*(k+1) and k*(k+2),
+# 1, 2, 3, 6, 8, 9, 12, 15, 16, ..., and rounds 32 up to 35). ``independent`` keeps every count.
+STRATIFIED_SAMPLERS = ("ldsampler", "multijitter")
 
-    ``ldsampler`` for powers of four (it rounds anything else up to one), ``multijitter`` for other
-    perfect squares (both ~6 dB less noise than ``independent`` at 64 spp on a head); ``independent``
-    otherwise, since the stratified samplers would round the count up and break equal-spp comparisons.
-    Prefer spp = 16, 64, 256, 1024.
-    """
+
+@functools.cache
+def kept_sample_count(sampler_type: str, spp: int, variant: str) -> int:
+    """The samples per pixel Mitsuba's ``sampler_type`` really takes when asked for ``spp`` (``variant``: the one in
+    use, a cache key only). Read back from the loaded sampler, so it holds for the installed Mitsuba whatever its
+    rounding rule; Mitsuba's "rounded up" warning for this probe is silenced (the log level is the process's, so
+    another thread's Mitsuba warning in these microseconds is too)."""
+    mi = mitsuba()
+    level = mi.log_level()
+    mi.set_log_level(mi.LogLevel.Error)
+    try:
+        return int(mi.load_dict({"type": sampler_type, "sample_count": int(spp)}).sample_count())
+    finally:
+        mi.set_log_level(level)
+
+
+def sampler_dict(spp: int) -> dict:
+    """A sampler that takes exactly ``spp`` samples per pixel, low-discrepancy where Mitsuba allows it (like Cycles'
+    Sobol-Burley): the first of :data:`STRATIFIED_SAMPLERS` that keeps the count (:func:`kept_sample_count`),
+    ``independent`` otherwise (noisier at equal spp; a stratified sampler would round the count up and break
+    equal-spp comparisons and the spp the records claim). Prefer spp = 16, 64, 256, 1024 (``ldsampler``).
+    Until issue 21 spp 1 took ``ldsampler``, which renders 4 samples."""
     n = int(spp)
-    root = math.isqrt(n)
-    if root * root == n and n & (n - 1) == 0:
-        return {"type": "ldsampler", "sample_count": n}
-    if root * root == n:
-        return {"type": "multijitter", "sample_count": n}
-    log.warning("spp=%d is not a perfect square: Mitsuba uses its independent sampler (noisier than Cycles' "
-                "Sobol-Burley at equal spp); prefer 16, 64, 256", n)
+    if n < 1:
+        raise ValueError(f"spp must be >= 1, got {n}")
+    mi = mitsuba()
+    for sampler_type in STRATIFIED_SAMPLERS:
+        if kept_sample_count(sampler_type, n, mi.variant()) == n:
+            return {"type": sampler_type, "sample_count": n}
+    log.warning(
+        "spp=%d: no stratified Mitsuba sampler keeps this count, so Mitsuba uses its independent sampler "
+        "(noisier than Cycles' Sobol-Burley at equal spp); prefer 16, 64, 256",
+        n,
+    )
     return {"type": "independent", "sample_count": n}
+
+
+def rendered_spp(loaded_scene, requested: int) -> int:
+    """The samples per pixel the sensor of ``loaded_scene`` rendered (its sampler's count after ``mi.render``), which
+    must be ``requested``: a render whose records would claim another count than its pixels hold is an error."""
+    n = int(loaded_scene.sensors()[0].sampler().sample_count())
+    if n != int(requested):
+        raise RuntimeError(
+            f"Mitsuba rendered {n} samples per pixel for a requested {int(requested)} "
+            f"(renderers.mitsuba_backend.sampler_dict)"
+        )
+    return n
 
 
 def sensor_dict(camera: CameraSpec, spp: int) -> dict:
@@ -269,6 +306,7 @@ def render_first_hit(scene: Scene, scan: Scan, light_dir_world: np.ndarray | Non
                                       normal_texture=tex["normal"] if guide else None,
                                       specular2_texture=tex["specular2"] if guide else None)
     mi.render(aux_scene, integrator=integrator, seed=int(r.seed) + 1, spp=spp)
+    rendered_spp(aux_scene, spp)
     ch = _channels(aux_scene.sensors()[0].film())
     del aux_scene
     return ch
@@ -292,6 +330,7 @@ def render_beauty(scene: Scene, scan: Scan, env: np.ndarray) -> np.ndarray:
         "scan": build_mesh(mi, scan, shared_bsdf(mi, material_textures(scan))),
     })
     mi.render(beauty, seed=int(r.seed), spp=int(r.spp))
+    rendered_spp(beauty, r.spp)
     image = _stack(_channels(beauty.sensors()[0].film()), ("R", "G", "B"))
     del beauty
     return image

@@ -1,0 +1,91 @@
+"""Mitsuba renders exactly the samples per pixel asked for (issue 21: ``ldsampler`` took 4 for a request of 1).
+
+- the sampler of a loaded sensor (``renderers.mitsuba_backend.sensor_dict``) keeps the requested count, and still
+  does after ``mi.render`` with that spp (which resets the sampler's count);
+- physics: a 1-spp render has the pixel variance of one sample, 4x that of a 4-sample render with the independent
+  sampler (whose variance scales exactly as 1/N; the stratified samplers do better than 1/N, so they would not
+  give a clean 4).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from datagen.consistency import uv_sphere_scan
+from hdri.library import builtin_hdri_dir, load_map
+from renderers import mitsuba_backend as mb
+from renderers.camera import intrinsics, look_at
+from renderers.scene import CameraSpec, EnvironmentSpec, RenderSpec, Scene
+
+pytestmark = pytest.mark.mitsuba
+
+SPPS = [1, 2, 3, 4, 8, 9, 16, 32, 64]
+SIZE_PX = 24
+
+
+def tiny_camera() -> CameraSpec:
+    return CameraSpec(SIZE_PX, SIZE_PX, intrinsics(SIZE_PX, SIZE_PX, 40.0), look_at((0, 0, 0.5), (0, 0, 0)))
+
+
+@pytest.mark.parametrize("spp", SPPS)
+def test_loaded_sampler_keeps_the_requested_count(spp):
+    pytest.importorskip("mitsuba")
+    from renderers.mitsuba_variant import mitsuba
+
+    mi = mitsuba()
+    scene = mi.load_dict(
+        {
+            "type": "scene",
+            "integrator": {"type": "path", "max_depth": 2},
+            "emitter": {"type": "constant"},
+            "sensor": mb.sensor_dict(tiny_camera(), spp),
+        }
+    )
+    assert scene.sensors()[0].sampler().sample_count() == spp
+    mi.render(scene, seed=0, spp=spp)
+    assert mb.rendered_spp(scene, spp) == spp
+
+
+def test_a_render_that_rounds_the_count_is_refused():
+    pytest.importorskip("mitsuba")
+    from renderers.mitsuba_variant import mitsuba
+
+    mi = mitsuba()
+    sensor = mb.sensor_dict(tiny_camera(), 4)
+    sensor["sampler"] = {"type": "ldsampler", "sample_count": 1}  # Mitsuba rounds it up to 4
+    scene = mi.load_dict({"type": "scene", "sensor": sensor})
+    with pytest.raises(RuntimeError, match="rendered 4 samples per pixel for a requested 1"):
+        mb.rendered_spp(scene, 1)
+
+
+def test_one_spp_has_the_variance_of_one_sample(monkeypatch):
+    pytest.importorskip("mitsuba")
+    path = builtin_hdri_dir() / "studio.exr"
+    env = load_map(path)
+    scan = uv_sphere_scan(radius_m=0.1)  # fills the view: every pixel sees the sphere
+
+    def variance(spp: int) -> float:
+        """Per-pixel variance of a render at ``spp``, from the difference of two seeds."""
+        a, b = (
+            mb.render_beauty(
+                Scene(
+                    scan=Path("."),
+                    camera=tiny_camera(),
+                    environment=EnvironmentSpec(path, np.eye(3), 1.0),
+                    render=RenderSpec(spp=spp, seed=seed, max_bounces=1),
+                ),
+                scan,
+                env,
+            )
+            for seed in (2, 3)
+        )
+        return float(np.mean((a.astype(np.float64) - b) ** 2) / 2.0)
+
+    one = variance(1)
+    monkeypatch.setattr(mb, "sampler_dict", lambda n: {"type": "independent", "sample_count": int(n)})
+    four = variance(4)
+    # Measured 3.8-4.2 over four seed pairs; a 1-spp render of 4 stratified samples (before issue 21) gave 0.32.
+    assert 3.2 < one / four < 5.0
