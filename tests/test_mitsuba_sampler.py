@@ -87,5 +87,6 @@ def test_one_spp_has_the_variance_of_one_sample(monkeypatch):
     one = variance(1)
     monkeypatch.setattr(mb, "sampler_dict", lambda n: {"type": "independent", "sample_count": int(n)})
     four = variance(4)
-    # Measured 3.8-4.2 over three seed pairs (these: 4.0); a 1-spp render of 4 stratified samples (before issue 21) gave 0.32.
+    # Measured 3.8-4.2 over three seed pairs (these: 4.0); a 1-spp render of 4 stratified samples (before
+    # issue 21) gave 0.32.
     assert 3.2 < one / four < 5.0
