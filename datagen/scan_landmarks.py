@@ -844,6 +844,11 @@ BROW_EVIDENCE_EYES = 0.08
 # (eye corners <= 10.1, lids <= 6.3, vermilion, slit), so 0.1 mm scans are refined and 0.3 mm ones right or left.
 GRAIN_BOX_PX = 9
 GRAIN_BOX_EDGES = 2.0
+# Off-mesh pixels (NaN) are left out of the grain (grain19): a pixel is measured where GRAIN_MIN_COVER of its box is on
+# the mesh, and at least GRAIN_MIN_PIXELS (16 boxes of 9 px) must be (the MAD of a 0.7 mm-smoothed white noise
+# over 16 boxes scatters by 10 %, over 4 by 20 %); else the grain is unmeasurable and the feature refused.
+GRAIN_MIN_COVER = 0.5
+GRAIN_MIN_PIXELS = 16 * GRAIN_BOX_PX**2
 BROW_MIN_SNR = 16.0
 # ...at the GRAIN_BOX_PX box; a box widened to GRAIN_BOX_EDGES mesh edges also removes the clean relief's own shape
 # (a box's residual grows as its width squared), so the floor falls as sqrt(GRAIN_BOX_PX / box) (brow19, issue 19):
@@ -924,13 +929,24 @@ def noise_level(values: np.ndarray) -> float:
 
 
 def grain_level(values: np.ndarray, box_px: int = GRAIN_BOX_PX) -> float:
-    """The scan's own noise in ``values`` (a field with no NaN): :func:`noise_level` of what a ``box_px`` box
+    """The scan's own noise in ``values`` (a field, NaN off the mesh): :func:`noise_level` of what a ``box_px`` box
     filter removes. A feature as broad as a brow's band or a lid's step passes the filter; a noisy mesh's grain
-    (white noise along the normals of a 0.1-0.3 mm MVS / structured-light scan) does not."""
+    (white noise along the normals of a 0.1-0.3 mm MVS / structured-light scan) does not. Off-mesh pixels count
+    for nothing: the box mean is over the box's on-mesh pixels, and only pixels on the mesh whose box is at least
+    ``GRAIN_MIN_COVER`` on it are measured (filled with zeros, a window 60 % off the mesh read a grain of 0). With
+    fewer than ``GRAIN_MIN_PIXELS`` such pixels the grain is not measurable: ``inf``, and :func:`_clear_of_grain`
+    refuses the feature. On a field with no NaN it is the plain box residual's (the box mean's divisor is 1)."""
     import cv2
 
     v = np.asarray(values, np.float32)
-    return noise_level(v - cv2.blur(v, (box_px, box_px)))
+    on = np.isfinite(v)
+    box = (int(box_px), int(box_px))
+    cover = cv2.blur(on.astype(np.float32), box)  # exactly 1 where the whole box is on the mesh
+    mean = cv2.blur(np.where(on, v, 0.0).astype(np.float32), box) / np.maximum(cover, 1e-6)
+    use = on & (cover >= GRAIN_MIN_COVER)
+    if int(use.sum()) < GRAIN_MIN_PIXELS:
+        return math.inf
+    return noise_level((v - mean)[use])
 
 
 def _clear_of_grain(what: str, peak: float, grain: float, min_snr: float, floor: float = 0.0) -> bool:
@@ -996,7 +1012,7 @@ def _mouth_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndar
         profile = np.array([np.nan])
     if not np.any(np.isfinite(profile)) or not np.nanmax(profile) > SLIT_MIN_CURVATURE:
         return {}  # no crease as sharp as a closed mouth's slit: the detection is kept
-    if not _clear_of_grain("mouth", float(np.nanmax(profile)), grain_level(np.nan_to_num(field.hyy, nan=0.0), field.grain_box_px),
+    if not _clear_of_grain("mouth", float(np.nanmax(profile)), grain_level(field.hyy, field.grain_box_px),
                            MOUTH_MIN_SNR, SLIT_MIN_CURVATURE):
         return {}  # a noisy scan: its grain would end the slit's trace anywhere (the detection is kept)
     row0 = int(np.nanargmax(profile))
@@ -1026,7 +1042,7 @@ def _mouth_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndar
     if not span_new > 0.5 * span_old:
         return {}
     slope = field.slope_y - broad.slope_y
-    grain_lip = grain_level(np.nan_to_num(slope, nan=0.0), field.grain_box_px)
+    grain_lip = grain_level(slope, field.grain_box_px)
     for i in range(49, 68):
         if i == 54:
             continue
@@ -1077,7 +1093,8 @@ def _eye_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarra
         sy = np.nan_to_num(field.slope_y - broad.slope_y, nan=0.0)
         floor_x = max(MIN_CORNER_SLOPE, NOISE_K * noise_level(field.slope_x - broad.slope_x))
         floor_y = max(MIN_DETAIL_SLOPE, NOISE_K * noise_level(field.slope_y - broad.slope_y))
-        grain_x, grain_y = grain_level(sx, field.grain_box_px), grain_level(sy, field.grain_box_px)
+        grain_x = grain_level(field.slope_x - broad.slope_x, field.grain_box_px)
+        grain_y = grain_level(field.slope_y - broad.slope_y, field.grain_box_px)
         k = 2 * EYE_EVIDENCE_PX + 1  # averaged across the edge's run: a corner's rows, a lid's columns
         sx_avg = cv2.blur(sx.astype(np.float32), (1, k))
         sy_avg = cv2.blur(sy.astype(np.float32), (k, 1))
@@ -1139,7 +1156,7 @@ def _brow_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarr
     fall_raw = broad.slope_y - field.slope_y
     noise = noise_level(fall_raw)
     fall = np.nan_to_num(fall_raw, nan=0.0)
-    grain = grain_level(fall, field.grain_box_px)
+    grain = grain_level(fall_raw, field.grain_box_px)
     min_snr = BROW_MIN_SNR * math.sqrt(GRAIN_BOX_PX / field.grain_box_px)
     new = {}
     for ids in (np.arange(17, 22), np.arange(22, 27)):
@@ -1249,8 +1266,8 @@ def _lower_nose(scan: Scan, p: np.ndarray, eyes: float) -> dict[int, np.ndarray]
     rows = np.flatnonzero((field.ys < tip[1]) & (field.ys > lip[1] + SUBNASALE_MIN_FRACTION * (tip[1] - lip[1])))
     column = field.hyy[rows, col_tip]
     # judged at the fixed 9-pixel box: this field's 1 mm smoothing already spans a coarse mesh's facets
-    grain_hyy = grain_level(np.nan_to_num(field.hyy, nan=0.0))
-    grain_lap = grain_level(np.nan_to_num(field.laplacian, nan=0.0))
+    grain_hyy = grain_level(field.hyy)
+    grain_lap = grain_level(field.laplacian)
     if (rows.size and np.any(np.isfinite(column)) and np.nanmax(column) > 0
             and _clear_of_grain("subnasale 33", float(np.nanmax(column)), grain_hyy, SUBNASALE_MIN_SNR)):
         new[33] = field.point(int(rows[int(np.nanargmax(column))]), col_tip)
