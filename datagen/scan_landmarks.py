@@ -853,7 +853,10 @@ BROW_MIN_SNR = 16.0
 # ...at the GRAIN_BOX_PX box; a box widened to GRAIN_BOX_EDGES mesh edges also removes the clean relief's own shape
 # (a box's residual grows as its width squared), so the floor falls as sqrt(GRAIN_BOX_PX / box) (brow19, issue 19):
 # the 128-144-row relief head (box 15-19 px) reaches 15.6-19.4 clean, <= 8.3 at 0.2-0.3 mm of noise; floor 11-12.4.
-MOUTH_MIN_SNR = 60.0
+# The slit (grain19): 60 was set on grains that counted the mouth window's off-mesh corners (below the jaw, ~20 % of
+# it on the 0.7 mm face) as zeros; measured on the mesh only, the ratios fall 10-30 %: relief 0.1 mm 63.8-74.9 (seeds
+# 0-5, one detection each), smooth 0.1-0.3 <= 41.3, relief 0.2 <= 41.5; 50 sits between (margins 1.28 / 1.21).
+MOUTH_MIN_SNR = 50.0
 EYE_CORNER_MIN_SNR = 12.0
 LID_MIN_SNR = 8.0
 LIP_MIN_SNR = 8.0

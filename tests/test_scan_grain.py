@@ -143,24 +143,27 @@ LIP_OFFSET_M = 0.004  # the vermilion borders 4 mm above / below the slit
 VERMILION = (*range(49, 54), *range(55, 60))
 
 
-def _mouth_fields(noise_slope: float, lip_slope: float, seed: int = 0):
-    """A ``front_field`` for ``_mouth_features``: a clean slit (∂²z/∂y² 3000 /m on the mouth's row between the
-    corners, 0 elsewhere: its grain is 0, so it passes MOUTH_MIN_SNR), ∂z/∂y white noise of ``noise_slope``
+def _mouth_fields(
+    noise_slope: float, lip_slope: float, slit_hyy: float = 3000.0, noise_hyy: float = 0.0, seed: int = 0
+):
+    """A ``front_field`` for ``_mouth_features``: a slit (∂²z/∂y² exactly ``slit_hyy`` /m on the mouth's row between
+    the corners) on white noise of ``noise_hyy`` (0: a grain of 0, the slit passes MOUTH_MIN_SNR), ∂z/∂y white noise
+    of ``noise_slope``
     with a vermilion border of exactly ``lip_slope`` 4 mm above (-, 49-53) and below (+, 55-59) the slit in each
     point's column (7 pixels across); a coarse mesh (edge 8 px: no slit-depth check), the broad field flat."""
-    rng = np.random.default_rng([seed, 29])
     q = _face_points()
     y_slit = q[48, 1]
 
     def field(scan, x_range_m, y_range_m, step_m, sigma_m):
+        rng = np.random.default_rng([seed, 29])  # the same draw on every call
         xs, ys = _grid(x_range_m, y_range_m, step_m)
         shape = (ys.size, xs.size)
         if sigma_m > 2 * sl.FEATURE_FIELD_SIGMA_EYES * EYES_M:
             zero = np.zeros(shape)
             return sl.FrontField(xs, ys, zero, zero, zero, zero, zero, 8.0)
         inside = np.abs(xs) <= abs(q[48, 0]) + 0.5 * step_m
-        hyy = np.zeros(shape)
-        hyy[int(np.argmin(np.abs(ys - y_slit))), inside] = 3000.0
+        hyy = rng.standard_normal(shape) * noise_hyy
+        hyy[int(np.argmin(np.abs(ys - y_slit))), inside] = slit_hyy
         sy = rng.standard_normal(shape) * noise_slope
         for i in VERMILION:
             sign = 1.0 if i in range(55, 60) else -1.0
@@ -204,6 +207,25 @@ def test_grain_discount_keeps_a_border_within_two_grains_of_its_floor(monkeypatc
     assert (sl.MIN_DETAIL_SLOPE + 1.5 * grain) / grain > 3 * sl.LIP_MIN_SNR
     assert _lips_refined(monkeypatch, noise, sl.MIN_DETAIL_SLOPE + 1.5 * grain) == set()
     assert _lips_refined(monkeypatch, noise, sl.MIN_DETAIL_SLOPE + 2.5 * grain) == set(VERMILION)
+
+
+def test_slit_floor_lies_between_the_smooth_heads_lips_and_the_relief_heads_slit(monkeypatch):
+    """MOUTH_MIN_SNR (50, grain19): the smooth heads' lip junction reached 41.3 grains (0.1-0.3 mm of noise, grains
+    measured on the mesh only) and the relief heads' slit at 0.1 mm 63.8 or more: a slit of 41.3 grains is refused
+    (nothing of the mouth refined), one of 63.8 refined. The slit's own row adds to the field's grain (4 %): its
+    height is set to the ratio of the grain measured with it."""
+    noise = 20.0  # /m: 41.3 grains clear SLIT_MIN_CURVATURE by over 2 grains, so the ratio alone decides
+    for ratio, refined in ((41.3, False), (63.8, True)):
+        grain = noise
+        for _ in range(3):  # the grain of the field the search reads, slit included
+            field, q = _mouth_fields(0.005, 0.5, slit_hyy=ratio * grain, noise_hyy=noise)
+            seen = []
+            monkeypatch.setattr(sl, "front_field", lambda *a, f=field, seen=seen: seen.append(f(*a)) or seen[-1])
+            new = sl._mouth_features(None, q, EYES_M)
+            grain = sl.grain_level(seen[0].hyy, seen[0].grain_box_px)
+        assert abs(seen[0].hyy.max() / grain / ratio - 1.0) < 0.005
+        assert ratio * grain - sl.GRAIN_DISCOUNT_K * grain > sl.SLIT_MIN_CURVATURE
+        assert ({48, 54} <= set(new)) == refined and (bool(new) == refined), (ratio, sorted(new))
 
 
 @pytest.mark.parametrize("holes", [False, True])
