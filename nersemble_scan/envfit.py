@@ -276,6 +276,20 @@ def view_lobes(points_m: np.ndarray, normals: np.ndarray, cam_centres: np.ndarra
         yield k
 
 
+def _view_rows(points_m: np.ndarray, normals: np.ndarray, cam_centres: np.ndarray, view_weights: np.ndarray,
+               dirs: np.ndarray, t_cells: np.ndarray, sun_w: np.ndarray | None, t_sun: np.ndarray | None,
+               roughness: float):
+    """Per camera ``v`` with any texel of weight > 0 in ``view_weights`` (V, M): ``(v, rows, kernel)``, the
+    :func:`view_lobes` kernel (R, J [+ 1]) of those texels ``rows`` (R,) only — each row is its texel's alone, so
+    the rows are what the kernel of every texel gives there, and a texel's views outside the fusion's inliers (about
+    half of the 16 on the fixture) cost nothing."""
+    for v, c in enumerate(np.asarray(cam_centres, np.float64)):
+        rows = np.flatnonzero(view_weights[v] > 0)
+        if len(rows):
+            yield v, rows, next(view_lobes(points_m[rows], normals[rows], c[None], dirs, t_cells[rows], sun_w,
+                                           None if t_sun is None else t_sun[rows], roughness))
+
+
 def lobe_scale(values: np.ndarray, weights: np.ndarray, kernels: np.ndarray, light: np.ndarray,
                texel_weights: np.ndarray, sun: bool = False, min_sun_share: float = 0.02) -> np.ndarray:
     """(3,) ≥ 0 the specular albedo per channel in the light's units (the prior albedo's): the views' deviations
@@ -468,9 +482,12 @@ def _normalise(lt: _Light, sun: _Sun | None, dirs_scan: np.ndarray, omega: np.nd
 
 def _irradiance_pass(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, dirs_world: np.ndarray,
                      omega: np.ndarray, lt: _Light, sun: _Sun | None, cam_centres: np.ndarray | None,
-                     values: np.ndarray, cfg: EnvFitConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+                     values: np.ndarray, view_weights: np.ndarray, cfg: EnvFitConfig,
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Stage 7, every texel: the irradiance (M, 3), the observations with each view's modelled reflection removed
-    (``values`` itself without the model) and the sun's transfer (M,) float32 (None without a sun)."""
+    (``values`` itself without the model) and the sun's transfer (M,) float32 (None without a sun). The reflection
+    is removed from the inlier samples only (``view_weights`` > 0: the only ones the albedo and the residuals read;
+    the others keep their value), so each view's lobe is computed on its inlier texels alone (:func:`_view_rows`)."""
     from manifests.progress import tqdm
 
     m = len(points_m)
@@ -488,10 +505,10 @@ def _irradiance_pass(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, d
             t_s = transfer(rc, points_m[sl], normals[sl], sun.world[None], np.ones(1), cfg.normal_offset_m)[:, 0]
             irr[sl] += t_s[:, None] * lt.sun_rgb[None, :]
             sun_t[sl] = t_s
-        if cam_centres is not None:  # each view's observation with its modelled reflection removed
-            for v, kern in enumerate(view_lobes(points_m[sl], normals[sl], cam_centres, dirs_world, t_c,
-                                                None if sun is None else sun.world, t_s, cfg.specular_roughness)):
-                diffuse_values[v, sl] -= (kern @ x_all * k_s[None, :]).astype(np.float32)
+        if cam_centres is not None:  # each inlier observation with its view's modelled reflection removed
+            for v, rows, kern in _view_rows(points_m[sl], normals[sl], cam_centres, view_weights[:, sl], dirs_world,
+                                            t_c, None if sun is None else sun.world, t_s, cfg.specular_roughness):
+                diffuse_values[v, start + rows] -= (kern @ x_all * k_s[None, :]).astype(np.float32)
     return irr, diffuse_values, sun_t
 
 
@@ -537,7 +554,7 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
     f_dif = _diffuse_part(ft, refl, lt.unknowns(sun), lt.beta)  # in the fit's units, for the light residual
     lt_n = _normalise(lt, sun, dirs_scan, omega, cfg.white_level)
     irr, diffuse_values, sun_t = _irradiance_pass(rc, points_m, normals_world, dirs_world, omega, lt_n, sun, centres,
-                                                  values, cfg)
+                                                  values, view_weights, cfg)
     floor = 0.02 * np.mean(irr[fit_weights > 0], axis=0, keepdims=True) if np.any(fit_weights > 0) else 1e-6
     e = np.maximum(irr, floor)
     albedo = solve_albedo(diffuse_values, view_weights, e)
@@ -574,9 +591,9 @@ def _lobe_kernels(points_m: np.ndarray, normals: np.ndarray, cam_centres: np.nda
     g_bar = np.zeros((m, k))
     for s in range(0, m, cfg.chunk_texels):
         sl = slice(s, s + cfg.chunk_texels)
-        for v, kern in enumerate(view_lobes(points_m[sl], normals[sl], cam_centres, dirs, t_fit[sl],
-                                            sun_w, None if t_sun is None else t_sun[sl], cfg.specular_roughness)):
-            g_bar[sl] += wt[v, sl, None] * kern
+        for v, rows, kern in _view_rows(points_m[sl], normals[sl], cam_centres, wt[:, sl], dirs, t_fit[sl], sun_w,
+                                        None if t_sun is None else t_sun[sl], cfg.specular_roughness):
+            g_bar[s + rows] += wt[v, s + rows, None] * kern
     seen = np.flatnonzero((sample_w > 0).sum(0) >= 2)
     sub = seen[np.linspace(0, len(seen) - 1, min(cfg.specular_texels, len(seen))).astype(np.int64)] if len(seen) \
         else np.zeros(0, np.int64)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -95,6 +96,62 @@ def _coarse(env, hw):
     from hdri.sphere import resample_equirect
 
     return resample_equirect(env, hw[0], hw[1])
+
+
+@dataclass(frozen=True)
+class _SideSunSphere:
+    rc: Raycaster
+    pts: np.ndarray
+    nrm: np.ndarray
+    env: np.ndarray  # (64, 128, 3) the map, rotated
+    key: np.ndarray  # (3,) the sun's direction
+    albedo: np.ndarray
+    e_true: np.ndarray
+    cams: np.ndarray
+    views: np.ndarray
+    weights: np.ndarray
+    seen: np.ndarray
+    fused: np.ndarray
+
+
+def _side_sun_sphere(albedo_rgb: tuple[float, float, float], k_s: float, rough: float = 0.35) -> _SideSunSphere:
+    """A sphere under sunrise with the sun 60° to the side (as on the fixture), a textured albedo, ten views (1 m,
+    two rows like the rig) rendered by direct quadrature of the map at 64 x 128 (finer than the fit's 16 x 32) with
+    the GGX lobe of the renderers' material; the fused texture is the seen views' mean."""
+    from hdri.sphere import pixel_directions, pixel_solid_angles, resample_equirect, rotation_y
+    from renderers.material import ggx_lobe
+
+    v, f = _sphere(4)
+    raw = load_map(builtin_hdri_dir() / "sunrise.exr")
+    key = key_light(raw)[0]
+    rot = rotation_y(math.radians(60.0) - math.atan2(key[0], key[2]))
+    env = resample_equirect(raw, 64, 128, rot)
+    n = v / np.linalg.norm(v, axis=1, keepdims=True)
+    front = n[:, 2] > -0.2
+    pts, nrm = v[front], n[front]
+    rng = np.random.default_rng(5)
+    albedo = np.array(albedo_rgb) * (1 + 0.1 * np.sin(40 * pts[:, :1]) * np.cos(30 * pts[:, 1:2])
+                                     + 0.02 * rng.normal(size=(len(pts), 1)))
+    dirs = pixel_directions(64, 128).reshape(-1, 3)
+    rad = env.reshape(-1, 3) * np.repeat(pixel_solid_angles(64, 128), 128)[:, None]
+    cos_i = nrm @ dirs.T
+    e_true = np.maximum(cos_i, 0.0) @ rad
+    cams = np.array([[math.sin(math.radians(y)) * math.cos(math.radians(p)), math.sin(math.radians(p)),
+                      math.cos(math.radians(y)) * math.cos(math.radians(p))]
+                     for p in (3.0, -30.0) for y in np.linspace(-60.0, 60.0, 5)])
+    views, weights = [], []
+    for c in cams:
+        wo = c[None] - pts
+        wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+        cos_o = (nrm * wo).sum(1)
+        cos_h = (cos_i + cos_o[:, None]) / np.sqrt(np.maximum(2.0 + 2.0 * (wo @ dirs.T), 1e-8))
+        lobe = np.where(cos_i > 0, cos_i * ggx_lobe(cos_i, cos_o[:, None], cos_h, rough), 0.0)
+        views.append(albedo * e_true / math.pi + k_s * (lobe @ rad))
+        weights.append(np.where(cos_o > 0.15, 1.0, 0.0))
+    views, weights = np.asarray(views, np.float32), np.asarray(weights, np.float32)
+    seen = weights.sum(0) >= 2
+    fused = (np.einsum("vm,vmc->mc", weights, views) / np.maximum(weights.sum(0), 1)[:, None]).astype(np.float32)
+    return _SideSunSphere(Raycaster(v, f), pts, nrm, env, rot @ key, albedo, e_true, cams, views, weights, seen, fused)
 
 
 def test_quality_record_flags_each_limit():
@@ -200,42 +257,10 @@ def test_specular_reflection_of_the_sky_is_not_taken_for_sky_light():
     a Lambertian fit explains it as more sky, so the sun's share falls and the shading stays in the albedo. Views
     rendered by direct quadrature of the map (a sphere: no self-shadowing) and the lobe of the renderers' material:
     with the cameras, the fit models the reflection and the albedo and the sun share follow the truth."""
-    from hdri.sphere import pixel_directions, pixel_solid_angles, resample_equirect, rotation_y
-    from renderers.material import ggx_lobe
-
-    v, f = _sphere(4)
-    rc = Raycaster(v, f)
-    raw = load_map(builtin_hdri_dir() / "sunrise.exr")
-    key = key_light(raw)[0]
-    rot = rotation_y(math.radians(60.0) - math.atan2(key[0], key[2]))  # the sun 60° to the side, as on the fixture
-    env = resample_equirect(raw, 64, 128, rot)
-    key_true = rot @ key
-    n = v / np.linalg.norm(v, axis=1, keepdims=True)
-    front = n[:, 2] > -0.2
-    pts, nrm = v[front], n[front]
-    rng = np.random.default_rng(5)
-    albedo = np.array([0.11, 0.06, 0.04]) * (1 + 0.1 * np.sin(40 * pts[:, :1]) * np.cos(30 * pts[:, 1:2])
-                                             + 0.02 * rng.normal(size=(len(pts), 1)))
-    k_s, rough = 0.06, 0.35
-    dirs = pixel_directions(64, 128).reshape(-1, 3)
-    rad = env.reshape(-1, 3) * np.repeat(pixel_solid_angles(64, 128), 128)[:, None]  # finer than the fit's 16 x 32
-    cos_i = nrm @ dirs.T
-    e_true = np.maximum(cos_i, 0.0) @ rad
-    cams = np.array([[math.sin(math.radians(y)) * math.cos(math.radians(p)), math.sin(math.radians(p)),
-                      math.cos(math.radians(y)) * math.cos(math.radians(p))]
-                     for p in (3.0, -30.0) for y in np.linspace(-60.0, 60.0, 5)])  # 1 m, two rows like the rig
-    views, weights = [], []
-    for c in cams:
-        wo = c[None] - pts
-        wo /= np.linalg.norm(wo, axis=1, keepdims=True)
-        cos_o = (nrm * wo).sum(1)
-        cos_h = (cos_i + cos_o[:, None]) / np.sqrt(np.maximum(2.0 + 2.0 * (wo @ dirs.T), 1e-8))
-        lobe = np.where(cos_i > 0, cos_i * ggx_lobe(cos_i, cos_o[:, None], cos_h, rough), 0.0)
-        views.append(albedo * e_true / math.pi + k_s * (lobe @ rad))
-        weights.append(np.where(cos_o > 0.15, 1.0, 0.0))
-    views, weights = np.asarray(views, np.float32), np.asarray(weights, np.float32)
-    seen = weights.sum(0) >= 2
-    fused = (np.einsum("vm,vmc->mc", weights, views) / np.maximum(weights.sum(0), 1)[:, None]).astype(np.float32)
+    k_s = 0.06
+    sc = _side_sun_sphere((0.11, 0.06, 0.04), k_s)
+    rc, pts, nrm, env, key_true, albedo, cams = sc.rc, sc.pts, sc.nrm, sc.env, sc.key, sc.albedo, sc.cams
+    views, weights, seen, fused = sc.views, sc.weights, sc.seen, sc.fused
     res = {}
     for name, centres in (("lambertian", None), ("specular", cams)):
         fit = fit_env_albedo(rc, pts, nrm, np.eye(3), fused, seen.astype(np.float32), views, weights,
@@ -322,3 +347,55 @@ def test_lobe_scale_falls_back_to_the_whole_lobe_without_a_sun():
         beta = lobe_scale(values, weights, kernels, light, np.ones(b), sun=True)
         assert np.allclose(beta, k_s, rtol=1e-6), (sun, beta)  # the sun's coefficient or, without it, the whole lobe's
         assert np.allclose(lobe_scale(values, weights, kernels, light, np.ones(b)), k_s, rtol=1e-6)
+
+
+def test_the_side_away_from_the_sun_gets_its_irradiance_back_with_the_reflection_modelled():
+    """Issue 20 (away20): on the half-resolution fixture the Lambertian fit's irradiance on the side away from the sun
+    is 1.12 x the truth relative to the sun side, because the views' reflection of the sky is 2.5 x larger relative
+    to the diffuse signal there than on the lit side and the fit takes it for sky. An analytic case: a sphere with a
+    skin-like albedo (no self-shadowing, no bounce light), the sun 60° to the side, ten views with the GGX lobe of
+    the renderers' material (k_s 0.05, direct quadrature at 64 x 128). The Lambertian fit overestimates the shadow
+    side's irradiance by the reflection; the fit with the views' reflection modelled recovers it."""
+    sc = _side_sun_sphere((0.55, 0.4, 0.3), 0.05)
+    albedo, e_true, fused, seen, nrm = sc.albedo, sc.e_true, sc.fused, sc.seen, sc.nrm
+    sun_cos = nrm @ sc.key
+    lit, shadow = seen & (sun_cos > 0.3), seen & (sun_cos < -0.1)
+    assert lit.sum() > 300 and shadow.sum() > 300
+    dif = luminance(albedo * e_true / math.pi)
+    excess = [float(np.median(luminance(fused[m]) / dif[m])) - 1.0 for m in (lit, shadow)]
+    assert excess[1] > 2.0 * excess[0]  # the reflection weighs more where only the sky lights the sphere
+    ratio = {}
+    for name, centres in (("lambertian", None), ("reflection", sc.cams)):
+        fit = fit_env_albedo(sc.rc, sc.pts, nrm, np.eye(3), fused, seen.astype(np.float32), sc.views, sc.weights,
+                             EnvFitConfig(height_px=16), cam_centres=centres)
+        r = luminance(fit.irradiance) / luminance(e_true)
+        ratio[name] = float(np.median(r[shadow]) / np.median(r[lit]))
+    print(f"sphere, side sun, k_s 0.05: reflection / diffuse lit {excess[0]:.3f} shadow {excess[1]:.3f}; shadow "
+          f"irradiance / truth (relative to the lit side) {ratio}")
+    assert ratio["lambertian"] > 1.05  # the reflection taken for sky (1.09 here, 1.12 on the fixture)
+    assert abs(ratio["reflection"] - 1.0) < 0.3 * (ratio["lambertian"] - 1.0)
+
+
+def test_inlier_view_kernels_are_the_full_kernels_rows():
+    """The reflection's per-view kernels are computed on each view's weighted texels only (``_view_rows``): every
+    row is the row the kernel of all texels has there, and views without a weighted texel are skipped."""
+    from nersemble_scan.envfit import _view_rows, view_lobes
+
+    rng = np.random.default_rng(4)
+    m = 50
+    nrm = rng.normal(size=(m, 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    pts = 0.1 * nrm
+    dirs, omega = light_grid(4)
+    t = np.where(nrm @ dirs.T > 0, (nrm @ dirs.T) * omega, 0.0).astype(np.float32)
+    sun = np.array([0.6, 0.0, 0.8])
+    t_sun = np.maximum(nrm @ sun, 0.0).astype(np.float32)
+    cams = np.array([[0.0, 0.0, 1.0], [0.7, 0.0, 0.7], [-0.7, 0.2, 0.7]])
+    w = (rng.uniform(size=(3, m)) > 0.5).astype(np.float32)
+    w[2] = 0.0
+    full = list(view_lobes(pts, nrm, cams, dirs, t, sun, t_sun, 0.35))
+    got = list(_view_rows(pts, nrm, cams, w, dirs, t, sun, t_sun, 0.35))
+    assert [g[0] for g in got] == [0, 1]
+    for v, rows, kern in got:
+        assert np.array_equal(rows, np.flatnonzero(w[v] > 0))
+        assert np.allclose(kern, full[v][rows], rtol=1e-6, atol=1e-9)
