@@ -277,6 +277,24 @@ def test_specular_reflection_of_the_sky_is_not_taken_for_sky_light():
     assert s_spec < 0.6 * s_lam
     assert abs(sh_spec - share_true) < 0.75 * abs(sh_lam - share_true)
     assert np.all(np.abs(fit.specular_rgb / k_true - 1) < 0.35)
+    # Issue 20 (away20): on the half-resolution fixture the Lambertian fit's irradiance on the side away from the sun
+    # is 1.12 x the truth relative to the sun side: the views' reflection of the sky weighs more against the diffuse
+    # signal where only the sky lights the face, and the fit takes it for sky; with the reflection modelled the
+    # shadow side gets its irradiance back. The same two fits show it here.
+    sun_cos = nrm @ key_true
+    lit, shadow = seen & (sun_cos > 0.3), seen & (sun_cos < -0.1)
+    assert lit.sum() > 300 and shadow.sum() > 300
+    dif = luminance(albedo * sc.e_true / math.pi)
+    excess = [float(np.median(luminance(fused[m]) / dif[m])) - 1.0 for m in (lit, shadow)]
+    assert excess[1] > 2.0 * excess[0]  # the reflection weighs more where only the sky lights the sphere
+    e_ratio = {}
+    for name in res:
+        r = luminance(res[name][2].irradiance) / luminance(sc.e_true)
+        e_ratio[name] = float(np.median(r[shadow]) / np.median(r[lit]))
+    print(f"reflection / diffuse lit {excess[0]:.3f} shadow {excess[1]:.3f}; shadow irradiance / truth (relative to "
+          f"the lit side) {e_ratio}")
+    assert e_ratio["lambertian"] > 1.05  # the reflection taken for sky
+    assert abs(e_ratio["specular"] - 1.0) < 0.3 * (e_ratio["lambertian"] - 1.0)
 
 
 def test_light_reflection_option_reaches_the_light_fit(tmp_path, monkeypatch):
@@ -347,33 +365,6 @@ def test_lobe_scale_falls_back_to_the_whole_lobe_without_a_sun():
         beta = lobe_scale(values, weights, kernels, light, np.ones(b), sun=True)
         assert np.allclose(beta, k_s, rtol=1e-6), (sun, beta)  # the sun's coefficient or, without it, the whole lobe's
         assert np.allclose(lobe_scale(values, weights, kernels, light, np.ones(b)), k_s, rtol=1e-6)
-
-
-def test_the_side_away_from_the_sun_gets_its_irradiance_back_with_the_reflection_modelled():
-    """Issue 20 (away20): on the half-resolution fixture the Lambertian fit's irradiance on the side away from the sun
-    is 1.12 x the truth relative to the sun side, because the views' reflection of the sky is 2.5 x larger relative
-    to the diffuse signal there than on the lit side and the fit takes it for sky. An analytic case: a sphere with a
-    skin-like albedo (no self-shadowing, no bounce light), the sun 60° to the side, ten views with the GGX lobe of
-    the renderers' material (k_s 0.05, direct quadrature at 64 x 128). The Lambertian fit overestimates the shadow
-    side's irradiance by the reflection; the fit with the views' reflection modelled recovers it."""
-    sc = _side_sun_sphere((0.55, 0.4, 0.3), 0.05)
-    albedo, e_true, fused, seen, nrm = sc.albedo, sc.e_true, sc.fused, sc.seen, sc.nrm
-    sun_cos = nrm @ sc.key
-    lit, shadow = seen & (sun_cos > 0.3), seen & (sun_cos < -0.1)
-    assert lit.sum() > 300 and shadow.sum() > 300
-    dif = luminance(albedo * e_true / math.pi)
-    excess = [float(np.median(luminance(fused[m]) / dif[m])) - 1.0 for m in (lit, shadow)]
-    assert excess[1] > 2.0 * excess[0]  # the reflection weighs more where only the sky lights the sphere
-    ratio = {}
-    for name, centres in (("lambertian", None), ("reflection", sc.cams)):
-        fit = fit_env_albedo(sc.rc, sc.pts, nrm, np.eye(3), fused, seen.astype(np.float32), sc.views, sc.weights,
-                             EnvFitConfig(height_px=16), cam_centres=centres)
-        r = luminance(fit.irradiance) / luminance(e_true)
-        ratio[name] = float(np.median(r[shadow]) / np.median(r[lit]))
-    print(f"sphere, side sun, k_s 0.05: reflection / diffuse lit {excess[0]:.3f} shadow {excess[1]:.3f}; shadow "
-          f"irradiance / truth (relative to the lit side) {ratio}")
-    assert ratio["lambertian"] > 1.05  # the reflection taken for sky (1.09 here, 1.12 on the fixture)
-    assert abs(ratio["reflection"] - 1.0) < 0.3 * (ratio["lambertian"] - 1.0)
 
 
 def test_inlier_view_kernels_are_the_full_kernels_rows():
