@@ -11,7 +11,10 @@ sun (frequency class ``high``: ``sunrise``, ``studio``) of the fitted light and 
 resampled to the same grid (``sun_share_est`` / ``sun_share_true``). Other maps (:func:`map_errors`, fixtures that
 keep ``ground_truth/<pid>/scan``): k_s = map × F0 median relative error (``specular_rel_err``; ``..._scaled`` after
 the diffuse albedo's luminance scale, which the light fit leaves open and k_s shares), the normal map's
-median angular error (``normal_err_deg``), the roughness (``roughness_est`` / ``roughness_true``).
+median angular error (``normal_err_deg``), the roughness (``roughness_est`` / ``roughness_true``), all on those skin
+texels (the release's skin mask: the inner face); k_s also on the truth's covered skin outside that mask
+(:func:`outer_specular_errors`: ``specular_rel_err_outer``, ``specular_ratio_outer``), which the relighting score's
+face region holds too.
 
 Relighting (:func:`relight_score`, issue 20): the release scan and the ground-truth head (moved into the scan
 frame) rendered with the toolkit's Mitsuba backend and shared material under held-out maps (``courtyard``,
@@ -66,7 +69,9 @@ def score_scan(scan_dir: str | Path, fixture_root: str | Path, pid: int, normal_
     out["ratio_spread"] = float(ratio.std() / ratio.mean())
     if (gt_dir / "scan").is_dir():  # fixtures since issue 20: every map
         k_scale = float(np.median(luminance(gt[mask]) / np.maximum(luminance(est[mask]), 1e-4)))
-        out.update(map_errors(scan, load_scan(gt_dir / "scan"), mask, k_scale, normal_band_px))
+        truth = load_scan(gt_dir / "scan")
+        out.update(map_errors(scan, truth, mask, k_scale, normal_band_px))
+        out.update(outer_specular_errors(scan, truth, skin & cov & (scan.skin_mask <= 0.5), k_scale))
     lighting = json.loads((gt_dir / "lighting.json").read_text())["sequences"][record["sequence"]]
     light_path = d / "light_env.exr"
     env = (load_map(builtin_hdri_dir() / f"{lighting['hdri']}.exr") * lighting["exposure"]
@@ -224,11 +229,31 @@ def map_errors(scan: Scan, truth: Scan, mask_uv: np.ndarray, k_scale: float = 1.
     return out
 
 
+def outer_specular_errors(scan: Scan, truth: Scan, outer_uv: np.ndarray, k_scale: float = 1.0) -> dict[str, float]:
+    """k_s (map × F0) against truth on ``outer_uv``: the truth's covered skin outside the release's skin mask (the
+    landmark mask is the inner face; the forehead above the brows, the temples, the jaw line and the head's sides are
+    skin the relighting score's face region holds, :func:`relight_score`, but :func:`map_errors` does not score).
+    ``specular_rel_err_outer`` (median relative error, ``..._scaled`` after ``k_scale``), ``specular_ratio_outer``
+    (median estimate / truth: below 1 the release's lobe is too weak there) and ``outer_texels``; NaN without such
+    texels."""
+    size = outer_uv.shape[0]
+    ks_t = (resample(truth.specular_albedo, size).mean(axis=2) * truth.material.specular_f0)[outer_uv]
+    ks_e = (resample(scan.specular_albedo, size).mean(axis=2) * scan.material.specular_f0)[outer_uv]
+    if not len(ks_t):
+        return {"specular_rel_err_outer": math.nan, "specular_rel_err_outer_scaled": math.nan,
+                "specular_ratio_outer": math.nan, "outer_texels": 0}
+    den = np.maximum(ks_t, 1e-6)
+    return {"specular_rel_err_outer": float(np.median(np.abs(ks_e - ks_t) / den)),
+            "specular_rel_err_outer_scaled": float(np.median(np.abs(k_scale * ks_e - ks_t) / den)),
+            "specular_ratio_outer": float(np.median(ks_e / den)), "outer_texels": int(len(ks_t))}
+
+
 def relight_score(scan_dir: str | Path, fixture_root: str | Path, pid: int, cfg: RelightConfig | None = None,
                   scan: Scan | None = None) -> dict:
     """The relighting score of a built scan (or of ``scan``, e.g. the release with some true maps swapped in):
     image PSNR on the face per held-out (light, view) and their mean / min, plus :func:`map_errors` on the skin
-    texels the release covers."""
+    texels the release covers and :func:`outer_specular_errors` on the truth's covered skin outside the release's
+    skin mask."""
     cfg = cfg or RelightConfig()
     d = Path(scan_dir)
     est = scan if scan is not None else load_scan(d)
@@ -241,7 +266,9 @@ def relight_score(scan_dir: str | Path, fixture_root: str | Path, pid: int, cfg:
     skin = resample(read_png(gt_dir / "skin_mask.png"), cov.shape[0]) > 0.5
     out = {"image_psnr_db": per, "image_psnr_mean_db": float(np.mean(list(per.values()))),
            "image_psnr_min_db": float(np.min(list(per.values())))}
-    out.update(map_errors(est, truth, skin & cov & (resample(est.skin_mask, cov.shape[0]) > 0.5)))
+    est_skin = resample(est.skin_mask, cov.shape[0]) > 0.5
+    out.update(map_errors(est, truth, skin & cov & est_skin))
+    out.update(outer_specular_errors(est, truth, skin & cov & ~est_skin))
     return out
 
 
