@@ -68,7 +68,10 @@ class SpecularConfig:
     refine_ridge: float = 1e-2
     refine_scale: str = "texels"  # the refined light's scale: the diffuse fit's irradiance at the refinement's
     # texels (what the diffuse data fix; refine_light), or "front": its frontal irradiance (before issue 20's ks20)
-    refine_spread_texels: int = 2500  # skin texels evenly spread over the face added to them (refine_light)
+    refine_spread_texels: int = 2500  # texels evenly spread over refine_spread_region added to them (refine_light)
+    refine_spread_region: str = "covered"  # "covered": the whole covered head (the sides and the top, whose lobes see
+    # the horizon and the lower sky: refined on the face alone, a dark head's lower sky came out x1.75 and the k_s
+    # there 0.24 of the truth; dark20), or "skin": the landmark skin mask only (before)
     refine_hold: float = 1.0  # weight of holding the diffuse fit's irradiance at each refinement texel (0: off)
     refine_k: str = "global"  # k_s in the light step: "global" (one level for all texels) or "texel" (each closed form)
     refine_level: str = "pooled"  # refine_k="global"'s level: "pooled" (least squares on the light step's rows;
@@ -80,6 +83,8 @@ class SpecularConfig:
     roughness_vertex: bool = True  # the roughness between grid points (search_vertex), not the grid's minimum
 
     def __post_init__(self) -> None:
+        if self.refine_spread_region not in ("covered", "skin"):
+            raise ValueError(f"refine_spread_region {self.refine_spread_region!r}: 'covered' or 'skin'")
         if self.refine_level != "pooled":
             raise ValueError(f"refine_level {self.refine_level!r}: only 'pooled' (the median level was dropped)")
 
@@ -481,8 +486,9 @@ def fit_specular(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     strong.sort()
     if cfg.refine_light:
         few = cand[np.argsort(-prec)[: cfg.refine_texels]]
-        if cfg.refine_spread_texels > 0:  # and texels evenly spread over the skin: the side away from the sun too
-            rest = np.setdiff1d(np.flatnonzero(skin & seen), few)
+        if cfg.refine_spread_texels > 0:  # and texels evenly spread over the head: the side away from the sun too
+            region = seen if cfg.refine_spread_region == "covered" else skin & seen
+            rest = np.setdiff1d(np.flatnonzero(region), few)
             if len(rest):
                 pick = np.linspace(0, len(rest) - 1, min(cfg.refine_spread_texels, len(rest))).astype(np.int64)
                 few = np.union1d(few, rest[pick])
