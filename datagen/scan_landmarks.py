@@ -804,6 +804,12 @@ FEATURE_FIELD_SIGMA_EYES = 1.0 / 96.0  # smoothing of the slopes (0.7 mm)
 BROAD_SIGMA_EYES = 1.0 / 16.0  # _brow_features: the slope at this smoothing (4 mm) is the background's
 LIP_REACH_EYES = 0.25  # _mouth_features: the vermilion border is searched this far above / below the slit
 BROW_END_LEVEL = 0.4  # _brow_features: a brow ends where its upper contour's fall drops below this of the middle's
+# ...and at its inner end (21 / 22) below this: past the inner end the trace runs on along the brow ridge's own fall
+# toward the glabella, 0.24-0.42 of the middle's 2-5 mm beyond it on the relief heads (seeds 0-9, default mesh), where
+# the designed end reads 0.62-0.79 (the outer ends 0.37-0.53, 0.04-0.16 beyond). At 0.4 the inner end of relief seed
+# 0's right brow ran 6 mm on (to 0.081 against a level of 0.080; issue 19, seeds19), or not, as the eye distance moved
+# by 1 mm. Calibrated on the procedural heads only (margins 1.31 / 1.13).
+BROW_INNER_END_LEVEL = 0.55
 # Evidence that a feature is in the geometry (below it, refine_features keeps the detection): the mouth slit's
 # curvature (1/m; a crease of radius <= 2.5 mm), the brow's and lids' detail slope, the eye corners' detail slope.
 # The procedural heads' smooth relief (no such features) reaches 264-362 /m, 0.07-0.135, 0.07-0.114 and 0.10-0.15;
@@ -975,6 +981,41 @@ def slit_depth_m(field: FrontField, cols: np.ndarray, row: int, eyes: float) -> 
     return float(min(np.nanmax(above), np.nanmax(below)) - z[bottom])
 
 
+def _slit_row(field: FrontField, profile: np.ndarray, centre: np.ndarray, detected_y_m: float, subnasale_y_m: float,
+              eyes: float, fine: bool) -> int | None:
+    """The mouth slit's row in ``profile`` (the ∂²z/∂y² of ``field``'s ``centre`` columns), or None: of the
+    profile's creases (its local maxima) below the detected subnasale (``subnasale_y_m``, iBUG 33) that show a
+    slit's evidence, the one nearest the detected inner lip's height ``detected_y_m``. Evidence: a crease sharper than ``SLIT_MIN_CURVATURE`` and clear of the field's grain
+    (``MOUTH_MIN_SNR``), on a mesh that resolves the slit's depth (``fine``: ``SLIT_DEPTH_MAX_EDGE_M``) also deeper than
+    ``SLIT_MIN_DEPTH_M`` (:func:`slit_depth_m`: on a fine mesh a smooth lip junction passes the curvature); on a
+    coarser mesh either the curvature or the depth (with the grain ratio): a coarse mesh makes a groove
+    shallower, never deeper, and blunts a slit's curvature (relief seed 8 on its 2.2 mm mesh: 384-399 /m, 3.3 mm
+    deep).
+
+    Below 33 and nearest, not the sharpest (issue 19, seeds19): the window also holds the nose's base, where the
+    steep columella meets the lip, a crease of 270-460 /m on the relief heads' default meshes (their slits 394-590),
+    and in the yawed views of relief seed 8 it was the sharpest: the mouth went onto it, 22-24 mm off, in both.
+    The detections' inner lip is up to 15 mm high on those heads' renders (seeds 0-8, five views each; 33 within
+    -3 / +7 mm), the nose's base 16-31 mm above the slit."""
+    grain = grain_level(np.nan_to_num(field.hyy, nan=0.0), field.grain_box_px)
+    p = np.where(np.isfinite(profile), profile, -np.inf)
+    left, right = np.concatenate([[-np.inf], p[:-1]]), np.concatenate([p[1:], [-np.inf]])
+    peaks = np.flatnonzero((p > 0) & (p >= left) & (p >= right) & (field.ys < subnasale_y_m))
+    target = int(np.argmin(np.abs(field.ys - detected_y_m)))
+    for row in sorted(peaks.tolist(), key=lambda r: abs(r - target)):
+        peak = float(profile[row])
+        sharp = peak > SLIT_MIN_CURVATURE and _clear_of_grain("mouth", peak, grain, MOUTH_MIN_SNR, SLIT_MIN_CURVATURE)
+        if sharp and not fine:
+            return row
+        if not (sharp or not fine):
+            continue
+        depth = slit_depth_m(field, centre, row, eyes)
+        log.debug("slit depth %.3g mm (min %.3g) at curvature %.4g /m", 1000 * depth, 1000 * SLIT_MIN_DEPTH_M, peak)
+        if depth > SLIT_MIN_DEPTH_M and (sharp or _clear_of_grain("mouth", peak, grain, MOUTH_MIN_SNR)):
+            return row
+    return None
+
+
 def _mouth_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarray]:
     """:func:`refine_features`' mouth search in the face's frame: {landmark: surface point}."""
     left, right = q[48], q[54]
@@ -994,17 +1035,10 @@ def _mouth_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndar
         profile = np.where(count > 0, np.nansum(cells, axis=1) / np.maximum(count, 1), np.nan)
     else:
         profile = np.array([np.nan])
-    if not np.any(np.isfinite(profile)) or not np.nanmax(profile) > SLIT_MIN_CURVATURE:
-        return {}  # no crease as sharp as a closed mouth's slit: the detection is kept
-    if not _clear_of_grain("mouth", float(np.nanmax(profile)), grain_level(np.nan_to_num(field.hyy, nan=0.0), field.grain_box_px),
-                           MOUTH_MIN_SNR, SLIT_MIN_CURVATURE):
-        return {}  # a noisy scan: its grain would end the slit's trace anywhere (the detection is kept)
-    row0 = int(np.nanargmax(profile))
-    if field.edge_px * step <= SLIT_DEPTH_MAX_EDGE_M:  # a mesh fine enough to show the slit's depth
-        depth = slit_depth_m(field, centre, row0, eyes)
-        log.debug("slit depth %.3g mm (min %.3g)", 1000 * depth, 1000 * SLIT_MIN_DEPTH_M)
-        if not depth > SLIT_MIN_DEPTH_M:
-            return {}  # a smooth head's lip junction, not a slit (its curvature alone passes on a fine mesh)
+    fine = field.edge_px * step <= SLIT_DEPTH_MAX_EDGE_M  # a mesh fine enough to show the slit's depth
+    row0 = _slit_row(field, profile, centre, 0.5 * (q[62, 1] + q[66, 1]), q[33, 1], eyes, fine)
+    if row0 is None:
+        return {}  # no crease that is a closed mouth's slit (or a noisy scan's): the detection is kept
     col0 = field.pixel(mid, 0.0)[1]
     level = SLIT_END_LEVEL * float(field.hyy[row0, col0])
     if not level > 0:
@@ -1056,13 +1090,20 @@ def _mouth_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndar
 
 
 EYE_REACH_EYES = 0.12  # _eye_features: the lid margins are searched this far from the eye's centre (y)
+# _eye_features: where both corners are found, each lid point's margin is searched at its 300-W place between them
+# (37 / 41 a third of the way from 36 toward 39, 38 / 40 two thirds; alike 43-47), as refine_eyelids spaces them. On a
+# geometry-only scan's shaded renders the detector's lid points sit up to 5 mm along the lid from it (issue 19,
+# seeds19: relief seed 3's 44 4.3-5.3 mm toward the outer corner in all five views), past refine_eyelids' bound, and
+# the margin found in the detected column was that wrong place's (44: 5.9 mm off).
+LID_FRACTION = {1: 1.0 / 3.0, 2: 2.0 / 3.0, 4: 2.0 / 3.0, 5: 1.0 / 3.0}  # by offset in the eye's six points
 
 
 def _eye_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarray]:
     """:func:`refine_features`' eye search in the face's frame: {landmark: surface point}. The lid margins stand
     in front of the eyeball: on each eye's row through its centre (the mean of its six points) the corners are
     the steepest rises outward (∂z/∂x less that of the surface smoothed by ``BROAD_SIGMA_EYES``) on either side;
-    in each lid point's column the upper / lower margin is the steepest rise above / below the centre."""
+    in each lid point's column the upper / lower margin is the steepest rise above / below the centre, the column
+    at the point's 300-W place between the corners where both were found (``LID_FRACTION``; else its own)."""
     import cv2
 
     new: dict[int, np.ndarray] = {}
@@ -1092,9 +1133,13 @@ def _eye_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarra
                 new[int(i)] = field.point(row, j)
         above = np.flatnonzero(field.ys > c[1])
         below = np.flatnonzero(field.ys < c[1])
+        first, last = int(ids[0]), int(ids[3])  # the corners 36 / 39 (42 / 45)
         for off, rows, sign in ((1, above, 1.0), (2, above, 1.0), (4, below, -1.0), (5, below, -1.0)):
             i = int(ids[off])
-            ci = field.pixel(q[i, 0], q[i, 1])[1]
+            x = q[i, 0]
+            if first in new and last in new:  # the lid point's own column: the 300-W spacing between the corners
+                x = new[first][0] + LID_FRACTION[off] * (new[last][0] - new[first][0])
+            ci = field.pixel(x, q[i, 1])[1]
             found = _column_extreme(sy, rows, ci, sign, MIN_DETAIL_SLOPE)
             if (found is not None and sign * sy_avg[found, ci] > floor_y
                     and _clear_of_grain(f"lid {i}", sign * sy[found, ci], grain_y, LID_MIN_SNR, MIN_DETAIL_SLOPE)):
@@ -1102,14 +1147,16 @@ def _eye_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarra
     return new
 
 
-def _trace_ends(values: np.ndarray, row: int, col: int, level: float, reach_px: int = 2
+def _trace_ends(values: np.ndarray, row: int, col: int, levels: dict[int, float], reach_px: int = 2
                 ) -> tuple[dict[int, int], dict[int, tuple[int, int]]]:
     """Follow a line of large ``values`` (the row of the largest within ``reach_px`` per column) from pixel
-    (row, col) both ways while it stays above ``level``: ({column: row}, {-1 / +1: (row, col) of each end})."""
+    (row, col) both ways while it stays above ``levels[direction]`` (toward -x: -1, +x: +1): ({column: row},
+    {-1 / +1: (row, col) of each end})."""
     line = {col: row}
     ends = {}
     for direction in (-1, 1):
         r, c = row, col
+        level = levels[direction]
         while 0 < c < values.shape[1] - 1:
             lo = max(r - reach_px, 0)
             window = values[lo : r + reach_px + 1, c + direction]
@@ -1127,7 +1174,7 @@ def _brow_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarr
     0.12 inter-ocular distances of the middle point 19 / 24; its row the peak of the fall averaged over the columns
     within ``BROW_EVIDENCE_EYES``, above ``BROW_NOISE_K`` × :func:`noise_level`, and the start's fall above
     ``BROW_MIN_SNR`` × :func:`grain_level`) is traced both ways while its fall stays above ``BROW_END_LEVEL`` of
-    the middle's; its ends are the brow's ends (17 / 21, 22 / 26) and the five points are spaced evenly in x
+    the middle's (toward the inner end ``BROW_INNER_END_LEVEL``); its ends are the brow's ends (17 / 21, 22 / 26) and the five points are spaced evenly in x
     between them (as the 300-W markup), unless the traced length is off the detected one by more than
     ``BROW_LENGTH_TOLERANCE``."""
     b = q[BROWS]
@@ -1155,7 +1202,9 @@ def _brow_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarr
         if start is None or not _clear_of_grain(f"brow {int(ids[2])}", fall[start, col], grain, min_snr,
                                                 MIN_DETAIL_SLOPE):  # a noisy scan's brow: not refined
             continue
-        line, ends = _trace_ends(fall, start, col, BROW_END_LEVEL * float(fall[start, col]))
+        inward = 1 if q[ids[4], 0] > q[ids[0], 0] else -1  # toward the inner end (21 / 22)
+        levels = {inward: BROW_INNER_END_LEVEL * float(fall[start, col]), -inward: BROW_END_LEVEL * float(fall[start, col])}
+        line, ends = _trace_ends(fall, start, col, levels)
         (_, c0), (_, c1) = ends[-1], ends[1]
         if c1 - c0 < 0.2 * eyes / step:
             continue
