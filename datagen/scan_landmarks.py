@@ -808,8 +808,9 @@ BROW_END_LEVEL = 0.4  # _brow_features: a brow ends where its upper contour's fa
 # toward the glabella, 0.24-0.42 of the middle's 2-5 mm beyond it on the relief heads (seeds 0-9, default mesh), where
 # the designed end reads 0.62-0.79 (the outer ends 0.37-0.53, 0.04-0.16 beyond). At 0.4 the inner end of relief seed
 # 0's right brow ran 6 mm on (to 0.081 against a level of 0.080; issue 19, seeds19), or not, as the eye distance moved
-# by 1 mm. Calibrated on the procedural heads only (margins 1.31 / 1.13).
-BROW_INNER_END_LEVEL = 0.55
+# by 1 mm. Calibrated on the procedural heads only (margins 1.19 / 1.24; 0.55 cost the clean designed-point detections
+# of tests/test_scan_landmarks.py -k clean_relief their gain).
+BROW_INNER_END_LEVEL = 0.5
 # Evidence that a feature is in the geometry (below it, refine_features keeps the detection): the mouth slit's
 # curvature (1/m; a crease of radius <= 2.5 mm), the brow's and lids' detail slope, the eye corners' detail slope.
 # The procedural heads' smooth relief (no such features) reaches 264-362 /m, 0.07-0.135, 0.07-0.114 and 0.10-0.15;
@@ -1206,9 +1207,11 @@ def _brow_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarr
         levels = {inward: BROW_INNER_END_LEVEL * float(fall[start, col]), -inward: BROW_END_LEVEL * float(fall[start, col])}
         line, ends = _trace_ends(fall, start, col, levels)
         (_, c0), (_, c1) = ends[-1], ends[1]
+        detected = abs(q[ids[4], 0] - q[ids[0], 0]) / step
+        log.debug("brow %d: traced %d px (x %.4g to %.4g m), detected %.0f px", int(ids[2]), c1 - c0, field.xs[c0],
+                  field.xs[c1], detected)
         if c1 - c0 < 0.2 * eyes / step:
             continue
-        detected = abs(q[ids[4], 0] - q[ids[0], 0]) / step
         if abs((c1 - c0) - detected) > BROW_LENGTH_TOLERANCE * detected:  # a noise dip or spike ended the trace
             continue
         outer_first = q[ids[0], 0] < q[ids[4], 0]  # the right brow runs outer -> inner along +x

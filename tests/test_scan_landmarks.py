@@ -321,6 +321,27 @@ def test_mouth_is_refined_where_the_slit_is_deep_on_any_mesh():
     assert err_nose.max() <= max(err_nose_in.max(), 3.5), (np.round(err_nose_in, 1), np.round(err_nose, 1))
 
 
+def test_lid_points_and_a_blunt_slit_are_found_where_the_300w_markup_puts_them():
+    """Issue 19 (seeds19), geometry-only relief heads on their default mesh: the detector's upper-lid point 44 sat
+    4-5 mm along the lid toward the outer corner in every view of seed 3, and its lid margin was searched in that
+    column (5.9 mm off, past refine_eyelids' bound); now in the 300-W column between the corners found on the
+    geometry. Seed 8's slit reads 394 /m there, under SLIT_MIN_CURVATURE, but is 3.3 mm deep (a coarse mesh only
+    blunts a groove): refined, where it was kept (4 mm high) before. Judged against the designed points."""
+    head = synth_head(3, texture_size_px=16, relief="features")
+    det = _detected(head.landmarks68_m, 3)
+    det[44, 0] += 0.0045  # along the lid, as the shaded renders' detections put it
+    out = sl.refine_eyelids(sl.refine_features(head, det))
+    e_in, e = (np.linalg.norm(x[44] - head.landmarks68_m[44]) * 1000.0 for x in (det, out))
+    assert e <= 2.0 and e < 0.5 * e_in, (e_in, e)
+    head = synth_head(8, texture_size_px=16, relief="features")
+    mouth = list(range(48, 68))
+    det = _detected(head.landmarks68_m, 8)
+    det[mouth, 1] += 0.004
+    out = sl.refine_features(head, det)
+    err_in, err = (np.linalg.norm(x[mouth] - head.landmarks68_m[mouth], axis=1) * 1000.0 for x in (det, out))
+    assert np.any(out[mouth] != det[mouth], axis=1).all() and err.mean() < 0.5 * err_in.mean(), (err_in, err)
+
+
 def test_lower_nose_is_left_alone_where_the_scans_grain_drowns_it():
     """refine_lower_nose's noise floor: with 0.3 mm of noise along the normals the lower nose is still refined and
     its error falls; with 1 mm (the nose tip's convexity below NOSE_TIP_MIN_SNR grains) the alae 31 / 35 and
