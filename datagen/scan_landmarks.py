@@ -1008,11 +1008,14 @@ def _slit_row(field: FrontField, profile: np.ndarray, centre: np.ndarray, detect
         sharp = peak > SLIT_MIN_CURVATURE and _clear_of_grain("mouth", peak, grain, MOUTH_MIN_SNR, SLIT_MIN_CURVATURE)
         if sharp and not fine:
             return row
-        if not (sharp or not fine):
+        if fine and not sharp:
             continue
         depth = slit_depth_m(field, centre, row, eyes)
         log.debug("slit depth %.3g mm (min %.3g) at curvature %.4g /m", 1000 * depth, 1000 * SLIT_MIN_DEPTH_M, peak)
-        if depth > SLIT_MIN_DEPTH_M and (sharp or _clear_of_grain("mouth", peak, grain, MOUTH_MIN_SNR)):
+        if sharp and depth > SLIT_MIN_DEPTH_M:
+            return row
+        # the depth alone (a coarse mesh), measured: a hole next to the row (an open mouth) is no such evidence
+        if math.isfinite(depth) and depth > SLIT_MIN_DEPTH_M and _clear_of_grain("mouth", peak, grain, MOUTH_MIN_SNR):
             return row
     return None
 
