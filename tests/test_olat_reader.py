@@ -324,3 +324,30 @@ def test_a_populated_stack_equals_the_zeroed_one(tmp_path, monkeypatch):
         assert mapping() is not None  # a view of the stack keeps its mapping
         del view
         assert mapping() is None  # the last view gone: the mapping is freed (by reference count, no collection)
+
+
+def test_a_stack_decoded_on_several_threads_equals_the_one_thread_decode(tmp_path):
+    """``load_stack(threads=K)`` decodes K frames at once, each into its own light's planes: the stack is the one
+    of one thread bit for bit (frames of seeded noise, so a frame in the wrong light's place or a torn write
+    would show), bad-frame lights zero in a reused array, and a frame of the wrong size still raises."""
+    sched = _write_layout(tmp_path, size=(12, 10))
+    cap = open_capture(tmp_path, "Cam00", "S001")
+    rng = np.random.default_rng(21)
+    for f, lid in enumerate(sched):
+        if lid:
+            write_exr(cap.frame_path(f), rng.random((12, 10, 3), np.float32) * lid)
+    bad = [int(np.flatnonzero(sched == 6)[0])]
+    want = load_stack(cap, bad_frames=bad, progress=False, threads=1)
+    for li, frame in enumerate(cap.lights.frame_of_light()):  # one thread: each light holds its own frame
+        if int(frame) not in bad:
+            np.testing.assert_array_equal(want.image(li), cap.read(int(frame)))
+    poisoned = np.full_like(want.planes, np.nan)
+    got = load_stack(cap, bad_frames=bad, progress=False, threads=4, out=poisoned)
+    assert got.planes is poisoned
+    np.testing.assert_array_equal(got.planes.view(np.uint32), want.planes.view(np.uint32))
+    np.testing.assert_array_equal(got.valid, want.valid)
+    assert not got.valid[5] and not got.planes[:, 5].any()
+    f = int(np.flatnonzero(sched == 9)[0])
+    write_exr(cap.frame_path(f), np.zeros((12, 11, 3), np.float32))
+    with pytest.raises(OlatLayoutError, match=rf"{cap.frame_path(f).name}: mismatched image size 11x12"):
+        load_stack(cap, progress=False, threads=3)

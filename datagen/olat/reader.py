@@ -300,6 +300,19 @@ def _lut(bit_depth: int, transfer: str) -> np.ndarray:
     return code_lut(bit_depth, transfer)
 
 
+def decode_threads() -> int:
+    """Frames :func:`load_stack` decodes at once: this process's share of the cores, as the job runner gives it
+    (``OMP_NUM_THREADS``, which ``datagen.jobs`` sets in each pool worker to the cores over the workers), else
+    the cores this process may run on."""
+    given = os.environ.get("OMP_NUM_THREADS", "")
+    if given.isdigit() and int(given) > 0:
+        return int(given)
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
 POPULATE_MIN_BYTES = 64 << 20  # arrays from this size are mapped with their pages at once (Linux)
 
 
@@ -687,6 +700,7 @@ def load_stack(
     progress: bool = True,
     dtype: type = np.float32,
     out: np.ndarray | None = None,
+    threads: int | None = None,
 ) -> OlatStack:
     """Decode one subject-camera stack into a preallocated planar array (one stack in memory at a time).
 
@@ -695,7 +709,9 @@ def load_stack(
     relative rounding 2^-11, below an 8-bit AVIF code step and the 10/12-bit ones at mid range). ``out``: the
     ``(3, N, H*W)`` array of ``dtype`` to decode into (e.g. the memory of a released stack, whatever it holds:
     every valid light's planes are overwritten and the bad-frame lights' set to zero); else a new one
-    (:func:`zeroed`).
+    (:func:`zeroed`). ``threads``: frames decoded at once (default :func:`decode_threads`, this process's share
+    of the cores); each frame goes into its own planes, so the values do not depend on it (the codecs and
+    OpenCV's look-up release the GIL: the decode at a camera switch runs on the worker's cores, not one).
     """
     from manifests.progress import tqdm
 
@@ -715,7 +731,9 @@ def load_stack(
     todo = [(li, int(f)) for li, f in enumerate(frames) if int(f) not in bad]
     # float32: each frame read straight into its place (planar as stored: no interleaved or transposing copy)
     direct = planes.dtype == np.float32
-    for li, frame in tqdm(todo, desc=f"decode {capture.camera}", disable=not progress, unit="img"):
+
+    def decode(job: tuple[int, int]) -> int:
+        li, frame = job
         dst = planes[:, li].reshape(3, h2, w2)
         img = capture.read_planes(frame, downsample, dst if direct else None)
         if img.shape[1:] != (h2, w2):
@@ -725,7 +743,28 @@ def load_stack(
             )
         if img is not dst:
             dst[...] = img
-        valid[li] = True
+        return li
+
+    bar = tqdm(total=len(todo), desc=f"decode {capture.camera}", disable=not progress, unit="img")
+    workers = max(1, min(len(todo), decode_threads() if threads is None else int(threads)))
+    try:
+        if workers == 1:
+            for job in todo:
+                valid[decode(job)] = True
+                bar.update(1)
+        else:
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(workers, thread_name_prefix="olat-decode") as pool:
+                try:
+                    for li in pool.map(decode, todo):  # in order: the first failing frame's error is raised
+                        valid[li] = True
+                        bar.update(1)
+                except BaseException:
+                    pool.shutdown(wait=True, cancel_futures=True)  # the frames not started are not decoded
+                    raise
+    finally:
+        bar.close()
     if not valid.any():
         raise OlatLayoutError(f"{capture.folder}: no usable OLAT frame")
     if out is not None:
