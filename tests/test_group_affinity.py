@@ -14,7 +14,14 @@ import pytest
 from test_ray_cluster import cluster  # noqa: F401 - the two-raylet cluster fixture
 
 from datagen.jobs import JobConfig, Lanes, dispatch
-from datagen.pairs.engine import GROUP_MAX_ITEMS, group_batches, group_calls, group_lanes, group_tasks
+from datagen.pairs.engine import (
+    GROUP_MAX_ITEMS,
+    NEXT_GROUP_KEY,
+    group_batches,
+    group_calls,
+    group_lanes,
+    group_tasks,
+)
 
 
 def _job(k: int, view: str) -> tuple[str, tuple]:
@@ -44,6 +51,41 @@ def test_whole_groups_go_to_one_lane_each_when_there_are_enough_groups():
     assert group_lanes(todo, 1) is None  # one worker: nothing to pin
     assert group_lanes(todo[:75], 3) is None  # two groups, three workers: split them instead
     assert len(group_calls(todo[:75], 3)) % 3 == 0
+
+
+def test_each_call_names_the_next_group_of_its_process():
+    """Where one process runs a known sequence of calls (a lane; one worker), each call's context names an item of
+    the next call of another group (the OLAT source decodes its stack ahead), the last group's none; the items do
+    not change. A pool of workers without lanes (calls go to any worker) and Ray get no names."""
+    sizes = {"Cam00": 70, "Cam01": 40, "Cam02": 40, "Cam03": 5}
+    todo, k = [], 0
+    for view, n in sizes.items():
+        todo += [_job(k + j, view) for j in range(n)]
+        k += n
+
+    def check(sequence) -> list[str]:
+        views = [items[0]["view"] for items, _, _ in sequence]
+        for n, (_, context, _) in enumerate(sequence):
+            later = [v for v in views[n + 1 :] if v != views[n]]
+            named = context.get(NEXT_GROUP_KEY)
+            assert (named is None) == (not later) and context["ctx"] == 1
+            assert named is None or named["view"] == later[0]
+        return views
+
+    one = group_batches(JobConfig(workers=1, progress=False))(todo)
+    views = check(one)
+    assert [i["sample_id"] for items, _, _ in one for i in items] == [sid for sid, _ in todo]
+    assert sum(NEXT_GROUP_KEY in c for _, c, _ in one) == len(one) - sum(v == "Cam03" for v in views)
+    lanes = group_batches(JobConfig(workers=2, progress=False))(todo)
+    assert isinstance(lanes, Lanes)
+    for lane in lanes.lanes:
+        check(lane)
+    assert lanes.flat() != group_lanes(todo, 2).flat()  # names were added
+    assert [items for items, _, _ in lanes.flat()] == [items for items, _, _ in group_lanes(todo, 2).flat()]
+    split = group_batches(JobConfig(workers=3, progress=False))(todo[:75])  # two groups, three workers
+    assert all(NEXT_GROUP_KEY not in c for _, c, _ in split)
+    ray = group_batches(JobConfig(workers=2, executor="ray", progress=False))(todo)
+    assert all(NEXT_GROUP_KEY not in c for _, c, _ in ray)
 
 
 def test_a_lane_always_runs_in_the_same_process():

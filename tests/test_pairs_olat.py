@@ -15,7 +15,7 @@ from datagen.pairs.manifest import verify
 from hdri import sphere
 from hdri.library import load_library, load_map
 from manifests import read_table
-from manifests.imageio import read_exr, read_png
+from manifests.imageio import read_exr, read_png, write_exr
 
 pytestmark = [pytest.mark.mitsuba, pytest.mark.slow]
 
@@ -348,3 +348,52 @@ def test_an_in_process_run_leaves_no_stack_behind(olat_pairs, builtin_library, t
     assert datagen_main(args) == 0
     assert source._memory == {}
     assert source._stack.cache_info().currsize == 0 and source._aligned_stack.cache_info().currsize == 0
+
+
+def test_the_next_camera_is_decoded_ahead_into_the_released_memory(olat_pairs, builtin_library, tmp_path, monkeypatch):
+    """One worker, two subject-cameras: the second one's raw stack is decoded on a background thread while the
+    first one's pairs are produced (the engine names the next group, ``engine.next_group_hints``), into the
+    first one's released raw memory, so the run allocates one raw stack; every file is the same bytes as in a run
+    that decodes at the switch (the second camera: the first one's frames mirrored, so a stack in the wrong
+    place would show)."""
+    import threading
+
+    import datagen.olat.reader as reader
+    import datagen.pairs.engine as engine
+    from datagen.pairs.sources import olat as source
+
+    src, root = olat_pairs / "olat", tmp_path / "olat2"
+    root.mkdir()
+    for entry in src.iterdir():
+        (root / entry.name).symlink_to(entry)
+    for capture in (p for p in (src / "Cam00").iterdir() if p.is_dir()):
+        for frame in capture.glob("*.exr"):
+            write_exr(root / "Cam01" / capture.name / frame.name, np.ascontiguousarray(read_exr(frame)[:, ::-1]))
+    decodes: list[tuple[str, str, bool]] = []
+    load_stack = reader.load_stack
+
+    def recorded(capture, *a, **k):
+        decodes.append((capture.camera, threading.current_thread().name, k.get("out") is None))
+        return load_stack(capture, *a, **k)
+
+    monkeypatch.setattr(reader, "load_stack", recorded)
+
+    def run(out):
+        args = ["-q", "pairs", "olat", "--olat", str(root), "--hdri", str(builtin_library), "--out", str(out),
+                "--per-view", "3", "--resolution", "128", "--no-progress", "--workers", "1",
+                "--eval-subject-fraction", "0"]  # fmt: skip
+        assert datagen_main(args) == 0
+        rows = read_table(out / "manifest.parquet").to_pylist()
+        return {r["sample_id"]: {k: v for k, v in r.items() if k.endswith("_sha256")} for r in rows}
+
+    ahead = run(tmp_path / "ahead")
+    assert [(cam, name.startswith("olat-prefetch"), new) for cam, name, new in decodes] == [
+        ("Cam00", False, True), ("Cam01", True, False)]  # fmt: skip
+    assert source._prefetch == {} and source._memory == {}
+    decodes.clear()
+    monkeypatch.setattr(engine, "next_group_hints", lambda calls: list(calls))
+    at_switch = run(tmp_path / "at_switch")
+    assert [(cam, name.startswith("olat-prefetch"), new) for cam, name, new in decodes] == [
+        ("Cam00", False, True), ("Cam01", False, False)]  # fmt: skip
+    assert len(ahead) == 6 and ahead == at_switch
+    assert len({row["image_sha256"] for row in ahead.values()}) == 6

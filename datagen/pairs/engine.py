@@ -230,12 +230,43 @@ def group_tasks(todo: list[tuple[str, tuple]], workers: int) -> list[tuple] | No
     return [_chunks(groups[key], 1)[0] for key in _largest_first(groups)]
 
 
+NEXT_GROUP_KEY = "prefetch_next"  # a grouped call's context: the first item of the next group of its process
+
+
+def next_group_hints(calls: Sequence[tuple]) -> list[tuple]:
+    """``calls`` (``produce_group``'s argument tuples, in the order one process runs them), each with its context
+    holding, under :data:`NEXT_GROUP_KEY`, the first item of the next call of another group, where there is one:
+    a source may start preparing that group (the OLAT source decodes its stack in the background). The items and
+    what they produce do not change."""
+    out: list[tuple] = []
+    ahead: dict | None = None  # an item of the nearest later call of another group than this call's
+    later_key, later_item = None, None  # the group and first item of the call after this one
+    for items, context, dest in reversed(list(calls)):
+        module = importlib.import_module(GROUPED_SOURCES[items[0]["source"]])
+        key = module.group_key(WorkItem.from_json(items[0]))
+        if key != later_key:
+            ahead, later_key = later_item, key
+        later_item = items[0]
+        out.append((items, context if ahead is None else {**context, NEXT_GROUP_KEY: ahead}, dest))
+    return out[::-1]
+
+
 def group_batches(run: JobConfig) -> Callable[[list[tuple[str, tuple]]], Lanes | list[tuple]]:
     """How :func:`run_items` groups a grouped source's jobs into calls: whole groups per worker when there are
-    enough of them (lanes of a process pool; whole-group tasks on Ray), else every group split over the workers."""
+    enough of them (lanes of a process pool; whole-group tasks on Ray), else every group split over the workers.
+    Where the order of one process's calls is known (a lane; one worker) each call names the next group
+    (:func:`next_group_hints`)."""
     if run.executor == "ray":
         return lambda todo: group_tasks(todo, run.workers) or group_calls(todo, run.workers)
-    return lambda todo: group_lanes(todo, run.workers) or group_calls(todo, run.workers)
+
+    def batches(todo: list[tuple[str, tuple]]) -> Lanes | list[tuple]:
+        lanes = group_lanes(todo, run.workers)
+        if lanes is not None:
+            return Lanes(tuple(tuple(next_group_hints(lane)) for lane in lanes.lanes))
+        calls = group_calls(todo, run.workers)
+        return next_group_hints(calls) if run.workers == 1 else calls
+
+    return batches
 
 
 def group_calls(todo: list[tuple[str, tuple]], workers: int) -> list[tuple]:

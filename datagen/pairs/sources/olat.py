@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from datagen.align import DEFAULT_BORDER_SCALE, Alignment, align_image, plane_warp, transform_points
-from datagen.pairs.engine import shared_dir
+from datagen.pairs.engine import NEXT_GROUP_KEY, shared_dir
 from datagen.pairs.plan import WorkItem, resolve_hdri_path
 from hdri.library import load_map
 from manifests import atomic_write, config_hash, link_or_copy
@@ -59,8 +59,19 @@ def _stack(root: str, camera: str, subject: str, lights: str | None, bad: tuple[
            read: str = "{}", max_memory_gb: float = DEFAULT_MAX_MEMORY_GB, spill_dir: str | None = None):
     """The raw stack of a subject-camera, float32 in memory if it fits ``max_memory_gb`` (with a relight batch),
     else a :class:`~datagen.olat.relight.SpilledStack` in ``spill_dir`` (full 2160x4096 release frames: 35 GB as
-    float32, ~2.5 GB spilled). Returns ``(stack, rig, relighter)``; a spilled stack is its own relighter."""
+    float32, ~2.5 GB spilled). Returns ``(stack, rig, relighter)``; a spilled stack is its own relighter. The one
+    decoded ahead for these arguments (:func:`_prefetch_next`) when there is one, else decoded here."""
+    args = (root, camera, subject, lights, bad, downsample, read, max_memory_gb, spill_dir)
+    ahead = _take_prefetched(args)
+    return ahead if ahead is not None else _decode_stack(*args)
+
+
+def _decode_stack(*args, threads: int | None = None):
+    """:func:`_stack`'s decode of its arguments ``args`` (``threads``: frames at once, ``load_stack``'s; default the
+    process's share of the cores)."""
     from datagen.olat.reader import ReadOptions, load_stack, open_capture
+
+    root, camera, subject, lights, bad, downsample, read, max_memory_gb, spill_dir = args
     from datagen.olat.relight import Relighter, SpilledStack, memory_bytes
     from datagen.olat.rig import LightRig
 
@@ -72,7 +83,7 @@ def _stack(root: str, camera: str, subject: str, lights: str | None, bad: tuple[
     record = capture.record()
     if memory_bytes(n, h * w, RELIGHT_BATCH, "float32") <= max_memory_gb * 2**30 or spill_dir is None:
         memory = _released("raw", (3, n, h * w))  # the last raw stack's memory, once released, or None
-        stack = load_stack(capture, list(bad), downsample, progress=False, out=memory)
+        stack = load_stack(capture, list(bad), downsample, progress=False, out=memory, threads=threads)
         if memory is None:
             _keep("raw", stack.planes)
         _capture_records[(root, camera, subject)] = record
@@ -356,12 +367,87 @@ def _relight_rows(relighter, weights: np.ndarray, exposures: np.ndarray) -> np.n
 
 _held: list[tuple] = []  # the stack arguments of the group whose stacks this process holds
 
+PREFETCH_THREADS = 1  # frames the background decode reads at once: it runs beside the pairs of the current group
+
+_prefetch: dict[str, object] = {}  # "args": stack arguments, "thread": its decode's thread, "result": (stack, ...)
+_prefetch_lock = threading.Lock()
+
+
+def _raw_memory_free() -> bool:
+    """Whether this process keeps a raw stack's memory that nothing views (:func:`_released`'s test)."""
+    spare = _memory.get("raw")
+    if spare is None:
+        return False
+    free = sys.getrefcount(spare) <= _UNVIEWED_REFS
+    del spare
+    return free
+
+
+def _prefetch_next(item_json: dict, context: dict, shared: Path) -> bool:
+    """Decode the raw stack of the subject-camera of ``item_json`` (the next one this process will produce, as
+    the engine says in ``NEXT_GROUP_KEY``) on a background thread, into the released raw stack's memory, while
+    the current group's pairs are produced from its aligned stack: the camera switch then finds it decoded
+    (:func:`_stack` takes it) and only warps it. Only when the current raw stack was released and its memory is
+    free (``--keep-raw`` keeps it: no prefetch), so the worker holds what it holds at a switch now, one raw and
+    one aligned stack (5.2 GB at 1024² → 512²), never a second raw one. The values are those of a decode at the
+    switch, bit for bit (the same ``load_stack``). Returns whether it started one."""
+    args = _stack_args(WorkItem.from_json(item_json), context, shared)
+    with _prefetch_lock:
+        if _prefetch or (_held and _held[0] == args) or not _raw_memory_free():
+            return False
+        result: list = []
+
+        def decode() -> None:
+            try:
+                result.append(_decode_stack(*args, threads=PREFETCH_THREADS))
+            except Exception as exc:  # noqa: BLE001 - the group decodes it again at its switch, and fails there
+                log.info("prefetch of %s/%s failed (%s); decoded at the switch instead", args[2], args[1], exc)
+
+        thread = threading.Thread(target=decode, name=f"olat-prefetch-{args[2]}-{args[1]}", daemon=True)
+        _prefetch.update(args=args, thread=thread, result=result)
+        thread.start()
+    log.info("decoding %s/%s ahead on a background thread", args[2], args[1])
+    return True
+
+
+def _wait_prefetch() -> tuple | None:
+    """Wait for the background decode, if one runs; returns its stack arguments (None without one)."""
+    thread = _prefetch.get("thread")
+    if thread is not None:
+        thread.join()
+    return _prefetch.get("args")
+
+
+def _take_prefetched(args: tuple):
+    """The stack decoded ahead for ``args`` (waited for), handed over once; None when there is none for them (one
+    decoded ahead for another subject-camera is let go first: one raw stack at a time)."""
+    if not _prefetch:
+        return None
+    if _prefetch.get("args") != args:
+        drop_prefetch()
+        return None
+    _wait_prefetch()
+    with _prefetch_lock:
+        result = _prefetch.pop("result")
+        _prefetch.clear()
+    return result[0] if result else None
+
+
+def drop_prefetch() -> None:
+    """Wait for the background decode, if one runs, and let its stack go (the run ended before its group)."""
+    _wait_prefetch()
+    with _prefetch_lock:
+        _prefetch.clear()
+
 
 def _hold_only(stack_args: tuple) -> None:
     """A worker never holds two decoded stacks at once: moving to another subject-camera releases the cached
     stacks of the last one before the new one is decoded (lru_cache alone would hold both while decoding); the
-    new one is then decoded into their memory (:func:`_released`)."""
+    new one is then decoded into their memory (:func:`_released`), unless it was decoded ahead into the released
+    raw memory (:func:`_prefetch_next`): a stack decoded ahead for another subject-camera is let go first."""
     if _held and _held[0] != stack_args:
+        if _wait_prefetch() not in (None, stack_args):
+            drop_prefetch()
         _aligned_stack.cache_clear()
         _stack.cache_clear()
         gc.collect()
@@ -396,6 +482,9 @@ def produce_group(items: Sequence[WorkItem], context: dict, shared: Path) -> Ite
     pre = subject_camera_alignment(items[0], context, shared)
     aligned, rig, relighter = _aligned_stack(_stack_args(items[0], context, shared),
                                              json.dumps(pre["alignment"], sort_keys=True), keep_raw)  # fmt: skip
+    ahead = context.get(NEXT_GROUP_KEY)
+    if ahead is not None and not keep_raw:  # the next subject-camera's decode overlaps this one's pairs
+        _prefetch_next(ahead, context, shared)
     capture = _capture_records.get((context["olat_root"], items[0].view, items[0].subject))  # how it was read
     raw_stack, _, raw_relighter = _stack_for(items[0], context, shared) if keep_raw else (None, None, None)
     basis = context.get("basis", "nearest")
