@@ -351,10 +351,10 @@ def test_an_in_process_run_leaves_no_stack_behind(olat_pairs, builtin_library, t
 
 
 def test_the_next_camera_is_decoded_ahead_into_the_released_memory(olat_pairs, builtin_library, tmp_path, monkeypatch):
-    """One worker, two subject-cameras: the second one's raw stack is decoded on a background thread while the
-    first one's pairs are produced (the engine names the next group, ``engine.next_group_hints``), into the
-    first one's released raw memory, so the run allocates one raw stack; every file is the same bytes as in a run
-    that decodes at the switch (the second camera: the first one's frames mirrored, so a stack in the wrong
+    """One worker, two subject-cameras: the second one's raw stack is decoded, aligned and warped (in its own
+    memory) on a background thread while the first one's pairs are produced (the engine names the next group,
+    ``engine.next_group_hints``), into the first one's released raw memory, so the run allocates one raw stack;
+    every file is the same bytes as in a run that decodes and warps at the switch (the second camera: the first one's frames mirrored, so a stack in the wrong
     place would show)."""
     import threading
 
@@ -370,13 +370,19 @@ def test_the_next_camera_is_decoded_ahead_into_the_released_memory(olat_pairs, b
         for frame in capture.glob("*.exr"):
             write_exr(root / "Cam01" / capture.name / frame.name, np.ascontiguousarray(read_exr(frame)[:, ::-1]))
     decodes: list[tuple[str, str, bool]] = []
-    load_stack = reader.load_stack
+    warped_ahead: list[str] = []
+    load_stack, warp_in_place = reader.load_stack, source._warp_in_place
 
     def recorded(capture, *a, **k):
         decodes.append((capture.camera, threading.current_thread().name, k.get("out") is None))
         return load_stack(capture, *a, **k)
 
+    def in_place(stack, alignment):
+        warped_ahead.append(threading.current_thread().name)
+        return warp_in_place(stack, alignment)
+
     monkeypatch.setattr(reader, "load_stack", recorded)
+    monkeypatch.setattr(source, "_warp_in_place", in_place)
 
     def run(out):
         args = ["-q", "pairs", "olat", "--olat", str(root), "--hdri", str(builtin_library), "--out", str(out),
@@ -389,11 +395,39 @@ def test_the_next_camera_is_decoded_ahead_into_the_released_memory(olat_pairs, b
     ahead = run(tmp_path / "ahead")
     assert [(cam, name.startswith("olat-prefetch"), new) for cam, name, new in decodes] == [
         ("Cam00", False, True), ("Cam01", True, False)]  # fmt: skip
+    assert [name.startswith("olat-prefetch") for name in warped_ahead] == [True]  # aligned and warped ahead too
     assert source._prefetch == {} and source._memory == {}
-    decodes.clear()
+    decodes.clear(), warped_ahead.clear()
     monkeypatch.setattr(engine, "next_group_hints", lambda calls: list(calls))
     at_switch = run(tmp_path / "at_switch")
     assert [(cam, name.startswith("olat-prefetch"), new) for cam, name, new in decodes] == [
         ("Cam00", False, True), ("Cam01", False, False)]  # fmt: skip
+    assert warped_ahead == []
     assert len(ahead) == 6 and ahead == at_switch
     assert len({row["image_sha256"] for row in ahead.values()}) == 6
+
+
+def test_a_stack_warped_in_its_own_memory_equals_the_warp_into_another(olat_pairs):
+    """``_warp_in_place`` (the warp of a stack decoded ahead, into the head of its own memory, planes in memory
+    order) gives the aligned stack of ``_aligned_stack`` (into other memory, light by light) bit for bit, a
+    bad-frame light zero."""
+    from datagen.align import Alignment
+    from datagen.olat.reader import open_capture
+    from datagen.pairs.sources import olat as source
+
+    root = str(olat_pairs / "olat")
+    shared = next((olat_pairs / "out" / "shared" / "olat").iterdir())
+    alignment = json.loads((shared / "alignment.json").read_text())["alignment"]
+    subject = next(p.name for p in (olat_pairs / "olat" / "Cam00").iterdir() if p.is_dir())
+    bad = (int(open_capture(root, "Cam00", subject).lights.frame_of_light()[4]),)
+    args = (root, "Cam00", subject, None, bad, 1)
+    source.release_stacks()
+    want = source._aligned_stack(args, json.dumps(alignment, sort_keys=True), False)[0].planes.copy()
+    source.release_stacks()
+    stack = source._decode_stack(*args)[0]
+    memory = stack.planes.ctypes.data
+    got = source._warp_in_place(stack, Alignment.from_json(alignment))
+    assert got.ctypes.data == memory and got.shape == want.shape
+    np.testing.assert_array_equal(got.view(np.uint32), want.view(np.uint32))
+    assert not got[:, 4].any() and want[:, 0].any()
+    source.release_stacks()

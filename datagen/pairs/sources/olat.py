@@ -66,12 +66,20 @@ def _stack(root: str, camera: str, subject: str, lights: str | None, bad: tuple[
     return ahead if ahead is not None else _decode_stack(*args)
 
 
-def _decode_stack(*args, threads: int | None = None):
-    """:func:`_stack`'s decode of its arguments ``args`` (``threads``: frames at once, ``load_stack``'s; default the
-    process's share of the cores)."""
+def _decode_stack(
+    root: str,
+    camera: str,
+    subject: str,
+    lights: str | None,
+    bad: tuple[int, ...],
+    downsample: int,
+    read: str = "{}",
+    max_memory_gb: float = DEFAULT_MAX_MEMORY_GB,
+    spill_dir: str | None = None,
+    threads: int | None = None,
+):
+    """:func:`_stack`'s decode (``threads``: frames at once, ``load_stack``'s; default the process's share)."""
     from datagen.olat.reader import ReadOptions, load_stack, open_capture
-
-    root, camera, subject, lights, bad, downsample, read, max_memory_gb, spill_dir = args
     from datagen.olat.relight import Relighter, SpilledStack, memory_bytes
     from datagen.olat.rig import LightRig
 
@@ -189,6 +197,14 @@ def _aligned_stack(stack_args: tuple, alignment_json: str, keep_full: bool):
     from datagen.olat.reader import OlatStack
     from datagen.olat.relight import Relighter
 
+    ahead = None if keep_full else _take_prefetched(stack_args, alignment_json)
+    if ahead is not None:  # warped ahead in the raw memory: copied into the aligned memory, the raw one freed
+        planes = _fresh("aligned", ahead["planes"].shape)
+        np.copyto(planes, ahead["planes"])
+        aligned = OlatStack(planes, ahead["valid"].copy(), ahead["size"], ahead["size"])
+        rig = ahead["rig"]
+        del ahead
+        return aligned, rig, Relighter(aligned)
     stack, rig, _ = _stack(*stack_args)
     alignment = Alignment.from_json(json.loads(alignment_json))
     size = alignment.size_px
@@ -263,9 +279,10 @@ def _import_detector(name: str) -> None:
         raise failure[0]
 
 
-def subject_camera_alignment(item: WorkItem, context: dict, shared: Path) -> dict:
+def subject_camera_alignment(item: WorkItem, context: dict, shared: Path, decoded: tuple | None = None) -> dict:
     """Alignment, landmarks, aligned albedo and mask of a subject-camera (computed once, cached under the
-    run's ``shared`` folder and read once per process)."""
+    run's ``shared`` folder and read once per process); ``decoded``: its ``(stack, rig, ...)`` when the caller
+    holds it (a decode ahead, :func:`_prefetch_next`), else :func:`_stack`'s."""
     key = config_hash(
         [item.resolution_px, context.get("detector", "mediapipe"), context.get("border_scale", DEFAULT_BORDER_SCALE),
          context.get("downsample", 1), context.get("bad_frames", []), context.get("lights"), context.get("albedo_normal"),
@@ -285,7 +302,7 @@ def subject_camera_alignment(item: WorkItem, context: dict, shared: Path) -> dic
 
     detector_name = context.get("detector", "mediapipe")
     _import_detector(detector_name)  # before any frame here holds a stack
-    stack, rig, _ = _stack_for(item, context, shared)
+    stack, rig, _ = decoded if decoded is not None else _stack_for(item, context, shared)
     albedo_raw = albedo_proxy(stack, rig.directions_world, reference_normal=tuple(context.get("albedo_normal", (0, 0, 1))))
     uniform_lit = srgb_encode(preview_exposure(albedo_raw, 95.0, 0.9))
     found = detect_and_align(uniform_lit, get_detector(detector_name), item.resolution_px, float(context.get("border_scale", DEFAULT_BORDER_SCALE)))
@@ -391,7 +408,8 @@ def _prefetch_next(item_json: dict, context: dict, shared: Path) -> bool:
     free (``--keep-raw`` keeps it: no prefetch), so the worker holds what it holds at a switch now, one raw and
     one aligned stack (5.2 GB at 1024² → 512²), never a second raw one. The values are those of a decode at the
     switch, bit for bit (the same ``load_stack``). Returns whether it started one."""
-    args = _stack_args(WorkItem.from_json(item_json), context, shared)
+    item = WorkItem.from_json(item_json)
+    args = _stack_args(item, context, shared)
     with _prefetch_lock:
         if _prefetch or (_held and _held[0] == args) or not _raw_memory_free():
             return False
@@ -399,9 +417,22 @@ def _prefetch_next(item_json: dict, context: dict, shared: Path) -> bool:
 
         def decode() -> None:
             try:
-                result.append(_decode_stack(*args, threads=PREFETCH_THREADS))
+                decoded = _decode_stack(*args, threads=PREFETCH_THREADS)
             except Exception as exc:  # noqa: BLE001 - the group decodes it again at its switch, and fails there
                 log.info("prefetch of %s/%s failed (%s); decoded at the switch instead", args[2], args[1], exc)
+                return
+            result.append({"raw": decoded})
+            try:  # its alignment (shared files) from the raw stack, then the warp into the raw stack's own memory
+                pre = subject_camera_alignment(item, context, shared, decoded)
+                alignment_json = json.dumps(pre["alignment"], sort_keys=True)
+                planes = _warp_in_place(decoded[0], Alignment.from_json(pre["alignment"]))
+            except Exception as exc:  # noqa: BLE001 - the raw stack stays; its group aligns it at the switch
+                log.info("prefetch of %s/%s: not aligned ahead (%s)", args[2], args[1], exc)
+                return
+            if planes is not None:  # the raw stack's values are gone: only the warped planes are handed over
+                stack, rig = decoded[0], decoded[1]
+                result[:] = [{"planes": planes, "valid": stack.valid, "size": int(pre["alignment"]["size_px"]),
+                              "rig": rig, "alignment": alignment_json}]  # fmt: skip
 
         thread = threading.Thread(target=decode, name=f"olat-prefetch-{args[2]}-{args[1]}", daemon=True)
         _prefetch.update(args=args, thread=thread, result=result)
@@ -418,19 +449,49 @@ def _wait_prefetch() -> tuple | None:
     return _prefetch.get("args")
 
 
-def _take_prefetched(args: tuple):
-    """The stack decoded ahead for ``args`` (waited for), handed over once; None when there is none for them (one
-    decoded ahead for another subject-camera is let go first: one raw stack at a time)."""
+def _take_prefetched(args: tuple, alignment_json: str | None = None):
+    """What was prepared ahead for ``args`` (waited for), handed over once: without ``alignment_json`` its decoded
+    raw stack ``(stack, rig, relighter)`` (:func:`_stack`), with it its aligned planes warped in the raw memory
+    (``{"planes", "valid", "size", "rig", ...}``, :func:`_aligned_stack`); None when there is none such for them.
+    What was prepared for another subject-camera, or in the other form, is let go (one raw stack at a time)."""
     if not _prefetch:
         return None
     if _prefetch.get("args") != args:
         drop_prefetch()
         return None
     _wait_prefetch()
-    with _prefetch_lock:
-        result = _prefetch.pop("result")
-        _prefetch.clear()
-    return result[0] if result else None
+    result = _prefetch.get("result") or [{}]
+    if alignment_json is None:
+        got = result[0].get("raw")
+    else:
+        got = result[0] if result[0].get("alignment") == alignment_json else None
+    if got is not None or alignment_json is None or "raw" not in result[0]:
+        drop_prefetch()  # handed over, or of no use to either
+    return got
+
+
+def _warp_in_place(stack, alignment: Alignment) -> np.ndarray | None:
+    """Warp a raw planar stack into the head of its own memory, ``(3, N, S*S)`` (its raw values are lost), the
+    same values bit for bit as :func:`_aligned_stack`'s warp into another array: the planes are warped in memory
+    order (channel, light), 4 at a time, each group read whole (interleaved) before its results are written, and
+    aligned plane k lands before raw plane k's end (S² <= H·W), so no raw plane is written before it is read;
+    the bad-frame lights' planes are zeroed last. None when the aligned frame is larger than the raw one, or the
+    stack is not one contiguous float32 array."""
+    from datagen.olat.reader import OlatStack
+
+    size = alignment.size_px
+    n, h, w = stack.n_lights, stack.height, stack.width
+    if not isinstance(stack, OlatStack) or size * size > h * w or stack.planes.dtype != np.float32:
+        return None
+    if not stack.planes.flags.c_contiguous:
+        return None
+    raw = stack.planes.reshape(3, n, h, w)
+    dst = stack.planes.reshape(-1)[: 3 * n * size * size].reshape(3, n, size, size)
+    order = [(c, int(i)) for c in range(3) for i in np.flatnonzero(stack.valid)]
+    plane_warp(alignment).warp([raw[c, i] for c, i in order], [dst[c, i] for c, i in order])
+    for light in np.flatnonzero(~stack.valid):
+        dst[:, light] = 0
+    return dst.reshape(3, n, size * size)
 
 
 def drop_prefetch() -> None:
