@@ -5,8 +5,10 @@ group split over the workers, the engine before this change), and the same engin
 Rates are pairs/min over the middle 80 % of publish times (each ``record.json`` is written last), and over
 the whole run; the ratios are measured back to back in one process, the figures to trust on a shared machine.
 Each run also prints its longest pause between publishes inside that window, in seconds and in pair-times of
-the same run (with one worker and two cameras: the camera switch, the second camera's fixed cost), the figure
-that does not depend on the load changing between runs; ``--one-worker`` runs only the 1-worker cases.
+the same run (with one worker and two cameras it was the camera switch, the second camera's fixed cost), the
+figure that does not depend on the load changing between runs, and the camera switch's own pause (the wait for
+the second camera's first pair: with its stack prepared ahead it is no longer the longest, the pauses at call
+starts are); ``--one-worker`` runs only the 1-worker cases.
 
     PYTHONPATH=$PWD .venv/bin/python bench/bench_group_affinity.py --olat OLAT_DIR --per-view 64 --resolution 128
 
@@ -60,6 +62,24 @@ def largest_stall(out: Path) -> tuple[float, float]:
     stall = float(gaps.max())
     pair_s = (float(t[hi] - t[lo]) - stall) / (len(gaps) - 1)
     return stall, stall / pair_s - 1.0
+
+
+def switch_pause(out: Path) -> tuple[float, float] | None:
+    """The longest wait for a subject-camera's first pair (its first publish after the last publish before it:
+    with one worker, the camera switch), in seconds and in pair-times of the middle window without the longest
+    pause (as :func:`largest_stall`); None with one subject-camera. Sample ids end in ``-<view>-<k>``, so the
+    group is the id without its last part."""
+    paths = sorted(out.glob("samples/*/record.json"), key=lambda p: p.stat().st_mtime_ns)
+    t = np.array([p.stat().st_mtime_ns * 1e-9 for p in paths])
+    groups = [p.parent.name.rsplit("-", 1)[0] for p in paths]
+    firsts = [k for k in range(1, len(paths)) if groups[k] not in groups[:k]]
+    if not firsts:
+        return None
+    pause = max(float(t[k] - t[k - 1]) for k in firsts)
+    t_sorted, lo, hi = _publish_times(out)
+    gaps = np.diff(t_sorted[lo : hi + 1])
+    pair_s = (float(t_sorted[hi] - t_sorted[lo]) - float(gaps.max())) / (len(gaps) - 1)
+    return pause, pause / pair_s - 1.0
 
 
 def run(common: list[str], out: Path, workers: int, affinity: bool) -> tuple[float, float, int, tuple[float, float]]:
@@ -193,8 +213,10 @@ def bench_root(label: str, olat: Path, lib: Path, args: argparse.Namespace, work
         mid, whole, n, (stall_s, stall_pairs) = run(argv, work / name.replace(" ", "_").replace(",", ""), workers,
                                                      affinity)  # fmt: skip
         rates[name] = (mid, whole)
+        switch = switch_pause(work / name.replace(" ", "_").replace(",", ""))
+        at_switch = "" if switch is None else f"; camera switch {switch[0]:.1f} s = {switch[1]:.0f} pair-times"
         print(f"  {name:<40} {mid:8.0f}/min {whole:8.0f}/min  ({n} pairs; longest pause in the window "
-              f"{stall_s:.1f} s = {stall_pairs:.0f} pair-times)", flush=True)  # fmt: skip
+              f"{stall_s:.1f} s = {stall_pairs:.0f} pair-times{at_switch})", flush=True)  # fmt: skip
     one = rates["multi-camera, 1 worker"]
     bound = 1.6 * args.per_view / 9
     print(f"  (within 10 % needs the camera switch's pause <= 1.6 n / 9 = {bound:.0f} pair-times, n = {args.per_view})")

@@ -23,6 +23,12 @@ computed. The
 bytes of every output do not depend on the grouping (``tests/test_pairs_olat.py`` compares a grouped run
 with one item per call): a product with a single row goes through BLAS's matrix-vector kernel, whose sums
 are ordered differently, so single rows are padded to two.
+
+Where the engine names the next group of the worker's calls (``engine.next_group_hints``: one worker, or a
+lane), that subject-camera is prepared on a background thread while this one's pairs are produced
+(:func:`_prefetch_next`): decoded into the released raw stack's memory, aligned (its shared files) and warped
+into the head of that same memory (:func:`_warp_in_place`), so the camera switch copies 1 GB of warped planes
+instead of decoding and warping, and the worker still holds one raw and one aligned stack at most.
 """
 
 from __future__ import annotations
