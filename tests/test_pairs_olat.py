@@ -354,7 +354,8 @@ def test_the_next_camera_is_decoded_ahead_into_the_released_memory(olat_pairs, b
     """One worker, two subject-cameras: the second one's raw stack is decoded, aligned and warped (in its own
     memory) on a background thread while the first one's pairs are produced (the engine names the next group,
     ``engine.next_group_hints``), into the first one's released raw memory, so the run allocates one raw stack;
-    every file is the same bytes as in a run that decodes and warps at the switch (the second camera: the first one's frames mirrored, so a stack in the wrong
+    every file is the same bytes as in a run that decodes and warps at the switch, and as in one whose warp ahead
+    failed half-way (nothing of it is used) (the second camera: the first one's frames mirrored, so a stack in the wrong
     place would show)."""
     import threading
 
@@ -405,6 +406,14 @@ def test_the_next_camera_is_decoded_ahead_into_the_released_memory(olat_pairs, b
     assert warped_ahead == []
     assert len(ahead) == 6 and ahead == at_switch
     assert len({row["image_sha256"] for row in ahead.values()}) == 6
+
+    def fails_midway(stack, alignment):  # a warp that overwrote part of the raw stack, then failed
+        stack.planes[:, : stack.n_lights // 2] = np.nan
+        raise RuntimeError("warp failed")
+
+    monkeypatch.undo()
+    monkeypatch.setattr(source, "_warp_in_place", fails_midway)
+    assert run(tmp_path / "failed_ahead") == at_switch  # nothing of it handed over: decoded again at the switch
 
 
 def test_a_stack_warped_in_its_own_memory_equals_the_warp_into_another(olat_pairs):

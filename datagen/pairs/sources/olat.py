@@ -428,12 +428,17 @@ def _prefetch_next(item_json: dict, context: dict, shared: Path) -> bool:
                 log.info("prefetch of %s/%s failed (%s); decoded at the switch instead", args[2], args[1], exc)
                 return
             result.append({"raw": decoded})
-            try:  # its alignment (shared files) from the raw stack, then the warp into the raw stack's own memory
+            try:  # its alignment (shared files) from the raw stack
                 pre = subject_camera_alignment(item, context, shared, decoded)
                 alignment_json = json.dumps(pre["alignment"], sort_keys=True)
-                planes = _warp_in_place(decoded[0], Alignment.from_json(pre["alignment"]))
             except Exception as exc:  # noqa: BLE001 - the raw stack stays; its group aligns it at the switch
                 log.info("prefetch of %s/%s: not aligned ahead (%s)", args[2], args[1], exc)
+                return
+            try:  # then the warp into the raw stack's own memory
+                planes = _warp_in_place(decoded[0], Alignment.from_json(pre["alignment"]))
+            except Exception as exc:  # noqa: BLE001 - part of the raw values may be overwritten: nothing handed over
+                result.clear()
+                log.info("prefetch of %s/%s: not warped ahead (%s)", args[2], args[1], exc)
                 return
             if planes is not None:  # the raw stack's values are gone: only the warped planes are handed over
                 stack, rig = decoded[0], decoded[1]
