@@ -23,6 +23,12 @@ computed. The
 bytes of every output do not depend on the grouping (``tests/test_pairs_olat.py`` compares a grouped run
 with one item per call): a product with a single row goes through BLAS's matrix-vector kernel, whose sums
 are ordered differently, so single rows are padded to two.
+
+Where the engine names the next group of the worker's calls (``engine.next_group_hints``: one worker, or a
+lane), that subject-camera is prepared on a background thread while this one's pairs are produced
+(:func:`_prefetch_next`): decoded into the released raw stack's memory, aligned (its shared files) and warped
+into the head of that same memory (:func:`_warp_in_place`), so the camera switch copies 1 GB of warped planes
+instead of decoding and warping, and the worker still holds one raw and one aligned stack at most.
 """
 
 from __future__ import annotations
@@ -32,13 +38,14 @@ import gc
 import json
 import logging
 import sys
+import threading
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
 
 from datagen.align import DEFAULT_BORDER_SCALE, Alignment, align_image, plane_warp, transform_points
-from datagen.pairs.engine import shared_dir
+from datagen.pairs.engine import NEXT_GROUP_KEY, shared_dir
 from datagen.pairs.plan import WorkItem, resolve_hdri_path
 from hdri.library import load_map
 from manifests import atomic_write, config_hash, link_or_copy
@@ -58,7 +65,26 @@ def _stack(root: str, camera: str, subject: str, lights: str | None, bad: tuple[
            read: str = "{}", max_memory_gb: float = DEFAULT_MAX_MEMORY_GB, spill_dir: str | None = None):
     """The raw stack of a subject-camera, float32 in memory if it fits ``max_memory_gb`` (with a relight batch),
     else a :class:`~datagen.olat.relight.SpilledStack` in ``spill_dir`` (full 2160x4096 release frames: 35 GB as
-    float32, ~2.5 GB spilled). Returns ``(stack, rig, relighter)``; a spilled stack is its own relighter."""
+    float32, ~2.5 GB spilled). Returns ``(stack, rig, relighter)``; a spilled stack is its own relighter. The one
+    decoded ahead for these arguments (:func:`_prefetch_next`) when there is one, else decoded here."""
+    args = (root, camera, subject, lights, bad, downsample, read, max_memory_gb, spill_dir)
+    ahead = _take_prefetched(args)
+    return ahead if ahead is not None else _decode_stack(*args)
+
+
+def _decode_stack(
+    root: str,
+    camera: str,
+    subject: str,
+    lights: str | None,
+    bad: tuple[int, ...],
+    downsample: int,
+    read: str = "{}",
+    max_memory_gb: float = DEFAULT_MAX_MEMORY_GB,
+    spill_dir: str | None = None,
+    threads: int | None = None,
+):
+    """:func:`_stack`'s decode (``threads``: frames at once, ``load_stack``'s; default the process's share)."""
     from datagen.olat.reader import ReadOptions, load_stack, open_capture
     from datagen.olat.relight import Relighter, SpilledStack, memory_bytes
     from datagen.olat.rig import LightRig
@@ -71,7 +97,7 @@ def _stack(root: str, camera: str, subject: str, lights: str | None, bad: tuple[
     record = capture.record()
     if memory_bytes(n, h * w, RELIGHT_BATCH, "float32") <= max_memory_gb * 2**30 or spill_dir is None:
         memory = _released("raw", (3, n, h * w))  # the last raw stack's memory, once released, or None
-        stack = load_stack(capture, list(bad), downsample, progress=False, out=memory)
+        stack = load_stack(capture, list(bad), downsample, progress=False, out=memory, threads=threads)
         if memory is None:
             _keep("raw", stack.planes)
         _capture_records[(root, camera, subject)] = record
@@ -179,6 +205,14 @@ def _aligned_stack(stack_args: tuple, alignment_json: str, keep_full: bool):
     from datagen.olat.reader import OlatStack
     from datagen.olat.relight import Relighter
 
+    ahead = None if keep_full else _take_prefetched(stack_args, alignment_json)
+    if ahead is not None:  # warped ahead in the raw memory: copied into the aligned memory, the raw one freed
+        planes = _fresh("aligned", ahead["planes"].shape)
+        np.copyto(planes, ahead["planes"])
+        aligned = OlatStack(planes, ahead["valid"].copy(), ahead["size"], ahead["size"])
+        rig = ahead["rig"]
+        del ahead
+        return aligned, rig, Relighter(aligned)
     stack, rig, _ = _stack(*stack_args)
     alignment = Alignment.from_json(json.loads(alignment_json))
     size = alignment.size_px
@@ -222,9 +256,10 @@ def foreground_matte(
     return fill_holes(feather(ramp, feather_px)) if feather_px > 0 else ramp
 
 
-def subject_camera_alignment(item: WorkItem, context: dict, shared: Path) -> dict:
+def subject_camera_alignment(item: WorkItem, context: dict, shared: Path, decoded: tuple | None = None) -> dict:
     """Alignment, landmarks, aligned albedo and mask of a subject-camera (computed once, cached under the
-    run's ``shared`` folder and read once per process)."""
+    run's ``shared`` folder and read once per process); ``decoded``: its ``(stack, rig, ...)`` when the caller
+    holds it (a decode ahead, :func:`_prefetch_next`), else :func:`_stack`'s."""
     key = config_hash(
         [item.resolution_px, context.get("detector", "mediapipe"), context.get("border_scale", DEFAULT_BORDER_SCALE),
          context.get("downsample", 1), context.get("bad_frames", []), context.get("lights"), context.get("albedo_normal"),
@@ -243,7 +278,7 @@ def subject_camera_alignment(item: WorkItem, context: dict, shared: Path) -> dic
     from manifests.preview import preview_exposure
 
     detector_name = context.get("detector", "mediapipe")
-    stack, rig, _ = _stack_for(item, context, shared)
+    stack, rig, _ = decoded if decoded is not None else _stack_for(item, context, shared)
     albedo_raw = albedo_proxy(stack, rig.directions_world, reference_normal=tuple(context.get("albedo_normal", (0, 0, 1))))
     uniform_lit = srgb_encode(preview_exposure(albedo_raw, 95.0, 0.9))
     found = detect_and_align(uniform_lit, get_detector(detector_name), item.resolution_px, float(context.get("border_scale", DEFAULT_BORDER_SCALE)))
@@ -325,12 +360,136 @@ def _relight_rows(relighter, weights: np.ndarray, exposures: np.ndarray) -> np.n
 
 _held: list[tuple] = []  # the stack arguments of the group whose stacks this process holds
 
+PREFETCH_THREADS = 1  # frames the background decode reads at once: it runs beside the pairs of the current group
+
+_prefetch: dict[str, object] = {}  # "args": stack arguments, "thread": its decode's thread, "result": (stack, ...)
+_prefetch_lock = threading.Lock()
+
+
+def _raw_memory_free() -> bool:
+    """Whether this process keeps a raw stack's memory that nothing views (:func:`_released`'s test)."""
+    spare = _memory.get("raw")
+    if spare is None:
+        return False
+    free = sys.getrefcount(spare) <= _UNVIEWED_REFS
+    del spare
+    return free
+
+
+def _prefetch_next(item_json: dict, context: dict, shared: Path) -> bool:
+    """Decode the raw stack of the subject-camera of ``item_json`` (the next one this process will produce, as
+    the engine says in ``NEXT_GROUP_KEY``) on a background thread, into the released raw stack's memory, while
+    the current group's pairs are produced from its aligned stack: the camera switch then finds it decoded
+    (:func:`_stack` takes it) and only warps it. Only when the current raw stack was released and its memory is
+    free (``--keep-raw`` keeps it: no prefetch), so the worker holds what it holds at a switch now, one raw and
+    one aligned stack (5.2 GB at 1024² → 512²), never a second raw one. The values are those of a decode at the
+    switch, bit for bit (the same ``load_stack``). Returns whether it started one."""
+    item = WorkItem.from_json(item_json)
+    args = _stack_args(item, context, shared)
+    with _prefetch_lock:
+        if _prefetch or (_held and _held[0] == args) or not _raw_memory_free():
+            return False
+        result: list = []
+
+        def decode() -> None:
+            try:
+                decoded = _decode_stack(*args, threads=PREFETCH_THREADS)
+            except Exception as exc:  # noqa: BLE001 - the group decodes it again at its switch, and fails there
+                log.info("prefetch of %s/%s failed (%s); decoded at the switch instead", args[2], args[1], exc)
+                return
+            result.append({"raw": decoded})
+            try:  # its alignment (shared files) from the raw stack
+                pre = subject_camera_alignment(item, context, shared, decoded)
+                alignment_json = json.dumps(pre["alignment"], sort_keys=True)
+            except Exception as exc:  # noqa: BLE001 - the raw stack stays; its group aligns it at the switch
+                log.info("prefetch of %s/%s: not aligned ahead (%s)", args[2], args[1], exc)
+                return
+            try:  # then the warp into the raw stack's own memory
+                planes = _warp_in_place(decoded[0], Alignment.from_json(pre["alignment"]))
+            except Exception as exc:  # noqa: BLE001 - part of the raw values may be overwritten: nothing handed over
+                result.clear()
+                log.info("prefetch of %s/%s: not warped ahead (%s)", args[2], args[1], exc)
+                return
+            if planes is not None:  # the raw stack's values are gone: only the warped planes are handed over
+                stack, rig = decoded[0], decoded[1]
+                result[:] = [{"planes": planes, "valid": stack.valid, "size": int(pre["alignment"]["size_px"]),
+                              "rig": rig, "alignment": alignment_json}]  # fmt: skip
+
+        thread = threading.Thread(target=decode, name=f"olat-prefetch-{args[2]}-{args[1]}", daemon=True)
+        _prefetch.update(args=args, thread=thread, result=result)
+        thread.start()
+    log.info("decoding %s/%s ahead on a background thread", args[2], args[1])
+    return True
+
+
+def _wait_prefetch() -> tuple | None:
+    """Wait for the background decode, if one runs; returns its stack arguments (None without one)."""
+    thread = _prefetch.get("thread")
+    if thread is not None:
+        thread.join()
+    return _prefetch.get("args")
+
+
+def _take_prefetched(args: tuple, alignment_json: str | None = None):
+    """What was prepared ahead for ``args`` (waited for), handed over once: without ``alignment_json`` its decoded
+    raw stack ``(stack, rig, relighter)`` (:func:`_stack`), with it its aligned planes warped in the raw memory
+    (``{"planes", "valid", "size", "rig", ...}``, :func:`_aligned_stack`); None when there is none such for them.
+    What was prepared for another subject-camera, or in the other form, is let go (one raw stack at a time)."""
+    if not _prefetch:
+        return None
+    if _prefetch.get("args") != args:
+        drop_prefetch()
+        return None
+    _wait_prefetch()
+    result = _prefetch.get("result") or [{}]
+    if alignment_json is None:
+        got = result[0].get("raw")
+    else:
+        got = result[0] if result[0].get("alignment") == alignment_json else None
+    if got is not None or alignment_json is None or "raw" not in result[0]:
+        drop_prefetch()  # handed over, or of no use to either
+    return got
+
+
+def _warp_in_place(stack, alignment: Alignment) -> np.ndarray | None:
+    """Warp a raw planar stack into the head of its own memory, ``(3, N, S*S)`` (its raw values are lost), the
+    same values bit for bit as :func:`_aligned_stack`'s warp into another array: the planes are warped in memory
+    order (channel, light), 4 at a time, each group read whole (interleaved) before its results are written, and
+    aligned plane k lands before raw plane k's end (S² <= H·W), so no raw plane is written before it is read;
+    the bad-frame lights' planes are zeroed last. None when the aligned frame is larger than the raw one, or the
+    stack is not one contiguous float32 array."""
+    from datagen.olat.reader import OlatStack
+
+    size = alignment.size_px
+    n, h, w = stack.n_lights, stack.height, stack.width
+    if not isinstance(stack, OlatStack) or size * size > h * w or stack.planes.dtype != np.float32:
+        return None
+    if not stack.planes.flags.c_contiguous:
+        return None
+    raw = stack.planes.reshape(3, n, h, w)
+    dst = stack.planes.reshape(-1)[: 3 * n * size * size].reshape(3, n, size, size)
+    order = [(c, int(i)) for c in range(3) for i in np.flatnonzero(stack.valid)]
+    plane_warp(alignment).warp([raw[c, i] for c, i in order], [dst[c, i] for c, i in order])
+    for light in np.flatnonzero(~stack.valid):
+        dst[:, light] = 0
+    return dst.reshape(3, n, size * size)
+
+
+def drop_prefetch() -> None:
+    """Wait for the background decode, if one runs, and let its stack go (the run ended before its group)."""
+    _wait_prefetch()
+    with _prefetch_lock:
+        _prefetch.clear()
+
 
 def _hold_only(stack_args: tuple) -> None:
     """A worker never holds two decoded stacks at once: moving to another subject-camera releases the cached
     stacks of the last one before the new one is decoded (lru_cache alone would hold both while decoding); the
-    new one is then decoded into their memory (:func:`_released`)."""
+    new one is then decoded into their memory (:func:`_released`), unless it was decoded ahead into the released
+    raw memory (:func:`_prefetch_next`): a stack decoded ahead for another subject-camera is let go first."""
     if _held and _held[0] != stack_args:
+        if _wait_prefetch() not in (None, stack_args):
+            drop_prefetch()
         _aligned_stack.cache_clear()
         _stack.cache_clear()
         gc.collect()
@@ -342,7 +501,9 @@ def release_stacks() -> None:
     subject-camera (:func:`_released`; 5.2 GB for 331 lights at 1024² → 512²), freed with their last views, and
     the HDRI maps kept for the weights (:func:`_env`, up to 16 float64 maps). ``datagen pairs olat`` calls it at
     the end of the run, so an in-process run (one worker; ``datagen.cli.main`` from a notebook or a test) leaves
-    none behind; a pool worker's memory goes with its process."""
+    none behind; a pool worker's memory goes with its process. A stack prepared ahead for a group that never ran
+    (the run stopped early: Ctrl-C, too many failures) is waited for and let go too (:func:`drop_prefetch`)."""
+    drop_prefetch()
     _aligned_stack.cache_clear()
     _stack.cache_clear()
     _env.cache_clear()
@@ -367,6 +528,9 @@ def produce_group(items: Sequence[WorkItem], context: dict, shared: Path) -> Ite
     pre = subject_camera_alignment(items[0], context, shared)
     aligned, rig, relighter = _aligned_stack(_stack_args(items[0], context, shared),
                                              json.dumps(pre["alignment"], sort_keys=True), keep_raw)  # fmt: skip
+    ahead = context.get(NEXT_GROUP_KEY)
+    if ahead is not None and not keep_raw:  # the next subject-camera's decode overlaps this one's pairs
+        _prefetch_next(ahead, context, shared)
     capture = _capture_records.get((context["olat_root"], items[0].view, items[0].subject))  # how it was read
     raw_stack, _, raw_relighter = _stack_for(items[0], context, shared) if keep_raw else (None, None, None)
     basis = context.get("basis", "nearest")
