@@ -20,6 +20,7 @@ import contextlib
 import importlib
 import logging
 import os
+import sys
 import tempfile
 import threading
 from collections.abc import Callable
@@ -184,11 +185,11 @@ class MediaPipeGraph:
 
 
 def _import_face_mesh() -> tuple[object, object]:
-    """``mediapipe`` and its legacy face-mesh module (imported under :func:`_quiet_stderr`)."""
+    """``mediapipe`` and its legacy face-mesh module, imported off the caller's stack (:func:`import_off_stack`),
+    so that ``MediaPipeDetector()`` built directly keeps no frame of its caller either."""
     try:
-        with _quiet_stderr():
-            import mediapipe
-            from mediapipe.python.solutions import face_mesh
+        mediapipe = import_off_stack("mediapipe")
+        face_mesh = import_off_stack("mediapipe.python.solutions.face_mesh")
     except ImportError as exc:
         raise ImportError(
             "the MediaPipe detector needs mediapipe 0.10.21 (the last release with the legacy face mesh "
@@ -230,21 +231,45 @@ _REGISTRY: dict[str, Callable[..., LandmarkDetector]] = {}
 _IMPORTS: dict[str, Callable[[], object]] = {}  # a detector's module imports, run off the caller's stack first
 
 
+_NOTE_PREFIX = "raised on thread "
+
+
 def _cut_tracebacks(exc: BaseException) -> BaseException:
-    """``exc`` and the exceptions it chains (cause, context) without their tracebacks, which hold the frames
-    they passed through; each keeps its formatted traceback as a note."""
+    """``exc`` and every exception it chains (each ``__cause__`` and ``__context__``, and the ``exceptions`` of an
+    ``ExceptionGroup``) without their tracebacks, which hold the frames they passed through; each keeps its
+    formatted traceback as a note. An exception raised again (a module that keeps one and raises it on every
+    try) keeps one such note, its latest."""
     import traceback
 
     seen: set[int] = set()
-    e: BaseException | None = exc
-    while e is not None and id(e) not in seen:
+    stack: list[BaseException] = [exc]
+    while stack:
+        e = stack.pop()
+        if id(e) in seen:
+            continue
         seen.add(id(e))
         if e.__traceback__ is not None:
-            e.add_note("raised on thread " + threading.current_thread().name + ":\n"
+            notes = getattr(e, "__notes__", None)
+            if notes:
+                notes[:] = [n for n in notes if not (isinstance(n, str) and n.startswith(_NOTE_PREFIX))]
+            e.add_note(_NOTE_PREFIX + threading.current_thread().name + ":\n"
                        + "".join(traceback.format_tb(e.__traceback__)).rstrip())  # fmt: skip
             e.with_traceback(None)
-        e = e.__cause__ if e.__cause__ is not None else e.__context__
+        stack.extend(x for x in (e.__cause__, e.__context__) if x is not None)
+        if isinstance(e, BaseExceptionGroup):
+            stack.extend(e.exceptions)
     return exc
+
+
+def _importing() -> bool:
+    """Whether this thread is running a module's import (an importlib bootstrap frame is on its stack): a fresh
+    thread that imports the same module would wait for the import lock this thread holds while it joins."""
+    f = sys._getframe(1)
+    while f is not None:
+        if f.f_code.co_filename.startswith("<frozen importlib._bootstrap"):
+            return True
+        f = f.f_back
+    return False
 
 
 def on_fresh_thread(fn: Callable[[], object], what: str = "fresh") -> object:
@@ -254,18 +279,35 @@ def on_fresh_thread(fn: Callable[[], object], what: str = "fresh") -> object:
     the traceback's frames and, through each frame's caller, every frame on the stack at the time, with their
     locals, for the life of the process: imported on the caller's stack, a caller's 8K texture or decoded OLAT
     stack stays alive (docs/scale.md, "A leak found on the way"). A new thread's stack holds none of the
-    caller's frames. A daemon: an interrupted join (Ctrl-C, SIGTERM) does not make the shutdown wait for it."""
+    caller's frames. A daemon: an interrupted join (Ctrl-C, SIGTERM) waits up to 30 s more for it (so that its
+    ``finally`` blocks, :func:`_quiet_stderr`'s restoring fd 2, run) and is raised; the shutdown does not wait.
+
+    Called while this thread runs a module's import (``fn`` called at import time), ``fn`` runs here, on the
+    caller's stack: a fresh thread that imported a module being imported here would wait for its lock while this
+    thread waits for the thread (a hang); the caller's frames are then not cut off."""
+    if _importing():
+        log.debug("%s: called during an import, run on the caller's thread", what)
+        return fn()
     result: list[object] = []
     failure: list[BaseException] = []
+
+    done = threading.Event()
 
     def run() -> None:
         try:
             result.append(fn())
         except BaseException as exc:  # raised on the caller's thread, cut of this thread's frames
             failure.append(_cut_tracebacks(exc))
+        finally:
+            done.set()
 
     thread = threading.Thread(target=run, name=f"{what}-thread", daemon=True)
     thread.start()
+    try:
+        done.wait()  # not thread.join(): an interrupted join (Python 3.11) marks the thread stopped, and never waits
+    except BaseException:  # Ctrl-C: let the thread's finally blocks run (fd 2 restored) before it propagates
+        done.wait(timeout=30.0)
+        raise
     thread.join()
     if failure:
         exc = failure.pop()
@@ -294,7 +336,9 @@ def register_detector(
 ) -> None:
     """Make ``get_detector(name)`` build a detector with ``factory(**kwargs)``. ``imports`` (optional): the
     factory's module imports, run on a fresh thread by the first ``get_detector(name)`` of a process instead of
-    the first build (:func:`get_detector`)."""
+    the first build (:func:`get_detector`). Pass ``imports`` if an import the factory runs keeps an exception
+    (as MediaPipe's does): without it, the kept traceback holds the first build's frames on the fresh thread and,
+    among their locals, the detector being built, which then stays alive (never closed) for the process."""
     if not name or not name.replace("-", "").replace("_", "").isalnum():
         raise ValueError(f"bad detector name {name!r}")
     _REGISTRY[name] = factory

@@ -283,6 +283,9 @@ def caller():
     if sys.argv[1] == "detector":
         from datagen.landmarks import get_detector
         get_detector("mediapipe").close()
+    elif sys.argv[1] == "direct":
+        from datagen.landmarks import MediaPipeDetector
+        MediaPipeDetector().close()
     else:
         from datagen.paper_masks import PersonSegmenter
         PersonSegmenter().close()
@@ -291,14 +294,20 @@ def caller():
 
 gone = caller()
 gc.collect()
+# The leak's precondition: mediapipe's audio_record keeps sounddevice's import error, traceback and all (on a
+# machine with PortAudio it keeps none, and "freed" would prove nothing).
+audio = sys.modules.get("mediapipe.tasks.python.audio.core.audio_record")
+kept = getattr(audio, "sd_error", None)
+print("no-kept-exception" if kept is None or kept.__traceback__ is None else "kept-exception")
 print("freed" if gone() is None else "kept")
 """
 
 
-@pytest.mark.parametrize("first", ["detector", "segmenter"])
+@pytest.mark.parametrize("first", ["detector", "direct", "segmenter"])
 def test_mediapipes_first_import_keeps_no_frame_of_the_caller(first):
-    """The real leak, in a fresh process (mediapipe's first import): a detector or person segmenter built while
-    the caller holds an array leaves the array to be freed when the caller returns."""
+    """The real leak, in a fresh process (mediapipe's first import): a detector (from ``get_detector`` or built
+    directly) or person segmenter built while the caller holds an array leaves the array to be freed when the
+    caller returns."""
     pytest.importorskip("mediapipe.python.solutions.face_mesh", reason="needs mediapipe 0.10.21 (legacy face mesh)")
     import os
     import subprocess
@@ -310,4 +319,100 @@ def test_mediapipes_first_import_keeps_no_frame_of_the_caller(first):
     out = subprocess.run([sys.executable, "-c", _FIRST_MEDIAPIPE_IMPORT, first], capture_output=True, text=True,
                          env=env, timeout=120)  # fmt: skip
     assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.split()[-1] == "freed"
+    if "no-kept-exception" in out.stdout.split():
+        pytest.skip("mediapipe keeps no import exception here (sounddevice imports): the leak cannot happen")
+    assert out.stdout.split()[-2:] == ["kept-exception", "freed"]
+
+
+def test_cut_tracebacks_walks_cause_context_and_groups():
+    """Every exception chained to the raised one (its cause, its context when it has a cause too, the members of
+    an exception group) loses its traceback and keeps it as one note; raised again, it still has one note."""
+
+    def raised(exc: BaseException) -> BaseException:
+        try:
+            raise exc
+        except BaseException as caught:
+            return caught
+
+    cause, context = raised(OSError("cause")), raised(KeyError("context"))
+    members = [raised(ValueError("a")), raised(TypeError("b"))]
+    group = raised(ExceptionGroup("group", members))
+    context.__context__ = group
+    top = raised(RuntimeError("top"))
+    top.__cause__, top.__context__ = cause, context
+    landmarks._cut_tracebacks(top)
+    chained = [top, cause, context, group, *members]
+    assert all(e.__traceback__ is None for e in chained)
+    assert all(sum(n.startswith("raised on thread") for n in e.__notes__) == 1 for e in chained)
+
+    kept = ValueError("kept by a module and raised on every try")
+
+    def fn() -> None:
+        raise kept
+
+    for _ in range(3):
+        with pytest.raises(ValueError, match="kept by a module"):
+            landmarks.on_fresh_thread(fn)
+    assert sum(n.startswith("raised on thread") for n in kept.__notes__) == 1
+
+
+def _run_python(code: str, cwd, timeout_s: float):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = str(Path(landmarks.__file__).resolve().parents[1])  # the checkout whose datagen is under test
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(cwd), root, os.environ.get("PYTHONPATH", "")])}
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=cwd,
+                          timeout=timeout_s)  # fmt: skip
+
+
+_CTRL_C_DURING_THE_FIRST_IMPORT = """
+import os, signal, sys, threading, time
+from datagen import landmarks
+
+class Quiet:
+    name = "quiet"
+    def detect(self, image):
+        return []
+
+def imports():
+    with landmarks._quiet_stderr():  # as mediapipe's import: fd 2 is a temp file meanwhile
+        time.sleep(1.0)
+
+landmarks.register_detector("slow", Quiet, imports=imports)
+threading.Timer(0.2, lambda: os.kill(os.getpid(), signal.SIGINT)).start()
+try:
+    landmarks.get_detector("slow")
+finally:
+    sys.stderr.write("after-the-interrupt\\n")
+"""
+
+
+def test_ctrl_c_during_the_first_import_keeps_stderr(tmp_path):
+    """Ctrl-C while ``get_detector`` waits for its fresh thread (which has fd 2 redirected): the interrupt's
+    traceback and what follows still reach stderr (the thread restores fd 2 before the interrupt propagates)."""
+    out = _run_python(_CTRL_C_DURING_THE_FIRST_IMPORT, tmp_path, 20.0)
+    assert out.returncode != 0
+    assert "after-the-interrupt" in out.stderr and "KeyboardInterrupt" in out.stderr
+
+
+def test_a_detector_asked_for_at_import_time_is_built(tmp_path):
+    """A module that asks for its own detector at import time (the factory imports that module): built on the
+    importing thread, where a fresh thread would wait for the module's import lock held by the joining caller."""
+    (tmp_path / "plug_at_import.py").write_text(
+        "from datagen import landmarks\n"
+        "class D:\n"
+        "    name = 'd'\n"
+        "    def detect(self, image):\n"
+        "        return []\n"
+        "def factory():\n"
+        "    import plug_at_import\n"
+        "    return plug_at_import.D()\n"
+        "landmarks.register_detector('plug-at-import', factory)\n"
+        "DEFAULT = landmarks.get_detector('plug-at-import')\n"
+    )
+    out = _run_python("import plug_at_import; print(type(plug_at_import.DEFAULT).__name__)", tmp_path, 20.0)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["D"]
