@@ -37,6 +37,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
+import threading
 
 import numpy as np
 
@@ -56,6 +57,7 @@ OPENCV_TO_MITSUBA_CAMERA = np.diag([-1.0, -1.0, 1.0, 1.0])
 # sampler: ``ldsampler`` keeps 4, 16, 64, 256, ..., so 1 becomes 4; ``multijitter`` keeps k*k, k*(k+1) and k*(k+2),
 # 1, 2, 3, 6, 8, 9, 12, 15, 16, ..., and rounds 32 up to 35). ``independent`` keeps every count.
 STRATIFIED_SAMPLERS = ("ldsampler", "multijitter")
+_PROBE_LOCK = threading.Lock()  # kept_sample_count's save / silence / probe / restore of the process's log level
 
 
 @functools.cache
@@ -63,14 +65,16 @@ def kept_sample_count(sampler_type: str, spp: int, variant: str) -> int:
     """The samples per pixel Mitsuba's ``sampler_type`` really takes when asked for ``spp`` (``variant``: the one in
     use, a cache key only). Read back from the loaded sampler, so it holds for the installed Mitsuba whatever its
     rounding rule; Mitsuba's "rounded up" warning for this probe is silenced (the log level is the process's, so
-    another thread's Mitsuba warning in these microseconds is too)."""
+    another thread's Mitsuba warning in these microseconds is too). One probe at a time (:data:`_PROBE_LOCK`):
+    overlapping probes on two threads would save each other's Error level and one would restore it for good."""
     mi = mitsuba()
-    level = mi.log_level()
-    mi.set_log_level(mi.LogLevel.Error)
-    try:
-        return int(mi.load_dict({"type": sampler_type, "sample_count": int(spp)}).sample_count())
-    finally:
-        mi.set_log_level(level)
+    with _PROBE_LOCK:
+        level = mi.log_level()
+        mi.set_log_level(mi.LogLevel.Error)
+        try:
+            return int(mi.load_dict({"type": sampler_type, "sample_count": int(spp)}).sample_count())
+        finally:
+            mi.set_log_level(level)
 
 
 def sampler_dict(spp: int) -> dict:

@@ -90,3 +90,47 @@ def test_one_spp_has_the_variance_of_one_sample(monkeypatch):
     # Measured 3.8-4.2 over three seed pairs (these: 4.0); a 1-spp render of 4 stratified samples (before
     # issue 21) gave 0.32.
     assert 3.2 < one / four < 5.0
+
+
+def test_threaded_probes_leave_the_log_level_as_it_was():
+    """``kept_sample_count`` on many threads at once (cache misses): each silences Mitsuba's log while it probes, and
+    the process's level ends where it began (overlapping save / restore left it at Error)."""
+    pytest.importorskip("mitsuba")
+    import concurrent.futures
+
+    from renderers.mitsuba_variant import mitsuba
+
+    mi = mitsuba()
+    before = mi.log_level()
+    assert before != mi.LogLevel.Error  # else the test could not tell
+    for _ in range(10):
+        mb.kept_sample_count.cache_clear()
+        with concurrent.futures.ThreadPoolExecutor(8) as pool:
+            counts = list(pool.map(lambda n: mb.kept_sample_count("multijitter", n, mi.variant()), range(1, 100)))
+        assert mi.log_level() == before
+    assert all(c >= n for n, c in zip(range(1, 100), counts, strict=True))  # rounded up, never down
+
+
+def test_both_renders_check_the_rendered_count(monkeypatch):
+    """``render_beauty`` and ``render_first_hit`` each read their sensor's count back (``rendered_spp``) for the spp
+    they asked for: removing either check fails here."""
+    pytest.importorskip("mitsuba")
+    from renderers.passes import aux_spp
+
+    checked: list[int] = []
+    real = mb.rendered_spp
+
+    def spy(loaded_scene, requested: int) -> int:
+        checked.append(int(requested))
+        return real(loaded_scene, requested)
+
+    monkeypatch.setattr(mb, "rendered_spp", spy)
+    path = builtin_hdri_dir() / "studio.exr"
+    render = RenderSpec(spp=2, seed=0, max_bounces=1)
+    scene = Scene(scan=Path("."), camera=tiny_camera(), environment=EnvironmentSpec(path, np.eye(3), 1.0),
+                  render=render)  # fmt: skip
+    scan = uv_sphere_scan(radius_m=0.1)
+    mb.render_beauty(scene, scan, load_map(path))
+    assert checked == [2]
+    mb.render_first_hit(scene, scan, None)
+    assert checked == [2, aux_spp(render)]
