@@ -16,8 +16,9 @@ render on a 512 x 1024 map before and is no part of a pair's cost), 3 bounces:
    the skin region (skin mask > 0.5, eroded by 3 px so that silhouette pixels do not count; peak = the
    reference's maximum there);
 3. per denoiser of ``--methods`` (default ``oidn,oidn-demodulated``, compared in the same run), a sweep of
-   denoised renders at 4, 8, 16, ... spp (Mitsuba: 4, 9, 16, 25, 36, 64, 144, 256, perfect squares): the smallest spp
-   whose PSNR reaches the raw one (and the spp interpolated in log2 spp between the sweep's neighbours);
+   denoised renders at 4, 8, 16, ... spp (Mitsuba: 4, 9, 16, 25, 36, 64, 144, 256, counts its stratified samplers
+   keep): the smallest spp whose PSNR reaches the raw one (and the spp interpolated in log2 spp between the sweep's
+   neighbours);
 4. the high band (pores, the texture's finest detail): ``hp(x) = x − GaussianBlur_σ=2px(x)``; per render the
    high-pass PSNR (hp(render) against hp(reference)), the fraction of the reference's high band that the render
    reproduces, ``kept = <hp(render), hp(ref)> / <hp(ref), hp(ref)>`` (noise is uncorrelated with the reference
@@ -78,9 +79,10 @@ from renderers.outputs import render_passes  # noqa: E402
 from renderers.synth_scan import synth_head  # noqa: E402
 
 HIGH_PASS_SIGMA_PX = 2.0
-# Mitsuba keeps exactly spp stratified samples only for perfect squares (renderers.mitsuba_backend.sampler_dict);
-# 8, 32, 128 fall back to its independent sampler, noisier than the 4 below them, which would garble the sweep.
-# 9, 25, 36 and 144 are perfect squares (multijitter keeps the count).
+# Mitsuba renders exactly spp samples with a stratified sampler only where ``ldsampler`` (4, 16, 64, 256) or
+# ``multijitter`` (k*k, k*(k+1), k*(k+2): 1, 2, 3, 6, 8, 9, 12, ...) keeps the count
+# (renderers.mitsuba_backend.sampler_dict); others (5, 32, 128) take its independent sampler, noisier than the
+# stratified counts below them, which would garble the sweep. 9, 25, 36 and 144 are squares (multijitter).
 DEFAULT_SWEEP = {"mitsuba": [4, 9, 16, 25, 36, 64, 144, 256], "blender": [4, 8, 16, 32, 64, 128, 256]}
 LABELS = {"oidn-demodulated": "demod"}  # the table's first column is 9 characters wide
 
@@ -220,11 +222,14 @@ def bench_backend(renderer: str, args, scan, env, base, cache: RenderCache) -> N
     if args.ref_spp % chunks:
         raise SystemExit(f"--ref-spp {args.ref_spp} is not a multiple of --ref-chunks {chunks}")
     chunk_spp = args.ref_spp // chunks
-    if renderer == "mitsuba" and math.isqrt(chunk_spp) ** 2 != chunk_spp:
-        print(
-            f"warning: the reference's {chunk_spp} spp per render is not a perfect square: Mitsuba's reference then "
-            "uses the independent sampler (noisier); prefer 1024 or 4096"
-        )
+    if renderer == "mitsuba":
+        from renderers import mitsuba_backend as mb
+
+        if mb.sampler_dict(chunk_spp)["type"] == "independent":
+            print(
+                f"warning: no stratified Mitsuba sampler keeps the reference's {chunk_spp} spp per render: its "
+                "reference then uses the independent sampler (noisier); prefer 1024 or 4096"
+            )
     print(
         f"\n== {renderer}: {args.size} px, reference {args.ref_spp} spp ({chunks} x {chunk_spp} spp), raw "
         f"{args.raw_spp} spp, {args.hdri}",
@@ -397,7 +402,7 @@ def main(argv: list[str] | None = None) -> None:
         type=lambda s: [int(x) for x in s.split(",")],
         default=None,
         help="denoised spp, comma separated, ascending (default: Cycles 4,8,16,...,256; Mitsuba "
-        "4,9,16,25,36,64,144,256, the perfect squares where its stratified samplers keep the count)",
+        "4,9,16,25,36,64,144,256, counts its stratified samplers keep)",
     )
     p.add_argument("--backends", default="mitsuba,blender", help="comma separated (default mitsuba,blender)")
     p.add_argument(
@@ -424,7 +429,8 @@ def main(argv: list[str] | None = None) -> None:
     if args.demod_quality:
         dn.DEMODULATED_QUALITY = args.demod_quality
     print(f"oidn-demodulated: OIDN quality {dn.DEMODULATED_QUALITY}")
-    # spp 8, 32, 128 are not perfect squares: Mitsuba's independent sampler (noisier); said once here, not per render
+    # spp no stratified Mitsuba sampler keeps (5, 32, 128) take its independent sampler (noisier): sampler_dict's
+    # warning would repeat per render; the reference's is printed once (bench_backend), a --sweep's is the user's choice
     logging.getLogger("renderers.mitsuba_backend").setLevel(logging.ERROR)
     scan = synth_head(0)
     hdri = builtin_hdri_dir() / f"{args.hdri}.exr"
