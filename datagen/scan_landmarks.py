@@ -845,10 +845,13 @@ BROW_EVIDENCE_EYES = 0.08
 GRAIN_BOX_PX = 9
 GRAIN_BOX_EDGES = 2.0
 # Off-mesh pixels (NaN) are left out of the grain (grain19): a pixel is measured where GRAIN_MIN_COVER of its box is on
-# the mesh, and at least GRAIN_MIN_PIXELS (16 boxes of 9 px) must be (the MAD of a 0.7 mm-smoothed white noise
-# over 16 boxes scatters by 10 %, over 4 by 20 %); else the grain is unmeasurable and the feature refused.
+# the mesh, and at least GRAIN_MIN_BOXES boxes' worth of pixels (16 * box_px**2: 1296 at 9 px, 3600 at a widened
+# 15 px) must be (the MAD of a 0.7 mm-smoothed white noise over 16 boxes scatters by 10 %, over 4 by 20 %); else the
+# grain is unmeasurable and the feature refused. The count scales with the box's area because a box is widened where
+# the error varies over wider mesh edges (review14; 40 seeds: noise smoothed 4.7 px, box 15 px, 1296 px scatter
+# 18.5 %, 3600 px 10.0 %; smoothed 2.8 px, box 9 px, 1296 px 10.8 %).
 GRAIN_MIN_COVER = 0.5
-GRAIN_MIN_PIXELS = 16 * GRAIN_BOX_PX**2
+GRAIN_MIN_BOXES = 16
 BROW_MIN_SNR = 16.0
 # ...at the GRAIN_BOX_PX box; a box widened to GRAIN_BOX_EDGES mesh edges also removes the clean relief's own shape
 # (a box's residual grows as its width squared), so the floor falls as sqrt(GRAIN_BOX_PX / box) (brow19, issue 19):
@@ -937,8 +940,8 @@ def grain_level(values: np.ndarray, box_px: int = GRAIN_BOX_PX) -> float:
     (white noise along the normals of a 0.1-0.3 mm MVS / structured-light scan) does not. Off-mesh pixels count
     for nothing: the box mean is over the box's on-mesh pixels, and only pixels on the mesh whose box is at least
     ``GRAIN_MIN_COVER`` on it are measured (filled with zeros, a window 60 % off the mesh read a grain of 0). With
-    fewer than ``GRAIN_MIN_PIXELS`` such pixels the grain is not measurable: ``inf``, and :func:`_clear_of_grain`
-    refuses the feature. On a field with no NaN it is the plain box residual's (the box mean's divisor is 1)."""
+    fewer such pixels than ``GRAIN_MIN_BOXES`` boxes hold (``16 * box_px**2``) the grain is not measurable: ``inf``,
+    and :func:`_clear_of_grain` refuses the feature. On a field with no NaN it is the plain box residual's (the box mean's divisor is 1)."""
     import cv2
 
     v = np.asarray(values, np.float32)
@@ -947,7 +950,7 @@ def grain_level(values: np.ndarray, box_px: int = GRAIN_BOX_PX) -> float:
     cover = cv2.blur(on.astype(np.float32), box)  # exactly 1 where the whole box is on the mesh
     mean = cv2.blur(np.where(on, v, 0.0).astype(np.float32), box) / np.maximum(cover, 1e-6)
     use = on & (cover >= GRAIN_MIN_COVER)
-    if int(use.sum()) < GRAIN_MIN_PIXELS:
+    if int(use.sum()) < GRAIN_MIN_BOXES * int(box_px) ** 2:
         return math.inf
     return noise_level((v - mean)[use])
 

@@ -46,6 +46,22 @@ def test_grain_leaves_off_mesh_pixels_out():
     assert not sl._clear_of_grain("test", 1e6, sl.grain_level(few), sl.LID_MIN_SNR, sl.MIN_DETAIL_SLOPE)
 
 
+def test_the_pixels_a_grain_needs_scale_with_the_box():
+    """A box widened on a coarse mesh (``grain_box_px``) needs ``GRAIN_MIN_BOXES`` of its own boxes: a 48 px square on
+    the mesh (2304 px) is 28 boxes of 9 px, measured, but 10 of 15 px, unmeasurable (the count was 16 boxes of 9 px
+    whatever the box); a 70 px square (4900 px, 21 boxes of 15 px) is measured at 15 px."""
+    field = _smoothed_noise((160, 160), 1)
+
+    def patch(side: int) -> np.ndarray:
+        out = np.full_like(field, np.nan)
+        out[20 : 20 + side, 20 : 20 + side] = field[20 : 20 + side, 20 : 20 + side]
+        return out
+
+    assert math.isfinite(sl.grain_level(patch(48), 9))
+    assert sl.grain_level(patch(48), 15) == math.inf
+    assert math.isfinite(sl.grain_level(patch(70), 15))
+
+
 def test_grain_of_a_field_without_holes_is_the_box_residual():
     noise = np.random.default_rng(3).standard_normal((200, 200)).astype(np.float32) * 0.01
     assert sl.grain_level(noise) == sl.noise_level(noise - cv2.blur(noise, (9, 9)))
