@@ -74,6 +74,9 @@ class SpecularConfig:
     refine_level: str = "pooled"  # refine_k="global"'s level: "pooled" (least squares on the light step's rows;
     # review12 replaced the texels' median k̂, which is 0 when over half clip) — recorded so a release tells them apart
     refine_relative: bool = True  # the light step's rows weighted by 1 / Ī² (relative noise), not absolute
+    refine_robust_c: float = 20.0  # Tukey's c for the light step's per-texel weights, in 1.4826 MADs of the texels'
+    # residual norms above their median (robust_level; 0: off, every texel weight 1 and the pooled level)
+    refine_robust_iterations: int = 5  # reweighting steps of the robust k_s level per light step (0: off)
     footprint: bool = True  # widen the lobe by each observation's pixel footprint (footprint_spread; the release)
     resolve_diffuse: bool = False  # the release's diffuse albedo = π (Ī − k_s S̄) / E instead of the light fit's
     by_region: bool = True  # the map's regional value per region (skin, the rest), not across them (regularised_map)
@@ -290,17 +293,33 @@ def regularised_map(k_hat: np.ndarray, prec: np.ndarray, skin: np.ndarray, rows:
     return k_s, confidence, fallback
 
 
+def cell_and_sun_transfer(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, dirs: np.ndarray,
+                          omega: np.ndarray, sun_w: np.ndarray | None, cfg: SpecularConfig,
+                          sun_transfer: np.ndarray | None = None) -> np.ndarray:
+    """(M, J + 1) float64: ``V cos Δω`` per light cell and, last, the sun's ``V max(0, n·ω)`` at the texels (0 without
+    a sun); ``sun_transfer`` (M,) the sun's when already ray-tested (same offset), else cast here."""
+    t = transfer(rc, points_m, normals, dirs, omega, cfg.normal_offset_m)
+    if sun_w is None:
+        ts = np.zeros(len(points_m))
+    elif sun_transfer is None:
+        ts = transfer(rc, points_m, normals, sun_w[None], np.ones(1), cfg.normal_offset_m)[:, 0]
+    else:
+        ts = sun_transfer
+    return np.c_[t, ts].astype(np.float64)
+
+
 def lobe_kernel(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_centres: np.ndarray,
                 dirs: np.ndarray, omega: np.ndarray, sun_w: np.ndarray | None, roughness: float,
-                cfg: SpecularConfig) -> np.ndarray:
+                cfg: SpecularConfig, t_all: np.ndarray | None = None) -> np.ndarray:
     """(V, M, J + 1) float32: each light cell's (and, last, the unit sun's) contribution to ``S_v`` per unit
-    radiance (world-frame geometry and directions): ``S_v = kernel @ [cells; sun]``."""
+    radiance (world-frame geometry and directions): ``S_v = kernel @ [cells; sun]``. ``t_all``: the texels'
+    :func:`cell_and_sun_transfer` when the caller has it (``refine_light`` needs it too), else ray-tested here."""
     m = len(points_m)
     out = np.zeros((len(cam_centres), m, len(omega) + 1), np.float32)
-    t = transfer(rc, points_m, normals, dirs, omega, cfg.normal_offset_m).astype(np.float64)
+    if t_all is None:
+        t_all = cell_and_sun_transfer(rc, points_m, normals, dirs, omega, sun_w, cfg)
+    t, ts = t_all[:, :-1], t_all[:, -1]
     cos_i = normals @ dirs.T
-    ts = (np.zeros(m) if sun_w is None else
-          transfer(rc, points_m, normals, sun_w[None], np.ones(1), cfg.normal_offset_m)[:, 0].astype(np.float64))
     cos_is = normals @ (np.zeros(3) if sun_w is None else sun_w)
     for v, c in enumerate(cam_centres):
         wo = c[None, :] - points_m
@@ -314,9 +333,52 @@ def lobe_kernel(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_ce
     return out
 
 
+def tukey_texel_weights(e: np.ndarray, c: float) -> np.ndarray:
+    """(M,) Tukey biweights of the texels' residual norms ``e`` (M,): ``z = max(e − med, 0) / (c · 1.4826 MAD)``
+    over the texels with ``e`` > 0 (the median and the median absolute deviation from it), ``(1 − z²)²`` below 1,
+    0 above; a texel at or below the median residual keeps 1. All 1 when the MAD is 0 or ``c`` is not finite and
+    positive (off)."""
+    w = np.ones(len(e))
+    live = e > 0
+    if not (math.isfinite(c) and c > 0) or not live.any():
+        return w
+    med = float(np.median(e[live]))
+    mad = 1.4826 * float(np.median(np.abs(e[live] - med)))
+    if not mad > 0:
+        return w
+    z = np.maximum(e - med, 0.0) / (c * mad)
+    return np.where(z < 1.0, (1.0 - z * z) ** 2, 0.0)
+
+
+def robust_level(num: np.ndarray, den: np.ndarray, yy: np.ndarray, cfg: SpecularConfig) -> tuple[float, np.ndarray]:
+    """(level, weights (M,)): ``refine_k="global"``'s k_s level, an M-estimate with Tukey biweights per texel
+    (:func:`tukey_texel_weights`, ``refine_robust_c``) by ``refine_robust_iterations`` reweighting steps, from the
+    per-texel sums of the light step's rows ``num = Σ sw² ⟨ΔI, ΔS⟩``, ``den = Σ sw² |ΔS|²``, ``yy = Σ sw² |ΔI|²``
+    (a texel's residual norm at level λ: ``sqrt(yy − 2 λ num + λ² den)``). It starts at the median of the texels'
+    own ``num / den`` (unmoved by a few texels that disagree), not at the pooled level (which a texel darkened x0.1
+    in all views, its rows weighted 100x by the relative weights, pulled to a third); each step weights the texels
+    by their residual at the level and takes the pooled level under those weights. Off (``refine_robust_c`` 0):
+    the pooled level, all weights 1."""
+    w = np.ones(len(num))
+    d = float(den.sum())
+    level = float(num.sum()) / d if d > 0 else 0.0
+    if not (math.isfinite(cfg.refine_robust_c) and cfg.refine_robust_c > 0) or cfg.refine_robust_iterations < 1:
+        return level, w
+    has = den > 0
+    if not has.any():
+        return 0.0, w
+    level = float(np.median(num[has] / den[has]))
+    for _ in range(cfg.refine_robust_iterations):
+        e = np.sqrt(np.maximum(yy - 2.0 * level * num + level * level * den, 0.0))
+        w = tukey_texel_weights(e, cfg.refine_robust_c)
+        d = float(w @ den)
+        level = float(w @ num) / d if d > 0 else 0.0
+    return level, w
+
+
 def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_centres: np.ndarray,
                  values: np.ndarray, weights: np.ndarray, efit: EnvFit, to_scan_rot: np.ndarray, height_px: int,
-                 roughness: float, cfg: SpecularConfig) -> EnvFit:
+                 roughness: float, cfg: SpecularConfig, sun_transfer: np.ndarray | None = None) -> EnvFit:
     """The fitted light refined on the view-dependent signal of the texels given (by :func:`fit_specular`: those that
     see the strongest highlight and ``refine_spread_texels`` spread over the skin): the diffuse-only fit is a smooth
     sky that explains the shading but not the reflections (docs/nersemble_scan.md, "Specular estimation"). The
@@ -342,14 +404,11 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     rot = np.asarray(to_scan_rot, np.float64)
     dirs = dirs_scan @ rot
     sun_w = None if sun_dir is None else np.asarray(sun_dir) @ rot
-    kern = lobe_kernel(rc, points_m, normals, cam_centres, dirs, omega, sun_w, roughness, cfg)
+    # the cells' and the sun's transfer at the texels, ray-tested once: the kernel, the scale and the hold need it
+    t_all = cell_and_sun_transfer(rc, points_m, normals, dirs, omega, sun_w, cfg, sun_transfer)
+    kern = lobe_kernel(rc, points_m, normals, cam_centres, dirs, omega, sun_w, roughness, cfg, t_all)
     l_d = np.vstack([sky, np.zeros((1, 3)) if sun_rgb is None else np.asarray(sun_rgb)[None]])
     front = np.append(np.maximum(dirs_scan[:, 2], 0.0) * omega, 0.0 if sun_dir is None else max(float(sun_dir[2]), 0))
-    t_all = None  # (M, J + 1) V cos Δω per cell and the sun's V cos at the texels, when a rule needs it
-    if cfg.refine_scale == "texels" or cfg.refine_hold > 0:
-        ts = (np.zeros(len(points_m)) if sun_w is None else
-              transfer(rc, points_m, normals, sun_w[None], np.ones(1), cfg.normal_offset_m)[:, 0])
-        t_all = np.c_[transfer(rc, points_m, normals, dirs, omega, cfg.normal_offset_m), ts].astype(np.float64)
     if cfg.refine_scale == "texels":  # the irradiance the refinement's texels receive, summed
         front = t_all.sum(0)
     elif cfg.refine_scale != "front":
@@ -381,37 +440,45 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     stepped = False  # whether a light step ran (none: the light comes back as given)
     nk = kern.shape[2]
     chunks = [slice(s0, s0 + cfg.chunk_texels) for s0 in range(0, len(points_m), cfg.chunk_texels)]
+    sw2 = sw[..., None] ** 2
+    yy = np.einsum("vmc,vmc->m", sw2 * yd, yd)  # (M,) Σ sw² |ΔI|² per texel
     for it in range(cfg.refine_iterations):
-        if cfg.refine_k == "global":  # the one k_s level: least squares on the light step's own rows, this light
-            sd = np.zeros(yd.shape)
-            for sl in chunks:
-                sd[:, sl] = np.einsum("vmj,jc->vmc", kern_dev(sl), light)
-            sw2 = sw[..., None] ** 2
-            den = float(np.sum(sw2 * sd * sd))
-            level = float(np.sum(sw2 * yd * sd)) / den if den > 0 else 0.0
+        # the predicted lobe's deviations under this light, S_v − S̄ = kern @ L − k_mean @ L (no deviation pass)
+        sd = np.einsum("vmj,jc->vmc", kern, light) - (k_mean @ light)[None]
+        num = np.einsum("vmc,vmc->m", sw2 * yd, sd)  # (M,) per texel Σ sw² ⟨ΔI, ΔS⟩ and Σ sw² |ΔS|²
+        den = np.einsum("vmc,vmc->m", sw2 * sd, sd)
+        if cfg.refine_k == "global":  # the one k_s level: least squares on the light step's own rows, this light,
+            # each texel weighted by its residual (robust_level: a few texels that disagree do not set it)
+            level, rw = robust_level(num, den, yy, cfg)
             if not level > 1e-9:  # no lobe the views show (matte, cross-polarised, uniform light; 1e-9: a reflectance
                 break  # far below what an image holds, above the rounding of no signal): keep the light
             if it == 0:  # the level must stand out of the views' noise (its standard error; a matte subject's noise
                 # gives a level of either sign, and a light fitted to it moved 163 % L1). Only the first iteration:
                 # there the light is the given one, independent of these rows, so level / se is a t-statistic; after
                 # a light step the light was fitted to the same rows and the ratio no longer tests for a lobe.
-                n_rows = float(np.count_nonzero(sw))
-                res = float(np.sum(sw2 * (yd - level * sd) ** 2))
-                se = math.sqrt(res / max(n_rows - 1.0, 1.0) / den)
+                n_rows = float(np.count_nonzero(sw * (rw > 0)[None]))
+                res = float(rw @ np.maximum(yy - 2.0 * level * num + level * level * den, 0.0))
+                se = math.sqrt(res / max(n_rows - 1.0, 1.0) / float(rw @ den))
                 if level < 5.0 * se:
                     log.info("specular light refinement: k_s level %.3g below 5 standard errors (%.3g), the light "
                              "kept", level, se)
                     break
-            ku = np.full(len(k), level)
-        else:
+            ku = None
+        else:  # each texel its own k_s, weighted by its residual under it
             ku = k
+            rw = tukey_texel_weights(np.sqrt(np.maximum(yy - 2.0 * k * num + k * k * den, 0.0)),
+                                     cfg.refine_robust_c if cfg.refine_robust_iterations > 0 else 0.0)
+        swr = sw * np.sqrt(rw)[None]
         ata, atb = np.zeros((nk, nk)), np.zeros((nk, 3))
-        for sl in chunks:  # the normal equations by chunks of texels
+        for sl in chunks:  # the normal equations by chunks of texels; "global": level² Σ (dev sw)ᵀ(dev sw)
             a = kern_dev(sl)
-            a *= ku[None, sl, None] * sw[:, sl, None]
+            a *= (swr[:, sl] if ku is None else ku[None, sl] * swr[:, sl])[..., None]
             a = a.reshape(-1, nk)
             ata += a.T @ a
-            atb += a.T @ (yd[:, sl] * sw[:, sl, None]).reshape(-1, 3)
+            atb += a.T @ (yd[:, sl] * swr[:, sl, None]).reshape(-1, 3)
+        if ku is None:
+            ata *= level * level
+            atb *= level
         if not np.trace(ata) > 0:  # k_s 0 everywhere: the light step has no rows
             break
         lam = cfg.refine_ridge * np.trace(ata) / nk
@@ -423,6 +490,8 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
         light = np.maximum(np.linalg.solve(q, rhs), 0.0)
         light *= (e0 / np.maximum(front @ light, 1e-12))[None]
         stepped = True
+        log.debug("specular light refinement, step %d: %d of %d texels weighted below 0.5", it,
+                  int(np.count_nonzero(rw < 0.5)), len(rw))
         if cfg.refine_k == "texel":  # each texel's k_s for the next light step ("global" takes its level instead)
             k = np.maximum(per_texel(values, weights, np.einsum("vmj,jc->vmc", kern, light))[0], 0.0)
     if not stepped:
@@ -488,7 +557,7 @@ def fit_specular(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
                 few = np.union1d(few, rest[pick])
         few.sort()
         efit = refine_light(rc, points_m[few], normals[few], cam_centres, values[:, few], weights[:, few], efit,
-                            to_scan_rot, height_px, mid, cfg)
+                            to_scan_rot, height_px, mid, cfg, sun_at(few))
     sig = lobe_signal(rc, points_m[strong], normals[strong], cam_centres, efit, to_scan_rot, height_px,
                       cfg.roughness_grid, cfg, None if spread is None else spread[:, strong], sun_at(strong))
     search = {}

@@ -388,3 +388,39 @@ def test_release_record_tells_the_pooled_k_s_level_from_the_median():
     assert asdict(SpecularConfig())["refine_level"] == "pooled"
     with pytest.raises(ValueError, match="refine_level"):
         replace(SpecularConfig(), refine_level="median")
+
+
+def test_refinement_is_robust_to_a_few_texels_that_disagree():
+    """Issue 20's robust20: the light step weights each texel's rows by its Tukey biweight (its residual norm under
+    the current light and k_s level, in MADs of all the texels'). One texel of the strongest lobe darkened x0.1 in
+    all views (its relative rows weigh 100x, and it votes for a tenth of the lobe) takes the pooled level's refined
+    sun from [6.15, 5.58, 4.57] to [1.70, 1.56, 1.31] (given [6, 5.4, 4.4]); with the weights the refined light stays within 1 % (sun) and 3 % (sky, L1) of the clean
+    refinement's with one or ten such texels, or thirty texels each with one view 3x brighter (a glint the model
+    lacks); the same corruptions with the weights off (``refine_robust_c=0``) move the sun by half."""
+    from dataclasses import replace
+
+    from nersemble_scan.specular import SpecularConfig, refine_light, sky_and_sun
+
+    c = _shaded_sphere(0.06, 0.005)
+    lobe = np.einsum("vmj,jc->vmc", c["kern"], np.vstack([c["true_sky"], c["sun_rgb"][None]])).mean(2).std(0)
+    top = np.argsort(-lobe)  # the texels whose lobe changes most between views
+
+    def refined(values, **kw):
+        e = refine_light(c["rc"], c["pts"], c["nrm"], c["cams"], values, np.ones(values.shape[:2]), c["given"],
+                         np.eye(3), c["h"], 0.35, replace(SpecularConfig(), **kw))
+        sky, _, sun = sky_and_sun(e, c["h"])
+        return sky, np.asarray(sun)
+
+    dark1, dark10, glint = (c["values"].copy() for _ in range(3))
+    dark1[:, top[:1]] *= 0.1
+    dark10[:, top[:10]] *= 0.1
+    glint[np.arange(30) % glint.shape[0], top[:30]] *= 3.0
+    sky0, sun0 = refined(c["values"])
+    assert np.abs(sun0 - np.asarray(c["sun_rgb"])).max() < 0.2 * sun0.max()  # the clean refinement: the sun kept
+    for name, vals in (("one dark", dark1), ("ten dark", dark10), ("glints", glint)):
+        sky, sun = refined(vals)
+        assert np.abs(sun - sun0).max() < 0.01 * sun0.max(), name
+        assert np.abs(sky - sky0).sum() < 0.03 * np.abs(sky0).sum(), name
+    _, sun_off0 = refined(c["values"], refine_robust_c=0.0)
+    for vals in (dark1, dark10):
+        assert np.abs(refined(vals, refine_robust_c=0.0)[1] - sun_off0).max() > 0.5 * sun_off0.max()
