@@ -443,8 +443,13 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     sw2 = sw[..., None] ** 2
     yy = np.einsum("vmc,vmc->m", sw2 * yd, yd)  # (M,) Σ sw² |ΔI|² per texel
     for it in range(cfg.refine_iterations):
-        # the predicted lobe's deviations under this light, S_v − S̄ = kern @ L − k_mean @ L (no deviation pass)
-        sd = np.einsum("vmj,jc->vmc", kern, light) - (k_mean @ light)[None]
+        # the predicted lobe's deviations under this light, S_v − S̄ = kern @ L − k_mean @ L: no deviation pass, and
+        # by chunks cast to float64 for one matrix product each (the float32 x float64 einsum over the full kernel
+        # was 2x slower than the deviations' pass it replaces)
+        sd = np.empty(yd.shape)
+        for sl in chunks:
+            sd[:, sl] = (kern[:, sl].astype(np.float64).reshape(-1, nk) @ light).reshape(len(kern), -1, 3)
+        sd -= (k_mean @ light)[None]
         num = np.einsum("vmc,vmc->m", sw2 * yd, sd)  # (M,) per texel Σ sw² ⟨ΔI, ΔS⟩ and Σ sw² |ΔS|²
         den = np.einsum("vmc,vmc->m", sw2 * sd, sd)
         if cfg.refine_k == "global":  # the one k_s level: least squares on the light step's own rows, this light,
