@@ -398,7 +398,12 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     ``refine_relative`` weights each texel's rows by 1 / Ī² (the views' noise is relative: the side away from the
     sun, dim, counts by its relative error); ``refine_hold`` > 0 adds rows that hold each texel's irradiance to the
     diffuse fit's, relative (what the diffuse data fix: the low-frequency sky), weighted ``refine_hold`` times the
-    deviations' trace."""
+    deviations' trace. Each light step weights each texel's rows by its Tukey biweight (its residual norm under the
+    current light and level, ``refine_robust_c`` MADs above the median: :func:`robust_level`, issue 20's robust20),
+    so a few texels that disagree (darkened in every view, a glint) do not set the level or the light; the hold rows
+    are not reweighted (they do not read the views). ``sun_transfer`` (M,): the sun's transfer at the texels when
+    already ray-tested (the light fit's, same offset); the cells' are cast once (:func:`cell_and_sun_transfer`)
+    for the kernel, the scale and the hold."""
     sky, sun_dir, sun_rgb = sky_and_sun(efit, height_px)
     dirs_scan, omega = light_grid(height_px)
     rot = np.asarray(to_scan_rot, np.float64)
