@@ -870,6 +870,10 @@ LIP_MIN_SNR = 8.0
 GRAIN_DISCOUNT_K = 2.0
 BROW_NOISE_K = 1.5  # the averaged profile's noise is lower than the pixels' (whose MAD the brow's band inflates)
 EYE_EVIDENCE_PX = 2
+# _brow_features: a brow under MIN_DETAIL_SLOPE is still refined when the other brow clears it and its own start's fall
+# reaches this of the other's (the floor tells a head with brows from one without; one brow in the geometry answers
+# that). Relief seeds 1 / 7 (brow19, issue 19): partners 0.159-0.186 against 0.095-0.11 (cleared brows 0.19-0.22).
+BROW_PARTNER_LEVEL = 0.5
 BROW_LENGTH_TOLERANCE = 0.25  # _brow_features: a traced brow this fraction longer / shorter than detected is noise
 MOUTH, BROWS = np.arange(48, 68), np.arange(17, 27)
 UPPER_LIP, LOWER_LIP = np.arange(49, 54), np.arange(55, 60)
@@ -1197,7 +1201,8 @@ def _brow_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarr
     contour (steepest fall, most negative ∂z/∂y less that of the surface smoothed by ``BROAD_SIGMA_EYES``, within
     0.12 inter-ocular distances of the middle point 19 / 24; its row the peak of the fall averaged over the columns
     within ``BROW_EVIDENCE_EYES``, above ``BROW_NOISE_K`` × :func:`noise_level`, and the start's fall above
-    ``BROW_MIN_SNR`` × :func:`grain_level`) is traced both ways while its fall stays above ``BROW_END_LEVEL`` of
+    ``BROW_MIN_SNR`` × :func:`grain_level`; a brow under ``MIN_DETAIL_SLOPE`` is searched again above
+    ``BROW_PARTNER_LEVEL`` of the other brow's start where that one was refined) is traced both ways while its fall stays above ``BROW_END_LEVEL`` of
     the middle's (toward the inner end ``BROW_INNER_END_LEVEL``); its ends are the brow's ends (17 / 21, 22 / 26) and the five points are spaced evenly in x
     between them (as the 300-W markup), unless the traced length is off the detected one by more than
     ``BROW_LENGTH_TOLERANCE``."""
@@ -1212,20 +1217,20 @@ def _brow_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarr
     fall = np.nan_to_num(fall_raw, nan=0.0)
     grain = grain_level(fall_raw, field.grain_box_px)
     min_snr = BROW_MIN_SNR * math.sqrt(GRAIN_BOX_PX / field.grain_box_px)
-    new = {}
-    for ids in (np.arange(17, 22), np.arange(22, 27)):
+    def one_brow(ids: np.ndarray, floor: float) -> tuple[dict[int, np.ndarray], float]:
+        """One brow's points and its start's fall (empty, 0 where not refined), its evidence above ``floor``."""
         row, col = field.pixel(q[ids[2], 0], q[ids[2], 1])
         rows = np.flatnonzero(np.abs(field.ys - q[ids[2], 1]) <= reach)
         near = np.flatnonzero(np.abs(field.xs - q[ids[2], 0]) <= BROW_EVIDENCE_EYES * eyes)
         profile = fall[:, near].mean(axis=1, keepdims=True) if near.size else fall[:, col : col + 1]
         # the brow's edge in the averaged profile, above the absolute and the noise floor; then its row in the column
-        edge = _column_extreme(profile, rows, 0, 1.0, max(MIN_DETAIL_SLOPE, BROW_NOISE_K * noise))
+        edge = _column_extreme(profile, rows, 0, 1.0, max(floor, BROW_NOISE_K * noise))
         if edge is None:
-            continue
-        start = _column_extreme(fall, rows[np.abs(rows - edge) <= EYE_EVIDENCE_PX], col, 1.0, MIN_DETAIL_SLOPE)
+            return {}, 0.0
+        start = _column_extreme(fall, rows[np.abs(rows - edge) <= EYE_EVIDENCE_PX], col, 1.0, floor)
         if start is None or not _clear_of_grain(f"brow {int(ids[2])}", fall[start, col], grain, min_snr,
-                                                MIN_DETAIL_SLOPE):  # a noisy scan's brow: not refined
-            continue
+                                                floor):  # a noisy scan's brow: not refined
+            return {}, 0.0
         inward = 1 if q[ids[4], 0] > q[ids[0], 0] else -1  # toward the inner end (21 / 22)
         levels = {inward: BROW_INNER_END_LEVEL * float(fall[start, col]), -inward: BROW_END_LEVEL * float(fall[start, col])}
         line, ends = _trace_ends(fall, start, col, levels)
@@ -1234,15 +1239,23 @@ def _brow_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarr
         log.debug("brow %d: traced %d px (x %.4g to %.4g m), detected %.0f px", int(ids[2]), c1 - c0, field.xs[c0],
                   field.xs[c1], detected)
         if c1 - c0 < 0.2 * eyes / step:
-            continue
+            return {}, 0.0
         if abs((c1 - c0) - detected) > BROW_LENGTH_TOLERANCE * detected:  # a noise dip or spike ended the trace
-            continue
+            return {}, 0.0
         outer_first = q[ids[0], 0] < q[ids[4], 0]  # the right brow runs outer -> inner along +x
         cols = np.linspace(c0, c1, 5) if outer_first else np.linspace(c0, c1, 5)[::-1]
-        for i, c in zip(ids, np.round(cols).astype(int), strict=True):
-            if c in line:
-                new[int(i)] = field.point(line[c], c)
-    return new
+        points = {int(i): field.point(line[c], c) for i, c in zip(ids, np.round(cols).astype(int), strict=True)
+                  if c in line}
+        return points, float(fall[start, col])
+
+    pair = (np.arange(17, 22), np.arange(22, 27))
+    found = [one_brow(ids, MIN_DETAIL_SLOPE) for ids in pair]
+    for k in (0, 1):  # one brow in the geometry: its partner needs only to match it (BROW_PARTNER_LEVEL)
+        if not found[k][0] and found[1 - k][0]:
+            found[k] = one_brow(pair[k], BROW_PARTNER_LEVEL * found[1 - k][1])
+            log.debug("brow %d: refined as the partner of %d: %s", int(pair[k][2]), int(pair[1 - k][2]),
+                      bool(found[k][0]))
+    return {**found[0][0], **found[1][0]}
 
 
 # refine_lower_nose (window, grid and smoothing in inter-ocular distances of the combined eye centres)

@@ -686,3 +686,22 @@ def test_stored_spread_carries_the_two_view_rule():
     assert inner_spread_problem(spread) is None  # the zeros of single views would have hidden it
     preset = dataclasses.replace(found, spread_mm=np.zeros(68), views_used=np.zeros(68, np.int64), views_with_face=0)
     assert np.array_equal(sl.stored_spread_mm(preset), np.zeros(68))
+
+
+def test_a_brow_under_the_floor_is_refined_when_its_partner_clears_it():
+    """Issue 19 (brow19), geometry-only relief heads on their default mesh: seed 7's right brow reads 0.16-0.17 at
+    its upper contour, at MIN_DETAIL_SLOPE, so it was never refined and a detection 4 mm high stayed (6.9 mm in the
+    user-form run) while the left brow, well above the floor, was. One brow in the geometry says the face has brows
+    (the floor is what tells a relief head from a smooth one): the other is refined when its evidence reaches
+    BROW_PARTNER_LEVEL of its partner's. Judged against the designed points; the smooth head keeps its brows."""
+    brows = list(range(17, 27))
+    for relief in ("features", "smooth"):
+        head = synth_head(7, texture_size_px=16, relief=relief)
+        det = _detected(head.landmarks68_m, 7)
+        det[17:22, 1] += 0.004  # the right brow high, as the shaded renders' detections put it
+        out = sl.refine_features(head, det)
+        if relief == "smooth":
+            assert np.array_equal(out[brows], det[brows])
+            continue
+        err_in, err = (np.linalg.norm(x[17:22] - head.landmarks68_m[17:22], axis=1) * 1000.0 for x in (det, out))
+        assert err.max() <= 2.0 and err.mean() < 0.5 * err_in.mean(), (np.round(err_in, 1), np.round(err, 1))
