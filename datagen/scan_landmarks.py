@@ -1234,7 +1234,8 @@ def _brow_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarr
         if start is None or not _clear_of_grain(f"brow {int(ids[2])}", fall[start, col], grain, min_snr,
                                                 floor):  # a noisy scan's brow: not refined
             return {}, 0.0
-        inward = 1 if q[ids[4], 0] > q[ids[0], 0] else -1  # toward the inner end (21 / 22)
+        inner, outer = (ids[4], ids[0]) if int(ids[0]) == 17 else (ids[0], ids[4])  # 21 / 22 inner, 17 / 26 outer
+        inward = 1 if q[inner, 0] > q[outer, 0] else -1  # toward the inner end
         levels = {inward: BROW_INNER_END_LEVEL * float(fall[start, col]), -inward: BROW_END_LEVEL * float(fall[start, col])}
         line, ends = _trace_ends(fall, start, col, levels)
         (_, c0), (_, c1) = ends[-1], ends[1]
