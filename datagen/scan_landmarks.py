@@ -883,9 +883,11 @@ def refine_features(scan: Scan, points_m: np.ndarray) -> np.ndarray:
     regions; on their shaded renders the detector puts the mouth 5–20 mm off). In the face's frame
     (:func:`face_frame`), on the frontmost surface (:func:`front_field`):
 
-    - the mouth slit: below the nose tip, the most concave row (largest ∂²z/∂y²) of the columns around the
-      mouth's centre, traced outward column by column (:func:`_trace_crease`); the corners 48 / 54 where its
-      ∂²z/∂y² falls below ``SLIT_END_LEVEL`` of the centre's; the inner lip 60–67 on it;
+    - the mouth slit: of the creases (local maxima of ∂²z/∂y² in the columns around the mouth's centre) below
+      the detected subnasale 33 that show a slit's evidence, the one nearest the detected inner lip
+      (:func:`_slit_row`; not the sharpest: the nose's base can be sharper), traced outward column by column
+      (:func:`_trace_crease`); the corners 48 / 54 where its ∂²z/∂y² falls below ``SLIT_END_LEVEL`` of the
+      centre's; the inner lip 60–67 on it;
     - the outer lip's vermilion border: in each point's column, the steepest rise toward the lips (most
       negative ∂z/∂y above the slit for 49–53, most positive below it for 55–59);
     - the brows' upper contour (17–26): in each point's column, the steepest fall of the raised brow (most
@@ -894,7 +896,9 @@ def refine_features(scan: Scan, points_m: np.ndarray) -> np.ndarray:
     The x of each upper / inner mouth point is its combined x mapped by the combined corners → found corners;
     the lower lip 55–59 is spaced evenly from corner to corner. A point with
     no evidence or one moving more than ``FEATURE_MAX_MOVE_EYES`` keeps its combined position; so does a feature
-    the geometry does not hold (a slit curvature below ``SLIT_MIN_CURVATURE``, a detail slope below
+    the geometry does not hold (no crease with a slit's evidence: on a fine mesh sharper than
+    ``SLIT_MIN_CURVATURE`` and deeper than ``SLIT_MIN_DEPTH_M``, on a coarser one sharp enough or deep enough alone
+    (:func:`_slit_row`); a detail slope below
     ``MIN_DETAIL_SLOPE`` / ``MIN_CORNER_SLOPE``: a smooth scan keeps its detections, which the reliability rule
     then judges) or not clear of the scan's grain in the field the search reads (:func:`_clear_of_grain`,
     :func:`grain_level`: ``BROW_MIN_SNR``, ``MOUTH_MIN_SNR``, ``LIP_MIN_SNR``, ``EYE_CORNER_MIN_SNR``,
