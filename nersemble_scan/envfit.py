@@ -281,8 +281,9 @@ def _view_rows(points_m: np.ndarray, normals: np.ndarray, cam_centres: np.ndarra
                roughness: float):
     """Per camera ``v`` with any texel of weight > 0 in ``view_weights`` (V, M): ``(v, rows, kernel)``, the
     :func:`view_lobes` kernel (R, J [+ 1]) of those texels ``rows`` (R,) only — each row is its texel's alone, so
-    the rows are what the kernel of every texel gives there, and a texel's views outside the fusion's inliers (about
-    half of the 16 on the fixture) cost nothing."""
+    the rows are what the kernel of every texel gives there up to float64 rounding (a matrix product over a subset of
+    rows may sum in another order, in the last bits; identical after the float32 cast in practice, not guaranteed),
+    and a texel's views outside the fusion's inliers (about half of the 16 on the fixture) cost nothing."""
     for v, c in enumerate(np.asarray(cam_centres, np.float64)):
         rows = np.flatnonzero(view_weights[v] > 0)
         if len(rows):
