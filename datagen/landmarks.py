@@ -18,13 +18,14 @@ from __future__ import annotations
 
 import contextlib
 import importlib
+import inspect
 import logging
 import os
 import sys
 import tempfile
 import threading
 from collections.abc import Callable
-from types import ModuleType
+from types import ModuleType, TracebackType
 from typing import Protocol, Self, runtime_checkable
 
 import numpy as np
@@ -234,11 +235,28 @@ _IMPORTS: dict[str, Callable[[], object]] = {}  # a detector's module imports, r
 _NOTE_PREFIX = "raised on thread "
 
 
+_SUSPENDABLE = inspect.CO_GENERATOR | inspect.CO_COROUTINE | inspect.CO_ASYNC_GENERATOR
+
+
+def _this_raise(tb: TracebackType) -> int:
+    """How many entries of ``tb`` its latest raise made: an exception raised again keeps the traceback of its last
+    raise (another thread's, :func:`on_fresh_thread` raising it on its caller's) after the new frames; those entries
+    are not called from the one before (a generator's or coroutine's frame, whose caller is not kept, is counted)."""
+    n = 1
+    while tb.tb_next is not None:
+        frame = tb.tb_next.tb_frame
+        if frame.f_back is not tb.tb_frame and not frame.f_code.co_flags & _SUSPENDABLE:
+            break
+        n, tb = n + 1, tb.tb_next
+    return n
+
+
 def _cut_tracebacks(exc: BaseException) -> BaseException:
     """``exc`` and every exception it chains (each ``__cause__`` and ``__context__``, and the ``exceptions`` of an
     ``ExceptionGroup``) without their tracebacks, which hold the frames they passed through; each keeps its
-    formatted traceback as a note. An exception raised again (a module that keeps one and raises it on every
-    try) keeps one such note, its latest."""
+    formatted traceback (its latest raise's frames, :func:`_this_raise`) as a note. An exception raised again (a
+    module that keeps one and raises it on every try) keeps one such note, its latest: a note identical to the new one is dropped, a different one (an
+    :func:`on_fresh_thread` inside another: the inner thread's frames, where the error came from) is kept."""
     import traceback
 
     seen: set[int] = set()
@@ -249,11 +267,12 @@ def _cut_tracebacks(exc: BaseException) -> BaseException:
             continue
         seen.add(id(e))
         if e.__traceback__ is not None:
+            note = (_NOTE_PREFIX + threading.current_thread().name + ":\n"
+                    + "".join(traceback.format_tb(e.__traceback__, _this_raise(e.__traceback__))).rstrip())  # fmt: skip
             notes = getattr(e, "__notes__", None)
-            if notes:
-                notes[:] = [n for n in notes if not (isinstance(n, str) and n.startswith(_NOTE_PREFIX))]
-            e.add_note(_NOTE_PREFIX + threading.current_thread().name + ":\n"
-                       + "".join(traceback.format_tb(e.__traceback__)).rstrip())  # fmt: skip
+            if notes:  # the same note again only (raised again); a nested thread's note says where it came from
+                notes[:] = [n for n in notes if n != note]
+            e.add_note(note)
             e.with_traceback(None)
         stack.extend(x for x in (e.__cause__, e.__context__) if x is not None)
         if isinstance(e, BaseExceptionGroup):

@@ -355,6 +355,16 @@ def test_cut_tracebacks_walks_cause_context_and_groups():
             landmarks.on_fresh_thread(fn)
     assert sum(n.startswith("raised on thread") for n in kept.__notes__) == 1
 
+    def deep() -> None:
+        raise RuntimeError("boom in deep")
+
+    # nested: the inner thread's note (deep's frame, where it came from) stays beside the outer thread's
+    with pytest.raises(RuntimeError, match="boom in deep") as info:
+        landmarks.on_fresh_thread(lambda: landmarks.on_fresh_thread(deep, "inner"), "outer")
+    notes = [n for n in info.value.__notes__ if n.startswith("raised on thread")]
+    assert [n.splitlines()[0] for n in notes] == ["raised on thread inner-thread:", "raised on thread outer-thread:"]
+    assert "in deep" in notes[0] and "in deep" not in notes[1]
+
 
 def _run_python(code: str, cwd, timeout_s: float):
     import os
