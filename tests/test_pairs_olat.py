@@ -349,13 +349,17 @@ def test_the_next_camera_is_decoded_ahead_into_the_released_memory(olat_pairs, b
     assert len(ahead) == 6 and ahead == at_switch
     assert len({row["image_sha256"] for row in ahead.values()}) == 6
 
+    failed_on: list[str] = []
+
     def fails_midway(stack, alignment):  # a warp that overwrote part of the raw stack, then failed
+        failed_on.append(threading.current_thread().name)
         stack.planes[:, : stack.n_lights // 2] = np.nan
         raise RuntimeError("warp failed")
 
     monkeypatch.undo()
     monkeypatch.setattr(source, "_warp_in_place", fails_midway)
     assert run(tmp_path / "failed_ahead") == at_switch  # nothing of it handed over: decoded again at the switch
+    assert [name.startswith("olat-prefetch") for name in failed_on] == [True]  # the warp ahead ran, and failed
 
 
 def test_a_stack_warped_in_its_own_memory_equals_the_warp_into_another(olat_pairs):
