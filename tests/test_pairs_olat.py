@@ -362,6 +362,65 @@ def test_the_next_camera_is_decoded_ahead_into_the_released_memory(olat_pairs, b
     assert [name.startswith("olat-prefetch") for name in failed_on] == [True]  # the warp ahead ran, and failed
 
 
+def test_drop_prefetch_cancels_the_decode_ahead_between_frames(monkeypatch, caplog):
+    """``drop_prefetch`` (an early stop, Ctrl-C; another subject-camera next) cancels the background decode: it
+    stops at its next frame instead of decoding the whole stack, says at INFO why it waits, and publishes
+    nothing (what a cancelled decode read is never handed over)."""
+    import logging
+    import threading
+    import types
+
+    import datagen.olat.reader as reader
+    from datagen.pairs.sources import olat as source
+
+    n_frames, reads, reached = 400, [], threading.Event()
+    rng = np.random.default_rng(0)
+    dirs = rng.normal(size=(n_frames, 3))
+
+    class Lights:
+        n_lights = n_frames
+        positions_mm = 1000.0 * dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+
+        def frame_of_light(self):
+            return np.arange(n_frames)
+
+    class Capture:
+        camera, folder, lights = "Cam00", "fake", Lights()
+
+        def check(self, bad):
+            pass
+
+        def image_size(self, bad):
+            return 4, 4
+
+        def record(self):
+            return {}
+
+        def read_planes(self, frame, downsample=1, out=None):
+            reads.append(frame)
+            if len(reads) == 3:
+                reached.set()
+            threading.Event().wait(0.005)  # a frame's decode
+            out[...] = frame
+            return out
+
+    args = ("root", "Cam00", "S1", None, (), 1, "{}", 8.0, None)
+    monkeypatch.setattr(reader, "open_capture", lambda *a, **k: Capture())
+    monkeypatch.setattr(source, "WorkItem", types.SimpleNamespace(from_json=lambda j: j))
+    monkeypatch.setattr(source, "_stack_args", lambda item, context, shared: args)
+    monkeypatch.setattr(source, "_raw_memory_free", lambda: True)
+    source.release_stacks()
+    assert source._prefetch_next({}, {}, None)
+    result = source._prefetch["result"]
+    assert reached.wait(30)
+    with caplog.at_level(logging.INFO, logger=source.log.name):
+        source.drop_prefetch()
+    assert len(reads) < n_frames // 2  # stopped between frames, not after the whole stack
+    assert result == [] and source._prefetch == {}
+    assert any("waiting for the background decode of S1/Cam00" in r.getMessage() for r in caplog.records)
+    source.release_stacks()
+
+
 def test_a_stack_warped_in_its_own_memory_equals_the_warp_into_another(olat_pairs):
     """``_warp_in_place`` (the warp of a stack decoded ahead, into the head of its own memory, planes in memory
     order) gives the aligned stack of ``_aligned_stack`` (into other memory, light by light) bit for bit, a

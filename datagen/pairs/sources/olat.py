@@ -83,13 +83,17 @@ def _decode_stack(
     max_memory_gb: float = DEFAULT_MAX_MEMORY_GB,
     spill_dir: str | None = None,
     threads: int | None = None,
+    cancel: threading.Event | None = None,
 ):
-    """:func:`_stack`'s decode (``threads``: frames at once, ``load_stack``'s; default the process's share)."""
+    """:func:`_stack`'s decode (``threads``: frames at once, ``load_stack``'s; default the process's share);
+    ``cancel`` set stops it between frames (:class:`PrefetchCancelled`)."""
     from datagen.olat.reader import ReadOptions, load_stack, open_capture
     from datagen.olat.relight import Relighter, SpilledStack, memory_bytes
     from datagen.olat.rig import LightRig
 
     capture = open_capture(root, camera, subject, lights, ReadOptions.from_json(json.loads(read)), list(bad))
+    if cancel is not None:
+        capture = _Cancellable(capture, cancel)
     rig = LightRig.from_positions(capture.lights.positions_mm)
     h, w = capture.image_size(list(bad))
     h, w = h // downsample, w // downsample
@@ -362,7 +366,8 @@ _held: list[tuple] = []  # the stack arguments of the group whose stacks this pr
 
 PREFETCH_THREADS = 1  # frames the background decode reads at once: it runs beside the pairs of the current group
 
-_prefetch: dict[str, object] = {}  # "args": stack arguments, "thread": its decode's thread, "result": (stack, ...)
+_prefetch: dict[str, object] = {}  # "args": stack arguments, "thread": its decode's thread, "result": [what it
+# handed over, published once complete], "cancel": set to stop it, "done": set when it returned
 _prefetch_lock = threading.Lock()
 
 
@@ -376,6 +381,26 @@ def _raw_memory_free() -> bool:
     return free
 
 
+class PrefetchCancelled(Exception):
+    """A decode ahead stopped by its ``cancel`` event (:func:`drop_prefetch`)."""
+
+
+class _Cancellable:
+    """An :class:`~datagen.olat.reader.OlatCapture` whose frame reads raise :class:`PrefetchCancelled` once
+    ``cancel`` is set: ``load_stack`` then stops between frames."""
+
+    def __init__(self, capture: object, cancel: threading.Event) -> None:
+        self._capture, self._cancel = capture, cancel
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self._capture, name)
+
+    def read_planes(self, *args: object, **kwargs: object) -> np.ndarray:
+        if self._cancel.is_set():
+            raise PrefetchCancelled(f"{self._capture.camera}: cancelled")
+        return self._capture.read_planes(*args, **kwargs)
+
+
 def _prefetch_next(item_json: dict, context: dict, shared: Path) -> bool:
     """Decode the raw stack of the subject-camera of ``item_json`` (the next one this process will produce, as
     the engine says in ``NEXT_GROUP_KEY``) on a background thread, into the released raw stack's memory, while
@@ -383,51 +408,71 @@ def _prefetch_next(item_json: dict, context: dict, shared: Path) -> bool:
     (:func:`_stack` takes it) and only warps it. Only when the current raw stack was released and its memory is
     free (``--keep-raw`` keeps it: no prefetch), so the worker holds what it holds at a switch now, one raw and
     one aligned stack (5.2 GB at 1024² → 512²), never a second raw one. The values are those of a decode at the
-    switch, bit for bit (the same ``load_stack``). Returns whether it started one."""
+    switch, bit for bit (the same ``load_stack``). Its ``cancel`` event (set by :func:`drop_prefetch`) is checked
+    between frames and between its stages; what it hands over is published once complete, then ``done`` is set.
+    Returns whether it started one."""
     item = WorkItem.from_json(item_json)
     args = _stack_args(item, context, shared)
     with _prefetch_lock:
         if _prefetch or (_held and _held[0] == args) or not _raw_memory_free():
             return False
         result: list = []
+        cancel, done = threading.Event(), threading.Event()
 
-        def decode() -> None:
+        def prepare() -> dict | None:
             try:
-                decoded = _decode_stack(*args, threads=PREFETCH_THREADS)
+                decoded = _decode_stack(*args, threads=PREFETCH_THREADS, cancel=cancel)
+            except PrefetchCancelled:
+                log.info("prefetch of %s/%s cancelled", args[2], args[1])
+                return None
             except Exception as exc:  # noqa: BLE001 - the group decodes it again at its switch, and fails there
                 log.info("prefetch of %s/%s failed (%s); decoded at the switch instead", args[2], args[1], exc)
-                return
-            result.append({"raw": decoded})
+                return None
+            if cancel.is_set():
+                return None
             try:  # its alignment (shared files) from the raw stack
                 pre = subject_camera_alignment(item, context, shared, decoded)
                 alignment_json = json.dumps(pre["alignment"], sort_keys=True)
             except Exception as exc:  # noqa: BLE001 - the raw stack stays; its group aligns it at the switch
                 log.info("prefetch of %s/%s: not aligned ahead (%s)", args[2], args[1], exc)
-                return
+                return {"raw": decoded}
+            if cancel.is_set():
+                return None
             try:  # then the warp into the raw stack's own memory
                 planes = _warp_in_place(decoded[0], Alignment.from_json(pre["alignment"]))
             except Exception as exc:  # noqa: BLE001 - part of the raw values may be overwritten: nothing handed over
-                result.clear()
                 log.info("prefetch of %s/%s: not warped ahead (%s)", args[2], args[1], exc)
-                return
-            if planes is not None:  # the raw stack's values are gone: only the warped planes are handed over
-                stack, rig = decoded[0], decoded[1]
-                result[:] = [{"planes": planes, "valid": stack.valid, "size": int(pre["alignment"]["size_px"]),
-                              "rig": rig, "alignment": alignment_json}]  # fmt: skip
+                return None
+            if planes is None:
+                return {"raw": decoded}
+            stack, rig = decoded[0], decoded[1]  # the raw stack's values are gone: only the warped planes go over
+            return {"planes": planes, "valid": stack.valid, "size": int(pre["alignment"]["size_px"]), "rig": rig,
+                    "alignment": alignment_json}  # fmt: skip
+
+        def decode() -> None:
+            try:
+                got = prepare()
+                if got is not None and not cancel.is_set():
+                    result.append(got)  # published complete, or not at all
+            finally:
+                done.set()
 
         thread = threading.Thread(target=decode, name=f"olat-prefetch-{args[2]}-{args[1]}", daemon=True)
-        _prefetch.update(args=args, thread=thread, result=result)
+        _prefetch.update(args=args, thread=thread, result=result, cancel=cancel, done=done)
         thread.start()
     log.info("decoding %s/%s ahead on a background thread", args[2], args[1])
     return True
 
 
-def _wait_prefetch() -> tuple | None:
-    """Wait for the background decode, if one runs; returns its stack arguments (None without one)."""
-    thread = _prefetch.get("thread")
-    if thread is not None:
-        thread.join()
-    return _prefetch.get("args")
+def _wait_prefetch(why: str) -> tuple | None:
+    """Wait for the background decode, if one runs (on its ``done`` event, not a join: a second Ctrl-C interrupts
+    the wait; logged at INFO with ``why`` when it has not finished); returns its stack arguments (None without
+    one)."""
+    done, args = _prefetch.get("done"), _prefetch.get("args")
+    if isinstance(done, threading.Event) and not done.is_set():
+        log.info("waiting for the background decode of %s/%s: %s", args[2], args[1], why)
+        done.wait()
+    return args
 
 
 def _take_prefetched(args: tuple, alignment_json: str | None = None):
@@ -440,7 +485,7 @@ def _take_prefetched(args: tuple, alignment_json: str | None = None):
     if _prefetch.get("args") != args:
         drop_prefetch()
         return None
-    _wait_prefetch()
+    _wait_prefetch("its group is next")
     result = _prefetch.get("result") or [{}]
     if alignment_json is None:
         got = result[0].get("raw")
@@ -476,8 +521,12 @@ def _warp_in_place(stack, alignment: Alignment) -> np.ndarray | None:
 
 
 def drop_prefetch() -> None:
-    """Wait for the background decode, if one runs, and let its stack go (the run ended before its group)."""
-    _wait_prefetch()
+    """Cancel the background decode, if one runs (it stops between frames or stages), wait for it to stop, and
+    let its stack go (the run ended before its group, or the next group is another subject-camera)."""
+    cancel = _prefetch.get("cancel")
+    if isinstance(cancel, threading.Event):
+        cancel.set()
+    _wait_prefetch("cancelled, it stops at its next frame or stage")
     with _prefetch_lock:
         _prefetch.clear()
 
@@ -488,8 +537,10 @@ def _hold_only(stack_args: tuple) -> None:
     new one is then decoded into their memory (:func:`_released`), unless it was decoded ahead into the released
     raw memory (:func:`_prefetch_next`): a stack decoded ahead for another subject-camera is let go first."""
     if _held and _held[0] != stack_args:
-        if _wait_prefetch() not in (None, stack_args):
-            drop_prefetch()
+        if _prefetch.get("args") not in (None, stack_args):
+            drop_prefetch()  # cancelled
+        else:
+            _wait_prefetch("its group is next")  # done before this group's alignment reads its shared files
         _aligned_stack.cache_clear()
         _stack.cache_clear()
         gc.collect()
@@ -502,7 +553,7 @@ def release_stacks() -> None:
     the HDRI maps kept for the weights (:func:`_env`, up to 16 float64 maps). ``datagen pairs olat`` calls it at
     the end of the run, so an in-process run (one worker; ``datagen.cli.main`` from a notebook or a test) leaves
     none behind; a pool worker's memory goes with its process. A stack prepared ahead for a group that never ran
-    (the run stopped early: Ctrl-C, too many failures) is waited for and let go too (:func:`drop_prefetch`)."""
+    (the run stopped early: Ctrl-C, too many failures) is cancelled, waited for and let go (:func:`drop_prefetch`)."""
     drop_prefetch()
     _aligned_stack.cache_clear()
     _stack.cache_clear()
