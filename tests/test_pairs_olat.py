@@ -301,6 +301,7 @@ def test_the_next_camera_is_decoded_ahead_into_the_released_memory(olat_pairs, b
     place would show)."""
     import threading
 
+    import datagen.landmarks as landmarks
     import datagen.olat.reader as reader
     import datagen.pairs.engine as engine
     from datagen.pairs.sources import olat as source
@@ -314,7 +315,8 @@ def test_the_next_camera_is_decoded_ahead_into_the_released_memory(olat_pairs, b
             write_exr(root / "Cam01" / capture.name / frame.name, np.ascontiguousarray(read_exr(frame)[:, ::-1]))
     decodes: list[tuple[str, str, bool]] = []
     warped_ahead: list[str] = []
-    load_stack, warp_in_place = reader.load_stack, source._warp_in_place
+    detected_on: list[str] = []  # MediaPipe captures fd 2 (process-wide) while it detects: never in the background
+    load_stack, warp_in_place, get_detector = reader.load_stack, source._warp_in_place, landmarks.get_detector
 
     def recorded(capture, *a, **k):
         decodes.append((capture.camera, threading.current_thread().name, k.get("out") is None))
@@ -324,8 +326,13 @@ def test_the_next_camera_is_decoded_ahead_into_the_released_memory(olat_pairs, b
         warped_ahead.append(threading.current_thread().name)
         return warp_in_place(stack, alignment)
 
+    def detector(*a, **k):
+        detected_on.append(threading.current_thread().name)
+        return get_detector(*a, **k)
+
     monkeypatch.setattr(reader, "load_stack", recorded)
     monkeypatch.setattr(source, "_warp_in_place", in_place)
+    monkeypatch.setattr(landmarks, "get_detector", detector)
 
     def run(out):
         args = ["-q", "pairs", "olat", "--olat", str(root), "--hdri", str(builtin_library), "--out", str(out),
@@ -339,6 +346,7 @@ def test_the_next_camera_is_decoded_ahead_into_the_released_memory(olat_pairs, b
     assert [(cam, name.startswith("olat-prefetch"), new) for cam, name, new in decodes] == [
         ("Cam00", False, True), ("Cam01", True, False)]  # fmt: skip
     assert [name.startswith("olat-prefetch") for name in warped_ahead] == [True]  # aligned and warped ahead too
+    assert detected_on == [threading.current_thread().name] * 2  # Cam01's too, asked for by its decode ahead
     assert source._prefetch == {} and source._memory == {}
     decodes.clear(), warped_ahead.clear()
     monkeypatch.setattr(engine, "next_group_hints", lambda calls: list(calls))
@@ -419,6 +427,54 @@ def test_drop_prefetch_cancels_the_decode_ahead_between_frames(monkeypatch, capl
     assert result == [] and source._prefetch == {}
     assert any("waiting for the background decode of S1/Cam00" in r.getMessage() for r in caplog.records)
     source.release_stacks()
+
+
+def test_the_decode_aheads_detection_runs_on_the_pairs_thread(monkeypatch):
+    """The decode ahead's face detection (MediaPipe captures fd 2, process-wide, while it detects) is run by the
+    thread that serves it, the pairs' thread, and its landmarks go back to the background thread; a cancelled
+    decode ahead stops waiting for one."""
+    import threading
+
+    import datagen.landmarks as landmarks
+    from datagen.pairs.sources import olat as source
+
+    ran_on: list[str] = []
+    faces = [np.arange(136, dtype=np.float64).reshape(68, 2)]
+
+    class Detector:
+        name = "fake"
+
+        def detect(self, image):
+            ran_on.append(threading.current_thread().name)
+            return [f + image.mean() for f in faces]
+
+    monkeypatch.setattr(landmarks, "get_detector", lambda name: Detector())
+    got: list = []
+    image = np.full((8, 8, 3), 2.0)
+    thread = threading.Thread(target=lambda: got.append(source._OnPairsThread("fake", threading.Event()).detect(image)))
+    thread.start()
+    while thread.is_alive():
+        source._serve_detections()
+        thread.join(0.01)
+    assert ran_on == [threading.current_thread().name]
+    np.testing.assert_array_equal(got[0][0], faces[0] + 2.0)
+
+    cancel, failed = threading.Event(), []
+
+    def cancelled() -> None:
+        try:
+            source._OnPairsThread("fake", cancel).detect(image)
+        except source.PrefetchCancelled as exc:
+            failed.append(exc)
+
+    thread = threading.Thread(target=cancelled)
+    thread.start()
+    cancel.set()
+    thread.join(30)
+    assert len(failed) == 1 and ran_on == [threading.current_thread().name]  # not detected for it
+    source.drop_prefetch()  # lets its unserved request go
+    source._serve_detections()
+    assert ran_on == [threading.current_thread().name]
 
 
 def test_a_stack_warped_in_its_own_memory_equals_the_warp_into_another(olat_pairs):

@@ -26,9 +26,11 @@ are ordered differently, so single rows are padded to two.
 
 Where the engine names the next group of the worker's calls (``engine.next_group_hints``: one worker, or a
 lane), that subject-camera is prepared on a background thread while this one's pairs are produced
-(:func:`_prefetch_next`): decoded into the released raw stack's memory, aligned (its shared files) and warped
-into the head of that same memory (:func:`_warp_in_place`), so the camera switch copies 1 GB of warped planes
-instead of decoding and warping, and the worker still holds one raw and one aligned stack at most.
+(:func:`_prefetch_next`): decoded into the released raw stack's memory, aligned (its shared files; its face
+detection run by the pairs' thread between batches, :class:`_OnPairsThread`, since MediaPipe captures fd 2 for
+the whole process while it detects) and warped into the head of that same memory (:func:`_warp_in_place`), so
+the camera switch copies 1 GB of warped planes instead of decoding and warping, and the worker still holds one
+raw and one aligned stack at most. An early stop cancels it between frames (:func:`drop_prefetch`).
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ import functools
 import gc
 import json
 import logging
+import queue
 import sys
 import threading
 from collections.abc import Callable, Iterator, Sequence
@@ -260,10 +263,12 @@ def foreground_matte(
     return fill_holes(feather(ramp, feather_px)) if feather_px > 0 else ramp
 
 
-def subject_camera_alignment(item: WorkItem, context: dict, shared: Path, decoded: tuple | None = None) -> dict:
+def subject_camera_alignment(item: WorkItem, context: dict, shared: Path, decoded: tuple | None = None,
+                             detector: object | None = None) -> dict:  # fmt: skip
     """Alignment, landmarks, aligned albedo and mask of a subject-camera (computed once, cached under the
     run's ``shared`` folder and read once per process); ``decoded``: its ``(stack, rig, ...)`` when the caller
-    holds it (a decode ahead, :func:`_prefetch_next`), else :func:`_stack`'s."""
+    holds it (a decode ahead, :func:`_prefetch_next`), else :func:`_stack`'s; ``detector``: the one to use
+    (the decode ahead's detects on the pairs' thread, :class:`_OnPairsThread`), else ``get_detector``'s."""
     key = config_hash(
         [item.resolution_px, context.get("detector", "mediapipe"), context.get("border_scale", DEFAULT_BORDER_SCALE),
          context.get("downsample", 1), context.get("bad_frames", []), context.get("lights"), context.get("albedo_normal"),
@@ -285,7 +290,8 @@ def subject_camera_alignment(item: WorkItem, context: dict, shared: Path, decode
     stack, rig, _ = decoded if decoded is not None else _stack_for(item, context, shared)
     albedo_raw = albedo_proxy(stack, rig.directions_world, reference_normal=tuple(context.get("albedo_normal", (0, 0, 1))))
     uniform_lit = srgb_encode(preview_exposure(albedo_raw, 95.0, 0.9))
-    found = detect_and_align(uniform_lit, get_detector(detector_name), item.resolution_px, float(context.get("border_scale", DEFAULT_BORDER_SCALE)))
+    found = detect_and_align(uniform_lit, detector if detector is not None else get_detector(detector_name),
+                             item.resolution_px, float(context.get("border_scale", DEFAULT_BORDER_SCALE)))  # fmt: skip
     if found is None:
         raise ValueError(f"no face found by {detector_name} on the uniform-lit image of {item.subject}/{item.view}")
     alignment, raw_lm = found
@@ -401,6 +407,63 @@ class _Cancellable:
         return self._capture.read_planes(*args, **kwargs)
 
 
+class _Detection:
+    """A face detection the decode ahead asks the pairs' thread for (:func:`_serve_detections`)."""
+
+    def __init__(self, name: str, image: np.ndarray) -> None:
+        self.name, self.image = name, image
+        self.faces: list[np.ndarray] | None = None
+        self.error: BaseException | None = None
+        self.done = threading.Event()
+
+
+_detections: queue.SimpleQueue[_Detection] = queue.SimpleQueue()
+
+
+class _OnPairsThread:
+    """The decode ahead's detector: each ``detect`` is run by the thread that produces the pairs (between its
+    batches, or while it waits for the decode; :func:`_serve_detections`), not on the background thread. The
+    MediaPipe detector captures fd 2 while it builds, detects and closes (``landmarks._quiet_stderr``), which is
+    process-wide: on the background thread it swallowed the pairs thread's warnings, failures and progress bars
+    for that time. The same detector on the same image: the same landmarks."""
+
+    def __init__(self, name: str, cancel: threading.Event) -> None:
+        self.name, self._cancel = name, cancel
+
+    def detect(self, image: np.ndarray) -> list[np.ndarray]:
+        request = _Detection(self.name, image)
+        _detections.put(request)
+        while not request.done.wait(0.05):
+            if self._cancel.is_set():
+                raise PrefetchCancelled(f"cancelled before its {self.name} detection")
+        if request.error is not None:
+            raise request.error
+        return request.faces
+
+
+def _serve_detections() -> None:
+    """Run here the detections the decode ahead asked for (:class:`_OnPairsThread`)."""
+    from datagen.landmarks import get_detector
+
+    while True:
+        try:
+            request = _detections.get_nowait()
+        except queue.Empty:
+            return
+        try:
+            detector = get_detector(request.name)
+            try:
+                request.faces = detector.detect(request.image)
+            finally:
+                close = getattr(detector, "close", None)
+                if close is not None:
+                    close()
+        except Exception as exc:  # noqa: BLE001 - raised on the background thread, which logs it
+            request.error = exc
+        finally:
+            request.done.set()
+
+
 def _prefetch_next(item_json: dict, context: dict, shared: Path) -> bool:
     """Decode the raw stack of the subject-camera of ``item_json`` (the next one this process will produce, as
     the engine says in ``NEXT_GROUP_KEY``) on a background thread, into the released raw stack's memory, while
@@ -431,7 +494,8 @@ def _prefetch_next(item_json: dict, context: dict, shared: Path) -> bool:
             if cancel.is_set():
                 return None
             try:  # its alignment (shared files) from the raw stack
-                pre = subject_camera_alignment(item, context, shared, decoded)
+                detector = _OnPairsThread(context.get("detector", "mediapipe"), cancel)
+                pre = subject_camera_alignment(item, context, shared, decoded, detector)
                 alignment_json = json.dumps(pre["alignment"], sort_keys=True)
             except Exception as exc:  # noqa: BLE001 - the raw stack stays; its group aligns it at the switch
                 log.info("prefetch of %s/%s: not aligned ahead (%s)", args[2], args[1], exc)
@@ -471,7 +535,8 @@ def _wait_prefetch(why: str) -> tuple | None:
     done, args = _prefetch.get("done"), _prefetch.get("args")
     if isinstance(done, threading.Event) and not done.is_set():
         log.info("waiting for the background decode of %s/%s: %s", args[2], args[1], why)
-        done.wait()
+        while not done.wait(0.05):
+            _serve_detections()  # its detection, asked for while it waits
     return args
 
 
@@ -529,6 +594,11 @@ def drop_prefetch() -> None:
     _wait_prefetch("cancelled, it stops at its next frame or stage")
     with _prefetch_lock:
         _prefetch.clear()
+        while True:  # a detection it asked for and no longer waits for
+            try:
+                _detections.get_nowait().done.set()
+            except queue.Empty:
+                break
 
 
 def _hold_only(stack_args: tuple) -> None:
@@ -596,6 +666,7 @@ def produce_group(items: Sequence[WorkItem], context: dict, shared: Path) -> Ite
         )
     exposures = np.array([float(i.hdri["exposure"]) for i in items], np.float64)
     for start in range(0, len(items), RELIGHT_BATCH):
+        _serve_detections()  # the next subject-camera's, when its decode ahead asked for it
         stop = min(len(items), start + RELIGHT_BATCH)
         batch_w, batch_e = weights[start:stop], exposures[start:stop]
         images = to_images(_relight_rows(relighter, batch_w, batch_e), aligned.height, aligned.width)
