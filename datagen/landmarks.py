@@ -25,7 +25,7 @@ import sys
 import tempfile
 import threading
 from collections.abc import Callable
-from types import ModuleType, TracebackType
+from types import FrameType, ModuleType, TracebackType
 from typing import Protocol, Self, runtime_checkable
 
 import numpy as np
@@ -241,14 +241,26 @@ _SUSPENDABLE = inspect.CO_GENERATOR | inspect.CO_COROUTINE | inspect.CO_ASYNC_GE
 def _this_raise(tb: TracebackType) -> int:
     """How many entries of ``tb`` its latest raise made: an exception raised again keeps the traceback of its last
     raise (another thread's, :func:`on_fresh_thread` raising it on its caller's) after the new frames; those entries
-    are not called from the one before (a generator's or coroutine's frame, whose caller is not kept, is counted)."""
+    are not called from the one before (a generator's or coroutine's frame, whose caller is not kept, is counted).
+    "Called from" looks along the whole chain of callers: an ``import`` statement's traceback leaves out
+    importlib's frames, so an imported module's frame is called from the importing one only through them."""
     n = 1
     while tb.tb_next is not None:
         frame = tb.tb_next.tb_frame
-        if frame.f_back is not tb.tb_frame and not frame.f_code.co_flags & _SUSPENDABLE:
+        if not _called_from(frame, tb.tb_frame) and not frame.f_code.co_flags & _SUSPENDABLE:
             break
         n, tb = n + 1, tb.tb_next
     return n
+
+
+def _called_from(frame: FrameType, caller: FrameType) -> bool:
+    """Whether ``caller`` is on ``frame``'s chain of callers."""
+    f = frame.f_back
+    while f is not None:
+        if f is caller:
+            return True
+        f = f.f_back
+    return False
 
 
 def _cut_tracebacks(exc: BaseException) -> BaseException:

@@ -366,6 +366,29 @@ def test_cut_tracebacks_walks_cause_context_and_groups():
     assert "in deep" in notes[0] and "in deep" not in notes[1]
 
 
+def test_a_failed_import_keeps_the_imported_modules_frames_in_its_note(tmp_path, monkeypatch):
+    """An ``import`` statement's traceback leaves out importlib's frames, so the imported module's frame is not
+    called directly from the importing one: the note still holds the frames of the module that raised (two modules
+    deep here), not only the line that imported it."""
+    import sys
+
+    (tmp_path / "outer_mod_lm.py").write_text("import deep_mod_lm  # noqa\n")
+    (tmp_path / "deep_mod_lm.py").write_text("def broken():\n    raise RuntimeError('deep module failed')\n\nbroken()\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    for name in ("outer_mod_lm", "deep_mod_lm"):
+        monkeypatch.delitem(sys.modules, name, raising=False)
+
+    def load() -> None:
+        import outer_mod_lm  # noqa: F401
+
+    with pytest.raises(RuntimeError, match="deep module failed") as info:
+        landmarks.on_fresh_thread(load)
+    note = next(n for n in info.value.__notes__ if n.startswith("raised on thread"))
+    assert "deep_mod_lm.py" in note and "in broken" in note and "outer_mod_lm.py" in note
+    for name in ("outer_mod_lm", "deep_mod_lm"):
+        sys.modules.pop(name, None)
+
+
 def _run_python(code: str, cwd, timeout_s: float):
     import os
     import subprocess
