@@ -84,6 +84,10 @@ class SpecularConfig:
     resolve_diffuse: bool = False  # the release's diffuse albedo = π (Ī − k_s S̄) / E instead of the light fit's
     by_region: bool = True  # the map's regional value per region (skin, the rest), not across them (regularised_map)
     roughness_vertex: bool = True  # the roughness between grid points (search_vertex), not the grid's minimum
+    precision_cap_quantile: float = 0.99  # each texel's precision capped at this quantile of its region's
+    # (regularised_map; 1: uncapped, before ksmap20)
+    regional_robust_c: float = 4.685  # Tukey's c of the regional value, in 1.4826 weighted MADs (0: off, before)
+    regional_robust_iterations: int = 3  # reweighting steps of the regional value (regularised_map)
 
     def __post_init__(self) -> None:
         if self.refine_spread_region not in ("covered", "skin"):
@@ -260,17 +264,35 @@ def search_vertex(search: dict[float, float]) -> float:
     return float(np.clip(vertex, r0, r2))
 
 
+def capped_precision(prec: np.ndarray, sel: np.ndarray, quantile: float) -> np.ndarray:
+    """(M,) ``prec`` capped at its ``quantile`` over the region ``sel``'s texels of positive precision (1 or more:
+    uncapped). The precision carries 1 / Ī² (relative noise), so a texel darkened x0.1 in every view (a mole, a
+    shadow or an occlusion the model lacks) weighs 100x its neighbours with a tenth of their k̂."""
+    live = sel & (prec > 0)
+    if not (quantile < 1.0) or not live.any():
+        return prec
+    return np.minimum(prec, float(np.quantile(prec[live], quantile)))
+
+
 def regularised_map(k_hat: np.ndarray, prec: np.ndarray, skin: np.ndarray, rows: np.ndarray, cols: np.ndarray,
                     size_px: int, cfg: SpecularConfig) -> tuple[np.ndarray, np.ndarray, float]:
     """(k_s (M,), confidence (M,), the skin's median) from the per-texel estimates and precisions: the normalised
     convolution of the module docstring, per region when ``cfg.by_region`` (the skin texels' map from skin texels
     only, the rest's from the rest: on the head beyond the face — its sides and top, seen at grazing angles, under
     the least constrained part of the light — the estimates run low and at 2200 x 3208 / 2 they held 72 % of the
-    precision, so one regional value pulled the skin down by a third; docs/nersemble_scan.md)."""
+    precision, so one regional value pulled the skin down by a third; docs/nersemble_scan.md).
+
+    Robust (issue 20's ksmap20): each texel's precision is capped at the region's ``precision_cap_quantile``
+    (:func:`capped_precision`), and the regional value is an M-estimate: ``regional_robust_iterations`` steps of
+    Tukey biweights on each texel's distance from the regional value at its place, ``|k̂ − k_reg(x)|``, in units of
+    ``regional_robust_c`` × 1.4826 × their median over the region's texels of above-median precision (counted,
+    not weighted; started from those texels' median k̂), so a few texels that disagree (darkened x0.1 in every view: with the light held, one took the sphere's
+    shaded-side map to 0.26 of the truth, ten to 0.13) do not set a region's level. The local term (σ
+    ``sigma_px``) keeps every texel (capped): a texel's own estimate still shows where its views see it."""
     scale = size_px / 256.0
     tau = 1.0 / cfg.prior_std**2
-    img_k, img_w = np.zeros((size_px, size_px)), np.zeros((size_px, size_px))
-    img_k[rows, cols], img_w[rows, cols] = np.nan_to_num(k_hat), prec
+    img_k = np.zeros((size_px, size_px))
+    img_k[rows, cols] = np.nan_to_num(k_hat)
 
     def median_strong(sel: np.ndarray) -> float | None:
         """The median k̂ (clipped at 0) over the region's texels of above-median precision (None: no such texel)."""
@@ -283,15 +305,39 @@ def regularised_map(k_hat: np.ndarray, prec: np.ndarray, skin: np.ndarray, rows:
     regions = ([(skin, fallback), (~skin, median_strong(~skin))] if cfg.by_region
                else [(np.ones(len(k_hat), bool), fallback)])
     k_s, confidence = np.zeros(len(k_hat)), np.zeros(len(k_hat))
+    robust = math.isfinite(cfg.regional_robust_c) and cfg.regional_robust_c > 0 and cfg.regional_robust_iterations > 0
     for sel, k_global in regions:
         if not sel.any():
             continue
         k_global = fallback if k_global is None else k_global
         known = np.zeros((size_px, size_px), bool)
         known[rows[sel], cols[sel]] = True
+        w_c = capped_precision(prec, sel, cfg.precision_cap_quantile)
+        img_w = np.zeros((size_px, size_px))
+        img_w[rows, cols] = w_c
         wv, ww = normalised_conv(img_k, img_w, known, cfg.sigma_px * scale)
-        rv, rw = normalised_conv(img_k, img_w, known, cfg.regional_sigma_px * scale)
-        k_reg = (rv + tau * 1e-3 * k_global) / (rw + tau * 1e-3)  # the region's median only where no texel is near
+
+        def regional(weights: np.ndarray, known: np.ndarray = known, k_global: float = k_global) -> np.ndarray:
+            img_r = np.zeros((size_px, size_px))
+            img_r[rows, cols] = weights
+            rv, rw = normalised_conv(img_k, img_r, known, cfg.regional_sigma_px * scale)
+            return (rv + tau * 1e-3 * k_global) / (rw + tau * 1e-3)  # the region's median only where no texel is near
+
+        live = sel & (w_c > 0)
+        rob_w = w_c
+        if robust and live.any():  # Tukey on each texel's distance from the regional value at its place, scaled by
+            # the texels of above-median precision counted (not weighted: a few heavy texels must not set the scale)
+            strong = live & (prec >= np.median(prec[live]))
+            kh = np.nan_to_num(k_hat)
+            e = np.abs(kh - float(np.median(kh[strong])))
+            for _ in range(cfg.regional_robust_iterations):
+                mad = 1.4826 * float(np.median(e[strong]))
+                if not mad > 0:  # (nearly) all the strong texels on one value: nothing to reweight
+                    break
+                z = e / (cfg.regional_robust_c * mad)
+                rob_w = w_c * np.where(live & (z < 1.0), (1.0 - z * z) ** 2, 0.0)
+                e = np.abs(kh - regional(rob_w)[rows, cols])
+        k_reg = regional(rob_w)
         k_map = np.maximum((wv + tau * k_reg) / (ww + tau), 0.0)
         conf = ww / (ww + tau)
         k_s[sel], confidence[sel] = k_map[rows[sel], cols[sel]], conf[rows[sel], cols[sel]]
@@ -338,6 +384,18 @@ def lobe_kernel(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_ce
     return out
 
 
+def weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
+    """The median of ``values`` under non-negative ``weights`` (the smallest value with at least half the weight at
+    or below it); NaN when no weight is positive."""
+    live = weights > 0
+    if not live.any():
+        return math.nan
+    order = np.argsort(values[live], kind="stable")
+    v, w = values[live][order], weights[live][order]
+    c = np.cumsum(w)
+    return float(v[min(int(np.searchsorted(c, 0.5 * c[-1])), len(v) - 1)])
+
+
 def tukey_texel_weights(e: np.ndarray, c: float) -> np.ndarray:
     """(M,) Tukey biweights of the texels' residual norms ``e`` (M,): ``z = max(e − med, 0) / (c · 1.4826 MAD)``
     over the texels with ``e`` > 0 (the median and the median absolute deviation from it), ``(1 − z²)²`` below 1,
@@ -359,25 +417,44 @@ def robust_level(num: np.ndarray, den: np.ndarray, yy: np.ndarray, cfg: Specular
     """(level, weights (M,)): ``refine_k="global"``'s k_s level, an M-estimate with Tukey biweights per texel
     (:func:`tukey_texel_weights`, ``refine_robust_c``) by ``refine_robust_iterations`` reweighting steps, from the
     per-texel sums of the light step's rows ``num = Σ sw² ⟨ΔI, ΔS⟩``, ``den = Σ sw² |ΔS|²``, ``yy = Σ sw² |ΔI|²``
-    (a texel's residual norm at level λ: ``sqrt(yy − 2 λ num + λ² den)``). It starts at the median of the texels'
-    own ``num / den`` (unmoved by a few texels that disagree), not at the pooled level (which a texel darkened x0.1
-    in all views, its rows weighted 100x by the relative weights, pulled to a third); each step weights the texels
-    by their residual at the level and takes the pooled level under those weights. Off (``refine_robust_c`` 0):
-    the pooled level, all weights 1."""
+    (a texel's residual norm at level λ: ``sqrt(yy − 2 λ num + λ² den)``; its rows' weights ``sw²`` sum to 1 / Ī²
+    over its views whatever their number — the fusion's weights are normalised per texel — so it is the views'
+    weighted RMS relative residual; divided by ``sqrt(Σ sw²)``, i.e. made absolute, the sun side's highlights were
+    cut first and the clean sphere's level fell to 0.021 of 0.052 at c = 20: not done, ksmap20). Each step weights
+    the texels by their residual at the level and takes the pooled level under those weights.
+
+    The start (ksmap20): the texels' own ``num / den`` median weighted by ``den`` (what each texel weighs in the
+    pooled level) capped at its 99th percentile, i.e. the pooled level's median, unmoved by a few texels that
+    disagree (a texel darkened x0.1 in all views, its rows weighted 100x by the relative weights, pulled the pooled
+    level to a third). The unweighted median it replaces is the level of the many weak texels: on the shaded-side
+    sphere, whose given sky is too bright where only the shaded side reflects, it started at 0.020, where the texels
+    that carry the sun's highlight had the largest residuals, and at c = 6 the level stayed there (pooled 0.052).
+    A warning is logged when the robust level and the pooled one differ 2x or more (the texels disagree: worth a
+    look). Off (``refine_robust_c`` 0): the pooled level, all weights 1."""
     w = np.ones(len(num))
     d = float(den.sum())
-    level = float(num.sum()) / d if d > 0 else 0.0
+    pooled = float(num.sum()) / d if d > 0 else 0.0
     if not (math.isfinite(cfg.refine_robust_c) and cfg.refine_robust_c > 0) or cfg.refine_robust_iterations < 1:
-        return level, w
+        return pooled, w
     has = den > 0
     if not has.any():
         return 0.0, w
-    level = float(np.median(num[has] / den[has]))
+
+    def resid(level: float) -> np.ndarray:
+        return np.sqrt(np.maximum(yy - 2.0 * level * num + level * level * den, 0.0))
+
+    # the start: the texels' k̂ median weighted by their precision in the pooled level (den), capped at its 99th
+    # percentile — the pooled level's texels without the few whose relative rows weigh 100x
+    k_t = num[has] / den[has]
+    level = weighted_median(k_t, np.minimum(den[has], float(np.quantile(den[has], 0.99))))
     for _ in range(cfg.refine_robust_iterations):
-        e = np.sqrt(np.maximum(yy - 2.0 * level * num + level * level * den, 0.0))
-        w = tukey_texel_weights(e, cfg.refine_robust_c)
+        w = tukey_texel_weights(resid(level), cfg.refine_robust_c)
         d = float(w @ den)
         level = float(w @ num) / d if d > 0 else 0.0
+    if (pooled > 0 and level > 0 and max(level / pooled, pooled / level) >= 2.0) or (pooled > 0) != (level > 0):
+        log.warning("specular light refinement: the robust k_s level %.3g and the pooled %.3g differ 2x or more "
+                    "(%d of %d texels weighted below 0.5): the texels disagree", level, pooled,
+                    int(np.count_nonzero(w < 0.5)), len(w))
     return level, w
 
 

@@ -1,0 +1,118 @@
+"""The specular map's regional value and the light refinement's k_s level are robust to texels that disagree
+(issue 20's ksmap20)."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import replace
+
+import numpy as np
+from test_nersemble_specular import _shaded_sphere
+
+
+def _true_light(c: dict):
+    """The sphere's true light (its sky and sun) as an ``EnvFit``: the light held, the lobe right."""
+    from hdri.sphere import direction_to_uv, pixel_solid_angles
+
+    h = c["h"]
+    cells = c["true_sky"].reshape(h, 2 * h, 3).copy()
+    uu, vv = direction_to_uv(c["given"].sun_direction)
+    j, i = min(int(vv * h), h - 1), min(int(uu * 2 * h), 2 * h - 1)
+    cells[j, i] += c["sun_rgb"] / pixel_solid_angles(h, 2 * h)[j]
+    return replace(c["given"], light=cells.astype(np.float32))
+
+
+def _views(c: dict) -> tuple:
+    """The sphere's ray caster, texel points and normals, and camera centres (the fit's first arguments)."""
+    return c["rc"], c["pts"], c["nrm"], c["cams"]
+
+
+def _strongest(c: dict) -> np.ndarray:
+    """The texels in the order of how much their true lobe changes between views, strongest first."""
+    lobe = np.einsum("vmj,jc->vmc", c["kern"], np.vstack([c["true_sky"], c["sun_rgb"][None]])).mean(2).std(0)
+    return np.argsort(-lobe)
+
+
+def test_the_regional_k_s_is_not_set_by_a_few_darkened_texels():
+    """With the light held (the true one, no refinement), one texel of the strongest lobe darkened x0.1 in every
+    view (its precision carries 1 / Ī², so it weighs 100x with a tenth of the k̂) took the shaded side's map from
+    0.97 to 0.26 of the true k_s, ten such texels to 0.13 (the prior is strong: the map is close to the regional
+    value). With the precision capped and the regional value Tukey-weighted the map stays within 3 % of the clean
+    one; with both off (``precision_cap_quantile`` 1, ``regional_robust_c`` 0: before) it falls below half."""
+    from nersemble_scan.specular import SpecularConfig, fit_specular
+
+    k_true = 0.06
+    c = _shaded_sphere(k_true, 0.005)
+    light, top, shade = _true_light(c), _strongest(c), c["shade"]
+    off = dict(precision_cap_quantile=1.0, regional_robust_c=0.0)
+
+    def shaded_level(values, **kw):
+        cfg = replace(SpecularConfig(), refine_light=False, roughness_grid=(0.3, 0.35, 0.4), **kw)
+        texels = (np.ones(len(c["pts"]), bool), c["rows"], c["cols"], c["size"])
+        fit = fit_specular(*_views(c), values, np.ones(values.shape[:2]), light, np.eye(3), c["h"], *texels, cfg)
+        return float(np.median(fit.k_s[shade])) / k_true
+
+    clean = shaded_level(c["values"])
+    assert abs(clean - 1.0) < 0.05  # the case: with the true light the closed form is right
+    for n in (1, 10):
+        dark = c["values"].copy()
+        dark[:, top[:n]] *= 0.1
+        robust, before = shaded_level(dark), shaded_level(dark, **off)
+        print(f"{n} darkened: shaded side's k_s / truth {robust:.3f} (clean {clean:.3f}; before {before:.3f})")
+        assert abs(robust - clean) < 0.03 * clean, n
+        assert before < 0.5 * clean, n  # what the robust value mends
+
+
+def test_the_robust_k_s_level_starts_where_the_lobe_is_and_warns_when_it_leaves_the_pooled():
+    """The light step's k_s level (``robust_level``) on the shaded-side sphere, whose given sky is too bright where
+    only the shaded side reflects: started at the texels' median k̂ (low: the shaded texels read the too-bright
+    reflection) the texels that carry the sun's highlight had the largest residuals, and at Tukey c = 6 the level
+    stuck at 0.020 against the pooled 0.052 (the rows' own least squares; c = 20 gave 0.052). Started at the
+    texels' median weighted by their precision (capped) it is within 3 % of the pooled level on the clean sphere;
+    one texel darkened x0.1 (the pooled level pulled to a third) leaves it there and logs a warning."""
+    import nersemble_scan.specular as S
+
+    c = _shaded_sphere(0.06, 0.005)
+    top = _strongest(c)
+    seen: list[tuple[float, float]] = []
+    real = S.robust_level
+
+    def spy(num, den, yy, cfg):
+        level, w = real(num, den, yy, cfg)
+        seen.append((level, float(num.sum() / den.sum())))  # the pooled level, computed here
+        return level, w
+
+    def first_level(values):
+        seen.clear()
+        cfg = replace(S.SpecularConfig(), refine_robust_c=6.0)
+        S.refine_light(*_views(c), values, np.ones(values.shape[:2]), c["given"], np.eye(3), c["h"], 0.35, cfg)
+        return seen[0]
+
+    S.robust_level = spy
+    try:
+        level, pooled = first_level(c["values"])
+        assert abs(level / pooled - 1.0) < 0.03, (level, pooled)
+        dark = c["values"].copy()
+        dark[:, top[:1]] *= 0.1
+        records: list[logging.LogRecord] = []
+        handler = logging.Handler()
+        handler.emit = records.append
+        S.log.addHandler(handler)
+        try:
+            level_dark, pooled_dark = first_level(dark)
+        finally:
+            S.log.removeHandler(handler)
+    finally:
+        S.robust_level = real
+    assert pooled_dark < 0.5 * pooled  # the case: one texel pulls the pooled level
+    assert abs(level_dark / level - 1.0) < 0.03
+    assert any(r.levelno == logging.WARNING and "differ 2x" in r.getMessage() for r in records)
+
+
+def test_weighted_median():
+    from nersemble_scan.specular import weighted_median
+
+    v = np.array([3.0, 1.0, 2.0, 10.0])
+    assert weighted_median(v, np.ones(4)) == 2.0
+    assert weighted_median(v, np.array([1.0, 1.0, 1.0, 5.0])) == 10.0  # most of the weight on one value
+    assert np.isnan(weighted_median(v, np.zeros(4)))
