@@ -84,9 +84,12 @@ class SpecularConfig:
     resolve_diffuse: bool = False  # the release's diffuse albedo = π (Ī − k_s S̄) / E instead of the light fit's
     by_region: bool = True  # the map's regional value per region (skin, the rest), not across them (regularised_map)
     roughness_vertex: bool = True  # the roughness between grid points (search_vertex), not the grid's minimum
-    precision_cap_quantile: float = 0.99  # each texel's precision capped at this quantile of its region's
-    # (regularised_map; 1: uncapped, before ksmap20)
-    regional_robust_c: float = 4.685  # Tukey's c of the regional value, in 1.4826 weighted MADs (0: off, before)
+    precision_cap_quantile: float = 0.99  # each texel's precision capped at precision_cap_factor x this quantile of
+    # its region's (capped_precision, regularised_map; 1: uncapped, before ksmap20)
+    precision_cap_factor: float = 10.0
+    regional_robust_c: float = 12.0  # Tukey's c of the regional value, in 1.4826 MADs (0: off, before ksmap20; at
+    # 4.685, 6 and 8 the 192 px fixture's k_s inside the skin mask read 0.128, 0.124, 0.122 off after the albedo
+    # scale, 0.119 off; 12: 0.120)
     regional_robust_iterations: int = 3  # reweighting steps of the regional value (regularised_map)
 
     def __post_init__(self) -> None:
@@ -264,14 +267,17 @@ def search_vertex(search: dict[float, float]) -> float:
     return float(np.clip(vertex, r0, r2))
 
 
-def capped_precision(prec: np.ndarray, sel: np.ndarray, quantile: float) -> np.ndarray:
-    """(M,) ``prec`` capped at its ``quantile`` over the region ``sel``'s texels of positive precision (1 or more:
-    uncapped). The precision carries 1 / Ī² (relative noise), so a texel darkened x0.1 in every view (a mole, a
-    shadow or an occlusion the model lacks) weighs 100x its neighbours with a tenth of their k̂."""
+def capped_precision(prec: np.ndarray, sel: np.ndarray, quantile: float, factor: float) -> np.ndarray:
+    """(M,) ``prec`` capped at ``factor`` × its ``quantile`` over the region ``sel``'s texels of positive precision
+    (``quantile`` 1 or more: uncapped). The precision carries 1 / Ī² (relative noise), so a texel darkened x0.1 in
+    every view (a mole, a shadow or an occlusion the model lacks) weighs 100x its neighbours with a tenth of their
+    k̂; on the 192 px skin fixture the largest precision is 4.3x (skin) and 5.7x (the rest) the 99th percentile, and
+    the top 1 % hold 17 % and 40 % of the weight with the right k̂ (capped at the 99th percentile itself, the rest's
+    k_s outside the skin mask went from 0.13 to 0.16 off raw), so the cap sits a factor above it."""
     live = sel & (prec > 0)
     if not (quantile < 1.0) or not live.any():
         return prec
-    return np.minimum(prec, float(np.quantile(prec[live], quantile)))
+    return np.minimum(prec, factor * float(np.quantile(prec[live], quantile)))
 
 
 def regularised_map(k_hat: np.ndarray, prec: np.ndarray, skin: np.ndarray, rows: np.ndarray, cols: np.ndarray,
@@ -282,13 +288,14 @@ def regularised_map(k_hat: np.ndarray, prec: np.ndarray, skin: np.ndarray, rows:
     the least constrained part of the light — the estimates run low and at 2200 x 3208 / 2 they held 72 % of the
     precision, so one regional value pulled the skin down by a third; docs/nersemble_scan.md).
 
-    Robust (issue 20's ksmap20): each texel's precision is capped at the region's ``precision_cap_quantile``
-    (:func:`capped_precision`), and the regional value is an M-estimate: ``regional_robust_iterations`` steps of
-    Tukey biweights on each texel's distance from the regional value at its place, ``|k̂ − k_reg(x)|``, in units of
-    ``regional_robust_c`` × 1.4826 × their median over the region's texels of above-median precision (counted,
-    not weighted; started from those texels' median k̂), so a few texels that disagree (darkened x0.1 in every view: with the light held, one took the sphere's
-    shaded-side map to 0.26 of the truth, ten to 0.13) do not set a region's level. The local term (σ
-    ``sigma_px``) keeps every texel (capped): a texel's own estimate still shows where its views see it."""
+    Robust (issue 20's ksmap20): each texel's precision is capped at ``precision_cap_factor`` × the region's
+    ``precision_cap_quantile`` (:func:`capped_precision`), and the regional value is an M-estimate:
+    ``regional_robust_iterations`` steps of Tukey biweights on each texel's distance from the regional value at its
+    place, ``|k̂ − k_reg(x)|``, in units of ``regional_robust_c`` × 1.4826 × their median over the region's texels
+    of above-median precision (counted, not weighted; started from those texels' median k̂), so a few texels that
+    disagree grossly (darkened x0.1 in every view: with the light held, one took the sphere's shaded-side map to
+    0.26 of the truth, ten to 0.13) do not set a region's level. The local term (σ ``sigma_px``) keeps every texel
+    (capped): a texel's own estimate still shows where its views see it."""
     scale = size_px / 256.0
     tau = 1.0 / cfg.prior_std**2
     img_k = np.zeros((size_px, size_px))
@@ -312,7 +319,7 @@ def regularised_map(k_hat: np.ndarray, prec: np.ndarray, skin: np.ndarray, rows:
         k_global = fallback if k_global is None else k_global
         known = np.zeros((size_px, size_px), bool)
         known[rows[sel], cols[sel]] = True
-        w_c = capped_precision(prec, sel, cfg.precision_cap_quantile)
+        w_c = capped_precision(prec, sel, cfg.precision_cap_quantile, cfg.precision_cap_factor)
         img_w = np.zeros((size_px, size_px))
         img_w[rows, cols] = w_c
         wv, ww = normalised_conv(img_k, img_w, known, cfg.sigma_px * scale)
