@@ -858,6 +858,76 @@ def fine_albedo(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf: Ligh
     return rho
 
 
+def config_record(cfg: BuildConfig) -> dict[str, Any]:
+    """The build options a scan's record keeps (``nersemble_scan.json``'s ``config``), as JSON reads them back: what a
+    resumed build compares with each published subject's (:func:`check_resume`)."""
+    fcfg = replace(cfg.fusion, texture_size_px=cfg.texture_size_px)
+    record = {"fusion": asdict(fcfg), "env": asdict(cfg.env), "white_level": cfg.white_level,
+              "clean": cfg.clean, "min_views": cfg.min_views, "normals": cfg.normals,
+              "light_reflection": cfg.light_reflection,
+              "fine_low_band": cfg.fine_low_band,
+              **({"normal_detail": asdict(cfg.normal_config)} if cfg.normals == "estimate" else {}),
+              **({"specular": asdict(cfg.specular_config)} if cfg.specular == "estimate" else {})}
+    return json.loads(json.dumps(record))
+
+
+class ResumeMismatch(ValueError):
+    """A resumed build met published subjects built under other options (their records' ``config``)."""
+
+
+def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def config_differences(recorded: dict[str, Any], current: dict[str, Any]) -> list[str]:
+    """The options (dotted, e.g. ``specular.refine_spread_region``) whose recorded value differs from this build's,
+    each as ``option 'recorded' (this build: 'current')``; an option one side lacks reads "not recorded" / "not set"
+    (a record of an older version that had no such option, or a stage this build does not run)."""
+    a, b = _flat(recorded), _flat(current)
+    out = []
+    for k in sorted(set(a) | set(b)):
+        if k in a and k in b and a[k] == b[k]:
+            continue
+        was = repr(a[k]) if k in a else "not recorded"
+        now = repr(b[k]) if k in b else "not set"
+        out.append(f"{k} {was} (this build: {now})")
+    return out
+
+
+def check_resume(rel: Path, scan_ids: list[str], cfg: BuildConfig) -> None:
+    """Refuse to resume over published subjects built under other options (issue 20's ksmap20: a release resumed
+    across versions mixed ``specular.refine_spread_region`` "skin" and "covered" subjects, each skipped as done).
+    Raises :class:`ResumeMismatch` (one line: each such subject and its first differing options) before anything is
+    converted; a subject whose record cannot be read is named too (the build would skip it as done). Options are
+    the record's ``config`` (:func:`config_record`): an option a newer version adds reads "not recorded" in an older
+    subject's record and refuses the resume, as its default may not be what the older code did."""
+    current = config_record(cfg)
+    lines = []
+    for sid in scan_ids:
+        f = rel / sid / RECORD_NAME
+        if not f.is_file():
+            continue
+        try:
+            recorded = json.loads(f.read_text(encoding="utf-8")).get("config")
+        except (OSError, UnicodeDecodeError, ValueError, AttributeError) as exc:
+            lines.append(f"{sid}'s record {RECORD_NAME} is unreadable ({exc})")  # skipped as done otherwise
+            continue
+        diffs = config_differences(recorded if isinstance(recorded, dict) else {}, current)
+        if diffs:
+            more = f" and {len(diffs) - 3} more option(s)" if len(diffs) > 3 else ""
+            lines.append(f"{sid} was built with {'; '.join(diffs[:3])}{more}")
+    if lines:
+        raise ResumeMismatch(
+            f"{rel}: {'; '.join(lines)} — resume with the options those subjects were built with, build into a new "
+            f"--out, or delete their folders to rebuild them")
+
+
 def write_subject(out: Path, sel: Selection, cfg: BuildConfig, cap: Capture, geo: SubjectGeometry, lms: Landmarks,
                   frame: ScanFrame, fv: FusedViews, lf: LightFit, spec: SpecularResult,
                   maps: ReleaseMaps) -> dict[str, Any]:
@@ -865,7 +935,6 @@ def write_subject(out: Path, sel: Selection, cfg: BuildConfig, cap: Capture, geo
     last, ``nersemble_scan.json``; returns the record."""
     mesh, fused, to_scan, s = geo.mesh, fv.fused, frame.world_to_scan, fv.fused.surface
     n, size, up, lm3d = cfg.texture_size_px, maps.size, maps.upsampler, lms.points_m
-    fcfg = replace(cfg.fusion, texture_size_px=cfg.texture_size_px)
     tex = fv.fine if fv.fine is not None else fused  # the texture at its own size: coverage and layout
     vertices = mesh.vertices_m @ to_scan[:3, :3].T + to_scan[:3, 3]
     normals = mesh.normals @ to_scan[:3, :3].T
@@ -934,12 +1003,7 @@ def write_subject(out: Path, sel: Selection, cfg: BuildConfig, cap: Capture, geo
                               if cfg.analysis_px < n else f"every map estimated at {n}²")},
         "geometry": {"file": geo.path.name, "notes": list(mesh.notes), "world_to_scan": to_scan.tolist(),
                      "scan_frame": frame.note, "landmarks": lms.note},
-        "config": {"fusion": asdict(fcfg), "env": asdict(cfg.env), "white_level": cfg.white_level,
-                   "clean": cfg.clean, "min_views": cfg.min_views, "normals": cfg.normals,
-                   "light_reflection": cfg.light_reflection,
-                   "fine_low_band": cfg.fine_low_band,
-                   **({"normal_detail": asdict(cfg.normal_config)} if cfg.normals == "estimate" else {}),
-                   **({"specular": asdict(cfg.specular_config)} if cfg.specular == "estimate" else {})},
+        "config": config_record(cfg),
     }
     record["files"] = {p.name: sha256_file(p) for p in sorted(out.iterdir()) if p.is_file() and p.name != RECORD_NAME}
     atomic_write(out / RECORD_NAME, json.dumps(record, indent=1, sort_keys=True) + "\n")
@@ -1029,6 +1093,7 @@ def build_release(nersemble: str | Path, geometry: str | Path, release: str | Pa
     job = JobConfig(workers=workers, executor=executor, ray_address=ray_address, shard_index=shard_index,
                     shard_count=shard_count, max_failures=None, progress=progress)  # a failing subject never stops the build
     chosen = job.mine([x for x in rows if x.selected])
+    check_resume(rel, [scan_id_for(r.pid) for r in chosen], cfg)  # before anything is converted or skipped
     jobs = [(scan_id_for(r.pid), (str(nersemble), str(geometry), asdict(r), cfg, str(rel))) for r in chosen]
     result = run_jobs(_produce, jobs, rel, job, done=lambda sid: (rel / sid / RECORD_NAME).is_file(),
                       desc="subjects", unit="scan")
