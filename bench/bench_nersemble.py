@@ -7,7 +7,9 @@ process (`nersemble-scan build --sequence ... --light-fit ...`, landmarks from t
 ground truth with `nersemble_scan.truth.score_scan`: sRGB PSNR after the 6-parameter colour fit on covered skin
 texels and on all covered texels, the spread of the estimated / true albedo luminance ratio on skin, the sun
 direction error and the sun share of the frontal irradiance (fitted vs true), the fraction of covered texels at or
-above 1, the quality flag; plus wall time and peak RSS of the build (the child's ru_maxrss).
+above 1, the quality flag; plus wall time and peak RSS of the build (the child's ru_maxrss). The k_s error is
+scored inside the release's skin mask (``ks err/scaled``) and, on a ``#`` line, on the truth's covered skin outside
+it (the forehead, temples, jaw line and sides that the relit face holds: ``truth.outer_specular_errors``).
 
     python bench/bench_nersemble.py                                     # 192 px, texture 256 (~7 min on 2 cores)
     python bench/bench_nersemble.py --fits env                          # the env rows only (~2 min)
@@ -132,6 +134,10 @@ def main() -> None:
                           f"{'yes' if q.get('flagged') else 'no':>5} {wall:7.1f} {mb:8.0f}", flush=True)
                     if q.get("flagged"):
                         print(f"#   flagged: {'; '.join(q['reasons'])}")
+                    if "specular_rel_err_outer" in sc:  # the truth's covered skin outside the release's skin mask
+                        print(f"#   k_s outside the skin mask ({sc['outer_texels']} texels): error "
+                              f"{sc['specular_rel_err_outer']:.2f}/{sc['specular_rel_err_outer_scaled']:.2f} "
+                              f"(raw/scaled), ratio estimate/truth {sc['specular_ratio_outer']:.2f}", flush=True)
                     bands = " ".join(f"σ {b:g} px {sc[f'normal_err_deg_lp{b:g}']:.3f}° (flat "
                                      f"{sc[f'normal_flat_err_deg_lp{b:g}']:.3f}°)" for b in args.normal_bands)
                     print(f"#   normals {nrm}: median angular error on skin {sc['normal_err_deg']:.3f}°; "

@@ -6,7 +6,9 @@ every release size uses) and pickles what the later stages read; ``run`` fits th
 (``release.estimate_specular`` on the pickled fusion and light fit) for each configuration given
 (``SpecularConfig`` fields as JSON) and scores it against the fixture's truth like ``truth.map_errors`` on the
 analysis texels (covered skin in the truth's and the release's masks): k_s median relative error after the
-diffuse albedo's luminance scale and raw, the roughness, the correlation with the true k_s.
+diffuse albedo's luminance scale and raw, the roughness, the correlation with the true k_s; and on the truth's
+covered skin outside the release's skin mask (the forehead, temples, jaw line and sides the relit face holds,
+``truth.outer_specular_errors``) the same two errors and the median ratio estimate / truth.
 
     python -m nersemble_scan.cli synth --out FIX --subjects 1 --height 1604 --texture-size 1024 --spp 16 \\
         --lightings sunrise
@@ -49,8 +51,9 @@ def run(dump_path: Path, fixture: Path, configs: list[dict]) -> None:
     n = s.size_px
     ks_t = (resample(truth.specular_albedo, n).mean(axis=2) * truth.material.specular_f0)[s.rows, s.cols]
     gt_albedo = resample(read_exr(gt_dir / "diffuse_albedo.exr"), n)[s.rows, s.cols]
-    mask = (st["fused"].covered[s.rows, s.cols] & (st["skin_m"] > 0.5)
-            & (resample(read_png(gt_dir / "skin_mask.png"), n)[s.rows, s.cols] > 0.5))  # fmt: skip
+    true_skin = st["fused"].covered[s.rows, s.cols] & (resample(read_png(gt_dir / "skin_mask.png"), n)[s.rows, s.cols] > 0.5)
+    mask = true_skin & (st["skin_m"] > 0.5)
+    outer = true_skin & (st["skin_m"] <= 0.5)  # the truth's covered skin outside the release's skin mask
     k_scale = float(np.median(luminance(gt_albedo[mask]) / np.maximum(luminance(lf.albedo_m[mask]), 1e-4)))
     for kw in configs:
         cfg = R.BuildConfig(texture_size_px=st["texture_size_px"], specular_config=replace(R.SpecularConfig(), **kw))
@@ -60,10 +63,15 @@ def run(dump_path: Path, fixture: Path, configs: list[dict]) -> None:
         k = spec.fit.k_s.astype(np.float64)
         rel = np.abs(k_scale * k - ks_t)[mask] / ks_t[mask]
         raw = np.abs(k - ks_t)[mask] / ks_t[mask]
+        out_rel = np.abs(k_scale * k - ks_t)[outer] / ks_t[outer]
+        out_raw = np.abs(k - ks_t)[outer] / ks_t[outer]
+        outside = (f"outside the skin mask ({int(outer.sum())} texels) {np.median(out_rel):.3f} / "
+                   f"{np.median(out_raw):.3f} raw, ratio {np.median(k[outer] / ks_t[outer]):.3f}" if outer.any()
+                   else "no texels outside the skin mask")
         print(f"{json.dumps(kw)}: k_s error {np.median(rel):.3f} after the albedo scale ({k_scale:.3f}), "
               f"{np.median(raw):.3f} raw; roughness {spec.fit.roughness:.3f} (truth "
               f"{truth.material.specular_roughness:.2f}); correlation {np.corrcoef(k[mask], ks_t[mask])[0, 1]:.2f}; "
-              f"{wall:.0f} s", flush=True)  # fmt: skip
+              f"{outside}; {wall:.0f} s", flush=True)  # fmt: skip
 
 
 def main() -> None:
