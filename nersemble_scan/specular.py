@@ -24,7 +24,9 @@ sample weights ``w̃``, normalised per texel)::
   units of the relative image noise); the map is the normalised convolution
   ``k = (G_σ * (W k̂) + τ k_reg) / (G_σ * W + τ)`` with ``τ = 1 / prior_std²`` and ``k_reg`` the same convolution at
   the regional scale (``regional_sigma_px``; the skin median where even that has no support), clipped at 0; per
-  region (``by_region``: the skin, the rest of the head), so that neither pulls the other (:func:`regularised_map`).
+  region (``by_region``: the skin, the rest of the head), so that neither pulls the other (:func:`regularised_map`);
+  each texel's precision capped and the regional value Tukey-weighted, so that a few texels that disagree grossly
+  (darkened in every view: their 1 / Ī² weighs them 100x) do not set a region's level.
   ``confidence = G_σ * W / (G_σ * W + τ)`` is written as ``specular_confidence.png``.
 - The lobe is widened by each observation's pixel footprint (``footprint``: the normal's spread over what one
   pixel averages, :func:`footprint_spread`); without it a coarse view sees a lower, broader peak than the model.
