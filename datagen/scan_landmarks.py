@@ -1271,7 +1271,19 @@ NOSE_FIELD_STEP_EYES = 1.0 / 256.0  # grid step (0.25 mm at 64 mm)
 NOSE_FIELD_SIGMA_EYES = 1.0 / 64.0  # smoothing of the slopes (1 mm): above the facets of a ~2 mm mesh
 ALA_LEVEL = 0.35  # the nose's convex region: Laplacian below this fraction of the tip's (most convex) value
 ALA_ANGLE_DEG = 60.0  # 31 / 35: the region's extreme toward this direction below the horizontal, outward
+# The region's pixels are those below ALA_LEVEL, but whether they hold to the tip is judged at this lower level
+# (hysteresis: the component of the pixels below ALA_LINK_LEVEL that holds the tip): each ala's lower outer lobe is
+# a tail of the region 1-2 mm wide whose Laplacian sits near the level (the designed 31 / 35 at 0.30-0.41 of the
+# tip's), and a scan's grain cuts it off (issue 19, nose19: relief seed 9 on the 0.7 mm face with 0.2 mm of noise
+# lost its left lobe and put 35 on the wing's upper corner, 5 mm off; a closing of 0.75 mm rejoined it for one
+# detection and not for another, the tip's level 4 % apart). Linked at 0.2-0.3 it is found (1.2 mm); clean heads'
+# regions have no such gaps: unchanged (default mesh seeds 0-9, smooth and relief).
+ALA_LINK_LEVEL = 0.25
 LOWER_NOSE_MAX_MOVE_EYES = 0.15  # a refined point further than this from the combined one keeps the latter
+# ...measured for 31 / 32 / 34 / 35 after the subnasale's own move (when 33 is refined): the detector misplaces the
+# lower nose as a whole (relief seed 3 on the 0.7 mm mesh, nose19: 31-35 all 10-17 mm high, 33 refined 7.3 mm down),
+# and 35, found right 9.3 mm from its detection against a bound of 9.0 mm, was refused (kept 12.35 mm off); judged
+# against the detections moved by 33's move, 31-35 are 2.1-6.9 mm away. A point moves at most twice the bound in all.
 # Noise floors (grain ratios as for refine_features, a fixed 9-pixel box): 33's concavity, and the tip's convexity
 # that seeds the alae 31 / 35 (32 / 34 follow them). At 0.3 mm of noise the tip reaches >= 22 on a 0.7 mm mesh and
 # >= 23 on the default one (relief seeds 0-3: 23.1-34.9; refined, right); at 0.8 mm (0.7 mm mesh) <= 17 and 1 mm (default) <= 18, where it moved
@@ -1306,8 +1318,13 @@ def refine_lower_nose(scan: Scan, points_m: np.ndarray) -> np.ndarray:
     All of it in the face's frame (:func:`face_frame`: x along the eyes, so a head turned or tilted about the
     view axis in the scan's frame is seen square). Each point is put on the frontmost surface at its (x, y); a
     point with no evidence (no concave row, no convex region, no surface) or one that would move more than
-    ``LOWER_NOSE_MAX_MOVE_EYES`` keeps its combined position. Needs 30, 33, 51 and the eyes (36–47) finite."""
-    return _refine_in_face_frame(scan, points_m, [30, 33, 51, *range(36, 48)], _lower_nose, LOWER_NOSE_MAX_MOVE_EYES)
+    ``LOWER_NOSE_MAX_MOVE_EYES`` keeps its combined position; for 31, 32, 34 and 35 the move is measured after 33's
+    (the detector misplaces the lower nose as a whole; :func:`_lower_nose`). The convex region holds to the tip
+    through pixels below ``ALA_LINK_LEVEL`` of its value (a scan's grain cutting an ala's lobe off leaves it
+    linked). Needs 30, 33, 51 and the eyes (36–47) finite."""
+    limits = np.full(68, LOWER_NOSE_MAX_MOVE_EYES)
+    limits[[31, 32, 34, 35]] *= 2.0  # the bound after 33's move (_lower_nose) plus 33's own
+    return _refine_in_face_frame(scan, points_m, [30, 33, 51, *range(36, 48)], _lower_nose, limits)
 
 
 def face_frame(points_m: np.ndarray) -> np.ndarray | None:
@@ -1327,7 +1344,9 @@ def face_frame(points_m: np.ndarray) -> np.ndarray | None:
 
 
 def _lower_nose(scan: Scan, p: np.ndarray, eyes: float) -> dict[int, np.ndarray]:
-    """:func:`refine_lower_nose`'s search in the face's frame: {landmark: surface point} where evidence was found."""
+    """:func:`refine_lower_nose`'s search in the face's frame: {landmark: surface point} where evidence was found.
+    31, 32, 34 and 35 are left out where they lie more than ``LOWER_NOSE_MAX_MOVE_EYES`` from their points in ``p``
+    moved as 33 moves (33 within that bound; else not moved)."""
     import cv2
 
     tip, lip = p[30], p[51]
@@ -1356,9 +1375,10 @@ def _lower_nose(scan: Scan, p: np.ndarray, eyes: float) -> dict[int, np.ndarray]
             and _clear_of_grain("nose tip", -float(np.nanmin(patch)), grain_lap, NOSE_TIP_MIN_SNR)):
         dr, dc = np.unravel_index(int(np.nanargmin(patch)), patch.shape)
         seed_px = (max(row_tip - r, 0) + int(dr), max(col_tip - r, 0) + int(dc))
-        convex = np.nan_to_num(field.laplacian, nan=0.0) < ALA_LEVEL * float(np.nanmin(patch))
-        _, labels = cv2.connectedComponents(convex.astype(np.uint8), connectivity=8)
-        rr, cc = np.nonzero(labels == labels[seed_px])
+        lap = np.nan_to_num(field.laplacian, nan=0.0)
+        _, labels = cv2.connectedComponents((lap < ALA_LINK_LEVEL * float(np.nanmin(patch))).astype(np.uint8),
+                                            connectivity=8)
+        rr, cc = np.nonzero((labels == labels[seed_px]) & (lap < ALA_LEVEL * float(np.nanmin(patch))))
         a = math.radians(ALA_ANGLE_DEG)
         for i, side in ((31, -1.0), (35, 1.0)):
             out = side * (field.xs[cc] - tip[0])
@@ -1374,7 +1394,17 @@ def _lower_nose(scan: Scan, p: np.ndarray, eyes: float) -> dict[int, np.ndarray]
                 row = _trace_crease(field.hyy, r33, c33, field.pixel(mid[0], mid[1])[1])
                 if row is not None and abs(field.ys[row] - mid[1]) <= LOWER_OUTLINE_TOL_EYES * eyes:
                     new[i] = field.point(row, field.pixel(mid[0], mid[1])[1])
-    return new
+    return _within_after_subnasale(new, p, LOWER_NOSE_MAX_MOVE_EYES * eyes)
+
+
+def _within_after_subnasale(new: dict[int, np.ndarray], p: np.ndarray, limit_m: float) -> dict[int, np.ndarray]:
+    """``new`` less the points 31 / 32 / 34 / 35 further than ``limit_m`` (x, y) from their points in ``p`` moved by
+    33's move (``new[33] - p[33]``, when 33 is in ``new`` within ``limit_m``; else by nothing)."""
+    shift = np.zeros(2)
+    if 33 in new and float(np.linalg.norm(new[33][:2] - p[33, :2])) <= limit_m:
+        shift = new[33][:2] - p[33, :2]
+    return {i: x for i, x in new.items()
+            if i not in (31, 32, 34, 35) or float(np.linalg.norm(x[:2] - p[i, :2] - shift)) <= limit_m}
 
 
 def _trace_crease(hyy: np.ndarray, row: int, col: int, to_col: int, reach_px: int = 2) -> int | None:

@@ -705,3 +705,39 @@ def test_a_brow_under_the_floor_is_refined_when_its_partner_clears_it():
             continue
         err_in, err = (np.linalg.norm(x[17:22] - head.landmarks68_m[17:22], axis=1) * 1000.0 for x in (det, out))
         assert err.max() <= 2.0 and err.mean() < 0.5 * err_in.mean(), (np.round(err_in, 1), np.round(err, 1))
+
+
+def test_lower_nose_detected_as_a_whole_too_high_is_refined():
+    """Issue 19 (nose19): the detector misplaces the lower nose as a whole (relief seed 3 on the 0.7 mm mesh: 31-35
+    all 10-17 mm high); the alae found on the geometry lay further from their detections than
+    LOWER_NOSE_MAX_MOVE_EYES and were refused (35 kept 12 mm off; here 32 / 34 kept 8.2 mm off); measured after the
+    subnasale's own move they are refined."""
+    head = synth_head(0, texture_size_px=16)
+    truth = head.landmarks68_m
+    eyes = float(np.linalg.norm(truth[36:42].mean(0) - truth[42:48].mean(0)))
+    det = truth.copy()
+    det[31:36, 1] += 0.13 * eyes  # the whole lower nose high (33 still within the bound)
+    det[31, 0] += 0.1 * eyes  # and the alae medially: 0.16 eyes from the designed points
+    det[35, 0] -= 0.1 * eyes
+    out = sl.refine_lower_nose(head, sl.refine_nose(head, det))
+    e_in, e = (np.linalg.norm(x[31:36] - truth[31:36], axis=1) * 1000.0 for x in (det, out))
+    assert np.all(np.linalg.norm(det[[31, 35], :2] - truth[[31, 35], :2], axis=1) > sl.LOWER_NOSE_MAX_MOVE_EYES * eyes)
+    assert e.max() <= 4.0 and np.all(e < 0.5 * e_in), (np.round(e_in, 2), np.round(e, 2))
+    # a point moved far on its own (not with 33) still keeps its input
+    far = det.copy()
+    far[35, 0] += 0.3 * eyes
+    assert np.array_equal(sl.refine_lower_nose(head, sl.refine_nose(head, far))[35], far[35])
+
+
+def test_ala_cut_off_by_a_scans_grain_is_rejoined():
+    """Issue 19 (nose19): relief seed 9 on the 0.7 mm mesh with 0.2 mm of noise along the normals: the grain cuts the
+    left ala's lower lobe (a tail of the convex region 1-2 mm wide, near ALA_LEVEL) off the region, and 35 went onto
+    the wing's upper corner, 4.8 mm off (the held-out noise check's worst point); linked to the tip at
+    ALA_LINK_LEVEL, the lobe is part of the region again. Judged against the designed points."""
+    head = _fine_face(9, "features")
+    truth = head.landmarks68_m
+    scan = _with_normal_noise(head, 0.2, 9)
+    det = sl.refine_nose(scan, _detected(truth, 9))
+    out = sl.refine_lower_nose(scan, det)
+    e = np.linalg.norm(out[31:36] - truth[31:36], axis=1) * 1000.0
+    assert np.all(out[[31, 35]] != det[[31, 35]]) and e[[0, 4]].max() <= 3.0, np.round(e, 2)
