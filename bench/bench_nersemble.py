@@ -72,7 +72,7 @@ def main() -> None:
     ap.add_argument("--fits", nargs="+", default=["env", "sh"], choices=("env", "sh", "none"))
     ap.add_argument("--height", type=int, default=192, help="image height in px (3208 / 2 = 1604 for half res)")
     ap.add_argument("--texture-size", type=int, default=256)
-    ap.add_argument("--spp", type=int, default=64, help="rounded up to a power of 4 (low-discrepancy sampler)")
+    ap.add_argument("--spp", type=int, default=64, help="rendered exactly (low-discrepancy sampler at 4, 16, 64, 256)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--material", default="skin", choices=("skin", "lambertian"),
                     help="fixture material (skin: specular map, GGX lobe, normal map; lambertian: diffuse only)")

@@ -171,7 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--texture-size", type=int_range(16, 8192), default=256,
                    help="ground-truth texture size in px, 16-8192 (default 256)")
     p.add_argument("--spp", type=int_range(1, 2**24), default=64,
-                   help="samples per pixel, rounded up to a power of 4 (low-discrepancy sampler; default 64)")
+                   help="samples per pixel, rendered exactly (low-discrepancy sampler at 4, 16, 64, 256; default 64)")
     p.add_argument("--layout", default="v2", choices=("v2", "v1"),
                    help="v2: calibration/ + mp4 videos (nersemble-data); v1: camera_params.json + PNG frames")
     p.add_argument("--lightings", nargs="+", default=["uniform", "sunrise"], metavar="NAME",

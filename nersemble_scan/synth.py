@@ -39,8 +39,10 @@ map: ``ground_truth/<pid>/scan/`` is the head as rendered (a scan folder, head f
 is not representable there), plus ``specular_albedo.exr`` and ``normal.exr`` next to ``diffuse_albedo.exr``, and
 ``lighting.json["material"]`` (type, roughness, F0, blur).
 
-Renders: Mitsuba ``path`` integrator (max depth 3: direct light and two bounces), box filter, Mitsuba's low-discrepancy sampler (``ldsampler``; ``spp``
-is rounded up to a power of 4, :func:`sampler_spp`). Its noise stands in for a camera's: at the default 64 spp
+Renders: Mitsuba ``path`` integrator (max depth 3: direct light and two bounces), box filter, exactly ``spp`` samples
+per pixel (:func:`sampler_spp`: the renderers' ``sampler_dict``, Mitsuba's low-discrepancy ``ldsampler`` at 4, 16,
+64, 256, ..., ``multijitter`` or ``independent`` at other counts; until issue 21 every count was rounded up to a
+power of 4, so ``spp=1`` rendered 4 and ``spp=32`` 64). Its noise stands in for a camera's: at the default 64 spp
 the per-pixel relative noise under ``sunrise`` is ≈ 1 % on lit skin and ≈ 5 % in the sky-lit shadow (the
 independent sampler at 32 spp, used before: 7 % and 17 %, far noisier than a real capture).
 """
@@ -66,6 +68,7 @@ from manifests.imageio import srgb_encode, write_exr, write_png
 from nersemble_scan.reader import FULL_HEIGHT_PX, FULL_WIDTH_PX, SERIALS
 from renderers.camera import orbit_camera
 from renderers.exchange.obj import write_obj
+from renderers.mitsuba_backend import rendered_spp, sampler_dict
 from renderers.mitsuba_variant import mitsuba
 from renderers.scan import Scan, obj_arrays, write_scan
 from renderers.synth_scan import synth_head
@@ -95,7 +98,7 @@ class SynthConfig:
     texture_size_px: int = 256
     mesh_resolution: int = 96
     lightings: tuple[str, ...] = ("uniform", "sunrise")
-    spp: int = 64  # rounded up to a power of 4 (low-discrepancy sampler)
+    spp: int = 64  # rendered exactly (sampler_spp); 4, 16, 64, 256 take the low-discrepancy sampler
     distance_m: float = 1.0
     ccm_terms: int = 7
     video_crf: int = 8
@@ -110,12 +113,11 @@ MATERIALS = ("skin", "lambertian")
 
 
 def sampler_spp(spp: int) -> int:
-    """Samples per pixel the low-discrepancy sampler takes for a request of ``spp``: the next power of 4 (it needs
-    a square power of two)."""
-    n = 1
-    while n < int(spp):
-        n *= 4
-    return n
+    """Samples per pixel the fixture's renders take for a request of ``spp``: exactly ``spp``, by the renderers'
+    ``sampler_dict`` (low-discrepancy where Mitsuba keeps the count, read back by ``kept_sample_count``; the
+    sensors' sampler). Until issue 21 it was the next power of 4 (``ldsampler`` alone: 1 rendered 4, 32 rendered
+    64)."""
+    return int(sampler_dict(spp)["sample_count"])
 
 
 def image_size(height_px: int) -> tuple[int, int]:
@@ -186,7 +188,7 @@ def _sensor(mi, k: np.ndarray, w2c: np.ndarray, w: int, h: int, spp: int) -> dic
         "principal_point_offset_x": (0.5 * w - k[0, 2]) / w, "principal_point_offset_y": (0.5 * h - k[1, 2]) / h,
         "near_clip": 1e-3, "far_clip": 1e3, "to_world": mi.ScalarTransform4f(c2w.tolist()),
         "film": {"type": "hdrfilm", "width": w, "height": h, "rfilter": {"type": "box"}, "pixel_format": "rgb"},
-        "sampler": {"type": "ldsampler", "sample_count": sampler_spp(spp)},
+        "sampler": sampler_dict(spp),
     }
 
 
@@ -267,9 +269,10 @@ def render_rig(scan: Scan, cameras: list[tuple[str, np.ndarray, np.ndarray]], wi
     for i, (_, k, w2c) in enumerate(cameras):
         d[f"cam{i:02d}"] = _sensor(mi, k, w2c, width, height, spp)
     scene = mi.load_dict(d)
+    spp = rendered_spp(scene, sampler_spp(spp))  # what its sampler takes: the spp asked, or an error
     out = []
     for i in range(len(cameras)):
-        img = mi.render(scene, sensor=i, spp=sampler_spp(spp), seed=int(seed) * 97 + i)
+        img = mi.render(scene, sensor=i, spp=spp, seed=int(seed) * 97 + i)
         out.append(np.array(img, dtype=np.float32)[..., :3])
     return out
 

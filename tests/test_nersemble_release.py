@@ -27,7 +27,8 @@ UNIFORM, SUNRISE, COURTYARD = "EXP-1-head", "EXP-2-eyes", "EXP-3-cheeks+nose"  #
 @pytest.fixture(scope="module")
 def fixture_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("nersemble")
-    write_fixture(root, SynthConfig(subjects=2, image_height_px=192, texture_size_px=256, spp=32, material="lambertian",
+    # spp 64: the fixture its figures were set on (it asked for 32, which rendered 64 until issue 21's exact spp)
+    write_fixture(root, SynthConfig(subjects=2, image_height_px=192, texture_size_px=256, spp=64, material="lambertian",
                                     lightings=("uniform", "sunrise", "courtyard")))
     return root
 

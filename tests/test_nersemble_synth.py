@@ -142,3 +142,27 @@ def test_synth_material_options_are_checked(args, tmp_path, capsys):
     assert main(["synth", "--out", str(out), *args]) == 2
     err = capsys.readouterr().err
     assert args[0] in err and "ERROR" in err and not out.exists()
+
+
+def test_synth_renders_exactly_the_spp_asked():
+    """Issue 21: the fixture's sensors took ``ldsampler`` at ``spp`` rounded up to a power of 4, so ``spp=1`` rendered
+    4 samples and 32 rendered 64. Read back from the loaded sensor's sampler, and seen in the pixels: a 1-spp render
+    is not the 4-spp one (it was, bit for bit) and is further from a 256-spp reference (Monte Carlo noise ∝ 1/√spp)."""
+    from dataclasses import replace
+
+    from nersemble_scan.synth import UNIFORM_RADIANCE, _sensor, image_size, render_rig, rig, sampler_spp, truth_scan
+    from renderers.mitsuba_variant import mitsuba
+    from renderers.synth_scan import synth_head
+
+    mi = mitsuba()
+    _, k, w2c = rig(32)[3]
+    for spp in (1, 2, 8, 32, 64):
+        sensor = mi.load_dict(_sensor(mi, k, w2c, 16, 24, spp))
+        assert int(sensor.sampler().sample_count()) == spp == sampler_spp(spp)
+    head = truth_scan(synth_head(0, 32, 24), replace(SynthConfig(), texture_size_px=32, mesh_resolution=24))
+    w, h = image_size(32)
+    cams = [rig(h, 1.0, 0.5 * (head.vertices_m.min(0) + head.vertices_m.max(0)))[3]]
+    one, four, ref = (render_rig(head, cams, w, h, None, None, UNIFORM_RADIANCE, spp, 1)[0] for spp in (1, 4, 256))
+    assert not np.array_equal(one, four)
+    err = [float(np.mean((img - ref) ** 2)) for img in (one, four)]
+    assert err[0] > 2.0 * err[1]  # 4x the samples: ~1/4 the variance (1.5x for ldsampler's stratification alone)
