@@ -16,8 +16,8 @@ render on a 512 x 1024 map before and is no part of a pair's cost), 3 bounces:
    the skin region (skin mask > 0.5, eroded by 3 px so that silhouette pixels do not count; peak = the
    reference's maximum there);
 3. per denoiser of ``--methods`` (default ``oidn,oidn-demodulated``, compared in the same run), a sweep of
-   denoised renders at 4, 8, 16, ... spp (Mitsuba: 4, 9, 16, 25, 36, 64, 144, 256, counts its stratified samplers
-   keep): the smallest spp whose PSNR reaches the raw one (and the spp interpolated in log2 spp between the sweep's
+   denoised renders at 4, 8, 16, ... spp (Mitsuba: 4, 8, 9, 16, 25, 36, 64, 144, 256, counts its stratified
+   samplers keep): the smallest spp whose PSNR reaches the raw one (and the spp interpolated in log2 spp between the sweep's
    neighbours);
 4. the high band (pores, the texture's finest detail): ``hp(x) = x − GaussianBlur_σ=2px(x)``; per render the
    high-pass PSNR (hp(render) against hp(reference)), the fraction of the reference's high band that the render
@@ -82,8 +82,10 @@ HIGH_PASS_SIGMA_PX = 2.0
 # Mitsuba renders exactly spp samples with a stratified sampler only where ``ldsampler`` (4, 16, 64, 256) or
 # ``multijitter`` (k*k, k*(k+1), k*(k+2): 1, 2, 3, 6, 8, 9, 12, ...) keeps the count
 # (renderers.mitsuba_backend.sampler_dict); others (5, 32, 128) take its independent sampler, noisier than the
-# stratified counts below them, which would garble the sweep. 9, 25, 36 and 144 are squares (multijitter).
-DEFAULT_SWEEP = {"mitsuba": [4, 9, 16, 25, 36, 64, 144, 256], "blender": [4, 8, 16, 32, 64, 128, 256]}
+# stratified counts below them, which would garble the sweep. 9, 25, 36 and 144 are squares (multijitter), 8 = 2 x 4
+# (multijitter): every count of the Blender sweep that a stratified Mitsuba sampler keeps is in the Mitsuba one, so
+# the two backends are compared at the same counts (8: Cycles' 512² crossing; Mitsuba's lies between 4 and 9).
+DEFAULT_SWEEP = {"mitsuba": [4, 8, 9, 16, 25, 36, 64, 144, 256], "blender": [4, 8, 16, 32, 64, 128, 256]}
 LABELS = {"oidn-demodulated": "demod"}  # the table's first column is 9 characters wide
 
 

@@ -134,3 +134,23 @@ def test_both_renders_check_the_rendered_count(monkeypatch):
     assert checked == [2]
     mb.render_first_hit(scene, scan, None)
     assert checked == [2, aux_spp(render)]
+
+
+def test_bench_denoise_sweeps_mitsuba_at_every_stratified_count_of_the_blender_sweep():
+    """bench/bench_denoise.py's default Mitsuba sweep holds every count of its Blender sweep that a stratified
+    Mitsuba sampler keeps (read back from the loaded sampler), so both backends' crossings are bracketed at the same
+    counts (issue 21 leftover: 8, Cycles' 512² crossing, kept by ``multijitter``, was missing), and only such counts
+    (an ``independent`` count would be noisier than the stratified one below it and garble the sweep)."""
+    import importlib.util
+
+    pytest.importorskip("mitsuba")
+    spec = importlib.util.spec_from_file_location(
+        "bench_denoise", Path(__file__).parents[1] / "bench" / "bench_denoise.py"
+    )
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    sweep = bench.DEFAULT_SWEEP
+    stratified = {n for n in sweep["blender"] if mb.sampler_dict(n)["type"] != "independent"}
+    assert stratified <= set(sweep["mitsuba"]), sorted(stratified - set(sweep["mitsuba"]))
+    assert all(mb.sampler_dict(n)["type"] != "independent" for n in sweep["mitsuba"])
+    assert sweep["mitsuba"] == sorted(set(sweep["mitsuba"]))
