@@ -376,50 +376,18 @@ def test_drop_prefetch_cancels_the_decode_ahead_between_frames(monkeypatch, capl
     nothing (what a cancelled decode read is never handed over)."""
     import logging
     import threading
-    import types
 
-    import datagen.olat.reader as reader
     from datagen.pairs.sources import olat as source
 
-    n_frames, reads, reached = 400, [], threading.Event()
-    rng = np.random.default_rng(0)
-    dirs = rng.normal(size=(n_frames, 3))
+    n_frames, reached = 400, threading.Event()
 
-    class Lights:
-        n_lights = n_frames
-        positions_mm = 1000.0 * dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+    def on_read(reads: list[int]) -> None:
+        if len(reads) == 3:
+            reached.set()
+        threading.Event().wait(0.005)  # a frame's decode
 
-        def frame_of_light(self):
-            return np.arange(n_frames)
-
-    class Capture:
-        camera, folder, lights = "Cam00", "fake", Lights()
-
-        def check(self, bad):
-            pass
-
-        def image_size(self, bad):
-            return 4, 4
-
-        def record(self):
-            return {}
-
-        def read_planes(self, frame, downsample=1, out=None):
-            reads.append(frame)
-            if len(reads) == 3:
-                reached.set()
-            threading.Event().wait(0.005)  # a frame's decode
-            out[...] = frame
-            return out
-
-    args = ("root", "Cam00", "S1", None, (), 1, "{}", 8.0, None)
-    monkeypatch.setattr(reader, "open_capture", lambda *a, **k: Capture())
-    monkeypatch.setattr(source, "WorkItem", types.SimpleNamespace(from_json=lambda j: j))
-    monkeypatch.setattr(source, "_stack_args", lambda item, context, shared: args)
-    monkeypatch.setattr(source, "_raw_memory_free", lambda: True)
-    source.release_stacks()
-    assert source._prefetch_next({}, {}, None)
-    result = source._prefetch["result"]
+    reads = _fake_olat(monkeypatch, n_frames, on_read)
+    result = _start_fake_prefetch(monkeypatch)
     assert reached.wait(30)
     with caplog.at_level(logging.INFO, logger=source.log.name):
         source.drop_prefetch()
@@ -451,7 +419,7 @@ def test_the_decode_aheads_detection_runs_on_the_pairs_thread(monkeypatch):
     monkeypatch.setattr(landmarks, "get_detector", lambda name: Detector())
     got: list = []
     image = np.full((8, 8, 3), 2.0)
-    thread = threading.Thread(target=lambda: got.append(source._OnPairsThread("fake", threading.Event()).detect(image)))
+    thread = threading.Thread(target=lambda: got.append(source._OnPairsThread("fake", source._Cancel()).detect(image)))
     thread.start()
     while thread.is_alive():
         source._serve_detections()
@@ -459,7 +427,7 @@ def test_the_decode_aheads_detection_runs_on_the_pairs_thread(monkeypatch):
     assert ran_on == [threading.current_thread().name]
     np.testing.assert_array_equal(got[0][0], faces[0] + 2.0)
 
-    cancel, failed = threading.Event(), []
+    cancel, failed = source._Cancel(), []
 
     def cancelled() -> None:
         try:
@@ -501,3 +469,196 @@ def test_a_stack_warped_in_its_own_memory_equals_the_warp_into_another(olat_pair
     np.testing.assert_array_equal(got.view(np.uint32), want.view(np.uint32))
     assert not got[:, 4].any() and want[:, 0].any()
     source.release_stacks()
+
+
+def _fake_olat(monkeypatch, n_frames: int, on_read=None):
+    """``open_capture`` returning an in-memory capture of ``n_frames`` 4x4 frames (frame k's pixels = k); each read
+    is appended to the returned list and ``on_read(reads)`` is called after it. The stack arguments for it."""
+    import datagen.olat.reader as reader
+
+    reads: list[int] = []
+    dirs = np.random.default_rng(0).normal(size=(n_frames, 3))
+
+    class Lights:
+        n_lights = n_frames
+        positions_mm = 1000.0 * dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+
+        def frame_of_light(self):
+            return np.arange(n_frames)
+
+    class Capture:
+        camera, folder, lights = "Cam00", "fake", Lights()
+
+        def check(self, bad):
+            pass
+
+        def image_size(self, bad):
+            return 4, 4
+
+        def record(self):
+            return {}
+
+        def _read(self, frame):
+            reads.append(int(frame))
+            if on_read is not None:
+                on_read(reads)
+            return np.full((3, 4, 4), float(frame), np.float32)
+
+        def read_planes(self, frame, downsample=1, out=None):
+            planes = self._read(frame)
+            if out is None:
+                return planes
+            out[...] = planes
+            return out
+
+        def read(self, frame, downsample=1):
+            return np.moveaxis(self._read(frame), 0, -1)
+
+        def iter_olat(self, bad_frames=(), downsample=1):
+            for light, frame in enumerate(self.lights.frame_of_light()):
+                yield light, self.read(int(frame), downsample)
+
+    monkeypatch.setattr(reader, "open_capture", lambda *a, **k: Capture())
+    return reads
+
+
+def _start_fake_prefetch(monkeypatch) -> list:
+    """Start a decode ahead of the capture ``open_capture`` gives (:func:`_fake_olat`), whatever the process holds;
+    returns its result list."""
+    import types
+
+    from datagen.pairs.sources import olat as source
+
+    args = ("root", "Cam00", "S1", None, (), 1, "{}", 8.0, None)
+    monkeypatch.setattr(source, "WorkItem", types.SimpleNamespace(from_json=lambda j: j))
+    monkeypatch.setattr(source, "_stack_args", lambda item, context, shared: args)
+    monkeypatch.setattr(source, "_raw_memory_free", lambda: True)
+    source.release_stacks()
+    assert source._prefetch_next({}, {}, None)
+    return source._prefetch["result"]
+
+
+def _prefetch_with_detection(monkeypatch, detect):
+    """A decode ahead of a fake 8-frame capture whose alignment asks its detector for the faces (as
+    ``subject_camera_alignment`` does, through ``detect_and_align``: no face, a ValueError); ``detect`` is the
+    pairs thread's detector. Returns the decode ahead's result list once its detection is queued."""
+    import datagen.landmarks as landmarks
+    from datagen.align import detect_and_align
+    from datagen.pairs.sources import olat as source
+
+    class Detector:
+        name = "fake"
+
+        def detect(self, image):
+            return detect(image)
+
+    def alignment(item, context, shared, decoded, detector):
+        if detect_and_align(np.full((32, 32, 3), 0.5), detector, 32, 1.0) is None:
+            raise ValueError("no face found by fake")
+        raise AssertionError("not reached: the fake detector finds no face")
+
+    _fake_olat(monkeypatch, 8)
+    monkeypatch.setattr(landmarks, "get_detector", lambda name: Detector())
+    monkeypatch.setattr(source, "subject_camera_alignment", alignment)
+    result = _start_fake_prefetch(monkeypatch)
+    for _ in range(3000):  # its detection asked for (30 s at most)
+        if source._detections.qsize():
+            break
+        source._prefetch["done"].wait(0.01)
+    assert source._detections.qsize() == 1
+    return result
+
+
+def test_a_ctrl_c_during_a_served_detection_is_logged_as_a_cancel_not_as_no_face(monkeypatch, caplog):
+    """Issue 21 leftover: a Ctrl-C while the pairs' thread ran the decode ahead's detection left the request done
+    with no faces and no error, so the background thread read it as "no face found" and logged that. Now the
+    interrupted request carries a cancel: logged as cancelled, nothing published, the Ctrl-C goes on."""
+    import logging
+
+    from datagen.pairs.sources import olat as source
+
+    def interrupted(image):
+        raise KeyboardInterrupt
+
+    with caplog.at_level(logging.INFO, logger=source.log.name):
+        result = _prefetch_with_detection(monkeypatch, interrupted)
+        with pytest.raises(KeyboardInterrupt):
+            source._serve_detections()
+        source.release_stacks()  # what the Ctrl-C's way out does
+    messages = [r.getMessage() for r in caplog.records]
+    assert result == [] and source._prefetch == {}
+    assert any("cancelled at its alignment" in m and "interrupted" in m for m in messages), messages
+    assert not any("no face" in m or "not aligned ahead" in m for m in messages), messages
+
+
+def test_a_cancelled_detection_is_not_served_and_its_cancel_is_logged_as_one(monkeypatch, caplog):
+    """Issue 21 leftover: the background thread looked at its cancel every 50 ms while it waited for its detection,
+    so the pairs' thread could still run a cancelled request (seconds of MediaPipe for nothing), and the cancel
+    then went through the alignment's generic failure message. Now the cancel wakes the wait at once, a cancelled
+    request is skipped, and the cancel is logged as one."""
+    import logging
+
+    from datagen.pairs.sources import olat as source
+
+    served: list[int] = []
+    with caplog.at_level(logging.INFO, logger=source.log.name):
+        result = _prefetch_with_detection(monkeypatch, lambda image: served.append(1) or [])
+        source._prefetch["cancel"].set()
+        source._serve_detections()  # at once: the request is still in the queue
+        assert served == []
+        source.release_stacks()
+    messages = [r.getMessage() for r in caplog.records]
+    assert result == [] and served == []
+    assert any("cancelled at its alignment" in m for m in messages), messages
+    assert not any("not aligned ahead" in m for m in messages), messages
+
+
+def test_a_spilled_decode_ahead_is_cancelled_between_frames(monkeypatch, tmp_path):
+    """Issue 21 leftover: the spill path (a stack over ``max_memory_gb``) read its frames through the capture's
+    ``iter_olat``, which the cancel wrapper passed through: a cancelled decode ahead spilled the whole stack. Now
+    it stops at the next frame, and its spill file goes with it."""
+    import threading
+
+    from datagen.pairs.sources import olat as source
+
+    n_frames, cancel = 64, threading.Event()
+    reads = _fake_olat(monkeypatch, n_frames, on_read=lambda reads: cancel.set() if len(reads) == 3 else None)
+    with pytest.raises(source.PrefetchCancelled):
+        source._decode_stack("root", "Cam00", "S1", None, (), 1, "{}", 1e-9, str(tmp_path), cancel=cancel)
+    assert reads == [0, 1, 2]  # the frame being read when it was set, then no other
+    assert list(tmp_path.iterdir()) == []
+    cancel.clear()  # the same capture, not cancelled: every frame spilled
+    stack = source._decode_stack("root", "Cam00", "S1", None, (), 1, "{}", 1e-9, str(tmp_path), cancel=cancel)[0]
+    assert len(reads) == 3 + n_frames and stack.valid.all()
+    stack.close()
+    source.release_stacks()
+
+
+def test_the_released_memory_test_is_one_for_the_decode_ahead_and_the_reuse():
+    """``_raw_memory_free`` (may a decode ahead start?) and ``_released`` (may the next stack reuse the memory?)
+    ask the same question through one helper, calibrated by the same call: memory that nothing views is free to
+    both, a live view or another name bound to it keeps it from both (and ``_released`` lets it go then)."""
+    from datagen.pairs.sources import olat as source
+
+    shape = (3, 2, 8)
+
+    def kept() -> None:
+        source._memory.clear()
+        source._keep("raw", np.zeros(3 * 2 * 8, np.float32))  # held by the dict alone
+
+    kept()
+    assert source._raw_memory_free()
+    got = source._released("raw", shape)
+    assert got is not None and got.shape == shape and np.shares_memory(got, source._memory["raw"])
+    assert not source._raw_memory_free()  # ``got`` views it now
+    del got
+    assert source._raw_memory_free()
+    for holder in ("view", "name"):
+        kept()
+        held = source._memory["raw"][:4] if holder == "view" else source._memory["raw"]
+        assert not source._raw_memory_free(), holder
+        assert source._released("raw", shape) is None and "raw" not in source._memory, holder
+        del held
+    kept()
+    assert source._released("raw", (3, 2, 9)) is None and "raw" not in source._memory  # too small: let go
+    source._memory.clear()

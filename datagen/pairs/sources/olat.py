@@ -128,17 +128,24 @@ def _root(array: np.ndarray) -> np.ndarray:
     return array
 
 
-def _unviewed_refs() -> int:
-    """``sys.getrefcount`` of an array held by a dict alone, read as :func:`_released` reads it (the dict's
-    reference, this frame's, and the argument's where the interpreter counts it: 3 on CPython 3.11, but what a
-    call adds differs between versions). ``test_the_next_stacks_are_decoded_into_the_released_ones_memory``
-    checks that a held view still keeps the memory from reuse."""
-    probe = {"kind": np.empty(1, np.float32)}
-    spare = probe.get("kind")
-    return sys.getrefcount(spare)
+def _references(memory: dict[str, np.ndarray], kind: str) -> int:
+    """``sys.getrefcount`` of ``memory[kind]`` as read here (0 when absent): the dict's reference, this frame's and
+    the argument's where the interpreter counts it, plus one per live view (its base) or other holder. The one
+    test of :func:`_unviewed`, calibrated by the same call (:data:`_UNVIEWED_REFS`), so the count it adds is the
+    same in both whatever the interpreter version."""
+    spare = memory.get(kind)
+    return 0 if spare is None else sys.getrefcount(spare)
 
 
-_UNVIEWED_REFS = _unviewed_refs()
+_UNVIEWED_REFS = _references({"kind": np.empty(1, np.float32)}, "kind")  # an array held by a dict alone: 3 on 3.11
+
+
+def _unviewed(kind: str) -> bool:
+    """Whether this process keeps ``kind`` stack memory (:data:`_memory`) that nothing else holds or views: no
+    view of the old stack alive, no name bound to it. Call it before taking the array into a local (a caller's
+    own reference counts as a holder). ``test_the_next_stacks_are_decoded_into_the_released_ones_memory`` checks
+    that a held view still keeps the memory from reuse."""
+    return kind in _memory and _references(_memory, kind) <= _UNVIEWED_REFS
 
 
 def _released(kind: str, shape: tuple[int, ...]) -> np.ndarray | None:
@@ -152,13 +159,13 @@ def _released(kind: str, shape: tuple[int, ...]) -> np.ndarray | None:
     aligned stack of one subject-camera, throughout, never more (a kept array too small for the next stack is
     let go before the new one is allocated)."""
     n = int(np.prod(shape))
-    spare = _memory.get(kind)
-    if spare is None:
+    if kind not in _memory:
         return None
-    # a live view of the old stack adds its base to the references of an unviewed one (_UNVIEWED_REFS)
-    if spare.size < n or sys.getrefcount(spare) > _UNVIEWED_REFS:
-        del _memory[kind], spare  # in use, or too small: let it go (freed with its last view), allocate anew
+    # a live view of the old stack adds its base to the references of an unviewed one (_unviewed)
+    if not _unviewed(kind) or _memory[kind].size < n:
+        del _memory[kind]  # in use, or too small: let it go (freed with its last view), allocate anew
         return None
+    spare = _memory[kind]
     log.info("%s stack: into the released one's memory (%.2f GB)", kind, n * 4 / 2**30)
     return spare.reshape(-1)[:n].reshape(shape)
 
@@ -378,17 +385,37 @@ _prefetch_lock = threading.Lock()
 
 
 def _raw_memory_free() -> bool:
-    """Whether this process keeps a raw stack's memory that nothing views (:func:`_released`'s test)."""
-    spare = _memory.get("raw")
-    if spare is None:
-        return False
-    free = sys.getrefcount(spare) <= _UNVIEWED_REFS
-    del spare
-    return free
+    """Whether this process keeps a raw stack's memory that nothing views (:func:`_released`'s test, :func:`_unviewed`)."""
+    return _unviewed("raw")
 
 
 class PrefetchCancelled(Exception):
-    """A decode ahead stopped by its ``cancel`` event (:func:`drop_prefetch`)."""
+    """A decode ahead stopped by its ``cancel`` event (:func:`drop_prefetch`), or its detection interrupted on the
+    pairs' thread (Ctrl-C while :func:`_serve_detections` ran it)."""
+
+
+class _Cancel(threading.Event):
+    """A decode ahead's ``cancel`` event: setting it also sets the events registered with :meth:`wake` (its
+    detection request's ``done``), so a thread waiting for its detection wakes at once instead of polling."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._lock, self._woken = threading.Lock(), []
+
+    def set(self) -> None:
+        with self._lock:
+            super().set()
+            woken, self._woken = self._woken, []
+        for event in woken:
+            event.set()
+
+    def wake(self, event: threading.Event) -> None:
+        """Set ``event`` when this one is set (at once if it already is)."""
+        with self._lock:
+            if not self.is_set():
+                self._woken.append(event)
+                return
+        event.set()
 
 
 class _Cancellable:
@@ -401,17 +428,36 @@ class _Cancellable:
     def __getattr__(self, name: str) -> object:
         return getattr(self._capture, name)
 
-    def read_planes(self, *args: object, **kwargs: object) -> np.ndarray:
+    def _check(self) -> None:
         if self._cancel.is_set():
             raise PrefetchCancelled(f"{self._capture.camera}: cancelled")
+
+    def read_planes(self, *args: object, **kwargs: object) -> np.ndarray:
+        self._check()
         return self._capture.read_planes(*args, **kwargs)
+
+    def read(self, *args: object, **kwargs: object) -> np.ndarray:
+        self._check()
+        return self._capture.read(*args, **kwargs)
+
+    def iter_olat(self, *args: object, **kwargs: object) -> Iterator[tuple[int, np.ndarray]]:
+        """The capture's ``iter_olat`` (the spill path's reads), checked before each frame is read."""
+        frames = self._capture.iter_olat(*args, **kwargs)
+        while True:
+            self._check()
+            try:
+                item = next(frames)
+            except StopIteration:
+                return
+            yield item
 
 
 class _Detection:
-    """A face detection the decode ahead asks the pairs' thread for (:func:`_serve_detections`)."""
+    """A face detection the decode ahead asks the pairs' thread for (:func:`_serve_detections`); ``done`` is set
+    when it was served, or when its decode ahead's ``cancel`` is."""
 
-    def __init__(self, name: str, image: np.ndarray) -> None:
-        self.name, self.image = name, image
+    def __init__(self, name: str, image: np.ndarray, cancel: threading.Event) -> None:
+        self.name, self.image, self.cancel = name, image, cancel
         self.faces: list[np.ndarray] | None = None
         self.error: BaseException | None = None
         self.done = threading.Event()
@@ -427,17 +473,21 @@ class _OnPairsThread:
     process-wide: on the background thread it swallowed the pairs thread's warnings, failures and progress bars
     for that time. The same detector on the same image: the same landmarks."""
 
-    def __init__(self, name: str, cancel: threading.Event) -> None:
+    def __init__(self, name: str, cancel: _Cancel) -> None:
         self.name, self._cancel = name, cancel
 
     def detect(self, image: np.ndarray) -> list[np.ndarray]:
-        request = _Detection(self.name, image)
-        _detections.put(request)
-        while not request.done.wait(0.05):
-            if self._cancel.is_set():
-                raise PrefetchCancelled(f"cancelled before its {self.name} detection")
+        """The faces, or :class:`PrefetchCancelled` once its ``cancel`` is set (the wait ends then: the request's
+        ``done`` is set with it, :class:`_Cancel`) or the detection was interrupted where it ran."""
+        request = _Detection(self.name, image, self._cancel)
+        self._cancel.wake(request.done)
+        if not self._cancel.is_set():
+            _detections.put(request)
+        request.done.wait()
         if request.error is not None:
             raise request.error
+        if self._cancel.is_set() or request.faces is None:  # cancelled, served or not: its result is not used
+            raise PrefetchCancelled(f"cancelled before its {self.name} detection")
         return request.faces
 
 
@@ -450,6 +500,8 @@ def _serve_detections() -> None:
             request = _detections.get_nowait()
         except queue.Empty:
             return
+        if request.cancel.is_set():  # its decode ahead was cancelled: nobody waits for it (it is done already)
+            continue
         try:
             detector = get_detector(request.name)
             try:
@@ -460,6 +512,9 @@ def _serve_detections() -> None:
                     close()
         except Exception as exc:  # noqa: BLE001 - raised on the background thread, which logs it
             request.error = exc
+        except BaseException:  # Ctrl-C while it detected: the decode ahead stops as cancelled, not as "no face"
+            request.error = PrefetchCancelled(f"its {request.name} detection was interrupted")
+            raise
         finally:
             request.done.set()
 
@@ -480,7 +535,7 @@ def _prefetch_next(item_json: dict, context: dict, shared: Path) -> bool:
         if _prefetch or (_held and _held[0] == args) or not _raw_memory_free():
             return False
         result: list = []
-        cancel, done = threading.Event(), threading.Event()
+        cancel, done = _Cancel(), threading.Event()
 
         def prepare() -> dict | None:
             try:
@@ -497,6 +552,9 @@ def _prefetch_next(item_json: dict, context: dict, shared: Path) -> bool:
                 detector = _OnPairsThread(context.get("detector", "mediapipe"), cancel)
                 pre = subject_camera_alignment(item, context, shared, decoded, detector)
                 alignment_json = json.dumps(pre["alignment"], sort_keys=True)
+            except PrefetchCancelled as exc:  # a cancel (or a Ctrl-C on the pairs' thread), not a failure
+                log.info("prefetch of %s/%s cancelled at its alignment (%s)", args[2], args[1], exc)
+                return None
             except Exception as exc:  # noqa: BLE001 - the raw stack stays; its group aligns it at the switch
                 log.info("prefetch of %s/%s: not aligned ahead (%s)", args[2], args[1], exc)
                 return {"raw": decoded}
