@@ -49,7 +49,7 @@ Full size: PYTHONPATH=. .venv/bin/python bench/bench_denoise.py   (512 px, 4096 
   ... bench/bench_denoise.py --size 512 --ref-chunks 4 --cache /tmp/denoise-cache --backends blender
       --methods oidn-demodulated --sweep 4,8,16,32
 The sweep only needs to bracket the crossing (docs/rendering.md: 9-16 spp at 256², 4-9 at 512²), e.g.
-  ... bench/bench_denoise.py --size 512 --backends mitsuba --methods oidn-demodulated --sweep 4,9,16,25,36,64
+  ... bench/bench_denoise.py --size 512 --backends mitsuba --methods oidn-demodulated --sweep 4,8,9,16,25,36,64
   ... bench/bench_denoise.py --size 512 --ref-spp 2048 --backends blender --methods oidn-demodulated
       --sweep 4,8,16,32,64
   ... bench/bench_denoise.py --size 256 --backends mitsuba --methods oidn-demodulated --hdri sunrise   (a sunny map)
