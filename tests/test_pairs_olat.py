@@ -296,14 +296,13 @@ def test_the_next_camera_is_decoded_ahead_into_the_released_memory(olat_pairs, b
     """One worker, two subject-cameras: the second one's raw stack is decoded, aligned and warped (in its own
     memory) on a background thread while the first one's pairs are produced (the engine names the next group,
     ``engine.next_group_hints``), into the first one's released raw memory, so the run allocates one raw stack;
-    every file is the same bytes as in a run that decodes and warps at the switch, and as in one whose warp ahead
-    failed half-way (nothing of it is used) (the second camera: the first one's frames mirrored, so a stack in the wrong
-    place would show)."""
+    every file is the same bytes as in a run whose warp ahead failed half-way (nothing of it is used: the switch
+    decodes and warps it again), and the first camera's as in the module's run of it alone (nothing decoded ahead)
+    (the second camera: the first one's frames mirrored, so a stack in the wrong place would show)."""
     import threading
 
     import datagen.landmarks as landmarks
     import datagen.olat.reader as reader
-    import datagen.pairs.engine as engine
     from datagen.pairs.sources import olat as source
 
     src, root = olat_pairs / "olat", tmp_path / "olat2"
@@ -348,14 +347,12 @@ def test_the_next_camera_is_decoded_ahead_into_the_released_memory(olat_pairs, b
     assert [name.startswith("olat-prefetch") for name in warped_ahead] == [True]  # aligned and warped ahead too
     assert detected_on == [threading.current_thread().name] * 2  # Cam01's too, asked for by its decode ahead
     assert source._prefetch == {} and source._memory == {}
-    decodes.clear(), warped_ahead.clear()
-    monkeypatch.setattr(engine, "next_group_hints", lambda calls: list(calls))
-    at_switch = run(tmp_path / "at_switch")
-    assert [(cam, name.startswith("olat-prefetch"), new) for cam, name, new in decodes] == [
-        ("Cam00", False, True), ("Cam01", False, False)]  # fmt: skip
-    assert warped_ahead == []
-    assert len(ahead) == 6 and ahead == at_switch
-    assert len({row["image_sha256"] for row in ahead.values()}) == 6
+    assert len(ahead) == 6 and len({row["image_sha256"] for row in ahead.values()}) == 6
+    # Cam00 as in a run with nothing decoded ahead: the module's run of Cam00 alone (no next group), same bytes
+    alone = {r["sample_id"]: r for r in read_table(olat_pairs / "out" / "manifest.parquet").to_pylist()}
+    cam00 = {k: {n: v for n, v in row.items() if v is not None} for k, row in ahead.items() if "-Cam00-" in k}
+    assert len(cam00) == 3 and cam00 == {k: {n: alone[k][n] for n in row} for k, row in cam00.items()}
+    decodes.clear(), warped_ahead.clear(), detected_on.clear()
 
     failed_on: list[str] = []
 
@@ -364,10 +361,12 @@ def test_the_next_camera_is_decoded_ahead_into_the_released_memory(olat_pairs, b
         stack.planes[:, : stack.n_lights // 2] = np.nan
         raise RuntimeError("warp failed")
 
-    monkeypatch.undo()
     monkeypatch.setattr(source, "_warp_in_place", fails_midway)
-    assert run(tmp_path / "failed_ahead") == at_switch  # nothing of it handed over: decoded again at the switch
+    # Cam01 decoded and warped at the switch (nothing of the failed decode ahead handed over): the same bytes
+    assert run(tmp_path / "failed_ahead") == ahead
     assert [name.startswith("olat-prefetch") for name in failed_on] == [True]  # the warp ahead ran, and failed
+    assert [(cam, name.startswith("olat-prefetch"), new) for cam, name, new in decodes] == [
+        ("Cam00", False, True), ("Cam01", True, False), ("Cam01", False, False)]  # fmt: skip
 
 
 def test_drop_prefetch_cancels_the_decode_ahead_between_frames(monkeypatch, caplog):
