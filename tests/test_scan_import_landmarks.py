@@ -268,12 +268,72 @@ def test_masks_need_the_landmarks(tmp_path, capsys):
     assert len(err) == 1 and err[0].startswith("ERROR --masks:")
 
 
+# What names a scan rather than describes it: its folder, id and import record (the import's staging folder and
+# the published one, whose record gained the import's notes); the fine pass reads them only to word a refusal.
+_NAMING_FIELDS = ("root", "scan_id", "source")
+
+
+def _digest(value, h) -> None:
+    """Feed ``value`` (arrays, dataclasses but a scan's naming fields, tuples, scalars) into the hash ``h`` by
+    content."""
+    if isinstance(value, np.ndarray):
+        h.update(f"{value.dtype}{value.shape}".encode())
+        h.update(np.ascontiguousarray(value).tobytes())
+    elif dataclasses.is_dataclass(value):
+        h.update(type(value).__name__.encode())
+        for field in dataclasses.fields(value):
+            if type(value).__name__ == "Scan" and field.name in _NAMING_FIELDS:
+                continue
+            h.update(field.name.encode())
+            _digest(getattr(value, field.name), h)
+    elif isinstance(value, (tuple, list)):
+        h.update(f"{type(value).__name__}{len(value)}".encode())
+        for v in value:
+            _digest(v, h)
+    elif isinstance(value, dict):
+        for k in sorted(value, key=str):
+            h.update(str(k).encode())
+            _digest(value[k], h)
+    else:
+        h.update(repr(value).encode())
+
+
+@pytest.fixture()
+def fine_pass_once(monkeypatch):
+    """``scan_landmarks._fine_pass`` (the fine views rendered, detected, refined and combined: most of a search)
+    run once per identical input: a second search of the same scan (its geometry and maps bit for bit: the
+    folder the import wrote, read again) with the same options reuses its result; anything else runs it. Its
+    ``where`` only names the scan in a refusal, which the caller (``_reliable``) words again. Returns the
+    reuses."""
+    import hashlib
+
+    import datagen.scan_landmarks as sl
+
+    real, done, reused = sl._fine_pass, {}, []
+
+    def once(scan, proxy, face_points_m, opt, det, where):
+        h = hashlib.sha256()
+        _digest((scan, proxy, face_points_m, opt, getattr(det, "name", type(det).__name__)), h)
+        key = h.hexdigest()
+        if key in done:
+            reused.append(key)
+        else:
+            done[key] = real(scan, proxy, face_points_m, opt, det, where)
+        return done[key]
+
+    monkeypatch.setattr(sl, "_fine_pass", once)
+    return reused
+
+
 @pytest.mark.mitsuba
 @pytest.mark.slow
-def test_geometry_only_head_imports_without_landmarks_and_says_why(head, detector_ready, tmp_path, capsys):
+def test_geometry_only_head_imports_without_landmarks_and_says_why(
+    head, detector_ready, fine_pass_once, tmp_path, capsys
+):
     """The same head as a range scan (v and f only, by trimesh): its shaded renders show a face whose landmarks
     are 5-12 mm off (tests/test_scan_landmarks.py); the import keeps the mesh, writes no landmarks68 and says so in
-    one line with the fix, and `scan landmarks` refuses it in one line."""
+    one line with the fix, and `scan landmarks` refuses it in one line (its fine pass the import's: the same
+    scan, read from the folder the import wrote)."""
     import trimesh
     from user_scans import world_to_user
 
@@ -293,6 +353,7 @@ def test_geometry_only_head_imports_without_landmarks_and_says_why(head, detecto
     err = _last_error(capsys)
     assert len(err) == 1 and err[0].startswith(f"ERROR {out / 'Range'}: landmarks not reliable"), err
     assert load_scan(out / "Range").landmarks68_vertex_ids is None  # nothing written
+    assert len(fine_pass_once) == 1, fine_pass_once  # `scan landmarks` searched the very scan the import did
 
 
 RELIEF_ROWS = 136  # the relief head's mesh rows for the geometry-only import (docstring below)
