@@ -19,8 +19,11 @@ build and of the ``--specular none`` release with true maps swapped in:
 
     python bench/bench_nersemble.py --layouts v2 --lightings sunrise --fits env --specular none estimate --relight
 
-``--light-reflection off on`` builds each env row twice on the same fixture, without and with the views' reflection
-modelled in the light fit (``build --light-reflection``; the ``spec`` column then reads ``estimate+refl``).
+``--light-reflection default off on`` builds each env row on the same fixture with the build's own light per job
+(``default``: the specular stage on the reflection-modelled light, the albedo on it only for a dark head, the
+auto rule of docs/nersemble_scan.md "A light per job"), every job on
+the Lambertian light (``off``: ``build --no-light-reflection``, the ``spec`` column reads ``estimate+lamb``) and
+every job on the reflection-modelled one (``on``: ``build --light-reflection``, ``estimate+refl``).
 
 Normal detail (issue 20 item 3; ``--normals flat estimate``, the error also after low-passing both maps by
 ``--normal-bands`` texels):
@@ -50,11 +53,12 @@ CHILD = ("import resource, sys; from nersemble_scan.cli import main; rc = main(s
 
 
 def _build(root: Path, out: Path, sequence: str, fit: str, texture: int, specular: str = "none",
-           normals: str = "flat", reflection: str = "off") -> tuple[float, float]:
+           normals: str = "flat", reflection: str = "default") -> tuple[float, float]:
     args = ["-q", "build", "--nersemble", str(root), "--geometry", str(root / "geometry"), "--out", str(out),
             "--sequence", sequence, "--light-fit", fit, "--texture-size", str(texture), "--detector", "none",
-            "--specular", specular if fit == "env" else "none", "--normals", normals if fit == "env" else "flat",
-            "--light-reflection" if fit == "env" and reflection == "on" else "--no-light-reflection"]
+            "--specular", specular if fit == "env" else "none", "--normals", normals if fit == "env" else "flat"]
+    if fit == "env" and reflection != "default":  # every job on one light; default: the build's light per job
+        args.append("--light-reflection" if reflection == "on" else "--no-light-reflection")
     t = time.perf_counter()
     res = subprocess.run([sys.executable, "-c", CHILD, *args], capture_output=True, text=True,
                          env=dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path)))
@@ -82,9 +86,10 @@ def main() -> None:
                     help="normal-map modes for the env fit (issue 20 item 3; the other fits always use flat)")
     ap.add_argument("--normal-bands", nargs="+", type=float, default=[1.0, 2.0], metavar="SIGMA_PX",
                     help="normal error also after low-passing both maps by these Gaussian sigmas (release texels)")
-    ap.add_argument("--light-reflection", nargs="+", default=["off"], choices=("off", "on"),
-                    help="the env fit with the views' reflection modelled (build --light-reflection), off and/or on; "
-                    "one fixture serves both")
+    ap.add_argument("--light-reflection", nargs="+", default=["default"], choices=("default", "off", "on"),
+                    help="the env fit's light per job: the build's default, every job Lambertian (off: build "
+                    "--no-light-reflection) and/or every job with the views' reflection modelled (on); one fixture "
+                    "serves all")
     ap.add_argument("--relight", action="store_true",
                     help="also the relighting score (truth.relight_score: courtyard, sunset, studio from 3 held-out "
                     "views) of each env build, and of the same release with true maps swapped in")
@@ -113,10 +118,10 @@ def main() -> None:
             for fit in args.fits:
                 modes = [(sp, nm, rf) for sp in (args.specular if fit == "env" else ["none"])
                          for nm in (args.normals if fit == "env" else ["flat"])
-                         for rf in (args.light_reflection if fit == "env" else ["off"])]
+                         for rf in (args.light_reflection if fit == "env" else ["default"])]
                 for spec, nrm, refl in modes:
                     rel = base / (f"release_{layout}_{lighting}_{fit}_{spec}" + ("_normals" if nrm == "estimate" else "")
-                                  + ("_reflection" if refl == "on" else ""))
+                                  + {"on": "_reflection", "off": "_lambertian"}.get(refl, ""))
                     wall, mb = _build(root, rel, seq, fit, args.texture_size, spec, nrm, refl)
                     d = rel / "nersemble_001"
                     sc = score_scan(d, root, 1, tuple(args.normal_bands))
@@ -124,7 +129,7 @@ def main() -> None:
                     sun = f"{sc['sun_error_deg']:7.1f}°" if "sun_error_deg" in sc else f"{'-':>8}"
                     share = (f"{sc['sun_share_est']:.3f}/{sc['sun_share_true']:.3f}" if "sun_share_est" in sc
                              else "-")
-                    spec_col = spec + ("+refl" if refl == "on" else "")
+                    spec_col = spec + {"on": "+refl", "off": "+lamb"}.get(refl, "")
                     print(f"{layout:6} {lighting:10} {fit:4} {spec_col:8} {sc['psnr_skin_db']:8.2f} "
                           f"{sc['psnr_covered_db']:7.2f} {sc['ratio_spread']:7.3f} {sun} {share:>14} "
                           f"{sc['clipped_frac']:6.3f} {sc['specular_rel_err']:.2f}/{sc['specular_rel_err_scaled']:.2f} "

@@ -102,6 +102,23 @@ def cmd_select(args) -> int:
     return 0
 
 
+LIGHT_KINDS = ("lambertian", "reflection")  # release.LIGHT_KINDS (not imported here: the parser stays light)
+
+
+def _light_jobs(args):
+    """``release.LightJobs`` from ``--light-albedo`` / ``--light-specular`` (unset: LightJobs' defaults) or the
+    shorthand ``--[no-]light-reflection`` (every job)."""
+    from nersemble_scan.release import LightJobs
+
+    if args.light_reflection is not None:
+        if args.light_albedo is not None or args.light_specular is not None:
+            raise InputError("--light-reflection", "sets every job's light: not with --light-albedo / "
+                             "--light-specular", "give either the shorthand or the per-job options")
+        return LightJobs.every("reflection" if args.light_reflection else "lambertian")
+    default = LightJobs()
+    return LightJobs(args.light_albedo or default.albedo, args.light_specular or default.specular)
+
+
 def cmd_build(args) -> int:
     from nersemble_scan.fusion import FusionConfig
     from nersemble_scan.release import BuildConfig, build_release
@@ -109,7 +126,7 @@ def cmd_build(args) -> int:
     cfg = BuildConfig(texture_size_px=args.texture_size, output_size_px=args.map_size, delighter=args.delighter,
                       analysis_size_px=args.analysis_size,
                       delighter_path=args.delighter_path, light_fit=args.light_fit,
-                      light_reflection=args.light_reflection, white_level=args.white_level,
+                      light_jobs=_light_jobs(args), white_level=args.white_level,
                       clean=args.clean, fusion=FusionConfig(texture_size_px=args.texture_size),
                       min_views=args.min_views, texture_format=args.texture_format, specular=args.specular,
                       normals=args.normals, landmark_detector=None if args.detector in ("none", "") else args.detector)
@@ -212,11 +229,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--delighter-path", help="predictions folder (folder) or model file (torchscript; trusted only)")
     p.add_argument("--light-fit", default="env", choices=("env", "sh", "none"),
                    help="env: visibility-aware equirect light (default); sh: order-2 SH, no shadows; none")
-    p.add_argument("--light-reflection", action=argparse.BooleanOptionalAction, default=False,
-                   help="with --light-fit env: model the views' specular (GGX) reflection while fitting the light, so "
-                   "the sky mirrored by a dark or shiny face is not taken for sky light (seed 1 of the bench: sun "
-                   "share 0.64 -> 0.68 of 0.76 true); slower light fit (~3x). Off by default: it relights two of the "
-                   "bench's subjects worse, also with the current specular refinement (docs/nersemble_scan.md)")
+    p.add_argument("--light-albedo", choices=("auto", *LIGHT_KINDS), default=None,
+                   help="with --light-fit env: the light the diffuse albedo is divided by: reflection (the views' "
+                   "GGX reflection modelled in the light fit, so the sky mirrored by a dark face is not taken for sky "
+                   "light), lambertian, or auto (the default: reflection where the release's k_s is at least 0.3 of "
+                   "its albedo on skin, a dark head; docs/nersemble_scan.md, 'A light per job')")
+    p.add_argument("--light-specular", choices=LIGHT_KINDS, default=None,
+                   help="with --light-fit env: the light the specular stage starts from and holds "
+                   "(default reflection); a light other than the albedo's is fitted as well")
+    p.add_argument("--light-reflection", action=argparse.BooleanOptionalAction, default=None,
+                   help="with --light-fit env: every job on the reflection-modelled light (--light-reflection) or on "
+                   "the Lambertian one (--no-light-reflection); not with --light-albedo / --light-specular")
     p.add_argument("--specular", default="estimate", choices=("estimate", "none"),
                    help="estimate: specular albedo map + roughness from the views under the fitted light (default; "
                    "with --light-fit env, else the default map); none: the default map (k_s 0.028, roughness 0.35)")

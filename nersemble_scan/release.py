@@ -99,6 +99,38 @@ SOURCE_LICENCE = ("NeRSemble terms of use (non-commercial research only; redistr
                   "the NeRSemble licence agreement)")
 
 
+LIGHT_KINDS = ("lambertian", "reflection")
+
+
+@dataclass(frozen=True)
+class LightJobs:
+    """Which env light fit each job reads (docs/nersemble_scan.md, "A light per job"): ``"lambertian"`` (the views
+    taken as Lambertian) or ``"reflection"`` (the views' GGX reflection modelled, envfit.py step 5: the cameras and
+    every sample's weight passed, so a dark subject's mirrored sky is not read as sky light). ``albedo``: the
+    diffuse albedo (the light fit's own, the fine texture's irradiance, the normal detail's shading, the record's
+    ``light`` and ``light_env.exr``), or ``"auto"``: the reflection light where the release's k_s over its albedo on
+    skin (:func:`reflection_share`, under the Lambertian light) is at least ``auto_share``, else the Lambertian
+    one (:func:`settle_albedo_light`; on the v2 sunrise bench's three heads the dark one's share is 0.69, the
+    others' 0.19); ``specular``: the specular stage (the light its refinement starts from and holds the
+    irradiance to; the reflection light relit all three heads better). Each distinct light is fitted once (the
+    reflection fit costs ~3x the Lambertian one)."""
+
+    albedo: str = "auto"
+    specular: str = "reflection"
+    auto_share: float = 0.3
+
+    def __post_init__(self) -> None:
+        for job, kind, kinds in (("albedo", self.albedo, (*LIGHT_KINDS, "auto")),
+                                 ("specular", self.specular, LIGHT_KINDS)):  # fmt: skip
+            if kind not in kinds:
+                raise ValueError(f"light for the {job} job: {kind!r}; use one of {', '.join(kinds)}")
+
+    @classmethod
+    def every(cls, kind: str) -> LightJobs:
+        """Every job reads the light ``kind``."""
+        return cls(kind, kind)
+
+
 @dataclass(frozen=True)
 class BuildConfig:
     texture_size_px: int = 4096  # the diffuse albedo is fused from the views at this size: the paper's 4K
@@ -118,10 +150,8 @@ class BuildConfig:
     delighter: str = "none"
     delighter_path: str | None = None
     light_fit: str = "env"  # "env" (visibility-aware equirect), "sh" (order-2 SH, no visibility) or "none"
-    # with light_fit env: model the views' GGX reflection in the light fit (envfit.py step 5; the cameras and every
-    # sample's weight passed), so a dark subject's reflected sky is not read as sky light. Off by default: seed 2 of
-    # the v2 sunrise bench relit worse with it (docs/nersemble_scan.md, "The views' reflection in the light fit")
-    light_reflection: bool = False
+    # with light_fit env: which light each job reads (LightJobs; docs/nersemble_scan.md, "A light per job")
+    light_jobs: LightJobs = field(default_factory=lambda: LightJobs())
     white_level: float = 1.0
     clean: str = "auto"
     landmark_detector: str | None = "mediapipe"  # for meshes without <pid>.landmarks.json; None = no landmarks
@@ -212,7 +242,8 @@ def _landmarks(rc: Raycaster, mesh, cams: dict[str, reader.Camera], images: dict
 # --------------------------------------------------------------------------- the stages of one subject
 #
 # convert_subject = open_capture -> load_geometry -> find_landmarks -> scan_frame -> fuse_views -> fit_light
-#                   -> estimate_specular -> fuse_fine -> assemble_maps (estimate_normal_map) -> write_subject
+#                   -> estimate_specular -> settle_albedo_light -> fuse_fine -> assemble_maps (estimate_normal_map)
+#                   -> write_subject
 # Each stage takes the earlier stages' frozen results and returns its own (docs/nersemble_scan.md, "Conversion per
 # subject").
 
@@ -292,6 +323,20 @@ class LightFit:
     efit: EnvFit | None
     env_cfg: EnvFitConfig | None
     sun_transfer: np.ndarray | None = None
+    # the env fit the specular stage reads (LightJobs.specular) where it is not ``efit`` (the albedo's), else None
+    specular_efit: EnvFit | None = None
+
+    @property
+    def specular_light(self) -> EnvFit | None:
+        """The env fit the specular stage reads (``BuildConfig.light_jobs``), None without an env fit."""
+        return self.efit if self.specular_efit is None else self.specular_efit
+
+    @property
+    def specular_sun_transfer(self) -> np.ndarray | None:
+        """(M,) the specular light's sun transfer at the analysis texels (its own ray tests), as ``sun_transfer``."""
+        if self.specular_efit is None or self.sun_transfer is None:
+            return self.sun_transfer
+        return self.specular_efit.sun_transfer
 
 
 @dataclass(frozen=True)
@@ -490,7 +535,9 @@ def camera_centres(fv: FusedViews) -> np.ndarray:
 
 
 def fit_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, cfg: BuildConfig) -> LightFit:
-    """The global light (``cfg.light_fit``: env, sh or none) and the Lambertian albedo under it."""
+    """The global light (``cfg.light_fit``: env, sh or none) and the albedo under it. With the env fit, the light of
+    each job (``cfg.light_jobs``): the albedo's in the fit's own fields, the specular stage's in ``specular_efit``
+    when it is the other one (both fitted; without the specular stage only the albedo's)."""
     fused, skin_m, to_scan = fv.fused, fv.skin_m, frame.world_to_scan
     s = fused.surface
     normals_scan = s.normals @ to_scan[:3, :3].T
@@ -499,24 +546,12 @@ def fit_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, cfg: Build
     if fit_w.sum() <= 0:
         fit_w = fused.weight_sum[s.rows, s.cols]
     if cfg.light_fit == "env":
-        env_cfg = replace(cfg.env, white_level=cfg.white_level)
-        # the light fit sees the whole covered head: the landmark skin mask is the inner face, and without the sides,
-        # the top and the jaw line the light from behind and below is extrapolated (docs/nersemble_scan.md, step 5)
-        env_w = fused.weight_sum[s.rows, s.cols] * np.where(skin_m > 0.5, 1.0, env_cfg.outside_skin_weight)
-        centres = sample_w = None
-        if cfg.light_reflection:  # the views' reflection modelled: their centres in the samples' order
-            centres, sample_w = camera_centres(fv), fused.samples.weights
-        efit = fit_env_albedo(geo.rc, s.points_m, s.normals, to_scan[:3, :3], fused.texture[s.rows, s.cols], env_w,
-                              fused.samples.values, fused.inlier_weights, env_cfg, cam_centres=centres,
-                              sample_weights=sample_w)
-        light.update(efit.to_json())
-        key = efit.sun_direction if efit.sun_direction is not None else key_direction(efit.light)
-        light["key_light_scan"] = [float(x) for x in key]
-        light["note"] = "visibility by ray tests; interreflection ignored"
-        needs_sun = (cfg.texture_size_px > cfg.analysis_px or cfg.specular == "estimate"
-                     or cfg.normals == "estimate")
-        t_sun = efit.sun_transfer if needs_sun else None  # the env fit's own ray tests of the sun, kept
-        return LightFit(efit.albedo, efit.irradiance, efit.data_rel, light, efit.light, efit, env_cfg, t_sun)
+        jobs = cfg.light_jobs
+        albedo_kind = jobs.albedo if jobs.albedo != "auto" else "lambertian"  # auto: settled by settle_albedo_light
+        kinds = tuple(dict.fromkeys((albedo_kind, jobs.specular) if cfg.specular == "estimate" else (albedo_kind,)))
+        fits = {kind: env_light(fv, geo, frame, cfg, kind) for kind in kinds}  # no specular stage: one light
+        spec_efit = fits[jobs.specular] if cfg.specular == "estimate" and jobs.specular != albedo_kind else None
+        return _env_light_fit(fits[albedo_kind], albedo_kind, spec_efit, jobs.specular, cfg)
     if cfg.light_fit == "sh":
         fit = fit_sh_albedo(fused.texture[s.rows, s.cols], normals_scan, fit_w, fused.samples.values,
                             fused.inlier_weights, white_level=cfg.white_level)
@@ -527,6 +562,83 @@ def fit_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, cfg: Build
         return LightFit(fused.texture[s.rows, s.cols] / np.float32(cfg.white_level), None, math.nan, light, None,
                         None, None)
     raise ValueError(f"unknown light fit {cfg.light_fit!r}; use env, sh or none")
+
+
+def env_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, cfg: BuildConfig, kind: str) -> EnvFit:
+    """The env light fit and the albedo under it (envfit.py), ``kind`` "lambertian" or "reflection" (the views'
+    reflection modelled: their centres in the samples' order and every sample's weight passed)."""
+    fused, s = fv.fused, fv.fused.surface
+    env_cfg = replace(cfg.env, white_level=cfg.white_level)
+    # the light fit sees the whole covered head: the landmark skin mask is the inner face, and without the sides,
+    # the top and the jaw line the light from behind and below is extrapolated (docs/nersemble_scan.md, step 5)
+    env_w = fused.weight_sum[s.rows, s.cols] * np.where(fv.skin_m > 0.5, 1.0, env_cfg.outside_skin_weight)
+    centres = sample_w = None
+    if kind == "reflection":
+        centres, sample_w = camera_centres(fv), fused.samples.weights
+    elif kind != "lambertian":
+        raise ValueError(f"unknown light {kind!r}; use one of {', '.join(LIGHT_KINDS)}")
+    return fit_env_albedo(geo.rc, s.points_m, s.normals, frame.world_to_scan[:3, :3], fused.texture[s.rows, s.cols],
+                          env_w, fused.samples.values, fused.inlier_weights, env_cfg, cam_centres=centres,
+                          sample_weights=sample_w)
+
+
+def _env_light_fit(efit: EnvFit, kind: str, spec_efit: EnvFit | None, spec_kind: str, cfg: BuildConfig,
+                   choice: dict[str, Any] | None = None) -> LightFit:
+    """The ``LightFit`` of the albedo's env fit ``efit`` (of ``kind``) and, where the specular stage reads another,
+    ``spec_efit``; both recorded in its ``light`` entry (with the auto rule's ``choice``)."""
+    light: dict[str, Any] = {"model": "env", **efit.to_json(), "reflection_modelled": kind == "reflection"}
+    key = efit.sun_direction if efit.sun_direction is not None else key_direction(efit.light)
+    light["key_light_scan"] = [float(x) for x in key]
+    light["note"] = "visibility by ray tests; interreflection ignored"
+    if choice is not None:
+        light["albedo_light"] = choice
+    if spec_efit is not None:  # the specular stage's own light, recorded beside the albedo's
+        light["specular_stage"] = {**spec_efit.to_json(), "reflection_modelled": spec_kind == "reflection",
+                                   "note": "the light the specular stage starts from (not in light_env.exr)"}
+    needs_sun = cfg.texture_size_px > cfg.analysis_px or cfg.specular == "estimate" or cfg.normals == "estimate"
+    t_sun = efit.sun_transfer if needs_sun else None  # the env fit's own ray tests of the sun, kept
+    return LightFit(efit.albedo, efit.irradiance, efit.data_rel, light, efit.light, efit,
+                    replace(cfg.env, white_level=cfg.white_level), t_sun, spec_efit)
+
+
+def reflection_share(lf: LightFit, spec: SpecularResult, fv: FusedViews, cfg: BuildConfig) -> float:
+    """The release's specular level against its albedo on the covered skin: median k_s (the specular stage's map;
+    without one the default ``MaterialParams().specular_f0``) over the median albedo luminance under the light fit
+    (``LightJobs.auto_share``'s measure: the share of the views' signal a Lambertian light fit takes for sky light
+    grows with it)."""
+    s = fv.fused.surface
+    skin = fv.fused.covered[s.rows, s.cols] & (fv.skin_m > 0.5)
+    if not skin.any():
+        skin = fv.fused.covered[s.rows, s.cols]
+    k_s = (float(np.median(spec.fit.k_s[skin])) if spec.fit is not None
+           else float(MaterialParams().specular_f0))  # fmt: skip
+    return k_s / max(float(np.median(luminance(lf.albedo_m[skin]))), 1e-6)
+
+
+def settle_albedo_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf: LightFit, spec: SpecularResult,
+                        cfg: BuildConfig) -> tuple[LightFit, SpecularResult]:
+    """``LightJobs.albedo == "auto"`` (env fit): the albedo on the reflection-modelled light where the release's
+    specular level is a large share of its albedo (:func:`reflection_share` ≥ ``auto_share``: a dark head, whose
+    mirrored sky a Lambertian fit takes for sky light and whose albedo then keeps the sun's shading), else on the
+    Lambertian light it was fitted with (:func:`fit_light`); the choice recorded (``light.albedo_light``). The
+    specular stage's result is kept (its light is ``LightJobs.specular``'s either way); its diffuse albedo follows
+    the chosen light. Other jobs: returned as given."""
+    jobs = cfg.light_jobs
+    if jobs.albedo != "auto" or lf.efit is None:
+        return lf, spec
+    share = reflection_share(lf, spec, fv, cfg)
+    kind = "reflection" if share >= jobs.auto_share else "lambertian"
+    choice = {"rule": "auto", "k_s_over_albedo": share, "threshold": jobs.auto_share, "chosen": kind,
+              "k_s_from": "specular stage" if spec.fit is not None else "default specular_f0"}
+    spec_efit = lf.specular_light if cfg.specular == "estimate" else None
+    if kind == "lambertian":
+        return _env_light_fit(lf.efit, kind, lf.specular_efit, jobs.specular, cfg, choice), spec
+    if spec.fit is not None and cfg.specular_config.resolve_diffuse:  # its albedo was solved under the other light
+        raise ValueError("LightJobs albedo 'auto' with SpecularConfig.resolve_diffuse: give the albedo's light")
+    reuse = spec_efit is not None and jobs.specular == "reflection"  # the specular stage's light is the one
+    efit = spec_efit if reuse else env_light(fv, geo, frame, cfg, kind)
+    out = _env_light_fit(efit, kind, None if reuse else spec_efit, jobs.specular, cfg, choice)
+    return out, replace(spec, albedo_m=out.albedo_m)
 
 
 def sun_transfer(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, efit: EnvFit, to_scan_rot: np.ndarray,
@@ -552,7 +664,7 @@ def estimate_specular(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf
     (then texels seen by fewer than two views keep the env fit's albedo). Otherwise the default map."""
     if cfg.specular != "estimate" or lf.efit is None or lf.env_cfg is None:
         return SpecularResult(None, lf.albedo_m)
-    fused, efit, s = fv.fused, lf.efit, fv.fused.surface
+    fused, efit, s = fv.fused, lf.specular_light, fv.fused.surface  # the specular job's light (LightJobs)
     centres = camera_centres(fv)
     focal = {v.serial: 0.5 * float(v.K[0, 0] + v.K[1, 1]) for v in fv.views}
     focal_px = curvature = None
@@ -567,13 +679,14 @@ def estimate_specular(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf
     spec = fit_specular(geo.rc, s.points_m, s.normals, centres, fused.samples.values, weights, efit,
                         frame.world_to_scan[:3, :3], lf.env_cfg.height_px, skin, s.rows, s.cols, cfg.analysis_px,
                         cfg.specular_config, focal_px, curvature=curvature,
-                        sun_transfer=lf.sun_transfer if same_offset else None)
+                        sun_transfer=lf.specular_sun_transfer if same_offset else None)
     albedo_m = lf.albedo_m
     if cfg.specular_config.resolve_diffuse:  # else the light fit's albedo (its inliers already drop the highlights)
-        floor = 0.02 * np.mean(efit.irradiance[skin], axis=0, keepdims=True) if skin.any() else 1e-6
-        rho = math.pi * spec.diffuse_radiance / np.maximum(efit.irradiance, floor)
+        irr = lf.efit.irradiance  # the albedo job's light
+        floor = 0.02 * np.mean(irr[skin], axis=0, keepdims=True) if skin.any() else 1e-6
+        rho = math.pi * spec.diffuse_radiance / np.maximum(irr, floor)
         seen = (weights > 0).sum(0) >= 2
-        albedo_m = np.where(seen[:, None], rho, efit.albedo)
+        albedo_m = np.where(seen[:, None], rho, lf.efit.albedo)
     return SpecularResult(spec, albedo_m, centres, focal_px, curvature, weights)
 
 
@@ -936,7 +1049,7 @@ def write_subject(out: Path, sel: Selection, cfg: BuildConfig, cap: Capture, geo
                      "scan_frame": frame.note, "landmarks": lms.note},
         "config": {"fusion": asdict(fcfg), "env": asdict(cfg.env), "white_level": cfg.white_level,
                    "clean": cfg.clean, "min_views": cfg.min_views, "normals": cfg.normals,
-                   "light_reflection": cfg.light_reflection,
+                   "light_jobs": asdict(cfg.light_jobs),
                    "fine_low_band": cfg.fine_low_band,
                    **({"normal_detail": asdict(cfg.normal_config)} if cfg.normals == "estimate" else {}),
                    **({"specular": asdict(cfg.specular_config)} if cfg.specular == "estimate" else {})},
@@ -957,6 +1070,7 @@ def convert_subject(root: Path, geometry_dir: Path, sel: Selection, cfg: BuildCo
     fv = fuse_views(cap, geo, lms, sel, cfg)
     lf = fit_light(fv, geo, frame, cfg)
     spec = estimate_specular(fv, geo, frame, lf, cfg)
+    lf, spec = settle_albedo_light(fv, geo, frame, lf, spec, cfg)
     fv = fuse_fine(fv, geo, lms, cfg)
     maps = assemble_maps(fv, geo, frame, lf, spec, cfg)
     return write_subject(out, sel, cfg, cap, geo, lms, frame, fv, lf, spec, maps)

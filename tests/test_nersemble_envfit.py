@@ -298,26 +298,27 @@ def test_specular_reflection_of_the_sky_is_not_taken_for_sky_light():
 
 
 def test_light_reflection_option_reaches_the_light_fit(tmp_path, monkeypatch):
-    """``BuildConfig.light_reflection`` (CLI ``--light-reflection``) hands the env fit the views' camera centres in
-    the samples' order and every sample's weight: on a skin fixture (speculars) the fitted k_s is recorded and the
-    albedo moves; off, the fit is called as before (no cameras) and gives the albedo of a call built here."""
+    """``BuildConfig.light_jobs`` on the reflection light (CLI ``--light-reflection``) hands the env fit the views'
+    camera centres in the samples' order and every sample's weight: on a skin fixture (speculars) the fitted k_s is
+    recorded and the albedo moves; on the Lambertian light (``--no-light-reflection``), the fit is called as before
+    (no cameras) and gives the albedo of a call built here."""
     from dataclasses import replace
 
     from scan_stages import light_fit_inputs
 
     from nersemble_scan import release as R
-    from nersemble_scan.cli import build_parser
+    from nersemble_scan.cli import _light_jobs, build_parser
     from nersemble_scan.synth import SynthConfig, write_fixture
     from renderers.camera import camera_centre
 
     args = ["build", "--nersemble", "n", "--geometry", "g", "--out", "o"]
-    assert build_parser().parse_args(args).light_reflection is False
-    assert build_parser().parse_args([*args, "--light-reflection"]).light_reflection is True
+    assert _light_jobs(build_parser().parse_args([*args, "--no-light-reflection"])) == R.LightJobs.every("lambertian")
+    assert _light_jobs(build_parser().parse_args([*args, "--light-reflection"])) == R.LightJobs.every("reflection")
     root = tmp_path / "fx"
     write_fixture(root, SynthConfig(subjects=1, image_height_px=96, texture_size_px=64, mesh_resolution=48, spp=4,
                                     lightings=("sunrise",), material="skin"))
-    off = R.BuildConfig(texture_size_px=64, analysis_size_px=64, landmark_detector=None, specular="none")
-    assert off.light_reflection is False
+    off = R.BuildConfig(texture_size_px=64, analysis_size_px=64, landmark_detector=None, specular="none",
+                        light_jobs=R.LightJobs.every("lambertian"))
     fv, geo, _, frame = light_fit_inputs(root, off)
     calls = []
     real = R.fit_env_albedo
@@ -328,7 +329,7 @@ def test_light_reflection_option_reaches_the_light_fit(tmp_path, monkeypatch):
 
     monkeypatch.setattr(R, "fit_env_albedo", spy)
     lf_off = R.fit_light(fv, geo, frame, off)
-    lf_on = R.fit_light(fv, geo, frame, replace(off, light_reflection=True))
+    lf_on = R.fit_light(fv, geo, frame, replace(off, light_jobs=R.LightJobs.every("reflection")))
     (_, k_off), (_, k_on) = calls
     assert k_off["cam_centres"] is None and k_off["sample_weights"] is None
     serial_of = {v.serial: v for v in fv.views}

@@ -1,0 +1,119 @@
+"""A light per job (issue 20, light20; docs/nersemble_scan.md, "A light per job"): the diffuse albedo is divided by
+the light fitted with the views' reflection modelled where the skin is dark (the release's k_s a large share of its
+albedo), else by the Lambertian one; the specular stage starts from the reflection-modelled light."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from hdri.sphere import luminance
+from manifests.cli_types import InputError
+from manifests.imageio import read_exr, read_png
+from nersemble_scan import release as R
+from nersemble_scan.cli import _light_jobs, build_parser
+from nersemble_scan.maps import resample_signed
+from nersemble_scan.synth import SynthConfig, write_fixture
+
+
+def test_light_jobs_config_and_cli():
+    """The default: the albedo's light by the auto rule, the specular stage on the reflection light; the CLI's
+    per-job options and its shorthand give the same ``LightJobs``; an unknown light, an auto specular light or both
+    CLI forms at once are refused."""
+    assert R.BuildConfig().light_jobs == R.LightJobs("auto", "reflection")
+    with pytest.raises(ValueError, match="specular job"):
+        R.LightJobs("reflection", "auto")
+    with pytest.raises(ValueError, match="albedo job"):
+        R.LightJobs("mirror", "lambertian")
+    base = ["build", "--nersemble", "n", "--geometry", "g", "--out", "o"]
+    parse = build_parser().parse_args
+    assert _light_jobs(parse(base)) == R.LightJobs()
+    assert _light_jobs(parse([*base, "--light-albedo", "lambertian"])) == R.LightJobs("lambertian", "reflection")
+    assert _light_jobs(parse([*base, "--light-specular", "lambertian"])) == R.LightJobs("auto", "lambertian")
+    assert _light_jobs(parse([*base, "--light-albedo", "reflection"])) == R.LightJobs.every("reflection")
+    assert _light_jobs(parse([*base, "--no-light-reflection"])) == R.LightJobs.every("lambertian")
+    with pytest.raises(InputError):
+        _light_jobs(parse([*base, "--light-reflection", "--light-albedo", "lambertian"]))
+
+
+def test_dark_head_albedo_moves_to_the_reflection_light(tmp_path, monkeypatch):
+    """The fixture's dark head (seed 1: albedo luminance ≈ 0.07, its lobe as large as the diffuse term where only
+    the sky lights it) under the low sun. ``fit_light`` fits the Lambertian light only; the auto rule finds the
+    release's k_s a large share of that albedo and refits the albedo's light with the views' reflection modelled
+    (the cameras passed), whose albedo follows the true one more closely on skin (ratio spread) than the
+    Lambertian fit's, which takes the mirrored sky for sky light and leaves the sun's shading in the albedo. With
+    the threshold above the head's share the Lambertian light stays and nothing is refitted. With the specular
+    stage on (the default jobs: its light the reflection fit) the stage is handed that fit and its own sun
+    transfer, and the auto rule reuses it for the albedo instead of fitting it again."""
+    from scan_stages import light_fit_inputs
+
+    root = tmp_path / "fx"
+    write_fixture(root, SynthConfig(subjects=1, seed=1, image_height_px=96, texture_size_px=64, mesh_resolution=48,
+                                    spp=4, lightings=("sunrise",), material="skin"))  # fmt: skip
+    cfg = R.BuildConfig(texture_size_px=64, analysis_size_px=64, landmark_detector=None, specular="none")
+    fv, geo, _, frame = light_fit_inputs(root, cfg)
+    calls, real = [], R.fit_env_albedo
+
+    def spy(*a, **k):
+        calls.append((k["cam_centres"] is not None, real(*a, **k)))
+        return calls[-1][1]
+
+    monkeypatch.setattr(R, "fit_env_albedo", spy)
+    lf = R.fit_light(fv, geo, frame, cfg)
+    assert [c[0] for c in calls] == [False] and lf.light["reflection_modelled"] is False
+    spec = R.SpecularResult(None, lf.albedo_m)
+    share = R.reflection_share(lf, spec, fv, cfg)
+    assert share >= cfg.light_jobs.auto_share  # dark skin: the default k_s is a large share of its albedo
+    kept, same = R.settle_albedo_light(fv, geo, frame, lf, spec, replace(cfg, light_jobs=R.LightJobs(
+        auto_share=1.01 * share)))  # fmt: skip
+    assert len(calls) == 1 and kept.efit is lf.efit and kept.light["albedo_light"]["chosen"] == "lambertian"
+    assert same is spec
+    settled, spec2 = R.settle_albedo_light(fv, geo, frame, lf, spec, cfg)
+    assert [c[0] for c in calls] == [False, True]
+    lamb, refl = calls[0][1], calls[1][1]
+    assert settled.efit is refl and np.array_equal(settled.albedo_m, refl.albedo) and spec2.albedo_m is settled.albedo_m
+    assert settled.light["reflection_modelled"] is True and len(settled.light["specular_k_s_rgb"]) == 3
+    assert settled.light["albedo_light"]["chosen"] == "reflection"
+    assert settled.light["albedo_light"]["k_s_over_albedo"] == pytest.approx(share)
+
+    s = fv.fused.surface
+    gt_dir = root / "ground_truth" / "001"
+    truth = resample_signed(read_exr(gt_dir / "diffuse_albedo.exr"), s.size_px)[s.rows, s.cols]
+    skin = (resample_signed(read_png(gt_dir / "skin_mask.png"), s.size_px)[s.rows, s.cols] > 0.5) & (fv.skin_m > 0.5)
+    skin &= fv.fused.covered[s.rows, s.cols]
+    assert skin.sum() > 300
+
+    def spread(albedo: np.ndarray) -> float:
+        ratio = luminance(albedo[skin]) / np.maximum(luminance(truth[skin]), 1e-4)
+        return float(ratio.std() / ratio.mean())
+
+    s_refl, s_lamb = spread(settled.albedo_m), spread(lamb.albedo)
+    print(f"dark head, 96 px: k_s / albedo {share:.3f}; albedo ratio spread on skin {s_lamb:.3f} (Lambertian light) "
+          f"-> {s_refl:.3f} (the auto rule's, reflection modelled) over {int(skin.sum())} texels")
+    assert s_refl < 0.85 * s_lamb
+
+    # the default jobs with the specular stage on: the Lambertian albedo's light fit hands the specular stage the
+    # reflection fit; the auto rule, choosing the reflection light, takes that one (no third fit)
+    cfg_e = replace(cfg, specular="estimate")
+    both = R._env_light_fit(lamb, "lambertian", refl, "reflection", cfg_e)
+    assert both.light["specular_stage"]["reflection_modelled"] is True and both.specular_light is refl
+    seen = {}
+
+    class Handed(Exception):
+        pass
+
+    def stub(*a, **k):  # what the specular stage is handed; stop before the (slow) fit itself
+        seen["efit"], seen["sun_transfer"] = a[6], k["sun_transfer"]
+        raise Handed
+
+    monkeypatch.setattr(R, "fit_specular", stub)
+    with pytest.raises(Handed):
+        R.estimate_specular(fv, geo, frame, both, cfg_e)
+    assert seen["efit"] is refl
+    if cfg_e.specular_config.normal_offset_m == cfg_e.env.normal_offset_m:  # the light fit's sun rays stand for its own
+        assert seen["sun_transfer"] is refl.sun_transfer and refl.sun_transfer is not None
+    reused, _ = R.settle_albedo_light(fv, geo, frame, both, R.SpecularResult(None, both.albedo_m), cfg_e)
+    assert len(calls) == 2 and reused.efit is refl and reused.specular_light is refl
+    assert "specular_stage" not in reused.light
