@@ -93,12 +93,24 @@ class SpecularConfig:
     # 4.685, 6 and 8 the 192 px fixture's k_s inside the skin mask read 0.128, 0.124, 0.122 off after the albedo
     # scale, 0.119 off; 12: 0.120)
     regional_robust_iterations: int = 3  # reweighting steps of the regional value (regularised_map)
+    regional_robust_exponent: float = 0.1  # each texel's distance from the regional value scaled by (w_c / median
+    # w_c)^this before the MAD and Tukey (robust_regional; 0: unscaled, before mend18 — 2 % of texels at 100x the
+    # precision and a tenth of the k̂ took the map to 0.69; 0.5, fully standardised, took the 192 px fixture's k_s
+    # outside the skin mask from 0.060 / 0.133 to 0.168 / 0.266 off: its heaviest texels are right; 0.1: 0.059 / 0.138)
 
     def __post_init__(self) -> None:
         if self.refine_spread_region not in ("covered", "skin"):
             raise ValueError(f"refine_spread_region {self.refine_spread_region!r}: 'covered' or 'skin'")
         if self.refine_level != "pooled":
             raise ValueError(f"refine_level {self.refine_level!r}: only 'pooled' (the median level was dropped)")
+        if not 0.0 < self.precision_cap_quantile <= 1.0:
+            raise ValueError(f"precision_cap_quantile {self.precision_cap_quantile!r}: in (0, 1] (1: uncapped)")
+        if not (math.isfinite(self.precision_cap_factor) and self.precision_cap_factor > 0):
+            raise ValueError(f"precision_cap_factor {self.precision_cap_factor!r}: finite and > 0")
+        if not (isinstance(self.regional_robust_iterations, int) and self.regional_robust_iterations >= 0):
+            raise ValueError(f"regional_robust_iterations {self.regional_robust_iterations!r}: >= 0 (0: off)")
+        if not (math.isfinite(self.regional_robust_exponent) and self.regional_robust_exponent >= 0):
+            raise ValueError(f"regional_robust_exponent {self.regional_robust_exponent!r}: finite and >= 0")
 
 
 @dataclass(frozen=True)
@@ -282,6 +294,46 @@ def capped_precision(prec: np.ndarray, sel: np.ndarray, quantile: float, factor:
     return np.minimum(prec, factor * float(np.quantile(prec[live], quantile)))
 
 
+def strong_texels(prec: np.ndarray, sel: np.ndarray) -> np.ndarray:
+    """(M,) bool: the region ``sel``'s texels of positive precision at or above their median precision (the one rule
+    of the regional value's start and scale; at or above, so that a region of uniform precision is all strong — with
+    "above" it had none and its map read the 0 fallback where no texel is near, review17)."""
+    live = sel & (prec > 0)
+    if not live.any():
+        return live
+    return live & (prec >= np.median(prec[live]))
+
+
+def robust_regional(kh: np.ndarray, w_c: np.ndarray, strong: np.ndarray, live: np.ndarray, regional,
+                    rows: np.ndarray, cols: np.ndarray, cfg: SpecularConfig) -> np.ndarray | None:
+    """The region's Tukey-weighted regional map (size², :func:`regularised_map`), or None when nothing deviates.
+    Each texel's distance from the regional value at its place is scaled by its capped precision,
+    ``d = |k̂ − k_reg(x)| · (w_c / median w_c)^e`` (``regional_robust_exponent``; e = 0.5 would be its error in
+    units of a median-precision texel's. Unscaled, an outlier of 100x the precision kept 55 % of its weight at 5 %
+    of such texels, the MAD grew with them and the weights went back to 1 — the plain weighted mean, review17; but
+    on the 192 px fixture the heaviest texels are right where the many weak ones read low — model error, not noise
+    — and e = 0.5 cut them: docs/nersemble_scan.md), ``z = d / (regional_robust_c · 1.4826 MAD d)``
+    with the MAD over the ``strong`` texels (counted), floored at 1e-3 of the start's |k̂| (the strong texels
+    agreeing exactly: MAD 0), else their mean ``d``; weights ``w_c (1 − z²)²`` below 1, 0 above. ``regional``
+    (weights (M,) → map) is the region's normalised convolution at the regional scale; the last step's map is
+    returned (no pass after it)."""
+    sw = (w_c / float(np.median(w_c[live]))) ** cfg.regional_robust_exponent
+    start = float(np.median(kh[strong]))
+    d = np.abs(kh - start) * sw
+    k_reg = None
+    for it in range(cfg.regional_robust_iterations):
+        mad = max(1.4826 * float(np.median(d[strong])), 1e-3 * abs(start))
+        if not mad > 0:  # the start 0 and the strong texels on it: their mean distance, else nothing deviates
+            mad = float(np.mean(d[strong]))
+            if not mad > 0:
+                return k_reg
+        z = d / (cfg.regional_robust_c * mad)
+        k_reg = regional(w_c * np.where(live & (z < 1.0), (1.0 - z * z) ** 2, 0.0))
+        if it + 1 < cfg.regional_robust_iterations:
+            d = np.abs(kh - k_reg[rows, cols]) * sw
+    return k_reg
+
+
 def regularised_map(k_hat: np.ndarray, prec: np.ndarray, skin: np.ndarray, rows: np.ndarray, cols: np.ndarray,
                     size_px: int, cfg: SpecularConfig) -> tuple[np.ndarray, np.ndarray, float]:
     """(k_s (M,), confidence (M,), the skin's median) from the per-texel estimates and precisions: the normalised
@@ -293,8 +345,9 @@ def regularised_map(k_hat: np.ndarray, prec: np.ndarray, skin: np.ndarray, rows:
     Robust (issue 20's ksmap20): each texel's precision is capped at ``precision_cap_factor`` × the region's
     ``precision_cap_quantile`` (:func:`capped_precision`), and the regional value is an M-estimate:
     ``regional_robust_iterations`` steps of Tukey biweights on each texel's distance from the regional value at its
-    place, ``|k̂ − k_reg(x)|``, in units of ``regional_robust_c`` × 1.4826 × their median over the region's texels
-    of above-median precision (counted, not weighted; started from those texels' median k̂), so a few texels that
+    place, ``|k̂ − k_reg(x)|`` scaled by ``(w_c / median w_c)^regional_robust_exponent`` (:func:`robust_regional`),
+    in units of ``regional_robust_c`` × 1.4826 × their median over the region's texels of precision at or above the
+    median (:func:`strong_texels`; counted, not weighted; started from those texels' median k̂), so texels that
     disagree grossly (darkened x0.1 in every view: with the light held, one took the sphere's shaded-side map to
     0.26 of the truth, ten to 0.13) do not set a region's level. The local term (σ ``sigma_px``) keeps every texel
     (capped): a texel's own estimate still shows where its views see it."""
@@ -304,13 +357,13 @@ def regularised_map(k_hat: np.ndarray, prec: np.ndarray, skin: np.ndarray, rows:
     img_k[rows, cols] = np.nan_to_num(k_hat)
 
     def median_strong(sel: np.ndarray) -> float | None:
-        """The median k̂ (clipped at 0) over the region's texels of above-median precision (None: no such texel)."""
-        strong = sel & (prec > np.median(prec[sel])) if sel.any() else np.zeros(len(sel), bool)
+        """The median k̂ (clipped at 0) over the region's strong texels (:func:`strong_texels`; None: none live)."""
+        strong = strong_texels(prec, sel)
         return float(np.median(np.maximum(k_hat[strong], 0.0))) if strong.any() else None
 
-    fallback = median_strong(skin) if skin.any() else (
-        float(np.median(np.maximum(k_hat[prec > 0], 0.0))) if (prec > 0).any() else 0.0)
-    fallback = 0.0 if fallback is None else fallback
+    fallback = median_strong(skin)
+    if fallback is None:  # no skin texel of positive precision: the live texels' median, else 0
+        fallback = float(np.median(np.maximum(k_hat[prec > 0], 0.0))) if (prec > 0).any() else 0.0
     regions = ([(skin, fallback), (~skin, median_strong(~skin))] if cfg.by_region
                else [(np.ones(len(k_hat), bool), fallback)])
     k_s, confidence = np.zeros(len(k_hat)), np.zeros(len(k_hat))
@@ -333,20 +386,12 @@ def regularised_map(k_hat: np.ndarray, prec: np.ndarray, skin: np.ndarray, rows:
             return (rv + tau * 1e-3 * k_global) / (rw + tau * 1e-3)  # the region's median only where no texel is near
 
         live = sel & (w_c > 0)
-        rob_w = w_c
-        if robust and live.any():  # Tukey on each texel's distance from the regional value at its place, scaled by
-            # the texels of above-median precision counted (not weighted: a few heavy texels must not set the scale)
-            strong = live & (prec >= np.median(prec[live]))
-            kh = np.nan_to_num(k_hat)
-            e = np.abs(kh - float(np.median(kh[strong])))
-            for _ in range(cfg.regional_robust_iterations):
-                mad = 1.4826 * float(np.median(e[strong]))
-                if not mad > 0:  # (nearly) all the strong texels on one value: nothing to reweight
-                    break
-                z = e / (cfg.regional_robust_c * mad)
-                rob_w = w_c * np.where(live & (z < 1.0), (1.0 - z * z) ** 2, 0.0)
-                e = np.abs(kh - regional(rob_w)[rows, cols])
-        k_reg = regional(rob_w)
+        k_reg = None
+        if robust and live.any():
+            k_reg = robust_regional(np.nan_to_num(k_hat), w_c, strong_texels(prec, live), live, regional, rows, cols,
+                                    cfg)
+        if k_reg is None:
+            k_reg = regional(w_c)
         k_map = np.maximum((wv + tau * k_reg) / (ww + tau), 0.0)
         conf = ww / (ww + tau)
         k_s[sel], confidence[sel] = k_map[rows[sel], cols[sel]], conf[rows[sel], cols[sel]]
@@ -408,16 +453,15 @@ def weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
 def tukey_texel_weights(e: np.ndarray, c: float) -> np.ndarray:
     """(M,) Tukey biweights of the texels' residual norms ``e`` (M,): ``z = max(e − med, 0) / (c · 1.4826 MAD)``
     over the texels with ``e`` > 0 (the median and the median absolute deviation from it), ``(1 − z²)²`` below 1,
-    0 above; a texel at or below the median residual keeps 1. All 1 when the MAD is 0 or ``c`` is not finite and
-    positive (off)."""
+    0 above; a texel at or below the median residual keeps 1. All 1 when ``c`` is not finite and
+    positive (off); the MAD floored at 1e-3 of the median (the texels' residuals all equal: MAD 0, and a texel above
+    them was kept whole, review17)."""
     w = np.ones(len(e))
     live = e > 0
     if not (math.isfinite(c) and c > 0) or not live.any():
         return w
     med = float(np.median(e[live]))
-    mad = 1.4826 * float(np.median(np.abs(e[live] - med)))
-    if not mad > 0:
-        return w
+    mad = 1.4826 * max(float(np.median(np.abs(e[live] - med))), 1e-3 * med)
     z = np.maximum(e - med, 0.0) / (c * mad)
     return np.where(z < 1.0, (1.0 - z * z) ** 2, 0.0)
 

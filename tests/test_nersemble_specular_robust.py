@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -116,3 +117,87 @@ def test_weighted_median():
     assert weighted_median(v, np.ones(4)) == 2.0
     assert weighted_median(v, np.array([1.0, 1.0, 1.0, 5.0])) == 10.0  # most of the weight on one value
     assert np.isnan(weighted_median(v, np.zeros(4)))
+
+
+def _flat_region(frac: float, scatter_rel: float, seed: int = 1) -> tuple:
+    """A 64² texture of one region, k_s 0.05, precisions log-normal around 1e6 (the prior's 1 / 0.001²), each k̂
+    scattered by ``scatter_rel`` of the level at the median precision (∝ 1 / √precision); ``frac`` of the texels,
+    at random, darkened x0.1 in every view: a tenth of the k̂ and 100x the precision (its 1 / Ī²)."""
+    n = 64
+    rows, cols = np.divmod(np.arange(n * n), n)
+    rng = np.random.default_rng(seed)
+    prec = 1e6 * np.exp(0.3 * rng.standard_normal(n * n))
+    k_hat = 0.05 + scatter_rel * 0.05 * rng.standard_normal(n * n) / np.sqrt(prec / 1e6)
+    bad = rng.permutation(n * n)[: int(round(frac * n * n))]
+    k_hat[bad] *= 0.1
+    prec[bad] *= 100.0
+    good = np.setdiff1d(np.arange(n * n), bad)
+    return k_hat, prec, np.ones(n * n, bool), rows, cols, n, good
+
+
+def test_the_regional_k_s_holds_with_several_percent_of_heavy_outliers_in_a_scattered_region():
+    """review17: 2 % of the texels at 100x the precision and a tenth of the k̂, the rest scattered 10 %: their
+    Tukey weights (distance in MADs, unscaled) stayed near 1, so they held most of the weight and the map read 0.69
+    of the truth (the plain weighted mean, as with the robust value off). Each distance scaled by
+    ``(w_c / median)^regional_robust_exponent`` first: within 3 %. At 5 % the regional value itself (``sigma_px``
+    0: no local smoothing, where each outlier's own 100x weight spreads to its neighbours) is within 3 % too."""
+    from nersemble_scan.specular import SpecularConfig, regularised_map
+
+    for frac, sigma in ((0.02, SpecularConfig().sigma_px), (0.05, 0.0)):
+        k_hat, prec, skin, rows, cols, n, good = _flat_region(frac, 0.10)
+        cfg = replace(SpecularConfig(), sigma_px=sigma)
+        level = float(np.median(regularised_map(k_hat, prec, skin, rows, cols, n, cfg)[0][good])) / 0.05
+        unscaled = replace(cfg, regional_robust_exponent=0.0)
+        before = float(np.median(regularised_map(k_hat, prec, skin, rows, cols, n, unscaled)[0][good])) / 0.05
+        print(f"{frac:.0%} outliers, 10 % scatter: map / truth {level:.3f} (unscaled {before:.3f})")
+        assert abs(level - 1.0) < 0.03, frac
+        assert before < 0.8, frac  # the case: unscaled, the outliers set the level
+
+
+def test_the_regional_k_s_reweights_when_the_good_texels_agree_exactly():
+    """review17: the good texels on one value (no scatter) make the MAD 0, and the reweighting stopped at once,
+    leaving the capped weighted mean: 1 % of outliers (100x the precision, a tenth of the k̂) read 0.86 of the truth.
+    The scale floored at 1e-3 of the level: the map is the truth."""
+    from nersemble_scan.specular import SpecularConfig, regularised_map
+
+    k_hat, prec, skin, rows, cols, n, good = _flat_region(0.01, 0.0)
+    assert np.ptp(k_hat[good]) == 0.0  # the case: the good texels agree exactly
+    k_s = regularised_map(k_hat, prec, skin, rows, cols, n, SpecularConfig())[0]
+    assert abs(float(np.median(k_s[good])) / 0.05 - 1.0) < 0.01
+
+
+def test_tukey_texel_weights_cut_a_texel_above_residuals_that_all_agree():
+    """All but one residual equal (MAD 0): the one at twice their value was weighted 1 before; now 0."""
+    from nersemble_scan.specular import tukey_texel_weights
+
+    e = np.r_[np.full(99, 0.1), 0.2]
+    w = tukey_texel_weights(e, 20.0)
+    assert w[-1] == 0.0 and np.all(w[:-1] == 1.0)
+
+
+def test_a_region_of_uniform_precision_reads_its_k_s_where_no_texel_is_strong():
+    """review17: every texel of the same precision, none above the median, so the region's fallback was 0 and where
+    the texels are weak (the prior dominates: the map is the regional value, its fallback where no texel is near)
+    the map read 0.010 of the truth. Strong means at or above the median (one rule for the start and the fallback)."""
+    from nersemble_scan.specular import SpecularConfig, regularised_map, strong_texels
+
+    n = 64
+    rows, cols = np.divmod(np.arange(n * n), n)
+    k_hat, prec, skin = np.full(n * n, 0.05), np.full(n * n, 10.0), np.ones(n * n, bool)
+    assert strong_texels(prec, skin).all()
+    k_s = regularised_map(k_hat, prec, skin, rows, cols, n, SpecularConfig())[0]
+    assert abs(float(np.median(k_s)) / 0.05 - 1.0) < 0.01
+
+
+def test_specular_config_refuses_out_of_range_robust_options():
+    import pytest
+
+    from nersemble_scan.specular import SpecularConfig
+
+    for kw, name in ((dict(precision_cap_quantile=1.5), "precision_cap_quantile"),
+                     (dict(precision_cap_quantile=math.nan), "precision_cap_quantile"),
+                     (dict(precision_cap_factor=0.0), "precision_cap_factor"),
+                     (dict(regional_robust_iterations=-1), "regional_robust_iterations"),
+                     (dict(regional_robust_exponent=-0.5), "regional_robust_exponent")):
+        with pytest.raises(ValueError, match=name):
+            SpecularConfig(**kw)
