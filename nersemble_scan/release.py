@@ -860,15 +860,53 @@ def fine_albedo(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf: Ligh
 
 def config_record(cfg: BuildConfig) -> dict[str, Any]:
     """The build options a scan's record keeps (``nersemble_scan.json``'s ``config``), as JSON reads them back: what a
-    resumed build compares with each published subject's (:func:`check_resume`)."""
+    resumed build compares with each published subject's (:func:`check_resume`) and packaging compares across the
+    subjects (:func:`package_release`)."""
     fcfg = replace(cfg.fusion, texture_size_px=cfg.texture_size_px)
     record = {"fusion": asdict(fcfg), "env": asdict(cfg.env), "white_level": cfg.white_level,
               "clean": cfg.clean, "min_views": cfg.min_views, "normals": cfg.normals,
               "light_reflection": cfg.light_reflection,
               "fine_low_band": cfg.fine_low_band,
+              "light_fit": cfg.light_fit, "texture_format": cfg.texture_format,
+              "output_size_px": cfg.output_size_px, "analysis_size_px": cfg.analysis_size_px,
+              "analysis_prefilter": cfg.analysis_prefilter, "delighter": cfg.delighter,
+              "delighter_path": cfg.delighter_path, "landmark_detector": cfg.landmark_detector,
               **({"normal_detail": asdict(cfg.normal_config)} if cfg.normals == "estimate" else {}),
               **({"specular": asdict(cfg.specular_config)} if cfg.specular == "estimate" else {})}
     return json.loads(json.dumps(record))
+
+
+# options an older record's config lacks but its top-level fields hold in effect (review17): compared as the
+# effective value, (the record's, this build's); the others an older record lacks read "not recorded"
+_RECORD_FIELDS: dict[str, tuple[Any, Any]] = {
+    "light_fit": (lambda r: r["light"]["model"], lambda c: c.light_fit),
+    "delighter": (lambda r: r["delighter"], lambda c: c.delighter),
+    "output_size_px": (lambda r: r["map_size_px"], lambda c: int(c.output_size_px or c.texture_size_px)),
+    "analysis_size_px": (lambda r: r["analysis_size_px"], lambda c: c.analysis_px),
+    "texture_format": (lambda r: "exr" if "diffuse_albedo.exr" in r["files"] else "png" if "diffuse_albedo.png"
+                       in r["files"] else None, lambda c: c.texture_format),
+}
+
+
+def recorded_config(record: dict[str, Any], cfg: BuildConfig | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(the record's options, this build's ``config_record``, or {} without ``cfg``): an option of
+    ``_RECORD_FIELDS`` the record's ``config`` lacks is taken, on both sides, as the effective value its top-level
+    fields hold (an older version's record)."""
+    rec = record.get("config")
+    rec = dict(rec) if isinstance(rec, dict) else {}
+    cur = config_record(cfg) if cfg is not None else {}
+    for key, (from_record, from_cfg) in _RECORD_FIELDS.items():
+        if key in rec:
+            continue
+        try:
+            value = from_record(record)
+        except (KeyError, TypeError):
+            continue
+        if value is not None:
+            rec[key] = value
+            if cfg is not None:
+                cur[key] = from_cfg(cfg)
+    return rec, cur
 
 
 class ResumeMismatch(ValueError):
@@ -888,11 +926,12 @@ def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 def config_differences(recorded: dict[str, Any], current: dict[str, Any]) -> list[str]:
     """The options (dotted, e.g. ``specular.refine_spread_region``) whose recorded value differs from this build's,
     each as ``option 'recorded' (this build: 'current')``; an option one side lacks reads "not recorded" / "not set"
-    (a record of an older version that had no such option, or a stage this build does not run)."""
+    (a record of an older version that had no such option, or a stage this build does not run). Values compare as
+    their JSON text, so NaN equals NaN."""
     a, b = _flat(recorded), _flat(current)
     out = []
     for k in sorted(set(a) | set(b)):
-        if k in a and k in b and a[k] == b[k]:
+        if k in a and k in b and json.dumps(a[k], sort_keys=True) == json.dumps(b[k], sort_keys=True):
             continue
         was = repr(a[k]) if k in a else "not recorded"
         now = repr(b[k]) if k in b else "not set"
@@ -900,25 +939,34 @@ def config_differences(recorded: dict[str, Any], current: dict[str, Any]) -> lis
     return out
 
 
-def check_resume(rel: Path, scan_ids: list[str], cfg: BuildConfig) -> None:
+def check_resume(rel: Path, scan_ids: list[str], cfg: BuildConfig,
+                 frames: dict[str, tuple[str, int]] | None = None) -> None:
     """Refuse to resume over published subjects built under other options (issue 20's ksmap20: a release resumed
     across versions mixed ``specular.refine_spread_region`` "skin" and "covered" subjects, each skipped as done).
     Raises :class:`ResumeMismatch` (one line: each such subject and its first differing options) before anything is
     converted; a subject whose record cannot be read is named too (the build would skip it as done). Options are
-    the record's ``config`` (:func:`config_record`): an option a newer version adds reads "not recorded" in an older
-    subject's record and refuses the resume, as its default may not be what the older code did."""
-    current = config_record(cfg)
+    the record's ``config`` (:func:`config_record`; an older record's missing options from its top-level fields
+    where they hold them, :func:`recorded_config`): an option a newer version adds reads "not recorded" in an older
+    subject's record and refuses the resume, as its default may not be what the older code did. ``frames``
+    (scan id → the selection's sequence and frame): a subject published from another sequence or frame is refused
+    too (the selection changed since)."""
     lines = []
     for sid in scan_ids:
         f = rel / sid / RECORD_NAME
         if not f.is_file():
             continue
         try:
-            recorded = json.loads(f.read_text(encoding="utf-8")).get("config")
+            record = json.loads(f.read_text(encoding="utf-8"))
+            recorded, current = recorded_config(record, cfg)
         except (OSError, UnicodeDecodeError, ValueError, AttributeError) as exc:
             lines.append(f"{sid}'s record {RECORD_NAME} is unreadable ({exc})")  # skipped as done otherwise
             continue
-        diffs = config_differences(recorded if isinstance(recorded, dict) else {}, current)
+        diffs = config_differences(recorded, current)
+        was = (record.get("sequence"), record.get("frame"))
+        if frames is not None and sid in frames and None not in was:  # (every record this toolkit writes holds them)
+            seq, frame = frames[sid]
+            if was != (seq, int(frame)):
+                diffs.insert(0, f"sequence/frame {was[0]!r} {was[1]!r} (this selection: {seq!r} {int(frame)})")
         if diffs:
             more = f" and {len(diffs) - 3} more option(s)" if len(diffs) > 3 else ""
             lines.append(f"{sid} was built with {'; '.join(diffs[:3])}{more}")
@@ -1086,14 +1134,17 @@ def build_release(nersemble: str | Path, geometry: str | Path, release: str | Pa
     rel = Path(release)
     rel.mkdir(parents=True, exist_ok=True)
     rows = select_subjects(nersemble, scfg, detector)
+    job = JobConfig(workers=workers, executor=executor, ray_address=ray_address, shard_index=shard_index,
+                    shard_count=shard_count, max_failures=None, progress=progress)  # a failing subject never stops the build
+    chosen = job.mine([x for x in rows if x.selected])
+    # before anything is written, converted or skipped: a refused rerun leaves the release as it was (review17: the
+    # selection was written first, so a refused rerun had replaced selection.parquet)
+    check_resume(rel, [scan_id_for(r.pid) for r in chosen], cfg, {scan_id_for(r.pid): (r.sequence, r.frame)
+                                                                   for r in chosen})
     write_selection(rel / SELECTION_NAME, rows, scfg)
     if not any(r.selected or r.failed for r in rows):
         why = "; ".join(f"{r.pid:03d}: {r.reason}" for r in rows) or "no participant folders with camera_params.json"
         raise reader.NersembleError(f"{nersemble}: no subject to convert ({why})")
-    job = JobConfig(workers=workers, executor=executor, ray_address=ray_address, shard_index=shard_index,
-                    shard_count=shard_count, max_failures=None, progress=progress)  # a failing subject never stops the build
-    chosen = job.mine([x for x in rows if x.selected])
-    check_resume(rel, [scan_id_for(r.pid) for r in chosen], cfg)  # before anything is converted or skipped
     jobs = [(scan_id_for(r.pid), (str(nersemble), str(geometry), asdict(r), cfg, str(rel))) for r in chosen]
     result = run_jobs(_produce, jobs, rel, job, done=lambda sid: (rel / sid / RECORD_NAME).is_file(),
                       desc="subjects", unit="scan")
@@ -1210,6 +1261,14 @@ def package_release(release: str | Path, nersemble: str | Path | None = None) ->
     if not records:
         raise ValueError(f"{rel}: no published scan folders (<scan_id>/{RECORD_NAME}); nothing to package — see "
                          f"{SELECTION_NAME} and {FAILURES_DIR}/ for why")
+    first, first_cfg = records[0], recorded_config(records[0])[0]
+    for r in records[1:]:  # shards run with other options (or versions): one release, one set of options
+        diffs = [d.replace("(this build:", f"({first['scan_id']}:")
+                 for d in config_differences(recorded_config(r)[0], first_cfg)]
+        if diffs:
+            more = f" and {len(diffs) - 3} more option(s)" if len(diffs) > 3 else ""
+            raise ValueError(f"{rel}: {r['scan_id']} was built with {'; '.join(diffs[:3])}{more} — the subjects of "
+                             f"one release are built with one set of options: rebuild one of them before packaging")
     meta, demographics = _subject_metadata(nersemble)
     rows = []
     for r in records:

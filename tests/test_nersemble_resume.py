@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import replace
 
 import pytest
@@ -69,3 +70,92 @@ def test_build_release_refuses_to_resume_over_a_subject_built_with_other_options
         build_release(root, root / "geometry", rel, cfg, SelectionConfig(), progress=False, package=False)
     res = build_release(root, root / "geometry", rel, skin, SelectionConfig(), progress=False, package=False)
     assert res.skipped == 1 and res.produced == 0
+
+
+def test_resume_compares_the_build_options_that_were_not_recorded_before(tmp_path):
+    """review17: the light fit, texture format, sizes, prefilter, delighter and landmark detector were not in the
+    record's config, so a rerun with any of them changed skipped the published subjects as done."""
+    base = BuildConfig(texture_size_px=64)
+    _publish(tmp_path, "nersemble_001", config_record(base))
+    for kw in (
+        dict(light_fit="sh"),
+        dict(texture_format="png"),
+        dict(output_size_px=128),
+        dict(analysis_size_px=32),
+        dict(analysis_prefilter=False),
+        dict(delighter="folder"),
+        dict(delighter_path="/x"),
+        dict(landmark_detector=None),
+    ):
+        (name,) = kw
+        with pytest.raises(ResumeMismatch, match=f"nersemble_001 was built with {name} "):
+            check_resume(tmp_path, ["nersemble_001"], replace(base, **kw))
+
+
+def test_an_older_record_compares_on_the_top_level_fields_it_holds(tmp_path):
+    """An older record's config lacks the light fit, delighter, sizes and texture format, but its top-level fields
+    hold what it was built with: compared as those effective values (a changed one is named), not as "not
+    recorded"."""
+    from nersemble_scan.release import config_differences, recorded_config
+
+    cfg = BuildConfig(texture_size_px=64, analysis_size_px=32)
+    config = config_record(cfg)
+    for key in ("light_fit", "delighter", "output_size_px", "analysis_size_px", "texture_format"):
+        del config[key]
+    record = {
+        "scan_id": "nersemble_001",
+        "config": config,
+        "light": {"model": "env"},
+        "delighter": "none",
+        "map_size_px": 64,
+        "analysis_size_px": 32,
+        "files": {"diffuse_albedo.exr": "0"},
+    }
+    assert config_differences(*recorded_config(record, cfg)) == []
+    record["light"]["model"] = "sh"
+    assert config_differences(*recorded_config(record, cfg)) == ["light_fit 'sh' (this build: 'env')"]
+
+
+def test_resume_treats_a_nan_option_as_the_same_option(tmp_path):
+    """review17: NaN != NaN, so a build with any NaN option refused to resume over its own subjects."""
+    cfg = BuildConfig(texture_size_px=64, specular_config=replace(SpecularConfig(), regional_robust_c=math.nan))
+    _publish(tmp_path, "nersemble_001", config_record(cfg))
+    check_resume(tmp_path, ["nersemble_001"], cfg)
+
+
+def test_resume_refuses_a_subject_published_from_another_sequence_or_frame(tmp_path):
+    cfg = BuildConfig(texture_size_px=64)
+    (tmp_path / "nersemble_001").mkdir()
+    record = {"scan_id": "nersemble_001", "sequence": "EXP-1", "frame": 10, "config": config_record(cfg)}
+    (tmp_path / "nersemble_001" / RECORD_NAME).write_text(json.dumps(record))
+    check_resume(tmp_path, ["nersemble_001"], cfg, {"nersemble_001": ("EXP-1", 10)})
+    with pytest.raises(ResumeMismatch, match="nersemble_001 was built with sequence/frame 'EXP-1' 10 .*'EXP-1' 20"):
+        check_resume(tmp_path, ["nersemble_001"], cfg, {"nersemble_001": ("EXP-1", 20)})
+
+
+def test_a_refused_resume_leaves_the_selection_as_it_was(tmp_path, monkeypatch):
+    """review17: the selection was written before the resume check, so a refused rerun had already replaced
+    selection.parquet."""
+    import nersemble_scan.release as R
+    from nersemble_scan.select import Selection
+
+    cfg = BuildConfig(texture_size_px=64)
+    skin = replace(cfg, specular_config=replace(SpecularConfig(), refine_spread_region="skin"))
+    _publish(tmp_path, "nersemble_001", config_record(skin))
+    (tmp_path / R.SELECTION_NAME).write_bytes(b"the earlier selection")
+    rows = [Selection(pid=1, selected=True, reason="ok", sequence="EXP-1", frame=0)]
+    monkeypatch.setattr(R, "select_subjects", lambda *a, **k: rows)
+    with pytest.raises(ResumeMismatch, match="nersemble_001"):
+        build_release(tmp_path / "src", tmp_path / "geo", tmp_path, cfg, SelectionConfig(), progress=False)
+    assert (tmp_path / R.SELECTION_NAME).read_bytes() == b"the earlier selection"
+
+
+def test_packaging_refuses_subjects_built_with_different_options(tmp_path):
+    """Two shards run with different options each resume fine on their own; packaging names both subjects."""
+    from nersemble_scan.release import package_release
+
+    cfg = BuildConfig(texture_size_px=64)
+    _publish(tmp_path, "nersemble_001", config_record(cfg))
+    _publish(tmp_path, "nersemble_002", config_record(replace(cfg, light_fit="sh")))
+    with pytest.raises(ValueError, match="nersemble_002 was built with light_fit 'sh' \\(nersemble_001: 'env'\\)"):
+        package_release(tmp_path)

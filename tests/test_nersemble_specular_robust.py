@@ -194,10 +194,12 @@ def test_specular_config_refuses_out_of_range_robust_options():
 
     from nersemble_scan.specular import SpecularConfig
 
-    for kw, name in ((dict(precision_cap_quantile=1.5), "precision_cap_quantile"),
-                     (dict(precision_cap_quantile=math.nan), "precision_cap_quantile"),
-                     (dict(precision_cap_factor=0.0), "precision_cap_factor"),
-                     (dict(regional_robust_iterations=-1), "regional_robust_iterations"),
-                     (dict(regional_robust_exponent=-0.5), "regional_robust_exponent")):
+    for kw, name in (
+        (dict(precision_cap_quantile=1.5), "precision_cap_quantile"),
+        (dict(precision_cap_quantile=math.nan), "precision_cap_quantile"),
+        (dict(precision_cap_factor=0.0), "precision_cap_factor"),
+        (dict(regional_robust_iterations=-1), "regional_robust_iterations"),
+        (dict(regional_robust_exponent=-0.5), "regional_robust_exponent"),
+    ):
         with pytest.raises(ValueError, match=name):
             SpecularConfig(**kw)
