@@ -179,8 +179,8 @@ def test_build_is_resumable(uniform_release, fixture_root):
 def test_sharded_build_then_package_matches(uniform_release, fixture_root, tmp_path):
     rel = tmp_path / "sharded"
     args = ["-q", "build", "--nersemble", str(fixture_root), "--geometry", str(fixture_root / "geometry"), "--out",
-            str(rel), "--sequence", UNIFORM, "--texture-size", "256", "--light-fit", "none", "--detector", "none"]
-    assert main(args + ["--shard", "1/2"]) == 0
+            str(rel), "--sequence", UNIFORM, "--texture-size", "256", "--light-fit", "none"]  # uniform_release's options
+    assert main(args + ["--shard", "1/2"]) == 0  # (the record holds the landmark detector: the same one, same bytes)
     assert sorted(p.name for p in rel.glob("nersemble_*")) == ["nersemble_002"]
     assert not (rel / "manifest.parquet").exists()  # a shard does not package
     assert main(args + ["--shard", "0/2"]) == 0
