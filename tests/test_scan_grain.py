@@ -248,3 +248,24 @@ def test_slit_floor_lies_between_the_smooth_heads_lips_and_the_relief_heads_slit
 def test_lids_are_found_where_the_field_says(monkeypatch, holes):
     """The synthetic fields' sanity: with no noise to speak of every lid is refined onto its margin."""
     assert _lids_refined(monkeypatch, 1e-4, 0.5, off_mesh=holes) == set(LIDS)
+
+
+def test_grain_min_cover_measures_a_scan_with_dropouts_and_refuses_a_mesh_in_shreds():
+    """GRAIN_MIN_COVER (0.5) decides which on-mesh pixels measure the grain. A scan with dropouts (55 % of the
+    pixels gone at random: each box about 0.45 on the mesh, scattered 0.06 about it) keeps enough pixels whose box
+    is half on the mesh: its grain is the noise's (within 5 %), a lid of 11.2 grains refined and one of 6.3
+    refused. A mesh in shreds (islands of 4 px, 7 px apart: no box over 0.61 on the mesh, most about 0.25) has too
+    few: unmeasurable, and a lid of 6.3 true grains refused; measured from its pixels the grain reads 0.72-0.83 of
+    the noise's (covers from 0.1-0.2), where that lid reads 7.6-8.8 grains. The cover pins the constant to (0.3,
+    0.6): at 0.3 the shreds are measured, at 0.6 the dropouts are not."""
+    field = _smoothed_noise((240, 320), 2)
+    whole = sl.grain_level(field)
+    dropouts = np.where(np.random.default_rng(6).random(field.shape) < 0.55, np.nan, field)
+    grain = sl.grain_level(dropouts)
+    assert abs(grain / whole - 1.0) < 0.05, (grain, whole)
+    assert sl._clear_of_grain("lid", 11.2 * whole, grain, sl.LID_MIN_SNR)
+    assert not sl._clear_of_grain("lid", 6.3 * whole, grain, sl.LID_MIN_SNR)
+    rows, cols = np.mgrid[: field.shape[0], : field.shape[1]]
+    shreds = np.where((rows % 7 < 4) & (cols % 7 < 4), field, np.nan)
+    assert sl.grain_level(shreds) == math.inf
+    assert not sl._clear_of_grain("lid", 6.3 * whole, sl.grain_level(shreds), sl.LID_MIN_SNR)
