@@ -805,11 +805,14 @@ BROAD_SIGMA_EYES = 1.0 / 16.0  # _brow_features: the slope at this smoothing (4 
 LIP_REACH_EYES = 0.25  # _mouth_features: the vermilion border is searched this far above / below the slit
 BROW_END_LEVEL = 0.4  # _brow_features: a brow ends where its upper contour's fall drops below this of the middle's
 # ...and at its inner end (21 / 22) below this: past the inner end the trace runs on along the brow ridge's own fall
-# toward the glabella, 0.24-0.42 of the middle's 2-5 mm beyond it on the relief heads (seeds 0-9, default mesh), where
-# the designed end reads 0.62-0.79 (the outer ends 0.37-0.53, 0.04-0.16 beyond). At 0.4 the inner end of relief seed
-# 0's right brow ran 6 mm on (to 0.081 against a level of 0.080; issue 19, seeds19), or not, as the eye distance moved
-# by 1 mm. Calibrated on the procedural heads only (margins 1.19 / 1.24; 0.55 cost the clean designed-point detections
-# of tests/test_scan_landmarks.py -k clean_relief their gain).
+# toward the glabella. Re-read with each brow's inner end at this level (brow19b; relief seeds 0-9, default mesh, the
+# designed points + 1.5 mm, the trace's least fall / the start's from the start on): the designed inner end reads
+# 0.64-0.78 of the middle's, the trace 2 mm past it 0.22-0.41 and 5 mm past 0.21-0.38 (both brows alike; the outer
+# ends at BROW_END_LEVEL 0.40-0.59, 2 mm past 0.04-0.18: seed 4's 17 reads 0.399, so that trace stops a pixel short).
+# At 0.4 the inner end of relief seed 0's right brow ran 6 mm on in the user-form run (to 0.081 against a level of
+# 0.080; issue 19, seeds19), or not, as the eye distance moved by 1 mm. Calibrated on the procedural heads only
+# (margins 0.5 / 0.41 = 1.22 and 0.64 / 0.5 = 1.28; 0.55 cost the clean designed-point detections of
+# tests/test_scan_landmarks.py -k clean_relief their gain).
 BROW_INNER_END_LEVEL = 0.5
 # Evidence that a feature is in the geometry (below it, refine_features keeps the detection): the mouth slit's
 # curvature (1/m; a crease of radius <= 2.5 mm), the brow's and lids' detail slope, the eye corners' detail slope.
