@@ -881,6 +881,15 @@ EYE_EVIDENCE_PX = 2
 # that). Relief seeds 1 / 7 (brow19, issue 19): partners 0.159-0.186 against 0.095-0.11 (cleared brows 0.19-0.22).
 BROW_PARTNER_LEVEL = 0.5
 BROW_LENGTH_TOLERANCE = 0.25  # _brow_features: a traced brow this fraction longer / shorter than detected is noise
+# _brow_features: a brow whose fall is narrow is a band's edge, not the brow ridge's own shape (brow19b, issue 19):
+# the averaged profile's width at half its peak, relief heads (seeds 0-9, designed points + 1.5 mm) 3.9-5.3 mm on the
+# 144-row default mesh, 4.2-5.8 on 128 rows, 5.4-7.0 on 96 (it widens with the mesh's edges); the smooth heads' brow
+# ridge 8.0-9.0 mm at every one of them (its shape, not the mesh's). A brow this narrow (BROW_MAX_WIDTH_EYES, 6.7 mm
+# at 64 mm) needs only BROW_NARROW_MIN_SLOPE instead of MIN_DETAIL_SLOPE, which a coarse mesh's blunted band misses:
+# relief seed 7 on 128 rows 0.167 (0.151 less 2 grains), on 96 rows 0.114-0.126 (0.093-0.105), where the smooth
+# heads' ridge reaches 0.142 (so no slope floor alone tells them apart there; seed 3 0.136-0.143 on 96 rows).
+BROW_MAX_WIDTH_EYES = 0.105
+BROW_NARROW_MIN_SLOPE = 0.08
 MOUTH, BROWS = np.arange(48, 68), np.arange(17, 27)
 UPPER_LIP, LOWER_LIP = np.arange(49, 54), np.arange(55, 60)
 
@@ -906,7 +915,8 @@ def refine_features(scan: Scan, points_m: np.ndarray) -> np.ndarray:
     the geometry does not hold (no crease with a slit's evidence: on a fine mesh sharper than
     ``SLIT_MIN_CURVATURE`` and deeper than ``SLIT_MIN_DEPTH_M``, on a coarser one sharp enough or deep enough alone
     (:func:`_slit_row`); a detail slope below
-    ``MIN_DETAIL_SLOPE`` / ``MIN_CORNER_SLOPE``: a smooth scan keeps its detections, which the reliability rule
+    ``MIN_DETAIL_SLOPE`` / ``MIN_CORNER_SLOPE``, a narrow brow ``BROW_NARROW_MIN_SLOPE``: a smooth scan keeps its
+    detections, which the reliability rule
     then judges) or not clear of the scan's grain in the field the search reads (:func:`_clear_of_grain`,
     :func:`grain_level`: ``BROW_MIN_SNR``, ``MOUTH_MIN_SNR``, ``LIP_MIN_SNR``, ``EYE_CORNER_MIN_SNR``,
     ``LID_MIN_SNR``; :func:`noise_level`, ``NOISE_K``: a feature drowned in noise is left unrefined rather than put
@@ -990,6 +1000,22 @@ def _column_extreme(values: np.ndarray, rows: np.ndarray, col: int, sign: float,
     if not np.any(np.isfinite(v)) or np.nanmax(v) <= floor:
         return None
     return int(rows[int(np.nanargmax(v))])
+
+
+def _half_width(values: np.ndarray, row: int) -> float:
+    """Width (pixels) of the run of the 1D ``values`` around ``row`` that stays above half ``values[row]``, its ends
+    interpolated linearly; a run reaching an end of ``values`` is counted to that end."""
+    v = np.nan_to_num(np.asarray(values, np.float64), nan=-np.inf)
+    half = 0.5 * v[row]
+    lo = row
+    while lo > 0 and v[lo - 1] > half:
+        lo -= 1
+    hi = row
+    while hi < v.size - 1 and v[hi + 1] > half:
+        hi += 1
+    left = lo - (v[lo] - half) / (v[lo] - v[lo - 1]) if lo > 0 and np.isfinite(v[lo - 1]) else float(lo)
+    right = hi + (v[hi] - half) / (v[hi] - v[hi + 1]) if hi < v.size - 1 and np.isfinite(v[hi + 1]) else float(hi)
+    return float(right - left)
 
 
 def slit_depth_m(field: FrontField, cols: np.ndarray, row: int, eyes: float) -> float:
@@ -1211,7 +1237,9 @@ def _brow_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarr
     contour (steepest fall, most negative ∂z/∂y less that of the surface smoothed by ``BROAD_SIGMA_EYES``, within
     0.12 inter-ocular distances of the middle point 19 / 24; its row the peak of the fall averaged over the columns
     within ``BROW_EVIDENCE_EYES``, above ``BROW_NOISE_K`` × :func:`noise_level`, and the start's fall above
-    ``BROW_MIN_SNR`` × :func:`grain_level`; a brow under ``MIN_DETAIL_SLOPE`` is searched again above
+    ``BROW_MIN_SNR`` × :func:`grain_level`, and above ``MIN_DETAIL_SLOPE``, or ``BROW_NARROW_MIN_SLOPE`` where the
+    profile's peak is at most ``BROW_MAX_WIDTH_EYES`` wide at half height (a band's edge that a coarse mesh blunts;
+    the brow ridge's own shape is broader); a brow under the floor is searched again above
     ``BROW_PARTNER_LEVEL`` of the other brow's start where that one was refined) is traced both ways while its fall stays above ``BROW_END_LEVEL`` of
     the middle's (toward the inner end ``BROW_INNER_END_LEVEL``); its ends are the brow's ends (17 / 21, 22 / 26) and the five points are spaced evenly in x
     between them (as the 300-W markup), unless the traced length is off the detected one by more than
@@ -1234,9 +1262,16 @@ def _brow_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarr
         near = np.flatnonzero(np.abs(field.xs - q[ids[2], 0]) <= BROW_EVIDENCE_EYES * eyes)
         profile = fall[:, near].mean(axis=1, keepdims=True) if near.size else fall[:, col : col + 1]
         # the brow's edge in the averaged profile, above the absolute and the noise floor; then its row in the column
-        edge = _column_extreme(profile, rows, 0, 1.0, max(floor, BROW_NOISE_K * noise))
+        edge = _column_extreme(profile, rows, 0, 1.0, max(min(floor, BROW_NARROW_MIN_SLOPE), BROW_NOISE_K * noise))
         if edge is None:
             return {}, 0.0
+        width_m = _half_width(profile[:, 0], edge) * step
+        if width_m <= BROW_MAX_WIDTH_EYES * eyes:  # a band's edge: a coarse mesh may blunt it under the floor
+            floor = min(floor, BROW_NARROW_MIN_SLOPE)
+        elif not profile[edge, 0] > floor:
+            return {}, 0.0
+        log.debug("brow %d: fall %.4g, %.3g mm wide at half height, floor %.3g", int(ids[2]), profile[edge, 0],
+                  1000 * width_m, floor)
         start = _column_extreme(fall, rows[np.abs(rows - edge) <= EYE_EVIDENCE_PX], col, 1.0, floor)
         if start is None or not _clear_of_grain(f"brow {int(ids[2])}", fall[start, col], grain, min_snr,
                                                 floor):  # a noisy scan's brow: not refined

@@ -705,3 +705,25 @@ def test_a_brow_under_the_floor_is_refined_when_its_partner_clears_it():
             continue
         err_in, err = (np.linalg.norm(x[17:22] - head.landmarks68_m[17:22], axis=1) * 1000.0 for x in (det, out))
         assert err.max() <= 2.0 and err.mean() < 0.5 * err_in.mean(), (np.round(err_in, 1), np.round(err, 1))
+
+
+def test_a_narrow_brow_on_a_coarse_mesh_is_refined_under_the_slope_floor():
+    """Issue 19 (brow19b): on a 128-row mesh (2 mm edges) the brow band's edge is blunted: relief seed 7's brows read
+    0.167 at their upper contour, 0.151 less the grain discount, under MIN_DETAIL_SLOPE on both sides, so neither was
+    refined (the partner rule needs one that clears it) and the user-form run's brows stayed 6-7 mm off (inner max
+    7.43 mm). The band's edge is narrow (its fall 4.2 mm wide at half height there) where the smooth head's brow ridge
+    is broad (8.4 mm; 8.0-9.0 on every mesh and seed measured): a narrow brow needs only BROW_NARROW_MIN_SLOPE. Judged
+    against the designed points; the smooth head whose ridge reads highest (seed 4: 0.14, above the narrow floor, 9.0
+    mm wide) keeps its brows on the same mesh."""
+    brows = list(range(17, 27))
+    for relief, seed in (("features", 7), ("smooth", 4)):
+        head = synth_head(seed, texture_size_px=16, relief=relief, resolution=128)
+        det = _detected(head.landmarks68_m, seed)
+        det[brows, 1] += 0.004  # both brows high, as the shaded renders' detections put them
+        out = sl.refine_features(head, det)
+        if relief == "smooth":
+            assert np.array_equal(out[brows], det[brows])
+            continue
+        err_in, err = (np.linalg.norm(x[brows] - head.landmarks68_m[brows], axis=1) * 1000.0 for x in (det, out))
+        assert np.any(out[brows] != det[brows], axis=1).all()
+        assert err.max() <= 2.5 and err.mean() < 0.5 * err_in.mean(), (np.round(err_in, 1), np.round(err, 1))
