@@ -884,10 +884,12 @@ BROW_LENGTH_TOLERANCE = 0.25  # _brow_features: a traced brow this fraction long
 # _brow_features: a brow whose fall is narrow is a band's edge, not the brow ridge's own shape (brow19b, issue 19):
 # the averaged profile's width at half its peak, relief heads (seeds 0-9, designed points + 1.5 mm) 3.9-5.3 mm on the
 # 144-row default mesh, 4.2-5.8 on 128 rows, 5.4-7.0 on 96 (it widens with the mesh's edges); the smooth heads' brow
-# ridge 8.0-9.0 mm at every one of them (its shape, not the mesh's). A brow this narrow (BROW_MAX_WIDTH_EYES, 6.7 mm
-# at 64 mm) needs only BROW_NARROW_MIN_SLOPE instead of MIN_DETAIL_SLOPE, which a coarse mesh's blunted band misses:
-# relief seed 7 on 128 rows 0.167 (0.151 less 2 grains), on 96 rows 0.114-0.126 (0.093-0.105), where the smooth
-# heads' ridge reaches 0.142 (so no slope floor alone tells them apart there; seed 3 0.136-0.143 on 96 rows).
+# ridge 8.0-9.0 mm at every one of them (its shape, not the mesh's). In eye distances (the heads' 60-68 mm): relief
+# <= 0.087 on 128-144 rows (0.090-0.107 on 96), smooth >= 0.126 (>= 0.117 on seeds 4 / 9 with the detections 4 mm
+# high). A brow this narrow (BROW_MAX_WIDTH_EYES; margins 1.21 / 1.11) needs only BROW_NARROW_MIN_SLOPE instead of
+# MIN_DETAIL_SLOPE, which a coarse mesh's blunted band misses: relief seed 7 on 128 rows 0.167 (0.151 less 2 grains),
+# on 96 rows 0.114-0.126 (0.093-0.105), where the smooth heads' ridge reaches 0.142 (so no slope floor alone tells
+# them apart there; seed 3 0.136-0.143 on 96 rows).
 BROW_MAX_WIDTH_EYES = 0.105
 BROW_NARROW_MIN_SLOPE = 0.08
 MOUTH, BROWS = np.arange(48, 68), np.arange(17, 27)
@@ -1240,10 +1242,10 @@ def _brow_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarr
     ``BROW_MIN_SNR`` × :func:`grain_level`, and above ``MIN_DETAIL_SLOPE``, or ``BROW_NARROW_MIN_SLOPE`` where the
     profile's peak is at most ``BROW_MAX_WIDTH_EYES`` wide at half height (a band's edge that a coarse mesh blunts;
     the brow ridge's own shape is broader); a brow under the floor is searched again above
-    ``BROW_PARTNER_LEVEL`` of the other brow's start where that one was refined) is traced both ways while its fall stays above ``BROW_END_LEVEL`` of
-    the middle's (toward the inner end ``BROW_INNER_END_LEVEL``); its ends are the brow's ends (17 / 21, 22 / 26) and the five points are spaced evenly in x
-    between them (as the 300-W markup), unless the traced length is off the detected one by more than
-    ``BROW_LENGTH_TOLERANCE``."""
+    ``BROW_PARTNER_LEVEL`` of the other brow's start where that one was refined) is traced both ways while its
+    fall stays above ``BROW_END_LEVEL`` of the middle's (toward the inner end ``BROW_INNER_END_LEVEL``); its ends
+    are the brow's ends (17 / 21, 22 / 26) and the five points are spaced evenly in x between them (as the 300-W
+    markup), unless the traced length is off the detected one by more than ``BROW_LENGTH_TOLERANCE``."""
     b = q[BROWS]
     reach = 0.12 * eyes
     step = FEATURE_FIELD_STEP_EYES * eyes
