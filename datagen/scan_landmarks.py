@@ -46,7 +46,8 @@ Pipeline (:func:`find_landmarks`):
    and the cross-view spread (RMS distance of the inliers to their mean, mm). A face that is not plausible
    in 3D (:func:`plausible_face`: eye distance ``EYE_DISTANCE_MM``, sides, mouth below, nose in front) is
    refused too, and so are landmarks the views disagree on (:func:`reliability_problem`: the inner landmarks'
-   median spread above ``RELIABLE_INNER_SPREAD_MM``, as on a geometry-only scan's renders;
+   median spread above ``RELIABLE_INNER_SPREAD_MM``, as on a geometry-only scan's renders, and on such a scan the
+   outer lip's above ``LIP_RELIABLE_SPREAD_MM``;
    :class:`UnreliableLandmarksError`), unless ``LandmarkOptions.reliable_only`` is False.
 
 Topology presets (:data:`PRESETS`, :func:`preset_landmarks`) replace detection for known meshes (ICT-FaceKit,
@@ -902,7 +903,7 @@ def refine_features(scan: Scan, points_m: np.ndarray) -> np.ndarray:
     (:func:`face_frame`), on the frontmost surface (:func:`front_field`):
 
     - the mouth slit: of the creases (local maxima of ∂²z/∂y² in the columns around the mouth's centre) below
-      the detected subnasale 33 that show a slit's evidence, the one nearest the detected inner lip
+      the detected subnasale 33 and upper lip 51 that show a slit's evidence, the one nearest the detected inner lip
       (:func:`_slit_row`; not the sharpest: the nose's base can be sharper), traced outward column by column
       (:func:`_trace_crease`); the corners 48 / 54 where its ∂²z/∂y² falls below ``SLIT_END_LEVEL`` of the
       centre's; the inner lip 60–67 on it;
@@ -1044,10 +1045,11 @@ def slit_depth_m(field: FrontField, cols: np.ndarray, row: int, eyes: float) -> 
 
 
 def _slit_row(field: FrontField, profile: np.ndarray, centre: np.ndarray, detected_y_m: float, subnasale_y_m: float,
-              eyes: float, fine: bool) -> int | None:
+              eyes: float, fine: bool, upper_lip_y_m: float = math.inf) -> int | None:
     """The mouth slit's row in ``profile`` (the ∂²z/∂y² of ``field``'s ``centre`` columns), or None: of the
-    profile's creases (its local maxima) below the detected subnasale (``subnasale_y_m``, iBUG 33) that show a
-    slit's evidence, the one nearest the detected inner lip's height ``detected_y_m``. Evidence: a crease sharper than ``SLIT_MIN_CURVATURE`` and clear of the field's grain
+    profile's creases (its local maxima) below the detected subnasale (``subnasale_y_m``, iBUG 33) and below the
+    detected upper lip's vermilion border (``upper_lip_y_m``, iBUG 51) that show a slit's evidence, the one nearest
+    the detected inner lip's height ``detected_y_m``. Evidence: a crease sharper than ``SLIT_MIN_CURVATURE`` and clear of the field's grain
     (``MOUTH_MIN_SNR``), on a mesh that resolves the slit's depth (``fine``: ``SLIT_DEPTH_MAX_EDGE_M``) also deeper than
     ``SLIT_MIN_DEPTH_M`` (:func:`slit_depth_m`: on a fine mesh a smooth lip junction passes the curvature); on a
     coarser mesh either the curvature or the depth (with the grain ratio): a coarse mesh makes a groove
@@ -1058,11 +1060,18 @@ def _slit_row(field: FrontField, profile: np.ndarray, centre: np.ndarray, detect
     steep columella meets the lip, a crease of 270-460 /m on the relief heads' default meshes (their slits 394-590),
     and in the yawed views of relief seed 8 it was the sharpest: the mouth went onto it, 22-24 mm off, in both.
     The detections' inner lip is up to 15 mm high on those heads' renders (seeds 0-8, five views each; 33 within
-    -3 / +7 mm), the nose's base 16-31 mm above the slit."""
+    -3 / +7 mm), the nose's base 16-31 mm above the slit.
+
+    Below 51 (issue 19, mouth19): on a 128-row mesh (2.2 mm edges) the slit is blunted under both floors (relief
+    seed 2: 274-296 /m, 1.6-1.7 mm deep) while the hollow between the nose's base and the upper lip's bulge reads
+    3.0-3.3 mm deep, 4-6 mm above the detected 51 in every view: the mouth went onto it, all views agreeing, the
+    lower lip 10.5 mm off and accepted. The detections' 51 lies 4.2-22 mm above the slit (relief seeds 0-9, default
+    mesh, five views each): the slit is never above it."""
     grain = grain_level(field.hyy, field.grain_box_px)
     p = np.where(np.isfinite(profile), profile, -np.inf)
     left, right = np.concatenate([[-np.inf], p[:-1]]), np.concatenate([p[1:], [-np.inf]])
-    peaks = np.flatnonzero((p > 0) & (p >= left) & (p >= right) & (field.ys < subnasale_y_m))
+    below = (field.ys < subnasale_y_m) & (field.ys < upper_lip_y_m)
+    peaks = np.flatnonzero((p > 0) & (p >= left) & (p >= right) & below)
     target = int(np.argmin(np.abs(field.ys - detected_y_m)))
     for row in sorted(peaks.tolist(), key=lambda r: abs(r - target)):
         peak = float(profile[row])
@@ -1101,7 +1110,7 @@ def _mouth_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndar
     else:
         profile = np.array([np.nan])
     fine = field.edge_px * step <= SLIT_DEPTH_MAX_EDGE_M  # a mesh fine enough to show the slit's depth
-    row0 = _slit_row(field, profile, centre, 0.5 * (q[62, 1] + q[66, 1]), q[33, 1], eyes, fine)
+    row0 = _slit_row(field, profile, centre, 0.5 * (q[62, 1] + q[66, 1]), q[33, 1], eyes, fine, q[51, 1])
     if row0 is None:
         return {}  # no crease that is a closed mouth's slit (or a noisy scan's): the detection is kept
     col0 = field.pixel(mid, 0.0)[1]
@@ -1685,21 +1694,46 @@ def find_landmarks(scan: Scan, options: LandmarkOptions | None = None, detector:
     return _reliable(dataclasses.replace(first, head_pose=pose), opt, scan, where)
 
 
-def reliability_problem(found: FoundLandmarks, max_spread_mm: float = RELIABLE_INNER_SPREAD_MM) -> str | None:
+# reliability_problem on a geometry-only scan: the outer lip's (48-59) median cross-view spread, counted as the inner
+# one is, must not exceed this (scaled with the rule's bound, RELIABLE_INNER_SPREAD_MM by default). Each view's mouth
+# is refined on its own (refine_views_on_geometry), so views that find the slit agree on it to a fraction of a mm;
+# views that find it in some views and not in others, or that keep the detector's mouth (5-20 mm off on the shaded
+# renders), do not, while the whole face's median can stay under the bound. Relief heads (issue 19, mouth19; seeds
+# 0-9) meeting the goal: 0.16-0.30 mm on the default and 128-row meshes; relief seed 2 on 128 rows, the mouth 7.7-10.5
+# mm off and accepted: 1.64-2.70; seed 8 there (7.3 mm, refused by the inner median): 1.97; the smooth heads (seeds
+# 0-2, refused): 1.81-5.29. 0.8 sits between (margins 2.7 / 2.05).
+LIP_RELIABLE_SPREAD_MM = 0.8
+OUTER_LIP = np.arange(48, 60)
+
+
+def reliability_problem(found: FoundLandmarks, max_spread_mm: float = RELIABLE_INNER_SPREAD_MM,
+                        geometry_only_scan: bool = False) -> str | None:
     """Why ``found`` is not reliable enough to align images with, or None: the median cross-view spread of the
     inner landmarks (17-67) above ``max_spread_mm`` (default ``RELIABLE_INNER_SPREAD_MM``; the views disagree: the
     face is mis-read, as on the shaded renders of a geometry-only scan), over the landmarks with 2 or more views
     used (``combine_views`` gives a landmark only one view hits spread 0), too few of them failing as well
-    (``renderers.scan.inner_spread_problem``). A preset (no views used, spread 0) always passes."""
+    (``renderers.scan.inner_spread_problem``). On a ``geometry_only_scan`` the outer lip's (48-59) median spread
+    must also stay within ``LIP_RELIABLE_SPREAD_MM`` (scaled by ``max_spread_mm / RELIABLE_INNER_SPREAD_MM``): a
+    mouth the views disagree on is mis-read even where the rest of the face is not. A preset (no views used,
+    spread 0) always passes."""
     used = np.asarray(found.views_used)
     if not used.any():  # given by a topology preset, not found
         return None
-    return inner_spread_problem(found.spread_mm, max_spread_mm, counted=used >= 2)
+    problem = inner_spread_problem(found.spread_mm, max_spread_mm, counted=used >= 2)
+    if problem is not None or not geometry_only_scan:
+        return problem
+    spread = np.asarray(found.spread_mm, np.float64)[OUTER_LIP]
+    lip = spread[np.isfinite(spread) & (used[OUTER_LIP] >= 2)]
+    bound = LIP_RELIABLE_SPREAD_MM * float(max_spread_mm) / RELIABLE_INNER_SPREAD_MM
+    if lip.size and float(np.median(lip)) > bound:
+        return (f"landmarks not reliable: the views disagree on the mouth by {float(np.median(lip)):.1f} mm (median "
+                f"cross-view spread of the outer lip 48-59 on a geometry-only scan; reliable up to {bound:.2g} mm)")
+    return None
 
 
 def _reliable(found: FoundLandmarks, opt: LandmarkOptions, scan: Scan, where: str | None) -> FoundLandmarks:
     """``found``, or :class:`UnreliableLandmarksError` when ``opt.reliable_only`` and it fails the rule."""
-    reason = reliability_problem(found, opt.max_inner_spread_mm) if opt.reliable_only else None
+    reason = reliability_problem(found, opt.max_inner_spread_mm, geometry_only(scan)) if opt.reliable_only else None
     if reason is not None:
         raise UnreliableLandmarksError(_where(scan, where), reason, unreliable_fix(geometry_only(scan)), found)
     return found

@@ -727,3 +727,41 @@ def test_a_narrow_brow_on_a_coarse_mesh_is_refined_under_the_slope_floor():
         err_in, err = (np.linalg.norm(x[brows] - head.landmarks68_m[brows], axis=1) * 1000.0 for x in (det, out))
         assert np.any(out[brows] != det[brows], axis=1).all()
         assert err.max() <= 2.5 and err.mean() < 0.5 * err_in.mean(), (np.round(err_in, 1), np.round(err, 1))
+
+
+def test_the_slit_is_searched_below_the_detected_upper_lip_on_a_coarse_mesh():
+    """Issue 19 (mouth19): on a 128-row mesh (2.2 mm edges) relief seed 2's slit is blunted under both evidence floors
+    (274-296 /m, 1.6-1.7 mm deep) while the hollow between the nose's base and the upper lip's bulge reads 3.0-3.3 mm
+    deep: nearest a detected inner lip 4 mm high, the search took that hollow, 12 mm above the slit, in every view
+    (the lower lip 10.5 mm off, the views agreeing). It lies above the detected upper lip 51, which the slit never
+    does: the mouth keeps a detection no worse than it was (judged against the designed points)."""
+    head = synth_head(2, texture_size_px=16, relief="features", resolution=128)
+    mouth = list(range(48, 68))
+    det = _detected(head.landmarks68_m, 2)
+    det[[48, 54, *range(55, 68)], 1] += 0.004  # the inner / lower lip high, 51 not: the renders' detections (0.4-2.4 mm low)
+    out = sl.refine_features(head, det)
+    err_in, err = (np.linalg.norm(x[mouth] - head.landmarks68_m[mouth], axis=1) * 1000.0 for x in (det, out))
+    assert err.max() <= err_in.max() + 0.5 and err.mean() <= err_in.mean() + 0.5, (np.round(err_in, 1), np.round(err, 1))
+
+
+def test_a_geometry_only_scan_whose_views_disagree_on_the_mouth_is_refused():
+    """Issue 19 (mouth19): the inner median can pass while the views disagree on the mouth (relief seed 2 on 128
+    rows: inner median 1.10-1.16 mm, the outer lip's 1.64-2.70, its lower lip 7.7-10.5 mm off). On a geometry-only
+    scan the outer lip's median spread has its own bound, scaled with the rule's; a textured scan is judged as
+    before, and a mouth the views agree on passes."""
+    bound = sl.RELIABLE_INNER_SPREAD_MM
+    ids = np.arange(68, dtype=np.int64)
+
+    def found(lip_mm: float) -> sl.FoundLandmarks:
+        spread = np.full(68, 0.3 * bound)
+        spread[48:60] = lip_mm
+        return sl.FoundLandmarks(source_vertex_ids=ids, vertex_ids=ids, positions_m=np.zeros((68, 3)),
+                                 combined_m=np.zeros((68, 3)), confidence=np.full(68, 0.5), spread_mm=spread,
+                                 views_used=np.full(68, 3), views_with_face=5)
+
+    split = found(1.5 * sl.LIP_RELIABLE_SPREAD_MM)
+    assert np.median(split.spread_mm[17:68]) <= bound  # the inner median alone passes it
+    assert "disagree on the mouth" in sl.reliability_problem(split, geometry_only_scan=True)
+    assert sl.reliability_problem(split) is None  # textured: as before
+    assert sl.reliability_problem(split, 2.0 * bound, geometry_only_scan=True) is None  # the bound scales
+    assert sl.reliability_problem(found(0.5 * sl.LIP_RELIABLE_SPREAD_MM), geometry_only_scan=True) is None
