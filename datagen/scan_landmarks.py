@@ -906,7 +906,7 @@ def refine_features(scan: Scan, points_m: np.ndarray) -> np.ndarray:
       the detected subnasale 33 and upper lip 51 that show a slit's evidence, the one nearest the detected inner lip
       (:func:`_slit_row`; not the sharpest: the nose's base can be sharper), traced outward column by column
       (:func:`_trace_crease`); the corners 48 / 54 where its ∂²z/∂y² falls below ``SLIT_END_LEVEL`` of the
-      centre's; the inner lip 60–67 on it;
+      centre's; the inner lip 60–67 on it, at the groove's bottom (its lowest surface within ``SLIT_BOTTOM_EYES``);
     - the outer lip's vermilion border: in each point's column, the steepest rise toward the lips (most
       negative ∂z/∂y above the slit for 49–53, most positive below it for 55–59);
     - the brows' upper contour (17–26): in each point's column, the steepest fall of the raised brow (most
@@ -1146,7 +1146,13 @@ def _mouth_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndar
         srow = slit.get(col)
         if srow is None:
             continue
+        # the inner lip at the groove's bottom (the lowest surface near the crease, as slit_depth_m reads it): on a
+        # 128-row mesh the crease's peak sits ~1.3 mm up the upper wall, the inner lip 3-4 mm in front (mouth19)
         if i >= 60:
+            near = max(1, int(round(SLIT_BOTTOM_EYES * eyes / step)))
+            z = field.height_m[max(srow - near, 0) : srow + near + 1, col]
+            if z.size and np.all(np.isfinite(z)):
+                srow = max(srow - near, 0) + int(np.argmin(z))
             new[i] = field.point(srow, col)
             continue
         margin = max(1, int(round(0.02 * eyes / step)))  # past the slit's own walls

@@ -765,3 +765,19 @@ def test_a_geometry_only_scan_whose_views_disagree_on_the_mouth_is_refused():
     assert sl.reliability_problem(split) is None  # textured: as before
     assert sl.reliability_problem(split, 2.0 * bound, geometry_only_scan=True) is None  # the bound scales
     assert sl.reliability_problem(found(0.5 * sl.LIP_RELIABLE_SPREAD_MM), geometry_only_scan=True) is None
+
+
+def test_the_inner_lip_is_put_at_the_slits_bottom_on_a_coarse_mesh():
+    """Issue 19 (mouth19): on a 128-row mesh the crease's peak (∂²z/∂y² of the 0.7 mm-smoothed field) sits about 1.3
+    mm above the groove's bottom, up its steep upper wall, so the inner lip 60-67 landed 3-4 mm in front of the slit
+    (relief seeds 1 / 9 in the user-form run: 63 5.6 / 5.1 mm off, accepted). The inner lip is the slit's bottom:
+    the lowest surface within SLIT_BOTTOM_EYES of the crease, in each point's column, as slit_depth_m reads it.
+    Judged against the designed points (before: mean 2.81, max 3.59 mm)."""
+    head = synth_head(9, texture_size_px=16, relief="features", resolution=128)
+    det = head.landmarks68_m.copy()
+    det[:, :2] += np.random.default_rng([9, 0]).standard_normal((68, 2)) * 1.5 / np.sqrt(2) / 1000.0
+    det[[48, 54, *range(55, 68)], 1] += 0.003  # the inner / lower lip high, as the shaded renders' detections put it
+    out = sl.refine_features(head, det)
+    err = np.linalg.norm(out[60:68] - head.landmarks68_m[60:68], axis=1) * 1000.0
+    assert np.any(out[60:68] != det[60:68], axis=1).all()
+    assert err.mean() <= 1.5 and err.max() <= 2.5, np.round(err, 1)
