@@ -46,7 +46,8 @@ Pipeline (:func:`find_landmarks`):
    and the cross-view spread (RMS distance of the inliers to their mean, mm). A face that is not plausible
    in 3D (:func:`plausible_face`: eye distance ``EYE_DISTANCE_MM``, sides, mouth below, nose in front) is
    refused too, and so are landmarks the views disagree on (:func:`reliability_problem`: the inner landmarks'
-   median spread above ``RELIABLE_INNER_SPREAD_MM``, as on a geometry-only scan's renders;
+   median spread above ``RELIABLE_INNER_SPREAD_MM``, as on a geometry-only scan's renders, and on such a scan the
+   outer lip's above ``LIP_RELIABLE_SPREAD_MM``;
    :class:`UnreliableLandmarksError`), unless ``LandmarkOptions.reliable_only`` is False.
 
 Topology presets (:data:`PRESETS`, :func:`preset_landmarks`) replace detection for known meshes (ICT-FaceKit,
@@ -805,11 +806,14 @@ BROAD_SIGMA_EYES = 1.0 / 16.0  # _brow_features: the slope at this smoothing (4 
 LIP_REACH_EYES = 0.25  # _mouth_features: the vermilion border is searched this far above / below the slit
 BROW_END_LEVEL = 0.4  # _brow_features: a brow ends where its upper contour's fall drops below this of the middle's
 # ...and at its inner end (21 / 22) below this: past the inner end the trace runs on along the brow ridge's own fall
-# toward the glabella, 0.24-0.42 of the middle's 2-5 mm beyond it on the relief heads (seeds 0-9, default mesh), where
-# the designed end reads 0.62-0.79 (the outer ends 0.37-0.53, 0.04-0.16 beyond). At 0.4 the inner end of relief seed
-# 0's right brow ran 6 mm on (to 0.081 against a level of 0.080; issue 19, seeds19), or not, as the eye distance moved
-# by 1 mm. Calibrated on the procedural heads only (margins 1.19 / 1.24; 0.55 cost the clean designed-point detections
-# of tests/test_scan_landmarks.py -k clean_relief their gain).
+# toward the glabella. Re-read with each brow's inner end at this level (brow19b; relief seeds 0-9, default mesh, the
+# designed points + 1.5 mm, the trace's least fall / the start's from the start on): the designed inner end reads
+# 0.64-0.78 of the middle's, the trace 2 mm past it 0.22-0.41 and 5 mm past 0.21-0.38 (both brows alike; the outer
+# ends at BROW_END_LEVEL 0.40-0.59, 2 mm past 0.04-0.18: seed 4's 17 reads 0.399, so that trace stops a pixel short).
+# At 0.4 the inner end of relief seed 0's right brow ran 6 mm on in the user-form run (to 0.081 against a level of
+# 0.080; issue 19, seeds19), or not, as the eye distance moved by 1 mm. Calibrated on the procedural heads only
+# (margins 0.5 / 0.41 = 1.22 and 0.64 / 0.5 = 1.28; 0.55 cost the clean designed-point detections of
+# tests/test_scan_landmarks.py -k clean_relief their gain).
 BROW_INNER_END_LEVEL = 0.5
 # Evidence that a feature is in the geometry (below it, refine_features keeps the detection): the mouth slit's
 # curvature (1/m; a crease of radius <= 2.5 mm), the brow's and lids' detail slope, the eye corners' detail slope.
@@ -878,6 +882,17 @@ EYE_EVIDENCE_PX = 2
 # that). Relief seeds 1 / 7 (brow19, issue 19): partners 0.159-0.186 against 0.095-0.11 (cleared brows 0.19-0.22).
 BROW_PARTNER_LEVEL = 0.5
 BROW_LENGTH_TOLERANCE = 0.25  # _brow_features: a traced brow this fraction longer / shorter than detected is noise
+# _brow_features: a brow whose fall is narrow is a band's edge, not the brow ridge's own shape (brow19b, issue 19):
+# the averaged profile's width at half its peak, relief heads (seeds 0-9, designed points + 1.5 mm) 3.9-5.3 mm on the
+# 144-row default mesh, 4.2-5.8 on 128 rows, 5.4-7.0 on 96 (it widens with the mesh's edges); the smooth heads' brow
+# ridge 8.0-9.0 mm at every one of them (its shape, not the mesh's). In eye distances (the heads' 60-68 mm): relief
+# <= 0.087 on 128-144 rows (0.090-0.107 on 96), smooth >= 0.126 (>= 0.117 on seeds 4 / 9 with the detections 4 mm
+# high). A brow this narrow (BROW_MAX_WIDTH_EYES; margins 1.21 / 1.11) needs only BROW_NARROW_MIN_SLOPE instead of
+# MIN_DETAIL_SLOPE, which a coarse mesh's blunted band misses: relief seed 7 on 128 rows 0.167 (0.151 less 2 grains),
+# on 96 rows 0.114-0.126 (0.093-0.105), where the smooth heads' ridge reaches 0.142 (so no slope floor alone tells
+# them apart there; seed 3 0.136-0.143 on 96 rows).
+BROW_MAX_WIDTH_EYES = 0.105
+BROW_NARROW_MIN_SLOPE = 0.08
 MOUTH, BROWS = np.arange(48, 68), np.arange(17, 27)
 UPPER_LIP, LOWER_LIP = np.arange(49, 54), np.arange(55, 60)
 
@@ -888,10 +903,10 @@ def refine_features(scan: Scan, points_m: np.ndarray) -> np.ndarray:
     (:func:`face_frame`), on the frontmost surface (:func:`front_field`):
 
     - the mouth slit: of the creases (local maxima of ∂²z/∂y² in the columns around the mouth's centre) below
-      the detected subnasale 33 that show a slit's evidence, the one nearest the detected inner lip
+      the detected subnasale 33 and upper lip 51 that show a slit's evidence, the one nearest the detected inner lip
       (:func:`_slit_row`; not the sharpest: the nose's base can be sharper), traced outward column by column
       (:func:`_trace_crease`); the corners 48 / 54 where its ∂²z/∂y² falls below ``SLIT_END_LEVEL`` of the
-      centre's; the inner lip 60–67 on it;
+      centre's; the inner lip 60–67 on it, at the groove's bottom (its lowest surface within ``SLIT_BOTTOM_EYES``);
     - the outer lip's vermilion border: in each point's column, the steepest rise toward the lips (most
       negative ∂z/∂y above the slit for 49–53, most positive below it for 55–59);
     - the brows' upper contour (17–26): in each point's column, the steepest fall of the raised brow (most
@@ -903,7 +918,8 @@ def refine_features(scan: Scan, points_m: np.ndarray) -> np.ndarray:
     the geometry does not hold (no crease with a slit's evidence: on a fine mesh sharper than
     ``SLIT_MIN_CURVATURE`` and deeper than ``SLIT_MIN_DEPTH_M``, on a coarser one sharp enough or deep enough alone
     (:func:`_slit_row`); a detail slope below
-    ``MIN_DETAIL_SLOPE`` / ``MIN_CORNER_SLOPE``: a smooth scan keeps its detections, which the reliability rule
+    ``MIN_DETAIL_SLOPE`` / ``MIN_CORNER_SLOPE``, a narrow brow ``BROW_NARROW_MIN_SLOPE``: a smooth scan keeps its
+    detections, which the reliability rule
     then judges) or not clear of the scan's grain in the field the search reads (:func:`_clear_of_grain`,
     :func:`grain_level`: ``BROW_MIN_SNR``, ``MOUTH_MIN_SNR``, ``LIP_MIN_SNR``, ``EYE_CORNER_MIN_SNR``,
     ``LID_MIN_SNR``; :func:`noise_level`, ``NOISE_K``: a feature drowned in noise is left unrefined rather than put
@@ -989,6 +1005,22 @@ def _column_extreme(values: np.ndarray, rows: np.ndarray, col: int, sign: float,
     return int(rows[int(np.nanargmax(v))])
 
 
+def _half_width(values: np.ndarray, row: int) -> float:
+    """Width (pixels) of the run of the 1D ``values`` around ``row`` that stays above half ``values[row]``, its ends
+    interpolated linearly; a run reaching an end of ``values`` is counted to that end."""
+    v = np.nan_to_num(np.asarray(values, np.float64), nan=-np.inf)
+    half = 0.5 * v[row]
+    lo = row
+    while lo > 0 and v[lo - 1] > half:
+        lo -= 1
+    hi = row
+    while hi < v.size - 1 and v[hi + 1] > half:
+        hi += 1
+    left = lo - (v[lo] - half) / (v[lo] - v[lo - 1]) if lo > 0 and np.isfinite(v[lo - 1]) else float(lo)
+    right = hi + (v[hi] - half) / (v[hi] - v[hi + 1]) if hi < v.size - 1 and np.isfinite(v[hi + 1]) else float(hi)
+    return float(right - left)
+
+
 def slit_depth_m(field: FrontField, cols: np.ndarray, row: int, eyes: float) -> float:
     """Depth (m) of a horizontal groove near ``row``, both walls counted: on the surface's height profile (averaged
     over ``cols``), the bottom is the lowest point within ``SLIT_BOTTOM_EYES`` of ``row``, each wall the highest
@@ -1013,10 +1045,11 @@ def slit_depth_m(field: FrontField, cols: np.ndarray, row: int, eyes: float) -> 
 
 
 def _slit_row(field: FrontField, profile: np.ndarray, centre: np.ndarray, detected_y_m: float, subnasale_y_m: float,
-              eyes: float, fine: bool) -> int | None:
+              eyes: float, fine: bool, upper_lip_y_m: float = math.inf) -> int | None:
     """The mouth slit's row in ``profile`` (the ∂²z/∂y² of ``field``'s ``centre`` columns), or None: of the
-    profile's creases (its local maxima) below the detected subnasale (``subnasale_y_m``, iBUG 33) that show a
-    slit's evidence, the one nearest the detected inner lip's height ``detected_y_m``. Evidence: a crease sharper than ``SLIT_MIN_CURVATURE`` and clear of the field's grain
+    profile's creases (its local maxima) below the detected subnasale (``subnasale_y_m``, iBUG 33) and below the
+    detected upper lip's vermilion border (``upper_lip_y_m``, iBUG 51) that show a slit's evidence, the one nearest
+    the detected inner lip's height ``detected_y_m``. Evidence: a crease sharper than ``SLIT_MIN_CURVATURE`` and clear of the field's grain
     (``MOUTH_MIN_SNR``), on a mesh that resolves the slit's depth (``fine``: ``SLIT_DEPTH_MAX_EDGE_M``) also deeper than
     ``SLIT_MIN_DEPTH_M`` (:func:`slit_depth_m`: on a fine mesh a smooth lip junction passes the curvature); on a
     coarser mesh either the curvature or the depth (with the grain ratio): a coarse mesh makes a groove
@@ -1027,11 +1060,18 @@ def _slit_row(field: FrontField, profile: np.ndarray, centre: np.ndarray, detect
     steep columella meets the lip, a crease of 270-460 /m on the relief heads' default meshes (their slits 394-590),
     and in the yawed views of relief seed 8 it was the sharpest: the mouth went onto it, 22-24 mm off, in both.
     The detections' inner lip is up to 15 mm high on those heads' renders (seeds 0-8, five views each; 33 within
-    -3 / +7 mm), the nose's base 16-31 mm above the slit."""
+    -3 / +7 mm), the nose's base 16-31 mm above the slit.
+
+    Below 51 (issue 19, mouth19): on a 128-row mesh (2.2 mm edges) the slit is blunted under both floors (relief
+    seed 2: 274-296 /m, 1.6-1.7 mm deep) while the hollow between the nose's base and the upper lip's bulge reads
+    3.0-3.3 mm deep, 4-6 mm above the detected 51 in every view: the mouth went onto it, all views agreeing, the
+    lower lip 10.5 mm off and accepted. The detections' 51 lies 4.2-22 mm above the slit (relief seeds 0-9, default
+    mesh, five views each): the slit is never above it."""
     grain = grain_level(field.hyy, field.grain_box_px)
     p = np.where(np.isfinite(profile), profile, -np.inf)
     left, right = np.concatenate([[-np.inf], p[:-1]]), np.concatenate([p[1:], [-np.inf]])
-    peaks = np.flatnonzero((p > 0) & (p >= left) & (p >= right) & (field.ys < subnasale_y_m))
+    below = (field.ys < subnasale_y_m) & (field.ys < upper_lip_y_m)
+    peaks = np.flatnonzero((p > 0) & (p >= left) & (p >= right) & below)
     target = int(np.argmin(np.abs(field.ys - detected_y_m)))
     for row in sorted(peaks.tolist(), key=lambda r: abs(r - target)):
         peak = float(profile[row])
@@ -1070,7 +1110,7 @@ def _mouth_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndar
     else:
         profile = np.array([np.nan])
     fine = field.edge_px * step <= SLIT_DEPTH_MAX_EDGE_M  # a mesh fine enough to show the slit's depth
-    row0 = _slit_row(field, profile, centre, 0.5 * (q[62, 1] + q[66, 1]), q[33, 1], eyes, fine)
+    row0 = _slit_row(field, profile, centre, 0.5 * (q[62, 1] + q[66, 1]), q[33, 1], eyes, fine, q[51, 1])
     if row0 is None:
         return {}  # no crease that is a closed mouth's slit (or a noisy scan's): the detection is kept
     col0 = field.pixel(mid, 0.0)[1]
@@ -1106,7 +1146,13 @@ def _mouth_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndar
         srow = slit.get(col)
         if srow is None:
             continue
+        # the inner lip at the groove's bottom (the lowest surface near the crease, as slit_depth_m reads it): on a
+        # 128-row mesh the crease's peak sits ~1.3 mm up the upper wall, the inner lip 3-4 mm in front (mouth19)
         if i >= 60:
+            near = max(1, int(round(SLIT_BOTTOM_EYES * eyes / step)))
+            z = field.height_m[max(srow - near, 0) : srow + near + 1, col]
+            if z.size and np.all(np.isfinite(z)):
+                srow = max(srow - near, 0) + int(np.argmin(z))
             new[i] = field.point(srow, col)
             continue
         margin = max(1, int(round(0.02 * eyes / step)))  # past the slit's own walls
@@ -1208,11 +1254,13 @@ def _brow_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarr
     contour (steepest fall, most negative ∂z/∂y less that of the surface smoothed by ``BROAD_SIGMA_EYES``, within
     0.12 inter-ocular distances of the middle point 19 / 24; its row the peak of the fall averaged over the columns
     within ``BROW_EVIDENCE_EYES``, above ``BROW_NOISE_K`` × :func:`noise_level`, and the start's fall above
-    ``BROW_MIN_SNR`` × :func:`grain_level`; a brow under ``MIN_DETAIL_SLOPE`` is searched again above
-    ``BROW_PARTNER_LEVEL`` of the other brow's start where that one was refined) is traced both ways while its fall stays above ``BROW_END_LEVEL`` of
-    the middle's (toward the inner end ``BROW_INNER_END_LEVEL``); its ends are the brow's ends (17 / 21, 22 / 26) and the five points are spaced evenly in x
-    between them (as the 300-W markup), unless the traced length is off the detected one by more than
-    ``BROW_LENGTH_TOLERANCE``."""
+    ``BROW_MIN_SNR`` × :func:`grain_level`, and above ``MIN_DETAIL_SLOPE``, or ``BROW_NARROW_MIN_SLOPE`` where the
+    profile's peak is at most ``BROW_MAX_WIDTH_EYES`` wide at half height (a band's edge that a coarse mesh blunts;
+    the brow ridge's own shape is broader); a brow under the floor is searched again above
+    ``BROW_PARTNER_LEVEL`` of the other brow's start where that one was refined) is traced both ways while its
+    fall stays above ``BROW_END_LEVEL`` of the middle's (toward the inner end ``BROW_INNER_END_LEVEL``); its ends
+    are the brow's ends (17 / 21, 22 / 26) and the five points are spaced evenly in x between them (as the 300-W
+    markup), unless the traced length is off the detected one by more than ``BROW_LENGTH_TOLERANCE``."""
     b = q[BROWS]
     reach = 0.12 * eyes
     step = FEATURE_FIELD_STEP_EYES * eyes
@@ -1231,9 +1279,16 @@ def _brow_features(scan: Scan, q: np.ndarray, eyes: float) -> dict[int, np.ndarr
         near = np.flatnonzero(np.abs(field.xs - q[ids[2], 0]) <= BROW_EVIDENCE_EYES * eyes)
         profile = fall[:, near].mean(axis=1, keepdims=True) if near.size else fall[:, col : col + 1]
         # the brow's edge in the averaged profile, above the absolute and the noise floor; then its row in the column
-        edge = _column_extreme(profile, rows, 0, 1.0, max(floor, BROW_NOISE_K * noise))
+        edge = _column_extreme(profile, rows, 0, 1.0, max(min(floor, BROW_NARROW_MIN_SLOPE), BROW_NOISE_K * noise))
         if edge is None:
             return {}, 0.0
+        width_m = _half_width(profile[:, 0], edge) * step
+        if width_m <= BROW_MAX_WIDTH_EYES * eyes:  # a band's edge: a coarse mesh may blunt it under the floor
+            floor = min(floor, BROW_NARROW_MIN_SLOPE)
+        elif not profile[edge, 0] > floor:
+            return {}, 0.0
+        log.debug("brow %d: fall %.4g, %.3g mm wide at half height, floor %.3g", int(ids[2]), profile[edge, 0],
+                  1000 * width_m, floor)
         start = _column_extreme(fall, rows[np.abs(rows - edge) <= EYE_EVIDENCE_PX], col, 1.0, floor)
         if start is None or not _clear_of_grain(f"brow {int(ids[2])}", fall[start, col], grain, min_snr,
                                                 floor):  # a noisy scan's brow: not refined
@@ -1675,21 +1730,46 @@ def find_landmarks(scan: Scan, options: LandmarkOptions | None = None, detector:
     return _reliable(dataclasses.replace(first, head_pose=pose), opt, scan, where)
 
 
-def reliability_problem(found: FoundLandmarks, max_spread_mm: float = RELIABLE_INNER_SPREAD_MM) -> str | None:
+# reliability_problem on a geometry-only scan: the outer lip's (48-59) median cross-view spread, counted as the inner
+# one is, must not exceed this (scaled with the rule's bound, RELIABLE_INNER_SPREAD_MM by default). Each view's mouth
+# is refined on its own (refine_views_on_geometry), so views that find the slit agree on it to a fraction of a mm;
+# views that find it in some views and not in others, or that keep the detector's mouth (5-20 mm off on the shaded
+# renders), do not, while the whole face's median can stay under the bound. Relief heads (issue 19, mouth19; seeds
+# 0-9) meeting the goal: 0.16-0.30 mm on the default and 128-row meshes; relief seed 2 on 128 rows, the mouth 7.7-10.5
+# mm off and accepted: 1.64-2.70; seed 8 there (7.3 mm, refused by the inner median): 1.97; the smooth heads (seeds
+# 0-2, refused): 1.81-5.29. 0.8 sits between (margins 2.7 / 2.05).
+LIP_RELIABLE_SPREAD_MM = 0.8
+OUTER_LIP = np.arange(48, 60)
+
+
+def reliability_problem(found: FoundLandmarks, max_spread_mm: float = RELIABLE_INNER_SPREAD_MM,
+                        geometry_only_scan: bool = False) -> str | None:
     """Why ``found`` is not reliable enough to align images with, or None: the median cross-view spread of the
     inner landmarks (17-67) above ``max_spread_mm`` (default ``RELIABLE_INNER_SPREAD_MM``; the views disagree: the
     face is mis-read, as on the shaded renders of a geometry-only scan), over the landmarks with 2 or more views
     used (``combine_views`` gives a landmark only one view hits spread 0), too few of them failing as well
-    (``renderers.scan.inner_spread_problem``). A preset (no views used, spread 0) always passes."""
+    (``renderers.scan.inner_spread_problem``). On a ``geometry_only_scan`` the outer lip's (48-59) median spread
+    must also stay within ``LIP_RELIABLE_SPREAD_MM`` (scaled by ``max_spread_mm / RELIABLE_INNER_SPREAD_MM``): a
+    mouth the views disagree on is mis-read even where the rest of the face is not. A preset (no views used,
+    spread 0) always passes."""
     used = np.asarray(found.views_used)
     if not used.any():  # given by a topology preset, not found
         return None
-    return inner_spread_problem(found.spread_mm, max_spread_mm, counted=used >= 2)
+    problem = inner_spread_problem(found.spread_mm, max_spread_mm, counted=used >= 2)
+    if problem is not None or not geometry_only_scan:
+        return problem
+    spread = np.asarray(found.spread_mm, np.float64)[OUTER_LIP]
+    lip = spread[np.isfinite(spread) & (used[OUTER_LIP] >= 2)]
+    bound = LIP_RELIABLE_SPREAD_MM * float(max_spread_mm) / RELIABLE_INNER_SPREAD_MM
+    if lip.size and float(np.median(lip)) > bound:
+        return (f"landmarks not reliable: the views disagree on the mouth by {float(np.median(lip)):.1f} mm (median "
+                f"cross-view spread of the outer lip 48-59 on a geometry-only scan; reliable up to {bound:.2g} mm)")
+    return None
 
 
 def _reliable(found: FoundLandmarks, opt: LandmarkOptions, scan: Scan, where: str | None) -> FoundLandmarks:
     """``found``, or :class:`UnreliableLandmarksError` when ``opt.reliable_only`` and it fails the rule."""
-    reason = reliability_problem(found, opt.max_inner_spread_mm) if opt.reliable_only else None
+    reason = reliability_problem(found, opt.max_inner_spread_mm, geometry_only(scan)) if opt.reliable_only else None
     if reason is not None:
         raise UnreliableLandmarksError(_where(scan, where), reason, unreliable_fix(geometry_only(scan)), found)
     return found
