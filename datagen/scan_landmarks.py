@@ -1280,10 +1280,12 @@ ALA_ANGLE_DEG = 60.0  # 31 / 35: the region's extreme toward this direction belo
 # regions have no such gaps: unchanged (default mesh seeds 0-9, smooth and relief).
 ALA_LINK_LEVEL = 0.25
 LOWER_NOSE_MAX_MOVE_EYES = 0.15  # a refined point further than this from the combined one keeps the latter
-# ...measured for 31 / 32 / 34 / 35 after the subnasale's own move (when 33 is refined): the detector misplaces the
+# ...measured for 31 / 32 / 34 / 35 also after the subnasale's own move (when 33 is refined): the detector misplaces the
 # lower nose as a whole (relief seed 3 on the 0.7 mm mesh, nose19: 31-35 all 10-17 mm high, 33 refined 7.3 mm down),
 # and 35, found right 9.3 mm from its detection against a bound of 9.0 mm, was refused (kept 12.35 mm off); judged
-# against the detections moved by 33's move, 31-35 are 2.1-6.9 mm away. A point moves at most twice the bound in all.
+# against the detections moved by 33's move, 31-35 are 2.1-6.9 mm away. Where 33 alone was misdetected its move says
+# nothing of the others' (mend19: default seed 1, 33 detected 7.3 mm high, the alae found 1.1 / 1.0 mm off were
+# refused and kept 3.65 mm off): each may also lie within the bound of its own detection. At most twice the bound.
 # Noise floors (grain ratios as for refine_features, a fixed 9-pixel box): 33's concavity, and the tip's convexity
 # that seeds the alae 31 / 35 (32 / 34 follow them). At 0.3 mm of noise the tip reaches >= 22 on a 0.7 mm mesh and
 # >= 23 on the default one (relief seeds 0-3: 23.1-34.9; refined, right); at 0.8 mm (0.7 mm mesh) <= 17 and 1 mm (default) <= 18, where it moved
@@ -1318,8 +1320,9 @@ def refine_lower_nose(scan: Scan, points_m: np.ndarray) -> np.ndarray:
     All of it in the face's frame (:func:`face_frame`: x along the eyes, so a head turned or tilted about the
     view axis in the scan's frame is seen square). Each point is put on the frontmost surface at its (x, y); a
     point with no evidence (no concave row, no convex region, no surface) or one that would move more than
-    ``LOWER_NOSE_MAX_MOVE_EYES`` keeps its combined position; for 31, 32, 34 and 35 the move is measured after 33's
-    (the detector misplaces the lower nose as a whole; :func:`_lower_nose`). The convex region holds to the tip
+    ``LOWER_NOSE_MAX_MOVE_EYES`` keeps its combined position; 31, 32, 34 and 35 may move that far from the combined
+    position or from it moved by 33's move (the detector misplaces the lower nose as a whole, or 33 alone;
+    :func:`_lower_nose`). The convex region holds to the tip
     through pixels below ``ALA_LINK_LEVEL`` of its value (a scan's grain cutting an ala's lobe off leaves it
     linked). Needs 30, 33, 51 and the eyes (36–47) finite."""
     limits = np.full(68, LOWER_NOSE_MAX_MOVE_EYES)
@@ -1345,8 +1348,8 @@ def face_frame(points_m: np.ndarray) -> np.ndarray | None:
 
 def _lower_nose(scan: Scan, p: np.ndarray, eyes: float) -> dict[int, np.ndarray]:
     """:func:`refine_lower_nose`'s search in the face's frame: {landmark: surface point} where evidence was found.
-    31, 32, 34 and 35 are left out where they lie more than ``LOWER_NOSE_MAX_MOVE_EYES`` from their points in ``p``
-    moved as 33 moves (33 within that bound; else not moved)."""
+    31, 32, 34 and 35 are left out where they lie more than ``LOWER_NOSE_MAX_MOVE_EYES`` both from their points in
+    ``p`` and from those moved as 33 moves (33 within that bound; :func:`_within_after_subnasale`)."""
     import cv2
 
     tip, lip = p[30], p[51]
@@ -1398,13 +1401,18 @@ def _lower_nose(scan: Scan, p: np.ndarray, eyes: float) -> dict[int, np.ndarray]
 
 
 def _within_after_subnasale(new: dict[int, np.ndarray], p: np.ndarray, limit_m: float) -> dict[int, np.ndarray]:
-    """``new`` less the points 31 / 32 / 34 / 35 further than ``limit_m`` (x, y) from their points in ``p`` moved by
-    33's move (``new[33] - p[33]``, when 33 is in ``new`` within ``limit_m``; else by nothing)."""
+    """``new`` less the points 31 / 32 / 34 / 35 further than ``limit_m`` (x, y) both from their points in ``p`` and
+    from those points moved by 33's move (``new[33] - p[33]``, when 33 is in ``new`` within ``limit_m``; else by
+    nothing): the detector misplaces the lower nose as a whole, or 33 alone (then its move says nothing of the
+    others')."""
     shift = np.zeros(2)
     if 33 in new and float(np.linalg.norm(new[33][:2] - p[33, :2])) <= limit_m:
         shift = new[33][:2] - p[33, :2]
-    return {i: x for i, x in new.items()
-            if i not in (31, 32, 34, 35) or float(np.linalg.norm(x[:2] - p[i, :2] - shift)) <= limit_m}
+
+    def near(i: int, x: np.ndarray) -> bool:
+        return min(float(np.linalg.norm(x[:2] - p[i, :2] - s)) for s in (shift, np.zeros(2))) <= limit_m
+
+    return {i: x for i, x in new.items() if i not in (31, 32, 34, 35) or near(i, x)}
 
 
 def _trace_crease(hyy: np.ndarray, row: int, col: int, to_col: int, reach_px: int = 2) -> int | None:

@@ -729,6 +729,24 @@ def test_lower_nose_detected_as_a_whole_too_high_is_refined():
     assert np.array_equal(sl.refine_lower_nose(head, sl.refine_nose(head, far))[35], far[35])
 
 
+def test_lower_nose_with_the_subnasale_alone_misdetected_is_refined():
+    """Issue 19 (mend19, review18): the alae's move bound measured only after 33's move refused right alae where 33
+    alone was misdetected (default seed 1: 33 detected 7.3 mm high, the alae a little low; found 1.1 / 1.0 mm off,
+    refused, kept 3.65 mm off). Each may also lie within the bound of its own detection: refined, error halved;
+    judged against the designed points."""
+    for seed, high_eyes in ((1, 0.12), (2, 0.10)):
+        head = synth_head(seed, texture_size_px=16)
+        truth = head.landmarks68_m
+        eyes = float(np.linalg.norm(truth[36:42].mean(0) - truth[42:48].mean(0)))
+        det = truth.copy()
+        det[33, 1] += high_eyes * eyes  # the subnasale alone high (within the bound)
+        det[[31, 35], 1] -= 0.06 * eyes  # the alae a little low: 0.16-0.18 eyes from 33's move
+        out = sl.refine_lower_nose(head, det)
+        e_in, e = (np.linalg.norm(x[[31, 33, 35]] - truth[[31, 33, 35]], axis=1) * 1000.0 for x in (det, out))
+        # seed 1: alae 3.65 -> 1.1 / 1.0 mm, seed 2: 3.68 -> 2.2 / 1.8 mm (33: 7.3 -> 1.9, 6.1 -> 3.1 mm)
+        assert e[[0, 2]].max() <= 2.5 and np.all(e < 0.65 * e_in), (seed, np.round(e_in, 2), np.round(e, 2))
+
+
 def test_ala_cut_off_by_a_scans_grain_is_rejoined():
     """Issue 19 (nose19): relief seed 9 on the 0.7 mm mesh with 0.2 mm of noise along the normals: the grain cuts the
     left ala's lower lobe (a tail of the convex region 1-2 mm wide, near ALA_LEVEL) off the region, and 35 went onto
