@@ -403,8 +403,11 @@ def main(argv: list[str] | None = None) -> None:
         "--sweep",
         type=lambda s: [int(x) for x in s.split(",")],
         default=None,
-        help="denoised spp, comma separated, ascending (default: Cycles 4,8,16,...,256; Mitsuba "
-        "4,9,16,25,36,64,144,256, counts its stratified samplers keep)",
+        help="denoised spp, comma separated, ascending (default: Cycles "
+        + ",".join(map(str, DEFAULT_SWEEP["blender"]))
+        + "; Mitsuba "
+        + ",".join(map(str, DEFAULT_SWEEP["mitsuba"]))
+        + ", counts its stratified samplers keep)",
     )
     p.add_argument("--backends", default="mitsuba,blender", help="comma separated (default mitsuba,blender)")
     p.add_argument(

@@ -181,14 +181,16 @@ def v1_affine(rng: np.random.Generator) -> np.ndarray:
     return a
 
 
-def _sensor(mi, k: np.ndarray, w2c: np.ndarray, w: int, h: int, spp: int) -> dict:
+def _sensor(mi, k: np.ndarray, w2c: np.ndarray, w: int, h: int, sampler: dict) -> dict:
+    """The Mitsuba sensor of an OpenCV camera (``k``, ``w2c``) with ``sampler`` (a ``sampler_dict``: made once per
+    :func:`render_rig`, whose independent-sampler warning would repeat per camera)."""
     c2w = np.linalg.inv(w2c) @ np.diag([-1.0, -1.0, 1.0, 1.0])  # OpenCV -> Mitsuba camera axes
     return {
         "type": "perspective", "fov": math.degrees(2.0 * math.atan(0.5 * w / k[0, 0])), "fov_axis": "x",
         "principal_point_offset_x": (0.5 * w - k[0, 2]) / w, "principal_point_offset_y": (0.5 * h - k[1, 2]) / h,
         "near_clip": 1e-3, "far_clip": 1e3, "to_world": mi.ScalarTransform4f(c2w.tolist()),
         "film": {"type": "hdrfilm", "width": w, "height": h, "rfilter": {"type": "box"}, "pixel_format": "rgb"},
-        "sampler": sampler_dict(spp),
+        "sampler": dict(sampler),
     }
 
 
@@ -266,10 +268,11 @@ def render_rig(scan: Scan, cameras: list[tuple[str, np.ndarray, np.ndarray]], wi
         e2w[:3, :3] = env_to_world
         d["env"] = {"type": "envmap", "bitmap": mi.Bitmap(np.ascontiguousarray(env * radiance_scale, np.float32)),
                     "to_world": mi.ScalarTransform4f(e2w.tolist())}
+    sampler = sampler_dict(spp)  # once: its warning (an independent count) once per rig, not per camera
     for i, (_, k, w2c) in enumerate(cameras):
-        d[f"cam{i:02d}"] = _sensor(mi, k, w2c, width, height, spp)
+        d[f"cam{i:02d}"] = _sensor(mi, k, w2c, width, height, sampler)
     scene = mi.load_dict(d)
-    spp = rendered_spp(scene, sampler_spp(spp))  # what its sampler takes: the spp asked, or an error
+    spp = rendered_spp(scene, int(sampler["sample_count"]))  # what its sampler takes: the spp asked, or an error
     out = []
     for i in range(len(cameras)):
         img = mi.render(scene, sensor=i, spp=spp, seed=int(seed) * 97 + i)

@@ -99,8 +99,10 @@ def sampler_dict(spp: int) -> dict:
 
 
 def rendered_spp(loaded_scene, requested: int) -> int:
-    """The samples per pixel the sensor of ``loaded_scene`` rendered (its sampler's count after ``mi.render``), which
-    must be ``requested``: a render whose records would claim another count than its pixels hold is an error."""
+    """The samples per pixel the sensor of ``loaded_scene`` takes (its sampler's count: read after ``mi.render`` by
+    this module's passes, before it by ``nersemble_scan.synth.render_rig``; the same count for the samplers of
+    :func:`sampler_dict`), which must be ``requested``: a render whose records would claim another count than its
+    pixels hold is an error."""
     n = int(loaded_scene.sensors()[0].sampler().sample_count())
     if n != int(requested):
         raise RuntimeError(

@@ -151,13 +151,14 @@ def test_synth_renders_exactly_the_spp_asked():
     from dataclasses import replace
 
     from nersemble_scan.synth import UNIFORM_RADIANCE, _sensor, image_size, render_rig, rig, sampler_spp, truth_scan
+    from renderers.mitsuba_backend import sampler_dict
     from renderers.mitsuba_variant import mitsuba
     from renderers.synth_scan import synth_head
 
     mi = mitsuba()
     _, k, w2c = rig(32)[3]
     for spp in (1, 2, 8, 32, 64):
-        sensor = mi.load_dict(_sensor(mi, k, w2c, 16, 24, spp))
+        sensor = mi.load_dict(_sensor(mi, k, w2c, 16, 24, sampler_dict(spp)))
         assert int(sensor.sampler().sample_count()) == spp == sampler_spp(spp)
     head = truth_scan(synth_head(0, 32, 24), replace(SynthConfig(), texture_size_px=32, mesh_resolution=24))
     w, h = image_size(32)
@@ -166,3 +167,23 @@ def test_synth_renders_exactly_the_spp_asked():
     assert not np.array_equal(one, four)
     err = [float(np.mean((img - ref) ** 2)) for img in (one, four)]
     assert err[0] > 2.0 * err[1]  # 4x the samples: ~1/4 the variance (1.5x for ldsampler's stratification alone)
+
+
+def test_render_rig_warns_once_for_a_count_no_stratified_sampler_keeps(caplog):
+    """review18 of edge21: ``render_rig`` made a ``sampler_dict`` per camera and one more for its read-back, so a count
+    only the independent sampler keeps (5) logged its warning once per camera plus once (17 times for the fixture's
+    16 cameras); now once per rig, and every camera still renders (the count read back is the one asked)."""
+    import logging
+    from dataclasses import replace
+
+    from nersemble_scan.synth import UNIFORM_RADIANCE, image_size, render_rig, rig, truth_scan
+    from renderers.synth_scan import synth_head
+
+    head = truth_scan(synth_head(0, 16, 24), replace(SynthConfig(), texture_size_px=16, mesh_resolution=24))
+    w, h = image_size(16)
+    cams = rig(h, 1.0, 0.5 * (head.vertices_m.min(0) + head.vertices_m.max(0)))[:3]
+    with caplog.at_level(logging.WARNING, logger="renderers.mitsuba_backend"):
+        images = render_rig(head, cams, w, h, None, None, UNIFORM_RADIANCE, 5, 1)
+    warned = [r for r in caplog.records if "no stratified Mitsuba sampler keeps" in r.getMessage()]
+    assert len(warned) == 1, [r.getMessage() for r in warned]
+    assert len(images) == 3 and all(np.isfinite(img).all() and img.max() > 0 for img in images)

@@ -444,6 +444,56 @@ def test_the_decode_aheads_detection_runs_on_the_pairs_thread(monkeypatch):
     assert ran_on == [threading.current_thread().name]
 
 
+def test_a_served_detection_is_done_and_its_error_leaves_no_cycle(monkeypatch):
+    """review18 of edge21: a request taken from the queue is always done, also when its decode ahead was cancelled
+    before it was served (a cancel event that does not wake it, as a plain Event); and the error a detection raised
+    goes back to the decode ahead without a reference cycle (request -> error -> traceback -> the frame holding the
+    request, and with it the raw stack it was asked for), so it is freed at once, not at the next gc."""
+    import gc
+    import threading
+    import weakref
+
+    import datagen.landmarks as landmarks
+    from datagen.pairs.sources import olat as source
+
+    class NoFace(ValueError):  # a Python subclass: weak references to it can be taken
+        pass
+
+    class Failing:
+        name = "fake"
+
+        def detect(self, image):
+            raise NoFace("no face")
+
+    monkeypatch.setattr(landmarks, "get_detector", lambda name: Failing())
+    image = np.zeros((8, 8, 3))
+    cancelled = threading.Event()
+    cancelled.set()
+    request = source._Detection("fake", image, cancelled)
+    source._detections.put(request)
+    source._serve_detections()
+    assert request.done.is_set() and request.faces is None and request.error is None
+
+    caught: list = []
+
+    def ask() -> None:
+        try:
+            source._OnPairsThread("fake", source._Cancel()).detect(image)
+        except NoFace as exc:
+            caught.append(weakref.ref(exc))
+
+    gc.disable()
+    try:
+        thread = threading.Thread(target=ask)
+        thread.start()
+        while thread.is_alive():
+            source._serve_detections()
+            thread.join(0.01)
+        assert len(caught) == 1 and caught[0]() is None  # freed by its reference count alone
+    finally:
+        gc.enable()
+
+
 def test_a_stack_warped_in_its_own_memory_equals_the_warp_into_another(olat_pairs):
     """``_warp_in_place`` (the warp of a stack decoded ahead, into the head of its own memory, planes in memory
     order) gives the aligned stack of ``_aligned_stack`` (into other memory, light by light) bit for bit, a
@@ -612,6 +662,24 @@ def test_a_cancelled_detection_is_not_served_and_its_cancel_is_logged_as_one(mon
     assert not any("not aligned ahead" in m for m in messages), messages
 
 
+def _open_files_in(folder) -> list[str]:
+    """The files in ``folder`` this process holds open (deleted ones too: an unlinked spill file), from
+    /proc/self/fd; the test is skipped where there is none."""
+    import os
+
+    if not os.path.isdir("/proc/self/fd"):
+        pytest.skip("needs /proc/self/fd")
+    held = []
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            target = os.readlink(f"/proc/self/fd/{fd}")
+        except OSError:  # the listing's own fd, closed since
+            continue
+        if target.startswith(str(folder) + os.sep):
+            held.append(target)
+    return held
+
+
 def test_a_spilled_decode_ahead_is_cancelled_between_frames(monkeypatch, tmp_path):
     """Issue 21 leftover: the spill path (a stack over ``max_memory_gb``) read its frames through the capture's
     ``iter_olat``, which the cancel wrapper passed through: a cancelled decode ahead spilled the whole stack. Now
@@ -625,11 +693,13 @@ def test_a_spilled_decode_ahead_is_cancelled_between_frames(monkeypatch, tmp_pat
     with pytest.raises(source.PrefetchCancelled):
         source._decode_stack("root", "Cam00", "S1", None, (), 1, "{}", 1e-9, str(tmp_path), cancel=cancel)
     assert reads == [0, 1, 2]  # the frame being read when it was set, then no other
-    assert list(tmp_path.iterdir()) == []
+    assert _open_files_in(tmp_path) == []  # the spill file (unlinked at creation) lives while its fd is open
     cancel.clear()  # the same capture, not cancelled: every frame spilled
     stack = source._decode_stack("root", "Cam00", "S1", None, (), 1, "{}", 1e-9, str(tmp_path), cancel=cancel)[0]
     assert len(reads) == 3 + n_frames and stack.valid.all()
+    assert len(_open_files_in(tmp_path)) == 1
     stack.close()
+    assert _open_files_in(tmp_path) == []
     source.release_stacks()
 
 

@@ -485,7 +485,12 @@ class _OnPairsThread:
             _detections.put(request)
         request.done.wait()
         if request.error is not None:
-            raise request.error
+            # not kept on the request: its traceback holds the frames that hold the request (and the raw stack)
+            error, request.error = request.error, None
+            try:
+                raise error
+            finally:
+                del error
         if self._cancel.is_set() or request.faces is None:  # cancelled, served or not: its result is not used
             raise PrefetchCancelled(f"cancelled before its {self.name} detection")
         return request.faces
@@ -496,13 +501,14 @@ def _serve_detections() -> None:
     from datagen.landmarks import get_detector
 
     while True:
-        try:
-            request = _detections.get_nowait()
-        except queue.Empty:
-            return
-        if request.cancel.is_set():  # its decode ahead was cancelled: nobody waits for it (it is done already)
-            continue
-        try:
+        request: _Detection | None = None
+        try:  # a request taken from the queue is done whatever happens (Ctrl-C included), served or not
+            try:
+                request = _detections.get_nowait()
+            except queue.Empty:
+                return
+            if request.cancel.is_set():  # its decode ahead was cancelled: its result is not used
+                continue
             detector = get_detector(request.name)
             try:
                 request.faces = detector.detect(request.image)
@@ -511,12 +517,16 @@ def _serve_detections() -> None:
                 if close is not None:
                     close()
         except Exception as exc:  # noqa: BLE001 - raised on the background thread, which logs it
+            if request is None:
+                raise
             request.error = exc
         except BaseException:  # Ctrl-C while it detected: the decode ahead stops as cancelled, not as "no face"
-            request.error = PrefetchCancelled(f"its {request.name} detection was interrupted")
+            if request is not None:
+                request.error = PrefetchCancelled(f"its {request.name} detection was interrupted")
             raise
         finally:
-            request.done.set()
+            if request is not None:
+                request.done.set()
 
 
 def _prefetch_next(item_json: dict, context: dict, shared: Path) -> bool:
