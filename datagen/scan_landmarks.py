@@ -1279,6 +1279,11 @@ ALA_ANGLE_DEG = 60.0  # 31 / 35: the region's extreme toward this direction belo
 # detection and not for another, the tip's level 4 % apart). Linked at 0.2-0.3 it is found (1.2 mm); clean heads'
 # regions have no such gaps: unchanged (default mesh seeds 0-9, smooth and relief).
 ALA_LINK_LEVEL = 0.25
+# ...but only through pixels this close to the tip's own component below ALA_LEVEL (the lobe's gap): linked anywhere,
+# the region took in grain blobs beside the ala (mend19, review18: smooth seed 1, 0.7 mm face, 0.2 mm of noise, 35
+# 16.2 mm out from the tip against the designed 13.5, 3.6 mm off). 0.5-1.5 mm (/ 64 eyes) rejoin relief seed 9's lobe
+# and keep smooth seed 1's 35 on its ala (2.4 mm off); 2 mm and more reach its blob; 1 mm is the middle.
+ALA_LINK_REACH_EYES = 1.0 / 64.0
 LOWER_NOSE_MAX_MOVE_EYES = 0.15  # a refined point further than this from the combined one keeps the latter
 # ...measured for 31 / 32 / 34 / 35 also after the subnasale's own move (when 33 is refined): the detector misplaces the
 # lower nose as a whole (relief seed 3 on the 0.7 mm mesh, nose19: 31-35 all 10-17 mm high, 33 refined 7.3 mm down),
@@ -1322,9 +1327,10 @@ def refine_lower_nose(scan: Scan, points_m: np.ndarray) -> np.ndarray:
     point with no evidence (no concave row, no convex region, no surface) or one that would move more than
     ``LOWER_NOSE_MAX_MOVE_EYES`` keeps its combined position; 31, 32, 34 and 35 may move that far from the combined
     position or from it moved by 33's move (the detector misplaces the lower nose as a whole, or 33 alone;
-    :func:`_lower_nose`). The convex region holds to the tip
-    through pixels below ``ALA_LINK_LEVEL`` of its value (a scan's grain cutting an ala's lobe off leaves it
-    linked). Needs 30, 33, 51 and the eyes (36–47) finite."""
+    :func:`_lower_nose`), and 32 / 34 are traced only toward an ala kept. The convex region holds to the tip
+    through pixels below ``ALA_LINK_LEVEL`` of its value within ``ALA_LINK_REACH_EYES`` of the tip's component (a
+    scan's grain cutting an ala's lobe off leaves it linked; grain beside the ala stays out). Needs 30, 33, 51 and
+    the eyes (36–47) finite."""
     limits = np.full(68, LOWER_NOSE_MAX_MOVE_EYES)
     limits[[31, 32, 34, 35]] *= 2.0  # the bound after 33's move (_lower_nose) plus 33's own
     return _refine_in_face_frame(scan, points_m, [30, 33, 51, *range(36, 48)], _lower_nose, limits)
@@ -1379,9 +1385,14 @@ def _lower_nose(scan: Scan, p: np.ndarray, eyes: float) -> dict[int, np.ndarray]
         dr, dc = np.unravel_index(int(np.nanargmin(patch)), patch.shape)
         seed_px = (max(row_tip - r, 0) + int(dr), max(col_tip - r, 0) + int(dc))
         lap = np.nan_to_num(field.laplacian, nan=0.0)
-        _, labels = cv2.connectedComponents((lap < ALA_LINK_LEVEL * float(np.nanmin(patch))).astype(np.uint8),
-                                            connectivity=8)
-        rr, cc = np.nonzero((labels == labels[seed_px]) & (lap < ALA_LEVEL * float(np.nanmin(patch))))
+        region = lap < ALA_LEVEL * float(np.nanmin(patch))
+        _, labels = cv2.connectedComponents(region.astype(np.uint8), connectivity=8)
+        core = (labels == labels[seed_px]).astype(np.uint8)
+        reach = max(1, int(round(ALA_LINK_REACH_EYES / NOSE_FIELD_STEP_EYES)))
+        near = cv2.dilate(core, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * reach + 1, 2 * reach + 1))) > 0
+        link = region | (near & (lap < ALA_LINK_LEVEL * float(np.nanmin(patch))))
+        _, labels = cv2.connectedComponents(link.astype(np.uint8), connectivity=8)
+        rr, cc = np.nonzero((labels == labels[seed_px]) & region)
         a = math.radians(ALA_ANGLE_DEG)
         for i, side in ((31, -1.0), (35, 1.0)):
             out = side * (field.xs[cc] - tip[0])
@@ -1389,6 +1400,8 @@ def _lower_nose(scan: Scan, p: np.ndarray, eyes: float) -> dict[int, np.ndarray]
             if sel.any():
                 k = int(np.argmax(np.where(sel, out * math.cos(a) - field.ys[rr] * math.sin(a), -np.inf)))
                 new[i] = field.point(int(rr[k]), int(cc[k]))
+    limit_m = LOWER_NOSE_MAX_MOVE_EYES * eyes
+    new = _within_after_subnasale(new, p, limit_m)  # 32 / 34 are traced toward the alae kept, not those refused
     if 33 in new:
         r33, c33 = field.pixel(new[33][0], new[33][1])
         for i, j in ((32, 31), (34, 35)):
@@ -1397,7 +1410,7 @@ def _lower_nose(scan: Scan, p: np.ndarray, eyes: float) -> dict[int, np.ndarray]
                 row = _trace_crease(field.hyy, r33, c33, field.pixel(mid[0], mid[1])[1])
                 if row is not None and abs(field.ys[row] - mid[1]) <= LOWER_OUTLINE_TOL_EYES * eyes:
                     new[i] = field.point(row, field.pixel(mid[0], mid[1])[1])
-    return _within_after_subnasale(new, p, LOWER_NOSE_MAX_MOVE_EYES * eyes)
+    return _within_after_subnasale(new, p, limit_m)
 
 
 def _within_after_subnasale(new: dict[int, np.ndarray], p: np.ndarray, limit_m: float) -> dict[int, np.ndarray]:

@@ -747,6 +747,22 @@ def test_lower_nose_with_the_subnasale_alone_misdetected_is_refined():
         assert e[[0, 2]].max() <= 2.5 and np.all(e < 0.65 * e_in), (seed, np.round(e_in, 2), np.round(e, 2))
 
 
+def test_lower_outline_is_traced_only_toward_an_ala_kept():
+    """review18 (nit): 32 / 34 lie half way from 33 to 31 / 35 on the nose's lower outline; they were traced toward
+    the alae found even where the move bound then refused the ala (its detection kept), so 34 moved toward a point
+    the refinement did not accept. Now an ala refused leaves its side's outline point at its detection too, and the
+    other side is refined as before."""
+    head = synth_head(0, texture_size_px=16)
+    truth = head.landmarks68_m
+    eyes = float(np.linalg.norm(truth[36:42].mean(0) - truth[42:48].mean(0)))
+    det = truth.copy()
+    det[31:36, 1] += 0.03 * eyes
+    det[35, 0] += 0.3 * eyes  # far past the bound: 35 refused
+    out = sl.refine_lower_nose(head, sl.refine_nose(head, det))
+    assert np.array_equal(out[[34, 35]], det[[34, 35]])
+    assert np.all(out[[31, 32, 33]] != det[[31, 32, 33]])
+
+
 def test_ala_cut_off_by_a_scans_grain_is_rejoined():
     """Issue 19 (nose19): relief seed 9 on the 0.7 mm mesh with 0.2 mm of noise along the normals: the grain cuts the
     left ala's lower lobe (a tail of the convex region 1-2 mm wide, near ALA_LEVEL) off the region, and 35 went onto
@@ -759,3 +775,17 @@ def test_ala_cut_off_by_a_scans_grain_is_rejoined():
     out = sl.refine_lower_nose(scan, det)
     e = np.linalg.norm(out[31:36] - truth[31:36], axis=1) * 1000.0
     assert np.all(out[[31, 35]] != det[[31, 35]]) and e[[0, 4]].max() <= 3.0, np.round(e, 2)
+
+
+def test_ala_link_does_not_reach_the_grain_beside_the_nose():
+    """review18 of nose19: linked at ALA_LINK_LEVEL anywhere, the convex region took in grain blobs beside the ala
+    (smooth seed 1 on the 0.7 mm mesh, 0.2 mm of noise: 35 went 16.2 mm out from the tip, the designed point
+    13.5 mm, 3.6 mm off); the link is now sought only within ALA_LINK_REACH_EYES of the region holding the tip (the
+    lobe's gap): 35 lies 13.3 mm out (2.4 mm off). Judged against the designed points, across the face (x)."""
+    head = _fine_face(1, "smooth")
+    truth = head.landmarks68_m
+    scan = _with_normal_noise(head, 0.2, 1)
+    det = sl.refine_nose(scan, _detected(truth, 1))
+    out = sl.refine_lower_nose(scan, det)
+    assert not np.array_equal(out[35], det[35])
+    assert abs(out[35, 0] - truth[35, 0]) * 1000.0 <= 1.0, np.round((out[31:36] - truth[31:36]) * 1000.0, 2)
