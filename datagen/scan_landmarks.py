@@ -1334,11 +1334,18 @@ ALA_ANGLE_DEG = 60.0  # 31 / 35: the region's extreme toward this direction belo
 # detection and not for another, the tip's level 4 % apart). Linked at 0.2-0.3 it is found (1.2 mm); clean heads'
 # regions have no such gaps: unchanged (default mesh seeds 0-9, smooth and relief).
 ALA_LINK_LEVEL = 0.25
+# ...but only through pixels this close to the tip's own component below ALA_LEVEL (the lobe's gap): linked anywhere,
+# the region took in grain blobs beside the ala (mend19, review18: smooth seed 1, 0.7 mm face, 0.2 mm of noise, 35
+# 16.2 mm out from the tip against the designed 13.5, 3.6 mm off). 0.5-1.5 mm (/ 64 eyes) rejoin relief seed 9's lobe
+# and keep smooth seed 1's 35 on its ala (2.4 mm off); 2 mm and more reach its blob; 1 mm is the middle.
+ALA_LINK_REACH_EYES = 1.0 / 64.0
 LOWER_NOSE_MAX_MOVE_EYES = 0.15  # a refined point further than this from the combined one keeps the latter
-# ...measured for 31 / 32 / 34 / 35 after the subnasale's own move (when 33 is refined): the detector misplaces the
+# ...measured for 31 / 32 / 34 / 35 also after the subnasale's own move (when 33 is refined): the detector misplaces the
 # lower nose as a whole (relief seed 3 on the 0.7 mm mesh, nose19: 31-35 all 10-17 mm high, 33 refined 7.3 mm down),
 # and 35, found right 9.3 mm from its detection against a bound of 9.0 mm, was refused (kept 12.35 mm off); judged
-# against the detections moved by 33's move, 31-35 are 2.1-6.9 mm away. A point moves at most twice the bound in all.
+# against the detections moved by 33's move, 31-35 are 2.1-6.9 mm away. Where 33 alone was misdetected its move says
+# nothing of the others' (mend19: default seed 1, 33 detected 7.3 mm high, the alae found 1.1 / 1.0 mm off were
+# refused and kept 3.65 mm off): each may also lie within the bound of its own detection. At most twice the bound.
 # Noise floors (grain ratios as for refine_features, a fixed 9-pixel box): 33's concavity, and the tip's convexity
 # that seeds the alae 31 / 35 (32 / 34 follow them). At 0.3 mm of noise the tip reaches >= 22 on a 0.7 mm mesh and
 # >= 23 on the default one (relief seeds 0-3: 23.1-34.9; refined, right); at 0.8 mm (0.7 mm mesh) <= 17 and 1 mm (default) <= 18, where it moved
@@ -1373,10 +1380,12 @@ def refine_lower_nose(scan: Scan, points_m: np.ndarray) -> np.ndarray:
     All of it in the face's frame (:func:`face_frame`: x along the eyes, so a head turned or tilted about the
     view axis in the scan's frame is seen square). Each point is put on the frontmost surface at its (x, y); a
     point with no evidence (no concave row, no convex region, no surface) or one that would move more than
-    ``LOWER_NOSE_MAX_MOVE_EYES`` keeps its combined position; for 31, 32, 34 and 35 the move is measured after 33's
-    (the detector misplaces the lower nose as a whole; :func:`_lower_nose`). The convex region holds to the tip
-    through pixels below ``ALA_LINK_LEVEL`` of its value (a scan's grain cutting an ala's lobe off leaves it
-    linked). Needs 30, 33, 51 and the eyes (36–47) finite."""
+    ``LOWER_NOSE_MAX_MOVE_EYES`` keeps its combined position; 31, 32, 34 and 35 may move that far from the combined
+    position or from it moved by 33's move (the detector misplaces the lower nose as a whole, or 33 alone;
+    :func:`_lower_nose`), and 32 / 34 are traced only toward an ala kept. The convex region holds to the tip
+    through pixels below ``ALA_LINK_LEVEL`` of its value within ``ALA_LINK_REACH_EYES`` of the tip's component (a
+    scan's grain cutting an ala's lobe off leaves it linked; grain beside the ala stays out). Needs 30, 33, 51 and
+    the eyes (36–47) finite."""
     limits = np.full(68, LOWER_NOSE_MAX_MOVE_EYES)
     limits[[31, 32, 34, 35]] *= 2.0  # the bound after 33's move (_lower_nose) plus 33's own
     return _refine_in_face_frame(scan, points_m, [30, 33, 51, *range(36, 48)], _lower_nose, limits)
@@ -1400,8 +1409,8 @@ def face_frame(points_m: np.ndarray) -> np.ndarray | None:
 
 def _lower_nose(scan: Scan, p: np.ndarray, eyes: float) -> dict[int, np.ndarray]:
     """:func:`refine_lower_nose`'s search in the face's frame: {landmark: surface point} where evidence was found.
-    31, 32, 34 and 35 are left out where they lie more than ``LOWER_NOSE_MAX_MOVE_EYES`` from their points in ``p``
-    moved as 33 moves (33 within that bound; else not moved)."""
+    31, 32, 34 and 35 are left out where they lie more than ``LOWER_NOSE_MAX_MOVE_EYES`` both from their points in
+    ``p`` and from those moved as 33 moves (33 within that bound; :func:`_within_after_subnasale`)."""
     import cv2
 
     tip, lip = p[30], p[51]
@@ -1431,9 +1440,14 @@ def _lower_nose(scan: Scan, p: np.ndarray, eyes: float) -> dict[int, np.ndarray]
         dr, dc = np.unravel_index(int(np.nanargmin(patch)), patch.shape)
         seed_px = (max(row_tip - r, 0) + int(dr), max(col_tip - r, 0) + int(dc))
         lap = np.nan_to_num(field.laplacian, nan=0.0)
-        _, labels = cv2.connectedComponents((lap < ALA_LINK_LEVEL * float(np.nanmin(patch))).astype(np.uint8),
-                                            connectivity=8)
-        rr, cc = np.nonzero((labels == labels[seed_px]) & (lap < ALA_LEVEL * float(np.nanmin(patch))))
+        region = lap < ALA_LEVEL * float(np.nanmin(patch))
+        _, labels = cv2.connectedComponents(region.astype(np.uint8), connectivity=8)
+        core = (labels == labels[seed_px]).astype(np.uint8)
+        reach = max(1, int(round(ALA_LINK_REACH_EYES / NOSE_FIELD_STEP_EYES)))
+        near = cv2.dilate(core, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * reach + 1, 2 * reach + 1))) > 0
+        link = region | (near & (lap < ALA_LINK_LEVEL * float(np.nanmin(patch))))
+        _, labels = cv2.connectedComponents(link.astype(np.uint8), connectivity=8)
+        rr, cc = np.nonzero((labels == labels[seed_px]) & region)
         a = math.radians(ALA_ANGLE_DEG)
         for i, side in ((31, -1.0), (35, 1.0)):
             out = side * (field.xs[cc] - tip[0])
@@ -1441,6 +1455,8 @@ def _lower_nose(scan: Scan, p: np.ndarray, eyes: float) -> dict[int, np.ndarray]
             if sel.any():
                 k = int(np.argmax(np.where(sel, out * math.cos(a) - field.ys[rr] * math.sin(a), -np.inf)))
                 new[i] = field.point(int(rr[k]), int(cc[k]))
+    limit_m = LOWER_NOSE_MAX_MOVE_EYES * eyes
+    new = _within_after_subnasale(new, p, limit_m)  # 32 / 34 are traced toward the alae kept, not those refused
     if 33 in new:
         r33, c33 = field.pixel(new[33][0], new[33][1])
         for i, j in ((32, 31), (34, 35)):
@@ -1449,17 +1465,22 @@ def _lower_nose(scan: Scan, p: np.ndarray, eyes: float) -> dict[int, np.ndarray]
                 row = _trace_crease(field.hyy, r33, c33, field.pixel(mid[0], mid[1])[1])
                 if row is not None and abs(field.ys[row] - mid[1]) <= LOWER_OUTLINE_TOL_EYES * eyes:
                     new[i] = field.point(row, field.pixel(mid[0], mid[1])[1])
-    return _within_after_subnasale(new, p, LOWER_NOSE_MAX_MOVE_EYES * eyes)
+    return _within_after_subnasale(new, p, limit_m)
 
 
 def _within_after_subnasale(new: dict[int, np.ndarray], p: np.ndarray, limit_m: float) -> dict[int, np.ndarray]:
-    """``new`` less the points 31 / 32 / 34 / 35 further than ``limit_m`` (x, y) from their points in ``p`` moved by
-    33's move (``new[33] - p[33]``, when 33 is in ``new`` within ``limit_m``; else by nothing)."""
+    """``new`` less the points 31 / 32 / 34 / 35 further than ``limit_m`` (x, y) both from their points in ``p`` and
+    from those points moved by 33's move (``new[33] - p[33]``, when 33 is in ``new`` within ``limit_m``; else by
+    nothing): the detector misplaces the lower nose as a whole, or 33 alone (then its move says nothing of the
+    others')."""
     shift = np.zeros(2)
     if 33 in new and float(np.linalg.norm(new[33][:2] - p[33, :2])) <= limit_m:
         shift = new[33][:2] - p[33, :2]
-    return {i: x for i, x in new.items()
-            if i not in (31, 32, 34, 35) or float(np.linalg.norm(x[:2] - p[i, :2] - shift)) <= limit_m}
+
+    def near(i: int, x: np.ndarray) -> bool:
+        return min(float(np.linalg.norm(x[:2] - p[i, :2] - s)) for s in (shift, np.zeros(2))) <= limit_m
+
+    return {i: x for i, x in new.items() if i not in (31, 32, 34, 35) or near(i, x)}
 
 
 def _trace_crease(hyy: np.ndarray, row: int, col: int, to_col: int, reach_px: int = 2) -> int | None:
