@@ -68,6 +68,36 @@ def test_fast_cells_equal_bruteforce_under_rotation():
             assert np.array_equal(fast.ravel(), brute), (k, h)
 
 
+def test_cube_table_cells_equal_bruteforce_on_face_edges_and_corners():
+    """The general path's cube-map table (no trigonometry) against the float64 argmax, on random directions and on
+    the directions where a face, its cells or its neighbour's meet (|x| = |y|, cube corners, cell edges)."""
+    dirs = W._unit(LightRig.from_positions(_real_positions()).directions_world)
+    rng = np.random.default_rng(np.random.SeedSequence([21, 6]))
+    d = rng.normal(size=(60000, 3))
+    edge = rng.normal(size=(20000, 3))
+    edge[:, 1] = np.abs(edge[:, 0]) * np.sign(edge[:, 1])  # on the x/y face edge
+    corner = np.array(list(itertools.product((-1.0, 1.0), repeat=3)))
+    u = np.repeat(np.linspace(-1.0, 1.0, W.CUBE_FACE + 1), 8)  # on cell edges of the +z face
+    cell_edge = np.stack([u, rng.uniform(-1, 1, u.size), np.ones_like(u)], axis=1)
+    d = np.concatenate([d, edge, corner, cell_edge])
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    assert np.array_equal(W.nearest_light(d, dirs), W.nearest_light_bruteforce(d, dirs))
+    lut = W._cube_lut_for(dirs)
+    assert (lut.contenders >= 1).all() and (lut.safe == (lut.contenders == 1)).all()
+
+
+def test_a_re_test_over_fewer_candidates_gives_the_same_dot_product_bits():
+    """``_lut_lookup`` re-tests a pixel against its cell's contenders only: ``einsum`` over the first k candidates
+    gives each dot product the bits it has over all of them (so the first maximum is the same)."""
+    rng = np.random.default_rng(np.random.SeedSequence([21, 7]))
+    d = rng.normal(size=(5000, 3))
+    ld = W._unit(rng.normal(size=(50, 3)))
+    cand = rng.integers(0, 50, size=(5000, W.LUT_CANDIDATES))
+    full = np.einsum("uj,ukj->uk", d, ld[cand])
+    for k in range(1, W.LUT_CANDIDATES):
+        assert np.array_equal(np.einsum("uj,ukj->uk", d, ld[cand[:, :k]]), full[:, :k]), k
+
+
 def test_rotation_equivariance():
     """Rotating the env by R (env_to_world) equals rotating the light directions by R^T."""
     dirs = fibonacci_dome(120)

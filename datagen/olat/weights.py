@@ -94,6 +94,7 @@ class _CellLut:
     safe: np.ndarray  # (Hl, Wl) bool
     candidates: np.ndarray  # (Hl, Wl, LUT_CANDIDATES) int16: every light that can win somewhere in the cell
     complete: np.ndarray  # (Hl, Wl) bool: False where more lights than LUT_CANDIDATES can win (brute force)
+    contenders: np.ndarray  # (Hl, Wl) int16: how many lights can win in the cell (the first ones of candidates)
 
     @functools.cached_property
     def code(self) -> np.ndarray:
@@ -101,9 +102,43 @@ class _CellLut:
         return np.where(self.safe, self.best, -1).astype(np.int16)
 
 
-def _build_lut(light_dirs: np.ndarray, height: int) -> _CellLut:
+def _cell_table(light_dirs: np.ndarray, centres: np.ndarray, rho: np.ndarray, shape: tuple[int, ...]) -> _CellLut:
+    """A look-up table of cells with unit ``centres`` ``(M, 3)`` and angular radius bounds ``rho`` ``(M,)``:
+    the nearest light at each centre, whether it holds for the whole cell, and every light that can win there."""
     import torch
 
+    lt = torch.from_numpy(np.ascontiguousarray(light_dirs.T, dtype=np.float32))
+    gram = light_dirs @ light_dirs.T
+    dist = torch.from_numpy(np.sqrt(np.clip(2.0 - 2.0 * gram, 0.0, None)).astype(np.float32))  # |l_a - l_b|
+    m = centres.shape[0]
+    best = np.empty(m, dtype=np.int16)
+    safe = np.empty(m, dtype=bool)
+    cand = np.empty((m, LUT_CANDIDATES), dtype=np.int16)
+    complete = np.empty(m, dtype=bool)
+    count = np.empty(m, dtype=np.int16)
+    step = 65536
+    for s0 in range(0, m, step):
+        s1_ = min(m, s0 + step)
+        d = torch.from_numpy(np.ascontiguousarray(centres[s0:s1_], dtype=np.float32))
+        dots = d @ lt
+        s1, b = dots.max(dim=1)
+        r = torch.from_numpy(np.ascontiguousarray(rho[s0:s1_], dtype=np.float32))
+        # For any d in the cell: d·(l_b - l_j) >= c·(l_b - l_j) - rho |l_b - l_j|; the winner b holds
+        # if that stays positive for every j != b (float32 slack 1e-5 >> its rounding error).
+        gap = s1[:, None] - dots - r[:, None] * dist[b]
+        gap.scatter_(1, b[:, None], -1.0)  # the winner itself is always a candidate
+        contenders = (gap <= 1e-5).sum(dim=1)
+        top = torch.topk(-gap, LUT_CANDIDATES, dim=1).indices
+        best[s0:s1_] = b.numpy()
+        safe[s0:s1_] = (contenders == 1).numpy()
+        complete[s0:s1_] = (contenders <= LUT_CANDIDATES).numpy()
+        count[s0:s1_] = contenders.clamp(max=np.iinfo(np.int16).max).numpy().astype(np.int16)
+        cand[s0:s1_] = top.numpy().astype(np.int16)
+    return _CellLut(best.reshape(shape), safe.reshape(shape), cand.reshape(shape + (LUT_CANDIDATES,)),
+                    complete.reshape(shape), count.reshape(shape))  # fmt: skip
+
+
+def _build_lut(light_dirs: np.ndarray, height: int) -> _CellLut:
     width = 2 * height
     # Angular radius bound of each LUT cell around its centre: dθ/2 + max sinθ over the row · dφ/2.
     dtheta, dphi = math.pi / height, 2.0 * math.pi / width
@@ -111,33 +146,8 @@ def _build_lut(light_dirs: np.ndarray, height: int) -> _CellLut:
     th1 = th0 + dtheta
     smax = np.where((th0 <= math.pi / 2) & (th1 >= math.pi / 2), 1.0, np.maximum(np.sin(th0), np.sin(th1)))
     rho_row = dtheta / 2 + smax * dphi / 2  # (Hl,)
-    lt = torch.from_numpy(np.ascontiguousarray(light_dirs.T, dtype=np.float32))
-    gram = light_dirs @ light_dirs.T
-    dist = torch.from_numpy(np.sqrt(np.clip(2.0 - 2.0 * gram, 0.0, None)).astype(np.float32))  # |l_a - l_b|
-    best = np.empty((height, width), dtype=np.int16)
-    safe = np.empty((height, width), dtype=bool)
-    cand = np.empty((height, width, LUT_CANDIDATES), dtype=np.int16)
-    complete = np.empty((height, width), dtype=bool)
-    rows = max(1, 65536 // width)
-    all_dirs = pixel_directions(height, width).astype(np.float32)
-    for r0 in range(0, height, rows):
-        r1 = min(height, r0 + rows)
-        d = torch.from_numpy(np.ascontiguousarray(all_dirs[r0:r1].reshape(-1, 3)))
-        dots = d @ lt
-        s1, b = dots.max(dim=1)
-        rho = torch.from_numpy(np.repeat(rho_row[r0:r1], width).astype(np.float32))
-        # For any d in the cell: d·(l_b - l_j) >= c·(l_b - l_j) - rho |l_b - l_j|; the winner b holds
-        # if that stays positive for every j != b (float32 slack 1e-5 >> its rounding error).
-        gap = s1[:, None] - dots - rho[:, None] * dist[b]
-        gap.scatter_(1, b[:, None], -1.0)  # the winner itself is always a candidate
-        contenders = (gap <= 1e-5).sum(dim=1)
-        top = torch.topk(-gap, LUT_CANDIDATES, dim=1).indices
-        shape = (r1 - r0, width)
-        best[r0:r1] = b.numpy().reshape(shape)
-        safe[r0:r1] = (contenders == 1).numpy().reshape(shape)
-        complete[r0:r1] = (contenders <= LUT_CANDIDATES).numpy().reshape(shape)
-        cand[r0:r1] = top.numpy().astype(np.int16).reshape(shape + (LUT_CANDIDATES,))
-    return _CellLut(best, safe, cand, complete)
+    centres = pixel_directions(height, width).reshape(-1, 3)
+    return _cell_table(light_dirs, centres, np.repeat(rho_row, width), (height, width))
 
 
 def _lut_for(light_dirs: np.ndarray) -> _CellLut:
@@ -145,18 +155,85 @@ def _lut_for(light_dirs: np.ndarray) -> _CellLut:
     return _LUTS.get_or((_key(np.round(light_dirs, 9)), LUT_HEIGHT), lambda: _build_lut(light_dirs, LUT_HEIGHT))
 
 
+CUBE_FACE = 256  # cells per cube-map face side: 6 x 256² cells, their radius <= 0.0044 rad
+
+
+def _cube_axes() -> tuple[tuple[int, int, int, float], ...]:
+    """Face f = 2 m + (negative): major axis m, its sign, and the two other axes (u, v), in that order."""
+    return tuple((m, u, v, sign) for m, u, v in ((0, 1, 2), (1, 0, 2), (2, 0, 1)) for sign in (1.0, -1.0))
+
+
+def _cube_direction(axes: tuple[int, int, int, float], u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Unit directions of face ``axes`` (:func:`_cube_axes`) at face coordinates ``u, v`` in [-1, 1]."""
+    m, ua, va, sign = axes
+    d = np.zeros(np.shape(u) + (3,))
+    d[..., m], d[..., ua], d[..., va] = sign, u, v
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def _build_cube_lut(light_dirs: np.ndarray, face: int) -> _CellLut:
+    """The nearest-light table on a cube map (``(6, F, F)`` cells): a direction's cell takes two divisions, no
+    trigonometry (:func:`_cube_cells`). Cube-map cells are bounded by great circles (``u = const`` is a plane
+    through the centre), so each is convex and its farthest point from its centre is a corner: ``rho`` is the
+    largest corner angle (float64, + 1e-9)."""
+    edges = np.linspace(-1.0, 1.0, face + 1)
+    mid = 0.5 * (edges[:-1] + edges[1:])
+    centres, rho = [], []
+    for axes in _cube_axes():
+        c = _cube_direction(axes, *np.meshgrid(mid, mid, indexing="ij"))
+        worst = np.zeros(c.shape[:2])
+        for du in (0, 1):
+            for dv in (0, 1):
+                corner = _cube_direction(axes, *np.meshgrid(edges[du : face + du], edges[dv : face + dv], indexing="ij"))
+                worst = np.maximum(worst, np.arccos(np.clip((c * corner).sum(-1), -1.0, 1.0)))
+        centres.append(c.reshape(-1, 3))
+        rho.append(worst.reshape(-1) + 1e-9)
+    return _cell_table(light_dirs, np.concatenate(centres), np.concatenate(rho), (6, face, face))
+
+
+def _cube_lut_for(light_dirs: np.ndarray) -> _CellLut:
+    return _LUTS.get_or((_key(np.round(light_dirs, 9)), "cube", CUBE_FACE),
+                        lambda: _build_cube_lut(light_dirs, CUBE_FACE))  # fmt: skip
+
+
+def _cube_cells(d: np.ndarray, face: int) -> np.ndarray:
+    """The cube-map cell ``(f * F + i) * F + j`` of each unit direction ``d`` ``(P, 3)`` (:func:`_build_cube_lut`),
+    in float32: the major axis (ties to the first), then ``u, v`` = the other two components over its magnitude.
+    A direction on the edge between two faces is within float32 rounding (~1e-7 rad) of both faces' edge cells;
+    the table's 1e-5 margin covers that, so either gives the exact winner."""
+    x, y, z = np.ascontiguousarray(d.T, dtype=np.float32)  # (3, P)
+    ax, ay, az = np.abs(x), np.abs(y), np.abs(z)
+    big = np.maximum(np.maximum(ax, ay), az)
+    on_x = ax >= np.maximum(ay, az)
+    on_z = ~on_x & (az > ay)
+    major = np.where(on_x, 0, np.where(on_z, 2, 1))
+    negative = np.where(on_x, x, np.where(on_z, z, y)) < 0
+    half = np.float32(face / 2)
+    i = np.clip(((np.where(on_x, y, x) / big + 1) * half).astype(np.int64), 0, face - 1)
+    j = np.clip(((np.where(on_z, y, z) / big + 1) * half).astype(np.int64), 0, face - 1)
+    return ((2 * major + negative) * face + i) * face + j
+
+
 def _lut_lookup(lut: _CellLut, flat: np.ndarray, world_dirs, ld: np.ndarray) -> np.ndarray:
-    """Winners for LUT cells ``flat`` (P,); ``world_dirs(idx)`` gives the exact (float64) directions of a subset."""
+    """Winners for LUT cells ``flat`` (P,); ``world_dirs(idx)`` gives the exact (float64) directions of a subset.
+
+    A pixel of an unsafe cell is re-tested against that cell's contenders only (the first ``contenders`` of its
+    candidates, most often 2): the other candidates lose to the cell's winner by more than the margin everywhere
+    in the cell, so the first maximum is the same one as over all ``LUT_CANDIDATES``, and ``einsum`` gives every
+    dot product the same bits whatever the number of candidates taken (checked in ``test_olat_weights``)."""
     code = lut.code.ravel()[flat]
     out = code.astype(np.int64)
     unsafe = np.flatnonzero(code < 0)
     if unsafe.size:
         fu = flat[unsafe]
         d = world_dirs(unsafe)
-        cand = lut.candidates.reshape(-1, LUT_CANDIDATES)[fu].astype(np.int64)  # (U, K)
-        dots = np.einsum("uj,ukj->uk", d, ld[cand])
-        out[unsafe] = np.take_along_axis(cand, np.argmax(dots, axis=1)[:, None], axis=1)[:, 0]
-        incomplete = ~lut.complete.ravel()[fu]
+        count = lut.contenders.ravel()[fu]
+        incomplete = count > LUT_CANDIDATES
+        for k in np.flatnonzero(np.bincount(np.minimum(count, LUT_CANDIDATES), minlength=LUT_CANDIDATES + 1)):
+            sel = np.flatnonzero((count == k) if k < LUT_CANDIDATES else (count >= k))
+            cand = lut.candidates.reshape(-1, LUT_CANDIDATES)[fu[sel], :k].astype(np.int64)  # (U_k, k)
+            dots = np.einsum("uj,ukj->uk", d[sel], ld[cand])
+            out[unsafe[sel]] = np.take_along_axis(cand, np.argmax(dots, axis=1)[:, None], axis=1)[:, 0]
         if incomplete.any():
             out[unsafe[incomplete]] = nearest_light_bruteforce(d[incomplete], ld)
     return out
@@ -168,15 +245,8 @@ def nearest_light(directions: np.ndarray, light_dirs: np.ndarray) -> np.ndarray:
     d = np.asarray(directions, dtype=np.float64)
     shape = d.shape[:-1]
     d = d.reshape(-1, 3)
-    lut = _lut_for(ld)
-    hl, wl = lut.best.shape
-    # float32 is enough to find the LUT cell: the safety margin (1e-5) covers its ~1e-7 rad error.
-    d32 = d.astype(np.float32)
-    theta = np.arccos(np.clip(d32[:, 1], -1.0, 1.0))
-    phi = np.arctan2(d32[:, 0], -d32[:, 2])
-    col = np.floor(phi * np.float32(wl / (2 * math.pi))).astype(np.int64) % wl
-    row = np.minimum((theta * np.float32(hl / math.pi)).astype(np.int64), hl - 1)
-    return _lut_lookup(lut, row * wl + col, lambda idx: d[idx], ld).reshape(shape)
+    lut = _cube_lut_for(ld)
+    return _lut_lookup(lut, _cube_cells(d, CUBE_FACE), lambda idx: d[idx], ld).reshape(shape)
 
 
 def _yaw_angle(r: np.ndarray) -> float | None:
@@ -355,6 +425,7 @@ def _weights(
                 raise ValueError(f"cell map holds light index {int(cells.max())} but the rig has {n} lights")
         else:
             cells = cell_index(height, width, light_dirs, env_to_world, valid).ravel()
+        cells = cells.astype(np.intp)  # bincount's index type: converted once, not once per channel
         for k in range(c):
             out[:, k] = np.bincount(cells, weights=radiance[k], minlength=n)
     elif basis == "smooth":
