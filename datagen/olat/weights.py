@@ -171,11 +171,11 @@ def _cube_direction(axes: tuple[int, int, int, float], u: np.ndarray, v: np.ndar
     return d / np.linalg.norm(d, axis=-1, keepdims=True)
 
 
-def _build_cube_lut(light_dirs: np.ndarray, face: int) -> _CellLut:
+def _build_cube_lut(light_dirs: np.ndarray, face: int, extra_rad: float = 0.0) -> _CellLut:
     """The nearest-light table on a cube map (``(6, F, F)`` cells): a direction's cell takes two divisions, no
     trigonometry (:func:`_cube_cells`). Cube-map cells are bounded by great circles (``u = const`` is a plane
     through the centre), so each is convex and its farthest point from its centre is a corner: ``rho`` is the
-    largest corner angle (float64, + 1e-9)."""
+    largest corner angle (float64, + 1e-9), widened by ``extra_rad`` (:func:`_block_lut_for`)."""
     edges = np.linspace(-1.0, 1.0, face + 1)
     mid = 0.5 * (edges[:-1] + edges[1:])
     centres, rho = [], []
@@ -187,7 +187,7 @@ def _build_cube_lut(light_dirs: np.ndarray, face: int) -> _CellLut:
                 corner = _cube_direction(axes, *np.meshgrid(edges[du : face + du], edges[dv : face + dv], indexing="ij"))
                 worst = np.maximum(worst, np.arccos(np.clip((c * corner).sum(-1), -1.0, 1.0)))
         centres.append(c.reshape(-1, 3))
-        rho.append(worst.reshape(-1) + 1e-9)
+        rho.append(worst.reshape(-1) + 1e-9 + extra_rad)
     return _cell_table(light_dirs, np.concatenate(centres), np.concatenate(rho), (6, face, face))
 
 
@@ -285,6 +285,54 @@ def _world_pixel_dirs(height: int, width: int, env_to_world: np.ndarray | None) 
     return d
 
 
+BLOCK_PX = 4  # map pixels per side of a block whose pixels are settled at once (:func:`_nearest_light_rotated`)
+BLOCK_FACE = 128  # cells per cube-map face side of the blocks' table
+
+
+@functools.lru_cache(maxsize=8)
+def _blocks(height: int, width: int) -> tuple[np.ndarray, float]:
+    """The centre directions of the map's ``BLOCK_PX`` x ``BLOCK_PX`` pixel blocks ``(H/B * W/B, 3)`` (the pixel
+    centres of the map at 1/B the size) and the largest angle from a block's centre to one of its pixel
+    centres (float64, + 1e-9): rotation-invariant, so one bound serves every rotation."""
+    b = BLOCK_PX
+    centres = pixel_directions(height // b, width // b)
+    pixels = _pixel_dirs(height, width).reshape(height // b, b, width // b, b, 3)
+    cos = np.einsum("jbiac,jic->jbia", pixels, centres)
+    radius = float(np.arccos(np.clip(cos.min(), -1.0, 1.0))) + 1e-9
+    centres.flags.writeable = False
+    return centres.reshape(-1, 3), radius
+
+
+def _block_lut_for(light_dirs: np.ndarray, radius: float) -> _CellLut:
+    """A cube-map table whose every cell radius is widened by ``radius``: a block whose centre lies in one of its
+    safe cells has that cell's winner at every point within ``radius`` of the centre, so at each of its pixels."""
+    key = (_key(np.round(light_dirs, 9)), "cube-blocks", BLOCK_FACE, radius)
+    return _LUTS.get_or(key, lambda: _build_cube_lut(light_dirs, BLOCK_FACE, extra_rad=radius))
+
+
+def _nearest_light_rotated(height: int, width: int, ld: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """:func:`nearest_light` of the map's pixels placed by ``r``, ``(H, W)``: first per ``BLOCK_PX``² block, whose
+    centre (rotated) settles all its pixels where the widened table (:func:`_block_lut_for`) is safe there; the
+    pixels of the other blocks one by one. The same cells as :func:`nearest_light` of every pixel (both exact;
+    each pixel's float64 direction is the same row of the one ``_world_pixel_dirs`` product)."""
+    d = _world_pixel_dirs(height, width, r).reshape(-1, 3)
+    b = BLOCK_PX
+    if height % b or width % b:
+        return nearest_light(d, ld).reshape(height, width)
+    centres, radius = _blocks(height, width)
+    table = _block_lut_for(ld, radius)
+    settled = table.code.ravel()[_cube_cells(centres @ r.T, BLOCK_FACE)].reshape(height // b, width // b)
+    cells = np.repeat(np.repeat(settled.astype(np.int64), b, axis=0), b, axis=1)
+    rows, cols = np.nonzero(settled < 0)
+    if rows.size:
+        offsets = (np.arange(b)[:, None] * width + np.arange(b)[None, :]).ravel()
+        idx = ((rows * b * width + cols * b)[:, None] + offsets[None, :]).ravel()
+        du = d[idx]
+        lut = _cube_lut_for(ld)
+        cells.reshape(-1)[idx] = _lut_lookup(lut, _cube_cells(du, CUBE_FACE), lambda k: du[k], ld)
+    return cells
+
+
 def _remap_invalid(light_dirs: np.ndarray, valid: np.ndarray | None) -> np.ndarray | None:
     """Index map light → nearest valid light (identity on valid ones), or None when all are valid."""
     if valid is None or bool(np.all(valid)):
@@ -316,7 +364,7 @@ def cell_index(
         if alpha is not None:
             cells = _nearest_light_yaw(height, width, ld[vidx], alpha)
         else:
-            cells = nearest_light(_world_pixel_dirs(height, width, r), ld[vidx])
+            cells = _nearest_light_rotated(height, width, ld[vidx], r)
         return vidx[cells].astype(np.int32)
 
     return _CELLS.get_or(key, make)
