@@ -165,6 +165,13 @@ class BuildConfig:
     normals: str = "flat"  # "estimate" (normal_detail.py; needs light_fit env) or "flat" (the mesh's normals)
     normal_config: NormalDetailConfig = field(default_factory=NormalDetailConfig)
 
+    def __post_init__(self) -> None:
+        # the auto rule settles the albedo's light after the specular stage, whose resolved albedo is the other light's
+        if (self.light_fit == "env" and self.specular == "estimate" and self.light_jobs.albedo == "auto"
+                and self.specular_config.resolve_diffuse):  # fmt: skip
+            raise ValueError("LightJobs(albedo='auto') with SpecularConfig(resolve_diffuse=True): give the albedo's "
+                             "light (LightJobs albedo 'lambertian' or 'reflection') or resolve_diffuse=False")
+
     @property
     def analysis_px(self) -> int:
         """The size of the fusion the light, specular and normal stages work on."""
@@ -633,8 +640,6 @@ def settle_albedo_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, 
     spec_efit = lf.specular_light if cfg.specular == "estimate" else None
     if kind == "lambertian":
         return _env_light_fit(lf.efit, kind, lf.specular_efit, jobs.specular, cfg, choice), spec
-    if spec.fit is not None and cfg.specular_config.resolve_diffuse:  # its albedo was solved under the other light
-        raise ValueError("LightJobs albedo 'auto' with SpecularConfig.resolve_diffuse: give the albedo's light")
     reuse = spec_efit is not None and jobs.specular == "reflection"  # the specular stage's light is the one
     efit = spec_efit if reuse else env_light(fv, geo, frame, cfg, kind)
     out = _env_light_fit(efit, kind, None if reuse else spec_efit, jobs.specular, cfg, choice)

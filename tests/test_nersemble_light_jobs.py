@@ -117,3 +117,16 @@ def test_dark_head_albedo_moves_to_the_reflection_light(tmp_path, monkeypatch):
     reused, _ = R.settle_albedo_light(fv, geo, frame, both, R.SpecularResult(None, both.albedo_m), cfg_e)
     assert len(calls) == 2 and reused.efit is refl and reused.specular_light is refl
     assert "specular_stage" not in reused.light
+
+
+def test_auto_albedo_light_with_a_resolved_diffuse_albedo_is_refused_up_front():
+    """The auto rule settles the albedo's light after the specular stage, whose re-solved diffuse albedo
+    (``SpecularConfig.resolve_diffuse``) is divided by the Lambertian light: the pairing is refused when the build is
+    configured (before any fit), not for dark heads only after their fits ran; a given albedo light, no specular
+    stage or no env fit is accepted."""
+    resolved = R.SpecularConfig(resolve_diffuse=True)
+    with pytest.raises(ValueError, match="resolve_diffuse"):
+        R.BuildConfig(specular_config=resolved)
+    for ok in (dict(light_jobs=R.LightJobs("lambertian")), dict(light_jobs=R.LightJobs("reflection")),
+               dict(specular="none"), dict(light_fit="sh")):  # fmt: skip
+        assert R.BuildConfig(specular_config=resolved, **ok).specular_config.resolve_diffuse
