@@ -1041,15 +1041,27 @@ def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
+def _same_value(a: Any, b: Any) -> bool:
+    """``a == b``, or both NaN, recursively through lists/tuples and dicts (the JSON a record reads back)."""
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same_value(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same_value(a[k], b[k]) for k in a)
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return True
+    return bool(a == b)
+
+
 def config_differences(recorded: dict[str, Any], current: dict[str, Any]) -> list[str]:
     """The options (dotted, e.g. ``specular.refine_spread_region``) whose recorded value differs from this build's,
     each as ``option 'recorded' (this build: 'current')``; an option one side lacks reads "not recorded" / "not set"
-    (a record of an older version that had no such option, or a stage this build does not run). Values compare as
-    their JSON text, so NaN equals NaN."""
+    (a record of an older version that had no such option, or a stage this build does not run). Values compare
+    equal as Python compares them (``1`` == ``1.0`` == ``True``: a release built through the API with an int,
+    resumed through the CLI's float) or both NaN, lists and dicts element by element (:func:`_same_value`)."""
     a, b = _flat(recorded), _flat(current)
     out = []
     for k in sorted(set(a) | set(b)):
-        if k in a and k in b and json.dumps(a[k], sort_keys=True) == json.dumps(b[k], sort_keys=True):
+        if k in a and k in b and _same_value(a[k], b[k]):
             continue
         was = repr(a[k]) if k in a else "not recorded"
         now = repr(b[k]) if k in b else "not set"

@@ -14,6 +14,7 @@ from nersemble_scan.release import (
     ResumeMismatch,
     build_release,
     check_resume,
+    config_differences,
     config_record,
 )
 from nersemble_scan.select import SelectionConfig
@@ -159,3 +160,16 @@ def test_packaging_refuses_subjects_built_with_different_options(tmp_path):
     _publish(tmp_path, "nersemble_002", config_record(replace(cfg, light_fit="sh")))
     with pytest.raises(ValueError, match="nersemble_002 was built with light_fit 'sh' \\(nersemble_001: 'env'\\)"):
         package_release(tmp_path)
+
+
+def test_resume_compares_option_values_not_their_json_text(tmp_path):
+    """review19: values compared as JSON text made ``1`` (a release built through the API with an int) differ from
+    ``1.0`` (the CLI's float) and ``True`` from ``1``; they are the same option value, NaN inside a list too, while
+    another value is still refused."""
+    cfg = BuildConfig(texture_size_px=64, white_level=1.0, analysis_prefilter=True)
+    record = config_record(cfg)
+    record["white_level"], record["analysis_prefilter"] = 1, 1
+    _publish(tmp_path, "nersemble_001", record)
+    check_resume(tmp_path, ["nersemble_001"], cfg)
+    assert config_differences({"x": [1.0, math.nan]}, {"x": [1, math.nan]}) == []
+    assert config_differences({**record, "white_level": 2}, config_record(cfg)) == ["white_level 2 (this build: 1.0)"]
