@@ -981,9 +981,12 @@ def config_record(cfg: BuildConfig) -> dict[str, Any]:
     resumed build compares with each published subject's (:func:`check_resume`) and packaging compares across the
     subjects (:func:`package_release`)."""
     fcfg = replace(cfg.fusion, texture_size_px=cfg.texture_size_px)
+    # the light jobs only where they apply (the env fit; the specular job's with the specular stage), as the stages'
+    # own options: an option the build ignores is not compared on a resume (review19)
+    jobs = {k: v for k, v in asdict(cfg.light_jobs).items() if k != "specular" or cfg.specular == "estimate"}
     record = {"fusion": asdict(fcfg), "env": asdict(cfg.env), "white_level": cfg.white_level,
               "clean": cfg.clean, "min_views": cfg.min_views, "normals": cfg.normals,
-              "light_jobs": asdict(cfg.light_jobs),
+              **({"light_jobs": jobs} if cfg.light_fit == "env" else {}),
               "fine_low_band": cfg.fine_low_band,
               "light_fit": cfg.light_fit, "texture_format": cfg.texture_format,
               "output_size_px": cfg.output_size_px, "analysis_size_px": cfg.analysis_size_px,

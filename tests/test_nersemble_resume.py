@@ -46,7 +46,7 @@ def test_resume_names_the_subject_and_the_option_it_was_built_with(tmp_path):
         check_resume(tmp_path, ["nersemble_004"], covered)
     # a subject built without the specular stage, resumed with it
     _publish(tmp_path, "nersemble_005", config_record(replace(covered, specular="none")))
-    with pytest.raises(ResumeMismatch, match=r"nersemble_005 was built with specular\.\S+ not recorded"):
+    with pytest.raises(ResumeMismatch, match=r"nersemble_005 was built with light_jobs\.specular not recorded.*; specular\.\S+ not recorded"):
         check_resume(tmp_path, ["nersemble_005"], covered)
     (tmp_path / "nersemble_006").mkdir()
     (tmp_path / "nersemble_006" / RECORD_NAME).write_text("{not json")
@@ -173,3 +173,20 @@ def test_resume_compares_option_values_not_their_json_text(tmp_path):
     check_resume(tmp_path, ["nersemble_001"], cfg)
     assert config_differences({"x": [1.0, math.nan]}, {"x": [1, math.nan]}) == []
     assert config_differences({**record, "white_level": 2}, config_record(cfg)) == ["white_level 2 (this build: 1.0)"]
+
+
+def test_light_jobs_the_build_ignores_are_not_recorded_or_compared():
+    """review19: the light jobs are read by the env fit only (the specular job's by the specular stage only); a
+    build with ``--light-fit sh|none`` (or ``--specular none``) given other jobs ran the same stages as one without,
+    so its record does not hold them and a resume without them is not refused; with the env fit they still are."""
+    from nersemble_scan.release import LightJobs
+
+    refl, lamb = LightJobs.every("reflection"), LightJobs("auto", "lambertian")
+    for fit in ("sh", "none"):
+        assert "light_jobs" not in config_record(BuildConfig(light_fit=fit, light_jobs=refl))
+        assert config_differences(config_record(BuildConfig(light_fit=fit, light_jobs=refl)),
+                                  config_record(BuildConfig(light_fit=fit))) == []  # fmt: skip
+    no_spec = BuildConfig(specular="none", light_jobs=lamb)
+    assert config_differences(config_record(no_spec), config_record(replace(no_spec, light_jobs=LightJobs()))) == []
+    assert config_differences(config_record(BuildConfig(light_jobs=lamb)), config_record(BuildConfig())) == [
+        "light_jobs.specular 'lambertian' (this build: 'reflection')"]
