@@ -124,6 +124,8 @@ class LightJobs:
                                  ("specular", self.specular, LIGHT_KINDS)):  # fmt: skip
             if kind not in kinds:
                 raise ValueError(f"light for the {job} job: {kind!r}; use one of {', '.join(kinds)}")
+        if not (math.isfinite(self.auto_share) and self.auto_share >= 0):  # NaN: always Lambertian; < 0: always not
+            raise ValueError(f"LightJobs auto_share {self.auto_share!r}: give a finite share >= 0 (default 0.3)")
 
     @classmethod
     def every(cls, kind: str) -> LightJobs:
@@ -617,6 +619,8 @@ def reflection_share(lf: LightFit, spec: SpecularResult, fv: FusedViews, cfg: Bu
     skin = fv.fused.covered[s.rows, s.cols] & (fv.skin_m > 0.5)
     if not skin.any():
         skin = fv.fused.covered[s.rows, s.cols]
+    if not skin.any():  # nothing covered: no measure (settle_albedo_light keeps the Lambertian light, warned)
+        return math.nan
     k_s = (float(np.median(spec.fit.k_s[skin])) if spec.fit is not None
            else float(MaterialParams().specular_f0))  # fmt: skip
     return k_s / max(float(np.median(luminance(lf.albedo_m[skin]))), 1e-6)
@@ -634,6 +638,9 @@ def settle_albedo_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, 
     if jobs.albedo != "auto" or lf.efit is None:
         return lf, spec
     share = reflection_share(lf, spec, fv, cfg)
+    if not math.isfinite(share):
+        log.warning("the auto albedo light has no k_s / albedo share (%s: no covered skin texels?): the albedo stays "
+                    "on the Lambertian light", share)
     kind = "reflection" if share >= jobs.auto_share else "lambertian"
     choice = {"rule": "auto", "k_s_over_albedo": share, "threshold": jobs.auto_share, "chosen": kind,
               "k_s_from": "specular stage" if spec.fit is not None else "default specular_f0"}

@@ -4,7 +4,10 @@ albedo), else by the Lambertian one; the specular stage starts from the reflecti
 
 from __future__ import annotations
 
+import logging
+import math
 from dataclasses import replace
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -130,3 +133,19 @@ def test_auto_albedo_light_with_a_resolved_diffuse_albedo_is_refused_up_front():
     for ok in (dict(light_jobs=R.LightJobs("lambertian")), dict(light_jobs=R.LightJobs("reflection")),
                dict(specular="none"), dict(light_fit="sh")):  # fmt: skip
         assert R.BuildConfig(specular_config=resolved, **ok).specular_config.resolve_diffuse
+
+
+def test_auto_share_is_validated_and_a_missing_share_is_warned(monkeypatch, caplog):
+    """review19: a NaN threshold chose the Lambertian light for every head and a negative one the reflection light;
+    both are refused (and infinity), 0 is a threshold. A share that cannot be measured (no covered texel: NaN)
+    keeps the Lambertian light, with a warning instead of silently."""
+    for bad in (math.nan, -0.1, math.inf):
+        with pytest.raises(ValueError, match="auto_share"):
+            R.LightJobs(auto_share=bad)
+    assert R.LightJobs(auto_share=0.0).auto_share == 0.0
+    monkeypatch.setattr(R, "reflection_share", lambda *a: math.nan)
+    monkeypatch.setattr(R, "_env_light_fit", lambda efit, kind, *a: kind)
+    lf = SimpleNamespace(efit=object(), specular_efit=None, specular_light=None)
+    with caplog.at_level(logging.WARNING, logger=R.__name__):
+        kind, _ = R.settle_albedo_light(None, None, None, lf, SimpleNamespace(fit=None), R.BuildConfig())
+    assert kind == "lambertian" and "no k_s / albedo share" in caplog.text
