@@ -595,19 +595,28 @@ def _env_light_fit(efit: EnvFit, kind: str, spec_efit: EnvFit | None, spec_kind:
                    choice: dict[str, Any] | None = None) -> LightFit:
     """The ``LightFit`` of the albedo's env fit ``efit`` (of ``kind``) and, where the specular stage reads another,
     ``spec_efit``; both recorded in its ``light`` entry (with the auto rule's ``choice``)."""
-    light: dict[str, Any] = {"model": "env", **efit.to_json(), "reflection_modelled": kind == "reflection"}
+    light: dict[str, Any] = {"model": "env", **efit.to_json(), **_reflection_entry(efit, kind)}
     key = efit.sun_direction if efit.sun_direction is not None else key_direction(efit.light)
     light["key_light_scan"] = [float(x) for x in key]
     light["note"] = "visibility by ray tests; interreflection ignored"
     if choice is not None:
         light["albedo_light"] = choice
     if spec_efit is not None:  # the specular stage's own light, recorded beside the albedo's
-        light["specular_stage"] = {**spec_efit.to_json(), "reflection_modelled": spec_kind == "reflection",
+        light["specular_stage"] = {**spec_efit.to_json(), **_reflection_entry(spec_efit, spec_kind),
                                    "note": "the light the specular stage starts from (not in light_env.exr)"}
     needs_sun = cfg.texture_size_px > cfg.analysis_px or cfg.specular == "estimate" or cfg.normals == "estimate"
     t_sun = efit.sun_transfer if needs_sun else None  # the env fit's own ray tests of the sun, kept
     return LightFit(efit.albedo, efit.irradiance, efit.data_rel, light, efit.light, efit,
                     replace(cfg.env, white_level=cfg.white_level), t_sun, spec_efit)
+
+
+def _reflection_entry(efit: EnvFit, kind: str) -> dict[str, Any]:
+    """The record's ``reflection_modelled``: what the fit did (its k_s estimated), not the kind asked: the
+    reflection light with ``EnvFitConfig.specular`` off is a Lambertian fit (review19), noted."""
+    modelled = efit.specular_rgb is not None
+    if kind == "reflection" and not modelled:
+        return {"reflection_modelled": False, "reflection_note": "asked, not modelled (EnvFitConfig.specular off)"}
+    return {"reflection_modelled": modelled}
 
 
 def reflection_share(lf: LightFit, spec: SpecularResult, fv: FusedViews, cfg: BuildConfig) -> float:

@@ -149,3 +149,20 @@ def test_auto_share_is_validated_and_a_missing_share_is_warned(monkeypatch, capl
     with caplog.at_level(logging.WARNING, logger=R.__name__):
         kind, _ = R.settle_albedo_light(None, None, None, lf, SimpleNamespace(fit=None), R.BuildConfig())
     assert kind == "lambertian" and "no k_s / albedo share" in caplog.text
+
+
+def test_the_record_says_whether_the_reflection_was_modelled_not_which_light_was_asked():
+    """review19: with ``EnvFitConfig(specular=False)`` the reflection light is a Lambertian fit (no k_s estimated);
+    the record claimed ``reflection_modelled`` True. It records what the fit did: a fit with its k_s estimated is
+    modelled, one without is not (noted where the reflection light was asked)."""
+    h = 4
+    light = np.ones((h, 2 * h, 3), np.float32)
+    plain = R.EnvFit(light, np.full((2, 3), 0.5), np.ones((2, 3)), 0.1, 0.1, 3, "constant")
+    modelled = replace(plain, specular_rgb=np.array([0.02, 0.02, 0.02]))
+    cfg = R.BuildConfig(env=replace(R.EnvFitConfig(), specular=False), specular="none")
+    rec = R._env_light_fit(plain, "reflection", plain, "reflection", cfg).light
+    assert rec["reflection_modelled"] is False and "not modelled" in rec["reflection_note"]
+    assert rec["specular_stage"]["reflection_modelled"] is False
+    rec = R._env_light_fit(modelled, "reflection", plain, "lambertian", R.BuildConfig(specular="none")).light
+    assert rec["reflection_modelled"] is True and "reflection_note" not in rec
+    assert rec["specular_stage"]["reflection_modelled"] is False
