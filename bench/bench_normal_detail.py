@@ -52,8 +52,9 @@ def dump(fixture: Path, out: Path, texture_size: int) -> None:
     lms = R.find_landmarks(geo, cap, sel.pid, cfg.landmark_detector)
     frame = R.scan_frame(geo, lms, cap.cams)
     fv = R.fuse_views(cap, geo, lms, sel, cfg)
-    lf = R.fit_light(fv, geo, frame, cfg)
-    spec = R.estimate_specular(fv, geo, frame, lf, cfg)
+    lf_fit = R.fit_light(fv, geo, frame, cfg)
+    spec = R.estimate_specular(fv, geo, frame, lf_fit, cfg)
+    lf, spec = R.settle_albedo_light(fv, geo, frame, lf_fit, spec, cfg)  # as convert_subject: the albedo's light
     views = [View(v.serial, np.zeros((1, 1, 3), np.float32), v.K, v.world_to_camera) for v in fv.views]
     state = {
         "pid": sel.pid,
@@ -65,7 +66,8 @@ def dump(fixture: Path, out: Path, texture_size: int) -> None:
         "skin_uv": fv.skin_uv,
         "skin_m": fv.skin_m,
         "views": views,
-        "lf": lf,
+        "lf": lf,  # settled (LightJobs "auto"): the light and albedo the release's later stages read
+        "lf_fit": lf_fit,  # before the auto rule (bench_specular.py settles it again for each configuration)
         "spec": spec,
         "texture_size_px": texture_size,
     }

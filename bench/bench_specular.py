@@ -3,7 +3,8 @@
 A 2200 x 3208 / 2 build takes 10–25 min on the 2-core machine; ``bench/bench_normal_detail.py dump`` runs its
 stages once (release.open_capture … release.estimate_specular, at ``--texture-size``, i.e. the analysis fusion
 every release size uses) and pickles what the later stages read; ``run`` fits the specular map again on that
-(``release.estimate_specular`` on the pickled fusion and light fit) for each configuration given
+(``release.estimate_specular`` on the pickled fusion and light fit, then ``release.settle_albedo_light`` as a
+build does: the albedo's light and the k_s scale follow each configuration) for each configuration given
 (``SpecularConfig`` fields as JSON) and scores it against the fixture's truth like ``truth.map_errors`` on the
 analysis texels (covered skin in the truth's and the release's masks): k_s median relative error after the
 diffuse albedo's luminance scale and raw, the roughness, the correlation with the true k_s; and on the truth's
@@ -45,7 +46,9 @@ def run(dump_path: Path, fixture: Path, configs: list[dict]) -> None:
     mesh = st["mesh"]
     geo = R.SubjectGeometry(st["path"], mesh, st["src_pos"], Raycaster(mesh.vertices_m, mesh.faces))
     fv = R.FusedViews(st["views"], st["fused"], "none", st["skin_uv"], st["skin_m"])
-    lf, s = st["lf"], st["fused"].surface
+    lf_fit, s = st.get("lf_fit", st["lf"]), st["fused"].surface  # an older dump's "lf" was not settled
+    cfgs = [R.BuildConfig(texture_size_px=st["texture_size_px"], specular_config=replace(R.SpecularConfig(), **kw))
+            for kw in configs]  # every configuration checked (BuildConfig's refusals) before the first fit
     gt_dir = fixture / "ground_truth" / f"{st['pid']:03d}"
     truth = load_scan(gt_dir / "scan")
     n = s.size_px
@@ -54,12 +57,12 @@ def run(dump_path: Path, fixture: Path, configs: list[dict]) -> None:
     true_skin = st["fused"].covered[s.rows, s.cols] & (resample(read_png(gt_dir / "skin_mask.png"), n)[s.rows, s.cols] > 0.5)
     mask = true_skin & (st["skin_m"] > 0.5)
     outer = true_skin & (st["skin_m"] <= 0.5)  # the truth's covered skin outside the release's skin mask
-    k_scale = float(np.median(luminance(gt_albedo[mask]) / np.maximum(luminance(lf.albedo_m[mask]), 1e-4)))
-    for kw in configs:
-        cfg = R.BuildConfig(texture_size_px=st["texture_size_px"], specular_config=replace(R.SpecularConfig(), **kw))
+    for kw, cfg in zip(configs, cfgs, strict=True):
         t = time.perf_counter()
-        spec = R.estimate_specular(fv, geo, st["frame"], lf, cfg)
+        spec = R.estimate_specular(fv, geo, st["frame"], lf_fit, cfg)
+        lf, spec = R.settle_albedo_light(fv, geo, st["frame"], lf_fit, spec, cfg)  # as convert_subject
         wall = time.perf_counter() - t
+        k_scale = float(np.median(luminance(gt_albedo[mask]) / np.maximum(luminance(lf.albedo_m[mask]), 1e-4)))
         k = spec.fit.k_s.astype(np.float64)
         rel = np.abs(k_scale * k - ks_t)[mask] / ks_t[mask]
         raw = np.abs(k - ks_t)[mask] / ks_t[mask]
@@ -70,7 +73,8 @@ def run(dump_path: Path, fixture: Path, configs: list[dict]) -> None:
                    else "no texels outside the skin mask")
         print(f"{json.dumps(kw)}: k_s error {np.median(rel):.3f} after the albedo scale ({k_scale:.3f}), "
               f"{np.median(raw):.3f} raw; roughness {spec.fit.roughness:.3f} (truth "
-              f"{truth.material.specular_roughness:.2f}); correlation {np.corrcoef(k[mask], ks_t[mask])[0, 1]:.2f}; "
+              f"{truth.material.specular_roughness:.2f}); albedo light "
+              f"{lf.light.get('albedo_light', {}).get('chosen', cfg.light_jobs.albedo)}; correlation {np.corrcoef(k[mask], ks_t[mask])[0, 1]:.2f}; "
               f"{outside}; {wall:.0f} s", flush=True)  # fmt: skip
 
 
