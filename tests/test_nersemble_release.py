@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import asdict
 
 import numpy as np
 import pytest
@@ -12,7 +11,7 @@ import pytest
 from manifests import read_table
 from manifests.imageio import read_exr, read_png, srgb_encode
 from nersemble_scan.cli import main
-from nersemble_scan.release import BuildConfig, LightJobs, build_release, verify_release
+from nersemble_scan.release import BuildConfig, build_release, verify_release
 from nersemble_scan.select import SelectionConfig
 from nersemble_scan.synth import SynthConfig, write_fixture
 from nersemble_scan.truth import score_scan
@@ -53,7 +52,7 @@ def test_uniform_light_without_delighting(uniform_release, fixture_root):
         assert scan.landmarks68_vertex_ids is not None and scan.diffuse_albedo.shape == (256, 256, 3)
         assert scan.landmarks68_surface is None  # from the geometry's landmarks.json (vertex ids): kept as such
         record = json.loads((uniform_release / f"nersemble_{pid:03d}" / "nersemble_scan.json").read_text())
-        assert record["config"]["light_jobs"] == asdict(LightJobs())  # the light per job, recorded
+        assert "light_jobs" not in record["config"]  # --light-fit none: no light job reads a light (review19)
         assert record["config"]["specular"]["refine_k"] == "global"  # the specular fit's config, recorded
         sc = score_scan(uniform_release / f"nersemble_{pid:03d}", fixture_root, pid)
         print(f"uniform/none subject {pid}: {sc}")
