@@ -124,6 +124,8 @@ class LightJobs:
                                  ("specular", self.specular, LIGHT_KINDS)):  # fmt: skip
             if kind not in kinds:
                 raise ValueError(f"light for the {job} job: {kind!r}; use one of {', '.join(kinds)}")
+        if not (math.isfinite(self.auto_share) and self.auto_share >= 0):  # NaN: always Lambertian; < 0: always not
+            raise ValueError(f"LightJobs auto_share {self.auto_share!r}: give a finite share >= 0 (default 0.3)")
 
     @classmethod
     def every(cls, kind: str) -> LightJobs:
@@ -164,6 +166,13 @@ class BuildConfig:
     specular_config: SpecularConfig = field(default_factory=SpecularConfig)
     normals: str = "flat"  # "estimate" (normal_detail.py; needs light_fit env) or "flat" (the mesh's normals)
     normal_config: NormalDetailConfig = field(default_factory=NormalDetailConfig)
+
+    def __post_init__(self) -> None:
+        # the auto rule settles the albedo's light after the specular stage, whose resolved albedo is the other light's
+        if (self.light_fit == "env" and self.specular == "estimate" and self.light_jobs.albedo == "auto"
+                and self.specular_config.resolve_diffuse):  # fmt: skip
+            raise ValueError("LightJobs(albedo='auto') with SpecularConfig(resolve_diffuse=True): give the albedo's "
+                             "light (LightJobs albedo 'lambertian' or 'reflection') or resolve_diffuse=False")
 
     @property
     def analysis_px(self) -> int:
@@ -586,19 +595,28 @@ def _env_light_fit(efit: EnvFit, kind: str, spec_efit: EnvFit | None, spec_kind:
                    choice: dict[str, Any] | None = None) -> LightFit:
     """The ``LightFit`` of the albedo's env fit ``efit`` (of ``kind``) and, where the specular stage reads another,
     ``spec_efit``; both recorded in its ``light`` entry (with the auto rule's ``choice``)."""
-    light: dict[str, Any] = {"model": "env", **efit.to_json(), "reflection_modelled": kind == "reflection"}
+    light: dict[str, Any] = {"model": "env", **efit.to_json(), **_reflection_entry(efit, kind)}
     key = efit.sun_direction if efit.sun_direction is not None else key_direction(efit.light)
     light["key_light_scan"] = [float(x) for x in key]
     light["note"] = "visibility by ray tests; interreflection ignored"
     if choice is not None:
         light["albedo_light"] = choice
     if spec_efit is not None:  # the specular stage's own light, recorded beside the albedo's
-        light["specular_stage"] = {**spec_efit.to_json(), "reflection_modelled": spec_kind == "reflection",
+        light["specular_stage"] = {**spec_efit.to_json(), **_reflection_entry(spec_efit, spec_kind),
                                    "note": "the light the specular stage starts from (not in light_env.exr)"}
     needs_sun = cfg.texture_size_px > cfg.analysis_px or cfg.specular == "estimate" or cfg.normals == "estimate"
     t_sun = efit.sun_transfer if needs_sun else None  # the env fit's own ray tests of the sun, kept
     return LightFit(efit.albedo, efit.irradiance, efit.data_rel, light, efit.light, efit,
                     replace(cfg.env, white_level=cfg.white_level), t_sun, spec_efit)
+
+
+def _reflection_entry(efit: EnvFit, kind: str) -> dict[str, Any]:
+    """The record's ``reflection_modelled``: what the fit did (its k_s estimated), not the kind asked: the
+    reflection light with ``EnvFitConfig.specular`` off is a Lambertian fit (review19), noted."""
+    modelled = efit.specular_rgb is not None
+    if kind == "reflection" and not modelled:
+        return {"reflection_modelled": False, "reflection_note": "asked, not modelled (EnvFitConfig.specular off)"}
+    return {"reflection_modelled": modelled}
 
 
 def reflection_share(lf: LightFit, spec: SpecularResult, fv: FusedViews, cfg: BuildConfig) -> float:
@@ -610,6 +628,8 @@ def reflection_share(lf: LightFit, spec: SpecularResult, fv: FusedViews, cfg: Bu
     skin = fv.fused.covered[s.rows, s.cols] & (fv.skin_m > 0.5)
     if not skin.any():
         skin = fv.fused.covered[s.rows, s.cols]
+    if not skin.any():  # nothing covered: no measure (settle_albedo_light keeps the Lambertian light, warned)
+        return math.nan
     k_s = (float(np.median(spec.fit.k_s[skin])) if spec.fit is not None
            else float(MaterialParams().specular_f0))  # fmt: skip
     return k_s / max(float(np.median(luminance(lf.albedo_m[skin]))), 1e-6)
@@ -627,14 +647,15 @@ def settle_albedo_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, 
     if jobs.albedo != "auto" or lf.efit is None:
         return lf, spec
     share = reflection_share(lf, spec, fv, cfg)
+    if not math.isfinite(share):
+        log.warning("the auto albedo light has no k_s / albedo share (%s: no covered skin texels?): the albedo stays "
+                    "on the Lambertian light", share)
     kind = "reflection" if share >= jobs.auto_share else "lambertian"
     choice = {"rule": "auto", "k_s_over_albedo": share, "threshold": jobs.auto_share, "chosen": kind,
               "k_s_from": "specular stage" if spec.fit is not None else "default specular_f0"}
     spec_efit = lf.specular_light if cfg.specular == "estimate" else None
     if kind == "lambertian":
         return _env_light_fit(lf.efit, kind, lf.specular_efit, jobs.specular, cfg, choice), spec
-    if spec.fit is not None and cfg.specular_config.resolve_diffuse:  # its albedo was solved under the other light
-        raise ValueError("LightJobs albedo 'auto' with SpecularConfig.resolve_diffuse: give the albedo's light")
     reuse = spec_efit is not None and jobs.specular == "reflection"  # the specular stage's light is the one
     efit = spec_efit if reuse else env_light(fv, geo, frame, cfg, kind)
     out = _env_light_fit(efit, kind, None if reuse else spec_efit, jobs.specular, cfg, choice)
@@ -976,9 +997,12 @@ def config_record(cfg: BuildConfig) -> dict[str, Any]:
     resumed build compares with each published subject's (:func:`check_resume`) and packaging compares across the
     subjects (:func:`package_release`)."""
     fcfg = replace(cfg.fusion, texture_size_px=cfg.texture_size_px)
+    # the light jobs only where they apply (the env fit; the specular job's with the specular stage), as the stages'
+    # own options: an option the build ignores is not compared on a resume (review19)
+    jobs = {k: v for k, v in asdict(cfg.light_jobs).items() if k != "specular" or cfg.specular == "estimate"}
     record = {"fusion": asdict(fcfg), "env": asdict(cfg.env), "white_level": cfg.white_level,
               "clean": cfg.clean, "min_views": cfg.min_views, "normals": cfg.normals,
-              "light_jobs": asdict(cfg.light_jobs),
+              **({"light_jobs": jobs} if cfg.light_fit == "env" else {}),
               "fine_low_band": cfg.fine_low_band,
               "light_fit": cfg.light_fit, "texture_format": cfg.texture_format,
               "output_size_px": cfg.output_size_px, "analysis_size_px": cfg.analysis_size_px,
@@ -1036,15 +1060,27 @@ def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
+def _same_value(a: Any, b: Any) -> bool:
+    """``a == b``, or both NaN, recursively through lists/tuples and dicts (the JSON a record reads back)."""
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same_value(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same_value(a[k], b[k]) for k in a)
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return True
+    return bool(a == b)
+
+
 def config_differences(recorded: dict[str, Any], current: dict[str, Any]) -> list[str]:
     """The options (dotted, e.g. ``specular.refine_spread_region``) whose recorded value differs from this build's,
     each as ``option 'recorded' (this build: 'current')``; an option one side lacks reads "not recorded" / "not set"
-    (a record of an older version that had no such option, or a stage this build does not run). Values compare as
-    their JSON text, so NaN equals NaN."""
+    (a record of an older version that had no such option, or a stage this build does not run). Values compare
+    equal as Python compares them (``1`` == ``1.0`` == ``True``: a release built through the API with an int,
+    resumed through the CLI's float) or both NaN, lists and dicts element by element (:func:`_same_value`)."""
     a, b = _flat(recorded), _flat(current)
     out = []
     for k in sorted(set(a) | set(b)):
-        if k in a and k in b and json.dumps(a[k], sort_keys=True) == json.dumps(b[k], sort_keys=True):
+        if k in a and k in b and _same_value(a[k], b[k]):
             continue
         was = repr(a[k]) if k in a else "not recorded"
         now = repr(b[k]) if k in b else "not set"

@@ -4,7 +4,10 @@ albedo), else by the Lambertian one; the specular stage starts from the reflecti
 
 from __future__ import annotations
 
+import logging
+import math
 from dataclasses import replace
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -117,3 +120,49 @@ def test_dark_head_albedo_moves_to_the_reflection_light(tmp_path, monkeypatch):
     reused, _ = R.settle_albedo_light(fv, geo, frame, both, R.SpecularResult(None, both.albedo_m), cfg_e)
     assert len(calls) == 2 and reused.efit is refl and reused.specular_light is refl
     assert "specular_stage" not in reused.light
+
+
+def test_auto_albedo_light_with_a_resolved_diffuse_albedo_is_refused_up_front():
+    """The auto rule settles the albedo's light after the specular stage, whose re-solved diffuse albedo
+    (``SpecularConfig.resolve_diffuse``) is divided by the Lambertian light: the pairing is refused when the build is
+    configured (before any fit), not for dark heads only after their fits ran; a given albedo light, no specular
+    stage or no env fit is accepted."""
+    resolved = R.SpecularConfig(resolve_diffuse=True)
+    with pytest.raises(ValueError, match="resolve_diffuse"):
+        R.BuildConfig(specular_config=resolved)
+    for ok in (dict(light_jobs=R.LightJobs("lambertian")), dict(light_jobs=R.LightJobs("reflection")),
+               dict(specular="none"), dict(light_fit="sh")):  # fmt: skip
+        assert R.BuildConfig(specular_config=resolved, **ok).specular_config.resolve_diffuse
+
+
+def test_auto_share_is_validated_and_a_missing_share_is_warned(monkeypatch, caplog):
+    """review19: a NaN threshold chose the Lambertian light for every head and a negative one the reflection light;
+    both are refused (and infinity), 0 is a threshold. A share that cannot be measured (no covered texel: NaN)
+    keeps the Lambertian light, with a warning instead of silently."""
+    for bad in (math.nan, -0.1, math.inf):
+        with pytest.raises(ValueError, match="auto_share"):
+            R.LightJobs(auto_share=bad)
+    assert R.LightJobs(auto_share=0.0).auto_share == 0.0
+    monkeypatch.setattr(R, "reflection_share", lambda *a: math.nan)
+    monkeypatch.setattr(R, "_env_light_fit", lambda efit, kind, *a: kind)
+    lf = SimpleNamespace(efit=object(), specular_efit=None, specular_light=None)
+    with caplog.at_level(logging.WARNING, logger=R.__name__):
+        kind, _ = R.settle_albedo_light(None, None, None, lf, SimpleNamespace(fit=None), R.BuildConfig())
+    assert kind == "lambertian" and "no k_s / albedo share" in caplog.text
+
+
+def test_the_record_says_whether_the_reflection_was_modelled_not_which_light_was_asked():
+    """review19: with ``EnvFitConfig(specular=False)`` the reflection light is a Lambertian fit (no k_s estimated);
+    the record claimed ``reflection_modelled`` True. It records what the fit did: a fit with its k_s estimated is
+    modelled, one without is not (noted where the reflection light was asked)."""
+    h = 4
+    light = np.ones((h, 2 * h, 3), np.float32)
+    plain = R.EnvFit(light, np.full((2, 3), 0.5), np.ones((2, 3)), 0.1, 0.1, 3, "constant")
+    modelled = replace(plain, specular_rgb=np.array([0.02, 0.02, 0.02]))
+    cfg = R.BuildConfig(env=replace(R.EnvFitConfig(), specular=False), specular="none")
+    rec = R._env_light_fit(plain, "reflection", plain, "reflection", cfg).light
+    assert rec["reflection_modelled"] is False and "not modelled" in rec["reflection_note"]
+    assert rec["specular_stage"]["reflection_modelled"] is False
+    rec = R._env_light_fit(modelled, "reflection", plain, "lambertian", R.BuildConfig(specular="none")).light
+    assert rec["reflection_modelled"] is True and "reflection_note" not in rec
+    assert rec["specular_stage"]["reflection_modelled"] is False
