@@ -997,20 +997,36 @@ def config_record(cfg: BuildConfig) -> dict[str, Any]:
     resumed build compares with each published subject's (:func:`check_resume`) and packaging compares across the
     subjects (:func:`package_release`)."""
     fcfg = replace(cfg.fusion, texture_size_px=cfg.texture_size_px)
-    # the light jobs only where they apply (the env fit; the specular job's with the specular stage), as the stages'
-    # own options: an option the build ignores is not compared on a resume (review19)
-    jobs = {k: v for k, v in asdict(cfg.light_jobs).items() if k != "specular" or cfg.specular == "estimate"}
     record = {"fusion": asdict(fcfg), "env": asdict(cfg.env), "white_level": cfg.white_level,
               "clean": cfg.clean, "min_views": cfg.min_views, "normals": cfg.normals,
-              **({"light_jobs": jobs} if cfg.light_fit == "env" else {}),
-              "fine_low_band": cfg.fine_low_band,
+              "light_jobs": asdict(cfg.light_jobs), "fine_low_band": cfg.fine_low_band,
               "light_fit": cfg.light_fit, "texture_format": cfg.texture_format,
               "output_size_px": cfg.output_size_px, "analysis_size_px": cfg.analysis_size_px,
               "analysis_prefilter": cfg.analysis_prefilter, "delighter": cfg.delighter,
               "delighter_path": cfg.delighter_path, "landmark_detector": cfg.landmark_detector,
               **({"normal_detail": asdict(cfg.normal_config)} if cfg.normals == "estimate" else {}),
               **({"specular": asdict(cfg.specular_config)} if cfg.specular == "estimate" else {})}
-    return json.loads(json.dumps(record))
+    return _options_that_apply(json.loads(json.dumps(record)))
+
+
+def _options_that_apply(config: dict[str, Any]) -> dict[str, Any]:
+    """A recorded ``config`` without the options of stages its own options say did not run, so an option a build
+    ignores is not compared on a resume (review19, tidy20): the light jobs and the specular stage's options only
+    with the env fit (``estimate_specular`` writes the default map without one), the specular job's light only with
+    the specular stage (its ``specular`` options recorded), ``auto_share`` only with the auto albedo light. Applied
+    to this build's record and to a published one's (:func:`recorded_config`), which may hold them: written before
+    they were dropped (light20 recorded every light job with any light fit; until tidy20 the specular options with
+    any light fit and ``auto_share`` with any albedo light)."""
+    out = dict(config)
+    fit = out.get("light_fit")  # an older record's from its top-level fields (recorded_config); unknown: kept
+    if fit is not None and fit != "env":
+        out.pop("light_jobs", None)
+        out.pop("specular", None)
+    jobs = out.get("light_jobs")
+    if isinstance(jobs, dict):
+        out["light_jobs"] = {k: v for k, v in jobs.items() if not (
+            (k == "specular" and "specular" not in out) or (k == "auto_share" and jobs.get("albedo") != "auto"))}
+    return out
 
 
 # options an older record's config lacks but its top-level fields hold in effect (review17): compared as the
@@ -1028,7 +1044,8 @@ _RECORD_FIELDS: dict[str, tuple[Any, Any]] = {
 def recorded_config(record: dict[str, Any], cfg: BuildConfig | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
     """(the record's options, this build's ``config_record``, or {} without ``cfg``): an option of
     ``_RECORD_FIELDS`` the record's ``config`` lacks is taken, on both sides, as the effective value its top-level
-    fields hold (an older version's record)."""
+    fields hold (an older version's record); the options of stages the record's own options say did not run are
+    dropped from it (:func:`_options_that_apply`: an earlier version recorded some of them)."""
     rec = record.get("config")
     rec = dict(rec) if isinstance(rec, dict) else {}
     cur = config_record(cfg) if cfg is not None else {}
@@ -1043,7 +1060,7 @@ def recorded_config(record: dict[str, Any], cfg: BuildConfig | None = None) -> t
             rec[key] = value
             if cfg is not None:
                 cur[key] = from_cfg(cfg)
-    return rec, cur
+    return _options_that_apply(rec), cur
 
 
 class ResumeMismatch(ValueError):

@@ -53,7 +53,7 @@ def test_uniform_light_without_delighting(uniform_release, fixture_root):
         assert scan.landmarks68_surface is None  # from the geometry's landmarks.json (vertex ids): kept as such
         record = json.loads((uniform_release / f"nersemble_{pid:03d}" / "nersemble_scan.json").read_text())
         assert "light_jobs" not in record["config"]  # --light-fit none: no light job reads a light (review19)
-        assert record["config"]["specular"]["refine_k"] == "global"  # the specular fit's config, recorded
+        assert "specular" not in record["config"]  # no env fit: the default specular map, its options unread (tidy20)
         sc = score_scan(uniform_release / f"nersemble_{pid:03d}", fixture_root, pid)
         print(f"uniform/none subject {pid}: {sc}")
         assert sc["skin_texels"] > 5000

@@ -114,7 +114,11 @@ def test_an_older_record_compares_on_the_top_level_fields_it_holds(tmp_path):
     }
     assert config_differences(*recorded_config(record, cfg)) == []
     record["light"]["model"] = "sh"
-    assert config_differences(*recorded_config(record, cfg)) == ["light_fit 'sh' (this build: 'env')"]
+    diffs = config_differences(*recorded_config(record, cfg))
+    assert diffs[0] == "light_fit 'sh' (this build: 'env')"
+    # and the options of the env fit's stages, which an sh build does not run (its record's are not compared)
+    assert len(diffs) > 1 and all(d.startswith(("light_jobs.", "specular.")) and " not recorded " in d
+                                  for d in diffs[1:])  # fmt: skip
 
 
 def test_resume_treats_a_nan_option_as_the_same_option(tmp_path):
@@ -190,3 +194,62 @@ def test_light_jobs_the_build_ignores_are_not_recorded_or_compared():
     assert config_differences(config_record(no_spec), config_record(replace(no_spec, light_jobs=LightJobs()))) == []
     assert config_differences(config_record(BuildConfig(light_jobs=lamb)), config_record(BuildConfig())) == [
         "light_jobs.specular 'lambertian' (this build: 'reflection')"]
+
+
+def test_options_of_stages_the_build_skips_are_not_recorded_or_compared():
+    """tidy20: the specular stage runs only on the env fit (``estimate_specular`` writes the default map without
+    one) and ``auto_share`` is read only by the auto albedo light, yet both were recorded whenever set, so an option
+    the build ignored refused a resume; where the stage runs they still are compared."""
+    from nersemble_scan.release import LightJobs
+
+    other_spec = SpecularConfig(refine_spread_region="skin")
+    for fit in ("sh", "none"):
+        cfg = BuildConfig(light_fit=fit)
+        assert cfg.specular == "estimate" and "specular" not in config_record(cfg)
+        assert config_differences(config_record(replace(cfg, specular_config=other_spec)), config_record(cfg)) == []
+    lamb = BuildConfig(light_jobs=LightJobs("lambertian", "reflection", 0.5))
+    assert "auto_share" not in config_record(lamb)["light_jobs"]
+    assert config_differences(config_record(lamb), config_record(replace(lamb, light_jobs=LightJobs("lambertian")))) == []
+    # the stages that run: still compared
+    env = BuildConfig()
+    assert config_differences(config_record(replace(env, specular_config=other_spec)), config_record(env)) == [
+        "specular.refine_spread_region 'skin' (this build: 'covered')"]
+    assert config_differences(config_record(replace(env, light_jobs=LightJobs(auto_share=0.5))), config_record(env)) == [
+        "light_jobs.auto_share 0.5 (this build: 0.3)"]
+
+
+def test_a_record_holding_options_of_stages_its_build_skipped_resumes(tmp_path):
+    """tidy20: a subject built before the skipped stages' options were dropped from the record (``specular`` with
+    ``--light-fit sh|none``, ``auto_share`` with another albedo light, the light jobs without the env fit or the
+    specular stage: light20's record) holds them; its own options say the stage did not run, so they are ignored,
+    not read as options this build does not set. A record whose stage ran is still refused."""
+    from dataclasses import asdict
+
+    from nersemble_scan.release import LightJobs
+
+    sh = BuildConfig(texture_size_px=64, light_fit="sh")
+    old = config_record(sh)
+    old["specular"] = asdict(SpecularConfig(refine_spread_region="skin"))
+    old["light_jobs"] = asdict(LightJobs())  # light20 recorded them with any light fit
+    _publish(tmp_path, "nersemble_001", old)
+    check_resume(tmp_path, ["nersemble_001"], sh)
+    lamb = BuildConfig(texture_size_px=64, specular="none", light_jobs=LightJobs("lambertian"))
+    old = config_record(lamb)
+    old["light_jobs"] = asdict(replace(lamb.light_jobs, auto_share=0.5))  # light20: the specular job's too
+    _publish(tmp_path, "nersemble_002", old)
+    check_resume(tmp_path, ["nersemble_002"], lamb)
+    # an older record's light fit from its top-level fields (not in its config): ignored as well
+    del old["light_fit"], old["light_jobs"]
+    old["specular"] = asdict(SpecularConfig())
+    (tmp_path / "nersemble_003").mkdir()
+    (tmp_path / "nersemble_003" / RECORD_NAME).write_text(json.dumps({"scan_id": "nersemble_003", "config": old,
+                                                                      "light": {"model": "none"}}))
+    check_resume(tmp_path, ["nersemble_003"], replace(lamb, light_fit="none"))
+    # the env fit ran the specular stage and the auto rule: their options are this build's to compare
+    env = BuildConfig(texture_size_px=64)
+    _publish(tmp_path, "nersemble_004", config_record(replace(env, light_jobs=LightJobs(auto_share=0.5))))
+    with pytest.raises(ResumeMismatch, match=r"nersemble_004 was built with light_jobs\.auto_share 0\.5 \(this build: 0\.3\) — "):
+        check_resume(tmp_path, ["nersemble_004"], env)
+    _publish(tmp_path, "nersemble_005", config_record(env))
+    with pytest.raises(ResumeMismatch, match=r"nersemble_005 was built with light_fit 'env' .*; light_jobs\.albedo 'auto' \(this build: not set\)"):
+        check_resume(tmp_path, ["nersemble_005"], replace(env, light_fit="sh"))
