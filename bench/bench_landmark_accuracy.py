@@ -235,7 +235,10 @@ def main() -> None:
                     "y up, z forward): "
                     + "; ".join(f"{k} ({v[0]:+.2f}, {v[1]:+.2f}, {v[2]:+.2f})" for k, v in crop_points.items())
                 )
-        problem = sl.reliability_problem(dataclasses.replace(plain, spread_mm=spread, views_used=used))
+        # as find_landmarks judges it: the outer lip's bound too on a geometry-only head (--geometry)
+        problem = sl.reliability_problem(
+            dataclasses.replace(plain, spread_mm=spread, views_used=used), geometry_only_scan=sl.geometry_only(scan)
+        )
         summary.append((seed, texture, e, crop_shift_px(head, on_mesh), spread, problem))
         floor = crop_shift_px(head, designed_vertices)
         print(

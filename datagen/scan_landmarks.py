@@ -47,7 +47,7 @@ Pipeline (:func:`find_landmarks`):
    in 3D (:func:`plausible_face`: eye distance ``EYE_DISTANCE_MM``, sides, mouth below, nose in front) is
    refused too, and so are landmarks the views disagree on (:func:`reliability_problem`: the inner landmarks'
    median spread above ``RELIABLE_INNER_SPREAD_MM``, as on a geometry-only scan's renders, and on such a scan the
-   outer lip's above ``LIP_RELIABLE_SPREAD_MM``;
+   outer lip's above ``renderers.scan.LIP_RELIABLE_SPREAD_MM``;
    :class:`UnreliableLandmarksError`), unless ``LandmarkOptions.reliable_only`` is False.
 
 Topology presets (:data:`PRESETS`, :func:`preset_landmarks`) replace detection for known meshes (ICT-FaceKit,
@@ -85,6 +85,7 @@ from renderers.scan import (
     RELIABLE_INNER_SPREAD_MM,
     Scan,
     SurfacePoints,
+    geometry_only,
     inner_spread_problem,
     nearest_corners,
 )
@@ -399,14 +400,6 @@ LIGHT_UP_GEOMETRY = 0.6
 # mouth corners and eye sockets (measured on the procedural heads, seeds 0-3: inner mean 8.3 mm with it,
 # 11.6 mm without); textured scans do better without (5.0 vs 5.3 mm), their albedo shows the features.
 CAVITY_GAIN = 6.0
-CONSTANT_ALBEDO_CV = 0.02  # albedo luminance std / mean below this: a geometry-only scan
-
-
-def geometry_only(scan: Scan) -> bool:
-    """True when the diffuse albedo is (nearly) constant: the features must come from the shaded geometry."""
-    lum = np.asarray(scan.diffuse_albedo, np.float32) @ np.array([0.2126, 0.7152, 0.0722], np.float32)
-    mean = float(lum.mean())
-    return mean <= 0.0 or float(lum.std()) / mean < CONSTANT_ALBEDO_CV
 
 
 def cavity(normal: np.ndarray, alpha: np.ndarray, world_to_camera: np.ndarray, gain: float = CAVITY_GAIN) -> np.ndarray:
@@ -1751,41 +1744,22 @@ def find_landmarks(scan: Scan, options: LandmarkOptions | None = None, detector:
     return _reliable(dataclasses.replace(first, head_pose=pose), opt, scan, where)
 
 
-# reliability_problem on a geometry-only scan: the outer lip's (48-59) median cross-view spread, counted as the inner
-# one is, must not exceed this (scaled with the rule's bound, RELIABLE_INNER_SPREAD_MM by default). Each view's mouth
-# is refined on its own (refine_views_on_geometry), so views that find the slit agree on it to a fraction of a mm;
-# views that find it in some views and not in others, or that keep the detector's mouth (5-20 mm off on the shaded
-# renders), do not, while the whole face's median can stay under the bound. Relief heads (issue 19, mouth19; seeds
-# 0-9) meeting the goal: 0.16-0.30 mm on the default and 128-row meshes; relief seed 2 on 128 rows, the mouth 7.7-10.5
-# mm off and accepted: 1.64-2.70; seed 8 there (7.3 mm, refused by the inner median): 1.97; the smooth heads (seeds
-# 0-2, refused): 1.81-5.29. 0.8 sits between (margins 2.7 / 2.05).
-LIP_RELIABLE_SPREAD_MM = 0.8
-OUTER_LIP = np.arange(48, 60)
-
-
 def reliability_problem(found: FoundLandmarks, max_spread_mm: float = RELIABLE_INNER_SPREAD_MM,
                         geometry_only_scan: bool = False) -> str | None:
     """Why ``found`` is not reliable enough to align images with, or None: the median cross-view spread of the
     inner landmarks (17-67) above ``max_spread_mm`` (default ``RELIABLE_INNER_SPREAD_MM``; the views disagree: the
     face is mis-read, as on the shaded renders of a geometry-only scan), over the landmarks with 2 or more views
     used (``combine_views`` gives a landmark only one view hits spread 0), too few of them failing as well
-    (``renderers.scan.inner_spread_problem``). On a ``geometry_only_scan`` the outer lip's (48-59) median spread
-    must also stay within ``LIP_RELIABLE_SPREAD_MM`` (scaled by ``max_spread_mm / RELIABLE_INNER_SPREAD_MM``): a
-    mouth the views disagree on is mis-read even where the rest of the face is not. A preset (no views used,
-    spread 0) always passes."""
+    (``renderers.scan.inner_spread_problem``, which `scan check` applies to a stored spread). On a
+    ``geometry_only_scan`` the outer lip's (48-59) median spread must also stay within
+    ``renderers.scan.LIP_RELIABLE_SPREAD_MM`` (scaled by ``max_spread_mm / RELIABLE_INNER_SPREAD_MM``): a mouth
+    the views disagree on is mis-read even where the rest of the face is not. A preset (no views used, spread 0)
+    always passes."""
     used = np.asarray(found.views_used)
     if not used.any():  # given by a topology preset, not found
         return None
-    problem = inner_spread_problem(found.spread_mm, max_spread_mm, counted=used >= 2)
-    if problem is not None or not geometry_only_scan:
-        return problem
-    spread = np.asarray(found.spread_mm, np.float64)[OUTER_LIP]
-    lip = spread[np.isfinite(spread) & (used[OUTER_LIP] >= 2)]
-    bound = LIP_RELIABLE_SPREAD_MM * float(max_spread_mm) / RELIABLE_INNER_SPREAD_MM
-    if lip.size and float(np.median(lip)) > bound:
-        return (f"landmarks not reliable: the views disagree on the mouth by {float(np.median(lip)):.1f} mm (median "
-                f"cross-view spread of the outer lip 48-59 on a geometry-only scan; reliable up to {bound:.2g} mm)")
-    return None
+    return inner_spread_problem(found.spread_mm, max_spread_mm, counted=used >= 2,
+                                geometry_only_scan=geometry_only_scan)
 
 
 def _reliable(found: FoundLandmarks, opt: LandmarkOptions, scan: Scan, where: str | None) -> FoundLandmarks:

@@ -385,7 +385,9 @@ def _parse_per_landmark(value: Any, json_path: Path, has_landmarks: bool, key: s
 
 
 # The landmark search's reliability rule (datagen.scan_landmarks.reliability_problem; `scan check` applies it to
-# a stored landmarks68_spread_mm, null where fewer than 2 views counted, so the same count): landmarks whose inner ones' median cross-view spread exceeds this are refused.
+# a stored landmarks68_spread_mm, null where fewer than 2 views counted, so the same count, with the lip bound below
+# where the stored scan is geometry-only): landmarks whose inner ones' median cross-view spread exceeds this are
+# refused.
 # Measured with the median over all landmarks, before the 2-view count (find_landmarks defaults, procedural heads
 # seeds 0-9, 512² maps; docs/scan_format.md "Reliability rule"; not re-run since): inner spread median 0.68-1.13 mm on the textured heads (inner error 0.93-1.14 mm mean), 2.17-3.75 mm on
 # the same heads geometry-only (grey; 5.2-11.8 mm mean error): the bound is 1.3x above the textured maximum and
@@ -402,13 +404,38 @@ INNER_LANDMARKS = np.arange(17, 68)  # iBUG 17-67: brows, nose, eyes, mouth (0-1
 MIN_SPREAD_LANDMARKS = 26  # half of the 51 inner ones
 
 
+# The rule's second bound, on a geometry-only scan (``geometry_only_scan``): the outer lip's (48-59) median cross-view
+# spread, counted as the inner one is, must not exceed this (scaled with the rule's bound, RELIABLE_INNER_SPREAD_MM
+# by default). Each view's mouth is refined on its own (datagen.scan_landmarks.refine_views_on_geometry), so views
+# that find the slit agree on it to a fraction of a mm; views that find it in some views and not in others, or that
+# keep the detector's mouth (5-20 mm off on the shaded renders), do not, while the whole face's median can stay
+# under the bound. Relief heads (issue 19, mouth19; seeds 0-9) meeting the goal: 0.16-0.30 mm on the default and
+# 128-row meshes; relief seed 2 on 128 rows, the mouth 7.7-10.5 mm off and accepted: 1.64-2.70; seed 8 there
+# (7.3 mm, refused by the inner median): 1.97; the smooth heads (seeds 0-2, refused): 1.81-5.29. 0.8 sits between
+# (margins 2.7 / 2.05). Here, not in datagen, so that `scan check` applies it to a stored spread too.
+LIP_RELIABLE_SPREAD_MM = 0.8
+OUTER_LIP = np.arange(48, 60)
+CONSTANT_ALBEDO_CV = 0.02  # albedo luminance std / mean below this: a geometry-only scan
+
+
+def geometry_only(scan: Scan) -> bool:
+    """True when the diffuse albedo is (nearly) constant: the features must come from the shaded geometry (the
+    landmark search's geometry-only path, and the reliability rule's lip bound)."""
+    lum = np.asarray(scan.diffuse_albedo, np.float32) @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+    mean = float(lum.mean())
+    return mean <= 0.0 or float(lum.std()) / mean < CONSTANT_ALBEDO_CV
+
+
 def inner_spread_problem(spread_mm: np.ndarray, max_spread_mm: float = RELIABLE_INNER_SPREAD_MM,
-                         counted: np.ndarray | None = None) -> str | None:
+                         counted: np.ndarray | None = None, geometry_only_scan: bool = False) -> str | None:
     """The reliability rule on a cross-view spread (68,) in mm, NaN where no view counted: why the landmarks are
     not reliable, or None. The median over the inner landmarks (17-67) that have a spread (and ``counted``, a (68,)
     bool, where given: the search passes its landmarks seen in 2 or more views, since a landmark only one view
     hits has spread 0) must not exceed ``max_spread_mm``; fewer than ``MIN_SPREAD_LANDMARKS`` such landmarks
-    fail too (the views agree on too little of the face to tell)."""
+    fail too (the views agree on too little of the face to tell). On a ``geometry_only_scan`` (:func:`geometry_only`)
+    the outer lip's (48-59) median spread, counted the same way, must also stay within ``LIP_RELIABLE_SPREAD_MM``
+    (scaled by ``max_spread_mm / RELIABLE_INNER_SPREAD_MM``): a mouth the views disagree on is mis-read even where
+    the rest of the face is not."""
     spread = np.asarray(spread_mm, np.float64)
     keep = np.isfinite(spread) if counted is None else np.isfinite(spread) & np.asarray(counted, bool)
     inner = spread[INNER_LANDMARKS][keep[INNER_LANDMARKS]]
@@ -416,10 +443,15 @@ def inner_spread_problem(spread_mm: np.ndarray, max_spread_mm: float = RELIABLE_
         return (f"landmarks not reliable: only {inner.size} of the {len(INNER_LANDMARKS)} inner landmarks 17-67 "
                 f"were seen in 2 or more views (the cross-view spread needs {MIN_SPREAD_LANDMARKS})")
     median = float(np.median(inner))
-    if median <= float(max_spread_mm):
-        return None
-    return (f"landmarks not reliable: the views disagree by {median:.1f} mm (median cross-view spread of the inner "
-            f"landmarks 17-67; reliable up to {float(max_spread_mm):g} mm)")
+    if median > float(max_spread_mm):
+        return (f"landmarks not reliable: the views disagree by {median:.1f} mm (median cross-view spread of the "
+                f"inner landmarks 17-67; reliable up to {float(max_spread_mm):g} mm)")
+    lip = spread[OUTER_LIP][keep[OUTER_LIP]]
+    bound = LIP_RELIABLE_SPREAD_MM * float(max_spread_mm) / RELIABLE_INNER_SPREAD_MM
+    if geometry_only_scan and lip.size and float(np.median(lip)) > bound:
+        return (f"landmarks not reliable: the views disagree on the mouth by {float(np.median(lip)):.1f} mm (median "
+                f"cross-view spread of the outer lip 48-59 on a geometry-only scan; reliable up to {bound:.2g} mm)")
+    return None
 
 
 def spread_json(spread_mm: np.ndarray) -> list[float | None]:

@@ -33,7 +33,7 @@ examples:
 Loads each folder exactly as the renderers do and prints one summary line per scan (mask_coverage: the
 fraction of the UV layout's texels in the skin mask), the found landmarks' confidence and cross-view spread,
 face_mask.png's coverage (a `warning:` line when the stored spread fails the landmark search's reliability
-rule: landmarks written by an earlier checkout), then where it came from: for an imported scan (`datagen scan import`) the units and
+rule, the outer lip's bound included on a geometry-only scan: landmarks written by an earlier checkout), then where it came from: for an imported scan (`datagen scan import`) the units and
 transform applied and each map's colour handling. Exits 2 on the first
 malformed folder with a message naming the file and the fix; an unreadable face_mask.png (optional, not read
 by the loader) is a warning line, not a failure.
@@ -101,7 +101,14 @@ def face_mask_summary(scan: Scan, path: Path) -> str | None:
 def _check(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from renderers.scan import FACE_MASK_NAME, MASK_NAME, detect_layout, inner_spread_problem, load_scan
+    from renderers.scan import (
+        FACE_MASK_NAME,
+        MASK_NAME,
+        detect_layout,
+        geometry_only,
+        inner_spread_problem,
+        load_scan,
+    )
     from renderers.scan_import import mask_coverage, source_summary
 
     for folder in args.folders:
@@ -118,7 +125,8 @@ def _check(args: argparse.Namespace) -> int:
                   f"(inner 17-67 median {np.median(conf[17:]):.2f}; {int(np.sum(conf < 0.5))} of 68 below 0.5)")
         if scan.landmarks68_spread_mm is not None:
             print(f"  {spread_summary(scan.landmarks68_spread_mm)}")
-            problem = inner_spread_problem(scan.landmarks68_spread_mm)
+            # the search's rule as `scan landmarks` applies it: the lip bound too on a geometry-only scan
+            problem = inner_spread_problem(scan.landmarks68_spread_mm, geometry_only_scan=geometry_only(scan))
             if problem is not None:  # an earlier checkout wrote them, or the search ran with a looser bound
                 print(f"  warning: {problem}; the stored spread exceeds the default bound (an earlier checkout, or "
                       "--max-landmark-spread-mm): write landmarks68 by hand and delete landmarks68_spread_mm "

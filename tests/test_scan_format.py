@@ -371,3 +371,42 @@ def test_scan_check_warns_on_stored_landmarks_that_fail_the_reliability_rule(tmp
     assert len(lines["bad"]) == 1 and f"disagree by {hi:.1f} mm" in lines["bad"][0]
     assert "write landmarks68 by hand and delete landmarks68_spread_mm" in lines["bad"][0] and lines["good"] == []
     assert "exceeds the default bound" in lines["bad"][0] and "before the search refused" not in lines["bad"][0]
+
+
+def test_scan_check_applies_the_lip_bound_to_a_stored_geometry_only_scan(tmp_path: Path, capsys) -> None:
+    """Issue 19 (tidy19): `scan landmarks` refuses a geometry-only scan whose views disagree on the outer lip 48-59
+    (``LIP_RELIABLE_SPREAD_MM``) though the inner median passes; `scan check` judges the stored spread the same
+    way. The same record on a textured scan is judged by the inner median alone, as the search judges it."""
+    from datagen import scan_landmarks as sl
+    from datagen.cli import main as datagen_main
+    from renderers.scan import LIP_RELIABLE_SPREAD_MM, RELIABLE_INNER_SPREAD_MM, geometry_only, inner_spread_problem
+
+    pos, *_ = latlong_sphere()
+    spread = [0.2] * 68
+    spread[48:60] = [1.2] * 12  # above the lip's 0.8 mm, below the inner bound: the inner median is 0.2 mm
+    assert 1.2 > LIP_RELIABLE_SPREAD_MM and np.median(spread[17:]) < RELIABLE_INNER_SPREAD_MM
+    lines = {}
+    for name in ("geometry", "textured"):
+        folder = tmp_path / name
+        make_folder(folder, landmarks=seam_landmarks(pos))
+        if name == "geometry":  # as a geometry-only import stores it: no diffuse map, the format's grey 0.5
+            (folder / "diffuse_albedo.png").unlink()
+        meta = json.loads((folder / "scan.json").read_text())
+        meta["landmarks68_spread_mm"] = spread
+        (folder / "scan.json").write_text(json.dumps(meta))
+        scan = load_scan(folder)
+        assert geometry_only(scan) == (name == "geometry")
+        problem = inner_spread_problem(scan.landmarks68_spread_mm, geometry_only_scan=geometry_only(scan))
+        assert (problem is None) == (name == "textured")
+        # the search's verdict on the record it wrote (every landmark in 3 views) is the same
+        ids = np.arange(68, dtype=np.int64)
+        found = sl.FoundLandmarks(source_vertex_ids=ids, vertex_ids=ids, positions_m=np.zeros((68, 3)),
+                                  combined_m=np.zeros((68, 3)), confidence=np.full(68, 0.5),
+                                  spread_mm=np.asarray(spread, np.float64), views_used=np.full(68, 3),
+                                  views_with_face=5)
+        assert sl.reliability_problem(found, geometry_only_scan=sl.geometry_only(scan)) == problem
+        capsys.readouterr()
+        assert datagen_main(["-q", "scan", "check", str(folder)]) == 0
+        lines[name] = [ln for ln in capsys.readouterr().out.splitlines() if "warning:" in ln]
+    assert len(lines["geometry"]) == 1 and "disagree on the mouth by 1.2 mm" in lines["geometry"][0]
+    assert lines["textured"] == []

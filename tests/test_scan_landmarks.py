@@ -819,6 +819,8 @@ def test_a_geometry_only_scan_whose_views_disagree_on_the_mouth_is_refused():
     rows: inner median 1.10-1.16 mm, the outer lip's 1.64-2.70, its lower lip 7.7-10.5 mm off). On a geometry-only
     scan the outer lip's median spread has its own bound, scaled with the rule's; a textured scan is judged as
     before, and a mouth the views agree on passes."""
+    from renderers.scan import LIP_RELIABLE_SPREAD_MM
+
     bound = sl.RELIABLE_INNER_SPREAD_MM
     ids = np.arange(68, dtype=np.int64)
 
@@ -829,12 +831,12 @@ def test_a_geometry_only_scan_whose_views_disagree_on_the_mouth_is_refused():
                                  combined_m=np.zeros((68, 3)), confidence=np.full(68, 0.5), spread_mm=spread,
                                  views_used=np.full(68, 3), views_with_face=5)
 
-    split = found(1.5 * sl.LIP_RELIABLE_SPREAD_MM)
+    split = found(1.5 * LIP_RELIABLE_SPREAD_MM)
     assert np.median(split.spread_mm[17:68]) <= bound  # the inner median alone passes it
     assert "disagree on the mouth" in sl.reliability_problem(split, geometry_only_scan=True)
     assert sl.reliability_problem(split) is None  # textured: as before
     assert sl.reliability_problem(split, 2.0 * bound, geometry_only_scan=True) is None  # the bound scales
-    assert sl.reliability_problem(found(0.5 * sl.LIP_RELIABLE_SPREAD_MM), geometry_only_scan=True) is None
+    assert sl.reliability_problem(found(0.5 * LIP_RELIABLE_SPREAD_MM), geometry_only_scan=True) is None
 
 
 def test_the_inner_lip_is_put_at_the_slits_bottom_on_a_coarse_mesh():
