@@ -5,7 +5,8 @@ stages once (release.open_capture … release.estimate_specular, at ``--texture-
 every release size uses) and pickles what the later stages read; ``run`` fits the specular map again on that
 (``release.estimate_specular`` on the pickled fusion and light fit, then ``release.settle_albedo_light`` as a
 build does: the albedo's light and the k_s scale follow each configuration) for each configuration given
-(``SpecularConfig`` fields as JSON) and scores it against the fixture's truth like ``truth.map_errors`` on the
+(``SpecularConfig`` fields as JSON, and ``"light_jobs": {...}`` with ``LightJobs`` fields, e.g.
+``'{"resolve_diffuse": true, "light_jobs": {"albedo": "lambertian"}}'``: ``auto`` refuses ``resolve_diffuse``) and scores it against the fixture's truth like ``truth.map_errors`` on the
 analysis texels (covered skin in the truth's and the release's masks): k_s median relative error after the
 diffuse albedo's luminance scale and raw, the roughness, the correlation with the true k_s; and on the truth's
 covered skin outside the release's skin mask (the forehead, temples, jaw line and sides the relit face holds,
@@ -47,8 +48,13 @@ def run(dump_path: Path, fixture: Path, configs: list[dict]) -> None:
     geo = R.SubjectGeometry(st["path"], mesh, st["src_pos"], Raycaster(mesh.vertices_m, mesh.faces))
     fv = R.FusedViews(st["views"], st["fused"], "none", st["skin_uv"], st["skin_m"])
     lf_fit, s = st.get("lf_fit", st["lf"]), st["fused"].surface  # an older dump's "lf" was not settled
-    cfgs = [R.BuildConfig(texture_size_px=st["texture_size_px"], specular_config=replace(R.SpecularConfig(), **kw))
-            for kw in configs]  # every configuration checked (BuildConfig's refusals) before the first fit
+    def build_config(kw: dict) -> R.BuildConfig:  # "light_jobs": {LightJobs fields}; the rest SpecularConfig fields
+        kw = dict(kw)
+        jobs = R.LightJobs(**kw.pop("light_jobs")) if "light_jobs" in kw else R.LightJobs()
+        return R.BuildConfig(texture_size_px=st["texture_size_px"], light_jobs=jobs,
+                             specular_config=replace(R.SpecularConfig(), **kw))
+
+    cfgs = [build_config(kw) for kw in configs]  # every configuration checked (BuildConfig's refusals) first
     gt_dir = fixture / "ground_truth" / f"{st['pid']:03d}"
     truth = load_scan(gt_dir / "scan")
     n = s.size_px
@@ -60,8 +66,8 @@ def run(dump_path: Path, fixture: Path, configs: list[dict]) -> None:
     for kw, cfg in zip(configs, cfgs, strict=True):
         t = time.perf_counter()
         spec = R.estimate_specular(fv, geo, st["frame"], lf_fit, cfg)
+        wall = time.perf_counter() - t  # the specular fit alone (settling may run a whole env fit)
         lf, spec = R.settle_albedo_light(fv, geo, st["frame"], lf_fit, spec, cfg)  # as convert_subject
-        wall = time.perf_counter() - t
         k_scale = float(np.median(luminance(gt_albedo[mask]) / np.maximum(luminance(lf.albedo_m[mask]), 1e-4)))
         k = spec.fit.k_s.astype(np.float64)
         rel = np.abs(k_scale * k - ks_t)[mask] / ks_t[mask]

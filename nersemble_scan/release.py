@@ -124,7 +124,8 @@ class LightJobs:
                                  ("specular", self.specular, LIGHT_KINDS)):  # fmt: skip
             if kind not in kinds:
                 raise ValueError(f"light for the {job} job: {kind!r}; use one of {', '.join(kinds)}")
-        if not (math.isfinite(self.auto_share) and self.auto_share >= 0):  # NaN: always Lambertian; < 0: always not
+        if (isinstance(self.auto_share, bool) or not isinstance(self.auto_share, (int, float))
+                or not (math.isfinite(self.auto_share) and self.auto_share >= 0)):  # NaN: always Lambertian; < 0: always not
             raise ValueError(f"LightJobs auto_share {self.auto_share!r}: give a finite share >= 0 (default 0.3)")
 
     @classmethod

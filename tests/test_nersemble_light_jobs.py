@@ -139,7 +139,7 @@ def test_auto_share_is_validated_and_a_missing_share_is_warned(monkeypatch, capl
     """review19: a NaN threshold chose the Lambertian light for every head and a negative one the reflection light;
     both are refused (and infinity), 0 is a threshold. A share that cannot be measured (no covered texel: NaN)
     keeps the Lambertian light, with a warning instead of silently."""
-    for bad in (math.nan, -0.1, math.inf):
+    for bad in (math.nan, -0.1, math.inf, "0.3", None, True):  # a hand-written config's string too
         with pytest.raises(ValueError, match="auto_share"):
             R.LightJobs(auto_share=bad)
     assert R.LightJobs(auto_share=0.0).auto_share == 0.0

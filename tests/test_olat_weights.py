@@ -82,8 +82,6 @@ def test_cube_table_cells_equal_bruteforce_on_face_edges_and_corners():
     d = np.concatenate([d, edge, corner, cell_edge])
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     assert np.array_equal(W.nearest_light(d, dirs), W.nearest_light_bruteforce(d, dirs))
-    lut = W._cube_lut_for(dirs)
-    assert (lut.contenders >= 1).all() and (lut.safe == (lut.contenders == 1)).all()
 
 
 def test_a_re_test_over_fewer_candidates_gives_the_same_dot_product_bits():

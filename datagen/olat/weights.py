@@ -155,7 +155,7 @@ def _lut_for(light_dirs: np.ndarray) -> _CellLut:
     return _LUTS.get_or((_key(np.round(light_dirs, 9)), LUT_HEIGHT), lambda: _build_lut(light_dirs, LUT_HEIGHT))
 
 
-CUBE_FACE = 256  # cells per cube-map face side: 6 x 256² cells, their radius <= 0.0044 rad
+CUBE_FACE = 256  # cells per cube-map face side: 6 x 256² cells, their radius <= 0.0055 rad (atan(sqrt(2) / 256))
 
 
 def _cube_axes() -> tuple[tuple[int, int, int, float], ...]:
