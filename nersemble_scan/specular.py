@@ -48,6 +48,7 @@ from scipy.ndimage import gaussian_filter
 
 from hdri.sphere import luminance, pixel_solid_angles
 from nersemble_scan.envfit import EnvFit, light_grid, transfer
+from nersemble_scan.fusion import weighted_median
 from nersemble_scan.raycast import Raycaster
 from renderers.material import ggx_lobe, smith_g1
 
@@ -438,18 +439,6 @@ def lobe_kernel(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_ce
     return out
 
 
-def weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
-    """The median of ``values`` under non-negative ``weights`` (the smallest value with at least half the weight at
-    or below it); NaN when no weight is positive."""
-    live = weights > 0
-    if not live.any():
-        return math.nan
-    order = np.argsort(values[live], kind="stable")
-    v, w = values[live][order], weights[live][order]
-    c = np.cumsum(w)
-    return float(v[min(int(np.searchsorted(c, 0.5 * c[-1])), len(v) - 1)])
-
-
 def tukey_texel_weights(e: np.ndarray, c: float) -> np.ndarray:
     """(M,) Tukey biweights of the texels' residual norms ``e`` (M,): ``z = max(e − med, 0) / (c · 1.4826 MAD)``
     over the texels with ``e`` > 0 (the median and the median absolute deviation from it), ``(1 − z²)²`` below 1,
@@ -499,7 +488,7 @@ def robust_level(num: np.ndarray, den: np.ndarray, yy: np.ndarray, cfg: Specular
     # the start: the texels' k̂ median weighted by their precision in the pooled level (den), capped at its 99th
     # percentile — the pooled level's texels without the few whose relative rows weigh 100x
     k_t = num[has] / den[has]
-    level = weighted_median(k_t, np.minimum(den[has], float(np.quantile(den[has], 0.99))))
+    level = float(weighted_median(k_t[:, None], np.minimum(den[has], float(np.quantile(den[has], 0.99)))[:, None])[0])
     for _ in range(cfg.refine_robust_iterations):
         w = tukey_texel_weights(resid(level), cfg.refine_robust_c)
         d = float(w @ den)

@@ -111,12 +111,16 @@ def test_the_robust_k_s_level_starts_where_the_lobe_is_and_warns_when_it_leaves_
 
 
 def test_weighted_median():
-    from nersemble_scan.specular import weighted_median
+    """The robust level's start uses the fusion's weighted median (one column: the texels)."""
+    from nersemble_scan.fusion import weighted_median
+
+    def median(v: np.ndarray, w: np.ndarray) -> float:
+        return float(weighted_median(v[:, None], w[:, None])[0])
 
     v = np.array([3.0, 1.0, 2.0, 10.0])
-    assert weighted_median(v, np.ones(4)) == 2.0
-    assert weighted_median(v, np.array([1.0, 1.0, 1.0, 5.0])) == 10.0  # most of the weight on one value
-    assert np.isnan(weighted_median(v, np.zeros(4)))
+    assert median(v, np.ones(4)) == 2.0
+    assert median(v, np.array([1.0, 1.0, 1.0, 5.0])) == 10.0  # most of the weight on one value
+    assert np.isnan(median(v, np.zeros(4)))
 
 
 def _flat_region(frac: float, scatter_rel: float, seed: int = 1) -> tuple:
