@@ -93,8 +93,8 @@ class _CellLut:
     best: np.ndarray  # (Hl, Wl) int16
     safe: np.ndarray  # (Hl, Wl) bool
     candidates: np.ndarray  # (Hl, Wl, LUT_CANDIDATES) int16: every light that can win somewhere in the cell
-    complete: np.ndarray  # (Hl, Wl) bool: False where more lights than LUT_CANDIDATES can win (brute force)
-    contenders: np.ndarray  # (Hl, Wl) int16: how many lights can win in the cell (the first ones of candidates)
+    contenders: np.ndarray  # (Hl, Wl) int16: how many lights can win in the cell (the first ones of candidates;
+    # more than LUT_CANDIDATES: brute force)
 
     @functools.cached_property
     def code(self) -> np.ndarray:
@@ -114,7 +114,6 @@ def _cell_table(light_dirs: np.ndarray, centres: np.ndarray, rho: np.ndarray, sh
     best = np.empty(m, dtype=np.int16)
     safe = np.empty(m, dtype=bool)
     cand = np.empty((m, LUT_CANDIDATES), dtype=np.int16)
-    complete = np.empty(m, dtype=bool)
     count = np.empty(m, dtype=np.int16)
     step = 65536
     for s0 in range(0, m, step):
@@ -131,11 +130,10 @@ def _cell_table(light_dirs: np.ndarray, centres: np.ndarray, rho: np.ndarray, sh
         top = torch.topk(-gap, LUT_CANDIDATES, dim=1).indices
         best[s0:s1_] = b.numpy()
         safe[s0:s1_] = (contenders == 1).numpy()
-        complete[s0:s1_] = (contenders <= LUT_CANDIDATES).numpy()
         count[s0:s1_] = contenders.clamp(max=np.iinfo(np.int16).max).numpy().astype(np.int16)
         cand[s0:s1_] = top.numpy().astype(np.int16)
     return _CellLut(best.reshape(shape), safe.reshape(shape), cand.reshape(shape + (LUT_CANDIDATES,)),
-                    complete.reshape(shape), count.reshape(shape))  # fmt: skip
+                    count.reshape(shape))  # fmt: skip
 
 
 def _build_lut(light_dirs: np.ndarray, height: int) -> _CellLut:
