@@ -500,6 +500,168 @@ def robust_level(num: np.ndarray, den: np.ndarray, yy: np.ndarray, cfg: Specular
     return level, w
 
 
+@dataclass(frozen=True)
+class LightRows:
+    """The light step's rows at the refinement's texels (:func:`light_rows`; M texels, V views, J cells + the sun):
+    ``kern`` (V, M, J + 1) float32 the lobe kernel (:func:`lobe_kernel`), ``k_mean`` (M, J + 1) its views' mean
+    under the fusion's normalised weights, ``yd`` (V, M, 3) the views' deviations ``I_v − Ī``, ``sw`` (V, M) each
+    row's weight (``sqrt(w̃)``, over Ī when ``refine_relative``), ``sw2`` (V, M, 1) its square, ``yy`` (M,)
+    ``Σ sw² |ΔI|²`` per texel, ``chunks`` the texel slices the sums run over."""
+
+    kern: np.ndarray
+    k_mean: np.ndarray
+    yd: np.ndarray
+    sw: np.ndarray
+    sw2: np.ndarray
+    yy: np.ndarray
+    chunks: tuple[slice, ...]
+
+    def kern_dev(self, sl: slice) -> np.ndarray:
+        """(V, m, J + 1) float64: the chunk's kernel deviations from the views' mean (no full-size copy: at
+        M = 5000 the full float64 deviations and a cast copy of each chunk held 883 MiB, this 462)."""
+        return self.kern[:, sl] - self.k_mean[None, sl]
+
+
+def light_rows(values: np.ndarray, weights: np.ndarray, kern: np.ndarray, cfg: SpecularConfig) -> LightRows:
+    """The light step's rows (:class:`LightRows`) from the views' samples ``values`` / ``weights`` (V, M, 3) /
+    (V, M) and the lobe kernel ``kern`` (V, M, J + 1); ``refine_relative`` weights each texel's rows by 1 / Ī² (the
+    views' noise is relative: the side away from the sun, dim, counts by its relative error)."""
+    w = np.asarray(weights, np.float64)
+    wt = w / np.maximum(w.sum(0), 1e-12)[None]
+    k_mean = np.einsum("vm,vmj->mj", wt, kern)  # (M, J + 1) float64; the deviations kern - k_mean by chunks
+    yd = values - np.einsum("vm,vmc->mc", wt, values)[None]
+    sw = np.sqrt(wt)
+    if cfg.refine_relative:  # the views' noise is relative: a texel's rows count by their error relative to Ī
+        i_bar = luminance(np.einsum("vm,vmc->mc", wt, values))
+        sw = sw / np.maximum(i_bar, 1e-3 * max(float(np.median(i_bar)), 1e-12))[None, :]
+    sw2 = sw[..., None] ** 2
+    yy = np.einsum("vmc,vmc->m", sw2 * yd, yd)  # (M,) Σ sw² |ΔI|² per texel
+    chunks = tuple(slice(s0, s0 + cfg.chunk_texels) for s0 in range(0, kern.shape[1], cfg.chunk_texels))
+    return LightRows(kern, k_mean, yd, sw, sw2, yy, chunks)
+
+
+def refine_scale_weights(t_all: np.ndarray, dirs_scan: np.ndarray, omega: np.ndarray,
+                         sun_dir: np.ndarray | None, cfg: SpecularConfig) -> np.ndarray:
+    """(J + 1,) ``f`` with ``f @ light`` the irradiance the refinement keeps (``refine_scale``): ``"texels"`` the
+    refinement's texels' summed (``t_all`` (M, J + 1), :func:`cell_and_sun_transfer`), ``"front"`` the frontal
+    irradiance (scan frame +z)."""
+    front = np.append(np.maximum(dirs_scan[:, 2], 0.0) * omega, 0.0 if sun_dir is None else max(float(sun_dir[2]), 0))
+    if cfg.refine_scale == "texels":  # the irradiance the refinement's texels receive, summed
+        front = t_all.sum(0)
+    elif cfg.refine_scale != "front":
+        raise ValueError(f"refine_scale {cfg.refine_scale!r}: 'front' or 'texels'")
+    return front
+
+
+def irradiance_hold(t_all: np.ndarray, l_d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(Q (J + 1, J + 1), c (J + 1, 3)): the normal equations of holding each texel's irradiance ``t_all @ light``
+    to the diffuse fit's ``t_all @ l_d``, relative (rows over its luminance: ``refine_hold``)."""
+    e_d = t_all @ l_d
+    inv = 1.0 / np.maximum(luminance(e_d), 1e-6 * max(float(luminance(e_d).max()), 1e-30))
+    return (t_all * inv[:, None] ** 2).T @ t_all, (t_all * inv[:, None] ** 2).T @ e_d
+
+
+def lobe_deviations(rows: LightRows, light: np.ndarray) -> np.ndarray:
+    """(V, M, 3): the predicted lobe's deviations under ``light`` (J + 1, 3), ``S_v − S̄ = kern @ L − k_mean @ L``:
+    no deviation pass, and by chunks cast to float64 for one matrix product each (the float32 x float64 einsum over
+    the full kernel was 2x slower than the deviations' pass it replaces)."""
+    kern, nk = rows.kern, rows.kern.shape[2]
+    sd = np.empty(rows.yd.shape)
+    for sl in rows.chunks:
+        sd[:, sl] = (kern[:, sl].astype(np.float64).reshape(-1, nk) @ light).reshape(len(kern), -1, 3)
+    sd -= (rows.k_mean @ light)[None]
+    return sd
+
+
+def light_step_weights(rows: LightRows, sd: np.ndarray, k: np.ndarray, first: bool,
+                       cfg: SpecularConfig) -> tuple[float | None, np.ndarray, np.ndarray | None] | None:
+    """(level, rw (M,), ku) for the light step under the lobe deviations ``sd`` (:func:`lobe_deviations`), or None
+    where the light is to be kept. ``refine_k="global"``: the one k_s level (:func:`robust_level`, the least squares
+    of the step's own rows, each texel Tukey-weighted by its residual), ``ku`` None; None when no level is above 0,
+    or on the ``first`` step a level within 5 standard errors of 0. ``"texel"``: each texel's own ``k`` (M,) as
+    ``ku``, its weight its residual's under it, level None."""
+    num = np.einsum("vmc,vmc->m", rows.sw2 * rows.yd, sd)  # (M,) per texel Σ sw² ⟨ΔI, ΔS⟩ and Σ sw² |ΔS|²
+    den = np.einsum("vmc,vmc->m", rows.sw2 * sd, sd)
+    yy = rows.yy
+    if cfg.refine_k != "global":  # each texel its own k_s, weighted by its residual under it
+        rw = tukey_texel_weights(np.sqrt(np.maximum(yy - 2.0 * k * num + k * k * den, 0.0)),
+                                 cfg.refine_robust_c if cfg.refine_robust_iterations > 0 else 0.0)
+        return None, rw, k
+    # the one k_s level: least squares on the light step's own rows, this light, each texel weighted by its residual
+    # (robust_level: a few texels that disagree do not set it)
+    level, rw = robust_level(num, den, yy, cfg)
+    if not level > 1e-9:  # no lobe the views show (matte, cross-polarised, uniform light; 1e-9: a reflectance far
+        return None  # below what an image holds, above the rounding of no signal): keep the light
+    if first:  # the level must stand out of the views' noise (its standard error; a matte subject's noise gives a
+        # level of either sign, and a light fitted to it moved 163 % L1). Only the first iteration: there the light
+        # is the given one, independent of these rows, so level / se is a t-statistic; after a light step the light
+        # was fitted to the same rows and the ratio no longer tests for a lobe.
+        n_rows = float(np.count_nonzero(rows.sw * (rw > 0)[None]))
+        res = float(rw @ np.maximum(yy - 2.0 * level * num + level * level * den, 0.0))
+        se = math.sqrt(res / max(n_rows - 1.0, 1.0) / float(rw @ den))
+        if level < 5.0 * se:
+            log.info("specular light refinement: k_s level %.3g below 5 standard errors (%.3g), the light kept",
+                     level, se)
+            return None
+    return level, rw, None
+
+
+def light_step(rows: LightRows, rw: np.ndarray, level: float | None, ku: np.ndarray | None, l_d: np.ndarray,
+               hold: tuple[np.ndarray, np.ndarray] | None, front: np.ndarray, e0: np.ndarray,
+               cfg: SpecularConfig) -> np.ndarray | None:
+    """(J + 1, 3) the light of one step (None: the step has no rows, k_s 0 everywhere): the normal equations of the
+    rows weighted by ``rw`` (by chunks of texels; ``ku`` None: ``level² Σ (dev sw)ᵀ(dev sw)``, else each texel's own
+    ``ku``), ridged toward the diffuse fit's ``l_d``, with the irradiance ``hold`` (:func:`irradiance_hold`) when
+    given, solved, clipped at 0 and scaled to keep ``front @ light == e0``."""
+    nk = rows.kern.shape[2]
+    swr = rows.sw * np.sqrt(rw)[None]
+    ata, atb = np.zeros((nk, nk)), np.zeros((nk, 3))
+    for sl in rows.chunks:  # the normal equations by chunks of texels; "global": level² Σ (dev sw)ᵀ(dev sw)
+        a = rows.kern_dev(sl)
+        a *= (swr[:, sl] if ku is None else ku[None, sl] * swr[:, sl])[..., None]
+        a = a.reshape(-1, nk)
+        ata += a.T @ a
+        atb += a.T @ (rows.yd[:, sl] * swr[:, sl, None]).reshape(-1, 3)
+    if ku is None:
+        ata *= level * level
+        atb *= level
+    if not np.trace(ata) > 0:  # k_s 0 everywhere: the light step has no rows
+        return None
+    lam = cfg.refine_ridge * np.trace(ata) / nk
+    rhs = atb + lam * l_d
+    q = ata + lam * np.eye(nk)
+    if hold is not None:
+        hold_q, hold_c = hold
+        mu = cfg.refine_hold * np.trace(ata) / max(float(np.trace(hold_q)), 1e-30)
+        q, rhs = q + mu * hold_q, rhs + mu * hold_c
+    light = np.maximum(np.linalg.solve(q, rhs), 0.0)
+    light *= (e0 / np.maximum(front @ light, 1e-12))[None]
+    return light
+
+
+def refined_envfit(efit: EnvFit, light: np.ndarray, l_d: np.ndarray, sky: np.ndarray, sun_dir: np.ndarray | None,
+                   dirs_scan: np.ndarray, height_px: int) -> EnvFit:
+    """``efit`` with the refined ``light`` (J + 1, 3: the cells, then the sun) as its cells (the sun back in its
+    cell, as ``light_env.exr`` holds it) and sun; logs the upper / lower sky and the sun against the diffuse fit's
+    (``sky``, ``l_d``)."""
+    from dataclasses import replace
+
+    cells = light[:-1].reshape(efit.light.shape).copy()
+    new_sun = None if sun_dir is None else light[-1]
+    if sun_dir is not None:
+        from hdri.sphere import direction_to_uv
+
+        u, v = direction_to_uv(np.asarray(sun_dir))
+        j, i = min(int(v * height_px), height_px - 1), min(int(u * 2 * height_px), 2 * height_px - 1)
+        cells[j, i] += new_sun / pixel_solid_angles(height_px, 2 * height_px)[j]
+    up = dirs_scan[:, 1] > 0
+    log.info("specular light refinement: upper sky x%.2f, lower x%.2f, sun x%.2f of the diffuse fit",
+             luminance(light[:-1][up]).sum() / max(luminance(sky[up]).sum(), 1e-12),
+             luminance(light[:-1][~up]).sum() / max(luminance(sky[~up]).sum(), 1e-12),
+             float(luminance(light[-1]) / max(float(luminance(l_d[-1])), 1e-12)))
+    return replace(efit, light=cells.astype(np.float32), sun_rgb=new_sun)
+
+
 def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_centres: np.ndarray,
                  values: np.ndarray, weights: np.ndarray, efit: EnvFit, to_scan_rot: np.ndarray, height_px: int,
                  roughness: float, cfg: SpecularConfig, sun_transfer: np.ndarray | None = None) -> EnvFit:
@@ -527,7 +689,12 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     so a few texels that disagree (darkened in every view, a glint) do not set the level or the light; the hold rows
     are not reweighted (they do not read the views). ``sun_transfer`` (M,): the sun's transfer at the texels when
     already ray-tested (the light fit's, same offset); the cells' are cast once (:func:`cell_and_sun_transfer`)
-    for the kernel, the scale and the hold."""
+    for the kernel, the scale and the hold.
+
+    Stages: the rows (:func:`light_rows`), the scale (:func:`refine_scale_weights`) and the hold
+    (:func:`irradiance_hold`) once; per iteration the predicted lobe's deviations (:func:`lobe_deviations`), the
+    texels' weights and the k_s level (:func:`light_step_weights`) and the light step (:func:`light_step`); the
+    refined light as an ``EnvFit`` (:func:`refined_envfit`)."""
     sky, sun_dir, sun_rgb = sky_and_sun(efit, height_px)
     dirs_scan, omega = light_grid(height_px)
     rot = np.asarray(to_scan_rot, np.float64)
@@ -537,93 +704,24 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     t_all = cell_and_sun_transfer(rc, points_m, normals, dirs, omega, sun_w, cfg, sun_transfer)
     kern = lobe_kernel(rc, points_m, normals, cam_centres, dirs, omega, sun_w, roughness, cfg, t_all)
     l_d = np.vstack([sky, np.zeros((1, 3)) if sun_rgb is None else np.asarray(sun_rgb)[None]])
-    front = np.append(np.maximum(dirs_scan[:, 2], 0.0) * omega, 0.0 if sun_dir is None else max(float(sun_dir[2]), 0))
-    if cfg.refine_scale == "texels":  # the irradiance the refinement's texels receive, summed
-        front = t_all.sum(0)
-    elif cfg.refine_scale != "front":
-        raise ValueError(f"refine_scale {cfg.refine_scale!r}: 'front' or 'texels'")
+    front = refine_scale_weights(t_all, dirs_scan, omega, sun_dir, cfg)
     if cfg.refine_k not in ("texel", "global"):
         raise ValueError(f"refine_k {cfg.refine_k!r}: 'texel' or 'global'")
     e0 = front @ l_d
-    w = np.asarray(weights, np.float64)
-    wt = w / np.maximum(w.sum(0), 1e-12)[None]
-    k_mean = np.einsum("vm,vmj->mj", wt, kern)  # (M, J + 1) float64; the deviations kern - k_mean by chunks below
-
-    def kern_dev(sl: slice) -> np.ndarray:
-        """(V, m, J + 1) float64: the chunk's kernel deviations from the views' mean (no full-size copy: at
-        M = 5000 the full float64 deviations and a cast copy of each chunk held 883 MiB, this 462)."""
-        return kern[:, sl] - k_mean[None, sl]
-    yd = values - np.einsum("vm,vmc->mc", wt, values)[None]
-    sw = np.sqrt(wt)
-    if cfg.refine_relative:  # the views' noise is relative: a texel's rows count by their error relative to Ī
-        i_bar = luminance(np.einsum("vm,vmc->mc", wt, values))
-        sw = sw / np.maximum(i_bar, 1e-3 * max(float(np.median(i_bar)), 1e-12))[None, :]
-    hold_q = hold_c = None
-    if cfg.refine_hold > 0:  # each texel's irradiance held to the diffuse fit's, relative (luminance)
-        e_d = t_all @ l_d
-        inv = 1.0 / np.maximum(luminance(e_d), 1e-6 * max(float(luminance(e_d).max()), 1e-30))
-        hold_q = (t_all * inv[:, None] ** 2).T @ t_all
-        hold_c = (t_all * inv[:, None] ** 2).T @ e_d
+    rows = light_rows(values, weights, kern, cfg)
+    hold = irradiance_hold(t_all, l_d) if cfg.refine_hold > 0 else None  # each texel's irradiance held, relative
     k = np.full(len(points_m), 0.05)
     light = l_d
     stepped = False  # whether a light step ran (none: the light comes back as given)
-    nk = kern.shape[2]
-    chunks = [slice(s0, s0 + cfg.chunk_texels) for s0 in range(0, len(points_m), cfg.chunk_texels)]
-    sw2 = sw[..., None] ** 2
-    yy = np.einsum("vmc,vmc->m", sw2 * yd, yd)  # (M,) Σ sw² |ΔI|² per texel
     for it in range(cfg.refine_iterations):
-        # the predicted lobe's deviations under this light, S_v − S̄ = kern @ L − k_mean @ L: no deviation pass, and
-        # by chunks cast to float64 for one matrix product each (the float32 x float64 einsum over the full kernel
-        # was 2x slower than the deviations' pass it replaces)
-        sd = np.empty(yd.shape)
-        for sl in chunks:
-            sd[:, sl] = (kern[:, sl].astype(np.float64).reshape(-1, nk) @ light).reshape(len(kern), -1, 3)
-        sd -= (k_mean @ light)[None]
-        num = np.einsum("vmc,vmc->m", sw2 * yd, sd)  # (M,) per texel Σ sw² ⟨ΔI, ΔS⟩ and Σ sw² |ΔS|²
-        den = np.einsum("vmc,vmc->m", sw2 * sd, sd)
-        if cfg.refine_k == "global":  # the one k_s level: least squares on the light step's own rows, this light,
-            # each texel weighted by its residual (robust_level: a few texels that disagree do not set it)
-            level, rw = robust_level(num, den, yy, cfg)
-            if not level > 1e-9:  # no lobe the views show (matte, cross-polarised, uniform light; 1e-9: a reflectance
-                break  # far below what an image holds, above the rounding of no signal): keep the light
-            if it == 0:  # the level must stand out of the views' noise (its standard error; a matte subject's noise
-                # gives a level of either sign, and a light fitted to it moved 163 % L1). Only the first iteration:
-                # there the light is the given one, independent of these rows, so level / se is a t-statistic; after
-                # a light step the light was fitted to the same rows and the ratio no longer tests for a lobe.
-                n_rows = float(np.count_nonzero(sw * (rw > 0)[None]))
-                res = float(rw @ np.maximum(yy - 2.0 * level * num + level * level * den, 0.0))
-                se = math.sqrt(res / max(n_rows - 1.0, 1.0) / float(rw @ den))
-                if level < 5.0 * se:
-                    log.info("specular light refinement: k_s level %.3g below 5 standard errors (%.3g), the light "
-                             "kept", level, se)
-                    break
-            ku = None
-        else:  # each texel its own k_s, weighted by its residual under it
-            ku = k
-            rw = tukey_texel_weights(np.sqrt(np.maximum(yy - 2.0 * k * num + k * k * den, 0.0)),
-                                     cfg.refine_robust_c if cfg.refine_robust_iterations > 0 else 0.0)
-        swr = sw * np.sqrt(rw)[None]
-        ata, atb = np.zeros((nk, nk)), np.zeros((nk, 3))
-        for sl in chunks:  # the normal equations by chunks of texels; "global": level² Σ (dev sw)ᵀ(dev sw)
-            a = kern_dev(sl)
-            a *= (swr[:, sl] if ku is None else ku[None, sl] * swr[:, sl])[..., None]
-            a = a.reshape(-1, nk)
-            ata += a.T @ a
-            atb += a.T @ (yd[:, sl] * swr[:, sl, None]).reshape(-1, 3)
-        if ku is None:
-            ata *= level * level
-            atb *= level
-        if not np.trace(ata) > 0:  # k_s 0 everywhere: the light step has no rows
+        step = light_step_weights(rows, lobe_deviations(rows, light), k, it == 0, cfg)
+        if step is None:
             break
-        lam = cfg.refine_ridge * np.trace(ata) / nk
-        rhs = atb + lam * l_d
-        q = ata + lam * np.eye(nk)
-        if hold_q is not None:
-            mu = cfg.refine_hold * np.trace(ata) / max(float(np.trace(hold_q)), 1e-30)
-            q, rhs = q + mu * hold_q, rhs + mu * hold_c
-        light = np.maximum(np.linalg.solve(q, rhs), 0.0)
-        light *= (e0 / np.maximum(front @ light, 1e-12))[None]
-        stepped = True
+        level, rw, ku = step
+        new = light_step(rows, rw, level, ku, l_d, hold, front, e0, cfg)
+        if new is None:
+            break
+        light, stepped = new, True
         log.debug("specular light refinement, step %d: %d of %d texels weighted below 0.5", it,
                   int(np.count_nonzero(rw < 0.5)), len(rw))
         if cfg.refine_k == "texel":  # each texel's k_s for the next light step ("global" takes its level instead)
@@ -631,22 +729,7 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     if not stepped:
         log.info("specular light refinement: no view-dependent signal at the texels, the light kept")
         return efit
-    cells = light[:-1].reshape(efit.light.shape).copy()
-    new_sun = None if sun_dir is None else light[-1]
-    if sun_dir is not None:
-        from hdri.sphere import direction_to_uv
-
-        u, v = direction_to_uv(np.asarray(sun_dir))
-        j, i = min(int(v * height_px), height_px - 1), min(int(u * 2 * height_px), 2 * height_px - 1)
-        cells[j, i] += new_sun / pixel_solid_angles(height_px, 2 * height_px)[j]
-    up = dirs_scan[:, 1] > 0
-    log.info("specular light refinement: upper sky x%.2f, lower x%.2f, sun x%.2f of the diffuse fit",
-             luminance(light[:-1][up]).sum() / max(luminance(sky[up]).sum(), 1e-12),
-             luminance(light[:-1][~up]).sum() / max(luminance(sky[~up]).sum(), 1e-12),
-             float(luminance(light[-1]) / max(float(luminance(l_d[-1])), 1e-12)))
-    from dataclasses import replace
-
-    return replace(efit, light=cells.astype(np.float32), sun_rgb=new_sun)
+    return refined_envfit(efit, light, l_d, sky, sun_dir, dirs_scan, height_px)
 
 
 def fit_specular(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_centres: np.ndarray,
