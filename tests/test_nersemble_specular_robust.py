@@ -207,3 +207,58 @@ def test_specular_config_refuses_out_of_range_robust_options():
     ):
         with pytest.raises(ValueError, match=name):
             SpecularConfig(**kw)
+
+
+def _scattered(c: dict, scatter: float, seed: int = 7) -> np.ndarray:
+    """The views of a noiseless sphere (``_shaded_sphere(k_true, 0)``) with relative noise drawn so that each
+    texel's k̂ (the closed form under the true light's lobe) scatters by ``scatter`` of the true k_s at the median
+    precision (∝ 1 / √precision, as ``_flat_region``): k̂ is linear in the views, so one unit draw calibrates it."""
+    from nersemble_scan.specular import per_texel
+
+    sig = np.einsum("vmj,jc->vmc", c["kern"], np.vstack([c["true_sky"], c["sun_rgb"][None]]))
+    ones = np.ones(c["values"].shape[:2])
+    noise = np.random.default_rng(seed).standard_normal(c["values"].shape)
+    prec = per_texel(c["values"], ones, sig)[1]
+    k_true = float(np.median(per_texel(c["values"], ones, sig)[0]))  # noiseless: the true k_s
+    unit = per_texel(c["values"] * noise, ones, sig)[0]  # the k̂ error of unit relative noise
+    live = prec > 0
+    per_unit = 1.4826 * float(np.median(np.abs(unit[live]) * np.sqrt(prec[live] / np.median(prec[live])))) / k_true
+    return c["values"] * (1.0 + scatter / per_unit * noise)
+
+
+def _shaded_share(c: dict, values: np.ndarray, light, refine: bool, k_true: float, **kw) -> float:
+    """The shaded side's median k_s map over the true k_s, fitted with ``light`` (refined when ``refine``)."""
+    from nersemble_scan.specular import SpecularConfig, fit_specular
+
+    cfg = replace(
+        SpecularConfig(), refine_light=refine, roughness_grid=(0.3, 0.35, 0.4), refine_texels=len(c["pts"]) // 20, **kw
+    )
+    texels = (np.ones(len(c["pts"]), bool), c["rows"], c["cols"], c["size"])
+    fit = fit_specular(*_views(c), values, np.ones(values.shape[:2]), light, np.eye(3), c["h"], *texels, cfg)
+    return float(np.median(fit.k_s[c["shade"]])) / k_true
+
+
+def test_the_shaded_side_holds_several_percent_of_darkened_texels_at_wider_scatter_with_the_true_light():
+    """The sphere with the true light held, its views' noise drawn so that the k̂ scatter by 15 % of the true k_s at
+    the median precision (``_scattered``; the flat region's 2 % case reads 0.69 there): 2 % and 5 % of the texels,
+    at random, darkened x0.1 in every view leave the shaded side within 3 % of the clean map (0.97). On the sphere
+    the precision spans far more than on the flat region (its 99th percentile ~400x the median), the darkened
+    texels' scaled distances stand 15 MADs of the strong texels' from the start (c = 12) and weigh 0 (robust value
+    off 0.39 / 0.24; unscaled distances, ``regional_robust_exponent`` 0, 0.97 / 0.73). What does not hold
+    (docs/nersemble_scan.md, "Robust regional value and k_s level"): under the given light (too bright where only
+    the shaded side reflects) the strong texels' k̂ split into the shaded side's 0.3 and the sunlit side's 0.96 of
+    the truth, the darkened texels sit nearer the counted start than the sunlit ones and keep their weight."""
+    k_true = 0.06
+    c = _shaded_sphere(k_true, 0.0)
+    vals = _scattered(c, 0.15)
+    light, m = _true_light(c), len(c["pts"])
+    clean = _shaded_share(c, vals, light, False, k_true)
+    assert abs(clean - 1.0) < 0.05  # the case: with the true light the closed form is right
+    for frac in (0.02, 0.05):
+        dark = vals.copy()
+        dark[:, np.random.default_rng(11).permutation(m)[: int(round(frac * m))]] *= 0.1
+        share = _shaded_share(c, dark, light, False, k_true)
+        print(f"true light, 15 % scatter, {frac:.0%} darkened: shaded side {share:.3f} (clean {clean:.3f})")
+        assert abs(share - clean) < 0.03 * clean, frac
+    off = _shaded_share(c, dark, light, False, k_true, precision_cap_quantile=1.0, regional_robust_c=0.0)
+    assert off < 0.5 * clean  # the case: the plain weighted mean (the robust value off) falls below half
