@@ -255,3 +255,26 @@ def test_cell_agreement_and_centroids_equal_the_hand_written_solid_angle_sums():
     np.testing.assert_array_equal(W.cell_centroid_directions(a, 40), W._unit(acc))
     cos = np.einsum("nk,nk->n", W.cell_centroid_directions(a, 40), dirs)
     assert cos.min() > 0.9  # each cell's centroid lies near its light
+
+
+def test_exact_ties_go_to_the_lowest_light_index_as_in_the_brute_force():
+    """A symmetric rig whose dot products tie exactly in float64: the cube's 8 corners (entries ±1 over one norm),
+    at directions on its mirror planes (a zero component: the corners that differ in its sign tie, d·l the same
+    bits), seen through rotations with entries 0 and ±1 (the cube's symmetries: they permute and flip components
+    exactly). The brute force's argmax takes the lowest of the tied lights; so must the table's re-test. In this
+    order the corner on a plane's + side comes later, and it wins at the centre of the cell the plane's directions
+    fall in (a zero component is on a cell edge, looked up on its + side): the table's first candidate."""
+    ld = W._unit(np.array(list(itertools.product((-1.0, 1.0), repeat=3))))
+    rng = np.random.default_rng(np.random.SeedSequence([21, 8]))
+    d = rng.normal(size=(3000, 3))
+    d[np.arange(2000), rng.integers(0, 3, 2000)] = 0.0  # on a coordinate plane: two corners tie
+    d[2000:2500, :2] = 0.0  # on an axis: four corners tie
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    symmetries = [np.eye(3), np.eye(3)[[2, 0, 1]], np.diag([1.0, -1.0, -1.0]) @ np.eye(3)[[1, 0, 2]]]
+    tied = 0
+    for r in symmetries:
+        world = d @ r.T
+        dots = world @ ld.T
+        tied += int(((dots == dots.max(axis=1, keepdims=True)).sum(axis=1) > 1).sum())
+        assert np.array_equal(W.nearest_light(world, ld), W.nearest_light_bruteforce(world, ld))
+    assert tied == 3 * 2500  # every direction on a plane or an axis is a tie (corners differ there in its sign)

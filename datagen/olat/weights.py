@@ -93,8 +93,8 @@ class _CellLut:
     best: np.ndarray  # (Hl, Wl) int16
     safe: np.ndarray  # (Hl, Wl) bool
     candidates: np.ndarray  # (Hl, Wl, LUT_CANDIDATES) int16: every light that can win somewhere in the cell
-    contenders: np.ndarray  # (Hl, Wl) int16: how many lights can win in the cell (the first ones of candidates;
-    # more than LUT_CANDIDATES: brute force)
+    contenders: np.ndarray  # (Hl, Wl) int16: how many lights can win in the cell (the first ones of candidates,
+    # in light-index order; more than LUT_CANDIDATES: brute force)
 
     @functools.cached_property
     def code(self) -> np.ndarray:
@@ -132,8 +132,19 @@ def _cell_table(light_dirs: np.ndarray, centres: np.ndarray, rho: np.ndarray, sh
         safe[s0:s1_] = (contenders == 1).numpy()
         count[s0:s1_] = contenders.clamp(max=np.iinfo(np.int16).max).numpy().astype(np.int16)
         cand[s0:s1_] = top.numpy().astype(np.int16)
+    _contenders_in_index_order(cand, count)
     return _CellLut(best.reshape(shape), safe.reshape(shape), cand.reshape(shape + (LUT_CANDIDATES,)),
                     count.reshape(shape))  # fmt: skip
+
+
+def _contenders_in_index_order(cand: np.ndarray, count: np.ndarray) -> None:
+    """Sort each cell's contenders (the first ``count`` of its candidates, in margin order) by light index, in place:
+    the re-test's first maximum is then the lowest index among lights whose dot products tie exactly, as the brute
+    force's argmax (a tied light is a contender: its margin is 0). Only cells with two or more contenders change."""
+    rows = np.flatnonzero(count >= 2)
+    sub = cand[rows]
+    first = np.arange(LUT_CANDIDATES)[None, :] < count[rows, None]
+    cand[rows] = np.where(first, np.sort(np.where(first, sub, np.iinfo(np.int16).max), axis=1), sub)
 
 
 def _build_lut(light_dirs: np.ndarray, height: int) -> _CellLut:
@@ -218,7 +229,9 @@ def _lut_lookup(lut: _CellLut, flat: np.ndarray, world_dirs, ld: np.ndarray) -> 
     A pixel of an unsafe cell is re-tested against that cell's contenders only (the first ``contenders`` of its
     candidates, most often 2): the other candidates lose to the cell's winner by more than the margin everywhere
     in the cell, so the first maximum is the same one as over all ``LUT_CANDIDATES``, and ``einsum`` gives every
-    dot product the same bits whatever the number of candidates taken (checked in ``test_olat_weights``)."""
+    dot product the same bits whatever the number of candidates taken (checked in ``test_olat_weights``). The
+    contenders are in light-index order (:func:`_contenders_in_index_order`), so exact ties go to the lowest index,
+    as in :func:`nearest_light_bruteforce`."""
     code = lut.code.ravel()[flat]
     out = code.astype(np.int64)
     unsafe = np.flatnonzero(code < 0)
