@@ -21,6 +21,7 @@ import importlib
 import inspect
 import logging
 import os
+import re
 import sys
 import tempfile
 import threading
@@ -114,15 +115,57 @@ def _flush_c_stdio() -> None:
         pass
 
 
+def _flush_python_stderr() -> None:
+    try:
+        sys.stderr.flush()
+    except Exception:  # pragma: no cover - no stderr (a daemon), or closed
+        pass
+
+
+# What MediaPipe's native code writes on fd 2 (measured on 0.10.21, docs/alignment.md): glog / absl lines from its
+# C++ sources, absl's note before its first one, TFLite's delegate line. Captured lines like these are logged at
+# DEBUG; every other byte written on fd 2 meanwhile (another thread's logging records, warnings, progress bars) is
+# written back to fd 2 when the capture ends.
+_NATIVE_CHATTER = re.compile(
+    rb"[IWEF]\d{4} \d\d:\d\d:\d+\.\d+ +\d+ [\w./+-]+\.(?:cc|cpp|h):\d+\] .*"
+    rb"|WARNING: All log messages before absl::InitializeLog\(\) is called are written to STDERR"
+    rb"|INFO: Created TensorFlow Lite XNNPACK delegate for CPU\."
+)
+
+
+def _split_captured(data: bytes) -> tuple[bytes, list[str]]:
+    """Bytes captured from fd 2 -> (the bytes to write back, in order; the native chatter lines)."""
+    kept: list[bytes] = []
+    chatter: list[str] = []
+    for line in data.splitlines(keepends=True):
+        if _NATIVE_CHATTER.fullmatch(line.rstrip(b"\r\n")):
+            chatter.append(line.rstrip(b"\r\n").decode("utf-8", "replace"))
+        else:
+            kept.append(line)
+    return b"".join(kept), chatter
+
+
+def _write_fd2(data: bytes) -> None:
+    view = memoryview(data)
+    while view:
+        try:
+            view = view[os.write(2, view) :]
+        except OSError:  # pragma: no cover - fd 2 closed
+            return
+
+
 _STDERR_LOCK = threading.RLock()  # fd 2 is process-wide: one redirection at a time (re-entrant: nested on a thread)
 
 
 @contextlib.contextmanager
 def _quiet_stderr():
-    """Silence C-level stderr (mediapipe prints a harmless protobuf traceback and glog lines at import/init).
-    Held under a module lock: detectors may be opened or closed on other threads, and two overlapping redirections
-    would restore fd 2 to the other's temp file."""
+    """Keep MediaPipe's native chatter off stderr: fd 2 goes to a temp file meanwhile; on the way out, the chatter
+    (:data:`_NATIVE_CHATTER`) is logged at DEBUG and everything else captured is written back to fd 2 (fd 2 is
+    process-wide: what other threads wrote on it meanwhile, logging records, warnings, progress bars, is not lost;
+    it comes after the window, in its own order). Held under a module lock: detectors may be opened or closed on
+    other threads, and two overlapping redirections would restore fd 2 to the other's temp file."""
     with _STDERR_LOCK:
+        _flush_python_stderr()
         try:
             fd = os.dup(2)
         except OSError:  # pragma: no cover
@@ -133,19 +176,29 @@ def _quiet_stderr():
             try:
                 yield
             finally:
+                _flush_python_stderr()
                 _flush_c_stdio()
                 os.dup2(fd, 2)
                 os.close(fd)
                 tmp.seek(0)
-                text = tmp.read().decode("utf-8", "replace").strip()
-                if text:
-                    log.debug("mediapipe stderr: %s", text)
+                others, chatter = _split_captured(tmp.read())
+                _write_fd2(others)
+                if chatter:
+                    log.debug("mediapipe stderr: %s", "\n".join(chatter))
 
 
 class MediaPipeGraph:
     """One legacy MediaPipe solution graph (``SolutionBase``: the face mesh here, the selfie segmentation in
     datagen/paper_masks.py), built and warmed up with C-level stderr captured (:func:`_quiet_stderr`). Use as a
-    context manager or call ``close``; closed also when collected. ``what`` names it in the closed error."""
+    context manager or call ``close``; closed also when collected. ``what`` names it in the closed error.
+
+    What MediaPipe 0.10.21 prints on fd 2 (measured, docs/alignment.md): nothing while it is imported, built (its
+    threads load the models after the build returns, and log then) or closed; TFLite's and absl's lines once per
+    process and a ``Feedback manager`` warning per model while each graph loads its models, which the warm-up
+    waits for; one ``landmark_projection_calculator`` warning per process at the face mesh's first face; nothing
+    on later frames. So fd 2 is captured from the build to the end of the warm-up, and around a frame only where
+    asked (``_process(quiet=True)``: the face mesh until its first face); the import stays captured
+    (:func:`import_off_stack`: once per process; docs/alignment.md notes a traceback there elsewhere)."""
 
     what = "graph"
 
@@ -158,18 +211,17 @@ class MediaPipeGraph:
             # Warm up inside the same redirect: the graph's threads log (glog/TFLite) while loading the models.
             self._graph.process({"image": np.zeros((64, 64, 3), np.uint8)})
 
-    def _process(self, image: np.ndarray) -> tuple[np.ndarray, object]:
-        """``image`` as 8-bit RGB (:func:`to_uint8_rgb`) and the graph's outputs on it."""
+    def _process(self, image: np.ndarray, quiet: bool = False) -> tuple[np.ndarray, object]:
+        """``image`` as 8-bit RGB (:func:`to_uint8_rgb`) and the graph's outputs on it; fd 2 captured if ``quiet``."""
         if self._graph is None:
             raise RuntimeError(f"{self.what} is closed")
         rgb = to_uint8_rgb(image)
-        with _quiet_stderr():  # glog warnings on the first frames
+        with _quiet_stderr() if quiet else contextlib.nullcontext():
             return rgb, self._graph.process({"image": rgb})
 
     def close(self) -> None:
         if self._graph is not None:
-            with _quiet_stderr():
-                self._graph.close()
+            self._graph.close()
             self._graph = None
 
     def __del__(self) -> None:
@@ -183,6 +235,9 @@ class MediaPipeGraph:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+_FACE_SEEN = threading.Event()  # a face mesh of this process has found a face (and printed its one warning then)
 
 
 def _import_face_mesh() -> tuple[object, object]:
@@ -217,7 +272,10 @@ class MediaPipeDetector(MediaPipeGraph):
         )
 
     def detect(self, image: np.ndarray) -> list[np.ndarray]:
-        rgb, res = self._process(image)
+        # MediaPipe warns once per process at the face mesh's first face: frames are captured until one has a face.
+        rgb, res = self._process(image, quiet=not _FACE_SEEN.is_set())
+        if res.multi_face_landmarks:
+            _FACE_SEEN.set()
         h, w = rgb.shape[:2]
         faces = []
         for face in res.multi_face_landmarks or []:

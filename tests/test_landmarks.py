@@ -449,3 +449,100 @@ def test_a_detector_asked_for_at_import_time_is_built(tmp_path):
     out = _run_python("import plug_at_import; print(type(plug_at_import.DEFAULT).__name__)", tmp_path, 20.0)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.split() == ["D"]
+
+
+# --- what other threads write on fd 2 while MediaPipe's chatter is captured is not lost ---
+
+_NATIVE_LINES = (
+    b"INFO: Created TensorFlow Lite XNNPACK delegate for CPU.\n"
+    b"WARNING: All log messages before absl::InitializeLog() is called are written to STDERR\n"
+    b"W0000 00:00:1798123335.029618    6104 inference_feedback_manager.cc:114] Feedback manager requires a model "
+    b"with a single signature inference. Disabling support for feedback tensors.\n"
+)  # what MediaPipe 0.10.21 printed while a face mesh loaded its models (measured)
+
+
+def test_what_another_thread_writes_on_fd_2_during_a_capture_reaches_stderr_and_the_chatter_does_not(capfd, caplog):
+    """Inside :func:`landmarks._quiet_stderr` (fd 2 is a temp file), another thread's logging record, through a
+    handler on fd 2 as a process's ``sys.stderr`` (capfd gives ``sys.stderr`` a file of its own), and a progress
+    bar's update reach stderr when the capture ends, in their order; MediaPipe's native lines are logged at DEBUG."""
+    import logging
+    import os
+
+    stream = open(2, "w", buffering=1, closefd=False)  # fd 2 itself, as sys.stderr outside pytest
+    handler = logging.StreamHandler(stream)
+    handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    other = logging.getLogger("test.another.thread")
+    other.addHandler(handler)
+    other.propagate = False
+
+    def write() -> None:
+        other.warning("a record of another thread")
+        os.write(2, b"\r 50%|#####     | 1/2")
+
+    try:
+        with caplog.at_level(logging.DEBUG, logger="datagen.landmarks"), landmarks._quiet_stderr():
+            os.write(2, _NATIVE_LINES)
+            thread = threading.Thread(target=write)
+            thread.start()
+            thread.join()
+    finally:
+        other.removeHandler(handler)
+        stream.close()
+    err = capfd.readouterr().err
+    assert err == "WARNING test.another.thread: a record of another thread\n\r 50%|#####     | 1/2"
+    chatter = "\n".join(r.getMessage() for r in caplog.records if r.name == "datagen.landmarks")
+    assert "XNNPACK" in chatter and "InitializeLog" in chatter and "Feedback manager" in chatter
+
+
+_RECORDS_DURING_A_DETECTION = """
+import json, logging, os, sys, threading
+from skimage import data
+from mediapipe.python.solution_base import SolutionBase
+from datagen import landmarks
+
+logging.basicConfig(level=logging.INFO, format="%(message)s")  # the root's handler: sys.stderr, fd 2
+other = logging.getLogger("other")
+chatter = []
+debug = logging.Handler(logging.DEBUG)
+debug.emit = lambda record: chatter.append(record.getMessage())
+logging.getLogger("datagen.landmarks").addHandler(debug)
+logging.getLogger("datagen.landmarks").setLevel(logging.DEBUG)
+logging.getLogger("datagen.landmarks").propagate = False
+stderr_inode = os.fstat(2).st_ino
+real = SolutionBase.process
+captured = []
+
+def process(self, inputs):  # another thread logs while each frame (the warm-up's included) runs
+    captured.append(os.fstat(2).st_ino != stderr_inode)
+    n = len(captured)
+    thread = threading.Thread(target=other.warning, args=(f"another thread, frame {n}",))
+    thread.start()
+    thread.join()
+    return real(self, inputs)
+
+SolutionBase.process = process
+det = landmarks.get_detector("mediapipe")
+faces = [len(det.detect(data.astronaut())) for _ in range(2)]
+det.close()
+other.warning("closed")
+print(json.dumps({"faces": faces, "captured": captured, "chatter": chatter}))
+"""
+
+
+def test_a_record_logged_on_another_thread_during_a_detection_reaches_stderr(tmp_path):
+    """A fresh process (MediaPipe prints some lines once per process) builds the face mesh, detects the portrait
+    twice and closes it while another thread logs during each frame: stderr holds exactly those records, in order,
+    and none of MediaPipe's lines (logged at DEBUG: the models' loading, the first face's warning). fd 2 is captured
+    for the warm-up and the first face only: a detection after it leaves fd 2 alone."""
+    import json
+
+    pytest.importorskip("mediapipe.python.solutions.face_mesh", reason="needs mediapipe 0.10.21 (legacy face mesh)")
+    out = _run_python(_RECORDS_DURING_A_DETECTION, tmp_path, 120.0)
+    assert out.returncode == 0, out.stderr[-2000:]
+    report = json.loads(out.stdout.splitlines()[-1])
+    assert report["faces"] == [1, 1]
+    assert out.stderr.splitlines() == ["another thread, frame 1", "another thread, frame 2", "another thread, frame 3",
+                                       "closed"]  # fmt: skip
+    assert report["captured"] == [True, True, False]
+    chatter = "\n".join(report["chatter"])
+    assert "Feedback manager" in chatter and "landmark_projection_calculator" in chatter
