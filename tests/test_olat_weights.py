@@ -278,3 +278,19 @@ def test_exact_ties_go_to_the_lowest_light_index_as_in_the_brute_force():
         tied += int(((dots == dots.max(axis=1, keepdims=True)).sum(axis=1) > 1).sum())
         assert np.array_equal(W.nearest_light(world, ld), W.nearest_light_bruteforce(world, ld))
     assert tied == 3 * 2500  # every direction on a plane or an axis is a tie (corners differ there in its sign)
+
+
+def test_a_rig_of_fewer_lights_than_the_tables_candidate_slots_gets_exact_cells():
+    """Fewer lights than ``LUT_CANDIDATES`` (a small rig, or a rig with most lights bad): the tables are built
+    (taking the top 8 of 6 lights failed) and the cells equal the brute force's."""
+    rng = np.random.default_rng(np.random.SeedSequence([21, 10]))
+    d = W._unit(rng.normal(size=(20000, 3)))
+    octahedron = np.concatenate([np.eye(3), -np.eye(3)])
+    assert np.array_equal(W.nearest_light(d, octahedron), W.nearest_light_bruteforce(d, octahedron))
+    dirs = fibonacci_dome(60)
+    valid = np.zeros(60, bool)
+    valid[[3, 17, 30, 44, 59]] = True
+    cells = W.cell_index(32, 64, dirs, valid=valid)  # the pure-yaw path's equirect table, over the 5 valid lights
+    nearest_valid = W.nearest_light_bruteforce(pixel_directions(32, 64).reshape(-1, 3), W._unit(dirs[valid]))
+    brute = np.flatnonzero(valid)[nearest_valid]
+    assert np.array_equal(cells.ravel(), brute)

@@ -110,7 +110,7 @@ def _cell_table(light_dirs: np.ndarray, centres: np.ndarray, rho: np.ndarray, sh
     lt = torch.from_numpy(np.ascontiguousarray(light_dirs.T, dtype=np.float32))
     gram = light_dirs @ light_dirs.T
     dist = torch.from_numpy(np.sqrt(np.clip(2.0 - 2.0 * gram, 0.0, None)).astype(np.float32))  # |l_a - l_b|
-    m = centres.shape[0]
+    m, n = centres.shape[0], light_dirs.shape[0]
     best = np.empty(m, dtype=np.int16)
     safe = np.empty(m, dtype=bool)
     cand = np.empty((m, LUT_CANDIDATES), dtype=np.int16)
@@ -127,11 +127,12 @@ def _cell_table(light_dirs: np.ndarray, centres: np.ndarray, rho: np.ndarray, sh
         gap = s1[:, None] - dots - r[:, None] * dist[b]
         gap.scatter_(1, b[:, None], -1.0)  # the winner itself is always a candidate
         contenders = (gap <= 1e-5).sum(dim=1)
-        top = torch.topk(-gap, LUT_CANDIDATES, dim=1).indices
+        top = torch.topk(-gap, min(LUT_CANDIDATES, n), dim=1).indices
         best[s0:s1_] = b.numpy()
         safe[s0:s1_] = (contenders == 1).numpy()
         count[s0:s1_] = contenders.clamp(max=np.iinfo(np.int16).max).numpy().astype(np.int16)
-        cand[s0:s1_] = top.numpy().astype(np.int16)
+        cand[s0:s1_, : top.shape[1]] = top.numpy().astype(np.int16)
+        cand[s0:s1_, top.shape[1] :] = best[s0:s1_, None]  # fewer lights than slots: never read (contenders <= n)
     _contenders_in_index_order(cand, count)
     return _CellLut(best.reshape(shape), safe.reshape(shape), cand.reshape(shape + (LUT_CANDIDATES,)),
                     count.reshape(shape))  # fmt: skip
