@@ -4,8 +4,9 @@ Both modules run side by side (the other one is ``git show REV:datagen/olat/weig
 it imports this tree's ``hdri``): the CPU time of building the tables a rig needs (the cube-map table, the block
 table, the equirect table of the pure-yaw path), and of the cells of ``--rotations`` random rotations (yaw and tilt,
 the pairs' per-item rotations: the general path) and of as many pure yaws, with the tables cached and the cells cache
-cleared, interleaved in rounds (the order alternating; best of each), then the ratio this tree / REV and whether
-every cell is the same. Asserts nothing.
+cleared, interleaved in rounds (the order alternating; best of each), then the ratio this tree / REV, the CPU of
+this tree's ordering of the tables' contenders by light index alone (exact ties to the lowest index) and whether
+every cell is the same. Asserts nothing. On a loaded machine an A/A run (``--against HEAD``) shows the noise.
 
     python bench/bench_olat_weights.py --against e156f44             # the fixture's rig if present, else 331 lights
     python bench/bench_olat_weights.py --against e156f44 --height 512 --rotations 24 --rounds 5
@@ -87,6 +88,11 @@ def main() -> None:
         for k in range(args.builds):
             for name in names if k % 2 == 0 else names[::-1]:
                 builds[name].append(_cpu(functools.partial(build, trees[name])))
+        order_ms = []  # this tree's ordering of each table's contenders by light index, alone (if it has one)
+        for lut in new._LUTS.values() if hasattr(new, "_contenders_in_index_order") else ():
+            cand, count = lut.candidates.reshape(-1, new.LUT_CANDIDATES), lut.contenders.ravel()
+            order_ms.append(1e3 * min(_cpu(functools.partial(new._contenders_in_index_order, cand.copy(), count))
+                                      for _ in range(3)))  # fmt: skip
         same = all(np.array_equal(a, b) for a, b in zip(cells(old, general + yaws), cells(new, general + yaws),
                                                           strict=True))  # fmt: skip
         per = {(name, kind): [] for name in names for kind in ("general", "yaw")}
@@ -106,6 +112,9 @@ def main() -> None:
         f"  ratio this tree / before: tables {min(builds[b]) / min(builds[a]):.3f}, general "
         f"{min(per[b, 'general']) / min(per[a, 'general']):.3f}, yaw {min(per[b, 'yaw']) / min(per[a, 'yaw']):.3f}"
     )
+    if order_ms:
+        print(f"  this tree's ordering of the contenders by light index: {sum(order_ms):.1f} ms CPU for its "
+              f"{len(order_ms)} tables ({100 * sum(order_ms) / 1e3 / min(builds[b]):.2f} % of their build)")  # fmt: skip
     print(f"  every cell the same: {same}")
 
 
