@@ -93,8 +93,8 @@ class _CellLut:
     best: np.ndarray  # (Hl, Wl) int16
     safe: np.ndarray  # (Hl, Wl) bool
     candidates: np.ndarray  # (Hl, Wl, LUT_CANDIDATES) int16: every light that can win somewhere in the cell
-    contenders: np.ndarray  # (Hl, Wl) int16: how many lights can win in the cell (the first ones of candidates;
-    # more than LUT_CANDIDATES: brute force)
+    contenders: np.ndarray  # (Hl, Wl) int16: how many lights can win in the cell (the first ones of candidates,
+    # in light-index order; more than LUT_CANDIDATES: brute force)
 
     @functools.cached_property
     def code(self) -> np.ndarray:
@@ -110,7 +110,7 @@ def _cell_table(light_dirs: np.ndarray, centres: np.ndarray, rho: np.ndarray, sh
     lt = torch.from_numpy(np.ascontiguousarray(light_dirs.T, dtype=np.float32))
     gram = light_dirs @ light_dirs.T
     dist = torch.from_numpy(np.sqrt(np.clip(2.0 - 2.0 * gram, 0.0, None)).astype(np.float32))  # |l_a - l_b|
-    m = centres.shape[0]
+    m, n = centres.shape[0], light_dirs.shape[0]
     best = np.empty(m, dtype=np.int16)
     safe = np.empty(m, dtype=bool)
     cand = np.empty((m, LUT_CANDIDATES), dtype=np.int16)
@@ -127,13 +127,25 @@ def _cell_table(light_dirs: np.ndarray, centres: np.ndarray, rho: np.ndarray, sh
         gap = s1[:, None] - dots - r[:, None] * dist[b]
         gap.scatter_(1, b[:, None], -1.0)  # the winner itself is always a candidate
         contenders = (gap <= 1e-5).sum(dim=1)
-        top = torch.topk(-gap, LUT_CANDIDATES, dim=1).indices
+        top = torch.topk(-gap, min(LUT_CANDIDATES, n), dim=1).indices
         best[s0:s1_] = b.numpy()
         safe[s0:s1_] = (contenders == 1).numpy()
         count[s0:s1_] = contenders.clamp(max=np.iinfo(np.int16).max).numpy().astype(np.int16)
-        cand[s0:s1_] = top.numpy().astype(np.int16)
+        cand[s0:s1_, : top.shape[1]] = top.numpy().astype(np.int16)
+        cand[s0:s1_, top.shape[1] :] = best[s0:s1_, None]  # fewer lights than slots: never read (contenders <= n)
+    _contenders_in_index_order(cand, count)
     return _CellLut(best.reshape(shape), safe.reshape(shape), cand.reshape(shape + (LUT_CANDIDATES,)),
                     count.reshape(shape))  # fmt: skip
+
+
+def _contenders_in_index_order(cand: np.ndarray, count: np.ndarray) -> None:
+    """Sort each cell's contenders (the first ``count`` of its candidates, in margin order) by light index, in place:
+    the re-test's first maximum is then the lowest index among lights whose dot products tie exactly, as the brute
+    force's argmax (a tied light is a contender: its margin is 0). Only cells with two or more contenders change."""
+    rows = np.flatnonzero(count >= 2)
+    sub = cand[rows]
+    first = np.arange(LUT_CANDIDATES)[None, :] < count[rows, None]
+    cand[rows] = np.where(first, np.sort(np.where(first, sub, np.iinfo(np.int16).max), axis=1), sub)
 
 
 def _build_lut(light_dirs: np.ndarray, height: int) -> _CellLut:
@@ -218,7 +230,9 @@ def _lut_lookup(lut: _CellLut, flat: np.ndarray, world_dirs, ld: np.ndarray) -> 
     A pixel of an unsafe cell is re-tested against that cell's contenders only (the first ``contenders`` of its
     candidates, most often 2): the other candidates lose to the cell's winner by more than the margin everywhere
     in the cell, so the first maximum is the same one as over all ``LUT_CANDIDATES``, and ``einsum`` gives every
-    dot product the same bits whatever the number of candidates taken (checked in ``test_olat_weights``)."""
+    dot product the same bits whatever the number of candidates taken (checked in ``test_olat_weights``). The
+    contenders are in light-index order (:func:`_contenders_in_index_order`), so exact ties go to the lowest index,
+    as in :func:`nearest_light_bruteforce`."""
     code = lut.code.ravel()[flat]
     out = code.astype(np.int64)
     unsafe = np.flatnonzero(code < 0)
