@@ -28,7 +28,7 @@ Where the engine names the next group of the worker's calls (``engine.next_group
 lane), that subject-camera is prepared on a background thread while this one's pairs are produced
 (:func:`_prefetch_next`): decoded into the released raw stack's memory, aligned (its shared files; its face
 detection run by the pairs' thread between batches, :class:`_OnPairsThread`, since MediaPipe captures fd 2 for
-the whole process while it detects) and warped into the head of that same memory (:func:`_warp_in_place`), so
+the whole process while it builds and warms up a graph and until its first face) and warped into the head of that same memory (:func:`_warp_in_place`), so
 the camera switch copies 1 GB of warped planes instead of decoding and warping, and the worker still holds one
 raw and one aligned stack at most. An early stop cancels it between frames (:func:`drop_prefetch`).
 """
@@ -469,9 +469,10 @@ _detections: queue.SimpleQueue[_Detection] = queue.SimpleQueue()
 class _OnPairsThread:
     """The decode ahead's detector: each ``detect`` is run by the thread that produces the pairs (between its
     batches, or while it waits for the decode; :func:`_serve_detections`), not on the background thread. The
-    MediaPipe detector captures fd 2 while it builds, detects and closes (``landmarks._quiet_stderr``), which is
-    process-wide: on the background thread it swallowed the pairs thread's warnings, failures and progress bars
-    for that time. The same detector on the same image: the same landmarks."""
+    MediaPipe detector captures fd 2 while it builds and warms up a graph and until its first face
+    (``landmarks._quiet_stderr``), which is process-wide: on the background thread that window held back the
+    pairs thread's warnings, failures and progress bars (written back after it since issue 21's fd21 change,
+    but out of order). The same detector on the same image: the same landmarks."""
 
     def __init__(self, name: str, cancel: _Cancel) -> None:
         self.name, self._cancel = name, cancel
