@@ -48,7 +48,9 @@ Fit (alternating, robust):
 :func:`fit_env_albedo` runs these as named stages: inputs (:func:`_fit_texels`) → sun (:func:`_find_sun`) →
 reflection model (:func:`_reflection`) → light (:func:`_alternate`, steps 1–3 and 5) → shrinkage
 (:func:`_shrink`) → scale (:func:`_normalise`) → irradiance and diffuse observations at every texel
-(:func:`_irradiance_pass`) → albedo.
+(:func:`_irradiance_pass`) → albedo. What does not read the views — the first two stages, the light's first pass
+and the ray tests of the irradiance pass — is :func:`env_fit_inputs` (:class:`EnvFitInputs`), which one subject's fits of both kinds (the
+views taken as Lambertian, their reflection modelled) can share.
 
 A sun is a point: in a cell model its shadow edges fall at the cell centre's direction, up to half a cell (5.6° at
 16 x 32) off. With ``sun`` on, after the first pass a directional light with exact visibility is added as one more
@@ -145,18 +147,28 @@ def light_grid(height_px: int) -> tuple[np.ndarray, np.ndarray]:
     return dirs, omega
 
 
-def transfer(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, dirs: np.ndarray, omega: np.ndarray,
-             offset_m: float = 5e-4) -> np.ndarray:
-    """(M, J) float32: ``V(x, ω_j) max(0, n·ω_j) Δω_j`` — points, normals and directions in the mesh's frame."""
+def transfer(rc: Raycaster | None, points_m: np.ndarray, normals: np.ndarray, dirs: np.ndarray, omega: np.ndarray,
+             offset_m: float = 5e-4, blocked: np.ndarray | None = None) -> np.ndarray:
+    """(M, J) float32: ``V(x, ω_j) max(0, n·ω_j) Δω_j`` — points, normals and directions in the mesh's frame.
+    ``blocked`` (M, J) bool: the ray tests (:func:`occlusion`) of these very arguments, done before (then ``rc``
+    is not read): the same values without casting a ray."""
     cos = np.asarray(normals, np.float64) @ dirs.T
     lit = cos > 0
     out = np.where(lit, cos * omega[None, :], 0.0).astype(np.float32)
+    out[occlusion(rc, points_m, normals, dirs, lit, offset_m) if blocked is None else blocked] = 0.0
+    return out
+
+
+def occlusion(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, dirs: np.ndarray, lit: np.ndarray,
+              offset_m: float) -> np.ndarray:
+    """(M, J) bool: the ray from each texel (offset along its normal) toward ``dirs[j]`` is blocked, tested where
+    ``lit`` (M, J) (``n·ω_j > 0``) only (False elsewhere)."""
+    out = np.zeros(lit.shape, bool)
     rows, cols = np.nonzero(lit)
     if len(rows):
         origins = points_m[rows] + offset_m * normals[rows]
         far = origins + dirs[cols] * 10.0  # 10 m: beyond any head
-        blocked = rc.occluded(origins, far)
-        out[rows[blocked], cols[blocked]] = 0.0
+        out[rows, cols] = rc.occluded(origins, far)
     return out
 
 
@@ -330,10 +342,14 @@ class _FitTexels:
 
     idx: np.ndarray  # (N,) indices into the texel arrays
     t: np.ndarray  # (N, J) float32 transfer to the cells
-    a: np.ndarray  # (N, J) float64 t / π
     fused: np.ndarray  # (N, 3) float64
     w0: np.ndarray  # (N,) the caller's fit weights
     wl: np.ndarray  # (N,) ... times the shot-noise weights (the fit's base weights)
+
+    @property
+    def a(self) -> np.ndarray:
+        """(N, J) float64 t / π (computed where read: :class:`EnvFitInputs` keeps the float32 transfer alone)."""
+        return self.t.astype(np.float64) / math.pi
 
 
 @dataclass(frozen=True)
@@ -389,16 +405,17 @@ def _fit_texels(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, dirs_w
                                  dirs_world, omega, cfg.normal_offset_m) for i in range(0, len(idx), cfg.chunk_texels)])
     f_fit, w0 = fused[idx].astype(np.float64), fit_weights[idx].astype(np.float64)
     wl = w0 * shot_noise_weights(f_fit, cfg.shot_floor) if cfg.shot_noise else w0
-    return _FitTexels(idx, t, t.astype(np.float64) / math.pi, f_fit, w0, wl)
+    return _FitTexels(idx, t, f_fit, w0, wl)
 
 
 def _find_sun(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, ft: _FitTexels, prior: np.ndarray,
               dmat: np.ndarray, to_scan_rot: np.ndarray, cfg: EnvFitConfig) -> _Sun:
     """Stage 2, the sun: a first cells-only light, its key direction, the search (:func:`search_sun`)."""
-    cells = fit_light_env(ft.a, ft.fused, ft.wl, prior, dmat, cfg.smoothness)
+    a = ft.a
+    cells = fit_light_env(a, ft.fused, ft.wl, prior, dmat, cfg.smoothness)
     start = key_direction(cells.reshape(cfg.height_px, 2 * cfg.height_px, 3))
     pts, nrm = points_m[ft.idx], normals[ft.idx]
-    scan = search_sun(rc, pts, nrm, ft.a, luminance(ft.fused / prior), ft.wl, dmat, cfg.smoothness, start,
+    scan = search_sun(rc, pts, nrm, a, luminance(ft.fused / prior), ft.wl, dmat, cfg.smoothness, start,
                       to_scan_rot, 180.0 / cfg.height_px, cfg.sun_search_steps, cfg.normal_offset_m)
     world = scan @ to_scan_rot
     t_fit = transfer(rc, pts, nrm, world[None], np.ones(1), cfg.normal_offset_m)[:, 0].astype(np.float64)
@@ -428,17 +445,34 @@ def _diffuse_part(ft: _FitTexels, refl: _Reflection | None, x: np.ndarray, beta:
     return ft.fused if refl is None else ft.fused - beta[None, :] * (refl.g_bar @ x)
 
 
-def _alternate(ft: _FitTexels, sun: _Sun | None, refl: _Reflection | None, pri: AlbedoPrior, prior: np.ndarray,
-               normals: np.ndarray, dmat_sky: np.ndarray, cfg: EnvFitConfig) -> _Light:
-    """Stage 4, the light: alternating light | albedo prior (and scale | light with the reflection), robust."""
+def _light_basis(ft: _FitTexels, sun: _Sun | None, dmat_sky: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The light's unknowns at the fitted texels: A (N, K) (the cells' transfer / π and, with a sun, its column
+    last) and the smoothness operator with a zero column for the sun (:func:`fit_light_env`'s ``a``, ``dmat``)."""
     a_full = ft.a if sun is None else np.c_[ft.a, sun.t_fit / math.pi]
     d_full = dmat_sky if sun is None else np.c_[dmat_sky, np.zeros(len(dmat_sky))]
+    return a_full, d_full
+
+
+def _first_light(ft: _FitTexels, sun: _Sun | None, prior: np.ndarray, dmat_sky: np.ndarray,
+                 cfg: EnvFitConfig) -> np.ndarray:
+    """(K, 3) the first light pass of :func:`_alternate`: the base weights, the prior's start and β = 0, where
+    :func:`fit_light_env` adds no lobe, so the pass is the same with the reflection modelled and without it."""
+    a_full, d_full = _light_basis(ft, sun, dmat_sky)
+    return fit_light_env(a_full, ft.fused, ft.wl, prior, d_full, cfg.smoothness)
+
+
+def _alternate(ft: _FitTexels, sun: _Sun | None, refl: _Reflection | None, pri: AlbedoPrior, prior: np.ndarray,
+               normals: np.ndarray, dmat_sky: np.ndarray, first: np.ndarray, cfg: EnvFitConfig) -> _Light:
+    """Stage 4, the light: alternating light | albedo prior (and scale | light with the reflection), robust;
+    ``first`` its first pass (:func:`_first_light`)."""
+    a_full, d_full = _light_basis(ft, sun, dmat_sky)
     w, p, beta, x, done = ft.wl.copy(), prior, np.zeros(3), None, 0
     g_bar = None if refl is None else refl.g_bar
     for it in range(max(1, cfg.iterations)):
         done = it + 1
-        for _ in range(cfg.specular_passes if refl is not None else 1):
-            x = fit_light_env(a_full, ft.fused, w, p, d_full, cfg.smoothness, g_bar, beta)
+        for k in range(cfg.specular_passes if refl is not None else 1):
+            x = first if it == 0 and k == 0 else fit_light_env(a_full, ft.fused, w, p, d_full, cfg.smoothness, g_bar,
+                                                               beta)
             if refl is not None:  # the views' deviations under this light: β relative to the prior
                 beta = _fit_scale(refl, ft, sun, x, cfg)
         cells, sun_rgb = (x, np.zeros(3)) if sun is None else (x[:-1], x[-1])
@@ -481,36 +515,37 @@ def _normalise(lt: _Light, sun: _Sun | None, dirs_scan: np.ndarray, omega: np.nd
     return replace(lt, cells=lt.cells * scale[None, :], sun_rgb=lt.sun_rgb * scale, beta=lt.beta / scale)
 
 
-def _irradiance_pass(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, dirs_world: np.ndarray,
+def _irradiance_pass(inp: EnvFitInputs, points_m: np.ndarray, normals: np.ndarray, dirs_world: np.ndarray,
                      omega: np.ndarray, lt: _Light, sun: _Sun | None, cam_centres: np.ndarray | None,
                      values: np.ndarray, view_weights: np.ndarray, cfg: EnvFitConfig,
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Stage 7, every texel: the irradiance (M, 3), the observations with each view's modelled reflection removed
-    (``values`` itself without the model) and the sun's transfer (M,) float32 (None without a sun). The reflection
+    (``values`` itself without the model) and the sun's transfer (M,) float32 (None without a sun), from the ray
+    tests of ``inp`` (:func:`env_fit_inputs`, made by chunks of ``chunk_texels`` texels as here). The reflection
     is removed from the inlier samples only (``view_weights`` > 0: the only ones the albedo and the residuals read;
     the others keep their value), so each view's lobe is computed on its inlier texels alone (:func:`_view_rows`)."""
     from manifests.progress import tqdm
 
-    m = len(points_m)
+    m, j = len(points_m), len(dirs_world)
     x_all, k_s = lt.unknowns(sun), lt.beta
     irr = np.zeros((m, 3))
     diffuse_values = np.array(values, np.float32, copy=True) if cam_centres is not None else values
-    sun_t = None if sun is None else np.zeros(m, np.float32)  # kept: later stages reuse the ray tests
     for start in tqdm(range(0, m, cfg.chunk_texels), desc="irradiance", unit="chunk", leave=False,
                       disable=m < 8 * cfg.chunk_texels):
         sl = slice(start, start + cfg.chunk_texels)
-        t_c = transfer(rc, points_m[sl], normals[sl], dirs_world, omega, cfg.normal_offset_m)
+        blocked = np.unpackbits(inp.blocked[sl], axis=1, count=j).astype(bool)
+        t_c = transfer(None, points_m[sl], normals[sl], dirs_world, omega, cfg.normal_offset_m, blocked)
         irr[sl] = t_c @ lt.cells
         t_s = None
         if sun is not None:
-            t_s = transfer(rc, points_m[sl], normals[sl], sun.world[None], np.ones(1), cfg.normal_offset_m)[:, 0]
+            t_s = inp.sun_t[sl]
             irr[sl] += t_s[:, None] * lt.sun_rgb[None, :]
-            sun_t[sl] = t_s
         if cam_centres is not None:  # each inlier observation with its view's modelled reflection removed
             for v, rows, kern in _view_rows(points_m[sl], normals[sl], cam_centres, view_weights[:, sl], dirs_world,
                                             t_c, None if sun is None else sun.world, t_s, cfg.specular_roughness):
                 diffuse_values[v, start + rows] -= (kern @ x_all * k_s[None, :]).astype(np.float32)
-    return irr, diffuse_values, sun_t
+    # a copy: each fit's record owns its own (later stages reuse the ray tests; inputs may be shared by fits)
+    return irr, diffuse_values, None if inp.sun_t is None else inp.sun_t.copy()
 
 
 def _light_map(lt: _Light, sun: _Sun | None, height_px: int) -> np.ndarray:
@@ -523,18 +558,101 @@ def _light_map(lt: _Light, sun: _Sun | None, height_px: int) -> np.ndarray:
     return cells.astype(np.float32)
 
 
+@dataclass(frozen=True)
+class EnvFitInputs:
+    """What :func:`fit_env_albedo` computes from the geometry, the fused texture and the fit weights alone (not from
+    the views' observations, cameras or sample weights: the same for the Lambertian and the reflection-modelled
+    fit of one subject), built once by :func:`env_fit_inputs` and handed to each fit (``inputs=``): the fitted
+    texels and their transfer to the cells (stage 1), the sun (stage 2: searched on a cells-only light, before and
+    without the reflection model), the light stage's first pass (stage 4: β = 0, no lobe in it yet), the irradiance
+    pass's ray tests toward the cells and the sun's transfer at every texel (stage 7). It keeps what it was built
+    from; a fit given it with other arguments is refused."""
+
+    rc: Raycaster
+    points_m: np.ndarray  # (M, 3) the arguments it was built from (checked by fit_env_albedo)
+    normals_world: np.ndarray
+    to_scan_rot: np.ndarray
+    fused: np.ndarray
+    fit_weights: np.ndarray
+    config: EnvFitConfig
+    prior_fit: np.ndarray  # (N, 3) the prior at the fitted texels the sun was searched with
+    fit: _FitTexels
+    sun: _Sun | None
+    blocked: np.ndarray  # (M, ceil(J / 8)) uint8: np.packbits of occlusion(...) toward the cells, by chunk_texels chunks
+    sun_t: np.ndarray | None  # (M,) float32 the sun's transfer (None without a sun)
+    first_light: np.ndarray  # (K, 3) stage 4's first light pass (_first_light: no reflection in it yet)
+
+    def mismatches(self, rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarray, to_scan_rot: np.ndarray,
+                   fused: np.ndarray, fit_weights: np.ndarray, config: EnvFitConfig, prior: AlbedoPrior,
+                   ) -> list[str]:
+        """The names of the arguments that differ from those it was built from (arrays: the same object, or the
+        same dtype, shape and values, NaN equal to NaN; ``prior``: its values at the fitted texels); [] if none."""
+        out = [] if rc is self.rc else ["rc"]
+        for name, a, b in (("points_m", points_m, self.points_m), ("normals_world", normals_world, self.normals_world),
+                           ("to_scan_rot", to_scan_rot, self.to_scan_rot), ("fused", fused, self.fused),
+                           ("fit_weights", fit_weights, self.fit_weights)):
+            if not _same_array(a, b):
+                out.append(name)
+        if not out and not _same_array(prior(None, normals_world[self.fit.idx], self.fit.w0), self.prior_fit):
+            out.append("prior")
+        return out if config == self.config else [*out, "config"]
+
+
+def _same_array(a: np.ndarray, b: np.ndarray) -> bool:
+    a, b = np.asarray(a), np.asarray(b)
+    return a is b or (a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b, equal_nan=True))
+
+
+def env_fit_inputs(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarray, to_scan_rot: np.ndarray,
+                   fused: np.ndarray, fit_weights: np.ndarray, config: EnvFitConfig | None = None,
+                   prior: AlbedoPrior | None = None) -> EnvFitInputs:
+    """The stages of :func:`fit_env_albedo` that do not read the views (:class:`EnvFitInputs`), its arguments of the
+    same names: stage 1 (:func:`_fit_texels`), stage 2 (:func:`_find_sun`, with ``config.sun``), stage 4's first
+    pass (:func:`_first_light`) and the ray tests of stage 7 (:func:`occlusion` and the sun's :func:`transfer`, by
+    the same chunks as :func:`_irradiance_pass`)."""
+    from manifests.progress import tqdm
+
+    cfg = config or EnvFitConfig()
+    pri = prior or ConstantPrior()
+    dirs_scan, omega = light_grid(cfg.height_px)
+    dirs_world = dirs_scan @ np.asarray(to_scan_rot, np.float64)  # R^T d for row vectors
+    ft = _fit_texels(rc, points_m, normals_world, dirs_world, omega, fused, fit_weights, cfg)
+    p0 = pri(None, normals_world[ft.idx], ft.w0)
+    dmat_sky = smoothness_operator(cfg.height_px)
+    sun = _find_sun(rc, points_m, normals_world, ft, p0, dmat_sky, to_scan_rot, cfg) if cfg.sun else None
+    first = _first_light(ft, sun, p0, dmat_sky, cfg)
+    m = len(points_m)
+    blocked = np.zeros((m, (len(dirs_world) + 7) // 8), np.uint8)
+    sun_t = None if sun is None else np.zeros(m, np.float32)
+    for start in tqdm(range(0, m, cfg.chunk_texels), desc="ray tests", unit="chunk", leave=False,
+                      disable=m < 8 * cfg.chunk_texels):
+        sl = slice(start, start + cfg.chunk_texels)
+        lit = np.asarray(normals_world[sl], np.float64) @ dirs_world.T > 0  # transfer's test, as in the pass
+        blocked[sl] = np.packbits(occlusion(rc, points_m[sl], normals_world[sl], dirs_world, lit, cfg.normal_offset_m),
+                                  axis=1)
+        if sun is not None:
+            sun_t[sl] = transfer(rc, points_m[sl], normals_world[sl], sun.world[None], np.ones(1),
+                                 cfg.normal_offset_m)[:, 0]
+    return EnvFitInputs(rc, points_m, normals_world, to_scan_rot, fused, fit_weights, cfg, p0, ft, sun, blocked, sun_t,
+                        first)
+
+
 def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarray, to_scan_rot: np.ndarray,
                    fused: np.ndarray, fit_weights: np.ndarray, values: np.ndarray, view_weights: np.ndarray,
                    config: EnvFitConfig | None = None, prior: AlbedoPrior | None = None,
-                   cam_centres: np.ndarray | None = None, sample_weights: np.ndarray | None = None) -> EnvFit:
+                   cam_centres: np.ndarray | None = None, sample_weights: np.ndarray | None = None,
+                   inputs: EnvFitInputs | None = None) -> EnvFit:
     """The joint fit (module docstring). Texel arrays: ``points_m``/``normals_world`` (M, 3) in the mesh's (world)
     frame, ``fused`` (M, 3), ``fit_weights`` (M,) (0: not in the light fit), ``values``/``view_weights`` (V, M, 3) /
     (V, M) the per-view observations (``view_weights``: the fusion's inliers, whose mean ``fused`` is);
     ``to_scan_rot`` (3, 3) world → scan rotation (the light map's frame). ``cam_centres`` (V, 3) world: the views'
     specular reflection is modelled (``EnvFitConfig.specular``; module docstring, step 5), its scale estimated from
     the views' deviations with ``sample_weights`` (V, M) (all the fusion's samples; default ``view_weights``).
+    ``inputs``: :func:`env_fit_inputs` of the same ``rc``, texel arrays, ``to_scan_rot``, config and prior (else a
+    ValueError naming what differs), e.g. shared by a subject's two fits; None: computed here.
 
-    A pipeline of named stages: inputs (:func:`_fit_texels`) → sun (:func:`_find_sun`) → reflection model
+    A pipeline of named stages: inputs (:func:`_fit_texels`) → sun (:func:`_find_sun`) (those two and the ray
+    tests of the irradiance pass: :func:`env_fit_inputs`) → reflection model
     (:func:`_reflection`) → light (:func:`_alternate`) → shrinkage (:func:`_shrink`) → scale (:func:`_normalise`)
     → irradiance and diffuse observations (:func:`_irradiance_pass`) → albedo (``shfit.solve_albedo``)."""
     cfg = config or EnvFitConfig()
@@ -542,19 +660,24 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
     dirs_scan, omega = light_grid(cfg.height_px)
     dirs_world = dirs_scan @ np.asarray(to_scan_rot, np.float64)  # R^T d for row vectors
     dmat_sky = smoothness_operator(cfg.height_px)
-    ft = _fit_texels(rc, points_m, normals_world, dirs_world, omega, fused, fit_weights, cfg)
-    p0 = pri(None, normals_world[ft.idx], ft.w0)
-    sun = _find_sun(rc, points_m, normals_world, ft, p0, dmat_sky, to_scan_rot, cfg) if cfg.sun else None
+    if inputs is None:
+        inputs = env_fit_inputs(rc, points_m, normals_world, to_scan_rot, fused, fit_weights, cfg, pri)
+    else:
+        bad = inputs.mismatches(rc, points_m, normals_world, to_scan_rot, fused, fit_weights, cfg, pri)
+        if bad:
+            raise ValueError(f"env fit inputs built from other arguments ({', '.join(bad)}): build them with these")
+    ft, sun = inputs.fit, inputs.sun
+    p0 = inputs.prior_fit
     centres = cam_centres if cfg.specular else None
     refl = None
     if centres is not None:  # (V, M) float64 sample weights: only the reflection model reads them
         spw = np.asarray(view_weights if sample_weights is None else sample_weights, np.float64)
         refl = _reflection(points_m, normals_world, ft, sun, centres, dirs_world, values, view_weights, spw, cfg)
-    lt = _alternate(ft, sun, refl, pri, p0, normals_world, dmat_sky, cfg)
+    lt = _alternate(ft, sun, refl, pri, p0, normals_world, dmat_sky, inputs.first_light, cfg)
     lt, shading_std, kept = _shrink(ft, sun, refl, lt, cfg)
     f_dif = _diffuse_part(ft, refl, lt.unknowns(sun), lt.beta)  # in the fit's units, for the light residual
     lt_n = _normalise(lt, sun, dirs_scan, omega, cfg.white_level)
-    irr, diffuse_values, sun_t = _irradiance_pass(rc, points_m, normals_world, dirs_world, omega, lt_n, sun, centres,
+    irr, diffuse_values, sun_t = _irradiance_pass(inputs, points_m, normals_world, dirs_world, omega, lt_n, sun, centres,
                                                   values, view_weights, cfg)
     floor = 0.02 * np.mean(irr[fit_weights > 0], axis=0, keepdims=True) if np.any(fit_weights > 0) else 1e-6
     e = np.maximum(irr, floor)

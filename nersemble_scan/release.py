@@ -31,6 +31,8 @@ from nersemble_scan.delight import ViewContext, make_delighter
 from nersemble_scan.envfit import (
     EnvFit,
     EnvFitConfig,
+    EnvFitInputs,
+    env_fit_inputs,
     fit_env_albedo,
     key_direction,
     light_grid,
@@ -335,6 +337,8 @@ class LightFit:
     sun_transfer: np.ndarray | None = None
     # the env fit the specular stage reads (LightJobs.specular) where it is not ``efit`` (the albedo's), else None
     specular_efit: EnvFit | None = None
+    # the env fits' shared inputs (release.env_inputs), kept only while settle_albedo_light may fit another light
+    env_inputs: EnvFitInputs | None = None
 
     @property
     def specular_light(self) -> EnvFit | None:
@@ -559,9 +563,12 @@ def fit_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, cfg: Build
         jobs = cfg.light_jobs
         albedo_kind = jobs.albedo if jobs.albedo != "auto" else "lambertian"  # auto: settled by settle_albedo_light
         kinds = tuple(dict.fromkeys((albedo_kind, jobs.specular) if cfg.specular == "estimate" else (albedo_kind,)))
-        fits = {kind: env_light(fv, geo, frame, cfg, kind) for kind in kinds}  # no specular stage: one light
+        shared = env_inputs(fv, geo, frame, cfg)  # what the kinds compute alike: ray tests and the sun, once
+        fits = {kind: env_light(fv, geo, frame, cfg, kind, shared) for kind in kinds}  # no specular stage: one light
         spec_efit = fits[jobs.specular] if cfg.specular == "estimate" and jobs.specular != albedo_kind else None
-        return _env_light_fit(fits[albedo_kind], albedo_kind, spec_efit, jobs.specular, cfg)
+        later = jobs.albedo == "auto" and "reflection" not in fits  # settle_albedo_light may fit it: keep the inputs
+        return _env_light_fit(fits[albedo_kind], albedo_kind, spec_efit, jobs.specular, cfg,
+                              env_inputs=shared if later else None)
     if cfg.light_fit == "sh":
         fit = fit_sh_albedo(fused.texture[s.rows, s.cols], normals_scan, fit_w, fused.samples.values,
                             fused.inlier_weights, white_level=cfg.white_level)
@@ -574,28 +581,45 @@ def fit_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, cfg: Build
     raise ValueError(f"unknown light fit {cfg.light_fit!r}; use env, sh or none")
 
 
-def env_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, cfg: BuildConfig, kind: str) -> EnvFit:
-    """The env light fit and the albedo under it (envfit.py), ``kind`` "lambertian" or "reflection" (the views'
-    reflection modelled: their centres in the samples' order and every sample's weight passed)."""
+def _env_fit_args(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, cfg: BuildConfig) -> tuple:
+    """The env fit's arguments that do not depend on the kind of light: ``(rc, points, normals, world → scan
+    rotation, fused texture, fit weights)`` at the analysis texels and its config."""
     fused, s = fv.fused, fv.fused.surface
     env_cfg = replace(cfg.env, white_level=cfg.white_level)
     # the light fit sees the whole covered head: the landmark skin mask is the inner face, and without the sides,
     # the top and the jaw line the light from behind and below is extrapolated (docs/nersemble_scan.md, step 5)
     env_w = fused.weight_sum[s.rows, s.cols] * np.where(fv.skin_m > 0.5, 1.0, env_cfg.outside_skin_weight)
+    return (geo.rc, s.points_m, s.normals, frame.world_to_scan[:3, :3], fused.texture[s.rows, s.cols], env_w), env_cfg
+
+
+def env_inputs(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, cfg: BuildConfig) -> EnvFitInputs:
+    """What every kind of :func:`env_light` of this subject computes alike (``envfit.env_fit_inputs``: the fitted
+    texels' ray tests, the sun, the irradiance pass's ray tests), computed once."""
+    args, env_cfg = _env_fit_args(fv, geo, frame, cfg)
+    return env_fit_inputs(*args, env_cfg)
+
+
+def env_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, cfg: BuildConfig, kind: str,
+              inputs: EnvFitInputs | None = None) -> EnvFit:
+    """The env light fit and the albedo under it (envfit.py), ``kind`` "lambertian" or "reflection" (the views'
+    reflection modelled: their centres in the samples' order and every sample's weight passed); ``inputs``: this
+    subject's :func:`env_inputs` (None: computed by the fit)."""
+    fused = fv.fused
     centres = sample_w = None
     if kind == "reflection":
         centres, sample_w = camera_centres(fv), fused.samples.weights
     elif kind != "lambertian":
         raise ValueError(f"unknown light {kind!r}; use one of {', '.join(LIGHT_KINDS)}")
-    return fit_env_albedo(geo.rc, s.points_m, s.normals, frame.world_to_scan[:3, :3], fused.texture[s.rows, s.cols],
-                          env_w, fused.samples.values, fused.inlier_weights, env_cfg, cam_centres=centres,
-                          sample_weights=sample_w)
+    args, env_cfg = _env_fit_args(fv, geo, frame, cfg)
+    return fit_env_albedo(*args, fused.samples.values, fused.inlier_weights, env_cfg, cam_centres=centres,
+                          sample_weights=sample_w, inputs=inputs)
 
 
 def _env_light_fit(efit: EnvFit, kind: str, spec_efit: EnvFit | None, spec_kind: str, cfg: BuildConfig,
-                   choice: dict[str, Any] | None = None) -> LightFit:
+                   choice: dict[str, Any] | None = None, env_inputs: EnvFitInputs | None = None) -> LightFit:
     """The ``LightFit`` of the albedo's env fit ``efit`` (of ``kind``) and, where the specular stage reads another,
-    ``spec_efit``; both recorded in its ``light`` entry (with the auto rule's ``choice``)."""
+    ``spec_efit``; both recorded in its ``light`` entry (with the auto rule's ``choice``); ``env_inputs`` kept for
+    a later fit (``LightFit.env_inputs``)."""
     light: dict[str, Any] = {"model": "env", **efit.to_json(), **_reflection_entry(efit, kind)}
     key = efit.sun_direction if efit.sun_direction is not None else key_direction(efit.light)
     light["key_light_scan"] = [float(x) for x in key]
@@ -608,7 +632,7 @@ def _env_light_fit(efit: EnvFit, kind: str, spec_efit: EnvFit | None, spec_kind:
     needs_sun = cfg.texture_size_px > cfg.analysis_px or cfg.specular == "estimate" or cfg.normals == "estimate"
     t_sun = efit.sun_transfer if needs_sun else None  # the env fit's own ray tests of the sun, kept
     return LightFit(efit.albedo, efit.irradiance, efit.data_rel, light, efit.light, efit,
-                    replace(cfg.env, white_level=cfg.white_level), t_sun, spec_efit)
+                    replace(cfg.env, white_level=cfg.white_level), t_sun, spec_efit, env_inputs)
 
 
 def _reflection_entry(efit: EnvFit, kind: str) -> dict[str, Any]:
@@ -658,7 +682,7 @@ def settle_albedo_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, 
     if kind == "lambertian":
         return _env_light_fit(lf.efit, kind, lf.specular_efit, jobs.specular, cfg, choice), spec
     reuse = spec_efit is not None and jobs.specular == "reflection"  # the specular stage's light is the one
-    efit = spec_efit if reuse else env_light(fv, geo, frame, cfg, kind)
+    efit = spec_efit if reuse else env_light(fv, geo, frame, cfg, kind, lf.env_inputs)
     out = _env_light_fit(efit, kind, None if reuse else spec_efit, jobs.specular, cfg, choice)
     return out, replace(spec, albedo_m=out.albedo_m)
 
