@@ -114,8 +114,9 @@ class LightJobs:
     skin (:func:`reflection_share`, under the Lambertian light) is at least ``auto_share``, else the Lambertian
     one (:func:`settle_albedo_light`; on the v2 sunrise bench's three heads the dark one's share is 0.69, the
     others' 0.19); ``specular``: the specular stage (the light its refinement starts from and holds the
-    irradiance to; the reflection light relit all three heads better). Each distinct light is fitted once (the
-    reflection fit costs ~3x the Lambertian one)."""
+    irradiance to; the reflection light relit all three heads better). Each distinct light is fitted once, the two
+    fits sharing what does not read the views (``envfit.EnvFitInputs``: the env stage of a default 192 px build
+    0.70x the CPU-s of two separate fits)."""
 
     albedo: str = "auto"
     specular: str = "reflection"
