@@ -25,9 +25,12 @@ made from OLAT_DIR once (about 0.4 s per 1024^2 frame; every subject of each cam
 from __future__ import annotations
 
 import argparse
+import os
+import resource
 import shutil
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -82,23 +85,135 @@ def switch_pause(out: Path) -> tuple[float, float] | None:
     return pause, pause / pair_s - 1.0
 
 
-def run(common: list[str], out: Path, workers: int, affinity: bool) -> tuple[float, float, int, tuple[float, float]]:
+TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
+
+
+def _task_cpu_s(stat: Path) -> float:
+    """user + system CPU seconds of one ``/proc/.../stat`` (a process or one of its threads); 0 if it is gone."""
+    try:
+        fields = stat.read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) * TICK_S
+
+
+def _child_pids() -> list[int]:
+    """This process's live children (the pool workers: datagen runs in this process)."""
+    pids: list[int] = []
+    for entry in os.scandir("/proc/self/task"):
+        try:
+            pids += [int(pid) for pid in Path(entry.path, "children").read_text().split()]
+        except OSError:
+            continue
+    return pids
+
+
+def _thread_kind(name: str) -> str:
+    """A thread name reduced to its role (``publish_0`` -> ``publish``, ``olat-prefetch-S-C`` -> ``olat-prefetch``)."""
+    for prefix in ("publish", "olat-prefetch", "olat-decode", "ThreadPoolExecutor", "Thread-"):
+        if name.startswith(prefix):
+            return prefix
+    return name if name != "native" else "native (BLAS, OpenCV, OpenEXR pools)"
+
+
+class CpuMeter:
+    """CPU seconds of this process and its children over a run, sampled every ``period_s`` (wall clock, as the
+    publish times are): the total at any time inside the run by interpolation, and this process's CPU by thread
+    role (Python threads by name; the others, BLAS, OpenEXR and OpenCV pools, as ``native``; a thread's last
+    ``period_s`` before it ends is lost, counted as ``unattributed`` with everything the samples missed).
+    The run's total is exact: ``getrusage`` of this process and of its reaped children, less the meter's own
+    thread (about 1 % of a core)."""
+
+    def __init__(self, period_s: float = 0.25) -> None:
+        self.period_s = period_s
+        self.samples: list[tuple[float, float]] = []
+        self.meter_s = 0.0  # CPU of the meter's own thread so far
+        self.threads: dict[int, tuple[str, float]] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="cpu-meter", daemon=True)
+
+    @staticmethod
+    def _rusage_s() -> float:
+        own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+        return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+    def _sample(self) -> None:
+        names = {t.native_id: t.name for t in threading.enumerate()}
+        for entry in os.scandir("/proc/self/task"):
+            tid = int(entry.name)
+            cpu = _task_cpu_s(Path(entry.path, "stat"))
+            name = _thread_kind(names.get(tid, "native"))
+            self.threads[tid] = (name, max(cpu, self.threads.get(tid, (name, 0.0))[1]))
+        kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+        live = sum(_task_cpu_s(Path(f"/proc/{pid}/stat")) for pid in _child_pids())
+        own = resource.getrusage(resource.RUSAGE_SELF)
+        total = own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime + live - self.meter_s
+        self.samples.append((time.time(), total))
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period_s):
+            self._sample()
+            self.meter_s = time.thread_time()
+
+    def __enter__(self) -> CpuMeter:
+        self.start_s = self._rusage_s()
+        self.start_threads = {t: c for t, (_, c) in self.threads.items()}
+        self._sample()
+        self.start_threads = {t: c for t, (_, c) in self.threads.items()}
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        self._sample()
+        self.total_s = self._rusage_s() - self.start_s - self.meter_s
+
+    def cpu_at(self, t: float) -> float:
+        times, cpus = np.array([s[0] for s in self.samples]), np.array([s[1] for s in self.samples])
+        return float(np.interp(t, times, cpus))
+
+    def by_role(self) -> dict[str, float]:
+        """This process's CPU seconds over the run by thread role, the run's total left over as unattributed."""
+        roles: dict[str, float] = {}
+        for tid, (name, cpu) in self.threads.items():
+            if name != "cpu-meter":
+                roles[name] = roles.get(name, 0.0) + cpu - self.start_threads.get(tid, 0.0)
+        live_kids = self.total_s - sum(roles.values())
+        roles["unattributed (children, ended threads)"] = live_kids
+        return roles
+
+
+def window_cpu(out: Path, meter: CpuMeter) -> tuple[float, float]:
+    """CPU seconds per pair and cores busy (CPU over wall) in the middle 80 % of the publish times."""
+    t, lo, hi = _publish_times(out)
+    cpu = meter.cpu_at(float(t[hi])) - meter.cpu_at(float(t[lo]))
+    return cpu / (hi - lo), cpu / float(t[hi] - t[lo])
+
+
+def run(common: list[str], out: Path, workers: int, affinity: bool, cpus_per_worker: int | None = None) -> dict:
+    """One configuration: rates, pauses and CPU (whole run and the middle window)."""
     import datagen.pairs.engine as engine
 
     shutil.rmtree(out, ignore_errors=True)
     saved = engine.group_lanes
     if not affinity:
         engine.group_lanes = lambda todo, workers: None  # the engine before: every group split over the workers
+    confine = [] if cpus_per_worker is None else ["--cpus-per-worker", str(cpus_per_worker)]
     try:
-        start = time.perf_counter()
-        status = datagen(["-q", *common, "--out", str(out), "--workers", str(workers), "--no-progress"])
-        wall = time.perf_counter() - start
+        with CpuMeter() as meter:
+            start = time.perf_counter()
+            status = datagen(["-q", *common, "--out", str(out), "--workers", str(workers), "--no-progress", *confine])
+            wall = time.perf_counter() - start
     finally:
         engine.group_lanes = saved
     if status != 0:
         raise SystemExit(f"pairs olat failed with status {status}")
     n = len(list(out.glob("samples/*/record.json")))
-    return middle_rate(out), 60.0 * n / wall, n, largest_stall(out)
+    cpu_pair, cores = window_cpu(out, meter)
+    return {"mid": middle_rate(out), "whole": 60.0 * n / wall, "n": n, "stall": largest_stall(out),
+            "cpu_pair": cpu_pair, "cores": cores, "cpu_pair_run": meter.total_s / n, "cores_run": meter.total_s / wall,
+            "roles": meter.by_role()}  # fmt: skip
 
 
 def hdri_library(given: Path | None, work: Path) -> Path:
@@ -198,6 +313,8 @@ def bench_root(label: str, olat: Path, lib: Path, args: argparse.Namespace, work
         f"{label} frames ({olat}): {len(args.cameras)} cameras x {args.per_view} pairs at {args.resolution}^2 "
         f"(single: {args.cameras[0]})"
     )
+    confined = "" if args.cpus_per_worker is None else f", every worker confined to {args.cpus_per_worker} core(s)"
+    print(f"  (CPU: user + system of the bench and its workers{confined}; per pair and cores busy = CPU / wall)")
     print(f"  {'configuration':<40} {'middle 80%':>12} {'whole run':>12}")
     rates = {}
     for name, argv, workers, affinity in (
@@ -207,16 +324,26 @@ def bench_root(label: str, olat: Path, lib: Path, args: argparse.Namespace, work
         ("one camera, 1 worker", single, 1, True),
         ("one camera, 2 workers", single, 2, True),
     ):
-        if (args.skip_split and not affinity) or (args.one_worker and workers > 1):
+        if (
+            (args.skip_split and not affinity)
+            or (args.one_worker and workers > 1)
+            or (args.only is not None and name not in args.only)
+        ):
             rates[name] = (float("nan"), float("nan"))
             continue
-        mid, whole, n, (stall_s, stall_pairs) = run(argv, work / name.replace(" ", "_").replace(",", ""), workers,
-                                                     affinity)  # fmt: skip
+        r = run(argv, work / name.replace(" ", "_").replace(",", ""), workers, affinity, args.cpus_per_worker)
+        mid, whole, n, (stall_s, stall_pairs) = r["mid"], r["whole"], r["n"], r["stall"]
         rates[name] = (mid, whole)
         switch = switch_pause(work / name.replace(" ", "_").replace(",", ""))
         at_switch = "" if switch is None else f"; camera switch {switch[0]:.1f} s = {switch[1]:.0f} pair-times"
         print(f"  {name:<40} {mid:8.0f}/min {whole:8.0f}/min  ({n} pairs; longest pause in the window "
               f"{stall_s:.1f} s = {stall_pairs:.0f} pair-times{at_switch})", flush=True)  # fmt: skip
+        print(f"  {'':<40} {r['cpu_pair']:6.3f} CPU-s {r['cpu_pair_run']:6.3f} CPU-s per pair; cores busy "
+              f"{r['cores']:.2f} in the window, {r['cores_run']:.2f} over the run", flush=True)  # fmt: skip
+        if args.threads:
+            roles = sorted(r["roles"].items(), key=lambda kv: -kv[1])
+            print(f"  {'':<40} by thread (CPU-s over the run): "
+                  + ", ".join(f"{k} {v:.1f}" for k, v in roles if abs(v) >= 0.05), flush=True)  # fmt: skip
     one = rates["multi-camera, 1 worker"]
     bound = 1.6 * args.per_view / 9
     print(f"  (within 10 % needs the camera switch's pause <= 1.6 n / 9 = {bound:.0f} pair-times, n = {args.per_view})")
@@ -226,6 +353,13 @@ def bench_root(label: str, olat: Path, lib: Path, args: argparse.Namespace, work
         f"{rates['multi-camera, 2 workers, no affinity'][1] / one[1]:.2f}x, "
         f"{rates['multi-camera, 2 workers, affinity'][1] / one[1]:.2f}x)"
     )
+    if args.cpus_per_worker is not None:
+        c = args.cpus_per_worker
+        print(
+            f"  equal cores per worker: 2 workers x {c} / 1 worker x {c} core(s), multi-camera with affinity "
+            f"{rates['multi-camera, 2 workers, affinity'][0] / one[0]:.2f}x, one camera (split) "
+            f"{rates['one camera, 2 workers'][0] / rates['one camera, 1 worker'][0]:.2f}x (middle 80 %)"
+        )
     print(
         f"  multi-camera / one camera, 1 worker: {one[0] / rates['one camera, 1 worker'][0]:.2f}x; "
         f"one camera 2 workers / 1 worker: {rates['one camera, 2 workers'][0] / rates['one camera, 1 worker'][0]:.2f}x",
@@ -256,6 +390,19 @@ def main() -> None:
         default=None,
         help="also run every case on the 8-bit AVIF release form of --olat's frames, made here once",
     )
+    ap.add_argument(
+        "--cpus-per-worker",
+        type=int,
+        default=None,
+        help="confine every worker of every configuration to this many cores (datagen --cpus-per-worker; one "
+        "worker then runs in a process of its own too): the equal-resource comparison",
+    )
+    ap.add_argument(
+        "--threads",
+        action="store_true",
+        help="also print each run's CPU by thread role (this process's threads: the in-process 1-worker runs)",
+    )
+    ap.add_argument("--only", nargs="+", default=None, help="run only these configurations (names as printed, quoted)")
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="bench_affinity_"))
     lib = hdri_library(args.hdri, work)

@@ -65,6 +65,10 @@ class JobConfig:
     gpus_per_task: float = 0.0
     memory_per_task_gb: float | None = None
     ray_ship_code: bool = False
+    # Local only: each worker process confined to this many cores (its own ones while they last,
+    # :func:`worker_cores`) and its threads capped to match; one worker then runs in a pool of one process too (an
+    # in-process run's BLAS threads are started before any cap). None: cores / workers threads, not confined.
+    cpus_per_worker: int | None = None
 
     def __post_init__(self) -> None:
         if self.executor not in EXECUTORS:
@@ -76,6 +80,8 @@ class JobConfig:
             raise ValueError(f"--shard {self.shard_index}/{self.shard_count}: need 0 <= I < N")
         if self.workers < 1:
             raise ValueError("--workers must be >= 1")
+        if self.cpus_per_worker is not None and (self.executor != "local" or self.cpus_per_worker < 1):
+            raise ValueError("--cpus-per-worker must be >= 1 and needs the local executor (Ray: --cpus-per-task)")
 
     def mine(self, jobs: Sequence[T], index: Callable[[int, T], int] = lambda k, _: k) -> list[T]:
         """The jobs of this shard: those whose ``index(position, job) % shard_count == shard_index``."""
@@ -327,12 +333,51 @@ def _exit_with_parent(parent_pid: int, poll_s: float = PARENT_POLL_S) -> None:
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
-def _init_worker(threads: int, parent_pid: int | None = None) -> None:
+def worker_cores(slot: int, per_worker: int, allowed: Sequence[int]) -> tuple[int, ...]:
+    """The cores of pool worker ``slot`` (0, 1, ...) with ``per_worker`` each: consecutive ones of ``allowed``
+    (sorted), every worker its own while they last, then wrapping around (workers then share cores)."""
+    cores = sorted(allowed)
+    return tuple(cores[(slot * per_worker + j) % len(cores)] for j in range(min(per_worker, len(cores))))
+
+
+def _confine(cores: Sequence[int]) -> None:
+    """Confine every thread of this process (those already started too: BLAS starts its own at import) to
+    ``cores``; threads started later inherit it."""
+    for tid in os.listdir("/proc/self/task"):
+        with contextlib.suppress(ProcessLookupError):  # a thread that ended meanwhile
+            os.sched_setaffinity(int(tid), cores)
+
+
+def _init_worker(threads: int, parent_pid: int | None = None, slot: Any = None, allowed: Sequence[int] = ()) -> None:
     """Give each pool worker its share of the cores (renderers and BLAS otherwise each start one thread per
-    core, and N workers on N cores oversubscribe them N-fold) and tie its life to the parent's."""
+    core, and N workers on N cores oversubscribe them N-fold) and tie its life to the parent's. With ``slot``
+    (an int, or a shared counter the workers of one pool draw theirs from) it is confined to its ``threads``
+    cores of ``allowed`` (:func:`worker_cores`)."""
+    if slot is not None:
+        if not isinstance(slot, int):
+            with slot.get_lock():
+                slot.value, slot = slot.value + 1, slot.value
+        cores = worker_cores(slot, threads, allowed)
+        _confine(cores)
+        log.info("worker %d confined to cores %s", os.getpid(), list(cores))
     _cap_threads(threads)
     if parent_pid is not None:
         _exit_with_parent(parent_pid)
+
+
+def _pool_threads(cfg: JobConfig, workers: int) -> int:
+    """Threads per pool worker: ``--cpus-per-worker``, else this machine's cores over the workers."""
+    return cfg.cpus_per_worker or max(1, (os.cpu_count() or 1) // workers)
+
+
+def _allowed_cores(cfg: JobConfig, workers: int) -> tuple[int, ...]:
+    """The cores this process may run on (workers are confined to their share of them), warning when
+    ``workers`` x ``--cpus-per-worker`` exceeds them (workers then share cores)."""
+    allowed = tuple(sorted(os.sched_getaffinity(0)))
+    if cfg.cpus_per_worker and workers * cfg.cpus_per_worker > len(allowed):
+        log.warning("%d workers x %d cores exceed the %d cores this process may use: workers share cores",
+                    workers, cfg.cpus_per_worker, len(allowed))
+    return allowed
 
 
 @contextlib.contextmanager
@@ -365,17 +410,19 @@ def dispatch(func: Callable[..., Any], calls: Sequence[tuple], cfg: JobConfig, a
         calls = calls.flat()
     if cfg.executor == "ray":
         return _run_ray(func, calls, cfg, account)
-    if cfg.workers == 1:
+    if cfg.workers == 1 and cfg.cpus_per_worker is None:
         return any(account(func(*args)) for args in calls)
     return _run_pool(func, calls, cfg, account)
 
 
 def _run_pool(func, calls, cfg: JobConfig, account) -> bool:
     # spawn: bpy and Mitsuba hold threads and global state that must not be forked.
-    threads = max(1, (os.cpu_count() or 1) // cfg.workers)
+    context = get_context("spawn")
+    threads = _pool_threads(cfg, cfg.workers)
+    confine = () if cfg.cpus_per_worker is None else (context.Value("i", 0), _allowed_cores(cfg, cfg.workers))
     with _spawn_safe_sys_path(), ProcessPoolExecutor(
-        max_workers=cfg.workers, mp_context=get_context("spawn"), initializer=_init_worker,
-        initargs=(threads, os.getpid()),
+        max_workers=cfg.workers, mp_context=context, initializer=_init_worker,
+        initargs=(threads, os.getpid(), *confine),
     ) as pool:
         pending: set = set()
         queue = list(reversed(calls))
@@ -469,6 +516,30 @@ def _cap_threads(threads: int) -> None:
     cv2 = sys.modules.get("cv2")
     if cv2 is not None and hasattr(cv2, "setNumThreads"):
         cv2.setNumThreads(threads)
+    _cap_loaded_openblas(threads)
+
+
+def _cap_loaded_openblas(threads: int) -> None:
+    """Cap numpy's OpenBLAS where it is already loaded (it reads ``OPENBLAS_NUM_THREADS`` only when it loads, and a
+    spawned worker imports numpy with this module, before its initializer runs): its ``openblas_set_num_threads``
+    (the 64-bit-integer build's name ends in ``64_``), found in the library file numpy's wheel ships."""
+    import ctypes
+    import glob
+    import sys
+
+    numpy = sys.modules.get("numpy")
+    if numpy is None:
+        return
+    libs = os.path.join(os.path.dirname(os.path.dirname(numpy.__file__)), "numpy.libs")
+    for path in sorted(glob.glob(os.path.join(libs, "libopenblas*"))):
+        try:
+            lib = ctypes.CDLL(path, mode=os.RTLD_NOLOAD | os.RTLD_LAZY)
+        except OSError:  # not loaded by this process
+            continue
+        for name in ("openblas_set_num_threads64_", "openblas_set_num_threads", "scipy_openblas_set_num_threads64_"):
+            if hasattr(lib, name):
+                getattr(lib, name)(int(threads))
+                break
 
 
 def _small(result: Any) -> bool:
@@ -619,15 +690,17 @@ def ray_fit_grace_s(cfg: JobConfig) -> float:
 def _run_lanes(func, lanes: Lanes, cfg: JobConfig, account) -> bool:
     """One single-process pool per lane (strict affinity: a lane's calls always meet the same process and
     what it caches); the cores are shared out as in :func:`_run_pool`."""
-    threads = max(1, (os.cpu_count() or 1) // len(lanes.lanes))
+    threads = _pool_threads(cfg, len(lanes.lanes))
+    allowed = None if cfg.cpus_per_worker is None else _allowed_cores(cfg, len(lanes.lanes))
     pools = []
     pending: dict = {}
     queues = [list(reversed(lane)) for lane in lanes.lanes]
     try:
         with _spawn_safe_sys_path():  # the processes start with the first submits
             for k, q in enumerate(queues):
+                confine = () if allowed is None else (k, allowed)
                 pools.append(ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn"),
-                                                 initializer=_init_worker, initargs=(threads, os.getpid())))
+                                                 initializer=_init_worker, initargs=(threads, os.getpid(), *confine)))
                 if q:
                     pending[pools[k].submit(func, *q.pop())] = k
         while pending:

@@ -29,6 +29,23 @@ def thread_caps(key: str):
     return key, "produced", json.dumps(caps)
 
 
+def confinement(items: list, tag: str):
+    """One status per item, its message what the process that ran the call may use: its pid, the cores of every
+    one of its threads (those BLAS started at import included) and OpenBLAS's thread count."""
+    import ctypes
+    import glob
+
+    import numpy as np
+
+    a = np.ones((64, 64), np.float32)
+    assert float((a @ a)[0, 0]) == 64.0  # BLAS has run here
+    cores = {tid: sorted(os.sched_getaffinity(int(tid))) for tid in os.listdir("/proc/self/task")}
+    libs = glob.glob(os.path.join(os.path.dirname(os.path.dirname(np.__file__)), "numpy.libs", "libopenblas*"))
+    blas = ctypes.CDLL(libs[0]).openblas_get_num_threads64_() if libs else None
+    msg = json.dumps({"pid": os.getpid(), "cores": sorted(set(map(tuple, cores.values()))), "blas": blas})
+    return [(str(i), "produced", f"{tag} {msg}") for i in items]
+
+
 def whoami(items: list, tag: str):
     """One status per item, its message the pid of the process that ran the call."""
     return [(str(i), "produced", f"{tag} {os.getpid()}") for i in items]

@@ -210,3 +210,50 @@ def test_capping_threads_caps_opencvs_pool(monkeypatch):
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(Path(__file__).parents[1]), env.get("PYTHONPATH")) if p)
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "1", out.stderr
+
+
+def test_worker_cores_are_distinct_while_they_last_then_wrap():
+    from datagen.jobs import worker_cores
+
+    allowed = [5, 1, 3, 7]
+    assert [worker_cores(k, 1, allowed) for k in range(5)] == [(1,), (3,), (5,), (7,), (1,)]
+    assert [worker_cores(k, 2, allowed) for k in range(3)] == [(1, 3), (5, 7), (1, 3)]
+    assert worker_cores(0, 9, allowed) == (1, 3, 5, 7)  # never more cores than there are
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two cores to give each worker its own")
+def test_cpus_per_worker_confines_every_thread_of_each_worker_to_its_own_core():
+    """--cpus-per-worker 1: each lane's process (and a single worker, run in a process of its own) runs every
+    thread, BLAS's included, on one core of its own, with OpenBLAS capped to one thread; without it a single
+    worker runs here, unconfined."""
+    from ray_jobs import confinement
+
+    from datagen.jobs import Lanes, dispatch
+
+    seen: dict[str, list[dict]] = {}
+
+    def account(statuses) -> bool:
+        for _, _, msg in statuses:
+            tag, info = msg.split(" ", 1)
+            seen.setdefault(tag, []).append(json.loads(info))
+        return False
+
+    lanes = Lanes(tuple(tuple(([f"{lane}-{c}"], f"lane{lane}") for c in range(2)) for lane in range(2)))
+    assert dispatch(confinement, lanes, JobConfig(workers=2, cpus_per_worker=1, progress=False), account) is False
+    cores = {tag: {tuple(map(tuple, i["cores"])) for i in infos} for tag, infos in seen.items()}
+    assert all(len(c) == 1 and len(next(iter(c))) == 1 for c in cores.values()), cores  # one core, every thread
+    assert cores["lane0"] != cores["lane1"]  # each its own
+    assert all(i["blas"] in (None, 1) for infos in seen.values() for i in infos)
+    seen.clear()
+    assert dispatch(confinement, [(["a"], "one")], JobConfig(workers=1, cpus_per_worker=1, progress=False), account) is False
+    assert seen["one"][0]["pid"] != os.getpid() and len(seen["one"][0]["cores"][0]) == 1
+    seen.clear()
+    assert dispatch(confinement, [(["a"], "here")], JobConfig(workers=1, progress=False), account) is False
+    assert seen["here"][0]["pid"] == os.getpid()
+
+
+def test_cpus_per_worker_is_for_the_local_pool():
+    with pytest.raises(ValueError, match="cpus-per-worker"):
+        JobConfig(executor="ray", cpus_per_worker=1)
+    with pytest.raises(ValueError, match="cpus-per-worker"):
+        JobConfig(cpus_per_worker=0)

@@ -20,6 +20,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-subjects", nargs="*", default=None, help="explicit eval subjects (overrides the fraction)")
     p.add_argument("--workers", type=positive_int, default=1, help="parallel worker processes, >= 1 (default 1)")
     p.add_argument("--executor", choices=["local", "ray"], default="local", help="local process pool or Ray")
+    p.add_argument("--cpus-per-worker", type=positive_int, default=None,
+                   help="local: confine each worker process to this many cores, its threads capped to match "
+                        "(also one worker, then in a process of its own; default: cores / workers threads, not confined)")
     p.add_argument("--ray-address", default=None, help="Ray cluster address (default: start a local Ray)")
     p.add_argument("--cpus-per-task", type=float_range(0, 1024, lo_open=True), default=1.0,
                    help="Ray: CPUs each task asks for, in (0, 1024]; renderer threads are capped to it (default 1)")
@@ -65,6 +68,7 @@ def run_config_from(args: argparse.Namespace):
         executor=args.executor,
         ray_address=args.ray_address,
         cpus_per_task=args.cpus_per_task,
+        cpus_per_worker=args.cpus_per_worker,
         gpus_per_task=args.gpus_per_task,
         memory_per_task_gb=args.memory_per_task_gb,
         ray_ship_code=args.ray_ship_code,
