@@ -98,14 +98,22 @@ def _task_cpu_s(stat: Path) -> float:
 
 
 def _child_pids() -> list[int]:
-    """This process's live children (the pool workers: datagen runs in this process)."""
+    """This process's live children (the pool workers: datagen runs in this process), not multiprocessing's
+    resource tracker (started by the first pool, it stays)."""
     pids: list[int] = []
     for entry in os.scandir("/proc/self/task"):
         try:
             pids += [int(pid) for pid in Path(entry.path, "children").read_text().split()]
         except OSError:
             continue
-    return pids
+    return [pid for pid in pids if b"resource_tracker" not in _cmdline(pid)]
+
+
+def _cmdline(pid: int) -> bytes:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return b""
 
 
 def _thread_kind(name: str) -> str:
@@ -128,6 +136,7 @@ class CpuMeter:
         self.period_s = period_s
         self.samples: list[tuple[float, float]] = []
         self.meter_s = 0.0  # CPU of the meter's own thread so far
+        self.sched: dict[int, list[tuple[float, float, float]]] = {}  # pid: (time, on a core s, runnable s)
         self.threads: dict[int, tuple[str, float]] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="cpu-meter", daemon=True)
@@ -145,7 +154,16 @@ class CpuMeter:
             name = _thread_kind(names.get(tid, "native"))
             self.threads[tid] = (name, max(cpu, self.threads.get(tid, (name, 0.0))[1]))
         kids = resource.getrusage(resource.RUSAGE_CHILDREN)
-        live = sum(_task_cpu_s(Path(f"/proc/{pid}/stat")) for pid in _child_pids())
+        children = _child_pids()
+        live = sum(_task_cpu_s(Path(f"/proc/{pid}/stat")) for pid in children)
+        now = time.time()
+        workers = [pid for pid in children if b"spawn_main" in _cmdline(pid)]  # the pool's (not a helper's)
+        for pid in workers or [os.getpid()]:  # the pairs' thread: a worker's main thread, or this one's
+            try:
+                run_ns, wait_ns, _ = Path(f"/proc/{pid}/task/{pid}/schedstat").read_text().split()
+            except (OSError, ValueError):
+                continue
+            self.sched.setdefault(pid, []).append((now, int(run_ns) * 1e-9, int(wait_ns) * 1e-9))
         own = resource.getrusage(resource.RUSAGE_SELF)
         total = own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime + live - self.meter_s
         self.samples.append((time.time(), total))
@@ -184,6 +202,23 @@ class CpuMeter:
         return roles
 
 
+def window_sched(out: Path, meter: CpuMeter) -> list[tuple[float, float]]:
+    """Per worker (each process's main thread, which computes the pairs) over the middle 80 % of the publish
+    times: the shares of the wall time it ran on a core and it waited, runnable, for one (the rest it was
+    blocked: a lock, a future, the disk). Workers whose samples do not span the window are left out."""
+    t, lo, hi = _publish_times(out)
+    a, b = float(t[lo]), float(t[hi])
+    shares = []
+    for rows in meter.sched.values():
+        times = np.array([r[0] for r in rows])
+        if len(rows) < 2 or times[0] > a or times[-1] < b:
+            continue
+        run = np.interp([a, b], times, [r[1] for r in rows])
+        wait = np.interp([a, b], times, [r[2] for r in rows])
+        shares.append((float(run[1] - run[0]) / (b - a), float(wait[1] - wait[0]) / (b - a)))
+    return shares
+
+
 def window_cpu(out: Path, meter: CpuMeter) -> tuple[float, float]:
     """CPU seconds per pair and cores busy (CPU over wall) in the middle 80 % of the publish times."""
     t, lo, hi = _publish_times(out)
@@ -213,7 +248,7 @@ def run(common: list[str], out: Path, workers: int, affinity: bool, cpus_per_wor
     cpu_pair, cores = window_cpu(out, meter)
     return {"mid": middle_rate(out), "whole": 60.0 * n / wall, "n": n, "stall": largest_stall(out),
             "cpu_pair": cpu_pair, "cores": cores, "cpu_pair_run": meter.total_s / n, "cores_run": meter.total_s / wall,
-            "roles": meter.by_role()}  # fmt: skip
+            "roles": meter.by_role(), "sched": window_sched(out, meter)}  # fmt: skip
 
 
 def hdri_library(given: Path | None, work: Path) -> Path:
@@ -340,6 +375,9 @@ def bench_root(label: str, olat: Path, lib: Path, args: argparse.Namespace, work
               f"{stall_s:.1f} s = {stall_pairs:.0f} pair-times{at_switch})", flush=True)  # fmt: skip
         print(f"  {'':<40} {r['cpu_pair']:6.3f} CPU-s {r['cpu_pair_run']:6.3f} CPU-s per pair; cores busy "
               f"{r['cores']:.2f} in the window, {r['cores_run']:.2f} over the run", flush=True)  # fmt: skip
+        sched = "; ".join(f"{run:.0%} on a core, {wait:.0%} waiting for one, {1 - run - wait:.0%} blocked"
+                          for run, wait in r["sched"])  # fmt: skip
+        print(f"  {'':<40} pairs' thread of each worker in the window: {sched}", flush=True)
         if args.threads:
             roles = sorted(r["roles"].items(), key=lambda kv: -kv[1])
             print(f"  {'':<40} by thread (CPU-s over the run): "
