@@ -14,6 +14,15 @@ starts are); ``--one-worker`` runs only the 1-worker cases.
 
 (OLAT_DIR: ``datagen olat synth --cameras 2 --scan SCAN ...``; a face is needed for the alignment.)
 
+Every run also prints its CPU (user + system of this process and its workers, sampled every 0.25 s): CPU-s
+per pair and cores busy over the middle window and the whole run (the efficiency figure the load changes
+least), and for each worker's pairs' thread the shares of the window it ran, waited runnable for a core, and
+was blocked (``/proc/PID/schedstat``). ``--cpus-per-worker C`` confines every worker of every configuration to C
+cores of its own, its threads capped to C (``datagen pairs --cpus-per-worker``; one worker then runs in a
+process of its own too) and prints 2 workers x C / 1 worker x C: the equal-resource comparison. ``--threads``
+prints where this process's CPU went by thread role (the in-process one-worker runs: pairs, publish, decode
+ahead, native pools); ``--only NAME ...`` runs only the configurations named as printed.
+
 ``--avif DIR`` runs the same cases again, in the same process right after the EXR ones, on the released form of
 the same frames: 8-bit AVIF at quality 95, gamma 2.2, 350 files with the extra frame at the end, the full-lit
 frames re-made as the release makes them (``datagen.olat.release.write_release_capture``), at the EXR frames'
@@ -205,7 +214,8 @@ class CpuMeter:
 def window_sched(out: Path, meter: CpuMeter) -> list[tuple[float, float]]:
     """Per worker (each process's main thread, which computes the pairs) over the middle 80 % of the publish
     times: the shares of the wall time it ran on a core and it waited, runnable, for one (the rest it was
-    blocked: a lock, a future, the disk). Workers whose samples do not span the window are left out."""
+    blocked: a lock, a future, the disk, or on a one-core worker its own other threads on the core). Processes
+    whose samples do not span the window, or that never ran in it (an idle child of the pool), are left out."""
     t, lo, hi = _publish_times(out)
     a, b = float(t[lo]), float(t[hi])
     shares = []
@@ -215,7 +225,9 @@ def window_sched(out: Path, meter: CpuMeter) -> list[tuple[float, float]]:
             continue
         run = np.interp([a, b], times, [r[1] for r in rows])
         wait = np.interp([a, b], times, [r[2] for r in rows])
-        shares.append((float(run[1] - run[0]) / (b - a), float(wait[1] - wait[0]) / (b - a)))
+        share = (float(run[1] - run[0]) / (b - a), float(wait[1] - wait[0]) / (b - a))
+        if share[0] > 0.001:
+            shares.append(share)
     return shares
 
 

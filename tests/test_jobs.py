@@ -245,6 +245,12 @@ def test_cpus_per_worker_confines_every_thread_of_each_worker_to_its_own_core():
     assert cores["lane0"] != cores["lane1"]  # each its own
     assert all(i["blas"] in (None, 1) for infos in seen.values() for i in infos)
     seen.clear()
+    calls = [([f"c{k}"], "pool") for k in range(4)]  # a pool without lanes: the workers draw their slots
+    assert dispatch(confinement, calls, JobConfig(workers=2, cpus_per_worker=1, progress=False), account) is False
+    by_pid = {i["pid"]: tuple(map(tuple, i["cores"])) for i in seen["pool"]}
+    assert all(len(c) == 1 and len(c[0]) == 1 for c in by_pid.values()), by_pid
+    assert len(set(by_pid.values())) == len(by_pid)  # no two workers on one core
+    seen.clear()
     assert dispatch(confinement, [(["a"], "one")], JobConfig(workers=1, cpus_per_worker=1, progress=False), account) is False
     assert seen["one"][0]["pid"] != os.getpid() and len(seen["one"][0]["cores"][0]) == 1
     seen.clear()
