@@ -191,7 +191,7 @@ def test_capping_threads_caps_opencvs_pool(monkeypatch):
     already imported cv2 (set directly) and in one that imports it after the cap (read from the environment)."""
     import cv2
 
-    from datagen.jobs import _cap_threads
+    from datagen.jobs import _cap_loaded_openblas, _cap_threads
 
     capped = ("OPENDELIGHT_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
     for var in (*capped, "OPENCV_FOR_THREADS_NUM"):  # restored after the test
@@ -205,6 +205,7 @@ def test_capping_threads_caps_opencvs_pool(monkeypatch):
         assert cv2.getNumThreads() == 1
     finally:
         cv2.setNumThreads(before)
+        _cap_loaded_openblas(len(os.sched_getaffinity(0)))  # the cap reached this process's OpenBLAS too
     code = "from datagen.jobs import _cap_threads; _cap_threads(1); import cv2; print(cv2.getNumThreads())"
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OPENCV_FOR_THREADS_NUM")}
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(Path(__file__).parents[1]), env.get("PYTHONPATH")) if p)
