@@ -206,27 +206,35 @@ class MediaPipeGraph:
         from mediapipe.python.solution_base import SolutionBase
 
         self._graph = None
-        with _quiet_stderr():
+        # One call at a time on this graph: MediaPipe's graph is not thread-safe (two frames at once fail with
+        # "Packet timestamp mismatch", then crash the process). Taken before _STDERR_LOCK, never after it.
+        self._lock = threading.Lock()
+        with self._lock, _quiet_stderr():
             self._graph = SolutionBase(binary_graph_path=binary_graph_path, side_inputs=side_inputs, outputs=outputs)
             # Warm up inside the same redirect: the graph's threads log (glog/TFLite) while loading the models.
             self._graph.process({"image": np.zeros((64, 64, 3), np.uint8)})
 
     def _process(self, image: np.ndarray, quiet: bool = False) -> tuple[np.ndarray, object]:
-        """``image`` as 8-bit RGB (:func:`to_uint8_rgb`) and the graph's outputs on it; fd 2 captured if ``quiet``."""
-        if self._graph is None:
-            raise RuntimeError(f"{self.what} is closed")
+        """``image`` as 8-bit RGB (:func:`to_uint8_rgb`) and the graph's outputs on it; fd 2 captured if ``quiet``.
+        Calls from several threads run one at a time (the graph's lock, then fd 2's)."""
         rgb = to_uint8_rgb(image)
-        with _quiet_stderr() if quiet else contextlib.nullcontext():
-            return rgb, self._graph.process({"image": rgb})
+        with self._lock:
+            if self._graph is None:
+                raise RuntimeError(f"{self.what} is closed")
+            with _quiet_stderr() if quiet else contextlib.nullcontext():
+                return rgb, self._graph.process({"image": rgb})
 
     def close(self) -> None:
-        if self._graph is not None:
-            self._graph.close()
-            self._graph = None
+        """Close the graph (waits for a call in progress on another thread); closing again does nothing."""
+        with self._lock:
+            if self._graph is not None:
+                self._graph.close()
+                self._graph = None
 
     def __del__(self) -> None:
         try:
-            self.close()
+            if getattr(self, "_graph", None) is not None:  # built (a failed __init__ may have no lock)
+                self.close()
         except Exception:  # pragma: no cover - interpreter shutdown
             pass
 

@@ -546,3 +546,62 @@ def test_a_record_logged_on_another_thread_during_a_detection_reaches_stderr(tmp
     assert report["captured"] == [True, True, False]
     chatter = "\n".join(report["chatter"])
     assert "Feedback manager" in chatter and "landmark_projection_calculator" in chatter
+
+
+# --- one graph shared by threads: its calls are serialised (MediaPipe's graph is not thread-safe) ---
+
+_SHARED_GRAPH_ON_TWO_THREADS = """
+import json, threading
+import numpy as np
+from skimage import data
+
+face = data.astronaut()
+if "{kind}" == "detector":
+    from datagen import landmarks
+    call = landmarks.get_detector("mediapipe").detect  # one face: later detections leave fd 2 alone
+    images = [face, np.zeros_like(face)]
+else:
+    from datagen.paper_masks import person_segmenter
+    call = person_segmenter().matte  # one per process (lru_cache): shared by every caller
+    images = [face, np.ascontiguousarray(face[::2, ::2])]
+serial = [call(im) for im in images]
+
+def diff(a, b):
+    a, b = (a, b) if isinstance(a, list) else ([a], [b])
+    if len(a) != len(b) or any(x.shape != y.shape for x, y in zip(a, b)):
+        return float("inf")
+    return max([float(np.abs(x - y).max()) for x, y in zip(a, b)], default=0.0)
+
+diffs, errors = [], []
+
+def run(i):
+    for _ in range({calls}):
+        try:
+            diffs.append(diff(call(images[i]), serial[i]))
+        except Exception as exc:
+            errors.append(repr(exc))
+            return
+
+threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
+for t in threads:
+    t.start()
+for t in threads:
+    t.join()
+print(json.dumps({{"calls": len(diffs), "max_diff": max(diffs), "errors": errors[:3]}}))
+"""
+
+
+@pytest.mark.parametrize("kind", ["detector", "segmenter"])
+def test_two_threads_on_one_graph_get_what_serial_calls_get(tmp_path, kind):
+    """Two threads calling one face mesh (one with the portrait, one with a blank frame) or the process's person
+    segmenter (two image sizes) at once get, call by call, what serial calls on the same images got: MediaPipe's
+    graph takes one frame at a time (overlapping calls fail with "Packet timestamp mismatch", then crash the
+    process). In a fresh process, so that a crash fails this test instead of ending the run."""
+    import json
+
+    pytest.importorskip("mediapipe.python.solutions.face_mesh", reason="needs mediapipe 0.10.21 (legacy face mesh)")
+    out = _run_python(_SHARED_GRAPH_ON_TWO_THREADS.format(kind=kind, calls=15), tmp_path, 120.0)
+    assert out.returncode == 0, out.stderr[-2000:]
+    report = json.loads(out.stdout.splitlines()[-1])
+    assert report["errors"] == [] and report["calls"] == 30
+    assert report["max_diff"] <= 1e-6
