@@ -9,9 +9,10 @@ plugged in without touching callers: ``get_detector("mediapipe")``.
 MediaPipe: the legacy ``mediapipe.solutions.face_mesh`` graph (BlazeFace short-range detector + 468-point
 face mesh) whose .tflite models ship inside the ``mediapipe==0.10.21`` wheel, so nothing is downloaded at
 run time.  0.10.21 is the newest release that still has it (0.10.30+ removed ``mediapipe.python``).  The
-graph is driven through ``SolutionBase`` without ``calculator_params`` because mediapipe's option-editing
-code uses protobuf APIs removed in protobuf >= 5 (this environment has protobuf 7 for Ray); the graph's
-built-in thresholds (0.5) are used.  See docs/alignment.md for the 468 -> 68 table.
+graph is driven through ``SolutionBase`` without ``calculator_params``: mediapipe's option-editing code uses
+``FieldDescriptor.label``, removed in protobuf 7 (the install keeps protobuf 4.25, as mediapipe's ``protobuf<5``
+asks and plain ``ray`` accepts, see pyproject.toml; so a later protobuf does not break the detector); the
+graph's built-in thresholds (0.5) are used.  See docs/alignment.md for the 468 -> 68 table.
 """
 
 from __future__ import annotations
@@ -22,9 +23,11 @@ import inspect
 import logging
 import os
 import re
+import select
 import sys
 import tempfile
 import threading
+import time
 from collections.abc import Callable
 from types import FrameType, ModuleType, TracebackType
 from typing import Protocol, Self, runtime_checkable
@@ -122,34 +125,56 @@ def _flush_python_stderr() -> None:
         pass
 
 
-# What MediaPipe's native code writes on fd 2 (measured on 0.10.21, docs/alignment.md): glog / absl lines from its
-# C++ sources, absl's note before its first one, TFLite's delegate line. Captured lines like these are logged at
-# DEBUG; every other byte written on fd 2 meanwhile (another thread's logging records, warnings, progress bars) is
-# written back to fd 2 when the capture ends.
+# What MediaPipe 0.10.21's native code writes on fd 2 (measured, docs/alignment.md): absl/glog info and warning
+# lines from two of its C++ sources (each model's feedback-manager warning, the face mesh's first-face warning),
+# absl's note before its first one, TFLite's delegate line. Captured lines like these are logged at DEBUG; every
+# other byte written on fd 2 meanwhile (error lines, MediaPipe's too; other libraries' lines; another thread's
+# logging records, warnings, progress bars) is written back to fd 2 when the capture ends.
 _NATIVE_CHATTER = re.compile(
-    rb"[IWEF]\d{4} \d\d:\d\d:\d+\.\d+ +\d+ [\w./+-]+\.(?:cc|cpp|h):\d+\] .*"
+    rb"[IW]\d{4} \d\d:\d\d:\d+\.\d+ +\d+ (?:inference_feedback_manager|landmark_projection_calculator)\.cc:\d+\] .*"
     rb"|WARNING: All log messages before absl::InitializeLog\(\) is called are written to STDERR"
     rb"|INFO: Created TensorFlow Lite XNNPACK delegate for CPU\."
 )
 
 
 def _split_captured(data: bytes) -> tuple[bytes, list[str]]:
-    """Bytes captured from fd 2 -> (the bytes to write back, in order; the native chatter lines)."""
+    """Bytes captured from fd 2 -> (the bytes to write back, in order; the native chatter lines). A line that ends
+    with a chatter line (another thread's partial line, a progress bar's update, written just before it) keeps its
+    start: only the chatter is taken out."""
     kept: list[bytes] = []
     chatter: list[str] = []
     for line in data.splitlines(keepends=True):
-        if _NATIVE_CHATTER.fullmatch(line.rstrip(b"\r\n")):
-            chatter.append(line.rstrip(b"\r\n").decode("utf-8", "replace"))
-        else:
+        body = line.rstrip(b"\r\n")
+        found = _NATIVE_CHATTER.search(body)
+        while found is not None and found.end() != len(body):  # a chatter-like run inside the line: look further
+            found = _NATIVE_CHATTER.search(body, found.start() + 1)
+        if found is None:
             kept.append(line)
+        else:
+            kept.append(body[: found.start()])
+            chatter.append(found.group().decode("utf-8", "replace"))
     return b"".join(kept), chatter
 
 
+_WRITE_BACK_WAIT_S = 10.0  # how long the write-back waits for a non-blocking fd 2 that is full (a slow reader)
+
+
 def _write_fd2(data: bytes) -> None:
+    """``data`` written to fd 2, all of it: a non-blocking fd 2 that is full is waited for (up to
+    :data:`_WRITE_BACK_WAIT_S` in all), then what is left is dropped with a warning."""
     view = memoryview(data)
+    deadline = None
     while view:
         try:
             view = view[os.write(2, view) :]
+        except BlockingIOError:
+            now = time.monotonic()
+            deadline = now + _WRITE_BACK_WAIT_S if deadline is None else deadline
+            if now >= deadline:
+                log.warning("stderr took no more in %.0f s: %d bytes captured from it dropped", _WRITE_BACK_WAIT_S,
+                            len(view))  # fmt: skip
+                return
+            select.select([], [2], [], deadline - now)
         except OSError:  # pragma: no cover - fd 2 closed
             return
 
@@ -190,7 +215,8 @@ def _quiet_stderr():
 class MediaPipeGraph:
     """One legacy MediaPipe solution graph (``SolutionBase``: the face mesh here, the selfie segmentation in
     datagen/paper_masks.py), built and warmed up with C-level stderr captured (:func:`_quiet_stderr`). Use as a
-    context manager or call ``close``; closed also when collected. ``what`` names it in the closed error.
+    context manager or call ``close``; closed also when collected. ``what`` names it in the closed error. Safe to
+    share between threads: its calls (and ``close``) run one at a time, under a lock of its own.
 
     What MediaPipe 0.10.21 prints on fd 2 (measured, docs/alignment.md): nothing while it is imported, built (its
     threads load the models after the build returns, and log then) or closed; TFLite's and absl's lines once per
@@ -198,7 +224,9 @@ class MediaPipeGraph:
     waits for; one ``landmark_projection_calculator`` warning per process at the face mesh's first face; nothing
     on later frames. So fd 2 is captured from the build to the end of the warm-up, and around a frame only where
     asked (``_process(quiet=True)``: the face mesh until its first face); the import stays captured
-    (:func:`import_off_stack`: once per process; docs/alignment.md notes a traceback there elsewhere)."""
+    (:func:`import_off_stack`: once per process). Only those lines are taken out of what is captured
+    (:data:`_NATIVE_CHATTER`, logged at DEBUG); anything else is written back to stderr, the ``MessageFactory
+    ... GetPrototype`` traceback that mediapipe's import printed with another protobuf (docs/alignment.md) too."""
 
     what = "graph"
 

@@ -373,7 +373,9 @@ def test_a_failed_import_keeps_the_imported_modules_frames_in_its_note(tmp_path,
     import sys
 
     (tmp_path / "outer_mod_lm.py").write_text("import deep_mod_lm  # noqa\n")
-    (tmp_path / "deep_mod_lm.py").write_text("def broken():\n    raise RuntimeError('deep module failed')\n\nbroken()\n")
+    (tmp_path / "deep_mod_lm.py").write_text(
+        "def broken():\n    raise RuntimeError('deep module failed')\n\nbroken()\n"
+    )
     monkeypatch.syspath_prepend(str(tmp_path))
     for name in ("outer_mod_lm", "deep_mod_lm"):
         monkeypatch.delitem(sys.modules, name, raising=False)
@@ -605,3 +607,69 @@ def test_two_threads_on_one_graph_get_what_serial_calls_get(tmp_path, kind):
     report = json.loads(out.stdout.splitlines()[-1])
     assert report["errors"] == [] and report["calls"] == 30
     assert report["max_diff"] <= 1e-6
+
+
+_FEEDBACK_LINE = _NATIVE_LINES.splitlines(keepends=True)[2]  # a measured MediaPipe warning
+
+
+def _captured(capfd, caplog, *writes: bytes) -> tuple[str, str]:
+    """What reaches stderr and what is logged at DEBUG when ``writes`` go to fd 2 inside a capture."""
+    import logging
+    import os
+
+    with caplog.at_level(logging.DEBUG, logger="datagen.landmarks"), landmarks._quiet_stderr():
+        for data in writes:
+            os.write(2, data)
+    chatter = "\n".join(r.getMessage() for r in caplog.records if r.name == "datagen.landmarks")
+    return capfd.readouterr().err, chatter
+
+
+def test_errors_and_other_libraries_lines_reach_stderr(capfd, caplog):
+    """Only MediaPipe's measured info/warning lines are chatter: an error line (MediaPipe's own included) and
+    another native library's warning or error line (gRPC's fork handler, absl-formatted) reach stderr."""
+    error = (b"E0000 00:00:1798126050.891838   21768 calculator_graph.cc:928] INVALID_ARGUMENT: "
+             b"CalculatorGraph::Run() failed\n")  # fmt: skip
+    grpc = (b"E0000 00:00:1798126051.000001    4242 fork_posix.cc:75] Other threads are currently calling into "
+            b"gRPC, skipping fork() handlers\n")  # fmt: skip
+    foreign = b"W0000 00:00:1798126051.000002    4242 some_library.cc:12] a warning of another library\n"
+    err, chatter = _captured(capfd, caplog, _NATIVE_LINES, error, grpc, foreign)
+    assert err == (error + grpc + foreign).decode()
+    assert "XNNPACK" in chatter and "InitializeLog" in chatter and "Feedback manager" in chatter
+
+
+def test_a_partial_line_of_another_thread_before_the_chatter_reaches_stderr_alone(capfd, caplog):
+    """A progress bar's update without its newline, with MediaPipe's warning glued after it on one line: the
+    update reaches stderr (as written, \\r first), the warning is logged at DEBUG."""
+    err, chatter = _captured(capfd, caplog, b"\r 40%|####", _FEEDBACK_LINE, b"\r 50%|#####")
+    assert err == "\r 40%|####\r 50%|#####"
+    assert chatter == "mediapipe stderr: " + _FEEDBACK_LINE.decode().rstrip("\n")
+
+
+def test_the_write_back_waits_for_a_non_blocking_stderr():
+    """fd 2 a non-blocking pipe whose reader is slow (more than the pipe holds is written back): every byte
+    arrives, in order (a write that would block is retried when the pipe has room, not dropped)."""
+    import os
+
+    data = bytes(range(256)) * 4096  # 1 MiB, more than a pipe's buffer
+    got = bytearray()
+    r, w = os.pipe()
+    os.set_blocking(w, False)
+
+    def read() -> None:
+        time.sleep(0.2)  # the writer finds the pipe full first
+        while chunk := os.read(r, 1 << 16):
+            got.extend(chunk)
+
+    saved = os.dup(2)
+    reader = threading.Thread(target=read)
+    reader.start()
+    try:
+        os.dup2(w, 2)
+        landmarks._write_fd2(data)
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(w)
+        reader.join()
+        os.close(r)
+    assert len(got) == len(data) and bytes(got) == data
