@@ -373,7 +373,9 @@ def test_a_failed_import_keeps_the_imported_modules_frames_in_its_note(tmp_path,
     import sys
 
     (tmp_path / "outer_mod_lm.py").write_text("import deep_mod_lm  # noqa\n")
-    (tmp_path / "deep_mod_lm.py").write_text("def broken():\n    raise RuntimeError('deep module failed')\n\nbroken()\n")
+    (tmp_path / "deep_mod_lm.py").write_text(
+        "def broken():\n    raise RuntimeError('deep module failed')\n\nbroken()\n"
+    )
     monkeypatch.syspath_prepend(str(tmp_path))
     for name in ("outer_mod_lm", "deep_mod_lm"):
         monkeypatch.delitem(sys.modules, name, raising=False)
@@ -546,3 +548,128 @@ def test_a_record_logged_on_another_thread_during_a_detection_reaches_stderr(tmp
     assert report["captured"] == [True, True, False]
     chatter = "\n".join(report["chatter"])
     assert "Feedback manager" in chatter and "landmark_projection_calculator" in chatter
+
+
+# --- one graph shared by threads: its calls are serialised (MediaPipe's graph is not thread-safe) ---
+
+_SHARED_GRAPH_ON_TWO_THREADS = """
+import json, threading
+import numpy as np
+from skimage import data
+
+face = data.astronaut()
+if "{kind}" == "detector":
+    from datagen import landmarks
+    call = landmarks.get_detector("mediapipe").detect  # one face: later detections leave fd 2 alone
+    images = [face, np.zeros_like(face)]
+else:
+    from datagen.paper_masks import person_segmenter
+    call = person_segmenter().matte  # one per process (lru_cache): shared by every caller
+    images = [face, np.ascontiguousarray(face[::2, ::2])]
+serial = [call(im) for im in images]
+
+def diff(a, b):
+    a, b = (a, b) if isinstance(a, list) else ([a], [b])
+    if len(a) != len(b) or any(x.shape != y.shape for x, y in zip(a, b)):
+        return float("inf")
+    return max([float(np.abs(x - y).max()) for x, y in zip(a, b)], default=0.0)
+
+diffs, errors = [], []
+
+def run(i):
+    for _ in range({calls}):
+        try:
+            diffs.append(diff(call(images[i]), serial[i]))
+        except Exception as exc:
+            errors.append(repr(exc))
+            return
+
+threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
+for t in threads:
+    t.start()
+for t in threads:
+    t.join()
+print(json.dumps({{"calls": len(diffs), "max_diff": max(diffs), "errors": errors[:3]}}))
+"""
+
+
+@pytest.mark.parametrize("kind", ["detector", "segmenter"])
+def test_two_threads_on_one_graph_get_what_serial_calls_get(tmp_path, kind):
+    """Two threads calling one face mesh (one with the portrait, one with a blank frame) or the process's person
+    segmenter (two image sizes) at once get, call by call, what serial calls on the same images got: MediaPipe's
+    graph takes one frame at a time (overlapping calls fail with "Packet timestamp mismatch", then crash the
+    process). In a fresh process, so that a crash fails this test instead of ending the run."""
+    import json
+
+    pytest.importorskip("mediapipe.python.solutions.face_mesh", reason="needs mediapipe 0.10.21 (legacy face mesh)")
+    out = _run_python(_SHARED_GRAPH_ON_TWO_THREADS.format(kind=kind, calls=15), tmp_path, 120.0)
+    assert out.returncode == 0, out.stderr[-2000:]
+    report = json.loads(out.stdout.splitlines()[-1])
+    assert report["errors"] == [] and report["calls"] == 30
+    assert report["max_diff"] <= 1e-6
+
+
+_FEEDBACK_LINE = _NATIVE_LINES.splitlines(keepends=True)[2]  # a measured MediaPipe warning
+
+
+def _captured(capfd, caplog, *writes: bytes) -> tuple[str, str]:
+    """What reaches stderr and what is logged at DEBUG when ``writes`` go to fd 2 inside a capture."""
+    import logging
+    import os
+
+    with caplog.at_level(logging.DEBUG, logger="datagen.landmarks"), landmarks._quiet_stderr():
+        for data in writes:
+            os.write(2, data)
+    chatter = "\n".join(r.getMessage() for r in caplog.records if r.name == "datagen.landmarks")
+    return capfd.readouterr().err, chatter
+
+
+def test_errors_and_other_libraries_lines_reach_stderr(capfd, caplog):
+    """Only MediaPipe's measured info/warning lines are chatter: an error line (MediaPipe's own included) and
+    another native library's warning or error line (gRPC's fork handler, absl-formatted) reach stderr."""
+    error = (b"E0000 00:00:1798126050.891838   21768 calculator_graph.cc:928] INVALID_ARGUMENT: "
+             b"CalculatorGraph::Run() failed\n")  # fmt: skip
+    grpc = (b"E0000 00:00:1798126051.000001    4242 fork_posix.cc:75] Other threads are currently calling into "
+            b"gRPC, skipping fork() handlers\n")  # fmt: skip
+    foreign = b"W0000 00:00:1798126051.000002    4242 some_library.cc:12] a warning of another library\n"
+    err, chatter = _captured(capfd, caplog, _NATIVE_LINES, error, grpc, foreign)
+    assert err == (error + grpc + foreign).decode()
+    assert "XNNPACK" in chatter and "InitializeLog" in chatter and "Feedback manager" in chatter
+
+
+def test_a_partial_line_of_another_thread_before_the_chatter_reaches_stderr_alone(capfd, caplog):
+    """A progress bar's update without its newline, with MediaPipe's warning glued after it on one line: the
+    update reaches stderr (as written, \\r first), the warning is logged at DEBUG."""
+    err, chatter = _captured(capfd, caplog, b"\r 40%|####", _FEEDBACK_LINE, b"\r 50%|#####")
+    assert err == "\r 40%|####\r 50%|#####"
+    assert chatter == "mediapipe stderr: " + _FEEDBACK_LINE.decode().rstrip("\n")
+
+
+def test_the_write_back_waits_for_a_non_blocking_stderr():
+    """fd 2 a non-blocking pipe whose reader is slow (more than the pipe holds is written back): every byte
+    arrives, in order (a write that would block is retried when the pipe has room, not dropped)."""
+    import os
+
+    data = bytes(range(256)) * 4096  # 1 MiB, more than a pipe's buffer
+    got = bytearray()
+    r, w = os.pipe()
+    os.set_blocking(w, False)
+
+    def read() -> None:
+        time.sleep(0.2)  # the writer finds the pipe full first
+        while chunk := os.read(r, 1 << 16):
+            got.extend(chunk)
+
+    saved = os.dup(2)
+    reader = threading.Thread(target=read)
+    reader.start()
+    try:
+        os.dup2(w, 2)
+        landmarks._write_fd2(data)
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(w)
+        reader.join()
+        os.close(r)
+    assert len(got) == len(data) and bytes(got) == data
