@@ -49,6 +49,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from datagen.cli import main as datagen  # noqa: E402
+from manifests.cli_types import positive_int  # noqa: E402
 
 
 def _publish_times(out: Path) -> tuple[np.ndarray, int, int]:
@@ -442,7 +443,7 @@ def main() -> None:
     )
     ap.add_argument(
         "--cpus-per-worker",
-        type=int,
+        type=positive_int,
         default=None,
         help="confine every worker of every configuration to this many cores (datagen --cpus-per-worker; one "
         "worker then runs in a process of its own too): the equal-resource comparison",

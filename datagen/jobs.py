@@ -15,7 +15,8 @@ shards, and nodes of a cluster writing into one shared OUT, never delete each ot
 attempts of one job (a task retried on another node while the first still ran) both stage; the first rename
 publishes, the second finds the published marker and reports "skipped": a job is published exactly once.
 
-Execution (:func:`dispatch`): in-process (1 worker), a spawned process pool (cores shared out), or Ray.
+Execution (:func:`dispatch`): in-process (1 worker without ``cpus_per_worker``), a spawned process pool (cores
+shared out; with ``cpus_per_worker`` each worker confined to cores of its own, one worker included), or Ray.
 """
 
 from __future__ import annotations
@@ -80,8 +81,11 @@ class JobConfig:
             raise ValueError(f"--shard {self.shard_index}/{self.shard_count}: need 0 <= I < N")
         if self.workers < 1:
             raise ValueError("--workers must be >= 1")
-        if self.cpus_per_worker is not None and (self.executor != "local" or self.cpus_per_worker < 1):
-            raise ValueError("--cpus-per-worker must be >= 1 and needs the local executor (Ray: --cpus-per-task)")
+        per = self.cpus_per_worker
+        if per is not None and (isinstance(per, bool) or not isinstance(per, int) or per < 1):
+            raise ValueError(f"cpus_per_worker (--cpus-per-worker) must be a whole number >= 1, not {per!r}")
+        if self.cpus_per_worker is not None and self.executor != "local":
+            raise ValueError("--cpus-per-worker needs the local executor (Ray: --cpus-per-task)")
 
     def mine(self, jobs: Sequence[T], index: Callable[[int, T], int] = lambda k, _: k) -> list[T]:
         """The jobs of this shard: those whose ``index(position, job) % shard_count == shard_index``."""
@@ -365,18 +369,34 @@ def _init_worker(threads: int, parent_pid: int | None = None, slot: Any = None, 
         _exit_with_parent(parent_pid)
 
 
+def usable_cores() -> tuple[int, ...]:
+    """The cores this process may run on (its affinity: a ``taskset`` or a SLURM/cgroup cpuset narrows it), sorted;
+    where the platform has no affinity, all of ``os.cpu_count()``."""
+    try:
+        return tuple(sorted(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return tuple(range(os.cpu_count() or 1))
+
+
 def _pool_threads(cfg: JobConfig, workers: int) -> int:
-    """Threads per pool worker: ``--cpus-per-worker``, else this machine's cores over the workers."""
-    return cfg.cpus_per_worker or max(1, (os.cpu_count() or 1) // workers)
+    """Threads per pool worker: ``--cpus-per-worker``, else the cores this process may use over the workers."""
+    return cfg.cpus_per_worker or max(1, len(usable_cores()) // workers)
 
 
 def _allowed_cores(cfg: JobConfig, workers: int) -> tuple[int, ...]:
-    """The cores this process may run on (workers are confined to their share of them), warning when
-    ``workers`` x ``--cpus-per-worker`` exceeds them (workers then share cores)."""
-    allowed = tuple(sorted(os.sched_getaffinity(0)))
+    """The cores this process may run on (workers are confined to their share of them, from the lowest), warning
+    when ``workers`` x ``--cpus-per-worker`` exceeds them (workers then share cores), and when it leaves some of them
+    free: slots are counted from the lowest core of this process's affinity, not coordinated across processes, so a
+    second confined run with the same affinity on this host is confined to the same cores (give each concurrent run
+    its own cpuset: ``taskset -c``, a SLURM allocation)."""
+    allowed = usable_cores()
     if cfg.cpus_per_worker and workers * cfg.cpus_per_worker > len(allowed):
         log.warning("%d workers x %d cores exceed the %d cores this process may use: workers share cores",
                     workers, cfg.cpus_per_worker, len(allowed))
+    elif cfg.cpus_per_worker and workers * cfg.cpus_per_worker < len(allowed):
+        log.warning("workers confined to cores %s of the %d this process may use: another confined run on this "
+                    "host takes the same cores unless each has its own cpuset (taskset -c, SLURM)",
+                    list(allowed[:workers * cfg.cpus_per_worker]), len(allowed))
     return allowed
 
 
@@ -398,8 +418,8 @@ def _spawn_safe_sys_path():
 
 
 def dispatch(func: Callable[..., Any], calls: Sequence[tuple], cfg: JobConfig, account: Callable[[Any], bool]) -> bool:
-    """Run ``func(*args)`` for every tuple of ``calls`` in-process (1 worker), in a spawned process pool,
-    or on Ray; ``account(result)`` sees each result as it arrives and returns True to stop early.
+    """Run ``func(*args)`` for every tuple of ``calls`` in-process (1 worker without ``cfg.cpus_per_worker``), in a
+    spawned process pool (more workers, or confined ones), or on Ray; ``account(result)`` sees each result as it arrives and returns True to stop early.
     Returns whether it stopped early. ``func`` must be importable by name (pool and Ray pickle it).
 
     ``calls`` may be :class:`Lanes`: in the pool each lane then runs in a process of its own, its calls in
@@ -498,6 +518,10 @@ def _check_identity(expected: dict[str, str]) -> None:
             "to ship the driver's; see docs/scale.md)")
 
 
+THREAD_VARS = ("OPENDELIGHT_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+               "OPENCV_FOR_THREADS_NUM")  # what :func:`_cap_threads` sets
+
+
 def _cap_threads(threads: int) -> None:
     """Renderer, torch, BLAS and OpenCV threads of this process (set before they start; Mitsuba and Cycles read
     ``OPENDELIGHT_THREADS`` when they initialise). OpenCV's own pool (pthreads in opencv-python) ignores
@@ -505,13 +529,7 @@ def _cap_threads(threads: int) -> None:
     ``cv2.setNumThreads`` where it is already imported (cv2 is not imported for it: a renderer worker needs none)."""
     import sys
 
-    for var in (
-        "OPENDELIGHT_THREADS",
-        "OMP_NUM_THREADS",
-        "MKL_NUM_THREADS",
-        "OPENBLAS_NUM_THREADS",
-        "OPENCV_FOR_THREADS_NUM",
-    ):
+    for var in THREAD_VARS:
         os.environ[var] = str(threads)
     cv2 = sys.modules.get("cv2")
     if cv2 is not None and hasattr(cv2, "setNumThreads"):

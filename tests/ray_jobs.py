@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
-from datagen.jobs import publish_staged
+from datagen.jobs import THREAD_VARS, _cap_loaded_openblas, publish_staged
 
 
 def slow_job(key: str, out: str, delay_s: float):
@@ -29,20 +31,60 @@ def thread_caps(key: str):
     return key, "produced", json.dumps(caps)
 
 
-def confinement(items: list, tag: str):
-    """One status per item, its message what the process that ran the call may use: its pid, the cores of every
-    one of its threads (those BLAS started at import included) and OpenBLAS's thread count."""
+def openblas_threads() -> int | None:
+    """The thread count of numpy's OpenBLAS in this process (None where numpy's wheel ships none)."""
     import ctypes
     import glob
 
     import numpy as np
 
+    libs = glob.glob(os.path.join(os.path.dirname(os.path.dirname(np.__file__)), "numpy.libs", "libopenblas*"))
+    return ctypes.CDLL(libs[0]).openblas_get_num_threads64_() if libs else None
+
+
+@contextlib.contextmanager
+def thread_caps_kept() -> Iterator[None]:
+    """Restore this process's thread caps (the variables ``datagen.jobs._cap_threads`` sets, OpenBLAS's thread
+    count, OpenCV's where cv2 is loaded) to what they were before: a test that caps in-process (``ray_task``,
+    ``_cap_threads``) must not leave the rest of the pytest process on one BLAS thread."""
+    import sys
+
+    env = {var: os.environ.get(var) for var in THREAD_VARS}
+    blas = openblas_threads()
+    cv2 = sys.modules.get("cv2")
+    cv2_threads = cv2.getNumThreads() if cv2 is not None else None
+    try:
+        yield
+    finally:
+        for var, value in env.items():
+            if value is None:
+                os.environ.pop(var, None)
+            else:
+                os.environ[var] = value
+        if blas is not None:
+            _cap_loaded_openblas(blas)
+        if cv2_threads is not None:
+            cv2.setNumThreads(cv2_threads)
+
+
+def confinement(items: list, tag: str, barrier: str | None = None, parties: int = 0):
+    """One status per item, its message what the process that ran the call may use: its pid, the cores of every
+    one of its threads (those BLAS started at import included) and OpenBLAS's thread count. With ``barrier`` (a
+    folder) the call first waits (up to 60 s) until ``parties`` processes have entered it: every worker of a pool
+    then serves a call (else the first to start might serve them all)."""
+    import numpy as np
+
+    if barrier is not None:
+        Path(barrier, str(os.getpid())).touch()
+        deadline = time.monotonic() + 60
+        while len(os.listdir(barrier)) < parties:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"{len(os.listdir(barrier))} of {parties} workers reached the barrier")
+            time.sleep(0.02)
     a = np.ones((64, 64), np.float32)
     assert float((a @ a)[0, 0]) == 64.0  # BLAS has run here
     cores = {tid: sorted(os.sched_getaffinity(int(tid))) for tid in os.listdir("/proc/self/task")}
-    libs = glob.glob(os.path.join(os.path.dirname(os.path.dirname(np.__file__)), "numpy.libs", "libopenblas*"))
-    blas = ctypes.CDLL(libs[0]).openblas_get_num_threads64_() if libs else None
-    msg = json.dumps({"pid": os.getpid(), "cores": sorted(set(map(tuple, cores.values()))), "blas": blas})
+    msg = json.dumps({"pid": os.getpid(), "cores": sorted(set(map(tuple, cores.values()))), "blas": openblas_threads()})
     return [(str(i), "produced", f"{tag} {msg}") for i in items]
 
 

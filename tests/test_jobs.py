@@ -186,26 +186,20 @@ def test_the_card_and_the_ray_identity_read_one_toolkit_version(monkeypatch):
     assert toolkit_versions()["numpy"] == real("numpy")  # the dependencies' stay the installed ones
 
 
-def test_capping_threads_caps_opencvs_pool(monkeypatch):
+def test_capping_threads_caps_opencvs_pool():
     """OpenCV's own thread pool ignores OMP_NUM_THREADS: a capped worker must cap it too, in a process that has
     already imported cv2 (set directly) and in one that imports it after the cap (read from the environment)."""
     import cv2
+    from ray_jobs import openblas_threads, thread_caps_kept
 
-    from datagen.jobs import _cap_loaded_openblas, _cap_threads
+    from datagen.jobs import THREAD_VARS, _cap_threads
 
-    capped = ("OPENDELIGHT_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
-    for var in (*capped, "OPENCV_FOR_THREADS_NUM"):  # restored after the test
-        if var in os.environ:
-            monkeypatch.setenv(var, os.environ[var])
-        else:
-            monkeypatch.delenv(var, raising=False)
-    before = cv2.getNumThreads()
-    try:
+    before = ({v: os.environ.get(v) for v in THREAD_VARS}, openblas_threads(), cv2.getNumThreads())
+    with thread_caps_kept():  # this process's caps as they were before, whatever they were
         _cap_threads(1)
         assert cv2.getNumThreads() == 1
-    finally:
-        cv2.setNumThreads(before)
-        _cap_loaded_openblas(len(os.sched_getaffinity(0)))  # the cap reached this process's OpenBLAS too
+        assert openblas_threads() in (None, 1)  # the cap reaches this process's OpenBLAS too
+    assert ({v: os.environ.get(v) for v in THREAD_VARS}, openblas_threads(), cv2.getNumThreads()) == before
     code = "from datagen.jobs import _cap_threads; _cap_threads(1); import cv2; print(cv2.getNumThreads())"
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OPENCV_FOR_THREADS_NUM")}
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(Path(__file__).parents[1]), env.get("PYTHONPATH")) if p)
@@ -223,7 +217,7 @@ def test_worker_cores_are_distinct_while_they_last_then_wrap():
 
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two cores to give each worker its own")
-def test_cpus_per_worker_confines_every_thread_of_each_worker_to_its_own_core():
+def test_cpus_per_worker_confines_every_thread_of_each_worker_to_its_own_core(tmp_path):
     """--cpus-per-worker 1: each lane's process (and a single worker, run in a process of its own) runs every
     thread, BLAS's included, on one core of its own, with OpenBLAS capped to one thread; without it a single
     worker runs here, unconfined."""
@@ -246,11 +240,14 @@ def test_cpus_per_worker_confines_every_thread_of_each_worker_to_its_own_core():
     assert cores["lane0"] != cores["lane1"]  # each its own
     assert all(i["blas"] in (None, 1) for infos in seen.values() for i in infos)
     seen.clear()
-    calls = [([f"c{k}"], "pool") for k in range(4)]  # a pool without lanes: the workers draw their slots
+    # a pool without lanes: the workers draw their slots; each call waits until both workers are in one, so both
+    # serve calls (else the first to start could serve all four and the check below would see one worker)
+    calls = [([f"c{k}"], "pool", str(tmp_path), 2) for k in range(4)]
     assert dispatch(confinement, calls, JobConfig(workers=2, cpus_per_worker=1, progress=False), account) is False
     by_pid = {i["pid"]: tuple(map(tuple, i["cores"])) for i in seen["pool"]}
+    assert len(by_pid) == 2, by_pid
     assert all(len(c) == 1 and len(c[0]) == 1 for c in by_pid.values()), by_pid
-    assert len(set(by_pid.values())) == len(by_pid)  # no two workers on one core
+    assert len(set(by_pid.values())) == 2  # no two workers on one core
     seen.clear()
     assert dispatch(confinement, [(["a"], "one")], JobConfig(workers=1, cpus_per_worker=1, progress=False), account) is False
     assert seen["one"][0]["pid"] != os.getpid() and len(seen["one"][0]["cores"][0]) == 1
@@ -262,5 +259,23 @@ def test_cpus_per_worker_confines_every_thread_of_each_worker_to_its_own_core():
 def test_cpus_per_worker_is_for_the_local_pool():
     with pytest.raises(ValueError, match="cpus-per-worker"):
         JobConfig(executor="ray", cpus_per_worker=1)
-    with pytest.raises(ValueError, match="cpus-per-worker"):
-        JobConfig(cpus_per_worker=0)
+    for bad in (0, 1.5, True, "2"):  # a whole number of cores: no fraction, no bool standing in for 1
+        with pytest.raises(ValueError, match="cpus_per_worker"):
+            JobConfig(cpus_per_worker=bad)
+    assert JobConfig(cpus_per_worker=3).cpus_per_worker == 3
+
+
+def test_pool_threads_and_confinement_read_this_processs_cores(monkeypatch, caplog):
+    """Unconfined workers share the cores this process may use (a taskset or cpuset), not the machine's; a
+    confined run that leaves some of them free says that another run on this host would take the same cores."""
+    import datagen.jobs as jobs
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {2, 5})  # a cpuset of 2 cores on a bigger machine
+    monkeypatch.setattr(os, "cpu_count", lambda: 64)
+    assert jobs._pool_threads(JobConfig(workers=2), 2) == 1
+    assert jobs._pool_threads(JobConfig(workers=1), 1) == 2
+    with caplog.at_level("WARNING", logger="datagen.jobs"):
+        assert jobs._allowed_cores(JobConfig(workers=2, cpus_per_worker=1), 2) == (2, 5)
+        assert not caplog.records  # the mask is used whole: nothing to say
+        jobs._allowed_cores(JobConfig(workers=1, cpus_per_worker=1), 1)
+    assert "cores [2] of the 2" in caplog.text and "taskset" in caplog.text

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 from bad_inputs import World, world_fixture  # noqa: F401 - the shared `world` fixture
+from ray_jobs import thread_caps_kept
 
 from datagen.jobs import (
     RAY_MAX_CHUNK,
@@ -46,9 +47,10 @@ def test_a_worker_with_other_code_is_refused_by_name():
         ray_task(lambda: None, {**mine, "version": "9.9"}, 1)
     with pytest.raises(CodeMismatch, match="--ray-ship-code"):
         ray_task(lambda: None, {**mine, "source_sha256": "0" * 64}, 1)
-    assert ray_task(lambda k: (k, "produced", ""), mine, 1, "a") == ("a", "produced", "")
-    with pytest.raises(TypeError, match="not statuses"):
-        ray_task(lambda: [1.0] * 3, mine, 1)  # results are statuses, never data
+    with thread_caps_kept():  # ray_task caps this (the pytest) process's threads: put them back after
+        assert ray_task(lambda k: (k, "produced", ""), mine, 1, "a") == ("a", "produced", "")
+        with pytest.raises(TypeError, match="not statuses"):
+            ray_task(lambda: [1.0] * 3, mine, 1)  # results are statuses, never data
 
 
 def test_shipped_code_on_a_node_without_the_installed_package_is_accepted(monkeypatch):
@@ -69,7 +71,8 @@ def test_shipped_code_on_a_node_without_the_installed_package_is_accepted(monkey
     monkeypatch.setattr(jobs, "_IDENTITY", {})  # a fresh worker process: nothing cached
     worker = code_identity()
     assert (worker["version"], worker["source_sha256"]) == (driver["version"], driver["source_sha256"])
-    assert ray_task(lambda k: (k, "produced", ""), driver, 1, "a") == ("a", "produced", "")
+    with thread_caps_kept():  # ray_task caps this process's threads
+        assert ray_task(lambda k: (k, "produced", ""), driver, 1, "a") == ("a", "produced", "")
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     assert worker["version"] == project["version"]  # the number a mismatch message names is the wheel's
 

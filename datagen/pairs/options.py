@@ -22,7 +22,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--executor", choices=["local", "ray"], default="local", help="local process pool or Ray")
     p.add_argument("--cpus-per-worker", type=positive_int, default=None,
                    help="local: confine each worker process to this many cores, its threads capped to match "
-                        "(also one worker, then in a process of its own; default: cores / workers threads, not confined)")
+                        "(also one worker, then in a process of its own; default: cores / workers threads, not confined). "
+                        "Cores are taken from the lowest one this process may use: concurrent runs on one host each "
+                        "need their own cpuset (taskset -c, SLURM), else they share those cores")
     p.add_argument("--ray-address", default=None, help="Ray cluster address (default: start a local Ray)")
     p.add_argument("--cpus-per-task", type=float_range(0, 1024, lo_open=True), default=1.0,
                    help="Ray: CPUs each task asks for, in (0, 1024]; renderer threads are capped to it (default 1)")
