@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from datagen.jobs import usable_cores
 from datagen.olat.calibration import ColourCalibration
 from datagen.olat.codec import check_transfer, code_lut, decode_frame, decode_transfer, default_transfer
 from manifests import atomic_write
@@ -308,10 +309,7 @@ def decode_threads() -> int:
     given = os.environ.get("OMP_NUM_THREADS", "")
     if given.isdigit() and int(given) > 0:
         return int(given)
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
+    return len(usable_cores())
 
 
 POPULATE_MIN_BYTES = 64 << 20  # arrays from this size are mapped with their pages at once (Linux)
