@@ -49,8 +49,8 @@ Fit (alternating, robust):
 reflection model (:func:`_reflection`) → light (:func:`_alternate`, steps 1–3 and 5) → shrinkage
 (:func:`_shrink`) → scale (:func:`_normalise`) → irradiance and diffuse observations at every texel
 (:func:`_irradiance_pass`) → albedo. What does not read the views — the first two stages, the light's first pass
-and the ray tests of the irradiance pass — is :func:`env_fit_inputs` (:class:`EnvFitInputs`), which one subject's fits of both kinds (the
-views taken as Lambertian, their reflection modelled) can share.
+and the ray tests of the irradiance pass — is :func:`env_fit_inputs` (:class:`EnvFitInputs`), which one subject's
+fits of both kinds (the views taken as Lambertian, their reflection modelled) can share.
 
 A sun is a point: in a cell model its shadow edges fall at the cell centre's direction, up to half a cell (5.6° at
 16 x 32) off. With ``sun`` on, after the first pass a directional light with exact visibility is added as one more
@@ -63,6 +63,7 @@ frame) is neutral with luminance π · ``white_level``.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 from dataclasses import dataclass, replace
@@ -151,7 +152,9 @@ def transfer(rc: Raycaster | None, points_m: np.ndarray, normals: np.ndarray, di
              offset_m: float = 5e-4, blocked: np.ndarray | None = None) -> np.ndarray:
     """(M, J) float32: ``V(x, ω_j) max(0, n·ω_j) Δω_j`` — points, normals and directions in the mesh's frame.
     ``blocked`` (M, J) bool: the ray tests (:func:`occlusion`) of these very arguments, done before (then ``rc``
-    is not read): the same values without casting a ray."""
+    is not read): the same values without casting a ray. ``rc`` None needs ``blocked`` (else a ValueError)."""
+    if rc is None and blocked is None:
+        raise ValueError("transfer: no raycaster and no ray tests (blocked) given: pass one of them")
     cos = np.asarray(normals, np.float64) @ dirs.T
     lit = cos > 0
     out = np.where(lit, cos * omega[None, :], 0.0).astype(np.float32)
@@ -565,42 +568,54 @@ class EnvFitInputs:
     fit of one subject), built once by :func:`env_fit_inputs` and handed to each fit (``inputs=``): the fitted
     texels and their transfer to the cells (stage 1), the sun (stage 2: searched on a cells-only light, before and
     without the reflection model), the light stage's first pass (stage 4: β = 0, no lobe in it yet), the irradiance
-    pass's ray tests toward the cells and the sun's transfer at every texel (stage 7). It keeps what it was built
-    from; a fit given it with other arguments is refused."""
+    pass's ray tests toward the cells and the sun's transfer at every texel (stage 7). It keeps the raycaster it was
+    built from and digests of the arrays (:func:`array_digest`); a fit given it with other arguments, or with an
+    array changed in place since, is refused (:meth:`mismatches`)."""
 
     rc: Raycaster
-    points_m: np.ndarray  # (M, 3) the arguments it was built from (checked by fit_env_albedo)
-    normals_world: np.ndarray
-    to_scan_rot: np.ndarray
-    fused: np.ndarray
-    fit_weights: np.ndarray
+    digests: dict[str, str]  # the texel arrays and rotation it was built from: name -> array_digest (checked by fit)
     config: EnvFitConfig
     prior_fit: np.ndarray  # (N, 3) the prior at the fitted texels the sun was searched with
     fit: _FitTexels
     sun: _Sun | None
-    blocked: np.ndarray  # (M, ceil(J / 8)) uint8: np.packbits of occlusion(...) toward the cells, by chunk_texels chunks
+    blocked: np.ndarray  # (M, ceil(J / 8)) uint8: np.packbits of occlusion(...) toward the cells, by
+    # chunk_texels chunks (each row padded with zero bits to a whole byte)
     sun_t: np.ndarray | None  # (M,) float32 the sun's transfer (None without a sun)
     first_light: np.ndarray  # (K, 3) stage 4's first light pass (_first_light: no reflection in it yet)
 
     def mismatches(self, rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarray, to_scan_rot: np.ndarray,
-                   fused: np.ndarray, fit_weights: np.ndarray, config: EnvFitConfig, prior: AlbedoPrior,
-                   ) -> list[str]:
-        """The names of the arguments that differ from those it was built from (arrays: the same object, or the
-        same dtype, shape and values, NaN equal to NaN; ``prior``: its values at the fitted texels); [] if none."""
+                   fused: np.ndarray, fit_weights: np.ndarray, config: EnvFitConfig,
+                   prior: AlbedoPrior | None = None) -> list[str]:
+        """The names of the arguments that differ from those it was built from (``rc``: the same object; arrays: the
+        same dtype, shape and bytes now, by :func:`array_digest`, so an array changed in place since is caught;
+        ``prior`` (None: the constant prior): its values at the fitted texels); [] if none."""
         out = [] if rc is self.rc else ["rc"]
-        for name, a, b in (("points_m", points_m, self.points_m), ("normals_world", normals_world, self.normals_world),
-                           ("to_scan_rot", to_scan_rot, self.to_scan_rot), ("fused", fused, self.fused),
-                           ("fit_weights", fit_weights, self.fit_weights)):
-            if not _same_array(a, b):
-                out.append(name)
-        if not out and not _same_array(prior(None, normals_world[self.fit.idx], self.fit.w0), self.prior_fit):
+        given = _input_arrays(points_m, normals_world, to_scan_rot, fused, fit_weights)
+        out += [name for name, a in given.items() if array_digest(a) != self.digests[name]]
+        pri = prior or ConstantPrior()
+        if not out and not _same_array(pri(None, normals_world[self.fit.idx], self.fit.w0), self.prior_fit):
             out.append("prior")
         return out if config == self.config else [*out, "config"]
 
 
+def array_digest(a: np.ndarray) -> str:
+    """A 128-bit BLAKE2b digest of an array's dtype, shape and bytes (C order): equal for equal arrays, different
+    (up to a collision) after any change, in place or not."""
+    a = np.ascontiguousarray(a)
+    h = hashlib.blake2b(f"{a.dtype.str}{a.shape}".encode(), digest_size=16)
+    h.update(a.reshape(-1).view(np.uint8))
+    return h.hexdigest()
+
+
+def _input_arrays(points_m: np.ndarray, normals_world: np.ndarray, to_scan_rot: np.ndarray, fused: np.ndarray,
+                  fit_weights: np.ndarray) -> dict[str, np.ndarray]:
+    return {"points_m": points_m, "normals_world": normals_world, "to_scan_rot": to_scan_rot, "fused": fused,
+            "fit_weights": fit_weights}
+
+
 def _same_array(a: np.ndarray, b: np.ndarray) -> bool:
     a, b = np.asarray(a), np.asarray(b)
-    return a is b or (a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b, equal_nan=True))
+    return a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b, equal_nan=True)
 
 
 def env_fit_inputs(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarray, to_scan_rot: np.ndarray,
@@ -633,8 +648,9 @@ def env_fit_inputs(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
         if sun is not None:
             sun_t[sl] = transfer(rc, points_m[sl], normals_world[sl], sun.world[None], np.ones(1),
                                  cfg.normal_offset_m)[:, 0]
-    return EnvFitInputs(rc, points_m, normals_world, to_scan_rot, fused, fit_weights, cfg, p0, ft, sun, blocked, sun_t,
-                        first)
+    digests = {name: array_digest(a) for name, a in _input_arrays(points_m, normals_world, to_scan_rot, fused,
+                                                                  fit_weights).items()}
+    return EnvFitInputs(rc, digests, cfg, p0, ft, sun, blocked, sun_t, first)
 
 
 def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarray, to_scan_rot: np.ndarray,
@@ -648,8 +664,9 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
     ``to_scan_rot`` (3, 3) world → scan rotation (the light map's frame). ``cam_centres`` (V, 3) world: the views'
     specular reflection is modelled (``EnvFitConfig.specular``; module docstring, step 5), its scale estimated from
     the views' deviations with ``sample_weights`` (V, M) (all the fusion's samples; default ``view_weights``).
-    ``inputs``: :func:`env_fit_inputs` of the same ``rc``, texel arrays, ``to_scan_rot``, config and prior (else a
-    ValueError naming what differs), e.g. shared by a subject's two fits; None: computed here.
+    ``inputs``: :func:`env_fit_inputs` of the same ``rc``, texel arrays (unchanged since: their digests are checked),
+    ``to_scan_rot``, config and prior (else a ValueError naming what differs, :meth:`EnvFitInputs.mismatches`),
+    e.g. shared by a subject's two fits; None: computed here.
 
     A pipeline of named stages: inputs (:func:`_fit_texels`) → sun (:func:`_find_sun`) (those two and the ray
     tests of the irradiance pass: :func:`env_fit_inputs`) → reflection model
@@ -665,7 +682,8 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
     else:
         bad = inputs.mismatches(rc, points_m, normals_world, to_scan_rot, fused, fit_weights, cfg, pri)
         if bad:
-            raise ValueError(f"env fit inputs built from other arguments ({', '.join(bad)}): build them with these")
+            raise ValueError(f"env fit inputs built from other arguments, or changed in place since ({', '.join(bad)}):"
+                             " build them with these")
     ft, sun = inputs.fit, inputs.sun
     p0 = inputs.prior_fit
     centres = cam_centres if cfg.specular else None
@@ -677,8 +695,8 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
     lt, shading_std, kept = _shrink(ft, sun, refl, lt, cfg)
     f_dif = _diffuse_part(ft, refl, lt.unknowns(sun), lt.beta)  # in the fit's units, for the light residual
     lt_n = _normalise(lt, sun, dirs_scan, omega, cfg.white_level)
-    irr, diffuse_values, sun_t = _irradiance_pass(inputs, points_m, normals_world, dirs_world, omega, lt_n, sun, centres,
-                                                  values, view_weights, cfg)
+    irr, diffuse_values, sun_t = _irradiance_pass(inputs, points_m, normals_world, dirs_world, omega, lt_n, sun,
+                                                  centres, values, view_weights, cfg)
     floor = 0.02 * np.mean(irr[fit_weights > 0], axis=0, keepdims=True) if np.any(fit_weights > 0) else 1e-6
     e = np.maximum(irr, floor)
     albedo = solve_albedo(diffuse_values, view_weights, e)
@@ -692,8 +710,8 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
              cfg.height_px, 2 * cfg.height_px, pri.name, data_rel, light_rel, shading_std, kept,
              f"; specular k_s {np.round(k_s, 4).tolist()}" if k_s is not None else "")
     return EnvFit(_light_map(lt_n, sun, cfg.height_px), albedo, irr, data_rel, light_rel, lt.iterations, pri.name,
-                  None if sun is None else sun.scan, None if sun is None else lt_n.sun_rgb, shading_std, kept, k_s,
-                  sun_t)
+                  None if sun is None else sun.scan.copy(), None if sun is None else lt_n.sun_rgb, shading_std, kept,
+                  k_s, sun_t)  # the sun's direction and transfer copied: each fit's record owns its own
 
 
 def unsaturated_weights(values: np.ndarray, weights: np.ndarray, idx: np.ndarray | slice = slice(None),

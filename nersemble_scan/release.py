@@ -569,7 +569,7 @@ def fit_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, cfg: Build
         spec_efit = fits[jobs.specular] if cfg.specular == "estimate" and jobs.specular != albedo_kind else None
         later = jobs.albedo == "auto" and "reflection" not in fits  # settle_albedo_light may fit it: keep the inputs
         return _env_light_fit(fits[albedo_kind], albedo_kind, spec_efit, jobs.specular, cfg,
-                              env_inputs=shared if later else None)
+                              kept_inputs=shared if later else None)
     if cfg.light_fit == "sh":
         fit = fit_sh_albedo(fused.texture[s.rows, s.cols], normals_scan, fit_w, fused.samples.values,
                             fused.inlier_weights, white_level=cfg.white_level)
@@ -600,6 +600,21 @@ def env_inputs(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, cfg: Buil
     return env_fit_inputs(*args, env_cfg)
 
 
+def matching_env_inputs(inputs: EnvFitInputs | None, fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame,
+                        cfg: BuildConfig) -> EnvFitInputs | None:
+    """``inputs`` where they are this subject's :func:`env_inputs` under ``cfg`` now (``EnvFitInputs.mismatches``
+    empty: the same raycaster, texel arrays, frame and env config), else None: the fit computes its own (a settle
+    under another config, geometry, frame or fused views refits rather than failing)."""
+    if inputs is None:
+        return None
+    args, env_cfg = _env_fit_args(fv, geo, frame, cfg)
+    bad = inputs.mismatches(*args, env_cfg)
+    if bad:
+        log.info("the kept env fit inputs were built from other %s: the fit computes its own", ", ".join(bad))
+        return None
+    return inputs
+
+
 def env_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, cfg: BuildConfig, kind: str,
               inputs: EnvFitInputs | None = None) -> EnvFit:
     """The env light fit and the albedo under it (envfit.py), ``kind`` "lambertian" or "reflection" (the views'
@@ -617,10 +632,10 @@ def env_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, cfg: Build
 
 
 def _env_light_fit(efit: EnvFit, kind: str, spec_efit: EnvFit | None, spec_kind: str, cfg: BuildConfig,
-                   choice: dict[str, Any] | None = None, env_inputs: EnvFitInputs | None = None) -> LightFit:
+                   choice: dict[str, Any] | None = None, kept_inputs: EnvFitInputs | None = None) -> LightFit:
     """The ``LightFit`` of the albedo's env fit ``efit`` (of ``kind``) and, where the specular stage reads another,
-    ``spec_efit``; both recorded in its ``light`` entry (with the auto rule's ``choice``); ``env_inputs`` kept for
-    a later fit (``LightFit.env_inputs``)."""
+    ``spec_efit``; both recorded in its ``light`` entry (with the auto rule's ``choice``); ``kept_inputs`` (the
+    subject's :func:`env_inputs`) kept for a later fit (``LightFit.env_inputs``)."""
     light: dict[str, Any] = {"model": "env", **efit.to_json(), **_reflection_entry(efit, kind)}
     key = efit.sun_direction if efit.sun_direction is not None else key_direction(efit.light)
     light["key_light_scan"] = [float(x) for x in key]
@@ -633,7 +648,7 @@ def _env_light_fit(efit: EnvFit, kind: str, spec_efit: EnvFit | None, spec_kind:
     needs_sun = cfg.texture_size_px > cfg.analysis_px or cfg.specular == "estimate" or cfg.normals == "estimate"
     t_sun = efit.sun_transfer if needs_sun else None  # the env fit's own ray tests of the sun, kept
     return LightFit(efit.albedo, efit.irradiance, efit.data_rel, light, efit.light, efit,
-                    replace(cfg.env, white_level=cfg.white_level), t_sun, spec_efit, env_inputs)
+                    replace(cfg.env, white_level=cfg.white_level), t_sun, spec_efit, kept_inputs)
 
 
 def _reflection_entry(efit: EnvFit, kind: str) -> dict[str, Any]:
@@ -683,7 +698,8 @@ def settle_albedo_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, 
     if kind == "lambertian":
         return _env_light_fit(lf.efit, kind, lf.specular_efit, jobs.specular, cfg, choice), spec
     reuse = spec_efit is not None and jobs.specular == "reflection"  # the specular stage's light is the one
-    efit = spec_efit if reuse else env_light(fv, geo, frame, cfg, kind, lf.env_inputs)
+    efit = spec_efit if reuse else env_light(fv, geo, frame, cfg, kind,
+                                             matching_env_inputs(lf.env_inputs, fv, geo, frame, cfg))
     out = _env_light_fit(efit, kind, None if reuse else spec_efit, jobs.specular, cfg, choice)
     return out, replace(spec, albedo_m=out.albedo_m)
 
