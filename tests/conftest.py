@@ -30,7 +30,8 @@ def builtin_library(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def nersemble_two(tmp_path_factory) -> Path:
     """Two tiny synthetic NeRSemble participants (48 px views, 32² texture), written once per test session for
-    test_leftovers.py and test_slurm_script.py. Read-only: a test that changes it works on a copy."""
+    test_leftovers.py, test_slurm_script.py and test_nersemble_release.py's sharded build. Read-only: a test that
+    changes it works on a copy."""
     from nersemble_scan.synth import SynthConfig, write_fixture
 
     root = tmp_path_factory.mktemp("nersemble_two") / "root"

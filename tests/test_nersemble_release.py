@@ -177,19 +177,23 @@ def test_build_is_resumable(uniform_release, fixture_root):
     assert verify_release(uniform_release) == []
 
 
-def test_sharded_build_then_package_matches(uniform_release, fixture_root, tmp_path):
-    rel = tmp_path / "sharded"
-    args = ["-q", "build", "--nersemble", str(fixture_root), "--geometry", str(fixture_root / "geometry"), "--out",
-            str(rel), "--sequence", UNIFORM, "--texture-size", "256", "--light-fit", "none"]  # uniform_release's options
-    assert main(args + ["--shard", "1/2"]) == 0  # (the record holds the landmark detector: the same one, same bytes)
+def test_sharded_build_then_package_matches(nersemble_two, tmp_path):
+    """Plumbing, so on conftest's tiny two-participant capture (read-only; 32² textures, no light fit): two shards
+    then ``package`` give the release one whole build gives, byte for byte."""
+    args = ["-q", "build", "--nersemble", str(nersemble_two), "--geometry", str(nersemble_two / "geometry"),
+            "--sequence", UNIFORM, "--texture-size", "32", "--light-fit", "none"]
+    whole, rel = tmp_path / "whole", tmp_path / "sharded"
+    assert main(args + ["--out", str(whole)]) == 0
+    # every build's record holds the landmark detector: the same one, the same bytes
+    assert main(args + ["--out", str(rel), "--shard", "1/2"]) == 0
     assert sorted(p.name for p in rel.glob("nersemble_*")) == ["nersemble_002"]
     assert not (rel / "manifest.parquet").exists()  # a shard does not package
-    assert main(args + ["--shard", "0/2"]) == 0
-    assert main(["-q", "package", str(rel), "--nersemble", str(fixture_root)]) == 0
+    assert main(args + ["--out", str(rel), "--shard", "0/2"]) == 0
+    assert main(["-q", "package", str(rel), "--nersemble", str(nersemble_two)]) == 0
     assert verify_release(rel) == []
     a = read_table(rel / "manifest.parquet").to_pylist()
-    b = read_table(uniform_release / "manifest.parquet").to_pylist()
-    assert [r["files_json"] for r in a] == [r["files_json"] for r in b]  # deterministic: identical bytes
+    b = read_table(whole / "manifest.parquet").to_pylist()
+    assert len(a) == 2 and [r["files_json"] for r in a] == [r["files_json"] for r in b]  # deterministic: same bytes
 
 
 def test_landmarks_detected_and_lifted_when_the_mesh_has_none(fixture_root, tmp_path):

@@ -15,11 +15,15 @@ pytestmark = [pytest.mark.mitsuba, pytest.mark.slow]
 
 
 def test_pairs_render_from_a_built_release(builtin_library, tmp_path):
-    assert nersemble_main(["-q", "synth", "--out", str(tmp_path / "capture"), "--subjects", "2"]) == 0
+    """Plumbing at a small size (no figure is calibrated here): a 48 px capture of two participants (uniform light),
+    built by the engine's spawned pool without a light fit (the fits' figures are test_nersemble_release.py's and
+    test_nersemble_specular.py's), then rendered into pairs by `datagen pairs scans`."""
+    assert nersemble_main(["-q", "synth", "--out", str(tmp_path / "capture"), "--subjects", "2", "--height", "48",
+                           "--texture-size", "32", "--spp", "1", "--lightings", "uniform"]) == 0
     assert nersemble_main(
         ["-q", "build", "--nersemble", str(tmp_path / "capture"), "--geometry", str(tmp_path / "capture" / "geometry"),
-         "--out", str(tmp_path / "release"), "--workers", "2", "--texture-size", "256"]  # the engine's spawned pool
-    ) == 0
+         "--out", str(tmp_path / "release"), "--workers", "2", "--texture-size", "32", "--light-fit", "none"]
+    ) == 0  # --workers 2: the engine's spawned pool
     assert nersemble_main(["-q", "verify", str(tmp_path / "release")]) == 0
     args = ["-q", "pairs", "scans", "--scans", str(tmp_path / "release"), "--hdri", str(builtin_library),
             "--out", str(tmp_path / "pairs"), "--per-scan", "2", "--resolution", "64", "--spp", "4", "--no-progress",
