@@ -37,3 +37,15 @@ def nersemble_two(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("nersemble_two") / "root"
     write_fixture(root, SynthConfig(subjects=2, image_height_px=48, texture_size_px=32, mesh_resolution=24, spp=1))
     return root
+
+
+@pytest.fixture(scope="session")
+def nersemble_skin96(tmp_path_factory) -> Path:
+    """One synthetic NeRSemble participant with the skin material under sunrise (96 px views, 64² texture, mesh 48,
+    4 spp), written once per test session for the env-fit option, prefilter and sun-ray tests. Read-only."""
+    from nersemble_scan.synth import SynthConfig, write_fixture
+
+    root = tmp_path_factory.mktemp("nersemble_skin96") / "fx"
+    write_fixture(root, SynthConfig(subjects=1, image_height_px=96, texture_size_px=64, mesh_resolution=48, spp=4,
+                                    lightings=("sunrise",), material="skin"))  # fmt: skip
+    return root

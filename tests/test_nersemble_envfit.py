@@ -297,7 +297,7 @@ def test_specular_reflection_of_the_sky_is_not_taken_for_sky_light():
     assert abs(e_ratio["specular"] - 1.0) < 0.3 * (e_ratio["lambertian"] - 1.0)
 
 
-def test_light_reflection_option_reaches_the_light_fit(tmp_path, monkeypatch):
+def test_light_reflection_option_reaches_the_light_fit(monkeypatch, nersemble_skin96):
     """``BuildConfig.light_jobs`` on the reflection light (CLI ``--light-reflection``) hands the env fit the views'
     camera centres in the samples' order and every sample's weight: on a skin fixture (speculars) the fitted k_s is
     recorded and the albedo moves; on the Lambertian light (``--no-light-reflection``), the fit is called as before
@@ -308,15 +308,12 @@ def test_light_reflection_option_reaches_the_light_fit(tmp_path, monkeypatch):
 
     from nersemble_scan import release as R
     from nersemble_scan.cli import _light_jobs, build_parser
-    from nersemble_scan.synth import SynthConfig, write_fixture
     from renderers.camera import camera_centre
 
     args = ["build", "--nersemble", "n", "--geometry", "g", "--out", "o"]
     assert _light_jobs(build_parser().parse_args([*args, "--no-light-reflection"])) == R.LightJobs.every("lambertian")
     assert _light_jobs(build_parser().parse_args([*args, "--light-reflection"])) == R.LightJobs.every("reflection")
-    root = tmp_path / "fx"
-    write_fixture(root, SynthConfig(subjects=1, image_height_px=96, texture_size_px=64, mesh_resolution=48, spp=4,
-                                    lightings=("sunrise",), material="skin"))
+    root = nersemble_skin96
     off = R.BuildConfig(texture_size_px=64, analysis_size_px=64, landmark_detector=None, specular="none",
                         light_jobs=R.LightJobs.every("lambertian"))
     fv, geo, _, frame = light_fit_inputs(root, off)

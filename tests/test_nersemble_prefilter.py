@@ -13,14 +13,11 @@ import pytest
 pytestmark = pytest.mark.mitsuba
 
 
-def test_prefiltered_analysis_views_and_the_fine_fusion_it_leaves_alone(tmp_path):
+def test_prefiltered_analysis_views_and_the_fine_fusion_it_leaves_alone(nersemble_skin96):
     from nersemble_scan import release as R
     from nersemble_scan.select import SelectionConfig, select_subjects
-    from nersemble_scan.synth import SynthConfig, write_fixture
 
-    root = tmp_path / "fx"
-    write_fixture(root, SynthConfig(subjects=1, image_height_px=96, texture_size_px=64, mesh_resolution=48, spp=4,
-                                    lightings=("sunrise",), material="skin"))  # fmt: skip
+    root = nersemble_skin96
     cfg = R.BuildConfig(texture_size_px=64, analysis_size_px=32, landmark_detector=None, light_fit="none")
     sel = next(r for r in select_subjects(root, SelectionConfig(sequence="EXP-1-head"), None) if r.selected)
     cap = R.open_capture(root, sel, cfg.min_views)

@@ -83,7 +83,7 @@ def test_default_release_estimates_a_specular_map_that_relights_better(tmp_path)
     assert r_est["image_psnr_min_db"] > r_def["image_psnr_min_db"]
 
 
-def test_the_sun_ray_tested_once_gives_the_stages_what_they_cast_themselves(tmp_path):
+def test_the_sun_ray_tested_once_gives_the_stages_what_they_cast_themselves(nersemble_skin96):
     """The light fit's ``sun_transfer`` (one ray test of the sun per analysis texel) is what the specular fit, the
     normal detail's diffuse and highlight rows and the fine albedo each cast for themselves before: with it and with
     it left out (each stage ray-tests again) their outputs are identical; ``highlight_setup`` takes the views'
@@ -95,11 +95,8 @@ def test_the_sun_ray_tested_once_gives_the_stages_what_they_cast_themselves(tmp_
 
     from nersemble_scan import release as R
     from nersemble_scan.envfit import transfer
-    from nersemble_scan.synth import SynthConfig, write_fixture
 
-    root = tmp_path / "fx"
-    write_fixture(root, SynthConfig(subjects=1, image_height_px=96, texture_size_px=64, mesh_resolution=48, spp=4,
-                                    lightings=("sunrise",), material="skin"))
+    root = nersemble_skin96
     cfg = R.BuildConfig(texture_size_px=96, analysis_size_px=64, landmark_detector=None, normals="estimate",
                         specular_config=replace(R.SpecularConfig(), max_fit_texels=300, refine_texels=200))
     fv, geo, lms, frame = light_fit_inputs(root, cfg)
