@@ -419,7 +419,8 @@ def _spawn_safe_sys_path():
 
 def dispatch(func: Callable[..., Any], calls: Sequence[tuple], cfg: JobConfig, account: Callable[[Any], bool]) -> bool:
     """Run ``func(*args)`` for every tuple of ``calls`` in-process (1 worker without ``cfg.cpus_per_worker``), in a
-    spawned process pool (more workers, or confined ones), or on Ray; ``account(result)`` sees each result as it arrives and returns True to stop early.
+    spawned process pool (more workers, or confined ones), or on Ray; ``account(result)`` sees each result as it
+    arrives and returns True to stop early.
     Returns whether it stopped early. ``func`` must be importable by name (pool and Ray pickle it).
 
     ``calls`` may be :class:`Lanes`: in the pool each lane then runs in a process of its own, its calls in
