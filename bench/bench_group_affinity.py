@@ -6,9 +6,11 @@ Rates are pairs/min over the middle 80 % of publish times (each ``record.json`` 
 the whole run; the ratios are measured back to back in one process, the figures to trust on a shared machine.
 Each run also prints its longest pause between publishes inside that window, in seconds and in pair-times of
 the same run (with one worker and two cameras it was the camera switch, the second camera's fixed cost), the
-figure that does not depend on the load changing between runs, and the camera switch's own pause (the wait for
-the second camera's first pair: with its stack prepared ahead it is no longer the longest, the pauses at call
-starts are); ``--one-worker`` runs only the 1-worker cases.
+figure that does not depend on the load changing between runs, each subject-camera's own rate (its first pair
+to its last: with one worker the first camera's pairs share the core with the second camera's decode ahead,
+the second's do not), and the camera switch's own pause (the wait for the second camera's first pair: with its
+stack prepared ahead it is no longer the longest, the pauses at call starts are); ``--one-worker`` runs only
+the 1-worker cases.
 
     PYTHONPATH=$PWD .venv/bin/python bench/bench_group_affinity.py --olat OLAT_DIR --per-view 64 --resolution 128
 
@@ -93,6 +95,18 @@ def switch_pause(out: Path) -> tuple[float, float] | None:
     gaps = np.diff(t_sorted[lo : hi + 1])
     pair_s = (float(t_sorted[hi] - t_sorted[lo]) - float(gaps.max())) / (len(gaps) - 1)
     return pause, pause / pair_s - 1.0
+
+
+def group_rates(out: Path) -> list[tuple[str, int, float]]:
+    """Each subject-camera's pairs and its pairs/min from its first publish to its last (a run with one camera
+    has one; with one worker and two, the first camera's pairs share the core with the second camera's decode
+    ahead, the second's do not): ``(group, pairs, rate)`` in the order the groups started. Sample ids end in
+    ``-<view>-<k>``, so the group is the id without its last part."""
+    times: dict[str, list[float]] = {}
+    for p in sorted(out.glob("samples/*/record.json"), key=lambda p: p.stat().st_mtime_ns):
+        times.setdefault(p.parent.name.rsplit("-", 1)[0], []).append(p.stat().st_mtime_ns * 1e-9)
+    return [(g, len(t), 60.0 * (len(t) - 1) / (t[-1] - t[0]) if len(t) > 1 and t[-1] > t[0] else float("nan"))
+            for g, t in times.items()]  # fmt: skip
 
 
 TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
@@ -391,6 +405,9 @@ def bench_root(label: str, olat: Path, lib: Path, args: argparse.Namespace, work
         sched = "; ".join(f"{run:.0%} on a core, {wait:.0%} waiting for one, {1 - run - wait:.0%} blocked"
                           for run, wait in r["sched"])  # fmt: skip
         print(f"  {'':<40} pairs' thread of each worker in the window: {sched}", flush=True)
+        per_group = ", ".join(f"{g.rsplit('-', 1)[-1]} {n} at {rate:.0f}/min"
+                              for g, n, rate in group_rates(work / name.replace(" ", "_").replace(",", "")))  # fmt: skip
+        print(f"  {'':<40} each subject-camera, its first pair to its last: {per_group}", flush=True)
         if args.threads:
             roles = sorted(r["roles"].items(), key=lambda kv: -kv[1])
             print(f"  {'':<40} by thread (CPU-s over the run): "
