@@ -538,23 +538,32 @@ def _cap_threads(threads: int) -> None:
     _cap_loaded_openblas(threads)
 
 
-def _cap_loaded_openblas(threads: int) -> None:
-    """Cap numpy's OpenBLAS where it is already loaded (it reads ``OPENBLAS_NUM_THREADS`` only when it loads, and a
-    spawned worker imports numpy with this module, before its initializer runs): its ``openblas_set_num_threads``
-    (the 64-bit-integer build's name ends in ``64_``), found in the library file numpy's wheel ships."""
+def loaded_numpy_openblas() -> list:
+    """The OpenBLAS libraries of numpy's wheel (``numpy.libs/libopenblas*``) that this process has loaded, as
+    ``ctypes.CDLL`` handles (none where numpy is not imported or ships none)."""
     import ctypes
     import glob
     import sys
 
     numpy = sys.modules.get("numpy")
     if numpy is None:
-        return
+        return []
     libs = os.path.join(os.path.dirname(os.path.dirname(numpy.__file__)), "numpy.libs")
+    out = []
     for path in sorted(glob.glob(os.path.join(libs, "libopenblas*"))):
         try:
-            lib = ctypes.CDLL(path, mode=os.RTLD_NOLOAD | os.RTLD_LAZY)
+            out.append(ctypes.CDLL(path, mode=os.RTLD_NOLOAD | os.RTLD_LAZY))
         except OSError:  # not loaded by this process
             continue
+    return out
+
+
+def _cap_loaded_openblas(threads: int) -> None:
+    """Cap numpy's OpenBLAS where it is already loaded (it reads ``OPENBLAS_NUM_THREADS`` only when it loads, and a
+    spawned worker imports numpy with this module, before its initializer runs): its ``openblas_set_num_threads``
+    (the 64-bit-integer build's name ends in ``64_``), in the library file numpy's wheel ships
+    (:func:`loaded_numpy_openblas`)."""
+    for lib in loaded_numpy_openblas():
         for name in ("openblas_set_num_threads64_", "openblas_set_num_threads", "scipy_openblas_set_num_threads64_"):
             if hasattr(lib, name):
                 getattr(lib, name)(int(threads))

@@ -9,7 +9,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
-from datagen.jobs import THREAD_VARS, _cap_loaded_openblas, publish_staged
+from datagen.jobs import THREAD_VARS, _cap_loaded_openblas, loaded_numpy_openblas, publish_staged
 
 
 def slow_job(key: str, out: str, delay_s: float):
@@ -33,13 +33,10 @@ def thread_caps(key: str):
 
 def openblas_threads() -> int | None:
     """The thread count of numpy's OpenBLAS in this process (None where numpy's wheel ships none)."""
-    import ctypes
-    import glob
+    import numpy  # noqa: F401  (loads its OpenBLAS)
 
-    import numpy as np
-
-    libs = glob.glob(os.path.join(os.path.dirname(os.path.dirname(np.__file__)), "numpy.libs", "libopenblas*"))
-    return ctypes.CDLL(libs[0]).openblas_get_num_threads64_() if libs else None
+    libs = loaded_numpy_openblas()
+    return libs[0].openblas_get_num_threads64_() if libs else None
 
 
 @contextlib.contextmanager
