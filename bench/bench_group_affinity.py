@@ -79,15 +79,19 @@ def largest_stall(out: Path) -> tuple[float, float]:
     return stall, stall / pair_s - 1.0
 
 
+def _publishes(out: Path) -> tuple[np.ndarray, list[str]]:
+    """Every publish in time order: its time (s) and its subject-camera. Sample ids end in ``-<view>-<k>``, so
+    the group is the id without its last part."""
+    paths = sorted(out.glob("samples/*/record.json"), key=lambda p: p.stat().st_mtime_ns)
+    return np.array([p.stat().st_mtime_ns * 1e-9 for p in paths]), [p.parent.name.rsplit("-", 1)[0] for p in paths]
+
+
 def switch_pause(out: Path) -> tuple[float, float] | None:
     """The longest wait for a subject-camera's first pair (its first publish after the last publish before it:
     with one worker, the camera switch), in seconds and in pair-times of the middle window without the longest
-    pause (as :func:`largest_stall`); None with one subject-camera. Sample ids end in ``-<view>-<k>``, so the
-    group is the id without its last part."""
-    paths = sorted(out.glob("samples/*/record.json"), key=lambda p: p.stat().st_mtime_ns)
-    t = np.array([p.stat().st_mtime_ns * 1e-9 for p in paths])
-    groups = [p.parent.name.rsplit("-", 1)[0] for p in paths]
-    firsts = [k for k in range(1, len(paths)) if groups[k] not in groups[:k]]
+    pause (as :func:`largest_stall`); None with one subject-camera."""
+    t, groups = _publishes(out)
+    firsts = [k for k in range(1, len(groups)) if groups[k] not in groups[:k]]
     if not firsts:
         return None
     pause = max(float(t[k] - t[k - 1]) for k in firsts)
@@ -100,11 +104,10 @@ def switch_pause(out: Path) -> tuple[float, float] | None:
 def group_rates(out: Path) -> list[tuple[str, int, float]]:
     """Each subject-camera's pairs and its pairs/min from its first publish to its last (a run with one camera
     has one; with one worker and two, the first camera's pairs share the core with the second camera's decode
-    ahead, the second's do not): ``(group, pairs, rate)`` in the order the groups started. Sample ids end in
-    ``-<view>-<k>``, so the group is the id without its last part."""
+    ahead, the second's do not): ``(group, pairs, rate)`` in the order the groups started."""
     times: dict[str, list[float]] = {}
-    for p in sorted(out.glob("samples/*/record.json"), key=lambda p: p.stat().st_mtime_ns):
-        times.setdefault(p.parent.name.rsplit("-", 1)[0], []).append(p.stat().st_mtime_ns * 1e-9)
+    for when, group in zip(*_publishes(out), strict=True):
+        times.setdefault(group, []).append(float(when))
     return [(g, len(t), 60.0 * (len(t) - 1) / (t[-1] - t[0]) if len(t) > 1 and t[-1] > t[0] else float("nan"))
             for g, t in times.items()]  # fmt: skip
 
