@@ -2,7 +2,7 @@
 ``release.convert_subject``, and the analysis-size albedo beside the release for the resolution comparison.
 
     python bench/bench_large_texture.py --nersemble FIX --out REL --texture-size 4096 [--analysis-size 1024]
-        [--specular estimate|none] [--fine-low-band on|off]
+        [--specular estimate|none] [--normals auto|estimate|flat] [--fine-low-band on|off]
 
 The build is ``build_release`` as ``nersemble-scan build --texture-size N --analysis-size A --sequence S`` runs it
 (landmarks from the geometry); each stage is wrapped to log its wall time and the process's peak RSS so far
@@ -26,7 +26,7 @@ from manifests.imageio import write_exr
 from nersemble_scan import release
 from nersemble_scan.fusion import dilate_fill
 
-STAGES = ("open_capture", "load_geometry", "find_landmarks", "scan_frame", "fuse_views", "fit_light",
+STAGES = ("open_capture", "load_geometry", "find_landmarks", "scan_frame", "fuse_views", "choose_normals", "fit_light",
           "estimate_specular", "fuse_fine", "assemble_maps", "write_subject")  # fmt: skip
 
 
@@ -44,6 +44,8 @@ def main() -> None:
     ap.add_argument("--analysis-size", type=int, default=1024)
     ap.add_argument("--sequence", default="EXP-1-head")
     ap.add_argument("--specular", default="estimate", choices=("estimate", "none"))
+    ap.add_argument("--normals", default="auto", choices=("auto", "estimate", "flat"),
+                    help="BuildConfig.normals (default auto, the build's)")
     ap.add_argument(
         "--fine-low-band",
         default="on",
@@ -77,7 +79,8 @@ def main() -> None:
     for name in STAGES:
         wrap(name)
     cfg = release.BuildConfig(texture_size_px=args.texture_size, analysis_size_px=args.analysis_size,
-                              specular=args.specular, fine_low_band=args.fine_low_band == "on")  # fmt: skip
+                              specular=args.specular, normals=args.normals,
+                              fine_low_band=args.fine_low_band == "on")  # fmt: skip
     from nersemble_scan.select import SelectionConfig
 
     t0 = time.perf_counter()

@@ -28,7 +28,8 @@ the Lambertian light (``off``: ``build --no-light-reflection``, the ``spec`` col
 every job on the reflection-modelled one (``on``: ``build --light-reflection``, ``estimate+refl``).
 
 Normal detail (issue 20 item 3; ``--normals flat estimate``, the error also after low-passing both maps by
-``--normal-bands`` texels):
+``--normal-bands`` texels; the default ``auto``, the build's, resolves per subject to one of them from the views'
+footprint on the skin, the decision on the ``#   normals`` line):
 
     python bench/bench_nersemble.py --layouts v2 --lightings sunrise --fits env --specular estimate \\
         --normals flat estimate --height 1604 --texture-size 1024 --spp 16 --normal-bands 1 2 3
@@ -55,7 +56,7 @@ CHILD = ("import resource, sys; from nersemble_scan.cli import main; rc = main(s
 
 
 def _build(root: Path, out: Path, sequence: str, fit: str, texture: int, specular: str = "none",
-           normals: str = "flat", reflection: str = "default") -> tuple[float, float]:
+           normals: str = "auto", reflection: str = "default") -> tuple[float, float]:
     args = ["-q", "build", "--nersemble", str(root), "--geometry", str(root / "geometry"), "--out", str(out),
             "--sequence", sequence, "--light-fit", fit, "--texture-size", str(texture), "--detector", "none",
             "--specular", specular if fit == "env" else "none", "--normals", normals if fit == "env" else "flat"]
@@ -84,8 +85,9 @@ def main() -> None:
                     help="fixture material (skin: specular map, GGX lobe, normal map; lambertian: diffuse only)")
     ap.add_argument("--specular", nargs="+", default=["estimate", "none"], choices=("estimate", "none"),
                     help="build modes for the env fit (the other fits always use none)")
-    ap.add_argument("--normals", nargs="+", default=["flat"], choices=("estimate", "flat"),
-                    help="normal-map modes for the env fit (issue 20 item 3; the other fits always use flat)")
+    ap.add_argument("--normals", nargs="+", default=["auto"], choices=("auto", "estimate", "flat"),
+                    help="normal-map modes for the env fit (issue 20 item 3; default auto, the build's: estimate or "
+                    "flat per subject from the views' footprint; the other fits always use flat)")
     ap.add_argument("--normal-bands", nargs="+", type=float, default=[1.0, 2.0], metavar="SIGMA_PX",
                     help="normal error also after low-passing both maps by these Gaussian sigmas (release texels)")
     ap.add_argument("--light-reflection", nargs="+", default=["default"], choices=("default", "off", "on"),
@@ -122,7 +124,7 @@ def main() -> None:
                          for nm in (args.normals if fit == "env" else ["flat"])
                          for rf in (args.light_reflection if fit == "env" else ["default"])]
                 for spec, nrm, refl in modes:
-                    rel = base / (f"release_{layout}_{lighting}_{fit}_{spec}" + ("_normals" if nrm == "estimate" else "")
+                    rel = base / (f"release_{layout}_{lighting}_{fit}_{spec}" + {"estimate": "_normals", "auto": "_nauto"}.get(nrm, "")
                                   + {"on": "_reflection", "off": "_lambertian"}.get(refl, ""))
                     wall, mb = _build(root, rel, seq, fit, args.texture_size, spec, nrm, refl)
                     d = rel / "nersemble_001"
@@ -145,8 +147,9 @@ def main() -> None:
                               f"(raw/scaled), ratio estimate/truth {sc['specular_ratio_outer']:.2f}", flush=True)
                     bands = " ".join(f"σ {b:g} px {sc[f'normal_err_deg_lp{b:g}']:.3f}° (flat "
                                      f"{sc[f'normal_flat_err_deg_lp{b:g}']:.3f}°)" for b in args.normal_bands)
+                    chosen = json.loads((d / "nersemble_scan.json").read_text()).get("normals", {})
                     print(f"#   normals {nrm}: median angular error on skin {sc['normal_err_deg']:.3f}°; "
-                          f"low-passed {bands}", flush=True)
+                          f"low-passed {bands}; {chosen.get('reason', 'no decision recorded')}", flush=True)
                     if args.relight and fit == "env":
                         est, truth = load_scan(d), truth_in_scan_frame(d, root, 1)
                         cfg = RelightConfig(height_px=args.height)

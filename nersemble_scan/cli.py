@@ -243,10 +243,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--specular", default="estimate", choices=("estimate", "none"),
                    help="estimate: specular albedo map + roughness from the views under the fitted light (default; "
                    "with --light-fit env, else the default map); none: the default map (k_s 0.028, roughness 0.35)")
-    p.add_argument("--normals", default="flat", choices=("estimate", "flat"),
+    p.add_argument("--normals", default="auto", choices=("auto", "estimate", "flat"),
                    help="estimate: tangent-space normal detail from the shading under the fitted light and, with "
                    "--specular estimate, the views' highlights, with normal_confidence.png (needs --light-fit env); "
-                   "flat: the mesh's normals (default)")
+                   "flat: the mesh's normals; auto (default): per subject, estimate where the light fit is env and "
+                   "the views' pixel footprint on the skin (and the analysis texel) is at most 0.75 mm, half the "
+                   "normal stage's 1.5 mm high-pass, else flat (recorded in nersemble_scan.json 'normals' and the card)")
     p.add_argument("--texture-format", default="exr", choices=("exr", "png"),
                    help="exr: unclipped linear albedo + clipped PNG preview (default); png: clipped")
     p.add_argument("--white-level", type=positive_float, default=1.0,

@@ -720,3 +720,34 @@ def estimate_normal_detail(
         int(((w_final > 0) | (curv > 0)).sum()),
         int((clamped & domain).sum()),
     )
+
+
+def pixel_footprint_m(
+    points_m: np.ndarray,
+    normals: np.ndarray,
+    centres: np.ndarray,
+    focal_px: np.ndarray,
+    weights: np.ndarray,
+    max_texels: int = 1 << 18,
+) -> float:
+    """The median, over the (texel, view) pairs with ``weights`` > 0, of the view's pixel footprint on the surface
+    at the texel: the square root of its area, ``d / (f √cos θ)`` (``d`` the distance to the camera centre, ``f`` the
+    focal length in pixels, θ the angle between the texel's normal and the direction to the camera: a pixel spans
+    ``d / f`` across the line of sight, ``1 / cos θ`` more along the tilt). ``points_m`` / ``normals`` (M, 3) unit,
+    ``centres`` (V, 3), ``focal_px`` (V,), ``weights`` (V, M) (e.g. the fusion's inlier weights of a domain's
+    texels). At most ``max_texels`` texels, evenly strided (the median of a few hundred thousand pairs is settled).
+    NaN when no pair has a weight."""
+    pts, nrm = np.asarray(points_m, np.float64), np.asarray(normals, np.float64)
+    w = np.asarray(weights)
+    step = max(1, -(-len(pts) // max(int(max_texels), 1)))
+    pts, nrm, w = pts[::step], nrm[::step], w[:, ::step]
+    out = []
+    for v, (c, f) in enumerate(zip(np.asarray(centres, np.float64), np.asarray(focal_px, np.float64), strict=True)):
+        seen = w[v] > 0
+        if not seen.any():
+            continue
+        to_cam = c[None] - pts[seen]
+        d = np.linalg.norm(to_cam, axis=1)
+        cos = np.sum(nrm[seen] * to_cam, axis=1) / np.maximum(d, 1e-12)
+        out.append(d / (f * np.sqrt(np.maximum(cos, 1e-3))))
+    return float(np.median(np.concatenate(out))) if out else math.nan

@@ -57,6 +57,7 @@ from nersemble_scan.normal_detail import (
     face_uv_jacobians,
     irradiance_gradient,
     lobe_and_gradient,
+    pixel_footprint_m,
     specular_rows,
     tangent_frames,
 )
@@ -102,6 +103,13 @@ SOURCE_LICENCE = ("NeRSemble terms of use (non-commercial research only; redistr
 
 
 LIGHT_KINDS = ("lambertian", "reflection")
+NORMALS_MODES = ("auto", "estimate", "flat")
+# --normals auto (docs/nersemble_scan.md, "Normal detail", "Default"): the normal stage's data are the high-pass of
+# the albedo's log shading at NormalDetailConfig.highpass_sigma_m (1.5 mm): relief narrower than that is what it
+# estimates. A feature of std σ is resolved by samples no coarser than σ (its spectrum at their Nyquist frequency is
+# exp(-π²/2) < 1 % of its peak); auto asks that the upper octave of the band, σ_hp / 2 to σ_hp, be resolved: the
+# views' pixel footprint on the skin and the analysis texel (the stage's samples) no larger than σ_hp x this
+AUTO_NORMALS_BAND_FRACTION = 0.5
 
 
 @dataclass(frozen=True)
@@ -168,10 +176,14 @@ class BuildConfig:
     env: EnvFitConfig = field(default_factory=EnvFitConfig)
     specular: str = "estimate"  # "estimate" (specular.py; with light_fit env) or "none" (the documented default map)
     specular_config: SpecularConfig = field(default_factory=SpecularConfig)
-    normals: str = "flat"  # "estimate" (normal_detail.py; needs light_fit env) or "flat" (the mesh's normals)
+    # "auto" (estimate where the views resolve the normal stage's band and the light fit is env, else flat: decided
+    # per subject by choose_normals), "estimate" (normal_detail.py; needs light_fit env) or "flat" (the mesh's normals)
+    normals: str = "auto"
     normal_config: NormalDetailConfig = field(default_factory=NormalDetailConfig)
 
     def __post_init__(self) -> None:
+        if self.normals not in NORMALS_MODES:
+            raise ValueError(f"unknown normals mode {self.normals!r}; use one of {', '.join(NORMALS_MODES)}")
         # the auto rule settles the albedo's light after the specular stage, whose resolved albedo is the other light's
         if (self.light_fit == "env" and self.specular == "estimate" and self.light_jobs.albedo == "auto"
                 and self.specular_config.resolve_diffuse):  # fmt: skip
@@ -461,13 +473,19 @@ def scan_frame(geo: SubjectGeometry, lms: Landmarks, cams: dict[str, reader.Came
     return ScanFrame(to_scan, "rig (mean camera up; no landmarks)")
 
 
+def layout_texel_m(mesh, size_px: int) -> float:
+    """A texel of the ``size_px``² UV layout on the mesh, in metres: sqrt of the mesh's area per texel of its UV
+    area."""
+    area, uv_area = surface_and_uv_areas(mesh.vertices_m, mesh.uvs, mesh.faces, mesh.faces)
+    return math.sqrt(area / max(uv_area * size_px**2, 1e-30))
+
+
 def analysis_view_factor(mesh, cams: dict[str, reader.Camera], images: dict[str, np.ndarray], size_px: int) -> int:
     """The largest integer ``f`` with ``f`` x the views' pixel on the head (median over views of distance to the
     head's centre / focal length) no larger than a texel of the ``size_px``² layout (sqrt of the mesh's area per
     texel of its UV area), at least 1: the box-downsampling factor of the views for the analysis fusion."""
     v = mesh.vertices_m
-    area, uv_area = surface_and_uv_areas(v, mesh.uvs, mesh.faces, mesh.faces)
-    texel_m = math.sqrt(area / max(uv_area * size_px**2, 1e-30))
+    texel_m = layout_texel_m(mesh, size_px)
     centre = 0.5 * (v.min(0) + v.max(0))
     pixel_m = []
     for serial, cam in cams.items():
@@ -915,17 +933,100 @@ def _resize_normals(normal_map: np.ndarray, size: int) -> np.ndarray:
     return (m / np.maximum(np.linalg.norm(m, axis=-1, keepdims=True), 1e-8)).astype(np.float32)
 
 
+@dataclass(frozen=True)
+class NormalsChoice:
+    """What ``BuildConfig.normals`` resolved to for one subject (:func:`resolve_normals`): ``asked`` (auto, estimate,
+    flat), ``mode`` (estimate or flat: what the stages run), the measured ``footprint_m`` (the inlier views' median
+    pixel footprint on the normal stage's domain, :func:`normals_footprint`) and ``texel_m`` (the analysis texel),
+    the ``limit_m`` auto compares the coarser of them with, and ``reason`` (one line, for the record and the card)."""
+
+    asked: str
+    mode: str
+    footprint_m: float
+    texel_m: float
+    limit_m: float
+    reason: str
+
+    def to_json(self) -> dict[str, Any]:
+        mm = {k: (round(v * 1e3, 4) if math.isfinite(v) else None)
+              for k, v in (("footprint_mm", self.footprint_m), ("texel_mm", self.texel_m),
+                           ("limit_mm", self.limit_m))}  # fmt: skip
+        return {"asked": self.asked, "mode": self.mode, **mm, "reason": self.reason}
+
+
+def auto_normals_limit_m(normal_config: NormalDetailConfig) -> float:
+    """The footprint ``--normals auto`` asks for: the upper octave of the normal stage's band resolved
+    (``AUTO_NORMALS_BAND_FRACTION`` x its high-pass ``highpass_sigma_m``; 0.75 mm at the default 1.5 mm)."""
+    return AUTO_NORMALS_BAND_FRACTION * float(normal_config.highpass_sigma_m)
+
+
+def resolve_normals(asked: str, light_fit: str, footprint_m: float, texel_m: float,
+                    normal_config: NormalDetailConfig) -> NormalsChoice:
+    """``--normals`` for one subject, a pure function of the measured footprint and the config: ``estimate`` /
+    ``flat`` as given; ``auto``: estimate where the light fit is env and the coarser of the views' pixel footprint
+    on the skin and the analysis texel (``footprint_m``, ``texel_m``, metres) is no larger than
+    :func:`auto_normals_limit_m` (the views resolve the stage's band), else flat (NaN: nothing measured, flat)."""
+    if asked not in NORMALS_MODES:
+        raise ValueError(f"unknown normals mode {asked!r}; use one of {', '.join(NORMALS_MODES)}")
+    limit = auto_normals_limit_m(normal_config)
+    hp_mm = float(normal_config.highpass_sigma_m) * 1e3
+    measured = (f"the inlier views' median pixel footprint on the skin {footprint_m * 1e3:.2f} mm, the analysis "
+                f"texel {texel_m * 1e3:.2f} mm")
+    if asked != "auto":
+        return NormalsChoice(asked, asked, footprint_m, texel_m, limit, f"{asked}: --normals {asked} given ({measured})")
+    if light_fit != "env":
+        return NormalsChoice(asked, "flat", footprint_m, texel_m, limit,
+                             f"flat (auto): the normal detail needs the env light fit (light fit {light_fit})")
+    coarser = max(footprint_m, texel_m)
+    if not math.isfinite(coarser):
+        return NormalsChoice(asked, "flat", footprint_m, texel_m, limit,
+                             f"flat (auto): no footprint measured (no covered skin seen by two views; {measured})")
+    band = f"{limit * 1e3:.2f} mm ({AUTO_NORMALS_BAND_FRACTION:g} x the normal stage's {hp_mm:g} mm high-pass)"
+    if coarser <= limit:
+        return NormalsChoice(asked, "estimate", footprint_m, texel_m, limit,
+                             f"estimate (auto): {measured}, within {band}: the views resolve the detail band")
+    return NormalsChoice(asked, "flat", footprint_m, texel_m, limit,
+                         f"flat (auto): {measured}, the coarser above {band}: the views do not resolve the detail band")
+
+
+def normals_footprint(fv: FusedViews, geo: SubjectGeometry, cfg: BuildConfig) -> tuple[float, float]:
+    """(footprint, texel) in metres: the median pixel footprint on the surface (``normal_detail.pixel_footprint_m``)
+    of the analysis fusion's inlier views (the views the normal stage reads, prefiltered or not) over its domain (the
+    covered skin seen by at least two inlier views; without such texels the covered ones), and the analysis texel
+    (:func:`layout_texel_m`)."""
+    fused, s = fv.fused, fv.fused.surface
+    dom = fused.covered[s.rows, s.cols] & (fv.skin_m > 0.5) & (fused.inlier_views[s.rows, s.cols] >= 2)
+    if not dom.any():
+        dom = fused.covered[s.rows, s.cols]
+    focal = {v.serial: 0.5 * float(v.K[0, 0] + v.K[1, 1]) for v in fv.views}
+    focal_px = np.array([focal[serial] for serial in fused.samples.serials])
+    idx = np.flatnonzero(dom)
+    foot = pixel_footprint_m(s.points_m[idx], s.normals[idx], camera_centres(fv), focal_px,
+                             fused.inlier_weights[:, idx])
+    return foot, layout_texel_m(geo.mesh, cfg.analysis_px)
+
+
+def choose_normals(fv: FusedViews, geo: SubjectGeometry, cfg: BuildConfig) -> NormalsChoice:
+    """The subject's normals mode (:func:`resolve_normals` of :func:`normals_footprint`), logged; the stages after it
+    run with ``replace(cfg, normals=choice.mode)`` (``convert_subject``)."""
+    foot, texel = normals_footprint(fv, geo, cfg)
+    choice = resolve_normals(cfg.normals, cfg.light_fit, foot, texel, cfg.normal_config)
+    log.info("normals: %s", choice.reason)
+    return choice
+
+
 def estimate_normal_map(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf: LightFit,
                         spec: SpecularResult, size: int, cfg: BuildConfig) -> NormalMap:
     """The normal-detail stage: a tangent-space normal map at ``size`` from the fused views under the fitted light.
-    ``--normals flat`` (default): the flat map (the shading normals are the mesh's). ``--normals estimate`` (env
-    fit): the detail the shading left in the albedo (:func:`_normal_detail`), its confidence, and the albedo with
-    that shading divided out (so a relit scan does not count it twice)."""
+    ``cfg.normals`` resolved (:func:`choose_normals`): ``flat``: the flat map (the shading normals are the mesh's);
+    ``estimate`` (env fit): the detail the shading left in the albedo (:func:`_normal_detail`), its confidence, and
+    the albedo with that shading divided out (so a relit scan does not count it twice)."""
     flat = NormalMap(geometry_normal_map(size), "geometry (flat tangent-space map; shading normals are the mesh's)")
     if cfg.normals == "flat":
         return flat
-    if cfg.normals != "estimate":
-        raise ValueError(f"unknown normals mode {cfg.normals!r}; use estimate or flat")
+    if cfg.normals == "auto":
+        raise ValueError("--normals auto is resolved per subject before the stages (choose_normals): give this stage "
+                         "replace(cfg, normals=choose_normals(...).mode)")
     if lf.efit is None or lf.env_cfg is None:
         raise ValueError("--normals estimate needs the env light fit (--light-fit env)")
     s = fv.fused.surface
@@ -1046,7 +1147,7 @@ def config_record(cfg: BuildConfig) -> dict[str, Any]:
               "output_size_px": cfg.output_size_px, "analysis_size_px": cfg.analysis_size_px,
               "analysis_prefilter": cfg.analysis_prefilter, "delighter": cfg.delighter,
               "delighter_path": cfg.delighter_path, "landmark_detector": cfg.landmark_detector,
-              **({"normal_detail": asdict(cfg.normal_config)} if cfg.normals == "estimate" else {}),
+              **({"normal_detail": asdict(cfg.normal_config)} if cfg.normals != "flat" else {}),
               **({"specular": asdict(cfg.specular_config)} if cfg.specular == "estimate" else {})}
     return _options_that_apply(json.loads(json.dumps(record)))
 
@@ -1186,9 +1287,10 @@ def check_resume(rel: Path, scan_ids: list[str], cfg: BuildConfig,
 
 def write_subject(out: Path, sel: Selection, cfg: BuildConfig, cap: Capture, geo: SubjectGeometry, lms: Landmarks,
                   frame: ScanFrame, fv: FusedViews, lf: LightFit, spec: SpecularResult,
-                  maps: ReleaseMaps) -> dict[str, Any]:
+                  maps: ReleaseMaps, normals_choice: NormalsChoice | None = None) -> dict[str, Any]:
     """Write the scan (renderers.scan.write_scan), the previews, the light, the confidence and coverage maps and,
-    last, ``nersemble_scan.json``; returns the record."""
+    last, ``nersemble_scan.json``; returns the record (``normals_choice``: the subject's :func:`choose_normals`,
+    recorded as ``normals``; ``cfg`` the build's options as asked, ``--normals auto`` included)."""
     mesh, fused, to_scan, s = geo.mesh, fv.fused, frame.world_to_scan, fv.fused.surface
     n, size, up, lm3d = cfg.texture_size_px, maps.size, maps.upsampler, lms.points_m
     tex = fv.fine if fv.fine is not None else fused  # the texture at its own size: coverage and layout
@@ -1261,6 +1363,8 @@ def write_subject(out: Path, sel: Selection, cfg: BuildConfig, cap: Capture, geo
                      "scan_frame": frame.note, "landmarks": lms.note},
         "config": config_record(cfg),
     }
+    if normals_choice is not None:
+        record["normals"] = normals_choice.to_json()
     record["files"] = {p.name: sha256_file(p) for p in sorted(out.iterdir()) if p.is_file() and p.name != RECORD_NAME}
     atomic_write(out / RECORD_NAME, json.dumps(record, indent=1, sort_keys=True) + "\n")
     return record
@@ -1275,12 +1379,14 @@ def convert_subject(root: Path, geometry_dir: Path, sel: Selection, cfg: BuildCo
     lms = find_landmarks(geo, cap, sel.pid, cfg.landmark_detector)
     frame = scan_frame(geo, lms, cap.cams)
     fv = fuse_views(cap, geo, lms, sel, cfg)
-    lf = fit_light(fv, geo, frame, cfg)
-    spec = estimate_specular(fv, geo, frame, lf, cfg)
-    lf, spec = settle_albedo_light(fv, geo, frame, lf, spec, cfg)
-    fv = fuse_fine(fv, geo, lms, cfg)
-    maps = assemble_maps(fv, geo, frame, lf, spec, cfg)
-    return write_subject(out, sel, cfg, cap, geo, lms, frame, fv, lf, spec, maps)
+    choice = choose_normals(fv, geo, cfg)
+    run = replace(cfg, normals=choice.mode)  # the stages see estimate or flat; the record keeps what was asked
+    lf = fit_light(fv, geo, frame, run)
+    spec = estimate_specular(fv, geo, frame, lf, run)
+    lf, spec = settle_albedo_light(fv, geo, frame, lf, spec, run)
+    fv = fuse_fine(fv, geo, lms, run)
+    maps = assemble_maps(fv, geo, frame, lf, spec, run)
+    return write_subject(out, sel, cfg, cap, geo, lms, frame, fv, lf, spec, maps, choice)
 
 
 def lift_landmarks(rc: Raycaster, mesh, K: np.ndarray, world_to_camera: np.ndarray, lm2d: np.ndarray,
@@ -1375,6 +1481,13 @@ def _scan_dirs(rel: Path) -> list[Path]:
     return sorted(d for d in rel.iterdir() if d.is_dir() and (d / RECORD_NAME).is_file())
 
 
+def _normals_lines(records: list[dict]) -> list[str]:
+    """The card's line per scan on its normal map's mode (the record's ``normals``: ``--normals auto`` decides per
+    subject from the views' footprint on the skin, :func:`resolve_normals`); none for records without it."""
+    return [f"  - {r['scan_id']}: {r['normals']['reason']}" for r in records
+            if isinstance(r.get("normals"), dict) and "reason" in r["normals"]]
+
+
 def _card(records: list[dict], meta_rows: dict[int, dict[str, str]], excluded: list[dict],
           demographics: list[str], unconverted: dict[str, str] | None = None) -> str:
     flagged = [r for r in records if r.get("quality", {}).get("flagged")]
@@ -1392,11 +1505,12 @@ def _card(records: list[dict], meta_rows: dict[int, dict[str, str]], excluded: l
         "prior; interreflection is ignored. The albedo is stored unclipped (`diffuse_albedo.exr`, linear); "
         f"`{PREVIEW_NAME}` is a clipped sRGB preview. Per-scan fit residuals are in `manifest.parquet`.",
         "- **Specular albedo**: a documented default (1.0 × F0 0.028), not measured.",
-        ("- **Normal map**: estimated in the scans whose `maps.normal` says so (`--normals estimate`: tangent-space "
-         "detail from the shading left in the albedo under the fitted light, `normal_confidence.png` per scan, flat "
+        ("- **Normal map**: estimated in the scans whose `maps.normal` says so (tangent-space detail from the shading "
+         "left in the albedo under the fitted light and the views' highlights, `normal_confidence.png` per scan, flat "
          "off the covered skin); otherwise flat, the shading normals coming from the input geometry."
          if any(r.get("maps", {}).get("normal", "").startswith("estimated") for r in records) else
          "- **Normal map**: flat; shading normals come from the input geometry, which is the user's reconstruction."),
+        *_normals_lines(records),
         "- **Upsampling**: a plain resampler when the map size exceeds the fused texture (no detail is invented).",
         "- **Coverage**: `coverage.png` per scan (fraction of views whose sample was used per texel).", "",
         "## Quality", "",

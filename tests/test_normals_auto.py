@@ -1,0 +1,129 @@
+"""``--normals auto`` (issue 20, item 3; docs/nersemble_scan.md "Normal detail", "Default"): the normal stage runs
+where the views resolve its band (the inlier views' pixel footprint on the skin and the analysis texel within
+``AUTO_NORMALS_BAND_FRACTION`` x its high-pass) and the light fit is env, else the flat map; a pure decision of the
+measured footprint, the footprint itself checked against an independent pixel-corner projection, and one small build
+where auto gives exactly what ``--normals flat`` writes."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from nersemble_scan.normal_detail import NormalDetailConfig, pixel_footprint_m
+from nersemble_scan.release import (
+    AUTO_NORMALS_BAND_FRACTION,
+    BuildConfig,
+    auto_normals_limit_m,
+    resolve_normals,
+)
+
+
+def test_auto_decides_on_both_sides_of_the_stage_band():
+    cfg = NormalDetailConfig()
+    limit = auto_normals_limit_m(cfg)
+    assert limit == pytest.approx(AUTO_NORMALS_BAND_FRACTION * cfg.highpass_sigma_m)
+    below, above = 0.9 * limit, 1.1 * limit
+    assert resolve_normals("auto", "env", below, below, cfg).mode == "estimate"
+    assert resolve_normals("auto", "env", above, below, cfg).mode == "flat"  # the views' pixels too coarse
+    assert resolve_normals("auto", "env", below, above, cfg).mode == "flat"  # the analysis texel too coarse
+    assert resolve_normals("auto", "env", limit, limit, cfg).mode == "estimate"  # the bound itself resolves
+    for fit in ("sh", "none"):  # the stage needs the env fit: flat whatever the views resolve
+        choice = resolve_normals("auto", fit, below, below, cfg)
+        assert choice.mode == "flat" and "env light fit" in choice.reason
+    assert resolve_normals("auto", "env", math.nan, below, cfg).mode == "flat"  # nothing measured
+    # the threshold follows the stage's own high-pass: a 4 mm high-pass keeps a band the coarser views resolve
+    wide = NormalDetailConfig(highpass_sigma_m=4e-3)
+    assert resolve_normals("auto", "env", above, above, wide).mode == "estimate"
+    # given modes are kept whatever was measured; the record keeps what was asked and what was measured
+    for mode in ("estimate", "flat"):
+        for foot in (below, above):
+            c = resolve_normals(mode, "env", foot, foot, cfg)
+            assert (c.asked, c.mode) == (mode, mode)
+            assert c.to_json()["footprint_mm"] == pytest.approx(foot * 1e3, abs=1e-4)
+    c = resolve_normals("auto", "env", above, below, cfg)
+    assert c.asked == "auto" and "\n" not in c.reason and f"{above * 1e3:.2f} mm" in c.reason
+    with pytest.raises(ValueError, match="normals mode"):
+        resolve_normals("bumpy", "env", below, below, cfg)
+
+
+def test_build_config_defaults_to_auto_and_refuses_other_modes():
+    assert BuildConfig().normals == "auto"
+    with pytest.raises(ValueError, match="normals mode"):
+        BuildConfig(normals="bumpy")
+
+
+def _corner_footprint(centre, focal, point, normal):
+    """sqrt of the area on the plane (point, normal) of the pixel whose centre ray hits ``point``: its four corners'
+    rays (a pinhole of focal length ``focal`` px looking at the point) intersected with the plane."""
+    fwd = point - centre
+    fwd /= np.linalg.norm(fwd)
+    right = np.cross(fwd, [0.0, 1.0, 0.0] if abs(fwd[1]) < 0.9 else [1.0, 0.0, 0.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, fwd)
+    hits = []
+    for du, dv in ((-0.5, -0.5), (0.5, -0.5), (0.5, 0.5), (-0.5, 0.5)):
+        d = fwd + (du * right + dv * up) / focal
+        t = np.dot(point - centre, normal) / np.dot(d, normal)
+        hits.append(centre + t * d)
+    a, b, c, e = hits
+    return math.sqrt(0.5 * np.linalg.norm(np.cross(c - a, e - b)))  # the quadrilateral's area
+
+
+def test_pixel_footprint_is_the_projected_pixel_on_the_surface():
+    rng = np.random.default_rng(3)
+    m = 400
+    pts = rng.normal(size=(m, 3)) * 0.05
+    nrm = rng.normal(size=(m, 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    centres = np.array([[0.0, 0.0, 1.2], [0.9, 0.1, 0.8], [-0.4, 0.6, 1.0]])
+    focal = np.array([2000.0, 1500.0, 3000.0])
+    to_cam = centres[:, None] - pts[None]
+    cos = np.sum(nrm[None] * to_cam, 2) / np.linalg.norm(to_cam, axis=2)
+    weights = (cos > 0.3).astype(np.float32) * rng.uniform(0.5, 1.0, size=cos.shape)  # the views that face a texel
+    truth = [_corner_footprint(centres[v], focal[v], pts[i], nrm[i]) for v in range(3) for i in range(m)
+             if weights[v, i] > 0]
+    got = pixel_footprint_m(pts, nrm, centres, focal, weights)
+    assert got == pytest.approx(float(np.median(truth)), rel=1e-3)
+    # a texel stride keeps the median close; no view with a weight: nothing measured
+    assert pixel_footprint_m(pts, nrm, centres, focal, weights, max_texels=200) == pytest.approx(got, rel=0.1)
+    assert math.isnan(pixel_footprint_m(pts, nrm, centres, focal, np.zeros_like(weights)))
+
+
+@pytest.mark.mitsuba
+def test_auto_at_96_px_writes_the_flat_map_exactly(nersemble_skin96, tmp_path):
+    """On the 96 px fixture the views' pixel on the skin is several millimetres: auto resolves to flat, and the
+    release's normal map is byte-identical to what ``--normals flat`` writes, with the decision and its footprint in
+    the record and the card; the footprint lies between what the nearest and the farthest camera's frontal pixel
+    spans and what the fusion's grazing limit (cos 0.15) stretches it to."""
+    from nersemble_scan import reader
+    from nersemble_scan.cli import main
+    from nersemble_scan.release import load_geometry
+
+    root = nersemble_skin96
+    common = ["-q", "build", "--nersemble", str(root), "--geometry", str(root / "geometry"), "--texture-size", "64",
+              "--detector", "none", "--specular", "none"]
+    assert main([*common, "--out", str(tmp_path / "auto")]) == 0
+    assert main([*common, "--out", str(tmp_path / "flat"), "--normals", "flat"]) == 0
+    auto, flat = tmp_path / "auto" / "nersemble_001", tmp_path / "flat" / "nersemble_001"
+    assert (auto / "normal.exr").read_bytes() == (flat / "normal.exr").read_bytes()
+    assert not (auto / "normal_confidence.png").exists()
+    rec = json.loads((auto / "nersemble_scan.json").read_text())
+    choice = rec["normals"]
+    assert rec["config"]["normals"] == "auto" and choice["asked"] == "auto" and choice["mode"] == "flat"
+    assert max(choice["footprint_mm"], choice["texel_mm"]) > choice["limit_mm"]
+    assert json.loads((flat / "nersemble_scan.json").read_text())["normals"]["mode"] == "flat"
+    assert f"nersemble_001: {choice['reason']}" in (tmp_path / "auto" / "README.md").read_text()
+    # an independent bound: the frontal pixel d / f of the cameras, from the calibration and the mesh's extent
+    vertices = load_geometry(root / "geometry", 1, "auto").mesh.vertices_m
+    src = reader.open_sequence(root, 1, rec["sequence"])
+    spans = []
+    for cam in reader.read_cameras(root, 1, rec["sequence"]).values():
+        img = reader.read_frame(src, rec["frame"], cam)
+        k = cam.K_for(img.shape[1], img.shape[0])
+        d = np.linalg.norm(vertices - cam.centre_m[None], axis=1)
+        spans.append((d.min() / k[0, 0], d.max() / k[0, 0]))
+    lo, hi = min(s[0] for s in spans), max(s[1] for s in spans) / math.sqrt(0.15)
+    assert lo * 1e3 <= choice["footprint_mm"] <= hi * 1e3
