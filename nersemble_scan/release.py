@@ -1482,10 +1482,28 @@ def _scan_dirs(rel: Path) -> list[Path]:
 
 
 def _normals_lines(records: list[dict]) -> list[str]:
-    """The card's line per scan on its normal map's mode (the record's ``normals``: ``--normals auto`` decides per
-    subject from the views' footprint on the skin, :func:`resolve_normals`); none for records without it."""
-    return [f"  - {r['scan_id']}: {r['normals']['reason']}" for r in records
-            if isinstance(r.get("normals"), dict) and "reason" in r["normals"]]
+    """The card's line on the normal maps' modes (the records' ``normals``, :func:`resolve_normals`): the scans per
+    decision with the range of the views' footprint on the skin and the rule of ``--normals auto`` (the card names
+    no scan that converted; each scan's own decision and reason are in its record). None without such records."""
+    chosen = [r["normals"] for r in records if isinstance(r.get("normals"), dict) and "mode" in r["normals"]]
+    if not chosen:
+        return []
+    groups: dict[str, list[dict]] = {}
+    for c in chosen:
+        why = str(c.get("reason", c["mode"])).split(":")[0]  # "estimate (auto)", "flat (auto)", "flat" (given), ...
+        if c.get("asked") == "auto" and "env light fit" in str(c.get("reason", "")):
+            why += " without the env light fit"
+        groups.setdefault(why if c.get("asked") == "auto" else f"{why} (given)", []).append(c)
+    parts = []
+    for why, cs in sorted(groups.items()):
+        feet = [float(c["footprint_mm"]) for c in cs if isinstance(c.get("footprint_mm"), (int, float))]
+        span = f", the views' footprint on the skin {min(feet):.2f}–{max(feet):.2f} mm" if feet else ""
+        parts.append(f"{why} in {len(cs)} scan(s){span}")
+    limit = chosen[0].get("limit_mm")
+    return [f"- **Normal map mode**: {'; '.join(parts)}. `--normals auto` (the default) estimates the detail where "
+            f"the light fit is env and both the inlier views' median pixel footprint on the skin and the analysis "
+            f"texel are at most {limit} mm (half the normal stage's high-pass: the views resolve its band), else "
+            "writes the flat map; each scan's decision, footprint and reason: `normals` in its nersemble_scan.json."]
 
 
 def _card(records: list[dict], meta_rows: dict[int, dict[str, str]], excluded: list[dict],

@@ -55,6 +55,22 @@ def test_build_config_defaults_to_auto_and_refuses_other_modes():
         BuildConfig(normals="bumpy")
 
 
+def test_the_card_counts_the_decisions_and_names_no_converted_scan():
+    from nersemble_scan.release import _normals_lines
+
+    cfg = NormalDetailConfig()
+    lim = auto_normals_limit_m(cfg)
+    choices = [resolve_normals("auto", "env", f * lim, 0.5 * lim, cfg) for f in (0.4, 0.8, 2.0, 3.0, 4.0)]
+    choices.append(resolve_normals("auto", "sh", 0.3 * lim, 0.5 * lim, cfg))
+    records = [{"scan_id": f"nersemble_{i:03d}", "normals": c.to_json()} for i, c in enumerate(choices, 1)]
+    (line,) = _normals_lines([*records, {"scan_id": "nersemble_009"}])  # a record of an older version: left out
+    mm = lim * 1e3
+    assert f"estimate (auto) in 2 scan(s), the views' footprint on the skin {0.4 * mm:.2f}–{0.8 * mm:.2f} mm" in line
+    assert f"flat (auto) in 3 scan(s), the views' footprint on the skin {2 * mm:.2f}–{4 * mm:.2f} mm" in line
+    assert "flat (auto) without the env light fit in 1 scan(s)" in line and "nersemble_0" not in line
+    assert _normals_lines([{"scan_id": "nersemble_001"}]) == []
+
+
 def _corner_footprint(centre, focal, point, normal):
     """sqrt of the area on the plane (point, normal) of the pixel whose centre ray hits ``point``: its four corners'
     rays (a pinhole of focal length ``focal`` px looking at the point) intersected with the plane."""
@@ -115,7 +131,9 @@ def test_auto_at_96_px_writes_the_flat_map_exactly(nersemble_skin96, tmp_path):
     assert rec["config"]["normals"] == "auto" and choice["asked"] == "auto" and choice["mode"] == "flat"
     assert max(choice["footprint_mm"], choice["texel_mm"]) > choice["limit_mm"]
     assert json.loads((flat / "nersemble_scan.json").read_text())["normals"]["mode"] == "flat"
-    assert f"nersemble_001: {choice['reason']}" in (tmp_path / "auto" / "README.md").read_text()
+    foot = f"{choice['footprint_mm']:.2f}"
+    assert f"flat (auto) in 1 scan(s), the views' footprint on the skin {foot}–{foot} mm" in (
+        tmp_path / "auto" / "README.md").read_text()
     # an independent bound: the frontal pixel d / f of the cameras, from the calibration and the mesh's extent
     vertices = load_geometry(root / "geometry", 1, "auto").mesh.vertices_m
     src = reader.open_sequence(root, 1, rec["sequence"])
