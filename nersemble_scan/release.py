@@ -266,8 +266,8 @@ def _landmarks(rc: Raycaster, mesh, cams: dict[str, reader.Camera], images: dict
 
 # --------------------------------------------------------------------------- the stages of one subject
 #
-# convert_subject = open_capture -> load_geometry -> find_landmarks -> scan_frame -> fuse_views -> fit_light
-#                   -> estimate_specular -> settle_albedo_light -> fuse_fine -> assemble_maps (estimate_normal_map)
+# convert_subject = open_capture -> load_geometry -> find_landmarks -> scan_frame -> fuse_views -> choose_normals
+#                   -> fit_light -> estimate_specular -> settle_albedo_light -> fuse_fine -> assemble_maps (estimate_normal_map)
 #                   -> write_subject
 # Each stage takes the earlier stages' frozen results and returns its own (docs/nersemble_scan.md, "Conversion per
 # subject").
