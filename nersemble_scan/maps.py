@@ -1,9 +1,12 @@
 """Specular and normal maps that can honestly be given, and the upsampling plug-in.
 
 - Normal map: **flat** tangent-space (0, 0, 1): the shading normals are the mesh's own (geometry) normals; no
-  finer detail is estimated from the images. Labelled ``normal: geometry`` in the metadata.
-- Specular albedo: a **documented default**, 1.0 everywhere (the renderer's lobe F0 = ``material.specular_f0``
-  = 0.028, skin); labelled ``specular: default``.
+  finer detail is estimated here (the normal-detail stage, ``--normals estimate`` or ``auto`` where it resolves,
+  is release.py's). Labelled ``normal: geometry`` in the metadata.
+- Specular albedo: the **documented default**, 1.0 everywhere (the renderer's lobe F0 = ``material.specular_f0``
+  = 0.028, skin; roughness ``material.specular_roughness`` 0.35), labelled ``specular: default``: the map of a scan
+  without the specular stage (``--specular none``, or no env light fit); ``--specular estimate`` (the default)
+  fits it from the views (specular.py).
 - Band combination (:func:`combine_bands`): a map fused at a large size takes its low band from a map of the
   same quantity at a smaller size (less noisy) and keeps its own high band (the detail only it resolves), through
   a ratio field bounded to [1/2, 2].

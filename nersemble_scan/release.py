@@ -663,7 +663,9 @@ def _env_light_fit(efit: EnvFit, kind: str, spec_efit: EnvFit | None, spec_kind:
     if spec_efit is not None:  # the specular stage's own light, recorded beside the albedo's
         light["specular_stage"] = {**spec_efit.to_json(), **_reflection_entry(spec_efit, spec_kind),
                                    "note": "the light the specular stage starts from (not in light_env.exr)"}
-    needs_sun = cfg.texture_size_px > cfg.analysis_px or cfg.specular == "estimate" or cfg.normals == "estimate"
+    # the sun's ray tests kept for the stages that read them; an unresolved --normals auto (a direct stage call,
+    # not convert_subject's choose_normals) may resolve to estimate: kept too, never the wrong branch
+    needs_sun = cfg.texture_size_px > cfg.analysis_px or cfg.specular == "estimate" or cfg.normals != "flat"
     t_sun = efit.sun_transfer if needs_sun else None  # the env fit's own ray tests of the sun, kept
     return LightFit(efit.albedo, efit.irradiance, efit.data_rel, light, efit.light, efit,
                     replace(cfg.env, white_level=cfg.white_level), t_sun, spec_efit, kept_inputs)
@@ -807,6 +809,13 @@ def tangent_gradients(t_cells: np.ndarray, cos: np.ndarray, cells_rgb: np.ndarra
     return grad, grad_rgb, sun_seen
 
 
+def _normal_domain(fv: FusedViews) -> np.ndarray:
+    """(M,) bool: the normal-detail stage's domain over the analysis texels, the covered skin seen by at least two
+    inlier views (:func:`normal_inputs`; :func:`normals_footprint` measures over the same texels)."""
+    fused, s = fv.fused, fv.fused.surface
+    return fused.covered[s.rows, s.cols] & (fv.skin_m > 0.5) & (fused.inlier_views[s.rows, s.cols] >= 2)
+
+
 def normal_inputs(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit: EnvFit, env_cfg: EnvFitConfig,
                   spec: SpecularResult, cfg: BuildConfig, sun_t: np.ndarray | None = None) -> NormalInputs:
     """The normal-detail stage's rows (normal_detail.py): the domain is the covered skin seen by at least two inlier
@@ -820,7 +829,7 @@ def normal_inputs(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit: 
     face, _ = rasterize_uv(mesh.uvs, mesh.faces, n)
     jac = face_uv_jacobians(mesh.vertices_m, mesh.faces, mesh.uvs)[face[s.rows, s.cols]]
     t_vec, b_vec, metric = tangent_frames(s.normals, jac)
-    dom = fused.covered[s.rows, s.cols] & (fv.skin_m > 0.5) & (fused.inlier_views[s.rows, s.cols] >= 2)
+    dom = _normal_domain(fv)
     idx = np.flatnonzero(dom)
     dirs_scan, omega = light_grid(env_cfg.height_px)
     rot = frame.world_to_scan[:3, :3]
@@ -965,7 +974,7 @@ def resolve_normals(asked: str, light_fit: str, footprint_m: float, texel_m: flo
     """``--normals`` for one subject, a pure function of the measured footprint and the config: ``estimate`` /
     ``flat`` as given; ``auto``: estimate where the light fit is env and the coarser of the views' pixel footprint
     on the skin and the analysis texel (``footprint_m``, ``texel_m``, metres) is no larger than
-    :func:`auto_normals_limit_m` (the views resolve the stage's band), else flat (NaN: nothing measured, flat)."""
+    :func:`auto_normals_limit_m` (the views resolve the stage's band), else flat (either NaN: not measured, flat)."""
     if asked not in NORMALS_MODES:
         raise ValueError(f"unknown normals mode {asked!r}; use one of {', '.join(NORMALS_MODES)}")
     limit = auto_normals_limit_m(normal_config)
@@ -978,9 +987,9 @@ def resolve_normals(asked: str, light_fit: str, footprint_m: float, texel_m: flo
         return NormalsChoice(asked, "flat", footprint_m, texel_m, limit,
                              f"flat (auto): the normal detail needs the env light fit (light fit {light_fit})")
     coarser = max(footprint_m, texel_m)
-    if not math.isfinite(coarser):
+    if not (math.isfinite(footprint_m) and math.isfinite(texel_m)):  # max() would pass over a NaN texel
         return NormalsChoice(asked, "flat", footprint_m, texel_m, limit,
-                             f"flat (auto): no footprint measured (no covered skin seen by two views; {measured})")
+                             f"flat (auto): not measured (no covered skin seen by two views, or no texel; {measured})")
     band = f"{limit * 1e3:.2f} mm ({AUTO_NORMALS_BAND_FRACTION:g} x the normal stage's {hp_mm:g} mm high-pass)"
     if coarser <= limit:
         return NormalsChoice(asked, "estimate", footprint_m, texel_m, limit,
@@ -989,20 +998,21 @@ def resolve_normals(asked: str, light_fit: str, footprint_m: float, texel_m: flo
                          f"flat (auto): {measured}, the coarser above {band}: the views do not resolve the detail band")
 
 
+_FOOTPRINT_TEXELS = 1 << 18  # the texels normals_footprint measures over at most (the median of their pairs is settled)
+
+
 def normals_footprint(fv: FusedViews, geo: SubjectGeometry, cfg: BuildConfig) -> tuple[float, float]:
     """(footprint, texel) in metres: the median pixel footprint on the surface (``normal_detail.pixel_footprint_m``)
-    of the analysis fusion's inlier views (the views the normal stage reads, prefiltered or not) over its domain (the
-    covered skin seen by at least two inlier views; without such texels the covered ones), and the analysis texel
-    (:func:`layout_texel_m`)."""
+    of the analysis fusion's inlier views (the views the normal stage reads, prefiltered or not) over the stage's
+    domain (:func:`_normal_domain`; without a texel there NaN, and auto gives flat, as the stage would write), at most
+    ``_FOOTPRINT_TEXELS`` of them evenly strided, and the analysis texel (:func:`layout_texel_m`)."""
     fused, s = fv.fused, fv.fused.surface
-    dom = fused.covered[s.rows, s.cols] & (fv.skin_m > 0.5) & (fused.inlier_views[s.rows, s.cols] >= 2)
-    if not dom.any():
-        dom = fused.covered[s.rows, s.cols]
+    idx = np.flatnonzero(_normal_domain(fv))
+    idx = idx[::max(1, -(-len(idx) // _FOOTPRINT_TEXELS))]  # strided before the weights' columns are copied
     focal = {v.serial: 0.5 * float(v.K[0, 0] + v.K[1, 1]) for v in fv.views}
     focal_px = np.array([focal[serial] for serial in fused.samples.serials])
-    idx = np.flatnonzero(dom)
     foot = pixel_footprint_m(s.points_m[idx], s.normals[idx], camera_centres(fv), focal_px,
-                             fused.inlier_weights[:, idx])
+                             fused.inlier_weights[:, idx], max_texels=_FOOTPRINT_TEXELS)
     return foot, layout_texel_m(geo.mesh, cfg.analysis_px)
 
 
@@ -1155,8 +1165,10 @@ def config_record(cfg: BuildConfig) -> dict[str, Any]:
 def _options_that_apply(config: dict[str, Any]) -> dict[str, Any]:
     """A recorded ``config`` without the options of stages its own options say did not run, so an option a build
     ignores is not compared on a resume (review19, tidy20): the light jobs and the specular stage's options only
-    with the env fit (``estimate_specular`` writes the default map without one), the specular job's light only with
-    the specular stage (its ``specular`` options recorded), ``auto_share`` only with the auto albedo light. Applied
+    with the env fit (``estimate_specular`` writes the default map without one), the normal stage's options only with
+    the env fit too and ``normals`` ``auto`` read as the ``flat`` it gives there (a release of the older default
+    ``flat`` under ``--light-fit sh`` is the same build), the specular job's light only with the specular stage (its
+    ``specular`` options recorded), ``auto_share`` only with the auto albedo light. Applied
     to this build's record and to a published one's (:func:`recorded_config`), which may hold them: written before
     they were dropped (light20 recorded every light job with any light fit; until tidy20 the specular options with
     any light fit and ``auto_share`` with any albedo light)."""
@@ -1165,6 +1177,9 @@ def _options_that_apply(config: dict[str, Any]) -> dict[str, Any]:
     if fit is not None and fit != "env":
         out.pop("light_jobs", None)
         out.pop("specular", None)
+        out.pop("normal_detail", None)
+        if out.get("normals") == "auto":  # without the env fit auto always gives flat (resolve_normals)
+            out["normals"] = "flat"
     jobs = out.get("light_jobs")
     if isinstance(jobs, dict):
         out["light_jobs"] = {k: v for k, v in jobs.items() if not (
@@ -1236,11 +1251,16 @@ def config_differences(recorded: dict[str, Any], current: dict[str, Any]) -> lis
     each as ``option 'recorded' (this build: 'current')``; an option one side lacks reads "not recorded" / "not set"
     (a record of an older version that had no such option, or a stage this build does not run). Values compare
     equal as Python compares them (``1`` == ``1.0`` == ``True``: a release built through the API with an int,
-    resumed through the CLI's float) or both NaN, lists and dicts element by element (:func:`_same_value`)."""
+    resumed through the CLI's float) or both NaN, lists and dicts element by element (:func:`_same_value`). The
+    top-level options come first (a refusal names its first three), and where ``normals`` differs the
+    ``normal_detail.*`` options are left out (the stage ran on one side only: its options follow from the mode)."""
     a, b = _flat(recorded), _flat(current)
+    normals_differ = not _same_value(a.get("normals"), b.get("normals"))
     out = []
-    for k in sorted(set(a) | set(b)):
+    for k in sorted(set(a) | set(b), key=lambda k: (k.count(".") > 0, k)):
         if k in a and k in b and _same_value(a[k], b[k]):
+            continue
+        if normals_differ and k.startswith("normal_detail."):
             continue
         was = repr(a[k]) if k in a else "not recorded"
         now = repr(b[k]) if k in b else "not set"
@@ -1500,10 +1520,28 @@ def _normals_lines(records: list[dict]) -> list[str]:
         span = f", the views' footprint on the skin {min(feet):.2f}–{max(feet):.2f} mm" if feet else ""
         parts.append(f"{why} in {len(cs)} scan(s){span}")
     limit = chosen[0].get("limit_mm")
-    return [f"- **Normal map mode**: {'; '.join(parts)}. `--normals auto` (the default) estimates the detail where "
-            f"the light fit is env and both the inlier views' median pixel footprint on the skin and the analysis "
-            f"texel are at most {limit} mm (half the normal stage's high-pass: the views resolve its band), else "
-            "writes the flat map; each scan's decision, footprint and reason: `normals` in its nersemble_scan.json."]
+    rule = (f" `--normals auto` (the default) estimates the detail where the light fit is env and both the inlier "
+            f"views' median pixel footprint on the skin and the analysis texel are at most {limit} mm (half the normal "
+            "stage's high-pass: the views resolve its band), else writes the flat map;"
+            if any(c.get("asked") == "auto" for c in chosen) else "")  # no scan asked auto: its rule applies to none
+    return [f"- **Normal map mode**: {'; '.join(parts)}.{rule} Each scan's decision, footprint and reason: `normals` "
+            "in its nersemble_scan.json."]
+
+
+def _estimated(record: dict, key: str) -> bool:
+    return str(record.get("maps", {}).get(key, "")).startswith("estimated")
+
+
+def _specular_line(records: list[dict]) -> str:
+    """The card's specular line from the records' ``maps.specular_albedo``: estimated in how many scans, the
+    documented default (``MaterialParams``) in the others."""
+    m, n = MaterialParams(), sum(_estimated(r, "specular_albedo") for r in records)
+    default = f"the documented default 1.0 × F0 {m.specular_f0:g}, roughness {m.specular_roughness:g}, not measured"
+    if n == 0:
+        return f"- **Specular albedo**: {default}."
+    est = (f"estimated in {n} of {len(records)} scans (a GGX lobe fitted to the views' view-dependent signal under "
+           f"the fitted light, its roughness and `{SPECULAR_CONFIDENCE_NAME}` per scan)")
+    return f"- **Specular albedo**: {est}" + (f"; in the others {default}." if n < len(records) else ".")
 
 
 def _card(records: list[dict], meta_rows: dict[int, dict[str, str]], excluded: list[dict],
@@ -1522,11 +1560,14 @@ def _card(records: list[dict], meta_rows: dict[int, dict[str, str]], excluded: l
         "smoothness prior; `sh` = order-2 spherical harmonics without visibility), constant-albedo prior, no learned "
         "prior; interreflection is ignored. The albedo is stored unclipped (`diffuse_albedo.exr`, linear); "
         f"`{PREVIEW_NAME}` is a clipped sRGB preview. Per-scan fit residuals are in `manifest.parquet`.",
-        "- **Specular albedo**: a documented default (1.0 × F0 0.028), not measured.",
+        _specular_line(records),
         ("- **Normal map**: estimated in the scans whose `maps.normal` says so (tangent-space detail from the shading "
-         "left in the albedo under the fitted light and the views' highlights, `normal_confidence.png` per scan, flat "
-         "off the covered skin); otherwise flat, the shading normals coming from the input geometry."
-         if any(r.get("maps", {}).get("normal", "").startswith("estimated") for r in records) else
+         "left in the albedo under the fitted light"
+         + (" and, where the specular map is estimated, the views' highlights"
+            if any(_estimated(r, "normal") and _estimated(r, "specular_albedo") for r in records) else "")
+         + f", `{NORMAL_CONFIDENCE_NAME}` per scan, flat off the covered skin); otherwise flat, the shading normals "
+         "coming from the input geometry."
+         if any(_estimated(r, "normal") for r in records) else
          "- **Normal map**: flat; shading normals come from the input geometry, which is the user's reconstruction."),
         *_normals_lines(records),
         "- **Upsampling**: a plain resampler when the map size exceeds the fused texture (no detail is invented).",

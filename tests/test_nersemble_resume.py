@@ -116,9 +116,11 @@ def test_an_older_record_compares_on_the_top_level_fields_it_holds(tmp_path):
     record["light"]["model"] = "sh"
     diffs = config_differences(*recorded_config(record, cfg))
     assert diffs[0] == "light_fit 'sh' (this build: 'env')"
+    # the normals mode the sh build gave (auto is flat without the env fit; its normal_detail options then left out)
+    assert diffs[1] == "normals 'flat' (this build: 'auto')"
     # and the options of the env fit's stages, which an sh build does not run (its record's are not compared)
-    assert len(diffs) > 1 and all(d.startswith(("light_jobs.", "specular.")) and " not recorded " in d
-                                  for d in diffs[1:])  # fmt: skip
+    assert len(diffs) > 2 and all(d.startswith(("light_jobs.", "specular.")) and " not recorded " in d
+                                  for d in diffs[2:])  # fmt: skip
 
 
 def test_resume_treats_a_nan_option_as_the_same_option(tmp_path):

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -145,3 +146,103 @@ def test_auto_at_96_px_writes_the_flat_map_exactly(nersemble_skin96, tmp_path):
         spans.append((d.min() / k[0, 0], d.max() / k[0, 0]))
     lo, hi = min(s[0] for s in spans), max(s[1] for s in spans) / math.sqrt(0.15)
     assert lo * 1e3 <= choice["footprint_mm"] <= hi * 1e3
+
+
+def test_a_nan_texel_is_not_measured_either():
+    """Both the views' footprint and the analysis texel must be finite: ``max`` alone passes over a NaN texel."""
+    cfg = NormalDetailConfig()
+    below = 0.5 * auto_normals_limit_m(cfg)
+    for foot, texel in ((below, math.nan), (math.nan, below)):
+        choice = resolve_normals("auto", "env", foot, texel, cfg)
+        assert choice.mode == "flat" and "not measured" in choice.reason
+
+
+def _publish(rel, sid: str, config: dict) -> None:
+    from nersemble_scan.release import RECORD_NAME
+
+    (rel / sid).mkdir(parents=True)
+    (rel / sid / RECORD_NAME).write_text(json.dumps({"scan_id": sid, "config": config}))
+
+
+def test_a_resume_refused_for_the_normals_mode_names_it_first(tmp_path):
+    """A release built with the older default ``--normals flat`` resumed under ``auto`` (env fit): the refusal's
+    first option is ``normals`` (the ``normal_detail.*`` options, set on one side only, follow from it and are left
+    out), not hidden behind them in "and N more"."""
+    from nersemble_scan.release import ResumeMismatch, check_resume, config_differences, config_record
+
+    flat, auto = BuildConfig(texture_size_px=64, normals="flat"), BuildConfig(texture_size_px=64)
+    assert config_differences(config_record(flat), config_record(auto)) == ["normals 'flat' (this build: 'auto')"]
+    other = replace(auto, texture_size_px=128)  # a nested option differs too: the top-level one comes first
+    diffs = config_differences(config_record(flat), config_record(other))
+    assert [d.split(" ")[0] for d in diffs] == ["normals", "fusion.texture_size_px"]
+    _publish(tmp_path, "nersemble_001", config_record(flat))
+    with pytest.raises(ResumeMismatch, match=r"nersemble_001 was built with normals 'flat' \(this build: 'auto'\) —"):
+        check_resume(tmp_path, ["nersemble_001"], auto)
+    # the same mode's stage options still compared
+    est = replace(auto, normal_config=replace(NormalDetailConfig(), highpass_sigma_m=4e-3))
+    assert config_differences(config_record(est), config_record(auto)) == [
+        f"normal_detail.highpass_sigma_m 0.004 (this build: {NormalDetailConfig().highpass_sigma_m!r})"]
+
+
+def test_without_the_env_fit_auto_is_the_flat_build_it_gives(tmp_path):
+    """Under ``--light-fit sh|none`` auto always gives flat: a release built there with the older default ``flat``
+    resumes under ``auto`` (before: refused on ``normals`` and the eleven ``normal_detail`` options, for the same
+    output); under the env fit the two still differ."""
+    from nersemble_scan.release import ResumeMismatch, check_resume, config_differences, config_record
+
+    for i, fit in enumerate(("sh", "none"), 1):
+        flat, auto = BuildConfig(light_fit=fit, normals="flat"), BuildConfig(light_fit=fit)
+        assert "normal_detail" not in config_record(auto)
+        assert config_differences(config_record(flat), config_record(auto)) == []
+        _publish(tmp_path, f"nersemble_00{i}", config_record(flat))
+        check_resume(tmp_path, [f"nersemble_00{i}"], auto)
+    _publish(tmp_path, "nersemble_003", config_record(BuildConfig(normals="flat")))
+    with pytest.raises(ResumeMismatch, match="normals 'flat'"):
+        check_resume(tmp_path, ["nersemble_003"], BuildConfig())
+
+
+def _fake_subject(skin: float):
+    """A fused subject as ``normals_footprint`` reads it: 16 texels on a plane 1 m before three cameras, every texel
+    covered and seen by the views whose weight is set (texel i by ``i % 3 + 1`` views), ``skin`` its skin mask."""
+    from types import SimpleNamespace
+
+    n, m = 8, 16
+    rows, cols = np.divmod(np.arange(m), n)
+    pts = np.c_[np.linspace(-0.05, 0.05, m), np.zeros(m), np.zeros(m)]
+    nrm = np.tile([0.0, 0.0, 1.0], (m, 1))
+    centres = np.array([[0.0, 0.0, 1.0], [0.3, 0.0, 1.0], [0.0, 0.3, 1.0]])
+    weights = np.array([[float(v <= i % 3) for i in range(m)] for v in range(3)], np.float32)
+    views = []
+    for v, c in enumerate(centres):
+        w2c = np.eye(4)
+        w2c[:3, 3] = -c
+        views.append(SimpleNamespace(serial=f"cam{v}", K=np.diag([1000.0 + 500 * v, 1000.0 + 500 * v, 1.0]),
+                                     world_to_camera=w2c))
+    inlier_views = np.zeros((n, n), int)
+    inlier_views[rows, cols] = (weights > 0).sum(0)
+    fused = SimpleNamespace(covered=np.ones((n, n), bool), inlier_views=inlier_views, inlier_weights=weights,
+                            surface=SimpleNamespace(rows=rows, cols=cols, points_m=pts, normals=nrm),
+                            samples=SimpleNamespace(serials=[v.serial for v in views]))
+    fv = SimpleNamespace(fused=fused, views=views, skin_m=np.full(m, skin, np.float32))
+    quad = SimpleNamespace(vertices_m=np.array([[0, 0, 0], [0.2, 0, 0], [0.2, 0.2, 0], [0, 0.2, 0]], float),
+                           uvs=np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float), faces=np.array([[0, 1, 2], [0, 2, 3]]))
+    return fv, SimpleNamespace(mesh=quad), centres, np.array([v.K[0, 0] for v in views]), weights, pts, nrm
+
+
+def test_the_footprint_is_measured_on_the_stage_domain_only():
+    """The footprint is the median over the normal stage's own domain (covered skin seen by two inlier views); with no
+    such texel it is not measured (auto: flat, the map the stage would write) rather than taken over the covered
+    texels, where auto could say estimate while the stage writes a flat map labelled estimated."""
+    from nersemble_scan.release import choose_normals, normals_footprint
+
+    cfg = BuildConfig(texture_size_px=64, analysis_size_px=64, landmark_detector=None)
+    fv, geo, centres, focal, weights, pts, nrm = _fake_subject(skin=1.0)
+    two = weights.sum(0) >= 2  # the texels two views see
+    foot, texel = normals_footprint(fv, geo, cfg)
+    assert foot == pytest.approx(pixel_footprint_m(pts[two], nrm[two], centres, focal, weights[:, two]), rel=1e-9)
+    assert foot != pytest.approx(pixel_footprint_m(pts, nrm, centres, focal, weights), rel=1e-3)  # not all texels
+    assert texel == pytest.approx(0.2 / 64)  # the 0.2 m square over the whole 64² layout
+    fv, geo, *_ = _fake_subject(skin=0.0)  # covered, but no skin: the stage has no domain
+    foot, _ = normals_footprint(fv, geo, cfg)
+    assert math.isnan(foot)
+    assert choose_normals(fv, geo, cfg).mode == "flat"
