@@ -50,7 +50,7 @@ from hdri.sphere import luminance, pixel_solid_angles
 from nersemble_scan.envfit import EnvFit, light_grid, transfer
 from nersemble_scan.fusion import weighted_median
 from nersemble_scan.raycast import Raycaster
-from renderers.material import ggx_lobe, smith_g1
+from renderers.material import ggx_d, ggx_lobe, smith_g1
 
 log = logging.getLogger(__name__)
 
@@ -76,7 +76,21 @@ class SpecularConfig:
     # the horizon and the lower sky: refined on the face alone, a dark head's lower sky came out x1.75 and the k_s
     # there 0.24 of the truth; dark20), or "skin": the landmark skin mask only (before)
     refine_hold: float = 1.0  # weight of holding the diffuse fit's irradiance at each refinement texel (0: off)
-    refine_k: str = "global"  # k_s in the light step: "global" (one level for all texels) or "texel" (each closed form)
+    refine_k: str = "global"  # k_s in the light step: "global" (one level for all texels), "texel" (each closed form,
+    # the first step at k = 0.05) or "closed" (each texel's closed form under the current light from the first step:
+    # the true light is then a fixed point where the true k_s varies — the T-zone — which "global" bends, ksfix23)
+    # or "shrunk" (each texel's closed form shrunk toward the one level by its precision in the step's rows,
+    # (num + τ level) / (den + τ), τ = refine_k_shrink x the texels' median den: strong texels keep their own k_s,
+    # weak ones read the level, so the light still moves where they disagree)
+    refine_k_shrink: float = 1.0  # refine_k="shrunk"'s τ in units of the texels' median precision (0: "closed")
+    refine_footprint: bool = False  # the light step's lobe widened by each observation's pixel footprint as
+    # lobe_signal's (footprint_spread; the kernel was the unwidened lobe: ksfix23), when fit_specular has focal_px
+    refine_roughness: str = "mid"  # the light step's roughness: "mid" (the grid's middle) or "search" (the roughness
+    # search run first under the given light, its vertex used; ksfix23: the truth's 0.35 vs the grid's 0.4)
+    refine_clip_rel: float = 0.0  # the light step drops each sample with a channel at or above this x its view's
+    # largest value of that channel among the samples given (0: off). A camera clips its 8-bit values before the colour calibration, so a
+    # view whose channel gain is above 1 clips below the fusion's 0.97 and its clipped highlights read too little red
+    # (ksfix23: from the true light they took the refined sun's red to 0.68 of the truth)
     refine_level: str = "pooled"  # refine_k="global"'s level: "pooled" (least squares on the light step's rows;
     # review12 replaced the texels' median k̂, which is 0 when over half clip) — recorded so a release tells them apart
     refine_relative: bool = True  # the light step's rows weighted by 1 / Ī² (relative noise), not absolute
@@ -102,6 +116,14 @@ class SpecularConfig:
     def __post_init__(self) -> None:
         if self.refine_spread_region not in ("covered", "skin"):
             raise ValueError(f"refine_spread_region {self.refine_spread_region!r}: 'covered' or 'skin'")
+        if self.refine_k not in ("global", "texel", "closed", "shrunk"):
+            raise ValueError(f"refine_k {self.refine_k!r}: 'global', 'texel', 'closed' or 'shrunk'")
+        if not (math.isfinite(self.refine_k_shrink) and self.refine_k_shrink >= 0):
+            raise ValueError(f"refine_k_shrink {self.refine_k_shrink!r}: finite and >= 0")
+        if self.refine_roughness not in ("mid", "search"):
+            raise ValueError(f"refine_roughness {self.refine_roughness!r}: 'mid' or 'search'")
+        if not (math.isfinite(self.refine_clip_rel) and 0.0 <= self.refine_clip_rel <= 1.0):
+            raise ValueError(f"refine_clip_rel {self.refine_clip_rel!r}: in [0, 1] (0: off)")
         if self.refine_level != "pooled":
             raise ValueError(f"refine_level {self.refine_level!r}: only 'pooled' (the median level was dropped)")
         if not 0.0 < self.precision_cap_quantile <= 1.0:
@@ -416,10 +438,12 @@ def cell_and_sun_transfer(rc: Raycaster, points_m: np.ndarray, normals: np.ndarr
 
 def lobe_kernel(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_centres: np.ndarray,
                 dirs: np.ndarray, omega: np.ndarray, sun_w: np.ndarray | None, roughness: float,
-                cfg: SpecularConfig, t_all: np.ndarray | None = None) -> np.ndarray:
+                cfg: SpecularConfig, t_all: np.ndarray | None = None, spread: np.ndarray | None = None) -> np.ndarray:
     """(V, M, J + 1) float32: each light cell's (and, last, the unit sun's) contribution to ``S_v`` per unit
     radiance (world-frame geometry and directions): ``S_v = kernel @ [cells; sun]``. ``t_all``: the texels'
-    :func:`cell_and_sun_transfer` when the caller has it (``refine_light`` needs it too), else ray-tested here."""
+    :func:`cell_and_sun_transfer` when the caller has it (``refine_light`` needs it too), else ray-tested here.
+    ``spread`` (V, M): the normal's std over each observation's footprint; the distribution widened to
+    ``alpha² + 2 spread²`` as :func:`lobe_signal`'s (the masking at ``alpha``), None: unwidened."""
     m = len(points_m)
     out = np.zeros((len(cam_centres), m, len(omega) + 1), np.float32)
     if t_all is None:
@@ -432,10 +456,21 @@ def lobe_kernel(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_ce
         wo /= np.linalg.norm(wo, axis=1, keepdims=True)
         cos_o = (normals * wo).sum(1)
         cos_h = (cos_i + cos_o[:, None]) / np.sqrt(np.maximum(2.0 + 2.0 * (wo @ dirs.T), 1e-8))
-        out[v, :, :-1] = t * ggx_lobe(cos_i, cos_o[:, None], cos_h, roughness) * (cos_o[:, None] > 0) * (t > 0)
+        if spread is None:
+            out[v, :, :-1] = t * ggx_lobe(cos_i, cos_o[:, None], cos_h, roughness) * (cos_o[:, None] > 0) * (t > 0)
+        else:
+            a2 = float(roughness) ** 4
+            a2w = (a2 + 2.0 * spread[v] ** 2)[:, None]
+            g_o = smith_g1(cos_o, a2) / (4.0 * np.maximum(cos_o, 1e-4))
+            out[v, :, :-1] = t * (ggx_d(cos_h, a2w) * smith_g1(cos_i, a2) / np.maximum(cos_i, 1e-4) * g_o[:, None]
+                                  ) * (cos_o[:, None] > 0) * (t > 0)
         if sun_w is not None:
             cos_hs = (cos_is + cos_o) / np.sqrt(np.maximum(2.0 + 2.0 * (wo @ sun_w), 1e-8))
-            out[v, :, -1] = ts * ggx_lobe(cos_is, cos_o, cos_hs, roughness) * (cos_o > 0)
+            if spread is None:
+                out[v, :, -1] = ts * ggx_lobe(cos_is, cos_o, cos_hs, roughness) * (cos_o > 0)
+            else:
+                out[v, :, -1] = ts * (ggx_d(cos_hs, a2w[:, 0]) * smith_g1(cos_is, a2) / np.maximum(cos_is, 1e-4)
+                                      * g_o) * (cos_o > 0)
     return out
 
 
@@ -578,15 +613,14 @@ def light_step_weights(rows: LightRows, sd: np.ndarray, k: np.ndarray, first: bo
     """(level, rw (M,), ku) for the light step under the lobe deviations ``sd`` (:func:`lobe_deviations`), or None
     where the light is to be kept. ``refine_k="global"``: the one k_s level (:func:`robust_level`, the least squares
     of the step's own rows, each texel Tukey-weighted by its residual), ``ku`` None; None when no level is above 0,
-    or on the ``first`` step a level within 5 standard errors of 0. ``"texel"``: each texel's own ``k`` (M,) as
-    ``ku``, its weight its residual's under it, level None."""
+    or on the ``first`` step a level within 5 standard errors of 0. ``"texel"`` / ``"closed"``: each texel's own
+    ``k`` (M,) as ``ku``, its weight its residual's under it, level None; ``"closed"`` keeps the light on the first
+    step where the one level would (no lobe, or only noise)."""
     num = np.einsum("vmc,vmc->m", rows.sw2 * rows.yd, sd)  # (M,) per texel Σ sw² ⟨ΔI, ΔS⟩ and Σ sw² |ΔS|²
     den = np.einsum("vmc,vmc->m", rows.sw2 * sd, sd)
     yy = rows.yy
-    if cfg.refine_k != "global":  # each texel its own k_s, weighted by its residual under it
-        rw = tukey_texel_weights(np.sqrt(np.maximum(yy - 2.0 * k * num + k * k * den, 0.0)),
-                                 cfg.refine_robust_c if cfg.refine_robust_iterations > 0 else 0.0)
-        return None, rw, k
+    if cfg.refine_k == "texel" or (cfg.refine_k == "closed" and not first):  # each texel its own k_s, weighted by
+        return None, texel_residual_weights(num, den, yy, k, cfg), k  # its residual under it
     # the one k_s level: least squares on the light step's own rows, this light, each texel weighted by its residual
     # (robust_level: a few texels that disagree do not set it)
     level, rw = robust_level(num, den, yy, cfg)
@@ -603,7 +637,20 @@ def light_step_weights(rows: LightRows, sd: np.ndarray, k: np.ndarray, first: bo
             log.info("specular light refinement: k_s level %.3g below 5 standard errors (%.3g), the light kept",
                      level, se)
             return None
+    if cfg.refine_k == "closed":  # the lobe stands out of the noise: each texel its own closed form from here on
+        return None, texel_residual_weights(num, den, yy, k, cfg), k
+    if cfg.refine_k == "shrunk":  # each texel's closed form in these rows, shrunk toward the level by its precision
+        tau = cfg.refine_k_shrink * float(np.median(den[den > 0])) if (den > 0).any() else 0.0
+        ku = np.maximum((num + tau * level) / np.maximum(den + tau, 1e-30), 0.0)
+        return None, texel_residual_weights(num, den, yy, ku, cfg), ku
     return level, rw, None
+
+
+def texel_residual_weights(num: np.ndarray, den: np.ndarray, yy: np.ndarray, k: np.ndarray,
+                           cfg: SpecularConfig) -> np.ndarray:
+    """(M,) each texel's Tukey biweight (:func:`tukey_texel_weights`) of its residual norm under its own ``k``."""
+    return tukey_texel_weights(np.sqrt(np.maximum(yy - 2.0 * k * num + k * k * den, 0.0)),
+                               cfg.refine_robust_c if cfg.refine_robust_iterations > 0 else 0.0)
 
 
 def light_step(rows: LightRows, rw: np.ndarray, level: float | None, ku: np.ndarray | None, l_d: np.ndarray,
@@ -664,7 +711,8 @@ def refined_envfit(efit: EnvFit, light: np.ndarray, l_d: np.ndarray, sky: np.nda
 
 def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_centres: np.ndarray,
                  values: np.ndarray, weights: np.ndarray, efit: EnvFit, to_scan_rot: np.ndarray, height_px: int,
-                 roughness: float, cfg: SpecularConfig, sun_transfer: np.ndarray | None = None) -> EnvFit:
+                 roughness: float, cfg: SpecularConfig, sun_transfer: np.ndarray | None = None,
+                 spread: np.ndarray | None = None) -> EnvFit:
     """The fitted light refined on the view-dependent signal of the texels given (by :func:`fit_specular`: those that
     see the strongest highlight and ``refine_spread_texels`` spread over the skin): the diffuse-only fit is a smooth
     sky that explains the shading but not the reflections (docs/nersemble_scan.md, "Specular estimation"). The
@@ -687,9 +735,13 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     deviations' trace. Each light step weights each texel's rows by its Tukey biweight (its residual norm under the
     current light and level, ``refine_robust_c`` MADs above the median: :func:`robust_level`, issue 20's robust20),
     so a few texels that disagree (darkened in every view, a glint) do not set the level or the light; the hold rows
-    are not reweighted (they do not read the views). ``sun_transfer`` (M,): the sun's transfer at the texels when
-    already ray-tested (the light fit's, same offset); the cells' are cast once (:func:`cell_and_sun_transfer`)
-    for the kernel, the scale and the hold.
+    are not reweighted (they do not read the views). ``refine_k="closed"`` gives each texel its own closed form
+    under the current light from the first step (the first step's lobe test still the one level's), ``"shrunk"``
+    that closed form shrunk toward the level; ``spread`` (V, M) widens the step's lobe by the footprint when
+    ``refine_footprint`` (issue 20's ksfix23: with both and the views' clipped samples out, the fixture's true light
+    is kept; docs/nersemble_scan.md, "The refinement's fixed point"). ``sun_transfer`` (M,): the sun's transfer at
+    the texels when already ray-tested (the light fit's, same offset); the cells' are cast once
+    (:func:`cell_and_sun_transfer`) for the kernel, the scale and the hold.
 
     Stages: the rows (:func:`light_rows`), the scale (:func:`refine_scale_weights`) and the hold
     (:func:`irradiance_hold`) once; per iteration the predicted lobe's deviations (:func:`lobe_deviations`), the
@@ -702,11 +754,10 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     sun_w = None if sun_dir is None else np.asarray(sun_dir) @ rot
     # the cells' and the sun's transfer at the texels, ray-tested once: the kernel, the scale and the hold need it
     t_all = cell_and_sun_transfer(rc, points_m, normals, dirs, omega, sun_w, cfg, sun_transfer)
-    kern = lobe_kernel(rc, points_m, normals, cam_centres, dirs, omega, sun_w, roughness, cfg, t_all)
+    kern = lobe_kernel(rc, points_m, normals, cam_centres, dirs, omega, sun_w, roughness, cfg, t_all,
+                       spread if cfg.refine_footprint else None)
     l_d = np.vstack([sky, np.zeros((1, 3)) if sun_rgb is None else np.asarray(sun_rgb)[None]])
     front = refine_scale_weights(t_all, dirs_scan, omega, sun_dir, cfg)
-    if cfg.refine_k not in ("texel", "global"):
-        raise ValueError(f"refine_k {cfg.refine_k!r}: 'texel' or 'global'")
     e0 = front @ l_d
     rows = light_rows(values, weights, kern, cfg)
     hold = irradiance_hold(t_all, l_d) if cfg.refine_hold > 0 else None  # each texel's irradiance held, relative
@@ -714,6 +765,8 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     light = l_d
     stepped = False  # whether a light step ran (none: the light comes back as given)
     for it in range(cfg.refine_iterations):
+        if cfg.refine_k == "closed":  # each texel's closed form under the current light, from the first step
+            k = np.maximum(per_texel(values, weights, np.einsum("vmj,jc->vmc", kern, light))[0], 0.0)
         step = light_step_weights(rows, lobe_deviations(rows, light), k, it == 0, cfg)
         if step is None:
             break
@@ -765,7 +818,17 @@ def fit_specular(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     _, prec, _, _, _ = per_texel(values[:, cand], weights[:, cand], probe)
     strong = cand[np.argsort(-prec)[: cfg.max_fit_texels]]
     strong.sort()
+
+    def roughness_search(light: EnvFit) -> tuple[float, dict[float, float]]:
+        """The roughness of the least relative residual on the strong texels under ``light`` (and the residuals)."""
+        sig = lobe_signal(rc, points_m[strong], normals[strong], cam_centres, light, to_scan_rot, height_px,
+                          cfg.roughness_grid, cfg, None if spread is None else spread[:, strong], sun_at(strong))
+        res = {float(r): float(np.mean(per_texel(values[:, strong], weights[:, strong], sig[k])[2]))
+               for k, r in enumerate(cfg.roughness_grid)}
+        return (search_vertex(res) if cfg.roughness_vertex else min(res, key=res.get)), res
+
     if cfg.refine_light:
+        r_refine = roughness_search(efit)[0] if cfg.refine_roughness == "search" else mid
         few = cand[np.argsort(-prec)[: cfg.refine_texels]]
         if cfg.refine_spread_texels > 0:  # and texels evenly spread over the head: the side away from the sun too
             region = seen if cfg.refine_spread_region == "covered" else skin & seen
@@ -774,17 +837,16 @@ def fit_specular(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
                 pick = np.linspace(0, len(rest) - 1, min(cfg.refine_spread_texels, len(rest))).astype(np.int64)
                 few = np.union1d(few, rest[pick])
         few.sort()
-        efit = refine_light(rc, points_m[few], normals[few], cam_centres, values[:, few], weights[:, few], efit,
-                            to_scan_rot, height_px, mid, cfg, sun_at(few))
-    sig = lobe_signal(rc, points_m[strong], normals[strong], cam_centres, efit, to_scan_rot, height_px,
-                      cfg.roughness_grid, cfg, None if spread is None else spread[:, strong], sun_at(strong))
-    search = {}
-    for k, r in enumerate(cfg.roughness_grid):
-        _, _, res, _, _ = per_texel(values[:, strong], weights[:, strong], sig[k])
-        search[float(r)] = float(np.mean(res))
-    rough = min(search, key=search.get)
-    if cfg.roughness_vertex:
-        rough = search_vertex(search)
+        w_refine = weights[:, few]
+        if cfg.refine_clip_rel > 0:  # each view's clipped samples out (the clip level: the view's largest value)
+            vmax = np.array([values[v][weights[v] > 0].max(0) if (weights[v] > 0).any() else np.full(3, np.inf)
+                             for v in range(len(values))])
+            clipped = (values[:, few] >= cfg.refine_clip_rel * vmax[:, None, :]).any(2)
+            w_refine = np.where(clipped, 0.0, w_refine)
+        efit = refine_light(rc, points_m[few], normals[few], cam_centres, values[:, few], w_refine, efit,
+                            to_scan_rot, height_px, r_refine, cfg, sun_at(few),
+                            None if spread is None else spread[:, few])
+    rough, search = roughness_search(efit)
     # k_s per texel at that roughness, then regularised in the texture
     sig_all = lobe_signal(rc, points_m, normals, cam_centres, efit, to_scan_rot, height_px, (rough,), cfg, spread,
                           sun_transfer)[0]
