@@ -226,32 +226,36 @@ def lobe_and_gradient(
         sun_base = np.where(cs > 0, sun_vis, 0.0) * sun_irradiance * smith_g1(np.maximum(cs, 1e-4), a2_r)
     s_out, g_out = np.zeros((nv, c)), np.zeros((nv, c, 3))
     for v in range(nv):
-        w = wo[v]
-        cos_o = np.sum(normals * w, 1)
-        co = np.maximum(cos_o, 1e-3)
-        a2 = a2_r + extra[v]
+        # only the texels the view sees: where n·ω_o ≤ 0 the lobe is 0, and the half vector's cosine written as
+        # (n·ω_j + n·ω_o) / |ω_j + ω_o| is n·h only with the true n·ω_o — a clamped one gives values beyond 1, up to
+        # GGX's pole 1 / √(1 − α²), where the lobe divides by zero
+        f = np.flatnonzero(np.sum(normals * wo[v], 1) > 1e-3)
+        if not len(f):
+            continue
+        w = wo[v][f]
+        co = np.sum(normals[f] * w, 1)
+        a2 = a2_r + extra[v][f]
         amp_o = smith_g1(co, a2_r) / (4.0 * co)
         length = np.sqrt(np.maximum(2.0 + 2.0 * (w.astype(np.float32) @ dirs32.T), 1e-8))
-        cos_h = (cos_i + co.astype(np.float32)[:, None]) / length
+        # n·h ≤ 1 (a rounding above it where ω_j ≈ −ω_o, a cell below the horizon: no light there)
+        cos_h = np.minimum((cos_i[f] + co.astype(np.float32)[:, None]) / length, np.float32(1.0))
         a2c = a2.astype(np.float32)[:, None]
         r = 1.0 / (cos_h * cos_h * (a2c - 1.0) + 1.0)
         r2 = r * r
-        amp = base * (amp_o.astype(np.float32) / np.float32(math.pi))[:, None]
+        amp = base[f] * (amp_o.astype(np.float32) / np.float32(math.pi))[:, None]
         s = np.sum(amp * r2, 1, dtype=np.float64) * a2
         bj = amp * (cos_h * r2 * r / length)
         bj *= -4.0 * a2c * (a2c - 1.0)
         g = bj @ dirs32 + w * np.sum(bj, 1, dtype=np.float64)[:, None]
         if cs is not None:
             ls = math.sqrt(2.0) * np.sqrt(np.maximum(1.0 + w @ sun_dir, 1e-8))
-            chs = (cs + co) / ls
+            chs = np.minimum((cs[f] + co) / ls, 1.0)
             rs = 1.0 / (chs * chs * (a2 - 1.0) + 1.0)
-            ampl = sun_base * amp_o / math.pi
+            ampl = sun_base[f] * amp_o / math.pi
             s = s + ampl * a2 * rs * rs
             bs = ampl * (-4.0 * a2 * (a2 - 1.0)) * chs * rs**3 / ls
             g = g + bs[:, None] * (sun_dir[None, :] + w)
-        g = g - s[:, None] * w / co[:, None]
-        front = cos_o > 1e-3
-        s_out[v], g_out[v] = np.where(front, s, 0.0), np.where(front[:, None], g, 0.0)
+        s_out[v, f], g_out[v, f] = s, g - s[:, None] * w / co[:, None]
     return s_out, g_out
 
 

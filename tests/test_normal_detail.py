@@ -363,3 +363,40 @@ def test_highlight_noise_balance_with_too_few_rows_for_a_bin_is_neutral():
     many = rng.normal(0.0, 0.2, 4000)
     w = _balance(res_d, live_d, many, np.ones(4000, bool), np.abs(rng.normal(1.0, 0.3, 4000)))
     assert np.all(w > 0) and abs(float(np.median(w)) - (0.1 / 0.2) ** 2) < 0.15  # sigma_d^2 / sigma_s^2
+
+
+def test_lobe_of_a_view_that_does_not_see_the_texel_raises_no_floating_point_error():
+    """A view behind the texel (n·ω_o = −0.6) and a sky cell whose half-vector cosine, with n·ω_o clamped to 1e-3 as
+    the lobe did before, fell on GGX's pole 1 / √(1 − α²) in float32: the build's divide-by-zero and invalid-value
+    warnings (the cell and α² found by a search over float32 values; α² = 0.3499⁴ + the footprint's widening). The
+    view that does not see the texel gives 0 without computing it; the view that does equals the renderers' lobe."""
+    import warnings
+
+    from nersemble_scan.normal_detail import lobe_and_gradient
+    from renderers.material import ggx_lobe
+
+    rough = 0.3499
+    n = np.array([[0.0, 0.0, 1.0]])
+    dirs = np.array([[0.10575502415919147, 0.0, 0.9943922137995093], [0.5, 0.3, math.sqrt(1.0 - 0.34)]])
+    behind = np.array([0.8, 0.0, -0.6])
+    front = np.array([-0.3, 0.1, 0.9])
+    front /= np.linalg.norm(front)
+    wo = np.stack([behind, front])[:, None, :]  # (V, c, 3)
+    extra = np.array([[1.7047280928824543e-05], [2e-3]])
+    vis = np.array([[0.2, 0.1]])
+    sky = np.array([1.5, 0.7])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        s, g = lobe_and_gradient(vis, dirs, sky, n, wo, rough, extra)
+    assert np.all(np.isfinite(s)) and np.all(np.isfinite(g))
+    assert s[0, 0] == 0.0 and np.all(g[0, 0] == 0.0)
+    cos_i = dirs @ n[0]
+    hv = dirs + front
+    cos_h = hv @ n[0] / np.linalg.norm(hv, axis=1)
+    # the lobe with α² = roughness⁴ + extra in D (G1 with the roughness's own α²), as specular.lobe_signal
+    a2 = rough**4 + extra[1, 0]
+    d = a2 / (math.pi * (cos_h**2 * (a2 - 1.0) + 1.0) ** 2)
+    d_r = (rough**4) / (math.pi * (cos_h**2 * (rough**4 - 1.0) + 1.0) ** 2)
+    want = np.sum(sky * vis[0] * ggx_lobe(cos_i, front @ n[0], cos_h, rough) * cos_i * d / d_r)
+    np.testing.assert_allclose(s[1, 0], want, rtol=1e-5)
+    assert s[1, 0] > 0 and np.linalg.norm(g[1, 0]) > 0
