@@ -75,7 +75,10 @@ class NormalDetailConfig:
     ``specular_weight``: a factor on their weight (1: each kind of row weighed by its measured noise,
     :func:`solve_height`); ``specular_highpass``: the highlight rows'
     targets high-passed per view like the albedo (the mesh is right above ``highpass_sigma_m``; what the lobe model
-    gets wrong there — the light's distribution, the regional k_s — is smooth and would integrate to false tilt)."""
+    gets wrong there — the light's distribution, the regional k_s — is smooth and would integrate to false tilt);
+    ``noise_per_view``: the highlight rows' noise model measured per view, not over all views (:func:`_balance`);
+    ``diffuse_noise``: the diffuse rows weighed by their noise measured as a function of |ĝ| (:func:`_diffuse_noise`;
+    both nrm23)."""
 
     highpass_sigma_m: float = 1.5e-3
     smoothness: float = 0.5
@@ -87,6 +90,8 @@ class NormalDetailConfig:
     specular: bool = True
     specular_highpass: bool = True
     specular_weight: float = 1.0
+    noise_per_view: bool = True
+    diffuse_noise: bool = True
 
 
 @dataclass(frozen=True)
@@ -488,18 +493,14 @@ def _cauchy(res: np.ndarray, w0: np.ndarray, robust_scale: float) -> np.ndarray:
     return w0 / (1.0 + (res / (robust_scale * 1.4826 * mad)) ** 2)
 
 
-def _balance(
-    res_d: np.ndarray, live_d: np.ndarray, res_s: np.ndarray, live_s: np.ndarray, g_len: np.ndarray
-) -> np.ndarray:
-    """Per highlight row ``σ_d² / σ_s²(|g|)``: the diffuse rows' noise (1.4826 MAD of their residuals) over the
-    highlight rows' noise measured as a function of their gradient's length, ``σ_s² = a + b |g|²`` fitted to the
-    squared robust spread in 8 quantile bins of |g| (``a``: the observations' noise; ``b |g|²``: what grows with the
-    lobe's steepness — the linearisation and the k_s error multiply the slope). 1 where either kind has no rows."""
-    out = np.ones_like(res_s)
-    if not np.any(live_d) or not np.any(live_s):
-        return out
-    sd2 = (1.4826 * float(np.median(np.abs(res_d[live_d])))) ** 2
-    gl, rs = g_len[live_s], np.abs(res_s[live_s])
+def _noise_fit(res: np.ndarray, live: np.ndarray, g_len: np.ndarray) -> tuple[float, float] | None:
+    """``σ² = a + b |g|²`` fitted to the squared robust spread (1.4826 MAD) of the residuals ``res`` of the rows
+    ``live`` in 8 quantile bins of their gradient's length ``g_len`` (``a``: the observations' noise; ``b |g|²``: what
+    grows with the gradient — the linearisation and a wrong gain multiply the slope); ``a`` at least 1e-3 of the
+    largest bin's. None with fewer than ~90 rows (no bin of more than 10)."""
+    gl, rs = g_len[live], np.abs(res[live])
+    if not len(gl):
+        return None
     edges = np.quantile(gl, np.linspace(0.0, 1.0, 9))
     x, y = [], []
     for lo, hi in zip(edges[:-1], edges[1:], strict=True):
@@ -507,12 +508,47 @@ def _balance(
         if m.sum() > 10:
             x.append(float(np.median(gl[m])) ** 2)
             y.append((1.4826 * float(np.median(rs[m]))) ** 2)
-    if not y:  # fewer than ~90 live highlight rows: no bin to measure their noise in
-        return out
+    if not y:
+        return None
     a_mat = np.c_[np.ones(len(x)), x]
     a, b = np.maximum(np.linalg.lstsq(a_mat, np.asarray(y), rcond=None)[0], 0.0) if len(x) >= 2 else (max(y), 0.0)
-    a = max(a, 1e-3 * max(y))
-    return sd2 / (a + b * g_len**2)
+    return max(float(a), 1e-3 * max(y)), float(b)
+
+
+def _balance(
+    res_d: np.ndarray,
+    live_d: np.ndarray,
+    res_s: np.ndarray,
+    live_s: np.ndarray,
+    g_len: np.ndarray,
+    per_view: bool = False,
+) -> np.ndarray:
+    """Per highlight row (``res_s`` (V, R)) ``σ_d² / σ_s²(|g|)``: the diffuse rows' noise (1.4826 MAD of their
+    residuals) over the highlight rows' noise measured as a function of their gradient's length (:func:`_noise_fit`),
+    over all views, or (``per_view``) for each view on its own rows: the views' noise differs (their footprint,
+    their angle to the surface, how right the lobe's light is for their half vectors; 0.036–0.13 at the truth's
+    slopes on the half-resolution fixtures). 1 where either kind has no rows, or a view's rows are too few for a
+    fit."""
+    out = np.ones_like(res_s)
+    if not np.any(live_d) or not np.any(live_s):
+        return out
+    sd2 = (1.4826 * float(np.median(np.abs(res_d[live_d])))) ** 2
+    groups = [slice(v, v + 1) for v in range(len(res_s))] if per_view else [slice(None)]
+    for sl in groups:
+        fit = _noise_fit(res_s[sl], live_s[sl], g_len[sl])
+        if fit is not None:
+            out[sl] = sd2 / (fit[0] + fit[1] * g_len[sl] ** 2)
+    return out
+
+
+def _diffuse_noise(res: np.ndarray, live: np.ndarray, g_len: np.ndarray) -> np.ndarray:
+    """Per diffuse row ``σ_d² / σ_d²(|ĝ|)``: the kind's overall noise over its noise as a function of |ĝ|
+    (:func:`_noise_fit`), so the diffuse rows keep unit weight on average (``smoothness`` its meaning) and those
+    whose linearisation grows worse with |ĝ| (near the sun's terminator) weigh less. 1 without a fit."""
+    fit = _noise_fit(res, live, g_len) if np.any(live) else None
+    if fit is None:
+        return np.ones_like(res)
+    return (1.4826 * float(np.median(np.abs(res[live])))) ** 2 / (fit[0] + fit[1] * g_len**2)
 
 
 def solve_height(
@@ -526,6 +562,8 @@ def solve_height(
     passes: int = 2,
     specular: SpecularRows | None = None,
     specular_weight: float = 1.0,
+    noise_per_view: bool = True,
+    diffuse_noise: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Regularised least squares for a height field ``h`` (metres) on ``domain`` (N, N) bool.
 
@@ -534,7 +572,8 @@ def solve_height(
     ``∇h = G⁻¹ (∂h/∂u, ∂h/∂v)``). Highlight rows (``specular``, per domain texel and view): ``weight (g_v · ∇h −
     y_v)`` times ``specular_weight · (σ_d / σ_s)²``, the two kinds' robust spreads (1.4826 MAD) of the targets in the
     first pass and of the residuals after it — each kind weighed by its own measured noise, so the diffuse rows keep
-    unit weight and ``smoothness`` its meaning. Regulariser: ``smoothness`` × the squared forward differences of h per metre (u and
+    unit weight and ``smoothness`` its meaning (``noise_per_view``: the highlight rows' noise measured per view;
+    ``diffuse_noise``: the diffuse rows' as a function of |ĝ|, normalised to their overall noise). Regulariser: ``smoothness`` × the squared forward differences of h per metre (u and
     v steps, their lengths |P_u|/N, |P_v|/N), plus a 1e-9 ridge on h (its constant is free). The rows of one texel
     enter the normal equations as a 2 x 2 tensor on its slope (``Σ w g gᵀ``), so two views with different half
     vectors constrain both slope directions. Passes after the first reweight each row by Cauchy on its residual
@@ -563,13 +602,16 @@ def solve_height(
     g_d = grad_dir[rr, cc][tex]
     y_d = -target[rr, cc][tex]
     w0 = weights[rr, cc][tex]
+    w0_base = w0.copy()
+    if diffuse_noise:
+        w0 = w0_base * _diffuse_noise(y_d, w0_base > 0, np.linalg.norm(g_d, axis=1))
     if specular is not None:
         g_s = specular.grad[:, tex].astype(np.float64)
         y_s = specular.target[:, tex].astype(np.float64)
         ws_base = specular.weight[:, tex].astype(np.float64)
         live_s = ws_base > 0
         g_len_s = np.linalg.norm(g_s, axis=-1)
-        ws0 = ws_base * float(specular_weight) * _balance(y_d, w0 > 0, y_s, live_s, g_len_s)
+        ws0 = ws_base * float(specular_weight) * _balance(y_d, w0 > 0, y_s, live_s, g_len_s, noise_per_view)
     reg = []
     for dr, dc, axis in ((0, 1, 0), (-1, 0, 1)):  # +u (next column) and +v (previous row)
         r, c, j = _pairs(idx, dr, dc)
@@ -604,10 +646,13 @@ def solve_height(
         if p + 1 < passes:
             slope = np.einsum("rji,rj->ri", git, np.stack([d_u @ h, d_v @ h], 1))  # G⁻¹ (h_u, h_v)
             res_d = np.sum(g_d * slope, 1) - y_d
+            if diffuse_noise:
+                w0 = w0_base * _diffuse_noise(res_d, w0_base > 0, np.linalg.norm(g_d, axis=1))
             w = _cauchy(res_d, w0, robust_scale)
             if ws is not None:
                 res_s = np.einsum("vri,ri->vr", g_s, slope) - y_s
-                ws0 = ws_base * float(specular_weight) * _balance(res_d, w0 > 0, res_s, live_s, g_len_s)
+                ws0 = ws_base * float(specular_weight) * _balance(res_d, w0 > 0, res_s, live_s, g_len_s,
+                                                                  noise_per_view)
                 ws = _cauchy(res_s, ws0, robust_scale)
     out = np.zeros(domain.shape)
     out[domain] = h
@@ -699,6 +744,8 @@ def estimate_normal_detail(
         cfg.passes,
         specular if has_spec else None,
         cfg.specular_weight,
+        cfg.noise_per_view,
+        cfg.diffuse_noise,
     )
     normals, slope = height_to_normals(h, metric, domain, cfg.max_slope)
     normals = np.where(domain[..., None], normals, flat)
