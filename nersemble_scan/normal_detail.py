@@ -76,9 +76,8 @@ class NormalDetailConfig:
     :func:`solve_height`); ``specular_highpass``: the highlight rows'
     targets high-passed per view like the albedo (the mesh is right above ``highpass_sigma_m``; what the lobe model
     gets wrong there — the light's distribution, the regional k_s — is smooth and would integrate to false tilt);
-    ``noise_per_view``: the highlight rows' noise model measured per view, not over all views (:func:`_balance`);
-    ``diffuse_noise``: the diffuse rows weighed by their noise measured as a function of |ĝ| (:func:`_diffuse_noise`;
-    both nrm23)."""
+    ``noise_per_view``: the highlight rows' noise model measured per view, not over all views (:func:`_balance`;
+    nrm23)."""
 
     highpass_sigma_m: float = 1.5e-3
     smoothness: float = 0.5
@@ -91,7 +90,6 @@ class NormalDetailConfig:
     specular_highpass: bool = True
     specular_weight: float = 1.0
     noise_per_view: bool = True
-    diffuse_noise: bool = True
 
 
 @dataclass(frozen=True)
@@ -541,16 +539,6 @@ def _balance(
     return out
 
 
-def _diffuse_noise(res: np.ndarray, live: np.ndarray, g_len: np.ndarray) -> np.ndarray:
-    """Per diffuse row ``σ_d² / σ_d²(|ĝ|)``: the kind's overall noise over its noise as a function of |ĝ|
-    (:func:`_noise_fit`), so the diffuse rows keep unit weight on average (``smoothness`` its meaning) and those
-    whose linearisation grows worse with |ĝ| (near the sun's terminator) weigh less. 1 without a fit."""
-    fit = _noise_fit(res, live, g_len) if np.any(live) else None
-    if fit is None:
-        return np.ones_like(res)
-    return (1.4826 * float(np.median(np.abs(res[live])))) ** 2 / (fit[0] + fit[1] * g_len**2)
-
-
 def solve_height(
     grad_dir: np.ndarray,
     target: np.ndarray,
@@ -563,7 +551,6 @@ def solve_height(
     specular: SpecularRows | None = None,
     specular_weight: float = 1.0,
     noise_per_view: bool = True,
-    diffuse_noise: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Regularised least squares for a height field ``h`` (metres) on ``domain`` (N, N) bool.
 
@@ -572,8 +559,7 @@ def solve_height(
     ``∇h = G⁻¹ (∂h/∂u, ∂h/∂v)``). Highlight rows (``specular``, per domain texel and view): ``weight (g_v · ∇h −
     y_v)`` times ``specular_weight · (σ_d / σ_s)²``, the two kinds' robust spreads (1.4826 MAD) of the targets in the
     first pass and of the residuals after it — each kind weighed by its own measured noise, so the diffuse rows keep
-    unit weight and ``smoothness`` its meaning (``noise_per_view``: the highlight rows' noise measured per view;
-    ``diffuse_noise``: the diffuse rows' as a function of |ĝ|, normalised to their overall noise). Regulariser: ``smoothness`` × the squared forward differences of h per metre (u and
+    unit weight and ``smoothness`` its meaning (``noise_per_view``: the highlight rows' noise measured per view). Regulariser: ``smoothness`` × the squared forward differences of h per metre (u and
     v steps, their lengths |P_u|/N, |P_v|/N), plus a 1e-9 ridge on h (its constant is free). The rows of one texel
     enter the normal equations as a 2 x 2 tensor on its slope (``Σ w g gᵀ``), so two views with different half
     vectors constrain both slope directions. Passes after the first reweight each row by Cauchy on its residual
@@ -602,9 +588,6 @@ def solve_height(
     g_d = grad_dir[rr, cc][tex]
     y_d = -target[rr, cc][tex]
     w0 = weights[rr, cc][tex]
-    w0_base = w0.copy()
-    if diffuse_noise:
-        w0 = w0_base * _diffuse_noise(y_d, w0_base > 0, np.linalg.norm(g_d, axis=1))
     if specular is not None:
         g_s = specular.grad[:, tex].astype(np.float64)
         y_s = specular.target[:, tex].astype(np.float64)
@@ -646,13 +629,10 @@ def solve_height(
         if p + 1 < passes:
             slope = np.einsum("rji,rj->ri", git, np.stack([d_u @ h, d_v @ h], 1))  # G⁻¹ (h_u, h_v)
             res_d = np.sum(g_d * slope, 1) - y_d
-            if diffuse_noise:
-                w0 = w0_base * _diffuse_noise(res_d, w0_base > 0, np.linalg.norm(g_d, axis=1))
             w = _cauchy(res_d, w0, robust_scale)
             if ws is not None:
                 res_s = np.einsum("vri,ri->vr", g_s, slope) - y_s
-                ws0 = ws_base * float(specular_weight) * _balance(res_d, w0 > 0, res_s, live_s, g_len_s,
-                                                                  noise_per_view)
+                ws0 = ws_base * float(specular_weight) * _balance(res_d, w0 > 0, res_s, live_s, g_len_s, noise_per_view)
                 ws = _cauchy(res_s, ws0, robust_scale)
     out = np.zeros(domain.shape)
     out[domain] = h
@@ -745,7 +725,6 @@ def estimate_normal_detail(
         specular if has_spec else None,
         cfg.specular_weight,
         cfg.noise_per_view,
-        cfg.diffuse_noise,
     )
     normals, slope = height_to_normals(h, metric, domain, cfg.max_slope)
     normals = np.where(domain[..., None], normals, flat)

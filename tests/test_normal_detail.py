@@ -280,12 +280,14 @@ def test_lobe_gradient_matches_finite_differences_of_the_renderers_lobe():
         np.testing.assert_allclose(np.sum(g * tilt, 1)[big], fd[big], rtol=0.08)
 
 
-def test_highlights_recover_a_slope_the_diffuse_shading_cannot_see():
-    """Bumps whose slope is along B while the sun (and so ĝ) lies along T: the diffuse rows constrain nothing across
-    the light, so the shading alone leaves the map flat. Six views around the sun's mirror direction, each seeing
-    the GGX highlight with a different half vector, recover the slope (observations rendered with the renderers'
-    lobe at the true normals, 1 % camera noise, 2 % albedo texture; the estimator only linearises the lobe about the
-    flat normal)."""
+VIEWS = ((-45, -8), (-45, 8), (-38, -4), (-52, 4), (-45, 0), (-30, 12))  # camera azimuth / elevation tilts (°)
+
+
+def _highlight_case(view_noise=(0.01,) * len(VIEWS)):
+    """Bumps whose slope is along B while the sun (and so ĝ) lies along T, seen by the six ``VIEWS`` near the sun's
+    mirror direction (observations rendered with the renderers' lobe at the true normals, relative camera noise
+    ``view_noise`` per view, 2 % albedo texture; the estimator only linearises the lobe about the flat normal).
+    Returns (true normals, the diffuse rows' inputs, the highlight rows)."""
     from nersemble_scan.normal_detail import SpecularRows, lobe_and_gradient, specular_rows
 
     n_true, metric, t, b = _plane(lambda x, y: AMP_M * np.sin(2 * math.pi * y / WAVE_M))
@@ -303,13 +305,13 @@ def test_highlights_recover_a_slope_the_diffuse_shading_cannot_see():
     e_true = math.pi * ambient + sun * np.maximum(n_t @ sun_dir, 0.0)
     flat_n = np.broadcast_to([0.0, 0.0, 1.0], pts.shape)
     values, lobe, lobe_tb = [], [], []
-    for ax, ay in ((-45, -8), (-45, 8), (-38, -4), (-52, 4), (-45, 0), (-30, 12)):  # views near the mirror direction
+    for (ax, ay), noise in zip(VIEWS, view_noise, strict=True):
         cam = np.array([math.sin(math.radians(ax)), math.sin(math.radians(ay)), 1.0])
         cam = cam / np.linalg.norm(cam)
         wo = cam[None, :] - pts
         wo /= np.linalg.norm(wo, axis=1, keepdims=True)
         clean = rho.ravel() * e_true / math.pi + k_s * _ggx_sun(n_t, wo, sun_dir, sun, rough)
-        values.append(clean * (1.0 + 0.01 * rng.standard_normal(len(pts))))  # 1 % camera noise
+        values.append(clean * (1.0 + noise * rng.standard_normal(len(pts))))
         s, gr = lobe_and_gradient(
             np.zeros((len(pts), 1)),
             np.array([[0.0, 0.0, 1.0]]),
@@ -333,6 +335,13 @@ def test_highlights_recover_a_slope_the_diffuse_shading_cannot_see():
             np.full(len(pts), k_s),
         )
     )
+    return n_true, (log_rho, grad, metric), rows
+
+
+def test_highlights_recover_a_slope_the_diffuse_shading_cannot_see():
+    """The diffuse rows constrain nothing across the light, so the shading alone leaves the map flat; the six views'
+    highlights, each with a different half vector, recover the slope (:func:`_highlight_case`, 1 % camera noise)."""
+    n_true, (log_rho, grad, metric), rows = _highlight_case()
     domain = np.ones((N, N), bool)
     cfg = NormalDetailConfig(smoothness=1e-3)
     inner = np.zeros((N, N), bool)
@@ -349,6 +358,24 @@ def test_highlights_recover_a_slope_the_diffuse_shading_cannot_see():
     )
     assert np.median(err) < 0.25 * flat_err
     assert both.confidence[inner].min() > 0.5
+
+
+def test_each_views_highlight_rows_weighed_by_that_views_noise_lower_the_error():
+    """Two of the six views 8x noisier than the others (8 % against 1 %): one noise model over all views weighs the
+    quiet views' rows as if they were as noisy as the mean (and the noisy views' as quiet), the per-view model
+    weighs each view by its own measured spread, so the estimate's error falls."""
+    n_true, (log_rho, grad, metric), rows = _highlight_case((0.01, 0.08, 0.01, 0.08, 0.01, 0.01))
+    domain = np.ones((N, N), bool)
+    inner = np.zeros((N, N), bool)
+    inner[16:-16, 16:-16] = True
+    errs = {}
+    for per_view in (False, True):
+        cfg = NormalDetailConfig(smoothness=1e-3, noise_per_view=per_view)
+        est = estimate_normal_detail(log_rho, grad, metric, domain, np.ones((N, N)), SIDE_M / N, cfg, rows)
+        errs[per_view] = float(np.median(_angle_deg(n_true, est.normal_map)[inner]))
+    flat_err = float(np.median(_angle_deg(n_true, np.array([0, 0, 1.0]))[inner]))
+    print(f"flat {flat_err:.3f}°, one noise model {errs[False]:.3f}°, per view {errs[True]:.3f}°")
+    assert errs[True] < 0.85 * errs[False] < flat_err
 
 
 def test_highlight_noise_balance_with_too_few_rows_for_a_bin_is_neutral():
