@@ -495,7 +495,8 @@ def _noise_fit(res: np.ndarray, live: np.ndarray, g_len: np.ndarray) -> tuple[fl
     """``σ² = a + b |g|²`` fitted to the squared robust spread (1.4826 MAD) of the residuals ``res`` of the rows
     ``live`` in 8 quantile bins of their gradient's length ``g_len`` (``a``: the observations' noise; ``b |g|²``: what
     grows with the gradient — the linearisation and a wrong gain multiply the slope); ``a`` at least 1e-3 of the
-    largest bin's. None with fewer than ~90 rows (no bin of more than 10)."""
+    largest bin's. None with fewer than ~90 rows (no bin of more than 10), or when every bin's spread is 0 (σ² = 0:
+    infinite weights)."""
     gl, rs = g_len[live], np.abs(res[live])
     if not len(gl):
         return None
@@ -506,7 +507,7 @@ def _noise_fit(res: np.ndarray, live: np.ndarray, g_len: np.ndarray) -> tuple[fl
         if m.sum() > 10:
             x.append(float(np.median(gl[m])) ** 2)
             y.append((1.4826 * float(np.median(rs[m]))) ** 2)
-    if not y:
+    if not y or max(y) <= 0.0:
         return None
     a_mat = np.c_[np.ones(len(x)), x]
     a, b = np.maximum(np.linalg.lstsq(a_mat, np.asarray(y), rcond=None)[0], 0.0) if len(x) >= 2 else (max(y), 0.0)
@@ -525,17 +526,18 @@ def _balance(
     residuals) over the highlight rows' noise measured as a function of their gradient's length (:func:`_noise_fit`),
     over all views, or (``per_view``) for each view on its own rows: the views' noise differs (their footprint,
     their angle to the surface, how right the lobe's light is for their half vectors; 0.036–0.13 at the truth's
-    slopes on the half-resolution fixtures). 1 where either kind has no rows, or a view's rows are too few for a
-    fit."""
+    slopes on the half-resolution fixtures). A view with no fit of its own (too few rows, or a spread of 0) takes the
+    pooled fit over all views; 1 where either kind has no rows, or the pooled rows too have no fit."""
     out = np.ones_like(res_s)
     if not np.any(live_d) or not np.any(live_s):
         return out
     sd2 = (1.4826 * float(np.median(np.abs(res_d[live_d])))) ** 2
-    groups = [slice(v, v + 1) for v in range(len(res_s))] if per_view else [slice(None)]
-    for sl in groups:
-        fit = _noise_fit(res_s[sl], live_s[sl], g_len[sl])
-        if fit is not None:
-            out[sl] = sd2 / (fit[0] + fit[1] * g_len[sl] ** 2)
+    pooled = _noise_fit(res_s, live_s, g_len)
+    if pooled is None:
+        return out
+    for sl in [slice(v, v + 1) for v in range(len(res_s))] if per_view else [slice(None)]:
+        fit = (_noise_fit(res_s[sl], live_s[sl], g_len[sl]) if per_view else None) or pooled
+        out[sl] = sd2 / (fit[0] + fit[1] * g_len[sl] ** 2)
     return out
 
 

@@ -427,3 +427,49 @@ def test_lobe_of_a_view_that_does_not_see_the_texel_raises_no_floating_point_err
     want = np.sum(sky * vis[0] * ggx_lobe(cos_i, front @ n[0], cos_h, rough) * cos_i * d / d_r)
     np.testing.assert_allclose(s[1, 0], want, rtol=1e-5)
     assert s[1, 0] > 0 and np.linalg.norm(g[1, 0]) > 0
+
+
+def _four_view_highlight_residuals():
+    """4 views of 4000 highlight rows, every view's residuals of std 0.5, the diffuse rows' 0.01 (weight ~4e-4)."""
+    rng = np.random.default_rng(0)
+    res_d, live_d = rng.normal(0.0, 0.01, 5000), np.ones(5000, bool)
+    res_s = rng.normal(0.0, 0.5, (4, 4000))
+    g_len = np.abs(rng.normal(1.0, 0.3, (4, 4000)))
+    return res_d, live_d, res_s, g_len
+
+
+def test_a_view_with_too_few_rows_for_its_own_noise_fit_is_weighed_by_the_pooled_fit():
+    """Per view, a view with 50 or 3 live rows has no fit of its own: it takes the noise of all views' rows pooled
+    (here the same 0.5 as every view's), not weight 1, which is in other units (~2700x too heavy here)."""
+    from nersemble_scan.normal_detail import _balance
+
+    res_d, live_d, res_s, g_len = _four_view_highlight_residuals()
+    live = np.ones(res_s.shape, bool)
+    live[0, 50:] = False
+    live[1, 3:] = False
+    pooled = _balance(res_d, live_d, res_s, live, g_len, per_view=False)
+    w = _balance(res_d, live_d, res_s, live, g_len, per_view=True)
+    for v in (0, 1):
+        np.testing.assert_array_equal(w[v][live[v]], pooled[v][live[v]])
+    want = (0.01 / 0.5) ** 2  # sigma_d^2 / sigma_s^2 of the generating noise
+    for v in range(4):
+        assert abs(float(np.median(w[v][live[v]])) / want - 1.0) < 0.3, v
+
+
+def test_a_view_whose_residuals_are_all_zero_gets_finite_weights_without_a_warning():
+    """Every bin's robust spread 0 (the view's residuals exactly 0): no noise model for that view (σ² = 0 gave
+    infinite weights and a divide-by-zero warning); it takes the pooled fit's weights."""
+    import warnings
+
+    from nersemble_scan.normal_detail import _balance, _noise_fit
+
+    res_d, live_d, res_s, g_len = _four_view_highlight_residuals()
+    res_s[3] = 0.0
+    live = np.ones(res_s.shape, bool)
+    assert _noise_fit(res_s[3], live[3], g_len[3]) is None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        w = _balance(res_d, live_d, res_s, live, g_len, per_view=True)
+        pooled = _balance(res_d, live_d, res_s, live, g_len, per_view=False)
+    assert np.all(np.isfinite(w))
+    np.testing.assert_array_equal(w[3], pooled[3])
