@@ -85,6 +85,7 @@ class SpecularConfig:
     refine_k_shrink: float = 1.0  # refine_k="shrunk"'s τ in units of the texels' median precision (0: "closed")
     refine_footprint: bool = False  # the light step's lobe widened by each observation's pixel footprint as
     # lobe_signal's (footprint_spread; the kernel was the unwidened lobe: ksfix23), when fit_specular has focal_px
+    # (without: unwidened, and a warning)
     refine_roughness: str = "mid"  # the light step's roughness: "mid" (the grid's middle) or "search" (the roughness
     # search run first under the given light, its vertex used; ksfix23: the truth's 0.35 vs the grid's 0.4)
     refine_clip_rel: float = 0.0  # the light step drops each sample with a channel at or above this x its view's
@@ -235,15 +236,18 @@ def lobe_signal(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_ce
                      else sun_transfer[sl]).astype(np.float64)
             cos_is = n @ sun_w
         for v, c in enumerate(cam_centres):
-            wo = c[None, :] - p
+            # ω_o in float64 whatever the inputs' type: |ω_i + ω_o|² = 2 + 2 ω_o·ω_i cancels to 4 (n·ω_o)² at a grazing
+            # mirror view, below a float32 unit vector's rounding (review23a)
+            wo = np.asarray(c, np.float64)[None, :] - np.asarray(p, np.float64)
             wo /= np.linalg.norm(wo, axis=1, keepdims=True)
             cos_o = (n * wo).sum(1)
-            # cos θ_h = n·(ω_i + ω_o) / |ω_i + ω_o| without forming the half vectors
-            cos_h = (cos_i + cos_o[:, None].astype(np.float32)) / np.sqrt(
-                np.maximum(2.0 + 2.0 * (wo @ dirs.T), 1e-8)).astype(np.float32)
+            # cos θ_h = n·(ω_i + ω_o) / |ω_i + ω_o| without forming the half vectors, ≤ 1 (its rounding above 1 moves
+            # towards GGX's pole 1 / √(1 − α²); as normal_detail.lobe_and_gradient)
+            cos_h = np.minimum((cos_i + cos_o[:, None].astype(np.float32)) / np.sqrt(
+                np.maximum(2.0 + 2.0 * (wo @ dirs.T), 1e-8)).astype(np.float32), np.float32(1.0))
             front = (cos_o > 0)[:, None]
             if t_sun is not None:
-                cos_hs = (cos_is + cos_o) / np.sqrt(np.maximum(2.0 + 2.0 * (wo @ sun_w), 1e-8))
+                cos_hs = np.minimum((cos_is + cos_o) / np.sqrt(np.maximum(2.0 + 2.0 * (wo @ sun_w), 1e-8)), 1.0)
             extra = 0.0 if spread is None else 2.0 * spread[v, sl] ** 2
             for k, r in enumerate(roughness):
                 a2 = float(r) ** 4 + extra  # (c,) or scalar
@@ -747,6 +751,9 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     (:func:`irradiance_hold`) once; per iteration the predicted lobe's deviations (:func:`lobe_deviations`), the
     texels' weights and the k_s level (:func:`light_step_weights`) and the light step (:func:`light_step`); the
     refined light as an ``EnvFit`` (:func:`refined_envfit`)."""
+    if cfg.refine_footprint and spread is None:
+        log.warning("specular light refinement: refine_footprint without the views' footprint spread (fit_specular "
+                    "without focal_px): the light step's lobe is not widened")
     sky, sun_dir, sun_rgb = sky_and_sun(efit, height_px)
     dirs_scan, omega = light_grid(height_px)
     rot = np.asarray(to_scan_rot, np.float64)

@@ -118,3 +118,25 @@ def test_the_light_steps_kernel_widened_by_the_footprint_is_lobe_signals_lobe():
     assert np.allclose(got, sig, rtol=1e-3, atol=1e-4 * float(np.abs(sig).max()))
     narrow = lobe_kernel(c["rc"], c["pts"], c["nrm"], c["cams"], dirs, omega, sun_d, 0.35, cfg)
     assert float(wide[..., -1].max()) < float(narrow[..., -1].max())
+
+
+def test_refine_footprint_without_the_footprint_spread_is_logged(caplog):
+    """``refine_footprint`` asks for the widened lobe, which needs each view's footprint (``fit_specular``'s
+    ``focal_px``): without the spread the light step runs unwidened, and a warning says so (it was silent); with the
+    spread no warning."""
+    import logging
+
+    from nersemble_scan.specular import SpecularConfig, refine_light
+
+    c = _shaded_sphere(0.06, 0.0)
+    values = _views_of(c, _varying_k(c), _true_light(c))
+    cfg = replace(SpecularConfig(), refine_iterations=1, refine_footprint=True)
+    args = (c["rc"], c["pts"], c["nrm"], c["cams"], values, np.ones(values.shape[:2]), c["given"], np.eye(3), c["h"],
+            0.35, cfg)
+    with caplog.at_level(logging.WARNING, logger="nersemble_scan.specular"):
+        refine_light(*args)
+    assert any("refine_footprint" in r.getMessage() for r in caplog.records if r.levelno == logging.WARNING)
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="nersemble_scan.specular"):
+        refine_light(*args, spread=np.full(values.shape[:2], 0.05))
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
