@@ -97,6 +97,9 @@ class EnvFitConfig:
     shadow_fraction: float = 0.25  # a skin texel is "in shadow" when E < this × median skin E
     sun: bool = True  # refine a directional sun (continuous direction, exact visibility) on top of the cells
     sun_search_steps: int = 7  # candidates per axis in each of the two search passes
+    # how the search scores a candidate direction: "residual" its best intensity on one sky's residual (the sky fitted
+    # once without the cells near the start); "joint" the whole sky refitted with it (the light's objective itself)
+    sun_search: str = "residual"
     albedo_contrast: float = 0.04  # prior std of the skin's log-albedo variation a light can mimic; 0: no shrinkage
     shot_noise: bool = True  # weight the light fit's residuals by 1 / signal (shot noise); False: by the fusion weight
     shot_floor: float = 0.05  # ... with the signal floored at this share of its median
@@ -105,6 +108,13 @@ class EnvFitConfig:
     specular_texels: int = 4000  # fitted texels whose views' deviations estimate it (evenly spread)
     specular_from_sun: bool = True
     specular_passes: int = 1  # light | scale, scale | light alternations per pass of the robust loop
+
+    def __post_init__(self) -> None:
+        if self.sun_search not in SUN_SEARCHES:
+            raise ValueError(f"EnvFitConfig.sun_search {self.sun_search!r}: use one of {', '.join(SUN_SEARCHES)}")
+
+
+SUN_SEARCHES = ("residual", "joint")
 
 
 @dataclass(frozen=True)
@@ -228,12 +238,23 @@ def _tangent_basis(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def search_sun(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, a_sky: np.ndarray, target: np.ndarray,
                weights: np.ndarray, dmat: np.ndarray, smoothness: float, start_scan: np.ndarray,
-               to_scan_rot: np.ndarray, radius_deg: float, steps: int = 7, offset_m: float = 5e-4) -> np.ndarray:
+               to_scan_rot: np.ndarray, radius_deg: float, steps: int = 7, offset_m: float = 5e-4,
+               joint: bool = False) -> np.ndarray:
     """The sun direction (scan frame, unit (3,)) that best explains ``target`` (M,) (luminance of the fused texels)
     as a smooth sky plus one directional light with exact visibility. The sky is fitted once without the cells
     within 1.5 ``radius_deg`` of ``start_scan`` (the smoothness prior fills them in); each candidate direction then
     gets its best non-negative intensity in closed form on the sky's residual. Candidates: two passes of a
-    ``steps`` x ``steps`` grid on the tangent plane, ``radius_deg`` then a third of it, around the best so far."""
+    ``steps`` x ``steps`` grid on the tangent plane, ``radius_deg`` then a third of it, around the best so far.
+
+    ``joint``: each candidate is scored by the light fit's own objective instead — the whole sky (every cell, the
+    smoothness prior) and the sun's intensity fitted together by non-negative least squares, the lowest weighted
+    residual plus prior wins. The one-sky residual leaves the near cells to the prior and credits a candidate with
+    what that sky missed; with the sky refitted, a sun a few degrees off is not compensated by the cells (on the
+    192 px fixture the residual search lands 4.5° off and the fitted sky puts 1.6x the truth's light below the
+    horizon; the joint search 1°; docs/nersemble_scan.md, sky23). Costs one (J+1)-unknown NNLS a candidate."""
+    if joint:
+        return _search_sun_joint(rc, points_m, normals, a_sky, target, weights, dmat, smoothness, start_scan,
+                                 to_scan_rot, radius_deg, steps, offset_m)
     h = int(round(math.sqrt(a_sky.shape[1] / 2)))
     dirs, _ = light_grid(h)
     near = dirs @ np.asarray(start_scan, np.float64) >= math.cos(math.radians(1.5 * radius_deg))
@@ -246,13 +267,7 @@ def search_sun(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, a_sky: 
     best, best_gain = np.asarray(start_scan, np.float64), -math.inf
     radius = math.radians(radius_deg)
     for _ in range(2):
-        u, v = _tangent_basis(best)
-        centre = best
-        cands = []
-        for du in np.linspace(-radius, radius, steps):
-            for dv in np.linspace(-radius, radius, steps):
-                d = centre + math.tan(du) * u + math.tan(dv) * v
-                cands.append(d / np.linalg.norm(d))
+        cands = _grid_candidates(best, radius, steps)
         t = transfer(rc, points_m, normals, np.asarray(cands) @ to_scan_rot, np.ones(len(cands)), offset_m)
         num = (weights[:, None] * t * resid[:, None]).sum(0)
         den = (weights[:, None] * t * t).sum(0)
@@ -260,6 +275,61 @@ def search_sun(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, a_sky: 
         k = int(np.argmax(gain))
         if gain[k] > best_gain:
             best, best_gain = cands[k], float(gain[k])
+        radius /= 3.0
+    return best
+
+
+def _grid_candidates(centre: np.ndarray, radius: float, steps: int) -> list[np.ndarray]:
+    """``steps`` x ``steps`` unit directions on the tangent plane of ``centre``, ± ``radius`` (radians) each way."""
+    u, v = _tangent_basis(centre)
+    out = []
+    for du in np.linspace(-radius, radius, steps):
+        for dv in np.linspace(-radius, radius, steps):
+            d = centre + math.tan(du) * u + math.tan(dv) * v
+            out.append(d / np.linalg.norm(d))
+    return out
+
+
+def _search_sun_joint(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, a_sky: np.ndarray,
+                      target: np.ndarray, weights: np.ndarray, dmat: np.ndarray, smoothness: float,
+                      start_scan: np.ndarray, to_scan_rot: np.ndarray, radius_deg: float, steps: int,
+                      offset_m: float) -> np.ndarray:
+    """:func:`search_sun` with ``joint``: every candidate scored by the minimum of ``Σ w (A_sky L + t_sun s −
+    target)² + λ ‖D L‖²`` over ``L, s ≥ 0`` (λ as :func:`fit_light_env`'s, from the sky's normal matrix)."""
+    sw = np.sqrt(np.maximum(weights, 0.0))
+    aw = a_sky * sw[:, None]
+    yw = target * sw
+    q_sky = aw.T @ aw
+    q_sky = q_sky + smoothness * float(np.trace(q_sky)) / len(q_sky) * (dmat.T @ dmat)
+    b_sky = aw.T @ yw
+    k = len(q_sky)
+
+    def objective(direction_scan: list[np.ndarray]) -> np.ndarray:
+        t = transfer(rc, points_m, normals, np.asarray(direction_scan) @ to_scan_rot, np.ones(len(direction_scan)),
+                     offset_m).astype(np.float64)
+        out = np.full(len(direction_scan), math.inf)
+        q = np.zeros((k + 1, k + 1))
+        q[:k, :k] = q_sky
+        for i in range(len(direction_scan)):
+            c = t[:, i] / math.pi * sw
+            if not np.any(c > 0):
+                continue
+            q[:k, k] = q[k, :k] = aw.T @ c
+            q[k, k] = c @ c
+            b = np.r_[b_sky, c @ yw]
+            x = nnls_quadratic(q, b)
+            out[i] = float(x @ q @ x - 2.0 * b @ x)
+        return out
+
+    best = np.asarray(start_scan, np.float64)
+    best_obj = float(objective([best])[0])
+    radius = math.radians(radius_deg)
+    for _ in range(2):
+        cands = _grid_candidates(best, radius, steps)
+        obj = objective(cands)
+        i = int(np.argmin(obj))
+        if obj[i] < best_obj:
+            best, best_obj = cands[i], float(obj[i])
         radius /= 3.0
     return best
 
@@ -419,7 +489,8 @@ def _find_sun(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, ft: _Fit
     start = key_direction(cells.reshape(cfg.height_px, 2 * cfg.height_px, 3))
     pts, nrm = points_m[ft.idx], normals[ft.idx]
     scan = search_sun(rc, pts, nrm, a, luminance(ft.fused / prior), ft.wl, dmat, cfg.smoothness, start,
-                      to_scan_rot, 180.0 / cfg.height_px, cfg.sun_search_steps, cfg.normal_offset_m)
+                      to_scan_rot, 180.0 / cfg.height_px, cfg.sun_search_steps, cfg.normal_offset_m,
+                      joint=cfg.sun_search == "joint")
     world = scan @ to_scan_rot
     t_fit = transfer(rc, pts, nrm, world[None], np.ones(1), cfg.normal_offset_m)[:, 0].astype(np.float64)
     return _Sun(scan, world, t_fit)
