@@ -55,7 +55,9 @@ fits of both kinds (the views taken as Lambertian, their reflection modelled) ca
 A sun is a point: in a cell model its shadow edges fall at the cell centre's direction, up to half a cell (5.6° at
 16 x 32) off. With ``sun`` on, after the first pass a directional light with exact visibility is added as one more
 non-negative unknown, its direction searched on a grid around the brightest cell (two passes, one cell then a
-third of it); the cells keep the sky.
+third of it), each candidate scored by the light fit's own objective with the sky refitted (``sun_search``
+"joint"; "residual", before sky23: on one sky's residual, which lands a few degrees off under cast shadows and
+puts the misplaced shading into the cells, the lower sky too); the cells keep the sky.
 
 The scale ambiguity is fixed as for the SH fit: per channel, the unoccluded irradiance on a surface facing +Z (scan
 frame) is neutral with luminance π · ``white_level``.
@@ -97,9 +99,10 @@ class EnvFitConfig:
     shadow_fraction: float = 0.25  # a skin texel is "in shadow" when E < this × median skin E
     sun: bool = True  # refine a directional sun (continuous direction, exact visibility) on top of the cells
     sun_search_steps: int = 7  # candidates per axis in each of the two search passes
-    # how the search scores a candidate direction: "residual" its best intensity on one sky's residual (the sky fitted
-    # once without the cells near the start); "joint" the whole sky refitted with it (the light's objective itself)
-    sun_search: str = "residual"
+    # how the search scores a candidate direction: "joint" the whole sky refitted with it (the light's objective
+    # itself; sky23: on the 192 px fixture 1.0 deg off instead of 4.5); "residual" (before sky23) its best intensity on
+    # one sky's residual (the sky fitted once without the cells near the start)
+    sun_search: str = "joint"
     albedo_contrast: float = 0.04  # prior std of the skin's log-albedo variation a light can mimic; 0: no shrinkage
     shot_noise: bool = True  # weight the light fit's residuals by 1 / signal (shot noise); False: by the fusion weight
     shot_floor: float = 0.05  # ... with the signal floored at this share of its median
