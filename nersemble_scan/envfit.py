@@ -715,10 +715,15 @@ def fit_env_albedo(rc: Raycaster, points_m: np.ndarray, normals_world: np.ndarra
 
 
 def unsaturated_weights(values: np.ndarray, weights: np.ndarray, idx: np.ndarray | slice = slice(None),
-                        saturated: float = SATURATED) -> np.ndarray:
+                        saturated: float = SATURATED, clipped: np.ndarray | None = None) -> np.ndarray:
     """(V, B) the sample weights (V, M) of texels ``idx`` (all by default), 0 where a channel of the sample (V, M, 3)
-    is at the sensor's top (a cut highlight: not an observation of the lobe)."""
-    return np.where(np.asarray(values[:, idx]).max(axis=2) >= saturated, 0.0, weights[:, idx])
+    is at the sensor's top (a cut highlight: not an observation of the lobe): a corrected linear value at or above
+    ``saturated``, or, in addition, ``clipped`` (V, M) bool (``fusion.ViewSamples.clipped``: clipped in the encoded
+    values, before the colour calibration, which takes a channel of gain < 1 below ``saturated``)."""
+    cut = np.asarray(values[:, idx]).max(axis=2) >= saturated
+    if clipped is not None:
+        cut = cut | np.asarray(clipped)[:, idx]
+    return np.where(cut, 0.0, weights[:, idx])
 
 
 def _lobe_kernels(points_m: np.ndarray, normals: np.ndarray, cam_centres: np.ndarray, dirs: np.ndarray,

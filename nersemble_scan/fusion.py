@@ -27,6 +27,12 @@ half a pixel is left for calibration and geometry error. Texels seen only that c
 2200 x 3208 / 2 0.2 %. The margin is in the pixels of the views given (the ramp, a fraction of their height, is not): a view box-downsampled by
 ``f`` (the release's analysis prefilter, ``release.analysis_view_factor``) drops samples within ``f`` x 4 pixels of
 the image it came from — a stated choice, docs/nersemble_scan.md "The analysis views prefiltered".
+
+Clipped samples: a view may carry ``clipped`` (H, W) bool, the pixels the camera cut at its 8-bit top before the
+colour calibration (``reader.read_frame_clipped``). A sample is flagged (``ViewSamples.clipped``) when any of its
+bilinear taps with a non-zero weight falls on such a pixel; the flag does not change the fusion's weights (the
+luminance inliers already drop a view that sees a highlight), it is read by ``envfit.unsaturated_weights`` for the
+specular fits.
 """
 
 from __future__ import annotations
@@ -73,6 +79,7 @@ class View:
     world_to_camera: np.ndarray
     mask: np.ndarray | None = None
     aux: np.ndarray | None = None  # (H, W) extra channel fused with the same weights (e.g. an image-space skin mask)
+    clipped: np.ndarray | None = None  # (H, W) bool: clipped in the encoded values (module docstring); None: none known
 
 
 @dataclass(frozen=True)
@@ -133,13 +140,16 @@ class SilhouetteMap:
 class ViewSamples:
     """Per-view samples of the texels: ``values`` (V, M, 3) float32, ``weights`` (V, M) float32 (0 = unusable),
     ``aux`` (V, M) float32 samples of the views' extra channel (NaN where a view has none); ``silhouettes`` the
-    views' :func:`view_silhouettes` maps the weights came from (pass them on to fuse the same views again)."""
+    views' :func:`view_silhouettes` maps the weights came from (pass them on to fuse the same views again);
+    ``clipped`` (V, M) bool: a tap of the sample is on a pixel clipped in the encoded values (module docstring; False
+    where a view carries no mask)."""
 
     serials: tuple[str, ...]
     values: np.ndarray
     weights: np.ndarray
     aux: np.ndarray
     silhouettes: tuple[SilhouetteMap, ...]
+    clipped: np.ndarray
 
 
 def silhouette_distance_px(raycaster: Raycaster, K: np.ndarray, world_to_camera: np.ndarray, width: int, height: int,
@@ -215,10 +225,10 @@ def _bilinear(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
 
 
 def _sample_view(points_m: np.ndarray, normals: np.ndarray, view: View, sil: np.ndarray, raycaster: Raycaster,
-                 config: FusionConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+                 config: FusionConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
     """One view's samples of the texels given (points/normals (M, 3)): (indices of the texels it sees, values
-    (k, 3) float32, weights (k,), aux (k,) or None); ``sil`` the view's :func:`silhouette_distance_px` map. Texels
-    facing away are dropped before anything else is computed for them."""
+    (k, 3) float32, weights (k,), aux (k,) or None, clipped (k,) bool or None); ``sil`` the view's
+    :func:`silhouette_distance_px` map. Texels facing away are dropped before anything else is computed for them."""
     h, w = view.image.shape[:2]
     r, t = view.world_to_camera[:3, :3], view.world_to_camera[:3, 3]
     centre = camera_centre(view.world_to_camera)
@@ -242,7 +252,17 @@ def _sample_view(points_m: np.ndarray, normals: np.ndarray, view: View, sil: np.
     if view.mask is not None:
         wt = wt * (config.mask_floor + (1.0 - config.mask_floor) * np.clip(apply_taps(view.mask, taps), 0, 1))
     aux = None if view.aux is None else apply_taps(view.aux, taps).astype(np.float32)
-    return idx, apply_taps(view.image, taps).astype(np.float32), wt, aux
+    return idx, apply_taps(view.image, taps).astype(np.float32), wt, aux, _clipped_taps(view.clipped, taps)
+
+
+def _clipped_taps(clipped: np.ndarray | None, taps: tuple[np.ndarray, ...]) -> np.ndarray | None:
+    """(k,) bool: some tap of non-zero weight is on a clipped pixel of the (H, W) mask (None: no mask)."""
+    if clipped is None:
+        return None
+    xa, xb, fx, ya, yb, fy = taps
+    c = np.asarray(clipped, bool)
+    return (((c[ya, xa] & (fx < 1) | c[ya, xb] & (fx > 0)) & (fy < 1))
+            | ((c[yb, xa] & (fx < 1) | c[yb, xb] & (fx > 0)) & (fy > 0)))
 
 
 def sample_views(surface: TexelSurface, views: list[View], raycaster: Raycaster, config: FusionConfig,
@@ -263,12 +283,15 @@ def _project(points_m: np.ndarray, normals: np.ndarray, views: list[View], silho
     values = np.zeros((len(views), m, 3), np.float32)
     weights = np.zeros((len(views), m), np.float32)
     aux = np.full((len(views), m), np.nan, np.float32)
+    clipped = np.zeros((len(views), m), bool)
     for i, view in enumerate(tqdm(views, desc="project views", unit="view", leave=False, disable=not progress)):
-        idx, vals, wts, a = _sample_view(points_m, normals, view, silhouettes[i].distance_px, raycaster, config)
+        idx, vals, wts, a, c = _sample_view(points_m, normals, view, silhouettes[i].distance_px, raycaster, config)
         values[i, idx], weights[i, idx] = vals, wts
         if a is not None:
             aux[i, idx] = a
-    return ViewSamples(tuple(v.serial for v in views), values, weights, aux, silhouettes)
+        if c is not None:
+            clipped[i, idx] = c
+    return ViewSamples(tuple(v.serial for v in views), values, weights, aux, silhouettes, clipped)
 
 
 def weighted_median(values: np.ndarray, weights: np.ndarray) -> np.ndarray:

@@ -22,6 +22,13 @@ an image of another size (e.g. ``images-2x``) gets ``K`` scaled by (w / 2200, h 
 (3, 4, 5, 7, 8, 10, 11, 14, 16, 17, 19, 20, 22, 35), applied as the official loader does: sRGB-decode, then
 ``CCM @ matrix_augmented_Cheung2004(rgb, terms)`` (colour-science's own function); we keep the result linear. The
 v1 correction is applied to the sRGB values, as the official v1 loader does, clipped, then decoded.
+
+Clipped pixels: the sensor clips its 8-bit values at 255 BEFORE the colour calibration, so after it a channel of
+gain < 1 (or any channel the 3x3 matrix mixes) of a cut highlight lands below 1, where no threshold on the corrected
+linear values finds it. :func:`read_frame_clipped` therefore also returns a bool mask of the pixels with a channel
+at or above ``CLIPPED_CODE`` (250 of 255) in the ENCODED values, as decoded: H.264 (yuv420p: chroma at half
+resolution, DCT quantisation, deblocking) and JPEG (8x8 DCT) ring around a plateau cut at 255, so its pixels come
+back a few codes below 255 (docs/nersemble_scan.md, "Clipped highlights").
 """
 
 from __future__ import annotations
@@ -58,6 +65,7 @@ IMAGE_EXTS = (".png", ".jpg", ".jpeg")
 IMAGE_FOLDER_PREFERENCE = ("images", "images-2x", "images-2x-73fps")
 CHEUNG_TERMS = (3, 4, 5, 7, 8, 10, 11, 14, 16, 17, 19, 20, 22, 35)
 V1, V2 = "v1", "v2"
+CLIPPED_CODE = 250  # 8-bit code value at or above which an encoded channel counts as clipped (module docstring)
 
 
 class NersembleError(ValueError):
@@ -354,20 +362,37 @@ def frame_path(source: SequenceSource, frame: int, serial: str) -> Path:
     raise NersembleError(f"{folder}: no cam_{serial}.png/jpg")
 
 
-def read_frame(source: SequenceSource, frame: int, camera: Camera) -> np.ndarray:
-    """Linear Rec.709 float32 (H, W, 3) of one camera at one frame, colour-corrected as the official loaders do."""
+def read_encoded(source: SequenceSource, frame: int, camera: Camera) -> np.ndarray:
+    """sRGB-encoded float32 (H, W, 3) in [0, 1] of one camera at one frame, as decoded (before any calibration)."""
     p = frame_path(source, frame, camera.serial)
     if source.layout == "video":
-        encoded = decode_video_frame(p, frame).astype(np.float32) / 255.0
-    else:
-        try:
-            encoded = read_png(p)
-        except ImageReadError as exc:
-            raise NersembleError(str(exc)) from exc
-        if encoded.ndim == 2:
-            encoded = np.repeat(encoded[..., None], 3, axis=2)
-        encoded = encoded[..., :3]
-    return camera.to_linear(encoded)
+        return decode_video_frame(p, frame).astype(np.float32) / 255.0
+    try:
+        encoded = read_png(p)
+    except ImageReadError as exc:
+        raise NersembleError(str(exc)) from exc
+    if encoded.ndim == 2:
+        encoded = np.repeat(encoded[..., None], 3, axis=2)
+    return encoded[..., :3]
+
+
+def clipped_mask(encoded: np.ndarray, code: int = CLIPPED_CODE) -> np.ndarray:
+    """(H, W) bool: pixels of an sRGB-encoded (H, W, 3) image in [0, 1] with any channel at or above ``code`` / 255
+    (the sensor's clip, seen before the colour calibration; module docstring)."""
+    return np.asarray(encoded).max(axis=2) >= (code - 0.5) / 255.0
+
+
+def read_frame_clipped(source: SequenceSource, frame: int, camera: Camera,
+                       code: int = CLIPPED_CODE) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`read_frame`'s linear image and the (H, W) bool mask of its clipped pixels (:func:`clipped_mask` of the
+    encoded values, before the colour calibration)."""
+    encoded = read_encoded(source, frame, camera)
+    return camera.to_linear(encoded), clipped_mask(encoded, code)
+
+
+def read_frame(source: SequenceSource, frame: int, camera: Camera) -> np.ndarray:
+    """Linear Rec.709 float32 (H, W, 3) of one camera at one frame, colour-corrected as the official loaders do."""
+    return camera.to_linear(read_encoded(source, frame, camera))
 
 
 # --------------------------------------------------------------------------- metadata

@@ -244,15 +244,17 @@ def facing_serial(cams: dict[str, reader.Camera], centre_m: np.ndarray, forward:
 # --------------------------------------------------------------------------- one subject
 
 
-def _read_views(src, frame: int, cams: dict[str, reader.Camera]) -> tuple[dict[str, np.ndarray], dict[str, str]]:
-    images, failed = {}, {}
+def _read_views(src, frame: int, cams: dict[str, reader.Camera],
+                ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], dict[str, str]]:
+    """(linear images, their clipped-pixel masks (``reader.read_frame_clipped``), serial -> why it was left out)."""
+    images, clipped, failed = {}, {}, {}
     for serial, cam in cams.items():
         try:
-            images[serial] = reader.read_frame(src, frame, cam)
+            images[serial], clipped[serial] = reader.read_frame_clipped(src, frame, cam)
         except reader.NersembleError as exc:  # a truncated or missing download: leave the camera out
             failed[serial] = str(exc)
             log.warning("participant %03d: camera %s left out: %s", src.pid, serial, exc)
-    return images, failed
+    return images, clipped, failed
 
 
 def _landmarks(rc: Raycaster, mesh, cams: dict[str, reader.Camera], images: dict[str, np.ndarray], serial: str,
@@ -276,12 +278,14 @@ def _landmarks(rc: Raycaster, mesh, cams: dict[str, reader.Camera], images: dict
 @dataclass(frozen=True)
 class Capture:
     """The subject's readable views at the selected frame: ``cams``/``images`` by serial (the cameras used),
-    ``all_cams`` every calibrated camera, ``missing`` serial -> why it was left out."""
+    ``all_cams`` every calibrated camera, ``missing`` serial -> why it was left out, ``clipped`` serial -> (H, W)
+    bool, the pixels clipped in the encoded values (``reader.read_frame_clipped``; a view without one: none known)."""
 
     all_cams: dict[str, reader.Camera]
     cams: dict[str, reader.Camera]
     images: dict[str, np.ndarray]
     missing: dict[str, str]
+    clipped: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -414,13 +418,17 @@ def open_capture(root: Path, sel: Selection, min_views: int) -> Capture:
     present = set(sel.available_serials() or src.serials(sel.frame))
     all_cams = reader.read_cameras(root, sel.pid, sel.sequence)
     missing = {s: "no images (partial download)" for s in all_cams if s not in present}
-    images, failed = _read_views(src, sel.frame, {s: c for s, c in all_cams.items() if s in present})
+    images, clipped, failed = _read_views(src, sel.frame, {s: c for s, c in all_cams.items() if s in present})
     missing.update(failed)
     cams = {s: all_cams[s] for s in images}
     if len(cams) < min_views:
         raise reader.NersembleError(f"participant {sel.pid:03d}: only {len(cams)} readable views in {sel.sequence} "
                                     f"(< min views {min_views}); left out: {sorted(missing)}")
-    return Capture(all_cams, cams, images, missing)
+    n_clip = {s: int(c.sum()) for s, c in clipped.items() if c.any()}
+    if n_clip:
+        log.info("participant %03d: pixels clipped in the encoded values (>= %d/255) per view: %s", sel.pid,
+                 reader.CLIPPED_CODE, n_clip)
+    return Capture(all_cams, cams, images, missing, clipped)
 
 
 def load_geometry(geometry_dir: Path, pid: int, clean: str) -> SubjectGeometry:
@@ -505,6 +513,16 @@ def box_downsample(image: np.ndarray, factor: int) -> np.ndarray:
     return x.reshape(h, factor, w, factor, *x.shape[2:]).mean(axis=(1, 3), dtype=np.float64).astype(np.float32)
 
 
+def box_any(mask: np.ndarray, factor: int) -> np.ndarray:
+    """(H // f, W // f) bool: the ``f`` x ``f`` pixel blocks of an (H, W) mask with any pixel set (the blocks of
+    :func:`box_downsample`: a downsampled pixel that mixes a clipped one is clipped)."""
+    m = np.asarray(mask, bool)
+    if factor == 1:
+        return m
+    h, w = m.shape[0] // factor, m.shape[1] // factor
+    return m[: h * factor, : w * factor].reshape(h, factor, w, factor).any(axis=(1, 3))
+
+
 def fuse_views(cap: Capture, geo: SubjectGeometry, lms: Landmarks, sel: Selection, cfg: BuildConfig) -> FusedViews:
     """Delight every view, fuse them into the texture and the per-view landmark skin masks into the UV skin mask: at
     the analysis size with every view's samples (for the light, specular and normal stages) and, when the texture
@@ -529,12 +547,14 @@ def fuse_views(cap: Capture, geo: SubjectGeometry, lms: Landmarks, sel: Selectio
         lm2d = None if lms.points_m is None else project_points(k, cam.world_to_camera, lms.points_m)[0]
         pred, mask = delighter(image, ViewContext(sel.pid, serial, lm2d))
         skin = None if lm2d is None else landmark_skin_mask(lm2d, (h, w))
-        views.append(View(serial, pred, k, cam.world_to_camera, mask, skin))
+        clipped = cap.clipped.get(serial)
+        views.append(View(serial, pred, k, cam.world_to_camera, mask, skin, clipped))
         if factor > 1:
             k_a = np.diag([1.0 / factor, 1.0 / factor, 1.0]) @ k
             skin_a = None if lm2d is None else landmark_skin_mask(lm2d / factor, (h // factor, w // factor))
             analysis_views.append(View(serial, box_downsample(pred, factor), k_a, cam.world_to_camera,
-                                       None if mask is None else box_downsample(mask, factor), skin_a))
+                                       None if mask is None else box_downsample(mask, factor), skin_a,
+                                       None if clipped is None else box_any(clipped, factor)))
     if factor == 1:
         analysis_views = views
     fused = fuse(mesh.vertices_m, mesh.faces, mesh.uvs, mesh.normals, analysis_views, fcfg, geo.rc)
@@ -640,8 +660,8 @@ def env_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, cfg: Build
     subject's :func:`env_inputs` (None: computed by the fit)."""
     fused = fv.fused
     centres = sample_w = None
-    if kind == "reflection":
-        centres, sample_w = camera_centres(fv), fused.samples.weights
+    if kind == "reflection":  # the samples clipped in the encoded values out of the reflection model's deviations
+        centres, sample_w = camera_centres(fv), np.where(fused.samples.clipped, 0.0, fused.samples.weights)
     elif kind != "lambertian":
         raise ValueError(f"unknown light {kind!r}; use one of {', '.join(LIGHT_KINDS)}")
     args, env_cfg = _env_fit_args(fv, geo, frame, cfg)
@@ -755,8 +775,9 @@ def estimate_specular(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf
         focal_px = np.array([focal[serial] for serial in fused.samples.serials])
         curvature = curvature_per_m(s.points_m, s.normals, s.rows, s.cols, s.size_px)
     skin = fused.covered[s.rows, s.cols] & (fv.skin_m > 0.5)
-    # a saturated sample (some channel at the sensor's top) cuts its highlight: not an observation of the lobe
-    weights = unsaturated_weights(fused.samples.values, fused.samples.weights)
+    # a saturated sample (some channel at the sensor's top: in the corrected linear values, or clipped in the encoded
+    # ones before the colour calibration) cuts its highlight: not an observation of the lobe
+    weights = unsaturated_weights(fused.samples.values, fused.samples.weights, clipped=fused.samples.clipped)
     # the light fit's sun ray tests stand for the lobe's only when both offset their rays from the surface alike
     same_offset = cfg.specular_config.normal_offset_m == lf.env_cfg.normal_offset_m
     spec = fit_specular(geo.rc, s.points_m, s.normals, centres, fused.samples.values, weights, efit,
