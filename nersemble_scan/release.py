@@ -660,8 +660,8 @@ def env_light(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, cfg: Build
     subject's :func:`env_inputs` (None: computed by the fit)."""
     fused = fv.fused
     centres = sample_w = None
-    if kind == "reflection":  # the samples clipped in the encoded values out of the reflection model's deviations
-        centres, sample_w = camera_centres(fv), np.where(fused.samples.clipped, 0.0, fused.samples.weights)
+    if kind == "reflection":
+        centres, sample_w = camera_centres(fv), fused.samples.weights
     elif kind != "lambertian":
         raise ValueError(f"unknown light {kind!r}; use one of {', '.join(LIGHT_KINDS)}")
     args, env_cfg = _env_fit_args(fv, geo, frame, cfg)

@@ -69,3 +69,49 @@ def test_the_linear_threshold_still_applies_with_the_encoded_mask():
     got = unsaturated_weights(values, weights, clipped=clipped)
     assert got.tolist() == [[1.0, 0.0, 0.0]]
     assert unsaturated_weights(values, weights, np.array([0, 2]), clipped=clipped).tolist() == [[1.0, 0.0]]
+
+
+def test_h264_rings_a_plateau_cut_at_255_below_255_but_not_below_the_threshold(tmp_path):
+    """Why ``CLIPPED_CODE`` is below 255: H.264 (yuv420p, chroma at half resolution) brings a highlight cut at 255 back
+    a few codes lower, while a pixel that was not cut rarely decodes that high (docs "Clipped highlights")."""
+    from nersemble_scan.synth import write_mp4
+
+    h, w = 96, 64
+    yy, xx = np.mgrid[:h, :w]
+    base = np.stack([150 + 20 * np.sin(xx / 7.0), 110 + 15 * np.cos(yy / 5.0), 90 + 10 * np.sin((xx + yy) / 9.0)], -1)
+    lobe = 300.0 * np.exp(-((xx - 32) ** 2 + (yy - 48) ** 2) / (2 * 9.0**2))
+    img = np.clip(base + lobe[..., None] * np.array([1.0, 0.8, 0.7]), 0, 255).round().astype(np.uint8)
+    cut = img.max(axis=2) == 255
+    assert cut.sum() > 200
+    write_mp4(tmp_path / "cam_x.mp4", [img], crf=8)  # the synthetic fixture's quality
+    dec = reader.decode_video_frame(tmp_path / "cam_x.mp4", 0).astype(np.float32) / 255.0
+    at_top = reader.clipped_mask(dec, code=255)
+    got = reader.clipped_mask(dec)
+    assert np.mean(cut & ~at_top) / np.mean(cut) > 0.15  # 255 alone misses a good part of the cut highlight
+    assert np.mean(cut & ~got) / np.mean(cut) < 0.15  # the threshold finds most of it
+    assert (got & ~cut).sum() < 0.05 * cut.sum()  # and flags few pixels that were not cut,
+    assert np.all(img.max(axis=2)[got & ~cut] >= 240)  # those within 15 codes of the top
+
+
+@pytest.mark.mitsuba
+def test_the_fixture_has_samples_clipped_before_the_ccm_that_the_linear_threshold_keeps(nersemble_skin96):
+    from scan_stages import light_fit_inputs
+
+    from nersemble_scan import release as R
+
+    root = nersemble_skin96
+    fv = light_fit_inputs(root, R.BuildConfig(texture_size_px=64, analysis_size_px=32, landmark_detector=None,
+                                              light_fit="none"))[0]
+    src_seq = reader.open_sequence(root, 1, "EXP-1-head")
+    for a, src in zip(fv.views, fv.source_views, strict=True):  # the prefiltered (2x) views' masks: any of a block
+        encoded = reader.decode_video_frame(reader.frame_path(src_seq, 0, src.serial), 0)
+        assert np.array_equal(src.clipped, encoded.max(axis=2) >= reader.CLIPPED_CODE)
+        blocks = R.box_downsample(src.clipped.astype(np.float32), 2) > 0
+        assert a.clipped.shape == a.image.shape[:2] and np.array_equal(a.clipped, blocks)
+    s = fv.fused.samples
+    old = unsaturated_weights(s.values, s.weights)
+    new = unsaturated_weights(s.values, s.weights, clipped=s.clipped)
+    only = (old > 0) & (new == 0)
+    assert only.sum() > 0  # the real case: cut highlights the corrected values put below 0.97
+    assert np.all(s.values[only].max(axis=-1) < SATURATED) and np.all(s.clipped[only])
+    assert np.array_equal(new[~s.clipped], old[~s.clipped])
