@@ -75,7 +75,9 @@ class NormalDetailConfig:
     ``specular_weight``: a factor on their weight (1: each kind of row weighed by its measured noise,
     :func:`solve_height`); ``specular_highpass``: the highlight rows'
     targets high-passed per view like the albedo (the mesh is right above ``highpass_sigma_m``; what the lobe model
-    gets wrong there — the light's distribution, the regional k_s — is smooth and would integrate to false tilt)."""
+    gets wrong there — the light's distribution, the regional k_s — is smooth and would integrate to false tilt);
+    ``noise_per_view``: the highlight rows' noise model measured per view, not over all views (:func:`_balance`;
+    nrm23)."""
 
     highpass_sigma_m: float = 1.5e-3
     smoothness: float = 0.5
@@ -87,6 +89,7 @@ class NormalDetailConfig:
     specular: bool = True
     specular_highpass: bool = True
     specular_weight: float = 1.0
+    noise_per_view: bool = True
 
 
 @dataclass(frozen=True)
@@ -226,32 +229,36 @@ def lobe_and_gradient(
         sun_base = np.where(cs > 0, sun_vis, 0.0) * sun_irradiance * smith_g1(np.maximum(cs, 1e-4), a2_r)
     s_out, g_out = np.zeros((nv, c)), np.zeros((nv, c, 3))
     for v in range(nv):
-        w = wo[v]
-        cos_o = np.sum(normals * w, 1)
-        co = np.maximum(cos_o, 1e-3)
-        a2 = a2_r + extra[v]
+        # only the texels the view sees: where n·ω_o ≤ 0 the lobe is 0, and the half vector's cosine written as
+        # (n·ω_j + n·ω_o) / |ω_j + ω_o| is n·h only with the true n·ω_o — a clamped one gives values beyond 1, up to
+        # GGX's pole 1 / √(1 − α²), where the lobe divides by zero
+        f = np.flatnonzero(np.sum(normals * wo[v], 1) > 1e-3)
+        if not len(f):
+            continue
+        w = wo[v][f]
+        co = np.sum(normals[f] * w, 1)
+        a2 = a2_r + extra[v][f]
         amp_o = smith_g1(co, a2_r) / (4.0 * co)
         length = np.sqrt(np.maximum(2.0 + 2.0 * (w.astype(np.float32) @ dirs32.T), 1e-8))
-        cos_h = (cos_i + co.astype(np.float32)[:, None]) / length
+        # n·h ≤ 1 (a rounding above it where ω_j ≈ −ω_o, a cell below the horizon: no light there)
+        cos_h = np.minimum((cos_i[f] + co.astype(np.float32)[:, None]) / length, np.float32(1.0))
         a2c = a2.astype(np.float32)[:, None]
         r = 1.0 / (cos_h * cos_h * (a2c - 1.0) + 1.0)
         r2 = r * r
-        amp = base * (amp_o.astype(np.float32) / np.float32(math.pi))[:, None]
+        amp = base[f] * (amp_o.astype(np.float32) / np.float32(math.pi))[:, None]
         s = np.sum(amp * r2, 1, dtype=np.float64) * a2
         bj = amp * (cos_h * r2 * r / length)
         bj *= -4.0 * a2c * (a2c - 1.0)
         g = bj @ dirs32 + w * np.sum(bj, 1, dtype=np.float64)[:, None]
         if cs is not None:
             ls = math.sqrt(2.0) * np.sqrt(np.maximum(1.0 + w @ sun_dir, 1e-8))
-            chs = (cs + co) / ls
+            chs = np.minimum((cs[f] + co) / ls, 1.0)
             rs = 1.0 / (chs * chs * (a2 - 1.0) + 1.0)
-            ampl = sun_base * amp_o / math.pi
+            ampl = sun_base[f] * amp_o / math.pi
             s = s + ampl * a2 * rs * rs
             bs = ampl * (-4.0 * a2 * (a2 - 1.0)) * chs * rs**3 / ls
             g = g + bs[:, None] * (sun_dir[None, :] + w)
-        g = g - s[:, None] * w / co[:, None]
-        front = cos_o > 1e-3
-        s_out[v], g_out[v] = np.where(front, s, 0.0), np.where(front[:, None], g, 0.0)
+        s_out[v, f], g_out[v, f] = s, g - s[:, None] * w / co[:, None]
     return s_out, g_out
 
 
@@ -484,18 +491,15 @@ def _cauchy(res: np.ndarray, w0: np.ndarray, robust_scale: float) -> np.ndarray:
     return w0 / (1.0 + (res / (robust_scale * 1.4826 * mad)) ** 2)
 
 
-def _balance(
-    res_d: np.ndarray, live_d: np.ndarray, res_s: np.ndarray, live_s: np.ndarray, g_len: np.ndarray
-) -> np.ndarray:
-    """Per highlight row ``σ_d² / σ_s²(|g|)``: the diffuse rows' noise (1.4826 MAD of their residuals) over the
-    highlight rows' noise measured as a function of their gradient's length, ``σ_s² = a + b |g|²`` fitted to the
-    squared robust spread in 8 quantile bins of |g| (``a``: the observations' noise; ``b |g|²``: what grows with the
-    lobe's steepness — the linearisation and the k_s error multiply the slope). 1 where either kind has no rows."""
-    out = np.ones_like(res_s)
-    if not np.any(live_d) or not np.any(live_s):
-        return out
-    sd2 = (1.4826 * float(np.median(np.abs(res_d[live_d])))) ** 2
-    gl, rs = g_len[live_s], np.abs(res_s[live_s])
+def _noise_fit(res: np.ndarray, live: np.ndarray, g_len: np.ndarray) -> tuple[float, float] | None:
+    """``σ² = a + b |g|²`` fitted to the squared robust spread (1.4826 MAD) of the residuals ``res`` of the rows
+    ``live`` in 8 quantile bins of their gradient's length ``g_len`` (``a``: the observations' noise; ``b |g|²``: what
+    grows with the gradient — the linearisation and a wrong gain multiply the slope); ``a`` at least 1e-3 of the
+    largest bin's. None with fewer than ~90 rows (no bin of more than 10), or when every bin's spread is 0 (σ² = 0:
+    infinite weights)."""
+    gl, rs = g_len[live], np.abs(res[live])
+    if not len(gl):
+        return None
     edges = np.quantile(gl, np.linspace(0.0, 1.0, 9))
     x, y = [], []
     for lo, hi in zip(edges[:-1], edges[1:], strict=True):
@@ -503,12 +507,38 @@ def _balance(
         if m.sum() > 10:
             x.append(float(np.median(gl[m])) ** 2)
             y.append((1.4826 * float(np.median(rs[m]))) ** 2)
-    if not y:  # fewer than ~90 live highlight rows: no bin to measure their noise in
-        return out
+    if not y or max(y) <= 0.0:
+        return None
     a_mat = np.c_[np.ones(len(x)), x]
     a, b = np.maximum(np.linalg.lstsq(a_mat, np.asarray(y), rcond=None)[0], 0.0) if len(x) >= 2 else (max(y), 0.0)
-    a = max(a, 1e-3 * max(y))
-    return sd2 / (a + b * g_len**2)
+    return max(float(a), 1e-3 * max(y)), float(b)
+
+
+def _balance(
+    res_d: np.ndarray,
+    live_d: np.ndarray,
+    res_s: np.ndarray,
+    live_s: np.ndarray,
+    g_len: np.ndarray,
+    per_view: bool = False,
+) -> np.ndarray:
+    """Per highlight row (``res_s`` (V, R)) ``σ_d² / σ_s²(|g|)``: the diffuse rows' noise (1.4826 MAD of their
+    residuals) over the highlight rows' noise measured as a function of their gradient's length (:func:`_noise_fit`),
+    over all views, or (``per_view``) for each view on its own rows: the views' noise differs (their footprint,
+    their angle to the surface, how right the lobe's light is for their half vectors; 0.036–0.13 at the truth's
+    slopes on the half-resolution fixtures). A view with no fit of its own (too few rows, or a spread of 0) takes the
+    pooled fit over all views; 1 where either kind has no rows, or the pooled rows too have no fit."""
+    out = np.ones_like(res_s)
+    if not np.any(live_d) or not np.any(live_s):
+        return out
+    sd2 = (1.4826 * float(np.median(np.abs(res_d[live_d])))) ** 2
+    pooled = _noise_fit(res_s, live_s, g_len)
+    if pooled is None:
+        return out
+    for sl in [slice(v, v + 1) for v in range(len(res_s))] if per_view else [slice(None)]:
+        fit = (_noise_fit(res_s[sl], live_s[sl], g_len[sl]) if per_view else None) or pooled
+        out[sl] = sd2 / (fit[0] + fit[1] * g_len[sl] ** 2)
+    return out
 
 
 def solve_height(
@@ -522,6 +552,7 @@ def solve_height(
     passes: int = 2,
     specular: SpecularRows | None = None,
     specular_weight: float = 1.0,
+    noise_per_view: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Regularised least squares for a height field ``h`` (metres) on ``domain`` (N, N) bool.
 
@@ -530,7 +561,7 @@ def solve_height(
     ``∇h = G⁻¹ (∂h/∂u, ∂h/∂v)``). Highlight rows (``specular``, per domain texel and view): ``weight (g_v · ∇h −
     y_v)`` times ``specular_weight · (σ_d / σ_s)²``, the two kinds' robust spreads (1.4826 MAD) of the targets in the
     first pass and of the residuals after it — each kind weighed by its own measured noise, so the diffuse rows keep
-    unit weight and ``smoothness`` its meaning. Regulariser: ``smoothness`` × the squared forward differences of h per metre (u and
+    unit weight and ``smoothness`` its meaning (``noise_per_view``: the highlight rows' noise measured per view). Regulariser: ``smoothness`` × the squared forward differences of h per metre (u and
     v steps, their lengths |P_u|/N, |P_v|/N), plus a 1e-9 ridge on h (its constant is free). The rows of one texel
     enter the normal equations as a 2 x 2 tensor on its slope (``Σ w g gᵀ``), so two views with different half
     vectors constrain both slope directions. Passes after the first reweight each row by Cauchy on its residual
@@ -565,7 +596,7 @@ def solve_height(
         ws_base = specular.weight[:, tex].astype(np.float64)
         live_s = ws_base > 0
         g_len_s = np.linalg.norm(g_s, axis=-1)
-        ws0 = ws_base * float(specular_weight) * _balance(y_d, w0 > 0, y_s, live_s, g_len_s)
+        ws0 = ws_base * float(specular_weight) * _balance(y_d, w0 > 0, y_s, live_s, g_len_s, noise_per_view)
     reg = []
     for dr, dc, axis in ((0, 1, 0), (-1, 0, 1)):  # +u (next column) and +v (previous row)
         r, c, j = _pairs(idx, dr, dc)
@@ -603,7 +634,7 @@ def solve_height(
             w = _cauchy(res_d, w0, robust_scale)
             if ws is not None:
                 res_s = np.einsum("vri,ri->vr", g_s, slope) - y_s
-                ws0 = ws_base * float(specular_weight) * _balance(res_d, w0 > 0, res_s, live_s, g_len_s)
+                ws0 = ws_base * float(specular_weight) * _balance(res_d, w0 > 0, res_s, live_s, g_len_s, noise_per_view)
                 ws = _cauchy(res_s, ws0, robust_scale)
     out = np.zeros(domain.shape)
     out[domain] = h
@@ -695,6 +726,7 @@ def estimate_normal_detail(
         cfg.passes,
         specular if has_spec else None,
         cfg.specular_weight,
+        cfg.noise_per_view,
     )
     normals, slope = height_to_normals(h, metric, domain, cfg.max_slope)
     normals = np.where(domain[..., None], normals, flat)

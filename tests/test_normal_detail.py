@@ -280,12 +280,14 @@ def test_lobe_gradient_matches_finite_differences_of_the_renderers_lobe():
         np.testing.assert_allclose(np.sum(g * tilt, 1)[big], fd[big], rtol=0.08)
 
 
-def test_highlights_recover_a_slope_the_diffuse_shading_cannot_see():
-    """Bumps whose slope is along B while the sun (and so ĝ) lies along T: the diffuse rows constrain nothing across
-    the light, so the shading alone leaves the map flat. Six views around the sun's mirror direction, each seeing
-    the GGX highlight with a different half vector, recover the slope (observations rendered with the renderers'
-    lobe at the true normals, 1 % camera noise, 2 % albedo texture; the estimator only linearises the lobe about the
-    flat normal)."""
+VIEWS = ((-45, -8), (-45, 8), (-38, -4), (-52, 4), (-45, 0), (-30, 12))  # camera azimuth / elevation tilts (°)
+
+
+def _highlight_case(view_noise=(0.01,) * len(VIEWS)):
+    """Bumps whose slope is along B while the sun (and so ĝ) lies along T, seen by the six ``VIEWS`` near the sun's
+    mirror direction (observations rendered with the renderers' lobe at the true normals, relative camera noise
+    ``view_noise`` per view, 2 % albedo texture; the estimator only linearises the lobe about the flat normal).
+    Returns (true normals, the diffuse rows' inputs, the highlight rows)."""
     from nersemble_scan.normal_detail import SpecularRows, lobe_and_gradient, specular_rows
 
     n_true, metric, t, b = _plane(lambda x, y: AMP_M * np.sin(2 * math.pi * y / WAVE_M))
@@ -303,13 +305,13 @@ def test_highlights_recover_a_slope_the_diffuse_shading_cannot_see():
     e_true = math.pi * ambient + sun * np.maximum(n_t @ sun_dir, 0.0)
     flat_n = np.broadcast_to([0.0, 0.0, 1.0], pts.shape)
     values, lobe, lobe_tb = [], [], []
-    for ax, ay in ((-45, -8), (-45, 8), (-38, -4), (-52, 4), (-45, 0), (-30, 12)):  # views near the mirror direction
+    for (ax, ay), noise in zip(VIEWS, view_noise, strict=True):
         cam = np.array([math.sin(math.radians(ax)), math.sin(math.radians(ay)), 1.0])
         cam = cam / np.linalg.norm(cam)
         wo = cam[None, :] - pts
         wo /= np.linalg.norm(wo, axis=1, keepdims=True)
         clean = rho.ravel() * e_true / math.pi + k_s * _ggx_sun(n_t, wo, sun_dir, sun, rough)
-        values.append(clean * (1.0 + 0.01 * rng.standard_normal(len(pts))))  # 1 % camera noise
+        values.append(clean * (1.0 + noise * rng.standard_normal(len(pts))))
         s, gr = lobe_and_gradient(
             np.zeros((len(pts), 1)),
             np.array([[0.0, 0.0, 1.0]]),
@@ -333,6 +335,13 @@ def test_highlights_recover_a_slope_the_diffuse_shading_cannot_see():
             np.full(len(pts), k_s),
         )
     )
+    return n_true, (log_rho, grad, metric), rows
+
+
+def test_highlights_recover_a_slope_the_diffuse_shading_cannot_see():
+    """The diffuse rows constrain nothing across the light, so the shading alone leaves the map flat; the six views'
+    highlights, each with a different half vector, recover the slope (:func:`_highlight_case`, 1 % camera noise)."""
+    n_true, (log_rho, grad, metric), rows = _highlight_case()
     domain = np.ones((N, N), bool)
     cfg = NormalDetailConfig(smoothness=1e-3)
     inner = np.zeros((N, N), bool)
@@ -351,6 +360,24 @@ def test_highlights_recover_a_slope_the_diffuse_shading_cannot_see():
     assert both.confidence[inner].min() > 0.5
 
 
+def test_each_views_highlight_rows_weighed_by_that_views_noise_lower_the_error():
+    """Two of the six views 8x noisier than the others (8 % against 1 %): one noise model over all views weighs the
+    quiet views' rows as if they were as noisy as the mean (and the noisy views' as quiet), the per-view model
+    weighs each view by its own measured spread, so the estimate's error falls."""
+    n_true, (log_rho, grad, metric), rows = _highlight_case((0.01, 0.08, 0.01, 0.08, 0.01, 0.01))
+    domain = np.ones((N, N), bool)
+    inner = np.zeros((N, N), bool)
+    inner[16:-16, 16:-16] = True
+    errs = {}
+    for per_view in (False, True):
+        cfg = NormalDetailConfig(smoothness=1e-3, noise_per_view=per_view)
+        est = estimate_normal_detail(log_rho, grad, metric, domain, np.ones((N, N)), SIDE_M / N, cfg, rows)
+        errs[per_view] = float(np.median(_angle_deg(n_true, est.normal_map)[inner]))
+    flat_err = float(np.median(_angle_deg(n_true, np.array([0, 0, 1.0]))[inner]))
+    print(f"flat {flat_err:.3f}°, one noise model {errs[False]:.3f}°, per view {errs[True]:.3f}°")
+    assert errs[True] < 0.85 * errs[False] < flat_err
+
+
 def test_highlight_noise_balance_with_too_few_rows_for_a_bin_is_neutral():
     # fewer live highlight rows than the 8 quantile bins x 10 rows need: no noise model, weight 1 (it raised before)
     from nersemble_scan.normal_detail import _balance
@@ -363,3 +390,86 @@ def test_highlight_noise_balance_with_too_few_rows_for_a_bin_is_neutral():
     many = rng.normal(0.0, 0.2, 4000)
     w = _balance(res_d, live_d, many, np.ones(4000, bool), np.abs(rng.normal(1.0, 0.3, 4000)))
     assert np.all(w > 0) and abs(float(np.median(w)) - (0.1 / 0.2) ** 2) < 0.15  # sigma_d^2 / sigma_s^2
+
+
+def test_lobe_of_a_view_that_does_not_see_the_texel_raises_no_floating_point_error():
+    """A view behind the texel (n·ω_o = −0.6) and a sky cell whose half-vector cosine, with n·ω_o clamped to 1e-3 as
+    the lobe did before, fell on GGX's pole 1 / √(1 − α²) in float32: the build's divide-by-zero and invalid-value
+    warnings (the cell and α² found by a search over float32 values; α² = 0.3499⁴ + the footprint's widening). The
+    view that does not see the texel gives 0 without computing it; the view that does equals the renderers' lobe."""
+    import warnings
+
+    from nersemble_scan.normal_detail import lobe_and_gradient
+    from renderers.material import ggx_lobe
+
+    rough = 0.3499
+    n = np.array([[0.0, 0.0, 1.0]])
+    dirs = np.array([[0.10575502415919147, 0.0, 0.9943922137995093], [0.5, 0.3, math.sqrt(1.0 - 0.34)]])
+    behind = np.array([0.8, 0.0, -0.6])
+    front = np.array([-0.3, 0.1, 0.9])
+    front /= np.linalg.norm(front)
+    wo = np.stack([behind, front])[:, None, :]  # (V, c, 3)
+    extra = np.array([[1.7047280928824543e-05], [2e-3]])
+    vis = np.array([[0.2, 0.1]])
+    sky = np.array([1.5, 0.7])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        s, g = lobe_and_gradient(vis, dirs, sky, n, wo, rough, extra)
+    assert np.all(np.isfinite(s)) and np.all(np.isfinite(g))
+    assert s[0, 0] == 0.0 and np.all(g[0, 0] == 0.0)
+    cos_i = dirs @ n[0]
+    hv = dirs + front
+    cos_h = hv @ n[0] / np.linalg.norm(hv, axis=1)
+    # the lobe with α² = roughness⁴ + extra in D (G1 with the roughness's own α²), as specular.lobe_signal
+    a2 = rough**4 + extra[1, 0]
+    d = a2 / (math.pi * (cos_h**2 * (a2 - 1.0) + 1.0) ** 2)
+    d_r = (rough**4) / (math.pi * (cos_h**2 * (rough**4 - 1.0) + 1.0) ** 2)
+    want = np.sum(sky * vis[0] * ggx_lobe(cos_i, front @ n[0], cos_h, rough) * cos_i * d / d_r)
+    np.testing.assert_allclose(s[1, 0], want, rtol=1e-5)
+    assert s[1, 0] > 0 and np.linalg.norm(g[1, 0]) > 0
+
+
+def _four_view_highlight_residuals():
+    """4 views of 4000 highlight rows, every view's residuals of std 0.5, the diffuse rows' 0.01 (weight ~4e-4)."""
+    rng = np.random.default_rng(0)
+    res_d, live_d = rng.normal(0.0, 0.01, 5000), np.ones(5000, bool)
+    res_s = rng.normal(0.0, 0.5, (4, 4000))
+    g_len = np.abs(rng.normal(1.0, 0.3, (4, 4000)))
+    return res_d, live_d, res_s, g_len
+
+
+def test_a_view_with_too_few_rows_for_its_own_noise_fit_is_weighed_by_the_pooled_fit():
+    """Per view, a view with 50 or 3 live rows has no fit of its own: it takes the noise of all views' rows pooled
+    (here the same 0.5 as every view's), not weight 1, which is in other units (~2700x too heavy here)."""
+    from nersemble_scan.normal_detail import _balance
+
+    res_d, live_d, res_s, g_len = _four_view_highlight_residuals()
+    live = np.ones(res_s.shape, bool)
+    live[0, 50:] = False
+    live[1, 3:] = False
+    pooled = _balance(res_d, live_d, res_s, live, g_len, per_view=False)
+    w = _balance(res_d, live_d, res_s, live, g_len, per_view=True)
+    for v in (0, 1):
+        np.testing.assert_array_equal(w[v][live[v]], pooled[v][live[v]])
+    want = (0.01 / 0.5) ** 2  # sigma_d^2 / sigma_s^2 of the generating noise
+    for v in range(4):
+        assert abs(float(np.median(w[v][live[v]])) / want - 1.0) < 0.3, v
+
+
+def test_a_view_whose_residuals_are_all_zero_gets_finite_weights_without_a_warning():
+    """Every bin's robust spread 0 (the view's residuals exactly 0): no noise model for that view (σ² = 0 gave
+    infinite weights and a divide-by-zero warning); it takes the pooled fit's weights."""
+    import warnings
+
+    from nersemble_scan.normal_detail import _balance, _noise_fit
+
+    res_d, live_d, res_s, g_len = _four_view_highlight_residuals()
+    res_s[3] = 0.0
+    live = np.ones(res_s.shape, bool)
+    assert _noise_fit(res_s[3], live[3], g_len[3]) is None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        w = _balance(res_d, live_d, res_s, live, g_len, per_view=True)
+        pooled = _balance(res_d, live_d, res_s, live, g_len, per_view=False)
+    assert np.all(np.isfinite(w))
+    np.testing.assert_array_equal(w[3], pooled[3])
