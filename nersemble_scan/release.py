@@ -775,15 +775,22 @@ def estimate_specular(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf
         focal_px = np.array([focal[serial] for serial in fused.samples.serials])
         curvature = curvature_per_m(s.points_m, s.normals, s.rows, s.cols, s.size_px)
     skin = fused.covered[s.rows, s.cols] & (fv.skin_m > 0.5)
-    # a saturated sample (some channel at the sensor's top: in the corrected linear values, or clipped in the encoded
-    # ones before the colour calibration) cuts its highlight: not an observation of the lobe
-    weights = unsaturated_weights(fused.samples.values, fused.samples.weights, clipped=fused.samples.clipped)
+    # a saturated sample (some channel at the sensor's top in the corrected linear values) cuts its highlight: not an
+    # observation of the lobe; those clipped in the encoded ones before the colour calibration go to the fit, which
+    # keeps, drops or censors them (SpecularConfig.clipped)
+    clip = fused.samples.clipped
+    weights = unsaturated_weights(fused.samples.values, fused.samples.weights,
+                                  clipped=clip if cfg.specular_config.clipped == "drop" else None)
+    if clip is not None:
+        log.info("specular fit: %d of %d skin samples clipped in the encoded values (%s)",
+                 int(np.count_nonzero(clip[:, skin] & (fused.samples.weights[:, skin] > 0))),
+                 int(np.count_nonzero(fused.samples.weights[:, skin] > 0)), cfg.specular_config.clipped)
     # the light fit's sun ray tests stand for the lobe's only when both offset their rays from the surface alike
     same_offset = cfg.specular_config.normal_offset_m == lf.env_cfg.normal_offset_m
     spec = fit_specular(geo.rc, s.points_m, s.normals, centres, fused.samples.values, weights, efit,
                         frame.world_to_scan[:3, :3], lf.env_cfg.height_px, skin, s.rows, s.cols, cfg.analysis_px,
                         cfg.specular_config, focal_px, curvature=curvature,
-                        sun_transfer=lf.specular_sun_transfer if same_offset else None)
+                        sun_transfer=lf.specular_sun_transfer if same_offset else None, clipped=clip)
     albedo_m = lf.albedo_m
     if cfg.specular_config.resolve_diffuse:  # else the light fit's albedo (its inliers already drop the highlights)
         irr = lf.efit.irradiance  # the albedo job's light

@@ -55,6 +55,10 @@ from renderers.material import ggx_d, ggx_lobe, smith_g1
 log = logging.getLogger(__name__)
 
 
+CLIPPED_MODES = ("keep", "drop", "censored")
+CENSORED_ITERATIONS = 3  # per_texel's refits of the censored samples
+
+
 @dataclass(frozen=True)
 class SpecularConfig:
     roughness_grid: tuple[float, ...] = (0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.6)
@@ -113,8 +117,15 @@ class SpecularConfig:
     # w_c)^this before the MAD and Tukey (robust_regional; 0: unscaled, before mend18 — 2 % of texels at 100x the
     # precision and a tenth of the k̂ took the map to 0.69; 0.5, fully standardised, took the 192 px fixture's k_s
     # outside the skin mask from 0.060 / 0.133 to 0.168 / 0.266 off: its heaviest texels are right; 0.1: 0.059 / 0.138)
+    clipped: str = "keep"  # the samples clipped in the encoded values (fusion.ViewSamples.clipped) in the per-texel
+    # closed form (per_texel): "keep" (equalities, only the linear 0.97 drops a sample), "drop" (out: the brightest
+    # samples gone, k_s biased low, sat23) or "censored" (a lower bound I_v >= value: out unless the fit predicts it
+    # below its value, then an equality; per_texel). The light step (refine_light) takes them as given: its own
+    # clip option is refine_clip_rel
 
     def __post_init__(self) -> None:
+        if self.clipped not in CLIPPED_MODES:
+            raise ValueError(f"clipped {self.clipped!r}: one of {', '.join(CLIPPED_MODES)}")
         if self.refine_spread_region not in ("covered", "skin"):
             raise ValueError(f"refine_spread_region {self.refine_spread_region!r}: 'covered' or 'skin'")
         if self.refine_k not in ("global", "texel", "closed", "shrunk"):
@@ -265,9 +276,32 @@ def lobe_signal(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_ce
     return out
 
 
-def per_texel(values: np.ndarray, weights: np.ndarray, sig: np.ndarray) -> tuple[np.ndarray, ...]:
-    """(k̂, precision W without the noise scale, relative residual, Ī (M, 3), S̄ (M, 3)) of the closed form."""
+def per_texel(values: np.ndarray, weights: np.ndarray, sig: np.ndarray,
+              censored: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
+    """(k̂, precision W without the noise scale, relative residual, Ī (M, 3), S̄ (M, 3)) of the closed form.
+
+    ``censored`` (V, M) bool: samples that are lower bounds (clipped: the true ``I_v`` at or above the value). The
+    fit starts on the others; then :data:`CENSORED_ITERATIONS` times a censored sample whose prediction
+    ``Ī + k̂ (S_v − S̄)`` (the model ``I_v = D + k S_v``, ``D`` free) is below its value in luminance enters as an
+    equality (it bounds the lobe from below), one predicted at or above stays out (consistent with ``≥``), and the
+    texel is refitted. A texel without censored samples gets the plain fit, bit for bit."""
     w = weights.astype(np.float64)
+    if censored is None or not np.any(censored):
+        return _closed_form(values, w, sig)
+    cens = np.asarray(censored, bool) & (w > 0)
+    w_in = np.where(cens, 0.0, w)
+    out = _closed_form(values, w_in, sig)
+    lum_v = luminance(values)
+    for _ in range(CENSORED_ITERATIONS):
+        k, _, _, i_bar, s_bar = out
+        pred = i_bar[None] + k[None, :, None] * (sig - s_bar[None])
+        below = cens & (luminance(pred) < lum_v)
+        out = _closed_form(values, np.where(below, w, w_in), sig)
+    return out
+
+
+def _closed_form(values: np.ndarray, w: np.ndarray, sig: np.ndarray) -> tuple[np.ndarray, ...]:
+    """:func:`per_texel`'s closed form under the sample weights ``w`` (V, M) float64."""
     wsum = w.sum(0)
     wt = w / np.maximum(wsum, 1e-12)[None]
     i_bar = np.einsum("vm,vmc->mc", wt, values)
@@ -796,12 +830,15 @@ def fit_specular(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
                  values: np.ndarray, weights: np.ndarray, efit: EnvFit, to_scan_rot: np.ndarray, height_px: int,
                  skin: np.ndarray, rows: np.ndarray, cols: np.ndarray, size_px: int,
                  config: SpecularConfig | None = None, focal_px: np.ndarray | None = None,
-                 curvature: np.ndarray | None = None, sun_transfer: np.ndarray | None = None) -> SpecularFit:
+                 curvature: np.ndarray | None = None, sun_transfer: np.ndarray | None = None,
+                 clipped: np.ndarray | None = None) -> SpecularFit:
     """The fit of the module docstring. Texel arrays (M, ...): world-frame ``points_m``/``normals``; ``values`` /
     ``weights`` (V, M, 3) / (V, M) the views' samples; ``skin`` (M,) bool; ``rows``/``cols`` the texels' places in
     the ``size_px``² texture; ``cam_centres`` (V, 3) world; ``focal_px`` (V,) the views' focal lengths in pixels of
     the images sampled (None: no footprint filtering); ``curvature`` (M,) :func:`curvature_per_m` when the caller
-    has it; ``sun_transfer`` (M,) the sun's transfer at the texels when ray-tested already (:func:`lobe_signal`)."""
+    has it; ``sun_transfer`` (M,) the sun's transfer at the texels when ray-tested already (:func:`lobe_signal`);
+    ``clipped`` (V, M) bool the samples clipped in the encoded values, as ``SpecularConfig.clipped`` says (None:
+    none known)."""
     cfg = config or SpecularConfig()
     spread = None
     if focal_px is not None:
@@ -811,6 +848,11 @@ def fit_specular(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     m = len(points_m)
     values = np.asarray(values, np.float64)
     weights = np.asarray(weights, np.float64)
+    cens = None  # the per-texel fits' censored samples ("censored")
+    if clipped is not None and cfg.clipped == "drop":
+        weights = np.where(clipped, 0.0, weights)
+    elif clipped is not None and cfg.clipped == "censored":
+        cens = np.asarray(clipped, bool)
     seen = (weights > 0).sum(0) >= 2
     # roughness: a search on the skin texels where some view sees a highlight
     cand = np.flatnonzero(skin & seen)
@@ -822,7 +864,7 @@ def fit_specular(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
 
     probe = lobe_signal(rc, points_m[cand], normals[cand], cam_centres, efit, to_scan_rot, height_px, (mid,), cfg,
                         None if spread is None else spread[:, cand], sun_at(cand))[0]
-    _, prec, _, _, _ = per_texel(values[:, cand], weights[:, cand], probe)
+    _, prec, _, _, _ = per_texel(values[:, cand], weights[:, cand], probe, None if cens is None else cens[:, cand])
     strong = cand[np.argsort(-prec)[: cfg.max_fit_texels]]
     strong.sort()
 
@@ -830,7 +872,8 @@ def fit_specular(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
         """The roughness of the least relative residual on the strong texels under ``light`` (and the residuals)."""
         sig = lobe_signal(rc, points_m[strong], normals[strong], cam_centres, light, to_scan_rot, height_px,
                           cfg.roughness_grid, cfg, None if spread is None else spread[:, strong], sun_at(strong))
-        res = {float(r): float(np.mean(per_texel(values[:, strong], weights[:, strong], sig[k])[2]))
+        c_s = None if cens is None else cens[:, strong]
+        res = {float(r): float(np.mean(per_texel(values[:, strong], weights[:, strong], sig[k], c_s)[2]))
                for k, r in enumerate(cfg.roughness_grid)}
         return (search_vertex(res) if cfg.roughness_vertex else min(res, key=res.get)), res
 
@@ -857,7 +900,7 @@ def fit_specular(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     # k_s per texel at that roughness, then regularised in the texture
     sig_all = lobe_signal(rc, points_m, normals, cam_centres, efit, to_scan_rot, height_px, (rough,), cfg, spread,
                           sun_transfer)[0]
-    k_hat, prec, _, i_bar, s_bar = per_texel(values, weights, sig_all)
+    k_hat, prec, _, i_bar, s_bar = per_texel(values, weights, sig_all, cens)
     prec = np.where(seen, prec / cfg.noise_rel**2, 0.0)
     k_s, confidence, k_global = regularised_map(k_hat, prec, skin, rows, cols, size_px, cfg)
     diffuse_radiance = i_bar - k_s[:, None] * s_bar
