@@ -284,7 +284,10 @@ def per_texel(values: np.ndarray, weights: np.ndarray, sig: np.ndarray,
     fit starts on the others; then :data:`CENSORED_ITERATIONS` times a censored sample whose prediction
     ``Ī + k̂ (S_v − S̄)`` (the model ``I_v = D + k S_v``, ``D`` free) is below its value in luminance enters as an
     equality (it bounds the lobe from below), one predicted at or above stays out (consistent with ``≥``), and the
-    texel is refitted. A texel without censored samples gets the plain fit, bit for bit."""
+    texel is refitted. The precision counts every sample (a censored one still sees the lobe's view-to-view
+    deviation; from the equalities alone the 192 px fixture's k_s read 0.25 / 0.15 off, relit min 33.78 dB, against
+    0.23 / 0.13, 34.02: docs/nersemble_scan.md "Clipped highlights"). A texel without censored samples gets the plain
+    fit, bit for bit."""
     w = weights.astype(np.float64)
     if censored is None or not np.any(censored):
         return _closed_form(values, w, sig)
@@ -297,7 +300,7 @@ def per_texel(values: np.ndarray, weights: np.ndarray, sig: np.ndarray,
         pred = i_bar[None] + k[None, :, None] * (sig - s_bar[None])
         below = cens & (luminance(pred) < lum_v)
         out = _closed_form(values, np.where(below, w, w_in), sig)
-    return out
+    return out[0], _closed_form(values, w, sig)[1], *out[2:]
 
 
 def _closed_form(values: np.ndarray, w: np.ndarray, sig: np.ndarray) -> tuple[np.ndarray, ...]:

@@ -55,6 +55,7 @@ def test_texels_without_clipped_samples_are_bit_identical_to_keep():
     for a, b in zip(keep, cens, strict=True):
         np.testing.assert_array_equal(a[clean], b[clean])
     assert not np.array_equal(keep[0][~clean], cens[0][~clean])
+    np.testing.assert_array_equal(keep[1], cens[1])  # the precision counts every sample, censored ones too
     for a, b in zip(keep, per_texel(values, w, sig, np.zeros_like(clipped)), strict=True):
         np.testing.assert_array_equal(a, b)
 
