@@ -894,8 +894,8 @@ def fit_specular(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
         if cfg.refine_clip_rel > 0:  # each view's clipped samples out (the clip level: the view's largest value)
             vmax = np.array([values[v][weights[v] > 0].max(0) if (weights[v] > 0).any() else np.full(3, np.inf)
                              for v in range(len(values))])
-            clipped = (values[:, few] >= cfg.refine_clip_rel * vmax[:, None, :]).any(2)
-            w_refine = np.where(clipped, 0.0, w_refine)
+            near_top = (values[:, few] >= cfg.refine_clip_rel * vmax[:, None, :]).any(2)
+            w_refine = np.where(near_top, 0.0, w_refine)
         efit = refine_light(rc, points_m[few], normals[few], cam_centres, values[:, few], w_refine, efit,
                             to_scan_rot, height_px, r_refine, cfg, sun_at(few),
                             None if spread is None else spread[:, few])
