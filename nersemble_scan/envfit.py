@@ -71,7 +71,7 @@ import math
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.linalg import cho_factor, solve_triangular
+from scipy.linalg import cho_factor, cho_solve, solve_triangular
 from scipy.optimize import nnls
 
 from hdri.sphere import direction_to_uv, luminance, pixel_directions, pixel_solid_angles
@@ -201,8 +201,18 @@ def smoothness_operator(height_px: int) -> np.ndarray:
     return d
 
 
-def nnls_quadratic(q: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """argmin_{x ≥ 0} xᵀQx − 2cᵀx for symmetric positive definite Q (via Cholesky: ‖Rx − R⁻ᵀc‖²)."""
+def nnls_quadratic(q: np.ndarray, c: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
+    """argmin_{x ≥ 0} xᵀQx − 2cᵀx for symmetric positive definite Q (K, K), c (K,).
+
+    Cold (``start`` None): scipy's NNLS on the Cholesky form ``‖Rx − R⁻ᵀc‖²``. Warm (``start`` (K,), e.g. the
+    solution of a neighbouring problem): :func:`nnls_active_set` from the variables positive in ``start`` — the
+    same minimum (Q is positive definite: it is unique), reached in a few sub-solves where the active set barely
+    changes (the joint sun search's candidates, each the sky's problem bordered by one sun column); scipy's solver
+    takes ≈ 0.46 s at K = 513 from any start, the warm one a few hundredths."""
+    if start is not None and np.any(np.asarray(start) > 0):
+        x = nnls_active_set(q, c, np.asarray(start) > 0)
+        if x is not None:
+            return x
     jitter = 1e-10 * float(np.trace(q)) / len(q)
     r, _ = cho_factor(q + jitter * np.eye(len(q)), lower=False)
     r = np.triu(r)
@@ -211,12 +221,64 @@ def nnls_quadratic(q: np.ndarray, c: np.ndarray) -> np.ndarray:
     return x
 
 
+def nnls_active_set(q: np.ndarray, c: np.ndarray, passive: np.ndarray, max_iter: int | None = None,
+                    ) -> np.ndarray | None:
+    """Lawson–Hanson's active-set NNLS on the normal equations (Bro & de Jong's form): min xᵀQx − 2cᵀx over x ≥ 0
+    for symmetric positive definite Q (K, K), started from the passive (free) set ``passive`` (K,) bool. The start
+    is made feasible by dropping the variables its unconstrained sub-solve makes non-positive; then the usual
+    loop: the most violated KKT multiplier ``w = c − Qx`` enters, the sub-solve on the passive set, a step back to
+    the boundary whenever it leaves the feasible set. Ends at the KKT point (every ``w_j`` off the passive set at
+    most 1e-10 of ``max |c|``, ``x_P > 0``). Returns None when ``max_iter`` (default 3K) outer steps do not reach it
+    (the caller falls back to a cold solve)."""
+    q, c = np.asarray(q, np.float64), np.asarray(c, np.float64)
+    k = len(c)
+    jitter = 1e-10 * float(np.trace(q)) / k
+    p = np.asarray(passive, bool).copy()
+    x = np.zeros(k)
+
+    def sub(mask: np.ndarray) -> np.ndarray:
+        idx = np.flatnonzero(mask)
+        qq = q[np.ix_(idx, idx)]
+        return cho_solve(cho_factor(qq + jitter * np.eye(len(idx)), lower=False), c[idx])
+
+    while p.any():  # a feasible start on (part of) the given set
+        s = sub(p)
+        if np.all(s > 0):
+            x[p] = s
+            break
+        p[np.flatnonzero(p)[s <= 0]] = False
+    tol = 1e-10 * max(float(np.max(np.abs(c))), 1e-300)
+    for _ in range(3 * k if max_iter is None else max_iter):
+        w = c - q @ x
+        free = ~p & (w > tol)
+        if not free.any():
+            return x
+        p[int(np.argmax(np.where(free, w, -np.inf)))] = True
+        for _ in range(k):
+            s = np.zeros(k)
+            s[p] = sub(p)
+            if np.all(s[p] > 0):
+                x = s
+                break
+            out = p & (s <= 0)
+            alpha = float(np.min(x[out] / (x[out] - s[out])))
+            x = x + alpha * (s - x)
+            p &= x > 0
+            p[out & (x <= 1e-300)] = False
+            x[~p] = 0.0
+        else:
+            return None
+    return None
+
+
 def fit_light_env(a: np.ndarray, fused: np.ndarray, weights: np.ndarray, prior_albedo: np.ndarray,
                   dmat: np.ndarray, smoothness: float, lobe: np.ndarray | None = None,
-                  lobe_scale: np.ndarray | None = None) -> np.ndarray:
+                  lobe_scale: np.ndarray | None = None, start: np.ndarray | None = None) -> np.ndarray:
     """Per channel NNLS with the smoothness prior: L (K, 3) ≥ 0 with ``P · (A L) ≈ F`` (A = T / π, (M, K); ``dmat``
     (R, K) with zero columns for unknowns it does not smooth, e.g. the sun). With ``lobe`` (M, K), the views' mean
-    specular kernel, and ``lobe_scale`` (3,) the specular albedo relative to the prior's: ``(P A + β G) L ≈ F``."""
+    specular kernel, and ``lobe_scale`` (3,) the specular albedo relative to the prior's: ``(P A + β G) L ≈ F``.
+    ``start`` (K, 3): a neighbouring solution (the previous pass's light) each channel's solve starts from
+    (:func:`nnls_quadratic`; the minimum is the same); None: the first channel cold, the others from it."""
     out = np.zeros((a.shape[1], 3))
     dtd = dmat.T @ dmat
     for ch in range(3):
@@ -228,7 +290,8 @@ def fit_light_env(a: np.ndarray, fused: np.ndarray, weights: np.ndarray, prior_a
         q = ap.T @ ap
         lam = smoothness * float(np.trace(q)) / len(q)
         rhs = ap.T @ (fused[:, ch] * sw)
-        out[:, ch] = nnls_quadratic(q + lam * dtd, rhs)
+        warm = start[:, ch] if start is not None else (out[:, ch - 1] if ch > 0 else None)
+        out[:, ch] = nnls_quadratic(q + lam * dtd, rhs, warm)
     return out
 
 
@@ -254,7 +317,7 @@ def search_sun(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, a_sky: 
     residual plus prior wins. The one-sky residual leaves the near cells to the prior and credits a candidate with
     what that sky missed; with the sky refitted, a sun a few degrees off is not compensated by the cells (on the
     192 px fixture the residual search lands 4.5° off and the fitted sky puts 1.6x the truth's light below the
-    horizon; the joint search 1°; docs/nersemble_scan.md, sky23). Costs one (J+1)-unknown NNLS a candidate."""
+    horizon; the joint search 1°; docs/nersemble_scan.md, sky23). Costs one (J+1)-unknown NNLS a candidate, warm-started from the previous candidate's solution."""
     if joint:
         return _search_sun_joint(rc, points_m, normals, a_sky, target, weights, dmat, smoothness, start_scan,
                                  to_scan_rot, radius_deg, steps, offset_m)
@@ -306,6 +369,7 @@ def _search_sun_joint(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, 
     q_sky = q_sky + smoothness * float(np.trace(q_sky)) / len(q_sky) * (dmat.T @ dmat)
     b_sky = aw.T @ yw
     k = len(q_sky)
+    warm = [np.r_[nnls_quadratic(q_sky, b_sky), 1.0]]  # each candidate starts from the last one's solution
 
     def objective(direction_scan: list[np.ndarray]) -> np.ndarray:
         t = transfer(rc, points_m, normals, np.asarray(direction_scan) @ to_scan_rot, np.ones(len(direction_scan)),
@@ -320,7 +384,8 @@ def _search_sun_joint(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, 
             q[:k, k] = q[k, :k] = aw.T @ c
             q[k, k] = c @ c
             b = np.r_[b_sky, c @ yw]
-            x = nnls_quadratic(q, b)
+            x = nnls_quadratic(q, b, warm[0])
+            warm[0] = x
             out[i] = float(x @ q @ x - 2.0 * b @ x)
         return out
 
@@ -549,7 +614,7 @@ def _alternate(ft: _FitTexels, sun: _Sun | None, refl: _Reflection | None, pri: 
         done = it + 1
         for k in range(cfg.specular_passes if refl is not None else 1):
             x = first if it == 0 and k == 0 else fit_light_env(a_full, ft.fused, w, p, d_full, cfg.smoothness, g_bar,
-                                                               beta)
+                                                               beta, start=x)
             if refl is not None:  # the views' deviations under this light: β relative to the prior
                 beta = _fit_scale(refl, ft, sun, x, cfg)
         cells, sun_rgb = (x, np.zeros(3)) if sun is None else (x[:-1], x[-1])
@@ -562,7 +627,7 @@ def _alternate(ft: _FitTexels, sun: _Sun | None, refl: _Reflection | None, pri: 
         if not isinstance(pri, ConstantPrior):
             p = pri(rho, normals[ft.idx], ft.w0)
     if refl is not None:  # the last light with the last scale
-        x = fit_light_env(a_full, ft.fused, w, p, d_full, cfg.smoothness, g_bar, beta)
+        x = fit_light_env(a_full, ft.fused, w, p, d_full, cfg.smoothness, g_bar, beta, start=x)
     cells, sun_rgb = (x, np.zeros(3)) if sun is None else (x[:-1], x[-1])
     return _Light(cells, np.asarray(sun_rgb, np.float64), beta, w, p, done)
 

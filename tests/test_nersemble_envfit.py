@@ -58,6 +58,42 @@ def test_nnls_quadratic_matches_an_active_set_solution():
     assert np.allclose(nnls_quadratic(a.T @ a, a.T @ b), want, atol=1e-6)
 
 
+@pytest.mark.parametrize("start", ["truth", "scrambled", "all"])
+def test_warm_started_nnls_reaches_the_cold_minimum(start):
+    """The warm solver (nnls_active_set via nnls_quadratic's ``start``) ends at scipy's minimum whatever the start:
+    the exact solution's support, one with a tenth of its entries flipped, every variable free. Problems as the
+    light fit's: more unknowns than a quarter of them positive, badly scaled columns, a smoothness-like ridge."""
+    from scipy.optimize import nnls
+
+    from nersemble_scan.envfit import nnls_active_set
+
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        m, k = 300, 120
+        a = rng.normal(size=(m, k)) * rng.uniform(0.05, 3.0, size=k)
+        b = a @ np.where(rng.uniform(size=k) < 0.4, rng.uniform(0.0, 2.0, k), 0.0) + rng.normal(size=m)
+        d = np.eye(k) - np.eye(k, k=1)
+        q, c = a.T @ a + 0.5 * d.T @ d, a.T @ b
+        r = np.linalg.cholesky(q).T
+        want, _ = nnls(r, np.linalg.solve(r.T, c), maxiter=50 * k)
+        assert 0 < np.count_nonzero(want) < k
+        if start == "truth":
+            s0 = want
+        elif start == "scrambled":
+            flip = rng.uniform(size=k) < 0.1
+            s0 = np.where(flip, np.where(want > 0, 0.0, 1.0), want)
+        else:
+            s0 = np.ones(k)
+        got = nnls_quadratic(q, c, s0)
+        assert np.all(got >= 0)
+        assert np.allclose(got, want, atol=1e-7 * np.abs(want).max())
+        grad = c - q @ got  # KKT: zero on the support, at most 0 off it
+        assert np.abs(grad[got > 0]).max() < 1e-8 * np.abs(c).max()
+        assert grad[got == 0].max() < 1e-8 * np.abs(c).max()
+        direct = nnls_active_set(q, c, s0 > 0)
+        assert direct is not None and np.array_equal(direct, got)
+
+
 def test_fit_recovers_sun_and_albedo_on_a_sphere_under_sunrise():
     """A sphere (no self-shadowing, so E(n) is the map's exact cosine integral) with a textured albedo under the
     bundled sunrise map: the fit recovers the albedo up to one colour scale and the sun direction."""
