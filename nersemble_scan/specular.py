@@ -117,11 +117,12 @@ class SpecularConfig:
     # w_c)^this before the MAD and Tukey (robust_regional; 0: unscaled, before mend18 — 2 % of texels at 100x the
     # precision and a tenth of the k̂ took the map to 0.69; 0.5, fully standardised, took the 192 px fixture's k_s
     # outside the skin mask from 0.060 / 0.133 to 0.168 / 0.266 off: its heaviest texels are right; 0.1: 0.059 / 0.138)
-    clipped: str = "keep"  # the samples clipped in the encoded values (fusion.ViewSamples.clipped) in the per-texel
-    # closed form (per_texel): "keep" (equalities, only the linear 0.97 drops a sample), "drop" (out: the brightest
-    # samples gone, k_s biased low, sat23) or "censored" (a lower bound I_v >= value: out unless the fit predicts it
-    # below its value, then an equality; per_texel). The light step (refine_light) takes them as given: its own
-    # clip option is refine_clip_rel
+    clipped: str = "censored"  # the samples clipped in the encoded values (fusion.ViewSamples.clipped) in the
+    # per-texel closed form (per_texel): "censored" (a lower bound I_v >= value: out unless the fit predicts it below
+    # its value, then an equality; per_texel), "keep" (equalities, only the linear 0.97 drops a sample: a cut peak
+    # reads as a wider, weaker lobe, the roughness high — 0.386 for 0.35 at 2200 x 3208 / 2 —, the default before
+    # this stop) or "drop" (out: the brightest samples gone, k_s biased low, sat23). The light step (refine_light)
+    # takes them as given: its own clip option is refine_clip_rel
 
     def __post_init__(self) -> None:
         if self.clipped not in CLIPPED_MODES:

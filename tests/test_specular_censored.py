@@ -61,8 +61,47 @@ def test_texels_without_clipped_samples_are_bit_identical_to_keep():
 
 
 def test_the_config_takes_only_the_three_modes():
-    assert SpecularConfig().clipped == "keep"
+    assert SpecularConfig().clipped == "censored"
     for mode in ("keep", "drop", "censored"):
         assert SpecularConfig(clipped=mode).clipped == mode
     with pytest.raises(ValueError, match="clipped"):
         SpecularConfig(clipped="tobit")
+
+
+def test_cut_highlights_kept_as_equalities_widen_the_roughness_censored_do_not():
+    """Why ``"censored"`` is the default (issue 20, this stop): a cut peak kept as an equality reads like a wider,
+    weaker lobe, so the roughness search lands high and the k_s low — at 2200 x 3208 / 2 the fixture's 0.386 against
+    its true 0.35, and the relighting is that sensitive (docs/nersemble_scan.md "Censored, kept or dropped"). The
+    sphere of the shaded-side test under its true light, every texel k_s 0.06, the views the model's own lobe at
+    roughness 0.35 without noise, each sample cut at the level the brightest 1 % exceed (12 % of the texels lose
+    their peak), the light step off: kept, the roughness is 0.03 or more above the uncut views' and k_s 10 % low;
+    censored, both within 0.01 / 5 % of the uncut fit's."""
+    from dataclasses import replace
+
+    from test_nersemble_specular import _shaded_sphere
+    from test_nersemble_specular_robust import _true_light
+    from test_specular_refine_fixed_point import _views_of
+
+    from nersemble_scan.specular import fit_specular
+
+    c = _shaded_sphere(0.06, 0.0)
+    true = _true_light(c)
+    values = _views_of(c, np.full(len(c["pts"]), 0.06), true)
+    top = values.max(axis=2)
+    cut_at = float(np.quantile(top, 0.99))
+    cut = top >= cut_at
+    assert 0.05 < cut.any(axis=0).mean() < 0.2
+
+    def fit(vals, mode, clipped=None):
+        cfg = replace(SpecularConfig(), refine_light=False, clipped=mode)
+        f = fit_specular(c["rc"], c["pts"], c["nrm"], c["cams"], vals, np.ones(vals.shape[:2]), true, np.eye(3),
+                         c["h"], np.ones(len(c["pts"]), bool), c["rows"], c["cols"], c["size"], cfg, clipped=clipped)
+        return f.roughness, float(np.median(f.k_s))
+
+    r0, k0 = fit(values, "keep")
+    r_keep, k_keep = fit(np.minimum(values, cut_at), "keep", cut)
+    r_cens, k_cens = fit(np.minimum(values, cut_at), "censored", cut)
+    print(f"uncut r {r0:.3f} k {k0:.4f}; kept r {r_keep:.3f} k {k_keep:.4f}; censored r {r_cens:.3f} k {k_cens:.4f}")
+    assert abs(r0 - 0.35) < 0.01
+    assert r_keep > r0 + 0.03 and k_keep < 0.9 * k0
+    assert abs(r_cens - r0) < 0.01 and abs(k_cens / k0 - 1.0) < 0.05
