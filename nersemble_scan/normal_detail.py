@@ -77,7 +77,9 @@ class NormalDetailConfig:
     targets high-passed per view like the albedo (the mesh is right above ``highpass_sigma_m``; what the lobe model
     gets wrong there — the light's distribution, the regional k_s — is smooth and would integrate to false tilt);
     ``noise_per_view``: the highlight rows' noise model measured per view, not over all views (:func:`_balance`;
-    nrm23)."""
+    nrm23); ``highlight_roughness_scale``: the highlight rows' lobe roughness is the specular fit's times this (the
+    rows' slopes come out better from a lobe a little wider than the one the fit finds; docs/nersemble_scan.md
+    "Censored, kept or dropped", cens24)."""
 
     highpass_sigma_m: float = 1.5e-3
     smoothness: float = 0.5
@@ -90,6 +92,11 @@ class NormalDetailConfig:
     specular_highpass: bool = True
     specular_weight: float = 1.0
     noise_per_view: bool = True
+    highlight_roughness_scale: float = 1.1
+
+    def __post_init__(self) -> None:
+        if not 0.5 <= self.highlight_roughness_scale <= 2.0:
+            raise ValueError(f"highlight_roughness_scale {self.highlight_roughness_scale}: within [0.5, 2]")
 
 
 @dataclass(frozen=True)

@@ -76,6 +76,7 @@ from nersemble_scan.specular import (
     SpecularFit,
     curvature_per_m,
     fit_specular,
+    fit_weights,
     footprint_spread,
     sky_and_sun,
 )
@@ -776,8 +777,9 @@ def estimate_specular(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf
         curvature = curvature_per_m(s.points_m, s.normals, s.rows, s.cols, s.size_px)
     skin = fused.covered[s.rows, s.cols] & (fv.skin_m > 0.5)
     # a saturated sample (some channel at the sensor's top in the corrected linear values) cuts its highlight: not an
-    # observation of the lobe; those clipped in the encoded ones before the colour calibration go to the fit, which
-    # keeps, drops or censors them (SpecularConfig.clipped)
+    # observation of the lobe (out of the normal stage's highlight rows); those clipped in the encoded ones before
+    # the colour calibration go to the fit, which keeps, drops or censors them (SpecularConfig.clipped; censored:
+    # those at the linear top too, specular.fit_weights)
     clip = fused.samples.clipped
     weights = unsaturated_weights(fused.samples.values, fused.samples.weights,
                                   clipped=clip if cfg.specular_config.clipped == "drop" else None)
@@ -787,7 +789,8 @@ def estimate_specular(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, lf
                  int(np.count_nonzero(fused.samples.weights[:, skin] > 0)), cfg.specular_config.clipped)
     # the light fit's sun ray tests stand for the lobe's only when both offset their rays from the surface alike
     same_offset = cfg.specular_config.normal_offset_m == lf.env_cfg.normal_offset_m
-    spec = fit_specular(geo.rc, s.points_m, s.normals, centres, fused.samples.values, weights, efit,
+    fit_w = fit_weights(fused.samples.values, fused.samples.weights, clip, cfg.specular_config.clipped)
+    spec = fit_specular(geo.rc, s.points_m, s.normals, centres, fused.samples.values, fit_w, efit,
                         frame.world_to_scan[:3, :3], lf.env_cfg.height_px, skin, s.rows, s.cols, cfg.analysis_px,
                         cfg.specular_config, focal_px, curvature=curvature,
                         sun_transfer=lf.specular_sun_transfer if same_offset else None, clipped=clip)
@@ -866,7 +869,8 @@ def normal_inputs(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit: 
     grad = np.zeros((len(idx), 2))
     grad_rgb = np.zeros((len(idx), 3, 2))  # per channel, for the albedo's irradiance ratio
     sun_seen = np.zeros(len(idx), bool)
-    hl = highlight_setup(spec, env_cfg, rot) if cfg.normal_config.specular and spec.fit is not None else None
+    hl = (highlight_setup(spec, env_cfg, rot, cfg.normal_config.highlight_roughness_scale)
+          if cfg.normal_config.specular and spec.fit is not None else None)
     if hl is not None and hl["weights"].shape != fused.samples.weights.shape:
         raise ValueError(f"the specular result's sample weights {hl['weights'].shape} do not have this fusion's shape "
                          f"{fused.samples.weights.shape}: make it with estimate_specular on these views")
@@ -917,9 +921,11 @@ def normal_inputs(fv: FusedViews, geo: SubjectGeometry, frame: ScanFrame, efit: 
     return NormalInputs(log_albedo, grad_img, metric_img, domain, gate, texel_m, rows, grad_rgb_img)
 
 
-def highlight_setup(spec: SpecularResult, env_cfg: EnvFitConfig, rot: np.ndarray) -> dict[str, Any]:
+def highlight_setup(spec: SpecularResult, env_cfg: EnvFitConfig, rot: np.ndarray,
+                    roughness_scale: float = 1.0) -> dict[str, Any]:
     """What the highlight rows need from the specular stage, as it fitted the lobe: the light (the refined one: sky
-    cells and sun, luminance, world frame), the roughness, k_s, the views' centres, focal lengths and the texels'
+    cells and sun, luminance, world frame), the roughness (× ``roughness_scale``, at most 1:
+    ``NormalDetailConfig.highlight_roughness_scale``), k_s, the views' centres, focal lengths and the texels'
     curvature (the footprint spread; none when ``SpecularConfig.footprint`` is off) and the samples' weights without
     saturated samples (``SpecularResult``)."""
     fit = spec.fit
@@ -930,7 +936,8 @@ def highlight_setup(spec: SpecularResult, env_cfg: EnvFitConfig, rot: np.ndarray
     return {"sky": luminance(np.maximum(sky, 0.0)), "dirs_world": light_grid(env_cfg.height_px)[0] @ rot,
             "sun_w": None if sun_dir is None else np.asarray(sun_dir) @ rot,
             "sun_e": 0.0 if sun_rgb is None else float(luminance(np.asarray(sun_rgb))),
-            "roughness": fit.roughness, "k_s": fit.k_s, "centres": spec.centres, "focal": spec.focal_px,
+            "roughness": min(1.0, fit.roughness * roughness_scale), "k_s": fit.k_s, "centres": spec.centres,
+            "focal": spec.focal_px,
             "curvature": spec.curvature, "weights": spec.weights}
 
 

@@ -47,7 +47,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 
 from hdri.sphere import luminance, pixel_solid_angles
-from nersemble_scan.envfit import EnvFit, light_grid, transfer
+from nersemble_scan.envfit import SATURATED, EnvFit, light_grid, transfer, unsaturated_weights
 from nersemble_scan.fusion import weighted_median
 from nersemble_scan.raycast import Raycaster
 from renderers.material import ggx_d, ggx_lobe, smith_g1
@@ -830,6 +830,19 @@ def refine_light(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     return refined_envfit(efit, light, l_d, sky, sun_dir, dirs_scan, height_px)
 
 
+def fit_weights(values: np.ndarray, weights: np.ndarray, clipped: np.ndarray | None, mode: str) -> np.ndarray:
+    """(V, M) the specular fit's sample weights from the fused ``weights`` (V, M) and ``values`` (V, M, 3): a sample
+    with a channel at the sensor's linear top (``envfit.SATURATED``) is no observation of the lobe and is out
+    (``envfit.unsaturated_weights``), and so is one ``clipped`` (V, M) flags under ``mode`` "drop"; under
+    "censored" a flagged sample stays, at the top too: a lower bound in the per-texel fits (left out, its texel
+    loses the peak view and the lobe reads wider: the roughness 0.368 for 0.35 at 2200 x 3208 / 2, 0.351 with
+    them in; docs/nersemble_scan.md "Censored, kept or dropped", cens24)."""
+    uncut = unsaturated_weights(values, weights, clipped=clipped if mode == "drop" else None)
+    if clipped is None or mode != "censored":
+        return uncut
+    return np.where(np.asarray(clipped, bool), weights, uncut)
+
+
 def fit_specular(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_centres: np.ndarray,
                  values: np.ndarray, weights: np.ndarray, efit: EnvFit, to_scan_rot: np.ndarray, height_px: int,
                  skin: np.ndarray, rows: np.ndarray, cols: np.ndarray, size_px: int,
@@ -842,7 +855,8 @@ def fit_specular(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
     the images sampled (None: no footprint filtering); ``curvature`` (M,) :func:`curvature_per_m` when the caller
     has it; ``sun_transfer`` (M,) the sun's transfer at the texels when ray-tested already (:func:`lobe_signal`);
     ``clipped`` (V, M) bool the samples clipped in the encoded values, as ``SpecularConfig.clipped`` says (None:
-    none known)."""
+    none known). The release passes :func:`fit_weights` as ``weights``: under ``"censored"`` a flagged sample at the
+    linear top has its weight, and the light step (``refine_light``) leaves those out."""
     cfg = config or SpecularConfig()
     spread = None
     if focal_px is not None:
@@ -892,6 +906,8 @@ def fit_specular(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
                 few = np.union1d(few, rest[pick])
         few.sort()
         w_refine = weights[:, few]
+        if cens is not None:  # the censored samples at the linear top: lower bounds, not the light step's data
+            w_refine = np.where(cens[:, few] & (values[:, few].max(axis=2) >= SATURATED), 0.0, w_refine)
         if cfg.refine_clip_rel > 0:  # each view's clipped samples out (the clip level: the view's largest value)
             vmax = np.array([values[v][weights[v] > 0].max(0) if (weights[v] > 0).any() else np.full(3, np.inf)
                              for v in range(len(values))])

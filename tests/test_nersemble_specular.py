@@ -129,6 +129,15 @@ def test_the_sun_ray_tested_once_gives_the_stages_what_they_cast_themselves(ners
     for a, b in zip(ni.to_arrays().values(), ni_none.to_arrays().values(), strict=True):
         assert np.array_equal(a, b)
     assert float(np.abs(ni.specular.weight).sum()) > 0
+    # the highlight rows' lobe: the fit's roughness x NormalDetailConfig.highlight_roughness_scale
+    scale = cfg.normal_config.highlight_roughness_scale
+    assert scale > 1.0
+    unscaled = replace(cfg, normal_config=replace(cfg.normal_config, highlight_roughness_scale=1.0))
+    wider = replace(spec, fit=replace(spec.fit, roughness=min(1.0, spec.fit.roughness * scale)))
+    ni_wider = R.normal_inputs(fv, geo, frame, lf.efit, lf.env_cfg, wider, unscaled, lf.sun_transfer)
+    ni_unscaled = R.normal_inputs(fv, geo, frame, lf.efit, lf.env_cfg, spec, unscaled, lf.sun_transfer)
+    assert np.array_equal(ni_wider.specular.grad, ni.specular.grad)
+    assert not np.allclose(ni_unscaled.specular.grad, ni.specular.grad)
     fv = R.fuse_fine(fv, geo, lms, cfg)
     assert fv.fine is not None and fv.source_views is None
     sun_casts.clear()

@@ -68,14 +68,11 @@ def test_the_config_takes_only_the_three_modes():
         SpecularConfig(clipped="tobit")
 
 
-def test_cut_highlights_kept_as_equalities_widen_the_roughness_censored_do_not():
-    """Why ``"censored"`` is the default (issue 20, this stop): a cut peak kept as an equality reads like a wider,
-    weaker lobe, so the roughness search lands high and the k_s low — at 2200 x 3208 / 2 the fixture's 0.386 against
-    its true 0.35, and the relighting is that sensitive (docs/nersemble_scan.md "Censored, kept or dropped"). The
-    sphere of the shaded-side test under its true light, every texel k_s 0.06, the views the model's own lobe at
-    roughness 0.35 without noise, each sample cut at the level the brightest 1 % exceed (12 % of the texels lose
-    their peak), the light step off: kept, the roughness is 0.03 or more above the uncut views' and k_s 10 % low;
-    censored, both within 0.01 / 5 % of the uncut fit's."""
+def _cut_sphere():
+    """The sphere of the shaded-side test under its true light, every texel k_s 0.06, the views the model's own lobe
+    at roughness 0.35 without noise: (values (V, M, 3), the level the brightest 1 % of the samples exceed, the
+    samples at or above it (V, M) bool, ``fit(values, mode, clipped, weights)`` -> (roughness, median k_s) with
+    the light step off)."""
     from dataclasses import replace
 
     from test_nersemble_specular import _shaded_sphere
@@ -89,14 +86,27 @@ def test_cut_highlights_kept_as_equalities_widen_the_roughness_censored_do_not()
     values = _views_of(c, np.full(len(c["pts"]), 0.06), true)
     top = values.max(axis=2)
     cut_at = float(np.quantile(top, 0.99))
-    cut = top >= cut_at
-    assert 0.05 < cut.any(axis=0).mean() < 0.2
 
-    def fit(vals, mode, clipped=None):
+    def fit(vals, mode, clipped=None, weights=None):
         cfg = replace(SpecularConfig(), refine_light=False, clipped=mode)
-        f = fit_specular(c["rc"], c["pts"], c["nrm"], c["cams"], vals, np.ones(vals.shape[:2]), true, np.eye(3),
-                         c["h"], np.ones(len(c["pts"]), bool), c["rows"], c["cols"], c["size"], cfg, clipped=clipped)
+        w = np.ones(vals.shape[:2]) if weights is None else weights
+        f = fit_specular(c["rc"], c["pts"], c["nrm"], c["cams"], vals, w, true, np.eye(3), c["h"],
+                         np.ones(len(c["pts"]), bool), c["rows"], c["cols"], c["size"], cfg, clipped=clipped)
         return f.roughness, float(np.median(f.k_s))
+
+    return values, cut_at, top >= cut_at, fit
+
+
+def test_cut_highlights_kept_as_equalities_widen_the_roughness_censored_do_not():
+    """Why ``"censored"`` is the default (issue 20, this stop): a cut peak kept as an equality reads like a wider,
+    weaker lobe, so the roughness search lands high and the k_s low — at 2200 x 3208 / 2 the fixture's 0.386 against
+    its true 0.35, and the relighting is that sensitive (docs/nersemble_scan.md "Censored, kept or dropped"). The
+    sphere of the shaded-side test under its true light, every texel k_s 0.06, the views the model's own lobe at
+    roughness 0.35 without noise, each sample cut at the level the brightest 1 % exceed (12 % of the texels lose
+    their peak), the light step off: kept, the roughness is 0.03 or more above the uncut views' and k_s 10 % low;
+    censored, both within 0.01 / 5 % of the uncut fit's."""
+    values, cut_at, cut, fit = _cut_sphere()
+    assert 0.05 < cut.any(axis=0).mean() < 0.2
 
     r0, k0 = fit(values, "keep")
     r_keep, k_keep = fit(np.minimum(values, cut_at), "keep", cut)
@@ -105,3 +115,37 @@ def test_cut_highlights_kept_as_equalities_widen_the_roughness_censored_do_not()
     assert abs(r0 - 0.35) < 0.01
     assert r_keep > r0 + 0.03 and k_keep < 0.9 * k0
     assert abs(r_cens - r0) < 0.01 and abs(k_cens / k0 - 1.0) < 0.05
+
+
+def test_flagged_samples_at_the_linear_top_are_lower_bounds_not_gaps():
+    """A camera's cut peak usually lands at the linear top too (``envfit.SATURATED``, 0.97), where the fit drops a
+    sample as no observation of the lobe (``specular.fit_weights``). Under ``"censored"`` a flagged one stays, as a
+    lower bound: left out, the texel loses its peak view and the lobe reads wider (at 2200 x 3208 / 2 the fixture's
+    roughness 0.368 for 0.35 with them out, 0.351 in). The sphere above, its views scaled so the cut lands at 0.985
+    (12 % of the texels lose their peak): with keep's weights (the samples at the top out) the roughness is 0.006
+    high on this sphere; with censored's within 0.002 of the uncut fit and k_s within 5 %; without flags the
+    censored weights are keep's (an unflagged sample at the top is still out)."""
+    from nersemble_scan.envfit import SATURATED
+    from nersemble_scan.specular import fit_weights
+
+    values, cut_at, cut, fit_w = _cut_sphere()
+    scale = 0.985 / cut_at  # the light x scale: the same roughness, k_s x scale
+    ones = np.ones(values.shape[:2])
+
+    def fit(vals, mode, clipped=None):
+        return fit_w(vals, mode, clipped, fit_weights(vals, ones, clipped, mode))
+
+    below = 0.9 / values.max()
+    r0, k0 = fit(values * below, "keep")  # uncut and below the top: every sample in
+    k0 *= scale / below
+    cut_values = np.minimum(values, cut_at) * scale
+    assert (cut_values.max(axis=2)[cut] >= SATURATED).all()
+    r_keep, k_keep = fit(cut_values, "keep", cut)
+    r_cens, k_cens = fit(cut_values, "censored", cut)
+    print(f"uncut r {r0:.4f} k {k0:.4f}; keep r {r_keep:.4f} k {k_keep:.4f}; censored r {r_cens:.4f} k {k_cens:.4f}")
+    assert abs(r0 - 0.35) < 0.01
+    assert r_keep > r0 + 0.004
+    assert abs(r_cens - r0) < 0.002 and abs(k_cens / k0 - 1.0) < 0.05
+    w_keep = fit_weights(cut_values, ones, cut, "keep")
+    assert np.array_equal(fit_weights(cut_values, ones, None, "censored"), w_keep)
+    assert (w_keep[cut] == 0).all() and (fit_weights(cut_values, ones, cut, "censored")[cut] == 1).all()
