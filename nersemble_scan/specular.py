@@ -121,8 +121,9 @@ class SpecularConfig:
     # per-texel closed form (per_texel): "censored" (a lower bound I_v >= value: out unless the fit predicts it below
     # its value, then an equality; per_texel), "keep" (equalities, only the linear 0.97 drops a sample: a cut peak
     # reads as a wider, weaker lobe, the roughness high — 0.386 for 0.35 at 2200 x 3208 / 2 —, the default before
-    # this stop) or "drop" (out: the brightest samples gone, k_s biased low, sat23). The light step (refine_light)
-    # takes them as given: its own clip option is refine_clip_rel
+    # cens24) or "drop" (out: the brightest samples gone, k_s biased low, sat23). The light step (refine_light)
+    # takes them as given, except the censored ones at the linear top (fit_weights): its own clip option is
+    # refine_clip_rel
 
     def __post_init__(self) -> None:
         if self.clipped not in CLIPPED_MODES:
