@@ -47,7 +47,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 
 from hdri.sphere import luminance, pixel_solid_angles
-from nersemble_scan.envfit import SATURATED, EnvFit, light_grid, transfer, unsaturated_weights
+from nersemble_scan.envfit import EnvFit, light_grid, transfer, unsaturated_weights
 from nersemble_scan.fusion import weighted_median
 from nersemble_scan.raycast import Raycaster
 from renderers.material import ggx_d, ggx_lobe, smith_g1
@@ -908,7 +908,7 @@ def fit_specular(rc: Raycaster, points_m: np.ndarray, normals: np.ndarray, cam_c
         few.sort()
         w_refine = weights[:, few]
         if cens is not None:  # the censored samples at the linear top: lower bounds, not the light step's data
-            w_refine = np.where(cens[:, few] & (values[:, few].max(axis=2) >= SATURATED), 0.0, w_refine)
+            w_refine = np.where(cens[:, few], unsaturated_weights(values[:, few], w_refine), w_refine)
         if cfg.refine_clip_rel > 0:  # each view's clipped samples out (the clip level: the view's largest value)
             vmax = np.array([values[v][weights[v] > 0].max(0) if (weights[v] > 0).any() else np.full(3, np.inf)
                              for v in range(len(values))])
